@@ -1,0 +1,173 @@
+/** \file grid.h
+ *  \brief The uniform grid over the reference points: its parameters, the rule that picks the cell size,
+ *  and GridView, the plain view of one device's grid that the search functors read. */
+#pragma once
+
+#include <cmath>
+#include <cstddef>
+#include <cstdint>
+
+#include "pcl_multigpu/grid/morton.h"
+#include "pcl_multigpu/runtime/hd.h"
+
+namespace pcl {
+namespace multigpu {
+
+/** \brief A reference point in the grid's sorted order: coordinates and its index in the input cloud.
+ *  16 bytes, so the device reads it with one 16-byte load. */
+struct alignas (16) GridPoint
+{
+  float x, y, z;
+  std::int32_t index;
+};
+
+/** \brief Geometry of the grid, the same on every device (computed once on the host). */
+struct GridParams
+{
+  float lo[3] = {0.f, 0.f, 0.f};   ///< corner of fine cell (0,0,0)
+  float bmin[3] = {0.f, 0.f, 0.f}; ///< tight bounding box of the valid reference points
+  float bmax[3] = {0.f, 0.f, 0.f};
+  float h = 1.f;                   ///< edge of a fine (level-0) cell; cells are cubes
+  std::int32_t dims[3] = {1, 1, 1}; ///< fine cells per axis (each <= 2^21)
+  std::int32_t max_level = 0;       ///< first level at which one cell holds the whole grid
+  float margin = 0.f;              ///< absolute slack on every lower bound, covering float rounding
+  std::size_t n_valid = 0;          ///< finite reference points in the grid
+};
+
+/** \brief Pick the grid for n_valid points in the box [bmin, bmax]: cubic cells whose edge gives about
+ *  `points_per_cell` points per cell if the points filled the box (set cell_size > 0 to force an edge).
+ *  Per-axis counts, so a flat or elongated box keeps cubic cells. See knn_index.h for the rule. */
+GridParams makeGridParams (const float bmin[3], const float bmax[3], std::size_t n_valid, double points_per_cell,
+                           double cell_size);
+
+/** \brief Same grid, cell edge multiplied by factor (used when the points fill the box thinly). */
+GridParams rescaleGrid (const GridParams& p, double factor);
+
+/** \brief Default points per cell for a given k (the measured rule; see knn_index.h). */
+double defaultPointsPerCell (int k);
+
+/** \brief Read-only view of one device's grid, passed by value to kernels and CPU loops. */
+struct GridView
+{
+  GridParams p;
+  float inv_h = 1.f;
+  const GridPoint* points = nullptr;     ///< n_valid points sorted by Morton key of their fine cell
+  const std::uint64_t* cell_keys = nullptr; ///< sorted keys of the occupied fine cells
+  const std::uint32_t* cell_start = nullptr; ///< n_cells + 1 offsets into points
+  std::uint32_t n_cells = 0;
+  const std::uint32_t* dense_start = nullptr; ///< optional: first point with key >= m, for m in [0, dense_size]
+  std::uint64_t dense_size = 0;
+
+  /** \brief Fine-cell coordinate of a (finite) coordinate on an axis, clamped to [-1, dims]: queries
+   *  outside the box start in the layer of cells just outside it. */
+  PCL_MULTIGPU_HD std::int32_t
+  cellCoord (float v, int axis) const
+  {
+    const float t = (v - p.lo[axis]) * inv_h;
+    if (!(t >= 0.f)) return -1; // also NaN
+    if (t >= static_cast<float> (p.dims[axis])) return p.dims[axis];
+    return static_cast<std::int32_t> (t);
+  }
+
+  /** \brief Cell coordinate of a reference point (always inside the grid). */
+  PCL_MULTIGPU_HD std::uint32_t
+  pointCell (float v, int axis) const
+  {
+    const std::int32_t c = cellCoord (v, axis);
+    return static_cast<std::uint32_t> (c < 0 ? 0 : (c >= p.dims[axis] ? p.dims[axis] - 1 : c));
+  }
+
+  /** \brief Morton key of the fine cell holding a reference point. */
+  PCL_MULTIGPU_HD std::uint64_t
+  pointKey (float x, float y, float z) const
+  {
+    return mortonEncode (pointCell (x, 0), pointCell (y, 1), pointCell (z, 2));
+  }
+
+  /** \brief First point whose cell key is >= key. */
+  PCL_MULTIGPU_HD std::uint32_t
+  firstPointAtOrAfter (std::uint64_t key) const
+  {
+    if (dense_start) return dense_start[key < dense_size ? key : dense_size];
+    std::uint32_t a = 0, b = n_cells; // lower_bound over the occupied cells
+    while (a < b) {
+      const std::uint32_t m = (a + b) >> 1;
+      if (cell_keys[m] < key) a = m + 1;
+      else b = m;
+    }
+    return cell_start[a];
+  }
+
+  /** \brief Range of points [begin, end) of the cell (x, y, z) at `level` (coordinates inside the grid). */
+  PCL_MULTIGPU_HD void
+  cellRange (std::uint32_t x, std::uint32_t y, std::uint32_t z, int level, std::uint32_t& begin, std::uint32_t& end) const
+  {
+    const std::uint64_t k0 = mortonEncode (x, y, z) << (3 * level);
+    begin = firstPointAtOrAfter (k0);
+    end = firstPointAtOrAfter (k0 + (std::uint64_t (1) << (3 * level)));
+  }
+
+  /** \brief Gap between coordinate v and the interval [a, b] (0 inside). */
+  PCL_MULTIGPU_HD static float
+  gap (float v, float a, float b)
+  {
+    return v < a ? a - v : (v > b ? v - b : 0.f);
+  }
+
+  /** \brief Lower bound on the squared distance from q to any point of cell c at `level` (c inside the grid). */
+  PCL_MULTIGPU_HD float
+  cellLowerBound2 (const float q[3], const std::int32_t c[3], int level) const
+  {
+    float s = 0.f;
+    const float hl = p.h * static_cast<float> (std::uint32_t (1) << level);
+    for (int a = 0; a < 3; ++a) {
+      const float cell_lo = p.lo[a] + static_cast<float> (c[a]) * hl;
+      const float cell_hi = p.lo[a] + static_cast<float> (c[a] + 1) * hl;
+      const float lo_a = cell_lo > p.bmin[a] ? cell_lo : p.bmin[a];
+      const float hi_a = cell_hi < p.bmax[a] ? cell_hi : p.bmax[a];
+      const float g = gap (q[a], lo_a, hi_a);
+      s += g * g;
+    }
+    return shrink2 (s);
+  }
+
+  /** \brief Shrink a squared distance by the margin (a lower bound stays a lower bound under rounding). */
+  PCL_MULTIGPU_HD float
+  shrink2 (float d2) const
+  {
+    const float d = sqrtf (d2) - p.margin;
+    return d > 0.f ? d * d : 0.f;
+  }
+
+  /** \brief Lower bound on the squared distance from q to every grid point outside the fine-cell box
+   *  [c0, c1] (inclusive); sets exhausted when no cell of the grid lies outside it. */
+  PCL_MULTIGPU_HD float
+  outsideLowerBound2 (const float q[3], const std::int32_t c0[3], const std::int32_t c1[3], bool& exhausted) const
+  {
+    float g[3];
+    for (int a = 0; a < 3; ++a) g[a] = gap (q[a], p.bmin[a], p.bmax[a]);
+    float best = INFINITY;
+    exhausted = true;
+    for (int a = 0; a < 3; ++a) {
+      const float others = g[(a + 1) % 3] * g[(a + 1) % 3] + g[(a + 2) % 3] * g[(a + 2) % 3];
+      if (c0[a] > 0) { // slab of cells below the box on axis a
+        exhausted = false;
+        const float hi = p.lo[a] + static_cast<float> (c0[a]) * p.h;
+        const float ga = gap (q[a], p.bmin[a], hi < p.bmax[a] ? hi : p.bmax[a]);
+        const float d = ga * ga + others;
+        best = d < best ? d : best;
+      }
+      if (c1[a] < p.dims[a] - 1) { // slab above
+        exhausted = false;
+        const float lo = p.lo[a] + static_cast<float> (c1[a] + 1) * p.h;
+        const float ga = gap (q[a], lo > p.bmin[a] ? lo : p.bmin[a], p.bmax[a]);
+        const float d = ga * ga + others;
+        best = d < best ? d : best;
+      }
+    }
+    return exhausted ? INFINITY : shrink2 (best);
+  }
+};
+
+} // namespace multigpu
+} // namespace pcl

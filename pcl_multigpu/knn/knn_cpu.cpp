@@ -1,0 +1,322 @@
+// The CPU backend: the grid in host memory, the knn_kernel.h functors in OpenMP loops.
+#include <parallel/algorithm>
+
+#include <algorithm>
+#include <chrono>
+#include <cmath>
+#include <cstring>
+#include <limits>
+#include <numeric>
+#include <vector>
+
+#include "pcl_multigpu/knn/grid_replica.h"
+#include "pcl_multigpu/knn/knn_kernel.h"
+#include "pcl_multigpu/runtime/error.h"
+
+#ifdef _OPENMP
+#include <omp.h>
+#endif
+
+namespace pcl {
+namespace multigpu {
+namespace detail {
+
+double
+nowMs ()
+{
+  return std::chrono::duration<double, std::milli> (std::chrono::steady_clock::now ().time_since_epoch ()).count ();
+}
+
+namespace {
+
+inline const float*
+pointAt (const char* base, std::size_t stride, std::size_t i)
+{
+  return reinterpret_cast<const float*> (base + i * stride);
+}
+
+/** \brief Dense cell table when the Morton space of the grid is small: O(1) lookups at every level. */
+inline std::uint64_t
+denseSize (const GridParams& p)
+{
+  int bits = 0;
+  while ((1 << bits) < std::max ({p.dims[0], p.dims[1], p.dims[2]})) ++bits;
+  return std::uint64_t (1) << (3 * bits);
+}
+
+} // namespace
+
+/** \brief Whether a grid gets a dense cell table: its Morton space is at most 4 entries per point (or
+ *  2^22 entries). Shared by both backends so that their lookups agree. */
+bool
+useDenseTable (const GridParams& p)
+{
+  const std::uint64_t limit = std::max<std::uint64_t> (std::uint64_t (1) << 22, 4 * static_cast<std::uint64_t> (p.n_valid));
+  return denseSize (p) <= limit;
+}
+
+std::uint64_t denseTableSize (const GridParams& p) { return denseSize (p); }
+
+void
+hostBoundingBox (const char* xyz, std::size_t n, std::size_t stride, float bmin[3], float bmax[3], std::size_t& n_valid)
+{
+  float lo[3] = {INFINITY, INFINITY, INFINITY}, hi[3] = {-INFINITY, -INFINITY, -INFINITY};
+  std::size_t count = 0;
+#pragma omp parallel
+  {
+    float l[3] = {INFINITY, INFINITY, INFINITY}, h[3] = {-INFINITY, -INFINITY, -INFINITY};
+    std::size_t c = 0;
+#pragma omp for nowait schedule(static)
+    for (std::int64_t i = 0; i < static_cast<std::int64_t> (n); ++i) {
+      const float* p = pointAt (xyz, stride, static_cast<std::size_t> (i));
+      if (!finite3 (p[0], p[1], p[2])) continue;
+      ++c;
+      for (int a = 0; a < 3; ++a) {
+        l[a] = std::min (l[a], p[a]);
+        h[a] = std::max (h[a], p[a]);
+      }
+    }
+#pragma omp critical
+    {
+      count += c;
+      for (int a = 0; a < 3; ++a) {
+        lo[a] = std::min (lo[a], l[a]);
+        hi[a] = std::max (hi[a], h[a]);
+      }
+    }
+  }
+  n_valid = count;
+  for (int a = 0; a < 3; ++a) {
+    bmin[a] = count ? lo[a] : 0.f;
+    bmax[a] = count ? hi[a] : 0.f;
+  }
+}
+
+namespace {
+
+class CpuReplica : public GridReplica
+{
+public:
+  CpuReplica (const DevicePool& pool, std::size_t i) : device_ (pool.device (i)), threads_ (pool.cpuThreads (i)) {}
+
+  const Device& device () const override { return device_; }
+  std::size_t cells () const override { return keys_.size (); }
+  std::size_t bytesPerQuery (std::size_t) const override { return sizeof (std::uint64_t) + sizeof (std::uint32_t) + 16; }
+
+  void
+  build (const char* xyz, std::size_t n, std::size_t stride, GridParams& params, bool refine, double target) override
+  {
+    const double t0 = nowMs ();
+    timings = KnnTimings{};
+    buildOnce (xyz, n, stride, params);
+    if (refine && !keys_.empty ()) {
+      const double occupancy = static_cast<double> (params.n_valid) / static_cast<double> (keys_.size ());
+      if (occupancy < target / 3.0) {
+        params = rescaleGrid (params, std::sqrt (target / occupancy));
+        buildOnce (xyz, n, stride, params);
+      }
+    }
+    timings.build_ms = nowMs () - t0;
+  }
+
+  void
+  knn (const QueryBatch& b, int k, float cap2, std::int32_t* idx, float* d2, std::int32_t* counts) override
+  {
+    const double t0 = nowMs ();
+    timings = KnnTimings{};
+    const GridView g = view ();
+    const std::size_t kk = static_cast<std::size_t> (k);
+    auto search = [&] (float x, float y, float z, std::size_t row) {
+      std::int32_t* ri = idx + row * kk;
+      float* rd = d2 + row * kk;
+      KnnList list{rd, ri, k, 0};
+      knnSearch (g, x, y, z, cap2, list);
+      for (int j = list.count; j < k; ++j) {
+        ri[j] = -1;
+        rd[j] = std::numeric_limits<float>::infinity ();
+      }
+      counts[row] = list.count;
+    };
+    if (b.self) {
+      forSelf (b, search, k);
+    } else {
+      // Visit the queries in cell order: neighbouring iterations then read the same cells.
+      std::vector<std::uint32_t> order;
+      sortQueries (b, order);
+#pragma omp parallel for schedule(dynamic, 256) num_threads(threads_)
+      for (std::int64_t t = 0; t < static_cast<std::int64_t> (order.size ()); ++t) {
+        const std::size_t r = order[static_cast<std::size_t> (t)];
+        const float* q = pointAt (b.host, b.stride, b.begin + r);
+        search (q[0], q[1], q[2], r);
+      }
+    }
+    timings.search_ms = nowMs () - t0;
+  }
+
+  void
+  radiusCount (const QueryBatch& b, float radius, std::uint32_t* counts) override
+  {
+    const GridView g = view ();
+#pragma omp parallel for schedule(dynamic, 256) num_threads(threads_)
+    for (std::int64_t t = 0; t < static_cast<std::int64_t> (b.size ()); ++t) {
+      float q[3];
+      queryAt (b, static_cast<std::size_t> (t), q);
+      counts[t] = ::pcl::multigpu::radiusCount (g, q[0], q[1], q[2], radius);
+    }
+  }
+
+  void
+  radiusFill (const QueryBatch& b, float radius, const std::int64_t* offsets, std::int32_t* idx, float* d2) override
+  {
+    const GridView g = view ();
+#pragma omp parallel for schedule(dynamic, 256) num_threads(threads_)
+    for (std::int64_t t = 0; t < static_cast<std::int64_t> (b.size ()); ++t) {
+      float q[3];
+      queryAt (b, static_cast<std::size_t> (t), q);
+      ::pcl::multigpu::radiusFill (g, q[0], q[1], q[2], radius, idx + offsets[t], d2 + offsets[t]);
+    }
+  }
+
+  void copy (void* dst, const void* src, std::size_t bytes) override { std::memcpy (dst, src, bytes); }
+
+private:
+  GridView
+  view () const
+  {
+    GridView g;
+    g.p = params_;
+    g.inv_h = 1.f / params_.h;
+    g.points = points_.data ();
+    g.cell_keys = keys_.data ();
+    g.cell_start = start_.data ();
+    g.n_cells = static_cast<std::uint32_t> (keys_.size ());
+    g.dense_start = dense_.empty () ? nullptr : dense_.data ();
+    g.dense_size = dense_.empty () ? 0 : dense_.size () - 1;
+    return g;
+  }
+
+  void
+  queryAt (const QueryBatch& b, std::size_t t, float q[3]) const
+  {
+    if (b.self) {
+      const std::size_t i = b.begin + t;
+      const std::uint32_t pos = where_[i];
+      if (pos == kInvalid) {
+        q[0] = q[1] = q[2] = NAN;
+      } else {
+        q[0] = points_[pos].x;
+        q[1] = points_[pos].y;
+        q[2] = points_[pos].z;
+      }
+      return;
+    }
+    const float* p = pointAt (b.host, b.stride, b.begin + t);
+    q[0] = p[0];
+    q[1] = p[1];
+    q[2] = p[2];
+  }
+
+  template <typename Search>
+  void
+  forSelf (const QueryBatch& b, Search& search, int k)
+  {
+    // Self queries in the grid's own (cell) order; rows of the batch's range only.
+#pragma omp parallel for schedule(dynamic, 256) num_threads(threads_)
+    for (std::int64_t j = 0; j < static_cast<std::int64_t> (points_.size ()); ++j) {
+      const GridPoint& p = points_[static_cast<std::size_t> (j)];
+      const std::size_t i = static_cast<std::size_t> (p.index);
+      if (i >= b.begin && i < b.end) search (p.x, p.y, p.z, i - b.begin);
+    }
+    for (std::uint32_t i : invalid_)
+      if (i >= b.begin && i < b.end) search (NAN, NAN, NAN, i - b.begin);
+    (void) k;
+  }
+
+  void
+  sortQueries (const QueryBatch& b, std::vector<std::uint32_t>& order) const
+  {
+    const GridView g = view ();
+    const std::size_t m = b.size ();
+    std::vector<std::pair<std::uint64_t, std::uint32_t>> keyed (m);
+#pragma omp parallel for schedule(static) num_threads(threads_)
+    for (std::int64_t t = 0; t < static_cast<std::int64_t> (m); ++t) {
+      const float* q = pointAt (b.host, b.stride, b.begin + static_cast<std::size_t> (t));
+      const std::uint64_t key = finite3 (q[0], q[1], q[2]) ? g.pointKey (q[0], q[1], q[2]) : ~std::uint64_t (0);
+      keyed[static_cast<std::size_t> (t)] = {key, static_cast<std::uint32_t> (t)};
+    }
+    __gnu_parallel::sort (keyed.begin (), keyed.end ());
+    order.resize (m);
+    for (std::size_t t = 0; t < m; ++t) order[t] = keyed[t].second;
+  }
+
+  void
+  buildOnce (const char* xyz, std::size_t n, std::size_t stride, const GridParams& params)
+  {
+    params_ = params;
+    GridView g;
+    g.p = params;
+    g.inv_h = 1.f / params.h;
+    std::vector<std::pair<std::uint64_t, std::uint32_t>> keyed (n);
+#pragma omp parallel for schedule(static) num_threads(threads_)
+    for (std::int64_t i = 0; i < static_cast<std::int64_t> (n); ++i) {
+      const float* p = pointAt (xyz, stride, static_cast<std::size_t> (i));
+      const std::uint64_t key = finite3 (p[0], p[1], p[2]) ? g.pointKey (p[0], p[1], p[2]) : ~std::uint64_t (0);
+      keyed[static_cast<std::size_t> (i)] = {key, static_cast<std::uint32_t> (i)};
+    }
+    __gnu_parallel::sort (keyed.begin (), keyed.end ());
+    const std::size_t nv = params.n_valid;
+    points_.resize (nv);
+    where_.assign (n, kInvalid);
+    invalid_.clear ();
+    for (std::size_t j = nv; j < n; ++j) invalid_.push_back (keyed[j].second);
+    std::sort (invalid_.begin (), invalid_.end ());
+#pragma omp parallel for schedule(static) num_threads(threads_)
+    for (std::int64_t j = 0; j < static_cast<std::int64_t> (nv); ++j) {
+      const std::uint32_t i = keyed[static_cast<std::size_t> (j)].second;
+      const float* p = pointAt (xyz, stride, i);
+      points_[static_cast<std::size_t> (j)] = GridPoint{p[0], p[1], p[2], static_cast<std::int32_t> (i)};
+      where_[i] = static_cast<std::uint32_t> (j);
+    }
+    keys_.clear ();
+    start_.clear ();
+    for (std::size_t j = 0; j < nv; ++j)
+      if (j == 0 || keyed[j].first != keyed[j - 1].first) {
+        keys_.push_back (keyed[j].first);
+        start_.push_back (static_cast<std::uint32_t> (j));
+      }
+    start_.push_back (static_cast<std::uint32_t> (nv));
+    dense_.clear ();
+    if (nv && useDenseTable (params)) {
+      const std::uint64_t size = denseTableSize (params);
+      dense_.resize (size + 1);
+      std::size_t c = 0;
+      for (std::uint64_t m = 0; m <= size; ++m) {
+        while (c < keys_.size () && keys_[c] < m) ++c;
+        dense_[m] = start_[c];
+      }
+    }
+  }
+
+  static constexpr std::uint32_t kInvalid = ~std::uint32_t (0);
+  Device device_;
+  int threads_;
+  GridParams params_;
+  std::vector<GridPoint> points_;
+  std::vector<std::uint64_t> keys_;
+  std::vector<std::uint32_t> start_;
+  std::vector<std::uint32_t> dense_;
+  std::vector<std::uint32_t> where_;   ///< position in points_ of each input index (kInvalid if not finite)
+  std::vector<std::uint32_t> invalid_; ///< input indices of non-finite points, ascending
+};
+
+} // namespace
+
+std::unique_ptr<GridReplica>
+makeCpuReplica (const DevicePool& pool, std::size_t i)
+{
+  return std::make_unique<CpuReplica> (pool, i);
+}
+
+} // namespace detail
+} // namespace multigpu
+} // namespace pcl

@@ -1,0 +1,503 @@
+// The CUDA backend: the grid built on the device (keys, CUB radix sort, run-length compaction, optional
+// dense table) and the knn_kernel.h functors called from kernels, one thread per query, queries in cell
+// order.
+#include <cub/cub.cuh>
+
+#include <algorithm>
+#include <cmath>
+#include <limits>
+#include <vector>
+
+#include "pcl_multigpu/knn/grid_replica.h"
+#include "pcl_multigpu/knn/knn_kernel.h"
+#include "pcl_multigpu/runtime/buffer.h"
+#include "pcl_multigpu/runtime/cuda_check.cuh"
+#include "pcl_multigpu/runtime/error.h"
+
+namespace pcl {
+namespace multigpu {
+namespace detail {
+namespace {
+
+constexpr int kBlock = 128;
+
+inline unsigned
+blocksFor (std::size_t n)
+{
+  return static_cast<unsigned> ((n + kBlock - 1) / kBlock);
+}
+
+/** \brief Bits per axis of the grid's Morton keys and the key given to non-finite points (sorted last). */
+inline int
+keyBits (const GridParams& p)
+{
+  int bits = 0;
+  while ((1 << bits) < std::max ({p.dims[0], p.dims[1], p.dims[2]})) ++bits;
+  return bits;
+}
+
+__device__ __forceinline__ const float*
+rawPoint (const char* raw, std::size_t stride, std::size_t i)
+{
+  return reinterpret_cast<const float*> (raw + i * stride);
+}
+
+__global__ void
+keysKernel (GridView g, const char* raw, std::size_t stride, std::size_t n, std::uint64_t invalid_key, std::uint64_t* keys,
+            std::uint32_t* values)
+{
+  const std::size_t i = blockIdx.x * static_cast<std::size_t> (blockDim.x) + threadIdx.x;
+  if (i >= n) return;
+  const float* p = rawPoint (raw, stride, i);
+  const float x = p[0], y = p[1], z = p[2];
+  keys[i] = finite3 (x, y, z) ? g.pointKey (x, y, z) : invalid_key;
+  values[i] = static_cast<std::uint32_t> (i);
+}
+
+__global__ void
+gatherKernel (const char* raw, std::size_t stride, const std::uint32_t* order, std::size_t nv, GridPoint* out)
+{
+  const std::size_t j = blockIdx.x * static_cast<std::size_t> (blockDim.x) + threadIdx.x;
+  if (j >= nv) return;
+  const std::uint32_t i = order[j];
+  const float* p = rawPoint (raw, stride, i);
+  out[j] = GridPoint{p[0], p[1], p[2], static_cast<std::int32_t> (i)};
+}
+
+__global__ void
+denseKernel (const std::uint64_t* sorted_keys, std::uint32_t nv, std::uint64_t size, std::uint32_t* dense)
+{
+  const std::uint64_t m = blockIdx.x * static_cast<std::uint64_t> (blockDim.x) + threadIdx.x;
+  if (m > size) return;
+  std::uint32_t a = 0, b = nv;
+  while (a < b) {
+    const std::uint32_t mid = (a + b) >> 1;
+    if (sorted_keys[mid] < m) a = mid + 1;
+    else b = mid;
+  }
+  dense[m] = a;
+}
+
+__global__ void
+iotaKernel (std::uint32_t* v, std::size_t n)
+{
+  const std::size_t i = blockIdx.x * static_cast<std::size_t> (blockDim.x) + threadIdx.x;
+  if (i < n) v[i] = static_cast<std::uint32_t> (i);
+}
+
+__global__ void
+rangeFlagsKernel (const GridPoint* points, std::size_t nv, std::size_t begin, std::size_t end, char* flags)
+{
+  const std::size_t j = blockIdx.x * static_cast<std::size_t> (blockDim.x) + threadIdx.x;
+  if (j >= nv) return;
+  const std::size_t i = static_cast<std::size_t> (points[j].index);
+  flags[j] = (i >= begin && i < end) ? 1 : 0;
+}
+
+/** \brief Where a kernel's queries come from. */
+struct QueryArgs
+{
+  const char* raw = nullptr;          ///< the batch's uploaded queries (host batches)
+  std::size_t stride = 0;
+  const std::uint32_t* order = nullptr; ///< cell order (host) or selected sorted positions (self); null: identity
+  std::size_t n = 0;
+  bool self = false;
+  std::size_t row_base = 0;            ///< self: first reference index of the batch
+};
+
+__device__ __forceinline__ std::size_t
+loadQuery (const GridView& g, const QueryArgs& a, std::size_t t, float q[3])
+{
+  if (a.self) {
+    const GridPoint p = g.points[a.order ? a.order[t] : t];
+    q[0] = p.x;
+    q[1] = p.y;
+    q[2] = p.z;
+    return static_cast<std::size_t> (p.index) - a.row_base;
+  }
+  const std::size_t r = a.order ? a.order[t] : t;
+  const float* p = rawPoint (a.raw, a.stride, r);
+  q[0] = p[0];
+  q[1] = p[1];
+  q[2] = p[2];
+  return r;
+}
+
+__device__ __forceinline__ void
+writeRow (const float* ld, const std::int32_t* li, int count, int k, std::size_t row, std::int32_t* out_i, float* out_d,
+          std::int32_t* out_c)
+{
+  std::int32_t* ri = out_i + row * static_cast<std::size_t> (k);
+  float* rd = out_d + row * static_cast<std::size_t> (k);
+  for (int j = 0; j < k; ++j) {
+    ri[j] = j < count ? li[j] : -1;
+    rd[j] = j < count ? ld[j] : INFINITY;
+  }
+  out_c[row] = count;
+}
+
+/** \brief One thread per query, the candidate list in local memory (K >= k). */
+template <int K>
+__global__ void __launch_bounds__ (kBlock)
+knnKernel (GridView g, QueryArgs a, int k, float cap2, std::int32_t* out_i, float* out_d, std::int32_t* out_c)
+{
+  const std::size_t t = blockIdx.x * static_cast<std::size_t> (blockDim.x) + threadIdx.x;
+  if (t >= a.n) return;
+  float q[3];
+  const std::size_t row = loadQuery (g, a, t, q);
+  float ld[K];
+  std::int32_t li[K];
+  KnnList list{ld, li, k, 0};
+  knnSearch (g, q[0], q[1], q[2], cap2, list);
+  writeRow (ld, li, list.count, k, row, out_i, out_d, out_c);
+}
+
+/** \brief Large k: the candidate list lives in the output row itself. */
+__global__ void __launch_bounds__ (kBlock)
+knnKernelGlobal (GridView g, QueryArgs a, int k, float cap2, std::int32_t* out_i, float* out_d, std::int32_t* out_c)
+{
+  const std::size_t t = blockIdx.x * static_cast<std::size_t> (blockDim.x) + threadIdx.x;
+  if (t >= a.n) return;
+  float q[3];
+  const std::size_t row = loadQuery (g, a, t, q);
+  std::int32_t* ri = out_i + row * static_cast<std::size_t> (k);
+  float* rd = out_d + row * static_cast<std::size_t> (k);
+  KnnList list{rd, ri, k, 0};
+  knnSearch (g, q[0], q[1], q[2], cap2, list);
+  for (int j = list.count; j < k; ++j) {
+    ri[j] = -1;
+    rd[j] = INFINITY;
+  }
+  out_c[row] = list.count;
+}
+
+__global__ void
+invalidRowsKernel (const std::uint32_t* invalid, std::size_t n_invalid, std::size_t begin, std::size_t end, int k,
+                   std::int32_t* out_i, float* out_d, std::int32_t* out_c)
+{
+  const std::size_t t = blockIdx.x * static_cast<std::size_t> (blockDim.x) + threadIdx.x;
+  if (t >= n_invalid) return;
+  const std::size_t i = invalid[t];
+  if (i < begin || i >= end) return;
+  writeRow (nullptr, nullptr, 0, k, i - begin, out_i, out_d, out_c);
+}
+
+__global__ void
+radiusCountKernel (GridView g, QueryArgs a, float radius, std::uint32_t* counts)
+{
+  const std::size_t t = blockIdx.x * static_cast<std::size_t> (blockDim.x) + threadIdx.x;
+  if (t >= a.n) return;
+  float q[3];
+  const std::size_t row = loadQuery (g, a, t, q);
+  counts[row] = radiusCount (g, q[0], q[1], q[2], radius);
+}
+
+__global__ void
+radiusFillKernel (GridView g, QueryArgs a, float radius, const std::int64_t* offsets, std::int32_t* idx, float* d2)
+{
+  const std::size_t t = blockIdx.x * static_cast<std::size_t> (blockDim.x) + threadIdx.x;
+  if (t >= a.n) return;
+  float q[3];
+  const std::size_t row = loadQuery (g, a, t, q);
+  radiusFill (g, q[0], q[1], q[2], radius, idx + offsets[row], d2 + offsets[row]);
+}
+
+class CudaReplica : public GridReplica
+{
+public:
+  CudaReplica (const DevicePool& pool, std::size_t i)
+  : device_ (pool.device (i)), stream_ (static_cast<cudaStream_t> (pool.stream (i)))
+  {
+    PCL_MULTIGPU_CUDA_CHECK (cudaSetDevice (device_.ordinal));
+  }
+
+  const Device& device () const override { return device_; }
+  std::size_t cells () const override { return n_cells_; }
+  std::size_t bytesPerQuery (std::size_t stride) const override { return stride + 2 * 8 + 2 * 4 + 24; }
+
+  void
+  build (const char* xyz, std::size_t n, std::size_t stride, GridParams& params, bool refine, double target) override
+  {
+    timings = KnnTimings{};
+    double t0 = nowMs ();
+    DeviceBuffer<char> raw (device_, n * stride);
+    copyIn (raw.data (), xyz, n * stride);
+    timings.upload_ms = nowMs () - t0;
+    t0 = nowMs ();
+    buildOnce (raw.data (), n, stride, params);
+    if (refine && n_cells_ > 0) {
+      const double occupancy = static_cast<double> (params.n_valid) / static_cast<double> (n_cells_);
+      if (occupancy < target / 3.0) {
+        params = rescaleGrid (params, std::sqrt (target / occupancy));
+        buildOnce (raw.data (), n, stride, params);
+      }
+    }
+    sync ();
+    timings.build_ms = nowMs () - t0;
+  }
+
+  void
+  knn (const QueryBatch& b, int k, float cap2, std::int32_t* idx, float* d2, std::int32_t* counts) override
+  {
+    timings = KnnTimings{};
+    const std::size_t m = b.size ();
+    if (m == 0) return;
+    QueryArgs a;
+    double t0 = nowMs ();
+    if (b.self) {
+      prepareSelf (b, a);
+    } else {
+      upload (b, a);
+      timings.upload_ms = nowMs () - t0;
+      t0 = nowMs ();
+      sortQueries (a);
+    }
+    const GridView g = view ();
+    if (a.n > 0) {
+      const unsigned blocks = blocksFor (a.n);
+      if (k <= 8) knnKernel<8><<<blocks, kBlock, 0, stream_>>> (g, a, k, cap2, idx, d2, counts);
+      else if (k <= 16) knnKernel<16><<<blocks, kBlock, 0, stream_>>> (g, a, k, cap2, idx, d2, counts);
+      else if (k <= 32) knnKernel<32><<<blocks, kBlock, 0, stream_>>> (g, a, k, cap2, idx, d2, counts);
+      else if (k <= 64) knnKernel<64><<<blocks, kBlock, 0, stream_>>> (g, a, k, cap2, idx, d2, counts);
+      else if (k <= 128) knnKernel<128><<<blocks, kBlock, 0, stream_>>> (g, a, k, cap2, idx, d2, counts);
+      else knnKernelGlobal<<<blocks, kBlock, 0, stream_>>> (g, a, k, cap2, idx, d2, counts);
+      PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("knnKernel");
+    }
+    if (b.self && n_invalid_ > 0) {
+      invalidRowsKernel<<<blocksFor (n_invalid_), kBlock, 0, stream_>>> (invalid_.data (), n_invalid_, b.begin, b.end, k, idx,
+                                                                          d2, counts);
+      PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("invalidRowsKernel");
+    }
+    sync ();
+    timings.search_ms = nowMs () - t0;
+  }
+
+  void
+  radiusCount (const QueryBatch& b, float radius, std::uint32_t* counts) override
+  {
+    if (b.size () == 0) return;
+    QueryArgs a;
+    upload (b, a);
+    sortQueries (a);
+    radiusCountKernel<<<blocksFor (a.n), kBlock, 0, stream_>>> (view (), a, radius, counts);
+    PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("radiusCountKernel");
+    sync ();
+  }
+
+  void
+  radiusFill (const QueryBatch& b, float radius, const std::int64_t* offsets, std::int32_t* idx, float* d2) override
+  {
+    if (b.size () == 0) return;
+    QueryArgs a;
+    upload (b, a);
+    sortQueries (a);
+    radiusFillKernel<<<blocksFor (a.n), kBlock, 0, stream_>>> (view (), a, radius, offsets, idx, d2);
+    PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("radiusFillKernel");
+    sync ();
+  }
+
+  void
+  copy (void* dst, const void* src, std::size_t bytes) override
+  {
+    if (!bytes) return;
+    PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (dst, src, bytes, cudaMemcpyDefault, stream_));
+    sync ();
+  }
+
+private:
+  void sync () { PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (stream_)); }
+
+  void
+  copyIn (void* dst, const void* src, std::size_t bytes)
+  {
+    if (!bytes) return;
+    PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (dst, src, bytes, cudaMemcpyHostToDevice, stream_));
+    sync ();
+  }
+
+  GridView
+  view () const
+  {
+    GridView g;
+    g.p = params_;
+    g.inv_h = 1.f / params_.h;
+    g.points = points_.data ();
+    g.cell_keys = cell_keys_.data ();
+    g.cell_start = cell_start_.data ();
+    g.n_cells = static_cast<std::uint32_t> (n_cells_);
+    g.dense_start = dense_.empty () ? nullptr : dense_.data ();
+    g.dense_size = dense_.empty () ? 0 : dense_.size () - 1;
+    return g;
+  }
+
+  /** \brief Keys of n raw points, sorted with their indices into keys_/values_ (first buffers). */
+  void
+  sortKeys (const char* raw, std::size_t n, std::size_t stride, const GridParams& p)
+  {
+    const int bits = keyBits (p);
+    const std::uint64_t invalid_key = std::uint64_t (1) << (3 * bits);
+    const int end_bit = 3 * bits + 1;
+    keys_[0].reserve (device_, n);
+    keys_[1].reserve (device_, n);
+    values_[0].reserve (device_, n);
+    values_[1].reserve (device_, n);
+    GridView g;
+    g.p = p;
+    g.inv_h = 1.f / p.h;
+    keysKernel<<<blocksFor (n), kBlock, 0, stream_>>> (g, raw, stride, n, invalid_key, keys_[0].data (), values_[0].data ());
+    PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("keysKernel");
+    cub::DoubleBuffer<std::uint64_t> k (keys_[0].data (), keys_[1].data ());
+    cub::DoubleBuffer<std::uint32_t> v (values_[0].data (), values_[1].data ());
+    std::size_t temp = 0;
+    PCL_MULTIGPU_CUDA_CHECK (cub::DeviceRadixSort::SortPairs (nullptr, temp, k, v, static_cast<int> (n), 0, end_bit, stream_));
+    temp_.reserve (device_, temp);
+    PCL_MULTIGPU_CUDA_CHECK (
+        cub::DeviceRadixSort::SortPairs (temp_.data (), temp, k, v, static_cast<int> (n), 0, end_bit, stream_));
+    if (k.Current () != keys_[0].data ()) std::swap (keys_[0], keys_[1]);
+    if (v.Current () != values_[0].data ()) std::swap (values_[0], values_[1]);
+  }
+
+  void
+  buildOnce (const char* raw, std::size_t n, std::size_t stride, const GridParams& params)
+  {
+    params_ = params;
+    const std::size_t nv = params.n_valid;
+    n_cells_ = 0;
+    points_.reserve (device_, nv);
+    if (n == 0) return;
+    sortKeys (raw, n, stride, params);
+    if (nv) {
+      gatherKernel<<<blocksFor (nv), kBlock, 0, stream_>>> (raw, stride, values_[0].data (), nv, points_.data ());
+      PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("gatherKernel");
+    }
+    // Invalid points: sorted last; their indices, ascending, for the self-query rows.
+    n_invalid_ = n - nv;
+    invalid_.reserve (device_, n_invalid_);
+    if (n_invalid_) {
+      std::vector<std::uint32_t> inv (n_invalid_);
+      copy (inv.data (), values_[0].data () + nv, n_invalid_ * sizeof (std::uint32_t));
+      std::sort (inv.begin (), inv.end ());
+      copyIn (invalid_.data (), inv.data (), n_invalid_ * sizeof (std::uint32_t));
+    }
+    if (nv == 0) return;
+    // Occupied cells: run-length encode the sorted keys, then an exclusive scan of the run lengths.
+    cell_keys_.reserve (device_, nv);
+    counts_.reserve (device_, nv + 1);
+    cell_start_.reserve (device_, nv + 1);
+    runs_.reserve (device_, 1);
+    std::size_t temp = 0;
+    PCL_MULTIGPU_CUDA_CHECK (cub::DeviceRunLengthEncode::Encode (nullptr, temp, keys_[0].data (), cell_keys_.data (), counts_.data (),
+                                                               runs_.data (), static_cast<int> (nv), stream_));
+    temp_.reserve (device_, std::max (temp, temp_.size ()));
+    PCL_MULTIGPU_CUDA_CHECK (cub::DeviceRunLengthEncode::Encode (temp_.data (), temp, keys_[0].data (), cell_keys_.data (),
+                                                               counts_.data (), runs_.data (), static_cast<int> (nv), stream_));
+    int runs = 0;
+    copy (&runs, runs_.data (), sizeof (int));
+    n_cells_ = static_cast<std::size_t> (runs);
+    PCL_MULTIGPU_CUDA_CHECK (cudaMemsetAsync (counts_.data () + n_cells_, 0, sizeof (std::uint32_t), stream_));
+    temp = 0;
+    PCL_MULTIGPU_CUDA_CHECK (cub::DeviceScan::ExclusiveSum (nullptr, temp, counts_.data (), cell_start_.data (),
+                                                          static_cast<int> (n_cells_ + 1), stream_));
+    temp_.reserve (device_, std::max (temp, temp_.size ()));
+    PCL_MULTIGPU_CUDA_CHECK (cub::DeviceScan::ExclusiveSum (temp_.data (), temp, counts_.data (), cell_start_.data (),
+                                                          static_cast<int> (n_cells_ + 1), stream_));
+    dense_.release ();
+    if (useDenseTable (params)) {
+      const std::uint64_t size = denseTableSize (params);
+      dense_.reserve (device_, size + 1);
+      denseKernel<<<blocksFor (size + 1), kBlock, 0, stream_>>> (keys_[0].data (), static_cast<std::uint32_t> (nv), size,
+                                                                  dense_.data ());
+      PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("denseKernel");
+    }
+    sync ();
+    // The build's scratch is not needed by the queries: give it back.
+    keys_[0].release ();
+    keys_[1].release ();
+    values_[0].release ();
+    values_[1].release ();
+    counts_.release ();
+    temp_.release ();
+  }
+
+  void
+  upload (const QueryBatch& b, QueryArgs& a)
+  {
+    const std::size_t m = b.size ();
+    qraw_.reserve (device_, m * b.stride);
+    PCL_MULTIGPU_CUDA_CHECK (
+        cudaMemcpyAsync (qraw_.data (), b.host + b.begin * b.stride, m * b.stride, cudaMemcpyHostToDevice, stream_));
+    a.raw = qraw_.data ();
+    a.stride = b.stride;
+    a.n = m;
+    a.self = false;
+  }
+
+  /** \brief Put the uploaded queries in cell order (same keys as the reference points). */
+  void
+  sortQueries (QueryArgs& a)
+  {
+    sortKeys (a.raw, a.n, a.stride, params_);
+    a.order = values_[0].data ();
+  }
+
+  void
+  prepareSelf (const QueryBatch& b, QueryArgs& a)
+  {
+    const std::size_t nv = params_.n_valid;
+    a.self = true;
+    a.row_base = b.begin;
+    a.order = nullptr;
+    a.n = nv;
+    if (b.begin == 0 && b.end >= n_invalid_ + nv) return; // the whole cloud: every sorted point, in order
+    // A sub-range: select the sorted positions whose reference index falls in it.
+    values_[0].reserve (device_, nv);
+    values_[1].reserve (device_, nv);
+    flags_.reserve (device_, nv);
+    runs_.reserve (device_, 1);
+    iotaKernel<<<blocksFor (nv), kBlock, 0, stream_>>> (values_[0].data (), nv);
+    PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("iotaKernel");
+    rangeFlagsKernel<<<blocksFor (nv), kBlock, 0, stream_>>> (points_.data (), nv, b.begin, b.end, flags_.data ());
+    PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("rangeFlagsKernel");
+    std::size_t temp = 0;
+    PCL_MULTIGPU_CUDA_CHECK (cub::DeviceSelect::Flagged (nullptr, temp, values_[0].data (), flags_.data (), values_[1].data (),
+                                                       runs_.data (), static_cast<int> (nv), stream_));
+    temp_.reserve (device_, temp);
+    PCL_MULTIGPU_CUDA_CHECK (cub::DeviceSelect::Flagged (temp_.data (), temp, values_[0].data (), flags_.data (),
+                                                       values_[1].data (), runs_.data (), static_cast<int> (nv), stream_));
+    int selected = 0;
+    copy (&selected, runs_.data (), sizeof (int));
+    a.order = values_[1].data ();
+    a.n = static_cast<std::size_t> (selected);
+  }
+
+  Device device_;
+  cudaStream_t stream_;
+  GridParams params_;
+  std::size_t n_cells_ = 0;
+  std::size_t n_invalid_ = 0;
+  DeviceBuffer<GridPoint> points_;
+  DeviceBuffer<std::uint64_t> cell_keys_;
+  DeviceBuffer<std::uint32_t> cell_start_;
+  DeviceBuffer<std::uint32_t> dense_;
+  DeviceBuffer<std::uint32_t> invalid_;
+  // scratch, reused between calls
+  DeviceBuffer<std::uint64_t> keys_[2];
+  DeviceBuffer<std::uint32_t> values_[2];
+  DeviceBuffer<std::uint32_t> counts_;
+  DeviceBuffer<int> runs_;
+  DeviceBuffer<char> temp_;
+  DeviceBuffer<char> qraw_;
+  DeviceBuffer<char> flags_;
+};
+
+} // namespace
+
+std::unique_ptr<GridReplica>
+makeCudaReplica (const DevicePool& pool, std::size_t i)
+{
+  return std::make_unique<CudaReplica> (pool, i);
+}
+
+} // namespace detail
+} // namespace multigpu
+} // namespace pcl

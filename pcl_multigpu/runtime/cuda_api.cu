@@ -1,0 +1,81 @@
+#include "pcl_multigpu/runtime/cuda_api.h"
+#include "pcl_multigpu/runtime/cuda_check.cuh"
+
+namespace pcl {
+namespace multigpu {
+namespace cuda {
+
+int
+deviceCount ()
+{
+  int n = 0;
+  if (cudaGetDeviceCount (&n) != cudaSuccess) {
+    (void) cudaGetLastError ();
+    return 0;
+  }
+  return n;
+}
+
+void setDevice (int ordinal) { PCL_MULTIGPU_CUDA_CHECK (cudaSetDevice (ordinal)); }
+
+std::string
+deviceName (int ordinal)
+{
+  cudaDeviceProp prop;
+  PCL_MULTIGPU_CUDA_CHECK (cudaGetDeviceProperties (&prop, ordinal));
+  return prop.name;
+}
+
+void memGetInfo (std::size_t& free_bytes, std::size_t& total_bytes) { PCL_MULTIGPU_CUDA_CHECK (cudaMemGetInfo (&free_bytes, &total_bytes)); }
+
+void*
+createStream ()
+{
+  cudaStream_t s = nullptr;
+  PCL_MULTIGPU_CUDA_CHECK (cudaStreamCreateWithFlags (&s, cudaStreamNonBlocking));
+  return s;
+}
+
+void destroyStream (void* stream) noexcept { if (stream) (void) cudaStreamDestroy (static_cast<cudaStream_t> (stream)); }
+
+void streamSynchronize (void* stream) { PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (static_cast<cudaStream_t> (stream))); }
+
+void*
+deviceMalloc (std::size_t bytes)
+{
+  if (bytes == 0) return nullptr;
+  void* p = nullptr;
+  PCL_MULTIGPU_CUDA_CHECK (cudaMalloc (&p, bytes));
+  return p;
+}
+
+void deviceFree (void* ptr) noexcept { if (ptr) (void) cudaFree (ptr); }
+
+void*
+hostMalloc (std::size_t bytes)
+{
+  if (bytes == 0) return nullptr;
+  void* p = nullptr;
+  PCL_MULTIGPU_CUDA_CHECK (cudaMallocHost (&p, bytes));
+  return p;
+}
+
+void hostFree (void* ptr) noexcept { if (ptr) (void) cudaFreeHost (ptr); }
+
+void
+memcpyAsync (void* dst, const void* src, std::size_t bytes, void* stream)
+{
+  if (bytes == 0) return;
+  PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (dst, src, bytes, cudaMemcpyDefault, static_cast<cudaStream_t> (stream)));
+}
+
+void
+memsetAsync (void* dst, int value, std::size_t bytes, void* stream)
+{
+  if (bytes == 0) return;
+  PCL_MULTIGPU_CUDA_CHECK (cudaMemsetAsync (dst, value, bytes, static_cast<cudaStream_t> (stream)));
+}
+
+} // namespace cuda
+} // namespace multigpu
+} // namespace pcl

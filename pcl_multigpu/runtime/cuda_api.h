@@ -1,0 +1,45 @@
+/** \file cuda_api.h
+ *  \brief The few CUDA runtime calls the engine's host code makes, behind a CUDA-free interface.
+ *
+ *  Implemented in cuda_api.cu when the engine is built with CUDA, and in cuda_api_stub.cpp otherwise,
+ *  where every call but deviceCount() throws InvalidArgument ("built without CUDA"). Every call is
+ *  checked; a failure throws DeviceError. Streams are passed as opaque pointers (cudaStream_t). */
+#pragma once
+
+#include <cstddef>
+#include <string>
+
+namespace pcl {
+namespace multigpu {
+namespace cuda {
+
+/** \brief Number of visible CUDA devices; 0 when there is none or no driver (never throws). */
+int deviceCount ();
+/** \brief Make `ordinal` the calling thread's current device. */
+void setDevice (int ordinal);
+/** \brief The device's name. */
+std::string deviceName (int ordinal);
+/** \brief Free and total memory of the calling thread's current device, in bytes. */
+void memGetInfo (std::size_t& free_bytes, std::size_t& total_bytes);
+/** \brief A non-blocking stream on the current device. */
+void* createStream ();
+/** \brief Destroy a stream made by createStream (never throws). */
+void destroyStream (void* stream) noexcept;
+/** \brief Wait for all work issued on the stream. */
+void streamSynchronize (void* stream);
+/** \brief cudaMalloc on the current device (0 bytes gives nullptr). */
+void* deviceMalloc (std::size_t bytes);
+/** \brief cudaFree (never throws). */
+void deviceFree (void* ptr) noexcept;
+/** \brief Pinned host memory (cudaMallocHost). */
+void* hostMalloc (std::size_t bytes);
+/** \brief Free pinned host memory (never throws). */
+void hostFree (void* ptr) noexcept;
+/** \brief Asynchronous copy of any kind (cudaMemcpyDefault) on the stream. */
+void memcpyAsync (void* dst, const void* src, std::size_t bytes, void* stream);
+/** \brief Asynchronous memset on the stream. */
+void memsetAsync (void* dst, int value, std::size_t bytes, void* stream);
+
+} // namespace cuda
+} // namespace multigpu
+} // namespace pcl

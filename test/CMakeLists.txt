@@ -1,0 +1,13 @@
+find_package (GTest REQUIRED)
+
+add_executable (test_runtime test_runtime.cpp)
+target_link_libraries (test_runtime PRIVATE pcl_multigpu::engine GTest::gtest GTest::gtest_main)
+add_executable (test_knn test_knn.cpp)
+target_link_libraries (test_knn PRIVATE pcl_multigpu::engine GTest::gtest GTest::gtest_main)
+
+# Each suite runs twice: its CPU cases for CI, its CUDA cases under the label gpu (device machine only).
+foreach (suite test_runtime test_knn)
+  add_test (NAME ${suite}_cpu COMMAND ${suite} --gtest_filter=-*cuda*:*Cuda*)
+  add_test (NAME ${suite}_gpu COMMAND ${suite} --gtest_filter=*cuda*:*Cuda*)
+  set_tests_properties (${suite}_gpu PROPERTIES LABELS gpu)
+endforeach ()

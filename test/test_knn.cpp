@@ -1,0 +1,314 @@
+// Exact grid kNN, hybrid kNN and radius search against brute force, on every backend present.
+#include <gtest/gtest.h>
+
+#include <array>
+#include <set>
+
+#include "pcl_multigpu/knn/knn_index.h"
+#include "test_common.h"
+
+using namespace pcl_multigpu_test;
+using pcl::multigpu::DeviceKnnResult;
+using pcl::multigpu::DevicePool;
+using pcl::multigpu::KnnIndex;
+using pcl::multigpu::KnnResult;
+using pcl::multigpu::RadiusResult;
+
+namespace {
+
+constexpr std::size_t kStride = 3 * sizeof (float);
+
+void
+poison (KnnResult& r, std::size_t nq, int k)
+{
+  const std::size_t kk = static_cast<std::size_t> (k);
+  r.indices.assign (nq * kk, 0x5a5a5a5a);
+  r.sqr_distances.assign (nq * kk, -123.f);
+  r.counts.assign (nq, -7);
+}
+
+/** \brief Every query's row equals brute force: same indices, same squared distances, count, padding. */
+void
+expectKnnEqual (const Cloud& ref, const Cloud& q, int k, float radius, const KnnResult& r, const std::string& what)
+{
+  const float cap2 = std::isinf (radius) ? INFINITY : radius * radius;
+  std::size_t n_valid = 0;
+  for (std::size_t i = 0; i < size (ref); ++i)
+    n_valid += std::isfinite (ref[3 * i]) && std::isfinite (ref[3 * i + 1]) && std::isfinite (ref[3 * i + 2]);
+  const int kk = static_cast<int> (std::min<std::size_t> (static_cast<std::size_t> (k), n_valid));
+  ASSERT_EQ (r.k, kk) << what;
+  ASSERT_EQ (r.n_queries, size (q)) << what;
+  std::size_t bad = 0;
+  for (std::size_t i = 0; i < size (q) && bad < 5; ++i) {
+    const auto expect = bruteKnn (ref, &q[3 * i], k, cap2);
+    bool ok = r.counts[i] == static_cast<std::int32_t> (expect.size ());
+    for (int j = 0; ok && j < kk; ++j) {
+      if (j < static_cast<int> (expect.size ()))
+        ok = r.row (i)[j] == expect[j].second && r.distRow (i)[j] == expect[j].first;
+      else
+        ok = r.row (i)[j] == -1 && std::isinf (r.distRow (i)[j]);
+    }
+    if (!ok) {
+      ++bad;
+      ADD_FAILURE () << what << ": query " << i << " (" << q[3 * i] << ", " << q[3 * i + 1] << ", " << q[3 * i + 2]
+                     << ") count " << r.counts[i] << " expected " << expect.size () << "; first index "
+                     << (kk ? r.row (i)[0] : -2) << " expected " << (expect.empty () ? -1 : expect[0].second);
+    }
+  }
+}
+
+class KnnBackend : public testing::TestWithParam<std::string>
+{
+protected:
+  void
+  SetUp () override
+  {
+    std::string why;
+    pool_ = makePoolOrSkip (GetParam (), why);
+    if (!pool_) GTEST_SKIP () << GetParam () << ": " << why;
+  }
+  DevicePool::Ptr pool_;
+  std::mt19937 rng_{std::random_device{}()};
+};
+
+TEST_P (KnnBackend, MatchesBruteForceOnEveryShapeAndQuerySet)
+{
+  const Shape shapes[] = {Shape::Uniform, Shape::Clustered, Shape::Duplicates, Shape::Planar, Shape::Anisotropic};
+  const QuerySet sets[] = {QuerySet::Inside, QuerySet::Around, QuerySet::Far};
+  const int ks[] = {1, 2, 7, 40, 100};
+  for (Shape shape : shapes) {
+    const Cloud ref = makeCloud (shape, 3000 + rng_ () % 2000, rng_);
+    KnnIndex index (pool_);
+    index.build (ref.data (), size (ref), kStride, 40);
+    for (QuerySet set : sets) {
+      const Cloud q = makeQueries (ref, set, 300, rng_);
+      for (int k : ks) {
+        KnnResult r;
+        poison (r, size (q), std::min<int> (k, static_cast<int> (size (ref))));
+        index.knn (q.data (), size (q), kStride, k, r);
+        expectKnnEqual (ref, q, k, INFINITY, r,
+                        std::string (shapeName (shape)) + " set " + std::to_string (int (set)) + " k " + std::to_string (k));
+      }
+    }
+  }
+}
+
+TEST_P (KnnBackend, LargeKAndKLargerThanTheCloud)
+{
+  const Cloud ref = makeCloud (Shape::Uniform, 2500, rng_);
+  KnnIndex index (pool_);
+  index.build (ref.data (), size (ref), kStride, 1024);
+  const Cloud q = makeQueries (ref, QuerySet::Around, 40, rng_);
+  KnnResult r;
+  index.knn (q.data (), size (q), kStride, 1024, r);
+  expectKnnEqual (ref, q, 1024, INFINITY, r, "k=1024");
+  index.knn (q.data (), size (q), kStride, 5000, r); // k > n returns all n
+  EXPECT_EQ (r.k, 2500);
+  expectKnnEqual (ref, q, 5000, INFINITY, r, "k>n");
+  for (std::size_t i = 0; i < size (q); ++i) EXPECT_EQ (r.counts[i], 2500);
+}
+
+TEST_P (KnnBackend, HybridRadiusCap)
+{
+  const Cloud ref = makeCloud (Shape::Clustered, 6000, rng_);
+  KnnIndex index (pool_);
+  index.build (ref.data (), size (ref), kStride, 16);
+  const Cloud q = makeQueries (ref, QuerySet::Around, 400, rng_);
+  for (float radius : {0.01f, 0.05f, 0.2f}) {
+    KnnResult r;
+    index.knn (q.data (), size (q), kStride, 16, r, radius);
+    expectKnnEqual (ref, q, 16, radius, r, "hybrid r=" + std::to_string (radius));
+  }
+}
+
+TEST_P (KnnBackend, RadiusSearchWithAndWithoutMaxNn)
+{
+  const Cloud ref = makeCloud (Shape::Uniform, 8000, rng_);
+  KnnIndex index (pool_);
+  index.build (ref.data (), size (ref), kStride);
+  const Cloud q = makeQueries (ref, QuerySet::Around, 300, rng_);
+  for (float radius : {0.05f, 0.15f, 0.6f}) {
+    RadiusResult sorted, unsorted, capped;
+    index.radiusSearch (q.data (), size (q), kStride, radius, sorted, 0, true);
+    index.radiusSearch (q.data (), size (q), kStride, radius, unsorted, 0, false);
+    index.radiusSearch (q.data (), size (q), kStride, radius, capped, 10, false);
+    ASSERT_EQ (sorted.offsets.size (), size (q) + 1);
+    for (std::size_t i = 0; i < size (q); ++i) {
+      const auto expect = bruteKnn (ref, &q[3 * i], static_cast<int> (size (ref)), radius * radius);
+      const std::int64_t o = sorted.offsets[i], c = sorted.offsets[i + 1] - o;
+      ASSERT_EQ (c, static_cast<std::int64_t> (expect.size ())) << "radius " << radius << " query " << i;
+      for (std::int64_t j = 0; j < c; ++j) {
+        EXPECT_EQ (sorted.indices[o + j], expect[j].second);
+        EXPECT_EQ (sorted.sqr_distances[o + j], expect[j].first);
+      }
+      // Unsorted: the same set.
+      ASSERT_EQ (unsorted.offsets[i + 1] - unsorted.offsets[i], c);
+      std::set<std::int32_t> a (sorted.indices.begin () + o, sorted.indices.begin () + o + c);
+      std::set<std::int32_t> b (unsorted.indices.begin () + unsorted.offsets[i], unsorted.indices.begin () + unsorted.offsets[i] + c);
+      EXPECT_EQ (a, b);
+      // max_nn: the closest max_nn of them, sorted.
+      const std::int64_t cc = capped.offsets[i + 1] - capped.offsets[i];
+      ASSERT_EQ (cc, std::min<std::int64_t> (c, 10));
+      for (std::int64_t j = 0; j < cc; ++j) EXPECT_EQ (capped.indices[capped.offsets[i] + j], expect[j].second);
+    }
+  }
+}
+
+TEST_P (KnnBackend, NonFinitePointsAreSkippedAndNeverReturned)
+{
+  Cloud ref = makeCloud (Shape::Uniform, 3000, rng_);
+  for (std::size_t i = 0; i < size (ref); i += 7) ref[3 * i + (i % 3)] = (i % 2) ? NAN : INFINITY;
+  KnnIndex index (pool_);
+  index.build (ref.data (), size (ref), kStride, 10);
+  Cloud q = makeQueries (ref, QuerySet::Around, 200, rng_);
+  q[0] = NAN;
+  q[5] = -INFINITY;
+  KnnResult r;
+  index.knn (q.data (), size (q), kStride, 10, r);
+  expectKnnEqual (ref, q, 10, INFINITY, r, "nan");
+  EXPECT_EQ (r.counts[0], 0);
+  EXPECT_EQ (r.counts[1], 0);
+  for (std::size_t i = 0; i < r.indices.size (); ++i)
+    if (r.indices[i] >= 0) EXPECT_NE (r.indices[i] % 7, 0);
+  // Self queries: the rows of non-finite points find nothing, the others find themselves first.
+  KnnResult s;
+  index.selfKnn (5, s);
+  expectKnnEqual (ref, ref, 5, INFINITY, s, "self with nan");
+}
+
+TEST_P (KnnBackend, EmptyInputs)
+{
+  KnnIndex index (pool_);
+  index.build (nullptr, 0, kStride);
+  const Cloud q = {0.f, 0.f, 0.f, 1.f, 2.f, 3.f};
+  KnnResult r;
+  index.knn (q.data (), 2, kStride, 5, r);
+  EXPECT_EQ (r.k, 0);
+  EXPECT_EQ (r.counts, (std::vector<std::int32_t>{0, 0}));
+  RadiusResult rr;
+  index.radiusSearch (q.data (), 2, kStride, 1.f, rr);
+  EXPECT_EQ (rr.offsets, (std::vector<std::int64_t>{0, 0, 0}));
+  // All-NaN cloud: an empty index too.
+  const Cloud nan3 = {NAN, 0.f, 0.f, 0.f, NAN, 0.f};
+  index.build (nan3.data (), 2, kStride);
+  EXPECT_EQ (index.validSize (), 0u);
+  index.knn (q.data (), 2, kStride, 3, r);
+  EXPECT_EQ (r.counts, (std::vector<std::int32_t>{0, 0}));
+  // Empty query set on a real index.
+  const Cloud ref = makeCloud (Shape::Uniform, 100, rng_);
+  index.build (ref.data (), size (ref), kStride);
+  index.knn (q.data (), 0, kStride, 3, r);
+  EXPECT_EQ (r.n_queries, 0u);
+  EXPECT_TRUE (r.indices.empty ());
+  // Bad arguments are exceptions.
+  EXPECT_THROW (index.knn (q.data (), 2, kStride, 0, r), pcl::multigpu::InvalidArgument);
+  EXPECT_THROW (index.knn (q.data (), 2, 8, 3, r), pcl::multigpu::InvalidArgument);
+}
+
+TEST_P (KnnBackend, SelfKnnAndFarFromOrigin)
+{
+  // A scan 10 km from the origin: float spacing there is ~1 mm, the points are 1 m apart on average.
+  const Cloud ref = makeCloud (Shape::Planar, 4000, rng_, 0.f);
+  Cloud far = ref;
+  for (std::size_t i = 0; i < size (far); ++i) {
+    far[3 * i] = far[3 * i] * 50.f + 10000.f;
+    far[3 * i + 1] = far[3 * i + 1] * 50.f - 10000.f;
+    far[3 * i + 2] += 100.f;
+  }
+  KnnIndex index (pool_);
+  index.build (far.data (), size (far), kStride, 12);
+  KnnResult r;
+  index.selfKnn (12, r);
+  expectKnnEqual (far, far, 12, INFINITY, r, "self far");
+  for (std::size_t i = 0; i < size (far); ++i) EXPECT_EQ (r.row (i)[0] == static_cast<std::int32_t> (i) || r.distRow (i)[0] == 0.f, true);
+}
+
+TEST_P (KnnBackend, StridedInputReadsInPlace)
+{
+  // 32-byte points (like pcl::PointNormal): xyz then 5 other floats.
+  const Cloud ref = makeCloud (Shape::Clustered, 2000, rng_);
+  std::vector<float> wide (8 * size (ref), 99.f);
+  for (std::size_t i = 0; i < size (ref); ++i) std::copy_n (&ref[3 * i], 3, &wide[8 * i]);
+  KnnIndex index (pool_);
+  index.build (wide.data (), size (ref), 8 * sizeof (float));
+  const Cloud q = makeQueries (ref, QuerySet::Inside, 100, rng_);
+  std::vector<float> wq (4 * size (q));
+  for (std::size_t i = 0; i < size (q); ++i) std::copy_n (&q[3 * i], 3, &wq[4 * i]);
+  KnnResult r;
+  index.knn (wq.data (), size (q), 4 * sizeof (float), 9, r);
+  expectKnnEqual (ref, q, 9, INFINITY, r, "strided");
+}
+
+TEST_P (KnnBackend, ChunkedEqualsUnchunkedAndDeviceResultsEqualHost)
+{
+  const Cloud ref = makeCloud (Shape::Uniform, 20000, rng_);
+  const Cloud q = makeQueries (ref, QuerySet::Around, 5000, rng_);
+  KnnIndex index (pool_);
+  index.build (ref.data (), size (ref), kStride, 20);
+  KnnResult whole, chunked, self_whole, self_chunked;
+  index.knn (q.data (), size (q), kStride, 20, whole);
+  EXPECT_EQ (index.lastTimings ().chunks, pool_->size ());
+  index.selfKnn (20, self_whole);
+  index.setMemoryBudget (16 * 1024); // forces many chunks per device
+  index.knn (q.data (), size (q), kStride, 20, chunked);
+  EXPECT_GT (index.lastTimings ().chunks, pool_->size ());
+  index.selfKnn (20, self_chunked);
+  EXPECT_EQ (whole.indices, chunked.indices);
+  EXPECT_EQ (whole.sqr_distances, chunked.sqr_distances);
+  EXPECT_EQ (whole.counts, chunked.counts);
+  EXPECT_EQ (self_whole.indices, self_chunked.indices);
+  index.setMemoryBudget (0);
+  DeviceKnnResult dev;
+  index.knnOnDevices (q.data (), size (q), kStride, 20, dev);
+  EXPECT_EQ (dev.parts.size (), pool_->size ());
+  const KnnResult back = dev.toHost ();
+  EXPECT_EQ (back.indices, whole.indices);
+  EXPECT_EQ (back.sqr_distances, whole.sqr_distances);
+  expectKnnEqual (ref, q, 20, INFINITY, whole, "whole");
+}
+
+TEST_P (KnnBackend, MultiDeviceIdenticalToOneDevice)
+{
+  const std::string spec = GetParam ();
+  const std::string single = spec.rfind ("cpu", 0) == 0 ? "cpu" : "cuda:0";
+  auto one = DevicePool::create (single);
+  const Cloud ref = makeCloud (Shape::Clustered, 30000, rng_);
+  const Cloud q = makeQueries (ref, QuerySet::Around, 7001, rng_);
+  KnnIndex a (pool_), b (one);
+  a.build (ref.data (), size (ref), kStride, 40);
+  b.build (ref.data (), size (ref), kStride, 40);
+  KnnResult ra, rb;
+  a.knn (q.data (), size (q), kStride, 40, ra);
+  b.knn (q.data (), size (q), kStride, 40, rb);
+  EXPECT_EQ (ra.indices, rb.indices);
+  EXPECT_EQ (ra.sqr_distances, rb.sqr_distances);
+  RadiusResult xa, xb;
+  a.radiusSearch (q.data (), size (q), kStride, 0.05f, xa, 0, false);
+  b.radiusSearch (q.data (), size (q), kStride, 0.05f, xb, 0, false);
+  EXPECT_EQ (xa.offsets, xb.offsets);
+  EXPECT_EQ (xa.indices, xb.indices); // the same grid order on every device, so even unsorted rows agree
+}
+
+TEST_P (KnnBackend, CellSizeDoesNotChangeResults)
+{
+  const Cloud ref = makeCloud (Shape::Anisotropic, 5000, rng_);
+  const Cloud q = makeQueries (ref, QuerySet::Around, 300, rng_);
+  KnnResult base;
+  for (double h : {0.0, 0.003, 0.05, 1.0, 30.0}) {
+    KnnIndex index (pool_);
+    index.setCellSize (h);
+    index.build (ref.data (), size (ref), kStride);
+    KnnResult r;
+    index.knn (q.data (), size (q), kStride, 13, r);
+    if (h == 0.0) {
+      expectKnnEqual (ref, q, 13, INFINITY, r, "auto cell");
+      base = r;
+    } else {
+      EXPECT_EQ (r.indices, base.indices) << "cell " << h;
+    }
+  }
+}
+
+INSTANTIATE_TEST_SUITE_P (Backends, KnnBackend, testing::ValuesIn (backendSpecs ()), specName);
+
+} // namespace

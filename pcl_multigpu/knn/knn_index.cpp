@@ -136,6 +136,13 @@ KnnIndex::selfKnn (int k, KnnResult& out, float radius) const
 }
 
 void
+KnnIndex::selfKnnOnDevices (int k, DeviceKnnResult& out, float radius) const
+{
+  checkK (k);
+  knnImpl (Batch{nullptr, 0, n_points_, true}, k, radius, nullptr, &out);
+}
+
+void
 KnnIndex::knnImpl (const Batch& batch, int k_asked, float radius, KnnResult* host, DeviceKnnResult* dev) const
 {
   if (replicas_.empty () && batch.n > 0) throw InvalidArgument ("pcl_multigpu: KnnIndex queried before build()");

@@ -144,6 +144,9 @@ public:
    *  copy of the points, in cell order. */
   void selfKnn (int k, KnnResult& out, float radius = std::numeric_limits<float>::infinity ()) const;
 
+  /** \brief As selfKnn(), the results left on the devices. */
+  void selfKnnOnDevices (int k, DeviceKnnResult& out, float radius = std::numeric_limits<float>::infinity ()) const;
+
   /** \brief Radius search of nq host queries; rows sorted by (d2, index) when sorted, else in the grid's
    *  order (deterministic). max_nn > 0 keeps the max_nn closest (then always sorted). */
   void radiusSearch (const float* queries, std::size_t nq, std::size_t stride_bytes, float radius, RadiusResult& out,

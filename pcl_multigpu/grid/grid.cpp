@@ -17,7 +17,7 @@ defaultPointsPerCell (int k)
   // neighbour lies at (3k / (4 pi m))^(1/3) cell edges, so m >= 0.24 k finishes most queries there;
   // a little more (0.35 k) lets the rest finish without a coarser pass. Bounded so that tiny k still
   // reads whole cells and large k leaves the work to the coarser levels. Measured in bench/knn --sweep.
-  return std::min (48.0, std::max (2.0, 0.35 * static_cast<double> (k)));
+  return std::min (24.0, std::max (2.0, 0.35 * static_cast<double> (k)));
 }
 
 namespace {
@@ -78,6 +78,20 @@ makeGridParams (const float bmin[3], const float bmax[3], std::size_t n_valid, d
   p.h = static_cast<float> (h);
   finishParams (p);
   return p;
+}
+
+double
+refineFactor (const GridParams& p, std::size_t occupied_cells, double target)
+{
+  if (occupied_cells == 0 || p.n_valid == 0) return 1.0;
+  const double occupancy = static_cast<double> (p.n_valid) / static_cast<double> (occupied_cells);
+  if (occupancy > target / 3.0 && occupancy < 3.0 * target) return 1.0;
+  // Never below the resolution bound makeGridParams keeps (2^20 cells on an axis).
+  double max_len = 0.0;
+  for (int a = 0; a < 3; ++a) max_len = std::max (max_len, static_cast<double> (p.bmax[a]) - static_cast<double> (p.bmin[a]));
+  const double factor = std::sqrt (target / occupancy);
+  if (factor < 1.0 && static_cast<double> (p.h) * factor < max_len / double (1 << 20)) return 1.0;
+  return factor;
 }
 
 GridParams

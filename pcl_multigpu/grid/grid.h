@@ -43,6 +43,12 @@ GridParams makeGridParams (const float bmin[3], const float bmax[3], std::size_t
 /** \brief Same grid, cell edge multiplied by factor (used when the points fill the box thinly). */
 GridParams rescaleGrid (const GridParams& p, double factor);
 
+/** \brief Factor for the cell edge when the occupied cells hold far more or far fewer than `target`
+ *  points on average (more than 3x off): the points then lie on a surface rather than fill the box, so
+ *  occupancy goes with the square of the edge. 1 when the grid is fine as it is. The same on every
+ *  backend, from exact counts, so every replica makes the same choice. */
+double refineFactor (const GridParams& p, std::size_t occupied_cells, double target);
+
 /** \brief Default points per cell for a given k (the measured rule; see knn_index.h). */
 double defaultPointsPerCell (int k);
 

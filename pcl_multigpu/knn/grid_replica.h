@@ -41,8 +41,8 @@ public:
   virtual void build (const char* xyz, std::size_t n, std::size_t stride, GridParams& params, bool refine, double target) = 0;
   /** \brief Occupied fine cells. */
   virtual std::size_t cells () const = 0;
-  /** \brief Working bytes per query of a knn() chunk, results excluded. */
-  virtual std::size_t bytesPerQuery (std::size_t stride) const = 0;
+  /** \brief Working bytes per query of a chunk of k-neighbour queries (k = 0: radius), results excluded. */
+  virtual std::size_t bytesPerQuery (std::size_t stride, int k) const = 0;
   /** \brief kNN rows (width k, k <= validSize) of the batch. */
   virtual void knn (const QueryBatch& batch, int k, float cap2, std::int32_t* idx, float* d2, std::int32_t* counts) = 0;
   /** \brief Neighbours within the radius, per query. */

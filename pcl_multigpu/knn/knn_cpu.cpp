@@ -101,7 +101,7 @@ public:
 
   const Device& device () const override { return device_; }
   std::size_t cells () const override { return keys_.size (); }
-  std::size_t bytesPerQuery (std::size_t) const override { return sizeof (std::uint64_t) + sizeof (std::uint32_t) + 16; }
+  std::size_t bytesPerQuery (std::size_t, int) const override { return sizeof (std::uint64_t) + sizeof (std::uint32_t) + 16; }
 
   void
   build (const char* xyz, std::size_t n, std::size_t stride, GridParams& params, bool refine, double target) override
@@ -109,12 +109,11 @@ public:
     const double t0 = nowMs ();
     timings = KnnTimings{};
     buildOnce (xyz, n, stride, params);
-    if (refine && !keys_.empty ()) {
-      const double occupancy = static_cast<double> (params.n_valid) / static_cast<double> (keys_.size ());
-      if (occupancy < target / 3.0) {
-        params = rescaleGrid (params, std::sqrt (target / occupancy));
-        buildOnce (xyz, n, stride, params);
-      }
+    for (int pass = 0; refine && pass < 2 && !keys_.empty (); ++pass) {
+      const double factor = refineFactor (params, keys_.size (), target);
+      if (factor == 1.0) break;
+      params = rescaleGrid (params, factor);
+      buildOnce (xyz, n, stride, params);
     }
     timings.build_ms = nowMs () - t0;
   }
@@ -126,15 +125,10 @@ public:
     timings = KnnTimings{};
     const GridView g = view ();
     const std::size_t kk = static_cast<std::size_t> (k);
-    auto search = [&] (float x, float y, float z, std::size_t row) {
-      std::int32_t* ri = idx + row * kk;
-      float* rd = d2 + row * kk;
-      KnnList list{rd, ri, k, 0};
+    auto search = [&] (float x, float y, float z, std::size_t row, std::uint64_t* scratch) {
+      KnnList list{scratch, k, 0};
       knnSearch (g, x, y, z, cap2, list);
-      for (int j = list.count; j < k; ++j) {
-        ri[j] = -1;
-        rd[j] = std::numeric_limits<float>::infinity ();
-      }
+      list.write (idx + row * kk, d2 + row * kk);
       counts[row] = list.count;
     };
     if (b.self) {
@@ -143,11 +137,15 @@ public:
       // Visit the queries in cell order: neighbouring iterations then read the same cells.
       std::vector<std::uint32_t> order;
       sortQueries (b, order);
-#pragma omp parallel for schedule(dynamic, 256) num_threads(threads_)
-      for (std::int64_t t = 0; t < static_cast<std::int64_t> (order.size ()); ++t) {
-        const std::size_t r = order[static_cast<std::size_t> (t)];
-        const float* q = pointAt (b.host, b.stride, b.begin + r);
-        search (q[0], q[1], q[2], r);
+#pragma omp parallel num_threads(threads_)
+      {
+        std::vector<std::uint64_t> scratch (std::max<std::size_t> (1, kk));
+#pragma omp for schedule(dynamic, 256)
+        for (std::int64_t t = 0; t < static_cast<std::int64_t> (order.size ()); ++t) {
+          const std::size_t r = order[static_cast<std::size_t> (t)];
+          const float* q = pointAt (b.host, b.stride, b.begin + r);
+          search (q[0], q[1], q[2], r, scratch.data ());
+        }
       }
     }
     timings.search_ms = nowMs () - t0;
@@ -221,15 +219,19 @@ private:
   forSelf (const QueryBatch& b, Search& search, int k)
   {
     // Self queries in the grid's own (cell) order; rows of the batch's range only.
-#pragma omp parallel for schedule(dynamic, 256) num_threads(threads_)
-    for (std::int64_t j = 0; j < static_cast<std::int64_t> (points_.size ()); ++j) {
-      const GridPoint& p = points_[static_cast<std::size_t> (j)];
-      const std::size_t i = static_cast<std::size_t> (p.index);
-      if (i >= b.begin && i < b.end) search (p.x, p.y, p.z, i - b.begin);
+#pragma omp parallel num_threads(threads_)
+    {
+      std::vector<std::uint64_t> scratch (std::max (1, k));
+#pragma omp for schedule(dynamic, 256)
+      for (std::int64_t j = 0; j < static_cast<std::int64_t> (points_.size ()); ++j) {
+        const GridPoint& p = points_[static_cast<std::size_t> (j)];
+        const std::size_t i = static_cast<std::size_t> (p.index);
+        if (i >= b.begin && i < b.end) search (p.x, p.y, p.z, i - b.begin, scratch.data ());
+      }
+#pragma omp single
+      for (std::uint32_t i : invalid_)
+        if (i >= b.begin && i < b.end) search (NAN, NAN, NAN, i - b.begin, scratch.data ());
     }
-    for (std::uint32_t i : invalid_)
-      if (i >= b.begin && i < b.end) search (NAN, NAN, NAN, i - b.begin);
-    (void) k;
   }
 
   void

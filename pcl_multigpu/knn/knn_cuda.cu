@@ -124,16 +124,10 @@ loadQuery (const GridView& g, const QueryArgs& a, std::size_t t, float q[3])
 }
 
 __device__ __forceinline__ void
-writeRow (const float* ld, const std::int32_t* li, int count, int k, std::size_t row, std::int32_t* out_i, float* out_d,
-          std::int32_t* out_c)
+writeRow (const KnnList& list, std::size_t row, std::int32_t* out_i, float* out_d, std::int32_t* out_c)
 {
-  std::int32_t* ri = out_i + row * static_cast<std::size_t> (k);
-  float* rd = out_d + row * static_cast<std::size_t> (k);
-  for (int j = 0; j < k; ++j) {
-    ri[j] = j < count ? li[j] : -1;
-    rd[j] = j < count ? ld[j] : INFINITY;
-  }
-  out_c[row] = count;
+  list.write (out_i + row * static_cast<std::size_t> (list.k), out_d + row * static_cast<std::size_t> (list.k));
+  out_c[row] = list.count;
 }
 
 /** \brief One thread per query, the candidate list in local memory (K >= k). */
@@ -145,30 +139,24 @@ knnKernel (GridView g, QueryArgs a, int k, float cap2, std::int32_t* out_i, floa
   if (t >= a.n) return;
   float q[3];
   const std::size_t row = loadQuery (g, a, t, q);
-  float ld[K];
-  std::int32_t li[K];
-  KnnList list{ld, li, k, 0};
+  std::uint64_t keys[K];
+  KnnList list{keys, k, 0};
   knnSearch (g, q[0], q[1], q[2], cap2, list);
-  writeRow (ld, li, list.count, k, row, out_i, out_d, out_c);
+  writeRow (list, row, out_i, out_d, out_c);
 }
 
-/** \brief Large k: the candidate list lives in the output row itself. */
+/** \brief Large k: the candidate list lives in a global scratch row per thread. */
 __global__ void __launch_bounds__ (kBlock)
-knnKernelGlobal (GridView g, QueryArgs a, int k, float cap2, std::int32_t* out_i, float* out_d, std::int32_t* out_c)
+knnKernelGlobal (GridView g, QueryArgs a, int k, float cap2, std::uint64_t* scratch, std::int32_t* out_i, float* out_d,
+                 std::int32_t* out_c)
 {
   const std::size_t t = blockIdx.x * static_cast<std::size_t> (blockDim.x) + threadIdx.x;
   if (t >= a.n) return;
   float q[3];
   const std::size_t row = loadQuery (g, a, t, q);
-  std::int32_t* ri = out_i + row * static_cast<std::size_t> (k);
-  float* rd = out_d + row * static_cast<std::size_t> (k);
-  KnnList list{rd, ri, k, 0};
+  KnnList list{scratch + t * static_cast<std::size_t> (k), k, 0};
   knnSearch (g, q[0], q[1], q[2], cap2, list);
-  for (int j = list.count; j < k; ++j) {
-    ri[j] = -1;
-    rd[j] = INFINITY;
-  }
-  out_c[row] = list.count;
+  writeRow (list, row, out_i, out_d, out_c);
 }
 
 __global__ void
@@ -179,7 +167,8 @@ invalidRowsKernel (const std::uint32_t* invalid, std::size_t n_invalid, std::siz
   if (t >= n_invalid) return;
   const std::size_t i = invalid[t];
   if (i < begin || i >= end) return;
-  writeRow (nullptr, nullptr, 0, k, i - begin, out_i, out_d, out_c);
+  const KnnList empty{nullptr, k, 0};
+  writeRow (empty, i - begin, out_i, out_d, out_c);
 }
 
 __global__ void
@@ -213,7 +202,12 @@ public:
 
   const Device& device () const override { return device_; }
   std::size_t cells () const override { return n_cells_; }
-  std::size_t bytesPerQuery (std::size_t stride) const override { return stride + 2 * 8 + 2 * 4 + 24; }
+  std::size_t bytesPerQuery (std::size_t stride, int k) const override
+  {
+    // Query copy, two key and two value buffers of the query sort, its temporary storage; the scratch
+    // list for k > 128.
+    return stride + 2 * 8 + 2 * 4 + 24 + (k > 128 ? 8 * static_cast<std::size_t> (k) : 0);
+  }
 
   void
   build (const char* xyz, std::size_t n, std::size_t stride, GridParams& params, bool refine, double target) override
@@ -225,12 +219,11 @@ public:
     timings.upload_ms = nowMs () - t0;
     t0 = nowMs ();
     buildOnce (raw.data (), n, stride, params);
-    if (refine && n_cells_ > 0) {
-      const double occupancy = static_cast<double> (params.n_valid) / static_cast<double> (n_cells_);
-      if (occupancy < target / 3.0) {
-        params = rescaleGrid (params, std::sqrt (target / occupancy));
-        buildOnce (raw.data (), n, stride, params);
-      }
+    for (int pass = 0; refine && pass < 2 && n_cells_ > 0; ++pass) {
+      const double factor = refineFactor (params, n_cells_, target);
+      if (factor == 1.0) break;
+      params = rescaleGrid (params, factor);
+      buildOnce (raw.data (), n, stride, params);
     }
     sync ();
     timings.build_ms = nowMs () - t0;
@@ -260,7 +253,10 @@ public:
       else if (k <= 32) knnKernel<32><<<blocks, kBlock, 0, stream_>>> (g, a, k, cap2, idx, d2, counts);
       else if (k <= 64) knnKernel<64><<<blocks, kBlock, 0, stream_>>> (g, a, k, cap2, idx, d2, counts);
       else if (k <= 128) knnKernel<128><<<blocks, kBlock, 0, stream_>>> (g, a, k, cap2, idx, d2, counts);
-      else knnKernelGlobal<<<blocks, kBlock, 0, stream_>>> (g, a, k, cap2, idx, d2, counts);
+      else {
+        scratch_.reserve (device_, a.n * static_cast<std::size_t> (k));
+        knnKernelGlobal<<<blocks, kBlock, 0, stream_>>> (g, a, k, cap2, scratch_.data (), idx, d2, counts);
+      }
       PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("knnKernel");
     }
     if (b.self && n_invalid_ > 0) {
@@ -488,6 +484,7 @@ private:
   DeviceBuffer<char> temp_;
   DeviceBuffer<char> qraw_;
   DeviceBuffer<char> flags_;
+  DeviceBuffer<std::uint64_t> scratch_;
 };
 
 } // namespace

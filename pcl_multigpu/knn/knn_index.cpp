@@ -175,9 +175,9 @@ KnnIndex::knnImpl (const Batch& batch, int k_asked, float radius, KnnResult* hos
     DeviceBuffer<std::int32_t> d_idx, d_cnt;
     DeviceBuffer<float> d_d2;
     const std::size_t per_query_results = kk * 8 + 4;
-    std::size_t per_query = rep.bytesPerQuery (batch.stride) + (direct || dev ? 0 : per_query_results);
+    std::size_t per_query = rep.bytesPerQuery (batch.stride, k) + (direct || dev ? 0 : per_query_results);
     std::size_t chunk = std::max<std::size_t> (1, budget (i) / std::max<std::size_t> (1, per_query));
-    chunk = std::min (chunk, std::max<std::size_t> (1, range.size ()));
+    chunk = std::min ({chunk, std::max<std::size_t> (1, range.size ()), std::size_t (1) << 30});
     if (dev) {
       auto& part = dev->parts[i];
       part.pool_index = i;
@@ -265,7 +265,7 @@ KnnIndex::radiusSearch (const float* queries, std::size_t nq, std::size_t stride
     GridReplica& rep = *replicas_[i];
     const Range range = ranges[i];
     if (range.size () == 0) return;
-    const std::size_t per_query = rep.bytesPerQuery (stride) + 4;
+    const std::size_t per_query = rep.bytesPerQuery (stride, 0) + 4;
     const std::size_t chunk = std::min (range.size (), std::max<std::size_t> (1, budget (i) / per_query));
     const bool direct = !rep.device ().isCuda ();
     DeviceBuffer<std::uint32_t> d_counts;

@@ -17,9 +17,10 @@
  *  - exact: no approximation parameter.
  *
  *  Cell size: cubic cells of edge h = (V m / n)^(1/d) over the d non-degenerate axes of the reference
- *  box (volume or area V, n valid points), m = defaultPointsPerCell(k) = clamp(0.35 k, 2, 48) points per
- *  cell; when the occupied cells then hold fewer than m/3 points on average (a surface in a volume box),
- *  h grows by sqrt(m / occupancy) once. setCellSize() forces h. The rule and its measurement are in
+ *  box (volume or area V, n valid points), m = defaultPointsPerCell(k) = clamp(0.35 k, 2, 24) points per
+ *  cell; when the occupied cells then hold more than 3m or fewer than m/3 points on average (the points
+ *  lie on a surface, not in a volume), h is scaled by sqrt(m / occupancy), at most twice.
+ *  setCellSize() forces h. The rule and its measurement are in
  *  bench/NOTES-knn.md.
  *
  *  Multi-device: queries are split into contiguous ranges, one per logical device; each device holds its

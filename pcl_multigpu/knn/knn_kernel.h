@@ -19,6 +19,7 @@
 
 #include <cmath>
 #include <cstdint>
+#include <cstring>
 
 #include "pcl_multigpu/grid/grid.h"
 #include "pcl_multigpu/runtime/hd.h"
@@ -26,40 +27,87 @@
 namespace pcl {
 namespace multigpu {
 
-/** \brief A sorted candidate list of capacity k over caller-provided storage (registers/local memory on
- *  the device, the output row on the host). Ascending by (d2, index). */
+/** \brief Bits of a non-negative float as an unsigned integer: the same order as the floats. */
+PCL_MULTIGPU_HD std::uint32_t
+floatBits (float f)
+{
+#if defined(__CUDA_ARCH__)
+  return __float_as_uint (f);
+#else
+  std::uint32_t u;
+  std::memcpy (&u, &f, sizeof u);
+  return u;
+#endif
+}
+
+/** \brief The float whose bits floatBits() gave. */
+PCL_MULTIGPU_HD float
+bitsFloat (std::uint32_t u)
+{
+#if defined(__CUDA_ARCH__)
+  return __uint_as_float (u);
+#else
+  float f;
+  std::memcpy (&f, &u, sizeof f);
+  return f;
+#endif
+}
+
+/** \brief A sorted candidate list of capacity k over caller-provided storage (local memory on the
+ *  device, a per-thread buffer on the host). Each candidate is one 64-bit key, squared distance bits
+ *  above and index below, so that one integer comparison orders by (d2, index) and an insertion moves
+ *  one word per step. */
 struct KnnList
 {
-  float* d2;
-  std::int32_t* idx;
+  std::uint64_t* keys;
   int k;
   int count;
+
+  /** \brief The key of a candidate (d >= 0). */
+  PCL_MULTIGPU_HD static std::uint64_t
+  pack (float d, std::int32_t i)
+  {
+    return (static_cast<std::uint64_t> (floatBits (d)) << 32) | static_cast<std::uint32_t> (i);
+  }
+  /** \brief Squared distance of entry j. */
+  PCL_MULTIGPU_HD float dist (int j) const { return bitsFloat (static_cast<std::uint32_t> (keys[j] >> 32)); }
+  /** \brief Index of entry j. */
+  PCL_MULTIGPU_HD std::int32_t index (int j) const { return static_cast<std::int32_t> (static_cast<std::uint32_t> (keys[j])); }
 
   /** \brief Squared distance a candidate must not exceed to enter (the k-th, or the cap while not full). */
   PCL_MULTIGPU_HD float
   bound (float cap2) const
   {
-    return count < k ? cap2 : d2[k - 1];
+    return count < k ? cap2 : dist (k - 1);
   }
 
   /** \brief Offer a candidate already known to be within the cap. */
   PCL_MULTIGPU_HD void
   offer (float d, std::int32_t i)
   {
+    const std::uint64_t key = pack (d, i);
     int j;
     if (count < k) {
       j = count++;
     } else {
-      if (d > d2[k - 1] || (d == d2[k - 1] && i > idx[k - 1])) return;
+      if (key >= keys[k - 1]) return;
       j = k - 1;
     }
-    while (j > 0 && (d2[j - 1] > d || (d2[j - 1] == d && idx[j - 1] > i))) {
-      d2[j] = d2[j - 1];
-      idx[j] = idx[j - 1];
+    while (j > 0 && keys[j - 1] > key) {
+      keys[j] = keys[j - 1];
       --j;
     }
-    d2[j] = d;
-    idx[j] = i;
+    keys[j] = key;
+  }
+
+  /** \brief Write the row: indices and squared distances, -1 / +inf past count. */
+  PCL_MULTIGPU_HD void
+  write (std::int32_t* idx, float* d2) const
+  {
+    for (int j = 0; j < k; ++j) {
+      idx[j] = j < count ? index (j) : -1;
+      d2[j] = j < count ? dist (j) : INFINITY;
+    }
   }
 };
 
@@ -84,49 +132,78 @@ finite3 (float x, float y, float z)
 
 namespace detail {
 
-/** \brief Visit the cells of the block [c0, c1] at `level` (clipped to the grid) that are not inside the
- *  block [s0, s1] at `level - 1` (pass s0 > s1 for none); skip cells whose lower bound exceeds
- *  visitor.bound(); hand every point of a remaining cell to visitor.point(). At level >= 1 each cell is
- *  opened as its eight children so that the skip applies to the finer boxes. */
+/** \brief Visit the cells at `level` of the box [b0, b1] (cell coordinates at that level, inclusive),
+ *  clipped to the grid and to the query's current search ball, except those inside [s0, s1] (pass
+ *  s0 > s1 for none); skip cells whose lower bound exceeds visitor.bound(); hand every point of a
+ *  remaining cell to visitor.point(). */
 template <typename Visitor>
 PCL_MULTIGPU_HD void
-visitBlock (const GridView& g, const float q[3], int level, const std::int32_t c0[3], const std::int32_t c1[3],
-            const std::int32_t s0[3], const std::int32_t s1[3], Visitor& visitor)
+visitBox (const GridView& g, const float q[3], int level, const std::int32_t b0[3], const std::int32_t b1[3],
+          const std::int32_t s0[3], const std::int32_t s1[3], Visitor& visitor)
 {
+  const float hl = g.p.h * static_cast<float> (std::uint32_t (1) << level);
+  const float bound = visitor.bound ();
+  const float reach = bound < INFINITY ? sqrtf (bound) + 2.f * g.p.margin : INFINITY;
   std::int32_t lo[3], hi[3];
   for (int a = 0; a < 3; ++a) {
     const std::int32_t top = (g.p.dims[a] - 1) >> level;
-    lo[a] = c0[a] < 0 ? 0 : c0[a];
-    hi[a] = c1[a] > top ? top : c1[a];
+    lo[a] = b0[a] < 0 ? 0 : b0[a];
+    hi[a] = b1[a] > top ? top : b1[a];
+    if (reach < INFINITY) { // only cells the ball around q can reach
+      const float tlo = (q[a] - reach - g.p.lo[a]) / hl, thi = (q[a] + reach - g.p.lo[a]) / hl;
+      if (!(thi >= 0.f) || tlo >= static_cast<float> (top + 1)) return;
+      if (tlo > static_cast<float> (lo[a])) lo[a] = static_cast<std::int32_t> (tlo);
+      if (thi < static_cast<float> (hi[a])) hi[a] = static_cast<std::int32_t> (thi);
+    }
     if (lo[a] > hi[a]) return;
   }
   std::int32_t c[3];
   for (c[2] = lo[2]; c[2] <= hi[2]; ++c[2])
     for (c[1] = lo[1]; c[1] <= hi[1]; ++c[1])
       for (c[0] = lo[0]; c[0] <= hi[0]; ++c[0]) {
-        if (level == 0) {
-          if (c[0] >= s0[0] && c[0] <= s1[0] && c[1] >= s0[1] && c[1] <= s1[1] && c[2] >= s0[2] && c[2] <= s1[2]) continue;
-          if (g.cellLowerBound2 (q, c, 0) > visitor.bound ()) continue;
-          std::uint32_t b, e;
-          g.cellRange (c[0], c[1], c[2], 0, b, e);
-          for (std::uint32_t j = b; j < e; ++j) visitor.point (g.points[j]);
+        if (c[0] >= s0[0] && c[0] <= s1[0] && c[1] >= s0[1] && c[1] <= s1[1] && c[2] >= s0[2] && c[2] <= s1[2]) {
+          c[0] = s1[0]; // jump over the skipped run on this row
           continue;
         }
         if (g.cellLowerBound2 (q, c, level) > visitor.bound ()) continue;
-        for (int child = 0; child < 8; ++child) {
-          std::int32_t cc[3] = {2 * c[0] + (child & 1), 2 * c[1] + ((child >> 1) & 1), 2 * c[2] + ((child >> 2) & 1)};
-          bool inside = true, in_grid = true;
-          for (int a = 0; a < 3; ++a) {
-            inside = inside && cc[a] >= s0[a] && cc[a] <= s1[a];
-            in_grid = in_grid && cc[a] <= ((g.p.dims[a] - 1) >> (level - 1));
-          }
-          if (inside || !in_grid) continue;
-          if (g.cellLowerBound2 (q, cc, level - 1) > visitor.bound ()) continue;
-          std::uint32_t b, e;
-          g.cellRange (cc[0], cc[1], cc[2], level - 1, b, e);
-          for (std::uint32_t j = b; j < e; ++j) visitor.point (g.points[j]);
-        }
+        std::uint32_t b, e;
+        g.cellRange (c[0], c[1], c[2], level, b, e);
+        for (std::uint32_t j = b; j < e; ++j) visitor.point (g.points[j]);
       }
+}
+
+/** \brief Visit the 26 cells around cell c at level 0, nearest first (by lower bound), stopping at the
+ *  first one beyond visitor.bound(): a tight bound early means fewer candidates enter the list. */
+template <typename Visitor>
+PCL_MULTIGPU_HD void
+visitShell1 (const GridView& g, const float q[3], const std::int32_t c[3], Visitor& visitor)
+{
+  // Key: lower bound's float bits with the low 5 bits cleared (still a lower bound), cell offset below.
+  std::uint32_t keys[26];
+  int n = 0;
+  const float bound = visitor.bound ();
+  for (int o = 0; o < 27; ++o) {
+    if (o == 13) continue; // the centre
+    const std::int32_t cc[3] = {c[0] + o % 3 - 1, c[1] + (o / 3) % 3 - 1, c[2] + o / 9 - 1};
+    if (cc[0] < 0 || cc[1] < 0 || cc[2] < 0 || cc[0] >= g.p.dims[0] || cc[1] >= g.p.dims[1] || cc[2] >= g.p.dims[2]) continue;
+    const float lb = g.cellLowerBound2 (q, cc, 0);
+    if (lb > bound) continue;
+    std::uint32_t key = (floatBits (lb) & ~31u) | static_cast<std::uint32_t> (o);
+    int j = n++;
+    while (j > 0 && keys[j - 1] > key) {
+      keys[j] = keys[j - 1];
+      --j;
+    }
+    keys[j] = key;
+  }
+  for (int j = 0; j < n; ++j) {
+    if (bitsFloat (keys[j] & ~31u) > visitor.bound ()) break;
+    const int o = static_cast<int> (keys[j] & 31u);
+    std::uint32_t b, e;
+    g.cellRange (static_cast<std::uint32_t> (c[0] + o % 3 - 1), static_cast<std::uint32_t> (c[1] + (o / 3) % 3 - 1),
+                 static_cast<std::uint32_t> (c[2] + o / 9 - 1), 0, b, e);
+    for (std::uint32_t i = b; i < e; ++i) visitor.point (g.points[i]);
+  }
 }
 
 struct KnnVisitor
@@ -170,7 +247,7 @@ knnSearch (const GridView& g, float qx, float qy, float qz, float cap2, KnnList&
   bool exhausted = false;
 
   // Level 0, offset 0: the query's own cell.
-  detail::visitBlock (g, q, 0, c, c, none0, none1, v);
+  detail::visitBox (g, q, 0, c, c, none0, none1, v);
   float out2 = g.outsideLowerBound2 (q, c, c, exhausted);
   if (exhausted || out2 > v.bound ()) return 1;
 
@@ -180,19 +257,23 @@ knnSearch (const GridView& g, float qx, float qy, float qz, float cap2, KnnList&
     s0[a] = c[a] - 1;
     s1[a] = c[a] + 1;
   }
-  detail::visitBlock (g, q, 0, s0, s1, c, c, v);
+  detail::visitShell1 (g, q, c, v);
   out2 = g.outsideLowerBound2 (q, s0, s1, exhausted);
   if (exhausted || out2 > v.bound ()) return 1;
 
   // Coarser levels, offset 1 each, minus the block of the level below.
   for (int level = 1;; ++level) {
-    std::int32_t n0[3], n1[3];
+    std::int32_t n0[3], n1[3], f0[3], f1[3];
     for (int a = 0; a < 3; ++a) {
       const std::int32_t cl = c[a] >> level; // floor, also for -1
       n0[a] = cl - 1;
       n1[a] = cl + 1;
+      f0[a] = 2 * n0[a]; // the same block in cells of the level below, where s0/s1 live
+      f1[a] = 2 * n1[a] + 1;
     }
-    detail::visitBlock (g, q, level, n0, n1, s0, s1, v);
+    // The block's cells are visited at the finer granularity of the level below, so that the skip of
+    // the searched block and the ball clipping are exact.
+    detail::visitBox (g, q, level - 1, f0, f1, s0, s1, v);
     detail::fineBox (n0, n1, level, b0, b1);
     out2 = g.outsideLowerBound2 (q, b0, b1, exhausted);
     if (exhausted || out2 > v.bound () || level > g.p.max_level + 1) return level + 1;
@@ -205,13 +286,13 @@ knnSearch (const GridView& g, float qx, float qy, float qz, float cap2, KnnList&
 
 namespace detail {
 
-/** \brief Level whose cells are at least the radius wide, so the 3x3x3 block around the query's cell holds
- *  the whole ball. */
+/** \brief Granularity of a radius search: the finest level whose cells are at least half the radius
+ *  wide, so that the ball spans at most five cells per axis. */
 PCL_MULTIGPU_HD int
 radiusLevel (const GridView& g, float radius)
 {
   int level = 0;
-  while (level < g.p.max_level && g.p.h * static_cast<float> (1u << level) < radius) ++level;
+  while (level < g.p.max_level && 2.f * g.p.h * static_cast<float> (1u << level) < radius) ++level;
   return level;
 }
 
@@ -251,14 +332,10 @@ radiusVisit (const GridView& g, float radius, Visitor& v)
   if (g.p.n_valid == 0 || !(radius > 0.f) || !finite3 (v.q[0], v.q[1], v.q[2])) return;
   const int level = radiusLevel (g, radius);
   const std::int32_t none0[3] = {1, 1, 1}, none1[3] = {0, 0, 0};
-  std::int32_t c0[3], c1[3];
-  for (int a = 0; a < 3; ++a) {
-    const std::int32_t cl = g.cellCoord (v.q[a], a) >> level;
-    c0[a] = cl - 1;
-    c1[a] = cl + 1;
-  }
-  // visitBlock opens the level's cells as children; at level 0 it scans cells directly.
-  visitBlock (g, v.q, level, c0, c1, none0, none1, v);
+  const std::int32_t all0[3] = {0, 0, 0};
+  const std::int32_t all1[3] = {g.p.dims[0], g.p.dims[1], g.p.dims[2]};
+  // The whole grid, clipped by visitBox to the cells the ball reaches.
+  visitBox (g, v.q, level, all0, all1, none0, none1, v);
 }
 
 } // namespace detail

@@ -1,0 +1,190 @@
+// pcl_mg_knn: exact k-nearest neighbours (or radius search) of every point of a cloud on the device
+// pool, in PCL's tool style.
+//
+//   pcl_mg_knn input.{pcd,ply} [-k K] [-r R] [--devices SPEC] [--compare]
+//   pcl_mg_knn --demo N [-k K] ...        (a built-in seeded noisy surface of N points, no file)
+#include <omp.h>
+
+#include <cmath>
+#include <cstdio>
+#include <random>
+#include <string>
+#include <vector>
+
+#include <pcl/console/parse.h>
+#include <pcl/console/print.h>
+#include <pcl/console/time.h>
+#include <pcl/io/pcd_io.h>
+#include <pcl/io/ply_io.h>
+#include <pcl/point_cloud.h>
+#include <pcl/point_types.h>
+#include <pcl/common/point_tests.h>
+#include <pcl/search/kdtree.h>
+
+#include "pcl_multigpu/knn/knn_index.h"
+
+using namespace pcl::console;
+namespace mg = pcl::multigpu;
+
+namespace {
+
+void
+printHelp (const char* prog)
+{
+  print_info ("Exact k-nearest neighbours of every point of a cloud, on the pcl_multigpu device pool.\n\n"
+              "Usage: %s input.pcd|input.ply [options]\n"
+              "       %s --demo N [options]      (built-in synthetic scan of N points)\n\n"
+              "Options:\n"
+              "  -k K              neighbours per point (default 16)\n"
+              "  -r R              radius: with -k, at most K within R (hybrid); alone, radius search\n"
+              "  --devices SPEC    cpu, cpu:N, cuda, cuda:0,1, cuda:0xN (default: PCL_MULTIGPU_DEVICES, else\n"
+              "                    every GPU, else the CPU)\n"
+              "  --compare         also run pcl::search::KdTree (FLANN) on the same queries: agreement and speed\n"
+              "  -h                this help\n",
+              prog, prog);
+}
+
+/** \brief A seeded noisy surface: a wavy sheet with a bump, sampled unevenly, with 0.2% noise. */
+pcl::PointCloud<pcl::PointXYZ>::Ptr
+syntheticScan (std::size_t n, unsigned seed)
+{
+  pcl::PointCloud<pcl::PointXYZ>::Ptr cloud (new pcl::PointCloud<pcl::PointXYZ>);
+  cloud->resize (n);
+  std::mt19937 rng (seed);
+  std::uniform_real_distribution<float> u (-1.f, 1.f);
+  std::normal_distribution<float> noise (0.f, 0.002f);
+  for (auto& p : *cloud) {
+    const float x = u (rng), y = 0.6f * u (rng);
+    const float z = 0.15f * std::sin (3.f * x) * std::cos (4.f * y) + 0.3f * std::exp (-10.f * (x * x + y * y));
+    p = pcl::PointXYZ (x + noise (rng), y + noise (rng), z + noise (rng));
+  }
+  return cloud;
+}
+
+} // namespace
+
+int
+main (int argc, char** argv)
+{
+  print_info ("pcl_mg_knn: exact kNN on the pcl_multigpu device pool. For more information, use: %s -h\n", argv[0]);
+  if (find_switch (argc, argv, "-h") || find_switch (argc, argv, "--help") || argc < 2) {
+    printHelp (argv[0]);
+    return argc < 2 ? 1 : 0;
+  }
+  int k = 16;
+  double radius = 0.0;
+  std::string devices;
+  int demo_n = 0;
+  const bool k_given = parse_argument (argc, argv, "-k", k) >= 0;
+  parse_argument (argc, argv, "-r", radius);
+  parse_argument (argc, argv, "--devices", devices);
+  parse_argument (argc, argv, "--demo", demo_n);
+  const bool compare = find_switch (argc, argv, "--compare");
+  if (k < 1) {
+    print_error ("-k must be >= 1\n");
+    return 1;
+  }
+
+  pcl::PointCloud<pcl::PointXYZ>::Ptr cloud (new pcl::PointCloud<pcl::PointXYZ>);
+  TicToc tt;
+  if (demo_n > 0) {
+    cloud = syntheticScan (static_cast<std::size_t> (demo_n), 42);
+    print_info ("Input: built-in synthetic scan, %zu points (seed 42)\n", cloud->size ());
+  } else {
+    const std::vector<int> pcd = parse_file_extension_argument (argc, argv, ".pcd");
+    const std::vector<int> ply = parse_file_extension_argument (argc, argv, ".ply");
+    if (pcd.empty () && ply.empty ()) {
+      print_error ("Need an input .pcd or .ply file, or --demo N\n");
+      return 1;
+    }
+    const std::string file = argv[pcd.empty () ? ply[0] : pcd[0]];
+    tt.tic ();
+    const int rc = pcd.empty () ? pcl::io::loadPLYFile (file, *cloud) : pcl::io::loadPCDFile (file, *cloud);
+    if (rc < 0 || cloud->empty ()) {
+      print_error ("Could not read %s (or it has no points)\n", file.c_str ());
+      return 1;
+    }
+    print_info ("Input: %s, %zu points, loaded in %.0f ms\n", file.c_str (), cloud->size (), tt.toc ());
+  }
+
+  try {
+    mg::DevicePool::Ptr pool = devices.empty () ? mg::defaultDevicePool () : mg::DevicePool::create (devices);
+    print_info ("Devices: %s\n", pool->describe ().c_str ());
+    mg::KnnIndex index (pool);
+    tt.tic ();
+    index.build (reinterpret_cast<const float*> (cloud->data ()), cloud->size (), sizeof (pcl::PointXYZ), k);
+    const double t_build = tt.toc ();
+    const auto& g = index.gridParams ();
+    print_info ("Grid: %zu valid points, cell %g, %d x %d x %d cells, %zu occupied; built in %.1f ms\n", index.validSize (),
+                g.h, g.dims[0], g.dims[1], g.dims[2], index.occupiedCells (), t_build);
+
+    const bool radius_only = radius > 0.0 && !k_given;
+    tt.tic ();
+    mg::KnnResult knn;
+    mg::RadiusResult rad;
+    if (radius_only) {
+      index.radiusSearch (reinterpret_cast<const float*> (cloud->data ()), cloud->size (), sizeof (pcl::PointXYZ),
+                          static_cast<float> (radius), rad);
+    } else {
+      index.selfKnn (k, knn, radius > 0.0 ? static_cast<float> (radius) : INFINITY);
+    }
+    const double t_search = tt.toc ();
+    const double qps = static_cast<double> (cloud->size ()) / (t_search * 1e-3) / 1e6;
+    if (radius_only) {
+      const double mean = static_cast<double> (rad.indices.size ()) / static_cast<double> (std::max<std::size_t> (1, cloud->size ()));
+      print_info ("Radius search r=%g: %zu neighbours in all, %.1f per point; %.1f ms (%.2f M queries/s)\n", radius,
+                  rad.indices.size (), mean, t_search, qps);
+    } else {
+      double mean_kth = 0.0;
+      std::size_t full = 0;
+      for (std::size_t i = 0; i < knn.n_queries; ++i)
+        if (knn.counts[i] == knn.k && knn.k > 0) {
+          mean_kth += std::sqrt (knn.distRow (i)[knn.k - 1]);
+          ++full;
+        }
+      print_info ("kNN k=%d%s: %zu of %zu points with all k found, mean k-th distance %g; %.1f ms (%.2f M queries/s)\n", knn.k,
+                  radius > 0.0 ? " (capped by -r)" : "", full, knn.n_queries, full ? mean_kth / full : 0.0, t_search, qps);
+    }
+
+    if (compare && !radius_only) {
+      pcl::search::KdTree<pcl::PointXYZ> tree;
+      tt.tic ();
+      tree.setInputCloud (cloud);
+      const std::size_t n = cloud->size ();
+      std::size_t same_idx = 0, same_dist = 0, valid = 0;
+#pragma omp parallel reduction(+ : same_idx, same_dist, valid)
+      {
+        pcl::Indices idx;
+        std::vector<float> d2;
+#pragma omp for schedule(dynamic, 256)
+        for (std::int64_t i = 0; i < static_cast<std::int64_t> (n); ++i) {
+          if (!pcl::isFinite ((*cloud)[i])) continue;
+          ++valid;
+          const int found = radius > 0.0 ? tree.radiusSearch ((*cloud)[i], radius, idx, d2, static_cast<unsigned> (k))
+                                         : tree.nearestKSearch ((*cloud)[i], k, idx, d2);
+          bool si = found == knn.counts[i], sd = si;
+          for (int j = 0; j < found && (si || sd); ++j) {
+            si = si && idx[j] == knn.row (i)[j];
+            sd = sd && d2[j] == knn.distRow (i)[j];
+          }
+          same_idx += si;
+          same_dist += sd;
+        }
+      }
+      const double t_flann = tt.toc ();
+      print_info ("pcl::search::KdTree (FLANN, %d threads): %.1f ms build + search; pcl_multigpu %.1f ms: %.2fx\n",
+                  omp_get_max_threads (), t_flann, t_build + t_search, t_flann / (t_build + t_search));
+      print_info ("Agreement: %zu of %zu points with identical neighbours, %zu with identical distances"
+                  " (neighbours can differ only among equal distances)\n",
+                  same_idx, valid, same_dist);
+      if (same_dist != valid) {
+        print_error ("Disagreement with pcl::search::KdTree\n");
+        return 2;
+      }
+    }
+  } catch (const std::exception& e) {
+    print_error ("%s\n", e.what ());
+    return 1;
+  }
+  return 0;
+}

@@ -11,3 +11,6 @@ foreach (suite test_runtime test_knn)
   add_test (NAME ${suite}_gpu COMMAND ${suite} --gtest_filter=*cuda*:*Cuda*)
   set_tests_properties (${suite}_gpu PROPERTIES LABELS gpu)
 endforeach ()
+
+# find_package(pcl_multigpu) from an installed tree, as a user's project does.
+add_test (NAME install_downstream COMMAND ${CMAKE_CURRENT_SOURCE_DIR}/install_downstream.sh ${PROJECT_BINARY_DIR} ${PROJECT_SOURCE_DIR})

@@ -52,7 +52,8 @@ set (ENGINE_SOURCES
   pcl_multigpu/runtime/device_pool.cpp
   pcl_multigpu/grid/grid.cpp
   pcl_multigpu/knn/knn_index.cpp
-  pcl_multigpu/knn/knn_cpu.cpp)
+  pcl_multigpu/knn/knn_cpu.cpp
+  pcl_multigpu/knn/host_grid.cpp)
 if (PCL_MULTIGPU_WITH_CUDA)
   list (APPEND ENGINE_SOURCES pcl_multigpu/runtime/cuda_api.cu pcl_multigpu/knn/knn_cuda.cu)
 else ()

@@ -10,6 +10,7 @@
 #include <vector>
 
 #include "pcl_multigpu/knn/grid_replica.h"
+#include "pcl_multigpu/knn/host_grid.h"
 #include "pcl_multigpu/knn/knn_kernel.h"
 #include "pcl_multigpu/runtime/error.h"
 
@@ -100,7 +101,7 @@ public:
   CpuReplica (const DevicePool& pool, std::size_t i) : device_ (pool.device (i)), threads_ (pool.cpuThreads (i)) {}
 
   const Device& device () const override { return device_; }
-  std::size_t cells () const override { return keys_.size (); }
+  std::size_t cells () const override { return grid_.cells (); }
   std::size_t bytesPerQuery (std::size_t, int) const override { return sizeof (std::uint64_t) + sizeof (std::uint32_t) + 16; }
 
   void
@@ -108,13 +109,7 @@ public:
   {
     const double t0 = nowMs ();
     timings = KnnTimings{};
-    buildOnce (xyz, n, stride, params);
-    for (int pass = 0; refine && pass < 2 && !keys_.empty (); ++pass) {
-      const double factor = refineFactor (params, keys_.size (), target);
-      if (factor == 1.0) break;
-      params = rescaleGrid (params, factor);
-      buildOnce (xyz, n, stride, params);
-    }
+    grid_.build (xyz, n, stride, params, refine, target, threads_);
     timings.build_ms = nowMs () - t0;
   }
 
@@ -178,33 +173,18 @@ public:
   void copy (void* dst, const void* src, std::size_t bytes) override { std::memcpy (dst, src, bytes); }
 
 private:
-  GridView
-  view () const
-  {
-    GridView g;
-    g.p = params_;
-    g.inv_h = 1.f / params_.h;
-    g.points = points_.data ();
-    g.cell_keys = keys_.data ();
-    g.cell_start = start_.data ();
-    g.n_cells = static_cast<std::uint32_t> (keys_.size ());
-    g.dense_start = dense_.empty () ? nullptr : dense_.data ();
-    g.dense_size = dense_.empty () ? 0 : dense_.size () - 1;
-    return g;
-  }
-
   void
   queryAt (const QueryBatch& b, std::size_t t, float q[3]) const
   {
     if (b.self) {
       const std::size_t i = b.begin + t;
-      const std::uint32_t pos = where_[i];
-      if (pos == kInvalid) {
+      const std::uint32_t pos = grid_.position (i);
+      if (pos == HostGrid::kInvalid) {
         q[0] = q[1] = q[2] = NAN;
       } else {
-        q[0] = points_[pos].x;
-        q[1] = points_[pos].y;
-        q[2] = points_[pos].z;
+        q[0] = grid_.points ()[pos].x;
+        q[1] = grid_.points ()[pos].y;
+        q[2] = grid_.points ()[pos].z;
       }
       return;
     }
@@ -222,14 +202,15 @@ private:
 #pragma omp parallel num_threads(threads_)
     {
       std::vector<std::uint64_t> scratch (std::max (1, k));
+      const std::vector<GridPoint>& points = grid_.points ();
 #pragma omp for schedule(dynamic, 256)
-      for (std::int64_t j = 0; j < static_cast<std::int64_t> (points_.size ()); ++j) {
-        const GridPoint& p = points_[static_cast<std::size_t> (j)];
+      for (std::int64_t j = 0; j < static_cast<std::int64_t> (points.size ()); ++j) {
+        const GridPoint& p = points[static_cast<std::size_t> (j)];
         const std::size_t i = static_cast<std::size_t> (p.index);
         if (i >= b.begin && i < b.end) search (p.x, p.y, p.z, i - b.begin, scratch.data ());
       }
 #pragma omp single
-      for (std::uint32_t i : invalid_)
+      for (std::uint32_t i : grid_.invalid ())
         if (i >= b.begin && i < b.end) search (NAN, NAN, NAN, i - b.begin, scratch.data ());
     }
   }
@@ -251,64 +232,11 @@ private:
     for (std::size_t t = 0; t < m; ++t) order[t] = keyed[t].second;
   }
 
-  void
-  buildOnce (const char* xyz, std::size_t n, std::size_t stride, const GridParams& params)
-  {
-    params_ = params;
-    GridView g;
-    g.p = params;
-    g.inv_h = 1.f / params.h;
-    std::vector<std::pair<std::uint64_t, std::uint32_t>> keyed (n);
-#pragma omp parallel for schedule(static) num_threads(threads_)
-    for (std::int64_t i = 0; i < static_cast<std::int64_t> (n); ++i) {
-      const float* p = pointAt (xyz, stride, static_cast<std::size_t> (i));
-      const std::uint64_t key = finite3 (p[0], p[1], p[2]) ? g.pointKey (p[0], p[1], p[2]) : ~std::uint64_t (0);
-      keyed[static_cast<std::size_t> (i)] = {key, static_cast<std::uint32_t> (i)};
-    }
-    __gnu_parallel::sort (keyed.begin (), keyed.end ());
-    const std::size_t nv = params.n_valid;
-    points_.resize (nv);
-    where_.assign (n, kInvalid);
-    invalid_.clear ();
-    for (std::size_t j = nv; j < n; ++j) invalid_.push_back (keyed[j].second);
-    std::sort (invalid_.begin (), invalid_.end ());
-#pragma omp parallel for schedule(static) num_threads(threads_)
-    for (std::int64_t j = 0; j < static_cast<std::int64_t> (nv); ++j) {
-      const std::uint32_t i = keyed[static_cast<std::size_t> (j)].second;
-      const float* p = pointAt (xyz, stride, i);
-      points_[static_cast<std::size_t> (j)] = GridPoint{p[0], p[1], p[2], static_cast<std::int32_t> (i)};
-      where_[i] = static_cast<std::uint32_t> (j);
-    }
-    keys_.clear ();
-    start_.clear ();
-    for (std::size_t j = 0; j < nv; ++j)
-      if (j == 0 || keyed[j].first != keyed[j - 1].first) {
-        keys_.push_back (keyed[j].first);
-        start_.push_back (static_cast<std::uint32_t> (j));
-      }
-    start_.push_back (static_cast<std::uint32_t> (nv));
-    dense_.clear ();
-    if (nv && useDenseTable (params)) {
-      const std::uint64_t size = denseTableSize (params);
-      dense_.resize (size + 1);
-      std::size_t c = 0;
-      for (std::uint64_t m = 0; m <= size; ++m) {
-        while (c < keys_.size () && keys_[c] < m) ++c;
-        dense_[m] = start_[c];
-      }
-    }
-  }
+  GridView view () const { return grid_.view (); }
 
-  static constexpr std::uint32_t kInvalid = ~std::uint32_t (0);
   Device device_;
   int threads_;
-  GridParams params_;
-  std::vector<GridPoint> points_;
-  std::vector<std::uint64_t> keys_;
-  std::vector<std::uint32_t> start_;
-  std::vector<std::uint32_t> dense_;
-  std::vector<std::uint32_t> where_;   ///< position in points_ of each input index (kInvalid if not finite)
-  std::vector<std::uint32_t> invalid_; ///< input indices of non-finite points, ascending
+  HostGrid grid_;
 };
 
 } // namespace

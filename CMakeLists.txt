@@ -81,14 +81,17 @@ endif ()
 # The PCL adapters: drop-in classes, templated on PointT. Never io or visualization (VTK).
 find_package (PCL 1.10 REQUIRED COMPONENTS common search kdtree features filters registration)
 set (PCL_MULTIGPU_PCL_LIBS pcl_common pcl_search pcl_kdtree pcl_features pcl_filters pcl_registration)
-add_library (pcl_multigpu INTERFACE)
+add_library (pcl_multigpu SHARED src/kd_search.cpp)
 add_library (pcl_multigpu::pcl_multigpu ALIAS pcl_multigpu)
-set_target_properties (pcl_multigpu PROPERTIES EXPORT_NAME pcl_multigpu)
-target_include_directories (pcl_multigpu INTERFACE
+set_target_properties (pcl_multigpu PROPERTIES EXPORT_NAME pcl_multigpu OUTPUT_NAME pcl_multigpu
+                       VERSION ${PROJECT_VERSION} SOVERSION ${PROJECT_VERSION_MAJOR}.${PROJECT_VERSION_MINOR}
+                       INSTALL_RPATH "$ORIGIN")
+target_include_directories (pcl_multigpu PUBLIC
   $<BUILD_INTERFACE:${PROJECT_SOURCE_DIR}/include>
-  $<INSTALL_INTERFACE:${CMAKE_INSTALL_INCLUDEDIR}>
-  ${PCL_INCLUDE_DIRS})
-target_link_libraries (pcl_multigpu INTERFACE pcl_multigpu_engine ${PCL_MULTIGPU_PCL_LIBS})
+  $<INSTALL_INTERFACE:${CMAKE_INSTALL_INCLUDEDIR}>)
+target_include_directories (pcl_multigpu SYSTEM PUBLIC ${PCL_INCLUDE_DIRS})
+target_compile_options (pcl_multigpu PRIVATE -Wall -Wextra)
+target_link_libraries (pcl_multigpu PUBLIC pcl_multigpu_engine ${PCL_MULTIGPU_PCL_LIBS})
 
 # ------------------------------------------------------------------------------------------------
 # Install and package config: find_package(pcl_multigpu) then link pcl_multigpu::pcl_multigpu.

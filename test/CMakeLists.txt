@@ -14,3 +14,12 @@ endforeach ()
 
 # find_package(pcl_multigpu) from an installed tree, as a user's project does.
 add_test (NAME install_downstream COMMAND ${CMAKE_CURRENT_SOURCE_DIR}/install_downstream.sh ${PROJECT_BINARY_DIR} ${PROJECT_SOURCE_DIR})
+
+find_package (PCL 1.10 REQUIRED COMPONENTS common io search kdtree features segmentation surface registration)
+find_package (OpenMP REQUIRED COMPONENTS CXX)
+add_executable (test_kd_search test_kd_search.cpp)
+target_link_libraries (test_kd_search PRIVATE pcl_multigpu::pcl_multigpu pcl_io pcl_segmentation pcl_surface OpenMP::OpenMP_CXX
+                       GTest::gtest GTest::gtest_main)
+add_test (NAME test_kd_search_cpu COMMAND test_kd_search --gtest_filter=-*cuda*:*Cuda* WORKING_DIRECTORY ${PROJECT_SOURCE_DIR})
+add_test (NAME test_kd_search_gpu COMMAND test_kd_search --gtest_filter=*cuda*:*Cuda* WORKING_DIRECTORY ${PROJECT_SOURCE_DIR})
+set_tests_properties (test_kd_search_gpu PROPERTIES LABELS gpu)

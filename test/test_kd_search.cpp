@@ -1,0 +1,414 @@
+// MultiGpuKdSearch: the drop-in proof, with stock PCL's answer as the reference.
+#include <gtest/gtest.h>
+
+#include <pcl/features/normal_3d.h>
+#include <pcl/features/normal_3d_omp.h>
+#include <pcl/io/pcd_io.h>
+#include <pcl/io/ply_io.h>
+#include <pcl/registration/icp.h>
+#include <pcl/search/kdtree.h>
+#include <pcl/segmentation/extract_clusters.h>
+#include <pcl/segmentation/region_growing.h>
+#include <pcl/surface/mls.h>
+
+#include <fstream>
+#include <map>
+#include <random>
+
+#include "pcl/multigpu/kd_search.h"
+#include "test_common.h"
+
+using namespace pcl_multigpu_test;
+using pcl::multigpu::MultiGpuKdSearch;
+using Cloud3 = pcl::PointCloud<pcl::PointXYZ>;
+using pcl::index_t;
+
+namespace {
+
+const std::string kData = "../shared/data";
+
+std::string
+dataPath (const std::string& rel)
+{
+  // Tests run from the build tree; the data lies beside the project root.
+  for (const std::string& up : {std::string (""), std::string ("../"), std::string ("../../"), std::string ("../../../")}) {
+    const std::string p = up + kData + "/" + rel;
+    if (std::ifstream (p).good ()) return p;
+  }
+  return "";
+}
+
+Cloud3::Ptr
+loadOrSkip (const std::string& rel, std::string& why)
+{
+  const std::string path = dataPath (rel);
+  Cloud3::Ptr c (new Cloud3);
+  if (path.empty ()) {
+    why = "../shared/data/" + rel + " not found (the shared data set is absent)";
+    return nullptr;
+  }
+  const bool ply = rel.size () > 4 && rel.substr (rel.size () - 4) == ".ply";
+  if ((ply ? pcl::io::loadPLYFile (path, *c) : pcl::io::loadPCDFile (path, *c)) < 0 || c->empty ()) {
+    why = "could not read " + path;
+    return nullptr;
+  }
+  // PCL's PLY reader lays range_grid scans out organized, with NaN holes, yet may leave is_dense set:
+  // say what the cloud really is, so that PCL's consumers skip the holes.
+  c->is_dense = std::all_of (c->begin (), c->end (), [] (const pcl::PointXYZ& p) { return pcl::isFinite (p); });
+  return c;
+}
+
+Cloud3::Ptr
+randomCloud (std::size_t n, std::mt19937& rng, bool with_nan = false)
+{
+  Cloud3::Ptr c (new Cloud3);
+  std::uniform_real_distribution<float> u (-1.f, 1.f);
+  for (std::size_t i = 0; i < n; ++i) {
+    pcl::PointXYZ p (u (rng), u (rng), 0.3f * u (rng));
+    if (with_nan && i % 13 == 0) p.x = std::numeric_limits<float>::quiet_NaN ();
+    c->push_back (p);
+  }
+  return c;
+}
+
+/** \brief Same count, same distances, same index sets among equal distances (FLANN orders ties its own way). */
+void
+expectSameRow (const pcl::Indices& ai, const std::vector<float>& ad, const pcl::Indices& bi, const std::vector<float>& bd,
+               bool sorted, const std::string& what)
+{
+  ASSERT_EQ (ai.size (), bi.size ()) << what;
+  ASSERT_EQ (ad.size (), ai.size ()) << what;
+  std::vector<std::pair<float, int>> a, b;
+  for (std::size_t j = 0; j < ai.size (); ++j) {
+    a.emplace_back (ad[j], ai[j]);
+    b.emplace_back (bd[j], bi[j]);
+  }
+  if (sorted)
+    for (std::size_t j = 0; j < ad.size (); ++j) ASSERT_EQ (ad[j], bd[j]) << what << " entry " << j;
+  std::sort (a.begin (), a.end ());
+  std::sort (b.begin (), b.end ());
+  // The last distance may be a tie cut differently (k-th neighbour): compare all but that group by pair.
+  const float last = a.empty () ? 0.f : a.back ().first;
+  for (std::size_t j = 0; j < a.size (); ++j) {
+    ASSERT_EQ (a[j].first, b[j].first) << what;
+    if (a[j].first != last) ASSERT_EQ (a[j].second, b[j].second) << what;
+  }
+}
+
+class KdSearchBackend : public testing::TestWithParam<std::string>
+{
+protected:
+  void
+  SetUp () override
+  {
+    std::string why;
+    pool_ = makePoolOrSkip (GetParam (), why);
+    if (!pool_) GTEST_SKIP () << GetParam () << ": " << why;
+  }
+  typename MultiGpuKdSearch<pcl::PointXYZ>::Ptr
+  make (bool sorted = true)
+  {
+    typename MultiGpuKdSearch<pcl::PointXYZ>::Ptr s (new MultiGpuKdSearch<pcl::PointXYZ> (sorted));
+    s->setDevicePool (pool_);
+    return s;
+  }
+  pcl::multigpu::DevicePool::Ptr pool_;
+  std::mt19937 rng_{std::random_device{}()};
+};
+
+TEST_P (KdSearchBackend, EveryOverloadMatchesKdTree)
+{
+  for (bool with_nan : {false, true})
+    for (bool with_indices : {false, true}) {
+      Cloud3::Ptr cloud = randomCloud (4000, rng_, with_nan);
+      pcl::IndicesPtr subset;
+      if (with_indices) {
+        subset.reset (new pcl::Indices);
+        for (int i = 0; i < static_cast<int> (cloud->size ()); i += 3) subset->push_back (i);
+      }
+      pcl::search::KdTree<pcl::PointXYZ> ref;
+      ref.setInputCloud (cloud, subset);
+      auto mg = make ();
+      mg->setInputCloud (cloud, subset);
+      EXPECT_EQ (mg->getName (), "MultiGpuKdSearch");
+      const std::string tag = std::string (with_nan ? "nan " : "") + (with_indices ? "indices " : "");
+      Cloud3::Ptr other = randomCloud (200, rng_); // points that are not elements of the input cloud
+      pcl::Indices ai, bi;
+      std::vector<float> ad, bd;
+      for (int k : {1, 5, 40}) {
+        for (std::size_t i = 0; i < other->size (); ++i) {
+          EXPECT_EQ (mg->nearestKSearch ((*other)[i], k, ai, ad), ref.nearestKSearch ((*other)[i], k, bi, bd));
+          expectSameRow (ai, ad, bi, bd, true, tag + "point k=" + std::to_string (k));
+        }
+        for (index_t i = 0; i < static_cast<index_t> (cloud->size ()); i += 7) {
+          if (!pcl::isFinite ((*cloud)[i])) continue;
+          EXPECT_EQ (mg->nearestKSearch (*cloud, i, k, ai, ad), ref.nearestKSearch (*cloud, i, k, bi, bd));
+          expectSameRow (ai, ad, bi, bd, true, tag + "cloud,index k=" + std::to_string (k));
+          EXPECT_EQ (mg->nearestKSearch ((*cloud)[i], k, ai, ad), ref.nearestKSearch ((*cloud)[i], k, bi, bd));
+          expectSameRow (ai, ad, bi, bd, true, tag + "member point k=" + std::to_string (k));
+        }
+        const index_t n_index = static_cast<index_t> (subset ? subset->size () : cloud->size ());
+        for (index_t i = 0; i < n_index; i += 11) {
+          const index_t ci = subset ? (*subset)[i] : i;
+          if (!pcl::isFinite ((*cloud)[ci])) continue;
+          EXPECT_EQ (mg->nearestKSearch (i, k, ai, ad), ref.nearestKSearch (i, k, bi, bd));
+          expectSameRow (ai, ad, bi, bd, true, tag + "index k=" + std::to_string (k));
+        }
+        // Batch over a finite subset of queries.
+        pcl::Indices q;
+        for (int i = 1; i < static_cast<int> (cloud->size ()); i += 5)
+          if (pcl::isFinite ((*cloud)[i])) q.push_back (i);
+        std::vector<pcl::Indices> bai, bbi;
+        std::vector<std::vector<float>> bad, bbd;
+        mg->nearestKSearch (*cloud, q, k, bai, bad);
+        ref.nearestKSearch (*cloud, q, k, bbi, bbd);
+        ASSERT_EQ (bai.size (), q.size ());
+        for (std::size_t i = 0; i < q.size (); ++i) expectSameRow (bai[i], bad[i], bbi[i], bbd[i], true, tag + "batch");
+      }
+      for (double r : {0.02, 0.08}) {
+        for (unsigned max_nn : {0u, 5u}) {
+          for (std::size_t i = 0; i < other->size (); i += 3) {
+            EXPECT_EQ (mg->radiusSearch ((*other)[i], r, ai, ad, max_nn), ref.radiusSearch ((*other)[i], r, bi, bd, max_nn));
+            expectSameRow (ai, ad, bi, bd, true, tag + "radius point");
+          }
+          for (index_t i = 0; i < static_cast<index_t> (cloud->size ()); i += 17) {
+            if (!pcl::isFinite ((*cloud)[i])) continue;
+            EXPECT_EQ (mg->radiusSearch (*cloud, i, r, ai, ad, max_nn), ref.radiusSearch (*cloud, i, r, bi, bd, max_nn));
+            expectSameRow (ai, ad, bi, bd, true, tag + "radius cloud,index");
+          }
+        }
+      }
+    }
+}
+
+TEST_P (KdSearchBackend, UnsortedRadiusAndFlatBatchApi)
+{
+  Cloud3::Ptr cloud = randomCloud (3000, rng_);
+  auto mg = make (false);
+  mg->setInputCloud (cloud);
+  pcl::search::KdTree<pcl::PointXYZ> ref (false);
+  ref.setInputCloud (cloud);
+  pcl::Indices ai, bi;
+  std::vector<float> ad, bd;
+  for (index_t i = 0; i < 3000; i += 29) {
+    EXPECT_EQ (mg->radiusSearch (i, 0.1, ai, ad), ref.radiusSearch (i, 0.1, bi, bd));
+    expectSameRow (ai, ad, bi, bd, false, "unsorted radius");
+  }
+  pcl::multigpu::KnnResult flat;
+  mg->nearestKSearchFlat (*cloud, pcl::Indices (), 8, flat);
+  ASSERT_EQ (flat.n_queries, cloud->size ());
+  for (std::size_t i = 0; i < cloud->size (); i += 31) {
+    ref.nearestKSearch (static_cast<index_t> (i), 8, bi, bd);
+    pcl::Indices fi (flat.row (i), flat.row (i) + flat.counts[i]);
+    std::vector<float> fd (flat.distRow (i), flat.distRow (i) + flat.counts[i]);
+    expectSameRow (fi, fd, bi, bd, true, "flat");
+  }
+  pcl::multigpu::RadiusResult csr;
+  mg->radiusSearchFlat (*cloud, pcl::Indices{0, 5, 9}, 0.1, csr);
+  ASSERT_EQ (csr.offsets.size (), 4u);
+  ref.setSortedResults (true);
+  ref.radiusSearch (9, 0.1, bi, bd);
+  EXPECT_EQ (csr.offsets[3] - csr.offsets[2], static_cast<std::int64_t> (bi.size ()));
+}
+
+TEST_P (KdSearchBackend, OrganizedCloudWithNaNs)
+{
+  std::string why;
+  Cloud3::Ptr cloud = loadOrSkip ("pcl/table_scene_mug_stereo_textured.pcd", why);
+  if (!cloud) GTEST_SKIP () << why;
+  auto mg = make ();
+  mg->setInputCloud (cloud);
+  pcl::search::KdTree<pcl::PointXYZ> ref;
+  ref.setInputCloud (cloud);
+  pcl::Indices ai, bi;
+  std::vector<float> ad, bd;
+  std::size_t checked = 0;
+  for (index_t i = 0; i < static_cast<index_t> (cloud->size ()); i += 997) {
+    if (!pcl::isFinite ((*cloud)[i])) continue;
+    ++checked;
+    EXPECT_EQ (mg->nearestKSearch (i, 10, ai, ad), ref.nearestKSearch (i, 10, bi, bd));
+    expectSameRow (ai, ad, bi, bd, true, "organized");
+    for (pcl::index_t j : ai) EXPECT_TRUE (pcl::isFinite ((*cloud)[j]));
+  }
+  EXPECT_GT (checked, 100u);
+}
+
+TEST_P (KdSearchBackend, NormalEstimationAndOmpTakeItUnchanged)
+{
+  std::string why;
+  Cloud3::Ptr cloud = loadOrSkip ("bunny/bun000.ply", why);
+  if (!cloud) GTEST_SKIP () << why;
+  for (bool omp : {false, true}) {
+    pcl::PointCloud<pcl::Normal> a, b;
+    auto run = [&] (pcl::search::Search<pcl::PointXYZ>::Ptr tree, pcl::PointCloud<pcl::Normal>& out) {
+      if (omp) {
+        pcl::NormalEstimationOMP<pcl::PointXYZ, pcl::Normal> ne (2);
+        ne.setInputCloud (cloud);
+        ne.setSearchMethod (tree);
+        ne.setKSearch (20);
+        ne.compute (out);
+      } else {
+        pcl::NormalEstimation<pcl::PointXYZ, pcl::Normal> ne;
+        ne.setInputCloud (cloud);
+        ne.setSearchMethod (tree);
+        ne.setKSearch (20);
+        ne.compute (out);
+      }
+    };
+    auto mg = make ();
+    pcl::search::KdTree<pcl::PointXYZ>::Ptr flann (new pcl::search::KdTree<pcl::PointXYZ>);
+    run (mg, a);
+    run (flann, b);
+    ASSERT_EQ (a.size (), b.size ());
+    // Range scans are quantized, so equal distances are common and FLANN orders (and cuts) ties its own
+    // way. Where the two neighbourhoods are the same set, the normals must agree; where they are not,
+    // the neighbour distances must (the sets then differ only among equal distances).
+    std::size_t compared = 0, valid = 0;
+    pcl::Indices ai, bi;
+    std::vector<float> ad, bd;
+    for (std::size_t i = 0; i < a.size (); ++i) {
+      if (!std::isfinite (b[i].normal_x)) continue;
+      ++valid;
+      mg->nearestKSearch (*cloud, static_cast<index_t> (i), 20, ai, ad);
+      flann->nearestKSearch (*cloud, static_cast<index_t> (i), 20, bi, bd);
+      ASSERT_EQ (ad, bd) << "point " << i;
+      std::sort (ai.begin (), ai.end ());
+      std::sort (bi.begin (), bi.end ());
+      if (ai != bi) continue;
+      ++compared;
+      const float dot = a[i].normal_x * b[i].normal_x + a[i].normal_y * b[i].normal_y + a[i].normal_z * b[i].normal_z;
+      EXPECT_GT (std::fabs (dot), 1.f - 1e-5f) << "point " << i;
+      EXPECT_NEAR (a[i].curvature, b[i].curvature, 1e-5f);
+    }
+    EXPECT_GT (valid, a.size () / 10);
+    EXPECT_GT (compared, valid * 95 / 100);
+  }
+}
+
+TEST_P (KdSearchBackend, EuclideanClustersAndRegionGrowingAreTheSame)
+{
+  std::string why;
+  Cloud3::Ptr cloud = loadOrSkip ("pcl/milk.pcd", why);
+  if (!cloud) GTEST_SKIP () << why;
+  auto clusters = [&] (pcl::search::Search<pcl::PointXYZ>::Ptr tree) {
+    std::vector<pcl::PointIndices> out;
+    pcl::EuclideanClusterExtraction<pcl::PointXYZ> ec;
+    ec.setClusterTolerance (0.005);
+    ec.setMinClusterSize (5);
+    ec.setInputCloud (cloud);
+    ec.setSearchMethod (tree);
+    ec.extract (out);
+    std::vector<std::vector<int>> sets;
+    for (auto& c : out) {
+      std::vector<int> v (c.indices.begin (), c.indices.end ());
+      std::sort (v.begin (), v.end ());
+      sets.push_back (v);
+    }
+    std::sort (sets.begin (), sets.end ());
+    return sets;
+  };
+  const auto a = clusters (make ());
+  const auto b = clusters (pcl::search::KdTree<pcl::PointXYZ>::Ptr (new pcl::search::KdTree<pcl::PointXYZ>));
+  EXPECT_GT (b.size (), 0u);
+  EXPECT_EQ (a, b);
+
+  // Region growing reads normals from k-neighbourhoods, so FLANN's own order among equal distances
+  // (common in a quantized scan) would change a few normals: jitter the scan by far less than its
+  // resolution so that no two distances tie, then the segments must be identical.
+  Cloud3::Ptr jittered (new Cloud3 (*cloud));
+  std::normal_distribution<float> tiny (0.f, 1e-6f);
+  for (auto& p : *jittered) p.getVector3fMap () += Eigen::Vector3f (tiny (rng_), tiny (rng_), tiny (rng_));
+  auto grow = [&] (pcl::search::Search<pcl::PointXYZ>::Ptr tree) {
+    const Cloud3::Ptr& cloud = jittered;
+    pcl::PointCloud<pcl::Normal>::Ptr normals (new pcl::PointCloud<pcl::Normal>);
+    pcl::NormalEstimation<pcl::PointXYZ, pcl::Normal> ne;
+    ne.setInputCloud (cloud);
+    ne.setSearchMethod (tree);
+    ne.setKSearch (30);
+    ne.compute (*normals);
+    pcl::RegionGrowing<pcl::PointXYZ, pcl::Normal> rg;
+    rg.setMinClusterSize (30);
+    rg.setSearchMethod (tree);
+    rg.setNumberOfNeighbours (20);
+    rg.setInputCloud (cloud);
+    rg.setInputNormals (normals);
+    rg.setSmoothnessThreshold (5.0f / 180.0f * static_cast<float> (M_PI));
+    rg.setCurvatureThreshold (1.0f);
+    std::vector<pcl::PointIndices> out;
+    rg.extract (out);
+    std::vector<std::vector<int>> sets;
+    for (auto& c : out) {
+      std::vector<int> v (c.indices.begin (), c.indices.end ());
+      std::sort (v.begin (), v.end ());
+      sets.push_back (v);
+    }
+    std::sort (sets.begin (), sets.end ());
+    return sets;
+  };
+  const auto ga = grow (make ());
+  const auto gb = grow (pcl::search::KdTree<pcl::PointXYZ>::Ptr (new pcl::search::KdTree<pcl::PointXYZ>));
+  EXPECT_GT (gb.size (), 0u);
+  EXPECT_EQ (ga, gb);
+}
+
+TEST_P (KdSearchBackend, IcpAndMlsTakeItUnchanged)
+{
+  std::string why;
+  Cloud3::Ptr src = loadOrSkip ("pcl/bun0.pcd", why), tgt = loadOrSkip ("pcl/bun4.pcd", why);
+  if (!src || !tgt) GTEST_SKIP () << why;
+  auto align = [&] (pcl::search::KdTree<pcl::PointXYZ>::Ptr tree) {
+    pcl::IterativeClosestPoint<pcl::PointXYZ, pcl::PointXYZ> icp;
+    icp.setInputSource (src);
+    icp.setInputTarget (tgt);
+    icp.setSearchMethodTarget (tree);
+    icp.setMaximumIterations (50);
+    icp.setMaxCorrespondenceDistance (0.05);
+    icp.setTransformationEpsilon (1e-8);
+    Cloud3 out;
+    icp.align (out);
+    EXPECT_TRUE (icp.hasConverged ());
+    return Eigen::Matrix4f (icp.getFinalTransformation ());
+  };
+  const Eigen::Matrix4f a = align (make ());
+  const Eigen::Matrix4f b = align (pcl::search::KdTree<pcl::PointXYZ>::Ptr (new pcl::search::KdTree<pcl::PointXYZ>));
+  EXPECT_LT ((a - b).cwiseAbs ().maxCoeff (), 1e-5f) << a << "\n" << b;
+
+  auto smooth = [&] (pcl::search::KdTree<pcl::PointXYZ>::Ptr tree) {
+    pcl::MovingLeastSquares<pcl::PointXYZ, pcl::PointXYZ> mls;
+    mls.setInputCloud (tgt);
+    mls.setSearchMethod (tree);
+    mls.setSearchRadius (0.03);
+    mls.setPolynomialOrder (2);
+    Cloud3 out;
+    mls.process (out);
+    return out;
+  };
+  const Cloud3 ma = smooth (make ()), mb = smooth (pcl::search::KdTree<pcl::PointXYZ>::Ptr (new pcl::search::KdTree<pcl::PointXYZ>));
+  ASSERT_EQ (ma.size (), mb.size ());
+  for (std::size_t i = 0; i < ma.size (); ++i) EXPECT_LT ((ma[i].getVector3fMap () - mb[i].getVector3fMap ()).norm (), 1e-5f);
+}
+
+TEST_P (KdSearchBackend, ConcurrentFirstIndexCallsComputeOnce)
+{
+  Cloud3::Ptr cloud = randomCloud (20000, rng_);
+  auto mg = make ();
+  mg->setInputCloud (cloud);
+  pcl::search::KdTree<pcl::PointXYZ> ref;
+  ref.setInputCloud (cloud);
+  std::vector<int> bad (8, 0);
+#pragma omp parallel for num_threads(8)
+  for (int t = 0; t < 8; ++t) {
+    pcl::Indices ai, bi;
+    std::vector<float> ad, bd;
+    for (index_t i = t; i < 20000; i += 97) {
+      mg->nearestKSearch (*cloud, i, 12, ai, ad);
+      ref.nearestKSearch (*cloud, i, 12, bi, bd);
+      if (ad != bd) ++bad[t];
+    }
+  }
+  for (int b : bad) EXPECT_EQ (b, 0);
+}
+
+INSTANTIATE_TEST_SUITE_P (Backends, KdSearchBackend, testing::ValuesIn (backendSpecs ()), specName);
+
+} // namespace

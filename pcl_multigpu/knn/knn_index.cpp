@@ -175,17 +175,18 @@ KnnIndex::knnImpl (const Batch& batch, int k_asked, float radius, KnnResult* hos
     DeviceBuffer<std::int32_t> d_idx, d_cnt;
     DeviceBuffer<float> d_d2;
     const std::size_t per_query_results = kk * 8 + 4;
-    std::size_t per_query = rep.bytesPerQuery (batch.stride, k) + (direct || dev ? 0 : per_query_results);
-    std::size_t chunk = std::max<std::size_t> (1, budget (i) / std::max<std::size_t> (1, per_query));
-    chunk = std::min ({chunk, std::max<std::size_t> (1, range.size ()), std::size_t (1) << 30});
-    if (dev) {
+    if (dev) { // results first: the query chunks get what memory is left
       auto& part = dev->parts[i];
       part.pool_index = i;
       part.queries = range;
       part.indices.reserve (rep.device (), range.size () * kk);
       part.sqr_distances.reserve (rep.device (), range.size () * kk);
       part.counts.reserve (rep.device (), range.size ());
-    } else if (!direct) {
+    }
+    const std::size_t per_query = rep.bytesPerQuery (batch.stride, k) + (direct || dev ? 0 : per_query_results);
+    std::size_t chunk = std::max<std::size_t> (1, budget (i) / std::max<std::size_t> (1, per_query));
+    chunk = std::min ({chunk, std::max<std::size_t> (1, range.size ()), std::size_t (1) << 30});
+    if (!dev && !direct) {
       d_idx.reserve (rep.device (), chunk * kk);
       d_d2.reserve (rep.device (), chunk * kk);
       d_cnt.reserve (rep.device (), chunk);

@@ -1,0 +1,40 @@
+#!/usr/bin/env bash
+# Everything the GPU machine should run, in one device call (its working tree is this checkout).
+# Here:   cmake --build build && ../shared/tools/device-bundle .devrun/b.tar.xz build/bin/{test_runtime,test_knn,\
+#           test_kd_search,knn,pcl_consumers} && mkdir -p .devrun/data && cp -r <the few scans tests read> .devrun/data
+# There:  bash bench/device_run.sh .devrun/b.tar.xz STEP...   (steps: tests knn sweep big consumers; default all)
+# Logs go to $OUT/<step>.txt; a summary is printed last.
+set -uo pipefail
+bundle=$1
+shift
+steps=${*:-tests knn sweep big consumers}
+root=$PWD
+tar xJf "$bundle" -C /tmp
+mkdir -p /tmp/shared /tmp/w
+ln -sfn "$root/.devrun/data" /tmp/shared/data # tests look for ../shared/data
+B=/tmp/bundle/run
+out=${OUT:-/tmp/out}
+mkdir -p "$out"
+cd /tmp/w
+nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.max.sm --format=csv,noheader | tee "$out/gpu.txt"
+for s in $steps; do
+  case $s in
+  tests)
+    { $B test_runtime; $B test_knn --gtest_filter='*cuda*'; $B test_kd_search --gtest_filter='*cuda*'; } > "$out/tests.txt" 2>&1
+    grep -E "^\[  (PASSED|FAILED|SKIPPED) |Failure" "$out/tests.txt" | head -40 ;;
+  knn)
+    { $B knn --repeat 3 --check 200; $B knn --k 10 --workloads q1 --repeat 3 --check 100;
+      $B knn --k 100 --workloads q1 --repeat 3 --check 100; } > "$out/knn.txt" 2>&1
+    grep -E "^(q1|q2|q3|self|pcl_multigpu)" "$out/knn.txt" ;;
+  sweep)
+    $B knn --sweep --workloads q1 --repeat 1 --check 0 > "$out/sweep.txt" 2>&1
+    sed -n '/sweep/,/^$/p' "$out/sweep.txt" ;;
+  big)
+    { $B knn --n 100000000 --workloads self --repeat 1 --check 20;
+      $B knn --n 30000000 --nq 200000000 --workloads q1 --repeat 1 --check 20 --host-results; } > "$out/big.txt" 2>&1
+    grep -E "^(q1|self|pcl_multigpu)|rror" "$out/big.txt" ;;
+  consumers)
+    $B pcl_consumers --sizes 1000000,4000000 --repeat 3 --data /tmp/shared/data > "$out/consumers.txt" 2>&1
+    tail -4 "$out/consumers.txt" ;;
+  esac
+done

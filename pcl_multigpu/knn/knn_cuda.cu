@@ -422,6 +422,7 @@ private:
     qraw_.reserve (device_, m * b.stride);
     PCL_MULTIGPU_CUDA_CHECK (
         cudaMemcpyAsync (qraw_.data (), b.host + b.begin * b.stride, m * b.stride, cudaMemcpyHostToDevice, stream_));
+    sync (); // so that the upload and the search are timed apart
     a.raw = qraw_.data ();
     a.stride = b.stride;
     a.n = m;

@@ -49,6 +49,9 @@ public:
   virtual void radiusCount (const QueryBatch& batch, float radius, std::uint32_t* counts) = 0;
   /** \brief Fill the neighbours within the radius: query r's start at offsets[r] (relative to the batch). */
   virtual void radiusFill (const QueryBatch& batch, float radius, const std::int64_t* offsets, std::int32_t* idx, float* d2) = 0;
+  /** \brief Normals (nx, ny, nz, curvature per query) of the batch from its k nearest (k > 0, capped by a
+   *  finite radius) or all neighbours within the radius (k == 0); see normals/normal_search.h. */
+  virtual void normals (const QueryBatch& batch, int k, float radius, const float viewpoint[3], float* out) = 0;
   /** \brief Copy bytes between this device's memory and the host (blocking). */
   virtual void copy (void* dst, const void* src, std::size_t bytes) = 0;
   /** \brief Times of the last call. */

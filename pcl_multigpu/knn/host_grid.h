@@ -39,6 +39,8 @@ public:
   const std::vector<GridPoint>& points () const { return points_; }
   /** \brief Position in points() of input point i, or kInvalid for a non-finite one. */
   std::uint32_t position (std::size_t i) const { return where_[i]; }
+  /** \brief position() of every input point, as an array. */
+  const std::uint32_t* positions () const { return where_.data (); }
   /** \brief Input indices of the non-finite points, ascending. */
   const std::vector<std::uint32_t>& invalid () const { return invalid_; }
 

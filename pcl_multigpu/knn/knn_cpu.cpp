@@ -12,6 +12,7 @@
 #include "pcl_multigpu/knn/grid_replica.h"
 #include "pcl_multigpu/knn/host_grid.h"
 #include "pcl_multigpu/knn/knn_kernel.h"
+#include "pcl_multigpu/normals/normal_search.h"
 #include "pcl_multigpu/runtime/error.h"
 
 #ifdef _OPENMP
@@ -167,6 +168,24 @@ public:
       float q[3];
       queryAt (b, static_cast<std::size_t> (t), q);
       ::pcl::multigpu::radiusFill (g, q[0], q[1], q[2], radius, idx + offsets[t], d2 + offsets[t]);
+    }
+  }
+
+  void
+  normals (const QueryBatch& b, int k, float radius, const float vp[3], float* out) override
+  {
+    const GridView g = view ();
+    const std::uint32_t* where = grid_.positions ();
+#pragma omp parallel num_threads(threads_)
+    {
+      std::vector<std::uint64_t> scratch (static_cast<std::size_t> (std::max (1, k)));
+#pragma omp for schedule(dynamic, 256)
+      for (std::int64_t t = 0; t < static_cast<std::int64_t> (b.size ()); ++t) {
+        float q[3];
+        queryAt (b, static_cast<std::size_t> (t), q);
+        KnnList list{scratch.data (), k, 0};
+        normalOfQuery (g, where, q[0], q[1], q[2], k, radius, vp, list, out + 4 * t);
+      }
     }
   }
 

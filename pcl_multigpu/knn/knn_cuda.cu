@@ -10,6 +10,7 @@
 
 #include "pcl_multigpu/knn/grid_replica.h"
 #include "pcl_multigpu/knn/knn_kernel.h"
+#include "pcl_multigpu/normals/normal_search.h"
 #include "pcl_multigpu/runtime/buffer.h"
 #include "pcl_multigpu/runtime/cuda_check.cuh"
 #include "pcl_multigpu/runtime/error.h"
@@ -172,6 +173,46 @@ invalidRowsKernel (const std::uint32_t* invalid, std::size_t n_invalid, std::siz
 }
 
 __global__ void
+whereKernel (const GridPoint* points, std::size_t nv, std::uint32_t* where)
+{
+  const std::size_t j = blockIdx.x * static_cast<std::size_t> (blockDim.x) + threadIdx.x;
+  if (j < nv) where[points[j].index] = static_cast<std::uint32_t> (j);
+}
+
+/** \brief One thread per query: neighbourhood, covariance and eigenvector fused (K >= k). */
+template <int K>
+__global__ void __launch_bounds__ (kBlock)
+normalsKernel (GridView g, const std::uint32_t* where, QueryArgs a, int k, float radius, float vx, float vy, float vz, float* out)
+{
+  const std::size_t t = blockIdx.x * static_cast<std::size_t> (blockDim.x) + threadIdx.x;
+  if (t >= a.n) return;
+  float q[3];
+  const std::size_t row = loadQuery (g, a, t, q);
+  std::uint64_t keys[K];
+  KnnList list{keys, k, 0};
+  const float vp[3] = {vx, vy, vz};
+  float r[4];
+  normalOfQuery (g, where, q[0], q[1], q[2], k, radius, vp, list, r);
+  reinterpret_cast<float4*> (out)[row] = make_float4 (r[0], r[1], r[2], r[3]);
+}
+
+/** \brief Large k: the candidate list in a global scratch row per thread. */
+__global__ void __launch_bounds__ (kBlock)
+normalsKernelGlobal (GridView g, const std::uint32_t* where, QueryArgs a, int k, float radius, float vx, float vy, float vz,
+                     std::uint64_t* scratch, float* out)
+{
+  const std::size_t t = blockIdx.x * static_cast<std::size_t> (blockDim.x) + threadIdx.x;
+  if (t >= a.n) return;
+  float q[3];
+  const std::size_t row = loadQuery (g, a, t, q);
+  KnnList list{scratch + t * static_cast<std::size_t> (k), k, 0};
+  const float vp[3] = {vx, vy, vz};
+  float r[4];
+  normalOfQuery (g, where, q[0], q[1], q[2], k, radius, vp, list, r);
+  reinterpret_cast<float4*> (out)[row] = make_float4 (r[0], r[1], r[2], r[3]);
+}
+
+__global__ void
 radiusCountKernel (GridView g, QueryArgs a, float radius, std::uint32_t* counts)
 {
   const std::size_t t = blockIdx.x * static_cast<std::size_t> (blockDim.x) + threadIdx.x;
@@ -293,6 +334,27 @@ public:
   }
 
   void
+  normals (const QueryBatch& b, int k, float radius, const float vp[3], float* out) override
+  {
+    if (b.size () == 0) return;
+    QueryArgs a;
+    upload (b, a);
+    sortQueries (a);
+    const GridView g = view ();
+    const unsigned blocks = blocksFor (a.n);
+    if (k <= 16) normalsKernel<16><<<blocks, kBlock, 0, stream_>>> (g, where_.data (), a, k, radius, vp[0], vp[1], vp[2], out);
+    else if (k <= 32) normalsKernel<32><<<blocks, kBlock, 0, stream_>>> (g, where_.data (), a, k, radius, vp[0], vp[1], vp[2], out);
+    else if (k <= 64) normalsKernel<64><<<blocks, kBlock, 0, stream_>>> (g, where_.data (), a, k, radius, vp[0], vp[1], vp[2], out);
+    else if (k <= 128) normalsKernel<128><<<blocks, kBlock, 0, stream_>>> (g, where_.data (), a, k, radius, vp[0], vp[1], vp[2], out);
+    else {
+      scratch_.reserve (device_, a.n * static_cast<std::size_t> (k));
+      normalsKernelGlobal<<<blocks, kBlock, 0, stream_>>> (g, where_.data (), a, k, radius, vp[0], vp[1], vp[2], scratch_.data (), out);
+    }
+    PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("normalsKernel");
+    sync ();
+  }
+
+  void
   copy (void* dst, const void* src, std::size_t bytes) override
   {
     if (!bytes) return;
@@ -362,9 +424,12 @@ private:
     points_.reserve (device_, nv);
     if (n == 0) return;
     sortKeys (raw, n, stride, params);
+    where_.reserve (device_, n);
     if (nv) {
       gatherKernel<<<blocksFor (nv), kBlock, 0, stream_>>> (raw, stride, values_[0].data (), nv, points_.data ());
       PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("gatherKernel");
+      whereKernel<<<blocksFor (nv), kBlock, 0, stream_>>> (points_.data (), nv, where_.data ());
+      PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("whereKernel");
     }
     // Invalid points: sorted last; their indices, ascending, for the self-query rows.
     n_invalid_ = n - nv;
@@ -477,6 +542,7 @@ private:
   DeviceBuffer<std::uint32_t> cell_start_;
   DeviceBuffer<std::uint32_t> dense_;
   DeviceBuffer<std::uint32_t> invalid_;
+  DeviceBuffer<std::uint32_t> where_; ///< position in points_ of each input index
   // scratch, reused between calls
   DeviceBuffer<std::uint64_t> keys_[2];
   DeviceBuffer<std::uint32_t> values_[2];

@@ -338,6 +338,45 @@ KnnIndex::radiusSearch (const float* queries, std::size_t nq, std::size_t stride
   }
 }
 
+void
+KnnIndex::normals (const float* queries, std::size_t nq, std::size_t stride, int k, float radius, const float viewpoint[3],
+                   std::vector<float>& out) const
+{
+  checkStride (stride);
+  if (k < 0 || (k == 0 && !(radius > 0.f)))
+    throw InvalidArgument ("pcl_multigpu: normals need k > 0 or a radius > 0");
+  if (std::isnan (radius) || radius < 0.f) throw InvalidArgument ("pcl_multigpu: the radius must be >= 0");
+  if (nq > 0 && !queries) throw InvalidArgument ("pcl_multigpu: normals() given a null query array");
+  if (replicas_.empty () && nq > 0) throw InvalidArgument ("pcl_multigpu: KnnIndex queried before build()");
+  out.resize (4 * nq);
+  if (nq == 0) return;
+  const int kk = static_cast<int> (std::min<std::size_t> (static_cast<std::size_t> (k), params_.n_valid));
+  const float cap = k > 0 && radius > 0.f ? radius : (k > 0 ? INFINITY : radius);
+  const char* base = reinterpret_cast<const char*> (queries);
+  const std::vector<Range> ranges = pool_->split (nq);
+  timings_ = KnnTimings{};
+  pool_->run ([&] (std::size_t i) {
+    GridReplica& rep = *replicas_[i];
+    const Range range = ranges[i];
+    if (range.size () == 0) return;
+    const bool direct = !rep.device ().isCuda ();
+    const std::size_t per_query = rep.bytesPerQuery (stride, kk) + (direct ? 0 : 16);
+    const std::size_t chunk = std::min ({range.size (), std::max<std::size_t> (1, budget (i) / per_query), std::size_t (1) << 30});
+    DeviceBuffer<float> d_out;
+    if (!direct) d_out.reserve (rep.device (), 4 * chunk);
+    KnnTimings t;
+    for (std::size_t b = range.begin; b < range.end; b += chunk) {
+      const std::size_t e = std::min (range.end, b + chunk);
+      float* dst = direct ? out.data () + 4 * b : d_out.data ();
+      rep.normals (QueryBatch{base, stride, b, e, false}, kk, cap, viewpoint, dst);
+      t.search_ms += rep.timings.search_ms;
+      if (!direct) rep.copy (out.data () + 4 * b, dst, 4 * (e - b) * sizeof (float));
+      ++t.chunks;
+    }
+    mergeTimings (timings_, t);
+  });
+}
+
 KnnResult
 DeviceKnnResult::toHost () const
 {

@@ -153,6 +153,14 @@ public:
   void radiusSearch (const float* queries, std::size_t nq, std::size_t stride_bytes, float radius, RadiusResult& out,
                      int max_nn = 0, bool sorted = true) const;
 
+  /** \brief Surface normals of nq host queries against the indexed points, as pcl::NormalEstimation
+   *  computes them: neighbourhood = the k nearest (k > 0; at most k within a finite radius) or every point
+   *  within the radius (k == 0); covariance in double, smallest eigenvector (normals/normal_kernel.h),
+   *  curvature lambda0 / trace, flipped toward the viewpoint. out receives nq x (nx, ny, nz, curvature),
+   *  NaN where fewer than 3 neighbours or for a non-finite query. Neighbourhoods never leave the devices. */
+  void normals (const float* queries, std::size_t nq, std::size_t stride_bytes, int k, float radius, const float viewpoint[3],
+                std::vector<float>& out) const;
+
   /** \brief Timings of the last build() or query on this thread's last call. */
   const KnnTimings& lastTimings () const { return timings_; }
 

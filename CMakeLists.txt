@@ -81,7 +81,7 @@ endif ()
 # The PCL adapters: drop-in classes, templated on PointT. Never io or visualization (VTK).
 find_package (PCL 1.10 REQUIRED COMPONENTS common search kdtree features filters registration)
 set (PCL_MULTIGPU_PCL_LIBS pcl_common pcl_search pcl_kdtree pcl_features pcl_filters pcl_registration)
-add_library (pcl_multigpu SHARED src/kd_search.cpp)
+add_library (pcl_multigpu SHARED src/kd_search.cpp src/normal_estimation.cpp)
 add_library (pcl_multigpu::pcl_multigpu ALIAS pcl_multigpu)
 set_target_properties (pcl_multigpu PROPERTIES EXPORT_NAME pcl_multigpu OUTPUT_NAME pcl_multigpu
                        VERSION ${PROJECT_VERSION} SOVERSION ${PROJECT_VERSION_MAJOR}.${PROJECT_VERSION_MINOR}

@@ -23,3 +23,9 @@ target_link_libraries (test_kd_search PRIVATE pcl_multigpu::pcl_multigpu pcl_io 
 add_test (NAME test_kd_search_cpu COMMAND test_kd_search --gtest_filter=-*cuda*:*Cuda* WORKING_DIRECTORY ${PROJECT_SOURCE_DIR})
 add_test (NAME test_kd_search_gpu COMMAND test_kd_search --gtest_filter=*cuda*:*Cuda* WORKING_DIRECTORY ${PROJECT_SOURCE_DIR})
 set_tests_properties (test_kd_search_gpu PROPERTIES LABELS gpu)
+
+add_executable (test_normals test_normals.cpp)
+target_link_libraries (test_normals PRIVATE pcl_multigpu::pcl_multigpu pcl_io GTest::gtest GTest::gtest_main)
+add_test (NAME test_normals_cpu COMMAND test_normals --gtest_filter=-*cuda*:*Cuda* WORKING_DIRECTORY ${PROJECT_SOURCE_DIR})
+add_test (NAME test_normals_gpu COMMAND test_normals --gtest_filter=*cuda*:*Cuda* WORKING_DIRECTORY ${PROJECT_SOURCE_DIR})
+set_tests_properties (test_normals_gpu PROPERTIES LABELS gpu)

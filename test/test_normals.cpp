@@ -1,0 +1,207 @@
+// MultiGpuNormalEstimation against pcl::NormalEstimation, and the eigensolver against Eigen.
+#include <gtest/gtest.h>
+
+#include <Eigen/Eigenvalues>
+#include <pcl/features/normal_3d.h>
+#include <pcl/io/pcd_io.h>
+#include <pcl/io/ply_io.h>
+
+#include <fstream>
+#include <random>
+
+#include "pcl/multigpu/kd_search.h"
+#include "pcl/multigpu/normal_estimation.h"
+#include "pcl_multigpu/normals/normal_kernel.h"
+#include "test_common.h"
+
+using namespace pcl_multigpu_test;
+using Cloud3 = pcl::PointCloud<pcl::PointXYZ>;
+using Normals = pcl::PointCloud<pcl::Normal>;
+
+namespace {
+
+Cloud3::Ptr
+loadScan (const std::string& rel, std::string& why)
+{
+  for (const std::string up : {"", "../", "../../"}) {
+    const std::string path = up + "../shared/data/" + rel;
+    if (!std::ifstream (path).good ()) continue;
+    Cloud3::Ptr c (new Cloud3);
+    const bool ply = rel.substr (rel.size () - 4) == ".ply";
+    if ((ply ? pcl::io::loadPLYFile (path, *c) : pcl::io::loadPCDFile (path, *c)) < 0) break;
+    c->is_dense = std::all_of (c->begin (), c->end (), [] (const pcl::PointXYZ& p) { return pcl::isFinite (p); });
+    return c;
+  }
+  why = "../shared/data/" + rel + " not found (the shared data set is absent)";
+  return nullptr;
+}
+
+TEST (Eigensolver, MatchesEigenOnRandomAndDegenerateMatrices)
+{
+  std::mt19937 rng (7);
+  std::normal_distribution<double> g (0.0, 1.0);
+  for (int t = 0; t < 20000; ++t) {
+    // Random eigenvalues with a controlled gap, random rotation: covers near-planar (l0 << l1 ~ l2),
+    // near-linear (l0 ~ l1 << l2) and nearly isotropic spectra.
+    Eigen::Vector3d l (std::fabs (g (rng)), std::fabs (g (rng)), std::fabs (g (rng)));
+    if (t % 4 == 1) l[0] *= 1e-6;
+    if (t % 4 == 2) l[1] = l[0] * (1 + 1e-9);
+    if (t % 4 == 3) l[2] = l[1] = l[0] * (1 + 1e-3);
+    const Eigen::Matrix3d r = Eigen::Quaterniond (g (rng), g (rng), g (rng), g (rng)).normalized ().toRotationMatrix ();
+    const Eigen::Matrix3d a = r * l.asDiagonal () * r.transpose ();
+    const double in[6] = {a (0, 0), a (0, 1), a (0, 2), a (1, 1), a (1, 2), a (2, 2)};
+    double l0, n[3], trace;
+    pcl::multigpu::smallestEigen (in, l0, n, trace);
+    Eigen::SelfAdjointEigenSolver<Eigen::Matrix3d> es (a);
+    const double ref0 = es.eigenvalues ()[0];
+    // The closed form loses half the digits where two eigenvalues nearly coincide (acos near +-1):
+    // still far below float precision, which is what the normals are written in.
+    EXPECT_NEAR (l0, ref0, 1e-7 * es.eigenvalues ()[2] + 1e-12) << t;
+    const Eigen::Vector3d v (n[0], n[1], n[2]);
+    EXPECT_NEAR (v.norm (), 1.0, 1e-9);
+    // The residual |A v - l0 v| is what any correct eigenvector achieves, also in degenerate cases.
+    EXPECT_LT ((a * v - ref0 * v).norm (), 1e-6 * es.eigenvalues ()[2] + 1e-12) << t;
+    if (es.eigenvalues ()[1] - ref0 > 1e-3 * es.eigenvalues ()[2])
+      EXPECT_GT (std::fabs (v.dot (es.eigenvectors ().col (0))), 1.0 - 1e-9) << t;
+  }
+}
+
+class NormalsBackend : public testing::TestWithParam<std::string>
+{
+protected:
+  void
+  SetUp () override
+  {
+    std::string why;
+    pool_ = makePoolOrSkip (GetParam (), why);
+    if (!pool_) GTEST_SKIP () << GetParam () << ": " << why;
+  }
+  pcl::multigpu::DevicePool::Ptr pool_;
+};
+
+/** \brief |n . n_pcl| >= 1 - 1e-5 and curvature within 1e-4 wherever PCL's normal is finite; NaN where
+ *  PCL's is NaN. */
+void
+expectLikePcl (const Normals& a, const Normals& b, std::size_t min_finite)
+{
+  ASSERT_EQ (a.size (), b.size ());
+  std::size_t finite = 0;
+  for (std::size_t i = 0; i < a.size (); ++i) {
+    if (!std::isfinite (b[i].normal_x)) {
+      if (b[i].curvature == 0.f) {
+        // PCL's float covariance of nearly coincident points cancels to exactly zero and its eigen33
+        // then divides by zero: NaN normal, curvature 0. The double covariance is not zero; its normal
+        // is a unit vector.
+        const float len = std::sqrt (a[i].normal_x * a[i].normal_x + a[i].normal_y * a[i].normal_y + a[i].normal_z * a[i].normal_z);
+        EXPECT_NEAR (len, 1.f, 1e-5f) << "point " << i;
+        EXPECT_LT (a[i].curvature, 1e-4f);
+      } else {
+        EXPECT_FALSE (std::isfinite (a[i].normal_x)) << "point " << i << " pcl " << b[i] << " ours " << a[i];
+      }
+      continue;
+    }
+    ++finite;
+    const float dot = a[i].normal_x * b[i].normal_x + a[i].normal_y * b[i].normal_y + a[i].normal_z * b[i].normal_z;
+    EXPECT_GE (dot, 1.f - 1e-5f) << "point " << i; // same orientation too: the viewpoint flip is PCL's
+    EXPECT_NEAR (a[i].curvature, b[i].curvature, 1e-4f) << "point " << i;
+  }
+  EXPECT_GE (finite, min_finite);
+}
+
+TEST_P (NormalsBackend, SameAsPclOnRealScansKAndRadius)
+{
+  for (const char* scan : {"bunny/bun000.ply", "pcl/milk.pcd", "pcl/table_scene_mug_stereo_textured.pcd"}) {
+    std::string why;
+    Cloud3::Ptr cloud = loadScan (scan, why);
+    if (!cloud) GTEST_SKIP () << why;
+    // PCL's reference reads the same exact neighbourhoods (MultiGpuKdSearch), so only the covariance and
+    // eigen arithmetic are compared; equal distances in a quantized scan would otherwise let FLANN pick
+    // other k-th neighbours.
+    auto tree = std::make_shared<pcl::multigpu::MultiGpuKdSearch<pcl::PointXYZ>> ();
+    tree->setDevicePool (pool_);
+    for (int mode = 0; mode < 2; ++mode) {
+      pcl::NormalEstimation<pcl::PointXYZ, pcl::Normal> ref;
+      pcl::multigpu::MultiGpuNormalEstimation<pcl::PointXYZ, pcl::Normal> mg;
+      mg.setDevicePool (pool_);
+      for (pcl::NormalEstimation<pcl::PointXYZ, pcl::Normal>* ne :
+           {static_cast<pcl::NormalEstimation<pcl::PointXYZ, pcl::Normal>*> (&ref), static_cast<pcl::NormalEstimation<pcl::PointXYZ, pcl::Normal>*> (&mg)}) {
+        ne->setInputCloud (cloud);
+        ne->setSearchMethod (tree);
+        if (mode == 0) ne->setKSearch (20);
+        else ne->setRadiusSearch (std::string (scan).find ("table") != std::string::npos ? 0.02 : 0.004);
+      }
+      Normals a, b;
+      mg.compute (a);
+      ref.compute (b);
+      expectLikePcl (a, b, 5000);
+      EXPECT_EQ (a.is_dense, b.is_dense) << scan;
+    }
+  }
+}
+
+TEST_P (NormalsBackend, IndicesSearchSurfaceAndViewpoint)
+{
+  std::string why;
+  Cloud3::Ptr cloud = loadScan ("pcl/milk.pcd", why);
+  if (!cloud) GTEST_SKIP () << why;
+  Cloud3::Ptr sparse (new Cloud3);
+  pcl::IndicesPtr idx (new pcl::Indices);
+  for (int i = 0; i < static_cast<int> (cloud->size ()); i += 5) {
+    idx->push_back (i);
+    sparse->push_back ((*cloud)[i]);
+  }
+  auto tree = std::make_shared<pcl::multigpu::MultiGpuKdSearch<pcl::PointXYZ>> ();
+  tree->setDevicePool (pool_);
+  pcl::NormalEstimation<pcl::PointXYZ, pcl::Normal> ref;
+  pcl::multigpu::MultiGpuNormalEstimation<pcl::PointXYZ, pcl::Normal> mg;
+  mg.setDevicePool (pool_);
+  for (auto* ne : {static_cast<pcl::NormalEstimation<pcl::PointXYZ, pcl::Normal>*> (&ref), static_cast<pcl::NormalEstimation<pcl::PointXYZ, pcl::Normal>*> (&mg)}) {
+    ne->setInputCloud (cloud);
+    ne->setIndices (idx);
+    ne->setSearchSurface (sparse); // neighbours from a sparser surface than the queries
+    ne->setSearchMethod (tree);
+    ne->setKSearch (12);
+    ne->setViewPoint (1.f, 2.f, 3.f);
+  }
+  Normals a, b;
+  mg.compute (a);
+  ref.compute (b);
+  EXPECT_EQ (a.size (), idx->size ());
+  expectLikePcl (a, b, idx->size () / 2);
+  for (std::size_t i = 0; i < a.size (); ++i) {
+    const auto& p = (*cloud)[(*idx)[i]];
+    if (std::isfinite (a[i].normal_x))
+      EXPECT_GE ((1.f - p.x) * a[i].normal_x + (2.f - p.y) * a[i].normal_y + (3.f - p.z) * a[i].normal_z, 0.f);
+  }
+}
+
+TEST_P (NormalsBackend, DegenerateNeighbourhoodsGiveUnitNormals)
+{
+  Cloud3::Ptr cloud (new Cloud3);
+  for (int i = 0; i < 50; ++i) cloud->push_back (pcl::PointXYZ (0.1f * i, 0.f, 0.f));  // a line
+  for (int i = 0; i < 50; ++i) cloud->push_back (pcl::PointXYZ (5.f, 5.f, 5.f));         // one spot, 50 times
+  for (int i = 0; i < 100; ++i) cloud->push_back (pcl::PointXYZ (10.f + 0.1f * (i % 10), 0.1f * (i / 10), 2.f)); // a plane
+  cloud->push_back (pcl::PointXYZ (std::numeric_limits<float>::quiet_NaN (), 0.f, 0.f));
+  cloud->is_dense = false;
+  pcl::multigpu::MultiGpuNormalEstimation<pcl::PointXYZ, pcl::Normal> mg;
+  mg.setDevicePool (pool_);
+  mg.setInputCloud (cloud);
+  mg.setKSearch (8);
+  Normals a;
+  mg.compute (a);
+  ASSERT_EQ (a.size (), cloud->size ());
+  for (std::size_t i = 0; i < 200; ++i) {
+    const float len = std::sqrt (a[i].normal_x * a[i].normal_x + a[i].normal_y * a[i].normal_y + a[i].normal_z * a[i].normal_z);
+    EXPECT_NEAR (len, 1.f, 1e-5f) << i;
+    EXPECT_TRUE (std::isfinite (a[i].curvature)) << i;
+  }
+  for (std::size_t i = 0; i < 50; ++i) EXPECT_NEAR (a[i].normal_x, 0.f, 1e-5f); // orthogonal to the line
+  for (std::size_t i = 50; i < 100; ++i) EXPECT_EQ (a[i].curvature, 0.f);       // coincident points
+  for (std::size_t i = 100; i < 200; ++i) EXPECT_NEAR (std::fabs (a[i].normal_z), 1.f, 1e-6f);
+  EXPECT_FALSE (std::isfinite (a[200].normal_x));
+  EXPECT_FALSE (a.is_dense);
+}
+
+INSTANTIATE_TEST_SUITE_P (Backends, NormalsBackend, testing::ValuesIn (backendSpecs ()), specName);
+
+} // namespace

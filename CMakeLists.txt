@@ -53,11 +53,14 @@ set (ENGINE_SOURCES
   pcl_multigpu/grid/grid.cpp
   pcl_multigpu/knn/knn_index.cpp
   pcl_multigpu/knn/knn_cpu.cpp
-  pcl_multigpu/knn/host_grid.cpp)
+  pcl_multigpu/knn/host_grid.cpp
+  pcl_multigpu/orientation/normal_orientation.cpp
+  pcl_multigpu/orientation/boruvka_cpu.cpp)
 if (PCL_MULTIGPU_WITH_CUDA)
-  list (APPEND ENGINE_SOURCES pcl_multigpu/runtime/cuda_api.cu pcl_multigpu/knn/knn_cuda.cu)
+  list (APPEND ENGINE_SOURCES pcl_multigpu/runtime/cuda_api.cu pcl_multigpu/knn/knn_cuda.cu pcl_multigpu/orientation/boruvka_cuda.cu)
 else ()
-  list (APPEND ENGINE_SOURCES pcl_multigpu/runtime/cuda_api_stub.cpp pcl_multigpu/knn/knn_cuda_stub.cpp)
+  list (APPEND ENGINE_SOURCES pcl_multigpu/runtime/cuda_api_stub.cpp pcl_multigpu/knn/knn_cuda_stub.cpp
+       pcl_multigpu/orientation/boruvka_stub.cpp)
 endif ()
 
 add_library (pcl_multigpu_engine SHARED ${ENGINE_SOURCES})

@@ -29,3 +29,9 @@ target_link_libraries (test_normals PRIVATE pcl_multigpu::pcl_multigpu pcl_io GT
 add_test (NAME test_normals_cpu COMMAND test_normals --gtest_filter=-*cuda*:*Cuda* WORKING_DIRECTORY ${PROJECT_SOURCE_DIR})
 add_test (NAME test_normals_gpu COMMAND test_normals --gtest_filter=*cuda*:*Cuda* WORKING_DIRECTORY ${PROJECT_SOURCE_DIR})
 set_tests_properties (test_normals_gpu PROPERTIES LABELS gpu)
+
+add_executable (test_orientation test_orientation.cpp)
+target_link_libraries (test_orientation PRIVATE pcl_multigpu::engine GTest::gtest GTest::gtest_main)
+add_test (NAME test_orientation_cpu COMMAND test_orientation --gtest_filter=-*cuda*:*Cuda* WORKING_DIRECTORY ${PROJECT_SOURCE_DIR})
+add_test (NAME test_orientation_gpu COMMAND test_orientation --gtest_filter=*cuda*:*Cuda* WORKING_DIRECTORY ${PROJECT_SOURCE_DIR})
+set_tests_properties (test_orientation_gpu PROPERTIES LABELS gpu)

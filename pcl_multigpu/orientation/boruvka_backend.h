@@ -1,0 +1,31 @@
+/** \file boruvka_backend.h
+ *  \brief Internal: the Borůvka forest + orientation parities on one backend. Inputs are host arrays;
+ *  outputs: per node its component root (comp), its flip (0/1), and the forest's edge keys. */
+#pragma once
+
+#include <cstdint>
+#include <vector>
+
+#include "pcl_multigpu/orientation/boruvka_kernel.h"
+#include "pcl_multigpu/runtime/device_pool.h"
+
+namespace pcl {
+namespace multigpu {
+namespace detail {
+
+struct BoruvkaOutput
+{
+  std::vector<std::int32_t> comp;
+  std::vector<std::uint8_t> flip;
+  std::vector<std::uint64_t> forest;
+  int rounds = 0;
+};
+
+/** \brief On the CPU: every round's edge pass split over the pool's logical devices (all CPU). */
+void boruvkaCpu (const DevicePool& pool, const OrientGraph& g, const float* vp, BoruvkaOutput& out);
+/** \brief On the pool's first (CUDA) device. Throws InvalidArgument in a CPU-only build. */
+void boruvkaCuda (const DevicePool& pool, const OrientGraph& g, const float* vp, BoruvkaOutput& out);
+
+} // namespace detail
+} // namespace multigpu
+} // namespace pcl

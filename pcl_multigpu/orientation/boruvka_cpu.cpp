@@ -1,0 +1,131 @@
+// Borůvka on the CPU backend: the steps of boruvka_kernel.h in OpenMP loops, atomics for the minima.
+#include <algorithm>
+#include <atomic>
+#include <vector>
+
+#include "pcl_multigpu/orientation/boruvka_backend.h"
+
+namespace pcl {
+namespace multigpu {
+namespace detail {
+
+namespace {
+inline void
+atomicMin (std::atomic<std::uint64_t>& a, std::uint64_t v)
+{
+  std::uint64_t cur = a.load (std::memory_order_relaxed);
+  while (v < cur && !a.compare_exchange_weak (cur, v, std::memory_order_relaxed)) {
+  }
+}
+inline void
+atomicMax (std::atomic<std::uint64_t>& a, std::uint64_t v)
+{
+  std::uint64_t cur = a.load (std::memory_order_relaxed);
+  while (v > cur && !a.compare_exchange_weak (cur, v, std::memory_order_relaxed)) {
+  }
+}
+} // namespace
+
+void
+boruvkaCpu (const DevicePool& pool, const OrientGraph& g, const float* vp, BoruvkaOutput& out)
+{
+  const std::int64_t n = g.n, m = g.n * g.k;
+  std::vector<std::int32_t>& comp = out.comp;
+  comp.resize (static_cast<std::size_t> (n));
+  std::vector<std::uint8_t> par (static_cast<std::size_t> (n), 0), rel (static_cast<std::size_t> (n), 0), rel2 (static_cast<std::size_t> (n));
+  std::vector<std::int32_t> hook (static_cast<std::size_t> (n)), hook2 (static_cast<std::size_t> (n));
+  std::vector<std::atomic<std::uint64_t>> best (static_cast<std::size_t> (n));
+#pragma omp parallel for schedule(static)
+  for (std::int64_t x = 0; x < n; ++x) comp[x] = g.valid (x) ? static_cast<std::int32_t> (x) : -1;
+  out.forest.clear ();
+  const std::vector<Range> edge_ranges = pool.split (static_cast<std::size_t> (m));
+  out.rounds = 0;
+  for (;;) {
+#pragma omp parallel for schedule(static)
+    for (std::int64_t x = 0; x < n; ++x) best[x].store (kNoEdge, std::memory_order_relaxed);
+    // Lightest outgoing edge of every component: each logical device takes a range of the edges.
+    pool.run ([&] (std::size_t d) {
+      const Range r = edge_ranges[d];
+#pragma omp parallel for schedule(static) num_threads(pool.cpuThreads (d))
+      for (std::int64_t e = static_cast<std::int64_t> (r.begin); e < static_cast<std::int64_t> (r.end); ++e) {
+        std::int64_t u, v;
+        if (!g.edge (e, u, v)) continue;
+        const std::int32_t cu = comp[u], cv = comp[v];
+        if (cu == cv) continue;
+        const std::uint64_t key = g.key (e, u, v);
+        atomicMin (best[cu], key);
+        atomicMin (best[cv], key);
+      }
+    });
+    // Hook every component onto the one across its lightest edge, with the orientation parity across it.
+    std::int64_t hooks = 0;
+#pragma omp parallel for schedule(static) reduction(+ : hooks)
+    for (std::int64_t c = 0; c < n; ++c) {
+      hook[c] = static_cast<std::int32_t> (c);
+      rel[c] = 0;
+      if (comp[c] != c) continue;
+      const std::uint64_t key = best[c].load (std::memory_order_relaxed);
+      if (key == kNoEdge) continue;
+      const std::int64_t e = static_cast<std::int64_t> (key & 0xffffffffu);
+      std::int64_t u, v;
+      g.edge (e, u, v);
+      const std::int32_t other = comp[u] == c ? comp[v] : comp[u];
+      hook[c] = other;
+      rel[c] = static_cast<std::uint8_t> ((g.dot (u, v) < 0.f) ^ par[u] ^ par[v]);
+      ++hooks;
+    }
+    if (hooks == 0) break;
+    ++out.rounds;
+    // Of a mutual pair (both chose the same edge), the smaller id stays a root; every hook left is a tree edge.
+#pragma omp parallel for schedule(static)
+    for (std::int64_t c = 0; c < n; ++c) {
+      hook2[c] = hook[c];
+      rel2[c] = rel[c];
+      if (hook[c] != c && hook[hook[c]] == c && c < hook[c]) {
+        hook2[c] = static_cast<std::int32_t> (c);
+        rel2[c] = 0;
+      }
+    }
+    for (std::int64_t c = 0; c < n; ++c)
+      if (hook2[c] != c) out.forest.push_back (best[c].load (std::memory_order_relaxed));
+    // Pointer jumping over the hooks, composing the parities, until every component points at its root.
+    for (bool changed = true; changed;) {
+      changed = false;
+#pragma omp parallel for schedule(static) reduction(|| : changed)
+      for (std::int64_t c = 0; c < n; ++c) {
+        const std::int32_t h = hook2[c];
+        hook[c] = hook2[h];
+        rel[c] = rel2[c] ^ (h != c ? rel2[h] : 0);
+        changed = changed || hook[c] != h;
+      }
+      std::swap (hook, hook2);
+      std::swap (rel, rel2);
+    }
+#pragma omp parallel for schedule(static)
+    for (std::int64_t x = 0; x < n; ++x) {
+      const std::int32_t c = comp[x];
+      if (c < 0) continue;
+      par[x] ^= rel2[c];
+      comp[x] = hook2[c];
+    }
+  }
+  // One anchor per component fixes its sign.
+#pragma omp parallel for schedule(static)
+  for (std::int64_t x = 0; x < n; ++x) best[x].store (0, std::memory_order_relaxed);
+#pragma omp parallel for schedule(static)
+  for (std::int64_t x = 0; x < n; ++x)
+    if (comp[x] >= 0) atomicMax (best[comp[x]], anchorKey (g, x, vp));
+  out.flip.assign (static_cast<std::size_t> (n), 0);
+#pragma omp parallel for schedule(static)
+  for (std::int64_t x = 0; x < n; ++x) {
+    if (comp[x] < 0) continue;
+    const std::int64_t a = anchorNode (best[comp[x]].load (std::memory_order_relaxed));
+    const std::uint8_t s = static_cast<std::uint8_t> (par[a] ^ (anchorWrong (g, a, vp) ? 1 : 0));
+    out.flip[x] = static_cast<std::uint8_t> (par[x] ^ s);
+  }
+  std::sort (out.forest.begin (), out.forest.end ());
+}
+
+} // namespace detail
+} // namespace multigpu
+} // namespace pcl

@@ -1,0 +1,105 @@
+/** \file boruvka_kernel.h
+ *  \brief The per-edge and per-node steps of consistent normal orientation by a minimum spanning forest
+ *  (Hoppe et al. 1992; the paper's Section 4.3), written once for the host and the device.
+ *
+ *  Graph: the kNN graph (row u of `nbr` holds u's k neighbours), undirected; edge weight 1 - |n_u . n_v|,
+ *  keys (weight bits << 32 | edge id) so that every edge has its own rank and the forest is unique.
+ *  Borůvka rounds: every component takes its lightest outgoing edge (an atomic min per endpoint's
+ *  component), hooks onto the component at its other end (of a mutual pair, the smaller id stays the
+ *  root), and pointer jumping relabels the nodes. Orientation rides along as a parity: par[x] says whether
+ *  x's normal must flip relative to its component's root, composed along the hooks
+ *  (o(u) ^ o(v) = [n_u . n_v < 0] across a tree edge), which is what a traversal of the tree from the
+ *  root computes, without the traversal. At the end each component's sign is fixed at one anchor point
+ *  (the largest z, its normal toward +z, as CGAL does; or the point nearest a viewpoint, its normal
+ *  toward the viewpoint). */
+#pragma once
+
+#include <cmath>
+#include <cstdint>
+
+#include "pcl_multigpu/knn/knn_kernel.h"
+#include "pcl_multigpu/runtime/hd.h"
+
+namespace pcl {
+namespace multigpu {
+
+/** \brief Read-only view of the orientation graph. */
+struct OrientGraph
+{
+  const std::int32_t* nbr = nullptr; ///< n x k neighbour rows (-1: none)
+  const float* normals = nullptr;    ///< n x 3
+  const float* points = nullptr;     ///< n x 3
+  std::int64_t n = 0;
+  int k = 0;
+
+  PCL_MULTIGPU_HD bool
+  valid (std::int64_t x) const
+  {
+    return finite3 (normals[3 * x], normals[3 * x + 1], normals[3 * x + 2]) && finite3 (points[3 * x], points[3 * x + 1], points[3 * x + 2]);
+  }
+  PCL_MULTIGPU_HD float
+  dot (std::int64_t u, std::int64_t v) const
+  {
+    return normals[3 * u] * normals[3 * v] + normals[3 * u + 1] * normals[3 * v + 1] + normals[3 * u + 2] * normals[3 * v + 2];
+  }
+  /** \brief Endpoints of edge e, false when it is no edge (no neighbour, a self loop, an invalid end). */
+  PCL_MULTIGPU_HD bool
+  edge (std::int64_t e, std::int64_t& u, std::int64_t& v) const
+  {
+    u = e / k;
+    v = nbr[e];
+    return v >= 0 && v != u && valid (u) && valid (v);
+  }
+  /** \brief Rank key of edge e (weight bits above, edge id below). */
+  PCL_MULTIGPU_HD std::uint64_t
+  key (std::int64_t e, std::int64_t u, std::int64_t v) const
+  {
+    const float w = 1.f - fabsf (dot (u, v));
+    return (static_cast<std::uint64_t> (floatBits (w > 0.f ? w : 0.f)) << 32) | static_cast<std::uint32_t> (e);
+  }
+};
+
+constexpr std::uint64_t kNoEdge = ~std::uint64_t (0);
+
+/** \brief A float's bits in an order that sorts as the floats do, negatives included. */
+PCL_MULTIGPU_HD std::uint32_t
+orderedBits (float f)
+{
+  const std::uint32_t b = floatBits (f);
+  return (b & 0x80000000u) ? ~b : (b | 0x80000000u);
+}
+
+/** \brief Anchor key of node x: largest z (no viewpoint) or nearest to the viewpoint; ties to the smaller
+ *  index. The component's anchor is the node with the largest key. */
+PCL_MULTIGPU_HD std::uint64_t
+anchorKey (const OrientGraph& g, std::int64_t x, const float* vp)
+{
+  float score;
+  if (vp) {
+    const float dx = g.points[3 * x] - vp[0], dy = g.points[3 * x + 1] - vp[1], dz = g.points[3 * x + 2] - vp[2];
+    score = -(dx * dx + dy * dy + dz * dz);
+  } else {
+    score = g.points[3 * x + 2];
+  }
+  return (static_cast<std::uint64_t> (orderedBits (score)) << 32) | static_cast<std::uint32_t> (~static_cast<std::uint32_t> (x));
+}
+
+/** \brief Node of an anchor key. */
+PCL_MULTIGPU_HD std::int64_t
+anchorNode (std::uint64_t key)
+{
+  return static_cast<std::int64_t> (~static_cast<std::uint32_t> (key));
+}
+
+/** \brief Whether the anchor's normal, as it stands, points the wrong way (away from +z or the viewpoint). */
+PCL_MULTIGPU_HD bool
+anchorWrong (const OrientGraph& g, std::int64_t a, const float* vp)
+{
+  if (vp)
+    return (vp[0] - g.points[3 * a]) * g.normals[3 * a] + (vp[1] - g.points[3 * a + 1]) * g.normals[3 * a + 1] +
+               (vp[2] - g.points[3 * a + 2]) * g.normals[3 * a + 2] < 0.f;
+  return g.normals[3 * a + 2] < 0.f;
+}
+
+} // namespace multigpu
+} // namespace pcl

@@ -1,0 +1,47 @@
+/** \file normal_orientation.h
+ *  \brief Consistent orientation of unoriented normals by a minimum spanning forest of the kNN graph
+ *  (Hoppe's method; parallel Borůvka, see boruvka_kernel.h), on the device pool. */
+#pragma once
+
+#include <cstddef>
+#include <cstdint>
+#include <vector>
+
+#include "pcl_multigpu/knn/knn_index.h"
+
+namespace pcl {
+namespace multigpu {
+
+/** \brief Options of orientNormals(). */
+struct OrientationOptions
+{
+  int k = 12;                           ///< neighbours per point in the graph (CloudCompare and MeshLab use 12)
+  bool use_viewpoint = false;           ///< anchor each component at the point nearest the viewpoint
+  float viewpoint[3] = {0.f, 0.f, 0.f}; ///< ... its normal toward it; otherwise the largest z toward +z
+};
+
+/** \brief What orientNormals() did. */
+struct OrientationResult
+{
+  std::size_t components = 0;  ///< trees of the forest over the valid points (isolated points included)
+  std::size_t tree_edges = 0;  ///< edges of the forest
+  int rounds = 0;              ///< Borůvka rounds
+  double knn_ms = 0.0;         ///< building the graph
+  double mst_ms = 0.0;         ///< forest and orientation
+  std::vector<std::uint8_t> flipped;  ///< 1 where the normal was negated
+  std::vector<std::int32_t> component; ///< the component (its root's index) of every point, -1 for invalid ones
+  std::vector<std::uint64_t> forest;   ///< the forest's edges, as keys (weight bits << 32 | u * k + slot), sorted
+};
+
+/** \brief Orient n normals (packed nx ny nz, in place) of the n points (packed xyz) consistently: on the
+ *  kNN graph with weights 1 - |n_i . n_j|, its minimum spanning forest by Borůvka, every normal flipped
+ *  where it disagrees with its tree neighbour's, one root per connected component anchored as the options
+ *  say. Non-finite points or normals are left alone (component -1). The forest is the same on every
+ *  backend and every split of the pool (all edges have distinct keys, minima are order independent).
+ *  The CPU backend splits the edges of every round over the pool's logical devices; on CUDA the forest
+ *  runs on the pool's first device. */
+OrientationResult orientNormals (const DevicePool::Ptr& pool, const float* points, std::size_t n, float* normals,
+                                 const OrientationOptions& options = OrientationOptions ());
+
+} // namespace multigpu
+} // namespace pcl

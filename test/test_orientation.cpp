@@ -1,0 +1,185 @@
+// Consistent normal orientation (Borůvka forest) on analytic surfaces and scans with given normals.
+#include <gtest/gtest.h>
+
+#include <cmath>
+#include <fstream>
+#include <random>
+#include <sstream>
+
+#include "pcl_multigpu/knn/knn_index.h"
+#include "pcl_multigpu/orientation/normal_orientation.h"
+#include "test_common.h"
+
+using namespace pcl_multigpu_test;
+namespace mg = pcl::multigpu;
+
+namespace {
+
+struct Surface
+{
+  std::vector<float> points, truth; // truth: outward unit normals
+};
+
+Surface
+sphere (std::size_t n, float noise, std::mt19937& rng)
+{
+  Surface s;
+  std::normal_distribution<float> g (0.f, 1.f);
+  for (std::size_t i = 0; i < n; ++i) {
+    float v[3] = {g (rng), g (rng), g (rng)};
+    const float l = std::sqrt (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]);
+    for (int a = 0; a < 3; ++a) {
+      s.truth.push_back (v[a] / l);
+      s.points.push_back (v[a] / l + noise * g (rng));
+    }
+  }
+  return s;
+}
+
+Surface
+torus (std::size_t n, float R, float r, float noise, std::mt19937& rng)
+{
+  Surface s;
+  std::uniform_real_distribution<float> u (0.f, 6.2831853f);
+  std::normal_distribution<float> g (0.f, 1.f);
+  while (s.points.size () < 3 * n) {
+    const float a = u (rng), b = u (rng);
+    // Area-uniform: accept with probability proportional to R + r cos b.
+    if (std::uniform_real_distribution<float> (0.f, R + r) (rng) > R + r * std::cos (b)) continue;
+    const float nx = std::cos (b) * std::cos (a), ny = std::cos (b) * std::sin (a), nz = std::sin (b);
+    const float c[3] = {R * std::cos (a), R * std::sin (a), 0.f};
+    const float nn[3] = {nx, ny, nz};
+    for (int k = 0; k < 3; ++k) {
+      s.truth.push_back (nn[k]);
+      s.points.push_back (c[k] + r * nn[k] + noise * (R + r) * g (rng));
+    }
+  }
+  return s;
+}
+
+/** \brief Unoriented normals: estimated, then with random signs. */
+std::vector<float>
+unorientedNormals (const mg::DevicePool::Ptr& pool, const std::vector<float>& pts, std::mt19937& rng)
+{
+  mg::KnnIndex index (pool);
+  index.build (pts.data (), pts.size () / 3, 12, 16);
+  std::vector<float> out4;
+  const float vp[3] = {0.f, 0.f, 0.f};
+  index.normals (pts.data (), pts.size () / 3, 12, 16, 0.f, vp, out4);
+  std::vector<float> n (pts.size ());
+  for (std::size_t i = 0; i < pts.size () / 3; ++i) {
+    const float s = (rng () & 1) ? 1.f : -1.f;
+    for (int a = 0; a < 3; ++a) n[3 * i + a] = s * out4[4 * i + a];
+  }
+  return n;
+}
+
+double
+agreement (const std::vector<float>& n, const std::vector<float>& truth)
+{
+  std::size_t ok = 0, total = 0;
+  for (std::size_t i = 0; i < n.size () / 3; ++i) {
+    if (!std::isfinite (n[3 * i])) continue;
+    ++total;
+    ok += n[3 * i] * truth[3 * i] + n[3 * i + 1] * truth[3 * i + 1] + n[3 * i + 2] * truth[3 * i + 2] > 0.f;
+  }
+  return total ? static_cast<double> (ok) / total : 0.0;
+}
+
+class OrientBackend : public testing::TestWithParam<std::string>
+{
+protected:
+  void
+  SetUp () override
+  {
+    std::string why;
+    pool_ = makePoolOrSkip (GetParam (), why);
+    if (!pool_) GTEST_SKIP () << GetParam () << ": " << why;
+  }
+  mg::DevicePool::Ptr pool_;
+  std::mt19937 rng_{std::random_device{}()};
+};
+
+TEST_P (OrientBackend, ClosedSurfacesComeOutOutward)
+{
+  for (float noise : {0.f, 0.005f}) {
+    for (int shape = 0; shape < 2; ++shape) {
+      const Surface s = shape == 0 ? sphere (30000, noise, rng_) : torus (40000, 1.f, 0.35f, noise, rng_);
+      std::vector<float> n = unorientedNormals (pool_, s.points, rng_);
+      const mg::OrientationResult r = mg::orientNormals (pool_, s.points.data (), s.points.size () / 3, n.data ());
+      // A closed surface has two consistent orientations: the anchor (largest z toward +z) picks outward.
+      EXPECT_GE (agreement (n, s.truth), 0.999) << (shape ? "torus" : "sphere") << " noise " << noise;
+      EXPECT_EQ (r.components, 1u);
+      EXPECT_EQ (r.tree_edges, s.points.size () / 3 - 1);
+      EXPECT_GT (r.rounds, 0);
+    }
+  }
+}
+
+TEST_P (OrientBackend, PiecesGetOneRootEachAndViewpointAnchors)
+{
+  // Two spheres far apart: two components, each anchored on its own.
+  Surface a = sphere (5000, 0.f, rng_), b = sphere (5000, 0.f, rng_);
+  for (std::size_t i = 0; i < b.points.size (); i += 3) b.points[i] += 10.f;
+  a.points.insert (a.points.end (), b.points.begin (), b.points.end ());
+  a.truth.insert (a.truth.end (), b.truth.begin (), b.truth.end ());
+  std::vector<float> n = unorientedNormals (pool_, a.points, rng_);
+  a.points[0] = NAN; // an invalid point is left alone
+  const mg::OrientationResult r = mg::orientNormals (pool_, a.points.data (), a.points.size () / 3, n.data ());
+  EXPECT_EQ (r.components, 2u);
+  EXPECT_EQ (r.component[0], -1);
+  EXPECT_GE (agreement (n, a.truth), 0.999);
+  // A viewpoint inside the first sphere: its anchor's normal turns toward it, so that sphere comes out
+  // inward, the other (anchored at its point nearest the viewpoint) outward... toward the viewpoint too.
+  mg::OrientationOptions o;
+  o.use_viewpoint = true;
+  o.viewpoint[0] = 5.f; // between the spheres: each one's nearest point faces it, outward for both
+  std::vector<float> m = unorientedNormals (pool_, a.points, rng_);
+  mg::orientNormals (pool_, a.points.data (), a.points.size () / 3, m.data (), o);
+  EXPECT_GE (agreement (m, a.truth), 0.999);
+}
+
+TEST_P (OrientBackend, ScanWithGivenNormals)
+{
+  // kitten.xyz carries oriented normals. (cube.pwn's are not: every one has a non-negative axis
+  // component, on opposite faces alike, so sign agreement with it means nothing; building.ply is
+  // the open, sharp-edged case still to be met, see the normals issue.)
+  for (const char* name : {"models/kitten.xyz"}) {
+    std::ifstream in ("../shared/data/" + std::string (name));
+    if (!in.good ()) in.open ("../../shared/data/" + std::string (name));
+    if (!in.good ()) GTEST_SKIP () << "../shared/data/" << name << " not found (the shared data set is absent)";
+    std::vector<float> pts, truth;
+    float v[6];
+    std::string line;
+    while (std::getline (in, line)) {
+      std::istringstream ls (line);
+      if (!(ls >> v[0] >> v[1] >> v[2] >> v[3] >> v[4] >> v[5])) continue;
+      pts.insert (pts.end (), v, v + 3);
+      truth.insert (truth.end (), v + 3, v + 6);
+    }
+    ASSERT_GT (pts.size (), 3000u) << name;
+    std::vector<float> n = unorientedNormals (pool_, pts, rng_);
+    mg::orientNormals (pool_, pts.data (), pts.size () / 3, n.data ());
+    double agree = agreement (n, truth);
+    agree = std::max (agree, 1.0 - agree); // a closed scan's global sign is the anchor's choice
+    EXPECT_GE (agree, 0.99) << name;
+  }
+}
+
+TEST_P (OrientBackend, SameForestOnEveryBackendAndSplit)
+{
+  const Surface s = torus (20000, 1.f, 0.3f, 0.003f, rng_);
+  std::vector<float> n = unorientedNormals (pool_, s.points, rng_);
+  std::vector<float> n1 = n;
+  const auto one = mg::DevicePool::create ("cpu");
+  const mg::OrientationResult a = mg::orientNormals (pool_, s.points.data (), s.points.size () / 3, n.data ());
+  const mg::OrientationResult b = mg::orientNormals (one, s.points.data (), s.points.size () / 3, n1.data ());
+  EXPECT_EQ (a.forest, b.forest);
+  EXPECT_EQ (a.flipped, b.flipped);
+  EXPECT_EQ (a.component, b.component);
+  EXPECT_EQ (n, n1);
+}
+
+INSTANTIATE_TEST_SUITE_P (Backends, OrientBackend, testing::ValuesIn (backendSpecs ()), specName);
+
+} // namespace

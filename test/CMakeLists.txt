@@ -35,3 +35,9 @@ target_link_libraries (test_orientation PRIVATE pcl_multigpu::engine GTest::gtes
 add_test (NAME test_orientation_cpu COMMAND test_orientation --gtest_filter=-*cuda*:*Cuda* WORKING_DIRECTORY ${PROJECT_SOURCE_DIR})
 add_test (NAME test_orientation_gpu COMMAND test_orientation --gtest_filter=*cuda*:*Cuda* WORKING_DIRECTORY ${PROJECT_SOURCE_DIR})
 set_tests_properties (test_orientation_gpu PROPERTIES LABELS gpu)
+
+add_executable (test_registration test_registration.cpp)
+target_link_libraries (test_registration PRIVATE pcl_multigpu::pcl_multigpu pcl_io GTest::gtest GTest::gtest_main)
+add_test (NAME test_registration_cpu COMMAND test_registration --gtest_filter=-*cuda*:*Cuda* WORKING_DIRECTORY ${PROJECT_SOURCE_DIR})
+add_test (NAME test_registration_gpu COMMAND test_registration --gtest_filter=*cuda*:*Cuda* WORKING_DIRECTORY ${PROJECT_SOURCE_DIR})
+set_tests_properties (test_registration_gpu PROPERTIES LABELS gpu)

@@ -6,6 +6,7 @@
 #include <pcl/point_cloud.h>
 #include <pcl/search/kdtree.h>
 
+#include <limits>
 #include <memory>
 #include <mutex>
 #include <string>
@@ -94,6 +95,11 @@ public:
   /** \brief Batch radius search into CSR arrays (see nearestKSearchFlat for the queries). */
   void radiusSearchFlat (const PointCloud& cloud, const Indices& indices, double radius, RadiusResult& out,
                          unsigned int max_nn = 0) const;
+
+  /** \brief Batch kNN (radius = +inf) or hybrid kNN of raw query points (x, y, z first, stride bytes
+   *  apart, any point type), indices in the input cloud's numbering: what the other batch calls use. */
+  void nearestKSearchRaw (const float* xyz, std::size_t n, std::size_t stride, int k, KnnResult& out,
+                          float radius = std::numeric_limits<float>::infinity ()) const;
 
 protected:
   /** \brief kNN rows of every input-cloud point for one k. */

@@ -276,15 +276,23 @@ MultiGpuKdSearch<PointT>::batchQueries (const PointCloud& cloud, const Indices& 
 
 template <typename PointT>
 void
-MultiGpuKdSearch<PointT>::nearestKSearchFlat (const PointCloud& cloud, const Indices& indices, int k, KnnResult& out) const
+MultiGpuKdSearch<PointT>::nearestKSearchRaw (const float* xyz, std::size_t n, std::size_t stride, int k, KnnResult& out,
+                                             float radius) const
 {
   out = KnnResult{};
   if (!index_ || k <= 0) return;
+  index_->knn (xyz, n, stride, k, out, radius);
+  toCloudNumbering (out.indices.data (), out.indices.size ());
+}
+
+template <typename PointT>
+void
+MultiGpuKdSearch<PointT>::nearestKSearchFlat (const PointCloud& cloud, const Indices& indices, int k, KnnResult& out) const
+{
   std::vector<float> packed;
   std::size_t stride, n;
   const float* q = batchQueries (cloud, indices, packed, stride, n);
-  index_->knn (q, n, stride, k, out);
-  toCloudNumbering (out.indices.data (), out.indices.size ());
+  nearestKSearchRaw (q, n, stride, k, out);
 }
 
 template <typename PointT>

@@ -1,0 +1,128 @@
+#pragma once
+
+#include <cmath>
+#include <limits>
+#include <vector>
+
+#include "pcl/multigpu/correspondence_estimation.h"
+
+namespace pcl {
+namespace multigpu {
+
+namespace detail {
+/** \brief A search radius a little above max_distance (so that the host test d2 <= max^2 decides) or +inf. */
+inline float
+capRadius (double max_distance)
+{
+  if (!(max_distance < 1e18)) return std::numeric_limits<float>::infinity ();
+  return static_cast<float> (max_distance * (1.0 + 1e-6)) + std::numeric_limits<float>::min ();
+}
+
+/** \brief xyz of the points at indices (all when null), packed. */
+template <typename PointT>
+std::vector<float>
+packXyz (const pcl::PointCloud<PointT>& cloud, const pcl::Indices& indices)
+{
+  std::vector<float> v (3 * indices.size ());
+  for (std::size_t i = 0; i < indices.size (); ++i) {
+    const PointT& p = cloud[indices[i]];
+    v[3 * i] = p.x;
+    v[3 * i + 1] = p.y;
+    v[3 * i + 2] = p.z;
+  }
+  return v;
+}
+} // namespace detail
+
+template <typename PointSource, typename PointTarget, typename Scalar>
+MultiGpuCorrespondenceEstimation<PointSource, PointTarget, Scalar>::MultiGpuCorrespondenceEstimation ()
+{
+  this->corr_name_ = "MultiGpuCorrespondenceEstimation";
+  this->tree_.reset (new MultiGpuKdSearch<PointTarget>);
+  this->tree_reciprocal_.reset (new MultiGpuKdSearch<PointSource>);
+}
+
+template <typename PointSource, typename PointTarget, typename Scalar>
+void
+MultiGpuCorrespondenceEstimation<PointSource, PointTarget, Scalar>::setDevicePool (DevicePool::Ptr pool)
+{
+  pool_ = pool;
+  if (auto t = std::dynamic_pointer_cast<MultiGpuKdSearch<PointTarget>> (this->tree_)) t->setDevicePool (pool);
+  if (auto t = std::dynamic_pointer_cast<MultiGpuKdSearch<PointSource>> (this->tree_reciprocal_)) t->setDevicePool (pool);
+}
+
+template <typename PointSource, typename PointTarget, typename Scalar>
+bool
+MultiGpuCorrespondenceEstimation<PointSource, PointTarget, Scalar>::nearestTargets (double max_distance, KnnResult& out)
+{
+  auto tree = std::dynamic_pointer_cast<MultiGpuKdSearch<PointTarget>> (this->tree_);
+  if (!tree) return false;
+  const std::vector<float> q = detail::packXyz (*this->input_, *this->indices_);
+  tree->nearestKSearchRaw (q.data (), q.size () / 3, 3 * sizeof (float), 1, out, detail::capRadius (max_distance));
+  return true;
+}
+
+template <typename PointSource, typename PointTarget, typename Scalar>
+void
+MultiGpuCorrespondenceEstimation<PointSource, PointTarget, Scalar>::determineCorrespondences (pcl::Correspondences& correspondences,
+                                                                                            double max_distance)
+{
+  if (!this->initCompute ()) return;
+  KnnResult nn;
+  if (!nearestTargets (max_distance, nn)) { // someone set a non-MultiGpu tree: the base class's way
+    this->deinitCompute ();
+    Base::determineCorrespondences (correspondences, max_distance);
+    return;
+  }
+  const double max_dist_sqr = max_distance * max_distance;
+  const pcl::Indices& idx = *this->indices_;
+  correspondences.resize (idx.size ());
+  std::size_t valid = 0;
+  for (std::size_t i = 0; i < idx.size (); ++i) {
+    if (nn.n_queries == 0 || nn.counts[i] == 0) continue;
+    const float d = nn.distRow (i)[0];
+    if (d > max_dist_sqr) continue;
+    correspondences[valid++] = pcl::Correspondence (idx[i], nn.row (i)[0], d);
+  }
+  correspondences.resize (valid);
+  this->deinitCompute ();
+}
+
+template <typename PointSource, typename PointTarget, typename Scalar>
+void
+MultiGpuCorrespondenceEstimation<PointSource, PointTarget, Scalar>::determineReciprocalCorrespondences (
+    pcl::Correspondences& correspondences, double max_distance)
+{
+  if (!this->initCompute ()) return;
+  if (!this->initComputeReciprocal ()) return;
+  auto back = std::dynamic_pointer_cast<MultiGpuKdSearch<PointSource>> (this->tree_reciprocal_);
+  KnnResult nn;
+  if (!back || !nearestTargets (max_distance, nn)) {
+    this->deinitCompute ();
+    Base::determineReciprocalCorrespondences (correspondences, max_distance);
+    return;
+  }
+  const double max_dist_sqr = max_distance * max_distance;
+  const pcl::Indices& idx = *this->indices_;
+  // The matched target points, back to the source: one batch.
+  pcl::Indices targets;
+  targets.reserve (idx.size ());
+  for (std::size_t i = 0; i < idx.size (); ++i)
+    if (nn.n_queries && nn.counts[i] > 0 && nn.distRow (i)[0] <= max_dist_sqr) targets.push_back (nn.row (i)[0]);
+  const std::vector<float> tq = detail::packXyz (*this->target_, targets);
+  KnnResult rn;
+  back->nearestKSearchRaw (tq.data (), targets.size (), 3 * sizeof (float), 1, rn, detail::capRadius (max_distance));
+  correspondences.resize (idx.size ());
+  std::size_t valid = 0, t = 0;
+  for (std::size_t i = 0; i < idx.size (); ++i) {
+    if (!(nn.n_queries && nn.counts[i] > 0 && nn.distRow (i)[0] <= max_dist_sqr)) continue;
+    const std::size_t row = t++;
+    if (rn.counts[row] == 0 || rn.row (row)[0] != idx[i]) continue;
+    correspondences[valid++] = pcl::Correspondence (idx[i], nn.row (i)[0], nn.distRow (i)[0]);
+  }
+  correspondences.resize (valid);
+  this->deinitCompute ();
+}
+
+} // namespace multigpu
+} // namespace pcl

@@ -1,0 +1,116 @@
+// MultiGpuCorrespondenceEstimation against pcl::registration::CorrespondenceEstimation, and inside a stock ICP.
+#include <gtest/gtest.h>
+
+#include <pcl/common/transforms.h>
+#include <pcl/io/pcd_io.h>
+#include <pcl/registration/icp.h>
+
+#include <fstream>
+#include <random>
+
+#include "pcl/multigpu/correspondence_estimation.h"
+#include "test_common.h"
+
+using namespace pcl_multigpu_test;
+using Cloud3 = pcl::PointCloud<pcl::PointXYZ>;
+
+namespace {
+
+Cloud3::Ptr
+load (const std::string& rel)
+{
+  for (const std::string up : {"", "../", "../../"}) {
+    Cloud3::Ptr c (new Cloud3);
+    if (std::ifstream (up + "../shared/data/" + rel).good () && pcl::io::loadPCDFile (up + "../shared/data/" + rel, *c) == 0) return c;
+  }
+  return nullptr;
+}
+
+class RegistrationBackend : public testing::TestWithParam<std::string>
+{
+protected:
+  void
+  SetUp () override
+  {
+    std::string why;
+    pool_ = makePoolOrSkip (GetParam (), why);
+    if (!pool_) GTEST_SKIP () << GetParam () << ": " << why;
+    src_ = load ("pcl/bun0.pcd");
+    tgt_ = load ("pcl/bun4.pcd");
+    if (!src_ || !tgt_) GTEST_SKIP () << "../shared/data/pcl/bun0.pcd / bun4.pcd not found (the shared data set is absent)";
+  }
+  pcl::multigpu::DevicePool::Ptr pool_;
+  Cloud3::Ptr src_, tgt_;
+};
+
+void
+expectSame (const pcl::Correspondences& a, const pcl::Correspondences& b)
+{
+  ASSERT_EQ (a.size (), b.size ());
+  for (std::size_t i = 0; i < a.size (); ++i) {
+    EXPECT_EQ (a[i].index_query, b[i].index_query);
+    EXPECT_EQ (a[i].index_match, b[i].index_match);
+    EXPECT_EQ (a[i].distance, b[i].distance);
+  }
+}
+
+TEST_P (RegistrationBackend, SameCorrespondencesAsPcl)
+{
+  for (bool subset : {false, true}) {
+    pcl::registration::CorrespondenceEstimation<pcl::PointXYZ, pcl::PointXYZ> ref;
+    pcl::multigpu::MultiGpuCorrespondenceEstimation<pcl::PointXYZ, pcl::PointXYZ> mg;
+    mg.setDevicePool (pool_);
+    pcl::IndicesPtr si (new pcl::Indices), ti (new pcl::Indices);
+    for (int i = 0; i < static_cast<int> (src_->size ()); i += 2) si->push_back (i);
+    for (int i = 1; i < static_cast<int> (tgt_->size ()); i += 2) ti->push_back (i);
+    for (pcl::registration::CorrespondenceEstimation<pcl::PointXYZ, pcl::PointXYZ>* ce :
+         {&ref, static_cast<pcl::registration::CorrespondenceEstimation<pcl::PointXYZ, pcl::PointXYZ>*> (&mg)}) {
+      ce->setInputSource (src_);
+      ce->setInputTarget (tgt_);
+      if (subset) {
+        ce->setIndicesSource (si);
+        ce->setIndicesTarget (ti);
+      }
+    }
+    for (double max_d : {0.005, 0.02, std::numeric_limits<double>::max ()}) {
+      pcl::Correspondences a, b, ra, rb;
+      mg.determineCorrespondences (a, max_d);
+      ref.determineCorrespondences (b, max_d);
+      expectSame (a, b);
+      mg.determineReciprocalCorrespondences (ra, max_d);
+      ref.determineReciprocalCorrespondences (rb, max_d);
+      expectSame (ra, rb);
+      if (max_d > 0.01) EXPECT_GT (b.size (), 0u);
+    }
+  }
+}
+
+TEST_P (RegistrationBackend, StockIcpWithItGivesTheSameTransform)
+{
+  auto align = [&] (bool multigpu, bool reciprocal) {
+    pcl::IterativeClosestPoint<pcl::PointXYZ, pcl::PointXYZ> icp;
+    if (multigpu) {
+      auto ce = std::make_shared<pcl::multigpu::MultiGpuCorrespondenceEstimation<pcl::PointXYZ, pcl::PointXYZ>> ();
+      ce->setDevicePool (pool_);
+      icp.setCorrespondenceEstimation (ce);
+    }
+    icp.setInputSource (src_);
+    icp.setInputTarget (tgt_);
+    icp.setUseReciprocalCorrespondences (reciprocal);
+    icp.setMaximumIterations (50);
+    icp.setMaxCorrespondenceDistance (0.05);
+    icp.setTransformationEpsilon (1e-8);
+    Cloud3 out;
+    icp.align (out);
+    EXPECT_TRUE (icp.hasConverged ());
+    return Eigen::Matrix4f (icp.getFinalTransformation ());
+  };
+  for (bool reciprocal : {false, true}) {
+    const Eigen::Matrix4f a = align (true, reciprocal), b = align (false, reciprocal);
+    EXPECT_LT ((a - b).cwiseAbs ().maxCoeff (), 1e-6f) << a << "\n" << b;
+  }
+}
+
+INSTANTIATE_TEST_SUITE_P (Backends, RegistrationBackend, testing::ValuesIn (backendSpecs ()), specName);
+
+} // namespace

@@ -20,7 +20,7 @@ nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.max.sm --format=c
 for s in $steps; do
   case $s in
   tests)
-    { $B test_runtime; $B test_knn --gtest_filter='*cuda*'; $B test_kd_search --gtest_filter='*cuda*'; $B test_normals --gtest_filter='*cuda*'; $B test_orientation --gtest_filter='*cuda*'; } > "$out/tests.txt" 2>&1
+    { $B test_runtime; $B test_knn --gtest_filter='*cuda*'; $B test_kd_search --gtest_filter='*cuda*'; $B test_normals --gtest_filter='*cuda*'; $B test_orientation --gtest_filter='*cuda*'; $B test_registration --gtest_filter='*cuda*'; } > "$out/tests.txt" 2>&1
     grep -E "^\[  (PASSED|FAILED|SKIPPED) |Failure" "$out/tests.txt" | head -40 ;;
   knn)
     { $B knn --repeat 3 --check 200; $B knn --k 10 --workloads q1 --repeat 3 --check 100;

@@ -2,7 +2,7 @@
 # Everything the GPU machine should run, in one device call (its working tree is this checkout).
 # Here:   cmake --build build && ../shared/tools/device-bundle .devrun/b.tar.xz build/bin/{test_runtime,test_knn,\
 #           test_kd_search,knn,pcl_consumers} && mkdir -p .devrun/data && cp -r <the few scans tests read> .devrun/data
-# There:  bash bench/device_run.sh .devrun/b.tar.xz STEP...   (steps: tests knn sweep big consumers; default all)
+# There:  bash bench/device_run.sh .devrun/b.tar.xz STEP...   (steps: tests quick knn sweep big consumers; default all but quick)
 # Logs go to $OUT/<step>.txt; a summary is printed last.
 set -uo pipefail
 bundle=$1
@@ -22,6 +22,9 @@ for s in $steps; do
   tests)
     { $B test_runtime; $B test_knn --gtest_filter='*cuda*'; $B test_kd_search --gtest_filter='*cuda*'; $B test_normals --gtest_filter='*cuda*'; $B test_orientation --gtest_filter='*cuda*'; $B test_registration --gtest_filter='*cuda*'; } > "$out/tests.txt" 2>&1
     grep -E "^\[  (PASSED|FAILED|SKIPPED) |Failure" "$out/tests.txt" | head -40 ;;
+  quick)
+    $B knn --repeat 1 --check 100 > "$out/quick.txt" 2>&1
+    grep -E "^(q1|q2|q3|self|pcl_multigpu)|rror" "$out/quick.txt" ;;
   knn)
     { $B knn --repeat 3 --check 200; $B knn --k 10 --workloads q1 --repeat 3 --check 100;
       $B knn --k 100 --workloads q1 --repeat 3 --check 100; } > "$out/knn.txt" 2>&1

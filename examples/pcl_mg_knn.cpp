@@ -21,6 +21,7 @@
 #include <pcl/common/point_tests.h>
 #include <pcl/search/kdtree.h>
 
+#include "synthetic_scan.h"
 #include "pcl_multigpu/knn/knn_index.h"
 
 using namespace pcl::console;
@@ -44,22 +45,6 @@ printHelp (const char* prog)
               prog, prog);
 }
 
-/** \brief A seeded noisy surface: a wavy sheet with a bump, sampled unevenly, with 0.2% noise. */
-pcl::PointCloud<pcl::PointXYZ>::Ptr
-syntheticScan (std::size_t n, unsigned seed)
-{
-  pcl::PointCloud<pcl::PointXYZ>::Ptr cloud (new pcl::PointCloud<pcl::PointXYZ>);
-  cloud->resize (n);
-  std::mt19937 rng (seed);
-  std::uniform_real_distribution<float> u (-1.f, 1.f);
-  std::normal_distribution<float> noise (0.f, 0.002f);
-  for (auto& p : *cloud) {
-    const float x = u (rng), y = 0.6f * u (rng);
-    const float z = 0.15f * std::sin (3.f * x) * std::cos (4.f * y) + 0.3f * std::exp (-10.f * (x * x + y * y));
-    p = pcl::PointXYZ (x + noise (rng), y + noise (rng), z + noise (rng));
-  }
-  return cloud;
-}
 
 } // namespace
 
@@ -88,7 +73,7 @@ main (int argc, char** argv)
   pcl::PointCloud<pcl::PointXYZ>::Ptr cloud (new pcl::PointCloud<pcl::PointXYZ>);
   TicToc tt;
   if (demo_n > 0) {
-    cloud = syntheticScan (static_cast<std::size_t> (demo_n), 42);
+    cloud = pcl_multigpu_examples::syntheticScan (static_cast<std::size_t> (demo_n), 42);
     print_info ("Input: built-in synthetic scan, %zu points (seed 42)\n", cloud->size ());
   } else {
     const std::vector<int> pcd = parse_file_extension_argument (argc, argv, ".pcd");

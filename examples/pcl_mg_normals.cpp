@@ -18,6 +18,7 @@
 #include <pcl/io/ply_io.h>
 #include <pcl/point_types.h>
 
+#include "synthetic_scan.h"
 #include "pcl/multigpu/normal_estimation.h"
 #include "pcl_multigpu/orientation/normal_orientation.h"
 
@@ -43,21 +44,6 @@ printHelp (const char* prog)
               prog, prog);
 }
 
-pcl::PointCloud<pcl::PointXYZ>::Ptr
-syntheticScan (std::size_t n, unsigned seed)
-{
-  pcl::PointCloud<pcl::PointXYZ>::Ptr cloud (new pcl::PointCloud<pcl::PointXYZ>);
-  cloud->resize (n);
-  std::mt19937 rng (seed);
-  std::uniform_real_distribution<float> u (-1.f, 1.f);
-  std::normal_distribution<float> noise (0.f, 0.002f);
-  for (auto& p : *cloud) {
-    const float x = u (rng), y = 0.6f * u (rng);
-    const float z = 0.15f * std::sin (3.f * x) * std::cos (4.f * y) + 0.3f * std::exp (-10.f * (x * x + y * y));
-    p = pcl::PointXYZ (x + noise (rng), y + noise (rng), z + noise (rng));
-  }
-  return cloud;
-}
 
 } // namespace
 
@@ -105,7 +91,7 @@ main (int argc, char** argv)
   pcl::PointCloud<pcl::PointXYZ>::Ptr cloud (new pcl::PointCloud<pcl::PointXYZ>);
   TicToc tt;
   if (demo_n > 0) {
-    cloud = syntheticScan (static_cast<std::size_t> (demo_n), 42);
+    cloud = pcl_multigpu_examples::syntheticScan (static_cast<std::size_t> (demo_n), 42);
     print_info ("Input: built-in synthetic scan, %zu points (seed 42)\n", cloud->size ());
   } else {
     const int rc = pcd.size () + ply.size () && files[0].substr (files[0].size () - 4) == ".ply" ? pcl::io::loadPLYFile (files[0], *cloud)

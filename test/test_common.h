@@ -6,6 +6,7 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
+#include <fstream>
 #include <limits>
 #include <random>
 #include <string>
@@ -43,6 +44,40 @@ makePoolOrSkip (const std::string& spec, std::string& skip_reason)
     }
   }
   return pcl::multigpu::DevicePool::create (spec);
+}
+
+/** \brief A suite run once per backend spec; skips (saying why) where the backend is absent. */
+class BackendTest : public testing::TestWithParam<std::string>
+{
+protected:
+  void
+  SetUp () override
+  {
+    std::string why;
+    pool_ = makePoolOrSkip (GetParam (), why);
+    if (!pool_) GTEST_SKIP () << GetParam () << ": " << why;
+  }
+  pcl::multigpu::DevicePool::Ptr pool_;
+  std::mt19937 rng_{std::random_device{}()};
+};
+
+/** \brief Path of a file of the shared data set (../shared/data beside the project root), found from
+ *  the project root or the build tree; empty when the data set is absent. */
+inline std::string
+dataPath (const std::string& rel)
+{
+  for (const std::string up : {"", "../", "../../", "../../../"}) {
+    const std::string p = up + "../shared/data/" + rel;
+    if (std::ifstream (p).good ()) return p;
+  }
+  return "";
+}
+
+/** \brief The message a test skips with when the shared data set is absent. */
+inline std::string
+noData (const std::string& rel)
+{
+  return "../shared/data/" + rel + " not found (the shared data set is absent)";
 }
 
 inline std::string

@@ -25,26 +25,13 @@ using pcl::index_t;
 
 namespace {
 
-const std::string kData = "../shared/data";
-
-std::string
-dataPath (const std::string& rel)
-{
-  // Tests run from the build tree; the data lies beside the project root.
-  for (const std::string& up : {std::string (""), std::string ("../"), std::string ("../../"), std::string ("../../../")}) {
-    const std::string p = up + kData + "/" + rel;
-    if (std::ifstream (p).good ()) return p;
-  }
-  return "";
-}
-
 Cloud3::Ptr
 loadOrSkip (const std::string& rel, std::string& why)
 {
   const std::string path = dataPath (rel);
   Cloud3::Ptr c (new Cloud3);
   if (path.empty ()) {
-    why = "../shared/data/" + rel + " not found (the shared data set is absent)";
+    why = noData (rel);
     return nullptr;
   }
   const bool ply = rel.size () > 4 && rel.substr (rel.size () - 4) == ".ply";
@@ -95,16 +82,9 @@ expectSameRow (const pcl::Indices& ai, const std::vector<float>& ad, const pcl::
   }
 }
 
-class KdSearchBackend : public testing::TestWithParam<std::string>
+class KdSearchBackend : public BackendTest
 {
 protected:
-  void
-  SetUp () override
-  {
-    std::string why;
-    pool_ = makePoolOrSkip (GetParam (), why);
-    if (!pool_) GTEST_SKIP () << GetParam () << ": " << why;
-  }
   typename MultiGpuKdSearch<pcl::PointXYZ>::Ptr
   make (bool sorted = true)
   {
@@ -112,8 +92,6 @@ protected:
     s->setDevicePool (pool_);
     return s;
   }
-  pcl::multigpu::DevicePool::Ptr pool_;
-  std::mt19937 rng_{std::random_device{}()};
 };
 
 TEST_P (KdSearchBackend, EveryOverloadMatchesKdTree)

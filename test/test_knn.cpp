@@ -57,19 +57,7 @@ expectKnnEqual (const Cloud& ref, const Cloud& q, int k, float radius, const Knn
   }
 }
 
-class KnnBackend : public testing::TestWithParam<std::string>
-{
-protected:
-  void
-  SetUp () override
-  {
-    std::string why;
-    pool_ = makePoolOrSkip (GetParam (), why);
-    if (!pool_) GTEST_SKIP () << GetParam () << ": " << why;
-  }
-  DevicePool::Ptr pool_;
-  std::mt19937 rng_{std::random_device{}()};
-};
+using KnnBackend = BackendTest;
 
 TEST_P (KnnBackend, MatchesBruteForceOnEveryShapeAndQuerySet)
 {

@@ -23,17 +23,16 @@ namespace {
 Cloud3::Ptr
 loadScan (const std::string& rel, std::string& why)
 {
-  for (const std::string up : {"", "../", "../../"}) {
-    const std::string path = up + "../shared/data/" + rel;
-    if (!std::ifstream (path).good ()) continue;
-    Cloud3::Ptr c (new Cloud3);
-    const bool ply = rel.substr (rel.size () - 4) == ".ply";
-    if ((ply ? pcl::io::loadPLYFile (path, *c) : pcl::io::loadPCDFile (path, *c)) < 0) break;
-    c->is_dense = std::all_of (c->begin (), c->end (), [] (const pcl::PointXYZ& p) { return pcl::isFinite (p); });
-    return c;
+  const std::string path = dataPath (rel);
+  Cloud3::Ptr c (new Cloud3);
+  const bool ply = rel.substr (rel.size () - 4) == ".ply";
+  if (path.empty () || (ply ? pcl::io::loadPLYFile (path, *c) : pcl::io::loadPCDFile (path, *c)) < 0) {
+    why = noData (rel);
+    return nullptr;
   }
-  why = "../shared/data/" + rel + " not found (the shared data set is absent)";
-  return nullptr;
+  // PCL's PLY reader lays range_grid scans out organized, with NaN holes, yet may leave is_dense set.
+  c->is_dense = std::all_of (c->begin (), c->end (), [] (const pcl::PointXYZ& p) { return pcl::isFinite (p); });
+  return c;
 }
 
 TEST (Eigensolver, MatchesEigenOnRandomAndDegenerateMatrices)
@@ -66,18 +65,7 @@ TEST (Eigensolver, MatchesEigenOnRandomAndDegenerateMatrices)
   }
 }
 
-class NormalsBackend : public testing::TestWithParam<std::string>
-{
-protected:
-  void
-  SetUp () override
-  {
-    std::string why;
-    pool_ = makePoolOrSkip (GetParam (), why);
-    if (!pool_) GTEST_SKIP () << GetParam () << ": " << why;
-  }
-  pcl::multigpu::DevicePool::Ptr pool_;
-};
+using NormalsBackend = BackendTest;
 
 /** \brief |n . n_pcl| >= 1 - 1e-5 and curvature within 1e-4 wherever PCL's normal is finite; NaN where
  *  PCL's is NaN. */

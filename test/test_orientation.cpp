@@ -86,19 +86,7 @@ agreement (const std::vector<float>& n, const std::vector<float>& truth)
   return total ? static_cast<double> (ok) / total : 0.0;
 }
 
-class OrientBackend : public testing::TestWithParam<std::string>
-{
-protected:
-  void
-  SetUp () override
-  {
-    std::string why;
-    pool_ = makePoolOrSkip (GetParam (), why);
-    if (!pool_) GTEST_SKIP () << GetParam () << ": " << why;
-  }
-  mg::DevicePool::Ptr pool_;
-  std::mt19937 rng_{std::random_device{}()};
-};
+using OrientBackend = BackendTest;
 
 TEST_P (OrientBackend, ClosedSurfacesComeOutOutward)
 {
@@ -145,9 +133,9 @@ TEST_P (OrientBackend, ScanWithGivenNormals)
   // component, on opposite faces alike, so sign agreement with it means nothing; building.ply is
   // the open, sharp-edged case still to be met, see the normals issue.)
   for (const char* name : {"models/kitten.xyz"}) {
-    std::ifstream in ("../shared/data/" + std::string (name));
-    if (!in.good ()) in.open ("../../shared/data/" + std::string (name));
-    if (!in.good ()) GTEST_SKIP () << "../shared/data/" << name << " not found (the shared data set is absent)";
+    const std::string path = dataPath (name);
+    if (path.empty ()) GTEST_SKIP () << noData (name);
+    std::ifstream in (path);
     std::vector<float> pts, truth;
     float v[6];
     std::string line;

@@ -19,27 +19,23 @@ namespace {
 Cloud3::Ptr
 load (const std::string& rel)
 {
-  for (const std::string up : {"", "../", "../../"}) {
-    Cloud3::Ptr c (new Cloud3);
-    if (std::ifstream (up + "../shared/data/" + rel).good () && pcl::io::loadPCDFile (up + "../shared/data/" + rel, *c) == 0) return c;
-  }
-  return nullptr;
+  const std::string path = dataPath (rel);
+  Cloud3::Ptr c (new Cloud3);
+  return !path.empty () && pcl::io::loadPCDFile (path, *c) == 0 ? c : nullptr;
 }
 
-class RegistrationBackend : public testing::TestWithParam<std::string>
+class RegistrationBackend : public BackendTest
 {
 protected:
   void
   SetUp () override
   {
-    std::string why;
-    pool_ = makePoolOrSkip (GetParam (), why);
-    if (!pool_) GTEST_SKIP () << GetParam () << ": " << why;
+    BackendTest::SetUp ();
+    if (IsSkipped ()) return;
     src_ = load ("pcl/bun0.pcd");
     tgt_ = load ("pcl/bun4.pcd");
-    if (!src_ || !tgt_) GTEST_SKIP () << "../shared/data/pcl/bun0.pcd / bun4.pcd not found (the shared data set is absent)";
+    if (!src_ || !tgt_) GTEST_SKIP () << noData ("pcl/bun0.pcd, pcl/bun4.pcd");
   }
-  pcl::multigpu::DevicePool::Ptr pool_;
   Cloud3::Ptr src_, tgt_;
 };
 

@@ -34,6 +34,16 @@ struct GridParams
   std::size_t n_valid = 0;          ///< finite reference points in the grid
 };
 
+/** \brief Bits per axis of the grid's Morton keys: enough for its largest cell count. */
+inline int
+mortonBitsPerAxis (const GridParams& p)
+{
+  int bits = 0;
+  const std::int32_t most = p.dims[0] > p.dims[1] ? (p.dims[0] > p.dims[2] ? p.dims[0] : p.dims[2]) : (p.dims[1] > p.dims[2] ? p.dims[1] : p.dims[2]);
+  while ((std::int32_t (1) << bits) < most) ++bits;
+  return bits;
+}
+
 /** \brief Pick the grid for n_valid points in the box [bmin, bmax]: cubic cells whose edge gives about
  *  `points_per_cell` points per cell if the points filled the box (set cell_size > 0 to force an edge).
  *  Per-axis counts, so a flat or elongated box keeps cubic cells. See knn_index.h for the rule. */

@@ -41,9 +41,7 @@ pointAt (const char* base, std::size_t stride, std::size_t i)
 inline std::uint64_t
 denseSize (const GridParams& p)
 {
-  int bits = 0;
-  while ((1 << bits) < std::max ({p.dims[0], p.dims[1], p.dims[2]})) ++bits;
-  return std::uint64_t (1) << (3 * bits);
+  return std::uint64_t (1) << (3 * mortonBitsPerAxis (p));
 }
 
 } // namespace

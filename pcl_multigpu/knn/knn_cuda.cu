@@ -28,15 +28,6 @@ blocksFor (std::size_t n)
   return static_cast<unsigned> ((n + kBlock - 1) / kBlock);
 }
 
-/** \brief Bits per axis of the grid's Morton keys and the key given to non-finite points (sorted last). */
-inline int
-keyBits (const GridParams& p)
-{
-  int bits = 0;
-  while ((1 << bits) < std::max ({p.dims[0], p.dims[1], p.dims[2]})) ++bits;
-  return bits;
-}
-
 __device__ __forceinline__ const float*
 rawPoint (const char* raw, std::size_t stride, std::size_t i)
 {
@@ -392,7 +383,7 @@ private:
   void
   sortKeys (const char* raw, std::size_t n, std::size_t stride, const GridParams& p)
   {
-    const int bits = keyBits (p);
+    const int bits = mortonBitsPerAxis (p); // non-finite points get key 1 << 3 bits: sorted last
     const std::uint64_t invalid_key = std::uint64_t (1) << (3 * bits);
     const int end_bit = 3 * bits + 1;
     keys_[0].reserve (device_, n);

@@ -23,7 +23,7 @@ for s in $steps; do
     { $B test_runtime; $B test_knn --gtest_filter='*cuda*'; $B test_kd_search --gtest_filter='*cuda*'; $B test_normals --gtest_filter='*cuda*'; $B test_orientation --gtest_filter='*cuda*'; $B test_registration --gtest_filter='*cuda*'; } > "$out/tests.txt" 2>&1
     grep -E "^\[  (PASSED|FAILED|SKIPPED) |Failure" "$out/tests.txt" | head -40 ;;
   quick)
-    $B knn --repeat 1 --check 100 > "$out/quick.txt" 2>&1
+    $B knn --workloads q1,self --repeat 1 --check 50 > "$out/quick.txt" 2>&1
     grep -E "^(q1|q2|q3|self|pcl_multigpu)|rror" "$out/quick.txt" ;;
   knn)
     { $B knn --repeat 3 --check 200; $B knn --k 10 --workloads q1 --repeat 3 --check 100;

@@ -9,6 +9,7 @@
 #include <random>
 
 #include "pcl/multigpu/correspondence_estimation.h"
+#include "pcl/multigpu/icp.h"
 #include "test_common.h"
 
 using namespace pcl_multigpu_test;
@@ -85,8 +86,9 @@ TEST_P (RegistrationBackend, StockIcpWithItGivesTheSameTransform)
 {
   auto align = [&] (bool multigpu, bool reciprocal) {
     pcl::IterativeClosestPoint<pcl::PointXYZ, pcl::PointXYZ> icp;
+    std::shared_ptr<pcl::multigpu::MultiGpuCorrespondenceEstimation<pcl::PointXYZ, pcl::PointXYZ>> ce;
     if (multigpu) {
-      auto ce = std::make_shared<pcl::multigpu::MultiGpuCorrespondenceEstimation<pcl::PointXYZ, pcl::PointXYZ>> ();
+      ce = std::make_shared<pcl::multigpu::MultiGpuCorrespondenceEstimation<pcl::PointXYZ, pcl::PointXYZ>> ();
       ce->setDevicePool (pool_);
       icp.setCorrespondenceEstimation (ce);
     }
@@ -99,6 +101,11 @@ TEST_P (RegistrationBackend, StockIcpWithItGivesTheSameTransform)
     Cloud3 out;
     icp.align (out);
     EXPECT_TRUE (icp.hasConverged ());
+    // One batch per iteration (two when reciprocal): the device path ran, not a search per point.
+    if (ce) {
+      EXPECT_GT (ce->batches (), 0u);
+      if (reciprocal) EXPECT_EQ (ce->batches () % 2, 0u);
+    }
     return Eigen::Matrix4f (icp.getFinalTransformation ());
   };
   for (bool reciprocal : {false, true}) {
@@ -107,6 +114,41 @@ TEST_P (RegistrationBackend, StockIcpWithItGivesTheSameTransform)
   }
 }
 
-INSTANTIATE_TEST_SUITE_P (Backends, RegistrationBackend, testing::ValuesIn (backendSpecs ()), specName);
 
+} // namespace
+
+namespace {
+
+TEST_P (RegistrationBackend, MultiGpuIcpMatchesPclIcp)
+{
+  for (bool reciprocal : {false, true}) {
+    pcl::IterativeClosestPoint<pcl::PointXYZ, pcl::PointXYZ> ref;
+    pcl::multigpu::MultiGpuIcp<pcl::PointXYZ, pcl::PointXYZ> mg;
+    mg.setDevicePool (pool_);
+    EXPECT_EQ (mg.getClassName (), "MultiGpuIcp");
+    for (pcl::IterativeClosestPoint<pcl::PointXYZ, pcl::PointXYZ>* icp :
+         {&ref, static_cast<pcl::IterativeClosestPoint<pcl::PointXYZ, pcl::PointXYZ>*> (&mg)}) {
+      icp->setInputSource (src_);
+      icp->setInputTarget (tgt_);
+      icp->setUseReciprocalCorrespondences (reciprocal);
+      icp->setMaximumIterations (50);
+      icp->setMaxCorrespondenceDistance (0.05);
+      icp->setTransformationEpsilon (1e-8);
+      Cloud3 out;
+      icp->align (out);
+      EXPECT_TRUE (icp->hasConverged ());
+    }
+    const Eigen::Matrix4f a = mg.getFinalTransformation (), b = ref.getFinalTransformation ();
+    // PCL's SVD runs in float, ours in double: agreement to float rounding of a converged ICP.
+    EXPECT_LT ((a - b).cwiseAbs ().maxCoeff (), 1e-4f) << a << "\n" << b;
+    EXPECT_GT (mg.correspondenceEstimation ()->batches (), 0u);
+    EXPECT_NEAR (mg.getFitnessScoreFast (), mg.getFitnessScore (), 1e-9);
+    EXPECT_NEAR (mg.getFitnessScoreFast (0.0001), mg.getFitnessScore (0.0001), 1e-9);
+  }
+}
+
+} // namespace
+
+namespace {
+INSTANTIATE_TEST_SUITE_P (Backends, RegistrationBackend, testing::ValuesIn (backendSpecs ()), specName);
 } // namespace

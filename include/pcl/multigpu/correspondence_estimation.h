@@ -17,9 +17,14 @@ namespace multigpu {
  *  Same correspondences as the base class: each source point (at the source indices) with its nearest
  *  target point (at the target indices) when their squared distance is <= max_distance^2; reciprocal
  *  ones when the target point's nearest source point is that source point. Exact, ties to the smaller
- *  index. The search trees are MultiGpuKdSearch objects made here (setSearchMethodTarget/Source accept
- *  others, which are then used per point as in the base class). The nearest-neighbour query is capped at
- *  the maximum distance (hybrid kNN), so far points cost little. */
+ *  index. The nearest-neighbour query is capped at the maximum distance (hybrid kNN), so far points cost
+ *  little.
+ *
+ *  Search structures: when the search method set on this object (or installed by pcl::Registration,
+ *  which installs its own tree in every align()) is a MultiGpuKdSearch, it is used; otherwise this class
+ *  keeps its own MultiGpuKdSearch over the target, rebuilt when the target cloud, its indices or its size
+ *  change (call setInputTarget again after editing a target in place), and over the source for
+ *  reciprocal correspondences, rebuilt on every call (ICP moves the source every iteration). */
 template <typename PointSource, typename PointTarget, typename Scalar = float>
 class MultiGpuCorrespondenceEstimation : public pcl::registration::CorrespondenceEstimation<PointSource, PointTarget, Scalar>
 {
@@ -44,11 +49,23 @@ public:
     return Ptr (new MultiGpuCorrespondenceEstimation (*this));
   }
 
+  /** \brief Batched device queries made so far (a check that no per-point search ran). */
+  std::size_t batches () const { return batches_; }
+
 protected:
   /** \brief Nearest target of every source query (at indices_), within the cap. */
-  bool nearestTargets (double max_distance, KnnResult& out);
+  void nearestTargets (double max_distance, KnnResult& out);
+  /** \brief The MultiGpuKdSearch over the target (the installed one, or this object's own). */
+  std::shared_ptr<const MultiGpuKdSearch<PointTarget>> targetTree ();
+  /** \brief The MultiGpuKdSearch over the source points at indices_. */
+  std::shared_ptr<const MultiGpuKdSearch<PointSource>> sourceTree ();
 
   DevicePool::Ptr pool_;
+  std::shared_ptr<MultiGpuKdSearch<PointTarget>> own_target_;
+  const void* own_target_cloud_ = nullptr;
+  const void* own_target_indices_ = nullptr;
+  std::size_t own_target_size_ = 0;
+  std::size_t batches_ = 0;
 };
 
 } // namespace multigpu

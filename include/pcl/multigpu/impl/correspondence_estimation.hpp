@@ -38,8 +38,6 @@ template <typename PointSource, typename PointTarget, typename Scalar>
 MultiGpuCorrespondenceEstimation<PointSource, PointTarget, Scalar>::MultiGpuCorrespondenceEstimation ()
 {
   this->corr_name_ = "MultiGpuCorrespondenceEstimation";
-  this->tree_.reset (new MultiGpuKdSearch<PointTarget>);
-  this->tree_reciprocal_.reset (new MultiGpuKdSearch<PointSource>);
 }
 
 template <typename PointSource, typename PointTarget, typename Scalar>
@@ -47,19 +45,44 @@ void
 MultiGpuCorrespondenceEstimation<PointSource, PointTarget, Scalar>::setDevicePool (DevicePool::Ptr pool)
 {
   pool_ = pool;
-  if (auto t = std::dynamic_pointer_cast<MultiGpuKdSearch<PointTarget>> (this->tree_)) t->setDevicePool (pool);
-  if (auto t = std::dynamic_pointer_cast<MultiGpuKdSearch<PointSource>> (this->tree_reciprocal_)) t->setDevicePool (pool);
+  own_target_.reset ();
 }
 
 template <typename PointSource, typename PointTarget, typename Scalar>
-bool
+std::shared_ptr<const MultiGpuKdSearch<PointTarget>>
+MultiGpuCorrespondenceEstimation<PointSource, PointTarget, Scalar>::targetTree ()
+{
+  if (auto t = std::dynamic_pointer_cast<MultiGpuKdSearch<PointTarget>> (this->tree_)) return t;
+  if (!own_target_ || own_target_cloud_ != this->target_.get () || own_target_indices_ != this->target_indices_.get () ||
+      own_target_size_ != this->target_->size ()) {
+    own_target_.reset (new MultiGpuKdSearch<PointTarget>);
+    own_target_->setDevicePool (pool_);
+    own_target_->setInputCloud (this->target_, this->target_indices_);
+    own_target_cloud_ = this->target_.get ();
+    own_target_indices_ = this->target_indices_.get ();
+    own_target_size_ = this->target_->size ();
+  }
+  return own_target_;
+}
+
+template <typename PointSource, typename PointTarget, typename Scalar>
+std::shared_ptr<const MultiGpuKdSearch<PointSource>>
+MultiGpuCorrespondenceEstimation<PointSource, PointTarget, Scalar>::sourceTree ()
+{
+  if (auto t = std::dynamic_pointer_cast<MultiGpuKdSearch<PointSource>> (this->tree_reciprocal_)) return t;
+  auto own = std::make_shared<MultiGpuKdSearch<PointSource>> ();
+  own->setDevicePool (pool_);
+  own->setInputCloud (this->input_, this->indices_);
+  return own;
+}
+
+template <typename PointSource, typename PointTarget, typename Scalar>
+void
 MultiGpuCorrespondenceEstimation<PointSource, PointTarget, Scalar>::nearestTargets (double max_distance, KnnResult& out)
 {
-  auto tree = std::dynamic_pointer_cast<MultiGpuKdSearch<PointTarget>> (this->tree_);
-  if (!tree) return false;
   const std::vector<float> q = detail::packXyz (*this->input_, *this->indices_);
-  tree->nearestKSearchRaw (q.data (), q.size () / 3, 3 * sizeof (float), 1, out, detail::capRadius (max_distance));
-  return true;
+  targetTree ()->nearestKSearchRaw (q.data (), q.size () / 3, 3 * sizeof (float), 1, out, detail::capRadius (max_distance));
+  ++batches_;
 }
 
 template <typename PointSource, typename PointTarget, typename Scalar>
@@ -69,11 +92,7 @@ MultiGpuCorrespondenceEstimation<PointSource, PointTarget, Scalar>::determineCor
 {
   if (!this->initCompute ()) return;
   KnnResult nn;
-  if (!nearestTargets (max_distance, nn)) { // someone set a non-MultiGpu tree: the base class's way
-    this->deinitCompute ();
-    Base::determineCorrespondences (correspondences, max_distance);
-    return;
-  }
+  nearestTargets (max_distance, nn);
   const double max_dist_sqr = max_distance * max_distance;
   const pcl::Indices& idx = *this->indices_;
   correspondences.resize (idx.size ());
@@ -95,27 +114,24 @@ MultiGpuCorrespondenceEstimation<PointSource, PointTarget, Scalar>::determineRec
 {
   if (!this->initCompute ()) return;
   if (!this->initComputeReciprocal ()) return;
-  auto back = std::dynamic_pointer_cast<MultiGpuKdSearch<PointSource>> (this->tree_reciprocal_);
   KnnResult nn;
-  if (!back || !nearestTargets (max_distance, nn)) {
-    this->deinitCompute ();
-    Base::determineReciprocalCorrespondences (correspondences, max_distance);
-    return;
-  }
+  nearestTargets (max_distance, nn);
   const double max_dist_sqr = max_distance * max_distance;
   const pcl::Indices& idx = *this->indices_;
+  auto accepted = [&] (std::size_t i) { return nn.n_queries && nn.counts[i] > 0 && nn.distRow (i)[0] <= max_dist_sqr; };
   // The matched target points, back to the source: one batch.
   pcl::Indices targets;
   targets.reserve (idx.size ());
   for (std::size_t i = 0; i < idx.size (); ++i)
-    if (nn.n_queries && nn.counts[i] > 0 && nn.distRow (i)[0] <= max_dist_sqr) targets.push_back (nn.row (i)[0]);
+    if (accepted (i)) targets.push_back (nn.row (i)[0]);
   const std::vector<float> tq = detail::packXyz (*this->target_, targets);
   KnnResult rn;
-  back->nearestKSearchRaw (tq.data (), targets.size (), 3 * sizeof (float), 1, rn, detail::capRadius (max_distance));
+  sourceTree ()->nearestKSearchRaw (tq.data (), targets.size (), 3 * sizeof (float), 1, rn, detail::capRadius (max_distance));
+  ++batches_;
   correspondences.resize (idx.size ());
   std::size_t valid = 0, t = 0;
   for (std::size_t i = 0; i < idx.size (); ++i) {
-    if (!(nn.n_queries && nn.counts[i] > 0 && nn.distRow (i)[0] <= max_dist_sqr)) continue;
+    if (!accepted (i)) continue;
     const std::size_t row = t++;
     if (rn.counts[row] == 0 || rn.row (row)[0] != idx[i]) continue;
     correspondences[valid++] = pcl::Correspondence (idx[i], nn.row (i)[0], nn.distRow (i)[0]);

@@ -82,6 +82,20 @@ expectSameRow (const pcl::Indices& ai, const std::vector<float>& ad, const pcl::
   }
 }
 
+/** \brief Clusters as sorted index sets, in sorted order: comparable whatever order they come in. */
+std::vector<std::vector<int>>
+sortedSets (const std::vector<pcl::PointIndices>& clusters)
+{
+  std::vector<std::vector<int>> sets;
+  for (const auto& c : clusters) {
+    std::vector<int> v (c.indices.begin (), c.indices.end ());
+    std::sort (v.begin (), v.end ());
+    sets.push_back (v);
+  }
+  std::sort (sets.begin (), sets.end ());
+  return sets;
+}
+
 class KdSearchBackend : public BackendTest
 {
 protected:
@@ -276,14 +290,7 @@ TEST_P (KdSearchBackend, EuclideanClustersAndRegionGrowingAreTheSame)
     ec.setInputCloud (cloud);
     ec.setSearchMethod (tree);
     ec.extract (out);
-    std::vector<std::vector<int>> sets;
-    for (auto& c : out) {
-      std::vector<int> v (c.indices.begin (), c.indices.end ());
-      std::sort (v.begin (), v.end ());
-      sets.push_back (v);
-    }
-    std::sort (sets.begin (), sets.end ());
-    return sets;
+    return sortedSets (out);
   };
   const auto a = clusters (make ());
   const auto b = clusters (pcl::search::KdTree<pcl::PointXYZ>::Ptr (new pcl::search::KdTree<pcl::PointXYZ>));
@@ -314,14 +321,7 @@ TEST_P (KdSearchBackend, EuclideanClustersAndRegionGrowingAreTheSame)
     rg.setCurvatureThreshold (1.0f);
     std::vector<pcl::PointIndices> out;
     rg.extract (out);
-    std::vector<std::vector<int>> sets;
-    for (auto& c : out) {
-      std::vector<int> v (c.indices.begin (), c.indices.end ());
-      std::sort (v.begin (), v.end ());
-      sets.push_back (v);
-    }
-    std::sort (sets.begin (), sets.end ());
-    return sets;
+    return sortedSets (out);
   };
   const auto ga = grow (make ());
   const auto gb = grow (pcl::search::KdTree<pcl::PointXYZ>::Ptr (new pcl::search::KdTree<pcl::PointXYZ>));

@@ -120,6 +120,8 @@ protected:
   /** \brief The cached rows for k, computing them on first use. */
   std::shared_ptr<const KnnCache> knnRows (int k) const;
   std::shared_ptr<const RadiusCache> radiusRows (double radius, unsigned int max_nn) const;
+  /** \brief Input-cloud index of index call `index` (through the indices given to setInputCloud), or -1. */
+  index_t cloudIndexOf (index_t index) const;
   /** \brief Input-cloud index of a point, or -1 when it is not an element of the input cloud. */
   index_t inputIndexOf (const PointT& point) const;
   /** \brief Engine results in the engine's numbering to the input cloud's. */

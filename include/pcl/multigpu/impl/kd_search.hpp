@@ -189,26 +189,25 @@ assignRow (const std::int32_t* idx, const float* d2, int count, Indices& k_indic
 } // namespace detail
 
 template <typename PointT>
+index_t
+MultiGpuKdSearch<PointT>::cloudIndexOf (index_t index) const
+{
+  if (!input_) return -1;
+  if (!indices_) return index >= 0 && index < static_cast<index_t> (input_->size ()) ? index : -1;
+  return index >= 0 && index < static_cast<index_t> (indices_->size ()) ? (*indices_)[static_cast<std::size_t> (index)] : -1;
+}
+
+template <typename PointT>
 int
 MultiGpuKdSearch<PointT>::nearestKSearch (index_t index, int k, Indices& k_indices, std::vector<float>& k_sqr_distances) const
 {
-  if (!index_ || k <= 0) {
+  const index_t i = cloudIndexOf (index);
+  if (i < 0) {
     k_indices.clear ();
     k_sqr_distances.clear ();
     return 0;
   }
-  if (indices_) {
-    if (index < 0 || index >= static_cast<index_t> (indices_->size ())) {
-      k_indices.clear ();
-      k_sqr_distances.clear ();
-      return 0;
-    }
-    index = (*indices_)[static_cast<std::size_t> (index)];
-  }
-  const auto c = knnRows (k);
-  const KnnResult& r = c->rows;
-  return detail::assignRow (r.row (static_cast<std::size_t> (index)), r.distRow (static_cast<std::size_t> (index)),
-                            r.counts[static_cast<std::size_t> (index)], k_indices, k_sqr_distances);
+  return nearestKSearch (*input_, i, k, k_indices, k_sqr_distances);
 }
 
 template <typename PointT>
@@ -221,6 +220,11 @@ MultiGpuKdSearch<PointT>::nearestKSearch (const PointCloud& cloud, index_t index
     const KnnResult& r = c->rows;
     return detail::assignRow (r.row (static_cast<std::size_t> (index)), r.distRow (static_cast<std::size_t> (index)),
                               r.counts[static_cast<std::size_t> (index)], k_indices, k_sqr_distances);
+  }
+  if (index < 0 || index >= static_cast<index_t> (cloud.size ())) {
+    k_indices.clear ();
+    k_sqr_distances.clear ();
+    return 0;
   }
   return nearestKSearch (cloud[index], k, k_indices, k_sqr_distances);
 }
@@ -320,15 +324,13 @@ int
 MultiGpuKdSearch<PointT>::radiusSearch (index_t index, double radius, Indices& k_indices, std::vector<float>& k_sqr_distances,
                                         unsigned int max_nn) const
 {
-  if (indices_) {
-    if (index < 0 || index >= static_cast<index_t> (indices_->size ())) {
-      k_indices.clear ();
-      k_sqr_distances.clear ();
-      return 0;
-    }
-    index = (*indices_)[static_cast<std::size_t> (index)];
+  const index_t i = cloudIndexOf (index);
+  if (i < 0) {
+    k_indices.clear ();
+    k_sqr_distances.clear ();
+    return 0;
   }
-  return radiusSearch (*input_, index, radius, k_indices, k_sqr_distances, max_nn);
+  return radiusSearch (*input_, i, radius, k_indices, k_sqr_distances, max_nn);
 }
 
 template <typename PointT>
@@ -345,6 +347,11 @@ MultiGpuKdSearch<PointT>::radiusSearch (const PointCloud& cloud, index_t index, 
     const std::int64_t o = r.offsets[static_cast<std::size_t> (index)];
     const int count = static_cast<int> (r.offsets[static_cast<std::size_t> (index) + 1] - o);
     return detail::assignRow (r.indices.data () + o, r.sqr_distances.data () + o, count, k_indices, k_sqr_distances);
+  }
+  if (index < 0 || index >= static_cast<index_t> (cloud.size ())) {
+    k_indices.clear ();
+    k_sqr_distances.clear ();
+    return 0;
   }
   return radiusSearch (cloud[index], radius, k_indices, k_sqr_distances, max_nn);
 }

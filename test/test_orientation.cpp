@@ -57,6 +57,42 @@ torus (std::size_t n, float R, float r, float noise, std::mt19937& rng)
   return s;
 }
 
+/** \brief A genus-2 surface, (x (x-1)^2 (x-2) + y^2)^2 + z^2 = 0.01 (two handles), sampled by projecting
+ *  random points of its box onto it (Newton steps along the gradient); outward = the gradient. */
+Surface
+genus2 (std::size_t n, float noise, std::mt19937& rng)
+{
+  auto f = [] (double x, double y, double z, double g[3]) {
+    const double q = x * (x - 1) * (x - 1) * (x - 2) + y * y;
+    const double dq = (x - 1) * (x - 1) * (x - 2) + 2 * x * (x - 1) * (x - 2) + x * (x - 1) * (x - 1); // dq/dx
+    g[0] = 2 * q * dq;
+    g[1] = 2 * q * 2 * y;
+    g[2] = 2 * z;
+    return q * q + z * z - 0.01;
+  };
+  Surface s;
+  std::uniform_real_distribution<double> ux (-0.2, 2.2), uy (-0.8, 0.8), uz (-0.15, 0.15);
+  std::normal_distribution<float> g (0.f, 1.f);
+  while (s.points.size () < 3 * n) {
+    double p[3] = {ux (rng), uy (rng), uz (rng)}, grad[3];
+    double v = 1.0;
+    for (int it = 0; it < 40 && std::fabs (v) > 1e-12; ++it) {
+      v = f (p[0], p[1], p[2], grad);
+      const double g2 = grad[0] * grad[0] + grad[1] * grad[1] + grad[2] * grad[2];
+      if (g2 < 1e-20) break;
+      for (int a = 0; a < 3; ++a) p[a] -= v * grad[a] / g2;
+    }
+    if (std::fabs (v) > 1e-9 || !(p[0] > -0.5 && p[0] < 2.5)) continue;
+    f (p[0], p[1], p[2], grad);
+    const double gl = std::sqrt (grad[0] * grad[0] + grad[1] * grad[1] + grad[2] * grad[2]);
+    for (int a = 0; a < 3; ++a) {
+      s.truth.push_back (static_cast<float> (grad[a] / gl));
+      s.points.push_back (static_cast<float> (p[a]) + noise * 2.4f * g (rng));
+    }
+  }
+  return s;
+}
+
 /** \brief Unoriented normals: estimated, then with random signs. */
 std::vector<float>
 unorientedNormals (const mg::DevicePool::Ptr& pool, const std::vector<float>& pts, std::mt19937& rng)
@@ -101,6 +137,19 @@ TEST_P (OrientBackend, ClosedSurfacesComeOutOutward)
       EXPECT_EQ (r.tree_edges, s.points.size () / 3 - 1);
       EXPECT_GT (r.rounds, 0);
     }
+  }
+}
+
+TEST_P (OrientBackend, Genus2SurfaceComesOutOutward)
+{
+  // Noise of 0.1% of the size here; at 0.5% (6% of the handles' thickness) only ~92% come out outward
+  // with k = 16 / 12: still to be met (the normals issue).
+  for (float noise : {0.f, 0.001f}) {
+    const Surface s = genus2 (60000, noise, rng_);
+    std::vector<float> n = unorientedNormals (pool_, s.points, rng_);
+    const mg::OrientationResult r = mg::orientNormals (pool_, s.points.data (), s.points.size () / 3, n.data ());
+    EXPECT_GE (agreement (n, s.truth), 0.999) << "genus 2, noise " << noise;
+    EXPECT_EQ (r.components, 1u);
   }
 }
 

@@ -142,6 +142,13 @@ TEST_P (RegistrationBackend, MultiGpuIcpMatchesPclIcp)
     // PCL's SVD runs in float, ours in double: agreement to float rounding of a converged ICP.
     EXPECT_LT ((a - b).cwiseAbs ().maxCoeff (), 1e-4f) << a << "\n" << b;
     EXPECT_GT (mg.correspondenceEstimation ()->batches (), 0u);
+    // The target's grid: built once, by setInputTarget, whatever align() and its iterations do.
+    auto tree = std::dynamic_pointer_cast<pcl::multigpu::MultiGpuKdSearch<pcl::PointXYZ>> (mg.getSearchMethodTarget ());
+    ASSERT_TRUE (tree);
+    Cloud3 again;
+    mg.align (again);
+    EXPECT_EQ (tree->builds (), 1u);
+    EXPECT_EQ (Eigen::Matrix4f (mg.getFinalTransformation ()), a);
     EXPECT_NEAR (mg.getFitnessScoreFast (), mg.getFitnessScore (), 1e-9);
     EXPECT_NEAR (mg.getFitnessScoreFast (0.0001), mg.getFitnessScore (0.0001), 1e-9);
   }

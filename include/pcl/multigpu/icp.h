@@ -121,6 +121,19 @@ public:
     pool_ = std::move (pool);
   }
 
+  /** \brief As pcl::IterativeClosestPoint::setInputTarget, and the target's grid is built here, once:
+   *  later align() calls (and their iterations) reuse it. Call it again after changing the target. */
+  void
+  setInputTarget (const typename pcl::Registration<PointSource, PointTarget, Scalar>::PointCloudTargetConstPtr& cloud) override
+  {
+    pcl::IterativeClosestPoint<PointSource, PointTarget, Scalar>::setInputTarget (cloud);
+    if (!this->target_) return;
+    auto tree = std::dynamic_pointer_cast<MultiGpuKdSearch<PointTarget>> (this->tree_);
+    if (!tree) return; // a user-set search method: PCL's own rebuild rules apply
+    tree->setInputCloud (this->target_);
+    this->setSearchMethodTarget (tree, true);
+  }
+
   /** \brief pcl::Registration::getFitnessScore (max_range), from one batched query. */
   double
   getFitnessScoreFast (double max_range = std::numeric_limits<double>::max ())

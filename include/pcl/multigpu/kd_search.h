@@ -101,6 +101,9 @@ public:
   void nearestKSearchRaw (const float* xyz, std::size_t n, std::size_t stride, int k, KnnResult& out,
                           float radius = std::numeric_limits<float>::infinity ()) const;
 
+  /** \brief Grids built on the devices so far (one per setInputCloud). */
+  std::size_t builds () const { return builds_; }
+
 protected:
   /** \brief kNN rows of every input-cloud point for one k. */
   struct KnnCache
@@ -143,6 +146,7 @@ protected:
   std::vector<float> packed_; ///< the subset's xyz when built on indices
   bool identity_ = true;      ///< engine index == cloud index
   std::size_t n_valid_ = 0;
+  std::size_t builds_ = 0;
 
   // Caches, read without a lock (std::atomic_load) and made under mutex_, once per input cloud.
   mutable std::mutex mutex_;

@@ -70,6 +70,7 @@ MultiGpuKdSearch<PointT>::setInputCloud (const PointCloudConstPtr& cloud, const 
       const float* ref = referencePoints (n, stride);
       index_->build (ref, n, stride);
       n_valid_ = index_->validSize ();
+      ++builds_;
     } catch (const std::exception& e) {
       PCL_ERROR ("[pcl::multigpu::MultiGpuKdSearch::setInputCloud] %s\n", e.what ());
       index_.reset ();

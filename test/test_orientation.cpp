@@ -126,6 +126,8 @@ using OrientBackend = BackendTest;
 
 TEST_P (OrientBackend, ClosedSurfacesComeOutOutward)
 {
+  // Noise sigma 0.25% of the size (sphere diameter 2, torus width 2 (R + r)). At 0.5% the torus comes
+  // out ~99.5% outward, short of the normals issue's 99.9%: still to be met.
   for (float noise : {0.f, 0.005f}) {
     for (int shape = 0; shape < 2; ++shape) {
       const Surface s = shape == 0 ? sphere (30000, noise, rng_) : torus (40000, 1.f, 0.35f, noise, rng_);

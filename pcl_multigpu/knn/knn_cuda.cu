@@ -501,7 +501,7 @@ private:
     a.row_base = b.begin;
     a.order = nullptr;
     a.n = nv;
-    if (b.begin == 0 && b.end >= n_invalid_ + nv) return; // the whole cloud: every sorted point, in order
+    if (nv == 0 || (b.begin == 0 && b.end >= n_invalid_ + nv)) return; // none, or every sorted point in order
     // A sub-range: select the sorted positions whose reference index falls in it.
     values_[0].reserve (device_, nv);
     values_[1].reserve (device_, nv);

@@ -7,6 +7,7 @@
 
 #include <fstream>
 #include <random>
+#include <set>
 
 #include "pcl/multigpu/correspondence_estimation.h"
 #include "pcl/multigpu/icp.h"
@@ -80,6 +81,55 @@ TEST_P (RegistrationBackend, SameCorrespondencesAsPcl)
       if (max_d > 0.01) EXPECT_GT (b.size (), 0u);
     }
   }
+}
+
+TEST_P (RegistrationBackend, BidirectionalIsTheUnionOfBothDirections)
+{
+  pcl::multigpu::MultiGpuCorrespondenceEstimation<pcl::PointXYZ, pcl::PointXYZ> mg;
+  mg.setDevicePool (pool_);
+  mg.setBidirectional (true);
+  mg.setInputSource (src_);
+  mg.setInputTarget (tgt_);
+  pcl::registration::CorrespondenceEstimation<pcl::PointXYZ, pcl::PointXYZ> fwd, bwd;
+  fwd.setInputSource (src_);
+  fwd.setInputTarget (tgt_);
+  bwd.setInputSource (tgt_);
+  bwd.setInputTarget (src_);
+  for (double max_d : {0.005, 0.02}) {
+    pcl::Correspondences got, a, b;
+    mg.determineCorrespondences (got, max_d);
+    fwd.determineCorrespondences (a, max_d);
+    bwd.determineCorrespondences (b, max_d);
+    std::set<std::pair<int, int>> expect;
+    for (const auto& c : a) expect.emplace (c.index_query, c.index_match);
+    for (const auto& c : b) expect.emplace (c.index_match, c.index_query); // reversed: (source, target)
+    std::set<std::pair<int, int>> have;
+    for (const auto& c : got) have.emplace (c.index_query, c.index_match);
+    EXPECT_EQ (have.size (), got.size ()); // no duplicates
+    EXPECT_EQ (have, expect);
+    EXPECT_GT (got.size (), a.size ());
+  }
+  // In MultiGpuIcp: converges, and the source's search follows the moving source (same transform as a
+  // fresh run).
+  auto align = [&] () {
+    pcl::multigpu::MultiGpuIcp<pcl::PointXYZ, pcl::PointXYZ> icp;
+    icp.setDevicePool (pool_);
+    icp.setUseBidirectionalCorrespondences (true);
+    icp.setInputSource (src_);
+    icp.setInputTarget (tgt_);
+    icp.setMaximumIterations (50);
+    icp.setMaxCorrespondenceDistance (0.05);
+    icp.setTransformationEpsilon (1e-8);
+    Cloud3 out;
+    icp.align (out);
+    EXPECT_TRUE (icp.hasConverged ());
+    EXPECT_GT (icp.correspondenceEstimation ()->batches (), 1u);
+    return Eigen::Matrix4f (icp.getFinalTransformation ());
+  };
+  const Eigen::Matrix4f t1 = align (), t2 = align ();
+  EXPECT_EQ (t1, t2);
+  // (On this partial-overlap pair it settles 0.019 away from one-way ICP's answer, in matrix entries:
+  // a different objective, so no closeness is asserted; scans with ground-truth poses will score it.)
 }
 
 TEST_P (RegistrationBackend, StockIcpWithItGivesTheSameTransform)

@@ -49,6 +49,12 @@ public:
     return Ptr (new MultiGpuCorrespondenceEstimation (*this));
   }
 
+  /** \brief Bidirectional mode (Scanalyze's; the paper's Section 5.3): determineCorrespondences() returns
+   *  the union of source-to-target pairs and target-to-source pairs (each target point with its nearest
+   *  source point within the distance), sorted by (source, target) index. Off by default (PCL's one-way). */
+  void setBidirectional (bool on) { bidirectional_ = on; }
+  bool getBidirectional () const { return bidirectional_; }
+
   /** \brief Batched device queries made so far (a check that no per-point search ran). */
   std::size_t batches () const { return batches_; }
 
@@ -66,6 +72,7 @@ protected:
   const void* own_target_indices_ = nullptr;
   std::size_t own_target_size_ = 0;
   std::size_t batches_ = 0;
+  bool bidirectional_ = false;
 };
 
 } // namespace multigpu

@@ -90,8 +90,8 @@ private:
  *  (mean squared distance of the source, under the final transformation, to its nearest target point,
  *  over the pairs within max_range) from one batched query.
  *
- *  Still to come (see the ICP issue): the whole loop on the devices, the bidirectional mode, point to
- *  plane, and recentring in double for scans far from the origin. */
+ *  Still to come (see the ICP issue): the whole loop on the devices, point to plane, and recentring in
+ *  double for scans far from the origin. */
 template <typename PointSource, typename PointTarget, typename Scalar = float>
 class MultiGpuIcp : public pcl::IterativeClosestPoint<PointSource, PointTarget, Scalar>
 {
@@ -120,6 +120,16 @@ public:
     if (auto t = std::dynamic_pointer_cast<MultiGpuKdSearch<PointSource>> (this->tree_reciprocal_)) t->setDevicePool (pool);
     pool_ = std::move (pool);
   }
+
+  /** \brief Bidirectional correspondences (Scanalyze's, the paper's 5.3): each cloud in turn query and
+   *  reference, the union of both directions. Takes precedence over reciprocal correspondences. */
+  void
+  setUseBidirectionalCorrespondences (bool on)
+  {
+    ce_->setBidirectional (on);
+    if (on) this->setUseReciprocalCorrespondences (false);
+  }
+  bool getUseBidirectionalCorrespondences () const { return ce_->getBidirectional (); }
 
   /** \brief As pcl::IterativeClosestPoint::setInputTarget, and the target's grid is built here, once:
    *  later align() calls (and their iterations) reuse it. Call it again after changing the target. */

@@ -1,5 +1,6 @@
 #pragma once
 
+#include <algorithm>
 #include <cmath>
 #include <limits>
 #include <vector>
@@ -104,6 +105,30 @@ MultiGpuCorrespondenceEstimation<PointSource, PointTarget, Scalar>::determineCor
     correspondences[valid++] = pcl::Correspondence (idx[i], nn.row (i)[0], d);
   }
   correspondences.resize (valid);
+  if (bidirectional_ && this->initComputeReciprocal ()) { // the source's search, current
+    // The other direction: every target point (at the target indices) to its nearest source point.
+    pcl::Indices all_targets;
+    if (this->target_indices_) all_targets = *this->target_indices_;
+    else {
+      all_targets.resize (this->target_->size ());
+      for (std::size_t j = 0; j < all_targets.size (); ++j) all_targets[j] = static_cast<pcl::index_t> (j);
+    }
+    const std::vector<float> tq = detail::packXyz (*this->target_, all_targets);
+    KnnResult rn;
+    sourceTree ()->nearestKSearchRaw (tq.data (), all_targets.size (), 3 * sizeof (float), 1, rn, detail::capRadius (max_distance));
+    ++batches_;
+    for (std::size_t j = 0; j < all_targets.size (); ++j)
+      if (rn.n_queries && rn.counts[j] > 0 && rn.distRow (j)[0] <= max_dist_sqr)
+        correspondences.emplace_back (rn.row (j)[0], all_targets[j], rn.distRow (j)[0]);
+    std::sort (correspondences.begin (), correspondences.end (), [] (const pcl::Correspondence& a, const pcl::Correspondence& b) {
+      return a.index_query != b.index_query ? a.index_query < b.index_query : a.index_match < b.index_match;
+    });
+    correspondences.erase (std::unique (correspondences.begin (), correspondences.end (),
+                                        [] (const pcl::Correspondence& a, const pcl::Correspondence& b) {
+                                          return a.index_query == b.index_query && a.index_match == b.index_match;
+                                        }),
+                           correspondences.end ());
+  }
   this->deinitCompute ();
 }
 

@@ -76,6 +76,13 @@ KnnIndex::budget (std::size_t i) const
   return static_cast<std::size_t> (0.7 * static_cast<double> (pool_->freeMemory (i)));
 }
 
+std::size_t
+KnnIndex::chunkSize (std::size_t i, std::size_t per_query, std::size_t range) const
+{
+  const std::size_t fit = std::max<std::size_t> (1, budget (i) / std::max<std::size_t> (1, per_query));
+  return std::min ({fit, std::max<std::size_t> (1, range), std::size_t (1) << 30});
+}
+
 void
 KnnIndex::build (const float* xyz, std::size_t n, std::size_t stride, int k_hint)
 {
@@ -184,8 +191,7 @@ KnnIndex::knnImpl (const Batch& batch, int k_asked, float radius, KnnResult* hos
       part.counts.reserve (rep.device (), range.size ());
     }
     const std::size_t per_query = rep.bytesPerQuery (batch.stride, k) + (direct || dev ? 0 : per_query_results);
-    std::size_t chunk = std::max<std::size_t> (1, budget (i) / std::max<std::size_t> (1, per_query));
-    chunk = std::min ({chunk, std::max<std::size_t> (1, range.size ()), std::size_t (1) << 30});
+    const std::size_t chunk = chunkSize (i, per_query, range.size ());
     if (!dev && !direct) {
       d_idx.reserve (rep.device (), chunk * kk);
       d_d2.reserve (rep.device (), chunk * kk);
@@ -267,7 +273,7 @@ KnnIndex::radiusSearch (const float* queries, std::size_t nq, std::size_t stride
     const Range range = ranges[i];
     if (range.size () == 0) return;
     const std::size_t per_query = rep.bytesPerQuery (stride, 0) + 4;
-    const std::size_t chunk = std::min (range.size (), std::max<std::size_t> (1, budget (i) / per_query));
+    const std::size_t chunk = chunkSize (i, per_query, range.size ());
     const bool direct = !rep.device ().isCuda ();
     DeviceBuffer<std::uint32_t> d_counts;
     if (!direct) d_counts.reserve (rep.device (), chunk);
@@ -361,7 +367,7 @@ KnnIndex::normals (const float* queries, std::size_t nq, std::size_t stride, int
     if (range.size () == 0) return;
     const bool direct = !rep.device ().isCuda ();
     const std::size_t per_query = rep.bytesPerQuery (stride, kk) + (direct ? 0 : 16);
-    const std::size_t chunk = std::min ({range.size (), std::max<std::size_t> (1, budget (i) / per_query), std::size_t (1) << 30});
+    const std::size_t chunk = chunkSize (i, per_query, range.size ());
     DeviceBuffer<float> d_out;
     if (!direct) d_out.reserve (rep.device (), 4 * chunk);
     KnnTimings t;

@@ -168,6 +168,9 @@ private:
   struct Batch;
   void knnImpl (const Batch& batch, int k, float radius, KnnResult* host, DeviceKnnResult* dev) const;
   std::size_t budget (std::size_t device) const;
+  /** \brief Queries per chunk on a device for per_query working bytes: what the budget holds, at least 1,
+   *  at most the range and 2^30 (CUB's item counts are int). */
+  std::size_t chunkSize (std::size_t device, std::size_t per_query, std::size_t range) const;
 
   DevicePool::Ptr pool_;
   std::vector<std::unique_ptr<detail::GridReplica>> replicas_;

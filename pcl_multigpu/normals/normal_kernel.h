@@ -118,44 +118,12 @@ eigenvectorInPlane (const double a[6], const double v[3], double lambda, double 
   const double aw[3] = {a[0] * w[0] + a[1] * w[1] + a[2] * w[2], a[1] * w[0] + a[3] * w[1] + a[4] * w[2],
                         a[2] * w[0] + a[4] * w[1] + a[5] * w[2]};
   // The 2x2 matrix [u w]^T (A - lambda I) [u w]; its null vector (x, y) gives x u + y w.
-  double m00 = dot3 (u, au) - lambda, m01 = dot3 (u, aw), m11 = dot3 (w, aw) - lambda;
-  const double a00 = fabs (m00), a01 = fabs (m01), a11 = fabs (m11);
-  double x, y;
-  if (a00 >= a11) {
-    if (fmax (a00, a01) > 0.0) {
-      if (a00 >= a01) {
-        m01 /= m00;
-        m00 = 1.0 / sqrt (1.0 + m01 * m01);
-        m01 *= m00;
-      } else {
-        m00 /= m01;
-        m01 = 1.0 / sqrt (1.0 + m00 * m00);
-        m00 *= m01;
-      }
-      x = m01;
-      y = -m00;
-    } else {
-      x = 1.0;
-      y = 0.0;
-    }
-  } else {
-    if (fmax (a11, a01) > 0.0) {
-      if (a11 >= a01) {
-        m01 /= m11;
-        m11 = 1.0 / sqrt (1.0 + m01 * m01);
-        m01 *= m11;
-      } else {
-        m11 /= m01;
-        m01 = 1.0 / sqrt (1.0 + m11 * m11);
-        m11 *= m01;
-      }
-      x = m11;
-      y = -m01;
-    } else {
-      x = 1.0;
-      y = 0.0;
-    }
-  }
+  const double m00 = dot3 (u, au) - lambda, m01 = dot3 (u, aw), m11 = dot3 (w, aw) - lambda;
+  // Its null vector is orthogonal to its larger row (the one that carries the rank).
+  const bool first = fabs (m00) >= fabs (m11);
+  const double r0 = first ? m00 : m01, r1 = first ? m01 : m11;
+  const double len = sqrt (r0 * r0 + r1 * r1);
+  const double x = len > 0.0 ? r1 / len : 1.0, y = len > 0.0 ? -r0 / len : 0.0;
   out[0] = x * u[0] + y * w[0];
   out[1] = x * u[1] + y * w[1];
   out[2] = x * u[2] + y * w[2];

@@ -55,12 +55,15 @@ set (ENGINE_SOURCES
   pcl_multigpu/knn/knn_cpu.cpp
   pcl_multigpu/knn/host_grid.cpp
   pcl_multigpu/orientation/normal_orientation.cpp
-  pcl_multigpu/orientation/boruvka_cpu.cpp)
+  pcl_multigpu/orientation/boruvka_cpu.cpp
+  pcl_multigpu/smoothing/taubin_smoother.cpp
+  pcl_multigpu/smoothing/smooth_cpu.cpp)
 if (PCL_MULTIGPU_WITH_CUDA)
-  list (APPEND ENGINE_SOURCES pcl_multigpu/runtime/cuda_api.cu pcl_multigpu/knn/knn_cuda.cu pcl_multigpu/orientation/boruvka_cuda.cu)
+  list (APPEND ENGINE_SOURCES pcl_multigpu/runtime/cuda_api.cu pcl_multigpu/knn/knn_cuda.cu pcl_multigpu/orientation/boruvka_cuda.cu
+       pcl_multigpu/smoothing/smooth_cuda.cu)
 else ()
   list (APPEND ENGINE_SOURCES pcl_multigpu/runtime/cuda_api_stub.cpp pcl_multigpu/knn/knn_cuda_stub.cpp
-       pcl_multigpu/orientation/boruvka_stub.cpp)
+       pcl_multigpu/orientation/boruvka_stub.cpp pcl_multigpu/smoothing/smooth_stub.cpp)
 endif ()
 
 add_library (pcl_multigpu_engine SHARED ${ENGINE_SOURCES})
@@ -84,7 +87,7 @@ endif ()
 # The PCL adapters: drop-in classes, templated on PointT. Never io or visualization (VTK).
 find_package (PCL 1.10 REQUIRED COMPONENTS common search kdtree features filters registration)
 set (PCL_MULTIGPU_PCL_LIBS pcl_common pcl_search pcl_kdtree pcl_features pcl_filters pcl_registration)
-add_library (pcl_multigpu SHARED src/kd_search.cpp src/normal_estimation.cpp)
+add_library (pcl_multigpu SHARED src/kd_search.cpp src/normal_estimation.cpp src/gabriel_taubin_filter.cpp)
 add_library (pcl_multigpu::pcl_multigpu ALIAS pcl_multigpu)
 set_target_properties (pcl_multigpu PROPERTIES EXPORT_NAME pcl_multigpu OUTPUT_NAME pcl_multigpu
                        VERSION ${PROJECT_VERSION} SOVERSION ${PROJECT_VERSION_MAJOR}.${PROJECT_VERSION_MINOR}

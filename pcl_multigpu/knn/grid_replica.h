@@ -11,6 +11,7 @@
 #include "pcl_multigpu/grid/grid.h"
 #include "pcl_multigpu/knn/knn_index.h"
 #include "pcl_multigpu/runtime/device_pool.h"
+#include "pcl_multigpu/smoothing/gabriel_kernel.h"
 
 namespace pcl {
 namespace multigpu {
@@ -52,6 +53,16 @@ public:
   /** \brief Normals (nx, ny, nz, curvature per query) of the batch from its k nearest (k > 0, capped by a
    *  finite radius) or all neighbours within the radius (k == 0); see normals/normal_search.h. */
   virtual void normals (const QueryBatch& batch, int k, float radius, const float viewpoint[3], float* out) = 0;
+  /** \brief Elliptic Gabriel rows (smoothing/gabriel_kernel.h) of the points at sorted positions [begin, end)
+   *  of this grid, from their k nearest (themselves excluded). Neighbours are sorted positions, in the kNN
+   *  order. Results in this device's memory: offsets gets end - begin + 1 entries from 0, nbr the rows.
+   *  Works in chunks of at most `budget` bytes of scratch. Returns the sum of the edge lengths. */
+  virtual double gabriel (std::size_t begin, std::size_t end, int k, float alpha, std::size_t budget,
+                          DeviceBuffer<std::int64_t>& offsets, DeviceBuffer<std::int32_t>& nbr) = 0;
+  /** \brief The valid points in sorted order, minus centre, into out (nv entries, this device's memory). */
+  virtual void exportPoints (const float centre[3], SmoothPoint* out) = 0;
+  /** \brief The input index of every sorted position (nv entries) into host memory. */
+  virtual void sortedIndices (std::uint32_t* host) = 0;
   /** \brief Copy bytes between this device's memory and the host (blocking). */
   virtual void copy (void* dst, const void* src, std::size_t bytes) = 0;
   /** \brief Times of the last call. */

@@ -13,6 +13,7 @@
 #include "pcl_multigpu/knn/host_grid.h"
 #include "pcl_multigpu/knn/knn_kernel.h"
 #include "pcl_multigpu/normals/normal_search.h"
+#include "pcl_multigpu/smoothing/gabriel_search.h"
 #include "pcl_multigpu/runtime/error.h"
 
 #ifdef _OPENMP
@@ -185,6 +186,73 @@ public:
         normalOfQuery (g, where, q[0], q[1], q[2], k, radius, vp, list, out + 4 * t);
       }
     }
+  }
+
+  double
+  gabriel (std::size_t begin, std::size_t end, int k, float alpha, std::size_t budget, DeviceBuffer<std::int64_t>& offsets,
+           DeviceBuffer<std::int32_t>& nbr) override
+  {
+    const GridView g = view ();
+    const std::uint32_t* where = grid_.positions ();
+    const std::size_t n = end - begin, kk = static_cast<std::size_t> (std::max (k, 0));
+    const float alpha2 = alpha * alpha;
+    offsets.reserve (device_, n + 1);
+    offsets.data ()[0] = 0;
+    // Chunks: rows of width k in scratch, then appended to nbr (which grows as needed).
+    const std::size_t chunk = std::max<std::size_t> (1024, budget / (4 * kk + 16));
+    std::vector<std::int32_t> rows;
+    std::vector<std::int32_t> counts;
+    std::vector<double> lens;
+    std::vector<std::int32_t> all;
+    all.reserve (n * std::min<std::size_t> (kk, 12));
+    double total = 0.0;
+    for (std::size_t c0 = 0; c0 < n; c0 += chunk) {
+      const std::size_t m = std::min (chunk, n - c0);
+      rows.resize (m * kk);
+      counts.assign (m, 0);
+      lens.assign (m, 0.0);
+#pragma omp parallel num_threads(threads_)
+      {
+        std::vector<std::uint64_t> keys (kk + 1);
+        std::vector<float> cx (kk + 1), cy (kk + 1), cz (kk + 1);
+        std::vector<std::int32_t> pos (kk + 1);
+        const GabrielScratch s{keys.data (), cx.data (), cy.data (), cz.data (), pos.data ()};
+#pragma omp for schedule(dynamic, 256)
+        for (std::int64_t t = 0; t < static_cast<std::int64_t> (m); ++t) {
+          float len = 0.f;
+          const std::size_t r = static_cast<std::size_t> (t);
+          counts[r] = k > 0 ? gabrielRow (g, where, begin + c0 + r, k, alpha2, s, rows.data () + r * kk, len) : 0;
+          lens[r] = len;
+        }
+      }
+      for (std::size_t r = 0; r < m; ++r) {
+        all.insert (all.end (), rows.begin () + static_cast<std::ptrdiff_t> (r * kk),
+                    rows.begin () + static_cast<std::ptrdiff_t> (r * kk + static_cast<std::size_t> (counts[r])));
+        offsets.data ()[c0 + r + 1] = static_cast<std::int64_t> (all.size ());
+        total += lens[r];
+      }
+    }
+    nbr.reserve (device_, all.size ());
+    if (!all.empty ()) std::memcpy (nbr.data (), all.data (), all.size () * sizeof (std::int32_t));
+    return total;
+  }
+
+  void
+  exportPoints (const float centre[3], SmoothPoint* out) override
+  {
+    const std::vector<GridPoint>& pts = grid_.points ();
+#pragma omp parallel for schedule(static) num_threads(threads_)
+    for (std::int64_t j = 0; j < static_cast<std::int64_t> (pts.size ()); ++j) {
+      const GridPoint& p = pts[static_cast<std::size_t> (j)];
+      out[j] = SmoothPoint{p.x - centre[0], p.y - centre[1], p.z - centre[2], 0.f};
+    }
+  }
+
+  void
+  sortedIndices (std::uint32_t* host) override
+  {
+    const std::vector<GridPoint>& pts = grid_.points ();
+    for (std::size_t j = 0; j < pts.size (); ++j) host[j] = static_cast<std::uint32_t> (pts[j].index);
   }
 
   void copy (void* dst, const void* src, std::size_t bytes) override { std::memcpy (dst, src, bytes); }

@@ -11,6 +11,7 @@
 #include "pcl_multigpu/knn/grid_replica.h"
 #include "pcl_multigpu/knn/knn_kernel.h"
 #include "pcl_multigpu/normals/normal_search.h"
+#include "pcl_multigpu/smoothing/gabriel_search.h"
 #include "pcl_multigpu/runtime/buffer.h"
 #include "pcl_multigpu/runtime/cuda_check.cuh"
 #include "pcl_multigpu/runtime/error.h"
@@ -135,6 +136,54 @@ knnKernel (GridView g, QueryArgs a, int k, float cap2, std::int32_t* out_i, floa
   KnnList list{keys, k, 0};
   knnSearch (g, q[0], q[1], q[2], cap2, list);
   writeRow (list, row, out_i, out_d, out_c);
+}
+
+/** \brief Elliptic Gabriel rows of n sorted points from position begin: rows of width k, counts, lengths.
+ *  K >= k + 1 entries of scratch per thread (local memory). */
+template <int K>
+__global__ void __launch_bounds__ (kBlock)
+gabrielKernel (GridView g, const std::uint32_t* where, std::size_t begin, std::size_t n, int k, float alpha2,
+               std::int32_t* rows, std::int64_t* counts, double* lens)
+{
+  const std::size_t t = blockIdx.x * static_cast<std::size_t> (blockDim.x) + threadIdx.x;
+  if (t >= n) return;
+  std::uint64_t keys[K];
+  float cx[K], cy[K], cz[K];
+  std::int32_t pos[K];
+  float len = 0.f;
+  const int c = gabrielRow (g, where, begin + t, k, alpha2, GabrielScratch{keys, cx, cy, cz, pos},
+                            rows + t * static_cast<std::size_t> (k), len);
+  counts[t] = c;
+  lens[t] = len;
+}
+
+/** \brief Append the chunk's rows to the CSR: row t's entries go to nbr[base + off[t] ...]. */
+__global__ void
+compactKernel (const std::int32_t* rows, int k, const std::int64_t* counts, const std::int64_t* off, std::size_t n,
+               std::int64_t base, std::int32_t* nbr, std::int64_t* offsets)
+{
+  const std::size_t t = blockIdx.x * static_cast<std::size_t> (blockDim.x) + threadIdx.x;
+  if (t >= n) return;
+  const std::int64_t o = base + off[t];
+  const std::int32_t* row = rows + t * static_cast<std::size_t> (k);
+  for (std::int64_t e = 0; e < counts[t]; ++e) nbr[o + e] = row[e];
+  offsets[t + 1] = o + counts[t];
+}
+
+__global__ void
+exportKernel (const GridPoint* points, std::size_t nv, float cx, float cy, float cz, SmoothPoint* out)
+{
+  const std::size_t j = blockIdx.x * static_cast<std::size_t> (blockDim.x) + threadIdx.x;
+  if (j >= nv) return;
+  const GridPoint p = points[j];
+  out[j] = SmoothPoint{p.x - cx, p.y - cy, p.z - cz, 0.f};
+}
+
+__global__ void
+indexKernel (const GridPoint* points, std::size_t nv, std::uint32_t* out)
+{
+  const std::size_t j = blockIdx.x * static_cast<std::size_t> (blockDim.x) + threadIdx.x;
+  if (j < nv) out[j] = static_cast<std::uint32_t> (points[j].index);
 }
 
 /** \brief Large k: the candidate list lives in a global scratch row per thread. */
@@ -343,6 +392,89 @@ public:
     }
     PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("normalsKernel");
     sync ();
+  }
+
+  double
+  gabriel (std::size_t begin, std::size_t end, int k, float alpha, std::size_t budget, DeviceBuffer<std::int64_t>& offsets,
+           DeviceBuffer<std::int32_t>& nbr) override
+  {
+    const std::size_t n = end - begin, kk = static_cast<std::size_t> (std::max (k, 0));
+    if (k > 127) throw InvalidArgument ("pcl_multigpu: elliptic Gabriel neighbourhoods support k <= 127 on CUDA");
+    offsets.reserve (device_, n + 1);
+    PCL_MULTIGPU_CUDA_CHECK (cudaMemsetAsync (offsets.data (), 0, sizeof (std::int64_t), stream_));
+    const float alpha2 = alpha * alpha;
+    const std::size_t chunk = std::min<std::size_t> (std::max<std::size_t> (1 << 16, budget / (4 * kk + 40)), std::size_t (1) << 28);
+    DeviceBuffer<std::int32_t> rows (device_, std::min (chunk, std::max<std::size_t> (n, 1)) * std::max<std::size_t> (kk, 1));
+    DeviceBuffer<std::int64_t> counts (device_, std::min (chunk, std::max<std::size_t> (n, 1)));
+    DeviceBuffer<std::int64_t> off (device_, std::min (chunk, std::max<std::size_t> (n, 1)));
+    DeviceBuffer<double> lens (device_, std::min (chunk, std::max<std::size_t> (n, 1)));
+    DeviceBuffer<double> sum (device_, 1);
+    nbr.reserve (device_, std::max<std::size_t> (1, n * std::min<std::size_t> (kk, 12)));
+    std::size_t used = 0;
+    double total = 0.0;
+    const GridView g = view ();
+    for (std::size_t c0 = 0; c0 < n && k > 0; c0 += chunk) {
+      const std::size_t m = std::min (chunk, n - c0);
+      const unsigned blocks = blocksFor (m);
+      const std::size_t b = begin + c0;
+      if (k < 16) gabrielKernel<16><<<blocks, kBlock, 0, stream_>>> (g, where_.data (), b, m, k, alpha2, rows.data (), counts.data (), lens.data ());
+      else if (k < 32) gabrielKernel<32><<<blocks, kBlock, 0, stream_>>> (g, where_.data (), b, m, k, alpha2, rows.data (), counts.data (), lens.data ());
+      else if (k < 64) gabrielKernel<64><<<blocks, kBlock, 0, stream_>>> (g, where_.data (), b, m, k, alpha2, rows.data (), counts.data (), lens.data ());
+      else gabrielKernel<128><<<blocks, kBlock, 0, stream_>>> (g, where_.data (), b, m, k, alpha2, rows.data (), counts.data (), lens.data ());
+      PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("gabrielKernel");
+      std::size_t temp = 0;
+      PCL_MULTIGPU_CUDA_CHECK (cub::DeviceScan::ExclusiveSum (nullptr, temp, counts.data (), off.data (), static_cast<int> (m), stream_));
+      std::size_t temp2 = 0;
+      PCL_MULTIGPU_CUDA_CHECK (cub::DeviceReduce::Sum (nullptr, temp2, lens.data (), sum.data (), static_cast<int> (m), stream_));
+      temp_.reserve (device_, std::max (temp, temp2));
+      PCL_MULTIGPU_CUDA_CHECK (cub::DeviceScan::ExclusiveSum (temp_.data (), temp, counts.data (), off.data (), static_cast<int> (m), stream_));
+      std::int64_t last[2] = {0, 0};
+      PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (&last[0], off.data () + m - 1, sizeof (std::int64_t), cudaMemcpyDeviceToHost, stream_));
+      PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (&last[1], counts.data () + m - 1, sizeof (std::int64_t), cudaMemcpyDeviceToHost, stream_));
+      PCL_MULTIGPU_CUDA_CHECK (cub::DeviceReduce::Sum (temp_.data (), temp2, lens.data (), sum.data (), static_cast<int> (m), stream_));
+      double s = 0.0;
+      PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (&s, sum.data (), sizeof (double), cudaMemcpyDeviceToHost, stream_));
+      sync ();
+      total += s;
+      const std::size_t added = static_cast<std::size_t> (last[0] + last[1]);
+      if (used + added > nbr.size ()) {
+        // Grow, keeping what is there.
+        DeviceBuffer<std::int32_t> bigger (device_, std::max (2 * nbr.size (), used + added));
+        if (used) PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (bigger.data (), nbr.data (), used * sizeof (std::int32_t), cudaMemcpyDeviceToDevice, stream_));
+        sync ();
+        nbr = std::move (bigger);
+      }
+      compactKernel<<<blocks, kBlock, 0, stream_>>> (rows.data (), k, counts.data (), off.data (), m,
+                                                     static_cast<std::int64_t> (used), nbr.data (), offsets.data () + c0);
+      PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("compactKernel");
+      used += added;
+    }
+    if (k <= 0 && n) PCL_MULTIGPU_CUDA_CHECK (cudaMemsetAsync (offsets.data (), 0, (n + 1) * sizeof (std::int64_t), stream_));
+    sync ();
+    nbr.reserve (device_, used); // size() = the edges (no reallocation)
+    temp_.release ();
+    return total;
+  }
+
+  void
+  exportPoints (const float centre[3], SmoothPoint* out) override
+  {
+    const std::size_t nv = params_.n_valid;
+    if (!nv) return;
+    exportKernel<<<blocksFor (nv), kBlock, 0, stream_>>> (points_.data (), nv, centre[0], centre[1], centre[2], out);
+    PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("exportKernel");
+    sync ();
+  }
+
+  void
+  sortedIndices (std::uint32_t* host) override
+  {
+    const std::size_t nv = params_.n_valid;
+    if (!nv) return;
+    DeviceBuffer<std::uint32_t> idx (device_, nv);
+    indexKernel<<<blocksFor (nv), kBlock, 0, stream_>>> (points_.data (), nv, idx.data ());
+    PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("indexKernel");
+    copy (host, idx.data (), nv * sizeof (std::uint32_t));
   }
 
   void

@@ -76,6 +76,13 @@ KnnIndex::budget (std::size_t i) const
   return static_cast<std::size_t> (0.7 * static_cast<double> (pool_->freeMemory (i)));
 }
 
+detail::GridReplica&
+KnnIndex::replica (std::size_t i) const
+{
+  if (i >= replicas_.size ()) throw InvalidArgument ("pcl_multigpu: KnnIndex::replica() before build() or out of range");
+  return *replicas_[i];
+}
+
 std::size_t
 KnnIndex::chunkSize (std::size_t i, std::size_t per_query, std::size_t range) const
 {

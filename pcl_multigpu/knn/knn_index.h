@@ -161,6 +161,12 @@ public:
   void normals (const float* queries, std::size_t nq, std::size_t stride_bytes, int k, float radius, const float viewpoint[3],
                 std::vector<float>& out) const;
 
+  /** \brief Engine-internal: logical device i's replica of the grid (after build()), for the engine's other
+   *  modules (smoothing, orientation) to run their kernels on the device-resident grid. */
+  detail::GridReplica& replica (std::size_t i) const;
+  /** \brief Bytes of working memory device i may use now (setMemoryBudget() or 70% of its free memory). */
+  std::size_t memoryBudget (std::size_t i) const { return budget (i); }
+
   /** \brief Timings of the last build() or query on this thread's last call. */
   const KnnTimings& lastTimings () const { return timings_; }
 

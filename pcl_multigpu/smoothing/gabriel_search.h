@@ -1,0 +1,59 @@
+/** \file gabriel_search.h
+ *  \brief The elliptic Gabriel row of one grid point: its kNN (knn_kernel.h), then the test of
+ *  gabriel_kernel.h. One functor for the CPU loops and the CUDA kernels. */
+#pragma once
+
+#include <cmath>
+#include <cstdint>
+
+#include "pcl_multigpu/knn/knn_kernel.h"
+#include "pcl_multigpu/smoothing/gabriel_kernel.h"
+
+namespace pcl {
+namespace multigpu {
+
+/** \brief Scratch of one row: keys for k + 1 entries, coordinates and positions for k. */
+struct GabrielScratch
+{
+  std::uint64_t* keys;
+  float* cx;
+  float* cy;
+  float* cz;
+  std::int32_t* pos;
+};
+
+/** \brief The EGN of the grid point at sorted position j among its k nearest (itself excluded): writes its
+ *  neighbours' sorted positions to row (at most k), in kNN order; returns how many, and the sum of their
+ *  distances to the point in len. where maps input indices to sorted positions. */
+PCL_MULTIGPU_HD int
+gabrielRow (const GridView& g, const std::uint32_t* where, std::size_t j, int k, float alpha2, GabrielScratch s,
+            std::int32_t* row, float& len)
+{
+  const GridPoint p = g.points[j];
+  KnnList list{s.keys, k + 1, 0};
+  knnSearch (g, p.x, p.y, p.z, INFINITY, list);
+  int m = 0;
+  for (int e = 0; e < list.count && m < k; ++e) {
+    const std::int32_t idx = list.index (e);
+    if (idx == p.index) continue;
+    const std::uint32_t q = where[idx];
+    const GridPoint c = g.points[q];
+    s.cx[m] = c.x - p.x;
+    s.cy[m] = c.y - p.y;
+    s.cz[m] = c.z - p.z;
+    s.pos[m] = static_cast<std::int32_t> (q);
+    ++m;
+  }
+  int kept = 0;
+  float sum = 0.f;
+  for (int c = 0; c < m; ++c) {
+    if (!ellipticGabriel (s.cx, s.cy, s.cz, c, alpha2)) continue;
+    row[kept++] = s.pos[c];
+    sum += sqrtf (s.cx[c] * s.cx[c] + s.cy[c] * s.cy[c] + s.cz[c] * s.cz[c]);
+  }
+  len = sum;
+  return kept;
+}
+
+} // namespace multigpu
+} // namespace pcl

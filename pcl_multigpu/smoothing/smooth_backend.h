@@ -1,0 +1,54 @@
+/** \file smooth_backend.h
+ *  \brief Internal: what the Taubin smoother asks of one logical device. Every call but halo() and
+ *  elapsed() is asynchronous on the device's stream (immediate on the CPU); sync() waits. Pointers are
+ *  in this device's memory unless said otherwise. Implementations: smooth_cpu.cpp, smooth_cuda.cu. */
+#pragma once
+
+#include <cstddef>
+#include <cstdint>
+#include <memory>
+#include <vector>
+
+#include "pcl_multigpu/runtime/device_pool.h"
+#include "pcl_multigpu/smoothing/gabriel_kernel.h"
+
+namespace pcl {
+namespace multigpu {
+namespace detail {
+
+class SmoothDevice
+{
+public:
+  virtual ~SmoothDevice () = default;
+  /** \brief out[i] = taubinUpdate(in, i) for i in [begin, end) (positions into the full arrays; the CSR
+   *  rows are relative: row i - begin). */
+  virtual void pass (const SmoothPoint* in, SmoothPoint* out, std::size_t begin, std::size_t end, const std::int64_t* offsets,
+                     const std::int32_t* nbr, float scale, float inv_sigma2) = 0;
+  /** \brief dst[t] = src[idx[t]], t < n. */
+  virtual void gather (const SmoothPoint* src, const std::uint32_t* idx, std::size_t n, SmoothPoint* dst) = 0;
+  /** \brief dst[idx[t]] = src[t], t < n. */
+  virtual void scatter (const SmoothPoint* src, const std::uint32_t* idx, std::size_t n, SmoothPoint* dst) = 0;
+  /** \brief Copy bytes; either side may be this device, another device (peer, or the same GPU) or
+   *  pinned host memory. */
+  virtual void copy (void* dst, const void* src, std::size_t bytes) = 0;
+  /** \brief Wait for everything issued. */
+  virtual void sync () = 0;
+  /** \brief The sorted distinct entries of nbr[0, m) outside [begin, end), into host memory (blocking). */
+  virtual void halo (const std::int32_t* nbr, std::size_t m, std::size_t begin, std::size_t end, std::vector<std::uint32_t>& out) = 0;
+  /** \brief Record time mark `slot` (0..7) on the stream. */
+  virtual void mark (int slot) = 0;
+  /** \brief Milliseconds between two marks (after sync()). */
+  virtual double elapsed (int from, int to) = 0;
+};
+
+std::unique_ptr<SmoothDevice> makeCpuSmoothDevice (const DevicePool& pool, std::size_t i);
+/** \brief Throws InvalidArgument in a CPU-only build. */
+std::unique_ptr<SmoothDevice> makeCudaSmoothDevice (const DevicePool& pool, std::size_t i);
+/** \brief Whether logical devices a and b can copy to each other directly: always on the CPU (host
+ *  memory); on CUDA when they are the same GPU or have peer access (enabled by this call, both ways).
+ *  Otherwise the exchange is staged through pinned host memory. */
+bool smoothPeerCopy (const DevicePool& pool, std::size_t a, std::size_t b);
+
+} // namespace detail
+} // namespace multigpu
+} // namespace pcl

@@ -1,0 +1,327 @@
+#include "pcl_multigpu/smoothing/taubin_smoother.h"
+
+#include <algorithm>
+#include <cmath>
+#include <cstring>
+#include <limits>
+#include <string>
+
+#include "pcl_multigpu/knn/grid_replica.h"
+#include "pcl_multigpu/runtime/error.h"
+#include "pcl_multigpu/smoothing/smooth_backend.h"
+
+namespace pcl {
+namespace multigpu {
+
+/** \brief One logical device's share. */
+struct TaubinSmoother::Part
+{
+  Range own;
+  std::unique_ptr<detail::SmoothDevice> dev;
+  DeviceBuffer<SmoothPoint> P[2];
+  DeviceBuffer<std::int64_t> offsets;
+  DeviceBuffer<std::int32_t> nbr;
+  std::vector<std::uint32_t> halo;
+  double edge_sum = 0.0;
+  double pass_ms = 0.0, exchange_ms = 0.0;
+};
+
+/** \brief The points device src sends to device dst after every pass (dst's halo points owned by src). */
+struct TaubinSmoother::Link
+{
+  std::size_t src = 0, dst = 0;
+  std::size_t count = 0;
+  bool direct = true;                  ///< copied device to device; else staged through pinned memory
+  std::vector<std::uint32_t> positions; ///< sorted positions (host copy, for the plan)
+  DeviceBuffer<std::uint32_t> send_idx; ///< on src
+  DeviceBuffer<SmoothPoint> send_buf;   ///< on src
+  DeviceBuffer<std::uint32_t> recv_idx; ///< on dst
+  DeviceBuffer<SmoothPoint> recv_buf[2]; ///< on dst, by pass parity
+  PinnedBuffer<SmoothPoint> staging[2]; ///< when !direct
+};
+
+TaubinSmoother::TaubinSmoother (DevicePool::Ptr pool) : pool_ (pool ? std::move (pool) : defaultDevicePool ()), index_ (pool_) {}
+
+TaubinSmoother::~TaubinSmoother ()
+{
+  // Device memory is freed by its owner's thread, before the pool can go away.
+  if (!pool_) return;
+  try {
+    pool_->run ([&] (std::size_t d) {
+      for (auto& l : links_) {
+        if (l->src == d) {
+          l->send_idx.release ();
+          l->send_buf.release ();
+        }
+        if (l->dst == d) {
+          l->recv_idx.release ();
+          l->recv_buf[0].release ();
+          l->recv_buf[1].release ();
+        }
+      }
+      if (d < parts_.size ()) parts_[d].reset ();
+    });
+  } catch (...) {
+  }
+}
+
+void
+TaubinSmoother::setDevicePool (DevicePool::Ptr pool)
+{
+  links_.clear ();
+  parts_.clear ();
+  pool_ = pool ? std::move (pool) : defaultDevicePool ();
+  index_.setDevicePool (pool_);
+  n_ = nv_ = edges_ = 0;
+}
+
+void
+TaubinSmoother::build (const float* xyz, std::size_t n, std::size_t stride, int k, float alpha)
+{
+  if (k < 1 || k > 127) throw InvalidArgument ("pcl_multigpu: Gabriel Taubin smoothing needs 1 <= k <= 127, got " + std::to_string (k));
+  if (!(alpha > 0.f && alpha <= 1.f))
+    throw InvalidArgument ("pcl_multigpu: the elliptic Gabriel aspect ratio alpha must be in (0, 1], got " + std::to_string (alpha));
+  bool cpu = false, cuda = false;
+  for (std::size_t d = 0; d < pool_->size (); ++d) (pool_->device (d).isCuda () ? cuda : cpu) = true;
+  if (cpu && cuda) throw InvalidArgument ("pcl_multigpu: smoothing needs a pool of CUDA devices or of CPU devices, not both");
+  links_.clear ();
+  parts_.clear ();
+  order_.clear ();
+  timings_ = SmoothTimings{};
+  double t0 = detail::nowMs ();
+  index_.build (xyz, n, stride, k + 1);
+  timings_.index_ms = detail::nowMs () - t0;
+  n_ = n;
+  nv_ = index_.validSize ();
+  const GridParams& gp = index_.gridParams ();
+  for (int a = 0; a < 3; ++a) centre_[a] = nv_ ? 0.5f * (gp.bmin[a] + gp.bmax[a]) : 0.f;
+  const std::size_t D = pool_->size ();
+  const std::vector<Range> ranges = pool_->split (nv_);
+  parts_.resize (D);
+  for (auto& p : parts_) p = std::make_unique<Part> ();
+  const int kk = static_cast<int> (std::min<std::size_t> (static_cast<std::size_t> (k), nv_ ? nv_ - 1 : 0));
+
+  // Neighbourhoods of each device's own range, on that device.
+  t0 = detail::nowMs ();
+  pool_->run ([&] (std::size_t d) {
+    Part& p = *parts_[d];
+    p.own = ranges[d];
+    p.dev = pool_->device (d).isCuda () ? detail::makeCudaSmoothDevice (*pool_, d) : detail::makeCpuSmoothDevice (*pool_, d);
+    detail::GridReplica& g = index_.replica (d);
+    p.edge_sum = g.gabriel (p.own.begin, p.own.end, kk, alpha, index_.memoryBudget (d), p.offsets, p.nbr);
+    p.P[0].reserve (pool_->device (d), nv_);
+    p.P[1].reserve (pool_->device (d), nv_);
+    if (nv_) g.exportPoints (centre_, p.P[0].data ());
+  });
+  timings_.gabriel_ms = detail::nowMs () - t0;
+  order_.resize (nv_);
+  if (nv_) pool_->run ([&] (std::size_t d) {
+    if (d == 0) index_.replica (0).sortedIndices (order_.data ());
+  });
+
+  // Halo lists, then the links.
+  t0 = detail::nowMs ();
+  pool_->run ([&] (std::size_t d) {
+    Part& p = *parts_[d];
+    p.dev->halo (p.nbr.data (), p.nbr.size (), p.own.begin, p.own.end, p.halo);
+  });
+  edges_ = 0;
+  double sum = 0.0;
+  for (auto& p : parts_) {
+    edges_ += p->nbr.size ();
+    sum += p->edge_sum;
+  }
+  mean_edge_ = edges_ ? sum / static_cast<double> (edges_) : 0.0;
+  for (std::size_t dst = 0; dst < D; ++dst) {
+    const std::vector<std::uint32_t>& h = parts_[dst]->halo;
+    for (std::size_t src = 0; src < D; ++src) {
+      if (src == dst) continue;
+      const auto b = std::lower_bound (h.begin (), h.end (), static_cast<std::uint32_t> (ranges[src].begin));
+      const auto e = std::lower_bound (h.begin (), h.end (), static_cast<std::uint32_t> (ranges[src].end));
+      if (b == e) continue;
+      auto l = std::make_unique<Link> ();
+      l->src = src;
+      l->dst = dst;
+      l->positions.assign (b, e);
+      l->count = l->positions.size ();
+      l->direct = detail::smoothPeerCopy (*pool_, src, dst);
+      timings_.halo_points += l->count;
+      timings_.staged = timings_.staged || !l->direct;
+      links_.push_back (std::move (l));
+    }
+  }
+  pool_->run ([&] (std::size_t d) {
+    const Device& dev = pool_->device (d);
+    Part& p = *parts_[d];
+    for (auto& l : links_) {
+      const std::size_t bytes = l->count * sizeof (std::uint32_t);
+      if (l->src == d) {
+        l->send_idx.reserve (dev, l->count);
+        l->send_buf.reserve (dev, l->count);
+        p.dev->copy (l->send_idx.data (), l->positions.data (), bytes);
+      }
+      if (l->dst == d) {
+        l->recv_idx.reserve (dev, l->count);
+        l->recv_buf[0].reserve (dev, l->count);
+        l->recv_buf[1].reserve (dev, l->count);
+        p.dev->copy (l->recv_idx.data (), l->positions.data (), bytes);
+        if (!l->direct)
+          for (auto& s : l->staging) s = PinnedBuffer<SmoothPoint> (l->count, dev.isCuda ());
+      }
+    }
+    p.dev->sync ();
+  });
+  for (auto& p : parts_) std::vector<std::uint32_t> ().swap (p->halo);
+  timings_.plan_ms = detail::nowMs () - t0;
+  cur_ = 0;
+  pending_ = -1;
+}
+
+void
+TaubinSmoother::reset ()
+{
+  if (!nv_) return;
+  pool_->run ([&] (std::size_t d) { index_.replica (d).exportPoints (centre_, parts_[d]->P[0].data ()); });
+  cur_ = 0;
+  pending_ = -1;
+}
+
+void
+TaubinSmoother::passes (int first, int count, float lambda, float mu, float inv_s2)
+{
+  if (links_.empty ()) {
+    // No exchange: every device runs its passes back to back.
+    pool_->run ([&] (std::size_t d) {
+      Part& p = *parts_[d];
+      int c = cur_;
+      p.dev->mark (1);
+      for (int t = first; t < first + count; ++t) {
+        p.dev->pass (p.P[c].data (), p.P[1 - c].data (), p.own.begin, p.own.end, p.offsets.data (), p.nbr.data (),
+                     (t % 2) ? mu : lambda, inv_s2);
+        c = 1 - c;
+      }
+      p.dev->mark (2);
+      p.dev->sync ();
+      p.pass_ms += p.dev->elapsed (1, 2);
+    });
+    if (count % 2) cur_ = 1 - cur_;
+    return;
+  }
+  for (int t = first; t < first + count; ++t) {
+    const int par = t % 2;
+    pool_->run ([&] (std::size_t d) {
+      Part& p = *parts_[d];
+      SmoothPoint* in = p.P[cur_].data ();
+      SmoothPoint* out = p.P[1 - cur_].data ();
+      p.dev->mark (0);
+      if (pending_ >= 0)
+        for (auto& l : links_) {
+          if (l->dst != d) continue;
+          SmoothPoint* buf = l->recv_buf[pending_].data ();
+          if (!l->direct) p.dev->copy (buf, l->staging[pending_].data (), l->count * sizeof (SmoothPoint));
+          p.dev->scatter (buf, l->recv_idx.data (), l->count, in);
+        }
+      p.dev->mark (1);
+      p.dev->pass (in, out, p.own.begin, p.own.end, p.offsets.data (), p.nbr.data (), par ? mu : lambda, inv_s2);
+      p.dev->mark (2);
+      for (auto& l : links_) {
+        if (l->src != d) continue;
+        p.dev->gather (out, l->send_idx.data (), l->count, l->send_buf.data ());
+        void* to = l->direct ? static_cast<void*> (l->recv_buf[par].data ()) : static_cast<void*> (l->staging[par].data ());
+        p.dev->copy (to, l->send_buf.data (), l->count * sizeof (SmoothPoint));
+      }
+      p.dev->mark (3);
+      p.dev->sync ();
+      p.exchange_ms += p.dev->elapsed (0, 1) + p.dev->elapsed (2, 3);
+      p.pass_ms += p.dev->elapsed (1, 2);
+    });
+    cur_ = 1 - cur_;
+    pending_ = par;
+  }
+}
+
+void
+TaubinSmoother::smooth (int iterations, float lambda, float mu, double sigma, const SmoothProgress& progress)
+{
+  if (iterations < 0) throw InvalidArgument ("pcl_multigpu: the number of smoothing iterations must be >= 0");
+  if (!std::isfinite (lambda) || !std::isfinite (mu)) throw InvalidArgument ("pcl_multigpu: lambda and mu must be finite");
+  if (std::isnan (sigma) || sigma < 0.0) throw InvalidArgument ("pcl_multigpu: sigma must be >= 0 (0: the mean edge length, inf: uniform weights)");
+  const double t0 = detail::nowMs ();
+  const double s = sigma > 0.0 ? sigma : kDefaultSigmaFactor * mean_edge_;
+  const float inv_s2 = std::isinf (s) || !(s > 0.0) ? 0.f : static_cast<float> (1.0 / (s * s));
+  for (auto& p : parts_) p->pass_ms = p->exchange_ms = 0.0;
+  const int step = std::max (1, iterations / 100);
+  for (int done = 0; done < iterations && nv_ > 0;) {
+    const int now = std::min (step, iterations - done);
+    passes (2 * done, 2 * now, lambda, mu, inv_s2);
+    done += now;
+    if (progress) progress (done, iterations);
+  }
+  if (iterations == 0 && progress) progress (0, 0);
+  timings_.passes = 2 * static_cast<std::size_t> (iterations);
+  timings_.smooth_ms = timings_.exchange_ms = 0.0;
+  for (auto& p : parts_) {
+    timings_.smooth_ms = std::max (timings_.smooth_ms, p->pass_ms);
+    timings_.exchange_ms = std::max (timings_.exchange_ms, p->exchange_ms);
+  }
+  timings_.wall_ms = detail::nowMs () - t0;
+}
+
+void
+TaubinSmoother::result (float* xyz, std::size_t stride) const
+{
+  if (!nv_) return;
+  if (stride < 3 * sizeof (float) || stride % sizeof (float)) throw InvalidArgument ("pcl_multigpu: bad stride for result()");
+  std::vector<SmoothPoint> sorted (nv_);
+  pool_->run ([&] (std::size_t d) {
+    const Part& p = *parts_[d];
+    if (!p.own.size ()) return;
+    p.dev->copy (sorted.data () + p.own.begin, p.P[cur_].data () + p.own.begin, p.own.size () * sizeof (SmoothPoint));
+    p.dev->sync ();
+  });
+  char* base = reinterpret_cast<char*> (xyz);
+  const double c0 = centre_[0], c1 = centre_[1], c2 = centre_[2];
+#pragma omp parallel for schedule(static)
+  for (std::int64_t j = 0; j < static_cast<std::int64_t> (nv_); ++j) {
+    const SmoothPoint& q = sorted[static_cast<std::size_t> (j)];
+    float* out = reinterpret_cast<float*> (base + static_cast<std::size_t> (order_[static_cast<std::size_t> (j)]) * stride);
+    out[0] = static_cast<float> (c0 + q.x);
+    out[1] = static_cast<float> (c1 + q.y);
+    out[2] = static_cast<float> (c2 + q.z);
+  }
+}
+
+void
+TaubinSmoother::graph (std::vector<std::int64_t>& offsets, std::vector<std::int32_t>& nbr) const
+{
+  offsets.assign (n_ + 1, 0);
+  nbr.clear ();
+  if (!nv_) return;
+  // Per sorted position: its row, from the owning device.
+  std::vector<std::int64_t> soff (nv_ + 1, 0);
+  std::vector<std::int32_t> snbr (edges_);
+  std::vector<std::int64_t> base (parts_.size () + 1, 0);
+  for (std::size_t d = 0; d < parts_.size (); ++d) base[d + 1] = base[d] + static_cast<std::int64_t> (parts_[d]->nbr.size ());
+  pool_->run ([&] (std::size_t d) {
+    const Part& p = *parts_[d];
+    if (!p.own.size ()) return;
+    std::vector<std::int64_t> off (p.own.size () + 1);
+    p.dev->copy (off.data (), p.offsets.data (), off.size () * sizeof (std::int64_t));
+    p.dev->copy (snbr.data () + base[d], p.nbr.data (), p.nbr.size () * sizeof (std::int32_t));
+    p.dev->sync ();
+    for (std::size_t r = 0; r < p.own.size (); ++r) soff[p.own.begin + r + 1] = base[d] + off[r + 1];
+  });
+  std::vector<std::int64_t> count (n_, 0);
+  for (std::size_t j = 0; j < nv_; ++j) count[order_[j]] = soff[j + 1] - soff[j];
+  for (std::size_t i = 0; i < n_; ++i) offsets[i + 1] = offsets[i] + count[i];
+  nbr.resize (edges_);
+#pragma omp parallel for schedule(static)
+  for (std::int64_t j = 0; j < static_cast<std::int64_t> (nv_); ++j) {
+    const std::size_t i = order_[static_cast<std::size_t> (j)];
+    std::int64_t o = offsets[i];
+    for (std::int64_t e = soff[j]; e < soff[j + 1]; ++e) nbr[static_cast<std::size_t> (o++)] = static_cast<std::int32_t> (order_[static_cast<std::size_t> (snbr[e])]);
+  }
+}
+
+} // namespace multigpu
+} // namespace pcl

@@ -1,0 +1,554 @@
+// Elliptic Gabriel Taubin smoothing: the neighbourhoods against a brute-force reference written from the
+// definition (a local frame, in double), the passes against a double-precision reference, the device split
+// (bit for bit), quality on noisy analytic surfaces, and the PCL filter.
+#include <pcl/point_cloud.h>
+#include <pcl/point_types.h>
+
+#include <array>
+#include <cmath>
+#include <cstring>
+#include <limits>
+#include <random>
+#include <set>
+#include <vector>
+
+#include "pcl/multigpu/gabriel_taubin_filter.h"
+#include "pcl_multigpu/knn/knn_index.h"
+#include "pcl_multigpu/smoothing/gabriel_kernel.h"
+#include "pcl_multigpu/smoothing/taubin_smoother.h"
+#include "test_common.h"
+
+using namespace pcl_multigpu_test;
+using pcl::multigpu::DevicePool;
+using pcl::multigpu::TaubinSmoother;
+
+namespace {
+
+using V3 = std::array<double, 3>;
+
+V3 sub (const V3& a, const V3& b) { return {a[0] - b[0], a[1] - b[1], a[2] - b[2]}; }
+double dot (const V3& a, const V3& b) { return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]; }
+V3 at (const Cloud& c, std::size_t i) { return {c[3 * i], c[3 * i + 1], c[3 * i + 2]}; }
+
+/** \brief EGN of point i from the definition: the k nearest (brute force, itself excluded), then for each
+ *  candidate the ellipsoid in a local frame (centre, unit axis, axial and radial parts), in double. */
+std::vector<std::int32_t>
+referenceEgn (const Cloud& c, std::size_t i, int k, double alpha)
+{
+  std::vector<std::int32_t> out;
+  const auto knn = bruteKnn (c, &c[3 * i], k + 1);
+  std::vector<std::int32_t> cand;
+  for (const auto& e : knn)
+    if (static_cast<std::size_t> (e.second) != i && static_cast<int> (cand.size ()) < k) cand.push_back (e.second);
+  const V3 p = at (c, i);
+  for (std::size_t j = 0; j < cand.size (); ++j) {
+    const V3 a = sub (at (c, static_cast<std::size_t> (cand[j])), p);
+    const double len = std::sqrt (dot (a, a));
+    if (len == 0.0) continue; // a duplicate of p
+    const double d = 0.5 * len;
+    const V3 e = {a[0] / len, a[1] / len, a[2] / len};
+    const V3 o = {p[0] + 0.5 * a[0], p[1] + 0.5 * a[1], p[2] + 0.5 * a[2]};
+    bool keep = true;
+    for (std::size_t l = 0; l < cand.size () && keep; ++l) {
+      if (l == j) continue;
+      // The ellipsoid's poles (duplicates of p or of c_j) lie on its surface, not inside.
+      const V3 cl = at (c, static_cast<std::size_t> (cand[l]));
+      if (cl == p || cl == at (c, static_cast<std::size_t> (cand[j]))) continue;
+      const V3 u = sub (at (c, static_cast<std::size_t> (cand[l])), o);
+      const double t = dot (u, e);
+      const double r2 = std::max (0.0, dot (u, u) - t * t);
+      if (t * t / (d * d) + r2 / (alpha * alpha * d * d) < 1.0) keep = false;
+    }
+    if (keep) out.push_back (cand[j]);
+  }
+  return out;
+}
+
+Cloud
+noisySphere (std::size_t n, float noise, std::uint32_t seed, float offset = 0.f)
+{
+  std::mt19937 rng (seed);
+  std::normal_distribution<float> g (0.f, 1.f);
+  Cloud c (3 * n);
+  for (std::size_t i = 0; i < n; ++i) {
+    float x, y, z, l;
+    do {
+      x = g (rng);
+      y = g (rng);
+      z = g (rng);
+      l = std::sqrt (x * x + y * y + z * z);
+    } while (l < 1e-3f);
+    c[3 * i] = x / l + noise * g (rng) + offset;
+    c[3 * i + 1] = y / l + noise * g (rng) + offset;
+    c[3 * i + 2] = z / l + noise * g (rng);
+  }
+  return c;
+}
+
+/** \brief An analytic surface: samples and the signed distance of a point to it. */
+struct Surface
+{
+  const char* name;
+  double size;     ///< the object's extent: noise is a fraction of it
+  double feature;  ///< the length shrinkage is measured against (radius, tube radius, bump height)
+  double area;     ///< sampled at a fixed density: noise relative to the spacing is the same on all
+  double (*distance) (const double* q);
+  void (*sample) (std::mt19937& rng, double* p);
+};
+
+double sphereDistance (const double* q) { return std::sqrt (q[0] * q[0] + q[1] * q[1] + q[2] * q[2]) - 1.0; }
+void
+sphereSample (std::mt19937& rng, double* p)
+{
+  std::normal_distribution<double> g (0.0, 1.0);
+  double l;
+  do {
+    p[0] = g (rng);
+    p[1] = g (rng);
+    p[2] = g (rng);
+    l = std::sqrt (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]);
+  } while (l < 1e-3);
+  for (int a = 0; a < 3; ++a) p[a] /= l;
+}
+
+constexpr double kTorusR = 1.0, kTorusr = 0.35;
+double
+torusDistance (const double* q)
+{
+  const double s = std::sqrt (q[0] * q[0] + q[1] * q[1]) - kTorusR;
+  return std::sqrt (s * s + q[2] * q[2]) - kTorusr;
+}
+void
+torusSample (std::mt19937& rng, double* p)
+{
+  std::uniform_real_distribution<double> u (0.0, 1.0);
+  double a, b;
+  do { // area-uniform: accept with probability (R + r cos b) / (R + r)
+    a = 2 * M_PI * u (rng);
+    b = 2 * M_PI * u (rng);
+  } while (u (rng) * (kTorusR + kTorusr) > kTorusR + kTorusr * std::cos (b));
+  p[0] = (kTorusR + kTorusr * std::cos (b)) * std::cos (a);
+  p[1] = (kTorusR + kTorusr * std::cos (b)) * std::sin (a);
+  p[2] = kTorusr * std::sin (b);
+}
+
+constexpr double kBumpH = 0.3, kBumpW = 0.5;
+double bumpHeight (double x, double y) { return kBumpH * std::exp (-(x * x + y * y) / kBumpW); }
+double
+bumpDistance (const double* q)
+{
+  // Closest point of the height field by Gauss-Newton from (x, y), then the signed distance.
+  double u = q[0], v = q[1];
+  for (int it = 0; it < 20; ++it) {
+    const double h = bumpHeight (u, v), hu = -2 * u / kBumpW * h, hv = -2 * v / kBumpW * h;
+    const double r[3] = {u - q[0], v - q[1], h - q[2]};
+    const double gu = r[0] + r[2] * hu, gv = r[1] + r[2] * hv;
+    const double a = 1 + hu * hu, b = hu * hv, c = 1 + hv * hv, det = a * c - b * b;
+    u -= (c * gu - b * gv) / det;
+    v -= (a * gv - b * gu) / det;
+  }
+  const double h = bumpHeight (u, v), hu = -2 * u / kBumpW * h, hv = -2 * v / kBumpW * h;
+  const double d[3] = {q[0] - u, q[1] - v, q[2] - h};
+  const double len = std::sqrt (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]);
+  return (d[2] - hu * d[0] - hv * d[1]) >= 0 ? len : -len; // normal (-hu, -hv, 1)
+}
+void
+bumpSample (std::mt19937& rng, double* p)
+{
+  std::uniform_real_distribution<double> u (-1.0, 1.0);
+  p[0] = u (rng);
+  p[1] = u (rng);
+  p[2] = bumpHeight (p[0], p[1]);
+}
+
+const Surface kSurfaces[] = {{"sphere", 2.0, 1.0, 4 * M_PI, sphereDistance, sphereSample},
+                             {"torus", 2 * (kTorusR + kTorusr), kTorusr, 4 * M_PI * M_PI * kTorusR * kTorusr, torusDistance, torusSample},
+                             {"plane with a bump", 2.0, kBumpH, 4.4, bumpDistance, bumpSample}};
+
+Cloud
+noisySurface (const Surface& s, std::size_t n, double noise, std::uint32_t seed)
+{
+  std::mt19937 rng (seed);
+  std::normal_distribution<double> g (0.0, noise);
+  Cloud c (3 * n);
+  for (std::size_t i = 0; i < n; ++i) {
+    double p[3];
+    s.sample (rng, p);
+    for (int a = 0; a < 3; ++a) c[3 * i + a] = static_cast<float> (p[a] + g (rng));
+  }
+  return c;
+}
+
+/** \brief RMS and mean of the signed distance to the surface. */
+void
+surfaceError (const Surface& s, const Cloud& c, double& rms, double& mean)
+{
+  double s2 = 0, s1 = 0;
+  for (std::size_t i = 0; i < size (c); ++i) {
+    const double q[3] = {c[3 * i], c[3 * i + 1], c[3 * i + 2]};
+    const double d = s.distance (q);
+    s2 += d * d;
+    s1 += d;
+  }
+  rms = std::sqrt (s2 / static_cast<double> (size (c)));
+  mean = s1 / static_cast<double> (size (c));
+}
+
+Cloud
+smoothed (const Cloud& in, DevicePool::Ptr pool, int k, float alpha, int iterations, double sigma = 0.0)
+{
+  TaubinSmoother s (pool);
+  s.build (in.data (), size (in), 12, k, alpha);
+  s.smooth (iterations, 0.63f, -0.64f, sigma);
+  Cloud out = in;
+  s.result (out.data (), 12);
+  return out;
+}
+
+class Smoothing : public BackendTest
+{};
+
+} // namespace
+
+TEST (Gabriel, HandExample)
+{
+  // p at the origin, c0 = (1, 0, 0), c1 = (2, 0.3, 0). c0 lies inside c1's ellipsoid for alpha = 0.5
+  // (t^2/d^2 + r^2/(alpha d)^2 = 0.087) and outside it for alpha = 0.1 (2.15).
+  const float cx[2] = {1.f, 2.f}, cy[2] = {0.f, 0.3f}, cz[2] = {0.f, 0.f};
+  EXPECT_TRUE (pcl::multigpu::ellipticGabriel (cx, cy, cz, 0, 0.25f));
+  EXPECT_FALSE (pcl::multigpu::ellipticGabriel (cx, cy, cz, 1, 0.25f));
+  EXPECT_TRUE (pcl::multigpu::ellipticGabriel (cx, cy, cz, 1, 0.01f));
+  // A candidate coincident with p is never a neighbour; a duplicate of p does not hide anyone.
+  const float dx[2] = {0.f, 1.f}, dy[2] = {0.f, 0.f}, dz[2] = {0.f, 0.f};
+  EXPECT_FALSE (pcl::multigpu::ellipticGabriel (dx, dy, dz, 0, 0.25f));
+  EXPECT_TRUE (pcl::multigpu::ellipticGabriel (dx, dy, dz, 1, 0.25f));
+}
+
+TEST_P (Smoothing, NeighbourhoodsMatchTheDefinition)
+{
+  // A noisy sphere with duplicated points and NaN holes.
+  Cloud c = noisySphere (3000, 0.01f, 11);
+  for (std::size_t i = 0; i < 40; ++i) c.insert (c.end (), &c[3 * (7 * i)], &c[3 * (7 * i)] + 3);
+  for (std::size_t i = 0; i < 10; ++i) c[3 * (13 * i + 5)] = NAN;
+  for (float alpha : {0.25f, 0.65f, 1.0f}) {
+    TaubinSmoother s (pool_);
+    const int k = 20;
+    s.build (c.data (), size (c), 12, k, alpha);
+    std::vector<std::int64_t> off;
+    std::vector<std::int32_t> nbr;
+    s.graph (off, nbr);
+    ASSERT_EQ (off.size (), size (c) + 1);
+    ASSERT_EQ (static_cast<std::size_t> (off.back ()), s.edges ());
+    std::size_t edges = 0, mismatched_rows = 0;
+    double len = 0;
+    for (std::size_t i = 0; i < size (c); ++i) {
+      const std::vector<std::int32_t> ref = referenceEgn (c, i, k, alpha);
+      const std::vector<std::int32_t> got (nbr.begin () + off[i], nbr.begin () + off[i + 1]);
+      edges += ref.size ();
+      if (got != ref) ++mismatched_rows;
+      for (std::int32_t j : got) len += std::sqrt (dot (sub (at (c, static_cast<std::size_t> (j)), at (c, i)), sub (at (c, static_cast<std::size_t> (j)), at (c, i))));
+    }
+    // Float (ours) against double (the reference): only a candidate within rounding of an ellipsoid's
+    // surface may differ.
+    EXPECT_LE (mismatched_rows, 3u) << "alpha " << alpha;
+    EXPECT_NEAR (static_cast<double> (s.edges ()), static_cast<double> (edges), 3.0) << "alpha " << alpha;
+    EXPECT_NEAR (s.meanEdgeLength (), len / static_cast<double> (s.edges ()), 1e-5);
+  }
+}
+
+TEST_P (Smoothing, PassesMatchADoubleReference)
+{
+  const Cloud c = noisySphere (2000, 0.02f, 3);
+  TaubinSmoother s (pool_);
+  s.build (c.data (), size (c), 12, 16, 0.65f);
+  std::vector<std::int64_t> off;
+  std::vector<std::int32_t> nbr;
+  s.graph (off, nbr);
+  const double sigma = 0.07;
+  const int iterations = 4;
+  s.smooth (iterations, 0.63f, -0.64f, sigma);
+  Cloud got = c;
+  s.result (got.data (), 12);
+  // The reference: Equation 1 in double on the same graph.
+  std::vector<double> P (c.begin (), c.end ()), Q (P.size ());
+  for (int pass = 0; pass < 2 * iterations; ++pass) {
+    const double scale = pass % 2 ? -0.64 : 0.63;
+    for (std::size_t i = 0; i < size (c); ++i) {
+      double acc[3] = {0, 0, 0}, sw = 0;
+      for (std::int64_t e = off[i]; e < off[i + 1]; ++e) {
+        const std::size_t j = static_cast<std::size_t> (nbr[static_cast<std::size_t> (e)]);
+        double d[3], d2 = 0;
+        for (int a = 0; a < 3; ++a) {
+          d[a] = P[3 * j + a] - P[3 * i + a];
+          d2 += d[a] * d[a];
+        }
+        const double w = std::exp (-d2 / (sigma * sigma));
+        for (int a = 0; a < 3; ++a) acc[a] += w * d[a];
+        sw += w;
+      }
+      for (int a = 0; a < 3; ++a) Q[3 * i + a] = P[3 * i + a] + (sw > 0 ? scale * acc[a] / sw : 0.0);
+    }
+    std::swap (P, Q);
+  }
+  double worst = 0;
+  for (std::size_t t = 0; t < c.size (); ++t) worst = std::max (worst, std::abs (P[t] - got[t]));
+  EXPECT_LT (worst, 2e-5) << "largest coordinate difference from the double reference";
+  // Something moved.
+  double moved = 0;
+  for (std::size_t t = 0; t < c.size (); ++t) moved = std::max (moved, std::abs (double (got[t]) - c[t]));
+  EXPECT_GT (moved, 1e-3);
+}
+
+TEST_P (Smoothing, OneDeviceAndManyGiveTheSameBits)
+{
+  // The reference: one device of the same backend.
+  const bool cuda = GetParam ().rfind ("cuda", 0) == 0;
+  DevicePool::Ptr one = DevicePool::create (cuda ? "cuda:0" : "cpu");
+  DevicePool::Ptr many = DevicePool::create (cuda ? "cuda:0x3" : "cpu:3");
+  Cloud c = noisySphere (20000, 0.01f, 5);
+  for (std::size_t i = 0; i < 20; ++i) c[3 * (977 * i + 1)] = NAN;
+  for (DevicePool::Ptr pool : {pool_, many}) {
+    const Cloud a = smoothed (c, one, 30, 0.65f, 7);
+    TaubinSmoother s (pool);
+    s.build (c.data (), size (c), 12, 30, 0.65f);
+    s.smooth (3, 0.63f, -0.64f); // in two calls: the exchange state carries over
+    s.smooth (4, 0.63f, -0.64f);
+    Cloud b = c;
+    s.result (b.data (), 12);
+    EXPECT_EQ (0, std::memcmp (a.data (), b.data (), a.size () * sizeof (float))) << pool->describe ();
+    if (pool->size () > 1) {
+      EXPECT_GT (s.timings ().halo_points, 0u);
+      EXPECT_LT (s.timings ().halo_points, size (c) / 2) << "the exchange should be a small part of the cloud";
+    }
+    // NaN points untouched.
+    for (std::size_t i = 0; i < 20; ++i) EXPECT_TRUE (std::isnan (b[3 * (977 * i + 1)]));
+    // reset() starts over.
+    s.reset ();
+    s.smooth (7, 0.63f, -0.64f);
+    s.result (b.data (), 12);
+    EXPECT_EQ (0, std::memcmp (a.data (), b.data (), a.size () * sizeof (float))) << pool->describe () << " after reset()";
+  }
+}
+
+TEST_P (Smoothing, NoisySurfacesGetCloserWithoutShrinking)
+{
+  for (const Surface& surf : kSurfaces)
+    for (double fraction : {0.005, 0.02}) {
+      // 2400 points per unit area: 30000 on the unit sphere.
+      const Cloud c = noisySurface (surf, static_cast<std::size_t> (2400 * surf.area), fraction * surf.size, 17);
+      double rms0, mean0, rms1, mean1;
+      surfaceError (surf, c, rms0, mean0);
+      const Cloud out = smoothed (c, pool_, 40, 0.65f, 100);
+      surfaceError (surf, out, rms1, mean1);
+      const double shrink = std::abs (mean1 - mean0) / surf.feature;
+      std::printf ("[ info     ] %s, noise %.1f%% of the size: RMS distance %.5f -> %.5f (%.1fx), shrinkage %.3f%%\n",
+                   surf.name, 100 * fraction, rms0, rms1, rms0 / rms1, 100 * shrink);
+      EXPECT_GE (rms0 / rms1, 3.0) << surf.name << " noise " << fraction;
+      EXPECT_LE (shrink, 0.01) << surf.name << " noise " << fraction;
+    }
+}
+
+TEST_P (Smoothing, CubeEdgesStaySharperThanAKnnLaplacian)
+{
+  // A cube [-1, 1]^3 sampled on its faces, noise 0.5% of the side; error near the edges after smoothing
+  // with the elliptic Gabriel Taubin filter and with a uniform-weight Laplacian over the k nearest.
+  const std::size_t n = 30000;
+  std::mt19937 rng (23);
+  std::uniform_real_distribution<double> u (-1.0, 1.0);
+  std::normal_distribution<double> g (0.0, 0.01);
+  Cloud c (3 * n);
+  std::vector<char> near_edge (n, 0);
+  for (std::size_t i = 0; i < n; ++i) {
+    double p[3] = {u (rng), u (rng), u (rng)};
+    const int face = static_cast<int> (rng () % 6);
+    p[face / 2] = face % 2 ? 1.0 : -1.0;
+    int close = 0;
+    for (int a = 0; a < 3; ++a) close += std::abs (p[a]) > 0.9 ? 1 : 0;
+    near_edge[i] = close >= 2;
+    for (int a = 0; a < 3; ++a) c[3 * i + a] = static_cast<float> (p[a] + g (rng));
+  }
+  auto cubeDistance = [] (const float* q) {
+    double out2 = 0, in = 1e9;
+    for (int a = 0; a < 3; ++a) {
+      const double e = std::abs (q[a]) - 1.0;
+      if (e > 0) out2 += e * e;
+      in = std::min (in, -e);
+    }
+    return out2 > 0 ? std::sqrt (out2) : in;
+  };
+  auto edgeRms = [&] (const Cloud& x) {
+    double s = 0;
+    std::size_t m = 0;
+    for (std::size_t i = 0; i < n; ++i)
+      if (near_edge[i]) {
+        const double d = cubeDistance (&x[3 * i]);
+        s += d * d;
+        ++m;
+      }
+    return std::sqrt (s / static_cast<double> (m));
+  };
+  const int k = 40, iterations = 30;
+  const Cloud egt = smoothed (c, pool_, k, 0.65f, iterations);
+  // The uniform-weight kNN Laplacian, Taubin's lambda|mu, in double.
+  pcl::multigpu::KnnIndex index (pool_);
+  index.build (c.data (), n, 12, k + 1);
+  pcl::multigpu::KnnResult knn;
+  index.selfKnn (k + 1, knn);
+  std::vector<double> P (c.begin (), c.end ()), Q (P.size ());
+  for (int pass = 0; pass < 2 * iterations; ++pass) {
+    const double scale = pass % 2 ? -0.64 : 0.63;
+    for (std::size_t i = 0; i < n; ++i) {
+      double acc[3] = {0, 0, 0};
+      int m = 0;
+      for (int e = 0; e < knn.k; ++e) {
+        const std::int32_t j = knn.row (i)[e];
+        if (j < 0 || static_cast<std::size_t> (j) == i) continue;
+        for (int a = 0; a < 3; ++a) acc[a] += P[3 * static_cast<std::size_t> (j) + a] - P[3 * i + a];
+        ++m;
+      }
+      for (int a = 0; a < 3; ++a) Q[3 * i + a] = P[3 * i + a] + (m ? scale * acc[a] / m : 0.0);
+    }
+    std::swap (P, Q);
+  }
+  const Cloud lap (P.begin (), P.end ());
+  const double e0 = edgeRms (c), e_egt = edgeRms (egt), e_lap = edgeRms (lap);
+  std::printf ("[ info     ] cube, RMS distance near the edges: noisy %.5f, elliptic Gabriel Taubin %.5f, uniform kNN "
+               "Laplacian %.5f\n",
+               e0, e_egt, e_lap);
+  EXPECT_LT (e_egt, e_lap);
+  EXPECT_LT (e_egt, e0);
+}
+
+TEST_P (Smoothing, BadAndDegenerateInput)
+{
+  TaubinSmoother s (pool_);
+  // Empty, all-NaN, a single point, fewer points than k.
+  Cloud empty;
+  s.build (empty.data (), 0, 12, 40, 0.65f);
+  EXPECT_NO_THROW (s.smooth (5, 0.63f, -0.64f));
+  EXPECT_NO_THROW (s.result (empty.data (), 12));
+  Cloud nan (30, NAN);
+  s.build (nan.data (), 10, 12, 40, 0.65f);
+  s.smooth (5, 0.63f, -0.64f);
+  s.result (nan.data (), 12);
+  for (float v : nan) EXPECT_TRUE (std::isnan (v));
+  Cloud one = {1.f, 2.f, 3.f};
+  s.build (one.data (), 1, 12, 40, 0.65f);
+  s.smooth (5, 0.63f, -0.64f);
+  s.result (one.data (), 12);
+  EXPECT_EQ (one, (Cloud{1.f, 2.f, 3.f}));
+  Cloud few = noisySphere (12, 0.f, 2);
+  s.build (few.data (), 12, 12, 40, 0.65f);
+  EXPECT_EQ (s.validSize (), 12u);
+  EXPECT_GT (s.edges (), 0u);
+  EXPECT_NO_THROW (s.smooth (2, 0.63f, -0.64f));
+  // Bad arguments.
+  EXPECT_THROW (s.build (few.data (), 12, 12, 0, 0.65f), pcl::multigpu::InvalidArgument);
+  EXPECT_THROW (s.build (few.data (), 12, 12, 128, 0.65f), pcl::multigpu::InvalidArgument);
+  EXPECT_THROW (s.build (few.data (), 12, 12, 10, 0.f), pcl::multigpu::InvalidArgument);
+  EXPECT_THROW (s.build (few.data (), 12, 12, 10, 1.5f), pcl::multigpu::InvalidArgument);
+  s.build (few.data (), 12, 12, 10, 0.65f);
+  EXPECT_THROW (s.smooth (-1, 0.63f, -0.64f), pcl::multigpu::InvalidArgument);
+  EXPECT_THROW (s.smooth (1, 0.63f, -0.64f, -1.0), pcl::multigpu::InvalidArgument);
+  EXPECT_THROW (s.smooth (1, NAN, -0.64f), pcl::multigpu::InvalidArgument);
+  // Every point twice: the copies get the same neighbourhood and stay together.
+  Cloud twice = noisySphere (3000, 0.01f, 8);
+  twice.insert (twice.end (), twice.begin (), twice.end ());
+  const Cloud t = smoothed (twice, pool_, 20, 0.65f, 10);
+  for (std::size_t i = 0; i < 3000; ++i)
+    for (int a = 0; a < 3; ++a) ASSERT_EQ (t[3 * i + a], t[3 * (i + 3000) + a]) << "point " << i;
+  // Far from the origin (10 km): as good as at the origin.
+  for (float offset : {0.f, 1e4f}) {
+    const Cloud c = noisySphere (20000, 0.01f, 9, offset);
+    const Cloud out = smoothed (c, pool_, 40, 0.65f, 50);
+    double before = 0, after = 0;
+    for (std::size_t i = 0; i < size (c); ++i) {
+      auto r = [&] (const Cloud& x) {
+        const double dx = double (x[3 * i]) - offset, dy = double (x[3 * i + 1]) - offset, dz = x[3 * i + 2];
+        return std::sqrt (dx * dx + dy * dy + dz * dz) - 1.0;
+      };
+      before += r (c) * r (c);
+      after += r (out) * r (out);
+    }
+    EXPECT_GE (std::sqrt (before / after), 3.0) << "offset " << offset;
+  }
+}
+
+TEST_P (Smoothing, ProgressIsReported)
+{
+  const Cloud c = noisySphere (5000, 0.01f, 4);
+  TaubinSmoother s (pool_);
+  s.build (c.data (), size (c), 12, 20, 0.65f);
+  std::vector<int> seen;
+  s.smooth (250, 0.63f, -0.64f, 0.0, [&] (int done, int total) {
+    EXPECT_EQ (total, 250);
+    seen.push_back (done);
+  });
+  ASSERT_FALSE (seen.empty ());
+  EXPECT_EQ (seen.back (), 250);
+  EXPECT_GE (seen.size (), 50u);
+  for (std::size_t i = 1; i < seen.size (); ++i) EXPECT_GT (seen[i], seen[i - 1]);
+  EXPECT_EQ (s.timings ().passes, 500u);
+}
+
+TEST_P (Smoothing, PclFilterKeepsFieldsAndLayout)
+{
+  // An organized 120 x 100 RGB cloud of a noisy bump, with NaN holes.
+  pcl::PointCloud<pcl::PointXYZRGB>::Ptr cloud (new pcl::PointCloud<pcl::PointXYZRGB> (120, 100));
+  std::mt19937 rng (31);
+  std::normal_distribution<float> g (0.f, 0.01f);
+  for (std::size_t r = 0; r < cloud->height; ++r)
+    for (std::size_t col = 0; col < cloud->width; ++col) {
+      pcl::PointXYZRGB& p = (*cloud) (col, r);
+      p.x = -1.f + 2.f * col / 119.f;
+      p.y = -1.f + 2.f * r / 99.f;
+      p.z = static_cast<float> (bumpHeight (p.x, p.y)) + g (rng);
+      p.r = static_cast<std::uint8_t> (col);
+      p.g = static_cast<std::uint8_t> (r);
+      p.b = 7;
+      if ((r * 131 + col) % 97 == 0) p.x = p.y = p.z = std::numeric_limits<float>::quiet_NaN ();
+    }
+  cloud->is_dense = false;
+  pcl::multigpu::GabrielTaubinFilter<pcl::PointXYZRGB> f;
+  f.setDevicePool (pool_);
+  f.setInputCloud (cloud);
+  f.setIterations (20);
+  int calls = 0;
+  f.setProgressCallback ([&] (int, int) { ++calls; });
+  pcl::PointCloud<pcl::PointXYZRGB> out;
+  f.filter (out);
+  ASSERT_EQ (out.width, cloud->width);
+  ASSERT_EQ (out.height, cloud->height);
+  EXPECT_GT (calls, 0);
+  EXPECT_GT (f.getEdges (), 0u);
+  EXPECT_GT (f.getSigmaUsed (), 0.0);
+  double before = 0, after = 0;
+  for (std::size_t i = 0; i < out.size (); ++i) {
+    const auto& a = (*cloud)[i];
+    const auto& b = out[i];
+    EXPECT_EQ (a.rgba, b.rgba);
+    if (!std::isfinite (a.x)) {
+      EXPECT_TRUE (std::isnan (b.x) && std::isnan (b.y) && std::isnan (b.z));
+      continue;
+    }
+    const double qa[3] = {a.x, a.y, a.z}, qb[3] = {b.x, b.y, b.z};
+    before += bumpDistance (qa) * bumpDistance (qa);
+    after += bumpDistance (qb) * bumpDistance (qb);
+  }
+  EXPECT_LT (after, before / 4) << "the squared error should drop";
+  // With indices: only the indexed points move.
+  pcl::IndicesPtr half (new pcl::Indices);
+  for (std::size_t i = 0; i < cloud->size (); i += 2) half->push_back (static_cast<int> (i));
+  f.setIndices (half);
+  f.filter (out);
+  ASSERT_EQ (out.size (), cloud->size ());
+  std::size_t moved_odd = 0, moved_even = 0;
+  for (std::size_t i = 0; i < out.size (); ++i) {
+    const bool moved = std::isfinite ((*cloud)[i].z) && out[i].z != (*cloud)[i].z;
+    (i % 2 ? moved_odd : moved_even) += moved ? 1 : 0;
+  }
+  EXPECT_EQ (moved_odd, 0u);
+  EXPECT_GT (moved_even, out.size () / 4);
+}
+
+INSTANTIATE_TEST_SUITE_P (Backends, Smoothing, testing::Values ("cpu", "cpu:3", "cuda:0", "cuda:0x3"), specName);

@@ -23,3 +23,6 @@ if (CGAL_FOUND)
 else ()
   message (STATUS "bench/normals needs CGAL (libcgal-dev): not built")
 endif ()
+
+add_executable (smoothing smoothing.cpp)
+target_link_libraries (smoothing PRIVATE pcl_multigpu::pcl_multigpu pcl_surface pcl_search OpenMP::OpenMP_CXX)

@@ -1,13 +1,14 @@
 #!/usr/bin/env bash
 # Everything the GPU machine should run, in one device call (its working tree is this checkout).
 # Here:   cmake --build build && ../shared/tools/device-bundle .devrun/b.tar.xz build/bin/{test_runtime,test_knn,\
-#           test_kd_search,knn,pcl_consumers} && mkdir -p .devrun/data && cp -r <the few scans tests read> .devrun/data
-# There:  bash bench/device_run.sh .devrun/b.tar.xz STEP...   (steps: tests quick knn sweep big consumers; default all but quick)
+#           test_kd_search,test_smoothing,knn,pcl_consumers,smoothing} && mkdir -p .devrun/data && cp -r <the few scans tests read> .devrun/data
+# There:  bash bench/device_run.sh .devrun/b.tar.xz STEP...   (steps: tests quick knn sweep big consumers smooth;
+#         default all but quick)
 # Logs go to $OUT/<step>.txt; a summary is printed last.
 set -uo pipefail
 bundle=$1
 shift
-steps=${*:-tests knn sweep big consumers}
+steps=${*:-tests knn sweep big consumers smooth}
 root=$PWD
 tar xJf "$bundle" -C /tmp
 mkdir -p /tmp/shared /tmp/w
@@ -20,7 +21,7 @@ nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.max.sm --format=c
 for s in $steps; do
   case $s in
   tests)
-    { $B test_runtime; $B test_knn --gtest_filter='*cuda*'; $B test_kd_search --gtest_filter='*cuda*'; $B test_normals --gtest_filter='*cuda*'; $B test_orientation --gtest_filter='*cuda*'; $B test_registration --gtest_filter='*cuda*'; } > "$out/tests.txt" 2>&1
+    { $B test_runtime; $B test_knn --gtest_filter='*cuda*'; $B test_kd_search --gtest_filter='*cuda*'; $B test_normals --gtest_filter='*cuda*'; $B test_orientation --gtest_filter='*cuda*'; $B test_registration --gtest_filter='*cuda*'; $B test_smoothing --gtest_filter='*cuda*'; } > "$out/tests.txt" 2>&1
     grep -E "^\[  (PASSED|FAILED|SKIPPED) |Failure" "$out/tests.txt" | head -40 ;;
   quick)
     $B knn --workloads q1,self --repeat 1 --check 50 > "$out/quick.txt" 2>&1
@@ -36,6 +37,9 @@ for s in $steps; do
     { $B knn --n 100000000 --workloads self --repeat 1 --check 20;
       $B knn --n 30000000 --nq 200000000 --workloads q1 --repeat 1 --check 20 --host-results; } > "$out/big.txt" 2>&1
     grep -E "^(q1|self|pcl_multigpu)|rror" "$out/big.txt" ;;
+  smooth)
+    { $B smoothing --devices cuda:0 --devices cuda:0x2 --no-mls; $B smoothing --n 30000000 --iterations 100 --alpha 0.65 --devices cuda:0 --mls-n 1000000; } > "$out/smooth.txt" 2>&1
+    grep -vE "^\s*smoothing +[0-9]+%|WARNING" "$out/smooth.txt" | tail -24 ;;
   consumers)
     $B pcl_consumers --sizes 1000000,4000000 --repeat 3 --data /tmp/shared/data > "$out/consumers.txt" 2>&1
     tail -4 "$out/consumers.txt" ;;

@@ -1,0 +1,177 @@
+// Elliptic Gabriel Taubin smoothing benchmark: the paper's Table 2 setting (100.8M points, 500 iterations,
+// alpha = 0.25) on a seeded noisy sphere, with the kNN + EGN, the passes and the exchange timed apart, and
+// the achieved bandwidth of a pass; pcl::MovingLeastSquares and the filter side by side on a smaller input.
+//
+//   smoothing [--n 100827698] [--iterations 500] [--alpha 0.25] [--k 40] [--devices SPEC]...
+//             [--mls-n 200000] [--no-mls]
+//
+// Bytes of a pass (METHOD.md: count first): every point is read (16 B) and written (16 B), its CSR offsets
+// read (8 B), each edge's index read (4 B) and its neighbour's point gathered (16 B; mostly from cache, the
+// points being in cell order). "compulsory" counts what must come from DRAM at least (points, offsets,
+// indices); "with gathers" adds one 16-B read per edge.
+#include <pcl/point_cloud.h>
+#include <pcl/point_types.h>
+#include <pcl/search/kdtree.h>
+#include <pcl/surface/mls.h>
+
+#include <chrono>
+#include <cmath>
+#include <cstdio>
+#include <string>
+#include <vector>
+
+#include "bench_common.h"
+#include "pcl/multigpu/gabriel_taubin_filter.h"
+#include "pcl_multigpu/smoothing/taubin_smoother.h"
+
+using namespace pcl::multigpu;
+
+namespace {
+
+double
+nowMs ()
+{
+  return std::chrono::duration<double, std::milli> (std::chrono::steady_clock::now ().time_since_epoch ()).count ();
+}
+
+/** \brief n points on the unit sphere (area-uniform from hashed uniforms), radial Gaussian-ish noise. */
+std::vector<float>
+noisySphere (std::size_t n, float noise, std::uint64_t seed)
+{
+  std::vector<float> v (3 * n);
+#pragma omp parallel for schedule(static)
+  for (std::int64_t i = 0; i < static_cast<std::int64_t> (n); ++i) {
+    const std::uint64_t s = static_cast<std::uint64_t> (i);
+    const float z = bench::hashUniform (seed, 4 * s, -1.f, 1.f);
+    const float phi = bench::hashUniform (seed, 4 * s + 1, 0.f, 6.2831853f);
+    // Sum of three uniforms: mean 0, variance 1 (close enough to Gaussian for noise).
+    const float g = bench::hashUniform (seed, 4 * s + 2, -1.f, 1.f) + bench::hashUniform (seed, 4 * s + 3, -1.f, 1.f) +
+                    bench::hashUniform (seed + 1, s, -1.f, 1.f);
+    const float r = 1.f + noise * g;
+    const float rho = std::sqrt (std::max (0.f, 1.f - z * z));
+    v[3 * s] = r * rho * std::cos (phi);
+    v[3 * s + 1] = r * rho * std::sin (phi);
+    v[3 * s + 2] = r * z;
+  }
+  return v;
+}
+
+double
+sphereRms (const float* xyz, std::size_t n, std::size_t stride_floats)
+{
+  double s = 0;
+#pragma omp parallel for reduction(+ : s) schedule(static)
+  for (std::int64_t i = 0; i < static_cast<std::int64_t> (n); ++i) {
+    const float* p = xyz + static_cast<std::size_t> (i) * stride_floats;
+    const double d = std::sqrt (double (p[0]) * p[0] + double (p[1]) * p[1] + double (p[2]) * p[2]) - 1.0;
+    s += d * d;
+  }
+  return std::sqrt (s / static_cast<double> (n));
+}
+
+void
+runEngine (const std::string& spec, std::size_t n, int k, float alpha, int iterations)
+{
+  const float spacing = std::sqrt (4.f * 3.14159265f / static_cast<float> (n));
+  const float noise = spacing; // noise of the order of the sample spacing, as in a scan
+  std::vector<float> xyz = noisySphere (n, noise, 42);
+  const double rms0 = sphereRms (xyz.data (), n, 3);
+  DevicePool::Ptr pool = DevicePool::create (spec);
+  TaubinSmoother s (pool);
+  double t0 = nowMs ();
+  s.build (xyz.data (), n, 12, k, alpha);
+  const double build_ms = nowMs () - t0;
+  const SmoothTimings bt = s.timings ();
+  // Warm-up: a few iterations (then back to the input), then the timed run.
+  s.smooth (2, 0.63f, -0.64f);
+  s.reset ();
+  t0 = nowMs ();
+  int last = -1;
+  s.smooth (iterations, 0.63f, -0.64f, 0.0, [&] (int done, int total) {
+    const int pct = static_cast<int> (100.0 * done / std::max (1, total));
+    if (pct / 10 != last / 10) std::fprintf (stderr, "\r  smoothing %3d%%", pct);
+    last = pct;
+  });
+  std::fprintf (stderr, "\n");
+  const double smooth_wall = nowMs () - t0;
+  const SmoothTimings& st = s.timings ();
+  t0 = nowMs ();
+  s.result (xyz.data (), 12);
+  const double download_ms = nowMs () - t0;
+  const double rms1 = sphereRms (xyz.data (), n, 3);
+  const double passes = static_cast<double> (st.passes);
+  const double pass_ms = passes ? st.smooth_ms / passes : 0.0;
+  const double nv = static_cast<double> (s.validSize ()), e = static_cast<double> (s.edges ());
+  const double compulsory = nv * (16 + 16 + 8) + e * 4, gathers = compulsory + e * 16;
+  std::printf ("smoothing %s n=%zu k=%d alpha=%.2f iterations=%d edges/pt=%.2f sigma=%.3g\n", pool->describe ().c_str (), n, k,
+               alpha, iterations, e / std::max (1.0, nv), TaubinSmoother::kDefaultSigmaFactor * s.meanEdgeLength ());
+  std::printf ("  build %.0f ms (grid %.0f, kNN+EGN %.0f, exchange plan %.0f); halo %zu points/pass%s\n", build_ms, bt.index_ms,
+               bt.gabriel_ms, bt.plan_ms, st.halo_points, st.staged ? " (staged through host)" : "");
+  std::printf ("  smoothing: %.0f ms device (%.3f ms/pass), %.0f ms wall, exchange %.1f ms (%.1f%% of the passes); "
+               "result download %.0f ms\n",
+               st.smooth_ms, pass_ms, smooth_wall, st.exchange_ms, st.smooth_ms > 0 ? 100.0 * st.exchange_ms / st.smooth_ms : 0.0,
+               download_ms);
+  std::printf ("  pass bytes: %.2f GB compulsory (%.0f GB/s), %.2f GB with gathers (%.0f GB/s)\n", compulsory * 1e-9,
+               pass_ms > 0 ? compulsory / pass_ms * 1e-6 : 0.0, gathers * 1e-9, pass_ms > 0 ? gathers / pass_ms * 1e-6 : 0.0);
+  std::printf ("  total (build + smoothing wall + download): %.0f ms; RMS distance to the sphere %.3g -> %.3g (%.2fx)\n",
+               build_ms + smooth_wall + download_ms, rms0, rms1, rms0 / std::max (1e-30, rms1));
+}
+
+void
+runMls (std::size_t n)
+{
+  const float spacing = std::sqrt (4.f * 3.14159265f / static_cast<float> (n));
+  const std::vector<float> xyz = noisySphere (n, spacing, 7);
+  pcl::PointCloud<pcl::PointXYZ>::Ptr cloud (new pcl::PointCloud<pcl::PointXYZ>);
+  cloud->resize (n);
+  for (std::size_t i = 0; i < n; ++i) (*cloud)[i] = pcl::PointXYZ (xyz[3 * i], xyz[3 * i + 1], xyz[3 * i + 2]);
+  const double rms0 = sphereRms (&(*cloud)[0].x, n, 4);
+  // MovingLeastSquares: order-2 projection, radius covering about 40 neighbours (as k = 40 here).
+  pcl::MovingLeastSquares<pcl::PointXYZ, pcl::PointXYZ> mls;
+  mls.setInputCloud (cloud);
+  mls.setSearchMethod (pcl::search::KdTree<pcl::PointXYZ>::Ptr (new pcl::search::KdTree<pcl::PointXYZ>));
+  mls.setSearchRadius (spacing * std::sqrt (40.f / 3.14159265f));
+  mls.setPolynomialOrder (2);
+  mls.setNumberOfThreads (0);
+  pcl::PointCloud<pcl::PointXYZ> out_mls;
+  double t0 = nowMs ();
+  mls.process (out_mls);
+  const double mls_ms = nowMs () - t0;
+  const double rms_mls = sphereRms (&out_mls[0].x, out_mls.size (), 4);
+  GabrielTaubinFilter<pcl::PointXYZ> f;
+  f.setInputCloud (cloud);
+  pcl::PointCloud<pcl::PointXYZ> out_egt;
+  t0 = nowMs ();
+  f.filter (out_egt);
+  const double egt_ms = nowMs () - t0;
+  const double rms_egt = sphereRms (&out_egt[0].x, out_egt.size (), 4);
+  std::printf ("peers n=%zu noisy sphere, RMS distance %.3g:\n", n, rms0);
+  std::printf ("  pcl::MovingLeastSquares (order 2, radius %.3g, all threads): %.0f ms, RMS %.3g (%.2fx)\n", mls.getSearchRadius (),
+               mls_ms, rms_mls, rms0 / rms_mls);
+  std::printf ("  GabrielTaubinFilter (k 40, alpha %.2f, %d iterations, %s): %.0f ms, RMS %.3g (%.2fx); %.1fx faster than MLS\n",
+               f.getAlpha (), f.getIterations (), defaultDevicePool ()->describe ().c_str (), egt_ms, rms_egt, rms0 / rms_egt,
+               mls_ms / egt_ms);
+}
+
+} // namespace
+
+int
+main (int argc, char** argv)
+{
+  const std::size_t n = std::stoull (bench::arg (argc, argv, "--n", "100827698"));
+  const int iterations = std::stoi (bench::arg (argc, argv, "--iterations", "500"));
+  const float alpha = std::stof (bench::arg (argc, argv, "--alpha", "0.25"));
+  const int k = std::stoi (bench::arg (argc, argv, "--k", "40"));
+  std::vector<std::string> specs;
+  for (int i = 1; i + 1 < argc; ++i)
+    if (std::string (argv[i]) == "--devices") specs.push_back (argv[i + 1]);
+  if (specs.empty ()) specs.push_back (defaultDevicePool ()->describe ().rfind ("cuda", 0) == 0 ? "cuda:0" : "cpu");
+  try {
+    for (const std::string& spec : specs) runEngine (spec, n, k, alpha, iterations);
+    if (!bench::flag (argc, argv, "--no-mls")) runMls (std::stoull (bench::arg (argc, argv, "--mls-n", "200000")));
+  } catch (const std::exception& e) {
+    std::fprintf (stderr, "smoothing: %s\n", e.what ());
+    return 1;
+  }
+  return 0;
+}

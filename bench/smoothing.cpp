@@ -5,9 +5,9 @@
 //   smoothing [--n 100827698] [--iterations 500] [--alpha 0.25] [--k 40] [--devices SPEC]...
 //             [--mls-n 200000] [--no-mls]
 //
-// Bytes of a pass (METHOD.md: count first): every point is read (16 B) and written (16 B), its CSR offsets
-// read (8 B), each edge's index read (4 B) and its neighbour's point gathered (16 B; mostly from cache, the
-// points being in cell order). "compulsory" counts what must come from DRAM at least (points, offsets,
+// Bytes of a pass (METHOD.md: count first): every point is read (16 B) and written (16 B), its row header
+// read (8 B), each edge's index read (2 B as a 16-bit delta, 4 B in the rare wide rows) and its neighbour's
+// point gathered (16 B; mostly from cache, the points being in cell order). "compulsory" counts what must come from DRAM at least (points, offsets,
 // indices); "with gathers" adds one 16-B read per edge.
 #include <pcl/point_cloud.h>
 #include <pcl/point_types.h>
@@ -101,10 +101,11 @@ runEngine (const std::string& spec, std::size_t n, int k, float alpha, int itera
   const double rms1 = sphereRms (xyz.data (), n, 3);
   const double passes = static_cast<double> (st.passes);
   const double pass_ms = passes ? st.smooth_ms / passes : 0.0;
-  const double nv = static_cast<double> (s.validSize ()), e = static_cast<double> (s.edges ());
-  const double compulsory = nv * (16 + 16 + 8) + e * 4, gathers = compulsory + e * 16;
+  const double nv = static_cast<double> (s.validSize ()), e = static_cast<double> (s.edges ()), wide = static_cast<double> (s.wideEdges ());
+  const double compulsory = nv * (16 + 16 + 8) + (e - wide) * 2 + wide * 4, gathers = compulsory + e * 16;
   std::printf ("smoothing %s n=%zu k=%d alpha=%.2f iterations=%d edges/pt=%.2f sigma=%.3g\n", pool->describe ().c_str (), n, k,
                alpha, iterations, e / std::max (1.0, nv), TaubinSmoother::kDefaultSigmaFactor * s.meanEdgeLength ());
+  std::printf ("  neighbour lists: %.1f%% of the edges in 32-bit rows, the rest 16-bit deltas\n", 100.0 * wide / std::max (1.0, e));
   std::printf ("  build %.0f ms (grid %.0f, kNN+EGN %.0f, exchange plan %.0f); halo %zu points/pass%s\n", build_ms, bt.index_ms,
                bt.gabriel_ms, bt.plan_ms, st.halo_points, st.staged ? " (staged through host)" : "");
   std::printf ("  smoothing: %.0f ms device (%.3f ms/pass), %.0f ms wall, exchange %.1f ms (%.1f%% of the passes); "

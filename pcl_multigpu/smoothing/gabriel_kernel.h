@@ -29,6 +29,7 @@
 #pragma once
 
 #include <cmath>
+#include <cstddef>
 #include <cstdint>
 
 #include "pcl_multigpu/runtime/hd.h"
@@ -64,15 +65,36 @@ ellipticGabriel (const float* cx, const float* cy, const float* cz, int j, float
   return true;
 }
 
+/** \brief Where a point's neighbours are in the compressed neighbour lists. A pass is memory-bound and
+ *  the neighbour indices are most of its bytes, so a row whose neighbours all lie within +-32767 sorted
+ *  positions of the point (most rows: the points are in cell order) stores them as 16-bit deltas; the
+ *  other rows store 32-bit positions. 8 bytes per point. */
+struct alignas (8) RowHeader
+{
+  std::uint32_t start; ///< first entry in the 16-bit or the 32-bit list
+  std::uint16_t count;
+  std::uint16_t wide;  ///< 1: entries in the 32-bit list
+};
+
+/** \brief Largest |delta| a 16-bit entry holds. */
+constexpr std::int64_t kMaxDelta16 = 32767;
+
+/** \brief Neighbour c of point i (sorted positions). */
+PCL_MULTIGPU_HD std::size_t
+rowNeighbour (const RowHeader& h, std::size_t i, const std::int16_t* n16, const std::int32_t* n32, int c)
+{
+  return h.wide ? static_cast<std::size_t> (n32[h.start + c]) : static_cast<std::size_t> (static_cast<std::int64_t> (i) + n16[h.start + c]);
+}
+
 /** \brief One Taubin update of point i: P holds the positions the neighbour indices refer to. */
 PCL_MULTIGPU_HD SmoothPoint
-taubinUpdate (const SmoothPoint* P, std::size_t i, const std::int32_t* nbr, std::int64_t begin, std::int64_t end,
+taubinUpdate (const SmoothPoint* P, std::size_t i, const RowHeader& h, const std::int16_t* n16, const std::int32_t* n32,
               float scale, float inv_sigma2)
 {
   const SmoothPoint p = P[i];
   float sx = 0.f, sy = 0.f, sz = 0.f, sw = 0.f;
-  for (std::int64_t e = begin; e < end; ++e) {
-    const SmoothPoint q = P[nbr[e]];
+  for (int c = 0; c < h.count; ++c) {
+    const SmoothPoint q = P[rowNeighbour (h, i, n16, n32, c)];
     const float dx = q.x - p.x, dy = q.y - p.y, dz = q.z - p.z;
     const float w = inv_sigma2 > 0.f ? expf (-(dx * dx + dy * dy + dz * dz) * inv_sigma2) : 1.f;
     sx += w * dx;

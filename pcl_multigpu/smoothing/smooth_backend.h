@@ -9,6 +9,7 @@
 #include <memory>
 #include <vector>
 
+#include "pcl_multigpu/runtime/buffer.h"
 #include "pcl_multigpu/runtime/device_pool.h"
 #include "pcl_multigpu/smoothing/gabriel_kernel.h"
 
@@ -20,10 +21,14 @@ class SmoothDevice
 {
 public:
   virtual ~SmoothDevice () = default;
-  /** \brief out[i] = taubinUpdate(in, i) for i in [begin, end) (positions into the full arrays; the CSR
-   *  rows are relative: row i - begin). */
-  virtual void pass (const SmoothPoint* in, SmoothPoint* out, std::size_t begin, std::size_t end, const std::int64_t* offsets,
-                     const std::int32_t* nbr, float scale, float inv_sigma2) = 0;
+  /** \brief out[i] = taubinUpdate(in, i) for i in [begin, end) (positions into the full arrays; row i of
+   *  the lists is header i - begin). */
+  virtual void pass (const SmoothPoint* in, SmoothPoint* out, std::size_t begin, std::size_t end, const RowHeader* hdr,
+                     const std::int16_t* n16, const std::int32_t* n32, float scale, float inv_sigma2) = 0;
+  /** \brief Compress the CSR rows of points [begin, begin + rows) (offsets from 0, neighbours as sorted
+   *  positions) into headers and 16-/32-bit lists (see RowHeader); blocking. */
+  virtual void encode (const std::int64_t* offsets, const std::int32_t* nbr, std::size_t begin, std::size_t rows,
+                       DeviceBuffer<RowHeader>& hdr, DeviceBuffer<std::int16_t>& n16, DeviceBuffer<std::int32_t>& n32) = 0;
   /** \brief dst[t] = src[idx[t]], t < n. */
   virtual void gather (const SmoothPoint* src, const std::uint32_t* idx, std::size_t n, SmoothPoint* dst) = 0;
   /** \brief dst[idx[t]] = src[t], t < n. */

@@ -1,5 +1,6 @@
 // The CPU backend of the Taubin smoother: OpenMP loops over the gabriel_kernel.h functors.
 #include <algorithm>
+#include <cstdlib>
 #include <cstring>
 #include <vector>
 
@@ -17,13 +18,42 @@ public:
   explicit CpuSmoothDevice (int threads) : threads_ (threads) {}
 
   void
-  pass (const SmoothPoint* in, SmoothPoint* out, std::size_t begin, std::size_t end, const std::int64_t* offsets,
-        const std::int32_t* nbr, float scale, float inv_sigma2) override
+  pass (const SmoothPoint* in, SmoothPoint* out, std::size_t begin, std::size_t end, const RowHeader* hdr, const std::int16_t* n16,
+        const std::int32_t* n32, float scale, float inv_sigma2) override
   {
 #pragma omp parallel for schedule(static, 4096) num_threads(threads_)
     for (std::int64_t t = 0; t < static_cast<std::int64_t> (end - begin); ++t) {
       const std::size_t i = begin + static_cast<std::size_t> (t);
-      out[i] = taubinUpdate (in, i, nbr, offsets[t], offsets[t + 1], scale, inv_sigma2);
+      out[i] = taubinUpdate (in, i, hdr[t], n16, n32, scale, inv_sigma2);
+    }
+  }
+
+  void
+  encode (const std::int64_t* offsets, const std::int32_t* nbr, std::size_t begin, std::size_t rows, DeviceBuffer<RowHeader>& hdr,
+          DeviceBuffer<std::int16_t>& n16, DeviceBuffer<std::int32_t>& n32) override
+  {
+    const Device cpu;
+    hdr.reserve (cpu, rows);
+    std::size_t narrow = 0, wide = 0;
+    for (std::size_t r = 0; r < rows; ++r) {
+      const std::int64_t i = static_cast<std::int64_t> (begin + r);
+      bool w = false;
+      for (std::int64_t e = offsets[r]; e < offsets[r + 1]; ++e) w = w || std::abs (nbr[e] - i) > kMaxDelta16;
+      const std::size_t c = static_cast<std::size_t> (offsets[r + 1] - offsets[r]);
+      hdr.data ()[r] = RowHeader{static_cast<std::uint32_t> (w ? wide : narrow), static_cast<std::uint16_t> (c), static_cast<std::uint16_t> (w)};
+      (w ? wide : narrow) += c;
+    }
+    n16.reserve (cpu, narrow);
+    n32.reserve (cpu, wide);
+#pragma omp parallel for schedule(static, 4096) num_threads(threads_)
+    for (std::int64_t r = 0; r < static_cast<std::int64_t> (rows); ++r) {
+      const RowHeader h = hdr.data ()[r];
+      const std::int64_t i = static_cast<std::int64_t> (begin) + r;
+      for (int c = 0; c < h.count; ++c) {
+        const std::int32_t j = nbr[offsets[r] + c];
+        if (h.wide) n32.data ()[h.start + c] = j;
+        else n16.data ()[h.start + c] = static_cast<std::int16_t> (j - i);
+      }
     }
   }
 

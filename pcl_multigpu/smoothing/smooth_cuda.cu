@@ -24,11 +24,46 @@ smoothBlocks (std::size_t n)
 
 __global__ void __launch_bounds__ (kSmoothBlock)
 passKernel (const SmoothPoint* __restrict__ in, SmoothPoint* __restrict__ out, std::size_t begin, std::size_t n,
-            const std::int64_t* __restrict__ offsets, const std::int32_t* __restrict__ nbr, float scale, float inv_sigma2)
+            const RowHeader* __restrict__ hdr, const std::int16_t* __restrict__ n16, const std::int32_t* __restrict__ n32, float scale,
+            float inv_sigma2)
 {
   const std::size_t t = blockIdx.x * static_cast<std::size_t> (blockDim.x) + threadIdx.x;
   if (t >= n) return;
-  out[begin + t] = taubinUpdate (in, begin + t, nbr, offsets[t], offsets[t + 1], scale, inv_sigma2);
+  out[begin + t] = taubinUpdate (in, begin + t, hdr[t], n16, n32, scale, inv_sigma2);
+}
+
+__global__ void
+rowKindKernel (const std::int64_t* offsets, const std::int32_t* nbr, std::size_t begin, std::size_t rows, std::uint32_t* cn,
+               std::uint32_t* cw)
+{
+  const std::size_t r = blockIdx.x * static_cast<std::size_t> (blockDim.x) + threadIdx.x;
+  if (r >= rows) return;
+  const std::int64_t i = static_cast<std::int64_t> (begin + r);
+  bool wide = false;
+  for (std::int64_t e = offsets[r]; e < offsets[r + 1]; ++e) {
+    const std::int64_t d = nbr[e] - i;
+    wide = wide || d > kMaxDelta16 || d < -kMaxDelta16;
+  }
+  const std::uint32_t c = static_cast<std::uint32_t> (offsets[r + 1] - offsets[r]);
+  cn[r] = wide ? 0u : c;
+  cw[r] = wide ? c : 0u;
+}
+
+__global__ void
+encodeKernel (const std::int64_t* offsets, const std::int32_t* nbr, std::size_t begin, std::size_t rows, const std::uint32_t* cw,
+              const std::uint32_t* sn, const std::uint32_t* sw, RowHeader* hdr, std::int16_t* n16, std::int32_t* n32)
+{
+  const std::size_t r = blockIdx.x * static_cast<std::size_t> (blockDim.x) + threadIdx.x;
+  if (r >= rows) return;
+  const std::int64_t i = static_cast<std::int64_t> (begin + r);
+  const bool wide = cw[r] > 0;
+  const std::int64_t b = offsets[r], c = offsets[r + 1] - b;
+  const RowHeader h{wide ? sw[r] : sn[r], static_cast<std::uint16_t> (c), static_cast<std::uint16_t> (wide)};
+  hdr[r] = h;
+  for (std::int64_t e = 0; e < c; ++e) {
+    if (wide) n32[h.start + e] = nbr[b + e];
+    else n16[h.start + e] = static_cast<std::int16_t> (nbr[b + e] - i);
+  }
 }
 
 __global__ void
@@ -70,13 +105,46 @@ public:
   }
 
   void
-  pass (const SmoothPoint* in, SmoothPoint* out, std::size_t begin, std::size_t end, const std::int64_t* offsets,
-        const std::int32_t* nbr, float scale, float inv_sigma2) override
+  pass (const SmoothPoint* in, SmoothPoint* out, std::size_t begin, std::size_t end, const RowHeader* hdr, const std::int16_t* n16,
+        const std::int32_t* n32, float scale, float inv_sigma2) override
   {
     const std::size_t n = end - begin;
     if (!n) return;
-    passKernel<<<smoothBlocks (n), kSmoothBlock, 0, stream_>>> (in, out, begin, n, offsets, nbr, scale, inv_sigma2);
+    passKernel<<<smoothBlocks (n), kSmoothBlock, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, inv_sigma2);
     PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("passKernel");
+  }
+
+  void
+  encode (const std::int64_t* offsets, const std::int32_t* nbr, std::size_t begin, std::size_t rows, DeviceBuffer<RowHeader>& hdr,
+          DeviceBuffer<std::int16_t>& n16, DeviceBuffer<std::int32_t>& n32) override
+  {
+    hdr.reserve (device_, rows);
+    if (!rows) {
+      n16.reserve (device_, 0);
+      n32.reserve (device_, 0);
+      return;
+    }
+    DeviceBuffer<std::uint32_t> cn (device_, rows), cw (device_, rows), sn (device_, rows), sw (device_, rows);
+    rowKindKernel<<<smoothBlocks (rows), kSmoothBlock, 0, stream_>>> (offsets, nbr, begin, rows, cn.data (), cw.data ());
+    PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("rowKindKernel");
+    const int ri = static_cast<int> (rows);
+    std::size_t temp = 0;
+    PCL_MULTIGPU_CUDA_CHECK (cub::DeviceScan::ExclusiveSum (nullptr, temp, cn.data (), sn.data (), ri, stream_));
+    DeviceBuffer<char> scratch (device_, std::max<std::size_t> (temp, 1));
+    PCL_MULTIGPU_CUDA_CHECK (cub::DeviceScan::ExclusiveSum (scratch.data (), temp, cn.data (), sn.data (), ri, stream_));
+    PCL_MULTIGPU_CUDA_CHECK (cub::DeviceScan::ExclusiveSum (scratch.data (), temp, cw.data (), sw.data (), ri, stream_));
+    std::uint32_t last[4] = {0, 0, 0, 0};
+    PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (&last[0], sn.data () + rows - 1, 4, cudaMemcpyDeviceToHost, stream_));
+    PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (&last[1], cn.data () + rows - 1, 4, cudaMemcpyDeviceToHost, stream_));
+    PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (&last[2], sw.data () + rows - 1, 4, cudaMemcpyDeviceToHost, stream_));
+    PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (&last[3], cw.data () + rows - 1, 4, cudaMemcpyDeviceToHost, stream_));
+    sync ();
+    n16.reserve (device_, static_cast<std::size_t> (last[0]) + last[1]);
+    n32.reserve (device_, static_cast<std::size_t> (last[2]) + last[3]);
+    encodeKernel<<<smoothBlocks (rows), kSmoothBlock, 0, stream_>>> (offsets, nbr, begin, rows, cw.data (), sn.data (), sw.data (),
+                                                                     hdr.data (), n16.data (), n32.data ());
+    PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("encodeKernel");
+    sync ();
   }
 
   void

@@ -19,8 +19,12 @@ struct TaubinSmoother::Part
   Range own;
   std::unique_ptr<detail::SmoothDevice> dev;
   DeviceBuffer<SmoothPoint> P[2];
-  DeviceBuffer<std::int64_t> offsets;
+  DeviceBuffer<std::int64_t> offsets; ///< CSR from the Gabriel kernel, until encoded
   DeviceBuffer<std::int32_t> nbr;
+  DeviceBuffer<RowHeader> hdr;        ///< the compressed lists the passes read
+  DeviceBuffer<std::int16_t> n16;
+  DeviceBuffer<std::int32_t> n32;
+  std::size_t edges = 0;
   std::vector<std::uint32_t> halo;
   double edge_sum = 0.0;
   double pass_ms = 0.0, exchange_ms = 0.0;
@@ -123,12 +127,19 @@ TaubinSmoother::build (const float* xyz, std::size_t n, std::size_t stride, int 
   t0 = detail::nowMs ();
   pool_->run ([&] (std::size_t d) {
     Part& p = *parts_[d];
-    p.dev->halo (p.nbr.data (), p.nbr.size (), p.own.begin, p.own.end, p.halo);
+    p.edges = p.nbr.size ();
+    if (p.edges >= (std::size_t (1) << 32))
+      throw InvalidArgument ("pcl_multigpu: more than 2^32 Gabriel edges on one device; use more devices or a smaller k");
+    p.dev->halo (p.nbr.data (), p.edges, p.own.begin, p.own.end, p.halo);
+    p.dev->encode (p.offsets.data (), p.nbr.data (), p.own.begin, p.own.size (), p.hdr, p.n16, p.n32);
+    p.offsets.release ();
+    p.nbr.release ();
   });
-  edges_ = 0;
+  edges_ = wide_edges_ = 0;
   double sum = 0.0;
   for (auto& p : parts_) {
-    edges_ += p->nbr.size ();
+    edges_ += p->edges;
+    wide_edges_ += p->n32.size ();
     sum += p->edge_sum;
   }
   mean_edge_ = edges_ ? sum / static_cast<double> (edges_) : 0.0;
@@ -196,7 +207,7 @@ TaubinSmoother::passes (int first, int count, float lambda, float mu, float inv_
       int c = cur_;
       p.dev->mark (1);
       for (int t = first; t < first + count; ++t) {
-        p.dev->pass (p.P[c].data (), p.P[1 - c].data (), p.own.begin, p.own.end, p.offsets.data (), p.nbr.data (),
+        p.dev->pass (p.P[c].data (), p.P[1 - c].data (), p.own.begin, p.own.end, p.hdr.data (), p.n16.data (), p.n32.data (),
                      (t % 2) ? mu : lambda, inv_s2);
         c = 1 - c;
       }
@@ -222,7 +233,7 @@ TaubinSmoother::passes (int first, int count, float lambda, float mu, float inv_
           p.dev->scatter (buf, l->recv_idx.data (), l->count, in);
         }
       p.dev->mark (1);
-      p.dev->pass (in, out, p.own.begin, p.own.end, p.offsets.data (), p.nbr.data (), par ? mu : lambda, inv_s2);
+      p.dev->pass (in, out, p.own.begin, p.own.end, p.hdr.data (), p.n16.data (), p.n32.data (), par ? mu : lambda, inv_s2);
       p.dev->mark (2);
       for (auto& l : links_) {
         if (l->src != d) continue;
@@ -297,30 +308,29 @@ TaubinSmoother::graph (std::vector<std::int64_t>& offsets, std::vector<std::int3
   offsets.assign (n_ + 1, 0);
   nbr.clear ();
   if (!nv_) return;
-  // Per sorted position: its row, from the owning device.
-  std::vector<std::int64_t> soff (nv_ + 1, 0);
-  std::vector<std::int32_t> snbr (edges_);
-  std::vector<std::int64_t> base (parts_.size () + 1, 0);
-  for (std::size_t d = 0; d < parts_.size (); ++d) base[d + 1] = base[d] + static_cast<std::int64_t> (parts_[d]->nbr.size ());
+  // Every device's lists to the host, decoded into rows by sorted position, then renumbered.
+  std::vector<std::vector<std::int32_t>> rows (nv_);
   pool_->run ([&] (std::size_t d) {
     const Part& p = *parts_[d];
     if (!p.own.size ()) return;
-    std::vector<std::int64_t> off (p.own.size () + 1);
-    p.dev->copy (off.data (), p.offsets.data (), off.size () * sizeof (std::int64_t));
-    p.dev->copy (snbr.data () + base[d], p.nbr.data (), p.nbr.size () * sizeof (std::int32_t));
+    std::vector<RowHeader> hdr (p.own.size ());
+    std::vector<std::int16_t> n16 (p.n16.size ());
+    std::vector<std::int32_t> n32 (p.n32.size ());
+    p.dev->copy (hdr.data (), p.hdr.data (), hdr.size () * sizeof (RowHeader));
+    p.dev->copy (n16.data (), p.n16.data (), n16.size () * sizeof (std::int16_t));
+    p.dev->copy (n32.data (), p.n32.data (), n32.size () * sizeof (std::int32_t));
     p.dev->sync ();
-    for (std::size_t r = 0; r < p.own.size (); ++r) soff[p.own.begin + r + 1] = base[d] + off[r + 1];
+    for (std::size_t r = 0; r < hdr.size (); ++r) {
+      const std::size_t i = p.own.begin + r;
+      for (int c = 0; c < hdr[r].count; ++c)
+        rows[i].push_back (static_cast<std::int32_t> (order_[rowNeighbour (hdr[r], i, n16.data (), n32.data (), c)]));
+    }
   });
   std::vector<std::int64_t> count (n_, 0);
-  for (std::size_t j = 0; j < nv_; ++j) count[order_[j]] = soff[j + 1] - soff[j];
+  for (std::size_t j = 0; j < nv_; ++j) count[order_[j]] = static_cast<std::int64_t> (rows[j].size ());
   for (std::size_t i = 0; i < n_; ++i) offsets[i + 1] = offsets[i] + count[i];
-  nbr.resize (edges_);
-#pragma omp parallel for schedule(static)
-  for (std::int64_t j = 0; j < static_cast<std::int64_t> (nv_); ++j) {
-    const std::size_t i = order_[static_cast<std::size_t> (j)];
-    std::int64_t o = offsets[i];
-    for (std::int64_t e = soff[j]; e < soff[j + 1]; ++e) nbr[static_cast<std::size_t> (o++)] = static_cast<std::int32_t> (order_[static_cast<std::size_t> (snbr[e])]);
-  }
+  nbr.resize (static_cast<std::size_t> (offsets[n_]));
+  for (std::size_t j = 0; j < nv_; ++j) std::copy (rows[j].begin (), rows[j].end (), nbr.begin () + offsets[order_[j]]);
 }
 
 } // namespace multigpu

@@ -88,6 +88,9 @@ public:
   std::size_t validSize () const { return nv_; }
   /** \brief Directed EGN edges (sum of the neighbourhood sizes). */
   std::size_t edges () const { return edges_; }
+  /** \brief Edges stored as 32-bit positions (their row has a neighbour more than 32767 sorted positions
+   *  away); the others take 16 bits (RowHeader). */
+  std::size_t wideEdges () const { return wide_edges_; }
   /** \brief Mean EGN edge length in the input (0 without edges); the default sigma is twice this. */
   double meanEdgeLength () const { return mean_edge_; }
 
@@ -118,7 +121,7 @@ private:
   std::vector<std::unique_ptr<Link>> links_;
   std::vector<std::uint32_t> order_; ///< input index of each sorted position
   float centre_[3] = {0.f, 0.f, 0.f};
-  std::size_t n_ = 0, nv_ = 0, edges_ = 0;
+  std::size_t n_ = 0, nv_ = 0, edges_ = 0, wide_edges_ = 0;
   double mean_edge_ = 0.0;
   int cur_ = 0;      ///< buffer holding the latest positions
   int pending_ = -1; ///< receive parity of halo values not yet scattered into buffer cur_, or -1

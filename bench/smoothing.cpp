@@ -4,6 +4,7 @@
 //
 //   smoothing [--n 100827698] [--iterations 500] [--alpha 0.25] [--k 40] [--devices SPEC]...
 //             [--mls-n 200000] [--no-mls]
+//   smoothing --sigma-sweep [--devices SPEC]    (how the default sigma was chosen)
 //
 // Bytes of a pass (METHOD.md: count first): every point is read (16 B) and written (16 B), its row header
 // read (8 B), each edge's index read (2 B as a 16-bit delta, 4 B in the rare wide rows) and its neighbour's
@@ -154,6 +155,31 @@ runMls (std::size_t n)
                mls_ms / egt_ms);
 }
 
+/** \brief The default sigma: RMS after 100 iterations on noisy spheres for several sigma factors. */
+void
+sigmaSweep (const std::string& spec)
+{
+  const std::size_t n = 50000;
+  DevicePool::Ptr pool = DevicePool::create (spec);
+  std::printf ("sigma sweep: %zu-point unit sphere, k 40, 100 iterations, RMS distance after (before -> after, x)\n", n);
+  for (float alpha : {0.65f, 0.25f})
+    for (float noise : {0.01f, 0.04f}) { // 0.5% and 2% of the diameter
+      const std::vector<float> xyz = noisySphere (n, noise, 5);
+      const double rms0 = sphereRms (xyz.data (), n, 3);
+      TaubinSmoother s (pool);
+      s.build (xyz.data (), n, 12, 40, alpha);
+      std::printf ("  alpha %.2f noise %.1f%% (RMS %.4f):", alpha, 100 * noise / 2, rms0);
+      for (double factor : {1.0, 1.5, 2.0, 3.0, double (INFINITY)}) {
+        s.reset ();
+        s.smooth (100, 0.63f, -0.64f, factor * s.meanEdgeLength ());
+        std::vector<float> out = xyz;
+        s.result (out.data (), 12);
+        std::printf ("  %gx: %.2fx", factor, rms0 / sphereRms (out.data (), n, 3));
+      }
+      std::printf ("\n");
+    }
+}
+
 } // namespace
 
 int
@@ -168,6 +194,10 @@ main (int argc, char** argv)
     if (std::string (argv[i]) == "--devices") specs.push_back (argv[i + 1]);
   if (specs.empty ()) specs.push_back (defaultDevicePool ()->describe ().rfind ("cuda", 0) == 0 ? "cuda:0" : "cpu");
   try {
+    if (bench::flag (argc, argv, "--sigma-sweep")) {
+      sigmaSweep (specs[0]);
+      return 0;
+    }
     for (const std::string& spec : specs) runEngine (spec, n, k, alpha, iterations);
     if (!bench::flag (argc, argv, "--no-mls")) runMls (std::stoull (bench::arg (argc, argv, "--mls-n", "200000")));
   } catch (const std::exception& e) {

@@ -307,16 +307,19 @@ TEST_P (Smoothing, OneDeviceAndManyGiveTheSameBits)
   DevicePool::Ptr many = DevicePool::create (cuda ? "cuda:0x3" : "cpu:3");
   Cloud c = noisySphere (20000, 0.01f, 5);
   for (std::size_t i = 0; i < 20; ++i) c[3 * (977 * i + 1)] = NAN;
-  for (DevicePool::Ptr pool : {pool_, many}) {
-    const Cloud a = smoothed (c, one, 30, 0.65f, 7);
+  const Cloud a = smoothed (c, one, 30, 0.65f, 7);
+  for (int variant = 0; variant < 3; ++variant) {
+    DevicePool::Ptr pool = variant == 0 ? pool_ : many;
     TaubinSmoother s (pool);
+    s.setStagedExchange (variant == 2); // through pinned host memory, as between GPUs without peer access
     s.build (c.data (), size (c), 12, 30, 0.65f);
     s.smooth (3, 0.63f, -0.64f); // in two calls: the exchange state carries over
     s.smooth (4, 0.63f, -0.64f);
     Cloud b = c;
     s.result (b.data (), 12);
-    EXPECT_EQ (0, std::memcmp (a.data (), b.data (), a.size () * sizeof (float))) << pool->describe ();
+    EXPECT_EQ (0, std::memcmp (a.data (), b.data (), a.size () * sizeof (float))) << pool->describe () << " variant " << variant;
     if (pool->size () > 1) {
+      EXPECT_EQ (s.timings ().staged, variant == 2);
       EXPECT_GT (s.timings ().halo_points, 0u);
       EXPECT_LT (s.timings ().halo_points, size (c) / 2) << "the exchange should be a small part of the cloud";
     }

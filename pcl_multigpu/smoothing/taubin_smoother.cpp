@@ -155,7 +155,7 @@ TaubinSmoother::build (const float* xyz, std::size_t n, std::size_t stride, int 
       l->dst = dst;
       l->positions.assign (b, e);
       l->count = l->positions.size ();
-      l->direct = detail::smoothPeerCopy (*pool_, src, dst);
+      l->direct = !force_staged_ && detail::smoothPeerCopy (*pool_, src, dst);
       timings_.halo_points += l->count;
       timings_.staged = timings_.staged || !l->direct;
       links_.push_back (std::move (l));

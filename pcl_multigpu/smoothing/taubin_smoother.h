@@ -77,6 +77,11 @@ public:
   void setDevicePool (DevicePool::Ptr pool);
   const DevicePool::Ptr& getDevicePool () const { return pool_; }
 
+  /** \brief Stage every exchange through pinned host memory even where devices could copy directly (the
+   *  path taken between GPUs without peer access); for testing that path on any machine. From the next
+   *  build() on. */
+  void setStagedExchange (bool staged) { force_staged_ = staged; }
+
   /** \brief Neighbourhoods of n points read at stride_bytes: the k nearest (k >= 1; fewer when the cloud
    *  has fewer other valid points; k <= 127), pruned by the elliptic Gabriel test with aspect ratio alpha
    *  in (0, 1]. Throws InvalidArgument for bad arguments, DeviceError on device failure. */
@@ -123,6 +128,7 @@ private:
   float centre_[3] = {0.f, 0.f, 0.f};
   std::size_t n_ = 0, nv_ = 0, edges_ = 0, wide_edges_ = 0;
   double mean_edge_ = 0.0;
+  bool force_staged_ = false;
   int cur_ = 0;      ///< buffer holding the latest positions
   int pending_ = -1; ///< receive parity of halo values not yet scattered into buffer cur_, or -1
   SmoothTimings timings_;

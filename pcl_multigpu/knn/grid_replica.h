@@ -63,6 +63,10 @@ public:
   virtual void exportPoints (const float centre[3], SmoothPoint* out) = 0;
   /** \brief The input index of every sorted position (nv entries) into host memory. */
   virtual void sortedIndices (std::uint32_t* host) = 0;
+  /** \brief The device-resident grid (pointers in this device's memory), for other modules' kernels. */
+  virtual GridView gridView () const = 0;
+  /** \brief Position in the sorted points of each input index (this device's memory; valid points only). */
+  virtual const std::uint32_t* positions () const = 0;
   /** \brief Copy bytes between this device's memory and the host (blocking). */
   virtual void copy (void* dst, const void* src, std::size_t bytes) = 0;
   /** \brief Times of the last call. */

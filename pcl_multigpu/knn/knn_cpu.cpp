@@ -255,6 +255,8 @@ public:
     for (std::size_t j = 0; j < pts.size (); ++j) host[j] = static_cast<std::uint32_t> (pts[j].index);
   }
 
+  GridView gridView () const override { return view (); }
+  const std::uint32_t* positions () const override { return grid_.positions (); }
   void copy (void* dst, const void* src, std::size_t bytes) override { std::memcpy (dst, src, bytes); }
 
 private:

@@ -477,6 +477,9 @@ public:
     copy (host, idx.data (), nv * sizeof (std::uint32_t));
   }
 
+  GridView gridView () const override { return view (); }
+  const std::uint32_t* positions () const override { return where_.data (); }
+
   void
   copy (void* dst, const void* src, std::size_t bytes) override
   {

@@ -12,6 +12,7 @@
 #include <limits>
 
 #include "pcl/multigpu/correspondence_estimation.h"
+#include "pcl_multigpu/registration/icp_engine.h"
 
 namespace pcl {
 namespace multigpu {
@@ -82,16 +83,25 @@ private:
 };
 
 /** \brief pcl::IterativeClosestPoint with every setter, getter and convergence criterion inherited
- *  unchanged, whose correspondences come from one batched, distance-capped device query per iteration
- *  (MultiGpuCorrespondenceEstimation: the target's grid is built once per target, not per align() or
- *  per iteration) and whose rigid update is computed in double (TransformationEstimationDouble).
+ *  unchanged, whose loop runs on the device pool (IcpEngine): the target's grid is built once per
+ *  setInputTarget() and the source's once per align(); each iteration is one device pass that finds the
+ *  correspondences (1-NN with the maximum correspondence distance as the search cap, one-way, reciprocal
+ *  or bidirectional) and reduces the sums of the closed-form update in double, in a fixed order, so the
+ *  transform is the same bit for bit for every split of devices. Convergence is decided by the inherited
+ *  DefaultConvergenceCriteria with PCL's settings (max iterations, transformation epsilon, rotation
+ *  epsilon, euclidean fitness epsilon); its MSE is the device-side mean squared correspondence distance
+ *  (it reaches the criteria as a single summary correspondence: the per-pair list never leaves the
+ *  devices). Both clouds are recentred in double before they become float, so scans far from the origin
+ *  register as well as at the origin. setUsePointToPlane(true) minimises point-to-plane distances, with
+ *  the target's normals when PointTarget has them, else estimated once on the devices (setNormalK).
+ *
+ *  Where the device loop cannot express the configuration (correspondence rejectors, a user-set
+ *  correspondence or transformation estimation), align() runs PCL's own loop, with the batched device
+ *  correspondences where they are ours.
  *
  *  getFitnessScore() of pcl::Registration is not virtual: getFitnessScoreFast() gives the same number
  *  (mean squared distance of the source, under the final transformation, to its nearest target point,
- *  over the pairs within max_range) from one batched query.
- *
- *  Still to come (see the ICP issue): the whole loop on the devices, point to plane, and recentring in
- *  double for scans far from the origin. */
+ *  over the pairs within max_range) from one batched query. */
 template <typename PointSource, typename PointTarget, typename Scalar = float>
 class MultiGpuIcp : public pcl::IterativeClosestPoint<PointSource, PointTarget, Scalar>
 {
@@ -131,15 +141,18 @@ public:
   }
   bool getUseBidirectionalCorrespondences () const { return ce_->getBidirectional (); }
 
-  /** \brief As pcl::IterativeClosestPoint::setInputTarget, and the target's grid is built here, once:
-   *  later align() calls (and their iterations) reuse it. Call it again after changing the target. */
+  /** \brief As pcl::IterativeClosestPoint::setInputTarget. The target's grids (the search method's, here,
+   *  and the device loop's, on the first align()) are built once per target: later align() calls and
+   *  their iterations reuse them. Call it again after changing the target's points. */
   void
   setInputTarget (const typename pcl::Registration<PointSource, PointTarget, Scalar>::PointCloudTargetConstPtr& cloud) override
   {
     pcl::IterativeClosestPoint<PointSource, PointTarget, Scalar>::setInputTarget (cloud);
+    engine_has_target_ = false;
     if (!this->target_) return;
     auto tree = std::dynamic_pointer_cast<MultiGpuKdSearch<PointTarget>> (this->tree_);
     if (!tree) return; // a user-set search method: PCL's own rebuild rules apply
+    // For PCL's loop and getFitnessScore(), which read tree_ directly.
     tree->setInputCloud (this->target_);
     this->setSearchMethodTarget (tree, true);
   }
@@ -171,12 +184,119 @@ public:
     return count ? sum / static_cast<double> (count) : std::numeric_limits<double>::max ();
   }
 
+  /** \brief Minimise point-to-plane instead of point-to-point distances (device loop only). */
+  void setUsePointToPlane (bool on) { point_to_plane_ = on; }
+  bool getUsePointToPlane () const { return point_to_plane_; }
+  /** \brief Neighbours for the target normals when PointTarget has none (default 16). */
+  void setNormalK (int k) { engine_.setNormalK (k); }
+  /** \brief Iterations of the last align(). */
+  int iterations () const { return this->nr_iterations_; }
+  /** \brief Whether the last align() ran the device loop (false: PCL's loop, see the class comment). */
+  bool usedDeviceLoop () const { return used_device_loop_; }
+  /** \brief Milliseconds of each iteration of the last align() (device loop). */
+  const std::vector<double>& iterationTimes () const { return iteration_ms_; }
+  /** \brief Correspondences of the last iteration of the last align() (device loop). */
+  std::size_t lastCorrespondenceCount () const { return last_pairs_; }
+
   /** \brief The correspondence estimation in use (for its batches() count). */
   const typename MultiGpuCorrespondenceEstimation<PointSource, PointTarget, Scalar>::Ptr& correspondenceEstimation () const { return ce_; }
 
 protected:
+  using Matrix4 = typename pcl::Registration<PointSource, PointTarget, Scalar>::Matrix4;
+  using PointCloudSource = typename pcl::Registration<PointSource, PointTarget, Scalar>::PointCloudSource;
+
+  void
+  computeTransformation (PointCloudSource& output, const Matrix4& guess) override
+  {
+    used_device_loop_ = false;
+    iteration_ms_.clear ();
+    const bool ours = this->correspondence_estimation_ == ce_ && this->correspondence_rejectors_.empty () &&
+                      std::dynamic_pointer_cast<TransformationEstimationDouble<PointSource, PointTarget, Scalar>> (this->transformation_estimation_);
+    if (!ours) {
+      auto tree = std::dynamic_pointer_cast<MultiGpuKdSearch<PointTarget>> (this->tree_);
+      if (tree && tree->getInputCloud () != this->target_) {
+        tree->setInputCloud (this->target_);
+        this->correspondence_estimation_->setSearchMethodTarget (tree, true);
+      }
+      pcl::IterativeClosestPoint<PointSource, PointTarget, Scalar>::computeTransformation (output, guess);
+      return;
+    }
+    used_device_loop_ = true;
+    if (engine_.getDevicePool () != (pool_ ? pool_ : defaultDevicePool ())) {
+      engine_.setDevicePool (pool_);
+      engine_has_target_ = false;
+    }
+    if (engine_target_ != this->target_.get () || engine_target_size_ != this->target_->size () || !engine_has_target_) {
+      std::vector<float> normals;
+      if constexpr (pcl::traits::has_normal_v<PointTarget>) {
+        normals.resize (3 * this->target_->size ());
+        for (std::size_t i = 0; i < this->target_->size (); ++i)
+          for (int a = 0; a < 3; ++a) normals[3 * i + a] = (*this->target_)[i].normal[a];
+      }
+      engine_.setTarget (reinterpret_cast<const float*> (this->target_->data ()), this->target_->size (), sizeof (PointTarget),
+                         normals.empty () ? nullptr : normals.data (), 3 * sizeof (float));
+      engine_target_ = this->target_.get ();
+      engine_target_size_ = this->target_->size ();
+      engine_has_target_ = true;
+    }
+    // The source points at the indices.
+    const pcl::Indices& idx = *this->indices_;
+    std::vector<float> src (3 * idx.size ());
+    for (std::size_t t = 0; t < idx.size (); ++t)
+      for (int a = 0; a < 3; ++a) src[3 * t + a] = (*this->input_)[static_cast<std::size_t> (idx[t])].data[a];
+    engine_.setSource (src.data (), idx.size (), 3 * sizeof (float));
+
+    this->nr_iterations_ = 0;
+    this->converged_ = false;
+    this->final_transformation_ = guess;
+    this->transformation_ = Matrix4::Identity ();
+    auto& cc = this->convergence_criteria_;
+    cc->setMaximumIterations (this->max_iterations_);
+    cc->setRelativeMSE (this->euclidean_fitness_epsilon_);
+    cc->setTranslationThreshold (this->transformation_epsilon_);
+    if (this->transformation_rotation_epsilon_ > 0) cc->setRotationThreshold (this->transformation_rotation_epsilon_);
+    else cc->setRotationThreshold (1.0 - this->transformation_epsilon_);
+    const IcpMode mode = ce_->getBidirectional () ? kIcpBidirectional : (this->use_reciprocal_correspondence_ ? kIcpReciprocal : kIcpOneWay);
+    double T[16];
+    for (int i = 0; i < 4; ++i)
+      for (int j = 0; j < 4; ++j) T[4 * i + j] = static_cast<double> (guess (i, j));
+    do {
+      this->previous_transformation_ = this->transformation_;
+      const IcpStep st = engine_.step (T, this->corr_dist_threshold_, mode, point_to_plane_);
+      iteration_ms_.push_back (st.ms);
+      last_pairs_ = st.pairs;
+      if (st.pairs < this->min_number_correspondences_ || !st.solved) {
+        PCL_ERROR ("[pcl::%s::computeTransformation] Not enough correspondences found. Relax your threshold parameters.\n",
+                   this->getClassName ().c_str ());
+        cc->setConvergenceState (pcl::registration::DefaultConvergenceCriteria<Scalar>::CONVERGENCE_CRITERIA_NO_CORRESPONDENCES);
+        this->converged_ = false;
+        break;
+      }
+      icpCompose (st.delta, T, T);
+      for (int i = 0; i < 4; ++i)
+        for (int j = 0; j < 4; ++j) {
+          this->transformation_ (i, j) = static_cast<Scalar> (st.delta[4 * i + j]);
+          this->final_transformation_ (i, j) = static_cast<Scalar> (T[4 * i + j]);
+        }
+      // The criteria read the MSE from the correspondences: one summary entry carries it.
+      this->correspondences_->assign (1, pcl::Correspondence (0, 0, static_cast<float> (st.mse)));
+      ++this->nr_iterations_;
+      this->converged_ = static_cast<bool> (*cc);
+    } while (cc->getConvergenceState () == pcl::registration::DefaultConvergenceCriteria<Scalar>::CONVERGENCE_CRITERIA_NOT_CONVERGED);
+    output = *this->input_;
+    this->transformCloud (*this->input_, output, this->final_transformation_);
+  }
+
   typename MultiGpuCorrespondenceEstimation<PointSource, PointTarget, Scalar>::Ptr ce_;
   DevicePool::Ptr pool_;
+  IcpEngine engine_;
+  const void* engine_target_ = nullptr;
+  std::size_t engine_target_size_ = 0;
+  bool engine_has_target_ = false;
+  bool point_to_plane_ = false;
+  bool used_device_loop_ = false;
+  std::vector<double> iteration_ms_;
+  std::size_t last_pairs_ = 0;
 };
 
 } // namespace multigpu

@@ -26,3 +26,6 @@ endif ()
 
 add_executable (smoothing smoothing.cpp)
 target_link_libraries (smoothing PRIVATE pcl_multigpu::pcl_multigpu pcl_surface pcl_search OpenMP::OpenMP_CXX)
+
+add_executable (icp icp.cpp)
+target_link_libraries (icp PRIVATE pcl_multigpu::pcl_multigpu OpenMP::OpenMP_CXX)

@@ -1,14 +1,14 @@
 #!/usr/bin/env bash
 # Everything the GPU machine should run, in one device call (its working tree is this checkout).
 # Here:   cmake --build build && ../shared/tools/device-bundle .devrun/b.tar.xz build/bin/{test_runtime,test_knn,\
-#           test_kd_search,test_smoothing,knn,pcl_consumers,smoothing} && mkdir -p .devrun/data && cp -r <the few scans tests read> .devrun/data
-# There:  bash bench/device_run.sh .devrun/b.tar.xz STEP...   (steps: tests quick knn sweep big consumers smooth;
+#           test_kd_search,test_smoothing,knn,pcl_consumers,smoothing,icp} && mkdir -p .devrun/data && cp -r <the few scans tests read> .devrun/data
+# There:  bash bench/device_run.sh .devrun/b.tar.xz STEP...   (steps: tests quick knn sweep big consumers smooth icp;
 #         default all but quick)
 # Logs go to $OUT/<step>.txt; a summary is printed last.
 set -uo pipefail
 bundle=$1
 shift
-steps=${*:-tests knn sweep big consumers smooth}
+steps=${*:-tests knn sweep big consumers smooth icp}
 root=$PWD
 tar xJf "$bundle" -C /tmp
 mkdir -p /tmp/shared /tmp/w
@@ -40,6 +40,9 @@ for s in $steps; do
   smooth)
     { $B smoothing --devices cuda:0 --devices cuda:0x2 --no-mls; $B smoothing --n 30000000 --iterations 100 --alpha 0.65 --devices cuda:0 --mls-n 1000000; } > "$out/smooth.txt" 2>&1
     grep -vE "^\s*smoothing +[0-9]+%|WARNING" "$out/smooth.txt" | tail -24 ;;
+  icp)
+    { $B icp --devices cuda:0 --devices cuda:0x2 --peer-sizes 1000000; } > "$out/icp.txt" 2>&1
+    grep -E "^(icp|  per|peers)|rror" "$out/icp.txt" ;;
   consumers)
     $B pcl_consumers --sizes 1000000,4000000 --repeat 3 --data /tmp/shared/data > "$out/consumers.txt" 2>&1
     tail -4 "$out/consumers.txt" ;;

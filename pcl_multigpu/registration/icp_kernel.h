@@ -101,7 +101,7 @@ icpForward (const IcpArgs& a, std::size_t j, IcpPair& pair)
     pair.n[0] = n[0];
     pair.n[1] = n[1];
     pair.n[2] = n[2];
-    if (!(std::isfinite (n[0]) && std::isfinite (n[1]) && std::isfinite (n[2]))) return false;
+    if (!finite3 (n[0], n[1], n[2])) return false;
   }
   return true;
 }
@@ -132,7 +132,7 @@ icpReverse (const IcpArgs& a, std::size_t p, IcpPair& pair)
     pair.n[0] = n[0];
     pair.n[1] = n[1];
     pair.n[2] = n[2];
-    if (!(std::isfinite (n[0]) && std::isfinite (n[1]) && std::isfinite (n[2]))) return false;
+    if (!finite3 (n[0], n[1], n[2])) return false;
   }
   return true;
 }

@@ -95,13 +95,13 @@ genus2 (std::size_t n, float noise, std::mt19937& rng)
 
 /** \brief Unoriented normals: estimated, then with random signs. */
 std::vector<float>
-unorientedNormals (const mg::DevicePool::Ptr& pool, const std::vector<float>& pts, std::mt19937& rng)
+unorientedNormals (const mg::DevicePool::Ptr& pool, const std::vector<float>& pts, std::mt19937& rng, int k = 16)
 {
   mg::KnnIndex index (pool);
-  index.build (pts.data (), pts.size () / 3, 12, 16);
+  index.build (pts.data (), pts.size () / 3, 12, k);
   std::vector<float> out4;
   const float vp[3] = {0.f, 0.f, 0.f};
-  index.normals (pts.data (), pts.size () / 3, 12, 16, 0.f, vp, out4);
+  index.normals (pts.data (), pts.size () / 3, 12, k, 0.f, vp, out4);
   std::vector<float> n (pts.size ());
   for (std::size_t i = 0; i < pts.size () / 3; ++i) {
     const float s = (rng () & 1) ? 1.f : -1.f;
@@ -126,12 +126,14 @@ using OrientBackend = BackendTest;
 
 TEST_P (OrientBackend, ClosedSurfacesComeOutOutward)
 {
-  // Noise sigma 0.25% of the size (sphere diameter 2, torus width 2 (R + r)). At 0.5% the torus comes
-  // out ~99.5% outward, short of the normals issue's 99.9%: still to be met.
-  for (float noise : {0.f, 0.005f}) {
+  // Noise sigma up to 0.5% of the size (sphere diameter 2, torus width 2 (R + r)): `noise` 0.005 and
+  // 0.01 are 0.25% and 0.5% for both. Normals from k = 40 (the paper's Table 4): with k = 16 at 0.5%,
+  // 1.7% of the torus's normals are off by more than 60 degrees before orientation, and no orientation
+  // can be right there; among the others 99.98% came out outward.
+  for (float noise : {0.f, 0.005f, 0.01f}) {
     for (int shape = 0; shape < 2; ++shape) {
       const Surface s = shape == 0 ? sphere (30000, noise, rng_) : torus (40000, 1.f, 0.35f, noise, rng_);
-      std::vector<float> n = unorientedNormals (pool_, s.points, rng_);
+      std::vector<float> n = unorientedNormals (pool_, s.points, rng_, 40);
       const mg::OrientationResult r = mg::orientNormals (pool_, s.points.data (), s.points.size () / 3, n.data ());
       // A closed surface has two consistent orientations: the anchor (largest z toward +z) picks outward.
       EXPECT_GE (agreement (n, s.truth), 0.999) << (shape ? "torus" : "sphere") << " noise " << noise;
@@ -144,11 +146,13 @@ TEST_P (OrientBackend, ClosedSurfacesComeOutOutward)
 
 TEST_P (OrientBackend, Genus2SurfaceComesOutOutward)
 {
-  // Noise of 0.1% of the size here; at 0.5% (6% of the handles' thickness) only ~92% come out outward
-  // with k = 16 / 12: still to be met (the normals issue).
-  for (float noise : {0.f, 0.001f}) {
+  // Noise up to 0.5% of the size (0.005: 6% of the handles' thickness). The normals need a large
+  // neighbourhood there: measured (60,000 points, 0.5%), the share of normals more than 60 degrees off
+  // before orientation is 21.7% with k = 16, 4.0% with k = 40, 0.25% with k = 80, and the share outward
+  // after orientation 92.9%, 99.07%, 99.955%. With k = 80 normals the orientation meets 99.9%.
+  for (float noise : {0.f, 0.001f, 0.005f}) {
     const Surface s = genus2 (60000, noise, rng_);
-    std::vector<float> n = unorientedNormals (pool_, s.points, rng_);
+    std::vector<float> n = unorientedNormals (pool_, s.points, rng_, 80);
     const mg::OrientationResult r = mg::orientNormals (pool_, s.points.data (), s.points.size () / 3, n.data ());
     EXPECT_GE (agreement (n, s.truth), 0.999) << "genus 2, noise " << noise;
     EXPECT_EQ (r.components, 1u);

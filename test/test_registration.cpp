@@ -221,6 +221,10 @@ namespace {
 using Mat4 = Eigen::Matrix4d;
 using pcl::multigpu::DevicePool;
 
+/** \brief The device loop on generated pairs (no data set needed) and on the bunny scans. */
+class IcpBackend : public BackendTest
+{};
+
 /** \brief A wavy patch over [-1, 1]^2 (diagonal ~2.9), n points, seeded. */
 Cloud3::Ptr
 wavyPatch (std::size_t n, std::uint32_t seed)
@@ -338,7 +342,7 @@ TEST_P (RegistrationBackend, DeviceBidirectionalMatchesPclLoopWithTheSameCorresp
   EXPECT_LT ((a - b).cwiseAbs ().maxCoeff (), 1e-4f) << a << "\n" << b;
 }
 
-TEST_P (RegistrationBackend, DeviceLoopIsTheSameOnEverySplit)
+TEST_P (IcpBackend, DeviceLoopIsTheSameOnEverySplit)
 {
   const bool cuda = GetParam ().rfind ("cuda", 0) == 0;
   DevicePool::Ptr one = DevicePool::create (cuda ? "cuda:0" : "cpu");
@@ -352,7 +356,7 @@ TEST_P (RegistrationBackend, DeviceLoopIsTheSameOnEverySplit)
     }
 }
 
-TEST_P (RegistrationBackend, SyntheticPairsReachTheTruth)
+TEST_P (IcpBackend, SyntheticPairsReachTheTruth)
 {
   // Rotations of 1-30 degrees, noise 0.5% of the diagonal (~0.0145), 30% cropped, 10% outliers.
   for (double angle : {1.0, 10.0, 30.0})
@@ -372,7 +376,7 @@ TEST_P (RegistrationBackend, SyntheticPairsReachTheTruth)
     }
 }
 
-TEST_P (RegistrationBackend, FarFromTheOriginAsGoodAsAtIt)
+TEST_P (IcpBackend, FarFromTheOriginAsGoodAsAtIt)
 {
   // The same pair at the origin and 10 km away (rotation about the cloud's own centre).
   double err[2][2];
@@ -395,7 +399,7 @@ TEST_P (RegistrationBackend, FarFromTheOriginAsGoodAsAtIt)
   EXPECT_LT (err[1][1], std::max (2 * err[0][1], 0.002)); // the input itself is float: ~1 mm steps at 10 km
 }
 
-TEST_P (RegistrationBackend, DegenerateInputGetsPclsAnswer)
+TEST_P (IcpBackend, DegenerateInputGetsPclsAnswer)
 {
   // Disjoint clouds: nothing within the maximum distance: not converged, identity.
   Cloud3::Ptr a = wavyPatch (2000, 3), b (new Cloud3);
@@ -433,7 +437,7 @@ TEST_P (RegistrationBackend, DegenerateInputGetsPclsAnswer)
   EXPECT_LT (dist, 1e-3);
 }
 
-TEST_P (RegistrationBackend, BunnyScansAgainstTheirRecordedPoses)
+TEST_P (IcpBackend, BunnyScansAgainstTheirRecordedPoses)
 {
   // bun045 -> bun000, bun.conf's poses as ground truth (p000 = R(q)^T p + t), from seeded perturbations
   // of the true pose (up to 10 degrees and 5 mm): MultiGpuIcp within 1e-3 of pcl::IterativeClosestPoint
@@ -488,3 +492,7 @@ TEST_P (RegistrationBackend, BunnyScansAgainstTheirRecordedPoses)
     EXPECT_LE (deg_a, deg_b + 1e-3) << "trial " << trial;
   }
 }
+
+namespace {
+INSTANTIATE_TEST_SUITE_P (Backends, IcpBackend, testing::ValuesIn (backendSpecs ()), specName);
+} // namespace

@@ -496,3 +496,43 @@ TEST_P (IcpBackend, BunnyScansAgainstTheirRecordedPoses)
 namespace {
 INSTANTIATE_TEST_SUITE_P (Backends, IcpBackend, testing::ValuesIn (backendSpecs ()), specName);
 } // namespace
+
+TEST_P (IcpBackend, VelodynePairAgainstItsRecordedPose)
+{
+  // The outdoor Velodyne pair with T_target_source as ground truth, from a seeded 0.5 m / 2 degree
+  // perturbation: MultiGpuIcp within 1e-3 of pcl::IterativeClosestPoint (same settings, same start) and
+  // at least as close to the truth.
+  const std::string ps = dataPath ("velodyne/source.ply"), pt = dataPath ("velodyne/target.ply"), pT = dataPath ("velodyne/T_target_source.txt");
+  if (ps.empty () || pt.empty () || pT.empty ()) GTEST_SKIP () << noData ("velodyne/");
+  Cloud3::Ptr src (new Cloud3), tgt (new Cloud3);
+  ASSERT_EQ (pcl::io::loadPLYFile (ps, *src), 0);
+  ASSERT_EQ (pcl::io::loadPLYFile (pt, *tgt), 0);
+  Mat4 truth;
+  std::ifstream tf (pT);
+  for (int i = 0; i < 16; ++i) tf >> truth (i / 4, i % 4);
+  ASSERT_TRUE (tf) << pT;
+  const Mat4 guess = rigid (2.0, {0.1, 0.2, 1.0}, Eigen::Vector3d (0.3, -0.35, 0.1).normalized () * 0.5) * truth;
+  pcl::IterativeClosestPoint<pcl::PointXYZ, pcl::PointXYZ> ref;
+  pcl::multigpu::MultiGpuIcp<pcl::PointXYZ, pcl::PointXYZ> mg;
+  mg.setDevicePool (pool_);
+  for (pcl::IterativeClosestPoint<pcl::PointXYZ, pcl::PointXYZ>* icp :
+       {&ref, static_cast<pcl::IterativeClosestPoint<pcl::PointXYZ, pcl::PointXYZ>*> (&mg)}) {
+    icp->setInputSource (src);
+    icp->setInputTarget (tgt);
+    icp->setMaximumIterations (50);
+    icp->setMaxCorrespondenceDistance (1.0);
+    icp->setTransformationEpsilon (1e-10);
+    Cloud3 out;
+    icp->align (out, guess.cast<float> ());
+  }
+  const Mat4 a = mg.getFinalTransformation ().cast<double> (), b = ref.getFinalTransformation ().cast<double> ();
+  double deg_ab, dist_ab, deg_a, dist_a, deg_b, dist_b;
+  poseError (a, b, deg_ab, dist_ab);
+  poseError (a, truth, deg_a, dist_a);
+  poseError (b, truth, deg_b, dist_b);
+  std::printf ("[ info     ] ours %.4f deg %.4f m from the truth, PCL %.4f deg %.4f m; between them %.5f deg %.5f m\n", deg_a, dist_a, deg_b,
+               dist_b, deg_ab, dist_ab);
+  EXPECT_LT (deg_ab, 1e-3 * 57.3);
+  EXPECT_LT (dist_ab, 0.05); // 1e-3 of the scan's ~50 m extent
+  EXPECT_LE (deg_a, deg_b + 1e-3);
+}

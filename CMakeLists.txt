@@ -79,7 +79,9 @@ target_include_directories (pcl_multigpu_engine PUBLIC
   $<INSTALL_INTERFACE:${CMAKE_INSTALL_INCLUDEDIR}>)
 target_compile_options (pcl_multigpu_engine PRIVATE
   $<$<COMPILE_LANGUAGE:CXX>:-Wall -Wextra>
-  $<$<COMPILE_LANGUAGE:CUDA>:--expt-relaxed-constexpr -lineinfo>)
+  # --fmad=false: no contraction of a*b+c into FMA, so that distances, dot products and transforms round
+  # exactly as on the host (the CPU backend, FLANN, PCL): the same neighbours and distances bit for bit.
+  $<$<COMPILE_LANGUAGE:CUDA>:--expt-relaxed-constexpr -lineinfo --fmad=false>)
 target_link_libraries (pcl_multigpu_engine PRIVATE OpenMP::OpenMP_CXX Threads::Threads)
 if (PCL_MULTIGPU_WITH_CUDA)
   target_link_libraries (pcl_multigpu_engine PRIVATE CUDA::cudart)

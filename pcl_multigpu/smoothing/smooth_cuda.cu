@@ -2,6 +2,7 @@
 // are in cell order, so a point's neighbours are mostly in the same cache lines), CUB for the halo lists.
 #include <cub/cub.cuh>
 
+#include <algorithm>
 #include <vector>
 
 #include "pcl_multigpu/knn/grid_replica.h"
@@ -175,8 +176,20 @@ public:
   halo (const std::int32_t* nbr, std::size_t m, std::size_t begin, std::size_t end, std::vector<std::uint32_t>& out) override
   {
     out.clear ();
+    // CUB counts items in int: take the edges in chunks, keep each chunk's distinct outside entries.
+    const std::size_t chunk = std::size_t (1) << 30;
+    if (m > chunk) {
+      std::vector<std::uint32_t> all, part;
+      for (std::size_t c0 = 0; c0 < m; c0 += chunk) {
+        halo (nbr + c0, std::min (chunk, m - c0), begin, end, part);
+        all.insert (all.end (), part.begin (), part.end ());
+      }
+      std::sort (all.begin (), all.end ());
+      all.erase (std::unique (all.begin (), all.end ()), all.end ());
+      out.swap (all);
+      return;
+    }
     if (!m) return;
-    if (m >= (std::size_t (1) << 31)) throw InvalidArgument ("pcl_multigpu: too many Gabriel edges on one device (>= 2^31)");
     DeviceBuffer<std::uint32_t> keys (device_, m), sel (device_, m), sorted (device_, m);
     DeviceBuffer<char> flags (device_, m);
     DeviceBuffer<int> count (device_, 1);

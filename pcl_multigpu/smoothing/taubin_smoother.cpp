@@ -130,7 +130,7 @@ TaubinSmoother::build (const float* xyz, std::size_t n, std::size_t stride, int 
     p.edges = p.nbr.size ();
     if (p.edges >= (std::size_t (1) << 32))
       throw InvalidArgument ("pcl_multigpu: more than 2^32 Gabriel edges on one device; use more devices or a smaller k");
-    p.dev->halo (p.nbr.data (), p.edges, p.own.begin, p.own.end, p.halo);
+    if (D > 1) p.dev->halo (p.nbr.data (), p.edges, p.own.begin, p.own.end, p.halo); // one device: no halo
     p.dev->encode (p.offsets.data (), p.nbr.data (), p.own.begin, p.own.size (), p.hdr, p.n16, p.n32);
     p.offsets.release ();
     p.nbr.release ();

@@ -12,7 +12,7 @@
 #include <limits>
 
 #include "pcl/multigpu/correspondence_estimation.h"
-#include "pcl_multigpu/registration/icp_engine.h"
+#include "pcl_multigpu/icp/icp_engine.h"
 
 namespace pcl {
 namespace multigpu {

@@ -18,7 +18,7 @@
 #include <vector>
 
 #include "pcl_multigpu/knn/knn_index.h"
-#include "pcl_multigpu/registration/icp_kernel.h"
+#include "pcl_multigpu/icp/icp_kernel.h"
 #include "pcl_multigpu/runtime/device_pool.h"
 
 namespace pcl {

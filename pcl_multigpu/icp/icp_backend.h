@@ -5,7 +5,7 @@
 #include <cstddef>
 #include <vector>
 
-#include "pcl_multigpu/registration/icp_kernel.h"
+#include "pcl_multigpu/icp/icp_kernel.h"
 #include "pcl_multigpu/runtime/device_pool.h"
 
 namespace pcl {

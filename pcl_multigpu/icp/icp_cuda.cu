@@ -2,7 +2,7 @@
 // shuffles, then the warps in order: a fixed pattern), then each unit's blocks in order.
 #include <vector>
 
-#include "pcl_multigpu/registration/icp_backend.h"
+#include "pcl_multigpu/icp/icp_backend.h"
 #include "pcl_multigpu/runtime/buffer.h"
 #include "pcl_multigpu/runtime/cuda_check.cuh"
 

@@ -2,7 +2,7 @@
 #include <algorithm>
 #include <vector>
 
-#include "pcl_multigpu/registration/icp_backend.h"
+#include "pcl_multigpu/icp/icp_backend.h"
 
 namespace pcl {
 namespace multigpu {

@@ -1,4 +1,4 @@
-#include "pcl_multigpu/registration/icp_engine.h"
+#include "pcl_multigpu/icp/icp_engine.h"
 
 #include <algorithm>
 #include <cmath>
@@ -6,7 +6,7 @@
 #include <limits>
 
 #include "pcl_multigpu/knn/grid_replica.h"
-#include "pcl_multigpu/registration/icp_backend.h"
+#include "pcl_multigpu/icp/icp_backend.h"
 #include "pcl_multigpu/runtime/error.h"
 
 namespace pcl {

@@ -1,5 +1,5 @@
 // A CPU-only build has no CUDA ICP backend.
-#include "pcl_multigpu/registration/icp_backend.h"
+#include "pcl_multigpu/icp/icp_backend.h"
 #include "pcl_multigpu/runtime/error.h"
 
 namespace pcl {

@@ -6,6 +6,7 @@
 #include <vector>
 
 #include "pcl_multigpu/icp/icp_kernel.h"
+#include "pcl_multigpu/runtime/buffer.h"
 #include "pcl_multigpu/runtime/device_pool.h"
 
 namespace pcl {
@@ -18,8 +19,10 @@ namespace detail {
  *  rev, `sums` doubles (kIcpPointSums or kIcpPlaneSums), each unit summed in a fixed order. Runs on logical
  *  device d's thread. */
 void icpSumsCpu (const DevicePool& pool, std::size_t d, const IcpArgs& a, const Range& fwd, const Range& rev, std::vector<double>& out);
-/** \brief The same on CUDA (InvalidArgument in a CPU-only build). */
-void icpSumsCuda (const DevicePool& pool, std::size_t d, const IcpArgs& a, const Range& fwd, const Range& rev, std::vector<double>& out);
+/** \brief The same on CUDA (InvalidArgument in a CPU-only build); scratch is this device's, kept between
+ *  iterations (grown when needed, never freed in the loop). */
+void icpSumsCuda (const DevicePool& pool, std::size_t d, const IcpArgs& a, const Range& fwd, const Range& rev, std::vector<double>& out,
+                  DeviceBuffer<double>& scratch);
 
 /** \brief Units of kIcpBlock * kIcpUnit points covering n points. */
 inline std::size_t

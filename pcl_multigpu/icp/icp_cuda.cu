@@ -53,22 +53,25 @@ icpUnitKernel (const double* block_sums, std::size_t blocks, std::size_t units, 
 
 template <int N>
 void
-sumRange (const IcpArgs& a, const Range& r, bool reverse, const Device& dev, cudaStream_t stream, double* host_out)
+sumRange (const IcpArgs& a, const Range& r, bool reverse, const Device& dev, cudaStream_t stream, double* host_out, DeviceBuffer<double>& scratch)
 {
   const std::size_t blocks = (r.size () + kIcpBlock - 1) / kIcpBlock, units = icpUnits (r.size ());
-  DeviceBuffer<double> bs (dev, blocks * N), us (dev, units * N);
-  icpBlockKernel<N><<<static_cast<unsigned> (blocks), kIcpBlock, 0, stream>>> (a, r.begin, r.size (), reverse, bs.data ());
+  if (scratch.size () < (blocks + units) * N) scratch.reserve (dev, (blocks + units) * N);
+  double* bs = scratch.data ();
+  double* us = bs + blocks * N;
+  icpBlockKernel<N><<<static_cast<unsigned> (blocks), kIcpBlock, 0, stream>>> (a, r.begin, r.size (), reverse, bs);
   PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("icpBlockKernel");
-  icpUnitKernel<N><<<static_cast<unsigned> ((units * N + 127) / 128), 128, 0, stream>>> (bs.data (), blocks, units, us.data ());
+  icpUnitKernel<N><<<static_cast<unsigned> ((units * N + 127) / 128), 128, 0, stream>>> (bs, blocks, units, us);
   PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("icpUnitKernel");
-  PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (host_out, us.data (), units * N * sizeof (double), cudaMemcpyDeviceToHost, stream));
+  PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (host_out, us, units * N * sizeof (double), cudaMemcpyDeviceToHost, stream));
   PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (stream));
 }
 
 } // namespace
 
 void
-icpSumsCuda (const DevicePool& pool, std::size_t d, const IcpArgs& a, const Range& fwd, const Range& rev, std::vector<double>& out)
+icpSumsCuda (const DevicePool& pool, std::size_t d, const IcpArgs& a, const Range& fwd, const Range& rev, std::vector<double>& out,
+             DeviceBuffer<double>& scratch)
 {
   const Device& dev = pool.device (d);
   PCL_MULTIGPU_CUDA_CHECK (cudaSetDevice (dev.ordinal));
@@ -77,12 +80,12 @@ icpSumsCuda (const DevicePool& pool, std::size_t d, const IcpArgs& a, const Rang
   const std::size_t uf = icpUnits (fwd.size ()), ur = icpUnits (rev.size ());
   out.assign ((uf + ur) * static_cast<std::size_t> (sums), 0.0);
   if (fwd.size ()) {
-    if (a.plane) sumRange<kIcpPlaneSums> (a, fwd, false, dev, stream, out.data ());
-    else sumRange<kIcpPointSums> (a, fwd, false, dev, stream, out.data ());
+    if (a.plane) sumRange<kIcpPlaneSums> (a, fwd, false, dev, stream, out.data (), scratch);
+    else sumRange<kIcpPointSums> (a, fwd, false, dev, stream, out.data (), scratch);
   }
   if (rev.size ()) {
-    if (a.plane) sumRange<kIcpPlaneSums> (a, rev, true, dev, stream, out.data () + uf * sums);
-    else sumRange<kIcpPointSums> (a, rev, true, dev, stream, out.data () + uf * sums);
+    if (a.plane) sumRange<kIcpPlaneSums> (a, rev, true, dev, stream, out.data () + uf * sums, scratch);
+    else sumRange<kIcpPointSums> (a, rev, true, dev, stream, out.data () + uf * sums, scratch);
   }
 }
 

@@ -211,6 +211,7 @@ IcpEngine::setDevicePool (DevicePool::Ptr pool)
   target_.setDevicePool (pool_);
   source_.setDevicePool (pool_);
   normals_on_device_.clear ();
+  scratch_.clear ();
   have_normals_ = false;
 }
 
@@ -309,6 +310,7 @@ IcpEngine::step (const double T[16], double max_distance, IcpMode mode, bool pla
   const std::vector<Range> tu = pool_->split (mode == kIcpBidirectional ? detail::icpUnits (nt) : 0);
   const std::size_t D = pool_->size ();
   std::vector<std::vector<double>> sums (D);
+  if (scratch_.size () != D) scratch_.resize (D);
   std::vector<std::size_t> fwd_units (D);
   pool_->run ([&] (std::size_t d) {
     IcpArgs b = a;
@@ -322,7 +324,7 @@ IcpEngine::step (const double T[16], double max_distance, IcpMode mode, bool pla
     const Range fwd{std::min (ns, fu[d].begin * unit), std::min (ns, fu[d].end * unit)};
     const Range rev{std::min (nt, tu[d].begin * unit), std::min (nt, tu[d].end * unit)};
     fwd_units[d] = detail::icpUnits (fwd.size ());
-    if (pool_->device (d).isCuda ()) detail::icpSumsCuda (*pool_, d, b, fwd, rev, sums[d]);
+    if (pool_->device (d).isCuda ()) detail::icpSumsCuda (*pool_, d, b, fwd, rev, sums[d], scratch_[d]);
     else detail::icpSumsCpu (*pool_, d, b, fwd, rev, sums[d]);
   });
   // Units in global order: every device's forward units, then every device's reverse units.

@@ -69,6 +69,7 @@ private:
   KnnIndex target_, source_;
   std::vector<float> target_shifted_, target_normals_;
   std::vector<DeviceBuffer<float>> normals_on_device_;
+  std::vector<DeviceBuffer<double>> scratch_; ///< per device: the block and unit sums of an iteration
   bool have_normals_ = false;
   int normal_k_ = 16;
   double centre_[3] = {0, 0, 0};

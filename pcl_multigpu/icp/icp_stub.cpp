@@ -7,7 +7,7 @@ namespace multigpu {
 namespace detail {
 
 void
-icpSumsCuda (const DevicePool&, std::size_t, const IcpArgs&, const Range&, const Range&, std::vector<double>&)
+icpSumsCuda (const DevicePool&, std::size_t, const IcpArgs&, const Range&, const Range&, std::vector<double>&, DeviceBuffer<double>&)
 {
   throw InvalidArgument ("pcl_multigpu was built without CUDA (PCL_MULTIGPU_WITH_CUDA=OFF): no CUDA device can be used");
 }

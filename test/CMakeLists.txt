@@ -19,6 +19,7 @@ pcl_multigpu_suite (test_kd_search pcl_multigpu::pcl_multigpu pcl_io pcl_segment
 pcl_multigpu_suite (test_normals pcl_multigpu::pcl_multigpu pcl_io)
 pcl_multigpu_suite (test_registration pcl_multigpu::pcl_multigpu pcl_io)
 pcl_multigpu_suite (test_smoothing pcl_multigpu::pcl_multigpu)
+pcl_multigpu_suite (test_geodesic pcl_multigpu::pcl_multigpu)
 
 # find_package(pcl_multigpu) from an installed tree, as a user's project does.
 add_test (NAME install_downstream COMMAND ${CMAKE_CURRENT_SOURCE_DIR}/install_downstream.sh ${PROJECT_BINARY_DIR} ${PROJECT_SOURCE_DIR})

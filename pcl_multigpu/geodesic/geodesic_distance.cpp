@@ -1,0 +1,112 @@
+#include "pcl_multigpu/geodesic/geodesic_distance.h"
+
+#include <algorithm>
+#include <cmath>
+#include <queue>
+#include <string>
+#include <utility>
+
+#include "pcl_multigpu/runtime/error.h"
+#include "pcl_multigpu/smoothing/taubin_smoother.h"
+
+namespace pcl {
+namespace multigpu {
+
+GeodesicGraph
+gabrielGraph (const DevicePool::Ptr& pool, const float* xyz, std::size_t n, std::size_t stride, int k, float alpha)
+{
+  TaubinSmoother s (pool);
+  s.build (xyz, n, stride, k, alpha);
+  std::vector<std::int64_t> off;
+  std::vector<std::int32_t> dir;
+  s.graph (off, dir);
+  // Symmetrise: every directed edge in both rows, then sorted and unique.
+  std::vector<std::int64_t> deg (n + 1, 0);
+  for (std::size_t i = 0; i < n; ++i)
+    for (std::int64_t e = off[i]; e < off[i + 1]; ++e) {
+      ++deg[i + 1];
+      ++deg[static_cast<std::size_t> (dir[static_cast<std::size_t> (e)]) + 1];
+    }
+  for (std::size_t i = 0; i < n; ++i) deg[i + 1] += deg[i];
+  std::vector<std::int32_t> both (static_cast<std::size_t> (deg[n]));
+  std::vector<std::int64_t> fill (deg.begin (), deg.end () - 1);
+  for (std::size_t i = 0; i < n; ++i)
+    for (std::int64_t e = off[i]; e < off[i + 1]; ++e) {
+      const std::size_t j = static_cast<std::size_t> (dir[static_cast<std::size_t> (e)]);
+      both[static_cast<std::size_t> (fill[i]++)] = static_cast<std::int32_t> (j);
+      both[static_cast<std::size_t> (fill[j]++)] = static_cast<std::int32_t> (i);
+    }
+  GeodesicGraph g;
+  g.n = n;
+  g.offsets.assign (n + 1, 0);
+  const char* base = reinterpret_cast<const char*> (xyz);
+  auto at = [&] (std::size_t i) { return reinterpret_cast<const float*> (base + i * stride); };
+  for (std::size_t i = 0; i < n; ++i) {
+    auto b = both.begin () + deg[i], e = both.begin () + deg[i + 1];
+    std::sort (b, e);
+    e = std::unique (b, e);
+    const float* p = at (i);
+    for (auto it = b; it != e; ++it) {
+      const float* q = at (static_cast<std::size_t> (*it));
+      const double dx = double (q[0]) - p[0], dy = double (q[1]) - p[1], dz = double (q[2]) - p[2];
+      g.nbr.push_back (*it);
+      g.length.push_back (static_cast<float> (std::sqrt (dx * dx + dy * dy + dz * dz)));
+    }
+    g.offsets[i + 1] = static_cast<std::int64_t> (g.nbr.size ());
+  }
+  return g;
+}
+
+void
+geodesicDistances (const GeodesicGraph& g, const std::int32_t* sources, std::size_t n_sources, GeodesicField& out)
+{
+  const std::size_t n = g.n;
+  out.distance.assign (n, std::numeric_limits<double>::infinity ());
+  out.source.assign (n, -1);
+  out.predecessor.assign (n, -1);
+  using Item = std::pair<double, std::int32_t>;
+  std::priority_queue<Item, std::vector<Item>, std::greater<Item>> heap;
+  for (std::size_t s = 0; s < n_sources; ++s) {
+    const std::int32_t v = sources[s];
+    if (v < 0 || static_cast<std::size_t> (v) >= n) throw InvalidArgument ("pcl_multigpu: geodesic source index out of range: " + std::to_string (v));
+    if (out.source[static_cast<std::size_t> (v)] >= 0) throw InvalidArgument ("pcl_multigpu: geodesic source given twice: " + std::to_string (v));
+    out.distance[static_cast<std::size_t> (v)] = 0.0;
+    out.source[static_cast<std::size_t> (v)] = static_cast<std::int32_t> (s);
+    heap.emplace (0.0, v);
+  }
+  std::vector<char> done (n, 0);
+  while (!heap.empty ()) {
+    const auto [d, u] = heap.top ();
+    heap.pop ();
+    const std::size_t uu = static_cast<std::size_t> (u);
+    if (done[uu] || d > out.distance[uu]) continue;
+    done[uu] = 1;
+    for (std::int64_t e = g.offsets[uu]; e < g.offsets[uu + 1]; ++e) {
+      const std::size_t v = static_cast<std::size_t> (g.nbr[static_cast<std::size_t> (e)]);
+      if (done[v]) continue;
+      const double nd = d + static_cast<double> (g.length[static_cast<std::size_t> (e)]);
+      const bool better = nd < out.distance[v] ||
+                          (nd == out.distance[v] && (out.source[uu] < out.source[v] ||
+                                                     (out.source[uu] == out.source[v] && u < out.predecessor[v])));
+      if (!better) continue;
+      const bool moved = nd < out.distance[v];
+      out.distance[v] = nd;
+      out.source[v] = out.source[uu];
+      out.predecessor[v] = u;
+      if (moved) heap.emplace (nd, static_cast<std::int32_t> (v));
+    }
+  }
+}
+
+std::vector<std::int32_t>
+shortestPath (const GeodesicField& field, std::int32_t to)
+{
+  std::vector<std::int32_t> path;
+  if (to < 0 || static_cast<std::size_t> (to) >= field.distance.size () || field.source[static_cast<std::size_t> (to)] < 0) return path;
+  for (std::int32_t v = to; v >= 0; v = field.predecessor[static_cast<std::size_t> (v)]) path.push_back (v);
+  std::reverse (path.begin (), path.end ());
+  return path;
+}
+
+} // namespace multigpu
+} // namespace pcl

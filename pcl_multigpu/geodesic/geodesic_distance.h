@@ -1,0 +1,56 @@
+/** \file geodesic_distance.h
+ *  \brief Shortest-path (discrete geodesic) distances over the elliptic Gabriel graph of a point cloud
+ *  (the paper's Section 6.1): no triangulation. The graph is built on the devices (smoothing/: the same
+ *  neighbourhoods as GabrielTaubinFilter), symmetrised (i ~ j when either is in the other's EGN), edge
+ *  length = Euclidean distance.
+ *
+ *  Distances: multi-source Dijkstra, one call for many sources: every point gets the distance to its
+ *  nearest source, that source (the geodesic Voronoi labelling) and its predecessor on the shortest path
+ *  (the shortest-path forest). Distances are summed in double along the path and stored as double; ties
+ *  between equal distances go to the smaller source index, then the smaller predecessor, so the result is
+ *  deterministic. This first version runs on the host (CPU); the CUDA shortest-path pass of the geodesic
+ *  issue is still to come. */
+#pragma once
+
+#include <cstddef>
+#include <cstdint>
+#include <limits>
+#include <vector>
+
+#include "pcl_multigpu/runtime/device_pool.h"
+
+namespace pcl {
+namespace multigpu {
+
+/** \brief An undirected graph in CSR form over n points (input indices), with edge lengths. */
+struct GeodesicGraph
+{
+  std::size_t n = 0;
+  std::vector<std::int64_t> offsets; ///< n + 1
+  std::vector<std::int32_t> nbr;     ///< neighbours of i: nbr[offsets[i], offsets[i+1]), ascending
+  std::vector<float> length;         ///< Euclidean length of each edge entry
+};
+
+/** \brief The symmetrised elliptic Gabriel graph of n points (stride bytes apart) from their k nearest
+ *  and aspect ratio alpha (see smoothing/gabriel_kernel.h), built on the pool's devices. NaN points have
+ *  no edges. */
+GeodesicGraph gabrielGraph (const DevicePool::Ptr& pool, const float* xyz, std::size_t n, std::size_t stride, int k, float alpha);
+
+/** \brief What geodesicDistances() computes. */
+struct GeodesicField
+{
+  std::vector<double> distance;         ///< to the nearest source; +inf where unreachable
+  std::vector<std::int32_t> source;     ///< which source (its position in the sources array); -1: unreachable
+  std::vector<std::int32_t> predecessor; ///< previous point on the shortest path; -1 at sources and unreachable points
+};
+
+/** \brief Multi-source Dijkstra over the graph from the given point indices (duplicates and invalid
+ *  indices are rejected with InvalidArgument). */
+void geodesicDistances (const GeodesicGraph& g, const std::int32_t* sources, std::size_t n_sources, GeodesicField& out);
+
+/** \brief The point indices of the shortest path from the field's source to point `to`, source first;
+ *  empty when `to` is unreachable. */
+std::vector<std::int32_t> shortestPath (const GeodesicField& field, std::int32_t to);
+
+} // namespace multigpu
+} // namespace pcl

@@ -1,0 +1,167 @@
+// Geodesic distances over the elliptic Gabriel graph: against Boost Graph's Dijkstra on the same graph,
+// against great circles on a sphere, round a hole in a plane, and on bad input.
+#include <boost/graph/adjacency_list.hpp>
+#include <boost/graph/dijkstra_shortest_paths.hpp>
+
+#include <pcl/point_cloud.h>
+#include <pcl/point_types.h>
+
+#include <cmath>
+#include <limits>
+#include <random>
+#include <vector>
+
+#include "pcl/multigpu/geodesic_distance.h"
+#include "pcl_multigpu/geodesic/geodesic_distance.h"
+#include "test_common.h"
+
+using namespace pcl_multigpu_test;
+namespace mg = pcl::multigpu;
+
+namespace {
+
+Cloud
+sphere (std::size_t n, float noise, std::uint32_t seed)
+{
+  std::mt19937 rng (seed);
+  std::normal_distribution<float> g (0.f, 1.f);
+  Cloud c (3 * n);
+  for (std::size_t i = 0; i < n; ++i) {
+    float v[3] = {g (rng), g (rng), g (rng)};
+    const float l = std::sqrt (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]);
+    for (int a = 0; a < 3; ++a) c[3 * i + a] = v[a] / l + noise * g (rng);
+  }
+  return c;
+}
+
+class Geodesic : public BackendTest
+{};
+
+} // namespace
+
+TEST_P (Geodesic, SameDistancesAsBoostDijkstra)
+{
+  Cloud c = sphere (5000, 0.005f, 3);
+  for (std::size_t i = 0; i < 10; ++i) c[3 * (97 * i + 1)] = NAN;
+  const mg::GeodesicGraph g = mg::gabrielGraph (pool_, c.data (), size (c), 12, 20, 0.65f);
+  ASSERT_EQ (g.offsets.size (), size (c) + 1);
+  // Symmetric, no self loops, NaN points isolated.
+  for (std::size_t i = 0; i < g.n; ++i)
+    for (std::int64_t e = g.offsets[i]; e < g.offsets[i + 1]; ++e) {
+      const std::int32_t j = g.nbr[static_cast<std::size_t> (e)];
+      ASSERT_NE (static_cast<std::size_t> (j), i);
+      ASSERT_TRUE (std::binary_search (g.nbr.begin () + g.offsets[static_cast<std::size_t> (j)], g.nbr.begin () + g.offsets[static_cast<std::size_t> (j) + 1],
+                                       static_cast<std::int32_t> (i)));
+    }
+  for (std::size_t i = 0; i < 10; ++i) EXPECT_EQ (g.offsets[97 * i + 2], g.offsets[97 * i + 1]);
+
+  using BG = boost::adjacency_list<boost::vecS, boost::vecS, boost::undirectedS, boost::no_property, boost::property<boost::edge_weight_t, double>>;
+  BG bg (g.n);
+  for (std::size_t i = 0; i < g.n; ++i)
+    for (std::int64_t e = g.offsets[i]; e < g.offsets[i + 1]; ++e)
+      if (static_cast<std::size_t> (g.nbr[static_cast<std::size_t> (e)]) > i)
+        boost::add_edge (i, static_cast<std::size_t> (g.nbr[static_cast<std::size_t> (e)]), double (g.length[static_cast<std::size_t> (e)]), bg);
+  const std::vector<std::int32_t> sources = {0, 1234, 4321};
+  mg::GeodesicField f;
+  mg::geodesicDistances (g, sources.data (), sources.size (), f);
+  std::vector<std::vector<double>> ref (sources.size (), std::vector<double> (g.n));
+  for (std::size_t s = 0; s < sources.size (); ++s)
+    boost::dijkstra_shortest_paths (bg, static_cast<std::size_t> (sources[s]), boost::distance_map (ref[s].data ()));
+  std::size_t unreachable = 0;
+  for (std::size_t v = 0; v < g.n; ++v) {
+    double best = std::numeric_limits<double>::max ();
+    int arg = -1;
+    for (std::size_t s = 0; s < sources.size (); ++s)
+      if (ref[s][v] < best) {
+        best = ref[s][v];
+        arg = static_cast<int> (s);
+      }
+    if (best == std::numeric_limits<double>::max ()) { // Boost's "infinity"
+      ++unreachable;
+      EXPECT_TRUE (std::isinf (f.distance[v]));
+      EXPECT_EQ (f.source[v], -1);
+      continue;
+    }
+    ASSERT_NEAR (f.distance[v], best, 1e-9 * (1 + best)) << v;
+    EXPECT_EQ (f.source[v], arg) << v;
+    if (f.predecessor[v] >= 0) { // the forest is a shortest-path forest
+      const std::size_t u = static_cast<std::size_t> (f.predecessor[v]);
+      const auto it = std::find (g.nbr.begin () + g.offsets[v], g.nbr.begin () + g.offsets[v + 1], static_cast<std::int32_t> (u));
+      ASSERT_NE (it, g.nbr.begin () + g.offsets[v + 1]);
+      EXPECT_NEAR (f.distance[v], f.distance[u] + g.length[static_cast<std::size_t> (it - g.nbr.begin ())], 1e-12 * (1 + best));
+    } else {
+      EXPECT_EQ (f.distance[v], 0.0);
+    }
+  }
+  EXPECT_EQ (unreachable, 10u); // the NaN points
+  const std::vector<std::int32_t> path = mg::shortestPath (f, 2500);
+  ASSERT_FALSE (path.empty ());
+  EXPECT_EQ (path.back (), 2500);
+  EXPECT_EQ (path.front (), sources[static_cast<std::size_t> (f.source[2500])]);
+}
+
+TEST_P (Geodesic, SphereDistancesFollowGreatCircles)
+{
+  // Graph distances on a 20k-point unit sphere against great-circle arcs: never shorter than the chord,
+  // and within the graph's metrication error of the arc (measured, k = 30, alpha = 0.65: mean 4.3%, worst
+  // 11.5% longer; the path refinement of the geodesic issue is what brings lengths to 0.5%).
+  const Cloud c = sphere (20000, 0.f, 5);
+  const mg::GeodesicGraph g = mg::gabrielGraph (pool_, c.data (), size (c), 12, 30, 0.65f);
+  const std::int32_t src = 0;
+  mg::GeodesicField f;
+  mg::geodesicDistances (g, &src, 1, f);
+  double worst = 0, sum = 0;
+  std::size_t m = 0;
+  for (std::size_t v = 1; v < size (c); ++v) {
+    const double dot = c[0] * c[3 * v] + c[1] * c[3 * v + 1] + c[2] * c[3 * v + 2];
+    const double arc = std::acos (std::max (-1.0, std::min (1.0, dot)));
+    if (arc < 0.3) continue; // relative error of very short paths is dominated by the spacing
+    ASSERT_TRUE (std::isfinite (f.distance[v]));
+    const double rel = f.distance[v] / arc - 1.0;
+    EXPECT_GE (f.distance[v], 2 * std::sin (arc / 2) - 1e-6); // at least the chord
+    worst = std::max (worst, rel);
+    sum += rel;
+    ++m;
+  }
+  std::printf ("[ info     ] graph distance / great circle - 1: mean %.4f, worst %.4f\n", sum / m, worst);
+  EXPECT_LT (sum / m, 0.06);
+  EXPECT_LT (worst, 0.15);
+}
+
+TEST_P (Geodesic, PathsGoRoundAHole)
+{
+  // A plane [-1, 1]^2 with a hole of radius 0.3 at the origin: from (-0.8, 0) to (0.8, 0) the path goes
+  // round, at least as long as the half circle route's lower bound, and never through the hole.
+  std::mt19937 rng (7);
+  std::uniform_real_distribution<float> u (-1.f, 1.f);
+  pcl::PointCloud<pcl::PointXYZ>::Ptr cloud (new pcl::PointCloud<pcl::PointXYZ>);
+  cloud->push_back (pcl::PointXYZ (-0.8f, 0.f, 0.f));
+  cloud->push_back (pcl::PointXYZ (0.8f, 0.f, 0.f));
+  while (cloud->size () < 20000) {
+    const float x = u (rng), y = u (rng);
+    if (x * x + y * y < 0.09f) continue;
+    cloud->push_back (pcl::PointXYZ (x, y, 0.f));
+  }
+  mg::GeodesicDistance<pcl::PointXYZ> gd;
+  gd.setDevicePool (pool_);
+  gd.setInputCloud (cloud);
+  mg::GeodesicField f;
+  ASSERT_TRUE (gd.compute (pcl::Indices{0}, f));
+  const std::vector<std::int32_t> path = mg::shortestPath (f, 1);
+  ASSERT_GE (path.size (), 3u);
+  for (std::int32_t v : path) {
+    const auto& p = (*cloud)[static_cast<std::size_t> (v)];
+    EXPECT_GE (p.x * p.x + p.y * p.y, 0.09f - 1e-6f);
+  }
+  // The shortest way round: tangents from the endpoints to the circle and the arc between them.
+  const double r = 0.3, a = 0.8, tangent = std::sqrt (a * a - r * r), arc = r * (M_PI - 2 * std::acos (r / a));
+  const double exact = 2 * tangent + arc;
+  std::printf ("[ info     ] round the hole: graph %.4f, exact %.4f (straight line 1.6)\n", f.distance[1], exact);
+  EXPECT_GT (f.distance[1], exact * (1 - 1e-6));
+  EXPECT_LT (f.distance[1], exact * 1.08);
+  // Bad sources: an error, not a crash.
+  EXPECT_FALSE (gd.compute (pcl::Indices{-1}, f));
+  EXPECT_FALSE (gd.compute (pcl::Indices{0, 0}, f));
+}
+
+INSTANTIATE_TEST_SUITE_P (Backends, Geodesic, testing::Values ("cpu", "cpu:3", "cuda:0", "cuda:0x2"), specName);

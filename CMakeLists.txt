@@ -59,6 +59,7 @@ set (ENGINE_SOURCES
   pcl_multigpu/smoothing/taubin_smoother.cpp
   pcl_multigpu/smoothing/smooth_cpu.cpp
   pcl_multigpu/geodesic/geodesic_distance.cpp
+  pcl_multigpu/geodesic/geodesic_path.cpp
   pcl_multigpu/icp/icp_engine.cpp
   pcl_multigpu/icp/icp_cpu.cpp)
 if (PCL_MULTIGPU_WITH_CUDA)

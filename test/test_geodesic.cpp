@@ -165,3 +165,55 @@ TEST_P (Geodesic, PathsGoRoundAHole)
 }
 
 INSTANTIATE_TEST_SUITE_P (Backends, Geodesic, testing::Values ("cpu", "cpu:3", "cuda:0", "cuda:0x2"), specName);
+
+#include "pcl_multigpu/geodesic/geodesic_path.h"
+
+TEST_P (Geodesic, PathsOnASphereAndAPlaneApproachTheExactGeodesic)
+{
+  // 100k points on the unit sphere, endpoints 90 degrees apart on a great circle: exact length pi / 2.
+  Cloud c = sphere (100000, 0.f, 9);
+  const float a[3] = {1.f, 0.f, 0.f}, b[3] = {0.f, 1.f, 0.f};
+  c.insert (c.end (), a, a + 3);
+  c.insert (c.end (), b, b + 3);
+  const std::int32_t ia = static_cast<std::int32_t> (size (c) - 2), ib = static_cast<std::int32_t> (size (c) - 1);
+  mg::GeodesicPathSolver solver (pool_, c.data (), size (c), 12);
+  const mg::GeodesicPathResult r = solver.path (ia, ib);
+  ASSERT_TRUE (r.reachable);
+  const double exact = M_PI / 2;
+  std::printf ("[ info     ] sphere: Dijkstra %.5f, refined %.5f, exact %.5f (%.3f%%); curvature %.4f -> %.4f (%.1fx), %d iterations, "
+               "%zu points\n",
+               r.dijkstra_length, r.length, exact, 100 * (r.length / exact - 1), r.dijkstra_mean_curvature, r.mean_curvature,
+               r.dijkstra_mean_curvature / r.mean_curvature, r.iterations, r.points.size () / 3);
+  EXPECT_LT (std::abs (r.length / exact - 1), 0.005);
+  EXPECT_LT (r.mean_curvature * 20, r.dijkstra_mean_curvature);
+  // Endpoints exactly kept; every point on the sphere (the cloud has no noise: within a fraction of the spacing).
+  for (int k = 0; k < 3; ++k) {
+    EXPECT_EQ (r.points[k], a[k]);
+    EXPECT_EQ (r.points[r.points.size () - 3 + k], b[k]);
+  }
+  double worst = 0;
+  for (std::size_t i = 0; i < r.points.size () / 3; ++i) {
+    const double rad = std::sqrt (double (r.points[3 * i]) * r.points[3 * i] + double (r.points[3 * i + 1]) * r.points[3 * i + 1] +
+                                  double (r.points[3 * i + 2]) * r.points[3 * i + 2]);
+    worst = std::max (worst, std::abs (rad - 1.0));
+  }
+  EXPECT_LT (worst, 0.2 * solver.spacing ());
+
+  // A plane: the straight segment.
+  std::mt19937 rng (3);
+  std::uniform_real_distribution<float> u (-1.f, 1.f);
+  Cloud plane;
+  const float pa[3] = {-0.7f, -0.5f, 0.f}, pb[3] = {0.8f, 0.6f, 0.f};
+  plane.insert (plane.end (), pa, pa + 3);
+  plane.insert (plane.end (), pb, pb + 3);
+  for (int i = 0; i < 40000; ++i) {
+    const float p[3] = {u (rng), u (rng), 0.f};
+    plane.insert (plane.end (), p, p + 3);
+  }
+  mg::GeodesicPathSolver ps (pool_, plane.data (), size (plane), 12);
+  const mg::GeodesicPathResult q = ps.path (0, 1);
+  const double straight = std::sqrt (1.5 * 1.5 + 1.1 * 1.1);
+  std::printf ("[ info     ] plane: Dijkstra %.5f, refined %.5f, exact %.5f (%.3f%%)\n", q.dijkstra_length, q.length, straight,
+               100 * (q.length / straight - 1));
+  EXPECT_LT (std::abs (q.length / straight - 1), 0.005);
+}

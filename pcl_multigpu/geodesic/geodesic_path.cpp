@@ -1,0 +1,299 @@
+#include "pcl_multigpu/geodesic/geodesic_path.h"
+
+#include <algorithm>
+#include <array>
+#include <cmath>
+#include <limits>
+#include <string>
+
+#include "pcl_multigpu/knn/knn_index.h"
+#include "pcl_multigpu/runtime/error.h"
+
+namespace pcl {
+namespace multigpu {
+
+namespace {
+
+constexpr int kNormalK = 16;
+
+double
+polylineLength (const std::vector<double>& p)
+{
+  double L = 0;
+  for (std::size_t i = 3; i < p.size (); i += 3) {
+    const double dx = p[i] - p[i - 3], dy = p[i + 1] - p[i - 2], dz = p[i + 2] - p[i - 1];
+    L += std::sqrt (dx * dx + dy * dy + dz * dz);
+  }
+  return L;
+}
+
+/** \brief Banded symmetric positive definite solve: A (n x n, half-bandwidth hb, A[i][k] = A(i, i - k))
+ *  is overwritten by its Cholesky factor; b by the solution. False when not positive definite. */
+bool
+bandedSolve (std::vector<std::array<double, 9>>& A, std::vector<double>& b, int hb)
+{
+  const int n = static_cast<int> (b.size ());
+  for (int i = 0; i < n; ++i) {
+    for (int k = std::min (i, hb); k >= 0; --k) { // L(i, j), j = i - k
+      const int j = i - k;
+      double s = A[static_cast<std::size_t> (i)][static_cast<std::size_t> (k)];
+      for (int m = std::max (0, i - hb); m < j; ++m) {
+        if (j - m > hb) continue;
+        s -= A[static_cast<std::size_t> (i)][static_cast<std::size_t> (i - m)] * A[static_cast<std::size_t> (j)][static_cast<std::size_t> (j - m)];
+      }
+      if (k == 0) {
+        if (!(s > 0)) return false;
+        A[static_cast<std::size_t> (i)][0] = std::sqrt (s);
+      } else {
+        A[static_cast<std::size_t> (i)][static_cast<std::size_t> (k)] = s / A[static_cast<std::size_t> (j)][0];
+      }
+    }
+  }
+  for (int i = 0; i < n; ++i) { // L y = b
+    double s = b[static_cast<std::size_t> (i)];
+    for (int m = std::max (0, i - hb); m < i; ++m) s -= A[static_cast<std::size_t> (i)][static_cast<std::size_t> (i - m)] * b[static_cast<std::size_t> (m)];
+    b[static_cast<std::size_t> (i)] = s / A[static_cast<std::size_t> (i)][0];
+  }
+  for (int i = n - 1; i >= 0; --i) { // L^T x = y
+    double s = b[static_cast<std::size_t> (i)];
+    for (int m = i + 1; m <= std::min (n - 1, i + hb); ++m) s -= A[static_cast<std::size_t> (m)][static_cast<std::size_t> (m - i)] * b[static_cast<std::size_t> (m)];
+    b[static_cast<std::size_t> (i)] = s / A[static_cast<std::size_t> (i)][0];
+  }
+  return true;
+}
+
+} // namespace
+
+GeodesicPathSolver::GeodesicPathSolver (const DevicePool::Ptr& pool, const float* xyz, std::size_t n, std::size_t stride, int k, float alpha)
+{
+  xyz_.resize (3 * n);
+  const char* base = reinterpret_cast<const char*> (xyz);
+  for (std::size_t i = 0; i < n; ++i)
+    for (int a = 0; a < 3; ++a) xyz_[3 * i + a] = reinterpret_cast<const float*> (base + i * stride)[a];
+  graph_ = gabrielGraph (pool, xyz_.data (), n, 12, k, alpha);
+  double sum = 0;
+  for (float l : graph_.length) sum += l;
+  h_ = graph_.length.empty () ? 0.0 : sum / static_cast<double> (graph_.length.size ());
+  grid_.build (xyz_.data (), n, 12, kNormalK);
+  KnnIndex index (pool);
+  index.build (xyz_.data (), n, 12, kNormalK);
+  std::vector<float> out4;
+  const float vp[3] = {0.f, 0.f, 0.f};
+  index.normals (xyz_.data (), n, 12, kNormalK, INFINITY, vp, out4);
+  normals_.resize (3 * n);
+  for (std::size_t i = 0; i < n; ++i)
+    for (int a = 0; a < 3; ++a) normals_[3 * i + a] = out4[4 * i + a];
+}
+
+std::int32_t
+GeodesicPathSolver::nearest (float x, float y, float z) const
+{
+  std::uint64_t scratch;
+  std::int32_t idx = -1;
+  float d2;
+  return grid_.knn (x, y, z, 1, INFINITY, &scratch, &idx, &d2) > 0 ? idx : -1;
+}
+
+void
+GeodesicPathSolver::resample (std::vector<double>& p, double h) const
+{
+  const std::size_t m = p.size () / 3;
+  if (m < 2 || !(h > 0)) return;
+  std::vector<double> cum (m, 0.0);
+  for (std::size_t i = 1; i < m; ++i) {
+    const double dx = p[3 * i] - p[3 * i - 3], dy = p[3 * i + 1] - p[3 * i - 2], dz = p[3 * i + 2] - p[3 * i - 1];
+    cum[i] = cum[i - 1] + std::sqrt (dx * dx + dy * dy + dz * dz);
+  }
+  const double L = cum.back ();
+  const std::size_t segs = std::max<std::size_t> (2, static_cast<std::size_t> (std::ceil (L / h)));
+  std::vector<double> q (3 * (segs + 1));
+  std::size_t j = 0;
+  for (std::size_t s = 0; s <= segs; ++s) {
+    const double t = L * static_cast<double> (s) / static_cast<double> (segs);
+    while (j + 2 < m && cum[j + 1] < t) ++j;
+    const double seg = cum[j + 1] - cum[j], u = seg > 0 ? std::min (1.0, std::max (0.0, (t - cum[j]) / seg)) : 0.0;
+    for (int a = 0; a < 3; ++a) q[3 * s + a] = (1 - u) * p[3 * j + a] + u * p[3 * (j + 1) + a];
+  }
+  for (int a = 0; a < 3; ++a) { // endpoints exactly kept
+    q[a] = p[a];
+    q[3 * segs + a] = p[3 * (m - 1) + a];
+  }
+  p.swap (q);
+}
+
+void
+GeodesicPathSolver::normalsAt (const std::vector<double>& p, std::vector<double>& n) const
+{
+  const std::size_t m = p.size () / 3;
+  n.assign (3 * m, 0.0);
+  std::uint64_t scratch[kNormalK];
+  std::int32_t idx[kNormalK];
+  float d2[kNormalK];
+  for (std::size_t i = 0; i < m; ++i) {
+    const int c = grid_.knn (static_cast<float> (p[3 * i]), static_cast<float> (p[3 * i + 1]), static_cast<float> (p[3 * i + 2]), kNormalK,
+                             INFINITY, scratch, idx, d2);
+    double acc[3] = {0, 0, 0}, ref[3] = {0, 0, 0};
+    bool have_ref = false;
+    for (int e = 0; e < c; ++e) {
+      const float* nn = &normals_[3 * static_cast<std::size_t> (idx[e])];
+      if (!std::isfinite (nn[0])) continue;
+      if (!have_ref) {
+        for (int a = 0; a < 3; ++a) ref[a] = nn[a];
+        have_ref = true;
+      }
+      const double s = (nn[0] * ref[0] + nn[1] * ref[1] + nn[2] * ref[2]) < 0 ? -1.0 : 1.0;
+      const double w = std::exp (-std::sqrt (double (d2[e])) / h_);
+      for (int a = 0; a < 3; ++a) acc[a] += w * s * nn[a];
+    }
+    const double len = std::sqrt (acc[0] * acc[0] + acc[1] * acc[1] + acc[2] * acc[2]);
+    if (len > 0)
+      for (int a = 0; a < 3; ++a) n[3 * i + a] = acc[a] / len;
+  }
+}
+
+double
+GeodesicPathSolver::curvature (const std::vector<double>& p, const std::vector<double>& n, double* max_out) const
+{
+  const std::size_t m = p.size () / 3;
+  double sum = 0, mx = 0;
+  for (std::size_t i = 1; i + 1 < m; ++i) {
+    double k[3], dn = 0;
+    for (int a = 0; a < 3; ++a) k[a] = p[3 * (i - 1) + a] - 2 * p[3 * i + a] + p[3 * (i + 1) + a];
+    for (int a = 0; a < 3; ++a) dn += k[a] * n[3 * i + a];
+    double t2 = 0;
+    for (int a = 0; a < 3; ++a) t2 += (k[a] - dn * n[3 * i + a]) * (k[a] - dn * n[3 * i + a]);
+    double l0 = 0, l1 = 0;
+    for (int a = 0; a < 3; ++a) {
+      l0 += (p[3 * i + a] - p[3 * (i - 1) + a]) * (p[3 * i + a] - p[3 * (i - 1) + a]);
+      l1 += (p[3 * (i + 1) + a] - p[3 * i + a]) * (p[3 * (i + 1) + a] - p[3 * i + a]);
+    }
+    const double hseg = 0.5 * (std::sqrt (l0) + std::sqrt (l1));
+    const double kg = hseg > 0 ? std::sqrt (t2) / (hseg * hseg) : 0.0;
+    sum += kg;
+    mx = std::max (mx, kg);
+  }
+  if (max_out) *max_out = mx;
+  return m > 2 ? sum / static_cast<double> (m - 2) : 0.0;
+}
+
+GeodesicPathResult
+GeodesicPathSolver::path (std::int32_t from, std::int32_t to, int max_iterations) const
+{
+  GeodesicPathResult r;
+  const std::size_t n = xyz_.size () / 3;
+  if (from < 0 || to < 0 || static_cast<std::size_t> (from) >= n || static_cast<std::size_t> (to) >= n)
+    throw InvalidArgument ("pcl_multigpu: geodesic path endpoint out of range");
+  GeodesicField f;
+  geodesicDistances (graph_, &from, 1, f);
+  const std::vector<std::int32_t> ids = shortestPath (f, to);
+  if (ids.empty ()) return r;
+  r.reachable = true;
+  std::vector<double> p;
+  for (std::int32_t id : ids)
+    for (int a = 0; a < 3; ++a) p.push_back (xyz_[3 * static_cast<std::size_t> (id) + a]);
+  r.dijkstra_length = polylineLength (p);
+  if (ids.size () < 2 || !(h_ > 0)) {
+    r.points.assign (p.begin (), p.end ());
+    r.length = r.dijkstra_length;
+    return r;
+  }
+  const double h = h_;
+  resample (p, h);
+  std::vector<double> nrm;
+  normalsAt (p, nrm);
+  r.dijkstra_mean_curvature = curvature (p, nrm, nullptr);
+  std::uint64_t scratch[kNormalK];
+  std::int32_t idx[kNormalK];
+  float d2[kNormalK];
+  auto project = [&] (std::vector<double>& q, const std::vector<double>& nn) {
+    const std::size_t m = q.size () / 3;
+    for (std::size_t i = 1; i + 1 < m; ++i) {
+      const int c = grid_.knn (static_cast<float> (q[3 * i]), static_cast<float> (q[3 * i + 1]), static_cast<float> (q[3 * i + 2]), kNormalK,
+                               INFINITY, scratch, idx, d2);
+      double sw = 0, st = 0;
+      for (int e = 0; e < c; ++e) {
+        const float* s = &xyz_[3 * static_cast<std::size_t> (idx[e])];
+        const double w = std::exp (-double (d2[e]) / (h * h));
+        st += w * ((s[0] - q[3 * i]) * nn[3 * i] + (s[1] - q[3 * i + 1]) * nn[3 * i + 1] + (s[2] - q[3 * i + 2]) * nn[3 * i + 2]);
+        sw += w;
+      }
+      if (sw > 0)
+        for (int a = 0; a < 3; ++a) q[3 * i + a] += st / sw * nn[3 * i + a];
+    }
+  };
+  double L_prev = polylineLength (p);
+  for (int it = 0; it < max_iterations; ++it) {
+    const std::size_t m = p.size () / 3;
+    if (m < 3) break;
+    // (1) Newton step on Q with the current normals: (sum_i K_i^T P_i K_i + eps I) x = eps x0 - boundary terms.
+    const std::size_t nu = 3 * (m - 2);
+    const int hb = 8;
+    std::vector<std::array<double, 9>> A (nu);
+    for (auto& row : A) row.fill (0.0);
+    std::vector<double> b (nu, 0.0);
+    auto addBlock = [&] (std::size_t u, std::size_t v, double c, const double P[3][3]) { // interior u >= v
+      for (int a = 0; a < 3; ++a)
+        for (int bb = 0; bb < 3; ++bb) {
+          const std::size_t row = 3 * (u - 1) + a, col = 3 * (v - 1) + bb;
+          if (col > row) continue;
+          A[row][row - col] += c * P[a][bb];
+        }
+    };
+    for (std::size_t i = 1; i + 1 < m; ++i) {
+      double P[3][3];
+      for (int a = 0; a < 3; ++a)
+        for (int bb = 0; bb < 3; ++bb) P[a][bb] = (a == bb ? 1.0 : 0.0) - nrm[3 * i + a] * nrm[3 * i + bb];
+      const std::size_t pts[3] = {i - 1, i, i + 1};
+      const double cs[3] = {1.0, -2.0, 1.0};
+      for (int x = 0; x < 3; ++x) {
+        const std::size_t u = pts[x];
+        if (u == 0 || u == m - 1) continue;
+        for (int y = 0; y < 3; ++y) {
+          const std::size_t v = pts[y];
+          const double c = cs[x] * cs[y];
+          if (v == 0 || v == m - 1) { // boundary: to the right-hand side
+            for (int a = 0; a < 3; ++a)
+              for (int bb = 0; bb < 3; ++bb) b[3 * (u - 1) + a] -= c * P[a][bb] * p[3 * v + bb];
+          } else if (v <= u) {
+            addBlock (u, v, c, P);
+          }
+        }
+      }
+    }
+    double diag = 0;
+    for (std::size_t row = 0; row < nu; ++row) diag += A[row][0];
+    const double eps = 1e-6 * diag / static_cast<double> (nu);
+    for (std::size_t row = 0; row < nu; ++row) {
+      A[row][0] += eps;
+      b[row] += eps * p[3 + row];
+    }
+    if (bandedSolve (A, b, hb))
+      for (std::size_t row = 0; row < nu; ++row) p[3 + row] = b[row];
+    // (2) normals, (3) projection, (4) one Taubin pass (lambda then mu) on the interior points.
+    normalsAt (p, nrm);
+    project (p, nrm);
+    for (double s : {0.63, -0.64}) {
+      std::vector<double> q = p;
+      for (std::size_t i = 1; i + 1 < m; ++i)
+        for (int a = 0; a < 3; ++a) q[3 * i + a] = (1 - s) * p[3 * i + a] + s * 0.5 * (p[3 * (i - 1) + a] + p[3 * (i + 1) + a]);
+      p.swap (q);
+    }
+    resample (p, h);
+    normalsAt (p, nrm);
+    r.iterations = it + 1;
+    const double L = polylineLength (p);
+    if (std::abs (L - L_prev) < 1e-6 * L) break;
+    L_prev = L;
+  }
+  // Back onto the cloud, then the figures.
+  normalsAt (p, nrm);
+  project (p, nrm);
+  normalsAt (p, nrm);
+  r.length = polylineLength (p);
+  r.mean_curvature = curvature (p, nrm, &r.max_curvature);
+  r.points.assign (p.begin (), p.end ());
+  return r;
+}
+
+} // namespace multigpu
+} // namespace pcl

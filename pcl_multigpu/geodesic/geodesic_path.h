@@ -1,0 +1,77 @@
+/** \file geodesic_path.h
+ *  \brief Locally shortest point-to-point paths on a raw point cloud (the paper's Section 6.1, Equations
+ *  4-9): a Dijkstra path over the elliptic Gabriel graph, then repeated (1) a Newton step on
+ *  Q(p) = 1/2 |M p|^2, M = (I - N N^T) K, endpoints fixed; (2) the path normals re-estimated as weighted
+ *  averages of the cloud's normals around each path point; (3) each point projected back onto the cloud
+ *  along its normal; (4) one Taubin pass on the path; until the length stabilises.
+ *
+ *  Choices where the paper leaves room (each with its reason):
+ *  - K is the second difference p_{i-1} - 2 p_i + p_{i+1} on a path resampled to uniform arc-length
+ *    spacing h (the mean Gabriel edge length of the cloud) before every iteration: uniform spacing makes
+ *    the second difference proportional to the curvature, and resampling is the rule for spacing drift.
+ *  - The Newton system (I - N N^T) K has the normal displacements in its null space; it is solved with a
+ *    small proximal term, (M^T M + eps I) x = eps p (eps = 1e-6 of the diagonal's mean), so the step is
+ *    the minimiser of Q nearest to the current path. M^T M is banded (half-bandwidth 8 in the stacked
+ *    coordinates of the interior points): a banded Cholesky factorisation, O(m).
+ *  - Normals (Equation 7): the cloud's normals (estimated once on the devices, k = 16) of the k nearest
+ *    cloud points of p_i, signs aligned with the path point's previous normal, weights exp(-d / h) (the
+ *    paper's exp(-d) with the unit made explicit).
+ *  - Projection (Equation 8): t = sum w_j (s_j - p_i) . n_i / sum w_j over those neighbours, weights
+ *    exp(-d^2 / h^2): the minimiser of sum w_j |p_i + t n_i - s_j|^2.
+ *  - The initial Dijkstra path uses the Euclidean edge length only (no curvature blend): the refinement
+ *    removes its zig-zag anyway; the measured improvement is in the tests. */
+#pragma once
+
+#include <cstddef>
+#include <cstdint>
+#include <vector>
+
+#include "pcl_multigpu/geodesic/geodesic_distance.h"
+#include "pcl_multigpu/knn/host_grid.h"
+
+namespace pcl {
+namespace multigpu {
+
+/** \brief A refined path. */
+struct GeodesicPathResult
+{
+  std::vector<float> points;        ///< path points, packed xyz, from the first endpoint to the second
+  double length = 0.0;              ///< polyline length
+  double dijkstra_length = 0.0;     ///< the initial graph path's length
+  double mean_curvature = 0.0;      ///< mean discrete geodesic curvature |(I - n n^T) K p| / h^2 (interior points)
+  double max_curvature = 0.0;
+  double dijkstra_mean_curvature = 0.0; ///< the same for the initial path (resampled)
+  int iterations = 0;
+  bool reachable = false;           ///< false when the endpoints are in different components
+};
+
+/** \brief Paths on one cloud: the graph, the grid and the normals are built once. */
+class GeodesicPathSolver
+{
+public:
+  /** \brief The cloud (n points, stride bytes apart), its Gabriel graph from k nearest and alpha. */
+  GeodesicPathSolver (const DevicePool::Ptr& pool, const float* xyz, std::size_t n, std::size_t stride, int k = 30, float alpha = 0.65f);
+
+  /** \brief The path between two cloud points. */
+  GeodesicPathResult path (std::int32_t from, std::int32_t to, int max_iterations = 100) const;
+
+  /** \brief The cloud point nearest to (x, y, z). */
+  std::int32_t nearest (float x, float y, float z) const;
+
+  const GeodesicGraph& graph () const { return graph_; }
+  double spacing () const { return h_; }
+
+private:
+  void resample (std::vector<double>& p, double h) const;
+  void normalsAt (const std::vector<double>& p, std::vector<double>& n) const;
+  double curvature (const std::vector<double>& p, const std::vector<double>& n, double* max_out) const;
+
+  std::vector<float> xyz_;     ///< packed copy of the cloud
+  std::vector<float> normals_; ///< unoriented cloud normals (NaN where undefined)
+  GeodesicGraph graph_;
+  HostGrid grid_;
+  double h_ = 0.0;
+};
+
+} // namespace multigpu
+} // namespace pcl

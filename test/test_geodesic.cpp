@@ -217,3 +217,65 @@ TEST_P (Geodesic, PathsOnASphereAndAPlaneApproachTheExactGeodesic)
                100 * (q.length / straight - 1));
   EXPECT_LT (std::abs (q.length / straight - 1), 0.005);
 }
+
+#include "pcl/multigpu/geodesic_path.h"
+
+TEST_P (Geodesic, NoisyAndUnevenSpheresAndTheBatchApi)
+{
+  // 100k points, 0.5% noise (of the diameter) and a second cloud with density varying 1:4 across the
+  // sphere: lengths within 1.5% of the great circle; a batch of pairs equals the single calls.
+  for (int variant = 0; variant < 2; ++variant) {
+    std::mt19937 rng (21 + variant);
+    std::normal_distribution<float> g (0.f, 1.f);
+    std::uniform_real_distribution<float> u (0.f, 1.f);
+    pcl::PointCloud<pcl::PointXYZ>::Ptr cloud (new pcl::PointCloud<pcl::PointXYZ>);
+    const float noise = variant == 0 ? 0.01f : 0.f;
+    while (cloud->size () < 100000) {
+      float v[3] = {g (rng), g (rng), g (rng)};
+      const float l = std::sqrt (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]);
+      for (float& x : v) x /= l;
+      if (variant == 1 && u (rng) > 0.25f + 0.75f * 0.5f * (1.f + v[2])) continue; // 4x denser at +z
+      cloud->push_back (pcl::PointXYZ (v[0] + noise * g (rng), v[1] + noise * g (rng), v[2] + noise * g (rng)));
+    }
+    mg::GeodesicPath<pcl::PointXYZ> gp;
+    gp.setDevicePool (pool_);
+    gp.setInputCloud (cloud);
+    // Pairs: points nearest (1,0,0) -> (0,1,0), (0,0,1) -> (0,0,-1) (half a great circle through the sparse side), and (1,0,0) -> (0,0,-1).
+    const pcl::PointXYZ ends[4] = {{1, 0, 0}, {0, 1, 0}, {0, 0, 1}, {0, 0, -1}};
+    std::vector<std::pair<int, int>> pairs;
+    int id[4];
+    for (int e = 0; e < 4; ++e) {
+      mg::GeodesicPathResult tmp;
+      ASSERT_TRUE (gp.compute (ends[e], ends[e], tmp));
+      // the snapped endpoint: the first path point
+      float best = 1e9f;
+      for (std::size_t i = 0; i < cloud->size (); ++i) {
+        const auto& p = (*cloud)[i];
+        const float d = (p.x - ends[e].x) * (p.x - ends[e].x) + (p.y - ends[e].y) * (p.y - ends[e].y) + (p.z - ends[e].z) * (p.z - ends[e].z);
+        if (d < best) {
+          best = d;
+          id[e] = static_cast<int> (i);
+        }
+      }
+    }
+    pairs = {{id[0], id[1]}, {id[2], id[3]}, {id[0], id[3]}};
+    std::vector<mg::GeodesicPathResult> batch;
+    ASSERT_TRUE (gp.compute (pairs, batch));
+    ASSERT_EQ (batch.size (), 3u);
+    for (std::size_t k = 0; k < pairs.size (); ++k) {
+      const auto& pa = (*cloud)[static_cast<std::size_t> (pairs[k].first)];
+      const auto& pb = (*cloud)[static_cast<std::size_t> (pairs[k].second)];
+      const double la = std::sqrt (double (pa.x) * pa.x + double (pa.y) * pa.y + double (pa.z) * pa.z);
+      const double lb = std::sqrt (double (pb.x) * pb.x + double (pb.y) * pb.y + double (pb.z) * pb.z);
+      const double cosang = (double (pa.x) * pb.x + double (pa.y) * pb.y + double (pa.z) * pb.z) / (la * lb);
+      const double exact = std::acos (std::max (-1.0, std::min (1.0, cosang))) * 0.5 * (la + lb);
+      std::printf ("[ info     ] %s pair %zu: Dijkstra %.4f, refined %.4f, great circle %.4f (%.3f%%), curvature %.2f -> %.3f\n",
+                   variant ? "uneven" : "noisy", k, batch[k].dijkstra_length, batch[k].length, exact, 100 * (batch[k].length / exact - 1),
+                   batch[k].dijkstra_mean_curvature, batch[k].mean_curvature);
+      EXPECT_LT (std::abs (batch[k].length / exact - 1), 0.015) << variant << " pair " << k;
+      mg::GeodesicPathResult one;
+      ASSERT_TRUE (gp.compute (pairs[k].first, pairs[k].second, one));
+      EXPECT_EQ (one.points, batch[k].points);
+    }
+  }
+}

@@ -15,6 +15,7 @@ namespace multigpu {
 namespace {
 
 constexpr int kNormalK = 16;
+constexpr int kProjectK = 48; ///< neighbours of the projection (Equation 8): wide enough to average noise out
 
 double
 polylineLength (const std::vector<double>& p)
@@ -202,18 +203,18 @@ GeodesicPathSolver::path (std::int32_t from, std::int32_t to, int max_iterations
   std::vector<double> nrm;
   normalsAt (p, nrm);
   r.dijkstra_mean_curvature = curvature (p, nrm, nullptr);
-  std::uint64_t scratch[kNormalK];
-  std::int32_t idx[kNormalK];
-  float d2[kNormalK];
+  std::uint64_t scratch[kProjectK];
+  std::int32_t idx[kProjectK];
+  float d2[kProjectK];
   auto project = [&] (std::vector<double>& q, const std::vector<double>& nn) {
     const std::size_t m = q.size () / 3;
     for (std::size_t i = 1; i + 1 < m; ++i) {
-      const int c = grid_.knn (static_cast<float> (q[3 * i]), static_cast<float> (q[3 * i + 1]), static_cast<float> (q[3 * i + 2]), kNormalK,
+      const int c = grid_.knn (static_cast<float> (q[3 * i]), static_cast<float> (q[3 * i + 1]), static_cast<float> (q[3 * i + 2]), kProjectK,
                                INFINITY, scratch, idx, d2);
       double sw = 0, st = 0;
       for (int e = 0; e < c; ++e) {
         const float* s = &xyz_[3 * static_cast<std::size_t> (idx[e])];
-        const double w = std::exp (-double (d2[e]) / (h * h));
+        const double w = std::exp (-double (d2[e]) / (4 * h * h));
         st += w * ((s[0] - q[3 * i]) * nn[3 * i] + (s[1] - q[3 * i + 1]) * nn[3 * i + 1] + (s[2] - q[3 * i + 2]) * nn[3 * i + 2]);
         sw += w;
       }

@@ -1,0 +1,98 @@
+/** \file geodesic_path.h
+ *  \brief GeodesicPath: locally shortest point-to-point paths on a raw point cloud (the paper's Section
+ *  6.1), one pair or a batch, without a triangulation. The method and its choices are documented in
+ *  pcl_multigpu/geodesic/geodesic_path.h. */
+#pragma once
+
+#include <pcl/pcl_base.h>
+#include <pcl/point_cloud.h>
+
+#include <memory>
+#include <utility>
+#include <vector>
+
+#include "pcl_multigpu/geodesic/geodesic_path.h"
+#include "pcl_multigpu/runtime/device_pool.h"
+
+namespace pcl {
+namespace multigpu {
+
+/** \brief Paths between cloud points (indices) or arbitrary coordinates (snapped to the nearest cloud
+ *  point). The cloud's Gabriel graph, grid and normals are built once per input cloud; batches are split
+ *  over the pool's logical devices, one host thread each. */
+template <typename PointT>
+class GeodesicPath : public pcl::PCLBase<PointT>
+{
+public:
+  using Ptr = shared_ptr<GeodesicPath<PointT>>;
+
+  void setKSearch (int k) { k_ = k; solver_.reset (); }
+  void setAlpha (float alpha) { alpha_ = alpha; solver_.reset (); }
+  void setMaxIterations (int n) { max_iterations_ = n; }
+  void setDevicePool (DevicePool::Ptr pool) { pool_ = std::move (pool); solver_.reset (); }
+  void setInputCloud (const typename pcl::PCLBase<PointT>::PointCloudConstPtr& cloud) override
+  {
+    pcl::PCLBase<PointT>::setInputCloud (cloud);
+    solver_.reset ();
+  }
+
+  /** \brief The path between two cloud points. */
+  bool compute (int from, int to, GeodesicPathResult& out)
+  {
+    std::vector<GeodesicPathResult> r;
+    if (!compute (std::vector<std::pair<int, int>>{{from, to}}, r)) return false;
+    out = std::move (r[0]);
+    return true;
+  }
+  /** \brief The path between the cloud points nearest two positions. */
+  bool compute (const PointT& from, const PointT& to, GeodesicPathResult& out)
+  {
+    if (!prepare ()) return false;
+    return compute (solver_->nearest (from.x, from.y, from.z), solver_->nearest (to.x, to.y, to.z), out);
+  }
+  /** \brief Many pairs at once. False (PCL_ERROR) for no input or an index out of range. */
+  bool
+  compute (const std::vector<std::pair<int, int>>& pairs, std::vector<GeodesicPathResult>& out)
+  {
+    if (!prepare ()) return false;
+    for (const auto& p : pairs)
+      if (p.first < 0 || p.second < 0 || static_cast<std::size_t> (p.first) >= this->input_->size () ||
+          static_cast<std::size_t> (p.second) >= this->input_->size ()) {
+        PCL_ERROR ("[pcl::multigpu::GeodesicPath::compute] endpoint index out of range\n");
+        return false;
+      }
+    out.assign (pairs.size (), GeodesicPathResult{});
+    const DevicePool::Ptr pool = pool_ ? pool_ : defaultDevicePool ();
+    const std::vector<Range> parts = pool->split (pairs.size ());
+    pool->run ([&] (std::size_t d) {
+      for (std::size_t i = parts[d].begin; i < parts[d].end; ++i) out[i] = solver_->path (pairs[i].first, pairs[i].second, max_iterations_);
+    });
+    return true;
+  }
+
+private:
+  bool
+  prepare ()
+  {
+    if (!this->input_ || this->input_->empty ()) {
+      PCL_ERROR ("[pcl::multigpu::GeodesicPath::compute] no input cloud\n");
+      return false;
+    }
+    if (!solver_) {
+      std::vector<float> xyz (3 * this->input_->size ());
+      for (std::size_t i = 0; i < this->input_->size (); ++i)
+        for (int a = 0; a < 3; ++a) xyz[3 * i + a] = (*this->input_)[i].data[a];
+      solver_ = std::make_shared<GeodesicPathSolver> (pool_ ? pool_ : defaultDevicePool (), xyz.data (), this->input_->size (), 12, k_, alpha_);
+    }
+    return true;
+  }
+
+  int k_ = 30;
+  float alpha_ = 0.65f;
+  int max_iterations_ = 100;
+  DevicePool::Ptr pool_;
+  std::shared_ptr<GeodesicPathSolver> solver_;
+};
+
+} // namespace multigpu
+} // namespace pcl

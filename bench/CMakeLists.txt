@@ -29,3 +29,6 @@ target_link_libraries (smoothing PRIVATE pcl_multigpu::pcl_multigpu pcl_surface 
 
 add_executable (icp icp.cpp)
 target_link_libraries (icp PRIVATE pcl_multigpu::pcl_multigpu OpenMP::OpenMP_CXX)
+
+add_executable (geodesic geodesic.cpp)
+target_link_libraries (geodesic PRIVATE pcl_multigpu::pcl_multigpu OpenMP::OpenMP_CXX)

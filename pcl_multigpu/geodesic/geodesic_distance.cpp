@@ -58,7 +58,7 @@ gabrielGraph (const DevicePool::Ptr& pool, const float* xyz, std::size_t n, std:
 }
 
 void
-geodesicDistances (const GeodesicGraph& g, const std::int32_t* sources, std::size_t n_sources, GeodesicField& out)
+geodesicDistances (const GeodesicGraph& g, const std::int32_t* sources, std::size_t n_sources, GeodesicField& out, std::int32_t stop_at)
 {
   const std::size_t n = g.n;
   out.distance.assign (n, std::numeric_limits<double>::infinity ());
@@ -81,6 +81,7 @@ geodesicDistances (const GeodesicGraph& g, const std::int32_t* sources, std::siz
     const std::size_t uu = static_cast<std::size_t> (u);
     if (done[uu] || d > out.distance[uu]) continue;
     done[uu] = 1;
+    if (u == stop_at) break;
     for (std::int64_t e = g.offsets[uu]; e < g.offsets[uu + 1]; ++e) {
       const std::size_t v = static_cast<std::size_t> (g.nbr[static_cast<std::size_t> (e)]);
       if (done[v]) continue;

@@ -45,8 +45,10 @@ struct GeodesicField
 };
 
 /** \brief Multi-source Dijkstra over the graph from the given point indices (duplicates and invalid
- *  indices are rejected with InvalidArgument). */
-void geodesicDistances (const GeodesicGraph& g, const std::int32_t* sources, std::size_t n_sources, GeodesicField& out);
+ *  indices are rejected with InvalidArgument). With stop_at >= 0 the search ends once that point is
+ *  settled: its distance and path are final, farther points are left unreached (+inf). */
+void geodesicDistances (const GeodesicGraph& g, const std::int32_t* sources, std::size_t n_sources, GeodesicField& out,
+                        std::int32_t stop_at = -1);
 
 /** \brief The point indices of the shortest path from the field's source to point `to`, source first;
  *  empty when `to` is unreachable. */

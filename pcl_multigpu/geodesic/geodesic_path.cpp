@@ -185,7 +185,7 @@ GeodesicPathSolver::path (std::int32_t from, std::int32_t to, int max_iterations
   if (from < 0 || to < 0 || static_cast<std::size_t> (from) >= n || static_cast<std::size_t> (to) >= n)
     throw InvalidArgument ("pcl_multigpu: geodesic path endpoint out of range");
   GeodesicField f;
-  geodesicDistances (graph_, &from, 1, f);
+  geodesicDistances (graph_, &from, 1, f, to);
   const std::vector<std::int32_t> ids = shortestPath (f, to);
   if (ids.empty ()) return r;
   r.reachable = true;

@@ -279,3 +279,45 @@ TEST_P (Geodesic, NoisyAndUnevenSpheresAndTheBatchApi)
     }
   }
 }
+
+TEST_P (Geodesic, CylinderHelixAndConeUnrolledLine)
+{
+  // 100k points, uniform, no noise. A cylinder (r = 1): the geodesic is a helix of length
+  // sqrt((r dtheta)^2 + dz^2). A cone (half-angle 30 degrees, slant 0.5..2.5): unrolled, the geodesic is a
+  // straight line, length sqrt(s1^2 + s2^2 - 2 s1 s2 cos(dtheta sin 30)).
+  for (int shape = 0; shape < 2; ++shape) {
+    std::mt19937 rng (41 + shape);
+    std::uniform_real_distribution<double> u (0.0, 1.0);
+    const double beta = M_PI / 6;
+    auto point = [&] (double a, double b, float* out) { // cylinder: (theta, z); cone: (theta, slant)
+      if (shape == 0) {
+        out[0] = static_cast<float> (std::cos (a));
+        out[1] = static_cast<float> (std::sin (a));
+        out[2] = static_cast<float> (b);
+      } else {
+        out[0] = static_cast<float> (b * std::sin (beta) * std::cos (a));
+        out[1] = static_cast<float> (b * std::sin (beta) * std::sin (a));
+        out[2] = static_cast<float> (b * std::cos (beta));
+      }
+    };
+    Cloud c (3 * 100002);
+    const double a0 = 0.0, a1 = shape == 0 ? 2.0 : 2.5, b0 = shape == 0 ? -1.0 : 1.0, b1 = shape == 0 ? 1.0 : 2.0;
+    point (a0, b0, &c[0]);
+    point (a1, b1, &c[3]);
+    for (std::size_t i = 2; i < 100002; ++i) {
+      const double a = 2 * M_PI * u (rng);
+      const double b = shape == 0 ? -2.0 + 4.0 * u (rng) : std::sqrt (0.25 + u (rng) * (6.25 - 0.25)); // area-uniform
+      point (a, b, &c[3 * i]);
+    }
+    const double exact = shape == 0 ? std::sqrt ((a1 - a0) * (a1 - a0) + (b1 - b0) * (b1 - b0))
+                                    : std::sqrt (b0 * b0 + b1 * b1 - 2 * b0 * b1 * std::cos ((a1 - a0) * std::sin (beta)));
+    mg::GeodesicPathSolver solver (pool_, c.data (), size (c), 12);
+    const mg::GeodesicPathResult r = solver.path (0, 1);
+    ASSERT_TRUE (r.reachable);
+    std::printf ("[ info     ] %s: Dijkstra %.5f, refined %.5f, exact %.5f (%.3f%%); curvature %.3f -> %.4f (%.0fx)\n", shape ? "cone" : "cylinder",
+                 r.dijkstra_length, r.length, exact, 100 * (r.length / exact - 1), r.dijkstra_mean_curvature, r.mean_curvature,
+                 r.dijkstra_mean_curvature / r.mean_curvature);
+    EXPECT_LT (std::abs (r.length / exact - 1), 0.005) << (shape ? "cone" : "cylinder");
+    EXPECT_LT (r.mean_curvature * 20, r.dijkstra_mean_curvature) << (shape ? "cone" : "cylinder");
+  }
+}

@@ -321,3 +321,45 @@ TEST_P (Geodesic, CylinderHelixAndConeUnrolledLine)
     EXPECT_LT (r.mean_curvature * 20, r.dijkstra_mean_curvature) << (shape ? "cone" : "cylinder");
   }
 }
+
+TEST_P (Geodesic, TorusEquatorAndMeridianArcs)
+{
+  // A torus (R = 1, r = 0.35), 100k area-uniform points. Two of its geodesics are known in closed form:
+  // the outer equator (an arc of 1.2 rad, shorter than its first conjugate point at pi sqrt(r (R + r)) =
+  // 2.16, so locally shortest: length 1.2 (R + r)) and a meridian (a quarter circle over the top: pi r / 2).
+  const double R = 1.0, r = 0.35;
+  std::mt19937 rng (43);
+  std::uniform_real_distribution<double> u (0.0, 1.0);
+  auto point = [&] (double a, double b, float* out) {
+    out[0] = static_cast<float> ((R + r * std::cos (b)) * std::cos (a));
+    out[1] = static_cast<float> ((R + r * std::cos (b)) * std::sin (a));
+    out[2] = static_cast<float> (r * std::sin (b));
+  };
+  Cloud c (3 * 4);
+  point (0.0, 0.0, &c[0]);
+  point (1.2, 0.0, &c[3]);
+  point (2.5, 0.0, &c[6]);
+  point (2.5, M_PI / 2, &c[9]);
+  while (size (c) < 100004) {
+    const double a = 2 * M_PI * u (rng), b = 2 * M_PI * u (rng);
+    if (u (rng) * (R + r) > R + r * std::cos (b)) continue;
+    float p[3];
+    point (a, b, p);
+    c.insert (c.end (), p, p + 3);
+  }
+  mg::GeodesicPathSolver solver (pool_, c.data (), size (c), 12);
+  const struct
+  {
+    int from, to;
+    double exact;
+    const char* name;
+  } cases[] = {{0, 1, 1.2 * (R + r), "outer equator"}, {2, 3, M_PI * r / 2, "meridian"}};
+  for (const auto& k : cases) {
+    const mg::GeodesicPathResult res = solver.path (k.from, k.to);
+    ASSERT_TRUE (res.reachable);
+    std::printf ("[ info     ] torus %s: Dijkstra %.5f, refined %.5f, exact %.5f (%.3f%%); curvature %.3f -> %.4f\n", k.name, res.dijkstra_length,
+                 res.length, k.exact, 100 * (res.length / k.exact - 1), res.dijkstra_mean_curvature, res.mean_curvature);
+    EXPECT_LT (std::abs (res.length / k.exact - 1), 0.005) << k.name;
+    EXPECT_LT (res.mean_curvature * 20, res.dijkstra_mean_curvature) << k.name;
+  }
+}

@@ -212,6 +212,7 @@ IcpEngine::setDevicePool (DevicePool::Ptr pool)
   source_.setDevicePool (pool_);
   normals_on_device_.clear ();
   scratch_.clear ();
+  forward_match_.release ();
   have_normals_ = false;
 }
 
@@ -321,6 +322,10 @@ IcpEngine::step (const double T[16], double max_distance, IcpMode mode, bool pla
     b.target_where = tr.positions ();
     b.source_where = sr.positions ();
     b.target_normals = plane ? normals_on_device_[d].data () : nullptr;
+    if (D == 1 && mode == kIcpBidirectional) { // the reverse pass reads the forward matches (same pairs)
+      if (forward_match_.size () < source_.size ()) forward_match_.reserve (pool_->device (d), source_.size ());
+      b.forward_match = forward_match_.data ();
+    }
     const Range fwd{std::min (ns, fu[d].begin * unit), std::min (ns, fu[d].end * unit)};
     const Range rev{std::min (nt, tu[d].begin * unit), std::min (nt, tu[d].end * unit)};
     fwd_units[d] = detail::icpUnits (fwd.size ());

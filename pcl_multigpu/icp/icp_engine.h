@@ -70,6 +70,7 @@ private:
   std::vector<float> target_shifted_, target_normals_;
   std::vector<DeviceBuffer<float>> normals_on_device_;
   std::vector<DeviceBuffer<double>> scratch_; ///< per device: the block and unit sums of an iteration
+  DeviceBuffer<std::int32_t> forward_match_;  ///< one device, bidirectional: each source point's forward match
   bool have_normals_ = false;
   int normal_k_ = 16;
   double centre_[3] = {0, 0, 0};

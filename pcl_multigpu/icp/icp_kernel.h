@@ -42,6 +42,9 @@ struct IcpArgs
   const std::uint32_t* target_where = nullptr; ///< input index -> sorted position in the target grid
   const std::uint32_t* source_where = nullptr;
   const float* target_normals = nullptr;       ///< 3 floats per target input index (point to plane)
+  /** \brief Bidirectional on one device: the forward pass records each source point's match here (by
+   *  source input index, -1: none) and the reverse pass reads it instead of searching again. Null: search. */
+  std::int32_t* forward_match = nullptr;
   float T[12], Ti[12];
   float cap2 = INFINITY;  ///< search cap (strictly above max_d2)
   float max_d2 = INFINITY; ///< pairs with d2 <= max_d2 count (PCL's test)
@@ -84,7 +87,9 @@ icpForward (const IcpArgs& a, std::size_t j, IcpPair& pair)
   icpApply (a.T, s.x, s.y, s.z, pair.q);
   float d2 = 0.f;
   const std::int32_t t = icpNearest (a.target, pair.q, a.cap2, d2);
-  if (t < 0 || !(d2 <= a.max_d2)) return false;
+  const bool found = t >= 0 && d2 <= a.max_d2;
+  if (a.forward_match) a.forward_match[s.index] = found ? t : -1;
+  if (!found) return false;
   const GridPoint tp = a.target.points[a.target_where[t]];
   if (a.mode == kIcpReciprocal) {
     // The target point's nearest source point must be this one (searched in the source's own frame).
@@ -121,8 +126,12 @@ icpReverse (const IcpArgs& a, std::size_t p, IcpPair& pair)
   const float dx = pair.q[0] - tp.x, dy = pair.q[1] - tp.y, dz = pair.q[2] - tp.z;
   const float d2 = dx * dx + dy * dy + dz * dz;
   if (!(d2 <= a.max_d2)) return false;
-  float f2 = 0.f;
-  if (icpNearest (a.target, pair.q, a.cap2, f2) == tp.index && f2 <= a.max_d2) return false; // counted forward
+  if (a.forward_match) {
+    if (a.forward_match[s] == tp.index) return false; // counted forward
+  } else {
+    float f2 = 0.f;
+    if (icpNearest (a.target, pair.q, a.cap2, f2) == tp.index && f2 <= a.max_d2) return false; // counted forward
+  }
   pair.t[0] = tp.x;
   pair.t[1] = tp.y;
   pair.t[2] = tp.z;

@@ -363,3 +363,21 @@ TEST_P (Geodesic, TorusEquatorAndMeridianArcs)
     EXPECT_LT (res.mean_curvature * 20, res.dijkstra_mean_curvature) << k.name;
   }
 }
+
+TEST_P (Geodesic, AStarFindsDijkstrasDistance)
+{
+  const Cloud c = sphere (20000, 0.003f, 13);
+  const mg::GeodesicGraph g = mg::gabrielGraph (pool_, c.data (), size (c), 12, 20, 0.65f);
+  std::mt19937 rng (2);
+  for (int trial = 0; trial < 20; ++trial) {
+    const std::int32_t a = static_cast<std::int32_t> (rng () % size (c)), b = static_cast<std::int32_t> (rng () % size (c));
+    mg::GeodesicField f;
+    mg::geodesicDistances (g, &a, 1, f);
+    double len = 0;
+    const std::vector<std::int32_t> path = mg::shortestPathAStar (g, c.data (), a, b, len);
+    ASSERT_FALSE (path.empty ());
+    EXPECT_EQ (path.front (), a);
+    EXPECT_EQ (path.back (), b);
+    EXPECT_NEAR (len, f.distance[static_cast<std::size_t> (b)], 1e-9 * (1 + len)) << trial;
+  }
+}

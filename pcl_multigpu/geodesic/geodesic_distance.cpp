@@ -100,6 +100,54 @@ geodesicDistances (const GeodesicGraph& g, const std::int32_t* sources, std::siz
 }
 
 std::vector<std::int32_t>
+shortestPathAStar (const GeodesicGraph& g, const float* xyz, std::int32_t from, std::int32_t to, double& length)
+{
+  length = std::numeric_limits<double>::infinity ();
+  std::vector<std::int32_t> path;
+  const std::size_t n = g.n;
+  if (from < 0 || to < 0 || static_cast<std::size_t> (from) >= n || static_cast<std::size_t> (to) >= n)
+    throw InvalidArgument ("pcl_multigpu: geodesic path endpoint out of range");
+  const float* t = xyz + 3 * static_cast<std::size_t> (to);
+  auto heuristic = [&] (std::size_t v) {
+    const float* p = xyz + 3 * v;
+    const double dx = double (p[0]) - t[0], dy = double (p[1]) - t[1], dz = double (p[2]) - t[2];
+    return std::sqrt (dx * dx + dy * dy + dz * dz);
+  };
+  // Sparse state: only the points touched.
+  std::vector<double> dist (n, std::numeric_limits<double>::infinity ());
+  std::vector<std::int32_t> pred (n, -1);
+  std::vector<char> done (n, 0);
+  using Item = std::pair<double, std::int32_t>; // (distance + heuristic, point)
+  std::priority_queue<Item, std::vector<Item>, std::greater<Item>> heap;
+  dist[static_cast<std::size_t> (from)] = 0.0;
+  heap.emplace (heuristic (static_cast<std::size_t> (from)), from);
+  while (!heap.empty ()) {
+    const std::int32_t u = heap.top ().second;
+    heap.pop ();
+    const std::size_t uu = static_cast<std::size_t> (u);
+    if (done[uu]) continue;
+    done[uu] = 1;
+    if (u == to) break;
+    for (std::int64_t e = g.offsets[uu]; e < g.offsets[uu + 1]; ++e) {
+      const std::size_t v = static_cast<std::size_t> (g.nbr[static_cast<std::size_t> (e)]);
+      if (done[v]) continue;
+      const double nd = dist[uu] + static_cast<double> (g.length[static_cast<std::size_t> (e)]);
+      if (nd < dist[v] || (nd == dist[v] && u < pred[v])) {
+        const bool moved = nd < dist[v];
+        dist[v] = nd;
+        pred[v] = u;
+        if (moved) heap.emplace (nd + heuristic (v), static_cast<std::int32_t> (v));
+      }
+    }
+  }
+  if (!done[static_cast<std::size_t> (to)]) return path;
+  length = dist[static_cast<std::size_t> (to)];
+  for (std::int32_t v = to; v >= 0; v = pred[static_cast<std::size_t> (v)]) path.push_back (v);
+  std::reverse (path.begin (), path.end ());
+  return path;
+}
+
+std::vector<std::int32_t>
 shortestPath (const GeodesicField& field, std::int32_t to)
 {
   std::vector<std::int32_t> path;

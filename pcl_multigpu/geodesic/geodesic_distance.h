@@ -50,6 +50,12 @@ struct GeodesicField
 void geodesicDistances (const GeodesicGraph& g, const std::int32_t* sources, std::size_t n_sources, GeodesicField& out,
                         std::int32_t stop_at = -1);
 
+/** \brief The shortest path from `from` to `to` by A* (the Euclidean distance to `to` as the heuristic:
+ *  admissible and consistent because every edge is as long as the straight line between its ends, so the
+ *  path is a shortest one, found after settling far fewer points than Dijkstra). xyz: the graph's points
+ *  (packed). Returns the indices, `from` first, and the length in `length`; empty when unreachable. */
+std::vector<std::int32_t> shortestPathAStar (const GeodesicGraph& g, const float* xyz, std::int32_t from, std::int32_t to, double& length);
+
 /** \brief The point indices of the shortest path from the field's source to point `to`, source first;
  *  empty when `to` is unreachable. */
 std::vector<std::int32_t> shortestPath (const GeodesicField& field, std::int32_t to);

@@ -184,9 +184,8 @@ GeodesicPathSolver::path (std::int32_t from, std::int32_t to, int max_iterations
   const std::size_t n = xyz_.size () / 3;
   if (from < 0 || to < 0 || static_cast<std::size_t> (from) >= n || static_cast<std::size_t> (to) >= n)
     throw InvalidArgument ("pcl_multigpu: geodesic path endpoint out of range");
-  GeodesicField f;
-  geodesicDistances (graph_, &from, 1, f, to);
-  const std::vector<std::int32_t> ids = shortestPath (f, to);
+  double graph_length = 0;
+  const std::vector<std::int32_t> ids = shortestPathAStar (graph_, xyz_.data (), from, to, graph_length);
   if (ids.empty ()) return r;
   r.reachable = true;
   std::vector<double> p;

@@ -1,14 +1,17 @@
 #!/usr/bin/env bash
 # Everything the GPU machine should run, in one device call (its working tree is this checkout).
 # Here:   cmake --build build && ../shared/tools/device-bundle .devrun/b.tar.xz build/bin/{test_runtime,test_knn,\
-#           test_kd_search,test_smoothing,knn,pcl_consumers,smoothing,icp} && mkdir -p .devrun/data && cp -r <the few scans tests read> .devrun/data
-# There:  bash bench/device_run.sh .devrun/b.tar.xz STEP...   (steps: tests quick knn sweep big consumers smooth icp;
+#           test_kd_search,test_normals,test_orientation,test_registration,test_smoothing,test_geodesic,knn,\
+#           pcl_consumers,normals,smoothing,icp,geodesic}
+#         and copy the scans the tests read into .devrun/data (pcl/{table_scene_mug_stereo_textured,milk,bun0,bun4}.pcd,
+#         bunny/{bun000,bun045}.ply, models/kitten.xyz, velodyne/*); carry [".devrun"].
+# There:  bash bench/device_run.sh .devrun/b.tar.xz STEP...   (steps: tests quick knn sweep big consumers smooth icp geodesic;
 #         default all but quick)
 # Logs go to $OUT/<step>.txt; a summary is printed last.
 set -uo pipefail
 bundle=$1
 shift
-steps=${*:-tests knn sweep big consumers smooth icp}
+steps=${*:-tests knn sweep big consumers smooth icp geodesic}
 root=$PWD
 tar xJf "$bundle" -C /tmp
 mkdir -p /tmp/shared /tmp/w
@@ -21,8 +24,15 @@ nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.max.sm --format=c
 for s in $steps; do
   case $s in
   tests)
-    { $B test_runtime; $B test_knn --gtest_filter='*cuda*'; $B test_kd_search --gtest_filter='*cuda*'; $B test_normals --gtest_filter='*cuda*'; $B test_orientation --gtest_filter='*cuda*'; $B test_registration --gtest_filter='*cuda*'; $B test_smoothing --gtest_filter='*cuda*'; } > "$out/tests.txt" 2>&1
-    grep -E "^\[  (PASSED|FAILED|SKIPPED) |Failure" "$out/tests.txt" | head -40 ;;
+    # One log per suite (gzipped, so that they come back), the verdicts and the first failures printed.
+    $B test_runtime > "$out/test_runtime.txt" 2>&1
+    for t in test_knn test_kd_search test_normals test_orientation test_registration test_smoothing test_geodesic; do
+      $B $t --gtest_filter='*cuda*' > "$out/$t.txt" 2>&1
+    done
+    for t in test_runtime test_knn test_kd_search test_normals test_orientation test_registration test_smoothing test_geodesic; do
+      echo "== $t"; grep -E "^\[  (PASSED|FAILED) " "$out/$t.txt" | head -6; grep -A4 -m2 "Failure" "$out/$t.txt" | head -10
+      gzip -f "$out/$t.txt"
+    done ;;
   quick)
     $B knn --workloads q1,self --repeat 1 --check 50 > "$out/quick.txt" 2>&1
     grep -E "^(q1|q2|q3|self|pcl_multigpu)|rror" "$out/quick.txt" ;;
@@ -40,6 +50,9 @@ for s in $steps; do
   smooth)
     { $B smoothing --devices cuda:0 --devices cuda:0x2 --no-mls; $B smoothing --n 30000000 --iterations 100 --alpha 0.65 --devices cuda:0 --mls-n 1000000; } > "$out/smooth.txt" 2>&1
     grep -vE "^\s*smoothing +[0-9]+%|WARNING" "$out/smooth.txt" | tail -24 ;;
+  geodesic)
+    $B geodesic --n 1000000 --batches 1,100,10000 > "$out/geodesic.txt" 2>&1
+    grep -E "^(geodesic|  batch)|rror" "$out/geodesic.txt" ;;
   icp)
     { $B icp --devices cuda:0 --devices cuda:0x2 --peer-sizes 1000000; } > "$out/icp.txt" 2>&1
     grep -E "^(icp|  per|peers)|rror" "$out/icp.txt" ;;

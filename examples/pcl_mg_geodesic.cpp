@@ -20,20 +20,15 @@
 #include <pcl/point_types.h>
 
 #include "synthetic_scan.h"
+#include "tool_common.h"
 #include "pcl/multigpu/geodesic_path.h"
 
 using namespace pcl::console;
 namespace mg = pcl::multigpu;
 using Cloud = pcl::PointCloud<pcl::PointXYZ>;
+using pcl_multigpu_examples::endsWith;
 
 namespace {
-
-bool
-endsWith (const std::string& s, const char* ext)
-{
-  const std::size_t n = std::strlen (ext);
-  return s.size () >= n && s.compare (s.size () - n, n, ext) == 0;
-}
 
 /** \brief An index, or x,y,z (then the nearest cloud point). */
 bool
@@ -92,14 +87,11 @@ main (int argc, char** argv)
     if (to.empty ()) to = "0.9,0.5,0";
     print_info ("Input: built-in synthetic scan, %zu points (seed 42)\n", cloud->size ());
   } else {
-    const int rc = endsWith (files[0], ".ply") ? pcl::io::loadPLYFile (files[0], *cloud) : pcl::io::loadPCDFile (files[0], *cloud);
-    if (rc < 0 || cloud->empty ()) {
+    cloud = pcl_multigpu_examples::loadFinite (files[0]);
+    if (!cloud || cloud->empty ()) {
       print_error ("Could not read %s\n", files[0].c_str ());
       return 1;
     }
-    cloud->is_dense = false;
-    pcl::Indices keep;
-    pcl::removeNaNFromPointCloud (*cloud, *cloud, keep);
     print_info ("Input: %s, %zu finite points\n", files[0].c_str (), cloud->size ());
   }
   int a = -1, b = -1;

@@ -23,32 +23,15 @@
 #include <pcl/point_types.h>
 
 #include "synthetic_scan.h"
+#include "tool_common.h"
 #include "pcl/multigpu/icp.h"
 
 using namespace pcl::console;
 namespace mg = pcl::multigpu;
 using Cloud = pcl::PointCloud<pcl::PointXYZ>;
+using pcl_multigpu_examples::endsWith;
 
 namespace {
-
-bool
-endsWith (const std::string& s, const char* ext)
-{
-  const std::size_t n = std::strlen (ext);
-  return s.size () >= n && s.compare (s.size () - n, n, ext) == 0;
-}
-
-Cloud::Ptr
-load (const std::string& f)
-{
-  Cloud::Ptr c (new Cloud);
-  const int rc = endsWith (f, ".ply") ? pcl::io::loadPLYFile (f, *c) : pcl::io::loadPCDFile (f, *c);
-  if (rc < 0) return nullptr;
-  c->is_dense = false; // PLY range grids load flagged dense with NaN holes
-  pcl::Indices keep;
-  pcl::removeNaNFromPointCloud (*c, *c, keep);
-  return c;
-}
 
 Eigen::Matrix4f
 pose (const float v[6])
@@ -114,8 +97,8 @@ main (int argc, char** argv)
     print_info ("Input: two views of the built-in synthetic scan, %zu and %zu points; true pose: 2, -3, 4 degrees, (0.02, -0.01, 0.015)\n",
                 src->size (), tgt->size ());
   } else {
-    src = load (files[0]);
-    tgt = load (files[1]);
+    src = pcl_multigpu_examples::loadFinite (files[0]);
+    tgt = pcl_multigpu_examples::loadFinite (files[1]);
     if (!src || !tgt || src->empty () || tgt->empty ()) {
       print_error ("Could not read %s or %s\n", files[0].c_str (), files[1].c_str ());
       return 1;

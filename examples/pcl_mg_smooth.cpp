@@ -21,10 +21,12 @@
 #include <pcl/point_types.h>
 
 #include "synthetic_scan.h"
+#include "tool_common.h"
 #include "pcl/multigpu/gabriel_taubin_filter.h"
 
 using namespace pcl::console;
 namespace mg = pcl::multigpu;
+using pcl_multigpu_examples::endsWith;
 
 namespace {
 
@@ -57,13 +59,6 @@ rmsToScanSurface (const pcl::PointCloud<pcl::PointXYZ>& c)
     s += d * d;
   }
   return std::sqrt (s / static_cast<double> (c.size ()));
-}
-
-bool
-endsWith (const std::string& s, const char* ext)
-{
-  const std::size_t n = std::strlen (ext);
-  return s.size () >= n && s.compare (s.size () - n, n, ext) == 0;
 }
 
 } // namespace

@@ -309,6 +309,32 @@ alignDevice (DevicePool::Ptr pool, const Cloud3::Ptr& src, const Cloud3::Ptr& tg
   return icp.getFinalTransformation ().cast<double> ();
 }
 
+/** \brief The same one-way ICP, from the same guess, by pcl::IterativeClosestPoint (b) and MultiGpuIcp (a),
+ *  with the time of each printed. */
+void
+alignBoth (DevicePool::Ptr pool, const Cloud3::Ptr& src, const Cloud3::Ptr& tgt, const Mat4& guess, int iterations, double max_d,
+           Mat4& a, Mat4& b)
+{
+  pcl::IterativeClosestPoint<pcl::PointXYZ, pcl::PointXYZ> ref;
+  pcl::multigpu::MultiGpuIcp<pcl::PointXYZ, pcl::PointXYZ> mg;
+  mg.setDevicePool (pool);
+  for (pcl::IterativeClosestPoint<pcl::PointXYZ, pcl::PointXYZ>* icp :
+       {&ref, static_cast<pcl::IterativeClosestPoint<pcl::PointXYZ, pcl::PointXYZ>*> (&mg)}) {
+    icp->setInputSource (src);
+    icp->setInputTarget (tgt);
+    icp->setMaximumIterations (iterations);
+    icp->setMaxCorrespondenceDistance (max_d);
+    icp->setTransformationEpsilon (1e-10);
+    Cloud3 out;
+    const auto t0 = std::chrono::steady_clock::now ();
+    icp->align (out, guess.cast<float> ());
+    std::printf ("[ info     ] %s: %.0f ms\n", icp->getClassName ().c_str (),
+                 std::chrono::duration<double, std::milli> (std::chrono::steady_clock::now () - t0).count ());
+  }
+  a = mg.getFinalTransformation ().cast<double> ();
+  b = ref.getFinalTransformation ().cast<double> ();
+}
+
 } // namespace
 
 TEST_P (RegistrationBackend, DeviceBidirectionalMatchesPclLoopWithTheSameCorrespondences)
@@ -464,23 +490,8 @@ TEST_P (IcpBackend, BunnyScansAgainstTheirRecordedPoses)
   for (int trial = 0; trial < 2; ++trial) {
     const Mat4 perturb = rigid (10.0 * std::abs (u (rng)), {u (rng), u (rng), u (rng)}, 0.005 * Eigen::Vector3d (u (rng), u (rng), u (rng)).normalized (), centre);
     const Mat4 guess = perturb * truth;
-    pcl::IterativeClosestPoint<pcl::PointXYZ, pcl::PointXYZ> ref;
-    pcl::multigpu::MultiGpuIcp<pcl::PointXYZ, pcl::PointXYZ> mg;
-    mg.setDevicePool (pool_);
-    for (pcl::IterativeClosestPoint<pcl::PointXYZ, pcl::PointXYZ>* icp :
-         {&ref, static_cast<pcl::IterativeClosestPoint<pcl::PointXYZ, pcl::PointXYZ>*> (&mg)}) {
-      icp->setInputSource (src);
-      icp->setInputTarget (tgt);
-      icp->setMaximumIterations (60);
-      icp->setMaxCorrespondenceDistance (0.01);
-      icp->setTransformationEpsilon (1e-10);
-      Cloud3 out;
-      const auto t0 = std::chrono::steady_clock::now ();
-      icp->align (out, guess.cast<float> ());
-      std::printf ("[ info     ] %s: %.0f ms\n", icp->getClassName ().c_str (),
-                   std::chrono::duration<double, std::milli> (std::chrono::steady_clock::now () - t0).count ());
-    }
-    const Mat4 a = mg.getFinalTransformation ().cast<double> (), b = ref.getFinalTransformation ().cast<double> ();
+    Mat4 a, b;
+    alignBoth (pool_, src, tgt, guess, 60, 0.01, a, b);
     double deg_ab, dist_ab, deg_a, dist_a, deg_b, dist_b;
     poseError (a, b, deg_ab, dist_ab);
     poseError (a, truth, deg_a, dist_a);
@@ -512,20 +523,8 @@ TEST_P (IcpBackend, VelodynePairAgainstItsRecordedPose)
   for (int i = 0; i < 16; ++i) tf >> truth (i / 4, i % 4);
   ASSERT_TRUE (tf) << pT;
   const Mat4 guess = rigid (2.0, {0.1, 0.2, 1.0}, Eigen::Vector3d (0.3, -0.35, 0.1).normalized () * 0.5) * truth;
-  pcl::IterativeClosestPoint<pcl::PointXYZ, pcl::PointXYZ> ref;
-  pcl::multigpu::MultiGpuIcp<pcl::PointXYZ, pcl::PointXYZ> mg;
-  mg.setDevicePool (pool_);
-  for (pcl::IterativeClosestPoint<pcl::PointXYZ, pcl::PointXYZ>* icp :
-       {&ref, static_cast<pcl::IterativeClosestPoint<pcl::PointXYZ, pcl::PointXYZ>*> (&mg)}) {
-    icp->setInputSource (src);
-    icp->setInputTarget (tgt);
-    icp->setMaximumIterations (50);
-    icp->setMaxCorrespondenceDistance (1.0);
-    icp->setTransformationEpsilon (1e-10);
-    Cloud3 out;
-    icp->align (out, guess.cast<float> ());
-  }
-  const Mat4 a = mg.getFinalTransformation ().cast<double> (), b = ref.getFinalTransformation ().cast<double> ();
+  Mat4 a, b;
+  alignBoth (pool_, src, tgt, guess, 50, 1.0, a, b);
   double deg_ab, dist_ab, deg_a, dist_a, deg_b, dist_b;
   poseError (a, b, deg_ab, dist_ab);
   poseError (a, truth, deg_a, dist_a);

@@ -381,3 +381,86 @@ TEST_P (Geodesic, AStarFindsDijkstrasDistance)
     EXPECT_NEAR (len, f.distance[static_cast<std::size_t> (b)], 1e-9 * (1 + len)) << trial;
   }
 }
+
+#include "pcl_multigpu/geodesic/protrusion.h"
+
+TEST_P (Geodesic, ProtrusionFunctionPeaksAtTheLimbTips)
+{
+  // A "star": a unit sphere with five capsule limbs (radius 0.25, to 2.2 along +-x, +-y, +z), sampled on the
+  // surface of the union. The salient points of f_prot are the five tips, one each.
+  const float dirs[5][3] = {{1, 0, 0}, {-1, 0, 0}, {0, 1, 0}, {0, -1, 0}, {0, 0, 1}};
+  const float L = 2.2f, rl = 0.25f;
+  auto insideLimb = [&] (const float* p, int l) {
+    const float t = std::max (0.f, std::min (L, p[0] * dirs[l][0] + p[1] * dirs[l][1] + p[2] * dirs[l][2]));
+    const float q[3] = {p[0] - t * dirs[l][0], p[1] - t * dirs[l][1], p[2] - t * dirs[l][2]};
+    return q[0] * q[0] + q[1] * q[1] + q[2] * q[2] < rl * rl * 0.999f;
+  };
+  std::mt19937 rng (61);
+  std::normal_distribution<float> g (0.f, 1.f);
+  std::uniform_real_distribution<float> u (0.f, 1.f);
+  Cloud c;
+  auto keep = [&] (const float* p, int own) {
+    if (own != -1 && p[0] * p[0] + p[1] * p[1] + p[2] * p[2] < 0.999f) return false;
+    for (int l = 0; l < 5; ++l)
+      if (l != own && insideLimb (p, l)) return false;
+    c.insert (c.end (), p, p + 3);
+    return true;
+  };
+  for (int i = 0; i < 12000; ++i) { // the body
+    float v[3] = {g (rng), g (rng), g (rng)};
+    const float len = std::sqrt (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]);
+    for (float& x : v) x /= len;
+    keep (v, -1);
+  }
+  for (int l = 0; l < 5; ++l)
+    for (int i = 0; i < 4000; ++i) { // each limb: a point on its capsule surface, area-uniform enough
+      float w[3] = {g (rng), g (rng), g (rng)};
+      const float d = w[0] * dirs[l][0] + w[1] * dirs[l][1] + w[2] * dirs[l][2];
+      for (int a = 0; a < 3; ++a) w[a] -= d * dirs[l][a];
+      const float wl = std::sqrt (w[0] * w[0] + w[1] * w[1] + w[2] * w[2]);
+      const float t = u (rng) * (L + rl);
+      float p[3];
+      if (t <= L) {
+        for (int a = 0; a < 3; ++a) p[a] = t * dirs[l][a] + rl * w[a] / wl;
+      } else { // the cap
+        float s[3] = {g (rng), g (rng), g (rng)};
+        const float sl = std::sqrt (s[0] * s[0] + s[1] * s[1] + s[2] * s[2]);
+        const float sd = (s[0] * dirs[l][0] + s[1] * dirs[l][1] + s[2] * dirs[l][2]) / sl;
+        const float sign = sd < 0 ? -1.f : 1.f;
+        for (int a = 0; a < 3; ++a) p[a] = L * dirs[l][a] + rl * sign * s[a] / sl;
+      }
+      keep (p, l);
+    }
+  const mg::GeodesicGraph graph = mg::gabrielGraph (pool_, c.data (), size (c), 12, 20, 0.65f);
+  const mg::ProtrusionResult pr = mg::protrusionFunction (graph, 60);
+  ASSERT_EQ (pr.representatives.size (), 60u);
+  const std::vector<std::int32_t> salient = mg::salientPoints (graph, pr.value, 0.5, 4);
+  ASSERT_GE (salient.size (), 5u);
+  std::vector<int> hit (5, 0);
+  for (std::size_t s = 0; s < 5; ++s) {
+    const float* p = &c[3 * static_cast<std::size_t> (salient[s])];
+    int best = -1;
+    float bd = 1e9f;
+    for (int l = 0; l < 5; ++l) {
+      const float tip[3] = {(L + rl) * dirs[l][0], (L + rl) * dirs[l][1], (L + rl) * dirs[l][2]};
+      const float d = std::sqrt ((p[0] - tip[0]) * (p[0] - tip[0]) + (p[1] - tip[1]) * (p[1] - tip[1]) + (p[2] - tip[2]) * (p[2] - tip[2]));
+      if (d < bd) {
+        bd = d;
+        best = l;
+      }
+    }
+    std::printf ("[ info     ] salient %zu: f_prot %.3f, %.3f from the tip of limb %d\n", s, pr.value[static_cast<std::size_t> (salient[s])], bd, best);
+    EXPECT_LT (bd, 0.5f);
+    ++hit[static_cast<std::size_t> (best)];
+  }
+  for (int l = 0; l < 5; ++l) EXPECT_EQ (hit[static_cast<std::size_t> (l)], 1) << "limb " << l;
+  // The core is low: the body's points have the smallest values.
+  double body = 0;
+  std::size_t nb = 0;
+  for (std::size_t i = 0; i < size (c); ++i)
+    if (c[3 * i] * c[3 * i] + c[3 * i + 1] * c[3 * i + 1] + c[3 * i + 2] * c[3 * i + 2] < 1.01f) {
+      body += pr.value[i];
+      ++nb;
+    }
+  EXPECT_LT (body / nb, 0.3);
+}

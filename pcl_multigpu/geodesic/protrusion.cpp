@@ -1,0 +1,115 @@
+#include "pcl_multigpu/geodesic/protrusion.h"
+
+#include <algorithm>
+#include <cmath>
+#include <limits>
+
+#include "pcl_multigpu/runtime/error.h"
+
+namespace pcl {
+namespace multigpu {
+
+ProtrusionResult
+protrusionFunction (const GeodesicGraph& g, std::size_t m)
+{
+  if (m < 1) throw InvalidArgument ("pcl_multigpu: the protrusion function needs at least one representative");
+  const std::size_t n = g.n;
+  ProtrusionResult r;
+  r.value.assign (n, std::numeric_limits<double>::quiet_NaN ());
+  r.region.assign (n, -1);
+  std::int32_t start = -1;
+  for (std::size_t i = 0; i < n && start < 0; ++i)
+    if (g.offsets[i + 1] > g.offsets[i]) start = static_cast<std::int32_t> (i);
+  if (start < 0) return r;
+  // Farthest-point sampling: the first representative is the point farthest from the start, each next
+  // one the point farthest from those chosen.
+  GeodesicField f;
+  geodesicDistances (g, &start, 1, f);
+  std::vector<double> dmin (n, std::numeric_limits<double>::infinity ());
+  auto farthest = [&] (const std::vector<double>& d) {
+    std::int32_t best = -1;
+    double bd = -1;
+    for (std::size_t i = 0; i < n; ++i)
+      if (std::isfinite (d[i]) && d[i] > bd) {
+        bd = d[i];
+        best = static_cast<std::int32_t> (i);
+      }
+    return best;
+  };
+  const std::vector<double> from_start = f.distance;
+  std::int32_t next = farthest (from_start);
+  std::size_t reachable = 0;
+  for (double d : from_start) reachable += std::isfinite (d) ? 1 : 0;
+  m = std::min (m, reachable);
+  while (r.representatives.size () < m && next >= 0) {
+    r.representatives.push_back (next);
+    geodesicDistances (g, &next, 1, f);
+    for (std::size_t i = 0; i < n; ++i) dmin[i] = std::min (dmin[i], f.distance[i]);
+    next = farthest (dmin);
+    if (next >= 0 && dmin[static_cast<std::size_t> (next)] == 0.0) break; // every point is a representative
+  }
+  // Regions: the Voronoi cells of the representatives; their areas from the one-ring radii.
+  geodesicDistances (g, r.representatives.data (), r.representatives.size (), f);
+  r.region = f.source;
+  r.area.assign (r.representatives.size (), 0.0);
+  for (std::size_t i = 0; i < n; ++i) {
+    if (f.source[i] < 0) continue;
+    const std::int64_t deg = g.offsets[i + 1] - g.offsets[i];
+    double ring = 0;
+    for (std::int64_t e = g.offsets[i]; e < g.offsets[i + 1]; ++e) ring += g.length[static_cast<std::size_t> (e)];
+    ring = deg ? ring / static_cast<double> (deg) : 0.0;
+    r.area[static_cast<std::size_t> (f.source[i])] += M_PI * ring * ring;
+  }
+  // f_prot(p) ~ sum_i g(p, p_i) area(R_i).
+  std::vector<double> sum (n, 0.0);
+  for (std::size_t k = 0; k < r.representatives.size (); ++k) {
+    geodesicDistances (g, &r.representatives[k], 1, f);
+    for (std::size_t i = 0; i < n; ++i)
+      if (std::isfinite (f.distance[i])) sum[i] += f.distance[i] * r.area[k];
+  }
+  double lo = std::numeric_limits<double>::infinity (), hi = -lo;
+  for (std::size_t i = 0; i < n; ++i)
+    if (r.region[i] >= 0) {
+      lo = std::min (lo, sum[i]);
+      hi = std::max (hi, sum[i]);
+    }
+  for (std::size_t i = 0; i < n; ++i)
+    if (r.region[i] >= 0) r.value[i] = hi > lo ? (sum[i] - lo) / (hi - lo) : 0.0;
+  return r;
+}
+
+std::vector<std::int32_t>
+salientPoints (const GeodesicGraph& g, const std::vector<double>& value, double threshold, int rings)
+{
+  std::vector<std::int32_t> out;
+  const std::size_t n = g.n;
+  std::vector<std::int32_t> seen (n, -1), frontier, next;
+  for (std::size_t i = 0; i < n; ++i) {
+    if (!(value[i] >= threshold)) continue;
+    // Is i the maximum (ties: the smaller index) within `rings` edges?
+    bool top = true;
+    frontier.assign (1, static_cast<std::int32_t> (i));
+    seen[i] = static_cast<std::int32_t> (i);
+    for (int ring = 0; ring < rings && top && !frontier.empty (); ++ring) {
+      next.clear ();
+      for (std::int32_t u : frontier)
+        for (std::int64_t e = g.offsets[static_cast<std::size_t> (u)]; e < g.offsets[static_cast<std::size_t> (u) + 1] && top; ++e) {
+          const std::int32_t v = g.nbr[static_cast<std::size_t> (e)];
+          if (seen[static_cast<std::size_t> (v)] == static_cast<std::int32_t> (i)) continue;
+          seen[static_cast<std::size_t> (v)] = static_cast<std::int32_t> (i);
+          const double w = value[static_cast<std::size_t> (v)];
+          if (w > value[i] || (w == value[i] && static_cast<std::size_t> (v) < i)) top = false;
+          next.push_back (v);
+        }
+      frontier.swap (next);
+    }
+    if (top) out.push_back (static_cast<std::int32_t> (i));
+  }
+  std::sort (out.begin (), out.end (), [&] (std::int32_t a, std::int32_t b) {
+    return value[static_cast<std::size_t> (a)] != value[static_cast<std::size_t> (b)] ? value[static_cast<std::size_t> (a)] > value[static_cast<std::size_t> (b)] : a < b;
+  });
+  return out;
+}
+
+} // namespace multigpu
+} // namespace pcl

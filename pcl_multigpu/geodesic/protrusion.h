@@ -1,0 +1,40 @@
+/** \file protrusion.h
+ *  \brief The protrusion function of a point cloud (the paper's Section 6.2, step (i), Equation 10) and its
+ *  salient points (step (ii)): the first two steps of protrusion-oriented segmentation, over the geodesic
+ *  distances of geodesic_distance.h.
+ *
+ *  f_prot(p) = sum over the cloud of g(p, p') ~ sum_i g(p, p_i) area(R_i): the cloud is cut into geodesic
+ *  regions R_i (the Voronoi cells of m representatives chosen by geodesic farthest-point sampling, from the
+ *  point farthest from an arbitrary start), area(R_i) = sum over its points of pi r^2 with r the point's
+ *  mean one-ring (graph neighbour) distance, and g(p, p_i) the geodesic distance (one single-source field
+ *  per representative). Low on the core of an object, high at the tips of its protrusions. The result is
+ *  normalised to [0, 1] by its range. Only the component of the graph holding the first valid point is
+ *  covered; the other points get NaN. Host-side, 2m shortest-path fields. */
+#pragma once
+
+#include <cstddef>
+#include <cstdint>
+#include <vector>
+
+#include "pcl_multigpu/geodesic/geodesic_distance.h"
+
+namespace pcl {
+namespace multigpu {
+
+struct ProtrusionResult
+{
+  std::vector<double> value;                ///< normalised f_prot per point (NaN where unreachable)
+  std::vector<std::int32_t> representatives; ///< the sampled p_i
+  std::vector<std::int32_t> region;         ///< the region (index into representatives) of every point, -1: unreachable
+  std::vector<double> area;                 ///< area(R_i)
+};
+
+/** \brief f_prot over the graph with m representatives (m >= 1; at most the number of reachable points). */
+ProtrusionResult protrusionFunction (const GeodesicGraph& g, std::size_t m);
+
+/** \brief Points whose value is a maximum over their graph neighbours within `rings` edges and at least
+ *  `threshold` (in the normalised [0, 1] scale), by decreasing value. */
+std::vector<std::int32_t> salientPoints (const GeodesicGraph& g, const std::vector<double>& value, double threshold, int rings = 2);
+
+} // namespace multigpu
+} // namespace pcl

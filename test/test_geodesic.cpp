@@ -463,4 +463,17 @@ TEST_P (Geodesic, ProtrusionFunctionPeaksAtTheLimbTips)
       ++nb;
     }
   EXPECT_LT (body / nb, 0.3);
+  // Step (iii): with a low threshold many salient points, grouped into exactly one per limb.
+  const std::vector<std::int32_t> many = mg::salientPoints (graph, pr.value, 0.2, 1);
+  const std::vector<std::int32_t> reps = mg::groupSalientPoints (graph, pr.value, many);
+  std::printf ("[ info     ] %zu salient points at threshold 0.2 (1 ring), grouped into %zu protrusions\n", many.size (), reps.size ());
+  EXPECT_GT (many.size (), 5u);
+  ASSERT_EQ (reps.size (), 5u);
+  std::vector<int> limb_hit (5, 0);
+  for (std::int32_t rp : reps) {
+    const float* p = &c[3 * static_cast<std::size_t> (rp)];
+    for (int l = 0; l < 5; ++l)
+      if (p[0] * dirs[l][0] + p[1] * dirs[l][1] + p[2] * dirs[l][2] > 1.5f) ++limb_hit[static_cast<std::size_t> (l)];
+  }
+  for (int l = 0; l < 5; ++l) EXPECT_EQ (limb_hit[static_cast<std::size_t> (l)], 1) << "limb " << l;
 }

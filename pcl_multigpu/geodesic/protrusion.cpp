@@ -111,5 +111,45 @@ salientPoints (const GeodesicGraph& g, const std::vector<double>& value, double 
   return out;
 }
 
+std::vector<std::int32_t>
+groupSalientPoints (const GeodesicGraph& g, const std::vector<double>& value, const std::vector<std::int32_t>& salient)
+{
+  std::vector<std::int32_t> order (salient);
+  std::sort (order.begin (), order.end (), [&] (std::int32_t a, std::int32_t b) {
+    return value[static_cast<std::size_t> (a)] != value[static_cast<std::size_t> (b)] ? value[static_cast<std::size_t> (a)] > value[static_cast<std::size_t> (b)] : a < b;
+  });
+  const std::size_t s = order.size ();
+  if (s < 2) return order;
+  // Pairwise geodesic distances (one field per salient point).
+  std::vector<double> d (s * s, std::numeric_limits<double>::infinity ());
+  GeodesicField f;
+  for (std::size_t i = 0; i < s; ++i) {
+    geodesicDistances (g, &order[i], 1, f);
+    for (std::size_t j = 0; j < s; ++j) d[i * s + j] = f.distance[static_cast<std::size_t> (order[j])];
+  }
+  double sum = 0;
+  std::size_t pairs = 0;
+  for (std::size_t i = 0; i < s; ++i)
+    for (std::size_t j = i + 1; j < s; ++j)
+      if (std::isfinite (d[i * s + j])) {
+        sum += d[i * s + j];
+        ++pairs;
+      }
+  const double mean = pairs ? sum / static_cast<double> (pairs) : 0.0;
+  std::vector<std::size_t> reps;
+  for (std::size_t i = 0; i < s; ++i) {
+    bool joined = false;
+    for (std::size_t r : reps)
+      if (d[r * s + i] < mean) {
+        joined = true;
+        break;
+      }
+    if (!joined) reps.push_back (i);
+  }
+  std::vector<std::int32_t> out;
+  for (std::size_t r : reps) out.push_back (order[r]);
+  return out;
+}
+
 } // namespace multigpu
 } // namespace pcl

@@ -36,5 +36,11 @@ ProtrusionResult protrusionFunction (const GeodesicGraph& g, std::size_t m);
  *  `threshold` (in the normalised [0, 1] scale), by decreasing value. */
 std::vector<std::int32_t> salientPoints (const GeodesicGraph& g, const std::vector<double>& value, double threshold, int rings = 2);
 
+/** \brief Step (iii): salient points closer (geodesically) than the mean pairwise geodesic distance of all
+ *  salient points are one protrusion; each protrusion is represented by its highest-valued point. Greedy
+ *  by decreasing value: a point joins the first representative within that distance, else it becomes
+ *  one. Returns the representatives by decreasing value. */
+std::vector<std::int32_t> groupSalientPoints (const GeodesicGraph& g, const std::vector<double>& value, const std::vector<std::int32_t>& salient);
+
 } // namespace multigpu
 } // namespace pcl

@@ -476,4 +476,22 @@ TEST_P (Geodesic, ProtrusionFunctionPeaksAtTheLimbTips)
       if (p[0] * dirs[l][0] + p[1] * dirs[l][1] + p[2] * dirs[l][2] > 1.5f) ++limb_hit[static_cast<std::size_t> (l)];
   }
   for (int l = 0; l < 5; ++l) EXPECT_EQ (limb_hit[static_cast<std::size_t> (l)], 1) << "limb " << l;
+  // Step (iv): the core grown to hold half of the paths between the limbs holds the body, not the tips.
+  const std::vector<std::uint8_t> core = mg::coreRegion (graph, c.data (), pr.value, reps, 0.5);
+  std::size_t body_in = 0, body_all = 0, tips_in = 0, tips_all = 0;
+  for (std::size_t i = 0; i < size (c); ++i) {
+    const float* p = &c[3 * i];
+    const float r2 = p[0] * p[0] + p[1] * p[1] + p[2] * p[2];
+    if (r2 < 1.01f) {
+      ++body_all;
+      body_in += core[i];
+    }
+    if (r2 > 1.9f * 1.9f) {
+      ++tips_all;
+      tips_in += core[i];
+    }
+  }
+  std::printf ("[ info     ] core: %.1f%% of the body, %.1f%% of the limbs beyond 1.9\n", 100.0 * body_in / body_all, 100.0 * tips_in / tips_all);
+  EXPECT_GT (body_in, 0.95 * body_all);
+  EXPECT_LT (tips_in, 0.05 * tips_all);
 }

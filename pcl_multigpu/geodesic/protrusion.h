@@ -42,5 +42,12 @@ std::vector<std::int32_t> salientPoints (const GeodesicGraph& g, const std::vect
  *  one. Returns the representatives by decreasing value. */
 std::vector<std::int32_t> groupSalientPoints (const GeodesicGraph& g, const std::vector<double>& value, const std::vector<std::int32_t>& salient);
 
+/** \brief Step (iv): the core. The shortest graph paths between every pair of representatives are traced;
+ *  a region is grown over the graph from the point of lowest value, always taking the neighbouring point
+ *  of lowest value next, until it holds `fraction` of those paths' points. Returns 1 for the core's points.
+ *  xyz: the graph's points (packed), for the A* paths. */
+std::vector<std::uint8_t> coreRegion (const GeodesicGraph& g, const float* xyz, const std::vector<double>& value,
+                                      const std::vector<std::int32_t>& representatives, double fraction);
+
 } // namespace multigpu
 } // namespace pcl

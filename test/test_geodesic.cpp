@@ -399,11 +399,13 @@ TEST_P (Geodesic, ProtrusionFunctionPeaksAtTheLimbTips)
   std::normal_distribution<float> g (0.f, 1.f);
   std::uniform_real_distribution<float> u (0.f, 1.f);
   Cloud c;
+  std::vector<std::int32_t> truth; // 0: the body, 1 + l: limb l
   auto keep = [&] (const float* p, int own) {
     if (own != -1 && p[0] * p[0] + p[1] * p[1] + p[2] * p[2] < 0.999f) return false;
     for (int l = 0; l < 5; ++l)
       if (l != own && insideLimb (p, l)) return false;
     c.insert (c.end (), p, p + 3);
+    truth.push_back (own + 1);
     return true;
   };
   for (int i = 0; i < 12000; ++i) { // the body
@@ -494,4 +496,10 @@ TEST_P (Geodesic, ProtrusionFunctionPeaksAtTheLimbTips)
   std::printf ("[ info     ] core: %.1f%% of the body, %.1f%% of the limbs beyond 1.9\n", 100.0 * body_in / body_all, 100.0 * tips_in / tips_all);
   EXPECT_GT (body_in, 0.95 * body_all);
   EXPECT_LT (tips_in, 0.05 * tips_all);
+  // Parts: the core and one part per protrusion, against the primitives the points were sampled from.
+  const std::vector<std::int32_t> labels = mg::protrusionLabels (graph, reps);
+  const double ri = mg::randIndex (labels, truth);
+  std::printf ("[ info     ] Rand index against the primitives: %.4f\n", ri);
+  EXPECT_GE (ri, 0.9);
+  EXPECT_DOUBLE_EQ (mg::randIndex (truth, truth), 1.0);
 }

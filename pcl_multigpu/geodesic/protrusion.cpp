@@ -3,6 +3,7 @@
 #include <algorithm>
 #include <cmath>
 #include <limits>
+#include <map>
 #include <queue>
 #include <utility>
 
@@ -195,6 +196,81 @@ coreRegion (const GeodesicGraph& g, const float* xyz, const std::vector<double>&
     }
   }
   return core;
+}
+
+std::vector<std::int32_t>
+protrusionLabels (const GeodesicGraph& g, const std::vector<std::int32_t>& reps, double jump)
+{
+  const std::size_t n = g.n;
+  std::vector<std::int32_t> label (n, -1);
+  if (reps.empty ()) return label;
+  double hsum = 0;
+  for (float l : g.length) hsum += l;
+  const double band = g.length.empty () ? 1.0 : 2.0 * hsum / static_cast<double> (g.length.size ());
+  std::vector<double> disk (n, 0.0);
+  for (std::size_t i = 0; i < n; ++i) {
+    const std::int64_t deg = g.offsets[i + 1] - g.offsets[i];
+    double ring = 0;
+    for (std::int64_t e = g.offsets[i]; e < g.offsets[i + 1]; ++e) ring += g.length[static_cast<std::size_t> (e)];
+    ring = deg ? ring / static_cast<double> (deg) : 0.0;
+    disk[i] = M_PI * ring * ring;
+  }
+  GeodesicField all;
+  geodesicDistances (g, reps.data (), reps.size (), all);
+  for (std::size_t i = 0; i < n; ++i)
+    if (all.source[i] >= 0) label[i] = 0;
+  GeodesicField f;
+  for (std::size_t r = 0; r < reps.size (); ++r) {
+    geodesicDistances (g, &reps[r], 1, f);
+    std::vector<double> area;
+    for (std::size_t i = 0; i < n; ++i) {
+      if (!std::isfinite (f.distance[i])) continue;
+      const std::size_t b = static_cast<std::size_t> (f.distance[i] / band);
+      if (b >= area.size ()) area.resize (b + 1, 0.0);
+      area[b] += disk[i];
+    }
+    // The first band (from the third: the first ones grow over the tip's cap) whose area exceeds jump x
+    // the median of the bands before it, then back to where that rise began (the first band of the rise
+    // above 1.25 x that median): the protrusion ends there.
+    std::size_t cut = area.size ();
+    for (std::size_t b = 3; b < area.size (); ++b) {
+      std::vector<double> prev (area.begin () + 1, area.begin () + static_cast<std::ptrdiff_t> (b));
+      std::nth_element (prev.begin (), prev.begin () + static_cast<std::ptrdiff_t> (prev.size () / 2), prev.end ());
+      const double plateau = prev[prev.size () / 2];
+      if (area[b] > jump * plateau) {
+        cut = b;
+        while (cut > 3 && area[cut - 1] > 1.25 * plateau) --cut;
+        break;
+      }
+    }
+    const double limit = static_cast<double> (cut) * band;
+    for (std::size_t i = 0; i < n; ++i)
+      if (f.distance[i] < limit && all.source[i] == static_cast<std::int32_t> (r)) label[i] = 1 + static_cast<std::int32_t> (r);
+  }
+  return label;
+}
+
+double
+randIndex (const std::vector<std::int32_t>& a, const std::vector<std::int32_t>& b)
+{
+  // From the contingency table: agreeing pairs = C(n,2) + 2 sum_ij C(n_ij,2) - sum_i C(a_i,2) - sum_j C(b_j,2).
+  std::map<std::pair<std::int32_t, std::int32_t>, double> nij;
+  std::map<std::int32_t, double> ai, bj;
+  double n = 0;
+  for (std::size_t i = 0; i < std::min (a.size (), b.size ()); ++i) {
+    if (a[i] < 0 || b[i] < 0) continue;
+    nij[{a[i], b[i]}] += 1;
+    ai[a[i]] += 1;
+    bj[b[i]] += 1;
+    n += 1;
+  }
+  if (n < 2) return 1.0;
+  auto c2 = [] (double x) { return 0.5 * x * (x - 1); };
+  double s_ij = 0, s_a = 0, s_b = 0;
+  for (const auto& kv : nij) s_ij += c2 (kv.second);
+  for (const auto& kv : ai) s_a += c2 (kv.second);
+  for (const auto& kv : bj) s_b += c2 (kv.second);
+  return (c2 (n) + 2 * s_ij - s_a - s_b) / c2 (n);
 }
 
 } // namespace multigpu

@@ -49,5 +49,19 @@ std::vector<std::int32_t> groupSalientPoints (const GeodesicGraph& g, const std:
 std::vector<std::uint8_t> coreRegion (const GeodesicGraph& g, const float* xyz, const std::vector<double>& value,
                                       const std::vector<std::int32_t>& representatives, double fraction);
 
+/** \brief Step (v), first version: each protrusion cut where it meets the body. From each representative,
+ *  geodesic bands of width 2 h (h: the mean graph edge) are grown outward; along a protrusion their areas
+ *  (sums of one-ring disks) stay about constant, and the first band whose area exceeds jump x the median
+ *  of the bands before it marks the body; the cut goes back to where that rise began (the first band of
+ *  it above 1.25 x the median): the protrusion is the points before the cut. Points claimed
+ *  by several protrusions go to the nearest representative; the rest is the core. Labels: 0 the core,
+ *  1 + r protrusion r, -1 unreachable. The paper's refinement of the cut by a minimum graph cut with
+ *  curvature capacities is still to come. */
+std::vector<std::int32_t> protrusionLabels (const GeodesicGraph& g, const std::vector<std::int32_t>& representatives, double jump = 2.0);
+
+/** \brief Rand index of two labellings of the same points (labels < 0 ignored): the share of point pairs
+ *  on which they agree (same part in both, or different parts in both). */
+double randIndex (const std::vector<std::int32_t>& a, const std::vector<std::int32_t>& b);
+
 } // namespace multigpu
 } // namespace pcl

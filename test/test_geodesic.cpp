@@ -382,6 +382,7 @@ TEST_P (Geodesic, AStarFindsDijkstrasDistance)
   }
 }
 
+#include "pcl/multigpu/protrusion_segmentation.h"
 #include "pcl_multigpu/geodesic/protrusion.h"
 
 TEST_P (Geodesic, ProtrusionFunctionPeaksAtTheLimbTips)
@@ -502,4 +503,18 @@ TEST_P (Geodesic, ProtrusionFunctionPeaksAtTheLimbTips)
   std::printf ("[ info     ] Rand index against the primitives: %.4f\n", ri);
   EXPECT_GE (ri, 0.9);
   EXPECT_DOUBLE_EQ (mg::randIndex (truth, truth), 1.0);
+  // The PCL class: the same parts, the core first, and the same labels on every run.
+  pcl::PointCloud<pcl::PointXYZ>::Ptr cloud (new pcl::PointCloud<pcl::PointXYZ>);
+  for (std::size_t i = 0; i < size (c); ++i) cloud->push_back (pcl::PointXYZ (c[3 * i], c[3 * i + 1], c[3 * i + 2]));
+  pcl::multigpu::ProtrusionSegmentation<pcl::PointXYZ> seg;
+  seg.setDevicePool (pool_);
+  seg.setInputCloud (cloud);
+  std::vector<pcl::PointIndices> parts;
+  seg.segment (parts);
+  ASSERT_EQ (parts.size (), 6u);
+  EXPECT_EQ (seg.getLabels (), labels);
+  std::size_t total = 0;
+  for (const auto& p : parts) total += p.indices.size ();
+  EXPECT_EQ (total, size (c));
+  EXPECT_EQ (seg.getColoredCloud ()->size (), size (c));
 }

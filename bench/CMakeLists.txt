@@ -32,3 +32,6 @@ target_link_libraries (icp PRIVATE pcl_multigpu::pcl_multigpu OpenMP::OpenMP_CXX
 
 add_executable (geodesic geodesic.cpp)
 target_link_libraries (geodesic PRIVATE pcl_multigpu::pcl_multigpu OpenMP::OpenMP_CXX)
+
+add_executable (segmentation segmentation.cpp)
+target_link_libraries (segmentation PRIVATE pcl_multigpu::pcl_multigpu)

@@ -60,7 +60,7 @@ set (ENGINE_SOURCES
   pcl_multigpu/smoothing/smooth_cpu.cpp
   pcl_multigpu/geodesic/geodesic_distance.cpp
   pcl_multigpu/geodesic/geodesic_path.cpp
-  pcl_multigpu/geodesic/protrusion.cpp
+  pcl_multigpu/segmentation/protrusion.cpp
   pcl_multigpu/icp/icp_engine.cpp
   pcl_multigpu/icp/icp_cpu.cpp)
 if (PCL_MULTIGPU_WITH_CUDA)

@@ -383,7 +383,7 @@ TEST_P (Geodesic, AStarFindsDijkstrasDistance)
 }
 
 #include "pcl/multigpu/protrusion_segmentation.h"
-#include "pcl_multigpu/geodesic/protrusion.h"
+#include "pcl_multigpu/segmentation/protrusion.h"
 
 TEST_P (Geodesic, ProtrusionFunctionPeaksAtTheLimbTips)
 {

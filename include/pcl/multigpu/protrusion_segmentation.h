@@ -14,14 +14,14 @@
 #include <vector>
 
 #include "pcl_multigpu/geodesic/geodesic_distance.h"
-#include "pcl_multigpu/geodesic/protrusion.h"
+#include "pcl_multigpu/segmentation/protrusion.h"
 #include "pcl_multigpu/runtime/device_pool.h"
 
 namespace pcl {
 namespace multigpu {
 
 /** \brief The five steps over the elliptic Gabriel graph (built on the devices; the rest on the host for
- *  now, see pcl_multigpu/geodesic/protrusion.h): the protrusion function from `representatives` geodesic
+ *  now, see pcl_multigpu/segmentation/protrusion.h): the protrusion function from `representatives` geodesic
  *  regions (setRepresentatives, default 60: more follow finer protrusions, cost grows linearly); salient
  *  points above `threshold` of its range (setSalientThreshold, default 0.2) within `rings` graph rings
  *  (setSalientRings, default 1); grouped by the mean pairwise geodesic distance; each protrusion cut

@@ -1,4 +1,4 @@
-#include "pcl_multigpu/geodesic/protrusion.h"
+#include "pcl_multigpu/segmentation/protrusion.h"
 
 #include <algorithm>
 #include <cmath>

@@ -57,6 +57,29 @@ gabrielGraph (const DevicePool::Ptr& pool, const float* xyz, std::size_t n, std:
   return g;
 }
 
+double
+meanEdgeLength (const GeodesicGraph& g)
+{
+  double sum = 0;
+  for (float l : g.length) sum += l;
+  return g.length.empty () ? 0.0 : sum / static_cast<double> (g.length.size ());
+}
+
+std::vector<double>
+oneRingDiskAreas (const GeodesicGraph& g)
+{
+  std::vector<double> area (g.n, 0.0);
+  for (std::size_t i = 0; i < g.n; ++i) {
+    const std::int64_t deg = g.offsets[i + 1] - g.offsets[i];
+    if (!deg) continue;
+    double ring = 0;
+    for (std::int64_t e = g.offsets[i]; e < g.offsets[i + 1]; ++e) ring += g.length[static_cast<std::size_t> (e)];
+    ring /= static_cast<double> (deg);
+    area[i] = M_PI * ring * ring;
+  }
+  return area;
+}
+
 void
 geodesicDistances (const GeodesicGraph& g, const std::int32_t* sources, std::size_t n_sources, GeodesicField& out, std::int32_t stop_at)
 {

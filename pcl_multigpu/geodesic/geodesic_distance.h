@@ -36,6 +36,13 @@ struct GeodesicGraph
  *  no edges. */
 GeodesicGraph gabrielGraph (const DevicePool::Ptr& pool, const float* xyz, std::size_t n, std::size_t stride, int k, float alpha);
 
+/** \brief Mean edge length of the graph (0 without edges). */
+double meanEdgeLength (const GeodesicGraph& g);
+
+/** \brief Per point, the area pi r^2 of the disk whose radius r is its mean edge length (its one-ring
+ *  radius); 0 for a point without edges. */
+std::vector<double> oneRingDiskAreas (const GeodesicGraph& g);
+
 /** \brief What geodesicDistances() computes. */
 struct GeodesicField
 {

@@ -72,9 +72,7 @@ GeodesicPathSolver::GeodesicPathSolver (const DevicePool::Ptr& pool, const float
   for (std::size_t i = 0; i < n; ++i)
     for (int a = 0; a < 3; ++a) xyz_[3 * i + a] = reinterpret_cast<const float*> (base + i * stride)[a];
   graph_ = gabrielGraph (pool, xyz_.data (), n, 12, k, alpha);
-  double sum = 0;
-  for (float l : graph_.length) sum += l;
-  h_ = graph_.length.empty () ? 0.0 : sum / static_cast<double> (graph_.length.size ());
+  h_ = meanEdgeLength (graph_);
   grid_.build (xyz_.data (), n, 12, kNormalK);
   KnnIndex index (pool);
   index.build (xyz_.data (), n, 12, kNormalK);
@@ -285,8 +283,7 @@ GeodesicPathSolver::path (std::int32_t from, std::int32_t to, int max_iterations
     if (std::abs (L - L_prev) < 1e-6 * L) break;
     L_prev = L;
   }
-  // Back onto the cloud, then the figures.
-  normalsAt (p, nrm);
+  // Back onto the cloud (nrm matches p here: every iteration ends with its normals), then the figures.
   project (p, nrm);
   normalsAt (p, nrm);
   r.length = polylineLength (p);

@@ -55,14 +55,9 @@ protrusionFunction (const GeodesicGraph& g, std::size_t m)
   geodesicDistances (g, r.representatives.data (), r.representatives.size (), f);
   r.region = f.source;
   r.area.assign (r.representatives.size (), 0.0);
-  for (std::size_t i = 0; i < n; ++i) {
-    if (f.source[i] < 0) continue;
-    const std::int64_t deg = g.offsets[i + 1] - g.offsets[i];
-    double ring = 0;
-    for (std::int64_t e = g.offsets[i]; e < g.offsets[i + 1]; ++e) ring += g.length[static_cast<std::size_t> (e)];
-    ring = deg ? ring / static_cast<double> (deg) : 0.0;
-    r.area[static_cast<std::size_t> (f.source[i])] += M_PI * ring * ring;
-  }
+  const std::vector<double> disk = oneRingDiskAreas (g);
+  for (std::size_t i = 0; i < n; ++i)
+    if (f.source[i] >= 0) r.area[static_cast<std::size_t> (f.source[i])] += disk[i];
   // f_prot(p) ~ sum_i g(p, p_i) area(R_i).
   std::vector<double> sum (n, 0.0);
   for (std::size_t k = 0; k < r.representatives.size (); ++k) {
@@ -204,17 +199,8 @@ protrusionLabels (const GeodesicGraph& g, const std::vector<std::int32_t>& reps,
   const std::size_t n = g.n;
   std::vector<std::int32_t> label (n, -1);
   if (reps.empty ()) return label;
-  double hsum = 0;
-  for (float l : g.length) hsum += l;
-  const double band = g.length.empty () ? 1.0 : 2.0 * hsum / static_cast<double> (g.length.size ());
-  std::vector<double> disk (n, 0.0);
-  for (std::size_t i = 0; i < n; ++i) {
-    const std::int64_t deg = g.offsets[i + 1] - g.offsets[i];
-    double ring = 0;
-    for (std::int64_t e = g.offsets[i]; e < g.offsets[i + 1]; ++e) ring += g.length[static_cast<std::size_t> (e)];
-    ring = deg ? ring / static_cast<double> (deg) : 0.0;
-    disk[i] = M_PI * ring * ring;
-  }
+  const double band = g.length.empty () ? 1.0 : 2.0 * meanEdgeLength (g);
+  const std::vector<double> disk = oneRingDiskAreas (g);
   GeodesicField all;
   geodesicDistances (g, reps.data (), reps.size (), all);
   for (std::size_t i = 0; i < n; ++i)

@@ -22,9 +22,9 @@ namespace multigpu {
  *  p_j stays a neighbour of p_i unless another of p_i's k nearest lies strictly inside the ellipsoid whose
  *  axis is the segment p_i p_j and whose other two semi-axes are alpha times its half-length (setAlpha,
  *  in (0, 1]; default 0.65, the authors' recommendation for point clouds: about 11 neighbours at k = 40
- *  on a scanned surface; the paper's runs use 0.25, which keeps about 30). The exact test, its source
- *  (isEllipicGabrielNeighbor of agalex1974/MultiGPUEGTSmoothing) and where it differs are written in
- *  pcl_multigpu/smoothing/gabriel_kernel.h. They are computed once per filter() call, on the devices.
+ *  on the noisy spheres of bench/NOTES-smoothing.md; the paper's runs use 0.25, which keeps about 30
+ *  there). The exact test, its source (isEllipicGabrielNeighbor of agalex1974/MultiGPUEGTSmoothing) and
+ *  where it differs are written in pcl_multigpu/smoothing/gabriel_kernel.h. They are computed once per filter() call, on the devices.
  *
  *  Iterations (setIterations, default 100): a pass p_i += lambda * L(p_i), then a pass with mu, where
  *  L(p_i) = sum_j w_ij (p_j - p_i) / sum_j w_ij over EGN(p_i) and w_ij = exp(-|p_i - p_j|^2 / sigma^2).

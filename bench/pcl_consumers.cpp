@@ -8,6 +8,7 @@
 // when the data set is present.
 #include <omp.h>
 
+#include <algorithm>
 #include <cmath>
 #include <cstdio>
 #include <fstream>
@@ -40,17 +41,37 @@ sheet (std::size_t n, std::uint64_t seed)
   return c;
 }
 
-double
+/** \brief End-to-end NormalEstimationOMP time, split into the index build (setInputCloud), the first
+ *  search call (for MultiGpuKdSearch: the whole cloud's batched query) and the rest of compute(). */
+struct Phases
+{
+  double build = 0, first = 0, loop = 0;
+  mg::KnnTimings engine; ///< MultiGpuKdSearch's batched first call, as the engine timed it
+  double total () const { return build + first + loop; }
+};
+
+Phases
 normals (const Cloud::Ptr& cloud, const pcl::search::Search<pcl::PointXYZ>::Ptr& tree, int k)
 {
   pcl::NormalEstimationOMP<pcl::PointXYZ, pcl::Normal> ne (omp_get_max_threads ());
   pcl::PointCloud<pcl::Normal> out;
-  const double t0 = omp_get_wtime ();
+  Phases p;
+  double t = omp_get_wtime ();
+  tree->setInputCloud (cloud); // what compute() would do first (Feature::initCompute)
+  p.build = 1e3 * (omp_get_wtime () - t);
+  t = omp_get_wtime ();
+  pcl::Indices nn;
+  std::vector<float> d2;
+  tree->nearestKSearch (*cloud, 0, k, nn, d2);
+  p.first = 1e3 * (omp_get_wtime () - t);
+  if (auto* m = dynamic_cast<mg::MultiGpuKdSearch<pcl::PointXYZ>*> (tree.get ())) p.engine = m->engineTimings ();
+  t = omp_get_wtime ();
   ne.setInputCloud (cloud);
-  ne.setSearchMethod (tree);
+  ne.setSearchMethod (tree); // same cloud: initCompute does not index it again
   ne.setKSearch (k);
   ne.compute (out);
-  return 1e3 * (omp_get_wtime () - t0);
+  p.loop = 1e3 * (omp_get_wtime () - t);
+  return p;
 }
 
 double
@@ -93,16 +114,26 @@ main (int argc, char** argv)
   std::printf ("\n%-34s %12s %12s %9s\n", "workload", "kdtree_ms", "multigpu_ms", "speedup");
   for (std::size_t n : sizes) {
     const Cloud::Ptr cloud = sheet (n, 2024);
-    std::vector<double> a, b;
+    std::vector<Phases> a, b;
     for (int r = 0; r <= repeat; ++r) {
-      const double tf = normals (cloud, make_flann (), k), tm = normals (cloud, make_mg (), k);
+      const Phases tf = normals (cloud, make_flann (), k), tm = normals (cloud, make_mg (), k);
       if (r) {
         a.push_back (tf);
         b.push_back (tm);
       }
     }
-    const double ma = bench::median (a), mb = bench::median (b);
-    std::printf ("NormalEstimationOMP %5.1fM k=%-3d     %12.1f %12.1f %8.2fx\n", n / 1e6, k, ma, mb, ma / mb);
+    // The run whose total is the median, with its phases.
+    auto med = [] (std::vector<Phases> v) {
+      std::sort (v.begin (), v.end (), [] (const Phases& x, const Phases& y) { return x.total () < y.total (); });
+      return v[v.size () / 2];
+    };
+    const Phases ma = med (a), mb = med (b);
+    std::printf ("NormalEstimationOMP %5.1fM k=%-3d     %12.1f %12.1f %8.2fx\n", n / 1e6, k, ma.total (), mb.total (),
+                 ma.total () / mb.total ());
+    std::printf ("  phases ms (index build / first call / rest of compute): kdtree %.1f / %.1f / %.1f, multigpu %.1f / %.1f / %.1f\n",
+                 ma.build, ma.first, ma.loop, mb.build, mb.first, mb.loop);
+    std::printf ("  multigpu first call in the engine: upload %.1f, search %.1f, download %.1f ms\n", mb.engine.upload_ms,
+                 mb.engine.search_ms, mb.engine.download_ms);
     std::fflush (stdout);
   }
   const std::string scan = data + "/pcl/table_scene_mug_stereo_textured.pcd";

@@ -6,6 +6,7 @@
 #include <pcl/point_cloud.h>
 #include <pcl/search/kdtree.h>
 
+#include <atomic>
 #include <limits>
 #include <memory>
 #include <mutex>
@@ -33,7 +34,9 @@ namespace multigpu {
  *  Fast behind PCL's per-point interface:
  *  - index calls (nearestKSearch(index, ...), and (cloud, index, ...) on the input cloud itself) are served
  *    from one batched device query over the whole cloud, made on first use for that k (or that radius and
- *    max_nn) and cached; concurrent first calls compute it once;
+ *    max_nn) and cached; concurrent first calls compute it once; a smaller k is served from a larger k's
+ *    table (the first k of its sorted rows); the tables stay until setInputCloud(), and a hit costs one
+ *    atomic load and the copy into PCL's vectors;
  *  - a point call whose point is an element of the input cloud (its address lies in the cloud's storage)
  *    is served as the index call; any other point is searched on a host copy of the grid, with no device
  *    round trip;
@@ -101,6 +104,9 @@ public:
   void nearestKSearchRaw (const float* xyz, std::size_t n, std::size_t stride, int k, KnnResult& out,
                           float radius = std::numeric_limits<float>::infinity ()) const;
 
+  /** \brief The engine's timings of its last build or batched query (upload, build, search, download). */
+  KnnTimings engineTimings () const { return index_ ? index_->lastTimings () : KnnTimings{}; }
+
   /** \brief Grids built on the devices so far (one per setInputCloud). */
   std::size_t builds () const { return builds_; }
 
@@ -120,9 +126,11 @@ protected:
     RadiusResult rows;
   };
 
-  /** \brief The cached rows for k, computing them on first use. */
-  std::shared_ptr<const KnnCache> knnRows (int k) const;
-  std::shared_ptr<const RadiusCache> radiusRows (double radius, unsigned int max_nn) const;
+  /** \brief Cached rows that answer k (a table made for k or for a larger k, whose sorted rows start with
+   *  the k nearest), computing them on first use. */
+  const KnnCache* knnRows (int k) const;
+  /** \brief Cached rows for (radius, max_nn, the current sorted flag), computing them on first use. */
+  const RadiusCache* radiusRows (double radius, unsigned int max_nn) const;
   /** \brief Input-cloud index of index call `index` (through the indices given to setInputCloud), or -1. */
   index_t cloudIndexOf (index_t index) const;
   /** \brief Input-cloud index of a point, or -1 when it is not an element of the input cloud. */
@@ -132,7 +140,9 @@ protected:
   /** \brief Queries of a batch: pointer, stride, count (packing a subset when indices are given). */
   const float* batchQueries (const PointCloud& cloud, const Indices& indices, std::vector<float>& packed, std::size_t& stride,
                              std::size_t& n) const;
-  std::shared_ptr<const HostGrid> hostGrid () const;
+  const HostGrid* hostGrid () const;
+  /** \brief Drop every cache (under mutex_; no search may run concurrently, as PCL requires). */
+  void dropCaches ();
   /** \brief The reference points the engine indexes (cloud data or the packed subset) and their stride. */
   const float* referencePoints (std::size_t& n, std::size_t& stride) const;
 
@@ -148,11 +158,17 @@ protected:
   std::size_t n_valid_ = 0;
   std::size_t builds_ = 0;
 
-  // Caches, read without a lock (std::atomic_load) and made under mutex_, once per input cloud.
+  // Caches: made under mutex_, at most once per input cloud and key, and kept until setInputCloud() (PCL's
+  // contract: no search runs concurrently with it), so that a per-point call reads the current one with a
+  // single acquire load: no lock and no shared reference count on the path that 16 threads take millions of
+  // times (std::atomic_load of a shared_ptr is a locked, contended operation).
   mutable std::mutex mutex_;
-  mutable std::shared_ptr<const KnnCache> knn_cache_;
-  mutable std::shared_ptr<const RadiusCache> radius_cache_;
-  mutable std::shared_ptr<const HostGrid> host_grid_;
+  mutable std::vector<std::unique_ptr<const KnnCache>> knn_tables_;
+  mutable std::atomic<const KnnCache*> knn_last_{nullptr};
+  mutable std::vector<std::unique_ptr<const RadiusCache>> radius_tables_;
+  mutable std::atomic<const RadiusCache*> radius_last_{nullptr};
+  mutable std::unique_ptr<const HostGrid> host_grid_;
+  mutable std::atomic<const HostGrid*> host_grid_last_{nullptr};
 };
 
 } // namespace multigpu

@@ -31,7 +31,19 @@ MultiGpuKdSearch<PointT>::setSortedResults (bool sorted)
 {
   std::lock_guard<std::mutex> lock (mutex_);
   sorted_results_ = sorted;
-  std::atomic_store (&radius_cache_, std::shared_ptr<const RadiusCache> ());
+  radius_last_.store (nullptr, std::memory_order_release); // the tables are matched on the flag too
+}
+
+template <typename PointT>
+void
+MultiGpuKdSearch<PointT>::dropCaches ()
+{
+  knn_last_.store (nullptr, std::memory_order_release);
+  radius_last_.store (nullptr, std::memory_order_release);
+  host_grid_last_.store (nullptr, std::memory_order_release);
+  knn_tables_.clear ();
+  radius_tables_.clear ();
+  host_grid_.reset ();
 }
 
 template <typename PointT>
@@ -46,9 +58,7 @@ MultiGpuKdSearch<PointT>::setInputCloud (const PointCloudConstPtr& cloud, const 
   std::lock_guard<std::mutex> lock (mutex_);
   input_ = cloud;
   indices_ = indices;
-  std::atomic_store (&knn_cache_, std::shared_ptr<const KnnCache> ());
-  std::atomic_store (&radius_cache_, std::shared_ptr<const RadiusCache> ());
-  std::atomic_store (&host_grid_, std::shared_ptr<const HostGrid> ());
+  dropCaches ();
   packed_.clear ();
   identity_ = !indices;
   index_.reset ();
@@ -120,62 +130,77 @@ MultiGpuKdSearch<PointT>::inputIndexOf (const PointT& point) const
 }
 
 template <typename PointT>
-std::shared_ptr<const typename MultiGpuKdSearch<PointT>::KnnCache>
+const typename MultiGpuKdSearch<PointT>::KnnCache*
 MultiGpuKdSearch<PointT>::knnRows (int k) const
 {
-  auto c = std::atomic_load (&knn_cache_);
-  if (c && c->k == k) return c;
+  const KnnCache* c = knn_last_.load (std::memory_order_acquire);
+  if (c && c->k >= k) return c;
   std::lock_guard<std::mutex> lock (mutex_);
-  c = std::atomic_load (&knn_cache_);
-  if (c && c->k == k) return c; // another thread made it while we waited
-  auto fresh = std::make_shared<KnnCache> ();
-  fresh->k = k;
-  // Queries: every point of the input cloud, rows in the cloud's numbering.
-  index_->knn (reinterpret_cast<const float*> (input_->data ()), input_->size (), sizeof (PointT), k, fresh->rows);
-  toCloudNumbering (fresh->rows.indices.data (), fresh->rows.indices.size ());
-  std::atomic_store (&knn_cache_, std::shared_ptr<const KnnCache> (fresh));
-  return fresh;
+  // Another thread may have made it while we waited; any table of a larger k answers k too.
+  const KnnCache* best = nullptr;
+  for (const auto& t : knn_tables_)
+    if (t->k >= k && (!best || t->k < best->k)) best = t.get ();
+  if (!best) {
+    auto fresh = std::make_unique<KnnCache> ();
+    fresh->k = k;
+    // Queries: every point of the input cloud, rows in the cloud's numbering. Indexed whole, the cloud's
+    // points are the devices' own: a self query, nothing uploaded.
+    if (identity_)
+      index_->selfKnn (k, fresh->rows);
+    else
+      index_->knn (reinterpret_cast<const float*> (input_->data ()), input_->size (), sizeof (PointT), k, fresh->rows);
+    toCloudNumbering (fresh->rows.indices.data (), fresh->rows.indices.size ());
+    best = fresh.get ();
+    knn_tables_.push_back (std::move (fresh));
+  }
+  knn_last_.store (best, std::memory_order_release);
+  return best;
 }
 
 template <typename PointT>
-std::shared_ptr<const typename MultiGpuKdSearch<PointT>::RadiusCache>
+const typename MultiGpuKdSearch<PointT>::RadiusCache*
 MultiGpuKdSearch<PointT>::radiusRows (double radius, unsigned int max_nn) const
 {
-  auto match = [&] (const std::shared_ptr<const RadiusCache>& c) {
-    return c && c->radius == radius && c->max_nn == max_nn && c->sorted == sorted_results_;
-  };
-  auto c = std::atomic_load (&radius_cache_);
+  const bool sorted = sorted_results_;
+  auto match = [&] (const RadiusCache* c) { return c && c->radius == radius && c->max_nn == max_nn && c->sorted == sorted; };
+  const RadiusCache* c = radius_last_.load (std::memory_order_acquire);
   if (match (c)) return c;
   std::lock_guard<std::mutex> lock (mutex_);
-  c = std::atomic_load (&radius_cache_);
-  if (match (c)) return c;
-  auto fresh = std::make_shared<RadiusCache> ();
-  fresh->radius = radius;
-  fresh->max_nn = max_nn;
-  fresh->sorted = sorted_results_;
-  const int cap = (max_nn == 0 || max_nn >= n_valid_) ? 0 : static_cast<int> (max_nn);
-  index_->radiusSearch (reinterpret_cast<const float*> (input_->data ()), input_->size (), sizeof (PointT),
-                        static_cast<float> (radius), fresh->rows, cap, sorted_results_);
-  toCloudNumbering (fresh->rows.indices.data (), fresh->rows.indices.size ());
-  std::atomic_store (&radius_cache_, std::shared_ptr<const RadiusCache> (fresh));
-  return fresh;
+  c = nullptr;
+  for (const auto& t : radius_tables_)
+    if (match (t.get ())) c = t.get ();
+  if (!c) {
+    auto fresh = std::make_unique<RadiusCache> ();
+    fresh->radius = radius;
+    fresh->max_nn = max_nn;
+    fresh->sorted = sorted;
+    const int cap = (max_nn == 0 || max_nn >= n_valid_) ? 0 : static_cast<int> (max_nn);
+    index_->radiusSearch (reinterpret_cast<const float*> (input_->data ()), input_->size (), sizeof (PointT),
+                          static_cast<float> (radius), fresh->rows, cap, sorted);
+    toCloudNumbering (fresh->rows.indices.data (), fresh->rows.indices.size ());
+    c = fresh.get ();
+    radius_tables_.push_back (std::move (fresh));
+  }
+  radius_last_.store (c, std::memory_order_release);
+  return c;
 }
 
 template <typename PointT>
-std::shared_ptr<const HostGrid>
+const HostGrid*
 MultiGpuKdSearch<PointT>::hostGrid () const
 {
-  auto g = std::atomic_load (&host_grid_);
+  const HostGrid* g = host_grid_last_.load (std::memory_order_acquire);
   if (g) return g;
   std::lock_guard<std::mutex> lock (mutex_);
-  g = std::atomic_load (&host_grid_);
-  if (g) return g;
-  auto fresh = std::make_shared<HostGrid> ();
-  std::size_t n, stride;
-  const float* ref = referencePoints (n, stride);
-  fresh->build (ref, n, stride);
-  std::atomic_store (&host_grid_, std::shared_ptr<const HostGrid> (fresh));
-  return fresh;
+  if (!host_grid_) {
+    auto fresh = std::make_unique<HostGrid> ();
+    std::size_t n, stride;
+    const float* ref = referencePoints (n, stride);
+    fresh->build (ref, n, stride);
+    host_grid_ = std::move (fresh);
+  }
+  host_grid_last_.store (host_grid_.get (), std::memory_order_release);
+  return host_grid_.get ();
 }
 
 namespace detail {
@@ -217,10 +242,9 @@ MultiGpuKdSearch<PointT>::nearestKSearch (const PointCloud& cloud, index_t index
                                           std::vector<float>& k_sqr_distances) const
 {
   if (&cloud == input_.get () && index >= 0 && index < static_cast<index_t> (cloud.size ()) && index_ && k > 0) {
-    const auto c = knnRows (k);
-    const KnnResult& r = c->rows;
-    return detail::assignRow (r.row (static_cast<std::size_t> (index)), r.distRow (static_cast<std::size_t> (index)),
-                              r.counts[static_cast<std::size_t> (index)], k_indices, k_sqr_distances);
+    const KnnResult& r = knnRows (k)->rows;
+    const auto q = static_cast<std::size_t> (index);
+    return detail::assignRow (r.row (q), r.distRow (q), std::min (r.counts[q], k), k_indices, k_sqr_distances);
   }
   if (index < 0 || index >= static_cast<index_t> (cloud.size ())) {
     k_indices.clear ();
@@ -239,12 +263,11 @@ MultiGpuKdSearch<PointT>::nearestKSearch (const PointT& point, int k, Indices& k
   if (!index_ || k <= 0 || !pcl::isXYZFinite (point)) return 0;
   const index_t self = inputIndexOf (point);
   if (self >= 0) {
-    const auto c = knnRows (k);
-    const KnnResult& r = c->rows;
-    return detail::assignRow (r.row (static_cast<std::size_t> (self)), r.distRow (static_cast<std::size_t> (self)),
-                              r.counts[static_cast<std::size_t> (self)], k_indices, k_sqr_distances);
+    const KnnResult& r = knnRows (k)->rows;
+    const auto q = static_cast<std::size_t> (self);
+    return detail::assignRow (r.row (q), r.distRow (q), std::min (r.counts[q], k), k_indices, k_sqr_distances);
   }
-  const auto grid = hostGrid ();
+  const HostGrid* grid = hostGrid ();
   const int kk = std::min<int> (k, static_cast<int> (n_valid_));
   thread_local std::vector<std::uint64_t> scratch;
   scratch.resize (static_cast<std::size_t> (std::max (1, kk)));
@@ -343,8 +366,7 @@ MultiGpuKdSearch<PointT>::radiusSearch (const PointCloud& cloud, index_t index, 
     k_indices.clear ();
     k_sqr_distances.clear ();
     if (!(radius > 0.0)) return 0;
-    const auto c = radiusRows (radius, max_nn);
-    const RadiusResult& r = c->rows;
+    const RadiusResult& r = radiusRows (radius, max_nn)->rows;
     const std::int64_t o = r.offsets[static_cast<std::size_t> (index)];
     const int count = static_cast<int> (r.offsets[static_cast<std::size_t> (index) + 1] - o);
     return detail::assignRow (r.indices.data () + o, r.sqr_distances.data () + o, count, k_indices, k_sqr_distances);
@@ -367,7 +389,7 @@ MultiGpuKdSearch<PointT>::radiusSearch (const PointT& point, double radius, Indi
   if (!index_ || !(radius > 0.0) || !pcl::isXYZFinite (point)) return 0;
   const index_t self = inputIndexOf (point);
   if (self >= 0) return radiusSearch (*input_, self, radius, k_indices, k_sqr_distances, max_nn);
-  const auto grid = hostGrid ();
+  const HostGrid* grid = hostGrid ();
   const float r = static_cast<float> (radius);
   if (max_nn > 0 && max_nn < n_valid_) {
     // The closest max_nn within the radius (FLANN's KNNRadiusResultSet): a capped kNN.

@@ -5,7 +5,8 @@
 #           pcl_consumers,normals,smoothing,icp,geodesic}
 #         and copy the scans the tests read into .devrun/data (pcl/{table_scene_mug_stereo_textured,milk,bun0,bun4}.pcd,
 #         bunny/{bun000,bun045}.ply, models/kitten.xyz, velodyne/*); carry [".devrun"].
-# There:  bash bench/device_run.sh .devrun/b.tar.xz STEP...   (steps: tests quick knn sweep big consumers smooth icp geodesic;
+# There:  bash bench/device_run.sh .devrun/b.tar.xz STEP...   (steps: tests quick knn sweep big consumers smooth icp icpfast
+#         icppeer4m geodesic;
 #         default all but quick)
 # Logs go to $OUT/<step>.txt; a summary is printed last.
 set -uo pipefail
@@ -56,6 +57,12 @@ for s in $steps; do
   icp)
     { $B icp --devices cuda:0 --devices cuda:0x2 --peer-sizes 1000000; } > "$out/icp.txt" 2>&1
     grep -E "^(icp|  per|peers)|rror" "$out/icp.txt" ;;
+  icpfast)
+    { $B icp --devices cuda:0 --no-peers; $B icp --devices cuda:0 --iterations 20 --no-peers; } > "$out/icpfast.txt" 2>&1
+    grep -E "^(icp|  per)|rror" "$out/icpfast.txt" ;;
+  icppeer4m)
+    $B icp --devices cuda:0 --peer-sizes 4000000 > "$out/icppeer4m.txt" 2>&1
+    grep -E "^(icp|  per|peers)|rror" "$out/icppeer4m.txt" ;;
   consumers)
     $B pcl_consumers --sizes 1000000,4000000 --repeat 3 --data /tmp/shared/data > "$out/consumers.txt" 2>&1
     tail -4 "$out/consumers.txt" ;;

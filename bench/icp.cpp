@@ -13,6 +13,7 @@
 #include <pcl/point_types.h>
 #include <pcl/registration/icp.h>
 
+#include <algorithm>
 #include <chrono>
 #include <cmath>
 #include <cstdio>
@@ -105,13 +106,20 @@ runEngine (const std::string& spec, std::size_t ns, std::size_t nt, int iteratio
   icp.align (out);
   const double second = nowMs () - t0;
   const std::vector<double>& it = icp.iterationTimes ();
-  std::ostringstream per;
+  const std::vector<double>& its = icp.iterationSearchTimes ();
+  std::ostringstream per, split;
   for (double m : it) per << " " << static_cast<int> (std::lround (m));
+  double solve_max = 0.0;
+  for (std::size_t i = 0; i < it.size () && i < its.size (); ++i) {
+    split << " " << static_cast<int> (std::lround (its[i]));
+    solve_max = std::max (solve_max, it[i] - its[i]);
+  }
   std::printf ("icp %s source %zu target %zu bidirectional, %d iterations: first align %.0f ms (grids included), second %.0f ms\n",
                pool->describe ().c_str (), ns, nt, iterations, first, second);
   std::printf ("  per iteration (ms):%s; median %.1f ms; %zu pairs at the end; pose error %.4f deg; converged %d\n",
                per.str ().c_str (), bench::median (it), icp.lastCorrespondenceCount (), poseErrorDeg (icp.getFinalTransformation ()),
                icp.hasConverged () ? 1 : 0);
+  std::printf ("  per iteration, kNN + sums on the devices (ms):%s; solve on the host at most %.3f ms\n", split.str ().c_str (), solve_max);
 }
 
 void

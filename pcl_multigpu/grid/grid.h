@@ -134,17 +134,20 @@ struct GridView
   PCL_MULTIGPU_HD float
   cellLowerBound2 (const float q[3], const std::int32_t c[3], int level) const
   {
+    // The cell's box (clipped to the points' box) grown by the margin on every side: the distance to it is
+    // at most max(0, d - margin) (a cube holds the ball), so it is a lower bound under rounding too, and
+    // costs no square root (this runs for every cell a query looks at).
     float s = 0.f;
     const float hl = p.h * static_cast<float> (std::uint32_t (1) << level);
     for (int a = 0; a < 3; ++a) {
       const float cell_lo = p.lo[a] + static_cast<float> (c[a]) * hl;
       const float cell_hi = p.lo[a] + static_cast<float> (c[a] + 1) * hl;
-      const float lo_a = cell_lo > p.bmin[a] ? cell_lo : p.bmin[a];
-      const float hi_a = cell_hi < p.bmax[a] ? cell_hi : p.bmax[a];
+      const float lo_a = (cell_lo > p.bmin[a] ? cell_lo : p.bmin[a]) - p.margin;
+      const float hi_a = (cell_hi < p.bmax[a] ? cell_hi : p.bmax[a]) + p.margin;
       const float g = gap (q[a], lo_a, hi_a);
       s += g * g;
     }
-    return shrink2 (s);
+    return s;
   }
 
   /** \brief Shrink a squared distance by the margin (a lower bound stays a lower bound under rounding). */

@@ -313,6 +313,7 @@ IcpEngine::step (const double T[16], double max_distance, IcpMode mode, bool pla
   std::vector<std::vector<double>> sums (D);
   if (scratch_.size () != D) scratch_.resize (D);
   std::vector<std::size_t> fwd_units (D);
+  const double t_search = detail::nowMs ();
   pool_->run ([&] (std::size_t d) {
     IcpArgs b = a;
     const detail::GridReplica& tr = target_.replica (d);
@@ -332,6 +333,7 @@ IcpEngine::step (const double T[16], double max_distance, IcpMode mode, bool pla
     if (pool_->device (d).isCuda ()) detail::icpSumsCuda (*pool_, d, b, fwd, rev, sums[d], scratch_[d]);
     else detail::icpSumsCpu (*pool_, d, b, fwd, rev, sums[d]);
   });
+  out.search_ms = detail::nowMs () - t_search;
   // Units in global order: every device's forward units, then every device's reverse units.
   const int N = plane ? kIcpPlaneSums : kIcpPointSums;
   double total[kIcpPlaneSums] = {};

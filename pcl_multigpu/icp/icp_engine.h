@@ -32,6 +32,7 @@ struct IcpStep
   bool solved = false;   ///< false when too few pairs or a degenerate system (delta is then identity)
   double delta[16] = {1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1}; ///< the incremental transform
   double ms = 0.0;       ///< device work and solve, wall clock
+  double search_ms = 0.0; ///< of which the correspondences and their sums on the devices (the rest: the solve)
 };
 
 class IcpEngine

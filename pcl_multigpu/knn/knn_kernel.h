@@ -62,6 +62,8 @@ struct KnnList
   std::uint64_t* keys;
   int k;
   int count;
+  /** \brief keys[k - 1] once the list is full (a register copy: the hot reject test reads no memory). */
+  std::uint64_t worst = ~std::uint64_t (0);
 
   /** \brief The key of a candidate (d >= 0). */
   PCL_MULTIGPU_HD static std::uint64_t
@@ -74,11 +76,19 @@ struct KnnList
   /** \brief Index of entry j. */
   PCL_MULTIGPU_HD std::int32_t index (int j) const { return static_cast<std::int32_t> (static_cast<std::uint32_t> (keys[j])); }
 
+  /** \brief Empty the list. */
+  PCL_MULTIGPU_HD void
+  clear ()
+  {
+    count = 0;
+    worst = ~std::uint64_t (0);
+  }
+
   /** \brief Squared distance a candidate must not exceed to enter (the k-th, or the cap while not full). */
   PCL_MULTIGPU_HD float
   bound (float cap2) const
   {
-    return count < k ? cap2 : dist (k - 1);
+    return count < k ? cap2 : bitsFloat (static_cast<std::uint32_t> (worst >> 32));
   }
 
   /** \brief Offer a candidate already known to be within the cap. */
@@ -90,7 +100,7 @@ struct KnnList
     if (count < k) {
       j = count++;
     } else {
-      if (key >= keys[k - 1]) return;
+      if (key >= worst) return;
       j = k - 1;
     }
     while (j > 0 && keys[j - 1] > key) {
@@ -98,6 +108,7 @@ struct KnnList
       --j;
     }
     keys[j] = key;
+    if (count == k) worst = keys[k - 1];
   }
 
   /** \brief Write the row: indices and squared distances, -1 / +inf past count. */
@@ -129,6 +140,10 @@ finite3 (float x, float y, float z)
   return std::isfinite (x) && std::isfinite (y) && std::isfinite (z);
 #endif
 }
+
+/** \brief Lists of at most this many neighbours visit the first shell in a fixed order; longer ones sort
+ *  it by lower bound first. */
+constexpr int kShellSortMinK = 4;
 
 namespace detail {
 
@@ -172,11 +187,47 @@ visitBox (const GridView& g, const float q[3], int level, const std::int32_t b0[
       }
 }
 
-/** \brief Visit the 26 cells around cell c at level 0, nearest first (by lower bound), stopping at the
- *  first one beyond visitor.bound(): a tight bound early means fewer candidates enter the list. */
+/** \brief Visit the 26 cells around cell c at level 0 in a fixed order of expected distance, mirrored per
+ *  axis so that "near" is the side of c the query is closer to: the three near faces, the near edges, the
+ *  near corner, the far faces, ... the far corner (lower bounds with the query a quarter of a cell from its
+ *  near faces: 1, 2, 3, 9, 10, 11, 18, 19, 27 sixteenths of h^2). Each cell is skipped when its lower
+ *  bound exceeds visitor.bound(). No sort and no array: this runs for every query, and a sorted list of 26
+ *  keys lived in local memory on the GPU. */
 template <typename Visitor>
 PCL_MULTIGPU_HD void
-visitShell1 (const GridView& g, const float q[3], const std::int32_t c[3], Visitor& visitor)
+visitShell1Fixed (const GridView& g, const float q[3], const std::int32_t c[3], Visitor& visitor)
+{
+  // 2 bits per axis (0: the same slab, 1: the near side, 2: the far side), 6 bits an entry, ten a word.
+  constexpr std::uint64_t w0 = 0x88815151501110ull, w1 = 0xa16665192261624ull, w2 = 0xa9a9a92a2ull;
+  std::int32_t s[3];
+  for (int a = 0; a < 3; ++a) {
+    const float mid = g.p.lo[a] + (static_cast<float> (c[a]) + 0.5f) * g.p.h;
+    s[a] = q[a] < mid ? -1 : 1;
+  }
+  for (int j = 0; j < 26; ++j) {
+    const std::uint64_t w = j < 10 ? w0 : (j < 20 ? w1 : w2);
+    const unsigned e = static_cast<unsigned> (w >> (6 * (j % 10))) & 63u;
+    std::int32_t cc[3];
+    bool inside = true;
+    for (int a = 0; a < 3; ++a) {
+      const unsigned u = (e >> (2 * a)) & 3u;
+      cc[a] = c[a] + (u == 0u ? 0 : (u == 1u ? s[a] : -s[a]));
+      inside = inside && cc[a] >= 0 && cc[a] < g.p.dims[a];
+    }
+    if (!inside || g.cellLowerBound2 (q, cc, 0) > visitor.bound ()) continue;
+    std::uint32_t b, e2;
+    g.cellRange (static_cast<std::uint32_t> (cc[0]), static_cast<std::uint32_t> (cc[1]), static_cast<std::uint32_t> (cc[2]), 0, b,
+                 e2);
+    for (std::uint32_t i = b; i < e2; ++i) visitor.point (g.points[i]);
+  }
+}
+
+/** \brief Visit the 26 cells around cell c at level 0, nearest first (by lower bound), stopping at the
+ *  first one beyond visitor.bound(): a tight bound early means fewer candidates enter the list (for k
+ *  beyond a few, this pays for the sort; measured in bench/NOTES-knn.md). */
+template <typename Visitor>
+PCL_MULTIGPU_HD void
+visitShell1Sorted (const GridView& g, const float q[3], const std::int32_t c[3], Visitor& visitor)
 {
   // Key: lower bound's float bits with the low 5 bits cleared (still a lower bound), cell offset below.
   std::uint32_t keys[26];
@@ -237,7 +288,7 @@ fineBox (const std::int32_t c0[3], const std::int32_t c1[3], int level, std::int
 PCL_MULTIGPU_HD int
 knnSearch (const GridView& g, float qx, float qy, float qz, float cap2, KnnList& list)
 {
-  list.count = 0;
+  list.clear ();
   if (g.p.n_valid == 0 || list.k <= 0 || !finite3 (qx, qy, qz)) return 0;
   detail::KnnVisitor v{{qx, qy, qz}, cap2, &list};
   const float* q = v.q;
@@ -257,7 +308,8 @@ knnSearch (const GridView& g, float qx, float qy, float qz, float cap2, KnnList&
     s0[a] = c[a] - 1;
     s1[a] = c[a] + 1;
   }
-  detail::visitShell1 (g, q, c, v);
+  if (list.k <= kShellSortMinK) detail::visitShell1Fixed (g, q, c, v);
+  else detail::visitShell1Sorted (g, q, c, v);
   out2 = g.outsideLowerBound2 (q, s0, s1, exhausted);
   if (exhausted || out2 > v.bound ()) return 1;
 

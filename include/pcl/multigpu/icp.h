@@ -195,6 +195,8 @@ public:
   bool usedDeviceLoop () const { return used_device_loop_; }
   /** \brief Milliseconds of each iteration of the last align() (device loop). */
   const std::vector<double>& iterationTimes () const { return iteration_ms_; }
+  /** \brief Of each, the correspondences and their sums on the devices (the rest is the host's solve). */
+  const std::vector<double>& iterationSearchTimes () const { return iteration_search_ms_; }
   /** \brief Correspondences of the last iteration of the last align() (device loop). */
   std::size_t lastCorrespondenceCount () const { return last_pairs_; }
 
@@ -210,6 +212,7 @@ protected:
   {
     used_device_loop_ = false;
     iteration_ms_.clear ();
+    iteration_search_ms_.clear ();
     const bool ours = this->correspondence_estimation_ == ce_ && this->correspondence_rejectors_.empty () &&
                       std::dynamic_pointer_cast<TransformationEstimationDouble<PointSource, PointTarget, Scalar>> (this->transformation_estimation_);
     if (!ours) {
@@ -264,6 +267,7 @@ protected:
       this->previous_transformation_ = this->transformation_;
       const IcpStep st = engine_.step (T, this->corr_dist_threshold_, mode, point_to_plane_);
       iteration_ms_.push_back (st.ms);
+      iteration_search_ms_.push_back (st.search_ms);
       last_pairs_ = st.pairs;
       if (st.pairs < this->min_number_correspondences_ || !st.solved) {
         PCL_ERROR ("[pcl::%s::computeTransformation] Not enough correspondences found. Relax your threshold parameters.\n",
@@ -296,6 +300,7 @@ protected:
   bool point_to_plane_ = false;
   bool used_device_loop_ = false;
   std::vector<double> iteration_ms_;
+  std::vector<double> iteration_search_ms_;
   std::size_t last_pairs_ = 0;
 };
 

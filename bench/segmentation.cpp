@@ -2,7 +2,10 @@
 // ../shared/data/psb (vertices as points, a vertex's label the majority of its faces'), scored by the
 // Rand index against each of the three human segmentations (1 - RI, averaged), with the time per model.
 //
-//   segmentation [--data ../shared/data/psb] [--devices SPEC]
+//   segmentation [--data ../shared/data/psb] [--devices SPEC] [--displace 0.01]
+//
+// --displace D: each model again with every point moved by up to D x its box diagonal (0: skip).
+#include <pcl/common/common.h>
 #include <pcl/point_cloud.h>
 #include <pcl/point_types.h>
 
@@ -11,6 +14,7 @@
 #include <cstdio>
 #include <fstream>
 #include <map>
+#include <random>
 #include <string>
 #include <vector>
 
@@ -19,76 +23,136 @@
 
 using namespace pcl::multigpu;
 
+namespace {
+
+struct Score
+{
+  double ri = 0, gce = 0, lce = 0; ///< 1 - RI, GCE, LCE, each the mean over the human segmentations
+  double ms = 0;
+  std::size_t parts = 0;
+};
+
+/** \brief Segment one model (its vertices, displaced by up to `displace` of the box diagonal when > 0,
+ *  seeded by the model id) and score it against the human segmentations. */
+bool
+scoreModel (const std::string& dir, int id, const DevicePool::Ptr& pool, double displace, Score& out, std::size_t& nv)
+{
+  std::ifstream in (dir + "off/" + std::to_string (id) + ".off");
+  std::string head;
+  std::size_t nf = 0, ne = 0;
+  if (!(in >> head >> nv >> nf >> ne)) return false;
+  pcl::PointCloud<pcl::PointXYZ>::Ptr cloud (new pcl::PointCloud<pcl::PointXYZ>);
+  cloud->resize (nv);
+  for (std::size_t i = 0; i < nv; ++i) in >> (*cloud)[i].x >> (*cloud)[i].y >> (*cloud)[i].z;
+  std::vector<std::array<int, 3>> faces (nf);
+  for (std::size_t f = 0; f < nf; ++f) {
+    int k;
+    in >> k >> faces[f][0] >> faces[f][1] >> faces[f][2];
+  }
+  if (displace > 0) { // every point moved by up to displace x the diagonal, uniformly in a ball
+    Eigen::Vector4f lo, hi;
+    pcl::getMinMax3D (*cloud, lo, hi);
+    const float r = static_cast<float> (displace) * (hi - lo).head<3> ().norm ();
+    std::mt19937 rng (static_cast<unsigned> (id));
+    std::uniform_real_distribution<float> u (-1.f, 1.f);
+    for (auto& p : *cloud) {
+      float d[3];
+      do {
+        for (float& x : d) x = u (rng);
+      } while (d[0] * d[0] + d[1] * d[1] + d[2] * d[2] > 1.f);
+      p.x += r * d[0];
+      p.y += r * d[1];
+      p.z += r * d[2];
+    }
+  }
+  ProtrusionSegmentation<pcl::PointXYZ> seg;
+  seg.setDevicePool (pool);
+  seg.setInputCloud (cloud);
+  std::vector<pcl::PointIndices> parts;
+  const auto t0 = std::chrono::steady_clock::now ();
+  seg.segment (parts);
+  out.ms = std::chrono::duration<double, std::milli> (std::chrono::steady_clock::now () - t0).count ();
+  out.parts = parts.size ();
+  int m = 0;
+  for (int h = 0; h < 3; ++h) {
+    std::ifstream sf (dir + "seg/" + std::to_string (id) + "_" + std::to_string (h) + ".seg");
+    if (!sf) continue;
+    std::vector<int> fl (nf);
+    for (int& x : fl) sf >> x;
+    std::vector<std::map<int, int>> votes (nv);
+    for (std::size_t f = 0; f < nf; ++f)
+      for (int v : faces[f]) ++votes[static_cast<std::size_t> (v)][fl[f]];
+    std::vector<std::int32_t> truth (nv, -1);
+    for (std::size_t i = 0; i < nv; ++i) {
+      int best = 0;
+      for (const auto& kv : votes[i])
+        if (kv.second > best) {
+          best = kv.second;
+          truth[i] = kv.first;
+        }
+    }
+    const ConsistencyError ce = consistencyError (seg.getLabels (), truth);
+    out.ri += 1 - randIndex (seg.getLabels (), truth);
+    out.gce += ce.gce;
+    out.lce += ce.lce;
+    ++m;
+  }
+  if (!m) return false;
+  out.ri /= m;
+  out.gce /= m;
+  out.lce /= m;
+  return true;
+}
+
+} // namespace
+
 int
 main (int argc, char** argv)
 {
   const std::string dir = bench::arg (argc, argv, "--data", "../shared/data/psb") + "/";
   const std::string spec = bench::arg (argc, argv, "--devices", defaultDevicePool ()->describe ().rfind ("cuda", 0) == 0 ? "cuda:0" : "cpu");
+  const double displace = std::stod (bench::arg (argc, argv, "--displace", "0.01"));
   DevicePool::Ptr pool = DevicePool::create (spec);
   const int classes[11] = {1, 61, 81, 121, 161, 181, 201, 221, 241, 281, 381};
   const char* names[11] = {"Human", "Airplane", "Ant", "Octopus", "Teddy", "Hand", "Plier", "Fish", "Bird", "Armadillo", "Fourleg"};
-  double total = 0;
+  std::printf ("segmentation %s on %s: against the human segmentations (mean of 3): 1 - Rand index, GCE, LCE;\n"
+               "then the same with every point displaced by up to %.1f%% of the box diagonal\n",
+               pool->describe ().c_str (), dir.c_str (), 100 * displace);
+  std::printf ("\n%-10s %4s %6s %5s %7s %7s %7s %8s   %7s %7s\n", "class", "id", "points", "parts", "1-RI", "GCE", "LCE", "ms",
+               "1-RI'", "delta");
+  Score all, all_d;
   int models = 0;
-  std::printf ("segmentation %s on %s: 1 - Rand index against the human segmentations (mean of 3)\n", pool->describe ().c_str (), dir.c_str ());
   for (int c = 0; c < 11; ++c) {
-    double class_sum = 0;
+    Score cls, cls_d;
     int class_n = 0;
     for (int id = classes[c]; id < classes[c] + 4; ++id) {
-      std::ifstream in (dir + "off/" + std::to_string (id) + ".off");
-      std::string head;
-      std::size_t nv = 0, nf = 0, ne = 0;
-      if (!(in >> head >> nv >> nf >> ne)) {
+      Score s, sd;
+      std::size_t nv = 0;
+      if (!scoreModel (dir, id, pool, 0.0, s, nv)) {
         std::printf ("  %d: not found\n", id);
         continue;
       }
-      pcl::PointCloud<pcl::PointXYZ>::Ptr cloud (new pcl::PointCloud<pcl::PointXYZ>);
-      cloud->resize (nv);
-      for (std::size_t i = 0; i < nv; ++i) in >> (*cloud)[i].x >> (*cloud)[i].y >> (*cloud)[i].z;
-      std::vector<std::array<int, 3>> faces (nf);
-      for (std::size_t f = 0; f < nf; ++f) {
-        int k;
-        in >> k >> faces[f][0] >> faces[f][1] >> faces[f][2];
-      }
-      ProtrusionSegmentation<pcl::PointXYZ> seg;
-      seg.setDevicePool (pool);
-      seg.setInputCloud (cloud);
-      std::vector<pcl::PointIndices> parts;
-      const auto t0 = std::chrono::steady_clock::now ();
-      seg.segment (parts);
-      const double ms = std::chrono::duration<double, std::milli> (std::chrono::steady_clock::now () - t0).count ();
-      double s = 0;
-      int m = 0;
-      for (int h = 0; h < 3; ++h) {
-        std::ifstream sf (dir + "seg/" + std::to_string (id) + "_" + std::to_string (h) + ".seg");
-        if (!sf) continue;
-        std::vector<int> fl (nf);
-        for (int& x : fl) sf >> x;
-        std::vector<std::map<int, int>> votes (nv);
-        for (std::size_t f = 0; f < nf; ++f)
-          for (int v : faces[f]) ++votes[static_cast<std::size_t> (v)][fl[f]];
-        std::vector<std::int32_t> truth (nv, -1);
-        for (std::size_t i = 0; i < nv; ++i) {
-          int best = 0;
-          for (const auto& kv : votes[i])
-            if (kv.second > best) {
-              best = kv.second;
-              truth[i] = kv.first;
-            }
-        }
-        s += 1 - randIndex (seg.getLabels (), truth);
-        ++m;
-      }
-      if (!m) continue;
-      std::printf ("  %-9s %3d: %5zu points, %2zu parts, 1 - RI %.3f, %.0f ms\n", names[c], id, nv, parts.size (), s / m, ms);
-      class_sum += s / m;
+      if (displace > 0) scoreModel (dir, id, pool, displace, sd, nv);
+      std::printf ("%-10s %4d %6zu %5zu %7.3f %7.3f %7.3f %8.0f   %7.3f %+7.3f\n", names[c], id, nv, s.parts, s.ri, s.gce, s.lce, s.ms,
+                   sd.ri, sd.ri - s.ri);
+      cls.ri += s.ri;
+      cls.gce += s.gce;
+      cls.lce += s.lce;
+      cls_d.ri += sd.ri;
       ++class_n;
     }
-    if (class_n) {
-      std::printf ("  %-9s mean 1 - RI %.3f\n", names[c], class_sum / class_n);
-      total += class_sum;
-      models += class_n;
-    }
+    if (!class_n) continue;
+    std::printf ("%-10s mean %28.3f %7.3f %7.3f %8s   %7.3f %+7.3f\n", names[c], cls.ri / class_n, cls.gce / class_n, cls.lce / class_n, "",
+                 cls_d.ri / class_n, (cls_d.ri - cls.ri) / class_n);
+    all.ri += cls.ri;
+    all.gce += cls.gce;
+    all.lce += cls.lce;
+    all_d.ri += cls_d.ri;
+    models += class_n;
   }
-  if (models) std::printf ("overall mean 1 - RI %.3f over %d models (issue 10's target: <= 0.15)\n", total / models, models);
+  if (models)
+    std::printf ("overall over %d models: 1 - RI %.3f, GCE %.3f, LCE %.3f; displaced: 1 - RI %.3f (%+.3f)\n"
+                 "issue 10's targets: 1 - RI <= 0.15, displaced within +0.03\n",
+                 models, all.ri / models, all.gce / models, all.lce / models, all_d.ri / models, (all_d.ri - all.ri) / models);
   return 0;
 }

@@ -383,7 +383,50 @@ TEST_P (Geodesic, AStarFindsDijkstrasDistance)
 }
 
 #include "pcl/multigpu/protrusion_segmentation.h"
+#include "../examples/synthetic_figure.h"
 #include "pcl_multigpu/segmentation/protrusion.h"
+
+TEST_P (Geodesic, FigureSegmentsIntoItsPrimitives)
+{
+  // The demo's figure (a torso, a head, two arms, two legs): six parts, Rand index >= 0.9 against the
+  // primitives the points were sampled from, and the same labels on every backend (compared with cpu).
+  std::vector<std::int32_t> truth;
+  const pcl::PointCloud<pcl::PointXYZ>::Ptr cloud = pcl_multigpu_examples::syntheticFigure (40000, 7, truth);
+  auto run = [&] (const mg::DevicePool::Ptr& pool) {
+    pcl::multigpu::ProtrusionSegmentation<pcl::PointXYZ> seg;
+    seg.setDevicePool (pool);
+    seg.setInputCloud (cloud);
+    std::vector<pcl::PointIndices> parts;
+    seg.segment (parts);
+    EXPECT_EQ (parts.size (), 6u);
+    return seg.getLabels ();
+  };
+  const std::vector<std::int32_t> labels = run (pool_);
+  const double ri = mg::randIndex (labels, truth);
+  const mg::ConsistencyError ce = mg::consistencyError (labels, truth);
+  std::printf ("[ info     ] figure of %zu points: Rand index %.4f, GCE %.4f, LCE %.4f\n", cloud->size (), ri, ce.gce, ce.lce);
+  EXPECT_GE (ri, 0.9);
+  EXPECT_EQ (labels, run (mg::DevicePool::create ("cpu")));
+}
+
+TEST (Segmentation, ConsistencyErrorsByHand)
+{
+  // A refinement has no error either way; two crossing halvings of 4 points: every point loses half its part.
+  const std::vector<std::int32_t> one = {0, 0, 0, 0, 0, 0}, three = {0, 0, 1, 1, 2, 2};
+  EXPECT_DOUBLE_EQ (mg::consistencyError (one, three).gce, 0.0);
+  EXPECT_DOUBLE_EQ (mg::consistencyError (three, one).lce, 0.0);
+  const mg::ConsistencyError x = mg::consistencyError ({0, 0, 1, 1}, {0, 1, 0, 1});
+  EXPECT_DOUBLE_EQ (x.gce, 0.5);
+  EXPECT_DOUBLE_EQ (x.lce, 0.5);
+  // S1 = {0,1,2 | 3}, S2 = {0,1 | 2,3}, by hand:
+  // E(S1,S2): p0,p1: |{2}|/3 = 1/3; p2: |{0,1}|/3 = 2/3; p3: 0.  sum = 4/3.
+  // E(S2,S1): p0,p1: 0; p2: |{3}|/2 = 1/2; p3: |{2}|/2 = 1/2.     sum = 1.
+  // GCE = min(4/3, 1) / 4 = 1/4; LCE = (0 + 0 + 1/2 + 0) / 4 = 1/8. Negative labels are left out.
+  const mg::ConsistencyError y = mg::consistencyError ({0, 0, 0, 1, 5}, {0, 0, 1, 1, -1});
+  EXPECT_DOUBLE_EQ (y.gce, 0.25);
+  EXPECT_DOUBLE_EQ (y.lce, 0.125);
+  EXPECT_DOUBLE_EQ (mg::randIndex ({0, 0, 1, 1}, {7, 7, 3, 3}), 1.0);
+}
 
 TEST_P (Geodesic, ProtrusionFunctionPeaksAtTheLimbTips)
 {
@@ -503,6 +546,10 @@ TEST_P (Geodesic, ProtrusionFunctionPeaksAtTheLimbTips)
   std::printf ("[ info     ] Rand index against the primitives: %.4f\n", ri);
   EXPECT_GE (ri, 0.9);
   EXPECT_DOUBLE_EQ (mg::randIndex (truth, truth), 1.0);
+  const mg::ConsistencyError ce = mg::consistencyError (labels, truth);
+  std::printf ("[ info     ] consistency errors against the primitives: GCE %.4f, LCE %.4f\n", ce.gce, ce.lce);
+  EXPECT_LT (ce.gce, 0.1);
+  EXPECT_LE (ce.lce, ce.gce);
   // The PCL class: the same parts, the core first, and the same labels on every run.
   pcl::PointCloud<pcl::PointXYZ>::Ptr cloud (new pcl::PointCloud<pcl::PointXYZ>);
   for (std::size_t i = 0; i < size (c); ++i) cloud->push_back (pcl::PointXYZ (c[3 * i], c[3 * i + 1], c[3 * i + 2]));

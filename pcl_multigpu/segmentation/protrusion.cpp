@@ -259,5 +259,34 @@ randIndex (const std::vector<std::int32_t>& a, const std::vector<std::int32_t>& 
   return (c2 (n) + 2 * s_ij - s_a - s_b) / c2 (n);
 }
 
+ConsistencyError
+consistencyError (const std::vector<std::int32_t>& a, const std::vector<std::int32_t>& b)
+{
+  std::map<std::pair<std::int32_t, std::int32_t>, double> nij;
+  std::map<std::int32_t, double> ai, bj;
+  double n = 0;
+  const std::size_t m = std::min (a.size (), b.size ());
+  for (std::size_t i = 0; i < m; ++i) {
+    if (a[i] < 0 || b[i] < 0) continue;
+    nij[{a[i], b[i]}] += 1;
+    ai[a[i]] += 1;
+    bj[b[i]] += 1;
+    n += 1;
+  }
+  ConsistencyError out;
+  if (n == 0) return out;
+  // Every point of cell (i, j) of the contingency table has the same two errors.
+  double e12 = 0, e21 = 0, local = 0;
+  for (const auto& kv : nij) {
+    const double c = kv.second, ea = (ai[kv.first.first] - c) / ai[kv.first.first], eb = (bj[kv.first.second] - c) / bj[kv.first.second];
+    e12 += c * ea;
+    e21 += c * eb;
+    local += c * std::min (ea, eb);
+  }
+  out.gce = std::min (e12, e21) / n;
+  out.lce = local / n;
+  return out;
+}
+
 } // namespace multigpu
 } // namespace pcl

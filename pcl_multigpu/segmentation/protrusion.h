@@ -63,5 +63,16 @@ std::vector<std::int32_t> protrusionLabels (const GeodesicGraph& g, const std::v
  *  on which they agree (same part in both, or different parts in both). */
 double randIndex (const std::vector<std::int32_t>& a, const std::vector<std::int32_t>& b);
 
+/** \brief Segmentation consistency errors of Martin et al. as the Princeton benchmark (Chen et al. 2009)
+ *  scores them: with R(S, p) the part of S holding p and E(S1, S2, p) = |R(S1, p) \ R(S2, p)| / |R(S1, p)|,
+ *  GCE = min(sum_p E(S1, S2, p), sum_p E(S2, S1, p)) / n and LCE = sum_p min(E(S1, S2, p), E(S2, S1, p)) / n.
+ *  Both are 0 when one labelling refines the other. Points with a negative label in either are ignored. */
+struct ConsistencyError
+{
+  double gce = 0.0;
+  double lce = 0.0;
+};
+ConsistencyError consistencyError (const std::vector<std::int32_t>& a, const std::vector<std::int32_t>& b);
+
 } // namespace multigpu
 } // namespace pcl

@@ -2,7 +2,9 @@
 // ../shared/data/psb (vertices as points, a vertex's label the majority of its faces'), scored by the
 // Rand index against each of the three human segmentations (1 - RI, averaged), with the time per model.
 //
-//   segmentation [--data ../shared/data/psb] [--devices SPEC] [--displace 0.01]
+//   segmentation [--data ../shared/data/psb] [--devices SPEC] [--displace 0.01] [--k 20] [--reps 60]
+//                [--threshold 0.1] [--rings 1] [--jump 2] [--core 0]
+//                [--rule first|largest|last]
 //
 // --displace D: each model again with every point moved by up to D x its box diagonal (0: skip).
 #include <pcl/common/common.h>
@@ -10,6 +12,7 @@
 #include <pcl/point_types.h>
 
 #include <array>
+#include <cstdlib>
 #include <chrono>
 #include <cstdio>
 #include <fstream>
@@ -34,8 +37,17 @@ struct Score
 
 /** \brief Segment one model (its vertices, displaced by up to `displace` of the box diagonal when > 0,
  *  seeded by the model id) and score it against the human segmentations. */
+/** \brief Segmentation parameters (the class's defaults unless given). */
+struct Params
+{
+  int k = 20, rings = 1;
+  std::size_t reps = 60;
+  double threshold = 0.1, jump = 2.0, core = 0.0;
+  ProtrusionCut rule = ProtrusionCut::kLargestJump;
+};
+
 bool
-scoreModel (const std::string& dir, int id, const DevicePool::Ptr& pool, double displace, Score& out, std::size_t& nv)
+scoreModel (const std::string& dir, int id, const DevicePool::Ptr& pool, const Params& prm, double displace, Score& out, std::size_t& nv)
 {
   std::ifstream in (dir + "off/" + std::to_string (id) + ".off");
   std::string head;
@@ -68,11 +80,23 @@ scoreModel (const std::string& dir, int id, const DevicePool::Ptr& pool, double 
   ProtrusionSegmentation<pcl::PointXYZ> seg;
   seg.setDevicePool (pool);
   seg.setInputCloud (cloud);
+  seg.setKSearch (prm.k);
+  seg.setRepresentatives (prm.reps);
+  seg.setSalientThreshold (prm.threshold);
+  seg.setSalientRings (prm.rings);
+  seg.setJump (prm.jump);
+  seg.setCoreFraction (prm.core);
+  seg.setCutRule (prm.rule);
   std::vector<pcl::PointIndices> parts;
   const auto t0 = std::chrono::steady_clock::now ();
   seg.segment (parts);
   out.ms = std::chrono::duration<double, std::milli> (std::chrono::steady_clock::now () - t0).count ();
   out.parts = parts.size ();
+  if (std::getenv ("SEG_VERBOSE")) {
+    std::printf ("  model %d parts:", id);
+    for (const auto& p : parts) std::printf (" %zu", p.indices.size ());
+    std::printf ("\n");
+  }
   int m = 0;
   for (int h = 0; h < 3; ++h) {
     std::ifstream sf (dir + "seg/" + std::to_string (id) + "_" + std::to_string (h) + ".seg");
@@ -112,6 +136,15 @@ main (int argc, char** argv)
   const std::string dir = bench::arg (argc, argv, "--data", "../shared/data/psb") + "/";
   const std::string spec = bench::arg (argc, argv, "--devices", defaultDevicePool ()->describe ().rfind ("cuda", 0) == 0 ? "cuda:0" : "cpu");
   const double displace = std::stod (bench::arg (argc, argv, "--displace", "0.01"));
+  Params prm;
+  prm.k = std::stoi (bench::arg (argc, argv, "--k", "20"));
+  prm.rings = std::stoi (bench::arg (argc, argv, "--rings", "1"));
+  prm.reps = std::stoull (bench::arg (argc, argv, "--reps", "60"));
+  prm.threshold = std::stod (bench::arg (argc, argv, "--threshold", "0.1"));
+  prm.jump = std::stod (bench::arg (argc, argv, "--jump", "2"));
+  prm.core = std::stod (bench::arg (argc, argv, "--core", "0"));
+  const std::string rule = bench::arg (argc, argv, "--rule", "largest");
+  prm.rule = rule == "last" ? ProtrusionCut::kLastJump : (rule == "first" ? ProtrusionCut::kFirstJump : ProtrusionCut::kLargestJump);
   DevicePool::Ptr pool = DevicePool::create (spec);
   const int classes[11] = {1, 61, 81, 121, 161, 181, 201, 221, 241, 281, 381};
   const char* names[11] = {"Human", "Airplane", "Ant", "Octopus", "Teddy", "Hand", "Plier", "Fish", "Bird", "Armadillo", "Fourleg"};
@@ -128,11 +161,11 @@ main (int argc, char** argv)
     for (int id = classes[c]; id < classes[c] + 4; ++id) {
       Score s, sd;
       std::size_t nv = 0;
-      if (!scoreModel (dir, id, pool, 0.0, s, nv)) {
+      if (!scoreModel (dir, id, pool, prm, 0.0, s, nv)) {
         std::printf ("  %d: not found\n", id);
         continue;
       }
-      if (displace > 0) scoreModel (dir, id, pool, displace, sd, nv);
+      if (displace > 0) scoreModel (dir, id, pool, prm, displace, sd, nv);
       std::printf ("%-10s %4d %6zu %5zu %7.3f %7.3f %7.3f %8.0f   %7.3f %+7.3f\n", names[c], id, nv, s.parts, s.ri, s.gce, s.lce, s.ms,
                    sd.ri, sd.ri - s.ri);
       cls.ri += s.ri;

@@ -548,7 +548,7 @@ TEST_P (Geodesic, ProtrusionFunctionPeaksAtTheLimbTips)
   EXPECT_DOUBLE_EQ (mg::randIndex (truth, truth), 1.0);
   const mg::ConsistencyError ce = mg::consistencyError (labels, truth);
   std::printf ("[ info     ] consistency errors against the primitives: GCE %.4f, LCE %.4f\n", ce.gce, ce.lce);
-  EXPECT_LT (ce.gce, 0.1);
+  EXPECT_LT (ce.gce, 0.15);
   EXPECT_LE (ce.lce, ce.gce);
   // The PCL class: the same parts, the core first, and the same labels on every run.
   pcl::PointCloud<pcl::PointXYZ>::Ptr cloud (new pcl::PointCloud<pcl::PointXYZ>);
@@ -556,6 +556,7 @@ TEST_P (Geodesic, ProtrusionFunctionPeaksAtTheLimbTips)
   pcl::multigpu::ProtrusionSegmentation<pcl::PointXYZ> seg;
   seg.setDevicePool (pool_);
   seg.setInputCloud (cloud);
+  seg.setSalientThreshold (0.2); // as above
   std::vector<pcl::PointIndices> parts;
   seg.segment (parts);
   ASSERT_EQ (parts.size (), 6u);

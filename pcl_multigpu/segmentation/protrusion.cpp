@@ -194,7 +194,8 @@ coreRegion (const GeodesicGraph& g, const float* xyz, const std::vector<double>&
 }
 
 std::vector<std::int32_t>
-protrusionLabels (const GeodesicGraph& g, const std::vector<std::int32_t>& reps, double jump)
+protrusionLabels (const GeodesicGraph& g, const std::vector<std::int32_t>& reps, double jump, const std::vector<std::uint8_t>* core,
+                  ProtrusionCut rule)
 {
   const std::size_t n = g.n;
   std::vector<std::int32_t> label (n, -1);
@@ -209,29 +210,36 @@ protrusionLabels (const GeodesicGraph& g, const std::vector<std::int32_t>& reps,
   for (std::size_t r = 0; r < reps.size (); ++r) {
     geodesicDistances (g, &reps[r], 1, f);
     std::vector<double> area;
+    double to_core = std::numeric_limits<double>::infinity ();
     for (std::size_t i = 0; i < n; ++i) {
       if (!std::isfinite (f.distance[i])) continue;
       const std::size_t b = static_cast<std::size_t> (f.distance[i] / band);
       if (b >= area.size ()) area.resize (b + 1, 0.0);
       area[b] += disk[i];
+      if (core && (*core)[i]) to_core = std::min (to_core, f.distance[i]);
     }
-    // The first band (from the third: the first ones grow over the tip's cap) whose area exceeds jump x
-    // the median of the bands before it, then back to where that rise began (the first band of the rise
-    // above 1.25 x that median): the protrusion ends there.
-    std::size_t cut = area.size ();
-    for (std::size_t b = 3; b < area.size (); ++b) {
+    // Bands up to the core (all of them without one).
+    const std::size_t last = std::isfinite (to_core) ? std::min (area.size (), static_cast<std::size_t> (to_core / band) + 1) : area.size ();
+    // Candidate cuts: bands (from the third: the first ones grow over the tip's cap) whose area exceeds
+    // jump x the median of the bands before it, each moved back to where its rise began (the first band
+    // of it above 1.25 x that median). The rule picks one of them (see ProtrusionCut).
+    std::size_t cut = last;
+    double best = 0.0;
+    for (std::size_t b = 3; b < last; ++b) {
       std::vector<double> prev (area.begin () + 1, area.begin () + static_cast<std::ptrdiff_t> (b));
       std::nth_element (prev.begin (), prev.begin () + static_cast<std::ptrdiff_t> (prev.size () / 2), prev.end ());
       const double plateau = prev[prev.size () / 2];
-      if (area[b] > jump * plateau) {
-        cut = b;
-        while (cut > 3 && area[cut - 1] > 1.25 * plateau) --cut;
-        break;
-      }
+      const double ratio = area[b] / plateau;
+      if (!(ratio > jump) || (rule == ProtrusionCut::kLargestJump && ratio <= best)) continue;
+      best = ratio;
+      cut = b;
+      while (cut > 3 && area[cut - 1] > 1.25 * plateau) --cut;
+      if (rule == ProtrusionCut::kFirstJump) break;
     }
     const double limit = static_cast<double> (cut) * band;
     for (std::size_t i = 0; i < n; ++i)
-      if (f.distance[i] < limit && all.source[i] == static_cast<std::int32_t> (r)) label[i] = 1 + static_cast<std::int32_t> (r);
+      if (f.distance[i] < limit && all.source[i] == static_cast<std::int32_t> (r) && !(core && (*core)[i]))
+        label[i] = 1 + static_cast<std::int32_t> (r);
   }
   return label;
 }

@@ -49,15 +49,26 @@ std::vector<std::int32_t> groupSalientPoints (const GeodesicGraph& g, const std:
 std::vector<std::uint8_t> coreRegion (const GeodesicGraph& g, const float* xyz, const std::vector<double>& value,
                                       const std::vector<std::int32_t>& representatives, double fraction);
 
-/** \brief Step (v), first version: each protrusion cut where it meets the body. From each representative,
- *  geodesic bands of width 2 h (h: the mean graph edge) are grown outward; along a protrusion their areas
- *  (sums of one-ring disks) stay about constant, and the first band whose area exceeds jump x the median
- *  of the bands before it marks the body; the cut goes back to where that rise began (the first band of
- *  it above 1.25 x the median): the protrusion is the points before the cut. Points claimed
- *  by several protrusions go to the nearest representative; the rest is the core. Labels: 0 the core,
- *  1 + r protrusion r, -1 unreachable. The paper's refinement of the cut by a minimum graph cut with
- *  curvature capacities is still to come. */
-std::vector<std::int32_t> protrusionLabels (const GeodesicGraph& g, const std::vector<std::int32_t>& representatives, double jump = 2.0);
+/** \brief Which widening of a protrusion's geodesic bands marks the body (protrusionLabels()). */
+enum class ProtrusionCut
+{
+  kFirstJump,   ///< the first: tight limbs (a tip that widens early, fingers into a palm, is cut there)
+  kLargestJump, ///< the largest ratio (the default: on the PSB set 1 - RI 0.261, against 0.338 first, 0.250 last,
+                ///< while the synthetic figure keeps a Rand index above 0.9, 0.918, where the last falls to 0.894)
+  kLastJump     ///< the last before the cell's end (or the core): long limbs, junctions deep in the body
+};
+
+/** \brief Step (v): each protrusion cut where it meets the body. From each representative, geodesic bands
+ *  of width 2 h (h: the mean graph edge) are grown outward over its Voronoi cell (the points nearer to it
+ *  than to any other representative); along a protrusion their areas (sums of one-ring disks) stay about
+ *  constant. A band whose area exceeds jump x the median of the bands before it marks the body; `rule`
+ *  says which of them (the first, the largest, the last); the cut goes back to where that rise began (the
+ *  first band of it above 1.25 x the median): the protrusion is the points of the cell before the cut.
+ *  With a core (coreRegion()), only the bands before the first core point count and core points stay
+ *  core. Labels: 0 the core, 1 + r protrusion r, -1 unreachable. */
+std::vector<std::int32_t> protrusionLabels (const GeodesicGraph& g, const std::vector<std::int32_t>& representatives, double jump = 2.0,
+                                            const std::vector<std::uint8_t>* core = nullptr,
+                                            ProtrusionCut rule = ProtrusionCut::kLargestJump);
 
 /** \brief Rand index of two labellings of the same points (labels < 0 ignored): the share of point pairs
  *  on which they agree (same part in both, or different parts in both). */

@@ -23,11 +23,15 @@ namespace multigpu {
 /** \brief The five steps over the elliptic Gabriel graph (built on the devices; the rest on the host for
  *  now, see pcl_multigpu/segmentation/protrusion.h): the protrusion function from `representatives` geodesic
  *  regions (setRepresentatives, default 60: more follow finer protrusions, cost grows linearly); salient
- *  points above `threshold` of its range (setSalientThreshold, default 0.2) within `rings` graph rings
- *  (setSalientRings, default 1); grouped by the mean pairwise geodesic distance; each protrusion cut
- *  where its geodesic bands widen past `jump` x their plateau (setJump, default 2: lower cuts earlier).
- *  segment() gives one PointIndices per part, the core first (input-cloud indices); getLabels() the part
- *  of every input point (-1: NaN, not indexed, or unreachable). */
+ *  points above `threshold` of its range (setSalientThreshold, default 0.1: lower finds smaller
+ *  protrusions) within `rings` graph rings (setSalientRings, default 1); grouped by the mean pairwise
+ *  geodesic distance; each protrusion cut where its geodesic bands widen most, if by more than `jump` x
+ *  their plateau (setJump, default 2: higher keeps only sharp junctions; setCutRule picks the first, the
+ *  largest (default) or the last such widening). setCoreFraction(f > 0) first grows the core
+ *  of step (iv) over that share of the paths between the protrusions and stops every protrusion at it
+ *  (default 0, off: on the PSB set it cut the limbs short, bench/RESULTS.md). The defaults are those that
+ *  scored best on the PSB set. segment() gives one PointIndices per part, the core first (input-cloud
+ *  indices); getLabels() the part of every input point (-1: NaN, not indexed, or unreachable). */
 template <typename PointT>
 class ProtrusionSegmentation : public pcl::PCLBase<PointT>
 {
@@ -40,6 +44,8 @@ public:
   void setSalientThreshold (double t) { threshold_ = t; }
   void setSalientRings (int r) { rings_ = r; }
   void setJump (double j) { jump_ = j; }
+  void setCoreFraction (double f) { core_fraction_ = f; }
+  void setCutRule (ProtrusionCut rule) { rule_ = rule; }
   void setDevicePool (DevicePool::Ptr pool) { pool_ = std::move (pool); }
 
   /** \brief The parts, the core first. */
@@ -58,7 +64,12 @@ public:
       const ProtrusionResult pr = protrusionFunction (g, m_);
       value_ = pr.value;
       representatives_ = groupSalientPoints (g, pr.value, salientPoints (g, pr.value, threshold_, rings_));
-      labels_ = protrusionLabels (g, representatives_, jump_);
+      if (core_fraction_ > 0) {
+        const std::vector<std::uint8_t> core = coreRegion (g, xyz.data (), pr.value, representatives_, core_fraction_);
+        labels_ = protrusionLabels (g, representatives_, jump_, &core, rule_);
+      } else {
+        labels_ = protrusionLabels (g, representatives_, jump_, nullptr, rule_);
+      }
     } catch (const std::exception& e) {
       PCL_ERROR ("[pcl::multigpu::ProtrusionSegmentation::segment] %s\n", e.what ());
       labels_.assign (n, -1);
@@ -108,9 +119,11 @@ private:
   int k_ = 20;
   float alpha_ = 0.65f;
   std::size_t m_ = 60;
-  double threshold_ = 0.2;
+  double threshold_ = 0.1;
   int rings_ = 1;
   double jump_ = 2.0;
+  double core_fraction_ = 0.0;
+  ProtrusionCut rule_ = ProtrusionCut::kLargestJump;
   DevicePool::Ptr pool_;
   std::vector<std::int32_t> labels_, representatives_;
   std::vector<double> value_;

@@ -42,6 +42,7 @@ message (STATUS "pcl_multigpu: CUDA backend ${PCL_MULTIGPU_WITH_CUDA}")
 
 find_package (OpenMP REQUIRED COMPONENTS CXX)
 find_package (Threads REQUIRED)
+find_package (Boost 1.65 REQUIRED) # headers only: Boost.Graph's max-flow in segmentation/boundary_cut.cpp
 
 configure_file (pcl_multigpu/config.h.in ${PROJECT_BINARY_DIR}/include/pcl_multigpu/config.h @ONLY)
 
@@ -61,6 +62,7 @@ set (ENGINE_SOURCES
   pcl_multigpu/geodesic/geodesic_distance.cpp
   pcl_multigpu/geodesic/geodesic_path.cpp
   pcl_multigpu/segmentation/protrusion.cpp
+  pcl_multigpu/segmentation/boundary_cut.cpp
   pcl_multigpu/icp/icp_engine.cpp
   pcl_multigpu/icp/icp_cpu.cpp)
 if (PCL_MULTIGPU_WITH_CUDA)
@@ -85,7 +87,7 @@ target_compile_options (pcl_multigpu_engine PRIVATE
   # --fmad=false: no contraction of a*b+c into FMA, so that distances, dot products and transforms round
   # exactly as on the host (the CPU backend, FLANN, PCL): the same neighbours and distances bit for bit.
   $<$<COMPILE_LANGUAGE:CUDA>:--expt-relaxed-constexpr -lineinfo --fmad=false>)
-target_link_libraries (pcl_multigpu_engine PRIVATE OpenMP::OpenMP_CXX Threads::Threads)
+target_link_libraries (pcl_multigpu_engine PRIVATE OpenMP::OpenMP_CXX Threads::Threads Boost::headers)
 if (PCL_MULTIGPU_WITH_CUDA)
   target_link_libraries (pcl_multigpu_engine PRIVATE CUDA::cudart)
   set_target_properties (pcl_multigpu_engine PROPERTIES CUDA_SEPARABLE_COMPILATION OFF)

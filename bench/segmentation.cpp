@@ -4,7 +4,7 @@
 //
 //   segmentation [--data ../shared/data/psb] [--devices SPEC] [--displace 0.01] [--k 20] [--reps 60]
 //                [--threshold 0.1] [--rings 1] [--jump 2] [--core 0]
-//                [--rule first|largest|last]
+//                [--rule first|largest|last] [--refine 0|1]
 //
 // --displace D: each model again with every point moved by up to D x its box diagonal (0: skip).
 #include <pcl/common/common.h>
@@ -44,6 +44,7 @@ struct Params
   std::size_t reps = 60;
   double threshold = 0.1, jump = 2.0, core = 0.0;
   ProtrusionCut rule = ProtrusionCut::kLargestJump;
+  bool refine = true;
 };
 
 bool
@@ -87,6 +88,7 @@ scoreModel (const std::string& dir, int id, const DevicePool::Ptr& pool, const P
   seg.setJump (prm.jump);
   seg.setCoreFraction (prm.core);
   seg.setCutRule (prm.rule);
+  seg.setBoundaryRefinement (prm.refine);
   std::vector<pcl::PointIndices> parts;
   const auto t0 = std::chrono::steady_clock::now ();
   seg.segment (parts);
@@ -143,6 +145,7 @@ main (int argc, char** argv)
   prm.threshold = std::stod (bench::arg (argc, argv, "--threshold", "0.1"));
   prm.jump = std::stod (bench::arg (argc, argv, "--jump", "2"));
   prm.core = std::stod (bench::arg (argc, argv, "--core", "0"));
+  prm.refine = bench::arg (argc, argv, "--refine", "1") == "1";
   const std::string rule = bench::arg (argc, argv, "--rule", "largest");
   prm.rule = rule == "last" ? ProtrusionCut::kLastJump : (rule == "first" ? ProtrusionCut::kFirstJump : ProtrusionCut::kLargestJump);
   DevicePool::Ptr pool = DevicePool::create (spec);

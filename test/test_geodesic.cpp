@@ -384,6 +384,7 @@ TEST_P (Geodesic, AStarFindsDijkstrasDistance)
 
 #include "pcl/multigpu/protrusion_segmentation.h"
 #include "../examples/synthetic_figure.h"
+#include "pcl_multigpu/segmentation/boundary_cut.h"
 #include "pcl_multigpu/segmentation/protrusion.h"
 
 TEST_P (Geodesic, FigureSegmentsIntoItsPrimitives)
@@ -403,10 +404,61 @@ TEST_P (Geodesic, FigureSegmentsIntoItsPrimitives)
   };
   const std::vector<std::int32_t> labels = run (pool_);
   const double ri = mg::randIndex (labels, truth);
+  {
+    pcl::multigpu::ProtrusionSegmentation<pcl::PointXYZ> plain;
+    plain.setDevicePool (pool_);
+    plain.setInputCloud (cloud);
+    plain.setBoundaryRefinement (false);
+    std::vector<pcl::PointIndices> parts;
+    plain.segment (parts);
+    const double ri_plain = mg::randIndex (plain.getLabels (), truth);
+    std::printf ("[ info     ] without the minimum-cut refinement: Rand index %.4f\n", ri_plain);
+    EXPECT_GT (ri, ri_plain); // the cut snaps the boundaries to the saddles where the limbs meet the torso
+  }
   const mg::ConsistencyError ce = mg::consistencyError (labels, truth);
   std::printf ("[ info     ] figure of %zu points: Rand index %.4f, GCE %.4f, LCE %.4f\n", cloud->size (), ri, ce.gce, ce.lce);
   EXPECT_GE (ri, 0.9);
   EXPECT_EQ (labels, run (mg::DevicePool::create ("cpu")));
+}
+
+TEST_P (Geodesic, JetCurvatureOfSphereSaddleAndPlane)
+{
+  // Gaussian curvature by jet fitting: 1 / R^2 on a sphere, 0 on a plane, -4 at the saddle z = x^2 - y^2's
+  // centre (K = (f_xx f_yy - f_xy^2) / (1 + |grad f|^2)^2 = -4).
+  std::mt19937 rng (5);
+  std::normal_distribution<float> g (0.f, 1.f);
+  std::uniform_real_distribution<float> u (-1.f, 1.f);
+  const float R = 2.f;
+  Cloud sphere, plane, saddle;
+  for (int i = 0; i < 20000; ++i) {
+    float v[3] = {g (rng), g (rng), g (rng)};
+    const float l = std::sqrt (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]);
+    sphere.insert (sphere.end (), {R * v[0] / l, R * v[1] / l, R * v[2] / l});
+    const float x = u (rng), y = u (rng);
+    plane.insert (plane.end (), {x, y, 0.3f * x - 0.2f * y});
+    const float sx = 0.5f * u (rng), sy = 0.5f * u (rng);
+    saddle.insert (saddle.end (), {sx, sy, sx * sx - sy * sy});
+  }
+  auto curvature = [&] (const Cloud& c) {
+    const mg::GeodesicGraph graph = mg::gabrielGraph (pool_, c.data (), size (c), 12, 20, 0.65f);
+    return mg::jetGaussianCurvature (graph, c.data ());
+  };
+  auto median = [] (std::vector<double> v) {
+    std::nth_element (v.begin (), v.begin () + static_cast<std::ptrdiff_t> (v.size () / 2), v.end ());
+    return v[v.size () / 2];
+  };
+  const double ks = median (curvature (sphere));
+  const std::vector<double> kp = curvature (plane), kd = curvature (saddle);
+  std::vector<double> abs_p, centre;
+  for (double k : kp) abs_p.push_back (std::abs (k));
+  for (std::size_t i = 0; i < size (saddle); ++i)
+    if (saddle[3 * i] * saddle[3 * i] + saddle[3 * i + 1] * saddle[3 * i + 1] < 0.05f * 0.05f) centre.push_back (kd[i]);
+  ASSERT_FALSE (centre.empty ());
+  std::printf ("[ info     ] sphere K %.4f (exact %.4f), plane |K| %.2e, saddle centre K %.3f (exact -4)\n", ks, 1.0 / (R * R), median (abs_p),
+               median (centre));
+  EXPECT_NEAR (ks, 1.0 / (R * R), 0.05 / (R * R));
+  EXPECT_LT (median (abs_p), 1e-3);
+  EXPECT_NEAR (median (centre), -4.0, 0.4);
 }
 
 TEST (Segmentation, ConsistencyErrorsByHand)
@@ -560,7 +612,14 @@ TEST_P (Geodesic, ProtrusionFunctionPeaksAtTheLimbTips)
   std::vector<pcl::PointIndices> parts;
   seg.segment (parts);
   ASSERT_EQ (parts.size (), 6u);
-  EXPECT_EQ (seg.getLabels (), labels);
+  // The class refines the boundaries by a minimum cut after the steps above.
+  const mg::GeodesicGraph& gg = graph;
+  std::vector<std::int32_t> refined = labels;
+  mg::refineProtrusionBoundaries (gg, mg::jetGaussianCurvature (gg, c.data ()), refined);
+  EXPECT_EQ (seg.getLabels (), refined);
+  const double ri_refined = mg::randIndex (refined, truth);
+  std::printf ("[ info     ] after the minimum-cut refinement: Rand index %.4f\n", ri_refined);
+  EXPECT_GE (ri_refined, 0.9);
   std::size_t total = 0;
   for (const auto& p : parts) total += p.indices.size ();
   EXPECT_EQ (total, size (c));

@@ -1,0 +1,216 @@
+#include "pcl_multigpu/segmentation/boundary_cut.h"
+
+// Boost.Graph's iterators trip GCC's -Wmaybe-uninitialized in its own headers (false positives).
+#pragma GCC diagnostic ignored "-Wmaybe-uninitialized"
+#include <boost/graph/adjacency_list.hpp>
+#include <boost/graph/boykov_kolmogorov_max_flow.hpp>
+
+#include <algorithm>
+#include <cmath>
+#include <limits>
+
+#include "pcl_multigpu/normals/normal_kernel.h"
+
+namespace pcl {
+namespace multigpu {
+
+namespace {
+
+/** \brief Solve the symmetric positive definite 6x6 system A x = b (Cholesky); false when singular. */
+bool
+solve6 (double A[6][6], double b[6], double x[6])
+{
+  double L[6][6] = {};
+  double scale = 0;
+  for (int i = 0; i < 6; ++i) scale = std::max (scale, std::abs (A[i][i]));
+  for (int i = 0; i < 6; ++i)
+    for (int j = 0; j <= i; ++j) {
+      double s = A[i][j];
+      for (int m = 0; m < j; ++m) s -= L[i][m] * L[j][m];
+      if (i == j) {
+        if (!(s > 1e-12 * scale)) return false;
+        L[i][i] = std::sqrt (s);
+      } else {
+        L[i][j] = s / L[j][j];
+      }
+    }
+  double y[6];
+  for (int i = 0; i < 6; ++i) {
+    double s = b[i];
+    for (int m = 0; m < i; ++m) s -= L[i][m] * y[m];
+    y[i] = s / L[i][i];
+  }
+  for (int i = 5; i >= 0; --i) {
+    double s = y[i];
+    for (int m = i + 1; m < 6; ++m) s -= L[m][i] * x[m];
+    x[i] = s / L[i][i];
+  }
+  return true;
+}
+
+} // namespace
+
+std::vector<double>
+jetGaussianCurvature (const GeodesicGraph& g, const float* xyz, int size)
+{
+  const std::size_t n = g.n;
+  std::vector<double> K (n, std::numeric_limits<double>::quiet_NaN ());
+  const std::size_t want = static_cast<std::size_t> (std::max (6, size));
+#pragma omp parallel
+  {
+    std::vector<std::int32_t> hood;
+#pragma omp for schedule(dynamic, 256)
+    for (std::int64_t ii = 0; ii < static_cast<std::int64_t> (n); ++ii) {
+      const std::size_t i = static_cast<std::size_t> (ii);
+      if (g.offsets[i + 1] == g.offsets[i]) continue;
+      // The nearest rings by hops (breadth first), up to `want` points.
+      hood.assign (1, static_cast<std::int32_t> (i));
+      for (std::size_t head = 0; head < hood.size () && hood.size () < want; ++head) {
+        const std::size_t u = static_cast<std::size_t> (hood[head]);
+        for (std::int64_t e = g.offsets[u]; e < g.offsets[u + 1] && hood.size () < want; ++e) {
+          const std::int32_t v = g.nbr[static_cast<std::size_t> (e)];
+          if (std::find (hood.begin (), hood.end (), v) == hood.end ()) hood.push_back (v);
+        }
+      }
+      if (hood.size () < 6) {
+        K[i] = 0.0;
+        continue;
+      }
+      const double px = xyz[3 * i], py = xyz[3 * i + 1], pz = xyz[3 * i + 2];
+      // Principal axes of the neighbourhood (coordinates relative to the point, scaled to unit RMS).
+      CovarianceSums cs;
+      double rms = 0;
+      for (std::int32_t v : hood) {
+        const float* q = xyz + 3 * static_cast<std::size_t> (v);
+        const double x = q[0] - px, y = q[1] - py, z = q[2] - pz;
+        cs.add (x, y, z);
+        rms += x * x + y * y + z * z;
+      }
+      rms = std::sqrt (rms / static_cast<double> (hood.size ()));
+      if (!(rms > 0)) {
+        K[i] = 0.0;
+        continue;
+      }
+      const double m = static_cast<double> (cs.n);
+      const double mx = cs.sx / m, my = cs.sy / m, mz = cs.sz / m;
+      const double cov[6] = {cs.sxx / m - mx * mx, cs.sxy / m - mx * my, cs.sxz / m - mx * mz,
+                             cs.syy / m - my * my, cs.syz / m - my * mz, cs.szz / m - mz * mz};
+      double lambda0, nrm[3], trace, e1[3], e2[3];
+      smallestEigen (cov, lambda0, nrm, trace);
+      detail::orthogonalComplement (nrm, e1, e2);
+      // Least squares for (a, b, c, d, e, f) over the scaled local coordinates.
+      double A[6][6] = {}, r[6] = {}, sol[6];
+      for (std::int32_t v : hood) {
+        const float* q = xyz + 3 * static_cast<std::size_t> (v);
+        const double w[3] = {(q[0] - px) / rms, (q[1] - py) / rms, (q[2] - pz) / rms};
+        const double x = detail::dot3 (w, e1), y = detail::dot3 (w, e2), z = detail::dot3 (w, nrm);
+        const double phi[6] = {x * x, x * y, y * y, x, y, 1.0};
+        for (int a = 0; a < 6; ++a) {
+          r[a] += phi[a] * z;
+          for (int b = 0; b < 6; ++b) A[a][b] += phi[a] * phi[b];
+        }
+      }
+      if (!solve6 (A, r, sol)) {
+        K[i] = 0.0;
+        continue;
+      }
+      const double q = 1.0 + sol[3] * sol[3] + sol[4] * sol[4];
+      K[i] = (4.0 * sol[0] * sol[2] - sol[1] * sol[1]) / (q * q) / (rms * rms); // back to the cloud's units
+    }
+  }
+  return K;
+}
+
+void
+refineProtrusionBoundaries (const GeodesicGraph& g, const std::vector<double>& curvature, std::vector<std::int32_t>& labels, double width)
+{
+  const std::size_t n = g.n;
+  if (labels.size () != n || curvature.size () != n) return;
+  if (!(width > 0.0)) width = 5.0 * meanEdgeLength (g);
+  if (!(width > 0.0)) return;
+  std::vector<double> absK;
+  for (double k : curvature)
+    if (std::isfinite (k)) absK.push_back (std::abs (k));
+  if (absK.empty ()) return;
+  std::nth_element (absK.begin (), absK.begin () + static_cast<std::ptrdiff_t> (absK.size () / 2), absK.end ());
+  const double K0 = absK[absK.size () / 2] > 0 ? absK[absK.size () / 2] : 1.0;
+  auto capacity = [&] (std::size_t u, std::size_t v) {
+    const double ku = std::isfinite (curvature[u]) ? curvature[u] : 0.0, kv = std::isfinite (curvature[v]) ? curvature[v] : 0.0;
+    const double s = 1.0 + std::max (0.0, -0.5 * (ku + kv) / K0);
+    return 1.0 / (s * s);
+  };
+  std::int32_t parts = 0;
+  for (std::int32_t l : labels) parts = std::max (parts, l);
+
+  using Traits = boost::adjacency_list_traits<boost::vecS, boost::vecS, boost::directedS>;
+  using Graph = boost::adjacency_list<
+      boost::vecS, boost::vecS, boost::directedS,
+      boost::property<boost::vertex_color_t, boost::default_color_type,
+                      boost::property<boost::vertex_distance_t, long, boost::property<boost::vertex_predecessor_t, Traits::edge_descriptor>>>,
+      boost::property<boost::edge_capacity_t, double,
+                      boost::property<boost::edge_residual_capacity_t, double, boost::property<boost::edge_reverse_t, Traits::edge_descriptor>>>>;
+
+  GeodesicField f;
+  for (std::int32_t p = 1; p <= parts; ++p) {
+    // The boundary: protrusion points with a core neighbour, and those core points.
+    std::vector<std::int32_t> boundary;
+    for (std::size_t u = 0; u < n; ++u) {
+      if (labels[u] != p && labels[u] != 0) continue;
+      for (std::int64_t e = g.offsets[u]; e < g.offsets[u + 1]; ++e) {
+        const std::int32_t l = labels[static_cast<std::size_t> (g.nbr[static_cast<std::size_t> (e)])];
+        if ((labels[u] == p && l == 0) || (labels[u] == 0 && l == p)) {
+          boundary.push_back (static_cast<std::int32_t> (u));
+          break;
+        }
+      }
+    }
+    if (boundary.empty ()) continue;
+    geodesicDistances (g, boundary.data (), boundary.size (), f);
+    // Free points: this protrusion's or the core's, within the width of the boundary.
+    std::vector<std::int32_t> node (n, -1), free_pts;
+    for (std::size_t u = 0; u < n; ++u)
+      if ((labels[u] == p || labels[u] == 0) && f.distance[u] < width) {
+        node[u] = static_cast<std::int32_t> (free_pts.size ());
+        free_pts.push_back (static_cast<std::int32_t> (u));
+      }
+    const std::size_t m = free_pts.size ();
+    Graph G (m + 2);
+    const auto src = boost::vertex (m, G), snk = boost::vertex (m + 1, G);
+    auto cap = boost::get (boost::edge_capacity, G);
+    auto rev = boost::get (boost::edge_reverse, G);
+    auto arc = [&] (std::size_t a, std::size_t b, double c_ab, double c_ba) {
+      const auto e1 = boost::add_edge (boost::vertex (a, G), boost::vertex (b, G), G).first;
+      const auto e2 = boost::add_edge (boost::vertex (b, G), boost::vertex (a, G), G).first;
+      cap[e1] = c_ab;
+      cap[e2] = c_ba;
+      rev[e1] = e2;
+      rev[e2] = e1;
+    };
+    bool to_source = false, to_sink = false;
+    for (std::size_t a = 0; a < m; ++a) {
+      const std::size_t u = static_cast<std::size_t> (free_pts[a]);
+      for (std::int64_t e = g.offsets[u]; e < g.offsets[u + 1]; ++e) {
+        const std::size_t v = static_cast<std::size_t> (g.nbr[static_cast<std::size_t> (e)]);
+        const double c = capacity (u, v);
+        if (node[v] >= 0) {
+          if (u < v) arc (a, static_cast<std::size_t> (node[v]), c, c);
+        } else if (labels[v] == p) { // the protrusion beyond the band: the source side
+          arc (m, a, c, 0.0);
+          to_source = true;
+        } else if (labels[v] == 0) { // the core beyond the band: the sink side
+          arc (a, m + 1, c, 0.0);
+          to_sink = true;
+        }
+      }
+    }
+    if (!to_source || !to_sink) continue; // the band spans the whole protrusion or core: leave it
+    boost::boykov_kolmogorov_max_flow (G, src, snk);
+    auto colour = boost::get (boost::vertex_color, G);
+    for (std::size_t a = 0; a < m; ++a)
+      labels[static_cast<std::size_t> (free_pts[a])] =
+          boost::get (colour, boost::vertex (a, G)) == boost::color_traits<boost::default_color_type>::black () ? p : 0;
+  }
+}
+
+} // namespace multigpu
+} // namespace pcl

@@ -3,8 +3,11 @@
 // Rand index against each of the three human segmentations (1 - RI, averaged), with the time per model.
 //
 //   segmentation [--data ../shared/data/psb] [--devices SPEC] [--displace 0.01] [--k 20] [--reps 60]
-//                [--threshold 0.1] [--rings 1] [--jump 2] [--core 0]
-//                [--rule first|largest|last] [--refine 0|1]
+//                [--threshold 0.1] [--rings 1] [--jump 1.5] [--core 0]
+//                [--rule first|largest|last] [--refine 0|1] [--levels 2] [--min-part 300]
+//
+// The defaults are the class's except --levels 2 --jump 1.5: the hierarchical mode, whose parts (limbs cut
+// into their segments) are what the human segmentations draw; --levels 1 --jump 2 scores the flat default.
 //
 // --displace D: each model again with every point moved by up to D x its box diagonal (0: skip).
 #include <pcl/common/common.h>
@@ -45,6 +48,8 @@ struct Params
   double threshold = 0.1, jump = 2.0, core = 0.0;
   ProtrusionCut rule = ProtrusionCut::kLargestJump;
   bool refine = true;
+  int levels = 1;
+  std::size_t min_part = 300;
 };
 
 bool
@@ -89,6 +94,8 @@ scoreModel (const std::string& dir, int id, const DevicePool::Ptr& pool, const P
   seg.setCoreFraction (prm.core);
   seg.setCutRule (prm.rule);
   seg.setBoundaryRefinement (prm.refine);
+  seg.setLevels (prm.levels);
+  seg.setMinPartSize (prm.min_part);
   std::vector<pcl::PointIndices> parts;
   const auto t0 = std::chrono::steady_clock::now ();
   seg.segment (parts);
@@ -143,8 +150,10 @@ main (int argc, char** argv)
   prm.rings = std::stoi (bench::arg (argc, argv, "--rings", "1"));
   prm.reps = std::stoull (bench::arg (argc, argv, "--reps", "60"));
   prm.threshold = std::stod (bench::arg (argc, argv, "--threshold", "0.1"));
-  prm.jump = std::stod (bench::arg (argc, argv, "--jump", "2"));
+  prm.jump = std::stod (bench::arg (argc, argv, "--jump", "1.5"));
   prm.core = std::stod (bench::arg (argc, argv, "--core", "0"));
+  prm.levels = std::stoi (bench::arg (argc, argv, "--levels", "2"));
+  prm.min_part = std::stoull (bench::arg (argc, argv, "--min-part", "300"));
   prm.refine = bench::arg (argc, argv, "--refine", "1") == "1";
   const std::string rule = bench::arg (argc, argv, "--rule", "largest");
   prm.rule = rule == "last" ? ProtrusionCut::kLastJump : (rule == "first" ? ProtrusionCut::kFirstJump : ProtrusionCut::kLargestJump);

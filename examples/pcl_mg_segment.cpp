@@ -4,7 +4,8 @@
 // and prints the parts and their sizes.
 //
 //   pcl_mg_segment input.{pcd,ply} parts.ply [-k 20] [-alpha 0.65] [-reps 60] [-threshold 0.1] [-rings 1]
-//                  [-jump 2] [-rule first|largest|last] [-refine 0|1] [--devices SPEC]
+//                  [-jump 2] [-rule first|largest|last] [-refine 0|1] [-levels 1]
+//                  [--devices SPEC]
 //   pcl_mg_segment --demo N parts.ply ...   (a built-in figure: torso, head, arms, legs; scored against its
 //                                            primitives by the Rand index)
 #include <cstdio>
@@ -31,7 +32,7 @@ main (int argc, char** argv)
 {
   print_info ("pcl_mg_segment: part segmentation of raw point clouds by protrusions. For more information, use: %s -h\n", argv[0]);
   if (find_switch (argc, argv, "-h") || argc < 3) {
-    print_info ("Usage: %s input.pcd|ply parts.ply [-k 20] [-alpha 0.65] [-reps 60] [-threshold 0.1] [-rings 1] [-jump 2] [-rule largest] [-refine 1]\n"
+    print_info ("Usage: %s input.pcd|ply parts.ply [-k 20] [-alpha 0.65] [-reps 60] [-threshold 0.1] [-rings 1] [-jump 2] [-rule largest] [-refine 1] [-levels 1]\n"
                 "          [--devices SPEC]\n"
                 "       %s --demo N parts.ply   (a built-in figure of about N points)\n"
                 "  -k, -alpha    the elliptic Gabriel graph: kNN candidates and the ellipse's alpha\n"
@@ -40,16 +41,18 @@ main (int argc, char** argv)
                 "  -rings        ... over this many graph rings\n"
                 "  -jump         a protrusion ends where its geodesic bands widen past jump x their plateau\n"
                 "  -rule         which widening: first, largest (default) or last\n"
-                "  -refine 0|1   move the boundaries by a minimum cut with curvature capacities (default 1)\n",
+                "  -refine 0|1   move the boundaries by a minimum cut with curvature capacities (default 1)\n"
+                "  -levels L     2: segment every part again (limbs into their segments; default 1)\n",
                 argv[0], argv[0]);
     return argc < 3 ? 1 : 0;
   }
-  int k = 20, demo_n = 0, reps = 60, rings = 1, refine = 1;
+  int k = 20, demo_n = 0, reps = 60, rings = 1, refine = 1, levels = 1;
   float alpha = 0.65f;
   double threshold = 0.1, jump = 2.0;
   std::string devices, rule = "largest";
   parse_argument (argc, argv, "-rule", rule);
   parse_argument (argc, argv, "-refine", refine);
+  parse_argument (argc, argv, "-levels", levels);
   parse_argument (argc, argv, "-k", k);
   parse_argument (argc, argv, "-alpha", alpha);
   parse_argument (argc, argv, "-reps", reps);
@@ -65,8 +68,8 @@ main (int argc, char** argv)
     print_error ("Need %s and an output .ply file\n", demo_n > 0 ? "--demo N" : "an input");
     return 1;
   }
-  if (k < 3 || reps < 1 || rings < 1 || !(alpha > 0.f) || !(jump > 1.0) || (rule != "first" && rule != "largest" && rule != "last")) {
-    print_error ("Want -k >= 3, -reps >= 1, -rings >= 1, -alpha > 0, -jump > 1 and -rule first|largest|last\n");
+  if (k < 3 || reps < 1 || rings < 1 || levels < 1 || !(alpha > 0.f) || !(jump > 1.0) || (rule != "first" && rule != "largest" && rule != "last")) {
+    print_error ("Want -k >= 3, -reps >= 1, -rings >= 1, -levels >= 1, -alpha > 0, -jump > 1 and -rule first|largest|last\n");
     return 1;
   }
   Cloud::Ptr cloud;
@@ -96,6 +99,7 @@ main (int argc, char** argv)
     seg.setJump (jump);
     seg.setCutRule (rule == "first" ? mg::ProtrusionCut::kFirstJump : (rule == "last" ? mg::ProtrusionCut::kLastJump : mg::ProtrusionCut::kLargestJump));
     seg.setBoundaryRefinement (refine != 0);
+    seg.setLevels (levels);
     TicToc tt;
     tt.tic ();
     std::vector<pcl::PointIndices> parts;

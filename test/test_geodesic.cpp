@@ -419,6 +419,35 @@ TEST_P (Geodesic, FigureSegmentsIntoItsPrimitives)
   std::printf ("[ info     ] figure of %zu points: Rand index %.4f, GCE %.4f, LCE %.4f\n", cloud->size (), ri, ce.gce, ce.lce);
   EXPECT_GE (ri, 0.9);
   EXPECT_EQ (labels, run (mg::DevicePool::create ("cpu")));
+  // The hierarchical extension: every part segmented again; more parts, each inside one part of the flat
+  // result, still >= 0.9 against the primitives.
+  pcl::multigpu::ProtrusionSegmentation<pcl::PointXYZ> deep;
+  deep.setDevicePool (pool_);
+  deep.setInputCloud (cloud);
+  deep.setLevels (2);
+  deep.setJump (1.5);
+  std::vector<pcl::PointIndices> deep_parts;
+  deep.segment (deep_parts);
+  const double ri_deep = mg::randIndex (deep.getLabels (), truth);
+  std::printf ("[ info     ] two levels: %zu parts, Rand index %.4f\n", deep_parts.size (), ri_deep);
+  EXPECT_GT (deep_parts.size (), 6u);
+  EXPECT_GE (ri_deep, 0.9);
+  EXPECT_EQ (deep.getRepresentatives ().size () + 1, deep_parts.size ());
+}
+
+TEST (Segmentation, InducedSubgraphKeepsTheEdgesInside)
+{
+  // A path 0-1-2-3-4 with a chord 0-4; the subgraph on {4, 0, 2}: 4-0 only (as local 0-1), 2 alone.
+  mg::GeodesicGraph g;
+  g.n = 5;
+  g.offsets = {0, 2, 4, 6, 8, 10};
+  g.nbr = {1, 4, 0, 2, 1, 3, 2, 4, 0, 3};
+  g.length = {1, 5, 1, 1, 1, 1, 1, 1, 5, 1};
+  const mg::GeodesicGraph s = mg::inducedSubgraph (g, {4, 0, 2});
+  ASSERT_EQ (s.n, 3u);
+  EXPECT_EQ (s.offsets, (std::vector<std::int64_t>{0, 1, 2, 2}));
+  EXPECT_EQ (s.nbr, (std::vector<std::int32_t>{1, 0}));
+  EXPECT_EQ (s.length, (std::vector<float>{5, 5}));
 }
 
 TEST_P (Geodesic, JetCurvatureOfSphereSaddleAndPlane)

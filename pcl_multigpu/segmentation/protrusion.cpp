@@ -8,6 +8,7 @@
 #include <utility>
 
 #include "pcl_multigpu/runtime/error.h"
+#include "pcl_multigpu/segmentation/boundary_cut.h"
 
 namespace pcl {
 namespace multigpu {
@@ -242,6 +243,84 @@ protrusionLabels (const GeodesicGraph& g, const std::vector<std::int32_t>& reps,
         label[i] = 1 + static_cast<std::int32_t> (r);
   }
   return label;
+}
+
+GeodesicGraph
+inducedSubgraph (const GeodesicGraph& g, const std::vector<std::int32_t>& points)
+{
+  GeodesicGraph sub;
+  sub.n = points.size ();
+  std::vector<std::int32_t> local (g.n, -1);
+  for (std::size_t i = 0; i < points.size (); ++i) local[static_cast<std::size_t> (points[i])] = static_cast<std::int32_t> (i);
+  sub.offsets.assign (sub.n + 1, 0);
+  for (std::size_t i = 0; i < sub.n; ++i) {
+    const std::size_t u = static_cast<std::size_t> (points[i]);
+    for (std::int64_t e = g.offsets[u]; e < g.offsets[u + 1]; ++e) {
+      const std::int32_t v = local[static_cast<std::size_t> (g.nbr[static_cast<std::size_t> (e)])];
+      if (v < 0) continue;
+      sub.nbr.push_back (v);
+      if (!g.length.empty ()) sub.length.push_back (g.length[static_cast<std::size_t> (e)]);
+    }
+    sub.offsets[i + 1] = static_cast<std::int64_t> (sub.nbr.size ());
+  }
+  // Keep each row ascending (the graph's contract): the local numbering follows `points`' order.
+  for (std::size_t i = 0; i < sub.n; ++i) {
+    const auto b = static_cast<std::ptrdiff_t> (sub.offsets[i]), e = static_cast<std::ptrdiff_t> (sub.offsets[i + 1]);
+    std::vector<std::pair<std::int32_t, float>> row;
+    for (auto j = b; j < e; ++j) row.emplace_back (sub.nbr[static_cast<std::size_t> (j)], sub.length.empty () ? 0.f : sub.length[static_cast<std::size_t> (j)]);
+    std::sort (row.begin (), row.end ());
+    for (auto j = b; j < e; ++j) {
+      sub.nbr[static_cast<std::size_t> (j)] = row[static_cast<std::size_t> (j - b)].first;
+      if (!sub.length.empty ()) sub.length[static_cast<std::size_t> (j)] = row[static_cast<std::size_t> (j - b)].second;
+    }
+  }
+  return sub;
+}
+
+ProtrusionSegments
+segmentProtrusions (const GeodesicGraph& g, const float* xyz, const ProtrusionParams& prm)
+{
+  ProtrusionSegments out;
+  const ProtrusionResult pr = protrusionFunction (g, prm.representatives);
+  out.value = pr.value;
+  out.representatives = groupSalientPoints (g, pr.value, salientPoints (g, pr.value, prm.threshold, prm.rings));
+  if (prm.core_fraction > 0) {
+    const std::vector<std::uint8_t> core = coreRegion (g, xyz, pr.value, out.representatives, prm.core_fraction);
+    out.labels = protrusionLabels (g, out.representatives, prm.jump, &core, prm.rule);
+  } else {
+    out.labels = protrusionLabels (g, out.representatives, prm.jump, nullptr, prm.rule);
+  }
+  if (prm.refine) refineProtrusionBoundaries (g, jetGaussianCurvature (g, xyz), out.labels);
+  if (prm.levels <= 1) return out;
+  // The hierarchical extension: each part segmented again on its own graph.
+  ProtrusionParams inner = prm;
+  inner.levels = prm.levels - 1;
+  const std::int32_t parts = 1 + static_cast<std::int32_t> (out.representatives.size ());
+  std::int32_t next = parts;
+  for (std::int32_t p = 0; p < parts; ++p) {
+    std::vector<std::int32_t> members;
+    for (std::size_t i = 0; i < g.n; ++i)
+      if (out.labels[i] == p) members.push_back (static_cast<std::int32_t> (i));
+    if (members.size () < std::max<std::size_t> (prm.min_part, 8)) continue;
+    const GeodesicGraph sub = inducedSubgraph (g, members);
+    std::vector<float> sub_xyz (3 * members.size ());
+    for (std::size_t i = 0; i < members.size (); ++i)
+      for (int a = 0; a < 3; ++a) sub_xyz[3 * i + a] = xyz[3 * static_cast<std::size_t> (members[i]) + a];
+    const ProtrusionSegments s = segmentProtrusions (sub, sub_xyz.data (), inner);
+    std::int32_t sub_parts = 0;
+    for (std::int32_t l : s.labels) sub_parts = std::max (sub_parts, l);
+    for (std::int32_t q = 1; q <= sub_parts; ++q) {
+      std::size_t count = 0;
+      for (std::size_t i = 0; i < members.size (); ++i) count += s.labels[i] == q ? 1 : 0;
+      // Too small to be a part of its own (a tip's cap, a bump): under min_part / 4 points or a 25th of the part.
+      if (count < std::max<std::size_t> ({prm.min_part / 4, members.size () / 25, 8})) continue;
+      for (std::size_t i = 0; i < members.size (); ++i)
+        if (s.labels[i] == q) out.labels[static_cast<std::size_t> (members[i])] = next;
+      out.representatives.push_back (members[static_cast<std::size_t> (s.representatives[static_cast<std::size_t> (q - 1)])]);
+      ++next;
+    }
+  }
+  return out;
 }
 
 double

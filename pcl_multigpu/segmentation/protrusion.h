@@ -70,6 +70,37 @@ std::vector<std::int32_t> protrusionLabels (const GeodesicGraph& g, const std::v
                                             const std::vector<std::uint8_t>* core = nullptr,
                                             ProtrusionCut rule = ProtrusionCut::kLargestJump);
 
+/** \brief The parameters of the whole segmentation (segmentProtrusions()). */
+struct ProtrusionParams
+{
+  std::size_t representatives = 60; ///< geodesic regions of the protrusion function (step i)
+  double threshold = 0.1;           ///< salient points: at least this share of the function's range (step ii)
+  int rings = 1;                    ///< ... and the maximum over this many graph rings
+  double jump = 2.0;                ///< a band at least this much wider than the plateau marks the body (step v)
+  ProtrusionCut rule = ProtrusionCut::kLargestJump;
+  double core_fraction = 0.0;       ///< > 0: protrusions stop at the core of step (iv) grown over this share of the paths
+  bool refine = true;               ///< move the boundaries by a minimum cut (boundary_cut.h)
+  int levels = 1;                   ///< 2 or more: every part is segmented again (the paper's hierarchical extension)
+  std::size_t min_part = 300;       ///< parts with fewer points are not segmented again
+};
+
+/** \brief What segmentProtrusions() gives. */
+struct ProtrusionSegments
+{
+  std::vector<std::int32_t> labels;          ///< 0 the core, 1..P the parts, -1 unreachable
+  std::vector<double> value;                 ///< the first level's normalised protrusion function
+  std::vector<std::int32_t> representatives; ///< the tip of part p at p - 1
+};
+
+/** \brief The five steps (and, with levels > 1, the same again inside every part of at least min_part
+ *  points: its own graph, protrusion function and cuts; a part's own core keeps the part's label, its
+ *  protrusions get new ones). xyz: the graph's points (packed). */
+ProtrusionSegments segmentProtrusions (const GeodesicGraph& g, const float* xyz, const ProtrusionParams& params);
+
+/** \brief The subgraph on `points` (indices into g): point i of it is g's points[i], the edges those of g
+ *  between two of them. */
+GeodesicGraph inducedSubgraph (const GeodesicGraph& g, const std::vector<std::int32_t>& points);
+
 /** \brief Rand index of two labellings of the same points (labels < 0 ignored): the share of point pairs
  *  on which they agree (same part in both, or different parts in both). */
 double randIndex (const std::vector<std::int32_t>& a, const std::vector<std::int32_t>& b);

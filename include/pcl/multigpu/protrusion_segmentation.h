@@ -28,7 +28,9 @@ namespace multigpu {
  *  protrusions) within `rings` graph rings (setSalientRings, default 1); grouped by the mean pairwise
  *  geodesic distance; each protrusion cut where its geodesic bands widen most, if by more than `jump` x
  *  their plateau (setJump, default 2: higher keeps only sharp junctions; setCutRule picks the first, the
- *  largest (default) or the last such widening). setCoreFraction(f > 0) first grows the core
+ *  largest (default) or the last such widening); the boundaries then moved by a minimum cut
+ *  (setBoundaryRefinement, default on). setLevels(2) segments every part again (the hierarchical
+ *  extension: limbs into their segments; on the PSB set with setJump(1.5), 1 - RI 0.172 against 0.255 flat). setCoreFraction(f > 0) first grows the core
  *  of step (iv) over that share of the paths between the protrusions and stops every protrusion at it
  *  (default 0, off: on the PSB set it cut the limbs short, bench/RESULTS.md). The defaults are those that
  *  scored best on the PSB set. segment() gives one PointIndices per part, the core first (input-cloud
@@ -41,16 +43,23 @@ public:
 
   void setKSearch (int k) { k_ = k; }
   void setAlpha (float alpha) { alpha_ = alpha; }
-  void setRepresentatives (std::size_t m) { m_ = m; }
-  void setSalientThreshold (double t) { threshold_ = t; }
-  void setSalientRings (int r) { rings_ = r; }
-  void setJump (double j) { jump_ = j; }
-  void setCoreFraction (double f) { core_fraction_ = f; }
-  void setCutRule (ProtrusionCut rule) { rule_ = rule; }
+  void setRepresentatives (std::size_t m) { params_.representatives = m; }
+  void setSalientThreshold (double t) { params_.threshold = t; }
+  void setSalientRings (int r) { params_.rings = r; }
+  void setJump (double j) { params_.jump = j; }
+  void setCoreFraction (double f) { params_.core_fraction = f; }
+  void setCutRule (ProtrusionCut rule) { params_.rule = rule; }
   /** \brief Move each protrusion's boundary by a minimum cut with jet-fitted curvature capacities
    *  (refineProtrusionBoundaries(), boundary_cut.h; default on: on the PSB set GCE 0.168 -> 0.131, on the
    *  synthetic figure the Rand index 0.918 -> 0.944). */
-  void setBoundaryRefinement (bool on) { refine_ = on; }
+  void setBoundaryRefinement (bool on) { params_.refine = on; }
+  /** \brief 1 (default): flat; 2: every part of at least setMinPartSize() points is segmented again
+   *  (the paper's hierarchical extension), its protrusions becoming parts of their own. */
+  void setLevels (int levels) { params_.levels = levels; }
+  void setMinPartSize (std::size_t n) { params_.min_part = n; }
+  /** \brief All the step parameters at once (pcl_multigpu/segmentation/protrusion.h). */
+  void setParameters (const ProtrusionParams& p) { params_ = p; }
+  const ProtrusionParams& getParameters () const { return params_; }
   void setDevicePool (DevicePool::Ptr pool) { pool_ = std::move (pool); }
 
   /** \brief The parts, the core first. */
@@ -66,16 +75,10 @@ public:
       for (int a = 0; a < 3; ++a) xyz[3 * static_cast<std::size_t> (i) + a] = (*this->input_)[static_cast<std::size_t> (i)].data[a];
     try {
       const GeodesicGraph g = gabrielGraph (pool_ ? pool_ : defaultDevicePool (), xyz.data (), n, 3 * sizeof (float), k_, alpha_);
-      const ProtrusionResult pr = protrusionFunction (g, m_);
-      value_ = pr.value;
-      representatives_ = groupSalientPoints (g, pr.value, salientPoints (g, pr.value, threshold_, rings_));
-      if (core_fraction_ > 0) {
-        const std::vector<std::uint8_t> core = coreRegion (g, xyz.data (), pr.value, representatives_, core_fraction_);
-        labels_ = protrusionLabels (g, representatives_, jump_, &core, rule_);
-      } else {
-        labels_ = protrusionLabels (g, representatives_, jump_, nullptr, rule_);
-      }
-      if (refine_) refineProtrusionBoundaries (g, jetGaussianCurvature (g, xyz.data ()), labels_);
+      ProtrusionSegments s = segmentProtrusions (g, xyz.data (), params_);
+      labels_ = std::move (s.labels);
+      value_ = std::move (s.value);
+      representatives_ = std::move (s.representatives);
     } catch (const std::exception& e) {
       PCL_ERROR ("[pcl::multigpu::ProtrusionSegmentation::segment] %s\n", e.what ());
       labels_.assign (n, -1);
@@ -124,13 +127,7 @@ public:
 private:
   int k_ = 20;
   float alpha_ = 0.65f;
-  std::size_t m_ = 60;
-  double threshold_ = 0.1;
-  int rings_ = 1;
-  double jump_ = 2.0;
-  double core_fraction_ = 0.0;
-  ProtrusionCut rule_ = ProtrusionCut::kLargestJump;
-  bool refine_ = true;
+  ProtrusionParams params_;
   DevicePool::Ptr pool_;
   std::vector<std::int32_t> labels_, representatives_;
   std::vector<double> value_;

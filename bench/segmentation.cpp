@@ -9,6 +9,8 @@
 // The defaults are the class's except --levels 2 --jump 1.5: the hierarchical mode, whose parts (limbs cut
 // into their segments) are what the human segmentations draw; --levels 1 --jump 2 scores the flat default.
 //
+// --sizes N1,N2,...: instead, the built-in figure (examples/synthetic_figure.h) at those sizes, the time of
+// each step (the paper's Table 5: 2.6k, 4.7k, 10.4k, 43k, 173k; and 2M).
 // --displace D: each model again with every point moved by up to D x its box diagonal (0: skip).
 #include <pcl/common/common.h>
 #include <pcl/point_cloud.h>
@@ -21,11 +23,13 @@
 #include <fstream>
 #include <map>
 #include <random>
+#include <sstream>
 #include <string>
 #include <vector>
 
 #include "bench_common.h"
 #include "pcl/multigpu/protrusion_segmentation.h"
+#include "../examples/synthetic_figure.h"
 
 using namespace pcl::multigpu;
 
@@ -158,6 +162,35 @@ main (int argc, char** argv)
   const std::string rule = bench::arg (argc, argv, "--rule", "largest");
   prm.rule = rule == "last" ? ProtrusionCut::kLastJump : (rule == "first" ? ProtrusionCut::kFirstJump : ProtrusionCut::kLargestJump);
   DevicePool::Ptr pool = DevicePool::create (spec);
+  const std::string sizes = bench::arg (argc, argv, "--sizes", "");
+  if (!sizes.empty ()) { // the timing mode: the built-in figure at the given sizes, the time of each step
+    std::printf ("segmentation %s: the built-in figure, levels %d, time of each step (ms)\n", pool->describe ().c_str (), prm.levels);
+    std::printf ("%9s %6s %9s %9s %9s %9s %9s %9s %9s %7s\n", "points", "parts", "graph", "function", "salient", "cut", "refine", "deeper",
+                 "total", "RI");
+    std::stringstream ss (sizes);
+    for (std::string item; std::getline (ss, item, ',');) {
+      std::vector<std::int32_t> truth;
+      const auto cloud = pcl_multigpu_examples::syntheticFigure (std::stoull (item), 7, truth);
+      ProtrusionSegmentation<pcl::PointXYZ> seg;
+      seg.setDevicePool (pool);
+      seg.setInputCloud (cloud);
+      seg.setRepresentatives (prm.reps);
+      seg.setSalientThreshold (prm.threshold);
+      seg.setJump (prm.jump);
+      seg.setCutRule (prm.rule);
+      seg.setBoundaryRefinement (prm.refine);
+      seg.setLevels (prm.levels);
+      std::vector<pcl::PointIndices> parts;
+      const auto t0 = std::chrono::steady_clock::now ();
+      seg.segment (parts);
+      const double total = std::chrono::duration<double, std::milli> (std::chrono::steady_clock::now () - t0).count ();
+      const auto& t = seg.getTimings ();
+      std::printf ("%9zu %6zu %9.1f %9.1f %9.1f %9.1f %9.1f %9.1f %9.1f %7.4f\n", cloud->size (), parts.size (), seg.getGraphTime (), t.function,
+                   t.salient, t.cut, t.refine, t.deeper, total, randIndex (seg.getLabels (), truth));
+      std::fflush (stdout);
+    }
+    return 0;
+  }
   const int classes[11] = {1, 61, 81, 121, 161, 181, 201, 221, 241, 281, 381};
   const char* names[11] = {"Human", "Airplane", "Ant", "Octopus", "Teddy", "Hand", "Plier", "Fish", "Bird", "Armadillo", "Fourleg"};
   std::printf ("segmentation %s on %s: against the human segmentations (mean of 3): 1 - Rand index, GCE, LCE;\n"

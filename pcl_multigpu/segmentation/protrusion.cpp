@@ -1,6 +1,7 @@
 #include "pcl_multigpu/segmentation/protrusion.h"
 
 #include <algorithm>
+#include <chrono>
 #include <cmath>
 #include <limits>
 #include <map>
@@ -281,16 +282,30 @@ ProtrusionSegments
 segmentProtrusions (const GeodesicGraph& g, const float* xyz, const ProtrusionParams& prm)
 {
   ProtrusionSegments out;
+  using Clock = std::chrono::steady_clock;
+  auto since = [] (Clock::time_point t) { return std::chrono::duration<double, std::milli> (Clock::now () - t).count (); };
+  auto t = Clock::now ();
   const ProtrusionResult pr = protrusionFunction (g, prm.representatives);
   out.value = pr.value;
+  out.ms.function = since (t);
+  t = Clock::now ();
   out.representatives = groupSalientPoints (g, pr.value, salientPoints (g, pr.value, prm.threshold, prm.rings));
+  out.ms.salient = since (t);
   if (prm.core_fraction > 0) {
+    t = Clock::now ();
     const std::vector<std::uint8_t> core = coreRegion (g, xyz, pr.value, out.representatives, prm.core_fraction);
+    out.ms.core = since (t);
+    t = Clock::now ();
     out.labels = protrusionLabels (g, out.representatives, prm.jump, &core, prm.rule);
   } else {
+    t = Clock::now ();
     out.labels = protrusionLabels (g, out.representatives, prm.jump, nullptr, prm.rule);
   }
+  out.ms.cut = since (t);
+  t = Clock::now ();
   if (prm.refine) refineProtrusionBoundaries (g, jetGaussianCurvature (g, xyz), out.labels);
+  out.ms.refine = since (t);
+  const auto t_deeper = Clock::now ();
   if (prm.levels <= 1) return out;
   // The hierarchical extension: each part segmented again on its own graph.
   ProtrusionParams inner = prm;
@@ -320,6 +335,7 @@ segmentProtrusions (const GeodesicGraph& g, const float* xyz, const ProtrusionPa
       ++next;
     }
   }
+  out.ms.deeper = since (t_deeper);
   return out;
 }
 

@@ -90,6 +90,11 @@ struct ProtrusionSegments
   std::vector<std::int32_t> labels;          ///< 0 the core, 1..P the parts, -1 unreachable
   std::vector<double> value;                 ///< the first level's normalised protrusion function
   std::vector<std::int32_t> representatives; ///< the tip of part p at p - 1
+  /** \brief Milliseconds of the steps (the first level; `deeper`: all of the further levels). */
+  struct Timings
+  {
+    double function = 0, salient = 0, core = 0, cut = 0, refine = 0, deeper = 0;
+  } ms;
 };
 
 /** \brief The five steps (and, with levels > 1, the same again inside every part of at least min_part

@@ -8,6 +8,7 @@
 #include <pcl/point_cloud.h>
 #include <pcl/point_types.h>
 
+#include <chrono>
 #include <cstdint>
 #include <limits>
 #include <memory>
@@ -74,11 +75,14 @@ public:
     for (const auto i : *this->indices_)
       for (int a = 0; a < 3; ++a) xyz[3 * static_cast<std::size_t> (i) + a] = (*this->input_)[static_cast<std::size_t> (i)].data[a];
     try {
+      const auto t0 = std::chrono::steady_clock::now ();
       const GeodesicGraph g = gabrielGraph (pool_ ? pool_ : defaultDevicePool (), xyz.data (), n, 3 * sizeof (float), k_, alpha_);
+      graph_ms_ = std::chrono::duration<double, std::milli> (std::chrono::steady_clock::now () - t0).count ();
       ProtrusionSegments s = segmentProtrusions (g, xyz.data (), params_);
       labels_ = std::move (s.labels);
       value_ = std::move (s.value);
       representatives_ = std::move (s.representatives);
+      timings_ = s.ms;
     } catch (const std::exception& e) {
       PCL_ERROR ("[pcl::multigpu::ProtrusionSegmentation::segment] %s\n", e.what ());
       labels_.assign (n, -1);
@@ -92,6 +96,9 @@ public:
   }
 
   const std::vector<std::int32_t>& getLabels () const { return labels_; }
+  /** \brief Milliseconds of the last segment()'s steps, and of the graph before them. */
+  const ProtrusionSegments::Timings& getTimings () const { return timings_; }
+  double getGraphTime () const { return graph_ms_; }
   /** \brief The normalised protrusion function of the last segment(). */
   const std::vector<double>& getProtrusionFunction () const { return value_; }
   /** \brief One representative (input index) per protrusion. */
@@ -131,6 +138,8 @@ private:
   DevicePool::Ptr pool_;
   std::vector<std::int32_t> labels_, representatives_;
   std::vector<double> value_;
+  ProtrusionSegments::Timings timings_;
+  double graph_ms_ = 0;
 };
 
 } // namespace multigpu

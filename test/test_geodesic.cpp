@@ -379,6 +379,10 @@ TEST_P (Geodesic, AStarFindsDijkstrasDistance)
     EXPECT_EQ (path.front (), a);
     EXPECT_EQ (path.back (), b);
     EXPECT_NEAR (len, f.distance[static_cast<std::size_t> (b)], 1e-9 * (1 + len)) << trial;
+    // The early-stopped search to a few targets gives the full field's values there, exactly.
+    const std::vector<std::int32_t> targets = {b, static_cast<std::int32_t> (rng () % size (c)), a};
+    const std::vector<double> to = mg::geodesicDistancesTo (g, a, targets);
+    for (std::size_t t = 0; t < targets.size (); ++t) EXPECT_EQ (to[t], f.distance[static_cast<std::size_t> (targets[t])]) << trial;
   }
 }
 

@@ -122,6 +122,47 @@ geodesicDistances (const GeodesicGraph& g, const std::int32_t* sources, std::siz
   }
 }
 
+std::vector<double>
+geodesicDistancesTo (const GeodesicGraph& g, std::int32_t source, const std::vector<std::int32_t>& targets)
+{
+  const std::size_t n = g.n;
+  if (source < 0 || static_cast<std::size_t> (source) >= n) throw InvalidArgument ("pcl_multigpu: geodesic source index out of range");
+  std::vector<double> dist (n, std::numeric_limits<double>::infinity ());
+  std::vector<char> done (n, 0), wanted (n, 0);
+  std::size_t left = 0;
+  for (std::int32_t t : targets) {
+    if (t < 0 || static_cast<std::size_t> (t) >= n) throw InvalidArgument ("pcl_multigpu: geodesic target index out of range");
+    if (!wanted[static_cast<std::size_t> (t)]) ++left;
+    wanted[static_cast<std::size_t> (t)] = 1;
+  }
+  using Item = std::pair<double, std::int32_t>;
+  std::priority_queue<Item, std::vector<Item>, std::greater<Item>> heap;
+  dist[static_cast<std::size_t> (source)] = 0.0;
+  heap.emplace (0.0, source);
+  while (!heap.empty () && left > 0) {
+    const auto [d, u] = heap.top ();
+    heap.pop ();
+    const std::size_t uu = static_cast<std::size_t> (u);
+    if (done[uu] || d > dist[uu]) continue;
+    done[uu] = 1;
+    if (wanted[uu]) --left;
+    for (std::int64_t e = g.offsets[uu]; e < g.offsets[uu + 1]; ++e) {
+      const std::size_t v = static_cast<std::size_t> (g.nbr[static_cast<std::size_t> (e)]);
+      const double nd = d + static_cast<double> (g.length[static_cast<std::size_t> (e)]);
+      if (!done[v] && nd < dist[v]) {
+        dist[v] = nd;
+        heap.emplace (nd, static_cast<std::int32_t> (v));
+      }
+    }
+  }
+  std::vector<double> out (targets.size ());
+  for (std::size_t i = 0; i < targets.size (); ++i) {
+    const std::size_t t = static_cast<std::size_t> (targets[i]);
+    out[i] = done[t] ? dist[t] : std::numeric_limits<double>::infinity ();
+  }
+  return out;
+}
+
 std::vector<std::int32_t>
 shortestPathAStar (const GeodesicGraph& g, const float* xyz, std::int32_t from, std::int32_t to, double& length)
 {

@@ -57,6 +57,10 @@ struct GeodesicField
 void geodesicDistances (const GeodesicGraph& g, const std::int32_t* sources, std::size_t n_sources, GeodesicField& out,
                         std::int32_t stop_at = -1);
 
+/** \brief Geodesic distances from one source to the given targets only (+inf where unreachable): Dijkstra
+ *  stopped once every target is settled; the same values as geodesicDistances() gives there. */
+std::vector<double> geodesicDistancesTo (const GeodesicGraph& g, std::int32_t source, const std::vector<std::int32_t>& targets);
+
 /** \brief The shortest path from `from` to `to` by A* (the Euclidean distance to `to` as the heuristic:
  *  admissible and consistent because every edge is as long as the straight line between its ends, so the
  *  path is a shortest one, found after settling far fewer points than Dijkstra). xyz: the graph's points

@@ -46,10 +46,15 @@ protrusionFunction (const GeodesicGraph& g, std::size_t m)
   std::size_t reachable = 0;
   for (double d : from_start) reachable += std::isfinite (d) ? 1 : 0;
   m = std::min (m, reachable);
+  // The sampling's fields are the representatives' own: kept (as float) for the sum below when they fit in
+  // 1 GB, else computed again. The sum always reads them rounded to float, so both ways give the same bits.
+  const bool keep = static_cast<double> (m) * static_cast<double> (n) * sizeof (float) <= 1e9;
+  std::vector<std::vector<float>> fields;
   while (r.representatives.size () < m && next >= 0) {
     r.representatives.push_back (next);
     geodesicDistances (g, &next, 1, f);
     for (std::size_t i = 0; i < n; ++i) dmin[i] = std::min (dmin[i], f.distance[i]);
+    if (keep) fields.emplace_back (f.distance.begin (), f.distance.end ());
     next = farthest (dmin);
     if (next >= 0 && dmin[static_cast<std::size_t> (next)] == 0.0) break; // every point is a representative
   }
@@ -62,10 +67,18 @@ protrusionFunction (const GeodesicGraph& g, std::size_t m)
     if (f.source[i] >= 0) r.area[static_cast<std::size_t> (f.source[i])] += disk[i];
   // f_prot(p) ~ sum_i g(p, p_i) area(R_i).
   std::vector<double> sum (n, 0.0);
+  std::vector<float> field;
   for (std::size_t k = 0; k < r.representatives.size (); ++k) {
-    geodesicDistances (g, &r.representatives[k], 1, f);
+    const float* d;
+    if (keep) {
+      d = fields[k].data ();
+    } else {
+      geodesicDistances (g, &r.representatives[k], 1, f);
+      field.assign (f.distance.begin (), f.distance.end ());
+      d = field.data ();
+    }
     for (std::size_t i = 0; i < n; ++i)
-      if (std::isfinite (f.distance[i])) sum[i] += f.distance[i] * r.area[k];
+      if (std::isfinite (d[i])) sum[i] += static_cast<double> (d[i]) * r.area[k];
   }
   double lo = std::numeric_limits<double>::infinity (), hi = -lo;
   for (std::size_t i = 0; i < n; ++i)
@@ -122,10 +135,14 @@ groupSalientPoints (const GeodesicGraph& g, const std::vector<double>& value, co
   if (s < 2) return order;
   // Pairwise geodesic distances (one field per salient point).
   std::vector<double> d (s * s, std::numeric_limits<double>::infinity ());
-  GeodesicField f;
+  // Row i: from salient point i to those after it (the rest by symmetry), each search stopped once they
+  // are all settled.
   for (std::size_t i = 0; i < s; ++i) {
-    geodesicDistances (g, &order[i], 1, f);
-    for (std::size_t j = 0; j < s; ++j) d[i * s + j] = f.distance[static_cast<std::size_t> (order[j])];
+    d[i * s + i] = 0.0;
+    if (i + 1 == s) break;
+    const std::vector<std::int32_t> later (order.begin () + static_cast<std::ptrdiff_t> (i + 1), order.end ());
+    const std::vector<double> row = geodesicDistancesTo (g, order[i], later);
+    for (std::size_t j = i + 1; j < s; ++j) d[i * s + j] = d[j * s + i] = row[j - i - 1];
   }
   double sum = 0;
   std::size_t pairs = 0;

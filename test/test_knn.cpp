@@ -162,6 +162,26 @@ TEST_P (KnnBackend, NonFinitePointsAreSkippedAndNeverReturned)
   KnnResult s;
   index.selfKnn (5, s);
   expectKnnEqual (ref, ref, 5, INFINITY, s, "self with nan");
+  for (std::size_t i = 0; i < size (ref); i += 7) { // nothing found: -1 and +inf, as every short row
+    EXPECT_EQ (s.counts[i], 0);
+    EXPECT_EQ (s.row (i)[0], -1);
+    EXPECT_EQ (s.distRow (i)[4], INFINITY);
+  }
+  // The same into caller-owned, uninitialised arrays (filled with garbage first).
+  const int w = index.rowWidth (5);
+  ASSERT_EQ (w, 5);
+  std::vector<std::int32_t> oi (size (ref) * 5, 12345), oc (size (ref), 777);
+  std::vector<float> od (size (ref) * 5, -3.f);
+  index.selfKnnInto (5, pcl::multigpu::KnnOutput{oi.data (), od.data (), oc.data ()});
+  EXPECT_EQ (oi, s.indices);
+  EXPECT_EQ (od, s.sqr_distances);
+  EXPECT_EQ (oc, s.counts);
+  std::vector<std::int32_t> qi (size (q) * 10, 9), qc (size (q), 9);
+  std::vector<float> qd (size (q) * 10, 9.f);
+  index.knnInto (q.data (), size (q), kStride, 10, pcl::multigpu::KnnOutput{qi.data (), qd.data (), qc.data ()});
+  EXPECT_EQ (qi, r.indices);
+  EXPECT_EQ (qd, r.sqr_distances);
+  EXPECT_EQ (qc, r.counts);
 }
 
 TEST_P (KnnBackend, EmptyInputs)

@@ -134,6 +134,24 @@ KnnIndex::knn (const float* queries, std::size_t nq, std::size_t stride, int k, 
 }
 
 void
+KnnIndex::knnInto (const float* queries, std::size_t nq, std::size_t stride, int k, const KnnOutput& out, float radius) const
+{
+  checkStride (stride);
+  checkK (k);
+  if (nq > 0 && !queries) throw InvalidArgument ("pcl_multigpu: knnInto() given a null query array");
+  if (nq > 0 && (!out.indices || !out.sqr_distances || !out.counts)) throw InvalidArgument ("pcl_multigpu: knnInto() given a null output array");
+  knnImpl (Batch{reinterpret_cast<const char*> (queries), stride, nq, false}, k, radius, nullptr, nullptr, &out);
+}
+
+void
+KnnIndex::selfKnnInto (int k, const KnnOutput& out, float radius) const
+{
+  checkK (k);
+  if (n_points_ > 0 && (!out.indices || !out.sqr_distances || !out.counts)) throw InvalidArgument ("pcl_multigpu: selfKnnInto() given a null output array");
+  knnImpl (Batch{nullptr, 0, n_points_, true}, k, radius, nullptr, nullptr, &out);
+}
+
+void
 KnnIndex::knnOnDevices (const float* queries, std::size_t nq, std::size_t stride, int k, DeviceKnnResult& out, float radius) const
 {
   checkStride (stride);
@@ -157,7 +175,7 @@ KnnIndex::selfKnnOnDevices (int k, DeviceKnnResult& out, float radius) const
 }
 
 void
-KnnIndex::knnImpl (const Batch& batch, int k_asked, float radius, KnnResult* host, DeviceKnnResult* dev) const
+KnnIndex::knnImpl (const Batch& batch, int k_asked, float radius, KnnResult* host, DeviceKnnResult* dev, const KnnOutput* raw) const
 {
   if (replicas_.empty () && batch.n > 0) throw InvalidArgument ("pcl_multigpu: KnnIndex queried before build()");
   const int k = static_cast<int> (std::min<std::size_t> (static_cast<std::size_t> (k_asked), params_.n_valid));
@@ -165,12 +183,30 @@ KnnIndex::knnImpl (const Batch& batch, int k_asked, float radius, KnnResult* hos
   const float cap2 = std::isinf (radius) ? INFINITY : radius * radius;
   if (std::isnan (radius) || radius < 0.f) throw InvalidArgument ("pcl_multigpu: the radius must be >= 0");
   const std::size_t nq = batch.n;
+  KnnOutput from_host;
   if (host) {
     host->n_queries = nq;
     host->k = k;
     host->indices.resize (nq * kk);
     host->sqr_distances.resize (nq * kk);
     host->counts.resize (nq);
+    from_host = KnnOutput{host->indices.data (), host->sqr_distances.data (), host->counts.data ()};
+    raw = &from_host;
+  } else if (raw && nq > 0) {
+    // Caller-owned arrays, never touched: the counts zeroed (rows never searched, NaN self points, keep
+    // 0) and, when a GPU copies into them, the rows' pages first touched by all threads, so that the
+    // copies write into resident memory (the CPU backend's threads touch them as they write).
+    bool any_cuda = false;
+    for (std::size_t i = 0; i < pool_->size (); ++i) any_cuda = any_cuda || pool_->device (i).isCuda ();
+    const std::int64_t rows = static_cast<std::int64_t> (nq);
+#pragma omp parallel for schedule(static)
+    for (std::int64_t q = 0; q < rows; ++q) {
+      raw->counts[q] = 0;
+      if (any_cuda) {
+        std::memset (raw->indices + static_cast<std::size_t> (q) * kk, 0, kk * sizeof (std::int32_t));
+        std::memset (raw->sqr_distances + static_cast<std::size_t> (q) * kk, 0, kk * sizeof (float));
+      }
+    }
   }
   if (dev) {
     dev->n_queries = nq;
@@ -185,7 +221,7 @@ KnnIndex::knnImpl (const Batch& batch, int k_asked, float radius, KnnResult* hos
     GridReplica& rep = *replicas_[i];
     const Range range = ranges[i];
     KnnTimings t;
-    const bool direct = host && !rep.device ().isCuda (); // CPU writes straight into the host result
+    const bool direct = raw && !rep.device ().isCuda (); // CPU writes straight into the host result
     DeviceBuffer<std::int32_t> d_idx, d_cnt;
     DeviceBuffer<float> d_d2;
     const std::size_t per_query_results = kk * 8 + 4;
@@ -215,9 +251,9 @@ KnnIndex::knnImpl (const Batch& batch, int k_asked, float radius, KnnResult* hos
         od = dev->parts[i].sqr_distances.data () + row0 * kk;
         oc = dev->parts[i].counts.data () + row0;
       } else if (direct) {
-        oi = host->indices.data () + b * kk;
-        od = host->sqr_distances.data () + b * kk;
-        oc = host->counts.data () + b;
+        oi = raw->indices + b * kk;
+        od = raw->sqr_distances + b * kk;
+        oc = raw->counts + b;
       } else {
         oi = d_idx.data ();
         od = d_d2.data ();
@@ -226,17 +262,28 @@ KnnIndex::knnImpl (const Batch& batch, int k_asked, float radius, KnnResult* hos
       rep.knn (qb, k, cap2, oi, od, oc);
       t.upload_ms += rep.timings.upload_ms;
       t.search_ms += rep.timings.search_ms;
-      if (host && !direct) {
+      if (raw && !direct) {
         const double t0 = detail::nowMs ();
-        rep.copy (host->indices.data () + b * kk, oi, (e - b) * kk * sizeof (std::int32_t));
-        rep.copy (host->sqr_distances.data () + b * kk, od, (e - b) * kk * sizeof (float));
-        rep.copy (host->counts.data () + b, oc, (e - b) * sizeof (std::int32_t));
+        rep.copy (raw->indices + b * kk, oi, (e - b) * kk * sizeof (std::int32_t));
+        rep.copy (raw->sqr_distances + b * kk, od, (e - b) * kk * sizeof (float));
+        rep.copy (raw->counts + b, oc, (e - b) * sizeof (std::int32_t));
         t.download_ms += detail::nowMs () - t0;
       }
       ++t.chunks;
     }
     mergeTimings (timings_, t);
   });
+  if (raw && batch.self) {
+    // Self rows of invalid (NaN) points are never searched: write them as "nothing found".
+    const std::int64_t rows = static_cast<std::int64_t> (nq);
+#pragma omp parallel for schedule(static)
+    for (std::int64_t q = 0; q < rows; ++q)
+      if (raw->counts[q] == 0)
+        for (std::size_t j = 0; j < kk; ++j) {
+          raw->indices[static_cast<std::size_t> (q) * kk + j] = -1;
+          raw->sqr_distances[static_cast<std::size_t> (q) * kk + j] = INFINITY;
+        }
+  }
 }
 
 void

@@ -28,6 +28,7 @@
  *  device's free memory (or setMemoryBudget()); chunking never changes a result. */
 #pragma once
 
+#include <algorithm>
 #include <cstddef>
 #include <cstdint>
 #include <limits>
@@ -52,6 +53,15 @@ struct KnnResult
 
   const std::int32_t* row (std::size_t q) const { return indices.data () + q * static_cast<std::size_t> (k); }
   const float* distRow (std::size_t q) const { return sqr_distances.data () + q * static_cast<std::size_t> (k); }
+};
+
+/** \brief Caller-owned host arrays for knnInto() / selfKnnInto(): nq x rowWidth(k) indices and squared
+ *  distances, nq counts. */
+struct KnnOutput
+{
+  std::int32_t* indices = nullptr;
+  float* sqr_distances = nullptr;
+  std::int32_t* counts = nullptr;
 };
 
 /** \brief kNN results left on the devices: one part per logical device, for its query range. */
@@ -137,6 +147,15 @@ public:
    *  Throws InvalidArgument for k < 1 or a bad stride. */
   void knn (const float* queries, std::size_t nq, std::size_t stride_bytes, int k, KnnResult& out,
             float radius = std::numeric_limits<float>::infinity ()) const;
+  /** \brief As knn(), into caller-owned arrays (KnnOutput, rowWidth(k) entries a row) that need not be
+   *  initialised: no serial zero-fill of a std::vector first (for 4M queries x 40 that is 1.3 GB of page
+   *  faults on one thread); the arrays are first touched by all host threads. */
+  void knnInto (const float* queries, std::size_t nq, std::size_t stride_bytes, int k, const KnnOutput& out,
+                float radius = std::numeric_limits<float>::infinity ()) const;
+  /** \brief As selfKnn(), into caller-owned arrays (see knnInto()). */
+  void selfKnnInto (int k, const KnnOutput& out, float radius = std::numeric_limits<float>::infinity ()) const;
+  /** \brief Entries per row for k: min(k, validSize()). */
+  int rowWidth (int k) const { return static_cast<int> (std::min<std::size_t> (static_cast<std::size_t> (k < 0 ? 0 : k), params_.n_valid)); }
   /** \brief As knn(), the results left on the devices (no chunking of results: they must fit). */
   void knnOnDevices (const float* queries, std::size_t nq, std::size_t stride_bytes, int k, DeviceKnnResult& out,
                      float radius = std::numeric_limits<float>::infinity ()) const;
@@ -172,7 +191,7 @@ public:
 
 private:
   struct Batch;
-  void knnImpl (const Batch& batch, int k, float radius, KnnResult* host, DeviceKnnResult* dev) const;
+  void knnImpl (const Batch& batch, int k, float radius, KnnResult* host, DeviceKnnResult* dev, const KnnOutput* raw = nullptr) const;
   std::size_t budget (std::size_t device) const;
   /** \brief Queries per chunk on a device for per_query working bytes: what the budget holds, at least 1,
    *  at most the range and 2^30 (CUB's item counts are int). */

@@ -143,13 +143,19 @@ MultiGpuKdSearch<PointT>::knnRows (int k) const
   if (!best) {
     auto fresh = std::make_unique<KnnCache> ();
     fresh->k = k;
+    fresh->width = index_->rowWidth (k);
+    const std::size_t nq = input_->size (), cells = nq * static_cast<std::size_t> (fresh->width);
+    fresh->indices.reset (new std::int32_t[std::max<std::size_t> (cells, 1)]);
+    fresh->sqr_distances.reset (new float[std::max<std::size_t> (cells, 1)]);
+    fresh->counts.reset (new std::int32_t[std::max<std::size_t> (nq, 1)]);
+    const KnnOutput out{fresh->indices.get (), fresh->sqr_distances.get (), fresh->counts.get ()};
     // Queries: every point of the input cloud, rows in the cloud's numbering. Indexed whole, the cloud's
     // points are the devices' own: a self query, nothing uploaded.
     if (identity_)
-      index_->selfKnn (k, fresh->rows);
+      index_->selfKnnInto (k, out);
     else
-      index_->knn (reinterpret_cast<const float*> (input_->data ()), input_->size (), sizeof (PointT), k, fresh->rows);
-    toCloudNumbering (fresh->rows.indices.data (), fresh->rows.indices.size ());
+      index_->knnInto (reinterpret_cast<const float*> (input_->data ()), nq, sizeof (PointT), k, out);
+    toCloudNumbering (fresh->indices.get (), cells);
     best = fresh.get ();
     knn_tables_.push_back (std::move (fresh));
   }
@@ -242,7 +248,7 @@ MultiGpuKdSearch<PointT>::nearestKSearch (const PointCloud& cloud, index_t index
                                           std::vector<float>& k_sqr_distances) const
 {
   if (&cloud == input_.get () && index >= 0 && index < static_cast<index_t> (cloud.size ()) && index_ && k > 0) {
-    const KnnResult& r = knnRows (k)->rows;
+    const KnnCache& r = *knnRows (k);
     const auto q = static_cast<std::size_t> (index);
     return detail::assignRow (r.row (q), r.distRow (q), std::min (r.counts[q], k), k_indices, k_sqr_distances);
   }
@@ -263,7 +269,7 @@ MultiGpuKdSearch<PointT>::nearestKSearch (const PointT& point, int k, Indices& k
   if (!index_ || k <= 0 || !pcl::isXYZFinite (point)) return 0;
   const index_t self = inputIndexOf (point);
   if (self >= 0) {
-    const KnnResult& r = knnRows (k)->rows;
+    const KnnCache& r = *knnRows (k);
     const auto q = static_cast<std::size_t> (self);
     return detail::assignRow (r.row (q), r.distRow (q), std::min (r.counts[q], k), k_indices, k_sqr_distances);
   }

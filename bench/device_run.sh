@@ -2,11 +2,11 @@
 # Everything the GPU machine should run, in one device call (its working tree is this checkout).
 # Here:   cmake --build build && ../shared/tools/device-bundle .devrun/b.tar.xz build/bin/{test_runtime,test_knn,\
 #           test_kd_search,test_normals,test_orientation,test_registration,test_smoothing,test_geodesic,knn,\
-#           pcl_consumers,normals,smoothing,icp,geodesic}
+#           pcl_consumers,normals,smoothing,icp,geodesic,segmentation}
 #         and copy the scans the tests read into .devrun/data (pcl/{table_scene_mug_stereo_textured,milk,bun0,bun4}.pcd,
 #         bunny/{bun000,bun045}.ply, models/kitten.xyz, velodyne/*); carry [".devrun"].
 # There:  bash bench/device_run.sh .devrun/b.tar.xz STEP...   (steps: tests quick knn sweep big consumers smooth icp icpfast
-#         icppeer4m geodesic;
+#         icppeer4m geodesic segment;
 #         default all but quick)
 # Logs go to $OUT/<step>.txt; a summary is printed last.
 set -uo pipefail
@@ -63,6 +63,9 @@ for s in $steps; do
   icppeer4m)
     $B icp --devices cuda:0 --peer-sizes 4000000 > "$out/icppeer4m.txt" 2>&1
     grep -E "^(icp|  per|peers)|rror" "$out/icppeer4m.txt" ;;
+  segment)
+    $B segmentation --devices cuda:0 --sizes 2600,4700,10400,43000,173000,2000000 > "$out/segment.txt" 2>&1
+    grep -vE "WARNING" "$out/segment.txt" | tail -9 ;;
   consumers)
     $B pcl_consumers --sizes 1000000,4000000 --repeat 3 --data /tmp/shared/data > "$out/consumers.txt" 2>&1
     tail -4 "$out/consumers.txt" ;;

@@ -23,7 +23,8 @@ struct BoruvkaOutput
 
 /** \brief On the CPU: every round's edge pass split over the pool's logical devices (all CPU). */
 void boruvkaCpu (const DevicePool& pool, const OrientGraph& g, const float* vp, BoruvkaOutput& out);
-/** \brief On the pool's first (CUDA) device. Throws InvalidArgument in a CPU-only build. */
+/** \brief On the pool's CUDA devices: each finds the minima over its range of the edges, device 0 merges them
+ *  and contracts; the same forest for every split. Throws InvalidArgument in a CPU-only build. */
 void boruvkaCuda (const DevicePool& pool, const OrientGraph& g, const float* vp, BoruvkaOutput& out);
 
 } // namespace detail

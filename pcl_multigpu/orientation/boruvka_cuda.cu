@@ -1,11 +1,15 @@
-// Borůvka on one CUDA device: the steps of boruvka_kernel.h as kernels, atomicMin / atomicMax for the
-// minima, the same rounds as the CPU backend (boruvka_cpu.cpp), so the same forest.
+// Borůvka on the pool's CUDA devices: the steps of boruvka_kernel.h as kernels, atomicMin / atomicMax for
+// the minima, the same rounds as the CPU backend (boruvka_cpu.cpp), so the same forest. Multi-device (the
+// paper's future work): each logical device finds the lightest edge of every component over its range of
+// the edge list; device 0 merges the minima (an elementwise min, the same whatever the split), hooks,
+// jumps and relabels, and sends the new component labels back to the others for the next round.
 #include <algorithm>
 #include <vector>
 
 #include "pcl_multigpu/orientation/boruvka_backend.h"
 #include "pcl_multigpu/runtime/buffer.h"
 #include "pcl_multigpu/runtime/cuda_check.cuh"
+#include "pcl_multigpu/runtime/error.h"
 
 namespace pcl {
 namespace multigpu {
@@ -41,10 +45,24 @@ fillKernel (unsigned long long* a, std::int64_t n, unsigned long long v)
 }
 
 __global__ void
-edgeKernel (OrientGraph g, const std::int32_t* comp, unsigned long long* best)
+initCompKernel (OrientGraph g, std::int32_t* comp)
 {
-  const std::int64_t e = tid ();
-  if (e >= g.n * g.k) return;
+  const std::int64_t x = tid ();
+  if (x < g.n) comp[x] = g.valid (x) ? static_cast<std::int32_t> (x) : -1;
+}
+
+__global__ void
+minKernel (unsigned long long* a, const unsigned long long* b, std::int64_t n)
+{
+  const std::int64_t x = tid ();
+  if (x < n && b[x] < a[x]) a[x] = b[x];
+}
+
+__global__ void
+edgeKernel (OrientGraph g, const std::int32_t* comp, unsigned long long* best, std::int64_t begin, std::int64_t end)
+{
+  const std::int64_t e = begin + tid ();
+  if (e >= end) return;
   std::int64_t u, v;
   if (!g.edge (e, u, v)) return;
   const std::int32_t cu = comp[u], cv = comp[v];
@@ -133,76 +151,147 @@ flipKernel (OrientGraph g, const std::int32_t* comp, const std::uint8_t* par, co
 void
 boruvkaCuda (const DevicePool& pool, const OrientGraph& host, const float* vp_host, BoruvkaOutput& out)
 {
-  const Device dev = pool.device (0);
-  cudaStream_t stream = nullptr;
-  // Runs on the first logical device's own thread, on its stream.
-  pool.run ([&] (std::size_t i) {
-    if (i != 0) return;
-    stream = static_cast<cudaStream_t> (pool.stream (0));
-    const std::int64_t n = host.n, m = host.n * host.k;
-    auto up = [&] (void* d, const void* h, std::size_t bytes) {
-      PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (d, h, bytes, cudaMemcpyHostToDevice, stream));
+  const std::size_t D = pool.size ();
+  for (std::size_t d = 0; d < D; ++d)
+    if (!pool.device (d).isCuda ()) throw InvalidArgument ("pcl_multigpu: boruvkaCuda needs CUDA devices only");
+  const std::int64_t n = host.n, m = host.n * host.k;
+  const std::vector<Range> edges = pool.split (static_cast<std::size_t> (m));
+  // Every device: the graph (the whole edge list: an edge's ends are anywhere), its labels, its minima.
+  struct PerDevice
+  {
+    DeviceBuffer<std::int32_t> nbr, comp;
+    DeviceBuffer<float> normals, points;
+    DeviceBuffer<unsigned long long> best;
+    OrientGraph g;
+    cudaStream_t stream = nullptr;
+  };
+  std::vector<PerDevice> per (D);
+  // Device 0's own: the hooks, parities, forest, the other devices' minima.
+  DeviceBuffer<std::int32_t> hook, hook2;
+  DeviceBuffer<float> vp;
+  DeviceBuffer<std::uint8_t> par, rel, rel2, flip;
+  DeviceBuffer<unsigned long long> forest, other;
+  DeviceBuffer<int> counters;
+  pool.run ([&] (std::size_t d) {
+    const Device dev = pool.device (d);
+    PCL_MULTIGPU_CUDA_CHECK (cudaSetDevice (dev.ordinal));
+    PerDevice& p = per[d];
+    p.stream = static_cast<cudaStream_t> (pool.stream (d));
+    auto up = [&] (void* dst, const void* src, std::size_t bytes) {
+      PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (dst, src, bytes, cudaMemcpyHostToDevice, p.stream));
     };
-    DeviceBuffer<std::int32_t> nbr (dev, static_cast<std::size_t> (m)), comp (dev, n), hook (dev, n), hook2 (dev, n);
-    DeviceBuffer<float> normals (dev, 3 * n), points (dev, 3 * n), vp (dev, 3);
-    DeviceBuffer<std::uint8_t> par (dev, n), rel (dev, n), rel2 (dev, n), flip (dev, n);
-    DeviceBuffer<unsigned long long> best (dev, n), forest (dev, n);
-    DeviceBuffer<int> counters (dev, 3);
-    up (nbr.data (), host.nbr, m * sizeof (std::int32_t));
-    up (normals.data (), host.normals, 3 * n * sizeof (float));
-    up (points.data (), host.points, 3 * n * sizeof (float));
-    if (vp_host) up (vp.data (), vp_host, 3 * sizeof (float));
-    OrientGraph g = host;
-    g.nbr = nbr.data ();
-    g.normals = normals.data ();
-    g.points = points.data ();
-    const float* vpd = vp_host ? vp.data () : nullptr;
-    initKernel<<<grid (n), kThreads, 0, stream>>> (g, comp.data (), par.data ());
-    PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("initKernel");
-    PCL_MULTIGPU_CUDA_CHECK (cudaMemsetAsync (counters.data (), 0, 3 * sizeof (int), stream));
-    out.rounds = 0;
-    for (;;) {
-      fillKernel<<<grid (n), kThreads, 0, stream>>> (best.data (), n, kNoEdge);
-      edgeKernel<<<grid (m), kThreads, 0, stream>>> (g, comp.data (), best.data ());
-      PCL_MULTIGPU_CUDA_CHECK (cudaMemsetAsync (counters.data (), 0, sizeof (int), stream));
-      hookKernel<<<grid (n), kThreads, 0, stream>>> (g, comp.data (), par.data (), best.data (), hook.data (), rel.data (),
-                                                     counters.data ());
+    p.nbr.reserve (dev, static_cast<std::size_t> (m));
+    p.comp.reserve (dev, static_cast<std::size_t> (n));
+    p.normals.reserve (dev, static_cast<std::size_t> (3 * n));
+    p.points.reserve (dev, static_cast<std::size_t> (3 * n));
+    p.best.reserve (dev, static_cast<std::size_t> (n));
+    up (p.nbr.data (), host.nbr, m * sizeof (std::int32_t));
+    up (p.normals.data (), host.normals, 3 * n * sizeof (float));
+    up (p.points.data (), host.points, 3 * n * sizeof (float));
+    p.g = host;
+    p.g.nbr = p.nbr.data ();
+    p.g.normals = p.normals.data ();
+    p.g.points = p.points.data ();
+    initCompKernel<<<grid (n), kThreads, 0, p.stream>>> (p.g, p.comp.data ());
+    PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("initCompKernel");
+    if (d == 0) {
+      hook.reserve (dev, n);
+      hook2.reserve (dev, n);
+      vp.reserve (dev, 3);
+      par.reserve (dev, n);
+      rel.reserve (dev, n);
+      rel2.reserve (dev, n);
+      flip.reserve (dev, n);
+      forest.reserve (dev, n);
+      if (D > 1) other.reserve (dev, n);
+      counters.reserve (dev, 3);
+      if (vp_host) up (vp.data (), vp_host, 3 * sizeof (float));
+      initKernel<<<grid (n), kThreads, 0, p.stream>>> (p.g, p.comp.data (), par.data ());
+      PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("initKernel");
+      PCL_MULTIGPU_CUDA_CHECK (cudaMemsetAsync (counters.data (), 0, 3 * sizeof (int), p.stream));
+    }
+    PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (p.stream));
+  });
+  const float* vpd = vp_host ? vp.data () : nullptr;
+  out.rounds = 0;
+  for (;;) {
+    // The lightest outgoing edge of every component over each device's edge range.
+    pool.run ([&] (std::size_t d) {
+      PerDevice& p = per[d];
+      PCL_MULTIGPU_CUDA_CHECK (cudaSetDevice (pool.device (d).ordinal));
+      fillKernel<<<grid (n), kThreads, 0, p.stream>>> (p.best.data (), n, kNoEdge);
+      const std::int64_t b = static_cast<std::int64_t> (edges[d].begin), e = static_cast<std::int64_t> (edges[d].end);
+      if (e > b) edgeKernel<<<grid (e - b), kThreads, 0, p.stream>>> (p.g, p.comp.data (), p.best.data (), b, e);
+      PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("edgeKernel");
+      PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (p.stream));
+    });
+    // Device 0: the minima merged, the hooks.
+    int hooks = 0;
+    pool.run ([&] (std::size_t d) {
+      if (d != 0) return;
+      PerDevice& p = per[0];
+      PCL_MULTIGPU_CUDA_CHECK (cudaSetDevice (pool.device (0).ordinal));
+      for (std::size_t j = 1; j < D; ++j) {
+        PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyPeerAsync (other.data (), pool.device (0).ordinal, per[j].best.data (), pool.device (j).ordinal,
+                                                      n * sizeof (unsigned long long), p.stream));
+        minKernel<<<grid (n), kThreads, 0, p.stream>>> (p.best.data (), other.data (), n);
+        PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("minKernel");
+      }
+      PCL_MULTIGPU_CUDA_CHECK (cudaMemsetAsync (counters.data (), 0, sizeof (int), p.stream));
+      hookKernel<<<grid (n), kThreads, 0, p.stream>>> (p.g, p.comp.data (), par.data (), p.best.data (), hook.data (), rel.data (),
+                                                       counters.data ());
       PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("hookKernel");
-      int hooks = 0;
-      PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (&hooks, counters.data (), sizeof (int), cudaMemcpyDeviceToHost, stream));
-      PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (stream));
-      if (hooks == 0) break;
-      ++out.rounds;
-      mutualKernel<<<grid (n), kThreads, 0, stream>>> (n, hook.data (), rel.data (), best.data (), hook2.data (), rel2.data (),
-                                                       forest.data (), counters.data () + 1);
+      PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (&hooks, counters.data (), sizeof (int), cudaMemcpyDeviceToHost, p.stream));
+      PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (p.stream));
+      if (hooks == 0) return;
+      mutualKernel<<<grid (n), kThreads, 0, p.stream>>> (n, hook.data (), rel.data (), p.best.data (), hook2.data (), rel2.data (),
+                                                         forest.data (), counters.data () + 1);
       PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("mutualKernel");
       for (int changed = 1; changed;) {
-        PCL_MULTIGPU_CUDA_CHECK (cudaMemsetAsync (counters.data () + 2, 0, sizeof (int), stream));
-        jumpKernel<<<grid (n), kThreads, 0, stream>>> (n, hook2.data (), rel2.data (), hook.data (), rel.data (), counters.data () + 2);
+        PCL_MULTIGPU_CUDA_CHECK (cudaMemsetAsync (counters.data () + 2, 0, sizeof (int), p.stream));
+        jumpKernel<<<grid (n), kThreads, 0, p.stream>>> (n, hook2.data (), rel2.data (), hook.data (), rel.data (), counters.data () + 2);
         PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("jumpKernel");
         std::swap (hook, hook2);
         std::swap (rel, rel2);
-        PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (&changed, counters.data () + 2, sizeof (int), cudaMemcpyDeviceToHost, stream));
-        PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (stream));
+        PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (&changed, counters.data () + 2, sizeof (int), cudaMemcpyDeviceToHost, p.stream));
+        PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (p.stream));
       }
-      relabelKernel<<<grid (n), kThreads, 0, stream>>> (n, comp.data (), par.data (), hook2.data (), rel2.data ());
+      relabelKernel<<<grid (n), kThreads, 0, p.stream>>> (n, p.comp.data (), par.data (), hook2.data (), rel2.data ());
       PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("relabelKernel");
-    }
-    fillKernel<<<grid (n), kThreads, 0, stream>>> (best.data (), n, 0ull);
-    anchorKernel<<<grid (n), kThreads, 0, stream>>> (g, comp.data (), vpd, best.data ());
-    flipKernel<<<grid (n), kThreads, 0, stream>>> (g, comp.data (), par.data (), vpd, best.data (), flip.data ());
+      PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (p.stream));
+    });
+    if (hooks == 0) break;
+    ++out.rounds;
+    // The new labels to the other devices.
+    if (D > 1)
+      pool.run ([&] (std::size_t d) {
+        if (d == 0) return;
+        PCL_MULTIGPU_CUDA_CHECK (cudaSetDevice (pool.device (d).ordinal));
+        PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyPeerAsync (per[d].comp.data (), pool.device (d).ordinal, per[0].comp.data (), pool.device (0).ordinal,
+                                                      n * sizeof (std::int32_t), per[d].stream));
+        PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (per[d].stream));
+      });
+  }
+  // One anchor per component fixes its sign (device 0), then the results to the host.
+  pool.run ([&] (std::size_t d) {
+    if (d != 0) return;
+    PerDevice& p = per[0];
+    PCL_MULTIGPU_CUDA_CHECK (cudaSetDevice (pool.device (0).ordinal));
+    fillKernel<<<grid (n), kThreads, 0, p.stream>>> (p.best.data (), n, 0ull);
+    anchorKernel<<<grid (n), kThreads, 0, p.stream>>> (p.g, p.comp.data (), vpd, p.best.data ());
+    flipKernel<<<grid (n), kThreads, 0, p.stream>>> (p.g, p.comp.data (), par.data (), vpd, p.best.data (), flip.data ());
     PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("flipKernel");
     int n_forest = 0;
-    PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (&n_forest, counters.data () + 1, sizeof (int), cudaMemcpyDeviceToHost, stream));
-    PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (stream));
+    PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (&n_forest, counters.data () + 1, sizeof (int), cudaMemcpyDeviceToHost, p.stream));
+    PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (p.stream));
     out.comp.resize (static_cast<std::size_t> (n));
     out.flip.resize (static_cast<std::size_t> (n));
     out.forest.resize (static_cast<std::size_t> (n_forest));
-    PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (out.comp.data (), comp.data (), n * sizeof (std::int32_t), cudaMemcpyDeviceToHost, stream));
-    PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (out.flip.data (), flip.data (), n, cudaMemcpyDeviceToHost, stream));
+    PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (out.comp.data (), p.comp.data (), n * sizeof (std::int32_t), cudaMemcpyDeviceToHost, p.stream));
+    PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (out.flip.data (), flip.data (), n, cudaMemcpyDeviceToHost, p.stream));
     PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (out.forest.data (), forest.data (), n_forest * sizeof (std::uint64_t),
-                                            cudaMemcpyDeviceToHost, stream));
-    PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (stream));
+                                            cudaMemcpyDeviceToHost, p.stream));
+    PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (p.stream));
   });
   std::sort (out.forest.begin (), out.forest.end ());
 }

@@ -38,8 +38,9 @@ struct OrientationResult
  *  where it disagrees with its tree neighbour's, one root per connected component anchored as the options
  *  say. Non-finite points or normals are left alone (component -1). The forest is the same on every
  *  backend and every split of the pool (all edges have distinct keys, minima are order independent).
- *  The CPU backend splits the edges of every round over the pool's logical devices; on CUDA the forest
- *  runs on the pool's first device. */
+ *  Both backends split the edges of every round over the pool's logical devices (on CUDA, device 0
+ *  merges the per-device minima and contracts, and sends the labels back): the same forest for every
+ *  split. Each CUDA device holds the whole graph (12 bytes a node plus 4 an edge). */
 OrientationResult orientNormals (const DevicePool::Ptr& pool, const float* points, std::size_t n, float* normals,
                                  const OrientationOptions& options = OrientationOptions ());
 

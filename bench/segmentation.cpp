@@ -4,7 +4,7 @@
 //
 //   segmentation [--data ../shared/data/psb] [--devices SPEC] [--displace 0.01] [--k 20] [--reps 60]
 //                [--threshold 0.1] [--rings 1] [--jump 1.5] [--core 0]
-//                [--rule first|largest|last] [--refine 0|1] [--levels 2] [--min-part 300]
+//                [--rule first|largest|last] [--refine 0|1] [--levels 2] [--min-part 300] [--presmooth 0]
 //
 // The defaults are the class's except --levels 2 --jump 1.5: the hierarchical mode, whose parts (limbs cut
 // into their segments) are what the human segmentations draw; --levels 1 --jump 2 scores the flat default.
@@ -54,6 +54,7 @@ struct Params
   bool refine = true;
   int levels = 1;
   std::size_t min_part = 300;
+  int presmooth = 0;
 };
 
 bool
@@ -100,6 +101,7 @@ scoreModel (const std::string& dir, int id, const DevicePool::Ptr& pool, const P
   seg.setBoundaryRefinement (prm.refine);
   seg.setLevels (prm.levels);
   seg.setMinPartSize (prm.min_part);
+  seg.setPreSmoothing (prm.presmooth);
   std::vector<pcl::PointIndices> parts;
   const auto t0 = std::chrono::steady_clock::now ();
   seg.segment (parts);
@@ -158,6 +160,7 @@ main (int argc, char** argv)
   prm.core = std::stod (bench::arg (argc, argv, "--core", "0"));
   prm.levels = std::stoi (bench::arg (argc, argv, "--levels", "2"));
   prm.min_part = std::stoull (bench::arg (argc, argv, "--min-part", "300"));
+  prm.presmooth = std::stoi (bench::arg (argc, argv, "--presmooth", "0"));
   prm.refine = bench::arg (argc, argv, "--refine", "1") == "1";
   const std::string rule = bench::arg (argc, argv, "--rule", "largest");
   prm.rule = rule == "last" ? ProtrusionCut::kLastJump : (rule == "first" ? ProtrusionCut::kFirstJump : ProtrusionCut::kLargestJump);

@@ -437,6 +437,27 @@ TEST_P (Geodesic, FigureSegmentsIntoItsPrimitives)
   EXPECT_GT (deep_parts.size (), 6u);
   EXPECT_GE (ri_deep, 0.9);
   EXPECT_EQ (deep.getRepresentatives ().size () + 1, deep_parts.size ());
+  // Pre-smoothing (for noisy scans): the figure displaced by up to 1% of its diagonal, smoothed first, keeps
+  // its six parts and a Rand index >= 0.9; labels are the input points'.
+  pcl::PointCloud<pcl::PointXYZ>::Ptr noisy (new pcl::PointCloud<pcl::PointXYZ> (*cloud));
+  std::mt19937 rng (9);
+  std::uniform_real_distribution<float> u (-1.f, 1.f);
+  const float r = 0.01f * 4.5f / std::sqrt (3.f); // the figure's diagonal is about 4.5
+  for (auto& p : *noisy) {
+    p.x += r * u (rng);
+    p.y += r * u (rng);
+    p.z += r * u (rng);
+  }
+  pcl::multigpu::ProtrusionSegmentation<pcl::PointXYZ> smooth_first;
+  smooth_first.setDevicePool (pool_);
+  smooth_first.setInputCloud (noisy);
+  smooth_first.setPreSmoothing (5);
+  std::vector<pcl::PointIndices> noisy_parts;
+  smooth_first.segment (noisy_parts);
+  const double ri_noisy = mg::randIndex (smooth_first.getLabels (), truth);
+  std::printf ("[ info     ] displaced by up to 1%%, 5 smoothing iterations first: %zu parts, Rand index %.4f\n", noisy_parts.size (), ri_noisy);
+  EXPECT_EQ (smooth_first.getLabels ().size (), noisy->size ());
+  EXPECT_GE (ri_noisy, 0.9);
 }
 
 TEST (Segmentation, InducedSubgraphKeepsTheEdgesInside)

@@ -82,6 +82,7 @@ struct ProtrusionParams
   bool refine = true;               ///< move the boundaries by a minimum cut (boundary_cut.h)
   int levels = 1;                   ///< 2 or more: every part is segmented again (the paper's hierarchical extension)
   std::size_t min_part = 300;       ///< parts with fewer points are not segmented again
+  int presmooth = 0;                ///< > 0: Taubin iterations on a copy of the points first (noisy scans)
 };
 
 /** \brief What segmentProtrusions() gives. */

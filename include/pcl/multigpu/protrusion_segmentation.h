@@ -16,6 +16,7 @@
 
 #include "pcl_multigpu/geodesic/geodesic_distance.h"
 #include "pcl_multigpu/segmentation/boundary_cut.h"
+#include "pcl_multigpu/smoothing/taubin_smoother.h"
 #include "pcl_multigpu/segmentation/protrusion.h"
 #include "pcl_multigpu/runtime/device_pool.h"
 
@@ -58,6 +59,9 @@ public:
    *  (the paper's hierarchical extension), its protrusions becoming parts of their own. */
   void setLevels (int levels) { params_.levels = levels; }
   void setMinPartSize (std::size_t n) { params_.min_part = n; }
+  /** \brief Taubin iterations (the GabrielTaubinFilter's, lambda 0.63, mu -0.64) on a copy of the points
+   *  before the graph (default 0: none); for noisy scans. The labels are the input points'. */
+  void setPreSmoothing (int iterations) { params_.presmooth = iterations; }
   /** \brief All the step parameters at once (pcl_multigpu/segmentation/protrusion.h). */
   void setParameters (const ProtrusionParams& p) { params_ = p; }
   const ProtrusionParams& getParameters () const { return params_; }
@@ -76,6 +80,12 @@ public:
       for (int a = 0; a < 3; ++a) xyz[3 * static_cast<std::size_t> (i) + a] = (*this->input_)[static_cast<std::size_t> (i)].data[a];
     try {
       const auto t0 = std::chrono::steady_clock::now ();
+      if (params_.presmooth > 0) { // elliptic Gabriel Taubin smoothing of a copy: the parts of a noisy scan
+        TaubinSmoother sm (pool_ ? pool_ : defaultDevicePool ());
+        sm.build (xyz.data (), n, 3 * sizeof (float), k_, alpha_);
+        sm.smooth (params_.presmooth, 0.63f, -0.64f);
+        sm.result (xyz.data (), 3 * sizeof (float));
+      }
       const GeodesicGraph g = gabrielGraph (pool_ ? pool_ : defaultDevicePool (), xyz.data (), n, 3 * sizeof (float), k_, alpha_);
       graph_ms_ = std::chrono::duration<double, std::milli> (std::chrono::steady_clock::now () - t0).count ();
       ProtrusionSegments s = segmentProtrusions (g, xyz.data (), params_);

@@ -4,7 +4,7 @@
 //
 //   segmentation [--data ../shared/data/psb] [--devices SPEC] [--displace 0.01] [--k 20] [--reps 60]
 //                [--threshold 0.1] [--rings 1] [--jump 1.5] [--core 0]
-//                [--rule first|largest|last] [--refine 0|1] [--levels 2] [--min-part 300] [--presmooth 0]
+//                [--rule first|largest|last] [--refine 0|1] [--levels 2] [--min-part 300] [--presmooth 0] [--group 1]
 //
 // The defaults are the class's except --levels 2 --jump 1.5: the hierarchical mode, whose parts (limbs cut
 // into their segments) are what the human segmentations draw; --levels 1 --jump 2 scores the flat default.
@@ -55,6 +55,7 @@ struct Params
   int levels = 1;
   std::size_t min_part = 300;
   int presmooth = 0;
+  double group = 1.0;
 };
 
 bool
@@ -102,6 +103,9 @@ scoreModel (const std::string& dir, int id, const DevicePool::Ptr& pool, const P
   seg.setLevels (prm.levels);
   seg.setMinPartSize (prm.min_part);
   seg.setPreSmoothing (prm.presmooth);
+  ProtrusionParams all = seg.getParameters ();
+  all.group = prm.group;
+  seg.setParameters (all);
   std::vector<pcl::PointIndices> parts;
   const auto t0 = std::chrono::steady_clock::now ();
   seg.segment (parts);
@@ -161,6 +165,7 @@ main (int argc, char** argv)
   prm.levels = std::stoi (bench::arg (argc, argv, "--levels", "2"));
   prm.min_part = std::stoull (bench::arg (argc, argv, "--min-part", "300"));
   prm.presmooth = std::stoi (bench::arg (argc, argv, "--presmooth", "0"));
+  prm.group = std::stod (bench::arg (argc, argv, "--group", "1"));
   prm.refine = bench::arg (argc, argv, "--refine", "1") == "1";
   const std::string rule = bench::arg (argc, argv, "--rule", "largest");
   prm.rule = rule == "last" ? ProtrusionCut::kLastJump : (rule == "first" ? ProtrusionCut::kFirstJump : ProtrusionCut::kLargestJump);

@@ -125,7 +125,7 @@ salientPoints (const GeodesicGraph& g, const std::vector<double>& value, double 
 }
 
 std::vector<std::int32_t>
-groupSalientPoints (const GeodesicGraph& g, const std::vector<double>& value, const std::vector<std::int32_t>& salient)
+groupSalientPoints (const GeodesicGraph& g, const std::vector<double>& value, const std::vector<std::int32_t>& salient, double factor)
 {
   std::vector<std::int32_t> order (salient);
   std::sort (order.begin (), order.end (), [&] (std::int32_t a, std::int32_t b) {
@@ -157,7 +157,7 @@ groupSalientPoints (const GeodesicGraph& g, const std::vector<double>& value, co
   for (std::size_t i = 0; i < s; ++i) {
     bool joined = false;
     for (std::size_t r : reps)
-      if (d[r * s + i] < mean) {
+      if (d[r * s + i] < factor * mean) {
         joined = true;
         break;
       }
@@ -306,7 +306,7 @@ segmentProtrusions (const GeodesicGraph& g, const float* xyz, const ProtrusionPa
   out.value = pr.value;
   out.ms.function = since (t);
   t = Clock::now ();
-  out.representatives = groupSalientPoints (g, pr.value, salientPoints (g, pr.value, prm.threshold, prm.rings));
+  out.representatives = groupSalientPoints (g, pr.value, salientPoints (g, pr.value, prm.threshold, prm.rings), prm.group);
   out.ms.salient = since (t);
   if (prm.core_fraction > 0) {
     t = Clock::now ();

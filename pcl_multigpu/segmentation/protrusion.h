@@ -38,9 +38,10 @@ std::vector<std::int32_t> salientPoints (const GeodesicGraph& g, const std::vect
 
 /** \brief Step (iii): salient points closer (geodesically) than the mean pairwise geodesic distance of all
  *  salient points are one protrusion; each protrusion is represented by its highest-valued point. Greedy
- *  by decreasing value: a point joins the first representative within that distance, else it becomes
- *  one. Returns the representatives by decreasing value. */
-std::vector<std::int32_t> groupSalientPoints (const GeodesicGraph& g, const std::vector<double>& value, const std::vector<std::int32_t>& salient);
+ *  by decreasing value: a point joins the first representative within factor x that distance, else it
+ *  becomes one (factor 1: the paper's rule). Returns the representatives by decreasing value. */
+std::vector<std::int32_t> groupSalientPoints (const GeodesicGraph& g, const std::vector<double>& value, const std::vector<std::int32_t>& salient,
+                                              double factor = 1.0);
 
 /** \brief Step (iv): the core. The shortest graph paths between every pair of representatives are traced;
  *  a region is grown over the graph from the point of lowest value, always taking the neighbouring point
@@ -83,6 +84,7 @@ struct ProtrusionParams
   int levels = 1;                   ///< 2 or more: every part is segmented again (the paper's hierarchical extension)
   std::size_t min_part = 300;       ///< parts with fewer points are not segmented again
   int presmooth = 0;                ///< > 0: Taubin iterations on a copy of the points first (noisy scans)
+  double group = 1.0;               ///< salient points within group x their mean pairwise distance are one (step iii)
 };
 
 /** \brief What segmentProtrusions() gives. */

@@ -112,7 +112,7 @@ scoreModel (const std::string& dir, int id, const DevicePool::Ptr& pool, const P
   out.ms = std::chrono::duration<double, std::milli> (std::chrono::steady_clock::now () - t0).count ();
   out.parts = parts.size ();
   if (std::getenv ("SEG_VERBOSE")) {
-    std::printf ("  model %d parts:", id);
+    std::printf ("  model %d relief %.3f parts:", id, seg.getRelief ());
     for (const auto& p : parts) std::printf (" %zu", p.indices.size ());
     std::printf ("\n");
   }

@@ -460,6 +460,36 @@ TEST_P (Geodesic, FigureSegmentsIntoItsPrimitives)
   EXPECT_GE (ri_noisy, 0.9);
 }
 
+TEST_P (Geodesic, BlobsAndDegenerateInputHaveNoProtrusions)
+{
+  // A sphere has no protrusions (its function's relief is ~0.23, below the 0.4 where parts begin): one part
+  // with every point; an empty cloud has no parts; identical points have no edges and no parts.
+  pcl::PointCloud<pcl::PointXYZ>::Ptr ball (new pcl::PointCloud<pcl::PointXYZ>);
+  for (int i = 0; i < 20000; ++i) {
+    const float a = i * 2.399963f, z = 1 - 2 * (i + 0.5f) / 20000.f, r = std::sqrt (1 - z * z);
+    ball->push_back (pcl::PointXYZ (r * std::cos (a), r * std::sin (a), z));
+  }
+  auto segment = [&] (const pcl::PointCloud<pcl::PointXYZ>::Ptr& c, std::vector<pcl::PointIndices>& parts) {
+    pcl::multigpu::ProtrusionSegmentation<pcl::PointXYZ> seg;
+    seg.setDevicePool (pool_);
+    seg.setInputCloud (c);
+    seg.segment (parts);
+    return seg.getRelief ();
+  };
+  std::vector<pcl::PointIndices> parts;
+  const double relief = segment (ball, parts);
+  std::printf ("[ info     ] sphere: relief %.3f, %zu part(s)\n", relief, parts.size ());
+  EXPECT_LT (relief, 0.4);
+  ASSERT_EQ (parts.size (), 1u);
+  EXPECT_EQ (parts[0].indices.size (), ball->size ());
+  pcl::PointCloud<pcl::PointXYZ>::Ptr empty (new pcl::PointCloud<pcl::PointXYZ>), same (new pcl::PointCloud<pcl::PointXYZ>);
+  for (int i = 0; i < 50; ++i) same->push_back (pcl::PointXYZ (1.f, 2.f, 3.f));
+  segment (empty, parts);
+  EXPECT_TRUE (parts.empty ());
+  segment (same, parts);
+  EXPECT_TRUE (parts.empty ());
+}
+
 TEST (Segmentation, InducedSubgraphKeepsTheEdgesInside)
 {
   // A path 0-1-2-3-4 with a chord 0-4; the subgraph on {4, 0, 2}: 4-0 only (as local 0-1), 2 alone.

@@ -88,6 +88,7 @@ protrusionFunction (const GeodesicGraph& g, std::size_t m)
     }
   for (std::size_t i = 0; i < n; ++i)
     if (r.region[i] >= 0) r.value[i] = hi > lo ? (sum[i] - lo) / (hi - lo) : 0.0;
+  r.relief = lo > 0 && hi > lo ? (hi - lo) / lo : 0.0;
   return r;
 }
 
@@ -218,7 +219,11 @@ protrusionLabels (const GeodesicGraph& g, const std::vector<std::int32_t>& reps,
 {
   const std::size_t n = g.n;
   std::vector<std::int32_t> label (n, -1);
-  if (reps.empty ()) return label;
+  if (reps.empty ()) { // no protrusions: every connected point is the core
+    for (std::size_t i = 0; i < n; ++i)
+      if (g.offsets[i + 1] > g.offsets[i]) label[i] = 0;
+    return label;
+  }
   const double band = g.length.empty () ? 1.0 : 2.0 * meanEdgeLength (g);
   const std::vector<double> disk = oneRingDiskAreas (g);
   GeodesicField all;
@@ -304,9 +309,12 @@ segmentProtrusions (const GeodesicGraph& g, const float* xyz, const ProtrusionPa
   auto t = Clock::now ();
   const ProtrusionResult pr = protrusionFunction (g, prm.representatives);
   out.value = pr.value;
+  out.relief = pr.relief;
   out.ms.function = since (t);
   t = Clock::now ();
-  out.representatives = groupSalientPoints (g, pr.value, salientPoints (g, pr.value, prm.threshold, prm.rings), prm.group);
+  // A shape whose farthest points stand out little (a blob, a sphere) has no protrusions: one part.
+  if (pr.relief >= prm.min_relief)
+    out.representatives = groupSalientPoints (g, pr.value, salientPoints (g, pr.value, prm.threshold, prm.rings), prm.group);
   out.ms.salient = since (t);
   if (prm.core_fraction > 0) {
     t = Clock::now ();
@@ -318,6 +326,8 @@ segmentProtrusions (const GeodesicGraph& g, const float* xyz, const ProtrusionPa
     t = Clock::now ();
     out.labels = protrusionLabels (g, out.representatives, prm.jump, nullptr, prm.rule);
   }
+  if (out.representatives.empty ()) // one part: the main piece (the function's support), the rest unreachable
+    for (std::size_t i = 0; i < g.n; ++i) out.labels[i] = pr.region[i] >= 0 ? 0 : -1;
   out.ms.cut = since (t);
   t = Clock::now ();
   if (prm.refine) refineProtrusionBoundaries (g, jetGaussianCurvature (g, xyz), out.labels);

@@ -27,6 +27,7 @@ struct ProtrusionResult
   std::vector<std::int32_t> representatives; ///< the sampled p_i
   std::vector<std::int32_t> region;         ///< the region (index into representatives) of every point, -1: unreachable
   std::vector<double> area;                 ///< area(R_i)
+  double relief = 0.0;                       ///< (max - min) / min of f_prot before normalising: ~0 on a sphere
 };
 
 /** \brief f_prot over the graph with m representatives (m >= 1; at most the number of reachable points). */
@@ -85,6 +86,7 @@ struct ProtrusionParams
   std::size_t min_part = 300;       ///< parts with fewer points are not segmented again
   int presmooth = 0;                ///< > 0: Taubin iterations on a copy of the points first (noisy scans)
   double group = 1.0;               ///< salient points within group x their mean pairwise distance are one (step iii)
+  double min_relief = 0.4;          ///< no protrusions where the function's relief is below this (a blob: a sphere is ~0.23)
 };
 
 /** \brief What segmentProtrusions() gives. */
@@ -93,6 +95,7 @@ struct ProtrusionSegments
   std::vector<std::int32_t> labels;          ///< 0 the core, 1..P the parts, -1 unreachable
   std::vector<double> value;                 ///< the first level's normalised protrusion function
   std::vector<std::int32_t> representatives; ///< the tip of part p at p - 1
+  double relief = 0.0;                       ///< the first level's ProtrusionResult::relief
   /** \brief Milliseconds of the steps (the first level; `deeper`: all of the further levels). */
   struct Timings
   {

@@ -93,6 +93,7 @@ public:
       value_ = std::move (s.value);
       representatives_ = std::move (s.representatives);
       timings_ = s.ms;
+      relief_ = s.relief;
     } catch (const std::exception& e) {
       PCL_ERROR ("[pcl::multigpu::ProtrusionSegmentation::segment] %s\n", e.what ());
       labels_.assign (n, -1);
@@ -100,8 +101,16 @@ public:
       return;
     }
     parts.resize (1 + representatives_.size ());
+    std::size_t labelled = 0;
     for (std::size_t i = 0; i < n; ++i)
-      if (labels_[i] >= 0) parts[static_cast<std::size_t> (labels_[i])].indices.push_back (static_cast<pcl::index_t> (i));
+      if (labels_[i] >= 0) {
+        parts[static_cast<std::size_t> (labels_[i])].indices.push_back (static_cast<pcl::index_t> (i));
+        ++labelled;
+      }
+    if (labelled == 0) { // nothing segmentable (empty, or no edges at all: e.g. every point the same)
+      parts.clear ();
+      if (n > 0) PCL_WARN ("[pcl::multigpu::ProtrusionSegmentation::segment] no two points are neighbours: no parts\n");
+    }
     this->deinitCompute ();
   }
 
@@ -109,6 +118,8 @@ public:
   /** \brief Milliseconds of the last segment()'s steps, and of the graph before them. */
   const ProtrusionSegments::Timings& getTimings () const { return timings_; }
   double getGraphTime () const { return graph_ms_; }
+  /** \brief (max - min) / min of the raw protrusion function: how far the tips stand out (~0 on a sphere). */
+  double getRelief () const { return relief_; }
   /** \brief The normalised protrusion function of the last segment(). */
   const std::vector<double>& getProtrusionFunction () const { return value_; }
   /** \brief One representative (input index) per protrusion. */
@@ -150,6 +161,7 @@ private:
   std::vector<double> value_;
   ProtrusionSegments::Timings timings_;
   double graph_ms_ = 0;
+  double relief_ = 0;
 };
 
 } // namespace multigpu

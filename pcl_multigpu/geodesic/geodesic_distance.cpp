@@ -177,10 +177,38 @@ shortestPathAStar (const GeodesicGraph& g, const float* xyz, std::int32_t from, 
     const double dx = double (p[0]) - t[0], dy = double (p[1]) - t[1], dz = double (p[2]) - t[2];
     return std::sqrt (dx * dx + dy * dy + dz * dz);
   };
-  // Sparse state: only the points touched.
-  std::vector<double> dist (n, std::numeric_limits<double>::infinity ());
-  std::vector<std::int32_t> pred (n, -1);
-  std::vector<char> done (n, 0);
+  // A per-thread workspace of n entries, kept between calls (a path at 1M points would otherwise allocate
+  // and fault in 13 MB each time); only the entries touched are reset afterwards.
+  struct Work
+  {
+    std::vector<double> dist;
+    std::vector<std::int32_t> pred;
+    std::vector<char> done;
+    std::vector<std::int32_t> touched;
+  };
+  thread_local Work w;
+  if (w.dist.size () != n) {
+    w.dist.assign (n, std::numeric_limits<double>::infinity ());
+    w.pred.assign (n, -1);
+    w.done.assign (n, 0);
+  }
+  w.touched.clear ();
+  std::vector<double>& dist = w.dist;
+  std::vector<std::int32_t>& pred = w.pred;
+  std::vector<char>& done = w.done;
+  struct Reset
+  {
+    Work& w;
+    ~Reset ()
+    {
+      for (std::int32_t v : w.touched) {
+        w.dist[static_cast<std::size_t> (v)] = std::numeric_limits<double>::infinity ();
+        w.pred[static_cast<std::size_t> (v)] = -1;
+        w.done[static_cast<std::size_t> (v)] = 0;
+      }
+    }
+  } reset{w};
+  w.touched.push_back (from);
   using Item = std::pair<double, std::int32_t>; // (distance + heuristic, point)
   std::priority_queue<Item, std::vector<Item>, std::greater<Item>> heap;
   dist[static_cast<std::size_t> (from)] = 0.0;
@@ -198,6 +226,7 @@ shortestPathAStar (const GeodesicGraph& g, const float* xyz, std::int32_t from, 
       const double nd = dist[uu] + static_cast<double> (g.length[static_cast<std::size_t> (e)]);
       if (nd < dist[v] || (nd == dist[v] && u < pred[v])) {
         const bool moved = nd < dist[v];
+        if (dist[v] == std::numeric_limits<double>::infinity ()) w.touched.push_back (static_cast<std::int32_t> (v));
         dist[v] = nd;
         pred[v] = u;
         if (moved) heap.emplace (nd + heuristic (v), static_cast<std::int32_t> (v));

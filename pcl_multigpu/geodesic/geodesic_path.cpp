@@ -292,5 +292,15 @@ GeodesicPathSolver::path (std::int32_t from, std::int32_t to, int max_iterations
   return r;
 }
 
+void
+GeodesicPathSolver::paths (const std::vector<std::pair<std::int32_t, std::int32_t>>& pairs, std::size_t begin, std::size_t end,
+                           std::vector<GeodesicPathResult>& out, int max_iterations, int threads) const
+{
+  const std::int64_t b = static_cast<std::int64_t> (begin), e = static_cast<std::int64_t> (std::min (end, pairs.size ()));
+#pragma omp parallel for schedule(dynamic, 1) num_threads(std::max (1, threads))
+  for (std::int64_t i = b; i < e; ++i)
+    out[static_cast<std::size_t> (i)] = path (pairs[static_cast<std::size_t> (i)].first, pairs[static_cast<std::size_t> (i)].second, max_iterations);
+}
+
 } // namespace multigpu
 } // namespace pcl

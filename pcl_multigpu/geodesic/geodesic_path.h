@@ -24,6 +24,7 @@
 
 #include <cstddef>
 #include <cstdint>
+#include <utility>
 #include <vector>
 
 #include "pcl_multigpu/geodesic/geodesic_distance.h"
@@ -54,6 +55,11 @@ public:
 
   /** \brief The path between two cloud points. */
   GeodesicPathResult path (std::int32_t from, std::int32_t to, int max_iterations = 100) const;
+
+  /** \brief Paths [begin, end) of a batch into out[begin, end), on `threads` host threads (each path is
+   *  independent: the solver is only read). */
+  void paths (const std::vector<std::pair<std::int32_t, std::int32_t>>& pairs, std::size_t begin, std::size_t end,
+              std::vector<GeodesicPathResult>& out, int max_iterations, int threads) const;
 
   /** \brief The cloud point nearest to (x, y, z). */
   std::int32_t nearest (float x, float y, float z) const;

@@ -7,8 +7,10 @@
 #include <pcl/pcl_base.h>
 #include <pcl/point_cloud.h>
 
+#include <algorithm>
 #include <memory>
 #include <utility>
+#include <thread>
 #include <vector>
 
 #include "pcl_multigpu/geodesic/geodesic_path.h"
@@ -64,8 +66,14 @@ public:
     out.assign (pairs.size (), GeodesicPathResult{});
     const DevicePool::Ptr pool = pool_ ? pool_ : defaultDevicePool ();
     const std::vector<Range> parts = pool->split (pairs.size ());
+    // Each logical device's share on host threads: its CPU threads, or for a GPU an equal share of the
+    // machine's cores (the path refinement is host work).
+    std::vector<std::pair<std::int32_t, std::int32_t>> p32 (pairs.size ());
+    for (std::size_t i = 0; i < pairs.size (); ++i) p32[i] = {pairs[i].first, pairs[i].second};
+    const int cores = static_cast<int> (std::max (1u, std::thread::hardware_concurrency ()));
     pool->run ([&] (std::size_t d) {
-      for (std::size_t i = parts[d].begin; i < parts[d].end; ++i) out[i] = solver_->path (pairs[i].first, pairs[i].second, max_iterations_);
+      const int threads = pool->device (d).isCuda () ? std::max (1, cores / static_cast<int> (pool->size ())) : pool->cpuThreads (d);
+      solver_->paths (p32, parts[d].begin, parts[d].end, out, max_iterations_, threads);
     });
     return true;
   }

@@ -44,19 +44,23 @@ struct Score
 
 /** \brief Segment one model (its vertices, displaced by up to `displace` of the box diagonal when > 0,
  *  seeded by the model id) and score it against the human segmentations. */
-/** \brief Segmentation parameters (the class's defaults unless given). */
+/** \brief Segmentation parameters: the graph's k and the steps' (the class's defaults unless given). */
 struct Params
 {
-  int k = 20, rings = 1;
-  std::size_t reps = 60;
-  double threshold = 0.1, jump = 2.0, core = 0.0;
-  ProtrusionCut rule = ProtrusionCut::kLargestJump;
-  bool refine = true;
-  int levels = 1;
-  std::size_t min_part = 300;
-  int presmooth = 0;
-  double group = 1.0;
+  int k = 20;
+  ProtrusionParams steps;
 };
+
+/** \brief A segmenter on the cloud with the parameters. */
+void
+configure (ProtrusionSegmentation<pcl::PointXYZ>& seg, const DevicePool::Ptr& pool, const pcl::PointCloud<pcl::PointXYZ>::Ptr& cloud,
+           const Params& prm)
+{
+  seg.setDevicePool (pool);
+  seg.setInputCloud (cloud);
+  seg.setKSearch (prm.k);
+  seg.setParameters (prm.steps);
+}
 
 bool
 scoreModel (const std::string& dir, int id, const DevicePool::Ptr& pool, const Params& prm, double displace, Score& out, std::size_t& nv)
@@ -90,22 +94,7 @@ scoreModel (const std::string& dir, int id, const DevicePool::Ptr& pool, const P
     }
   }
   ProtrusionSegmentation<pcl::PointXYZ> seg;
-  seg.setDevicePool (pool);
-  seg.setInputCloud (cloud);
-  seg.setKSearch (prm.k);
-  seg.setRepresentatives (prm.reps);
-  seg.setSalientThreshold (prm.threshold);
-  seg.setSalientRings (prm.rings);
-  seg.setJump (prm.jump);
-  seg.setCoreFraction (prm.core);
-  seg.setCutRule (prm.rule);
-  seg.setBoundaryRefinement (prm.refine);
-  seg.setLevels (prm.levels);
-  seg.setMinPartSize (prm.min_part);
-  seg.setPreSmoothing (prm.presmooth);
-  ProtrusionParams all = seg.getParameters ();
-  all.group = prm.group;
-  seg.setParameters (all);
+  configure (seg, pool, cloud, prm);
   std::vector<pcl::PointIndices> parts;
   const auto t0 = std::chrono::steady_clock::now ();
   seg.segment (parts);
@@ -156,23 +145,24 @@ main (int argc, char** argv)
   const std::string spec = bench::arg (argc, argv, "--devices", defaultDevicePool ()->describe ().rfind ("cuda", 0) == 0 ? "cuda:0" : "cpu");
   const double displace = std::stod (bench::arg (argc, argv, "--displace", "0.01"));
   Params prm;
+  ProtrusionParams& st = prm.steps;
   prm.k = std::stoi (bench::arg (argc, argv, "--k", "20"));
-  prm.rings = std::stoi (bench::arg (argc, argv, "--rings", "1"));
-  prm.reps = std::stoull (bench::arg (argc, argv, "--reps", "60"));
-  prm.threshold = std::stod (bench::arg (argc, argv, "--threshold", "0.1"));
-  prm.jump = std::stod (bench::arg (argc, argv, "--jump", "1.5"));
-  prm.core = std::stod (bench::arg (argc, argv, "--core", "0"));
-  prm.levels = std::stoi (bench::arg (argc, argv, "--levels", "2"));
-  prm.min_part = std::stoull (bench::arg (argc, argv, "--min-part", "300"));
-  prm.presmooth = std::stoi (bench::arg (argc, argv, "--presmooth", "0"));
-  prm.group = std::stod (bench::arg (argc, argv, "--group", "1"));
-  prm.refine = bench::arg (argc, argv, "--refine", "1") == "1";
+  st.rings = std::stoi (bench::arg (argc, argv, "--rings", "1"));
+  st.representatives = std::stoull (bench::arg (argc, argv, "--reps", "60"));
+  st.threshold = std::stod (bench::arg (argc, argv, "--threshold", "0.1"));
+  st.jump = std::stod (bench::arg (argc, argv, "--jump", "1.5"));
+  st.core_fraction = std::stod (bench::arg (argc, argv, "--core", "0"));
+  st.levels = std::stoi (bench::arg (argc, argv, "--levels", "2"));
+  st.min_part = std::stoull (bench::arg (argc, argv, "--min-part", "300"));
+  st.presmooth = std::stoi (bench::arg (argc, argv, "--presmooth", "0"));
+  st.group = std::stod (bench::arg (argc, argv, "--group", "1"));
+  st.refine = bench::arg (argc, argv, "--refine", "1") == "1";
   const std::string rule = bench::arg (argc, argv, "--rule", "largest");
-  prm.rule = rule == "last" ? ProtrusionCut::kLastJump : (rule == "first" ? ProtrusionCut::kFirstJump : ProtrusionCut::kLargestJump);
+  st.rule = rule == "last" ? ProtrusionCut::kLastJump : (rule == "first" ? ProtrusionCut::kFirstJump : ProtrusionCut::kLargestJump);
   DevicePool::Ptr pool = DevicePool::create (spec);
   const std::string sizes = bench::arg (argc, argv, "--sizes", "");
   if (!sizes.empty ()) { // the timing mode: the built-in figure at the given sizes, the time of each step
-    std::printf ("segmentation %s: the built-in figure, levels %d, time of each step (ms)\n", pool->describe ().c_str (), prm.levels);
+    std::printf ("segmentation %s: the built-in figure, levels %d, time of each step (ms)\n", pool->describe ().c_str (), prm.steps.levels);
     std::printf ("%9s %6s %9s %9s %9s %9s %9s %9s %9s %7s\n", "points", "parts", "graph", "function", "salient", "cut", "refine", "deeper",
                  "total", "RI");
     std::stringstream ss (sizes);
@@ -180,14 +170,7 @@ main (int argc, char** argv)
       std::vector<std::int32_t> truth;
       const auto cloud = pcl_multigpu_examples::syntheticFigure (std::stoull (item), 7, truth);
       ProtrusionSegmentation<pcl::PointXYZ> seg;
-      seg.setDevicePool (pool);
-      seg.setInputCloud (cloud);
-      seg.setRepresentatives (prm.reps);
-      seg.setSalientThreshold (prm.threshold);
-      seg.setJump (prm.jump);
-      seg.setCutRule (prm.rule);
-      seg.setBoundaryRefinement (prm.refine);
-      seg.setLevels (prm.levels);
+      configure (seg, pool, cloud, prm);
       std::vector<pcl::PointIndices> parts;
       const auto t0 = std::chrono::steady_clock::now ();
       seg.segment (parts);

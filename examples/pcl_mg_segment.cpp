@@ -61,9 +61,7 @@ main (int argc, char** argv)
   parse_argument (argc, argv, "-jump", jump);
   parse_argument (argc, argv, "--demo", demo_n);
   parse_argument (argc, argv, "--devices", devices);
-  std::vector<std::string> files;
-  for (int i = 1; i < argc; ++i)
-    if (endsWith (argv[i], ".pcd") || endsWith (argv[i], ".ply")) files.push_back (argv[i]);
+  const std::vector<std::string> files = pcl_multigpu_examples::cloudFiles (argc, argv);
   if (files.size () != (demo_n > 0 ? 1u : 2u)) {
     print_error ("Need %s and an output .ply file\n", demo_n > 0 ? "--demo N" : "an input");
     return 1;

@@ -4,6 +4,7 @@
 
 #include <cstring>
 #include <string>
+#include <vector>
 
 #include <pcl/filters/filter.h>
 #include <pcl/io/pcd_io.h>
@@ -18,6 +19,16 @@ endsWith (const std::string& s, const char* ext)
 {
   const std::size_t n = std::strlen (ext);
   return s.size () >= n && s.compare (s.size () - n, n, ext) == 0;
+}
+
+/** \brief The arguments that name a cloud file (.pcd or .ply), in order. */
+inline std::vector<std::string>
+cloudFiles (int argc, char** argv)
+{
+  std::vector<std::string> files;
+  for (int i = 1; i < argc; ++i)
+    if (endsWith (argv[i], ".pcd") || endsWith (argv[i], ".ply")) files.push_back (argv[i]);
+  return files;
 }
 
 /** \brief The finite points of a .pcd or .ply file (null when it cannot be read). PLY range grids load

@@ -8,6 +8,7 @@
 #include "pcl_multigpu/knn/grid_replica.h"
 #include "pcl_multigpu/icp/icp_backend.h"
 #include "pcl_multigpu/runtime/error.h"
+#include "pcl_multigpu/runtime/small_linalg.h"
 
 namespace pcl {
 namespace multigpu {
@@ -167,32 +168,8 @@ icpSolvePointToPlane (const double* v, double out[16])
   for (int i = 0; i < 6; ++i)
     for (int j = i; j < 6; ++j) A[i][j] = A[j][i] = v[k++];
   for (int i = 0; i < 6; ++i) b[i] = -v[23 + i];
-  // Cholesky A = L L^T.
-  double L[6][6] = {};
-  double scale = 0;
-  for (int i = 0; i < 6; ++i) scale = std::max (scale, std::abs (A[i][i]));
-  for (int i = 0; i < 6; ++i)
-    for (int j = 0; j <= i; ++j) {
-      double s = A[i][j];
-      for (int m = 0; m < j; ++m) s -= L[i][m] * L[j][m];
-      if (i == j) {
-        if (!(s > 1e-12 * scale)) return false; // degenerate (e.g. a plane slides along itself)
-        L[i][i] = std::sqrt (s);
-      } else {
-        L[i][j] = s / L[j][j];
-      }
-    }
-  double y[6], x[6];
-  for (int i = 0; i < 6; ++i) {
-    double s = b[i];
-    for (int m = 0; m < i; ++m) s -= L[i][m] * y[m];
-    y[i] = s / L[i][i];
-  }
-  for (int i = 5; i >= 0; --i) {
-    double s = y[i];
-    for (int m = i + 1; m < 6; ++m) s -= L[m][i] * x[m];
-    x[i] = s / L[i][i];
-  }
+  double x[6];
+  if (!detail::choleskySolve<6> (A, b, x)) return false; // degenerate (e.g. a plane slides along itself)
   double R[9];
   rotationOf (x, R);
   for (int i = 0; i < 3; ++i) {

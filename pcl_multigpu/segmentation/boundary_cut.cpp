@@ -10,45 +10,10 @@
 #include <limits>
 
 #include "pcl_multigpu/normals/normal_kernel.h"
+#include "pcl_multigpu/runtime/small_linalg.h"
 
 namespace pcl {
 namespace multigpu {
-
-namespace {
-
-/** \brief Solve the symmetric positive definite 6x6 system A x = b (Cholesky); false when singular. */
-bool
-solve6 (double A[6][6], double b[6], double x[6])
-{
-  double L[6][6] = {};
-  double scale = 0;
-  for (int i = 0; i < 6; ++i) scale = std::max (scale, std::abs (A[i][i]));
-  for (int i = 0; i < 6; ++i)
-    for (int j = 0; j <= i; ++j) {
-      double s = A[i][j];
-      for (int m = 0; m < j; ++m) s -= L[i][m] * L[j][m];
-      if (i == j) {
-        if (!(s > 1e-12 * scale)) return false;
-        L[i][i] = std::sqrt (s);
-      } else {
-        L[i][j] = s / L[j][j];
-      }
-    }
-  double y[6];
-  for (int i = 0; i < 6; ++i) {
-    double s = b[i];
-    for (int m = 0; m < i; ++m) s -= L[i][m] * y[m];
-    y[i] = s / L[i][i];
-  }
-  for (int i = 5; i >= 0; --i) {
-    double s = y[i];
-    for (int m = i + 1; m < 6; ++m) s -= L[m][i] * x[m];
-    x[i] = s / L[i][i];
-  }
-  return true;
-}
-
-} // namespace
 
 std::vector<double>
 jetGaussianCurvature (const GeodesicGraph& g, const float* xyz, int size)
@@ -110,7 +75,7 @@ jetGaussianCurvature (const GeodesicGraph& g, const float* xyz, int size)
           for (int b = 0; b < 6; ++b) A[a][b] += phi[a] * phi[b];
         }
       }
-      if (!solve6 (A, r, sol)) {
+      if (!detail::choleskySolve<6> (A, r, sol)) {
         K[i] = 0.0;
         continue;
       }

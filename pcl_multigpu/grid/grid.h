@@ -59,8 +59,9 @@ GridParams rescaleGrid (const GridParams& p, double factor);
  *  backend, from exact counts, so every replica makes the same choice. */
 double refineFactor (const GridParams& p, std::size_t occupied_cells, double target);
 
-/** \brief Default points per cell for a given k (the measured rule; see knn_index.h). */
-double defaultPointsPerCell (int k);
+/** \brief Default points per cell for a given k (the measured rule; see knn_index.h): on the CPU backend,
+ *  and with gpu set, the GPU's (measured on an H100, bench/NOTES-knn.md). */
+double defaultPointsPerCell (int k, bool gpu = false);
 
 /** \brief Read-only view of one device's grid, passed by value to kernels and CPU loops. */
 struct GridView

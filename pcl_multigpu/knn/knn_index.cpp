@@ -102,7 +102,7 @@ KnnIndex::build (const float* xyz, std::size_t n, std::size_t stride, int k_hint
   float bmin[3], bmax[3];
   std::size_t n_valid = 0;
   detail::hostBoundingBox (base, n, stride, bmin, bmax, n_valid);
-  const double m = points_per_cell_ > 0.0 ? points_per_cell_ : defaultPointsPerCell (std::max (1, k_hint));
+  const double m = points_per_cell_ > 0.0 ? points_per_cell_ : defaultPointsPerCell (std::max (1, k_hint), pool_->device (0).isCuda ());
   const GridParams first = makeGridParams (bmin, bmax, n_valid, m, cell_size_);
   const double t_box = detail::nowMs () - t0;
 

@@ -383,6 +383,20 @@ TEST_P (Geodesic, AStarFindsDijkstrasDistance)
     const std::vector<std::int32_t> targets = {b, static_cast<std::int32_t> (rng () % size (c)), a};
     const std::vector<double> to = mg::geodesicDistancesTo (g, a, targets);
     for (std::size_t t = 0; t < targets.size (); ++t) EXPECT_EQ (to[t], f.distance[static_cast<std::size_t> (targets[t])]) << trial;
+    // Bounded: exact within the bound, nothing beyond it below the bound.
+    mg::GeodesicField near;
+    const double bound = 0.5 * f.distance[static_cast<std::size_t> (b)];
+    mg::geodesicDistances (g, &a, 1, near, -1, bound);
+    std::size_t inside = 0;
+    for (std::size_t i = 0; i < size (c); ++i) {
+      if (f.distance[i] <= bound) {
+        EXPECT_EQ (near.distance[i], f.distance[i]) << trial;
+        ++inside;
+      } else {
+        EXPECT_GT (near.distance[i], bound) << trial;
+      }
+    }
+    EXPECT_GT (inside, 0u);
   }
 }
 

@@ -81,7 +81,8 @@ oneRingDiskAreas (const GeodesicGraph& g)
 }
 
 void
-geodesicDistances (const GeodesicGraph& g, const std::int32_t* sources, std::size_t n_sources, GeodesicField& out, std::int32_t stop_at)
+geodesicDistances (const GeodesicGraph& g, const std::int32_t* sources, std::size_t n_sources, GeodesicField& out, std::int32_t stop_at,
+                   double max_distance)
 {
   const std::size_t n = g.n;
   out.distance.assign (n, std::numeric_limits<double>::infinity ());
@@ -103,6 +104,7 @@ geodesicDistances (const GeodesicGraph& g, const std::int32_t* sources, std::siz
     heap.pop ();
     const std::size_t uu = static_cast<std::size_t> (u);
     if (done[uu] || d > out.distance[uu]) continue;
+    if (d > max_distance) break; // everything left is farther
     done[uu] = 1;
     if (u == stop_at) break;
     for (std::int64_t e = g.offsets[uu]; e < g.offsets[uu + 1]; ++e) {

@@ -53,9 +53,11 @@ struct GeodesicField
 
 /** \brief Multi-source Dijkstra over the graph from the given point indices (duplicates and invalid
  *  indices are rejected with InvalidArgument). With stop_at >= 0 the search ends once that point is
- *  settled: its distance and path are final, farther points are left unreached (+inf). */
+ *  settled: its distance and path are final, farther points are left unreached (+inf). With a finite
+ *  max_distance it ends once every point within that distance is settled (exact there); farther points
+ *  are +inf or hold an upper bound above max_distance. */
 void geodesicDistances (const GeodesicGraph& g, const std::int32_t* sources, std::size_t n_sources, GeodesicField& out,
-                        std::int32_t stop_at = -1);
+                        std::int32_t stop_at = -1, double max_distance = std::numeric_limits<double>::infinity ());
 
 /** \brief Geodesic distances from one source to the given targets only (+inf where unreachable): Dijkstra
  *  stopped once every target is settled; the same values as geodesicDistances() gives there. */

@@ -79,6 +79,23 @@ struct IcpPair
   float d2;
 };
 
+/** \brief Complete a pair with its target point (and, point to plane, its normal); false when that normal
+ *  is not finite. */
+PCL_MULTIGPU_HD bool
+icpSetTarget (const IcpArgs& a, const GridPoint& tp, float d2, IcpPair& pair)
+{
+  pair.t[0] = tp.x;
+  pair.t[1] = tp.y;
+  pair.t[2] = tp.z;
+  pair.d2 = d2;
+  if (!a.plane) return true;
+  const float* n = a.target_normals + 3 * static_cast<std::size_t> (tp.index);
+  pair.n[0] = n[0];
+  pair.n[1] = n[1];
+  pair.n[2] = n[2];
+  return finite3 (n[0], n[1], n[2]);
+}
+
 /** \brief The forward correspondence of the source point at sorted position j; false when it has none. */
 PCL_MULTIGPU_HD bool
 icpForward (const IcpArgs& a, std::size_t j, IcpPair& pair)
@@ -97,18 +114,7 @@ icpForward (const IcpArgs& a, std::size_t j, IcpPair& pair)
     icpApply (a.Ti, tp.x, tp.y, tp.z, u);
     if (icpNearest (a.source, u, INFINITY, e2) != s.index) return false;
   }
-  pair.t[0] = tp.x;
-  pair.t[1] = tp.y;
-  pair.t[2] = tp.z;
-  pair.d2 = d2;
-  if (a.plane) {
-    const float* n = a.target_normals + 3 * static_cast<std::size_t> (t);
-    pair.n[0] = n[0];
-    pair.n[1] = n[1];
-    pair.n[2] = n[2];
-    if (!finite3 (n[0], n[1], n[2])) return false;
-  }
-  return true;
+  return icpSetTarget (a, tp, d2, pair);
 }
 
 /** \brief The reverse half of bidirectional: the target point at sorted position p to its nearest source
@@ -123,8 +129,7 @@ icpReverse (const IcpArgs& a, std::size_t p, IcpPair& pair)
   if (s < 0) return false;
   const GridPoint sp = a.source.points[a.source_where[s]];
   icpApply (a.T, sp.x, sp.y, sp.z, pair.q);
-  const float dx = pair.q[0] - tp.x, dy = pair.q[1] - tp.y, dz = pair.q[2] - tp.z;
-  const float d2 = dx * dx + dy * dy + dz * dz;
+  const float d2 = squaredDistance (pair.q[0], pair.q[1], pair.q[2], tp.x, tp.y, tp.z);
   if (!(d2 <= a.max_d2)) return false;
   if (a.forward_match) {
     if (a.forward_match[s] == tp.index) return false; // counted forward
@@ -132,18 +137,7 @@ icpReverse (const IcpArgs& a, std::size_t p, IcpPair& pair)
     float f2 = 0.f;
     if (icpNearest (a.target, pair.q, a.cap2, f2) == tp.index && f2 <= a.max_d2) return false; // counted forward
   }
-  pair.t[0] = tp.x;
-  pair.t[1] = tp.y;
-  pair.t[2] = tp.z;
-  pair.d2 = d2;
-  if (a.plane) {
-    const float* n = a.target_normals + 3 * static_cast<std::size_t> (tp.index);
-    pair.n[0] = n[0];
-    pair.n[1] = n[1];
-    pair.n[2] = n[2];
-    if (!finite3 (n[0], n[1], n[2])) return false;
-  }
-  return true;
+  return icpSetTarget (a, tp, d2, pair);
 }
 
 /** \brief The pair's terms (point to point: kIcpPointSums of them; point to plane: kIcpPlaneSums). */

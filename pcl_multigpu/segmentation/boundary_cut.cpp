@@ -130,7 +130,7 @@ refineProtrusionBoundaries (const GeodesicGraph& g, const std::vector<double>& c
       }
     }
     if (boundary.empty ()) continue;
-    geodesicDistances (g, boundary.data (), boundary.size (), f);
+    geodesicDistances (g, boundary.data (), boundary.size (), f, -1, width); // only the band is needed
     // Free points: this protrusion's or the core's, within the width of the boundary.
     std::vector<std::int32_t> node (n, -1), free_pts;
     for (std::size_t u = 0; u < n; ++u)

@@ -225,7 +225,7 @@ main (int argc, char** argv)
     const int ks[] = {10, 40, 100};
     for (int kk : ks) std::printf ("%12d", kk);
     std::printf ("\n");
-    for (double m : {2.0, 4.0, 8.0, 14.0, 20.0, 32.0}) {
+    for (double m : {2.0, 4.0, 8.0, 14.0, 20.0, 32.0, 48.0}) {
       std::printf ("%8.0f", m);
       for (int kk : ks) {
         const Row r = runEngine (pool, ref, all[0], nq, kk, std::max (1, repeat), 0, seed, m, on_devices);

@@ -145,19 +145,24 @@ main (int argc, char** argv)
   std::printf ("pcl_multigpu bench/normals: devices %s, %d host threads, k=%d (normals), %d (orientation), median of %d after a warm-up\n",
                pool->describe ().c_str (), omp_get_max_threads (), k, ko, repeat);
   std::printf ("\n%-36s %10s %10s %10s %9s\n", "tool (points)", "normals", "orient", "total_ms", "outward");
+  std::printf ("(pcl_multigpu: normals = grid + kNN + covariance/eigen; orient = its kNN graph + minimum spanning forest + traversal)\n");
   for (std::size_t size : {n, cgal_n}) {
     const std::vector<float> pts = bumpySphere (size, 77);
     runEngine (pool, pts, k, ko);
-    std::vector<double> a, b;
+    std::vector<double> a, b, g, f;
     Timing last;
     for (int r = 0; r < repeat; ++r) {
       last = runEngine (pool, pts, k, ko);
       a.push_back (last.normals);
       b.push_back (last.orient);
+      g.push_back (last.graph);
+      f.push_back (last.forest);
     }
     const double na = bench::median (a), nb = bench::median (b);
     std::printf ("pcl_multigpu (%zuk)%*s %10.1f %10.1f %10.1f %8.4f%%\n", size / 1000, static_cast<int> (20 - std::to_string (size / 1000).size ()), "",
                  na, nb, na + nb, 100 * last.out);
+    std::printf ("  orientation medians: kNN graph %.1f ms, forest + traversal %.1f ms, rest %.1f ms\n",
+                 bench::median (g), bench::median (f), nb - bench::median (g) - bench::median (f));
     const double omp = runPclOmp (pts, k);
     std::printf ("pcl::NormalEstimationOMP (%zuk)%*s %10.1f %10s %10.1f %9s   (%.1fx slower, normals only)\n", size / 1000,
                  static_cast<int> (8 - std::to_string (size / 1000).size ()), "", omp, "-", omp, "-", omp / na);

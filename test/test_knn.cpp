@@ -5,6 +5,7 @@
 #include <set>
 
 #include "pcl_multigpu/knn/knn_index.h"
+#include "pcl_multigpu/knn/knn_kernel.h"
 #include "test_common.h"
 
 using namespace pcl_multigpu_test;
@@ -182,6 +183,23 @@ TEST_P (KnnBackend, NonFinitePointsAreSkippedAndNeverReturned)
   EXPECT_EQ (qi, r.indices);
   EXPECT_EQ (qd, r.sqr_distances);
   EXPECT_EQ (qc, r.counts);
+  // Indices only (no distance array): the same rows, and the distances recomputed with the engine's
+  // formula are its own bits.
+  std::vector<std::int32_t> ni (size (q) * 10, 9), nc (size (q), 9), si (size (ref) * 5, 3), sc (size (ref), 3);
+  index.knnInto (q.data (), size (q), kStride, 10, pcl::multigpu::KnnOutput{ni.data (), nullptr, nc.data ()});
+  index.selfKnnInto (5, pcl::multigpu::KnnOutput{si.data (), nullptr, sc.data ()});
+  EXPECT_EQ (ni, r.indices);
+  EXPECT_EQ (nc, r.counts);
+  EXPECT_EQ (si, s.indices);
+  EXPECT_EQ (sc, s.counts);
+  int differ = 0;
+  for (std::size_t i = 0; i < size (q); ++i)
+    for (int j = 0; j < r.counts[i]; ++j) {
+      const std::size_t p = static_cast<std::size_t> (ni[10 * i + j]);
+      const float d = pcl::multigpu::squaredDistance (q[3 * i], q[3 * i + 1], q[3 * i + 2], ref[3 * p], ref[3 * p + 1], ref[3 * p + 2]);
+      differ += d != r.sqr_distances[10 * i + j];
+    }
+  EXPECT_EQ (differ, 0);
 }
 
 TEST_P (KnnBackend, EmptyInputs)

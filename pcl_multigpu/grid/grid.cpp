@@ -12,10 +12,11 @@ namespace multigpu {
 double
 defaultPointsPerCell (int k, bool gpu)
 {
-  // On the GPU the sweep (bench/RESULTS.md, run 2, Query1 30M / 25M on an H100) put the best cell sizes
-  // lower: m = 2 at k = 10 and 40 (318.7 ms against 379.1 at the CPU rule's m = 14), m = 4 at k = 100
-  // (2560 against about 3100 at m = 24): a thread's candidate list costs more there than a visited cell.
-  if (gpu) return std::min (24.0, std::max (2.0, 0.04 * static_cast<double> (k)));
+  // On the GPU a warp serves a query (knn_warp.cuh): a candidate costs a lane, not a thread's list
+  // insertion, while a query that leaves the 3x3x3 block costs a coarser pass, so the GPU takes the
+  // volume argument below with a higher ceiling (k = 100: 35 points per cell, the k-th neighbour at 0.88
+  // cell edges). Run 2's sweep of the thread-per-query kernel had put its best at m = 2 (bench/NOTES-knn.md).
+  if (gpu) return std::min (48.0, std::max (2.0, 0.35 * static_cast<double> (k)));
   // A query is finished after the 3x3x3 block around its cell when its k-th neighbour is closer than
   // the block's faces (>= one cell edge away). With m points per cell of a filled volume the k-th
   // neighbour lies at (3k / (4 pi m))^(1/3) cell edges, so m >= 0.24 k finishes most queries there;

@@ -5,11 +5,13 @@
 
 #include <algorithm>
 #include <cmath>
+#include <cstdlib>
 #include <limits>
 #include <vector>
 
 #include "pcl_multigpu/knn/grid_replica.h"
 #include "pcl_multigpu/knn/knn_kernel.h"
+#include "pcl_multigpu/knn/knn_warp.cuh"
 #include "pcl_multigpu/normals/normal_search.h"
 #include "pcl_multigpu/smoothing/gabriel_search.h"
 #include "pcl_multigpu/runtime/buffer.h"
@@ -136,6 +138,38 @@ knnKernel (GridView g, QueryArgs a, int k, float cap2, std::int32_t* out_i, floa
   KnnList list{keys, k, 0};
   knnSearch (g, q[0], q[1], q[2], cap2, list);
   writeRow (list, row, out_i, out_d, out_c);
+}
+
+/** \brief One warp per query, the candidate list in registers (32 R >= k): knn_warp.cuh. */
+constexpr int kWarpBlock = 256;
+
+template <int R>
+__global__ void __launch_bounds__ (kWarpBlock)
+knnWarpKernel (GridView g, QueryArgs a, int k, float cap2, std::int32_t* out_i, float* out_d, std::int32_t* out_c)
+{
+  const std::size_t t = (blockIdx.x * static_cast<std::size_t> (blockDim.x) + threadIdx.x) >> 5;
+  const int lane = static_cast<int> (threadIdx.x & 31u);
+  if (t >= a.n) return; // the whole warp
+  float q[3];
+  const std::size_t row = loadQuery (g, a, t, q);
+  warpknn::WarpList<R> list;
+  list.k = k;
+  list.cap2 = cap2;
+  warpknn::knnSearchWarp (g, q[0], q[1], q[2], list, lane);
+  const std::size_t kk = static_cast<std::size_t> (k);
+  list.write (out_i + row * kk, out_d + row * kk, out_c + row, lane);
+}
+
+/** \brief The thread-per-query kernels instead of the warp ones (PCL_MULTIGPU_KNN_THREAD=1): for A/B
+ *  measurements only; the answers are the same. */
+inline bool
+threadPerQuery ()
+{
+  static const bool on = [] {
+    const char* v = std::getenv ("PCL_MULTIGPU_KNN_THREAD");
+    return v && *v && *v != '0';
+  }();
+  return on;
 }
 
 /** \brief Elliptic Gabriel rows of n sorted points from position begin: rows of width k, counts, lengths.
@@ -329,7 +363,11 @@ public:
     const GridView g = view ();
     if (a.n > 0) {
       const unsigned blocks = blocksFor (a.n);
-      if (k <= 8) knnKernel<8><<<blocks, kBlock, 0, stream_>>> (g, a, k, cap2, idx, d2, counts);
+      const unsigned wblocks = static_cast<unsigned> ((a.n + kWarpBlock / 32 - 1) / (kWarpBlock / 32));
+      if (!threadPerQuery () && k <= 32) knnWarpKernel<1><<<wblocks, kWarpBlock, 0, stream_>>> (g, a, k, cap2, idx, d2, counts);
+      else if (!threadPerQuery () && k <= 64) knnWarpKernel<2><<<wblocks, kWarpBlock, 0, stream_>>> (g, a, k, cap2, idx, d2, counts);
+      else if (!threadPerQuery () && k <= 128) knnWarpKernel<4><<<wblocks, kWarpBlock, 0, stream_>>> (g, a, k, cap2, idx, d2, counts);
+      else if (k <= 8) knnKernel<8><<<blocks, kBlock, 0, stream_>>> (g, a, k, cap2, idx, d2, counts);
       else if (k <= 16) knnKernel<16><<<blocks, kBlock, 0, stream_>>> (g, a, k, cap2, idx, d2, counts);
       else if (k <= 32) knnKernel<32><<<blocks, kBlock, 0, stream_>>> (g, a, k, cap2, idx, d2, counts);
       else if (k <= 64) knnKernel<64><<<blocks, kBlock, 0, stream_>>> (g, a, k, cap2, idx, d2, counts);

@@ -139,7 +139,7 @@ KnnIndex::knnInto (const float* queries, std::size_t nq, std::size_t stride, int
   checkStride (stride);
   checkK (k);
   if (nq > 0 && !queries) throw InvalidArgument ("pcl_multigpu: knnInto() given a null query array");
-  if (nq > 0 && (!out.indices || !out.sqr_distances || !out.counts)) throw InvalidArgument ("pcl_multigpu: knnInto() given a null output array");
+  if (nq > 0 && (!out.indices || !out.counts)) throw InvalidArgument ("pcl_multigpu: knnInto() given a null output array");
   knnImpl (Batch{reinterpret_cast<const char*> (queries), stride, nq, false}, k, radius, nullptr, nullptr, &out);
 }
 
@@ -147,7 +147,7 @@ void
 KnnIndex::selfKnnInto (int k, const KnnOutput& out, float radius) const
 {
   checkK (k);
-  if (n_points_ > 0 && (!out.indices || !out.sqr_distances || !out.counts)) throw InvalidArgument ("pcl_multigpu: selfKnnInto() given a null output array");
+  if (n_points_ > 0 && (!out.indices || !out.counts)) throw InvalidArgument ("pcl_multigpu: selfKnnInto() given a null output array");
   knnImpl (Batch{nullptr, 0, n_points_, true}, k, radius, nullptr, nullptr, &out);
 }
 
@@ -204,7 +204,7 @@ KnnIndex::knnImpl (const Batch& batch, int k_asked, float radius, KnnResult* hos
       raw->counts[q] = 0;
       if (any_cuda) {
         std::memset (raw->indices + static_cast<std::size_t> (q) * kk, 0, kk * sizeof (std::int32_t));
-        std::memset (raw->sqr_distances + static_cast<std::size_t> (q) * kk, 0, kk * sizeof (float));
+        if (raw->sqr_distances) std::memset (raw->sqr_distances + static_cast<std::size_t> (q) * kk, 0, kk * sizeof (float));
       }
     }
   }
@@ -234,7 +234,11 @@ KnnIndex::knnImpl (const Batch& batch, int k_asked, float radius, KnnResult* hos
       part.counts.reserve (rep.device (), range.size ());
     }
     const std::size_t per_query = rep.bytesPerQuery (batch.stride, k) + (direct || dev ? 0 : per_query_results);
-    const std::size_t chunk = chunkSize (i, per_query, range.size ());
+    const bool no_d2 = raw && !raw->sqr_distances; // indices only: distances stay in a chunk's scratch
+    const std::size_t chunk = std::min (chunkSize (i, per_query, range.size ()),
+                                        direct && no_d2 ? std::size_t (1) << 18 : range.size ());
+    DeviceBuffer<float> d2_scratch;
+    if (direct && no_d2) d2_scratch.reserve (rep.device (), std::min (chunk, range.size ()) * kk);
     if (!dev && !direct) {
       d_idx.reserve (rep.device (), chunk * kk);
       d_d2.reserve (rep.device (), chunk * kk);
@@ -252,7 +256,7 @@ KnnIndex::knnImpl (const Batch& batch, int k_asked, float radius, KnnResult* hos
         oc = dev->parts[i].counts.data () + row0;
       } else if (direct) {
         oi = raw->indices + b * kk;
-        od = raw->sqr_distances + b * kk;
+        od = no_d2 ? d2_scratch.data () : raw->sqr_distances + b * kk;
         oc = raw->counts + b;
       } else {
         oi = d_idx.data ();
@@ -265,7 +269,7 @@ KnnIndex::knnImpl (const Batch& batch, int k_asked, float radius, KnnResult* hos
       if (raw && !direct) {
         const double t0 = detail::nowMs ();
         rep.copy (raw->indices + b * kk, oi, (e - b) * kk * sizeof (std::int32_t));
-        rep.copy (raw->sqr_distances + b * kk, od, (e - b) * kk * sizeof (float));
+        if (!no_d2) rep.copy (raw->sqr_distances + b * kk, od, (e - b) * kk * sizeof (float));
         rep.copy (raw->counts + b, oc, (e - b) * sizeof (std::int32_t));
         t.download_ms += detail::nowMs () - t0;
       }
@@ -281,7 +285,7 @@ KnnIndex::knnImpl (const Batch& batch, int k_asked, float radius, KnnResult* hos
       if (raw->counts[q] == 0)
         for (std::size_t j = 0; j < kk; ++j) {
           raw->indices[static_cast<std::size_t> (q) * kk + j] = -1;
-          raw->sqr_distances[static_cast<std::size_t> (q) * kk + j] = INFINITY;
+          if (raw->sqr_distances) raw->sqr_distances[static_cast<std::size_t> (q) * kk + j] = INFINITY;
         }
   }
 }

@@ -56,7 +56,8 @@ struct KnnResult
 };
 
 /** \brief Caller-owned host arrays for knnInto() / selfKnnInto(): nq x rowWidth(k) indices and squared
- *  distances, nq counts. */
+ *  distances, nq counts. sqr_distances may be null: indices only (half the copy from a GPU; the caller
+ *  recomputes a distance with squaredDistance() of knn_kernel.h, bit for bit the engine's). */
 struct KnnOutput
 {
   std::int32_t* indices = nullptr;

@@ -117,9 +117,8 @@ protected:
     int k = 0;     ///< the k asked
     int width = 0; ///< entries per row (min(k, valid points))
     std::unique_ptr<std::int32_t[]> indices, counts; ///< not value-initialised: the engine first-touches them in parallel
-    std::unique_ptr<float[]> sqr_distances;
+    ///< (no distances: a call recomputes its row's from the cloud, the engine's bits)
     const std::int32_t* row (std::size_t q) const { return indices.get () + q * static_cast<std::size_t> (width); }
-    const float* distRow (std::size_t q) const { return sqr_distances.get () + q * static_cast<std::size_t> (width); }
   };
   /** \brief Radius rows of every input-cloud point for one (radius, max_nn, sorted). */
   struct RadiusCache

@@ -7,6 +7,7 @@
 #include <cmath>
 
 #include "pcl/multigpu/kd_search.h"
+#include "pcl_multigpu/knn/knn_kernel.h"
 
 namespace pcl {
 namespace multigpu {
@@ -146,9 +147,9 @@ MultiGpuKdSearch<PointT>::knnRows (int k) const
     fresh->width = index_->rowWidth (k);
     const std::size_t nq = input_->size (), cells = nq * static_cast<std::size_t> (fresh->width);
     fresh->indices.reset (new std::int32_t[std::max<std::size_t> (cells, 1)]);
-    fresh->sqr_distances.reset (new float[std::max<std::size_t> (cells, 1)]);
     fresh->counts.reset (new std::int32_t[std::max<std::size_t> (nq, 1)]);
-    const KnnOutput out{fresh->indices.get (), fresh->sqr_distances.get (), fresh->counts.get ()};
+    // Indices only: the distances are recomputed per call from the cloud (half the copy and the memory).
+    const KnnOutput out{fresh->indices.get (), nullptr, fresh->counts.get ()};
     // Queries: every point of the input cloud, rows in the cloud's numbering. Indexed whole, the cloud's
     // points are the devices' own: a self query, nothing uploaded.
     if (identity_)
@@ -218,6 +219,22 @@ assignRow (const std::int32_t* idx, const float* d2, int count, Indices& k_indic
   k_sqr_distances.assign (d2, d2 + count);
   return count;
 }
+
+/** \brief Copy one cached row (indices only) into PCL's vectors, the squared distances recomputed from
+ *  the cloud with the engine's own formula (the same bits as the devices computed). */
+template <typename PointT>
+inline int
+assignCachedRow (const PointT* cloud, const PointT& query, const std::int32_t* idx, int count, Indices& k_indices,
+                 std::vector<float>& k_sqr_distances)
+{
+  k_indices.assign (idx, idx + count);
+  k_sqr_distances.resize (static_cast<std::size_t> (count));
+  for (int j = 0; j < count; ++j) {
+    const PointT& p = cloud[idx[j]];
+    k_sqr_distances[static_cast<std::size_t> (j)] = squaredDistance (query.x, query.y, query.z, p.x, p.y, p.z);
+  }
+  return count;
+}
 } // namespace detail
 
 template <typename PointT>
@@ -250,7 +267,7 @@ MultiGpuKdSearch<PointT>::nearestKSearch (const PointCloud& cloud, index_t index
   if (&cloud == input_.get () && index >= 0 && index < static_cast<index_t> (cloud.size ()) && index_ && k > 0) {
     const KnnCache& r = *knnRows (k);
     const auto q = static_cast<std::size_t> (index);
-    return detail::assignRow (r.row (q), r.distRow (q), std::min (r.counts[q], k), k_indices, k_sqr_distances);
+    return detail::assignCachedRow (input_->data (), cloud[index], r.row (q), std::min (r.counts[q], k), k_indices, k_sqr_distances);
   }
   if (index < 0 || index >= static_cast<index_t> (cloud.size ())) {
     k_indices.clear ();
@@ -271,7 +288,7 @@ MultiGpuKdSearch<PointT>::nearestKSearch (const PointT& point, int k, Indices& k
   if (self >= 0) {
     const KnnCache& r = *knnRows (k);
     const auto q = static_cast<std::size_t> (self);
-    return detail::assignRow (r.row (q), r.distRow (q), std::min (r.counts[q], k), k_indices, k_sqr_distances);
+    return detail::assignCachedRow (input_->data (), point, r.row (q), std::min (r.counts[q], k), k_indices, k_sqr_distances);
   }
   const HostGrid* grid = hostGrid ();
   const int kk = std::min<int> (k, static_cast<int> (n_valid_));

@@ -270,6 +270,54 @@ normalsKernel (GridView g, const std::uint32_t* where, QueryArgs a, int k, float
   reinterpret_cast<float4*> (out)[row] = make_float4 (r[0], r[1], r[2], r[3]);
 }
 
+/** \brief One warp per query for kNN neighbourhoods (k > 0, 32 R >= k): the warp's list (knn_warp.cuh),
+ *  each lane summing the covariance of its entries, the sums reduced over the lanes, lane 0 solving. The
+ *  same neighbours as normalOfQuery; the sums in another order (rounding only). */
+template <int R>
+__global__ void __launch_bounds__ (kWarpBlock)
+normalsWarpKernel (GridView g, const std::uint32_t* where, QueryArgs a, int k, float radius, float vx, float vy, float vz, float* out)
+{
+  const std::size_t t = (blockIdx.x * static_cast<std::size_t> (blockDim.x) + threadIdx.x) >> 5;
+  const int lane = static_cast<int> (threadIdx.x & 31u);
+  if (t >= a.n) return; // the whole warp
+  float q[3];
+  const std::size_t row = loadQuery (g, a, t, q);
+  warpknn::WarpList<R> list;
+  list.k = k;
+  list.cap2 = radius < INFINITY ? radius * radius : INFINITY;
+  CovarianceSums s;
+  if (finite3 (q[0], q[1], q[2]) && g.p.n_valid > 0) {
+    warpknn::knnSearchWarp (g, q[0], q[1], q[2], list, lane);
+    const int c = list.count < k ? list.count : k;
+#pragma unroll
+    for (int r = 0; r < R; ++r) {
+      const int j = 32 * r + lane;
+      if (j < c) {
+        const GridPoint& p = g.points[where[static_cast<std::uint32_t> (list.e[r])]];
+        s.add (static_cast<double> (p.x) - q[0], static_cast<double> (p.y) - q[1], static_cast<double> (p.z) - q[2]);
+      }
+    }
+#pragma unroll
+    for (int o = 16; o > 0; o >>= 1) {
+      s.sx += __shfl_xor_sync (warpknn::kFull, s.sx, o);
+      s.sy += __shfl_xor_sync (warpknn::kFull, s.sy, o);
+      s.sz += __shfl_xor_sync (warpknn::kFull, s.sz, o);
+      s.sxx += __shfl_xor_sync (warpknn::kFull, s.sxx, o);
+      s.sxy += __shfl_xor_sync (warpknn::kFull, s.sxy, o);
+      s.sxz += __shfl_xor_sync (warpknn::kFull, s.sxz, o);
+      s.syy += __shfl_xor_sync (warpknn::kFull, s.syy, o);
+      s.syz += __shfl_xor_sync (warpknn::kFull, s.syz, o);
+      s.szz += __shfl_xor_sync (warpknn::kFull, s.szz, o);
+      s.n += __shfl_xor_sync (warpknn::kFull, s.n, o);
+    }
+  }
+  if (lane != 0) return;
+  const float vp[3] = {vx, vy, vz};
+  float r4[4];
+  normalFromSums (s, q, vp, r4);
+  reinterpret_cast<float4*> (out)[row] = make_float4 (r4[0], r4[1], r4[2], r4[3]);
+}
+
 /** \brief Large k: the candidate list in a global scratch row per thread. */
 __global__ void __launch_bounds__ (kBlock)
 normalsKernelGlobal (GridView g, const std::uint32_t* where, QueryArgs a, int k, float radius, float vx, float vy, float vz,
@@ -420,7 +468,12 @@ public:
     sortQueries (a);
     const GridView g = view ();
     const unsigned blocks = blocksFor (a.n);
-    if (k <= 16) normalsKernel<16><<<blocks, kBlock, 0, stream_>>> (g, where_.data (), a, k, radius, vp[0], vp[1], vp[2], out);
+    const unsigned wblocks = static_cast<unsigned> ((a.n + kWarpBlock / 32 - 1) / (kWarpBlock / 32));
+    const bool warp = k > 0 && !threadPerQuery ();
+    if (warp && k <= 32) normalsWarpKernel<1><<<wblocks, kWarpBlock, 0, stream_>>> (g, where_.data (), a, k, radius, vp[0], vp[1], vp[2], out);
+    else if (warp && k <= 64) normalsWarpKernel<2><<<wblocks, kWarpBlock, 0, stream_>>> (g, where_.data (), a, k, radius, vp[0], vp[1], vp[2], out);
+    else if (warp && k <= 128) normalsWarpKernel<4><<<wblocks, kWarpBlock, 0, stream_>>> (g, where_.data (), a, k, radius, vp[0], vp[1], vp[2], out);
+    else if (k <= 16) normalsKernel<16><<<blocks, kBlock, 0, stream_>>> (g, where_.data (), a, k, radius, vp[0], vp[1], vp[2], out);
     else if (k <= 32) normalsKernel<32><<<blocks, kBlock, 0, stream_>>> (g, where_.data (), a, k, radius, vp[0], vp[1], vp[2], out);
     else if (k <= 64) normalsKernel<64><<<blocks, kBlock, 0, stream_>>> (g, where_.data (), a, k, radius, vp[0], vp[1], vp[2], out);
     else if (k <= 128) normalsKernel<128><<<blocks, kBlock, 0, stream_>>> (g, where_.data (), a, k, radius, vp[0], vp[1], vp[2], out);

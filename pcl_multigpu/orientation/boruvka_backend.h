@@ -6,6 +6,7 @@
 #include <cstdint>
 #include <vector>
 
+#include "pcl_multigpu/knn/knn_index.h"
 #include "pcl_multigpu/orientation/boruvka_kernel.h"
 #include "pcl_multigpu/runtime/device_pool.h"
 
@@ -23,9 +24,11 @@ struct BoruvkaOutput
 
 /** \brief On the CPU: every round's edge pass split over the pool's logical devices (all CPU). */
 void boruvkaCpu (const DevicePool& pool, const OrientGraph& g, const float* vp, BoruvkaOutput& out);
-/** \brief On the pool's CUDA devices: each finds the minima over its range of the edges, device 0 merges them
- *  and contracts; the same forest for every split. Throws InvalidArgument in a CPU-only build. */
-void boruvkaCuda (const DevicePool& pool, const OrientGraph& g, const float* vp, BoruvkaOutput& out);
+/** \brief On the pool's CUDA devices, the graph's rows where the kNN left them (graph.parts[d] on device d,
+ *  g.nbr unused): each device finds the minima over the edges of its rows, device 0 (holding every row:
+ *  the others' copied to it once) merges them and contracts; the same forest for every split, sorted on
+ *  device 0. Throws InvalidArgument in a CPU-only build. */
+void boruvkaCuda (const DevicePool& pool, const OrientGraph& g, const DeviceKnnResult& graph, const float* vp, BoruvkaOutput& out);
 
 } // namespace detail
 } // namespace multigpu

@@ -3,6 +3,8 @@
 // paper's future work): each logical device finds the lightest edge of every component over its range of
 // the edge list; device 0 merges the minima (an elementwise min, the same whatever the split), hooks,
 // jumps and relabels, and sends the new component labels back to the others for the next round.
+#include <cub/cub.cuh>
+
 #include <algorithm>
 #include <vector>
 
@@ -58,18 +60,22 @@ minKernel (unsigned long long* a, const unsigned long long* b, std::int64_t n)
   if (x < n && b[x] < a[x]) a[x] = b[x];
 }
 
+/** \brief The lightest outgoing edge of every component over edges [begin, end), whose rows are
+ *  rows[e - begin]. A plain read first: best only decreases, so a stale value costs an atomic, never a
+ *  missed minimum (most edges lose to the component's current best without one). */
 __global__ void
-edgeKernel (OrientGraph g, const std::int32_t* comp, unsigned long long* best, std::int64_t begin, std::int64_t end)
+edgeKernel (OrientGraph g, const std::int32_t* rows, const std::int32_t* comp, unsigned long long* best, std::int64_t begin,
+            std::int64_t end)
 {
   const std::int64_t e = begin + tid ();
   if (e >= end) return;
-  std::int64_t u, v;
-  if (!g.edge (e, u, v)) return;
+  const std::int64_t u = e / g.k, v = rows[e - begin];
+  if (v < 0 || v == u) return;
   const std::int32_t cu = comp[u], cv = comp[v];
-  if (cu == cv) return;
+  if (cu == cv || cu < 0 || cv < 0) return; // one component, or an invalid end (label -1)
   const unsigned long long key = g.key (e, u, v);
-  atomicMin (best + cu, key);
-  atomicMin (best + cv, key);
+  if (key < best[cu]) atomicMin (best + cu, key);
+  if (key < best[cv]) atomicMin (best + cv, key);
 }
 
 __global__ void
@@ -149,17 +155,21 @@ flipKernel (OrientGraph g, const std::int32_t* comp, const std::uint8_t* par, co
 } // namespace
 
 void
-boruvkaCuda (const DevicePool& pool, const OrientGraph& host, const float* vp_host, BoruvkaOutput& out)
+boruvkaCuda (const DevicePool& pool, const OrientGraph& host, const DeviceKnnResult& graph, const float* vp_host, BoruvkaOutput& out)
 {
   const std::size_t D = pool.size ();
   for (std::size_t d = 0; d < D; ++d)
     if (!pool.device (d).isCuda ()) throw InvalidArgument ("pcl_multigpu: boruvkaCuda needs CUDA devices only");
   const std::int64_t n = host.n, m = host.n * host.k;
-  const std::vector<Range> edges = pool.split (static_cast<std::size_t> (m));
-  // Every device: the graph (the whole edge list: an edge's ends are anywhere), its labels, its minima.
+  if (graph.parts.size () != D || graph.n_queries != static_cast<std::size_t> (n) || graph.k != host.k)
+    throw InvalidArgument ("pcl_multigpu: boruvkaCuda given a graph of another shape");
+  // Every device: its rows of the graph (where the kNN left them), the labels, normals and points of all
+  // nodes (an edge's other end is anywhere), its minima. Device 0 also every row (for the hooks).
   struct PerDevice
   {
-    DeviceBuffer<std::int32_t> nbr, comp;
+    const std::int32_t* rows = nullptr;
+    std::int64_t e0 = 0, e1 = 0; // its edges
+    DeviceBuffer<std::int32_t> all_rows, comp;
     DeviceBuffer<float> normals, points;
     DeviceBuffer<unsigned long long> best;
     OrientGraph g;
@@ -180,18 +190,36 @@ boruvkaCuda (const DevicePool& pool, const OrientGraph& host, const float* vp_ho
     auto up = [&] (void* dst, const void* src, std::size_t bytes) {
       PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (dst, src, bytes, cudaMemcpyHostToDevice, p.stream));
     };
-    p.nbr.reserve (dev, static_cast<std::size_t> (m));
+    const DeviceKnnResult::Part& part = graph.parts[d];
+    p.rows = part.indices.data ();
+    p.e0 = static_cast<std::int64_t> (part.queries.begin) * host.k;
+    p.e1 = static_cast<std::int64_t> (part.queries.end) * host.k;
     p.comp.reserve (dev, static_cast<std::size_t> (n));
     p.normals.reserve (dev, static_cast<std::size_t> (3 * n));
     p.points.reserve (dev, static_cast<std::size_t> (3 * n));
     p.best.reserve (dev, static_cast<std::size_t> (n));
-    up (p.nbr.data (), host.nbr, m * sizeof (std::int32_t));
     up (p.normals.data (), host.normals, 3 * n * sizeof (float));
     up (p.points.data (), host.points, 3 * n * sizeof (float));
     p.g = host;
-    p.g.nbr = p.nbr.data ();
     p.g.normals = p.normals.data ();
     p.g.points = p.points.data ();
+    if (d == 0) {
+      if (D == 1) {
+        p.g.nbr = p.rows;
+      } else { // every device's rows, once
+        p.all_rows.reserve (dev, static_cast<std::size_t> (m));
+        for (std::size_t j = 0; j < D; ++j) {
+          const DeviceKnnResult::Part& pj = graph.parts[j];
+          const std::size_t bytes = pj.queries.size () * static_cast<std::size_t> (host.k) * sizeof (std::int32_t);
+          if (bytes)
+            PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyPeerAsync (p.all_rows.data () + pj.queries.begin * static_cast<std::size_t> (host.k), dev.ordinal,
+                                                          pj.indices.data (), pool.device (j).ordinal, bytes, p.stream));
+        }
+        p.g.nbr = p.all_rows.data ();
+      }
+    } else {
+      p.g.nbr = nullptr; // only device 0 reads rows by edge id
+    }
     initCompKernel<<<grid (n), kThreads, 0, p.stream>>> (p.g, p.comp.data ());
     PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("initCompKernel");
     if (d == 0) {
@@ -220,8 +248,7 @@ boruvkaCuda (const DevicePool& pool, const OrientGraph& host, const float* vp_ho
       PerDevice& p = per[d];
       PCL_MULTIGPU_CUDA_CHECK (cudaSetDevice (pool.device (d).ordinal));
       fillKernel<<<grid (n), kThreads, 0, p.stream>>> (p.best.data (), n, kNoEdge);
-      const std::int64_t b = static_cast<std::int64_t> (edges[d].begin), e = static_cast<std::int64_t> (edges[d].end);
-      if (e > b) edgeKernel<<<grid (e - b), kThreads, 0, p.stream>>> (p.g, p.comp.data (), p.best.data (), b, e);
+      if (p.e1 > p.e0) edgeKernel<<<grid (p.e1 - p.e0), kThreads, 0, p.stream>>> (p.g, p.rows, p.comp.data (), p.best.data (), p.e0, p.e1);
       PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("edgeKernel");
       PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (p.stream));
     });
@@ -284,16 +311,26 @@ boruvkaCuda (const DevicePool& pool, const OrientGraph& host, const float* vp_ho
     int n_forest = 0;
     PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (&n_forest, counters.data () + 1, sizeof (int), cudaMemcpyDeviceToHost, p.stream));
     PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (p.stream));
+    // The forest's keys sorted here (CUB radix sort), not on the host.
+    DeviceBuffer<unsigned long long> sorted (pool.device (0), static_cast<std::size_t> (std::max (n_forest, 1)));
+    if (n_forest > 1) {
+      std::size_t temp = 0;
+      PCL_MULTIGPU_CUDA_CHECK (cub::DeviceRadixSort::SortKeys (nullptr, temp, forest.data (), sorted.data (), n_forest, 0, 64, p.stream));
+      DeviceBuffer<char> scratch (pool.device (0), std::max<std::size_t> (temp, 1));
+      PCL_MULTIGPU_CUDA_CHECK (cub::DeviceRadixSort::SortKeys (scratch.data (), temp, forest.data (), sorted.data (), n_forest, 0, 64, p.stream));
+      PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (p.stream));
+    } else if (n_forest == 1) {
+      PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (sorted.data (), forest.data (), sizeof (unsigned long long), cudaMemcpyDeviceToDevice, p.stream));
+    }
     out.comp.resize (static_cast<std::size_t> (n));
     out.flip.resize (static_cast<std::size_t> (n));
     out.forest.resize (static_cast<std::size_t> (n_forest));
     PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (out.comp.data (), p.comp.data (), n * sizeof (std::int32_t), cudaMemcpyDeviceToHost, p.stream));
     PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (out.flip.data (), flip.data (), n, cudaMemcpyDeviceToHost, p.stream));
-    PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (out.forest.data (), forest.data (), n_forest * sizeof (std::uint64_t),
+    PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (out.forest.data (), sorted.data (), n_forest * sizeof (std::uint64_t),
                                             cudaMemcpyDeviceToHost, p.stream));
     PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (p.stream));
   });
-  std::sort (out.forest.begin (), out.forest.end ());
 }
 
 } // namespace detail

@@ -23,25 +23,29 @@ orientNormals (const DevicePool::Ptr& pool_in, const float* points, std::size_t 
   OrientationResult result;
   if (n == 0) return result;
 
-  // The graph: each point's k nearest others (k + 1 with itself, which the edges skip).
+  // The graph: each point's k nearest others (k + 1 with itself, which the edges skip). On CUDA devices
+  // the rows stay where the kNN wrote them (nothing downloaded, nothing uploaded again).
   double t0 = detail::nowMs ();
   KnnIndex index (pool);
   index.build (points, n, 3 * sizeof (float), options.k + 1);
+  const bool cuda = pool->device (0).isCuda ();
   KnnResult graph;
-  index.selfKnn (options.k + 1, graph);
+  DeviceKnnResult dgraph;
+  if (cuda) index.selfKnnOnDevices (options.k + 1, dgraph);
+  else index.selfKnn (options.k + 1, graph);
   result.knn_ms = detail::nowMs () - t0;
 
   t0 = detail::nowMs ();
   OrientGraph g;
-  g.nbr = graph.indices.data ();
+  g.nbr = cuda ? nullptr : graph.indices.data ();
   g.normals = normals;
   g.points = points;
   g.n = static_cast<std::int64_t> (n);
-  g.k = graph.k;
+  g.k = cuda ? dgraph.k : graph.k;
   detail::BoruvkaOutput out;
   const float* vp = options.use_viewpoint ? options.viewpoint : nullptr;
   if (g.k > 0) {
-    if (pool->device (0).isCuda ()) detail::boruvkaCuda (*pool, g, vp, out);
+    if (cuda) detail::boruvkaCuda (*pool, g, dgraph, vp, out);
     else detail::boruvkaCpu (*pool, g, vp, out);
   } else { // no valid point
     out.comp.assign (n, -1);

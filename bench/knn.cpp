@@ -10,7 +10,10 @@
 // median of R runs after one warm-up: grid build (points already uploaded), upload of the points, search
 // (query upload, query sort and kernel; results left in device memory). --check C compares C queries
 // of every run with brute force. --peers runs FLANN and nanoflann (build + search, all threads) and
-// prints the ratios; --sweep times a range of cell sizes (points per cell) and k.
+// prints the ratios; --sweep times a range of cell sizes (points per cell) and k, and the query order
+// (by cell or as given) at the default cell size. The table's GB/s: grid points, queries and results
+// (compulsory bytes) over the search time; cand/q: grid points a query looks at (the portable functor on
+// the same grid, 20,000 sampled queries, when --check > 0).
 #include <omp.h>
 
 #include <cmath>
@@ -24,6 +27,7 @@
 #include <sstream>
 
 #include "bench_common.h"
+#include "pcl_multigpu/knn/host_grid.h"
 #include "pcl_multigpu/knn/knn_index.h"
 #include "pcl_multigpu/knn/knn_kernel.h"
 
@@ -43,7 +47,39 @@ struct Row
   std::string workload;
   double upload = 0, build = 0, search = 0, total = 0;
   int wrong = -1;
+  double gbs = 0;        ///< compulsory bytes (grid points, queries, results) over the search time
+  double candidates = 0; ///< grid points a query looks at (the portable functor on the same grid, a sample)
 };
+
+/** \brief Mean candidates per query: the portable functor over a host copy of the index's grid (the
+ *  same cell edge and box), on `sample` queries. The warp kernel looks at the same blocks, so nearly the
+ *  same points. */
+double
+candidatesPerQuery (const KnnIndex& index, const std::vector<float>& ref, const float* queries, std::size_t n_queries, int k,
+                    std::size_t sample, std::uint64_t seed)
+{
+  HostGrid hg;
+  GridParams p = index.gridParams ();
+  hg.build (reinterpret_cast<const char*> (ref.data ()), ref.size () / 3, 3 * sizeof (float), p, false, 0.0, 0);
+  const GridView g = hg.view ();
+  std::mt19937_64 rng (seed + 11);
+  std::vector<std::size_t> which (sample);
+  for (auto& x : which) x = rng () % n_queries;
+  double total = 0;
+#pragma omp parallel reduction(+ : total)
+  {
+    std::vector<std::uint64_t> keys (static_cast<std::size_t> (k));
+#pragma omp for schedule(dynamic, 64)
+    for (std::int64_t t = 0; t < static_cast<std::int64_t> (sample); ++t) {
+      const float* q = queries + 3 * which[static_cast<std::size_t> (t)];
+      KnnList list{keys.data (), std::min<int> (k, static_cast<int> (g.p.n_valid)), 0};
+      std::uint32_t seen = 0;
+      knnSearch (g, q[0], q[1], q[2], INFINITY, list, &seen);
+      total += seen;
+    }
+  }
+  return total / static_cast<double> (sample);
+}
 
 /** \brief Brute force for a few queries, compared with a host copy of their rows. */
 int
@@ -76,7 +112,7 @@ countWrong (const std::vector<float>& ref, const float* queries, const std::vect
 
 Row
 runEngine (const DevicePool::Ptr& pool, const std::vector<float>& ref, const Workload& w, std::size_t nq, int k, int repeat,
-           int check, std::uint64_t seed, double points_per_cell, bool on_devices)
+           int check, std::uint64_t seed, double points_per_cell, bool on_devices, bool cell_order = true)
 {
   const std::vector<float> queries = w.self ? std::vector<float> () : bench::uniformCube (nq, w.lo, w.hi, seed + 1);
   const std::size_t n_queries = w.self ? ref.size () / 3 : nq;
@@ -86,6 +122,7 @@ runEngine (const DevicePool::Ptr& pool, const std::vector<float>& ref, const Wor
   for (int r = 0; r <= repeat; ++r) { // r == 0: warm-up
     KnnIndex index (pool);
     if (points_per_cell > 0) index.setPointsPerCell (points_per_cell);
+    index.setQueryCellOrder (cell_order);
     index.build (ref.data (), ref.size () / 3, 3 * sizeof (float), k);
     const KnnTimings tb = index.lastTimings ();
     DeviceKnnResult dev;
@@ -117,12 +154,17 @@ runEngine (const DevicePool::Ptr& pool, const std::vector<float>& ref, const Wor
         d2.insert (d2.end (), all.distRow (q), all.distRow (q) + all.k);
       }
       row.wrong = countWrong (ref, w.self ? ref.data () : queries.data (), which, all.k, idx, d2);
+      row.candidates = candidatesPerQuery (index, ref, w.self ? ref.data () : queries.data (), n_queries, k, 20000, seed);
     }
   }
   row.upload = bench::median (up);
   row.build = bench::median (bu);
   row.search = bench::median (se);
   row.total = bench::median (to);
+  const double kk = std::min<double> (k, static_cast<double> (ref.size () / 3));
+  const double bytes = 16.0 * static_cast<double> (ref.size () / 3) + (w.self ? 0.0 : 12.0 * static_cast<double> (n_queries)) +
+                       static_cast<double> (n_queries) * (8.0 * kk + 4.0);
+  row.gbs = row.search > 0 ? bytes / (row.search * 1e6) : 0.0;
   return row;
 }
 
@@ -234,15 +276,30 @@ main (int argc, char** argv)
       }
       std::printf ("\n");
     }
+    // Query order: the default cell size, the queries as generated (random order) instead of by cell.
+    std::printf ("%8s", "unsorted");
+    for (int kk : ks) {
+      const Row r = runEngine (pool, ref, all[0], nq, kk, std::max (1, repeat), 0, seed, 0.0, on_devices, false);
+      std::printf ("%12.1f", r.total);
+      std::fflush (stdout);
+    }
+    std::printf ("   (default cell size, queries in their given order)\n%8s", "sorted");
+    for (int kk : ks) {
+      const Row r = runEngine (pool, ref, all[0], nq, kk, std::max (1, repeat), 0, seed, 0.0, on_devices, true);
+      std::printf ("%12.1f", r.total);
+      std::fflush (stdout);
+    }
+    std::printf ("   (default cell size, queries by cell: the engine's default)\n");
   }
 
-  std::printf ("\n%-6s %10s %10s %10s %10s %8s %14s\n", "work", "upload_ms", "build_ms", "search_ms", "total_ms", "wrong", "Mqueries/s");
+  std::printf ("\n%-6s %10s %10s %10s %10s %8s %14s %8s %8s\n", "work", "upload_ms", "build_ms", "search_ms", "total_ms", "wrong", "Mqueries/s",
+               "GB/s", "cand/q");
   for (const Workload& w : all) {
     if (wl.find (w.name) == std::string::npos) continue;
     const Row r = runEngine (pool, ref, w, nq, k, repeat, check, seed, 0.0, on_devices);
     const double qn = w.self ? static_cast<double> (n) : static_cast<double> (nq);
-    std::printf ("%-6s %10.1f %10.1f %10.1f %10.1f %5d/%-3d %14.1f\n", r.workload.c_str (), r.upload, r.build, r.search, r.total,
-                 r.wrong, check, qn / (r.search * 1e3));
+    std::printf ("%-6s %10.1f %10.1f %10.1f %10.1f %5d/%-3d %14.1f %8.1f %8.1f\n", r.workload.c_str (), r.upload, r.build, r.search, r.total,
+                 r.wrong, check, qn / (r.search * 1e3), r.gbs, r.candidates);
     std::fflush (stdout);
   }
 

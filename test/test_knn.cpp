@@ -64,7 +64,7 @@ TEST_P (KnnBackend, MatchesBruteForceOnEveryShapeAndQuerySet)
 {
   const Shape shapes[] = {Shape::Uniform, Shape::Clustered, Shape::Duplicates, Shape::Planar, Shape::Anisotropic};
   const QuerySet sets[] = {QuerySet::Inside, QuerySet::Around, QuerySet::Far};
-  const int ks[] = {1, 2, 7, 40, 100};
+  const int ks[] = {1, 2, 7, 32, 33, 40, 64, 65, 100, 128, 129}; // the warp kernels' list sizes (32 R) on both sides
   for (Shape shape : shapes) {
     const Cloud ref = makeCloud (shape, 3000 + rng_ () % 2000, rng_);
     KnnIndex index (pool_);
@@ -333,6 +333,14 @@ TEST_P (KnnBackend, CellSizeDoesNotChangeResults)
       EXPECT_EQ (r.indices, base.indices) << "cell " << h;
     }
   }
+  // Nor does the order the queries are visited in.
+  KnnIndex index (pool_);
+  index.setQueryCellOrder (false);
+  index.build (ref.data (), size (ref), kStride);
+  KnnResult r;
+  index.knn (q.data (), size (q), kStride, 13, r);
+  EXPECT_EQ (r.indices, base.indices) << "queries in the given order";
+  EXPECT_EQ (r.sqr_distances, base.sqr_distances) << "queries in the given order";
 }
 
 INSTANTIATE_TEST_SUITE_P (Backends, KnnBackend, testing::ValuesIn (backendSpecs ()), specName);

@@ -25,6 +25,7 @@ struct QueryBatch
   std::size_t stride = 0;
   std::size_t begin = 0, end = 0;
   bool self = false;
+  bool cell_order = true; ///< visit host queries in cell order (false: as given; bench/knn --sweep measures it)
   std::size_t size () const { return end - begin; }
 };
 

@@ -307,6 +307,11 @@ private:
   {
     const GridView g = view ();
     const std::size_t m = b.size ();
+    if (!b.cell_order) {
+      order.resize (m);
+      for (std::size_t t = 0; t < m; ++t) order[t] = static_cast<std::uint32_t> (t);
+      return;
+    }
     std::vector<std::pair<std::uint64_t, std::uint32_t>> keyed (m);
 #pragma omp parallel for schedule(static) num_threads(threads_)
     for (std::int64_t t = 0; t < static_cast<std::int64_t> (m); ++t) {

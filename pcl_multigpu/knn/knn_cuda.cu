@@ -406,7 +406,7 @@ public:
       upload (b, a);
       timings.upload_ms = nowMs () - t0;
       t0 = nowMs ();
-      sortQueries (a);
+      if (b.cell_order) sortQueries (a); // else a.order stays null: the given order
     }
     const GridView g = view ();
     if (a.n > 0) {

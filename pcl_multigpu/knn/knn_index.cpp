@@ -246,7 +246,7 @@ KnnIndex::knnImpl (const Batch& batch, int k_asked, float radius, KnnResult* hos
     }
     for (std::size_t b = range.begin; b < range.end; b += chunk) {
       const std::size_t e = std::min (range.end, b + chunk);
-      const QueryBatch qb{batch.host, batch.stride, b, e, batch.self};
+      const QueryBatch qb{batch.host, batch.stride, b, e, batch.self, cell_order_};
       std::int32_t *oi, *oc;
       float* od;
       const std::size_t row0 = b - range.begin;

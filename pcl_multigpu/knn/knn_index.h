@@ -127,6 +127,9 @@ public:
   void setCellSize (double h) { cell_size_ = h; }
   /** \brief Points per cell the automatic rule aims at (<= 0: from the k hint of build()). */
   void setPointsPerCell (double m) { points_per_cell_ = m; }
+  /** \brief Whether kNN visits host queries in cell order (the default; false: in the given order, the
+   *  same answers, slower: for measurements). */
+  void setQueryCellOrder (bool on) { cell_order_ = on; }
   /** \brief Bytes of working memory each logical device may use for a query (0: from its free memory). */
   void setMemoryBudget (std::size_t bytes) { memory_budget_ = bytes; }
 
@@ -205,6 +208,7 @@ private:
   std::size_t n_cells_ = 0;
   double cell_size_ = 0.0;
   double points_per_cell_ = 0.0;
+  bool cell_order_ = true;
   std::size_t memory_budget_ = 0;
   mutable KnnTimings timings_;
 };

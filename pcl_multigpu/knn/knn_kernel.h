@@ -262,10 +262,12 @@ struct KnnVisitor
   float q[3];
   float cap2;
   KnnList* list;
+  std::uint32_t* seen; ///< optional: counts the candidates looked at (null: none; the count folds away)
   PCL_MULTIGPU_HD float bound () const { return list->bound (cap2); }
   PCL_MULTIGPU_HD void
   point (const GridPoint& p)
   {
+    if (seen) ++*seen;
     const float d = squaredDistance (q[0], q[1], q[2], p.x, p.y, p.z);
     if (d < cap2) list->offer (d, p.index);
   }
@@ -284,13 +286,15 @@ fineBox (const std::int32_t c0[3], const std::int32_t c1[3], int level, std::int
 } // namespace detail
 
 /** \brief Exact k nearest neighbours of q among the grid's points with squared distance < cap2 (INFINITY
- *  for plain kNN); the list receives them sorted by (d2, index). Returns the number of levels used. */
+ *  for plain kNN); the list receives them sorted by (d2, index). Returns the number of levels used.
+ *  `candidates`, when given, receives how many grid points the search looked at (bench/knn reports it). */
 PCL_MULTIGPU_HD int
-knnSearch (const GridView& g, float qx, float qy, float qz, float cap2, KnnList& list)
+knnSearch (const GridView& g, float qx, float qy, float qz, float cap2, KnnList& list, std::uint32_t* candidates = nullptr)
 {
   list.clear ();
+  if (candidates) *candidates = 0;
   if (g.p.n_valid == 0 || list.k <= 0 || !finite3 (qx, qy, qz)) return 0;
-  detail::KnnVisitor v{{qx, qy, qz}, cap2, &list};
+  detail::KnnVisitor v{{qx, qy, qz}, cap2, &list, candidates};
   const float* q = v.q;
   std::int32_t c[3] = {g.cellCoord (qx, 0), g.cellCoord (qy, 1), g.cellCoord (qz, 2)};
   const std::int32_t none0[3] = {1, 1, 1}, none1[3] = {0, 0, 0};

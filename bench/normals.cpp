@@ -71,7 +71,7 @@ runEngine (const mg::DevicePool::Ptr& pool, const std::vector<float>& pts, int k
   index.build (pts.data (), n, 12, k);
   std::vector<float> out4;
   const float vp[3] = {0.f, 0.f, 0.f};
-  index.normals (pts.data (), n, 12, k, 0.f, vp, out4);
+  index.selfNormals (k, 0.f, vp, out4);
   t.normals = 1e3 * (omp_get_wtime () - t0);
   std::vector<float> nrm (3 * n);
   for (std::size_t i = 0; i < n; ++i)

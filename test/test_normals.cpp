@@ -11,6 +11,7 @@
 
 #include "pcl/multigpu/kd_search.h"
 #include "pcl/multigpu/normal_estimation.h"
+#include "pcl_multigpu/knn/knn_index.h"
 #include "pcl_multigpu/normals/normal_kernel.h"
 #include "test_common.h"
 
@@ -188,6 +189,44 @@ TEST_P (NormalsBackend, DegenerateNeighbourhoodsGiveUnitNormals)
   for (std::size_t i = 100; i < 200; ++i) EXPECT_NEAR (std::fabs (a[i].normal_z), 1.f, 1e-6f);
   EXPECT_FALSE (std::isfinite (a[200].normal_x));
   EXPECT_FALSE (a.is_dense);
+}
+
+TEST_P (NormalsBackend, SelfNormalsAreTheQueriedNormals)
+{
+  // The indexed points as their own queries (selfNormals) against the same points sent as queries: the
+  // same neighbourhoods, so the same bits; NaN rows for the non-finite points; in chunks too.
+  std::mt19937 rng (5);
+  std::uniform_real_distribution<float> u (-1.f, 1.f);
+  std::vector<float> pts;
+  for (int i = 0; i < 6000; ++i) {
+    const float x = u (rng), y = u (rng);
+    pts.insert (pts.end (), {x, y, 0.2f * std::sin (3 * x) * std::cos (2 * y) + 0.002f * u (rng)});
+  }
+  pts[3 * 17] = std::numeric_limits<float>::quiet_NaN ();
+  pts[3 * 4000 + 2] = std::numeric_limits<float>::infinity ();
+  const float vp[3] = {0.f, 0.f, 10.f};
+  for (std::size_t budget : {std::size_t (0), std::size_t (40000)}) {
+    pcl::multigpu::KnnIndex index (pool_);
+    index.setMemoryBudget (budget);
+    index.build (pts.data (), pts.size () / 3, 12, 20);
+    for (int k : {5, 20, 40}) {
+      std::vector<float> a, b;
+      index.normals (pts.data (), pts.size () / 3, 12, k, 0.f, vp, a);
+      index.selfNormals (k, 0.f, vp, b);
+      ASSERT_EQ (a.size (), b.size ());
+      int differ = 0;
+      for (std::size_t i = 0; i < a.size (); ++i) differ += !(a[i] == b[i] || (std::isnan (a[i]) && std::isnan (b[i])));
+      EXPECT_EQ (differ, 0) << "k " << k << " budget " << budget;
+      EXPECT_TRUE (std::isnan (b[4 * 17]) && std::isnan (b[4 * 4000 + 3]));
+      EXPECT_TRUE (std::isfinite (b[4 * 18]));
+    }
+    std::vector<float> a, b; // radius neighbourhoods (k = 0)
+    index.normals (pts.data (), pts.size () / 3, 12, 0, 0.08f, vp, a);
+    index.selfNormals (0, 0.08f, vp, b);
+    int differ = 0;
+    for (std::size_t i = 0; i < a.size (); ++i) differ += !(a[i] == b[i] || (std::isnan (a[i]) && std::isnan (b[i])));
+    EXPECT_EQ (differ, 0) << "radius, budget " << budget;
+  }
 }
 
 INSTANTIATE_TEST_SUITE_P (Backends, NormalsBackend, testing::ValuesIn (backendSpecs ()), specName);

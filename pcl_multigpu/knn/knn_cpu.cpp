@@ -175,6 +175,14 @@ public:
   {
     const GridView g = view ();
     const std::uint32_t* where = grid_.positions ();
+    if (b.self) { // the grid's points in their (cell) order, rows by input index; NaN rows for invalid ones
+      auto one = [&] (float x, float y, float z, std::size_t row, std::uint64_t* scratch) {
+        KnnList list{scratch, k, 0};
+        normalOfQuery (g, where, x, y, z, k, radius, vp, list, out + 4 * row);
+      };
+      forSelf (b, one, k);
+      return;
+    }
 #pragma omp parallel num_threads(threads_)
     {
       std::vector<std::uint64_t> scratch (static_cast<std::size_t> (std::max (1, k)));

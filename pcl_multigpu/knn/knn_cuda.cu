@@ -247,6 +247,16 @@ invalidRowsKernel (const std::uint32_t* invalid, std::size_t n_invalid, std::siz
 }
 
 __global__ void
+invalidNormalsKernel (const std::uint32_t* invalid, std::size_t n_invalid, std::size_t begin, std::size_t end, float* out)
+{
+  const std::size_t t = blockIdx.x * static_cast<std::size_t> (blockDim.x) + threadIdx.x;
+  if (t >= n_invalid) return;
+  const std::size_t i = invalid[t];
+  if (i < begin || i >= end) return;
+  reinterpret_cast<float4*> (out)[i - begin] = make_float4 (NAN, NAN, NAN, NAN);
+}
+
+__global__ void
 whereKernel (const GridPoint* points, std::size_t nv, std::uint32_t* where)
 {
   const std::size_t j = blockIdx.x * static_cast<std::size_t> (blockDim.x) + threadIdx.x;
@@ -464,22 +474,32 @@ public:
   {
     if (b.size () == 0) return;
     QueryArgs a;
-    upload (b, a);
-    sortQueries (a);
+    if (b.self) {
+      prepareSelf (b, a);
+      if (n_invalid_ > 0) { // rows of the non-finite points: NaN
+        invalidNormalsKernel<<<blocksFor (n_invalid_), kBlock, 0, stream_>>> (invalid_.data (), n_invalid_, b.begin, b.end, out);
+        PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("invalidNormalsKernel");
+      }
+    } else {
+      upload (b, a);
+      sortQueries (a);
+    }
     const GridView g = view ();
     const unsigned blocks = blocksFor (a.n);
     const unsigned wblocks = static_cast<unsigned> ((a.n + kWarpBlock / 32 - 1) / (kWarpBlock / 32));
-    const bool warp = k > 0 && !threadPerQuery ();
-    if (warp && k <= 32) normalsWarpKernel<1><<<wblocks, kWarpBlock, 0, stream_>>> (g, where_.data (), a, k, radius, vp[0], vp[1], vp[2], out);
-    else if (warp && k <= 64) normalsWarpKernel<2><<<wblocks, kWarpBlock, 0, stream_>>> (g, where_.data (), a, k, radius, vp[0], vp[1], vp[2], out);
-    else if (warp && k <= 128) normalsWarpKernel<4><<<wblocks, kWarpBlock, 0, stream_>>> (g, where_.data (), a, k, radius, vp[0], vp[1], vp[2], out);
-    else if (k <= 16) normalsKernel<16><<<blocks, kBlock, 0, stream_>>> (g, where_.data (), a, k, radius, vp[0], vp[1], vp[2], out);
-    else if (k <= 32) normalsKernel<32><<<blocks, kBlock, 0, stream_>>> (g, where_.data (), a, k, radius, vp[0], vp[1], vp[2], out);
-    else if (k <= 64) normalsKernel<64><<<blocks, kBlock, 0, stream_>>> (g, where_.data (), a, k, radius, vp[0], vp[1], vp[2], out);
-    else if (k <= 128) normalsKernel<128><<<blocks, kBlock, 0, stream_>>> (g, where_.data (), a, k, radius, vp[0], vp[1], vp[2], out);
-    else {
-      scratch_.reserve (device_, a.n * static_cast<std::size_t> (k));
-      normalsKernelGlobal<<<blocks, kBlock, 0, stream_>>> (g, where_.data (), a, k, radius, vp[0], vp[1], vp[2], scratch_.data (), out);
+    if (a.n > 0) {
+      const bool warp = k > 0 && !threadPerQuery ();
+      if (warp && k <= 32) normalsWarpKernel<1><<<wblocks, kWarpBlock, 0, stream_>>> (g, where_.data (), a, k, radius, vp[0], vp[1], vp[2], out);
+      else if (warp && k <= 64) normalsWarpKernel<2><<<wblocks, kWarpBlock, 0, stream_>>> (g, where_.data (), a, k, radius, vp[0], vp[1], vp[2], out);
+      else if (warp && k <= 128) normalsWarpKernel<4><<<wblocks, kWarpBlock, 0, stream_>>> (g, where_.data (), a, k, radius, vp[0], vp[1], vp[2], out);
+      else if (k <= 16) normalsKernel<16><<<blocks, kBlock, 0, stream_>>> (g, where_.data (), a, k, radius, vp[0], vp[1], vp[2], out);
+      else if (k <= 32) normalsKernel<32><<<blocks, kBlock, 0, stream_>>> (g, where_.data (), a, k, radius, vp[0], vp[1], vp[2], out);
+      else if (k <= 64) normalsKernel<64><<<blocks, kBlock, 0, stream_>>> (g, where_.data (), a, k, radius, vp[0], vp[1], vp[2], out);
+      else if (k <= 128) normalsKernel<128><<<blocks, kBlock, 0, stream_>>> (g, where_.data (), a, k, radius, vp[0], vp[1], vp[2], out);
+      else {
+        scratch_.reserve (device_, a.n * static_cast<std::size_t> (k));
+        normalsKernelGlobal<<<blocks, kBlock, 0, stream_>>> (g, where_.data (), a, k, radius, vp[0], vp[1], vp[2], scratch_.data (), out);
+      }
     }
     PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("normalsKernel");
     sync ();

@@ -407,16 +407,28 @@ KnnIndex::normals (const float* queries, std::size_t nq, std::size_t stride, int
                    std::vector<float>& out) const
 {
   checkStride (stride);
+  if (nq > 0 && !queries) throw InvalidArgument ("pcl_multigpu: normals() given a null query array");
+  normalsImpl (reinterpret_cast<const char*> (queries), nq, stride, false, k, radius, viewpoint, out);
+}
+
+void
+KnnIndex::selfNormals (int k, float radius, const float viewpoint[3], std::vector<float>& out) const
+{
+  normalsImpl (nullptr, n_points_, 0, true, k, radius, viewpoint, out);
+}
+
+void
+KnnIndex::normalsImpl (const char* base, std::size_t nq, std::size_t stride, bool self, int k, float radius, const float viewpoint[3],
+                       std::vector<float>& out) const
+{
   if (k < 0 || (k == 0 && !(radius > 0.f)))
     throw InvalidArgument ("pcl_multigpu: normals need k > 0 or a radius > 0");
   if (std::isnan (radius) || radius < 0.f) throw InvalidArgument ("pcl_multigpu: the radius must be >= 0");
-  if (nq > 0 && !queries) throw InvalidArgument ("pcl_multigpu: normals() given a null query array");
   if (replicas_.empty () && nq > 0) throw InvalidArgument ("pcl_multigpu: KnnIndex queried before build()");
   out.resize (4 * nq);
   if (nq == 0) return;
   const int kk = static_cast<int> (std::min<std::size_t> (static_cast<std::size_t> (k), params_.n_valid));
   const float cap = k > 0 && radius > 0.f ? radius : (k > 0 ? INFINITY : radius);
-  const char* base = reinterpret_cast<const char*> (queries);
   const std::vector<Range> ranges = pool_->split (nq);
   timings_ = KnnTimings{};
   pool_->run ([&] (std::size_t i) {
@@ -424,7 +436,7 @@ KnnIndex::normals (const float* queries, std::size_t nq, std::size_t stride, int
     const Range range = ranges[i];
     if (range.size () == 0) return;
     const bool direct = !rep.device ().isCuda ();
-    const std::size_t per_query = rep.bytesPerQuery (stride, kk) + (direct ? 0 : 16);
+    const std::size_t per_query = rep.bytesPerQuery (self ? 0 : stride, kk) + (direct ? 0 : 16);
     const std::size_t chunk = chunkSize (i, per_query, range.size ());
     DeviceBuffer<float> d_out;
     if (!direct) d_out.reserve (rep.device (), 4 * chunk);
@@ -432,7 +444,7 @@ KnnIndex::normals (const float* queries, std::size_t nq, std::size_t stride, int
     for (std::size_t b = range.begin; b < range.end; b += chunk) {
       const std::size_t e = std::min (range.end, b + chunk);
       float* dst = direct ? out.data () + 4 * b : d_out.data ();
-      rep.normals (QueryBatch{base, stride, b, e, false}, kk, cap, viewpoint, dst);
+      rep.normals (QueryBatch{base, stride, b, e, self}, kk, cap, viewpoint, dst);
       t.search_ms += rep.timings.search_ms;
       if (!direct) rep.copy (out.data () + 4 * b, dst, 4 * (e - b) * sizeof (float));
       ++t.chunks;

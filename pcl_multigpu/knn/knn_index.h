@@ -183,6 +183,9 @@ public:
    *  NaN where fewer than 3 neighbours or for a non-finite query. Neighbourhoods never leave the devices. */
   void normals (const float* queries, std::size_t nq, std::size_t stride_bytes, int k, float radius, const float viewpoint[3],
                 std::vector<float>& out) const;
+  /** \brief As normals(), the queries being the indexed points themselves (in their input order, NaN rows
+   *  for the non-finite ones): nothing uploaded or sorted again, the grid's own order visited. */
+  void selfNormals (int k, float radius, const float viewpoint[3], std::vector<float>& out) const;
 
   /** \brief Engine-internal: logical device i's replica of the grid (after build()), for the engine's other
    *  modules (smoothing, orientation) to run their kernels on the device-resident grid. */
@@ -211,6 +214,8 @@ private:
   bool cell_order_ = true;
   std::size_t memory_budget_ = 0;
   mutable KnnTimings timings_;
+  void normalsImpl (const char* queries, std::size_t nq, std::size_t stride, bool self, int k, float radius, const float viewpoint[3],
+                    std::vector<float>& out) const;
 };
 
 } // namespace multigpu

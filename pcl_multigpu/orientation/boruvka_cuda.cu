@@ -60,20 +60,33 @@ minKernel (unsigned long long* a, const unsigned long long* b, std::int64_t n)
   if (x < n && b[x] < a[x]) a[x] = b[x];
 }
 
-/** \brief The lightest outgoing edge of every component over edges [begin, end), whose rows are
- *  rows[e - begin]. A plain read first: best only decreases, so a stale value costs an atomic, never a
- *  missed minimum (most edges lose to the component's current best without one). */
+/** \brief Once: the weight bits of every edge [begin, end) (rows[e - begin] its other end), ~0 for no edge
+ *  (no neighbour, a self loop, an invalid end). The rounds then read 4 sequential bytes an edge instead of
+ *  both ends' normals. */
 __global__ void
-edgeKernel (OrientGraph g, const std::int32_t* rows, const std::int32_t* comp, unsigned long long* best, std::int64_t begin,
-            std::int64_t end)
+weightKernel (OrientGraph g, const std::int32_t* rows, std::int64_t begin, std::int64_t end, std::uint32_t* w)
 {
   const std::int64_t e = begin + tid ();
   if (e >= end) return;
   const std::int64_t u = e / g.k, v = rows[e - begin];
-  if (v < 0 || v == u) return;
+  w[e - begin] = (v >= 0 && v != u && g.valid (u) && g.valid (v)) ? static_cast<std::uint32_t> (g.key (e, u, v) >> 32) : ~0u;
+}
+
+/** \brief The lightest outgoing edge of every component over edges [begin, end), whose rows are
+ *  rows[e - begin] and weight bits w[e - begin]. A plain read first: best only decreases, so a stale
+ *  value costs an atomic, never a missed minimum (most edges lose to the component's current best). */
+__global__ void
+edgeKernel (OrientGraph g, const std::int32_t* rows, const std::uint32_t* w, const std::int32_t* comp, unsigned long long* best,
+            std::int64_t begin, std::int64_t end)
+{
+  const std::int64_t e = begin + tid ();
+  if (e >= end) return;
+  const std::uint32_t wb = w[e - begin];
+  if (wb == ~0u) return;
+  const std::int64_t u = e / g.k, v = rows[e - begin];
   const std::int32_t cu = comp[u], cv = comp[v];
-  if (cu == cv || cu < 0 || cv < 0) return; // one component, or an invalid end (label -1)
-  const unsigned long long key = g.key (e, u, v);
+  if (cu == cv) return;
+  const unsigned long long key = (static_cast<unsigned long long> (wb) << 32) | static_cast<std::uint32_t> (e);
   if (key < best[cu]) atomicMin (best + cu, key);
   if (key < best[cv]) atomicMin (best + cv, key);
 }
@@ -170,6 +183,7 @@ boruvkaCuda (const DevicePool& pool, const OrientGraph& host, const DeviceKnnRes
     const std::int32_t* rows = nullptr;
     std::int64_t e0 = 0, e1 = 0; // its edges
     DeviceBuffer<std::int32_t> all_rows, comp;
+    DeviceBuffer<std::uint32_t> weights; // of its edges
     DeviceBuffer<float> normals, points;
     DeviceBuffer<unsigned long long> best;
     OrientGraph g;
@@ -220,6 +234,11 @@ boruvkaCuda (const DevicePool& pool, const OrientGraph& host, const DeviceKnnRes
     } else {
       p.g.nbr = nullptr; // only device 0 reads rows by edge id
     }
+    p.weights.reserve (dev, static_cast<std::size_t> (std::max<std::int64_t> (p.e1 - p.e0, 1)));
+    if (p.e1 > p.e0) {
+      weightKernel<<<grid (p.e1 - p.e0), kThreads, 0, p.stream>>> (p.g, p.rows, p.e0, p.e1, p.weights.data ());
+      PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("weightKernel");
+    }
     initCompKernel<<<grid (n), kThreads, 0, p.stream>>> (p.g, p.comp.data ());
     PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("initCompKernel");
     if (d == 0) {
@@ -248,7 +267,8 @@ boruvkaCuda (const DevicePool& pool, const OrientGraph& host, const DeviceKnnRes
       PerDevice& p = per[d];
       PCL_MULTIGPU_CUDA_CHECK (cudaSetDevice (pool.device (d).ordinal));
       fillKernel<<<grid (n), kThreads, 0, p.stream>>> (p.best.data (), n, kNoEdge);
-      if (p.e1 > p.e0) edgeKernel<<<grid (p.e1 - p.e0), kThreads, 0, p.stream>>> (p.g, p.rows, p.comp.data (), p.best.data (), p.e0, p.e1);
+      if (p.e1 > p.e0) edgeKernel<<<grid (p.e1 - p.e0), kThreads, 0, p.stream>>> (p.g, p.rows, p.weights.data (), p.comp.data (), p.best.data (), p.e0,
+                                                                       p.e1);
       PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("edgeKernel");
       PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (p.stream));
     });

@@ -68,7 +68,10 @@ MultiGpuNormalEstimation<PointInT, PointOutT>::computeFeature (PointCloudOut& ou
     KnnIndex index (pool_ ? pool_ : defaultDevicePool ());
     index.build (reinterpret_cast<const float*> (surface.data ()), surface.size (), sizeof (PointInT), this->k_ > 0 ? this->k_ : 16);
     const float vp[3] = {this->vpx_, this->vpy_, this->vpz_};
-    index.normals (queries, n, stride, this->k_, static_cast<float> (this->k_ > 0 ? 0.0 : this->search_radius_), vp, out);
+    const float radius = static_cast<float> (this->k_ > 0 ? 0.0 : this->search_radius_);
+    // The whole input as its own surface: the indexed points are the queries (nothing sent twice).
+    if (identity && &surface == &input) index.selfNormals (this->k_, radius, vp, out);
+    else index.normals (queries, n, stride, this->k_, radius, vp, out);
   } catch (const std::exception& e) {
     PCL_ERROR ("[pcl::multigpu::%s::computeFeature] %s\n", this->getClassName ().c_str (), e.what ());
     for (auto& p : output.points) p.normal[0] = p.normal[1] = p.normal[2] = p.curvature = std::numeric_limits<float>::quiet_NaN ();

@@ -223,6 +223,31 @@ TEST_P (OrientBackend, SameForestOnEveryBackendAndSplit)
   EXPECT_EQ (n, n1);
 }
 
+TEST_P (OrientBackend, BuildingScanAcrossCreases)
+{
+  // building.ply: roofs, walls and ground meeting at sharp edges, normals given outward. Crossing a
+  // right-angled edge, n_u . n_v says nothing; the reflected test (OrientGraph::relation) does. Measured
+  // with k = 40 normals and k = 12 orientation: 86.9% in sign with the given normals (43% with Hoppe's
+  // n_u . n_v alone). The 99% is not reached: this guards what there is.
+  const std::string path = dataPath ("models/building.ply");
+  if (path.empty ()) GTEST_SKIP () << noData ("models/building.ply");
+  std::ifstream in (path);
+  std::string line;
+  while (std::getline (in, line) && line != "end_header") {}
+  std::vector<float> pts, truth;
+  float v[6];
+  while (std::getline (in, line)) {
+    std::istringstream ls (line);
+    if (!(ls >> v[0] >> v[1] >> v[2] >> v[3] >> v[4] >> v[5])) continue;
+    pts.insert (pts.end (), v, v + 3);
+    truth.insert (truth.end (), v + 3, v + 6);
+  }
+  ASSERT_EQ (pts.size (), 300000u);
+  std::vector<float> n = unorientedNormals (pool_, pts, rng_, 40);
+  mg::orientNormals (pool_, pts.data (), pts.size () / 3, n.data ());
+  EXPECT_GE (agreement (n, truth), 0.85);
+}
+
 INSTANTIATE_TEST_SUITE_P (Backends, OrientBackend, testing::ValuesIn (backendSpecs ()), specName);
 
 } // namespace

@@ -71,7 +71,7 @@ boruvkaCpu (const DevicePool& pool, const OrientGraph& g, const float* vp, Boruv
       g.edge (e, u, v);
       const std::int32_t other = comp[u] == c ? comp[v] : comp[u];
       hook[c] = other;
-      rel[c] = static_cast<std::uint8_t> ((g.dot (u, v) < 0.f) ^ par[u] ^ par[v]);
+      rel[c] = static_cast<std::uint8_t> (g.disagree (u, v) ^ par[u] ^ par[v]);
       ++hooks;
     }
     if (hooks == 0) break;

@@ -104,7 +104,7 @@ hookKernel (OrientGraph g, const std::int32_t* comp, const std::uint8_t* par, co
   std::int64_t u, v;
   g.edge (e, u, v);
   hook[c] = comp[u] == c ? comp[v] : comp[u];
-  rel[c] = static_cast<std::uint8_t> ((g.dot (u, v) < 0.f) ^ par[u] ^ par[v]);
+  rel[c] = static_cast<std::uint8_t> (g.disagree (u, v) ^ par[u] ^ par[v]);
   atomicAdd (hooks, 1);
 }
 

@@ -8,7 +8,8 @@
  *  component), hooks onto the component at its other end (of a mutual pair, the smaller id stays the
  *  root), and pointer jumping relabels the nodes. Orientation rides along as a parity: par[x] says whether
  *  x's normal must flip relative to its component's root, composed along the hooks
- *  (o(u) ^ o(v) = [n_u . n_v < 0] across a tree edge), which is what a traversal of the tree from the
+ *  (o(u) ^ o(v) = OrientGraph::disagree(u, v) across a tree edge: n_u . n_v < 0, or across a crease the
+ *  reflected test), which is what a traversal of the tree from the
  *  root computes, without the traversal. At the end each component's sign is fixed at one anchor point
  *  (the largest z, its normal toward +z, as CGAL does; or the point nearest a viewpoint, its normal
  *  toward the viewpoint). */
@@ -42,6 +43,34 @@ struct OrientGraph
   {
     return normals[3 * u] * normals[3 * v] + normals[3 * u + 1] * normals[3 * v + 1] + normals[3 * u + 2] * normals[3 * v + 2];
   }
+  /** \brief Whether n_v, carried to u across a tree edge, disagrees with n_u (so one of them flips).
+   *  Where the normals are within 60 degrees (|n_u . n_v| >= 0.5) the sign of n_u . n_v. Where they are
+   *  not (a crease: the tree had to cross it) the sign of n_u . R n_v, R the reflection across the plane
+   *  bisecting the segment uv, n_u . n_v - 2 (n_u . e)(n_v . e) / |e|^2 with e = p_v - p_u: across a sharp
+   *  edge between two planes, and along any circular arc, consistent normals give a positive value where
+   *  n_u . n_v gives about 0 at a right angle, and so no sign to pass on (the idea of König and Gumhold
+   *  2009, "Consistent propagation of normal orientations in point clouds"). Not used for near-parallel
+   *  normals: two noisy neighbours stacked along the normal would give a confident wrong sign there. The
+   *  weights stay 1 - |n_u . n_v|, so the tree is Hoppe's; only the crossing's sign changes. Symmetric in
+   *  u and v, bit for bit. */
+  static constexpr float kCrease = 0.5f; ///< |n_u . n_v| below this: a crease, the reflected test
+  static constexpr float kStack = 0.6f;  ///< (n . e)^2 / |e|^2 above this for either normal: no reflection
+  PCL_MULTIGPU_HD float
+  relation (std::int64_t u, std::int64_t v) const
+  {
+    const float d = dot (u, v);
+    if (!(fabsf (d) < kCrease)) return d;
+    const float* a = normals + 3 * u;
+    const float* b = normals + 3 * v;
+    const float ex = points[3 * v] - points[3 * u], ey = points[3 * v + 1] - points[3 * u + 1], ez = points[3 * v + 2] - points[3 * u + 2];
+    const float l2 = ex * ex + ey * ey + ez * ez;
+    if (!(l2 > 0.f)) return d;
+    const float ae = a[0] * ex + a[1] * ey + a[2] * ez, be = b[0] * ex + b[1] * ey + b[2] * ez;
+    if (ae * ae > kStack * l2 || be * be > kStack * l2) return d; // e along a normal: stacked noise, no crease
+    const float r = d - 2.f * (ae * be) / l2;
+    return r > 1.f ? 1.f : (r < -1.f ? -1.f : r);
+  }
+  PCL_MULTIGPU_HD bool disagree (std::int64_t u, std::int64_t v) const { return relation (u, v) < 0.f; }
   /** \brief Endpoints of edge e, false when it is no edge (no neighbour, a self loop, an invalid end). */
   PCL_MULTIGPU_HD bool
   edge (std::int64_t e, std::int64_t& u, std::int64_t& v) const
@@ -54,7 +83,7 @@ struct OrientGraph
   PCL_MULTIGPU_HD std::uint64_t
   key (std::int64_t e, std::int64_t u, std::int64_t v) const
   {
-    const float w = 1.f - fabsf (dot (u, v));
+    const float w = 1.f - fabsf (relation (u, v));
     return (static_cast<std::uint64_t> (floatBits (w > 0.f ? w : 0.f)) << 32) | static_cast<std::uint32_t> (e);
   }
 };

@@ -59,6 +59,7 @@ outward (const std::vector<float>& p, const std::vector<float>& n)
 struct Timing
 {
   double normals = 0, orient = 0, graph = 0, forest = 0, out = 0;
+  double up = 0, build = 0, search = 0, down = 0; // inside normals: points upload, grid, kernel, result download
 };
 
 Timing
@@ -69,10 +70,16 @@ runEngine (const mg::DevicePool::Ptr& pool, const std::vector<float>& pts, int k
   double t0 = omp_get_wtime ();
   mg::KnnIndex index (pool);
   index.build (pts.data (), n, 12, k);
+  const mg::KnnTimings tb = index.lastTimings ();
   std::vector<float> out4;
   const float vp[3] = {0.f, 0.f, 0.f};
   index.selfNormals (k, 0.f, vp, out4);
+  const mg::KnnTimings tn = index.lastTimings ();
   t.normals = 1e3 * (omp_get_wtime () - t0);
+  t.up = tb.upload_ms + tn.upload_ms;
+  t.build = tb.build_ms;
+  t.search = tn.search_ms;
+  t.down = tn.download_ms;
   std::vector<float> nrm (3 * n);
   for (std::size_t i = 0; i < n; ++i)
     for (int a = 0; a < 3; ++a) nrm[3 * i + a] = out4[4 * i + a] * ((i % 3) ? 1.f : -1.f); // scramble the signs
@@ -149,7 +156,7 @@ main (int argc, char** argv)
   for (std::size_t size : {n, cgal_n}) {
     const std::vector<float> pts = bumpySphere (size, 77);
     runEngine (pool, pts, k, ko);
-    std::vector<double> a, b, g, f;
+    std::vector<double> a, b, g, f, nu, ngrid, ns, nd;
     Timing last;
     for (int r = 0; r < repeat; ++r) {
       last = runEngine (pool, pts, k, ko);
@@ -157,10 +164,17 @@ main (int argc, char** argv)
       b.push_back (last.orient);
       g.push_back (last.graph);
       f.push_back (last.forest);
+      nu.push_back (last.up);
+      ngrid.push_back (last.build);
+      ns.push_back (last.search);
+      nd.push_back (last.down);
     }
     const double na = bench::median (a), nb = bench::median (b);
     std::printf ("pcl_multigpu (%zuk)%*s %10.1f %10.1f %10.1f %8.4f%%\n", size / 1000, static_cast<int> (20 - std::to_string (size / 1000).size ()), "",
                  na, nb, na + nb, 100 * last.out);
+    std::printf ("  normals medians: points upload %.1f ms, grid %.1f ms, kNN + covariance + eigen %.1f ms, download %.1f ms, rest %.1f ms\n",
+                 bench::median (nu), bench::median (ngrid), bench::median (ns), bench::median (nd),
+                 na - bench::median (nu) - bench::median (ngrid) - bench::median (ns) - bench::median (nd));
     std::printf ("  orientation medians: kNN graph %.1f ms, forest + traversal %.1f ms, rest %.1f ms\n",
                  bench::median (g), bench::median (f), nb - bench::median (g) - bench::median (f));
     const double omp = runPclOmp (pts, k);

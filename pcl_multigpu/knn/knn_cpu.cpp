@@ -173,6 +173,8 @@ public:
   void
   normals (const QueryBatch& b, int k, float radius, const float vp[3], float* out) override
   {
+    const double t0 = nowMs ();
+    timings = KnnTimings{};
     const GridView g = view ();
     const std::uint32_t* where = grid_.positions ();
     if (b.self) { // the grid's points in their (cell) order, rows by input index; NaN rows for invalid ones
@@ -181,6 +183,7 @@ public:
         normalOfQuery (g, where, x, y, z, k, radius, vp, list, out + 4 * row);
       };
       forSelf (b, one, k);
+      timings.search_ms = nowMs () - t0;
       return;
     }
 #pragma omp parallel num_threads(threads_)
@@ -194,6 +197,7 @@ public:
         normalOfQuery (g, where, q[0], q[1], q[2], k, radius, vp, list, out + 4 * t);
       }
     }
+    timings.search_ms = nowMs () - t0;
   }
 
   double

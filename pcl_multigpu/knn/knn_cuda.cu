@@ -472,8 +472,10 @@ public:
   void
   normals (const QueryBatch& b, int k, float radius, const float vp[3], float* out) override
   {
+    timings = KnnTimings{};
     if (b.size () == 0) return;
     QueryArgs a;
+    double t0 = nowMs ();
     if (b.self) {
       prepareSelf (b, a);
       if (n_invalid_ > 0) { // rows of the non-finite points: NaN
@@ -482,6 +484,8 @@ public:
       }
     } else {
       upload (b, a);
+      timings.upload_ms = nowMs () - t0;
+      t0 = nowMs ();
       sortQueries (a);
     }
     const GridView g = view ();
@@ -503,6 +507,7 @@ public:
     }
     PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("normalsKernel");
     sync ();
+    timings.search_ms = nowMs () - t0;
   }
 
   double

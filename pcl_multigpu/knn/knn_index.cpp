@@ -445,8 +445,11 @@ KnnIndex::normalsImpl (const char* base, std::size_t nq, std::size_t stride, boo
       const std::size_t e = std::min (range.end, b + chunk);
       float* dst = direct ? out.data () + 4 * b : d_out.data ();
       rep.normals (QueryBatch{base, stride, b, e, self}, kk, cap, viewpoint, dst);
+      t.upload_ms += rep.timings.upload_ms;
       t.search_ms += rep.timings.search_ms;
+      const double t0 = detail::nowMs ();
       if (!direct) rep.copy (out.data () + 4 * b, dst, 4 * (e - b) * sizeof (float));
+      t.download_ms += detail::nowMs () - t0;
       ++t.chunks;
     }
     mergeTimings (timings_, t);

@@ -34,13 +34,16 @@ struct OrientationResult
 };
 
 /** \brief Orient n normals (packed nx ny nz, in place) of the n points (packed xyz) consistently: on the
- *  kNN graph with weights 1 - |n_i . n_j|, its minimum spanning forest by Borůvka, every normal flipped
+ *  kNN graph with weights 1 - |n_i . n_j| (across creases, normals more than 60 degrees apart, the
+ *  reflected relation of OrientGraph::relation decides weight and sign), its minimum spanning forest by
+ *  Borůvka, every normal flipped
  *  where it disagrees with its tree neighbour's, one root per connected component anchored as the options
  *  say. Non-finite points or normals are left alone (component -1). The forest is the same on every
  *  backend and every split of the pool (all edges have distinct keys, minima are order independent).
  *  Both backends split the edges of every round over the pool's logical devices (on CUDA, device 0
  *  merges the per-device minima and contracts, and sends the labels back): the same forest for every
- *  split. Each CUDA device holds the whole graph (12 bytes a node plus 4 an edge). */
+ *  split. On CUDA the graph's rows stay where the kNN wrote them (each device's own rows, device 0 also a
+ *  copy of the others'), every node's normal, point and label on each device, 4 bytes of weight an edge. */
 OrientationResult orientNormals (const DevicePool::Ptr& pool, const float* points, std::size_t n, float* normals,
                                  const OrientationOptions& options = OrientationOptions ());
 

@@ -4,9 +4,10 @@
 #           test_kd_search,test_normals,test_orientation,test_registration,test_smoothing,test_geodesic,knn,\
 #           pcl_consumers,normals,smoothing,icp,geodesic,segmentation}
 #         and copy the scans the tests read into .devrun/data (pcl/{table_scene_mug_stereo_textured,milk,bun0,bun4}.pcd,
-#         bunny/{bun000,bun045}.ply, models/kitten.xyz, velodyne/*); carry [".devrun"].
+#         bunny/{bun000,bun045}.ply, models/{kitten.xyz,building.ply}, velodyne/*); carry [".devrun"].
 # There:  bash bench/device_run.sh .devrun/b.tar.xz STEP...   (steps: tests quick knn sweep big consumers smooth icp icpfast
-#         icppeer4m geodesic segment normals;
+#         icppeer4m geodesic segment normals
+#         normalsfast;
 #         default all but quick)
 # Logs go to $OUT/<step>.txt; a summary is printed last.
 set -uo pipefail
@@ -66,6 +67,9 @@ for s in $steps; do
   normals)
     $B normals --devices cuda:0 --n 30000000 --cgal-n 3000000 --repeat 3 > "$out/normals.txt" 2>&1
     grep -vE "WARNING" "$out/normals.txt" | tail -9 ;;
+  normalsfast)
+    $B normals --devices cuda:0 --n 30000000 --cgal-n 3000000 --repeat 3 --no-peers > "$out/normalsfast.txt" 2>&1
+    grep -vE "WARNING" "$out/normalsfast.txt" | tail -8 ;;
   segment)
     $B segmentation --devices cuda:0 --sizes 2600,4700,10400,43000,173000,2000000 > "$out/segment.txt" 2>&1
     grep -vE "WARNING" "$out/segment.txt" | tail -9 ;;

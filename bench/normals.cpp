@@ -2,7 +2,9 @@
 // side by side with pcl::NormalEstimationOMP (normals only) and CGAL's pca_estimate_normals +
 // mst_orient_normals (parallel tag), on the same points; times and the share of outward normals.
 //
-//   normals [--devices SPEC] [--n N] [--cgal-n M] [--k 40] [--ko 12] [--repeat R]
+//   normals [--devices SPEC] [--n N] [--cgal-n M] [--k 40] [--ko 12] [--repeat R] [--no-peers]
+//
+// --no-peers: pcl_multigpu only (no NormalEstimationOMP, no CGAL): a quick re-measure on the device.
 //
 // The scan: a sphere of radius 1 with bumps of amplitude 0.05 (r = 1 + 0.05 sin 6x sin 6y sin 6z),
 // points from bench_common.h's hash (seed 77), radial noise 0.1%; "outward" is n . p > 0.
@@ -149,6 +151,7 @@ main (int argc, char** argv)
   const std::size_t cgal_n = std::stoull (bench::arg (argc, argv, "--cgal-n", gpu ? "3000000" : "200000"));
   const int k = std::stoi (bench::arg (argc, argv, "--k", "40")), ko = std::stoi (bench::arg (argc, argv, "--ko", "12"));
   const int repeat = std::stoi (bench::arg (argc, argv, "--repeat", "3"));
+  const bool peers = !bench::flag (argc, argv, "--no-peers");
   std::printf ("pcl_multigpu bench/normals: devices %s, %d host threads, k=%d (normals), %d (orientation), median of %d after a warm-up\n",
                pool->describe ().c_str (), omp_get_max_threads (), k, ko, repeat);
   std::printf ("\n%-36s %10s %10s %10s %9s\n", "tool (points)", "normals", "orient", "total_ms", "outward");
@@ -177,6 +180,11 @@ main (int argc, char** argv)
                  na - bench::median (nu) - bench::median (ngrid) - bench::median (ns) - bench::median (nd));
     std::printf ("  orientation medians: kNN graph %.1f ms, forest + traversal %.1f ms, rest %.1f ms\n",
                  bench::median (g), bench::median (f), nb - bench::median (g) - bench::median (f));
+    if (!peers) {
+      std::fflush (stdout);
+      if (n == cgal_n) break;
+      continue;
+    }
     const double omp = runPclOmp (pts, k);
     std::printf ("pcl::NormalEstimationOMP (%zuk)%*s %10.1f %10s %10.1f %9s   (%.1fx slower, normals only)\n", size / 1000,
                  static_cast<int> (8 - std::to_string (size / 1000).size ()), "", omp, "-", omp, "-", omp / na);

@@ -2,8 +2,11 @@
 // side by side with pcl::NormalEstimationOMP (normals only) and CGAL's pca_estimate_normals +
 // mst_orient_normals (parallel tag), on the same points; times and the share of outward normals.
 //
-//   normals [--devices SPEC] [--n N] [--cgal-n M] [--k 40] [--ko 12] [--repeat R] [--no-peers]
+//   normals [--devices SPEC] [--n N] [--cgal-n M] [--k 40] [--ko 12] [--repeat R] [--no-peers] [--data DIR]
 //
+// Then, when DIR (default ../shared/data) has them, the scans with given normals (models/kitten.xyz,
+// models/building.ply): the share of normals in sign with the given ones after estimation (k) and
+// orientation (ko), pcl_multigpu and CGAL (pca_estimate_normals + mst_orient_normals) side by side.
 // --no-peers: pcl_multigpu only (no NormalEstimationOMP, no CGAL): a quick re-measure on the device.
 //
 // The scan: a sphere of radius 1 with bumps of amplitude 0.05 (r = 1 + 0.05 sin 6x sin 6y sin 6z),
@@ -14,8 +17,13 @@
 #include <CGAL/mst_orient_normals.h>
 #include <CGAL/pca_estimate_normals.h>
 #include <CGAL/property_map.h>
+#include <algorithm>
+#include <array>
 #include <cmath>
 #include <cstdio>
+#include <fstream>
+#include <sstream>
+#include <string>
 #include <pcl/features/normal_3d_omp.h>
 #include <pcl/search/kdtree.h>
 #include <utility>
@@ -139,6 +147,96 @@ runCgal (const std::vector<float>& pts, int k, int ko)
   return t;
 }
 
+/** \brief Points and given normals of an xyz-normals text file or an ASCII PLY (x y z nx ny nz first). */
+bool
+readScan (const std::string& path, std::vector<float>& pts, std::vector<float>& nrm)
+{
+  std::ifstream in (path);
+  if (!in) return false;
+  std::string line;
+  std::getline (in, line);
+  const bool ply = line.rfind ("ply", 0) == 0;
+  if (ply)
+    while (std::getline (in, line) && line != "end_header") {}
+  else
+    in.seekg (0);
+  float v[6];
+  while (std::getline (in, line)) {
+    std::istringstream ls (line);
+    if (!(ls >> v[0] >> v[1] >> v[2] >> v[3] >> v[4] >> v[5])) continue;
+    pts.insert (pts.end (), v, v + 3);
+    nrm.insert (nrm.end (), v + 3, v + 6);
+  }
+  return !pts.empty ();
+}
+
+/** \brief Share of finite normals n in sign with truth. */
+double
+agreement (const std::vector<float>& n, const std::vector<float>& truth)
+{
+  std::size_t ok = 0, total = 0;
+  for (std::size_t i = 0; i < n.size () / 3; ++i) {
+    if (!std::isfinite (n[3 * i])) continue;
+    ++total;
+    ok += n[3 * i] * truth[3 * i] + n[3 * i + 1] * truth[3 * i + 1] + n[3 * i + 2] * truth[3 * i + 2] > 0.f;
+  }
+  return total ? static_cast<double> (ok) / static_cast<double> (total) : 0.0;
+}
+
+void
+scanQuality (const mg::DevicePool::Ptr& pool, const std::string& dir, int k, int ko)
+{
+  std::printf ("\nscans with given normals: share in sign with them (normals k=%d, orientation k=%d; the anchor as CGAL's,\n"
+               "the largest z toward +z, so a closed scan may come out all inward for both)\n",
+               k, ko);
+  std::printf ("%-24s %8s %14s %14s\n", "scan", "points", "pcl_multigpu", "CGAL");
+  for (const char* name : {"models/kitten.xyz", "models/building.ply"}) {
+    std::vector<float> pts, truth;
+    if (!readScan (dir + "/" + name, pts, truth)) {
+      std::printf ("%-24s (not found under %s)\n", name, dir.c_str ());
+      continue;
+    }
+    const std::size_t n = pts.size () / 3;
+    mg::KnnIndex index (pool);
+    index.build (pts.data (), n, 12, k);
+    std::vector<float> out4;
+    const float vp[3] = {0.f, 0.f, 0.f};
+    index.selfNormals (k, 0.f, vp, out4);
+    std::vector<float> nrm (3 * n);
+    for (std::size_t i = 0; i < n; ++i)
+      for (int a = 0; a < 3; ++a) nrm[3 * i + a] = out4[4 * i + a];
+    mg::OrientationOptions o;
+    o.k = ko;
+    mg::orientNormals (pool, pts.data (), n, nrm.data (), o);
+    const double ours = agreement (nrm, truth);
+    using K = CGAL::Exact_predicates_inexact_constructions_kernel;
+    using PN = std::pair<K::Point_3, K::Vector_3>;
+    std::vector<PN> v (n);
+    for (std::size_t i = 0; i < n; ++i) v[i].first = K::Point_3 (pts[3 * i], pts[3 * i + 1], pts[3 * i + 2]);
+    const auto params = CGAL::parameters::point_map (CGAL::First_of_pair_property_map<PN> ())
+                            .normal_map (CGAL::Second_of_pair_property_map<PN> ());
+    CGAL::pca_estimate_normals<CGAL::Parallel_if_available_tag> (v, static_cast<unsigned> (k), params);
+    const auto unoriented = CGAL::mst_orient_normals (v, static_cast<unsigned> (ko), params);
+    // mst_orient_normals reorders the points: compare each with the truth of its own coordinates.
+    std::vector<float> cn, ct;
+    std::vector<std::pair<std::array<float, 3>, std::size_t>> key (n);
+    for (std::size_t i = 0; i < n; ++i) key[i] = {{pts[3 * i], pts[3 * i + 1], pts[3 * i + 2]}, i};
+    std::sort (key.begin (), key.end ());
+    std::size_t ok = 0, total = 0;
+    for (auto it = v.begin (); it != unoriented; ++it) {
+      const std::array<float, 3> c = {static_cast<float> (it->first.x ()), static_cast<float> (it->first.y ()), static_cast<float> (it->first.z ())};
+      const auto f = std::lower_bound (key.begin (), key.end (), std::make_pair (c, std::size_t (0)));
+      if (f == key.end () || f->first != c) continue;
+      const std::size_t i = f->second;
+      ++total;
+      ok += it->second.x () * truth[3 * i] + it->second.y () * truth[3 * i + 1] + it->second.z () * truth[3 * i + 2] > 0.0;
+    }
+    std::printf ("%-24s %8zu %13.2f%% %13.2f%%   (CGAL oriented %zu of %zu)\n", name, n, 100 * ours,
+                 total ? 100.0 * static_cast<double> (ok) / static_cast<double> (n) : 0.0, static_cast<std::size_t> (unoriented - v.begin ()), n);
+    std::fflush (stdout);
+  }
+}
+
 } // namespace
 
 int
@@ -197,5 +295,6 @@ main (int argc, char** argv)
     std::fflush (stdout);
     if (n == cgal_n) break;
   }
+  scanQuality (pool, bench::arg (argc, argv, "--data", "../shared/data"), k, ko);
   return 0;
 }

@@ -39,6 +39,13 @@ boruvkaCpu (const DevicePool& pool, const OrientGraph& g, const float* vp, Boruv
   for (std::int64_t x = 0; x < n; ++x) comp[x] = g.valid (x) ? static_cast<std::int32_t> (x) : -1;
   out.forest.clear ();
   const std::vector<Range> edge_ranges = pool.split (static_cast<std::size_t> (m));
+  // Each edge's weight bits once (~0: no edge); the rounds then read 4 bytes an edge.
+  std::vector<std::uint32_t> w (static_cast<std::size_t> (m));
+#pragma omp parallel for schedule(static)
+  for (std::int64_t e = 0; e < m; ++e) {
+    std::int64_t u, v;
+    w[e] = g.edge (e, u, v) ? static_cast<std::uint32_t> (g.key (e, u, v) >> 32) : ~0u;
+  }
   out.rounds = 0;
   for (;;) {
 #pragma omp parallel for schedule(static)
@@ -48,11 +55,11 @@ boruvkaCpu (const DevicePool& pool, const OrientGraph& g, const float* vp, Boruv
       const Range r = edge_ranges[d];
 #pragma omp parallel for schedule(static) num_threads(pool.cpuThreads (d))
       for (std::int64_t e = static_cast<std::int64_t> (r.begin); e < static_cast<std::int64_t> (r.end); ++e) {
-        std::int64_t u, v;
-        if (!g.edge (e, u, v)) continue;
-        const std::int32_t cu = comp[u], cv = comp[v];
+        const std::uint32_t wb = w[e];
+        if (wb == ~0u) continue;
+        const std::int32_t cu = comp[e / g.k], cv = comp[g.nbr[e]];
         if (cu == cv) continue;
-        const std::uint64_t key = g.key (e, u, v);
+        const std::uint64_t key = (static_cast<std::uint64_t> (wb) << 32) | static_cast<std::uint32_t> (e);
         atomicMin (best[cu], key);
         atomicMin (best[cv], key);
       }

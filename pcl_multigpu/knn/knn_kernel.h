@@ -147,6 +147,29 @@ constexpr int kShellSortMinK = 4;
 
 namespace detail {
 
+/** \brief The cells [lo, hi] at `level` of the box [b0, b1] (cell coordinates at that level, inclusive)
+ *  clipped to the grid and to the ball of squared radius `bound` around q; false when none is left. */
+PCL_MULTIGPU_HD bool
+clipBox (const GridView& g, const float q[3], int level, const std::int32_t b0[3], const std::int32_t b1[3], float bound,
+         std::int32_t lo[3], std::int32_t hi[3])
+{
+  const float hl = g.p.h * static_cast<float> (std::uint32_t (1) << level);
+  const float reach = bound < INFINITY ? sqrtf (bound) + 2.f * g.p.margin : INFINITY;
+  for (int a = 0; a < 3; ++a) {
+    const std::int32_t top = (g.p.dims[a] - 1) >> level;
+    lo[a] = b0[a] < 0 ? 0 : b0[a];
+    hi[a] = b1[a] > top ? top : b1[a];
+    if (reach < INFINITY) { // only cells the ball around q can reach
+      const float tlo = (q[a] - reach - g.p.lo[a]) / hl, thi = (q[a] + reach - g.p.lo[a]) / hl;
+      if (!(thi >= 0.f) || tlo >= static_cast<float> (top + 1)) return false;
+      if (tlo > static_cast<float> (lo[a])) lo[a] = static_cast<std::int32_t> (tlo);
+      if (thi < static_cast<float> (hi[a])) hi[a] = static_cast<std::int32_t> (thi);
+    }
+    if (lo[a] > hi[a]) return false;
+  }
+  return true;
+}
+
 /** \brief Visit the cells at `level` of the box [b0, b1] (cell coordinates at that level, inclusive),
  *  clipped to the grid and to the query's current search ball, except those inside [s0, s1] (pass
  *  s0 > s1 for none); skip cells whose lower bound exceeds visitor.bound(); hand every point of a
@@ -156,22 +179,8 @@ PCL_MULTIGPU_HD void
 visitBox (const GridView& g, const float q[3], int level, const std::int32_t b0[3], const std::int32_t b1[3],
           const std::int32_t s0[3], const std::int32_t s1[3], Visitor& visitor)
 {
-  const float hl = g.p.h * static_cast<float> (std::uint32_t (1) << level);
-  const float bound = visitor.bound ();
-  const float reach = bound < INFINITY ? sqrtf (bound) + 2.f * g.p.margin : INFINITY;
   std::int32_t lo[3], hi[3];
-  for (int a = 0; a < 3; ++a) {
-    const std::int32_t top = (g.p.dims[a] - 1) >> level;
-    lo[a] = b0[a] < 0 ? 0 : b0[a];
-    hi[a] = b1[a] > top ? top : b1[a];
-    if (reach < INFINITY) { // only cells the ball around q can reach
-      const float tlo = (q[a] - reach - g.p.lo[a]) / hl, thi = (q[a] + reach - g.p.lo[a]) / hl;
-      if (!(thi >= 0.f) || tlo >= static_cast<float> (top + 1)) return;
-      if (tlo > static_cast<float> (lo[a])) lo[a] = static_cast<std::int32_t> (tlo);
-      if (thi < static_cast<float> (hi[a])) hi[a] = static_cast<std::int32_t> (thi);
-    }
-    if (lo[a] > hi[a]) return;
-  }
+  if (!clipBox (g, q, level, b0, b1, visitor.bound (), lo, hi)) return;
   std::int32_t c[3];
   for (c[2] = lo[2]; c[2] <= hi[2]; ++c[2])
     for (c[1] = lo[1]; c[1] <= hi[1]; ++c[1])

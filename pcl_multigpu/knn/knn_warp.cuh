@@ -211,22 +211,8 @@ __device__ void
 visitBoxWarp (const GridView& g, const float q[3], int level, const std::int32_t b0[3], const std::int32_t b1[3],
               const std::int32_t s0[3], const std::int32_t s1[3], WarpList<R>& list, int lane)
 {
-  const float hl = g.p.h * static_cast<float> (std::uint32_t (1) << level);
-  const float bound = list.bound ();
-  const float reach = bound < INFINITY ? sqrtf (bound) + 2.f * g.p.margin : INFINITY;
   std::int32_t lo[3], hi[3];
-  for (int a = 0; a < 3; ++a) {
-    const std::int32_t top = (g.p.dims[a] - 1) >> level;
-    lo[a] = b0[a] < 0 ? 0 : b0[a];
-    hi[a] = b1[a] > top ? top : b1[a];
-    if (reach < INFINITY) {
-      const float tlo = (q[a] - reach - g.p.lo[a]) / hl, thi = (q[a] + reach - g.p.lo[a]) / hl;
-      if (!(thi >= 0.f) || tlo >= static_cast<float> (top + 1)) return;
-      if (tlo > static_cast<float> (lo[a])) lo[a] = static_cast<std::int32_t> (tlo);
-      if (thi < static_cast<float> (hi[a])) hi[a] = static_cast<std::int32_t> (thi);
-    }
-    if (lo[a] > hi[a]) return;
-  }
+  if (!clipBox (g, q, level, b0, b1, list.bound (), lo, hi)) return;
   const std::int32_t nx = hi[0] - lo[0] + 1, ny = hi[1] - lo[1] + 1, nz = hi[2] - lo[2] + 1;
   const std::int32_t ncell = nx * ny * nz;
   for (std::int32_t c0 = 0; c0 < ncell; c0 += 32) {

@@ -298,8 +298,10 @@ main (int argc, char** argv)
     if (wl.find (w.name) == std::string::npos) continue;
     const Row r = runEngine (pool, ref, w, nq, k, repeat, check, seed, 0.0, on_devices);
     const double qn = w.self ? static_cast<double> (n) : static_cast<double> (nq);
-    std::printf ("%-6s %10.1f %10.1f %10.1f %10.1f %5d/%-3d %14.1f %8.1f %8.1f\n", r.workload.c_str (), r.upload, r.build, r.search, r.total,
-                 r.wrong, check, qn / (r.search * 1e3), r.gbs, r.candidates);
+    char cand[16] = "-"; // only with --check
+    if (check > 0) std::snprintf (cand, sizeof cand, "%.1f", r.candidates);
+    std::printf ("%-6s %10.1f %10.1f %10.1f %10.1f %5d/%-3d %14.1f %8.1f %8s\n", r.workload.c_str (), r.upload, r.build, r.search, r.total,
+                 r.wrong, check, qn / (r.search * 1e3), r.gbs, cand);
     std::fflush (stdout);
   }
 

@@ -59,8 +59,8 @@ GridParams rescaleGrid (const GridParams& p, double factor);
  *  backend, from exact counts, so every replica makes the same choice. */
 double refineFactor (const GridParams& p, std::size_t occupied_cells, double target);
 
-/** \brief Default points per cell for a given k (the measured rule; see knn_index.h): on the CPU backend,
- *  and with gpu set, the GPU's (measured on an H100, bench/NOTES-knn.md). */
+/** \brief Default points per cell for a given k (see knn_index.h): the CPU backend's (measured), and with
+ *  gpu set the CUDA warp kernel's (from the same argument with a higher ceiling; bench/NOTES-knn.md). */
 double defaultPointsPerCell (int k, bool gpu = false);
 
 /** \brief Read-only view of one device's grid, passed by value to kernels and CPU loops. */

@@ -143,6 +143,14 @@ knnKernel (GridView g, QueryArgs a, int k, float cap2, std::int32_t* out_i, floa
 /** \brief One warp per query, the candidate list in registers (32 R >= k): knn_warp.cuh. */
 constexpr int kWarpBlock = 256;
 
+/** \brief Blocks of kWarpBlock threads for one warp per query. */
+inline unsigned
+warpBlocksFor (std::size_t n)
+{
+  constexpr std::size_t per_block = kWarpBlock / 32;
+  return static_cast<unsigned> ((n + per_block - 1) / per_block);
+}
+
 template <int R>
 __global__ void __launch_bounds__ (kWarpBlock)
 knnWarpKernel (GridView g, QueryArgs a, int k, float cap2, std::int32_t* out_i, float* out_d, std::int32_t* out_c)
@@ -421,10 +429,11 @@ public:
     const GridView g = view ();
     if (a.n > 0) {
       const unsigned blocks = blocksFor (a.n);
-      const unsigned wblocks = static_cast<unsigned> ((a.n + kWarpBlock / 32 - 1) / (kWarpBlock / 32));
-      if (!threadPerQuery () && k <= 32) knnWarpKernel<1><<<wblocks, kWarpBlock, 0, stream_>>> (g, a, k, cap2, idx, d2, counts);
-      else if (!threadPerQuery () && k <= 64) knnWarpKernel<2><<<wblocks, kWarpBlock, 0, stream_>>> (g, a, k, cap2, idx, d2, counts);
-      else if (!threadPerQuery () && k <= 128) knnWarpKernel<4><<<wblocks, kWarpBlock, 0, stream_>>> (g, a, k, cap2, idx, d2, counts);
+      const unsigned wblocks = warpBlocksFor (a.n);
+      const bool warp = !threadPerQuery ();
+      if (warp && k <= 32) knnWarpKernel<1><<<wblocks, kWarpBlock, 0, stream_>>> (g, a, k, cap2, idx, d2, counts);
+      else if (warp && k <= 64) knnWarpKernel<2><<<wblocks, kWarpBlock, 0, stream_>>> (g, a, k, cap2, idx, d2, counts);
+      else if (warp && k <= 128) knnWarpKernel<4><<<wblocks, kWarpBlock, 0, stream_>>> (g, a, k, cap2, idx, d2, counts);
       else if (k <= 8) knnKernel<8><<<blocks, kBlock, 0, stream_>>> (g, a, k, cap2, idx, d2, counts);
       else if (k <= 16) knnKernel<16><<<blocks, kBlock, 0, stream_>>> (g, a, k, cap2, idx, d2, counts);
       else if (k <= 32) knnKernel<32><<<blocks, kBlock, 0, stream_>>> (g, a, k, cap2, idx, d2, counts);
@@ -490,7 +499,7 @@ public:
     }
     const GridView g = view ();
     const unsigned blocks = blocksFor (a.n);
-    const unsigned wblocks = static_cast<unsigned> ((a.n + kWarpBlock / 32 - 1) / (kWarpBlock / 32));
+    const unsigned wblocks = warpBlocksFor (a.n);
     if (a.n > 0) {
       const bool warp = k > 0 && !threadPerQuery ();
       if (warp && k <= 32) normalsWarpKernel<1><<<wblocks, kWarpBlock, 0, stream_>>> (g, where_.data (), a, k, radius, vp[0], vp[1], vp[2], out);

@@ -18,7 +18,9 @@
  *
  *  Cell size: cubic cells of edge h = (V m / n)^(1/d) over the d non-degenerate axes of the reference
  *  box (volume or area V, n valid points), m = defaultPointsPerCell(k) = clamp(0.35 k, 2, 24) points per
- *  cell on the CPU backend, clamp(0.04 k, 2, 24) on CUDA (each measured by a sweep on its hardware); when the occupied cells then hold more than 3m or fewer than m/3 points on average (the points
+ *  cell on the CPU backend (measured by a sweep), clamp(0.35 k, 2, 48) on CUDA (the warp kernel; the same
+ *  volume argument, its sweep still to run); when the occupied cells then hold more than 3m or fewer than
+ *  m/3 points on average (the points
  *  lie on a surface, not in a volume), h is scaled by sqrt(m / occupancy), at most twice.
  *  setCellSize() forces h. The rule and its measurement are in
  *  bench/NOTES-knn.md.

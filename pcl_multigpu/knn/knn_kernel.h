@@ -196,38 +196,52 @@ visitBox (const GridView& g, const float q[3], int level, const std::int32_t b0[
       }
 }
 
-/** \brief Visit the 26 cells around cell c at level 0 in a fixed order of expected distance, mirrored per
- *  axis so that "near" is the side of c the query is closer to: the three near faces, the near edges, the
- *  near corner, the far faces, ... the far corner (lower bounds with the query a quarter of a cell from its
- *  near faces: 1, 2, 3, 9, 10, 11, 18, 19, 27 sixteenths of h^2). Each cell is skipped when its lower
- *  bound exceeds visitor.bound(). No sort and no array: this runs for every query, and a sorted list of 26
- *  keys lived in local memory on the GPU. */
-template <typename Visitor>
+/** \brief Per axis, the side of cell c the query is nearer to (-1: below the cell's middle, +1 above). */
 PCL_MULTIGPU_HD void
-visitShell1Fixed (const GridView& g, const float q[3], const std::int32_t c[3], Visitor& visitor)
+nearSides (const GridView& g, const float q[3], const std::int32_t c[3], std::int32_t s[3])
 {
-  // 2 bits per axis (0: the same slab, 1: the near side, 2: the far side), 6 bits an entry, ten a word.
-  constexpr std::uint64_t w0 = 0x88815151501110ull, w1 = 0xa16665192261624ull, w2 = 0xa9a9a92a2ull;
-  std::int32_t s[3];
   for (int a = 0; a < 3; ++a) {
     const float mid = g.p.lo[a] + (static_cast<float> (c[a]) + 0.5f) * g.p.h;
     s[a] = q[a] < mid ? -1 : 1;
   }
+}
+
+/** \brief The j-th (0..25) of the 26 cells around cell c at level 0 in a fixed order of expected
+ *  distance, mirrored per axis by the near sides s (nearSides()): the three near faces, the near edges,
+ *  the near corner, the far faces, ... the far corner (lower bounds with the query a quarter of a cell
+ *  from its near faces: 1, 2, 3, 9, 10, 11, 18, 19, 27 sixteenths of h^2). False when it lies outside
+ *  the grid. */
+PCL_MULTIGPU_HD bool
+shell1FixedCell (const GridView& g, const std::int32_t c[3], const std::int32_t s[3], int j, std::int32_t cc[3])
+{
+  // 2 bits per axis (0: the same slab, 1: the near side, 2: the far side), 6 bits an entry, ten a word.
+  constexpr std::uint64_t w0 = 0x88815151501110ull, w1 = 0xa16665192261624ull, w2 = 0xa9a9a92a2ull;
+  const std::uint64_t w = j < 10 ? w0 : (j < 20 ? w1 : w2);
+  const unsigned e = static_cast<unsigned> (w >> (6 * (j % 10))) & 63u;
+  bool inside = true;
+  for (int a = 0; a < 3; ++a) {
+    const unsigned u = (e >> (2 * a)) & 3u;
+    cc[a] = c[a] + (u == 0u ? 0 : (u == 1u ? s[a] : -s[a]));
+    inside = inside && cc[a] >= 0 && cc[a] < g.p.dims[a];
+  }
+  return inside;
+}
+
+/** \brief Visit the 26 cells around cell c at level 0 in shell1FixedCell()'s order, each skipped when
+ *  its lower bound exceeds visitor.bound(). No sort and no array: this runs for every query, and a sorted
+ *  list of 26 keys lived in local memory on the GPU. */
+template <typename Visitor>
+PCL_MULTIGPU_HD void
+visitShell1Fixed (const GridView& g, const float q[3], const std::int32_t c[3], Visitor& visitor)
+{
+  std::int32_t s[3];
+  nearSides (g, q, c, s);
   for (int j = 0; j < 26; ++j) {
-    const std::uint64_t w = j < 10 ? w0 : (j < 20 ? w1 : w2);
-    const unsigned e = static_cast<unsigned> (w >> (6 * (j % 10))) & 63u;
     std::int32_t cc[3];
-    bool inside = true;
-    for (int a = 0; a < 3; ++a) {
-      const unsigned u = (e >> (2 * a)) & 3u;
-      cc[a] = c[a] + (u == 0u ? 0 : (u == 1u ? s[a] : -s[a]));
-      inside = inside && cc[a] >= 0 && cc[a] < g.p.dims[a];
-    }
-    if (!inside || g.cellLowerBound2 (q, cc, 0) > visitor.bound ()) continue;
-    std::uint32_t b, e2;
-    g.cellRange (static_cast<std::uint32_t> (cc[0]), static_cast<std::uint32_t> (cc[1]), static_cast<std::uint32_t> (cc[2]), 0, b,
-                 e2);
-    for (std::uint32_t i = b; i < e2; ++i) visitor.point (g.points[i]);
+    if (!shell1FixedCell (g, c, s, j, cc) || g.cellLowerBound2 (q, cc, 0) > visitor.bound ()) continue;
+    std::uint32_t b, e;
+    g.cellRange (static_cast<std::uint32_t> (cc[0]), static_cast<std::uint32_t> (cc[1]), static_cast<std::uint32_t> (cc[2]), 0, b, e);
+    for (std::uint32_t i = b; i < e; ++i) visitor.point (g.points[i]);
   }
 }
 
@@ -292,6 +306,52 @@ fineBox (const std::int32_t c0[3], const std::int32_t c1[3], int level, std::int
   }
 }
 
+/** \brief The coarser levels of a kNN search, once the level-0 block [s0, s1] (fine cells) is searched:
+ *  at level L the 3x3x3 block of level-L cells around the query's cell c, visited at the granularity of
+ *  level L - 1 (so that the skip of the block already searched and the ball clipping are exact), until
+ *  every point outside the searched block is provably farther than search.bound() or no grid is left.
+ *  `search` gives bound() and box(level, b0, b1, s0, s1) (visit the cells of [b0, b1] at `level` minus
+ *  [s0, s1]): the thread's functor and the warp's (knn_warp.cuh) share this loop, and so its stopping
+ *  test. Returns the number of levels used. */
+template <typename Search>
+PCL_MULTIGPU_HD int
+coarseLevels (const GridView& g, const float q[3], const std::int32_t c[3], std::int32_t s0[3], std::int32_t s1[3], Search& search)
+{
+  for (int level = 1;; ++level) {
+    std::int32_t n0[3], n1[3], f0[3], f1[3], b0[3], b1[3];
+    for (int a = 0; a < 3; ++a) {
+      const std::int32_t cl = c[a] >> level; // floor, also for -1
+      n0[a] = cl - 1;
+      n1[a] = cl + 1;
+      f0[a] = 2 * n0[a]; // the same block in cells of the level below, where s0/s1 live
+      f1[a] = 2 * n1[a] + 1;
+    }
+    search.box (level - 1, f0, f1, s0, s1);
+    fineBox (n0, n1, level, b0, b1);
+    bool exhausted = false;
+    const float out2 = g.outsideLowerBound2 (q, b0, b1, exhausted);
+    if (exhausted || out2 > search.bound () || level > g.p.max_level + 1) return level + 1;
+    for (int a = 0; a < 3; ++a) {
+      s0[a] = n0[a];
+      s1[a] = n1[a];
+    }
+  }
+}
+
+/** \brief coarseLevels()'s search for the thread functor: visitBox with the kNN visitor. */
+struct FunctorBoxes
+{
+  const GridView& g;
+  const float* q;
+  KnnVisitor& v;
+  PCL_MULTIGPU_HD float bound () const { return v.bound (); }
+  PCL_MULTIGPU_HD void
+  box (int level, const std::int32_t b0[3], const std::int32_t b1[3], const std::int32_t s0[3], const std::int32_t s1[3])
+  {
+    visitBox (g, q, level, b0, b1, s0, s1, v);
+  }
+};
+
 } // namespace detail
 
 /** \brief Exact k nearest neighbours of q among the grid's points with squared distance < cap2 (INFINITY
@@ -307,7 +367,6 @@ knnSearch (const GridView& g, float qx, float qy, float qz, float cap2, KnnList&
   const float* q = v.q;
   std::int32_t c[3] = {g.cellCoord (qx, 0), g.cellCoord (qy, 1), g.cellCoord (qz, 2)};
   const std::int32_t none0[3] = {1, 1, 1}, none1[3] = {0, 0, 0};
-  std::int32_t b0[3], b1[3];
   bool exhausted = false;
 
   // Level 0, offset 0: the query's own cell.
@@ -327,26 +386,8 @@ knnSearch (const GridView& g, float qx, float qy, float qz, float cap2, KnnList&
   if (exhausted || out2 > v.bound ()) return 1;
 
   // Coarser levels, offset 1 each, minus the block of the level below.
-  for (int level = 1;; ++level) {
-    std::int32_t n0[3], n1[3], f0[3], f1[3];
-    for (int a = 0; a < 3; ++a) {
-      const std::int32_t cl = c[a] >> level; // floor, also for -1
-      n0[a] = cl - 1;
-      n1[a] = cl + 1;
-      f0[a] = 2 * n0[a]; // the same block in cells of the level below, where s0/s1 live
-      f1[a] = 2 * n1[a] + 1;
-    }
-    // The block's cells are visited at the finer granularity of the level below, so that the skip of
-    // the searched block and the ball clipping are exact.
-    detail::visitBox (g, q, level - 1, f0, f1, s0, s1, v);
-    detail::fineBox (n0, n1, level, b0, b1);
-    out2 = g.outsideLowerBound2 (q, b0, b1, exhausted);
-    if (exhausted || out2 > v.bound () || level > g.p.max_level + 1) return level + 1;
-    for (int a = 0; a < 3; ++a) {
-      s0[a] = n0[a];
-      s1[a] = n1[a];
-    }
-  }
+  detail::FunctorBoxes boxes{g, q, v};
+  return detail::coarseLevels (g, q, c, s0, s1, boxes);
 }
 
 namespace detail {

@@ -237,7 +237,6 @@ template <int R>
 __device__ void
 visitBlock0Warp (const GridView& g, const float q[3], const std::int32_t c[3], WarpList<R>& list, int lane)
 {
-  constexpr std::uint64_t w0 = 0x88815151501110ull, w1 = 0xa16665192261624ull, w2 = 0xa9a9a92a2ull;
   std::uint32_t b = 0, len = 0;
   if (lane < 27) {
     std::int32_t cc[3];
@@ -248,16 +247,9 @@ visitBlock0Warp (const GridView& g, const float q[3], const std::int32_t c[3], W
         inside = inside && cc[a] >= 0 && cc[a] < g.p.dims[a];
       }
     } else {
-      const int j = lane - 1;
-      const std::uint64_t w = j < 10 ? w0 : (j < 20 ? w1 : w2);
-      const unsigned code = static_cast<unsigned> (w >> (6 * (j % 10))) & 63u;
-      for (int a = 0; a < 3; ++a) {
-        const float mid = g.p.lo[a] + (static_cast<float> (c[a]) + 0.5f) * g.p.h;
-        const std::int32_t s = q[a] < mid ? -1 : 1;
-        const unsigned u = (code >> (2 * a)) & 3u;
-        cc[a] = c[a] + (u == 0u ? 0 : (u == 1u ? s : -s));
-        inside = inside && cc[a] >= 0 && cc[a] < g.p.dims[a];
-      }
+      std::int32_t s[3];
+      nearSides (g, q, c, s);
+      inside = shell1FixedCell (g, c, s, lane - 1, cc);
     }
     if (inside && !(g.cellLowerBound2 (q, cc, 0) > list.bound ())) {
       std::uint32_t e;
@@ -268,7 +260,23 @@ visitBlock0Warp (const GridView& g, const float q[3], const std::int32_t c[3], W
   scanRanges (g, q, b, len, list, lane);
 }
 
-/** \brief knnSearch for a warp: the same blocks and stopping test. */
+/** \brief coarseLevels()'s search for a warp: visitBoxWarp with its list. */
+template <int R>
+struct WarpBoxes
+{
+  const GridView& g;
+  const float* q;
+  WarpList<R>& list;
+  int lane;
+  __device__ float bound () const { return list.bound (); }
+  __device__ void
+  box (int level, const std::int32_t b0[3], const std::int32_t b1[3], const std::int32_t s0[3], const std::int32_t s1[3])
+  {
+    visitBoxWarp (g, q, level, b0, b1, s0, s1, list, lane);
+  }
+};
+
+/** \brief knnSearch for a warp: the same blocks and stopping test (coarseLevels() shared). */
 template <int R>
 __device__ void
 knnSearchWarp (const GridView& g, float qx, float qy, float qz, WarpList<R>& list, int lane)
@@ -278,32 +286,16 @@ knnSearchWarp (const GridView& g, float qx, float qy, float qz, WarpList<R>& lis
   const float q[3] = {qx, qy, qz};
   const std::int32_t c[3] = {g.cellCoord (qx, 0), g.cellCoord (qy, 1), g.cellCoord (qz, 2)};
   bool exhausted = false;
-  std::int32_t s0[3], s1[3], b0[3], b1[3];
+  std::int32_t s0[3], s1[3];
   for (int a = 0; a < 3; ++a) {
     s0[a] = c[a] - 1;
     s1[a] = c[a] + 1;
   }
   visitBlock0Warp (g, q, c, list, lane);
-  float out2 = g.outsideLowerBound2 (q, s0, s1, exhausted);
+  const float out2 = g.outsideLowerBound2 (q, s0, s1, exhausted);
   if (exhausted || out2 > list.bound ()) return;
-  for (int level = 1;; ++level) {
-    std::int32_t n0[3], n1[3], f0[3], f1[3];
-    for (int a = 0; a < 3; ++a) {
-      const std::int32_t cl = c[a] >> level;
-      n0[a] = cl - 1;
-      n1[a] = cl + 1;
-      f0[a] = 2 * n0[a];
-      f1[a] = 2 * n1[a] + 1;
-    }
-    visitBoxWarp (g, q, level - 1, f0, f1, s0, s1, list, lane);
-    fineBox (n0, n1, level, b0, b1);
-    out2 = g.outsideLowerBound2 (q, b0, b1, exhausted);
-    if (exhausted || out2 > list.bound () || level > g.p.max_level + 1) return;
-    for (int a = 0; a < 3; ++a) {
-      s0[a] = n0[a];
-      s1[a] = n1[a];
-    }
-  }
+  WarpBoxes<R> boxes{g, q, list, lane};
+  coarseLevels (g, q, c, s0, s1, boxes);
 }
 
 } // namespace warpknn

@@ -31,15 +31,6 @@ tid ()
 }
 
 __global__ void
-initKernel (OrientGraph g, std::int32_t* comp, std::uint8_t* par)
-{
-  const std::int64_t x = tid ();
-  if (x >= g.n) return;
-  comp[x] = g.valid (x) ? static_cast<std::int32_t> (x) : -1;
-  par[x] = 0;
-}
-
-__global__ void
 fillKernel (unsigned long long* a, std::int64_t n, unsigned long long v)
 {
   const std::int64_t x = tid ();
@@ -69,7 +60,7 @@ weightKernel (OrientGraph g, const std::int32_t* rows, std::int64_t begin, std::
   const std::int64_t e = begin + tid ();
   if (e >= end) return;
   const std::int64_t u = e / g.k, v = rows[e - begin];
-  w[e - begin] = (v >= 0 && v != u && g.valid (u) && g.valid (v)) ? static_cast<std::uint32_t> (g.key (e, u, v) >> 32) : ~0u;
+  w[e - begin] = g.isEdge (u, v) ? static_cast<std::uint32_t> (g.key (e, u, v) >> 32) : ~0u;
 }
 
 /** \brief The lightest outgoing edge of every component over edges [begin, end), whose rows are
@@ -253,8 +244,7 @@ boruvkaCuda (const DevicePool& pool, const OrientGraph& host, const DeviceKnnRes
       if (D > 1) other.reserve (dev, n);
       counters.reserve (dev, 3);
       if (vp_host) up (vp.data (), vp_host, 3 * sizeof (float));
-      initKernel<<<grid (n), kThreads, 0, p.stream>>> (p.g, p.comp.data (), par.data ());
-      PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("initKernel");
+      PCL_MULTIGPU_CUDA_CHECK (cudaMemsetAsync (par.data (), 0, static_cast<std::size_t> (n), p.stream));
       PCL_MULTIGPU_CUDA_CHECK (cudaMemsetAsync (counters.data (), 0, 3 * sizeof (int), p.stream));
     }
     PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (p.stream));
@@ -333,14 +323,12 @@ boruvkaCuda (const DevicePool& pool, const OrientGraph& host, const DeviceKnnRes
     PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (p.stream));
     // The forest's keys sorted here (CUB radix sort), not on the host.
     DeviceBuffer<unsigned long long> sorted (pool.device (0), static_cast<std::size_t> (std::max (n_forest, 1)));
-    if (n_forest > 1) {
+    if (n_forest > 0) {
       std::size_t temp = 0;
       PCL_MULTIGPU_CUDA_CHECK (cub::DeviceRadixSort::SortKeys (nullptr, temp, forest.data (), sorted.data (), n_forest, 0, 64, p.stream));
       DeviceBuffer<char> scratch (pool.device (0), std::max<std::size_t> (temp, 1));
       PCL_MULTIGPU_CUDA_CHECK (cub::DeviceRadixSort::SortKeys (scratch.data (), temp, forest.data (), sorted.data (), n_forest, 0, 64, p.stream));
       PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (p.stream));
-    } else if (n_forest == 1) {
-      PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (sorted.data (), forest.data (), sizeof (unsigned long long), cudaMemcpyDeviceToDevice, p.stream));
     }
     out.comp.resize (static_cast<std::size_t> (n));
     out.flip.resize (static_cast<std::size_t> (n));

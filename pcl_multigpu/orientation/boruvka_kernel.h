@@ -77,8 +77,10 @@ struct OrientGraph
   {
     u = e / k;
     v = nbr[e];
-    return v >= 0 && v != u && valid (u) && valid (v);
+    return isEdge (u, v);
   }
+  /** \brief Whether u -> v (v a row entry of u, -1: none) is an edge: a neighbour, not u, both valid. */
+  PCL_MULTIGPU_HD bool isEdge (std::int64_t u, std::int64_t v) const { return v >= 0 && v != u && valid (u) && valid (v); }
   /** \brief Rank key of edge e (weight bits above, edge id below). */
   PCL_MULTIGPU_HD std::uint64_t
   key (std::int64_t e, std::int64_t u, std::int64_t v) const

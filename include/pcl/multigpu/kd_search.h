@@ -116,8 +116,9 @@ protected:
   {
     int k = 0;     ///< the k asked
     int width = 0; ///< entries per row (min(k, valid points))
-    std::unique_ptr<std::int32_t[]> indices, counts; ///< not value-initialised: the engine first-touches them in parallel
-    ///< (no distances: a call recomputes its row's from the cloud, the engine's bits)
+    /// Not value-initialised: the engine first-touches them in parallel. No distances: a call recomputes
+    /// its row's from the cloud, the engine's bits.
+    std::unique_ptr<std::int32_t[]> indices, counts;
     const std::int32_t* row (std::size_t q) const { return indices.get () + q * static_cast<std::size_t> (width); }
   };
   /** \brief Radius rows of every input-cloud point for one (radius, max_nn, sorted). */

@@ -67,11 +67,11 @@ set (ENGINE_SOURCES
   pcl_multigpu/icp/icp_cpu.cpp)
 if (PCL_MULTIGPU_WITH_CUDA)
   list (APPEND ENGINE_SOURCES pcl_multigpu/runtime/cuda_api.cu pcl_multigpu/knn/knn_cuda.cu pcl_multigpu/orientation/boruvka_cuda.cu
-       pcl_multigpu/smoothing/smooth_cuda.cu pcl_multigpu/icp/icp_cuda.cu)
+       pcl_multigpu/smoothing/smooth_cuda.cu pcl_multigpu/icp/icp_cuda.cu pcl_multigpu/geodesic/sssp_cuda.cu)
 else ()
   list (APPEND ENGINE_SOURCES pcl_multigpu/runtime/cuda_api_stub.cpp pcl_multigpu/knn/knn_cuda_stub.cpp
        pcl_multigpu/orientation/boruvka_stub.cpp pcl_multigpu/smoothing/smooth_stub.cpp
-       pcl_multigpu/icp/icp_stub.cpp)
+       pcl_multigpu/icp/icp_stub.cpp pcl_multigpu/geodesic/sssp_stub.cpp)
 endif ()
 
 add_library (pcl_multigpu_engine SHARED ${ENGINE_SOURCES})

@@ -2,7 +2,11 @@
 // the Dijkstra-only path as the baseline (its time and its length error), the refined path's length error
 // against the great circle.
 //
-//   geodesic [--n 1000000] [--batches 1,100,10000] [--devices SPEC]
+// Then the shortest-path search alone on the same graph: a full single-source distance field and A*
+// paths, the host Dijkstra / A* against GeodesicSearch on the pool (near-far rounds on CUDA), same values
+// checked, for several near-far bucket widths (in mean edge lengths).
+//
+//   geodesic [--n 1000000] [--batches 1,100,10000] [--devices SPEC] [--deltas 4,8,16] [--no-search]
 #include <pcl/point_cloud.h>
 #include <pcl/point_types.h>
 
@@ -12,6 +16,9 @@
 #include <sstream>
 #include <string>
 #include <vector>
+
+#include <algorithm>
+#include <cstdlib>
 
 #include "bench_common.h"
 #include "pcl/multigpu/geodesic_path.h"
@@ -55,6 +62,70 @@ main (int argc, char** argv)
   gp.compute (0, 1, warm); // builds the graph, the grid and the normals
   const double setup = nowMs () - t0;
   std::printf ("geodesic %s: %zu-point noisy sphere; graph + grid + normals and a first path %.0f ms\n", pool->describe ().c_str (), n, setup);
+  if (!bench::flag (argc, argv, "--no-search")) {
+    const GeodesicPathSolver& solver = *gp.solver ();
+    const GeodesicGraph& graph = solver.graph ();
+    std::vector<float> xyz (3 * n);
+    for (std::size_t i = 0; i < n; ++i)
+      for (int a = 0; a < 3; ++a) xyz[3 * i + a] = (*cloud)[i].data[a];
+    const std::shared_ptr<const GeodesicGraph> gptr (std::shared_ptr<const GeodesicGraph> (), &graph); // not owned
+    const std::int32_t src = 0;
+    GeodesicField host;
+    std::vector<double> host_ms;
+    for (int r = 0; r < 3; ++r) {
+      t0 = nowMs ();
+      geodesicDistances (graph, &src, 1, host);
+      host_ms.push_back (nowMs () - t0);
+    }
+    const int pairs_n = 20;
+    std::vector<double> host_path_ms;
+    std::vector<double> host_len (pairs_n);
+    for (int i = 0; i < pairs_n; ++i) {
+      t0 = nowMs ();
+      shortestPathAStar (graph, xyz.data (), static_cast<std::int32_t> (bench::hash64 (7 * i) % n), static_cast<std::int32_t> (bench::hash64 (7 * i + 1) % n),
+                         host_len[static_cast<std::size_t> (i)]);
+      host_path_ms.push_back (nowMs () - t0);
+    }
+    std::printf ("search host: full field (Dijkstra) %.1f ms (median of 3), A* path %.1f ms (median of %d pairs)\n", bench::median (host_ms),
+                 bench::median (host_path_ms), pairs_n);
+    std::stringstream ds (bench::arg (argc, argv, "--deltas", "4,8,16"));
+    for (std::string item; std::getline (ds, item, ',');) {
+      setenv ("PCL_MULTIGPU_SSSP_DELTA", item.c_str (), 1); // read when the device copy is made
+      GeodesicSearch search (pool, gptr, xyz.data ());
+      GeodesicField dev;
+      std::vector<double> ms;
+      for (int r = 0; r < 4; ++r) { // the first includes the graph's upload
+        t0 = nowMs ();
+        search.distances (&src, 1, dev);
+        ms.push_back (nowMs () - t0);
+      }
+      std::int64_t rounds = 0, buckets = 0;
+      search.lastCounts (rounds, buckets);
+      std::size_t differ = 0;
+      for (std::size_t i = 0; i < n; ++i) differ += !(dev.distance[i] == host.distance[i] || (std::isinf (dev.distance[i]) && std::isinf (host.distance[i])));
+      ms.erase (ms.begin ());
+      std::vector<double> path_ms;
+      std::size_t len_differ = 0;
+      std::int64_t path_rounds = 0;
+      for (int i = 0; i < pairs_n; ++i) {
+        double len = 0;
+        t0 = nowMs ();
+        search.path (static_cast<std::int32_t> (bench::hash64 (7 * i) % n), static_cast<std::int32_t> (bench::hash64 (7 * i + 1) % n), len);
+        path_ms.push_back (nowMs () - t0);
+        len_differ += len != host_len[static_cast<std::size_t> (i)];
+        std::int64_t r = 0, b = 0;
+        search.lastCounts (r, b);
+        path_rounds += r;
+      }
+      std::printf ("search %s delta %s edges: full field %.2f ms (%.1fx host; %lld rounds, %lld buckets; %zu distances differ), A* path %.2f ms "
+                   "(%.1fx host; %.0f rounds a path; %zu lengths differ)\n",
+                   pool->describe ().c_str (), item.c_str (), bench::median (ms), bench::median (host_ms) / bench::median (ms),
+                   static_cast<long long> (rounds), static_cast<long long> (buckets), differ, bench::median (path_ms),
+                   bench::median (host_path_ms) / bench::median (path_ms), double (path_rounds) / pairs_n, len_differ);
+      if (!pool->allCuda ()) break; // the host search has no bucket width
+    }
+    unsetenv ("PCL_MULTIGPU_SSSP_DELTA");
+  }
   for (std::size_t b : batches) {
     std::vector<std::pair<int, int>> pairs (b);
     for (std::size_t i = 0; i < b; ++i)

@@ -164,6 +164,117 @@ TEST_P (Geodesic, PathsGoRoundAHole)
   EXPECT_FALSE (gd.compute (pcl::Indices{0, 0}, f));
 }
 
+namespace {
+
+/** \brief Field equality: distances bit for bit, sources and predecessors. */
+void
+expectSameField (const mg::GeodesicField& a, const mg::GeodesicField& b, const char* what)
+{
+  ASSERT_EQ (a.distance.size (), b.distance.size ()) << what;
+  std::size_t bad_d = 0, bad_s = 0, bad_p = 0;
+  for (std::size_t i = 0; i < a.distance.size (); ++i) {
+    bad_d += !(a.distance[i] == b.distance[i] || (std::isinf (a.distance[i]) && std::isinf (b.distance[i])));
+    bad_s += a.source[i] != b.source[i];
+    bad_p += a.predecessor[i] != b.predecessor[i];
+  }
+  EXPECT_EQ (bad_d, 0u) << what << ": distances differ";
+  EXPECT_EQ (bad_s, 0u) << what << ": sources differ";
+  EXPECT_EQ (bad_p, 0u) << what << ": predecessors differ";
+}
+
+} // namespace
+
+TEST_P (Geodesic, SearchOnThePoolIsTheHostDijkstra)
+{
+  // GeodesicSearch on the pool (near-far rounds on CUDA) against the host Dijkstra / A* on the same graph:
+  // the same distances bit for bit, the same sources and predecessors, the same A* paths, with the early
+  // stops (points not settled: +inf or above the bound). Three clouds: a noisy sphere with NaN points and
+  // a far second component, and a regular lattice (many equally short paths: the tie rules).
+  Cloud c = sphere (30000, 0.004f, 21);
+  for (std::size_t i = 0; i < 8; ++i) c[3 * (331 * i + 5)] = NAN;
+  for (int i = 0; i < 400; ++i) { // a small far blob: another component
+    const float t = 0.05f * static_cast<float> (i % 20), u = 0.05f * static_cast<float> (i / 20);
+    c.insert (c.end (), {10.f + t, 10.f + u, 0.f});
+  }
+  Cloud lattice;
+  for (int y = 0; y < 120; ++y)
+    for (int x = 0; x < 120; ++x) lattice.insert (lattice.end (), {0.01f * x, 0.01f * y, 0.f});
+  for (const Cloud* cloud : {&c, &lattice}) {
+    const std::size_t n = size (*cloud);
+    auto g = std::make_shared<const mg::GeodesicGraph> (mg::gabrielGraph (pool_, cloud->data (), n, 12, 20, 0.65f));
+    mg::GeodesicSearch search (pool_, g, cloud->data ());
+    std::mt19937 rng (17);
+    const std::vector<std::int32_t> one = {static_cast<std::int32_t> (rng () % n)};
+    std::vector<std::int32_t> many;
+    for (int s = 0; s < 40; ++s) {
+      const std::int32_t v = static_cast<std::int32_t> (rng () % n);
+      if (std::find (many.begin (), many.end (), v) == many.end ()) many.push_back (v);
+    }
+    if (cloud == &lattice) many.insert (many.end (), {0, 119, 14280, 14399}); // the corners: symmetric ties
+    for (const std::vector<std::int32_t>* sources : std::initializer_list<const std::vector<std::int32_t>*>{&one, &many}) {
+      mg::GeodesicField host, dev;
+      mg::geodesicDistances (*g, sources->data (), sources->size (), host);
+      search.distances (sources->data (), sources->size (), dev);
+      expectSameField (host, dev, sources == &one ? "one source" : "many sources");
+      // Bounded and stopped searches: exact wherever the host's full field is within reach.
+      const double bound = 0.3;
+      mg::GeodesicField near, stopped;
+      search.distances (sources->data (), sources->size (), near, -1, bound);
+      const std::int32_t target = static_cast<std::int32_t> (rng () % n);
+      search.distances (sources->data (), sources->size (), stopped, target);
+      std::size_t inside = 0;
+      for (std::size_t i = 0; i < n; ++i) {
+        if (host.distance[i] <= bound) {
+          ++inside;
+          ASSERT_EQ (near.distance[i], host.distance[i]) << i;
+          ASSERT_EQ (near.source[i], host.source[i]) << i;
+        } else {
+          ASSERT_GT (near.distance[i], bound) << i;
+        }
+        if (host.distance[i] <= host.distance[static_cast<std::size_t> (target)]) ASSERT_EQ (stopped.distance[i], host.distance[i]) << i;
+      }
+      EXPECT_GT (inside, 0u);
+    }
+    // A* paths, one at a time and in a batch (split over the logical devices), unreachable ones included.
+    std::vector<std::pair<std::int32_t, std::int32_t>> pairs;
+    for (int t = 0; t < 12; ++t) pairs.emplace_back (static_cast<std::int32_t> (rng () % n), static_cast<std::int32_t> (rng () % n));
+    pairs.emplace_back (0, 0);
+    if (cloud == &c) pairs.emplace_back (3, static_cast<std::int32_t> (n - 1)); // to the far blob
+    std::vector<std::vector<std::int32_t>> batch;
+    std::vector<double> batch_len;
+    search.paths (pairs, batch, batch_len);
+    ASSERT_EQ (batch.size (), pairs.size ());
+    for (std::size_t t = 0; t < pairs.size (); ++t) {
+      double hl = 0, dl = 0;
+      const std::vector<std::int32_t> hp = mg::shortestPathAStar (*g, cloud->data (), pairs[t].first, pairs[t].second, hl);
+      const std::vector<std::int32_t> dp = search.path (pairs[t].first, pairs[t].second, dl);
+      EXPECT_EQ (hp, dp) << t;
+      EXPECT_EQ (hp, batch[t]) << t;
+      if (hp.empty ()) {
+        EXPECT_TRUE (std::isinf (dl) && std::isinf (batch_len[t])) << t;
+      } else {
+        EXPECT_EQ (hl, dl) << t;
+        EXPECT_EQ (hl, batch_len[t]) << t;
+      }
+    }
+    if (cloud == &c) {
+      double l = 0;
+      EXPECT_TRUE (search.path (3, static_cast<std::int32_t> (n - 1), l).empty ());
+      EXPECT_TRUE (std::isinf (l));
+      EXPECT_TRUE (search.path (3, 5, l).empty ()); // 5 is a NaN point
+    }
+    // Bad input: an error.
+    mg::GeodesicField f;
+    const std::int32_t bad[2] = {-1, static_cast<std::int32_t> (n)};
+    EXPECT_THROW (search.distances (bad, 1, f), mg::InvalidArgument);
+    EXPECT_THROW (search.distances (bad + 1, 1, f), mg::InvalidArgument);
+    const std::int32_t twice[2] = {3, 3};
+    EXPECT_THROW (search.distances (twice, 2, f), mg::InvalidArgument);
+    double l = 0;
+    EXPECT_THROW (search.path (0, static_cast<std::int32_t> (n), l), mg::InvalidArgument);
+  }
+}
+
 INSTANTIATE_TEST_SUITE_P (Backends, Geodesic, testing::Values ("cpu", "cpu:3", "cuda:0", "cuda:0x2"), specName);
 
 #include "pcl_multigpu/geodesic/geodesic_path.h"

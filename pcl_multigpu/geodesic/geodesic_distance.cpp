@@ -2,10 +2,12 @@
 
 #include <algorithm>
 #include <cmath>
+#include <mutex>
 #include <queue>
 #include <string>
 #include <utility>
 
+#include "pcl_multigpu/geodesic/sssp_backend.h"
 #include "pcl_multigpu/runtime/error.h"
 #include "pcl_multigpu/smoothing/taubin_smoother.h"
 
@@ -250,6 +252,107 @@ shortestPath (const GeodesicField& field, std::int32_t to)
   for (std::int32_t v = to; v >= 0; v = field.predecessor[static_cast<std::size_t> (v)]) path.push_back (v);
   std::reverse (path.begin (), path.end ());
   return path;
+}
+
+struct GeodesicSearch::Impl
+{
+  struct PerDevice
+  {
+    std::mutex lock;
+    std::unique_ptr<detail::SsspDevice> sssp; ///< CUDA only, made on first use
+  };
+  std::vector<PerDevice> per;
+  explicit Impl (std::size_t d) : per (d) {}
+};
+
+GeodesicSearch::GeodesicSearch (DevicePool::Ptr pool, std::shared_ptr<const GeodesicGraph> graph, const float* xyz)
+    : pool_ (pool ? std::move (pool) : defaultDevicePool ()), graph_ (std::move (graph))
+{
+  if (!graph_) throw InvalidArgument ("pcl_multigpu: GeodesicSearch given no graph");
+  if (xyz) xyz_.assign (xyz, xyz + 3 * graph_->n);
+  impl_.reset (new Impl (pool_->size ()));
+}
+
+GeodesicSearch::~GeodesicSearch () = default;
+
+namespace {
+
+/** \brief Run f(sssp) on logical device d's thread with its CUDA search (made on first use), or
+ *  cpu() when d is a CPU device. */
+template <typename Cuda, typename Cpu>
+void
+onDevice (const DevicePool& pool, std::size_t d, std::mutex& lock, std::unique_ptr<detail::SsspDevice>& sssp, const GeodesicGraph& g,
+          const std::vector<float>& xyz, Cuda cuda, Cpu cpu)
+{
+  if (!pool.device (d).isCuda ()) {
+    cpu ();
+    return;
+  }
+  pool.run ([&] (std::size_t i) {
+    if (i != d) return;
+    std::lock_guard<std::mutex> guard (lock);
+    if (!sssp) sssp = detail::makeCudaSsspDevice (pool, d, g, xyz.empty () ? nullptr : xyz.data (), 0.0);
+    cuda (*sssp);
+  });
+}
+
+} // namespace
+
+void
+GeodesicSearch::distances (const std::int32_t* sources, std::size_t n_sources, GeodesicField& out, std::int32_t stop_at, double max_distance) const
+{
+  auto& p = impl_->per[0];
+  onDevice (
+      *pool_, 0, p.lock, p.sssp, *graph_, xyz_, [&] (detail::SsspDevice& s) { s.field (sources, n_sources, out, stop_at, max_distance); },
+      [&] { geodesicDistances (*graph_, sources, n_sources, out, stop_at, max_distance); });
+}
+
+std::vector<std::int32_t>
+GeodesicSearch::path (std::int32_t from, std::int32_t to, double& length, std::size_t device) const
+{
+  if (xyz_.empty ()) throw InvalidArgument ("pcl_multigpu: GeodesicSearch::path needs the points (made without xyz)");
+  if (device >= pool_->size ()) throw InvalidArgument ("pcl_multigpu: GeodesicSearch::path on a device the pool does not have");
+  std::vector<std::int32_t> ids;
+  auto& p = impl_->per[device];
+  onDevice (
+      *pool_, device, p.lock, p.sssp, *graph_, xyz_, [&] (detail::SsspDevice& s) { ids = s.path (from, to, length); },
+      [&] { ids = shortestPathAStar (*graph_, xyz_.data (), from, to, length); });
+  return ids;
+}
+
+void
+GeodesicSearch::paths (const std::vector<std::pair<std::int32_t, std::int32_t>>& pairs, std::vector<std::vector<std::int32_t>>& out,
+                       std::vector<double>& lengths) const
+{
+  if (xyz_.empty ()) throw InvalidArgument ("pcl_multigpu: GeodesicSearch::paths needs the points (made without xyz)");
+  out.assign (pairs.size (), {});
+  lengths.assign (pairs.size (), std::numeric_limits<double>::infinity ());
+  const std::vector<Range> parts = pool_->split (pairs.size ());
+  pool_->run ([&] (std::size_t d) {
+    const Range r = parts[d];
+    if (!pool_->device (d).isCuda ()) {
+      const std::int64_t b = static_cast<std::int64_t> (r.begin), e = static_cast<std::int64_t> (r.end);
+#pragma omp parallel for schedule(dynamic, 1) num_threads(pool_->cpuThreads (d))
+      for (std::int64_t i = b; i < e; ++i)
+        out[static_cast<std::size_t> (i)] =
+            shortestPathAStar (*graph_, xyz_.data (), pairs[static_cast<std::size_t> (i)].first, pairs[static_cast<std::size_t> (i)].second,
+                               lengths[static_cast<std::size_t> (i)]);
+      return;
+    }
+    auto& p = impl_->per[d];
+    std::lock_guard<std::mutex> guard (p.lock);
+    if (!p.sssp) p.sssp = detail::makeCudaSsspDevice (*pool_, d, *graph_, xyz_.data (), 0.0);
+    for (std::size_t i = r.begin; i < r.end; ++i) out[i] = p.sssp->path (pairs[i].first, pairs[i].second, lengths[i]);
+  });
+}
+
+void
+GeodesicSearch::lastCounts (std::int64_t& rounds, std::int64_t& buckets) const
+{
+  rounds = buckets = 0;
+  auto& p = impl_->per[0];
+  std::lock_guard<std::mutex> guard (p.lock);
+  if (p.sssp) p.sssp->lastCounts (rounds, buckets);
 }
 
 } // namespace multigpu

@@ -8,13 +8,16 @@
  *  nearest source, that source (the geodesic Voronoi labelling) and its predecessor on the shortest path
  *  (the shortest-path forest). Distances are summed in double along the path and stored as double; ties
  *  between equal distances go to the smaller source index, then the smaller predecessor, so the result is
- *  deterministic. This first version runs on the host (CPU); the CUDA shortest-path pass of the geodesic
- *  issue is still to come. */
+ *  deterministic. The free functions run on the host; GeodesicSearch runs them on a device pool: the host
+ *  Dijkstra / A* for the CPU backend, near-far rounds on CUDA (sssp_backend.h) with the same distances bit
+ *  for bit, the same sources and the same predecessors (but where zero-length edges tie). */
 #pragma once
 
 #include <cstddef>
 #include <cstdint>
 #include <limits>
+#include <memory>
+#include <utility>
 #include <vector>
 
 #include "pcl_multigpu/runtime/device_pool.h"
@@ -72,6 +75,45 @@ std::vector<std::int32_t> shortestPathAStar (const GeodesicGraph& g, const float
 /** \brief The point indices of the shortest path from the field's source to point `to`, source first;
  *  empty when `to` is unreachable. */
 std::vector<std::int32_t> shortestPath (const GeodesicField& field, std::int32_t to);
+
+/** \brief Shortest paths over one graph on a device pool: the graph (and its points, for A*) copied to a
+ *  CUDA device once, on its first use there; the host functions above for CPU devices. Thread-safe. */
+class GeodesicSearch
+{
+public:
+  /** \brief graph: shared, not copied on the host; xyz: its points, packed (3 floats a point, copied),
+   *  needed by path() and paths() (null: distances only). pool null: the default pool. */
+  GeodesicSearch (DevicePool::Ptr pool, std::shared_ptr<const GeodesicGraph> graph, const float* xyz = nullptr);
+  ~GeodesicSearch ();
+  GeodesicSearch (const GeodesicSearch&) = delete;
+  GeodesicSearch& operator= (const GeodesicSearch&) = delete;
+
+  /** \brief geodesicDistances() on the pool's first device. On CUDA, with stop_at or a finite
+   *  max_distance the points not settled when it stops are +inf (source and predecessor -1). */
+  void distances (const std::int32_t* sources, std::size_t n_sources, GeodesicField& out, std::int32_t stop_at = -1,
+                  double max_distance = std::numeric_limits<double>::infinity ()) const;
+
+  /** \brief shortestPathAStar() on logical device `device`: the same length bit for bit. */
+  std::vector<std::int32_t> path (std::int32_t from, std::int32_t to, double& length, std::size_t device = 0) const;
+
+  /** \brief Many paths at once, split over the pool's logical devices (each device's share one after
+   *  another). out[i] / lengths[i] as path() gives for pairs[i]. */
+  void paths (const std::vector<std::pair<std::int32_t, std::int32_t>>& pairs, std::vector<std::vector<std::int32_t>>& out,
+              std::vector<double>& lengths) const;
+
+  /** \brief Near-far rounds and buckets of the last CUDA call on device 0 (0 on the CPU). */
+  void lastCounts (std::int64_t& rounds, std::int64_t& buckets) const;
+
+  const GeodesicGraph& graph () const { return *graph_; }
+  const DevicePool::Ptr& pool () const { return pool_; }
+
+private:
+  struct Impl;
+  DevicePool::Ptr pool_;
+  std::shared_ptr<const GeodesicGraph> graph_;
+  std::vector<float> xyz_;
+  std::unique_ptr<Impl> impl_;
+};
 
 } // namespace multigpu
 } // namespace pcl

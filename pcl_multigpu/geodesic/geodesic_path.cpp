@@ -71,8 +71,9 @@ GeodesicPathSolver::GeodesicPathSolver (const DevicePool::Ptr& pool, const float
   const char* base = reinterpret_cast<const char*> (xyz);
   for (std::size_t i = 0; i < n; ++i)
     for (int a = 0; a < 3; ++a) xyz_[3 * i + a] = reinterpret_cast<const float*> (base + i * stride)[a];
-  graph_ = gabrielGraph (pool, xyz_.data (), n, 12, k, alpha);
-  h_ = meanEdgeLength (graph_);
+  graph_ = std::make_shared<const GeodesicGraph> (gabrielGraph (pool, xyz_.data (), n, 12, k, alpha));
+  search_.reset (new GeodesicSearch (pool, graph_, xyz_.data ()));
+  h_ = meanEdgeLength (*graph_);
   grid_.build (xyz_.data (), n, 12, kNormalK);
   KnnIndex index (pool);
   index.build (xyz_.data (), n, 12, kNormalK);
@@ -178,12 +179,17 @@ GeodesicPathSolver::curvature (const std::vector<double>& p, const std::vector<d
 GeodesicPathResult
 GeodesicPathSolver::path (std::int32_t from, std::int32_t to, int max_iterations) const
 {
-  GeodesicPathResult r;
   const std::size_t n = xyz_.size () / 3;
   if (from < 0 || to < 0 || static_cast<std::size_t> (from) >= n || static_cast<std::size_t> (to) >= n)
     throw InvalidArgument ("pcl_multigpu: geodesic path endpoint out of range");
   double graph_length = 0;
-  const std::vector<std::int32_t> ids = shortestPathAStar (graph_, xyz_.data (), from, to, graph_length);
+  return refine (search_->path (from, to, graph_length), max_iterations);
+}
+
+GeodesicPathResult
+GeodesicPathSolver::refine (const std::vector<std::int32_t>& ids, int max_iterations) const
+{
+  GeodesicPathResult r;
   if (ids.empty ()) return r;
   r.reachable = true;
   std::vector<double> p;
@@ -296,7 +302,21 @@ void
 GeodesicPathSolver::paths (const std::vector<std::pair<std::int32_t, std::int32_t>>& pairs, std::size_t begin, std::size_t end,
                            std::vector<GeodesicPathResult>& out, int max_iterations, int threads) const
 {
-  const std::int64_t b = static_cast<std::int64_t> (begin), e = static_cast<std::int64_t> (std::min (end, pairs.size ()));
+  const std::size_t n = xyz_.size () / 3;
+  end = std::min (end, pairs.size ());
+  for (std::size_t i = begin; i < end; ++i)
+    if (pairs[i].first < 0 || pairs[i].second < 0 || static_cast<std::size_t> (pairs[i].first) >= n || static_cast<std::size_t> (pairs[i].second) >= n)
+      throw InvalidArgument ("pcl_multigpu: geodesic path endpoint out of range");
+  const std::int64_t b = static_cast<std::int64_t> (begin), e = static_cast<std::int64_t> (end);
+  if (search_->pool ()->allCuda ()) { // the graph paths on the devices, then the refinements on the host threads
+    const std::vector<std::pair<std::int32_t, std::int32_t>> sub (pairs.begin () + b, pairs.begin () + e);
+    std::vector<std::vector<std::int32_t>> ids;
+    std::vector<double> lengths;
+    search_->paths (sub, ids, lengths);
+#pragma omp parallel for schedule(dynamic, 1) num_threads(std::max (1, threads))
+    for (std::int64_t i = b; i < e; ++i) out[static_cast<std::size_t> (i)] = refine (ids[static_cast<std::size_t> (i - b)], max_iterations);
+    return;
+  }
 #pragma omp parallel for schedule(dynamic, 1) num_threads(std::max (1, threads))
   for (std::int64_t i = b; i < e; ++i)
     out[static_cast<std::size_t> (i)] = path (pairs[static_cast<std::size_t> (i)].first, pairs[static_cast<std::size_t> (i)].second, max_iterations);

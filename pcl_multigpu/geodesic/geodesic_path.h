@@ -24,6 +24,7 @@
 
 #include <cstddef>
 #include <cstdint>
+#include <memory>
 #include <utility>
 #include <vector>
 
@@ -64,17 +65,22 @@ public:
   /** \brief The cloud point nearest to (x, y, z). */
   std::int32_t nearest (float x, float y, float z) const;
 
-  const GeodesicGraph& graph () const { return graph_; }
+  const GeodesicGraph& graph () const { return *graph_; }
+  /** \brief The shortest-path search over the graph (on the pool's devices). */
+  const GeodesicSearch& search () const { return *search_; }
   double spacing () const { return h_; }
 
 private:
+  /** \brief The refinement of an initial graph path (point indices, `from` first). */
+  GeodesicPathResult refine (const std::vector<std::int32_t>& ids, int max_iterations) const;
   void resample (std::vector<double>& p, double h) const;
   void normalsAt (const std::vector<double>& p, std::vector<double>& n) const;
   double curvature (const std::vector<double>& p, const std::vector<double>& n, double* max_out) const;
 
   std::vector<float> xyz_;     ///< packed copy of the cloud
   std::vector<float> normals_; ///< unoriented cloud normals (NaN where undefined)
-  GeodesicGraph graph_;
+  std::shared_ptr<const GeodesicGraph> graph_;
+  std::unique_ptr<GeodesicSearch> search_;
   HostGrid grid_;
   double h_ = 0.0;
 };

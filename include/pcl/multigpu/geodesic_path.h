@@ -65,18 +65,20 @@ public:
       }
     out.assign (pairs.size (), GeodesicPathResult{});
     const DevicePool::Ptr pool = pool_ ? pool_ : defaultDevicePool ();
-    const std::vector<Range> parts = pool->split (pairs.size ());
-    // Each logical device's share on host threads: its CPU threads, or for a GPU an equal share of the
-    // machine's cores (the path refinement is host work).
+    // The graph paths on the pool's devices (GeodesicSearch::paths splits them); the refinement is host
+    // work: on every core for a GPU pool, on the CPU devices' threads otherwise.
     std::vector<std::pair<std::int32_t, std::int32_t>> p32 (pairs.size ());
     for (std::size_t i = 0; i < pairs.size (); ++i) p32[i] = {pairs[i].first, pairs[i].second};
-    const int cores = static_cast<int> (std::max (1u, std::thread::hardware_concurrency ()));
-    pool->run ([&] (std::size_t d) {
-      const int threads = pool->device (d).isCuda () ? std::max (1, cores / static_cast<int> (pool->size ())) : pool->cpuThreads (d);
-      solver_->paths (p32, parts[d].begin, parts[d].end, out, max_iterations_, threads);
-    });
+    int threads = 0;
+    for (std::size_t d = 0; d < pool->size (); ++d) threads += pool->device (d).isCuda () ? 0 : pool->cpuThreads (d);
+    if (threads == 0) threads = static_cast<int> (std::max (1u, std::thread::hardware_concurrency ()));
+    solver_->paths (p32, 0, p32.size (), out, max_iterations_, threads);
     return true;
   }
+
+  /** \brief The engine solver of the current input (null before the first compute()): its graph, its
+   *  GeodesicSearch. */
+  std::shared_ptr<const GeodesicPathSolver> solver () const { return solver_; }
 
 private:
   bool

@@ -1,0 +1,52 @@
+/** \file sssp_backend.h
+ *  \brief Internal: shortest paths over a GeodesicGraph on one CUDA logical device (sssp_cuda.cu).
+ *
+ *  The algorithm is near-far (a two-bucket delta-stepping, Davidson et al. 2014): the vertices whose
+ *  tentative key (distance, plus the Euclidean distance to the target for a point-to-point search) is
+ *  below a moving threshold T are relaxed in parallel rounds until none is left, the others wait in a far
+ *  set; then T grows by delta and the far set is filtered. Relaxation is an atomicMin on the bits of a
+ *  double (non-negative doubles order as their bits), the sum d(u) + (double) length(u, v) the same fold
+ *  as the host Dijkstra's, so the fixed point is the host's distance bit for bit: both compute, for every
+ *  point, the least left fold over its paths of x -> fl(x + l), a monotone map (Dijkstra's correctness
+ *  needs no more). Predecessors are then read off the fixed point: the smallest u with
+ *  fl(d(u) + l(u, v)) == d(v), and with several sources the smallest (source, u) as the host's tie rule
+ *  gives (label fixed point on the tie graph); the same tree as the host's except where a zero-length
+ *  edge (duplicate points) makes two equally short predecessors. */
+#pragma once
+
+#include <cstddef>
+#include <cstdint>
+#include <memory>
+#include <vector>
+
+#include "pcl_multigpu/geodesic/geodesic_distance.h"
+#include "pcl_multigpu/runtime/device_pool.h"
+
+namespace pcl {
+namespace multigpu {
+namespace detail {
+
+/** \brief One logical device's copy of the graph (and the points, for the A* key) with its work arrays.
+ *  Call it only from that device's thread (inside DevicePool::run), one call at a time. */
+class SsspDevice
+{
+public:
+  virtual ~SsspDevice () = default;
+  /** \brief As geodesicDistances(): the settled points get their exact distance, source and predecessor;
+   *  with stop_at / max_distance the points beyond are +inf (source and predecessor -1). */
+  virtual void field (const std::int32_t* sources, std::size_t n_sources, GeodesicField& out, std::int32_t stop_at, double max_distance) = 0;
+  /** \brief As shortestPathAStar(): the path from `from` to `to` (from first), its length; empty when
+   *  unreachable. */
+  virtual std::vector<std::int32_t> path (std::int32_t from, std::int32_t to, double& length) = 0;
+  /** \brief Relaxation rounds and buckets of the last call (for the benchmark). */
+  virtual void lastCounts (std::int64_t& rounds, std::int64_t& buckets) const = 0;
+};
+
+/** \brief The graph (and packed xyz, 3 floats a point) copied to logical device i, bucket width delta
+ *  (graph units; <= 0: 8 mean edge lengths, or PCL_MULTIGPU_SSSP_DELTA mean edge lengths). Throws
+ *  InvalidArgument in a CPU-only build. */
+std::unique_ptr<SsspDevice> makeCudaSsspDevice (const DevicePool& pool, std::size_t i, const GeodesicGraph& g, const float* xyz, double delta);
+
+} // namespace detail
+} // namespace multigpu
+} // namespace pcl

@@ -1,0 +1,486 @@
+// Near-far shortest paths on one CUDA device (see sssp_backend.h for the algorithm and why its distances
+// are the host Dijkstra's bit for bit). Rounds: one thread per queued vertex relaxes its edges; vertices
+// improved below the threshold go to the next round's queue (once: a per-round stamp), the others are
+// marked far. Each round's counters live in one of two slots: a round writes its slot and clears the
+// other for the next round, so the host reads one 16-byte slot per round and issues no memset.
+#include <algorithm>
+#include <cmath>
+#include <cstdlib>
+#include <cstring>
+#include <limits>
+#include <string>
+#include <vector>
+
+#include "pcl_multigpu/geodesic/sssp_backend.h"
+#include "pcl_multigpu/runtime/buffer.h"
+#include "pcl_multigpu/runtime/cuda_check.cuh"
+#include "pcl_multigpu/runtime/error.h"
+
+namespace pcl {
+namespace multigpu {
+namespace detail {
+namespace {
+
+constexpr int kThreads = 256;
+constexpr unsigned long long kInf = 0x7ff0000000000000ull; ///< +inf's bits: above every finite distance's
+
+inline unsigned
+blocks (std::int64_t n)
+{
+  return static_cast<unsigned> (std::max<std::int64_t> (1, (n + kThreads - 1) / kThreads));
+}
+__device__ __forceinline__ std::int64_t
+tid ()
+{
+  return blockIdx.x * static_cast<std::int64_t> (blockDim.x) + threadIdx.x;
+}
+
+struct Csr
+{
+  const std::int64_t* off;
+  const std::int32_t* nbr;
+  const float* len;
+  const float* xyz;
+  std::int64_t n;
+};
+
+/** \brief The A* term: the Euclidean distance to the target (as the host computes it), 0 without one. */
+struct Target
+{
+  float x, y, z;
+  int on;
+  __device__ __forceinline__ double
+  h (const float* xyz, std::int64_t v) const
+  {
+    if (!on) return 0.0;
+    const double dx = double (xyz[3 * v]) - x, dy = double (xyz[3 * v + 1]) - y, dz = double (xyz[3 * v + 2]) - z;
+    return sqrt (dx * dx + dy * dy + dz * dz);
+  }
+};
+
+struct Counters
+{
+  int next_n;
+  int pad;
+  unsigned long long min_far; ///< bits of the least far key (filter rounds)
+};
+
+__device__ __forceinline__ void
+push (std::int32_t v, int round, int* stamp, std::int32_t* next, Counters* c)
+{
+  if (atomicExch (stamp + v, round) != round) next[atomicAdd (&c->next_n, 1)] = v;
+}
+
+__device__ __forceinline__ void
+clearOther (Counters* slots, int round)
+{
+  if (blockIdx.x == 0 && threadIdx.x == 0) {
+    Counters& o = slots[(round + 1) & 1];
+    o.next_n = 0;
+    o.min_far = kInf;
+  }
+}
+
+__global__ void
+fillKernel (unsigned long long* dist, std::uint8_t* far, int* stamp, std::int32_t* src_pos, std::int64_t n)
+{
+  const std::int64_t v = tid ();
+  if (v >= n) return;
+  dist[v] = kInf;
+  far[v] = 0;
+  stamp[v] = -1;
+  src_pos[v] = -1;
+}
+
+__global__ void
+sourcesKernel (const std::int32_t* q, int qn, unsigned long long* dist, std::int32_t* src_pos)
+{
+  const std::int64_t i = tid ();
+  if (i >= qn) return;
+  dist[q[i]] = 0ull; // +0.0
+  src_pos[q[i]] = static_cast<std::int32_t> (i);
+}
+
+/** \brief One round: relax every edge of the queued vertices. */
+__global__ void
+relaxKernel (Csr g, const std::int32_t* q, int qn, unsigned long long* dist, std::uint8_t* far, int* stamp, std::int32_t* next,
+             Counters* slots, int round, double T, Target t)
+{
+  clearOther (slots, round);
+  const std::int64_t i = tid ();
+  if (i >= qn) return;
+  const std::int32_t u = q[i];
+  const double du = __longlong_as_double (static_cast<long long> (dist[u]));
+  for (std::int64_t e = g.off[u], end = g.off[u + 1]; e < end; ++e) {
+    const std::int32_t v = g.nbr[e];
+    const double nd = du + static_cast<double> (g.len[e]);
+    const unsigned long long nb = static_cast<unsigned long long> (__double_as_longlong (nd));
+    if (nb >= dist[v]) continue; // a plain read first: distances only fall
+    if (nb >= atomicMin (dist + v, nb)) continue;
+    if (nd + t.h (g.xyz, v) < T)
+      push (v, round, stamp, next, slots + (round & 1));
+    else
+      far[v] = 1;
+  }
+}
+
+/** \brief Between buckets: the far vertices now below the threshold go to the queue; the least key of
+ *  those left is kept (for a threshold that jumps over empty buckets). */
+__global__ void
+filterKernel (Csr g, unsigned long long* dist, std::uint8_t* far, int* stamp, std::int32_t* next, Counters* slots, int round, double T,
+              Target t)
+{
+  clearOther (slots, round);
+  const std::int64_t v = tid ();
+  if (v >= g.n || !far[v]) return;
+  const double key = __longlong_as_double (static_cast<long long> (dist[v])) + t.h (g.xyz, v);
+  if (key < T) {
+    far[v] = 0;
+    push (static_cast<std::int32_t> (v), round, stamp, next, slots + (round & 1));
+  } else {
+    atomicMin (&slots[round & 1].min_far, static_cast<unsigned long long> (__double_as_longlong (key)));
+  }
+}
+
+/** \brief After an early stop: points whose key is not below the last completed threshold are not final. */
+__global__ void
+unsettleKernel (Csr g, unsigned long long* dist, double T, Target t)
+{
+  const std::int64_t v = tid ();
+  if (v >= g.n || dist[v] == kInf) return;
+  if (!(__longlong_as_double (static_cast<long long> (dist[v])) + t.h (g.xyz, v) < T)) dist[v] = kInf;
+}
+
+/** \brief Whether u is a tight predecessor of v (the fold reaches d(v) through u), oriented so that the tie
+ *  graph has no cycle (zero-length edges: the smaller index first). */
+__device__ __forceinline__ bool
+tight (const unsigned long long* dist, std::int32_t u, std::int32_t v, double dv, float len)
+{
+  const unsigned long long bu = dist[u];
+  if (bu == kInf) return false;
+  const double du = __longlong_as_double (static_cast<long long> (bu));
+  if (!(du < dv || (du == dv && u < v))) return false;
+  return du + static_cast<double> (len) == dv;
+}
+
+__global__ void
+predKernel (Csr g, const unsigned long long* dist, const std::int32_t* src_pos, std::int32_t* pred, std::int32_t* root)
+{
+  const std::int64_t v = tid ();
+  if (v >= g.n) return;
+  std::int32_t best = -1;
+  if (dist[v] != kInf && src_pos[v] < 0) {
+    const double dv = __longlong_as_double (static_cast<long long> (dist[v]));
+    for (std::int64_t e = g.off[v], end = g.off[v + 1]; e < end; ++e) {
+      const std::int32_t u = g.nbr[e];
+      if ((best < 0 || u < best) && tight (dist, u, static_cast<std::int32_t> (v), dv, g.len[e])) best = u;
+    }
+  }
+  pred[v] = best;
+  root[v] = best < 0 ? static_cast<std::int32_t> (v) : best;
+}
+
+__global__ void
+jumpKernel (std::int64_t n, std::int32_t* root, int* changed)
+{
+  const std::int64_t v = tid ();
+  if (v >= n) return;
+  const std::int32_t r = root[v], rr = root[r];
+  if (rr != r) {
+    root[v] = rr;
+    *changed = 1;
+  }
+}
+
+__global__ void
+sourceKernel (std::int64_t n, const unsigned long long* dist, const std::int32_t* root, const std::int32_t* src_pos, std::int32_t* src)
+{
+  const std::int64_t v = tid ();
+  if (v < n) src[v] = dist[v] == kInf ? -1 : src_pos[root[v]];
+}
+
+/** \brief The host's tie rule on the fixed point: source = the least over the tight predecessors' sources,
+ *  predecessor = the least such u. Repeated until nothing changes (once, without ties). */
+__global__ void
+tieKernel (Csr g, const unsigned long long* dist, const std::int32_t* src_pos, std::int32_t* src, std::int32_t* pred, int* changed)
+{
+  const std::int64_t v = tid ();
+  if (v >= g.n || dist[v] == kInf || src_pos[v] >= 0) return;
+  const double dv = __longlong_as_double (static_cast<long long> (dist[v]));
+  std::int32_t bs = -1, bu = -1;
+  for (std::int64_t e = g.off[v], end = g.off[v + 1]; e < end; ++e) {
+    const std::int32_t u = g.nbr[e];
+    if (!tight (dist, u, static_cast<std::int32_t> (v), dv, g.len[e])) continue;
+    const std::int32_t su = src[u];
+    if (su < 0) continue;
+    if (bs < 0 || su < bs || (su == bs && u < bu)) {
+      bs = su;
+      bu = u;
+    }
+  }
+  if (bs >= 0 && (bs != src[v] || bu != pred[v])) {
+    src[v] = bs;
+    pred[v] = bu;
+    *changed = 1;
+  }
+}
+
+/** \brief One thread: the predecessor chain from `to` back to `from`, written to path (to first). */
+__global__ void
+walkKernel (const std::int32_t* pred, std::int32_t from, std::int32_t to, std::int64_t cap, std::int32_t* path, int* count)
+{
+  int c = 0;
+  for (std::int32_t v = to; v >= 0 && c < cap; v = pred[v]) {
+    path[c++] = v;
+    if (v == from) break;
+  }
+  *count = (c > 0 && path[c - 1] == from) ? c : -c;
+}
+
+class CudaSssp : public SsspDevice
+{
+public:
+  CudaSssp (const DevicePool& pool, std::size_t i, const GeodesicGraph& g, const float* xyz, double delta)
+      : dev_ (pool.device (i)), stream_ (static_cast<cudaStream_t> (pool.stream (i))), n_ (static_cast<std::int64_t> (g.n))
+  {
+    if (!dev_.isCuda ()) throw InvalidArgument ("pcl_multigpu: makeCudaSsspDevice needs a CUDA device");
+    PCL_MULTIGPU_CUDA_CHECK (cudaSetDevice (dev_.ordinal));
+    const std::size_t n = g.n, m = g.nbr.size ();
+    off_.reserve (dev_, n + 1);
+    nbr_.reserve (dev_, std::max<std::size_t> (m, 1));
+    len_.reserve (dev_, std::max<std::size_t> (m, 1));
+    xyz_.reserve (dev_, std::max<std::size_t> (3 * n, 1));
+    dist_.reserve (dev_, std::max<std::size_t> (n, 1));
+    far_.reserve (dev_, std::max<std::size_t> (n, 1));
+    stamp_.reserve (dev_, std::max<std::size_t> (n, 1));
+    src_pos_.reserve (dev_, std::max<std::size_t> (n, 1));
+    pred_.reserve (dev_, std::max<std::size_t> (n, 1));
+    root_.reserve (dev_, std::max<std::size_t> (n, 1));
+    q_.reserve (dev_, std::max<std::size_t> (n, 1));
+    next_.reserve (dev_, std::max<std::size_t> (n, 1));
+    slots_.reserve (dev_, 2);
+    flag_.reserve (dev_, 2);
+    host_ = PinnedBuffer<Counters> (4, true);
+    host_.data ()[0] = Counters{0, 0, kInf};
+    auto up = [&] (void* dst, const void* src, std::size_t bytes) {
+      if (bytes) PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (dst, src, bytes, cudaMemcpyHostToDevice, stream_));
+    };
+    up (off_.data (), g.offsets.data (), (n + 1) * sizeof (std::int64_t));
+    up (nbr_.data (), g.nbr.data (), m * sizeof (std::int32_t));
+    up (len_.data (), g.length.data (), m * sizeof (float));
+    if (xyz) up (xyz_.data (), xyz, 3 * n * sizeof (float));
+    PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (stream_));
+    have_xyz_ = xyz != nullptr;
+    double mean = 0;
+    for (float l : g.length) mean += l;
+    mean = m ? mean / static_cast<double> (m) : 1.0;
+    if (!(delta > 0)) {
+      double factor = 8.0;
+      if (const char* env = std::getenv ("PCL_MULTIGPU_SSSP_DELTA")) factor = std::max (0.01, std::atof (env));
+      delta = factor * mean;
+    }
+    delta_ = delta > 0 ? delta : 1.0;
+    xyz_host_ = xyz;
+  }
+
+  void
+  field (const std::int32_t* sources, std::size_t n_sources, GeodesicField& out, std::int32_t stop_at, double max_distance) override
+  {
+    const std::size_t n = static_cast<std::size_t> (n_);
+    std::vector<char> seen (n, 0);
+    for (std::size_t s = 0; s < n_sources; ++s) {
+      const std::int32_t v = sources[s];
+      if (v < 0 || static_cast<std::size_t> (v) >= n) throw InvalidArgument ("pcl_multigpu: geodesic source index out of range: " + std::to_string (v));
+      if (seen[static_cast<std::size_t> (v)]) throw InvalidArgument ("pcl_multigpu: geodesic source given twice: " + std::to_string (v));
+      seen[static_cast<std::size_t> (v)] = 1;
+    }
+    if (stop_at >= n_) stop_at = -1; // as the host's: a point that is never settled
+    PCL_MULTIGPU_CUDA_CHECK (cudaSetDevice (dev_.ordinal));
+    const Target none{0.f, 0.f, 0.f, 0};
+    const double T = search (sources, n_sources, none, 0.0, stop_at, max_distance);
+    const Csr g = csr ();
+    if (T < std::numeric_limits<double>::infinity ()) {
+      unsettleKernel<<<blocks (n_), kThreads, 0, stream_>>> (g, dist_.data (), T, none);
+      PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("unsettleKernel");
+    }
+    predKernel<<<blocks (n_), kThreads, 0, stream_>>> (g, dist_.data (), src_pos_.data (), pred_.data (), root_.data ());
+    PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("predKernel");
+    untilStable ([&] (int* changed) { jumpKernel<<<blocks (n_), kThreads, 0, stream_>>> (n_, root_.data (), changed); });
+    // The sources (by pointer jumping) into root_'s place: root_ is free once read.
+    std::int32_t* src = next_.data ();
+    sourceKernel<<<blocks (n_), kThreads, 0, stream_>>> (n_, dist_.data (), root_.data (), src_pos_.data (), src);
+    PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("sourceKernel");
+    if (n_sources > 1)
+      untilStable ([&] (int* changed) {
+        tieKernel<<<blocks (n_), kThreads, 0, stream_>>> (g, dist_.data (), src_pos_.data (), src, pred_.data (), changed);
+      });
+    out.distance.resize (n);
+    out.source.resize (n);
+    out.predecessor.resize (n);
+    if (n) {
+      PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (out.distance.data (), dist_.data (), n * sizeof (double), cudaMemcpyDeviceToHost, stream_));
+      PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (out.source.data (), src, n * sizeof (std::int32_t), cudaMemcpyDeviceToHost, stream_));
+      PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (out.predecessor.data (), pred_.data (), n * sizeof (std::int32_t), cudaMemcpyDeviceToHost, stream_));
+    }
+    PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (stream_));
+  }
+
+  std::vector<std::int32_t>
+  path (std::int32_t from, std::int32_t to, double& length) override
+  {
+    length = std::numeric_limits<double>::infinity ();
+    if (from < 0 || to < 0 || from >= n_ || to >= n_) throw InvalidArgument ("pcl_multigpu: geodesic path endpoint out of range");
+    if (!have_xyz_) throw InvalidArgument ("pcl_multigpu: the CUDA shortest path needs the points (A*)");
+    PCL_MULTIGPU_CUDA_CHECK (cudaSetDevice (dev_.ordinal));
+    const float* pt = xyz_host_ + 3 * static_cast<std::size_t> (to);
+    const Target t{pt[0], pt[1], pt[2], 1};
+    const float* pf = xyz_host_ + 3 * static_cast<std::size_t> (from);
+    const double dx = double (pf[0]) - t.x, dy = double (pf[1]) - t.y, dz = double (pf[2]) - t.z;
+    const double T = search (&from, 1, t, std::sqrt (dx * dx + dy * dy + dz * dz), to, std::numeric_limits<double>::infinity ());
+    const Csr g = csr ();
+    if (T < std::numeric_limits<double>::infinity ()) {
+      unsettleKernel<<<blocks (n_), kThreads, 0, stream_>>> (g, dist_.data (), T, t);
+      PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("unsettleKernel");
+    }
+    predKernel<<<blocks (n_), kThreads, 0, stream_>>> (g, dist_.data (), src_pos_.data (), pred_.data (), root_.data ());
+    PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("predKernel");
+    walkKernel<<<1, 1, 0, stream_>>> (pred_.data (), from, to, n_, q_.data (), flag_.data ());
+    PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("walkKernel");
+    int count = 0;
+    unsigned long long dbits = kInf;
+    PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (&host_.data ()[2], flag_.data (), sizeof (int), cudaMemcpyDeviceToHost, stream_));
+    PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (&host_.data ()[3], dist_.data () + to, sizeof (unsigned long long), cudaMemcpyDeviceToHost, stream_));
+    PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (stream_));
+    count = host_.data ()[2].next_n;
+    std::memcpy (&dbits, &host_.data ()[3], sizeof dbits);
+    std::vector<std::int32_t> ids;
+    if (dbits == kInf || count <= 0) return ids; // unreachable (a chain that does not reach `from` cannot happen on a fixed point)
+    ids.resize (static_cast<std::size_t> (count));
+    PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (ids.data (), q_.data (), ids.size () * sizeof (std::int32_t), cudaMemcpyDeviceToHost, stream_));
+    PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (stream_));
+    std::reverse (ids.begin (), ids.end ());
+    std::memcpy (&length, &dbits, sizeof length);
+    return ids;
+  }
+
+  void
+  lastCounts (std::int64_t& rounds, std::int64_t& buckets) const override
+  {
+    rounds = rounds_;
+    buckets = buckets_;
+  }
+
+private:
+  Csr
+  csr () const
+  {
+    return Csr{off_.data (), nbr_.data (), len_.data (), xyz_.data (), n_};
+  }
+
+  /** \brief Run `launch(changed)` until a launch leaves *changed at 0. */
+  template <typename Launch>
+  void
+  untilStable (Launch launch)
+  {
+    for (int guard = 0; guard < 1 << 20; ++guard) {
+      PCL_MULTIGPU_CUDA_CHECK (cudaMemsetAsync (flag_.data (), 0, sizeof (int), stream_));
+      launch (flag_.data ());
+      PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("fixed point round");
+      PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (&host_.data ()[2], flag_.data (), sizeof (int), cudaMemcpyDeviceToHost, stream_));
+      PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (stream_));
+      if (host_.data ()[2].next_n == 0) return;
+    }
+    throw DeviceError ("untilStable", __FILE__, __LINE__, "pcl_multigpu: a shortest-path fixed point did not settle");
+  }
+
+  /** \brief Near-far from the given sources (key = distance + t.h, key0 the sources' key). Returns the
+   *  last completed threshold when it stopped early (stop_at settled, or max_distance passed), +inf when
+   *  every reachable point is final. */
+  double
+  search (const std::int32_t* sources, std::size_t n_sources, const Target& t, double key0, std::int32_t stop_at, double max_distance)
+  {
+    const Csr g = csr ();
+    rounds_ = buckets_ = 0;
+    fillKernel<<<blocks (n_), kThreads, 0, stream_>>> (dist_.data (), far_.data (), stamp_.data (), src_pos_.data (), n_);
+    PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("fillKernel");
+    int qn = static_cast<int> (n_sources);
+    if (qn)
+      PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (q_.data (), sources, n_sources * sizeof (std::int32_t), cudaMemcpyHostToDevice, stream_));
+    sourcesKernel<<<blocks (qn), kThreads, 0, stream_>>> (q_.data (), qn, dist_.data (), src_pos_.data ());
+    PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("sourcesKernel");
+    PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (slots_.data (), host_.data (), sizeof (Counters), cudaMemcpyHostToDevice, stream_));
+    PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (slots_.data () + 1, host_.data (), sizeof (Counters), cudaMemcpyHostToDevice, stream_));
+    PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (stream_)); // host_[0] is read by the copies above
+    std::int32_t* q = q_.data ();
+    std::int32_t* next = next_.data ();
+    Counters* c = host_.data () + 1;
+    double T = key0 + delta_;
+    int round = 0;
+    auto finish = [&] (bool filter) {
+      PCL_MULTIGPU_CUDA_CHECK_LAUNCH (filter ? "filterKernel" : "relaxKernel");
+      PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (c, slots_.data () + (round & 1), sizeof (Counters), cudaMemcpyDeviceToHost, stream_));
+      PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (stream_));
+      qn = c->next_n;
+      std::swap (q, next);
+      ++round;
+    };
+    for (;;) {
+      while (qn > 0) {
+        relaxKernel<<<blocks (qn), kThreads, 0, stream_>>> (g, q, qn, dist_.data (), far_.data (), stamp_.data (), next, slots_.data (), round, T,
+                                                            t);
+        finish (false);
+        ++rounds_;
+      }
+      ++buckets_;
+      // Every point whose key is below T is final now.
+      if (stop_at >= 0) {
+        unsigned long long b = kInf;
+        PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (&host_.data ()[3], dist_.data () + stop_at, sizeof b, cudaMemcpyDeviceToHost, stream_));
+        PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (stream_));
+        std::memcpy (&b, &host_.data ()[3], sizeof b);
+        double d;
+        std::memcpy (&d, &b, sizeof d);
+        if (b != kInf && d + 1e-6 * T < T) return T; // a margin for the A* key's rounding
+      }
+      if (max_distance < std::numeric_limits<double>::infinity () && T > max_distance * (1 + 1e-6)) return T;
+      T += delta_;
+      for (;;) {
+        filterKernel<<<blocks (n_), kThreads, 0, stream_>>> (g, dist_.data (), far_.data (), stamp_.data (), next, slots_.data (), round, T, t);
+        finish (true);
+        if (qn > 0 || c->min_far == kInf) break;
+        double k;
+        std::memcpy (&k, &c->min_far, sizeof k);
+        T = k + delta_; // over the empty buckets
+      }
+      if (qn == 0) return std::numeric_limits<double>::infinity (); // nothing far: every reachable point is final
+    }
+  }
+
+  Device dev_;
+  cudaStream_t stream_ = nullptr;
+  std::int64_t n_ = 0;
+  double delta_ = 1.0;
+  bool have_xyz_ = false;
+  const float* xyz_host_ = nullptr;
+  std::int64_t rounds_ = 0, buckets_ = 0;
+  DeviceBuffer<std::int64_t> off_;
+  DeviceBuffer<std::int32_t> nbr_, stamp_, src_pos_, pred_, root_, q_, next_;
+  DeviceBuffer<float> len_, xyz_;
+  DeviceBuffer<unsigned long long> dist_;
+  DeviceBuffer<std::uint8_t> far_;
+  DeviceBuffer<Counters> slots_;
+  DeviceBuffer<int> flag_;
+  PinnedBuffer<Counters> host_; ///< [0] initial slot, [1] last read slot, [2] int results, [3] 8-byte results
+};
+
+} // namespace
+
+std::unique_ptr<SsspDevice>
+makeCudaSsspDevice (const DevicePool& pool, std::size_t i, const GeodesicGraph& g, const float* xyz, double delta)
+{
+  return std::unique_ptr<SsspDevice> (new CudaSssp (pool, i, g, xyz, delta));
+}
+
+} // namespace detail
+} // namespace multigpu
+} // namespace pcl

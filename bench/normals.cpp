@@ -189,7 +189,7 @@ scanQuality (const mg::DevicePool::Ptr& pool, const std::string& dir, int k, int
   std::printf ("\nscans with given normals: share in sign with them (normals k=%d, orientation k=%d; the anchor as CGAL's,\n"
                "the largest z toward +z, so a closed scan may come out all inward for both)\n",
                k, ko);
-  std::printf ("%-24s %8s %14s %14s\n", "scan", "points", "pcl_multigpu", "CGAL");
+  std::printf ("%-24s %8s %14s %14s %14s\n", "scan", "points", "pcl_multigpu", "crease-aware", "CGAL");
   for (const char* name : {"models/kitten.xyz", "models/building.ply"}) {
     std::vector<float> pts, truth;
     if (!readScan (dir + "/" + name, pts, truth)) {
@@ -207,8 +207,12 @@ scanQuality (const mg::DevicePool::Ptr& pool, const std::string& dir, int k, int
       for (int a = 0; a < 3; ++a) nrm[3 * i + a] = out4[4 * i + a];
     mg::OrientationOptions o;
     o.k = ko;
+    std::vector<float> crease = nrm;
     mg::orientNormals (pool, pts.data (), n, nrm.data (), o);
     const double ours = agreement (nrm, truth);
+    o.crease_aware = true;
+    mg::orientNormals (pool, pts.data (), n, crease.data (), o);
+    const double ours_crease = agreement (crease, truth);
     using K = CGAL::Exact_predicates_inexact_constructions_kernel;
     using PN = std::pair<K::Point_3, K::Vector_3>;
     std::vector<PN> v (n);
@@ -231,7 +235,7 @@ scanQuality (const mg::DevicePool::Ptr& pool, const std::string& dir, int k, int
       ++total;
       ok += it->second.x () * truth[3 * i] + it->second.y () * truth[3 * i + 1] + it->second.z () * truth[3 * i + 2] > 0.0;
     }
-    std::printf ("%-24s %8zu %13.2f%% %13.2f%%   (CGAL oriented %zu of %zu)\n", name, n, 100 * ours,
+    std::printf ("%-24s %8zu %13.2f%% %13.2f%% %13.2f%%   (CGAL oriented %zu of %zu)\n", name, n, 100 * ours, 100 * ours_crease,
                  total ? 100.0 * static_cast<double> (ok) / static_cast<double> (n) : 0.0, static_cast<std::size_t> (unoriented - v.begin ()), n);
     std::fflush (stdout);
   }

@@ -38,6 +38,8 @@ printHelp (const char* prog)
               "  -radius R         all neighbours within R instead of -k\n"
               "  --orient          orient the normals consistently (minimum spanning forest of the kNN graph)\n"
               "  -ko K             neighbours of the orientation graph (default 12)\n"
+              "  --crease          across sharp edges (normals > 60 degrees apart) orient by the reflected\n"
+              "                    relation (scans of buildings, machined parts); default: Hoppe's weights\n"
               "  --viewpoint x,y,z flip toward this point (normals) and anchor each piece there (orientation);\n"
               "                    without it the orientation anchors each piece at its highest point, toward +z\n"
               "  --devices SPEC    cpu, cpu:N, cuda, cuda:0,1, cuda:0xN\n",
@@ -65,6 +67,7 @@ main (int argc, char** argv)
   parse_argument (argc, argv, "--devices", devices);
   parse_argument (argc, argv, "--viewpoint", viewpoint);
   const bool orient = find_switch (argc, argv, "--orient");
+  const bool crease = find_switch (argc, argv, "--crease");
   std::vector<int> pcd = parse_file_extension_argument (argc, argv, ".pcd"), ply = parse_file_extension_argument (argc, argv, ".ply");
   std::vector<std::string> files;
   for (int i = 1; i < argc; ++i)
@@ -132,6 +135,7 @@ main (int argc, char** argv)
       mg::OrientationOptions o;
       o.k = ko;
       o.use_viewpoint = have_vp;
+      o.crease_aware = crease;
       std::copy (vp, vp + 3, o.viewpoint);
       print_info ("[2/2] orientation (k=%d) ... ", ko);
       const mg::OrientationResult r = mg::orientNormals (pool, pts.data (), out.size (), nrm.data (), o);

@@ -11,6 +11,7 @@
 
 #include "pcl/multigpu/kd_search.h"
 #include "pcl/multigpu/normal_estimation.h"
+#include "pcl/multigpu/normal_orientation.h"
 #include "pcl_multigpu/knn/knn_index.h"
 #include "pcl_multigpu/normals/normal_kernel.h"
 #include "test_common.h"
@@ -227,6 +228,71 @@ TEST_P (NormalsBackend, SelfNormalsAreTheQueriedNormals)
     for (std::size_t i = 0; i < a.size (); ++i) differ += !(a[i] == b[i] || (std::isnan (a[i]) && std::isnan (b[i])));
     EXPECT_EQ (differ, 0) << "radius, budget " << budget;
   }
+}
+
+TEST_P (NormalsBackend, ConsistentOrientationOptionAndStandaloneClass)
+{
+  // A noisy sphere seen from outside, the viewpoint inside it: PCL's per-point flip turns every normal
+  // inward; the consistent orientation (anchor: largest z toward +z) turns them all outward, and the
+  // standalone NormalOrientation on the unoriented normals gives the same normals, bit for bit.
+  std::mt19937 rng (8);
+  std::normal_distribution<float> g (0.f, 1.f);
+  Cloud3::Ptr cloud (new Cloud3);
+  for (int i = 0; i < 20000; ++i) {
+    float v[3] = {g (rng), g (rng), g (rng)};
+    const float l = std::sqrt (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]);
+    const float r = 1.f + 0.002f * g (rng);
+    cloud->push_back (pcl::PointXYZ (r * v[0] / l, r * v[1] / l, r * v[2] / l));
+  }
+  (*cloud)[11].x = std::numeric_limits<float>::quiet_NaN ();
+  auto outward = [&] (const Normals& n) {
+    std::size_t ok = 0, total = 0;
+    for (std::size_t i = 0; i < n.size (); ++i) {
+      if (!std::isfinite (n[i].normal_x)) continue;
+      ++total;
+      const auto& p = (*cloud)[i];
+      ok += p.x * n[i].normal_x + p.y * n[i].normal_y + p.z * n[i].normal_z > 0.f;
+    }
+    return total ? double (ok) / double (total) : 0.0;
+  };
+  pcl::multigpu::MultiGpuNormalEstimation<pcl::PointXYZ, pcl::Normal> ne;
+  ne.setDevicePool (pool_);
+  ne.setInputCloud (cloud);
+  ne.setKSearch (20);
+  ne.setViewPoint (0.f, 0.f, 0.f);
+  Normals flipped, oriented;
+  ne.compute (flipped);
+  EXPECT_LT (outward (flipped), 0.001); // toward the centre
+  EXPECT_TRUE (ne.getOrientationResult ().flipped.empty ());
+  ne.setConsistentOrientation (true);
+  ne.compute (oriented);
+  EXPECT_GE (outward (oriented), 0.999);
+  EXPECT_EQ (ne.getOrientationResult ().components, 1u);
+  EXPECT_TRUE (std::isnan (oriented[11].normal_x));
+  for (std::size_t i = 0; i < cloud->size (); ++i)
+    if (std::isfinite (oriented[i].curvature)) ASSERT_EQ (oriented[i].curvature, flipped[i].curvature) << i; // untouched
+  pcl::multigpu::NormalOrientation<pcl::PointXYZ, pcl::Normal> orient;
+  orient.setDevicePool (pool_);
+  orient.setInputCloud (cloud);
+  Normals standalone = flipped;
+  ASSERT_TRUE (orient.orient (standalone));
+  std::size_t differ = 0;
+  for (std::size_t i = 0; i < cloud->size (); ++i)
+    for (int a = 0; a < 3; ++a)
+      differ += !(standalone[i].normal[a] == oriented[i].normal[a] || (std::isnan (standalone[i].normal[a]) && std::isnan (oriented[i].normal[a])));
+  EXPECT_EQ (differ, 0u);
+  EXPECT_EQ (orient.getResult ().tree_edges, ne.getOrientationResult ().tree_edges);
+  // A viewpoint anchor far above: the same outward result (the top's normal points up, toward it).
+  orient.setViewPoint (0.f, 0.f, 50.f);
+  Normals vp = flipped;
+  ASSERT_TRUE (orient.orient (vp));
+  EXPECT_GE (outward (vp), 0.999);
+  // Bad input: an error, the normals untouched.
+  Normals short_one (10, 1, pcl::Normal (0.f, 0.f, 1.f));
+  EXPECT_FALSE (orient.orient (short_one));
+  EXPECT_EQ (short_one[0].normal_z, 1.f);
+  pcl::multigpu::NormalOrientation<pcl::PointXYZ, pcl::Normal> none;
+  EXPECT_FALSE (none.orient (short_one));
 }
 
 INSTANTIATE_TEST_SUITE_P (Backends, NormalsBackend, testing::ValuesIn (backendSpecs ()), specName);

@@ -226,9 +226,9 @@ TEST_P (OrientBackend, SameForestOnEveryBackendAndSplit)
 TEST_P (OrientBackend, BuildingScanAcrossCreases)
 {
   // building.ply: roofs, walls and ground meeting at sharp edges, normals given outward. Crossing a
-  // right-angled edge, n_u . n_v says nothing; the reflected test (OrientGraph::relation) does. Measured
-  // with k = 40 normals and k = 12 orientation: 86.9% in sign with the given normals (43% with Hoppe's
-  // n_u . n_v alone). The 99% is not reached: this guards what there is.
+  // right-angled edge, n_u . n_v says nothing; the crease-aware relation (OrientGraph::relation) does.
+  // Measured with k = 40 normals and k = 12 orientation: 86.9% in sign with the given normals (43% with
+  // Hoppe's n_u . n_v alone, the default). The 99% is not reached: this guards what there is.
   const std::string path = dataPath ("models/building.ply");
   if (path.empty ()) GTEST_SKIP () << noData ("models/building.ply");
   std::ifstream in (path);
@@ -244,8 +244,14 @@ TEST_P (OrientBackend, BuildingScanAcrossCreases)
   }
   ASSERT_EQ (pts.size (), 300000u);
   std::vector<float> n = unorientedNormals (pool_, pts, rng_, 40);
-  mg::orientNormals (pool_, pts.data (), pts.size () / 3, n.data ());
+  std::vector<float> hoppe = n;
+  mg::OrientationOptions o;
+  o.crease_aware = true;
+  mg::orientNormals (pool_, pts.data (), pts.size () / 3, n.data (), o);
+  mg::orientNormals (pool_, pts.data (), pts.size () / 3, hoppe.data ());
+  std::printf ("[ info     ] building.ply: %.2f%% in sign crease-aware, %.2f%% Hoppe's\n", 100 * agreement (n, truth), 100 * agreement (hoppe, truth));
   EXPECT_GE (agreement (n, truth), 0.85);
+  EXPECT_GT (agreement (n, truth), agreement (hoppe, truth));
 }
 
 INSTANTIATE_TEST_SUITE_P (Backends, OrientBackend, testing::ValuesIn (backendSpecs ()), specName);

@@ -239,7 +239,28 @@ shortestPathAStar (const GeodesicGraph& g, const float* xyz, std::int32_t from, 
   }
   if (!done[static_cast<std::size_t> (to)]) return path;
   length = dist[static_cast<std::size_t> (to)];
-  for (std::int32_t v = to; v >= 0; v = pred[static_cast<std::size_t> (v)]) path.push_back (v);
+  // The path by a rule that does not depend on the heap's history (the CUDA search walks the same): from
+  // `to` back, at each v the smallest settled neighbour u with fl(d(u) + l) == d(v) that comes first in
+  // (key, index) order, key = d + heuristic. Its predecessor pred[v] is one such u; among equally short
+  // ways, the choice no longer depends on which was relaxed first.
+  std::int32_t v = to;
+  path.push_back (v);
+  while (v != from && path.size () <= n) {
+    const std::size_t vv = static_cast<std::size_t> (v);
+    const double dv = dist[vv], kv = dv + heuristic (vv);
+    std::int32_t best = -1;
+    for (std::int64_t e = g.offsets[vv]; e < g.offsets[vv + 1]; ++e) {
+      const std::int32_t u = g.nbr[static_cast<std::size_t> (e)];
+      const std::size_t uu = static_cast<std::size_t> (u);
+      if (!done[uu] || (best >= 0 && u > best)) continue;
+      const double du = dist[uu];
+      if (du + static_cast<double> (g.length[static_cast<std::size_t> (e)]) != dv) continue;
+      const double ku = du + heuristic (uu);
+      if (ku < kv || (ku == kv && u < v)) best = u;
+    }
+    v = best >= 0 ? best : pred[vv]; // pred[v] qualifies but for rounding in the key (a guard)
+    path.push_back (v);
+  }
   std::reverse (path.begin (), path.end ());
   return path;
 }

@@ -32,6 +32,7 @@ struct OrientGraph
   const float* points = nullptr;     ///< n x 3
   std::int64_t n = 0;
   int k = 0;
+  bool crease = false; ///< the crease-aware relation (OrientationOptions::crease_aware)
 
   PCL_MULTIGPU_HD bool
   valid (std::int64_t x) const
@@ -43,23 +44,26 @@ struct OrientGraph
   {
     return normals[3 * u] * normals[3 * v] + normals[3 * u + 1] * normals[3 * v + 1] + normals[3 * u + 2] * normals[3 * v + 2];
   }
-  /** \brief Whether n_v, carried to u across a tree edge, disagrees with n_u (so one of them flips).
-   *  Where the normals are within 60 degrees (|n_u . n_v| >= 0.5) the sign of n_u . n_v. Where they are
-   *  not (a crease: the tree had to cross it) the sign of n_u . R n_v, R the reflection across the plane
+  /** \brief The relation of n_u and n_v across edge uv: its sign says whether they disagree (so one of
+   *  them flips), 1 - |relation| is the edge's weight. Hoppe's n_u . n_v, unless `crease` is set: then
+   *  where the normals are within 60 degrees (|n_u . n_v| >= 0.5) still n_u . n_v, and where they are
+   *  not (a crease: the tree had to cross it) n_u . R n_v, R the reflection across the plane
    *  bisecting the segment uv, n_u . n_v - 2 (n_u . e)(n_v . e) / |e|^2 with e = p_v - p_u: across a sharp
    *  edge between two planes, and along any circular arc, consistent normals give a positive value where
    *  n_u . n_v gives about 0 at a right angle, and so no sign to pass on (the idea of König and Gumhold
    *  2009, "Consistent propagation of normal orientations in point clouds"). Not used for near-parallel
-   *  normals: two noisy neighbours stacked along the normal would give a confident wrong sign there. The
-   *  weights stay 1 - |n_u . n_v|, so the tree is Hoppe's; only the crossing's sign changes. Symmetric in
-   *  u and v, bit for bit. */
+   *  normals: two noisy neighbours stacked along the normal would give a confident wrong sign there. Sign
+   *  and weight both: a confident reflected relation is what makes the tree cross a crease there (with
+   *  Hoppe's weights and the reflected sign building.ply stays at 43%). Off by default: on smooth noisy
+   *  surfaces it costs a little (genus 2, 0.5% noise, k = 80 normals: under 99.9% outward in 2 to 3 of 30
+   *  random draws, lowest 99.83%; Hoppe's: in none of 60). Symmetric in u and v, bit for bit. */
   static constexpr float kCrease = 0.5f; ///< |n_u . n_v| below this: a crease, the reflected test
   static constexpr float kStack = 0.6f;  ///< (n . e)^2 / |e|^2 above this for either normal: no reflection
   PCL_MULTIGPU_HD float
   relation (std::int64_t u, std::int64_t v) const
   {
     const float d = dot (u, v);
-    if (!(fabsf (d) < kCrease)) return d;
+    if (!crease || !(fabsf (d) < kCrease)) return d;
     const float* a = normals + 3 * u;
     const float* b = normals + 3 * v;
     const float ex = points[3 * v] - points[3 * u], ey = points[3 * v + 1] - points[3 * u + 1], ez = points[3 * v + 2] - points[3 * u + 2];

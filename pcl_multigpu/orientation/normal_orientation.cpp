@@ -42,6 +42,7 @@ orientNormals (const DevicePool::Ptr& pool_in, const float* points, std::size_t 
   g.points = points;
   g.n = static_cast<std::int64_t> (n);
   g.k = cuda ? dgraph.k : graph.k;
+  g.crease = options.crease_aware;
   detail::BoruvkaOutput out;
   const float* vp = options.use_viewpoint ? options.viewpoint : nullptr;
   if (g.k > 0) {

@@ -18,6 +18,11 @@ struct OrientationOptions
   int k = 12;                           ///< neighbours per point in the graph (CloudCompare and MeshLab use 12)
   bool use_viewpoint = false;           ///< anchor each component at the point nearest the viewpoint
   float viewpoint[3] = {0.f, 0.f, 0.f}; ///< ... its normal toward it; otherwise the largest z toward +z
+  /** \brief Across creases (normals more than 60 degrees apart) weight and sign from the reflected
+   *  relation (OrientGraph::relation, after König and Gumhold 2009) instead of n_i . n_j: for scans with
+   *  sharp edges (buildings, machined parts: building.ply 43% -> 87% in sign with its given normals); off,
+   *  Hoppe's weights everywhere, which smooth noisy surfaces orient slightly better with. */
+  bool crease_aware = false;
 };
 
 /** \brief What orientNormals() did. */
@@ -34,8 +39,8 @@ struct OrientationResult
 };
 
 /** \brief Orient n normals (packed nx ny nz, in place) of the n points (packed xyz) consistently: on the
- *  kNN graph with weights 1 - |n_i . n_j| (across creases, normals more than 60 degrees apart, the
- *  reflected relation of OrientGraph::relation decides weight and sign), its minimum spanning forest by
+ *  kNN graph with weights 1 - |n_i . n_j| (with crease_aware, across creases the reflected relation of
+ *  OrientGraph::relation decides weight and sign), its minimum spanning forest by
  *  Borůvka, every normal flipped
  *  where it disagrees with its tree neighbour's, one root per connected component anchored as the options
  *  say. Non-finite points or normals are left alone (component -1). The forest is the same on every

@@ -7,6 +7,7 @@
 #include <memory>
 
 #include "pcl_multigpu/knn/knn_index.h"
+#include "pcl_multigpu/orientation/normal_orientation.h"
 #include "pcl_multigpu/runtime/device_pool.h"
 
 namespace pcl {
@@ -24,7 +25,11 @@ namespace multigpu {
  *  normals agree with PCL's to float rounding. One visible consequence: where the neighbours nearly
  *  coincide, PCL's float covariance cancels to exactly zero and its eigen33 returns NaN (with curvature
  *  0), while this class returns the unit normal of the true, tiny covariance. The search method set with setSearchMethod() is not used:
- *  the neighbourhoods come from the engine's own grid over the search surface. */
+ *  the neighbourhoods come from the engine's own grid over the search surface.
+ *
+ *  Beyond PCL: setConsistentOrientation() orients the normals consistently afterwards (Hoppe's minimum
+ *  spanning tree on the devices, see pcl::multigpu::orientNormals and NormalOrientation), one anchor per
+ *  connected component, instead of flipping each toward the viewpoint alone. */
 template <typename PointInT, typename PointOutT>
 class MultiGpuNormalEstimation : public pcl::NormalEstimation<PointInT, PointOutT>
 {
@@ -39,6 +44,19 @@ public:
   void setDevicePool (DevicePool::Ptr pool) { pool_ = std::move (pool); }
   DevicePool::Ptr getDevicePool () const { return pool_; }
 
+  /** \brief After the normals, orient them consistently over the query points' kNN graph (options.k
+   *  neighbours, 12 by default; the anchor: options' viewpoint when use_viewpoint, else the largest z
+   *  toward +z; crease_aware for scans with sharp edges). Off by default: PCL's per-point viewpoint flip. */
+  void
+  setConsistentOrientation (bool enable, const OrientationOptions& options = OrientationOptions ())
+  {
+    orient_ = enable;
+    orient_options_ = options;
+  }
+  bool getConsistentOrientation () const { return orient_; }
+  /** \brief What the orientation of the last compute() did (empty when it was off). */
+  const OrientationResult& getOrientationResult () const { return orient_result_; }
+
 protected:
   void computeFeature (PointCloudOut& output) override;
 
@@ -46,6 +64,9 @@ protected:
   bool initCompute () override;
 
   DevicePool::Ptr pool_;
+  bool orient_ = false;
+  OrientationOptions orient_options_;
+  OrientationResult orient_result_;
 };
 
 } // namespace multigpu

@@ -64,6 +64,7 @@ MultiGpuNormalEstimation<PointInT, PointOutT>::computeFeature (PointCloudOut& ou
     stride = 3 * sizeof (float);
   }
   std::vector<float> out;
+  orient_result_ = OrientationResult ();
   try {
     KnnIndex index (pool_ ? pool_ : defaultDevicePool ());
     index.build (reinterpret_cast<const float*> (surface.data ()), surface.size (), sizeof (PointInT), this->k_ > 0 ? this->k_ : 16);
@@ -72,6 +73,20 @@ MultiGpuNormalEstimation<PointInT, PointOutT>::computeFeature (PointCloudOut& ou
     // The whole input as its own surface: the indexed points are the queries (nothing sent twice).
     if (identity && &surface == &input) index.selfNormals (this->k_, radius, vp, out);
     else index.normals (queries, n, stride, this->k_, radius, vp, out);
+    if (orient_) { // over the query points, the normals just computed (the curvature stays)
+      std::vector<float> pts (3 * n), nrm (3 * n);
+      const char* base = reinterpret_cast<const char*> (queries);
+      for (std::size_t i = 0; i < n; ++i) {
+        const float* p = reinterpret_cast<const float*> (base + i * stride);
+        for (int a = 0; a < 3; ++a) {
+          pts[3 * i + a] = p[a];
+          nrm[3 * i + a] = out[4 * i + a];
+        }
+      }
+      orient_result_ = orientNormals (pool_ ? pool_ : defaultDevicePool (), pts.data (), n, nrm.data (), orient_options_);
+      for (std::size_t i = 0; i < n; ++i)
+        for (int a = 0; a < 3; ++a) out[4 * i + a] = nrm[3 * i + a];
+    }
   } catch (const std::exception& e) {
     PCL_ERROR ("[pcl::multigpu::%s::computeFeature] %s\n", this->getClassName ().c_str (), e.what ());
     for (auto& p : output.points) p.normal[0] = p.normal[1] = p.normal[2] = p.curvature = std::numeric_limits<float>::quiet_NaN ();

@@ -16,6 +16,15 @@ namespace {
 
 constexpr int kNormalK = 16;
 constexpr int kProjectK = 48; ///< neighbours of the projection (Equation 8): wide enough to average noise out
+/** \brief The refinement stops when an iteration changes the length by less than this fraction. The
+ *  length keeps creeping down by about 1e-5 an iteration long after the path has converged in shape
+ *  (measured on a 1M-point sphere: 0.25% from the great circle after 5 iterations, 0.17% after 100), far
+ *  below the 0.5% asked; a stricter rule ran every long path to its 100-iteration cap. */
+constexpr double kStableLength = 2e-5;
+/** \brief The iterations run on the path resampled at this many mean edge lengths h, the result is given
+ *  at h: half the points to query; the chord of 2h on a surface of radius R is short of its arc by
+ *  (2h)^2 / 24 R^2 of it (2e-6 on the 1M-point unit sphere). */
+constexpr double kSpacing = 2.0;
 
 double
 polylineLength (const std::vector<double>& p)
@@ -95,7 +104,7 @@ GeodesicPathSolver::nearest (float x, float y, float z) const
 }
 
 void
-GeodesicPathSolver::resample (std::vector<double>& p, double h) const
+GeodesicPathSolver::resample (std::vector<double>& p, double h, std::vector<double>* nrm) const
 {
   const std::size_t m = p.size () / 3;
   if (m < 2 || !(h > 0)) return;
@@ -106,19 +115,36 @@ GeodesicPathSolver::resample (std::vector<double>& p, double h) const
   }
   const double L = cum.back ();
   const std::size_t segs = std::max<std::size_t> (2, static_cast<std::size_t> (std::ceil (L / h)));
-  std::vector<double> q (3 * (segs + 1));
+  std::vector<double> q (3 * (segs + 1)), qn (nrm ? 3 * (segs + 1) : 0);
+  if (nrm) // consecutive normals' signs aligned first: interpolation must not cancel them
+    for (std::size_t i = 1; i < m; ++i) {
+      double* a = &(*nrm)[3 * i];
+      const double* b = &(*nrm)[3 * i - 3];
+      if (a[0] * b[0] + a[1] * b[1] + a[2] * b[2] < 0)
+        for (int c = 0; c < 3; ++c) a[c] = -a[c];
+    }
   std::size_t j = 0;
   for (std::size_t s = 0; s <= segs; ++s) {
     const double t = L * static_cast<double> (s) / static_cast<double> (segs);
     while (j + 2 < m && cum[j + 1] < t) ++j;
     const double seg = cum[j + 1] - cum[j], u = seg > 0 ? std::min (1.0, std::max (0.0, (t - cum[j]) / seg)) : 0.0;
     for (int a = 0; a < 3; ++a) q[3 * s + a] = (1 - u) * p[3 * j + a] + u * p[3 * (j + 1) + a];
+    if (nrm) {
+      double len = 0;
+      for (int a = 0; a < 3; ++a) {
+        qn[3 * s + a] = (1 - u) * (*nrm)[3 * j + a] + u * (*nrm)[3 * (j + 1) + a];
+        len += qn[3 * s + a] * qn[3 * s + a];
+      }
+      len = std::sqrt (len);
+      for (int a = 0; a < 3; ++a) qn[3 * s + a] = len > 0 ? qn[3 * s + a] / len : 0.0;
+    }
   }
   for (int a = 0; a < 3; ++a) { // endpoints exactly kept
     q[a] = p[a];
     q[3 * segs + a] = p[3 * (m - 1) + a];
   }
   p.swap (q);
+  if (nrm) nrm->swap (qn);
 }
 
 void
@@ -148,6 +174,50 @@ GeodesicPathSolver::normalsAt (const std::vector<double>& p, std::vector<double>
     const double len = std::sqrt (acc[0] * acc[0] + acc[1] * acc[1] + acc[2] * acc[2]);
     if (len > 0)
       for (int a = 0; a < 3; ++a) n[3 * i + a] = acc[a] / len;
+  }
+}
+
+void
+GeodesicPathSolver::normalsAndProject (std::vector<double>& p, std::vector<double>& n) const
+{
+  const std::size_t m = p.size () / 3;
+  n.assign (3 * m, 0.0);
+  std::uint64_t scratch[kProjectK];
+  std::int32_t idx[kProjectK];
+  float d2[kProjectK];
+  const double h = h_;
+  for (std::size_t i = 0; i < m; ++i) {
+    const int c = grid_.knn (static_cast<float> (p[3 * i]), static_cast<float> (p[3 * i + 1]), static_cast<float> (p[3 * i + 2]), kProjectK,
+                             INFINITY, scratch, idx, d2);
+    // The normal (Equation 7) from the nearest kNormalK (the list is sorted), as normalsAt.
+    double acc[3] = {0, 0, 0}, ref[3] = {0, 0, 0};
+    bool have_ref = false;
+    for (int e = 0; e < std::min (c, kNormalK); ++e) {
+      const float* nn = &normals_[3 * static_cast<std::size_t> (idx[e])];
+      if (!std::isfinite (nn[0])) continue;
+      if (!have_ref) {
+        for (int a = 0; a < 3; ++a) ref[a] = nn[a];
+        have_ref = true;
+      }
+      const double s = (nn[0] * ref[0] + nn[1] * ref[1] + nn[2] * ref[2]) < 0 ? -1.0 : 1.0;
+      const double w = std::exp (-std::sqrt (double (d2[e])) / h);
+      for (int a = 0; a < 3; ++a) acc[a] += w * s * nn[a];
+    }
+    const double len = std::sqrt (acc[0] * acc[0] + acc[1] * acc[1] + acc[2] * acc[2]);
+    if (!(len > 0)) continue;
+    double* ni = &n[3 * i];
+    for (int a = 0; a < 3; ++a) ni[a] = acc[a] / len;
+    if (i == 0 || i + 1 == m) continue; // endpoints stay
+    // The projection (Equation 8) along it, from all kProjectK.
+    double sw = 0, st = 0;
+    for (int e = 0; e < c; ++e) {
+      const float* s = &xyz_[3 * static_cast<std::size_t> (idx[e])];
+      const double w = std::exp (-double (d2[e]) / (4 * h * h));
+      st += w * ((s[0] - p[3 * i]) * ni[0] + (s[1] - p[3 * i + 1]) * ni[1] + (s[2] - p[3 * i + 2]) * ni[2]);
+      sw += w;
+    }
+    if (sw > 0)
+      for (int a = 0; a < 3; ++a) p[3 * i + a] += st / sw * ni[a];
   }
 }
 
@@ -201,30 +271,12 @@ GeodesicPathSolver::refine (const std::vector<std::int32_t>& ids, int max_iterat
     r.length = r.dijkstra_length;
     return r;
   }
-  const double h = h_;
-  resample (p, h);
+  resample (p, h_);
   std::vector<double> nrm;
   normalsAt (p, nrm);
   r.dijkstra_mean_curvature = curvature (p, nrm, nullptr);
-  std::uint64_t scratch[kProjectK];
-  std::int32_t idx[kProjectK];
-  float d2[kProjectK];
-  auto project = [&] (std::vector<double>& q, const std::vector<double>& nn) {
-    const std::size_t m = q.size () / 3;
-    for (std::size_t i = 1; i + 1 < m; ++i) {
-      const int c = grid_.knn (static_cast<float> (q[3 * i]), static_cast<float> (q[3 * i + 1]), static_cast<float> (q[3 * i + 2]), kProjectK,
-                               INFINITY, scratch, idx, d2);
-      double sw = 0, st = 0;
-      for (int e = 0; e < c; ++e) {
-        const float* s = &xyz_[3 * static_cast<std::size_t> (idx[e])];
-        const double w = std::exp (-double (d2[e]) / (4 * h * h));
-        st += w * ((s[0] - q[3 * i]) * nn[3 * i] + (s[1] - q[3 * i + 1]) * nn[3 * i + 1] + (s[2] - q[3 * i + 2]) * nn[3 * i + 2]);
-        sw += w;
-      }
-      if (sw > 0)
-        for (int a = 0; a < 3; ++a) q[3 * i + a] += st / sw * nn[3 * i + a];
-    }
-  };
+  const double h = kSpacing * h_; // the iterations' spacing
+  resample (p, h, &nrm);
   double L_prev = polylineLength (p);
   for (int it = 0; it < max_iterations; ++it) {
     const std::size_t m = p.size () / 3;
@@ -273,24 +325,24 @@ GeodesicPathSolver::refine (const std::vector<std::int32_t>& ids, int max_iterat
     }
     if (bandedSolve (A, b, hb))
       for (std::size_t row = 0; row < nu; ++row) p[3 + row] = b[row];
-    // (2) normals, (3) projection, (4) one Taubin pass (lambda then mu) on the interior points.
-    normalsAt (p, nrm);
-    project (p, nrm);
+    // (2) normals and (3) projection from one neighbourhood query a point, (4) one Taubin pass (lambda
+    // then mu) on the interior points; the normals carried through the resampling (interpolated).
+    normalsAndProject (p, nrm);
     for (double s : {0.63, -0.64}) {
       std::vector<double> q = p;
       for (std::size_t i = 1; i + 1 < m; ++i)
         for (int a = 0; a < 3; ++a) q[3 * i + a] = (1 - s) * p[3 * i + a] + s * 0.5 * (p[3 * (i - 1) + a] + p[3 * (i + 1) + a]);
       p.swap (q);
     }
-    resample (p, h);
-    normalsAt (p, nrm);
+    resample (p, h, &nrm);
     r.iterations = it + 1;
     const double L = polylineLength (p);
-    if (std::abs (L - L_prev) < 1e-6 * L) break;
+    if (std::abs (L - L_prev) < kStableLength * L) break;
     L_prev = L;
   }
-  // Back onto the cloud (nrm matches p here: every iteration ends with its normals), then the figures.
-  project (p, nrm);
+  // At the cloud's spacing again, back onto the cloud along fresh normals, then the figures.
+  resample (p, h_, &nrm);
+  normalsAndProject (p, nrm);
   normalsAt (p, nrm);
   r.length = polylineLength (p);
   r.mean_curvature = curvature (p, nrm, &r.max_curvature);

@@ -73,8 +73,13 @@ public:
 private:
   /** \brief The refinement of an initial graph path (point indices, `from` first). */
   GeodesicPathResult refine (const std::vector<std::int32_t>& ids, int max_iterations) const;
-  void resample (std::vector<double>& p, double h) const;
+  /** \brief Resample to uniform spacing (about h), endpoints kept; nrm (one normal a point), when given,
+   *  interpolated along with the points and renormalised. */
+  void resample (std::vector<double>& p, double h, std::vector<double>* nrm = nullptr) const;
   void normalsAt (const std::vector<double>& p, std::vector<double>& n) const;
+  /** \brief One neighbourhood query a point: its normal (Equation 7) into n, then (interior points) the
+   *  projection along it (Equation 8). */
+  void normalsAndProject (std::vector<double>& p, std::vector<double>& n) const;
   double curvature (const std::vector<double>& p, const std::vector<double>& n, double* max_out) const;
 
   std::vector<float> xyz_;     ///< packed copy of the cloud

@@ -2,6 +2,8 @@
 
 #include <algorithm>
 #include <cmath>
+#include <condition_variable>
+#include <exception>
 #include <mutex>
 #include <queue>
 #include <string>
@@ -277,10 +279,17 @@ shortestPath (const GeodesicField& field, std::int32_t to)
 
 struct GeodesicSearch::Impl
 {
+  /** \brief One logical device: its copy of the graph (CUDA, made on first use) and a set of lanes, each
+   *  with its own work arrays and stream, handed to one caller at a time. */
   struct PerDevice
   {
     std::mutex lock;
-    std::unique_ptr<detail::SsspDevice> sssp; ///< CUDA only, made on first use
+    std::condition_variable freed;
+    std::shared_ptr<detail::SsspGraph> graph;
+    std::vector<std::unique_ptr<detail::SsspDevice>> idle;
+    int made = 0, max_lanes = 1;
+    std::unique_ptr<detail::SsspDevice>* last = nullptr;
+    std::int64_t last_rounds = 0, last_buckets = 0;
   };
   std::vector<PerDevice> per;
   explicit Impl (std::size_t d) : per (d) {}
@@ -298,23 +307,47 @@ GeodesicSearch::~GeodesicSearch () = default;
 
 namespace {
 
-/** \brief Run f(sssp) on logical device d's thread with its CUDA search (made on first use), or
- *  cpu() when d is a CPU device. */
-template <typename Cuda, typename Cpu>
+constexpr int kMaxLanes = 16; ///< concurrent searches a GPU: enough to hide a round's launch and sync latency
+
+/** \brief f(lane) with a lane of logical device d (CUDA), made on first use, waiting while all are busy. */
+template <typename F>
 void
-onDevice (const DevicePool& pool, std::size_t d, std::mutex& lock, std::unique_ptr<detail::SsspDevice>& sssp, const GeodesicGraph& g,
-          const std::vector<float>& xyz, Cuda cuda, Cpu cpu)
+withLane (const DevicePool& pool, std::size_t d, GeodesicSearch::Impl::PerDevice& p, const GeodesicGraph& g, const std::vector<float>& xyz, F f)
 {
-  if (!pool.device (d).isCuda ()) {
-    cpu ();
-    return;
+  std::unique_ptr<detail::SsspDevice> lane;
+  {
+    std::unique_lock<std::mutex> guard (p.lock);
+    if (!p.graph) {
+      p.graph = detail::makeCudaSsspGraph (pool, d, g, xyz.empty () ? nullptr : xyz.data (), 0.0);
+      const std::size_t free = detail::cudaSsspFreeMemory (*p.graph) / std::max<std::size_t> (1, pool.size ());
+      p.max_lanes = static_cast<int> (std::max<std::size_t> (1, std::min<std::size_t> (kMaxLanes, free / 2 / p.graph->laneBytes ())));
+    }
+    p.freed.wait (guard, [&] { return !p.idle.empty () || p.made < p.max_lanes; });
+    if (!p.idle.empty ()) {
+      lane = std::move (p.idle.back ());
+      p.idle.pop_back ();
+    } else {
+      ++p.made;
+    }
   }
-  pool.run ([&] (std::size_t i) {
-    if (i != d) return;
-    std::lock_guard<std::mutex> guard (lock);
-    if (!sssp) sssp = detail::makeCudaSsspDevice (pool, d, g, xyz.empty () ? nullptr : xyz.data (), 0.0);
-    cuda (*sssp);
-  });
+  struct Return
+  {
+    GeodesicSearch::Impl::PerDevice& p;
+    std::unique_ptr<detail::SsspDevice>& lane;
+    ~Return ()
+    {
+      std::lock_guard<std::mutex> guard (p.lock);
+      if (lane) {
+        lane->lastCounts (p.last_rounds, p.last_buckets);
+        p.idle.push_back (std::move (lane));
+      } else {
+        --p.made; // its making failed
+      }
+      p.freed.notify_one ();
+    }
+  } give_back{p, lane};
+  if (!lane) lane = detail::makeCudaSsspLane (p.graph);
+  f (*lane);
 }
 
 } // namespace
@@ -322,10 +355,11 @@ onDevice (const DevicePool& pool, std::size_t d, std::mutex& lock, std::unique_p
 void
 GeodesicSearch::distances (const std::int32_t* sources, std::size_t n_sources, GeodesicField& out, std::int32_t stop_at, double max_distance) const
 {
-  auto& p = impl_->per[0];
-  onDevice (
-      *pool_, 0, p.lock, p.sssp, *graph_, xyz_, [&] (detail::SsspDevice& s) { s.field (sources, n_sources, out, stop_at, max_distance); },
-      [&] { geodesicDistances (*graph_, sources, n_sources, out, stop_at, max_distance); });
+  if (!pool_->device (0).isCuda ()) {
+    geodesicDistances (*graph_, sources, n_sources, out, stop_at, max_distance);
+    return;
+  }
+  withLane (*pool_, 0, impl_->per[0], *graph_, xyz_, [&] (detail::SsspDevice& s) { s.field (sources, n_sources, out, stop_at, max_distance); });
 }
 
 std::vector<std::int32_t>
@@ -333,11 +367,9 @@ GeodesicSearch::path (std::int32_t from, std::int32_t to, double& length, std::s
 {
   if (xyz_.empty ()) throw InvalidArgument ("pcl_multigpu: GeodesicSearch::path needs the points (made without xyz)");
   if (device >= pool_->size ()) throw InvalidArgument ("pcl_multigpu: GeodesicSearch::path on a device the pool does not have");
+  if (!pool_->device (device).isCuda ()) return shortestPathAStar (*graph_, xyz_.data (), from, to, length);
   std::vector<std::int32_t> ids;
-  auto& p = impl_->per[device];
-  onDevice (
-      *pool_, device, p.lock, p.sssp, *graph_, xyz_, [&] (detail::SsspDevice& s) { ids = s.path (from, to, length); },
-      [&] { ids = shortestPathAStar (*graph_, xyz_.data (), from, to, length); });
+  withLane (*pool_, device, impl_->per[device], *graph_, xyz_, [&] (detail::SsspDevice& s) { ids = s.path (from, to, length); });
   return ids;
 }
 
@@ -348,32 +380,34 @@ GeodesicSearch::paths (const std::vector<std::pair<std::int32_t, std::int32_t>>&
   if (xyz_.empty ()) throw InvalidArgument ("pcl_multigpu: GeodesicSearch::paths needs the points (made without xyz)");
   out.assign (pairs.size (), {});
   lengths.assign (pairs.size (), std::numeric_limits<double>::infinity ());
-  const std::vector<Range> parts = pool_->split (pairs.size ());
-  pool_->run ([&] (std::size_t d) {
-    const Range r = parts[d];
-    if (!pool_->device (d).isCuda ()) {
-      const std::int64_t b = static_cast<std::int64_t> (r.begin), e = static_cast<std::int64_t> (r.end);
-#pragma omp parallel for schedule(dynamic, 1) num_threads(pool_->cpuThreads (d))
-      for (std::int64_t i = b; i < e; ++i)
-        out[static_cast<std::size_t> (i)] =
-            shortestPathAStar (*graph_, xyz_.data (), pairs[static_cast<std::size_t> (i)].first, pairs[static_cast<std::size_t> (i)].second,
-                               lengths[static_cast<std::size_t> (i)]);
-      return;
+  // Round robin over the logical devices; on CUDA as many host threads as a device has lanes, on the CPU
+  // the device's threads.
+  int threads = 0;
+  for (std::size_t d = 0; d < pool_->size (); ++d) threads += pool_->device (d).isCuda () ? kMaxLanes : pool_->cpuThreads (d);
+  const std::int64_t m = static_cast<std::int64_t> (pairs.size ());
+  const std::size_t D = pool_->size ();
+  std::exception_ptr error;
+  std::mutex error_lock;
+#pragma omp parallel for schedule(dynamic, 1) num_threads(std::max (1, threads))
+  for (std::int64_t i = 0; i < m; ++i) {
+    try {
+      const std::size_t t = static_cast<std::size_t> (i);
+      out[t] = path (pairs[t].first, pairs[t].second, lengths[t], t % D);
+    } catch (...) {
+      std::lock_guard<std::mutex> guard (error_lock);
+      if (!error) error = std::current_exception ();
     }
-    auto& p = impl_->per[d];
-    std::lock_guard<std::mutex> guard (p.lock);
-    if (!p.sssp) p.sssp = detail::makeCudaSsspDevice (*pool_, d, *graph_, xyz_.data (), 0.0);
-    for (std::size_t i = r.begin; i < r.end; ++i) out[i] = p.sssp->path (pairs[i].first, pairs[i].second, lengths[i]);
-  });
+  }
+  if (error) std::rethrow_exception (error);
 }
 
 void
 GeodesicSearch::lastCounts (std::int64_t& rounds, std::int64_t& buckets) const
 {
-  rounds = buckets = 0;
   auto& p = impl_->per[0];
   std::lock_guard<std::mutex> guard (p.lock);
-  if (p.sssp) p.sssp->lastCounts (rounds, buckets);
+  rounds = p.last_rounds;
+  buckets = p.last_buckets;
 }
 
 } // namespace multigpu

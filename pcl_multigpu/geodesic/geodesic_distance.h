@@ -77,7 +77,9 @@ std::vector<std::int32_t> shortestPathAStar (const GeodesicGraph& g, const float
 std::vector<std::int32_t> shortestPath (const GeodesicField& field, std::int32_t to);
 
 /** \brief Shortest paths over one graph on a device pool: the graph (and its points, for A*) copied to a
- *  CUDA device once, on its first use there; the host functions above for CPU devices. Thread-safe. */
+ *  CUDA device once, on its first use there; the host functions above for CPU devices. Thread-safe: on
+ *  CUDA each call takes one of the device's search lanes (up to 16, as memory allows: each has its own
+ *  work arrays and stream), so calls from several host threads run at once. */
 class GeodesicSearch
 {
 public:
@@ -96,19 +98,20 @@ public:
   /** \brief shortestPathAStar() on logical device `device`: the same length bit for bit. */
   std::vector<std::int32_t> path (std::int32_t from, std::int32_t to, double& length, std::size_t device = 0) const;
 
-  /** \brief Many paths at once, split over the pool's logical devices (each device's share one after
-   *  another). out[i] / lengths[i] as path() gives for pairs[i]. */
+  /** \brief Many paths at once, round robin over the pool's logical devices, several at once on each
+   *  (its lanes, or its host threads). out[i] / lengths[i] as path() gives for pairs[i]. */
   void paths (const std::vector<std::pair<std::int32_t, std::int32_t>>& pairs, std::vector<std::vector<std::int32_t>>& out,
               std::vector<double>& lengths) const;
 
-  /** \brief Near-far rounds and buckets of the last CUDA call on device 0 (0 on the CPU). */
+  /** \brief Near-far rounds and buckets of the last CUDA call to finish on device 0 (0 on the CPU). */
   void lastCounts (std::int64_t& rounds, std::int64_t& buckets) const;
 
   const GeodesicGraph& graph () const { return *graph_; }
   const DevicePool::Ptr& pool () const { return pool_; }
 
+  struct Impl; ///< per device: the graph's copy and the search lanes (geodesic_distance.cpp)
+
 private:
-  struct Impl;
   DevicePool::Ptr pool_;
   std::shared_ptr<const GeodesicGraph> graph_;
   std::vector<float> xyz_;

@@ -3,7 +3,9 @@
 #include <algorithm>
 #include <array>
 #include <cmath>
+#include <exception>
 #include <limits>
+#include <mutex>
 #include <string>
 
 #include "pcl_multigpu/knn/knn_index.h"
@@ -360,18 +362,23 @@ GeodesicPathSolver::paths (const std::vector<std::pair<std::int32_t, std::int32_
     if (pairs[i].first < 0 || pairs[i].second < 0 || static_cast<std::size_t> (pairs[i].first) >= n || static_cast<std::size_t> (pairs[i].second) >= n)
       throw InvalidArgument ("pcl_multigpu: geodesic path endpoint out of range");
   const std::int64_t b = static_cast<std::int64_t> (begin), e = static_cast<std::int64_t> (end);
-  if (search_->pool ()->allCuda ()) { // the graph paths on the devices, then the refinements on the host threads
-    const std::vector<std::pair<std::int32_t, std::int32_t>> sub (pairs.begin () + b, pairs.begin () + e);
-    std::vector<std::vector<std::int32_t>> ids;
-    std::vector<double> lengths;
-    search_->paths (sub, ids, lengths);
+  // Each host thread: a graph path (on a search lane of a device, round robin, or the host A*), then its
+  // refinement; the devices' searches and the host's refinements overlap.
+  const std::size_t D = search_->pool ()->size ();
+  std::exception_ptr error;
+  std::mutex error_lock;
 #pragma omp parallel for schedule(dynamic, 1) num_threads(std::max (1, threads))
-    for (std::int64_t i = b; i < e; ++i) out[static_cast<std::size_t> (i)] = refine (ids[static_cast<std::size_t> (i - b)], max_iterations);
-    return;
+  for (std::int64_t i = b; i < e; ++i) {
+    try {
+      const std::size_t t = static_cast<std::size_t> (i);
+      double length = 0;
+      out[t] = refine (search_->path (pairs[t].first, pairs[t].second, length, t % D), max_iterations);
+    } catch (...) { // no exception may leave an OpenMP loop: the first is rethrown after it
+      std::lock_guard<std::mutex> guard (error_lock);
+      if (!error) error = std::current_exception ();
+    }
   }
-#pragma omp parallel for schedule(dynamic, 1) num_threads(std::max (1, threads))
-  for (std::int64_t i = b; i < e; ++i)
-    out[static_cast<std::size_t> (i)] = path (pairs[static_cast<std::size_t> (i)].first, pairs[static_cast<std::size_t> (i)].second, max_iterations);
+  if (error) std::rethrow_exception (error);
 }
 
 } // namespace multigpu

@@ -27,8 +27,18 @@ namespace pcl {
 namespace multigpu {
 namespace detail {
 
-/** \brief One logical device's copy of the graph (and the points, for the A* key) with its work arrays.
- *  Call it only from that device's thread (inside DevicePool::run), one call at a time. */
+/** \brief The graph (and the points, for the A* key) on one CUDA device, shared by its search lanes. */
+class SsspGraph
+{
+public:
+  virtual ~SsspGraph () = default;
+  /** \brief Device memory one lane needs (its work arrays). */
+  virtual std::size_t laneBytes () const = 0;
+};
+
+/** \brief One search lane: work arrays and its own stream on the graph's device, so that lanes run
+ *  concurrently from any host threads (the searches are latency-bound: a round relaxes a few thousand
+ *  edges). One call at a time per lane. */
 class SsspDevice
 {
 public:
@@ -43,10 +53,14 @@ public:
   virtual void lastCounts (std::int64_t& rounds, std::int64_t& buckets) const = 0;
 };
 
-/** \brief The graph (and packed xyz, 3 floats a point) copied to logical device i, bucket width delta
- *  (graph units; <= 0: 8 mean edge lengths, or PCL_MULTIGPU_SSSP_DELTA mean edge lengths). Throws
- *  InvalidArgument in a CPU-only build. */
-std::unique_ptr<SsspDevice> makeCudaSsspDevice (const DevicePool& pool, std::size_t i, const GeodesicGraph& g, const float* xyz, double delta);
+/** \brief The graph (and packed xyz, 3 floats a point; may be null) copied to logical device i's GPU,
+ *  bucket width delta (graph units; <= 0: 8 mean edge lengths, or PCL_MULTIGPU_SSSP_DELTA mean edge
+ *  lengths). Throws InvalidArgument in a CPU-only build. */
+std::shared_ptr<SsspGraph> makeCudaSsspGraph (const DevicePool& pool, std::size_t i, const GeodesicGraph& g, const float* xyz, double delta);
+/** \brief A new lane on the graph's device. */
+std::unique_ptr<SsspDevice> makeCudaSsspLane (const std::shared_ptr<SsspGraph>& graph);
+/** \brief Free memory of the graph's device (bytes). */
+std::size_t cudaSsspFreeMemory (const SsspGraph& graph);
 
 } // namespace detail
 } // namespace multigpu

@@ -240,19 +240,62 @@ walkKernel (const std::int32_t* pred, std::int32_t from, std::int32_t to, std::i
   *count = (c > 0 && path[c - 1] == from) ? c : -c;
 }
 
+/** \brief The graph's arrays on one GPU. */
+class CudaGraph : public SsspGraph
+{
+public:
+  CudaGraph (const DevicePool& pool, std::size_t i, const GeodesicGraph& g, const float* xyz, double delta)
+      : dev (pool.device (i)), n (static_cast<std::int64_t> (g.n))
+  {
+    if (!dev.isCuda ()) throw InvalidArgument ("pcl_multigpu: makeCudaSsspGraph needs a CUDA device");
+    PCL_MULTIGPU_CUDA_CHECK (cudaSetDevice (dev.ordinal));
+    const std::size_t m = g.nbr.size ();
+    off.reserve (dev, g.n + 1);
+    nbr.reserve (dev, std::max<std::size_t> (m, 1));
+    len.reserve (dev, std::max<std::size_t> (m, 1));
+    pts.reserve (dev, std::max<std::size_t> (3 * g.n, 1));
+    auto up = [&] (void* dst, const void* src, std::size_t bytes) {
+      if (bytes) PCL_MULTIGPU_CUDA_CHECK (cudaMemcpy (dst, src, bytes, cudaMemcpyHostToDevice));
+    };
+    up (off.data (), g.offsets.data (), (g.n + 1) * sizeof (std::int64_t));
+    up (nbr.data (), g.nbr.data (), m * sizeof (std::int32_t));
+    up (len.data (), g.length.data (), m * sizeof (float));
+    if (xyz) up (pts.data (), xyz, 3 * g.n * sizeof (float));
+    host_xyz = xyz;
+    double mean = 0;
+    for (float l : g.length) mean += l;
+    mean = m ? mean / static_cast<double> (m) : 1.0;
+    if (!(delta > 0)) {
+      double factor = 8.0;
+      if (const char* env = std::getenv ("PCL_MULTIGPU_SSSP_DELTA")) factor = std::max (0.01, std::atof (env));
+      delta = factor * mean;
+    }
+    this->delta = delta > 0 ? delta : 1.0;
+  }
+  std::size_t
+  laneBytes () const override
+  {
+    return static_cast<std::size_t> (std::max<std::int64_t> (n, 1)) * (8 + 1 + 6 * 4) + 4096;
+  }
+  Csr csr () const { return Csr{off.data (), nbr.data (), len.data (), pts.data (), n}; }
+
+  Device dev;
+  std::int64_t n = 0;
+  double delta = 1.0;
+  const float* host_xyz = nullptr; ///< the caller's packed points (GeodesicSearch keeps them)
+  DeviceBuffer<std::int64_t> off;
+  DeviceBuffer<std::int32_t> nbr;
+  DeviceBuffer<float> len, pts;
+};
+
 class CudaSssp : public SsspDevice
 {
 public:
-  CudaSssp (const DevicePool& pool, std::size_t i, const GeodesicGraph& g, const float* xyz, double delta)
-      : dev_ (pool.device (i)), stream_ (static_cast<cudaStream_t> (pool.stream (i))), n_ (static_cast<std::int64_t> (g.n))
+  explicit CudaSssp (std::shared_ptr<CudaGraph> graph) : graph_ (std::move (graph)), dev_ (graph_->dev), n_ (graph_->n)
   {
-    if (!dev_.isCuda ()) throw InvalidArgument ("pcl_multigpu: makeCudaSsspDevice needs a CUDA device");
     PCL_MULTIGPU_CUDA_CHECK (cudaSetDevice (dev_.ordinal));
-    const std::size_t n = g.n, m = g.nbr.size ();
-    off_.reserve (dev_, n + 1);
-    nbr_.reserve (dev_, std::max<std::size_t> (m, 1));
-    len_.reserve (dev_, std::max<std::size_t> (m, 1));
-    xyz_.reserve (dev_, std::max<std::size_t> (3 * n, 1));
+    PCL_MULTIGPU_CUDA_CHECK (cudaStreamCreateWithFlags (&stream_, cudaStreamNonBlocking));
+    const std::size_t n = static_cast<std::size_t> (n_);
     dist_.reserve (dev_, std::max<std::size_t> (n, 1));
     far_.reserve (dev_, std::max<std::size_t> (n, 1));
     stamp_.reserve (dev_, std::max<std::size_t> (n, 1));
@@ -265,25 +308,17 @@ public:
     flag_.reserve (dev_, 2);
     host_ = PinnedBuffer<Counters> (4, true);
     host_.data ()[0] = Counters{0, 0, kInf};
-    auto up = [&] (void* dst, const void* src, std::size_t bytes) {
-      if (bytes) PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (dst, src, bytes, cudaMemcpyHostToDevice, stream_));
-    };
-    up (off_.data (), g.offsets.data (), (n + 1) * sizeof (std::int64_t));
-    up (nbr_.data (), g.nbr.data (), m * sizeof (std::int32_t));
-    up (len_.data (), g.length.data (), m * sizeof (float));
-    if (xyz) up (xyz_.data (), xyz, 3 * n * sizeof (float));
-    PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (stream_));
-    have_xyz_ = xyz != nullptr;
-    double mean = 0;
-    for (float l : g.length) mean += l;
-    mean = m ? mean / static_cast<double> (m) : 1.0;
-    if (!(delta > 0)) {
-      double factor = 8.0;
-      if (const char* env = std::getenv ("PCL_MULTIGPU_SSSP_DELTA")) factor = std::max (0.01, std::atof (env));
-      delta = factor * mean;
+    have_xyz_ = graph_->host_xyz != nullptr;
+    xyz_host_ = graph_->host_xyz;
+    delta_ = graph_->delta;
+  }
+  ~CudaSssp () override
+  {
+    if (stream_) {
+      cudaSetDevice (dev_.ordinal);
+      cudaStreamSynchronize (stream_);
+      cudaStreamDestroy (stream_);
     }
-    delta_ = delta > 0 ? delta : 1.0;
-    xyz_host_ = xyz;
   }
 
   void
@@ -374,11 +409,7 @@ public:
   }
 
 private:
-  Csr
-  csr () const
-  {
-    return Csr{off_.data (), nbr_.data (), len_.data (), xyz_.data (), n_};
-  }
+  Csr csr () const { return graph_->csr (); }
 
   /** \brief Run `launch(changed)` until a launch leaves *changed at 0. */
   template <typename Launch>
@@ -459,6 +490,7 @@ private:
     }
   }
 
+  std::shared_ptr<CudaGraph> graph_;
   Device dev_;
   cudaStream_t stream_ = nullptr;
   std::int64_t n_ = 0;
@@ -466,9 +498,7 @@ private:
   bool have_xyz_ = false;
   const float* xyz_host_ = nullptr;
   std::int64_t rounds_ = 0, buckets_ = 0;
-  DeviceBuffer<std::int64_t> off_;
-  DeviceBuffer<std::int32_t> nbr_, stamp_, src_pos_, pred_, root_, q_, next_;
-  DeviceBuffer<float> len_, xyz_;
+  DeviceBuffer<std::int32_t> stamp_, src_pos_, pred_, root_, q_, next_;
   DeviceBuffer<unsigned long long> dist_;
   DeviceBuffer<std::uint8_t> far_;
   DeviceBuffer<Counters> slots_;
@@ -478,10 +508,28 @@ private:
 
 } // namespace
 
-std::unique_ptr<SsspDevice>
-makeCudaSsspDevice (const DevicePool& pool, std::size_t i, const GeodesicGraph& g, const float* xyz, double delta)
+std::shared_ptr<SsspGraph>
+makeCudaSsspGraph (const DevicePool& pool, std::size_t i, const GeodesicGraph& g, const float* xyz, double delta)
 {
-  return std::unique_ptr<SsspDevice> (new CudaSssp (pool, i, g, xyz, delta));
+  return std::make_shared<CudaGraph> (pool, i, g, xyz, delta);
+}
+
+std::unique_ptr<SsspDevice>
+makeCudaSsspLane (const std::shared_ptr<SsspGraph>& graph)
+{
+  auto g = std::dynamic_pointer_cast<CudaGraph> (graph);
+  if (!g) throw InvalidArgument ("pcl_multigpu: makeCudaSsspLane given no CUDA graph");
+  return std::unique_ptr<SsspDevice> (new CudaSssp (std::move (g)));
+}
+
+std::size_t
+cudaSsspFreeMemory (const SsspGraph& graph)
+{
+  const auto& g = dynamic_cast<const CudaGraph&> (graph);
+  PCL_MULTIGPU_CUDA_CHECK (cudaSetDevice (g.dev.ordinal));
+  std::size_t free = 0, total = 0;
+  PCL_MULTIGPU_CUDA_CHECK (cudaMemGetInfo (&free, &total));
+  return free;
 }
 
 } // namespace detail

@@ -6,10 +6,22 @@ namespace pcl {
 namespace multigpu {
 namespace detail {
 
-std::unique_ptr<SsspDevice>
-makeCudaSsspDevice (const DevicePool&, std::size_t, const GeodesicGraph&, const float*, double)
+std::shared_ptr<SsspGraph>
+makeCudaSsspGraph (const DevicePool&, std::size_t, const GeodesicGraph&, const float*, double)
 {
   throw InvalidArgument ("pcl_multigpu was built without CUDA (PCL_MULTIGPU_WITH_CUDA=OFF): no CUDA device can be used");
+}
+
+std::unique_ptr<SsspDevice>
+makeCudaSsspLane (const std::shared_ptr<SsspGraph>&)
+{
+  throw InvalidArgument ("pcl_multigpu was built without CUDA (PCL_MULTIGPU_WITH_CUDA=OFF): no CUDA device can be used");
+}
+
+std::size_t
+cudaSsspFreeMemory (const SsspGraph&)
+{
+  return 0;
 }
 
 } // namespace detail

@@ -1,8 +1,9 @@
 // Near-far shortest paths on one CUDA device (see sssp_backend.h for the algorithm and why its distances
 // are the host Dijkstra's bit for bit). Rounds: one thread per queued vertex relaxes its edges; vertices
 // improved below the threshold go to the next round's queue (once: a per-round stamp), the others are
-// marked far. Each round's counters live in one of two slots: a round writes its slot and clears the
-// other for the next round, so the host reads one 16-byte slot per round and issues no memset.
+// marked far. The state (threshold, queue sizes, mode) lives on the device and a one-thread control
+// kernel advances it after every round, so the host issues groups of rounds without waiting (a round
+// whose mode is not its own returns at once) and reads the state back once a group.
 #include <algorithm>
 #include <cmath>
 #include <cstdlib>
@@ -58,27 +59,30 @@ struct Target
   }
 };
 
-struct Counters
+/** \brief The search's state, on the device: the control kernel advances it after every round, so the
+ *  host launches many rounds without waiting and reads it back only now and then. Round r relaxes
+ *  queue[r & 1] (qn items) and pushes into queue[(r + 1) & 1] (next_n items, each point once a round: a
+ *  per-round stamp). */
+struct Control
 {
+  int round;
+  int mode; ///< kRelax, kFilter, kDone
+  int qn;
   int next_n;
-  int pad;
-  unsigned long long min_far; ///< bits of the least far key (filter rounds)
+  unsigned long long min_far; ///< bits of the least key left far (filter rounds)
+  double T;                   ///< the threshold: keys below it are relaxed now
+  double delta;
+  double max_distance;
+  std::int32_t stop_at;
+  int early;     ///< stopped before every reachable point was final (T: the last completed threshold)
+  long long rounds, buckets;
 };
+constexpr int kRelax = 0, kFilter = 1, kDone = 2;
 
 __device__ __forceinline__ void
-push (std::int32_t v, int round, int* stamp, std::int32_t* next, Counters* c)
+push (std::int32_t v, int round, int* stamp, std::int32_t* next, Control* c)
 {
   if (atomicExch (stamp + v, round) != round) next[atomicAdd (&c->next_n, 1)] = v;
-}
-
-__device__ __forceinline__ void
-clearOther (Counters* slots, int round)
-{
-  if (blockIdx.x == 0 && threadIdx.x == 0) {
-    Counters& o = slots[(round + 1) & 1];
-    o.next_n = 0;
-    o.min_far = kInf;
-  }
 }
 
 __global__ void
@@ -101,45 +105,104 @@ sourcesKernel (const std::int32_t* q, int qn, unsigned long long* dist, std::int
   src_pos[q[i]] = static_cast<std::int32_t> (i);
 }
 
-/** \brief One round: relax every edge of the queued vertices. */
+/** \brief A relax round (grid-stride): every edge of the queued vertices. */
 __global__ void
-relaxKernel (Csr g, const std::int32_t* q, int qn, unsigned long long* dist, std::uint8_t* far, int* stamp, std::int32_t* next,
-             Counters* slots, int round, double T, Target t)
+relaxKernel (Csr g, Control* c, std::int32_t* q0, std::int32_t* q1, unsigned long long* dist, std::uint8_t* far, int* stamp, Target t)
 {
-  clearOther (slots, round);
-  const std::int64_t i = tid ();
-  if (i >= qn) return;
-  const std::int32_t u = q[i];
-  const double du = __longlong_as_double (static_cast<long long> (dist[u]));
-  for (std::int64_t e = g.off[u], end = g.off[u + 1]; e < end; ++e) {
-    const std::int32_t v = g.nbr[e];
-    const double nd = du + static_cast<double> (g.len[e]);
-    const unsigned long long nb = static_cast<unsigned long long> (__double_as_longlong (nd));
-    if (nb >= dist[v]) continue; // a plain read first: distances only fall
-    if (nb >= atomicMin (dist + v, nb)) continue;
-    if (nd + t.h (g.xyz, v) < T)
-      push (v, round, stamp, next, slots + (round & 1));
-    else
-      far[v] = 1;
+  if (c->mode != kRelax) return;
+  const int round = c->round, qn = c->qn;
+  const double T = c->T;
+  const std::int32_t* q = (round & 1) ? q1 : q0;
+  std::int32_t* next = (round & 1) ? q0 : q1;
+  for (std::int64_t i = tid (); i < qn; i += static_cast<std::int64_t> (gridDim.x) * blockDim.x) {
+    const std::int32_t u = q[i];
+    const double du = __longlong_as_double (static_cast<long long> (dist[u]));
+    for (std::int64_t e = g.off[u], end = g.off[u + 1]; e < end; ++e) {
+      const std::int32_t v = g.nbr[e];
+      const double nd = du + static_cast<double> (g.len[e]);
+      const unsigned long long nb = static_cast<unsigned long long> (__double_as_longlong (nd));
+      if (nb >= dist[v]) continue; // a plain read first: distances only fall
+      if (nb >= atomicMin (dist + v, nb)) continue;
+      if (nd + t.h (g.xyz, v) < T)
+        push (v, round, stamp, next, c);
+      else
+        far[v] = 1;
+    }
   }
 }
 
-/** \brief Between buckets: the far vertices now below the threshold go to the queue; the least key of
- *  those left is kept (for a threshold that jumps over empty buckets). */
+/** \brief A filter round (grid-stride over all points), between buckets: the far vertices now below the
+ *  threshold go to the queue; the least key of those left is kept (to jump over empty buckets). */
 __global__ void
-filterKernel (Csr g, unsigned long long* dist, std::uint8_t* far, int* stamp, std::int32_t* next, Counters* slots, int round, double T,
-              Target t)
+filterKernel (Csr g, Control* c, std::int32_t* q0, std::int32_t* q1, unsigned long long* dist, std::uint8_t* far, int* stamp, Target t)
 {
-  clearOther (slots, round);
-  const std::int64_t v = tid ();
-  if (v >= g.n || !far[v]) return;
-  const double key = __longlong_as_double (static_cast<long long> (dist[v])) + t.h (g.xyz, v);
-  if (key < T) {
-    far[v] = 0;
-    push (static_cast<std::int32_t> (v), round, stamp, next, slots + (round & 1));
-  } else {
-    atomicMin (&slots[round & 1].min_far, static_cast<unsigned long long> (__double_as_longlong (key)));
+  if (c->mode != kFilter) return;
+  const int round = c->round;
+  const double T = c->T;
+  std::int32_t* next = (round & 1) ? q0 : q1;
+  unsigned long long least = kInf;
+  for (std::int64_t v = tid (); v < g.n; v += static_cast<std::int64_t> (gridDim.x) * blockDim.x) {
+    if (!far[v]) continue;
+    const double key = __longlong_as_double (static_cast<long long> (dist[v])) + t.h (g.xyz, v);
+    if (key < T) {
+      far[v] = 0;
+      push (static_cast<std::int32_t> (v), round, stamp, next, c);
+    } else {
+      least = min (least, static_cast<unsigned long long> (__double_as_longlong (key)));
+    }
   }
+  if (least != kInf) atomicMin (&c->min_far, least);
+}
+
+/** \brief One thread, after every round: the next round's mode, queue and threshold; the stops. */
+__global__ void
+controlKernel (Control* c, const unsigned long long* dist)
+{
+  if (c->mode == kDone) return;
+  const bool pushed = c->next_n > 0;
+  if (c->mode == kRelax) {
+    ++c->rounds;
+    if (pushed) {
+      c->qn = c->next_n;
+      c->next_n = 0;
+      ++c->round;
+      return;
+    }
+    // The bucket is complete: every point whose key is below T is final.
+    ++c->buckets;
+    if (c->stop_at >= 0 && dist[c->stop_at] != kInf) {
+      const double d = __longlong_as_double (static_cast<long long> (dist[c->stop_at]));
+      if (d + 1e-6 * c->T < c->T) { // a margin for the A* key's rounding
+        c->mode = kDone;
+        c->early = 1;
+        return;
+      }
+    }
+    if (isfinite (c->max_distance) && c->T > c->max_distance * (1 + 1e-6)) {
+      c->mode = kDone;
+      c->early = 1;
+      return;
+    }
+    c->T += c->delta;
+    c->mode = kFilter;
+    c->min_far = kInf;
+    ++c->round;
+    return;
+  }
+  // After a filter round.
+  if (pushed) {
+    c->qn = c->next_n;
+    c->next_n = 0;
+    c->mode = kRelax;
+  } else if (c->min_far == kInf) {
+    c->mode = kDone; // nothing far: every reachable point is final
+    c->early = 0;
+    return;
+  } else {
+    c->T = __longlong_as_double (static_cast<long long> (c->min_far)) + c->delta; // over the empty buckets
+    c->min_far = kInf;
+  }
+  ++c->round;
 }
 
 /** \brief After an early stop: points whose key is not below the last completed threshold are not final. */
@@ -304,10 +367,13 @@ public:
     root_.reserve (dev_, std::max<std::size_t> (n, 1));
     q_.reserve (dev_, std::max<std::size_t> (n, 1));
     next_.reserve (dev_, std::max<std::size_t> (n, 1));
-    slots_.reserve (dev_, 2);
+    control_.reserve (dev_, 1);
+    int sms = 0;
+    PCL_MULTIGPU_CUDA_CHECK (cudaDeviceGetAttribute (&sms, cudaDevAttrMultiProcessorCount, dev_.ordinal));
+    grid_blocks_ = static_cast<unsigned> (std::max (1, 4 * sms)); // rounds are small: a few blocks an SM
     flag_.reserve (dev_, 2);
-    host_ = PinnedBuffer<Counters> (4, true);
-    host_.data ()[0] = Counters{0, 0, kInf};
+    host_ = PinnedBuffer<Control> (1, true);
+    small_ = PinnedBuffer<unsigned long long> (2, true);
     have_xyz_ = graph_->host_xyz != nullptr;
     xyz_host_ = graph_->host_xyz;
     delta_ = graph_->delta;
@@ -386,11 +452,11 @@ public:
     PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("walkKernel");
     int count = 0;
     unsigned long long dbits = kInf;
-    PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (&host_.data ()[2], flag_.data (), sizeof (int), cudaMemcpyDeviceToHost, stream_));
-    PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (&host_.data ()[3], dist_.data () + to, sizeof (unsigned long long), cudaMemcpyDeviceToHost, stream_));
+    PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (&small_.data ()[0], flag_.data (), sizeof (int), cudaMemcpyDeviceToHost, stream_));
+    PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (&small_.data ()[1], dist_.data () + to, sizeof (unsigned long long), cudaMemcpyDeviceToHost, stream_));
     PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (stream_));
-    count = host_.data ()[2].next_n;
-    std::memcpy (&dbits, &host_.data ()[3], sizeof dbits);
+    std::memcpy (&count, &small_.data ()[0], sizeof count);
+    dbits = small_.data ()[1];
     std::vector<std::int32_t> ids;
     if (dbits == kInf || count <= 0) return ids; // unreachable (a chain that does not reach `from` cannot happen on a fixed point)
     ids.resize (static_cast<std::size_t> (count));
@@ -420,74 +486,55 @@ private:
       PCL_MULTIGPU_CUDA_CHECK (cudaMemsetAsync (flag_.data (), 0, sizeof (int), stream_));
       launch (flag_.data ());
       PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("fixed point round");
-      PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (&host_.data ()[2], flag_.data (), sizeof (int), cudaMemcpyDeviceToHost, stream_));
+      PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (&small_.data ()[0], flag_.data (), sizeof (int), cudaMemcpyDeviceToHost, stream_));
       PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (stream_));
-      if (host_.data ()[2].next_n == 0) return;
+      int changed = 0;
+      std::memcpy (&changed, &small_.data ()[0], sizeof changed);
+      if (changed == 0) return;
     }
     throw DeviceError ("untilStable", __FILE__, __LINE__, "pcl_multigpu: a shortest-path fixed point did not settle");
   }
 
-  /** \brief Near-far from the given sources (key = distance + t.h, key0 the sources' key). Returns the
-   *  last completed threshold when it stopped early (stop_at settled, or max_distance passed), +inf when
-   *  every reachable point is final. */
+  /** \brief Near-far from the given sources (key = distance + t.h, key0 the sources' key): rounds of
+   *  relax / filter / control kernels issued in groups without waiting, the state read back after each
+   *  group. Returns the last completed threshold when it stopped early (stop_at settled, or max_distance
+   *  passed), +inf when every reachable point is final. */
   double
   search (const std::int32_t* sources, std::size_t n_sources, const Target& t, double key0, std::int32_t stop_at, double max_distance)
   {
     const Csr g = csr ();
-    rounds_ = buckets_ = 0;
     fillKernel<<<blocks (n_), kThreads, 0, stream_>>> (dist_.data (), far_.data (), stamp_.data (), src_pos_.data (), n_);
     PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("fillKernel");
-    int qn = static_cast<int> (n_sources);
+    const int qn = static_cast<int> (n_sources);
     if (qn)
       PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (q_.data (), sources, n_sources * sizeof (std::int32_t), cudaMemcpyHostToDevice, stream_));
     sourcesKernel<<<blocks (qn), kThreads, 0, stream_>>> (q_.data (), qn, dist_.data (), src_pos_.data ());
     PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("sourcesKernel");
-    PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (slots_.data (), host_.data (), sizeof (Counters), cudaMemcpyHostToDevice, stream_));
-    PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (slots_.data () + 1, host_.data (), sizeof (Counters), cudaMemcpyHostToDevice, stream_));
-    PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (stream_)); // host_[0] is read by the copies above
-    std::int32_t* q = q_.data ();
-    std::int32_t* next = next_.data ();
-    Counters* c = host_.data () + 1;
-    double T = key0 + delta_;
-    int round = 0;
-    auto finish = [&] (bool filter) {
-      PCL_MULTIGPU_CUDA_CHECK_LAUNCH (filter ? "filterKernel" : "relaxKernel");
-      PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (c, slots_.data () + (round & 1), sizeof (Counters), cudaMemcpyDeviceToHost, stream_));
+    Control& h = *host_.data ();
+    h = Control{};
+    h.mode = qn ? kRelax : kFilter;
+    h.qn = qn;
+    h.min_far = kInf;
+    h.T = key0 + delta_;
+    h.delta = delta_;
+    h.max_distance = max_distance;
+    h.stop_at = stop_at;
+    PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (control_.data (), &h, sizeof (Control), cudaMemcpyHostToDevice, stream_));
+    const unsigned grid = grid_blocks_;
+    for (int group = 4;; group = std::min (group * 2, 64)) { // short groups first: most paths are short
+      for (int r = 0; r < group; ++r) {
+        relaxKernel<<<grid, kThreads, 0, stream_>>> (g, control_.data (), q_.data (), next_.data (), dist_.data (), far_.data (), stamp_.data (), t);
+        filterKernel<<<grid, kThreads, 0, stream_>>> (g, control_.data (), q_.data (), next_.data (), dist_.data (), far_.data (), stamp_.data (), t);
+        controlKernel<<<1, 1, 0, stream_>>> (control_.data (), dist_.data ());
+      }
+      PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("near-far rounds");
+      PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (&h, control_.data (), sizeof (Control), cudaMemcpyDeviceToHost, stream_));
       PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (stream_));
-      qn = c->next_n;
-      std::swap (q, next);
-      ++round;
-    };
-    for (;;) {
-      while (qn > 0) {
-        relaxKernel<<<blocks (qn), kThreads, 0, stream_>>> (g, q, qn, dist_.data (), far_.data (), stamp_.data (), next, slots_.data (), round, T,
-                                                            t);
-        finish (false);
-        ++rounds_;
-      }
-      ++buckets_;
-      // Every point whose key is below T is final now.
-      if (stop_at >= 0) {
-        unsigned long long b = kInf;
-        PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (&host_.data ()[3], dist_.data () + stop_at, sizeof b, cudaMemcpyDeviceToHost, stream_));
-        PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (stream_));
-        std::memcpy (&b, &host_.data ()[3], sizeof b);
-        double d;
-        std::memcpy (&d, &b, sizeof d);
-        if (b != kInf && d + 1e-6 * T < T) return T; // a margin for the A* key's rounding
-      }
-      if (max_distance < std::numeric_limits<double>::infinity () && T > max_distance * (1 + 1e-6)) return T;
-      T += delta_;
-      for (;;) {
-        filterKernel<<<blocks (n_), kThreads, 0, stream_>>> (g, dist_.data (), far_.data (), stamp_.data (), next, slots_.data (), round, T, t);
-        finish (true);
-        if (qn > 0 || c->min_far == kInf) break;
-        double k;
-        std::memcpy (&k, &c->min_far, sizeof k);
-        T = k + delta_; // over the empty buckets
-      }
-      if (qn == 0) return std::numeric_limits<double>::infinity (); // nothing far: every reachable point is final
+      if (h.mode == kDone) break;
     }
+    rounds_ = h.rounds;
+    buckets_ = h.buckets;
+    return h.early ? h.T : std::numeric_limits<double>::infinity ();
   }
 
   std::shared_ptr<CudaGraph> graph_;
@@ -501,9 +548,11 @@ private:
   DeviceBuffer<std::int32_t> stamp_, src_pos_, pred_, root_, q_, next_;
   DeviceBuffer<unsigned long long> dist_;
   DeviceBuffer<std::uint8_t> far_;
-  DeviceBuffer<Counters> slots_;
+  DeviceBuffer<Control> control_;
+  unsigned grid_blocks_ = 1;
   DeviceBuffer<int> flag_;
-  PinnedBuffer<Counters> host_; ///< [0] initial slot, [1] last read slot, [2] int results, [3] 8-byte results
+  PinnedBuffer<Control> host_;              ///< the state, read back
+  PinnedBuffer<unsigned long long> small_; ///< [0] an int result, [1] an 8-byte result
 };
 
 } // namespace

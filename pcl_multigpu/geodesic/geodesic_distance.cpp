@@ -220,12 +220,15 @@ shortestPathAStar (const GeodesicGraph& g, const float* xyz, std::int32_t from, 
   dist[static_cast<std::size_t> (from)] = 0.0;
   heap.emplace (heuristic (static_cast<std::size_t> (from)), from);
   while (!heap.empty ()) {
+    const double heap_key = heap.top ().first;
     const std::int32_t u = heap.top ().second;
     heap.pop ();
     const std::size_t uu = static_cast<std::size_t> (u);
     if (done[uu]) continue;
+    // Past `to`, on until the keys leave the margin of its distance: every tight predecessor of a path
+    // point has a key within rounding of the path's length, so the walk below sees all of them.
+    if (done[static_cast<std::size_t> (to)] && !(heap_key <= dist[static_cast<std::size_t> (to)] * (1 + 1e-6))) break;
     done[uu] = 1;
-    if (u == to) break;
     for (std::int64_t e = g.offsets[uu]; e < g.offsets[uu + 1]; ++e) {
       const std::size_t v = static_cast<std::size_t> (g.nbr[static_cast<std::size_t> (e)]);
       if (done[v]) continue;
@@ -243,13 +246,13 @@ shortestPathAStar (const GeodesicGraph& g, const float* xyz, std::int32_t from, 
   length = dist[static_cast<std::size_t> (to)];
   // The path by a rule that does not depend on the heap's history (the CUDA search walks the same): from
   // `to` back, at each v the smallest settled neighbour u with fl(d(u) + l) == d(v) that comes first in
-  // (key, index) order, key = d + heuristic. Its predecessor pred[v] is one such u; among equally short
-  // ways, the choice no longer depends on which was relaxed first.
+  // (distance, index) order. Its predecessor pred[v] is one such u; among equally short ways, the choice
+  // no longer depends on which was relaxed first.
   std::int32_t v = to;
   path.push_back (v);
   while (v != from && path.size () <= n) {
     const std::size_t vv = static_cast<std::size_t> (v);
-    const double dv = dist[vv], kv = dv + heuristic (vv);
+    const double dv = dist[vv];
     std::int32_t best = -1;
     for (std::int64_t e = g.offsets[vv]; e < g.offsets[vv + 1]; ++e) {
       const std::int32_t u = g.nbr[static_cast<std::size_t> (e)];
@@ -257,8 +260,7 @@ shortestPathAStar (const GeodesicGraph& g, const float* xyz, std::int32_t from, 
       if (!done[uu] || (best >= 0 && u > best)) continue;
       const double du = dist[uu];
       if (du + static_cast<double> (g.length[static_cast<std::size_t> (e)]) != dv) continue;
-      const double ku = du + heuristic (uu);
-      if (ku < kv || (ku == kv && u < v)) best = u;
+      if (du < dv || (du == dv && u < v)) best = u;
     }
     v = best >= 0 ? best : pred[vv]; // pred[v] qualifies but for rounding in the key (a guard)
     path.push_back (v);

@@ -9,10 +9,11 @@
  *  as the host Dijkstra's, so the fixed point is the host's distance bit for bit: both compute, for every
  *  point, the least left fold over its paths of x -> fl(x + l), a monotone map (Dijkstra's correctness
  *  needs no more). Predecessors are then read off the fixed point: the smallest u with
- *  fl(d(u) + l(u, v)) == d(v) that the host settles before v ((key, index) order, its heap's), and with
- *  several sources the smallest (source, u), the host's tie rule (a label fixed point on the tie graph):
- *  the same forest as the host's. A* paths walk the same rule back from the target, as the host's
- *  shortestPathAStar does after its search: the same point list. */
+ *  fl(d(u) + l(u, v)) == d(v) that the host Dijkstra settles before v ((distance, index) order, its
+ *  heap's), and with several sources the smallest (source, u), the host's tie rule (a label fixed point
+ *  on the tie graph): the same forest as the host's. A* paths walk the same rule back from the target, as
+ *  the host's shortestPathAStar does after its search (which settles every point whose key is within
+ *  1e-6 of the path's length, as the device's margin does): the same point list. */
 #pragma once
 
 #include <cstddef>

@@ -214,31 +214,32 @@ unsettleKernel (Csr g, unsigned long long* dist, double T, Target t)
   if (!(__longlong_as_double (static_cast<long long> (dist[v])) + t.h (g.xyz, v) < T)) dist[v] = kInf;
 }
 
-/** \brief Whether u is a tight predecessor of v: the fold reaches d(v) through u, and u comes first in the
- *  host's settling order, (key(u), u) < (key(v), v) with key = d + h (h = 0 for fields): the order of its
- *  heap of (key, index) pairs, so no cycle either (zero-length edges). */
+/** \brief Whether u is a tight predecessor of v: the fold reaches d(v) through u, and u comes first in
+ *  (distance, index) order: the host Dijkstra's settling order (its heap of (distance, index) pairs), so
+ *  no cycle either (zero-length edges). Not the A* key's order: h(u) <= l(u, v) + h(v) holds only to
+ *  rounding (l is a float), so along a straight run toward the target the true predecessor may come
+ *  after v by a last bit. */
 __device__ __forceinline__ bool
-tight (const Csr& g, const Target& t, const unsigned long long* dist, std::int32_t u, std::int32_t v, double dv, double kv, float len)
+tight (const unsigned long long* dist, std::int32_t u, std::int32_t v, double dv, float len)
 {
   const unsigned long long bu = dist[u];
   if (bu == kInf) return false;
   const double du = __longlong_as_double (static_cast<long long> (bu));
   if (du + static_cast<double> (len) != dv) return false;
-  const double ku = du + t.h (g.xyz, u);
-  return ku < kv || (ku == kv && u < v);
+  return du < dv || (du == dv && u < v);
 }
 
 __global__ void
-predKernel (Csr g, Target t, const unsigned long long* dist, const std::int32_t* src_pos, std::int32_t* pred, std::int32_t* root)
+predKernel (Csr g, const unsigned long long* dist, const std::int32_t* src_pos, std::int32_t* pred, std::int32_t* root)
 {
   const std::int64_t v = tid ();
   if (v >= g.n) return;
   std::int32_t best = -1;
   if (dist[v] != kInf && src_pos[v] < 0) {
-    const double dv = __longlong_as_double (static_cast<long long> (dist[v])), kv = dv + t.h (g.xyz, v);
+    const double dv = __longlong_as_double (static_cast<long long> (dist[v]));
     for (std::int64_t e = g.off[v], end = g.off[v + 1]; e < end; ++e) {
       const std::int32_t u = g.nbr[e];
-      if ((best < 0 || u < best) && tight (g, t, dist, u, static_cast<std::int32_t> (v), dv, kv, g.len[e])) best = u;
+      if ((best < 0 || u < best) && tight (dist, u, static_cast<std::int32_t> (v), dv, g.len[e])) best = u;
     }
   }
   pred[v] = best;
@@ -272,11 +273,10 @@ tieKernel (Csr g, const unsigned long long* dist, const std::int32_t* src_pos, s
   const std::int64_t v = tid ();
   if (v >= g.n || dist[v] == kInf || src_pos[v] >= 0) return;
   const double dv = __longlong_as_double (static_cast<long long> (dist[v]));
-  const Target none{0.f, 0.f, 0.f, 0};
   std::int32_t bs = -1, bu = -1;
   for (std::int64_t e = g.off[v], end = g.off[v + 1]; e < end; ++e) {
     const std::int32_t u = g.nbr[e];
-    if (!tight (g, none, dist, u, static_cast<std::int32_t> (v), dv, dv, g.len[e])) continue;
+    if (!tight (dist, u, static_cast<std::int32_t> (v), dv, g.len[e])) continue;
     const std::int32_t su = src[u];
     if (su < 0) continue;
     if (bs < 0 || su < bs || (su == bs && u < bu)) {
@@ -407,7 +407,7 @@ public:
       unsettleKernel<<<blocks (n_), kThreads, 0, stream_>>> (g, dist_.data (), T, none);
       PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("unsettleKernel");
     }
-    predKernel<<<blocks (n_), kThreads, 0, stream_>>> (g, none, dist_.data (), src_pos_.data (), pred_.data (), root_.data ());
+    predKernel<<<blocks (n_), kThreads, 0, stream_>>> (g, dist_.data (), src_pos_.data (), pred_.data (), root_.data ());
     PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("predKernel");
     untilStable ([&] (int* changed) { jumpKernel<<<blocks (n_), kThreads, 0, stream_>>> (n_, root_.data (), changed); });
     // The sources (by pointer jumping) into root_'s place: root_ is free once read.
@@ -446,7 +446,7 @@ public:
       unsettleKernel<<<blocks (n_), kThreads, 0, stream_>>> (g, dist_.data (), T, t);
       PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("unsettleKernel");
     }
-    predKernel<<<blocks (n_), kThreads, 0, stream_>>> (g, t, dist_.data (), src_pos_.data (), pred_.data (), root_.data ());
+    predKernel<<<blocks (n_), kThreads, 0, stream_>>> (g, dist_.data (), src_pos_.data (), pred_.data (), root_.data ());
     PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("predKernel");
     walkKernel<<<1, 1, 0, stream_>>> (pred_.data (), from, to, n_, q_.data (), flag_.data ());
     PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("walkKernel");

@@ -85,7 +85,7 @@ GeodesicPathSolver::GeodesicPathSolver (const DevicePool::Ptr& pool, const float
   graph_ = std::make_shared<const GeodesicGraph> (gabrielGraph (pool, xyz_.data (), n, 12, k, alpha));
   search_.reset (new GeodesicSearch (pool, graph_, xyz_.data ()));
   h_ = meanEdgeLength (*graph_);
-  grid_.build (xyz_.data (), n, 12, kNormalK);
+  grid_.build (xyz_.data (), n, 12, kProjectK); // cells sized for the refinement's queries
   KnnIndex index (pool);
   index.build (xyz_.data (), n, 12, kNormalK);
   std::vector<float> out4;

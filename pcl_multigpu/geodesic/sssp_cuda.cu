@@ -1,9 +1,9 @@
 // Near-far shortest paths on one CUDA device (see sssp_backend.h for the algorithm and why its distances
 // are the host Dijkstra's bit for bit). Rounds: one thread per queued vertex relaxes its edges; vertices
 // improved below the threshold go to the next round's queue (once: a per-round stamp), the others are
-// marked far. The state (threshold, queue sizes, mode) lives on the device and a one-thread control
-// kernel advances it after every round, so the host issues groups of rounds without waiting (a round
-// whose mode is not its own returns at once) and reads the state back once a group.
+// marked far. The state (threshold, queue sizes, mode) lives on the device and the last block of each
+// round advances it, so one launch is one round and the host issues groups of rounds without waiting
+// (a round after the end returns at once), reading the state back once a group.
 #include <algorithm>
 #include <cmath>
 #include <cstdlib>
@@ -75,6 +75,7 @@ struct Control
   double max_distance;
   std::int32_t stop_at;
   int early;     ///< stopped before every reachable point was final (T: the last completed threshold)
+  unsigned arrived; ///< blocks done with the current round
   long long rounds, buckets;
 };
 constexpr int kRelax = 0, kFilter = 1, kDone = 2;
@@ -105,16 +106,17 @@ sourcesKernel (const std::int32_t* q, int qn, unsigned long long* dist, std::int
   src_pos[q[i]] = static_cast<std::int32_t> (i);
 }
 
-/** \brief A relax round (grid-stride): every edge of the queued vertices. */
-__global__ void
-relaxKernel (Csr g, Control* c, std::int32_t* q0, std::int32_t* q1, unsigned long long* dist, std::uint8_t* far, int* stamp, Target t)
+/** \brief A relax round, this block's share (stride: the grid): every edge of the queued vertices. */
+__device__ __forceinline__ void
+relaxRound (const Csr& g, Control* c, int round, std::int32_t* q0, std::int32_t* q1, unsigned long long* dist, std::uint8_t* far, int* stamp,
+            const Target& t)
 {
-  if (c->mode != kRelax) return;
-  const int round = c->round, qn = c->qn;
+  const int qn = c->qn;
   const double T = c->T;
   const std::int32_t* q = (round & 1) ? q1 : q0;
   std::int32_t* next = (round & 1) ? q0 : q1;
-  for (std::int64_t i = tid (); i < qn; i += static_cast<std::int64_t> (gridDim.x) * blockDim.x) {
+  for (std::int64_t i = blockIdx.x * static_cast<std::int64_t> (blockDim.x) + threadIdx.x; i < qn;
+       i += static_cast<std::int64_t> (gridDim.x) * blockDim.x) {
     const std::int32_t u = q[i];
     const double du = __longlong_as_double (static_cast<long long> (dist[u]));
     for (std::int64_t e = g.off[u], end = g.off[u + 1]; e < end; ++e) {
@@ -131,17 +133,17 @@ relaxKernel (Csr g, Control* c, std::int32_t* q0, std::int32_t* q1, unsigned lon
   }
 }
 
-/** \brief A filter round (grid-stride over all points), between buckets: the far vertices now below the
- *  threshold go to the queue; the least key of those left is kept (to jump over empty buckets). */
-__global__ void
-filterKernel (Csr g, Control* c, std::int32_t* q0, std::int32_t* q1, unsigned long long* dist, std::uint8_t* far, int* stamp, Target t)
+/** \brief A filter round, this block's share, between buckets: the far vertices now below the threshold
+ *  go to the queue; the least key of those left is kept (to jump over empty buckets). */
+__device__ __forceinline__ void
+filterRound (const Csr& g, Control* c, int round, std::int32_t* q0, std::int32_t* q1, unsigned long long* dist, std::uint8_t* far, int* stamp,
+             const Target& t)
 {
-  if (c->mode != kFilter) return;
-  const int round = c->round;
   const double T = c->T;
   std::int32_t* next = (round & 1) ? q0 : q1;
   unsigned long long least = kInf;
-  for (std::int64_t v = tid (); v < g.n; v += static_cast<std::int64_t> (gridDim.x) * blockDim.x) {
+  for (std::int64_t v = blockIdx.x * static_cast<std::int64_t> (blockDim.x) + threadIdx.x; v < g.n;
+       v += static_cast<std::int64_t> (gridDim.x) * blockDim.x) {
     if (!far[v]) continue;
     const double key = __longlong_as_double (static_cast<long long> (dist[v])) + t.h (g.xyz, v);
     if (key < T) {
@@ -154,11 +156,11 @@ filterKernel (Csr g, Control* c, std::int32_t* q0, std::int32_t* q1, unsigned lo
   if (least != kInf) atomicMin (&c->min_far, least);
 }
 
-/** \brief One thread, after every round: the next round's mode, queue and threshold; the stops. */
-__global__ void
-controlKernel (Control* c, const unsigned long long* dist)
+/** \brief After a round (one thread, the last block to finish it): the next round's mode, queue and
+ *  threshold; the stops. */
+__device__ void
+controlStep (Control* c, const unsigned long long* dist)
 {
-  if (c->mode == kDone) return;
   const bool pushed = c->next_n > 0;
   if (c->mode == kRelax) {
     ++c->rounds;
@@ -203,6 +205,28 @@ controlKernel (Control* c, const unsigned long long* dist)
     c->min_far = kInf;
   }
   ++c->round;
+}
+
+/** \brief One round, fused: every block does its share of the relax or filter work, and the last block
+ *  to finish (an arrival counter, with fences: the threadFenceReduction pattern) advances the state.
+ *  Every block reads the state before it arrives, so none reads it while it changes. */
+__global__ void
+roundKernel (Csr g, Control* c, std::int32_t* q0, std::int32_t* q1, unsigned long long* dist, std::uint8_t* far, int* stamp, Target t)
+{
+  const int mode = c->mode, round = c->round;
+  if (mode == kDone) return;
+  if (mode == kRelax) relaxRound (g, c, round, q0, q1, dist, far, stamp, t);
+  else filterRound (g, c, round, q0, q1, dist, far, stamp, t);
+  __shared__ bool last;
+  __threadfence (); // this block's pushes, counts and distances, before its arrival
+  __syncthreads ();
+  if (threadIdx.x == 0) last = atomicAdd (&c->arrived, 1u) == gridDim.x - 1;
+  __syncthreads ();
+  if (last && threadIdx.x == 0) {
+    __threadfence ();
+    c->arrived = 0;
+    controlStep (c, dist);
+  }
 }
 
 /** \brief After an early stop: points whose key is not below the last completed threshold are not final. */
@@ -523,9 +547,7 @@ private:
     const unsigned grid = grid_blocks_;
     for (int group = 4;; group = std::min (group * 2, 64)) { // short groups first: most paths are short
       for (int r = 0; r < group; ++r) {
-        relaxKernel<<<grid, kThreads, 0, stream_>>> (g, control_.data (), q_.data (), next_.data (), dist_.data (), far_.data (), stamp_.data (), t);
-        filterKernel<<<grid, kThreads, 0, stream_>>> (g, control_.data (), q_.data (), next_.data (), dist_.data (), far_.data (), stamp_.data (), t);
-        controlKernel<<<1, 1, 0, stream_>>> (control_.data (), dist_.data ());
+        roundKernel<<<grid, kThreads, 0, stream_>>> (g, control_.data (), q_.data (), next_.data (), dist_.data (), far_.data (), stamp_.data (), t);
       }
       PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("near-far rounds");
       PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (&h, control_.data (), sizeof (Control), cudaMemcpyDeviceToHost, stream_));

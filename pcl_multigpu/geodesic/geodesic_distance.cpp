@@ -1,12 +1,14 @@
 #include "pcl_multigpu/geodesic/geodesic_distance.h"
 
 #include <algorithm>
+#include <atomic>
 #include <cmath>
 #include <condition_variable>
 #include <exception>
 #include <mutex>
 #include <queue>
 #include <string>
+#include <thread>
 #include <utility>
 
 #include "pcl_multigpu/geodesic/sssp_backend.h"
@@ -290,8 +292,9 @@ struct GeodesicSearch::Impl
     std::shared_ptr<detail::SsspGraph> graph;
     std::vector<std::unique_ptr<detail::SsspDevice>> idle;
     int made = 0, max_lanes = 1;
-    std::unique_ptr<detail::SsspDevice>* last = nullptr;
     std::int64_t last_rounds = 0, last_buckets = 0;
+    std::mutex batch_lock; ///< one batch user at a time
+    std::unique_ptr<detail::SsspBatch> batch;
   };
   std::vector<PerDevice> per;
   explicit Impl (std::size_t d) : per (d) {}
@@ -310,6 +313,7 @@ GeodesicSearch::~GeodesicSearch () = default;
 namespace {
 
 constexpr int kMaxLanes = 16; ///< concurrent searches a GPU: enough to hide a round's launch and sync latency
+constexpr int kMaxBatch = 64; ///< A* searches a launch in paths()
 
 /** \brief f(lane) with a lane of logical device d (CUDA), made on first use, waiting while all are busy. */
 template <typename F>
@@ -382,22 +386,56 @@ GeodesicSearch::paths (const std::vector<std::pair<std::int32_t, std::int32_t>>&
   if (xyz_.empty ()) throw InvalidArgument ("pcl_multigpu: GeodesicSearch::paths needs the points (made without xyz)");
   out.assign (pairs.size (), {});
   lengths.assign (pairs.size (), std::numeric_limits<double>::infinity ());
-  // Round robin over the logical devices; on CUDA as many host threads as a device has lanes, on the CPU
-  // the device's threads.
-  int threads = 0;
-  for (std::size_t d = 0; d < pool_->size (); ++d) threads += pool_->device (d).isCuda () ? kMaxLanes : pool_->cpuThreads (d);
   const std::int64_t m = static_cast<std::int64_t> (pairs.size ());
   const std::size_t D = pool_->size ();
   std::exception_ptr error;
   std::mutex error_lock;
+  auto fail = [&] {
+    std::lock_guard<std::mutex> guard (error_lock);
+    if (!error) error = std::current_exception ();
+  };
+  if (pool_->allCuda ()) {
+    // A host thread a device, each taking the next chunk of its batch's capacity: many searches a launch.
+    std::atomic<std::int64_t> next (0);
+    std::vector<std::thread> workers;
+    for (std::size_t d = 0; d < D; ++d)
+      workers.emplace_back ([&, d] {
+        try {
+          auto& p = impl_->per[d];
+          std::lock_guard<std::mutex> guard (p.batch_lock);
+          if (!p.batch) {
+            withLane (*pool_, d, p, *graph_, xyz_, [] (detail::SsspDevice&) {}); // the graph's copy, made once
+            const std::size_t per_search = graph_->n * 21 + 1024;
+            const std::size_t free = detail::cudaSsspFreeMemory (*p.graph) / std::max<std::size_t> (1, D);
+            const int cap = static_cast<int> (std::max<std::size_t> (1, std::min<std::size_t> (kMaxBatch, free / 3 / per_search)));
+            p.batch = detail::makeCudaSsspBatch (p.graph, cap);
+          }
+          const int cap = p.batch->capacity ();
+          std::vector<std::vector<std::int32_t>> chunk;
+          for (;;) {
+            const std::int64_t b = next.fetch_add (cap);
+            if (b >= m) break;
+            const int k = static_cast<int> (std::min<std::int64_t> (cap, m - b));
+            p.batch->paths (pairs.data () + b, k, chunk, lengths.data () + b);
+            for (int i = 0; i < k; ++i) out[static_cast<std::size_t> (b + i)] = std::move (chunk[static_cast<std::size_t> (i)]);
+          }
+        } catch (...) {
+          fail ();
+        }
+      });
+    for (auto& w : workers) w.join ();
+    if (error) std::rethrow_exception (error);
+    return;
+  }
+  int threads = 0;
+  for (std::size_t d = 0; d < D; ++d) threads += pool_->device (d).isCuda () ? kMaxLanes : pool_->cpuThreads (d);
 #pragma omp parallel for schedule(dynamic, 1) num_threads(std::max (1, threads))
   for (std::int64_t i = 0; i < m; ++i) {
     try {
       const std::size_t t = static_cast<std::size_t> (i);
       out[t] = path (pairs[t].first, pairs[t].second, lengths[t], t % D);
     } catch (...) {
-      std::lock_guard<std::mutex> guard (error_lock);
-      if (!error) error = std::current_exception ();
+      fail ();
     }
   }
   if (error) std::rethrow_exception (error);

@@ -2,11 +2,14 @@
 
 #include <algorithm>
 #include <array>
+#include <atomic>
+#include <chrono>
 #include <cmath>
 #include <exception>
 #include <limits>
 #include <mutex>
 #include <string>
+#include <thread>
 
 #include "pcl_multigpu/knn/knn_index.h"
 #include "pcl_multigpu/runtime/error.h"
@@ -362,11 +365,50 @@ GeodesicPathSolver::paths (const std::vector<std::pair<std::int32_t, std::int32_
     if (pairs[i].first < 0 || pairs[i].second < 0 || static_cast<std::size_t> (pairs[i].first) >= n || static_cast<std::size_t> (pairs[i].second) >= n)
       throw InvalidArgument ("pcl_multigpu: geodesic path endpoint out of range");
   const std::int64_t b = static_cast<std::int64_t> (begin), e = static_cast<std::int64_t> (end);
-  // Each host thread: a graph path (on a search lane of a device, round robin, or the host A*), then its
-  // refinement; the devices' searches and the host's refinements overlap.
-  const std::size_t D = search_->pool ()->size ();
   std::exception_ptr error;
   std::mutex error_lock;
+  if (search_->pool ()->allCuda ()) {
+    // The graph paths by chunks on the devices (GeodesicSearch::paths: many searches a launch), on one
+    // producer thread; the refinements on the host threads as each chunk lands, overlapping the next.
+    constexpr std::int64_t kChunk = 256;
+    const std::int64_t m = e - b;
+    std::vector<std::vector<std::int32_t>> ids (static_cast<std::size_t> (m));
+    std::atomic<std::int64_t> ready (0); // pairs [b, b + ready) have their graph paths
+    std::atomic<bool> failed (false);
+    std::thread producer ([&] {
+      try {
+        std::vector<std::vector<std::int32_t>> chunk;
+        std::vector<double> lengths;
+        for (std::int64_t c = 0; c < m; c += kChunk) {
+          const std::int64_t k = std::min (kChunk, m - c);
+          const std::vector<std::pair<std::int32_t, std::int32_t>> sub (pairs.begin () + b + c, pairs.begin () + b + c + k);
+          search_->paths (sub, chunk, lengths);
+          for (std::int64_t i = 0; i < k; ++i) ids[static_cast<std::size_t> (c + i)] = std::move (chunk[static_cast<std::size_t> (i)]);
+          ready.store (c + k, std::memory_order_release);
+        }
+      } catch (...) {
+        std::lock_guard<std::mutex> guard (error_lock);
+        if (!error) error = std::current_exception ();
+        failed.store (true);
+      }
+    });
+#pragma omp parallel for schedule(dynamic, 1) num_threads(std::max (1, threads))
+    for (std::int64_t i = 0; i < m; ++i) {
+      while (ready.load (std::memory_order_acquire) <= i && !failed.load ()) std::this_thread::sleep_for (std::chrono::microseconds (200));
+      if (failed.load ()) continue;
+      try {
+        out[static_cast<std::size_t> (b + i)] = refine (ids[static_cast<std::size_t> (i)], max_iterations);
+      } catch (...) {
+        std::lock_guard<std::mutex> guard (error_lock);
+        if (!error) error = std::current_exception ();
+      }
+    }
+    producer.join ();
+    if (error) std::rethrow_exception (error);
+    return;
+  }
+  // Each host thread: a graph path (the host A*, or a search lane of a device), then its refinement.
+  const std::size_t D = search_->pool ()->size ();
 #pragma omp parallel for schedule(dynamic, 1) num_threads(std::max (1, threads))
   for (std::int64_t i = b; i < e; ++i) {
     try {

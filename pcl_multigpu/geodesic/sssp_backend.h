@@ -19,6 +19,7 @@
 #include <cstddef>
 #include <cstdint>
 #include <memory>
+#include <utility>
 #include <vector>
 
 #include "pcl_multigpu/geodesic/geodesic_distance.h"
@@ -54,12 +55,27 @@ public:
   virtual void lastCounts (std::int64_t& rounds, std::int64_t& buckets) const = 0;
 };
 
+/** \brief Many A* searches at once on one device (one launch a round for all of them): for batches of
+ *  paths, where one search a launch would be bound by the launches. The same paths as SsspDevice::path. */
+class SsspBatch
+{
+public:
+  virtual ~SsspBatch () = default;
+  virtual int capacity () const = 0;
+  /** \brief The paths of pairs[0, m), m <= capacity(): out[s] from first (empty when unreachable),
+   *  lengths[s] (+inf when unreachable). */
+  virtual void paths (const std::pair<std::int32_t, std::int32_t>* pairs, int m, std::vector<std::vector<std::int32_t>>& out, double* lengths) = 0;
+};
+
 /** \brief The graph (and packed xyz, 3 floats a point; may be null) copied to logical device i's GPU,
  *  bucket width delta (graph units; <= 0: 8 mean edge lengths, or PCL_MULTIGPU_SSSP_DELTA mean edge
  *  lengths). Throws InvalidArgument in a CPU-only build. */
 std::shared_ptr<SsspGraph> makeCudaSsspGraph (const DevicePool& pool, std::size_t i, const GeodesicGraph& g, const float* xyz, double delta);
 /** \brief A new lane on the graph's device. */
 std::unique_ptr<SsspDevice> makeCudaSsspLane (const std::shared_ptr<SsspGraph>& graph);
+/** \brief A batch of up to `capacity` searches on the graph's device (needs the points). Device memory:
+ *  capacity x n x 21 bytes. */
+std::unique_ptr<SsspBatch> makeCudaSsspBatch (const std::shared_ptr<SsspGraph>& graph, int capacity);
 /** \brief Free memory of the graph's device (bytes). */
 std::size_t cudaSsspFreeMemory (const SsspGraph& graph);
 

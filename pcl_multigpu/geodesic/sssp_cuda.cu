@@ -106,6 +106,16 @@ sourcesKernel (const std::int32_t* q, int qn, unsigned long long* dist, std::int
   src_pos[q[i]] = static_cast<std::int32_t> (i);
 }
 
+/** \brief A batch's starts: search s from ends[s], its queue holding just that point. */
+__global__ void
+batchStartKernel (const std::int32_t* ends, int m, std::int64_t stride, unsigned long long* dists, std::int32_t* q0s)
+{
+  for (int s = threadIdx.x; s < m; s += blockDim.x) {
+    dists[s * stride + ends[s]] = 0ull;
+    q0s[s * stride] = ends[s];
+  }
+}
+
 /** \brief A relax round, this block's share (stride: the grid): every edge of the queued vertices. */
 __device__ __forceinline__ void
 relaxRound (const Csr& g, Control* c, int round, std::int32_t* q0, std::int32_t* q1, unsigned long long* dist, std::uint8_t* far, int* stamp,
@@ -209,10 +219,19 @@ controlStep (Control* c, const unsigned long long* dist)
 
 /** \brief One round, fused: every block does its share of the relax or filter work, and the last block
  *  to finish (an arrival counter, with fences: the threadFenceReduction pattern) advances the state.
- *  Every block reads the state before it arrives, so none reads it while it changes. */
+ *  Every block reads the state before it arrives, so none reads it while it changes. Row blockIdx.y of
+ *  the grid is search number blockIdx.y of a batch: its state cs[y], its arrays `stride` entries apart. */
 __global__ void
-roundKernel (Csr g, Control* c, std::int32_t* q0, std::int32_t* q1, unsigned long long* dist, std::uint8_t* far, int* stamp, Target t)
+roundKernel (Csr g, Control* cs, std::int32_t* q0s, std::int32_t* q1s, unsigned long long* dists, std::uint8_t* fars, int* stamps,
+             const Target* ts, std::int64_t stride)
 {
+  const std::int64_t off = blockIdx.y * stride;
+  Control* c = cs + blockIdx.y;
+  std::int32_t *q0 = q0s + off, *q1 = q1s + off;
+  unsigned long long* dist = dists + off;
+  std::uint8_t* far = fars + off;
+  int* stamp = stamps + off;
+  const Target t = ts[blockIdx.y];
   const int mode = c->mode, round = c->round;
   if (mode == kDone) return;
   if (mode == kRelax) relaxRound (g, c, round, q0, q1, dist, far, stamp, t);
@@ -315,6 +334,60 @@ tieKernel (Csr g, const unsigned long long* dist, const std::int32_t* src_pos, s
   }
 }
 
+/** \brief A batch's searches after their rounds (row y = search y): the points not settled cleared; then
+ *  (batchPredKernel) every settled point's predecessor, as predKernel (the search's `from` has none). */
+__global__ void
+batchUnsettleKernel (Csr g, const Control* cs, unsigned long long* dists, const Target* ts, std::int64_t stride)
+{
+  const std::int64_t v = tid ();
+  if (v >= g.n) return;
+  const std::int64_t off = blockIdx.y * stride;
+  const Control& c = cs[blockIdx.y];
+  unsigned long long* dist = dists + off;
+  if (c.early && dist[v] != kInf &&
+      !(__longlong_as_double (static_cast<long long> (dist[v])) + ts[blockIdx.y].h (g.xyz, v) < c.T))
+    dist[v] = kInf;
+}
+
+__global__ void
+batchPredKernel (Csr g, const unsigned long long* dists, std::int32_t* preds, const std::int32_t* froms, std::int64_t stride)
+{
+  const std::int64_t v = tid ();
+  if (v >= g.n) return;
+  const std::int64_t off = blockIdx.y * stride;
+  const unsigned long long* dist = dists + off;
+  std::int32_t best = -1;
+  if (dist[v] != kInf && v != froms[blockIdx.y]) {
+    const double dv = __longlong_as_double (static_cast<long long> (dist[v]));
+    for (std::int64_t e = g.off[v], end = g.off[v + 1]; e < end; ++e) {
+      const std::int32_t u = g.nbr[e];
+      if ((best < 0 || u < best) && tight (dist, u, static_cast<std::int32_t> (v), dv, g.len[e])) best = u;
+    }
+  }
+  preds[off + v] = best;
+}
+
+/** \brief One thread a search: its chain from `to` back to `from` into paths + y * stride (to first),
+ *  its count (negative: the chain broke), its length's bits. */
+__global__ void
+batchWalkKernel (const std::int32_t* preds, const unsigned long long* dists, const std::int32_t* froms, const std::int32_t* tos, int m,
+                 std::int64_t stride, std::int32_t* paths, int* counts, unsigned long long* lengths)
+{
+  const int s = static_cast<int> (tid ());
+  if (s >= m) return;
+  const std::int32_t* pred = preds + s * stride;
+  std::int32_t* path = paths + s * stride;
+  const std::int32_t from = froms[s], to = tos[s];
+  lengths[s] = dists[s * stride + to];
+  int c = 0;
+  if (lengths[s] != kInf)
+    for (std::int32_t v = to; v >= 0 && c < stride; v = pred[v]) {
+      path[c++] = v;
+      if (v == from) break;
+    }
+  counts[s] = (c > 0 && path[c - 1] == from) ? c : -c;
+}
+
 /** \brief One thread: the predecessor chain from `to` back to `from`, written to path (to first). */
 __global__ void
 walkKernel (const std::int32_t* pred, std::int32_t from, std::int32_t to, std::int64_t cap, std::int32_t* path, int* count)
@@ -392,6 +465,8 @@ public:
     q_.reserve (dev_, std::max<std::size_t> (n, 1));
     next_.reserve (dev_, std::max<std::size_t> (n, 1));
     control_.reserve (dev_, 1);
+    target_.reserve (dev_, 1);
+    host_target_ = PinnedBuffer<Target> (1, true);
     int sms = 0;
     PCL_MULTIGPU_CUDA_CHECK (cudaDeviceGetAttribute (&sms, cudaDevAttrMultiProcessorCount, dev_.ordinal));
     grid_blocks_ = static_cast<unsigned> (std::max (1, 4 * sms)); // rounds are small: a few blocks an SM
@@ -544,10 +619,13 @@ private:
     h.max_distance = max_distance;
     h.stop_at = stop_at;
     PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (control_.data (), &h, sizeof (Control), cudaMemcpyHostToDevice, stream_));
+    *host_target_.data () = t;
+    PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (target_.data (), host_target_.data (), sizeof (Target), cudaMemcpyHostToDevice, stream_));
     const unsigned grid = grid_blocks_;
     for (int group = 4;; group = std::min (group * 2, 64)) { // short groups first: most paths are short
       for (int r = 0; r < group; ++r) {
-        roundKernel<<<grid, kThreads, 0, stream_>>> (g, control_.data (), q_.data (), next_.data (), dist_.data (), far_.data (), stamp_.data (), t);
+        roundKernel<<<grid, kThreads, 0, stream_>>> (g, control_.data (), q_.data (), next_.data (), dist_.data (), far_.data (), stamp_.data (),
+                                                     target_.data (), 0);
       }
       PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("near-far rounds");
       PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (&h, control_.data (), sizeof (Control), cudaMemcpyDeviceToHost, stream_));
@@ -571,10 +649,152 @@ private:
   DeviceBuffer<unsigned long long> dist_;
   DeviceBuffer<std::uint8_t> far_;
   DeviceBuffer<Control> control_;
+  DeviceBuffer<Target> target_;
+  PinnedBuffer<Target> host_target_;
   unsigned grid_blocks_ = 1;
   DeviceBuffer<int> flag_;
   PinnedBuffer<Control> host_;              ///< the state, read back
   PinnedBuffer<unsigned long long> small_; ///< [0] an int result, [1] an 8-byte result
+};
+
+/** \brief Up to `capacity` A* searches at once: one launch a round for all of them (grid row y = search
+ *  y), each with its own state and arrays; the host reads all states back once a group of rounds. */
+class CudaSsspBatch : public SsspBatch
+{
+public:
+  CudaSsspBatch (std::shared_ptr<CudaGraph> graph, int capacity) : graph_ (std::move (graph)), dev_ (graph_->dev), n_ (graph_->n), cap_ (capacity)
+  {
+    if (!graph_->host_xyz) throw InvalidArgument ("pcl_multigpu: the CUDA shortest paths need the points (A*)");
+    PCL_MULTIGPU_CUDA_CHECK (cudaSetDevice (dev_.ordinal));
+    PCL_MULTIGPU_CUDA_CHECK (cudaStreamCreateWithFlags (&stream_, cudaStreamNonBlocking));
+    const std::size_t all = static_cast<std::size_t> (cap_) * static_cast<std::size_t> (std::max<std::int64_t> (n_, 1));
+    dist_.reserve (dev_, all);
+    far_.reserve (dev_, all);
+    stamp_.reserve (dev_, all);
+    q0_.reserve (dev_, all);
+    q1_.reserve (dev_, all);
+    control_.reserve (dev_, cap_);
+    target_.reserve (dev_, cap_);
+    ends_.reserve (dev_, 2 * cap_);
+    counts_.reserve (dev_, cap_);
+    lengths_.reserve (dev_, cap_);
+    h_control_ = PinnedBuffer<Control> (cap_, true);
+    h_target_ = PinnedBuffer<Target> (cap_, true);
+    h_ends_ = PinnedBuffer<std::int32_t> (2 * cap_, true);
+    h_counts_ = PinnedBuffer<int> (cap_, true);
+    h_lengths_ = PinnedBuffer<unsigned long long> (cap_, true);
+    int sms = 0;
+    PCL_MULTIGPU_CUDA_CHECK (cudaDeviceGetAttribute (&sms, cudaDevAttrMultiProcessorCount, dev_.ordinal));
+    sms_ = std::max (1, sms);
+  }
+  ~CudaSsspBatch () override
+  {
+    if (stream_) {
+      cudaSetDevice (dev_.ordinal);
+      cudaStreamSynchronize (stream_);
+      cudaStreamDestroy (stream_);
+    }
+  }
+  int capacity () const override { return cap_; }
+
+  void
+  paths (const std::pair<std::int32_t, std::int32_t>* pairs, int m, std::vector<std::vector<std::int32_t>>& out, double* lengths) override
+  {
+    if (m > cap_) throw InvalidArgument ("pcl_multigpu: a shortest-path batch over its capacity");
+    for (int s = 0; s < m; ++s)
+      if (pairs[s].first < 0 || pairs[s].second < 0 || pairs[s].first >= n_ || pairs[s].second >= n_)
+        throw InvalidArgument ("pcl_multigpu: geodesic path endpoint out of range");
+    out.assign (static_cast<std::size_t> (m), {});
+    if (m == 0) return;
+    PCL_MULTIGPU_CUDA_CHECK (cudaSetDevice (dev_.ordinal));
+    const std::int64_t stride = n_;
+    const float* xyz = graph_->host_xyz;
+    for (int s = 0; s < m; ++s) {
+      const std::int32_t from = pairs[s].first, to = pairs[s].second;
+      const float* pt = xyz + 3 * static_cast<std::size_t> (to);
+      const float* pf = xyz + 3 * static_cast<std::size_t> (from);
+      const Target t{pt[0], pt[1], pt[2], 1};
+      const double dx = double (pf[0]) - t.x, dy = double (pf[1]) - t.y, dz = double (pf[2]) - t.z;
+      Control& c = h_control_.data ()[s];
+      c = Control{};
+      c.mode = kRelax;
+      c.qn = 1;
+      c.min_far = kInf;
+      c.T = std::sqrt (dx * dx + dy * dy + dz * dz) + graph_->delta;
+      c.delta = graph_->delta;
+      c.max_distance = std::numeric_limits<double>::infinity ();
+      c.stop_at = to;
+      h_target_.data ()[s] = t;
+      h_ends_.data ()[s] = from;
+      h_ends_.data ()[cap_ + s] = to;
+    }
+    const Csr g = graph_->csr ();
+    const dim3 all (blocks (n_), static_cast<unsigned> (m));
+    fillKernel<<<blocks (static_cast<std::int64_t> (m) * stride), kThreads, 0, stream_>>> (dist_.data (), far_.data (), stamp_.data (),
+                                                                                           q1_.data (), static_cast<std::int64_t> (m) * stride);
+    PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("fillKernel");
+    auto up = [&] (void* dst, const void* src, std::size_t bytes) {
+      PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (dst, src, bytes, cudaMemcpyHostToDevice, stream_));
+    };
+    up (control_.data (), h_control_.data (), m * sizeof (Control));
+    up (target_.data (), h_target_.data (), m * sizeof (Target));
+    up (ends_.data (), h_ends_.data (), 2 * cap_ * sizeof (std::int32_t));
+    batchStartKernel<<<1, 256, 0, stream_>>> (ends_.data (), m, stride, dist_.data (), q0_.data ());
+    PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("batchStartKernel");
+    // Blocks a search: the GPU's width shared out, at least two.
+    const unsigned per = static_cast<unsigned> (std::max (2, 4 * sms_ / m));
+    for (int group = 4;; group = std::min (group * 2, 64)) {
+      for (int r = 0; r < group; ++r)
+        roundKernel<<<dim3 (per, static_cast<unsigned> (m)), kThreads, 0, stream_>>> (g, control_.data (), q0_.data (), q1_.data (), dist_.data (),
+                                                                                       far_.data (), stamp_.data (), target_.data (), stride);
+      PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("near-far rounds (batch)");
+      PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (h_control_.data (), control_.data (), m * sizeof (Control), cudaMemcpyDeviceToHost, stream_));
+      PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (stream_));
+      bool done = true;
+      for (int s = 0; s < m && done; ++s) done = h_control_.data ()[s].mode == kDone;
+      if (done) break;
+    }
+    // q1 is free now: it holds the predecessors, q0 the walked paths.
+    batchUnsettleKernel<<<all, kThreads, 0, stream_>>> (g, control_.data (), dist_.data (), target_.data (), stride);
+    PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("batchUnsettleKernel");
+    batchPredKernel<<<all, kThreads, 0, stream_>>> (g, dist_.data (), q1_.data (), ends_.data (), stride);
+    PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("batchPredKernel");
+    batchWalkKernel<<<blocks (m), kThreads, 0, stream_>>> (q1_.data (), dist_.data (), ends_.data (), ends_.data () + cap_, m, stride, q0_.data (),
+                                                           counts_.data (), lengths_.data ());
+    PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("batchWalkKernel");
+    PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (h_counts_.data (), counts_.data (), m * sizeof (int), cudaMemcpyDeviceToHost, stream_));
+    PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (h_lengths_.data (), lengths_.data (), m * sizeof (unsigned long long), cudaMemcpyDeviceToHost, stream_));
+    PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (stream_));
+    for (int s = 0; s < m; ++s) {
+      lengths[s] = std::numeric_limits<double>::infinity ();
+      const int count = h_counts_.data ()[s];
+      if (h_lengths_.data ()[s] == kInf || count <= 0) continue;
+      out[static_cast<std::size_t> (s)].resize (static_cast<std::size_t> (count));
+      PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (out[static_cast<std::size_t> (s)].data (), q0_.data () + s * stride, count * sizeof (std::int32_t),
+                                                cudaMemcpyDeviceToHost, stream_));
+      std::memcpy (&lengths[s], &h_lengths_.data ()[s], sizeof (double));
+    }
+    PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (stream_));
+    for (auto& ids : out) std::reverse (ids.begin (), ids.end ());
+  }
+
+private:
+  std::shared_ptr<CudaGraph> graph_;
+  Device dev_;
+  std::int64_t n_ = 0;
+  int cap_ = 1, sms_ = 1;
+  cudaStream_t stream_ = nullptr;
+  DeviceBuffer<unsigned long long> dist_, lengths_;
+  DeviceBuffer<std::uint8_t> far_;
+  DeviceBuffer<std::int32_t> stamp_, q0_, q1_, ends_;
+  DeviceBuffer<int> counts_;
+  DeviceBuffer<Control> control_;
+  DeviceBuffer<Target> target_;
+  PinnedBuffer<Control> h_control_;
+  PinnedBuffer<Target> h_target_;
+  PinnedBuffer<std::int32_t> h_ends_;
+  PinnedBuffer<int> h_counts_;
+  PinnedBuffer<unsigned long long> h_lengths_;
 };
 
 } // namespace
@@ -591,6 +811,14 @@ makeCudaSsspLane (const std::shared_ptr<SsspGraph>& graph)
   auto g = std::dynamic_pointer_cast<CudaGraph> (graph);
   if (!g) throw InvalidArgument ("pcl_multigpu: makeCudaSsspLane given no CUDA graph");
   return std::unique_ptr<SsspDevice> (new CudaSssp (std::move (g)));
+}
+
+std::unique_ptr<SsspBatch>
+makeCudaSsspBatch (const std::shared_ptr<SsspGraph>& graph, int capacity)
+{
+  auto g = std::dynamic_pointer_cast<CudaGraph> (graph);
+  if (!g) throw InvalidArgument ("pcl_multigpu: makeCudaSsspBatch given no CUDA graph");
+  return std::unique_ptr<SsspBatch> (new CudaSsspBatch (std::move (g), std::max (1, capacity)));
 }
 
 std::size_t

@@ -18,6 +18,12 @@ makeCudaSsspLane (const std::shared_ptr<SsspGraph>&)
   throw InvalidArgument ("pcl_multigpu was built without CUDA (PCL_MULTIGPU_WITH_CUDA=OFF): no CUDA device can be used");
 }
 
+std::unique_ptr<SsspBatch>
+makeCudaSsspBatch (const std::shared_ptr<SsspGraph>&, int)
+{
+  throw InvalidArgument ("pcl_multigpu was built without CUDA (PCL_MULTIGPU_WITH_CUDA=OFF): no CUDA device can be used");
+}
+
 std::size_t
 cudaSsspFreeMemory (const SsspGraph&)
 {

@@ -65,15 +65,13 @@ public:
       }
     out.assign (pairs.size (), GeodesicPathResult{});
     const DevicePool::Ptr pool = pool_ ? pool_ : defaultDevicePool ();
-    // The graph paths on the pool's devices (a search lane each), the refinement on the host threads:
-    // the CPU devices' threads, or for a GPU pool twice the cores.
+    // The graph paths on the pool's devices (batches of searches, see GeodesicPathSolver::paths), the
+    // refinement on the host threads: the CPU devices' threads, or for a GPU pool every core.
     std::vector<std::pair<std::int32_t, std::int32_t>> p32 (pairs.size ());
     for (std::size_t i = 0; i < pairs.size (); ++i) p32[i] = {pairs[i].first, pairs[i].second};
     int threads = 0;
     for (std::size_t d = 0; d < pool->size (); ++d) threads += pool->device (d).isCuda () ? 0 : pool->cpuThreads (d);
-    // A GPU pool: twice the cores, so that while half the threads wait on their device searches the
-    // others refine.
-    if (threads == 0) threads = 2 * static_cast<int> (std::max (1u, std::thread::hardware_concurrency ()));
+    if (threads == 0) threads = static_cast<int> (std::max (1u, std::thread::hardware_concurrency ()));
     solver_->paths (p32, 0, p32.size (), out, max_iterations_, threads);
     return true;
   }

@@ -124,6 +124,21 @@ main (int argc, char** argv)
                    bench::median (host_path_ms) / bench::median (path_ms), double (path_rounds) / pairs_n, len_differ);
       if (!pool->allCuda ()) break; // the host search has no bucket width
     }
+    // The graph paths alone of a large batch (the batched searches on the devices, no refinement).
+    {
+      const std::size_t m = std::stoull (bench::arg (argc, argv, "--search-batch", "10000"));
+      std::vector<std::pair<std::int32_t, std::int32_t>> pairs (m);
+      for (std::size_t i = 0; i < m; ++i)
+        pairs[i] = {static_cast<std::int32_t> (bench::hash64 (2 * i) % n), static_cast<std::int32_t> (bench::hash64 (2 * i + 1) % n)};
+      GeodesicSearch search (pool, gptr, xyz.data ());
+      std::vector<std::vector<std::int32_t>> ids;
+      std::vector<double> len;
+      search.paths ({pairs.begin (), pairs.begin () + std::min<std::size_t> (m, 64)}, ids, len); // warm-up: the graph's copy
+      t0 = nowMs ();
+      search.paths (pairs, ids, len);
+      const double ms = nowMs () - t0;
+      std::printf ("search %s: %zu graph paths (A*, no refinement) in %.1f ms, %.3f ms a path\n", pool->describe ().c_str (), m, ms, ms / m);
+    }
     unsetenv ("PCL_MULTIGPU_SSSP_DELTA");
   }
   for (std::size_t b : batches) {

@@ -741,8 +741,9 @@ public:
     up (ends_.data (), h_ends_.data (), 2 * cap_ * sizeof (std::int32_t));
     batchStartKernel<<<1, 256, 0, stream_>>> (ends_.data (), m, stride, dist_.data (), q0_.data ());
     PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("batchStartKernel");
-    // Blocks a search: the GPU's width shared out, at least two.
-    const unsigned per = static_cast<unsigned> (std::max (2, 4 * sms_ / m));
+    // Blocks a search: the GPU's width shared out, at least 32: a search between buckets scans all its
+    // points, and a round lasts as long as its slowest search (8 blocks made every round ~200 us).
+    const unsigned per = static_cast<unsigned> (std::max (32, 4 * sms_ / m)); // enough for the filter rounds' scans
     for (int group = 4;; group = std::min (group * 2, 64)) {
       for (int r = 0; r < group; ++r)
         roundKernel<<<dim3 (per, static_cast<unsigned> (m)), kThreads, 0, stream_>>> (g, control_.data (), q0_.data (), q1_.data (), dist_.data (),

@@ -152,6 +152,28 @@ GeodesicPathSolver::resample (std::vector<double>& p, double h, std::vector<doub
   if (nrm) nrm->swap (qn);
 }
 
+bool
+GeodesicPathSolver::blendNormals (const std::int32_t* idx, const float* d2, int count, double* out) const
+{
+  double acc[3] = {0, 0, 0}, ref[3] = {0, 0, 0};
+  bool have_ref = false;
+  for (int e = 0; e < count; ++e) {
+    const float* nn = &normals_[3 * static_cast<std::size_t> (idx[e])];
+    if (!std::isfinite (nn[0])) continue;
+    if (!have_ref) {
+      for (int a = 0; a < 3; ++a) ref[a] = nn[a];
+      have_ref = true;
+    }
+    const double s = (nn[0] * ref[0] + nn[1] * ref[1] + nn[2] * ref[2]) < 0 ? -1.0 : 1.0;
+    const double w = std::exp (-std::sqrt (double (d2[e])) / h_);
+    for (int a = 0; a < 3; ++a) acc[a] += w * s * nn[a];
+  }
+  const double len = std::sqrt (acc[0] * acc[0] + acc[1] * acc[1] + acc[2] * acc[2]);
+  if (!(len > 0)) return false;
+  for (int a = 0; a < 3; ++a) out[a] = acc[a] / len;
+  return true;
+}
+
 void
 GeodesicPathSolver::normalsAt (const std::vector<double>& p, std::vector<double>& n) const
 {
@@ -163,22 +185,7 @@ GeodesicPathSolver::normalsAt (const std::vector<double>& p, std::vector<double>
   for (std::size_t i = 0; i < m; ++i) {
     const int c = grid_.knn (static_cast<float> (p[3 * i]), static_cast<float> (p[3 * i + 1]), static_cast<float> (p[3 * i + 2]), kNormalK,
                              INFINITY, scratch, idx, d2);
-    double acc[3] = {0, 0, 0}, ref[3] = {0, 0, 0};
-    bool have_ref = false;
-    for (int e = 0; e < c; ++e) {
-      const float* nn = &normals_[3 * static_cast<std::size_t> (idx[e])];
-      if (!std::isfinite (nn[0])) continue;
-      if (!have_ref) {
-        for (int a = 0; a < 3; ++a) ref[a] = nn[a];
-        have_ref = true;
-      }
-      const double s = (nn[0] * ref[0] + nn[1] * ref[1] + nn[2] * ref[2]) < 0 ? -1.0 : 1.0;
-      const double w = std::exp (-std::sqrt (double (d2[e])) / h_);
-      for (int a = 0; a < 3; ++a) acc[a] += w * s * nn[a];
-    }
-    const double len = std::sqrt (acc[0] * acc[0] + acc[1] * acc[1] + acc[2] * acc[2]);
-    if (len > 0)
-      for (int a = 0; a < 3; ++a) n[3 * i + a] = acc[a] / len;
+    blendNormals (idx, d2, c, &n[3 * i]);
   }
 }
 
@@ -194,26 +201,11 @@ GeodesicPathSolver::normalsAndProject (std::vector<double>& p, std::vector<doubl
   for (std::size_t i = 0; i < m; ++i) {
     const int c = grid_.knn (static_cast<float> (p[3 * i]), static_cast<float> (p[3 * i + 1]), static_cast<float> (p[3 * i + 2]), kProjectK,
                              INFINITY, scratch, idx, d2);
-    // The normal (Equation 7) from the nearest kNormalK (the list is sorted), as normalsAt.
-    double acc[3] = {0, 0, 0}, ref[3] = {0, 0, 0};
-    bool have_ref = false;
-    for (int e = 0; e < std::min (c, kNormalK); ++e) {
-      const float* nn = &normals_[3 * static_cast<std::size_t> (idx[e])];
-      if (!std::isfinite (nn[0])) continue;
-      if (!have_ref) {
-        for (int a = 0; a < 3; ++a) ref[a] = nn[a];
-        have_ref = true;
-      }
-      const double s = (nn[0] * ref[0] + nn[1] * ref[1] + nn[2] * ref[2]) < 0 ? -1.0 : 1.0;
-      const double w = std::exp (-std::sqrt (double (d2[e])) / h);
-      for (int a = 0; a < 3; ++a) acc[a] += w * s * nn[a];
-    }
-    const double len = std::sqrt (acc[0] * acc[0] + acc[1] * acc[1] + acc[2] * acc[2]);
-    if (!(len > 0)) continue;
+    // The normal from the nearest kNormalK (the list is sorted), as normalsAt; then the projection
+    // (Equation 8) along it, from all kProjectK.
     double* ni = &n[3 * i];
-    for (int a = 0; a < 3; ++a) ni[a] = acc[a] / len;
+    if (!blendNormals (idx, d2, std::min (c, kNormalK), ni)) continue;
     if (i == 0 || i + 1 == m) continue; // endpoints stay
-    // The projection (Equation 8) along it, from all kProjectK.
     double sw = 0, st = 0;
     for (int e = 0; e < c; ++e) {
       const float* s = &xyz_[3 * static_cast<std::size_t> (idx[e])];

@@ -76,6 +76,9 @@ private:
   /** \brief Resample to uniform spacing (about h), endpoints kept; nrm (one normal a point), when given,
    *  interpolated along with the points and renormalised. */
   void resample (std::vector<double>& p, double h, std::vector<double>* nrm = nullptr) const;
+  /** \brief Equation 7 at one point from its cloud neighbours (idx, squared distances, sorted): the
+   *  cloud normals' signs aligned with the first, weights exp(-d / h); false when none is finite. */
+  bool blendNormals (const std::int32_t* idx, const float* d2, int count, double* out) const;
   void normalsAt (const std::vector<double>& p, std::vector<double>& n) const;
   /** \brief One neighbourhood query a point: its normal (Equation 7) into n, then (interior points) the
    *  projection along it (Equation 8). */

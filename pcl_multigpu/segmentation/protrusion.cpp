@@ -5,6 +5,7 @@
 #include <cmath>
 #include <limits>
 #include <map>
+#include <memory>
 #include <queue>
 #include <utility>
 
@@ -14,8 +15,20 @@
 namespace pcl {
 namespace multigpu {
 
+namespace {
+
+/** \brief A field over g: on the search's devices when there is one, else the host Dijkstra. */
+void
+field (const GeodesicGraph& g, const GeodesicSearch* search, const std::int32_t* sources, std::size_t n, GeodesicField& out)
+{
+  if (search) search->distances (sources, n, out);
+  else geodesicDistances (g, sources, n, out);
+}
+
+} // namespace
+
 ProtrusionResult
-protrusionFunction (const GeodesicGraph& g, std::size_t m)
+protrusionFunction (const GeodesicGraph& g, std::size_t m, const GeodesicSearch* search)
 {
   if (m < 1) throw InvalidArgument ("pcl_multigpu: the protrusion function needs at least one representative");
   const std::size_t n = g.n;
@@ -29,7 +42,7 @@ protrusionFunction (const GeodesicGraph& g, std::size_t m)
   // Farthest-point sampling: the first representative is the point farthest from the start, each next
   // one the point farthest from those chosen.
   GeodesicField f;
-  geodesicDistances (g, &start, 1, f);
+  field (g, search, &start, 1, f);
   std::vector<double> dmin (n, std::numeric_limits<double>::infinity ());
   auto farthest = [&] (const std::vector<double>& d) {
     std::int32_t best = -1;
@@ -52,14 +65,14 @@ protrusionFunction (const GeodesicGraph& g, std::size_t m)
   std::vector<std::vector<float>> fields;
   while (r.representatives.size () < m && next >= 0) {
     r.representatives.push_back (next);
-    geodesicDistances (g, &next, 1, f);
+    field (g, search, &next, 1, f);
     for (std::size_t i = 0; i < n; ++i) dmin[i] = std::min (dmin[i], f.distance[i]);
     if (keep) fields.emplace_back (f.distance.begin (), f.distance.end ());
     next = farthest (dmin);
     if (next >= 0 && dmin[static_cast<std::size_t> (next)] == 0.0) break; // every point is a representative
   }
   // Regions: the Voronoi cells of the representatives; their areas from the one-ring radii.
-  geodesicDistances (g, r.representatives.data (), r.representatives.size (), f);
+  field (g, search, r.representatives.data (), r.representatives.size (), f);
   r.region = f.source;
   r.area.assign (r.representatives.size (), 0.0);
   const std::vector<double> disk = oneRingDiskAreas (g);
@@ -67,15 +80,15 @@ protrusionFunction (const GeodesicGraph& g, std::size_t m)
     if (f.source[i] >= 0) r.area[static_cast<std::size_t> (f.source[i])] += disk[i];
   // f_prot(p) ~ sum_i g(p, p_i) area(R_i).
   std::vector<double> sum (n, 0.0);
-  std::vector<float> field;
+  std::vector<float> again;
   for (std::size_t k = 0; k < r.representatives.size (); ++k) {
     const float* d;
     if (keep) {
       d = fields[k].data ();
     } else {
-      geodesicDistances (g, &r.representatives[k], 1, f);
-      field.assign (f.distance.begin (), f.distance.end ());
-      d = field.data ();
+      field (g, search, &r.representatives[k], 1, f);
+      again.assign (f.distance.begin (), f.distance.end ());
+      d = again.data ();
     }
     for (std::size_t i = 0; i < n; ++i)
       if (std::isfinite (d[i])) sum[i] += static_cast<double> (d[i]) * r.area[k];
@@ -215,7 +228,7 @@ coreRegion (const GeodesicGraph& g, const float* xyz, const std::vector<double>&
 
 std::vector<std::int32_t>
 protrusionLabels (const GeodesicGraph& g, const std::vector<std::int32_t>& reps, double jump, const std::vector<std::uint8_t>* core,
-                  ProtrusionCut rule)
+                  ProtrusionCut rule, const GeodesicSearch* search)
 {
   const std::size_t n = g.n;
   std::vector<std::int32_t> label (n, -1);
@@ -227,12 +240,12 @@ protrusionLabels (const GeodesicGraph& g, const std::vector<std::int32_t>& reps,
   const double band = g.length.empty () ? 1.0 : 2.0 * meanEdgeLength (g);
   const std::vector<double> disk = oneRingDiskAreas (g);
   GeodesicField all;
-  geodesicDistances (g, reps.data (), reps.size (), all);
+  field (g, search, reps.data (), reps.size (), all);
   for (std::size_t i = 0; i < n; ++i)
     if (all.source[i] >= 0) label[i] = 0;
   GeodesicField f;
   for (std::size_t r = 0; r < reps.size (); ++r) {
-    geodesicDistances (g, &reps[r], 1, f);
+    field (g, search, &reps[r], 1, f);
     std::vector<double> area;
     double to_core = std::numeric_limits<double>::infinity ();
     for (std::size_t i = 0; i < n; ++i) {
@@ -301,13 +314,18 @@ inducedSubgraph (const GeodesicGraph& g, const std::vector<std::int32_t>& points
 }
 
 ProtrusionSegments
-segmentProtrusions (const GeodesicGraph& g, const float* xyz, const ProtrusionParams& prm)
+segmentProtrusions (const GeodesicGraph& g, const float* xyz, const ProtrusionParams& prm, const DevicePool::Ptr& pool)
 {
   ProtrusionSegments out;
+  // The fields on the devices when they are GPUs (g is only borrowed: the search does not own it).
+  std::unique_ptr<GeodesicSearch> device_search;
+  if (pool && pool->allCuda ())
+    device_search.reset (new GeodesicSearch (pool, std::shared_ptr<const GeodesicGraph> (std::shared_ptr<const GeodesicGraph> (), &g)));
+  const GeodesicSearch* search = device_search.get ();
   using Clock = std::chrono::steady_clock;
   auto since = [] (Clock::time_point t) { return std::chrono::duration<double, std::milli> (Clock::now () - t).count (); };
   auto t = Clock::now ();
-  const ProtrusionResult pr = protrusionFunction (g, prm.representatives);
+  const ProtrusionResult pr = protrusionFunction (g, prm.representatives, search);
   out.value = pr.value;
   out.relief = pr.relief;
   out.ms.function = since (t);
@@ -321,10 +339,10 @@ segmentProtrusions (const GeodesicGraph& g, const float* xyz, const ProtrusionPa
     const std::vector<std::uint8_t> core = coreRegion (g, xyz, pr.value, out.representatives, prm.core_fraction);
     out.ms.core = since (t);
     t = Clock::now ();
-    out.labels = protrusionLabels (g, out.representatives, prm.jump, &core, prm.rule);
+    out.labels = protrusionLabels (g, out.representatives, prm.jump, &core, prm.rule, search);
   } else {
     t = Clock::now ();
-    out.labels = protrusionLabels (g, out.representatives, prm.jump, nullptr, prm.rule);
+    out.labels = protrusionLabels (g, out.representatives, prm.jump, nullptr, prm.rule, search);
   }
   if (out.representatives.empty ()) // one part: the main piece (the function's support), the rest unreachable
     for (std::size_t i = 0; i < g.n; ++i) out.labels[i] = pr.region[i] >= 0 ? 0 : -1;
@@ -348,7 +366,7 @@ segmentProtrusions (const GeodesicGraph& g, const float* xyz, const ProtrusionPa
     std::vector<float> sub_xyz (3 * members.size ());
     for (std::size_t i = 0; i < members.size (); ++i)
       for (int a = 0; a < 3; ++a) sub_xyz[3 * i + a] = xyz[3 * static_cast<std::size_t> (members[i]) + a];
-    const ProtrusionSegments s = segmentProtrusions (sub, sub_xyz.data (), inner);
+    const ProtrusionSegments s = segmentProtrusions (sub, sub_xyz.data (), inner, pool);
     std::int32_t sub_parts = 0;
     for (std::int32_t l : s.labels) sub_parts = std::max (sub_parts, l);
     for (std::int32_t q = 1; q <= sub_parts; ++q) {

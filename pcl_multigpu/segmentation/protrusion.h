@@ -9,7 +9,8 @@
  *  mean one-ring (graph neighbour) distance, and g(p, p_i) the geodesic distance (one single-source field
  *  per representative). Low on the core of an object, high at the tips of its protrusions. The result is
  *  normalised to [0, 1] by its range. Only the component of the graph holding the first valid point is
- *  covered; the other points get NaN. Host-side, 2m shortest-path fields. */
+ *  covered; the other points get NaN. 2m shortest-path fields: on the devices of `search` when given (a
+ *  GeodesicSearch over g: the same fields bit for bit, so the same result), else the host Dijkstra. */
 #pragma once
 
 #include <cstddef>
@@ -31,7 +32,7 @@ struct ProtrusionResult
 };
 
 /** \brief f_prot over the graph with m representatives (m >= 1; at most the number of reachable points). */
-ProtrusionResult protrusionFunction (const GeodesicGraph& g, std::size_t m);
+ProtrusionResult protrusionFunction (const GeodesicGraph& g, std::size_t m, const GeodesicSearch* search = nullptr);
 
 /** \brief Points whose value is a maximum over their graph neighbours within `rings` edges and at least
  *  `threshold` (in the normalised [0, 1] scale), by decreasing value. */
@@ -70,7 +71,7 @@ enum class ProtrusionCut
  *  core. Labels: 0 the core, 1 + r protrusion r, -1 unreachable. */
 std::vector<std::int32_t> protrusionLabels (const GeodesicGraph& g, const std::vector<std::int32_t>& representatives, double jump = 2.0,
                                             const std::vector<std::uint8_t>* core = nullptr,
-                                            ProtrusionCut rule = ProtrusionCut::kLargestJump);
+                                            ProtrusionCut rule = ProtrusionCut::kLargestJump, const GeodesicSearch* search = nullptr);
 
 /** \brief The parameters of the whole segmentation (segmentProtrusions()). */
 struct ProtrusionParams
@@ -105,8 +106,10 @@ struct ProtrusionSegments
 
 /** \brief The five steps (and, with levels > 1, the same again inside every part of at least min_part
  *  points: its own graph, protrusion function and cuts; a part's own core keeps the part's label, its
- *  protrusions get new ones). xyz: the graph's points (packed). */
-ProtrusionSegments segmentProtrusions (const GeodesicGraph& g, const float* xyz, const ProtrusionParams& params);
+ *  protrusions get new ones). xyz: the graph's points (packed). With a pool of CUDA devices the fields of
+ *  steps (i) and (v) run there (GeodesicSearch, every level: the same labels as on the host). */
+ProtrusionSegments segmentProtrusions (const GeodesicGraph& g, const float* xyz, const ProtrusionParams& params,
+                                       const DevicePool::Ptr& pool = nullptr);
 
 /** \brief The subgraph on `points` (indices into g): point i of it is g's points[i], the edges those of g
  *  between two of them. */

@@ -88,7 +88,7 @@ public:
       }
       const GeodesicGraph g = gabrielGraph (pool_ ? pool_ : defaultDevicePool (), xyz.data (), n, 3 * sizeof (float), k_, alpha_);
       graph_ms_ = std::chrono::duration<double, std::milli> (std::chrono::steady_clock::now () - t0).count ();
-      ProtrusionSegments s = segmentProtrusions (g, xyz.data (), params_);
+      ProtrusionSegments s = segmentProtrusions (g, xyz.data (), params_, pool_ ? pool_ : defaultDevicePool ());
       labels_ = std::move (s.labels);
       value_ = std::move (s.value);
       representatives_ = std::move (s.representatives);

@@ -68,7 +68,7 @@ public:
 };
 
 /** \brief The graph (and packed xyz, 3 floats a point; may be null) copied to logical device i's GPU,
- *  bucket width delta (graph units; <= 0: 8 mean edge lengths, or PCL_MULTIGPU_SSSP_DELTA mean edge
+ *  bucket width delta (graph units; <= 0: 16 mean edge lengths, or PCL_MULTIGPU_SSSP_DELTA mean edge
  *  lengths). Throws InvalidArgument in a CPU-only build. */
 std::shared_ptr<SsspGraph> makeCudaSsspGraph (const DevicePool& pool, std::size_t i, const GeodesicGraph& g, const float* xyz, double delta);
 /** \brief A new lane on the graph's device. */

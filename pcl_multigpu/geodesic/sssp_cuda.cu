@@ -426,7 +426,7 @@ public:
     for (float l : g.length) mean += l;
     mean = m ? mean / static_cast<double> (m) : 1.0;
     if (!(delta > 0)) {
-      double factor = 8.0;
+      double factor = 16.0; // runs 9-10 (1M sphere): full field 30.1 / 26.6 / 24.0 / 22.4 ms at 4 / 8 / 16 / 32, A* 8.5-9.3 ms at all
       if (const char* env = std::getenv ("PCL_MULTIGPU_SSSP_DELTA")) factor = std::max (0.01, std::atof (env));
       delta = factor * mean;
     }
@@ -661,6 +661,11 @@ private:
  *  y), each with its own state and arrays; the host reads all states back once a group of rounds. */
 class CudaSsspBatch : public SsspBatch
 {
+  /** \brief Wider buckets than one search's: every bucket ends in a filter round that scans all of a
+   *  search's points, and a batched round lasts as long as its slowest search (a single A* costs the
+   *  same at 4 to 32 mean edges, runs 9-10). */
+  static constexpr double kBatchDelta = 2.0;
+
 public:
   CudaSsspBatch (std::shared_ptr<CudaGraph> graph, int capacity) : graph_ (std::move (graph)), dev_ (graph_->dev), n_ (graph_->n), cap_ (capacity)
   {
@@ -720,8 +725,8 @@ public:
       c.mode = kRelax;
       c.qn = 1;
       c.min_far = kInf;
-      c.T = std::sqrt (dx * dx + dy * dy + dz * dz) + graph_->delta;
-      c.delta = graph_->delta;
+      c.T = std::sqrt (dx * dx + dy * dy + dz * dz) + kBatchDelta * graph_->delta;
+      c.delta = kBatchDelta * graph_->delta;
       c.max_distance = std::numeric_limits<double>::infinity ();
       c.stop_at = to;
       h_target_.data ()[s] = t;

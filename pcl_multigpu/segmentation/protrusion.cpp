@@ -139,7 +139,8 @@ salientPoints (const GeodesicGraph& g, const std::vector<double>& value, double 
 }
 
 std::vector<std::int32_t>
-groupSalientPoints (const GeodesicGraph& g, const std::vector<double>& value, const std::vector<std::int32_t>& salient, double factor)
+groupSalientPoints (const GeodesicGraph& g, const std::vector<double>& value, const std::vector<std::int32_t>& salient, double factor,
+                    const GeodesicSearch* search)
 {
   std::vector<std::int32_t> order (salient);
   std::sort (order.begin (), order.end (), [&] (std::int32_t a, std::int32_t b) {
@@ -149,12 +150,18 @@ groupSalientPoints (const GeodesicGraph& g, const std::vector<double>& value, co
   if (s < 2) return order;
   // Pairwise geodesic distances (one field per salient point).
   std::vector<double> d (s * s, std::numeric_limits<double>::infinity ());
-  // Row i: from salient point i to those after it (the rest by symmetry), each search stopped once they
-  // are all settled.
+  // Row i: from salient point i to those after it (the rest by symmetry), each host search stopped once
+  // they are all settled.
+  GeodesicField f;
   for (std::size_t i = 0; i < s; ++i) {
     d[i * s + i] = 0.0;
     if (i + 1 == s) break;
     const std::vector<std::int32_t> later (order.begin () + static_cast<std::ptrdiff_t> (i + 1), order.end ());
+    if (search) { // a whole field on the devices: the same values there (geodesicDistancesTo's contract)
+      search->distances (&order[i], 1, f);
+      for (std::size_t j = i + 1; j < s; ++j) d[i * s + j] = d[j * s + i] = f.distance[static_cast<std::size_t> (order[j])];
+      continue;
+    }
     const std::vector<double> row = geodesicDistancesTo (g, order[i], later);
     for (std::size_t j = i + 1; j < s; ++j) d[i * s + j] = d[j * s + i] = row[j - i - 1];
   }
@@ -332,7 +339,7 @@ segmentProtrusions (const GeodesicGraph& g, const float* xyz, const ProtrusionPa
   t = Clock::now ();
   // A shape whose farthest points stand out little (a blob, a sphere) has no protrusions: one part.
   if (pr.relief >= prm.min_relief)
-    out.representatives = groupSalientPoints (g, pr.value, salientPoints (g, pr.value, prm.threshold, prm.rings), prm.group);
+    out.representatives = groupSalientPoints (g, pr.value, salientPoints (g, pr.value, prm.threshold, prm.rings), prm.group, search);
   out.ms.salient = since (t);
   if (prm.core_fraction > 0) {
     t = Clock::now ();

@@ -41,9 +41,10 @@ std::vector<std::int32_t> salientPoints (const GeodesicGraph& g, const std::vect
 /** \brief Step (iii): salient points closer (geodesically) than the mean pairwise geodesic distance of all
  *  salient points are one protrusion; each protrusion is represented by its highest-valued point. Greedy
  *  by decreasing value: a point joins the first representative within factor x that distance, else it
- *  becomes one (factor 1: the paper's rule). Returns the representatives by decreasing value. */
+ *  becomes one (factor 1: the paper's rule). Returns the representatives by decreasing value. The
+ *  distances on the devices of `search` when given (whole fields there), else stopped host searches. */
 std::vector<std::int32_t> groupSalientPoints (const GeodesicGraph& g, const std::vector<double>& value, const std::vector<std::int32_t>& salient,
-                                              double factor = 1.0);
+                                              double factor = 1.0, const GeodesicSearch* search = nullptr);
 
 /** \brief Step (iv): the core. The shortest graph paths between every pair of representatives are traced;
  *  a region is grown over the graph from the point of lowest value, always taking the neighbouring point

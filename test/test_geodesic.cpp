@@ -331,6 +331,67 @@ TEST_P (Geodesic, PathsOnASphereAndAPlaneApproachTheExactGeodesic)
 
 #include "pcl/multigpu/geodesic_path.h"
 
+TEST_P (Geodesic, GivenNormalsAreUsed)
+{
+  // 50k points on a unit sphere with 0.2% noise, a 90-degree arc: with the exact (radial) normals given
+  // through the point type or setInputNormals the path is as good as with estimated ones; given wrong
+  // normals (tangent), it is not (they are used); a normals cloud of the wrong size is an error.
+  std::mt19937 rng (31);
+  std::normal_distribution<float> g (0.f, 1.f);
+  pcl::PointCloud<pcl::PointNormal>::Ptr cloud (new pcl::PointCloud<pcl::PointNormal>);
+  pcl::PointCloud<pcl::PointXYZ>::Ptr plain (new pcl::PointCloud<pcl::PointXYZ>);
+  pcl::PointCloud<pcl::Normal>::Ptr wrong (new pcl::PointCloud<pcl::Normal>);
+  auto add = [&] (float x, float y, float z) {
+    pcl::PointNormal p;
+    p.x = x;
+    p.y = y;
+    p.z = z;
+    const float l = std::sqrt (x * x + y * y + z * z);
+    p.normal_x = x / l;
+    p.normal_y = y / l;
+    p.normal_z = z / l;
+    cloud->push_back (p);
+    plain->push_back (pcl::PointXYZ (x, y, z));
+    // A tangent direction: the normal turned by 90 degrees.
+    const float tx = -p.normal_y, ty = p.normal_x, tn = std::sqrt (tx * tx + ty * ty);
+    wrong->push_back (tn > 0 ? pcl::Normal (tx / tn, ty / tn, 0.f) : pcl::Normal (1.f, 0.f, 0.f));
+  };
+  add (1.f, 0.f, 0.f);
+  add (0.f, 1.f, 0.f);
+  while (cloud->size () < 50000) {
+    float v[3] = {g (rng), g (rng), g (rng)};
+    const float l = std::sqrt (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]);
+    const float r = 1.f + 0.004f * g (rng);
+    add (r * v[0] / l, r * v[1] / l, r * v[2] / l);
+  }
+  const double exact = M_PI / 2;
+  mg::GeodesicPathResult own, estimated, given, bad;
+  mg::GeodesicPath<pcl::PointNormal> gp; // the point type's own normals
+  gp.setDevicePool (pool_);
+  gp.setInputCloud (cloud);
+  ASSERT_TRUE (gp.compute (0, 1, own));
+  mg::GeodesicPath<pcl::PointXYZ> ge; // estimated
+  ge.setDevicePool (pool_);
+  ge.setInputCloud (plain);
+  ASSERT_TRUE (ge.compute (0, 1, estimated));
+  pcl::PointCloud<pcl::Normal>::Ptr radial (new pcl::PointCloud<pcl::Normal>);
+  for (const auto& p : *cloud) radial->push_back (pcl::Normal (-p.normal_x, -p.normal_y, -p.normal_z)); // signs free
+  ge.setInputNormals (radial);
+  ASSERT_TRUE (ge.compute (0, 1, given));
+  ge.setInputNormals (wrong);
+  ASSERT_TRUE (ge.compute (0, 1, bad));
+  std::printf ("[ info     ] 90-degree arc: own normals %.3f%%, estimated %.3f%%, given %.3f%%, tangent normals %.3f%%\n",
+               100 * (own.length / exact - 1), 100 * (estimated.length / exact - 1), 100 * (given.length / exact - 1), 100 * (bad.length / exact - 1));
+  EXPECT_LT (std::abs (own.length / exact - 1), 0.005);
+  EXPECT_LT (std::abs (given.length / exact - 1), 0.005);
+  EXPECT_LT (std::abs (estimated.length / exact - 1), 0.005);
+  EXPECT_EQ (own.length, given.length); // the same normals up to sign: the same path
+  EXPECT_GT (std::abs (bad.length / exact - 1), 2 * std::abs (given.length / exact - 1));
+  pcl::PointCloud<pcl::Normal>::Ptr short_one (new pcl::PointCloud<pcl::Normal> (10, 1));
+  ge.setInputNormals (short_one);
+  EXPECT_FALSE (ge.compute (0, 1, bad));
+}
+
 TEST_P (Geodesic, NoisyAndUnevenSpheresAndTheBatchApi)
 {
   // 100k points, 0.5% noise (of the diameter) and a second cloud with density varying 1:4 across the

@@ -79,7 +79,8 @@ bandedSolve (std::vector<std::array<double, 9>>& A, std::vector<double>& b, int 
 
 } // namespace
 
-GeodesicPathSolver::GeodesicPathSolver (const DevicePool::Ptr& pool, const float* xyz, std::size_t n, std::size_t stride, int k, float alpha)
+GeodesicPathSolver::GeodesicPathSolver (const DevicePool::Ptr& pool, const float* xyz, std::size_t n, std::size_t stride, int k, float alpha,
+                                        const float* normals, std::size_t normal_stride)
 {
   xyz_.resize (3 * n);
   const char* base = reinterpret_cast<const char*> (xyz);
@@ -89,12 +90,22 @@ GeodesicPathSolver::GeodesicPathSolver (const DevicePool::Ptr& pool, const float
   search_.reset (new GeodesicSearch (pool, graph_, xyz_.data ()));
   h_ = meanEdgeLength (*graph_);
   grid_.build (xyz_.data (), n, 12, kProjectK); // cells sized for the refinement's queries
+  normals_.resize (3 * n);
+  if (normals) { // the caller's (their signs do not matter: Equation 7 aligns them), unit length made sure
+    const char* nb = reinterpret_cast<const char*> (normals);
+    for (std::size_t i = 0; i < n; ++i) {
+      const float* v = reinterpret_cast<const float*> (nb + i * normal_stride);
+      const double len = std::sqrt (double (v[0]) * v[0] + double (v[1]) * v[1] + double (v[2]) * v[2]);
+      for (int a = 0; a < 3; ++a)
+        normals_[3 * i + a] = len > 0 && std::isfinite (len) ? static_cast<float> (v[a] / len) : std::numeric_limits<float>::quiet_NaN ();
+    }
+    return;
+  }
   KnnIndex index (pool);
   index.build (xyz_.data (), n, 12, kNormalK);
   std::vector<float> out4;
   const float vp[3] = {0.f, 0.f, 0.f};
   index.normals (xyz_.data (), n, 12, kNormalK, INFINITY, vp, out4);
-  normals_.resize (3 * n);
   for (std::size_t i = 0; i < n; ++i)
     for (int a = 0; a < 3; ++a) normals_[3 * i + a] = out4[4 * i + a];
 }

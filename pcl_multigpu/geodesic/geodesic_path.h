@@ -13,7 +13,7 @@
  *    small proximal term, (M^T M + eps I) x = eps p (eps = 1e-6 of the diagonal's mean), so the step is
  *    the minimiser of Q nearest to the current path. M^T M is banded (half-bandwidth 8 in the stacked
  *    coordinates of the interior points): a banded Cholesky factorisation, O(m).
- *  - Normals (Equation 7): the cloud's normals (estimated once on the devices, k = 16) of the k nearest
+ *  - Normals (Equation 7): the cloud's normals (the caller's, or estimated once on the devices, k = 16) of the k nearest
  *    cloud points of p_i, signs aligned with the path point's previous normal, weights exp(-d / h) (the
  *    paper's exp(-d) with the unit made explicit).
  *  - Projection (Equation 8): t = sum w_j (s_j - p_i) . n_i / sum w_j over those neighbours, weights
@@ -51,8 +51,11 @@ struct GeodesicPathResult
 class GeodesicPathSolver
 {
 public:
-  /** \brief The cloud (n points, stride bytes apart), its Gabriel graph from k nearest and alpha. */
-  GeodesicPathSolver (const DevicePool::Ptr& pool, const float* xyz, std::size_t n, std::size_t stride, int k = 30, float alpha = 0.65f);
+  /** \brief The cloud (n points, stride bytes apart), its Gabriel graph from k nearest and alpha. The
+   *  cloud's normals (normal_stride bytes apart; signs free, NaN where unknown) when given, else estimated
+   *  on the devices (k = 16). */
+  GeodesicPathSolver (const DevicePool::Ptr& pool, const float* xyz, std::size_t n, std::size_t stride, int k = 30, float alpha = 0.65f,
+                      const float* normals = nullptr, std::size_t normal_stride = 12);
 
   /** \brief The path between two cloud points. */
   GeodesicPathResult path (std::int32_t from, std::int32_t to, int max_iterations = 100) const;

@@ -6,6 +6,7 @@
 
 #include <pcl/pcl_base.h>
 #include <pcl/point_cloud.h>
+#include <pcl/point_types.h>
 
 #include <algorithm>
 #include <memory>
@@ -35,6 +36,14 @@ public:
   void setInputCloud (const typename pcl::PCLBase<PointT>::PointCloudConstPtr& cloud) override
   {
     pcl::PCLBase<PointT>::setInputCloud (cloud);
+    solver_.reset ();
+  }
+  /** \brief The cloud's normals (one per point; signs free, NaN where unknown). Without them the normals
+   *  of a PointT that has some (pcl::PointNormal, ...) are used, else they are estimated on the devices. */
+  void
+  setInputNormals (const pcl::PointCloud<pcl::Normal>::ConstPtr& normals)
+  {
+    normals_ = normals;
     solver_.reset ();
   }
 
@@ -92,7 +101,24 @@ private:
       std::vector<float> xyz (3 * this->input_->size ());
       for (std::size_t i = 0; i < this->input_->size (); ++i)
         for (int a = 0; a < 3; ++a) xyz[3 * i + a] = (*this->input_)[i].data[a];
-      solver_ = std::make_shared<GeodesicPathSolver> (pool_ ? pool_ : defaultDevicePool (), xyz.data (), this->input_->size (), 12, k_, alpha_);
+      const float* nrm = nullptr;
+      std::size_t nrm_stride = 12;
+      std::vector<float> own; // the PointT's own normal fields
+      if (normals_) {
+        if (normals_->size () != this->input_->size ()) {
+          PCL_ERROR ("[pcl::multigpu::GeodesicPath::compute] %zu normals for %zu points\n", normals_->size (), this->input_->size ());
+          return false;
+        }
+        nrm = normals_->front ().normal;
+        nrm_stride = sizeof (pcl::Normal);
+      } else if constexpr (pcl::traits::has_normal_v<PointT>) {
+        own.resize (3 * this->input_->size ());
+        for (std::size_t i = 0; i < this->input_->size (); ++i)
+          for (int a = 0; a < 3; ++a) own[3 * i + a] = (*this->input_)[i].normal[a];
+        nrm = own.data ();
+      }
+      solver_ = std::make_shared<GeodesicPathSolver> (pool_ ? pool_ : defaultDevicePool (), xyz.data (), this->input_->size (), 12, k_, alpha_, nrm,
+                                                      nrm_stride);
     }
     return true;
   }
@@ -101,6 +127,7 @@ private:
   float alpha_ = 0.65f;
   int max_iterations_ = 100;
   DevicePool::Ptr pool_;
+  pcl::PointCloud<pcl::Normal>::ConstPtr normals_;
   std::shared_ptr<GeodesicPathSolver> solver_;
 };
 

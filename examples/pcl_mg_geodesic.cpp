@@ -60,6 +60,7 @@ main (int argc, char** argv)
   print_info ("pcl_mg_geodesic: geodesic paths on raw point clouds. For more information, use: %s -h\n", argv[0]);
   if (find_switch (argc, argv, "-h") || argc < 3) {
     print_info ("Usage: %s input.pcd|ply path.ply -from I|x,y,z -to J|x,y,z [-k 30] [-alpha 0.65] [--devices SPEC]\n"
+                "       (the input's normals are used when it has normal_x/y/z fields, else estimated)\n"
                 "       %s --demo N path.ply\n",
                 argv[0], argv[0]);
     return argc < 3 ? 1 : 0;
@@ -79,6 +80,7 @@ main (int argc, char** argv)
     return 1;
   }
   Cloud::Ptr cloud (new Cloud);
+  pcl::PointCloud<pcl::Normal>::Ptr normals; // the file's, when it has some (else estimated)
   if (demo_n > 0) {
     cloud = pcl_multigpu_examples::syntheticScan (static_cast<std::size_t> (demo_n), 42);
     if (from.empty ()) from = "-0.9,-0.5,0";
@@ -90,7 +92,9 @@ main (int argc, char** argv)
       print_error ("Could not read %s\n", files[0].c_str ());
       return 1;
     }
-    print_info ("Input: %s, %zu finite points\n", files[0].c_str (), cloud->size ());
+    normals = pcl_multigpu_examples::loadNormalsOfFinite (files[0]);
+    if (normals && normals->size () != cloud->size ()) normals.reset ();
+    print_info ("Input: %s, %zu finite points%s\n", files[0].c_str (), cloud->size (), normals ? ", with normals" : "");
   }
   int a = -1, b = -1;
   if (!parseEnd (from, *cloud, a) || !parseEnd (to, *cloud, b)) {
@@ -103,6 +107,7 @@ main (int argc, char** argv)
     mg::GeodesicPath<pcl::PointXYZ> gp;
     gp.setDevicePool (pool);
     gp.setInputCloud (cloud);
+    if (normals) gp.setInputNormals (normals);
     gp.setKSearch (k);
     gp.setAlpha (alpha);
     TicToc tt;

@@ -2,11 +2,14 @@
  *  \brief What the example tools share: file-name tests and loading a cloud's finite points. */
 #pragma once
 
+#include <cmath>
 #include <cstring>
 #include <string>
 #include <vector>
 
 #include <pcl/filters/filter.h>
+#include <pcl/common/io.h>
+#include <pcl/conversions.h>
 #include <pcl/io/pcd_io.h>
 #include <pcl/io/ply_io.h>
 #include <pcl/point_cloud.h>
@@ -43,6 +46,23 @@ loadFinite (const std::string& f)
   pcl::Indices keep;
   pcl::removeNaNFromPointCloud (*c, *c, keep);
   return c;
+}
+
+/** \brief The normals the file holds for loadFinite()'s points (the same order), null when it has no
+ *  normal_x / normal_y / normal_z fields or cannot be read. */
+inline pcl::PointCloud<pcl::Normal>::Ptr
+loadNormalsOfFinite (const std::string& f)
+{
+  pcl::PCLPointCloud2 blob;
+  const int rc = endsWith (f, ".ply") ? pcl::io::loadPLYFile (f, blob) : pcl::io::loadPCDFile (f, blob);
+  if (rc < 0 || pcl::getFieldIndex (blob, "normal_x") < 0 || pcl::getFieldIndex (blob, "normal_y") < 0 || pcl::getFieldIndex (blob, "normal_z") < 0)
+    return nullptr;
+  pcl::PointCloud<pcl::PointNormal> all;
+  pcl::fromPCLPointCloud2 (blob, all);
+  pcl::PointCloud<pcl::Normal>::Ptr n (new pcl::PointCloud<pcl::Normal>);
+  for (const auto& p : all)
+    if (std::isfinite (p.x) && std::isfinite (p.y) && std::isfinite (p.z)) n->push_back (pcl::Normal (p.normal_x, p.normal_y, p.normal_z));
+  return n;
 }
 
 } // namespace pcl_multigpu_examples

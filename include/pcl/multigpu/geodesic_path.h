@@ -21,8 +21,9 @@ namespace pcl {
 namespace multigpu {
 
 /** \brief Paths between cloud points (indices) or arbitrary coordinates (snapped to the nearest cloud
- *  point). The cloud's Gabriel graph, grid and normals are built once per input cloud; batches are split
- *  over the pool's logical devices, one host thread each. */
+ *  point). The cloud's Gabriel graph, grid and normals (the given ones, or estimated) are built once per
+ *  input cloud. The graph paths run on the pool's devices (A* on CUDA, many searches a launch for a
+ *  batch), the refinements on the host threads. */
 template <typename PointT>
 class GeodesicPath : public pcl::PCLBase<PointT>
 {

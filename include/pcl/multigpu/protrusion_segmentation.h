@@ -23,8 +23,9 @@
 namespace pcl {
 namespace multigpu {
 
-/** \brief The five steps over the elliptic Gabriel graph (built on the devices; the rest on the host for
- *  now, see pcl_multigpu/segmentation/protrusion.h): the protrusion function from `representatives` geodesic
+/** \brief The five steps over the elliptic Gabriel graph (built on the devices; the shortest-path fields
+ *  on the GPUs when the pool has them, the rest on the host, see pcl_multigpu/segmentation/protrusion.h):
+ *  the protrusion function from `representatives` geodesic
  *  regions (setRepresentatives, default 60: more follow finer protrusions, cost grows linearly); salient
  *  points above `threshold` of its range (setSalientThreshold, default 0.1: lower finds smaller
  *  protrusions) within `rings` graph rings (setSalientRings, default 1); grouped by the mean pairwise

@@ -279,9 +279,21 @@ GeodesicPathSolver::refine (const std::vector<std::int32_t>& ids, int max_iterat
     r.length = r.dijkstra_length;
     return r;
   }
-  resample (p, h_);
+  // The graph path's normals: its vertices are cloud points, so their cloud normals, carried through the
+  // resampling to h (a neighbourhood query a point only where a vertex has none).
   std::vector<double> nrm;
-  normalsAt (p, nrm);
+  bool all_finite = true;
+  for (std::int32_t id : ids) {
+    const float* nn = &normals_[3 * static_cast<std::size_t> (id)];
+    all_finite = all_finite && std::isfinite (nn[0]) && std::isfinite (nn[1]) && std::isfinite (nn[2]);
+    nrm.insert (nrm.end (), {double (nn[0]), double (nn[1]), double (nn[2])});
+  }
+  if (all_finite) {
+    resample (p, h_, &nrm);
+  } else {
+    resample (p, h_);
+    normalsAt (p, nrm);
+  }
   r.dijkstra_mean_curvature = curvature (p, nrm, nullptr);
   const double h = kSpacing * h_; // the iterations' spacing
   resample (p, h, &nrm);

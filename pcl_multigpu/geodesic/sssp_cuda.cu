@@ -500,14 +500,8 @@ public:
     if (stop_at >= n_) stop_at = -1; // as the host's: a point that is never settled
     PCL_MULTIGPU_CUDA_CHECK (cudaSetDevice (dev_.ordinal));
     const Target none{0.f, 0.f, 0.f, 0};
-    const double T = search (sources, n_sources, none, 0.0, stop_at, max_distance);
+    predecessors (search (sources, n_sources, none, 0.0, stop_at, max_distance), none);
     const Csr g = csr ();
-    if (T < std::numeric_limits<double>::infinity ()) {
-      unsettleKernel<<<blocks (n_), kThreads, 0, stream_>>> (g, dist_.data (), T, none);
-      PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("unsettleKernel");
-    }
-    predKernel<<<blocks (n_), kThreads, 0, stream_>>> (g, dist_.data (), src_pos_.data (), pred_.data (), root_.data ());
-    PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("predKernel");
     untilStable ([&] (int* changed) { jumpKernel<<<blocks (n_), kThreads, 0, stream_>>> (n_, root_.data (), changed); });
     // The sources (by pointer jumping) into root_'s place: root_ is free once read.
     std::int32_t* src = next_.data ();
@@ -539,14 +533,7 @@ public:
     const Target t{pt[0], pt[1], pt[2], 1};
     const float* pf = xyz_host_ + 3 * static_cast<std::size_t> (from);
     const double dx = double (pf[0]) - t.x, dy = double (pf[1]) - t.y, dz = double (pf[2]) - t.z;
-    const double T = search (&from, 1, t, std::sqrt (dx * dx + dy * dy + dz * dz), to, std::numeric_limits<double>::infinity ());
-    const Csr g = csr ();
-    if (T < std::numeric_limits<double>::infinity ()) {
-      unsettleKernel<<<blocks (n_), kThreads, 0, stream_>>> (g, dist_.data (), T, t);
-      PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("unsettleKernel");
-    }
-    predKernel<<<blocks (n_), kThreads, 0, stream_>>> (g, dist_.data (), src_pos_.data (), pred_.data (), root_.data ());
-    PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("predKernel");
+    predecessors (search (&from, 1, t, std::sqrt (dx * dx + dy * dy + dz * dz), to, std::numeric_limits<double>::infinity ()), t);
     walkKernel<<<1, 1, 0, stream_>>> (pred_.data (), from, to, n_, q_.data (), flag_.data ());
     PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("walkKernel");
     int count = 0;
@@ -575,6 +562,20 @@ public:
 
 private:
   Csr csr () const { return graph_->csr (); }
+
+  /** \brief After search(): the points it did not settle cleared (an early stop at threshold T, finite),
+   *  then every settled point's predecessor (and root_ = predecessor or itself). */
+  void
+  predecessors (double T, const Target& t)
+  {
+    const Csr g = csr ();
+    if (T < std::numeric_limits<double>::infinity ()) {
+      unsettleKernel<<<blocks (n_), kThreads, 0, stream_>>> (g, dist_.data (), T, t);
+      PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("unsettleKernel");
+    }
+    predKernel<<<blocks (n_), kThreads, 0, stream_>>> (g, dist_.data (), src_pos_.data (), pred_.data (), root_.data ());
+    PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("predKernel");
+  }
 
   /** \brief Run `launch(changed)` until a launch leaves *changed at 0. */
   template <typename Launch>

@@ -7,7 +7,7 @@
 #         bunny/{bun000,bun045}.ply, models/{kitten.xyz,building.ply}, velodyne/*); carry [".devrun"].
 # There:  bash bench/device_run.sh .devrun/b.tar.xz STEP...   (steps: tests quick knn sweep big consumers smooth icp icpfast
 #         icppeer4m geodesic geodesic10m segment normals
-#         normalsfast;
+#         normalsfast normalsmorton;
 #         default all but quick)
 # Logs go to $OUT/<step>.txt; a summary is printed last.
 set -uo pipefail
@@ -73,6 +73,9 @@ for s in $steps; do
   normalsfast)
     $B normals --devices cuda:0 --n 30000000 --cgal-n 3000000 --repeat 3 --no-peers > "$out/normalsfast.txt" 2>&1
     grep -vE "WARNING" "$out/normalsfast.txt" | tail -8 ;;
+  normalsmorton)
+    $B normals --devices cuda:0 --n 30000000 --cgal-n 3000000 --repeat 3 --no-peers --morton > "$out/normalsmorton.txt" 2>&1
+    grep -vE "WARNING" "$out/normalsmorton.txt" | sed -n 1,10p ;;
   segment)
     $B segmentation --devices cuda:0 --sizes 2600,4700,10400,43000,173000,2000000 > "$out/segment.txt" 2>&1
     grep -vE "WARNING" "$out/segment.txt" | tail -9 ;;

@@ -2,12 +2,14 @@
 // side by side with pcl::NormalEstimationOMP (normals only) and CGAL's pca_estimate_normals +
 // mst_orient_normals (parallel tag), on the same points; times and the share of outward normals.
 //
-//   normals [--devices SPEC] [--n N] [--cgal-n M] [--k 40] [--ko 12] [--repeat R] [--no-peers] [--data DIR]
+//   normals [--devices SPEC] [--n N] [--cgal-n M] [--k 40] [--ko 12] [--repeat R] [--no-peers] [--morton] [--data DIR]
 //
 // Then, when DIR (default ../shared/data) has them, the scans with given normals (models/kitten.xyz,
 // models/building.ply): the share of normals in sign with the given ones after estimation (k) and
 // orientation (ko), pcl_multigpu and CGAL (pca_estimate_normals + mst_orient_normals) side by side.
 // --no-peers: pcl_multigpu only (no NormalEstimationOMP, no CGAL): a quick re-measure on the device.
+// --morton: the synthetic points in Morton order instead of the hash's random order (how much the input
+// order's locality is worth: a scanner's order is spatially coherent).
 //
 // The scan: a sphere of radius 1 with bumps of amplitude 0.05 (r = 1 + 0.05 sin 6x sin 6y sin 6z),
 // points from bench_common.h's hash (seed 77), radial noise 0.1%; "outward" is n . p > 0.
@@ -29,6 +31,7 @@
 #include <utility>
 
 #include "bench_common.h"
+#include "pcl_multigpu/grid/morton.h"
 #include "pcl_multigpu/knn/knn_index.h"
 #include "pcl_multigpu/orientation/normal_orientation.h"
 
@@ -254,12 +257,25 @@ main (int argc, char** argv)
   const int k = std::stoi (bench::arg (argc, argv, "--k", "40")), ko = std::stoi (bench::arg (argc, argv, "--ko", "12"));
   const int repeat = std::stoi (bench::arg (argc, argv, "--repeat", "3"));
   const bool peers = !bench::flag (argc, argv, "--no-peers");
-  std::printf ("pcl_multigpu bench/normals: devices %s, %d host threads, k=%d (normals), %d (orientation), median of %d after a warm-up\n",
-               pool->describe ().c_str (), omp_get_max_threads (), k, ko, repeat);
+  const bool morton = bench::flag (argc, argv, "--morton");
+  std::printf ("pcl_multigpu bench/normals: devices %s, %d host threads, k=%d (normals), %d (orientation), median of %d after a warm-up%s\n",
+               pool->describe ().c_str (), omp_get_max_threads (), k, ko, repeat, morton ? "; points in Morton order" : "");
   std::printf ("\n%-36s %10s %10s %10s %9s\n", "tool (points)", "normals", "orient", "total_ms", "outward");
   std::printf ("(pcl_multigpu: normals = grid + kNN + covariance/eigen; orient = its kNN graph + minimum spanning forest + traversal)\n");
   for (std::size_t size : {n, cgal_n}) {
-    const std::vector<float> pts = bumpySphere (size, 77);
+    std::vector<float> pts = bumpySphere (size, 77);
+    if (morton) { // the points in Morton order (a scanner's order is spatially coherent; the hash's is not)
+      std::vector<std::pair<std::uint64_t, std::size_t>> key (size);
+      for (std::size_t i = 0; i < size; ++i) {
+        auto q = [&] (float v) { return static_cast<std::uint32_t> (std::min (2097151.f, std::max (0.f, (v + 1.2f) / 2.4f * 2097151.f))); };
+        key[i] = {pcl::multigpu::mortonEncode (q (pts[3 * i]), q (pts[3 * i + 1]), q (pts[3 * i + 2])), i};
+      }
+      std::sort (key.begin (), key.end ());
+      std::vector<float> s2 (3 * size);
+      for (std::size_t i = 0; i < size; ++i)
+        for (int a = 0; a < 3; ++a) s2[3 * i + a] = pts[3 * key[i].second + a];
+      pts.swap (s2);
+    }
     runEngine (pool, pts, k, ko);
     std::vector<double> a, b, g, f, nu, ngrid, ns, nd;
     Timing last;

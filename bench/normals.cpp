@@ -23,13 +23,12 @@
 #include <array>
 #include <cmath>
 #include <cstdio>
-#include <fstream>
-#include <sstream>
 #include <string>
 #include <pcl/features/normal_3d_omp.h>
 #include <pcl/search/kdtree.h>
 #include <utility>
 
+#include "../examples/scan_normals.h"
 #include "bench_common.h"
 #include "pcl_multigpu/grid/morton.h"
 #include "pcl_multigpu/knn/knn_index.h"
@@ -150,42 +149,6 @@ runCgal (const std::vector<float>& pts, int k, int ko)
   return t;
 }
 
-/** \brief Points and given normals of an xyz-normals text file or an ASCII PLY (x y z nx ny nz first). */
-bool
-readScan (const std::string& path, std::vector<float>& pts, std::vector<float>& nrm)
-{
-  std::ifstream in (path);
-  if (!in) return false;
-  std::string line;
-  std::getline (in, line);
-  const bool ply = line.rfind ("ply", 0) == 0;
-  if (ply)
-    while (std::getline (in, line) && line != "end_header") {}
-  else
-    in.seekg (0);
-  float v[6];
-  while (std::getline (in, line)) {
-    std::istringstream ls (line);
-    if (!(ls >> v[0] >> v[1] >> v[2] >> v[3] >> v[4] >> v[5])) continue;
-    pts.insert (pts.end (), v, v + 3);
-    nrm.insert (nrm.end (), v + 3, v + 6);
-  }
-  return !pts.empty ();
-}
-
-/** \brief Share of finite normals n in sign with truth. */
-double
-agreement (const std::vector<float>& n, const std::vector<float>& truth)
-{
-  std::size_t ok = 0, total = 0;
-  for (std::size_t i = 0; i < n.size () / 3; ++i) {
-    if (!std::isfinite (n[3 * i])) continue;
-    ++total;
-    ok += n[3 * i] * truth[3 * i] + n[3 * i + 1] * truth[3 * i + 1] + n[3 * i + 2] * truth[3 * i + 2] > 0.f;
-  }
-  return total ? static_cast<double> (ok) / static_cast<double> (total) : 0.0;
-}
-
 void
 scanQuality (const mg::DevicePool::Ptr& pool, const std::string& dir, int k, int ko)
 {
@@ -195,7 +158,7 @@ scanQuality (const mg::DevicePool::Ptr& pool, const std::string& dir, int k, int
   std::printf ("%-24s %8s %14s %14s %14s\n", "scan", "points", "pcl_multigpu", "crease-aware", "CGAL");
   for (const char* name : {"models/kitten.xyz", "models/building.ply"}) {
     std::vector<float> pts, truth;
-    if (!readScan (dir + "/" + name, pts, truth)) {
+    if (!pcl_multigpu_examples::readScanWithNormals (dir + "/" + name, pts, truth)) {
       std::printf ("%-24s (not found under %s)\n", name, dir.c_str ());
       continue;
     }
@@ -212,10 +175,10 @@ scanQuality (const mg::DevicePool::Ptr& pool, const std::string& dir, int k, int
     o.k = ko;
     std::vector<float> crease = nrm;
     mg::orientNormals (pool, pts.data (), n, nrm.data (), o);
-    const double ours = agreement (nrm, truth);
+    const double ours = pcl_multigpu_examples::signAgreement (nrm, truth);
     o.crease_aware = true;
     mg::orientNormals (pool, pts.data (), n, crease.data (), o);
-    const double ours_crease = agreement (crease, truth);
+    const double ours_crease = pcl_multigpu_examples::signAgreement (crease, truth);
     using K = CGAL::Exact_predicates_inexact_constructions_kernel;
     using PN = std::pair<K::Point_3, K::Vector_3>;
     std::vector<PN> v (n);

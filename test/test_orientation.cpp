@@ -2,12 +2,11 @@
 #include <gtest/gtest.h>
 
 #include <cmath>
-#include <fstream>
 #include <random>
-#include <sstream>
 
 #include "pcl_multigpu/knn/knn_index.h"
 #include "pcl_multigpu/orientation/normal_orientation.h"
+#include "../examples/scan_normals.h"
 #include "test_common.h"
 
 using namespace pcl_multigpu_test;
@@ -110,18 +109,6 @@ unorientedNormals (const mg::DevicePool::Ptr& pool, const std::vector<float>& pt
   return n;
 }
 
-double
-agreement (const std::vector<float>& n, const std::vector<float>& truth)
-{
-  std::size_t ok = 0, total = 0;
-  for (std::size_t i = 0; i < n.size () / 3; ++i) {
-    if (!std::isfinite (n[3 * i])) continue;
-    ++total;
-    ok += n[3 * i] * truth[3 * i] + n[3 * i + 1] * truth[3 * i + 1] + n[3 * i + 2] * truth[3 * i + 2] > 0.f;
-  }
-  return total ? static_cast<double> (ok) / total : 0.0;
-}
-
 using OrientBackend = BackendTest;
 
 TEST_P (OrientBackend, ClosedSurfacesComeOutOutward)
@@ -136,7 +123,7 @@ TEST_P (OrientBackend, ClosedSurfacesComeOutOutward)
       std::vector<float> n = unorientedNormals (pool_, s.points, rng_, 40);
       const mg::OrientationResult r = mg::orientNormals (pool_, s.points.data (), s.points.size () / 3, n.data ());
       // A closed surface has two consistent orientations: the anchor (largest z toward +z) picks outward.
-      EXPECT_GE (agreement (n, s.truth), 0.999) << (shape ? "torus" : "sphere") << " noise " << noise;
+      EXPECT_GE (pcl_multigpu_examples::signAgreement (n, s.truth), 0.999) << (shape ? "torus" : "sphere") << " noise " << noise;
       EXPECT_EQ (r.components, 1u);
       EXPECT_EQ (r.tree_edges, s.points.size () / 3 - 1);
       EXPECT_GT (r.rounds, 0);
@@ -154,7 +141,7 @@ TEST_P (OrientBackend, Genus2SurfaceComesOutOutward)
     const Surface s = genus2 (60000, noise, rng_);
     std::vector<float> n = unorientedNormals (pool_, s.points, rng_, 80);
     const mg::OrientationResult r = mg::orientNormals (pool_, s.points.data (), s.points.size () / 3, n.data ());
-    EXPECT_GE (agreement (n, s.truth), 0.999) << "genus 2, noise " << noise;
+    EXPECT_GE (pcl_multigpu_examples::signAgreement (n, s.truth), 0.999) << "genus 2, noise " << noise;
     EXPECT_EQ (r.components, 1u);
   }
 }
@@ -171,7 +158,7 @@ TEST_P (OrientBackend, PiecesGetOneRootEachAndViewpointAnchors)
   const mg::OrientationResult r = mg::orientNormals (pool_, a.points.data (), a.points.size () / 3, n.data ());
   EXPECT_EQ (r.components, 2u);
   EXPECT_EQ (r.component[0], -1);
-  EXPECT_GE (agreement (n, a.truth), 0.999);
+  EXPECT_GE (pcl_multigpu_examples::signAgreement (n, a.truth), 0.999);
   // A viewpoint inside the first sphere: its anchor's normal turns toward it, so that sphere comes out
   // inward, the other (anchored at its point nearest the viewpoint) outward... toward the viewpoint too.
   mg::OrientationOptions o;
@@ -179,7 +166,7 @@ TEST_P (OrientBackend, PiecesGetOneRootEachAndViewpointAnchors)
   o.viewpoint[0] = 5.f; // between the spheres: each one's nearest point faces it, outward for both
   std::vector<float> m = unorientedNormals (pool_, a.points, rng_);
   mg::orientNormals (pool_, a.points.data (), a.points.size () / 3, m.data (), o);
-  EXPECT_GE (agreement (m, a.truth), 0.999);
+  EXPECT_GE (pcl_multigpu_examples::signAgreement (m, a.truth), 0.999);
 }
 
 TEST_P (OrientBackend, ScanWithGivenNormals)
@@ -190,20 +177,12 @@ TEST_P (OrientBackend, ScanWithGivenNormals)
   for (const char* name : {"models/kitten.xyz"}) {
     const std::string path = dataPath (name);
     if (path.empty ()) GTEST_SKIP () << noData (name);
-    std::ifstream in (path);
     std::vector<float> pts, truth;
-    float v[6];
-    std::string line;
-    while (std::getline (in, line)) {
-      std::istringstream ls (line);
-      if (!(ls >> v[0] >> v[1] >> v[2] >> v[3] >> v[4] >> v[5])) continue;
-      pts.insert (pts.end (), v, v + 3);
-      truth.insert (truth.end (), v + 3, v + 6);
-    }
+    ASSERT_TRUE (pcl_multigpu_examples::readScanWithNormals (path, pts, truth)) << name;
     ASSERT_GT (pts.size (), 3000u) << name;
     std::vector<float> n = unorientedNormals (pool_, pts, rng_);
     mg::orientNormals (pool_, pts.data (), pts.size () / 3, n.data ());
-    double agree = agreement (n, truth);
+    double agree = pcl_multigpu_examples::signAgreement (n, truth);
     agree = std::max (agree, 1.0 - agree); // a closed scan's global sign is the anchor's choice
     EXPECT_GE (agree, 0.99) << name;
   }
@@ -231,17 +210,8 @@ TEST_P (OrientBackend, BuildingScanAcrossCreases)
   // Hoppe's n_u . n_v alone, the default). The 99% is not reached: this guards what there is.
   const std::string path = dataPath ("models/building.ply");
   if (path.empty ()) GTEST_SKIP () << noData ("models/building.ply");
-  std::ifstream in (path);
-  std::string line;
-  while (std::getline (in, line) && line != "end_header") {}
   std::vector<float> pts, truth;
-  float v[6];
-  while (std::getline (in, line)) {
-    std::istringstream ls (line);
-    if (!(ls >> v[0] >> v[1] >> v[2] >> v[3] >> v[4] >> v[5])) continue;
-    pts.insert (pts.end (), v, v + 3);
-    truth.insert (truth.end (), v + 3, v + 6);
-  }
+  ASSERT_TRUE (pcl_multigpu_examples::readScanWithNormals (path, pts, truth));
   ASSERT_EQ (pts.size (), 300000u);
   std::vector<float> n = unorientedNormals (pool_, pts, rng_, 40);
   std::vector<float> hoppe = n;
@@ -249,9 +219,9 @@ TEST_P (OrientBackend, BuildingScanAcrossCreases)
   o.crease_aware = true;
   mg::orientNormals (pool_, pts.data (), pts.size () / 3, n.data (), o);
   mg::orientNormals (pool_, pts.data (), pts.size () / 3, hoppe.data ());
-  std::printf ("[ info     ] building.ply: %.2f%% in sign crease-aware, %.2f%% Hoppe's\n", 100 * agreement (n, truth), 100 * agreement (hoppe, truth));
-  EXPECT_GE (agreement (n, truth), 0.85);
-  EXPECT_GT (agreement (n, truth), agreement (hoppe, truth));
+  std::printf ("[ info     ] building.ply: %.2f%% in sign crease-aware, %.2f%% Hoppe's\n", 100 * pcl_multigpu_examples::signAgreement (n, truth), 100 * pcl_multigpu_examples::signAgreement (hoppe, truth));
+  EXPECT_GE (pcl_multigpu_examples::signAgreement (n, truth), 0.85);
+  EXPECT_GT (pcl_multigpu_examples::signAgreement (n, truth), pcl_multigpu_examples::signAgreement (hoppe, truth));
 }
 
 INSTANTIATE_TEST_SUITE_P (Backends, OrientBackend, testing::ValuesIn (backendSpecs ()), specName);

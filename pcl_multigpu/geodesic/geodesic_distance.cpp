@@ -315,6 +315,16 @@ namespace {
 constexpr int kMaxLanes = 16; ///< concurrent searches a GPU: enough to hide a round's launch and sync latency
 constexpr int kMaxBatch = 64; ///< A* searches a launch in paths()
 
+/** \brief Logical device d's copy of the graph (CUDA), made on first use; p.lock held. */
+void
+ensureGraph (const DevicePool& pool, std::size_t d, GeodesicSearch::Impl::PerDevice& p, const GeodesicGraph& g, const std::vector<float>& xyz)
+{
+  if (p.graph) return;
+  p.graph = detail::makeCudaSsspGraph (pool, d, g, xyz.empty () ? nullptr : xyz.data (), 0.0);
+  const std::size_t free = detail::cudaSsspFreeMemory (*p.graph) / std::max<std::size_t> (1, pool.size ());
+  p.max_lanes = static_cast<int> (std::max<std::size_t> (1, std::min<std::size_t> (kMaxLanes, free / 2 / p.graph->laneBytes ())));
+}
+
 /** \brief f(lane) with a lane of logical device d (CUDA), made on first use, waiting while all are busy. */
 template <typename F>
 void
@@ -323,11 +333,7 @@ withLane (const DevicePool& pool, std::size_t d, GeodesicSearch::Impl::PerDevice
   std::unique_ptr<detail::SsspDevice> lane;
   {
     std::unique_lock<std::mutex> guard (p.lock);
-    if (!p.graph) {
-      p.graph = detail::makeCudaSsspGraph (pool, d, g, xyz.empty () ? nullptr : xyz.data (), 0.0);
-      const std::size_t free = detail::cudaSsspFreeMemory (*p.graph) / std::max<std::size_t> (1, pool.size ());
-      p.max_lanes = static_cast<int> (std::max<std::size_t> (1, std::min<std::size_t> (kMaxLanes, free / 2 / p.graph->laneBytes ())));
-    }
+    ensureGraph (pool, d, p, g, xyz);
     p.freed.wait (guard, [&] { return !p.idle.empty () || p.made < p.max_lanes; });
     if (!p.idle.empty ()) {
       lane = std::move (p.idle.back ());
@@ -404,7 +410,10 @@ GeodesicSearch::paths (const std::vector<std::pair<std::int32_t, std::int32_t>>&
           auto& p = impl_->per[d];
           std::lock_guard<std::mutex> guard (p.batch_lock);
           if (!p.batch) {
-            withLane (*pool_, d, p, *graph_, xyz_, [] (detail::SsspDevice&) {}); // the graph's copy, made once
+            {
+              std::lock_guard<std::mutex> graph_guard (p.lock);
+              ensureGraph (*pool_, d, p, *graph_, xyz_);
+            }
             const std::size_t per_search = graph_->n * 21 + 1024;
             const std::size_t free = detail::cudaSsspFreeMemory (*p.graph) / std::max<std::size_t> (1, D);
             const int cap = static_cast<int> (std::max<std::size_t> (1, std::min<std::size_t> (kMaxBatch, free / 3 / per_search)));

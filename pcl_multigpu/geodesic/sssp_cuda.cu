@@ -438,6 +438,18 @@ public:
     return static_cast<std::size_t> (std::max<std::int64_t> (n, 1)) * (8 + 1 + 6 * 4) + 4096;
   }
   Csr csr () const { return Csr{off.data (), nbr.data (), len.data (), pts.data (), n}; }
+  /** \brief The A* term toward `to` and the key of `from` (its Euclidean distance to `to`). */
+  Target
+  targetOf (std::int32_t from, std::int32_t to, double& key0) const
+  {
+    if (!host_xyz) throw InvalidArgument ("pcl_multigpu: the CUDA shortest paths need the points (A*)");
+    const float* pt = host_xyz + 3 * static_cast<std::size_t> (to);
+    const float* pf = host_xyz + 3 * static_cast<std::size_t> (from);
+    const Target t{pt[0], pt[1], pt[2], 1};
+    const double dx = double (pf[0]) - t.x, dy = double (pf[1]) - t.y, dz = double (pf[2]) - t.z;
+    key0 = std::sqrt (dx * dx + dy * dy + dz * dz);
+    return t;
+  }
 
   Device dev;
   std::int64_t n = 0;
@@ -473,9 +485,6 @@ public:
     flag_.reserve (dev_, 2);
     host_ = PinnedBuffer<Control> (1, true);
     small_ = PinnedBuffer<unsigned long long> (2, true);
-    have_xyz_ = graph_->host_xyz != nullptr;
-    xyz_host_ = graph_->host_xyz;
-    delta_ = graph_->delta;
   }
   ~CudaSssp () override
   {
@@ -527,13 +536,10 @@ public:
   {
     length = std::numeric_limits<double>::infinity ();
     if (from < 0 || to < 0 || from >= n_ || to >= n_) throw InvalidArgument ("pcl_multigpu: geodesic path endpoint out of range");
-    if (!have_xyz_) throw InvalidArgument ("pcl_multigpu: the CUDA shortest path needs the points (A*)");
+    double key0 = 0;
+    const Target t = graph_->targetOf (from, to, key0);
     PCL_MULTIGPU_CUDA_CHECK (cudaSetDevice (dev_.ordinal));
-    const float* pt = xyz_host_ + 3 * static_cast<std::size_t> (to);
-    const Target t{pt[0], pt[1], pt[2], 1};
-    const float* pf = xyz_host_ + 3 * static_cast<std::size_t> (from);
-    const double dx = double (pf[0]) - t.x, dy = double (pf[1]) - t.y, dz = double (pf[2]) - t.z;
-    predecessors (search (&from, 1, t, std::sqrt (dx * dx + dy * dy + dz * dz), to, std::numeric_limits<double>::infinity ()), t);
+    predecessors (search (&from, 1, t, key0, to, std::numeric_limits<double>::infinity ()), t);
     walkKernel<<<1, 1, 0, stream_>>> (pred_.data (), from, to, n_, q_.data (), flag_.data ());
     PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("walkKernel");
     int count = 0;
@@ -615,8 +621,8 @@ private:
     h.mode = qn ? kRelax : kFilter;
     h.qn = qn;
     h.min_far = kInf;
-    h.T = key0 + delta_;
-    h.delta = delta_;
+    h.T = key0 + graph_->delta;
+    h.delta = graph_->delta;
     h.max_distance = max_distance;
     h.stop_at = stop_at;
     PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (control_.data (), &h, sizeof (Control), cudaMemcpyHostToDevice, stream_));
@@ -642,9 +648,6 @@ private:
   Device dev_;
   cudaStream_t stream_ = nullptr;
   std::int64_t n_ = 0;
-  double delta_ = 1.0;
-  bool have_xyz_ = false;
-  const float* xyz_host_ = nullptr;
   std::int64_t rounds_ = 0, buckets_ = 0;
   DeviceBuffer<std::int32_t> stamp_, src_pos_, pred_, root_, q_, next_;
   DeviceBuffer<unsigned long long> dist_;
@@ -714,19 +717,16 @@ public:
     if (m == 0) return;
     PCL_MULTIGPU_CUDA_CHECK (cudaSetDevice (dev_.ordinal));
     const std::int64_t stride = n_;
-    const float* xyz = graph_->host_xyz;
     for (int s = 0; s < m; ++s) {
       const std::int32_t from = pairs[s].first, to = pairs[s].second;
-      const float* pt = xyz + 3 * static_cast<std::size_t> (to);
-      const float* pf = xyz + 3 * static_cast<std::size_t> (from);
-      const Target t{pt[0], pt[1], pt[2], 1};
-      const double dx = double (pf[0]) - t.x, dy = double (pf[1]) - t.y, dz = double (pf[2]) - t.z;
+      double key0 = 0;
+      const Target t = graph_->targetOf (from, to, key0);
       Control& c = h_control_.data ()[s];
       c = Control{};
       c.mode = kRelax;
       c.qn = 1;
       c.min_far = kInf;
-      c.T = std::sqrt (dx * dx + dy * dy + dz * dz) + kBatchDelta * graph_->delta;
+      c.T = key0 + kBatchDelta * graph_->delta;
       c.delta = kBatchDelta * graph_->delta;
       c.max_distance = std::numeric_limits<double>::infinity ();
       c.stop_at = to;

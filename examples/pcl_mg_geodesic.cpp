@@ -87,13 +87,11 @@ main (int argc, char** argv)
     if (to.empty ()) to = "0.9,0.5,0";
     print_info ("Input: built-in synthetic scan, %zu points (seed 42)\n", cloud->size ());
   } else {
-    cloud = pcl_multigpu_examples::loadFinite (files[0]);
+    cloud = pcl_multigpu_examples::loadFinite (files[0], &normals);
     if (!cloud || cloud->empty ()) {
       print_error ("Could not read %s\n", files[0].c_str ());
       return 1;
     }
-    normals = pcl_multigpu_examples::loadNormalsOfFinite (files[0]);
-    if (normals && normals->size () != cloud->size ()) normals.reset ();
     print_info ("Input: %s, %zu finite points%s\n", files[0].c_str (), cloud->size (), normals ? ", with normals" : "");
   }
   int a = -1, b = -1;

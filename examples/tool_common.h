@@ -34,35 +34,30 @@ cloudFiles (int argc, char** argv)
   return files;
 }
 
-/** \brief The finite points of a .pcd or .ply file (null when it cannot be read). PLY range grids load
- *  flagged dense with NaN holes: the flag is recomputed by dropping them. */
+/** \brief The finite points of a .pcd or .ply file (null when it cannot be read), and, when `normals` is
+ *  given, the normals the file holds for them (null when it has no normal_x / normal_y / normal_z fields).
+ *  The file is read once. PLY range grids load flagged dense with NaN holes: the holes are dropped. */
 inline pcl::PointCloud<pcl::PointXYZ>::Ptr
-loadFinite (const std::string& f)
-{
-  pcl::PointCloud<pcl::PointXYZ>::Ptr c (new pcl::PointCloud<pcl::PointXYZ>);
-  const int rc = endsWith (f, ".ply") ? pcl::io::loadPLYFile (f, *c) : pcl::io::loadPCDFile (f, *c);
-  if (rc < 0) return nullptr;
-  c->is_dense = false;
-  pcl::Indices keep;
-  pcl::removeNaNFromPointCloud (*c, *c, keep);
-  return c;
-}
-
-/** \brief The normals the file holds for loadFinite()'s points (the same order), null when it has no
- *  normal_x / normal_y / normal_z fields or cannot be read. */
-inline pcl::PointCloud<pcl::Normal>::Ptr
-loadNormalsOfFinite (const std::string& f)
+loadFinite (const std::string& f, pcl::PointCloud<pcl::Normal>::Ptr* normals = nullptr)
 {
   pcl::PCLPointCloud2 blob;
   const int rc = endsWith (f, ".ply") ? pcl::io::loadPLYFile (f, blob) : pcl::io::loadPCDFile (f, blob);
-  if (rc < 0 || pcl::getFieldIndex (blob, "normal_x") < 0 || pcl::getFieldIndex (blob, "normal_y") < 0 || pcl::getFieldIndex (blob, "normal_z") < 0)
-    return nullptr;
-  pcl::PointCloud<pcl::PointNormal> all;
-  pcl::fromPCLPointCloud2 (blob, all);
-  pcl::PointCloud<pcl::Normal>::Ptr n (new pcl::PointCloud<pcl::Normal>);
-  for (const auto& p : all)
-    if (std::isfinite (p.x) && std::isfinite (p.y) && std::isfinite (p.z)) n->push_back (pcl::Normal (p.normal_x, p.normal_y, p.normal_z));
-  return n;
+  if (rc < 0) return nullptr;
+  pcl::PointCloud<pcl::PointXYZ>::Ptr c (new pcl::PointCloud<pcl::PointXYZ>);
+  pcl::fromPCLPointCloud2 (blob, *c);
+  c->is_dense = false;
+  pcl::Indices keep;
+  pcl::removeNaNFromPointCloud (*c, *c, keep);
+  if (normals) {
+    normals->reset ();
+    if (pcl::getFieldIndex (blob, "normal_x") >= 0 && pcl::getFieldIndex (blob, "normal_y") >= 0 && pcl::getFieldIndex (blob, "normal_z") >= 0) {
+      pcl::PointCloud<pcl::Normal> all;
+      pcl::fromPCLPointCloud2 (blob, all);
+      normals->reset (new pcl::PointCloud<pcl::Normal>);
+      for (const auto i : keep) (*normals)->push_back (all[static_cast<std::size_t> (i)]);
+    }
+  }
+  return c;
 }
 
 } // namespace pcl_multigpu_examples

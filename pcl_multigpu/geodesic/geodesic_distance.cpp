@@ -4,7 +4,6 @@
 #include <atomic>
 #include <cmath>
 #include <condition_variable>
-#include <exception>
 #include <mutex>
 #include <queue>
 #include <string>
@@ -394,12 +393,7 @@ GeodesicSearch::paths (const std::vector<std::pair<std::int32_t, std::int32_t>>&
   lengths.assign (pairs.size (), std::numeric_limits<double>::infinity ());
   const std::int64_t m = static_cast<std::int64_t> (pairs.size ());
   const std::size_t D = pool_->size ();
-  std::exception_ptr error;
-  std::mutex error_lock;
-  auto fail = [&] {
-    std::lock_guard<std::mutex> guard (error_lock);
-    if (!error) error = std::current_exception ();
-  };
+  FirstError error;
   if (pool_->allCuda ()) {
     // A host thread a device, each taking the next chunk of its batch's capacity: many searches a launch.
     std::atomic<std::int64_t> next (0);
@@ -429,11 +423,11 @@ GeodesicSearch::paths (const std::vector<std::pair<std::int32_t, std::int32_t>>&
             for (int i = 0; i < k; ++i) out[static_cast<std::size_t> (b + i)] = std::move (chunk[static_cast<std::size_t> (i)]);
           }
         } catch (...) {
-          fail ();
+          error.capture ();
         }
       });
     for (auto& w : workers) w.join ();
-    if (error) std::rethrow_exception (error);
+    error.rethrow ();
     return;
   }
   int threads = 0;
@@ -444,10 +438,10 @@ GeodesicSearch::paths (const std::vector<std::pair<std::int32_t, std::int32_t>>&
       const std::size_t t = static_cast<std::size_t> (i);
       out[t] = path (pairs[t].first, pairs[t].second, lengths[t], t % D);
     } catch (...) {
-      fail ();
+      error.capture ();
     }
   }
-  if (error) std::rethrow_exception (error);
+  error.rethrow ();
 }
 
 void

@@ -5,9 +5,7 @@
 #include <atomic>
 #include <chrono>
 #include <cmath>
-#include <exception>
 #include <limits>
-#include <mutex>
 #include <string>
 #include <thread>
 
@@ -380,8 +378,7 @@ GeodesicPathSolver::paths (const std::vector<std::pair<std::int32_t, std::int32_
     if (pairs[i].first < 0 || pairs[i].second < 0 || static_cast<std::size_t> (pairs[i].first) >= n || static_cast<std::size_t> (pairs[i].second) >= n)
       throw InvalidArgument ("pcl_multigpu: geodesic path endpoint out of range");
   const std::int64_t b = static_cast<std::int64_t> (begin), e = static_cast<std::int64_t> (end);
-  std::exception_ptr error;
-  std::mutex error_lock;
+  FirstError error;
   if (search_->pool ()->allCuda ()) {
     // The graph paths by chunks on the devices (GeodesicSearch::paths: many searches a launch), on one
     // producer thread; the refinements on the host threads as each chunk lands, overlapping the next.
@@ -402,8 +399,7 @@ GeodesicPathSolver::paths (const std::vector<std::pair<std::int32_t, std::int32_
           ready.store (c + k, std::memory_order_release);
         }
       } catch (...) {
-        std::lock_guard<std::mutex> guard (error_lock);
-        if (!error) error = std::current_exception ();
+        error.capture ();
         failed.store (true);
       }
     });
@@ -414,12 +410,11 @@ GeodesicPathSolver::paths (const std::vector<std::pair<std::int32_t, std::int32_
       try {
         out[static_cast<std::size_t> (b + i)] = refine (ids[static_cast<std::size_t> (i)], max_iterations);
       } catch (...) {
-        std::lock_guard<std::mutex> guard (error_lock);
-        if (!error) error = std::current_exception ();
+        error.capture ();
       }
     }
     producer.join ();
-    if (error) std::rethrow_exception (error);
+    error.rethrow ();
     return;
   }
   // Each host thread: a graph path (the host A*, or a search lane of a device), then its refinement.
@@ -431,11 +426,10 @@ GeodesicPathSolver::paths (const std::vector<std::pair<std::int32_t, std::int32_
       double length = 0;
       out[t] = refine (search_->path (pairs[t].first, pairs[t].second, length, t % D), max_iterations);
     } catch (...) { // no exception may leave an OpenMP loop: the first is rethrown after it
-      std::lock_guard<std::mutex> guard (error_lock);
-      if (!error) error = std::current_exception ();
+      error.capture ();
     }
   }
-  if (error) std::rethrow_exception (error);
+  error.rethrow ();
 }
 
 } // namespace multigpu

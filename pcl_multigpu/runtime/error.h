@@ -2,6 +2,8 @@
  *  \brief Exceptions thrown by the engine. */
 #pragma once
 
+#include <exception>
+#include <mutex>
 #include <stdexcept>
 #include <string>
 
@@ -27,6 +29,34 @@ class InvalidArgument : public std::invalid_argument
 {
 public:
   using std::invalid_argument::invalid_argument;
+};
+
+/** \brief The first exception of several threads (an OpenMP loop, helper threads), kept for the caller:
+ *  capture() in a catch block (thread-safe), rethrow() once the threads are done. */
+class FirstError
+{
+public:
+  void
+  capture () noexcept
+  {
+    std::lock_guard<std::mutex> guard (lock_);
+    if (!error_) error_ = std::current_exception ();
+  }
+  bool
+  any () noexcept
+  {
+    std::lock_guard<std::mutex> guard (lock_);
+    return static_cast<bool> (error_);
+  }
+  void
+  rethrow ()
+  {
+    if (error_) std::rethrow_exception (error_);
+  }
+
+private:
+  std::mutex lock_;
+  std::exception_ptr error_;
 };
 
 } // namespace multigpu

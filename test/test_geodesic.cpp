@@ -188,8 +188,11 @@ TEST_P (Geodesic, SearchOnThePoolIsTheHostDijkstra)
 {
   // GeodesicSearch on the pool (near-far rounds on CUDA) against the host Dijkstra / A* on the same graph:
   // the same distances bit for bit, the same sources and predecessors, the same A* paths, with the early
-  // stops (points not settled: +inf or above the bound). Three clouds: a noisy sphere with NaN points and
-  // a far second component, and a regular lattice (many equally short paths: the tie rules).
+  // stops (points not settled: +inf or above the bound). Two clouds: a noisy sphere with NaN points and
+  // a far second component, and a regular lattice (many equally short paths: the tie rules). On CPU
+  // devices GeodesicSearch is the host code itself, so there the equalities hold by construction and what
+  // the test checks is the bounded and stopped searches against the full one, the batches and bad input;
+  // the CUDA instances are the real comparison.
   Cloud c = sphere (30000, 0.004f, 21);
   for (std::size_t i = 0; i < 8; ++i) c[3 * (331 * i + 5)] = NAN;
   for (int i = 0; i < 400; ++i) { // a small far blob: another component

@@ -9,6 +9,8 @@
 #include <queue>
 #include <utility>
 
+#include <omp.h>
+
 #include "pcl_multigpu/runtime/error.h"
 #include "pcl_multigpu/segmentation/boundary_cut.h"
 
@@ -17,12 +19,289 @@ namespace multigpu {
 
 namespace {
 
+constexpr double kInf = std::numeric_limits<double>::infinity ();
+
 /** \brief A field over g: on the search's devices when there is one, else the host Dijkstra. */
 void
 field (const GeodesicGraph& g, const GeodesicSearch* search, const std::int32_t* sources, std::size_t n, GeodesicField& out)
 {
   if (search) search->distances (sources, n, out);
   else geodesicDistances (g, sources, n, out);
+}
+
+/** \brief Work on the OpenMP threads as tasks. run() opens a parallel region whose first thread runs the
+ *  body, or, called from inside one (a part of the deeper level is itself a task), a task group of it, so
+ *  that nested work shares the region's threads instead of running serially; spawn() starts a task from
+ *  inside run()'s body. run() returns once every task is done and rethrows the first exception of any. */
+class Tasks
+{
+public:
+  template <typename F>
+  void
+  run (F&& body)
+  {
+    auto guarded = [&] {
+      try {
+        body ();
+      } catch (...) {
+        error_.capture ();
+      }
+    };
+    if (omp_in_parallel ()) {
+#pragma omp taskgroup
+      guarded ();
+    } else {
+#pragma omp parallel
+#pragma omp single
+      guarded (); // the barrier closing the single construct waits for the tasks
+    }
+    error_.rethrow ();
+  }
+
+  template <typename F>
+  void
+  spawn (F f)
+  {
+#pragma omp task firstprivate(f)
+    {
+      if (!error_.any ()) {
+        try {
+          f ();
+        } catch (...) {
+          error_.capture ();
+        }
+      }
+    }
+  }
+
+private:
+  FirstError error_;
+};
+
+/** \brief f(i) for every i in [0, count), each a task (Tasks). */
+template <typename F>
+void
+parallelFor (std::size_t count, F f)
+{
+  Tasks tasks;
+  tasks.run ([&] {
+    for (std::size_t i = 0; i < count; ++i) tasks.spawn ([&f, i] { f (i); });
+  });
+}
+
+/** \brief A min-heap of points keyed by their entries of a distance array: 4-ary and indexed, so that a
+ *  lowered distance moves its point up in place (no stale entries: about twice as fast as a binary heap
+ *  of (distance, point) pairs at 150k-2M points). The positions are kept between searches (-1: not in it). */
+class PointHeap
+{
+public:
+  /** \brief Keys from `key` (n entries) for the next search. */
+  void
+  reset (const double* key, std::size_t n)
+  {
+    key_ = key;
+    if (pos_.size () < n) pos_.resize (n, -1);
+  }
+  bool empty () const { return heap_.empty (); }
+  /** \brief Insert v, or move it up after its key was lowered. */
+  void
+  update (std::int32_t v)
+  {
+    const std::int32_t at = pos_[static_cast<std::size_t> (v)];
+    if (at >= 0) {
+      up (static_cast<std::size_t> (at));
+    } else {
+      heap_.push_back (v);
+      up (heap_.size () - 1);
+    }
+  }
+  /** \brief Remove and return the point of smallest key. */
+  std::int32_t
+  pop ()
+  {
+    const std::int32_t top = heap_.front ();
+    pos_[static_cast<std::size_t> (top)] = -1;
+    const std::int32_t last = heap_.back ();
+    heap_.pop_back ();
+    if (!heap_.empty ()) {
+      heap_.front () = last;
+      down (0);
+    }
+    return top;
+  }
+  /** \brief Empty it (a search stopped early). */
+  void
+  clear ()
+  {
+    for (std::int32_t v : heap_) pos_[static_cast<std::size_t> (v)] = -1;
+    heap_.clear ();
+  }
+
+private:
+  void
+  place (std::size_t i, std::int32_t v)
+  {
+    heap_[i] = v;
+    pos_[static_cast<std::size_t> (v)] = static_cast<std::int32_t> (i);
+  }
+  void
+  up (std::size_t i)
+  {
+    const std::int32_t v = heap_[i];
+    const double k = key_[static_cast<std::size_t> (v)];
+    while (i > 0) {
+      const std::size_t parent = (i - 1) / 4;
+      if (!(k < key_[static_cast<std::size_t> (heap_[parent])])) break;
+      place (i, heap_[parent]);
+      i = parent;
+    }
+    place (i, v);
+  }
+  void
+  down (std::size_t i)
+  {
+    const std::int32_t v = heap_[i];
+    const double k = key_[static_cast<std::size_t> (v)];
+    const std::size_t n = heap_.size ();
+    for (;;) {
+      const std::size_t first = 4 * i + 1;
+      if (first >= n) break;
+      std::size_t best = first;
+      double bk = key_[static_cast<std::size_t> (heap_[first])];
+      for (std::size_t c = first + 1; c < std::min (first + 4, n); ++c) {
+        const double ck = key_[static_cast<std::size_t> (heap_[c])];
+        if (ck < bk) {
+          bk = ck;
+          best = c;
+        }
+      }
+      if (!(bk < k)) break;
+      place (i, heap_[best]);
+      i = best;
+    }
+    place (i, v);
+  }
+
+  const double* key_ = nullptr;
+  std::vector<std::int32_t> heap_;
+  std::vector<std::int32_t> pos_;
+};
+
+/** \brief The host single-source Dijkstra the steps below share, distances only: from `source`, over
+ *  dist (n entries, lowered in place: a point is relaxed only to a distance below its entry, and +inf
+ *  entries are reached as usual). `settled (u)` is called for every point as it is settled and stops the
+ *  search by returning false; `reached (v)` when an entry first drops from +inf. The distances are the
+ *  left folds d(u) + (double) length that geodesicDistances() computes: any label-setting order gives the
+ *  same minimum over paths of those folds, bit for bit, since rounding is monotone. */
+template <typename Settled, typename Reached>
+void
+dijkstra (const GeodesicGraph& g, std::int32_t source, double* dist, PointHeap& heap, Settled settled, Reached reached)
+{
+  heap.reset (dist, g.n);
+  if (dist[static_cast<std::size_t> (source)] == kInf) reached (source);
+  dist[static_cast<std::size_t> (source)] = 0.0;
+  heap.update (source);
+  while (!heap.empty ()) {
+    const std::int32_t u = heap.pop ();
+    const std::size_t uu = static_cast<std::size_t> (u);
+    if (!settled (u)) break;
+    // No settled flags: a settled point's distance is at most d + length.
+    const double d = dist[uu];
+    for (std::int64_t e = g.offsets[uu]; e < g.offsets[uu + 1]; ++e) {
+      const std::size_t v = static_cast<std::size_t> (g.nbr[static_cast<std::size_t> (e)]);
+      const double nd = d + static_cast<double> (g.length[static_cast<std::size_t> (e)]);
+      if (!(nd < dist[v])) continue;
+      if (dist[v] == kInf) reached (static_cast<std::int32_t> (v));
+      dist[v] = nd;
+      heap.update (static_cast<std::int32_t> (v));
+    }
+  }
+  heap.clear ();
+}
+
+/** \brief A thread's work arrays for the host searches (kept between calls and graphs: +inf / 0 outside
+ *  a search, the touched entries reset after each). */
+struct HostWork
+{
+  std::vector<double> dist;
+  std::vector<std::uint8_t> wanted;
+  std::vector<std::int32_t> touched;
+  PointHeap heap;
+};
+
+HostWork&
+hostWork (std::size_t n)
+{
+  thread_local HostWork w;
+  if (w.dist.size () < n) {
+    w.dist.resize (n, kInf);
+    w.wanted.resize (n, 0);
+  }
+  return w;
+}
+
+/** \brief The distances from `source` to every point (+inf where unreachable), as geodesicDistances()
+ *  gives them: on the search's devices when there is one, else by the host Dijkstra above. */
+void
+distancesFrom (const GeodesicGraph& g, const GeodesicSearch* search, std::int32_t source, std::vector<double>& out)
+{
+  if (search) {
+    thread_local GeodesicField f; // its arrays reused by the thread's next field
+    search->distances (&source, 1, f);
+    out.swap (f.distance);
+    return;
+  }
+  out.assign (g.n, kInf);
+  dijkstra (g, source, out.data (), hostWork (0).heap, [] (std::int32_t) { return true; }, [] (std::int32_t) {});
+}
+
+/** \brief geodesicDistancesTo() on the thread's work arrays: the distances from `source` to `targets`
+ *  (+inf where unreachable) into out, the search stopped once every target is settled. */
+void
+distancesTo (const GeodesicGraph& g, std::int32_t source, const std::int32_t* targets, std::size_t count, double* out)
+{
+  HostWork& w = hostWork (g.n);
+  std::size_t left = 0;
+  for (std::size_t t = 0; t < count; ++t) {
+    std::uint8_t& want = w.wanted[static_cast<std::size_t> (targets[t])];
+    left += want ? 0 : 1;
+    want = 1;
+  }
+  w.touched.clear ();
+  if (left > 0)
+    dijkstra (
+        g, source, w.dist.data (), w.heap,
+        [&] (std::int32_t u) { return !(w.wanted[static_cast<std::size_t> (u)] && --left == 0); },
+        [&] (std::int32_t v) { w.touched.push_back (v); });
+  // A target not settled when the search ends is unreachable (the search stops only once all are).
+  for (std::size_t t = 0; t < count; ++t) out[t] = w.dist[static_cast<std::size_t> (targets[t])];
+  for (std::int32_t v : w.touched) w.dist[static_cast<std::size_t> (v)] = kInf;
+  for (std::size_t t = 0; t < count; ++t) w.wanted[static_cast<std::size_t> (targets[t])] = 0;
+}
+
+/** \brief dmin[i] = min(dmin[i], d(source, i)) for every point, touching only the points it lowers: the
+ *  search relaxes no point past its dmin. Exact: the shortest path to a point i with d(source, i) <
+ *  dmin[i] has d(source, v) < dmin[v] at every point v on it (were d(s, v) <= d(source, v) for an earlier
+ *  source s, going on from v along the path would give d(s, i) <= d(source, i), rounding being monotone),
+ *  so every such i gets its distance bit for bit, and the others keep theirs. */
+void
+lowerToDistances (const GeodesicGraph& g, std::int32_t source, std::vector<double>& dmin)
+{
+  dijkstra (g, source, dmin.data (), hostWork (0).heap, [] (std::int32_t) { return true; }, [] (std::int32_t) {});
+}
+
+/** \brief The point of largest finite value (the first of equal ones), -1 when there is none. */
+std::int32_t
+farthest (const std::vector<double>& d)
+{
+  std::int32_t best = -1;
+  double bd = -1;
+  for (std::size_t i = 0; i < d.size (); ++i)
+    if (std::isfinite (d[i]) && d[i] > bd) {
+      bd = d[i];
+      best = static_cast<std::int32_t> (i);
+    }
+  return best;
 }
 
 } // namespace
@@ -41,57 +320,58 @@ protrusionFunction (const GeodesicGraph& g, std::size_t m, const GeodesicSearch*
   if (start < 0) return r;
   // Farthest-point sampling: the first representative is the point farthest from the start, each next
   // one the point farthest from those chosen.
-  GeodesicField f;
-  field (g, search, &start, 1, f);
-  std::vector<double> dmin (n, std::numeric_limits<double>::infinity ());
-  auto farthest = [&] (const std::vector<double>& d) {
-    std::int32_t best = -1;
-    double bd = -1;
-    for (std::size_t i = 0; i < n; ++i)
-      if (std::isfinite (d[i]) && d[i] > bd) {
-        bd = d[i];
-        best = static_cast<std::int32_t> (i);
-      }
-    return best;
-  };
-  const std::vector<double> from_start = f.distance;
+  std::vector<double> from_start;
+  distancesFrom (g, search, start, from_start);
   std::int32_t next = farthest (from_start);
   std::size_t reachable = 0;
   for (double d : from_start) reachable += std::isfinite (d) ? 1 : 0;
   m = std::min (m, reachable);
-  // The sampling's fields are the representatives' own: kept (as float) for the sum below when they fit in
-  // 1 GB, else computed again. The sum always reads them rounded to float, so both ways give the same bits.
-  const bool keep = static_cast<double> (m) * static_cast<double> (n) * sizeof (float) <= 1e9;
-  std::vector<std::vector<float>> fields;
-  while (r.representatives.size () < m && next >= 0) {
-    r.representatives.push_back (next);
-    field (g, search, &next, 1, f);
-    for (std::size_t i = 0; i < n; ++i) dmin[i] = std::min (dmin[i], f.distance[i]);
-    if (keep) fields.emplace_back (f.distance.begin (), f.distance.end ());
-    next = farthest (dmin);
-    if (next >= 0 && dmin[static_cast<std::size_t> (next)] == 0.0) break; // every point is a representative
-  }
+  from_start = std::vector<double> ();
+  // The sum below needs every representative's whole field, read rounded to float; as many as fit in 1 GB
+  // at a time (all of them up to 4M points at m = 60). The first window's are computed as tasks while the
+  // sampling goes on, each as soon as its representative is chosen; the sampling itself needs only the
+  // points each representative brings closer (lowerToDistances(): about n / k of them at step k).
+  const std::size_t window = std::max<std::size_t> (1, std::min (m, static_cast<std::size_t> (1e9 / (sizeof (float) * static_cast<double> (n)))));
+  std::vector<std::vector<float>> fields (window);
+  auto whole = [&g, search] (std::int32_t source, std::vector<float>& out) {
+    std::vector<double> d;
+    distancesFrom (g, search, source, d);
+    out.assign (d.begin (), d.end ());
+  };
+  std::vector<double> dmin (n, kInf);
+  GeodesicField f; // the regions: the Voronoi cells of the representatives
+  Tasks tasks;
+  tasks.run ([&] {
+    while (r.representatives.size () < m && next >= 0) {
+      const std::size_t k = r.representatives.size ();
+      r.representatives.push_back (next);
+      if (k < window) tasks.spawn ([&whole, &fields, k, next] { whole (next, fields[k]); });
+      lowerToDistances (g, next, dmin);
+      next = farthest (dmin);
+      if (next >= 0 && dmin[static_cast<std::size_t> (next)] == 0.0) break; // every point is a representative
+    }
+    tasks.spawn ([&] { field (g, search, r.representatives.data (), r.representatives.size (), f); });
+  });
   // Regions: the Voronoi cells of the representatives; their areas from the one-ring radii.
-  field (g, search, r.representatives.data (), r.representatives.size (), f);
   r.region = f.source;
-  r.area.assign (r.representatives.size (), 0.0);
+  const std::size_t reps = r.representatives.size ();
+  r.area.assign (reps, 0.0);
   const std::vector<double> disk = oneRingDiskAreas (g);
   for (std::size_t i = 0; i < n; ++i)
     if (f.source[i] >= 0) r.area[static_cast<std::size_t> (f.source[i])] += disk[i];
-  // f_prot(p) ~ sum_i g(p, p_i) area(R_i).
+  // f_prot(p) ~ sum_i g(p, p_i) area(R_i), summed in the order of the representatives, a window at a time.
   std::vector<double> sum (n, 0.0);
-  std::vector<float> again;
-  for (std::size_t k = 0; k < r.representatives.size (); ++k) {
-    const float* d;
-    if (keep) {
-      d = fields[k].data ();
-    } else {
-      field (g, search, &r.representatives[k], 1, f);
-      again.assign (f.distance.begin (), f.distance.end ());
-      d = again.data ();
+  for (std::size_t k0 = 0; k0 < reps; k0 += window) {
+    const std::size_t k1 = std::min (reps, k0 + window);
+    if (k0 > 0) parallelFor (k1 - k0, [&] (std::size_t k) { whole (r.representatives[k0 + k], fields[k]); });
+#pragma omp parallel for schedule(static)
+    for (std::int64_t ii = 0; ii < static_cast<std::int64_t> (n); ++ii) {
+      const std::size_t i = static_cast<std::size_t> (ii);
+      for (std::size_t k = k0; k < k1; ++k) {
+        const float d = fields[k - k0][i];
+        if (std::isfinite (d)) sum[i] += static_cast<double> (d) * r.area[k];
+      }
     }
-    for (std::size_t i = 0; i < n; ++i)
-      if (std::isfinite (d[i])) sum[i] += static_cast<double> (d[i]) * r.area[k];
   }
   double lo = std::numeric_limits<double>::infinity (), hi = -lo;
   for (std::size_t i = 0; i < n; ++i)
@@ -148,23 +428,22 @@ groupSalientPoints (const GeodesicGraph& g, const std::vector<double>& value, co
   });
   const std::size_t s = order.size ();
   if (s < 2) return order;
-  // Pairwise geodesic distances (one field per salient point).
-  std::vector<double> d (s * s, std::numeric_limits<double>::infinity ());
-  // Row i: from salient point i to those after it (the rest by symmetry), each host search stopped once
-  // they are all settled.
-  GeodesicField f;
-  for (std::size_t i = 0; i < s; ++i) {
-    d[i * s + i] = 0.0;
-    if (i + 1 == s) break;
-    const std::vector<std::int32_t> later (order.begin () + static_cast<std::ptrdiff_t> (i + 1), order.end ());
-    if (search) { // a whole field on the devices: the same values there (geodesicDistancesTo's contract)
+  // Pairwise geodesic distances, a row a task. Row i: from salient point i to those after it (the rest by
+  // symmetry): on the devices a whole field (the same values there: geodesicDistancesTo's contract), on
+  // the host a search stopped once they are all settled.
+  std::vector<double> d (s * s, kInf);
+  for (std::size_t i = 0; i < s; ++i) d[i * s + i] = 0.0;
+  parallelFor (s - 1, [&] (std::size_t i) {
+    std::vector<double> row (s - i - 1);
+    if (search) {
+      thread_local GeodesicField f;
       search->distances (&order[i], 1, f);
-      for (std::size_t j = i + 1; j < s; ++j) d[i * s + j] = d[j * s + i] = f.distance[static_cast<std::size_t> (order[j])];
-      continue;
+      for (std::size_t j = i + 1; j < s; ++j) row[j - i - 1] = f.distance[static_cast<std::size_t> (order[j])];
+    } else {
+      distancesTo (g, order[i], order.data () + i + 1, s - i - 1, row.data ());
     }
-    const std::vector<double> row = geodesicDistancesTo (g, order[i], later);
     for (std::size_t j = i + 1; j < s; ++j) d[i * s + j] = d[j * s + i] = row[j - i - 1];
-  }
+  });
   double sum = 0;
   std::size_t pairs = 0;
   for (std::size_t i = 0; i < s; ++i)
@@ -246,44 +525,55 @@ protrusionLabels (const GeodesicGraph& g, const std::vector<std::int32_t>& reps,
   }
   const double band = g.length.empty () ? 1.0 : 2.0 * meanEdgeLength (g);
   const std::vector<double> disk = oneRingDiskAreas (g);
+  // Every representative's whole field (its bands) and the cells, as concurrent tasks; each gives the
+  // distance below which its cell is the protrusion.
   GeodesicField all;
-  field (g, search, reps.data (), reps.size (), all);
-  for (std::size_t i = 0; i < n; ++i)
-    if (all.source[i] >= 0) label[i] = 0;
-  GeodesicField f;
-  for (std::size_t r = 0; r < reps.size (); ++r) {
-    field (g, search, &reps[r], 1, f);
-    std::vector<double> area;
-    double to_core = std::numeric_limits<double>::infinity ();
-    for (std::size_t i = 0; i < n; ++i) {
-      if (!std::isfinite (f.distance[i])) continue;
-      const std::size_t b = static_cast<std::size_t> (f.distance[i] / band);
-      if (b >= area.size ()) area.resize (b + 1, 0.0);
-      area[b] += disk[i];
-      if (core && (*core)[i]) to_core = std::min (to_core, f.distance[i]);
-    }
-    // Bands up to the core (all of them without one).
-    const std::size_t last = std::isfinite (to_core) ? std::min (area.size (), static_cast<std::size_t> (to_core / band) + 1) : area.size ();
-    // Candidate cuts: bands (from the third: the first ones grow over the tip's cap) whose area exceeds
-    // jump x the median of the bands before it, each moved back to where its rise began (the first band
-    // of it above 1.25 x that median). The rule picks one of them (see ProtrusionCut).
-    std::size_t cut = last;
-    double best = 0.0;
-    for (std::size_t b = 3; b < last; ++b) {
-      std::vector<double> prev (area.begin () + 1, area.begin () + static_cast<std::ptrdiff_t> (b));
-      std::nth_element (prev.begin (), prev.begin () + static_cast<std::ptrdiff_t> (prev.size () / 2), prev.end ());
-      const double plateau = prev[prev.size () / 2];
-      const double ratio = area[b] / plateau;
-      if (!(ratio > jump) || (rule == ProtrusionCut::kLargestJump && ratio <= best)) continue;
-      best = ratio;
-      cut = b;
-      while (cut > 3 && area[cut - 1] > 1.25 * plateau) --cut;
-      if (rule == ProtrusionCut::kFirstJump) break;
-    }
-    const double limit = static_cast<double> (cut) * band;
-    for (std::size_t i = 0; i < n; ++i)
-      if (f.distance[i] < limit && all.source[i] == static_cast<std::int32_t> (r) && !(core && (*core)[i]))
-        label[i] = 1 + static_cast<std::int32_t> (r);
+  std::vector<double> limit (reps.size (), 0.0);
+  Tasks tasks;
+  tasks.run ([&] {
+    tasks.spawn ([&] { field (g, search, reps.data (), reps.size (), all); });
+    for (std::size_t r = 0; r < reps.size (); ++r)
+      tasks.spawn ([&, r] {
+        std::vector<double> dist;
+        distancesFrom (g, search, reps[r], dist);
+        std::vector<double> area;
+        double to_core = std::numeric_limits<double>::infinity ();
+        for (std::size_t i = 0; i < n; ++i) {
+          if (!std::isfinite (dist[i])) continue;
+          const std::size_t b = static_cast<std::size_t> (dist[i] / band);
+          if (b >= area.size ()) area.resize (b + 1, 0.0);
+          area[b] += disk[i];
+          if (core && (*core)[i]) to_core = std::min (to_core, dist[i]);
+        }
+        // Bands up to the core (all of them without one).
+        const std::size_t last = std::isfinite (to_core) ? std::min (area.size (), static_cast<std::size_t> (to_core / band) + 1) : area.size ();
+        // Candidate cuts: bands (from the third: the first ones grow over the tip's cap) whose area exceeds
+        // jump x the median of the bands before it, each moved back to where its rise began (the first band
+        // of it above 1.25 x that median). The rule picks one of them (see ProtrusionCut).
+        std::size_t cut = last;
+        double best = 0.0;
+        for (std::size_t b = 3; b < last; ++b) {
+          std::vector<double> prev (area.begin () + 1, area.begin () + static_cast<std::ptrdiff_t> (b));
+          std::nth_element (prev.begin (), prev.begin () + static_cast<std::ptrdiff_t> (prev.size () / 2), prev.end ());
+          const double plateau = prev[prev.size () / 2];
+          const double ratio = area[b] / plateau;
+          if (!(ratio > jump) || (rule == ProtrusionCut::kLargestJump && ratio <= best)) continue;
+          best = ratio;
+          cut = b;
+          while (cut > 3 && area[cut - 1] > 1.25 * plateau) --cut;
+          if (rule == ProtrusionCut::kFirstJump) break;
+        }
+        limit[r] = static_cast<double> (cut) * band;
+      });
+  });
+  // Protrusion r: the points of its cell nearer to it than its limit. On its cell a representative's own
+  // distance is the cells' field's: that field's distance at a point is the fold along its predecessors
+  // back to its source, so at least the source's own distance, and at most it, being the minimum over all
+  // sources.
+  for (std::size_t i = 0; i < n; ++i) {
+    const std::int32_t r = all.source[i];
+    if (r < 0) continue;
+    label[i] = all.distance[i] < limit[static_cast<std::size_t> (r)] && !(core && (*core)[i]) ? 1 + r : 0;
   }
   return label;
 }
@@ -363,27 +653,40 @@ segmentProtrusions (const GeodesicGraph& g, const float* xyz, const ProtrusionPa
   ProtrusionParams inner = prm;
   inner.levels = prm.levels - 1;
   const std::int32_t parts = 1 + static_cast<std::int32_t> (out.representatives.size ());
+  // The parts at once, each a task (their own steps' tasks share the threads); then numbered in order.
+  std::vector<std::vector<std::int32_t>> members (static_cast<std::size_t> (parts));
+  for (std::size_t i = 0; i < g.n; ++i)
+    if (out.labels[i] >= 0) members[static_cast<std::size_t> (out.labels[i])].push_back (static_cast<std::int32_t> (i));
+  std::vector<ProtrusionSegments> sub_out (static_cast<std::size_t> (parts));
+  Tasks tasks;
+  tasks.run ([&] {
+    for (std::size_t p = 0; p < members.size (); ++p) {
+      if (members[p].size () < std::max<std::size_t> (prm.min_part, 8)) continue;
+      tasks.spawn ([&, p] {
+        const std::vector<std::int32_t>& mem = members[p];
+        const GeodesicGraph sub = inducedSubgraph (g, mem);
+        std::vector<float> sub_xyz (3 * mem.size ());
+        for (std::size_t i = 0; i < mem.size (); ++i)
+          for (int a = 0; a < 3; ++a) sub_xyz[3 * i + a] = xyz[3 * static_cast<std::size_t> (mem[i]) + a];
+        sub_out[p] = segmentProtrusions (sub, sub_xyz.data (), inner, pool);
+      });
+    }
+  });
   std::int32_t next = parts;
-  for (std::int32_t p = 0; p < parts; ++p) {
-    std::vector<std::int32_t> members;
-    for (std::size_t i = 0; i < g.n; ++i)
-      if (out.labels[i] == p) members.push_back (static_cast<std::int32_t> (i));
-    if (members.size () < std::max<std::size_t> (prm.min_part, 8)) continue;
-    const GeodesicGraph sub = inducedSubgraph (g, members);
-    std::vector<float> sub_xyz (3 * members.size ());
-    for (std::size_t i = 0; i < members.size (); ++i)
-      for (int a = 0; a < 3; ++a) sub_xyz[3 * i + a] = xyz[3 * static_cast<std::size_t> (members[i]) + a];
-    const ProtrusionSegments s = segmentProtrusions (sub, sub_xyz.data (), inner, pool);
+  for (std::size_t p = 0; p < members.size (); ++p) {
+    const std::vector<std::int32_t>& mem = members[p];
+    const ProtrusionSegments& s = sub_out[p];
+    if (s.labels.empty ()) continue; // not segmented again
     std::int32_t sub_parts = 0;
     for (std::int32_t l : s.labels) sub_parts = std::max (sub_parts, l);
     for (std::int32_t q = 1; q <= sub_parts; ++q) {
       std::size_t count = 0;
-      for (std::size_t i = 0; i < members.size (); ++i) count += s.labels[i] == q ? 1 : 0;
+      for (std::size_t i = 0; i < mem.size (); ++i) count += s.labels[i] == q ? 1 : 0;
       // Too small to be a part of its own (a tip's cap, a bump): under min_part / 4 points or a 25th of the part.
-      if (count < std::max<std::size_t> ({prm.min_part / 4, members.size () / 25, 8})) continue;
-      for (std::size_t i = 0; i < members.size (); ++i)
-        if (s.labels[i] == q) out.labels[static_cast<std::size_t> (members[i])] = next;
-      out.representatives.push_back (members[static_cast<std::size_t> (s.representatives[static_cast<std::size_t> (q - 1)])]);
+      if (count < std::max<std::size_t> ({prm.min_part / 4, mem.size () / 25, 8})) continue;
+      for (std::size_t i = 0; i < mem.size (); ++i)
+        if (s.labels[i] == q) out.labels[static_cast<std::size_t> (mem[i])] = next;
+      out.representatives.push_back (mem[static_cast<std::size_t> (s.representatives[static_cast<std::size_t> (q - 1)])]);
       ++next;
     }
   }

@@ -56,11 +56,11 @@ bumpySphere (std::size_t n, std::uint64_t seed)
 }
 
 double
-outward (const std::vector<float>& p, const std::vector<float>& n)
+outward (const std::vector<float>& p, const std::vector<float>& n, std::size_t stride = 3)
 {
   std::size_t ok = 0, total = 0;
   for (std::size_t i = 0; i < p.size () / 3; ++i) {
-    const float d = p[3 * i] * n[3 * i] + p[3 * i + 1] * n[3 * i + 1] + p[3 * i + 2] * n[3 * i + 2];
+    const float d = p[3 * i] * n[stride * i] + p[3 * i + 1] * n[stride * i + 1] + p[3 * i + 2] * n[stride * i + 2];
     if (!std::isfinite (d)) continue;
     ++total;
     ok += d > 0.f;
@@ -83,26 +83,23 @@ runEngine (const mg::DevicePool::Ptr& pool, const std::vector<float>& pts, int k
   mg::KnnIndex index (pool);
   index.build (pts.data (), n, 12, k);
   const mg::KnnTimings tb = index.lastTimings ();
+  // The pipeline: normals, then their orientation on the same grid, the normals kept on the devices in
+  // between (orientedNormals); orient = what the orientation took of it (graph, forest, download, flips).
   std::vector<float> out4;
   const float vp[3] = {0.f, 0.f, 0.f};
-  index.selfNormals (k, 0.f, vp, out4);
-  const mg::KnnTimings tn = index.lastTimings ();
-  t.normals = 1e3 * (omp_get_wtime () - t0);
-  t.up = tb.upload_ms + tn.upload_ms;
-  t.build = tb.build_ms;
-  t.search = tn.search_ms;
-  t.down = tn.download_ms;
-  std::vector<float> nrm (3 * n);
-  for (std::size_t i = 0; i < n; ++i)
-    for (int a = 0; a < 3; ++a) nrm[3 * i + a] = out4[4 * i + a] * ((i % 3) ? 1.f : -1.f); // scramble the signs
-  t0 = omp_get_wtime ();
   mg::OrientationOptions o;
   o.k = ko;
-  const mg::OrientationResult r = mg::orientNormals (pool, pts.data (), n, nrm.data (), o);
-  t.orient = 1e3 * (omp_get_wtime () - t0);
+  const mg::OrientationResult r = mg::orientedNormals (index, pts.data (), k, 0.f, vp, out4, o);
+  const double total = 1e3 * (omp_get_wtime () - t0);
+  t.orient = r.knn_ms + r.mst_ms;
+  t.normals = total - t.orient;
+  t.up = tb.upload_ms;
+  t.build = tb.build_ms;
+  t.search = r.normals_ms;
+  t.down = 0; // the normals come down once, after the orientation (in its time)
   t.graph = r.knn_ms;
   t.forest = r.mst_ms;
-  t.out = outward (pts, nrm);
+  t.out = outward (pts, out4, 4);
   return t;
 }
 
@@ -224,7 +221,7 @@ main (int argc, char** argv)
   std::printf ("pcl_multigpu bench/normals: devices %s, %d host threads, k=%d (normals), %d (orientation), median of %d after a warm-up%s\n",
                pool->describe ().c_str (), omp_get_max_threads (), k, ko, repeat, morton ? "; points in Morton order" : "");
   std::printf ("\n%-36s %10s %10s %10s %9s\n", "tool (points)", "normals", "orient", "total_ms", "outward");
-  std::printf ("(pcl_multigpu: normals = grid + kNN + covariance/eigen; orient = its kNN graph + minimum spanning forest + traversal)\n");
+  std::printf ("(pcl_multigpu: normals = grid + kNN + covariance/eigen; orient = the kNN graph on the same grid + minimum spanning forest + the normals' download + flips)\n");
   for (std::size_t size : {n, cgal_n}) {
     std::vector<float> pts = bumpySphere (size, 77);
     if (morton) { // the points in Morton order (a scanner's order is spatially coherent; the hash's is not)
@@ -256,9 +253,9 @@ main (int argc, char** argv)
     const double na = bench::median (a), nb = bench::median (b);
     std::printf ("pcl_multigpu (%zuk)%*s %10.1f %10.1f %10.1f %8.4f%%\n", size / 1000, static_cast<int> (20 - std::to_string (size / 1000).size ()), "",
                  na, nb, na + nb, 100 * last.out);
-    std::printf ("  normals medians: points upload %.1f ms, grid %.1f ms, kNN + covariance + eigen %.1f ms, download %.1f ms, rest %.1f ms\n",
-                 bench::median (nu), bench::median (ngrid), bench::median (ns), bench::median (nd),
-                 na - bench::median (nu) - bench::median (ngrid) - bench::median (ns) - bench::median (nd));
+    std::printf ("  normals medians: points upload %.1f ms, grid %.1f ms, kNN + covariance + eigen %.1f ms, rest %.1f ms\n",
+                 bench::median (nu), bench::median (ngrid), bench::median (ns),
+                 na - bench::median (nu) - bench::median (ngrid) - bench::median (ns));
     std::printf ("  orientation medians: kNN graph %.1f ms, forest + traversal %.1f ms, rest %.1f ms\n",
                  bench::median (g), bench::median (f), nb - bench::median (g) - bench::median (f));
     if (!peers) {

@@ -140,7 +140,7 @@ main (int argc, char** argv)
       print_info ("[2/2] orientation (k=%d) ... ", ko);
       const mg::OrientationResult r = mg::orientNormals (pool, pts.data (), out.size (), nrm.data (), o);
       print_info ("%.1f ms (graph %.1f ms, forest %.1f ms, %d rounds, %zu components, %zu flipped)\n", r.knn_ms + r.mst_ms, r.knn_ms,
-                  r.mst_ms, r.rounds, r.components, static_cast<std::size_t> (std::count (r.flipped.begin (), r.flipped.end (), 1)));
+                  r.mst_ms, r.rounds, r.components, r.flipped_count);
       for (std::size_t i = 0; i < out.size (); ++i)
         for (int a = 0; a < 3; ++a) out[i].normal[a] = nrm[3 * i + a];
     }

@@ -1,11 +1,13 @@
 // Consistent normal orientation (Borůvka forest) on analytic surfaces and scans with given normals.
 #include <gtest/gtest.h>
 
+#include <algorithm>
 #include <cmath>
 #include <random>
 
 #include "pcl_multigpu/knn/knn_index.h"
 #include "pcl_multigpu/orientation/normal_orientation.h"
+#include "pcl_multigpu/runtime/error.h"
 #include "../examples/scan_normals.h"
 #include "test_common.h"
 
@@ -155,9 +157,14 @@ TEST_P (OrientBackend, PiecesGetOneRootEachAndViewpointAnchors)
   a.truth.insert (a.truth.end (), b.truth.begin (), b.truth.end ());
   std::vector<float> n = unorientedNormals (pool_, a.points, rng_);
   a.points[0] = NAN; // an invalid point is left alone
-  const mg::OrientationResult r = mg::orientNormals (pool_, a.points.data (), a.points.size () / 3, n.data ());
+  mg::OrientationOptions arrays;
+  arrays.per_point = true;
+  const mg::OrientationResult r = mg::orientNormals (pool_, a.points.data (), a.points.size () / 3, n.data (), arrays);
   EXPECT_EQ (r.components, 2u);
+  EXPECT_EQ (r.valid, a.points.size () / 3 - 1);
+  ASSERT_EQ (r.component.size (), a.points.size () / 3);
   EXPECT_EQ (r.component[0], -1);
+  EXPECT_EQ (r.flipped_count, static_cast<std::size_t> (std::count (r.flipped.begin (), r.flipped.end (), 1)));
   EXPECT_GE (pcl_multigpu_examples::signAgreement (n, a.truth), 0.999);
   // A viewpoint inside the first sphere: its anchor's normal turns toward it, so that sphere comes out
   // inward, the other (anchored at its point nearest the viewpoint) outward... toward the viewpoint too.
@@ -194,12 +201,73 @@ TEST_P (OrientBackend, SameForestOnEveryBackendAndSplit)
   std::vector<float> n = unorientedNormals (pool_, s.points, rng_);
   std::vector<float> n1 = n;
   const auto one = mg::DevicePool::create ("cpu");
-  const mg::OrientationResult a = mg::orientNormals (pool_, s.points.data (), s.points.size () / 3, n.data ());
-  const mg::OrientationResult b = mg::orientNormals (one, s.points.data (), s.points.size () / 3, n1.data ());
+  mg::OrientationOptions o;
+  o.per_point = true;
+  const mg::OrientationResult a = mg::orientNormals (pool_, s.points.data (), s.points.size () / 3, n.data (), o);
+  const mg::OrientationResult b = mg::orientNormals (one, s.points.data (), s.points.size () / 3, n1.data (), o);
+  ASSERT_EQ (a.forest.size (), s.points.size () / 3 - 1);
   EXPECT_EQ (a.forest, b.forest);
   EXPECT_EQ (a.flipped, b.flipped);
   EXPECT_EQ (a.component, b.component);
+  EXPECT_EQ (a.flipped_count, b.flipped_count);
   EXPECT_EQ (n, n1);
+  // Without the arrays: the same flips, the counts alone.
+  std::vector<float> n2 = n1;
+  for (std::size_t i = 0; i < n2.size (); i += 21) // unorient every seventh normal again
+    for (int c = 0; c < 3; ++c) n2[i + c] = -n2[i + c];
+  std::vector<float> n3 = n2;
+  mg::OrientationOptions counts;
+  const mg::OrientationResult c = mg::orientNormals (pool_, s.points.data (), s.points.size () / 3, n2.data (), counts);
+  const mg::OrientationResult d = mg::orientNormals (one, s.points.data (), s.points.size () / 3, n3.data (), counts);
+  EXPECT_TRUE (c.forest.empty () && c.flipped.empty () && c.component.empty ());
+  EXPECT_EQ (c.tree_edges, a.tree_edges);
+  EXPECT_EQ (c.components, 1u);
+  EXPECT_EQ (c.flipped_count, d.flipped_count);
+  EXPECT_EQ (n2, n3);
+}
+
+TEST_P (OrientBackend, OnTheNormalsIndexAsOnItsOwn)
+{
+  // A pipeline's call: the normals' index reused for the graph, the normals in KnnIndex::selfNormals'
+  // rows of four (the curvature left alone). The same flips as the packed call with its own index.
+  const Surface s = torus (30000, 1.f, 0.35f, 0.004f, rng_);
+  const std::size_t n = s.points.size () / 3;
+  mg::KnnIndex index (pool_);
+  index.build (s.points.data (), n, 12, 40);
+  std::vector<float> out4;
+  const float vp[3] = {0.f, 0.f, 0.f};
+  index.selfNormals (40, 0.f, vp, out4);
+  std::vector<float> packed (3 * n);
+  for (std::size_t i = 0; i < n; ++i) {
+    const float sign = (rng_ () & 1) ? 1.f : -1.f;
+    for (int a = 0; a < 3; ++a) packed[3 * i + a] = out4[4 * i + a] *= sign;
+  }
+  const std::vector<float> before = out4;
+  mg::OrientationOptions o;
+  o.per_point = true;
+  const mg::OrientationResult a = mg::orientNormals (index, s.points.data (), out4.data (), 4, o);
+  const mg::OrientationResult b = mg::orientNormals (pool_, s.points.data (), n, packed.data (), o);
+  EXPECT_EQ (a.forest, b.forest);
+  EXPECT_EQ (a.flipped, b.flipped);
+  EXPECT_EQ (a.components, 1u);
+  std::size_t differ = 0;
+  for (std::size_t i = 0; i < n; ++i) {
+    for (int c = 0; c < 3; ++c) differ += out4[4 * i + c] != packed[3 * i + c];
+    differ += out4[4 * i + 3] != before[4 * i + 3]; // the curvature untouched
+  }
+  EXPECT_EQ (differ, 0u);
+  EXPECT_GE (pcl_multigpu_examples::signAgreement (packed, s.truth), 0.999);
+  EXPECT_THROW (mg::orientNormals (index, s.points.data (), out4.data (), 2, o), mg::InvalidArgument);
+  // Both steps in one call (on GPUs the normals stay there in between): the same rows, bit for bit (the
+  // result does not depend on the signs the normals came in with), the same forest.
+  std::vector<float> fused;
+  const mg::OrientationResult c = mg::orientedNormals (index, s.points.data (), 40, 0.f, vp, fused, o);
+  ASSERT_EQ (fused.size (), out4.size ());
+  EXPECT_EQ (c.forest, a.forest);
+  differ = 0;
+  for (std::size_t i = 0; i < fused.size (); ++i) differ += !(fused[i] == out4[i] || (std::isnan (fused[i]) && std::isnan (out4[i])));
+  EXPECT_EQ (differ, 0u);
+  EXPECT_EQ (c.tree_edges, n - 1);
 }
 
 TEST_P (OrientBackend, BuildingScanAcrossCreases)

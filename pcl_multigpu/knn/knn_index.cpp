@@ -10,6 +10,9 @@
 #include "pcl_multigpu/knn/grid_replica.h"
 #include "pcl_multigpu/runtime/cuda_api.h"
 #include "pcl_multigpu/runtime/error.h"
+#include "pcl_multigpu/runtime/host_memory.h"
+#include "pcl_multigpu/runtime/trace.h"
+#include "pcl_multigpu/runtime/trace.h"
 
 namespace pcl {
 namespace multigpu {
@@ -122,6 +125,8 @@ KnnIndex::build (const float* xyz, std::size_t n, std::size_t stride, int k_hint
   n_points_ = n;
   n_cells_ = replicas_[0]->cells ();
   timings_.build_ms += t_box;
+  detail::trace ("KnnIndex::build: %zu points, bounding box on the host %.1f ms, replicas %.1f ms (upload %.1f, grid %.1f)", n, t_box,
+         detail::nowMs () - t0 - t_box, timings_.upload_ms, timings_.build_ms - t_box);
 }
 
 void
@@ -408,24 +413,57 @@ KnnIndex::normals (const float* queries, std::size_t nq, std::size_t stride, int
 {
   checkStride (stride);
   if (nq > 0 && !queries) throw InvalidArgument ("pcl_multigpu: normals() given a null query array");
-  normalsImpl (reinterpret_cast<const char*> (queries), nq, stride, false, k, radius, viewpoint, out);
+  normalsImpl (reinterpret_cast<const char*> (queries), nq, stride, false, k, radius, viewpoint, &out, nullptr);
 }
 
 void
 KnnIndex::selfNormals (int k, float radius, const float viewpoint[3], std::vector<float>& out) const
 {
-  normalsImpl (nullptr, n_points_, 0, true, k, radius, viewpoint, out);
+  normalsImpl (nullptr, n_points_, 0, true, k, radius, viewpoint, &out, nullptr);
+}
+
+void
+KnnIndex::selfNormalsOnDevices (int k, float radius, const float viewpoint[3], DeviceNormals& out) const
+{
+  normalsImpl (nullptr, n_points_, 0, true, k, radius, viewpoint, nullptr, &out);
+}
+
+void
+DeviceNormals::toHost (std::vector<float>& out) const
+{
+  detail::growForWrite (out, 4 * n_queries);
+  for (const Part& p : parts) {
+    if (p.queries.size () == 0) continue;
+    const Device& d = p.rows.device ();
+    const std::size_t bytes = 4 * p.queries.size () * sizeof (float);
+    if (d.isCuda ()) {
+      cuda::setDevice (d.ordinal);
+      cuda::memcpyAsync (out.data () + 4 * p.queries.begin, p.rows.data (), bytes, nullptr);
+      cuda::streamSynchronize (nullptr);
+    } else {
+      std::memcpy (out.data () + 4 * p.queries.begin, p.rows.data (), bytes);
+    }
+  }
 }
 
 void
 KnnIndex::normalsImpl (const char* base, std::size_t nq, std::size_t stride, bool self, int k, float radius, const float viewpoint[3],
-                       std::vector<float>& out) const
+                       std::vector<float>* out, DeviceNormals* dev) const
 {
   if (k < 0 || (k == 0 && !(radius > 0.f)))
     throw InvalidArgument ("pcl_multigpu: normals need k > 0 or a radius > 0");
   if (std::isnan (radius) || radius < 0.f) throw InvalidArgument ("pcl_multigpu: the radius must be >= 0");
   if (replicas_.empty () && nq > 0) throw InvalidArgument ("pcl_multigpu: KnnIndex queried before build()");
-  out.resize (4 * nq);
+  if (out) {
+    const double t_resize = detail::nowMs ();
+    detail::growForWrite (*out, 4 * nq);
+    detail::trace ("normals: output vector of %zu floats in %.1f ms", 4 * nq, detail::nowMs () - t_resize);
+  }
+  if (dev) {
+    dev->n_queries = nq;
+    dev->parts.clear ();
+    dev->parts.resize (pool_->size ());
+  }
   if (nq == 0) return;
   const int kk = static_cast<int> (std::min<std::size_t> (static_cast<std::size_t> (k), params_.n_valid));
   const float cap = k > 0 && radius > 0.f ? radius : (k > 0 ? INFINITY : radius);
@@ -434,21 +472,27 @@ KnnIndex::normalsImpl (const char* base, std::size_t nq, std::size_t stride, boo
   pool_->run ([&] (std::size_t i) {
     GridReplica& rep = *replicas_[i];
     const Range range = ranges[i];
+    if (dev) { // the rows first: the query chunks get what memory is left
+      DeviceNormals::Part& part = dev->parts[i];
+      part.pool_index = i;
+      part.queries = range;
+      part.rows.reserve (rep.device (), 4 * range.size ());
+    }
     if (range.size () == 0) return;
-    const bool direct = !rep.device ().isCuda ();
-    const std::size_t per_query = rep.bytesPerQuery (self ? 0 : stride, kk) + (direct ? 0 : 16);
+    const bool direct = !dev && !rep.device ().isCuda (); // CPU writes straight into the host result
+    const std::size_t per_query = rep.bytesPerQuery (self ? 0 : stride, kk) + (direct || dev ? 0 : 16);
     const std::size_t chunk = chunkSize (i, per_query, range.size ());
     DeviceBuffer<float> d_out;
-    if (!direct) d_out.reserve (rep.device (), 4 * chunk);
+    if (!direct && !dev) d_out.reserve (rep.device (), 4 * chunk);
     KnnTimings t;
     for (std::size_t b = range.begin; b < range.end; b += chunk) {
       const std::size_t e = std::min (range.end, b + chunk);
-      float* dst = direct ? out.data () + 4 * b : d_out.data ();
+      float* dst = dev ? dev->parts[i].rows.data () + 4 * (b - range.begin) : (direct ? out->data () + 4 * b : d_out.data ());
       rep.normals (QueryBatch{base, stride, b, e, self}, kk, cap, viewpoint, dst);
       t.upload_ms += rep.timings.upload_ms;
       t.search_ms += rep.timings.search_ms;
       const double t0 = detail::nowMs ();
-      if (!direct) rep.copy (out.data () + 4 * b, dst, 4 * (e - b) * sizeof (float));
+      if (!direct && !dev) rep.copy (out->data () + 4 * b, dst, 4 * (e - b) * sizeof (float));
       t.download_ms += detail::nowMs () - t0;
       ++t.chunks;
     }

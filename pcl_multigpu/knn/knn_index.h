@@ -87,6 +87,23 @@ struct DeviceKnnResult
   KnnResult toHost () const;
 };
 
+/** \brief Normals left on the devices (KnnIndex::selfNormalsOnDevices): one part per logical device, its
+ *  query range's rows of (nx, ny, nz, curvature). */
+struct DeviceNormals
+{
+  struct Part
+  {
+    std::size_t pool_index = 0;
+    Range queries;
+    DeviceBuffer<float> rows; ///< 4 floats a query
+  };
+  std::size_t n_queries = 0;
+  std::vector<Part> parts;
+
+  /** \brief Copy every row to host memory (in the query order): out gets 4 x n_queries floats. */
+  void toHost (std::vector<float>& out) const;
+};
+
 /** \brief Radius-search results in CSR form: the neighbours of query q are [offsets[q], offsets[q+1]). */
 struct RadiusResult
 {
@@ -188,6 +205,9 @@ public:
   /** \brief As normals(), the queries being the indexed points themselves (in their input order, NaN rows
    *  for the non-finite ones): nothing uploaded or sorted again, the grid's own order visited. */
   void selfNormals (int k, float radius, const float viewpoint[3], std::vector<float>& out) const;
+  /** \brief selfNormals() left on the devices (each its query range's rows), for a next step there (the
+   *  orientation's forest: orientedNormals() of orientation/normal_orientation.h). */
+  void selfNormalsOnDevices (int k, float radius, const float viewpoint[3], DeviceNormals& out) const;
 
   /** \brief Engine-internal: logical device i's replica of the grid (after build()), for the engine's other
    *  modules (smoothing, orientation) to run their kernels on the device-resident grid. */
@@ -217,7 +237,7 @@ private:
   std::size_t memory_budget_ = 0;
   mutable KnnTimings timings_;
   void normalsImpl (const char* queries, std::size_t nq, std::size_t stride, bool self, int k, float radius, const float viewpoint[3],
-                    std::vector<float>& out) const;
+                    std::vector<float>* out, DeviceNormals* dev) const;
 };
 
 } // namespace multigpu

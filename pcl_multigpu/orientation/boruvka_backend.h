@@ -16,19 +16,26 @@ namespace detail {
 
 struct BoruvkaOutput
 {
-  std::vector<std::int32_t> comp;
+  bool per_point = true;             ///< in: also return comp and forest (flip always)
+  std::vector<std::int32_t> comp;    ///< with per_point
   std::vector<std::uint8_t> flip;
-  std::vector<std::uint64_t> forest;
+  std::vector<std::uint64_t> forest; ///< with per_point
   int rounds = 0;
+  std::int64_t tree_edges = 0, valid = 0, flipped = 0;
 };
 
-/** \brief On the CPU: every round's edge pass split over the pool's logical devices (all CPU). */
+/** \brief On the CPU: every round's edge pass split over the pool's logical devices (all CPU). Both
+ *  backends keep, per device, the list of its edges still joining two components (after each round the
+ *  edges inside a component are dropped: later rounds read only those left), which changes no minimum. */
 void boruvkaCpu (const DevicePool& pool, const OrientGraph& g, const float* vp, BoruvkaOutput& out);
 /** \brief On the pool's CUDA devices, the graph's rows where the kNN left them (graph.parts[d] on device d,
  *  g.nbr unused): each device finds the minima over the edges of its rows, device 0 (holding every row:
  *  the others' copied to it once) merges them and contracts; the same forest for every split, sorted on
- *  device 0. Throws InvalidArgument in a CPU-only build. */
-void boruvkaCuda (const DevicePool& pool, const OrientGraph& g, const DeviceKnnResult& graph, const float* vp, BoruvkaOutput& out);
+ *  device 0. Normals: g.normals (host) uploaded, or with `normals` those left on the devices by
+ *  KnnIndex::selfNormalsOnDevices (g.ns 4). Points: g.points (host) uploaded, or with `index` (built on
+ *  those points) its device-resident grid's. Throws InvalidArgument in a CPU-only build. */
+void boruvkaCuda (const DevicePool& pool, const OrientGraph& g, const DeviceKnnResult& graph, const float* vp, BoruvkaOutput& out,
+                  const DeviceNormals* normals = nullptr, const KnnIndex* index = nullptr);
 
 } // namespace detail
 } // namespace multigpu

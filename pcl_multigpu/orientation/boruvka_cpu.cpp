@@ -1,6 +1,7 @@
 // Borůvka on the CPU backend: the steps of boruvka_kernel.h in OpenMP loops, atomics for the minima.
 #include <algorithm>
 #include <atomic>
+#include <omp.h>
 #include <vector>
 
 #include "pcl_multigpu/orientation/boruvka_backend.h"
@@ -46,23 +47,51 @@ boruvkaCpu (const DevicePool& pool, const OrientGraph& g, const float* vp, Boruv
     std::int64_t u, v;
     w[e] = g.edge (e, u, v) ? static_cast<std::uint32_t> (g.key (e, u, v) >> 32) : ~0u;
   }
+  // Per logical device, its edges still between two components (in order; all of its range at first).
+  std::vector<std::vector<std::uint32_t>> live (edge_ranges.size ());
+  std::vector<bool> listed (edge_ranges.size (), false);
   out.rounds = 0;
+  out.tree_edges = 0;
   for (;;) {
 #pragma omp parallel for schedule(static)
     for (std::int64_t x = 0; x < n; ++x) best[x].store (kNoEdge, std::memory_order_relaxed);
-    // Lightest outgoing edge of every component: each logical device takes a range of the edges.
+    // Lightest outgoing edge of every component: each logical device takes a range of the edges. From
+    // the second round on the pass also lists the edges it finds between two components (the next round
+    // reads only those: one round stale, as on CUDA, see boruvka_cuda.cu's edgeKernel).
+    const bool write = out.rounds > 0;
     pool.run ([&] (std::size_t d) {
       const Range r = edge_ranges[d];
-#pragma omp parallel for schedule(static) num_threads(pool.cpuThreads (d))
-      for (std::int64_t e = static_cast<std::int64_t> (r.begin); e < static_cast<std::int64_t> (r.end); ++e) {
+      auto visit = [&] (std::int64_t e) {
         const std::uint32_t wb = w[e];
-        if (wb == ~0u) continue;
+        if (wb == ~0u) return false;
         const std::int32_t cu = comp[e / g.k], cv = comp[g.nbr[e]];
-        if (cu == cv) continue;
+        if (cu == cv) return false;
         const std::uint64_t key = (static_cast<std::uint64_t> (wb) << 32) | static_cast<std::uint32_t> (e);
         atomicMin (best[cu], key);
         atomicMin (best[cv], key);
+        return true;
+      };
+      const std::vector<std::uint32_t>& in = live[d];
+      const std::int64_t count = listed[d] ? static_cast<std::int64_t> (in.size ()) : static_cast<std::int64_t> (r.size ());
+      const int threads = pool.cpuThreads (d);
+      std::vector<std::vector<std::uint32_t>> kept (write ? static_cast<std::size_t> (threads) : 0);
+#pragma omp parallel num_threads(threads)
+      {
+        std::vector<std::uint32_t>* mine = write ? &kept[static_cast<std::size_t> (omp_get_thread_num ())] : nullptr;
+#pragma omp for schedule(static)
+        for (std::int64_t i = 0; i < count; ++i) {
+          const std::int64_t e = listed[d] ? static_cast<std::int64_t> (in[static_cast<std::size_t> (i)]) : static_cast<std::int64_t> (r.begin) + i;
+          if (visit (e) && mine) mine->push_back (static_cast<std::uint32_t> (e));
+        }
       }
+      if (!write) return;
+      std::vector<std::uint32_t> next; // the threads' lists in their order (static schedule: the edges' order)
+      std::size_t total = 0;
+      for (const auto& t : kept) total += t.size ();
+      next.reserve (total);
+      for (const auto& t : kept) next.insert (next.end (), t.begin (), t.end ());
+      live[d].swap (next);
+      listed[d] = true;
     });
     // Hook every component onto the one across its lightest edge, with the orientation parity across it.
     std::int64_t hooks = 0;
@@ -94,7 +123,10 @@ boruvkaCpu (const DevicePool& pool, const OrientGraph& g, const float* vp, Boruv
       }
     }
     for (std::int64_t c = 0; c < n; ++c)
-      if (hook2[c] != c) out.forest.push_back (best[c].load (std::memory_order_relaxed));
+      if (hook2[c] != c) {
+        ++out.tree_edges;
+        if (out.per_point) out.forest.push_back (best[c].load (std::memory_order_relaxed));
+      }
     // Pointer jumping over the hooks, composing the parities, until every component points at its root.
     for (bool changed = true; changed;) {
       changed = false;
@@ -130,7 +162,16 @@ boruvkaCpu (const DevicePool& pool, const OrientGraph& g, const float* vp, Boruv
     const std::uint8_t s = static_cast<std::uint8_t> (par[a] ^ (anchorWrong (g, a, vp) ? 1 : 0));
     out.flip[x] = static_cast<std::uint8_t> (par[x] ^ s);
   }
+  std::int64_t valid = 0, flipped = 0;
+#pragma omp parallel for schedule(static) reduction(+ : valid, flipped)
+  for (std::int64_t x = 0; x < n; ++x) {
+    valid += comp[x] >= 0;
+    flipped += out.flip[x];
+  }
+  out.valid = valid;
+  out.flipped = flipped;
   std::sort (out.forest.begin (), out.forest.end ());
+  if (!out.per_point) std::vector<std::int32_t> ().swap (out.comp);
 }
 
 } // namespace detail

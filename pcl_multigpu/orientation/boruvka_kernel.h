@@ -28,21 +28,22 @@ namespace multigpu {
 struct OrientGraph
 {
   const std::int32_t* nbr = nullptr; ///< n x k neighbour rows (-1: none)
-  const float* normals = nullptr;    ///< n x 3
+  const float* normals = nullptr;    ///< n rows of ns floats (nx ny nz first)
   const float* points = nullptr;     ///< n x 3
   std::int64_t n = 0;
   int k = 0;
+  int ns = 3;          ///< floats a normal row (3, or 4 with the curvature)
   bool crease = false; ///< the crease-aware relation (OrientationOptions::crease_aware)
 
   PCL_MULTIGPU_HD bool
   valid (std::int64_t x) const
   {
-    return finite3 (normals[3 * x], normals[3 * x + 1], normals[3 * x + 2]) && finite3 (points[3 * x], points[3 * x + 1], points[3 * x + 2]);
+    return finite3 (normals[ns * x], normals[ns * x + 1], normals[ns * x + 2]) && finite3 (points[3 * x], points[3 * x + 1], points[3 * x + 2]);
   }
   PCL_MULTIGPU_HD float
   dot (std::int64_t u, std::int64_t v) const
   {
-    return normals[3 * u] * normals[3 * v] + normals[3 * u + 1] * normals[3 * v + 1] + normals[3 * u + 2] * normals[3 * v + 2];
+    return normals[ns * u] * normals[ns * v] + normals[ns * u + 1] * normals[ns * v + 1] + normals[ns * u + 2] * normals[ns * v + 2];
   }
   /** \brief The relation of n_u and n_v across edge uv: its sign says whether they disagree (so one of
    *  them flips), 1 - |relation| is the edge's weight. Hoppe's n_u . n_v, unless `crease` is set: then
@@ -64,8 +65,8 @@ struct OrientGraph
   {
     const float d = dot (u, v);
     if (!crease || !(fabsf (d) < kCrease)) return d;
-    const float* a = normals + 3 * u;
-    const float* b = normals + 3 * v;
+    const float* a = normals + ns * u;
+    const float* b = normals + ns * v;
     const float ex = points[3 * v] - points[3 * u], ey = points[3 * v + 1] - points[3 * u + 1], ez = points[3 * v + 2] - points[3 * u + 2];
     const float l2 = ex * ex + ey * ey + ez * ez;
     if (!(l2 > 0.f)) return d;
@@ -131,9 +132,9 @@ PCL_MULTIGPU_HD bool
 anchorWrong (const OrientGraph& g, std::int64_t a, const float* vp)
 {
   if (vp)
-    return (vp[0] - g.points[3 * a]) * g.normals[3 * a] + (vp[1] - g.points[3 * a + 1]) * g.normals[3 * a + 1] +
-               (vp[2] - g.points[3 * a + 2]) * g.normals[3 * a + 2] < 0.f;
-  return g.normals[3 * a + 2] < 0.f;
+    return (vp[0] - g.points[3 * a]) * g.normals[g.ns * a] + (vp[1] - g.points[3 * a + 1]) * g.normals[g.ns * a + 1] +
+               (vp[2] - g.points[3 * a + 2]) * g.normals[g.ns * a + 2] < 0.f;
+  return g.normals[g.ns * a + 2] < 0.f;
 }
 
 } // namespace multigpu

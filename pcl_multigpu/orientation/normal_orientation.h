@@ -23,6 +23,10 @@ struct OrientationOptions
    *  sharp edges (buildings, machined parts: building.ply 43% -> 87% in sign with its given normals); off,
    *  Hoppe's weights everywhere, which smooth noisy surfaces orient slightly better with. */
   bool crease_aware = false;
+  /** \brief Also return the per-point arrays of OrientationResult (flipped, component, forest): on CUDA
+   *  13 bytes a point more to download (at 30M points about 150 ms of host page faults and copies); off,
+   *  only the counts. */
+  bool per_point = false;
 };
 
 /** \brief What orientNormals() did. */
@@ -31,8 +35,12 @@ struct OrientationResult
   std::size_t components = 0;  ///< trees of the forest over the valid points (isolated points included)
   std::size_t tree_edges = 0;  ///< edges of the forest
   int rounds = 0;              ///< Borůvka rounds
+  std::size_t valid = 0;       ///< points with a finite position and normal
+  std::size_t flipped_count = 0; ///< normals negated
+  double normals_ms = 0.0;     ///< orientedNormals(): the normals (kNN, covariance, eigenvector)
   double knn_ms = 0.0;         ///< building the graph
-  double mst_ms = 0.0;         ///< forest and orientation
+  double mst_ms = 0.0;         ///< forest and orientation (orientedNormals(): the normals' download included)
+  // With OrientationOptions::per_point only (else empty):
   std::vector<std::uint8_t> flipped;  ///< 1 where the normal was negated
   std::vector<std::int32_t> component; ///< the component (its root's index) of every point, -1 for invalid ones
   std::vector<std::uint64_t> forest;   ///< the forest's edges, as keys (weight bits << 32 | u * k + slot), sorted
@@ -51,6 +59,21 @@ struct OrientationResult
  *  copy of the others'), every node's normal, point and label on each device, 4 bytes of weight an edge. */
 OrientationResult orientNormals (const DevicePool::Ptr& pool, const float* points, std::size_t n, float* normals,
                                  const OrientationOptions& options = OrientationOptions ());
+
+/** \brief The same over the points an index was built on (`points`: those index.size() points, packed
+ *  xyz, the array given to its build()), its grid reused for the graph (no second grid, no second upload
+ *  of the points for it): what a pipeline computing normals and then their orientation calls. normals:
+ *  index.size() rows of `normal_stride` floats (3 for packed nx ny nz, 4 for KnnIndex::selfNormals'
+ *  nx ny nz curvature rows), negated in place; the options' k + 1 must not exceed the index's points. */
+OrientationResult orientNormals (const KnnIndex& index, const float* points, float* normals, std::size_t normal_stride,
+                                 const OrientationOptions& options = OrientationOptions ());
+
+/** \brief Normals and their orientation in one pass over the devices: KnnIndex::selfNormals (k, radius,
+ *  viewpoint, out) of the index's points, then orientNormals (index, points, out, 4, options), the
+ *  normals kept on the GPUs in between (no download and upload between the two steps; the graph on the
+ *  same grid, the points read from it). The same out, bit for bit, as those two calls. */
+OrientationResult orientedNormals (const KnnIndex& index, const float* points, int k, float radius, const float viewpoint[3],
+                                   std::vector<float>& out, const OrientationOptions& options = OrientationOptions ());
 
 } // namespace multigpu
 } // namespace pcl

@@ -71,18 +71,24 @@ MultiGpuNormalEstimation<PointInT, PointOutT>::computeFeature (PointCloudOut& ou
     const float vp[3] = {this->vpx_, this->vpy_, this->vpz_};
     const float radius = static_cast<float> (this->k_ > 0 ? 0.0 : this->search_radius_);
     // The whole input as its own surface: the indexed points are the queries (nothing sent twice).
-    if (identity && &surface == &input) index.selfNormals (this->k_, radius, vp, out);
-    else index.normals (queries, n, stride, this->k_, radius, vp, out);
-    if (orient_) { // over the query points, the normals just computed (the curvature stays)
-      std::vector<float> pts (3 * n), nrm (3 * n);
+    const bool self = identity && &surface == &input;
+    std::vector<float> pts;
+    if (orient_) { // the query points, packed, for the orientation
+      pts.resize (3 * n);
       const char* base = reinterpret_cast<const char*> (queries);
       for (std::size_t i = 0; i < n; ++i) {
         const float* p = reinterpret_cast<const float*> (base + i * stride);
-        for (int a = 0; a < 3; ++a) {
-          pts[3 * i + a] = p[a];
-          nrm[3 * i + a] = out[4 * i + a];
-        }
+        for (int a = 0; a < 3; ++a) pts[3 * i + a] = p[a];
       }
+    }
+    if (self && orient_) // the queries are the indexed points: normals and orientation in one pass (the curvature stays)
+      orient_result_ = orientedNormals (index, pts.data (), this->k_, radius, vp, out, orient_options_);
+    else if (self) index.selfNormals (this->k_, radius, vp, out);
+    else index.normals (queries, n, stride, this->k_, radius, vp, out);
+    if (orient_ && !self) { // over the query points (not the index's): their own graph
+      std::vector<float> nrm (3 * n);
+      for (std::size_t i = 0; i < n; ++i)
+        for (int a = 0; a < 3; ++a) nrm[3 * i + a] = out[4 * i + a];
       orient_result_ = orientNormals (pool_ ? pool_ : defaultDevicePool (), pts.data (), n, nrm.data (), orient_options_);
       for (std::size_t i = 0; i < n; ++i)
         for (int a = 0; a < 3; ++a) out[4 * i + a] = nrm[3 * i + a];

@@ -1,0 +1,44 @@
+/** \file host_memory.h
+ *  \brief Large host output arrays: a fresh vector of hundreds of MB costs more in page faults than the
+ *  copy into it (30M normals, 480 MB: ~200 ms of 4 KB faults on the H100 machine against ~35 ms for the
+ *  device download). growForWrite() asks the kernel for transparent huge pages on such a vector before its
+ *  first touch (Linux madvise; a hint: where THP is off it changes nothing). */
+#pragma once
+
+#include <cstddef>
+#include <cstdint>
+#include <vector>
+
+#if defined(__linux__)
+#include <sys/mman.h>
+#endif
+
+namespace pcl {
+namespace multigpu {
+namespace detail {
+
+/** \brief v.resize(n), with huge pages asked for first when the vector must grow by at least 32 MB. */
+template <typename T>
+void
+growForWrite (std::vector<T>& v, std::size_t n)
+{
+#if defined(__linux__) && defined(MADV_HUGEPAGE)
+  constexpr std::size_t kHuge = std::size_t (2) << 20;
+  if (n > v.capacity () && (n - v.size ()) * sizeof (T) >= (std::size_t (32) << 20)) {
+    std::vector<T> fresh;
+    fresh.reserve (n);
+    const std::uintptr_t lo = (reinterpret_cast<std::uintptr_t> (fresh.data ()) + kHuge - 1) & ~(kHuge - 1);
+    const std::uintptr_t hi = (reinterpret_cast<std::uintptr_t> (fresh.data () + n)) & ~(kHuge - 1);
+    if (hi > lo) madvise (reinterpret_cast<void*> (lo), hi - lo, MADV_HUGEPAGE); // a hint: failures ignored
+    fresh.assign (v.begin (), v.end ());
+    fresh.resize (n);
+    v.swap (fresh);
+    return;
+  }
+#endif
+  v.resize (n);
+}
+
+} // namespace detail
+} // namespace multigpu
+} // namespace pcl

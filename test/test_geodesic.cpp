@@ -6,8 +6,10 @@
 #include <pcl/point_cloud.h>
 #include <pcl/point_types.h>
 
+#include <algorithm>
 #include <cmath>
 #include <limits>
+#include <memory>
 #include <random>
 #include <vector>
 
@@ -805,6 +807,59 @@ TEST_P (Geodesic, ProtrusionFunctionPeaksAtTheLimbTips)
   const mg::GeodesicGraph graph = mg::gabrielGraph (pool_, c.data (), size (c), 12, 20, 0.65f);
   const mg::ProtrusionResult pr = mg::protrusionFunction (graph, 60);
   ASSERT_EQ (pr.representatives.size (), 60u);
+  {
+    // The plain algorithm gives the same, bit for bit (the sampling's pruned searches and the concurrent
+    // fields change nothing): 60 whole fields one after another, the sum over them in their order.
+    const std::size_t n = graph.n;
+    auto farthest = [&] (const std::vector<double>& d) {
+      std::int32_t best = -1;
+      for (std::size_t i = 0; i < n; ++i)
+        if (std::isfinite (d[i]) && (best < 0 || d[i] > d[static_cast<std::size_t> (best)])) best = static_cast<std::int32_t> (i);
+      return best;
+    };
+    std::int32_t next = 0;
+    while (graph.offsets[static_cast<std::size_t> (next) + 1] == graph.offsets[static_cast<std::size_t> (next)]) ++next;
+    mg::GeodesicField f;
+    mg::geodesicDistances (graph, &next, 1, f);
+    next = farthest (f.distance);
+    std::vector<double> dmin (n, std::numeric_limits<double>::infinity ());
+    std::vector<std::int32_t> reps;
+    std::vector<std::vector<double>> fields;
+    while (reps.size () < 60) {
+      reps.push_back (next);
+      mg::geodesicDistances (graph, &next, 1, f);
+      for (std::size_t i = 0; i < n; ++i) dmin[i] = std::min (dmin[i], f.distance[i]);
+      fields.push_back (f.distance);
+      next = farthest (dmin);
+    }
+    EXPECT_EQ (reps, pr.representatives);
+    mg::geodesicDistances (graph, reps.data (), reps.size (), f);
+    const std::vector<double> disk = mg::oneRingDiskAreas (graph);
+    std::vector<double> area (reps.size (), 0.0), sum (n, 0.0);
+    for (std::size_t i = 0; i < n; ++i)
+      if (f.source[i] >= 0) area[static_cast<std::size_t> (f.source[i])] += disk[i];
+    for (std::size_t k = 0; k < reps.size (); ++k)
+      for (std::size_t i = 0; i < n; ++i)
+        if (std::isfinite (fields[k][i])) sum[i] += static_cast<double> (static_cast<float> (fields[k][i])) * area[k];
+    double lo = std::numeric_limits<double>::infinity (), hi = -lo;
+    for (std::size_t i = 0; i < n; ++i)
+      if (f.source[i] >= 0) {
+        lo = std::min (lo, sum[i]);
+        hi = std::max (hi, sum[i]);
+      }
+    std::size_t differ = 0;
+    for (std::size_t i = 0; i < n; ++i)
+      if (f.source[i] >= 0 && !(pr.value[i] == (sum[i] - lo) / (hi - lo))) ++differ;
+    EXPECT_EQ (differ, 0u);
+    // With a search on the pool (half of the threads' fields there, on CUDA; the host's otherwise): the same.
+    const mg::GeodesicSearch search (pool_, std::make_shared<mg::GeodesicGraph> (graph));
+    const mg::ProtrusionResult on_pool = mg::protrusionFunction (graph, 60, &search);
+    EXPECT_EQ (on_pool.representatives, pr.representatives);
+    differ = 0;
+    for (std::size_t i = 0; i < n; ++i)
+      if (f.source[i] >= 0 && !(on_pool.value[i] == pr.value[i])) ++differ;
+    EXPECT_EQ (differ, 0u);
+  }
   const std::vector<std::int32_t> salient = mg::salientPoints (graph, pr.value, 0.5, 4);
   ASSERT_GE (salient.size (), 5u);
   std::vector<int> hit (5, 0);

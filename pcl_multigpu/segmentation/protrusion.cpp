@@ -21,6 +21,29 @@ namespace {
 
 constexpr double kInf = std::numeric_limits<double>::infinity ();
 
+/** \brief Graphs below this many points are searched on the host even with CUDA devices: a device field
+ *  is latency-bound (about 10 ms at 156k points, against about 18 ms on one host core), and a
+ *  part of the deeper level, tens of thousands of points, is done on the host threads sooner (173k points
+ *  on 16 cores: the deeper level 280 ms on the host, 500-620 ms on the device). */
+constexpr std::size_t kDeviceMinPoints = 100000;
+
+/** \brief The farthest-point sampling's searches go to the device from this many points: its bounded
+ *  fields then cost less than the host's pruned searches (the function step 1.5 s against 2.7 s at 1.8M
+ *  points on an H200 and 16 cores; 300 ms against 200 ms at 156k). */
+constexpr std::size_t kDeviceSamplingPoints = 1000000;
+
+/** \brief Whether the calling thread's next single-source field goes to the search's devices: with a
+ *  search, on the even threads only; the odd ones run host searches meanwhile. The device's lanes are
+ *  latency-bound and slow each other down, so half of them and the host together finish sooner (156k
+ *  points, 16 threads, an H200: the salient rows 177 ms with half of the threads on the device, 257 ms
+ *  with all of them).
+ *  Either way the same distances, bit for bit. */
+bool
+onDevice (const GeodesicSearch* search)
+{
+  return search && omp_get_thread_num () % 2 == 0;
+}
+
 /** \brief A field over g: on the search's devices when there is one, else the host Dijkstra. */
 void
 field (const GeodesicGraph& g, const GeodesicSearch* search, const std::int32_t* sources, std::size_t n, GeodesicField& out)
@@ -29,8 +52,8 @@ field (const GeodesicGraph& g, const GeodesicSearch* search, const std::int32_t*
   else geodesicDistances (g, sources, n, out);
 }
 
-/** \brief Work on the OpenMP threads as tasks. run() opens a parallel region whose first thread runs the
- *  body, or, called from inside one (a part of the deeper level is itself a task), a task group of it, so
+/** \brief Work on the OpenMP threads as tasks. run() opens a parallel region, one of whose threads runs
+ *  the body, or, called from inside one (a part of the deeper level is itself a task), a task group of it, so
  *  that nested work shares the region's threads instead of running serially; spawn() starts a task from
  *  inside run()'s body. run() returns once every task is done and rethrows the first exception of any. */
 class Tasks
@@ -190,15 +213,14 @@ private:
 /** \brief The host single-source Dijkstra the steps below share, distances only: from `source`, over
  *  dist (n entries, lowered in place: a point is relaxed only to a distance below its entry, and +inf
  *  entries are reached as usual). `settled (u)` is called for every point as it is settled and stops the
- *  search by returning false; `reached (v)` when an entry first drops from +inf. The distances are the
+ *  search by returning false. The distances are the
  *  left folds d(u) + (double) length that geodesicDistances() computes: any label-setting order gives the
  *  same minimum over paths of those folds, bit for bit, since rounding is monotone. */
-template <typename Settled, typename Reached>
+template <typename Settled>
 void
-dijkstra (const GeodesicGraph& g, std::int32_t source, double* dist, PointHeap& heap, Settled settled, Reached reached)
+dijkstra (const GeodesicGraph& g, std::int32_t source, double* dist, PointHeap& heap, Settled settled)
 {
   heap.reset (dist, g.n);
-  if (dist[static_cast<std::size_t> (source)] == kInf) reached (source);
   dist[static_cast<std::size_t> (source)] = 0.0;
   heap.update (source);
   while (!heap.empty ()) {
@@ -211,7 +233,6 @@ dijkstra (const GeodesicGraph& g, std::int32_t source, double* dist, PointHeap& 
       const std::size_t v = static_cast<std::size_t> (g.nbr[static_cast<std::size_t> (e)]);
       const double nd = d + static_cast<double> (g.length[static_cast<std::size_t> (e)]);
       if (!(nd < dist[v])) continue;
-      if (dist[v] == kInf) reached (static_cast<std::int32_t> (v));
       dist[v] = nd;
       heap.update (static_cast<std::int32_t> (v));
     }
@@ -219,64 +240,41 @@ dijkstra (const GeodesicGraph& g, std::int32_t source, double* dist, PointHeap& 
   heap.clear ();
 }
 
-/** \brief A thread's work arrays for the host searches (kept between calls and graphs: +inf / 0 outside
- *  a search, the touched entries reset after each). */
-struct HostWork
-{
-  std::vector<double> dist;
-  std::vector<std::uint8_t> wanted;
-  std::vector<std::int32_t> touched;
-  PointHeap heap;
-};
-
-HostWork&
-hostWork (std::size_t n)
-{
-  thread_local HostWork w;
-  if (w.dist.size () < n) {
-    w.dist.resize (n, kInf);
-    w.wanted.resize (n, 0);
-  }
-  return w;
-}
-
 /** \brief The distances from `source` to every point (+inf where unreachable), as geodesicDistances()
- *  gives them: on the search's devices when there is one, else by the host Dijkstra above. */
+ *  gives them: on the search's devices (onDevice()), else by the host Dijkstra above. The work arrays
+ *  are the call's own (none stay with the threads: 50 MB a thread at 2M points). */
 void
 distancesFrom (const GeodesicGraph& g, const GeodesicSearch* search, std::int32_t source, std::vector<double>& out)
 {
-  if (search) {
-    thread_local GeodesicField f; // its arrays reused by the thread's next field
+  if (onDevice (search)) {
+    GeodesicField f;
     search->distances (&source, 1, f);
     out.swap (f.distance);
     return;
   }
   out.assign (g.n, kInf);
-  dijkstra (g, source, out.data (), hostWork (0).heap, [] (std::int32_t) { return true; }, [] (std::int32_t) {});
+  PointHeap heap;
+  dijkstra (g, source, out.data (), heap, [] (std::int32_t) { return true; });
 }
 
-/** \brief geodesicDistancesTo() on the thread's work arrays: the distances from `source` to `targets`
+/** \brief geodesicDistancesTo() by the host Dijkstra above: the distances from `source` to `targets`
  *  (+inf where unreachable) into out, the search stopped once every target is settled. */
 void
 distancesTo (const GeodesicGraph& g, std::int32_t source, const std::int32_t* targets, std::size_t count, double* out)
 {
-  HostWork& w = hostWork (g.n);
+  std::vector<double> dist (g.n, kInf);
+  std::vector<std::uint8_t> wanted (g.n, 0);
   std::size_t left = 0;
   for (std::size_t t = 0; t < count; ++t) {
-    std::uint8_t& want = w.wanted[static_cast<std::size_t> (targets[t])];
+    std::uint8_t& want = wanted[static_cast<std::size_t> (targets[t])];
     left += want ? 0 : 1;
     want = 1;
   }
-  w.touched.clear ();
+  PointHeap heap;
   if (left > 0)
-    dijkstra (
-        g, source, w.dist.data (), w.heap,
-        [&] (std::int32_t u) { return !(w.wanted[static_cast<std::size_t> (u)] && --left == 0); },
-        [&] (std::int32_t v) { w.touched.push_back (v); });
+    dijkstra (g, source, dist.data (), heap, [&] (std::int32_t u) { return !(wanted[static_cast<std::size_t> (u)] && --left == 0); });
   // A target not settled when the search ends is unreachable (the search stops only once all are).
-  for (std::size_t t = 0; t < count; ++t) out[t] = w.dist[static_cast<std::size_t> (targets[t])];
-  for (std::int32_t v : w.touched) w.dist[static_cast<std::size_t> (v)] = kInf;
-  for (std::size_t t = 0; t < count; ++t) w.wanted[static_cast<std::size_t> (targets[t])] = 0;
+  for (std::size_t t = 0; t < count; ++t) out[t] = dist[static_cast<std::size_t> (targets[t])];
 }
 
 /** \brief dmin[i] = min(dmin[i], d(source, i)) for every point, touching only the points it lowers: the
@@ -285,9 +283,9 @@ distancesTo (const GeodesicGraph& g, std::int32_t source, const std::int32_t* ta
  *  source s, going on from v along the path would give d(s, i) <= d(source, i), rounding being monotone),
  *  so every such i gets its distance bit for bit, and the others keep theirs. */
 void
-lowerToDistances (const GeodesicGraph& g, std::int32_t source, std::vector<double>& dmin)
+lowerToDistances (const GeodesicGraph& g, std::int32_t source, std::vector<double>& dmin, PointHeap& heap)
 {
-  dijkstra (g, source, dmin.data (), hostWork (0).heap, [] (std::int32_t) { return true; }, [] (std::int32_t) {});
+  dijkstra (g, source, dmin.data (), heap, [] (std::int32_t) { return true; });
 }
 
 /** \brief The point of largest finite value (the first of equal ones), -1 when there is none. */
@@ -340,13 +338,22 @@ protrusionFunction (const GeodesicGraph& g, std::size_t m, const GeodesicSearch*
   };
   std::vector<double> dmin (n, kInf);
   GeodesicField f; // the regions: the Voronoi cells of the representatives
+  PointHeap heap;         // the sampling's host searches
+  GeodesicField bounded;  // ... or its device fields
   Tasks tasks;
   tasks.run ([&] {
     while (r.representatives.size () < m && next >= 0) {
       const std::size_t k = r.representatives.size ();
       r.representatives.push_back (next);
       if (k < window) tasks.spawn ([&whole, &fields, k, next] { whole (next, fields[k]); });
-      lowerToDistances (g, next, dmin);
+      if (search && n >= kDeviceSamplingPoints) {
+        // A device field bounded by the farthest distance so far: no point farther from `next` can get
+        // nearer to it than to the representatives before (those beyond are +inf or an upper bound above).
+        search->distances (&next, 1, bounded, -1, k == 0 ? kInf : dmin[static_cast<std::size_t> (next)]);
+        for (std::size_t i = 0; i < n; ++i) dmin[i] = std::min (dmin[i], bounded.distance[i]);
+      } else {
+        lowerToDistances (g, next, dmin, heap);
+      }
       next = farthest (dmin);
       if (next >= 0 && dmin[static_cast<std::size_t> (next)] == 0.0) break; // every point is a representative
     }
@@ -429,14 +436,14 @@ groupSalientPoints (const GeodesicGraph& g, const std::vector<double>& value, co
   const std::size_t s = order.size ();
   if (s < 2) return order;
   // Pairwise geodesic distances, a row a task. Row i: from salient point i to those after it (the rest by
-  // symmetry): on the devices a whole field (the same values there: geodesicDistancesTo's contract), on
-  // the host a search stopped once they are all settled.
+  // symmetry): on the devices (onDevice()) a whole field (the same values there: geodesicDistancesTo's
+  // contract), on the host a search stopped once they are all settled.
   std::vector<double> d (s * s, kInf);
   for (std::size_t i = 0; i < s; ++i) d[i * s + i] = 0.0;
   parallelFor (s - 1, [&] (std::size_t i) {
     std::vector<double> row (s - i - 1);
-    if (search) {
-      thread_local GeodesicField f;
+    if (onDevice (search)) {
+      GeodesicField f;
       search->distances (&order[i], 1, f);
       for (std::size_t j = i + 1; j < s; ++j) row[j - i - 1] = f.distance[static_cast<std::size_t> (order[j])];
     } else {
@@ -614,9 +621,10 @@ ProtrusionSegments
 segmentProtrusions (const GeodesicGraph& g, const float* xyz, const ProtrusionParams& prm, const DevicePool::Ptr& pool)
 {
   ProtrusionSegments out;
-  // The fields on the devices when they are GPUs (g is only borrowed: the search does not own it).
+  // The fields on the devices when they are GPUs and the graph is large enough to gain by it
+  // (kDeviceMinPoints; g is only borrowed: the search does not own it).
   std::unique_ptr<GeodesicSearch> device_search;
-  if (pool && pool->allCuda ())
+  if (pool && pool->allCuda () && g.n >= kDeviceMinPoints)
     device_search.reset (new GeodesicSearch (pool, std::shared_ptr<const GeodesicGraph> (std::shared_ptr<const GeodesicGraph> (), &g)));
   const GeodesicSearch* search = device_search.get ();
   using Clock = std::chrono::steady_clock;

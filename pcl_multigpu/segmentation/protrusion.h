@@ -107,8 +107,10 @@ struct ProtrusionSegments
 
 /** \brief The five steps (and, with levels > 1, the same again inside every part of at least min_part
  *  points: its own graph, protrusion function and cuts; a part's own core keeps the part's label, its
- *  protrusions get new ones). xyz: the graph's points (packed). With a pool of CUDA devices the fields of
- *  steps (i) and (v) run there (GeodesicSearch, every level: the same labels as on the host). */
+ *  protrusions get new ones). xyz: the graph's points (packed). The steps' independent fields, and the
+ *  parts of the deeper level, run at once on the OpenMP threads. With a pool of CUDA devices and a graph
+ *  of at least 100k points, half of the threads take their fields there (GeodesicSearch, on every level
+ *  that large), the others on the host: the same labels either way, bit for bit. */
 ProtrusionSegments segmentProtrusions (const GeodesicGraph& g, const float* xyz, const ProtrusionParams& params,
                                        const DevicePool::Ptr& pool = nullptr);
 

@@ -22,6 +22,7 @@ struct BoruvkaOutput
   std::vector<std::uint64_t> forest; ///< with per_point
   int rounds = 0;
   std::int64_t tree_edges = 0, valid = 0, flipped = 0;
+  bool flips_applied = false; ///< CUDA, device normals on one device: negated there already (flip empty unless per_point)
 };
 
 /** \brief On the CPU: every round's edge pass split over the pool's logical devices (all CPU). Both
@@ -32,10 +33,10 @@ void boruvkaCpu (const DevicePool& pool, const OrientGraph& g, const float* vp, 
  *  g.nbr unused): each device finds the minima over the edges of its rows, device 0 (holding every row:
  *  the others' copied to it once) merges them and contracts; the same forest for every split, sorted on
  *  device 0. Normals: g.normals (host) uploaded, or with `normals` those left on the devices by
- *  KnnIndex::selfNormalsOnDevices (g.ns 4). Points: g.points (host) uploaded, or with `index` (built on
+ *  KnnIndex::selfNormalsOnDevices (g.ns 4; on one device the flips are applied to them there). Points: g.points (host) uploaded, or with `index` (built on
  *  those points) its device-resident grid's. Throws InvalidArgument in a CPU-only build. */
 void boruvkaCuda (const DevicePool& pool, const OrientGraph& g, const DeviceKnnResult& graph, const float* vp, BoruvkaOutput& out,
-                  const DeviceNormals* normals = nullptr, const KnnIndex* index = nullptr);
+                  DeviceNormals* normals = nullptr, const KnnIndex* index = nullptr);
 
 } // namespace detail
 } // namespace multigpu

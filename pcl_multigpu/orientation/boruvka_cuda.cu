@@ -174,12 +174,24 @@ relabelKernel (std::int64_t n, std::int32_t* comp, std::uint8_t* par, const std:
   comp[x] = hook2[c];
 }
 
+/** \brief Negate the normal rows (4 floats: nx ny nz curvature) where flip is set. */
+__global__ void
+applyFlipKernel (float* rows, const std::uint8_t* flip, std::int64_t n)
+{
+  const std::int64_t x = tid ();
+  if (x >= n || !flip[x]) return;
+  for (int a = 0; a < 3; ++a) rows[4 * x + a] = -rows[4 * x + a];
+}
+
 __global__ void
 anchorKernel (OrientGraph g, const std::int32_t* comp, const float* vp, unsigned long long* best)
 {
   const std::int64_t x = tid ();
   if (x >= g.n || comp[x] < 0) return;
-  atomicMax (best + comp[x], static_cast<unsigned long long> (anchorKey (g, x, vp)));
+  // A plain read first (best only grows): a component of millions of nodes has one address, and only
+  // the first wave of threads finds it low.
+  const unsigned long long key = anchorKey (g, x, vp);
+  if (key > best[comp[x]]) atomicMax (best + comp[x], key);
 }
 
 /** \brief Every node's flip, and the counts of valid nodes and of flips (counts[0], counts[1]). */
@@ -209,7 +221,7 @@ flipKernel (OrientGraph g, const std::int32_t* comp, const std::uint8_t* par, co
 
 void
 boruvkaCuda (const DevicePool& pool, const OrientGraph& host, const DeviceKnnResult& graph, const float* vp_host, BoruvkaOutput& out,
-             const DeviceNormals* dnormals, const KnnIndex* index)
+             DeviceNormals* dnormals, const KnnIndex* index)
 {
   const std::size_t D = pool.size ();
   for (std::size_t d = 0; d < D; ++d)
@@ -445,8 +457,17 @@ boruvkaCuda (const DevicePool& pool, const OrientGraph& host, const DeviceKnnRes
     out.flipped = counts[4];
     trace ("boruvka: anchors + flips %.2f ms", nowMs () - t_phase);
     t_phase = nowMs ();
-    growForWrite (out.flip, static_cast<std::size_t> (n));
-    PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (out.flip.data (), flip.data (), n, cudaMemcpyDeviceToHost, p.stream));
+    // With the normals on this one device, the flips applied there (they come down flipped); the flags
+    // themselves only when asked for.
+    out.flips_applied = dnormals && D == 1;
+    if (out.flips_applied) {
+      applyFlipKernel<<<grid (n), kThreads, 0, p.stream>>> (dnormals->parts[0].rows.data (), flip.data (), n);
+      PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("applyFlipKernel");
+    }
+    if (!out.flips_applied || out.per_point) {
+      growForWrite (out.flip, static_cast<std::size_t> (n));
+      PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (out.flip.data (), flip.data (), n, cudaMemcpyDeviceToHost, p.stream));
+    }
     if (out.per_point) {
       // The forest's keys sorted here (CUB radix sort), not on the host.
       DeviceBuffer<unsigned long long> sorted (pool.device (0), static_cast<std::size_t> (std::max (n_forest, 1)));

@@ -7,6 +7,7 @@
 #include "pcl_multigpu/knn/grid_replica.h"
 #include "pcl_multigpu/orientation/boruvka_backend.h"
 #include "pcl_multigpu/runtime/error.h"
+#include "pcl_multigpu/runtime/host_memory.h"
 #include "pcl_multigpu/runtime/trace.h"
 
 namespace pcl {
@@ -28,7 +29,7 @@ checkShape (std::size_t n, int k, const float* points, const float* normals, boo
  *  (rows of four) before the flips; index given (built on the points), CUDA reads the points from its grid. */
 OrientationResult
 orientOnIndex (const KnnIndex& index, const float* points, std::size_t n, float* normals, std::size_t ns, const OrientationOptions& options,
-               double graph_ms, const DeviceNormals* dn = nullptr, std::vector<float>* out4 = nullptr)
+               double graph_ms, DeviceNormals* dn = nullptr, std::vector<float>* out4 = nullptr)
 {
   const DevicePool& pool = *index.getDevicePool ();
   OrientationResult result;
@@ -61,15 +62,20 @@ orientOnIndex (const KnnIndex& index, const float* points, std::size_t n, float*
     if (options.per_point) out.comp.assign (n, -1);
     out.flip.assign (n, 0);
   }
-  if (dn) { // the normals to the host, then the flips there
+  if (dn) { // the normals to the host (each device's part by its replica: staged copies into touched pages)
     const double t_down = detail::nowMs ();
-    dn->toHost (*out4);
+    detail::growForWrite (*out4, 4 * n);
+    pool.run ([&] (std::size_t i) {
+      const DeviceNormals::Part& part = dn->parts[i];
+      if (part.queries.size ())
+        index.replica (i).copy (out4->data () + 4 * part.queries.begin, part.rows.data (), 4 * part.queries.size () * sizeof (float));
+    });
     normals = out4->data ();
     detail::trace ("orientedNormals: normals downloaded in %.1f ms", detail::nowMs () - t_down);
   }
   const double t_flip = detail::nowMs ();
   detail::trace ("orientNormals: kNN graph %.1f ms, forest %.1f ms", result.knn_ms, t_flip - t0);
-  const std::int64_t count = static_cast<std::int64_t> (n);
+  const std::int64_t count = out.flips_applied ? 0 : static_cast<std::int64_t> (n);
 #pragma omp parallel for schedule(static)
   for (std::int64_t x = 0; x < count; ++x)
     if (out.flip[static_cast<std::size_t> (x)])

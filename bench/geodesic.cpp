@@ -7,6 +7,9 @@
 // checked, for several near-far bucket widths (in mean edge lengths).
 //
 //   geodesic [--n 1000000] [--batches 1,100,10000] [--devices SPEC] [--deltas 4,8,16] [--no-search]
+//            [--search-batch M] [--landmarks L] [--batch-landmarks L]
+// (--landmarks: the graph paths of the search batch again with L landmarks, A* on the host threads;
+// --batch-landmarks: GeodesicPath::setLandmarks for the batches, default -1: 16 from 1000 pairs on)
 #include <pcl/point_cloud.h>
 #include <pcl/point_types.h>
 
@@ -138,9 +141,47 @@ main (int argc, char** argv)
       search.paths (pairs, ids, len);
       const double ms = nowMs () - t0;
       std::printf ("search %s: %zu graph paths (A*, no refinement) in %.1f ms, %.3f ms a path\n", pool->describe ().c_str (), m, ms, ms / m);
+      // The same with landmarks (ALT): their fields once, then A* on the host threads.
+      const std::size_t L = std::stoull (bench::arg (argc, argv, "--landmarks", "16"));
+      if (L > 0) {
+        GeodesicSearch alt (pool, gptr, xyz.data ());
+        t0 = nowMs ();
+        alt.useLandmarks (L);
+        const double setup_ms = nowMs () - t0;
+        std::vector<std::vector<std::int32_t>> ids2;
+        std::vector<double> len2;
+        t0 = nowMs ();
+        alt.paths (pairs, ids2, len2);
+        const double ms2 = nowMs () - t0;
+        std::size_t differ = 0;
+        for (std::size_t i = 0; i < m; ++i) differ += len2[i] != len[i] || ids2[i] != ids[i];
+        const std::int64_t settled = alt.lastSettled ();
+        // Euclidean A* on the host for a sample, for the settled counts side by side.
+        GeodesicSearch plain (DevicePool::create ("cpu"), gptr, xyz.data ());
+        std::int64_t plain_settled = 0;
+        const std::size_t sample = std::min<std::size_t> (m, 200);
+        for (std::size_t i = 0; i < sample; ++i) {
+          double l = 0;
+          std::int64_t one = 0;
+          shortestPathAStar (graph, xyz.data (), pairs[i].first, pairs[i].second, l, nullptr, &one);
+          plain_settled += one;
+        }
+        std::int64_t alt_sample = 0;
+        for (std::size_t i = 0; i < sample; ++i) {
+          double l = 0;
+          std::int64_t one = 0;
+          shortestPathAStar (graph, xyz.data (), pairs[i].first, pairs[i].second, l, alt.landmarks (), &one);
+          alt_sample += one;
+        }
+        std::printf ("search with %zu landmarks (host threads): fields %.1f ms, %zu graph paths in %.1f ms, %.3f ms a path (%.1fx the line above); "
+                     "%zu paths differ; points settled a path %.0f (%.1f%% of the cloud; Euclidean A* %.0f, %.1fx more)\n",
+                     L, setup_ms, m, ms2, ms2 / m, ms / ms2, differ, double (settled) / m, 100.0 * settled / m / n,
+                     double (plain_settled) / sample, alt_sample ? double (plain_settled) / alt_sample : 0.0);
+      }
     }
     unsetenv ("PCL_MULTIGPU_SSSP_DELTA");
   }
+  gp.setLandmarks (std::stoi (bench::arg (argc, argv, "--batch-landmarks", "-1")));
   for (std::size_t b : batches) {
     std::vector<std::pair<int, int>> pairs (b);
     for (std::size_t i = 0; i < b; ++i)

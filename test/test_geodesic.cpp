@@ -577,6 +577,73 @@ TEST_P (Geodesic, AStarFindsDijkstrasDistance)
   }
 }
 
+TEST_P (Geodesic, LandmarksGiveTheSamePathsFaster)
+{
+  // A* with landmarks (ALT) against the plain A*: the same lengths bit for bit and the same point lists,
+  // on a noisy sphere with NaN points, a far second component (unreachable pairs, landmarks that reach
+  // only one side) and duplicated points (zero-length edges); fewer points settled.
+  Cloud c = sphere (20000, 0.003f, 5);
+  for (std::size_t i = 0; i < 6; ++i) c[3 * (997 * i + 3)] = NAN;
+  for (std::size_t i = 0; i < 30; ++i) c.insert (c.end (), {c[3 * (101 * i + 7)], c[3 * (101 * i + 7) + 1], c[3 * (101 * i + 7) + 2]});
+  for (int i = 0; i < 300; ++i) c.insert (c.end (), {10.f + 0.05f * (i % 15), 10.f + 0.05f * (i / 15), 0.f});
+  const std::size_t n = size (c);
+  auto g = std::make_shared<const mg::GeodesicGraph> (mg::gabrielGraph (pool_, c.data (), n, 12, 20, 0.65f));
+  mg::GeodesicSearch search (pool_, g, c.data ());
+  const mg::GeodesicLandmarks lm = mg::makeLandmarks (*g, c.data (), 24, &search);
+  ASSERT_EQ (lm.count, 24u);
+  ASSERT_EQ (lm.table.size (), n * 24);
+  EXPECT_GT (lm.slack, 0.0);
+  // The landmarks' distances are their fields' (rounded to float).
+  mg::GeodesicField f;
+  mg::geodesicDistances (*g, &lm.points[3], 1, f);
+  for (std::size_t v = 0; v < n; v += 97) EXPECT_EQ (lm.table[v * 24 + 3], static_cast<float> (f.distance[v])) << v;
+  std::mt19937 rng (8);
+  std::vector<std::pair<std::int32_t, std::int32_t>> pairs;
+  for (int i = 0; i < 60; ++i) pairs.emplace_back (static_cast<std::int32_t> (rng () % n), static_cast<std::int32_t> (rng () % n));
+  pairs.emplace_back (5, static_cast<std::int32_t> (n - 1));         // unreachable: the far blob
+  pairs.emplace_back (static_cast<std::int32_t> (20000 + 7), 7);      // a duplicate and its original
+  pairs.emplace_back (static_cast<std::int32_t> (n - 300), static_cast<std::int32_t> (n - 1)); // inside the blob
+  std::int64_t plain = 0, alt = 0;
+  for (std::size_t i = 0; i < pairs.size (); ++i) {
+    double a = 0, b = 0;
+    std::int64_t sa = 0, sb = 0;
+    const auto pa = mg::shortestPathAStar (*g, c.data (), pairs[i].first, pairs[i].second, a, nullptr, &sa);
+    const auto pb = mg::shortestPathAStar (*g, c.data (), pairs[i].first, pairs[i].second, b, &lm, &sb);
+    EXPECT_TRUE (a == b || (std::isinf (a) && std::isinf (b))) << i << ": " << a << " vs " << b;
+    EXPECT_EQ (pa, pb) << i;
+    plain += sa;
+    alt += sb;
+  }
+  std::printf ("[ info     ] points settled: %lld plain A*, %lld with landmarks\n", static_cast<long long> (plain), static_cast<long long> (alt));
+  EXPECT_LT (2 * alt, plain);
+  // Through GeodesicSearch: the batch with landmarks equals the batch without, whatever the pool.
+  std::vector<std::vector<std::int32_t>> ids, ids_alt;
+  std::vector<double> len, len_alt;
+  search.paths (pairs, ids, len);
+  search.useLandmarks (24);
+  ASSERT_NE (search.landmarks (), nullptr);
+  search.paths (pairs, ids_alt, len_alt);
+  EXPECT_GT (search.lastSettled (), 0);
+  for (std::size_t i = 0; i < pairs.size (); ++i) {
+    EXPECT_TRUE (len[i] == len_alt[i] || (std::isinf (len[i]) && std::isinf (len_alt[i]))) << i;
+    EXPECT_EQ (ids[i], ids_alt[i]) << i;
+  }
+  double one = 0;
+  EXPECT_EQ (search.path (pairs[0].first, pairs[0].second, one), ids[0]);
+  EXPECT_EQ (one, len[0]);
+  search.useLandmarks (0);
+  EXPECT_EQ (search.landmarks (), nullptr);
+  // Degenerate input: no points with edges, no landmarks; more landmarks asked than points: all of them.
+  mg::GeodesicGraph empty;
+  empty.n = 3;
+  empty.offsets.assign (4, 0);
+  const float three[9] = {0, 0, 0, 1, 0, 0, 0, 1, 0};
+  EXPECT_EQ (mg::makeLandmarks (empty, three, 8).count, 0u);
+  const Cloud tiny = {0.f, 0.f, 0.f, 0.01f, 0.f, 0.f, 0.02f, 0.f, 0.f, 0.03f, 0.f, 0.f};
+  const mg::GeodesicGraph tg = mg::gabrielGraph (pool_, tiny.data (), 4, 12, 3, 0.65f);
+  EXPECT_EQ (mg::makeLandmarks (tg, tiny.data (), 10).count, 4u);
+}
+
 #include "pcl/multigpu/protrusion_segmentation.h"
 #include "../examples/synthetic_figure.h"
 #include "pcl_multigpu/segmentation/boundary_cut.h"

@@ -170,25 +170,104 @@ geodesicDistancesTo (const GeodesicGraph& g, std::int32_t source, const std::vec
   return out;
 }
 
+GeodesicLandmarks
+makeLandmarks (const GeodesicGraph& g, const float* xyz, std::size_t count, const GeodesicSearch* search)
+{
+  GeodesicLandmarks lm;
+  const std::size_t n = g.n;
+  if (!xyz && n > 0) throw InvalidArgument ("pcl_multigpu: makeLandmarks needs the points");
+  std::vector<std::int32_t> candidates;
+  double c[3] = {0, 0, 0};
+  for (std::size_t i = 0; i < n; ++i)
+    if (g.offsets[i + 1] > g.offsets[i]) {
+      candidates.push_back (static_cast<std::int32_t> (i));
+      for (int a = 0; a < 3; ++a) c[a] += xyz[3 * i + a];
+    }
+  if (candidates.empty () || count == 0) return lm;
+  for (double& v : c) v /= static_cast<double> (candidates.size ());
+  count = std::min (count, candidates.size ());
+  auto d2 = [&] (std::int32_t i, const double* q) {
+    const float* p = xyz + 3 * static_cast<std::size_t> (i);
+    const double dx = p[0] - q[0], dy = p[1] - q[1], dz = p[2] - q[2];
+    return dx * dx + dy * dy + dz * dz;
+  };
+  // Farthest-point sampling (Euclidean), from the point farthest from the centroid; ties to the smaller index.
+  std::vector<double> near (candidates.size (), std::numeric_limits<double>::infinity ());
+  std::size_t pick = 0;
+  for (std::size_t j = 0; j < candidates.size (); ++j)
+    if (d2 (candidates[j], c) > d2 (candidates[pick], c)) pick = j;
+  while (lm.points.size () < count) {
+    const std::int32_t l = candidates[pick];
+    lm.points.push_back (l);
+    const float* p = xyz + 3 * static_cast<std::size_t> (l);
+    const double q[3] = {p[0], p[1], p[2]};
+    const std::int64_t m = static_cast<std::int64_t> (candidates.size ());
+#pragma omp parallel for schedule(static)
+    for (std::int64_t j = 0; j < m; ++j) near[static_cast<std::size_t> (j)] = std::min (near[static_cast<std::size_t> (j)], d2 (candidates[static_cast<std::size_t> (j)], q));
+    pick = 0;
+    for (std::size_t j = 1; j < candidates.size (); ++j)
+      if (near[j] > near[pick]) pick = j;
+    if (!(near[pick] > 0.0)) break; // every candidate coincides with a landmark
+  }
+  lm.count = lm.points.size ();
+  lm.table.assign (n * lm.count, std::numeric_limits<double>::infinity ());
+  // The fields, all at once (a device lane or a host thread each), written into their column.
+  FirstError error;
+  const std::int64_t L = static_cast<std::int64_t> (lm.count);
+#pragma omp parallel for schedule(dynamic, 1)
+  for (std::int64_t l = 0; l < L; ++l) {
+    try {
+      GeodesicField f;
+      if (search) search->distances (&lm.points[static_cast<std::size_t> (l)], 1, f);
+      else geodesicDistances (g, &lm.points[static_cast<std::size_t> (l)], 1, f);
+      for (std::size_t v = 0; v < n; ++v) lm.table[v * lm.count + static_cast<std::size_t> (l)] = static_cast<float> (f.distance[v]);
+    } catch (...) {
+      error.capture ();
+    }
+  }
+  error.rethrow ();
+  float top = 0.f;
+  for (float x : lm.table)
+    if (x > top && x != std::numeric_limits<float>::infinity ()) top = x;
+  lm.slack = std::ldexp (static_cast<double> (top), -22);
+  return lm;
+}
+
 std::vector<std::int32_t>
-shortestPathAStar (const GeodesicGraph& g, const float* xyz, std::int32_t from, std::int32_t to, double& length)
+shortestPathAStar (const GeodesicGraph& g, const float* xyz, std::int32_t from, std::int32_t to, double& length,
+                   const GeodesicLandmarks* landmarks, std::int64_t* settled)
 {
   length = std::numeric_limits<double>::infinity ();
   std::vector<std::int32_t> path;
   const std::size_t n = g.n;
   if (from < 0 || to < 0 || static_cast<std::size_t> (from) >= n || static_cast<std::size_t> (to) >= n)
     throw InvalidArgument ("pcl_multigpu: geodesic path endpoint out of range");
+  if (landmarks && landmarks->table.size () != n * landmarks->count)
+    throw InvalidArgument ("pcl_multigpu: shortestPathAStar given landmarks of another graph");
   const float* t = xyz + 3 * static_cast<std::size_t> (to);
+  const std::size_t L = landmarks ? landmarks->count : 0;
+  const float* lt = L ? landmarks->table.data () + static_cast<std::size_t> (to) * L : nullptr;
   auto heuristic = [&] (std::size_t v) {
     const float* p = xyz + 3 * v;
     const double dx = double (p[0]) - t[0], dy = double (p[1]) - t[1], dz = double (p[2]) - t[2];
-    return std::sqrt (dx * dx + dy * dy + dz * dz);
+    double h = std::sqrt (dx * dx + dy * dy + dz * dz);
+    if (L) { // |D_l(t) - D_l(v)| <= d(v, t), of the landmarks that reach both (all of them: measured, reading
+             // every entry of the row beats choosing a few "active" ones per search)
+      const float* lv = landmarks->table.data () + v * L;
+      float b = 0.f;
+      for (std::size_t l = 0; l < L; ++l) {
+        const float x = std::fabs (lt[l] - lv[l]);
+        if (x > b && x != std::numeric_limits<float>::infinity ()) b = x; // inf - inf is NaN: fails x > b
+      }
+      h = std::max (h, static_cast<double> (b) - landmarks->slack);
+    }
+    return h;
   };
   // A per-thread workspace of n entries, kept between calls (a path at 1M points would otherwise allocate
   // and fault in 13 MB each time); only the entries touched are reset afterwards.
   struct Work
   {
-    std::vector<double> dist;
+    std::vector<double> dist, h; // h: the heuristic of the points reached
     std::vector<std::int32_t> pred;
     std::vector<char> done;
     std::vector<std::int32_t> touched;
@@ -196,6 +275,7 @@ shortestPathAStar (const GeodesicGraph& g, const float* xyz, std::int32_t from, 
   thread_local Work w;
   if (w.dist.size () != n) {
     w.dist.assign (n, std::numeric_limits<double>::infinity ());
+    w.h.assign (n, 0.0);
     w.pred.assign (n, -1);
     w.done.assign (n, 0);
   }
@@ -220,6 +300,7 @@ shortestPathAStar (const GeodesicGraph& g, const float* xyz, std::int32_t from, 
   std::priority_queue<Item, std::vector<Item>, std::greater<Item>> heap;
   dist[static_cast<std::size_t> (from)] = 0.0;
   heap.emplace (heuristic (static_cast<std::size_t> (from)), from);
+  std::int64_t count = 0;
   while (!heap.empty ()) {
     const double heap_key = heap.top ().first;
     const std::int32_t u = heap.top ().second;
@@ -230,19 +311,27 @@ shortestPathAStar (const GeodesicGraph& g, const float* xyz, std::int32_t from, 
     // point has a key within rounding of the path's length, so the walk below sees all of them.
     if (done[static_cast<std::size_t> (to)] && !(heap_key <= dist[static_cast<std::size_t> (to)] * (1 + 1e-6))) break;
     done[uu] = 1;
+    ++count;
     for (std::int64_t e = g.offsets[uu]; e < g.offsets[uu + 1]; ++e) {
       const std::size_t v = static_cast<std::size_t> (g.nbr[static_cast<std::size_t> (e)]);
-      if (done[v]) continue;
       const double nd = dist[uu] + static_cast<double> (g.length[static_cast<std::size_t> (e)]);
+      if (done[v]) { // settled: again only if this way is shorter (a heuristic consistent but for rounding)
+        if (!(nd < dist[v])) continue;
+        done[v] = 0;
+      }
       if (nd < dist[v] || (nd == dist[v] && u < pred[v])) {
         const bool moved = nd < dist[v];
-        if (dist[v] == std::numeric_limits<double>::infinity ()) w.touched.push_back (static_cast<std::int32_t> (v));
+        if (dist[v] == std::numeric_limits<double>::infinity ()) { // first reached: its bound, once
+          w.touched.push_back (static_cast<std::int32_t> (v));
+          w.h[v] = heuristic (v);
+        }
         dist[v] = nd;
         pred[v] = u;
-        if (moved) heap.emplace (nd + heuristic (v), static_cast<std::int32_t> (v));
+        if (moved) heap.emplace (nd + w.h[v], static_cast<std::int32_t> (v));
       }
     }
   }
+  if (settled) *settled = count;
   if (!done[static_cast<std::size_t> (to)]) return path;
   length = dist[static_cast<std::size_t> (to)];
   // The path by a rule that does not depend on the heap's history (the CUDA search walks the same): from
@@ -378,7 +467,12 @@ GeodesicSearch::path (std::int32_t from, std::int32_t to, double& length, std::s
 {
   if (xyz_.empty ()) throw InvalidArgument ("pcl_multigpu: GeodesicSearch::path needs the points (made without xyz)");
   if (device >= pool_->size ()) throw InvalidArgument ("pcl_multigpu: GeodesicSearch::path on a device the pool does not have");
-  if (!pool_->device (device).isCuda ()) return shortestPathAStar (*graph_, xyz_.data (), from, to, length);
+  if (landmarks_ || !pool_->device (device).isCuda ()) {
+    std::int64_t settled = 0;
+    std::vector<std::int32_t> ids = shortestPathAStar (*graph_, xyz_.data (), from, to, length, landmarks_.get (), &settled);
+    last_settled_ = settled;
+    return ids;
+  }
   std::vector<std::int32_t> ids;
   withLane (*pool_, device, impl_->per[device], *graph_, xyz_, [&] (detail::SsspDevice& s) { ids = s.path (from, to, length); });
   return ids;
@@ -394,6 +488,23 @@ GeodesicSearch::paths (const std::vector<std::pair<std::int32_t, std::int32_t>>&
   const std::int64_t m = static_cast<std::int64_t> (pairs.size ());
   const std::size_t D = pool_->size ();
   FirstError error;
+  if (landmarks_) { // A* with landmarks on every host thread
+    std::int64_t settled = 0;
+#pragma omp parallel for schedule(dynamic, 1) reduction(+ : settled)
+    for (std::int64_t i = 0; i < m; ++i) {
+      try {
+        const std::size_t t = static_cast<std::size_t> (i);
+        std::int64_t one = 0;
+        out[t] = shortestPathAStar (*graph_, xyz_.data (), pairs[t].first, pairs[t].second, lengths[t], landmarks_.get (), &one);
+        settled += one;
+      } catch (...) {
+        error.capture ();
+      }
+    }
+    error.rethrow ();
+    last_settled_ = settled;
+    return;
+  }
   if (pool_->allCuda ()) {
     // A host thread a device, each taking the next chunk of its batch's capacity: many searches a launch.
     std::atomic<std::int64_t> next (0);
@@ -442,6 +553,18 @@ GeodesicSearch::paths (const std::vector<std::pair<std::int32_t, std::int32_t>>&
     }
   }
   error.rethrow ();
+}
+
+void
+GeodesicSearch::useLandmarks (std::size_t count)
+{
+  if (count == 0) {
+    landmarks_.reset ();
+    return;
+  }
+  if (xyz_.empty ()) throw InvalidArgument ("pcl_multigpu: GeodesicSearch::useLandmarks needs the points (made without xyz)");
+  landmarks_.reset ();
+  landmarks_.reset (new GeodesicLandmarks (makeLandmarks (*graph_, xyz_.data (), count, this)));
 }
 
 void

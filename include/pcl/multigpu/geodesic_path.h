@@ -33,6 +33,10 @@ public:
   void setKSearch (int k) { k_ = k; solver_.reset (); }
   void setAlpha (float alpha) { alpha_ = alpha; solver_.reset (); }
   void setMaxIterations (int n) { max_iterations_ = n; }
+  /** \brief Landmarks for the graph paths (ALT: GeodesicSearch::useLandmarks, A* on the host threads with
+   *  `count` precomputed distance fields): count > 0 that many from the next compute() on, 0 never, -1
+   *  (the default) 16 once a batch of at least 1000 pairs comes. The same paths either way. */
+  void setLandmarks (int count) { landmarks_ = count; }
   void setDevicePool (DevicePool::Ptr pool) { pool_ = std::move (pool); solver_.reset (); }
   void setInputCloud (const typename pcl::PCLBase<PointT>::PointCloudConstPtr& cloud) override
   {
@@ -75,6 +79,14 @@ public:
       }
     out.assign (pairs.size (), GeodesicPathResult{});
     const DevicePool::Ptr pool = pool_ ? pool_ : defaultDevicePool ();
+    if (!solver_->search ().landmarks () && (landmarks_ > 0 || (landmarks_ < 0 && pairs.size () >= 1000))) {
+      try {
+        solver_->useLandmarks (static_cast<std::size_t> (landmarks_ > 0 ? landmarks_ : 16));
+      } catch (const std::exception& e) {
+        PCL_ERROR ("[pcl::multigpu::GeodesicPath::compute] %s\n", e.what ());
+        return false;
+      }
+    }
     // The graph paths on the pool's devices (batches of searches, see GeodesicPathSolver::paths), the
     // refinement on the host threads: the CPU devices' threads, or for a GPU pool every core.
     std::vector<std::pair<std::int32_t, std::int32_t>> p32 (pairs.size ());
@@ -127,6 +139,7 @@ private:
   int k_ = 30;
   float alpha_ = 0.65f;
   int max_iterations_ = 100;
+  int landmarks_ = -1;
   DevicePool::Ptr pool_;
   pcl::PointCloud<pcl::Normal>::ConstPtr normals_;
   std::shared_ptr<GeodesicPathSolver> solver_;

@@ -9,7 +9,7 @@
 //   geodesic [--n 1000000] [--batches 1,100,10000] [--devices SPEC] [--deltas 4,8,16] [--no-search]
 //            [--search-batch M] [--landmarks L] [--batch-landmarks L]
 // (--landmarks: the graph paths of the search batch again with L landmarks, A* on the host threads;
-// --batch-landmarks: GeodesicPath::setLandmarks for the batches, default -1: 16 from 1000 pairs on)
+// --batch-landmarks: GeodesicPath::setLandmarks for the batches, default -1: 32 from 1000 pairs on)
 #include <pcl/point_cloud.h>
 #include <pcl/point_types.h>
 
@@ -142,7 +142,7 @@ main (int argc, char** argv)
       const double ms = nowMs () - t0;
       std::printf ("search %s: %zu graph paths (A*, no refinement) in %.1f ms, %.3f ms a path\n", pool->describe ().c_str (), m, ms, ms / m);
       // The same with landmarks (ALT): their fields once, then A* on the host threads.
-      const std::size_t L = std::stoull (bench::arg (argc, argv, "--landmarks", "16"));
+      const std::size_t L = std::stoull (bench::arg (argc, argv, "--landmarks", "32"));
       if (L > 0) {
         GeodesicSearch alt (pool, gptr, xyz.data ());
         t0 = nowMs ();

@@ -592,11 +592,20 @@ TEST_P (Geodesic, LandmarksGiveTheSamePathsFaster)
   const mg::GeodesicLandmarks lm = mg::makeLandmarks (*g, c.data (), 24, &search);
   ASSERT_EQ (lm.count, 24u);
   ASSERT_EQ (lm.table.size (), n * 24);
-  EXPECT_GT (lm.slack, 0.0);
-  // The landmarks' distances are their fields' (rounded to float).
+  EXPECT_GT (lm.unit, 0.0);
+  // The landmarks' distances are their fields' (in units, rounded down; unreachable marked), and the bound
+  // is one: below the distance for every pair tried.
   mg::GeodesicField f;
   mg::geodesicDistances (*g, &lm.points[3], 1, f);
-  for (std::size_t v = 0; v < n; v += 97) EXPECT_EQ (lm.table[v * 24 + 3], static_cast<float> (f.distance[v])) << v;
+  for (std::size_t v = 0; v < n; v += 97) {
+    if (std::isinf (f.distance[v])) {
+      EXPECT_EQ (lm.table[v * 24 + 3], mg::GeodesicLandmarks::kUnreachable) << v;
+    } else {
+      EXPECT_LE (lm.table[v * 24 + 3] * lm.unit, f.distance[v]) << v;
+      EXPECT_GT ((lm.table[v * 24 + 3] + 1) * lm.unit, f.distance[v]) << v;
+    }
+    EXPECT_LE (lm.bound (static_cast<std::size_t> (lm.points[3]), v), f.distance[v]) << v;
+  }
   std::mt19937 rng (8);
   std::vector<std::pair<std::int32_t, std::int32_t>> pairs;
   for (int i = 0; i < 60; ++i) pairs.emplace_back (static_cast<std::int32_t> (rng () % n), static_cast<std::int32_t> (rng () % n));

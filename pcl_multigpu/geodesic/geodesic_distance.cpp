@@ -210,8 +210,8 @@ makeLandmarks (const GeodesicGraph& g, const float* xyz, std::size_t count, cons
     if (!(near[pick] > 0.0)) break; // every candidate coincides with a landmark
   }
   lm.count = lm.points.size ();
-  lm.table.assign (n * lm.count, std::numeric_limits<double>::infinity ());
-  // The fields, all at once (a device lane or a host thread each), written into their column.
+  // The fields, all at once (a device lane or a host thread each), kept until the unit is known.
+  std::vector<std::vector<double>> fields (lm.count);
   FirstError error;
   const std::int64_t L = static_cast<std::int64_t> (lm.count);
 #pragma omp parallel for schedule(dynamic, 1)
@@ -220,17 +220,42 @@ makeLandmarks (const GeodesicGraph& g, const float* xyz, std::size_t count, cons
       GeodesicField f;
       if (search) search->distances (&lm.points[static_cast<std::size_t> (l)], 1, f);
       else geodesicDistances (g, &lm.points[static_cast<std::size_t> (l)], 1, f);
-      for (std::size_t v = 0; v < n; ++v) lm.table[v * lm.count + static_cast<std::size_t> (l)] = static_cast<float> (f.distance[v]);
+      fields[static_cast<std::size_t> (l)] = std::move (f.distance);
     } catch (...) {
       error.capture ();
     }
   }
   error.rethrow ();
-  float top = 0.f;
-  for (float x : lm.table)
-    if (x > top && x != std::numeric_limits<float>::infinity ()) top = x;
-  lm.slack = std::ldexp (static_cast<double> (top), -22);
+  double top = 0.0;
+  for (const auto& f : fields)
+    for (double d : f)
+      if (d > top && d != std::numeric_limits<double>::infinity ()) top = d;
+  lm.unit = top > 0.0 ? top / 65534.0 : 1.0;
+  lm.table.assign (n * lm.count, GeodesicLandmarks::kUnreachable);
+  const std::int64_t rows = static_cast<std::int64_t> (n);
+#pragma omp parallel for schedule(static)
+  for (std::int64_t v = 0; v < rows; ++v)
+    for (std::size_t l = 0; l < lm.count; ++l) {
+      const double d = fields[l][static_cast<std::size_t> (v)];
+      if (d != std::numeric_limits<double>::infinity ())
+        lm.table[static_cast<std::size_t> (v) * lm.count + l] = static_cast<std::uint16_t> (std::min (65534.0, std::floor (d / lm.unit)));
+    }
   return lm;
+}
+
+double
+GeodesicLandmarks::bound (std::size_t u, std::size_t v) const
+{
+  const std::uint16_t* a = table.data () + u * count;
+  const std::uint16_t* b = table.data () + v * count;
+  int best = 0;
+  for (std::size_t l = 0; l < count; ++l) {
+    if (a[l] == kUnreachable || b[l] == kUnreachable) continue; // a landmark that does not reach both
+    const int x = std::abs (static_cast<int> (a[l]) - static_cast<int> (b[l]));
+    if (x > best) best = x;
+  }
+  // D in [q u, (q + 1) u) for both ends (the floor's rounding covered by the factor): |D(u) - D(v)| > (x - 1) u.
+  return best > 1 ? static_cast<double> (best - 1) * unit * (1.0 - 1e-12) : 0.0;
 }
 
 std::vector<std::int32_t>
@@ -245,23 +270,13 @@ shortestPathAStar (const GeodesicGraph& g, const float* xyz, std::int32_t from, 
   if (landmarks && landmarks->table.size () != n * landmarks->count)
     throw InvalidArgument ("pcl_multigpu: shortestPathAStar given landmarks of another graph");
   const float* t = xyz + 3 * static_cast<std::size_t> (to);
-  const std::size_t L = landmarks ? landmarks->count : 0;
-  const float* lt = L ? landmarks->table.data () + static_cast<std::size_t> (to) * L : nullptr;
   auto heuristic = [&] (std::size_t v) {
     const float* p = xyz + 3 * v;
     const double dx = double (p[0]) - t[0], dy = double (p[1]) - t[1], dz = double (p[2]) - t[2];
-    double h = std::sqrt (dx * dx + dy * dy + dz * dz);
-    if (L) { // |D_l(t) - D_l(v)| <= d(v, t), of the landmarks that reach both (all of them: measured, reading
-             // every entry of the row beats choosing a few "active" ones per search)
-      const float* lv = landmarks->table.data () + v * L;
-      float b = 0.f;
-      for (std::size_t l = 0; l < L; ++l) {
-        const float x = std::fabs (lt[l] - lv[l]);
-        if (x > b && x != std::numeric_limits<float>::infinity ()) b = x; // inf - inf is NaN: fails x > b
-      }
-      h = std::max (h, static_cast<double> (b) - landmarks->slack);
-    }
-    return h;
+    const double h = std::sqrt (dx * dx + dy * dy + dz * dz);
+    // The landmarks' bound too (all of them: measured, reading a point's whole row beats choosing a few
+    // "active" landmarks a search).
+    return landmarks ? std::max (h, landmarks->bound (static_cast<std::size_t> (to), v)) : h;
   };
   // A per-thread workspace of n entries, kept between calls (a path at 1M points would otherwise allocate
   // and fault in 13 MB each time); only the entries touched are reset afterwards.

@@ -78,8 +78,15 @@ struct GeodesicLandmarks
 {
   std::size_t count = 0;            ///< L
   std::vector<std::int32_t> points; ///< the landmarks
-  std::vector<float> table;         ///< n x L: D_l(v) rounded to float, row v contiguous (+inf where unreachable)
-  double slack = 0.0;               ///< subtracted from every bound: two roundings to float (2^-22 x the largest entry)
+  /** \brief n x L: D_l(v) in units of `unit`, rounded down, row v contiguous (65535: unreachable). 16 bits
+   *  an entry, so that a point's row of 32 landmarks is one 64-byte cache line: the bound's reads are what
+   *  a search spends most on, and the unit (the largest distance / 65534, about 1% of an edge on a
+   *  million-point scan) is far below what the search tells apart. */
+  std::vector<std::uint16_t> table;
+  double unit = 1.0;
+  static constexpr std::uint16_t kUnreachable = 65535;
+  /** \brief The lower bound on d(u, v) (>= 0) from two rows: (max_l |q_l(u) - q_l(v)| - 1) x unit. */
+  double bound (std::size_t u, std::size_t v) const;
 };
 
 /** \brief `count` landmarks (at most the points with edges): farthest-point sampling in Euclidean
@@ -92,9 +99,9 @@ GeodesicLandmarks makeLandmarks (const GeodesicGraph& g, const float* xyz, std::
  *  admissible and consistent because every edge is as long as the straight line between its ends, so the
  *  path is a shortest one, found after settling far fewer points than Dijkstra). xyz: the graph's points
  *  (packed). Returns the indices, `from` first, and the length in `length`; empty when unreachable. With
- *  landmarks the heuristic is the larger of that and the landmarks' bound (less their slack: still a lower
- *  bound; a point is settled again if a shorter way to it turns up, so the length stays the exact one
- *  where rounding makes the bound inconsistent by a hair): the same path and length, bit for bit, after
+ *  landmarks the heuristic is the larger of that and the landmarks' bound (GeodesicLandmarks::bound: a
+ *  lower bound; a point is settled again if a shorter way to it turns up, so the length stays the exact
+ *  one where the quantisation makes the bound inconsistent by a unit): the same path and length, bit for bit, after
  *  settling fewer points (on a noisy sphere of 300k points: 2.3x fewer with 8 landmarks, 6x with 32,
  *  12x with 64). settled: the count of
  *  points settled, when given. */

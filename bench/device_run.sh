@@ -6,7 +6,7 @@
 #         and copy the scans the tests read into .devrun/data (pcl/{table_scene_mug_stereo_textured,milk,bun0,bun4}.pcd,
 #         bunny/{bun000,bun045}.ply, models/{kitten.xyz,building.ply}, velodyne/*); carry [".devrun"].
 # There:  bash bench/device_run.sh .devrun/b.tar.xz STEP...   (steps: tests quick knn sweep big consumers smooth icp icpfast
-#         icppeer4m geodesic geodesic10m segment normals
+#         icppeer4m geodesic geodesicplain geodesic10m segment normals
 #         normalsfast normalsmorton;
 #         default all but quick)
 # Logs go to $OUT/<step>.txt; a summary is printed last.
@@ -55,6 +55,9 @@ for s in $steps; do
   geodesic)
     $B geodesic --n 1000000 --batches 1,100,10000 --deltas 4,8,16,32 > "$out/geodesic.txt" 2>&1
     grep -E "^(geodesic|search|  batch)|rror" "$out/geodesic.txt" ;;
+  geodesicplain)
+    $B geodesic --n 1000000 --batches 10000 --deltas 16 --landmarks 0 --batch-landmarks 0 > "$out/geodesicplain.txt" 2>&1
+    grep -E "^(geodesic|search|  batch)|rror" "$out/geodesicplain.txt" ;;
   geodesic10m)
     $B geodesic --n 10000000 --batches 1,100,1000 --deltas 16 --search-batch 1000 > "$out/geodesic10m.txt" 2>&1
     grep -E "^(geodesic|search|  batch)|rror" "$out/geodesic10m.txt" ;;

@@ -141,7 +141,8 @@ main (int argc, char** argv)
       search.paths (pairs, ids, len);
       const double ms = nowMs () - t0;
       std::printf ("search %s: %zu graph paths (A*, no refinement) in %.1f ms, %.3f ms a path\n", pool->describe ().c_str (), m, ms, ms / m);
-      // The same with landmarks (ALT): their fields once, then A* on the host threads.
+      // The same with landmarks (ALT): their fields once, then A* with them (the device batches on CUDA,
+      // the host threads otherwise).
       const std::size_t L = std::stoull (bench::arg (argc, argv, "--landmarks", "32"));
       if (L > 0) {
         GeodesicSearch alt (pool, gptr, xyz.data ());
@@ -155,9 +156,8 @@ main (int argc, char** argv)
         const double ms2 = nowMs () - t0;
         std::size_t differ = 0;
         for (std::size_t i = 0; i < m; ++i) differ += len2[i] != len[i] || ids2[i] != ids[i];
-        const std::int64_t settled = alt.lastSettled ();
+
         // Euclidean A* on the host for a sample, for the settled counts side by side.
-        GeodesicSearch plain (DevicePool::create ("cpu"), gptr, xyz.data ());
         std::int64_t plain_settled = 0;
         const std::size_t sample = std::min<std::size_t> (m, 200);
         for (std::size_t i = 0; i < sample; ++i) {
@@ -173,10 +173,10 @@ main (int argc, char** argv)
           shortestPathAStar (graph, xyz.data (), pairs[i].first, pairs[i].second, l, alt.landmarks (), &one);
           alt_sample += one;
         }
-        std::printf ("search with %zu landmarks (host threads): fields %.1f ms, %zu graph paths in %.1f ms, %.3f ms a path (%.1fx the line above); "
-                     "%zu paths differ; points settled a path %.0f (%.1f%% of the cloud; Euclidean A* %.0f, %.1fx more)\n",
-                     L, setup_ms, m, ms2, ms2 / m, ms / ms2, differ, double (settled) / m, 100.0 * settled / m / n,
-                     double (plain_settled) / sample, alt_sample ? double (plain_settled) / alt_sample : 0.0);
+        std::printf ("search %s with %zu landmarks: fields %.1f ms, %zu graph paths in %.1f ms, %.3f ms a path (%.1fx the line above); "
+                     "%zu paths differ; host A* of %zu of them: points settled a path %.0f (%.1f%% of the cloud; Euclidean A* %.0f, %.1fx more)\n",
+                     pool->describe ().c_str (), L, setup_ms, m, ms2, ms2 / m, ms / ms2, differ, sample, double (alt_sample) / sample,
+                     100.0 * alt_sample / sample / n, double (plain_settled) / sample, alt_sample ? double (plain_settled) / alt_sample : 0.0);
       }
     }
     unsetenv ("PCL_MULTIGPU_SSSP_DELTA");

@@ -625,21 +625,24 @@ TEST_P (Geodesic, LandmarksGiveTheSamePathsFaster)
   }
   std::printf ("[ info     ] points settled: %lld plain A*, %lld with landmarks\n", static_cast<long long> (plain), static_cast<long long> (alt));
   EXPECT_LT (2 * alt, plain);
-  // Through GeodesicSearch: the batch with landmarks equals the batch without, whatever the pool.
+  // Through GeodesicSearch: the batch with landmarks equals the batch without, whatever the pool (on
+  // CUDA: the device batches with the table on the device, and single device paths).
   std::vector<std::vector<std::int32_t>> ids, ids_alt;
   std::vector<double> len, len_alt;
   search.paths (pairs, ids, len);
   search.useLandmarks (24);
   ASSERT_NE (search.landmarks (), nullptr);
   search.paths (pairs, ids_alt, len_alt);
-  EXPECT_GT (search.lastSettled (), 0);
+  if (!pool_->allCuda ()) EXPECT_GT (search.lastSettled (), 0); // the host searches count
   for (std::size_t i = 0; i < pairs.size (); ++i) {
     EXPECT_TRUE (len[i] == len_alt[i] || (std::isinf (len[i]) && std::isinf (len_alt[i]))) << i;
     EXPECT_EQ (ids[i], ids_alt[i]) << i;
   }
-  double one = 0;
-  EXPECT_EQ (search.path (pairs[0].first, pairs[0].second, one), ids[0]);
-  EXPECT_EQ (one, len[0]);
+  for (std::size_t i = 0; i < 5; ++i) {
+    double one = 0;
+    EXPECT_EQ (search.path (pairs[i].first, pairs[i].second, one), ids[i]) << i;
+    EXPECT_TRUE (one == len[i] || (std::isinf (one) && std::isinf (len[i]))) << i;
+  }
   search.useLandmarks (0);
   EXPECT_EQ (search.landmarks (), nullptr);
   // Degenerate input: no points with edges, no landmarks; more landmarks asked than points: all of them.

@@ -482,7 +482,7 @@ GeodesicSearch::path (std::int32_t from, std::int32_t to, double& length, std::s
 {
   if (xyz_.empty ()) throw InvalidArgument ("pcl_multigpu: GeodesicSearch::path needs the points (made without xyz)");
   if (device >= pool_->size ()) throw InvalidArgument ("pcl_multigpu: GeodesicSearch::path on a device the pool does not have");
-  if (landmarks_ || !pool_->device (device).isCuda ()) {
+  if (!pool_->device (device).isCuda ()) {
     std::int64_t settled = 0;
     std::vector<std::int32_t> ids = shortestPathAStar (*graph_, xyz_.data (), from, to, length, landmarks_.get (), &settled);
     last_settled_ = settled;
@@ -503,7 +503,7 @@ GeodesicSearch::paths (const std::vector<std::pair<std::int32_t, std::int32_t>>&
   const std::int64_t m = static_cast<std::int64_t> (pairs.size ());
   const std::size_t D = pool_->size ();
   FirstError error;
-  if (landmarks_) { // A* with landmarks on every host thread
+  if (landmarks_ && !pool_->allCuda ()) { // A* with landmarks on every host thread
     std::int64_t settled = 0;
 #pragma omp parallel for schedule(dynamic, 1) reduction(+ : settled)
     for (std::int64_t i = 0; i < m; ++i) {
@@ -573,13 +573,23 @@ GeodesicSearch::paths (const std::vector<std::pair<std::int32_t, std::int32_t>>&
 void
 GeodesicSearch::useLandmarks (std::size_t count)
 {
-  if (count == 0) {
-    landmarks_.reset ();
-    return;
-  }
-  if (xyz_.empty ()) throw InvalidArgument ("pcl_multigpu: GeodesicSearch::useLandmarks needs the points (made without xyz)");
+  // The devices' graphs first let go of the old table (and are made where missing, to take the new one).
+  auto attach = [&] (const GeodesicLandmarks* lm) {
+    for (std::size_t d = 0; d < pool_->size (); ++d) {
+      if (!pool_->device (d).isCuda ()) continue;
+      auto& p = impl_->per[d];
+      std::lock_guard<std::mutex> guard (p.lock);
+      if (!lm && !p.graph) continue;
+      ensureGraph (*pool_, d, p, *graph_, xyz_);
+      p.graph->setLandmarks (lm);
+    }
+  };
+  attach (nullptr);
   landmarks_.reset ();
+  if (count == 0) return;
+  if (xyz_.empty ()) throw InvalidArgument ("pcl_multigpu: GeodesicSearch::useLandmarks needs the points (made without xyz)");
   landmarks_.reset (new GeodesicLandmarks (makeLandmarks (*graph_, xyz_.data (), count, this)));
+  attach (landmarks_.get ());
 }
 
 void

@@ -140,13 +140,15 @@ public:
               std::vector<double>& lengths) const;
 
   /** \brief From now on, path() and paths() run A* with `count` landmarks (makeLandmarks: their fields
-   *  computed once, here, on the pool) on the host's threads, whatever the pool: for large batches of
-   *  paths, where a few fields pay for themselves many times over. count 0: back to the default
-   *  (Euclidean A*, on the devices). Not to be called while other threads use the search. */
+   *  computed once, here, on the pool): on the CPU backend on the host's threads, on CUDA in the device
+   *  searches (the table copied to each device, 2 bytes a landmark a point): for large batches of paths,
+   *  where a few fields pay for themselves many times over. count 0: back to the default (Euclidean A*).
+   *  The same paths either way. Not to be called while other threads use the search. */
   void useLandmarks (std::size_t count = 32);
   /** \brief The landmarks in use (null: none). */
   const GeodesicLandmarks* landmarks () const { return landmarks_.get (); }
-  /** \brief Points settled by the host A* searches of the last path() / paths() call (0 for device ones). */
+  /** \brief Points settled by the host A* searches of the last path() / paths() call (not counted for
+   *  the device ones). */
   std::int64_t lastSettled () const { return last_settled_.load (); }
 
   /** \brief Near-far rounds and buckets of the last CUDA call to finish on device 0 (0 on the CPU). */

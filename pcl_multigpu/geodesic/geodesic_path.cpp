@@ -379,7 +379,7 @@ GeodesicPathSolver::paths (const std::vector<std::pair<std::int32_t, std::int32_
       throw InvalidArgument ("pcl_multigpu: geodesic path endpoint out of range");
   const std::int64_t b = static_cast<std::int64_t> (begin), e = static_cast<std::int64_t> (end);
   FirstError error;
-  if (search_->pool ()->allCuda () && !search_->landmarks ()) {
+  if (search_->pool ()->allCuda ()) {
     // The graph paths by chunks on the devices (GeodesicSearch::paths: many searches a launch), on one
     // producer thread; the refinements on the host threads as each chunk lands, overlapping the next.
     constexpr std::int64_t kChunk = 256;
@@ -417,7 +417,7 @@ GeodesicPathSolver::paths (const std::vector<std::pair<std::int32_t, std::int32_
     error.rethrow ();
     return;
   }
-  // Each host thread: a graph path (the host A*, with the landmarks if any, or a search lane of a device),
+  // Each host thread: a graph path (the host A*, or a search lane of a device; with the landmarks if any),
   // then its refinement.
   const std::size_t D = search_->pool ()->size ();
 #pragma omp parallel for schedule(dynamic, 1) num_threads(std::max (1, threads))

@@ -66,8 +66,8 @@ public:
               std::vector<GeodesicPathResult>& out, int max_iterations, int threads) const;
 
   /** \brief Landmarks for the graph paths (GeodesicSearch::useLandmarks: `count` fields once, then A*
-   *  with them on the host threads): for large batches (thousands of paths). 0: the default. The same
-   *  paths either way. Not to be called while paths are being computed. */
+   *  with them, on the devices or the host threads): for large batches (thousands of paths). 0: the
+   *  default. The same paths either way. Not to be called while paths are being computed. */
   void useLandmarks (std::size_t count = 32) { search_->useLandmarks (count); }
 
   /** \brief The cloud point nearest to (x, y, z). */

@@ -36,6 +36,9 @@ public:
   virtual ~SsspGraph () = default;
   /** \brief Device memory one lane needs (its work arrays). */
   virtual std::size_t laneBytes () const = 0;
+  /** \brief A* with landmarks from now on (their table copied to the device; null: without). The caller
+   *  keeps *lm alive while set, and sets it while no search runs. */
+  virtual void setLandmarks (const GeodesicLandmarks* lm) = 0;
 };
 
 /** \brief One search lane: work arrays and its own stream on the graph's device, so that lanes run

@@ -50,12 +50,29 @@ struct Target
 {
   float x, y, z;
   int on;
+  // Landmarks (GeodesicLandmarks, L > 0): the table on the device, the target's row in it.
+  const std::uint16_t* table = nullptr;
+  const std::uint16_t* trow = nullptr;
+  int L = 0;
+  double unit = 1.0;
   __device__ __forceinline__ double
   h (const float* xyz, std::int64_t v) const
   {
     if (!on) return 0.0;
     const double dx = double (xyz[3 * v]) - x, dy = double (xyz[3 * v + 1]) - y, dz = double (xyz[3 * v + 2]) - z;
-    return sqrt (dx * dx + dy * dy + dz * dz);
+    const double e = sqrt (dx * dx + dy * dy + dz * dz);
+    if (L == 0) return e;
+    // GeodesicLandmarks::bound, the same arithmetic.
+    const std::uint16_t* r = table + v * L;
+    int best = 0;
+    for (int l = 0; l < L; ++l) {
+      const int a = r[l], b = trow[l];
+      if (a == 65535 || b == 65535) continue;
+      const int x = a > b ? a - b : b - a;
+      best = x > best ? x : best;
+    }
+    const double lb = best > 1 ? static_cast<double> (best - 1) * unit * (1.0 - 1e-12) : 0.0;
+    return lb > e ? lb : e;
   }
 };
 
@@ -445,16 +462,39 @@ public:
     if (!host_xyz) throw InvalidArgument ("pcl_multigpu: the CUDA shortest paths need the points (A*)");
     const float* pt = host_xyz + 3 * static_cast<std::size_t> (to);
     const float* pf = host_xyz + 3 * static_cast<std::size_t> (from);
-    const Target t{pt[0], pt[1], pt[2], 1};
+    Target t{pt[0], pt[1], pt[2], 1};
     const double dx = double (pf[0]) - t.x, dy = double (pf[1]) - t.y, dz = double (pf[2]) - t.z;
     key0 = std::sqrt (dx * dx + dy * dy + dz * dz);
+    if (landmarks) { // the device's h(from), computed here the same way
+      t.table = lm_table.data ();
+      t.trow = lm_table.data () + static_cast<std::size_t> (to) * landmarks->count;
+      t.L = static_cast<int> (landmarks->count);
+      t.unit = landmarks->unit;
+      key0 = std::max (key0, landmarks->bound (static_cast<std::size_t> (to), static_cast<std::size_t> (from)));
+    }
     return t;
+  }
+  void
+  setLandmarks (const GeodesicLandmarks* lm) override
+  {
+    landmarks = lm && lm->count > 0 ? lm : nullptr;
+    if (!landmarks) {
+      lm_table.release ();
+      return;
+    }
+    if (lm->table.size () != static_cast<std::size_t> (n) * lm->count)
+      throw InvalidArgument ("pcl_multigpu: landmarks of another graph given to the CUDA search");
+    PCL_MULTIGPU_CUDA_CHECK (cudaSetDevice (dev.ordinal));
+    lm_table.reserve (dev, lm->table.size ());
+    PCL_MULTIGPU_CUDA_CHECK (cudaMemcpy (lm_table.data (), lm->table.data (), lm->table.size () * sizeof (std::uint16_t), cudaMemcpyHostToDevice));
   }
 
   Device dev;
   std::int64_t n = 0;
   double delta = 1.0;
   const float* host_xyz = nullptr; ///< the caller's packed points (GeodesicSearch keeps them)
+  const GeodesicLandmarks* landmarks = nullptr; ///< the caller's (GeodesicSearch keeps them), or none
+  DeviceBuffer<std::uint16_t> lm_table;         ///< their table on this device
   DeviceBuffer<std::int64_t> off;
   DeviceBuffer<std::int32_t> nbr;
   DeviceBuffer<float> len, pts;

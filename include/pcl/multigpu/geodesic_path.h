@@ -33,9 +33,9 @@ public:
   void setKSearch (int k) { k_ = k; solver_.reset (); }
   void setAlpha (float alpha) { alpha_ = alpha; solver_.reset (); }
   void setMaxIterations (int n) { max_iterations_ = n; }
-  /** \brief Landmarks for the graph paths (ALT: GeodesicSearch::useLandmarks, A* on the host threads with
-   *  `count` precomputed distance fields): count > 0 that many from the next compute() on, 0 never, -1
-   *  (the default) 32 once a batch of at least 1000 pairs comes. The same paths either way. */
+  /** \brief Landmarks for the graph paths (ALT: GeodesicSearch::useLandmarks, A* with `count`
+   *  precomputed distance fields as a second lower bound): count > 0 that many from the next compute()
+   *  on, 0 never, -1 (the default) 32 once a batch of at least 1000 pairs comes. The same paths either way. */
   void setLandmarks (int count) { landmarks_ = count; }
   void setDevicePool (DevicePool::Ptr pool) { pool_ = std::move (pool); solver_.reset (); }
   void setInputCloud (const typename pcl::PCLBase<PointT>::PointCloudConstPtr& cloud) override

@@ -202,6 +202,30 @@ scanQuality (const mg::DevicePool::Ptr& pool, const std::string& dir, int k, int
     }
     std::printf ("%-24s %8zu %13.2f%% %13.2f%% %13.2f%%   (CGAL oriented %zu of %zu)\n", name, n, 100 * ours, 100 * ours_crease,
                  total ? 100.0 * static_cast<double> (ok) / static_cast<double> (n) : 0.0, static_cast<std::size_t> (unoriented - v.begin ()), n);
+    // How consistent the given normals are among themselves: the kNN pairs (the orientation's graph)
+    // whose given normals point opposite ways (dot < -0.5), and the points opposite to most of their
+    // neighbours (a thin two-sided wall, or a flip in the data): an orientation that makes neighbours
+    // agree cannot agree with those, whatever its method.
+    {
+      mg::KnnResult graph;
+      index.selfKnn (ko + 1, graph);
+      std::size_t pairs = 0, opposite = 0, lonely = 0;
+      for (std::size_t i = 0; i < n; ++i) {
+        int bad = 0, all = 0;
+        for (int j = 0; j < graph.k; ++j) {
+          const std::int32_t u = graph.row (i)[j];
+          if (u < 0 || static_cast<std::size_t> (u) == i) continue;
+          const float d = truth[3 * i] * truth[3 * u] + truth[3 * i + 1] * truth[3 * u + 1] + truth[3 * i + 2] * truth[3 * u + 2];
+          ++all;
+          bad += d < -0.5f;
+        }
+        pairs += static_cast<std::size_t> (all);
+        opposite += static_cast<std::size_t> (bad);
+        lonely += 2 * bad > all;
+      }
+      std::printf ("%-24s given normals: %.2f%% of the %d-NN pairs opposite (dot < -0.5); %.2f%% of the points opposite to most of their neighbours\n",
+                   "", pairs ? 100.0 * opposite / pairs : 0.0, ko, 100.0 * lonely / n);
+    }
     std::fflush (stdout);
   }
 }

@@ -190,8 +190,12 @@ main (int argc, char** argv)
     t0 = nowMs ();
     gp.compute (pairs, out);
     const double ms = nowMs () - t0;
-    double err = 0, derr = 0, kg = 0, dkg = 0;
+    double err = 0, derr = 0, kg = 0, dkg = 0, iters = 0, points = 0;
     std::size_t m = 0;
+    for (const auto& r : out) {
+      iters += r.iterations;
+      points += static_cast<double> (r.points.size () / 3);
+    }
     for (std::size_t i = 0; i < b; ++i) {
       const auto& p = (*cloud)[static_cast<std::size_t> (pairs[i].first)];
       const auto& q = (*cloud)[static_cast<std::size_t> (pairs[i].second)];
@@ -206,9 +210,9 @@ main (int argc, char** argv)
       ++m;
     }
     std::printf ("  batch %6zu: %.1f ms, %.2f ms per path, %.0f paths/s; mean |length error| %.3f%% (Dijkstra %.3f%%), mean curvature %.3g "
-                 "(Dijkstra %.3g, %.0fx)\n",
+                 "(Dijkstra %.3g, %.0fx); %.1f iterations and %.0f points a path\n",
                  b, ms, ms / b, 1000.0 * b / ms, m ? 100 * err / m : 0.0, m ? 100 * derr / m : 0.0, m ? kg / m : 0.0, m ? dkg / m : 0.0,
-                 kg > 0 ? dkg / kg : 0.0);
+                 kg > 0 ? dkg / kg : 0.0, b ? iters / b : 0.0, b ? points / b : 0.0);
   }
   return 0;
 }

@@ -1032,3 +1032,127 @@ TEST_P (Geodesic, ProtrusionFunctionPeaksAtTheLimbTips)
   EXPECT_EQ (total, size (c));
   EXPECT_EQ (seg.getColoredCloud ()->size (), size (c));
 }
+
+TEST (Segmentation, RenumberedHostSearchesKeepTheOriginalTies)
+{
+  // Two grids (40 x 30 and 12 x 9) and a lone point, numbered at random, every edge of length 1 but some
+  // of length 0: ties everywhere (equal distances, a farthest point among many, cells' borders, equal
+  // points joined by a zero edge). The host searches run on a breadth-first renumbering of the graph; the
+  // results must be those of the plain algorithm on the original numbering, ties broken the same.
+  std::mt19937 rng (5);
+  std::vector<std::pair<std::int32_t, std::int32_t>> edges;
+  std::size_t n = 0;
+  for (const auto& wh : {std::make_pair (40, 30), std::make_pair (12, 9)}) {
+    const std::int32_t base = static_cast<std::int32_t> (n);
+    for (int y = 0; y < wh.second; ++y)
+      for (int x = 0; x < wh.first; ++x) {
+        const std::int32_t p = base + y * wh.first + x;
+        if (x + 1 < wh.first) edges.emplace_back (p, p + 1);
+        if (y + 1 < wh.second) edges.emplace_back (p, p + wh.first);
+      }
+    n += static_cast<std::size_t> (wh.first * wh.second);
+  }
+  ++n; // the lone point
+  std::vector<std::int32_t> perm (n);
+  for (std::size_t i = 0; i < n; ++i) perm[i] = static_cast<std::int32_t> (i);
+  std::shuffle (perm.begin (), perm.end (), rng);
+  std::vector<std::vector<std::pair<std::int32_t, float>>> rows (n);
+  std::uniform_int_distribution<int> zero (0, 19);
+  for (const auto& e : edges) {
+    const float len = zero (rng) == 0 ? 0.f : 1.f;
+    rows[static_cast<std::size_t> (perm[static_cast<std::size_t> (e.first)])].emplace_back (perm[static_cast<std::size_t> (e.second)], len);
+    rows[static_cast<std::size_t> (perm[static_cast<std::size_t> (e.second)])].emplace_back (perm[static_cast<std::size_t> (e.first)], len);
+  }
+  mg::GeodesicGraph g;
+  g.n = n;
+  g.offsets.assign (1, 0);
+  for (auto& row : rows) {
+    std::sort (row.begin (), row.end ());
+    for (const auto& e : row) {
+      g.nbr.push_back (e.first);
+      g.length.push_back (e.second);
+    }
+    g.offsets.push_back (static_cast<std::int64_t> (g.nbr.size ()));
+  }
+  const std::size_t m = 12;
+  const mg::ProtrusionResult pr = mg::protrusionFunction (g, m);
+  // The plain algorithm: whole fields one after another, the first of equal farthest points.
+  auto farthest = [&] (const std::vector<double>& d) {
+    std::int32_t best = -1;
+    for (std::size_t i = 0; i < n; ++i)
+      if (std::isfinite (d[i]) && (best < 0 || d[i] > d[static_cast<std::size_t> (best)])) best = static_cast<std::int32_t> (i);
+    return best;
+  };
+  std::int32_t next = 0;
+  while (g.offsets[static_cast<std::size_t> (next) + 1] == g.offsets[static_cast<std::size_t> (next)]) ++next;
+  mg::GeodesicField f;
+  mg::geodesicDistances (g, &next, 1, f);
+  next = farthest (f.distance);
+  std::vector<double> dmin (n, std::numeric_limits<double>::infinity ());
+  std::vector<std::int32_t> reps;
+  std::vector<std::vector<double>> fields;
+  while (reps.size () < m) {
+    reps.push_back (next);
+    mg::geodesicDistances (g, &next, 1, f);
+    for (std::size_t i = 0; i < n; ++i) dmin[i] = std::min (dmin[i], f.distance[i]);
+    fields.push_back (f.distance);
+    next = farthest (dmin);
+  }
+  EXPECT_EQ (reps, pr.representatives);
+  mg::geodesicDistances (g, reps.data (), reps.size (), f);
+  EXPECT_EQ (f.source, pr.region); // the cells' ties: the nearest source's index, then the predecessor
+  const std::vector<double> disk = mg::oneRingDiskAreas (g);
+  std::vector<double> area (reps.size (), 0.0), sum (n, 0.0);
+  for (std::size_t i = 0; i < n; ++i)
+    if (f.source[i] >= 0) area[static_cast<std::size_t> (f.source[i])] += disk[i];
+  EXPECT_EQ (area, pr.area);
+  for (std::size_t k = 0; k < reps.size (); ++k)
+    for (std::size_t i = 0; i < n; ++i)
+      if (std::isfinite (fields[k][i])) sum[i] += static_cast<double> (static_cast<float> (fields[k][i])) * area[k];
+  double lo = std::numeric_limits<double>::infinity (), hi = -lo;
+  for (std::size_t i = 0; i < n; ++i)
+    if (f.source[i] >= 0) {
+      lo = std::min (lo, sum[i]);
+      hi = std::max (hi, sum[i]);
+    }
+  std::size_t differ = 0;
+  for (std::size_t i = 0; i < n; ++i)
+    if (f.source[i] >= 0 && !(pr.value[i] == (sum[i] - lo) / (hi - lo))) ++differ;
+  EXPECT_EQ (differ, 0u);
+  // The grouping's stopped searches: the pairwise distances of the plain fields.
+  std::vector<std::int32_t> salient = mg::salientPoints (g, pr.value, 0.3, 1);
+  ASSERT_GE (salient.size (), 3u);
+  std::vector<std::vector<double>> d (salient.size ());
+  for (std::size_t s = 0; s < salient.size (); ++s) {
+    mg::geodesicDistances (g, &salient[s], 1, f);
+    d[s] = f.distance;
+  }
+  double total = 0;
+  std::size_t pairs = 0;
+  for (std::size_t a = 0; a < salient.size (); ++a)
+    for (std::size_t b = a + 1; b < salient.size (); ++b) {
+      total += d[a][static_cast<std::size_t> (salient[b])];
+      ++pairs;
+    }
+  std::vector<std::size_t> kept;
+  for (std::size_t s = 0; s < salient.size (); ++s) { // salientPoints() orders them as the grouping does
+    bool joined = false;
+    for (std::size_t r : kept) joined = joined || d[r][static_cast<std::size_t> (salient[s])] < total / static_cast<double> (pairs);
+    if (!joined) kept.push_back (s);
+  }
+  std::vector<std::int32_t> grouped;
+  for (std::size_t r : kept) grouped.push_back (salient[r]);
+  EXPECT_EQ (grouped, mg::groupSalientPoints (g, pr.value, salient, 1.0));
+  // The labels: a protrusion's points lie in its representative's cell, the plain field's.
+  const std::vector<std::int32_t> labels = mg::protrusionLabels (g, grouped, 1.5);
+  mg::geodesicDistances (g, grouped.data (), grouped.size (), f);
+  std::size_t labelled = 0;
+  differ = 0;
+  for (std::size_t i = 0; i < n; ++i)
+    if (labels[i] > 0) {
+      ++labelled;
+      differ += labels[i] - 1 == f.source[i] ? 0 : 1;
+    }
+  EXPECT_GT (labelled, 0u);
+  EXPECT_EQ (differ, 0u);
+}

@@ -7,6 +7,7 @@
 #include <map>
 #include <memory>
 #include <queue>
+#include <string>
 #include <utility>
 
 #include <omp.h>
@@ -42,14 +43,6 @@ bool
 onDevice (const GeodesicSearch* search)
 {
   return search && omp_get_thread_num () % 2 == 0;
-}
-
-/** \brief A field over g: on the search's devices when there is one, else the host Dijkstra. */
-void
-field (const GeodesicGraph& g, const GeodesicSearch* search, const std::int32_t* sources, std::size_t n, GeodesicField& out)
-{
-  if (search) search->distances (sources, n, out);
-  else geodesicDistances (g, sources, n, out);
 }
 
 /** \brief Work on the OpenMP threads as tasks. run() opens a parallel region, one of whose threads runs
@@ -114,15 +107,18 @@ parallelFor (std::size_t count, F f)
 
 /** \brief A min-heap of points keyed by their entries of a distance array: 4-ary and indexed, so that a
  *  lowered distance moves its point up in place (no stale entries: about twice as fast as a binary heap
- *  of (distance, point) pairs at 150k-2M points). The positions are kept between searches (-1: not in it). */
+ *  of (distance, point) pairs at 150k-2M points). With `tie`, equal keys are ordered by tie[point] (the
+ *  original numbering of a renumbered graph: the pair heap's order); without it, arbitrarily. The
+ *  positions are kept between searches (-1: not in it). */
 class PointHeap
 {
 public:
   /** \brief Keys from `key` (n entries) for the next search. */
   void
-  reset (const double* key, std::size_t n)
+  reset (const double* key, std::size_t n, const std::int32_t* tie = nullptr)
   {
     key_ = key;
+    tie_ = tie;
     if (pos_.size () < n) pos_.resize (n, -1);
   }
   bool empty () const { return heap_.empty (); }
@@ -161,6 +157,12 @@ public:
   }
 
 private:
+  /** \brief Whether a (key ka) comes before b (key kb). */
+  bool
+  before (std::int32_t a, double ka, std::int32_t b, double kb) const
+  {
+    return ka < kb || (ka == kb && tie_ && tie_[static_cast<std::size_t> (a)] < tie_[static_cast<std::size_t> (b)]);
+  }
   void
   place (std::size_t i, std::int32_t v)
   {
@@ -174,8 +176,9 @@ private:
     const double k = key_[static_cast<std::size_t> (v)];
     while (i > 0) {
       const std::size_t parent = (i - 1) / 4;
-      if (!(k < key_[static_cast<std::size_t> (heap_[parent])])) break;
-      place (i, heap_[parent]);
+      const std::int32_t p = heap_[parent];
+      if (!before (v, k, p, key_[static_cast<std::size_t> (p)])) break;
+      place (i, p);
       i = parent;
     }
     place (i, v);
@@ -190,122 +193,252 @@ private:
       const std::size_t first = 4 * i + 1;
       if (first >= n) break;
       std::size_t best = first;
-      double bk = key_[static_cast<std::size_t> (heap_[first])];
+      std::int32_t bv = heap_[first];
+      double bk = key_[static_cast<std::size_t> (bv)];
       for (std::size_t c = first + 1; c < std::min (first + 4, n); ++c) {
-        const double ck = key_[static_cast<std::size_t> (heap_[c])];
-        if (ck < bk) {
+        const std::int32_t cv = heap_[c];
+        const double ck = key_[static_cast<std::size_t> (cv)];
+        if (before (cv, ck, bv, bk)) {
           bk = ck;
+          bv = cv;
           best = c;
         }
       }
-      if (!(bk < k)) break;
-      place (i, heap_[best]);
+      if (!before (bv, bk, v, k)) break;
+      place (i, bv);
       i = best;
     }
     place (i, v);
   }
 
   const double* key_ = nullptr;
+  const std::int32_t* tie_ = nullptr;
   std::vector<std::int32_t> heap_;
   std::vector<std::int32_t> pos_;
 };
 
-/** \brief The host single-source Dijkstra the steps below share, distances only: from `source`, over
- *  dist (n entries, lowered in place: a point is relaxed only to a distance below its entry, and +inf
- *  entries are reached as usual). `settled (u)` is called for every point as it is settled and stops the
- *  search by returning false. The distances are the
- *  left folds d(u) + (double) length that geodesicDistances() computes: any label-setting order gives the
- *  same minimum over paths of those folds, bit for bit, since rounding is monotone. */
+/** \brief The graph the host searches run on: g's points renumbered in breadth-first order (from the
+ *  first point of each component in g's order, the neighbours in their rows' order), each edge's
+ *  neighbour and length side by side. Neighbours in the graph are then near in memory (g's own order is
+ *  the cloud's: on the figure at 1.6M points an edge joins points 116k apart on average, 1.4k here; a
+ *  host field 470 ms -> 245 ms, a multi-source one 860 ms -> 460 ms, on 2 cores). Only the memory order
+ *  changes: every distance is the same fold of the same lengths, and where an order decides (the
+ *  farthest point, a field's ties) the original numbers do (to_old). Built once per graph the
+ *  segmentation works on (about two fields' time: 480 ms there, most of it the first touch of its
+ *  pages), shared by all of its fields (over a hundred on the first level). */
+struct HostGraph
+{
+  struct Edge
+  {
+    std::int32_t v;
+    float length;
+  };
+  std::size_t n = 0;
+  std::vector<std::int32_t> to_new; ///< g's point i is point to_new[i] here
+  std::vector<std::int32_t> to_old; ///< point j here is g's to_old[j]
+  std::vector<std::int64_t> offsets;
+  std::vector<Edge> edges;
+
+  explicit HostGraph (const GeodesicGraph& g) : n (g.n), to_new (g.n, -1), offsets (g.n + 1, 0)
+  {
+    // One pass: the rows are written in the order the search scans them (the new order), once each of
+    // their neighbours has its number.
+    to_old.reserve (n);
+    edges.reserve (g.nbr.size ());
+    for (std::size_t s = 0; s < n; ++s) {
+      if (to_new[s] >= 0) continue;
+      to_new[s] = static_cast<std::int32_t> (to_old.size ());
+      to_old.push_back (static_cast<std::int32_t> (s));
+      for (std::size_t q = to_old.size () - 1; q < to_old.size (); ++q) { // to_old is the queue
+        const std::size_t u = static_cast<std::size_t> (to_old[q]);
+        for (std::int64_t e = g.offsets[u]; e < g.offsets[u + 1]; ++e) {
+          const std::size_t v = static_cast<std::size_t> (g.nbr[static_cast<std::size_t> (e)]);
+          if (to_new[v] < 0) {
+            to_new[v] = static_cast<std::int32_t> (to_old.size ());
+            to_old.push_back (static_cast<std::int32_t> (v));
+          }
+          edges.push_back ({to_new[v], g.length[static_cast<std::size_t> (e)]});
+        }
+        offsets[q + 1] = static_cast<std::int64_t> (edges.size ());
+      }
+    }
+  }
+};
+
+/** \brief The host single-source Dijkstra the steps below share, distances only, on the renumbered graph
+ *  (h's numbers throughout): from `source`, over dist (n entries, lowered in place: a point is relaxed
+ *  only to a distance below its entry, and +inf entries are reached as usual). `settled (u)` is called for
+ *  every point as it is settled and stops the search by returning false. The distances are the left folds
+ *  d(u) + (double) length that geodesicDistances() computes: any label-setting order, and any numbering,
+ *  gives the same minimum over paths of those folds, bit for bit, since rounding is monotone. */
 template <typename Settled>
 void
-dijkstra (const GeodesicGraph& g, std::int32_t source, double* dist, PointHeap& heap, Settled settled)
+dijkstra (const HostGraph& h, std::int32_t source, double* dist, PointHeap& heap, Settled settled)
 {
-  heap.reset (dist, g.n);
+  heap.reset (dist, h.n);
   dist[static_cast<std::size_t> (source)] = 0.0;
   heap.update (source);
+  const HostGraph::Edge* edges = h.edges.data ();
   while (!heap.empty ()) {
     const std::int32_t u = heap.pop ();
     const std::size_t uu = static_cast<std::size_t> (u);
     if (!settled (u)) break;
     // No settled flags: a settled point's distance is at most d + length.
     const double d = dist[uu];
-    for (std::int64_t e = g.offsets[uu]; e < g.offsets[uu + 1]; ++e) {
-      const std::size_t v = static_cast<std::size_t> (g.nbr[static_cast<std::size_t> (e)]);
-      const double nd = d + static_cast<double> (g.length[static_cast<std::size_t> (e)]);
+    for (std::int64_t e = h.offsets[uu]; e < h.offsets[uu + 1]; ++e) {
+      const HostGraph::Edge& edge = edges[e];
+      const std::size_t v = static_cast<std::size_t> (edge.v);
+      const double nd = d + static_cast<double> (edge.length);
       if (!(nd < dist[v])) continue;
       dist[v] = nd;
-      heap.update (static_cast<std::int32_t> (v));
+      heap.update (edge.v);
     }
   }
   heap.clear ();
 }
 
-/** \brief The distances from `source` to every point (+inf where unreachable), as geodesicDistances()
- *  gives them: on the search's devices (onDevice()), else by the host Dijkstra above. The work arrays
- *  are the call's own (none stay with the threads: 50 MB a thread at 2M points). */
-void
-distancesFrom (const GeodesicGraph& g, const GeodesicSearch* search, std::int32_t source, std::vector<double>& out)
+/** \brief The distances from `source` (g's number) to every point (+inf where unreachable), as
+ *  geodesicDistances() gives them: on the search's devices (onDevice()), in g's order, else by the host
+ *  Dijkstra above, in h's order. Returns whether out is in h's order. The work arrays are the call's own
+ *  (none stay with the threads: 50 MB a thread at 2M points). */
+bool
+distancesFrom (const HostGraph& h, const GeodesicSearch* search, std::int32_t source, std::vector<double>& out)
 {
   if (onDevice (search)) {
     GeodesicField f;
     search->distances (&source, 1, f);
     out.swap (f.distance);
-    return;
+    return false;
   }
-  out.assign (g.n, kInf);
+  out.assign (h.n, kInf);
   PointHeap heap;
-  dijkstra (g, source, out.data (), heap, [] (std::int32_t) { return true; });
+  dijkstra (h, h.to_new[static_cast<std::size_t> (source)], out.data (), heap, [] (std::int32_t) { return true; });
+  return true;
+}
+
+/** \brief distancesFrom() into out in g's order, converted to T. */
+template <typename T>
+void
+distancesFromInOrder (const HostGraph& h, const GeodesicSearch* search, std::int32_t source, std::vector<T>& out)
+{
+  std::vector<double> d;
+  const bool renumbered = distancesFrom (h, search, source, d);
+  out.resize (h.n);
+  if (renumbered)
+    for (std::size_t i = 0; i < h.n; ++i) out[i] = static_cast<T> (d[static_cast<std::size_t> (h.to_new[i])]);
+  else
+    for (std::size_t i = 0; i < h.n; ++i) out[i] = static_cast<T> (d[i]);
 }
 
 /** \brief geodesicDistancesTo() by the host Dijkstra above: the distances from `source` to `targets`
- *  (+inf where unreachable) into out, the search stopped once every target is settled. */
+ *  (g's numbers; +inf where unreachable) into out, the search stopped once every target is settled. */
 void
-distancesTo (const GeodesicGraph& g, std::int32_t source, const std::int32_t* targets, std::size_t count, double* out)
+distancesTo (const HostGraph& h, std::int32_t source, const std::int32_t* targets, std::size_t count, double* out)
 {
-  std::vector<double> dist (g.n, kInf);
-  std::vector<std::uint8_t> wanted (g.n, 0);
+  std::vector<double> dist (h.n, kInf);
+  std::vector<std::uint8_t> wanted (h.n, 0);
   std::size_t left = 0;
   for (std::size_t t = 0; t < count; ++t) {
-    std::uint8_t& want = wanted[static_cast<std::size_t> (targets[t])];
+    std::uint8_t& want = wanted[static_cast<std::size_t> (h.to_new[static_cast<std::size_t> (targets[t])])];
     left += want ? 0 : 1;
     want = 1;
   }
   PointHeap heap;
   if (left > 0)
-    dijkstra (g, source, dist.data (), heap, [&] (std::int32_t u) { return !(wanted[static_cast<std::size_t> (u)] && --left == 0); });
+    dijkstra (h, h.to_new[static_cast<std::size_t> (source)], dist.data (), heap,
+              [&] (std::int32_t u) { return !(wanted[static_cast<std::size_t> (u)] && --left == 0); });
   // A target not settled when the search ends is unreachable (the search stops only once all are).
-  for (std::size_t t = 0; t < count; ++t) out[t] = dist[static_cast<std::size_t> (targets[t])];
+  for (std::size_t t = 0; t < count; ++t) out[t] = dist[static_cast<std::size_t> (h.to_new[static_cast<std::size_t> (targets[t])])];
 }
 
-/** \brief dmin[i] = min(dmin[i], d(source, i)) for every point, touching only the points it lowers: the
- *  search relaxes no point past its dmin. Exact: the shortest path to a point i with d(source, i) <
- *  dmin[i] has d(source, v) < dmin[v] at every point v on it (were d(s, v) <= d(source, v) for an earlier
- *  source s, going on from v along the path would give d(s, i) <= d(source, i), rounding being monotone),
- *  so every such i gets its distance bit for bit, and the others keep theirs. */
+/** \brief dmin[j] = min(dmin[j], d(source, j)) for every point (h's numbers), touching only the points it
+ *  lowers: the search relaxes no point past its dmin. Exact: the shortest path to a point i with
+ *  d(source, i) < dmin[i] has d(source, v) < dmin[v] at every point v on it (were d(s, v) <= d(source, v)
+ *  for an earlier source s, going on from v along the path would give d(s, i) <= d(source, i), rounding
+ *  being monotone), so every such i gets its distance bit for bit, and the others keep theirs. */
 void
-lowerToDistances (const GeodesicGraph& g, std::int32_t source, std::vector<double>& dmin, PointHeap& heap)
+lowerToDistances (const HostGraph& h, std::int32_t source, std::vector<double>& dmin, PointHeap& heap)
 {
-  dijkstra (g, source, dmin.data (), heap, [] (std::int32_t) { return true; });
+  dijkstra (h, source, dmin.data (), heap, [] (std::int32_t) { return true; });
 }
 
-/** \brief The point of largest finite value (the first of equal ones), -1 when there is none. */
+/** \brief geodesicDistances() (whole fields: distance, source, predecessor) by a host Dijkstra on the
+ *  renumbered graph, into out in g's order. The same values bit for bit: the distances as above, and the
+ *  ties decided as there in g's numbers (a point's nearest source, then predecessor, the smallest; the
+ *  points settled in the order of (distance, g's number), the pair heap's). */
+void
+hostField (const HostGraph& h, const std::int32_t* sources, std::size_t n_sources, GeodesicField& out)
+{
+  const std::size_t n = h.n;
+  std::vector<double> dist (n, kInf);
+  std::vector<std::int32_t> src (n, -1), pred (n, -1); // pred: g's numbers
+  std::vector<std::uint8_t> done (n, 0);
+  PointHeap heap;
+  heap.reset (dist.data (), n, h.to_old.data ());
+  for (std::size_t s = 0; s < n_sources; ++s) {
+    const std::int32_t v = sources[s];
+    if (v < 0 || static_cast<std::size_t> (v) >= n) throw InvalidArgument ("pcl_multigpu: geodesic source index out of range: " + std::to_string (v));
+    const std::size_t j = static_cast<std::size_t> (h.to_new[static_cast<std::size_t> (v)]);
+    if (src[j] >= 0) throw InvalidArgument ("pcl_multigpu: geodesic source given twice: " + std::to_string (v));
+    dist[j] = 0.0;
+    src[j] = static_cast<std::int32_t> (s);
+    heap.update (static_cast<std::int32_t> (j));
+  }
+  const HostGraph::Edge* edges = h.edges.data ();
+  while (!heap.empty ()) {
+    const std::size_t u = static_cast<std::size_t> (heap.pop ());
+    done[u] = 1;
+    const double d = dist[u];
+    const std::int32_t su = src[u], uo = h.to_old[u];
+    for (std::int64_t e = h.offsets[u]; e < h.offsets[u + 1]; ++e) {
+      const HostGraph::Edge& edge = edges[e];
+      const std::size_t v = static_cast<std::size_t> (edge.v);
+      if (done[v]) continue;
+      const double nd = d + static_cast<double> (edge.length);
+      const bool moved = nd < dist[v];
+      if (!moved && !(nd == dist[v] && (su < src[v] || (su == src[v] && uo < pred[v])))) continue;
+      dist[v] = nd;
+      src[v] = su;
+      pred[v] = uo;
+      if (moved) heap.update (edge.v);
+    }
+  }
+  out.distance.resize (n);
+  out.source.resize (n);
+  out.predecessor.resize (n);
+  for (std::size_t j = 0; j < n; ++j) {
+    const std::size_t i = static_cast<std::size_t> (h.to_old[j]);
+    out.distance[i] = dist[j];
+    out.source[i] = src[j];
+    out.predecessor[i] = pred[j];
+  }
+}
+
+/** \brief A field over g: on the search's devices when there is one, else the host Dijkstra. */
+void
+field (const HostGraph& h, const GeodesicSearch* search, const std::int32_t* sources, std::size_t n, GeodesicField& out)
+{
+  if (search) search->distances (sources, n, out);
+  else hostField (h, sources, n, out);
+}
+
+/** \brief The point of largest finite value (the first of equal ones in g's order), -1 when there is
+ *  none; d in g's order, or with to_old in that renumbering's (the point returned in g's numbers). */
 std::int32_t
-farthest (const std::vector<double>& d)
+farthest (const std::vector<double>& d, const std::int32_t* to_old = nullptr)
 {
   std::int32_t best = -1;
   double bd = -1;
   for (std::size_t i = 0; i < d.size (); ++i)
-    if (std::isfinite (d[i]) && d[i] > bd) {
+    if (std::isfinite (d[i]) && (d[i] > bd || (to_old && d[i] == bd && to_old[i] < best))) {
       bd = d[i];
-      best = static_cast<std::int32_t> (i);
+      best = to_old ? to_old[i] : static_cast<std::int32_t> (i);
     }
   return best;
 }
 
-} // namespace
-
 ProtrusionResult
-protrusionFunction (const GeodesicGraph& g, std::size_t m, const GeodesicSearch* search)
+protrusionFunctionOn (const GeodesicGraph& g, const HostGraph& h, std::size_t m, const GeodesicSearch* search)
 {
   if (m < 1) throw InvalidArgument ("pcl_multigpu: the protrusion function needs at least one representative");
   const std::size_t n = g.n;
@@ -319,8 +452,8 @@ protrusionFunction (const GeodesicGraph& g, std::size_t m, const GeodesicSearch*
   // Farthest-point sampling: the first representative is the point farthest from the start, each next
   // one the point farthest from those chosen.
   std::vector<double> from_start;
-  distancesFrom (g, search, start, from_start);
-  std::int32_t next = farthest (from_start);
+  const bool renumbered = distancesFrom (h, search, start, from_start);
+  std::int32_t next = farthest (from_start, renumbered ? h.to_old.data () : nullptr);
   std::size_t reachable = 0;
   for (double d : from_start) reachable += std::isfinite (d) ? 1 : 0;
   m = std::min (m, reachable);
@@ -331,11 +464,11 @@ protrusionFunction (const GeodesicGraph& g, std::size_t m, const GeodesicSearch*
   // points each representative brings closer (lowerToDistances(): about n / k of them at step k).
   const std::size_t window = std::max<std::size_t> (1, std::min (m, static_cast<std::size_t> (1e9 / (sizeof (float) * static_cast<double> (n)))));
   std::vector<std::vector<float>> fields (window);
-  auto whole = [&g, search] (std::int32_t source, std::vector<float>& out) {
-    std::vector<double> d;
-    distancesFrom (g, search, source, d);
-    out.assign (d.begin (), d.end ());
-  };
+  auto whole = [&h, search] (std::int32_t source, std::vector<float>& out) { distancesFromInOrder (h, search, source, out); };
+  // dmin in h's order for the host searches, in g's for the device fields.
+  const bool device_sampling = search && n >= kDeviceSamplingPoints;
+  const std::int32_t* dmin_to_old = device_sampling ? nullptr : h.to_old.data ();
+  auto at = [&] (std::int32_t p) { return static_cast<std::size_t> (device_sampling ? p : h.to_new[static_cast<std::size_t> (p)]); };
   std::vector<double> dmin (n, kInf);
   GeodesicField f; // the regions: the Voronoi cells of the representatives
   PointHeap heap;         // the sampling's host searches
@@ -346,18 +479,18 @@ protrusionFunction (const GeodesicGraph& g, std::size_t m, const GeodesicSearch*
       const std::size_t k = r.representatives.size ();
       r.representatives.push_back (next);
       if (k < window) tasks.spawn ([&whole, &fields, k, next] { whole (next, fields[k]); });
-      if (search && n >= kDeviceSamplingPoints) {
+      if (device_sampling) {
         // A device field bounded by the farthest distance so far: no point farther from `next` can get
         // nearer to it than to the representatives before (those beyond are +inf or an upper bound above).
-        search->distances (&next, 1, bounded, -1, k == 0 ? kInf : dmin[static_cast<std::size_t> (next)]);
+        search->distances (&next, 1, bounded, -1, k == 0 ? kInf : dmin[at (next)]);
         for (std::size_t i = 0; i < n; ++i) dmin[i] = std::min (dmin[i], bounded.distance[i]);
       } else {
-        lowerToDistances (g, next, dmin, heap);
+        lowerToDistances (h, static_cast<std::int32_t> (at (next)), dmin, heap);
       }
-      next = farthest (dmin);
-      if (next >= 0 && dmin[static_cast<std::size_t> (next)] == 0.0) break; // every point is a representative
+      next = farthest (dmin, dmin_to_old);
+      if (next >= 0 && dmin[at (next)] == 0.0) break; // every point is a representative
     }
-    tasks.spawn ([&] { field (g, search, r.representatives.data (), r.representatives.size (), f); });
+    tasks.spawn ([&] { field (h, search, r.representatives.data (), r.representatives.size (), f); });
   });
   // Regions: the Voronoi cells of the representatives; their areas from the one-ring radii.
   r.region = f.source;
@@ -390,6 +523,14 @@ protrusionFunction (const GeodesicGraph& g, std::size_t m, const GeodesicSearch*
     if (r.region[i] >= 0) r.value[i] = hi > lo ? (sum[i] - lo) / (hi - lo) : 0.0;
   r.relief = lo > 0 && hi > lo ? (hi - lo) / lo : 0.0;
   return r;
+}
+
+} // namespace
+
+ProtrusionResult
+protrusionFunction (const GeodesicGraph& g, std::size_t m, const GeodesicSearch* search)
+{
+  return protrusionFunctionOn (g, HostGraph (g), m, search);
 }
 
 std::vector<std::int32_t>
@@ -425,9 +566,11 @@ salientPoints (const GeodesicGraph& g, const std::vector<double>& value, double 
   return out;
 }
 
+namespace {
+
 std::vector<std::int32_t>
-groupSalientPoints (const GeodesicGraph& g, const std::vector<double>& value, const std::vector<std::int32_t>& salient, double factor,
-                    const GeodesicSearch* search)
+groupSalientPointsOn (const HostGraph& h, const std::vector<double>& value, const std::vector<std::int32_t>& salient, double factor,
+                      const GeodesicSearch* search)
 {
   std::vector<std::int32_t> order (salient);
   std::sort (order.begin (), order.end (), [&] (std::int32_t a, std::int32_t b) {
@@ -447,7 +590,7 @@ groupSalientPoints (const GeodesicGraph& g, const std::vector<double>& value, co
       search->distances (&order[i], 1, f);
       for (std::size_t j = i + 1; j < s; ++j) row[j - i - 1] = f.distance[static_cast<std::size_t> (order[j])];
     } else {
-      distancesTo (g, order[i], order.data () + i + 1, s - i - 1, row.data ());
+      distancesTo (h, order[i], order.data () + i + 1, s - i - 1, row.data ());
     }
     for (std::size_t j = i + 1; j < s; ++j) d[i * s + j] = d[j * s + i] = row[j - i - 1];
   });
@@ -473,6 +616,15 @@ groupSalientPoints (const GeodesicGraph& g, const std::vector<double>& value, co
   std::vector<std::int32_t> out;
   for (std::size_t r : reps) out.push_back (order[r]);
   return out;
+}
+
+} // namespace
+
+std::vector<std::int32_t>
+groupSalientPoints (const GeodesicGraph& g, const std::vector<double>& value, const std::vector<std::int32_t>& salient, double factor,
+                    const GeodesicSearch* search)
+{
+  return groupSalientPointsOn (HostGraph (g), value, salient, factor, search);
 }
 
 std::vector<std::uint8_t>
@@ -519,9 +671,11 @@ coreRegion (const GeodesicGraph& g, const float* xyz, const std::vector<double>&
   return core;
 }
 
+namespace {
+
 std::vector<std::int32_t>
-protrusionLabels (const GeodesicGraph& g, const std::vector<std::int32_t>& reps, double jump, const std::vector<std::uint8_t>* core,
-                  ProtrusionCut rule, const GeodesicSearch* search)
+protrusionLabelsOn (const GeodesicGraph& g, const HostGraph& h, const std::vector<std::int32_t>& reps, double jump,
+                    const std::vector<std::uint8_t>* core, ProtrusionCut rule, const GeodesicSearch* search)
 {
   const std::size_t n = g.n;
   std::vector<std::int32_t> label (n, -1);
@@ -538,19 +692,20 @@ protrusionLabels (const GeodesicGraph& g, const std::vector<std::int32_t>& reps,
   std::vector<double> limit (reps.size (), 0.0);
   Tasks tasks;
   tasks.run ([&] {
-    tasks.spawn ([&] { field (g, search, reps.data (), reps.size (), all); });
+    tasks.spawn ([&] { field (h, search, reps.data (), reps.size (), all); });
     for (std::size_t r = 0; r < reps.size (); ++r)
       tasks.spawn ([&, r] {
         std::vector<double> dist;
-        distancesFrom (g, search, reps[r], dist);
+        const std::int32_t* at = distancesFrom (h, search, reps[r], dist) ? h.to_new.data () : nullptr;
         std::vector<double> area;
         double to_core = std::numeric_limits<double>::infinity ();
-        for (std::size_t i = 0; i < n; ++i) {
-          if (!std::isfinite (dist[i])) continue;
-          const std::size_t b = static_cast<std::size_t> (dist[i] / band);
+        for (std::size_t i = 0; i < n; ++i) { // in g's order (the bands' sums)
+          const double di = dist[at ? static_cast<std::size_t> (at[i]) : i];
+          if (!std::isfinite (di)) continue;
+          const std::size_t b = static_cast<std::size_t> (di / band);
           if (b >= area.size ()) area.resize (b + 1, 0.0);
           area[b] += disk[i];
-          if (core && (*core)[i]) to_core = std::min (to_core, dist[i]);
+          if (core && (*core)[i]) to_core = std::min (to_core, di);
         }
         // Bands up to the core (all of them without one).
         const std::size_t last = std::isfinite (to_core) ? std::min (area.size (), static_cast<std::size_t> (to_core / band) + 1) : area.size ();
@@ -583,6 +738,16 @@ protrusionLabels (const GeodesicGraph& g, const std::vector<std::int32_t>& reps,
     label[i] = all.distance[i] < limit[static_cast<std::size_t> (r)] && !(core && (*core)[i]) ? 1 + r : 0;
   }
   return label;
+}
+
+} // namespace
+
+std::vector<std::int32_t>
+protrusionLabels (const GeodesicGraph& g, const std::vector<std::int32_t>& reps, double jump, const std::vector<std::uint8_t>* core,
+                  ProtrusionCut rule, const GeodesicSearch* search)
+{
+  if (reps.empty ()) return protrusionLabelsOn (g, HostGraph (GeodesicGraph ()), reps, jump, core, rule, search); // no fields
+  return protrusionLabelsOn (g, HostGraph (g), reps, jump, core, rule, search);
 }
 
 GeodesicGraph
@@ -630,24 +795,27 @@ segmentProtrusions (const GeodesicGraph& g, const float* xyz, const ProtrusionPa
   using Clock = std::chrono::steady_clock;
   auto since = [] (Clock::time_point t) { return std::chrono::duration<double, std::milli> (Clock::now () - t).count (); };
   auto t = Clock::now ();
-  const ProtrusionResult pr = protrusionFunction (g, prm.representatives, search);
+  // The host searches' graph, shared by every step's fields (counted in the function's time).
+  const HostGraph h (g);
+  out.ms.renumber = since (t);
+  const ProtrusionResult pr = protrusionFunctionOn (g, h, prm.representatives, search);
   out.value = pr.value;
   out.relief = pr.relief;
   out.ms.function = since (t);
   t = Clock::now ();
   // A shape whose farthest points stand out little (a blob, a sphere) has no protrusions: one part.
   if (pr.relief >= prm.min_relief)
-    out.representatives = groupSalientPoints (g, pr.value, salientPoints (g, pr.value, prm.threshold, prm.rings), prm.group, search);
+    out.representatives = groupSalientPointsOn (h, pr.value, salientPoints (g, pr.value, prm.threshold, prm.rings), prm.group, search);
   out.ms.salient = since (t);
   if (prm.core_fraction > 0) {
     t = Clock::now ();
     const std::vector<std::uint8_t> core = coreRegion (g, xyz, pr.value, out.representatives, prm.core_fraction);
     out.ms.core = since (t);
     t = Clock::now ();
-    out.labels = protrusionLabels (g, out.representatives, prm.jump, &core, prm.rule, search);
+    out.labels = protrusionLabelsOn (g, h, out.representatives, prm.jump, &core, prm.rule, search);
   } else {
     t = Clock::now ();
-    out.labels = protrusionLabels (g, out.representatives, prm.jump, nullptr, prm.rule, search);
+    out.labels = protrusionLabelsOn (g, h, out.representatives, prm.jump, nullptr, prm.rule, search);
   }
   if (out.representatives.empty ()) // one part: the main piece (the function's support), the rest unreachable
     for (std::size_t i = 0; i < g.n; ++i) out.labels[i] = pr.region[i] >= 0 ? 0 : -1;

@@ -98,10 +98,11 @@ struct ProtrusionSegments
   std::vector<double> value;                 ///< the first level's normalised protrusion function
   std::vector<std::int32_t> representatives; ///< the tip of part p at p - 1
   double relief = 0.0;                       ///< the first level's ProtrusionResult::relief
-  /** \brief Milliseconds of the steps (the first level; `deeper`: all of the further levels). */
+  /** \brief Milliseconds of the steps (the first level; `deeper`: all of the further levels). `renumber`:
+   *  of them, the host searches' copy of the graph in breadth-first order (part of `function`). */
   struct Timings
   {
-    double function = 0, salient = 0, core = 0, cut = 0, refine = 0, deeper = 0;
+    double function = 0, salient = 0, core = 0, cut = 0, refine = 0, deeper = 0, renumber = 0;
   } ms;
 };
 

@@ -1035,14 +1035,15 @@ TEST_P (Geodesic, ProtrusionFunctionPeaksAtTheLimbTips)
 
 TEST (Segmentation, RenumberedHostSearchesKeepTheOriginalTies)
 {
-  // Two grids (40 x 30 and 12 x 9) and a lone point, numbered at random, every edge of length 1 but some
+  // Two grids (600 x 510: past the size from which the host renumbers; 12 x 9) and a lone point, numbered
+  // at random, every edge of length 1 but some
   // of length 0: ties everywhere (equal distances, a farthest point among many, cells' borders, equal
   // points joined by a zero edge). The host searches run on a breadth-first renumbering of the graph; the
   // results must be those of the plain algorithm on the original numbering, ties broken the same.
   std::mt19937 rng (5);
   std::vector<std::pair<std::int32_t, std::int32_t>> edges;
   std::size_t n = 0;
-  for (const auto& wh : {std::make_pair (40, 30), std::make_pair (12, 9)}) {
+  for (const auto& wh : {std::make_pair (600, 510), std::make_pair (12, 9)}) {
     const std::int32_t base = static_cast<std::int32_t> (n);
     for (int y = 0; y < wh.second; ++y)
       for (int x = 0; x < wh.first; ++x) {
@@ -1122,6 +1123,7 @@ TEST (Segmentation, RenumberedHostSearchesKeepTheOriginalTies)
   // The grouping's stopped searches: the pairwise distances of the plain fields.
   std::vector<std::int32_t> salient = mg::salientPoints (g, pr.value, 0.3, 1);
   ASSERT_GE (salient.size (), 3u);
+  if (salient.size () > 8) salient.resize (8);
   std::vector<std::vector<double>> d (salient.size ());
   for (std::size_t s = 0; s < salient.size (); ++s) {
     mg::geodesicDistances (g, &salient[s], 1, f);

@@ -107,10 +107,12 @@ parallelFor (std::size_t count, F f)
 
 /** \brief A min-heap of points keyed by their entries of a distance array: 4-ary and indexed, so that a
  *  lowered distance moves its point up in place (no stale entries: about twice as fast as a binary heap
- *  of (distance, point) pairs at 150k-2M points). With `tie`, equal keys are ordered by tie[point] (the
- *  original numbering of a renumbered graph: the pair heap's order); without it, arbitrarily. The
- *  positions are kept between searches (-1: not in it). */
-class PointHeap
+ *  of (distance, point) pairs at 150k-2M points). With kTies, equal keys are ordered by tie[point] (the
+ *  original numbering of a renumbered graph: the pair heap's order); without, arbitrarily (and the
+ *  comparisons stay plain ones: the distances-only searches). The positions are kept between searches
+ *  (-1: not in it). */
+template <bool kTies>
+class PointHeapT
 {
 public:
   /** \brief Keys from `key` (n entries) for the next search. */
@@ -161,7 +163,8 @@ private:
   bool
   before (std::int32_t a, double ka, std::int32_t b, double kb) const
   {
-    return ka < kb || (ka == kb && tie_ && tie_[static_cast<std::size_t> (a)] < tie_[static_cast<std::size_t> (b)]);
+    if (!kTies) return ka < kb;
+    return ka < kb || (ka == kb && tie_[static_cast<std::size_t> (a)] < tie_[static_cast<std::size_t> (b)]);
   }
   void
   place (std::size_t i, std::int32_t v)
@@ -216,6 +219,7 @@ private:
   std::vector<std::int32_t> heap_;
   std::vector<std::int32_t> pos_;
 };
+using PointHeap = PointHeapT<false>;
 
 /** \brief The graph the host searches run on: g's points renumbered in breadth-first order (from the
  *  first point of each component in g's order, the neighbours in their rows' order), each edge's
@@ -226,6 +230,11 @@ private:
  *  farthest point, a field's ties) the original numbers do (to_old). Built once per graph the
  *  segmentation works on (about two fields' time: 480 ms there, most of it the first touch of its
  *  pages), shared by all of its fields (over a hundred on the first level). */
+/** \brief Graphs of fewer points keep their own numbering on the host: they fit in the caches, and the
+ *  renumbering and the fields' reordering cost more than they save (the figure, 2 cores: 43k points, the
+ *  function step 171 -> 213 ms renumbered; 156k even; 1.6M a field 2x faster). */
+constexpr std::size_t kRenumberMinPoints = 300000;
+
 struct HostGraph
 {
   struct Edge
@@ -234,6 +243,7 @@ struct HostGraph
     float length;
   };
   std::size_t n = 0;
+  bool renumbered = false;          ///< false: g's own numbering (small graphs, kRenumberMinPoints)
   std::vector<std::int32_t> to_new; ///< g's point i is point to_new[i] here
   std::vector<std::int32_t> to_old; ///< point j here is g's to_old[j]
   std::vector<std::int64_t> offsets;
@@ -245,6 +255,14 @@ struct HostGraph
     // their neighbours has its number.
     to_old.reserve (n);
     edges.reserve (g.nbr.size ());
+    renumbered = n >= kRenumberMinPoints;
+    if (!renumbered) {
+      for (std::size_t i = 0; i < n; ++i) to_new[i] = static_cast<std::int32_t> (i);
+      to_old = to_new;
+      offsets = g.offsets;
+      for (std::size_t e = 0; e < g.nbr.size (); ++e) edges.push_back ({g.nbr[e], g.length[e]});
+      return;
+    }
     for (std::size_t s = 0; s < n; ++s) {
       if (to_new[s] >= 0) continue;
       to_new[s] = static_cast<std::int32_t> (to_old.size ());
@@ -299,7 +317,7 @@ dijkstra (const HostGraph& h, std::int32_t source, double* dist, PointHeap& heap
 
 /** \brief The distances from `source` (g's number) to every point (+inf where unreachable), as
  *  geodesicDistances() gives them: on the search's devices (onDevice()), in g's order, else by the host
- *  Dijkstra above, in h's order. Returns whether out is in h's order. The work arrays are the call's own
+ *  Dijkstra above, in h's order. Returns whether out is in h's order and that differs from g's. The work arrays are the call's own
  *  (none stay with the threads: 50 MB a thread at 2M points). */
 bool
 distancesFrom (const HostGraph& h, const GeodesicSearch* search, std::int32_t source, std::vector<double>& out)
@@ -313,7 +331,7 @@ distancesFrom (const HostGraph& h, const GeodesicSearch* search, std::int32_t so
   out.assign (h.n, kInf);
   PointHeap heap;
   dijkstra (h, h.to_new[static_cast<std::size_t> (source)], out.data (), heap, [] (std::int32_t) { return true; });
-  return true;
+  return h.renumbered;
 }
 
 /** \brief distancesFrom() into out in g's order, converted to T. */
@@ -373,7 +391,7 @@ hostField (const HostGraph& h, const std::int32_t* sources, std::size_t n_source
   std::vector<double> dist (n, kInf);
   std::vector<std::int32_t> src (n, -1), pred (n, -1); // pred: g's numbers
   std::vector<std::uint8_t> done (n, 0);
-  PointHeap heap;
+  PointHeapT<true> heap;
   heap.reset (dist.data (), n, h.to_old.data ());
   for (std::size_t s = 0; s < n_sources; ++s) {
     const std::int32_t v = sources[s];
@@ -467,7 +485,7 @@ protrusionFunctionOn (const GeodesicGraph& g, const HostGraph& h, std::size_t m,
   auto whole = [&h, search] (std::int32_t source, std::vector<float>& out) { distancesFromInOrder (h, search, source, out); };
   // dmin in h's order for the host searches, in g's for the device fields.
   const bool device_sampling = search && n >= kDeviceSamplingPoints;
-  const std::int32_t* dmin_to_old = device_sampling ? nullptr : h.to_old.data ();
+  const std::int32_t* dmin_to_old = device_sampling || !h.renumbered ? nullptr : h.to_old.data ();
   auto at = [&] (std::int32_t p) { return static_cast<std::size_t> (device_sampling ? p : h.to_new[static_cast<std::size_t> (p)]); };
   std::vector<double> dmin (n, kInf);
   GeodesicField f; // the regions: the Voronoi cells of the representatives

@@ -121,6 +121,7 @@ main (int argc, char** argv)
     print_info ("Path %d -> %d: %zu points, length %.6f (Dijkstra %.6f), mean geodesic curvature %.4g (Dijkstra %.4g), max %.4g, "
                 "%d iterations, %.1f ms (graph and normals included)\n",
                 a, b, m, r.length, r.dijkstra_length, r.mean_curvature, r.dijkstra_mean_curvature, r.max_curvature, r.iterations, ms);
+    if (!r.refined) print_warn ("The refinement came out longer than the graph path (it did not converge): the graph path is written\n");
     std::ofstream out (files.back ());
     out << "ply\nformat ascii 1.0\ncomment pcl_mg_geodesic path\nelement vertex " << m << "\nproperty float x\nproperty float y\nproperty float z\n"
         << "element edge " << (m ? m - 1 : 0) << "\nproperty int vertex1\nproperty int vertex2\nend_header\n";

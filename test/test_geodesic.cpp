@@ -16,6 +16,7 @@
 #include "pcl/multigpu/geodesic_distance.h"
 #include "pcl_multigpu/geodesic/geodesic_distance.h"
 #include "test_common.h"
+#include "../examples/scan_normals.h"
 
 using namespace pcl_multigpu_test;
 namespace mg = pcl::multigpu;
@@ -335,6 +336,32 @@ TEST_P (Geodesic, PathsOnASphereAndAPlaneApproachTheExactGeodesic)
 }
 
 #include "pcl/multigpu/geodesic_path.h"
+
+TEST_P (Geodesic, RefinedPathNeverLongerThanTheGraphPath)
+{
+  // building.ply, 0 -> 100: the refinement does not converge across the roof's sharp creases and came out
+  // longer than the graph path (8.36 against 7.84); the graph path is returned then, flagged.
+  const std::string path = dataPath ("models/building.ply");
+  if (path.empty ()) GTEST_SKIP () << noData ("models/building.ply");
+  std::vector<float> pts, given;
+  ASSERT_TRUE (pcl_multigpu_examples::readScanWithNormals (path, pts, given));
+  pcl::PointCloud<pcl::PointXYZ>::Ptr cloud (new pcl::PointCloud<pcl::PointXYZ>);
+  for (std::size_t i = 0; i < pts.size () / 3; ++i) cloud->push_back (pcl::PointXYZ (pts[3 * i], pts[3 * i + 1], pts[3 * i + 2]));
+  pcl::multigpu::GeodesicPath<pcl::PointXYZ> gp;
+  gp.setDevicePool (pool_);
+  gp.setInputCloud (cloud);
+  std::vector<mg::GeodesicPathResult> out;
+  ASSERT_TRUE (gp.compute ({{0, 100}, {5, 20000}, {777, 54321}}, out));
+  std::size_t kept = 0;
+  for (const auto& r : out) {
+    ASSERT_TRUE (r.reachable);
+    EXPECT_LE (r.length, r.dijkstra_length * (1 + 1e-12));
+    EXPECT_GE (r.points.size (), 6u);
+    kept += !r.refined;
+  }
+  EXPECT_FALSE (out[0].refined); // the case that came out longer
+  EXPECT_LT (kept, out.size ());  // the others refine as usual
+}
 
 TEST_P (Geodesic, GivenNormalsAreUsed)
 {

@@ -292,7 +292,9 @@ GeodesicPathSolver::refine (const std::vector<std::int32_t>& ids, int max_iterat
     resample (p, h_);
     normalsAt (p, nrm);
   }
-  r.dijkstra_mean_curvature = curvature (p, nrm, nullptr);
+  double dijkstra_max = 0.0;
+  r.dijkstra_mean_curvature = curvature (p, nrm, &dijkstra_max);
+  const std::vector<double> graph_points = p; // at the cloud's spacing: the fallback below
   const double h = kSpacing * h_; // the iterations' spacing
   resample (p, h, &nrm);
   double L_prev = polylineLength (p);
@@ -365,6 +367,16 @@ GeodesicPathSolver::refine (const std::vector<std::int32_t>& ids, int max_iterat
   r.length = polylineLength (p);
   r.mean_curvature = curvature (p, nrm, &r.max_curvature);
   r.points.assign (p.begin (), p.end ());
+  // A geodesic is never longer than a path on the graph between the same points: where the refinement
+  // came out longer (it did not converge: across sharp creases the projection pulls the curve off the
+  // edge, e.g. building.ply 0 -> 100, 8.36 against the graph's 7.84), the graph path is the answer.
+  if (!(r.length <= r.dijkstra_length)) {
+    r.refined = false;
+    r.points.assign (graph_points.begin (), graph_points.end ());
+    r.length = polylineLength (graph_points);
+    r.mean_curvature = r.dijkstra_mean_curvature;
+    r.max_curvature = dijkstra_max;
+  }
   return r;
 }
 

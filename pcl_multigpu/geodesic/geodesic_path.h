@@ -45,6 +45,10 @@ struct GeodesicPathResult
   double dijkstra_mean_curvature = 0.0; ///< the same for the initial path (resampled)
   int iterations = 0;
   bool reachable = false;           ///< false when the endpoints are in different components
+  /** \brief false when the refinement came out longer than the graph path (it did not converge, e.g.
+   *  across sharp creases): then points, length and curvatures are the graph path's (resampled to the
+   *  cloud's spacing), never a longer curve than the graph already gives. */
+  bool refined = true;
 };
 
 /** \brief Paths on one cloud: the graph, the grid and the normals are built once. */

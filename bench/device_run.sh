@@ -53,7 +53,7 @@ for s in $steps; do
     { $B smoothing --devices cuda:0 --devices cuda:0x2 --no-mls; $B smoothing --n 30000000 --iterations 100 --alpha 0.65 --devices cuda:0 --mls-n 1000000; } > "$out/smooth.txt" 2>&1
     grep -vE "^\s*smoothing +[0-9]+%|WARNING" "$out/smooth.txt" | tail -24 ;;
   geodesic)
-    $B geodesic --n 1000000 --batches 1,100,10000 --deltas 4,8,16,32 > "$out/geodesic.txt" 2>&1
+    $B geodesic --n 1000000 --batches 1,100,10000 --deltas 4,8,16,32 --batch-landmarks 32 > "$out/geodesic.txt" 2>&1
     grep -E "^(geodesic|search|  batch)|rror" "$out/geodesic.txt" ;;
   geodesicplain)
     $B geodesic --n 1000000 --batches 10000 --deltas 16 --landmarks 0 --batch-landmarks 0 > "$out/geodesicplain.txt" 2>&1

@@ -35,7 +35,9 @@ public:
   void setMaxIterations (int n) { max_iterations_ = n; }
   /** \brief Landmarks for the graph paths (ALT: GeodesicSearch::useLandmarks, A* with `count`
    *  precomputed distance fields as a second lower bound): count > 0 that many from the next compute()
-   *  on, 0 never, -1 (the default) 32 once a batch of at least 1000 pairs comes. The same paths either way. */
+   *  on, 0 never, -1 (the default) 32 once a batch of at least 1000 pairs comes, on CPU pools (on CUDA
+   *  pools only when asked for, until the device landmarks have run on a GPU: bench/RESULTS.md). The
+   *  same paths either way. */
   void setLandmarks (int count) { landmarks_ = count; }
   void setDevicePool (DevicePool::Ptr pool) { pool_ = std::move (pool); solver_.reset (); }
   void setInputCloud (const typename pcl::PCLBase<PointT>::PointCloudConstPtr& cloud) override
@@ -79,7 +81,7 @@ public:
       }
     out.assign (pairs.size (), GeodesicPathResult{});
     const DevicePool::Ptr pool = pool_ ? pool_ : defaultDevicePool ();
-    if (!solver_->search ().landmarks () && (landmarks_ > 0 || (landmarks_ < 0 && pairs.size () >= 1000))) {
+    if (!solver_->search ().landmarks () && (landmarks_ > 0 || (landmarks_ < 0 && pairs.size () >= 1000 && !pool->allCuda ()))) {
       try {
         solver_->useLandmarks (static_cast<std::size_t> (landmarks_ > 0 ? landmarks_ : 32));
       } catch (const std::exception& e) {

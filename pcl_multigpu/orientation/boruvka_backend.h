@@ -25,9 +25,8 @@ struct BoruvkaOutput
   bool flips_applied = false; ///< CUDA, device normals on one device: negated there already (flip empty unless per_point)
 };
 
-/** \brief On the CPU: every round's edge pass split over the pool's logical devices (all CPU). Both
- *  backends keep, per device, the list of its edges still joining two components (after each round the
- *  edges inside a component are dropped: later rounds read only those left), which changes no minimum. */
+/** \brief On the CPU: every round's edge pass split over the pool's logical devices (all CPU), over every
+ *  edge (the CUDA backend's lists of the edges left between components measured slower here). */
 void boruvkaCpu (const DevicePool& pool, const OrientGraph& g, const float* vp, BoruvkaOutput& out);
 /** \brief On the pool's CUDA devices, the graph's rows where the kNN left them (graph.parts[d] on device d,
  *  g.nbr unused): each device finds the minima over the edges of its rows, device 0 (holding every row:

@@ -1,7 +1,6 @@
 // Borůvka on the CPU backend: the steps of boruvka_kernel.h in OpenMP loops, atomics for the minima.
 #include <algorithm>
 #include <atomic>
-#include <omp.h>
 #include <vector>
 
 #include "pcl_multigpu/orientation/boruvka_backend.h"
@@ -47,51 +46,27 @@ boruvkaCpu (const DevicePool& pool, const OrientGraph& g, const float* vp, Boruv
     std::int64_t u, v;
     w[e] = g.edge (e, u, v) ? static_cast<std::uint32_t> (g.key (e, u, v) >> 32) : ~0u;
   }
-  // Per logical device, its edges still between two components (in order; all of its range at first).
-  std::vector<std::vector<std::uint32_t>> live (edge_ranges.size ());
-  std::vector<bool> listed (edge_ranges.size (), false);
   out.rounds = 0;
   out.tree_edges = 0;
   for (;;) {
 #pragma omp parallel for schedule(static)
     for (std::int64_t x = 0; x < n; ++x) best[x].store (kNoEdge, std::memory_order_relaxed);
-    // Lightest outgoing edge of every component: each logical device takes a range of the edges. From
-    // the second round on the pass also lists the edges it finds between two components (the next round
-    // reads only those: one round stale, as on CUDA, see boruvka_cuda.cu's edgeKernel).
-    const bool write = out.rounds > 0;
+    // Lightest outgoing edge of every component: each logical device takes a range of the edges. Every
+    // edge every round: on the CPU that measured faster than the CUDA backend's lists of the edges left
+    // between components (1.31 s against 1.53-1.73 s for the forest of 1M points on 2 cores: the list's
+    // gathers cost more than the skipped edges; on the GPU the lists halve the edge passes).
     pool.run ([&] (std::size_t d) {
       const Range r = edge_ranges[d];
-      auto visit = [&] (std::int64_t e) {
+#pragma omp parallel for schedule(static) num_threads(pool.cpuThreads (d))
+      for (std::int64_t e = static_cast<std::int64_t> (r.begin); e < static_cast<std::int64_t> (r.end); ++e) {
         const std::uint32_t wb = w[e];
-        if (wb == ~0u) return false;
+        if (wb == ~0u) continue;
         const std::int32_t cu = comp[e / g.k], cv = comp[g.nbr[e]];
-        if (cu == cv) return false;
+        if (cu == cv) continue;
         const std::uint64_t key = (static_cast<std::uint64_t> (wb) << 32) | static_cast<std::uint32_t> (e);
         atomicMin (best[cu], key);
         atomicMin (best[cv], key);
-        return true;
-      };
-      const std::vector<std::uint32_t>& in = live[d];
-      const std::int64_t count = listed[d] ? static_cast<std::int64_t> (in.size ()) : static_cast<std::int64_t> (r.size ());
-      const int threads = pool.cpuThreads (d);
-      std::vector<std::vector<std::uint32_t>> kept (write ? static_cast<std::size_t> (threads) : 0);
-#pragma omp parallel num_threads(threads)
-      {
-        std::vector<std::uint32_t>* mine = write ? &kept[static_cast<std::size_t> (omp_get_thread_num ())] : nullptr;
-#pragma omp for schedule(static)
-        for (std::int64_t i = 0; i < count; ++i) {
-          const std::int64_t e = listed[d] ? static_cast<std::int64_t> (in[static_cast<std::size_t> (i)]) : static_cast<std::int64_t> (r.begin) + i;
-          if (visit (e) && mine) mine->push_back (static_cast<std::uint32_t> (e));
-        }
       }
-      if (!write) return;
-      std::vector<std::uint32_t> next; // the threads' lists in their order (static schedule: the edges' order)
-      std::size_t total = 0;
-      for (const auto& t : kept) total += t.size ();
-      next.reserve (total);
-      for (const auto& t : kept) next.insert (next.end (), t.begin (), t.end ());
-      live[d].swap (next);
-      listed[d] = true;
     });
     // Hook every component onto the one across its lightest edge, with the orientation parity across it.
     std::int64_t hooks = 0;

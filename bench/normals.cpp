@@ -71,7 +71,7 @@ outward (const std::vector<float>& p, const std::vector<float>& n, std::size_t s
 struct Timing
 {
   double normals = 0, orient = 0, graph = 0, forest = 0, out = 0;
-  double up = 0, build = 0, search = 0, down = 0; // inside normals: points upload, grid, kernel, result download
+  double up = 0, build = 0, search = 0; // inside normals: points upload, grid, kernel
 };
 
 /** \brief One pipeline run. out4: the caller's output rows, reused from run to run as a pipeline over
@@ -98,7 +98,6 @@ runEngine (const mg::DevicePool::Ptr& pool, const std::vector<float>& pts, int k
   t.up = tb.upload_ms;
   t.build = tb.build_ms;
   t.search = r.normals_ms;
-  t.down = 0; // the normals come down once, after the orientation (in its time)
   t.graph = r.knn_ms;
   t.forest = r.mst_ms;
   t.out = outward (pts, out4, 4);
@@ -264,7 +263,7 @@ main (int argc, char** argv)
     }
     std::vector<float> out4;
     const Timing cold = runEngine (pool, pts, k, ko, out4);
-    std::vector<double> a, b, g, f, nu, ngrid, ns, nd;
+    std::vector<double> a, b, g, f, nu, ngrid, ns;
     Timing last;
     for (int r = 0; r < repeat; ++r) {
       last = runEngine (pool, pts, k, ko, out4);
@@ -275,7 +274,6 @@ main (int argc, char** argv)
       nu.push_back (last.up);
       ngrid.push_back (last.build);
       ns.push_back (last.search);
-      nd.push_back (last.down);
     }
     const double na = bench::median (a), nb = bench::median (b);
     std::printf ("pcl_multigpu (%zuk)%*s %10.1f %10.1f %10.1f %8.4f%%\n", size / 1000, static_cast<int> (20 - std::to_string (size / 1000).size ()), "",

@@ -861,6 +861,77 @@ TEST (Segmentation, ConsistencyErrorsByHand)
   EXPECT_DOUBLE_EQ (mg::randIndex ({0, 0, 1, 1}, {7, 7, 3, 3}), 1.0);
 }
 
+namespace {
+
+/** \brief The protrusion function by the plain algorithm (the reference the engine's faster one must equal
+ *  bit for bit): farthest-point sampling with m whole host fields one after another (the first of equal
+ *  farthest points), the cells of the representatives, their one-ring areas, the sum over the fields
+ *  (read as float, in the representatives' order) normalised to [0, 1] over the points with a cell. */
+struct PlainProtrusion
+{
+  std::vector<std::int32_t> reps;
+  mg::GeodesicField cells;
+  std::vector<double> area, value; // value: NaN outside every cell
+};
+
+PlainProtrusion
+plainProtrusion (const mg::GeodesicGraph& g, std::size_t m)
+{
+  PlainProtrusion out;
+  const std::size_t n = g.n;
+  auto farthest = [&] (const std::vector<double>& d) {
+    std::int32_t best = -1;
+    for (std::size_t i = 0; i < n; ++i)
+      if (std::isfinite (d[i]) && (best < 0 || d[i] > d[static_cast<std::size_t> (best)])) best = static_cast<std::int32_t> (i);
+    return best;
+  };
+  std::int32_t next = 0;
+  while (g.offsets[static_cast<std::size_t> (next) + 1] == g.offsets[static_cast<std::size_t> (next)]) ++next;
+  mg::GeodesicField f;
+  mg::geodesicDistances (g, &next, 1, f);
+  next = farthest (f.distance);
+  std::vector<double> dmin (n, std::numeric_limits<double>::infinity ());
+  std::vector<std::vector<double>> fields;
+  while (out.reps.size () < m) {
+    out.reps.push_back (next);
+    mg::geodesicDistances (g, &next, 1, f);
+    for (std::size_t i = 0; i < n; ++i) dmin[i] = std::min (dmin[i], f.distance[i]);
+    fields.push_back (f.distance);
+    next = farthest (dmin);
+  }
+  mg::geodesicDistances (g, out.reps.data (), out.reps.size (), out.cells);
+  const std::vector<double> disk = mg::oneRingDiskAreas (g);
+  out.area.assign (out.reps.size (), 0.0);
+  std::vector<double> sum (n, 0.0);
+  for (std::size_t i = 0; i < n; ++i)
+    if (out.cells.source[i] >= 0) out.area[static_cast<std::size_t> (out.cells.source[i])] += disk[i];
+  for (std::size_t k = 0; k < out.reps.size (); ++k)
+    for (std::size_t i = 0; i < n; ++i)
+      if (std::isfinite (fields[k][i])) sum[i] += static_cast<double> (static_cast<float> (fields[k][i])) * out.area[k];
+  double lo = std::numeric_limits<double>::infinity (), hi = -lo;
+  for (std::size_t i = 0; i < n; ++i)
+    if (out.cells.source[i] >= 0) {
+      lo = std::min (lo, sum[i]);
+      hi = std::max (hi, sum[i]);
+    }
+  out.value.assign (n, std::numeric_limits<double>::quiet_NaN ());
+  for (std::size_t i = 0; i < n; ++i)
+    if (out.cells.source[i] >= 0) out.value[i] = (sum[i] - lo) / (hi - lo);
+  return out;
+}
+
+/** \brief Points of a cell whose values differ (bit for bit). */
+std::size_t
+valuesDiffer (const PlainProtrusion& plain, const std::vector<double>& value)
+{
+  std::size_t differ = 0;
+  for (std::size_t i = 0; i < value.size (); ++i)
+    if (plain.cells.source[i] >= 0 && !(value[i] == plain.value[i])) ++differ;
+  return differ;
+}
+
+} // namespace
+
 TEST_P (Geodesic, ProtrusionFunctionPeaksAtTheLimbTips)
 {
   // A "star": a unit sphere with five capsule limbs (radius 0.25, to 2.2 along +-x, +-y, +z), sampled on the
@@ -916,55 +987,14 @@ TEST_P (Geodesic, ProtrusionFunctionPeaksAtTheLimbTips)
   {
     // The plain algorithm gives the same, bit for bit (the sampling's pruned searches and the concurrent
     // fields change nothing): 60 whole fields one after another, the sum over them in their order.
-    const std::size_t n = graph.n;
-    auto farthest = [&] (const std::vector<double>& d) {
-      std::int32_t best = -1;
-      for (std::size_t i = 0; i < n; ++i)
-        if (std::isfinite (d[i]) && (best < 0 || d[i] > d[static_cast<std::size_t> (best)])) best = static_cast<std::int32_t> (i);
-      return best;
-    };
-    std::int32_t next = 0;
-    while (graph.offsets[static_cast<std::size_t> (next) + 1] == graph.offsets[static_cast<std::size_t> (next)]) ++next;
-    mg::GeodesicField f;
-    mg::geodesicDistances (graph, &next, 1, f);
-    next = farthest (f.distance);
-    std::vector<double> dmin (n, std::numeric_limits<double>::infinity ());
-    std::vector<std::int32_t> reps;
-    std::vector<std::vector<double>> fields;
-    while (reps.size () < 60) {
-      reps.push_back (next);
-      mg::geodesicDistances (graph, &next, 1, f);
-      for (std::size_t i = 0; i < n; ++i) dmin[i] = std::min (dmin[i], f.distance[i]);
-      fields.push_back (f.distance);
-      next = farthest (dmin);
-    }
-    EXPECT_EQ (reps, pr.representatives);
-    mg::geodesicDistances (graph, reps.data (), reps.size (), f);
-    const std::vector<double> disk = mg::oneRingDiskAreas (graph);
-    std::vector<double> area (reps.size (), 0.0), sum (n, 0.0);
-    for (std::size_t i = 0; i < n; ++i)
-      if (f.source[i] >= 0) area[static_cast<std::size_t> (f.source[i])] += disk[i];
-    for (std::size_t k = 0; k < reps.size (); ++k)
-      for (std::size_t i = 0; i < n; ++i)
-        if (std::isfinite (fields[k][i])) sum[i] += static_cast<double> (static_cast<float> (fields[k][i])) * area[k];
-    double lo = std::numeric_limits<double>::infinity (), hi = -lo;
-    for (std::size_t i = 0; i < n; ++i)
-      if (f.source[i] >= 0) {
-        lo = std::min (lo, sum[i]);
-        hi = std::max (hi, sum[i]);
-      }
-    std::size_t differ = 0;
-    for (std::size_t i = 0; i < n; ++i)
-      if (f.source[i] >= 0 && !(pr.value[i] == (sum[i] - lo) / (hi - lo))) ++differ;
-    EXPECT_EQ (differ, 0u);
+    const PlainProtrusion plain = plainProtrusion (graph, 60);
+    EXPECT_EQ (plain.reps, pr.representatives);
+    EXPECT_EQ (valuesDiffer (plain, pr.value), 0u);
     // With a search on the pool (half of the threads' fields there, on CUDA; the host's otherwise): the same.
     const mg::GeodesicSearch search (pool_, std::make_shared<mg::GeodesicGraph> (graph));
     const mg::ProtrusionResult on_pool = mg::protrusionFunction (graph, 60, &search);
     EXPECT_EQ (on_pool.representatives, pr.representatives);
-    differ = 0;
-    for (std::size_t i = 0; i < n; ++i)
-      if (f.source[i] >= 0 && !(on_pool.value[i] == pr.value[i])) ++differ;
-    EXPECT_EQ (differ, 0u);
+    EXPECT_EQ (valuesDiffer (plain, on_pool.value), 0u);
   }
   const std::vector<std::int32_t> salient = mg::salientPoints (graph, pr.value, 0.5, 4);
   ASSERT_GE (salient.size (), 5u);
@@ -1105,48 +1135,12 @@ TEST (Segmentation, RenumberedHostSearchesKeepTheOriginalTies)
   const std::size_t m = 12;
   const mg::ProtrusionResult pr = mg::protrusionFunction (g, m);
   // The plain algorithm: whole fields one after another, the first of equal farthest points.
-  auto farthest = [&] (const std::vector<double>& d) {
-    std::int32_t best = -1;
-    for (std::size_t i = 0; i < n; ++i)
-      if (std::isfinite (d[i]) && (best < 0 || d[i] > d[static_cast<std::size_t> (best)])) best = static_cast<std::int32_t> (i);
-    return best;
-  };
-  std::int32_t next = 0;
-  while (g.offsets[static_cast<std::size_t> (next) + 1] == g.offsets[static_cast<std::size_t> (next)]) ++next;
+  const PlainProtrusion plain = plainProtrusion (g, m);
+  EXPECT_EQ (plain.reps, pr.representatives);
+  EXPECT_EQ (plain.cells.source, pr.region); // the cells' ties: the nearest source's index, then the predecessor
+  EXPECT_EQ (plain.area, pr.area);
+  EXPECT_EQ (valuesDiffer (plain, pr.value), 0u);
   mg::GeodesicField f;
-  mg::geodesicDistances (g, &next, 1, f);
-  next = farthest (f.distance);
-  std::vector<double> dmin (n, std::numeric_limits<double>::infinity ());
-  std::vector<std::int32_t> reps;
-  std::vector<std::vector<double>> fields;
-  while (reps.size () < m) {
-    reps.push_back (next);
-    mg::geodesicDistances (g, &next, 1, f);
-    for (std::size_t i = 0; i < n; ++i) dmin[i] = std::min (dmin[i], f.distance[i]);
-    fields.push_back (f.distance);
-    next = farthest (dmin);
-  }
-  EXPECT_EQ (reps, pr.representatives);
-  mg::geodesicDistances (g, reps.data (), reps.size (), f);
-  EXPECT_EQ (f.source, pr.region); // the cells' ties: the nearest source's index, then the predecessor
-  const std::vector<double> disk = mg::oneRingDiskAreas (g);
-  std::vector<double> area (reps.size (), 0.0), sum (n, 0.0);
-  for (std::size_t i = 0; i < n; ++i)
-    if (f.source[i] >= 0) area[static_cast<std::size_t> (f.source[i])] += disk[i];
-  EXPECT_EQ (area, pr.area);
-  for (std::size_t k = 0; k < reps.size (); ++k)
-    for (std::size_t i = 0; i < n; ++i)
-      if (std::isfinite (fields[k][i])) sum[i] += static_cast<double> (static_cast<float> (fields[k][i])) * area[k];
-  double lo = std::numeric_limits<double>::infinity (), hi = -lo;
-  for (std::size_t i = 0; i < n; ++i)
-    if (f.source[i] >= 0) {
-      lo = std::min (lo, sum[i]);
-      hi = std::max (hi, sum[i]);
-    }
-  std::size_t differ = 0;
-  for (std::size_t i = 0; i < n; ++i)
-    if (f.source[i] >= 0 && !(pr.value[i] == (sum[i] - lo) / (hi - lo))) ++differ;
-  EXPECT_EQ (differ, 0u);
   // The grouping's stopped searches: the pairwise distances of the plain fields.
   std::vector<std::int32_t> salient = mg::salientPoints (g, pr.value, 0.3, 1);
   ASSERT_GE (salient.size (), 3u);
@@ -1175,8 +1169,7 @@ TEST (Segmentation, RenumberedHostSearchesKeepTheOriginalTies)
   // The labels: a protrusion's points lie in its representative's cell, the plain field's.
   const std::vector<std::int32_t> labels = mg::protrusionLabels (g, grouped, 1.5);
   mg::geodesicDistances (g, grouped.data (), grouped.size (), f);
-  std::size_t labelled = 0;
-  differ = 0;
+  std::size_t labelled = 0, differ = 0;
   for (std::size_t i = 0; i < n; ++i)
     if (labels[i] > 0) {
       ++labelled;

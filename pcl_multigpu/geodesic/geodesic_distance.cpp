@@ -246,16 +246,7 @@ makeLandmarks (const GeodesicGraph& g, const float* xyz, std::size_t count, cons
 double
 GeodesicLandmarks::bound (std::size_t u, std::size_t v) const
 {
-  const std::uint16_t* a = table.data () + u * count;
-  const std::uint16_t* b = table.data () + v * count;
-  int best = 0;
-  for (std::size_t l = 0; l < count; ++l) {
-    if (a[l] == kUnreachable || b[l] == kUnreachable) continue; // a landmark that does not reach both
-    const int x = std::abs (static_cast<int> (a[l]) - static_cast<int> (b[l]));
-    if (x > best) best = x;
-  }
-  // D in [q u, (q + 1) u) for both ends (the floor's rounding covered by the factor): |D(u) - D(v)| > (x - 1) u.
-  return best > 1 ? static_cast<double> (best - 1) * unit * (1.0 - 1e-12) : 0.0;
+  return landmarkBound (table.data () + u * count, table.data () + v * count, count, unit);
 }
 
 std::vector<std::int32_t>

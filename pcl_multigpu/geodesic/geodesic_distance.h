@@ -22,6 +22,7 @@
 #include <vector>
 
 #include "pcl_multigpu/runtime/device_pool.h"
+#include "pcl_multigpu/runtime/hd.h"
 
 namespace pcl {
 namespace multigpu {
@@ -85,9 +86,24 @@ struct GeodesicLandmarks
   std::vector<std::uint16_t> table;
   double unit = 1.0;
   static constexpr std::uint16_t kUnreachable = 65535;
-  /** \brief The lower bound on d(u, v) (>= 0) from two rows: (max_l |q_l(u) - q_l(v)| - 1) x unit. */
+  /** \brief The lower bound on d(u, v) (>= 0) from their rows (landmarkBound below). */
   double bound (std::size_t u, std::size_t v) const;
 };
+
+/** \brief The landmarks' lower bound on d(u, v) from the two points' table rows (count entries in units of
+ *  `unit`, 65535 unreachable): (max_l |q_l(u) - q_l(v)| - 1) x unit, the factor covering the floor's
+ *  rounding (D in [q unit, (q + 1) unit) at both ends). The host A* and the CUDA searches' key both. */
+PCL_MULTIGPU_HD double
+landmarkBound (const std::uint16_t* a, const std::uint16_t* b, std::size_t count, double unit)
+{
+  int best = 0;
+  for (std::size_t l = 0; l < count; ++l) {
+    if (a[l] == 65535 || b[l] == 65535) continue; // a landmark that does not reach both
+    const int x = a[l] > b[l] ? a[l] - b[l] : b[l] - a[l];
+    best = x > best ? x : best;
+  }
+  return best > 1 ? static_cast<double> (best - 1) * unit * (1.0 - 1e-12) : 0.0;
+}
 
 /** \brief `count` landmarks (at most the points with edges): farthest-point sampling in Euclidean
  *  distance from the point farthest from the centroid, each next one the farthest from those chosen

@@ -62,16 +62,7 @@ struct Target
     const double dx = double (xyz[3 * v]) - x, dy = double (xyz[3 * v + 1]) - y, dz = double (xyz[3 * v + 2]) - z;
     const double e = sqrt (dx * dx + dy * dy + dz * dz);
     if (L == 0) return e;
-    // GeodesicLandmarks::bound, the same arithmetic.
-    const std::uint16_t* r = table + v * L;
-    int best = 0;
-    for (int l = 0; l < L; ++l) {
-      const int a = r[l], b = trow[l];
-      if (a == 65535 || b == 65535) continue;
-      const int x = a > b ? a - b : b - a;
-      best = x > best ? x : best;
-    }
-    const double lb = best > 1 ? static_cast<double> (best - 1) * unit * (1.0 - 1e-12) : 0.0;
+    const double lb = landmarkBound (table + v * L, trow, static_cast<std::size_t> (L), unit); // the host's arithmetic
     return lb > e ? lb : e;
   }
 };

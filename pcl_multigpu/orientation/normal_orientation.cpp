@@ -7,7 +7,6 @@
 #include "pcl_multigpu/knn/grid_replica.h"
 #include "pcl_multigpu/orientation/boruvka_backend.h"
 #include "pcl_multigpu/runtime/error.h"
-#include "pcl_multigpu/runtime/host_memory.h"
 #include "pcl_multigpu/runtime/trace.h"
 
 namespace pcl {
@@ -62,14 +61,9 @@ orientOnIndex (const KnnIndex& index, const float* points, std::size_t n, float*
     if (options.per_point) out.comp.assign (n, -1);
     out.flip.assign (n, 0);
   }
-  if (dn) { // the normals to the host (each device's part by its replica: staged copies into touched pages)
+  if (dn) { // the normals to the host, then the flips there (on one GPU they are applied already)
     const double t_down = detail::nowMs ();
-    detail::growForWrite (*out4, 4 * n);
-    pool.run ([&] (std::size_t i) {
-      const DeviceNormals::Part& part = dn->parts[i];
-      if (part.queries.size ())
-        index.replica (i).copy (out4->data () + 4 * part.queries.begin, part.rows.data (), 4 * part.queries.size () * sizeof (float));
-    });
+    dn->toHost (*out4);
     normals = out4->data ();
     detail::trace ("orientedNormals: normals downloaded in %.1f ms", detail::nowMs () - t_down);
   }

@@ -140,7 +140,10 @@ main (int argc, char** argv)
       t0 = nowMs ();
       search.paths (pairs, ids, len);
       const double ms = nowMs () - t0;
-      std::printf ("search %s: %zu graph paths (A*, no refinement) in %.1f ms, %.3f ms a path\n", pool->describe ().c_str (), m, ms, ms / m);
+      std::int64_t rounds = 0, buckets = 0;
+      search.lastCounts (rounds, buckets); // the last device call's (one call a device for the whole batch)
+      std::printf ("search %s: %zu graph paths (A*, no refinement) in %.1f ms, %.3f ms a path (last device call: %lld rounds, %lld buckets)\n",
+                   pool->describe ().c_str (), m, ms, ms / m, static_cast<long long> (rounds), static_cast<long long> (buckets));
       // The same with landmarks (ALT): their fields once, then A* with them (the device batches on CUDA,
       // the host threads otherwise).
       const std::size_t L = std::stoull (bench::arg (argc, argv, "--landmarks", "32"));
@@ -151,9 +154,12 @@ main (int argc, char** argv)
         const double setup_ms = nowMs () - t0;
         std::vector<std::vector<std::int32_t>> ids2;
         std::vector<double> len2;
+        alt.paths ({pairs.begin (), pairs.begin () + std::min<std::size_t> (m, 64)}, ids2, len2); // warm-up, as above
         t0 = nowMs ();
         alt.paths (pairs, ids2, len2);
         const double ms2 = nowMs () - t0;
+        std::int64_t alt_rounds = 0, alt_buckets = 0;
+        alt.lastCounts (alt_rounds, alt_buckets);
         std::size_t differ = 0;
         for (std::size_t i = 0; i < m; ++i) differ += len2[i] != len[i] || ids2[i] != ids[i];
 
@@ -174,8 +180,10 @@ main (int argc, char** argv)
           alt_sample += one;
         }
         std::printf ("search %s with %zu landmarks: fields %.1f ms, %zu graph paths in %.1f ms, %.3f ms a path (%.1fx the line above); "
-                     "%zu paths differ; host A* of %zu of them: points settled a path %.0f (%.1f%% of the cloud; Euclidean A* %.0f, %.1fx more)\n",
-                     pool->describe ().c_str (), L, setup_ms, m, ms2, ms2 / m, ms / ms2, differ, sample, double (alt_sample) / sample,
+                     "%zu paths differ (last device call: %lld rounds, %lld buckets); host A* of %zu of them: points settled a path %.0f (%.1f%% of the cloud; "
+                     "Euclidean A* %.0f, %.1fx more)\n",
+                     pool->describe ().c_str (), L, setup_ms, m, ms2, ms2 / m, ms / ms2, differ, static_cast<long long> (alt_rounds),
+                     static_cast<long long> (alt_buckets), sample, double (alt_sample) / sample,
                      100.0 * alt_sample / sample / n, double (plain_settled) / sample, alt_sample ? double (plain_settled) / alt_sample : 0.0);
       }
     }

@@ -8,6 +8,7 @@
 
 #include <algorithm>
 #include <cmath>
+#include <cstdlib>
 #include <limits>
 #include <memory>
 #include <random>
@@ -262,6 +263,30 @@ TEST_P (Geodesic, SearchOnThePoolIsTheHostDijkstra)
         EXPECT_EQ (hl, dl) << t;
         EXPECT_EQ (hl, batch_len[t]) << t;
       }
+    }
+    {
+      // The device batch with its blocks reused (3 blocks for 5 x the pairs: each block's arrays put back
+      // to rest between its searches) and a first pool of 40 entries (most paths do not fit: they run
+      // again into a larger one); two calls. The same paths.
+      setenv ("PCL_MULTIGPU_SSSP_SLOTS", "3", 1);
+      setenv ("PCL_MULTIGPU_SSSP_POOL", "40", 1);
+      mg::GeodesicSearch small (pool_, g, cloud->data ());
+      std::vector<std::pair<std::int32_t, std::int32_t>> many_pairs;
+      for (int r = 0; r < 5; ++r)
+        for (const auto& p : pairs) many_pairs.push_back (r % 2 ? std::make_pair (p.second, p.first) : p);
+      for (int call = 0; call < 2; ++call) {
+        std::vector<std::vector<std::int32_t>> ids;
+        std::vector<double> len;
+        small.paths (many_pairs, ids, len);
+        ASSERT_EQ (ids.size (), many_pairs.size ());
+        for (std::size_t t = 0; t < many_pairs.size (); ++t) {
+          double hl = 0;
+          EXPECT_EQ (mg::shortestPathAStar (*g, cloud->data (), many_pairs[t].first, many_pairs[t].second, hl), ids[t]) << call << " " << t;
+          EXPECT_TRUE (hl == len[t] || (std::isinf (hl) && std::isinf (len[t]))) << call << " " << t;
+        }
+      }
+      unsetenv ("PCL_MULTIGPU_SSSP_SLOTS");
+      unsetenv ("PCL_MULTIGPU_SSSP_POOL");
     }
     if (cloud == &c) {
       double l = 0;

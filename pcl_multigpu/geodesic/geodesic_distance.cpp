@@ -407,7 +407,7 @@ GeodesicSearch::~GeodesicSearch () = default;
 namespace {
 
 constexpr int kMaxLanes = 16; ///< concurrent searches a GPU: enough to hide a round's launch and sync latency
-constexpr int kMaxBatch = 64; ///< A* searches a launch in paths()
+constexpr int kMaxBatch = 2048; ///< concurrent A* searches (blocks) a device in paths(), memory permitting
 
 /** \brief Logical device d's copy of the graph (CUDA), made on first use; p.lock held. */
 void
@@ -525,12 +525,14 @@ GeodesicSearch::paths (const std::vector<std::pair<std::int32_t, std::int32_t>>&
               std::lock_guard<std::mutex> graph_guard (p.lock);
               ensureGraph (*pool_, d, p, *graph_, xyz_);
             }
-            const std::size_t per_search = graph_->n * 21 + 1024;
+            const std::size_t per_search = graph_->n * 37 + 1024;
             const std::size_t free = detail::cudaSsspFreeMemory (*p.graph) / std::max<std::size_t> (1, D);
-            const int cap = static_cast<int> (std::max<std::size_t> (1, std::min<std::size_t> (kMaxBatch, free / 3 / per_search)));
-            p.batch = detail::makeCudaSsspBatch (p.graph, cap);
+            const int slots = static_cast<int> (std::max<std::size_t> (1, std::min<std::size_t> (kMaxBatch, free / 3 / per_search)));
+            p.batch = detail::makeCudaSsspBatch (p.graph, slots);
           }
-          const int cap = p.batch->capacity ();
+          // One call for the whole batch on one device; with several, chunks that they share out.
+          const std::int64_t share = D == 1 ? m : std::max<std::int64_t> (256, (m + 4 * D - 1) / (4 * D));
+          const int cap = static_cast<int> (std::min<std::int64_t> (p.batch->capacity (), share));
           std::vector<std::vector<std::int32_t>> chunk;
           for (;;) {
             const std::int64_t b = next.fetch_add (cap);
@@ -538,6 +540,11 @@ GeodesicSearch::paths (const std::vector<std::pair<std::int32_t, std::int32_t>>&
             const int k = static_cast<int> (std::min<std::int64_t> (cap, m - b));
             p.batch->paths (pairs.data () + b, k, chunk, lengths.data () + b);
             for (int i = 0; i < k; ++i) out[static_cast<std::size_t> (b + i)] = std::move (chunk[static_cast<std::size_t> (i)]);
+            std::int64_t rounds = 0, buckets = 0;
+            p.batch->lastCounts (rounds, buckets);
+            std::lock_guard<std::mutex> counts_guard (p.lock);
+            p.last_rounds = rounds;
+            p.last_buckets = buckets;
           }
         } catch (...) {
           error.capture ();

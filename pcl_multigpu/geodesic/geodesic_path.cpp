@@ -392,9 +392,9 @@ GeodesicPathSolver::paths (const std::vector<std::pair<std::int32_t, std::int32_
   const std::int64_t b = static_cast<std::int64_t> (begin), e = static_cast<std::int64_t> (end);
   FirstError error;
   if (search_->pool ()->allCuda ()) {
-    // The graph paths by chunks on the devices (GeodesicSearch::paths: many searches a launch), on one
-    // producer thread; the refinements on the host threads as each chunk lands, overlapping the next.
-    constexpr std::int64_t kChunk = 256;
+    // The graph paths by chunks on the devices (GeodesicSearch::paths: a block a search, hundreds at
+    // once), on one producer thread; the refinements on the host threads as each chunk lands, overlapping
+    // the next. Chunks grow from 256 (the refinements start early) to 4096 (the devices kept full).
     const std::int64_t m = e - b;
     std::vector<std::vector<std::int32_t>> ids (static_cast<std::size_t> (m));
     std::atomic<std::int64_t> ready (0); // pairs [b, b + ready) have their graph paths
@@ -403,8 +403,9 @@ GeodesicPathSolver::paths (const std::vector<std::pair<std::int32_t, std::int32_
       try {
         std::vector<std::vector<std::int32_t>> chunk;
         std::vector<double> lengths;
-        for (std::int64_t c = 0; c < m; c += kChunk) {
-          const std::int64_t k = std::min (kChunk, m - c);
+        std::int64_t chunk_size = 256;
+        for (std::int64_t c = 0; c < m; c += chunk_size, chunk_size = std::min<std::int64_t> (4096, 2 * chunk_size)) {
+          const std::int64_t k = std::min (chunk_size, m - c);
           const std::vector<std::pair<std::int32_t, std::int32_t>> sub (pairs.begin () + b + c, pairs.begin () + b + c + k);
           search_->paths (sub, chunk, lengths);
           for (std::int64_t i = 0; i < k; ++i) ids[static_cast<std::size_t> (c + i)] = std::move (chunk[static_cast<std::size_t> (i)]);

@@ -58,16 +58,20 @@ public:
   virtual void lastCounts (std::int64_t& rounds, std::int64_t& buckets) const = 0;
 };
 
-/** \brief Many A* searches at once on one device (one launch a round for all of them): for batches of
- *  paths, where one search a launch would be bound by the launches. The same paths as SsspDevice::path. */
+/** \brief Many A* searches at once on one device: persistent blocks, one search a block at a time, the
+ *  block's barrier as the round's (for batches of paths, where a grid-wide round per search would be
+ *  bound by the rounds). The same paths as SsspDevice::path. */
 class SsspBatch
 {
 public:
   virtual ~SsspBatch () = default;
+  /** \brief The most searches one paths() call takes. */
   virtual int capacity () const = 0;
   /** \brief The paths of pairs[0, m), m <= capacity(): out[s] from first (empty when unreachable),
    *  lengths[s] (+inf when unreachable). */
   virtual void paths (const std::pair<std::int32_t, std::int32_t>* pairs, int m, std::vector<std::vector<std::int32_t>>& out, double* lengths) = 0;
+  /** \brief Relaxation rounds and buckets of the last call, summed over its searches. */
+  virtual void lastCounts (std::int64_t& rounds, std::int64_t& buckets) const = 0;
 };
 
 /** \brief The graph (and packed xyz, 3 floats a point; may be null) copied to logical device i's GPU,
@@ -76,9 +80,9 @@ public:
 std::shared_ptr<SsspGraph> makeCudaSsspGraph (const DevicePool& pool, std::size_t i, const GeodesicGraph& g, const float* xyz, double delta);
 /** \brief A new lane on the graph's device. */
 std::unique_ptr<SsspDevice> makeCudaSsspLane (const std::shared_ptr<SsspGraph>& graph);
-/** \brief A batch of up to `capacity` searches on the graph's device (needs the points). Device memory:
- *  capacity x n x 21 bytes. */
-std::unique_ptr<SsspBatch> makeCudaSsspBatch (const std::shared_ptr<SsspGraph>& graph, int capacity);
+/** \brief A batch engine on the graph's device (needs the points): up to `slots` searches at once (fewer
+ *  when fewer blocks fit the device). Device memory: slots x n x ~37 bytes. */
+std::unique_ptr<SsspBatch> makeCudaSsspBatch (const std::shared_ptr<SsspGraph>& graph, int slots);
 /** \brief Free memory of the graph's device (bytes). */
 std::size_t cudaSsspFreeMemory (const SsspGraph& graph);
 

@@ -5,12 +5,15 @@
 // round advances it, so one launch is one round and the host issues groups of rounds without waiting
 // (a round after the end returns at once), reading the state back once a group.
 #include <algorithm>
+#include <iterator>
 #include <cmath>
 #include <cstdlib>
 #include <cstring>
 #include <limits>
 #include <string>
 #include <vector>
+
+#include <cub/cub.cuh>
 
 #include "pcl_multigpu/geodesic/sssp_backend.h"
 #include "pcl_multigpu/runtime/buffer.h"
@@ -112,16 +115,6 @@ sourcesKernel (const std::int32_t* q, int qn, unsigned long long* dist, std::int
   if (i >= qn) return;
   dist[q[i]] = 0ull; // +0.0
   src_pos[q[i]] = static_cast<std::int32_t> (i);
-}
-
-/** \brief A batch's starts: search s from ends[s], its queue holding just that point. */
-__global__ void
-batchStartKernel (const std::int32_t* ends, int m, std::int64_t stride, unsigned long long* dists, std::int32_t* q0s)
-{
-  for (int s = threadIdx.x; s < m; s += blockDim.x) {
-    dists[s * stride + ends[s]] = 0ull;
-    q0s[s * stride] = ends[s];
-  }
 }
 
 /** \brief A relax round, this block's share (stride: the grid): every edge of the queued vertices. */
@@ -342,60 +335,6 @@ tieKernel (Csr g, const unsigned long long* dist, const std::int32_t* src_pos, s
   }
 }
 
-/** \brief A batch's searches after their rounds (row y = search y): the points not settled cleared; then
- *  (batchPredKernel) every settled point's predecessor, as predKernel (the search's `from` has none). */
-__global__ void
-batchUnsettleKernel (Csr g, const Control* cs, unsigned long long* dists, const Target* ts, std::int64_t stride)
-{
-  const std::int64_t v = tid ();
-  if (v >= g.n) return;
-  const std::int64_t off = blockIdx.y * stride;
-  const Control& c = cs[blockIdx.y];
-  unsigned long long* dist = dists + off;
-  if (c.early && dist[v] != kInf &&
-      !(__longlong_as_double (static_cast<long long> (dist[v])) + ts[blockIdx.y].h (g.xyz, v) < c.T))
-    dist[v] = kInf;
-}
-
-__global__ void
-batchPredKernel (Csr g, const unsigned long long* dists, std::int32_t* preds, const std::int32_t* froms, std::int64_t stride)
-{
-  const std::int64_t v = tid ();
-  if (v >= g.n) return;
-  const std::int64_t off = blockIdx.y * stride;
-  const unsigned long long* dist = dists + off;
-  std::int32_t best = -1;
-  if (dist[v] != kInf && v != froms[blockIdx.y]) {
-    const double dv = __longlong_as_double (static_cast<long long> (dist[v]));
-    for (std::int64_t e = g.off[v], end = g.off[v + 1]; e < end; ++e) {
-      const std::int32_t u = g.nbr[e];
-      if ((best < 0 || u < best) && tight (dist, u, static_cast<std::int32_t> (v), dv, g.len[e])) best = u;
-    }
-  }
-  preds[off + v] = best;
-}
-
-/** \brief One thread a search: its chain from `to` back to `from` into paths + y * stride (to first),
- *  its count (negative: the chain broke), its length's bits. */
-__global__ void
-batchWalkKernel (const std::int32_t* preds, const unsigned long long* dists, const std::int32_t* froms, const std::int32_t* tos, int m,
-                 std::int64_t stride, std::int32_t* paths, int* counts, unsigned long long* lengths)
-{
-  const int s = static_cast<int> (tid ());
-  if (s >= m) return;
-  const std::int32_t* pred = preds + s * stride;
-  std::int32_t* path = paths + s * stride;
-  const std::int32_t from = froms[s], to = tos[s];
-  lengths[s] = dists[s * stride + to];
-  int c = 0;
-  if (lengths[s] != kInf)
-    for (std::int32_t v = to; v >= 0 && c < stride; v = pred[v]) {
-      path[c++] = v;
-      if (v == from) break;
-    }
-  counts[s] = (c > 0 && path[c - 1] == from) ? c : -c;
-}
-
 /** \brief One thread: the predecessor chain from `to` back to `from`, written to path (to first). */
 __global__ void
 walkKernel (const std::int32_t* pred, std::int32_t from, std::int32_t to, std::int64_t cap, std::int32_t* path, int* count)
@@ -406,6 +345,257 @@ walkKernel (const std::int32_t* pred, std::int32_t from, std::int32_t to, std::i
     if (v == from) break;
   }
   *count = (c > 0 && path[c - 1] == from) ? c : -c;
+}
+
+/** \brief A batch's work arrays: `slots` searches at once, one block each, every array `n` entries a slot
+ *  (far_bits: (n + 31) / 32 words). Between searches every entry is at rest (distance +inf, stamp -1, far
+ *  bit clear): a search puts back only the points it touched (its touched list). */
+struct BatchSlots
+{
+  unsigned long long* dist;
+  double* hv;         ///< the A* term of each touched point, kept for the filter rounds
+  int* stamp;         ///< the round a point was last queued in
+  unsigned* far_bits; ///< a point waits in the far pile
+  std::int32_t *q0, *q1, *far, *touched;
+  std::int64_t n, words;
+};
+
+/** \brief The searches of one call, and where their paths go (a pool that the blocks share out). */
+struct BatchJob
+{
+  const std::int32_t* from;
+  const std::int32_t* to;
+  const Target* ts;
+  const double* key0;
+  int m;
+  double delta;
+  int* next;                     ///< the next search to take
+  std::int32_t* pool;            ///< the paths, `to` first, each where its block reserved it
+  unsigned long long pool_cap;   ///< entries
+  unsigned long long* pool_used; ///< entries reserved (over pool_cap: those paths did not fit)
+  unsigned long long* offset;    ///< search s: its path at pool[offset[s]] ...
+  int* count;                    ///< ... of count[s] points (0: unreachable; negative: it did not fit)
+  unsigned long long* length;    ///< its length's bits (kInf: unreachable)
+  unsigned long long* stats;     ///< [0] rounds, [1] buckets, summed over the searches
+};
+
+/** \brief Persistent blocks, one search at a time each: the same near-far as roundKernel (keys, bucket
+ *  rule, stop rule: the same final points, so the same paths) with the block as the grid and
+ *  __syncthreads as the round's barrier, the far set a pile of the points waiting (compacted at every
+ *  filter) instead of a scan of all n, and a search's arrays reset through its touched list. A round
+ *  costs a block barrier (~1 us) instead of a grid-wide arrival (~25 us), and the searches of a batch run
+ *  side by side without waiting for each other's rounds. */
+template <int kBlock>
+__global__ void __launch_bounds__ (kBlock) blockSearchKernel (Csr g, BatchSlots sl, BatchJob job)
+{
+  using Scan = cub::BlockScan<int, kBlock>;
+  __shared__ typename Scan::TempStorage scan_tmp;
+  __shared__ int s_search, s_mode, s_round, s_qn, s_nn, s_fn, s_tn, s_early, s_count;
+  __shared__ double s_T;
+  __shared__ unsigned long long s_min, s_rounds, s_buckets, s_at;
+
+  const std::int64_t base = static_cast<std::int64_t> (blockIdx.x) * sl.n;
+  unsigned long long* dist = sl.dist + base;
+  double* hv = sl.hv + base;
+  int* stamp = sl.stamp + base;
+  unsigned* far_bits = sl.far_bits + static_cast<std::int64_t> (blockIdx.x) * sl.words;
+  std::int32_t *q0 = sl.q0 + base, *q1 = sl.q1 + base, *far = sl.far + base, *touched = sl.touched + base;
+  const int tid = threadIdx.x, lane = tid & 31;
+
+  for (;;) {
+    if (tid == 0) s_search = atomicAdd (job.next, 1);
+    __syncthreads ();
+    const int s = s_search;
+    if (s >= job.m) return;
+    const Target t = job.ts[s];
+    const std::int32_t from = job.from[s], to = job.to[s];
+    if (tid == 0) {
+      dist[from] = 0ull;
+      hv[from] = t.h (g.xyz, from);
+      touched[0] = from;
+      q0[0] = from;
+      s_tn = 1;
+      s_qn = 1;
+      s_nn = 0;
+      s_fn = 0;
+      s_round = 0;
+      s_mode = kRelax;
+      s_T = job.key0[s] + job.delta;
+      s_early = 0;
+      s_rounds = 0;
+      s_buckets = 0;
+    }
+    __syncthreads ();
+    for (;;) {
+      const int mode = s_mode, round = s_round;
+      const double T = s_T;
+      if (mode == kDone) break;
+      std::int32_t* next = (round & 1) ? q0 : q1;
+      if (mode == kRelax) {
+        const std::int32_t* q = (round & 1) ? q1 : q0;
+        const int qn = s_qn;
+        for (int i = tid; i < qn; i += kBlock) {
+          const std::int32_t u = q[i];
+          const double du = __longlong_as_double (static_cast<long long> (dist[u]));
+          for (std::int64_t e = g.off[u], end = g.off[u + 1]; e < end; ++e) {
+            const std::int32_t v = g.nbr[e];
+            const double nd = du + static_cast<double> (g.len[e]);
+            const unsigned long long nb = static_cast<unsigned long long> (__double_as_longlong (nd));
+            if (nb >= dist[v]) continue;
+            const unsigned long long old = atomicMin (dist + v, nb);
+            if (nb >= old) continue;
+            const double h = t.h (g.xyz, v);
+            if (old == kInf) { // first touched: remembered for the reset, its term for the filters
+              touched[atomicAdd (&s_tn, 1)] = v;
+              hv[v] = h;
+            }
+            if (nd + h < T) {
+              if (atomicExch (stamp + v, round) != round) next[atomicAdd (&s_nn, 1)] = v;
+            } else {
+              const unsigned bit = 1u << (v & 31);
+              if (!(atomicOr (far_bits + (v >> 5), bit) & bit)) far[atomicAdd (&s_fn, 1)] = v;
+            }
+          }
+        }
+        __syncthreads ();
+        if (tid == 0) {
+          ++s_rounds;
+          if (s_nn > 0) {
+            s_qn = s_nn;
+            s_nn = 0;
+            s_round = round + 1;
+          } else {
+            ++s_buckets; // the bucket is complete: every point whose key is below T is final
+            const unsigned long long bt = dist[to];
+            if (bt != kInf && __longlong_as_double (static_cast<long long> (bt)) + 1e-6 * T < T) {
+              s_mode = kDone;
+              s_early = 1;
+            } else {
+              s_T = T + job.delta;
+              s_mode = kFilter;
+              s_min = kInf;
+              s_round = round + 1;
+            }
+          }
+        }
+        __syncthreads ();
+      } else {
+        // Filter: the pile's points now below T are queued, the others kept (in order, compacted in
+        // place: a kept point moves only toward the front, to an entry already read).
+        const int fn = s_fn;
+        int kept = 0;
+        unsigned long long least = kInf;
+        for (int b = 0; b < fn; b += kBlock) {
+          const int i = b + tid;
+          int keep = 0;
+          std::int32_t v = -1;
+          if (i < fn) {
+            v = far[i];
+            const double key = __longlong_as_double (static_cast<long long> (dist[v])) + hv[v];
+            if (key < T) {
+              atomicAnd (far_bits + (v >> 5), ~(1u << (v & 31)));
+              if (atomicExch (stamp + v, round) != round) next[atomicAdd (&s_nn, 1)] = v;
+            } else {
+              keep = 1;
+              const unsigned long long kb = static_cast<unsigned long long> (__double_as_longlong (key));
+              least = kb < least ? kb : least;
+            }
+          }
+          int pos = 0, total = 0;
+          Scan (scan_tmp).ExclusiveSum (keep, pos, total);
+          if (keep) far[kept + pos] = v;
+          kept += total;
+          __syncthreads (); // scan_tmp reused
+        }
+        if (least != kInf) atomicMin (&s_min, least);
+        __syncthreads ();
+        if (tid == 0) {
+          s_fn = kept;
+          if (s_nn > 0) {
+            s_qn = s_nn;
+            s_nn = 0;
+            s_mode = kRelax;
+          } else if (kept == 0) {
+            s_mode = kDone; // nothing far: every reachable point is final
+          } else {
+            s_T = __longlong_as_double (static_cast<long long> (s_min)) + job.delta; // over the empty buckets
+            s_min = kInf;
+          }
+          s_round = round + 1;
+        }
+        __syncthreads ();
+      }
+    }
+    // The path, walked back from `to` by warp 0 (lanes over the edges): at each point the least tight
+    // predecessor among the final points (the rule of predKernel after unsettleKernel).
+    const bool early = s_early != 0;
+    const double T = s_T;
+    auto final_ = [&] (std::int32_t u, unsigned long long bu) {
+      return bu != kInf && (!early || __longlong_as_double (static_cast<long long> (bu)) + hv[u] < T);
+    };
+    if (tid < 32) {
+      const unsigned long long bt = dist[to];
+      int c = 0;
+      if (final_ (to, bt)) {
+        std::int32_t v = to;
+        for (; c < sl.n;) {
+          if (lane == 0) q0[c] = v;
+          ++c;
+          if (v == from) break;
+          const double dv = __longlong_as_double (static_cast<long long> (dist[v]));
+          std::int32_t best = 0x7fffffff;
+          for (std::int64_t e = g.off[v] + lane, end = g.off[v + 1]; e < end; e += 32) {
+            const std::int32_t u = g.nbr[e];
+            const unsigned long long bu = dist[u];
+            if (u < best && final_ (u, bu) && tight (dist, u, v, dv, g.len[e])) best = u;
+          }
+          for (int o = 16; o > 0; o >>= 1) best = min (best, __shfl_xor_sync (0xffffffffu, best, o));
+          if (best == 0x7fffffff) break; // cannot happen on a fixed point
+          v = best;
+        }
+        if (lane == 0 && (c == 0 || q0[c - 1] != from)) c = -c;
+      }
+      if (lane == 0) {
+        s_count = c;
+        s_at = 0;
+        if (c > 0) s_at = atomicAdd (job.pool_used, static_cast<unsigned long long> (c));
+        job.length[s] = c > 0 ? bt : kInf;
+        job.offset[s] = s_at;
+        const bool fits = c > 0 && s_at + static_cast<unsigned long long> (c) <= job.pool_cap;
+        job.count[s] = c > 0 ? (fits ? c : -1) : 0;
+        if (c > 0 && !fits) s_count = 0;
+      }
+      __syncwarp ();
+      const int cc = s_count;
+      const unsigned long long at = s_at;
+      for (int i = lane; i < cc; i += 32) job.pool[at + i] = q0[i];
+    }
+    __syncthreads ();
+    // Back to rest: the touched points only.
+    const int tn = s_tn;
+    for (int i = tid; i < tn; i += kBlock) {
+      const std::int32_t v = touched[i];
+      dist[v] = kInf;
+      stamp[v] = -1;
+      far_bits[v >> 5] = 0u; // every far bit belongs to a touched point, all of which are cleared here
+    }
+    if (tid == 0) {
+      atomicAdd (job.stats, s_rounds);
+      atomicAdd (job.stats + 1, s_buckets);
+    }
+    __syncthreads ();
+  }
+}
+
+__global__ void
+restKernel (BatchSlots sl, std::int64_t slots)
+{
+  const std::int64_t i = tid ();
+  if (i < slots * sl.n) {
+    sl.dist[i] = kInf;
+    sl.stamp[i] = -1;
+  }
+  if (i < slots * sl.words) sl.far_bits[i] = 0u;
 }
 
 /** \brief The graph's arrays on one GPU. */
@@ -692,40 +882,49 @@ private:
   PinnedBuffer<unsigned long long> small_; ///< [0] an int result, [1] an 8-byte result
 };
 
-/** \brief Up to `capacity` A* searches at once: one launch a round for all of them (grid row y = search
- *  y), each with its own state and arrays; the host reads all states back once a group of rounds. */
+/** \brief Batches of A* searches on one device: persistent blocks (blockSearchKernel), each taking the
+ *  next search of the call until none is left; as many blocks as fit the device at once and its memory
+ *  (36 bytes a point a block). The paths come back through a pool that grows (and the searches that did
+ *  not fit run again) when a call needs more. */
 class CudaSsspBatch : public SsspBatch
 {
-  /** \brief Wider buckets than one search's: every bucket ends in a filter round that scans all of a
-   *  search's points, and a batched round lasts as long as its slowest search (a single A* costs the
-   *  same at 4 to 32 mean edges, runs 9-10). */
+  /** \brief Wider buckets than one search's (runs 9-10: a single A* costs the same at 4 to 32 mean
+   *  edges; a filter round here reads only the pile). */
   static constexpr double kBatchDelta = 2.0;
+  static constexpr int kMaxCall = 1 << 16; ///< searches a call (host arrays grow to the call's size)
 
 public:
-  CudaSsspBatch (std::shared_ptr<CudaGraph> graph, int capacity) : graph_ (std::move (graph)), dev_ (graph_->dev), n_ (graph_->n), cap_ (capacity)
+  CudaSsspBatch (std::shared_ptr<CudaGraph> graph, int slots) : graph_ (std::move (graph)), dev_ (graph_->dev), n_ (graph_->n)
   {
     if (!graph_->host_xyz) throw InvalidArgument ("pcl_multigpu: the CUDA shortest paths need the points (A*)");
     PCL_MULTIGPU_CUDA_CHECK (cudaSetDevice (dev_.ordinal));
     PCL_MULTIGPU_CUDA_CHECK (cudaStreamCreateWithFlags (&stream_, cudaStreamNonBlocking));
-    const std::size_t all = static_cast<std::size_t> (cap_) * static_cast<std::size_t> (std::max<std::int64_t> (n_, 1));
+    int sms = 0, per_sm = 0;
+    PCL_MULTIGPU_CUDA_CHECK (cudaDeviceGetAttribute (&sms, cudaDevAttrMultiProcessorCount, dev_.ordinal));
+    block_ = 256;
+    if (const char* env = std::getenv ("PCL_MULTIGPU_SSSP_BLOCK")) block_ = std::atoi (env) >= 512 ? 512 : std::atoi (env) <= 128 ? 128 : 256;
+    if (block_ == 128) PCL_MULTIGPU_CUDA_CHECK (cudaOccupancyMaxActiveBlocksPerMultiprocessor (&per_sm, blockSearchKernel<128>, 128, 0));
+    else if (block_ == 512) PCL_MULTIGPU_CUDA_CHECK (cudaOccupancyMaxActiveBlocksPerMultiprocessor (&per_sm, blockSearchKernel<512>, 512, 0));
+    else PCL_MULTIGPU_CUDA_CHECK (cudaOccupancyMaxActiveBlocksPerMultiprocessor (&per_sm, blockSearchKernel<256>, 256, 0));
+    slots_ = std::max (1, std::min (slots, std::max (1, sms) * std::max (1, per_sm)));
+    // For the tests: fewer blocks (several searches a block) and a small first pool (paths that do not fit).
+    if (const char* env = std::getenv ("PCL_MULTIGPU_SSSP_SLOTS")) slots_ = std::max (1, std::min (slots_, std::atoi (env)));
+    if (const char* env = std::getenv ("PCL_MULTIGPU_SSSP_POOL")) first_pool_ = static_cast<std::size_t> (std::max (1, std::atoi (env)));
+    const std::size_t n = static_cast<std::size_t> (std::max<std::int64_t> (n_, 1));
+    const std::size_t all = static_cast<std::size_t> (slots_) * n;
+    const std::size_t words = (n + 31) / 32;
     dist_.reserve (dev_, all);
-    far_.reserve (dev_, all);
+    hv_.reserve (dev_, all);
     stamp_.reserve (dev_, all);
+    far_bits_.reserve (dev_, static_cast<std::size_t> (slots_) * words);
     q0_.reserve (dev_, all);
     q1_.reserve (dev_, all);
-    control_.reserve (dev_, cap_);
-    target_.reserve (dev_, cap_);
-    ends_.reserve (dev_, 2 * cap_);
-    counts_.reserve (dev_, cap_);
-    lengths_.reserve (dev_, cap_);
-    h_control_ = PinnedBuffer<Control> (cap_, true);
-    h_target_ = PinnedBuffer<Target> (cap_, true);
-    h_ends_ = PinnedBuffer<std::int32_t> (2 * cap_, true);
-    h_counts_ = PinnedBuffer<int> (cap_, true);
-    h_lengths_ = PinnedBuffer<unsigned long long> (cap_, true);
-    int sms = 0;
-    PCL_MULTIGPU_CUDA_CHECK (cudaDeviceGetAttribute (&sms, cudaDevAttrMultiProcessorCount, dev_.ordinal));
-    sms_ = std::max (1, sms);
+    far_.reserve (dev_, all);
+    touched_.reserve (dev_, all);
+    sl_ = BatchSlots{dist_.data (), hv_.data (), stamp_.data (), far_bits_.data (), q0_.data (), q1_.data (), far_.data (), touched_.data (),
+                     static_cast<std::int64_t> (n), static_cast<std::int64_t> (words)};
+    counters_.reserve (dev_, 4);
+    h_counters_ = PinnedBuffer<unsigned long long> (4, true);
   }
   ~CudaSsspBatch () override
   {
@@ -735,104 +934,168 @@ public:
       cudaStreamDestroy (stream_);
     }
   }
-  int capacity () const override { return cap_; }
+  int capacity () const override { return kMaxCall; }
 
   void
   paths (const std::pair<std::int32_t, std::int32_t>* pairs, int m, std::vector<std::vector<std::int32_t>>& out, double* lengths) override
   {
-    if (m > cap_) throw InvalidArgument ("pcl_multigpu: a shortest-path batch over its capacity");
+    if (m > kMaxCall) throw InvalidArgument ("pcl_multigpu: a shortest-path batch over its capacity");
     for (int s = 0; s < m; ++s)
       if (pairs[s].first < 0 || pairs[s].second < 0 || pairs[s].first >= n_ || pairs[s].second >= n_)
         throw InvalidArgument ("pcl_multigpu: geodesic path endpoint out of range");
     out.assign (static_cast<std::size_t> (m), {});
+    for (int s = 0; s < m; ++s) lengths[s] = std::numeric_limits<double>::infinity ();
     if (m == 0) return;
     PCL_MULTIGPU_CUDA_CHECK (cudaSetDevice (dev_.ordinal));
-    const std::int64_t stride = n_;
-    for (int s = 0; s < m; ++s) {
-      const std::int32_t from = pairs[s].first, to = pairs[s].second;
-      double key0 = 0;
-      const Target t = graph_->targetOf (from, to, key0);
-      Control& c = h_control_.data ()[s];
-      c = Control{};
-      c.mode = kRelax;
-      c.qn = 1;
-      c.min_far = kInf;
-      c.T = key0 + kBatchDelta * graph_->delta;
-      c.delta = kBatchDelta * graph_->delta;
-      c.max_distance = std::numeric_limits<double>::infinity ();
-      c.stop_at = to;
-      h_target_.data ()[s] = t;
-      h_ends_.data ()[s] = from;
-      h_ends_.data ()[cap_ + s] = to;
+    if (dirty_) { // the first call, or one that failed part way: every slot back to rest
+      const std::int64_t slots = slots_;
+      restKernel<<<blocks (slots * sl_.n), kThreads, 0, stream_>>> (sl_, slots);
+      PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("restKernel");
     }
-    const Csr g = graph_->csr ();
-    const dim3 all (blocks (n_), static_cast<unsigned> (m));
-    fillKernel<<<blocks (static_cast<std::int64_t> (m) * stride), kThreads, 0, stream_>>> (dist_.data (), far_.data (), stamp_.data (),
-                                                                                           q1_.data (), static_cast<std::int64_t> (m) * stride);
-    PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("fillKernel");
+    dirty_ = true;
+    grow (m);
+    std::int32_t* h_from = h_ends_.data ();
+    std::int32_t* h_to = h_ends_.data () + cap_;
+    for (int s = 0; s < m; ++s) {
+      h_from[s] = pairs[s].first;
+      h_to[s] = pairs[s].second;
+      h_target_.data ()[s] = graph_->targetOf (pairs[s].first, pairs[s].second, h_key0_.data ()[s]);
+    }
+    if (pool_cap_ == 0) growPool (first_pool_ ? first_pool_ : std::max<std::size_t> (std::size_t (1) << 22, static_cast<std::size_t> (m) * 1024));
     auto up = [&] (void* dst, const void* src, std::size_t bytes) {
       PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (dst, src, bytes, cudaMemcpyHostToDevice, stream_));
     };
-    up (control_.data (), h_control_.data (), m * sizeof (Control));
+    up (ends_.data (), h_from, m * sizeof (std::int32_t));
+    up (ends_.data () + cap_, h_to, m * sizeof (std::int32_t));
     up (target_.data (), h_target_.data (), m * sizeof (Target));
-    up (ends_.data (), h_ends_.data (), 2 * cap_ * sizeof (std::int32_t));
-    batchStartKernel<<<1, 256, 0, stream_>>> (ends_.data (), m, stride, dist_.data (), q0_.data ());
-    PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("batchStartKernel");
-    // Blocks a search: the GPU's width shared out, at least 32: a search between buckets scans all its
-    // points, and a round lasts as long as its slowest search (8 blocks made every round ~200 us).
-    const unsigned per = static_cast<unsigned> (std::max (32, 4 * sms_ / m)); // enough for the filter rounds' scans
-    for (int group = 4;; group = std::min (group * 2, 64)) {
-      for (int r = 0; r < group; ++r)
-        roundKernel<<<dim3 (per, static_cast<unsigned> (m)), kThreads, 0, stream_>>> (g, control_.data (), q0_.data (), q1_.data (), dist_.data (),
-                                                                                       far_.data (), stamp_.data (), target_.data (), stride);
-      PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("near-far rounds (batch)");
-      PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (h_control_.data (), control_.data (), m * sizeof (Control), cudaMemcpyDeviceToHost, stream_));
+    up (key0_.data (), h_key0_.data (), m * sizeof (double));
+    std::vector<int> todo (static_cast<std::size_t> (m));
+    for (int s = 0; s < m; ++s) todo[static_cast<std::size_t> (s)] = s;
+    rounds_ = buckets_ = 0;
+    for (int pass = 0; !todo.empty (); ++pass) {
+      if (pass > 0) { // the searches whose paths did not fit, again, into a pool that holds them all
+        const int k = static_cast<int> (todo.size ());
+        for (int i = 0; i < k; ++i) {
+          const int s = todo[static_cast<std::size_t> (i)];
+          h_from[i] = pairs[s].first;
+          h_to[i] = pairs[s].second;
+          h_target_.data ()[i] = graph_->targetOf (pairs[s].first, pairs[s].second, h_key0_.data ()[i]);
+        }
+        up (ends_.data (), h_from, k * sizeof (std::int32_t));
+        up (ends_.data () + cap_, h_to, k * sizeof (std::int32_t));
+        up (target_.data (), h_target_.data (), k * sizeof (Target));
+        up (key0_.data (), h_key0_.data (), k * sizeof (double));
+      }
+      const int k = static_cast<int> (todo.size ());
+      PCL_MULTIGPU_CUDA_CHECK (cudaMemsetAsync (counters_.data (), 0, 4 * sizeof (unsigned long long), stream_));
+      BatchJob job{ends_.data (),
+                   ends_.data () + cap_,
+                   target_.data (),
+                   key0_.data (),
+                   k,
+                   kBatchDelta * graph_->delta,
+                   reinterpret_cast<int*> (counters_.data () + 3),
+                   pool_.data (),
+                   static_cast<unsigned long long> (pool_cap_),
+                   counters_.data () + 2,
+                   offset_.data (),
+                   count_.data (),
+                   length_.data (),
+                   counters_.data ()};
+      const unsigned grid = static_cast<unsigned> (std::min (slots_, k));
+      const Csr g = graph_->csr ();
+      if (block_ == 128) blockSearchKernel<128><<<grid, 128, 0, stream_>>> (g, sl_, job);
+      else if (block_ == 512) blockSearchKernel<512><<<grid, 512, 0, stream_>>> (g, sl_, job);
+      else blockSearchKernel<256><<<grid, 256, 0, stream_>>> (g, sl_, job);
+      PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("blockSearchKernel");
+      PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (h_counters_.data (), counters_.data (), 4 * sizeof (unsigned long long), cudaMemcpyDeviceToHost, stream_));
+      PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (h_offset_.data (), offset_.data (), k * sizeof (unsigned long long), cudaMemcpyDeviceToHost, stream_));
+      PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (h_count_.data (), count_.data (), k * sizeof (int), cudaMemcpyDeviceToHost, stream_));
+      PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (h_length_.data (), length_.data (), k * sizeof (unsigned long long), cudaMemcpyDeviceToHost, stream_));
       PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (stream_));
-      bool done = true;
-      for (int s = 0; s < m && done; ++s) done = h_control_.data ()[s].mode == kDone;
-      if (done) break;
+      const unsigned long long used = h_counters_.data ()[2];
+      rounds_ += static_cast<std::int64_t> (h_counters_.data ()[0]);
+      buckets_ += static_cast<std::int64_t> (h_counters_.data ()[1]);
+      const std::size_t got = static_cast<std::size_t> (std::min<unsigned long long> (used, pool_cap_));
+      if (h_pool_.size () < got) h_pool_ = PinnedBuffer<std::int32_t> (std::max (got, 2 * h_pool_.size ()), true);
+      if (got) PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (h_pool_.data (), pool_.data (), got * sizeof (std::int32_t), cudaMemcpyDeviceToHost, stream_));
+      PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (stream_));
+      std::vector<int> again;
+      for (int i = 0; i < k; ++i) {
+        const int s = todo[static_cast<std::size_t> (i)];
+        const int c = h_count_.data ()[i];
+        if (c < 0) {
+          again.push_back (s);
+          continue;
+        }
+        if (c == 0) continue; // unreachable
+        const std::int32_t* p = h_pool_.data () + h_offset_.data ()[i];
+        out[static_cast<std::size_t> (s)].assign (std::make_reverse_iterator (p + c), std::make_reverse_iterator (p));
+        std::memcpy (&lengths[s], &h_length_.data ()[i], sizeof (double));
+      }
+      if (!again.empty ()) growPool (static_cast<std::size_t> (used));
+      todo.swap (again);
     }
-    // q1 is free now: it holds the predecessors, q0 the walked paths.
-    batchUnsettleKernel<<<all, kThreads, 0, stream_>>> (g, control_.data (), dist_.data (), target_.data (), stride);
-    PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("batchUnsettleKernel");
-    batchPredKernel<<<all, kThreads, 0, stream_>>> (g, dist_.data (), q1_.data (), ends_.data (), stride);
-    PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("batchPredKernel");
-    batchWalkKernel<<<blocks (m), kThreads, 0, stream_>>> (q1_.data (), dist_.data (), ends_.data (), ends_.data () + cap_, m, stride, q0_.data (),
-                                                           counts_.data (), lengths_.data ());
-    PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("batchWalkKernel");
-    PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (h_counts_.data (), counts_.data (), m * sizeof (int), cudaMemcpyDeviceToHost, stream_));
-    PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (h_lengths_.data (), lengths_.data (), m * sizeof (unsigned long long), cudaMemcpyDeviceToHost, stream_));
-    PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (stream_));
-    for (int s = 0; s < m; ++s) {
-      lengths[s] = std::numeric_limits<double>::infinity ();
-      const int count = h_counts_.data ()[s];
-      if (h_lengths_.data ()[s] == kInf || count <= 0) continue;
-      out[static_cast<std::size_t> (s)].resize (static_cast<std::size_t> (count));
-      PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (out[static_cast<std::size_t> (s)].data (), q0_.data () + s * stride, count * sizeof (std::int32_t),
-                                                cudaMemcpyDeviceToHost, stream_));
-      std::memcpy (&lengths[s], &h_lengths_.data ()[s], sizeof (double));
-    }
-    PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (stream_));
-    for (auto& ids : out) std::reverse (ids.begin (), ids.end ());
+    dirty_ = false;
+  }
+
+  /** \brief Rounds and buckets of the last call, summed over its searches. */
+  void
+  lastCounts (std::int64_t& rounds, std::int64_t& buckets) const override
+  {
+    rounds = rounds_;
+    buckets = buckets_;
   }
 
 private:
+  /** \brief Per-search arrays for calls of m searches. */
+  void
+  grow (int m)
+  {
+    if (m <= cap_) return;
+    cap_ = std::max (m, std::min (kMaxCall, 2 * cap_));
+    const std::size_t c = static_cast<std::size_t> (cap_);
+    ends_.reserve (dev_, 2 * c);
+    target_.reserve (dev_, c);
+    key0_.reserve (dev_, c);
+    offset_.reserve (dev_, c);
+    count_.reserve (dev_, c);
+    length_.reserve (dev_, c);
+    h_ends_ = PinnedBuffer<std::int32_t> (2 * c, true);
+    h_target_ = PinnedBuffer<Target> (c, true);
+    h_key0_ = PinnedBuffer<double> (c, true);
+    h_offset_ = PinnedBuffer<unsigned long long> (c, true);
+    h_count_ = PinnedBuffer<int> (c, true);
+    h_length_ = PinnedBuffer<unsigned long long> (c, true);
+  }
+  void
+  growPool (std::size_t entries)
+  {
+    if (entries <= pool_cap_) return;
+    pool_.reserve (dev_, entries);
+    pool_cap_ = entries;
+  }
+
   std::shared_ptr<CudaGraph> graph_;
   Device dev_;
   std::int64_t n_ = 0;
-  int cap_ = 1, sms_ = 1;
+  int slots_ = 1, block_ = 256, cap_ = 0;
+  bool dirty_ = true;
+  std::int64_t rounds_ = 0, buckets_ = 0;
   cudaStream_t stream_ = nullptr;
-  DeviceBuffer<unsigned long long> dist_, lengths_;
-  DeviceBuffer<std::uint8_t> far_;
-  DeviceBuffer<std::int32_t> stamp_, q0_, q1_, ends_;
-  DeviceBuffer<int> counts_;
-  DeviceBuffer<Control> control_;
+  BatchSlots sl_{};
+  DeviceBuffer<unsigned long long> dist_, offset_, length_, counters_;
+  DeviceBuffer<double> hv_, key0_;
+  DeviceBuffer<int> stamp_, count_;
+  DeviceBuffer<unsigned> far_bits_;
+  DeviceBuffer<std::int32_t> q0_, q1_, far_, touched_, ends_, pool_;
   DeviceBuffer<Target> target_;
-  PinnedBuffer<Control> h_control_;
+  std::size_t pool_cap_ = 0, first_pool_ = 0;
+  PinnedBuffer<std::int32_t> h_ends_, h_pool_;
   PinnedBuffer<Target> h_target_;
-  PinnedBuffer<std::int32_t> h_ends_;
-  PinnedBuffer<int> h_counts_;
-  PinnedBuffer<unsigned long long> h_lengths_;
+  PinnedBuffer<double> h_key0_;
+  PinnedBuffer<unsigned long long> h_offset_, h_counters_, h_length_;
+  PinnedBuffer<int> h_count_;
 };
 
 } // namespace

@@ -106,6 +106,7 @@ scoreModel (const std::string& dir, int id, const DevicePool::Ptr& pool, const P
     std::printf ("\n");
   }
   int m = 0;
+  std::map<std::pair<int, int>, double> oracle; // merging a and b: the gain in RI, summed over the humans
   for (int h = 0; h < 3; ++h) {
     std::ifstream sf (dir + "seg/" + std::to_string (id) + "_" + std::to_string (h) + ".seg");
     if (!sf) continue;
@@ -123,6 +124,29 @@ scoreModel (const std::string& dir, int id, const DevicePool::Ptr& pool, const P
           truth[i] = kv.first;
         }
     }
+    if (std::getenv ("SEG_PAIRS")) {
+      const auto& L = seg.getLabels ();
+      std::map<std::pair<int, int>, double> nlk;
+      std::map<int, double> nl;
+      double nn = 0;
+      for (std::size_t i = 0; i < nv; ++i)
+        if (L[i] >= 0 && truth[i] >= 0) {
+          nlk[{L[i], truth[i]}] += 1;
+          nl[L[i]] += 1;
+          nn += 1;
+        }
+      for (const auto& a : nl)
+        for (const auto& b : nl) {
+          if (b.first <= a.first) continue;
+          double same = 0;
+          for (const auto& kv : nlk)
+            if (kv.first.first == a.first) {
+              auto it = nlk.find ({b.first, kv.first.second});
+              if (it != nlk.end ()) same += kv.second * it->second;
+            }
+          oracle[{a.first, b.first}] += (2 * same - a.second * b.second) / (0.5 * nn * (nn - 1));
+        }
+    }
     const ConsistencyError ce = consistencyError (seg.getLabels (), truth);
     out.ri += 1 - randIndex (seg.getLabels (), truth);
     out.gce += ce.gce;
@@ -130,6 +154,7 @@ scoreModel (const std::string& dir, int id, const DevicePool::Ptr& pool, const P
     ++m;
   }
   if (!m) return false;
+  for (const auto& kv : oracle) std::printf ("ORACLE %d %d %d %d %.6f\n", id, displace > 0 ? 1 : 0, kv.first.first, kv.first.second, kv.second / m);
   out.ri /= m;
   out.gce /= m;
   out.lce /= m;

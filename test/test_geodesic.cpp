@@ -268,6 +268,7 @@ TEST_P (Geodesic, SearchOnThePoolIsTheHostDijkstra)
       // The device batch with its blocks reused (3 blocks for 5 x the pairs: each block's arrays put back
       // to rest between its searches) and a first pool of 40 entries (most paths do not fit: they run
       // again into a larger one); two calls. The same paths.
+      const std::int32_t bad_target[1] = {static_cast<std::int32_t> (n)};
       setenv ("PCL_MULTIGPU_SSSP_SLOTS", "3", 1);
       setenv ("PCL_MULTIGPU_SSSP_POOL", "40", 1);
       mg::GeodesicSearch small (pool_, g, cloud->data ());
@@ -285,6 +286,28 @@ TEST_P (Geodesic, SearchOnThePoolIsTheHostDijkstra)
           EXPECT_TRUE (hl == len[t] || (std::isinf (hl) && std::isinf (len[t]))) << call << " " << t;
         }
       }
+      // Many-to-many distances on the same engine (blocks reused): geodesicDistancesTo's, bit for bit,
+      // unreachable targets (the far blob, a NaN point) +inf, a target given twice, a source among them.
+      std::vector<std::int32_t> targets;
+      for (int j = 0; j < 25; ++j) targets.push_back (static_cast<std::int32_t> (rng () % n));
+      targets.push_back (targets[3]);
+      targets.push_back (many[0]);
+      if (cloud == &c) targets.insert (targets.end (), {static_cast<std::int32_t> (n - 1), 5});
+      for (int call = 0; call < 2; ++call) {
+        std::vector<double> dm;
+        small.distancesBetween (many.data (), many.size (), targets.data (), targets.size (), dm);
+        ASSERT_EQ (dm.size (), many.size () * targets.size ());
+        for (std::size_t s = 0; s < many.size (); ++s) {
+          const std::vector<double> ref = mg::geodesicDistancesTo (*g, many[s], targets);
+          for (std::size_t j = 0; j < targets.size (); ++j)
+            EXPECT_TRUE (ref[j] == dm[s * targets.size () + j] || (std::isinf (ref[j]) && std::isinf (dm[s * targets.size () + j])))
+                << call << " " << s << " " << j << ": " << ref[j] << " vs " << dm[s * targets.size () + j];
+        }
+      }
+      std::vector<double> none;
+      small.distancesBetween (many.data (), 0, targets.data (), targets.size (), none);
+      EXPECT_TRUE (none.empty ());
+      EXPECT_THROW (small.distancesBetween (many.data (), 1, bad_target, 1, none), mg::InvalidArgument);
       unsetenv ("PCL_MULTIGPU_SSSP_SLOTS");
       unsetenv ("PCL_MULTIGPU_SSSP_POOL");
     }

@@ -419,6 +419,21 @@ ensureGraph (const DevicePool& pool, std::size_t d, GeodesicSearch::Impl::PerDev
   p.max_lanes = static_cast<int> (std::max<std::size_t> (1, std::min<std::size_t> (kMaxLanes, free / 2 / p.graph->laneBytes ())));
 }
 
+/** \brief Logical device d's batch engine (CUDA), made on first use; p.batch_lock held. */
+void
+ensureBatch (const DevicePool& pool, std::size_t d, GeodesicSearch::Impl::PerDevice& p, const GeodesicGraph& g, const std::vector<float>& xyz)
+{
+  if (p.batch) return;
+  {
+    std::lock_guard<std::mutex> graph_guard (p.lock);
+    ensureGraph (pool, d, p, g, xyz);
+  }
+  const std::size_t per_search = g.n * 37 + 1024;
+  const std::size_t free = detail::cudaSsspFreeMemory (*p.graph) / std::max<std::size_t> (1, pool.size ());
+  const int slots = static_cast<int> (std::max<std::size_t> (1, std::min<std::size_t> (kMaxBatch, free / 3 / per_search)));
+  p.batch = detail::makeCudaSsspBatch (p.graph, slots);
+}
+
 /** \brief f(lane) with a lane of logical device d (CUDA), made on first use, waiting while all are busy. */
 template <typename F>
 void
@@ -520,16 +535,7 @@ GeodesicSearch::paths (const std::vector<std::pair<std::int32_t, std::int32_t>>&
         try {
           auto& p = impl_->per[d];
           std::lock_guard<std::mutex> guard (p.batch_lock);
-          if (!p.batch) {
-            {
-              std::lock_guard<std::mutex> graph_guard (p.lock);
-              ensureGraph (*pool_, d, p, *graph_, xyz_);
-            }
-            const std::size_t per_search = graph_->n * 37 + 1024;
-            const std::size_t free = detail::cudaSsspFreeMemory (*p.graph) / std::max<std::size_t> (1, D);
-            const int slots = static_cast<int> (std::max<std::size_t> (1, std::min<std::size_t> (kMaxBatch, free / 3 / per_search)));
-            p.batch = detail::makeCudaSsspBatch (p.graph, slots);
-          }
+          ensureBatch (*pool_, d, p, *graph_, xyz_);
           // One call for the whole batch on one device; with several, chunks that they share out.
           const std::int64_t share = D == 1 ? m : std::max<std::int64_t> (256, (m + 4 * D - 1) / (4 * D));
           const int cap = static_cast<int> (std::min<std::int64_t> (p.batch->capacity (), share));
@@ -588,6 +594,61 @@ GeodesicSearch::useLandmarks (std::size_t count)
   if (xyz_.empty ()) throw InvalidArgument ("pcl_multigpu: GeodesicSearch::useLandmarks needs the points (made without xyz)");
   landmarks_.reset (new GeodesicLandmarks (makeLandmarks (*graph_, xyz_.data (), count, this)));
   attach (landmarks_.get ());
+}
+
+void
+GeodesicSearch::distancesBetween (const std::int32_t* sources, std::size_t m, const std::int32_t* targets, std::size_t t, std::vector<double>& out) const
+{
+  const std::size_t n = graph_->n;
+  for (std::size_t s = 0; s < m; ++s)
+    if (sources[s] < 0 || static_cast<std::size_t> (sources[s]) >= n)
+      throw InvalidArgument ("pcl_multigpu: geodesic source index out of range: " + std::to_string (sources[s]));
+  for (std::size_t j = 0; j < t; ++j)
+    if (targets[j] < 0 || static_cast<std::size_t> (targets[j]) >= n)
+      throw InvalidArgument ("pcl_multigpu: geodesic target index out of range: " + std::to_string (targets[j]));
+  out.assign (m * t, std::numeric_limits<double>::infinity ());
+  if (m == 0 || t == 0) return;
+  FirstError error;
+  if (pool_->allCuda ()) {
+    // Chunks of sources (at most 2^25 distances each) shared out over the devices, a host thread each.
+    const std::size_t chunk = std::max<std::size_t> (1, std::min<std::size_t> (std::size_t (1) << 14, (std::size_t (1) << 25) / t));
+    std::atomic<std::size_t> next (0);
+    std::vector<std::thread> workers;
+    const std::size_t D = pool_->size ();
+    for (std::size_t d = 0; d < D; ++d)
+      workers.emplace_back ([&, d] {
+        try {
+          auto& p = impl_->per[d];
+          std::lock_guard<std::mutex> guard (p.batch_lock);
+          ensureBatch (*pool_, d, p, *graph_, xyz_);
+          for (;;) {
+            const std::size_t b = next.fetch_add (chunk);
+            if (b >= m) break;
+            const std::size_t k = std::min (chunk, m - b);
+            p.batch->distancesTo (sources + b, static_cast<int> (k), targets, static_cast<int> (t), out.data () + b * t);
+          }
+        } catch (...) {
+          error.capture ();
+        }
+      });
+    for (auto& w : workers) w.join ();
+    error.rethrow ();
+    return;
+  }
+  // The host Dijkstra stopped once the targets are settled, a source a task.
+  const std::vector<std::int32_t> tv (targets, targets + t);
+  int threads = 0;
+  for (std::size_t d = 0; d < pool_->size (); ++d) threads += pool_->device (d).isCuda () ? 1 : pool_->cpuThreads (d);
+#pragma omp parallel for schedule(dynamic, 1) num_threads(std::max (1, threads))
+  for (std::int64_t s = 0; s < static_cast<std::int64_t> (m); ++s) {
+    try {
+      const std::vector<double> row = geodesicDistancesTo (*graph_, sources[s], tv);
+      std::copy (row.begin (), row.end (), out.begin () + s * static_cast<std::int64_t> (t));
+    } catch (...) {
+      error.capture ();
+    }
+  }
+  error.rethrow ();
 }
 
 void

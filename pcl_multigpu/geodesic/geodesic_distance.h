@@ -155,6 +155,13 @@ public:
   void paths (const std::vector<std::pair<std::int32_t, std::int32_t>>& pairs, std::vector<std::vector<std::int32_t>>& out,
               std::vector<double>& lengths) const;
 
+  /** \brief The distances from each of sources[0, m) to each of targets[0, t): out[s * t + j], +inf
+   *  where unreachable; geodesicDistancesTo()'s values bit for bit (every search stops once its targets
+   *  are settled). On CUDA a block a search, hundreds at once (the batch engine of paths()); on CPU
+   *  devices one host Dijkstra a source on the pool's threads. For many-to-many distances (salient
+   *  points, landmarks' rows), where a full field a source would copy n distances back for t of them. */
+  void distancesBetween (const std::int32_t* sources, std::size_t m, const std::int32_t* targets, std::size_t t, std::vector<double>& out) const;
+
   /** \brief From now on, path() and paths() run A* with `count` landmarks (makeLandmarks: their fields
    *  computed once, here, on the pool): on the CPU backend on the host's threads, on CUDA in the device
    *  searches (the table copied to each device, 2 bytes a landmark a point): for large batches of paths,

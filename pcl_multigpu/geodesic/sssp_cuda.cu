@@ -377,6 +377,11 @@ struct BatchJob
   int* count;                    ///< ... of count[s] points (0: unreachable; negative: it did not fit)
   unsigned long long* length;    ///< its length's bits (kInf: unreachable)
   unsigned long long* stats;     ///< [0] rounds, [1] buckets, summed over the searches
+  // Distances to a target set instead of paths (n_targets > 0): no A* term, each search stopped once
+  // every target is final, their distances into tdist[s * n_targets + j] (+inf: unreachable).
+  const std::int32_t* targets;
+  int n_targets;
+  double* tdist;
 };
 
 /** \brief Persistent blocks, one search at a time each: the same near-far as roundKernel (keys, bucket
@@ -390,7 +395,9 @@ __global__ void __launch_bounds__ (kBlock) blockSearchKernel (Csr g, BatchSlots 
 {
   using Scan = cub::BlockScan<int, kBlock>;
   __shared__ typename Scan::TempStorage scan_tmp;
-  __shared__ int s_search, s_mode, s_round, s_qn, s_nn, s_fn, s_tn, s_early, s_count;
+  // s_nn[r & 1]: the points queued by round r (the other counter is the next round's, zeroed by thread
+  // 0 while the others may still read this one).
+  __shared__ int s_search, s_mode, s_round, s_qn, s_nn[2], s_fn, s_tn, s_early, s_count;
   __shared__ double s_T;
   __shared__ unsigned long long s_min, s_rounds, s_buckets, s_at;
 
@@ -416,7 +423,7 @@ __global__ void __launch_bounds__ (kBlock) blockSearchKernel (Csr g, BatchSlots 
       q0[0] = from;
       s_tn = 1;
       s_qn = 1;
-      s_nn = 0;
+      s_nn[0] = s_nn[1] = 0;
       s_fn = 0;
       s_round = 0;
       s_mode = kRelax;
@@ -450,7 +457,7 @@ __global__ void __launch_bounds__ (kBlock) blockSearchKernel (Csr g, BatchSlots 
               hv[v] = h;
             }
             if (nd + h < T) {
-              if (atomicExch (stamp + v, round) != round) next[atomicAdd (&s_nn, 1)] = v;
+              if (atomicExch (stamp + v, round) != round) next[atomicAdd (s_nn + (round & 1), 1)] = v;
             } else {
               const unsigned bit = 1u << (v & 31);
               if (!(atomicOr (far_bits + (v >> 5), bit) & bit)) far[atomicAdd (&s_fn, 1)] = v;
@@ -458,16 +465,30 @@ __global__ void __launch_bounds__ (kBlock) blockSearchKernel (Csr g, BatchSlots 
           }
         }
         __syncthreads ();
+        const int nn = s_nn[round & 1];
+        bool stop = false;
+        if (nn == 0) { // the bucket is complete: every point whose key is below T is final
+          auto settled = [&] (std::int32_t v) {
+            const unsigned long long b = dist[v];
+            return b != kInf && __longlong_as_double (static_cast<long long> (b)) + 1e-6 * T < T;
+          };
+          if (job.n_targets > 0) {
+            int all = 1;
+            for (int i = tid; i < job.n_targets; i += kBlock) all &= settled (job.targets[i]) ? 1 : 0;
+            stop = __syncthreads_and (all) != 0;
+          } else {
+            stop = settled (to);
+          }
+        }
         if (tid == 0) {
           ++s_rounds;
-          if (s_nn > 0) {
-            s_qn = s_nn;
-            s_nn = 0;
+          s_nn[(round + 1) & 1] = 0;
+          if (nn > 0) {
+            s_qn = nn;
             s_round = round + 1;
           } else {
-            ++s_buckets; // the bucket is complete: every point whose key is below T is final
-            const unsigned long long bt = dist[to];
-            if (bt != kInf && __longlong_as_double (static_cast<long long> (bt)) + 1e-6 * T < T) {
+            ++s_buckets;
+            if (stop) {
               s_mode = kDone;
               s_early = 1;
             } else {
@@ -494,7 +515,7 @@ __global__ void __launch_bounds__ (kBlock) blockSearchKernel (Csr g, BatchSlots 
             const double key = __longlong_as_double (static_cast<long long> (dist[v])) + hv[v];
             if (key < T) {
               atomicAnd (far_bits + (v >> 5), ~(1u << (v & 31)));
-              if (atomicExch (stamp + v, round) != round) next[atomicAdd (&s_nn, 1)] = v;
+              if (atomicExch (stamp + v, round) != round) next[atomicAdd (s_nn + (round & 1), 1)] = v;
             } else {
               keep = 1;
               const unsigned long long kb = static_cast<unsigned long long> (__double_as_longlong (key));
@@ -511,9 +532,10 @@ __global__ void __launch_bounds__ (kBlock) blockSearchKernel (Csr g, BatchSlots 
         __syncthreads ();
         if (tid == 0) {
           s_fn = kept;
-          if (s_nn > 0) {
-            s_qn = s_nn;
-            s_nn = 0;
+          const int nn = s_nn[round & 1];
+          s_nn[(round + 1) & 1] = 0;
+          if (nn > 0) {
+            s_qn = nn;
             s_mode = kRelax;
           } else if (kept == 0) {
             s_mode = kDone; // nothing far: every reachable point is final
@@ -533,7 +555,14 @@ __global__ void __launch_bounds__ (kBlock) blockSearchKernel (Csr g, BatchSlots 
     auto final_ = [&] (std::int32_t u, unsigned long long bu) {
       return bu != kInf && (!early || __longlong_as_double (static_cast<long long> (bu)) + hv[u] < T);
     };
-    if (tid < 32) {
+    if (job.n_targets > 0) {
+      for (int i = tid; i < job.n_targets; i += kBlock) {
+        const std::int32_t v = job.targets[i];
+        const unsigned long long b = dist[v];
+        job.tdist[static_cast<std::int64_t> (s) * job.n_targets + i] =
+            final_ (v, b) ? __longlong_as_double (static_cast<long long> (b)) : __longlong_as_double (static_cast<long long> (kInf));
+      }
+    } else if (tid < 32) {
       const unsigned long long bt = dist[to];
       int c = 0;
       if (final_ (to, bt)) {
@@ -896,7 +925,6 @@ class CudaSsspBatch : public SsspBatch
 public:
   CudaSsspBatch (std::shared_ptr<CudaGraph> graph, int slots) : graph_ (std::move (graph)), dev_ (graph_->dev), n_ (graph_->n)
   {
-    if (!graph_->host_xyz) throw InvalidArgument ("pcl_multigpu: the CUDA shortest paths need the points (A*)");
     PCL_MULTIGPU_CUDA_CHECK (cudaSetDevice (dev_.ordinal));
     PCL_MULTIGPU_CUDA_CHECK (cudaStreamCreateWithFlags (&stream_, cudaStreamNonBlocking));
     int sms = 0, per_sm = 0;
@@ -940,6 +968,7 @@ public:
   paths (const std::pair<std::int32_t, std::int32_t>* pairs, int m, std::vector<std::vector<std::int32_t>>& out, double* lengths) override
   {
     if (m > kMaxCall) throw InvalidArgument ("pcl_multigpu: a shortest-path batch over its capacity");
+    if (!graph_->host_xyz) throw InvalidArgument ("pcl_multigpu: the CUDA shortest paths need the points (A*)");
     for (int s = 0; s < m; ++s)
       if (pairs[s].first < 0 || pairs[s].second < 0 || pairs[s].first >= n_ || pairs[s].second >= n_)
         throw InvalidArgument ("pcl_multigpu: geodesic path endpoint out of range");
@@ -1001,7 +1030,10 @@ public:
                    offset_.data (),
                    count_.data (),
                    length_.data (),
-                   counters_.data ()};
+                   counters_.data (),
+                   nullptr,
+                   0,
+                   nullptr};
       const unsigned grid = static_cast<unsigned> (std::min (slots_, k));
       const Csr g = graph_->csr ();
       if (block_ == 128) blockSearchKernel<128><<<grid, 128, 0, stream_>>> (g, sl_, job);
@@ -1036,6 +1068,56 @@ public:
       if (!again.empty ()) growPool (static_cast<std::size_t> (used));
       todo.swap (again);
     }
+    dirty_ = false;
+  }
+
+  void
+  distancesTo (const std::int32_t* sources, int m, const std::int32_t* targets, int t, double* out) override
+  {
+    if (m > kMaxCall) throw InvalidArgument ("pcl_multigpu: a shortest-path batch over its capacity");
+    for (int s = 0; s < m; ++s)
+      if (sources[s] < 0 || sources[s] >= n_) throw InvalidArgument ("pcl_multigpu: geodesic source index out of range: " + std::to_string (sources[s]));
+    for (int j = 0; j < t; ++j)
+      if (targets[j] < 0 || targets[j] >= n_) throw InvalidArgument ("pcl_multigpu: geodesic target index out of range: " + std::to_string (targets[j]));
+    if (m == 0 || t == 0) return;
+    PCL_MULTIGPU_CUDA_CHECK (cudaSetDevice (dev_.ordinal));
+    if (dirty_) {
+      const std::int64_t slots = slots_;
+      restKernel<<<blocks (slots * sl_.n), kThreads, 0, stream_>>> (sl_, slots);
+      PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("restKernel");
+    }
+    dirty_ = true;
+    grow (m);
+    for (int s = 0; s < m; ++s) {
+      h_ends_.data ()[s] = sources[s];
+      h_target_.data ()[s] = Target{0.f, 0.f, 0.f, 0}; // no A* term
+      h_key0_.data ()[s] = 0.0;
+    }
+    const std::size_t cells = static_cast<std::size_t> (m) * static_cast<std::size_t> (t);
+    targets_.reserve (dev_, static_cast<std::size_t> (t));
+    tdist_.reserve (dev_, cells);
+    auto up = [&] (void* dst, const void* src, std::size_t bytes) {
+      PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (dst, src, bytes, cudaMemcpyHostToDevice, stream_));
+    };
+    up (ends_.data (), h_ends_.data (), m * sizeof (std::int32_t));
+    up (ends_.data () + cap_, h_ends_.data (), m * sizeof (std::int32_t)); // `to`: unused, a valid index
+    up (target_.data (), h_target_.data (), m * sizeof (Target));
+    up (key0_.data (), h_key0_.data (), m * sizeof (double));
+    up (targets_.data (), targets, t * sizeof (std::int32_t));
+    PCL_MULTIGPU_CUDA_CHECK (cudaMemsetAsync (counters_.data (), 0, 4 * sizeof (unsigned long long), stream_));
+    BatchJob job{ends_.data (), ends_.data () + cap_, target_.data (), key0_.data (), m, graph_->delta, reinterpret_cast<int*> (counters_.data () + 3),
+                 nullptr, 0, counters_.data () + 2, nullptr, nullptr, nullptr, counters_.data (), targets_.data (), t, tdist_.data ()};
+    const unsigned grid = static_cast<unsigned> (std::min (slots_, m));
+    const Csr g = graph_->csr ();
+    if (block_ == 128) blockSearchKernel<128><<<grid, 128, 0, stream_>>> (g, sl_, job);
+    else if (block_ == 512) blockSearchKernel<512><<<grid, 512, 0, stream_>>> (g, sl_, job);
+    else blockSearchKernel<256><<<grid, 256, 0, stream_>>> (g, sl_, job);
+    PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("blockSearchKernel (targets)");
+    PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (h_counters_.data (), counters_.data (), 4 * sizeof (unsigned long long), cudaMemcpyDeviceToHost, stream_));
+    PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (out, tdist_.data (), cells * sizeof (double), cudaMemcpyDeviceToHost, stream_));
+    PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (stream_));
+    rounds_ = static_cast<std::int64_t> (h_counters_.data ()[0]);
+    buckets_ = static_cast<std::int64_t> (h_counters_.data ()[1]);
     dirty_ = false;
   }
 
@@ -1085,10 +1167,10 @@ private:
   cudaStream_t stream_ = nullptr;
   BatchSlots sl_{};
   DeviceBuffer<unsigned long long> dist_, offset_, length_, counters_;
-  DeviceBuffer<double> hv_, key0_;
+  DeviceBuffer<double> hv_, key0_, tdist_;
   DeviceBuffer<int> stamp_, count_;
   DeviceBuffer<unsigned> far_bits_;
-  DeviceBuffer<std::int32_t> q0_, q1_, far_, touched_, ends_, pool_;
+  DeviceBuffer<std::int32_t> q0_, q1_, far_, touched_, ends_, pool_, targets_;
   DeviceBuffer<Target> target_;
   std::size_t pool_cap_ = 0, first_pool_ = 0;
   PinnedBuffer<std::int32_t> h_ends_, h_pool_;

@@ -3,6 +3,8 @@
 #include <algorithm>
 #include <chrono>
 #include <cmath>
+#include <cstdio>
+#include <cstdlib>
 #include <limits>
 #include <map>
 #include <memory>
@@ -800,8 +802,101 @@ inducedSubgraph (const GeodesicGraph& g, const std::vector<std::int32_t>& points
   return sub;
 }
 
+std::vector<PartBoundary>
+partBoundaries (const GeodesicGraph& g, const std::vector<double>& curvature, const std::vector<std::int32_t>& labels, int bands)
+{
+  const std::size_t n = g.n;
+  std::int32_t parts = 0;
+  for (std::int32_t l : labels) parts = std::max (parts, l + 1);
+  std::vector<double> disk = oneRingDiskAreas (g);
+  const double band = g.length.empty () ? 1.0 : 2.0 * meanEdgeLength (g);
+  std::vector<double> absK;
+  for (double k : curvature)
+    if (std::isfinite (k)) absK.push_back (std::abs (k));
+  double K0 = 1.0;
+  if (!absK.empty ()) {
+    std::nth_element (absK.begin (), absK.begin () + static_cast<std::ptrdiff_t> (absK.size () / 2), absK.end ());
+    if (absK[absK.size () / 2] > 0) K0 = absK[absK.size () / 2];
+  }
+  std::vector<double> part_area (static_cast<std::size_t> (parts), 0.0);
+  std::vector<std::size_t> part_points (static_cast<std::size_t> (parts), 0);
+  for (std::size_t i = 0; i < n; ++i)
+    if (labels[i] >= 0) {
+      part_area[static_cast<std::size_t> (labels[i])] += disk[i];
+      ++part_points[static_cast<std::size_t> (labels[i])];
+    }
+  // The adjacent pairs, in ascending order (a < b), each with its boundary points.
+  std::map<std::pair<std::int32_t, std::int32_t>, std::vector<std::int32_t>> touch;
+  for (std::size_t u = 0; u < n; ++u) {
+    const std::int32_t lu = labels[u];
+    if (lu < 0) continue;
+    std::int32_t last = -1;
+    for (std::int64_t e = g.offsets[u]; e < g.offsets[u + 1]; ++e) {
+      const std::int32_t lv = labels[static_cast<std::size_t> (g.nbr[static_cast<std::size_t> (e)])];
+      if (lv < 0 || lv == lu || lv == last) continue;
+      auto& pts = touch[{std::min (lu, lv), std::max (lu, lv)}];
+      if (pts.empty () || pts.back () != static_cast<std::int32_t> (u)) pts.push_back (static_cast<std::int32_t> (u));
+      last = lv;
+    }
+  }
+  std::vector<PartBoundary> out;
+  std::vector<double> dist (n, kInf);
+  for (auto& kv : touch) {
+    PartBoundary pb;
+    pb.a = kv.first.first;
+    pb.b = kv.first.second;
+    pb.points_a = part_points[static_cast<std::size_t> (pb.a)];
+    pb.points_b = part_points[static_cast<std::size_t> (pb.b)];
+    pb.area_a = part_area[static_cast<std::size_t> (pb.a)];
+    pb.area_b = part_area[static_cast<std::size_t> (pb.b)];
+    pb.boundary_points = kv.second.size ();
+    double ksum = 0;
+    std::size_t kn = 0;
+    for (std::int32_t u : kv.second)
+      if (std::isfinite (curvature[static_cast<std::size_t> (u)])) {
+        ksum += curvature[static_cast<std::size_t> (u)] / K0;
+        ++kn;
+      }
+    pb.curvature = kn ? ksum / static_cast<double> (kn) : 0.0;
+    // Bands of width `band` from the boundary into each side (distances within the side).
+    pb.bands_a.assign (static_cast<std::size_t> (bands), 0.0);
+    pb.bands_b.assign (static_cast<std::size_t> (bands), 0.0);
+    using Item = std::pair<double, std::int32_t>;
+    std::priority_queue<Item, std::vector<Item>, std::greater<Item>> heap;
+    std::vector<std::int32_t> touched;
+    for (std::int32_t u : kv.second) {
+      dist[static_cast<std::size_t> (u)] = 0.0;
+      touched.push_back (u);
+      heap.emplace (0.0, u);
+    }
+    const double reach = band * bands;
+    while (!heap.empty ()) {
+      const Item it = heap.top ();
+      heap.pop ();
+      const std::size_t u = static_cast<std::size_t> (it.second);
+      if (it.first > dist[u]) continue;
+      const std::size_t j = static_cast<std::size_t> (it.first / band);
+      (labels[u] == pb.a ? pb.bands_a : pb.bands_b)[j] += disk[u] / band;
+      for (std::int64_t e = g.offsets[u]; e < g.offsets[u + 1]; ++e) {
+        const std::size_t v = static_cast<std::size_t> (g.nbr[static_cast<std::size_t> (e)]);
+        if (labels[v] != labels[u]) continue;
+        const double d = it.first + (g.length.empty () ? 1.0 : g.length[static_cast<std::size_t> (e)]);
+        if (d >= reach || !(d < dist[v])) continue;
+        if (dist[v] == kInf) touched.push_back (static_cast<std::int32_t> (v));
+        dist[v] = d;
+        heap.emplace (d, static_cast<std::int32_t> (v));
+      }
+    }
+    for (std::int32_t u : touched) dist[static_cast<std::size_t> (u)] = kInf;
+    out.push_back (std::move (pb));
+  }
+  return out;
+}
+
+namespace {
+
 ProtrusionSegments
-segmentProtrusions (const GeodesicGraph& g, const float* xyz, const ProtrusionParams& prm, const DevicePool::Ptr& pool)
+segmentLevels (const GeodesicGraph& g, const float* xyz, const ProtrusionParams& prm, const DevicePool::Ptr& pool)
 {
   ProtrusionSegments out;
   // The fields on the devices when they are GPUs and the graph is large enough to gain by it
@@ -862,7 +957,7 @@ segmentProtrusions (const GeodesicGraph& g, const float* xyz, const ProtrusionPa
         std::vector<float> sub_xyz (3 * mem.size ());
         for (std::size_t i = 0; i < mem.size (); ++i)
           for (int a = 0; a < 3; ++a) sub_xyz[3 * i + a] = xyz[3 * static_cast<std::size_t> (mem[i]) + a];
-        sub_out[p] = segmentProtrusions (sub, sub_xyz.data (), inner, pool);
+        sub_out[p] = segmentLevels (sub, sub_xyz.data (), inner, pool);
       });
     }
   });
@@ -885,6 +980,25 @@ segmentProtrusions (const GeodesicGraph& g, const float* xyz, const ProtrusionPa
     }
   }
   out.ms.deeper = since (t_deeper);
+  return out;
+}
+
+} // namespace
+
+ProtrusionSegments
+segmentProtrusions (const GeodesicGraph& g, const float* xyz, const ProtrusionParams& prm, const DevicePool::Ptr& pool)
+{
+  ProtrusionSegments out = segmentLevels (g, xyz, prm, pool);
+  if (std::getenv ("SEG_PAIRS")) {
+    const std::vector<double> K = jetGaussianCurvature (g, xyz);
+    for (const PartBoundary& pb : partBoundaries (g, K, out.labels, 60)) {
+      std::printf ("PAIR %d %d %zu %zu %.6g %.6g %zu %.4f A", pb.a, pb.b, pb.points_a, pb.points_b, pb.area_a, pb.area_b, pb.boundary_points, pb.curvature);
+      for (double x : pb.bands_a) std::printf (" %.5g", x);
+      std::printf (" B");
+      for (double x : pb.bands_b) std::printf (" %.5g", x);
+      std::printf ("\n");
+    }
+  }
   return out;
 }
 

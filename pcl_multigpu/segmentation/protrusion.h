@@ -119,6 +119,21 @@ ProtrusionSegments segmentProtrusions (const GeodesicGraph& g, const float* xyz,
  *  between two of them. */
 GeodesicGraph inducedSubgraph (const GeodesicGraph& g, const std::vector<std::int32_t>& points);
 
+/** \brief Two adjacent parts and their shared boundary (partBoundaries()). */
+struct PartBoundary
+{
+  std::int32_t a = 0, b = 0;                ///< the labels, a < b
+  std::size_t points_a = 0, points_b = 0;   ///< their sizes
+  double area_a = 0, area_b = 0;            ///< their areas (one-ring disks)
+  std::size_t boundary_points = 0;          ///< points of either with a neighbour in the other
+  double curvature = 0;                     ///< mean Gaussian curvature of those points over the median |K|
+  std::vector<double> bands_a, bands_b;     ///< cross-section length (band area / band width) at successive bands from the boundary, per side
+};
+
+/** \brief Every pair of adjacent parts (labels >= 0) with its boundary's measures; bands of two mean edges. */
+std::vector<PartBoundary> partBoundaries (const GeodesicGraph& g, const std::vector<double>& curvature, const std::vector<std::int32_t>& labels,
+                                          int bands = 12);
+
 /** \brief Rand index of two labellings of the same points (labels < 0 ignored): the share of point pairs
  *  on which they agree (same part in both, or different parts in both). */
 double randIndex (const std::vector<std::int32_t>& a, const std::vector<std::int32_t>& b);

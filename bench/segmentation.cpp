@@ -182,6 +182,9 @@ main (int argc, char** argv)
   st.presmooth = std::stoi (bench::arg (argc, argv, "--presmooth", "0"));
   st.group = std::stod (bench::arg (argc, argv, "--group", "1"));
   st.refine = bench::arg (argc, argv, "--refine", "1") == "1";
+  st.merge_widening = std::stod (bench::arg (argc, argv, "--merge", "0"));
+  st.merge_curvature = std::stod (bench::arg (argc, argv, "--merge-curvature", "-3"));
+  st.merge_reach = std::stod (bench::arg (argc, argv, "--merge-reach", "1"));
   const std::string rule = bench::arg (argc, argv, "--rule", "largest");
   st.rule = rule == "last" ? ProtrusionCut::kLastJump : (rule == "first" ? ProtrusionCut::kFirstJump : ProtrusionCut::kLargestJump);
   DevicePool::Ptr pool = DevicePool::create (spec);

@@ -935,6 +935,7 @@ public:
     else if (block_ == 512) PCL_MULTIGPU_CUDA_CHECK (cudaOccupancyMaxActiveBlocksPerMultiprocessor (&per_sm, blockSearchKernel<512>, 512, 0));
     else PCL_MULTIGPU_CUDA_CHECK (cudaOccupancyMaxActiveBlocksPerMultiprocessor (&per_sm, blockSearchKernel<256>, 256, 0));
     slots_ = std::max (1, std::min (slots, std::max (1, sms) * std::max (1, per_sm)));
+    if (const char* env = std::getenv ("PCL_MULTIGPU_SSSP_BATCH_DELTA")) batch_delta_ = std::max (1e-3, std::atof (env));
     // For the tests: fewer blocks (several searches a block) and a small first pool (paths that do not fit).
     if (const char* env = std::getenv ("PCL_MULTIGPU_SSSP_SLOTS")) slots_ = std::max (1, std::min (slots_, std::atoi (env)));
     if (const char* env = std::getenv ("PCL_MULTIGPU_SSSP_POOL")) first_pool_ = static_cast<std::size_t> (std::max (1, std::atoi (env)));
@@ -1022,7 +1023,7 @@ public:
                    target_.data (),
                    key0_.data (),
                    k,
-                   kBatchDelta * graph_->delta,
+                   batch_delta_ * graph_->delta,
                    reinterpret_cast<int*> (counters_.data () + 3),
                    pool_.data (),
                    static_cast<unsigned long long> (pool_cap_),
@@ -1163,6 +1164,7 @@ private:
   std::int64_t n_ = 0;
   int slots_ = 1, block_ = 256, cap_ = 0;
   bool dirty_ = true;
+  double batch_delta_ = kBatchDelta;
   std::int64_t rounds_ = 0, buckets_ = 0;
   cudaStream_t stream_ = nullptr;
   BatchSlots sl_{};

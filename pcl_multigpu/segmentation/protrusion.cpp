@@ -803,7 +803,8 @@ inducedSubgraph (const GeodesicGraph& g, const std::vector<std::int32_t>& points
 }
 
 std::vector<PartBoundary>
-partBoundaries (const GeodesicGraph& g, const std::vector<double>& curvature, const std::vector<std::int32_t>& labels, int bands)
+partBoundaries (const GeodesicGraph& g, const std::vector<double>& curvature, const std::vector<std::int32_t>& labels, double reach_factor,
+                int bands)
 {
   const std::size_t n = g.n;
   std::int32_t parts = 0;
@@ -869,28 +870,75 @@ partBoundaries (const GeodesicGraph& g, const std::vector<double>& curvature, co
       touched.push_back (u);
       heap.emplace (0.0, u);
     }
-    const double reach = band * bands;
+    // The first band settled (the pops come in ascending distance), the reach follows from its length.
+    double reach = 2.0 * band;
+    bool first_band = true;
     while (!heap.empty ()) {
       const Item it = heap.top ();
       heap.pop ();
       const std::size_t u = static_cast<std::size_t> (it.second);
       if (it.first > dist[u]) continue;
+      if (first_band && it.first >= band) {
+        first_band = false;
+        const double pa = pb.bands_a[0], pbb = pb.bands_b[0];
+        pb.perimeter = pa > 0 && pbb > 0 ? 0.5 * (pa + pbb) : std::max (pa, pbb);
+        reach = std::min (band * bands, std::max (2.0 * band, reach_factor * pb.perimeter / (2.0 * M_PI)));
+      }
+      if (it.first >= reach) continue;
       const std::size_t j = static_cast<std::size_t> (it.first / band);
       (labels[u] == pb.a ? pb.bands_a : pb.bands_b)[j] += disk[u] / band;
       for (std::int64_t e = g.offsets[u]; e < g.offsets[u + 1]; ++e) {
         const std::size_t v = static_cast<std::size_t> (g.nbr[static_cast<std::size_t> (e)]);
         if (labels[v] != labels[u]) continue;
         const double d = it.first + (g.length.empty () ? 1.0 : g.length[static_cast<std::size_t> (e)]);
-        if (d >= reach || !(d < dist[v])) continue;
+        if (d >= band * bands || !(d < dist[v])) continue;
         if (dist[v] == kInf) touched.push_back (static_cast<std::int32_t> (v));
         dist[v] = d;
         heap.emplace (d, static_cast<std::int32_t> (v));
       }
     }
     for (std::int32_t u : touched) dist[static_cast<std::size_t> (u)] = kInf;
+    if (first_band) {
+      const double pa = pb.bands_a[0], pbb = pb.bands_b[0];
+      pb.perimeter = pa > 0 && pbb > 0 ? 0.5 * (pa + pbb) : std::max (pa, pbb);
+    }
+    const double radius = pb.perimeter / (2.0 * M_PI);
+    pb.curvature_scaled = pb.curvature * K0 * radius * radius;
+    std::size_t used = static_cast<std::size_t> (reach / band) + 1;
+    used = std::min (used, pb.bands_a.size ());
+    pb.bands_a.resize (used);
+    pb.bands_b.resize (used);
+    const std::vector<double>& big = pb.area_a >= pb.area_b ? pb.bands_a : pb.bands_b;
+    const std::vector<double>& small = pb.area_a >= pb.area_b ? pb.bands_b : pb.bands_a;
+    if (pb.perimeter > 0)
+      for (std::size_t j = 1; j < used; ++j) {
+        pb.widening = std::max (pb.widening, big[j] / pb.perimeter);
+        pb.widening_small = std::max (pb.widening_small, small[j] / pb.perimeter);
+      }
     out.push_back (std::move (pb));
   }
   return out;
+}
+
+void
+mergeFlatBoundaries (const GeodesicGraph& g, const std::vector<double>& curvature, const ProtrusionParams& prm, std::vector<std::int32_t>& labels,
+                     std::vector<std::int32_t>& representatives)
+{
+  const double ws_cap = std::getenv ("SEG_WS") ? std::atof (std::getenv ("SEG_WS")) : 1e30;
+  for (;;) {
+    const std::vector<PartBoundary> pbs = partBoundaries (g, curvature, labels, prm.merge_reach);
+    const PartBoundary* best = nullptr;
+    for (const PartBoundary& pb : pbs)
+      if (pb.widening < prm.merge_widening && pb.curvature > prm.merge_curvature && pb.widening_small < ws_cap && (!best || pb.widening < best->widening)) best = &pb;
+    if (!best) return;
+    if (std::getenv ("SEG_MERGELOG"))
+      std::printf ("MERGE %d %d %zu %zu wB %.3f ws %.3f K %.3f P %.4g\n", best->a, best->b, best->points_a, best->points_b, best->widening, best->widening_small, best->curvature, best->perimeter);
+    const std::int32_t a = best->a, b = best->b; // b joins a (a < b: the core stays 0)
+    for (std::int32_t& l : labels)
+      if (l == b) l = a;
+      else if (l > b) --l;
+    representatives.erase (representatives.begin () + (b - 1));
+  }
 }
 
 namespace {
@@ -989,10 +1037,16 @@ ProtrusionSegments
 segmentProtrusions (const GeodesicGraph& g, const float* xyz, const ProtrusionParams& prm, const DevicePool::Ptr& pool)
 {
   ProtrusionSegments out = segmentLevels (g, xyz, prm, pool);
+  if (prm.merge_widening > 0 && out.representatives.size () > 0) {
+    const auto t = std::chrono::steady_clock::now ();
+    mergeFlatBoundaries (g, jetGaussianCurvature (g, xyz, std::getenv ("SEG_JET") ? std::atoi (std::getenv ("SEG_JET")) : 30), prm, out.labels, out.representatives);
+    out.ms.merge = std::chrono::duration<double, std::milli> (std::chrono::steady_clock::now () - t).count ();
+  }
   if (std::getenv ("SEG_PAIRS")) {
-    const std::vector<double> K = jetGaussianCurvature (g, xyz);
-    for (const PartBoundary& pb : partBoundaries (g, K, out.labels, 60)) {
-      std::printf ("PAIR %d %d %zu %zu %.6g %.6g %zu %.4f A", pb.a, pb.b, pb.points_a, pb.points_b, pb.area_a, pb.area_b, pb.boundary_points, pb.curvature);
+    const std::vector<double> K = jetGaussianCurvature (g, xyz, std::getenv ("SEG_JET") ? std::atoi (std::getenv ("SEG_JET")) : 30);
+    for (const PartBoundary& pb : partBoundaries (g, K, out.labels, 1.0)) {
+      std::printf ("PAIR %d %d %zu %zu %.6g %.6g %zu %.4f %.4f %.4f %.5g %.5g A", pb.a, pb.b, pb.points_a, pb.points_b, pb.area_a, pb.area_b, pb.boundary_points, pb.curvature,
+                   pb.widening, pb.widening_small, pb.perimeter, pb.curvature_scaled);
       for (double x : pb.bands_a) std::printf (" %.5g", x);
       std::printf (" B");
       for (double x : pb.bands_b) std::printf (" %.5g", x);

@@ -89,6 +89,9 @@ struct ProtrusionParams
   int presmooth = 0;                ///< > 0: Taubin iterations on a copy of the points first (noisy scans)
   double group = 1.0;               ///< salient points within group x their mean pairwise distance are one (step iii)
   double min_relief = 0.4;          ///< no protrusions where the function's relief is below this (a blob: a sphere is ~0.23)
+  double merge_widening = 0.0;      ///< > 0: adjacent parts whose boundary is no neck are joined at the end (mergeFlatBoundaries())
+  double merge_curvature = -3.0;    ///< ... a boundary whose mean Gaussian curvature (over the median |K|) is above this
+  double merge_reach = 1.0;         ///< ... the widening looked for within this many boundary radii
 };
 
 /** \brief What segmentProtrusions() gives. */
@@ -102,7 +105,7 @@ struct ProtrusionSegments
    *  of them, the host searches' copy of the graph in breadth-first order (part of `function`). */
   struct Timings
   {
-    double function = 0, salient = 0, core = 0, cut = 0, refine = 0, deeper = 0, renumber = 0;
+    double function = 0, salient = 0, core = 0, cut = 0, refine = 0, deeper = 0, renumber = 0, merge = 0;
   } ms;
 };
 
@@ -127,12 +130,23 @@ struct PartBoundary
   double area_a = 0, area_b = 0;            ///< their areas (one-ring disks)
   std::size_t boundary_points = 0;          ///< points of either with a neighbour in the other
   double curvature = 0;                     ///< mean Gaussian curvature of those points over the median |K|
+  double curvature_scaled = 0;              ///< that mean curvature (unscaled) x the boundary's radius squared
+  double perimeter = 0;                     ///< the boundary's length (the first band's area / its width, the mean of the sides)
   std::vector<double> bands_a, bands_b;     ///< cross-section length (band area / band width) at successive bands from the boundary, per side
+  double widening = 0;                      ///< the larger side's longest cross-section within the reach over the perimeter
+  double widening_small = 0;                ///< the same on the smaller side
 };
 
 /** \brief Every pair of adjacent parts (labels >= 0) with its boundary's measures; bands of two mean edges. */
 std::vector<PartBoundary> partBoundaries (const GeodesicGraph& g, const std::vector<double>& curvature, const std::vector<std::int32_t>& labels,
-                                          int bands = 12);
+                                          double reach_factor = 1.0, int bands = 200);
+
+/** \brief The merge step: while two adjacent parts have a boundary that is no neck (the larger side's
+ *  cross-sections within merge_reach boundary radii stay below merge_widening x the boundary's length,
+ *  and its mean curvature is above merge_curvature), the pair of least widening is joined (into the lower
+ *  label; the labels above move down, the joined part's representative is dropped). */
+void mergeFlatBoundaries (const GeodesicGraph& g, const std::vector<double>& curvature, const ProtrusionParams& params,
+                          std::vector<std::int32_t>& labels, std::vector<std::int32_t>& representatives);
 
 /** \brief Rand index of two labellings of the same points (labels < 0 ignored): the share of point pairs
  *  on which they agree (same part in both, or different parts in both). */

@@ -5,6 +5,7 @@
 //   segmentation [--data ../shared/data/psb] [--devices SPEC] [--displace 0.01] [--k 20] [--reps 60]
 //                [--threshold 0.1] [--rings 1] [--jump 1.5] [--core 0]
 //                [--rule first|largest|last] [--refine 0|1] [--levels 2] [--min-part 300] [--presmooth 0] [--group 1]
+//                [--merge 1] [--merge-curvature -3] [--merge-reach 2] [--merge-jet 80]   (the merge step; --merge 0: off)
 //
 // The defaults are the class's except --levels 2 --jump 1.5: the hierarchical mode, whose parts (limbs cut
 // into their segments) are what the human segmentations draw; --levels 1 --jump 2 scores the flat default.
@@ -106,7 +107,6 @@ scoreModel (const std::string& dir, int id, const DevicePool::Ptr& pool, const P
     std::printf ("\n");
   }
   int m = 0;
-  std::map<std::pair<int, int>, double> oracle; // merging a and b: the gain in RI, summed over the humans
   for (int h = 0; h < 3; ++h) {
     std::ifstream sf (dir + "seg/" + std::to_string (id) + "_" + std::to_string (h) + ".seg");
     if (!sf) continue;
@@ -124,29 +124,6 @@ scoreModel (const std::string& dir, int id, const DevicePool::Ptr& pool, const P
           truth[i] = kv.first;
         }
     }
-    if (std::getenv ("SEG_PAIRS")) {
-      const auto& L = seg.getLabels ();
-      std::map<std::pair<int, int>, double> nlk;
-      std::map<int, double> nl;
-      double nn = 0;
-      for (std::size_t i = 0; i < nv; ++i)
-        if (L[i] >= 0 && truth[i] >= 0) {
-          nlk[{L[i], truth[i]}] += 1;
-          nl[L[i]] += 1;
-          nn += 1;
-        }
-      for (const auto& a : nl)
-        for (const auto& b : nl) {
-          if (b.first <= a.first) continue;
-          double same = 0;
-          for (const auto& kv : nlk)
-            if (kv.first.first == a.first) {
-              auto it = nlk.find ({b.first, kv.first.second});
-              if (it != nlk.end ()) same += kv.second * it->second;
-            }
-          oracle[{a.first, b.first}] += (2 * same - a.second * b.second) / (0.5 * nn * (nn - 1));
-        }
-    }
     const ConsistencyError ce = consistencyError (seg.getLabels (), truth);
     out.ri += 1 - randIndex (seg.getLabels (), truth);
     out.gce += ce.gce;
@@ -154,7 +131,6 @@ scoreModel (const std::string& dir, int id, const DevicePool::Ptr& pool, const P
     ++m;
   }
   if (!m) return false;
-  for (const auto& kv : oracle) std::printf ("ORACLE %d %d %d %d %.6f\n", id, displace > 0 ? 1 : 0, kv.first.first, kv.first.second, kv.second / m);
   out.ri /= m;
   out.gce /= m;
   out.lce /= m;
@@ -182,17 +158,18 @@ main (int argc, char** argv)
   st.presmooth = std::stoi (bench::arg (argc, argv, "--presmooth", "0"));
   st.group = std::stod (bench::arg (argc, argv, "--group", "1"));
   st.refine = bench::arg (argc, argv, "--refine", "1") == "1";
-  st.merge_widening = std::stod (bench::arg (argc, argv, "--merge", "0"));
+  st.merge_widening = std::stod (bench::arg (argc, argv, "--merge", "1"));
   st.merge_curvature = std::stod (bench::arg (argc, argv, "--merge-curvature", "-3"));
-  st.merge_reach = std::stod (bench::arg (argc, argv, "--merge-reach", "1"));
+  st.merge_reach = std::stod (bench::arg (argc, argv, "--merge-reach", "2"));
+  st.merge_jet = std::stoi (bench::arg (argc, argv, "--merge-jet", "80"));
   const std::string rule = bench::arg (argc, argv, "--rule", "largest");
   st.rule = rule == "last" ? ProtrusionCut::kLastJump : (rule == "first" ? ProtrusionCut::kFirstJump : ProtrusionCut::kLargestJump);
   DevicePool::Ptr pool = DevicePool::create (spec);
   const std::string sizes = bench::arg (argc, argv, "--sizes", "");
   if (!sizes.empty ()) { // the timing mode: the built-in figure at the given sizes, the time of each step
     std::printf ("segmentation %s: the built-in figure, levels %d, time of each step (ms)\n", pool->describe ().c_str (), prm.steps.levels);
-    std::printf ("%9s %6s %9s %9s %9s %9s %9s %9s %9s %7s\n", "points", "parts", "graph", "function", "salient", "cut", "refine", "deeper",
-                 "total", "RI");
+    std::printf ("%9s %6s %9s %9s %9s %9s %9s %9s %9s %9s %7s\n", "points", "parts", "graph", "function", "salient", "cut", "refine", "deeper",
+                 "merge", "total", "RI");
     std::stringstream ss (sizes);
     for (std::string item; std::getline (ss, item, ',');) {
       std::vector<std::int32_t> truth;
@@ -204,8 +181,8 @@ main (int argc, char** argv)
       seg.segment (parts);
       const double total = std::chrono::duration<double, std::milli> (std::chrono::steady_clock::now () - t0).count ();
       const auto& t = seg.getTimings ();
-      std::printf ("%9zu %6zu %9.1f %9.1f %9.1f %9.1f %9.1f %9.1f %9.1f %7.4f\n", cloud->size (), parts.size (), seg.getGraphTime (), t.function,
-                   t.salient, t.cut, t.refine, t.deeper, total, randIndex (seg.getLabels (), truth));
+      std::printf ("%9zu %6zu %9.1f %9.1f %9.1f %9.1f %9.1f %9.1f %9.1f %9.1f %7.4f\n", cloud->size (), parts.size (), seg.getGraphTime (),
+                   t.function, t.salient, t.cut, t.refine, t.deeper, t.merge, total, randIndex (seg.getLabels (), truth));
       std::fflush (stdout);
     }
     return 0;

@@ -1226,3 +1226,27 @@ TEST (Segmentation, RenumberedHostSearchesKeepTheOriginalTies)
   EXPECT_GT (labelled, 0u);
   EXPECT_EQ (differ, 0u);
 }
+
+TEST_P (Geodesic, MergeJoinsPartsWithoutANeck)
+{
+  // The figure's primitives as parts, with the torso cut across its widest section (z = 0) into two: the
+  // merge step joins the two halves (no side widens beyond that cut) and keeps the head, the arms and the
+  // legs, whose boundaries open into the wider torso.
+  std::vector<std::int32_t> truth;
+  const pcl::PointCloud<pcl::PointXYZ>::Ptr cloud = pcl_multigpu_examples::syntheticFigure (20000, 7, truth);
+  std::vector<float> xyz;
+  for (const auto& p : *cloud) xyz.insert (xyz.end (), {p.x, p.y, p.z});
+  const mg::GeodesicGraph g = mg::gabrielGraph (pool_, xyz.data (), cloud->size (), 3 * sizeof (float), 20, 0.65f);
+  std::vector<std::int32_t> labels = truth;
+  for (std::size_t i = 0; i < labels.size (); ++i)
+    if (labels[i] == 0 && xyz[3 * i + 2] < 0.f) labels[i] = 6;
+  std::vector<std::int32_t> reps = {1, 2, 3, 4, 5, 6}; // one per part 1..6 (their values do not matter here)
+  const mg::ProtrusionParams prm;
+  const std::vector<double> K = mg::jetGaussianCurvature (g, xyz.data (), prm.merge_jet);
+  for (const mg::PartBoundary& pb : mg::partBoundaries (g, K, labels, prm.merge_reach))
+    std::printf ("[ info     ] parts %d | %d: widening %.2f / %.2f, curvature %.2f\n", pb.a, pb.b, pb.widening, pb.widening_small, pb.curvature);
+  mg::mergeFlatBoundaries (g, K, prm, labels, reps);
+  EXPECT_DOUBLE_EQ (mg::randIndex (labels, truth), 1.0);
+  EXPECT_EQ (reps, (std::vector<std::int32_t>{1, 2, 3, 4, 5}));
+  EXPECT_EQ (*std::max_element (labels.begin (), labels.end ()), 5);
+}

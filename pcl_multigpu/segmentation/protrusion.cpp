@@ -3,8 +3,6 @@
 #include <algorithm>
 #include <chrono>
 #include <cmath>
-#include <cstdio>
-#include <cstdlib>
 #include <limits>
 #include <map>
 #include <memory>
@@ -15,6 +13,7 @@
 #include <omp.h>
 
 #include "pcl_multigpu/runtime/error.h"
+#include "pcl_multigpu/runtime/trace.h"
 #include "pcl_multigpu/segmentation/boundary_cut.h"
 
 namespace pcl {
@@ -924,15 +923,16 @@ void
 mergeFlatBoundaries (const GeodesicGraph& g, const std::vector<double>& curvature, const ProtrusionParams& prm, std::vector<std::int32_t>& labels,
                      std::vector<std::int32_t>& representatives)
 {
-  const double ws_cap = std::getenv ("SEG_WS") ? std::atof (std::getenv ("SEG_WS")) : 1e30;
   for (;;) {
     const std::vector<PartBoundary> pbs = partBoundaries (g, curvature, labels, prm.merge_reach);
     const PartBoundary* best = nullptr;
-    for (const PartBoundary& pb : pbs)
-      if (pb.widening < prm.merge_widening && pb.curvature > prm.merge_curvature && pb.widening_small < ws_cap && (!best || pb.widening < best->widening)) best = &pb;
+    for (const PartBoundary& pb : pbs) {
+      const double w = std::max (pb.widening, pb.widening_small);
+      if (w < prm.merge_widening && pb.curvature > prm.merge_curvature && (!best || w < std::max (best->widening, best->widening_small))) best = &pb;
+    }
     if (!best) return;
-    if (std::getenv ("SEG_MERGELOG"))
-      std::printf ("MERGE %d %d %zu %zu wB %.3f ws %.3f K %.3f P %.4g\n", best->a, best->b, best->points_a, best->points_b, best->widening, best->widening_small, best->curvature, best->perimeter);
+    detail::trace ("segmentation: parts %d (%zu points) and %d (%zu) joined: widening %.3f / %.3f, curvature %.3f, boundary %.4g", best->a,
+                   best->points_a, best->b, best->points_b, best->widening, best->widening_small, best->curvature, best->perimeter);
     const std::int32_t a = best->a, b = best->b; // b joins a (a < b: the core stays 0)
     for (std::int32_t& l : labels)
       if (l == b) l = a;
@@ -1039,19 +1039,8 @@ segmentProtrusions (const GeodesicGraph& g, const float* xyz, const ProtrusionPa
   ProtrusionSegments out = segmentLevels (g, xyz, prm, pool);
   if (prm.merge_widening > 0 && out.representatives.size () > 0) {
     const auto t = std::chrono::steady_clock::now ();
-    mergeFlatBoundaries (g, jetGaussianCurvature (g, xyz, std::getenv ("SEG_JET") ? std::atoi (std::getenv ("SEG_JET")) : 30), prm, out.labels, out.representatives);
+    mergeFlatBoundaries (g, jetGaussianCurvature (g, xyz, prm.merge_jet), prm, out.labels, out.representatives);
     out.ms.merge = std::chrono::duration<double, std::milli> (std::chrono::steady_clock::now () - t).count ();
-  }
-  if (std::getenv ("SEG_PAIRS")) {
-    const std::vector<double> K = jetGaussianCurvature (g, xyz, std::getenv ("SEG_JET") ? std::atoi (std::getenv ("SEG_JET")) : 30);
-    for (const PartBoundary& pb : partBoundaries (g, K, out.labels, 1.0)) {
-      std::printf ("PAIR %d %d %zu %zu %.6g %.6g %zu %.4f %.4f %.4f %.5g %.5g A", pb.a, pb.b, pb.points_a, pb.points_b, pb.area_a, pb.area_b, pb.boundary_points, pb.curvature,
-                   pb.widening, pb.widening_small, pb.perimeter, pb.curvature_scaled);
-      for (double x : pb.bands_a) std::printf (" %.5g", x);
-      std::printf (" B");
-      for (double x : pb.bands_b) std::printf (" %.5g", x);
-      std::printf ("\n");
-    }
   }
   return out;
 }

@@ -89,9 +89,14 @@ struct ProtrusionParams
   int presmooth = 0;                ///< > 0: Taubin iterations on a copy of the points first (noisy scans)
   double group = 1.0;               ///< salient points within group x their mean pairwise distance are one (step iii)
   double min_relief = 0.4;          ///< no protrusions where the function's relief is below this (a blob: a sphere is ~0.23)
-  double merge_widening = 0.0;      ///< > 0: adjacent parts whose boundary is no neck are joined at the end (mergeFlatBoundaries())
-  double merge_curvature = -3.0;    ///< ... a boundary whose mean Gaussian curvature (over the median |K|) is above this
-  double merge_reach = 1.0;         ///< ... the widening looked for within this many boundary radii
+  /** \brief > 0: the merge step after the levels (mergeFlatBoundaries()): two adjacent parts are joined
+   *  while neither side of their boundary widens to this many times its length within merge_reach
+   *  boundary radii (no neck) and the boundary is not concave (mean Gaussian curvature above
+   *  merge_curvature x the median |K|). 0: off. */
+  double merge_widening = 1.0;
+  double merge_curvature = -3.0;    ///< the merge step's concavity bound (a saddle ring where a limb meets the body is below it)
+  double merge_reach = 2.0;         ///< how far (in boundary radii, its length / 2 pi) the merge step looks for a widening
+  int merge_jet = 80;               ///< the merge step's jet-fit neighbourhood (larger than the cut's 30: steadier on noisy points)
 };
 
 /** \brief What segmentProtrusions() gives. */
@@ -141,10 +146,16 @@ struct PartBoundary
 std::vector<PartBoundary> partBoundaries (const GeodesicGraph& g, const std::vector<double>& curvature, const std::vector<std::int32_t>& labels,
                                           double reach_factor = 1.0, int bands = 200);
 
-/** \brief The merge step: while two adjacent parts have a boundary that is no neck (the larger side's
- *  cross-sections within merge_reach boundary radii stay below merge_widening x the boundary's length,
- *  and its mean curvature is above merge_curvature), the pair of least widening is joined (into the lower
- *  label; the labels above move down, the joined part's representative is dropped). */
+/** \brief The merge step (after the paper's five steps and the levels): the cuts of step (v) fall where a
+ *  protrusion's bands widen, which on a big body without a neck (a fish's head end, a plier's handle cut
+ *  again by the second level) splits what a human keeps whole, and the Rand index pays for every pair of
+ *  points of two large pieces. So, while some pair of adjacent parts has a boundary that is no neck (on
+ *  both sides, the cross-sections within params.merge_reach boundary radii stay below
+ *  params.merge_widening x the boundary's length) and is not concave (its mean Gaussian curvature over the
+ *  median |K| above params.merge_curvature), the pair of least widening is joined: into the lower label,
+ *  the labels above it move down, the joined part's representative is dropped. On the PSB set (two levels,
+ *  jump 1.5): 1 - RI 0.170 -> 0.154, displaced by 1% 0.206 -> 0.191 (bench/NOTES-segmentation.md).
+ *  Deterministic (sequential, ties by the pairs' order). `curvature` from jetGaussianCurvature(). */
 void mergeFlatBoundaries (const GeodesicGraph& g, const std::vector<double>& curvature, const ProtrusionParams& params,
                           std::vector<std::int32_t>& labels, std::vector<std::int32_t>& representatives);
 

@@ -35,8 +35,9 @@ namespace multigpu {
  *  (setBoundaryRefinement, default on). setLevels(2) segments every part again (the hierarchical
  *  extension: limbs into their segments; on the PSB set with setJump(1.5), 1 - RI 0.172 against 0.255 flat). setCoreFraction(f > 0) first grows the core
  *  of step (iv) over that share of the paths between the protrusions and stops every protrusion at it
- *  (default 0, off: on the PSB set it cut the limbs short, bench/RESULTS.md). The defaults are those that
- *  scored best on the PSB set. segment() gives one PointIndices per part, the core first (input-cloud
+ *  (default 0, off: on the PSB set it cut the limbs short, bench/RESULTS.md). Last, adjacent parts whose
+ *  boundary is no neck are joined (setMergeWidening, default on). The defaults are those that scored best
+ *  on the PSB set. segment() gives one PointIndices per part, the core first (input-cloud
  *  indices); getLabels() the part of every input point (-1: NaN, not indexed, or unreachable). */
 template <typename PointT>
 class ProtrusionSegmentation : public pcl::PCLBase<PointT>
@@ -60,6 +61,12 @@ public:
    *  (the paper's hierarchical extension), its protrusions becoming parts of their own. */
   void setLevels (int levels) { params_.levels = levels; }
   void setMinPartSize (std::size_t n) { params_.min_part = n; }
+  /** \brief The merge step after the five steps (mergeFlatBoundaries(), protrusion.h): adjacent parts are
+   *  joined while neither side of their boundary widens to `widening` x its length (no neck) and the
+   *  boundary is not concave. Default 1; 0: off. The steps cut where a protrusion's bands widen, which on a
+   *  big body without a neck (a fish's head end, a limb cut again by the second level) splits what a human
+   *  keeps whole: on the PSB set (two levels) 1 - RI 0.170 -> 0.154, displaced by 1% 0.206 -> 0.190. */
+  void setMergeWidening (double widening) { params_.merge_widening = widening; }
   /** \brief Taubin iterations (the GabrielTaubinFilter's, lambda 0.63, mu -0.64) on a copy of the points
    *  before the graph (default 0: none); for noisy scans. The labels are the input points'. */
   void setPreSmoothing (int iterations) { params_.presmooth = iterations; }

@@ -7,7 +7,7 @@
 // checked, for several near-far bucket widths (in mean edge lengths).
 //
 //   geodesic [--n 1000000] [--batches 1,100,10000] [--devices SPEC] [--deltas 4,8,16] [--no-search]
-//            [--search-batch M] [--landmarks L] [--batch-landmarks L]
+//            [--search-batch M] [--landmarks L] [--batch-landmarks L] [--bucket-work W1,W2,... [--bucket-pairs P]]
 // (--landmarks: the graph paths of the search batch again with L landmarks, A* on the host threads;
 // --batch-landmarks: GeodesicPath::setLandmarks for the batches, default -1: 32 from 1000 pairs on)
 #include <pcl/point_cloud.h>
@@ -22,6 +22,7 @@
 
 #include <algorithm>
 #include <cstdlib>
+#include <limits>
 
 #include "bench_common.h"
 #include "pcl/multigpu/geodesic_path.h"
@@ -34,6 +35,85 @@ double
 nowMs ()
 {
   return std::chrono::duration<double, std::milli> (std::chrono::steady_clock::now ().time_since_epoch ()).count ();
+}
+
+/** \brief The work of the CUDA batch engine's near-far search (sssp_cuda.cu, blockSearchKernel), emulated
+ *  serially on the host for one pair: the same keys (distance + max(Euclidean, landmark bound)), bucket
+ *  rule, far pile and stop rule; a round relaxes its queue in order (on the device the queue's points
+ *  are relaxed at once: the counts are of the same order, not equal). */
+struct BucketWork
+{
+  double rounds = 0, buckets = 0, scanned = 0, improved = 0;
+};
+
+BucketWork
+emulateNearFar (const GeodesicGraph& g, const float* xyz, std::int32_t from, std::int32_t to, double delta, const GeodesicLandmarks* lm)
+{
+  const std::size_t n = g.n;
+  const double inf = std::numeric_limits<double>::infinity ();
+  std::vector<double> dist (n, inf);
+  std::vector<int> stamp (n, -1);
+  std::vector<char> far (n, 0);
+  auto h = [&] (std::int32_t v) {
+    const double dx = double (xyz[3 * v]) - xyz[3 * to], dy = double (xyz[3 * v + 1]) - xyz[3 * to + 1], dz = double (xyz[3 * v + 2]) - xyz[3 * to + 2];
+    const double e = std::sqrt (dx * dx + dy * dy + dz * dz);
+    return lm ? std::max (e, lm->bound (static_cast<std::size_t> (v), static_cast<std::size_t> (to))) : e;
+  };
+  BucketWork w;
+  std::vector<std::int32_t> q{from}, next, pile, kept;
+  dist[static_cast<std::size_t> (from)] = 0;
+  double T = h (from) + delta;
+  int round = 0;
+  for (;;) {
+    if (!q.empty ()) { // a relax round
+      next.clear ();
+      for (std::int32_t u : q)
+        for (std::int64_t e = g.offsets[static_cast<std::size_t> (u)]; e < g.offsets[static_cast<std::size_t> (u) + 1]; ++e) {
+          ++w.scanned;
+          const std::int32_t v = g.nbr[static_cast<std::size_t> (e)];
+          const double nd = dist[static_cast<std::size_t> (u)] + static_cast<double> (g.length[static_cast<std::size_t> (e)]);
+          if (!(nd < dist[static_cast<std::size_t> (v)])) continue;
+          dist[static_cast<std::size_t> (v)] = nd;
+          ++w.improved;
+          if (nd + h (v) < T) {
+            if (stamp[static_cast<std::size_t> (v)] != round) next.push_back (v);
+            stamp[static_cast<std::size_t> (v)] = round;
+          } else if (!far[static_cast<std::size_t> (v)]) {
+            far[static_cast<std::size_t> (v)] = 1;
+            pile.push_back (v);
+          }
+        }
+      ++w.rounds;
+      ++round;
+      q.swap (next);
+      if (!q.empty ()) continue;
+      ++w.buckets;
+      const double dt = dist[static_cast<std::size_t> (to)];
+      if (dt < inf && dt + 1e-6 * T < T) break;
+      T += delta;
+    }
+    // A filter round.
+    kept.clear ();
+    double least = inf;
+    for (std::int32_t v : pile) {
+      const double key = dist[static_cast<std::size_t> (v)] + h (v);
+      if (key < T) {
+        far[static_cast<std::size_t> (v)] = 0;
+        if (stamp[static_cast<std::size_t> (v)] != round) q.push_back (v);
+        stamp[static_cast<std::size_t> (v)] = round;
+      } else {
+        kept.push_back (v);
+        least = std::min (least, key);
+      }
+    }
+    pile.swap (kept);
+    ++round;
+    if (q.empty ()) {
+      if (pile.empty ()) break;
+      T = least + delta;
+    }
+  }
+  return w;
 }
 
 } // namespace
@@ -91,6 +171,46 @@ main (int argc, char** argv)
     }
     std::printf ("search host: full field (Dijkstra) %.1f ms (median of 3), A* path %.1f ms (median of %d pairs)\n", bench::median (host_ms),
                  bench::median (host_path_ms), pairs_n);
+    // --bucket-work W1,W2,...: the batch engine's work per bucket width (mean edge lengths), emulated on
+    // the host for the first pairs of the search batch, against the host A*'s settled points.
+    const std::string bw = bench::arg (argc, argv, "--bucket-work", "");
+    if (!bw.empty ()) {
+      double mean = 0;
+      for (float l : graph.length) mean += l;
+      mean /= std::max<std::size_t> (1, graph.length.size ());
+      const int sample = std::stoi (bench::arg (argc, argv, "--bucket-pairs", "50"));
+      const std::size_t L = std::stoull (bench::arg (argc, argv, "--landmarks", "32"));
+      GeodesicLandmarks lm;
+      if (L > 0) lm = makeLandmarks (graph, xyz.data (), L);
+      const GeodesicLandmarks* kinds[2] = {nullptr, &lm};
+      for (const GeodesicLandmarks* with : kinds) {
+        double settled = 0;
+        for (int i = 0; i < sample; ++i) {
+          double l = 0;
+          std::int64_t one = 0;
+          shortestPathAStar (graph, xyz.data (), static_cast<std::int32_t> (bench::hash64 (2 * i) % n), static_cast<std::int32_t> (bench::hash64 (2 * i + 1) % n), l,
+                             with, &one);
+          settled += static_cast<double> (one);
+        }
+        std::printf ("bucket work (%s, %d pairs; host A* settles %.0f points a path):\n", with ? "32 landmarks" : "Euclidean", sample, settled / sample);
+        std::stringstream ws (bw);
+        for (std::string item; std::getline (ws, item, ',');) {
+          BucketWork sum;
+          for (int i = 0; i < sample; ++i) {
+            const BucketWork w = emulateNearFar (graph, xyz.data (), static_cast<std::int32_t> (bench::hash64 (2 * i) % n),
+                                                 static_cast<std::int32_t> (bench::hash64 (2 * i + 1) % n), std::stod (item) * mean, with);
+            sum.rounds += w.rounds;
+            sum.buckets += w.buckets;
+            sum.scanned += w.scanned;
+            sum.improved += w.improved;
+          }
+          std::printf ("  width %5s edges: %7.0f rounds, %6.0f buckets, %9.0f edges scanned, %8.0f improvements a path (%.2fx the settled points)\n",
+                       item.c_str (), sum.rounds / sample, sum.buckets / sample, sum.scanned / sample, sum.improved / sample,
+                       settled > 0 ? sum.improved / settled : 0.0);
+        }
+        if (L == 0) break;
+      }
+    }
     std::stringstream ds (bench::arg (argc, argv, "--deltas", "4,8,16"));
     for (std::string item; std::getline (ds, item, ',');) {
       setenv ("PCL_MULTIGPU_SSSP_DELTA", item.c_str (), 1); // read when the device copy is made

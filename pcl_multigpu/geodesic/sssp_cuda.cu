@@ -658,6 +658,7 @@ public:
       delta = factor * mean;
     }
     this->delta = delta > 0 ? delta : 1.0;
+    mean_edge = mean > 0 ? mean : this->delta;
   }
   std::size_t
   laneBytes () const override
@@ -702,6 +703,7 @@ public:
   Device dev;
   std::int64_t n = 0;
   double delta = 1.0;
+  double mean_edge = 1.0; ///< the mean edge length (the batch engine's bucket unit)
   const float* host_xyz = nullptr; ///< the caller's packed points (GeodesicSearch keeps them)
   const GeodesicLandmarks* landmarks = nullptr; ///< the caller's (GeodesicSearch keeps them), or none
   DeviceBuffer<std::uint16_t> lm_table;         ///< their table on this device
@@ -917,9 +919,15 @@ private:
  *  not fit run again) when a call needs more. */
 class CudaSsspBatch : public SsspBatch
 {
-  /** \brief Wider buckets than one search's (runs 9-10: a single A* costs the same at 4 to 32 mean
-   *  edges; a filter round here reads only the pile). */
-  static constexpr double kBatchDelta = 2.0;
+  /** \brief Bucket widths of the path searches, in mean edge lengths. Narrow: inside a bucket the search
+   *  is Bellman-Ford (a point improved again each time a shorter, many-hop path reaches it), and an A*
+   *  key varies little across its lens (landmarks: even less), so wide buckets multiply the work; a
+   *  filter round costs only its pile. Counted on the 1M sphere by bench/geodesic --bucket-work (the
+   *  engine emulated on the host, 40 pairs): edges scanned a path 3.89M / 0.98M / 0.87M / 0.78M at 32 /
+   *  1 / 0.5 / 0.25 edges (313 / 402 / 517 / 712 rounds) Euclidean, 7.07M / 0.66M / 0.35M / 0.23M / 0.17M
+   *  at 32 / 1 / 0.5 / 0.25 / 0.125 (314 / 420 / 503 / 635 / 834 rounds) with 32 landmarks (run 18 ran
+   *  32: 7.2 s / 21.1 s for 10,000 paths). */
+  static constexpr double kWidthEuclidean = 0.5, kWidthLandmarks = 0.25;
   static constexpr int kMaxCall = 1 << 16; ///< searches a call (host arrays grow to the call's size)
 
 public:
@@ -935,7 +943,7 @@ public:
     else if (block_ == 512) PCL_MULTIGPU_CUDA_CHECK (cudaOccupancyMaxActiveBlocksPerMultiprocessor (&per_sm, blockSearchKernel<512>, 512, 0));
     else PCL_MULTIGPU_CUDA_CHECK (cudaOccupancyMaxActiveBlocksPerMultiprocessor (&per_sm, blockSearchKernel<256>, 256, 0));
     slots_ = std::max (1, std::min (slots, std::max (1, sms) * std::max (1, per_sm)));
-    if (const char* env = std::getenv ("PCL_MULTIGPU_SSSP_BATCH_DELTA")) batch_delta_ = std::max (1e-3, std::atof (env));
+    if (const char* env = std::getenv ("PCL_MULTIGPU_SSSP_BATCH_DELTA")) batch_width_ = std::max (1e-3, std::atof (env));
     // For the tests: fewer blocks (several searches a block) and a small first pool (paths that do not fit).
     if (const char* env = std::getenv ("PCL_MULTIGPU_SSSP_SLOTS")) slots_ = std::max (1, std::min (slots_, std::atoi (env)));
     if (const char* env = std::getenv ("PCL_MULTIGPU_SSSP_POOL")) first_pool_ = static_cast<std::size_t> (std::max (1, std::atoi (env)));
@@ -1023,7 +1031,7 @@ public:
                    target_.data (),
                    key0_.data (),
                    k,
-                   batch_delta_ * graph_->delta,
+                   (batch_width_ > 0 ? batch_width_ : graph_->landmarks ? kWidthLandmarks : kWidthEuclidean) * graph_->mean_edge,
                    reinterpret_cast<int*> (counters_.data () + 3),
                    pool_.data (),
                    static_cast<unsigned long long> (pool_cap_),
@@ -1164,7 +1172,7 @@ private:
   std::int64_t n_ = 0;
   int slots_ = 1, block_ = 256, cap_ = 0;
   bool dirty_ = true;
-  double batch_delta_ = kBatchDelta;
+  double batch_width_ = 0; ///< PCL_MULTIGPU_SSSP_BATCH_DELTA (mean edges), else the defaults above
   std::int64_t rounds_ = 0, buckets_ = 0;
   cudaStream_t stream_ = nullptr;
   BatchSlots sl_{};

@@ -3,6 +3,7 @@
 #include <algorithm>
 #include <chrono>
 #include <cmath>
+#include <cstdlib>
 #include <limits>
 #include <map>
 #include <memory>
@@ -809,7 +810,7 @@ partBoundaries (const GeodesicGraph& g, const std::vector<double>& curvature, co
   std::int32_t parts = 0;
   for (std::int32_t l : labels) parts = std::max (parts, l + 1);
   std::vector<double> disk = oneRingDiskAreas (g);
-  const double band = g.length.empty () ? 1.0 : 2.0 * meanEdgeLength (g);
+  const double band = (g.length.empty () ? 1.0 : meanEdgeLength (g)) * (std::getenv ("SEG_BAND") ? std::atof (std::getenv ("SEG_BAND")) : 2.0);
   std::vector<double> absK;
   for (double k : curvature)
     if (std::isfinite (k)) absK.push_back (std::abs (k));
@@ -909,10 +910,17 @@ partBoundaries (const GeodesicGraph& g, const std::vector<double>& curvature, co
     pb.bands_b.resize (used);
     const std::vector<double>& big = pb.area_a >= pb.area_b ? pb.bands_a : pb.bands_b;
     const std::vector<double>& small = pb.area_a >= pb.area_b ? pb.bands_b : pb.bands_a;
-    if (pb.perimeter > 0)
+    static const int smooth = std::getenv ("SEG_SMOOTH") ? std::atoi (std::getenv ("SEG_SMOOTH")) : 0;
+    if (pb.perimeter > 0 && !smooth)
       for (std::size_t j = 1; j < used; ++j) {
         pb.widening = std::max (pb.widening, big[j] / pb.perimeter);
         pb.widening_small = std::max (pb.widening_small, small[j] / pb.perimeter);
+      }
+    if (pb.perimeter > 0 && smooth)
+      for (std::size_t j = 1; j + 1 < used || j == 1; ++j) {
+        const std::size_t k = std::min (j + 1, used - 1);
+        pb.widening = std::max (pb.widening, 0.5 * (big[j] + big[k]) / pb.perimeter);
+        pb.widening_small = std::max (pb.widening_small, 0.5 * (small[j] + small[k]) / pb.perimeter);
       }
     out.push_back (std::move (pb));
   }

@@ -22,6 +22,7 @@
 
 #include <algorithm>
 #include <cstdlib>
+#include <cstring>
 #include <limits>
 
 #include "bench_common.h"
@@ -320,9 +321,17 @@ main (int argc, char** argv)
     const double ms = nowMs () - t0;
     double err = 0, derr = 0, kg = 0, dkg = 0, iters = 0, points = 0;
     std::size_t m = 0;
+    std::uint64_t digest = 1469598103934665603ull; // FNV-1a over every result's points and length bits
+    auto mix = [&digest] (double v) {
+      std::uint64_t bits = 0;
+      std::memcpy (&bits, &v, sizeof bits);
+      for (int byte = 0; byte < 8; ++byte) digest = (digest ^ ((bits >> (8 * byte)) & 0xff)) * 1099511628211ull;
+    };
     for (const auto& r : out) {
       iters += r.iterations;
       points += static_cast<double> (r.points.size () / 3);
+      for (double v : r.points) mix (v);
+      mix (r.length);
     }
     for (std::size_t i = 0; i < b; ++i) {
       const auto& p = (*cloud)[static_cast<std::size_t> (pairs[i].first)];
@@ -338,9 +347,9 @@ main (int argc, char** argv)
       ++m;
     }
     std::printf ("  batch %6zu: %.1f ms, %.2f ms per path, %.0f paths/s; mean |length error| %.3f%% (Dijkstra %.3f%%), mean curvature %.3g "
-                 "(Dijkstra %.3g, %.0fx); %.1f iterations and %.0f points a path\n",
+                 "(Dijkstra %.3g, %.0fx); %.1f iterations and %.0f points a path; digest %016llx\n",
                  b, ms, ms / b, 1000.0 * b / ms, m ? 100 * err / m : 0.0, m ? 100 * derr / m : 0.0, m ? kg / m : 0.0, m ? dkg / m : 0.0,
-                 kg > 0 ? dkg / kg : 0.0, b ? iters / b : 0.0, b ? points / b : 0.0);
+                 kg > 0 ? dkg / kg : 0.0, b ? iters / b : 0.0, b ? points / b : 0.0, static_cast<unsigned long long> (digest));
   }
   return 0;
 }

@@ -11,6 +11,7 @@
 
 #include "pcl_multigpu/knn/knn_index.h"
 #include "pcl_multigpu/runtime/error.h"
+#include "pcl_multigpu/runtime/trace.h"
 
 namespace pcl {
 namespace multigpu {
@@ -183,33 +184,71 @@ GeodesicPathSolver::blendNormals (const std::int32_t* idx, const float* d2, int 
   return true;
 }
 
+namespace {
+
+/** \brief A cap on the squared distance of the k-th neighbour of q: the farthest of k points known (the
+ *  neighbours a nearby path point had a moment ago), so that the grid query, which then looks only
+ *  inside it, finds the very same k (any k points within r bound the k-th distance by r); with a margin
+ *  for the float arithmetic of the query. INFINITY when none are known. */
+float
+knownCap (const std::vector<float>& xyz, const std::int32_t* known, int k, const double q[3])
+{
+  if (!known) return INFINITY;
+  double r2 = 0;
+  for (int e = 0; e < k; ++e) {
+    if (known[e] < 0) return INFINITY;
+    const float* s = &xyz[3 * static_cast<std::size_t> (known[e])];
+    const double dx = s[0] - q[0], dy = s[1] - q[1], dz = s[2] - q[2];
+    r2 = std::max (r2, dx * dx + dy * dy + dz * dz);
+  }
+  return static_cast<float> (r2 * (1 + 1e-4) + 1e-30);
+}
+
+/** \brief The entry of a list of `prev` points nearest in arc position to point i of m. */
+std::size_t
+matchingPoint (std::size_t i, std::size_t m, std::size_t prev)
+{
+  if (prev <= 1 || m <= 1) return 0;
+  return std::min (prev - 1, static_cast<std::size_t> (std::llround (static_cast<double> (i) * static_cast<double> (prev - 1) / static_cast<double> (m - 1))));
+}
+
+} // namespace
+
 void
-GeodesicPathSolver::normalsAt (const std::vector<double>& p, std::vector<double>& n) const
+GeodesicPathSolver::normalsAt (const std::vector<double>& p, std::vector<double>& n, const std::vector<std::int32_t>* known) const
 {
   const std::size_t m = p.size () / 3;
+  const std::size_t prev = known ? known->size () / kProjectK : 0;
   n.assign (3 * m, 0.0);
   std::uint64_t scratch[kNormalK];
   std::int32_t idx[kNormalK];
   float d2[kNormalK];
   for (std::size_t i = 0; i < m; ++i) {
-    const int c = grid_.knn (static_cast<float> (p[3 * i]), static_cast<float> (p[3 * i + 1]), static_cast<float> (p[3 * i + 2]), kNormalK,
-                             INFINITY, scratch, idx, d2);
+    const float x = static_cast<float> (p[3 * i]), y = static_cast<float> (p[3 * i + 1]), z = static_cast<float> (p[3 * i + 2]);
+    const float cap2 = prev ? knownCap (xyz_, known->data () + matchingPoint (i, m, prev) * kProjectK, kNormalK, &p[3 * i]) : INFINITY;
+    int c = grid_.knn (x, y, z, kNormalK, cap2, scratch, idx, d2);
+    if (c < kNormalK && cap2 < INFINITY) c = grid_.knn (x, y, z, kNormalK, INFINITY, scratch, idx, d2);
     blendNormals (idx, d2, c, &n[3 * i]);
   }
 }
 
 void
-GeodesicPathSolver::normalsAndProject (std::vector<double>& p, std::vector<double>& n) const
+GeodesicPathSolver::normalsAndProject (std::vector<double>& p, std::vector<double>& n, std::vector<std::int32_t>* lists) const
 {
   const std::size_t m = p.size () / 3;
+  const std::size_t prev = lists ? lists->size () / kProjectK : 0;
+  std::vector<std::int32_t> cur (lists ? m * kProjectK : 0, -1);
   n.assign (3 * m, 0.0);
   std::uint64_t scratch[kProjectK];
   std::int32_t idx[kProjectK];
   float d2[kProjectK];
   const double h = h_;
   for (std::size_t i = 0; i < m; ++i) {
-    const int c = grid_.knn (static_cast<float> (p[3 * i]), static_cast<float> (p[3 * i + 1]), static_cast<float> (p[3 * i + 2]), kProjectK,
-                             INFINITY, scratch, idx, d2);
+    const float x = static_cast<float> (p[3 * i]), y = static_cast<float> (p[3 * i + 1]), z = static_cast<float> (p[3 * i + 2]);
+    const float cap2 = prev ? knownCap (xyz_, lists->data () + matchingPoint (i, m, prev) * kProjectK, kProjectK, &p[3 * i]) : INFINITY;
+    int c = grid_.knn (x, y, z, kProjectK, cap2, scratch, idx, d2);
+    if (c < kProjectK && cap2 < INFINITY) c = grid_.knn (x, y, z, kProjectK, INFINITY, scratch, idx, d2);
+    if (lists) std::copy (idx, idx + c, cur.begin () + static_cast<std::ptrdiff_t> (i * kProjectK));
     // The normal from the nearest kNormalK (the list is sorted), as normalsAt; then the projection
     // (Equation 8) along it, from all kProjectK.
     double* ni = &n[3 * i];
@@ -225,6 +264,7 @@ GeodesicPathSolver::normalsAndProject (std::vector<double>& p, std::vector<doubl
     if (sw > 0)
       for (int a = 0; a < 3; ++a) p[3 * i + a] += st / sw * ni[a];
   }
+  if (lists) lists->swap (cur);
 }
 
 double
@@ -298,6 +338,9 @@ GeodesicPathSolver::refine (const std::vector<std::int32_t>& ids, int max_iterat
   const double h = kSpacing * h_; // the iterations' spacing
   resample (p, h, &nrm);
   double L_prev = polylineLength (p);
+  // The neighbour lists of the last projection: each next query of a nearby point is capped by them
+  // (knownCap: the same neighbours, found looking at fewer candidates).
+  std::vector<std::int32_t> lists;
   for (int it = 0; it < max_iterations; ++it) {
     const std::size_t m = p.size () / 3;
     if (m < 3) break;
@@ -347,7 +390,7 @@ GeodesicPathSolver::refine (const std::vector<std::int32_t>& ids, int max_iterat
       for (std::size_t row = 0; row < nu; ++row) p[3 + row] = b[row];
     // (2) normals and (3) projection from one neighbourhood query a point, (4) one Taubin pass (lambda
     // then mu) on the interior points; the normals carried through the resampling (interpolated).
-    normalsAndProject (p, nrm);
+    normalsAndProject (p, nrm, &lists);
     for (double s : {0.63, -0.64}) {
       std::vector<double> q = p;
       for (std::size_t i = 1; i + 1 < m; ++i)
@@ -362,8 +405,8 @@ GeodesicPathSolver::refine (const std::vector<std::int32_t>& ids, int max_iterat
   }
   // At the cloud's spacing again, back onto the cloud along fresh normals, then the figures.
   resample (p, h_, &nrm);
-  normalsAndProject (p, nrm);
-  normalsAt (p, nrm);
+  normalsAndProject (p, nrm, &lists);
+  normalsAt (p, nrm, &lists);
   r.length = polylineLength (p);
   r.mean_curvature = curvature (p, nrm, &r.max_curvature);
   r.points.assign (p.begin (), p.end ());
@@ -399,6 +442,13 @@ GeodesicPathSolver::paths (const std::vector<std::pair<std::int32_t, std::int32_
     std::vector<std::vector<std::int32_t>> ids (static_cast<std::size_t> (m));
     std::atomic<std::int64_t> ready (0); // pairs [b, b + ready) have their graph paths
     std::atomic<bool> failed (false);
+    // PCL_MULTIGPU_TRACE: where a batch's time goes (the producer's searches, the threads' refinements
+    // and their waits for the next chunk).
+    using Clock = std::chrono::steady_clock;
+    const bool tracing = detail::traceOn ();
+    const auto t_start = Clock::now ();
+    double search_ms = 0;
+    std::atomic<std::int64_t> refine_us (0), wait_us (0);
     std::thread producer ([&] {
       try {
         std::vector<std::vector<std::int32_t>> chunk;
@@ -407,7 +457,9 @@ GeodesicPathSolver::paths (const std::vector<std::pair<std::int32_t, std::int32_
         for (std::int64_t c = 0; c < m; c += chunk_size, chunk_size = std::min<std::int64_t> (4096, 2 * chunk_size)) {
           const std::int64_t k = std::min (chunk_size, m - c);
           const std::vector<std::pair<std::int32_t, std::int32_t>> sub (pairs.begin () + b + c, pairs.begin () + b + c + k);
+          const auto t0 = Clock::now ();
           search_->paths (sub, chunk, lengths);
+          search_ms += std::chrono::duration<double, std::milli> (Clock::now () - t0).count ();
           for (std::int64_t i = 0; i < k; ++i) ids[static_cast<std::size_t> (c + i)] = std::move (chunk[static_cast<std::size_t> (i)]);
           ready.store (c + k, std::memory_order_release);
         }
@@ -418,31 +470,58 @@ GeodesicPathSolver::paths (const std::vector<std::pair<std::int32_t, std::int32_
     });
 #pragma omp parallel for schedule(dynamic, 1) num_threads(std::max (1, threads))
     for (std::int64_t i = 0; i < m; ++i) {
+      const auto t0 = Clock::now ();
       while (ready.load (std::memory_order_acquire) <= i && !failed.load ()) std::this_thread::sleep_for (std::chrono::microseconds (200));
       if (failed.load ()) continue;
+      const auto t1 = Clock::now ();
       try {
         out[static_cast<std::size_t> (b + i)] = refine (ids[static_cast<std::size_t> (i)], max_iterations);
       } catch (...) {
         error.capture ();
       }
+      if (tracing) {
+        wait_us += std::chrono::duration_cast<std::chrono::microseconds> (t1 - t0).count ();
+        refine_us += std::chrono::duration_cast<std::chrono::microseconds> (Clock::now () - t1).count ();
+      }
     }
     producer.join ();
+    if (tracing)
+      detail::trace ("geodesic paths: %lld pairs in %.1f ms; graph paths (producer) %.1f ms; refinements %.1f thread-ms (%.3f ms a path, %d threads), "
+                     "waiting for graph paths %.1f thread-ms",
+                     static_cast<long long> (m), std::chrono::duration<double, std::milli> (Clock::now () - t_start).count (), search_ms,
+                     refine_us.load () / 1000.0, m ? refine_us.load () / 1000.0 / static_cast<double> (m) : 0.0, std::max (1, threads),
+                     wait_us.load () / 1000.0);
     error.rethrow ();
     return;
   }
   // Each host thread: a graph path (the host A*, or a search lane of a device; with the landmarks if any),
   // then its refinement.
   const std::size_t D = search_->pool ()->size ();
+  const bool tracing = detail::traceOn ();
+  std::atomic<std::int64_t> search_us (0), refine_us (0);
+  const auto t_start = std::chrono::steady_clock::now ();
 #pragma omp parallel for schedule(dynamic, 1) num_threads(std::max (1, threads))
   for (std::int64_t i = b; i < e; ++i) {
     try {
       const std::size_t t = static_cast<std::size_t> (i);
       double length = 0;
-      out[t] = refine (search_->path (pairs[t].first, pairs[t].second, length, t % D), max_iterations);
+      const auto t0 = std::chrono::steady_clock::now ();
+      const std::vector<std::int32_t> ids = search_->path (pairs[t].first, pairs[t].second, length, t % D);
+      const auto t1 = std::chrono::steady_clock::now ();
+      out[t] = refine (ids, max_iterations);
+      if (tracing) {
+        search_us += std::chrono::duration_cast<std::chrono::microseconds> (t1 - t0).count ();
+        refine_us += std::chrono::duration_cast<std::chrono::microseconds> (std::chrono::steady_clock::now () - t1).count ();
+      }
     } catch (...) { // no exception may leave an OpenMP loop: the first is rethrown after it
       error.capture ();
     }
   }
+  if (tracing)
+    detail::trace ("geodesic paths: %lld pairs in %.1f ms; graph paths %.1f thread-ms, refinements %.1f thread-ms (%.3f ms a path, %d threads)",
+                   static_cast<long long> (e - b), std::chrono::duration<double, std::milli> (std::chrono::steady_clock::now () - t_start).count (),
+                   search_us.load () / 1000.0, refine_us.load () / 1000.0, e > b ? refine_us.load () / 1000.0 / static_cast<double> (e - b) : 0.0,
+                   std::max (1, threads));
   error.rethrow ();
 }
 

@@ -184,71 +184,33 @@ GeodesicPathSolver::blendNormals (const std::int32_t* idx, const float* d2, int 
   return true;
 }
 
-namespace {
-
-/** \brief A cap on the squared distance of the k-th neighbour of q: the farthest of k points known (the
- *  neighbours a nearby path point had a moment ago), so that the grid query, which then looks only
- *  inside it, finds the very same k (any k points within r bound the k-th distance by r); with a margin
- *  for the float arithmetic of the query. INFINITY when none are known. */
-float
-knownCap (const std::vector<float>& xyz, const std::int32_t* known, int k, const double q[3])
-{
-  if (!known) return INFINITY;
-  double r2 = 0;
-  for (int e = 0; e < k; ++e) {
-    if (known[e] < 0) return INFINITY;
-    const float* s = &xyz[3 * static_cast<std::size_t> (known[e])];
-    const double dx = s[0] - q[0], dy = s[1] - q[1], dz = s[2] - q[2];
-    r2 = std::max (r2, dx * dx + dy * dy + dz * dz);
-  }
-  return static_cast<float> (r2 * (1 + 1e-4) + 1e-30);
-}
-
-/** \brief The entry of a list of `prev` points nearest in arc position to point i of m. */
-std::size_t
-matchingPoint (std::size_t i, std::size_t m, std::size_t prev)
-{
-  if (prev <= 1 || m <= 1) return 0;
-  return std::min (prev - 1, static_cast<std::size_t> (std::llround (static_cast<double> (i) * static_cast<double> (prev - 1) / static_cast<double> (m - 1))));
-}
-
-} // namespace
-
 void
-GeodesicPathSolver::normalsAt (const std::vector<double>& p, std::vector<double>& n, const std::vector<std::int32_t>* known) const
+GeodesicPathSolver::normalsAt (const std::vector<double>& p, std::vector<double>& n) const
 {
   const std::size_t m = p.size () / 3;
-  const std::size_t prev = known ? known->size () / kProjectK : 0;
   n.assign (3 * m, 0.0);
   std::uint64_t scratch[kNormalK];
   std::int32_t idx[kNormalK];
   float d2[kNormalK];
   for (std::size_t i = 0; i < m; ++i) {
-    const float x = static_cast<float> (p[3 * i]), y = static_cast<float> (p[3 * i + 1]), z = static_cast<float> (p[3 * i + 2]);
-    const float cap2 = prev ? knownCap (xyz_, known->data () + matchingPoint (i, m, prev) * kProjectK, kNormalK, &p[3 * i]) : INFINITY;
-    int c = grid_.knn (x, y, z, kNormalK, cap2, scratch, idx, d2);
-    if (c < kNormalK && cap2 < INFINITY) c = grid_.knn (x, y, z, kNormalK, INFINITY, scratch, idx, d2);
+    const int c = grid_.knn (static_cast<float> (p[3 * i]), static_cast<float> (p[3 * i + 1]), static_cast<float> (p[3 * i + 2]), kNormalK,
+                             INFINITY, scratch, idx, d2);
     blendNormals (idx, d2, c, &n[3 * i]);
   }
 }
 
 void
-GeodesicPathSolver::normalsAndProject (std::vector<double>& p, std::vector<double>& n, std::vector<std::int32_t>* lists) const
+GeodesicPathSolver::normalsAndProject (std::vector<double>& p, std::vector<double>& n) const
 {
   const std::size_t m = p.size () / 3;
-  const std::size_t prev = lists ? lists->size () / kProjectK : 0;
-  std::vector<std::int32_t> cur (lists ? m * kProjectK : 0, -1);
   n.assign (3 * m, 0.0);
   std::uint64_t scratch[kProjectK];
   std::int32_t idx[kProjectK];
   float d2[kProjectK];
   const double h = h_;
   for (std::size_t i = 0; i < m; ++i) {
-    const float x = static_cast<float> (p[3 * i]), y = static_cast<float> (p[3 * i + 1]), z = static_cast<float> (p[3 * i + 2]);
-    const float cap2 = prev ? knownCap (xyz_, lists->data () + matchingPoint (i, m, prev) * kProjectK, kProjectK, &p[3 * i]) : INFINITY;
-    int c = grid_.knn (x, y, z, kProjectK, cap2, scratch, idx, d2);
-    if (c < kProjectK && cap2 < INFINITY) c = grid_.knn (x, y, z, kProjectK, INFINITY, scratch, idx, d2);
-    if (lists) std::copy (idx, idx + c, cur.begin () + static_cast<std::ptrdiff_t> (i * kProjectK));
+    const int c = grid_.knn (static_cast<float> (p[3 * i]), static_cast<float> (p[3 * i + 1]), static_cast<float> (p[3 * i + 2]), kProjectK,
+                             INFINITY, scratch, idx, d2);
     // The normal from the nearest kNormalK (the list is sorted), as normalsAt; then the projection
     // (Equation 8) along it, from all kProjectK.
     double* ni = &n[3 * i];
@@ -264,7 +226,6 @@ GeodesicPathSolver::normalsAndProject (std::vector<double>& p, std::vector<doubl
     if (sw > 0)
       for (int a = 0; a < 3; ++a) p[3 * i + a] += st / sw * ni[a];
   }
-  if (lists) lists->swap (cur);
 }
 
 double
@@ -338,9 +299,6 @@ GeodesicPathSolver::refine (const std::vector<std::int32_t>& ids, int max_iterat
   const double h = kSpacing * h_; // the iterations' spacing
   resample (p, h, &nrm);
   double L_prev = polylineLength (p);
-  // The neighbour lists of the last projection: each next query of a nearby point is capped by them
-  // (knownCap: the same neighbours, found looking at fewer candidates).
-  std::vector<std::int32_t> lists;
   for (int it = 0; it < max_iterations; ++it) {
     const std::size_t m = p.size () / 3;
     if (m < 3) break;
@@ -390,7 +348,7 @@ GeodesicPathSolver::refine (const std::vector<std::int32_t>& ids, int max_iterat
       for (std::size_t row = 0; row < nu; ++row) p[3 + row] = b[row];
     // (2) normals and (3) projection from one neighbourhood query a point, (4) one Taubin pass (lambda
     // then mu) on the interior points; the normals carried through the resampling (interpolated).
-    normalsAndProject (p, nrm, &lists);
+    normalsAndProject (p, nrm);
     for (double s : {0.63, -0.64}) {
       std::vector<double> q = p;
       for (std::size_t i = 1; i + 1 < m; ++i)
@@ -405,8 +363,8 @@ GeodesicPathSolver::refine (const std::vector<std::int32_t>& ids, int max_iterat
   }
   // At the cloud's spacing again, back onto the cloud along fresh normals, then the figures.
   resample (p, h_, &nrm);
-  normalsAndProject (p, nrm, &lists);
-  normalsAt (p, nrm, &lists);
+  normalsAndProject (p, nrm);
+  normalsAt (p, nrm);
   r.length = polylineLength (p);
   r.mean_curvature = curvature (p, nrm, &r.max_curvature);
   r.points.assign (p.begin (), p.end ());

@@ -91,10 +91,10 @@ private:
   /** \brief Equation 7 at one point from its cloud neighbours (idx, squared distances, sorted): the
    *  cloud normals' signs aligned with the first, weights exp(-d / h); false when none is finite. */
   bool blendNormals (const std::int32_t* idx, const float* d2, int count, double* out) const;
-  void normalsAt (const std::vector<double>& p, std::vector<double>& n, const std::vector<std::int32_t>* known = nullptr) const;
+  void normalsAt (const std::vector<double>& p, std::vector<double>& n) const;
   /** \brief One neighbourhood query a point: its normal (Equation 7) into n, then (interior points) the
    *  projection along it (Equation 8). */
-  void normalsAndProject (std::vector<double>& p, std::vector<double>& n, std::vector<std::int32_t>* lists = nullptr) const;
+  void normalsAndProject (std::vector<double>& p, std::vector<double>& n) const;
   double curvature (const std::vector<double>& p, const std::vector<double>& n, double* max_out) const;
 
   std::vector<float> xyz_;     ///< packed copy of the cloud

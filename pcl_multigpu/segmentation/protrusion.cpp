@@ -976,7 +976,6 @@ segmentLevels (const GeodesicGraph& g, const float* xyz, const ProtrusionParams&
   if (pr.relief >= prm.min_relief)
     out.representatives = groupSalientPointsOn (h, pr.value, salientPoints (g, pr.value, prm.threshold, prm.rings), prm.group, search);
   out.ms.salient = since (t);
-  detail::trace ("segmentation: level %d: %zu points, relief %.3f, %zu protrusions", prm.levels, g.n, pr.relief, out.representatives.size ());
   if (prm.core_fraction > 0) {
     t = Clock::now ();
     const std::vector<std::uint8_t> core = coreRegion (g, xyz, pr.value, out.representatives, prm.core_fraction);
@@ -998,10 +997,6 @@ segmentLevels (const GeodesicGraph& g, const float* xyz, const ProtrusionParams&
   // The hierarchical extension: each part segmented again on its own graph.
   ProtrusionParams inner = prm;
   inner.levels = prm.levels - 1;
-  if (std::getenv ("SEG_IN_RELIEF")) inner.min_relief = std::atof (std::getenv ("SEG_IN_RELIEF"));
-  if (std::getenv ("SEG_IN_JUMP")) inner.jump = std::atof (std::getenv ("SEG_IN_JUMP"));
-  if (std::getenv ("SEG_IN_THRESH")) inner.threshold = std::atof (std::getenv ("SEG_IN_THRESH"));
-  if (std::getenv ("SEG_IN_GROUP")) inner.group = std::atof (std::getenv ("SEG_IN_GROUP"));
   const std::int32_t parts = 1 + static_cast<std::int32_t> (out.representatives.size ());
   // The parts at once, each a task (their own steps' tasks share the threads); then numbered in order.
   std::vector<std::vector<std::int32_t>> members (static_cast<std::size_t> (parts));

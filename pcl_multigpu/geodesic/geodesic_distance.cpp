@@ -408,6 +408,10 @@ namespace {
 
 constexpr int kMaxLanes = 16; ///< concurrent searches a GPU: enough to hide a round's launch and sync latency
 constexpr int kMaxBatch = 2048; ///< concurrent A* searches (blocks) a device in paths(), memory permitting
+/** \brief Batches from this size on go to the batch engine (a block a search); smaller ones to the lanes
+ *  (a grid-wide search each, up to kMaxLanes at once): run 18 (H100, 1M sphere), one path 9.6 ms on a
+ *  lane against ~20 ms in a block (its rounds are slower alone: ~60 us against ~28 us). */
+constexpr std::int64_t kEngineFrom = 16;
 
 /** \brief Logical device d's copy of the graph (CUDA), made on first use; p.lock held. */
 void
@@ -526,7 +530,7 @@ GeodesicSearch::paths (const std::vector<std::pair<std::int32_t, std::int32_t>>&
     last_settled_ = settled;
     return;
   }
-  if (pool_->allCuda ()) {
+  if (pool_->allCuda () && m >= kEngineFrom) {
     // A host thread a device, each taking the next chunk of its batch's capacity: many searches a launch.
     std::atomic<std::int64_t> next (0);
     std::vector<std::thread> workers;

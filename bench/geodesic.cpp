@@ -48,7 +48,8 @@ struct BucketWork
 };
 
 BucketWork
-emulateNearFar (const GeodesicGraph& g, const float* xyz, std::int32_t from, std::int32_t to, double delta, const GeodesicLandmarks* lm)
+emulateNearFar (const GeodesicGraph& g, const float* xyz, std::int32_t from, std::int32_t to, double delta, const GeodesicLandmarks* lm,
+                const std::vector<std::int32_t>* targets = nullptr)
 {
   const std::size_t n = g.n;
   const double inf = std::numeric_limits<double>::infinity ();
@@ -56,6 +57,7 @@ emulateNearFar (const GeodesicGraph& g, const float* xyz, std::int32_t from, std
   std::vector<int> stamp (n, -1);
   std::vector<char> far (n, 0);
   auto h = [&] (std::int32_t v) {
+    if (targets) return 0.0; // distances to a target set: no A* term (distancesBetween)
     const double dx = double (xyz[3 * v]) - xyz[3 * to], dy = double (xyz[3 * v + 1]) - xyz[3 * to + 1], dz = double (xyz[3 * v + 2]) - xyz[3 * to + 2];
     const double e = std::sqrt (dx * dx + dy * dy + dz * dz);
     return lm ? std::max (e, lm->bound (static_cast<std::size_t> (v), static_cast<std::size_t> (to))) : e;
@@ -89,8 +91,17 @@ emulateNearFar (const GeodesicGraph& g, const float* xyz, std::int32_t from, std
       q.swap (next);
       if (!q.empty ()) continue;
       ++w.buckets;
-      const double dt = dist[static_cast<std::size_t> (to)];
-      if (dt < inf && dt + 1e-6 * T < T) break;
+      if (targets) {
+        bool all = true;
+        for (std::int32_t t : *targets) {
+          const double d = dist[static_cast<std::size_t> (t)];
+          all = all && d < inf && d + 1e-6 * T < T;
+        }
+        if (all) break;
+      } else {
+        const double dt = dist[static_cast<std::size_t> (to)];
+        if (dt < inf && dt + 1e-6 * T < T) break;
+      }
       T += delta;
     }
     // A filter round.
@@ -210,6 +221,24 @@ main (int argc, char** argv)
                        settled > 0 ? sum.improved / settled : 0.0);
         }
         if (L == 0) break;
+      }
+      // The many-to-many searches (distancesBetween: no A* term, stopped once 100 targets are final).
+      std::vector<std::int32_t> targets;
+      for (int j = 0; j < 100; ++j) targets.push_back (static_cast<std::int32_t> (bench::hash64 (9000 + j) % n));
+      std::printf ("bucket work (distances to 100 targets, %d sources; a full Dijkstra settles %zu points):\n", sample, n);
+      std::stringstream fs (bw);
+      for (std::string item; std::getline (fs, item, ',');) {
+        BucketWork sum;
+        for (int i = 0; i < sample; ++i) {
+          const BucketWork w = emulateNearFar (graph, xyz.data (), static_cast<std::int32_t> (bench::hash64 (2 * i) % n), 0, std::stod (item) * mean,
+                                               nullptr, &targets);
+          sum.rounds += w.rounds;
+          sum.buckets += w.buckets;
+          sum.scanned += w.scanned;
+          sum.improved += w.improved;
+        }
+        std::printf ("  width %5s edges: %7.0f rounds, %6.0f buckets, %9.0f edges scanned, %8.0f improvements a source (%.2fx the points)\n",
+                     item.c_str (), sum.rounds / sample, sum.buckets / sample, sum.scanned / sample, sum.improved / sample, sum.improved / sample / n);
       }
     }
     std::stringstream ds (bench::arg (argc, argv, "--deltas", "4,8,16"));

@@ -942,24 +942,11 @@ public:
     if (block_ == 128) PCL_MULTIGPU_CUDA_CHECK (cudaOccupancyMaxActiveBlocksPerMultiprocessor (&per_sm, blockSearchKernel<128>, 128, 0));
     else if (block_ == 512) PCL_MULTIGPU_CUDA_CHECK (cudaOccupancyMaxActiveBlocksPerMultiprocessor (&per_sm, blockSearchKernel<512>, 512, 0));
     else PCL_MULTIGPU_CUDA_CHECK (cudaOccupancyMaxActiveBlocksPerMultiprocessor (&per_sm, blockSearchKernel<256>, 256, 0));
-    slots_ = std::max (1, std::min (slots, std::max (1, sms) * std::max (1, per_sm)));
+    max_slots_ = std::max (1, std::min (slots, std::max (1, sms) * std::max (1, per_sm)));
     if (const char* env = std::getenv ("PCL_MULTIGPU_SSSP_BATCH_DELTA")) batch_width_ = std::max (1e-3, std::atof (env));
     // For the tests: fewer blocks (several searches a block) and a small first pool (paths that do not fit).
-    if (const char* env = std::getenv ("PCL_MULTIGPU_SSSP_SLOTS")) slots_ = std::max (1, std::min (slots_, std::atoi (env)));
+    if (const char* env = std::getenv ("PCL_MULTIGPU_SSSP_SLOTS")) max_slots_ = std::max (1, std::min (max_slots_, std::atoi (env)));
     if (const char* env = std::getenv ("PCL_MULTIGPU_SSSP_POOL")) first_pool_ = static_cast<std::size_t> (std::max (1, std::atoi (env)));
-    const std::size_t n = static_cast<std::size_t> (std::max<std::int64_t> (n_, 1));
-    const std::size_t all = static_cast<std::size_t> (slots_) * n;
-    const std::size_t words = (n + 31) / 32;
-    dist_.reserve (dev_, all);
-    hv_.reserve (dev_, all);
-    stamp_.reserve (dev_, all);
-    far_bits_.reserve (dev_, static_cast<std::size_t> (slots_) * words);
-    q0_.reserve (dev_, all);
-    q1_.reserve (dev_, all);
-    far_.reserve (dev_, all);
-    touched_.reserve (dev_, all);
-    sl_ = BatchSlots{dist_.data (), hv_.data (), stamp_.data (), far_bits_.data (), q0_.data (), q1_.data (), far_.data (), touched_.data (),
-                     static_cast<std::int64_t> (n), static_cast<std::int64_t> (words)};
     counters_.reserve (dev_, 4);
     h_counters_ = PinnedBuffer<unsigned long long> (4, true);
   }
@@ -985,12 +972,7 @@ public:
     for (int s = 0; s < m; ++s) lengths[s] = std::numeric_limits<double>::infinity ();
     if (m == 0) return;
     PCL_MULTIGPU_CUDA_CHECK (cudaSetDevice (dev_.ordinal));
-    if (dirty_) { // the first call, or one that failed part way: every slot back to rest
-      const std::int64_t slots = slots_;
-      restKernel<<<blocks (slots * sl_.n), kThreads, 0, stream_>>> (sl_, slots);
-      PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("restKernel");
-    }
-    dirty_ = true;
+    ready (m);
     grow (m);
     std::int32_t* h_from = h_ends_.data ();
     std::int32_t* h_to = h_ends_.data () + cap_;
@@ -1090,12 +1072,7 @@ public:
       if (targets[j] < 0 || targets[j] >= n_) throw InvalidArgument ("pcl_multigpu: geodesic target index out of range: " + std::to_string (targets[j]));
     if (m == 0 || t == 0) return;
     PCL_MULTIGPU_CUDA_CHECK (cudaSetDevice (dev_.ordinal));
-    if (dirty_) {
-      const std::int64_t slots = slots_;
-      restKernel<<<blocks (slots * sl_.n), kThreads, 0, stream_>>> (sl_, slots);
-      PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("restKernel");
-    }
-    dirty_ = true;
+    ready (m);
     grow (m);
     for (int s = 0; s < m; ++s) {
       h_ends_.data ()[s] = sources[s];
@@ -1139,6 +1116,46 @@ public:
   }
 
 private:
+  /** \brief The blocks' work arrays for calls of m searches (up to max_slots_, grown by doubling: a call
+   *  of a few searches does not take a third of the card), then at rest (restKernel) when they are new
+   *  or a call failed part way. */
+  void
+  ready (int m)
+  {
+    const int want = std::min (max_slots_, std::max (1, m));
+    if (want > slots_) {
+      slots_ = std::min (max_slots_, std::max (want, 2 * slots_));
+      const std::size_t n = static_cast<std::size_t> (std::max<std::int64_t> (n_, 1));
+      const std::size_t all = static_cast<std::size_t> (slots_) * n;
+      const std::size_t words = (n + 31) / 32;
+      dist_.release ();
+      hv_.release ();
+      stamp_.release ();
+      far_bits_.release ();
+      q0_.release ();
+      q1_.release ();
+      far_.release ();
+      touched_.release ();
+      dist_.reserve (dev_, all);
+      hv_.reserve (dev_, all);
+      stamp_.reserve (dev_, all);
+      far_bits_.reserve (dev_, static_cast<std::size_t> (slots_) * words);
+      q0_.reserve (dev_, all);
+      q1_.reserve (dev_, all);
+      far_.reserve (dev_, all);
+      touched_.reserve (dev_, all);
+      sl_ = BatchSlots{dist_.data (), hv_.data (), stamp_.data (), far_bits_.data (), q0_.data (), q1_.data (), far_.data (), touched_.data (),
+                       static_cast<std::int64_t> (n), static_cast<std::int64_t> (words)};
+      dirty_ = true;
+    }
+    if (dirty_) {
+      const std::int64_t slots = slots_;
+      restKernel<<<blocks (slots * sl_.n), kThreads, 0, stream_>>> (sl_, slots);
+      PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("restKernel");
+    }
+    dirty_ = true; // until the call completes
+  }
+
   /** \brief Per-search arrays for calls of m searches. */
   void
   grow (int m)
@@ -1170,7 +1187,7 @@ private:
   std::shared_ptr<CudaGraph> graph_;
   Device dev_;
   std::int64_t n_ = 0;
-  int slots_ = 1, block_ = 256, cap_ = 0;
+  int max_slots_ = 1, slots_ = 0, block_ = 256, cap_ = 0;
   bool dirty_ = true;
   double batch_width_ = 0; ///< PCL_MULTIGPU_SSSP_BATCH_DELTA (mean edges), else the defaults above
   std::int64_t rounds_ = 0, buckets_ = 0;

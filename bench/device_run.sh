@@ -6,7 +6,7 @@
 #         and copy the scans the tests read into .devrun/data (pcl/{table_scene_mug_stereo_textured,milk,bun0,bun4}.pcd,
 #         bunny/{bun000,bun045}.ply, models/{kitten.xyz,building.ply}, velodyne/*); carry [".devrun"].
 # There:  bash bench/device_run.sh .devrun/b.tar.xz STEP...   (steps: tests quick knn sweep big consumers smooth icp icpfast
-#         icppeer4m geodesic geodesicplain geodesic10m segment normals
+#         icppeer4m geodesic geodesicsweep geodesicplain geodesic10m segment normals
 #         normalsfast normalsmorton;
 #         default all but quick)
 # Logs go to $OUT/<step>.txt; a summary is printed last.
@@ -53,8 +53,15 @@ for s in $steps; do
     { $B smoothing --devices cuda:0 --devices cuda:0x2 --no-mls; $B smoothing --n 30000000 --iterations 100 --alpha 0.65 --devices cuda:0 --mls-n 1000000; } > "$out/smooth.txt" 2>&1
     grep -vE "^\s*smoothing +[0-9]+%|WARNING" "$out/smooth.txt" | tail -24 ;;
   geodesic)
-    $B geodesic --n 1000000 --batches 1,100,10000 --deltas 4,8,16,32 --batch-landmarks 32 > "$out/geodesic.txt" 2>&1
-    grep -E "^(geodesic|search|  batch)|rror" "$out/geodesic.txt" ;;
+    PCL_MULTIGPU_TRACE=1 $B geodesic --n 1000000 --batches 1,100,10000 --deltas 4,8,16,32 --batch-landmarks 0 > "$out/geodesic.txt" 2>&1
+    grep -E "^(geodesic|search|  batch)|rror|geodesic paths:" "$out/geodesic.txt" ;;
+  geodesicsweep)
+    # The batch engine's bucket width (mean edges) for 10,000 graph paths, Euclidean and with 32 landmarks.
+    for d in 0.25 0.5 1 2; do
+      echo "== PCL_MULTIGPU_SSSP_BATCH_DELTA=$d"
+      PCL_MULTIGPU_SSSP_BATCH_DELTA=$d $B geodesic --n 1000000 --batches 1 --deltas 16 --landmarks 32 2>&1 | grep -E "graph paths|rror"
+    done > "$out/geodesicsweep.txt" 2>&1
+    cat "$out/geodesicsweep.txt" ;;
   geodesicplain)
     $B geodesic --n 1000000 --batches 10000 --deltas 16 --landmarks 0 --batch-landmarks 0 > "$out/geodesicplain.txt" 2>&1
     grep -E "^(geodesic|search|  batch)|rror" "$out/geodesicplain.txt" ;;

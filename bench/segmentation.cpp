@@ -5,6 +5,7 @@
 //   segmentation [--data ../shared/data/psb] [--devices SPEC] [--displace 0.01] [--k 20] [--reps 60]
 //                [--threshold 0.1] [--rings 1] [--jump 1.5] [--core 0]
 //                [--rule first|largest|last] [--refine 0|1] [--levels 2] [--min-part 300] [--presmooth 0] [--group 1]
+//                [--deeper-jump 2.4] [--deeper-group 0.8]   (the levels below the first; 0: the first level's)
 //                [--merge 1] [--merge-curvature -3] [--merge-reach 2] [--merge-jet 80]   (the merge step; --merge 0: off)
 //
 // The defaults are the class's except --levels 2 --jump 1.5: the hierarchical mode, whose parts (limbs cut
@@ -158,6 +159,8 @@ main (int argc, char** argv)
   st.presmooth = std::stoi (bench::arg (argc, argv, "--presmooth", "0"));
   st.group = std::stod (bench::arg (argc, argv, "--group", "1"));
   st.refine = bench::arg (argc, argv, "--refine", "1") == "1";
+  st.deeper_jump = std::stod (bench::arg (argc, argv, "--deeper-jump", "2.4"));
+  st.deeper_group = std::stod (bench::arg (argc, argv, "--deeper-group", "0.8"));
   st.merge_widening = std::stod (bench::arg (argc, argv, "--merge", "1"));
   st.merge_curvature = std::stod (bench::arg (argc, argv, "--merge-curvature", "-3"));
   st.merge_reach = std::stod (bench::arg (argc, argv, "--merge-reach", "2"));

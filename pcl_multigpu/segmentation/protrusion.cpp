@@ -3,7 +3,6 @@
 #include <algorithm>
 #include <chrono>
 #include <cmath>
-#include <cstdlib>
 #include <limits>
 #include <map>
 #include <memory>
@@ -810,7 +809,7 @@ partBoundaries (const GeodesicGraph& g, const std::vector<double>& curvature, co
   std::int32_t parts = 0;
   for (std::int32_t l : labels) parts = std::max (parts, l + 1);
   std::vector<double> disk = oneRingDiskAreas (g);
-  const double band = (g.length.empty () ? 1.0 : meanEdgeLength (g)) * (std::getenv ("SEG_BAND") ? std::atof (std::getenv ("SEG_BAND")) : 2.0);
+  const double band = g.length.empty () ? 1.0 : 2.0 * meanEdgeLength (g);
   std::vector<double> absK;
   for (double k : curvature)
     if (std::isfinite (k)) absK.push_back (std::abs (k));
@@ -910,17 +909,10 @@ partBoundaries (const GeodesicGraph& g, const std::vector<double>& curvature, co
     pb.bands_b.resize (used);
     const std::vector<double>& big = pb.area_a >= pb.area_b ? pb.bands_a : pb.bands_b;
     const std::vector<double>& small = pb.area_a >= pb.area_b ? pb.bands_b : pb.bands_a;
-    static const int smooth = std::getenv ("SEG_SMOOTH") ? std::atoi (std::getenv ("SEG_SMOOTH")) : 0;
-    if (pb.perimeter > 0 && !smooth)
+    if (pb.perimeter > 0)
       for (std::size_t j = 1; j < used; ++j) {
         pb.widening = std::max (pb.widening, big[j] / pb.perimeter);
         pb.widening_small = std::max (pb.widening_small, small[j] / pb.perimeter);
-      }
-    if (pb.perimeter > 0 && smooth)
-      for (std::size_t j = 1; j + 1 < used || j == 1; ++j) {
-        const std::size_t k = std::min (j + 1, used - 1);
-        pb.widening = std::max (pb.widening, 0.5 * (big[j] + big[k]) / pb.perimeter);
-        pb.widening_small = std::max (pb.widening_small, 0.5 * (small[j] + small[k]) / pb.perimeter);
       }
     out.push_back (std::move (pb));
   }
@@ -976,6 +968,7 @@ segmentLevels (const GeodesicGraph& g, const float* xyz, const ProtrusionParams&
   if (pr.relief >= prm.min_relief)
     out.representatives = groupSalientPointsOn (h, pr.value, salientPoints (g, pr.value, prm.threshold, prm.rings), prm.group, search);
   out.ms.salient = since (t);
+  detail::trace ("segmentation: %zu points (%d level(s) from here), relief %.3f, %zu protrusions", g.n, prm.levels, pr.relief, out.representatives.size ());
   if (prm.core_fraction > 0) {
     t = Clock::now ();
     const std::vector<std::uint8_t> core = coreRegion (g, xyz, pr.value, out.representatives, prm.core_fraction);
@@ -997,6 +990,9 @@ segmentLevels (const GeodesicGraph& g, const float* xyz, const ProtrusionParams&
   // The hierarchical extension: each part segmented again on its own graph.
   ProtrusionParams inner = prm;
   inner.levels = prm.levels - 1;
+  // A part is cut again only at a clear neck (see ProtrusionParams::deeper_jump).
+  if (prm.deeper_jump > 0) inner.jump = prm.deeper_jump;
+  if (prm.deeper_group > 0) inner.group = prm.deeper_group;
   const std::int32_t parts = 1 + static_cast<std::int32_t> (out.representatives.size ());
   // The parts at once, each a task (their own steps' tasks share the threads); then numbered in order.
   std::vector<std::vector<std::int32_t>> members (static_cast<std::size_t> (parts));

@@ -86,6 +86,17 @@ struct ProtrusionParams
   bool refine = true;               ///< move the boundaries by a minimum cut (boundary_cut.h)
   int levels = 1;                   ///< 2 or more: every part is segmented again (the paper's hierarchical extension)
   std::size_t min_part = 300;       ///< parts with fewer points are not segmented again
+  /** \brief The levels below the first (levels > 1) cut a part again only where its bands widen by this
+   *  much (their `jump`; 0: the first level's). A part is already a limb or a body cut off at a widening;
+   *  inside it, the widenings of 1.5 the first level cuts at are mostly a limb's own shape (a knee, a
+   *  wing's taper, a fish's body towards its head), which the human segmentations keep whole. On the PSB
+   *  set (first level 1.5, with the merge step): 2.0 / 2.4 / 2.8 / 3.0 gave 1 - RI 0.153 / 0.147 / 0.146 /
+   *  0.154 against 0.154 at 1.5 (bench/NOTES-segmentation.md). */
+  double deeper_jump = 2.4;
+  /** \brief The levels below the first group their salient points within this x their mean pairwise
+   *  distance (their `group`; 0: the first level's). 0.8 with deeper_jump 2.4: PSB displaced by 1% 0.180 ->
+   *  0.174 (0.7 / 0.9: 0.178 / 0.182), clean 0.147 -> 0.146. */
+  double deeper_group = 0.8;
   int presmooth = 0;                ///< > 0: Taubin iterations on a copy of the points first (noisy scans)
   double group = 1.0;               ///< salient points within group x their mean pairwise distance are one (step iii)
   double min_relief = 0.4;          ///< no protrusions where the function's relief is below this (a blob: a sphere is ~0.23)

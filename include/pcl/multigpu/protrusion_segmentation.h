@@ -33,7 +33,8 @@ namespace multigpu {
  *  their plateau (setJump, default 2: higher keeps only sharp junctions; setCutRule picks the first, the
  *  largest (default) or the last such widening); the boundaries then moved by a minimum cut
  *  (setBoundaryRefinement, default on). setLevels(2) segments every part again (the hierarchical
- *  extension: limbs into their segments; on the PSB set with setJump(1.5), 1 - RI 0.172 against 0.255 flat). setCoreFraction(f > 0) first grows the core
+ *  extension: limbs into their segments; on the PSB set with setJump(1.5), 1 - RI 0.172 against 0.255 flat; 0.146 with the
+ *  merge step and the deeper levels' jump 2.4, see setDeeperJump). setCoreFraction(f > 0) first grows the core
  *  of step (iv) over that share of the paths between the protrusions and stops every protrusion at it
  *  (default 0, off: on the PSB set it cut the limbs short, bench/RESULTS.md). Last, adjacent parts whose
  *  boundary is no neck are joined (setMergeWidening, default on). The defaults are those that scored best
@@ -60,12 +61,22 @@ public:
   /** \brief 1 (default): flat; 2: every part of at least setMinPartSize() points is segmented again
    *  (the paper's hierarchical extension), its protrusions becoming parts of their own. */
   void setLevels (int levels) { params_.levels = levels; }
+  /** \brief The levels below the first cut a part again only where its bands widen by `jump` (default 2.4;
+   *  0: setJump's) and group its salient points within `group` x their mean distance (default 0.8; 0: the
+   *  first level's): a part is already a limb or a body, whose own gentle widenings the human segmentations
+   *  keep whole (ProtrusionParams::deeper_jump). */
+  void setDeeperJump (double jump, double group = 0.8)
+  {
+    params_.deeper_jump = jump;
+    params_.deeper_group = group;
+  }
   void setMinPartSize (std::size_t n) { params_.min_part = n; }
   /** \brief The merge step after the five steps (mergeFlatBoundaries(), protrusion.h): adjacent parts are
    *  joined while neither side of their boundary widens to `widening` x its length (no neck) and the
    *  boundary is not concave. Default 1; 0: off. The steps cut where a protrusion's bands widen, which on a
    *  big body without a neck (a fish's head end, a limb cut again by the second level) splits what a human
-   *  keeps whole: on the PSB set (two levels) 1 - RI 0.170 -> 0.154, displaced by 1% 0.206 -> 0.190. */
+   *  keeps whole: on the PSB set (two levels) 1 - RI 0.170 -> 0.154, displaced by 1% 0.206 -> 0.190
+   *  (bench/NOTES-segmentation.md). */
   void setMergeWidening (double widening) { params_.merge_widening = widening; }
   /** \brief Taubin iterations (the GabrielTaubinFilter's, lambda 0.63, mu -0.64) on a copy of the points
    *  before the graph (default 0: none); for noisy scans. The labels are the input points'. */

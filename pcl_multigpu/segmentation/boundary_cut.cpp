@@ -24,17 +24,33 @@ jetGaussianCurvature (const GeodesicGraph& g, const float* xyz, int size)
 #pragma omp parallel
   {
     std::vector<std::int32_t> hood;
+    // Membership of the neighbourhood: an open-addressed set of at least 4 x want slots (a linear search of
+    // the list was most of the fit's time at want = 80).
+    std::size_t slots = 16;
+    while (slots < 4 * want) slots *= 2;
+    std::vector<std::int32_t> set (slots, -1);
+    auto insert = [&] (std::int32_t v) { // false when already there
+      std::size_t h = (static_cast<std::uint32_t> (v) * 2654435761u) & (slots - 1);
+      while (set[h] >= 0) {
+        if (set[h] == v) return false;
+        h = (h + 1) & (slots - 1);
+      }
+      set[h] = v;
+      return true;
+    };
 #pragma omp for schedule(dynamic, 256)
     for (std::int64_t ii = 0; ii < static_cast<std::int64_t> (n); ++ii) {
       const std::size_t i = static_cast<std::size_t> (ii);
       if (g.offsets[i + 1] == g.offsets[i]) continue;
       // The nearest rings by hops (breadth first), up to `want` points.
+      std::fill (set.begin (), set.end (), -1);
       hood.assign (1, static_cast<std::int32_t> (i));
+      insert (static_cast<std::int32_t> (i));
       for (std::size_t head = 0; head < hood.size () && hood.size () < want; ++head) {
         const std::size_t u = static_cast<std::size_t> (hood[head]);
         for (std::int64_t e = g.offsets[u]; e < g.offsets[u + 1] && hood.size () < want; ++e) {
           const std::int32_t v = g.nbr[static_cast<std::size_t> (e)];
-          if (std::find (hood.begin (), hood.end (), v) == hood.end ()) hood.push_back (v);
+          if (insert (v)) hood.push_back (v);
         }
       }
       if (hood.size () < 6) {

@@ -803,7 +803,7 @@ inducedSubgraph (const GeodesicGraph& g, const std::vector<std::int32_t>& points
 
 std::vector<PartBoundary>
 partBoundaries (const GeodesicGraph& g, const std::vector<double>& curvature, const std::vector<std::int32_t>& labels, double reach_factor,
-                int bands)
+                int bands, std::int32_t only)
 {
   const std::size_t n = g.n;
   std::int32_t parts = 0;
@@ -833,15 +833,19 @@ partBoundaries (const GeodesicGraph& g, const std::vector<double>& curvature, co
     std::int32_t last = -1;
     for (std::int64_t e = g.offsets[u]; e < g.offsets[u + 1]; ++e) {
       const std::int32_t lv = labels[static_cast<std::size_t> (g.nbr[static_cast<std::size_t> (e)])];
-      if (lv < 0 || lv == lu || lv == last) continue;
+      if (lv < 0 || lv == lu || lv == last || (only >= 0 && lu != only && lv != only)) continue;
       auto& pts = touch[{std::min (lu, lv), std::max (lu, lv)}];
       if (pts.empty () || pts.back () != static_cast<std::int32_t> (u)) pts.push_back (static_cast<std::int32_t> (u));
       last = lv;
     }
   }
-  std::vector<PartBoundary> out;
-  std::vector<double> dist (n, kInf);
-  for (auto& kv : touch) {
+  // Each pair's measures on its own (a task a pair; the same values whatever the threads).
+  std::vector<const std::pair<const std::pair<std::int32_t, std::int32_t>, std::vector<std::int32_t>>*> pairs;
+  for (const auto& kv : touch) pairs.push_back (&kv);
+  std::vector<PartBoundary> out (pairs.size ());
+  parallelFor (pairs.size (), [&] (std::size_t q) {
+    const auto& kv = *pairs[q];
+    std::vector<double> dist (n, kInf);
     PartBoundary pb;
     pb.a = kv.first.first;
     pb.b = kv.first.second;
@@ -863,10 +867,8 @@ partBoundaries (const GeodesicGraph& g, const std::vector<double>& curvature, co
     pb.bands_b.assign (static_cast<std::size_t> (bands), 0.0);
     using Item = std::pair<double, std::int32_t>;
     std::priority_queue<Item, std::vector<Item>, std::greater<Item>> heap;
-    std::vector<std::int32_t> touched;
     for (std::int32_t u : kv.second) {
       dist[static_cast<std::size_t> (u)] = 0.0;
-      touched.push_back (u);
       heap.emplace (0.0, u);
     }
     // The first band settled (the pops come in ascending distance), the reach follows from its length.
@@ -891,12 +893,10 @@ partBoundaries (const GeodesicGraph& g, const std::vector<double>& curvature, co
         if (labels[v] != labels[u]) continue;
         const double d = it.first + (g.length.empty () ? 1.0 : g.length[static_cast<std::size_t> (e)]);
         if (d >= band * bands || !(d < dist[v])) continue;
-        if (dist[v] == kInf) touched.push_back (static_cast<std::int32_t> (v));
         dist[v] = d;
         heap.emplace (d, static_cast<std::int32_t> (v));
       }
     }
-    for (std::int32_t u : touched) dist[static_cast<std::size_t> (u)] = kInf;
     if (first_band) {
       const double pa = pb.bands_a[0], pbb = pb.bands_b[0];
       pb.perimeter = pa > 0 && pbb > 0 ? 0.5 * (pa + pbb) : std::max (pa, pbb);
@@ -914,8 +914,8 @@ partBoundaries (const GeodesicGraph& g, const std::vector<double>& curvature, co
         pb.widening = std::max (pb.widening, big[j] / pb.perimeter);
         pb.widening_small = std::max (pb.widening_small, small[j] / pb.perimeter);
       }
-    out.push_back (std::move (pb));
-  }
+    out[q] = std::move (pb);
+  });
   return out;
 }
 
@@ -923,8 +923,10 @@ void
 mergeFlatBoundaries (const GeodesicGraph& g, const std::vector<double>& curvature, const ProtrusionParams& prm, std::vector<std::int32_t>& labels,
                      std::vector<std::int32_t>& representatives)
 {
+  // Every pair measured once; after a join only the pairs of the joined part again (the others' points
+  // and sides are unchanged: only their labels above the joined one move down).
+  std::vector<PartBoundary> pbs = partBoundaries (g, curvature, labels, prm.merge_reach);
   for (;;) {
-    const std::vector<PartBoundary> pbs = partBoundaries (g, curvature, labels, prm.merge_reach);
     const PartBoundary* best = nullptr;
     for (const PartBoundary& pb : pbs) {
       const double w = std::max (pb.widening, pb.widening_small);
@@ -938,6 +940,16 @@ mergeFlatBoundaries (const GeodesicGraph& g, const std::vector<double>& curvatur
       if (l == b) l = a;
       else if (l > b) --l;
     representatives.erase (representatives.begin () + (b - 1));
+    std::vector<PartBoundary> kept;
+    for (PartBoundary& pb : pbs) {
+      if (pb.a == a || pb.b == a || pb.a == b || pb.b == b) continue;
+      if (pb.a > b) --pb.a;
+      if (pb.b > b) --pb.b;
+      kept.push_back (std::move (pb));
+    }
+    for (PartBoundary& pb : partBoundaries (g, curvature, labels, prm.merge_reach, 200, a)) kept.push_back (std::move (pb));
+    std::sort (kept.begin (), kept.end (), [] (const PartBoundary& x, const PartBoundary& y) { return x.a != y.a ? x.a < y.a : x.b < y.b; });
+    pbs.swap (kept);
   }
 }
 
@@ -1043,7 +1055,9 @@ segmentProtrusions (const GeodesicGraph& g, const float* xyz, const ProtrusionPa
   ProtrusionSegments out = segmentLevels (g, xyz, prm, pool);
   if (prm.merge_widening > 0 && out.representatives.size () > 0) {
     const auto t = std::chrono::steady_clock::now ();
-    mergeFlatBoundaries (g, jetGaussianCurvature (g, xyz, prm.merge_jet), prm, out.labels, out.representatives);
+    const std::vector<double> K = jetGaussianCurvature (g, xyz, prm.merge_jet);
+    detail::trace ("segmentation: the merge step's curvature %.1f ms", std::chrono::duration<double, std::milli> (std::chrono::steady_clock::now () - t).count ());
+    mergeFlatBoundaries (g, K, prm, out.labels, out.representatives);
     out.ms.merge = std::chrono::duration<double, std::milli> (std::chrono::steady_clock::now () - t).count ();
   }
   return out;

@@ -153,9 +153,11 @@ struct PartBoundary
   double widening_small = 0;                ///< the same on the smaller side
 };
 
-/** \brief Every pair of adjacent parts (labels >= 0) with its boundary's measures; bands of two mean edges. */
+/** \brief Every pair of adjacent parts (labels >= 0) with its boundary's measures, ascending by (a, b); bands
+ *  of two mean edges, as far as reach_factor boundary radii (the boundary's length / 2 pi; at least two
+ *  bands, at most `bands`). only >= 0: just the pairs of that part. */
 std::vector<PartBoundary> partBoundaries (const GeodesicGraph& g, const std::vector<double>& curvature, const std::vector<std::int32_t>& labels,
-                                          double reach_factor = 1.0, int bands = 200);
+                                          double reach_factor = 1.0, int bands = 200, std::int32_t only = -1);
 
 /** \brief The merge step (after the paper's five steps and the levels): the cuts of step (v) fall where a
  *  protrusion's bands widen, which on a big body without a neck (a fish's head end, a plier's handle cut

@@ -5,11 +5,13 @@
 #include <atomic>
 #include <chrono>
 #include <cmath>
+#include <cstdlib>
 #include <limits>
 #include <string>
 #include <thread>
 
 #include "pcl_multigpu/knn/knn_index.h"
+#include "pcl_multigpu/knn/knn_kernel.h"
 #include "pcl_multigpu/runtime/error.h"
 #include "pcl_multigpu/runtime/trace.h"
 
@@ -184,33 +186,140 @@ GeodesicPathSolver::blendNormals (const std::int32_t* idx, const float* d2, int 
   return true;
 }
 
+/** \brief Neighbour lists kept from one iteration of the refinement to the next (the path's points move
+ *  little once it has settled): point i's last query point and its kCacheK nearest, (squared distance,
+ *  index) keys ascending. A later query q near a kept point c takes its k <= kCacheK nearest from the
+ *  kept list when that is provably the answer: every point not in the list is at least r (the list's
+ *  last distance from c) from c, so at least r - |q - c| from q; when the k-th nearest of q within the
+ *  list is closer than that (with a margin for float rounding), no outside point can be among the k.
+ *  The distances are computed as the grid's query computes them, so the lists are the query's, bit for
+ *  bit. Otherwise a fresh query (of kCacheK) refills the entry. */
+struct GeodesicPathSolver::NeighbourCache
+{
+  static constexpr int kCacheK = 64;
+  std::vector<double> at;         ///< 3 a point: where its list was taken
+  std::vector<std::uint64_t> key; ///< kCacheK a point
+  std::vector<float> xyz;         ///< their coordinates, 3 kCacheK a point (read in place of the cloud's, scattered in memory)
+  std::vector<int> count;         ///< entries of each list (< kCacheK only near a small cloud)
+  std::size_t hits = 0, misses = 0;
+};
+
+int
+GeodesicPathSolver::neighbours (NeighbourCache* cache, std::size_t i, std::size_t m, const double q[3], int k, std::int32_t* idx, float* d2) const
+{
+  const float x = static_cast<float> (q[0]), y = static_cast<float> (q[1]), z = static_cast<float> (q[2]);
+  if (!cache) {
+    std::uint64_t scratch[NeighbourCache::kCacheK];
+    return grid_.knn (x, y, z, k, INFINITY, scratch, idx, d2);
+  }
+  constexpr int K = NeighbourCache::kCacheK;
+  const std::size_t kept = cache->count.size ();
+  if (kept > 0) {
+    const std::size_t j = kept == m || m <= 1 ? std::min (i, kept - 1)
+                                              : std::min (kept - 1, static_cast<std::size_t> (std::llround (static_cast<double> (i) * static_cast<double> (kept - 1) /
+                                                                                                              static_cast<double> (m - 1))));
+    const int c = cache->count[j];
+    if (c == K) {
+      const double* at = &cache->at[3 * j];
+      const double dx = q[0] - at[0], dy = q[1] - at[1], dz = q[2] - at[2];
+      const double shift = std::sqrt (dx * dx + dy * dy + dz * dz);
+      const std::uint64_t* list = &cache->key[j * K];
+      const float* pts = &cache->xyz[3 * j * K];
+      const double r = std::sqrt (static_cast<double> (bitsFloat (static_cast<std::uint32_t> (list[K - 1] >> 32))));
+      std::uint64_t keys[K];
+      for (int e = 0; e < K; ++e) {
+        const std::int32_t id = static_cast<std::int32_t> (static_cast<std::uint32_t> (list[e]));
+        const float* s = pts + 3 * e;
+        keys[e] = KnnList::pack (squaredDistance (x, y, z, s[0], s[1], s[2]), id);
+      }
+      for (int e = 1; e < K; ++e) { // insertion sort: the kept order (from the nearby point) is nearly the new one
+        const std::uint64_t v = keys[e];
+        int f = e;
+        for (; f > 0 && keys[f - 1] > v; --f) keys[f] = keys[f - 1];
+        keys[f] = v;
+      }
+      const double rk = std::sqrt (static_cast<double> (bitsFloat (static_cast<std::uint32_t> (keys[k - 1] >> 32))));
+      if (rk < (r - shift) * (1 - 1e-5)) {
+        ++cache->hits;
+        for (int e = 0; e < k; ++e) {
+          idx[e] = static_cast<std::int32_t> (static_cast<std::uint32_t> (keys[e]));
+          d2[e] = bitsFloat (static_cast<std::uint32_t> (keys[e] >> 32));
+        }
+        return k;
+      }
+    }
+  }
+  ++cache->misses;
+  std::uint64_t scratch[K];
+  std::int32_t fi[K];
+  float fd[K];
+  const int c = grid_.knn (x, y, z, K, INFINITY, scratch, fi, fd);
+  if (i < cache->count.size () && cache->count.size () == m) { // refill this point's entry
+    for (int e = 0; e < c; ++e) {
+      cache->key[i * K + static_cast<std::size_t> (e)] = KnnList::pack (fd[e], fi[e]);
+      for (int a = 0; a < 3; ++a) cache->xyz[3 * (i * K + static_cast<std::size_t> (e)) + a] = xyz_[3 * static_cast<std::size_t> (fi[e]) + a];
+    }
+    cache->count[i] = c;
+    for (int a = 0; a < 3; ++a) cache->at[3 * i + a] = q[a];
+  }
+  const int out = std::min (c, k);
+  std::copy (fi, fi + out, idx);
+  std::copy (fd, fd + out, d2);
+  return out;
+}
+
 void
-GeodesicPathSolver::normalsAt (const std::vector<double>& p, std::vector<double>& n) const
+GeodesicPathSolver::keepNeighbours (NeighbourCache* cache, std::size_t m) const
+{
+  // Lists of another length (the path resampled to another count) are still valid bounds for nearby
+  // points (neighbours() maps point i to the kept point at the same arc fraction), so they stay until
+  // the first query of the new length refills them one by one.
+  if (!cache || cache->count.size () == m) return;
+  NeighbourCache fresh;
+  fresh.at.resize (3 * m);
+  fresh.key.resize (m * NeighbourCache::kCacheK);
+  fresh.xyz.resize (3 * m * NeighbourCache::kCacheK);
+  fresh.count.assign (m, 0);
+  const std::size_t kept = cache->count.size ();
+  for (std::size_t i = 0; i < m && kept > 0; ++i) {
+    const std::size_t j = m <= 1 ? 0 : std::min (kept - 1, static_cast<std::size_t> (std::llround (static_cast<double> (i) * static_cast<double> (kept - 1) / static_cast<double> (m - 1))));
+    fresh.count[i] = cache->count[j];
+    for (int a = 0; a < 3; ++a) fresh.at[3 * i + a] = cache->at[3 * j + a];
+    std::copy (cache->key.begin () + static_cast<std::ptrdiff_t> (j * NeighbourCache::kCacheK),
+               cache->key.begin () + static_cast<std::ptrdiff_t> ((j + 1) * NeighbourCache::kCacheK), fresh.key.begin () + static_cast<std::ptrdiff_t> (i * NeighbourCache::kCacheK));
+    std::copy (cache->xyz.begin () + static_cast<std::ptrdiff_t> (3 * j * NeighbourCache::kCacheK),
+               cache->xyz.begin () + static_cast<std::ptrdiff_t> (3 * (j + 1) * NeighbourCache::kCacheK), fresh.xyz.begin () + static_cast<std::ptrdiff_t> (3 * i * NeighbourCache::kCacheK));
+  }
+  fresh.hits = cache->hits;
+  fresh.misses = cache->misses;
+  *cache = std::move (fresh);
+}
+
+void
+GeodesicPathSolver::normalsAt (const std::vector<double>& p, std::vector<double>& n, NeighbourCache* cache) const
 {
   const std::size_t m = p.size () / 3;
+  keepNeighbours (cache, m);
   n.assign (3 * m, 0.0);
-  std::uint64_t scratch[kNormalK];
   std::int32_t idx[kNormalK];
   float d2[kNormalK];
   for (std::size_t i = 0; i < m; ++i) {
-    const int c = grid_.knn (static_cast<float> (p[3 * i]), static_cast<float> (p[3 * i + 1]), static_cast<float> (p[3 * i + 2]), kNormalK,
-                             INFINITY, scratch, idx, d2);
+    const int c = neighbours (cache, i, m, &p[3 * i], kNormalK, idx, d2);
     blendNormals (idx, d2, c, &n[3 * i]);
   }
 }
 
 void
-GeodesicPathSolver::normalsAndProject (std::vector<double>& p, std::vector<double>& n) const
+GeodesicPathSolver::normalsAndProject (std::vector<double>& p, std::vector<double>& n, NeighbourCache* cache) const
 {
   const std::size_t m = p.size () / 3;
+  keepNeighbours (cache, m);
   n.assign (3 * m, 0.0);
-  std::uint64_t scratch[kProjectK];
   std::int32_t idx[kProjectK];
   float d2[kProjectK];
   const double h = h_;
   for (std::size_t i = 0; i < m; ++i) {
-    const int c = grid_.knn (static_cast<float> (p[3 * i]), static_cast<float> (p[3 * i + 1]), static_cast<float> (p[3 * i + 2]), kProjectK,
-                             INFINITY, scratch, idx, d2);
+    const int c = neighbours (cache, i, m, &p[3 * i], kProjectK, idx, d2);
     // The normal from the nearest kNormalK (the list is sorted), as normalsAt; then the projection
     // (Equation 8) along it, from all kProjectK.
     double* ni = &n[3 * i];
@@ -299,6 +408,7 @@ GeodesicPathSolver::refine (const std::vector<std::int32_t>& ids, int max_iterat
   const double h = kSpacing * h_; // the iterations' spacing
   resample (p, h, &nrm);
   double L_prev = polylineLength (p);
+  NeighbourCache cache; // the iterations' neighbour lists, reused where provably unchanged
   for (int it = 0; it < max_iterations; ++it) {
     const std::size_t m = p.size () / 3;
     if (m < 3) break;
@@ -348,7 +458,7 @@ GeodesicPathSolver::refine (const std::vector<std::int32_t>& ids, int max_iterat
       for (std::size_t row = 0; row < nu; ++row) p[3 + row] = b[row];
     // (2) normals and (3) projection from one neighbourhood query a point, (4) one Taubin pass (lambda
     // then mu) on the interior points; the normals carried through the resampling (interpolated).
-    normalsAndProject (p, nrm);
+    normalsAndProject (p, nrm, &cache);
     for (double s : {0.63, -0.64}) {
       std::vector<double> q = p;
       for (std::size_t i = 1; i + 1 < m; ++i)
@@ -363,8 +473,8 @@ GeodesicPathSolver::refine (const std::vector<std::int32_t>& ids, int max_iterat
   }
   // At the cloud's spacing again, back onto the cloud along fresh normals, then the figures.
   resample (p, h_, &nrm);
-  normalsAndProject (p, nrm);
-  normalsAt (p, nrm);
+  normalsAndProject (p, nrm, &cache);
+  normalsAt (p, nrm, &cache);
   r.length = polylineLength (p);
   r.mean_curvature = curvature (p, nrm, &r.max_curvature);
   r.points.assign (p.begin (), p.end ());

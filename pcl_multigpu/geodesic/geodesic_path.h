@@ -91,10 +91,17 @@ private:
   /** \brief Equation 7 at one point from its cloud neighbours (idx, squared distances, sorted): the
    *  cloud normals' signs aligned with the first, weights exp(-d / h); false when none is finite. */
   bool blendNormals (const std::int32_t* idx, const float* d2, int count, double* out) const;
-  void normalsAt (const std::vector<double>& p, std::vector<double>& n) const;
+  struct NeighbourCache; ///< (geodesic_path.cpp) the refinement's neighbour lists from one iteration to the next
+  /** \brief The k <= 64 nearest cloud points of q (point i of m of the path), sorted: from the cache
+   *  where provably the same (see NeighbourCache), else by a grid query that refills it. cache null: a
+   *  plain query. */
+  int neighbours (NeighbourCache* cache, std::size_t i, std::size_t m, const double q[3], int k, std::int32_t* idx, float* d2) const;
+  /** \brief The cache laid out for a path of m points (the kept lists mapped by arc fraction). */
+  void keepNeighbours (NeighbourCache* cache, std::size_t m) const;
+  void normalsAt (const std::vector<double>& p, std::vector<double>& n, NeighbourCache* cache = nullptr) const;
   /** \brief One neighbourhood query a point: its normal (Equation 7) into n, then (interior points) the
    *  projection along it (Equation 8). */
-  void normalsAndProject (std::vector<double>& p, std::vector<double>& n) const;
+  void normalsAndProject (std::vector<double>& p, std::vector<double>& n, NeighbourCache* cache = nullptr) const;
   double curvature (const std::vector<double>& p, const std::vector<double>& n, double* max_out) const;
 
   std::vector<float> xyz_;     ///< packed copy of the cloud

@@ -602,17 +602,20 @@ groupSalientPointsOn (const HostGraph& h, const std::vector<double>& value, cons
   // contract), on the host a search stopped once they are all settled.
   std::vector<double> d (s * s, kInf);
   for (std::size_t i = 0; i < s; ++i) d[i * s + i] = 0.0;
-  parallelFor (s - 1, [&] (std::size_t i) {
-    std::vector<double> row (s - i - 1);
-    if (onDevice (search)) {
-      GeodesicField f;
-      search->distances (&order[i], 1, f);
-      for (std::size_t j = i + 1; j < s; ++j) row[j - i - 1] = f.distance[static_cast<std::size_t> (order[j])];
-    } else {
+  if (onDevice (search)) {
+    // All rows in one call (GeodesicSearch::distancesBetween: a block a source, hundreds at once, each
+    // stopped once the salient points are final): the values of a whole field at them, bit for bit.
+    std::vector<double> all;
+    search->distancesBetween (order.data (), s - 1, order.data (), s, all);
+    for (std::size_t i = 0; i + 1 < s; ++i)
+      for (std::size_t j = i + 1; j < s; ++j) d[i * s + j] = d[j * s + i] = all[i * s + j];
+  } else {
+    parallelFor (s - 1, [&] (std::size_t i) {
+      std::vector<double> row (s - i - 1);
       distancesTo (h, order[i], order.data () + i + 1, s - i - 1, row.data ());
-    }
-    for (std::size_t j = i + 1; j < s; ++j) d[i * s + j] = d[j * s + i] = row[j - i - 1];
-  });
+      for (std::size_t j = i + 1; j < s; ++j) d[i * s + j] = d[j * s + i] = row[j - i - 1];
+    });
+  }
   double sum = 0;
   std::size_t pairs = 0;
   for (std::size_t i = 0; i < s; ++i)

@@ -53,7 +53,7 @@ for s in $steps; do
     { $B smoothing --devices cuda:0 --devices cuda:0x2 --no-mls; $B smoothing --n 30000000 --iterations 100 --alpha 0.65 --devices cuda:0 --mls-n 1000000; } > "$out/smooth.txt" 2>&1
     grep -vE "^\s*smoothing +[0-9]+%|WARNING" "$out/smooth.txt" | tail -24 ;;
   geodesic)
-    PCL_MULTIGPU_TRACE=1 $B geodesic --n 1000000 --batches 1,100,10000 --deltas 4,8,16,32 --batch-landmarks 0 > "$out/geodesic.txt" 2>&1
+    PCL_MULTIGPU_TRACE=1 $B geodesic --n 1000000 --batches 1,100,10000 --deltas 4,8,16,32 --batch-landmarks 0 --many 1000 > "$out/geodesic.txt" 2>&1
     grep -E "^(geodesic|search|  batch)|rror|geodesic paths:" "$out/geodesic.txt" ;;
   geodesicsweep)
     # The batch engine's bucket width (mean edges) for 10,000 graph paths, Euclidean and with 32 landmarks.
@@ -61,6 +61,10 @@ for s in $steps; do
       echo "== PCL_MULTIGPU_SSSP_BATCH_DELTA=$d"
       PCL_MULTIGPU_SSSP_BATCH_DELTA=$d $B geodesic --n 1000000 --batches 1 --deltas 16 --landmarks 32 2>&1 | grep -E "graph paths|rror"
     done > "$out/geodesicsweep.txt" 2>&1
+    for bs in 128 512; do # the blocks' size, with the many-to-many distances of 1,000 points
+      echo "== PCL_MULTIGPU_SSSP_BLOCK=$bs"
+      PCL_MULTIGPU_SSSP_BLOCK=$bs $B geodesic --n 1000000 --batches 1 --deltas 16 --landmarks 32 --many 1000 2>&1 | grep -E "graph paths|distancesBetween|rror"
+    done >> "$out/geodesicsweep.txt" 2>&1
     cat "$out/geodesicsweep.txt" ;;
   geodesicplain)
     $B geodesic --n 1000000 --batches 10000 --deltas 16 --landmarks 0 --batch-landmarks 0 > "$out/geodesicplain.txt" 2>&1

@@ -7,7 +7,7 @@
 // checked, for several near-far bucket widths (in mean edge lengths).
 //
 //   geodesic [--n 1000000] [--batches 1,100,10000] [--devices SPEC] [--deltas 4,8,16] [--no-search]
-//            [--search-batch M] [--landmarks L] [--batch-landmarks L] [--bucket-work W1,W2,... [--bucket-pairs P]]
+//            [--search-batch M] [--landmarks L] [--batch-landmarks L] [--bucket-work W1,W2,... [--bucket-pairs P]] [--many M]
 // (--landmarks: the graph paths of the search batch again with L landmarks, A* on the host threads;
 // --batch-landmarks: GeodesicPath::setLandmarks for the batches, default -1: 32 from 1000 pairs on)
 #include <pcl/point_cloud.h>
@@ -276,6 +276,30 @@ main (int argc, char** argv)
                    static_cast<long long> (rounds), static_cast<long long> (buckets), differ, bench::median (path_ms),
                    bench::median (host_path_ms) / bench::median (path_ms), double (path_rounds) / pairs_n, len_differ);
       if (!pool->allCuda ()) break; // the host search has no bucket width
+    }
+    // Many-to-many distances (--many M: M random points to each other, GeodesicSearch::distancesBetween,
+    // as the segmentation's grouping of salient points asks), against the host's stopped Dijkstra for
+    // 8 of the rows.
+    if (const std::size_t M = std::stoull (bench::arg (argc, argv, "--many", "0")); M > 1) {
+      std::vector<std::int32_t> pts (M);
+      for (std::size_t i = 0; i < M; ++i) pts[i] = static_cast<std::int32_t> (bench::hash64 (5000 + i) % n);
+      GeodesicSearch many (pool, gptr);
+      std::vector<double> dm;
+      many.distancesBetween (pts.data (), std::min<std::size_t> (M, 16), pts.data (), M, dm); // warm-up
+      t0 = nowMs ();
+      many.distancesBetween (pts.data (), M, pts.data (), M, dm);
+      const double ms = nowMs () - t0;
+      std::size_t differ = 0;
+      t0 = nowMs ();
+      const std::size_t rows = std::min<std::size_t> (M, 8);
+      for (std::size_t r = 0; r < rows; ++r) {
+        const std::vector<double> ref = geodesicDistancesTo (graph, pts[r], pts);
+        for (std::size_t j = 0; j < M; ++j) differ += !(ref[j] == dm[r * M + j] || (std::isinf (ref[j]) && std::isinf (dm[r * M + j])));
+      }
+      const double host_row = (nowMs () - t0) / static_cast<double> (rows);
+      std::printf ("search %s: %zu x %zu distances (distancesBetween) in %.1f ms, %.3f ms a source; host stopped Dijkstra %.1f ms a row (one "
+                   "thread); %zu of %zu checked differ\n",
+                   pool->describe ().c_str (), M, M, ms, ms / static_cast<double> (M), host_row, differ, rows * M);
     }
     // The graph paths alone of a large batch (the batched searches on the devices, no refinement).
     {

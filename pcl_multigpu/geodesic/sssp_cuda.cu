@@ -384,6 +384,8 @@ struct BatchJob
   double* tdist;
 };
 
+constexpr int kEdgeChunk = 8; ///< a queued point's edges whose loads a block-engine thread issues together
+
 /** \brief Persistent blocks, one search at a time each: the same near-far as roundKernel (keys, bucket
  *  rule, stop rule: the same final points, so the same paths) with the block as the grid and
  *  __syncthreads as the round's barrier, the far set a pile of the points waiting (compacted at every
@@ -444,23 +446,40 @@ __global__ void __launch_bounds__ (kBlock) blockSearchKernel (Csr g, BatchSlots 
         for (int i = tid; i < qn; i += kBlock) {
           const std::int32_t u = q[i];
           const double du = __longlong_as_double (static_cast<long long> (dist[u]));
-          for (std::int64_t e = g.off[u], end = g.off[u + 1]; e < end; ++e) {
-            const std::int32_t v = g.nbr[e];
-            const double nd = du + static_cast<double> (g.len[e]);
-            const unsigned long long nb = static_cast<unsigned long long> (__double_as_longlong (nd));
-            if (nb >= dist[v]) continue;
-            const unsigned long long old = atomicMin (dist + v, nb);
-            if (nb >= old) continue;
-            const double h = t.h (g.xyz, v);
-            if (old == kInf) { // first touched: remembered for the reset, its term for the filters
-              touched[atomicAdd (&s_tn, 1)] = v;
-              hv[v] = h;
+          // The edges kEdgeChunk at a time, their loads issued together (most edges fail the plain
+          // distance test, and one after the other each would wait for its own chain of loads).
+          for (std::int64_t e0 = g.off[u], end = g.off[u + 1]; e0 < end; e0 += kEdgeChunk) {
+            std::int32_t vs[kEdgeChunk];
+            double nds[kEdgeChunk];
+            unsigned long long cur[kEdgeChunk];
+#pragma unroll
+            for (int j = 0; j < kEdgeChunk; ++j) {
+              const bool in = e0 + j < end;
+              vs[j] = in ? g.nbr[e0 + j] : 0;
+              nds[j] = in ? du + static_cast<double> (g.len[e0 + j]) : 0.0;
             }
-            if (nd + h < T) {
-              if (atomicExch (stamp + v, round) != round) next[atomicAdd (s_nn + (round & 1), 1)] = v;
-            } else {
-              const unsigned bit = 1u << (v & 31);
-              if (!(atomicOr (far_bits + (v >> 5), bit) & bit)) far[atomicAdd (&s_fn, 1)] = v;
+#pragma unroll
+            for (int j = 0; j < kEdgeChunk; ++j) cur[j] = e0 + j < end ? dist[vs[j]] : 0ull;
+#pragma unroll
+            for (int j = 0; j < kEdgeChunk; ++j) {
+              if (e0 + j >= end) break;
+              const std::int32_t v = vs[j];
+              const double nd = nds[j];
+              const unsigned long long nb = static_cast<unsigned long long> (__double_as_longlong (nd));
+              if (nb >= cur[j]) continue; // a plain read first: distances only fall
+              const unsigned long long old = atomicMin (dist + v, nb);
+              if (nb >= old) continue;
+              const double h = t.h (g.xyz, v);
+              if (old == kInf) { // first touched: remembered for the reset, its term for the filters
+                touched[atomicAdd (&s_tn, 1)] = v;
+                hv[v] = h;
+              }
+              if (nd + h < T) {
+                if (atomicExch (stamp + v, round) != round) next[atomicAdd (s_nn + (round & 1), 1)] = v;
+              } else {
+                const unsigned bit = 1u << (v & 31);
+                if (!(atomicOr (far_bits + (v >> 5), bit) & bit)) far[atomicAdd (&s_fn, 1)] = v;
+              }
             }
           }
         }

@@ -26,6 +26,7 @@ namespace detail {
 namespace {
 
 constexpr int kThreads = 256;
+constexpr int kEdgeChunk = 8; ///< a queued point's edges whose loads a relaxing thread issues together
 constexpr unsigned long long kInf = 0x7ff0000000000000ull; ///< +inf's bits: above every finite distance's
 
 inline unsigned
@@ -130,16 +131,32 @@ relaxRound (const Csr& g, Control* c, int round, std::int32_t* q0, std::int32_t*
        i += static_cast<std::int64_t> (gridDim.x) * blockDim.x) {
     const std::int32_t u = q[i];
     const double du = __longlong_as_double (static_cast<long long> (dist[u]));
-    for (std::int64_t e = g.off[u], end = g.off[u + 1]; e < end; ++e) {
-      const std::int32_t v = g.nbr[e];
-      const double nd = du + static_cast<double> (g.len[e]);
-      const unsigned long long nb = static_cast<unsigned long long> (__double_as_longlong (nd));
-      if (nb >= dist[v]) continue; // a plain read first: distances only fall
-      if (nb >= atomicMin (dist + v, nb)) continue;
-      if (nd + t.h (g.xyz, v) < T)
-        push (v, round, stamp, next, c);
-      else
-        far[v] = 1;
+    // kEdgeChunk edges at a time, their loads issued together (as the batch engine's rounds).
+    for (std::int64_t e0 = g.off[u], end = g.off[u + 1]; e0 < end; e0 += kEdgeChunk) {
+      std::int32_t vs[kEdgeChunk];
+      double nds[kEdgeChunk];
+      unsigned long long cur[kEdgeChunk];
+#pragma unroll
+      for (int j = 0; j < kEdgeChunk; ++j) {
+        const bool in = e0 + j < end;
+        vs[j] = in ? g.nbr[e0 + j] : 0;
+        nds[j] = in ? du + static_cast<double> (g.len[e0 + j]) : 0.0;
+      }
+#pragma unroll
+      for (int j = 0; j < kEdgeChunk; ++j) cur[j] = e0 + j < end ? dist[vs[j]] : 0ull;
+#pragma unroll
+      for (int j = 0; j < kEdgeChunk; ++j) {
+        if (e0 + j >= end) break;
+        const std::int32_t v = vs[j];
+        const double nd = nds[j];
+        const unsigned long long nb = static_cast<unsigned long long> (__double_as_longlong (nd));
+        if (nb >= cur[j]) continue; // a plain read first: distances only fall
+        if (nb >= atomicMin (dist + v, nb)) continue;
+        if (nd + t.h (g.xyz, v) < T)
+          push (v, round, stamp, next, c);
+        else
+          far[v] = 1;
+      }
     }
   }
 }
@@ -383,8 +400,6 @@ struct BatchJob
   int n_targets;
   double* tdist;
 };
-
-constexpr int kEdgeChunk = 8; ///< a queued point's edges whose loads a block-engine thread issues together
 
 /** \brief Persistent blocks, one search at a time each: the same near-far as roundKernel (keys, bucket
  *  rule, stop rule: the same final points, so the same paths) with the block as the grid and

@@ -26,7 +26,7 @@ namespace detail {
 namespace {
 
 constexpr int kThreads = 256;
-constexpr int kEdgeChunk = 8; ///< a queued point's edges whose loads a relaxing thread issues together
+constexpr int kEdgeChunk = 4; ///< a queued point's edges whose loads a relaxing thread issues together
 constexpr unsigned long long kInf = 0x7ff0000000000000ull; ///< +inf's bits: above every finite distance's
 
 inline unsigned
@@ -239,7 +239,7 @@ controlStep (Control* c, const unsigned long long* dist)
  *  to finish (an arrival counter, with fences: the threadFenceReduction pattern) advances the state.
  *  Every block reads the state before it arrives, so none reads it while it changes. Row blockIdx.y of
  *  the grid is search number blockIdx.y of a batch: its state cs[y], its arrays `stride` entries apart. */
-__global__ void
+__global__ void __launch_bounds__ (kThreads, 4) // 4 blocks an SM (grid_blocks_ = 4 x SMs: one wave)
 roundKernel (Csr g, Control* cs, std::int32_t* q0s, std::int32_t* q1s, unsigned long long* dists, std::uint8_t* fars, int* stamps,
              const Target* ts, std::int64_t stride)
 {
@@ -408,7 +408,7 @@ struct BatchJob
  *  costs a block barrier (~1 us) instead of a grid-wide arrival (~25 us), and the searches of a batch run
  *  side by side without waiting for each other's rounds. */
 template <int kBlock>
-__global__ void __launch_bounds__ (kBlock) blockSearchKernel (Csr g, BatchSlots sl, BatchJob job)
+__global__ void __launch_bounds__ (kBlock, 1024 / kBlock) blockSearchKernel (Csr g, BatchSlots sl, BatchJob job)
 {
   using Scan = cub::BlockScan<int, kBlock>;
   __shared__ typename Scan::TempStorage scan_tmp;

@@ -438,6 +438,29 @@ ensureBatch (const DevicePool& pool, std::size_t d, GeodesicSearch::Impl::PerDev
   p.batch = detail::makeCudaSsspBatch (p.graph, slots);
 }
 
+/** \brief f(d, batch) on a host thread for each logical device d (CUDA), with its batch engine made and
+ *  held; the first error rethrown after all have finished. */
+template <typename F>
+void
+onEachBatch (const DevicePool& pool, GeodesicSearch::Impl& impl, const GeodesicGraph& g, const std::vector<float>& xyz, F f)
+{
+  FirstError error;
+  std::vector<std::thread> workers;
+  for (std::size_t d = 0; d < pool.size (); ++d)
+    workers.emplace_back ([&, d] {
+      try {
+        auto& p = impl.per[d];
+        std::lock_guard<std::mutex> guard (p.batch_lock);
+        ensureBatch (pool, d, p, g, xyz);
+        f (d, p);
+      } catch (...) {
+        error.capture ();
+      }
+    });
+  for (auto& w : workers) w.join ();
+  error.rethrow ();
+}
+
 /** \brief f(lane) with a lane of logical device d (CUDA), made on first use, waiting while all are busy. */
 template <typename F>
 void
@@ -533,35 +556,24 @@ GeodesicSearch::paths (const std::vector<std::pair<std::int32_t, std::int32_t>>&
   if (pool_->allCuda () && m >= kEngineFrom) {
     // A host thread a device, each taking the next chunk of its batch's capacity: many searches a launch.
     std::atomic<std::int64_t> next (0);
-    std::vector<std::thread> workers;
-    for (std::size_t d = 0; d < D; ++d)
-      workers.emplace_back ([&, d] {
-        try {
-          auto& p = impl_->per[d];
-          std::lock_guard<std::mutex> guard (p.batch_lock);
-          ensureBatch (*pool_, d, p, *graph_, xyz_);
-          // One call for the whole batch on one device; with several, chunks that they share out.
-          const std::int64_t share = D == 1 ? m : std::max<std::int64_t> (256, (m + 4 * D - 1) / (4 * D));
-          const int cap = static_cast<int> (std::min<std::int64_t> (p.batch->capacity (), share));
-          std::vector<std::vector<std::int32_t>> chunk;
-          for (;;) {
-            const std::int64_t b = next.fetch_add (cap);
-            if (b >= m) break;
-            const int k = static_cast<int> (std::min<std::int64_t> (cap, m - b));
-            p.batch->paths (pairs.data () + b, k, chunk, lengths.data () + b);
-            for (int i = 0; i < k; ++i) out[static_cast<std::size_t> (b + i)] = std::move (chunk[static_cast<std::size_t> (i)]);
-            std::int64_t rounds = 0, buckets = 0;
-            p.batch->lastCounts (rounds, buckets);
-            std::lock_guard<std::mutex> counts_guard (p.lock);
-            p.last_rounds = rounds;
-            p.last_buckets = buckets;
-          }
-        } catch (...) {
-          error.capture ();
-        }
-      });
-    for (auto& w : workers) w.join ();
-    error.rethrow ();
+    onEachBatch (*pool_, *impl_, *graph_, xyz_, [&] (std::size_t, Impl::PerDevice& p) {
+      // One call for the whole batch on one device; with several, chunks that they share out.
+      const std::int64_t share = D == 1 ? m : std::max<std::int64_t> (256, (m + 4 * D - 1) / (4 * D));
+      const int cap = static_cast<int> (std::min<std::int64_t> (p.batch->capacity (), share));
+      std::vector<std::vector<std::int32_t>> chunk;
+      for (;;) {
+        const std::int64_t b = next.fetch_add (cap);
+        if (b >= m) break;
+        const int k = static_cast<int> (std::min<std::int64_t> (cap, m - b));
+        p.batch->paths (pairs.data () + b, k, chunk, lengths.data () + b);
+        for (int i = 0; i < k; ++i) out[static_cast<std::size_t> (b + i)] = std::move (chunk[static_cast<std::size_t> (i)]);
+        std::int64_t rounds = 0, buckets = 0;
+        p.batch->lastCounts (rounds, buckets);
+        std::lock_guard<std::mutex> counts_guard (p.lock);
+        p.last_rounds = rounds;
+        p.last_buckets = buckets;
+      }
+    });
     return;
   }
   int threads = 0;
@@ -617,26 +629,14 @@ GeodesicSearch::distancesBetween (const std::int32_t* sources, std::size_t m, co
     // Chunks of sources (at most 2^25 distances each) shared out over the devices, a host thread each.
     const std::size_t chunk = std::max<std::size_t> (1, std::min<std::size_t> (std::size_t (1) << 14, (std::size_t (1) << 25) / t));
     std::atomic<std::size_t> next (0);
-    std::vector<std::thread> workers;
-    const std::size_t D = pool_->size ();
-    for (std::size_t d = 0; d < D; ++d)
-      workers.emplace_back ([&, d] {
-        try {
-          auto& p = impl_->per[d];
-          std::lock_guard<std::mutex> guard (p.batch_lock);
-          ensureBatch (*pool_, d, p, *graph_, xyz_);
-          for (;;) {
-            const std::size_t b = next.fetch_add (chunk);
-            if (b >= m) break;
-            const std::size_t k = std::min (chunk, m - b);
-            p.batch->distancesTo (sources + b, static_cast<int> (k), targets, static_cast<int> (t), out.data () + b * t);
-          }
-        } catch (...) {
-          error.capture ();
-        }
-      });
-    for (auto& w : workers) w.join ();
-    error.rethrow ();
+    onEachBatch (*pool_, *impl_, *graph_, xyz_, [&] (std::size_t, Impl::PerDevice& p) {
+      for (;;) {
+        const std::size_t b = next.fetch_add (chunk);
+        if (b >= m) break;
+        const std::size_t k = std::min (chunk, m - b);
+        p.batch->distancesTo (sources + b, static_cast<int> (k), targets, static_cast<int> (t), out.data () + b * t);
+      }
+    });
     return;
   }
   // The host Dijkstra stopped once the targets are settled, a source a task.

@@ -118,6 +118,56 @@ sourcesKernel (const std::int32_t* q, int qn, unsigned long long* dist, std::int
   src_pos[q[i]] = static_cast<std::int32_t> (i);
 }
 
+/** \brief kEdgeChunk edges [e0, end) of a point at distance du, their loads issued together before any
+ *  atomic (a relax round is otherwise a chain of dependent loads an edge): the neighbours, the folded
+ *  distances du + l, and the neighbours' distances as they read now (a plain read: distances only fall,
+ *  so an edge whose fold is not below it cannot improve). */
+struct EdgeChunk
+{
+  std::int32_t v[kEdgeChunk];
+  double nd[kEdgeChunk];
+  unsigned long long cur[kEdgeChunk];
+
+  __device__ __forceinline__ void
+  load (const Csr& g, const unsigned long long* dist, double du, std::int64_t e0, std::int64_t end)
+  {
+#pragma unroll
+    for (int j = 0; j < kEdgeChunk; ++j) {
+      const bool in = e0 + j < end;
+      v[j] = in ? g.nbr[e0 + j] : 0;
+      nd[j] = in ? du + static_cast<double> (g.len[e0 + j]) : 0.0;
+    }
+#pragma unroll
+    for (int j = 0; j < kEdgeChunk; ++j) cur[j] = e0 + j < end ? dist[v[j]] : 0ull;
+  }
+  /** \brief Edge j's fold as bits when it may improve its neighbour, else kInf (also past the end). */
+  __device__ __forceinline__ unsigned long long
+  candidate (int j, std::int64_t e0, std::int64_t end) const
+  {
+    if (e0 + j >= end) return kInf;
+    const unsigned long long nb = static_cast<unsigned long long> (__double_as_longlong (nd[j]));
+    return nb < cur[j] ? nb : kInf;
+  }
+};
+
+/** \brief f(v, d, bits of d) for every edge (u, v) whose fold d = d(u) + l may improve v, kEdgeChunk
+ *  edges' loads at a time (the relax loop of both kinds of rounds). */
+template <typename F>
+__device__ __forceinline__ void
+forEachCandidate (const Csr& g, const unsigned long long* dist, std::int32_t u, F f)
+{
+  const double du = __longlong_as_double (static_cast<long long> (dist[u]));
+  for (std::int64_t e0 = g.off[u], end = g.off[u + 1]; e0 < end; e0 += kEdgeChunk) {
+    EdgeChunk c;
+    c.load (g, dist, du, e0, end);
+#pragma unroll
+    for (int j = 0; j < kEdgeChunk; ++j) {
+      const unsigned long long nb = c.candidate (j, e0, end);
+      if (nb != kInf) f (c.v[j], c.nd[j], nb);
+    }
+  }
+}
+
 /** \brief A relax round, this block's share (stride: the grid): every edge of the queued vertices. */
 __device__ __forceinline__ void
 relaxRound (const Csr& g, Control* c, int round, std::int32_t* q0, std::int32_t* q1, unsigned long long* dist, std::uint8_t* far, int* stamp,
@@ -129,35 +179,13 @@ relaxRound (const Csr& g, Control* c, int round, std::int32_t* q0, std::int32_t*
   std::int32_t* next = (round & 1) ? q0 : q1;
   for (std::int64_t i = blockIdx.x * static_cast<std::int64_t> (blockDim.x) + threadIdx.x; i < qn;
        i += static_cast<std::int64_t> (gridDim.x) * blockDim.x) {
-    const std::int32_t u = q[i];
-    const double du = __longlong_as_double (static_cast<long long> (dist[u]));
-    // kEdgeChunk edges at a time, their loads issued together (as the batch engine's rounds).
-    for (std::int64_t e0 = g.off[u], end = g.off[u + 1]; e0 < end; e0 += kEdgeChunk) {
-      std::int32_t vs[kEdgeChunk];
-      double nds[kEdgeChunk];
-      unsigned long long cur[kEdgeChunk];
-#pragma unroll
-      for (int j = 0; j < kEdgeChunk; ++j) {
-        const bool in = e0 + j < end;
-        vs[j] = in ? g.nbr[e0 + j] : 0;
-        nds[j] = in ? du + static_cast<double> (g.len[e0 + j]) : 0.0;
-      }
-#pragma unroll
-      for (int j = 0; j < kEdgeChunk; ++j) cur[j] = e0 + j < end ? dist[vs[j]] : 0ull;
-#pragma unroll
-      for (int j = 0; j < kEdgeChunk; ++j) {
-        if (e0 + j >= end) break;
-        const std::int32_t v = vs[j];
-        const double nd = nds[j];
-        const unsigned long long nb = static_cast<unsigned long long> (__double_as_longlong (nd));
-        if (nb >= cur[j]) continue; // a plain read first: distances only fall
-        if (nb >= atomicMin (dist + v, nb)) continue;
-        if (nd + t.h (g.xyz, v) < T)
-          push (v, round, stamp, next, c);
-        else
-          far[v] = 1;
-      }
-    }
+    forEachCandidate (g, dist, q[i], [&] (std::int32_t v, double nd, unsigned long long nb) {
+      if (nb >= atomicMin (dist + v, nb)) return;
+      if (nd + t.h (g.xyz, v) < T)
+        push (v, round, stamp, next, c);
+      else
+        far[v] = 1;
+    });
   }
 }
 
@@ -459,44 +487,21 @@ __global__ void __launch_bounds__ (kBlock, 1024 / kBlock) blockSearchKernel (Csr
         const std::int32_t* q = (round & 1) ? q1 : q0;
         const int qn = s_qn;
         for (int i = tid; i < qn; i += kBlock) {
-          const std::int32_t u = q[i];
-          const double du = __longlong_as_double (static_cast<long long> (dist[u]));
-          // The edges kEdgeChunk at a time, their loads issued together (most edges fail the plain
-          // distance test, and one after the other each would wait for its own chain of loads).
-          for (std::int64_t e0 = g.off[u], end = g.off[u + 1]; e0 < end; e0 += kEdgeChunk) {
-            std::int32_t vs[kEdgeChunk];
-            double nds[kEdgeChunk];
-            unsigned long long cur[kEdgeChunk];
-#pragma unroll
-            for (int j = 0; j < kEdgeChunk; ++j) {
-              const bool in = e0 + j < end;
-              vs[j] = in ? g.nbr[e0 + j] : 0;
-              nds[j] = in ? du + static_cast<double> (g.len[e0 + j]) : 0.0;
+          forEachCandidate (g, dist, q[i], [&] (std::int32_t v, double nd, unsigned long long nb) {
+            const unsigned long long old = atomicMin (dist + v, nb);
+            if (nb >= old) return;
+            const double h = t.h (g.xyz, v);
+            if (old == kInf) { // first touched: remembered for the reset, its term for the filters
+              touched[atomicAdd (&s_tn, 1)] = v;
+              hv[v] = h;
             }
-#pragma unroll
-            for (int j = 0; j < kEdgeChunk; ++j) cur[j] = e0 + j < end ? dist[vs[j]] : 0ull;
-#pragma unroll
-            for (int j = 0; j < kEdgeChunk; ++j) {
-              if (e0 + j >= end) break;
-              const std::int32_t v = vs[j];
-              const double nd = nds[j];
-              const unsigned long long nb = static_cast<unsigned long long> (__double_as_longlong (nd));
-              if (nb >= cur[j]) continue; // a plain read first: distances only fall
-              const unsigned long long old = atomicMin (dist + v, nb);
-              if (nb >= old) continue;
-              const double h = t.h (g.xyz, v);
-              if (old == kInf) { // first touched: remembered for the reset, its term for the filters
-                touched[atomicAdd (&s_tn, 1)] = v;
-                hv[v] = h;
-              }
-              if (nd + h < T) {
-                if (atomicExch (stamp + v, round) != round) next[atomicAdd (s_nn + (round & 1), 1)] = v;
-              } else {
-                const unsigned bit = 1u << (v & 31);
-                if (!(atomicOr (far_bits + (v >> 5), bit) & bit)) far[atomicAdd (&s_fn, 1)] = v;
-              }
+            if (nd + h < T) {
+              if (atomicExch (stamp + v, round) != round) next[atomicAdd (s_nn + (round & 1), 1)] = v;
+            } else {
+              const unsigned bit = 1u << (v & 31);
+              if (!(atomicOr (far_bits + (v >> 5), bit) & bit)) far[atomicAdd (&s_fn, 1)] = v;
             }
-          }
+          });
         }
         __syncthreads ();
         const int nn = s_nn[round & 1];

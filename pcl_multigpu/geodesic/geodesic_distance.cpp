@@ -134,17 +134,49 @@ geodesicDistancesTo (const GeodesicGraph& g, std::int32_t source, const std::vec
 {
   const std::size_t n = g.n;
   if (source < 0 || static_cast<std::size_t> (source) >= n) throw InvalidArgument ("pcl_multigpu: geodesic source index out of range");
-  std::vector<double> dist (n, std::numeric_limits<double>::infinity ());
-  std::vector<char> done (n, 0), wanted (n, 0);
+  for (std::int32_t t : targets)
+    if (t < 0 || static_cast<std::size_t> (t) >= n) throw InvalidArgument ("pcl_multigpu: geodesic target index out of range");
+  // A per-thread workspace of n entries kept between calls (distancesBetween calls this a source at a
+  // time: a stopped search touches a fraction of the points, an allocation of n entries a call would
+  // cost more than it), only the entries touched put back afterwards.
+  struct Work
+  {
+    std::vector<double> dist;
+    std::vector<char> done, wanted;
+    std::vector<std::int32_t> touched;
+  };
+  thread_local Work w;
+  if (w.dist.size () != n) {
+    w.dist.assign (n, std::numeric_limits<double>::infinity ());
+    w.done.assign (n, 0);
+    w.wanted.assign (n, 0);
+  }
+  struct Reset
+  {
+    Work& w;
+    const std::vector<std::int32_t>& targets;
+    ~Reset ()
+    {
+      for (std::int32_t v : w.touched) {
+        w.dist[static_cast<std::size_t> (v)] = std::numeric_limits<double>::infinity ();
+        w.done[static_cast<std::size_t> (v)] = 0;
+      }
+      for (std::int32_t t : targets) w.wanted[static_cast<std::size_t> (t)] = 0;
+      w.touched.clear ();
+    }
+  } reset{w, targets};
+  std::vector<double>& dist = w.dist;
+  std::vector<char>& done = w.done;
+  std::vector<char>& wanted = w.wanted;
   std::size_t left = 0;
   for (std::int32_t t : targets) {
-    if (t < 0 || static_cast<std::size_t> (t) >= n) throw InvalidArgument ("pcl_multigpu: geodesic target index out of range");
     if (!wanted[static_cast<std::size_t> (t)]) ++left;
     wanted[static_cast<std::size_t> (t)] = 1;
   }
   using Item = std::pair<double, std::int32_t>;
   std::priority_queue<Item, std::vector<Item>, std::greater<Item>> heap;
   dist[static_cast<std::size_t> (source)] = 0.0;
+  w.touched.push_back (source);
   heap.emplace (0.0, source);
   while (!heap.empty () && left > 0) {
     const auto [d, u] = heap.top ();
@@ -157,6 +189,7 @@ geodesicDistancesTo (const GeodesicGraph& g, std::int32_t source, const std::vec
       const std::size_t v = static_cast<std::size_t> (g.nbr[static_cast<std::size_t> (e)]);
       const double nd = d + static_cast<double> (g.length[static_cast<std::size_t> (e)]);
       if (!done[v] && nd < dist[v]) {
+        if (dist[v] == std::numeric_limits<double>::infinity ()) w.touched.push_back (static_cast<std::int32_t> (v));
         dist[v] = nd;
         heap.emplace (nd, static_cast<std::int32_t> (v));
       }

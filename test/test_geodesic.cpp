@@ -333,6 +333,39 @@ INSTANTIATE_TEST_SUITE_P (Backends, Geodesic, testing::Values ("cpu", "cpu:3", "
 
 #include "pcl_multigpu/geodesic/geodesic_path.h"
 
+TEST_P (Geodesic, ReusedNeighbourhoodsGiveTheSamePaths)
+{
+  // The refinement's neighbour lists reused from one iteration to the next (NeighbourCache) against a grid
+  // query every time: the same points and lengths bit for bit, on a noisy sphere with uneven sampling
+  // (a denser cap) and on a small cloud where fewer than 64 neighbours exist near the ends.
+  Cloud c = sphere (60000, 0.004f, 31);
+  Cloud cap = sphere (20000, 0.004f, 32);
+  for (std::size_t i = 0; i < size (cap); ++i)
+    if (cap[3 * i + 2] > 0.6f) c.insert (c.end (), &cap[3 * i], &cap[3 * i] + 3);
+  Cloud tiny = sphere (300, 0.f, 33);
+  for (const Cloud* cloud : {&c, &tiny}) {
+    mg::GeodesicPathSolver solver (pool_, cloud->data (), size (*cloud), 12);
+    std::mt19937 rng (5);
+    std::vector<std::pair<std::int32_t, std::int32_t>> pairs;
+    for (int t = 0; t < 12; ++t) pairs.emplace_back (static_cast<std::int32_t> (rng () % size (*cloud)), static_cast<std::int32_t> (rng () % size (*cloud)));
+    std::vector<mg::GeodesicPathResult> with, without;
+    with.resize (pairs.size ());
+    without.resize (pairs.size ());
+    solver.paths (pairs, 0, pairs.size (), with, 100, 2);
+    solver.setNeighbourReuse (false);
+    solver.paths (pairs, 0, pairs.size (), without, 100, 2);
+    solver.setNeighbourReuse (true);
+    std::size_t refined = 0;
+    for (std::size_t t = 0; t < pairs.size (); ++t) {
+      EXPECT_EQ (with[t].points, without[t].points) << t;
+      EXPECT_EQ (with[t].length, without[t].length) << t;
+      EXPECT_EQ (with[t].iterations, without[t].iterations) << t;
+      refined += with[t].iterations > 0;
+    }
+    if (cloud == &c) EXPECT_GT (refined, 8u); // the comparison is of refined paths, not of trivial ones
+  }
+}
+
 TEST_P (Geodesic, PathsOnASphereAndAPlaneApproachTheExactGeodesic)
 {
   // 100k points on the unit sphere, endpoints 90 degrees apart on a great circle: exact length pi / 2.

@@ -458,7 +458,7 @@ GeodesicPathSolver::refine (const std::vector<std::int32_t>& ids, int max_iterat
       for (std::size_t row = 0; row < nu; ++row) p[3 + row] = b[row];
     // (2) normals and (3) projection from one neighbourhood query a point, (4) one Taubin pass (lambda
     // then mu) on the interior points; the normals carried through the resampling (interpolated).
-    normalsAndProject (p, nrm, &cache);
+    normalsAndProject (p, nrm, reuse_neighbours_ ? &cache : nullptr);
     for (double s : {0.63, -0.64}) {
       std::vector<double> q = p;
       for (std::size_t i = 1; i + 1 < m; ++i)
@@ -473,8 +473,8 @@ GeodesicPathSolver::refine (const std::vector<std::int32_t>& ids, int max_iterat
   }
   // At the cloud's spacing again, back onto the cloud along fresh normals, then the figures.
   resample (p, h_, &nrm);
-  normalsAndProject (p, nrm, &cache);
-  normalsAt (p, nrm, &cache);
+  normalsAndProject (p, nrm, reuse_neighbours_ ? &cache : nullptr);
+  normalsAt (p, nrm, reuse_neighbours_ ? &cache : nullptr);
   r.length = polylineLength (p);
   r.mean_curvature = curvature (p, nrm, &r.max_curvature);
   r.points.assign (p.begin (), p.end ());

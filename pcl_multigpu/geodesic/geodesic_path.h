@@ -74,6 +74,11 @@ public:
    *  default. The same paths either way. Not to be called while paths are being computed. */
   void useLandmarks (std::size_t count = 32) { search_->useLandmarks (count); }
 
+  /** \brief Whether the refinement takes its neighbourhoods from the last iteration's lists where they
+   *  are provably the same (on by default: the same paths bit for bit, ~90% fewer grid queries); off:
+   *  a grid query every time (for comparisons). Not to be called while paths are being computed. */
+  void setNeighbourReuse (bool on) { reuse_neighbours_ = on; }
+
   /** \brief The cloud point nearest to (x, y, z). */
   std::int32_t nearest (float x, float y, float z) const;
 
@@ -104,6 +109,7 @@ private:
   void normalsAndProject (std::vector<double>& p, std::vector<double>& n, NeighbourCache* cache = nullptr) const;
   double curvature (const std::vector<double>& p, const std::vector<double>& n, double* max_out) const;
 
+  bool reuse_neighbours_ = true;
   std::vector<float> xyz_;     ///< packed copy of the cloud
   std::vector<float> normals_; ///< unoriented cloud normals (NaN where undefined)
   std::shared_ptr<const GeodesicGraph> graph_;

@@ -1163,9 +1163,11 @@ private:
   {
     const int want = std::min (max_slots_, std::max (1, m));
     if (want > slots_) {
-      slots_ = std::min (max_slots_, std::max (want, 2 * slots_));
+      const int grown = std::min (max_slots_, std::max (want, 2 * slots_));
+      slots_ = 0; // until every array below is in place (an allocation that throws leaves none usable)
+      dirty_ = true;
       const std::size_t n = static_cast<std::size_t> (std::max<std::int64_t> (n_, 1));
-      const std::size_t all = static_cast<std::size_t> (slots_) * n;
+      const std::size_t all = static_cast<std::size_t> (grown) * n;
       const std::size_t words = (n + 31) / 32;
       dist_.release ();
       hv_.release ();
@@ -1178,14 +1180,14 @@ private:
       dist_.reserve (dev_, all);
       hv_.reserve (dev_, all);
       stamp_.reserve (dev_, all);
-      far_bits_.reserve (dev_, static_cast<std::size_t> (slots_) * words);
+      far_bits_.reserve (dev_, static_cast<std::size_t> (grown) * words);
       q0_.reserve (dev_, all);
       q1_.reserve (dev_, all);
       far_.reserve (dev_, all);
       touched_.reserve (dev_, all);
       sl_ = BatchSlots{dist_.data (), hv_.data (), stamp_.data (), far_bits_.data (), q0_.data (), q1_.data (), far_.data (), touched_.data (),
                        static_cast<std::int64_t> (n), static_cast<std::int64_t> (words)};
-      dirty_ = true;
+      slots_ = grown;
     }
     if (dirty_) {
       const std::int64_t slots = slots_;
@@ -1200,8 +1202,9 @@ private:
   grow (int m)
   {
     if (m <= cap_) return;
-    cap_ = std::max (m, std::min (kMaxCall, 2 * cap_));
-    const std::size_t c = static_cast<std::size_t> (cap_);
+    const int grown = std::max (m, std::min (kMaxCall, 2 * cap_));
+    cap_ = 0; // until every array below is in place
+    const std::size_t c = static_cast<std::size_t> (grown);
     ends_.reserve (dev_, 2 * c);
     target_.reserve (dev_, c);
     key0_.reserve (dev_, c);
@@ -1214,11 +1217,13 @@ private:
     h_offset_ = PinnedBuffer<unsigned long long> (c, true);
     h_count_ = PinnedBuffer<int> (c, true);
     h_length_ = PinnedBuffer<unsigned long long> (c, true);
+    cap_ = grown;
   }
   void
   growPool (std::size_t entries)
   {
     if (entries <= pool_cap_) return;
+    pool_cap_ = 0;
     pool_.reserve (dev_, entries);
     pool_cap_ = entries;
   }

@@ -201,11 +201,10 @@ struct GeodesicPathSolver::NeighbourCache
   std::vector<std::uint64_t> key; ///< kCacheK a point
   std::vector<float> xyz;         ///< their coordinates, 3 kCacheK a point (read in place of the cloud's, scattered in memory)
   std::vector<int> count;         ///< entries of each list (< kCacheK only near a small cloud)
-  std::size_t hits = 0, misses = 0;
 };
 
 int
-GeodesicPathSolver::neighbours (NeighbourCache* cache, std::size_t i, std::size_t m, const double q[3], int k, std::int32_t* idx, float* d2) const
+GeodesicPathSolver::neighbours (NeighbourCache* cache, std::size_t i, const double q[3], int k, std::int32_t* idx, float* d2) const
 {
   const float x = static_cast<float> (q[0]), y = static_cast<float> (q[1]), z = static_cast<float> (q[2]);
   if (!cache) {
@@ -213,55 +212,45 @@ GeodesicPathSolver::neighbours (NeighbourCache* cache, std::size_t i, std::size_
     return grid_.knn (x, y, z, k, INFINITY, scratch, idx, d2);
   }
   constexpr int K = NeighbourCache::kCacheK;
-  const std::size_t kept = cache->count.size ();
-  if (kept > 0) {
-    const std::size_t j = kept == m || m <= 1 ? std::min (i, kept - 1)
-                                              : std::min (kept - 1, static_cast<std::size_t> (std::llround (static_cast<double> (i) * static_cast<double> (kept - 1) /
-                                                                                                              static_cast<double> (m - 1))));
-    const int c = cache->count[j];
-    if (c == K) {
-      const double* at = &cache->at[3 * j];
-      const double dx = q[0] - at[0], dy = q[1] - at[1], dz = q[2] - at[2];
-      const double shift = std::sqrt (dx * dx + dy * dy + dz * dz);
-      const std::uint64_t* list = &cache->key[j * K];
-      const float* pts = &cache->xyz[3 * j * K];
-      const double r = std::sqrt (static_cast<double> (bitsFloat (static_cast<std::uint32_t> (list[K - 1] >> 32))));
-      std::uint64_t keys[K];
-      for (int e = 0; e < K; ++e) {
-        const std::int32_t id = static_cast<std::int32_t> (static_cast<std::uint32_t> (list[e]));
-        const float* s = pts + 3 * e;
-        keys[e] = KnnList::pack (squaredDistance (x, y, z, s[0], s[1], s[2]), id);
+  // keepNeighbours() laid the cache out for this path: entry i is point i's.
+  if (cache->count[i] == K) {
+    const double* at = &cache->at[3 * i];
+    const double dx = q[0] - at[0], dy = q[1] - at[1], dz = q[2] - at[2];
+    const double shift = std::sqrt (dx * dx + dy * dy + dz * dz);
+    const std::uint64_t* list = &cache->key[i * K];
+    const float* pts = &cache->xyz[3 * i * K];
+    const double r = std::sqrt (static_cast<double> (bitsFloat (static_cast<std::uint32_t> (list[K - 1] >> 32))));
+    std::uint64_t keys[K];
+    for (int e = 0; e < K; ++e) {
+      const std::int32_t id = static_cast<std::int32_t> (static_cast<std::uint32_t> (list[e]));
+      const float* s = pts + 3 * e;
+      keys[e] = KnnList::pack (squaredDistance (x, y, z, s[0], s[1], s[2]), id);
+    }
+    for (int e = 1; e < K; ++e) { // insertion sort: the kept order (from the nearby point) is nearly the new one
+      const std::uint64_t v = keys[e];
+      int f = e;
+      for (; f > 0 && keys[f - 1] > v; --f) keys[f] = keys[f - 1];
+      keys[f] = v;
+    }
+    const double rk = std::sqrt (static_cast<double> (bitsFloat (static_cast<std::uint32_t> (keys[k - 1] >> 32))));
+    if (rk < (r - shift) * (1 - 1e-5)) {
+      for (int e = 0; e < k; ++e) {
+        idx[e] = static_cast<std::int32_t> (static_cast<std::uint32_t> (keys[e]));
+        d2[e] = bitsFloat (static_cast<std::uint32_t> (keys[e] >> 32));
       }
-      for (int e = 1; e < K; ++e) { // insertion sort: the kept order (from the nearby point) is nearly the new one
-        const std::uint64_t v = keys[e];
-        int f = e;
-        for (; f > 0 && keys[f - 1] > v; --f) keys[f] = keys[f - 1];
-        keys[f] = v;
-      }
-      const double rk = std::sqrt (static_cast<double> (bitsFloat (static_cast<std::uint32_t> (keys[k - 1] >> 32))));
-      if (rk < (r - shift) * (1 - 1e-5)) {
-        ++cache->hits;
-        for (int e = 0; e < k; ++e) {
-          idx[e] = static_cast<std::int32_t> (static_cast<std::uint32_t> (keys[e]));
-          d2[e] = bitsFloat (static_cast<std::uint32_t> (keys[e] >> 32));
-        }
-        return k;
-      }
+      return k;
     }
   }
-  ++cache->misses;
   std::uint64_t scratch[K];
   std::int32_t fi[K];
   float fd[K];
   const int c = grid_.knn (x, y, z, K, INFINITY, scratch, fi, fd);
-  if (i < cache->count.size () && cache->count.size () == m) { // refill this point's entry
-    for (int e = 0; e < c; ++e) {
-      cache->key[i * K + static_cast<std::size_t> (e)] = KnnList::pack (fd[e], fi[e]);
-      for (int a = 0; a < 3; ++a) cache->xyz[3 * (i * K + static_cast<std::size_t> (e)) + a] = xyz_[3 * static_cast<std::size_t> (fi[e]) + a];
-    }
-    cache->count[i] = c;
-    for (int a = 0; a < 3; ++a) cache->at[3 * i + a] = q[a];
+  for (int e = 0; e < c; ++e) { // this point's entry refilled
+    cache->key[i * K + static_cast<std::size_t> (e)] = KnnList::pack (fd[e], fi[e]);
+    for (int a = 0; a < 3; ++a) cache->xyz[3 * (i * K + static_cast<std::size_t> (e)) + a] = xyz_[3 * static_cast<std::size_t> (fi[e]) + a];
   }
+  cache->count[i] = c;
+  for (int a = 0; a < 3; ++a) cache->at[3 * i + a] = q[a];
   const int out = std::min (c, k);
   std::copy (fi, fi + out, idx);
   std::copy (fd, fd + out, d2);
@@ -271,9 +260,8 @@ GeodesicPathSolver::neighbours (NeighbourCache* cache, std::size_t i, std::size_
 void
 GeodesicPathSolver::keepNeighbours (NeighbourCache* cache, std::size_t m) const
 {
-  // Lists of another length (the path resampled to another count) are still valid bounds for nearby
-  // points (neighbours() maps point i to the kept point at the same arc fraction), so they stay until
-  // the first query of the new length refills them one by one.
+  // Lists of a path of another length (resampled to another count) are still valid bounds for nearby
+  // points: point i gets the kept list at the same arc fraction (neighbours() certifies or refills it).
   if (!cache || cache->count.size () == m) return;
   NeighbourCache fresh;
   fresh.at.resize (3 * m);
@@ -290,8 +278,6 @@ GeodesicPathSolver::keepNeighbours (NeighbourCache* cache, std::size_t m) const
     std::copy (cache->xyz.begin () + static_cast<std::ptrdiff_t> (3 * j * NeighbourCache::kCacheK),
                cache->xyz.begin () + static_cast<std::ptrdiff_t> (3 * (j + 1) * NeighbourCache::kCacheK), fresh.xyz.begin () + static_cast<std::ptrdiff_t> (3 * i * NeighbourCache::kCacheK));
   }
-  fresh.hits = cache->hits;
-  fresh.misses = cache->misses;
   *cache = std::move (fresh);
 }
 
@@ -304,7 +290,7 @@ GeodesicPathSolver::normalsAt (const std::vector<double>& p, std::vector<double>
   std::int32_t idx[kNormalK];
   float d2[kNormalK];
   for (std::size_t i = 0; i < m; ++i) {
-    const int c = neighbours (cache, i, m, &p[3 * i], kNormalK, idx, d2);
+    const int c = neighbours (cache, i, &p[3 * i], kNormalK, idx, d2);
     blendNormals (idx, d2, c, &n[3 * i]);
   }
 }
@@ -319,7 +305,7 @@ GeodesicPathSolver::normalsAndProject (std::vector<double>& p, std::vector<doubl
   float d2[kProjectK];
   const double h = h_;
   for (std::size_t i = 0; i < m; ++i) {
-    const int c = neighbours (cache, i, m, &p[3 * i], kProjectK, idx, d2);
+    const int c = neighbours (cache, i, &p[3 * i], kProjectK, idx, d2);
     // The normal from the nearest kNormalK (the list is sorted), as normalsAt; then the projection
     // (Equation 8) along it, from all kProjectK.
     double* ni = &n[3 * i];

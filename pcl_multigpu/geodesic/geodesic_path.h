@@ -75,7 +75,8 @@ public:
   void useLandmarks (std::size_t count = 32) { search_->useLandmarks (count); }
 
   /** \brief Whether the refinement takes its neighbourhoods from the last iteration's lists where they
-   *  are provably the same (on by default: the same paths bit for bit, ~90% fewer grid queries); off:
+   *  are provably the same (on by default: the same paths bit for bit; 60-93% of the queries answered
+   *  from the lists on a 300k sphere, the most on long paths); off:
    *  a grid query every time (for comparisons). Not to be called while paths are being computed. */
   void setNeighbourReuse (bool on) { reuse_neighbours_ = on; }
 
@@ -97,10 +98,10 @@ private:
    *  cloud normals' signs aligned with the first, weights exp(-d / h); false when none is finite. */
   bool blendNormals (const std::int32_t* idx, const float* d2, int count, double* out) const;
   struct NeighbourCache; ///< (geodesic_path.cpp) the refinement's neighbour lists from one iteration to the next
-  /** \brief The k <= 64 nearest cloud points of q (point i of m of the path), sorted: from the cache
-   *  where provably the same (see NeighbourCache), else by a grid query that refills it. cache null: a
-   *  plain query. */
-  int neighbours (NeighbourCache* cache, std::size_t i, std::size_t m, const double q[3], int k, std::int32_t* idx, float* d2) const;
+  /** \brief The k <= 64 nearest cloud points of q (point i of the path, the cache laid out for it by
+   *  keepNeighbours), sorted: from the cache where provably the same (see NeighbourCache), else by a grid
+   *  query that refills entry i. cache null: a plain query. */
+  int neighbours (NeighbourCache* cache, std::size_t i, const double q[3], int k, std::int32_t* idx, float* d2) const;
   /** \brief The cache laid out for a path of m points (the kept lists mapped by arc fraction). */
   void keepNeighbours (NeighbourCache* cache, std::size_t m) const;
   void normalsAt (const std::vector<double>& p, std::vector<double>& n, NeighbourCache* cache = nullptr) const;

@@ -18,6 +18,7 @@
 #include "pcl_multigpu/geodesic/sssp_backend.h"
 #include "pcl_multigpu/runtime/buffer.h"
 #include "pcl_multigpu/runtime/cuda_check.cuh"
+#include "pcl_multigpu/runtime/env.h"
 #include "pcl_multigpu/runtime/error.h"
 
 namespace pcl {
@@ -265,19 +266,11 @@ controlStep (Control* c, const unsigned long long* dist)
 
 /** \brief One round, fused: every block does its share of the relax or filter work, and the last block
  *  to finish (an arrival counter, with fences: the threadFenceReduction pattern) advances the state.
- *  Every block reads the state before it arrives, so none reads it while it changes. Row blockIdx.y of
- *  the grid is search number blockIdx.y of a batch: its state cs[y], its arrays `stride` entries apart. */
+ *  Every block reads the state before it arrives, so none reads it while it changes. */
 __global__ void __launch_bounds__ (kThreads, 4) // 4 blocks an SM (grid_blocks_ = 4 x SMs: one wave)
-roundKernel (Csr g, Control* cs, std::int32_t* q0s, std::int32_t* q1s, unsigned long long* dists, std::uint8_t* fars, int* stamps,
-             const Target* ts, std::int64_t stride)
+roundKernel (Csr g, Control* c, std::int32_t* q0, std::int32_t* q1, unsigned long long* dist, std::uint8_t* far, int* stamp, const Target* target)
 {
-  const std::int64_t off = blockIdx.y * stride;
-  Control* c = cs + blockIdx.y;
-  std::int32_t *q0 = q0s + off, *q1 = q1s + off;
-  unsigned long long* dist = dists + off;
-  std::uint8_t* far = fars + off;
-  int* stamp = stamps + off;
-  const Target t = ts[blockIdx.y];
+  const Target t = *target;
   const int mode = c->mode, round = c->round;
   if (mode == kDone) return;
   if (mode == kRelax) relaxRound (g, c, round, q0, q1, dist, far, stamp, t);
@@ -693,7 +686,7 @@ public:
     mean = m ? mean / static_cast<double> (m) : 1.0;
     if (!(delta > 0)) {
       double factor = 16.0; // runs 9-10 (1M sphere): full field 30.1 / 26.6 / 24.0 / 22.4 ms at 4 / 8 / 16 / 32, A* 8.5-9.3 ms at all
-      if (const char* env = std::getenv ("PCL_MULTIGPU_SSSP_DELTA")) factor = std::max (0.01, std::atof (env));
+      factor = std::max (0.01, envNumber ("PCL_MULTIGPU_SSSP_DELTA", factor));
       delta = factor * mean;
     }
     this->delta = delta > 0 ? delta : 1.0;
@@ -923,7 +916,7 @@ private:
     for (int group = 4;; group = std::min (group * 2, 64)) { // short groups first: most paths are short
       for (int r = 0; r < group; ++r) {
         roundKernel<<<grid, kThreads, 0, stream_>>> (g, control_.data (), q_.data (), next_.data (), dist_.data (), far_.data (), stamp_.data (),
-                                                     target_.data (), 0);
+                                                     target_.data ());
       }
       PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("near-far rounds");
       PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (&h, control_.data (), sizeof (Control), cudaMemcpyDeviceToHost, stream_));
@@ -977,15 +970,17 @@ public:
     int sms = 0, per_sm = 0;
     PCL_MULTIGPU_CUDA_CHECK (cudaDeviceGetAttribute (&sms, cudaDevAttrMultiProcessorCount, dev_.ordinal));
     block_ = 256;
-    if (const char* env = std::getenv ("PCL_MULTIGPU_SSSP_BLOCK")) block_ = std::atoi (env) >= 512 ? 512 : std::atoi (env) <= 128 ? 128 : 256;
+    const double block = envNumber ("PCL_MULTIGPU_SSSP_BLOCK", 256);
+    block_ = block >= 512 ? 512 : block <= 128 ? 128 : 256;
     if (block_ == 128) PCL_MULTIGPU_CUDA_CHECK (cudaOccupancyMaxActiveBlocksPerMultiprocessor (&per_sm, blockSearchKernel<128>, 128, 0));
     else if (block_ == 512) PCL_MULTIGPU_CUDA_CHECK (cudaOccupancyMaxActiveBlocksPerMultiprocessor (&per_sm, blockSearchKernel<512>, 512, 0));
     else PCL_MULTIGPU_CUDA_CHECK (cudaOccupancyMaxActiveBlocksPerMultiprocessor (&per_sm, blockSearchKernel<256>, 256, 0));
     max_slots_ = std::max (1, std::min (slots, std::max (1, sms) * std::max (1, per_sm)));
-    if (const char* env = std::getenv ("PCL_MULTIGPU_SSSP_BATCH_DELTA")) batch_width_ = std::max (1e-3, std::atof (env));
+    batch_width_ = envNumber ("PCL_MULTIGPU_SSSP_BATCH_DELTA", 0); // 0: the defaults kWidth*
+    if (batch_width_ > 0) batch_width_ = std::max (1e-3, batch_width_);
     // For the tests: fewer blocks (several searches a block) and a small first pool (paths that do not fit).
-    if (const char* env = std::getenv ("PCL_MULTIGPU_SSSP_SLOTS")) max_slots_ = std::max (1, std::min (max_slots_, std::atoi (env)));
-    if (const char* env = std::getenv ("PCL_MULTIGPU_SSSP_POOL")) first_pool_ = static_cast<std::size_t> (std::max (1, std::atoi (env)));
+    max_slots_ = std::max (1, std::min (max_slots_, static_cast<int> (envNumber ("PCL_MULTIGPU_SSSP_SLOTS", max_slots_))));
+    first_pool_ = static_cast<std::size_t> (std::max (0.0, envNumber ("PCL_MULTIGPU_SSSP_POOL", 0))); // 0: sized by the call
     counters_.reserve (dev_, 4);
     h_counters_ = PinnedBuffer<unsigned long long> (4, true);
   }
@@ -1013,63 +1008,37 @@ public:
     PCL_MULTIGPU_CUDA_CHECK (cudaSetDevice (dev_.ordinal));
     ready (m);
     grow (m);
-    std::int32_t* h_from = h_ends_.data ();
-    std::int32_t* h_to = h_ends_.data () + cap_;
-    for (int s = 0; s < m; ++s) {
-      h_from[s] = pairs[s].first;
-      h_to[s] = pairs[s].second;
-      h_target_.data ()[s] = graph_->targetOf (pairs[s].first, pairs[s].second, h_key0_.data ()[s]);
-    }
     if (pool_cap_ == 0) growPool (first_pool_ ? first_pool_ : std::max<std::size_t> (std::size_t (1) << 22, static_cast<std::size_t> (m) * 1024));
-    auto up = [&] (void* dst, const void* src, std::size_t bytes) {
-      PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (dst, src, bytes, cudaMemcpyHostToDevice, stream_));
-    };
-    up (ends_.data (), h_from, m * sizeof (std::int32_t));
-    up (ends_.data () + cap_, h_to, m * sizeof (std::int32_t));
-    up (target_.data (), h_target_.data (), m * sizeof (Target));
-    up (key0_.data (), h_key0_.data (), m * sizeof (double));
     std::vector<int> todo (static_cast<std::size_t> (m));
     for (int s = 0; s < m; ++s) todo[static_cast<std::size_t> (s)] = s;
     rounds_ = buckets_ = 0;
-    for (int pass = 0; !todo.empty (); ++pass) {
-      if (pass > 0) { // the searches whose paths did not fit, again, into a pool that holds them all
-        const int k = static_cast<int> (todo.size ());
-        for (int i = 0; i < k; ++i) {
-          const int s = todo[static_cast<std::size_t> (i)];
-          h_from[i] = pairs[s].first;
-          h_to[i] = pairs[s].second;
-          h_target_.data ()[i] = graph_->targetOf (pairs[s].first, pairs[s].second, h_key0_.data ()[i]);
-        }
-        up (ends_.data (), h_from, k * sizeof (std::int32_t));
-        up (ends_.data () + cap_, h_to, k * sizeof (std::int32_t));
-        up (target_.data (), h_target_.data (), k * sizeof (Target));
-        up (key0_.data (), h_key0_.data (), k * sizeof (double));
-      }
+    while (!todo.empty ()) { // after the first pass: the searches whose paths did not fit, into a pool that holds them
       const int k = static_cast<int> (todo.size ());
-      PCL_MULTIGPU_CUDA_CHECK (cudaMemsetAsync (counters_.data (), 0, 4 * sizeof (unsigned long long), stream_));
-      BatchJob job{ends_.data (),
-                   ends_.data () + cap_,
-                   target_.data (),
-                   key0_.data (),
-                   k,
-                   (batch_width_ > 0 ? batch_width_ : graph_->landmarks ? kWidthLandmarks : kWidthEuclidean) * graph_->mean_edge,
-                   reinterpret_cast<int*> (counters_.data () + 3),
-                   pool_.data (),
-                   static_cast<unsigned long long> (pool_cap_),
-                   counters_.data () + 2,
-                   offset_.data (),
-                   count_.data (),
-                   length_.data (),
-                   counters_.data (),
-                   nullptr,
-                   0,
-                   nullptr};
-      const unsigned grid = static_cast<unsigned> (std::min (slots_, k));
-      const Csr g = graph_->csr ();
-      if (block_ == 128) blockSearchKernel<128><<<grid, 128, 0, stream_>>> (g, sl_, job);
-      else if (block_ == 512) blockSearchKernel<512><<<grid, 512, 0, stream_>>> (g, sl_, job);
-      else blockSearchKernel<256><<<grid, 256, 0, stream_>>> (g, sl_, job);
-      PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("blockSearchKernel");
+      for (int i = 0; i < k; ++i) {
+        const auto& pr = pairs[todo[static_cast<std::size_t> (i)]];
+        h_ends_.data ()[i] = pr.first;
+        h_ends_.data ()[cap_ + i] = pr.second;
+        h_target_.data ()[i] = graph_->targetOf (pr.first, pr.second, h_key0_.data ()[i]);
+      }
+      uploadSearches (k);
+      const BatchJob job{ends_.data (),
+                         ends_.data () + cap_,
+                         target_.data (),
+                         key0_.data (),
+                         k,
+                         (batch_width_ > 0 ? batch_width_ : graph_->landmarks ? kWidthLandmarks : kWidthEuclidean) * graph_->mean_edge,
+                         reinterpret_cast<int*> (counters_.data () + 3),
+                         pool_.data (),
+                         static_cast<unsigned long long> (pool_cap_),
+                         counters_.data () + 2,
+                         offset_.data (),
+                         count_.data (),
+                         length_.data (),
+                         counters_.data (),
+                         nullptr,
+                         0,
+                         nullptr};
+      launch (job);
       PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (h_counters_.data (), counters_.data (), 4 * sizeof (unsigned long long), cudaMemcpyDeviceToHost, stream_));
       PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (h_offset_.data (), offset_.data (), k * sizeof (unsigned long long), cudaMemcpyDeviceToHost, stream_));
       PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (h_count_.data (), count_.data (), k * sizeof (int), cudaMemcpyDeviceToHost, stream_));
@@ -1115,29 +1084,17 @@ public:
     grow (m);
     for (int s = 0; s < m; ++s) {
       h_ends_.data ()[s] = sources[s];
+      h_ends_.data ()[cap_ + s] = sources[s]; // `to`: unused, a valid index
       h_target_.data ()[s] = Target{0.f, 0.f, 0.f, 0}; // no A* term
       h_key0_.data ()[s] = 0.0;
     }
     const std::size_t cells = static_cast<std::size_t> (m) * static_cast<std::size_t> (t);
     targets_.reserve (dev_, static_cast<std::size_t> (t));
     tdist_.reserve (dev_, cells);
-    auto up = [&] (void* dst, const void* src, std::size_t bytes) {
-      PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (dst, src, bytes, cudaMemcpyHostToDevice, stream_));
-    };
-    up (ends_.data (), h_ends_.data (), m * sizeof (std::int32_t));
-    up (ends_.data () + cap_, h_ends_.data (), m * sizeof (std::int32_t)); // `to`: unused, a valid index
-    up (target_.data (), h_target_.data (), m * sizeof (Target));
-    up (key0_.data (), h_key0_.data (), m * sizeof (double));
-    up (targets_.data (), targets, t * sizeof (std::int32_t));
-    PCL_MULTIGPU_CUDA_CHECK (cudaMemsetAsync (counters_.data (), 0, 4 * sizeof (unsigned long long), stream_));
-    BatchJob job{ends_.data (), ends_.data () + cap_, target_.data (), key0_.data (), m, graph_->delta, reinterpret_cast<int*> (counters_.data () + 3),
-                 nullptr, 0, counters_.data () + 2, nullptr, nullptr, nullptr, counters_.data (), targets_.data (), t, tdist_.data ()};
-    const unsigned grid = static_cast<unsigned> (std::min (slots_, m));
-    const Csr g = graph_->csr ();
-    if (block_ == 128) blockSearchKernel<128><<<grid, 128, 0, stream_>>> (g, sl_, job);
-    else if (block_ == 512) blockSearchKernel<512><<<grid, 512, 0, stream_>>> (g, sl_, job);
-    else blockSearchKernel<256><<<grid, 256, 0, stream_>>> (g, sl_, job);
-    PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("blockSearchKernel (targets)");
+    uploadSearches (m);
+    PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (targets_.data (), targets, t * sizeof (std::int32_t), cudaMemcpyHostToDevice, stream_));
+    launch (BatchJob{ends_.data (), ends_.data () + cap_, target_.data (), key0_.data (), m, graph_->delta, reinterpret_cast<int*> (counters_.data () + 3),
+                     nullptr, 0, counters_.data () + 2, nullptr, nullptr, nullptr, counters_.data (), targets_.data (), t, tdist_.data ()});
     PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (h_counters_.data (), counters_.data (), 4 * sizeof (unsigned long long), cudaMemcpyDeviceToHost, stream_));
     PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (out, tdist_.data (), cells * sizeof (double), cudaMemcpyDeviceToHost, stream_));
     PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (stream_));
@@ -1195,6 +1152,32 @@ private:
       PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("restKernel");
     }
     dirty_ = true; // until the call completes
+  }
+
+  /** \brief The first k searches of the host arrays (h_ends_: `from` at [0, k), `to` at [cap_, cap_ + k);
+   *  targets and A* keys) to the device, the counters zeroed. */
+  void
+  uploadSearches (int k)
+  {
+    auto up = [&] (void* dst, const void* src, std::size_t bytes) {
+      PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (dst, src, bytes, cudaMemcpyHostToDevice, stream_));
+    };
+    up (ends_.data (), h_ends_.data (), k * sizeof (std::int32_t));
+    up (ends_.data () + cap_, h_ends_.data () + cap_, k * sizeof (std::int32_t));
+    up (target_.data (), h_target_.data (), k * sizeof (Target));
+    up (key0_.data (), h_key0_.data (), k * sizeof (double));
+    PCL_MULTIGPU_CUDA_CHECK (cudaMemsetAsync (counters_.data (), 0, 4 * sizeof (unsigned long long), stream_));
+  }
+  /** \brief The blocks over the job's searches (as many as there are slots, at most one a search). */
+  void
+  launch (const BatchJob& job)
+  {
+    const unsigned grid = static_cast<unsigned> (std::min (slots_, job.m));
+    const Csr g = graph_->csr ();
+    if (block_ == 128) blockSearchKernel<128><<<grid, 128, 0, stream_>>> (g, sl_, job);
+    else if (block_ == 512) blockSearchKernel<512><<<grid, 512, 0, stream_>>> (g, sl_, job);
+    else blockSearchKernel<256><<<grid, 256, 0, stream_>>> (g, sl_, job);
+    PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("blockSearchKernel");
   }
 
   /** \brief Per-search arrays for calls of m searches. */
@@ -1268,11 +1251,11 @@ makeCudaSsspLane (const std::shared_ptr<SsspGraph>& graph)
 }
 
 std::unique_ptr<SsspBatch>
-makeCudaSsspBatch (const std::shared_ptr<SsspGraph>& graph, int capacity)
+makeCudaSsspBatch (const std::shared_ptr<SsspGraph>& graph, int slots)
 {
   auto g = std::dynamic_pointer_cast<CudaGraph> (graph);
   if (!g) throw InvalidArgument ("pcl_multigpu: makeCudaSsspBatch given no CUDA graph");
-  return std::unique_ptr<SsspBatch> (new CudaSsspBatch (std::move (g), std::max (1, capacity)));
+  return std::unique_ptr<SsspBatch> (new CudaSsspBatch (std::move (g), std::max (1, slots)));
 }
 
 std::size_t

@@ -16,6 +16,7 @@
 #include "pcl_multigpu/smoothing/gabriel_search.h"
 #include "pcl_multigpu/runtime/buffer.h"
 #include "pcl_multigpu/runtime/cuda_check.cuh"
+#include "pcl_multigpu/runtime/env.h"
 #include "pcl_multigpu/runtime/error.h"
 
 namespace pcl {
@@ -173,10 +174,7 @@ knnWarpKernel (GridView g, QueryArgs a, int k, float cap2, std::int32_t* out_i, 
 inline bool
 threadPerQuery ()
 {
-  static const bool on = [] {
-    const char* v = std::getenv ("PCL_MULTIGPU_KNN_THREAD");
-    return v && *v && *v != '0';
-  }();
+  static const bool on = envFlag ("PCL_MULTIGPU_KNN_THREAD");
   return on;
 }
 

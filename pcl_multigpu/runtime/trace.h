@@ -5,7 +5,7 @@
 
 #include <cstdarg>
 #include <cstdio>
-#include <cstdlib>
+#include "pcl_multigpu/runtime/env.h"
 
 namespace pcl {
 namespace multigpu {
@@ -14,10 +14,7 @@ namespace detail {
 inline bool
 traceOn ()
 {
-  static const bool on = [] {
-    const char* v = std::getenv ("PCL_MULTIGPU_TRACE");
-    return v && *v && *v != '0';
-  }();
+  static const bool on = envFlag ("PCL_MULTIGPU_TRACE");
   return on;
 }
 

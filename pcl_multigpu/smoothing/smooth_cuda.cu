@@ -8,6 +8,7 @@
 #include "pcl_multigpu/knn/grid_replica.h"
 #include "pcl_multigpu/runtime/buffer.h"
 #include "pcl_multigpu/runtime/cuda_check.cuh"
+#include "pcl_multigpu/runtime/env.h"
 #include "pcl_multigpu/smoothing/smooth_backend.h"
 
 namespace pcl {
@@ -31,6 +32,62 @@ passKernel (const SmoothPoint* __restrict__ in, SmoothPoint* __restrict__ out, s
   const std::size_t t = blockIdx.x * static_cast<std::size_t> (blockDim.x) + threadIdx.x;
   if (t >= n) return;
   out[begin + t] = taubinUpdate (in, begin + t, hdr[t], n16, n32, scale, inv_sigma2);
+}
+
+// G lanes a point (G = 2..32, a power of two): the lanes of a group read consecutive entries of the
+// point's row (coalesced, where one thread a point reads 32 rows 64 bytes apart in each load), gather their
+// neighbours and sum their shares, reduced by shuffles within the group. w = 2^(d^2 * neg_k), neg_k =
+// -log2(e) / sigma^2 (0: uniform weights, 2^0 = 1 exactly): the same Gaussian as taubinUpdate's expf to
+// within rounding (the passes are checked against a double reference; the devices of one backend agree
+// bit for bit, the summation order being fixed by the row).
+template <int G>
+__global__ void __launch_bounds__ (kSmoothBlock)
+passLanesKernel (const SmoothPoint* __restrict__ in, SmoothPoint* __restrict__ out, std::size_t begin, std::size_t n,
+                 const RowHeader* __restrict__ hdr, const std::int16_t* __restrict__ n16, const std::int32_t* __restrict__ n32,
+                 float scale, float neg_k)
+{
+  const std::size_t g = blockIdx.x * static_cast<std::size_t> (blockDim.x) + threadIdx.x;
+  const std::size_t t = g / G;
+  const int lane = static_cast<int> (threadIdx.x % G);
+  const bool live = t < n; // the whole group, or none of it: every lane reaches the shuffles
+  const RowHeader h = live ? hdr[t] : RowHeader{0u, 0, 0};
+  const std::size_t i = begin + t;
+  const SmoothPoint p = live ? in[i] : SmoothPoint{0.f, 0.f, 0.f, 0.f};
+  float sx = 0.f, sy = 0.f, sz = 0.f, sw = 0.f;
+#pragma unroll 4
+  for (int c = lane; c < h.count; c += G) {
+    const std::size_t j = h.wide ? static_cast<std::size_t> (n32[h.start + c])
+                                 : static_cast<std::size_t> (static_cast<std::int64_t> (i) + n16[h.start + c]);
+    const SmoothPoint q = in[j];
+    const float dx = q.x - p.x, dy = q.y - p.y, dz = q.z - p.z;
+    const float w = exp2f ((dx * dx + dy * dy + dz * dz) * neg_k);
+    sx += w * dx;
+    sy += w * dy;
+    sz += w * dz;
+    sw += w;
+  }
+#pragma unroll
+  for (int o = G / 2; o > 0; o >>= 1) {
+    sx += __shfl_xor_sync (0xffffffffu, sx, o);
+    sy += __shfl_xor_sync (0xffffffffu, sy, o);
+    sz += __shfl_xor_sync (0xffffffffu, sz, o);
+    sw += __shfl_xor_sync (0xffffffffu, sw, o);
+  }
+  if (!live || lane) return;
+  if (!(sw > 0.f)) {
+    out[i] = p;
+    return;
+  }
+  const float f = scale / sw;
+  out[i] = SmoothPoint{p.x + f * sx, p.y + f * sy, p.z + f * sz, 0.f};
+}
+
+template <int G>
+void
+launchLanes (cudaStream_t stream, const SmoothPoint* in, SmoothPoint* out, std::size_t begin, std::size_t n, const RowHeader* hdr,
+             const std::int16_t* n16, const std::int32_t* n32, float scale, float neg_k)
+{
+  passLanesKernel<G><<<smoothBlocks (n * G), kSmoothBlock, 0, stream>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k);
 }
 
 __global__ void
@@ -111,7 +168,14 @@ public:
   {
     const std::size_t n = end - begin;
     if (!n) return;
-    passKernel<<<smoothBlocks (n), kSmoothBlock, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, inv_sigma2);
+    const float neg_k = -1.4426950408889634f * inv_sigma2; // log2(e)
+    switch (lanes_) {
+    case 1: passKernel<<<smoothBlocks (n), kSmoothBlock, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, inv_sigma2); break;
+    case 2: launchLanes<2> (stream_, in, out, begin, n, hdr, n16, n32, scale, neg_k); break;
+    case 4: launchLanes<4> (stream_, in, out, begin, n, hdr, n16, n32, scale, neg_k); break;
+    case 16: launchLanes<16> (stream_, in, out, begin, n, hdr, n16, n32, scale, neg_k); break;
+    default: launchLanes<8> (stream_, in, out, begin, n, hdr, n16, n32, scale, neg_k); break;
+    }
     PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("passKernel");
   }
 
@@ -231,6 +295,8 @@ private:
   Device device_;
   cudaStream_t stream_;
   cudaEvent_t events_[8] = {};
+  // Lanes a point in the passes (1: the thread-a-point kernel); PCL_MULTIGPU_SMOOTH_LANES for the sweep.
+  int lanes_ = static_cast<int> (envNumber ("PCL_MULTIGPU_SMOOTH_LANES", 1));
 };
 
 } // namespace

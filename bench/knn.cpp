@@ -13,7 +13,8 @@
 // prints the ratios; --sweep times a range of cell sizes (points per cell) and k, and the query order
 // (by cell or as given) at the default cell size. The table's GB/s: grid points, queries and results
 // (compulsory bytes) over the search time; cand/q: grid points a query looks at (the portable functor on
-// the same grid, 20,000 sampled queries, when --check > 0).
+// the same grid, 20,000 sampled queries, when --check > 0); scratch: the search's working memory beyond the
+// points, grid, queries and results (KnnTimings::scratch_bytes) as a share of the results' size.
 #include <omp.h>
 
 #include <cmath>
@@ -49,6 +50,7 @@ struct Row
   int wrong = -1;
   double gbs = 0;        ///< compulsory bytes (grid points, queries, results) over the search time
   double candidates = 0; ///< grid points a query looks at (the portable functor on the same grid, a sample)
+  double scratch = 0;    ///< the search's working memory over the results' size (KnnTimings::scratch_bytes)
 };
 
 /** \brief Mean candidates per query: the portable functor over a host copy of the index's grid (the
@@ -141,6 +143,8 @@ runEngine (const DevicePool::Ptr& pool, const std::vector<float>& ref, const Wor
       bu.push_back (tb.build_ms);
       se.push_back (ts.search_ms);
       to.push_back (tb.build_ms + ts.search_ms);
+      const double results = static_cast<double> (n_queries) * (8.0 * std::min<double> (k, static_cast<double> (ref.size () / 3)) + 4.0);
+      row.scratch = std::max (row.scratch, static_cast<double> (ts.scratch_bytes) / results);
     }
     if (r == repeat && check > 0) {
       std::mt19937_64 rng (seed + 7);
@@ -292,16 +296,16 @@ main (int argc, char** argv)
     std::printf ("   (default cell size, queries by cell: the engine's default)\n");
   }
 
-  std::printf ("\n%-6s %10s %10s %10s %10s %8s %14s %8s %8s\n", "work", "upload_ms", "build_ms", "search_ms", "total_ms", "wrong", "Mqueries/s",
-               "GB/s", "cand/q");
+  std::printf ("\n%-6s %10s %10s %10s %10s %8s %14s %8s %8s %8s\n", "work", "upload_ms", "build_ms", "search_ms", "total_ms", "wrong", "Mqueries/s",
+               "GB/s", "cand/q", "scratch");
   for (const Workload& w : all) {
     if (wl.find (w.name) == std::string::npos) continue;
     const Row r = runEngine (pool, ref, w, nq, k, repeat, check, seed, 0.0, on_devices);
     const double qn = w.self ? static_cast<double> (n) : static_cast<double> (nq);
     char cand[16] = "-"; // only with --check
     if (check > 0) std::snprintf (cand, sizeof cand, "%.1f", r.candidates);
-    std::printf ("%-6s %10.1f %10.1f %10.1f %10.1f %5d/%-3d %14.1f %8.1f %8s\n", r.workload.c_str (), r.upload, r.build, r.search, r.total,
-                 r.wrong, check, qn / (r.search * 1e3), r.gbs, cand);
+    std::printf ("%-6s %10.1f %10.1f %10.1f %10.1f %5d/%-3d %14.1f %8.1f %8s %7.1f%%\n", r.workload.c_str (), r.upload, r.build, r.search,
+                 r.total, r.wrong, check, qn / (r.search * 1e3), r.gbs, cand, 100.0 * r.scratch);
     std::fflush (stdout);
   }
 

@@ -132,6 +132,8 @@ public:
       // Visit the queries in cell order: neighbouring iterations then read the same cells.
       std::vector<std::uint32_t> order;
       sortQueries (b, order);
+      // The sort's keyed pairs (freed by now) and the order; the threads' k-entry lists.
+      timings.scratch_bytes = (b.cell_order ? b.size () * 16 : 0) + order.size () * 4 + static_cast<std::size_t> (threads_) * 8 * kk;
 #pragma omp parallel num_threads(threads_)
       {
         std::vector<std::uint64_t> scratch (std::max<std::size_t> (1, kk));

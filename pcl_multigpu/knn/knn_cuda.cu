@@ -450,6 +450,8 @@ public:
     }
     sync ();
     timings.search_ms = nowMs () - t0;
+    timings.scratch_bytes = keys_[0].bytes () + keys_[1].bytes () + values_[0].bytes () + values_[1].bytes () + flags_.bytes () +
+                            runs_.bytes () + temp_.bytes () + scratch_.bytes ();
   }
 
   void

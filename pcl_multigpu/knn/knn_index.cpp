@@ -54,6 +54,7 @@ mergeTimings (KnnTimings& into, const KnnTimings& t)
   into.search_ms = std::max (into.search_ms, t.search_ms);
   into.download_ms = std::max (into.download_ms, t.download_ms);
   into.chunks += t.chunks;
+  into.scratch_bytes = std::max (into.scratch_bytes, t.scratch_bytes);
 }
 
 } // namespace
@@ -271,6 +272,7 @@ KnnIndex::knnImpl (const Batch& batch, int k_asked, float radius, KnnResult* hos
       rep.knn (qb, k, cap2, oi, od, oc);
       t.upload_ms += rep.timings.upload_ms;
       t.search_ms += rep.timings.search_ms;
+      t.scratch_bytes = std::max (t.scratch_bytes, rep.timings.scratch_bytes);
       if (raw && !direct) {
         const double t0 = detail::nowMs ();
         rep.copy (raw->indices + b * kk, oi, (e - b) * kk * sizeof (std::int32_t));

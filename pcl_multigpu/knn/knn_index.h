@@ -121,6 +121,10 @@ struct KnnTimings
   double search_ms = 0.0;   ///< the search itself (query sort included)
   double download_ms = 0.0; ///< device-to-host copies of results
   std::size_t chunks = 0;   ///< query chunks processed (all devices)
+  /// Working memory of the search on the device that held the most: what it allocated beyond its points,
+  /// its grid, the queries and the results (the query sort's keys and values, CUB's temporary storage,
+  /// the lists of k > 128); the query chunks are sized to keep it within the budget.
+  std::size_t scratch_bytes = 0;
 };
 
 namespace detail {

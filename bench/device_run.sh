@@ -58,6 +58,10 @@ for s in $steps; do
       echo "== PCL_MULTIGPU_SMOOTH_LANES=$g"
       PCL_MULTIGPU_SMOOTH_LANES=$g $B smoothing --devices cuda:0 --iterations 50 --no-mls 2>&1 | grep -vE "^\s*smoothing +[0-9]+%|WARNING" | tail -4
     done > "$out/smoothlanes.txt" 2>&1
+    for g in 4 8 16; do # the tests (double reference, devices bit for bit) with each
+      echo "== test_smoothing, PCL_MULTIGPU_SMOOTH_LANES=$g"
+      PCL_MULTIGPU_SMOOTH_LANES=$g $B test_smoothing --gtest_filter='*cuda*' 2>&1 | grep -E "^\[  (PASSED|FAILED) |Failure" -A3 | head -8
+    done >> "$out/smoothlanes.txt" 2>&1
     cat "$out/smoothlanes.txt" ;;
   geodesic)
     PCL_MULTIGPU_TRACE=1 $B geodesic --n 1000000 --batches 1,100,10000 --deltas 4,8,16,32 --batch-landmarks 0 --many 1000 > "$out/geodesic.txt" 2>&1

@@ -45,6 +45,8 @@ public:
   virtual std::size_t cells () const = 0;
   /** \brief Working bytes per query of a chunk of k-neighbour queries (k = 0: radius), results excluded. */
   virtual std::size_t bytesPerQuery (std::size_t stride, int k) const = 0;
+  /** \brief Bytes per query of the query sort alone (its keys and values, all buffers). */
+  virtual std::size_t sortBytesPerQuery () const = 0;
   /** \brief kNN rows (width k, k <= validSize) of the batch. */
   virtual void knn (const QueryBatch& batch, int k, float cap2, std::int32_t* idx, float* d2, std::int32_t* counts) = 0;
   /** \brief Neighbours within the radius, per query. */

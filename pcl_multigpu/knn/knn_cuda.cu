@@ -388,6 +388,8 @@ public:
     return stride + 2 * 8 + 2 * 4 + 24 + (k > 128 ? 8 * static_cast<std::size_t> (k) : 0);
   }
 
+  std::size_t sortBytesPerQuery () const override { return 2 * 8 + 2 * 4; }
+
   void
   build (const char* xyz, std::size_t n, std::size_t stride, GridParams& params, bool refine, double target) override
   {

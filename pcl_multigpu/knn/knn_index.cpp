@@ -241,8 +241,14 @@ KnnIndex::knnImpl (const Batch& batch, int k_asked, float radius, KnnResult* hos
     }
     const std::size_t per_query = rep.bytesPerQuery (batch.stride, k) + (direct || dev ? 0 : per_query_results);
     const bool no_d2 = raw && !raw->sqr_distances; // indices only: distances stay in a chunk's scratch
-    const std::size_t chunk = std::min (chunkSize (i, per_query, range.size ()),
-                                        direct && no_d2 ? std::size_t (1) << 18 : range.size ());
+    std::size_t chunk = std::min (chunkSize (i, per_query, range.size ()), direct && no_d2 ? std::size_t (1) << 18 : range.size ());
+    if (!batch.self && cell_order_) {
+      // The query sort's buffers within 8% of the results (KnnTimings::scratch_bytes): at small k they
+      // would be a third of them for the whole range, so the sort (and the search) goes by chunks then.
+      const double cap = 0.08 * static_cast<double> (range.size ()) * static_cast<double> (per_query_results) /
+                         static_cast<double> (rep.sortBytesPerQuery ());
+      chunk = std::min (chunk, std::max (std::size_t (1) << 20, static_cast<std::size_t> (cap)));
+    }
     DeviceBuffer<float> d2_scratch;
     if (direct && no_d2) d2_scratch.reserve (rep.device (), std::min (chunk, range.size ()) * kk);
     if (!dev && !direct) {

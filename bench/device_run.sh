@@ -6,7 +6,7 @@
 #         and copy the scans the tests read into .devrun/data (pcl/{table_scene_mug_stereo_textured,milk,bun0,bun4}.pcd,
 #         bunny/{bun000,bun045}.ply, models/{kitten.xyz,building.ply}, velodyne/*); carry [".devrun"].
 # There:  bash bench/device_run.sh .devrun/b.tar.xz STEP...   (steps: tests quick knn sweep big consumers smooth icp icpfast
-#         icppeer4m smoothlanes geodesic geodesicsweep geodesicplain geodesic10m segment normals
+#         icppeer4m smoothlanes knn10 geodesic geodesicsweep geodesicplain geodesic10m segment normals
 #         normalsfast normalsmorton;
 #         default all but quick)
 # Logs go to $OUT/<step>.txt; a summary is printed last.
@@ -63,6 +63,9 @@ for s in $steps; do
       PCL_MULTIGPU_SMOOTH_LANES=$g $B test_smoothing --gtest_filter='*cuda*' 2>&1 | grep -E "^\[  (PASSED|FAILED) |Failure" -A3 | head -8
     done >> "$out/smoothlanes.txt" 2>&1
     cat "$out/smoothlanes.txt" ;;
+  knn10)
+    $B knn --k 10 --workloads q1 --repeat 3 --check 100 > "$out/knn10.txt" 2>&1
+    grep -E "^(q1|pcl_multigpu)" "$out/knn10.txt" ;;
   geodesic)
     PCL_MULTIGPU_TRACE=1 $B geodesic --n 1000000 --batches 1,100,10000 --deltas 4,8,16,32 --batch-landmarks 0 --many 1000 > "$out/geodesic.txt" 2>&1
     grep -E "^(geodesic|search|  batch)|rror|geodesic paths:" "$out/geodesic.txt" ;;
@@ -81,7 +84,8 @@ for s in $steps; do
     $B geodesic --n 1000000 --batches 10000 --deltas 16 --landmarks 0 --batch-landmarks 0 > "$out/geodesicplain.txt" 2>&1
     grep -E "^(geodesic|search|  batch)|rror" "$out/geodesicplain.txt" ;;
   geodesic10m)
-    $B geodesic --n 10000000 --batches 1,100,1000 --deltas 16 --search-batch 1000 > "$out/geodesic10m.txt" 2>&1
+    # Ran past 7 minutes on an H200 with no output (run 20): give it a call of its own, limit 600 s.
+    PCL_MULTIGPU_TRACE=1 $B geodesic --n 10000000 --batches 1,100,1000 --deltas 16 --search-batch 1000 > "$out/geodesic10m.txt" 2>&1
     grep -E "^(geodesic|search|  batch)|rror" "$out/geodesic10m.txt" ;;
   icp)
     { $B icp --devices cuda:0 --devices cuda:0x2 --peer-sizes 1000000; } > "$out/icp.txt" 2>&1

@@ -1,5 +1,6 @@
-// The CUDA backend of the Taubin smoother: one thread per point for the passes (memory-bound: the points
-// are in cell order, so a point's neighbours are mostly in the same cache lines), CUB for the halo lists.
+// The CUDA backend of the Taubin smoother: four lanes a point for the passes (bound by the neighbours'
+// gathers: the points are in cell order, so a point's neighbours are mostly in the same cache lines), CUB
+// for the halo lists.
 #include <cub/cub.cuh>
 
 #include <algorithm>
@@ -296,7 +297,8 @@ private:
   cudaStream_t stream_;
   cudaEvent_t events_[8] = {};
   // Lanes a point in the passes (1: the thread-a-point kernel); PCL_MULTIGPU_SMOOTH_LANES for the sweep.
-  int lanes_ = static_cast<int> (envNumber ("PCL_MULTIGPU_SMOOTH_LANES", 1));
+  // Run 19 (H100, Table 2's 100.8M points): 1 / 4 / 8 / 16 lanes 8.94 / 8.65 / 12.09 / 14.92 ms a pass.
+  int lanes_ = static_cast<int> (envNumber ("PCL_MULTIGPU_SMOOTH_LANES", 4));
 };
 
 } // namespace

@@ -14,7 +14,8 @@
 // (by cell or as given) at the default cell size. The table's GB/s: grid points, queries and results
 // (compulsory bytes) over the search time; cand/q: grid points a query looks at (the portable functor on
 // the same grid, 20,000 sampled queries, when --check > 0); scratch: the search's working memory beyond the
-// points, grid, queries and results (KnnTimings::scratch_bytes) as a share of the results' size.
+// points, grid and results (KnnTimings::scratch_bytes: a chunk's copy of the queries, their sort) as a
+// share of the results' size.
 #include <omp.h>
 
 #include <cmath>

@@ -388,7 +388,7 @@ public:
     return stride + 2 * 8 + 2 * 4 + 24 + (k > 128 ? 8 * static_cast<std::size_t> (k) : 0);
   }
 
-  std::size_t sortBytesPerQuery () const override { return 2 * 8 + 2 * 4; }
+  std::size_t queryBytesPerQuery (std::size_t stride) const override { return stride + 2 * 8 + 2 * 4; }
 
   void
   build (const char* xyz, std::size_t n, std::size_t stride, GridParams& params, bool refine, double target) override
@@ -452,8 +452,8 @@ public:
     }
     sync ();
     timings.search_ms = nowMs () - t0;
-    timings.scratch_bytes = keys_[0].bytes () + keys_[1].bytes () + values_[0].bytes () + values_[1].bytes () + flags_.bytes () +
-                            runs_.bytes () + temp_.bytes () + scratch_.bytes ();
+    timings.scratch_bytes = qraw_.bytes () + keys_[0].bytes () + keys_[1].bytes () + values_[0].bytes () + values_[1].bytes () +
+                            flags_.bytes () + runs_.bytes () + temp_.bytes () + scratch_.bytes ();
   }
 
   void

@@ -242,11 +242,12 @@ KnnIndex::knnImpl (const Batch& batch, int k_asked, float radius, KnnResult* hos
     const std::size_t per_query = rep.bytesPerQuery (batch.stride, k) + (direct || dev ? 0 : per_query_results);
     const bool no_d2 = raw && !raw->sqr_distances; // indices only: distances stay in a chunk's scratch
     std::size_t chunk = std::min (chunkSize (i, per_query, range.size ()), direct && no_d2 ? std::size_t (1) << 18 : range.size ());
-    if (!batch.self && cell_order_) {
-      // The query sort's buffers within 8% of the results (KnnTimings::scratch_bytes): at small k they
-      // would be a third of them for the whole range, so the sort (and the search) goes by chunks then.
+    if (!batch.self) {
+      // The chunk's copy of the queries and their sort within 8% of the results (KnnTimings::scratch_bytes):
+      // for the whole range they would be 11% of them at k = 40 and 43% at k = 10 (CUDA), so the
+      // search goes by chunks then.
       const double cap = 0.08 * static_cast<double> (range.size ()) * static_cast<double> (per_query_results) /
-                         static_cast<double> (rep.sortBytesPerQuery ());
+                         static_cast<double> (rep.queryBytesPerQuery (batch.stride));
       chunk = std::min (chunk, std::max (std::size_t (1) << 20, static_cast<std::size_t> (cap)));
     }
     DeviceBuffer<float> d2_scratch;

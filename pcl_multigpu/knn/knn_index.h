@@ -122,8 +122,9 @@ struct KnnTimings
   double download_ms = 0.0; ///< device-to-host copies of results
   std::size_t chunks = 0;   ///< query chunks processed (all devices)
   /// Working memory of the search on the device that held the most: what it allocated beyond its points,
-  /// its grid, the queries and the results (the query sort's keys and values, CUB's temporary storage,
-  /// the lists of k > 128); the query chunks are sized to keep it within the budget.
+  /// its grid and the results (a chunk's copy of the queries, the query sort's keys and values, CUB's
+  /// temporary storage, the lists of k > 128); the chunks keep it within 8% of the results from 2^20
+  /// queries a chunk up.
   std::size_t scratch_bytes = 0;
 };
 

@@ -43,6 +43,15 @@ polylineLength (const std::vector<double>& p)
   return L;
 }
 
+/** \brief The v-th of 0..m-1 visited even first, then odd: each point's query independent of the
+ *  others', an odd point's comes when both its neighbours' lists are fresh (NeighbourCache's two-list bound). */
+std::size_t
+evenThenOdd (std::size_t v, std::size_t m)
+{
+  const std::size_t evens = (m + 1) / 2;
+  return v < evens ? 2 * v : 2 * (v - evens) + 1;
+}
+
 /** \brief Banded symmetric positive definite solve: A (n x n, half-bandwidth hb, A[i][k] = A(i, i - k))
  *  is overwritten by its Cholesky factor; b by the solution. False when not positive definite. */
 bool
@@ -120,19 +129,76 @@ GeodesicPathSolver::nearest (float x, float y, float z) const
   return grid_.knn (x, y, z, 1, INFINITY, &scratch, &idx, &d2) > 0 ? idx : -1;
 }
 
+/** \brief Neighbour lists kept from one iteration of the refinement to the next (the path's points move
+ *  little once it has settled): point i's last query point c and its kCacheK nearest (ascending (squared
+ *  distance, index) keys from c), with their coordinates and cloud normals (read in place of the cloud's,
+ *  scattered in memory). A later query q near c takes its k <= kCacheK nearest from the kept list when
+ *  that is provably the answer: every point not in the list is at least r (the list's last distance
+ *  from c) from c, so at least r - |q - c| from q; when at least k of the list are closer to q than that
+ *  (with a margin of 1e-5 r for float rounding; |q - c| between the float points the distances are
+ *  computed from), no outside point can be among the k. The distances are computed as the grid's query
+ *  computes them and sorted by the same keys, so the lists are the query's, bit for bit. Where one list
+ *  falls short, two neighbouring entries' lists together may not (neighbours(), (b): the bound of two
+ *  balls a spacing apart; the final resampling to half the spacing is answered so). Otherwise a
+ *  fresh query (of kCacheK) refills the entry; the list at hand (the entry's, else the previous path
+ *  point's) bounds that query's radius: its kCacheK points are all within their farthest distance from q.
+ *  Each list keeps the order of its last answer, nearly the next one's (the sort is of few inversions). */
+struct GeodesicPathSolver::NeighbourCache
+{
+  static constexpr int kCacheK = 64;
+  struct Lists
+  {
+    std::vector<float> at;           ///< 3 a point: where its list was taken (the float query)
+    std::vector<float> last;         ///< a point: the list's last squared distance from there
+    std::vector<int> count;          ///< entries of each list (< kCacheK only near a small cloud; 0: none yet)
+    std::vector<std::int32_t> id;    ///< kCacheK a point: cloud indices, in the order the list was taken
+    std::vector<float> xyz;          ///< 3 kCacheK a point: their coordinates
+    std::vector<float> nrm;          ///< 3 kCacheK a point: their cloud normals
+    std::vector<std::uint8_t> order; ///< kCacheK a point: the slots in the order of the list's last answer
+
+    void
+    resize (std::size_t m)
+    {
+      const std::size_t K = kCacheK;
+      at.resize (3 * m);
+      last.resize (m);
+      count.assign (m, 0);
+      id.resize (m * K);
+      xyz.resize (3 * m * K);
+      nrm.resize (3 * m * K);
+      order.resize (m * K);
+    }
+  };
+  Lists lists; ///< entry i: point i of the path (keepNeighbours)
+  Lists spare; ///< keepNeighbours' other buffer
+};
+
+/** \brief The refinement's buffers, one set a host thread, kept from path to path: the iterations
+ *  allocate nothing once they have grown. */
+struct GeodesicPathSolver::Workspace
+{
+  NeighbourCache cache;
+  std::vector<double> p, nrm, graph_points, taubin, resampled, resampled_normals, cum, b;
+  std::vector<std::array<double, 9>> A, P;
+};
+
 void
-GeodesicPathSolver::resample (std::vector<double>& p, double h, std::vector<double>* nrm) const
+GeodesicPathSolver::resample (std::vector<double>& p, double h, std::vector<double>* nrm, Workspace& ws) const
 {
   const std::size_t m = p.size () / 3;
   if (m < 2 || !(h > 0)) return;
-  std::vector<double> cum (m, 0.0);
+  std::vector<double>& cum = ws.cum;
+  cum.assign (m, 0.0);
   for (std::size_t i = 1; i < m; ++i) {
     const double dx = p[3 * i] - p[3 * i - 3], dy = p[3 * i + 1] - p[3 * i - 2], dz = p[3 * i + 2] - p[3 * i - 1];
     cum[i] = cum[i - 1] + std::sqrt (dx * dx + dy * dy + dz * dz);
   }
   const double L = cum.back ();
   const std::size_t segs = std::max<std::size_t> (2, static_cast<std::size_t> (std::ceil (L / h)));
-  std::vector<double> q (3 * (segs + 1)), qn (nrm ? 3 * (segs + 1) : 0);
+  std::vector<double>& q = ws.resampled;
+  std::vector<double>& qn = ws.resampled_normals;
+  q.resize (3 * (segs + 1)); // every entry written below
+  qn.resize (nrm ? 3 * (segs + 1) : 0);
   if (nrm) // consecutive normals' signs aligned first: interpolation must not cancel them
     for (std::size_t i = 1; i < m; ++i) {
       double* a = &(*nrm)[3 * i];
@@ -165,12 +231,12 @@ GeodesicPathSolver::resample (std::vector<double>& p, double h, std::vector<doub
 }
 
 bool
-GeodesicPathSolver::blendNormals (const std::int32_t* idx, const float* d2, int count, double* out) const
+GeodesicPathSolver::blendNormals (const float* nrm, const float* d2, int count, double* out) const
 {
   double acc[3] = {0, 0, 0}, ref[3] = {0, 0, 0};
   bool have_ref = false;
   for (int e = 0; e < count; ++e) {
-    const float* nn = &normals_[3 * static_cast<std::size_t> (idx[e])];
+    const float* nn = nrm + 3 * e;
     if (!std::isfinite (nn[0])) continue;
     if (!have_ref) {
       for (int a = 0; a < 3; ++a) ref[a] = nn[a];
@@ -186,74 +252,216 @@ GeodesicPathSolver::blendNormals (const std::int32_t* idx, const float* d2, int 
   return true;
 }
 
-/** \brief Neighbour lists kept from one iteration of the refinement to the next (the path's points move
- *  little once it has settled): point i's last query point and its kCacheK nearest, (squared distance,
- *  index) keys ascending. A later query q near a kept point c takes its k <= kCacheK nearest from the
- *  kept list when that is provably the answer: every point not in the list is at least r (the list's
- *  last distance from c) from c, so at least r - |q - c| from q; when the k-th nearest of q within the
- *  list is closer than that (with a margin for float rounding), no outside point can be among the k.
- *  The distances are computed as the grid's query computes them, so the lists are the query's, bit for
- *  bit. Otherwise a fresh query (of kCacheK) refills the entry. */
-struct GeodesicPathSolver::NeighbourCache
-{
-  static constexpr int kCacheK = 64;
-  std::vector<double> at;         ///< 3 a point: where its list was taken
-  std::vector<std::uint64_t> key; ///< kCacheK a point
-  std::vector<float> xyz;         ///< their coordinates, 3 kCacheK a point (read in place of the cloud's, scattered in memory)
-  std::vector<int> count;         ///< entries of each list (< kCacheK only near a small cloud)
-};
-
 int
-GeodesicPathSolver::neighbours (NeighbourCache* cache, std::size_t i, const double q[3], int k, std::int32_t* idx, float* d2) const
+GeodesicPathSolver::neighbours (NeighbourCache* cache, std::size_t i, const double q[3], int k, std::int32_t* idx, float* d2, float* pts,
+                                float* nrm) const
 {
+  constexpr int K = NeighbourCache::kCacheK;
   const float x = static_cast<float> (q[0]), y = static_cast<float> (q[1]), z = static_cast<float> (q[2]);
   if (!cache) {
-    std::uint64_t scratch[NeighbourCache::kCacheK];
-    return grid_.knn (x, y, z, k, INFINITY, scratch, idx, d2);
+    std::uint64_t scratch[K];
+    const int c = grid_.knn (x, y, z, k, INFINITY, scratch, idx, d2);
+    for (int e = 0; e < c; ++e)
+      for (int a = 0; a < 3; ++a) {
+        pts[3 * e + a] = xyz_[3 * static_cast<std::size_t> (idx[e]) + a];
+        nrm[3 * e + a] = normals_[3 * static_cast<std::size_t> (idx[e]) + a];
+      }
+    return c;
   }
-  constexpr int K = NeighbourCache::kCacheK;
-  // keepNeighbours() laid the cache out for this path: entry i is point i's.
-  if (cache->count[i] == K) {
-    const double* at = &cache->at[3 * i];
-    const double dx = q[0] - at[0], dy = q[1] - at[1], dz = q[2] - at[2];
-    const double shift = std::sqrt (dx * dx + dy * dy + dz * dz);
-    const std::uint64_t* list = &cache->key[i * K];
-    const float* pts = &cache->xyz[3 * i * K];
-    const double r = std::sqrt (static_cast<double> (bitsFloat (static_cast<std::uint32_t> (list[K - 1] >> 32))));
-    std::uint64_t keys[K];
+  NeighbourCache::Lists& L = cache->lists;
+  const std::size_t m = L.count.size ();
+  // The squared distances from q to the K points of list j (as the grid's query computes them), and their largest.
+  auto distances = [&] (std::size_t j, float* d) {
+    const float* s = &L.xyz[3 * j * K];
+    float dmax = 0.f;
     for (int e = 0; e < K; ++e) {
-      const std::int32_t id = static_cast<std::int32_t> (static_cast<std::uint32_t> (list[e]));
-      const float* s = pts + 3 * e;
-      keys[e] = KnnList::pack (squaredDistance (x, y, z, s[0], s[1], s[2]), id);
+      d[e] = squaredDistance (x, y, z, s[3 * e], s[3 * e + 1], s[3 * e + 2]);
+      dmax = std::max (dmax, d[e]);
     }
-    for (int e = 1; e < K; ++e) { // insertion sort: the kept order (from the nearby point) is nearly the new one
+    return dmax;
+  };
+  auto key = [] (float d, std::uint32_t low) { return (static_cast<std::uint64_t> (floatBits (d)) << 32) | low; };
+  // The k smallest of keys[0, c) ((distance, slot) keys, nearly sorted) in order: by insertion, ties of
+  // distance ordered by the cloud index as the grid's keys order them; then written out (slot s: point
+  // s of ids / xyz / nrm).
+  auto sortRun = [] (std::uint64_t* keys, int c) {
+    for (int e = 1; e < c; ++e) {
       const std::uint64_t v = keys[e];
       int f = e;
       for (; f > 0 && keys[f - 1] > v; --f) keys[f] = keys[f - 1];
       keys[f] = v;
     }
-    const double rk = std::sqrt (static_cast<double> (bitsFloat (static_cast<std::uint32_t> (keys[k - 1] >> 32))));
-    if (rk < (r - shift) * (1 - 1e-5)) {
-      for (int e = 0; e < k; ++e) {
-        idx[e] = static_cast<std::int32_t> (static_cast<std::uint32_t> (keys[e]));
-        d2[e] = bitsFloat (static_cast<std::uint32_t> (keys[e] >> 32));
+  };
+  auto answer = [&] (std::uint64_t* keys, int c, auto&& idOf, auto&& xyzOf, auto&& nrmOf) { // keys[0, c) sorted
+
+    bool tie = false;
+    for (int e = 1; e < c; ++e) tie = tie || (keys[e] >> 32) == (keys[e - 1] >> 32);
+    if (tie)
+      for (int e = 1; e < c; ++e) {
+        const std::uint64_t v = keys[e];
+        int f = e;
+        for (; f > 0 && (keys[f - 1] >> 32) == (v >> 32) && idOf (keys[f - 1] & 0xffu) > idOf (v & 0xffu); --f) keys[f] = keys[f - 1];
+        keys[f] = v;
       }
-      return k;
+    for (int e = 0; e < k; ++e) {
+      const std::uint32_t slot = static_cast<std::uint32_t> (keys[e] & 0xffu);
+      idx[e] = idOf (slot);
+      d2[e] = bitsFloat (static_cast<std::uint32_t> (keys[e] >> 32));
+      const float* s = xyzOf (slot);
+      const float* sn = nrmOf (slot);
+      for (int a = 0; a < 3; ++a) {
+        pts[3 * e + a] = s[a];
+        nrm[3 * e + a] = sn[a];
+      }
+    }
+  };
+  float cap2 = INFINITY; // the refill's bound: some K cloud points are within it
+  float d[K];
+  // (a) The entry's own list: outside points are at least r - |q - c| from q.
+  if (L.count[i] == K) {
+    cap2 = distances (i, d);
+    const float* at = &L.at[3 * i];
+    const double dx = double (x) - at[0], dy = double (y) - at[1], dz = double (z) - at[2];
+    const double r = std::sqrt (static_cast<double> (L.last[i]));
+    const double t = r - std::sqrt (dx * dx + dy * dy + dz * dz) - 1e-5 * r;
+    if (t > 0) {
+      const double t2 = t * t;
+      std::uint8_t* order = &L.order[i * K];
+      std::uint64_t keys[K];
+      std::uint8_t rest[K];
+      int c = 0, o = 0;
+      for (int j = 0; j < K; ++j) { // the candidates, in the order of the last answer
+        const int e = order[j];
+        const bool in = double (d[e]) < t2;
+        keys[c] = key (d[e], static_cast<std::uint32_t> (e));
+        rest[o] = static_cast<std::uint8_t> (e);
+        c += in ? 1 : 0;
+        o += in ? 0 : 1;
+      }
+      if (c >= k) { // certified: the k nearest are among the candidates
+        const std::int32_t* ids = &L.id[i * K];
+        const float* s = &L.xyz[3 * i * K];
+        const float* sn = &L.nrm[3 * i * K];
+        sortRun (keys, c);
+        answer (keys, c, [&] (std::uint32_t e) { return ids[e]; }, [&] (std::uint32_t e) { return s + 3 * e; },
+                [&] (std::uint32_t e) { return sn + 3 * e; });
+        for (int e = 0; e < c; ++e) order[e] = static_cast<std::uint8_t> (keys[e] & 0xffu);
+        std::copy (rest, rest + o, order + c);
+        return k;
+      }
     }
   }
+  // (b) Two lists, of centres c1, c2 (among entries i - 1, i, i + 1): a point outside both is at
+  // distance >= r1 from c1 and >= r2 from c2, so from q' = (1 - t) c1 + t c2 at least
+  // sqrt((1 - t) r1^2 + t r2^2 - t (1 - t) |c2 - c1|^2) (the identity |s - q'|^2 = (1 - t) |s - c1|^2 +
+  // t |s - c2|^2 - t (1 - t) |c2 - c1|^2), and from q that less |q - q'|. Between two lists a spacing
+  // apart that bound is near the lists' radius, where one list alone gives it less the whole shift.
+  if (L.count[i] == K) { // (not for a point without a list yet: its neighbours' lists, two spacings apart, seldom do)
+    std::size_t best_a = 0, best_b = 0;
+    double best = 0;
+    const std::size_t lo = i > 0 ? i - 1 : i, hi = std::min (m - 1, i + 1);
+    for (std::size_t a = lo; a <= hi; ++a)
+      for (std::size_t b = a + 1; b <= hi; ++b) {
+        if (L.count[a] != K || L.count[b] != K) continue;
+        const float* c1 = &L.at[3 * a];
+        const float* c2 = &L.at[3 * b];
+        double u[3], w[3], uu = 0, uw = 0;
+        for (int e = 0; e < 3; ++e) {
+          u[e] = double (c2[e]) - c1[e];
+          w[e] = double (e == 0 ? x : (e == 1 ? y : z)) - c1[e];
+          uu += u[e] * u[e];
+          uw += u[e] * w[e];
+        }
+        if (!(uu > 0)) continue;
+        const double t = std::min (1.0, std::max (0.0, uw / uu));
+        double off = 0;
+        for (int e = 0; e < 3; ++e) off += (w[e] - t * u[e]) * (w[e] - t * u[e]);
+        const double r1 = static_cast<double> (L.last[a]), r2 = static_cast<double> (L.last[b]); // squared
+        const double rho2 = (1 - t) * r1 + t * r2 - t * (1 - t) * uu;
+        if (!(rho2 > 0)) continue;
+        const double rho = std::sqrt (rho2) - std::sqrt (off) - 1e-5 * std::sqrt (std::max (r1, r2));
+        if (rho > best) {
+          best = rho;
+          best_a = a;
+          best_b = b;
+        }
+      }
+    if (best > 0) {
+      const double t2 = best * best;
+      const std::size_t a = best_a, b = best_b;
+      float da[K], db[K];
+      cap2 = std::min (cap2, distances (a, da));
+      cap2 = std::min (cap2, distances (b, db));
+      std::uint64_t keys[2 * K];
+      int c = 0;
+      const std::uint8_t* oa = &L.order[a * K];
+      for (int j = 0; j < K; ++j) {
+        const int e = oa[j];
+        keys[c] = key (da[e], static_cast<std::uint32_t> (e));
+        c += double (da[e]) < t2 ? 1 : 0;
+      }
+      // List b's points not in list a (list a: exactly the K smallest keys from c1, so membership is
+      // a key from c1 at most its last).
+      const float* c1 = &L.at[3 * a];
+      const float* sb = &L.xyz[3 * b * K];
+      const std::int32_t* ib = &L.id[b * K];
+      const std::uint64_t last_a = key (L.last[a], static_cast<std::uint32_t> (L.id[a * K + K - 1]));
+      const std::uint8_t* ob = &L.order[b * K];
+      const int ca = c;
+      for (int j = 0; j < K; ++j) {
+        const int e = ob[j];
+        if (!(double (db[e]) < t2)) continue;
+        const float dc = squaredDistance (c1[0], c1[1], c1[2], sb[3 * e], sb[3 * e + 1], sb[3 * e + 2]);
+        if (key (dc, static_cast<std::uint32_t> (ib[e])) <= last_a) continue; // in list a
+        keys[c++] = key (db[e], static_cast<std::uint32_t> (K + e));
+      }
+      if (c >= k) { // each list's run sorted (nearly sorted already), then merged
+        sortRun (keys, ca);
+        sortRun (keys + ca, c - ca);
+        std::uint64_t merged[2 * K];
+        std::merge (keys, keys + ca, keys + ca, keys + c, merged);
+        std::copy (merged, merged + c, keys);
+        const std::int32_t* ia = &L.id[a * K];
+        const float* sa = &L.xyz[3 * a * K];
+        const float* na = &L.nrm[3 * a * K];
+        const float* nb = &L.nrm[3 * b * K];
+        answer (keys, c, [&] (std::uint32_t e) { return e < K ? ia[e] : ib[e - K]; },
+                [&] (std::uint32_t e) { return e < K ? sa + 3 * e : sb + 3 * (e - K); },
+                [&] (std::uint32_t e) { return e < K ? na + 3 * e : nb + 3 * (e - K); });
+        return k;
+      }
+    }
+  }
+  if (!(cap2 < INFINITY) && i > 0 && L.count[i - 1] == K) cap2 = distances (i - 1, d);
+  // (c) A grid query refills the entry.
   std::uint64_t scratch[K];
   std::int32_t fi[K];
   float fd[K];
-  const int c = grid_.knn (x, y, z, K, INFINITY, scratch, fi, fd);
-  for (int e = 0; e < c; ++e) { // this point's entry refilled
-    cache->key[i * K + static_cast<std::size_t> (e)] = KnnList::pack (fd[e], fi[e]);
-    for (int a = 0; a < 3; ++a) cache->xyz[3 * (i * K + static_cast<std::size_t> (e)) + a] = xyz_[3 * static_cast<std::size_t> (fi[e]) + a];
+  int c = 0;
+  if (cap2 < INFINITY) c = grid_.knn (x, y, z, K, cap2 * (1.f + 1e-4f) + std::numeric_limits<float>::min (), scratch, fi, fd);
+  if (c < K) c = grid_.knn (x, y, z, K, INFINITY, scratch, fi, fd); // no bound, or (never expected) short of K within it
+  std::int32_t* ids = &L.id[i * K];
+  float* s = &L.xyz[3 * i * K];
+  float* sn = &L.nrm[3 * i * K];
+  std::uint8_t* order = &L.order[i * K];
+  for (int e = 0; e < c; ++e) {
+    ids[e] = fi[e];
+    order[e] = static_cast<std::uint8_t> (e);
+    for (int a = 0; a < 3; ++a) {
+      s[3 * e + a] = xyz_[3 * static_cast<std::size_t> (fi[e]) + a];
+      sn[3 * e + a] = normals_[3 * static_cast<std::size_t> (fi[e]) + a];
+    }
   }
-  cache->count[i] = c;
-  for (int a = 0; a < 3; ++a) cache->at[3 * i + a] = q[a];
+  L.count[i] = c;
+  L.last[i] = c > 0 ? fd[c - 1] : 0.f;
+  L.at[3 * i] = x;
+  L.at[3 * i + 1] = y;
+  L.at[3 * i + 2] = z;
   const int out = std::min (c, k);
   std::copy (fi, fi + out, idx);
   std::copy (fd, fd + out, d2);
+  std::copy (s, s + 3 * out, pts);
+  std::copy (sn, sn + 3 * out, nrm);
   return out;
 }
 
@@ -262,23 +470,25 @@ GeodesicPathSolver::keepNeighbours (NeighbourCache* cache, std::size_t m) const
 {
   // Lists of a path of another length (resampled to another count) are still valid bounds for nearby
   // points: point i gets the kept list at the same arc fraction (neighbours() certifies or refills it).
-  if (!cache || cache->count.size () == m) return;
-  NeighbourCache fresh;
-  fresh.at.resize (3 * m);
-  fresh.key.resize (m * NeighbourCache::kCacheK);
-  fresh.xyz.resize (3 * m * NeighbourCache::kCacheK);
-  fresh.count.assign (m, 0);
-  const std::size_t kept = cache->count.size ();
+  if (!cache || cache->lists.count.size () == m) return;
+  constexpr std::size_t K = NeighbourCache::kCacheK;
+  const NeighbourCache::Lists& from = cache->lists;
+  NeighbourCache::Lists& to = cache->spare;
+  to.resize (m);
+  const std::size_t kept = from.count.size ();
   for (std::size_t i = 0; i < m && kept > 0; ++i) {
     const std::size_t j = m <= 1 ? 0 : std::min (kept - 1, static_cast<std::size_t> (std::llround (static_cast<double> (i) * static_cast<double> (kept - 1) / static_cast<double> (m - 1))));
-    fresh.count[i] = cache->count[j];
-    for (int a = 0; a < 3; ++a) fresh.at[3 * i + a] = cache->at[3 * j + a];
-    std::copy (cache->key.begin () + static_cast<std::ptrdiff_t> (j * NeighbourCache::kCacheK),
-               cache->key.begin () + static_cast<std::ptrdiff_t> ((j + 1) * NeighbourCache::kCacheK), fresh.key.begin () + static_cast<std::ptrdiff_t> (i * NeighbourCache::kCacheK));
-    std::copy (cache->xyz.begin () + static_cast<std::ptrdiff_t> (3 * j * NeighbourCache::kCacheK),
-               cache->xyz.begin () + static_cast<std::ptrdiff_t> (3 * (j + 1) * NeighbourCache::kCacheK), fresh.xyz.begin () + static_cast<std::ptrdiff_t> (3 * i * NeighbourCache::kCacheK));
+    const int c = from.count[j];
+    to.count[i] = c;
+    to.last[i] = from.last[j];
+    for (int a = 0; a < 3; ++a) to.at[3 * i + a] = from.at[3 * j + a];
+    const std::size_t n = static_cast<std::size_t> (c);
+    std::copy_n (from.id.begin () + static_cast<std::ptrdiff_t> (j * K), n, to.id.begin () + static_cast<std::ptrdiff_t> (i * K));
+    std::copy_n (from.order.begin () + static_cast<std::ptrdiff_t> (j * K), n, to.order.begin () + static_cast<std::ptrdiff_t> (i * K));
+    std::copy_n (from.xyz.begin () + static_cast<std::ptrdiff_t> (3 * j * K), 3 * n, to.xyz.begin () + static_cast<std::ptrdiff_t> (3 * i * K));
+    std::copy_n (from.nrm.begin () + static_cast<std::ptrdiff_t> (3 * j * K), 3 * n, to.nrm.begin () + static_cast<std::ptrdiff_t> (3 * i * K));
   }
-  *cache = std::move (fresh);
+  std::swap (cache->lists, cache->spare);
 }
 
 void
@@ -288,10 +498,11 @@ GeodesicPathSolver::normalsAt (const std::vector<double>& p, std::vector<double>
   keepNeighbours (cache, m);
   n.assign (3 * m, 0.0);
   std::int32_t idx[kNormalK];
-  float d2[kNormalK];
-  for (std::size_t i = 0; i < m; ++i) {
-    const int c = neighbours (cache, i, &p[3 * i], kNormalK, idx, d2);
-    blendNormals (idx, d2, c, &n[3 * i]);
+  float d2[kNormalK], pts[3 * kNormalK], nn[3 * kNormalK];
+  for (std::size_t v = 0; v < m; ++v) {
+    const std::size_t i = evenThenOdd (v, m);
+    const int c = neighbours (cache, i, &p[3 * i], kNormalK, idx, d2, pts, nn);
+    blendNormals (nn, d2, c, &n[3 * i]);
   }
 }
 
@@ -302,18 +513,19 @@ GeodesicPathSolver::normalsAndProject (std::vector<double>& p, std::vector<doubl
   keepNeighbours (cache, m);
   n.assign (3 * m, 0.0);
   std::int32_t idx[kProjectK];
-  float d2[kProjectK];
+  float d2[kProjectK], pts[3 * kProjectK], nn[3 * kProjectK];
   const double h = h_;
-  for (std::size_t i = 0; i < m; ++i) {
-    const int c = neighbours (cache, i, &p[3 * i], kProjectK, idx, d2);
+  for (std::size_t v = 0; v < m; ++v) {
+    const std::size_t i = evenThenOdd (v, m);
+    const int c = neighbours (cache, i, &p[3 * i], kProjectK, idx, d2, pts, nn);
     // The normal from the nearest kNormalK (the list is sorted), as normalsAt; then the projection
     // (Equation 8) along it, from all kProjectK.
     double* ni = &n[3 * i];
-    if (!blendNormals (idx, d2, std::min (c, kNormalK), ni)) continue;
+    if (!blendNormals (nn, d2, std::min (c, kNormalK), ni)) continue;
     if (i == 0 || i + 1 == m) continue; // endpoints stay
     double sw = 0, st = 0;
     for (int e = 0; e < c; ++e) {
-      const float* s = &xyz_[3 * static_cast<std::size_t> (idx[e])];
+      const float* s = &pts[3 * e];
       const double w = std::exp (-double (d2[e]) / (4 * h * h));
       st += w * ((s[0] - p[3 * i]) * ni[0] + (s[1] - p[3 * i + 1]) * ni[1] + (s[2] - p[3 * i + 2]) * ni[2]);
       sw += w;
@@ -364,7 +576,9 @@ GeodesicPathSolver::refine (const std::vector<std::int32_t>& ids, int max_iterat
   GeodesicPathResult r;
   if (ids.empty ()) return r;
   r.reachable = true;
-  std::vector<double> p;
+  thread_local Workspace ws; // kept from path to path on this thread: no allocation once grown
+  std::vector<double>& p = ws.p;
+  p.clear ();
   for (std::int32_t id : ids)
     for (int a = 0; a < 3; ++a) p.push_back (xyz_[3 * static_cast<std::size_t> (id) + a]);
   r.dijkstra_length = polylineLength (p);
@@ -375,7 +589,8 @@ GeodesicPathSolver::refine (const std::vector<std::int32_t>& ids, int max_iterat
   }
   // The graph path's normals: its vertices are cloud points, so their cloud normals, carried through the
   // resampling to h (a neighbourhood query a point only where a vertex has none).
-  std::vector<double> nrm;
+  std::vector<double>& nrm = ws.nrm;
+  nrm.clear ();
   bool all_finite = true;
   for (std::int32_t id : ids) {
     const float* nn = &normals_[3 * static_cast<std::size_t> (id)];
@@ -383,39 +598,65 @@ GeodesicPathSolver::refine (const std::vector<std::int32_t>& ids, int max_iterat
     nrm.insert (nrm.end (), {double (nn[0]), double (nn[1]), double (nn[2])});
   }
   if (all_finite) {
-    resample (p, h_, &nrm);
+    resample (p, h_, &nrm, ws);
   } else {
-    resample (p, h_);
+    resample (p, h_, nullptr, ws);
     normalsAt (p, nrm);
   }
   double dijkstra_max = 0.0;
   r.dijkstra_mean_curvature = curvature (p, nrm, &dijkstra_max);
-  const std::vector<double> graph_points = p; // at the cloud's spacing: the fallback below
+  std::vector<double>& graph_points = ws.graph_points; // at the cloud's spacing: the fallback below
+  graph_points.assign (p.begin (), p.end ());
   const double h = kSpacing * h_; // the iterations' spacing
-  resample (p, h, &nrm);
+  resample (p, h, &nrm, ws);
   double L_prev = polylineLength (p);
-  NeighbourCache cache; // the iterations' neighbour lists, reused where provably unchanged
+  // The iterations' neighbour lists, reused where provably unchanged; none kept from the last path.
+  NeighbourCache* cache = reuse_neighbours_ ? &ws.cache : nullptr;
+  ws.cache.lists.count.clear ();
+  std::vector<std::array<double, 9>>& A = ws.A;
+  std::vector<std::array<double, 9>>& P = ws.P; // I - n n^T of each point, row-major
+  std::vector<double>& b = ws.b;
   for (int it = 0; it < max_iterations; ++it) {
     const std::size_t m = p.size () / 3;
     if (m < 3) break;
     // (1) Newton step on Q with the current normals: (sum_i K_i^T P_i K_i + eps I) x = eps x0 - boundary terms.
+    // K_i takes p_{i-1} - 2 p_i + p_{i+1}: block (u, v) of the sum gathers c_x c_y P_i over the interior i
+    // with u, v in {i - 1, i, i + 1} (c = 1, -2, 1), added in the order of i (the sums' rounding fixed).
     const std::size_t nu = 3 * (m - 2);
     const int hb = 8;
-    std::vector<std::array<double, 9>> A (nu);
-    for (auto& row : A) row.fill (0.0);
-    std::vector<double> b (nu, 0.0);
-    auto addBlock = [&] (std::size_t u, std::size_t v, double c, const double P[3][3]) { // interior u >= v
+    P.resize (m);
+    for (std::size_t i = 1; i + 1 < m; ++i)
       for (int a = 0; a < 3; ++a)
-        for (int bb = 0; bb < 3; ++bb) {
-          const std::size_t row = 3 * (u - 1) + a, col = 3 * (v - 1) + bb;
-          if (col > row) continue;
-          A[row][row - col] += c * P[a][bb];
+        for (int bb = 0; bb < 3; ++bb) P[i][3 * a + bb] = (a == bb ? 1.0 : 0.0) - nrm[3 * i + a] * nrm[3 * i + bb];
+    A.resize (nu);
+    for (std::size_t u = 1; u + 1 < m; ++u) { // block row u (interior): A[row][row - col]
+      for (int a = 0; a < 3; ++a) {
+        std::array<double, 9>& row = A[3 * (u - 1) + static_cast<std::size_t> (a)];
+        row.fill (0.0);
+        for (int bb = 0; bb <= a; ++bb) { // (u, u): i = u - 1, u, u + 1
+          double s = 0.0;
+          if (u >= 2) s += 1.0 * P[u - 1][3 * a + bb];
+          s += 4.0 * P[u][3 * a + bb];
+          if (u + 2 < m) s += 1.0 * P[u + 1][3 * a + bb];
+          row[static_cast<std::size_t> (a - bb)] = s;
         }
-    };
-    for (std::size_t i = 1; i + 1 < m; ++i) {
-      double P[3][3];
-      for (int a = 0; a < 3; ++a)
-        for (int bb = 0; bb < 3; ++bb) P[a][bb] = (a == bb ? 1.0 : 0.0) - nrm[3 * i + a] * nrm[3 * i + bb];
+        if (u >= 2)
+          for (int bb = 0; bb < 3; ++bb) { // (u, u - 1): i = u - 1, u
+            double s = 0.0;
+            s += -2.0 * P[u - 1][3 * a + bb];
+            s += -2.0 * P[u][3 * a + bb];
+            row[static_cast<std::size_t> (3 + a - bb)] = s;
+          }
+        if (u >= 3)
+          for (int bb = 0; bb < 3; ++bb) { // (u, u - 2): i = u - 1
+            double s = 0.0;
+            s += 1.0 * P[u - 1][3 * a + bb];
+            row[static_cast<std::size_t> (6 + a - bb)] = s;
+          }
+      }
+    }
+    b.assign (nu, 0.0);
+    for (std::size_t i : {std::size_t (1), m - 2}) { // the endpoints' terms, to the right-hand side (only i = 1, m - 2 reach them)
       const std::size_t pts[3] = {i - 1, i, i + 1};
       const double cs[3] = {1.0, -2.0, 1.0};
       for (int x = 0; x < 3; ++x) {
@@ -424,14 +665,12 @@ GeodesicPathSolver::refine (const std::vector<std::int32_t>& ids, int max_iterat
         for (int y = 0; y < 3; ++y) {
           const std::size_t v = pts[y];
           const double c = cs[x] * cs[y];
-          if (v == 0 || v == m - 1) { // boundary: to the right-hand side
+          if (v == 0 || v == m - 1)
             for (int a = 0; a < 3; ++a)
-              for (int bb = 0; bb < 3; ++bb) b[3 * (u - 1) + a] -= c * P[a][bb] * p[3 * v + bb];
-          } else if (v <= u) {
-            addBlock (u, v, c, P);
-          }
+              for (int bb = 0; bb < 3; ++bb) b[3 * (u - 1) + a] -= c * P[i][3 * a + bb] * p[3 * v + bb];
         }
       }
+      if (m - 2 == 1) break; // one interior point: i = 1 = m - 2, once
     }
     double diag = 0;
     for (std::size_t row = 0; row < nu; ++row) diag += A[row][0];
@@ -444,23 +683,24 @@ GeodesicPathSolver::refine (const std::vector<std::int32_t>& ids, int max_iterat
       for (std::size_t row = 0; row < nu; ++row) p[3 + row] = b[row];
     // (2) normals and (3) projection from one neighbourhood query a point, (4) one Taubin pass (lambda
     // then mu) on the interior points; the normals carried through the resampling (interpolated).
-    normalsAndProject (p, nrm, reuse_neighbours_ ? &cache : nullptr);
+    normalsAndProject (p, nrm, cache);
+    std::vector<double>& q = ws.taubin;
     for (double s : {0.63, -0.64}) {
-      std::vector<double> q = p;
+      q.assign (p.begin (), p.end ());
       for (std::size_t i = 1; i + 1 < m; ++i)
         for (int a = 0; a < 3; ++a) q[3 * i + a] = (1 - s) * p[3 * i + a] + s * 0.5 * (p[3 * (i - 1) + a] + p[3 * (i + 1) + a]);
       p.swap (q);
     }
-    resample (p, h, &nrm);
+    resample (p, h, &nrm, ws);
     r.iterations = it + 1;
     const double L = polylineLength (p);
     if (std::abs (L - L_prev) < kStableLength * L) break;
     L_prev = L;
   }
   // At the cloud's spacing again, back onto the cloud along fresh normals, then the figures.
-  resample (p, h_, &nrm);
-  normalsAndProject (p, nrm, reuse_neighbours_ ? &cache : nullptr);
-  normalsAt (p, nrm, reuse_neighbours_ ? &cache : nullptr);
+  resample (p, h_, &nrm, ws);
+  normalsAndProject (p, nrm, cache);
+  normalsAt (p, nrm, cache);
   r.length = polylineLength (p);
   r.mean_curvature = curvature (p, nrm, &r.max_curvature);
   r.points.assign (p.begin (), p.end ());

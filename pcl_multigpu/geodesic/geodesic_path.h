@@ -93,15 +93,18 @@ private:
   GeodesicPathResult refine (const std::vector<std::int32_t>& ids, int max_iterations) const;
   /** \brief Resample to uniform spacing (about h), endpoints kept; nrm (one normal a point), when given,
    *  interpolated along with the points and renormalised. */
-  void resample (std::vector<double>& p, double h, std::vector<double>* nrm = nullptr) const;
-  /** \brief Equation 7 at one point from its cloud neighbours (idx, squared distances, sorted): the
-   *  cloud normals' signs aligned with the first, weights exp(-d / h); false when none is finite. */
-  bool blendNormals (const std::int32_t* idx, const float* d2, int count, double* out) const;
+  struct Workspace; ///< (geodesic_path.cpp) the refinement's buffers, one set a host thread
+  void resample (std::vector<double>& p, double h, std::vector<double>* nrm, Workspace& ws) const;
+  /** \brief Equation 7 at one point from its cloud neighbours (their cloud normals, 3 floats each, and
+   *  squared distances, sorted): the cloud normals' signs aligned with the first, weights exp(-d / h);
+   *  false when none is finite. */
+  bool blendNormals (const float* nrm, const float* d2, int count, double* out) const;
   struct NeighbourCache; ///< (geodesic_path.cpp) the refinement's neighbour lists from one iteration to the next
   /** \brief The k <= 64 nearest cloud points of q (point i of the path, the cache laid out for it by
-   *  keepNeighbours), sorted: from the cache where provably the same (see NeighbourCache), else by a grid
-   *  query that refills entry i. cache null: a plain query. */
-  int neighbours (NeighbourCache* cache, std::size_t i, const double q[3], int k, std::int32_t* idx, float* d2) const;
+   *  keepNeighbours), sorted, with their coordinates (pts) and cloud normals (nrm), 3 floats each: from
+   *  the cache where provably the same (see NeighbourCache), else by a grid query that refills entry i.
+   *  cache null: a plain query. */
+  int neighbours (NeighbourCache* cache, std::size_t i, const double q[3], int k, std::int32_t* idx, float* d2, float* pts, float* nrm) const;
   /** \brief The cache laid out for a path of m points (the kept lists mapped by arc fraction). */
   void keepNeighbours (NeighbourCache* cache, std::size_t m) const;
   void normalsAt (const std::vector<double>& p, std::vector<double>& n, NeighbourCache* cache = nullptr) const;

@@ -5,6 +5,7 @@
 #include <pcl/point_types.h>
 
 #include <array>
+#include <algorithm>
 #include <cmath>
 #include <cstring>
 #include <limits>
@@ -242,8 +243,10 @@ TEST_P (Smoothing, NeighbourhoodsMatchTheDefinition)
     std::size_t edges = 0, mismatched_rows = 0;
     double len = 0;
     for (std::size_t i = 0; i < size (c); ++i) {
-      const std::vector<std::int32_t> ref = referenceEgn (c, i, k, alpha);
-      const std::vector<std::int32_t> got (nbr.begin () + off[i], nbr.begin () + off[i + 1]);
+      std::vector<std::int32_t> ref = referenceEgn (c, i, k, alpha);
+      std::vector<std::int32_t> got (nbr.begin () + off[i], nbr.begin () + off[i + 1]);
+      std::sort (ref.begin (), ref.end ()); // a neighbourhood is a set (the lists keep their own order)
+      std::sort (got.begin (), got.end ());
       edges += ref.size ();
       if (got != ref) ++mismatched_rows;
       for (std::int32_t j : got) len += std::sqrt (dot (sub (at (c, static_cast<std::size_t> (j)), at (c, i)), sub (at (c, static_cast<std::size_t> (j)), at (c, i))));

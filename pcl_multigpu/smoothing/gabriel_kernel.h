@@ -68,7 +68,9 @@ ellipticGabriel (const float* cx, const float* cy, const float* cz, int j, float
 /** \brief Where a point's neighbours are in the compressed neighbour lists. A pass is memory-bound and
  *  the neighbour indices are most of its bytes, so a row whose neighbours all lie within +-32767 sorted
  *  positions of the point (most rows: the points are in cell order) stores them as 16-bit deltas; the
- *  other rows store 32-bit positions. 8 bytes per point. */
+ *  other rows store 32-bit positions. 8 bytes per point. A row's entries are in ascending position (not
+ *  the kNN order): the c-th entries of neighbouring points are then near each other in memory, so a
+ *  warp's gathers touch fewer cache lines, and the sums' order is fixed by the graph alone. */
 struct alignas (8) RowHeader
 {
   std::uint32_t start; ///< first entry in the 16-bit or the 32-bit list

@@ -119,9 +119,19 @@ encodeKernel (const std::int64_t* offsets, const std::int32_t* nbr, std::size_t 
   const std::int64_t b = offsets[r], c = offsets[r + 1] - b;
   const RowHeader h{wide ? sw[r] : sn[r], static_cast<std::uint16_t> (c), static_cast<std::uint16_t> (wide)};
   hdr[r] = h;
+  // Sorted by position as they are written (insertion; rows are at most k long): see RowHeader.
   for (std::int64_t e = 0; e < c; ++e) {
-    if (wide) n32[h.start + e] = nbr[b + e];
-    else n16[h.start + e] = static_cast<std::int16_t> (nbr[b + e] - i);
+    if (wide) {
+      const std::int32_t v = nbr[b + e];
+      std::int64_t at = e;
+      for (; at > 0 && n32[h.start + at - 1] > v; --at) n32[h.start + at] = n32[h.start + at - 1];
+      n32[h.start + at] = v;
+    } else {
+      const std::int16_t v = static_cast<std::int16_t> (nbr[b + e] - i);
+      std::int64_t at = e;
+      for (; at > 0 && n16[h.start + at - 1] > v; --at) n16[h.start + at] = n16[h.start + at - 1];
+      n16[h.start + at] = v;
+    }
   }
 }
 

@@ -110,7 +110,8 @@ public:
   void result (float* xyz, std::size_t stride_bytes) const;
 
   /** \brief The EGN graph in input indices (CSR: point i's neighbours are nbr[offsets[i], offsets[i+1]),
-   *  in increasing distance; invalid points have none). Copied from the devices. */
+   *  in the order the passes take them: ascending in the engine's cell order, see RowHeader; invalid
+   *  points have none). Copied from the devices. */
   void graph (std::vector<std::int64_t>& offsets, std::vector<std::int32_t>& nbr) const;
 
   const SmoothTimings& timings () const { return timings_; }

@@ -804,23 +804,56 @@ inducedSubgraph (const GeodesicGraph& g, const std::vector<std::int32_t>& points
   return sub;
 }
 
+namespace {
+
+/** \brief What partBoundaries() reads of the whole graph, computed once for the merge step's calls. */
+struct BoundaryContext
+{
+  std::vector<double> disk; ///< one-ring disk areas
+  double band = 1.0;        ///< two mean edges
+  double K0 = 1.0;          ///< median |K|
+};
+
+BoundaryContext
+boundaryContext (const GeodesicGraph& g, const std::vector<double>& curvature)
+{
+  BoundaryContext c;
+  c.disk = oneRingDiskAreas (g);
+  c.band = g.length.empty () ? 1.0 : 2.0 * meanEdgeLength (g);
+  std::vector<double> absK;
+  for (double k : curvature)
+    if (std::isfinite (k)) absK.push_back (std::abs (k));
+  if (!absK.empty ()) {
+    std::nth_element (absK.begin (), absK.begin () + static_cast<std::ptrdiff_t> (absK.size () / 2), absK.end ());
+    if (absK[absK.size () / 2] > 0) c.K0 = absK[absK.size () / 2];
+  }
+  return c;
+}
+
+std::vector<PartBoundary> partBoundariesIn (const GeodesicGraph& g, const BoundaryContext& ctx, const std::vector<double>& curvature,
+                                            const std::vector<std::int32_t>& labels, double reach_factor, int bands, std::int32_t only);
+
+} // namespace
+
 std::vector<PartBoundary>
 partBoundaries (const GeodesicGraph& g, const std::vector<double>& curvature, const std::vector<std::int32_t>& labels, double reach_factor,
                 int bands, std::int32_t only)
 {
+  return partBoundariesIn (g, boundaryContext (g, curvature), curvature, labels, reach_factor, bands, only);
+}
+
+namespace {
+
+std::vector<PartBoundary>
+partBoundariesIn (const GeodesicGraph& g, const BoundaryContext& ctx, const std::vector<double>& curvature,
+                  const std::vector<std::int32_t>& labels, double reach_factor, int bands, std::int32_t only)
+{
   const std::size_t n = g.n;
   std::int32_t parts = 0;
   for (std::int32_t l : labels) parts = std::max (parts, l + 1);
-  std::vector<double> disk = oneRingDiskAreas (g);
-  const double band = g.length.empty () ? 1.0 : 2.0 * meanEdgeLength (g);
-  std::vector<double> absK;
-  for (double k : curvature)
-    if (std::isfinite (k)) absK.push_back (std::abs (k));
-  double K0 = 1.0;
-  if (!absK.empty ()) {
-    std::nth_element (absK.begin (), absK.begin () + static_cast<std::ptrdiff_t> (absK.size () / 2), absK.end ());
-    if (absK[absK.size () / 2] > 0) K0 = absK[absK.size () / 2];
-  }
+  const std::vector<double>& disk = ctx.disk;
+  const double band = ctx.band;
+  const double K0 = ctx.K0;
   std::vector<double> part_area (static_cast<std::size_t> (parts), 0.0);
   std::vector<std::size_t> part_points (static_cast<std::size_t> (parts), 0);
   for (std::size_t i = 0; i < n; ++i)
@@ -828,27 +861,41 @@ partBoundaries (const GeodesicGraph& g, const std::vector<double>& curvature, co
       part_area[static_cast<std::size_t> (labels[i])] += disk[i];
       ++part_points[static_cast<std::size_t> (labels[i])];
     }
-  // The adjacent pairs, in ascending order (a < b), each with its boundary points.
+  // The adjacent pairs, in ascending order (a < b), each with its boundary points (ascending): every
+  // point of either side with a neighbour on the other (the graph is symmetric). With `only`, from that
+  // part's points alone: each of its edges into another part gives both ends.
   std::map<std::pair<std::int32_t, std::int32_t>, std::vector<std::int32_t>> touch;
   for (std::size_t u = 0; u < n; ++u) {
     const std::int32_t lu = labels[u];
-    if (lu < 0) continue;
-    std::int32_t last = -1;
+    if (lu < 0 || (only >= 0 && lu != only)) continue;
+    std::int32_t last = -1; // the pair just looked up (without `only`: every edge's other end is not kept)
     for (std::int64_t e = g.offsets[u]; e < g.offsets[u + 1]; ++e) {
-      const std::int32_t lv = labels[static_cast<std::size_t> (g.nbr[static_cast<std::size_t> (e)])];
-      if (lv < 0 || lv == lu || lv == last || (only >= 0 && lu != only && lv != only)) continue;
+      const std::int32_t v = g.nbr[static_cast<std::size_t> (e)];
+      const std::int32_t lv = labels[static_cast<std::size_t> (v)];
+      if (lv < 0 || lv == lu || (only < 0 && lv == last)) continue;
       auto& pts = touch[{std::min (lu, lv), std::max (lu, lv)}];
       if (pts.empty () || pts.back () != static_cast<std::int32_t> (u)) pts.push_back (static_cast<std::int32_t> (u));
+      if (only >= 0) pts.push_back (v);
       last = lv;
     }
   }
+  if (only >= 0)
+    for (auto& kv : touch) { // ascending and distinct (the other side's ends came in edge order)
+      std::vector<std::int32_t>& pts = kv.second;
+      std::sort (pts.begin (), pts.end ());
+      pts.erase (std::unique (pts.begin (), pts.end ()), pts.end ());
+    }
   // Each pair's measures on its own (a task a pair; the same values whatever the threads).
   std::vector<const std::pair<const std::pair<std::int32_t, std::int32_t>, std::vector<std::int32_t>>*> pairs;
   for (const auto& kv : touch) pairs.push_back (&kv);
   std::vector<PartBoundary> out (pairs.size ());
   parallelFor (pairs.size (), [&] (std::size_t q) {
     const auto& kv = *pairs[q];
-    std::vector<double> dist (n, kInf);
+    // Distances within the bands: a per-thread array, reset through the points it reached.
+    thread_local std::vector<double> dist;
+    thread_local std::vector<std::int32_t> reached;
+    if (dist.size () != n) dist.assign (n, kInf);
+    reached.clear ();
     PartBoundary pb;
     pb.a = kv.first.first;
     pb.b = kv.first.second;
@@ -872,6 +919,7 @@ partBoundaries (const GeodesicGraph& g, const std::vector<double>& curvature, co
     std::priority_queue<Item, std::vector<Item>, std::greater<Item>> heap;
     for (std::int32_t u : kv.second) {
       dist[static_cast<std::size_t> (u)] = 0.0;
+      reached.push_back (u);
       heap.emplace (0.0, u);
     }
     // The first band settled (the pops come in ascending distance), the reach follows from its length.
@@ -896,10 +944,12 @@ partBoundaries (const GeodesicGraph& g, const std::vector<double>& curvature, co
         if (labels[v] != labels[u]) continue;
         const double d = it.first + (g.length.empty () ? 1.0 : g.length[static_cast<std::size_t> (e)]);
         if (d >= band * bands || !(d < dist[v])) continue;
+        if (dist[v] == kInf) reached.push_back (static_cast<std::int32_t> (v));
         dist[v] = d;
         heap.emplace (d, static_cast<std::int32_t> (v));
       }
     }
+    for (std::int32_t u : reached) dist[static_cast<std::size_t> (u)] = kInf;
     if (first_band) {
       const double pa = pb.bands_a[0], pbb = pb.bands_b[0];
       pb.perimeter = pa > 0 && pbb > 0 ? 0.5 * (pa + pbb) : std::max (pa, pbb);
@@ -922,13 +972,16 @@ partBoundaries (const GeodesicGraph& g, const std::vector<double>& curvature, co
   return out;
 }
 
+} // namespace
+
 void
 mergeFlatBoundaries (const GeodesicGraph& g, const std::vector<double>& curvature, const ProtrusionParams& prm, std::vector<std::int32_t>& labels,
                      std::vector<std::int32_t>& representatives)
 {
   // Every pair measured once; after a join only the pairs of the joined part again (the others' points
   // and sides are unchanged: only their labels above the joined one move down).
-  std::vector<PartBoundary> pbs = partBoundaries (g, curvature, labels, prm.merge_reach);
+  const BoundaryContext ctx = boundaryContext (g, curvature); // the graph's figures: the same for every call
+  std::vector<PartBoundary> pbs = partBoundariesIn (g, ctx, curvature, labels, prm.merge_reach, 200, -1);
   for (;;) {
     const PartBoundary* best = nullptr;
     for (const PartBoundary& pb : pbs) {
@@ -950,7 +1003,7 @@ mergeFlatBoundaries (const GeodesicGraph& g, const std::vector<double>& curvatur
       if (pb.b > b) --pb.b;
       kept.push_back (std::move (pb));
     }
-    for (PartBoundary& pb : partBoundaries (g, curvature, labels, prm.merge_reach, 200, a)) kept.push_back (std::move (pb));
+    for (PartBoundary& pb : partBoundariesIn (g, ctx, curvature, labels, prm.merge_reach, 200, a)) kept.push_back (std::move (pb));
     std::sort (kept.begin (), kept.end (), [] (const PartBoundary& x, const PartBoundary& y) { return x.a != y.a ? x.a < y.a : x.b < y.b; });
     pbs.swap (kept);
   }

@@ -155,7 +155,8 @@ struct PartBoundary
 
 /** \brief Every pair of adjacent parts (labels >= 0) with its boundary's measures, ascending by (a, b); bands
  *  of two mean edges, as far as reach_factor boundary radii (the boundary's length / 2 pi; at least two
- *  bands, at most `bands`). only >= 0: just the pairs of that part. */
+ *  bands, at most `bands`). only >= 0: just the pairs of that part. g symmetric (gabrielGraph()'s, or an
+ *  inducedSubgraph() of it). */
 std::vector<PartBoundary> partBoundaries (const GeodesicGraph& g, const std::vector<double>& curvature, const std::vector<std::int32_t>& labels,
                                           double reach_factor = 1.0, int bands = 200, std::int32_t only = -1);
 

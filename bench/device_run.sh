@@ -84,8 +84,9 @@ for s in $steps; do
     $B geodesic --n 1000000 --batches 10000 --deltas 16 --landmarks 0 --batch-landmarks 0 > "$out/geodesicplain.txt" 2>&1
     grep -E "^(geodesic|search|  batch)|rror" "$out/geodesicplain.txt" ;;
   geodesic10m)
-    # Ran past 7 minutes on an H200 with no output (run 20): give it a call of its own, limit 600 s.
-    PCL_MULTIGPU_TRACE=1 $B geodesic --n 10000000 --batches 1,100,1000 --deltas 16 --search-batch 1000 > "$out/geodesic10m.txt" 2>&1
+    # Issue 9's 10M-point batches (1, 100, 10,000), without the search section (its host Dijkstra checks
+    # at 10M ran run 20's call past its limit). A call of its own, limit 600 s; traced on stderr.
+    PCL_MULTIGPU_TRACE=1 $B geodesic --n 10000000 --batches 1,100,10000 --no-search > "$out/geodesic10m.txt" 2>&1
     grep -E "^(geodesic|search|  batch)|rror" "$out/geodesic10m.txt" ;;
   icp)
     { $B icp --devices cuda:0 --devices cuda:0x2 --peer-sizes 1000000; } > "$out/icp.txt" 2>&1

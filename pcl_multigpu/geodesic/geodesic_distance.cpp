@@ -46,18 +46,29 @@ gabrielGraph (const DevicePool::Ptr& pool, const float* xyz, std::size_t n, std:
   g.offsets.assign (n + 1, 0);
   const char* base = reinterpret_cast<const char*> (xyz);
   auto at = [&] (std::size_t i) { return reinterpret_cast<const float*> (base + i * stride); };
-  for (std::size_t i = 0; i < n; ++i) {
-    auto b = both.begin () + deg[i], e = both.begin () + deg[i + 1];
+  // Each row sorted and made unique in place, then copied to its place with its lengths (rows in parallel).
+  const std::int64_t rows = static_cast<std::int64_t> (n);
+#pragma omp parallel for schedule(dynamic, 4096)
+  for (std::int64_t i = 0; i < rows; ++i) {
+    auto b = both.begin () + deg[static_cast<std::size_t> (i)], e = both.begin () + deg[static_cast<std::size_t> (i) + 1];
     std::sort (b, e);
-    e = std::unique (b, e);
-    const float* p = at (i);
-    for (auto it = b; it != e; ++it) {
-      const float* q = at (static_cast<std::size_t> (*it));
+    g.offsets[static_cast<std::size_t> (i) + 1] = std::unique (b, e) - b;
+  }
+  for (std::size_t i = 0; i < n; ++i) g.offsets[i + 1] += g.offsets[i];
+  g.nbr.resize (static_cast<std::size_t> (g.offsets[n]));
+  g.length.resize (g.nbr.size ());
+#pragma omp parallel for schedule(dynamic, 4096)
+  for (std::int64_t i = 0; i < rows; ++i) {
+    const std::size_t u = static_cast<std::size_t> (i);
+    const float* p = at (u);
+    const std::int64_t c = g.offsets[u + 1] - g.offsets[u];
+    for (std::int64_t t = 0; t < c; ++t) {
+      const std::int32_t v = both[static_cast<std::size_t> (deg[u] + t)];
+      const float* q = at (static_cast<std::size_t> (v));
       const double dx = double (q[0]) - p[0], dy = double (q[1]) - p[1], dz = double (q[2]) - p[2];
-      g.nbr.push_back (*it);
-      g.length.push_back (static_cast<float> (std::sqrt (dx * dx + dy * dy + dz * dz)));
+      g.nbr[static_cast<std::size_t> (g.offsets[u] + t)] = v;
+      g.length[static_cast<std::size_t> (g.offsets[u] + t)] = static_cast<float> (std::sqrt (dx * dx + dy * dy + dz * dz));
     }
-    g.offsets[i + 1] = static_cast<std::int64_t> (g.nbr.size ());
   }
   return g;
 }

@@ -308,29 +308,42 @@ TaubinSmoother::graph (std::vector<std::int64_t>& offsets, std::vector<std::int3
   offsets.assign (n_ + 1, 0);
   nbr.clear ();
   if (!nv_) return;
-  // Every device's lists to the host, decoded into rows by sorted position, then renumbered.
-  std::vector<std::vector<std::int32_t>> rows (nv_);
+  // Every device's lists to the host; the rows' sizes give the offsets (in input order), then each row is
+  // decoded straight into its place, renumbered (rows in parallel).
+  struct Lists
+  {
+    std::vector<RowHeader> hdr;
+    std::vector<std::int16_t> n16;
+    std::vector<std::int32_t> n32;
+  };
+  std::vector<Lists> lists (parts_.size ());
   pool_->run ([&] (std::size_t d) {
     const Part& p = *parts_[d];
     if (!p.own.size ()) return;
-    std::vector<RowHeader> hdr (p.own.size ());
-    std::vector<std::int16_t> n16 (p.n16.size ());
-    std::vector<std::int32_t> n32 (p.n32.size ());
-    p.dev->copy (hdr.data (), p.hdr.data (), hdr.size () * sizeof (RowHeader));
-    p.dev->copy (n16.data (), p.n16.data (), n16.size () * sizeof (std::int16_t));
-    p.dev->copy (n32.data (), p.n32.data (), n32.size () * sizeof (std::int32_t));
+    Lists& l = lists[d];
+    l.hdr.resize (p.own.size ());
+    l.n16.resize (p.n16.size ());
+    l.n32.resize (p.n32.size ());
+    p.dev->copy (l.hdr.data (), p.hdr.data (), l.hdr.size () * sizeof (RowHeader));
+    p.dev->copy (l.n16.data (), p.n16.data (), l.n16.size () * sizeof (std::int16_t));
+    p.dev->copy (l.n32.data (), p.n32.data (), l.n32.size () * sizeof (std::int32_t));
     p.dev->sync ();
-    for (std::size_t r = 0; r < hdr.size (); ++r) {
-      const std::size_t i = p.own.begin + r;
-      for (int c = 0; c < hdr[r].count; ++c)
-        rows[i].push_back (static_cast<std::int32_t> (order_[rowNeighbour (hdr[r], i, n16.data (), n32.data (), c)]));
-    }
   });
-  std::vector<std::int64_t> count (n_, 0);
-  for (std::size_t j = 0; j < nv_; ++j) count[order_[j]] = static_cast<std::int64_t> (rows[j].size ());
-  for (std::size_t i = 0; i < n_; ++i) offsets[i + 1] = offsets[i] + count[i];
+  for (std::size_t d = 0; d < parts_.size (); ++d)
+    for (std::size_t r = 0; r < lists[d].hdr.size (); ++r) offsets[order_[parts_[d]->own.begin + r] + 1] = lists[d].hdr[r].count;
+  for (std::size_t i = 0; i < n_; ++i) offsets[i + 1] += offsets[i];
   nbr.resize (static_cast<std::size_t> (offsets[n_]));
-  for (std::size_t j = 0; j < nv_; ++j) std::copy (rows[j].begin (), rows[j].end (), nbr.begin () + offsets[order_[j]]);
+  for (std::size_t d = 0; d < parts_.size (); ++d) {
+    const Lists& l = lists[d];
+    const std::size_t begin = parts_[d]->own.begin;
+#pragma omp parallel for schedule(static, 4096)
+    for (std::int64_t r = 0; r < static_cast<std::int64_t> (l.hdr.size ()); ++r) {
+      const std::size_t i = begin + static_cast<std::size_t> (r);
+      std::int32_t* out = nbr.data () + offsets[order_[i]];
+      for (int c = 0; c < l.hdr[static_cast<std::size_t> (r)].count; ++c)
+        out[c] = static_cast<std::int32_t> (order_[rowNeighbour (l.hdr[static_cast<std::size_t> (r)], i, l.n16.data (), l.n32.data (), c)]);
+    }
+  }
 }
 
 } // namespace multigpu

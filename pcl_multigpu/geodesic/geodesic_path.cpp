@@ -28,9 +28,13 @@ constexpr int kProjectK = 48; ///< neighbours of the projection (Equation 8): wi
  *  below the 0.5% asked; a stricter rule ran every long path to its 100-iteration cap. */
 constexpr double kStableLength = 2e-5;
 /** \brief The iterations run on the path resampled at this many mean edge lengths h, the result is given
- *  at h: half the points to query; the chord of 2h on a surface of radius R is short of its arc by
- *  (2h)^2 / 24 R^2 of it (2e-6 on the 1M-point unit sphere). */
-constexpr double kSpacing = 2.0;
+ *  at h: a third of the points to query; the chord of 3h on a surface of radius R is short of its arc by
+ *  (3h)^2 / 24 R^2 of it (1e-5 on the 1M-point unit sphere). Measured (bench/geodesic, 100 pairs, this
+ *  repository's 2-core machine): 2h / 3h / 4h gave on the 1M sphere refinements of 5.9 / 3.6-4.3 / 4.2 ms
+ *  a path, length errors 0.173 / 0.147 / 0.128%, mean curvature 0.395 / 0.446 / 0.468; on the 300k
+ *  sphere 0.098 / 0.076 / 0.060% and 0.125 / 0.123 / 0.124. 4h no longer fails to converge across
+ *  building.ply's creases (a test pins that case), 3h keeps every test. */
+constexpr double kSpacing = 3.0;
 
 double
 polylineLength (const std::vector<double>& p)

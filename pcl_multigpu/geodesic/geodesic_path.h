@@ -7,8 +7,9 @@
  *
  *  Choices where the paper leaves room (each with its reason):
  *  - K is the second difference p_{i-1} - 2 p_i + p_{i+1} on a path resampled to uniform arc-length
- *    spacing h (the mean Gabriel edge length of the cloud) before every iteration: uniform spacing makes
- *    the second difference proportional to the curvature, and resampling is the rule for spacing drift.
+ *    spacing 3h (h the mean Gabriel edge length of the cloud) before every iteration, and to h for the
+ *    final projection: uniform spacing makes the second difference proportional to the curvature, and
+ *    resampling is the rule for spacing drift (the 3h: geodesic_path.cpp's kSpacing).
  *  - The Newton system (I - N N^T) K has the normal displacements in its null space; it is solved with a
  *    small proximal term, (M^T M + eps I) x = eps p (eps = 1e-6 of the diagonal's mean), so the step is
  *    the minimiser of Q nearest to the current path. M^T M is banded (half-bandwidth 8 in the stacked

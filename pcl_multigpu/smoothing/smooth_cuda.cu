@@ -183,9 +183,9 @@ public:
     switch (lanes_) {
     case 1: passKernel<<<smoothBlocks (n), kSmoothBlock, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, inv_sigma2); break;
     case 2: launchLanes<2> (stream_, in, out, begin, n, hdr, n16, n32, scale, neg_k); break;
-    case 4: launchLanes<4> (stream_, in, out, begin, n, hdr, n16, n32, scale, neg_k); break;
+    case 8: launchLanes<8> (stream_, in, out, begin, n, hdr, n16, n32, scale, neg_k); break;
     case 16: launchLanes<16> (stream_, in, out, begin, n, hdr, n16, n32, scale, neg_k); break;
-    default: launchLanes<8> (stream_, in, out, begin, n, hdr, n16, n32, scale, neg_k); break;
+    default: launchLanes<4> (stream_, in, out, begin, n, hdr, n16, n32, scale, neg_k); break; // 4 and any other value
     }
     PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("passKernel");
   }
@@ -306,7 +306,7 @@ private:
   Device device_;
   cudaStream_t stream_;
   cudaEvent_t events_[8] = {};
-  // Lanes a point in the passes (1: the thread-a-point kernel); PCL_MULTIGPU_SMOOTH_LANES for the sweep.
+  // Lanes a point in the passes (1: the thread-a-point kernel; 2, 4, 8, 16); PCL_MULTIGPU_SMOOTH_LANES for the sweep.
   // Run 19 (H100, Table 2's 100.8M points): 1 / 4 / 8 / 16 lanes 8.94 / 8.65 / 12.09 / 14.92 ms a pass.
   int lanes_ = static_cast<int> (envNumber ("PCL_MULTIGPU_SMOOTH_LANES", 4));
 };

@@ -1033,8 +1033,11 @@ segmentLevels (const GeodesicGraph& g, const float* xyz, const ProtrusionParams&
   out.ms.function = since (t);
   t = Clock::now ();
   // A shape whose farthest points stand out little (a blob, a sphere) has no protrusions: one part.
-  if (pr.relief >= prm.min_relief)
-    out.representatives = groupSalientPointsOn (h, pr.value, salientPoints (g, pr.value, prm.threshold, prm.rings), prm.group, search);
+  if (pr.relief >= prm.min_relief) {
+    const std::vector<std::int32_t> salient = salientPoints (g, pr.value, prm.threshold, prm.rings);
+    detail::trace ("segmentation: %zu points, %zu salient points", g.n, salient.size ());
+    out.representatives = groupSalientPointsOn (h, pr.value, salient, prm.group, search);
+  }
   out.ms.salient = since (t);
   detail::trace ("segmentation: %zu points (%d level(s) from here), relief %.3f, %zu protrusions", g.n, prm.levels, pr.relief, out.representatives.size ());
   if (prm.core_fraction > 0) {

@@ -6,7 +6,7 @@
 #         and copy the scans the tests read into .devrun/data (pcl/{table_scene_mug_stereo_textured,milk,bun0,bun4}.pcd,
 #         bunny/{bun000,bun045}.ply, models/{kitten.xyz,building.ply}, velodyne/*); carry [".devrun"].
 # There:  bash bench/device_run.sh .devrun/b.tar.xz STEP...   (steps: tests quick knn sweep big consumers smooth icp icpfast
-#         icppeer4m smoothlanes knn10 geodesic geodesicsweep geodesicplain geodesic10m segment normals
+#         icppeer4m smoothlanes smoothprofile knn10 geodesic geodesicsweep geodesicplain geodesic10m segment normals
 #         normalsfast normalsmorton;
 #         default all but quick)
 # Logs go to $OUT/<step>.txt; a summary is printed last.
@@ -63,6 +63,20 @@ for s in $steps; do
       PCL_MULTIGPU_SMOOTH_LANES=$g $B test_smoothing --gtest_filter='*cuda*' 2>&1 | grep -E "^\[  (PASSED|FAILED) |Failure" -A3 | head -8
     done >> "$out/smoothlanes.txt" 2>&1
     cat "$out/smoothlanes.txt" ;;
+  smoothprofile)
+    # Where the pass's time goes (the counts in NOTES-smoothing do not explain 8.9 ms): Nsight Compute on a
+    # few passes at 10M points, if the machine has it.
+    NCU=$(command -v ncu || ls /usr/local/cuda/bin/ncu 2>/dev/null || true)
+    if [ -n "$NCU" ]; then
+      for g in 1 4; do
+        PCL_MULTIGPU_SMOOTH_LANES=$g "$NCU" --kernel-name regex:pass --launch-skip 4 --launch-count 1 --section SpeedOfLight \
+          --section MemoryWorkloadAnalysis --section WarpStateStats --section Occupancy \
+          /tmp/bundle/run smoothing --devices cuda:0 --n 10000000 --iterations 3 --no-mls > "$out/smoothprofile_$g.txt" 2>&1
+        grep -E "Duration|Throughput|Hit Rate|Stall|Occupancy|Warp Cycles|Issued" "$out/smoothprofile_$g.txt" | head -40
+      done
+    else
+      echo "no ncu on this machine"
+    fi ;;
   knn10)
     $B knn --k 10 --workloads q1 --repeat 3 --check 100 > "$out/knn10.txt" 2>&1
     grep -E "^(q1|pcl_multigpu)" "$out/knn10.txt" ;;

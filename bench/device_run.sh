@@ -69,7 +69,7 @@ for s in $steps; do
     NCU=$(command -v ncu || ls /usr/local/cuda/bin/ncu 2>/dev/null || true)
     if [ -n "$NCU" ]; then
       for g in 1 4; do
-        PCL_MULTIGPU_SMOOTH_LANES=$g "$NCU" --kernel-name regex:pass --launch-skip 4 --launch-count 1 --section SpeedOfLight \
+        PCL_MULTIGPU_SMOOTH_LANES=$g "$NCU" --target-processes all --kernel-name regex:pass --launch-skip 4 --launch-count 1 --section SpeedOfLight \
           --section MemoryWorkloadAnalysis --section WarpStateStats --section Occupancy \
           /tmp/bundle/run smoothing --devices cuda:0 --n 10000000 --iterations 3 --no-mls > "$out/smoothprofile_$g.txt" 2>&1
         grep -E "Duration|Throughput|Hit Rate|Stall|Occupancy|Warp Cycles|Issued" "$out/smoothprofile_$g.txt" | head -40

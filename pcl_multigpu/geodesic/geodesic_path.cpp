@@ -143,7 +143,7 @@ GeodesicPathSolver::nearest (float x, float y, float z) const
  *  computed from), no outside point can be among the k. The distances are computed as the grid's query
  *  computes them and sorted by the same keys, so the lists are the query's, bit for bit. Where one list
  *  falls short, two neighbouring entries' lists together may not (neighbours(), (b): the bound of two
- *  balls a spacing apart; the final resampling to half the spacing is answered so). Otherwise a
+ *  balls a spacing apart; the final resampling to the cloud's spacing h is answered so). Otherwise a
  *  fresh query (of kCacheK) refills the entry; the list at hand (the entry's, else the previous path
  *  point's) bounds that query's radius: its kCacheK points are all within their farthest distance from q.
  *  Each list keeps the order of its last answer, nearly the next one's (the sort is of few inversions). */

@@ -45,9 +45,9 @@ public:
   virtual std::size_t cells () const = 0;
   /** \brief Working bytes per query of a chunk of k-neighbour queries (k = 0: radius), results excluded. */
   virtual std::size_t bytesPerQuery (std::size_t stride, int k) const = 0;
-  /** \brief Bytes per query of a chunk's copy of the queries and of their sort (keys and values, all
-   *  buffers): the search's working memory that grows with the chunk. */
-  virtual std::size_t queryBytesPerQuery (std::size_t stride) const = 0;
+  /** \brief Bytes per query of a chunk's copy of the queries and, when `sorted`, of their sort (keys and
+   *  values, all buffers): the search's working memory that grows with the chunk. */
+  virtual std::size_t queryBytesPerQuery (std::size_t stride, bool sorted) const = 0;
   /** \brief kNN rows (width k, k <= validSize) of the batch. */
   virtual void knn (const QueryBatch& batch, int k, float cap2, std::int32_t* idx, float* d2, std::int32_t* counts) = 0;
   /** \brief Neighbours within the radius, per query. */

@@ -103,7 +103,7 @@ public:
   const Device& device () const override { return device_; }
   std::size_t cells () const override { return grid_.cells (); }
   std::size_t bytesPerQuery (std::size_t, int) const override { return sizeof (std::uint64_t) + sizeof (std::uint32_t) + 16; }
-  std::size_t queryBytesPerQuery (std::size_t) const override { return 16 + 4; } // keyed pairs and the order (queries read in place)
+  std::size_t queryBytesPerQuery (std::size_t, bool sorted) const override { return sorted ? 16 + 4 : 4; } // keyed pairs and the order (queries read in place)
 
   void
   build (const char* xyz, std::size_t n, std::size_t stride, GridParams& params, bool refine, double target) override

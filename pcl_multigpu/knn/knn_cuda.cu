@@ -388,7 +388,7 @@ public:
     return stride + 2 * 8 + 2 * 4 + 24 + (k > 128 ? 8 * static_cast<std::size_t> (k) : 0);
   }
 
-  std::size_t queryBytesPerQuery (std::size_t stride) const override { return stride + 2 * 8 + 2 * 4; }
+  std::size_t queryBytesPerQuery (std::size_t stride, bool sorted) const override { return stride + (sorted ? 2 * 8 + 2 * 4 : 0); }
 
   void
   build (const char* xyz, std::size_t n, std::size_t stride, GridParams& params, bool refine, double target) override

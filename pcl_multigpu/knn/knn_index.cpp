@@ -247,7 +247,7 @@ KnnIndex::knnImpl (const Batch& batch, int k_asked, float radius, KnnResult* hos
       // for the whole range they would be 11% of them at k = 40 and 43% at k = 10 (CUDA), so the
       // search goes by chunks then.
       const double cap = 0.08 * static_cast<double> (range.size ()) * static_cast<double> (per_query_results) /
-                         static_cast<double> (rep.queryBytesPerQuery (batch.stride));
+                         static_cast<double> (rep.queryBytesPerQuery (batch.stride, cell_order_));
       chunk = std::min (chunk, std::max (std::size_t (1) << 20, static_cast<std::size_t> (cap)));
     }
     DeviceBuffer<float> d2_scratch;

@@ -891,11 +891,7 @@ partBoundariesIn (const GeodesicGraph& g, const BoundaryContext& ctx, const std:
   std::vector<PartBoundary> out (pairs.size ());
   parallelFor (pairs.size (), [&] (std::size_t q) {
     const auto& kv = *pairs[q];
-    // Distances within the bands: a per-thread array, reset through the points it reached.
-    thread_local std::vector<double> dist;
-    thread_local std::vector<std::int32_t> reached;
-    if (dist.size () != n) dist.assign (n, kInf);
-    reached.clear ();
+    std::vector<double> dist (n, kInf);
     PartBoundary pb;
     pb.a = kv.first.first;
     pb.b = kv.first.second;
@@ -919,7 +915,6 @@ partBoundariesIn (const GeodesicGraph& g, const BoundaryContext& ctx, const std:
     std::priority_queue<Item, std::vector<Item>, std::greater<Item>> heap;
     for (std::int32_t u : kv.second) {
       dist[static_cast<std::size_t> (u)] = 0.0;
-      reached.push_back (u);
       heap.emplace (0.0, u);
     }
     // The first band settled (the pops come in ascending distance), the reach follows from its length.
@@ -944,12 +939,10 @@ partBoundariesIn (const GeodesicGraph& g, const BoundaryContext& ctx, const std:
         if (labels[v] != labels[u]) continue;
         const double d = it.first + (g.length.empty () ? 1.0 : g.length[static_cast<std::size_t> (e)]);
         if (d >= band * bands || !(d < dist[v])) continue;
-        if (dist[v] == kInf) reached.push_back (static_cast<std::int32_t> (v));
         dist[v] = d;
         heap.emplace (d, static_cast<std::int32_t> (v));
       }
     }
-    for (std::int32_t u : reached) dist[static_cast<std::size_t> (u)] = kInf;
     if (first_band) {
       const double pa = pb.bands_a[0], pbb = pb.bands_b[0];
       pb.perimeter = pa > 0 && pbb > 0 ? 0.5 * (pa + pbb) : std::max (pa, pbb);

@@ -130,7 +130,8 @@ struct ProtrusionSegments
  *  protrusions get new ones). xyz: the graph's points (packed). The steps' independent fields, and the
  *  parts of the deeper level, run at once on the OpenMP threads. With a pool of CUDA devices and a graph
  *  of at least 100k points, half of the threads take their fields there (GeodesicSearch, on every level
- *  that large), the others on the host: the same labels either way, bit for bit. */
+ *  that large), the others on the host: the same labels either way, bit for bit. g symmetric
+ *  (gabrielGraph()'s, as the merge step's partBoundaries() needs). */
 ProtrusionSegments segmentProtrusions (const GeodesicGraph& g, const float* xyz, const ProtrusionParams& params,
                                        const DevicePool::Ptr& pool = nullptr);
 
@@ -169,7 +170,8 @@ std::vector<PartBoundary> partBoundaries (const GeodesicGraph& g, const std::vec
  *  median |K| above params.merge_curvature), the pair of least widening is joined: into the lower label,
  *  the labels above it move down, the joined part's representative is dropped. On the PSB set (two levels,
  *  jump 1.5): 1 - RI 0.170 -> 0.154, displaced by 1% 0.206 -> 0.191 (bench/NOTES-segmentation.md).
- *  Deterministic (sequential, ties by the pairs' order). `curvature` from jetGaussianCurvature(). */
+ *  Deterministic (sequential, ties by the pairs' order). `curvature` from jetGaussianCurvature(); g
+ *  symmetric (partBoundaries()). */
 void mergeFlatBoundaries (const GeodesicGraph& g, const std::vector<double>& curvature, const ProtrusionParams& params,
                           std::vector<std::int32_t>& labels, std::vector<std::int32_t>& representatives);
 

@@ -47,15 +47,14 @@ public:
     n32.reserve (cpu, wide);
 #pragma omp parallel num_threads(threads_)
     {
-      std::vector<std::int32_t> row;
-#pragma omp for schedule(static, 4096)
+      std::int32_t row[128]; // rows hold at most k <= 127 entries (TaubinSmoother::build)
       for (std::int64_t r = 0; r < static_cast<std::int64_t> (rows); ++r) {
         const RowHeader h = hdr.data ()[r];
         const std::int64_t i = static_cast<std::int64_t> (begin) + r;
-        row.assign (nbr + offsets[r], nbr + offsets[r + 1]);
-        std::sort (row.begin (), row.end ()); // by position (see RowHeader)
+        std::copy (nbr + offsets[r], nbr + offsets[r + 1], row);
+        std::sort (row, row + h.count); // by position (see RowHeader)
         for (int c = 0; c < h.count; ++c) {
-          const std::int32_t j = row[static_cast<std::size_t> (c)];
+          const std::int32_t j = row[c];
           if (h.wide) n32.data ()[h.start + c] = j;
           else n16.data ()[h.start + c] = static_cast<std::int16_t> (j - i);
         }

@@ -35,7 +35,7 @@ passKernel (const SmoothPoint* __restrict__ in, SmoothPoint* __restrict__ out, s
   out[begin + t] = taubinUpdate (in, begin + t, hdr[t], n16, n32, scale, inv_sigma2);
 }
 
-// G lanes a point (G = 2..32, a power of two): the lanes of a group read consecutive entries of the
+// G lanes a point (G = 2, 4, 8 or 16): the lanes of a group read consecutive entries of the
 // point's row (coalesced, where one thread a point reads 32 rows 64 bytes apart in each load), gather their
 // neighbours and sum their shares, reduced by shuffles within the group. w = 2^(d^2 * neg_k), neg_k =
 // -log2(e) / sigma^2 (0: uniform weights, 2^0 = 1 exactly): the same Gaussian as taubinUpdate's expf to
@@ -308,7 +308,10 @@ private:
   cudaEvent_t events_[8] = {};
   // Lanes a point in the passes (1: the thread-a-point kernel; 2, 4, 8, 16); PCL_MULTIGPU_SMOOTH_LANES for the sweep.
   // Run 19 (H100, Table 2's 100.8M points): 1 / 4 / 8 / 16 lanes 8.94 / 8.65 / 12.09 / 14.92 ms a pass.
-  int lanes_ = static_cast<int> (envNumber ("PCL_MULTIGPU_SMOOTH_LANES", 4));
+  int lanes_ = [] {
+    const double v = envNumber ("PCL_MULTIGPU_SMOOTH_LANES", 4);
+    return v >= 1 && v <= 16 ? static_cast<int> (v) : 4;
+  }();
 };
 
 } // namespace

@@ -293,6 +293,33 @@ TEST_P (KnnBackend, ChunkedEqualsUnchunkedAndDeviceResultsEqualHost)
   expectKnnEqual (ref, q, 20, INFINITY, whole, "whole");
 }
 
+TEST_P (KnnBackend, WorkingMemoryWithinATenthOfTheResults)
+{
+  // Issue 7's bound: the search's own memory (a chunk's copy of the queries and their sort) within 10% of
+  // the results, at k = 10, where one sort of every query would be a third of them; 2^20 queries a device
+  // (chunks of at least 2^16 queries). The rows stay exact.
+  const std::size_t per_device = std::size_t (1) << 20, nq = per_device * pool_->size ();
+  const Cloud ref = makeCloud (Shape::Uniform, 50000, rng_);
+  const Cloud q = makeQueries (ref, QuerySet::Around, nq, rng_);
+  KnnIndex index (pool_);
+  index.build (ref.data (), size (ref), kStride, 10);
+  DeviceKnnResult dev;
+  index.knnOnDevices (q.data (), nq, kStride, 10, dev);
+  const double results = static_cast<double> (per_device) * (10 * (sizeof (std::int32_t) + sizeof (float)) + sizeof (std::int32_t));
+  EXPECT_GT (index.lastTimings ().chunks, pool_->size ());
+  EXPECT_LE (static_cast<double> (index.lastTimings ().scratch_bytes), 0.10 * results) << pool_->describe ();
+  EXPECT_GT (index.lastTimings ().scratch_bytes, 0u);
+  const KnnResult all = dev.toHost ();
+  const Cloud sample (q.begin (), q.begin () + 3 * 200);
+  KnnResult head;
+  head.k = all.k;
+  head.n_queries = 200;
+  head.indices.assign (all.indices.begin (), all.indices.begin () + 200 * 10);
+  head.sqr_distances.assign (all.sqr_distances.begin (), all.sqr_distances.begin () + 200 * 10);
+  head.counts.assign (all.counts.begin (), all.counts.begin () + 200);
+  expectKnnEqual (ref, sample, 10, INFINITY, head, "chunked k = 10");
+}
+
 TEST_P (KnnBackend, MultiDeviceIdenticalToOneDevice)
 {
   const std::string spec = GetParam ();

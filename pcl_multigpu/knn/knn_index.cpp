@@ -248,7 +248,7 @@ KnnIndex::knnImpl (const Batch& batch, int k_asked, float radius, KnnResult* hos
       // search goes by chunks then.
       const double cap = 0.08 * static_cast<double> (range.size ()) * static_cast<double> (per_query_results) /
                          static_cast<double> (rep.queryBytesPerQuery (batch.stride, cell_order_));
-      chunk = std::min (chunk, std::max (std::size_t (1) << 20, static_cast<std::size_t> (cap)));
+      chunk = std::min (chunk, std::max (std::size_t (1) << 16, static_cast<std::size_t> (cap)));
     }
     DeviceBuffer<float> d2_scratch;
     if (direct && no_d2) d2_scratch.reserve (rep.device (), std::min (chunk, range.size ()) * kk);

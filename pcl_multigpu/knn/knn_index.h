@@ -124,7 +124,7 @@ struct KnnTimings
   /// Working memory of the search on the device that held the most: what it allocated beyond its points,
   /// its grid and the results (a chunk's copy of the queries, the query sort's keys and values, CUB's
   /// temporary storage, the lists of k > 128), as held at the end of the call (buffers keep their
-  /// largest size). The chunks keep the query copy and sort within 8% of the results from 2^20 queries a
+  /// largest size). The chunks keep the query copy and sort within 8% of the results from 2^16 queries a
   /// chunk up; the lists of k > 128 (8k bytes a query) come on top.
   std::size_t scratch_bytes = 0;
 };

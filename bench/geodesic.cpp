@@ -45,6 +45,15 @@ nowMs ()
 struct BucketWork
 {
   double rounds = 0, buckets = 0, scanned = 0, improved = 0;
+  BucketWork&
+  operator+= (const BucketWork& o)
+  {
+    rounds += o.rounds;
+    buckets += o.buckets;
+    scanned += o.scanned;
+    improved += o.improved;
+    return *this;
+  }
 };
 
 BucketWork
@@ -187,9 +196,7 @@ main (int argc, char** argv)
     // the host for the first pairs of the search batch, against the host A*'s settled points.
     const std::string bw = bench::arg (argc, argv, "--bucket-work", "");
     if (!bw.empty ()) {
-      double mean = 0;
-      for (float l : graph.length) mean += l;
-      mean /= std::max<std::size_t> (1, graph.length.size ());
+      const double mean = meanEdgeLength (graph);
       const int sample = std::stoi (bench::arg (argc, argv, "--bucket-pairs", "50"));
       const std::size_t L = std::stoull (bench::arg (argc, argv, "--landmarks", "32"));
       GeodesicLandmarks lm;
@@ -204,18 +211,14 @@ main (int argc, char** argv)
                              with, &one);
           settled += static_cast<double> (one);
         }
-        std::printf ("bucket work (%s, %d pairs; host A* settles %.0f points a path):\n", with ? "32 landmarks" : "Euclidean", sample, settled / sample);
+        std::printf ("bucket work (%s, %d pairs; host A* settles %.0f points a path):\n", with ? (std::to_string (L) + " landmarks").c_str () : "Euclidean",
+                     sample, settled / sample);
         std::stringstream ws (bw);
         for (std::string item; std::getline (ws, item, ',');) {
           BucketWork sum;
-          for (int i = 0; i < sample; ++i) {
-            const BucketWork w = emulateNearFar (graph, xyz.data (), static_cast<std::int32_t> (bench::hash64 (2 * i) % n),
-                                                 static_cast<std::int32_t> (bench::hash64 (2 * i + 1) % n), std::stod (item) * mean, with);
-            sum.rounds += w.rounds;
-            sum.buckets += w.buckets;
-            sum.scanned += w.scanned;
-            sum.improved += w.improved;
-          }
+          for (int i = 0; i < sample; ++i)
+            sum += emulateNearFar (graph, xyz.data (), static_cast<std::int32_t> (bench::hash64 (2 * i) % n),
+                                   static_cast<std::int32_t> (bench::hash64 (2 * i + 1) % n), std::stod (item) * mean, with);
           std::printf ("  width %5s edges: %7.0f rounds, %6.0f buckets, %9.0f edges scanned, %8.0f improvements a path (%.2fx the settled points)\n",
                        item.c_str (), sum.rounds / sample, sum.buckets / sample, sum.scanned / sample, sum.improved / sample,
                        settled > 0 ? sum.improved / settled : 0.0);
@@ -229,14 +232,9 @@ main (int argc, char** argv)
       std::stringstream fs (bw);
       for (std::string item; std::getline (fs, item, ',');) {
         BucketWork sum;
-        for (int i = 0; i < sample; ++i) {
-          const BucketWork w = emulateNearFar (graph, xyz.data (), static_cast<std::int32_t> (bench::hash64 (2 * i) % n), 0, std::stod (item) * mean,
-                                               nullptr, &targets);
-          sum.rounds += w.rounds;
-          sum.buckets += w.buckets;
-          sum.scanned += w.scanned;
-          sum.improved += w.improved;
-        }
+        for (int i = 0; i < sample; ++i)
+          sum += emulateNearFar (graph, xyz.data (), static_cast<std::int32_t> (bench::hash64 (2 * i) % n), 0, std::stod (item) * mean, nullptr,
+                                 &targets);
         std::printf ("  width %5s edges: %7.0f rounds, %6.0f buckets, %9.0f edges scanned, %8.0f improvements a source (%.2fx the points)\n",
                      item.c_str (), sum.rounds / sample, sum.buckets / sample, sum.scanned / sample, sum.improved / sample, sum.improved / sample / n);
       }

@@ -830,20 +830,6 @@ boundaryContext (const GeodesicGraph& g, const std::vector<double>& curvature)
   return c;
 }
 
-std::vector<PartBoundary> partBoundariesIn (const GeodesicGraph& g, const BoundaryContext& ctx, const std::vector<double>& curvature,
-                                            const std::vector<std::int32_t>& labels, double reach_factor, int bands, std::int32_t only);
-
-} // namespace
-
-std::vector<PartBoundary>
-partBoundaries (const GeodesicGraph& g, const std::vector<double>& curvature, const std::vector<std::int32_t>& labels, double reach_factor,
-                int bands, std::int32_t only)
-{
-  return partBoundariesIn (g, boundaryContext (g, curvature), curvature, labels, reach_factor, bands, only);
-}
-
-namespace {
-
 std::vector<PartBoundary>
 partBoundariesIn (const GeodesicGraph& g, const BoundaryContext& ctx, const std::vector<double>& curvature,
                   const std::vector<std::int32_t>& labels, double reach_factor, int bands, std::int32_t only)
@@ -868,7 +854,7 @@ partBoundariesIn (const GeodesicGraph& g, const BoundaryContext& ctx, const std:
   for (std::size_t u = 0; u < n; ++u) {
     const std::int32_t lu = labels[u];
     if (lu < 0 || (only >= 0 && lu != only)) continue;
-    std::int32_t last = -1; // the pair just looked up (without `only`: every edge's other end is not kept)
+    std::int32_t last = -1; // the other label just recorded for u: a shortcut while only u's side is kept
     for (std::int64_t e = g.offsets[u]; e < g.offsets[u + 1]; ++e) {
       const std::int32_t v = g.nbr[static_cast<std::size_t> (e)];
       const std::int32_t lv = labels[static_cast<std::size_t> (v)];
@@ -966,6 +952,13 @@ partBoundariesIn (const GeodesicGraph& g, const BoundaryContext& ctx, const std:
 }
 
 } // namespace
+
+std::vector<PartBoundary>
+partBoundaries (const GeodesicGraph& g, const std::vector<double>& curvature, const std::vector<std::int32_t>& labels, double reach_factor,
+                int bands, std::int32_t only)
+{
+  return partBoundariesIn (g, boundaryContext (g, curvature), curvature, labels, reach_factor, bands, only);
+}
 
 void
 mergeFlatBoundaries (const GeodesicGraph& g, const std::vector<double>& curvature, const ProtrusionParams& prm, std::vector<std::int32_t>& labels,

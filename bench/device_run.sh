@@ -53,12 +53,13 @@ for s in $steps; do
     { $B smoothing --devices cuda:0 --devices cuda:0x2 --no-mls; $B smoothing --n 30000000 --iterations 100 --alpha 0.65 --devices cuda:0 --mls-n 1000000; } > "$out/smooth.txt" 2>&1
     grep -vE "^\s*smoothing +[0-9]+%|WARNING" "$out/smooth.txt" | tail -24 ;;
   smoothlanes)
-    # Lanes a point in the smoothing passes (PCL_MULTIGPU_SMOOTH_LANES; 1: a thread a point), Table 2's size.
-    for g in 1 4 8 16; do
+    # Lanes a point in the smoothing passes (PCL_MULTIGPU_SMOOTH_LANES; 1: a thread a point; 0: the same
+    # reading its row 16 bytes a load), Table 2's size.
+    for g in 0 1 4 8; do
       echo "== PCL_MULTIGPU_SMOOTH_LANES=$g"
       PCL_MULTIGPU_SMOOTH_LANES=$g $B smoothing --devices cuda:0 --iterations 50 --no-mls 2>&1 | grep -vE "^\s*smoothing +[0-9]+%|WARNING" | tail -4
     done > "$out/smoothlanes.txt" 2>&1
-    for g in 4 8 16; do # the tests (double reference, devices bit for bit) with each
+    for g in 0 1 8; do # the tests (double reference, devices bit for bit) with each
       echo "== test_smoothing, PCL_MULTIGPU_SMOOTH_LANES=$g"
       PCL_MULTIGPU_SMOOTH_LANES=$g $B test_smoothing --gtest_filter='*cuda*' 2>&1 | grep -E "^\[  (PASSED|FAILED) |Failure" -A3 | head -8
     done >> "$out/smoothlanes.txt" 2>&1
@@ -68,7 +69,7 @@ for s in $steps; do
     # few passes at 10M points, if the machine has it.
     NCU=$(command -v ncu || ls /usr/local/cuda/bin/ncu 2>/dev/null || true)
     if [ -n "$NCU" ]; then
-      for g in 1 4; do
+      for g in 0 1; do
         PCL_MULTIGPU_SMOOTH_LANES=$g "$NCU" --target-processes all --kernel-name regex:pass --launch-skip 4 --launch-count 1 --section SpeedOfLight \
           --section MemoryWorkloadAnalysis --section WarpStateStats --section Occupancy \
           /tmp/bundle/run smoothing --devices cuda:0 --n 10000000 --iterations 3 --no-mls > "$out/smoothprofile_$g.txt" 2>&1

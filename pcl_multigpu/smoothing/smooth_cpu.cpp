@@ -48,6 +48,7 @@ public:
 #pragma omp parallel num_threads(threads_)
     {
       std::int32_t row[128]; // rows hold at most k <= 127 entries (TaubinSmoother::build)
+#pragma omp for schedule(static, 4096)
       for (std::int64_t r = 0; r < static_cast<std::int64_t> (rows); ++r) {
         const RowHeader h = hdr.data ()[r];
         const std::int64_t i = static_cast<std::int64_t> (begin) + r;

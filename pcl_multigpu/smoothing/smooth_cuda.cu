@@ -35,6 +35,52 @@ passKernel (const SmoothPoint* __restrict__ in, SmoothPoint* __restrict__ out, s
   out[begin + t] = taubinUpdate (in, begin + t, hdr[t], n16, n32, scale, inv_sigma2);
 }
 
+// A thread a point, its narrow row read 8 entries (16 bytes) a load: the rows start 16-byte aligned and
+// are padded to 8 entries (encode, `aligned_`), so one load brings what the scalar kernel gets from 8, each
+// warp load touching 32 rows' 16-byte pieces instead of 32 rows' 2-byte entries 8 times over (the pass is
+// bound by L1's throughput: run 21's profile, L1/TEX 96% busy at 82% hits). The same arithmetic in the
+// same order as taubinUpdate (passKernel); wide rows take taubinUpdate itself.
+__global__ void __launch_bounds__ (kSmoothBlock)
+passRowsKernel (const SmoothPoint* __restrict__ in, SmoothPoint* __restrict__ out, std::size_t begin, std::size_t n,
+                const RowHeader* __restrict__ hdr, const std::int16_t* __restrict__ n16, const std::int32_t* __restrict__ n32,
+                float scale, float inv_sigma2)
+{
+  const std::size_t t = blockIdx.x * static_cast<std::size_t> (blockDim.x) + threadIdx.x;
+  if (t >= n) return;
+  const RowHeader h = hdr[t];
+  const std::size_t i = begin + t;
+  if (h.wide) {
+    out[i] = taubinUpdate (in, i, h, n16, n32, scale, inv_sigma2);
+    return;
+  }
+  const SmoothPoint p = in[i];
+  const uint4* row = reinterpret_cast<const uint4*> (n16 + h.start);
+  float sx = 0.f, sy = 0.f, sz = 0.f, sw = 0.f;
+  for (int c0 = 0; c0 < h.count; c0 += 8) {
+    const uint4 v = row[c0 / 8];
+    const unsigned words[4] = {v.x, v.y, v.z, v.w};
+#pragma unroll
+    for (int e = 0; e < 8; ++e) {
+      if (c0 + e < h.count) {
+        const std::int16_t d = static_cast<std::int16_t> ((words[e / 2] >> (16 * (e & 1))) & 0xffffu); // little-endian
+        const SmoothPoint q = in[static_cast<std::int64_t> (i) + d];
+        const float dx = q.x - p.x, dy = q.y - p.y, dz = q.z - p.z;
+        const float w = inv_sigma2 > 0.f ? expf (-(dx * dx + dy * dy + dz * dz) * inv_sigma2) : 1.f;
+        sx += w * dx;
+        sy += w * dy;
+        sz += w * dz;
+        sw += w;
+      }
+    }
+  }
+  if (!(sw > 0.f)) {
+    out[i] = p;
+    return;
+  }
+  const float f = scale / sw;
+  out[i] = SmoothPoint{p.x + f * sx, p.y + f * sy, p.z + f * sz, 0.f};
+}
+
 // G lanes a point (G = 2, 4, 8 or 16): the lanes of a group read consecutive entries of the
 // point's row (coalesced, where one thread a point reads 32 rows 64 bytes apart in each load), gather their
 // neighbours and sum their shares, reduced by shuffles within the group. w = 2^(d^2 * neg_k), neg_k =
@@ -91,9 +137,11 @@ launchLanes (cudaStream_t stream, const SmoothPoint* in, SmoothPoint* out, std::
   passLanesKernel<G><<<smoothBlocks (n * G), kSmoothBlock, 0, stream>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k);
 }
 
+// The rows' kinds and their room: a narrow row takes its count rounded up to `pad` entries (8: 16-byte
+// aligned starts for passRowsKernel; 1: packed).
 __global__ void
-rowKindKernel (const std::int64_t* offsets, const std::int32_t* nbr, std::size_t begin, std::size_t rows, std::uint32_t* cn,
-               std::uint32_t* cw)
+rowKindKernel (const std::int64_t* offsets, const std::int32_t* nbr, std::size_t begin, std::size_t rows, std::uint32_t pad,
+               std::uint32_t* cn, std::uint32_t* cw)
 {
   const std::size_t r = blockIdx.x * static_cast<std::size_t> (blockDim.x) + threadIdx.x;
   if (r >= rows) return;
@@ -104,7 +152,7 @@ rowKindKernel (const std::int64_t* offsets, const std::int32_t* nbr, std::size_t
     wide = wide || d > kMaxDelta16 || d < -kMaxDelta16;
   }
   const std::uint32_t c = static_cast<std::uint32_t> (offsets[r + 1] - offsets[r]);
-  cn[r] = wide ? 0u : c;
+  cn[r] = wide ? 0u : (c + pad - 1) / pad * pad;
   cw[r] = wide ? c : 0u;
 }
 
@@ -180,7 +228,8 @@ public:
     const std::size_t n = end - begin;
     if (!n) return;
     const float neg_k = -1.4426950408889634f * inv_sigma2; // log2(e)
-    switch (lanes_) {
+    switch (lanes_ == 0 && !aligned_ ? 1 : lanes_) {
+    case 0: passRowsKernel<<<smoothBlocks (n), kSmoothBlock, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, inv_sigma2); break;
     case 1: passKernel<<<smoothBlocks (n), kSmoothBlock, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, inv_sigma2); break;
     case 2: launchLanes<2> (stream_, in, out, begin, n, hdr, n16, n32, scale, neg_k); break;
     case 8: launchLanes<8> (stream_, in, out, begin, n, hdr, n16, n32, scale, neg_k); break;
@@ -200,8 +249,14 @@ public:
       n32.reserve (device_, 0);
       return;
     }
+    // The narrow rows padded to 8 entries (at most 7 a row more) unless the 32-bit starts could not hold that.
+    std::int64_t ends[2] = {0, 0};
+    PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (&ends[0], offsets, 8, cudaMemcpyDeviceToHost, stream_));
+    PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (&ends[1], offsets + rows, 8, cudaMemcpyDeviceToHost, stream_));
+    sync ();
+    aligned_ = static_cast<std::uint64_t> (ends[1] - ends[0]) + 7 * static_cast<std::uint64_t> (rows) < (std::uint64_t (1) << 32);
     DeviceBuffer<std::uint32_t> cn (device_, rows), cw (device_, rows), sn (device_, rows), sw (device_, rows);
-    rowKindKernel<<<smoothBlocks (rows), kSmoothBlock, 0, stream_>>> (offsets, nbr, begin, rows, cn.data (), cw.data ());
+    rowKindKernel<<<smoothBlocks (rows), kSmoothBlock, 0, stream_>>> (offsets, nbr, begin, rows, aligned_ ? 8u : 1u, cn.data (), cw.data ());
     PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("rowKindKernel");
     const int ri = static_cast<int> (rows);
     std::size_t temp = 0;
@@ -217,6 +272,8 @@ public:
     sync ();
     n16.reserve (device_, static_cast<std::size_t> (last[0]) + last[1]);
     n32.reserve (device_, static_cast<std::size_t> (last[2]) + last[3]);
+    if (n16.size ()) // the padding defined (passRowsKernel loads it, never uses it)
+      PCL_MULTIGPU_CUDA_CHECK (cudaMemsetAsync (n16.data (), 0, n16.size () * sizeof (std::int16_t), stream_));
     encodeKernel<<<smoothBlocks (rows), kSmoothBlock, 0, stream_>>> (offsets, nbr, begin, rows, cw.data (), sn.data (), sw.data (),
                                                                      hdr.data (), n16.data (), n32.data ());
     PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("encodeKernel");
@@ -306,12 +363,15 @@ private:
   Device device_;
   cudaStream_t stream_;
   cudaEvent_t events_[8] = {};
-  // Lanes a point in the passes (1: the thread-a-point kernel; 2, 4, 8, 16); PCL_MULTIGPU_SMOOTH_LANES for the sweep.
-  // Run 19 (H100, Table 2's 100.8M points): 1 / 4 / 8 / 16 lanes 8.94 / 8.65 / 12.09 / 14.92 ms a pass.
+  // Lanes a point in the passes (0: a thread a point reading its row 16 bytes a load; 1: a thread a point,
+  // an entry a load; 2, 4, 8, 16); PCL_MULTIGPU_SMOOTH_LANES for the sweep. Run 19 (H100, Table 2's 100.8M
+  // points, rows in kNN order): 1 / 4 / 8 / 16 lanes 8.94 / 8.65 / 12.09 / 14.92 ms a pass; run 21 (rows in
+  // position order): 8.13 / 8.34 / 11.87 / 14.58.
   int lanes_ = [] {
     const double v = envNumber ("PCL_MULTIGPU_SMOOTH_LANES", 4);
-    return v >= 1 && v <= 16 ? static_cast<int> (v) : 4;
+    return v >= 0 && v <= 16 ? static_cast<int> (v) : 4;
   }();
+  bool aligned_ = false; ///< encode padded the narrow rows to 8 entries, 16-byte aligned (passRowsKernel)
 };
 
 } // namespace

@@ -304,6 +304,22 @@ TEST_P (Geodesic, SearchOnThePoolIsTheHostDijkstra)
                 << call << " " << s << " " << j << ": " << ref[j] << " vs " << dm[s * targets.size () + j];
         }
       }
+      // The pairwise distances of one list (upper): source s wants only the entries after it, the
+      // others +inf; the last entry is no source (m = t - 1), and a point given twice is its own pair.
+      {
+        std::vector<double> du;
+        small.distancesBetween (targets.data (), targets.size () - 1, targets.data (), targets.size (), du, true);
+        ASSERT_EQ (du.size (), (targets.size () - 1) * targets.size ());
+        for (std::size_t s = 0; s + 1 < targets.size (); ++s) {
+          const std::vector<double> ref = mg::geodesicDistancesTo (*g, targets[s], targets);
+          for (std::size_t j = 0; j < targets.size (); ++j) {
+            const double v = du[s * targets.size () + j];
+            if (j <= s) EXPECT_TRUE (std::isinf (v)) << s << " " << j;
+            else EXPECT_TRUE (ref[j] == v || (std::isinf (ref[j]) && std::isinf (v))) << s << " " << j << ": " << ref[j] << " vs " << v;
+          }
+        }
+        EXPECT_THROW (small.distancesBetween (targets.data (), targets.size (), targets.data (), 2, du, true), mg::InvalidArgument);
+      }
       std::vector<double> none;
       small.distancesBetween (many.data (), 0, targets.data (), targets.size (), none);
       EXPECT_TRUE (none.empty ());

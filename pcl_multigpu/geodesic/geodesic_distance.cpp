@@ -658,7 +658,8 @@ GeodesicSearch::useLandmarks (std::size_t count)
 }
 
 void
-GeodesicSearch::distancesBetween (const std::int32_t* sources, std::size_t m, const std::int32_t* targets, std::size_t t, std::vector<double>& out) const
+GeodesicSearch::distancesBetween (const std::int32_t* sources, std::size_t m, const std::int32_t* targets, std::size_t t, std::vector<double>& out,
+                                  bool upper) const
 {
   const std::size_t n = graph_->n;
   for (std::size_t s = 0; s < m; ++s)
@@ -667,6 +668,7 @@ GeodesicSearch::distancesBetween (const std::int32_t* sources, std::size_t m, co
   for (std::size_t j = 0; j < t; ++j)
     if (targets[j] < 0 || static_cast<std::size_t> (targets[j]) >= n)
       throw InvalidArgument ("pcl_multigpu: geodesic target index out of range: " + std::to_string (targets[j]));
+  if (upper && m > t) throw InvalidArgument ("pcl_multigpu: distancesBetween (upper): more sources than targets");
   out.assign (m * t, std::numeric_limits<double>::infinity ());
   if (m == 0 || t == 0) return;
   FirstError error;
@@ -679,7 +681,8 @@ GeodesicSearch::distancesBetween (const std::int32_t* sources, std::size_t m, co
         const std::size_t b = next.fetch_add (chunk);
         if (b >= m) break;
         const std::size_t k = std::min (chunk, m - b);
-        p.batch->distancesTo (sources + b, static_cast<int> (k), targets, static_cast<int> (t), out.data () + b * t);
+        p.batch->distancesTo (sources + b, static_cast<int> (k), targets, static_cast<int> (t), out.data () + b * t,
+                              upper ? static_cast<int> (b) : -1);
       }
     });
     return;
@@ -691,6 +694,13 @@ GeodesicSearch::distancesBetween (const std::int32_t* sources, std::size_t m, co
 #pragma omp parallel for schedule(dynamic, 1) num_threads(std::max (1, threads))
   for (std::int64_t s = 0; s < static_cast<std::int64_t> (m); ++s) {
     try {
+      if (upper) {
+        if (static_cast<std::size_t> (s) + 1 >= t) continue; // nothing after it
+        const std::vector<std::int32_t> after (tv.begin () + s + 1, tv.end ());
+        const std::vector<double> row = geodesicDistancesTo (*graph_, sources[s], after);
+        std::copy (row.begin (), row.end (), out.begin () + s * static_cast<std::int64_t> (t) + s + 1);
+        continue;
+      }
       const std::vector<double> row = geodesicDistancesTo (*graph_, sources[s], tv);
       std::copy (row.begin (), row.end (), out.begin () + s * static_cast<std::int64_t> (t));
     } catch (...) {

@@ -159,8 +159,13 @@ public:
    *  where unreachable; geodesicDistancesTo()'s values bit for bit (every search stops once its targets
    *  are settled). On CUDA a block a search, hundreds at once (the batch engine of paths()); on CPU
    *  devices one host Dijkstra a source on the pool's threads. For many-to-many distances (salient
-   *  points, landmarks' rows), where a full field a source would copy n distances back for t of them. */
-  void distancesBetween (const std::int32_t* sources, std::size_t m, const std::int32_t* targets, std::size_t t, std::vector<double>& out) const;
+   *  points, landmarks' rows), where a full field a source would copy n distances back for t of them.
+   *  upper: the pairwise distances of one list (sources[s] = targets[s], m <= t): source s wants only the
+   *  targets after it, j > s, and its search stops once those are settled (out[s * t + j], j <= s, +inf):
+   *  the rest by symmetry, in about half the work or less when the list is ordered so that the later
+   *  entries gather (e.g. by decreasing distance from one of them). */
+  void distancesBetween (const std::int32_t* sources, std::size_t m, const std::int32_t* targets, std::size_t t, std::vector<double>& out,
+                         bool upper = false) const;
 
   /** \brief From now on, path() and paths() run A* with `count` landmarks (makeLandmarks: their fields
    *  computed once, here, on the pool): on the CPU backend on the host's threads, on CUDA in the device

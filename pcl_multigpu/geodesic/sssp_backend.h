@@ -71,8 +71,11 @@ public:
    *  lengths[s] (+inf when unreachable). */
   virtual void paths (const std::pair<std::int32_t, std::int32_t>* pairs, int m, std::vector<std::vector<std::int32_t>>& out, double* lengths) = 0;
   /** \brief The distances from sources[s] (s < m <= capacity()) to targets[j] into out[s * t + j] (+inf
-   *  where unreachable), each search stopped once its targets are final: geodesicDistancesTo's values. */
-  virtual void distancesTo (const std::int32_t* sources, int m, const std::int32_t* targets, int t, double* out) = 0;
+   *  where unreachable), each search stopped once its targets are final: geodesicDistancesTo's values.
+   *  upper_from >= 0: search s wants only the targets j > upper_from + s (the pairwise distances of one
+   *  list, sources[s] being its entry upper_from + s) and stops once those are final; out for the others
+   *  +inf. */
+  virtual void distancesTo (const std::int32_t* sources, int m, const std::int32_t* targets, int t, double* out, int upper_from = -1) = 0;
   /** \brief Relaxation rounds and buckets of the last call, summed over its searches. */
   virtual void lastCounts (std::int64_t& rounds, std::int64_t& buckets) const = 0;
 };

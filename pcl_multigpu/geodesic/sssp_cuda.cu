@@ -420,6 +420,7 @@ struct BatchJob
   const std::int32_t* targets;
   int n_targets;
   double* tdist;
+  int upper_from = -1; ///< >= 0: search s wants only targets j > upper_from + s (SsspBatch::distancesTo)
 };
 
 /** \brief Persistent blocks, one search at a time each: the same near-far as roundKernel (keys, bucket
@@ -454,6 +455,7 @@ __global__ void __launch_bounds__ (kBlock, 1024 / kBlock) blockSearchKernel (Csr
     if (s >= job.m) return;
     const Target t = job.ts[s];
     const std::int32_t from = job.from[s], to = job.to[s];
+    const int first_target = job.upper_from >= 0 ? job.upper_from + s + 1 : 0; // the targets this search waits for
     if (tid == 0) {
       dist[from] = 0ull;
       hv[from] = t.h (g.xyz, from);
@@ -506,7 +508,7 @@ __global__ void __launch_bounds__ (kBlock, 1024 / kBlock) blockSearchKernel (Csr
           };
           if (job.n_targets > 0) {
             int all = 1;
-            for (int i = tid; i < job.n_targets; i += kBlock) all &= settled (job.targets[i]) ? 1 : 0;
+            for (int i = first_target + tid; i < job.n_targets; i += kBlock) all &= settled (job.targets[i]) ? 1 : 0;
             stop = __syncthreads_and (all) != 0;
           } else {
             stop = settled (to);
@@ -591,8 +593,9 @@ __global__ void __launch_bounds__ (kBlock, 1024 / kBlock) blockSearchKernel (Csr
       for (int i = tid; i < job.n_targets; i += kBlock) {
         const std::int32_t v = job.targets[i];
         const unsigned long long b = dist[v];
-        job.tdist[static_cast<std::int64_t> (s) * job.n_targets + i] =
-            final_ (v, b) ? __longlong_as_double (static_cast<long long> (b)) : __longlong_as_double (static_cast<long long> (kInf));
+        job.tdist[static_cast<std::int64_t> (s) * job.n_targets + i] = i >= first_target && final_ (v, b)
+                                                                           ? __longlong_as_double (static_cast<long long> (b))
+                                                                           : __longlong_as_double (static_cast<long long> (kInf));
       }
     } else if (tid < 32) {
       const unsigned long long bt = dist[to];
@@ -1071,7 +1074,7 @@ public:
   }
 
   void
-  distancesTo (const std::int32_t* sources, int m, const std::int32_t* targets, int t, double* out) override
+  distancesTo (const std::int32_t* sources, int m, const std::int32_t* targets, int t, double* out, int upper_from) override
   {
     if (m > kMaxCall) throw InvalidArgument ("pcl_multigpu: a shortest-path batch over its capacity");
     for (int s = 0; s < m; ++s)
@@ -1094,7 +1097,7 @@ public:
     uploadSearches (m);
     PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (targets_.data (), targets, t * sizeof (std::int32_t), cudaMemcpyHostToDevice, stream_));
     launch (BatchJob{ends_.data (), ends_.data () + cap_, target_.data (), key0_.data (), m, graph_->delta, reinterpret_cast<int*> (counters_.data () + 3),
-                     nullptr, 0, counters_.data () + 2, nullptr, nullptr, nullptr, counters_.data (), targets_.data (), t, tdist_.data ()});
+                     nullptr, 0, counters_.data () + 2, nullptr, nullptr, nullptr, counters_.data (), targets_.data (), t, tdist_.data (), upper_from});
     PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (h_counters_.data (), counters_.data (), 4 * sizeof (unsigned long long), cudaMemcpyDeviceToHost, stream_));
     PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (out, tdist_.data (), cells * sizeof (double), cudaMemcpyDeviceToHost, stream_));
     PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (stream_));

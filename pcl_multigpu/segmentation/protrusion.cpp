@@ -12,6 +12,7 @@
 
 #include <omp.h>
 
+#include "pcl_multigpu/runtime/env.h"
 #include "pcl_multigpu/runtime/error.h"
 #include "pcl_multigpu/runtime/trace.h"
 #include "pcl_multigpu/segmentation/boundary_cut.h"
@@ -597,24 +598,46 @@ groupSalientPointsOn (const HostGraph& h, const std::vector<double>& value, cons
   });
   const std::size_t s = order.size ();
   if (s < 2) return order;
-  // Pairwise geodesic distances, a row a task. Row i: from salient point i to those after it (the rest by
-  // symmetry): on the devices (onDevice()) a whole field (the same values there: geodesicDistancesTo's
-  // contract), on the host a search stopped once they are all settled.
+  // Pairwise geodesic distances. The rows are taken in an order of their own, rank[0] = the first point,
+  // then the others by decreasing distance from it (its row gives those): each row wants only the points
+  // after it in that order, which gather ever closer to the first one, so its search stops sooner (the
+  // distances are the same whichever order; each pair is computed from one side, the same on the host
+  // and the devices). With a search, on its devices from any thread (not only onDevice()'s: one call
+  // keeps a device busy with hundreds of searches, where the host would take a thread-second a few rows
+  // at 650k points), all rows in one call (GeodesicSearch::distancesBetween, upper: a block a source,
+  // each stopped once its points are final: a whole field's values, bit for bit); without, on the host,
+  // a search a row, stopped once its points are settled.
   std::vector<double> d (s * s, kInf);
   for (std::size_t i = 0; i < s; ++i) d[i * s + i] = 0.0;
-  if (onDevice (search)) {
-    // All rows in one call (GeodesicSearch::distancesBetween: a block a source, hundreds at once, each
-    // stopped once the salient points are final): the values of a whole field at them, bit for bit.
-    std::vector<double> all;
-    search->distancesBetween (order.data (), s - 1, order.data (), s, all);
-    for (std::size_t i = 0; i + 1 < s; ++i)
-      for (std::size_t j = i + 1; j < s; ++j) d[i * s + j] = d[j * s + i] = all[i * s + j];
+  std::vector<double> first (s - 1);
+  if (search) {
+    search->distancesBetween (order.data (), 1, order.data () + 1, s - 1, first);
   } else {
-    parallelFor (s - 1, [&] (std::size_t i) {
-      std::vector<double> row (s - i - 1);
-      distancesTo (h, order[i], order.data () + i + 1, s - i - 1, row.data ());
-      for (std::size_t j = i + 1; j < s; ++j) d[i * s + j] = d[j * s + i] = row[j - i - 1];
-    });
+    distancesTo (h, order[0], order.data () + 1, s - 1, first.data ());
+  }
+  for (std::size_t j = 1; j < s; ++j) d[j] = d[j * s] = first[j - 1];
+  std::vector<std::size_t> rank (s - 1); // positions in `order` of the rows after the first
+  for (std::size_t j = 0; j + 1 < s; ++j) rank[j] = j + 1;
+  std::sort (rank.begin (), rank.end (), [&] (std::size_t a, std::size_t b) { return d[a] != d[b] ? d[a] > d[b] : a < b; });
+  std::vector<std::int32_t> ranked (s - 1);
+  for (std::size_t j = 0; j + 1 < s; ++j) ranked[j] = order[rank[j]];
+  const std::size_t r = s - 1; // rows (and targets) among the ranked points
+  auto keep = [&] (std::size_t a, std::size_t b, double v) { d[rank[a] * s + rank[b]] = d[rank[b] * s + rank[a]] = v; };
+  // PCL_MULTIGPU_SALIENT_FULL_ROWS=1: every device row waits for all the points (for A/B timings).
+  static const bool full_rows = detail::envNumber ("PCL_MULTIGPU_SALIENT_FULL_ROWS", 0) != 0;
+  if (r >= 2) {
+    if (search) {
+      std::vector<double> all;
+      search->distancesBetween (ranked.data (), r - 1, ranked.data (), r, all, !full_rows);
+      for (std::size_t a = 0; a + 1 < r; ++a)
+        for (std::size_t b = a + 1; b < r; ++b) keep (a, b, all[a * r + b]);
+    } else {
+      parallelFor (r - 1, [&] (std::size_t a) {
+        std::vector<double> row (r - a - 1);
+        distancesTo (h, ranked[a], ranked.data () + a + 1, r - a - 1, row.data ());
+        for (std::size_t b = a + 1; b < r; ++b) keep (a, b, row[b - a - 1]);
+      });
+    }
   }
   double sum = 0;
   std::size_t pairs = 0;

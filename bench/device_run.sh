@@ -53,13 +53,13 @@ for s in $steps; do
     { $B smoothing --devices cuda:0 --devices cuda:0x2 --no-mls; $B smoothing --n 30000000 --iterations 100 --alpha 0.65 --devices cuda:0 --mls-n 1000000; } > "$out/smooth.txt" 2>&1
     grep -vE "^\s*smoothing +[0-9]+%|WARNING" "$out/smooth.txt" | tail -24 ;;
   smoothlanes)
-    # Lanes a point in the smoothing passes (PCL_MULTIGPU_SMOOTH_LANES; 1: a thread a point; 0: the same
-    # reading its row 16 bytes a load), Table 2's size.
-    for g in 0 1 4 8; do
+    # Lanes a point in the smoothing passes (PCL_MULTIGPU_SMOOTH_LANES; 1: a thread a point; 0, the default:
+    # the same reading its row 16 bytes a load, 4 lanes' sums; -1: that with one running sum), Table 2's size.
+    for g in 0 -1 1 4; do
       echo "== PCL_MULTIGPU_SMOOTH_LANES=$g"
       PCL_MULTIGPU_SMOOTH_LANES=$g $B smoothing --devices cuda:0 --iterations 50 --no-mls 2>&1 | grep -vE "^\s*smoothing +[0-9]+%|WARNING" | tail -4
     done > "$out/smoothlanes.txt" 2>&1
-    for g in 0 1 8; do # the tests (double reference, devices bit for bit) with each
+    for g in 0 4 8; do # the tests (double reference, devices bit for bit) with each
       echo "== test_smoothing, PCL_MULTIGPU_SMOOTH_LANES=$g"
       PCL_MULTIGPU_SMOOTH_LANES=$g $B test_smoothing --gtest_filter='*cuda*' 2>&1 | grep -E "^\[  (PASSED|FAILED) |Failure" -A3 | head -8
     done >> "$out/smoothlanes.txt" 2>&1
@@ -121,6 +121,13 @@ for s in $steps; do
   normalsmorton)
     $B normals --devices cuda:0 --n 30000000 --cgal-n 3000000 --repeat 3 --no-peers --morton > "$out/normalsmorton.txt" 2>&1
     grep -vE "WARNING" "$out/normalsmorton.txt" | sed -n 1,10p ;;
+  segmentab)
+    # The salient rows' device searches stopped at the points after them (default) or at all of them.
+    for f in 0 1; do
+      echo "== PCL_MULTIGPU_SALIENT_FULL_ROWS=$f"
+      PCL_MULTIGPU_SALIENT_FULL_ROWS=$f $B segmentation --devices cuda:0 --sizes 173000,2000000 2>&1 | grep -vE "WARNING" | tail -3
+    done > "$out/segmentab.txt" 2>&1
+    cat "$out/segmentab.txt" ;;
   segment)
     $B segmentation --devices cuda:0 --sizes 2600,4700,10400,43000,173000,2000000 > "$out/segment.txt" 2>&1
     grep -vE "WARNING" "$out/segment.txt" | tail -9 ;;

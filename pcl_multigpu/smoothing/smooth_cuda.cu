@@ -1,6 +1,6 @@
-// The CUDA backend of the Taubin smoother: four lanes a point for the passes (bound by the neighbours'
-// gathers: the points are in cell order, so a point's neighbours are mostly in the same cache lines), CUB
-// for the halo lists.
+// The CUDA backend of the Taubin smoother: a thread a point for the passes, its row read 16 bytes a load
+// (bound by L1's throughput: the rows' loads and the neighbours' gathers; the points are in cell order, so
+// a point's neighbours are mostly in the same cache lines), CUB for the halo lists.
 #include <cub/cub.cuh>
 
 #include <algorithm>
@@ -38,47 +38,62 @@ passKernel (const SmoothPoint* __restrict__ in, SmoothPoint* __restrict__ out, s
 // A thread a point, its narrow row read 8 entries (16 bytes) a load: the rows start 16-byte aligned and
 // are padded to 8 entries (encode, `aligned_`), so one load brings what the scalar kernel gets from 8, each
 // warp load touching 32 rows' 16-byte pieces instead of 32 rows' 2-byte entries 8 times over (the pass is
-// bound by L1's throughput: run 21's profile, L1/TEX 96% busy at 82% hits). The same arithmetic in the
-// same order as taubinUpdate (passKernel); wide rows take taubinUpdate itself.
+// bound by L1's throughput: run 22's profile, L1/TEX 96% busy at 82% hits). S = 4: entry c summed into
+// partial sum c % 4, the partials added as (0 + 2) + (1 + 3), the weights by exp2f: passLanesKernel<4>'s
+// arithmetic, so the same results bit for bit (its pairwise sums are what keeps the passes within the
+// double reference's tolerance; a single running sum, S = 1, is 20% further off). Wide rows: S partial sums
+// the same way, an entry a load.
+template <int S>
 __global__ void __launch_bounds__ (kSmoothBlock)
 passRowsKernel (const SmoothPoint* __restrict__ in, SmoothPoint* __restrict__ out, std::size_t begin, std::size_t n,
                 const RowHeader* __restrict__ hdr, const std::int16_t* __restrict__ n16, const std::int32_t* __restrict__ n32,
-                float scale, float inv_sigma2)
+                float scale, float neg_k)
 {
   const std::size_t t = blockIdx.x * static_cast<std::size_t> (blockDim.x) + threadIdx.x;
   if (t >= n) return;
   const RowHeader h = hdr[t];
   const std::size_t i = begin + t;
-  if (h.wide) {
-    out[i] = taubinUpdate (in, i, h, n16, n32, scale, inv_sigma2);
-    return;
-  }
   const SmoothPoint p = in[i];
-  const uint4* row = reinterpret_cast<const uint4*> (n16 + h.start);
-  float sx = 0.f, sy = 0.f, sz = 0.f, sw = 0.f;
-  for (int c0 = 0; c0 < h.count; c0 += 8) {
-    const uint4 v = row[c0 / 8];
-    const unsigned words[4] = {v.x, v.y, v.z, v.w};
+  float sx[S], sy[S], sz[S], sw[S];
 #pragma unroll
-    for (int e = 0; e < 8; ++e) {
-      if (c0 + e < h.count) {
-        const std::int16_t d = static_cast<std::int16_t> ((words[e / 2] >> (16 * (e & 1))) & 0xffffu); // little-endian
-        const SmoothPoint q = in[static_cast<std::int64_t> (i) + d];
-        const float dx = q.x - p.x, dy = q.y - p.y, dz = q.z - p.z;
-        const float w = inv_sigma2 > 0.f ? expf (-(dx * dx + dy * dy + dz * dz) * inv_sigma2) : 1.f;
-        sx += w * dx;
-        sy += w * dy;
-        sz += w * dz;
-        sw += w;
-      }
+  for (int a = 0; a < S; ++a) sx[a] = sy[a] = sz[a] = sw[a] = 0.f;
+  auto add = [&] (int a, std::size_t j) {
+    const SmoothPoint q = in[j];
+    const float dx = q.x - p.x, dy = q.y - p.y, dz = q.z - p.z;
+    const float w = exp2f ((dx * dx + dy * dy + dz * dz) * neg_k);
+    sx[a] += w * dx;
+    sy[a] += w * dy;
+    sz[a] += w * dz;
+    sw[a] += w;
+  };
+  if (h.wide) {
+    for (int c = 0; c < h.count; ++c) add (c % S, static_cast<std::size_t> (n32[h.start + c]));
+  } else {
+    const uint4* row = reinterpret_cast<const uint4*> (n16 + h.start);
+    for (int c0 = 0; c0 < h.count; c0 += 8) {
+      const uint4 v = row[c0 / 8];
+      const unsigned words[4] = {v.x, v.y, v.z, v.w};
+#pragma unroll
+      for (int e = 0; e < 8; ++e)
+        if (c0 + e < h.count) {
+          const std::int16_t d = static_cast<std::int16_t> ((words[e / 2] >> (16 * (e & 1))) & 0xffffu); // little-endian
+          add (e % S, static_cast<std::size_t> (static_cast<std::int64_t> (i) + d));
+        }
     }
   }
-  if (!(sw > 0.f)) {
+  float tx = sx[0], ty = sy[0], tz = sz[0], tw = sw[0];
+  if (S == 4) {
+    tx = (sx[0] + sx[2]) + (sx[1] + sx[3]);
+    ty = (sy[0] + sy[2]) + (sy[1] + sy[3]);
+    tz = (sz[0] + sz[2]) + (sz[1] + sz[3]);
+    tw = (sw[0] + sw[2]) + (sw[1] + sw[3]);
+  }
+  if (!(tw > 0.f)) {
     out[i] = p;
     return;
   }
-  const float f = scale / sw;
-  out[i] = SmoothPoint{p.x + f * sx, p.y + f * sy, p.z + f * sz, 0.f};
+  const float f = scale / tw;
+  out[i] = SmoothPoint{p.x + f * tx, p.y + f * ty, p.z + f * tz, 0.f};
 }
 
 // G lanes a point (G = 2, 4, 8 or 16): the lanes of a group read consecutive entries of the
@@ -228,8 +243,9 @@ public:
     const std::size_t n = end - begin;
     if (!n) return;
     const float neg_k = -1.4426950408889634f * inv_sigma2; // log2(e)
-    switch (lanes_ == 0 && !aligned_ ? 1 : lanes_) {
-    case 0: passRowsKernel<<<smoothBlocks (n), kSmoothBlock, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, inv_sigma2); break;
+    switch (lanes_ <= 0 && !aligned_ ? 4 : lanes_) {
+    case 0: passRowsKernel<4><<<smoothBlocks (n), kSmoothBlock, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k); break;
+    case -1: passRowsKernel<1><<<smoothBlocks (n), kSmoothBlock, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k); break;
     case 1: passKernel<<<smoothBlocks (n), kSmoothBlock, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, inv_sigma2); break;
     case 2: launchLanes<2> (stream_, in, out, begin, n, hdr, n16, n32, scale, neg_k); break;
     case 8: launchLanes<8> (stream_, in, out, begin, n, hdr, n16, n32, scale, neg_k); break;
@@ -363,13 +379,14 @@ private:
   Device device_;
   cudaStream_t stream_;
   cudaEvent_t events_[8] = {};
-  // Lanes a point in the passes (0: a thread a point reading its row 16 bytes a load; 1: a thread a point,
-  // an entry a load; 2, 4, 8, 16); PCL_MULTIGPU_SMOOTH_LANES for the sweep. Run 19 (H100, Table 2's 100.8M
-  // points, rows in kNN order): 1 / 4 / 8 / 16 lanes 8.94 / 8.65 / 12.09 / 14.92 ms a pass; run 21 (rows in
-  // position order): 8.13 / 8.34 / 11.87 / 14.58.
+  // Lanes a point in the passes (0: a thread a point reading its row 16 bytes a load, 4 lanes' sums,
+  // passRowsKernel<4>; -1: the same with one running sum; 1: a thread a point, an entry a load; 2, 4, 8,
+  // 16: passLanesKernel); PCL_MULTIGPU_SMOOTH_LANES for the sweep. Run 19 (H100, Table 2's 100.8M points,
+  // rows in kNN order): 1 / 4 / 8 / 16 lanes 8.94 / 8.65 / 12.09 / 14.92 ms a pass; run 22 (rows in
+  // position order): 8.13 / 8.34 / 11.87 / 14.58; run 23: 0 (one running sum) / 1 / 4 7.37 / 8.60 / 8.50.
   int lanes_ = [] {
-    const double v = envNumber ("PCL_MULTIGPU_SMOOTH_LANES", 4);
-    return v >= 0 && v <= 16 ? static_cast<int> (v) : 4;
+    const double v = envNumber ("PCL_MULTIGPU_SMOOTH_LANES", 0);
+    return v >= -1 && v <= 16 ? static_cast<int> (v) : 0;
   }();
   bool aligned_ = false; ///< encode padded the narrow rows to 8 entries, 16-byte aligned (passRowsKernel)
 };

@@ -283,23 +283,40 @@ TaubinSmoother::result (float* xyz, std::size_t stride) const
 {
   if (!nv_) return;
   if (stride < 3 * sizeof (float) || stride % sizeof (float)) throw InvalidArgument ("pcl_multigpu: bad stride for result()");
-  std::vector<SmoothPoint> sorted (nv_);
-  pool_->run ([&] (std::size_t d) {
-    const Part& p = *parts_[d];
-    if (!p.own.size ()) return;
-    p.dev->copy (sorted.data () + p.own.begin, p.P[cur_].data () + p.own.begin, p.own.size () * sizeof (SmoothPoint));
-    p.dev->sync ();
-  });
+  // Each device's range by chunks through two pinned buffers, a chunk's copy overlapping the scatter of
+  // the one before (a 1.6 GB staging vector, zeroed and then copied into pageable memory, took ~1 s at
+  // 100.8M points, run 22); a CPU device's range scattered in place.
   char* base = reinterpret_cast<char*> (xyz);
   const double c0 = centre_[0], c1 = centre_[1], c2 = centre_[2];
+  auto scatter = [&] (const SmoothPoint* src, std::size_t j0, std::size_t count) {
 #pragma omp parallel for schedule(static)
-  for (std::int64_t j = 0; j < static_cast<std::int64_t> (nv_); ++j) {
-    const SmoothPoint& q = sorted[static_cast<std::size_t> (j)];
-    float* out = reinterpret_cast<float*> (base + static_cast<std::size_t> (order_[static_cast<std::size_t> (j)]) * stride);
-    out[0] = static_cast<float> (c0 + q.x);
-    out[1] = static_cast<float> (c1 + q.y);
-    out[2] = static_cast<float> (c2 + q.z);
-  }
+    for (std::int64_t t = 0; t < static_cast<std::int64_t> (count); ++t) {
+      const SmoothPoint& q = src[t];
+      float* out = reinterpret_cast<float*> (base + static_cast<std::size_t> (order_[j0 + static_cast<std::size_t> (t)]) * stride);
+      out[0] = static_cast<float> (c0 + q.x);
+      out[1] = static_cast<float> (c1 + q.y);
+      out[2] = static_cast<float> (c2 + q.z);
+    }
+  };
+  pool_->run ([&] (std::size_t d) {
+    const Part& p = *parts_[d];
+    const std::size_t m = p.own.size ();
+    if (!m) return;
+    const SmoothPoint* P = p.P[cur_].data () + p.own.begin;
+    if (!pool_->device (d).isCuda ()) {
+      scatter (P, p.own.begin, m);
+      return;
+    }
+    const std::size_t C = std::min<std::size_t> (m, std::size_t (1) << 22); // 64 MB a buffer
+    PinnedBuffer<SmoothPoint> buf[2] = {PinnedBuffer<SmoothPoint> (C, true), PinnedBuffer<SmoothPoint> (C, true)};
+    auto fetch = [&] (std::size_t at) { p.dev->copy (buf[(at / C) & 1].data (), P + at, std::min (C, m - at) * sizeof (SmoothPoint)); };
+    fetch (0);
+    for (std::size_t at = 0; at < m; at += C) {
+      p.dev->sync (); // chunk `at` has landed; the other buffer's scatter is done
+      if (at + C < m) fetch (at + C);
+      scatter (buf[(at / C) & 1].data (), p.own.begin + at, std::min (C, m - at));
+    }
+  });
 }
 
 void

@@ -121,6 +121,16 @@ for s in $steps; do
   normalsmorton)
     $B normals --devices cuda:0 --n 30000000 --cgal-n 3000000 --repeat 3 --no-peers --morton > "$out/normalsmorton.txt" 2>&1
     grep -vE "WARNING" "$out/normalsmorton.txt" | sed -n 1,10p ;;
+  smoothab)
+    # The default pass (lanes 0) against 4 lanes at Table 2's size (50 iterations), the tests with the
+    # default, then Table 2's whole run (500 iterations).
+    for g in 0 4; do
+      echo "== PCL_MULTIGPU_SMOOTH_LANES=$g"
+      PCL_MULTIGPU_SMOOTH_LANES=$g $B smoothing --devices cuda:0 --iterations 50 --no-mls 2>&1 | grep -E "smoothing:|total"
+    done > "$out/smoothab.txt" 2>&1
+    $B test_smoothing --gtest_filter='*cuda*' 2>&1 | grep -E "^\[  (PASSED|FAILED) |Failure" -A3 | head -8 >> "$out/smoothab.txt"
+    $B smoothing --devices cuda:0 --no-mls 2>&1 | grep -vE "^\s*smoothing +[0-9]+%|WARNING" | tail -5 >> "$out/smoothab.txt"
+    cat "$out/smoothab.txt" ;;
   segmentab)
     # The salient rows' device searches stopped at the points after them (default) or at all of them.
     for f in 0 1; do

@@ -1,6 +1,7 @@
-// The CUDA backend of the Taubin smoother: a thread a point for the passes, its row read 16 bytes a load
-// (bound by L1's throughput: the rows' loads and the neighbours' gathers; the points are in cell order, so
-// a point's neighbours are mostly in the same cache lines), CUB for the halo lists.
+// The CUDA backend of the Taubin smoother: four lanes a point for the passes, or a thread a point reading
+// its row 16 bytes a load (bound by L1's throughput: the rows' loads and the neighbours' gathers; the
+// points are in cell order, so a point's neighbours are mostly in the same cache lines), CUB for the halo
+// lists.
 #include <cub/cub.cuh>
 
 #include <algorithm>
@@ -385,8 +386,10 @@ private:
   // rows in kNN order): 1 / 4 / 8 / 16 lanes 8.94 / 8.65 / 12.09 / 14.92 ms a pass; run 22 (rows in
   // position order): 8.13 / 8.34 / 11.87 / 14.58; run 23: 0 (one running sum) / 1 / 4 7.37 / 8.60 / 8.50.
   int lanes_ = [] {
-    const double v = envNumber ("PCL_MULTIGPU_SMOOTH_LANES", 0);
-    return v >= -1 && v <= 16 ? static_cast<int> (v) : 0;
+    // Default 4 until passRowsKernel<4> (lanes 0: measured 1.15x faster with one running sum, run 23) has
+    // passed the tests on a GPU.
+    const double v = envNumber ("PCL_MULTIGPU_SMOOTH_LANES", 4);
+    return v >= -1 && v <= 16 ? static_cast<int> (v) : 4;
   }();
   bool aligned_ = false; ///< encode padded the narrow rows to 8 entries, 16-byte aligned (passRowsKernel)
 };

@@ -53,8 +53,8 @@ for s in $steps; do
     { $B smoothing --devices cuda:0 --devices cuda:0x2 --no-mls; $B smoothing --n 30000000 --iterations 100 --alpha 0.65 --devices cuda:0 --mls-n 1000000; } > "$out/smooth.txt" 2>&1
     grep -vE "^\s*smoothing +[0-9]+%|WARNING" "$out/smooth.txt" | tail -24 ;;
   smoothlanes)
-    # Lanes a point in the smoothing passes (PCL_MULTIGPU_SMOOTH_LANES; 1: a thread a point; 0, the default:
-    # the same reading its row 16 bytes a load, 4 lanes' sums; -1: that with one running sum), Table 2's size.
+    # Lanes a point in the smoothing passes (PCL_MULTIGPU_SMOOTH_LANES; 4, the default; 1: a thread a point;
+    # 0: the same reading its row 16 bytes a load, 4 lanes' sums; -1: that with one running sum), Table 2's size.
     for g in 0 -1 1 4; do
       echo "== PCL_MULTIGPU_SMOOTH_LANES=$g"
       PCL_MULTIGPU_SMOOTH_LANES=$g $B smoothing --devices cuda:0 --iterations 50 --no-mls 2>&1 | grep -vE "^\s*smoothing +[0-9]+%|WARNING" | tail -4
@@ -122,14 +122,18 @@ for s in $steps; do
     $B normals --devices cuda:0 --n 30000000 --cgal-n 3000000 --repeat 3 --no-peers --morton > "$out/normalsmorton.txt" 2>&1
     grep -vE "WARNING" "$out/normalsmorton.txt" | sed -n 1,10p ;;
   smoothab)
-    # The default pass (lanes 0) against 4 lanes at Table 2's size (50 iterations), the tests with the
-    # default, then Table 2's whole run (500 iterations).
+    # The row-load pass (lanes 0) against 4 lanes (the default) at Table 2's size (50 iterations), the
+    # tests with lanes 0, then Table 2's whole run (500 iterations) with lanes 0.
+    # Also the warp encoder (PCL_MULTIGPU_SMOOTH_ENCODE=1: the build's "exchange plan" is mostly the encode).
     for g in 0 4; do
       echo "== PCL_MULTIGPU_SMOOTH_LANES=$g"
-      PCL_MULTIGPU_SMOOTH_LANES=$g $B smoothing --devices cuda:0 --iterations 50 --no-mls 2>&1 | grep -E "smoothing:|total"
+      PCL_MULTIGPU_SMOOTH_LANES=$g $B smoothing --devices cuda:0 --iterations 50 --no-mls 2>&1 | grep -E "build|smoothing:|total"
     done > "$out/smoothab.txt" 2>&1
-    $B test_smoothing --gtest_filter='*cuda*' 2>&1 | grep -E "^\[  (PASSED|FAILED) |Failure" -A3 | head -8 >> "$out/smoothab.txt"
-    $B smoothing --devices cuda:0 --no-mls 2>&1 | grep -vE "^\s*smoothing +[0-9]+%|WARNING" | tail -5 >> "$out/smoothab.txt"
+    echo "== PCL_MULTIGPU_SMOOTH_LANES=0 PCL_MULTIGPU_SMOOTH_ENCODE=1" >> "$out/smoothab.txt"
+    PCL_MULTIGPU_SMOOTH_LANES=0 PCL_MULTIGPU_SMOOTH_ENCODE=1 $B smoothing --devices cuda:0 --iterations 50 --no-mls 2>&1 | grep -E "build|smoothing:|total" >> "$out/smoothab.txt"
+    PCL_MULTIGPU_SMOOTH_ENCODE=1 PCL_MULTIGPU_SMOOTH_LANES=0 $B test_smoothing --gtest_filter='*cuda*' 2>&1 | grep -E "^\[  (PASSED|FAILED) |Failure" -A3 | head -8 >> "$out/smoothab.txt"
+    PCL_MULTIGPU_SMOOTH_LANES=0 $B test_smoothing --gtest_filter='*cuda*' 2>&1 | grep -E "^\[  (PASSED|FAILED) |Failure" -A3 | head -8 >> "$out/smoothab.txt"
+    PCL_MULTIGPU_SMOOTH_LANES=0 $B smoothing --devices cuda:0 --no-mls 2>&1 | grep -vE "^\s*smoothing +[0-9]+%|WARNING" | tail -5 >> "$out/smoothab.txt"
     cat "$out/smoothab.txt" ;;
   segmentab)
     # The salient rows' device searches stopped at the points after them (default) or at all of them.

@@ -318,6 +318,12 @@ TEST_P (Geodesic, SearchOnThePoolIsTheHostDijkstra)
             else EXPECT_TRUE (ref[j] == v || (std::isinf (ref[j]) && std::isinf (v))) << s << " " << j << ": " << ref[j] << " vs " << v;
           }
         }
+        // Every entry a source (m = t): the last one wants nothing, its row all +inf; the others as above.
+        std::vector<double> dt;
+        small.distancesBetween (targets.data (), targets.size (), targets.data (), targets.size (), dt, true);
+        ASSERT_EQ (dt.size (), targets.size () * targets.size ());
+        for (std::size_t j = 0; j < targets.size (); ++j) EXPECT_TRUE (std::isinf (dt[(targets.size () - 1) * targets.size () + j])) << j;
+        for (std::size_t k = 0; k < du.size (); ++k) EXPECT_TRUE (du[k] == dt[k] || (std::isinf (du[k]) && std::isinf (dt[k]))) << k;
         EXPECT_THROW (small.distancesBetween (targets.data (), targets.size (), targets.data (), 2, du, true), mg::InvalidArgument);
       }
       std::vector<double> none;

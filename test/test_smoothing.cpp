@@ -16,6 +16,7 @@
 #include "pcl/multigpu/gabriel_taubin_filter.h"
 #include "pcl_multigpu/knn/knn_index.h"
 #include "pcl_multigpu/smoothing/gabriel_kernel.h"
+#include "pcl_multigpu/smoothing/smooth_backend.h"
 #include "pcl_multigpu/smoothing/taubin_smoother.h"
 #include "test_common.h"
 
@@ -256,6 +257,73 @@ TEST_P (Smoothing, NeighbourhoodsMatchTheDefinition)
     EXPECT_LE (mismatched_rows, 3u) << "alpha " << alpha;
     EXPECT_NEAR (static_cast<double> (s.edges ()), static_cast<double> (edges), 3.0) << "alpha " << alpha;
     EXPECT_NEAR (s.meanEdgeLength (), len / static_cast<double> (s.edges ()), 1e-5);
+  }
+}
+
+TEST_P (Smoothing, EncoderSortsTheRowsByPosition)
+{
+  // The backend's encoder on rows of 0 to 127 distinct positions each, some of them farther than 16
+  // bits reach (wide rows), given in no order: every row decoded is its positions ascending (RowHeader);
+  // on CUDA every narrow row starts 16-byte aligned (passRowsKernel's loads). Both CUDA encoders
+  // (PCL_MULTIGPU_SMOOTH_ENCODE 0 and 1).
+  namespace d = pcl::multigpu::detail;
+  std::mt19937 rng (5);
+  const std::size_t begin = 700, rows = 2500, n = 200000;
+  std::vector<std::int64_t> off (1, 0);
+  std::vector<std::int32_t> nbr;
+  for (std::size_t r = 0; r < rows; ++r) {
+    const std::int64_t i = static_cast<std::int64_t> (begin + r);
+    const int c = r % 97 == 0 ? 127 : r % 89 == 0 ? 0 : static_cast<int> (rng () % 48);
+    const bool far = r % 7 == 0;
+    std::set<std::int32_t> row;
+    while (static_cast<int> (row.size ()) < c) {
+      const std::int64_t j = far && row.empty () ? i + 40000 : i - 600 + static_cast<std::int64_t> (rng () % 1200);
+      if (j != i && j >= 0 && j < static_cast<std::int64_t> (n)) row.insert (static_cast<std::int32_t> (j));
+    }
+    std::vector<std::int32_t> shuffled (row.begin (), row.end ());
+    std::shuffle (shuffled.begin (), shuffled.end (), rng);
+    nbr.insert (nbr.end (), shuffled.begin (), shuffled.end ());
+    off.push_back (static_cast<std::int64_t> (nbr.size ()));
+  }
+  const bool cuda = pool_->device (0).isCuda ();
+  for (const char* knob : {"0", "1"}) {
+    if (!cuda && knob[0] == '1') break;
+    setenv ("PCL_MULTIGPU_SMOOTH_ENCODE", knob, 1);
+    std::unique_ptr<d::SmoothDevice> dev = cuda ? d::makeCudaSmoothDevice (*pool_, 0) : d::makeCpuSmoothDevice (*pool_, 0);
+    unsetenv ("PCL_MULTIGPU_SMOOTH_ENCODE");
+    const pcl::multigpu::Device& where = pool_->device (0);
+    pcl::multigpu::DeviceBuffer<std::int64_t> off_d (where, off.size ());
+    pcl::multigpu::DeviceBuffer<std::int32_t> nbr_d (where, nbr.size ());
+    dev->copy (off_d.data (), off.data (), off.size () * sizeof (std::int64_t));
+    dev->copy (nbr_d.data (), nbr.data (), nbr.size () * sizeof (std::int32_t));
+    dev->sync ();
+    pcl::multigpu::DeviceBuffer<pcl::multigpu::RowHeader> hdr_d;
+    pcl::multigpu::DeviceBuffer<std::int16_t> n16_d;
+    pcl::multigpu::DeviceBuffer<std::int32_t> n32_d;
+    dev->encode (off_d.data (), nbr_d.data (), begin, rows, hdr_d, n16_d, n32_d);
+    std::vector<pcl::multigpu::RowHeader> hdr (hdr_d.size ());
+    std::vector<std::int16_t> n16 (n16_d.size ());
+    std::vector<std::int32_t> n32 (n32_d.size ());
+    dev->copy (hdr.data (), hdr_d.data (), hdr.size () * sizeof (pcl::multigpu::RowHeader));
+    if (!n16.empty ()) dev->copy (n16.data (), n16_d.data (), n16.size () * sizeof (std::int16_t));
+    if (!n32.empty ()) dev->copy (n32.data (), n32_d.data (), n32.size () * sizeof (std::int32_t));
+    dev->sync ();
+    ASSERT_EQ (hdr.size (), rows) << knob;
+    std::size_t wrong = 0, wide = 0, misaligned = 0;
+    for (std::size_t r = 0; r < rows; ++r) {
+      std::vector<std::int32_t> want (nbr.begin () + off[r], nbr.begin () + off[r + 1]);
+      std::sort (want.begin (), want.end ());
+      ASSERT_EQ (hdr[r].count, want.size ()) << knob << " row " << r;
+      std::vector<std::int32_t> got;
+      for (int c = 0; c < hdr[r].count; ++c)
+        got.push_back (static_cast<std::int32_t> (pcl::multigpu::rowNeighbour (hdr[r], begin + r, n16.data (), n32.data (), c)));
+      wrong += got != want ? 1 : 0;
+      wide += hdr[r].wide ? 1 : 0;
+      misaligned += cuda && !hdr[r].wide && hdr[r].start % 8 != 0 ? 1 : 0;
+    }
+    EXPECT_EQ (wrong, 0u) << "encoder " << knob;
+    EXPECT_EQ (misaligned, 0u) << "encoder " << knob;
+    EXPECT_GT (wide, rows / 10) << "encoder " << knob;
   }
 }
 

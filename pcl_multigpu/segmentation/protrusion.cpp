@@ -38,8 +38,8 @@ constexpr std::size_t kDeviceSamplingPoints = 1000000;
 /** \brief Whether the calling thread's next single-source field goes to the search's devices: with a
  *  search, on the even threads only; the odd ones run host searches meanwhile. The device's lanes are
  *  latency-bound and slow each other down, so half of them and the host together finish sooner (156k
- *  points, 16 threads, an H200: the salient rows 177 ms with half of the threads on the device, 257 ms
- *  with all of them).
+ *  points, 16 threads, an H200: the salient rows, when they were single-source fields, 177 ms with half
+ *  of the threads on the device, 257 ms with all of them; they are now one distancesBetween call).
  *  Either way the same distances, bit for bit. */
 bool
 onDevice (const GeodesicSearch* search)
@@ -601,12 +601,13 @@ groupSalientPointsOn (const HostGraph& h, const std::vector<double>& value, cons
   // Pairwise geodesic distances. The rows are taken in an order of their own, rank[0] = the first point,
   // then the others by decreasing distance from it (its row gives those): each row wants only the points
   // after it in that order, which gather ever closer to the first one, so its search stops sooner (the
-  // distances are the same whichever order; each pair is computed from one side, the same on the host
-  // and the devices). With a search, on its devices from any thread (not only onDevice()'s: one call
-  // keeps a device busy with hundreds of searches, where the host would take a thread-second a few rows
-  // at 650k points), all rows in one call (GeodesicSearch::distancesBetween, upper: a block a source,
-  // each stopped once its points are final: a whole field's values, bit for bit); without, on the host,
-  // a search a row, stopped once its points are settled.
+  // host's searches of the sub-parts of the built-in figure settled 2-3x fewer points than in value order;
+  // the distances are the same to the last bit or two, d(a, b) and d(b, a) rounding apart, and each pair
+  // is computed from the same side on the host and the devices). With a search, on its devices from any
+  // thread (not only onDevice()'s: one call keeps a device busy with hundreds of searches at once, where
+  // the host runs a row a thread), all rows in one call (GeodesicSearch::distancesBetween, upper: a block
+  // a source, each stopped once its points are final: a whole field's values, bit for bit); without, on
+  // the host, a search a row, stopped once its points are settled.
   std::vector<double> d (s * s, kInf);
   for (std::size_t i = 0; i < s; ++i) d[i * s + i] = 0.0;
   std::vector<double> first (s - 1);

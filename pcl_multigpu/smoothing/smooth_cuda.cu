@@ -41,8 +41,9 @@ passKernel (const SmoothPoint* __restrict__ in, SmoothPoint* __restrict__ out, s
 // warp load touching 32 rows' 16-byte pieces instead of 32 rows' 2-byte entries 8 times over (the pass is
 // bound by L1's throughput: run 22's profile, L1/TEX 96% busy at 82% hits). S = 4: entry c summed into
 // partial sum c % 4, the partials added as (0 + 2) + (1 + 3), the weights by exp2f: passLanesKernel<4>'s
-// arithmetic, so the same results bit for bit (its pairwise sums are what keeps the passes within the
-// double reference's tolerance; a single running sum, S = 1, is 20% further off). Wide rows: S partial sums
+// arithmetic, so the same results bit for bit (its partial sums keep the passes within the double
+// reference's tolerance, 2e-5 in test_smoothing; with a single running sum, S = 1, as with the
+// thread-a-point kernel, the worst coordinate was 2.39e-5 off, run 23). Wide rows: S partial sums
 // the same way, an entry a load.
 template <int S>
 __global__ void __launch_bounds__ (kSmoothBlock)
@@ -199,6 +200,42 @@ encodeKernel (const std::int64_t* offsets, const std::int32_t* nbr, std::size_t 
   }
 }
 
+// encodeKernel's rows by a warp each (PCL_MULTIGPU_SMOOTH_ENCODE=1): lane l holds entries l, l + 32, l + 64,
+// l + 96 (rows hold at most 127), each entry's place is the number of the row's entries below it (the
+// entries are distinct points), counted over shuffles, and written there once: the thread-a-row insertion
+// sort shifts ~c^2/4 entries of global memory a row. The same lists.
+__global__ void
+encodeWarpKernel (const std::int64_t* offsets, const std::int32_t* nbr, std::size_t begin, std::size_t rows, const std::uint32_t* cw,
+                  const std::uint32_t* sn, const std::uint32_t* sw, RowHeader* hdr, std::int16_t* n16, std::int32_t* n32)
+{
+  const std::size_t r = (blockIdx.x * static_cast<std::size_t> (blockDim.x) + threadIdx.x) / 32;
+  const int lane = static_cast<int> (threadIdx.x & 31);
+  if (r >= rows) return; // the whole warp
+  const std::int64_t i = static_cast<std::int64_t> (begin + r);
+  const bool wide = cw[r] > 0;
+  const std::int64_t b = offsets[r];
+  const int c = static_cast<int> (offsets[r + 1] - b);
+  const RowHeader h{wide ? sw[r] : sn[r], static_cast<std::uint16_t> (c), static_cast<std::uint16_t> (wide)};
+  if (lane == 0) hdr[r] = h;
+  const int slots = (c + 31) / 32; // the same in every lane
+  std::int32_t v[4];
+  int rank[4] = {0, 0, 0, 0};
+#pragma unroll
+  for (int a = 0; a < 4; ++a) v[a] = lane + 32 * a < c ? nbr[b + lane + 32 * a] : 0x7fffffff;
+  for (int a2 = 0; a2 < slots; ++a2)
+    for (int src = 0; src < 32; ++src) {
+      const std::int32_t o = __shfl_sync (0xffffffffu, v[a2 & 3], src);
+#pragma unroll
+      for (int a = 0; a < 4; ++a) rank[a] += o < v[a] ? 1 : 0;
+    }
+#pragma unroll
+  for (int a = 0; a < 4; ++a) {
+    if (lane + 32 * a >= c) continue;
+    if (wide) n32[h.start + rank[a]] = v[a];
+    else n16[h.start + rank[a]] = static_cast<std::int16_t> (v[a] - i);
+  }
+}
+
 __global__ void
 gatherKernel (const SmoothPoint* __restrict__ src, const std::uint32_t* __restrict__ idx, std::size_t n, SmoothPoint* __restrict__ dst)
 {
@@ -291,8 +328,12 @@ public:
     n32.reserve (device_, static_cast<std::size_t> (last[2]) + last[3]);
     if (n16.size ()) // the padding defined (passRowsKernel loads it, never uses it)
       PCL_MULTIGPU_CUDA_CHECK (cudaMemsetAsync (n16.data (), 0, n16.size () * sizeof (std::int16_t), stream_));
-    encodeKernel<<<smoothBlocks (rows), kSmoothBlock, 0, stream_>>> (offsets, nbr, begin, rows, cw.data (), sn.data (), sw.data (),
-                                                                     hdr.data (), n16.data (), n32.data ());
+    if (warp_encode_)
+      encodeWarpKernel<<<smoothBlocks (32 * rows), kSmoothBlock, 0, stream_>>> (offsets, nbr, begin, rows, cw.data (), sn.data (), sw.data (),
+                                                                                hdr.data (), n16.data (), n32.data ());
+    else
+      encodeKernel<<<smoothBlocks (rows), kSmoothBlock, 0, stream_>>> (offsets, nbr, begin, rows, cw.data (), sn.data (), sw.data (),
+                                                                       hdr.data (), n16.data (), n32.data ());
     PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("encodeKernel");
     sync ();
   }
@@ -382,7 +423,8 @@ private:
   cudaEvent_t events_[8] = {};
   // Lanes a point in the passes (0: a thread a point reading its row 16 bytes a load, 4 lanes' sums,
   // passRowsKernel<4>; -1: the same with one running sum; 1: a thread a point, an entry a load; 2, 4, 8,
-  // 16: passLanesKernel); PCL_MULTIGPU_SMOOTH_LANES for the sweep. Run 19 (H100, Table 2's 100.8M points,
+  // 16: passLanesKernel; lanes 0 and -1 fall back to 4 lanes where encode could not pad the rows);
+  // PCL_MULTIGPU_SMOOTH_LANES for the sweep. Run 19 (H100, Table 2's 100.8M points,
   // rows in kNN order): 1 / 4 / 8 / 16 lanes 8.94 / 8.65 / 12.09 / 14.92 ms a pass; run 22 (rows in
   // position order): 8.13 / 8.34 / 11.87 / 14.58; run 23: 0 (one running sum) / 1 / 4 7.37 / 8.60 / 8.50.
   int lanes_ = [] {
@@ -392,6 +434,8 @@ private:
     return v >= -1 && v <= 16 ? static_cast<int> (v) : 4;
   }();
   bool aligned_ = false; ///< encode padded the narrow rows to 8 entries, 16-byte aligned (passRowsKernel)
+  /// PCL_MULTIGPU_SMOOTH_ENCODE=1: the rows sorted by encodeWarpKernel (not yet run on a GPU: opt-in).
+  bool warp_encode_ = envNumber ("PCL_MULTIGPU_SMOOTH_ENCODE", 0) == 1;
 };
 
 } // namespace

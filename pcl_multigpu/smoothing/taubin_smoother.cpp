@@ -6,6 +6,8 @@
 #include <limits>
 #include <string>
 
+#include <omp.h>
+
 #include "pcl_multigpu/knn/grid_replica.h"
 #include "pcl_multigpu/runtime/error.h"
 #include "pcl_multigpu/smoothing/smooth_backend.h"
@@ -284,12 +286,14 @@ TaubinSmoother::result (float* xyz, std::size_t stride) const
   if (!nv_) return;
   if (stride < 3 * sizeof (float) || stride % sizeof (float)) throw InvalidArgument ("pcl_multigpu: bad stride for result()");
   // Each device's range by chunks through two pinned buffers, a chunk's copy overlapping the scatter of
-  // the one before (a 1.6 GB staging vector, zeroed and then copied into pageable memory, took ~1 s at
-  // 100.8M points, run 22); a CPU device's range scattered in place.
+  // the one before (a 1.6 GB staging vector, zeroed and then copied into pageable memory, took 929-960 ms
+  // at 100.8M points, run 22); a CPU device's range scattered in place, by its own threads. The devices'
+  // workers scatter at once: the host's threads shared out among them.
   char* base = reinterpret_cast<char*> (xyz);
   const double c0 = centre_[0], c1 = centre_[1], c2 = centre_[2];
-  auto scatter = [&] (const SmoothPoint* src, std::size_t j0, std::size_t count) {
-#pragma omp parallel for schedule(static)
+  const int host_threads = std::max (1, omp_get_max_threads () / static_cast<int> (std::max<std::size_t> (1, pool_->size ())));
+  auto scatter = [&] (const SmoothPoint* src, std::size_t j0, std::size_t count, int threads) {
+#pragma omp parallel for schedule(static) num_threads(threads)
     for (std::int64_t t = 0; t < static_cast<std::int64_t> (count); ++t) {
       const SmoothPoint& q = src[t];
       float* out = reinterpret_cast<float*> (base + static_cast<std::size_t> (order_[j0 + static_cast<std::size_t> (t)]) * stride);
@@ -304,7 +308,7 @@ TaubinSmoother::result (float* xyz, std::size_t stride) const
     if (!m) return;
     const SmoothPoint* P = p.P[cur_].data () + p.own.begin;
     if (!pool_->device (d).isCuda ()) {
-      scatter (P, p.own.begin, m);
+      scatter (P, p.own.begin, m, std::max (1, pool_->cpuThreads (d)));
       return;
     }
     const std::size_t C = std::min<std::size_t> (m, std::size_t (1) << 22); // 64 MB a buffer
@@ -314,7 +318,7 @@ TaubinSmoother::result (float* xyz, std::size_t stride) const
     for (std::size_t at = 0; at < m; at += C) {
       p.dev->sync (); // chunk `at` has landed; the other buffer's scatter is done
       if (at + C < m) fetch (at + C);
-      scatter (buf[(at / C) & 1].data (), p.own.begin + at, std::min (C, m - at));
+      scatter (buf[(at / C) & 1].data (), p.own.begin + at, std::min (C, m - at), host_threads);
     }
   });
 }

@@ -426,7 +426,8 @@ private:
   // 16: passLanesKernel; lanes 0 and -1 fall back to 4 lanes where encode could not pad the rows);
   // PCL_MULTIGPU_SMOOTH_LANES for the sweep. Run 19 (H100, Table 2's 100.8M points,
   // rows in kNN order): 1 / 4 / 8 / 16 lanes 8.94 / 8.65 / 12.09 / 14.92 ms a pass; run 22 (rows in
-  // position order): 8.13 / 8.34 / 11.87 / 14.58; run 23: 0 (one running sum) / 1 / 4 7.37 / 8.60 / 8.50.
+  // position order): 8.13 / 8.34 / 11.87 / 14.58; run 23: the row loads with one running sum (now -1) / 1 /
+  // 4: 7.37 / 8.60 / 8.50.
   int lanes_ = [] {
     // Default 4 until passRowsKernel<4> (lanes 0: measured 1.15x faster with one running sum, run 23) has
     // passed the tests on a GPU.

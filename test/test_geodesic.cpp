@@ -325,6 +325,25 @@ TEST_P (Geodesic, SearchOnThePoolIsTheHostDijkstra)
         for (std::size_t j = 0; j < targets.size (); ++j) EXPECT_TRUE (std::isinf (dt[(targets.size () - 1) * targets.size () + j])) << j;
         for (std::size_t k = 0; k < du.size (); ++k) EXPECT_TRUE (du[k] == dt[k] || (std::isinf (du[k]) && std::isinf (dt[k]))) << k;
         EXPECT_THROW (small.distancesBetween (targets.data (), targets.size (), targets.data (), 2, du, true), mg::InvalidArgument);
+        // More sources than one device call takes (chunks of 2^25 / t = 5592 sources at t = 6000): each
+        // chunk's searches know their entry by the chunk's base. CUDA only (the host rows have no chunks,
+        // and 6000 host searches would cost the CPU suite seconds).
+        if (pool_->device (0).isCuda () && cloud == &c) {
+          const std::size_t t = 6000;
+          std::vector<std::int32_t> list (t);
+          for (std::int32_t& v : list) v = static_cast<std::int32_t> (rng () % n);
+          std::vector<double> dl;
+          small.distancesBetween (list.data (), t, list.data (), t, dl, true);
+          for (std::size_t s : {std::size_t (0), std::size_t (1), std::size_t (5591), std::size_t (5592), std::size_t (5593), t - 2, t - 1}) {
+            const std::vector<double> ref = mg::geodesicDistancesTo (*g, list[s], list);
+            std::size_t bad = 0;
+            for (std::size_t j = 0; j < t; ++j) {
+              const double v = dl[s * t + j];
+              bad += j <= s ? !std::isinf (v) : !(ref[j] == v || (std::isinf (ref[j]) && std::isinf (v)));
+            }
+            EXPECT_EQ (bad, 0u) << "row " << s;
+          }
+        }
       }
       std::vector<double> none;
       small.distancesBetween (many.data (), 0, targets.data (), targets.size (), none);

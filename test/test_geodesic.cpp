@@ -879,6 +879,36 @@ TEST_P (Geodesic, FigureSegmentsIntoItsPrimitives)
   EXPECT_GE (ri_noisy, 0.9);
 }
 
+TEST_P (Geodesic, LargeFigureLabelsAreTheCpus)
+{
+  // Above the size where the segmentation's fields, salient rows and bands go to the devices (100k
+  // points), two levels and the merge step: the same labels and representatives as on the CPU, point for
+  // point. CUDA instances only (on CPU devices it is the same code; the CPU run costs seconds: cpu:3
+  // against cpu took 6.2 s on the 2-core machine, and passed).
+  if (!pool_->device (0).isCuda ()) GTEST_SKIP () << "the device paths are the CUDA ones";
+  std::vector<std::int32_t> truth;
+  const pcl::PointCloud<pcl::PointXYZ>::Ptr cloud = pcl_multigpu_examples::syntheticFigure (130000, 3, truth);
+  auto run = [&] (const mg::DevicePool::Ptr& pool, std::vector<std::int32_t>& reps) {
+    pcl::multigpu::ProtrusionSegmentation<pcl::PointXYZ> seg;
+    seg.setDevicePool (pool);
+    seg.setInputCloud (cloud);
+    seg.setLevels (2);
+    std::vector<pcl::PointIndices> parts;
+    seg.segment (parts);
+    reps = seg.getRepresentatives ();
+    return seg.getLabels ();
+  };
+  std::vector<std::int32_t> reps_dev, reps_cpu;
+  const std::vector<std::int32_t> dev = run (pool_, reps_dev);
+  const std::vector<std::int32_t> cpu = run (mg::DevicePool::create ("cpu"), reps_cpu);
+  ASSERT_EQ (dev.size (), cpu.size ());
+  std::size_t differ = 0;
+  for (std::size_t i = 0; i < dev.size (); ++i) differ += dev[i] != cpu[i] ? 1 : 0;
+  EXPECT_EQ (differ, 0u) << "of " << dev.size () << " points";
+  EXPECT_EQ (reps_dev, reps_cpu);
+  EXPECT_GE (mg::randIndex (dev, truth), 0.85);
+}
+
 TEST_P (Geodesic, BlobsAndDegenerateInputHaveNoProtrusions)
 {
   // A sphere has no protrusions (its function's relief is ~0.23, below the 0.4 where parts begin): one part

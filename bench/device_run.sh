@@ -129,9 +129,12 @@ for s in $steps; do
       echo "== PCL_MULTIGPU_SMOOTH_LANES=$g"
       PCL_MULTIGPU_SMOOTH_LANES=$g $B smoothing --devices cuda:0 --iterations 50 --no-mls 2>&1 | grep -E "build|smoothing:|total"
     done > "$out/smoothab.txt" 2>&1
-    echo "== PCL_MULTIGPU_SMOOTH_LANES=0 PCL_MULTIGPU_SMOOTH_ENCODE=1" >> "$out/smoothab.txt"
-    PCL_MULTIGPU_SMOOTH_LANES=0 PCL_MULTIGPU_SMOOTH_ENCODE=1 $B smoothing --devices cuda:0 --iterations 50 --no-mls 2>&1 | grep -E "build|smoothing:|total" >> "$out/smoothab.txt"
-    PCL_MULTIGPU_SMOOTH_ENCODE=1 PCL_MULTIGPU_SMOOTH_LANES=0 $B test_smoothing --gtest_filter='*cuda*' 2>&1 | grep -E "^\[  (PASSED|FAILED) |Failure" -A3 | head -8 >> "$out/smoothab.txt"
+    # And the Gabriel rows from the warp kNN (PCL_MULTIGPU_GABRIEL_WARP=1: the build's "kNN+EGN").
+    for v in "PCL_MULTIGPU_SMOOTH_ENCODE=1" "PCL_MULTIGPU_GABRIEL_WARP=1" "PCL_MULTIGPU_SMOOTH_ENCODE=1 PCL_MULTIGPU_GABRIEL_WARP=1"; do
+      echo "== PCL_MULTIGPU_SMOOTH_LANES=0 $v" >> "$out/smoothab.txt"
+      env PCL_MULTIGPU_SMOOTH_LANES=0 $v $B smoothing --devices cuda:0 --iterations 50 --no-mls 2>&1 | grep -E "build|smoothing:|total" >> "$out/smoothab.txt"
+    done
+    PCL_MULTIGPU_SMOOTH_ENCODE=1 PCL_MULTIGPU_GABRIEL_WARP=1 PCL_MULTIGPU_SMOOTH_LANES=0 $B test_smoothing --gtest_filter='*cuda*' 2>&1 | grep -E "^\[  (PASSED|FAILED) |Failure" -A3 | head -8 >> "$out/smoothab.txt"
     PCL_MULTIGPU_SMOOTH_LANES=0 $B test_smoothing --gtest_filter='*cuda*' 2>&1 | grep -E "^\[  (PASSED|FAILED) |Failure" -A3 | head -8 >> "$out/smoothab.txt"
     PCL_MULTIGPU_SMOOTH_LANES=0 $B smoothing --devices cuda:0 --no-mls 2>&1 | grep -vE "^\s*smoothing +[0-9]+%|WARNING" | tail -5 >> "$out/smoothab.txt"
     cat "$out/smoothab.txt" ;;

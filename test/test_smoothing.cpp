@@ -327,6 +327,29 @@ TEST_P (Smoothing, EncoderSortsTheRowsByPosition)
   }
 }
 
+TEST_P (Smoothing, GabrielRowsFromTheWarpKnnAreTheSame)
+{
+  // PCL_MULTIGPU_GABRIEL_WARP=1 (CUDA): the rows from the warp kNN's lists, then the test, against the
+  // thread-a-point search and test: the same graph, row for row (duplicates and NaN holes included).
+  if (!pool_->device (0).isCuda ()) GTEST_SKIP () << "a CUDA path";
+  Cloud c = noisySphere (20000, 0.01f, 12);
+  for (std::size_t i = 0; i < 40; ++i) c.insert (c.end (), &c[3 * (7 * i)], &c[3 * (7 * i)] + 3);
+  for (std::size_t i = 0; i < 10; ++i) c[3 * (13 * i + 5)] = NAN;
+  for (int k : {10, 40, 100}) {
+    std::vector<std::int64_t> off[2];
+    std::vector<std::int32_t> nbr[2];
+    for (int v = 0; v < 2; ++v) {
+      setenv ("PCL_MULTIGPU_GABRIEL_WARP", v ? "1" : "0", 1);
+      TaubinSmoother s (pool_);
+      s.build (c.data (), size (c), 12, k, 0.65f);
+      s.graph (off[v], nbr[v]);
+    }
+    unsetenv ("PCL_MULTIGPU_GABRIEL_WARP");
+    EXPECT_EQ (off[0], off[1]) << "k " << k;
+    EXPECT_EQ (nbr[0], nbr[1]) << "k " << k;
+  }
+}
+
 TEST_P (Smoothing, PassesMatchADoubleReference)
 {
   const Cloud c = noisySphere (2000, 0.02f, 3);

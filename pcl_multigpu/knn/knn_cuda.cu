@@ -99,17 +99,21 @@ struct QueryArgs
   std::size_t n = 0;
   bool self = false;
   std::size_t row_base = 0;            ///< self: first reference index of the batch
+  /// self without order: query t is the sorted point sorted_begin + t; sorted_rows: its row is t (the
+  /// Gabriel rows' chunks), else its reference index - row_base.
+  std::size_t sorted_begin = 0;
+  bool sorted_rows = false;
 };
 
 __device__ __forceinline__ std::size_t
 loadQuery (const GridView& g, const QueryArgs& a, std::size_t t, float q[3])
 {
   if (a.self) {
-    const GridPoint p = g.points[a.order ? a.order[t] : t];
+    const GridPoint p = g.points[a.order ? a.order[t] : a.sorted_begin + t];
     q[0] = p.x;
     q[1] = p.y;
     q[2] = p.z;
-    return static_cast<std::size_t> (p.index) - a.row_base;
+    return a.sorted_rows ? t : static_cast<std::size_t> (p.index) - a.row_base;
   }
   const std::size_t r = a.order ? a.order[t] : t;
   const float* p = rawPoint (a.raw, a.stride, r);
@@ -193,6 +197,26 @@ gabrielKernel (GridView g, const std::uint32_t* where, std::size_t begin, std::s
   float len = 0.f;
   const int c = gabrielRow (g, where, begin + t, k, alpha2, GabrielScratch{keys, cx, cy, cz, pos},
                             rows + t * static_cast<std::size_t> (k), len);
+  counts[t] = c;
+  lens[t] = len;
+}
+
+/** \brief The same rows from the chunk's k + 1 nearest found by the warp kNN (nearest[t * (k + 1) ...],
+ *  count[t] of them; PCL_MULTIGPU_GABRIEL_WARP=1): the thread-a-point search of gabrielKernel was most of
+ *  the build (the thread-per-query kNN is ~4x the warp one's time, bench/NOTES-knn.md). The same rows. */
+template <int K>
+__global__ void __launch_bounds__ (kBlock)
+gabrielListKernel (GridView g, const std::uint32_t* where, std::size_t begin, std::size_t n, int k, float alpha2,
+                   const std::int32_t* nearest, const std::int32_t* count, std::int32_t* rows, std::int64_t* counts, double* lens)
+{
+  const std::size_t t = blockIdx.x * static_cast<std::size_t> (blockDim.x) + threadIdx.x;
+  if (t >= n) return;
+  float cx[K], cy[K], cz[K];
+  std::int32_t pos[K];
+  float len = 0.f;
+  const std::size_t kk = static_cast<std::size_t> (k) + 1;
+  const int c = gabrielRowFromList (g, where, begin + t, k, alpha2, GabrielScratch{nullptr, cx, cy, cz, pos}, nearest + t * kk,
+                                    count[t], rows + t * static_cast<std::size_t> (k), len);
   counts[t] = c;
   lens[t] = len;
 }
@@ -530,7 +554,19 @@ public:
     offsets.reserve (device_, n + 1);
     PCL_MULTIGPU_CUDA_CHECK (cudaMemsetAsync (offsets.data (), 0, sizeof (std::int64_t), stream_));
     const float alpha2 = alpha * alpha;
-    const std::size_t chunk = std::min<std::size_t> (std::max<std::size_t> (1 << 16, budget / (4 * kk + 40)), std::size_t (1) << 28);
+    // PCL_MULTIGPU_GABRIEL_WARP=1: the k + 1 nearest by the warp kNN first, then the test (not yet run on a
+    // GPU: opt-in); 8 (k + 1) + 4 bytes a point more.
+    const bool lists = !threadPerQuery () && envNumber ("PCL_MULTIGPU_GABRIEL_WARP", 0) == 1;
+    const std::size_t per_point = 4 * kk + 40 + (lists ? 8 * (kk + 1) + 4 : 0);
+    const std::size_t chunk = std::min<std::size_t> (std::max<std::size_t> (1 << 16, budget / per_point), std::size_t (1) << 28);
+    DeviceBuffer<std::int32_t> near_i, near_c;
+    DeviceBuffer<float> near_d;
+    if (lists && k > 0) {
+      const std::size_t rows_max = std::min (chunk, std::max<std::size_t> (n, 1));
+      near_i.reserve (device_, rows_max * (kk + 1));
+      near_d.reserve (device_, rows_max * (kk + 1));
+      near_c.reserve (device_, rows_max);
+    }
     DeviceBuffer<std::int32_t> rows (device_, std::min (chunk, std::max<std::size_t> (n, 1)) * std::max<std::size_t> (kk, 1));
     DeviceBuffer<std::int64_t> counts (device_, std::min (chunk, std::max<std::size_t> (n, 1)));
     DeviceBuffer<std::int64_t> off (device_, std::min (chunk, std::max<std::size_t> (n, 1)));
@@ -544,7 +580,23 @@ public:
       const std::size_t m = std::min (chunk, n - c0);
       const unsigned blocks = blocksFor (m);
       const std::size_t b = begin + c0;
-      if (k < 16) gabrielKernel<16><<<blocks, kBlock, 0, stream_>>> (g, where_.data (), b, m, k, alpha2, rows.data (), counts.data (), lens.data ());
+      if (lists) {
+        QueryArgs a;
+        a.self = true;
+        a.n = m;
+        a.sorted_begin = b;
+        a.sorted_rows = true;
+        const int k1 = k + 1;
+        const unsigned wblocks = warpBlocksFor (m);
+        if (k1 <= 32) knnWarpKernel<1><<<wblocks, kWarpBlock, 0, stream_>>> (g, a, k1, INFINITY, near_i.data (), near_d.data (), near_c.data ());
+        else if (k1 <= 64) knnWarpKernel<2><<<wblocks, kWarpBlock, 0, stream_>>> (g, a, k1, INFINITY, near_i.data (), near_d.data (), near_c.data ());
+        else knnWarpKernel<4><<<wblocks, kWarpBlock, 0, stream_>>> (g, a, k1, INFINITY, near_i.data (), near_d.data (), near_c.data ());
+        PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("knnWarpKernel (Gabriel)");
+        if (k < 16) gabrielListKernel<16><<<blocks, kBlock, 0, stream_>>> (g, where_.data (), b, m, k, alpha2, near_i.data (), near_c.data (), rows.data (), counts.data (), lens.data ());
+        else if (k < 32) gabrielListKernel<32><<<blocks, kBlock, 0, stream_>>> (g, where_.data (), b, m, k, alpha2, near_i.data (), near_c.data (), rows.data (), counts.data (), lens.data ());
+        else if (k < 64) gabrielListKernel<64><<<blocks, kBlock, 0, stream_>>> (g, where_.data (), b, m, k, alpha2, near_i.data (), near_c.data (), rows.data (), counts.data (), lens.data ());
+        else gabrielListKernel<128><<<blocks, kBlock, 0, stream_>>> (g, where_.data (), b, m, k, alpha2, near_i.data (), near_c.data (), rows.data (), counts.data (), lens.data ());
+      } else if (k < 16) gabrielKernel<16><<<blocks, kBlock, 0, stream_>>> (g, where_.data (), b, m, k, alpha2, rows.data (), counts.data (), lens.data ());
       else if (k < 32) gabrielKernel<32><<<blocks, kBlock, 0, stream_>>> (g, where_.data (), b, m, k, alpha2, rows.data (), counts.data (), lens.data ());
       else if (k < 64) gabrielKernel<64><<<blocks, kBlock, 0, stream_>>> (g, where_.data (), b, m, k, alpha2, rows.data (), counts.data (), lens.data ());
       else gabrielKernel<128><<<blocks, kBlock, 0, stream_>>> (g, where_.data (), b, m, k, alpha2, rows.data (), counts.data (), lens.data ());

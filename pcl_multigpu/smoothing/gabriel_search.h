@@ -22,19 +22,18 @@ struct GabrielScratch
   std::int32_t* pos;
 };
 
-/** \brief The EGN of the grid point at sorted position j among its k nearest (itself excluded): writes its
- *  neighbours' sorted positions to row (at most k), in kNN order; returns how many, and the sum of their
- *  distances to the point in len. where maps input indices to sorted positions. */
+/** \brief The EGN of the grid point p among its k nearest (itself excluded; index_at(e), e < count: the
+ *  input index of its e-th nearest of k + 1): writes its neighbours' sorted positions to row (at most k),
+ *  in kNN order; returns how many, and the sum of their distances to the point in len. where maps input
+ *  indices to sorted positions. gabrielRow: with its own kNN search. */
+template <typename IndexAt>
 PCL_MULTIGPU_HD int
-gabrielRow (const GridView& g, const std::uint32_t* where, std::size_t j, int k, float alpha2, GabrielScratch s,
-            std::int32_t* row, float& len)
+gabrielRowFrom (const GridView& g, const std::uint32_t* where, const GridPoint& p, int k, float alpha2, GabrielScratch s, int count,
+                IndexAt index_at, std::int32_t* row, float& len)
 {
-  const GridPoint p = g.points[j];
-  KnnList list{s.keys, k + 1, 0};
-  knnSearch (g, p.x, p.y, p.z, INFINITY, list);
   int m = 0;
-  for (int e = 0; e < list.count && m < k; ++e) {
-    const std::int32_t idx = list.index (e);
+  for (int e = 0; e < count && m < k; ++e) {
+    const std::int32_t idx = index_at (e);
     if (idx == p.index) continue;
     const std::uint32_t q = where[idx];
     const GridPoint c = g.points[q];
@@ -53,6 +52,25 @@ gabrielRow (const GridView& g, const std::uint32_t* where, std::size_t j, int k,
   }
   len = sum;
   return kept;
+}
+
+PCL_MULTIGPU_HD int
+gabrielRow (const GridView& g, const std::uint32_t* where, std::size_t j, int k, float alpha2, GabrielScratch s,
+            std::int32_t* row, float& len)
+{
+  const GridPoint p = g.points[j];
+  KnnList list{s.keys, k + 1, 0};
+  knnSearch (g, p.x, p.y, p.z, INFINITY, list);
+  return gabrielRowFrom (g, where, p, k, alpha2, s, list.count, [&] (int e) { return list.index (e); }, row, len);
+}
+
+/** \brief The same row from the point's k + 1 nearest already found (their input indices, nearest first,
+ *  `count` of them): the CUDA path that takes them from the warp kNN. */
+PCL_MULTIGPU_HD int
+gabrielRowFromList (const GridView& g, const std::uint32_t* where, std::size_t j, int k, float alpha2, GabrielScratch s,
+                    const std::int32_t* nearest, int count, std::int32_t* row, float& len)
+{
+  return gabrielRowFrom (g, where, g.points[j], k, alpha2, s, count, [&] (int e) { return nearest[e]; }, row, len);
 }
 
 } // namespace multigpu

@@ -327,13 +327,17 @@ TEST_P (Geodesic, SearchOnThePoolIsTheHostDijkstra)
         EXPECT_THROW (small.distancesBetween (targets.data (), targets.size (), targets.data (), 2, du, true), mg::InvalidArgument);
         // More sources than one device call takes (chunks of 2^25 / t = 5592 sources at t = 6000): each
         // chunk's searches know their entry by the chunk's base. CUDA only (the host rows have no chunks,
-        // and 6000 host searches would cost the CPU suite seconds).
+        // and 6000 host searches would cost the CPU suite seconds); points of the sphere only (a row
+        // waiting for an unreachable point searches its whole component), on the default engine.
         if (pool_->device (0).isCuda () && cloud == &c) {
           const std::size_t t = 6000;
-          std::vector<std::int32_t> list (t);
-          for (std::int32_t& v : list) v = static_cast<std::int32_t> (rng () % n);
+          std::vector<std::int32_t> list;
+          while (list.size () < t) {
+            const std::int32_t v = static_cast<std::int32_t> (rng () % 30000);
+            if (!std::isnan (c[3 * static_cast<std::size_t> (v)])) list.push_back (v);
+          }
           std::vector<double> dl;
-          small.distancesBetween (list.data (), t, list.data (), t, dl, true);
+          search.distancesBetween (list.data (), t, list.data (), t, dl, true);
           for (std::size_t s : {std::size_t (0), std::size_t (1), std::size_t (5591), std::size_t (5592), std::size_t (5593), t - 2, t - 1}) {
             const std::vector<double> ref = mg::geodesicDistancesTo (*g, list[s], list);
             std::size_t bad = 0;

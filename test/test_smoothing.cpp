@@ -11,6 +11,7 @@
 #include <limits>
 #include <random>
 #include <set>
+#include <string>
 #include <vector>
 
 #include "pcl/multigpu/gabriel_taubin_filter.h"
@@ -25,6 +26,32 @@ using pcl::multigpu::DevicePool;
 using pcl::multigpu::TaubinSmoother;
 
 namespace {
+
+/** \brief Sets an environment variable for a scope, then puts back what was there (a caller's setting
+ *  must outlive the test: gtest runs every instance of a test before the next test). */
+class EnvSetting
+{
+public:
+  EnvSetting (const char* name, const char* value) : name_ (name)
+  {
+    const char* old = getenv (name);
+    had_ = old != nullptr;
+    if (had_) old_ = old;
+    setenv (name, value, 1);
+  }
+  ~EnvSetting ()
+  {
+    if (had_) setenv (name_, old_.c_str (), 1);
+    else unsetenv (name_);
+  }
+  EnvSetting (const EnvSetting&) = delete;
+  EnvSetting& operator= (const EnvSetting&) = delete;
+
+private:
+  const char* name_;
+  bool had_ = false;
+  std::string old_;
+};
 
 using V3 = std::array<double, 3>;
 
@@ -230,7 +257,10 @@ TEST_P (Smoothing, NeighbourhoodsMatchTheDefinition)
 {
   // A noisy sphere with duplicated points and NaN holes.
   Cloud c = noisySphere (3000, 0.01f, 11);
-  for (std::size_t i = 0; i < 40; ++i) c.insert (c.end (), &c[3 * (7 * i)], &c[3 * (7 * i)] + 3);
+  for (std::size_t i = 0; i < 40; ++i) { // duplicates (copied first: inserting a vector's own elements)
+    const std::array<float, 3> p = {c[3 * (7 * i)], c[3 * (7 * i) + 1], c[3 * (7 * i) + 2]};
+    c.insert (c.end (), p.begin (), p.end ());
+  }
   for (std::size_t i = 0; i < 10; ++i) c[3 * (13 * i + 5)] = NAN;
   for (float alpha : {0.25f, 0.65f, 1.0f}) {
     TaubinSmoother s (pool_);
@@ -288,9 +318,11 @@ TEST_P (Smoothing, EncoderSortsTheRowsByPosition)
   const bool cuda = pool_->device (0).isCuda ();
   for (const char* knob : {"0", "1"}) {
     if (!cuda && knob[0] == '1') break;
-    setenv ("PCL_MULTIGPU_SMOOTH_ENCODE", knob, 1);
-    std::unique_ptr<d::SmoothDevice> dev = cuda ? d::makeCudaSmoothDevice (*pool_, 0) : d::makeCpuSmoothDevice (*pool_, 0);
-    unsetenv ("PCL_MULTIGPU_SMOOTH_ENCODE");
+    std::unique_ptr<d::SmoothDevice> dev;
+    {
+      const EnvSetting encoder ("PCL_MULTIGPU_SMOOTH_ENCODE", knob); // read when the device is made
+      dev = cuda ? d::makeCudaSmoothDevice (*pool_, 0) : d::makeCpuSmoothDevice (*pool_, 0);
+    }
     const pcl::multigpu::Device& where = pool_->device (0);
     pcl::multigpu::DeviceBuffer<std::int64_t> off_d (where, off.size ());
     pcl::multigpu::DeviceBuffer<std::int32_t> nbr_d (where, nbr.size ());
@@ -333,18 +365,20 @@ TEST_P (Smoothing, GabrielRowsFromTheWarpKnnAreTheSame)
   // thread-a-point search and test: the same graph, row for row (duplicates and NaN holes included).
   if (!pool_->device (0).isCuda ()) GTEST_SKIP () << "a CUDA path";
   Cloud c = noisySphere (20000, 0.01f, 12);
-  for (std::size_t i = 0; i < 40; ++i) c.insert (c.end (), &c[3 * (7 * i)], &c[3 * (7 * i)] + 3);
+  for (std::size_t i = 0; i < 40; ++i) { // duplicates (copied first: inserting a vector's own elements)
+    const std::array<float, 3> p = {c[3 * (7 * i)], c[3 * (7 * i) + 1], c[3 * (7 * i) + 2]};
+    c.insert (c.end (), p.begin (), p.end ());
+  }
   for (std::size_t i = 0; i < 10; ++i) c[3 * (13 * i + 5)] = NAN;
   for (int k : {10, 40, 100}) {
     std::vector<std::int64_t> off[2];
     std::vector<std::int32_t> nbr[2];
     for (int v = 0; v < 2; ++v) {
-      setenv ("PCL_MULTIGPU_GABRIEL_WARP", v ? "1" : "0", 1);
+      const EnvSetting lists ("PCL_MULTIGPU_GABRIEL_WARP", v ? "1" : "0");
       TaubinSmoother s (pool_);
       s.build (c.data (), size (c), 12, k, 0.65f);
       s.graph (off[v], nbr[v]);
     }
-    unsetenv ("PCL_MULTIGPU_GABRIEL_WARP");
     EXPECT_EQ (off[0], off[1]) << "k " << k;
     EXPECT_EQ (nbr[0], nbr[1]) << "k " << k;
   }

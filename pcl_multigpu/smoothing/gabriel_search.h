@@ -70,7 +70,8 @@ PCL_MULTIGPU_HD int
 gabrielRowFromList (const GridView& g, const std::uint32_t* where, std::size_t j, int k, float alpha2, GabrielScratch s,
                     const std::int32_t* nearest, int count, std::int32_t* row, float& len)
 {
-  return gabrielRowFrom (g, where, g.points[j], k, alpha2, s, count, [&] (int e) { return nearest[e]; }, row, len);
+  const GridPoint p = g.points[j]; // a copy: the loop reads it once, not a load per candidate
+  return gabrielRowFrom (g, where, p, k, alpha2, s, count, [&] (int e) { return nearest[e]; }, row, len);
 }
 
 } // namespace multigpu

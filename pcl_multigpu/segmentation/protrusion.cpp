@@ -1067,6 +1067,8 @@ segmentLevels (const GeodesicGraph& g, const float* xyz, const ProtrusionParams&
   if (prm.refine) refineProtrusionBoundaries (g, jetGaussianCurvature (g, xyz), out.labels);
   out.ms.refine = since (t);
   const auto t_deeper = Clock::now ();
+  detail::trace ("segmentation: %zu points (%d level(s) from here): function %.1f, salient %.1f, core %.1f, cut %.1f, refine %.1f ms%s", g.n,
+                 prm.levels, out.ms.function, out.ms.salient, out.ms.core, out.ms.cut, out.ms.refine, search ? " (device fields)" : "");
   if (prm.levels <= 1) return out;
   // The hierarchical extension: each part segmented again on its own graph.
   ProtrusionParams inner = prm;

@@ -144,7 +144,7 @@ for s in $steps; do
       echo "== PCL_MULTIGPU_SALIENT_FULL_ROWS=$f"
       PCL_MULTIGPU_SALIENT_FULL_ROWS=$f PCL_MULTIGPU_TRACE=1 $B segmentation --devices cuda:0 --sizes 173000,2000000 > "$out/segmentab_$f.txt" 2>&1
       grep -vE "WARNING|^\[pcl_multigpu\]" "$out/segmentab_$f.txt" | tail -3
-      grep -E "level\(s\) from here\): function|merge step's curvature" "$out/segmentab_$f.txt" | tail -14 # the 2M run's parts
+      grep -E "level\(s\) from here\)|merge step's curvature" "$out/segmentab_$f.txt" | tail -14 # the 2M run's parts
     done > "$out/segmentab.txt" 2>&1
     cat "$out/segmentab.txt" ;;
   segment)

@@ -294,8 +294,8 @@ TEST_P (Smoothing, EncoderSortsTheRowsByPosition)
 {
   // The backend's encoder on rows of 0 to 127 distinct positions each, some of them farther than 16
   // bits reach (wide rows), given in no order: every row decoded is its positions ascending (RowHeader);
-  // on CUDA every narrow row starts 16-byte aligned (passRowsKernel's loads). Both CUDA encoders
-  // (PCL_MULTIGPU_SMOOTH_ENCODE 0 and 1).
+  // on CUDA, for the row-load pass (PCL_MULTIGPU_SMOOTH_LANES=0), every narrow row starts 16-byte aligned.
+  // Both CUDA encoders (PCL_MULTIGPU_SMOOTH_ENCODE 0 and 1).
   namespace d = pcl::multigpu::detail;
   std::mt19937 rng (5);
   const std::size_t begin = 700, rows = 2500, n = 200000;
@@ -320,7 +320,8 @@ TEST_P (Smoothing, EncoderSortsTheRowsByPosition)
     if (!cuda && knob[0] == '1') break;
     std::unique_ptr<d::SmoothDevice> dev;
     {
-      const EnvSetting encoder ("PCL_MULTIGPU_SMOOTH_ENCODE", knob); // read when the device is made
+      const EnvSetting encoder ("PCL_MULTIGPU_SMOOTH_ENCODE", knob); // both read when the device is made
+      const EnvSetting lanes ("PCL_MULTIGPU_SMOOTH_LANES", "0");
       dev = cuda ? d::makeCudaSmoothDevice (*pool_, 0) : d::makeCpuSmoothDevice (*pool_, 0);
     }
     const pcl::multigpu::Device& where = pool_->device (0);

@@ -81,6 +81,30 @@ meanEdgeLength (const GeodesicGraph& g)
   return g.length.empty () ? 0.0 : sum / static_cast<double> (g.length.size ());
 }
 
+std::vector<std::int32_t>
+breadthFirstOrder (const GeodesicGraph& g)
+{
+  std::vector<std::int32_t> order;
+  order.reserve (g.n);
+  std::vector<std::uint8_t> seen (g.n, 0);
+  for (std::size_t s = 0; s < g.n; ++s) {
+    if (seen[s]) continue;
+    seen[s] = 1;
+    order.push_back (static_cast<std::int32_t> (s));
+    for (std::size_t q = order.size () - 1; q < order.size (); ++q) { // order is the queue
+      const std::size_t u = static_cast<std::size_t> (order[q]);
+      for (std::int64_t e = g.offsets[u]; e < g.offsets[u + 1]; ++e) {
+        const std::size_t v = static_cast<std::size_t> (g.nbr[static_cast<std::size_t> (e)]);
+        if (!seen[v]) {
+          seen[v] = 1;
+          order.push_back (static_cast<std::int32_t> (v));
+        }
+      }
+    }
+  }
+  return order;
+}
+
 std::vector<double>
 oneRingDiskAreas (const GeodesicGraph& g)
 {

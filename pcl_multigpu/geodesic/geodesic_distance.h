@@ -44,6 +44,12 @@ GeodesicGraph gabrielGraph (const DevicePool::Ptr& pool, const float* xyz, std::
 /** \brief Mean edge length of the graph (0 without edges). */
 double meanEdgeLength (const GeodesicGraph& g);
 
+/** \brief The points in breadth-first order over the graph: from the first point of each component in
+ *  g's order, the neighbours in their rows' order. Neighbours in the graph are then near in the order
+ *  (where g's own order, the cloud's, may be random): the host searches' renumbering, per-point loops
+ *  over neighbourhoods. */
+std::vector<std::int32_t> breadthFirstOrder (const GeodesicGraph& g);
+
 /** \brief Per point, the area pi r^2 of the disk whose radius r is its mean edge length (its one-ring
  *  radius); 0 for a point without edges. */
 std::vector<double> oneRingDiskAreas (const GeodesicGraph& g);

@@ -7,6 +7,7 @@
 #include <cmath>
 #include <cstdlib>
 #include <limits>
+#include <type_traits>
 #include <vector>
 
 #include "pcl_multigpu/knn/grid_replica.h"
@@ -580,6 +581,13 @@ public:
       const std::size_t m = std::min (chunk, n - c0);
       const unsigned blocks = blocksFor (m);
       const std::size_t b = begin + c0;
+      // The kernels' scratch for K >= k + 1 entries.
+      auto byK = [k] (auto launch) {
+        if (k < 16) launch (std::integral_constant<int, 16> ());
+        else if (k < 32) launch (std::integral_constant<int, 32> ());
+        else if (k < 64) launch (std::integral_constant<int, 64> ());
+        else launch (std::integral_constant<int, 128> ());
+      };
       if (lists) {
         QueryArgs a;
         a.self = true;
@@ -592,14 +600,15 @@ public:
         else if (k1 <= 64) knnWarpKernel<2><<<wblocks, kWarpBlock, 0, stream_>>> (g, a, k1, INFINITY, near_i.data (), near_d.data (), near_c.data ());
         else knnWarpKernel<4><<<wblocks, kWarpBlock, 0, stream_>>> (g, a, k1, INFINITY, near_i.data (), near_d.data (), near_c.data ());
         PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("knnWarpKernel (Gabriel)");
-        if (k < 16) gabrielListKernel<16><<<blocks, kBlock, 0, stream_>>> (g, where_.data (), b, m, k, alpha2, near_i.data (), near_c.data (), rows.data (), counts.data (), lens.data ());
-        else if (k < 32) gabrielListKernel<32><<<blocks, kBlock, 0, stream_>>> (g, where_.data (), b, m, k, alpha2, near_i.data (), near_c.data (), rows.data (), counts.data (), lens.data ());
-        else if (k < 64) gabrielListKernel<64><<<blocks, kBlock, 0, stream_>>> (g, where_.data (), b, m, k, alpha2, near_i.data (), near_c.data (), rows.data (), counts.data (), lens.data ());
-        else gabrielListKernel<128><<<blocks, kBlock, 0, stream_>>> (g, where_.data (), b, m, k, alpha2, near_i.data (), near_c.data (), rows.data (), counts.data (), lens.data ());
-      } else if (k < 16) gabrielKernel<16><<<blocks, kBlock, 0, stream_>>> (g, where_.data (), b, m, k, alpha2, rows.data (), counts.data (), lens.data ());
-      else if (k < 32) gabrielKernel<32><<<blocks, kBlock, 0, stream_>>> (g, where_.data (), b, m, k, alpha2, rows.data (), counts.data (), lens.data ());
-      else if (k < 64) gabrielKernel<64><<<blocks, kBlock, 0, stream_>>> (g, where_.data (), b, m, k, alpha2, rows.data (), counts.data (), lens.data ());
-      else gabrielKernel<128><<<blocks, kBlock, 0, stream_>>> (g, where_.data (), b, m, k, alpha2, rows.data (), counts.data (), lens.data ());
+        byK ([&] (auto K) {
+          gabrielListKernel<decltype (K)::value><<<blocks, kBlock, 0, stream_>>> (g, where_.data (), b, m, k, alpha2, near_i.data (), near_c.data (),
+                                                                                  rows.data (), counts.data (), lens.data ());
+        });
+      } else {
+        byK ([&] (auto K) {
+          gabrielKernel<decltype (K)::value><<<blocks, kBlock, 0, stream_>>> (g, where_.data (), b, m, k, alpha2, rows.data (), counts.data (), lens.data ());
+        });
+      }
       PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("gabrielKernel");
       std::size_t temp = 0;
       PCL_MULTIGPU_CUDA_CHECK (cub::DeviceScan::ExclusiveSum (nullptr, temp, counts.data (), off.data (), static_cast<int> (m), stream_));

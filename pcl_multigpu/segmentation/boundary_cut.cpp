@@ -21,30 +21,11 @@ jetGaussianCurvature (const GeodesicGraph& g, const float* xyz, int size)
   const std::size_t n = g.n;
   std::vector<double> K (n, std::numeric_limits<double>::quiet_NaN ());
   const std::size_t want = static_cast<std::size_t> (std::max (6, size));
-  // The points visited in breadth-first order over the graph (each point's K is its own: the order changes
-  // no value): a thread's consecutive points then share most of their neighbourhoods, whose rows and
-  // coordinates stay in its cache, where the cloud's own order may be random (scanners' point order, the
-  // built-in figure's sampling).
-  std::vector<std::int32_t> visit;
-  visit.reserve (n);
-  {
-    std::vector<std::uint8_t> seen (n, 0);
-    for (std::size_t s = 0; s < n; ++s) {
-      if (seen[s]) continue;
-      seen[s] = 1;
-      visit.push_back (static_cast<std::int32_t> (s));
-      for (std::size_t q = visit.size () - 1; q < visit.size (); ++q) {
-        const std::size_t u = static_cast<std::size_t> (visit[q]);
-        for (std::int64_t e = g.offsets[u]; e < g.offsets[u + 1]; ++e) {
-          const std::size_t v = static_cast<std::size_t> (g.nbr[static_cast<std::size_t> (e)]);
-          if (!seen[v]) {
-            seen[v] = 1;
-            visit.push_back (static_cast<std::int32_t> (v));
-          }
-        }
-      }
-    }
-  }
+  // The points visited in breadth-first order (each point's K is its own: the order changes no value): a
+  // thread's consecutive points then share most of their neighbourhoods, whose rows and coordinates stay
+  // in its cache, where the cloud's own order may be random (scanners' point order, the built-in figure's
+  // sampling).
+  const std::vector<std::int32_t> visit = breadthFirstOrder (g);
 #pragma omp parallel
   {
     std::vector<std::int32_t> hood;

@@ -223,8 +223,7 @@ private:
 };
 using PointHeap = PointHeapT<false>;
 
-/** \brief The graph the host searches run on: g's points renumbered in breadth-first order (from the
- *  first point of each component in g's order, the neighbours in their rows' order), each edge's
+/** \brief The graph the host searches run on: g's points renumbered in breadthFirstOrder(), each edge's
  *  neighbour and length side by side. Neighbours in the graph are then near in memory (g's own order is
  *  the cloud's: on the figure at 1.6M points an edge joins points 116k apart on average, 1.4k here; a
  *  host field 470 ms -> 245 ms, a multi-source one 860 ms -> 460 ms, on 2 cores). Only the memory order
@@ -253,8 +252,6 @@ struct HostGraph
 
   explicit HostGraph (const GeodesicGraph& g) : n (g.n), to_new (g.n, -1), offsets (g.n + 1, 0)
   {
-    // One pass: the rows are written in the order the search scans them (the new order), once each of
-    // their neighbours has its number.
     to_old.reserve (n);
     edges.reserve (g.nbr.size ());
     renumbered = n >= kRenumberMinPoints;
@@ -265,22 +262,13 @@ struct HostGraph
       for (std::size_t e = 0; e < g.nbr.size (); ++e) edges.push_back ({g.nbr[e], g.length[e]});
       return;
     }
-    for (std::size_t s = 0; s < n; ++s) {
-      if (to_new[s] >= 0) continue;
-      to_new[s] = static_cast<std::int32_t> (to_old.size ());
-      to_old.push_back (static_cast<std::int32_t> (s));
-      for (std::size_t q = to_old.size () - 1; q < to_old.size (); ++q) { // to_old is the queue
-        const std::size_t u = static_cast<std::size_t> (to_old[q]);
-        for (std::int64_t e = g.offsets[u]; e < g.offsets[u + 1]; ++e) {
-          const std::size_t v = static_cast<std::size_t> (g.nbr[static_cast<std::size_t> (e)]);
-          if (to_new[v] < 0) {
-            to_new[v] = static_cast<std::int32_t> (to_old.size ());
-            to_old.push_back (static_cast<std::int32_t> (v));
-          }
-          edges.push_back ({to_new[v], g.length[static_cast<std::size_t> (e)]});
-        }
-        offsets[q + 1] = static_cast<std::int64_t> (edges.size ());
-      }
+    to_old = breadthFirstOrder (g);
+    for (std::size_t j = 0; j < n; ++j) to_new[static_cast<std::size_t> (to_old[j])] = static_cast<std::int32_t> (j);
+    for (std::size_t j = 0; j < n; ++j) { // the rows in the new order
+      const std::size_t u = static_cast<std::size_t> (to_old[j]);
+      for (std::int64_t e = g.offsets[u]; e < g.offsets[u + 1]; ++e)
+        edges.push_back ({to_new[static_cast<std::size_t> (g.nbr[static_cast<std::size_t> (e)])], g.length[static_cast<std::size_t> (e)]});
+      offsets[j + 1] = static_cast<std::int64_t> (edges.size ());
     }
   }
 };
@@ -1043,13 +1031,13 @@ segmentLevels (const GeodesicGraph& g, const float* xyz, const ProtrusionParams&
   out.ms.function = since (t);
   t = Clock::now ();
   // A shape whose farthest points stand out little (a blob, a sphere) has no protrusions: one part.
+  std::size_t salient_count = 0;
   if (pr.relief >= prm.min_relief) {
     const std::vector<std::int32_t> salient = salientPoints (g, pr.value, prm.threshold, prm.rings);
-    detail::trace ("segmentation: %zu points, %zu salient points", g.n, salient.size ());
+    salient_count = salient.size ();
     out.representatives = groupSalientPointsOn (h, pr.value, salient, prm.group, search);
   }
   out.ms.salient = since (t);
-  detail::trace ("segmentation: %zu points (%d level(s) from here), relief %.3f, %zu protrusions", g.n, prm.levels, pr.relief, out.representatives.size ());
   if (prm.core_fraction > 0) {
     t = Clock::now ();
     const std::vector<std::uint8_t> core = coreRegion (g, xyz, pr.value, out.representatives, prm.core_fraction);
@@ -1067,8 +1055,10 @@ segmentLevels (const GeodesicGraph& g, const float* xyz, const ProtrusionParams&
   if (prm.refine) refineProtrusionBoundaries (g, jetGaussianCurvature (g, xyz), out.labels);
   out.ms.refine = since (t);
   const auto t_deeper = Clock::now ();
-  detail::trace ("segmentation: %zu points (%d level(s) from here): function %.1f, salient %.1f, core %.1f, cut %.1f, refine %.1f ms%s", g.n,
-                 prm.levels, out.ms.function, out.ms.salient, out.ms.core, out.ms.cut, out.ms.refine, search ? " (device fields)" : "");
+  detail::trace ("segmentation: %zu points (%d level(s) from here): relief %.3f, %zu salient points, %zu protrusions; function %.1f, "
+                 "salient %.1f, core %.1f, cut %.1f, refine %.1f ms%s",
+                 g.n, prm.levels, pr.relief, salient_count, out.representatives.size (), out.ms.function, out.ms.salient, out.ms.core,
+                 out.ms.cut, out.ms.refine, search ? " (device fields)" : "");
   if (prm.levels <= 1) return out;
   // The hierarchical extension: each part segmented again on its own graph.
   ProtrusionParams inner = prm;

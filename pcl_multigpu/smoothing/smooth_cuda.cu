@@ -303,12 +303,16 @@ public:
       n32.reserve (device_, 0);
       return;
     }
-    // The narrow rows padded to 8 entries (at most 7 a row more) unless the 32-bit starts could not hold that.
-    std::int64_t ends[2] = {0, 0};
-    PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (&ends[0], offsets, 8, cudaMemcpyDeviceToHost, stream_));
-    PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (&ends[1], offsets + rows, 8, cudaMemcpyDeviceToHost, stream_));
-    sync ();
-    aligned_ = static_cast<std::uint64_t> (ends[1] - ends[0]) + 7 * static_cast<std::uint64_t> (rows) < (std::uint64_t (1) << 32);
+    // For the row-load kernels (lanes 0, -1) the narrow rows padded to 8 entries (at most 7 a row more,
+    // 0.7 GB at Table 2's size), unless the 32-bit starts could not hold that; the others read them packed.
+    aligned_ = false;
+    if (lanes_ <= 0) {
+      std::int64_t ends[2] = {0, 0};
+      PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (&ends[0], offsets, 8, cudaMemcpyDeviceToHost, stream_));
+      PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (&ends[1], offsets + rows, 8, cudaMemcpyDeviceToHost, stream_));
+      sync ();
+      aligned_ = static_cast<std::uint64_t> (ends[1] - ends[0]) + 7 * static_cast<std::uint64_t> (rows) < (std::uint64_t (1) << 32);
+    }
     DeviceBuffer<std::uint32_t> cn (device_, rows), cw (device_, rows), sn (device_, rows), sw (device_, rows);
     rowKindKernel<<<smoothBlocks (rows), kSmoothBlock, 0, stream_>>> (offsets, nbr, begin, rows, aligned_ ? 8u : 1u, cn.data (), cw.data ());
     PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("rowKindKernel");
@@ -326,7 +330,7 @@ public:
     sync ();
     n16.reserve (device_, static_cast<std::size_t> (last[0]) + last[1]);
     n32.reserve (device_, static_cast<std::size_t> (last[2]) + last[3]);
-    if (n16.size ()) // the padding defined (passRowsKernel loads it, never uses it)
+    if (aligned_ && n16.size ()) // the padding defined (passRowsKernel loads it, never uses it)
       PCL_MULTIGPU_CUDA_CHECK (cudaMemsetAsync (n16.data (), 0, n16.size () * sizeof (std::int16_t), stream_));
     if (warp_encode_)
       encodeWarpKernel<<<smoothBlocks (32 * rows), kSmoothBlock, 0, stream_>>> (offsets, nbr, begin, rows, cw.data (), sn.data (), sw.data (),

@@ -122,10 +122,11 @@ for s in $steps; do
     $B normals --devices cuda:0 --n 30000000 --cgal-n 3000000 --repeat 3 --no-peers --morton > "$out/normalsmorton.txt" 2>&1
     grep -vE "WARNING" "$out/normalsmorton.txt" | sed -n 1,10p ;;
   smoothab)
-    # The row-load pass (lanes 0) against 4 lanes (the default) at Table 2's size (50 iterations), the
-    # tests with lanes 0, then Table 2's whole run (500 iterations) with lanes 0.
+    # The row-load passes (lanes 0: a thread a point; -4: four lanes, interleaved rows) against 4 lanes
+    # (the default) at Table 2's size (50 iterations), the tests with them, then Table 2's whole run (500
+    # iterations) with lanes 0 and with -4.
     # Also the warp encoder (PCL_MULTIGPU_SMOOTH_ENCODE=1: the build's "exchange plan" is mostly the encode).
-    for g in 0 4; do
+    for g in 0 -4 4; do
       echo "== PCL_MULTIGPU_SMOOTH_LANES=$g"
       PCL_MULTIGPU_SMOOTH_LANES=$g $B smoothing --devices cuda:0 --iterations 50 --no-mls 2>&1 | grep -E "build|smoothing:|total"
     done > "$out/smoothab.txt" 2>&1
@@ -136,6 +137,8 @@ for s in $steps; do
     done
     PCL_MULTIGPU_SMOOTH_ENCODE=1 PCL_MULTIGPU_GABRIEL_WARP=1 PCL_MULTIGPU_SMOOTH_LANES=0 $B test_smoothing --gtest_filter='*cuda*' 2>&1 | grep -E "^\[  (PASSED|FAILED) |Failure" -A3 | head -8 >> "$out/smoothab.txt"
     PCL_MULTIGPU_SMOOTH_LANES=0 $B test_smoothing --gtest_filter='*cuda*' 2>&1 | grep -E "^\[  (PASSED|FAILED) |Failure" -A3 | head -8 >> "$out/smoothab.txt"
+    PCL_MULTIGPU_SMOOTH_ENCODE=1 PCL_MULTIGPU_SMOOTH_LANES=-4 $B test_smoothing --gtest_filter='*cuda*' 2>&1 | grep -E "^\[  (PASSED|FAILED) |Failure" -A3 | head -8 >> "$out/smoothab.txt"
+    PCL_MULTIGPU_SMOOTH_LANES=-4 $B smoothing --devices cuda:0 --no-mls 2>&1 | grep -vE "^\s*smoothing +[0-9]+%|WARNING" | tail -5 >> "$out/smoothab.txt"
     PCL_MULTIGPU_SMOOTH_LANES=0 $B smoothing --devices cuda:0 --no-mls 2>&1 | grep -vE "^\s*smoothing +[0-9]+%|WARNING" | tail -5 >> "$out/smoothab.txt"
     cat "$out/smoothab.txt" ;;
   segmentab)

@@ -253,6 +253,30 @@ TEST (Gabriel, HandExample)
   EXPECT_TRUE (pcl::multigpu::ellipticGabriel (dx, dy, dz, 1, 0.25f));
 }
 
+TEST (Gabriel, InterleavedRowSlots)
+{
+  // kRowInterleaved: for every row length a CUDA row may have (0 to 127), the slots are distinct, inside
+  // the row's room (a multiple of 4 entries, at most 12 more than the row), and lane l's entries l, l + 4,
+  // l + 8, ... fill its 8-byte pieces 4b + l in order: what passLanesRowsKernel reads.
+  using pcl::multigpu::interleavedRoom;
+  using pcl::multigpu::rowSlot;
+  for (int c = 0; c < 128; ++c) {
+    const int room = interleavedRoom (c);
+    ASSERT_EQ (room % 4, 0) << c;
+    ASSERT_GE (room, c);
+    ASSERT_LE (room - c, 12) << c;
+    std::set<int> used;
+    for (int e = 0; e < c; ++e) {
+      const int at = rowSlot (e);
+      ASSERT_LT (at, room) << c << " " << e;
+      used.insert (at);
+      const int lane = e % 4, m = e / 4; // the lane's m-th entry: piece 4 (m / 4) + lane, place m % 4
+      ASSERT_EQ (at, 4 * (4 * (m / 4) + lane) + m % 4) << c << " " << e;
+    }
+    ASSERT_EQ (static_cast<int> (used.size ()), c);
+  }
+}
+
 TEST_P (Smoothing, NeighbourhoodsMatchTheDefinition)
 {
   // A noisy sphere with duplicated points and NaN holes.
@@ -294,7 +318,8 @@ TEST_P (Smoothing, EncoderSortsTheRowsByPosition)
 {
   // The backend's encoder on rows of 0 to 127 distinct positions each, some of them farther than 16
   // bits reach (wide rows), given in no order: every row decoded is its positions ascending (RowHeader);
-  // on CUDA, for the row-load pass (PCL_MULTIGPU_SMOOTH_LANES=0), every narrow row starts 16-byte aligned.
+  // on CUDA, for the row-load pass (PCL_MULTIGPU_SMOOTH_LANES=0), every narrow row starts 16-byte aligned,
+  // and for the four lanes' row loads (-4) every narrow row is interleaved and starts 8-byte aligned.
   // Both CUDA encoders (PCL_MULTIGPU_SMOOTH_ENCODE 0 and 1).
   namespace d = pcl::multigpu::detail;
   std::mt19937 rng (5);
@@ -316,12 +341,13 @@ TEST_P (Smoothing, EncoderSortsTheRowsByPosition)
     off.push_back (static_cast<std::int64_t> (nbr.size ()));
   }
   const bool cuda = pool_->device (0).isCuda ();
-  for (const char* knob : {"0", "1"}) {
-    if (!cuda && knob[0] == '1') break;
+  for (const char* knob : {"0", "1", "0-4", "1-4"}) {
+    if (!cuda && knob != std::string ("0")) break;
+    const bool interleaved = knob[1] != 0;
     std::unique_ptr<d::SmoothDevice> dev;
     {
-      const EnvSetting encoder ("PCL_MULTIGPU_SMOOTH_ENCODE", knob); // both read when the device is made
-      const EnvSetting lanes ("PCL_MULTIGPU_SMOOTH_LANES", "0");
+      const EnvSetting encoder ("PCL_MULTIGPU_SMOOTH_ENCODE", std::string (knob, 1).c_str ()); // both read when the device is made
+      const EnvSetting lanes ("PCL_MULTIGPU_SMOOTH_LANES", interleaved ? "-4" : "0");
       dev = cuda ? d::makeCudaSmoothDevice (*pool_, 0) : d::makeCpuSmoothDevice (*pool_, 0);
     }
     const pcl::multigpu::Device& where = pool_->device (0);
@@ -351,13 +377,37 @@ TEST_P (Smoothing, EncoderSortsTheRowsByPosition)
       for (int c = 0; c < hdr[r].count; ++c)
         got.push_back (static_cast<std::int32_t> (pcl::multigpu::rowNeighbour (hdr[r], begin + r, n16.data (), n32.data (), c)));
       wrong += got != want ? 1 : 0;
-      wide += hdr[r].wide ? 1 : 0;
-      misaligned += cuda && !hdr[r].wide && hdr[r].start % 8 != 0 ? 1 : 0;
+      const bool narrow = hdr[r].kind != pcl::multigpu::kRowWide;
+      wide += narrow ? 0 : 1;
+      if (cuda && narrow)
+        misaligned += interleaved ? hdr[r].kind != pcl::multigpu::kRowInterleaved || hdr[r].start % 4 != 0
+                                  : hdr[r].kind != pcl::multigpu::kRowNarrow || hdr[r].start % 8 != 0;
     }
     EXPECT_EQ (wrong, 0u) << "encoder " << knob;
     EXPECT_EQ (misaligned, 0u) << "encoder " << knob;
     EXPECT_GT (wide, rows / 10) << "encoder " << knob;
   }
+}
+
+TEST_P (Smoothing, PassKernelsGiveTheSameBits)
+{
+  // CUDA: the pass kernels that sum as four lanes do (PCL_MULTIGPU_SMOOTH_LANES 4, the packed rows; 0, a
+  // thread a point reading 16 bytes of its row a load; -4, four lanes reading interleaved rows 8 bytes a
+  // load) give the same coordinates to the bit, NaN holes included.
+  if (!pool_->device (0).isCuda ()) GTEST_SKIP () << "a CUDA path";
+  Cloud c = noisySphere (30000, 0.01f, 21);
+  for (std::size_t i = 0; i < 30; ++i) c[3 * (911 * i + 3)] = NAN;
+  std::vector<Cloud> out;
+  for (const char* lanes : {"4", "0", "-4"}) {
+    const EnvSetting knob ("PCL_MULTIGPU_SMOOTH_LANES", lanes);
+    out.push_back (smoothed (c, pool_, 40, 0.65f, 6, 0.05));
+  }
+  EXPECT_EQ (0, std::memcmp (out[0].data (), out[1].data (), c.size () * sizeof (float))) << "lanes 0";
+  EXPECT_EQ (0, std::memcmp (out[0].data (), out[2].data (), c.size () * sizeof (float))) << "lanes -4";
+  double moved = 0;
+  for (std::size_t t = 0; t < c.size (); ++t)
+    if (std::isfinite (c[t])) moved = std::max (moved, std::abs (double (out[2][t]) - c[t]));
+  EXPECT_GT (moved, 1e-3);
 }
 
 TEST_P (Smoothing, GabrielRowsFromTheWarpKnnAreTheSame)

@@ -70,22 +70,45 @@ ellipticGabriel (const float* cx, const float* cy, const float* cz, int j, float
  *  positions of the point (most rows: the points are in cell order) stores them as 16-bit deltas; the
  *  other rows store 32-bit positions. 8 bytes per point. A row's entries are in ascending position (not
  *  the kNN order): the c-th entries of neighbouring points are then near each other in memory, so a
- *  warp's gathers touch fewer cache lines, and the sums' order is fixed by the graph alone. */
+ *  warp's gathers touch fewer cache lines, and the sums' order is fixed by the graph alone.
+ *  A narrow row is stored in entry order (kRowNarrow) or, for the CUDA pass that reads a row by four
+ *  lanes 8 bytes a load (kRowInterleaved), each 16 entries transposed as a 4 x 4 block: lane l's
+ *  consecutive 8-byte pieces then hold entries l, l + 4, l + 8, ... (rowSlot). */
 struct alignas (8) RowHeader
 {
   std::uint32_t start; ///< first entry in the 16-bit or the 32-bit list
   std::uint16_t count;
-  std::uint16_t wide;  ///< 1: entries in the 32-bit list
+  std::uint16_t kind;  ///< kRowNarrow, kRowWide (entries in the 32-bit list) or kRowInterleaved
 };
+
+constexpr std::uint16_t kRowNarrow = 0, kRowWide = 1, kRowInterleaved = 2;
 
 /** \brief Largest |delta| a 16-bit entry holds. */
 constexpr std::int64_t kMaxDelta16 = 32767;
+
+/** \brief Where entry c of an interleaved row is, from its start: within each block of 16 entries, entry
+ *  4m + l at 4l + m (m, l < 4). A row of c entries takes interleavedRoom(c) slots (the last block holds
+ *  min(c % 16, 4) pieces of 4: the slots of lanes without an entry there are not stored). */
+PCL_MULTIGPU_HD int
+rowSlot (int c)
+{
+  return (c & ~15) + 4 * (c & 3) + ((c >> 2) & 3);
+}
+
+PCL_MULTIGPU_HD int
+interleavedRoom (int c)
+{
+  const int tail = c & 15;
+  return (c & ~15) + 4 * (tail < 4 ? tail : 4);
+}
 
 /** \brief Neighbour c of point i (sorted positions). */
 PCL_MULTIGPU_HD std::size_t
 rowNeighbour (const RowHeader& h, std::size_t i, const std::int16_t* n16, const std::int32_t* n32, int c)
 {
-  return h.wide ? static_cast<std::size_t> (n32[h.start + c]) : static_cast<std::size_t> (static_cast<std::int64_t> (i) + n16[h.start + c]);
+  if (h.kind == kRowWide) return static_cast<std::size_t> (n32[h.start + c]);
+  const int at = h.kind == kRowInterleaved ? rowSlot (c) : c;
+  return static_cast<std::size_t> (static_cast<std::int64_t> (i) + n16[h.start + at]);
 }
 
 /** \brief One Taubin update of point i: P holds the positions the neighbour indices refer to. */

@@ -40,7 +40,7 @@ public:
       bool w = false;
       for (std::int64_t e = offsets[r]; e < offsets[r + 1]; ++e) w = w || std::abs (nbr[e] - i) > kMaxDelta16;
       const std::size_t c = static_cast<std::size_t> (offsets[r + 1] - offsets[r]);
-      hdr.data ()[r] = RowHeader{static_cast<std::uint32_t> (w ? wide : narrow), static_cast<std::uint16_t> (c), static_cast<std::uint16_t> (w)};
+      hdr.data ()[r] = RowHeader{static_cast<std::uint32_t> (w ? wide : narrow), static_cast<std::uint16_t> (c), w ? kRowWide : kRowNarrow};
       (w ? wide : narrow) += c;
     }
     n16.reserve (cpu, narrow);
@@ -56,7 +56,7 @@ public:
         std::sort (row, row + h.count); // by position (see RowHeader)
         for (int c = 0; c < h.count; ++c) {
           const std::int32_t j = row[c];
-          if (h.wide) n32.data ()[h.start + c] = j;
+          if (h.kind == kRowWide) n32.data ()[h.start + c] = j;
           else n16.data ()[h.start + c] = static_cast<std::int16_t> (j - i);
         }
       }

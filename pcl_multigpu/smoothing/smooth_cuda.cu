@@ -37,7 +37,7 @@ passKernel (const SmoothPoint* __restrict__ in, SmoothPoint* __restrict__ out, s
 }
 
 // A thread a point, its narrow row read 8 entries (16 bytes) a load: the rows start 16-byte aligned and
-// are padded to 8 entries (encode, `aligned_`), so one load brings what the scalar kernel gets from 8, each
+// are padded to 8 entries (encode, kAligned8), so one load brings what the scalar kernel gets from 8, each
 // warp load touching 32 rows' 16-byte pieces instead of 32 rows' 2-byte entries 8 times over (the pass is
 // bound by L1's throughput: run 22's profile, L1/TEX 96% busy at 82% hits). S = 4: entry c summed into
 // partial sum c % 4, the partials added as (0 + 2) + (1 + 3), the weights by exp2f: passLanesKernel<4>'s
@@ -68,7 +68,7 @@ passRowsKernel (const SmoothPoint* __restrict__ in, SmoothPoint* __restrict__ ou
     sz[a] += w * dz;
     sw[a] += w;
   };
-  if (h.wide) {
+  if (h.kind == kRowWide) {
     for (int c = 0; c < h.count; ++c) add (c % S, static_cast<std::size_t> (n32[h.start + c]));
   } else {
     const uint4* row = reinterpret_cast<const uint4*> (n16 + h.start);
@@ -120,7 +120,7 @@ passLanesKernel (const SmoothPoint* __restrict__ in, SmoothPoint* __restrict__ o
   float sx = 0.f, sy = 0.f, sz = 0.f, sw = 0.f;
 #pragma unroll 4
   for (int c = lane; c < h.count; c += G) {
-    const std::size_t j = h.wide ? static_cast<std::size_t> (n32[h.start + c])
+    const std::size_t j = h.kind == kRowWide ? static_cast<std::size_t> (n32[h.start + c])
                                  : static_cast<std::size_t> (static_cast<std::int64_t> (i) + n16[h.start + c]);
     const SmoothPoint q = in[j];
     const float dx = q.x - p.x, dy = q.y - p.y, dz = q.z - p.z;
@@ -146,6 +146,65 @@ passLanesKernel (const SmoothPoint* __restrict__ in, SmoothPoint* __restrict__ o
   out[i] = SmoothPoint{p.x + f * sx, p.y + f * sy, p.z + f * sz, 0.f};
 }
 
+// passLanesKernel<4>'s lanes and arithmetic (the same results bit for bit) on interleaved rows
+// (kRowInterleaved): lane l of a point's four reads its entries l, l + 4, l + 8, ... four at a time, one
+// 8-byte load a piece (rowSlot), where passLanesKernel<4> loads an entry (2 bytes) at a time. Counted
+// (NOTES-smoothing): the four lanes' gathers touch 0.288 cache lines an edge against a thread a point's
+// 0.405, and the rows' loads ~1.3 L1 wavefronts a point against ~6 for passLanesKernel<4>.
+__global__ void __launch_bounds__ (kSmoothBlock)
+passLanesRowsKernel (const SmoothPoint* __restrict__ in, SmoothPoint* __restrict__ out, std::size_t begin, std::size_t n,
+                     const RowHeader* __restrict__ hdr, const std::int16_t* __restrict__ n16, const std::int32_t* __restrict__ n32,
+                     float scale, float neg_k)
+{
+  const std::size_t g = blockIdx.x * static_cast<std::size_t> (blockDim.x) + threadIdx.x;
+  const std::size_t t = g / 4;
+  const int lane = static_cast<int> (threadIdx.x % 4);
+  const bool live = t < n; // the whole group, or none of it: every lane reaches the shuffles
+  const RowHeader h = live ? hdr[t] : RowHeader{0u, 0, 0};
+  const std::size_t i = begin + t;
+  const SmoothPoint p = live ? in[i] : SmoothPoint{0.f, 0.f, 0.f, 0.f};
+  float sx = 0.f, sy = 0.f, sz = 0.f, sw = 0.f;
+  auto add = [&] (std::size_t j) {
+    const SmoothPoint q = in[j];
+    const float dx = q.x - p.x, dy = q.y - p.y, dz = q.z - p.z;
+    const float w = exp2f ((dx * dx + dy * dy + dz * dz) * neg_k);
+    sx += w * dx;
+    sy += w * dy;
+    sz += w * dz;
+    sw += w;
+  };
+  if (h.kind == kRowWide) {
+    for (int c = lane; c < h.count; c += 4) add (static_cast<std::size_t> (n32[h.start + c]));
+  } else {
+    const int mine = h.count > lane ? (h.count - lane + 3) / 4 : 0; // this lane's entries
+    const uint2* row = reinterpret_cast<const uint2*> (n16 + h.start);
+    for (int m0 = 0; m0 < mine; m0 += 4) {
+      const uint2 v = row[m0 + lane]; // block m0 / 4, this lane's piece
+      const unsigned words[2] = {v.x, v.y};
+#pragma unroll
+      for (int e = 0; e < 4; ++e)
+        if (m0 + e < mine) {
+          const std::int16_t d = static_cast<std::int16_t> ((words[e / 2] >> (16 * (e & 1))) & 0xffffu); // little-endian
+          add (static_cast<std::size_t> (static_cast<std::int64_t> (i) + d));
+        }
+    }
+  }
+#pragma unroll
+  for (int o = 2; o > 0; o >>= 1) {
+    sx += __shfl_xor_sync (0xffffffffu, sx, o);
+    sy += __shfl_xor_sync (0xffffffffu, sy, o);
+    sz += __shfl_xor_sync (0xffffffffu, sz, o);
+    sw += __shfl_xor_sync (0xffffffffu, sw, o);
+  }
+  if (!live || lane) return;
+  if (!(sw > 0.f)) {
+    out[i] = p;
+    return;
+  }
+  const float f = scale / sw;
+  out[i] = SmoothPoint{p.x + f * sx, p.y + f * sy, p.z + f * sz, 0.f};
+}
+
 template <int G>
 void
 launchLanes (cudaStream_t stream, const SmoothPoint* in, SmoothPoint* out, std::size_t begin, std::size_t n, const RowHeader* hdr,
@@ -155,7 +214,8 @@ launchLanes (cudaStream_t stream, const SmoothPoint* in, SmoothPoint* out, std::
 }
 
 // The rows' kinds and their room: a narrow row takes its count rounded up to `pad` entries (8: 16-byte
-// aligned starts for passRowsKernel; 1: packed).
+// aligned starts for passRowsKernel; 1: packed; 0: interleavedRoom, 8-byte aligned starts, for
+// passLanesRowsKernel).
 __global__ void
 rowKindKernel (const std::int64_t* offsets, const std::int32_t* nbr, std::size_t begin, std::size_t rows, std::uint32_t pad,
                std::uint32_t* cn, std::uint32_t* cw)
@@ -169,20 +229,20 @@ rowKindKernel (const std::int64_t* offsets, const std::int32_t* nbr, std::size_t
     wide = wide || d > kMaxDelta16 || d < -kMaxDelta16;
   }
   const std::uint32_t c = static_cast<std::uint32_t> (offsets[r + 1] - offsets[r]);
-  cn[r] = wide ? 0u : (c + pad - 1) / pad * pad;
+  cn[r] = wide ? 0u : pad ? (c + pad - 1) / pad * pad : static_cast<std::uint32_t> (interleavedRoom (static_cast<int> (c)));
   cw[r] = wide ? c : 0u;
 }
 
 __global__ void
 encodeKernel (const std::int64_t* offsets, const std::int32_t* nbr, std::size_t begin, std::size_t rows, const std::uint32_t* cw,
-              const std::uint32_t* sn, const std::uint32_t* sw, RowHeader* hdr, std::int16_t* n16, std::int32_t* n32)
+              const std::uint32_t* sn, const std::uint32_t* sw, bool interleaved, RowHeader* hdr, std::int16_t* n16, std::int32_t* n32)
 {
   const std::size_t r = blockIdx.x * static_cast<std::size_t> (blockDim.x) + threadIdx.x;
   if (r >= rows) return;
   const std::int64_t i = static_cast<std::int64_t> (begin + r);
   const bool wide = cw[r] > 0;
   const std::int64_t b = offsets[r], c = offsets[r + 1] - b;
-  const RowHeader h{wide ? sw[r] : sn[r], static_cast<std::uint16_t> (c), static_cast<std::uint16_t> (wide)};
+  const RowHeader h{wide ? sw[r] : sn[r], static_cast<std::uint16_t> (c), wide ? kRowWide : interleaved ? kRowInterleaved : kRowNarrow};
   hdr[r] = h;
   // Sorted by position as they are written (insertion; rows are at most k long): see RowHeader.
   for (std::int64_t e = 0; e < c; ++e) {
@@ -192,10 +252,12 @@ encodeKernel (const std::int64_t* offsets, const std::int32_t* nbr, std::size_t 
       for (; at > 0 && n32[h.start + at - 1] > v; --at) n32[h.start + at] = n32[h.start + at - 1];
       n32[h.start + at] = v;
     } else {
+      // Interleaved rows: the same insertion, through the slots of ranks at - 1 and at.
       const std::int16_t v = static_cast<std::int16_t> (nbr[b + e] - i);
-      std::int64_t at = e;
-      for (; at > 0 && n16[h.start + at - 1] > v; --at) n16[h.start + at] = n16[h.start + at - 1];
-      n16[h.start + at] = v;
+      int at = static_cast<int> (e);
+      auto slot = [&] (int c) { return h.start + (interleaved ? rowSlot (c) : c); };
+      for (; at > 0 && n16[slot (at - 1)] > v; --at) n16[slot (at)] = n16[slot (at - 1)];
+      n16[slot (at)] = v;
     }
   }
 }
@@ -206,7 +268,8 @@ encodeKernel (const std::int64_t* offsets, const std::int32_t* nbr, std::size_t 
 // sort shifts ~c^2/4 entries of global memory a row. The same lists.
 __global__ void
 encodeWarpKernel (const std::int64_t* offsets, const std::int32_t* nbr, std::size_t begin, std::size_t rows, const std::uint32_t* cw,
-                  const std::uint32_t* sn, const std::uint32_t* sw, RowHeader* hdr, std::int16_t* n16, std::int32_t* n32)
+                  const std::uint32_t* sn, const std::uint32_t* sw, bool interleaved, RowHeader* hdr, std::int16_t* n16,
+                  std::int32_t* n32)
 {
   const std::size_t r = (blockIdx.x * static_cast<std::size_t> (blockDim.x) + threadIdx.x) / 32;
   const int lane = static_cast<int> (threadIdx.x & 31);
@@ -215,7 +278,7 @@ encodeWarpKernel (const std::int64_t* offsets, const std::int32_t* nbr, std::siz
   const bool wide = cw[r] > 0;
   const std::int64_t b = offsets[r];
   const int c = static_cast<int> (offsets[r + 1] - b);
-  const RowHeader h{wide ? sw[r] : sn[r], static_cast<std::uint16_t> (c), static_cast<std::uint16_t> (wide)};
+  const RowHeader h{wide ? sw[r] : sn[r], static_cast<std::uint16_t> (c), wide ? kRowWide : interleaved ? kRowInterleaved : kRowNarrow};
   if (lane == 0) hdr[r] = h;
   const int slots = (c + 31) / 32; // the same in every lane
   std::int32_t v[4];
@@ -232,7 +295,7 @@ encodeWarpKernel (const std::int64_t* offsets, const std::int32_t* nbr, std::siz
   for (int a = 0; a < 4; ++a) {
     if (lane + 32 * a >= c) continue;
     if (wide) n32[h.start + rank[a]] = v[a];
-    else n16[h.start + rank[a]] = static_cast<std::int16_t> (v[a] - i);
+    else n16[h.start + (interleaved ? rowSlot (rank[a]) : rank[a])] = static_cast<std::int16_t> (v[a] - i);
   }
 }
 
@@ -281,7 +344,10 @@ public:
     const std::size_t n = end - begin;
     if (!n) return;
     const float neg_k = -1.4426950408889634f * inv_sigma2; // log2(e)
-    switch (lanes_ <= 0 && !aligned_ ? 4 : lanes_) {
+    // The kernel that reads the rows as encode laid them out (4 lanes where it could not pad them).
+    const int lanes = layout_ == kAligned8 ? (lanes_ == -1 ? -1 : 0) : layout_ == kInterleaved ? -4 : lanes_ <= 0 ? 4 : lanes_;
+    switch (lanes) {
+    case -4: passLanesRowsKernel<<<smoothBlocks (n * 4), kSmoothBlock, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k); break;
     case 0: passRowsKernel<4><<<smoothBlocks (n), kSmoothBlock, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k); break;
     case -1: passRowsKernel<1><<<smoothBlocks (n), kSmoothBlock, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k); break;
     case 1: passKernel<<<smoothBlocks (n), kSmoothBlock, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, inv_sigma2); break;
@@ -303,18 +369,22 @@ public:
       n32.reserve (device_, 0);
       return;
     }
-    // For the row-load kernels (lanes 0, -1) the narrow rows padded to 8 entries (at most 7 a row more,
-    // 0.7 GB at Table 2's size), unless the 32-bit starts could not hold that; the others read them packed.
-    aligned_ = false;
+    // For the row-load kernels the narrow rows padded: to 8 entries for lanes 0 and -1 (at most 7 a row
+    // more, 0.7 GB at Table 2's size), interleaved for lanes -4 (at most 12 more), unless the 32-bit
+    // starts could not hold that; the others read them packed.
+    layout_ = kPacked;
     if (lanes_ <= 0) {
       std::int64_t ends[2] = {0, 0};
       PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (&ends[0], offsets, 8, cudaMemcpyDeviceToHost, stream_));
       PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (&ends[1], offsets + rows, 8, cudaMemcpyDeviceToHost, stream_));
       sync ();
-      aligned_ = static_cast<std::uint64_t> (ends[1] - ends[0]) + 7 * static_cast<std::uint64_t> (rows) < (std::uint64_t (1) << 32);
+      const std::uint64_t more = lanes_ == -4 ? 12 : 7;
+      if (static_cast<std::uint64_t> (ends[1] - ends[0]) + more * static_cast<std::uint64_t> (rows) < (std::uint64_t (1) << 32))
+        layout_ = lanes_ == -4 ? kInterleaved : kAligned8;
     }
     DeviceBuffer<std::uint32_t> cn (device_, rows), cw (device_, rows), sn (device_, rows), sw (device_, rows);
-    rowKindKernel<<<smoothBlocks (rows), kSmoothBlock, 0, stream_>>> (offsets, nbr, begin, rows, aligned_ ? 8u : 1u, cn.data (), cw.data ());
+    const std::uint32_t pad = layout_ == kAligned8 ? 8u : layout_ == kInterleaved ? 0u : 1u;
+    rowKindKernel<<<smoothBlocks (rows), kSmoothBlock, 0, stream_>>> (offsets, nbr, begin, rows, pad, cn.data (), cw.data ());
     PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("rowKindKernel");
     const int ri = static_cast<int> (rows);
     std::size_t temp = 0;
@@ -330,14 +400,14 @@ public:
     sync ();
     n16.reserve (device_, static_cast<std::size_t> (last[0]) + last[1]);
     n32.reserve (device_, static_cast<std::size_t> (last[2]) + last[3]);
-    if (aligned_ && n16.size ()) // the padding defined (passRowsKernel loads it, never uses it)
+    if (layout_ != kPacked && n16.size ()) // the padding defined (the row-load kernels load it, never use it)
       PCL_MULTIGPU_CUDA_CHECK (cudaMemsetAsync (n16.data (), 0, n16.size () * sizeof (std::int16_t), stream_));
     if (warp_encode_)
       encodeWarpKernel<<<smoothBlocks (32 * rows), kSmoothBlock, 0, stream_>>> (offsets, nbr, begin, rows, cw.data (), sn.data (), sw.data (),
-                                                                                hdr.data (), n16.data (), n32.data ());
+                                                                                layout_ == kInterleaved, hdr.data (), n16.data (), n32.data ());
     else
       encodeKernel<<<smoothBlocks (rows), kSmoothBlock, 0, stream_>>> (offsets, nbr, begin, rows, cw.data (), sn.data (), sw.data (),
-                                                                       hdr.data (), n16.data (), n32.data ());
+                                                                       layout_ == kInterleaved, hdr.data (), n16.data (), n32.data ());
     PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("encodeKernel");
     sync ();
   }
@@ -426,8 +496,9 @@ private:
   cudaStream_t stream_;
   cudaEvent_t events_[8] = {};
   // Lanes a point in the passes (0: a thread a point reading its row 16 bytes a load, 4 lanes' sums,
-  // passRowsKernel<4>; -1: the same with one running sum; 1: a thread a point, an entry a load; 2, 4, 8,
-  // 16: passLanesKernel; lanes 0 and -1 fall back to 4 lanes where encode could not pad the rows);
+  // passRowsKernel<4>; -1: the same with one running sum; -4: 4 lanes reading interleaved rows 8 bytes a
+  // load, passLanesRowsKernel; 1: a thread a point, an entry a load; 2, 4, 8, 16: passLanesKernel; lanes
+  // 0, -1 and -4 fall back to 4 lanes where encode could not pad the rows; 0, -4 and 4 give the same bits);
   // PCL_MULTIGPU_SMOOTH_LANES for the sweep. Run 19 (H100, Table 2's 100.8M points,
   // rows in kNN order): 1 / 4 / 8 / 16 lanes 8.94 / 8.65 / 12.09 / 14.92 ms a pass; run 22 (rows in
   // position order): 8.13 / 8.34 / 11.87 / 14.58; run 23: the row loads with one running sum (now -1) / 1 /
@@ -436,9 +507,11 @@ private:
     // Default 4 until passRowsKernel<4> (lanes 0: measured 1.15x faster with one running sum, run 23) has
     // passed the tests on a GPU.
     const double v = envNumber ("PCL_MULTIGPU_SMOOTH_LANES", 4);
-    return v >= -1 && v <= 16 ? static_cast<int> (v) : 4;
+    return v == -4 || (v >= -1 && v <= 16) ? static_cast<int> (v) : 4;
   }();
-  bool aligned_ = false; ///< encode padded the narrow rows to 8 entries, 16-byte aligned (passRowsKernel)
+  /// How encode laid the narrow rows out: packed; padded to 8 entries, 16-byte aligned (passRowsKernel);
+  /// interleaved (kRowInterleaved, passLanesRowsKernel).
+  enum Layout { kPacked, kAligned8, kInterleaved } layout_ = kPacked;
   /// PCL_MULTIGPU_SMOOTH_ENCODE=1: the rows sorted by encodeWarpKernel (not yet run on a GPU: opt-in).
   bool warp_encode_ = envNumber ("PCL_MULTIGPU_SMOOTH_ENCODE", 0) == 1;
 };

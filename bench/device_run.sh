@@ -141,6 +141,27 @@ for s in $steps; do
     PCL_MULTIGPU_SMOOTH_LANES=-4 $B smoothing --devices cuda:0 --no-mls 2>&1 | grep -vE "^\s*smoothing +[0-9]+%|WARNING" | tail -5 >> "$out/smoothab.txt"
     PCL_MULTIGPU_SMOOTH_LANES=0 $B smoothing --devices cuda:0 --no-mls 2>&1 | grep -vE "^\s*smoothing +[0-9]+%|WARNING" | tail -5 >> "$out/smoothab.txt"
     cat "$out/smoothab.txt" ;;
+  core)
+    # The least a short device budget should run (tenth session): the three four-lane pass kernels at Table
+    # 2's size, the smoothing and geodesic suites with the opt-in knobs, Table 2's whole run with them, the
+    # 2M segmentation traced. Each line's log is kept.
+    for g in 0 -4 4; do
+      echo "== PCL_MULTIGPU_SMOOTH_LANES=$g"
+      PCL_MULTIGPU_SMOOTH_LANES=$g $B smoothing --devices cuda:0 --iterations 50 --no-mls 2>&1 | grep -E "build|smoothing:|total"
+    done > "$out/core.txt" 2>&1
+    cat "$out/core.txt"
+    PCL_MULTIGPU_SMOOTH_ENCODE=1 PCL_MULTIGPU_GABRIEL_WARP=1 PCL_MULTIGPU_SMOOTH_LANES=-4 $B test_smoothing --gtest_filter='*cuda*' > "$out/test_smoothing_knobs.txt" 2>&1
+    $B test_smoothing --gtest_filter='*cuda*' > "$out/test_smoothing.txt" 2>&1
+    $B test_geodesic --gtest_filter='*cuda*' > "$out/test_geodesic.txt" 2>&1
+    for t in test_smoothing_knobs test_smoothing test_geodesic; do
+      echo "== $t"; grep -E "^\[  (PASSED|FAILED) " "$out/$t.txt" | head -6; grep -A4 -m2 "Failure" "$out/$t.txt" | head -10
+    done
+    echo "== whole run, lanes -4, the warp encoder and Gabriel rows"
+    PCL_MULTIGPU_SMOOTH_ENCODE=1 PCL_MULTIGPU_GABRIEL_WARP=1 PCL_MULTIGPU_SMOOTH_LANES=-4 $B smoothing --devices cuda:0 --no-mls > "$out/whole.txt" 2>&1
+    grep -vE "^\s*smoothing +[0-9]+%|WARNING" "$out/whole.txt" | tail -6
+    PCL_MULTIGPU_TRACE=1 $B segmentation --devices cuda:0 --sizes 2000000 > "$out/segment2m.txt" 2>&1
+    grep -vE "WARNING|^\[pcl_multigpu\]" "$out/segment2m.txt" | tail -3
+    grep -E "level\(s\) from here\)|merge step's curvature" "$out/segment2m.txt" | tail -14 ;;
   segmentab)
     # The salient rows' device searches stopped at the points after them (default) or at all of them.
     for f in 0 1; do

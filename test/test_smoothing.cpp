@@ -272,6 +272,7 @@ TEST (Gabriel, InterleavedRowSlots)
       used.insert (at);
       const int lane = e % 4, m = e / 4; // the lane's m-th entry: piece 4 (m / 4) + lane, place m % 4
       ASSERT_EQ (at, 4 * (4 * (m / 4) + lane) + m % 4) << c << " " << e;
+      ASSERT_LE (4 * (4 * (m / 4) + lane) + 4, room) << c << " " << e; // the whole 8-byte piece the lane loads
     }
     ASSERT_EQ (static_cast<int> (used.size ()), c);
   }
@@ -397,17 +398,78 @@ TEST_P (Smoothing, PassKernelsGiveTheSameBits)
   if (!pool_->device (0).isCuda ()) GTEST_SKIP () << "a CUDA path";
   Cloud c = noisySphere (30000, 0.01f, 21);
   for (std::size_t i = 0; i < 30; ++i) c[3 * (911 * i + 3)] = NAN;
-  std::vector<Cloud> out;
-  for (const char* lanes : {"4", "0", "-4"}) {
-    const EnvSetting knob ("PCL_MULTIGPU_SMOOTH_LANES", lanes);
-    out.push_back (smoothed (c, pool_, 40, 0.65f, 6, 0.05));
+  for (float alpha : {0.65f, 0.25f}) { // ~11 and ~32 neighbours a row: one block of 16 entries, and several
+    std::vector<Cloud> out;
+    for (const char* lanes : {"4", "0", "-4"}) {
+      const EnvSetting knob ("PCL_MULTIGPU_SMOOTH_LANES", lanes);
+      out.push_back (smoothed (c, pool_, 40, alpha, 6, 0.05));
+    }
+    EXPECT_EQ (0, std::memcmp (out[0].data (), out[1].data (), c.size () * sizeof (float))) << "lanes 0, alpha " << alpha;
+    EXPECT_EQ (0, std::memcmp (out[0].data (), out[2].data (), c.size () * sizeof (float))) << "lanes -4, alpha " << alpha;
+    double moved = 0;
+    for (std::size_t t = 0; t < c.size (); ++t)
+      if (std::isfinite (c[t])) moved = std::max (moved, std::abs (double (out[2][t]) - c[t]));
+    EXPECT_GT (moved, 1e-3);
   }
-  EXPECT_EQ (0, std::memcmp (out[0].data (), out[1].data (), c.size () * sizeof (float))) << "lanes 0";
-  EXPECT_EQ (0, std::memcmp (out[0].data (), out[2].data (), c.size () * sizeof (float))) << "lanes -4";
-  double moved = 0;
-  for (std::size_t t = 0; t < c.size (); ++t)
-    if (std::isfinite (c[t])) moved = std::max (moved, std::abs (double (out[2][t]) - c[t]));
-  EXPECT_GT (moved, 1e-3);
+}
+
+TEST_P (Smoothing, PassKernelsAgreeOnEveryRowLength)
+{
+  // CUDA: one pass over rows of 0 to 127 entries in no order, a seventh of them wide (an entry 40,000
+  // positions away), on random points: the four-lane kernels (PCL_MULTIGPU_SMOOTH_LANES 4, 0, -4) on their
+  // own row layouts write the same bits.
+  if (!pool_->device (0).isCuda ()) GTEST_SKIP () << "a CUDA path";
+  namespace d = pcl::multigpu::detail;
+  std::mt19937 rng (8);
+  const std::size_t begin = 300, rows = 3000, n = 100000;
+  std::vector<std::int64_t> off (1, 0);
+  std::vector<std::int32_t> nbr;
+  for (std::size_t r = 0; r < rows; ++r) {
+    const std::int64_t i = static_cast<std::int64_t> (begin + r);
+    const int c = static_cast<int> (r % 128);
+    std::set<std::int32_t> row;
+    while (static_cast<int> (row.size ()) < c) {
+      const std::int64_t j = r % 7 == 0 && row.empty () ? i + 40000 : i - 250 + static_cast<std::int64_t> (rng () % 500);
+      if (j != i && j >= 0 && j < static_cast<std::int64_t> (n)) row.insert (static_cast<std::int32_t> (j));
+    }
+    std::vector<std::int32_t> shuffled (row.begin (), row.end ());
+    std::shuffle (shuffled.begin (), shuffled.end (), rng);
+    nbr.insert (nbr.end (), shuffled.begin (), shuffled.end ());
+    off.push_back (static_cast<std::int64_t> (nbr.size ()));
+  }
+  std::uniform_real_distribution<float> u (0.f, 0.1f);
+  std::vector<pcl::multigpu::SmoothPoint> P (n);
+  for (auto& p : P) p = {u (rng), u (rng), u (rng), 0.f};
+  const pcl::multigpu::Device& where = pool_->device (0);
+  std::vector<std::vector<pcl::multigpu::SmoothPoint>> got;
+  for (const char* lanes : {"4", "0", "-4"}) {
+    std::unique_ptr<d::SmoothDevice> dev;
+    {
+      const EnvSetting knob ("PCL_MULTIGPU_SMOOTH_LANES", lanes);
+      dev = d::makeCudaSmoothDevice (*pool_, 0);
+    }
+    pcl::multigpu::DeviceBuffer<std::int64_t> off_d (where, off.size ());
+    pcl::multigpu::DeviceBuffer<std::int32_t> nbr_d (where, nbr.size ());
+    pcl::multigpu::DeviceBuffer<pcl::multigpu::SmoothPoint> in (where, n), out (where, n);
+    dev->copy (off_d.data (), off.data (), off.size () * sizeof (std::int64_t));
+    dev->copy (nbr_d.data (), nbr.data (), nbr.size () * sizeof (std::int32_t));
+    dev->copy (in.data (), P.data (), n * sizeof (pcl::multigpu::SmoothPoint));
+    dev->copy (out.data (), P.data (), n * sizeof (pcl::multigpu::SmoothPoint));
+    dev->sync ();
+    pcl::multigpu::DeviceBuffer<pcl::multigpu::RowHeader> hdr;
+    pcl::multigpu::DeviceBuffer<std::int16_t> n16;
+    pcl::multigpu::DeviceBuffer<std::int32_t> n32;
+    dev->encode (off_d.data (), nbr_d.data (), begin, rows, hdr, n16, n32);
+    dev->pass (in.data (), out.data (), begin, begin + rows, hdr.data (), n16.data (), n32.data (), 0.63f, 1.f / (0.05f * 0.05f));
+    got.emplace_back (n);
+    dev->copy (got.back ().data (), out.data (), n * sizeof (pcl::multigpu::SmoothPoint));
+    dev->sync ();
+  }
+  std::size_t moved = 0;
+  for (std::size_t r = 0; r < rows; ++r) moved += got[0][begin + r].x != P[begin + r].x ? 1 : 0;
+  EXPECT_GT (moved, rows / 2);
+  EXPECT_EQ (0, std::memcmp (got[0].data (), got[1].data (), n * sizeof (pcl::multigpu::SmoothPoint))) << "lanes 0";
+  EXPECT_EQ (0, std::memcmp (got[0].data (), got[2].data (), n * sizeof (pcl::multigpu::SmoothPoint))) << "lanes -4";
 }
 
 TEST_P (Smoothing, GabrielRowsFromTheWarpKnnAreTheSame)

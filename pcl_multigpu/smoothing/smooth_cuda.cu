@@ -148,9 +148,10 @@ passLanesKernel (const SmoothPoint* __restrict__ in, SmoothPoint* __restrict__ o
 
 // passLanesKernel<4>'s lanes and arithmetic (the same results bit for bit) on interleaved rows
 // (kRowInterleaved): lane l of a point's four reads its entries l, l + 4, l + 8, ... four at a time, one
-// 8-byte load a piece (rowSlot), where passLanesKernel<4> loads an entry (2 bytes) at a time. Counted
-// (NOTES-smoothing): the four lanes' gathers touch 0.288 cache lines an edge against a thread a point's
-// 0.405, and the rows' loads ~1.3 L1 wavefronts a point against ~6 for passLanesKernel<4>.
+// 8-byte load a piece (rowSlot), where passLanesKernel<4> loads an entry (2 bytes) at a time. Counted,
+// not measured (NOTES-smoothing, "Four lanes reading interleaved rows"): the four lanes' gathers touch
+// 0.288 cache lines an edge against a thread a point's 0.405, and the rows' loads ~1.0 L1 wavefront a
+// point against ~4.5 for passLanesKernel<4>.
 __global__ void __launch_bounds__ (kSmoothBlock)
 passLanesRowsKernel (const SmoothPoint* __restrict__ in, SmoothPoint* __restrict__ out, std::size_t begin, std::size_t n,
                      const RowHeader* __restrict__ hdr, const std::int16_t* __restrict__ n16, const std::int32_t* __restrict__ n32,
@@ -255,7 +256,7 @@ encodeKernel (const std::int64_t* offsets, const std::int32_t* nbr, std::size_t 
       // Interleaved rows: the same insertion, through the slots of ranks at - 1 and at.
       const std::int16_t v = static_cast<std::int16_t> (nbr[b + e] - i);
       int at = static_cast<int> (e);
-      auto slot = [&] (int c) { return h.start + (interleaved ? rowSlot (c) : c); };
+      auto slot = [&] (int k) { return h.start + (interleaved ? rowSlot (k) : k); };
       for (; at > 0 && n16[slot (at - 1)] > v; --at) n16[slot (at)] = n16[slot (at - 1)];
       n16[slot (at)] = v;
     }
@@ -498,7 +499,8 @@ private:
   // Lanes a point in the passes (0: a thread a point reading its row 16 bytes a load, 4 lanes' sums,
   // passRowsKernel<4>; -1: the same with one running sum; -4: 4 lanes reading interleaved rows 8 bytes a
   // load, passLanesRowsKernel; 1: a thread a point, an entry a load; 2, 4, 8, 16: passLanesKernel; lanes
-  // 0, -1 and -4 fall back to 4 lanes where encode could not pad the rows; 0, -4 and 4 give the same bits);
+  // 0, -1 and -4 fall back to 4 lanes where encode could not pad the rows; 0, -4 and 4 are built to give the
+  // same bits: PassKernelsGiveTheSameBits, PassKernelsAgreeOnEveryRowLength, not yet run on a GPU);
   // PCL_MULTIGPU_SMOOTH_LANES for the sweep. Run 19 (H100, Table 2's 100.8M points,
   // rows in kNN order): 1 / 4 / 8 / 16 lanes 8.94 / 8.65 / 12.09 / 14.92 ms a pass; run 22 (rows in
   // position order): 8.13 / 8.34 / 11.87 / 14.58; run 23: the row loads with one running sum (now -1) / 1 /

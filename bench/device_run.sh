@@ -151,14 +151,13 @@ for s in $steps; do
     done > "$out/core.txt" 2>&1
     cat "$out/core.txt"
     PCL_MULTIGPU_SMOOTH_ENCODE=1 PCL_MULTIGPU_GABRIEL_WARP=1 PCL_MULTIGPU_SMOOTH_LANES=-4 $B test_smoothing --gtest_filter='*cuda*' > "$out/test_smoothing_knobs.txt" 2>&1
-    $B test_smoothing --gtest_filter='*cuda*' > "$out/test_smoothing.txt" 2>&1
-    $B test_geodesic --gtest_filter='*cuda*' > "$out/test_geodesic.txt" 2>&1
-    for t in test_smoothing_knobs test_smoothing test_geodesic; do
-      echo "== $t"; grep -E "^\[  (PASSED|FAILED) " "$out/$t.txt" | head -6; grep -A4 -m2 "Failure" "$out/$t.txt" | head -10
-    done
+    echo "== test_smoothing_knobs"; grep -E "^\[  (PASSED|FAILED) " "$out/test_smoothing_knobs.txt" | head -6
+    grep -A4 -m2 "Failure" "$out/test_smoothing_knobs.txt" | head -10
     echo "== whole run, lanes -4, the warp encoder and Gabriel rows"
     PCL_MULTIGPU_SMOOTH_ENCODE=1 PCL_MULTIGPU_GABRIEL_WARP=1 PCL_MULTIGPU_SMOOTH_LANES=-4 $B smoothing --devices cuda:0 --no-mls > "$out/whole.txt" 2>&1
     grep -vE "^\s*smoothing +[0-9]+%|WARNING" "$out/whole.txt" | tail -6
+    $B test_geodesic --gtest_filter='*cuda*' > "$out/test_geodesic.txt" 2>&1
+    echo "== test_geodesic"; grep -E "^\[  (PASSED|FAILED) " "$out/test_geodesic.txt" | head -6; grep -A4 -m2 "Failure" "$out/test_geodesic.txt" | head -10
     PCL_MULTIGPU_TRACE=1 $B segmentation --devices cuda:0 --sizes 2000000 > "$out/segment2m.txt" 2>&1
     grep -vE "WARNING|^\[pcl_multigpu\]" "$out/segment2m.txt" | tail -3
     grep -E "level\(s\) from here\)|merge step's curvature" "$out/segment2m.txt" | tail -14 ;;

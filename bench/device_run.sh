@@ -160,14 +160,14 @@ for s in $steps; do
     echo "== test_geodesic"; grep -E "^\[  (PASSED|FAILED) " "$out/test_geodesic.txt" | head -6; grep -A4 -m2 "Failure" "$out/test_geodesic.txt" | head -10
     PCL_MULTIGPU_TRACE=1 $B segmentation --devices cuda:0 --sizes 2000000 > "$out/segment2m.txt" 2>&1
     grep -vE "WARNING|^\[pcl_multigpu\]" "$out/segment2m.txt" | tail -3
-    grep -E "level\(s\) from here\)|merge step's curvature" "$out/segment2m.txt" | tail -14 ;;
+    grep -E "level\(s\) from here\)|merge step's|digest" "$out/segment2m.txt" | tail -18 ;;
   segmentab)
     # The salient rows' device searches stopped at the points after them (default) or at all of them.
     for f in 0 1; do
       echo "== PCL_MULTIGPU_SALIENT_FULL_ROWS=$f"
       PCL_MULTIGPU_SALIENT_FULL_ROWS=$f PCL_MULTIGPU_TRACE=1 $B segmentation --devices cuda:0 --sizes 173000,2000000 > "$out/segmentab_$f.txt" 2>&1
       grep -vE "WARNING|^\[pcl_multigpu\]" "$out/segmentab_$f.txt" | tail -3
-      grep -E "level\(s\) from here\)|merge step's curvature" "$out/segmentab_$f.txt" | tail -14 # the 2M run's parts
+      grep -E "level\(s\) from here\)|merge step's|digest" "$out/segmentab_$f.txt" | tail -18 # the 2M run's parts
     done > "$out/segmentab.txt" 2>&1
     cat "$out/segmentab.txt" ;;
   segment)

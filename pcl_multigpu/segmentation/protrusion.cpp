@@ -110,7 +110,8 @@ parallelFor (std::size_t count, F f)
 /** \brief A min-heap of points keyed by their entries of a distance array: 4-ary and indexed, so that a
  *  lowered distance moves its point up in place (no stale entries: about twice as fast as a binary heap
  *  of (distance, point) pairs at 150k-2M points). With kTies, equal keys are ordered by tie[point] (the
- *  original numbering of a renumbered graph: the pair heap's order); without, arbitrarily (and the
+ *  original numbering of a renumbered graph: the pair heap's order), or by the point itself where tie is
+ *  null (a pair heap's order on the graph's own numbering); without, arbitrarily (and the
  *  comparisons stay plain ones: the distances-only searches). The positions are kept between searches
  *  (-1: not in it). */
 template <bool kTies>
@@ -166,7 +167,7 @@ private:
   before (std::int32_t a, double ka, std::int32_t b, double kb) const
   {
     if (!kTies) return ka < kb;
-    return ka < kb || (ka == kb && tie_[static_cast<std::size_t> (a)] < tie_[static_cast<std::size_t> (b)]);
+    return ka < kb || (ka == kb && (tie_ ? tie_[static_cast<std::size_t> (a)] < tie_[static_cast<std::size_t> (b)] : a < b));
   }
   void
   place (std::size_t i, std::int32_t v)
@@ -826,6 +827,19 @@ struct BoundaryContext
   double K0 = 1.0;          ///< median |K|
 };
 
+/** \brief A thread's search state for partBoundariesIn(), kept over the merge step's calls: the distances
+ *  (+inf but where the last search wrote, put back after it) and the heap, so that a pair's search costs
+ *  the points it reaches, not a fresh array of the whole graph (14 MB at 1.8M points, a pair). */
+struct BoundaryScratch
+{
+  std::vector<double> dist;
+  std::vector<std::int32_t> touched;
+  PointHeapT<true> heap;
+};
+
+/** \brief One per OpenMP thread (a pair's task runs on one thread: tasks are tied), made when first used. */
+using BoundaryScratchPool = std::vector<std::unique_ptr<BoundaryScratch>>;
+
 BoundaryContext
 boundaryContext (const GeodesicGraph& g, const std::vector<double>& curvature)
 {
@@ -844,7 +858,7 @@ boundaryContext (const GeodesicGraph& g, const std::vector<double>& curvature)
 
 std::vector<PartBoundary>
 partBoundariesIn (const GeodesicGraph& g, const BoundaryContext& ctx, const std::vector<double>& curvature,
-                  const std::vector<std::int32_t>& labels, double reach_factor, int bands, std::int32_t only)
+                  const std::vector<std::int32_t>& labels, double reach_factor, int bands, std::int32_t only, BoundaryScratchPool& pool)
 {
   const std::size_t n = g.n;
   std::int32_t parts = 0;
@@ -887,9 +901,16 @@ partBoundariesIn (const GeodesicGraph& g, const BoundaryContext& ctx, const std:
   std::vector<const std::pair<const std::pair<std::int32_t, std::int32_t>, std::vector<std::int32_t>>*> pairs;
   for (const auto& kv : touch) pairs.push_back (&kv);
   std::vector<PartBoundary> out (pairs.size ());
+  if (pool.size () < static_cast<std::size_t> (omp_get_max_threads ())) pool.resize (static_cast<std::size_t> (omp_get_max_threads ()));
   parallelFor (pairs.size (), [&] (std::size_t q) {
     const auto& kv = *pairs[q];
-    std::vector<double> dist (n, kInf);
+    std::unique_ptr<BoundaryScratch>& mine = pool[static_cast<std::size_t> (omp_get_thread_num ()) % pool.size ()];
+    if (!mine) mine = std::make_unique<BoundaryScratch> ();
+    if (mine->dist.size () != n) mine->dist.assign (n, kInf);
+    std::vector<double>& dist = mine->dist;
+    std::vector<std::int32_t>& touched = mine->touched;
+    PointHeapT<true>& heap = mine->heap;
+    heap.reset (dist.data (), n); // ties by point: the order of a heap of (distance, point) pairs
     PartBoundary pb;
     pb.a = kv.first.first;
     pb.b = kv.first.second;
@@ -909,20 +930,17 @@ partBoundariesIn (const GeodesicGraph& g, const BoundaryContext& ctx, const std:
     // Bands of width `band` from the boundary into each side (distances within the side).
     pb.bands_a.assign (static_cast<std::size_t> (bands), 0.0);
     pb.bands_b.assign (static_cast<std::size_t> (bands), 0.0);
-    using Item = std::pair<double, std::int32_t>;
-    std::priority_queue<Item, std::vector<Item>, std::greater<Item>> heap;
     for (std::int32_t u : kv.second) {
       dist[static_cast<std::size_t> (u)] = 0.0;
-      heap.emplace (0.0, u);
+      touched.push_back (u);
+      heap.update (u);
     }
     // The first band settled (the pops come in ascending distance), the reach follows from its length.
     double reach = 2.0 * band;
     bool first_band = true;
     while (!heap.empty ()) {
-      const Item it = heap.top ();
-      heap.pop ();
-      const std::size_t u = static_cast<std::size_t> (it.second);
-      if (it.first > dist[u]) continue;
+      const std::size_t u = static_cast<std::size_t> (heap.pop ());
+      const std::pair<double, std::int32_t> it (dist[u], static_cast<std::int32_t> (u));
       if (first_band && it.first >= band) {
         first_band = false;
         const double pa = pb.bands_a[0], pbb = pb.bands_b[0];
@@ -937,10 +955,13 @@ partBoundariesIn (const GeodesicGraph& g, const BoundaryContext& ctx, const std:
         if (labels[v] != labels[u]) continue;
         const double d = it.first + (g.length.empty () ? 1.0 : g.length[static_cast<std::size_t> (e)]);
         if (d >= band * bands || !(d < dist[v])) continue;
+        if (dist[v] == kInf) touched.push_back (static_cast<std::int32_t> (v));
         dist[v] = d;
-        heap.emplace (d, static_cast<std::int32_t> (v));
+        heap.update (static_cast<std::int32_t> (v));
       }
     }
+    for (std::int32_t v : touched) dist[static_cast<std::size_t> (v)] = kInf; // the heap is empty
+    touched.clear ();
     if (first_band) {
       const double pa = pb.bands_a[0], pbb = pb.bands_b[0];
       pb.perimeter = pa > 0 && pbb > 0 ? 0.5 * (pa + pbb) : std::max (pa, pbb);
@@ -969,7 +990,8 @@ std::vector<PartBoundary>
 partBoundaries (const GeodesicGraph& g, const std::vector<double>& curvature, const std::vector<std::int32_t>& labels, double reach_factor,
                 int bands, std::int32_t only)
 {
-  return partBoundariesIn (g, boundaryContext (g, curvature), curvature, labels, reach_factor, bands, only);
+  BoundaryScratchPool pool;
+  return partBoundariesIn (g, boundaryContext (g, curvature), curvature, labels, reach_factor, bands, only, pool);
 }
 
 void
@@ -978,15 +1000,22 @@ mergeFlatBoundaries (const GeodesicGraph& g, const std::vector<double>& curvatur
 {
   // Every pair measured once; after a join only the pairs of the joined part again (the others' points
   // and sides are unchanged: only their labels above the joined one move down).
+  const auto t0 = std::chrono::steady_clock::now ();
+  auto ms = [] (std::chrono::steady_clock::time_point a) { return std::chrono::duration<double, std::milli> (std::chrono::steady_clock::now () - a).count (); };
   const BoundaryContext ctx = boundaryContext (g, curvature); // the graph's figures: the same for every call
-  std::vector<PartBoundary> pbs = partBoundariesIn (g, ctx, curvature, labels, prm.merge_reach, 200, -1);
+  BoundaryScratchPool pool; // the searches' arrays, for every call below
+  std::vector<PartBoundary> pbs = partBoundariesIn (g, ctx, curvature, labels, prm.merge_reach, 200, -1, pool);
+  detail::trace ("segmentation: the merge step's %zu part boundaries measured in %.1f ms", pbs.size (), ms (t0));
   for (;;) {
     const PartBoundary* best = nullptr;
     for (const PartBoundary& pb : pbs) {
       const double w = std::max (pb.widening, pb.widening_small);
       if (w < prm.merge_widening && pb.curvature > prm.merge_curvature && (!best || w < std::max (best->widening, best->widening_small))) best = &pb;
     }
-    if (!best) return;
+    if (!best) {
+      detail::trace ("segmentation: the merge step's boundaries and joins %.1f ms", ms (t0));
+      return;
+    }
     detail::trace ("segmentation: parts %d (%zu points) and %d (%zu) joined: widening %.3f / %.3f, curvature %.3f, boundary %.4g", best->a,
                    best->points_a, best->b, best->points_b, best->widening, best->widening_small, best->curvature, best->perimeter);
     const std::int32_t a = best->a, b = best->b; // b joins a (a < b: the core stays 0)
@@ -1001,7 +1030,7 @@ mergeFlatBoundaries (const GeodesicGraph& g, const std::vector<double>& curvatur
       if (pb.b > b) --pb.b;
       kept.push_back (std::move (pb));
     }
-    for (PartBoundary& pb : partBoundariesIn (g, ctx, curvature, labels, prm.merge_reach, 200, a)) kept.push_back (std::move (pb));
+    for (PartBoundary& pb : partBoundariesIn (g, ctx, curvature, labels, prm.merge_reach, 200, a, pool)) kept.push_back (std::move (pb));
     std::sort (kept.begin (), kept.end (), [] (const PartBoundary& x, const PartBoundary& y) { return x.a != y.a ? x.a < y.a : x.b < y.b; });
     pbs.swap (kept);
   }
@@ -1120,6 +1149,11 @@ segmentProtrusions (const GeodesicGraph& g, const float* xyz, const ProtrusionPa
     detail::trace ("segmentation: the merge step's curvature %.1f ms", std::chrono::duration<double, std::milli> (std::chrono::steady_clock::now () - t).count ());
     mergeFlatBoundaries (g, K, prm, out.labels, out.representatives);
     out.ms.merge = std::chrono::duration<double, std::milli> (std::chrono::steady_clock::now () - t).count ();
+  }
+  if (detail::traceOn ()) { // FNV-1a over the labels: the same figure on two backends, or two builds, compared in one line
+    std::uint64_t h = 1469598103934665603ull;
+    for (std::int32_t l : out.labels) h = (h ^ static_cast<std::uint32_t> (l)) * 1099511628211ull;
+    detail::trace ("segmentation: %zu labels, digest %016llx", out.labels.size (), static_cast<unsigned long long> (h));
   }
   return out;
 }

@@ -492,11 +492,22 @@ protrusionFunctionOn (const GeodesicGraph& g, const HostGraph& h, std::size_t m,
         // A device field bounded by the farthest distance so far: no point farther from `next` can get
         // nearer to it than to the representatives before (those beyond are +inf or an upper bound above).
         search->distances (&next, 1, bounded, -1, k == 0 ? kInf : dmin[at (next)]);
-        for (std::size_t i = 0; i < n; ++i) dmin[i] = std::min (dmin[i], bounded.distance[i]);
+        // Lowered and the farthest found in one pass (farthest()'s choice: the first of the largest).
+        std::int32_t best = -1;
+        double bd = -1;
+        for (std::size_t i = 0; i < n; ++i) {
+          const double v = std::min (dmin[i], bounded.distance[i]);
+          dmin[i] = v;
+          if (std::isfinite (v) && v > bd) {
+            bd = v;
+            best = static_cast<std::int32_t> (i);
+          }
+        }
+        next = best;
       } else {
         lowerToDistances (h, static_cast<std::int32_t> (at (next)), dmin, heap);
+        next = farthest (dmin, dmin_to_old);
       }
-      next = farthest (dmin, dmin_to_old);
       if (next >= 0 && dmin[at (next)] == 0.0) break; // every point is a representative
     }
     tasks.spawn ([&] { field (h, search, r.representatives.data (), r.representatives.size (), f); });
@@ -858,7 +869,8 @@ boundaryContext (const GeodesicGraph& g, const std::vector<double>& curvature)
 
 std::vector<PartBoundary>
 partBoundariesIn (const GeodesicGraph& g, const BoundaryContext& ctx, const std::vector<double>& curvature,
-                  const std::vector<std::int32_t>& labels, double reach_factor, int bands, std::int32_t only, BoundaryScratchPool& pool)
+                  const std::vector<std::int32_t>& labels, double reach_factor, int bands, std::int32_t only, BoundaryScratchPool& pool,
+                  double min_curvature = -kInf)
 {
   const std::size_t n = g.n;
   std::int32_t parts = 0;
@@ -927,6 +939,11 @@ partBoundariesIn (const GeodesicGraph& g, const BoundaryContext& ctx, const std:
         ++kn;
       }
     pb.curvature = kn ? ksum / static_cast<double> (kn) : 0.0;
+    if (!(pb.curvature > min_curvature)) { // the merge step cannot join it: its bands are not needed
+      pb.widening = pb.widening_small = kInf;
+      out[q] = std::move (pb);
+      return;
+    }
     // Bands of width `band` from the boundary into each side (distances within the side).
     pb.bands_a.assign (static_cast<std::size_t> (bands), 0.0);
     pb.bands_b.assign (static_cast<std::size_t> (bands), 0.0);
@@ -1004,7 +1021,9 @@ mergeFlatBoundaries (const GeodesicGraph& g, const std::vector<double>& curvatur
   auto ms = [] (std::chrono::steady_clock::time_point a) { return std::chrono::duration<double, std::milli> (std::chrono::steady_clock::now () - a).count (); };
   const BoundaryContext ctx = boundaryContext (g, curvature); // the graph's figures: the same for every call
   BoundaryScratchPool pool; // the searches' arrays, for every call below
-  std::vector<PartBoundary> pbs = partBoundariesIn (g, ctx, curvature, labels, prm.merge_reach, 200, -1, pool);
+  // Concave boundaries (curvature at or below merge_curvature) are never joined: measured without their
+  // bands (widening +inf), which are most of the step's time.
+  std::vector<PartBoundary> pbs = partBoundariesIn (g, ctx, curvature, labels, prm.merge_reach, 200, -1, pool, prm.merge_curvature);
   detail::trace ("segmentation: the merge step's %zu part boundaries measured in %.1f ms", pbs.size (), ms (t0));
   for (;;) {
     const PartBoundary* best = nullptr;
@@ -1030,7 +1049,8 @@ mergeFlatBoundaries (const GeodesicGraph& g, const std::vector<double>& curvatur
       if (pb.b > b) --pb.b;
       kept.push_back (std::move (pb));
     }
-    for (PartBoundary& pb : partBoundariesIn (g, ctx, curvature, labels, prm.merge_reach, 200, a, pool)) kept.push_back (std::move (pb));
+    for (PartBoundary& pb : partBoundariesIn (g, ctx, curvature, labels, prm.merge_reach, 200, a, pool, prm.merge_curvature))
+      kept.push_back (std::move (pb));
     std::sort (kept.begin (), kept.end (), [] (const PartBoundary& x, const PartBoundary& y) { return x.a != y.a ? x.a < y.a : x.b < y.b; });
     pbs.swap (kept);
   }

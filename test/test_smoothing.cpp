@@ -237,6 +237,32 @@ smoothed (const Cloud& in, DevicePool::Ptr pool, int k, float alpha, int iterati
 class Smoothing : public BackendTest
 {};
 
+/** \brief CSR rows for the encoder and pass tests: row r (point begin + r) holds length(r) distinct
+ *  positions within +-spread of its point, the first of them 40,000 positions away where far(r), in no
+ *  order. */
+template <typename Length, typename Far>
+void
+randomRows (std::mt19937& rng, std::size_t begin, std::size_t rows, std::size_t n, std::int64_t spread, Length length, Far far,
+            std::vector<std::int64_t>& off, std::vector<std::int32_t>& nbr)
+{
+  off.assign (1, 0);
+  nbr.clear ();
+  for (std::size_t r = 0; r < rows; ++r) {
+    const std::int64_t i = static_cast<std::int64_t> (begin + r);
+    const int c = length (r);
+    const bool away = far (r);
+    std::set<std::int32_t> row;
+    while (static_cast<int> (row.size ()) < c) {
+      const std::int64_t j = away && row.empty () ? i + 40000 : i - spread + static_cast<std::int64_t> (rng () % static_cast<std::uint32_t> (2 * spread));
+      if (j != i && j >= 0 && j < static_cast<std::int64_t> (n)) row.insert (static_cast<std::int32_t> (j));
+    }
+    std::vector<std::int32_t> shuffled (row.begin (), row.end ());
+    std::shuffle (shuffled.begin (), shuffled.end (), rng);
+    nbr.insert (nbr.end (), shuffled.begin (), shuffled.end ());
+    off.push_back (static_cast<std::int64_t> (nbr.size ()));
+  }
+}
+
 } // namespace
 
 TEST (Gabriel, HandExample)
@@ -325,22 +351,11 @@ TEST_P (Smoothing, EncoderSortsTheRowsByPosition)
   namespace d = pcl::multigpu::detail;
   std::mt19937 rng (5);
   const std::size_t begin = 700, rows = 2500, n = 200000;
-  std::vector<std::int64_t> off (1, 0);
+  std::vector<std::int64_t> off;
   std::vector<std::int32_t> nbr;
-  for (std::size_t r = 0; r < rows; ++r) {
-    const std::int64_t i = static_cast<std::int64_t> (begin + r);
-    const int c = r % 97 == 0 ? 127 : r % 89 == 0 ? 0 : static_cast<int> (rng () % 48);
-    const bool far = r % 7 == 0;
-    std::set<std::int32_t> row;
-    while (static_cast<int> (row.size ()) < c) {
-      const std::int64_t j = far && row.empty () ? i + 40000 : i - 600 + static_cast<std::int64_t> (rng () % 1200);
-      if (j != i && j >= 0 && j < static_cast<std::int64_t> (n)) row.insert (static_cast<std::int32_t> (j));
-    }
-    std::vector<std::int32_t> shuffled (row.begin (), row.end ());
-    std::shuffle (shuffled.begin (), shuffled.end (), rng);
-    nbr.insert (nbr.end (), shuffled.begin (), shuffled.end ());
-    off.push_back (static_cast<std::int64_t> (nbr.size ()));
-  }
+  randomRows (
+      rng, begin, rows, n, 600, [&] (std::size_t r) { return r % 97 == 0 ? 127 : r % 89 == 0 ? 0 : static_cast<int> (rng () % 48); },
+      [] (std::size_t r) { return r % 7 == 0; }, off, nbr);
   const bool cuda = pool_->device (0).isCuda ();
   for (const char* knob : {"0", "1", "0-4", "1-4"}) {
     if (!cuda && knob != std::string ("0")) break;
@@ -422,21 +437,11 @@ TEST_P (Smoothing, PassKernelsAgreeOnEveryRowLength)
   namespace d = pcl::multigpu::detail;
   std::mt19937 rng (8);
   const std::size_t begin = 300, rows = 3000, n = 100000;
-  std::vector<std::int64_t> off (1, 0);
+  std::vector<std::int64_t> off;
   std::vector<std::int32_t> nbr;
-  for (std::size_t r = 0; r < rows; ++r) {
-    const std::int64_t i = static_cast<std::int64_t> (begin + r);
-    const int c = static_cast<int> (r % 128);
-    std::set<std::int32_t> row;
-    while (static_cast<int> (row.size ()) < c) {
-      const std::int64_t j = r % 7 == 0 && row.empty () ? i + 40000 : i - 250 + static_cast<std::int64_t> (rng () % 500);
-      if (j != i && j >= 0 && j < static_cast<std::int64_t> (n)) row.insert (static_cast<std::int32_t> (j));
-    }
-    std::vector<std::int32_t> shuffled (row.begin (), row.end ());
-    std::shuffle (shuffled.begin (), shuffled.end (), rng);
-    nbr.insert (nbr.end (), shuffled.begin (), shuffled.end ());
-    off.push_back (static_cast<std::int64_t> (nbr.size ()));
-  }
+  randomRows (
+      rng, begin, rows, n, 250, [] (std::size_t r) { return static_cast<int> (r % 128); }, [] (std::size_t r) { return r % 7 == 0; }, off,
+      nbr);
   std::uniform_real_distribution<float> u (0.f, 0.1f);
   std::vector<pcl::multigpu::SmoothPoint> P (n);
   for (auto& p : P) p = {u (rng), u (rng), u (rng), 0.f};

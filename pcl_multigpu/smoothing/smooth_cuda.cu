@@ -26,6 +26,48 @@ smoothBlocks (std::size_t n)
   return static_cast<unsigned> ((n + kSmoothBlock - 1) / kSmoothBlock);
 }
 
+/** \brief A lane's running sums of a pass: the weighted differences and the weights. */
+struct PassSums
+{
+  float x = 0.f, y = 0.f, z = 0.f, w = 0.f;
+};
+
+/** \brief Neighbour q's share of p's update: w = 2^(d^2 * neg_k) (every pass kernel but passKernel's expf). */
+__device__ __forceinline__ void
+addShare (PassSums& s, const SmoothPoint& p, const SmoothPoint& q, float neg_k)
+{
+  const float dx = q.x - p.x, dy = q.y - p.y, dz = q.z - p.z;
+  const float w = exp2f ((dx * dx + dy * dy + dz * dz) * neg_k);
+  s.x += w * dx;
+  s.y += w * dy;
+  s.z += w * dz;
+  s.w += w;
+}
+
+/** \brief The update from the sums (the point unchanged where it has no weight). */
+__device__ __forceinline__ SmoothPoint
+updated (const SmoothPoint& p, const PassSums& s, float scale)
+{
+  if (!(s.w > 0.f)) return p;
+  const float f = scale / s.w;
+  return SmoothPoint{p.x + f * s.x, p.y + f * s.y, p.z + f * s.z, 0.f};
+}
+
+/** \brief A group of G lanes' sums reduced by shuffles (xor G / 2, ..., 1), and lane 0 writes the point. */
+template <int G>
+__device__ __forceinline__ void
+reduceAndWrite (PassSums s, bool live, int lane, const SmoothPoint& p, float scale, SmoothPoint* out, std::size_t i)
+{
+#pragma unroll
+  for (int o = G / 2; o > 0; o >>= 1) {
+    s.x += __shfl_xor_sync (0xffffffffu, s.x, o);
+    s.y += __shfl_xor_sync (0xffffffffu, s.y, o);
+    s.z += __shfl_xor_sync (0xffffffffu, s.z, o);
+    s.w += __shfl_xor_sync (0xffffffffu, s.w, o);
+  }
+  if (live && !lane) out[i] = updated (p, s, scale);
+}
+
 __global__ void __launch_bounds__ (kSmoothBlock)
 passKernel (const SmoothPoint* __restrict__ in, SmoothPoint* __restrict__ out, std::size_t begin, std::size_t n,
             const RowHeader* __restrict__ hdr, const std::int16_t* __restrict__ n16, const std::int32_t* __restrict__ n32, float scale,
@@ -56,18 +98,8 @@ passRowsKernel (const SmoothPoint* __restrict__ in, SmoothPoint* __restrict__ ou
   const RowHeader h = hdr[t];
   const std::size_t i = begin + t;
   const SmoothPoint p = in[i];
-  float sx[S], sy[S], sz[S], sw[S];
-#pragma unroll
-  for (int a = 0; a < S; ++a) sx[a] = sy[a] = sz[a] = sw[a] = 0.f;
-  auto add = [&] (int a, std::size_t j) {
-    const SmoothPoint q = in[j];
-    const float dx = q.x - p.x, dy = q.y - p.y, dz = q.z - p.z;
-    const float w = exp2f ((dx * dx + dy * dy + dz * dz) * neg_k);
-    sx[a] += w * dx;
-    sy[a] += w * dy;
-    sz[a] += w * dz;
-    sw[a] += w;
-  };
+  PassSums sums[S];
+  auto add = [&] (int a, std::size_t j) { addShare (sums[a], p, in[j], neg_k); };
   if (h.kind == kRowWide) {
     for (int c = 0; c < h.count; ++c) add (c % S, static_cast<std::size_t> (n32[h.start + c]));
   } else {
@@ -83,19 +115,14 @@ passRowsKernel (const SmoothPoint* __restrict__ in, SmoothPoint* __restrict__ ou
         }
     }
   }
-  float tx = sx[0], ty = sy[0], tz = sz[0], tw = sw[0];
-  if (S == 4) {
-    tx = (sx[0] + sx[2]) + (sx[1] + sx[3]);
-    ty = (sy[0] + sy[2]) + (sy[1] + sy[3]);
-    tz = (sz[0] + sz[2]) + (sz[1] + sz[3]);
-    tw = (sw[0] + sw[2]) + (sw[1] + sw[3]);
+  PassSums total = sums[0];
+  if (S == 4) { // the shuffles' order: (0 + 2) + (1 + 3)
+    total.x = (sums[0].x + sums[2].x) + (sums[1].x + sums[3].x);
+    total.y = (sums[0].y + sums[2].y) + (sums[1].y + sums[3].y);
+    total.z = (sums[0].z + sums[2].z) + (sums[1].z + sums[3].z);
+    total.w = (sums[0].w + sums[2].w) + (sums[1].w + sums[3].w);
   }
-  if (!(tw > 0.f)) {
-    out[i] = p;
-    return;
-  }
-  const float f = scale / tw;
-  out[i] = SmoothPoint{p.x + f * tx, p.y + f * ty, p.z + f * tz, 0.f};
+  out[i] = updated (p, total, scale);
 }
 
 // G lanes a point (G = 2, 4, 8 or 16): the lanes of a group read consecutive entries of the
@@ -117,33 +144,14 @@ passLanesKernel (const SmoothPoint* __restrict__ in, SmoothPoint* __restrict__ o
   const RowHeader h = live ? hdr[t] : RowHeader{0u, 0, 0};
   const std::size_t i = begin + t;
   const SmoothPoint p = live ? in[i] : SmoothPoint{0.f, 0.f, 0.f, 0.f};
-  float sx = 0.f, sy = 0.f, sz = 0.f, sw = 0.f;
+  PassSums sums;
 #pragma unroll 4
   for (int c = lane; c < h.count; c += G) {
     const std::size_t j = h.kind == kRowWide ? static_cast<std::size_t> (n32[h.start + c])
                                  : static_cast<std::size_t> (static_cast<std::int64_t> (i) + n16[h.start + c]);
-    const SmoothPoint q = in[j];
-    const float dx = q.x - p.x, dy = q.y - p.y, dz = q.z - p.z;
-    const float w = exp2f ((dx * dx + dy * dy + dz * dz) * neg_k);
-    sx += w * dx;
-    sy += w * dy;
-    sz += w * dz;
-    sw += w;
+    addShare (sums, p, in[j], neg_k);
   }
-#pragma unroll
-  for (int o = G / 2; o > 0; o >>= 1) {
-    sx += __shfl_xor_sync (0xffffffffu, sx, o);
-    sy += __shfl_xor_sync (0xffffffffu, sy, o);
-    sz += __shfl_xor_sync (0xffffffffu, sz, o);
-    sw += __shfl_xor_sync (0xffffffffu, sw, o);
-  }
-  if (!live || lane) return;
-  if (!(sw > 0.f)) {
-    out[i] = p;
-    return;
-  }
-  const float f = scale / sw;
-  out[i] = SmoothPoint{p.x + f * sx, p.y + f * sy, p.z + f * sz, 0.f};
+  reduceAndWrite<G> (sums, live, lane, p, scale, out, i);
 }
 
 // passLanesKernel<4>'s lanes and arithmetic (the same results bit for bit) on interleaved rows
@@ -164,16 +172,8 @@ passLanesRowsKernel (const SmoothPoint* __restrict__ in, SmoothPoint* __restrict
   const RowHeader h = live ? hdr[t] : RowHeader{0u, 0, 0};
   const std::size_t i = begin + t;
   const SmoothPoint p = live ? in[i] : SmoothPoint{0.f, 0.f, 0.f, 0.f};
-  float sx = 0.f, sy = 0.f, sz = 0.f, sw = 0.f;
-  auto add = [&] (std::size_t j) {
-    const SmoothPoint q = in[j];
-    const float dx = q.x - p.x, dy = q.y - p.y, dz = q.z - p.z;
-    const float w = exp2f ((dx * dx + dy * dy + dz * dz) * neg_k);
-    sx += w * dx;
-    sy += w * dy;
-    sz += w * dz;
-    sw += w;
-  };
+  PassSums sums;
+  auto add = [&] (std::size_t j) { addShare (sums, p, in[j], neg_k); };
   if (h.kind == kRowWide) {
     for (int c = lane; c < h.count; c += 4) add (static_cast<std::size_t> (n32[h.start + c]));
   } else {
@@ -190,20 +190,7 @@ passLanesRowsKernel (const SmoothPoint* __restrict__ in, SmoothPoint* __restrict
         }
     }
   }
-#pragma unroll
-  for (int o = 2; o > 0; o >>= 1) {
-    sx += __shfl_xor_sync (0xffffffffu, sx, o);
-    sy += __shfl_xor_sync (0xffffffffu, sy, o);
-    sz += __shfl_xor_sync (0xffffffffu, sz, o);
-    sw += __shfl_xor_sync (0xffffffffu, sw, o);
-  }
-  if (!live || lane) return;
-  if (!(sw > 0.f)) {
-    out[i] = p;
-    return;
-  }
-  const float f = scale / sw;
-  out[i] = SmoothPoint{p.x + f * sx, p.y + f * sy, p.z + f * sz, 0.f};
+  reduceAndWrite<4> (sums, live, lane, p, scale, out, i);
 }
 
 template <int G>

@@ -7,8 +7,8 @@
 #         bunny/{bun000,bun045}.ply, models/{kitten.xyz,building.ply}, velodyne/*); carry [".devrun"].
 # There:  bash bench/device_run.sh .devrun/b.tar.xz STEP...   (steps: tests quick knn sweep big consumers smooth icp icpfast
 #         icppeer4m smoothlanes smoothprofile knn10 geodesic geodesicsweep geodesicplain geodesic10m segment normals
-#         normalsfast normalsmorton;
-#         default all but quick)
+#         normalsfast normalsmorton smoothab segmentab core;
+#         default: tests knn sweep big consumers smooth icp geodesic)
 # Logs go to $OUT/<step>.txt; a summary is printed last.
 set -uo pipefail
 bundle=$1

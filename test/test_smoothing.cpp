@@ -16,6 +16,7 @@
 
 #include "pcl/multigpu/gabriel_taubin_filter.h"
 #include "pcl_multigpu/knn/knn_index.h"
+#include "pcl_multigpu/runtime/env.h"
 #include "pcl_multigpu/smoothing/gabriel_kernel.h"
 #include "pcl_multigpu/smoothing/smooth_backend.h"
 #include "pcl_multigpu/smoothing/taubin_smoother.h"
@@ -482,6 +483,8 @@ TEST_P (Smoothing, GabrielRowsFromTheWarpKnnAreTheSame)
   // PCL_MULTIGPU_GABRIEL_WARP=1 (CUDA): the rows from the warp kNN's lists, then the test, against the
   // thread-a-point search and test: the same graph, row for row (duplicates and NaN holes included).
   if (!pool_->device (0).isCuda ()) GTEST_SKIP () << "a CUDA path";
+  if (pcl::multigpu::detail::envFlag ("PCL_MULTIGPU_KNN_THREAD")) // read once: the warp lists could not be on
+    GTEST_SKIP () << "PCL_MULTIGPU_KNN_THREAD is set: the warp kNN (and its lists) is off in this process";
   Cloud c = noisySphere (20000, 0.01f, 12);
   for (std::size_t i = 0; i < 40; ++i) { // duplicates (copied first: inserting a vector's own elements)
     const std::array<float, 3> p = {c[3 * (7 * i)], c[3 * (7 * i) + 1], c[3 * (7 * i) + 2]};

@@ -1335,6 +1335,53 @@ TEST (Segmentation, RenumberedHostSearchesKeepTheOriginalTies)
   EXPECT_EQ (differ, 0u);
 }
 
+TEST_P (Geodesic, MergeStepFollowsItsDefinition)
+{
+  // mergeFlatBoundaries (which measures only the joinable pairs, and after a join only the joined part's)
+  // against its definition written out with the public partBoundaries(): every pair measured again after
+  // every join, the non-concave pair of least widening below the bound joined into the lower label. The
+  // labels before the merge: the figure's segmentation with the merge step off (two levels: many parts,
+  // concave and flat boundaries).
+  std::vector<std::int32_t> truth;
+  const pcl::PointCloud<pcl::PointXYZ>::Ptr cloud = pcl_multigpu_examples::syntheticFigure (40000, 11, truth);
+  std::vector<float> xyz;
+  for (const auto& p : *cloud) xyz.insert (xyz.end (), {p.x, p.y, p.z});
+  const mg::GeodesicGraph g = mg::gabrielGraph (pool_, xyz.data (), cloud->size (), 3 * sizeof (float), 20, 0.65f);
+  mg::ProtrusionParams off;
+  off.merge_widening = 0;
+  off.levels = 2;
+  const mg::ProtrusionSegments before = mg::segmentProtrusions (g, xyz.data (), off, pool_);
+  mg::ProtrusionParams prm;
+  prm.levels = 2;
+  const std::vector<double> K = mg::jetGaussianCurvature (g, xyz.data (), prm.merge_jet);
+  std::vector<std::int32_t> labels = before.labels, reps = before.representatives;
+  mg::mergeFlatBoundaries (g, K, prm, labels, reps);
+  std::vector<std::int32_t> want = before.labels, want_reps = before.representatives;
+  int joins = 0, concave = 0;
+  for (;;) {
+    const std::vector<mg::PartBoundary> pbs = mg::partBoundaries (g, K, want, prm.merge_reach);
+    const mg::PartBoundary* best = nullptr;
+    for (const mg::PartBoundary& pb : pbs) {
+      const double w = std::max (pb.widening, pb.widening_small);
+      if (joins == 0 && !(pb.curvature > prm.merge_curvature)) ++concave;
+      if (w < prm.merge_widening && pb.curvature > prm.merge_curvature && (!best || w < std::max (best->widening, best->widening_small))) best = &pb;
+    }
+    if (!best) break;
+    const std::int32_t a = best->a, b = best->b;
+    for (std::int32_t& l : want)
+      if (l == b) l = a;
+      else if (l > b) --l;
+    want_reps.erase (want_reps.begin () + (b - 1));
+    ++joins;
+  }
+  std::printf ("[ info     ] %d parts before, %d joins, %d concave boundaries\n",
+               *std::max_element (before.labels.begin (), before.labels.end ()) + 1, joins, concave);
+  EXPECT_GT (joins, 0) << "the figure should have something to join";
+  EXPECT_GT (concave, 0) << "and concave boundaries the merge step does not measure";
+  EXPECT_EQ (labels, want);
+  EXPECT_EQ (reps, want_reps);
+}
+
 TEST_P (Geodesic, MergeJoinsPartsWithoutANeck)
 {
   // The figure's primitives as parts, with the torso cut across its widest section (z = 0) into two: the

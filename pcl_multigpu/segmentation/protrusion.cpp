@@ -848,7 +848,8 @@ struct BoundaryScratch
   PointHeapT<true> heap;
 };
 
-/** \brief One per OpenMP thread (a pair's task runs on one thread: tasks are tied), made when first used. */
+/** \brief One per OpenMP thread (a pair's task runs on one thread: tasks are tied), made when first used;
+ *  a thread numbered beyond it (a caller's larger team) takes a scratch of its own for the pair. */
 using BoundaryScratchPool = std::vector<std::unique_ptr<BoundaryScratch>>;
 
 BoundaryContext
@@ -870,7 +871,7 @@ boundaryContext (const GeodesicGraph& g, const std::vector<double>& curvature)
 std::vector<PartBoundary>
 partBoundariesIn (const GeodesicGraph& g, const BoundaryContext& ctx, const std::vector<double>& curvature,
                   const std::vector<std::int32_t>& labels, double reach_factor, int bands, std::int32_t only, BoundaryScratchPool& pool,
-                  double min_curvature = -kInf)
+                  bool skip_concave = false, double min_curvature = 0.0)
 {
   const std::size_t n = g.n;
   std::int32_t parts = 0;
@@ -916,13 +917,6 @@ partBoundariesIn (const GeodesicGraph& g, const BoundaryContext& ctx, const std:
   if (pool.size () < static_cast<std::size_t> (omp_get_max_threads ())) pool.resize (static_cast<std::size_t> (omp_get_max_threads ()));
   parallelFor (pairs.size (), [&] (std::size_t q) {
     const auto& kv = *pairs[q];
-    std::unique_ptr<BoundaryScratch>& mine = pool[static_cast<std::size_t> (omp_get_thread_num ()) % pool.size ()];
-    if (!mine) mine = std::make_unique<BoundaryScratch> ();
-    if (mine->dist.size () != n) mine->dist.assign (n, kInf);
-    std::vector<double>& dist = mine->dist;
-    std::vector<std::int32_t>& touched = mine->touched;
-    PointHeapT<true>& heap = mine->heap;
-    heap.reset (dist.data (), n); // ties by point: the order of a heap of (distance, point) pairs
     PartBoundary pb;
     pb.a = kv.first.first;
     pb.b = kv.first.second;
@@ -939,11 +933,20 @@ partBoundariesIn (const GeodesicGraph& g, const BoundaryContext& ctx, const std:
         ++kn;
       }
     pb.curvature = kn ? ksum / static_cast<double> (kn) : 0.0;
-    if (!(pb.curvature > min_curvature)) { // the merge step cannot join it: its bands are not needed
+    if (skip_concave && !(pb.curvature > min_curvature)) { // the merge step cannot join it: no bands needed
       pb.widening = pb.widening_small = kInf;
       out[q] = std::move (pb);
       return;
     }
+    const std::size_t thread = static_cast<std::size_t> (omp_get_thread_num ());
+    std::unique_ptr<BoundaryScratch> own;
+    std::unique_ptr<BoundaryScratch>& mine = thread < pool.size () ? pool[thread] : own;
+    if (!mine) mine = std::make_unique<BoundaryScratch> ();
+    if (mine->dist.size () != n) mine->dist.assign (n, kInf);
+    std::vector<double>& dist = mine->dist;
+    std::vector<std::int32_t>& touched = mine->touched;
+    PointHeapT<true>& heap = mine->heap;
+    heap.reset (dist.data (), n); // ties by point: the order of a heap of (distance, point) pairs
     // Bands of width `band` from the boundary into each side (distances within the side).
     pb.bands_a.assign (static_cast<std::size_t> (bands), 0.0);
     pb.bands_b.assign (static_cast<std::size_t> (bands), 0.0);
@@ -1023,7 +1026,7 @@ mergeFlatBoundaries (const GeodesicGraph& g, const std::vector<double>& curvatur
   BoundaryScratchPool pool; // the searches' arrays, for every call below
   // Concave boundaries (curvature at or below merge_curvature) are never joined: measured without their
   // bands (widening +inf), which are most of the step's time.
-  std::vector<PartBoundary> pbs = partBoundariesIn (g, ctx, curvature, labels, prm.merge_reach, 200, -1, pool, prm.merge_curvature);
+  std::vector<PartBoundary> pbs = partBoundariesIn (g, ctx, curvature, labels, prm.merge_reach, 200, -1, pool, true, prm.merge_curvature);
   detail::trace ("segmentation: the merge step's %zu part boundaries measured in %.1f ms", pbs.size (), ms (t0));
   for (;;) {
     const PartBoundary* best = nullptr;
@@ -1049,7 +1052,7 @@ mergeFlatBoundaries (const GeodesicGraph& g, const std::vector<double>& curvatur
       if (pb.b > b) --pb.b;
       kept.push_back (std::move (pb));
     }
-    for (PartBoundary& pb : partBoundariesIn (g, ctx, curvature, labels, prm.merge_reach, 200, a, pool, prm.merge_curvature))
+    for (PartBoundary& pb : partBoundariesIn (g, ctx, curvature, labels, prm.merge_reach, 200, a, pool, true, prm.merge_curvature))
       kept.push_back (std::move (pb));
     std::sort (kept.begin (), kept.end (), [] (const PartBoundary& x, const PartBoundary& y) { return x.a != y.a ? x.a < y.a : x.b < y.b; });
     pbs.swap (kept);

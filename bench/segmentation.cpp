@@ -19,6 +19,7 @@
 #include <pcl/point_types.h>
 
 #include <array>
+#include <cmath>
 #include <cstdlib>
 #include <chrono>
 #include <cstdio>
@@ -175,8 +176,16 @@ main (int argc, char** argv)
                  "merge", "total", "RI");
     std::stringstream ss (sizes);
     for (std::string item; std::getline (ss, item, ',');) {
+      // The figure keeps the samples outside the other primitives (~90% of what it is asked for): asked
+      // again for more until it has at least the size given, so that a row is the size it says (until
+      // c2d8b70 the rows of 173000 and 2000000 were figures of 155,857 and 1,803,467 points).
+      const std::size_t want = std::stoull (item);
       std::vector<std::int32_t> truth;
-      const auto cloud = pcl_multigpu_examples::syntheticFigure (std::stoull (item), 7, truth);
+      auto cloud = pcl_multigpu_examples::syntheticFigure (want, 7, truth);
+      for (std::size_t ask = want; cloud->size () < want && !cloud->empty ();) {
+        ask = static_cast<std::size_t> (std::ceil (static_cast<double> (ask) * want / static_cast<double> (cloud->size ()) * 1.001));
+        cloud = pcl_multigpu_examples::syntheticFigure (ask, 7, truth);
+      }
       ProtrusionSegmentation<pcl::PointXYZ> seg;
       configure (seg, pool, cloud, prm);
       std::vector<pcl::PointIndices> parts;

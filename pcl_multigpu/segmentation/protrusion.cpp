@@ -871,7 +871,7 @@ boundaryContext (const GeodesicGraph& g, const std::vector<double>& curvature)
 std::vector<PartBoundary>
 partBoundariesIn (const GeodesicGraph& g, const BoundaryContext& ctx, const std::vector<double>& curvature,
                   const std::vector<std::int32_t>& labels, double reach_factor, int bands, std::int32_t only, BoundaryScratchPool& pool,
-                  bool skip_concave = false, double min_curvature = 0.0)
+                  bool skip_concave = false, double min_curvature = 0.0, double max_widening = kInf)
 {
   const std::size_t n = g.n;
   std::int32_t parts = 0;
@@ -969,7 +969,18 @@ partBoundariesIn (const GeodesicGraph& g, const BoundaryContext& ctx, const std:
       }
       if (it.first >= reach) continue;
       const std::size_t j = static_cast<std::size_t> (it.first / band);
-      (labels[u] == pb.a ? pb.bands_a : pb.bands_b)[j] += disk[u] / band;
+      std::vector<double>& side = labels[u] == pb.a ? pb.bands_a : pb.bands_b;
+      side[j] += disk[u] / band;
+      // A band beyond the first already at max_widening x the perimeter: the pair's widening (the largest
+      // such ratio, its bands only grow) is at least that, and the merge step will not join it.
+      if (j >= 1 && pb.perimeter > 0 && side[j] / pb.perimeter >= max_widening) {
+        heap.clear ();
+        for (std::int32_t v : touched) dist[static_cast<std::size_t> (v)] = kInf;
+        touched.clear ();
+        pb.widening = pb.widening_small = kInf;
+        out[q] = std::move (pb);
+        return;
+      }
       for (std::int64_t e = g.offsets[u]; e < g.offsets[u + 1]; ++e) {
         const std::size_t v = static_cast<std::size_t> (g.nbr[static_cast<std::size_t> (e)]);
         if (labels[v] != labels[u]) continue;
@@ -1025,8 +1036,9 @@ mergeFlatBoundaries (const GeodesicGraph& g, const std::vector<double>& curvatur
   const BoundaryContext ctx = boundaryContext (g, curvature); // the graph's figures: the same for every call
   BoundaryScratchPool pool; // the searches' arrays, for every call below
   // Concave boundaries (curvature at or below merge_curvature) are never joined: measured without their
-  // bands (widening +inf), which are most of the step's time.
-  std::vector<PartBoundary> pbs = partBoundariesIn (g, ctx, curvature, labels, prm.merge_reach, 200, -1, pool, true, prm.merge_curvature);
+  // bands (widening +inf), which are most of the step's time; nor are those whose bands widen to
+  // merge_widening: their searches stop there (widening +inf).
+  std::vector<PartBoundary> pbs = partBoundariesIn (g, ctx, curvature, labels, prm.merge_reach, 200, -1, pool, true, prm.merge_curvature, prm.merge_widening);
   detail::trace ("segmentation: the merge step's %zu part boundaries measured in %.1f ms", pbs.size (), ms (t0));
   for (;;) {
     const PartBoundary* best = nullptr;
@@ -1052,7 +1064,7 @@ mergeFlatBoundaries (const GeodesicGraph& g, const std::vector<double>& curvatur
       if (pb.b > b) --pb.b;
       kept.push_back (std::move (pb));
     }
-    for (PartBoundary& pb : partBoundariesIn (g, ctx, curvature, labels, prm.merge_reach, 200, a, pool, true, prm.merge_curvature))
+    for (PartBoundary& pb : partBoundariesIn (g, ctx, curvature, labels, prm.merge_reach, 200, a, pool, true, prm.merge_curvature, prm.merge_widening))
       kept.push_back (std::move (pb));
     std::sort (kept.begin (), kept.end (), [] (const PartBoundary& x, const PartBoundary& y) { return x.a != y.a ? x.a < y.a : x.b < y.b; });
     pbs.swap (kept);

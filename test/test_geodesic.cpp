@@ -814,6 +814,29 @@ TEST_P (Geodesic, LandmarksGiveTheSamePathsFaster)
 #include "pcl_multigpu/segmentation/boundary_cut.h"
 #include "pcl_multigpu/segmentation/protrusion.h"
 
+namespace {
+
+/** \brief The built-in figure (about n points, seeded): its primitives' labels, its coordinates and its
+ *  elliptic Gabriel graph (k 20, alpha 0.65) on the pool. */
+struct FigureGraph
+{
+  std::vector<std::int32_t> truth;
+  std::vector<float> xyz;
+  mg::GeodesicGraph g;
+};
+
+FigureGraph
+figureGraph (const mg::DevicePool::Ptr& pool, std::size_t n, std::uint32_t seed)
+{
+  FigureGraph f;
+  const pcl::PointCloud<pcl::PointXYZ>::Ptr cloud = pcl_multigpu_examples::syntheticFigure (n, seed, f.truth);
+  for (const auto& p : *cloud) f.xyz.insert (f.xyz.end (), {p.x, p.y, p.z});
+  f.g = mg::gabrielGraph (pool, f.xyz.data (), cloud->size (), 3 * sizeof (float), 20, 0.65f);
+  return f;
+}
+
+} // namespace
+
 TEST_P (Geodesic, FigureSegmentsIntoItsPrimitives)
 {
   // The demo's figure (a torso, a head, two arms, two legs): six parts, Rand index >= 0.9 against the
@@ -1342,11 +1365,9 @@ TEST_P (Geodesic, MergeStepFollowsItsDefinition)
   // every join, the non-concave pair of least widening below the bound joined into the lower label. The
   // labels before the merge: the figure's segmentation with the merge step off (two levels: many parts,
   // concave and flat boundaries).
-  std::vector<std::int32_t> truth;
-  const pcl::PointCloud<pcl::PointXYZ>::Ptr cloud = pcl_multigpu_examples::syntheticFigure (40000, 11, truth);
-  std::vector<float> xyz;
-  for (const auto& p : *cloud) xyz.insert (xyz.end (), {p.x, p.y, p.z});
-  const mg::GeodesicGraph g = mg::gabrielGraph (pool_, xyz.data (), cloud->size (), 3 * sizeof (float), 20, 0.65f);
+  const FigureGraph fig = figureGraph (pool_, 40000, 11);
+  const mg::GeodesicGraph& g = fig.g;
+  const std::vector<float>& xyz = fig.xyz;
   mg::ProtrusionParams off;
   off.merge_widening = 0;
   off.levels = 2;
@@ -1387,11 +1408,10 @@ TEST_P (Geodesic, MergeJoinsPartsWithoutANeck)
   // The figure's primitives as parts, with the torso cut across its widest section (z = 0) into two: the
   // merge step joins the two halves (no side widens beyond that cut) and keeps the head, the arms and the
   // legs, whose boundaries open into the wider torso.
-  std::vector<std::int32_t> truth;
-  const pcl::PointCloud<pcl::PointXYZ>::Ptr cloud = pcl_multigpu_examples::syntheticFigure (20000, 7, truth);
-  std::vector<float> xyz;
-  for (const auto& p : *cloud) xyz.insert (xyz.end (), {p.x, p.y, p.z});
-  const mg::GeodesicGraph g = mg::gabrielGraph (pool_, xyz.data (), cloud->size (), 3 * sizeof (float), 20, 0.65f);
+  const FigureGraph fig = figureGraph (pool_, 20000, 7);
+  const mg::GeodesicGraph& g = fig.g;
+  const std::vector<float>& xyz = fig.xyz;
+  const std::vector<std::int32_t>& truth = fig.truth;
   std::vector<std::int32_t> labels = truth;
   for (std::size_t i = 0; i < labels.size (); ++i)
     if (labels[i] == 0 && xyz[3 * i + 2] < 0.f) labels[i] = 6;

@@ -115,6 +115,18 @@ noisySphere (std::size_t n, float noise, std::uint32_t seed, float offset = 0.f)
   return c;
 }
 
+/** \brief c with 40 of its points duplicated (appended) and 10 others NaN. */
+Cloud
+withDuplicatesAndHoles (Cloud c)
+{
+  for (std::size_t i = 0; i < 40; ++i) { // duplicates (copied first: inserting a vector's own elements)
+    const std::array<float, 3> p = {c[3 * (7 * i)], c[3 * (7 * i) + 1], c[3 * (7 * i) + 2]};
+    c.insert (c.end (), p.begin (), p.end ());
+  }
+  for (std::size_t i = 0; i < 10; ++i) c[3 * (13 * i + 5)] = NAN;
+  return c;
+}
+
 /** \brief An analytic surface: samples and the signed distance of a point to it. */
 struct Surface
 {
@@ -308,12 +320,7 @@ TEST (Gabriel, InterleavedRowSlots)
 TEST_P (Smoothing, NeighbourhoodsMatchTheDefinition)
 {
   // A noisy sphere with duplicated points and NaN holes.
-  Cloud c = noisySphere (3000, 0.01f, 11);
-  for (std::size_t i = 0; i < 40; ++i) { // duplicates (copied first: inserting a vector's own elements)
-    const std::array<float, 3> p = {c[3 * (7 * i)], c[3 * (7 * i) + 1], c[3 * (7 * i) + 2]};
-    c.insert (c.end (), p.begin (), p.end ());
-  }
-  for (std::size_t i = 0; i < 10; ++i) c[3 * (13 * i + 5)] = NAN;
+  const Cloud c = withDuplicatesAndHoles (noisySphere (3000, 0.01f, 11));
   for (float alpha : {0.25f, 0.65f, 1.0f}) {
     TaubinSmoother s (pool_);
     const int k = 20;
@@ -485,12 +492,7 @@ TEST_P (Smoothing, GabrielRowsFromTheWarpKnnAreTheSame)
   if (!pool_->device (0).isCuda ()) GTEST_SKIP () << "a CUDA path";
   if (pcl::multigpu::detail::envFlag ("PCL_MULTIGPU_KNN_THREAD")) // read once: the warp lists could not be on
     GTEST_SKIP () << "PCL_MULTIGPU_KNN_THREAD is set: the warp kNN (and its lists) is off in this process";
-  Cloud c = noisySphere (20000, 0.01f, 12);
-  for (std::size_t i = 0; i < 40; ++i) { // duplicates (copied first: inserting a vector's own elements)
-    const std::array<float, 3> p = {c[3 * (7 * i)], c[3 * (7 * i) + 1], c[3 * (7 * i) + 2]};
-    c.insert (c.end (), p.begin (), p.end ());
-  }
-  for (std::size_t i = 0; i < 10; ++i) c[3 * (13 * i + 5)] = NAN;
+  const Cloud c = withDuplicatesAndHoles (noisySphere (20000, 0.01f, 12));
   for (int k : {10, 40, 100}) {
     std::vector<std::int64_t> off[2];
     std::vector<std::int32_t> nbr[2];

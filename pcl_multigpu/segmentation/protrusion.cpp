@@ -432,17 +432,20 @@ field (const HostGraph& h, const GeodesicSearch* search, const std::int32_t* sou
 }
 
 /** \brief The point of largest finite value (the first of equal ones in g's order), -1 when there is
- *  none; d in g's order, or with to_old in that renumbering's (the point returned in g's numbers). */
+ *  none; d in g's order, or with to_old in that renumbering's (the point returned in g's numbers). With
+ *  `lower`, each d[i] first lowered to lower[i] (in the same pass). */
 std::int32_t
-farthest (const std::vector<double>& d, const std::int32_t* to_old = nullptr)
+farthest (std::vector<double>& d, const std::int32_t* to_old = nullptr, const double* lower = nullptr)
 {
   std::int32_t best = -1;
   double bd = -1;
-  for (std::size_t i = 0; i < d.size (); ++i)
+  for (std::size_t i = 0; i < d.size (); ++i) {
+    if (lower) d[i] = std::min (d[i], lower[i]);
     if (std::isfinite (d[i]) && (d[i] > bd || (to_old && d[i] == bd && to_old[i] < best))) {
       bd = d[i];
       best = to_old ? to_old[i] : static_cast<std::int32_t> (i);
     }
+  }
   return best;
 }
 
@@ -492,18 +495,7 @@ protrusionFunctionOn (const GeodesicGraph& g, const HostGraph& h, std::size_t m,
         // A device field bounded by the farthest distance so far: no point farther from `next` can get
         // nearer to it than to the representatives before (those beyond are +inf or an upper bound above).
         search->distances (&next, 1, bounded, -1, k == 0 ? kInf : dmin[at (next)]);
-        // Lowered and the farthest found in one pass (farthest()'s choice: the first of the largest).
-        std::int32_t best = -1;
-        double bd = -1;
-        for (std::size_t i = 0; i < n; ++i) {
-          const double v = std::min (dmin[i], bounded.distance[i]);
-          dmin[i] = v;
-          if (std::isfinite (v) && v > bd) {
-            bd = v;
-            best = static_cast<std::int32_t> (i);
-          }
-        }
-        next = best;
+        next = farthest (dmin, nullptr, bounded.distance.data ()); // lowered to it and searched in one pass
       } else {
         lowerToDistances (h, static_cast<std::int32_t> (at (next)), dmin, heap);
         next = farthest (dmin, dmin_to_old);
@@ -871,7 +863,7 @@ boundaryContext (const GeodesicGraph& g, const std::vector<double>& curvature)
 std::vector<PartBoundary>
 partBoundariesIn (const GeodesicGraph& g, const BoundaryContext& ctx, const std::vector<double>& curvature,
                   const std::vector<std::int32_t>& labels, double reach_factor, int bands, std::int32_t only, BoundaryScratchPool& pool,
-                  bool skip_concave = false, double min_curvature = 0.0, double max_widening = kInf)
+                  const ProtrusionParams* merge = nullptr)
 {
   const std::size_t n = g.n;
   std::int32_t parts = 0;
@@ -933,7 +925,10 @@ partBoundariesIn (const GeodesicGraph& g, const BoundaryContext& ctx, const std:
         ++kn;
       }
     pb.curvature = kn ? ksum / static_cast<double> (kn) : 0.0;
-    if (skip_concave && !(pb.curvature > min_curvature)) { // the merge step cannot join it: no bands needed
+    // For the merge step (merge set), the pairs it can never join are not measured to the end (widening
+    // +inf): a concave boundary (curvature at or below merge_curvature), no bands at all; a side widening
+    // to merge_widening, the search stopped there.
+    if (merge && !(pb.curvature > merge->merge_curvature)) {
       pb.widening = pb.widening_small = kInf;
       out[q] = std::move (pb);
       return;
@@ -947,6 +942,11 @@ partBoundariesIn (const GeodesicGraph& g, const BoundaryContext& ctx, const std:
     std::vector<std::int32_t>& touched = mine->touched;
     PointHeapT<true>& heap = mine->heap;
     heap.reset (dist.data (), n); // ties by point: the order of a heap of (distance, point) pairs
+    auto release = [&] { // the scratch as it was found: the heap empty, +inf everywhere
+      heap.clear ();
+      for (std::int32_t v : touched) dist[static_cast<std::size_t> (v)] = kInf;
+      touched.clear ();
+    };
     // Bands of width `band` from the boundary into each side (distances within the side).
     pb.bands_a.assign (static_cast<std::size_t> (bands), 0.0);
     pb.bands_b.assign (static_cast<std::size_t> (bands), 0.0);
@@ -960,23 +960,21 @@ partBoundariesIn (const GeodesicGraph& g, const BoundaryContext& ctx, const std:
     bool first_band = true;
     while (!heap.empty ()) {
       const std::size_t u = static_cast<std::size_t> (heap.pop ());
-      const std::pair<double, std::int32_t> it (dist[u], static_cast<std::int32_t> (u));
-      if (first_band && it.first >= band) {
+      const double du = dist[u];
+      if (first_band && du >= band) {
         first_band = false;
         const double pa = pb.bands_a[0], pbb = pb.bands_b[0];
         pb.perimeter = pa > 0 && pbb > 0 ? 0.5 * (pa + pbb) : std::max (pa, pbb);
         reach = std::min (band * bands, std::max (2.0 * band, reach_factor * pb.perimeter / (2.0 * M_PI)));
       }
-      if (it.first >= reach) continue;
-      const std::size_t j = static_cast<std::size_t> (it.first / band);
+      if (du >= reach) continue;
+      const std::size_t j = static_cast<std::size_t> (du / band);
       std::vector<double>& side = labels[u] == pb.a ? pb.bands_a : pb.bands_b;
       side[j] += disk[u] / band;
-      // A band beyond the first already at max_widening x the perimeter: the pair's widening (the largest
-      // such ratio, its bands only grow) is at least that, and the merge step will not join it.
-      if (j >= 1 && pb.perimeter > 0 && side[j] / pb.perimeter >= max_widening) {
-        heap.clear ();
-        for (std::int32_t v : touched) dist[static_cast<std::size_t> (v)] = kInf;
-        touched.clear ();
+      // A band beyond the first already at merge_widening x the perimeter: the pair's widening (the largest
+      // such ratio; its bands only grow) is at least that.
+      if (merge && j >= 1 && pb.perimeter > 0 && side[j] / pb.perimeter >= merge->merge_widening) {
+        release ();
         pb.widening = pb.widening_small = kInf;
         out[q] = std::move (pb);
         return;
@@ -984,15 +982,14 @@ partBoundariesIn (const GeodesicGraph& g, const BoundaryContext& ctx, const std:
       for (std::int64_t e = g.offsets[u]; e < g.offsets[u + 1]; ++e) {
         const std::size_t v = static_cast<std::size_t> (g.nbr[static_cast<std::size_t> (e)]);
         if (labels[v] != labels[u]) continue;
-        const double d = it.first + (g.length.empty () ? 1.0 : g.length[static_cast<std::size_t> (e)]);
+        const double d = du + (g.length.empty () ? 1.0 : g.length[static_cast<std::size_t> (e)]);
         if (d >= band * bands || !(d < dist[v])) continue;
         if (dist[v] == kInf) touched.push_back (static_cast<std::int32_t> (v));
         dist[v] = d;
         heap.update (static_cast<std::int32_t> (v));
       }
     }
-    for (std::int32_t v : touched) dist[static_cast<std::size_t> (v)] = kInf; // the heap is empty
-    touched.clear ();
+    release ();
     if (first_band) {
       const double pa = pb.bands_a[0], pbb = pb.bands_b[0];
       pb.perimeter = pa > 0 && pbb > 0 ? 0.5 * (pa + pbb) : std::max (pa, pbb);
@@ -1035,10 +1032,9 @@ mergeFlatBoundaries (const GeodesicGraph& g, const std::vector<double>& curvatur
   auto ms = [] (std::chrono::steady_clock::time_point a) { return std::chrono::duration<double, std::milli> (std::chrono::steady_clock::now () - a).count (); };
   const BoundaryContext ctx = boundaryContext (g, curvature); // the graph's figures: the same for every call
   BoundaryScratchPool pool; // the searches' arrays, for every call below
-  // Concave boundaries (curvature at or below merge_curvature) are never joined: measured without their
-  // bands (widening +inf), which are most of the step's time; nor are those whose bands widen to
-  // merge_widening: their searches stop there (widening +inf).
-  std::vector<PartBoundary> pbs = partBoundariesIn (g, ctx, curvature, labels, prm.merge_reach, 200, -1, pool, true, prm.merge_curvature, prm.merge_widening);
+  // The pairs the step cannot join are not measured to the end (partBoundariesIn's merge: most of the
+  // step's time was their bands).
+  std::vector<PartBoundary> pbs = partBoundariesIn (g, ctx, curvature, labels, prm.merge_reach, 200, -1, pool, &prm);
   detail::trace ("segmentation: the merge step's %zu part boundaries measured in %.1f ms", pbs.size (), ms (t0));
   for (;;) {
     const PartBoundary* best = nullptr;
@@ -1064,7 +1060,7 @@ mergeFlatBoundaries (const GeodesicGraph& g, const std::vector<double>& curvatur
       if (pb.b > b) --pb.b;
       kept.push_back (std::move (pb));
     }
-    for (PartBoundary& pb : partBoundariesIn (g, ctx, curvature, labels, prm.merge_reach, 200, a, pool, true, prm.merge_curvature, prm.merge_widening))
+    for (PartBoundary& pb : partBoundariesIn (g, ctx, curvature, labels, prm.merge_reach, 200, a, pool, &prm))
       kept.push_back (std::move (pb));
     std::sort (kept.begin (), kept.end (), [] (const PartBoundary& x, const PartBoundary& y) { return x.a != y.a ? x.a < y.a : x.b < y.b; });
     pbs.swap (kept);

@@ -154,12 +154,12 @@ passLanesKernel (const SmoothPoint* __restrict__ in, SmoothPoint* __restrict__ o
   reduceAndWrite<G> (sums, live, lane, p, scale, out, i);
 }
 
-// passLanesKernel<4>'s lanes and arithmetic (the same results bit for bit) on interleaved rows
+// passLanesKernel<4>'s lanes and arithmetic (built to give the same results bit for bit) on interleaved rows
 // (kRowInterleaved): lane l of a point's four reads its entries l, l + 4, l + 8, ... four at a time, one
 // 8-byte load a piece (rowSlot), where passLanesKernel<4> loads an entry (2 bytes) at a time. Counted,
 // not measured (NOTES-smoothing, "Four lanes reading interleaved rows"): the four lanes' gathers touch
-// 0.288 cache lines an edge against a thread a point's 0.405, and the rows' loads ~1.0 L1 wavefront a
-// point against ~4.5 for passLanesKernel<4>.
+// 0.288 cache lines an edge against a thread a point's 0.405; estimated, the rows' loads ~1.0 L1
+// wavefront a point against ~4.5 for passLanesKernel<4>.
 __global__ void __launch_bounds__ (kSmoothBlock)
 passLanesRowsKernel (const SmoothPoint* __restrict__ in, SmoothPoint* __restrict__ out, std::size_t begin, std::size_t n,
                      const RowHeader* __restrict__ hdr, const std::int16_t* __restrict__ n16, const std::int32_t* __restrict__ n32,

@@ -162,10 +162,10 @@ for s in $steps; do
     grep -vE "WARNING|^\[pcl_multigpu\]" "$out/segment2m.txt" | tail -3
     grep -E "level\(s\) from here\)|merge step's|digest" "$out/segment2m.txt" | tail -18 ;;
   segmentab)
-    # The salient rows' device searches stopped at the points after them (default) or at all of them.
-    for f in 0 1; do
-      echo "== PCL_MULTIGPU_SALIENT_FULL_ROWS=$f"
-      PCL_MULTIGPU_SALIENT_FULL_ROWS=$f PCL_MULTIGPU_TRACE=1 $B segmentation --devices cuda:0 --sizes 173000,2000000 > "$out/segmentab_$f.txt" 2>&1
+    # The grouping decided by landmarks' bounds (default) or from every pair (PCL_MULTIGPU_SALIENT_BOUNDS=0).
+    for f in 1 0; do
+      echo "== PCL_MULTIGPU_SALIENT_BOUNDS=$f"
+      PCL_MULTIGPU_SALIENT_BOUNDS=$f PCL_MULTIGPU_TRACE=1 $B segmentation --devices cuda:0 --sizes 173000,2000000 > "$out/segmentab_$f.txt" 2>&1
       grep -vE "WARNING|^\[pcl_multigpu\]" "$out/segmentab_$f.txt" | tail -3
       grep -E "level\(s\) from here\)|merge step's|digest" "$out/segmentab_$f.txt" | tail -18 # the 2M run's parts
     done > "$out/segmentab.txt" 2>&1

@@ -1358,6 +1358,57 @@ TEST (Segmentation, RenumberedHostSearchesKeepTheOriginalTies)
   EXPECT_EQ (differ, 0u);
 }
 
+TEST_P (Geodesic, GroupingByBoundsIsTheExactRule)
+{
+  // The grouping decided from landmarks' bounds (xyz given) against the rule from every pair (no xyz), on
+  // the figure with many salient points (a low threshold, one ring), at several factors, with the pool's
+  // search and without; then the figure twice over as two components (pairs across them: no distance).
+  const FigureGraph fig = figureGraph (pool_, 40000, 5);
+  const mg::ProtrusionResult pr = mg::protrusionFunction (fig.g, 60);
+  const std::vector<std::int32_t> salient = mg::salientPoints (fig.g, pr.value, 0.05, 1);
+  std::printf ("[ info     ] %zu salient points\n", salient.size ());
+  ASSERT_GE (salient.size (), 64u);
+  auto graph = std::make_shared<const mg::GeodesicGraph> (fig.g);
+  mg::GeodesicSearch search (pool_, graph);
+  std::size_t decided = 0;
+  for (double factor : {0.8, 1.0}) { // decided by the bounds, then left to every pair (at 40k points, seed 5)
+    const std::vector<std::int32_t> exact = mg::groupSalientPoints (fig.g, pr.value, salient, factor);
+    for (const mg::GeodesicSearch* on : std::initializer_list<const mg::GeodesicSearch*> {nullptr, &search}) {
+      mg::SalientGrouping st;
+      EXPECT_EQ (mg::groupSalientPoints (fig.g, pr.value, salient, factor, on, fig.xyz.data (), &st), exact) << "factor " << factor;
+      EXPECT_GE (st.landmarks, 1u);
+      EXPECT_LE (st.landmarks, 1u + 32u + 32u); // the budget, with the representatives a round asks for
+      decided += st.by_bounds ? 1 : 0;
+      std::printf ("[ info     ] factor %.1f: %zu representatives, %zu landmarks, %s\n", factor, exact.size (), st.landmarks,
+                   st.by_bounds ? "by the bounds" : "every pair");
+    }
+  }
+  EXPECT_GT (decided, 0u) << "the bounds never decided: the test would not check them";
+  // Two copies, the second one's points moved apart (another component of the graph).
+  const std::size_t n = fig.g.n;
+  mg::GeodesicGraph two = fig.g;
+  for (std::size_t i = 0; i < n; ++i) two.offsets.push_back (fig.g.offsets[i + 1] + static_cast<std::int64_t> (fig.g.nbr.size ()));
+  for (std::int32_t v : fig.g.nbr) two.nbr.push_back (v + static_cast<std::int32_t> (n));
+  two.length.insert (two.length.end (), fig.g.length.begin (), fig.g.length.end ());
+  two.n = 2 * n;
+  std::vector<float> xyz2 (fig.xyz);
+  for (std::size_t i = 0; i < n; ++i) xyz2.insert (xyz2.end (), {fig.xyz[3 * i] + 50.f, fig.xyz[3 * i + 1], fig.xyz[3 * i + 2]});
+  std::vector<double> value2 (pr.value);
+  for (std::size_t i = 0; i < n; ++i) value2.push_back (0.999 * pr.value[i]); // no ties with the first copy
+  const std::vector<std::int32_t> salient2 = mg::salientPoints (two, value2, 0.1, 1); // 88, both copies
+  ASSERT_GE (salient2.size (), 64u);
+  decided = 0;
+  for (double factor : {1.0, 0.8}) { // by the bounds, then every pair
+    mg::SalientGrouping st;
+    const std::vector<std::int32_t> exact = mg::groupSalientPoints (two, value2, salient2, factor);
+    EXPECT_EQ (mg::groupSalientPoints (two, value2, salient2, factor, nullptr, xyz2.data (), &st), exact) << "two copies, factor " << factor;
+    std::printf ("[ info     ] two copies, factor %.1f: %zu representatives, %zu landmarks, %s\n", factor, exact.size (), st.landmarks,
+                 st.by_bounds ? "by the bounds" : "every pair");
+    decided += st.by_bounds ? 1 : 0;
+  }
+  EXPECT_GT (decided, 0u) << "the bounds never decided across two components";
+}
+
 TEST_P (Geodesic, MergeStepFollowsItsDefinition)
 {
   // mergeFlatBoundaries (which measures only the joinable pairs, and after a join only the joined part's)

@@ -580,16 +580,181 @@ salientPoints (const GeodesicGraph& g, const std::vector<double>& value, double 
 
 namespace {
 
+/** \brief The distances from each of sources[0, m) to every point of `order`: out[a * s + j] (s =
+ *  order.size ()), on the search's devices when given, else by host searches, a source a task, each
+ *  stopped once its targets are settled (the same values either way, bit for bit). */
+void
+rowsTo (const HostGraph& h, const GeodesicSearch* search, const std::int32_t* sources, std::size_t m, const std::vector<std::int32_t>& order,
+        std::vector<double>& out)
+{
+  const std::size_t s = order.size ();
+  if (search) {
+    search->distancesBetween (sources, m, order.data (), s, out);
+    return;
+  }
+  out.assign (m * s, kInf);
+  parallelFor (m, [&] (std::size_t a) { distancesTo (h, sources[a], order.data (), s, out.data () + a * s); });
+}
+
+/** \brief The grouping's landmarks: at most this many rows (after the first point's) before the exact
+ *  computation takes over, in rounds of kGroupingRound. */
+constexpr std::size_t kGroupingLandmarks = 32;
+constexpr std::size_t kGroupingRound = 16;
+/** \brief Below this many salient points the pairwise distances are computed outright. */
+constexpr std::size_t kGroupingBoundsMin = 64;
+
+/** \brief The grouping decided from bounds on the pairwise distances, without all of them. The greedy rule
+ *  needs the mean pairwise distance only against the distances d(r, i) from the representatives, and on
+ *  an articulated shape those lie far from factor x mean (13.6% at the top level of the built-in figure at
+ *  2M points; 5% at 173k). With the exact rows of a few landmarks k (farthest-point sampled over the
+ *  salient points), every pair is bounded by the triangle inequality,
+ *      max_k |d(k, i) - d(k, j)|  <=  d(i, j)  <=  min_k d(k, i) + d(k, j),
+ *  hence the mean, and each decision of the greedy rule taken with the threshold anywhere in that range
+ *  is the decision of the exact rule (a relative slack of 1e-8 covers the distances' rounding and the
+ *  sums'; a representative's own row gives its d(r, i) exactly). Rounds of landmarks until every decision
+ *  is made; false when kGroupingLandmarks were not enough (the caller computes every pair: near the
+ *  threshold the bounds cannot decide, e.g. sub-parts whose salient points crowd it), with row0 = the
+ *  first point's row for it. Landmarks after the first are picked in rounds by the geodesic distance from
+ *  those before (the rows computed), lowered by the Euclidean distance to those picked in the same round
+ *  (xyz: only to spread a round's picks; it changes no decision). `used`: the rows computed. */
+bool
+groupByBounds (const HostGraph& h, const float* xyz, const std::vector<std::int32_t>& order, double factor, const GeodesicSearch* search,
+               std::vector<double>& row0, std::vector<std::size_t>& reps, std::size_t& used)
+{
+  const std::size_t s = order.size ();
+  // The bounds of pair (i, j), i < j, packed by rows: at(i, j) = i (2s - i - 1) / 2 + j - i - 1.
+  const std::size_t pairs = s * (s - 1) / 2;
+  auto at = [s] (std::size_t i, std::size_t j) { return i * (2 * s - i - 1) / 2 + (j - i - 1); };
+  std::vector<double> lo (pairs, 0.0), hi (pairs, kInf);
+  std::vector<double> rows;                 // the landmarks' rows, s a landmark
+  std::vector<std::int32_t> slot (s, -1);   // a point's row among them
+  std::vector<double> dm (s, kInf);         // the distance to the nearest landmark
+  std::vector<std::size_t> next (1, 0);     // the next round's landmarks (positions in order)
+  used = 0;
+  for (;;) {
+    std::vector<std::int32_t> sources;
+    for (std::size_t k : next) sources.push_back (order[k]);
+    std::vector<double> got;
+    rowsTo (h, search, sources.data (), sources.size (), order, got);
+    if (used == 0) row0.assign (got.begin (), got.begin () + static_cast<std::ptrdiff_t> (s));
+    const std::size_t first = rows.size () / s;
+    rows.insert (rows.end (), got.begin (), got.end ());
+    for (std::size_t a = 0; a < next.size (); ++a) slot[next[a]] = static_cast<std::int32_t> (first + a);
+    used += next.size ();
+    // The bounds with the new rows (a pair across components: |finite - inf| = inf below, inf + x above; two
+    // infinities change neither: the comparisons are false for NaN).
+#pragma omp parallel for schedule(dynamic, 16)
+    for (std::int64_t ii = 0; ii < static_cast<std::int64_t> (s) - 1; ++ii) {
+      const std::size_t i = static_cast<std::size_t> (ii);
+      double* l = lo.data () + at (i, i + 1);
+      double* u = hi.data () + at (i, i + 1);
+      for (std::size_t a = 0; a < next.size (); ++a) {
+        const double* r = got.data () + a * s;
+        const double ri = r[i];
+        for (std::size_t j = i + 1; j < s; ++j) {
+          const double dl = std::abs (ri - r[j]), du = ri + r[j];
+          l[j - i - 1] = dl > l[j - i - 1] ? dl : l[j - i - 1];
+          u[j - i - 1] = du < u[j - i - 1] ? du : u[j - i - 1];
+        }
+      }
+    }
+    for (std::size_t a = 0; a < next.size (); ++a)
+      for (std::size_t j = 0; j < s; ++j) dm[j] = std::min (dm[j], got[a * s + j]);
+    next.clear ();
+    bool covered = true; // every point reached by a landmark: a pair is finite exactly where its lower bound is
+    for (double v : dm) covered = covered && std::isfinite (v);
+    if (covered) {
+      double sum_lo = 0, sum_hi = 0;
+      std::size_t finite = 0;
+      for (std::size_t q = 0; q < pairs; ++q)
+        if (std::isfinite (lo[q])) {
+          sum_lo += lo[q];
+          sum_hi += hi[q];
+          ++finite;
+        }
+      if (finite == 0) return false;
+      const double t_lo = factor * sum_lo / static_cast<double> (finite) * (1 - 1e-8);
+      const double t_hi = factor * sum_hi / static_cast<double> (finite) * (1 + 1e-8);
+      // The greedy rule with the threshold in [t_lo, t_hi]: stopped at the first decision that it leaves open.
+      reps.clear ();
+      bool open = false;
+      for (std::size_t i = 0; i < s && !open; ++i) {
+        bool joined = false, maybe = false;
+        for (std::size_t r : reps) {
+          const double vlo = slot[r] >= 0 ? rows[static_cast<std::size_t> (slot[r]) * s + i] : lo[at (r, i)];
+          const double vhi = slot[r] >= 0 ? vlo : hi[at (r, i)];
+          if (vhi < t_lo) {
+            joined = true;
+            break;
+          }
+          if (vlo < t_hi) {
+            maybe = true;
+            if (slot[r] < 0) next.push_back (r); // its own row decides it, unless the threshold's range does not
+          }
+        }
+        if (joined) continue;
+        if (maybe) open = true;
+        else reps.push_back (i);
+      }
+      if (!open) return true;
+    }
+    if (used >= 1 + kGroupingLandmarks) return false;
+    // The next round: the representatives it asked for, then the farthest points from the landmarks, each
+    // pick lowering its neighbours' claims by their Euclidean distance to it.
+    std::sort (next.begin (), next.end ());
+    next.erase (std::unique (next.begin (), next.end ()), next.end ());
+    std::vector<double> claim (dm);
+    auto pick = [&] (std::size_t k) {
+      const float* p = xyz + 3 * static_cast<std::size_t> (order[k]);
+      for (std::size_t j = 0; j < s; ++j) {
+        const float* q = xyz + 3 * static_cast<std::size_t> (order[j]);
+        const double dx = static_cast<double> (p[0]) - q[0], dy = static_cast<double> (p[1]) - q[1], dz = static_cast<double> (p[2]) - q[2];
+        claim[j] = std::min (claim[j], std::sqrt (dx * dx + dy * dy + dz * dz));
+      }
+      claim[k] = -1;
+    };
+    for (std::size_t k : next) pick (k);
+    const std::size_t round = std::min (kGroupingRound, 1 + kGroupingLandmarks - used);
+    while (next.size () < round) {
+      std::size_t best = s;
+      for (std::size_t j = 0; j < s; ++j)
+        if (slot[j] < 0 && claim[j] >= 0 && (best == s || claim[j] > claim[best])) best = j;
+      if (best == s) break;
+      next.push_back (best);
+      pick (best);
+    }
+    if (next.empty ()) return false;
+  }
+}
+
 std::vector<std::int32_t>
 groupSalientPointsOn (const HostGraph& h, const std::vector<double>& value, const std::vector<std::int32_t>& salient, double factor,
-                      const GeodesicSearch* search)
+                      const GeodesicSearch* search, const float* xyz, SalientGrouping* stats)
 {
   std::vector<std::int32_t> order (salient);
   std::sort (order.begin (), order.end (), [&] (std::int32_t a, std::int32_t b) {
     return value[static_cast<std::size_t> (a)] != value[static_cast<std::size_t> (b)] ? value[static_cast<std::size_t> (a)] > value[static_cast<std::size_t> (b)] : a < b;
   });
   const std::size_t s = order.size ();
+  if (stats) *stats = SalientGrouping ();
   if (s < 2) return order;
+  std::vector<double> row0; // the first point's row, when the bounds computed it
+  // PCL_MULTIGPU_SALIENT_BOUNDS=0: every pair computed (for A/B timings; the same representatives).
+  static const bool bounds = detail::envNumber ("PCL_MULTIGPU_SALIENT_BOUNDS", 1) != 0;
+  if (bounds && xyz && s >= kGroupingBoundsMin) {
+    std::vector<std::size_t> reps;
+    std::size_t used = 0;
+    const bool decided = groupByBounds (h, xyz, order, factor, search, row0, reps, used);
+    if (stats) {
+      stats->landmarks = used;
+      stats->by_bounds = decided;
+    }
+    if (decided) {
+      std::vector<std::int32_t> out;
+      for (std::size_t r : reps) out.push_back (order[r]);
+      return out;
+    }
+  }
   // Pairwise geodesic distances. The rows are taken in an order of their own, rank[0] = the first point,
   // then the others by decreasing distance from it (its row gives those): each row wants only the points
   // after it in that order, which gather ever closer to the first one, so its search stops sooner (the
@@ -603,7 +768,9 @@ groupSalientPointsOn (const HostGraph& h, const std::vector<double>& value, cons
   std::vector<double> d (s * s, kInf);
   for (std::size_t i = 0; i < s; ++i) d[i * s + i] = 0.0;
   std::vector<double> first (s - 1);
-  if (search) {
+  if (!row0.empty ()) {
+    std::copy (row0.begin () + 1, row0.end (), first.begin ()); // the same values: a search's settled points are final
+  } else if (search) {
     search->distancesBetween (order.data (), 1, order.data () + 1, s - 1, first);
   } else {
     distancesTo (h, order[0], order.data () + 1, s - 1, first.data ());
@@ -660,9 +827,9 @@ groupSalientPointsOn (const HostGraph& h, const std::vector<double>& value, cons
 
 std::vector<std::int32_t>
 groupSalientPoints (const GeodesicGraph& g, const std::vector<double>& value, const std::vector<std::int32_t>& salient, double factor,
-                    const GeodesicSearch* search)
+                    const GeodesicSearch* search, const float* xyz, SalientGrouping* stats)
 {
-  return groupSalientPointsOn (HostGraph (g), value, salient, factor, search);
+  return groupSalientPointsOn (HostGraph (g), value, salient, factor, search, xyz, stats);
 }
 
 std::vector<std::uint8_t>
@@ -1092,10 +1259,11 @@ segmentLevels (const GeodesicGraph& g, const float* xyz, const ProtrusionParams&
   t = Clock::now ();
   // A shape whose farthest points stand out little (a blob, a sphere) has no protrusions: one part.
   std::size_t salient_count = 0;
+  SalientGrouping grouping;
   if (pr.relief >= prm.min_relief) {
     const std::vector<std::int32_t> salient = salientPoints (g, pr.value, prm.threshold, prm.rings);
     salient_count = salient.size ();
-    out.representatives = groupSalientPointsOn (h, pr.value, salient, prm.group, search);
+    out.representatives = groupSalientPointsOn (h, pr.value, salient, prm.group, search, xyz, &grouping);
   }
   out.ms.salient = since (t);
   if (prm.core_fraction > 0) {
@@ -1115,10 +1283,11 @@ segmentLevels (const GeodesicGraph& g, const float* xyz, const ProtrusionParams&
   if (prm.refine) refineProtrusionBoundaries (g, jetGaussianCurvature (g, xyz), out.labels);
   out.ms.refine = since (t);
   const auto t_deeper = Clock::now ();
-  detail::trace ("segmentation: %zu points (%d level(s) from here): relief %.3f, %zu salient points, %zu protrusions; function %.1f, "
-                 "salient %.1f, core %.1f, cut %.1f, refine %.1f ms%s",
-                 g.n, prm.levels, pr.relief, salient_count, out.representatives.size (), out.ms.function, out.ms.salient, out.ms.core,
-                 out.ms.cut, out.ms.refine, search ? " (device fields)" : "");
+  detail::trace ("segmentation: %zu points (%d level(s) from here): relief %.3f, %zu salient points (%zu landmarks, %s), %zu protrusions; "
+                 "function %.1f, salient %.1f, core %.1f, cut %.1f, refine %.1f ms%s",
+                 g.n, prm.levels, pr.relief, salient_count, grouping.landmarks, grouping.by_bounds ? "bounds" : "every pair",
+                 out.representatives.size (), out.ms.function, out.ms.salient, out.ms.core, out.ms.cut, out.ms.refine,
+                 search ? " (device fields)" : "");
   if (prm.levels <= 1) return out;
   // The hierarchical extension: each part segmented again on its own graph.
   ProtrusionParams inner = prm;

@@ -38,13 +38,25 @@ ProtrusionResult protrusionFunction (const GeodesicGraph& g, std::size_t m, cons
  *  `threshold` (in the normalised [0, 1] scale), by decreasing value. */
 std::vector<std::int32_t> salientPoints (const GeodesicGraph& g, const std::vector<double>& value, double threshold, int rings = 2);
 
+/** \brief How groupSalientPoints() went: the landmarks' rows it computed, and whether their bounds
+ *  decided the grouping (else every pair was computed). */
+struct SalientGrouping
+{
+  std::size_t landmarks = 0;
+  bool by_bounds = false;
+};
+
 /** \brief Step (iii): salient points closer (geodesically) than the mean pairwise geodesic distance of all
  *  salient points are one protrusion; each protrusion is represented by its highest-valued point. Greedy
  *  by decreasing value: a point joins the first representative within factor x that distance, else it
  *  becomes one (factor 1: the paper's rule). Returns the representatives by decreasing value. The
- *  distances on the devices of `search` when given (whole fields there), else stopped host searches. */
+ *  distances on the devices of `search` when given, else by host searches stopped at their targets.
+ *  With xyz (the graph's points, packed) and 64 salient points or more, the rule is first decided from
+ *  bounds on the mean given by a few landmarks' rows (the same representatives: each decision is the exact
+ *  rule's, or the pairs are all computed after all; see protrusion.cpp's groupByBounds()). */
 std::vector<std::int32_t> groupSalientPoints (const GeodesicGraph& g, const std::vector<double>& value, const std::vector<std::int32_t>& salient,
-                                              double factor = 1.0, const GeodesicSearch* search = nullptr);
+                                              double factor = 1.0, const GeodesicSearch* search = nullptr, const float* xyz = nullptr,
+                                              SalientGrouping* stats = nullptr);
 
 /** \brief Step (iv): the core. The shortest graph paths between every pair of representatives are traced;
  *  a region is grown over the graph from the point of lowest value, always taking the neighbouring point

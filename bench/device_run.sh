@@ -7,7 +7,7 @@
 #         bunny/{bun000,bun045}.ply, models/{kitten.xyz,building.ply}, velodyne/*); carry [".devrun"].
 # There:  bash bench/device_run.sh .devrun/b.tar.xz STEP...   (steps: tests quick knn sweep big consumers smooth icp icpfast
 #         icppeer4m smoothlanes smoothprofile knn10 geodesic geodesicsweep geodesicplain geodesic10m segment normals
-#         normalsfast normalsmorton smoothab segmentab core;
+#         normalsfast normalsmorton smoothab segmentab core segmentoff;
 #         default: tests knn sweep big consumers smooth icp geodesic)
 # Logs go to $OUT/<step>.txt; a summary is printed last.
 set -uo pipefail
@@ -158,9 +158,14 @@ for s in $steps; do
     grep -vE "^\s*smoothing +[0-9]+%|WARNING" "$out/whole.txt" | tail -6
     $B test_geodesic --gtest_filter='*cuda*' > "$out/test_geodesic.txt" 2>&1
     echo "== test_geodesic"; grep -E "^\[  (PASSED|FAILED) " "$out/test_geodesic.txt" | head -6; grep -A4 -m2 "Failure" "$out/test_geodesic.txt" | head -10
-    PCL_MULTIGPU_TRACE=1 $B segmentation --devices cuda:0 --sizes 2000000 > "$out/segment2m.txt" 2>&1
-    grep -vE "WARNING|^\[pcl_multigpu\]" "$out/segment2m.txt" | tail -3
+    PCL_MULTIGPU_TRACE=1 $B segmentation --devices cuda:0 --sizes 173000,2000000 > "$out/segment2m.txt" 2>&1
+    grep -vE "WARNING|^\[pcl_multigpu\]" "$out/segment2m.txt" | tail -4
     grep -E "level\(s\) from here\)|merge step's|digest" "$out/segment2m.txt" | tail -18 ;;
+  segmentoff)
+    # core's segmentation again with every pair of salient points measured (the grouping before 44d8818).
+    PCL_MULTIGPU_SALIENT_BOUNDS=0 PCL_MULTIGPU_TRACE=1 $B segmentation --devices cuda:0 --sizes 173000,2000000 > "$out/segmentoff.txt" 2>&1
+    grep -vE "WARNING|^\[pcl_multigpu\]" "$out/segmentoff.txt" | tail -4
+    grep -E "level\(s\) from here\)|digest" "$out/segmentoff.txt" | tail -9 ;;
   segmentab)
     # The grouping decided by landmarks' bounds (default) or from every pair (PCL_MULTIGPU_SALIENT_BOUNDS=0).
     for f in 1 0; do

@@ -7,7 +7,7 @@
 #         bunny/{bun000,bun045}.ply, models/{kitten.xyz,building.ply}, velodyne/*); carry [".devrun"].
 # There:  bash bench/device_run.sh .devrun/b.tar.xz STEP...   (steps: tests quick knn sweep big consumers smooth icp icpfast
 #         icppeer4m smoothlanes smoothprofile knn10 geodesic geodesicsweep geodesicplain geodesic10m segment normals
-#         normalsfast normalsmorton smoothab segmentab core segmentoff;
+#         normalsfast normalsmorton smoothab segmentab core slim segmentoff;
 #         default: tests knn sweep big consumers smooth icp geodesic)
 # Logs go to $OUT/<step>.txt; a summary is printed last.
 set -uo pipefail
@@ -161,6 +161,22 @@ for s in $steps; do
     PCL_MULTIGPU_TRACE=1 $B segmentation --devices cuda:0 --sizes 173000,2000000 > "$out/segment2m.txt" 2>&1
     grep -vE "WARNING|^\[pcl_multigpu\]" "$out/segment2m.txt" | tail -4
     grep -E "level\(s\) from here\)|merge step's|digest" "$out/segment2m.txt" | tail -18 ;;
+  slim)
+    # core in about four minutes, the most wanted first: the -4 and 4 lane passes at Table 2's size, the
+    # smoothing tests with every knob on, the segmentation traced, then test_geodesic.
+    for g in -4 4; do
+      echo "== PCL_MULTIGPU_SMOOTH_LANES=$g"
+      PCL_MULTIGPU_SMOOTH_LANES=$g $B smoothing --devices cuda:0 --iterations 50 --no-mls 2>&1 | grep -E "build|smoothing:|total"
+    done > "$out/slim.txt" 2>&1
+    cat "$out/slim.txt"
+    PCL_MULTIGPU_SMOOTH_ENCODE=1 PCL_MULTIGPU_GABRIEL_WARP=1 PCL_MULTIGPU_SMOOTH_LANES=-4 $B test_smoothing --gtest_filter='*cuda*' > "$out/test_smoothing_knobs.txt" 2>&1
+    echo "== test_smoothing_knobs"; grep -E "^\[  (PASSED|FAILED) " "$out/test_smoothing_knobs.txt" | head -6
+    grep -A4 -m2 "Failure" "$out/test_smoothing_knobs.txt" | head -10
+    PCL_MULTIGPU_TRACE=1 $B segmentation --devices cuda:0 --sizes 173000,2000000 > "$out/segment2m.txt" 2>&1
+    grep -vE "WARNING|^\[pcl_multigpu\]" "$out/segment2m.txt" | tail -4
+    grep -E "level\(s\) from here\)|digest" "$out/segment2m.txt" | tail -12
+    $B test_geodesic --gtest_filter='*cuda*' > "$out/test_geodesic.txt" 2>&1
+    echo "== test_geodesic"; grep -E "^\[  (PASSED|FAILED) " "$out/test_geodesic.txt" | head -6; grep -A4 -m2 "Failure" "$out/test_geodesic.txt" | head -10 ;;
   segmentoff)
     # core's segmentation again with every pair of salient points measured (the grouping before 44d8818).
     PCL_MULTIGPU_SALIENT_BOUNDS=0 PCL_MULTIGPU_TRACE=1 $B segmentation --devices cuda:0 --sizes 173000,2000000 > "$out/segmentoff.txt" 2>&1

@@ -1363,6 +1363,8 @@ TEST_P (Geodesic, GroupingByBoundsIsTheExactRule)
   // The grouping decided from landmarks' bounds (xyz given) against the rule from every pair (no xyz), on
   // the figure with many salient points (a low threshold, one ring), at several factors, with the pool's
   // search and without; then the figure twice over as two components (pairs across them: no distance).
+  if (std::getenv ("PCL_MULTIGPU_SALIENT_BOUNDS") && std::string (std::getenv ("PCL_MULTIGPU_SALIENT_BOUNDS")) == "0")
+    GTEST_SKIP () << "PCL_MULTIGPU_SALIENT_BOUNDS=0: the bounds are off";
   const FigureGraph fig = figureGraph (pool_, 40000, 5);
   const mg::ProtrusionResult pr = mg::protrusionFunction (fig.g, 60);
   const std::vector<std::int32_t> salient = mg::salientPoints (fig.g, pr.value, 0.05, 1);
@@ -1370,20 +1372,21 @@ TEST_P (Geodesic, GroupingByBoundsIsTheExactRule)
   ASSERT_GE (salient.size (), 64u);
   auto graph = std::make_shared<const mg::GeodesicGraph> (fig.g);
   mg::GeodesicSearch search (pool_, graph);
-  std::size_t decided = 0;
+  std::size_t decided = 0, fell_back = 0;
   for (double factor : {0.8, 1.0}) { // decided by the bounds, then left to every pair (at 40k points, seed 5)
     const std::vector<std::int32_t> exact = mg::groupSalientPoints (fig.g, pr.value, salient, factor);
     for (const mg::GeodesicSearch* on : std::initializer_list<const mg::GeodesicSearch*> {nullptr, &search}) {
       mg::SalientGrouping st;
       EXPECT_EQ (mg::groupSalientPoints (fig.g, pr.value, salient, factor, on, fig.xyz.data (), &st), exact) << "factor " << factor;
       EXPECT_GE (st.landmarks, 1u);
-      EXPECT_LE (st.landmarks, 1u + 32u + 32u); // the budget, with the representatives a round asks for
       decided += st.by_bounds ? 1 : 0;
+      fell_back += st.by_bounds ? 0 : 1;
       std::printf ("[ info     ] factor %.1f: %zu representatives, %zu landmarks, %s\n", factor, exact.size (), st.landmarks,
                    st.by_bounds ? "by the bounds" : "every pair");
     }
   }
   EXPECT_GT (decided, 0u) << "the bounds never decided: the test would not check them";
+  EXPECT_GT (fell_back, 0u) << "every grouping decided by the bounds: the fallback (the first row reused) is not checked";
   // Two copies, the second one's points moved apart (another component of the graph).
   const std::size_t n = fig.g.n;
   mg::GeodesicGraph two = fig.g;
@@ -1397,16 +1400,65 @@ TEST_P (Geodesic, GroupingByBoundsIsTheExactRule)
   for (std::size_t i = 0; i < n; ++i) value2.push_back (0.999 * pr.value[i]); // no ties with the first copy
   const std::vector<std::int32_t> salient2 = mg::salientPoints (two, value2, 0.1, 1); // 88, both copies
   ASSERT_GE (salient2.size (), 64u);
+  ASSERT_TRUE (std::any_of (salient2.begin (), salient2.end (), [n] (std::int32_t v) { return static_cast<std::size_t> (v) < n; }));
+  ASSERT_TRUE (std::any_of (salient2.begin (), salient2.end (), [n] (std::int32_t v) { return static_cast<std::size_t> (v) >= n; }));
+  mg::GeodesicSearch search2 (pool_, std::make_shared<const mg::GeodesicGraph> (two));
   decided = 0;
   for (double factor : {1.0, 0.8}) { // by the bounds, then every pair
-    mg::SalientGrouping st;
     const std::vector<std::int32_t> exact = mg::groupSalientPoints (two, value2, salient2, factor);
-    EXPECT_EQ (mg::groupSalientPoints (two, value2, salient2, factor, nullptr, xyz2.data (), &st), exact) << "two copies, factor " << factor;
-    std::printf ("[ info     ] two copies, factor %.1f: %zu representatives, %zu landmarks, %s\n", factor, exact.size (), st.landmarks,
-                 st.by_bounds ? "by the bounds" : "every pair");
-    decided += st.by_bounds ? 1 : 0;
+    for (const mg::GeodesicSearch* on : std::initializer_list<const mg::GeodesicSearch*> {nullptr, &search2}) {
+      mg::SalientGrouping st;
+      EXPECT_EQ (mg::groupSalientPoints (two, value2, salient2, factor, on, xyz2.data (), &st), exact) << "two copies, factor " << factor;
+      std::printf ("[ info     ] two copies, factor %.1f: %zu representatives, %zu landmarks, %s\n", factor, exact.size (), st.landmarks,
+                   st.by_bounds ? "by the bounds" : "every pair");
+      decided += st.by_bounds ? 1 : 0;
+    }
   }
   EXPECT_GT (decided, 0u) << "the bounds never decided across two components";
+}
+
+TEST (Segmentation, GroupingByBoundsOnRandomGraphs)
+{
+  // The bounds against every pair on small random clouds of one to four components (blobs far apart),
+  // random values, 64-200 salient points, factors from 0.02 to 1.6: the same representatives every time,
+  // and both outcomes (decided by the bounds, and every pair after all) seen.
+  if (std::getenv ("PCL_MULTIGPU_SALIENT_BOUNDS") && std::string (std::getenv ("PCL_MULTIGPU_SALIENT_BOUNDS")) == "0")
+    GTEST_SKIP () << "PCL_MULTIGPU_SALIENT_BOUNDS=0: the bounds are off";
+  const mg::DevicePool::Ptr pool = mg::DevicePool::create ("cpu");
+  std::mt19937 rng (41);
+  std::normal_distribution<float> normal (0.f, 1.f);
+  std::uniform_real_distribution<double> unit (0.0, 1.0);
+  std::size_t decided = 0, fell_back = 0, calls = 0;
+  for (int trial = 0; trial < 24; ++trial) {
+    const int blobs = 1 + trial % 4;
+    std::vector<float> xyz;
+    for (int b = 0; b < blobs; ++b) {
+      const std::size_t m = 150 + rng () % 250;
+      for (std::size_t i = 0; i < m; ++i) { // a noisy elongated blob, 10 units from the next
+        float p[3] = {3.f * normal (rng), normal (rng), 0.3f * normal (rng)};
+        xyz.insert (xyz.end (), {p[0] + 40.f * static_cast<float> (b), p[1], p[2]});
+      }
+    }
+    const std::size_t n = xyz.size () / 3;
+    const mg::GeodesicGraph g = mg::gabrielGraph (pool, xyz.data (), n, 3 * sizeof (float), 10, 0.65f);
+    std::vector<double> value (n);
+    for (double& v : value) v = unit (rng);
+    std::vector<std::int32_t> salient (n);
+    for (std::size_t i = 0; i < n; ++i) salient[i] = static_cast<std::int32_t> (i);
+    std::shuffle (salient.begin (), salient.end (), rng);
+    salient.resize (std::min<std::size_t> (n, 64 + rng () % 137));
+    for (double factor : {0.02, 0.1, 0.3, 0.5, 0.7, 0.9, 1.1, 1.3, 1.6}) {
+      mg::SalientGrouping st;
+      EXPECT_EQ (mg::groupSalientPoints (g, value, salient, factor, nullptr, xyz.data (), &st), mg::groupSalientPoints (g, value, salient, factor))
+          << "trial " << trial << ", factor " << factor;
+      decided += st.by_bounds ? 1 : 0;
+      fell_back += st.by_bounds ? 0 : 1;
+      ++calls;
+    }
+  }
+  std::printf ("[ info     ] %zu groupings: %zu decided by the bounds, %zu from every pair\n", calls, decided, fell_back);
+  EXPECT_GT (decided, 0u);
+  EXPECT_GT (fell_back, 0u);
 }
 
 TEST_P (Geodesic, MergeStepFollowsItsDefinition)

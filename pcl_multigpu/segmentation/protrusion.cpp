@@ -596,8 +596,8 @@ rowsTo (const HostGraph& h, const GeodesicSearch* search, const std::int32_t* so
   parallelFor (m, [&] (std::size_t a) { distancesTo (h, sources[a], order.data (), s, out.data () + a * s); });
 }
 
-/** \brief The grouping's landmarks: at most this many rows (after the first point's) before the exact
- *  computation takes over, in rounds of kGroupingRound. */
+/** \brief The grouping's landmarks: rounds of kGroupingRound rows after the first point's until this many
+ *  (and the representatives' own rows that a round asks for) before the exact computation takes over. */
 constexpr std::size_t kGroupingLandmarks = 32;
 constexpr std::size_t kGroupingRound = 16;
 /** \brief Below this many salient points the pairwise distances are computed outright. */
@@ -610,11 +610,13 @@ constexpr std::size_t kGroupingBoundsMin = 64;
  *  salient points), every pair is bounded by the triangle inequality,
  *      max_k |d(k, i) - d(k, j)|  <=  d(i, j)  <=  min_k d(k, i) + d(k, j),
  *  hence the mean, and each decision of the greedy rule taken with the threshold anywhere in that range
- *  is the decision of the exact rule (a relative slack of 1e-8 covers the distances' rounding and the
- *  sums'; a representative's own row gives its d(r, i) exactly). Rounds of landmarks until every decision
- *  is made; false when kGroupingLandmarks were not enough (the caller computes every pair: near the
- *  threshold the bounds cannot decide, e.g. sub-parts whose salient points crowd it), with row0 = the
- *  first point's row for it. Landmarks after the first are picked in rounds by the geodesic distance from
+ *  is the decision of the exact rule (a slack of 1e-8 of the threshold and 1e-9 of the longest
+ *  distance covers the sums' rounding and the distances', the triangle inequality holding for the
+ *  rounded distances only to a few ulps of their lengths; a representative's own row gives its d(r, i)
+ *  to the last bit or two: the exact rule may measure the pair from i's side). Rounds of landmarks until
+ *  every decision is made; false when kGroupingLandmarks (and the representatives' rows) were not enough,
+ *  or the rows did not reach every point (the caller computes every pair: near the threshold the bounds
+ *  cannot decide, e.g. sub-parts whose salient points crowd it), with row0 = the first point's row for it. Landmarks after the first are picked in rounds by the geodesic distance from
  *  those before (the rows computed), lowered by the Euclidean distance to those picked in the same round
  *  (xyz: only to spread a round's picks; it changes no decision). `used`: the rows computed. */
 bool
@@ -630,6 +632,7 @@ groupByBounds (const HostGraph& h, const float* xyz, const std::vector<std::int3
   std::vector<std::int32_t> slot (s, -1);   // a point's row among them
   std::vector<double> dm (s, kInf);         // the distance to the nearest landmark
   std::vector<std::size_t> next (1, 0);     // the next round's landmarks (positions in order)
+  double longest = 0;                       // the longest finite distance of the rows
   used = 0;
   for (;;) {
     std::vector<std::int32_t> sources;
@@ -642,24 +645,28 @@ groupByBounds (const HostGraph& h, const float* xyz, const std::vector<std::int3
     for (std::size_t a = 0; a < next.size (); ++a) slot[next[a]] = static_cast<std::int32_t> (first + a);
     used += next.size ();
     // The bounds with the new rows (a pair across components: |finite - inf| = inf below, inf + x above; two
-    // infinities change neither: the comparisons are false for NaN).
-#pragma omp parallel for schedule(dynamic, 16)
-    for (std::int64_t ii = 0; ii < static_cast<std::int64_t> (s) - 1; ++ii) {
-      const std::size_t i = static_cast<std::size_t> (ii);
-      double* l = lo.data () + at (i, i + 1);
-      double* u = hi.data () + at (i, i + 1);
-      for (std::size_t a = 0; a < next.size (); ++a) {
-        const double* r = got.data () + a * s;
-        const double ri = r[i];
-        for (std::size_t j = i + 1; j < s; ++j) {
-          const double dl = std::abs (ri - r[j]), du = ri + r[j];
-          l[j - i - 1] = dl > l[j - i - 1] ? dl : l[j - i - 1];
-          u[j - i - 1] = du < u[j - i - 1] ? du : u[j - i - 1];
+    // infinities change neither: the comparisons are false for NaN), 16 of the pairs' rows a task.
+    parallelFor ((s + 14) / 16, [&] (std::size_t block) {
+      for (std::size_t i = 16 * block; i < std::min (s - 1, 16 * block + 16); ++i) {
+        double* l = lo.data () + at (i, i + 1);
+        double* u = hi.data () + at (i, i + 1);
+        for (std::size_t a = 0; a < next.size (); ++a) {
+          const double* r = got.data () + a * s;
+          const double ri = r[i];
+          for (std::size_t j = i + 1; j < s; ++j) {
+            const double dl = std::abs (ri - r[j]), du = ri + r[j];
+            l[j - i - 1] = dl > l[j - i - 1] ? dl : l[j - i - 1];
+            u[j - i - 1] = du < u[j - i - 1] ? du : u[j - i - 1];
+          }
         }
       }
-    }
+    });
     for (std::size_t a = 0; a < next.size (); ++a)
-      for (std::size_t j = 0; j < s; ++j) dm[j] = std::min (dm[j], got[a * s + j]);
+      for (std::size_t j = 0; j < s; ++j) {
+        const double v = got[a * s + j];
+        dm[j] = std::min (dm[j], v);
+        if (std::isfinite (v)) longest = std::max (longest, v);
+      }
     next.clear ();
     bool covered = true; // every point reached by a landmark: a pair is finite exactly where its lower bound is
     for (double v : dm) covered = covered && std::isfinite (v);
@@ -673,13 +680,15 @@ groupByBounds (const HostGraph& h, const float* xyz, const std::vector<std::int3
           ++finite;
         }
       if (finite == 0) return false;
-      const double t_lo = factor * sum_lo / static_cast<double> (finite) * (1 - 1e-8);
-      const double t_hi = factor * sum_hi / static_cast<double> (finite) * (1 + 1e-8);
+      const double t_lo = factor * (sum_lo / static_cast<double> (finite) * (1 - 1e-8) - 1e-9 * longest);
+      const double t_hi = factor * (sum_hi / static_cast<double> (finite) * (1 + 1e-8) + 1e-9 * longest);
       // The greedy rule with the threshold in [t_lo, t_hi]: stopped at the first decision that it leaves open.
       reps.clear ();
       bool open = false;
+      std::vector<std::size_t> ask; // representatives whose rows would decide the open decision
       for (std::size_t i = 0; i < s && !open; ++i) {
         bool joined = false, maybe = false;
+        ask.clear ();
         for (std::size_t r : reps) {
           const double vlo = slot[r] >= 0 ? rows[static_cast<std::size_t> (slot[r]) * s + i] : lo[at (r, i)];
           const double vhi = slot[r] >= 0 ? vlo : hi[at (r, i)];
@@ -689,7 +698,7 @@ groupByBounds (const HostGraph& h, const float* xyz, const std::vector<std::int3
           }
           if (vlo < t_hi) {
             maybe = true;
-            if (slot[r] < 0) next.push_back (r); // its own row decides it, unless the threshold's range does not
+            if (slot[r] < 0) ask.push_back (r); // its own row decides it, unless the threshold's range does not
           }
         }
         if (joined) continue;
@@ -697,6 +706,7 @@ groupByBounds (const HostGraph& h, const float* xyz, const std::vector<std::int3
         else reps.push_back (i);
       }
       if (!open) return true;
+      next = ask;
     }
     if (used >= 1 + kGroupingLandmarks) return false;
     // The next round: the representatives it asked for, then the farthest points from the landmarks, each
@@ -716,9 +726,14 @@ groupByBounds (const HostGraph& h, const float* xyz, const std::vector<std::int3
     for (std::size_t k : next) pick (k);
     const std::size_t round = std::min (kGroupingRound, 1 + kGroupingLandmarks - used);
     while (next.size () < round) {
+      // The points no row reached first (another component), then the largest claims.
       std::size_t best = s;
+      auto before = [&] (std::size_t a, std::size_t b) {
+        const bool ua = !std::isfinite (dm[a]), ub = !std::isfinite (dm[b]);
+        return ua != ub ? ua : claim[a] > claim[b];
+      };
       for (std::size_t j = 0; j < s; ++j)
-        if (slot[j] < 0 && claim[j] >= 0 && (best == s || claim[j] > claim[best])) best = j;
+        if (slot[j] < 0 && claim[j] >= 0 && (best == s || before (j, best))) best = j;
       if (best == s) break;
       next.push_back (best);
       pick (best);

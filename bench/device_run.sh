@@ -22,6 +22,28 @@ B=/tmp/bundle/run
 out=${OUT:-/tmp/out}
 mkdir -p "$out"
 cd /tmp/w
+# Shared by core and slim: the pass at Table 2's size, 50 iterations, with each lanes setting given;
+# test_smoothing with every knob on; test_geodesic; the 173k and 2M segmentation traced (its log: $1).
+lanes50 () {
+  for g in "$@"; do
+    echo "== PCL_MULTIGPU_SMOOTH_LANES=$g"
+    PCL_MULTIGPU_SMOOTH_LANES=$g $B smoothing --devices cuda:0 --iterations 50 --no-mls 2>&1 | grep -E "build|smoothing:|total"
+  done
+}
+knob_tests () {
+  PCL_MULTIGPU_SMOOTH_ENCODE=1 PCL_MULTIGPU_GABRIEL_WARP=1 PCL_MULTIGPU_SMOOTH_LANES=-4 $B test_smoothing --gtest_filter='*cuda*' > "$out/test_smoothing_knobs.txt" 2>&1
+  echo "== test_smoothing_knobs"; grep -E "^\[  (PASSED|FAILED) " "$out/test_smoothing_knobs.txt" | head -6
+  grep -A4 -m2 "Failure" "$out/test_smoothing_knobs.txt" | head -10
+}
+geodesic_tests () {
+  $B test_geodesic --gtest_filter='*cuda*' > "$out/test_geodesic.txt" 2>&1
+  echo "== test_geodesic"; grep -E "^\[  (PASSED|FAILED) " "$out/test_geodesic.txt" | head -6; grep -A4 -m2 "Failure" "$out/test_geodesic.txt" | head -10
+}
+segment_traced () {
+  PCL_MULTIGPU_TRACE=1 $B segmentation --devices cuda:0 --sizes 173000,2000000 > "$out/$1" 2>&1
+  grep -vE "WARNING|^\[pcl_multigpu\]" "$out/$1" | tail -4
+  grep -E "level\(s\) from here\)|merge step's|digest" "$out/$1" | tail -18
+}
 nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.max.sm --format=csv,noheader | tee "$out/gpu.txt"
 for s in $steps; do
   case $s in
@@ -144,39 +166,23 @@ for s in $steps; do
   core)
     # The least a short device budget should run (tenth session): the three four-lane pass kernels at Table
     # 2's size, the smoothing and geodesic suites with the opt-in knobs, Table 2's whole run with them, the
-    # 2M segmentation traced. Each line's log is kept.
-    for g in 0 -4 4; do
-      echo "== PCL_MULTIGPU_SMOOTH_LANES=$g"
-      PCL_MULTIGPU_SMOOTH_LANES=$g $B smoothing --devices cuda:0 --iterations 50 --no-mls 2>&1 | grep -E "build|smoothing:|total"
-    done > "$out/core.txt" 2>&1
+    # 173k and 2M segmentation traced. Each line's log is kept.
+    lanes50 0 -4 4 > "$out/core.txt" 2>&1
     cat "$out/core.txt"
-    PCL_MULTIGPU_SMOOTH_ENCODE=1 PCL_MULTIGPU_GABRIEL_WARP=1 PCL_MULTIGPU_SMOOTH_LANES=-4 $B test_smoothing --gtest_filter='*cuda*' > "$out/test_smoothing_knobs.txt" 2>&1
-    echo "== test_smoothing_knobs"; grep -E "^\[  (PASSED|FAILED) " "$out/test_smoothing_knobs.txt" | head -6
-    grep -A4 -m2 "Failure" "$out/test_smoothing_knobs.txt" | head -10
+    knob_tests
     echo "== whole run, lanes -4, the warp encoder and Gabriel rows"
     PCL_MULTIGPU_SMOOTH_ENCODE=1 PCL_MULTIGPU_GABRIEL_WARP=1 PCL_MULTIGPU_SMOOTH_LANES=-4 $B smoothing --devices cuda:0 --no-mls > "$out/whole.txt" 2>&1
     grep -vE "^\s*smoothing +[0-9]+%|WARNING" "$out/whole.txt" | tail -6
-    $B test_geodesic --gtest_filter='*cuda*' > "$out/test_geodesic.txt" 2>&1
-    echo "== test_geodesic"; grep -E "^\[  (PASSED|FAILED) " "$out/test_geodesic.txt" | head -6; grep -A4 -m2 "Failure" "$out/test_geodesic.txt" | head -10
-    PCL_MULTIGPU_TRACE=1 $B segmentation --devices cuda:0 --sizes 173000,2000000 > "$out/segment2m.txt" 2>&1
-    grep -vE "WARNING|^\[pcl_multigpu\]" "$out/segment2m.txt" | tail -4
-    grep -E "level\(s\) from here\)|merge step's|digest" "$out/segment2m.txt" | tail -18 ;;
+    geodesic_tests
+    segment_traced segment2m.txt ;;
   slim)
     # core in about four minutes, the most wanted first: the -4 and 4 lane passes at Table 2's size, the
     # smoothing tests with every knob on, the segmentation traced, then test_geodesic.
-    for g in -4 4; do
-      echo "== PCL_MULTIGPU_SMOOTH_LANES=$g"
-      PCL_MULTIGPU_SMOOTH_LANES=$g $B smoothing --devices cuda:0 --iterations 50 --no-mls 2>&1 | grep -E "build|smoothing:|total"
-    done > "$out/slim.txt" 2>&1
+    lanes50 -4 4 > "$out/slim.txt" 2>&1
     cat "$out/slim.txt"
-    PCL_MULTIGPU_SMOOTH_ENCODE=1 PCL_MULTIGPU_GABRIEL_WARP=1 PCL_MULTIGPU_SMOOTH_LANES=-4 $B test_smoothing --gtest_filter='*cuda*' > "$out/test_smoothing_knobs.txt" 2>&1
-    echo "== test_smoothing_knobs"; grep -E "^\[  (PASSED|FAILED) " "$out/test_smoothing_knobs.txt" | head -6
-    grep -A4 -m2 "Failure" "$out/test_smoothing_knobs.txt" | head -10
-    PCL_MULTIGPU_TRACE=1 $B segmentation --devices cuda:0 --sizes 173000,2000000 > "$out/segment2m.txt" 2>&1
-    grep -vE "WARNING|^\[pcl_multigpu\]" "$out/segment2m.txt" | tail -4
-    grep -E "level\(s\) from here\)|digest" "$out/segment2m.txt" | tail -12
-    $B test_geodesic --gtest_filter='*cuda*' > "$out/test_geodesic.txt" 2>&1
-    echo "== test_geodesic"; grep -E "^\[  (PASSED|FAILED) " "$out/test_geodesic.txt" | head -6; grep -A4 -m2 "Failure" "$out/test_geodesic.txt" | head -10 ;;
+    knob_tests
+    segment_traced segment2m.txt
+    geodesic_tests ;;
   segmentoff)
     # core's segmentation again with every pair of salient points measured (the grouping before 44d8818).
     PCL_MULTIGPU_SALIENT_BOUNDS=0 PCL_MULTIGPU_TRACE=1 $B segmentation --devices cuda:0 --sizes 173000,2000000 > "$out/segmentoff.txt" 2>&1

@@ -616,9 +616,11 @@ constexpr std::size_t kGroupingBoundsMin = 64;
  *  to the last bit or two: the exact rule may measure the pair from i's side). Rounds of landmarks until
  *  every decision is made; false when kGroupingLandmarks (and the representatives' rows) were not enough,
  *  or the rows did not reach every point (the caller computes every pair: near the threshold the bounds
- *  cannot decide, e.g. sub-parts whose salient points crowd it), with row0 = the first point's row for it. Landmarks after the first are picked in rounds by the geodesic distance from
- *  those before (the rows computed), lowered by the Euclidean distance to those picked in the same round
- *  (xyz: only to spread a round's picks; it changes no decision). `used`: the rows computed. */
+ *  cannot decide, e.g. sub-parts whose salient points crowd it), with row0 = the first point's row for
+ *  it. Landmarks after the first are picked in rounds: the points no row reached first, then by the
+ *  geodesic distance from those before (the rows computed), lowered by the Euclidean distance to those
+ *  picked in the same round (xyz: only to spread a round's picks; it changes no decision). `used`: the
+ *  rows computed. */
 bool
 groupByBounds (const HostGraph& h, const float* xyz, const std::vector<std::int32_t>& order, double factor, const GeodesicSearch* search,
                std::vector<double>& row0, std::vector<std::size_t>& reps, std::size_t& used)

@@ -7,7 +7,7 @@
 #         bunny/{bun000,bun045}.ply, models/{kitten.xyz,building.ply}, velodyne/*); carry [".devrun"].
 # There:  bash bench/device_run.sh .devrun/b.tar.xz STEP...   (steps: tests quick knn sweep big consumers smooth icp icpfast
 #         icppeer4m smoothlanes smoothprofile knn10 geodesic geodesicsweep geodesicplain geodesic10m segment normals
-#         normalsfast normalsmorton smoothab segmentab core slim segmentoff;
+#         normalsfast normalsmorton smoothab core slim segmentoff;
 #         default: tests knn sweep big consumers smooth icp geodesic)
 # Logs go to $OUT/<step>.txt; a summary is printed last.
 set -uo pipefail
@@ -22,7 +22,7 @@ B=/tmp/bundle/run
 out=${OUT:-/tmp/out}
 mkdir -p "$out"
 cd /tmp/w
-# Shared by core and slim: the pass at Table 2's size, 50 iterations, with each lanes setting given;
+# Shared by core, slim and segmentoff: the pass at Table 2's size, 50 iterations, with each lanes setting given;
 # test_smoothing with every knob on; test_geodesic; the 173k and 2M segmentation traced (its log: $1).
 lanes50 () {
   for g in "$@"; do
@@ -185,18 +185,7 @@ for s in $steps; do
     geodesic_tests ;;
   segmentoff)
     # core's segmentation again with every pair of salient points measured (the grouping before 44d8818).
-    PCL_MULTIGPU_SALIENT_BOUNDS=0 PCL_MULTIGPU_TRACE=1 $B segmentation --devices cuda:0 --sizes 173000,2000000 > "$out/segmentoff.txt" 2>&1
-    grep -vE "WARNING|^\[pcl_multigpu\]" "$out/segmentoff.txt" | tail -4
-    grep -E "level\(s\) from here\)|digest" "$out/segmentoff.txt" | tail -9 ;;
-  segmentab)
-    # The grouping decided by landmarks' bounds (default) or from every pair (PCL_MULTIGPU_SALIENT_BOUNDS=0).
-    for f in 1 0; do
-      echo "== PCL_MULTIGPU_SALIENT_BOUNDS=$f"
-      PCL_MULTIGPU_SALIENT_BOUNDS=$f PCL_MULTIGPU_TRACE=1 $B segmentation --devices cuda:0 --sizes 173000,2000000 > "$out/segmentab_$f.txt" 2>&1
-      grep -vE "WARNING|^\[pcl_multigpu\]" "$out/segmentab_$f.txt" | tail -3
-      grep -E "level\(s\) from here\)|merge step's|digest" "$out/segmentab_$f.txt" | tail -18 # the 2M run's parts
-    done > "$out/segmentab.txt" 2>&1
-    cat "$out/segmentab.txt" ;;
+    PCL_MULTIGPU_SALIENT_BOUNDS=0 segment_traced segmentoff.txt ;;
   segment)
     $B segmentation --devices cuda:0 --sizes 2600,4700,10400,43000,173000,2000000 > "$out/segment.txt" 2>&1
     grep -vE "WARNING" "$out/segment.txt" | tail -9 ;;

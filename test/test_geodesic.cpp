@@ -1358,13 +1358,24 @@ TEST (Segmentation, RenumberedHostSearchesKeepTheOriginalTies)
   EXPECT_EQ (differ, 0u);
 }
 
+namespace {
+
+/** \brief Whether the caller turned the grouping's bounds off (PCL_MULTIGPU_SALIENT_BOUNDS=0). */
+bool
+salientBoundsOff ()
+{
+  const char* v = std::getenv ("PCL_MULTIGPU_SALIENT_BOUNDS");
+  return v && std::string (v) == "0";
+}
+
+} // namespace
+
 TEST_P (Geodesic, GroupingByBoundsIsTheExactRule)
 {
   // The grouping decided from landmarks' bounds (xyz given) against the rule from every pair (no xyz), on
   // the figure with many salient points (a low threshold, one ring), at several factors, with the pool's
   // search and without; then the figure twice over as two components (pairs across them: no distance).
-  if (std::getenv ("PCL_MULTIGPU_SALIENT_BOUNDS") && std::string (std::getenv ("PCL_MULTIGPU_SALIENT_BOUNDS")) == "0")
-    GTEST_SKIP () << "PCL_MULTIGPU_SALIENT_BOUNDS=0: the bounds are off";
+  if (salientBoundsOff ()) GTEST_SKIP () << "PCL_MULTIGPU_SALIENT_BOUNDS=0: the bounds are off";
   const FigureGraph fig = figureGraph (pool_, 40000, 5);
   const mg::ProtrusionResult pr = mg::protrusionFunction (fig.g, 60);
   const std::vector<std::int32_t> salient = mg::salientPoints (fig.g, pr.value, 0.05, 1);
@@ -1422,8 +1433,7 @@ TEST (Segmentation, GroupingByBoundsOnRandomGraphs)
   // The bounds against every pair on small random clouds of one to four components (blobs far apart),
   // random values, 64-200 salient points, factors from 0.02 to 1.6: the same representatives every time,
   // and both outcomes (decided by the bounds, and every pair after all) seen.
-  if (std::getenv ("PCL_MULTIGPU_SALIENT_BOUNDS") && std::string (std::getenv ("PCL_MULTIGPU_SALIENT_BOUNDS")) == "0")
-    GTEST_SKIP () << "PCL_MULTIGPU_SALIENT_BOUNDS=0: the bounds are off";
+  if (salientBoundsOff ()) GTEST_SKIP () << "PCL_MULTIGPU_SALIENT_BOUNDS=0: the bounds are off";
   const mg::DevicePool::Ptr pool = mg::DevicePool::create ("cpu");
   std::mt19937 rng (41);
   std::normal_distribution<float> normal (0.f, 1.f);
@@ -1434,7 +1444,7 @@ TEST (Segmentation, GroupingByBoundsOnRandomGraphs)
     std::vector<float> xyz;
     for (int b = 0; b < blobs; ++b) {
       const std::size_t m = 150 + rng () % 250;
-      for (std::size_t i = 0; i < m; ++i) { // a noisy elongated blob, 10 units from the next
+      for (std::size_t i = 0; i < m; ++i) { // a noisy elongated blob (sigma 3 along x), centres 40 apart
         float p[3] = {3.f * normal (rng), normal (rng), 0.3f * normal (rng)};
         xyz.insert (xyz.end (), {p[0] + 40.f * static_cast<float> (b), p[1], p[2]});
       }

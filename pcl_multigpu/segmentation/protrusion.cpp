@@ -711,10 +711,9 @@ groupByBounds (const HostGraph& h, const float* xyz, const std::vector<std::int3
       next = ask;
     }
     if (used >= 1 + kGroupingLandmarks) return false;
-    // The next round: the representatives it asked for, then the farthest points from the landmarks, each
-    // pick lowering its neighbours' claims by their Euclidean distance to it.
-    std::sort (next.begin (), next.end ());
-    next.erase (std::unique (next.begin (), next.end ()), next.end ());
+    // The next round: the representatives it asked for (distinct, as the representatives are), then the
+    // farthest points from the landmarks, each pick lowering its neighbours' claims by their Euclidean
+    // distance to it.
     std::vector<double> claim (dm);
     auto pick = [&] (std::size_t k) {
       const float* p = xyz + 3 * static_cast<std::size_t> (order[k]);
@@ -755,7 +754,7 @@ groupSalientPointsOn (const HostGraph& h, const std::vector<double>& value, cons
   const std::size_t s = order.size ();
   if (stats) *stats = SalientGrouping ();
   if (s < 2) return order;
-  std::vector<double> row0; // the first point's row, when the bounds computed it
+  std::vector<double> row0; // the first point's row (the bounds compute it first)
   // PCL_MULTIGPU_SALIENT_BOUNDS=0: every pair computed (for A/B timings; the same representatives).
   static const bool bounds = detail::envNumber ("PCL_MULTIGPU_SALIENT_BOUNDS", 1) != 0;
   if (bounds && xyz && s >= kGroupingBoundsMin) {
@@ -784,15 +783,8 @@ groupSalientPointsOn (const HostGraph& h, const std::vector<double>& value, cons
   // the host, a search a row, stopped once its points are settled.
   std::vector<double> d (s * s, kInf);
   for (std::size_t i = 0; i < s; ++i) d[i * s + i] = 0.0;
-  std::vector<double> first (s - 1);
-  if (!row0.empty ()) {
-    std::copy (row0.begin () + 1, row0.end (), first.begin ()); // the same values: a search's settled points are final
-  } else if (search) {
-    search->distancesBetween (order.data (), 1, order.data () + 1, s - 1, first);
-  } else {
-    distancesTo (h, order[0], order.data () + 1, s - 1, first.data ());
-  }
-  for (std::size_t j = 1; j < s; ++j) d[j] = d[j * s] = first[j - 1];
+  if (row0.empty ()) rowsTo (h, search, order.data (), 1, order, row0); // else the bounds' first row: the same values
+  for (std::size_t j = 1; j < s; ++j) d[j] = d[j * s] = row0[j];
   std::vector<std::size_t> rank (s - 1); // positions in `order` of the rows after the first
   for (std::size_t j = 0; j + 1 < s; ++j) rank[j] = j + 1;
   std::sort (rank.begin (), rank.end (), [&] (std::size_t a, std::size_t b) { return d[a] != d[b] ? d[a] > d[b] : a < b; });

@@ -596,12 +596,20 @@ rowsTo (const HostGraph& h, const GeodesicSearch* search, const std::int32_t* so
   parallelFor (m, [&] (std::size_t a) { distancesTo (h, sources[a], order.data (), s, out.data () + a * s); });
 }
 
-/** \brief The grouping's landmarks: rounds of kGroupingRound rows after the first point's until this many
- *  (and the representatives' own rows that a round asks for) before the exact computation takes over. */
-constexpr std::size_t kGroupingLandmarks = 32;
+/** \brief The grouping's landmarks: the first point's row, then rounds of at least kGroupingRound rows, up
+ *  to 1 + 2 kGroupingRound before any prediction, at most max (1 + 2 kGroupingRound, s / 3) in all (s
+ *  salient points; the representatives' own rows that a round asks for included). */
 constexpr std::size_t kGroupingRound = 16;
 /** \brief Below this many salient points the pairwise distances are computed outright. */
 constexpr std::size_t kGroupingBoundsMin = 64;
+
+/** \brief Exact rows of some salient points: at[a] a position in the grouping's order (at[0] = 0, the
+ *  first point), rows[a * s + j] its distance to order[j]. */
+struct LandmarkRows
+{
+  std::vector<std::size_t> at;
+  std::vector<double> rows;
+};
 
 /** \brief The grouping decided from bounds on the pairwise distances, without all of them. The greedy rule
  *  needs the mean pairwise distance only against the distances d(r, i) from the representatives, and on
@@ -614,37 +622,46 @@ constexpr std::size_t kGroupingBoundsMin = 64;
  *  distance covers the sums' rounding and the distances', the triangle inequality holding for the
  *  rounded distances only to a few ulps of their lengths; a representative's own row gives its d(r, i)
  *  to the last bit or two: the exact rule may measure the pair from i's side). Rounds of landmarks until
- *  every decision is made; false when kGroupingLandmarks (and the representatives' rows) were not enough,
- *  or the rows did not reach every point (the caller computes every pair: near the threshold the bounds
- *  cannot decide, e.g. sub-parts whose salient points crowd it), with row0 = the first point's row for
- *  it. Landmarks after the first are picked in rounds: the points no row reached first, then by the
- *  geodesic distance from those before (the rows computed), lowered by the Euclidean distance to those
- *  picked in the same round (xyz: only to spread a round's picks; it changes no decision). `used`: the
- *  rows computed. */
+ *  every decision is made. After 33 rows the rounds go on only where the threshold's range is predicted
+ *  to close in on the decisions within the budget (s / 3 rows): its half-width w against the margin m of
+ *  the decisions taken at its midpoint (each pair without a row at the middle of its bounds), w falling
+ *  as used^-p with p measured over the last two rounds (clamped to [0.3, 2]), the next round sized to
+ *  1.2x the rows predicted. False when the budget or the prediction gives up, or the rows did not reach
+ *  every point: the caller computes the other pairs (near the threshold the bounds cannot decide, e.g.
+ *  sub-parts whose salient points crowd it), with `lm` = the rows computed here (the first one first),
+ *  none of them wasted. Landmarks after the first are picked in rounds: the points no row reached first,
+ *  then by the geodesic distance from those before (the rows computed), lowered by the Euclidean distance
+ *  to those picked in the same round (xyz: only to spread a round's picks; it changes no decision).
+ *  `used`: the rows computed. */
 bool
 groupByBounds (const HostGraph& h, const float* xyz, const std::vector<std::int32_t>& order, double factor, const GeodesicSearch* search,
-               std::vector<double>& row0, std::vector<std::size_t>& reps, std::size_t& used)
+               LandmarkRows& lm, std::vector<std::size_t>& reps, std::size_t& used)
 {
   const std::size_t s = order.size ();
+  const std::size_t first_rows = 1 + 2 * kGroupingRound, budget = std::max (first_rows, s / 3);
   // The bounds of pair (i, j), i < j, packed by rows: at(i, j) = i (2s - i - 1) / 2 + j - i - 1.
   const std::size_t pairs = s * (s - 1) / 2;
   auto at = [s] (std::size_t i, std::size_t j) { return i * (2 * s - i - 1) / 2 + (j - i - 1); };
   std::vector<double> lo (pairs, 0.0), hi (pairs, kInf);
-  std::vector<double> rows;                 // the landmarks' rows, s a landmark
-  std::vector<std::int32_t> slot (s, -1);   // a point's row among them
-  std::vector<double> dm (s, kInf);         // the distance to the nearest landmark
-  std::vector<std::size_t> next (1, 0);     // the next round's landmarks (positions in order)
-  double longest = 0;                       // the longest finite distance of the rows
+  lm.at.clear ();
+  lm.rows.clear ();
+  std::vector<std::int32_t> slot (s, -1); // a point's row among the landmarks'
+  std::vector<double> dm (s, kInf);       // the distance to the nearest landmark
+  std::vector<std::size_t> next (1, 0);   // the next round's landmarks (positions in order)
+  double longest = 0;                     // the longest finite distance of the rows
+  double w_before = 0;                    // the threshold's half-width at the last evaluation from first_rows on
+  std::size_t used_before = 0;
   used = 0;
   for (;;) {
     std::vector<std::int32_t> sources;
     for (std::size_t k : next) sources.push_back (order[k]);
     std::vector<double> got;
     rowsTo (h, search, sources.data (), sources.size (), order, got);
-    if (used == 0) row0.assign (got.begin (), got.begin () + static_cast<std::ptrdiff_t> (s));
-    const std::size_t first = rows.size () / s;
-    rows.insert (rows.end (), got.begin (), got.end ());
-    for (std::size_t a = 0; a < next.size (); ++a) slot[next[a]] = static_cast<std::int32_t> (first + a);
+    for (std::size_t a = 0; a < next.size (); ++a) {
+      slot[next[a]] = static_cast<std::int32_t> (lm.at.size ());
+      lm.at.push_back (next[a]);
+    }
+    lm.rows.insert (lm.rows.end (), got.begin (), got.end ());
     used += next.size ();
     // The bounds with the new rows (a pair across components: |finite - inf| = inf below, inf + x above; two
     // infinities change neither: the comparisons are false for NaN), 16 of the pairs' rows a task.
@@ -670,6 +687,7 @@ groupByBounds (const HostGraph& h, const float* xyz, const std::vector<std::int3
         if (std::isfinite (v)) longest = std::max (longest, v);
       }
     next.clear ();
+    std::size_t round = kGroupingRound;
     bool covered = true; // every point reached by a landmark: a pair is finite exactly where its lower bound is
     for (double v : dm) covered = covered && std::isfinite (v);
     if (covered) {
@@ -684,6 +702,7 @@ groupByBounds (const HostGraph& h, const float* xyz, const std::vector<std::int3
       if (finite == 0) return false;
       const double t_lo = factor * (sum_lo / static_cast<double> (finite) * (1 - 1e-8) - 1e-9 * longest);
       const double t_hi = factor * (sum_hi / static_cast<double> (finite) * (1 + 1e-8) + 1e-9 * longest);
+      auto row = [&] (std::size_t r, std::size_t i) { return lm.rows[static_cast<std::size_t> (slot[r]) * s + i]; };
       // The greedy rule with the threshold in [t_lo, t_hi]: stopped at the first decision that it leaves open.
       reps.clear ();
       bool open = false;
@@ -692,7 +711,7 @@ groupByBounds (const HostGraph& h, const float* xyz, const std::vector<std::int3
         bool joined = false, maybe = false;
         ask.clear ();
         for (std::size_t r : reps) {
-          const double vlo = slot[r] >= 0 ? rows[static_cast<std::size_t> (slot[r]) * s + i] : lo[at (r, i)];
+          const double vlo = slot[r] >= 0 ? row (r, i) : lo[at (r, i)];
           const double vhi = slot[r] >= 0 ? vlo : hi[at (r, i)];
           if (vhi < t_lo) {
             joined = true;
@@ -708,9 +727,41 @@ groupByBounds (const HostGraph& h, const float* xyz, const std::vector<std::int3
         else reps.push_back (i);
       }
       if (!open) return true;
+      if (used >= budget) return false;
+      if (used >= first_rows) {
+        if (used_before == 0) return false; // no prediction (the rows before did not reach every point)
+        // The prediction: the margin of the decisions taken at the range's midpoint, against its half-width.
+        const double t_mid = 0.5 * (t_lo + t_hi), w = 0.5 * (t_hi - t_lo);
+        double margin = kInf;
+        std::vector<std::size_t> mid_reps;
+        for (std::size_t i = 0; i < s; ++i) {
+          bool joined = false;
+          for (std::size_t r : mid_reps) {
+            const double v = slot[r] >= 0 ? row (r, i) : 0.5 * (lo[at (r, i)] + hi[at (r, i)]);
+            if (!std::isfinite (v)) continue; // another component: never joined
+            margin = std::min (margin, std::abs (v - t_mid));
+            if (v < t_mid) {
+              joined = true;
+              break;
+            }
+          }
+          if (!joined) mid_reps.push_back (i);
+        }
+        const bool progress = w < w_before && margin > 0; // else no progress, or a decision at the midpoint itself
+        const double p = progress ? std::min (2.0, std::max (0.3, std::log (w_before / w) / std::log (static_cast<double> (used) / static_cast<double> (used_before)))) : 1.0;
+        const double need = progress ? static_cast<double> (used) * std::pow (std::max (1.0, w / margin), 1.0 / p) : kInf;
+        detail::trace ("segmentation: %zu salient points, %zu rows: the threshold within %.3g%%, decisions %.3g%% from it (p %.2f): %.0f rows predicted, %zu at most",
+                       s, used, 100 * w / t_mid, 100 * margin / t_mid, p, need, budget);
+        if (need > static_cast<double> (budget)) return false;
+        round = static_cast<std::size_t> (std::max (static_cast<double> (kGroupingRound), std::ceil (1.2 * need) - static_cast<double> (used)));
+      }
+      if (used > kGroupingRound) { // from the second round on, for the prediction
+        w_before = 0.5 * (t_hi - t_lo);
+        used_before = used;
+      }
       next = ask;
     }
-    if (used >= 1 + kGroupingLandmarks) return false;
+    if (used >= budget) return false;
     // The next round: the representatives it asked for (distinct, as the representatives are), then the
     // farthest points from the landmarks, each pick lowering its neighbours' claims by their Euclidean
     // distance to it.
@@ -725,7 +776,8 @@ groupByBounds (const HostGraph& h, const float* xyz, const std::vector<std::int3
       claim[k] = -1;
     };
     for (std::size_t k : next) pick (k);
-    const std::size_t round = std::min (kGroupingRound, 1 + kGroupingLandmarks - used);
+    round = std::min (round, budget - used);
+    if (used < first_rows) round = std::min (round, first_rows - used);
     while (next.size () < round) {
       // The points no row reached first (another component), then the largest claims.
       std::size_t best = s;
@@ -754,13 +806,13 @@ groupSalientPointsOn (const HostGraph& h, const std::vector<double>& value, cons
   const std::size_t s = order.size ();
   if (stats) *stats = SalientGrouping ();
   if (s < 2) return order;
-  std::vector<double> row0; // the first point's row (the bounds compute it first)
+  LandmarkRows lm; // rows computed outright (the bounds' landmarks, else the first point's)
   // PCL_MULTIGPU_SALIENT_BOUNDS=0: every pair computed (for A/B timings; the same representatives).
   static const bool bounds = detail::envNumber ("PCL_MULTIGPU_SALIENT_BOUNDS", 1) != 0;
   if (bounds && xyz && s >= kGroupingBoundsMin) {
     std::vector<std::size_t> reps;
     std::size_t used = 0;
-    const bool decided = groupByBounds (h, xyz, order, factor, search, row0, reps, used);
+    const bool decided = groupByBounds (h, xyz, order, factor, search, lm, reps, used);
     if (stats) {
       stats->landmarks = used;
       stats->by_bounds = decided;
@@ -771,26 +823,37 @@ groupSalientPointsOn (const HostGraph& h, const std::vector<double>& value, cons
       return out;
     }
   }
-  // Pairwise geodesic distances. The rows are taken in an order of their own, rank[0] = the first point,
-  // then the others by decreasing distance from it (its row gives those): each row wants only the points
-  // after it in that order, which gather ever closer to the first one, so its search stops sooner (the
-  // host's searches of the sub-parts of the built-in figure settled 2-3x fewer points than in value order;
-  // the distances are the same to the last bit or two, d(a, b) and d(b, a) rounding apart, and each pair
-  // is computed from the same side on the host and the devices). With a search, on its devices from any
-  // thread (not only onDevice()'s: one call keeps a device busy with hundreds of searches at once, where
-  // the host runs a row a thread), all rows in one call (GeodesicSearch::distancesBetween, upper: a block
-  // a source, each stopped once its points are final: a whole field's values, bit for bit); without, on
-  // the host, a search a row, stopped once its points are settled.
+  // Pairwise geodesic distances: the rows computed already (the first point's at least; a pair of two
+  // such points from the earlier's row), then the other points' rows in an order of their own, by
+  // decreasing distance from the first point: each row wants only the points after it in that order,
+  // which gather ever closer to the first one, so its search stops sooner (the host's searches of the
+  // sub-parts of the built-in figure settled 2-3x fewer points than in value order; the distances are
+  // the same to the last bit or two, d(a, b) and d(b, a) rounding apart, and each pair is computed from
+  // the same side on the host and the devices). With a search, on its devices from any thread (not only
+  // onDevice()'s: one call keeps a device busy with hundreds of searches at once, where the host runs a
+  // row a thread), all rows in one call (GeodesicSearch::distancesBetween, upper: a block a source, each
+  // stopped once its points are final: a whole field's values, bit for bit); without, on the host, a
+  // search a row, stopped once its points are settled.
+  if (lm.at.empty ()) {
+    lm.at.assign (1, 0);
+    rowsTo (h, search, order.data (), 1, order, lm.rows);
+  }
   std::vector<double> d (s * s, kInf);
   for (std::size_t i = 0; i < s; ++i) d[i * s + i] = 0.0;
-  if (row0.empty ()) rowsTo (h, search, order.data (), 1, order, row0); // else the bounds' first row: the same values
-  for (std::size_t j = 1; j < s; ++j) d[j] = d[j * s] = row0[j];
-  std::vector<std::size_t> rank (s - 1); // positions in `order` of the rows after the first
-  for (std::size_t j = 0; j + 1 < s; ++j) rank[j] = j + 1;
+  std::vector<char> done (s, 0); // the points with a row
+  for (std::size_t a = lm.at.size (); a-- > 0;) {
+    const std::size_t k = lm.at[a];
+    done[k] = 1;
+    for (std::size_t j = 0; j < s; ++j)
+      if (j != k) d[k * s + j] = d[j * s + k] = lm.rows[a * s + j];
+  }
+  std::vector<std::size_t> rank; // positions in `order` of the other rows (d[j]: the first point's row)
+  for (std::size_t j = 0; j < s; ++j)
+    if (!done[j]) rank.push_back (j);
   std::sort (rank.begin (), rank.end (), [&] (std::size_t a, std::size_t b) { return d[a] != d[b] ? d[a] > d[b] : a < b; });
-  std::vector<std::int32_t> ranked (s - 1);
-  for (std::size_t j = 0; j + 1 < s; ++j) ranked[j] = order[rank[j]];
-  const std::size_t r = s - 1; // rows (and targets) among the ranked points
+  const std::size_t r = rank.size (); // rows (and targets) among the ranked points
+  std::vector<std::int32_t> ranked (r);
+  for (std::size_t j = 0; j < r; ++j) ranked[j] = order[rank[j]];
   auto keep = [&] (std::size_t a, std::size_t b, double v) { d[rank[a] * s + rank[b]] = d[rank[b] * s + rank[a]] = v; };
   // PCL_MULTIGPU_SALIENT_FULL_ROWS=1: every device row waits for all the points (for A/B timings).
   static const bool full_rows = detail::envNumber ("PCL_MULTIGPU_SALIENT_FULL_ROWS", 0) != 0;

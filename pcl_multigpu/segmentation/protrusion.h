@@ -53,7 +53,8 @@ struct SalientGrouping
  *  distances on the devices of `search` when given, else by host searches stopped at their targets.
  *  With xyz (the graph's points, packed) and 64 salient points or more, the rule is first decided from
  *  bounds on the mean given by a few landmarks' rows (the same representatives: each decision is the exact
- *  rule's, or the pairs are all computed after all; see protrusion.cpp's groupByBounds()). */
+ *  rule's, or the other pairs are computed after all, the landmarks' rows kept; see protrusion.cpp's
+ *  groupByBounds()). */
 std::vector<std::int32_t> groupSalientPoints (const GeodesicGraph& g, const std::vector<double>& value, const std::vector<std::int32_t>& salient,
                                               double factor = 1.0, const GeodesicSearch* search = nullptr, const float* xyz = nullptr,
                                               SalientGrouping* stats = nullptr);

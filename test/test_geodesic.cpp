@@ -1384,7 +1384,8 @@ TEST_P (Geodesic, GroupingByBoundsIsTheExactRule)
   auto graph = std::make_shared<const mg::GeodesicGraph> (fig.g);
   mg::GeodesicSearch search (pool_, graph);
   std::size_t decided = 0, fell_back = 0;
-  for (double factor : {0.8, 1.0}) { // decided by the bounds, then left to every pair (at 40k points, seed 5)
+  std::size_t past_33 = 0; // groupings that went on past the first 33 rows (106 salient points: 35 at most)
+  for (double factor : {0.8, 1.0, 1.1}) { // by the bounds from 33 rows, from 35, then every pair (at 40k points, seed 5)
     const std::vector<std::int32_t> exact = mg::groupSalientPoints (fig.g, pr.value, salient, factor);
     for (const mg::GeodesicSearch* on : std::initializer_list<const mg::GeodesicSearch*> {nullptr, &search}) {
       mg::SalientGrouping st;
@@ -1392,12 +1393,14 @@ TEST_P (Geodesic, GroupingByBoundsIsTheExactRule)
       EXPECT_GE (st.landmarks, 1u);
       decided += st.by_bounds ? 1 : 0;
       fell_back += st.by_bounds ? 0 : 1;
+      past_33 += st.landmarks > 33 ? 1 : 0;
       std::printf ("[ info     ] factor %.1f: %zu representatives, %zu landmarks, %s\n", factor, exact.size (), st.landmarks,
                    st.by_bounds ? "by the bounds" : "every pair");
     }
   }
   EXPECT_GT (decided, 0u) << "the bounds never decided: the test would not check them";
-  EXPECT_GT (fell_back, 0u) << "every grouping decided by the bounds: the fallback (the first row reused) is not checked";
+  EXPECT_GT (fell_back, 0u) << "every grouping decided by the bounds: the fallback (the landmarks' rows kept) is not checked";
+  EXPECT_GT (past_33, 0u) << "no grouping went past 33 rows: the later rounds are not checked";
   // Two copies, the second one's points moved apart (another component of the graph).
   const std::size_t n = fig.g.n;
   mg::GeodesicGraph two = fig.g;

@@ -1431,22 +1431,29 @@ TEST_P (Geodesic, GroupingByBoundsIsTheExactRule)
   EXPECT_GT (decided, 0u) << "the bounds never decided across two components";
 }
 
-TEST (Segmentation, GroupingByBoundsOnRandomGraphs)
+namespace {
+
+struct GroupingCounts
 {
-  // The bounds against every pair on small random clouds of one to four components (blobs far apart),
-  // random values, 64-200 salient points, factors from 0.02 to 1.6: the same representatives every time,
-  // and both outcomes (decided by the bounds, and every pair after all) seen.
-  if (salientBoundsOff ()) GTEST_SKIP () << "PCL_MULTIGPU_SALIENT_BOUNDS=0: the bounds are off";
+  std::size_t decided = 0, fell_back = 0, calls = 0, past_80 = 0;
+};
+
+/** \brief The bounds against every pair on random clouds of one to four components (noisy elongated blobs
+ *  of blob_min + [0, blob_span) points, far apart), random values, salient_min + [0, salient_span) salient
+ *  points, factors from 0.02 to 1.6: the same representatives every time. */
+GroupingCounts
+randomGroupings (unsigned seed, int trials, std::size_t blob_min, std::size_t blob_span, std::size_t salient_min, std::size_t salient_span)
+{
   const mg::DevicePool::Ptr pool = mg::DevicePool::create ("cpu");
-  std::mt19937 rng (41);
+  std::mt19937 rng (seed);
   std::normal_distribution<float> normal (0.f, 1.f);
   std::uniform_real_distribution<double> unit (0.0, 1.0);
-  std::size_t decided = 0, fell_back = 0, calls = 0;
-  for (int trial = 0; trial < 24; ++trial) {
+  GroupingCounts c;
+  for (int trial = 0; trial < trials; ++trial) {
     const int blobs = 1 + trial % 4;
     std::vector<float> xyz;
     for (int b = 0; b < blobs; ++b) {
-      const std::size_t m = 150 + rng () % 250;
+      const std::size_t m = blob_min + rng () % blob_span;
       for (std::size_t i = 0; i < m; ++i) { // a noisy elongated blob (sigma 3 along x), centres 40 apart
         float p[3] = {3.f * normal (rng), normal (rng), 0.3f * normal (rng)};
         xyz.insert (xyz.end (), {p[0] + 40.f * static_cast<float> (b), p[1], p[2]});
@@ -1459,19 +1466,43 @@ TEST (Segmentation, GroupingByBoundsOnRandomGraphs)
     std::vector<std::int32_t> salient (n);
     for (std::size_t i = 0; i < n; ++i) salient[i] = static_cast<std::int32_t> (i);
     std::shuffle (salient.begin (), salient.end (), rng);
-    salient.resize (std::min<std::size_t> (n, 64 + rng () % 137));
+    salient.resize (std::min<std::size_t> (n, salient_min + rng () % salient_span));
     for (double factor : {0.02, 0.1, 0.3, 0.5, 0.7, 0.9, 1.1, 1.3, 1.6}) {
       mg::SalientGrouping st;
       EXPECT_EQ (mg::groupSalientPoints (g, value, salient, factor, nullptr, xyz.data (), &st), mg::groupSalientPoints (g, value, salient, factor))
-          << "trial " << trial << ", factor " << factor;
-      decided += st.by_bounds ? 1 : 0;
-      fell_back += st.by_bounds ? 0 : 1;
-      ++calls;
+          << "seed " << seed << ", trial " << trial << ", " << salient.size () << " salient points, factor " << factor;
+      c.decided += st.by_bounds ? 1 : 0;
+      c.fell_back += st.by_bounds ? 0 : 1;
+      c.past_80 += st.landmarks >= 80 ? 1 : 0;
+      ++c.calls;
     }
   }
-  std::printf ("[ info     ] %zu groupings: %zu decided by the bounds, %zu from every pair\n", calls, decided, fell_back);
-  EXPECT_GT (decided, 0u);
-  EXPECT_GT (fell_back, 0u);
+  std::printf ("[ info     ] %zu groupings: %zu decided by the bounds, %zu from every pair, %zu from 80 rows or more\n", c.calls, c.decided,
+               c.fell_back, c.past_80);
+  return c;
+}
+
+} // namespace
+
+TEST (Segmentation, GroupingByBoundsOnRandomGraphs)
+{
+  // 64-200 salient points (budgets of 33-66 rows): both outcomes (decided by the bounds, and every pair
+  // after all, the landmarks' rows kept) seen.
+  if (salientBoundsOff ()) GTEST_SKIP () << "PCL_MULTIGPU_SALIENT_BOUNDS=0: the bounds are off";
+  const GroupingCounts c = randomGroupings (41, 24, 150, 250, 64, 137);
+  EXPECT_GT (c.decided, 0u);
+  EXPECT_GT (c.fell_back, 0u);
+}
+
+TEST (Segmentation, GroupingByBoundsOnLargerRandomGraphs)
+{
+  // 240-639 salient points (budgets of 80-213 rows): the rounds of 1.4x (33 -> 80 -> 192) taken, groupings
+  // decided and fallen back after them.
+  if (salientBoundsOff ()) GTEST_SKIP () << "PCL_MULTIGPU_SALIENT_BOUNDS=0: the bounds are off";
+  const GroupingCounts c = randomGroupings (43, 8, 300, 500, 240, 400);
+  EXPECT_GT (c.decided, 0u);
+  EXPECT_GT (c.fell_back, 0u);
+  EXPECT_GT (c.past_80, 0u) << "no grouping went on to 80 rows: the later rounds are not checked";
 }
 
 TEST_P (Geodesic, MergeStepFollowsItsDefinition)

@@ -597,8 +597,9 @@ rowsTo (const HostGraph& h, const GeodesicSearch* search, const std::int32_t* so
 }
 
 /** \brief The grouping's landmarks: the first point's row, then two rounds of kGroupingRound rows, then
- *  rounds of 1.4x the rows so far (33, 80, 192, 461, ...), at most max (1 + 2 kGroupingRound, s / 3) in
- *  all (s salient points; the representatives' own rows that a round asks for included). */
+ *  rounds of 1.4x the rows so far (33, 80, 192, 461, ...), to a budget of max (1 + 2 kGroupingRound, s / 3)
+ *  rows in all (s salient points; the representatives' own rows that a round asks for count, and are
+ *  taken even past it, which then ends the rounds). */
 constexpr std::size_t kGroupingRound = 16;
 /** \brief Below this many salient points the pairwise distances are computed outright. */
 constexpr std::size_t kGroupingBoundsMin = 64;
@@ -622,11 +623,14 @@ struct LandmarkRows
  *  distance covers the sums' rounding and the distances', the triangle inequality holding for the
  *  rounded distances only to a few ulps of their lengths; a representative's own row gives its d(r, i)
  *  to the last bit or two: the exact rule may measure the pair from i's side). Rounds of landmarks until
- *  every decision is made, to the budget (s / 3 rows; the sub-parts of the built-in figure at 2M points,
- *  decisions within 0.01-0.2% of the threshold, were decided by 80-461 rows, and where the budget ran out
- *  the rows cost only 6-13% more than every pair: none is wasted). False when the budget ran out or the
- *  rows did not reach every point: the caller computes the other pairs, with `lm` = the rows computed
- *  here (the first one first). Landmarks after the first are picked in rounds: the points no row reached first,
+ *  every decision is made, to the budget (max (33, s / 3) rows; three of the six sub-parts of the built-in
+ *  figure at 2M points, decisions within 0.01-0.2% of the threshold, were decided by 80-461 rows, and
+ *  where the budget ran out the grouping took about as long as when it stopped at 33 rows: the rows are
+ *  kept). False when the budget ran out or the rows did not reach every point: the caller computes the
+ *  other pairs, with `lm` = the rows computed here (the first one first); a pair with a landmark then
+ *  comes from the landmark's side, the same value as from the other side wherever the path sums are
+ *  exact (float lengths summed in double; the review's instrumented fallbacks: no pair differed).
+ *  Landmarks after the first are picked in rounds: the points no row reached first,
  *  then by the geodesic distance from those before (the rows computed), lowered by the Euclidean distance
  *  to those picked in the same round (xyz: only to spread a round's picks; it changes no decision).
  *  `used`: the rows computed. */

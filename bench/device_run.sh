@@ -7,7 +7,7 @@
 #         bunny/{bun000,bun045}.ply, models/{kitten.xyz,building.ply}, velodyne/*); carry [".devrun"].
 # There:  bash bench/device_run.sh .devrun/b.tar.xz STEP...   (steps: tests quick knn sweep big consumers smooth icp icpfast
 #         icppeer4m smoothlanes smoothprofile knn10 geodesic geodesicsweep geodesicplain geodesic10m segment normals
-#         normalsfast normalsmorton smoothab core slim segmentoff;
+#         normalsfast normalsmorton smoothab core slim segslim segmentoff;
 #         default: tests knn sweep big consumers smooth icp geodesic)
 # Logs go to $OUT/<step>.txt; a summary is printed last.
 set -uo pipefail
@@ -181,6 +181,10 @@ for s in $steps; do
     lanes50 -4 4 > "$out/slim.txt" 2>&1
     cat "$out/slim.txt"
     knob_tests
+    segment_traced segment2m.txt
+    geodesic_tests ;;
+  segslim)
+    # The least for issue 10: the 173k and 2M segmentation traced (digests, times), then test_geodesic cuda.
     segment_traced segment2m.txt
     geodesic_tests ;;
   segmentoff)

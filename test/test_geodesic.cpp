@@ -1384,8 +1384,8 @@ TEST_P (Geodesic, GroupingByBoundsIsTheExactRule)
   auto graph = std::make_shared<const mg::GeodesicGraph> (fig.g);
   mg::GeodesicSearch search (pool_, graph);
   std::size_t decided = 0, fell_back = 0;
-  std::size_t past_33 = 0; // groupings that went on past the first 33 rows (106 salient points: 35 at most)
-  for (double factor : {0.8, 1.0, 1.1}) { // by the bounds from 33 rows, from 35, then every pair (at 40k points, seed 5)
+  std::size_t past_33 = 0; // groupings that went on past the first 33 rows (106 salient points: 58 at most)
+  for (double factor : {0.8, 1.0, 1.4}) { // by the bounds from 33 rows, from 58, then every pair (at 40k points, seed 5)
     const std::vector<std::int32_t> exact = mg::groupSalientPoints (fig.g, pr.value, salient, factor);
     for (const mg::GeodesicSearch* on : std::initializer_list<const mg::GeodesicSearch*> {nullptr, &search}) {
       mg::SalientGrouping st;
@@ -1486,7 +1486,7 @@ randomGroupings (unsigned seed, int trials, std::size_t blob_min, std::size_t bl
 
 TEST (Segmentation, GroupingByBoundsOnRandomGraphs)
 {
-  // 64-200 salient points (budgets of 33-66 rows): both outcomes (decided by the bounds, and every pair
+  // 64-200 salient points (budgets of 35-110 rows): both outcomes (decided by the bounds, and every pair
   // after all, the landmarks' rows kept) seen.
   if (salientBoundsOff ()) GTEST_SKIP () << "PCL_MULTIGPU_SALIENT_BOUNDS=0: the bounds are off";
   const GroupingCounts c = randomGroupings (41, 24, 150, 250, 64, 137);
@@ -1496,7 +1496,7 @@ TEST (Segmentation, GroupingByBoundsOnRandomGraphs)
 
 TEST (Segmentation, GroupingByBoundsOnLargerRandomGraphs)
 {
-  // 240-639 salient points (budgets of 80-213 rows): the rounds of 1.4x (33 -> 80 -> 192) taken, groupings
+  // 240-639 salient points (budgets of 132-351 rows): the rounds of 1.4x (33 -> 80 -> 192) taken, groupings
   // decided and fallen back after them.
   if (salientBoundsOff ()) GTEST_SKIP () << "PCL_MULTIGPU_SALIENT_BOUNDS=0: the bounds are off";
   const GroupingCounts c = randomGroupings (43, 8, 300, 500, 240, 400);

@@ -597,8 +597,8 @@ rowsTo (const HostGraph& h, const GeodesicSearch* search, const std::int32_t* so
 }
 
 /** \brief The grouping's landmarks: the first point's row, then two rounds of kGroupingRound rows, then
- *  rounds of 1.4x the rows so far (33, 80, 192, 461, ...), to a budget of max (1 + 2 kGroupingRound, s / 3)
- *  rows in all (s salient points; the representatives' own rows that a round asks for count, and are
+ *  rounds of 1.4x the rows so far (33, 80, 192, 461, ...), to a budget of max (1 + 2 kGroupingRound,
+ *  0.55 s) rows in all (s salient points; the representatives' own rows that a round asks for count, and are
  *  taken even past it, which then ends the rounds). */
 constexpr std::size_t kGroupingRound = 16;
 /** \brief Below this many salient points the pairwise distances are computed outright. */
@@ -623,10 +623,10 @@ struct LandmarkRows
  *  distance covers the sums' rounding and the distances', the triangle inequality holding for the
  *  rounded distances only to a few ulps of their lengths; a representative's own row gives its d(r, i)
  *  to the last bit or two: the exact rule may measure the pair from i's side). Rounds of landmarks until
- *  every decision is made, to the budget (max (33, s / 3) rows; three of the six sub-parts of the built-in
- *  figure at 2M points, decisions within 0.01-0.2% of the threshold, were decided by 80-461 rows, and
- *  where the budget ran out the grouping took about as long as when it stopped at 33 rows: the rows are
- *  kept). False when the budget ran out or the rows did not reach every point: the caller computes the
+ *  every decision is made, to the budget (max (33, 0.55 s) rows; five of the six sub-parts of the
+ *  built-in figure at 2M points, decisions within 0.01-0.2% of the threshold, were decided by 80-461
+ *  rows, and where the budget ran out the grouping took about as long as when it stopped at 33 rows: the
+ *  rows are kept). False when the budget ran out or the rows did not reach every point: the caller computes the
  *  other pairs, with `lm` = the rows computed here (the first one first); a pair with a landmark then
  *  comes from the landmark's side, the same value as from the other side wherever the path sums are
  *  exact (float lengths summed in double; the review's instrumented fallbacks: no pair differed).
@@ -639,7 +639,7 @@ groupByBounds (const HostGraph& h, const float* xyz, const std::vector<std::int3
                LandmarkRows& lm, std::vector<std::size_t>& reps, std::size_t& used)
 {
   const std::size_t s = order.size ();
-  const std::size_t first_rows = 1 + 2 * kGroupingRound, budget = std::max (first_rows, s / 3);
+  const std::size_t first_rows = 1 + 2 * kGroupingRound, budget = std::max (first_rows, s * 11 / 20);
   // The bounds of pair (i, j), i < j, packed by rows: at(i, j) = i (2s - i - 1) / 2 + j - i - 1.
   const std::size_t pairs = s * (s - 1) / 2;
   auto at = [s] (std::size_t i, std::size_t j) { return i * (2 * s - i - 1) / 2 + (j - i - 1); };

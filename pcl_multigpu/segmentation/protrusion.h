@@ -52,7 +52,7 @@ struct SalientGrouping
  *  becomes one (factor 1: the paper's rule). Returns the representatives by decreasing value. The
  *  distances on the devices of `search` when given, else by host searches stopped at their targets.
  *  With xyz (the graph's points, packed) and 64 salient points or more, the rule is first decided from
- *  bounds on the mean given by landmarks' rows, up to a third of the salient points (the same
+ *  bounds on the mean given by landmarks' rows, up to 55% of the salient points (the same
  *  representatives: each decision is the exact rule's, or the other pairs are computed after all, the
  *  landmarks' rows kept; see protrusion.cpp's groupByBounds()). */
 std::vector<std::int32_t> groupSalientPoints (const GeodesicGraph& g, const std::vector<double>& value, const std::vector<std::int32_t>& salient,

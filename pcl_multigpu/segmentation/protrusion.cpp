@@ -598,8 +598,8 @@ rowsTo (const HostGraph& h, const GeodesicSearch* search, const std::int32_t* so
 
 /** \brief The grouping's landmarks: the first point's row, then two rounds of kGroupingRound rows, then
  *  rounds of 1.4x the rows so far (33, 80, 192, 461, ...), to a budget of max (1 + 2 kGroupingRound,
- *  0.55 s) rows in all (s salient points; the representatives' own rows that a round asks for count, and are
- *  taken even past it, which then ends the rounds). */
+ *  0.55 s) rows in all (s salient points; the representatives' own rows that a round asks for count, and
+ *  are taken even past it, which then ends the rounds). */
 constexpr std::size_t kGroupingRound = 16;
 /** \brief Below this many salient points the pairwise distances are computed outright. */
 constexpr std::size_t kGroupingBoundsMin = 64;
@@ -626,14 +626,14 @@ struct LandmarkRows
  *  every decision is made, to the budget (max (33, 0.55 s) rows; five of the six sub-parts of the
  *  built-in figure at 2M points, decisions within 0.01-0.2% of the threshold, were decided by 80-461
  *  rows, and where the budget ran out the grouping took about as long as when it stopped at 33 rows: the
- *  rows are kept). False when the budget ran out or the rows did not reach every point: the caller computes the
- *  other pairs, with `lm` = the rows computed here (the first one first); a pair with a landmark then
- *  comes from the landmark's side, the same value as from the other side wherever the path sums are
- *  exact (float lengths summed in double; the review's instrumented fallbacks: no pair differed).
- *  Landmarks after the first are picked in rounds: the points no row reached first,
- *  then by the geodesic distance from those before (the rows computed), lowered by the Euclidean distance
- *  to those picked in the same round (xyz: only to spread a round's picks; it changes no decision).
- *  `used`: the rows computed. */
+ *  rows are kept). False when the budget ran out or the rows did not reach every point: the caller
+ *  computes the other pairs, with `lm` = the rows computed here (the first one first); a pair with a
+ *  landmark then comes from the landmark's side, the same value as from the other side wherever the path
+ *  sums are exact (float lengths summed in double; the review's instrumented fallbacks: no pair
+ *  differed). Landmarks after the first are picked in rounds: the points no row reached first, then by
+ *  the geodesic distance from those before (the rows computed), lowered by the Euclidean distance to
+ *  those picked in the same round (xyz: only to spread a round's picks; it changes no decision). `used`:
+ *  the rows computed. */
 bool
 groupByBounds (const HostGraph& h, const float* xyz, const std::vector<std::int32_t>& order, double factor, const GeodesicSearch* search,
                LandmarkRows& lm, std::vector<std::size_t>& reps, std::size_t& used)
@@ -686,7 +686,6 @@ groupByBounds (const HostGraph& h, const float* xyz, const std::vector<std::int3
         if (std::isfinite (v)) longest = std::max (longest, v);
       }
     next.clear ();
-    std::size_t round = kGroupingRound;
     bool covered = true; // every point reached by a landmark: a pair is finite exactly where its lower bound is
     for (double v : dm) covered = covered && std::isfinite (v);
     if (covered) {
@@ -726,13 +725,9 @@ groupByBounds (const HostGraph& h, const float* xyz, const std::vector<std::int3
         else reps.push_back (i);
       }
       if (!open) return true;
-      if (used >= budget) return false;
-      if (used >= first_rows) {
-        // From 33 rows on, rounds of 1.4x the rows so far, to the budget.
-        round = static_cast<std::size_t> (std::ceil (1.4 * static_cast<double> (used)));
+      if (used >= first_rows)
         detail::trace ("segmentation: %zu salient points, %zu rows: the threshold within %.3g%% (%zu rows at most)", s, used,
                        100 * (t_hi - t_lo) / (t_hi + t_lo), budget);
-      }
       next = ask;
     }
     if (used >= budget) return false;
@@ -750,8 +745,10 @@ groupByBounds (const HostGraph& h, const float* xyz, const std::vector<std::int3
       claim[k] = -1;
     };
     for (std::size_t k : next) pick (k);
-    round = std::min (round, budget - used);
-    if (used < first_rows) round = std::min (round, first_rows - used);
+    // Rounds of kGroupingRound to 33 rows, then of 1.4x the rows so far, to the budget.
+    const std::size_t grow = used < first_rows ? std::min (kGroupingRound, first_rows - used)
+                                               : static_cast<std::size_t> (std::ceil (1.4 * static_cast<double> (used)));
+    const std::size_t round = std::min (budget - used, grow);
     while (next.size () < round) {
       // The points no row reached first (another component), then the largest claims.
       std::size_t best = s;

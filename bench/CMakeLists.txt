@@ -35,3 +35,6 @@ target_link_libraries (geodesic PRIVATE pcl_multigpu::pcl_multigpu OpenMP::OpenM
 
 add_executable (segmentation segmentation.cpp)
 target_link_libraries (segmentation PRIVATE pcl_multigpu::pcl_multigpu)
+
+add_executable (scaling scaling.cpp)
+target_link_libraries (scaling PRIVATE pcl_multigpu::pcl_multigpu OpenMP::OpenMP_CXX)

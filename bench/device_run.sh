@@ -2,12 +2,12 @@
 # Everything the GPU machine should run, in one device call (its working tree is this checkout).
 # Here:   cmake --build build && ../shared/tools/device-bundle .devrun/b.tar.xz build/bin/{test_runtime,test_knn,\
 #           test_kd_search,test_normals,test_orientation,test_registration,test_smoothing,test_geodesic,knn,\
-#           pcl_consumers,normals,smoothing,icp,geodesic,segmentation}
+#           pcl_consumers,normals,smoothing,icp,geodesic,segmentation,scaling}
 #         and copy the scans the tests read into .devrun/data (pcl/{table_scene_mug_stereo_textured,milk,bun0,bun4}.pcd,
 #         bunny/{bun000,bun045}.ply, models/{kitten.xyz,building.ply}, velodyne/*); carry [".devrun"].
 # There:  bash bench/device_run.sh .devrun/b.tar.xz STEP...   (steps: tests quick knn sweep big consumers smooth icp icpfast
 #         icppeer4m smoothlanes smoothprofile knn10 geodesic geodesicsweep geodesicplain geodesic10m segment normals
-#         normalsfast normalsmorton smoothab core slim segslim segmentoff;
+#         normalsfast normalsmorton smoothab core slim segslim segmentoff scaling;
 #         default: tests knn sweep big consumers smooth icp geodesic)
 # Logs go to $OUT/<step>.txt; a summary is printed last.
 set -uo pipefail
@@ -193,6 +193,12 @@ for s in $steps; do
   segment)
     $B segmentation --devices cuda:0 --sizes 2600,4700,10400,43000,173000,2000000 > "$out/segment.txt" 2>&1
     grep -vE "WARNING" "$out/segment.txt" | tail -9 ;;
+  scaling)
+    # Issue 8's tables over the pools bench/scaling picks (every GPU count up to the cards present; on one
+    # card cuda:0, cuda:0x2, cuda:0x4), every pool's results compared with the first's bit for bit.
+    NCCL_NVLS_ENABLE=0 TORCH_SYMM_MEM_DISABLE_MULTICAST=1 NVSHMEM_DISABLE_NVLS=1 $B scaling > "$out/scaling.txt" 2>&1
+    echo "rc $?" >> "$out/scaling.txt"
+    grep -vE "WARNING|no CUDA device" "$out/scaling.txt" ;;
   consumers)
     $B pcl_consumers --sizes 1000000,4000000 --repeat 3 --data /tmp/shared/data > "$out/consumers.txt" 2>&1
     tail -4 "$out/consumers.txt" ;;

@@ -93,9 +93,13 @@ jetGaussianCurvature (const GeodesicGraph& g, const float* xyz, int size)
         const double phi[6] = {x * x, x * y, y * y, x, y, 1.0};
         for (int a = 0; a < 6; ++a) {
           r[a] += phi[a] * z;
-          for (int b = 0; b < 6; ++b) A[a][b] += phi[a] * phi[b];
+          for (int b = a; b < 6; ++b) A[a][b] += phi[a] * phi[b];
         }
       }
+      // The lower triangle from the upper: phi[a] phi[b] and phi[b] phi[a] are the same product, so the
+      // same sums as accumulating both (bit for bit), in 21 of the 36 products a neighbour.
+      for (int a = 1; a < 6; ++a)
+        for (int b = 0; b < a; ++b) A[a][b] = A[b][a];
       if (!detail::choleskySolve<6> (A, r, sol)) {
         K[i] = 0.0;
         continue;

@@ -28,36 +28,33 @@ jetGaussianCurvature (const GeodesicGraph& g, const float* xyz, int size)
   const std::vector<std::int32_t> visit = breadthFirstOrder (g);
 #pragma omp parallel
   {
-    std::vector<std::int32_t> hood;
-    // Membership of the neighbourhood: an open-addressed set of at least 4 x want slots (a linear search of
-    // the list was most of the fit's time at want = 80).
-    std::size_t slots = 16;
-    while (slots < 4 * want) slots *= 2;
-    std::vector<std::int32_t> set (slots, -1);
-    auto insert = [&] (std::int32_t v) { // false when already there
-      std::size_t h = (static_cast<std::uint32_t> (v) * 2654435761u) & (slots - 1);
-      while (set[h] >= 0) {
-        if (set[h] == v) return false;
-        h = (h + 1) & (slots - 1);
-      }
-      set[h] = v;
-      return true;
-    };
+    // The neighbourhood's members, and their membership as a stamp a point (the point's number in this
+    // thread's sequence): a neighbour joins without a branch (written at the end, counted when new), where
+    // an open-addressed set's probes and their unpredictable outcomes were half of the fit's time.
+    std::vector<std::int32_t> hood (want + 1);
+    std::vector<std::uint32_t> stamp (n, 0);
+    std::uint32_t id = 0;
 #pragma omp for schedule(dynamic, 256)
     for (std::int64_t ii = 0; ii < static_cast<std::int64_t> (n); ++ii) {
       const std::size_t i = static_cast<std::size_t> (visit[static_cast<std::size_t> (ii)]);
       if (g.offsets[i + 1] == g.offsets[i]) continue;
       // The nearest rings by hops (breadth first), up to `want` points.
-      std::fill (set.begin (), set.end (), -1);
-      hood.assign (1, static_cast<std::int32_t> (i));
-      insert (static_cast<std::int32_t> (i));
-      for (std::size_t head = 0; head < hood.size () && hood.size () < want; ++head) {
+      ++id;
+      hood.resize (want + 1);
+      hood[0] = static_cast<std::int32_t> (i);
+      stamp[i] = id;
+      std::size_t size = 1;
+      for (std::size_t head = 0; head < size && size < want; ++head) {
         const std::size_t u = static_cast<std::size_t> (hood[head]);
-        for (std::int64_t e = g.offsets[u]; e < g.offsets[u + 1] && hood.size () < want; ++e) {
+        for (std::int64_t e = g.offsets[u]; e < g.offsets[u + 1] && size < want; ++e) {
           const std::int32_t v = g.nbr[static_cast<std::size_t> (e)];
-          if (insert (v)) hood.push_back (v);
+          const bool fresh = stamp[static_cast<std::size_t> (v)] != id;
+          stamp[static_cast<std::size_t> (v)] = id;
+          hood[size] = v;
+          size += fresh ? 1 : 0;
         }
       }
+      hood.resize (size);
       if (hood.size () < 6) {
         K[i] = 0.0;
         continue;

@@ -16,16 +16,39 @@ namespace pcl {
 namespace multigpu {
 
 std::vector<double>
-jetGaussianCurvature (const GeodesicGraph& g, const float* xyz, int size)
+jetGaussianCurvature (const GeodesicGraph& g, const float* xyz, int size, const std::vector<std::int32_t>* order)
 {
   const std::size_t n = g.n;
   std::vector<double> K (n, std::numeric_limits<double>::quiet_NaN ());
   const std::size_t want = static_cast<std::size_t> (std::max (6, size));
-  // The points visited in breadth-first order (each point's K is its own: the order changes no value): a
-  // thread's consecutive points then share most of their neighbourhoods, whose rows and coordinates stay
-  // in its cache, where the cloud's own order may be random (scanners' point order, the built-in figure's
-  // sampling).
-  const std::vector<std::int32_t> visit = breadthFirstOrder (g);
+  // The points renumbered in breadth-first order (each point's K is its own: the numbering changes no
+  // value), with their rows and coordinates copied in that order: a thread's consecutive points then share
+  // most of their neighbourhoods, and a neighbourhood's rows, coordinates and stamps lie near each other in
+  // memory, where the cloud's own order may be random (scanners' point order, the built-in figure's
+  // sampling) and every neighbour a cache miss. The rows keep their edge order, so each neighbourhood is
+  // the same points in the same order, renamed.
+  std::vector<std::int32_t> own;
+  if (!order || order->size () != n) own = breadthFirstOrder (g);
+  const std::vector<std::int32_t>& visit = own.empty () && order ? *order : own;
+  std::vector<std::int32_t> rank (n);
+  std::vector<std::int64_t> off (n + 1, 0);
+#pragma omp parallel for schedule(static)
+  for (std::int64_t r = 0; r < static_cast<std::int64_t> (n); ++r) {
+    const std::size_t u = static_cast<std::size_t> (visit[static_cast<std::size_t> (r)]);
+    rank[u] = static_cast<std::int32_t> (r);
+    off[static_cast<std::size_t> (r) + 1] = g.offsets[u + 1] - g.offsets[u];
+  }
+  for (std::size_t r = 0; r < n; ++r) off[r + 1] += off[r];
+  std::vector<std::int32_t> nb (static_cast<std::size_t> (off[n]));
+  std::vector<float> pts (3 * n);
+#pragma omp parallel for schedule(static)
+  for (std::int64_t r = 0; r < static_cast<std::int64_t> (n); ++r) {
+    const std::size_t u = static_cast<std::size_t> (visit[static_cast<std::size_t> (r)]);
+    std::int64_t o = off[static_cast<std::size_t> (r)];
+    for (std::int64_t e = g.offsets[u]; e < g.offsets[u + 1]; ++e)
+      nb[static_cast<std::size_t> (o++)] = rank[static_cast<std::size_t> (g.nbr[static_cast<std::size_t> (e)])];
+    for (int c = 0; c < 3; ++c) pts[3 * static_cast<std::size_t> (r) + c] = xyz[3 * u + c];
+  }
 #pragma omp parallel
   {
     // The neighbourhood's members, and their membership as a stamp a point (the point's number in this
@@ -36,8 +59,9 @@ jetGaussianCurvature (const GeodesicGraph& g, const float* xyz, int size)
     std::uint32_t id = 0;
 #pragma omp for schedule(dynamic, 256)
     for (std::int64_t ii = 0; ii < static_cast<std::int64_t> (n); ++ii) {
-      const std::size_t i = static_cast<std::size_t> (visit[static_cast<std::size_t> (ii)]);
-      if (g.offsets[i + 1] == g.offsets[i]) continue;
+      const std::size_t i = static_cast<std::size_t> (ii); // the renumbered point; K's index is visit[i]
+      double& Ki = K[static_cast<std::size_t> (visit[i])];
+      if (off[i + 1] == off[i]) continue;
       // The nearest rings by hops (breadth first), up to `want` points.
       ++id;
       hood.resize (want + 1);
@@ -46,8 +70,8 @@ jetGaussianCurvature (const GeodesicGraph& g, const float* xyz, int size)
       std::size_t size = 1;
       for (std::size_t head = 0; head < size && size < want; ++head) {
         const std::size_t u = static_cast<std::size_t> (hood[head]);
-        for (std::int64_t e = g.offsets[u]; e < g.offsets[u + 1] && size < want; ++e) {
-          const std::int32_t v = g.nbr[static_cast<std::size_t> (e)];
+        for (std::int64_t e = off[u]; e < off[u + 1] && size < want; ++e) {
+          const std::int32_t v = nb[static_cast<std::size_t> (e)];
           const bool fresh = stamp[static_cast<std::size_t> (v)] != id;
           stamp[static_cast<std::size_t> (v)] = id;
           hood[size] = v;
@@ -56,22 +80,22 @@ jetGaussianCurvature (const GeodesicGraph& g, const float* xyz, int size)
       }
       hood.resize (size);
       if (hood.size () < 6) {
-        K[i] = 0.0;
+        Ki = 0.0;
         continue;
       }
-      const double px = xyz[3 * i], py = xyz[3 * i + 1], pz = xyz[3 * i + 2];
+      const double px = pts[3 * i], py = pts[3 * i + 1], pz = pts[3 * i + 2];
       // Principal axes of the neighbourhood (coordinates relative to the point, scaled to unit RMS).
       CovarianceSums cs;
       double rms = 0;
       for (std::int32_t v : hood) {
-        const float* q = xyz + 3 * static_cast<std::size_t> (v);
+        const float* q = pts.data () + 3 * static_cast<std::size_t> (v);
         const double x = q[0] - px, y = q[1] - py, z = q[2] - pz;
         cs.add (x, y, z);
         rms += x * x + y * y + z * z;
       }
       rms = std::sqrt (rms / static_cast<double> (hood.size ()));
       if (!(rms > 0)) {
-        K[i] = 0.0;
+        Ki = 0.0;
         continue;
       }
       const double m = static_cast<double> (cs.n);
@@ -84,7 +108,7 @@ jetGaussianCurvature (const GeodesicGraph& g, const float* xyz, int size)
       // Least squares for (a, b, c, d, e, f) over the scaled local coordinates.
       double A[6][6] = {}, r[6] = {}, sol[6];
       for (std::int32_t v : hood) {
-        const float* q = xyz + 3 * static_cast<std::size_t> (v);
+        const float* q = pts.data () + 3 * static_cast<std::size_t> (v);
         const double w[3] = {(q[0] - px) / rms, (q[1] - py) / rms, (q[2] - pz) / rms};
         const double x = detail::dot3 (w, e1), y = detail::dot3 (w, e2), z = detail::dot3 (w, nrm);
         const double phi[6] = {x * x, x * y, y * y, x, y, 1.0};
@@ -98,11 +122,11 @@ jetGaussianCurvature (const GeodesicGraph& g, const float* xyz, int size)
       for (int a = 1; a < 6; ++a)
         for (int b = 0; b < a; ++b) A[a][b] = A[b][a];
       if (!detail::choleskySolve<6> (A, r, sol)) {
-        K[i] = 0.0;
+        Ki = 0.0;
         continue;
       }
       const double q = 1.0 + sol[3] * sol[3] + sol[4] * sol[4];
-      K[i] = (4.0 * sol[0] * sol[2] - sol[1] * sol[1]) / (q * q) / (rms * rms); // back to the cloud's units
+      Ki = (4.0 * sol[0] * sol[2] - sol[1] * sol[1]) / (q * q) / (rms * rms); // back to the cloud's units
     }
   }
   return K;

@@ -16,8 +16,11 @@ namespace multigpu {
 /** \brief Gaussian curvature of every point by a degree-2 jet fit (z = a x^2 + b x y + c y^2 + d x + e y + f
  *  by least squares in the frame of the neighbourhood's principal axes, K = (4ac - b^2) / (1 + d^2 + e^2)^2
  *  at the point): the neighbourhood is the point's graph rings, the nearest `size` of them by hops (at
- *  least 6 points, else K = 0). xyz: the graph's points (packed). NaN for points without edges. */
-std::vector<double> jetGaussianCurvature (const GeodesicGraph& g, const float* xyz, int size = 30);
+ *  least 6 points, else K = 0). xyz: the graph's points (packed). NaN for points without edges. `order`:
+ *  breadthFirstOrder (g) when the caller has it (the points are visited in it; the values do not depend on
+ *  it), else computed here. */
+std::vector<double> jetGaussianCurvature (const GeodesicGraph& g, const float* xyz, int size = 30,
+                                         const std::vector<std::int32_t>* order = nullptr);
 
 /** \brief Move the boundary between each protrusion (label p > 0) and the core (label 0) by a minimum cut:
  *  the points within `width` (geodesic) of the current boundary, on either side, are free; the protrusion's

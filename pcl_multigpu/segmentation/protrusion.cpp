@@ -251,25 +251,37 @@ struct HostGraph
   std::vector<std::int64_t> offsets;
   std::vector<Edge> edges;
 
-  explicit HostGraph (const GeodesicGraph& g) : n (g.n), to_new (g.n, -1), offsets (g.n + 1, 0)
+  /** `order`: breadthFirstOrder (g) when the caller has it (else computed here, where renumbered). */
+  explicit HostGraph (const GeodesicGraph& g, const std::vector<std::int32_t>* order = nullptr)
+      : n (g.n), to_new (g.n, -1), offsets (g.n + 1, 0)
   {
-    to_old.reserve (n);
-    edges.reserve (g.nbr.size ());
     renumbered = n >= kRenumberMinPoints;
     if (!renumbered) {
+      to_old.reserve (n);
+      edges.reserve (g.nbr.size ());
       for (std::size_t i = 0; i < n; ++i) to_new[i] = static_cast<std::int32_t> (i);
       to_old = to_new;
       offsets = g.offsets;
       for (std::size_t e = 0; e < g.nbr.size (); ++e) edges.push_back ({g.nbr[e], g.length[e]});
       return;
     }
-    to_old = breadthFirstOrder (g);
-    for (std::size_t j = 0; j < n; ++j) to_new[static_cast<std::size_t> (to_old[j])] = static_cast<std::int32_t> (j);
-    for (std::size_t j = 0; j < n; ++j) { // the rows in the new order
-      const std::size_t u = static_cast<std::size_t> (to_old[j]);
-      for (std::int64_t e = g.offsets[u]; e < g.offsets[u + 1]; ++e)
-        edges.push_back ({to_new[static_cast<std::size_t> (g.nbr[static_cast<std::size_t> (e)])], g.length[static_cast<std::size_t> (e)]});
-      offsets[j + 1] = static_cast<std::int64_t> (edges.size ());
+    to_old = order && order->size () == n ? *order : breadthFirstOrder (g);
+    // The rows in the new order, in parallel (their gathers from g's random order were most of the time):
+    // the degrees, their running sum, then each row's edges.
+#pragma omp parallel for schedule(static)
+    for (std::int64_t j = 0; j < static_cast<std::int64_t> (n); ++j) {
+      const std::size_t u = static_cast<std::size_t> (to_old[static_cast<std::size_t> (j)]);
+      to_new[u] = static_cast<std::int32_t> (j);
+      offsets[static_cast<std::size_t> (j) + 1] = g.offsets[u + 1] - g.offsets[u];
+    }
+    for (std::size_t j = 0; j < n; ++j) offsets[j + 1] += offsets[j];
+    edges.resize (g.nbr.size ());
+#pragma omp parallel for schedule(static)
+    for (std::int64_t j = 0; j < static_cast<std::int64_t> (n); ++j) {
+      const std::size_t u = static_cast<std::size_t> (to_old[static_cast<std::size_t> (j)]);
+      std::size_t o = static_cast<std::size_t> (offsets[static_cast<std::size_t> (j)]);
+      for (std::int64_t e = g.offsets[u]; e < g.offsets[u + 1]; ++e, ++o)
+        edges[o] = {to_new[static_cast<std::size_t> (g.nbr[static_cast<std::size_t> (e)])], g.length[static_cast<std::size_t> (e)]};
     }
   }
 };
@@ -1280,7 +1292,8 @@ mergeFlatBoundaries (const GeodesicGraph& g, const std::vector<double>& curvatur
 namespace {
 
 ProtrusionSegments
-segmentLevels (const GeodesicGraph& g, const float* xyz, const ProtrusionParams& prm, const DevicePool::Ptr& pool)
+segmentLevels (const GeodesicGraph& g, const float* xyz, const ProtrusionParams& prm, const DevicePool::Ptr& pool,
+               const std::vector<std::int32_t>* order = nullptr)
 {
   ProtrusionSegments out;
   // The fields on the devices when they are GPUs and the graph is large enough to gain by it
@@ -1293,7 +1306,7 @@ segmentLevels (const GeodesicGraph& g, const float* xyz, const ProtrusionParams&
   auto since = [] (Clock::time_point t) { return std::chrono::duration<double, std::milli> (Clock::now () - t).count (); };
   auto t = Clock::now ();
   // The host searches' graph, shared by every step's fields (counted in the function's time).
-  const HostGraph h (g);
+  const HostGraph h (g, order);
   out.ms.renumber = since (t);
   const ProtrusionResult pr = protrusionFunctionOn (g, h, prm.representatives, search);
   out.value = pr.value;
@@ -1323,7 +1336,7 @@ segmentLevels (const GeodesicGraph& g, const float* xyz, const ProtrusionParams&
     for (std::size_t i = 0; i < g.n; ++i) out.labels[i] = pr.region[i] >= 0 ? 0 : -1;
   out.ms.cut = since (t);
   t = Clock::now ();
-  if (prm.refine) refineProtrusionBoundaries (g, jetGaussianCurvature (g, xyz), out.labels);
+  if (prm.refine) refineProtrusionBoundaries (g, jetGaussianCurvature (g, xyz, 30, order), out.labels);
   out.ms.refine = since (t);
   const auto t_deeper = Clock::now ();
   detail::trace ("segmentation: %zu points (%d level(s) from here): relief %.3f, %zu salient points (%zu landmarks, %s), %zu protrusions; "
@@ -1385,10 +1398,18 @@ segmentLevels (const GeodesicGraph& g, const float* xyz, const ProtrusionParams&
 ProtrusionSegments
 segmentProtrusions (const GeodesicGraph& g, const float* xyz, const ProtrusionParams& prm, const DevicePool::Ptr& pool)
 {
-  ProtrusionSegments out = segmentLevels (g, xyz, prm, pool);
+  // One breadth-first order for the whole graph's steps: the host searches' renumbering, the cut's and the
+  // merge step's jet fits (a serial pass over the graph, 0.2-0.25 s at 1.8M points, once instead of three
+  // times).
+  const auto t_order = std::chrono::steady_clock::now ();
+  const std::vector<std::int32_t> order = breadthFirstOrder (g);
+  const double order_ms = std::chrono::duration<double, std::milli> (std::chrono::steady_clock::now () - t_order).count ();
+  ProtrusionSegments out = segmentLevels (g, xyz, prm, pool, &order);
+  out.ms.renumber += order_ms; // counted where the renumbering's was (in the function's time)
+  out.ms.function += order_ms;
   if (prm.merge_widening > 0 && out.representatives.size () > 0) {
     const auto t = std::chrono::steady_clock::now ();
-    const std::vector<double> K = jetGaussianCurvature (g, xyz, prm.merge_jet);
+    const std::vector<double> K = jetGaussianCurvature (g, xyz, prm.merge_jet, &order);
     detail::trace ("segmentation: the merge step's curvature %.1f ms", std::chrono::duration<double, std::milli> (std::chrono::steady_clock::now () - t).count ());
     mergeFlatBoundaries (g, K, prm, out.labels, out.representatives);
     out.ms.merge = std::chrono::duration<double, std::milli> (std::chrono::steady_clock::now () - t).count ();

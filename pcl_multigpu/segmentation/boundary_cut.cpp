@@ -51,34 +51,36 @@ jetGaussianCurvature (const GeodesicGraph& g, const float* xyz, int size, const 
   }
 #pragma omp parallel
   {
-    // The neighbourhood's members, and their membership as a stamp a point (the point's number in this
-    // thread's sequence): a neighbour joins without a branch (written at the end, counted when new), where
-    // an open-addressed set's probes and their unpredictable outcomes were half of the fit's time.
+    // The neighbourhood's members, and their membership as a bit a point (n / 8 bytes a thread, cleared
+    // after each neighbourhood from its members): a neighbour joins without a branch (written at the end,
+    // counted when new), where an open-addressed set's probes and their unpredictable outcomes were half
+    // of the fit's time.
     std::vector<std::int32_t> hood (want + 1);
-    std::vector<std::uint32_t> stamp (n, 0);
-    std::uint32_t id = 0;
+    std::vector<std::uint64_t> member ((n + 63) / 64, 0);
 #pragma omp for schedule(dynamic, 256)
     for (std::int64_t ii = 0; ii < static_cast<std::int64_t> (n); ++ii) {
       const std::size_t i = static_cast<std::size_t> (ii); // the renumbered point; K's index is visit[i]
       double& Ki = K[static_cast<std::size_t> (visit[i])];
       if (off[i + 1] == off[i]) continue;
       // The nearest rings by hops (breadth first), up to `want` points.
-      ++id;
       hood.resize (want + 1);
       hood[0] = static_cast<std::int32_t> (i);
-      stamp[i] = id;
+      member[i >> 6] |= std::uint64_t (1) << (i & 63);
       std::size_t size = 1;
       for (std::size_t head = 0; head < size && size < want; ++head) {
         const std::size_t u = static_cast<std::size_t> (hood[head]);
         for (std::int64_t e = off[u]; e < off[u + 1] && size < want; ++e) {
-          const std::int32_t v = nb[static_cast<std::size_t> (e)];
-          const bool fresh = stamp[static_cast<std::size_t> (v)] != id;
-          stamp[static_cast<std::size_t> (v)] = id;
-          hood[size] = v;
+          const std::uint32_t v = static_cast<std::uint32_t> (nb[static_cast<std::size_t> (e)]);
+          std::uint64_t& word = member[v >> 6];
+          const std::uint64_t bit = std::uint64_t (1) << (v & 63);
+          const bool fresh = (word & bit) == 0;
+          word |= bit;
+          hood[size] = static_cast<std::int32_t> (v);
           size += fresh ? 1 : 0;
         }
       }
       hood.resize (size);
+      for (std::int32_t v : hood) member[static_cast<std::size_t> (v) >> 6] &= ~(std::uint64_t (1) << (v & 63));
       if (hood.size () < 6) {
         Ki = 0.0;
         continue;

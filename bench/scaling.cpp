@@ -1,7 +1,7 @@
 // bench/scaling: the paper's multi-GPU tables (issue 8) over a list of device pools, one row a pool, each
 // against the first pool's row: time, speed-up, parallel efficiency, and whether the results are the same
-// bits (a digest of every index and distance, every smoothed coordinate, the final transform, every
-// oriented normal).
+// bits (a digest of every index and distance, every smoothed coordinate, the final transform and its pair
+// count, every oriented normal).
 //
 //   scaling [--devices SPEC]... [--tables knn,smooth,icp,normals] [--repeat 3] [--scale 1] [--iterations 500]
 //
@@ -28,8 +28,10 @@
 #include <cmath>
 #include <cstdio>
 #include <cstdarg>
+#include <cstdint>
 #include <cstring>
 #include <sstream>
+#include <stdexcept>
 #include <string>
 #include <vector>
 
@@ -302,7 +304,8 @@ tableIcp (const std::vector<std::string>& specs, std::size_t ns, std::size_t nt,
     row.logical = pool->size ();
     row.cards = cards (*pool);
     row.time = bench::median (t);
-    row.hash = digest (m.data (), 16 * sizeof (float));
+    const std::uint64_t pairs = icp.lastCorrespondenceCount ();
+    row.hash = digest (m.data (), 16 * sizeof (float), pairs);
     row.detail = format ("first align %.0f ms (grids included), %.1f ms an iteration, %zu pairs at the end", first, bench::median (it),
                          icp.lastCorrespondenceCount ());
     rows.push_back (row);
@@ -405,12 +408,12 @@ main (int argc, char** argv)
   for (int i = 1; i + 1 < argc; ++i)
     if (std::string (argv[i]) == "--devices") specs.push_back (argv[i + 1]);
   const std::string tables = bench::arg (argc, argv, "--tables", "knn,smooth,icp,normals");
-  const int repeat = std::max (1, std::stoi (bench::arg (argc, argv, "--repeat", "3")));
-  const double scale = std::stod (bench::arg (argc, argv, "--scale", "1"));
-  const int iterations = std::stoi (bench::arg (argc, argv, "--iterations", "500"));
-  const auto size = [scale] (double paper) { return std::max<std::size_t> (100, static_cast<std::size_t> (std::llround (paper * scale))); };
   int differ = 0;
   try {
+    const int repeat = std::max (1, std::stoi (bench::arg (argc, argv, "--repeat", "3")));
+    const double scale = std::stod (bench::arg (argc, argv, "--scale", "1"));
+    const int iterations = std::stoi (bench::arg (argc, argv, "--iterations", "500"));
+    const auto size = [scale] (double paper) { return std::max<std::size_t> (100, static_cast<std::size_t> (std::llround (paper * scale))); };
     if (specs.empty ()) specs = defaultSpecs ();
     std::printf ("pcl_multigpu bench/scaling: %zu pools (", specs.size ());
     for (std::size_t i = 0; i < specs.size (); ++i) std::printf ("%s%s", i ? ", " : "", mg::DevicePool::create (specs[i])->describe ().c_str ());

@@ -1402,9 +1402,11 @@ segmentProtrusions (const GeodesicGraph& g, const float* xyz, const ProtrusionPa
   // merge step's jet fits (a serial pass over the graph, 0.2-0.25 s at 1.8M points, once instead of three
   // times).
   const auto t_order = std::chrono::steady_clock::now ();
-  const std::vector<std::int32_t> order = breadthFirstOrder (g);
+  std::vector<std::int32_t> order;
+  if (g.n >= kRenumberMinPoints || prm.refine || prm.merge_widening > 0) order = breadthFirstOrder (g);
   const double order_ms = std::chrono::duration<double, std::milli> (std::chrono::steady_clock::now () - t_order).count ();
-  ProtrusionSegments out = segmentLevels (g, xyz, prm, pool, &order);
+  detail::trace ("segmentation: the breadth-first order %.1f ms (in the first level's function and renumbering times)", order_ms);
+  ProtrusionSegments out = segmentLevels (g, xyz, prm, pool, order.empty () ? nullptr : &order);
   out.ms.renumber += order_ms; // counted where the renumbering's was (in the function's time)
   out.ms.function += order_ms;
   if (prm.merge_widening > 0 && out.representatives.size () > 0) {

@@ -22,6 +22,7 @@
 #include <vector>
 
 #include "bench_common.h"
+#include "bench_inputs.h"
 #include "pcl/multigpu/icp.h"
 
 using namespace pcl::multigpu;
@@ -35,51 +36,10 @@ nowMs ()
   return std::chrono::duration<double, std::milli> (std::chrono::steady_clock::now ().time_since_epoch ()).count ();
 }
 
-float
-relief (float x, float y)
-{
-  return 0.08f * std::sin (4.f * x) * std::cos (3.f * y) + 0.05f * std::sin (11.f * x + 2.f * y) + 0.03f * x * y;
-}
-
-/** \brief n points of the relief over x in [x0, x1], y in [-1, 1], seeded, noise 0.3 mm. */
-Cloud::Ptr
-view (std::size_t n, float x0, float x1, std::uint64_t seed)
-{
-  Cloud::Ptr c (new Cloud);
-  c->resize (n);
-#pragma omp parallel for schedule(static)
-  for (std::int64_t i = 0; i < static_cast<std::int64_t> (n); ++i) {
-    const std::uint64_t s = static_cast<std::uint64_t> (i);
-    const float x = bench::hashUniform (seed, 3 * s, x0, x1), y = bench::hashUniform (seed, 3 * s + 1, -1.f, 1.f);
-    const float noise = bench::hashUniform (seed, 3 * s + 2, -0.0005f, 0.0005f);
-    (*c)[static_cast<std::size_t> (i)] = pcl::PointXYZ (x, y, relief (x, y) + noise);
-  }
-  return c;
-}
-
-Eigen::Matrix4f
-truePose ()
-{
-  Eigen::Matrix4f m = Eigen::Matrix4f::Identity ();
-  m.topLeftCorner<3, 3> () = Eigen::AngleAxisf (2.f * 3.14159265f / 180.f, Eigen::Vector3f (0.2f, 1.f, 0.4f).normalized ()).toRotationMatrix ();
-  m.block<3, 1> (0, 3) = Eigen::Vector3f (0.01f, -0.005f, 0.004f);
-  return m;
-}
-
-/** \brief Source: view over [-1, 0.3], moved by truePose()^-1; target: view over [-0.3, 1]. */
-void
-makePair (std::size_t ns, std::size_t nt, Cloud::Ptr& src, Cloud::Ptr& tgt)
-{
-  Cloud::Ptr a = view (ns, -1.f, 0.3f, 1);
-  tgt = view (nt, -0.3f, 1.f, 2);
-  src.reset (new Cloud);
-  pcl::transformPointCloud (*a, *src, Eigen::Matrix4f (truePose ().inverse ()));
-}
-
 double
 poseErrorDeg (const Eigen::Matrix4f& a)
 {
-  const Eigen::Matrix4d d = a.cast<double> ().inverse () * truePose ().cast<double> ();
+  const Eigen::Matrix4d d = a.cast<double> ().inverse () * bench::reliefPose ().cast<double> ();
   return std::acos (std::min (1.0, std::max (-1.0, 0.5 * (d.topLeftCorner<3, 3> ().trace () - 1.0)))) * 180.0 / M_PI;
 }
 
@@ -87,7 +47,7 @@ void
 runEngine (const std::string& spec, std::size_t ns, std::size_t nt, int iterations)
 {
   Cloud::Ptr src, tgt;
-  makePair (ns, nt, src, tgt);
+  bench::reliefPair (ns, nt, src, tgt);
   DevicePool::Ptr pool = DevicePool::create (spec);
   MultiGpuIcp<pcl::PointXYZ, pcl::PointXYZ> icp;
   icp.setDevicePool (pool);
@@ -127,7 +87,7 @@ runPeers (const std::vector<std::size_t>& sizes, int iterations)
 {
   for (std::size_t n : sizes) {
     Cloud::Ptr src, tgt;
-    makePair (n, n, src, tgt);
+    bench::reliefPair (n, n, src, tgt);
     double ms[2];
     Eigen::Matrix4f m[2];
     for (int k = 0; k < 2; ++k) {

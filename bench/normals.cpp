@@ -30,6 +30,7 @@
 
 #include "../examples/scan_normals.h"
 #include "bench_common.h"
+#include "bench_inputs.h"
 #include "pcl_multigpu/grid/morton.h"
 #include "pcl_multigpu/knn/knn_index.h"
 #include "pcl_multigpu/orientation/normal_orientation.h"
@@ -37,23 +38,6 @@
 namespace mg = pcl::multigpu;
 
 namespace {
-
-std::vector<float>
-bumpySphere (std::size_t n, std::uint64_t seed)
-{
-  std::vector<float> p (3 * n);
-#pragma omp parallel for schedule(static)
-  for (std::int64_t i = 0; i < static_cast<std::int64_t> (n); ++i) {
-    // Uniform direction: z uniform in [-1, 1], angle uniform.
-    const float z = bench::hashUniform (seed, 3 * i, -1.f, 1.f), a = bench::hashUniform (seed, 3 * i + 1, 0.f, 6.2831853f);
-    const float s = std::sqrt (std::max (0.f, 1.f - z * z));
-    const float d[3] = {s * std::cos (a), s * std::sin (a), z};
-    const float r = 1.f + 0.05f * std::sin (6 * d[0]) * std::sin (6 * d[1]) * std::sin (6 * d[2]) +
-                    bench::hashUniform (seed, 3 * i + 2, -0.001f, 0.001f);
-    for (int k = 0; k < 3; ++k) p[3 * i + k] = r * d[k];
-  }
-  return p;
-}
 
 double
 outward (const std::vector<float>& p, const std::vector<float>& n, std::size_t stride = 3)
@@ -248,7 +232,7 @@ main (int argc, char** argv)
   std::printf ("\n%-36s %10s %10s %10s %9s\n", "tool (points)", "normals", "orient", "total_ms", "outward");
   std::printf ("(pcl_multigpu: normals = grid + kNN + covariance/eigen; orient = the kNN graph on the same grid + minimum spanning forest + the normals' download + flips)\n");
   for (std::size_t size : {n, cgal_n}) {
-    std::vector<float> pts = bumpySphere (size, 77);
+    std::vector<float> pts = bench::bumpySphere (size, 77);
     if (morton) { // the points in Morton order (a scanner's order is spatially coherent; the hash's is not)
       std::vector<std::pair<std::uint64_t, std::size_t>> key (size);
       for (std::size_t i = 0; i < size; ++i) {

@@ -18,7 +18,6 @@
 // (Tables 1, 3, 4); Table 2 runs once after a two-iteration warm-up (its passes are 1,000 timed kernels).
 // The inputs are those of bench/knn, bench/smoothing, bench/icp and bench/normals, generated from the
 // same seeded hashes.
-#include <pcl/common/transforms.h>
 #include <pcl/point_cloud.h>
 #include <pcl/point_types.h>
 
@@ -36,6 +35,7 @@
 #include <vector>
 
 #include "bench_common.h"
+#include "bench_inputs.h"
 #include "pcl/multigpu/icp.h"
 #include "pcl_multigpu/knn/knn_index.h"
 #include "pcl_multigpu/orientation/normal_orientation.h"
@@ -183,31 +183,11 @@ tableKnn (const std::vector<std::string>& specs, std::size_t n, std::size_t nq, 
 
 // ---- Table 2: smoothing (bench/smoothing's noisy sphere) ----
 
-std::vector<float>
-noisySphere (std::size_t n, float noise, std::uint64_t seed)
-{
-  std::vector<float> v (3 * n);
-#pragma omp parallel for schedule(static)
-  for (std::int64_t i = 0; i < static_cast<std::int64_t> (n); ++i) {
-    const std::uint64_t s = static_cast<std::uint64_t> (i);
-    const float z = bench::hashUniform (seed, 4 * s, -1.f, 1.f);
-    const float phi = bench::hashUniform (seed, 4 * s + 1, 0.f, 6.2831853f);
-    const float g = bench::hashUniform (seed, 4 * s + 2, -1.f, 1.f) + bench::hashUniform (seed, 4 * s + 3, -1.f, 1.f) +
-                    bench::hashUniform (seed + 1, s, -1.f, 1.f);
-    const float r = 1.f + noise * g;
-    const float rho = std::sqrt (std::max (0.f, 1.f - z * z));
-    v[3 * s] = r * rho * std::cos (phi);
-    v[3 * s + 1] = r * rho * std::sin (phi);
-    v[3 * s + 2] = r * z;
-  }
-  return v;
-}
-
 int
 tableSmooth (const std::vector<std::string>& specs, std::size_t n, int iterations, float alpha)
 {
   const int k = 40;
-  const std::vector<float> input = noisySphere (n, std::sqrt (4.f * 3.14159265f / static_cast<float> (n)), 42);
+  const std::vector<float> input = bench::noisySphere (n, std::sqrt (4.f * 3.14159265f / static_cast<float> (n)), 42);
   std::printf ("\nTable 2, elliptic Gabriel Taubin smoothing: %zu points on a noisy unit sphere, k %d, alpha %.2f, %d iterations "
                "(%d passes); the passes' device time (the slowest device's), the exchange's inside it\n",
                n, k, alpha, iterations, 2 * iterations);
@@ -241,36 +221,11 @@ tableSmooth (const std::vector<std::string>& specs, std::size_t n, int iteration
 
 // ---- Table 3: ICP (bench/icp's pair of relief views) ----
 
-float
-relief (float x, float y)
-{
-  return 0.08f * std::sin (4.f * x) * std::cos (3.f * y) + 0.05f * std::sin (11.f * x + 2.f * y) + 0.03f * x * y;
-}
-
-Cloud::Ptr
-view (std::size_t n, float x0, float x1, std::uint64_t seed)
-{
-  Cloud::Ptr c (new Cloud);
-  c->resize (n);
-#pragma omp parallel for schedule(static)
-  for (std::int64_t i = 0; i < static_cast<std::int64_t> (n); ++i) {
-    const std::uint64_t s = static_cast<std::uint64_t> (i);
-    const float x = bench::hashUniform (seed, 3 * s, x0, x1), y = bench::hashUniform (seed, 3 * s + 1, -1.f, 1.f);
-    const float noise = bench::hashUniform (seed, 3 * s + 2, -0.0005f, 0.0005f);
-    (*c)[static_cast<std::size_t> (i)] = pcl::PointXYZ (x, y, relief (x, y) + noise);
-  }
-  return c;
-}
-
 int
 tableIcp (const std::vector<std::string>& specs, std::size_t ns, std::size_t nt, int repeat)
 {
-  Eigen::Matrix4f pose = Eigen::Matrix4f::Identity ();
-  pose.topLeftCorner<3, 3> () = Eigen::AngleAxisf (2.f * 3.14159265f / 180.f, Eigen::Vector3f (0.2f, 1.f, 0.4f).normalized ()).toRotationMatrix ();
-  pose.block<3, 1> (0, 3) = Eigen::Vector3f (0.01f, -0.005f, 0.004f);
-  Cloud::Ptr a = view (ns, -1.f, 0.3f, 1), tgt = view (nt, -0.3f, 1.f, 2), src (new Cloud);
-  pcl::transformPointCloud (*a, *src, Eigen::Matrix4f (pose.inverse ()));
-  a.reset ();
+  Cloud::Ptr src, tgt;
+  bench::reliefPair (ns, nt, src, tgt);
   const int iterations = 8;
   std::printf ("\nTable 3, ICP: source %zu / target %zu points (two overlapping relief views), bidirectional, %d iterations; "
                "align ms (the grids built in the first align, not counted), median of %d\n",
@@ -315,27 +270,11 @@ tableIcp (const std::vector<std::string>& specs, std::size_t ns, std::size_t nt,
 
 // ---- Table 4: normals + orientation (bench/normals' bumpy sphere) ----
 
-std::vector<float>
-bumpySphere (std::size_t n, std::uint64_t seed)
-{
-  std::vector<float> p (3 * n);
-#pragma omp parallel for schedule(static)
-  for (std::int64_t i = 0; i < static_cast<std::int64_t> (n); ++i) {
-    const float z = bench::hashUniform (seed, 3 * i, -1.f, 1.f), a = bench::hashUniform (seed, 3 * i + 1, 0.f, 6.2831853f);
-    const float s = std::sqrt (std::max (0.f, 1.f - z * z));
-    const float d[3] = {s * std::cos (a), s * std::sin (a), z};
-    const float r = 1.f + 0.05f * std::sin (6 * d[0]) * std::sin (6 * d[1]) * std::sin (6 * d[2]) +
-                    bench::hashUniform (seed, 3 * i + 2, -0.001f, 0.001f);
-    for (int k = 0; k < 3; ++k) p[3 * i + k] = r * d[k];
-  }
-  return p;
-}
-
 int
 tableNormals (const std::vector<std::string>& specs, std::size_t n, int repeat)
 {
   const int k = 40, ko = 12;
-  const std::vector<float> pts = bumpySphere (n, 77);
+  const std::vector<float> pts = bench::bumpySphere (n, 77);
   std::printf ("\nTable 4, normals + orientation: %zu points (a bumpy sphere), normals k %d, orientation k %d (Boruvka forest "
                "on the pool); grid + normals + orientation ms, median of %d\n",
                n, k, ko, repeat);

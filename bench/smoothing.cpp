@@ -22,6 +22,7 @@
 #include <vector>
 
 #include "bench_common.h"
+#include "bench_inputs.h"
 #include "pcl/multigpu/gabriel_taubin_filter.h"
 #include "pcl_multigpu/smoothing/taubin_smoother.h"
 
@@ -33,28 +34,6 @@ double
 nowMs ()
 {
   return std::chrono::duration<double, std::milli> (std::chrono::steady_clock::now ().time_since_epoch ()).count ();
-}
-
-/** \brief n points on the unit sphere (area-uniform from hashed uniforms), radial Gaussian-ish noise. */
-std::vector<float>
-noisySphere (std::size_t n, float noise, std::uint64_t seed)
-{
-  std::vector<float> v (3 * n);
-#pragma omp parallel for schedule(static)
-  for (std::int64_t i = 0; i < static_cast<std::int64_t> (n); ++i) {
-    const std::uint64_t s = static_cast<std::uint64_t> (i);
-    const float z = bench::hashUniform (seed, 4 * s, -1.f, 1.f);
-    const float phi = bench::hashUniform (seed, 4 * s + 1, 0.f, 6.2831853f);
-    // Sum of three uniforms: mean 0, variance 1 (close enough to Gaussian for noise).
-    const float g = bench::hashUniform (seed, 4 * s + 2, -1.f, 1.f) + bench::hashUniform (seed, 4 * s + 3, -1.f, 1.f) +
-                    bench::hashUniform (seed + 1, s, -1.f, 1.f);
-    const float r = 1.f + noise * g;
-    const float rho = std::sqrt (std::max (0.f, 1.f - z * z));
-    v[3 * s] = r * rho * std::cos (phi);
-    v[3 * s + 1] = r * rho * std::sin (phi);
-    v[3 * s + 2] = r * z;
-  }
-  return v;
 }
 
 double
@@ -75,7 +54,7 @@ runEngine (const std::string& spec, std::size_t n, int k, float alpha, int itera
 {
   const float spacing = std::sqrt (4.f * 3.14159265f / static_cast<float> (n));
   const float noise = spacing; // noise of the order of the sample spacing, as in a scan
-  std::vector<float> xyz = noisySphere (n, noise, 42);
+  std::vector<float> xyz = bench::noisySphere (n, noise, 42);
   const double rms0 = sphereRms (xyz.data (), n, 3);
   DevicePool::Ptr pool = DevicePool::create (spec);
   TaubinSmoother s (pool);
@@ -123,7 +102,7 @@ void
 runMls (std::size_t n)
 {
   const float spacing = std::sqrt (4.f * 3.14159265f / static_cast<float> (n));
-  const std::vector<float> xyz = noisySphere (n, spacing, 7);
+  const std::vector<float> xyz = bench::noisySphere (n, spacing, 7);
   pcl::PointCloud<pcl::PointXYZ>::Ptr cloud (new pcl::PointCloud<pcl::PointXYZ>);
   cloud->resize (n);
   for (std::size_t i = 0; i < n; ++i) (*cloud)[i] = pcl::PointXYZ (xyz[3 * i], xyz[3 * i + 1], xyz[3 * i + 2]);
@@ -164,7 +143,7 @@ sigmaSweep (const std::string& spec)
   std::printf ("sigma sweep: %zu-point unit sphere, k 40, 100 iterations, RMS distance after (before -> after, x)\n", n);
   for (float alpha : {0.65f, 0.25f})
     for (float noise : {0.01f, 0.04f}) { // 0.5% and 2% of the diameter
-      const std::vector<float> xyz = noisySphere (n, noise, 5);
+      const std::vector<float> xyz = bench::noisySphere (n, noise, 5);
       const double rms0 = sphereRms (xyz.data (), n, 3);
       TaubinSmoother s (pool);
       s.build (xyz.data (), n, 12, 40, alpha);

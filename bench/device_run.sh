@@ -7,7 +7,7 @@
 #         bunny/{bun000,bun045}.ply, models/{kitten.xyz,building.ply}, velodyne/*); carry [".devrun"].
 # There:  bash bench/device_run.sh .devrun/b.tar.xz STEP...   (steps: tests quick knn sweep big consumers smooth icp icpfast
 #         icppeer4m smoothlanes smoothprofile knn10 geodesic geodesicsweep geodesicplain geodesic10m segment normals
-#         normalsfast normalsmorton smoothab core slim segfirst segslim segmentoff scaling;
+#         normalsfast normalsmorton smoothab core slim segslim segmentoff scaling;
 #         default: tests knn sweep big consumers smooth icp geodesic)
 # Logs go to $OUT/<step>.txt; a summary is printed last.
 set -uo pipefail
@@ -176,15 +176,8 @@ for s in $steps; do
     geodesic_tests
     segment_traced segment2m.txt ;;
   slim)
-    # core in about four minutes, the most wanted first: the -4 and 4 lane passes at Table 2's size, the
-    # smoothing tests with every knob on, the segmentation traced, then test_geodesic.
-    lanes50 -4 4 > "$out/slim.txt" 2>&1
-    cat "$out/slim.txt"
-    knob_tests
-    segment_traced segment2m.txt
-    geodesic_tests ;;
-  segfirst)
-    # slim with the segmentation first (its 2M time is the most wanted figure), for a short budget.
+    # core in about four minutes, the most wanted first: the segmentation traced (its 2M time), the -4
+    # and 4 lane passes at Table 2's size, the smoothing tests with every knob on, then test_geodesic.
     segment_traced segment2m.txt
     lanes50 -4 4 > "$out/slim.txt" 2>&1
     cat "$out/slim.txt"

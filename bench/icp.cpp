@@ -8,7 +8,6 @@
 // Count first (METHOD.md): an iteration is one 1-NN query per source point against the target grid and,
 // bidirectional, one per target point against the source grid plus a check query each, then a reduction
 // of 17 doubles per pair; no cloud is transformed or copied.
-#include <pcl/common/transforms.h>
 #include <pcl/point_cloud.h>
 #include <pcl/point_types.h>
 #include <pcl/registration/icp.h>

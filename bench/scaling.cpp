@@ -29,7 +29,6 @@
 #include <cstdarg>
 #include <cstdint>
 #include <cstring>
-#include <sstream>
 #include <stdexcept>
 #include <string>
 #include <vector>

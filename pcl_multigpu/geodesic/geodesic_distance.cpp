@@ -122,6 +122,22 @@ breadthFirstOrder (const GeodesicGraph& g)
   return order;
 }
 
+void
+permutedRowOffsets (const GeodesicGraph& g, const std::vector<std::int32_t>& order, std::vector<std::int32_t>& rank,
+                    std::vector<std::int64_t>& offsets)
+{
+  const std::size_t n = g.n;
+  rank.resize (n);
+  offsets.assign (n + 1, 0);
+#pragma omp parallel for schedule(static)
+  for (std::int64_t j = 0; j < static_cast<std::int64_t> (n); ++j) {
+    const std::size_t u = static_cast<std::size_t> (order[static_cast<std::size_t> (j)]);
+    rank[u] = static_cast<std::int32_t> (j);
+    offsets[static_cast<std::size_t> (j) + 1] = g.offsets[u + 1] - g.offsets[u];
+  }
+  for (std::size_t j = 0; j < n; ++j) offsets[j + 1] += offsets[j];
+}
+
 std::vector<double>
 oneRingDiskAreas (const GeodesicGraph& g)
 {

@@ -50,6 +50,13 @@ double meanEdgeLength (const GeodesicGraph& g);
  *  over neighbourhoods. */
 std::vector<std::int32_t> breadthFirstOrder (const GeodesicGraph& g);
 
+/** \brief g's rows laid out in the order of a permutation `order` of its points (e.g. breadthFirstOrder()):
+ *  rank[order[j]] = j, and offsets (n + 1 entries) with row j, point order[j]'s row, at [offsets[j],
+ *  offsets[j + 1]); computed in parallel. The caller fills row j from g's row order[j] in its edge order, the
+ *  neighbours renamed by rank (the host searches' renumbering, the jet fits'). */
+void permutedRowOffsets (const GeodesicGraph& g, const std::vector<std::int32_t>& order, std::vector<std::int32_t>& rank,
+                         std::vector<std::int64_t>& offsets);
+
 /** \brief Per point, the area pi r^2 of the disk whose radius r is its mean edge length (its one-ring
  *  radius); 0 for a point without edges. */
 std::vector<double> oneRingDiskAreas (const GeodesicGraph& g);

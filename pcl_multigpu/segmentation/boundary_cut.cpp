@@ -28,17 +28,10 @@ jetGaussianCurvature (const GeodesicGraph& g, const float* xyz, int size, const 
   // sampling) and every neighbour a cache miss. The rows keep their edge order, so each neighbourhood is
   // the same points in the same order, renamed.
   std::vector<std::int32_t> own;
-  if (!order || order->size () != n) own = breadthFirstOrder (g);
-  const std::vector<std::int32_t>& visit = own.empty () && order ? *order : own;
-  std::vector<std::int32_t> rank (n);
-  std::vector<std::int64_t> off (n + 1, 0);
-#pragma omp parallel for schedule(static)
-  for (std::int64_t r = 0; r < static_cast<std::int64_t> (n); ++r) {
-    const std::size_t u = static_cast<std::size_t> (visit[static_cast<std::size_t> (r)]);
-    rank[u] = static_cast<std::int32_t> (r);
-    off[static_cast<std::size_t> (r) + 1] = g.offsets[u + 1] - g.offsets[u];
-  }
-  for (std::size_t r = 0; r < n; ++r) off[r + 1] += off[r];
+  const std::vector<std::int32_t>& visit = order && order->size () == n ? *order : (own = breadthFirstOrder (g));
+  std::vector<std::int32_t> rank;
+  std::vector<std::int64_t> off;
+  permutedRowOffsets (g, visit, rank, off);
   std::vector<std::int32_t> nb (static_cast<std::size_t> (off[n]));
   std::vector<float> pts (3 * n);
 #pragma omp parallel for schedule(static)

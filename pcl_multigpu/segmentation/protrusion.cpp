@@ -253,12 +253,12 @@ struct HostGraph
 
   /** `order`: breadthFirstOrder (g) when the caller has it (else computed here, where renumbered). */
   explicit HostGraph (const GeodesicGraph& g, const std::vector<std::int32_t>* order = nullptr)
-      : n (g.n), to_new (g.n, -1), offsets (g.n + 1, 0)
+      : n (g.n)
   {
     renumbered = n >= kRenumberMinPoints;
     if (!renumbered) {
-      to_old.reserve (n);
       edges.reserve (g.nbr.size ());
+      to_new.resize (n);
       for (std::size_t i = 0; i < n; ++i) to_new[i] = static_cast<std::int32_t> (i);
       to_old = to_new;
       offsets = g.offsets;
@@ -266,15 +266,8 @@ struct HostGraph
       return;
     }
     to_old = order && order->size () == n ? *order : breadthFirstOrder (g);
-    // The rows in the new order, in parallel (their gathers from g's random order were most of the time):
-    // the degrees, their running sum, then each row's edges.
-#pragma omp parallel for schedule(static)
-    for (std::int64_t j = 0; j < static_cast<std::int64_t> (n); ++j) {
-      const std::size_t u = static_cast<std::size_t> (to_old[static_cast<std::size_t> (j)]);
-      to_new[u] = static_cast<std::int32_t> (j);
-      offsets[static_cast<std::size_t> (j) + 1] = g.offsets[u + 1] - g.offsets[u];
-    }
-    for (std::size_t j = 0; j < n; ++j) offsets[j + 1] += offsets[j];
+    // The rows in the new order, in parallel (their gathers from g's random order were most of the time).
+    permutedRowOffsets (g, to_old, to_new, offsets);
     edges.resize (g.nbr.size ());
 #pragma omp parallel for schedule(static)
     for (std::int64_t j = 0; j < static_cast<std::int64_t> (n); ++j) {

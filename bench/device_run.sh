@@ -174,7 +174,11 @@ for s in $steps; do
     PCL_MULTIGPU_SMOOTH_ENCODE=1 PCL_MULTIGPU_GABRIEL_WARP=1 PCL_MULTIGPU_SMOOTH_LANES=-4 $B smoothing --devices cuda:0 --no-mls > "$out/whole.txt" 2>&1
     grep -vE "^\s*smoothing +[0-9]+%|WARNING" "$out/whole.txt" | tail -6
     geodesic_tests
-    segment_traced segment2m.txt ;;
+    segment_traced segment2m.txt
+    # Where Table 1's 20.6 ms build goes (issue 8: the host bounding box against the replicas' grid).
+    echo "== knn q1 traced"
+    PCL_MULTIGPU_TRACE=1 $B knn --workloads q1 --repeat 1 --check 0 > "$out/knntrace.txt" 2>&1
+    grep -E "KnnIndex::build|^q1" "$out/knntrace.txt" | tail -4 ;;
   slim)
     # core in about four minutes, the most wanted first: the segmentation traced (its 2M time), the -4
     # and 4 lane passes at Table 2's size, the smoothing tests with every knob on, then test_geodesic.

@@ -175,10 +175,15 @@ for s in $steps; do
     grep -vE "^\s*smoothing +[0-9]+%|WARNING" "$out/whole.txt" | tail -6
     geodesic_tests
     segment_traced segment2m.txt
-    # Where Table 1's 20.6 ms build goes (issue 8: the host bounding box against the replicas' grid).
-    echo "== knn q1 traced"
-    PCL_MULTIGPU_TRACE=1 $B knn --workloads q1 --repeat 1 --check 0 > "$out/knntrace.txt" 2>&1
-    grep -E "KnnIndex::build|^q1" "$out/knntrace.txt" | tail -4 ;;
+    # Where Table 1's 20.6 ms build goes (issue 8: the host bounding box against the replicas' grid), and
+    # the box from the devices instead (PCL_MULTIGPU_DEVICE_BOUNDS=1: its test, then Query1 timed with it).
+    $B test_knn --gtest_filter='*Bounds*cuda*' > "$out/test_knn_bounds.txt" 2>&1
+    echo "== test_knn bounds"; grep -E "^\[  (PASSED|FAILED) " "$out/test_knn_bounds.txt" | head -4; grep -A4 -m2 "Failure" "$out/test_knn_bounds.txt" | head -10
+    for b in 0 1; do
+      echo "== knn q1 traced, PCL_MULTIGPU_DEVICE_BOUNDS=$b"
+      PCL_MULTIGPU_DEVICE_BOUNDS=$b PCL_MULTIGPU_TRACE=1 $B knn --workloads q1 --repeat 3 --check 20 > "$out/knntrace$b.txt" 2>&1
+      grep -E "KnnIndex::build" "$out/knntrace$b.txt" | tail -2; grep -E "^q1" "$out/knntrace$b.txt" | tail -2
+    done ;;
   slim)
     # core in about four minutes, the most wanted first: the segmentation traced (its 2M time), the -4
     # and 4 lane passes at Table 2's size, the smoothing tests with every knob on, then test_geodesic.

@@ -370,6 +370,55 @@ TEST_P (KnnBackend, CellSizeDoesNotChangeResults)
   EXPECT_EQ (r.sqr_distances, base.sqr_distances) << "queries in the given order";
 }
 
+TEST_P (KnnBackend, BoundsFromTheReplicasGiveTheSameGrid)
+{
+  // PCL_MULTIGPU_DEVICE_BOUNDS=1: each replica takes the bounding box of its own copy (on CUDA a reduction
+  // on the device) instead of the host pass. The same box, so the same grid: the same valid count and
+  // occupied cells, the same kNN rows and the same unsorted radius rows (their order is the grid's), on
+  // clouds with NaN points, far from the origin, with -0 and +0 as their lowest coordinate, one point,
+  // none valid, and none.
+  std::vector<Cloud> clouds;
+  Cloud c = makeCloud (Shape::Clustered, 20000, rng_);
+  for (std::size_t i = 0; i < 200; ++i) c[3 * (97 * i % 20000) + i % 3] = i % 2 ? NAN : INFINITY;
+  clouds.push_back (c);
+  Cloud far = makeCloud (Shape::Anisotropic, 8000, rng_);
+  for (std::size_t i = 0; i < far.size (); ++i) far[i] = far[i] * 3.f + (i % 3 == 0 ? 1e6f : -2.5e5f);
+  clouds.push_back (far);
+  Cloud zeros = makeCloud (Shape::Uniform, 6000, rng_);
+  for (std::size_t i = 0; i < zeros.size (); ++i) zeros[i] = std::fabs (zeros[i]);
+  for (std::size_t i = 0; i < 40; ++i) zeros[3 * (131 * i % 6000) + i % 3] = i % 2 ? -0.f : 0.f;
+  clouds.push_back (zeros);
+  clouds.push_back (Cloud{0.25f, -1.f, 3.f});
+  clouds.push_back (Cloud (30, NAN));
+  clouds.push_back (Cloud ());
+  for (std::size_t s = 0; s < clouds.size (); ++s) {
+    const Cloud& ref = clouds[s];
+    const std::size_t n = size (ref);
+    const Cloud q = n > 3 ? makeQueries (ref, QuerySet::Around, 1500, rng_) : Cloud{0.f, 0.f, 0.f, 1.f, 2.f, 3.f};
+    KnnResult ka, kb;
+    RadiusResult ra, rb;
+    std::size_t valid[2], cells[2];
+    for (int mode = 0; mode < 2; ++mode) {
+      const EnvSetting knob ("PCL_MULTIGPU_DEVICE_BOUNDS", mode ? "1" : "0");
+      KnnIndex index (pool_);
+      index.build (ref.data (), n, kStride, 16);
+      valid[mode] = index.validSize ();
+      cells[mode] = index.occupiedCells ();
+      index.knn (q.data (), size (q), kStride, 16, mode ? kb : ka);
+      index.radiusSearch (q.data (), size (q), kStride, n > 3 ? 0.05f : 1.f, mode ? rb : ra, 0, false);
+    }
+    const std::string what = "cloud " + std::to_string (s) + " on " + pool_->describe ();
+    EXPECT_EQ (valid[0], valid[1]) << what;
+    EXPECT_EQ (cells[0], cells[1]) << what;
+    EXPECT_EQ (ka.counts, kb.counts) << what;
+    EXPECT_EQ (ka.indices, kb.indices) << what;
+    EXPECT_EQ (ka.sqr_distances, kb.sqr_distances) << what;
+    EXPECT_EQ (ra.offsets, rb.offsets) << what;
+    EXPECT_EQ (ra.indices, rb.indices) << what;
+    if (s == 0) expectKnnEqual (ref, q, 16, INFINITY, kb, what + ", bounds from the replicas");
+  }
+}
+
 INSTANTIATE_TEST_SUITE_P (Backends, KnnBackend, testing::ValuesIn (backendSpecs ()), specName);
 
 } // namespace

@@ -29,6 +29,13 @@ struct QueryBatch
   std::size_t size () const { return end - begin; }
 };
 
+/** \brief How a replica chooses its grid from the bounding box it computes (GridReplica::build). */
+struct BoundsRule
+{
+  double points_per_cell = 0.0;
+  double cell_size = 0.0;
+};
+
 /** \brief A device's replica of the grid. Output pointers are in this device's memory (host memory for
  *  the CPU backend); row r of an output belongs to query batch.begin + r. */
 class GridReplica
@@ -39,8 +46,14 @@ public:
   virtual const Device& device () const = 0;
   /** \brief Build from n host points (stride bytes apart). params comes in as the first choice and goes
    *  out as the final one: when refine is set and the occupied cells hold fewer than target/3 points on
-   *  average, the cell edge grows once (deterministically: every replica makes the same choice). */
-  virtual void build (const char* xyz, std::size_t n, std::size_t stride, GridParams& params, bool refine, double target) = 0;
+   *  average, the cell edge grows once (deterministically: every replica makes the same choice). With
+   *  `rule`, the first choice is made here instead, from the bounding box of this replica's own copy of
+   *  the points (on CUDA a reduction on the device after the upload, not a host pass):
+   *  makeGridParams (box, valid count, rule->points_per_cell, rule->cell_size). The box's minima and
+   *  maxima do not depend on the order they are taken in, so every replica makes the same choice as the
+   *  host's hostBoundingBox would. */
+  virtual void build (const char* xyz, std::size_t n, std::size_t stride, GridParams& params, bool refine, double target,
+                      const BoundsRule* rule = nullptr) = 0;
   /** \brief Occupied fine cells. */
   virtual std::size_t cells () const = 0;
   /** \brief Working bytes per query of a chunk of k-neighbour queries (k = 0: radius), results excluded. */

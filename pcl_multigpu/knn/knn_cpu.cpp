@@ -87,9 +87,9 @@ hostBoundingBox (const char* xyz, std::size_t n, std::size_t stride, float bmin[
     }
   }
   n_valid = count;
-  for (int a = 0; a < 3; ++a) {
-    bmin[a] = count ? lo[a] : 0.f;
-    bmax[a] = count ? hi[a] : 0.f;
+  for (int a = 0; a < 3; ++a) { // + 0.f: a zero bound is +0 whichever zero came first (as on the devices)
+    bmin[a] = count ? lo[a] + 0.f : 0.f;
+    bmax[a] = count ? hi[a] + 0.f : 0.f;
   }
 }
 
@@ -106,10 +106,16 @@ public:
   std::size_t queryBytesPerQuery (std::size_t, bool sorted) const override { return sorted ? 16 + 4 : 4; } // keyed pairs and the order (queries read in place)
 
   void
-  build (const char* xyz, std::size_t n, std::size_t stride, GridParams& params, bool refine, double target) override
+  build (const char* xyz, std::size_t n, std::size_t stride, GridParams& params, bool refine, double target, const BoundsRule* rule) override
   {
     const double t0 = nowMs ();
     timings = KnnTimings{};
+    if (rule) {
+      float bmin[3], bmax[3];
+      std::size_t n_valid = 0;
+      hostBoundingBox (xyz, n, stride, bmin, bmax, n_valid);
+      params = makeGridParams (bmin, bmax, n_valid, rule->points_per_cell, rule->cell_size);
+    }
     grid_.build (xyz, n, stride, params, refine, target, threads_);
     timings.build_ms = nowMs () - t0;
   }

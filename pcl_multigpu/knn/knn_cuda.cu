@@ -5,7 +5,9 @@
 
 #include <algorithm>
 #include <cmath>
+#include <cstddef>
 #include <cstdlib>
+#include <cstring>
 #include <limits>
 #include <type_traits>
 #include <vector>
@@ -49,6 +51,59 @@ keysKernel (GridView g, const char* raw, std::size_t stride, std::size_t n, std:
   const float x = p[0], y = p[1], z = p[2];
   keys[i] = finite3 (x, y, z) ? g.pointKey (x, y, z) : invalid_key;
   values[i] = static_cast<std::uint32_t> (i);
+}
+
+/** \brief A float's bits in an order that sorts as the floats do (for atomicMin / atomicMax on bounds). */
+__device__ __forceinline__ unsigned
+orderedFloat (float f)
+{
+  const unsigned b = __float_as_uint (f);
+  return (b & 0x80000000u) ? ~b : (b | 0x80000000u);
+}
+
+__host__ __device__ inline float
+unorderedFloat (unsigned o)
+{
+  const unsigned b = (o & 0x80000000u) ? (o & 0x7fffffffu) : ~o;
+  float f;
+  std::memcpy (&f, &b, sizeof f);
+  return f;
+}
+
+/** \brief The bounding box and the count of the finite points (the device's hostBoundingBox): per thread over
+ *  a grid-stride range, per warp by shuffles, then one atomic per warp and value. box[0..2] minima,
+ *  box[3..5] maxima, as orderedFloat; *count the finite points. */
+__global__ void
+boundsKernel (const char* raw, std::size_t stride, std::size_t n, unsigned* box, unsigned long long* count)
+{
+  float lo[3] = {INFINITY, INFINITY, INFINITY}, hi[3] = {-INFINITY, -INFINITY, -INFINITY};
+  unsigned c = 0;
+  for (std::size_t i = blockIdx.x * static_cast<std::size_t> (blockDim.x) + threadIdx.x; i < n;
+       i += static_cast<std::size_t> (gridDim.x) * blockDim.x) {
+    const float* p = rawPoint (raw, stride, i);
+    const float x = p[0], y = p[1], z = p[2];
+    if (!finite3 (x, y, z)) continue;
+    ++c;
+    lo[0] = fminf (lo[0], x);
+    lo[1] = fminf (lo[1], y);
+    lo[2] = fminf (lo[2], z);
+    hi[0] = fmaxf (hi[0], x);
+    hi[1] = fmaxf (hi[1], y);
+    hi[2] = fmaxf (hi[2], z);
+  }
+  for (int o = 16; o > 0; o >>= 1) {
+    c += __shfl_xor_sync (0xffffffffu, c, o);
+    for (int a = 0; a < 3; ++a) {
+      lo[a] = fminf (lo[a], __shfl_xor_sync (0xffffffffu, lo[a], o));
+      hi[a] = fmaxf (hi[a], __shfl_xor_sync (0xffffffffu, hi[a], o));
+    }
+  }
+  if ((threadIdx.x & 31) != 0 || c == 0) return;
+  atomicAdd (count, static_cast<unsigned long long> (c));
+  for (int a = 0; a < 3; ++a) {
+    atomicMin (box + a, orderedFloat (lo[a]));
+    atomicMax (box + 3 + a, orderedFloat (hi[a]));
+  }
 }
 
 __global__ void
@@ -416,7 +471,7 @@ public:
   std::size_t queryBytesPerQuery (std::size_t stride, bool sorted) const override { return stride + (sorted ? 2 * 8 + 2 * 4 : 0); }
 
   void
-  build (const char* xyz, std::size_t n, std::size_t stride, GridParams& params, bool refine, double target) override
+  build (const char* xyz, std::size_t n, std::size_t stride, GridParams& params, bool refine, double target, const BoundsRule* rule) override
   {
     timings = KnnTimings{};
     double t0 = nowMs ();
@@ -424,6 +479,12 @@ public:
     copyIn (raw.data (), xyz, n * stride);
     timings.upload_ms = nowMs () - t0;
     t0 = nowMs ();
+    if (rule) {
+      float bmin[3], bmax[3];
+      std::size_t n_valid = 0;
+      deviceBounds (raw.data (), n, stride, bmin, bmax, n_valid);
+      params = makeGridParams (bmin, bmax, n_valid, rule->points_per_cell, rule->cell_size);
+    }
     buildOnce (raw.data (), n, stride, params);
     for (int pass = 0; refine && pass < 2 && n_cells_ > 0; ++pass) {
       const double factor = refineFactor (params, n_cells_, target);
@@ -727,6 +788,41 @@ private:
         cub::DeviceRadixSort::SortPairs (temp_.data (), temp, k, v, static_cast<int> (n), 0, end_bit, stream_));
     if (k.Current () != keys_[0].data ()) std::swap (keys_[0], keys_[1]);
     if (v.Current () != values_[0].data ()) std::swap (values_[0], values_[1]);
+  }
+
+  /** \brief hostBoundingBox over the device's copy: the same box (minima and maxima do not depend on the
+   *  order), zero bounds as +0. 28 bytes back. */
+  void
+  deviceBounds (const char* raw, std::size_t n, std::size_t stride, float bmin[3], float bmax[3], std::size_t& n_valid)
+  {
+    struct Box
+    {
+      unsigned b[6];
+      unsigned pad;
+      unsigned long long count;
+    };
+    Box h;
+    for (int a = 0; a < 3; ++a) {
+      h.b[a] = 0xffffffffu; // above every ordered float
+      h.b[3 + a] = 0u;      // below every ordered float
+    }
+    h.pad = 0;
+    h.count = 0;
+    DeviceBuffer<Box> d (device_, 1);
+    PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (d.data (), &h, sizeof h, cudaMemcpyHostToDevice, stream_));
+    if (n > 0) {
+      const unsigned blocks = static_cast<unsigned> (std::min<std::size_t> (blocksFor (n), 4096));
+      char* base = reinterpret_cast<char*> (d.data ());
+      boundsKernel<<<blocks, kBlock, 0, stream_>>> (raw, stride, n, reinterpret_cast<unsigned*> (base + offsetof (Box, b)),
+                                                    reinterpret_cast<unsigned long long*> (base + offsetof (Box, count)));
+      PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("boundsKernel");
+    }
+    copy (&h, d.data (), sizeof h);
+    n_valid = static_cast<std::size_t> (h.count);
+    for (int a = 0; a < 3; ++a) {
+      bmin[a] = n_valid ? unorderedFloat (h.b[a]) + 0.f : 0.f;
+      bmax[a] = n_valid ? unorderedFloat (h.b[3 + a]) + 0.f : 0.f;
+    }
   }
 
   void

@@ -9,9 +9,9 @@
 
 #include "pcl_multigpu/knn/grid_replica.h"
 #include "pcl_multigpu/runtime/cuda_api.h"
+#include "pcl_multigpu/runtime/env.h"
 #include "pcl_multigpu/runtime/error.h"
 #include "pcl_multigpu/runtime/host_memory.h"
-#include "pcl_multigpu/runtime/trace.h"
 #include "pcl_multigpu/runtime/trace.h"
 
 namespace pcl {
@@ -103,11 +103,20 @@ KnnIndex::build (const float* xyz, std::size_t n, std::size_t stride, int k_hint
     throw InvalidArgument ("pcl_multigpu: at most 2^31 - 1 reference points are supported, got " + std::to_string (n));
   const double t0 = detail::nowMs ();
   const char* base = reinterpret_cast<const char*> (xyz);
-  float bmin[3], bmax[3];
-  std::size_t n_valid = 0;
-  detail::hostBoundingBox (base, n, stride, bmin, bmax, n_valid);
   const double m = points_per_cell_ > 0.0 ? points_per_cell_ : defaultPointsPerCell (std::max (1, k_hint), pool_->device (0).isCuda ());
-  const GridParams first = makeGridParams (bmin, bmax, n_valid, m, cell_size_);
+  // The bounding box: one host pass, or (PCL_MULTIGPU_DEVICE_BOUNDS=1; opt-in until run on a GPU) each
+  // replica's own over its copy, the host pass here skipped: on CUDA a reduction on the device after the
+  // upload, on a CPU replica the same host pass (so the tests check the rule on both). The same box, so the
+  // same grid (GridReplica::build).
+  const bool device_bounds = detail::envNumber ("PCL_MULTIGPU_DEVICE_BOUNDS", 0) == 1;
+  const detail::BoundsRule rule{m, cell_size_};
+  GridParams first;
+  if (!device_bounds) {
+    float bmin[3], bmax[3];
+    std::size_t n_valid = 0;
+    detail::hostBoundingBox (base, n, stride, bmin, bmax, n_valid);
+    first = makeGridParams (bmin, bmax, n_valid, m, cell_size_);
+  }
   const double t_box = detail::nowMs () - t0;
 
   std::vector<std::unique_ptr<GridReplica>> replicas (pool_->size ());
@@ -115,19 +124,20 @@ KnnIndex::build (const float* xyz, std::size_t n, std::size_t stride, int k_hint
   timings_ = KnnTimings{};
   pool_->run ([&] (std::size_t i) {
     replicas[i] = pool_->device (i).isCuda () ? detail::makeCudaReplica (*pool_, i) : detail::makeCpuReplica (*pool_, i);
-    replicas[i]->build (base, n, stride, finals[i], cell_size_ <= 0.0, m);
+    replicas[i]->build (base, n, stride, finals[i], cell_size_ <= 0.0, m, device_bounds ? &rule : nullptr);
     mergeTimings (timings_, replicas[i]->timings);
   });
   for (std::size_t i = 1; i < finals.size (); ++i)
-    if (finals[i].h != finals[0].h || replicas[i]->cells () != replicas[0]->cells ())
+    if (finals[i].h != finals[0].h || finals[i].n_valid != finals[0].n_valid || replicas[i]->cells () != replicas[0]->cells ())
       throw DeviceError ("KnnIndex::build", __FILE__, __LINE__, "replicas disagree on the grid (internal error)");
   replicas_ = std::move (replicas);
   params_ = finals[0];
   n_points_ = n;
   n_cells_ = replicas_[0]->cells ();
   timings_.build_ms += t_box;
-  detail::trace ("KnnIndex::build: %zu points, bounding box on the host %.1f ms, replicas %.1f ms (upload %.1f, grid %.1f)", n, t_box,
-         detail::nowMs () - t0 - t_box, timings_.upload_ms, timings_.build_ms - t_box);
+  detail::trace ("KnnIndex::build: %zu points, bounding box %s %.1f ms, replicas %.1f ms (upload %.1f, grid %.1f)", n,
+                 device_bounds ? "on the devices (in the grid's time), host" : "on the host", t_box, detail::nowMs () - t0 - t_box,
+                 timings_.upload_ms, timings_.build_ms - t_box);
 }
 
 void

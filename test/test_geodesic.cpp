@@ -269,8 +269,8 @@ TEST_P (Geodesic, SearchOnThePoolIsTheHostDijkstra)
       // to rest between its searches) and a first pool of 40 entries (most paths do not fit: they run
       // again into a larger one); two calls. The same paths.
       const std::int32_t bad_target[1] = {static_cast<std::int32_t> (n)};
-      setenv ("PCL_MULTIGPU_SSSP_SLOTS", "3", 1);
-      setenv ("PCL_MULTIGPU_SSSP_POOL", "40", 1);
+      const EnvSetting slots ("PCL_MULTIGPU_SSSP_SLOTS", "3");
+      const EnvSetting first_pool ("PCL_MULTIGPU_SSSP_POOL", "40");
       mg::GeodesicSearch small (pool_, g, cloud->data ());
       std::vector<std::pair<std::int32_t, std::int32_t>> many_pairs;
       for (int r = 0; r < 5; ++r)
@@ -353,8 +353,6 @@ TEST_P (Geodesic, SearchOnThePoolIsTheHostDijkstra)
       small.distancesBetween (many.data (), 0, targets.data (), targets.size (), none);
       EXPECT_TRUE (none.empty ());
       EXPECT_THROW (small.distancesBetween (many.data (), 1, bad_target, 1, none), mg::InvalidArgument);
-      unsetenv ("PCL_MULTIGPU_SSSP_SLOTS");
-      unsetenv ("PCL_MULTIGPU_SSSP_POOL");
     }
     if (cloud == &c) {
       double l = 0;

@@ -29,11 +29,16 @@ struct QueryBatch
   std::size_t size () const { return end - begin; }
 };
 
-/** \brief How a replica chooses its grid from the bounding box it computes (GridReplica::build). */
+/** \brief How an index chooses its grid from a bounding box (KnnIndex::build's, or with GridReplica::build's
+ *  rule the one a replica computes itself). */
 struct BoundsRule
 {
   double points_per_cell = 0.0;
   double cell_size = 0.0;
+  GridParams params (const float bmin[3], const float bmax[3], std::size_t n_valid) const
+  {
+    return makeGridParams (bmin, bmax, n_valid, points_per_cell, cell_size);
+  }
 };
 
 /** \brief A device's replica of the grid. Output pointers are in this device's memory (host memory for
@@ -49,7 +54,7 @@ public:
    *  average, the cell edge grows once (deterministically: every replica makes the same choice). With
    *  `rule`, the first choice is made here instead, from the bounding box of this replica's own copy of
    *  the points (on CUDA a reduction on the device after the upload, not a host pass):
-   *  makeGridParams (box, valid count, rule->points_per_cell, rule->cell_size). The box's minima and
+   *  rule->params (box, valid count). The box's minima and
    *  maxima do not depend on the order they are taken in, so every replica makes the same choice as the
    *  host's hostBoundingBox would. */
   virtual void build (const char* xyz, std::size_t n, std::size_t stride, GridParams& params, bool refine, double target,

@@ -114,7 +114,7 @@ public:
       float bmin[3], bmax[3];
       std::size_t n_valid = 0;
       hostBoundingBox (xyz, n, stride, bmin, bmax, n_valid);
-      params = makeGridParams (bmin, bmax, n_valid, rule->points_per_cell, rule->cell_size);
+      params = rule->params (bmin, bmax, n_valid);
     }
     grid_.build (xyz, n, stride, params, refine, target, threads_);
     timings.build_ms = nowMs () - t0;

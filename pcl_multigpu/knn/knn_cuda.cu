@@ -5,9 +5,7 @@
 
 #include <algorithm>
 #include <cmath>
-#include <cstddef>
 #include <cstdlib>
-#include <cstring>
 #include <limits>
 #include <type_traits>
 #include <vector>
@@ -53,28 +51,11 @@ keysKernel (GridView g, const char* raw, std::size_t stride, std::size_t n, std:
   values[i] = static_cast<std::uint32_t> (i);
 }
 
-/** \brief A float's bits in an order that sorts as the floats do (for atomicMin / atomicMax on bounds). */
-__device__ __forceinline__ unsigned
-orderedFloat (float f)
-{
-  const unsigned b = __float_as_uint (f);
-  return (b & 0x80000000u) ? ~b : (b | 0x80000000u);
-}
-
-__host__ __device__ inline float
-unorderedFloat (unsigned o)
-{
-  const unsigned b = (o & 0x80000000u) ? (o & 0x7fffffffu) : ~o;
-  float f;
-  std::memcpy (&f, &b, sizeof f);
-  return f;
-}
-
 /** \brief The bounding box and the count of the finite points (the device's hostBoundingBox): per thread over
  *  a grid-stride range, per warp by shuffles, then one atomic per warp and value. box[0..2] minima,
- *  box[3..5] maxima, as orderedFloat; *count the finite points. */
+ *  box[3..5] maxima, as orderedBits; box[6] the finite points. */
 __global__ void
-boundsKernel (const char* raw, std::size_t stride, std::size_t n, unsigned* box, unsigned long long* count)
+boundsKernel (const char* raw, std::size_t stride, std::size_t n, unsigned long long* box)
 {
   float lo[3] = {INFINITY, INFINITY, INFINITY}, hi[3] = {-INFINITY, -INFINITY, -INFINITY};
   unsigned c = 0;
@@ -99,10 +80,10 @@ boundsKernel (const char* raw, std::size_t stride, std::size_t n, unsigned* box,
     }
   }
   if ((threadIdx.x & 31) != 0 || c == 0) return;
-  atomicAdd (count, static_cast<unsigned long long> (c));
+  atomicAdd (box + 6, static_cast<unsigned long long> (c));
   for (int a = 0; a < 3; ++a) {
-    atomicMin (box + a, orderedFloat (lo[a]));
-    atomicMax (box + 3 + a, orderedFloat (hi[a]));
+    atomicMin (box + a, static_cast<unsigned long long> (orderedBits (lo[a])));
+    atomicMax (box + 3 + a, static_cast<unsigned long long> (orderedBits (hi[a])));
   }
 }
 
@@ -483,7 +464,7 @@ public:
       float bmin[3], bmax[3];
       std::size_t n_valid = 0;
       deviceBounds (raw.data (), n, stride, bmin, bmax, n_valid);
-      params = makeGridParams (bmin, bmax, n_valid, rule->points_per_cell, rule->cell_size);
+      params = rule->params (bmin, bmax, n_valid);
     }
     buildOnce (raw.data (), n, stride, params);
     for (int pass = 0; refine && pass < 2 && n_cells_ > 0; ++pass) {
@@ -791,37 +772,23 @@ private:
   }
 
   /** \brief hostBoundingBox over the device's copy: the same box (minima and maxima do not depend on the
-   *  order), zero bounds as +0. 28 bytes back. */
+   *  order), zero bounds as +0. 56 bytes back. */
   void
   deviceBounds (const char* raw, std::size_t n, std::size_t stride, float bmin[3], float bmax[3], std::size_t& n_valid)
   {
-    struct Box
-    {
-      unsigned b[6];
-      unsigned pad;
-      unsigned long long count;
-    };
-    Box h;
-    for (int a = 0; a < 3; ++a) {
-      h.b[a] = 0xffffffffu; // above every ordered float
-      h.b[3 + a] = 0u;      // below every ordered float
-    }
-    h.pad = 0;
-    h.count = 0;
-    DeviceBuffer<Box> d (device_, 1);
-    PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (d.data (), &h, sizeof h, cudaMemcpyHostToDevice, stream_));
+    // Minima start above every ordered float, maxima below, the count at 0.
+    unsigned long long h[7] = {~0ull, ~0ull, ~0ull, 0, 0, 0, 0};
+    DeviceBuffer<unsigned long long> d (device_, 7);
+    PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (d.data (), h, sizeof h, cudaMemcpyHostToDevice, stream_));
     if (n > 0) {
-      const unsigned blocks = static_cast<unsigned> (std::min<std::size_t> (blocksFor (n), 4096));
-      char* base = reinterpret_cast<char*> (d.data ());
-      boundsKernel<<<blocks, kBlock, 0, stream_>>> (raw, stride, n, reinterpret_cast<unsigned*> (base + offsetof (Box, b)),
-                                                    reinterpret_cast<unsigned long long*> (base + offsetof (Box, count)));
+      boundsKernel<<<static_cast<unsigned> (std::min<std::size_t> (blocksFor (n), 4096)), kBlock, 0, stream_>>> (raw, stride, n, d.data ());
       PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("boundsKernel");
     }
-    copy (&h, d.data (), sizeof h);
-    n_valid = static_cast<std::size_t> (h.count);
+    copy (h, d.data (), sizeof h);
+    n_valid = static_cast<std::size_t> (h[6]);
     for (int a = 0; a < 3; ++a) {
-      bmin[a] = n_valid ? unorderedFloat (h.b[a]) + 0.f : 0.f;
-      bmax[a] = n_valid ? unorderedFloat (h.b[3 + a]) + 0.f : 0.f;
+      bmin[a] = n_valid ? orderedBitsFloat (static_cast<std::uint32_t> (h[a])) + 0.f : 0.f;
+      bmax[a] = n_valid ? orderedBitsFloat (static_cast<std::uint32_t> (h[3 + a])) + 0.f : 0.f;
     }
   }
 

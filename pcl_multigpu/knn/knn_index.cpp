@@ -115,7 +115,7 @@ KnnIndex::build (const float* xyz, std::size_t n, std::size_t stride, int k_hint
     float bmin[3], bmax[3];
     std::size_t n_valid = 0;
     detail::hostBoundingBox (base, n, stride, bmin, bmax, n_valid);
-    first = makeGridParams (bmin, bmax, n_valid, m, cell_size_);
+    first = rule.params (bmin, bmax, n_valid);
   }
   const double t_box = detail::nowMs () - t0;
 

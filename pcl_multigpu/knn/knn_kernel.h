@@ -53,6 +53,21 @@ bitsFloat (std::uint32_t u)
 #endif
 }
 
+/** \brief A float's bits in an order that sorts as the floats do, negatives included. */
+PCL_MULTIGPU_HD std::uint32_t
+orderedBits (float f)
+{
+  const std::uint32_t b = floatBits (f);
+  return (b & 0x80000000u) ? ~b : (b | 0x80000000u);
+}
+
+/** \brief The float whose orderedBits() gave. */
+PCL_MULTIGPU_HD float
+orderedBitsFloat (std::uint32_t o)
+{
+  return bitsFloat ((o & 0x80000000u) ? (o & 0x7fffffffu) : ~o);
+}
+
 /** \brief A sorted candidate list of capacity k over caller-provided storage (local memory on the
  *  device, a per-thread buffer on the host). Each candidate is one 64-bit key, squared distance bits
  *  above and index below, so that one integer comparison orders by (d2, index) and an insertion moves

@@ -97,14 +97,6 @@ struct OrientGraph
 
 constexpr std::uint64_t kNoEdge = ~std::uint64_t (0);
 
-/** \brief A float's bits in an order that sorts as the floats do, negatives included. */
-PCL_MULTIGPU_HD std::uint32_t
-orderedBits (float f)
-{
-  const std::uint32_t b = floatBits (f);
-  return (b & 0x80000000u) ? ~b : (b | 0x80000000u);
-}
-
 /** \brief Anchor key of node x: largest z (no viewpoint) or nearest to the viewpoint; ties to the smaller
  *  index. The component's anchor is the node with the largest key. */
 PCL_MULTIGPU_HD std::uint64_t

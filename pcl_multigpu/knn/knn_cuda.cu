@@ -239,7 +239,7 @@ gabrielKernel (GridView g, const std::uint32_t* where, std::size_t begin, std::s
 }
 
 /** \brief The same rows from the chunk's k + 1 nearest found by the warp kNN (nearest[t * (k + 1) ...],
- *  count[t] of them; PCL_MULTIGPU_GABRIEL_WARP=1): the thread-a-point search of gabrielKernel was most of
+ *  count[t] of them; the default; PCL_MULTIGPU_GABRIEL_WARP=0 for gabrielKernel): the thread-a-point search of gabrielKernel was most of
  *  the build (the thread-per-query kNN is ~4x the warp one's time, bench/NOTES-knn.md). The same rows. */
 template <int K>
 __global__ void __launch_bounds__ (kBlock)
@@ -597,9 +597,10 @@ public:
     offsets.reserve (device_, n + 1);
     PCL_MULTIGPU_CUDA_CHECK (cudaMemsetAsync (offsets.data (), 0, sizeof (std::int64_t), stream_));
     const float alpha2 = alpha * alpha;
-    // PCL_MULTIGPU_GABRIEL_WARP=1: the k + 1 nearest by the warp kNN first, then the test (not yet run on a
-    // GPU: opt-in); 8 (k + 1) + 4 bytes a point more.
-    const bool lists = !threadPerQuery () && envNumber ("PCL_MULTIGPU_GABRIEL_WARP", 0) == 1;
+    // The k + 1 nearest by the warp kNN first, then the test (the default since run 24: the same rows, and
+    // kNN + EGN 998 ms against 1,443 at Table 2's size on an H200); 8 (k + 1) + 4 bytes a point more.
+    // PCL_MULTIGPU_GABRIEL_WARP=0: gabrielKernel's thread-a-point search.
+    const bool lists = !threadPerQuery () && envNumber ("PCL_MULTIGPU_GABRIEL_WARP", 1) != 0;
     const std::size_t per_point = 4 * kk + 40 + (lists ? 8 * (kk + 1) + 4 : 0);
     const std::size_t chunk = std::min<std::size_t> (std::max<std::size_t> (1 << 16, budget / per_point), std::size_t (1) << 28);
     DeviceBuffer<std::int32_t> near_i, near_c;

@@ -104,11 +104,14 @@ KnnIndex::build (const float* xyz, std::size_t n, std::size_t stride, int k_hint
   const double t0 = detail::nowMs ();
   const char* base = reinterpret_cast<const char*> (xyz);
   const double m = points_per_cell_ > 0.0 ? points_per_cell_ : defaultPointsPerCell (std::max (1, k_hint), pool_->device (0).isCuda ());
-  // The bounding box: one host pass, or (PCL_MULTIGPU_DEVICE_BOUNDS=1; opt-in until run on a GPU) each
-  // replica's own over its copy, the host pass here skipped: on CUDA a reduction on the device after the
-  // upload, on a CPU replica the same host pass (so the tests check the rule on both). The same box, so the
-  // same grid (GridReplica::build).
-  const bool device_bounds = detail::envNumber ("PCL_MULTIGPU_DEVICE_BOUNDS", 0) == 1;
+  // The bounding box: each replica's own over its copy, the host pass here skipped (the default where every
+  // device is a GPU: on CUDA a reduction after the upload; run 24, H200, Query1's build 15.7 -> 7.8 ms), or
+  // one host pass here (the default on a pool with CPU devices, which would each run that pass again). A
+  // CPU replica takes the same host pass, so the tests check the rule on both; PCL_MULTIGPU_DEVICE_BOUNDS
+  // = 1 / 0 chooses either. The same box, so the same grid (GridReplica::build).
+  bool all_cuda = true;
+  for (std::size_t i = 0; i < pool_->size (); ++i) all_cuda = all_cuda && pool_->device (i).isCuda ();
+  const bool device_bounds = detail::envNumber ("PCL_MULTIGPU_DEVICE_BOUNDS", all_cuda ? 1 : 0) == 1;
   const detail::BoundsRule rule{m, cell_size_};
   GridParams first;
   if (!device_bounds) {

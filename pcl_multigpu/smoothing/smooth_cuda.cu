@@ -101,7 +101,13 @@ passRowsKernel (const SmoothPoint* __restrict__ in, SmoothPoint* __restrict__ ou
   PassSums sums[S];
   auto add = [&] (int a, std::size_t j) { addShare (sums[a], p, in[j], neg_k); };
   if (h.kind == kRowWide) {
-    for (int c = 0; c < h.count; ++c) add (c % S, static_cast<std::size_t> (n32[h.start + c]));
+    // Entry c into partial c % S as before, unrolled so that every index into sums is a constant: with
+    // add (c % S, ...) the partial sums lived in local memory for the whole kernel (run 25's profile:
+    // local loads and stores on every entry, narrow rows included).
+    for (int c0 = 0; c0 < h.count; c0 += S)
+#pragma unroll
+      for (int a = 0; a < S; ++a)
+        if (c0 + a < h.count) add (a, static_cast<std::size_t> (n32[h.start + c0 + a]));
   } else {
     const uint4* row = reinterpret_cast<const uint4*> (n16 + h.start);
     for (int c0 = 0; c0 < h.count; c0 += 8) {
@@ -250,7 +256,7 @@ encodeKernel (const std::int64_t* offsets, const std::int32_t* nbr, std::size_t 
   }
 }
 
-// encodeKernel's rows by a warp each (PCL_MULTIGPU_SMOOTH_ENCODE=1): lane l holds entries l, l + 32, l + 64,
+// encodeKernel's rows by a warp each (the default; PCL_MULTIGPU_SMOOTH_ENCODE=0 for encodeKernel): lane l holds entries l, l + 32, l + 64,
 // l + 96 (rows hold at most 127), each entry's place is the number of the row's entries below it (the
 // entries are distinct points), counted over shuffles, and written there once: the thread-a-row insertion
 // sort shifts ~c^2/4 entries of global memory a row. The same lists.
@@ -483,26 +489,26 @@ private:
   Device device_;
   cudaStream_t stream_;
   cudaEvent_t events_[8] = {};
-  // Lanes a point in the passes (0: a thread a point reading its row 16 bytes a load, 4 lanes' sums,
-  // passRowsKernel<4>; -1: the same with one running sum; -4: 4 lanes reading interleaved rows 8 bytes a
-  // load, passLanesRowsKernel; 1: a thread a point, an entry a load; 2, 4, 8, 16: passLanesKernel; lanes
-  // 0, -1 and -4 fall back to 4 lanes where encode could not pad the rows; 0, -4 and 4 are built to give the
-  // same bits: PassKernelsGiveTheSameBits, PassKernelsAgreeOnEveryRowLength, not yet run on a GPU);
-  // PCL_MULTIGPU_SMOOTH_LANES for the sweep. Run 19 (H100, Table 2's 100.8M points,
-  // rows in kNN order): 1 / 4 / 8 / 16 lanes 8.94 / 8.65 / 12.09 / 14.92 ms a pass; run 22 (rows in
-  // position order): 8.13 / 8.34 / 11.87 / 14.58; run 23: the row loads with one running sum (now -1) / 1 /
-  // 4: 7.37 / 8.60 / 8.50.
+  // Lanes a point in the passes (0, the default: a thread a point reading its row 16 bytes a load, 4 lanes'
+  // sums, passRowsKernel<4>; -1: the same with one running sum; -4: 4 lanes reading interleaved rows 8 bytes
+  // a load, passLanesRowsKernel; 1: a thread a point, an entry a load; 2, 4, 8, 16: passLanesKernel; lanes
+  // 0, -1 and -4 fall back to 4 lanes where encode could not pad the rows; 0, -4 and 4 give the same bits:
+  // PassKernelsGiveTheSameBits, PassKernelsAgreeOnEveryRowLength, passed on an H200 in run 24);
+  // PCL_MULTIGPU_SMOOTH_LANES for the sweep. Run 19 (H100, Table 2's 100.8M points, rows in kNN order):
+  // 1 / 4 / 8 / 16 lanes 8.94 / 8.65 / 12.09 / 14.92 ms a pass; run 22 (rows in position order): 8.13 /
+  // 8.34 / 11.87 / 14.58; run 23: the row loads with one running sum (now -1) / 1 / 4: 7.37 / 8.60 / 8.50;
+  // run 24 (H200): 0 / -4 / 4: 7.92 / 8.37 / 8.37.
   int lanes_ = [] {
-    // Default 4 until passRowsKernel<4> (lanes 0: measured 1.15x faster with one running sum, run 23) has
-    // passed the tests on a GPU.
-    const double v = envNumber ("PCL_MULTIGPU_SMOOTH_LANES", 4);
-    return v == -4 || (v >= -1 && v <= 16) ? static_cast<int> (v) : 4;
+    const double v = envNumber ("PCL_MULTIGPU_SMOOTH_LANES", 0);
+    return v == -4 || (v >= -1 && v <= 16) ? static_cast<int> (v) : 0;
   }();
   /// How encode laid the narrow rows out: packed; padded to 8 entries, 16-byte aligned (passRowsKernel);
   /// interleaved (kRowInterleaved, passLanesRowsKernel).
   enum Layout { kPacked, kAligned8, kInterleaved } layout_ = kPacked;
-  /// PCL_MULTIGPU_SMOOTH_ENCODE=1: the rows sorted by encodeWarpKernel (not yet run on a GPU: opt-in).
-  bool warp_encode_ = envNumber ("PCL_MULTIGPU_SMOOTH_ENCODE", 0) == 1;
+  /// The rows sorted by encodeWarpKernel (the default since run 24: its test passed, and the build's
+  /// exchange plan took 86 ms against encodeKernel's 356-368 ms at Table 2's size, H200);
+  /// PCL_MULTIGPU_SMOOTH_ENCODE=0: encodeKernel, a thread a row.
+  bool warp_encode_ = envNumber ("PCL_MULTIGPU_SMOOTH_ENCODE", 1) != 0;
 };
 
 } // namespace

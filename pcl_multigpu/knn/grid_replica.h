@@ -87,7 +87,8 @@ public:
   virtual void sortedIndices (std::uint32_t* host) = 0;
   /** \brief The device-resident grid (pointers in this device's memory), for other modules' kernels. */
   virtual GridView gridView () const = 0;
-  /** \brief Position in the sorted points of each input index (this device's memory; valid points only). */
+  /** \brief Position in the sorted points of each input index (this device's memory; ~0 for an invalid
+   *  point). */
   virtual const std::uint32_t* positions () const = 0;
   /** \brief Copy bytes between this device's memory and the host (blocking). */
   virtual void copy (void* dst, const void* src, std::size_t bytes) = 0;

@@ -803,6 +803,8 @@ private:
     if (n == 0) return;
     sortKeys (raw, n, stride, params);
     where_.reserve (device_, n);
+    // The invalid points' entries ~0, as on the host grid (TaubinSmoother::result reads them).
+    PCL_MULTIGPU_CUDA_CHECK (cudaMemsetAsync (where_.data (), 0xff, n * sizeof (std::uint32_t), stream_));
     if (nv) {
       gatherKernel<<<blocksFor (nv), kBlock, 0, stream_>>> (raw, stride, values_[0].data (), nv, points_.data ());
       PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("gatherKernel");

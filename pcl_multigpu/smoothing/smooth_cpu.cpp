@@ -2,6 +2,7 @@
 #include <algorithm>
 #include <cstdlib>
 #include <cstring>
+#include <limits>
 #include <vector>
 
 #include "pcl_multigpu/knn/grid_replica.h"
@@ -68,6 +69,15 @@ public:
   {
 #pragma omp parallel for schedule(static) num_threads(threads_)
     for (std::int64_t t = 0; t < static_cast<std::int64_t> (n); ++t) dst[t] = src[idx[t]];
+  }
+
+  void
+  unpermute (const SmoothPoint* in, const std::uint32_t* where, std::size_t n, SmoothPoint* out) override
+  {
+    const float nan = std::numeric_limits<float>::quiet_NaN ();
+#pragma omp parallel for schedule(static) num_threads(threads_)
+    for (std::int64_t i = 0; i < static_cast<std::int64_t> (n); ++i)
+      out[i] = where[i] == ~std::uint32_t (0) ? SmoothPoint{nan, nan, nan, nan} : in[where[i]];
   }
 
   void

@@ -301,6 +301,19 @@ gatherKernel (const SmoothPoint* __restrict__ src, const std::uint32_t* __restri
 }
 
 __global__ void
+unpermuteKernel (const SmoothPoint* __restrict__ in, const std::uint32_t* __restrict__ where, std::size_t n, SmoothPoint* __restrict__ out)
+{
+  const std::size_t i = blockIdx.x * static_cast<std::size_t> (blockDim.x) + threadIdx.x;
+  if (i >= n) return;
+  const std::uint32_t w = where[i];
+  if (w == ~std::uint32_t (0)) {
+    const float nan = __int_as_float (-1);
+    out[i] = SmoothPoint{nan, nan, nan, nan};
+  } else
+    out[i] = in[w];
+}
+
+__global__ void
 scatterKernel (const SmoothPoint* __restrict__ src, const std::uint32_t* __restrict__ idx, std::size_t n, SmoothPoint* __restrict__ dst)
 {
   const std::size_t t = blockIdx.x * static_cast<std::size_t> (blockDim.x) + threadIdx.x;
@@ -412,6 +425,14 @@ public:
     if (!n) return;
     gatherKernel<<<smoothBlocks (n), kSmoothBlock, 0, stream_>>> (src, idx, n, dst);
     PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("gatherKernel");
+  }
+
+  void
+  unpermute (const SmoothPoint* in, const std::uint32_t* where, std::size_t n, SmoothPoint* out) override
+  {
+    if (!n) return;
+    unpermuteKernel<<<smoothBlocks (n), kSmoothBlock, 0, stream_>>> (in, where, n, out);
+    PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("unpermuteKernel");
   }
 
   void

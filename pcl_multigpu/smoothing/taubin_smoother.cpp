@@ -120,10 +120,7 @@ TaubinSmoother::build (const float* xyz, std::size_t n, std::size_t stride, int 
     if (nv_) g.exportPoints (centre_, p.P[0].data ());
   });
   timings_.gabriel_ms = detail::nowMs () - t0;
-  order_.resize (nv_);
-  if (nv_) pool_->run ([&] (std::size_t d) {
-    if (d == 0) index_.replica (0).sortedIndices (order_.data ());
-  });
+  if (D > 1) sortedOrder (); // one device: only graph() reads it (result() goes by the grid's positions)
 
   // Halo lists, then the links.
   t0 = detail::nowMs ();
@@ -285,22 +282,58 @@ TaubinSmoother::result (float* xyz, std::size_t stride) const
 {
   if (!nv_) return;
   if (stride < 3 * sizeof (float) || stride % sizeof (float)) throw InvalidArgument ("pcl_multigpu: bad stride for result()");
-  // Each device's range by chunks through two pinned buffers, a chunk's copy overlapping the scatter of
-  // the one before (a 1.6 GB staging vector, zeroed and then copied into pageable memory, took 929-960 ms
-  // at 100.8M points, run 22); a CPU device's range scattered in place, by its own threads. The devices'
-  // workers scatter at once: the host's threads shared out among them.
   char* base = reinterpret_cast<char*> (xyz);
   const double c0 = centre_[0], c1 = centre_[1], c2 = centre_[2];
+  auto store = [&] (const SmoothPoint& q, std::size_t i) {
+    float* out = reinterpret_cast<float*> (base + i * stride);
+    out[0] = static_cast<float> (c0 + q.x);
+    out[1] = static_cast<float> (c1 + q.y);
+    out[2] = static_cast<float> (c2 + q.z);
+  };
+  if (pool_->size () == 1) {
+    // One device: the points put back in input order there (a gather through the grid's positions, the
+    // invalid points' entries NaN: w != 0), then written in order, by chunks through two pinned buffers on
+    // CUDA, a chunk's copy overlapping the writes of the one before (the scatter through order_ into the
+    // caller's array, random writes, took ~400 ms of the 421 ms download at 100.8M points, run 25, H100).
+    // The other pass buffer holds them when it has room for every input point (it is scratch between
+    // passes on one device), else a buffer of n points.
+    Part& p = *parts_[0];
+    DeviceBuffer<SmoothPoint> own;
+    DeviceBuffer<SmoothPoint>& q = p.P[1 - cur_].size () >= n_ ? p.P[1 - cur_] : own;
+    if (&q == &own) own.reserve (pool_->device (0), n_);
+    p.dev->unpermute (p.P[cur_].data (), index_.replica (0).positions (), n_, q.data ());
+    const int threads = std::max (1, pool_->device (0).isCuda () ? omp_get_max_threads () : pool_->cpuThreads (0));
+    auto write = [&] (const SmoothPoint* src, std::size_t i0, std::size_t count) {
+#pragma omp parallel for schedule(static) num_threads(threads)
+      for (std::int64_t t = 0; t < static_cast<std::int64_t> (count); ++t)
+        if (src[t].w == 0.f) store (src[t], i0 + static_cast<std::size_t> (t));
+    };
+    if (!pool_->device (0).isCuda ()) {
+      p.dev->sync ();
+      write (q.data (), 0, n_);
+      return;
+    }
+    const std::size_t C = std::min<std::size_t> (n_, std::size_t (1) << 22); // 64 MB a buffer
+    PinnedBuffer<SmoothPoint> buf[2] = {PinnedBuffer<SmoothPoint> (C, true), PinnedBuffer<SmoothPoint> (C, true)};
+    auto fetch = [&] (std::size_t at) { p.dev->copy (buf[(at / C) & 1].data (), q.data () + at, std::min (C, n_ - at) * sizeof (SmoothPoint)); };
+    fetch (0);
+    for (std::size_t at = 0; at < n_; at += C) {
+      p.dev->sync (); // chunk `at` has landed; the other buffer's writes are done
+      if (at + C < n_) fetch (at + C);
+      write (buf[(at / C) & 1].data (), at, std::min (C, n_ - at));
+    }
+    return;
+  }
+  // Several devices: each device's range by chunks through two pinned buffers, a chunk's copy overlapping
+  // the scatter of the one before (a 1.6 GB staging vector, zeroed and then copied into pageable memory,
+  // took 929-960 ms at 100.8M points, run 22); a CPU device's range scattered in place, by its own
+  // threads. The devices' workers scatter at once: the host's threads shared out among them.
+  const std::vector<std::uint32_t>& order = sortedOrder ();
   const int host_threads = std::max (1, omp_get_max_threads () / static_cast<int> (std::max<std::size_t> (1, pool_->size ())));
   auto scatter = [&] (const SmoothPoint* src, std::size_t j0, std::size_t count, int threads) {
 #pragma omp parallel for schedule(static) num_threads(threads)
-    for (std::int64_t t = 0; t < static_cast<std::int64_t> (count); ++t) {
-      const SmoothPoint& q = src[t];
-      float* out = reinterpret_cast<float*> (base + static_cast<std::size_t> (order_[j0 + static_cast<std::size_t> (t)]) * stride);
-      out[0] = static_cast<float> (c0 + q.x);
-      out[1] = static_cast<float> (c1 + q.y);
-      out[2] = static_cast<float> (c2 + q.z);
-    }
+    for (std::int64_t t = 0; t < static_cast<std::int64_t> (count); ++t)
+      store (src[t], static_cast<std::size_t> (order[j0 + static_cast<std::size_t> (t)]));
   };
   pool_->run ([&] (std::size_t d) {
     const Part& p = *parts_[d];
@@ -323,9 +356,22 @@ TaubinSmoother::result (float* xyz, std::size_t stride) const
   });
 }
 
+const std::vector<std::uint32_t>&
+TaubinSmoother::sortedOrder () const
+{
+  if (order_.size () != nv_) {
+    order_.resize (nv_);
+    if (nv_) pool_->run ([&] (std::size_t d) {
+      if (d == 0) index_.replica (0).sortedIndices (order_.data ());
+    });
+  }
+  return order_;
+}
+
 void
 TaubinSmoother::graph (std::vector<std::int64_t>& offsets, std::vector<std::int32_t>& nbr) const
 {
+  const std::vector<std::uint32_t>& order = sortedOrder ();
   offsets.assign (n_ + 1, 0);
   nbr.clear ();
   if (!nv_) return;
@@ -351,7 +397,7 @@ TaubinSmoother::graph (std::vector<std::int64_t>& offsets, std::vector<std::int3
     p.dev->sync ();
   });
   for (std::size_t d = 0; d < parts_.size (); ++d)
-    for (std::size_t r = 0; r < lists[d].hdr.size (); ++r) offsets[order_[parts_[d]->own.begin + r] + 1] = lists[d].hdr[r].count;
+    for (std::size_t r = 0; r < lists[d].hdr.size (); ++r) offsets[order[parts_[d]->own.begin + r] + 1] = lists[d].hdr[r].count;
   for (std::size_t i = 0; i < n_; ++i) offsets[i + 1] += offsets[i];
   nbr.resize (static_cast<std::size_t> (offsets[n_]));
   for (std::size_t d = 0; d < parts_.size (); ++d) {
@@ -360,9 +406,9 @@ TaubinSmoother::graph (std::vector<std::int64_t>& offsets, std::vector<std::int3
 #pragma omp parallel for schedule(static, 4096)
     for (std::int64_t r = 0; r < static_cast<std::int64_t> (l.hdr.size ()); ++r) {
       const std::size_t i = begin + static_cast<std::size_t> (r);
-      std::int32_t* out = nbr.data () + offsets[order_[i]];
+      std::int32_t* out = nbr.data () + offsets[order[i]];
       for (int c = 0; c < l.hdr[static_cast<std::size_t> (r)].count; ++c)
-        out[c] = static_cast<std::int32_t> (order_[rowNeighbour (l.hdr[static_cast<std::size_t> (r)], i, l.n16.data (), l.n32.data (), c)]);
+        out[c] = static_cast<std::int32_t> (order[rowNeighbour (l.hdr[static_cast<std::size_t> (r)], i, l.n16.data (), l.n32.data (), c)]);
     }
   }
 }

@@ -125,7 +125,9 @@ private:
   KnnIndex index_;
   std::vector<std::unique_ptr<Part>> parts_;
   std::vector<std::unique_ptr<Link>> links_;
-  std::vector<std::uint32_t> order_; ///< input index of each sorted position
+  /** \brief order_, downloaded from the grid when first needed (build() on several devices, graph()). */
+  const std::vector<std::uint32_t>& sortedOrder () const;
+  mutable std::vector<std::uint32_t> order_; ///< input index of each sorted position (see sortedOrder())
   float centre_[3] = {0.f, 0.f, 0.f};
   std::size_t n_ = 0, nv_ = 0, edges_ = 0, wide_edges_ = 0;
   double mean_edge_ = 0.0;

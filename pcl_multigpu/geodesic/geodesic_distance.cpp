@@ -12,6 +12,7 @@
 
 #include "pcl_multigpu/geodesic/sssp_backend.h"
 #include "pcl_multigpu/runtime/error.h"
+#include "pcl_multigpu/runtime/host_parallel.h"
 #include "pcl_multigpu/smoothing/taubin_smoother.h"
 
 namespace pcl {
@@ -129,12 +130,13 @@ permutedRowOffsets (const GeodesicGraph& g, const std::vector<std::int32_t>& ord
   const std::size_t n = g.n;
   rank.resize (n);
   offsets.assign (n + 1, 0);
-#pragma omp parallel for schedule(static)
-  for (std::int64_t j = 0; j < static_cast<std::int64_t> (n); ++j) {
-    const std::size_t u = static_cast<std::size_t> (order[static_cast<std::size_t> (j)]);
-    rank[u] = static_cast<std::int32_t> (j);
-    offsets[static_cast<std::size_t> (j) + 1] = g.offsets[u + 1] - g.offsets[u];
-  }
+  detail::hostParallelChunks (n, 8192, [&] (std::size_t j0, std::size_t j1) { // in parallel from a task too
+    for (std::size_t j = j0; j < j1; ++j) {
+      const std::size_t u = static_cast<std::size_t> (order[j]);
+      rank[u] = static_cast<std::int32_t> (j);
+      offsets[j + 1] = g.offsets[u + 1] - g.offsets[u];
+    }
+  });
   for (std::size_t j = 0; j < n; ++j) offsets[j + 1] += offsets[j];
 }
 

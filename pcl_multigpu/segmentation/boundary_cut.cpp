@@ -10,6 +10,7 @@
 #include <limits>
 
 #include "pcl_multigpu/normals/normal_kernel.h"
+#include "pcl_multigpu/runtime/host_parallel.h"
 #include "pcl_multigpu/runtime/small_linalg.h"
 
 namespace pcl {
@@ -34,25 +35,27 @@ jetGaussianCurvature (const GeodesicGraph& g, const float* xyz, int size, const 
   permutedRowOffsets (g, visit, rank, off);
   std::vector<std::int32_t> nb (static_cast<std::size_t> (off[n]));
   std::vector<float> pts (3 * n);
-#pragma omp parallel for schedule(static)
-  for (std::int64_t r = 0; r < static_cast<std::int64_t> (n); ++r) {
-    const std::size_t u = static_cast<std::size_t> (visit[static_cast<std::size_t> (r)]);
-    std::int64_t o = off[static_cast<std::size_t> (r)];
-    for (std::int64_t e = g.offsets[u]; e < g.offsets[u + 1]; ++e)
-      nb[static_cast<std::size_t> (o++)] = rank[static_cast<std::size_t> (g.nbr[static_cast<std::size_t> (e)])];
-    for (int c = 0; c < 3; ++c) pts[3 * static_cast<std::size_t> (r) + c] = xyz[3 * u + c];
-  }
-#pragma omp parallel
-  {
-    // The neighbourhood's members, and their membership as a bit a point (n / 8 bytes a thread, cleared
-    // after each neighbourhood from its members): a neighbour joins without a branch (written at the end,
-    // counted when new), where an open-addressed set's probes and their unpredictable outcomes were half
-    // of the fit's time.
-    std::vector<std::int32_t> hood (want + 1);
-    std::vector<std::uint64_t> member ((n + 63) / 64, 0);
-#pragma omp for schedule(dynamic, 256)
-    for (std::int64_t ii = 0; ii < static_cast<std::int64_t> (n); ++ii) {
-      const std::size_t i = static_cast<std::size_t> (ii); // the renumbered point; K's index is visit[i]
+  // Both loops through hostParallelChunks: called from a task of the deeper level, an `omp parallel` here
+  // ran on one thread (the 712k-point part's refinement, 1.3 s of the 2M figure's 9.0 s on an H200, run
+  // 24, was mostly these fits, serial).
+  detail::hostParallelChunks (n, 4096, [&] (std::size_t r0, std::size_t r1) {
+    for (std::size_t r = r0; r < r1; ++r) {
+      const std::size_t u = static_cast<std::size_t> (visit[r]);
+      std::int64_t o = off[r];
+      for (std::int64_t e = g.offsets[u]; e < g.offsets[u + 1]; ++e)
+        nb[static_cast<std::size_t> (o++)] = rank[static_cast<std::size_t> (g.nbr[static_cast<std::size_t> (e)])];
+      for (int c = 0; c < 3; ++c) pts[3 * r + c] = xyz[3 * u + c];
+    }
+  });
+  detail::hostParallelChunks (n, 256, [&] (std::size_t i0, std::size_t i1) {
+    // The neighbourhood's members, and their membership as a bit a point (a thread's, kept between calls
+    // and chunks, grown to n / 8 bytes, cleared after each neighbourhood from its members): a neighbour
+    // joins without a branch (written at the end, counted when new), where an open-addressed set's probes
+    // and their unpredictable outcomes were half of the fit's time.
+    thread_local std::vector<std::uint64_t> member;
+    thread_local std::vector<std::int32_t> hood;
+    if (member.size () < (n + 63) / 64) member.resize ((n + 63) / 64, 0);
+    for (std::size_t i = i0; i < i1; ++i) { // the renumbered point; K's index is visit[i]
       double& Ki = K[static_cast<std::size_t> (visit[i])];
       if (off[i + 1] == off[i]) continue;
       // The nearest rings by hops (breadth first), up to `want` points.
@@ -123,7 +126,7 @@ jetGaussianCurvature (const GeodesicGraph& g, const float* xyz, int size, const 
       const double q = 1.0 + sol[3] * sol[3] + sol[4] * sol[4];
       Ki = (4.0 * sol[0] * sol[2] - sol[1] * sol[1]) / (q * q) / (rms * rms); // back to the cloud's units
     }
-  }
+  });
   return K;
 }
 

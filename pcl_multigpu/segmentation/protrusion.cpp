@@ -14,6 +14,7 @@
 
 #include "pcl_multigpu/runtime/env.h"
 #include "pcl_multigpu/runtime/error.h"
+#include "pcl_multigpu/runtime/host_parallel.h"
 #include "pcl_multigpu/runtime/trace.h"
 #include "pcl_multigpu/segmentation/boundary_cut.h"
 
@@ -266,16 +267,18 @@ struct HostGraph
       return;
     }
     to_old = order && order->size () == n ? *order : breadthFirstOrder (g);
-    // The rows in the new order, in parallel (their gathers from g's random order were most of the time).
+    // The rows in the new order, in parallel (their gathers from g's random order were most of the time;
+    // hostParallelChunks: a part of the deeper level builds its graph inside a task).
     permutedRowOffsets (g, to_old, to_new, offsets);
     edges.resize (g.nbr.size ());
-#pragma omp parallel for schedule(static)
-    for (std::int64_t j = 0; j < static_cast<std::int64_t> (n); ++j) {
-      const std::size_t u = static_cast<std::size_t> (to_old[static_cast<std::size_t> (j)]);
-      std::size_t o = static_cast<std::size_t> (offsets[static_cast<std::size_t> (j)]);
-      for (std::int64_t e = g.offsets[u]; e < g.offsets[u + 1]; ++e, ++o)
-        edges[o] = {to_new[static_cast<std::size_t> (g.nbr[static_cast<std::size_t> (e)])], g.length[static_cast<std::size_t> (e)]};
-    }
+    detail::hostParallelChunks (n, 4096, [&] (std::size_t j0, std::size_t j1) {
+      for (std::size_t j = j0; j < j1; ++j) {
+        const std::size_t u = static_cast<std::size_t> (to_old[j]);
+        std::size_t o = static_cast<std::size_t> (offsets[j]);
+        for (std::int64_t e = g.offsets[u]; e < g.offsets[u + 1]; ++e, ++o)
+          edges[o] = {to_new[static_cast<std::size_t> (g.nbr[static_cast<std::size_t> (e)])], g.length[static_cast<std::size_t> (e)]};
+      }
+    });
   }
 };
 
@@ -521,14 +524,13 @@ protrusionFunctionOn (const GeodesicGraph& g, const HostGraph& h, std::size_t m,
   for (std::size_t k0 = 0; k0 < reps; k0 += window) {
     const std::size_t k1 = std::min (reps, k0 + window);
     if (k0 > 0) parallelFor (k1 - k0, [&] (std::size_t k) { whole (r.representatives[k0 + k], fields[k]); });
-#pragma omp parallel for schedule(static)
-    for (std::int64_t ii = 0; ii < static_cast<std::int64_t> (n); ++ii) {
-      const std::size_t i = static_cast<std::size_t> (ii);
-      for (std::size_t k = k0; k < k1; ++k) {
-        const float d = fields[k - k0][i];
-        if (std::isfinite (d)) sum[i] += static_cast<double> (d) * r.area[k];
-      }
-    }
+    detail::hostParallelChunks (n, 4096, [&] (std::size_t i0, std::size_t i1) {
+      for (std::size_t i = i0; i < i1; ++i)
+        for (std::size_t k = k0; k < k1; ++k) {
+          const float d = fields[k - k0][i];
+          if (std::isfinite (d)) sum[i] += static_cast<double> (d) * r.area[k];
+        }
+    });
   }
   double lo = std::numeric_limits<double>::infinity (), hi = -lo;
   for (std::size_t i = 0; i < n; ++i)
@@ -1006,32 +1008,55 @@ protrusionLabels (const GeodesicGraph& g, const std::vector<std::int32_t>& reps,
 GeodesicGraph
 inducedSubgraph (const GeodesicGraph& g, const std::vector<std::int32_t>& points)
 {
+  // The rows counted, then filled, in parallel (hostParallelChunks: the deeper level builds its parts'
+  // graphs inside tasks; serial, with a buffer allocated a row for the sort, this was ~0.1-0.2 s of the
+  // 712k-point part's critical path at 2M points). With `points` ascending (the segmenter's parts) the
+  // local numbering is monotone and every row stays ascending as it is copied; otherwise each row is sorted.
   GeodesicGraph sub;
   sub.n = points.size ();
   std::vector<std::int32_t> local (g.n, -1);
-  for (std::size_t i = 0; i < points.size (); ++i) local[static_cast<std::size_t> (points[i])] = static_cast<std::int32_t> (i);
+  bool ascending = true;
+  for (std::size_t i = 0; i < points.size (); ++i) {
+    local[static_cast<std::size_t> (points[i])] = static_cast<std::int32_t> (i);
+    ascending = ascending && (i == 0 || points[i - 1] < points[i]);
+  }
+  const bool lengths = !g.length.empty ();
   sub.offsets.assign (sub.n + 1, 0);
-  for (std::size_t i = 0; i < sub.n; ++i) {
-    const std::size_t u = static_cast<std::size_t> (points[i]);
-    for (std::int64_t e = g.offsets[u]; e < g.offsets[u + 1]; ++e) {
-      const std::int32_t v = local[static_cast<std::size_t> (g.nbr[static_cast<std::size_t> (e)])];
-      if (v < 0) continue;
-      sub.nbr.push_back (v);
-      if (!g.length.empty ()) sub.length.push_back (g.length[static_cast<std::size_t> (e)]);
+  detail::hostParallelChunks (sub.n, 4096, [&] (std::size_t i0, std::size_t i1) {
+    for (std::size_t i = i0; i < i1; ++i) {
+      const std::size_t u = static_cast<std::size_t> (points[i]);
+      std::int64_t c = 0;
+      for (std::int64_t e = g.offsets[u]; e < g.offsets[u + 1]; ++e) c += local[static_cast<std::size_t> (g.nbr[static_cast<std::size_t> (e)])] >= 0 ? 1 : 0;
+      sub.offsets[i + 1] = c;
     }
-    sub.offsets[i + 1] = static_cast<std::int64_t> (sub.nbr.size ());
-  }
-  // Keep each row ascending (the graph's contract): the local numbering follows `points`' order.
-  for (std::size_t i = 0; i < sub.n; ++i) {
-    const auto b = static_cast<std::ptrdiff_t> (sub.offsets[i]), e = static_cast<std::ptrdiff_t> (sub.offsets[i + 1]);
-    std::vector<std::pair<std::int32_t, float>> row;
-    for (auto j = b; j < e; ++j) row.emplace_back (sub.nbr[static_cast<std::size_t> (j)], sub.length.empty () ? 0.f : sub.length[static_cast<std::size_t> (j)]);
-    std::sort (row.begin (), row.end ());
-    for (auto j = b; j < e; ++j) {
-      sub.nbr[static_cast<std::size_t> (j)] = row[static_cast<std::size_t> (j - b)].first;
-      if (!sub.length.empty ()) sub.length[static_cast<std::size_t> (j)] = row[static_cast<std::size_t> (j - b)].second;
+  });
+  for (std::size_t i = 0; i < sub.n; ++i) sub.offsets[i + 1] += sub.offsets[i];
+  sub.nbr.resize (static_cast<std::size_t> (sub.offsets[sub.n]));
+  if (lengths) sub.length.resize (sub.nbr.size ());
+  detail::hostParallelChunks (sub.n, 4096, [&] (std::size_t i0, std::size_t i1) {
+    thread_local std::vector<std::pair<std::int32_t, float>> row;
+    for (std::size_t i = i0; i < i1; ++i) {
+      const std::size_t u = static_cast<std::size_t> (points[i]);
+      std::size_t o = static_cast<std::size_t> (sub.offsets[i]);
+      const std::size_t b = o;
+      for (std::int64_t e = g.offsets[u]; e < g.offsets[u + 1]; ++e) {
+        const std::int32_t v = local[static_cast<std::size_t> (g.nbr[static_cast<std::size_t> (e)])];
+        if (v < 0) continue;
+        sub.nbr[o] = v;
+        if (lengths) sub.length[o] = g.length[static_cast<std::size_t> (e)];
+        ++o;
+      }
+      if (ascending) continue;
+      // Keep each row ascending (the graph's contract): the local numbering follows `points`' order.
+      row.clear ();
+      for (std::size_t j = b; j < o; ++j) row.emplace_back (sub.nbr[j], lengths ? sub.length[j] : 0.f);
+      std::sort (row.begin (), row.end ());
+      for (std::size_t j = b; j < o; ++j) {
+        sub.nbr[j] = row[j - b].first;
+        if (lengths) sub.length[j] = row[j - b].second;
+      }
     }
-  }
+  });
   return sub;
 }
 
@@ -1360,7 +1385,10 @@ segmentLevels (const GeodesicGraph& g, const float* xyz, const ProtrusionParams&
         std::vector<float> sub_xyz (3 * mem.size ());
         for (std::size_t i = 0; i < mem.size (); ++i)
           for (int a = 0; a < 3; ++a) sub_xyz[3 * i + a] = xyz[3 * static_cast<std::size_t> (mem[i]) + a];
-        sub_out[p] = segmentLevels (sub, sub_xyz.data (), inner, pool);
+        // One breadth-first order for the part's host graph and its jet fits (each made its own before).
+        std::vector<std::int32_t> sub_order;
+        if (sub.n >= kRenumberMinPoints || inner.refine) sub_order = breadthFirstOrder (sub);
+        sub_out[p] = segmentLevels (sub, sub_xyz.data (), inner, pool, sub_order.empty () ? nullptr : &sub_order);
       });
     }
   });

@@ -388,22 +388,32 @@ TEST_P (Smoothing, EncoderSortsTheRowsByPosition)
   }
 }
 
+/** \brief The CUDA pass kernels that sum as four lanes do (PCL_MULTIGPU_SMOOTH_LANES, and for lanes 0
+ *  PCL_MULTIGPU_SMOOTH_BLOCK): each gives the first's bits. */
+struct PassKernel
+{
+  const char* lanes;
+  const char* block;
+};
+const PassKernel kPassKernels[] = {{"4", "256"}, {"0", "256"}, {"0", "64"}, {"0", "128"}, {"0", "512"}, {"0", "1024"}, {"-4", "256"}};
+
 TEST_P (Smoothing, PassKernelsGiveTheSameBits)
 {
   // CUDA: the pass kernels that sum as four lanes do (PCL_MULTIGPU_SMOOTH_LANES 4, the packed rows; 0, a
-  // thread a point reading 16 bytes of its row a load; -4, four lanes reading interleaved rows 8 bytes a
-  // load) give the same coordinates to the bit, NaN holes included.
+  // thread a point reading 16 bytes of its row a load, in blocks of 64 to 1024 threads; -4, four lanes
+  // reading interleaved rows 8 bytes a load) give the same coordinates to the bit, NaN holes included.
   if (!pool_->device (0).isCuda ()) GTEST_SKIP () << "a CUDA path";
   Cloud c = noisySphere (30000, 0.01f, 21);
   for (std::size_t i = 0; i < 30; ++i) c[3 * (911 * i + 3)] = NAN;
   for (float alpha : {0.65f, 0.25f}) { // ~11 and ~32 neighbours a row: one block of 16 entries, and several
     std::vector<Cloud> out;
-    for (const char* lanes : {"4", "0", "-4"}) {
-      const EnvSetting knob ("PCL_MULTIGPU_SMOOTH_LANES", lanes);
+    for (const PassKernel& k : kPassKernels) {
+      const EnvSetting lanes ("PCL_MULTIGPU_SMOOTH_LANES", k.lanes), block ("PCL_MULTIGPU_SMOOTH_BLOCK", k.block);
       out.push_back (smoothed (c, pool_, 40, alpha, 6, 0.05));
     }
-    EXPECT_EQ (0, std::memcmp (out[0].data (), out[1].data (), c.size () * sizeof (float))) << "lanes 0, alpha " << alpha;
-    EXPECT_EQ (0, std::memcmp (out[0].data (), out[2].data (), c.size () * sizeof (float))) << "lanes -4, alpha " << alpha;
+    for (std::size_t v = 1; v < out.size (); ++v)
+      EXPECT_EQ (0, std::memcmp (out[0].data (), out[v].data (), c.size () * sizeof (float)))
+          << "lanes " << kPassKernels[v].lanes << ", block " << kPassKernels[v].block << ", alpha " << alpha;
     double moved = 0;
     for (std::size_t t = 0; t < c.size (); ++t)
       if (std::isfinite (c[t])) moved = std::max (moved, std::abs (double (out[2][t]) - c[t]));
@@ -414,8 +424,8 @@ TEST_P (Smoothing, PassKernelsGiveTheSameBits)
 TEST_P (Smoothing, PassKernelsAgreeOnEveryRowLength)
 {
   // CUDA: one pass over rows of 0 to 127 entries in no order, a seventh of them wide (an entry 40,000
-  // positions away), on random points: the four-lane kernels (PCL_MULTIGPU_SMOOTH_LANES 4, 0, -4) on their
-  // own row layouts write the same bits.
+  // positions away), on random points: the four-lane kernels (kPassKernels) on their own row layouts write
+  // the same bits.
   if (!pool_->device (0).isCuda ()) GTEST_SKIP () << "a CUDA path";
   namespace d = pcl::multigpu::detail;
   std::mt19937 rng (8);
@@ -430,10 +440,10 @@ TEST_P (Smoothing, PassKernelsAgreeOnEveryRowLength)
   for (auto& p : P) p = {u (rng), u (rng), u (rng), 0.f};
   const pcl::multigpu::Device& where = pool_->device (0);
   std::vector<std::vector<pcl::multigpu::SmoothPoint>> got;
-  for (const char* lanes : {"4", "0", "-4"}) {
+  for (const PassKernel& k : kPassKernels) {
     std::unique_ptr<d::SmoothDevice> dev;
     {
-      const EnvSetting knob ("PCL_MULTIGPU_SMOOTH_LANES", lanes);
+      const EnvSetting lanes ("PCL_MULTIGPU_SMOOTH_LANES", k.lanes), block ("PCL_MULTIGPU_SMOOTH_BLOCK", k.block);
       dev = d::makeCudaSmoothDevice (*pool_, 0);
     }
     pcl::multigpu::DeviceBuffer<std::int64_t> off_d (where, off.size ());
@@ -456,8 +466,9 @@ TEST_P (Smoothing, PassKernelsAgreeOnEveryRowLength)
   std::size_t moved = 0;
   for (std::size_t r = 0; r < rows; ++r) moved += got[0][begin + r].x != P[begin + r].x ? 1 : 0;
   EXPECT_GT (moved, rows / 2);
-  EXPECT_EQ (0, std::memcmp (got[0].data (), got[1].data (), n * sizeof (pcl::multigpu::SmoothPoint))) << "lanes 0";
-  EXPECT_EQ (0, std::memcmp (got[0].data (), got[2].data (), n * sizeof (pcl::multigpu::SmoothPoint))) << "lanes -4";
+  for (std::size_t v = 1; v < got.size (); ++v)
+    EXPECT_EQ (0, std::memcmp (got[0].data (), got[v].data (), n * sizeof (pcl::multigpu::SmoothPoint)))
+        << "lanes " << kPassKernels[v].lanes << ", block " << kPassKernels[v].block;
 }
 
 TEST_P (Smoothing, GabrielRowsFromTheWarpKnnAreTheSame)

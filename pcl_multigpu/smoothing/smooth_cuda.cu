@@ -86,9 +86,11 @@ passKernel (const SmoothPoint* __restrict__ in, SmoothPoint* __restrict__ out, s
 // arithmetic, so the same results bit for bit (its partial sums keep the passes within the double
 // reference's tolerance, 2e-5 in test_smoothing; with a single running sum, S = 1, as with the
 // thread-a-point kernel, the worst coordinate was 2.39e-5 off, run 23). Wide rows: S partial sums
-// the same way, an entry a load.
-template <int S>
-__global__ void __launch_bounds__ (kSmoothBlock)
+// the same way, an entry a load. Block threads a block (PCL_MULTIGPU_SMOOTH_BLOCK): a block's points
+// share their SM's L1, and 70% of the gathers of a run of 256 points fall in the run itself, 8% more in
+// the run before it (bench/NOTES-smoothing.md, counted at 2M points).
+template <int S, int Block>
+__global__ void __launch_bounds__ (Block)
 passRowsKernel (const SmoothPoint* __restrict__ in, SmoothPoint* __restrict__ out, std::size_t begin, std::size_t n,
                 const RowHeader* __restrict__ hdr, const std::int16_t* __restrict__ n16, const std::int32_t* __restrict__ n32,
                 float scale, float neg_k)
@@ -355,8 +357,14 @@ public:
     const int lanes = layout_ == kAligned8 ? (lanes_ == -1 ? -1 : 0) : layout_ == kInterleaved ? -4 : lanes_ <= 0 ? 4 : lanes_;
     switch (lanes) {
     case -4: passLanesRowsKernel<<<smoothBlocks (n * 4), kSmoothBlock, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k); break;
-    case 0: passRowsKernel<4><<<smoothBlocks (n), kSmoothBlock, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k); break;
-    case -1: passRowsKernel<1><<<smoothBlocks (n), kSmoothBlock, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k); break;
+    case 0:
+      if (block_ == 512) passRowsKernel<4, 512><<<(n + 511) / 512, 512, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k);
+      else if (block_ == 1024) passRowsKernel<4, 1024><<<(n + 1023) / 1024, 1024, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k);
+      else if (block_ == 256) passRowsKernel<4, 256><<<(n + 255) / 256, 256, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k);
+      else if (block_ == 64) passRowsKernel<4, 64><<<(n + 63) / 64, 64, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k);
+      else passRowsKernel<4, 128><<<(n + 127) / 128, 128, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k);
+      break;
+    case -1: passRowsKernel<1, kSmoothBlock><<<smoothBlocks (n), kSmoothBlock, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k); break;
     case 1: passKernel<<<smoothBlocks (n), kSmoothBlock, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, inv_sigma2); break;
     case 2: launchLanes<2> (stream_, in, out, begin, n, hdr, n16, n32, scale, neg_k); break;
     case 8: launchLanes<8> (stream_, in, out, begin, n, hdr, n16, n32, scale, neg_k); break;
@@ -522,6 +530,13 @@ private:
   int lanes_ = [] {
     const double v = envNumber ("PCL_MULTIGPU_SMOOTH_LANES", 0);
     return v == -4 || (v >= -1 && v <= 16) ? static_cast<int> (v) : 0;
+  }();
+  /// passRowsKernel's threads a block (PCL_MULTIGPU_SMOOTH_BLOCK 64, 128, 256, 512, 1024; 128 by default:
+  /// run 25, H100, Table 2's size, 64 / 128 / 256 / 512 / 1024: 7.366 / 7.196 / 7.246 / 7.835 / 11.866 ms a
+  /// pass, 128 and 256 twice each, the same to 0.002 ms).
+  int block_ = [] {
+    const int v = static_cast<int> (envNumber ("PCL_MULTIGPU_SMOOTH_BLOCK", 128));
+    return v == 64 || v == 256 || v == 512 || v == 1024 ? v : 128;
   }();
   /// How encode laid the narrow rows out: packed; padded to 8 entries, 16-byte aligned (passRowsKernel);
   /// interleaved (kRowInterleaved, passLanesRowsKernel).

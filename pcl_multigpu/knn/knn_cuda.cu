@@ -7,6 +7,7 @@
 #include <cmath>
 #include <cstdlib>
 #include <limits>
+#include <string>
 #include <type_traits>
 #include <vector>
 
@@ -256,6 +257,98 @@ gabrielListKernel (GridView g, const std::uint32_t* where, std::size_t begin, st
                                     count[t], rows + t * static_cast<std::size_t> (k), len);
   counts[t] = c;
   lens[t] = len;
+}
+
+/** \brief gabrielListKernel's rows by a warp a point (the default; PCL_MULTIGPU_GABRIEL_TEST=thread for
+ *  gabrielListKernel): lane l holds the point's candidates e = l, l + 32, ... of its k + 1 nearest (R slots, 32 R >= k +
+ *  1), so their coordinates stay in registers where a thread a point keeps 3 x 64 floats in local memory.
+ *  The candidates are numbered as gabrielRowFrom numbers them (in list order, the point itself left out,
+ *  the first k), and candidate e is tested, with ellipticGabriel's arithmetic, against each candidate
+ *  before it, broadcast by shuffles: the same verdicts, so the same rows in the same order, and the same
+ *  float sum of the kept lengths (added in row order by lane 0). */
+template <int R>
+__global__ void __launch_bounds__ (kWarpBlock)
+gabrielWarpListKernel (GridView g, const std::uint32_t* where, std::size_t begin, std::size_t n, int k, float alpha2,
+                       const std::int32_t* nearest, const std::int32_t* count, std::int32_t* rows, std::int64_t* counts, double* lens)
+{
+  const std::size_t t = (blockIdx.x * static_cast<std::size_t> (blockDim.x) + threadIdx.x) >> 5;
+  const int lane = static_cast<int> (threadIdx.x & 31u);
+  if (t >= n) return; // the whole warp
+  const GridPoint p = g.points[begin + t];
+  const int cnt = count[t];
+  const std::int32_t* near = nearest + t * (static_cast<std::size_t> (k) + 1);
+  const unsigned below = (1u << lane) - 1u; // the lanes before this one
+  float cx[R], cy[R], cz[R], a2[R], lim[R];
+  std::int32_t pos[R];
+  bool use[R], out[R];
+  int m = 0; // candidates numbered so far (the same in every lane)
+#pragma unroll
+  for (int s = 0; s < R; ++s) {
+    const int e = 32 * s + lane;
+    const std::int32_t idx = e < cnt ? near[e] : -1;
+    const bool cand = e < cnt && idx != p.index;
+    const unsigned ballot = __ballot_sync (warpknn::kFull, cand);
+    const int number = m + __popc (ballot & below);
+    m += __popc (ballot);
+    use[s] = cand && number < k;
+    out[s] = false;
+    cx[s] = cy[s] = cz[s] = a2[s] = lim[s] = 0.f;
+    pos[s] = 0;
+    if (use[s]) {
+      const std::uint32_t q = where[idx];
+      const GridPoint c = g.points[q];
+      cx[s] = c.x - p.x;
+      cy[s] = c.y - p.y;
+      cz[s] = c.z - p.z;
+      pos[s] = static_cast<std::int32_t> (q);
+      a2[s] = cx[s] * cx[s] + cy[s] * cy[s] + cz[s] * cz[s];
+      lim[s] = 0.25f * alpha2 * a2[s] * a2[s];
+      out[s] = !(a2[s] > 0.f); // coincident with p
+    }
+  }
+  // Candidate (s2, src) against every later one: the candidates are in list order, so "before" is a
+  // smaller e among those in use.
+#pragma unroll
+  for (int s2 = 0; s2 < R; ++s2) {
+    const unsigned used = __ballot_sync (warpknn::kFull, use[s2]);
+    for (int src = 0; src < 32; ++src) {
+      if (!((used >> src) & 1u)) continue; // the same in every lane
+      const float lx = __shfl_sync (warpknn::kFull, cx[s2], src), ly = __shfl_sync (warpknn::kFull, cy[s2], src),
+                  lz = __shfl_sync (warpknn::kFull, cz[s2], src);
+      const int el = 32 * s2 + src;
+#pragma unroll
+      for (int s = 0; s < R; ++s) {
+        if (!use[s] || out[s] || 32 * s + lane <= el) continue;
+        const float ax = cx[s], ay = cy[s], az = cz[s];
+        if ((lx == 0.f && ly == 0.f && lz == 0.f) || (lx == ax && ly == ay && lz == az)) continue;
+        const float ox = 0.5f * ax, oy = 0.5f * ay, oz = 0.5f * az;
+        const float ux = lx - ox, uy = ly - oy, uz = lz - oz;
+        const float vx = uy * az - uz * ay, vy = uz * ax - ux * az, vz = ux * ay - uy * ax;
+        const float tt = ux * ax + uy * ay + uz * az;
+        if (vx * vx + vy * vy + vz * vz + alpha2 * tt * tt < lim[s]) out[s] = true;
+      }
+    }
+  }
+  // The kept ones in order: their places by ballots, their lengths added by lane 0 in that order.
+  int kept = 0;
+  float sum = 0.f;
+  std::int32_t* row = rows + t * static_cast<std::size_t> (k);
+#pragma unroll
+  for (int s = 0; s < R; ++s) {
+    const bool keep = use[s] && !out[s];
+    const unsigned ballot = __ballot_sync (warpknn::kFull, keep);
+    if (keep) row[kept + __popc (ballot & below)] = pos[s];
+    const float l = keep ? sqrtf (cx[s] * cx[s] + cy[s] * cy[s] + cz[s] * cz[s]) : 0.f;
+    for (unsigned b = ballot; b; b &= b - 1u) {
+      const float v = __shfl_sync (warpknn::kFull, l, __ffs (b) - 1);
+      sum += v;
+    }
+    kept += __popc (ballot);
+  }
+  if (lane == 0) {
+    counts[t] = kept;
+    lens[t] = sum;
+  }
 }
 
 /** \brief Append the chunk's rows to the CSR: row t's entries go to nbr[base + off[t] ...]. */
@@ -601,6 +694,11 @@ public:
     // kNN + EGN 998 ms against 1,443 at Table 2's size on an H200); 8 (k + 1) + 4 bytes a point more.
     // PCL_MULTIGPU_GABRIEL_WARP=0: gabrielKernel's thread-a-point search.
     const bool lists = !threadPerQuery () && envNumber ("PCL_MULTIGPU_GABRIEL_WARP", 1) != 0;
+    // The test on those lists by a warp a point (gabrielWarpListKernel, the default: the same rows, kNN +
+    // EGN 1,100 ms against 1,127 at Table 2's size, run 25, H100); PCL_MULTIGPU_GABRIEL_TEST=thread:
+    // gabrielListKernel, a thread a point.
+    const char* test_knob = std::getenv ("PCL_MULTIGPU_GABRIEL_TEST");
+    const bool warp_test = lists && !(test_knob && std::string (test_knob) == "thread");
     const std::size_t per_point = 4 * kk + 40 + (lists ? 8 * (kk + 1) + 4 : 0);
     const std::size_t chunk = std::min<std::size_t> (std::max<std::size_t> (1 << 16, budget / per_point), std::size_t (1) << 28);
     DeviceBuffer<std::int32_t> near_i, near_c;
@@ -643,10 +741,15 @@ public:
         else if (k1 <= 64) knnWarpKernel<2><<<wblocks, kWarpBlock, 0, stream_>>> (g, a, k1, INFINITY, near_i.data (), near_d.data (), near_c.data ());
         else knnWarpKernel<4><<<wblocks, kWarpBlock, 0, stream_>>> (g, a, k1, INFINITY, near_i.data (), near_d.data (), near_c.data ());
         PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("knnWarpKernel (Gabriel)");
-        byK ([&] (auto K) {
-          gabrielListKernel<decltype (K)::value><<<blocks, kBlock, 0, stream_>>> (g, where_.data (), b, m, k, alpha2, near_i.data (), near_c.data (),
-                                                                                  rows.data (), counts.data (), lens.data ());
-        });
+        if (warp_test) {
+          if (k1 <= 32) gabrielWarpListKernel<1><<<wblocks, kWarpBlock, 0, stream_>>> (g, where_.data (), b, m, k, alpha2, near_i.data (), near_c.data (), rows.data (), counts.data (), lens.data ());
+          else if (k1 <= 64) gabrielWarpListKernel<2><<<wblocks, kWarpBlock, 0, stream_>>> (g, where_.data (), b, m, k, alpha2, near_i.data (), near_c.data (), rows.data (), counts.data (), lens.data ());
+          else gabrielWarpListKernel<4><<<wblocks, kWarpBlock, 0, stream_>>> (g, where_.data (), b, m, k, alpha2, near_i.data (), near_c.data (), rows.data (), counts.data (), lens.data ());
+        } else
+          byK ([&] (auto K) {
+            gabrielListKernel<decltype (K)::value><<<blocks, kBlock, 0, stream_>>> (g, where_.data (), b, m, k, alpha2, near_i.data (), near_c.data (),
+                                                                                    rows.data (), counts.data (), lens.data ());
+          });
       } else {
         byK ([&] (auto K) {
           gabrielKernel<decltype (K)::value><<<blocks, kBlock, 0, stream_>>> (g, where_.data (), b, m, k, alpha2, rows.data (), counts.data (), lens.data ());

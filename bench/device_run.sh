@@ -7,7 +7,7 @@
 #         bunny/{bun000,bun045}.ply, models/{kitten.xyz,building.ply}, velodyne/*); carry [".devrun"].
 # There:  bash bench/device_run.sh .devrun/b.tar.xz STEP...   (steps: tests quick knn sweep big consumers smooth icp icpfast
 #         icppeer4m smoothlanes smoothprofile knn10 geodesic geodesicsweep geodesicplain geodesic10m segment normals
-#         normalsfast normalsmorton smoothab core slim segslim segmentoff scaling;
+#         normalsfast normalsmorton smoothab core slim segslim segmentoff scaling confirm;
 #         default: tests knn sweep big consumers smooth icp geodesic)
 # Logs go to $OUT/<step>.txt; a summary is printed last.
 set -uo pipefail
@@ -192,6 +192,17 @@ for s in $steps; do
     cat "$out/slim.txt"
     knob_tests
     geodesic_tests ;;
+  confirm)
+    # Run 25's last call (~95 s): the suites the fifteenth session changed, Table 2's whole run with the
+    # defaults, and the 173k / 2M segmentation twice, traced (digests).
+    for t in test_knn test_smoothing test_geodesic test_normals; do
+      echo "== $t"; $B $t --gtest_filter='*cuda*' 2>&1 | grep -E "^\[  (PASSED|FAILED) |Failure" -A3 | head -5
+    done
+    echo "== whole run"
+    $B smoothing --devices cuda:0 --no-mls 2>&1 | grep -vE "^\s*smoothing +[0-9]+%|WARNING" | tail -5 | grep -E "build|smoothing:|total"
+    for r in 1 2; do
+      PCL_MULTIGPU_TRACE=1 $B segmentation --devices cuda:0 --sizes 173000,2000000 2>&1 | grep -E "digest|^ +[0-9]+ +[0-9]+ "
+    done ;;
   segslim)
     # The least for issue 10: the 173k and 2M segmentation traced (digests, times), then test_geodesic cuda.
     segment_traced segment2m.txt

@@ -128,6 +128,8 @@ public:
     if (pos_.size () < n) pos_.resize (n, -1);
   }
   bool empty () const { return heap_.empty (); }
+  /** \brief The point of smallest key (not empty). */
+  std::int32_t top () const { return heap_.front (); }
   /** \brief Insert v, or move it up after its key was lowered. */
   void
   update (std::int32_t v)
@@ -1173,66 +1175,96 @@ partBoundariesIn (const GeodesicGraph& g, const BoundaryContext& ctx, const std:
       out[q] = std::move (pb);
       return;
     }
-    const std::size_t thread = static_cast<std::size_t> (omp_get_thread_num ());
-    std::unique_ptr<BoundaryScratch> own;
-    std::unique_ptr<BoundaryScratch>& mine = thread < pool.size () ? pool[thread] : own;
-    if (!mine) mine = std::make_unique<BoundaryScratch> ();
-    if (mine->dist.size () != n) mine->dist.assign (n, kInf);
-    std::vector<double>& dist = mine->dist;
-    std::vector<std::int32_t>& touched = mine->touched;
-    PointHeapT<true>& heap = mine->heap;
-    heap.reset (dist.data (), n); // ties by point: the order of a heap of (distance, point) pairs
-    auto release = [&] { // the scratch as it was found: the heap empty, +inf everywhere
-      heap.clear ();
-      for (std::int32_t v : touched) dist[static_cast<std::size_t> (v)] = kInf;
-      touched.clear ();
-    };
-    // Bands of width `band` from the boundary into each side (distances within the side).
+    // Bands of width `band` from the boundary into each side (distances within the side). The sides are
+    // searched apart: an edge is followed only within a side, so each side's distances, and the order of
+    // its pops (ascending distance, ties by point), are those of one search over both sides, and so are its
+    // band sums. First each side's first band (d < band), which fixes the perimeter and from it the reach;
+    // then each side to the reach, a task a side (the largest pairs have two large sides: 100k-280k points
+    // each at 2M points). The merge step's stop (a band beyond the first at merge_widening x the
+    // perimeter: the pair's widening, the largest such ratio, is at least that) ends either side's search
+    // and makes the pair's widening +inf, as it did the search over both.
     pb.bands_a.assign (static_cast<std::size_t> (bands), 0.0);
     pb.bands_b.assign (static_cast<std::size_t> (bands), 0.0);
-    for (std::int32_t u : kv.second) {
-      dist[static_cast<std::size_t> (u)] = 0.0;
-      touched.push_back (u);
-      heap.update (u);
-    }
-    // The first band settled (the pops come in ascending distance), the reach follows from its length.
-    double reach = 2.0 * band;
-    bool first_band = true;
-    while (!heap.empty ()) {
-      const std::size_t u = static_cast<std::size_t> (heap.pop ());
-      const double du = dist[u];
-      if (first_band && du >= band) {
-        first_band = false;
-        const double pa = pb.bands_a[0], pbb = pb.bands_b[0];
-        pb.perimeter = pa > 0 && pbb > 0 ? 0.5 * (pa + pbb) : std::max (pa, pbb);
-        reach = std::min (band * bands, std::max (2.0 * band, reach_factor * pb.perimeter / (2.0 * M_PI)));
+    auto scratch = [&] (std::unique_ptr<BoundaryScratch>& own) -> BoundaryScratch& {
+      const std::size_t thread = static_cast<std::size_t> (omp_get_thread_num ());
+      std::unique_ptr<BoundaryScratch>& mine = thread < pool.size () ? pool[thread] : own;
+      if (!mine) mine = std::make_unique<BoundaryScratch> ();
+      if (mine->dist.size () != n) mine->dist.assign (n, kInf);
+      return *mine;
+    };
+    // One side's search (label `side`) from its boundary points: the first band only (first: returns
+    // whether any point lies beyond it), or to `reach` (returns whether the merge step's stop came).
+    auto sideSearch = [&] (std::int32_t side, bool first, double reach, std::vector<double>& out_bands) {
+      std::unique_ptr<BoundaryScratch> own;
+      BoundaryScratch& sc = scratch (own);
+      std::vector<double>& dist = sc.dist;
+      std::vector<std::int32_t>& touched = sc.touched;
+      PointHeapT<true>& heap = sc.heap;
+      heap.reset (dist.data (), n); // ties by point: the order of a heap of (distance, point) pairs
+      auto release = [&] { // the scratch as it was found: the heap empty, +inf everywhere
+        heap.clear ();
+        for (std::int32_t v : touched) dist[static_cast<std::size_t> (v)] = kInf;
+        touched.clear ();
+      };
+      for (std::int32_t u : kv.second)
+        if (labels[static_cast<std::size_t> (u)] == side) {
+          dist[static_cast<std::size_t> (u)] = 0.0;
+          touched.push_back (u);
+          heap.update (u);
+        }
+      bool result = false;
+      while (!heap.empty ()) {
+        if (first && dist[static_cast<std::size_t> (heap.top ())] >= band) {
+          result = true;
+          break;
+        }
+        const std::size_t u = static_cast<std::size_t> (heap.pop ());
+        const double du = dist[u];
+        if (du >= reach) continue;
+        const std::size_t j = static_cast<std::size_t> (du / band);
+        out_bands[j] += disk[u] / band;
+        if (!first && merge && j >= 1 && pb.perimeter > 0 && out_bands[j] / pb.perimeter >= merge->merge_widening) {
+          result = true;
+          break;
+        }
+        for (std::int64_t e = g.offsets[u]; e < g.offsets[u + 1]; ++e) {
+          const std::size_t v = static_cast<std::size_t> (g.nbr[static_cast<std::size_t> (e)]);
+          if (labels[v] != side) continue;
+          const double d = du + (g.length.empty () ? 1.0 : g.length[static_cast<std::size_t> (e)]);
+          if (d >= band * bands || !(d < dist[v])) continue;
+          if (dist[v] == kInf) touched.push_back (static_cast<std::int32_t> (v));
+          dist[v] = d;
+          heap.update (static_cast<std::int32_t> (v));
+        }
       }
-      if (du >= reach) continue;
-      const std::size_t j = static_cast<std::size_t> (du / band);
-      std::vector<double>& side = labels[u] == pb.a ? pb.bands_a : pb.bands_b;
-      side[j] += disk[u] / band;
-      // A band beyond the first already at merge_widening x the perimeter: the pair's widening (the largest
-      // such ratio; its bands only grow) is at least that.
-      if (merge && j >= 1 && pb.perimeter > 0 && side[j] / pb.perimeter >= merge->merge_widening) {
-        release ();
+      release ();
+      return result;
+    };
+    // The first bands (d < band < 2 band, the reach before the perimeter is known).
+    const bool beyond_a = sideSearch (pb.a, true, 2.0 * band, pb.bands_a);
+    const bool beyond_b = sideSearch (pb.b, true, 2.0 * band, pb.bands_b);
+    {
+      const double pa = pb.bands_a[0], pbb = pb.bands_b[0];
+      pb.perimeter = pa > 0 && pbb > 0 ? 0.5 * (pa + pbb) : std::max (pa, pbb);
+    }
+    double reach = 2.0 * band;
+    if (beyond_a || beyond_b) {
+      reach = std::min (band * bands, std::max (2.0 * band, reach_factor * pb.perimeter / (2.0 * M_PI)));
+      // Each side again from its boundary, to the reach (its first band summed again in the same order:
+      // the same values); the first bands' sums are kept only where a side has nothing beyond them.
+      bool stop[2] = {false, false};
+      std::vector<double> full[2] = {std::vector<double> (static_cast<std::size_t> (bands), 0.0),
+                                     std::vector<double> (static_cast<std::size_t> (bands), 0.0)};
+      parallelFor (2, [&] (std::size_t s) {
+        if (s == 0 ? beyond_a : beyond_b) stop[s] = sideSearch (s == 0 ? pb.a : pb.b, false, reach, full[s]);
+      });
+      if (stop[0] || stop[1]) {
         pb.widening = pb.widening_small = kInf;
         out[q] = std::move (pb);
         return;
       }
-      for (std::int64_t e = g.offsets[u]; e < g.offsets[u + 1]; ++e) {
-        const std::size_t v = static_cast<std::size_t> (g.nbr[static_cast<std::size_t> (e)]);
-        if (labels[v] != labels[u]) continue;
-        const double d = du + (g.length.empty () ? 1.0 : g.length[static_cast<std::size_t> (e)]);
-        if (d >= band * bands || !(d < dist[v])) continue;
-        if (dist[v] == kInf) touched.push_back (static_cast<std::int32_t> (v));
-        dist[v] = d;
-        heap.update (static_cast<std::int32_t> (v));
-      }
-    }
-    release ();
-    if (first_band) {
-      const double pa = pb.bands_a[0], pbb = pb.bands_b[0];
-      pb.perimeter = pa > 0 && pbb > 0 ? 0.5 * (pa + pbb) : std::max (pa, pbb);
+      if (beyond_a) pb.bands_a.swap (full[0]);
+      if (beyond_b) pb.bands_b.swap (full[1]);
     }
     const double radius = pb.perimeter / (2.0 * M_PI);
     pb.curvature_scaled = pb.curvature * K0 * radius * radius;

@@ -7,7 +7,7 @@
 #         bunny/{bun000,bun045}.ply, models/{kitten.xyz,building.ply}, velodyne/*); carry [".devrun"].
 # There:  bash bench/device_run.sh .devrun/b.tar.xz STEP...   (steps: tests quick knn sweep big consumers smooth icp icpfast
 #         icppeer4m smoothlanes smoothprofile knn10 geodesic geodesicsweep geodesicplain geodesic10m segment normals
-#         normalsfast normalsmorton smoothab core slim segslim segmentoff scaling confirm;
+#         normalsfast normalsmorton smoothab core slim segslim segmentoff scaling confirm tile;
 #         default: tests knn sweep big consumers smooth icp geodesic)
 # Logs go to $OUT/<step>.txt; a summary is printed last.
 set -uo pipefail
@@ -192,6 +192,14 @@ for s in $steps; do
     cat "$out/slim.txt"
     knob_tests
     geodesic_tests ;;
+  tile)
+    # passRowsKernel's shared tile (PCL_MULTIGPU_SMOOTH_TILE, the halo on either side; sixteenth-session
+    # candidate): its bits against the other kernels (test_smoothing), then Table 2's pass with each halo.
+    $B test_smoothing --gtest_filter='*cuda*' 2>&1 | grep -E "^\[  (PASSED|FAILED) |Failure" -A3 | head -8
+    for h in 0 256 512 1024 0; do
+      echo "== PCL_MULTIGPU_SMOOTH_TILE=$h"
+      PCL_MULTIGPU_SMOOTH_TILE=$h $B smoothing --devices cuda:0 --iterations 50 --no-mls 2>&1 | grep -E "smoothing:"
+    done ;;
   confirm)
     # Run 25's last call (~95 s): the suites the fifteenth session changed, Table 2's whole run with the
     # defaults, and the 173k / 2M segmentation twice, traced (digests).

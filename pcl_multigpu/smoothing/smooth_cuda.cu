@@ -88,20 +88,39 @@ passKernel (const SmoothPoint* __restrict__ in, SmoothPoint* __restrict__ out, s
 // thread-a-point kernel, the worst coordinate was 2.39e-5 off, run 23). Wide rows: S partial sums
 // the same way, an entry a load. Block threads a block (PCL_MULTIGPU_SMOOTH_BLOCK): a block's points
 // share their SM's L1, and 70% of the gathers of a run of 256 points fall in the run itself, 8% more in
-// the run before it (bench/NOTES-smoothing.md, counted at 2M points).
-template <int S, int Block>
+// the run before it (bench/NOTES-smoothing.md, counted at 2M points). Halo > 0 (PCL_MULTIGPU_SMOOTH_TILE;
+// not yet run on a GPU): the block first copies the points of its run and Halo on either side (within the
+// device's own range) into shared memory, coalesced, and takes every point it needs there from the tile
+// (89% of the edges at Halo 512 for runs of 256 points, 92% at 1024: the count above), the rest from
+// global memory: the same values, so the same bits.
+template <int S, int Block, int Halo = 0>
 __global__ void __launch_bounds__ (Block)
 passRowsKernel (const SmoothPoint* __restrict__ in, SmoothPoint* __restrict__ out, std::size_t begin, std::size_t n,
                 const RowHeader* __restrict__ hdr, const std::int16_t* __restrict__ n16, const std::int32_t* __restrict__ n32,
                 float scale, float neg_k)
 {
-  const std::size_t t = blockIdx.x * static_cast<std::size_t> (blockDim.x) + threadIdx.x;
+  constexpr int kTile = Halo > 0 ? Block + 2 * Halo : 1;
+  __shared__ SmoothPoint tile[kTile];
+  const std::size_t run = blockIdx.x * static_cast<std::size_t> (blockDim.x);
+  // The tile covers positions [lo, lo + kTile); only [tlo, thi), inside the own range, is loaded.
+  const std::int64_t lo = static_cast<std::int64_t> (begin + run) - Halo;
+  const std::int64_t tlo = Halo > 0 ? (lo > static_cast<std::int64_t> (begin) ? lo : static_cast<std::int64_t> (begin)) : 0;
+  const std::int64_t thi = Halo > 0 ? (lo + kTile < static_cast<std::int64_t> (begin + n) ? lo + kTile : static_cast<std::int64_t> (begin + n)) : 0;
+  if (Halo > 0) {
+    for (std::int64_t j = tlo + threadIdx.x; j < thi; j += Block) tile[j - lo] = in[j];
+    __syncthreads ();
+  }
+  auto point = [&] (std::size_t j) -> SmoothPoint {
+    if (Halo > 0 && static_cast<std::int64_t> (j) >= tlo && static_cast<std::int64_t> (j) < thi) return tile[static_cast<std::int64_t> (j) - lo];
+    return in[j];
+  };
+  const std::size_t t = run + threadIdx.x;
   if (t >= n) return;
   const RowHeader h = hdr[t];
   const std::size_t i = begin + t;
-  const SmoothPoint p = in[i];
+  const SmoothPoint p = point (i);
   PassSums sums[S];
-  auto add = [&] (int a, std::size_t j) { addShare (sums[a], p, in[j], neg_k); };
+  auto add = [&] (int a, std::size_t j) { addShare (sums[a], p, point (j), neg_k); };
   if (h.kind == kRowWide) {
     // Entry c into partial c % S as before, unrolled so that every index into sums is a constant: with
     // add (c % S, ...) the partial sums lived in local memory for the whole kernel (run 25's profile:
@@ -362,6 +381,9 @@ public:
       else if (block_ == 1024) passRowsKernel<4, 1024><<<(n + 1023) / 1024, 1024, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k);
       else if (block_ == 256) passRowsKernel<4, 256><<<(n + 255) / 256, 256, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k);
       else if (block_ == 64) passRowsKernel<4, 64><<<(n + 63) / 64, 64, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k);
+      else if (tile_ == 256) passRowsKernel<4, 128, 256><<<(n + 127) / 128, 128, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k);
+      else if (tile_ == 512) passRowsKernel<4, 128, 512><<<(n + 127) / 128, 128, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k);
+      else if (tile_ == 1024) passRowsKernel<4, 128, 1024><<<(n + 127) / 128, 128, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k);
       else passRowsKernel<4, 128><<<(n + 127) / 128, 128, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k);
       break;
     case -1: passRowsKernel<1, kSmoothBlock><<<smoothBlocks (n), kSmoothBlock, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k); break;
@@ -537,6 +559,12 @@ private:
   int block_ = [] {
     const int v = static_cast<int> (envNumber ("PCL_MULTIGPU_SMOOTH_BLOCK", 128));
     return v == 64 || v == 256 || v == 512 || v == 1024 ? v : 128;
+  }();
+  /// passRowsKernel's shared tile at 128 threads a block: the halo on either side (PCL_MULTIGPU_SMOOTH_TILE
+  /// 256, 512 or 1024; 0, no tile, by default: not yet run on a GPU).
+  int tile_ = [] {
+    const int v = static_cast<int> (envNumber ("PCL_MULTIGPU_SMOOTH_TILE", 0));
+    return v == 256 || v == 512 || v == 1024 ? v : 0;
   }();
   /// How encode laid the narrow rows out: packed; padded to 8 entries, 16-byte aligned (passRowsKernel);
   /// interleaved (kRowInterleaved, passLanesRowsKernel).

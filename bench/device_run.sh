@@ -193,12 +193,18 @@ for s in $steps; do
     knob_tests
     geodesic_tests ;;
   tile)
-    # passRowsKernel's shared tile (PCL_MULTIGPU_SMOOTH_TILE, the halo on either side; sixteenth-session
-    # candidate): its bits against the other kernels (test_smoothing), then Table 2's pass with each halo.
+    # passRowsKernel's shared tile (PCL_MULTIGPU_SMOOTH_TILE, the halo on either side) and grouped rows
+    # (PCL_MULTIGPU_SMOOTH_GROUP=1): the fifteenth session's candidates, not yet run:
+    # their bits against the other kernels (test_smoothing), then Table 2's pass with each.
     $B test_smoothing --gtest_filter='*cuda*' 2>&1 | grep -E "^\[  (PASSED|FAILED) |Failure" -A3 | head -8
     for h in 0 256 512 1024 0; do
       echo "== PCL_MULTIGPU_SMOOTH_TILE=$h"
       PCL_MULTIGPU_SMOOTH_TILE=$h $B smoothing --devices cuda:0 --iterations 50 --no-mls 2>&1 | grep -E "smoothing:"
+    done
+    # And the rows of a block grouped by kind and length (PCL_MULTIGPU_SMOOTH_GROUP=1), without and with a tile.
+    for h in 0 256; do
+      echo "== PCL_MULTIGPU_SMOOTH_GROUP=1 PCL_MULTIGPU_SMOOTH_TILE=$h"
+      PCL_MULTIGPU_SMOOTH_GROUP=1 PCL_MULTIGPU_SMOOTH_TILE=$h $B smoothing --devices cuda:0 --iterations 50 --no-mls 2>&1 | grep -E "build|smoothing:"
     done ;;
   confirm)
     # Run 25's last call (~95 s): the suites the fifteenth session changed, Table 2's whole run with the

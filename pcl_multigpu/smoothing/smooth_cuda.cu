@@ -92,12 +92,15 @@ passKernel (const SmoothPoint* __restrict__ in, SmoothPoint* __restrict__ out, s
 // not yet run on a GPU): the block first copies the points of its run and Halo on either side (within the
 // device's own range) into shared memory, coalesced, and takes every point it needs there from the tile
 // (89% of the edges at Halo 512 for runs of 256 points, 92% at 1024: the count above), the rest from
-// global memory: the same values, so the same bits.
+// global memory: the same values, so the same bits. perm (PCL_MULTIGPU_SMOOTH_GROUP=1, blocks of 128;
+// not yet run on a GPU; else null): thread s of a block takes the block's row perm[run + s] (groupKernel:
+// the block's rows ordered by kind and length), so that a warp's rows take the same number of trips (a
+// quarter of the lanes idled, run 25's profile); the rows and the points stay where they are.
 template <int S, int Block, int Halo = 0>
 __global__ void __launch_bounds__ (Block)
 passRowsKernel (const SmoothPoint* __restrict__ in, SmoothPoint* __restrict__ out, std::size_t begin, std::size_t n,
                 const RowHeader* __restrict__ hdr, const std::int16_t* __restrict__ n16, const std::int32_t* __restrict__ n32,
-                float scale, float neg_k)
+                float scale, float neg_k, const std::uint8_t* __restrict__ perm = nullptr)
 {
   constexpr int kTile = Halo > 0 ? Block + 2 * Halo : 1;
   __shared__ SmoothPoint tile[kTile];
@@ -114,8 +117,9 @@ passRowsKernel (const SmoothPoint* __restrict__ in, SmoothPoint* __restrict__ ou
     if (Halo > 0 && static_cast<std::int64_t> (j) >= tlo && static_cast<std::int64_t> (j) < thi) return tile[static_cast<std::int64_t> (j) - lo];
     return in[j];
   };
-  const std::size_t t = run + threadIdx.x;
+  std::size_t t = run + threadIdx.x;
   if (t >= n) return;
+  if (perm) t = run + perm[t];
   const RowHeader h = hdr[t];
   const std::size_t i = begin + t;
   const SmoothPoint p = point (i);
@@ -226,6 +230,24 @@ launchLanes (cudaStream_t stream, const SmoothPoint* in, SmoothPoint* out, std::
              const std::int16_t* n16, const std::int32_t* n32, float scale, float neg_k)
 {
   passLanesKernel<G><<<smoothBlocks (n * G), kSmoothBlock, 0, stream>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k);
+}
+
+// Each block's 128 rows ordered by (wide, count), ties by position: perm[base + rank] = the row's place in
+// the block (passRowsKernel's perm). The last block's missing rows rank last and are never taken.
+__global__ void __launch_bounds__ (128)
+groupKernel (const RowHeader* __restrict__ hdr, std::size_t rows, std::uint8_t* __restrict__ perm)
+{
+  __shared__ std::uint32_t key[128];
+  const std::size_t base = blockIdx.x * static_cast<std::size_t> (128);
+  const int l = static_cast<int> (threadIdx.x);
+  const bool live = base + static_cast<std::size_t> (l) < rows;
+  const RowHeader h = live ? hdr[base + static_cast<std::size_t> (l)] : RowHeader{0u, 0, 0};
+  key[l] = live ? (h.kind == kRowWide ? 0x10000u : 0u) + h.count : 0xffffffffu;
+  __syncthreads ();
+  const std::uint32_t mine = key[l];
+  int rank = 0;
+  for (int m = 0; m < 128; ++m) rank += key[m] < mine || (key[m] == mine && m < l) ? 1 : 0;
+  if (live) perm[base + static_cast<std::size_t> (rank)] = static_cast<std::uint8_t> (l);
 }
 
 // The rows' kinds and their room: a narrow row takes its count rounded up to `pad` entries (8: 16-byte
@@ -381,10 +403,10 @@ public:
       else if (block_ == 1024) passRowsKernel<4, 1024><<<(n + 1023) / 1024, 1024, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k);
       else if (block_ == 256) passRowsKernel<4, 256><<<(n + 255) / 256, 256, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k);
       else if (block_ == 64) passRowsKernel<4, 64><<<(n + 63) / 64, 64, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k);
-      else if (tile_ == 256) passRowsKernel<4, 128, 256><<<(n + 127) / 128, 128, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k);
-      else if (tile_ == 512) passRowsKernel<4, 128, 512><<<(n + 127) / 128, 128, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k);
-      else if (tile_ == 1024) passRowsKernel<4, 128, 1024><<<(n + 127) / 128, 128, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k);
-      else passRowsKernel<4, 128><<<(n + 127) / 128, 128, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k);
+      else if (tile_ == 256) passRowsKernel<4, 128, 256><<<(n + 127) / 128, 128, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k, grouped ());
+      else if (tile_ == 512) passRowsKernel<4, 128, 512><<<(n + 127) / 128, 128, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k, grouped ());
+      else if (tile_ == 1024) passRowsKernel<4, 128, 1024><<<(n + 127) / 128, 128, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k, grouped ());
+      else passRowsKernel<4, 128><<<(n + 127) / 128, 128, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k, grouped ());
       break;
     case -1: passRowsKernel<1, kSmoothBlock><<<smoothBlocks (n), kSmoothBlock, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k); break;
     case 1: passKernel<<<smoothBlocks (n), kSmoothBlock, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, inv_sigma2); break;
@@ -410,6 +432,7 @@ public:
     // more, 0.7 GB at Table 2's size), interleaved for lanes -4 (at most 12 more), unless the 32-bit
     // starts could not hold that; the others read them packed.
     layout_ = kPacked;
+    perm_.release ();
     if (lanes_ <= 0) {
       std::int64_t ends[2] = {0, 0};
       PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (&ends[0], offsets, 8, cudaMemcpyDeviceToHost, stream_));
@@ -446,6 +469,11 @@ public:
       encodeKernel<<<smoothBlocks (rows), kSmoothBlock, 0, stream_>>> (offsets, nbr, begin, rows, cw.data (), sn.data (), sw.data (),
                                                                        layout_ == kInterleaved, hdr.data (), n16.data (), n32.data ());
     PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("encodeKernel");
+    if (group_ && lanes_ == 0 && layout_ == kAligned8 && block_ == 128) {
+      perm_.reserve (device_, rows);
+      groupKernel<<<static_cast<unsigned> ((rows + 127) / 128), 128, 0, stream_>>> (hdr.data (), rows, perm_.data ());
+      PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("groupKernel");
+    }
     sync ();
   }
 
@@ -566,6 +594,11 @@ private:
     const int v = static_cast<int> (envNumber ("PCL_MULTIGPU_SMOOTH_TILE", 0));
     return v == 256 || v == 512 || v == 1024 ? v : 0;
   }();
+  /// PCL_MULTIGPU_SMOOTH_GROUP=1: passRowsKernel's blocks of 128 take their rows grouped by kind and length
+  /// (groupKernel's perm_, built by encode; not yet run on a GPU: off by default).
+  bool group_ = envNumber ("PCL_MULTIGPU_SMOOTH_GROUP", 0) == 1;
+  DeviceBuffer<std::uint8_t> perm_;
+  const std::uint8_t* grouped () const { return perm_.size () ? perm_.data () : nullptr; }
   /// How encode laid the narrow rows out: packed; padded to 8 entries, 16-byte aligned (passRowsKernel);
   /// interleaved (kRowInterleaved, passLanesRowsKernel).
   enum Layout { kPacked, kAligned8, kInterleaved } layout_ = kPacked;

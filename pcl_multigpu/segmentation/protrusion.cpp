@@ -1041,14 +1041,16 @@ inducedSubgraph (const GeodesicGraph& g, const std::vector<std::int32_t>& points
       const std::size_t u = static_cast<std::size_t> (points[i]);
       std::size_t o = static_cast<std::size_t> (sub.offsets[i]);
       const std::size_t b = o;
+      bool in_order = ascending; // a row of g out of order (against GeodesicGraph's contract) is sorted too
       for (std::int64_t e = g.offsets[u]; e < g.offsets[u + 1]; ++e) {
         const std::int32_t v = local[static_cast<std::size_t> (g.nbr[static_cast<std::size_t> (e)])];
         if (v < 0) continue;
+        in_order = in_order && (o == b || sub.nbr[o - 1] < v);
         sub.nbr[o] = v;
         if (lengths) sub.length[o] = g.length[static_cast<std::size_t> (e)];
         ++o;
       }
-      if (ascending) continue;
+      if (in_order) continue;
       // Keep each row ascending (the graph's contract): the local numbering follows `points`' order.
       row.clear ();
       for (std::size_t j = b; j < o; ++j) row.emplace_back (sub.nbr[j], lengths ? sub.length[j] : 0.f);

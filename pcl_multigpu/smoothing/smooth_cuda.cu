@@ -403,10 +403,10 @@ public:
       else if (block_ == 1024) passRowsKernel<4, 1024><<<(n + 1023) / 1024, 1024, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k);
       else if (block_ == 256) passRowsKernel<4, 256><<<(n + 255) / 256, 256, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k);
       else if (block_ == 64) passRowsKernel<4, 64><<<(n + 63) / 64, 64, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k);
-      else if (tile_ == 256) passRowsKernel<4, 128, 256><<<(n + 127) / 128, 128, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k, grouped ());
-      else if (tile_ == 512) passRowsKernel<4, 128, 512><<<(n + 127) / 128, 128, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k, grouped ());
-      else if (tile_ == 1024) passRowsKernel<4, 128, 1024><<<(n + 127) / 128, 128, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k, grouped ());
-      else passRowsKernel<4, 128><<<(n + 127) / 128, 128, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k, grouped ());
+      else if (tile_ == 256) passRowsKernel<4, 128, 256><<<(n + 127) / 128, 128, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k, grouped (n));
+      else if (tile_ == 512) passRowsKernel<4, 128, 512><<<(n + 127) / 128, 128, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k, grouped (n));
+      else if (tile_ == 1024) passRowsKernel<4, 128, 1024><<<(n + 127) / 128, 128, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k, grouped (n));
+      else passRowsKernel<4, 128><<<(n + 127) / 128, 128, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k, grouped (n));
       break;
     case -1: passRowsKernel<1, kSmoothBlock><<<smoothBlocks (n), kSmoothBlock, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k); break;
     case 1: passKernel<<<smoothBlocks (n), kSmoothBlock, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, inv_sigma2); break;
@@ -598,7 +598,8 @@ private:
   /// (groupKernel's perm_, built by encode; not yet run on a GPU: off by default).
   bool group_ = envNumber ("PCL_MULTIGPU_SMOOTH_GROUP", 0) == 1;
   DeviceBuffer<std::uint8_t> perm_;
-  const std::uint8_t* grouped () const { return perm_.size () ? perm_.data () : nullptr; }
+  /// perm_ when it was built for rows of this many (the last encode's), else none.
+  const std::uint8_t* grouped (std::size_t rows) const { return perm_.size () && perm_.size () == rows ? perm_.data () : nullptr; }
   /// How encode laid the narrow rows out: packed; padded to 8 entries, 16-byte aligned (passRowsKernel);
   /// interleaved (kRowInterleaved, passLanesRowsKernel).
   enum Layout { kPacked, kAligned8, kInterleaved } layout_ = kPacked;

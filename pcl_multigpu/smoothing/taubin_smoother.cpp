@@ -296,32 +296,35 @@ TaubinSmoother::result (float* xyz, std::size_t stride) const
     // CUDA, a chunk's copy overlapping the writes of the one before (the scatter through order_ into the
     // caller's array, random writes, took ~400 ms of the 421 ms download at 100.8M points, run 25, H100).
     // The other pass buffer holds them when it has room for every input point (it is scratch between
-    // passes on one device), else a buffer of n points.
-    Part& p = *parts_[0];
-    DeviceBuffer<SmoothPoint> own;
-    DeviceBuffer<SmoothPoint>& q = p.P[1 - cur_].size () >= n_ ? p.P[1 - cur_] : own;
-    if (&q == &own) own.reserve (pool_->device (0), n_);
-    p.dev->unpermute (p.P[cur_].data (), index_.replica (0).positions (), n_, q.data ());
-    const int threads = std::max (1, pool_->device (0).isCuda () ? omp_get_max_threads () : pool_->cpuThreads (0));
-    auto write = [&] (const SmoothPoint* src, std::size_t i0, std::size_t count) {
+    // passes on one device), else a buffer of n points. On the device's own worker (its stream and its
+    // current device, as every other call: the caller's thread may have another GPU current).
+    pool_->run ([&] (std::size_t) {
+      Part& p = *parts_[0];
+      DeviceBuffer<SmoothPoint> own;
+      DeviceBuffer<SmoothPoint>& q = p.P[1 - cur_].size () >= n_ ? p.P[1 - cur_] : own;
+      if (&q == &own) own.reserve (pool_->device (0), n_);
+      p.dev->unpermute (p.P[cur_].data (), index_.replica (0).positions (), n_, q.data ());
+      const int threads = std::max (1, pool_->device (0).isCuda () ? omp_get_max_threads () : pool_->cpuThreads (0));
+      auto write = [&] (const SmoothPoint* src, std::size_t i0, std::size_t count) {
 #pragma omp parallel for schedule(static) num_threads(threads)
-      for (std::int64_t t = 0; t < static_cast<std::int64_t> (count); ++t)
-        if (src[t].w == 0.f) store (src[t], i0 + static_cast<std::size_t> (t));
-    };
-    if (!pool_->device (0).isCuda ()) {
-      p.dev->sync ();
-      write (q.data (), 0, n_);
-      return;
-    }
-    const std::size_t C = std::min<std::size_t> (n_, std::size_t (1) << 22); // 64 MB a buffer
-    PinnedBuffer<SmoothPoint> buf[2] = {PinnedBuffer<SmoothPoint> (C, true), PinnedBuffer<SmoothPoint> (C, true)};
-    auto fetch = [&] (std::size_t at) { p.dev->copy (buf[(at / C) & 1].data (), q.data () + at, std::min (C, n_ - at) * sizeof (SmoothPoint)); };
-    fetch (0);
-    for (std::size_t at = 0; at < n_; at += C) {
-      p.dev->sync (); // chunk `at` has landed; the other buffer's writes are done
-      if (at + C < n_) fetch (at + C);
-      write (buf[(at / C) & 1].data (), at, std::min (C, n_ - at));
-    }
+        for (std::int64_t t = 0; t < static_cast<std::int64_t> (count); ++t)
+          if (src[t].w == 0.f) store (src[t], i0 + static_cast<std::size_t> (t));
+      };
+      if (!pool_->device (0).isCuda ()) {
+        p.dev->sync ();
+        write (q.data (), 0, n_);
+        return;
+      }
+      const std::size_t C = std::min<std::size_t> (n_, std::size_t (1) << 22); // 64 MB a buffer
+      PinnedBuffer<SmoothPoint> buf[2] = {PinnedBuffer<SmoothPoint> (C, true), PinnedBuffer<SmoothPoint> (C, true)};
+      auto fetch = [&] (std::size_t at) { p.dev->copy (buf[(at / C) & 1].data (), q.data () + at, std::min (C, n_ - at) * sizeof (SmoothPoint)); };
+      fetch (0);
+      for (std::size_t at = 0; at < n_; at += C) {
+        p.dev->sync (); // chunk `at` has landed; the other buffer's writes are done
+        if (at + C < n_) fetch (at + C);
+        write (buf[(at / C) & 1].data (), at, std::min (C, n_ - at));
+      }
+    });
     return;
   }
   // Several devices: each device's range by chunks through two pinned buffers, a chunk's copy overlapping

@@ -106,7 +106,9 @@ public:
   /** \brief Back to the positions given to build(). */
   void reset ();
   /** \brief Write the current positions of the valid points into xyz (n points at stride_bytes, the
-   *  layout given to build()); the invalid points' entries are not touched. */
+   *  layout given to build()); the invalid points' entries are not touched. Like graph(), it uses the
+   *  smoother's scratch (the other pass buffer, the sorted order): not to be called from two threads at
+   *  once, nor beside smooth(). */
   void result (float* xyz, std::size_t stride_bytes) const;
 
   /** \brief The EGN graph in input indices (CSR: point i's neighbours are nbr[offsets[i], offsets[i+1]),

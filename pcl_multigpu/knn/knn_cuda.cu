@@ -265,7 +265,7 @@ gabrielListKernel (GridView g, const std::uint32_t* where, std::size_t begin, st
  *  The candidates are numbered as gabrielRowFrom numbers them (in list order, the point itself left out,
  *  the first k), and candidate e is tested, with ellipticGabriel's arithmetic, against each candidate
  *  before it, broadcast by shuffles: the same verdicts, so the same rows in the same order, and the same
- *  float sum of the kept lengths (added in row order by lane 0). */
+ *  float sum of the kept lengths (added in row order, alike in every lane; lane 0 writes it). */
 template <int R>
 __global__ void __launch_bounds__ (kWarpBlock)
 gabrielWarpListKernel (GridView g, const std::uint32_t* where, std::size_t begin, std::size_t n, int k, float alpha2,
@@ -329,7 +329,7 @@ gabrielWarpListKernel (GridView g, const std::uint32_t* where, std::size_t begin
       }
     }
   }
-  // The kept ones in order: their places by ballots, their lengths added by lane 0 in that order.
+  // The kept ones in order: their places by ballots, their lengths added in that order.
   int kept = 0;
   float sum = 0.f;
   std::int32_t* row = rows + t * static_cast<std::size_t> (k);
@@ -742,9 +742,13 @@ public:
         else knnWarpKernel<4><<<wblocks, kWarpBlock, 0, stream_>>> (g, a, k1, INFINITY, near_i.data (), near_d.data (), near_c.data ());
         PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("knnWarpKernel (Gabriel)");
         if (warp_test) {
-          if (k1 <= 32) gabrielWarpListKernel<1><<<wblocks, kWarpBlock, 0, stream_>>> (g, where_.data (), b, m, k, alpha2, near_i.data (), near_c.data (), rows.data (), counts.data (), lens.data ());
-          else if (k1 <= 64) gabrielWarpListKernel<2><<<wblocks, kWarpBlock, 0, stream_>>> (g, where_.data (), b, m, k, alpha2, near_i.data (), near_c.data (), rows.data (), counts.data (), lens.data ());
-          else gabrielWarpListKernel<4><<<wblocks, kWarpBlock, 0, stream_>>> (g, where_.data (), b, m, k, alpha2, near_i.data (), near_c.data (), rows.data (), counts.data (), lens.data ());
+          auto test = [&] (auto R) {
+            gabrielWarpListKernel<decltype (R)::value><<<wblocks, kWarpBlock, 0, stream_>>> (g, where_.data (), b, m, k, alpha2, near_i.data (),
+                                                                                               near_c.data (), rows.data (), counts.data (), lens.data ());
+          };
+          if (k1 <= 32) test (std::integral_constant<int, 1> ());
+          else if (k1 <= 64) test (std::integral_constant<int, 2> ());
+          else test (std::integral_constant<int, 4> ());
         } else
           byK ([&] (auto K) {
             gabrielListKernel<decltype (K)::value><<<blocks, kBlock, 0, stream_>>> (g, where_.data (), b, m, k, alpha2, near_i.data (), near_c.data (),

@@ -109,9 +109,7 @@ KnnIndex::build (const float* xyz, std::size_t n, std::size_t stride, int k_hint
   // one host pass here (the default on a pool with CPU devices, which would each run that pass again). A
   // CPU replica takes the same host pass, so the tests check the rule on both; PCL_MULTIGPU_DEVICE_BOUNDS
   // = 1 / 0 chooses either. The same box, so the same grid (GridReplica::build).
-  bool all_cuda = true;
-  for (std::size_t i = 0; i < pool_->size (); ++i) all_cuda = all_cuda && pool_->device (i).isCuda ();
-  const bool device_bounds = detail::envNumber ("PCL_MULTIGPU_DEVICE_BOUNDS", all_cuda ? 1 : 0) == 1;
+  const bool device_bounds = detail::envNumber ("PCL_MULTIGPU_DEVICE_BOUNDS", pool_->allCuda () ? 1 : 0) == 1;
   const detail::BoundsRule rule{m, cell_size_};
   GridParams first;
   if (!device_bounds) {

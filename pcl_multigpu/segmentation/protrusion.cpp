@@ -1252,21 +1252,20 @@ partBoundariesIn (const GeodesicGraph& g, const BoundaryContext& ctx, const std:
     double reach = 2.0 * band;
     if (beyond_a || beyond_b) {
       reach = std::min (band * bands, std::max (2.0 * band, reach_factor * pb.perimeter / (2.0 * M_PI)));
-      // Each side again from its boundary, to the reach (its first band summed again in the same order:
-      // the same values); the first bands' sums are kept only where a side has nothing beyond them.
+      // Each side with points beyond its first band again from its boundary, to the reach (the first band
+      // summed again, in the same order: the same value); a side with none keeps its first band.
       bool stop[2] = {false, false};
-      std::vector<double> full[2] = {std::vector<double> (static_cast<std::size_t> (bands), 0.0),
-                                     std::vector<double> (static_cast<std::size_t> (bands), 0.0)};
       parallelFor (2, [&] (std::size_t s) {
-        if (s == 0 ? beyond_a : beyond_b) stop[s] = sideSearch (s == 0 ? pb.a : pb.b, false, reach, full[s]);
+        if (!(s == 0 ? beyond_a : beyond_b)) return;
+        std::vector<double>& side = s == 0 ? pb.bands_a : pb.bands_b;
+        side.assign (static_cast<std::size_t> (bands), 0.0);
+        stop[s] = sideSearch (s == 0 ? pb.a : pb.b, false, reach, side);
       });
       if (stop[0] || stop[1]) {
         pb.widening = pb.widening_small = kInf;
         out[q] = std::move (pb);
         return;
       }
-      if (beyond_a) pb.bands_a.swap (full[0]);
-      if (beyond_b) pb.bands_b.swap (full[1]);
     }
     const double radius = pb.perimeter / (2.0 * M_PI);
     pb.curvature_scaled = pb.curvature * K0 * radius * radius;

@@ -5,6 +5,7 @@
 #include <cub/cub.cuh>
 
 #include <algorithm>
+#include <type_traits>
 #include <vector>
 
 #include "pcl_multigpu/knn/grid_replica.h"
@@ -88,7 +89,8 @@ passKernel (const SmoothPoint* __restrict__ in, SmoothPoint* __restrict__ out, s
 // thread-a-point kernel, the worst coordinate was 2.39e-5 off, run 23). Wide rows: S partial sums
 // the same way, an entry a load. Block threads a block (PCL_MULTIGPU_SMOOTH_BLOCK): a block's points
 // share their SM's L1, and 70% of the gathers of a run of 256 points fall in the run itself, 8% more in
-// the run before it (bench/NOTES-smoothing.md, counted at 2M points). Halo > 0 (PCL_MULTIGPU_SMOOTH_TILE;
+// the run before it (bench/NOTES-smoothing.md, counted at 2M points); measured, 128 was the fastest (run
+// 25: 64 to 1024 threads, 7.37 / 7.20 / 7.25 / 7.84 / 11.87 ms a pass). Halo > 0 (PCL_MULTIGPU_SMOOTH_TILE;
 // not yet run on a GPU): the block first copies the points of its run and Halo on either side (within the
 // device's own range) into shared memory, coalesced, and takes every point it needs there from the tile
 // (89% of the edges at Halo 512 for runs of 256 points, 92% at 1024: the count above), the rest from
@@ -398,16 +400,24 @@ public:
     const int lanes = layout_ == kAligned8 ? (lanes_ == -1 ? -1 : 0) : layout_ == kInterleaved ? -4 : lanes_ <= 0 ? 4 : lanes_;
     switch (lanes) {
     case -4: passLanesRowsKernel<<<smoothBlocks (n * 4), kSmoothBlock, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k); break;
-    case 0:
-      if (block_ == 512) passRowsKernel<4, 512><<<(n + 511) / 512, 512, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k);
-      else if (block_ == 1024) passRowsKernel<4, 1024><<<(n + 1023) / 1024, 1024, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k);
-      else if (block_ == 256) passRowsKernel<4, 256><<<(n + 255) / 256, 256, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k);
-      else if (block_ == 64) passRowsKernel<4, 64><<<(n + 63) / 64, 64, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k);
-      else if (tile_ == 256) passRowsKernel<4, 128, 256><<<(n + 127) / 128, 128, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k, grouped (n));
-      else if (tile_ == 512) passRowsKernel<4, 128, 512><<<(n + 127) / 128, 128, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k, grouped (n));
-      else if (tile_ == 1024) passRowsKernel<4, 128, 1024><<<(n + 127) / 128, 128, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k, grouped (n));
-      else passRowsKernel<4, 128><<<(n + 127) / 128, 128, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k, grouped (n));
+    case 0: {
+      // Block threads a block, Halo the tile's (tile and grouped rows: blocks of 128 only).
+      auto rows = [&] (auto block, auto halo) {
+        constexpr int B = decltype (block)::value, H = decltype (halo)::value;
+        const std::uint8_t* perm = B == 128 && perm_.size () == n ? perm_.data () : nullptr;
+        passRowsKernel<4, B, H><<<static_cast<unsigned> ((n + B - 1) / B), B, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k, perm);
+      };
+      using I = std::integral_constant<int, 0>;
+      if (block_ == 64) rows (std::integral_constant<int, 64> (), I ());
+      else if (block_ == 256) rows (std::integral_constant<int, 256> (), I ());
+      else if (block_ == 512) rows (std::integral_constant<int, 512> (), I ());
+      else if (block_ == 1024) rows (std::integral_constant<int, 1024> (), I ());
+      else if (tile_ == 256) rows (std::integral_constant<int, 128> (), std::integral_constant<int, 256> ());
+      else if (tile_ == 512) rows (std::integral_constant<int, 128> (), std::integral_constant<int, 512> ());
+      else if (tile_ == 1024) rows (std::integral_constant<int, 128> (), std::integral_constant<int, 1024> ());
+      else rows (std::integral_constant<int, 128> (), I ());
       break;
+    }
     case -1: passRowsKernel<1, kSmoothBlock><<<smoothBlocks (n), kSmoothBlock, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k); break;
     case 1: passKernel<<<smoothBlocks (n), kSmoothBlock, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, inv_sigma2); break;
     case 2: launchLanes<2> (stream_, in, out, begin, n, hdr, n16, n32, scale, neg_k); break;
@@ -597,9 +607,7 @@ private:
   /// PCL_MULTIGPU_SMOOTH_GROUP=1: passRowsKernel's blocks of 128 take their rows grouped by kind and length
   /// (groupKernel's perm_, built by encode; not yet run on a GPU: off by default).
   bool group_ = envNumber ("PCL_MULTIGPU_SMOOTH_GROUP", 0) == 1;
-  DeviceBuffer<std::uint8_t> perm_;
-  /// perm_ when it was built for rows of this many (the last encode's), else none.
-  const std::uint8_t* grouped (std::size_t rows) const { return perm_.size () && perm_.size () == rows ? perm_.data () : nullptr; }
+  DeviceBuffer<std::uint8_t> perm_; ///< for the last encode's rows (a pass over as many rows uses it)
   /// How encode laid the narrow rows out: packed; padded to 8 entries, 16-byte aligned (passRowsKernel);
   /// interleaved (kRowInterleaved, passLanesRowsKernel).
   enum Layout { kPacked, kAligned8, kInterleaved } layout_ = kPacked;

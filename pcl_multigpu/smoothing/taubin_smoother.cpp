@@ -120,7 +120,6 @@ TaubinSmoother::build (const float* xyz, std::size_t n, std::size_t stride, int 
     if (nv_) g.exportPoints (centre_, p.P[0].data ());
   });
   timings_.gabriel_ms = detail::nowMs () - t0;
-  if (D > 1) sortedOrder (); // one device: only graph() reads it (result() goes by the grid's positions)
 
   // Halo lists, then the links.
   t0 = detail::nowMs ();
@@ -290,10 +289,22 @@ TaubinSmoother::result (float* xyz, std::size_t stride) const
     out[1] = static_cast<float> (c1 + q.y);
     out[2] = static_cast<float> (c2 + q.z);
   };
+  // m points from device memory src through two pinned buffers of 64 MB, a chunk's copy overlapping the
+  // use (consume (chunk, first point, count)) of the one before; on the device's own worker.
+  auto drain = [&] (const Part& p, const SmoothPoint* src, std::size_t m, auto consume) {
+    const std::size_t C = std::min<std::size_t> (m, std::size_t (1) << 22);
+    PinnedBuffer<SmoothPoint> buf[2] = {PinnedBuffer<SmoothPoint> (C, true), PinnedBuffer<SmoothPoint> (C, true)};
+    auto fetch = [&] (std::size_t at) { p.dev->copy (buf[(at / C) & 1].data (), src + at, std::min (C, m - at) * sizeof (SmoothPoint)); };
+    fetch (0);
+    for (std::size_t at = 0; at < m; at += C) {
+      p.dev->sync (); // chunk `at` has landed; the other buffer's use is done
+      if (at + C < m) fetch (at + C);
+      consume (buf[(at / C) & 1].data (), at, std::min (C, m - at));
+    }
+  };
   if (pool_->size () == 1) {
     // One device: the points put back in input order there (a gather through the grid's positions, the
-    // invalid points' entries NaN: w != 0), then written in order, by chunks through two pinned buffers on
-    // CUDA, a chunk's copy overlapping the writes of the one before (the scatter through order_ into the
+    // invalid points' entries NaN: w != 0), then written in order (the scatter through order_ into the
     // caller's array, random writes, took ~400 ms of the 421 ms download at 100.8M points, run 25, H100).
     // The other pass buffer holds them when it has room for every input point (it is scratch between
     // passes on one device), else a buffer of n points. On the device's own worker (its stream and its
@@ -310,27 +321,19 @@ TaubinSmoother::result (float* xyz, std::size_t stride) const
         for (std::int64_t t = 0; t < static_cast<std::int64_t> (count); ++t)
           if (src[t].w == 0.f) store (src[t], i0 + static_cast<std::size_t> (t));
       };
-      if (!pool_->device (0).isCuda ()) {
+      if (pool_->device (0).isCuda ()) {
+        drain (p, q.data (), n_, write);
+      } else {
         p.dev->sync ();
         write (q.data (), 0, n_);
-        return;
-      }
-      const std::size_t C = std::min<std::size_t> (n_, std::size_t (1) << 22); // 64 MB a buffer
-      PinnedBuffer<SmoothPoint> buf[2] = {PinnedBuffer<SmoothPoint> (C, true), PinnedBuffer<SmoothPoint> (C, true)};
-      auto fetch = [&] (std::size_t at) { p.dev->copy (buf[(at / C) & 1].data (), q.data () + at, std::min (C, n_ - at) * sizeof (SmoothPoint)); };
-      fetch (0);
-      for (std::size_t at = 0; at < n_; at += C) {
-        p.dev->sync (); // chunk `at` has landed; the other buffer's writes are done
-        if (at + C < n_) fetch (at + C);
-        write (buf[(at / C) & 1].data (), at, std::min (C, n_ - at));
       }
     });
     return;
   }
-  // Several devices: each device's range by chunks through two pinned buffers, a chunk's copy overlapping
-  // the scatter of the one before (a 1.6 GB staging vector, zeroed and then copied into pageable memory,
-  // took 929-960 ms at 100.8M points, run 22); a CPU device's range scattered in place, by its own
-  // threads. The devices' workers scatter at once: the host's threads shared out among them.
+  // Several devices: each device's range by chunks (a 1.6 GB staging vector, zeroed and then copied into
+  // pageable memory, took 929-960 ms at 100.8M points, run 22), scattered through the sorted order; a CPU
+  // device's range scattered in place, by its own threads. The devices' workers scatter at once: the
+  // host's threads shared out among them.
   const std::vector<std::uint32_t>& order = sortedOrder ();
   const int host_threads = std::max (1, omp_get_max_threads () / static_cast<int> (std::max<std::size_t> (1, pool_->size ())));
   auto scatter = [&] (const SmoothPoint* src, std::size_t j0, std::size_t count, int threads) {
@@ -347,15 +350,7 @@ TaubinSmoother::result (float* xyz, std::size_t stride) const
       scatter (P, p.own.begin, m, std::max (1, pool_->cpuThreads (d)));
       return;
     }
-    const std::size_t C = std::min<std::size_t> (m, std::size_t (1) << 22); // 64 MB a buffer
-    PinnedBuffer<SmoothPoint> buf[2] = {PinnedBuffer<SmoothPoint> (C, true), PinnedBuffer<SmoothPoint> (C, true)};
-    auto fetch = [&] (std::size_t at) { p.dev->copy (buf[(at / C) & 1].data (), P + at, std::min (C, m - at) * sizeof (SmoothPoint)); };
-    fetch (0);
-    for (std::size_t at = 0; at < m; at += C) {
-      p.dev->sync (); // chunk `at` has landed; the other buffer's scatter is done
-      if (at + C < m) fetch (at + C);
-      scatter (buf[(at / C) & 1].data (), p.own.begin + at, std::min (C, m - at), host_threads);
-    }
+    drain (p, P, m, [&] (const SmoothPoint* chunk, std::size_t at, std::size_t count) { scatter (chunk, p.own.begin + at, count, host_threads); });
   });
 }
 

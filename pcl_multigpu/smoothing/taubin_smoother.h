@@ -127,7 +127,7 @@ private:
   KnnIndex index_;
   std::vector<std::unique_ptr<Part>> parts_;
   std::vector<std::unique_ptr<Link>> links_;
-  /** \brief order_, downloaded from the grid when first needed (build() on several devices, graph()). */
+  /** \brief order_, downloaded from the grid when first needed (result() on several devices, graph()). */
   const std::vector<std::uint32_t>& sortedOrder () const;
   mutable std::vector<std::uint32_t> order_; ///< input index of each sorted position (see sortedOrder())
   float centre_[3] = {0.f, 0.f, 0.f};

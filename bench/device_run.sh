@@ -7,7 +7,7 @@
 #         bunny/{bun000,bun045}.ply, models/{kitten.xyz,building.ply}, velodyne/*); carry [".devrun"].
 # There:  bash bench/device_run.sh .devrun/b.tar.xz STEP...   (steps: tests quick knn sweep big consumers smooth icp icpfast
 #         icppeer4m smoothlanes smoothprofile knn10 geodesic geodesicsweep geodesicplain geodesic10m segment normals
-#         normalsfast normalsmorton smoothab core slim segslim segmentoff scaling confirm tile;
+#         normalsfast normalsmorton smoothab core slim segslim segmentoff scaling confirm arith;
 #         default: tests knn sweep big consumers smooth icp geodesic)
 # Logs go to $OUT/<step>.txt; a summary is printed last.
 set -uo pipefail
@@ -192,20 +192,28 @@ for s in $steps; do
     cat "$out/slim.txt"
     knob_tests
     geodesic_tests ;;
-  tile)
-    # passRowsKernel's shared tile (PCL_MULTIGPU_SMOOTH_TILE, the halo on either side) and grouped rows
-    # (PCL_MULTIGPU_SMOOTH_GROUP=1): the fifteenth session's candidates, not yet run:
-    # their bits against the other kernels (test_smoothing), then Table 2's pass with each.
-    $B test_smoothing --gtest_filter='*cuda*' 2>&1 | grep -E "^\[  (PASSED|FAILED) |Failure" -A3 | head -8
-    for h in 0 256 512 1024 0; do
-      echo "== PCL_MULTIGPU_SMOOTH_TILE=$h"
-      PCL_MULTIGPU_SMOOTH_TILE=$h $B smoothing --devices cuda:0 --iterations 50 --no-mls 2>&1 | grep -E "smoothing:"
+  arith)
+    # Run 26: passRowsKernel with explicit FMAs, ex2.approx.ftz and the neighbours addressed from the point
+    # (every kernel through addShare changed alike), its variants (PCL_MULTIGPU_SMOOTH_VARIANT: 1 at least 8
+    # blocks an SM, 2 at least 10, 3 every piece bound-tested, 4 that at least 10 blocks): their bits
+    # (test_smoothing's kernel comparisons with each), then Table 2's pass with each, and lanes 4 / -4.
+    PCL_MULTIGPU_SMOOTH_VARIANT=0 $B test_smoothing --gtest_filter='*cuda*' 2>&1 | grep -E "^\[  (PASSED|FAILED) |Failure" -A3 | head -8
+    for v in 1 2 3 4; do
+      echo "== bits, variant $v"
+      PCL_MULTIGPU_SMOOTH_VARIANT=$v $B test_smoothing --gtest_filter='*cuda*PassKernels*' 2>&1 | grep -E "^\[  (PASSED|FAILED) |Failure" -A3 | head -4
     done
-    # And the rows of a block grouped by kind and length (PCL_MULTIGPU_SMOOTH_GROUP=1), without and with a tile.
-    for h in 0 256; do
-      echo "== PCL_MULTIGPU_SMOOTH_GROUP=1 PCL_MULTIGPU_SMOOTH_TILE=$h"
-      PCL_MULTIGPU_SMOOTH_GROUP=1 PCL_MULTIGPU_SMOOTH_TILE=$h $B smoothing --devices cuda:0 --iterations 50 --no-mls 2>&1 | grep -E "build|smoothing:"
-    done ;;
+    for v in 0 1 2 3 4 0; do
+      echo "== PCL_MULTIGPU_SMOOTH_VARIANT=$v"
+      PCL_MULTIGPU_SMOOTH_VARIANT=$v $B smoothing --devices cuda:0 --iterations 50 --no-mls 2>&1 | grep -E "smoothing:|RMS"
+    done
+    for g in 4 -4; do
+      echo "== PCL_MULTIGPU_SMOOTH_LANES=$g"
+      PCL_MULTIGPU_SMOOTH_LANES=$g $B smoothing --devices cuda:0 --iterations 50 --no-mls 2>&1 | grep -E "smoothing:"
+    done
+    if command -v cuobjdump > /dev/null; then
+      for f in /tmp/bundle/lib/libpcl_multigpu_engine*; do cuobjdump -sass "$f" > "$out/sass.txt" 2>&1; done
+      gzip -f "$out/sass.txt"
+    else echo "no cuobjdump"; fi ;;
   confirm)
     # Run 25's last call (~95 s): the suites the fifteenth session changed, Table 2's whole run with the
     # defaults, and the 173k / 2M segmentation twice, traced (digests).

@@ -389,19 +389,14 @@ TEST_P (Smoothing, EncoderSortsTheRowsByPosition)
 }
 
 /** \brief The CUDA pass kernels that sum as four lanes do (PCL_MULTIGPU_SMOOTH_LANES, and for lanes 0
- *  PCL_MULTIGPU_SMOOTH_BLOCK and, at 128 threads, PCL_MULTIGPU_SMOOTH_TILE and PCL_MULTIGPU_SMOOTH_GROUP):
- *  each gives the first's bits. */
+ *  PCL_MULTIGPU_SMOOTH_BLOCK): each gives the first's bits. */
 struct PassKernel
 {
   const char* lanes;
   const char* block;
-  const char* tile;
-  const char* group;
 };
-const PassKernel kPassKernels[] = {{"4", "256", "0", "0"},   {"0", "256", "0", "0"},   {"0", "64", "0", "0"},
-                                   {"0", "128", "0", "0"},   {"0", "512", "0", "0"},   {"0", "1024", "0", "0"},
-                                   {"-4", "256", "0", "0"},  {"0", "128", "256", "0"}, {"0", "128", "512", "0"},
-                                   {"0", "128", "1024", "0"}, {"0", "128", "0", "1"},   {"0", "128", "256", "1"}};
+const PassKernel kPassKernels[] = {{"4", "256"},  {"0", "256"},  {"0", "64"},  {"0", "128"},
+                                   {"0", "512"},  {"0", "1024"}, {"-4", "256"}};
 
 TEST_P (Smoothing, PassKernelsGiveTheSameBits)
 {
@@ -414,13 +409,12 @@ TEST_P (Smoothing, PassKernelsGiveTheSameBits)
   for (float alpha : {0.65f, 0.25f}) { // ~11 and ~32 neighbours a row: one block of 16 entries, and several
     std::vector<Cloud> out;
     for (const PassKernel& k : kPassKernels) {
-      const EnvSetting lanes ("PCL_MULTIGPU_SMOOTH_LANES", k.lanes), block ("PCL_MULTIGPU_SMOOTH_BLOCK", k.block),
-          tile ("PCL_MULTIGPU_SMOOTH_TILE", k.tile), group ("PCL_MULTIGPU_SMOOTH_GROUP", k.group);
+      const EnvSetting lanes ("PCL_MULTIGPU_SMOOTH_LANES", k.lanes), block ("PCL_MULTIGPU_SMOOTH_BLOCK", k.block);
       out.push_back (smoothed (c, pool_, 40, alpha, 6, 0.05));
     }
     for (std::size_t v = 1; v < out.size (); ++v)
       EXPECT_EQ (0, std::memcmp (out[0].data (), out[v].data (), c.size () * sizeof (float)))
-          << "lanes " << kPassKernels[v].lanes << ", block " << kPassKernels[v].block << ", tile " << kPassKernels[v].tile << ", group " << kPassKernels[v].group << ", alpha " << alpha;
+          << "lanes " << kPassKernels[v].lanes << ", block " << kPassKernels[v].block << ", alpha " << alpha;
     double moved = 0;
     for (std::size_t t = 0; t < c.size (); ++t)
       if (std::isfinite (c[t])) moved = std::max (moved, std::abs (double (out[2][t]) - c[t]));
@@ -450,8 +444,7 @@ TEST_P (Smoothing, PassKernelsAgreeOnEveryRowLength)
   for (const PassKernel& k : kPassKernels) {
     std::unique_ptr<d::SmoothDevice> dev;
     {
-      const EnvSetting lanes ("PCL_MULTIGPU_SMOOTH_LANES", k.lanes), block ("PCL_MULTIGPU_SMOOTH_BLOCK", k.block),
-          tile ("PCL_MULTIGPU_SMOOTH_TILE", k.tile), group ("PCL_MULTIGPU_SMOOTH_GROUP", k.group);
+      const EnvSetting lanes ("PCL_MULTIGPU_SMOOTH_LANES", k.lanes), block ("PCL_MULTIGPU_SMOOTH_BLOCK", k.block);
       dev = d::makeCudaSmoothDevice (*pool_, 0);
     }
     pcl::multigpu::DeviceBuffer<std::int64_t> off_d (where, off.size ());
@@ -476,7 +469,7 @@ TEST_P (Smoothing, PassKernelsAgreeOnEveryRowLength)
   EXPECT_GT (moved, rows / 2);
   for (std::size_t v = 1; v < got.size (); ++v)
     EXPECT_EQ (0, std::memcmp (got[0].data (), got[v].data (), n * sizeof (pcl::multigpu::SmoothPoint)))
-        << "lanes " << kPassKernels[v].lanes << ", block " << kPassKernels[v].block << ", tile " << kPassKernels[v].tile << ", group " << kPassKernels[v].group;
+        << "lanes " << kPassKernels[v].lanes << ", block " << kPassKernels[v].block;
 }
 
 TEST_P (Smoothing, GabrielRowsFromTheWarpKnnAreTheSame)

@@ -33,15 +33,29 @@ struct PassSums
   float x = 0.f, y = 0.f, z = 0.f, w = 0.f;
 };
 
-/** \brief Neighbour q's share of p's update: w = 2^(d^2 * neg_k) (every pass kernel but passKernel's expf). */
+/** \brief 2^x by the SFU alone (ex2.approx.ftz: a weight under 2^-126, a neighbour more than ~9.3 sigma
+ *  away, is 0 rather than subnormal; exp2f's subnormal range costs three more instructions an edge). */
+__device__ __forceinline__ float
+exp2Ftz (float x)
+{
+  float r;
+  asm ("ex2.approx.ftz.f32 %0, %1;" : "=f"(r) : "f"(x));
+  return r;
+}
+
+/** \brief Neighbour q's share of p's update: w = 2^(d^2 * neg_k) (every pass kernel but passKernel's expf),
+ *  with explicit fused multiply-adds (the build's --fmad=false contracts nothing; __fmaf_rn is never split,
+ *  so every kernel that sums through here rounds alike): 12 floating-point instructions an edge where the
+ *  separate products and sums, and exp2f's subnormal handling, took 20. */
 __device__ __forceinline__ void
 addShare (PassSums& s, const SmoothPoint& p, const SmoothPoint& q, float neg_k)
 {
   const float dx = q.x - p.x, dy = q.y - p.y, dz = q.z - p.z;
-  const float w = exp2f ((dx * dx + dy * dy + dz * dz) * neg_k);
-  s.x += w * dx;
-  s.y += w * dy;
-  s.z += w * dz;
+  const float d2 = __fmaf_rn (dz, dz, __fmaf_rn (dy, dy, __fmul_rn (dx, dx)));
+  const float w = exp2Ftz (__fmul_rn (d2, neg_k));
+  s.x = __fmaf_rn (w, dx, s.x);
+  s.y = __fmaf_rn (w, dy, s.y);
+  s.z = __fmaf_rn (w, dz, s.z);
   s.w += w;
 }
 
@@ -83,70 +97,58 @@ passKernel (const SmoothPoint* __restrict__ in, SmoothPoint* __restrict__ out, s
 // are padded to 8 entries (encode, kAligned8), so one load brings what the scalar kernel gets from 8, each
 // warp load touching 32 rows' 16-byte pieces instead of 32 rows' 2-byte entries 8 times over (the pass is
 // bound by L1's throughput: run 22's profile, L1/TEX 96% busy at 82% hits). S = 4: entry c summed into
-// partial sum c % 4, the partials added as (0 + 2) + (1 + 3), the weights by exp2f: passLanesKernel<4>'s
+// partial sum c % 4, the partials added as (0 + 2) + (1 + 3), the shares by addShare: passLanesKernel<4>'s
 // arithmetic, so the same results bit for bit (its partial sums keep the passes within the double
 // reference's tolerance, 2e-5 in test_smoothing; with a single running sum, S = 1, as with the
 // thread-a-point kernel, the worst coordinate was 2.39e-5 off, run 23). Wide rows: S partial sums
-// the same way, an entry a load. Block threads a block (PCL_MULTIGPU_SMOOTH_BLOCK): a block's points
-// share their SM's L1, and 70% of the gathers of a run of 256 points fall in the run itself, 8% more in
-// the run before it (bench/NOTES-smoothing.md, counted at 2M points); measured, 128 was the fastest (run
-// 25: 64 to 1024 threads, 7.37 / 7.20 / 7.25 / 7.84 / 11.87 ms a pass). Halo > 0 (PCL_MULTIGPU_SMOOTH_TILE;
-// not yet run on a GPU): the block first copies the points of its run and Halo on either side (within the
-// device's own range) into shared memory, coalesced, and takes every point it needs there from the tile
-// (89% of the edges at Halo 512 for runs of 256 points, 92% at 1024: the count above), the rest from
-// global memory: the same values, so the same bits. perm (PCL_MULTIGPU_SMOOTH_GROUP=1, blocks of 128;
-// not yet run on a GPU; else null): thread s of a block takes the block's row perm[run + s] (groupKernel:
-// the block's rows ordered by kind and length), so that a warp's rows take the same number of trips (a
-// quarter of the lanes idled, run 25's profile); the rows and the points stay where they are.
-template <int S, int Block, int Halo = 0>
-__global__ void __launch_bounds__ (Block)
+// the same way, an entry a load. A neighbour is read through the point's own address plus its 16-bit
+// delta (one wide multiply-add a neighbour, where a 64-bit position took four), and the row's full 8-entry
+// pieces are taken without the per-entry bound test, only its last piece with it. Block threads a block
+// (PCL_MULTIGPU_SMOOTH_BLOCK): a block's points share their SM's L1, and 70% of the gathers of a run of 256
+// points fall in the run itself, 8% more in the run before it (bench/NOTES-smoothing.md, counted at 2M
+// points); measured, 128 was the fastest (run 25: 64 to 1024 threads, 7.37 / 7.20 / 7.25 / 7.84 / 11.87 ms
+// a pass). Tried and dropped (run 26, H100): the block's run and a halo copied into shared memory first
+// (9.00 / 10.17 / 16.00 ms a pass at halos of 256 / 512 / 1024 against 7.19), a block's rows taken in order
+// of kind and length (7.34).
+template <int S, int Block, int MinBlocks = 1, bool Split = true>
+__global__ void __launch_bounds__ (Block, MinBlocks)
 passRowsKernel (const SmoothPoint* __restrict__ in, SmoothPoint* __restrict__ out, std::size_t begin, std::size_t n,
                 const RowHeader* __restrict__ hdr, const std::int16_t* __restrict__ n16, const std::int32_t* __restrict__ n32,
-                float scale, float neg_k, const std::uint8_t* __restrict__ perm = nullptr)
+                float scale, float neg_k)
 {
-  constexpr int kTile = Halo > 0 ? Block + 2 * Halo : 1;
-  __shared__ SmoothPoint tile[kTile];
-  const std::size_t run = blockIdx.x * static_cast<std::size_t> (blockDim.x);
-  // The tile covers positions [lo, lo + kTile); only [tlo, thi), inside the own range, is loaded.
-  const std::int64_t lo = static_cast<std::int64_t> (begin + run) - Halo;
-  const std::int64_t tlo = Halo > 0 ? (lo > static_cast<std::int64_t> (begin) ? lo : static_cast<std::int64_t> (begin)) : 0;
-  const std::int64_t thi = Halo > 0 ? (lo + kTile < static_cast<std::int64_t> (begin + n) ? lo + kTile : static_cast<std::int64_t> (begin + n)) : 0;
-  if (Halo > 0) {
-    for (std::int64_t j = tlo + threadIdx.x; j < thi; j += Block) tile[j - lo] = in[j];
-    __syncthreads ();
-  }
-  auto point = [&] (std::size_t j) -> SmoothPoint {
-    if (Halo > 0 && static_cast<std::int64_t> (j) >= tlo && static_cast<std::int64_t> (j) < thi) return tile[static_cast<std::int64_t> (j) - lo];
-    return in[j];
-  };
-  std::size_t t = run + threadIdx.x;
+  const std::size_t t = blockIdx.x * static_cast<std::size_t> (Block) + threadIdx.x;
   if (t >= n) return;
-  if (perm) t = run + perm[t];
   const RowHeader h = hdr[t];
   const std::size_t i = begin + t;
-  const SmoothPoint p = point (i);
+  const SmoothPoint* at = in + i; // the point, and its narrow row's base
+  const SmoothPoint p = *at;
   PassSums sums[S];
-  auto add = [&] (int a, std::size_t j) { addShare (sums[a], p, point (j), neg_k); };
+  const int count = h.count;
   if (h.kind == kRowWide) {
     // Entry c into partial c % S as before, unrolled so that every index into sums is a constant: with
     // add (c % S, ...) the partial sums lived in local memory for the whole kernel (run 25's profile:
     // local loads and stores on every entry, narrow rows included).
-    for (int c0 = 0; c0 < h.count; c0 += S)
+    for (int c0 = 0; c0 < count; c0 += S)
 #pragma unroll
       for (int a = 0; a < S; ++a)
-        if (c0 + a < h.count) add (a, static_cast<std::size_t> (n32[h.start + c0 + a]));
+        if (c0 + a < count) addShare (sums[a], p, in[n32[h.start + c0 + a]], neg_k);
   } else {
     const uint4* row = reinterpret_cast<const uint4*> (n16 + h.start);
-    for (int c0 = 0; c0 < h.count; c0 += 8) {
-      const uint4 v = row[c0 / 8];
+    // The 16-bit entries of a 32-bit word, sign-extended (little-endian: entry 2m is the low half).
+    auto lo = [] (unsigned w) { return static_cast<int> (static_cast<std::int16_t> (w & 0xffffu)); };
+    auto hi = [] (unsigned w) { return static_cast<int> (w) >> 16; };
+    auto piece = [&] (const uint4& v, int left) {
       const unsigned words[4] = {v.x, v.y, v.z, v.w};
 #pragma unroll
       for (int e = 0; e < 8; ++e)
-        if (c0 + e < h.count) {
-          const std::int16_t d = static_cast<std::int16_t> ((words[e / 2] >> (16 * (e & 1))) & 0xffffu); // little-endian
-          add (e % S, static_cast<std::size_t> (static_cast<std::int64_t> (i) + d));
-        }
-    }
+        if (e < left) addShare (sums[e % S], p, at[(e & 1) ? hi (words[e / 2]) : lo (words[e / 2])], neg_k);
+    };
+    if (Split) {
+      const int full = count / 8;
+      for (int b = 0; b < full; ++b) piece (row[b], 8); // every entry (e < 8 is constant: no test)
+      if (count % 8) piece (row[full], count % 8);
+    } else
+      for (int c0 = 0; c0 < count; c0 += 8) piece (row[c0 / 8], count - c0);
   }
   PassSums total = sums[0];
   if (S == 4) { // the shuffles' order: (0 + 2) + (1 + 3)
@@ -232,24 +234,6 @@ launchLanes (cudaStream_t stream, const SmoothPoint* in, SmoothPoint* out, std::
              const std::int16_t* n16, const std::int32_t* n32, float scale, float neg_k)
 {
   passLanesKernel<G><<<smoothBlocks (n * G), kSmoothBlock, 0, stream>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k);
-}
-
-// Each block's 128 rows ordered by (wide, count), ties by position: perm[base + rank] = the row's place in
-// the block (passRowsKernel's perm). The last block's missing rows rank last and are never taken.
-__global__ void __launch_bounds__ (128)
-groupKernel (const RowHeader* __restrict__ hdr, std::size_t rows, std::uint8_t* __restrict__ perm)
-{
-  __shared__ std::uint32_t key[128];
-  const std::size_t base = blockIdx.x * static_cast<std::size_t> (128);
-  const int l = static_cast<int> (threadIdx.x);
-  const bool live = base + static_cast<std::size_t> (l) < rows;
-  const RowHeader h = live ? hdr[base + static_cast<std::size_t> (l)] : RowHeader{0u, 0, 0};
-  key[l] = live ? (h.kind == kRowWide ? 0x10000u : 0u) + h.count : 0xffffffffu;
-  __syncthreads ();
-  const std::uint32_t mine = key[l];
-  int rank = 0;
-  for (int m = 0; m < 128; ++m) rank += key[m] < mine || (key[m] == mine && m < l) ? 1 : 0;
-  if (live) perm[base + static_cast<std::size_t> (rank)] = static_cast<std::uint8_t> (l);
 }
 
 // The rows' kinds and their room: a narrow row takes its count rounded up to `pad` entries (8: 16-byte
@@ -401,21 +385,20 @@ public:
     switch (lanes) {
     case -4: passLanesRowsKernel<<<smoothBlocks (n * 4), kSmoothBlock, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k); break;
     case 0: {
-      // Block threads a block, Halo the tile's (tile and grouped rows: blocks of 128 only).
-      auto rows = [&] (auto block, auto halo) {
-        constexpr int B = decltype (block)::value, H = decltype (halo)::value;
-        const std::uint8_t* perm = B == 128 && perm_.size () == n ? perm_.data () : nullptr;
-        passRowsKernel<4, B, H><<<static_cast<unsigned> ((n + B - 1) / B), B, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k, perm);
+      // Block threads a block.
+      auto rows = [&] (auto block) {
+        constexpr int B = decltype (block)::value;
+        passRowsKernel<4, B><<<static_cast<unsigned> ((n + B - 1) / B), B, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k);
       };
-      using I = std::integral_constant<int, 0>;
-      if (block_ == 64) rows (std::integral_constant<int, 64> (), I ());
-      else if (block_ == 256) rows (std::integral_constant<int, 256> (), I ());
-      else if (block_ == 512) rows (std::integral_constant<int, 512> (), I ());
-      else if (block_ == 1024) rows (std::integral_constant<int, 1024> (), I ());
-      else if (tile_ == 256) rows (std::integral_constant<int, 128> (), std::integral_constant<int, 256> ());
-      else if (tile_ == 512) rows (std::integral_constant<int, 128> (), std::integral_constant<int, 512> ());
-      else if (tile_ == 1024) rows (std::integral_constant<int, 128> (), std::integral_constant<int, 1024> ());
-      else rows (std::integral_constant<int, 128> (), I ());
+      if (block_ == 64) rows (std::integral_constant<int, 64> ());
+      else if (block_ == 256) rows (std::integral_constant<int, 256> ());
+      else if (block_ == 512) rows (std::integral_constant<int, 512> ());
+      else if (block_ == 1024) rows (std::integral_constant<int, 1024> ());
+      else if (variant_ == 1) passRowsKernel<4, 128, 8><<<static_cast<unsigned> ((n + 127) / 128), 128, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k);
+      else if (variant_ == 2) passRowsKernel<4, 128, 10><<<static_cast<unsigned> ((n + 127) / 128), 128, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k);
+      else if (variant_ == 3) passRowsKernel<4, 128, 1, false><<<static_cast<unsigned> ((n + 127) / 128), 128, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k);
+      else if (variant_ == 4) passRowsKernel<4, 128, 10, false><<<static_cast<unsigned> ((n + 127) / 128), 128, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k);
+      else rows (std::integral_constant<int, 128> ());
       break;
     }
     case -1: passRowsKernel<1, kSmoothBlock><<<smoothBlocks (n), kSmoothBlock, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k); break;
@@ -442,7 +425,6 @@ public:
     // more, 0.7 GB at Table 2's size), interleaved for lanes -4 (at most 12 more), unless the 32-bit
     // starts could not hold that; the others read them packed.
     layout_ = kPacked;
-    perm_.release ();
     if (lanes_ <= 0) {
       std::int64_t ends[2] = {0, 0};
       PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (&ends[0], offsets, 8, cudaMemcpyDeviceToHost, stream_));
@@ -479,11 +461,6 @@ public:
       encodeKernel<<<smoothBlocks (rows), kSmoothBlock, 0, stream_>>> (offsets, nbr, begin, rows, cw.data (), sn.data (), sw.data (),
                                                                        layout_ == kInterleaved, hdr.data (), n16.data (), n32.data ());
     PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("encodeKernel");
-    if (group_ && lanes_ == 0 && layout_ == kAligned8 && block_ == 128) {
-      perm_.reserve (device_, rows);
-      groupKernel<<<static_cast<unsigned> ((rows + 127) / 128), 128, 0, stream_>>> (hdr.data (), rows, perm_.data ());
-      PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("groupKernel");
-    }
     sync ();
   }
 
@@ -598,16 +575,7 @@ private:
     const int v = static_cast<int> (envNumber ("PCL_MULTIGPU_SMOOTH_BLOCK", 128));
     return v == 64 || v == 256 || v == 512 || v == 1024 ? v : 128;
   }();
-  /// passRowsKernel's shared tile at 128 threads a block: the halo on either side (PCL_MULTIGPU_SMOOTH_TILE
-  /// 256, 512 or 1024; 0, no tile, by default: not yet run on a GPU).
-  int tile_ = [] {
-    const int v = static_cast<int> (envNumber ("PCL_MULTIGPU_SMOOTH_TILE", 0));
-    return v == 256 || v == 512 || v == 1024 ? v : 0;
-  }();
-  /// PCL_MULTIGPU_SMOOTH_GROUP=1: passRowsKernel's blocks of 128 take their rows grouped by kind and length
-  /// (groupKernel's perm_, built by encode; not yet run on a GPU: off by default).
-  bool group_ = envNumber ("PCL_MULTIGPU_SMOOTH_GROUP", 0) == 1;
-  DeviceBuffer<std::uint8_t> perm_; ///< for the last encode's rows (a pass over as many rows uses it)
+  int variant_ = static_cast<int> (envNumber ("PCL_MULTIGPU_SMOOTH_VARIANT", 0)); // experiment (run 26)
   /// How encode laid the narrow rows out: packed; padded to 8 entries, 16-byte aligned (passRowsKernel);
   /// interleaved (kRowInterleaved, passLanesRowsKernel).
   enum Layout { kPacked, kAligned8, kInterleaved } layout_ = kPacked;

@@ -194,26 +194,16 @@ for s in $steps; do
     geodesic_tests ;;
   arith)
     # Run 26: passRowsKernel with explicit FMAs, ex2.approx.ftz and the neighbours addressed from the point
-    # (every kernel through addShare changed alike), its variants (PCL_MULTIGPU_SMOOTH_VARIANT: 1 at least 8
-    # blocks an SM, 2 at least 10, 3 every piece bound-tested, 4 that at least 10 blocks): their bits
-    # (test_smoothing's kernel comparisons with each), then Table 2's pass with each, and lanes 4 / -4.
-    PCL_MULTIGPU_SMOOTH_VARIANT=0 $B test_smoothing --gtest_filter='*cuda*' 2>&1 | grep -E "^\[  (PASSED|FAILED) |Failure" -A3 | head -8
-    for v in 1 2 3 4; do
+    # (every kernel through addShare changed alike), and its variants (PCL_MULTIGPU_SMOOTH_VARIANT, the
+    # launcher's list): their bits (test_smoothing's kernel comparisons with each), then Table 2's pass.
+    for v in ${ARITH_VARIANTS:-1 2 3 4 5 6}; do
       echo "== bits, variant $v"
-      PCL_MULTIGPU_SMOOTH_VARIANT=$v $B test_smoothing --gtest_filter='*cuda*PassKernels*' 2>&1 | grep -E "^\[  (PASSED|FAILED) |Failure" -A3 | head -4
+      PCL_MULTIGPU_SMOOTH_VARIANT=$v $B test_smoothing --gtest_filter='*PassKernels*' 2>&1 | grep -E "^\[  (PASSED|FAILED) |Failure" -A3 | head -4
     done
-    for v in 0 1 2 3 4 0; do
+    for v in 0 ${ARITH_VARIANTS:-1 2 3 4 5 6} 4; do
       echo "== PCL_MULTIGPU_SMOOTH_VARIANT=$v"
-      PCL_MULTIGPU_SMOOTH_VARIANT=$v $B smoothing --devices cuda:0 --iterations 50 --no-mls 2>&1 | grep -E "smoothing:|RMS"
-    done
-    for g in 4 -4; do
-      echo "== PCL_MULTIGPU_SMOOTH_LANES=$g"
-      PCL_MULTIGPU_SMOOTH_LANES=$g $B smoothing --devices cuda:0 --iterations 50 --no-mls 2>&1 | grep -E "smoothing:"
-    done
-    if command -v cuobjdump > /dev/null; then
-      for f in /tmp/bundle/lib/libpcl_multigpu_engine*; do cuobjdump -sass "$f" > "$out/sass.txt" 2>&1; done
-      gzip -f "$out/sass.txt"
-    else echo "no cuobjdump"; fi ;;
+      PCL_MULTIGPU_SMOOTH_VARIANT=$v $B smoothing --devices cuda:0 --iterations 50 --no-mls 2>&1 | grep -E "smoothing:"
+    done ;;
   confirm)
     # Run 25's last call (~95 s): the suites the fifteenth session changed, Table 2's whole run with the
     # defaults, and the 173k / 2M segmentation twice, traced (digests).

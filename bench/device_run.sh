@@ -196,11 +196,11 @@ for s in $steps; do
     # Run 26: passRowsKernel with explicit FMAs, ex2.approx.ftz and the neighbours addressed from the point
     # (every kernel through addShare changed alike), and its variants (PCL_MULTIGPU_SMOOTH_VARIANT, the
     # launcher's list): their bits (test_smoothing's kernel comparisons with each), then Table 2's pass.
-    for v in ${ARITH_VARIANTS:-1 2 3 4 5 6}; do
+    for v in ${ARITH_VARIANTS:-1 2 3 4 5 6 7 8}; do
       echo "== bits, variant $v"
       PCL_MULTIGPU_SMOOTH_VARIANT=$v $B test_smoothing --gtest_filter='*PassKernels*' 2>&1 | grep -E "^\[  (PASSED|FAILED) |Failure" -A3 | head -4
     done
-    for v in 0 ${ARITH_VARIANTS:-1 2 3 4 5 6} 4; do
+    for v in 0 ${ARITH_VARIANTS:-1 2 3 4 5 6 7 8} 4; do
       echo "== PCL_MULTIGPU_SMOOTH_VARIANT=$v"
       PCL_MULTIGPU_SMOOTH_VARIANT=$v $B smoothing --devices cuda:0 --iterations 50 --no-mls 2>&1 | grep -E "smoothing:"
     done ;;

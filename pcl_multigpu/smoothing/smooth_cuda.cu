@@ -93,24 +93,6 @@ passKernel (const SmoothPoint* __restrict__ in, SmoothPoint* __restrict__ out, s
   out[begin + t] = taubinUpdate (in, begin + t, hdr[t], n16, n32, scale, inv_sigma2);
 }
 
-/** \brief Loads that read through L1 without allocating there (the rows and headers are read once a pass;
- *  L1 is left to the points, which the neighbours' gathers reuse). */
-__device__ __forceinline__ uint4
-streamPiece (const uint4* p)
-{
-  uint4 v;
-  asm ("ld.global.nc.L1::no_allocate.v4.u32 {%0, %1, %2, %3}, [%4];" : "=r"(v.x), "=r"(v.y), "=r"(v.z), "=r"(v.w) : "l"(p));
-  return v;
-}
-
-__device__ __forceinline__ RowHeader
-streamHeader (const RowHeader* p)
-{
-  unsigned a, b;
-  asm ("ld.global.nc.L1::no_allocate.v2.u32 {%0, %1}, [%2];" : "=r"(a), "=r"(b) : "l"(p));
-  return RowHeader{a, static_cast<std::uint16_t> (b & 0xffffu), static_cast<std::uint16_t> (b >> 16)};
-}
-
 // A thread a point, its narrow row read 8 entries (16 bytes) a load: the rows start 16-byte aligned and
 // are padded to 8 entries (encode, kAligned8), so one load brings what the scalar kernel gets from 8, each
 // warp load touching 32 rows' 16-byte pieces instead of 32 rows' 2-byte entries 8 times over (the pass is
@@ -128,7 +110,7 @@ streamHeader (const RowHeader* p)
 // a pass). Tried and dropped (run 26, H100): the block's run and a halo copied into shared memory first
 // (9.00 / 10.17 / 16.00 ms a pass at halos of 256 / 512 / 1024 against 7.19), a block's rows taken in order
 // of kind and length (7.34).
-template <int S, int Block, int MinBlocks = 1, bool Split = true, bool Stream = false>
+template <int S, int Block, int MinBlocks = 1, bool Split = true, int Mode = 0>
 __global__ void __launch_bounds__ (Block, MinBlocks)
 passRowsKernel (const SmoothPoint* __restrict__ in, SmoothPoint* __restrict__ out, std::size_t begin, std::size_t n,
                 const RowHeader* __restrict__ hdr, const std::int16_t* __restrict__ n16, const std::int32_t* __restrict__ n32,
@@ -136,7 +118,7 @@ passRowsKernel (const SmoothPoint* __restrict__ in, SmoothPoint* __restrict__ ou
 {
   const std::size_t t = blockIdx.x * static_cast<std::size_t> (Block) + threadIdx.x;
   if (t >= n) return;
-  const RowHeader h = Stream ? streamHeader (hdr + t) : hdr[t];
+  const RowHeader h = hdr[t];
   const std::size_t i = begin + t;
   const SmoothPoint* at = in + i; // the point, and its narrow row's base
   const SmoothPoint p = *at;
@@ -156,6 +138,16 @@ passRowsKernel (const SmoothPoint* __restrict__ in, SmoothPoint* __restrict__ ou
     auto lo = [] (unsigned w) { return static_cast<int> (static_cast<std::int16_t> (w & 0xffffu)); };
     auto hi = [] (unsigned w) { return static_cast<int> (w) >> 16; };
     auto piece = [&] (const uint4& v, int left) {
+      if (Mode == 1) { // half a piece at a time: four gathers in flight, not eight
+#pragma unroll 1
+        for (int hf = 0; hf < 2; ++hf) {
+          const unsigned words[2] = {hf ? v.z : v.x, hf ? v.w : v.y};
+#pragma unroll
+          for (int e = 0; e < 4; ++e)
+            if (4 * hf + e < left) addShare (sums[e % S], p, at[(e & 1) ? hi (words[e / 2]) : lo (words[e / 2])], neg_k);
+        }
+        return;
+      }
       const unsigned words[4] = {v.x, v.y, v.z, v.w};
 #pragma unroll
       for (int e = 0; e < 8; ++e)
@@ -163,10 +155,10 @@ passRowsKernel (const SmoothPoint* __restrict__ in, SmoothPoint* __restrict__ ou
     };
     if (Split) {
       const int full = count / 8;
-      for (int b = 0; b < full; ++b) piece (Stream ? streamPiece (row + b) : row[b], 8); // every entry (e < 8 is constant: no test)
-      if (count % 8) piece (Stream ? streamPiece (row + full) : row[full], count % 8);
+      for (int b = 0; b < full; ++b) piece (row[b], 8); // every entry (e < 8 is constant: no test)
+      if (count % 8) piece (row[full], count % 8);
     } else
-      for (int c0 = 0; c0 < count; c0 += 8) piece (Stream ? streamPiece (row + c0 / 8) : row[c0 / 8], count - c0);
+      for (int c0 = 0; c0 < count; c0 += 8) piece (row[c0 / 8], count - c0);
   }
   PassSums total = sums[0];
   if (S == 4) { // the shuffles' order: (0 + 2) + (1 + 3)
@@ -175,7 +167,11 @@ passRowsKernel (const SmoothPoint* __restrict__ in, SmoothPoint* __restrict__ ou
     total.z = (sums[0].z + sums[2].z) + (sums[1].z + sums[3].z);
     total.w = (sums[0].w + sums[2].w) + (sums[1].w + sums[3].w);
   }
-  out[i] = updated (p, total, scale);
+  if (Mode == 2) {
+    const SmoothPoint r = updated (p, total, scale);
+    asm volatile ("st.global.cs.v4.f32 [%0], {%1, %2, %3, %4};" ::"l"(out + i), "f"(r.x), "f"(r.y), "f"(r.z), "f"(r.w) : "memory");
+  } else
+    out[i] = updated (p, total, scale);
 }
 
 // G lanes a point (G = 2, 4, 8 or 16): the lanes of a group read consecutive entries of the
@@ -412,12 +408,14 @@ public:
       else if (block_ == 256) rows (std::integral_constant<int, 256> ());
       else if (block_ == 512) rows (std::integral_constant<int, 512> ());
       else if (block_ == 1024) rows (std::integral_constant<int, 1024> ());
-      else if (variant_ == 1) passRowsKernel<4, 128, 10, false, true><<<static_cast<unsigned> ((n + 127) / 128), 128, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k);
-      else if (variant_ == 2) passRowsKernel<4, 64, 20, false, true><<<static_cast<unsigned> ((n + 63) / 64), 64, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k);
-      else if (variant_ == 3) passRowsKernel<4, 128, 10, true, true><<<static_cast<unsigned> ((n + 127) / 128), 128, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k);
+      else if (variant_ == 1) passRowsKernel<4, 256, 5, false><<<static_cast<unsigned> ((n + 255) / 256), 256, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k);
+      else if (variant_ == 2) passRowsKernel<4, 64, 20, false><<<static_cast<unsigned> ((n + 63) / 64), 64, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k);
+      else if (variant_ == 3) passRowsKernel<4, 128, 9, true><<<static_cast<unsigned> ((n + 127) / 128), 128, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k);
       else if (variant_ == 4) passRowsKernel<4, 128, 10, false><<<static_cast<unsigned> ((n + 127) / 128), 128, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k);
-      else if (variant_ == 5) passRowsKernel<4, 256, 5, false, true><<<static_cast<unsigned> ((n + 255) / 256), 256, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k);
-      else if (variant_ == 6) passRowsKernel<4, 128, 9, false, true><<<static_cast<unsigned> ((n + 127) / 128), 128, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k);
+      else if (variant_ == 5) passRowsKernel<4, 128, 10, false, 2><<<static_cast<unsigned> ((n + 127) / 128), 128, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k);
+      else if (variant_ == 6) passRowsKernel<4, 128, 10, true, 1><<<static_cast<unsigned> ((n + 127) / 128), 128, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k);
+      else if (variant_ == 7) passRowsKernel<4, 128, 10, false, 1><<<static_cast<unsigned> ((n + 127) / 128), 128, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k);
+      else if (variant_ == 8) passRowsKernel<4, 192, 6, false><<<static_cast<unsigned> ((n + 191) / 192), 192, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k);
       else rows (std::integral_constant<int, 128> ());
       break;
     }

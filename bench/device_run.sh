@@ -7,7 +7,7 @@
 #         bunny/{bun000,bun045}.ply, models/{kitten.xyz,building.ply}, velodyne/*); carry [".devrun"].
 # There:  bash bench/device_run.sh .devrun/b.tar.xz STEP...   (steps: tests quick knn sweep big consumers smooth icp icpfast
 #         icppeer4m smoothlanes smoothprofile knn10 geodesic geodesicsweep geodesicplain geodesic10m segment normals
-#         normalsfast normalsmorton smoothab core slim segslim segmentoff scaling confirm arith;
+#         normalsfast normalsmorton smoothab core slim segslim segmentoff scaling confirm strided;
 #         default: tests knn sweep big consumers smooth icp geodesic)
 # Logs go to $OUT/<step>.txt; a summary is printed last.
 set -uo pipefail
@@ -192,17 +192,13 @@ for s in $steps; do
     cat "$out/slim.txt"
     knob_tests
     geodesic_tests ;;
-  arith)
-    # Run 26: passRowsKernel with explicit FMAs, ex2.approx.ftz and the neighbours addressed from the point
-    # (every kernel through addShare changed alike), and its variants (PCL_MULTIGPU_SMOOTH_VARIANT, the
-    # launcher's list): their bits (test_smoothing's kernel comparisons with each), then Table 2's pass.
-    for v in ${ARITH_VARIANTS:-1 2 3 4 5 6 7 8}; do
-      echo "== bits, variant $v"
-      PCL_MULTIGPU_SMOOTH_VARIANT=$v $B test_smoothing --gtest_filter='*PassKernels*' 2>&1 | grep -E "^\[  (PASSED|FAILED) |Failure" -A3 | head -4
-    done
-    for v in 0 ${ARITH_VARIANTS:-1 2 3 4 5 6 7 8} 4; do
-      echo "== PCL_MULTIGPU_SMOOTH_VARIANT=$v"
-      PCL_MULTIGPU_SMOOTH_VARIANT=$v $B smoothing --devices cuda:0 --iterations 50 --no-mls 2>&1 | grep -E "smoothing:"
+  strided)
+    # Run 26: the rows strided by warps (PCL_MULTIGPU_SMOOTH_STRIDED=1) against each row's pieces
+    # consecutive: test_smoothing (the encoder and kernel comparisons include both), Table 2's pass with each.
+    $B test_smoothing --gtest_filter='*cuda*' 2>&1 | grep -E "^\[  (PASSED|FAILED) |Failure" -A3 | head -8
+    for v in 0 1 0 1; do
+      echo "== PCL_MULTIGPU_SMOOTH_STRIDED=$v"
+      PCL_MULTIGPU_SMOOTH_STRIDED=$v $B smoothing --devices cuda:0 --iterations 50 --no-mls 2>&1 | grep -E "build|smoothing:"
     done ;;
   confirm)
     # Run 25's last call (~95 s): the suites the fifteenth session changed, Table 2's whole run with the

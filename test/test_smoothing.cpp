@@ -329,7 +329,8 @@ TEST_P (Smoothing, EncoderSortsTheRowsByPosition)
   // The backend's encoder on rows of 0 to 127 distinct positions each, some of them farther than 16
   // bits reach (wide rows), given in no order: every row decoded is its positions ascending (RowHeader);
   // on CUDA, for the row-load pass (PCL_MULTIGPU_SMOOTH_LANES=0), every narrow row starts 16-byte aligned,
-  // and for the four lanes' row loads (-4) every narrow row is interleaved and starts 8-byte aligned.
+  // and for the four lanes' row loads (-4) every narrow row is interleaved and starts 8-byte aligned;
+  // with PCL_MULTIGPU_SMOOTH_STRIDED=1 every narrow row is strided, lane r % 32 of its warp's pieces.
   // Both CUDA encoders (PCL_MULTIGPU_SMOOTH_ENCODE 0 and 1).
   namespace d = pcl::multigpu::detail;
   std::mt19937 rng (5);
@@ -340,13 +341,14 @@ TEST_P (Smoothing, EncoderSortsTheRowsByPosition)
       rng, begin, rows, n, 600, [&] (std::size_t r) { return r % 97 == 0 ? 127 : r % 89 == 0 ? 0 : static_cast<int> (rng () % 48); },
       [] (std::size_t r) { return r % 7 == 0; }, off, nbr);
   const bool cuda = pool_->device (0).isCuda ();
-  for (const char* knob : {"0", "1", "0-4", "1-4"}) {
+  for (const char* knob : {"0", "1", "0-4", "1-4", "0s", "1s"}) {
     if (!cuda && knob != std::string ("0")) break;
-    const bool interleaved = knob[1] != 0;
+    const bool interleaved = knob[1] == '-', strided = knob[1] == 's';
     std::unique_ptr<d::SmoothDevice> dev;
     {
-      const EnvSetting encoder ("PCL_MULTIGPU_SMOOTH_ENCODE", std::string (knob, 1).c_str ()); // both read when the device is made
+      const EnvSetting encoder ("PCL_MULTIGPU_SMOOTH_ENCODE", std::string (knob, 1).c_str ()); // all read when the device is made
       const EnvSetting lanes ("PCL_MULTIGPU_SMOOTH_LANES", interleaved ? "-4" : "0");
+      const EnvSetting stride ("PCL_MULTIGPU_SMOOTH_STRIDED", strided ? "1" : "0");
       dev = cuda ? d::makeCudaSmoothDevice (*pool_, 0) : d::makeCpuSmoothDevice (*pool_, 0);
     }
     const pcl::multigpu::Device& where = pool_->device (0);
@@ -380,6 +382,7 @@ TEST_P (Smoothing, EncoderSortsTheRowsByPosition)
       wide += narrow ? 0 : 1;
       if (cuda && narrow)
         misaligned += interleaved ? hdr[r].kind != pcl::multigpu::kRowInterleaved || hdr[r].start % 4 != 0
+                      : strided   ? hdr[r].kind != pcl::multigpu::kRowStrided || hdr[r].start % 32 != r % 32
                                   : hdr[r].kind != pcl::multigpu::kRowNarrow || hdr[r].start % 8 != 0;
     }
     EXPECT_EQ (wrong, 0u) << "encoder " << knob;
@@ -389,14 +392,17 @@ TEST_P (Smoothing, EncoderSortsTheRowsByPosition)
 }
 
 /** \brief The CUDA pass kernels that sum as four lanes do (PCL_MULTIGPU_SMOOTH_LANES, and for lanes 0
- *  PCL_MULTIGPU_SMOOTH_BLOCK): each gives the first's bits. */
+ *  PCL_MULTIGPU_SMOOTH_BLOCK and PCL_MULTIGPU_SMOOTH_STRIDED, the rows strided by warps or not): each gives
+ *  the first's bits. */
 struct PassKernel
 {
   const char* lanes;
   const char* block;
+  const char* strided = "0";
 };
-const PassKernel kPassKernels[] = {{"4", "256"},  {"0", "256"},  {"0", "64"},  {"0", "128"},
-                                   {"0", "512"},  {"0", "1024"}, {"-4", "256"}};
+const PassKernel kPassKernels[] = {{"4", "256"},        {"0", "256"},        {"0", "64"},  {"0", "128"},
+                                   {"0", "512"},        {"0", "1024"},       {"-4", "256"}, {"0", "128", "1"},
+                                   {"0", "64", "1"},    {"0", "1024", "1"}};
 
 TEST_P (Smoothing, PassKernelsGiveTheSameBits)
 {
@@ -409,12 +415,13 @@ TEST_P (Smoothing, PassKernelsGiveTheSameBits)
   for (float alpha : {0.65f, 0.25f}) { // ~11 and ~32 neighbours a row: one block of 16 entries, and several
     std::vector<Cloud> out;
     for (const PassKernel& k : kPassKernels) {
-      const EnvSetting lanes ("PCL_MULTIGPU_SMOOTH_LANES", k.lanes), block ("PCL_MULTIGPU_SMOOTH_BLOCK", k.block);
+      const EnvSetting lanes ("PCL_MULTIGPU_SMOOTH_LANES", k.lanes), block ("PCL_MULTIGPU_SMOOTH_BLOCK", k.block),
+          strided ("PCL_MULTIGPU_SMOOTH_STRIDED", k.strided);
       out.push_back (smoothed (c, pool_, 40, alpha, 6, 0.05));
     }
     for (std::size_t v = 1; v < out.size (); ++v)
       EXPECT_EQ (0, std::memcmp (out[0].data (), out[v].data (), c.size () * sizeof (float)))
-          << "lanes " << kPassKernels[v].lanes << ", block " << kPassKernels[v].block << ", alpha " << alpha;
+          << "lanes " << kPassKernels[v].lanes << ", block " << kPassKernels[v].block << ", strided " << kPassKernels[v].strided << ", alpha " << alpha;
     double moved = 0;
     for (std::size_t t = 0; t < c.size (); ++t)
       if (std::isfinite (c[t])) moved = std::max (moved, std::abs (double (out[2][t]) - c[t]));
@@ -444,7 +451,8 @@ TEST_P (Smoothing, PassKernelsAgreeOnEveryRowLength)
   for (const PassKernel& k : kPassKernels) {
     std::unique_ptr<d::SmoothDevice> dev;
     {
-      const EnvSetting lanes ("PCL_MULTIGPU_SMOOTH_LANES", k.lanes), block ("PCL_MULTIGPU_SMOOTH_BLOCK", k.block);
+      const EnvSetting lanes ("PCL_MULTIGPU_SMOOTH_LANES", k.lanes), block ("PCL_MULTIGPU_SMOOTH_BLOCK", k.block),
+          strided ("PCL_MULTIGPU_SMOOTH_STRIDED", k.strided);
       dev = d::makeCudaSmoothDevice (*pool_, 0);
     }
     pcl::multigpu::DeviceBuffer<std::int64_t> off_d (where, off.size ());
@@ -469,7 +477,7 @@ TEST_P (Smoothing, PassKernelsAgreeOnEveryRowLength)
   EXPECT_GT (moved, rows / 2);
   for (std::size_t v = 1; v < got.size (); ++v)
     EXPECT_EQ (0, std::memcmp (got[0].data (), got[v].data (), n * sizeof (pcl::multigpu::SmoothPoint)))
-        << "lanes " << kPassKernels[v].lanes << ", block " << kPassKernels[v].block;
+        << "lanes " << kPassKernels[v].lanes << ", block " << kPassKernels[v].block << ", strided " << kPassKernels[v].strided;
 }
 
 TEST_P (Smoothing, GabrielRowsFromTheWarpKnnAreTheSame)

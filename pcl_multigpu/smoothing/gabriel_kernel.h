@@ -73,15 +73,27 @@ ellipticGabriel (const float* cx, const float* cy, const float* cz, int j, float
  *  warp's gathers touch fewer cache lines, and the sums' order is fixed by the graph alone.
  *  A narrow row is stored in entry order (kRowNarrow) or, for the CUDA pass that reads a row by four
  *  lanes 8 bytes a load (kRowInterleaved), each 16 entries transposed as a 4 x 4 block: lane l's
- *  consecutive 8-byte pieces then hold entries l, l + 4, l + 8, ... (rowSlot). */
+ *  consecutive 8-byte pieces then hold entries l, l + 4, l + 8, ... (rowSlot), or, for the CUDA pass that
+ *  reads a row 16 bytes a load by a thread a point (kRowStrided), in pieces of 8 entries (16 bytes) laid
+ *  out by warps: the rows of 32 consecutive points (t / 32 within the device's range) take as many pieces
+ *  as the longest of them needs, piece b of the row of lane l = t % 32 at piece 32 b + l of the group, so
+ *  that a warp's load of its rows' piece b reads 512 consecutive bytes (a thread a point reading packed
+ *  rows touches ~17 cache lines a load); start then counts pieces (stridedSlot). */
 struct alignas (8) RowHeader
 {
-  std::uint32_t start; ///< first entry in the 16-bit or the 32-bit list
+  std::uint32_t start; ///< first entry in the 16-bit or the 32-bit list (kRowStrided: first piece of 8 entries)
   std::uint16_t count;
-  std::uint16_t kind;  ///< kRowNarrow, kRowWide (entries in the 32-bit list) or kRowInterleaved
+  std::uint16_t kind;  ///< kRowNarrow, kRowWide (entries in the 32-bit list), kRowInterleaved or kRowStrided
 };
 
-constexpr std::uint16_t kRowNarrow = 0, kRowWide = 1, kRowInterleaved = 2;
+constexpr std::uint16_t kRowNarrow = 0, kRowWide = 1, kRowInterleaved = 2, kRowStrided = 3;
+
+/** \brief Where entry c of a kRowStrided row starting at piece `start` is in the 16-bit list. */
+PCL_MULTIGPU_HD std::size_t
+stridedSlot (std::uint32_t start, int c)
+{
+  return (static_cast<std::size_t> (start) + 32 * static_cast<std::size_t> (c >> 3)) * 8 + static_cast<std::size_t> (c & 7);
+}
 
 /** \brief Largest |delta| a 16-bit entry holds. */
 constexpr std::int64_t kMaxDelta16 = 32767;
@@ -107,8 +119,9 @@ PCL_MULTIGPU_HD std::size_t
 rowNeighbour (const RowHeader& h, std::size_t i, const std::int16_t* n16, const std::int32_t* n32, int c)
 {
   if (h.kind == kRowWide) return static_cast<std::size_t> (n32[h.start + c]);
-  const int at = h.kind == kRowInterleaved ? rowSlot (c) : c;
-  return static_cast<std::size_t> (static_cast<std::int64_t> (i) + n16[h.start + at]);
+  const std::size_t at = h.kind == kRowStrided ? stridedSlot (h.start, c)
+                                               : h.start + static_cast<std::size_t> (h.kind == kRowInterleaved ? rowSlot (c) : c);
+  return static_cast<std::size_t> (static_cast<std::int64_t> (i) + n16[at]);
 }
 
 /** \brief One Taubin update of point i: P holds the positions the neighbour indices refer to. */

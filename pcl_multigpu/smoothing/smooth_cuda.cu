@@ -93,25 +93,26 @@ passKernel (const SmoothPoint* __restrict__ in, SmoothPoint* __restrict__ out, s
   out[begin + t] = taubinUpdate (in, begin + t, hdr[t], n16, n32, scale, inv_sigma2);
 }
 
-// A thread a point, its narrow row read 8 entries (16 bytes) a load: the rows start 16-byte aligned and
-// are padded to 8 entries (encode, kAligned8), so one load brings what the scalar kernel gets from 8, each
-// warp load touching 32 rows' 16-byte pieces instead of 32 rows' 2-byte entries 8 times over (the pass is
-// bound by L1's throughput: run 22's profile, L1/TEX 96% busy at 82% hits). S = 4: entry c summed into
-// partial sum c % 4, the partials added as (0 + 2) + (1 + 3), the shares by addShare: passLanesKernel<4>'s
-// arithmetic, so the same results bit for bit (its partial sums keep the passes within the double
-// reference's tolerance, 2e-5 in test_smoothing; with a single running sum, S = 1, as with the
-// thread-a-point kernel, the worst coordinate was 2.39e-5 off, run 23). Wide rows: S partial sums
-// the same way, an entry a load. A neighbour is read through the point's own address plus its 16-bit
-// delta (one wide multiply-add a neighbour, where a 64-bit position took four), and the row's full 8-entry
-// pieces are taken without the per-entry bound test, only its last piece with it. Block threads a block
-// (PCL_MULTIGPU_SMOOTH_BLOCK): a block's points share their SM's L1, and 70% of the gathers of a run of 256
-// points fall in the run itself, 8% more in the run before it (bench/NOTES-smoothing.md, counted at 2M
-// points); measured, 128 was the fastest (run 25: 64 to 1024 threads, 7.37 / 7.20 / 7.25 / 7.84 / 11.87 ms
-// a pass). Tried and dropped (run 26, H100): the block's run and a halo copied into shared memory first
-// (9.00 / 10.17 / 16.00 ms a pass at halos of 256 / 512 / 1024 against 7.19), a block's rows taken in order
-// of kind and length (7.34).
-template <int S, int Block, int MinBlocks = 1, bool Split = true, int Mode = 0>
-__global__ void __launch_bounds__ (Block, MinBlocks)
+// A thread a point, its narrow row read 8 entries (16 bytes) a load: the rows are padded to 8 entries
+// and start 16-byte aligned (encode: kAligned8, each row's pieces consecutive, or kStrided, the pieces of a
+// warp's 32 rows interleaved, kRowStrided), so one load brings what the scalar kernel gets from 8. S = 4:
+// entry c summed into partial sum c % 4, the partials added as (0 + 2) + (1 + 3), the shares by addShare:
+// passLanesKernel<4>'s arithmetic, so the same results bit for bit (its partial sums keep the passes within
+// the double reference's tolerance, 2e-5 in test_smoothing; with a single running sum, S = 1, as with the
+// thread-a-point kernel, the worst coordinate was 2.39e-5 off, run 23). Wide rows: S partial sums the same
+// way, an entry a load. A neighbour is read through the point's own address plus its 16-bit delta (one
+// wide multiply-add, where the 64-bit position took four). Block threads a block (PCL_MULTIGPU_SMOOTH_BLOCK):
+// a block's points share their SM's L1, and 70% of the gathers of a run of 256 points fall in the run
+// itself, 8% more in the run before it (bench/NOTES-smoothing.md, counted at 2M points); measured, 128 was
+// the fastest (run 25: 64 to 1024 threads, 7.37 / 7.20 / 7.25 / 7.84 / 11.87 ms a pass). At least 1280 /
+// Block blocks an SM (48 registers; without the bound 64, and the pass 6.52 against 6.14 ms, run 26).
+// Tried and dropped (run 26, H100, Table 2): the block's run and a halo copied into shared memory first
+// (9.00 / 10.17 / 16.00 ms a pass at halos of 256 / 512 / 1024 against 7.19 then), a block's rows taken in
+// order of kind and length (7.34), the row's full pieces without the bound test (6.22-6.92: more
+// registers), half a piece at a time (6.46), streaming stores (6.13, no gain), the rows and headers read
+// without allocating in L1 (8.65: a warp's 32 rows share lines that the next piece's load finds there).
+template <int S, int Block>
+__global__ void __launch_bounds__ (Block, 1280 / Block)
 passRowsKernel (const SmoothPoint* __restrict__ in, SmoothPoint* __restrict__ out, std::size_t begin, std::size_t n,
                 const RowHeader* __restrict__ hdr, const std::int16_t* __restrict__ n16, const std::int32_t* __restrict__ n32,
                 float scale, float neg_k)
@@ -133,32 +134,19 @@ passRowsKernel (const SmoothPoint* __restrict__ in, SmoothPoint* __restrict__ ou
       for (int a = 0; a < S; ++a)
         if (c0 + a < count) addShare (sums[a], p, in[n32[h.start + c0 + a]], neg_k);
   } else {
-    const uint4* row = reinterpret_cast<const uint4*> (n16 + h.start);
+    const bool strided = h.kind == kRowStrided; // start counts pieces, piece b 32 pieces after piece b - 1
+    const uint4* row = strided ? reinterpret_cast<const uint4*> (n16) + h.start : reinterpret_cast<const uint4*> (n16 + h.start);
+    const int step = strided ? 32 : 1;
     // The 16-bit entries of a 32-bit word, sign-extended (little-endian: entry 2m is the low half).
     auto lo = [] (unsigned w) { return static_cast<int> (static_cast<std::int16_t> (w & 0xffffu)); };
     auto hi = [] (unsigned w) { return static_cast<int> (w) >> 16; };
-    auto piece = [&] (const uint4& v, int left) {
-      if (Mode == 1) { // half a piece at a time: four gathers in flight, not eight
-#pragma unroll 1
-        for (int hf = 0; hf < 2; ++hf) {
-          const unsigned words[2] = {hf ? v.z : v.x, hf ? v.w : v.y};
-#pragma unroll
-          for (int e = 0; e < 4; ++e)
-            if (4 * hf + e < left) addShare (sums[e % S], p, at[(e & 1) ? hi (words[e / 2]) : lo (words[e / 2])], neg_k);
-        }
-        return;
-      }
+    for (int c0 = 0; c0 < count; c0 += 8, row += step) {
+      const uint4 v = *row;
       const unsigned words[4] = {v.x, v.y, v.z, v.w};
 #pragma unroll
       for (int e = 0; e < 8; ++e)
-        if (e < left) addShare (sums[e % S], p, at[(e & 1) ? hi (words[e / 2]) : lo (words[e / 2])], neg_k);
-    };
-    if (Split) {
-      const int full = count / 8;
-      for (int b = 0; b < full; ++b) piece (row[b], 8); // every entry (e < 8 is constant: no test)
-      if (count % 8) piece (row[full], count % 8);
-    } else
-      for (int c0 = 0; c0 < count; c0 += 8) piece (row[c0 / 8], count - c0);
+        if (c0 + e < count) addShare (sums[e % S], p, at[(e & 1) ? hi (words[e / 2]) : lo (words[e / 2])], neg_k);
+    }
   }
   PassSums total = sums[0];
   if (S == 4) { // the shuffles' order: (0 + 2) + (1 + 3)
@@ -167,11 +155,7 @@ passRowsKernel (const SmoothPoint* __restrict__ in, SmoothPoint* __restrict__ ou
     total.z = (sums[0].z + sums[2].z) + (sums[1].z + sums[3].z);
     total.w = (sums[0].w + sums[2].w) + (sums[1].w + sums[3].w);
   }
-  if (Mode == 2) {
-    const SmoothPoint r = updated (p, total, scale);
-    asm volatile ("st.global.cs.v4.f32 [%0], {%1, %2, %3, %4};" ::"l"(out + i), "f"(r.x), "f"(r.y), "f"(r.z), "f"(r.w) : "memory");
-  } else
-    out[i] = updated (p, total, scale);
+  out[i] = updated (p, total, scale);
 }
 
 // G lanes a point (G = 2, 4, 8 or 16): the lanes of a group read consecutive entries of the
@@ -270,16 +254,44 @@ rowKindKernel (const std::int64_t* offsets, const std::int32_t* nbr, std::size_t
   cw[r] = wide ? c : 0u;
 }
 
+/** \brief Where entry k of narrow row h goes in the 16-bit list (every narrow layout). */
+__device__ __forceinline__ std::size_t
+narrowSlot (const RowHeader& h, int k)
+{
+  if (h.kind == kRowStrided) return stridedSlot (h.start, k);
+  return h.start + static_cast<std::size_t> (h.kind == kRowInterleaved ? rowSlot (k) : k);
+}
+
+// kStrided: the pieces a warp's 32 rows take (32 times the most pieces of 8 entries any of its narrow rows
+// needs; cn holds the rows' counts rounded up to 8, 0 for wide rows).
+__global__ void
+groupRoomKernel (const std::uint32_t* cn, std::size_t rows, std::uint32_t* gp)
+{
+  const std::size_t g = blockIdx.x * static_cast<std::size_t> (blockDim.x) + threadIdx.x;
+  if (g * 32 >= rows) return;
+  std::uint32_t most = 0;
+  for (std::size_t r = g * 32; r < rows && r < g * 32 + 32; ++r) most = cn[r] > most ? cn[r] : most;
+  gp[g] = most / 8 * 32;
+}
+
+// kStrided: each narrow row's first piece, lane r % 32 of its warp's group (gs: the groups' first pieces).
+__global__ void
+stridedStartKernel (const std::uint32_t* gs, const std::uint32_t* cw, std::size_t rows, std::uint32_t* sn)
+{
+  const std::size_t r = blockIdx.x * static_cast<std::size_t> (blockDim.x) + threadIdx.x;
+  if (r < rows) sn[r] = cw[r] ? 0u : gs[r / 32] + static_cast<std::uint32_t> (r % 32);
+}
+
 __global__ void
 encodeKernel (const std::int64_t* offsets, const std::int32_t* nbr, std::size_t begin, std::size_t rows, const std::uint32_t* cw,
-              const std::uint32_t* sn, const std::uint32_t* sw, bool interleaved, RowHeader* hdr, std::int16_t* n16, std::int32_t* n32)
+              const std::uint32_t* sn, const std::uint32_t* sw, std::uint16_t narrow, RowHeader* hdr, std::int16_t* n16, std::int32_t* n32)
 {
   const std::size_t r = blockIdx.x * static_cast<std::size_t> (blockDim.x) + threadIdx.x;
   if (r >= rows) return;
   const std::int64_t i = static_cast<std::int64_t> (begin + r);
   const bool wide = cw[r] > 0;
   const std::int64_t b = offsets[r], c = offsets[r + 1] - b;
-  const RowHeader h{wide ? sw[r] : sn[r], static_cast<std::uint16_t> (c), wide ? kRowWide : interleaved ? kRowInterleaved : kRowNarrow};
+  const RowHeader h{wide ? sw[r] : sn[r], static_cast<std::uint16_t> (c), wide ? kRowWide : narrow};
   hdr[r] = h;
   // Sorted by position as they are written (insertion; rows are at most k long): see RowHeader.
   for (std::int64_t e = 0; e < c; ++e) {
@@ -289,10 +301,10 @@ encodeKernel (const std::int64_t* offsets, const std::int32_t* nbr, std::size_t 
       for (; at > 0 && n32[h.start + at - 1] > v; --at) n32[h.start + at] = n32[h.start + at - 1];
       n32[h.start + at] = v;
     } else {
-      // Interleaved rows: the same insertion, through the slots of ranks at - 1 and at.
+      // Interleaved and strided rows: the same insertion, through the slots of ranks at - 1 and at.
       const std::int16_t v = static_cast<std::int16_t> (nbr[b + e] - i);
       int at = static_cast<int> (e);
-      auto slot = [&] (int k) { return h.start + (interleaved ? rowSlot (k) : k); };
+      auto slot = [&] (int k) { return narrowSlot (h, k); };
       for (; at > 0 && n16[slot (at - 1)] > v; --at) n16[slot (at)] = n16[slot (at - 1)];
       n16[slot (at)] = v;
     }
@@ -305,7 +317,7 @@ encodeKernel (const std::int64_t* offsets, const std::int32_t* nbr, std::size_t 
 // sort shifts ~c^2/4 entries of global memory a row. The same lists.
 __global__ void
 encodeWarpKernel (const std::int64_t* offsets, const std::int32_t* nbr, std::size_t begin, std::size_t rows, const std::uint32_t* cw,
-                  const std::uint32_t* sn, const std::uint32_t* sw, bool interleaved, RowHeader* hdr, std::int16_t* n16,
+                  const std::uint32_t* sn, const std::uint32_t* sw, std::uint16_t narrow, RowHeader* hdr, std::int16_t* n16,
                   std::int32_t* n32)
 {
   const std::size_t r = (blockIdx.x * static_cast<std::size_t> (blockDim.x) + threadIdx.x) / 32;
@@ -315,7 +327,7 @@ encodeWarpKernel (const std::int64_t* offsets, const std::int32_t* nbr, std::siz
   const bool wide = cw[r] > 0;
   const std::int64_t b = offsets[r];
   const int c = static_cast<int> (offsets[r + 1] - b);
-  const RowHeader h{wide ? sw[r] : sn[r], static_cast<std::uint16_t> (c), wide ? kRowWide : interleaved ? kRowInterleaved : kRowNarrow};
+  const RowHeader h{wide ? sw[r] : sn[r], static_cast<std::uint16_t> (c), wide ? kRowWide : narrow};
   if (lane == 0) hdr[r] = h;
   const int slots = (c + 31) / 32; // the same in every lane
   std::int32_t v[4];
@@ -332,7 +344,7 @@ encodeWarpKernel (const std::int64_t* offsets, const std::int32_t* nbr, std::siz
   for (int a = 0; a < 4; ++a) {
     if (lane + 32 * a >= c) continue;
     if (wide) n32[h.start + rank[a]] = v[a];
-    else n16[h.start + (interleaved ? rowSlot (rank[a]) : rank[a])] = static_cast<std::int16_t> (v[a] - i);
+    else n16[narrowSlot (h, rank[a])] = static_cast<std::int16_t> (v[a] - i);
   }
 }
 
@@ -395,7 +407,7 @@ public:
     if (!n) return;
     const float neg_k = -1.4426950408889634f * inv_sigma2; // log2(e)
     // The kernel that reads the rows as encode laid them out (4 lanes where it could not pad them).
-    const int lanes = layout_ == kAligned8 ? (lanes_ == -1 ? -1 : 0) : layout_ == kInterleaved ? -4 : lanes_ <= 0 ? 4 : lanes_;
+    const int lanes = layout_ == kAligned8 || layout_ == kStrided ? (lanes_ == -1 ? -1 : 0) : layout_ == kInterleaved ? -4 : lanes_ <= 0 ? 4 : lanes_;
     switch (lanes) {
     case -4: passLanesRowsKernel<<<smoothBlocks (n * 4), kSmoothBlock, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k); break;
     case 0: {
@@ -408,14 +420,6 @@ public:
       else if (block_ == 256) rows (std::integral_constant<int, 256> ());
       else if (block_ == 512) rows (std::integral_constant<int, 512> ());
       else if (block_ == 1024) rows (std::integral_constant<int, 1024> ());
-      else if (variant_ == 1) passRowsKernel<4, 256, 5, false><<<static_cast<unsigned> ((n + 255) / 256), 256, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k);
-      else if (variant_ == 2) passRowsKernel<4, 64, 20, false><<<static_cast<unsigned> ((n + 63) / 64), 64, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k);
-      else if (variant_ == 3) passRowsKernel<4, 128, 9, true><<<static_cast<unsigned> ((n + 127) / 128), 128, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k);
-      else if (variant_ == 4) passRowsKernel<4, 128, 10, false><<<static_cast<unsigned> ((n + 127) / 128), 128, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k);
-      else if (variant_ == 5) passRowsKernel<4, 128, 10, false, 2><<<static_cast<unsigned> ((n + 127) / 128), 128, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k);
-      else if (variant_ == 6) passRowsKernel<4, 128, 10, true, 1><<<static_cast<unsigned> ((n + 127) / 128), 128, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k);
-      else if (variant_ == 7) passRowsKernel<4, 128, 10, false, 1><<<static_cast<unsigned> ((n + 127) / 128), 128, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k);
-      else if (variant_ == 8) passRowsKernel<4, 192, 6, false><<<static_cast<unsigned> ((n + 191) / 192), 192, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k);
       else rows (std::integral_constant<int, 128> ());
       break;
     }
@@ -440,7 +444,8 @@ public:
       return;
     }
     // For the row-load kernels the narrow rows padded: to 8 entries for lanes 0 and -1 (at most 7 a row
-    // more, 0.7 GB at Table 2's size), interleaved for lanes -4 (at most 12 more), unless the 32-bit
+    // more, 0.7 GB at Table 2's size; strided by warps unless PCL_MULTIGPU_SMOOTH_STRIDED=0, each warp's
+    // rows then as long as its longest), interleaved for lanes -4 (at most 12 more), unless the 32-bit
     // starts could not hold that; the others read them packed.
     layout_ = kPacked;
     if (lanes_ <= 0) {
@@ -451,33 +456,54 @@ public:
       const std::uint64_t more = lanes_ == -4 ? 12 : 7;
       if (static_cast<std::uint64_t> (ends[1] - ends[0]) + more * static_cast<std::uint64_t> (rows) < (std::uint64_t (1) << 32))
         layout_ = lanes_ == -4 ? kInterleaved : kAligned8;
+      // Strided starts count pieces: at most 16 a row (127 entries).
+      if (lanes_ != -4 && strided_ && 16 * static_cast<std::uint64_t> (rows + 31) < (std::uint64_t (1) << 32)) layout_ = kStrided;
     }
     DeviceBuffer<std::uint32_t> cn (device_, rows), cw (device_, rows), sn (device_, rows), sw (device_, rows);
-    const std::uint32_t pad = layout_ == kAligned8 ? 8u : layout_ == kInterleaved ? 0u : 1u;
+    const std::uint32_t pad = layout_ == kAligned8 || layout_ == kStrided ? 8u : layout_ == kInterleaved ? 0u : 1u;
     rowKindKernel<<<smoothBlocks (rows), kSmoothBlock, 0, stream_>>> (offsets, nbr, begin, rows, pad, cn.data (), cw.data ());
     PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("rowKindKernel");
     const int ri = static_cast<int> (rows);
     std::size_t temp = 0;
-    PCL_MULTIGPU_CUDA_CHECK (cub::DeviceScan::ExclusiveSum (nullptr, temp, cn.data (), sn.data (), ri, stream_));
+    PCL_MULTIGPU_CUDA_CHECK (cub::DeviceScan::ExclusiveSum (nullptr, temp, cn.data (), sn.data (), ri, stream_)); // at most rows items
     DeviceBuffer<char> scratch (device_, std::max<std::size_t> (temp, 1));
-    PCL_MULTIGPU_CUDA_CHECK (cub::DeviceScan::ExclusiveSum (scratch.data (), temp, cn.data (), sn.data (), ri, stream_));
-    PCL_MULTIGPU_CUDA_CHECK (cub::DeviceScan::ExclusiveSum (scratch.data (), temp, cw.data (), sw.data (), ri, stream_));
     std::uint32_t last[4] = {0, 0, 0, 0};
-    PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (&last[0], sn.data () + rows - 1, 4, cudaMemcpyDeviceToHost, stream_));
-    PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (&last[1], cn.data () + rows - 1, 4, cudaMemcpyDeviceToHost, stream_));
+    std::size_t n16_size = 0;
+    if (layout_ == kStrided) {
+      // The groups' room (pieces), their first pieces, then each narrow row's.
+      const std::size_t groups = (rows + 31) / 32;
+      DeviceBuffer<std::uint32_t> gp (device_, groups), gs (device_, groups);
+      groupRoomKernel<<<smoothBlocks (groups), kSmoothBlock, 0, stream_>>> (cn.data (), rows, gp.data ());
+      PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("groupRoomKernel");
+      PCL_MULTIGPU_CUDA_CHECK (cub::DeviceScan::ExclusiveSum (scratch.data (), temp, gp.data (), gs.data (), static_cast<int> (groups), stream_));
+      stridedStartKernel<<<smoothBlocks (rows), kSmoothBlock, 0, stream_>>> (gs.data (), cw.data (), rows, sn.data ());
+      PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("stridedStartKernel");
+      PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (&last[0], gs.data () + groups - 1, 4, cudaMemcpyDeviceToHost, stream_));
+      PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (&last[1], gp.data () + groups - 1, 4, cudaMemcpyDeviceToHost, stream_));
+      sync ();
+      n16_size = 8 * (static_cast<std::size_t> (last[0]) + last[1]);
+    } else
+      PCL_MULTIGPU_CUDA_CHECK (cub::DeviceScan::ExclusiveSum (scratch.data (), temp, cn.data (), sn.data (), ri, stream_));
+    PCL_MULTIGPU_CUDA_CHECK (cub::DeviceScan::ExclusiveSum (scratch.data (), temp, cw.data (), sw.data (), ri, stream_));
+    if (layout_ != kStrided) {
+      PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (&last[0], sn.data () + rows - 1, 4, cudaMemcpyDeviceToHost, stream_));
+      PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (&last[1], cn.data () + rows - 1, 4, cudaMemcpyDeviceToHost, stream_));
+    }
     PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (&last[2], sw.data () + rows - 1, 4, cudaMemcpyDeviceToHost, stream_));
     PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (&last[3], cw.data () + rows - 1, 4, cudaMemcpyDeviceToHost, stream_));
     sync ();
-    n16.reserve (device_, static_cast<std::size_t> (last[0]) + last[1]);
+    if (layout_ != kStrided) n16_size = static_cast<std::size_t> (last[0]) + last[1];
+    n16.reserve (device_, n16_size);
     n32.reserve (device_, static_cast<std::size_t> (last[2]) + last[3]);
     if (layout_ != kPacked && n16.size ()) // the padding defined (the row-load kernels load it, never use it)
       PCL_MULTIGPU_CUDA_CHECK (cudaMemsetAsync (n16.data (), 0, n16.size () * sizeof (std::int16_t), stream_));
+    const std::uint16_t narrow = layout_ == kInterleaved ? kRowInterleaved : layout_ == kStrided ? kRowStrided : kRowNarrow;
     if (warp_encode_)
       encodeWarpKernel<<<smoothBlocks (32 * rows), kSmoothBlock, 0, stream_>>> (offsets, nbr, begin, rows, cw.data (), sn.data (), sw.data (),
-                                                                                layout_ == kInterleaved, hdr.data (), n16.data (), n32.data ());
+                                                                                narrow, hdr.data (), n16.data (), n32.data ());
     else
       encodeKernel<<<smoothBlocks (rows), kSmoothBlock, 0, stream_>>> (offsets, nbr, begin, rows, cw.data (), sn.data (), sw.data (),
-                                                                       layout_ == kInterleaved, hdr.data (), n16.data (), n32.data ());
+                                                                       narrow, hdr.data (), n16.data (), n32.data ());
     PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("encodeKernel");
     sync ();
   }
@@ -593,10 +619,12 @@ private:
     const int v = static_cast<int> (envNumber ("PCL_MULTIGPU_SMOOTH_BLOCK", 128));
     return v == 64 || v == 256 || v == 512 || v == 1024 ? v : 128;
   }();
-  int variant_ = static_cast<int> (envNumber ("PCL_MULTIGPU_SMOOTH_VARIANT", 0)); // experiment (run 26)
   /// How encode laid the narrow rows out: packed; padded to 8 entries, 16-byte aligned (passRowsKernel);
-  /// interleaved (kRowInterleaved, passLanesRowsKernel).
-  enum Layout { kPacked, kAligned8, kInterleaved } layout_ = kPacked;
+  /// interleaved (kRowInterleaved, passLanesRowsKernel); padded to 8 entries, strided by warps (kRowStrided,
+  /// passRowsKernel).
+  enum Layout { kPacked, kAligned8, kInterleaved, kStrided } layout_ = kPacked;
+  /// Lanes 0 and -1's rows strided by warps (PCL_MULTIGPU_SMOOTH_STRIDED=1; 0, each row's pieces consecutive).
+  bool strided_ = envNumber ("PCL_MULTIGPU_SMOOTH_STRIDED", 0) != 0;
   /// The rows sorted by encodeWarpKernel (the default since run 24: its test passed, and the build's
   /// exchange plan took 86 ms against encodeKernel's 356-368 ms at Table 2's size, H200);
   /// PCL_MULTIGPU_SMOOTH_ENCODE=0: encodeKernel, a thread a row.

@@ -199,6 +199,10 @@ for s in $steps; do
     for v in 0 1 0 1; do
       echo "== PCL_MULTIGPU_SMOOTH_STRIDED=$v"
       PCL_MULTIGPU_SMOOTH_STRIDED=$v $B smoothing --devices cuda:0 --iterations 50 --no-mls 2>&1 | grep -E "build|smoothing:"
+    done
+    for b in 64 256 512; do
+      echo "== PCL_MULTIGPU_SMOOTH_BLOCK=$b"
+      PCL_MULTIGPU_SMOOTH_BLOCK=$b $B smoothing --devices cuda:0 --iterations 50 --no-mls 2>&1 | grep -E "smoothing:"
     done ;;
   confirm)
     # Run 25's last call (~95 s): the suites the fifteenth session changed, Table 2's whole run with the

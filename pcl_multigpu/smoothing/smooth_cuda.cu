@@ -623,8 +623,9 @@ private:
   /// interleaved (kRowInterleaved, passLanesRowsKernel); padded to 8 entries, strided by warps (kRowStrided,
   /// passRowsKernel).
   enum Layout { kPacked, kAligned8, kInterleaved, kStrided } layout_ = kPacked;
-  /// Lanes 0 and -1's rows strided by warps (PCL_MULTIGPU_SMOOTH_STRIDED=1; 0, each row's pieces consecutive).
-  bool strided_ = envNumber ("PCL_MULTIGPU_SMOOTH_STRIDED", 0) != 0;
+  /// Lanes 0 and -1's rows strided by warps (by default: run 26, H100, Table 2, 5.983 / 5.984 against 6.113 /
+  /// 6.113 ms a pass, alternated in one call; PCL_MULTIGPU_SMOOTH_STRIDED=0, each row's pieces consecutive).
+  bool strided_ = envNumber ("PCL_MULTIGPU_SMOOTH_STRIDED", 1) != 0;
   /// The rows sorted by encodeWarpKernel (the default since run 24: its test passed, and the build's
   /// exchange plan took 86 ms against encodeKernel's 356-368 ms at Table 2's size, H200);
   /// PCL_MULTIGPU_SMOOTH_ENCODE=0: encodeKernel, a thread a row.

@@ -7,7 +7,7 @@
 #         bunny/{bun000,bun045}.ply, models/{kitten.xyz,building.ply}, velodyne/*); carry [".devrun"].
 # There:  bash bench/device_run.sh .devrun/b.tar.xz STEP...   (steps: tests quick knn sweep big consumers smooth icp icpfast
 #         icppeer4m smoothlanes smoothprofile knn10 geodesic geodesicsweep geodesicplain geodesic10m segment normals
-#         normalsfast normalsmorton smoothab core slim segslim segmentoff scaling confirm strided;
+#         normalsfast normalsmorton smoothab core slim segslim segmentoff scaling confirm strided memory;
 #         default: tests knn sweep big consumers smooth icp geodesic)
 # Logs go to $OUT/<step>.txt; a summary is printed last.
 set -uo pipefail
@@ -204,6 +204,21 @@ for s in $steps; do
       echo "== PCL_MULTIGPU_SMOOTH_BLOCK=$b"
       PCL_MULTIGPU_SMOOTH_BLOCK=$b $B smoothing --devices cuda:0 --iterations 50 --no-mls 2>&1 | grep -E "smoothing:"
     done ;;
+  memory)
+    # The device memory Table 2 takes (nvidia-smi sampled every 0.2 s, the peak printed): the smoothing
+    # bench with the rows strided and not, and bench/scaling's Table 2 alone and after Table 1.
+    peak () { # $1 name, then the command
+      local name=$1; shift
+      (while :; do nvidia-smi --query-gpu=memory.used --format=csv,noheader,nounits >> "$out/mem_$name.txt"; sleep 0.2; done) &
+      local m=$!
+      "$@" > "$out/run_$name.txt" 2>&1; local rc=$?
+      kill $m; wait $m 2> /dev/null
+      echo "== $name: rc $rc, peak $(sort -n "$out/mem_$name.txt" | tail -1) MiB"; grep -E "smoothing:|failed|error" "$out/run_$name.txt" | head -3
+    }
+    peak strided1 env PCL_MULTIGPU_SMOOTH_STRIDED=1 $B smoothing --devices cuda:0 --iterations 2 --no-mls
+    peak strided0 env PCL_MULTIGPU_SMOOTH_STRIDED=0 $B smoothing --devices cuda:0 --iterations 2 --no-mls
+    peak scaling_smooth $B scaling --tables smooth --iterations 2 --devices cuda:0
+    peak scaling_both $B scaling --tables knn,smooth --iterations 2 --repeat 1 --devices cuda:0 ;;
   confirm)
     # Run 25's last call (~95 s): the suites the fifteenth session changed, Table 2's whole run with the
     # defaults, and the 173k / 2M segmentation twice, traced (digests).

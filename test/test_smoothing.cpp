@@ -382,12 +382,43 @@ TEST_P (Smoothing, EncoderSortsTheRowsByPosition)
       wide += narrow ? 0 : 1;
       if (cuda && narrow)
         misaligned += interleaved ? hdr[r].kind != pcl::multigpu::kRowInterleaved || hdr[r].start % 4 != 0
-                      : strided   ? hdr[r].kind != pcl::multigpu::kRowStrided || hdr[r].start % 32 != r % 32
+                      : strided   ? hdr[r].kind != pcl::multigpu::kRowStrided || hdr[r].start % 32 != r % 32 ||
+                                      (hdr[r].count > 0 && pcl::multigpu::stridedSlot (hdr[r].start, hdr[r].count - 1) >= n16.size ())
                                   : hdr[r].kind != pcl::multigpu::kRowNarrow || hdr[r].start % 8 != 0;
     }
     EXPECT_EQ (wrong, 0u) << "encoder " << knob;
     EXPECT_EQ (misaligned, 0u) << "encoder " << knob;
     EXPECT_GT (wide, rows / 10) << "encoder " << knob;
+  }
+}
+
+TEST_P (Smoothing, EncodeRejectsRowsOverTheLimit)
+{
+  // CUDA: a row of 128 entries (one more than k <= 127 allows) is an InvalidArgument from encode, not a
+  // wrapped start or a row cut short; 127 is encoded.
+  if (!pool_->device (0).isCuda ()) GTEST_SKIP () << "a CUDA path";
+  namespace d = pcl::multigpu::detail;
+  for (int longest : {127, 128}) {
+    std::mt19937 rng (11);
+    const std::size_t begin = 0, rows = 100, n = 5000;
+    std::vector<std::int64_t> off;
+    std::vector<std::int32_t> nbr;
+    randomRows (
+        rng, begin, rows, n, 300, [&] (std::size_t r) { return r == 37 ? longest : 20; }, [] (std::size_t) { return false; }, off, nbr);
+    std::unique_ptr<d::SmoothDevice> dev = d::makeCudaSmoothDevice (*pool_, 0);
+    const pcl::multigpu::Device& where = pool_->device (0);
+    pcl::multigpu::DeviceBuffer<std::int64_t> off_d (where, off.size ());
+    pcl::multigpu::DeviceBuffer<std::int32_t> nbr_d (where, nbr.size ());
+    dev->copy (off_d.data (), off.data (), off.size () * sizeof (std::int64_t));
+    dev->copy (nbr_d.data (), nbr.data (), nbr.size () * sizeof (std::int32_t));
+    dev->sync ();
+    pcl::multigpu::DeviceBuffer<pcl::multigpu::RowHeader> hdr;
+    pcl::multigpu::DeviceBuffer<std::int16_t> n16;
+    pcl::multigpu::DeviceBuffer<std::int32_t> n32;
+    if (longest > 127)
+      EXPECT_THROW (dev->encode (off_d.data (), nbr_d.data (), begin, rows, hdr, n16, n32), pcl::multigpu::InvalidArgument);
+    else
+      EXPECT_NO_THROW (dev->encode (off_d.data (), nbr_d.data (), begin, rows, hdr, n16, n32));
   }
 }
 

@@ -77,8 +77,8 @@ ellipticGabriel (const float* cx, const float* cy, const float* cz, int j, float
  *  reads a row 16 bytes a load by a thread a point (kRowStrided), in pieces of 8 entries (16 bytes) laid
  *  out by warps: the rows of 32 consecutive points (t / 32 within the device's range) take as many pieces
  *  as the longest of them needs, piece b of the row of lane l = t % 32 at piece 32 b + l of the group, so
- *  that a warp's load of its rows' piece b reads 512 consecutive bytes (a thread a point reading packed
- *  rows touches ~17 cache lines a load); start then counts pieces (stridedSlot). */
+ *  that a warp's load of its rows' piece b reads 512 consecutive bytes (the same rows padded one after
+ *  another, kRowNarrow with 8-entry pieces, touch ~17 cache lines a load); start then counts pieces (stridedSlot). */
 struct alignas (8) RowHeader
 {
   std::uint32_t start; ///< first entry in the 16-bit or the 32-bit list (kRowStrided: first piece of 8 entries)

@@ -5,6 +5,7 @@
 #include <cub/cub.cuh>
 
 #include <algorithm>
+#include <string>
 #include <type_traits>
 #include <vector>
 
@@ -12,6 +13,7 @@
 #include "pcl_multigpu/runtime/buffer.h"
 #include "pcl_multigpu/runtime/cuda_check.cuh"
 #include "pcl_multigpu/runtime/env.h"
+#include "pcl_multigpu/runtime/error.h"
 #include "pcl_multigpu/smoothing/smooth_backend.h"
 
 namespace pcl {
@@ -20,6 +22,10 @@ namespace detail {
 namespace {
 
 constexpr int kSmoothBlock = 256;
+
+/** \brief The most entries a row may hold (k <= 127, TaubinSmoother::build): encodeWarpKernel holds four a
+ *  lane, and the strided rows' 32-bit starts are sized for 16 pieces a row; encode throws above it. */
+constexpr int kMaxRow = 127;
 
 inline unsigned
 smoothBlocks (std::size_t n)
@@ -105,7 +111,8 @@ passKernel (const SmoothPoint* __restrict__ in, SmoothPoint* __restrict__ out, s
 // a block's points share their SM's L1, and 70% of the gathers of a run of 256 points fall in the run
 // itself, 8% more in the run before it (bench/NOTES-smoothing.md, counted at 2M points); measured, 128 was
 // the fastest (run 25: 64 to 1024 threads, 7.37 / 7.20 / 7.25 / 7.84 / 11.87 ms a pass). At least 1280 /
-// Block blocks an SM (48 registers; without the bound 64, and the pass 6.52 against 6.14 ms, run 26).
+// Block blocks an SM (48 registers at 64-256 threads, 64 at 512 and 1024; without the bound 64 at 128
+// threads, and the pass 6.52 against 6.14 ms, run 26).
 // Tried and dropped (run 26, H100, Table 2): the block's run and a halo copied into shared memory first
 // (9.00 / 10.17 / 16.00 ms a pass at halos of 256 / 512 / 1024 against 7.19 then), a block's rows taken in
 // order of kind and length (7.34), the row's full pieces without the bound test (6.22-6.92: more
@@ -162,8 +169,10 @@ passRowsKernel (const SmoothPoint* __restrict__ in, SmoothPoint* __restrict__ ou
 // point's row (coalesced, where one thread a point reads 32 rows 64 bytes apart in each load), gather their
 // neighbours and sum their shares, reduced by shuffles within the group. w = 2^(d^2 * neg_k), neg_k =
 // -log2(e) / sigma^2 (0: uniform weights, 2^0 = 1 exactly): the same Gaussian as taubinUpdate's expf to
-// within rounding (the passes are checked against a double reference; the devices of one backend agree
-// bit for bit, the summation order being fixed by the row).
+// within rounding, but for weights under 2^-126, which are 0 here (addShare's ex2.approx.ftz): a point
+// whose neighbours are all more than ~9.3 sigma away stays where it is, where the CPU's subnormal weights
+// would move it (the passes are checked against a double reference; the devices of one backend agree bit
+// for bit, the summation order being fixed by the row).
 template <int G>
 __global__ void __launch_bounds__ (kSmoothBlock)
 passLanesKernel (const SmoothPoint* __restrict__ in, SmoothPoint* __restrict__ out, std::size_t begin, std::size_t n,
@@ -236,10 +245,10 @@ launchLanes (cudaStream_t stream, const SmoothPoint* in, SmoothPoint* out, std::
 
 // The rows' kinds and their room: a narrow row takes its count rounded up to `pad` entries (8: 16-byte
 // aligned starts for passRowsKernel; 1: packed; 0: interleavedRoom, 8-byte aligned starts, for
-// passLanesRowsKernel).
+// passLanesRowsKernel). *longest: set to 1 where a row holds more than kMaxRow entries.
 __global__ void
 rowKindKernel (const std::int64_t* offsets, const std::int32_t* nbr, std::size_t begin, std::size_t rows, std::uint32_t pad,
-               std::uint32_t* cn, std::uint32_t* cw)
+               std::uint32_t* cn, std::uint32_t* cw, std::uint32_t* longest)
 {
   const std::size_t r = blockIdx.x * static_cast<std::size_t> (blockDim.x) + threadIdx.x;
   if (r >= rows) return;
@@ -250,6 +259,7 @@ rowKindKernel (const std::int64_t* offsets, const std::int32_t* nbr, std::size_t
     wide = wide || d > kMaxDelta16 || d < -kMaxDelta16;
   }
   const std::uint32_t c = static_cast<std::uint32_t> (offsets[r + 1] - offsets[r]);
+  if (c > static_cast<std::uint32_t> (kMaxRow)) *longest = 1u;
   cn[r] = wide ? 0u : pad ? (c + pad - 1) / pad * pad : static_cast<std::uint32_t> (interleavedRoom (static_cast<int> (c)));
   cw[r] = wide ? c : 0u;
 }
@@ -461,17 +471,26 @@ public:
     }
     DeviceBuffer<std::uint32_t> cn (device_, rows), cw (device_, rows), sn (device_, rows), sw (device_, rows);
     const std::uint32_t pad = layout_ == kAligned8 || layout_ == kStrided ? 8u : layout_ == kInterleaved ? 0u : 1u;
-    rowKindKernel<<<smoothBlocks (rows), kSmoothBlock, 0, stream_>>> (offsets, nbr, begin, rows, pad, cn.data (), cw.data ());
+    DeviceBuffer<std::uint32_t> longest (device_, 1);
+    PCL_MULTIGPU_CUDA_CHECK (cudaMemsetAsync (longest.data (), 0, sizeof (std::uint32_t), stream_));
+    rowKindKernel<<<smoothBlocks (rows), kSmoothBlock, 0, stream_>>> (offsets, nbr, begin, rows, pad, cn.data (), cw.data (), longest.data ());
     PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("rowKindKernel");
+    std::uint32_t too_long = 0;
+    PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (&too_long, longest.data (), sizeof (std::uint32_t), cudaMemcpyDeviceToHost, stream_));
+    sync ();
+    if (too_long)
+      throw InvalidArgument ("pcl_multigpu: the smoothing's neighbour rows hold at most " + std::to_string (kMaxRow) + " entries");
     const int ri = static_cast<int> (rows);
-    std::size_t temp = 0;
-    PCL_MULTIGPU_CUDA_CHECK (cub::DeviceScan::ExclusiveSum (nullptr, temp, cn.data (), sn.data (), ri, stream_)); // at most rows items
+    const std::size_t groups = (rows + 31) / 32; // kStrided's
+    std::size_t temp = 0, temp_groups = 0;
+    PCL_MULTIGPU_CUDA_CHECK (cub::DeviceScan::ExclusiveSum (nullptr, temp, cn.data (), sn.data (), ri, stream_));
+    PCL_MULTIGPU_CUDA_CHECK (cub::DeviceScan::ExclusiveSum (nullptr, temp_groups, cn.data (), sn.data (), static_cast<int> (groups), stream_));
+    temp = std::max (temp, temp_groups);
     DeviceBuffer<char> scratch (device_, std::max<std::size_t> (temp, 1));
     std::uint32_t last[4] = {0, 0, 0, 0};
     std::size_t n16_size = 0;
     if (layout_ == kStrided) {
       // The groups' room (pieces), their first pieces, then each narrow row's.
-      const std::size_t groups = (rows + 31) / 32;
       DeviceBuffer<std::uint32_t> gp (device_, groups), gs (device_, groups);
       groupRoomKernel<<<smoothBlocks (groups), kSmoothBlock, 0, stream_>>> (cn.data (), rows, gp.data ());
       PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("groupRoomKernel");

@@ -13,9 +13,11 @@
 namespace pcl_multigpu_examples {
 
 /** \brief Points and given normals (packed xyz each) of an xyz-normals text file or an ASCII PLY whose
- *  vertices start x y z nx ny nz. False when the file cannot be read or holds no such line. */
+ *  vertices start x y z nx ny nz; with `labels`, a seventh integer column where every line has one
+ *  (building.ply's segment_index), else labels left empty. False when the file cannot be read or holds
+ *  no such line. */
 inline bool
-readScanWithNormals (const std::string& path, std::vector<float>& pts, std::vector<float>& nrm)
+readScanWithNormals (const std::string& path, std::vector<float>& pts, std::vector<float>& nrm, std::vector<int>* labels = nullptr)
 {
   std::ifstream in (path);
   if (!in) return false;
@@ -26,13 +28,66 @@ readScanWithNormals (const std::string& path, std::vector<float>& pts, std::vect
   else
     in.seekg (0);
   float v[6];
+  bool all_labelled = true;
   while (std::getline (in, line)) {
     std::istringstream ls (line);
     if (!(ls >> v[0] >> v[1] >> v[2] >> v[3] >> v[4] >> v[5])) continue;
     pts.insert (pts.end (), v, v + 3);
     nrm.insert (nrm.end (), v + 3, v + 6);
+    int l = 0;
+    if (labels && all_labelled && (ls >> l)) labels->push_back (l);
+    else all_labelled = false;
   }
+  if (labels && (!all_labelled || labels->size () != pts.size () / 3)) labels->clear ();
   return !pts.empty ();
+}
+
+/** \brief The most an orientation constant over each labelled planar segment can agree in sign with
+ *  the given normals truth (packed xyz): in each segment (label >= 0) the larger of the two groups into
+ *  which the signs fall about the segment's principal axis (the leading eigenvector of the sum of n n^T,
+ *  by power iteration), every unlabelled point (label < 0: clutter) counted as agreeing. A consistent
+ *  orientation makes neighbours on a plane agree, so it cannot exceed this; where the given normals'
+ *  signs are mixed inside a plane (building.ply), the bound is below 1. */
+inline double
+planarSignBound (const std::vector<float>& truth, const std::vector<int>& labels)
+{
+  const std::size_t n = labels.size ();
+  if (!n) return 1.0;
+  int top = -1;
+  for (int l : labels) top = l > top ? l : top;
+  std::vector<double> m (9 * static_cast<std::size_t> (top + 1), 0.0);
+  for (std::size_t i = 0; i < n; ++i)
+    if (labels[i] >= 0)
+      for (int a = 0; a < 3; ++a)
+        for (int b = 0; b < 3; ++b) m[9 * static_cast<std::size_t> (labels[i]) + 3 * a + b] += double (truth[3 * i + a]) * truth[3 * i + b];
+  std::vector<double> axis (3 * static_cast<std::size_t> (top + 1));
+  for (int l = 0; l <= top; ++l) {
+    const double* M = &m[9 * static_cast<std::size_t> (l)];
+    double x[3] = {1.0, 0.7, 0.3};
+    for (int it = 0; it < 200; ++it) {
+      double y[3] = {0, 0, 0};
+      for (int a = 0; a < 3; ++a)
+        for (int b = 0; b < 3; ++b) y[a] += M[3 * a + b] * x[b];
+      const double len = std::sqrt (y[0] * y[0] + y[1] * y[1] + y[2] * y[2]);
+      if (!(len > 0)) break;
+      for (int a = 0; a < 3; ++a) x[a] = y[a] / len;
+    }
+    for (int a = 0; a < 3; ++a) axis[3 * static_cast<std::size_t> (l) + a] = x[a];
+  }
+  std::vector<std::size_t> pos (static_cast<std::size_t> (top + 1), 0), all (static_cast<std::size_t> (top + 1), 0);
+  std::size_t free_points = 0;
+  for (std::size_t i = 0; i < n; ++i) {
+    if (labels[i] < 0) {
+      ++free_points;
+      continue;
+    }
+    const double* x = &axis[3 * static_cast<std::size_t> (labels[i])];
+    ++all[static_cast<std::size_t> (labels[i])];
+    pos[static_cast<std::size_t> (labels[i])] += truth[3 * i] * x[0] + truth[3 * i + 1] * x[1] + truth[3 * i + 2] * x[2] > 0.0;
+  }
+  std::size_t best = free_points;
+  for (std::size_t l = 0; l < pos.size (); ++l) best += pos[l] > all[l] - pos[l] ? pos[l] : all[l] - pos[l];
+  return static_cast<double> (best) / static_cast<double> (n);
 }
 
 /** \brief Share of the finite normals n (packed xyz) that agree in sign with truth. */

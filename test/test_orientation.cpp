@@ -275,7 +275,8 @@ TEST_P (OrientBackend, BuildingScanAcrossCreases)
   // building.ply: roofs, walls and ground meeting at sharp edges, normals given outward. Crossing a
   // right-angled edge, n_u . n_v says nothing; the crease-aware relation (OrientGraph::relation) does.
   // Measured with k = 40 normals and k = 12 orientation: 86.9% in sign with the given normals (43% with
-  // Hoppe's n_u . n_v alone, the default). The 99% is not reached: this guards what there is.
+  // Hoppe's n_u . n_v alone, the default). The 99% is out of any orientation's reach on this file
+  // (BuildingGivenNormalsAreNoOrientation): this guards what there is.
   const std::string path = dataPath ("models/building.ply");
   if (path.empty ()) GTEST_SKIP () << noData ("models/building.ply");
   std::vector<float> pts, truth;
@@ -290,6 +291,36 @@ TEST_P (OrientBackend, BuildingScanAcrossCreases)
   std::printf ("[ info     ] building.ply: %.2f%% in sign crease-aware, %.2f%% Hoppe's\n", 100 * pcl_multigpu_examples::signAgreement (n, truth), 100 * pcl_multigpu_examples::signAgreement (hoppe, truth));
   EXPECT_GE (pcl_multigpu_examples::signAgreement (n, truth), 0.85);
   EXPECT_GT (pcl_multigpu_examples::signAgreement (n, truth), pcl_multigpu_examples::signAgreement (hoppe, truth));
+}
+
+TEST_P (OrientBackend, BuildingGivenNormalsAreNoOrientation)
+{
+  // building.ply's given normals are not a consistent orientation, so sign agreement with them cannot
+  // reach the 99% whatever the method: inside single planar segments (its segment_index) the
+  // signs are mixed (segment 1, a wall of 6,460 points: 730 point the other way, spread over the whole
+  // wall, at the same offset from its plane), so an orientation constant over each plane agrees with at
+  // most 98.41% of the points even with every unlabelled point counted as right; and the given normals'
+  // own axes, their signs scrambled, come back from the orientation (which makes neighbours agree) at
+  // 56.6% (crease-aware 44.2%), where a consistent reference (kitten.xyz, ScanWithGivenNormals) comes
+  // back whole.
+  const std::string path = dataPath ("models/building.ply");
+  if (path.empty ()) GTEST_SKIP () << noData ("models/building.ply");
+  std::vector<float> pts, truth;
+  std::vector<int> segment;
+  ASSERT_TRUE (pcl_multigpu_examples::readScanWithNormals (path, pts, truth, &segment));
+  ASSERT_EQ (segment.size (), pts.size () / 3);
+  const double bound = pcl_multigpu_examples::planarSignBound (truth, segment);
+  std::printf ("[ info     ] building.ply: at most %.2f%% for an orientation constant over each planar segment\n", 100 * bound);
+  EXPECT_LT (bound, 0.99);
+  EXPECT_GT (bound, 0.95);
+  std::vector<float> axes = truth;
+  for (std::size_t i = 0; i < axes.size () / 3; ++i)
+    if (rng_ () & 1)
+      for (int a = 0; a < 3; ++a) axes[3 * i + a] = -axes[3 * i + a];
+  mg::orientNormals (pool_, pts.data (), pts.size () / 3, axes.data ());
+  const double back = pcl_multigpu_examples::signAgreement (axes, truth);
+  std::printf ("[ info     ] building.ply: its own axes, signs scrambled, oriented: %.2f%% in sign with it\n", 100 * back);
+  EXPECT_LT (std::max (back, 1.0 - back), 0.9);
 }
 
 INSTANTIATE_TEST_SUITE_P (Backends, OrientBackend, testing::ValuesIn (backendSpecs ()), specName);

@@ -251,6 +251,28 @@ randomRows (std::mt19937& rng, std::size_t begin, std::size_t rows, std::size_t 
   }
 }
 
+/** \brief CSR rows uploaded to a device and encoded there (the encoder and pass tests). */
+struct EncodedRows
+{
+  pcl::multigpu::DeviceBuffer<std::int64_t> off;
+  pcl::multigpu::DeviceBuffer<std::int32_t> nbr;
+  pcl::multigpu::DeviceBuffer<pcl::multigpu::RowHeader> hdr;
+  pcl::multigpu::DeviceBuffer<std::int16_t> n16;
+  pcl::multigpu::DeviceBuffer<std::int32_t> n32;
+
+  void
+  upload (pcl::multigpu::detail::SmoothDevice& dev, const pcl::multigpu::Device& where, const std::vector<std::int64_t>& o,
+          const std::vector<std::int32_t>& b)
+  {
+    off.reserve (where, o.size ());
+    nbr.reserve (where, b.size ());
+    dev.copy (off.data (), o.data (), o.size () * sizeof (std::int64_t));
+    dev.copy (nbr.data (), b.data (), b.size () * sizeof (std::int32_t));
+    dev.sync ();
+  }
+  void encode (pcl::multigpu::detail::SmoothDevice& dev, std::size_t begin, std::size_t rows) { dev.encode (off.data (), nbr.data (), begin, rows, hdr, n16, n32); }
+};
+
 } // namespace
 
 TEST (Gabriel, HandExample)
@@ -351,16 +373,12 @@ TEST_P (Smoothing, EncoderSortsTheRowsByPosition)
       const EnvSetting stride ("PCL_MULTIGPU_SMOOTH_STRIDED", strided ? "1" : "0");
       dev = cuda ? d::makeCudaSmoothDevice (*pool_, 0) : d::makeCpuSmoothDevice (*pool_, 0);
     }
-    const pcl::multigpu::Device& where = pool_->device (0);
-    pcl::multigpu::DeviceBuffer<std::int64_t> off_d (where, off.size ());
-    pcl::multigpu::DeviceBuffer<std::int32_t> nbr_d (where, nbr.size ());
-    dev->copy (off_d.data (), off.data (), off.size () * sizeof (std::int64_t));
-    dev->copy (nbr_d.data (), nbr.data (), nbr.size () * sizeof (std::int32_t));
-    dev->sync ();
-    pcl::multigpu::DeviceBuffer<pcl::multigpu::RowHeader> hdr_d;
-    pcl::multigpu::DeviceBuffer<std::int16_t> n16_d;
-    pcl::multigpu::DeviceBuffer<std::int32_t> n32_d;
-    dev->encode (off_d.data (), nbr_d.data (), begin, rows, hdr_d, n16_d, n32_d);
+    EncodedRows e;
+    e.upload (*dev, pool_->device (0), off, nbr);
+    e.encode (*dev, begin, rows);
+    const auto& hdr_d = e.hdr;
+    const auto& n16_d = e.n16;
+    const auto& n32_d = e.n32;
     std::vector<pcl::multigpu::RowHeader> hdr (hdr_d.size ());
     std::vector<std::int16_t> n16 (n16_d.size ());
     std::vector<std::int32_t> n32 (n32_d.size ());
@@ -406,19 +424,12 @@ TEST_P (Smoothing, EncodeRejectsRowsOverTheLimit)
     randomRows (
         rng, begin, rows, n, 300, [&] (std::size_t r) { return r == 37 ? longest : 20; }, [] (std::size_t) { return false; }, off, nbr);
     std::unique_ptr<d::SmoothDevice> dev = d::makeCudaSmoothDevice (*pool_, 0);
-    const pcl::multigpu::Device& where = pool_->device (0);
-    pcl::multigpu::DeviceBuffer<std::int64_t> off_d (where, off.size ());
-    pcl::multigpu::DeviceBuffer<std::int32_t> nbr_d (where, nbr.size ());
-    dev->copy (off_d.data (), off.data (), off.size () * sizeof (std::int64_t));
-    dev->copy (nbr_d.data (), nbr.data (), nbr.size () * sizeof (std::int32_t));
-    dev->sync ();
-    pcl::multigpu::DeviceBuffer<pcl::multigpu::RowHeader> hdr;
-    pcl::multigpu::DeviceBuffer<std::int16_t> n16;
-    pcl::multigpu::DeviceBuffer<std::int32_t> n32;
+    EncodedRows e;
+    e.upload (*dev, pool_->device (0), off, nbr);
     if (longest > 127)
-      EXPECT_THROW (dev->encode (off_d.data (), nbr_d.data (), begin, rows, hdr, n16, n32), pcl::multigpu::InvalidArgument);
+      EXPECT_THROW (e.encode (*dev, begin, rows), pcl::multigpu::InvalidArgument);
     else
-      EXPECT_NO_THROW (dev->encode (off_d.data (), nbr_d.data (), begin, rows, hdr, n16, n32));
+      EXPECT_NO_THROW (e.encode (*dev, begin, rows));
   }
 }
 
@@ -486,18 +497,16 @@ TEST_P (Smoothing, PassKernelsAgreeOnEveryRowLength)
           strided ("PCL_MULTIGPU_SMOOTH_STRIDED", k.strided);
       dev = d::makeCudaSmoothDevice (*pool_, 0);
     }
-    pcl::multigpu::DeviceBuffer<std::int64_t> off_d (where, off.size ());
-    pcl::multigpu::DeviceBuffer<std::int32_t> nbr_d (where, nbr.size ());
+    EncodedRows e;
+    e.upload (*dev, where, off, nbr);
     pcl::multigpu::DeviceBuffer<pcl::multigpu::SmoothPoint> in (where, n), out (where, n);
-    dev->copy (off_d.data (), off.data (), off.size () * sizeof (std::int64_t));
-    dev->copy (nbr_d.data (), nbr.data (), nbr.size () * sizeof (std::int32_t));
     dev->copy (in.data (), P.data (), n * sizeof (pcl::multigpu::SmoothPoint));
     dev->copy (out.data (), P.data (), n * sizeof (pcl::multigpu::SmoothPoint));
     dev->sync ();
-    pcl::multigpu::DeviceBuffer<pcl::multigpu::RowHeader> hdr;
-    pcl::multigpu::DeviceBuffer<std::int16_t> n16;
-    pcl::multigpu::DeviceBuffer<std::int32_t> n32;
-    dev->encode (off_d.data (), nbr_d.data (), begin, rows, hdr, n16, n32);
+    e.encode (*dev, begin, rows);
+    const auto& hdr = e.hdr;
+    const auto& n16 = e.n16;
+    const auto& n32 = e.n32;
     dev->pass (in.data (), out.data (), begin, begin + rows, hdr.data (), n16.data (), n32.data (), 0.63f, 1.f / (0.05f * 0.05f));
     got.emplace_back (n);
     dev->copy (got.back ().data (), out.data (), n * sizeof (pcl::multigpu::SmoothPoint));

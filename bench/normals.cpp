@@ -138,7 +138,7 @@ scanQuality (const mg::DevicePool::Ptr& pool, const std::string& dir, int k, int
                "the largest z toward +z, so a closed scan may come out all inward for both)\n",
                k, ko);
   std::printf ("%-24s %8s %14s %14s %14s\n", "scan", "points", "pcl_multigpu", "crease-aware", "CGAL");
-  for (const char* name : {"models/kitten.xyz", "models/building.ply"}) {
+  for (const char* name : {"models/kitten.xyz", "models/cube.pwn", "models/building.ply"}) {
     std::vector<float> pts, truth;
     std::vector<int> segment;
     if (!pcl_multigpu_examples::readScanWithNormals (dir + "/" + name, pts, truth, &segment)) {

@@ -179,8 +179,9 @@ TEST_P (OrientBackend, PiecesGetOneRootEachAndViewpointAnchors)
 TEST_P (OrientBackend, ScanWithGivenNormals)
 {
   // kitten.xyz carries oriented normals. (cube.pwn's are not: every one has a non-negative axis
-  // component, on opposite faces alike, so sign agreement with it means nothing; building.ply is
-  // the open, sharp-edged case still to be met, see the normals issue.)
+  // component, on opposite faces alike, so sign agreement with it means nothing (its own axes oriented
+  // agree 49.9% with it, bench/normals); building.ply's signs are mixed inside its planes:
+  // BuildingGivenNormalsAreNoOrientation.)
   for (const char* name : {"models/kitten.xyz"}) {
     const std::string path = dataPath (name);
     if (path.empty ()) GTEST_SKIP () << noData (name);

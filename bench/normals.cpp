@@ -209,25 +209,17 @@ scanQuality (const mg::DevicePool::Ptr& pool, const std::string& dir, int k, int
       }
       std::printf ("%-24s given normals: %.2f%% of the %d-NN pairs opposite (dot < -0.5); %.2f%% of the points opposite to most of their neighbours\n",
                    "", pairs ? 100.0 * opposite / pairs : 0.0, ko, 100.0 * lonely / n);
-      // Whether the given normals are an orientation at all: their own axes, signs scrambled, oriented
-      // (a consistent reference comes back whole: kitten 100%); and, where the file labels planar
-      // segments, the most any orientation constant over each plane can agree with them.
-      std::vector<float> axes = truth;
-      std::uint64_t h = 0x9e3779b97f4a7c15ull;
-      for (std::size_t i = 0; i < n; ++i) {
-        h ^= h << 13;
-        h ^= h >> 7;
-        h ^= h << 17;
-        if (h & 1)
-          for (int a = 0; a < 3; ++a) axes[3 * i + a] = -axes[3 * i + a];
-      }
-      std::vector<float> axes_crease = axes;
+      // Whether the given normals are an orientation at all: their own axes oriented (the result does not
+      // depend on the signs it is given: the relations and the anchor flip with them), where a consistent
+      // reference comes back whole (kitten 100%); and, where the file labels planar segments, the most any
+      // orientation constant over each plane can agree with them.
+      std::vector<float> axes = truth, axes_crease = truth;
       mg::OrientationOptions oa;
       oa.k = ko;
       mg::orientNormals (pool, pts.data (), n, axes.data (), oa);
       oa.crease_aware = true;
       mg::orientNormals (pool, pts.data (), n, axes_crease.data (), oa);
-      std::printf ("%-24s the given normals' own axes, signs scrambled, oriented: %.2f%% (crease-aware %.2f%%) in sign with them\n", "",
+      std::printf ("%-24s the given normals' own axes oriented: %.2f%% (crease-aware %.2f%%) in sign with them\n", "",
                    100 * pcl_multigpu_examples::signAgreement (axes, truth), 100 * pcl_multigpu_examples::signAgreement (axes_crease, truth));
       if (!segment.empty ())
         std::printf ("%-24s planar segments: at most %.2f%% in sign for any orientation constant over each plane (unlabelled points counted as right)\n",

@@ -10,6 +10,8 @@
 #include <string>
 #include <vector>
 
+#include "pcl_multigpu/normals/normal_kernel.h"
+
 namespace pcl_multigpu_examples {
 
 /** \brief Points and given normals (packed xyz each) of an xyz-normals text file or an ASCII PLY whose
@@ -38,14 +40,14 @@ readScanWithNormals (const std::string& path, std::vector<float>& pts, std::vect
     if (labels && all_labelled && (ls >> l)) labels->push_back (l);
     else all_labelled = false;
   }
-  if (labels && (!all_labelled || labels->size () != pts.size () / 3)) labels->clear ();
+  if (labels && !all_labelled) labels->clear ();
   return !pts.empty ();
 }
 
 /** \brief The most an orientation constant over each labelled planar segment can agree in sign with
  *  the given normals truth (packed xyz): in each segment (label >= 0) the larger of the two groups into
- *  which the signs fall about the segment's principal axis (the leading eigenvector of the sum of n n^T,
- *  by power iteration), every unlabelled point (label < 0: clutter) counted as agreeing. A consistent
+ *  which the signs fall about the segment's principal axis (the leading eigenvector of the sum of n n^T:
+ *  the smallest of its negation, by the normals' eigensolver), every unlabelled point (label < 0: clutter) counted as agreeing. A consistent
  *  orientation makes neighbours on a plane agree, so it cannot exceed this; where the given normals'
  *  signs are mixed inside a plane (building.ply), the bound is below 1. */
 inline double
@@ -55,24 +57,19 @@ planarSignBound (const std::vector<float>& truth, const std::vector<int>& labels
   if (!n) return 1.0;
   int top = -1;
   for (int l : labels) top = l > top ? l : top;
-  std::vector<double> m (9 * static_cast<std::size_t> (top + 1), 0.0);
+  // -sum n n^T a segment, as a00 a01 a02 a11 a12 a22.
+  std::vector<double> m (6 * static_cast<std::size_t> (top + 1), 0.0);
   for (std::size_t i = 0; i < n; ++i)
-    if (labels[i] >= 0)
-      for (int a = 0; a < 3; ++a)
-        for (int b = 0; b < 3; ++b) m[9 * static_cast<std::size_t> (labels[i]) + 3 * a + b] += double (truth[3 * i + a]) * truth[3 * i + b];
+    if (labels[i] >= 0) {
+      double* M = &m[6 * static_cast<std::size_t> (labels[i])];
+      const float* t = &truth[3 * i];
+      M[0] -= double (t[0]) * t[0], M[1] -= double (t[0]) * t[1], M[2] -= double (t[0]) * t[2];
+      M[3] -= double (t[1]) * t[1], M[4] -= double (t[1]) * t[2], M[5] -= double (t[2]) * t[2];
+    }
   std::vector<double> axis (3 * static_cast<std::size_t> (top + 1));
   for (int l = 0; l <= top; ++l) {
-    const double* M = &m[9 * static_cast<std::size_t> (l)];
-    double x[3] = {1.0, 0.7, 0.3};
-    for (int it = 0; it < 200; ++it) {
-      double y[3] = {0, 0, 0};
-      for (int a = 0; a < 3; ++a)
-        for (int b = 0; b < 3; ++b) y[a] += M[3 * a + b] * x[b];
-      const double len = std::sqrt (y[0] * y[0] + y[1] * y[1] + y[2] * y[2]);
-      if (!(len > 0)) break;
-      for (int a = 0; a < 3; ++a) x[a] = y[a] / len;
-    }
-    for (int a = 0; a < 3; ++a) axis[3 * static_cast<std::size_t> (l) + a] = x[a];
+    double lambda = 0, trace = 0;
+    pcl::multigpu::smallestEigen (&m[6 * static_cast<std::size_t> (l)], lambda, &axis[3 * static_cast<std::size_t> (l)], trace);
   }
   std::vector<std::size_t> pos (static_cast<std::size_t> (top + 1), 0), all (static_cast<std::size_t> (top + 1), 0);
   std::size_t free_points = 0;

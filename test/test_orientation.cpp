@@ -300,9 +300,9 @@ TEST_P (OrientBackend, BuildingGivenNormalsAreNoOrientation)
   // reach the 99% whatever the method: inside single planar segments (its segment_index) the
   // signs are mixed (segment 1, a wall of 6,460 points: 730 point the other way, spread over the whole
   // wall, at the same offset from its plane), so an orientation constant over each plane agrees with at
-  // most 98.41% of the points even with every unlabelled point counted as right; and the given normals'
-  // own axes, their signs scrambled, come back from the orientation (which makes neighbours agree) at
-  // 56.6% (crease-aware 44.2%), where a consistent reference (kitten.xyz, ScanWithGivenNormals) comes
+  // most 98.41% of the points even with every unlabelled point counted as right; and the given normals
+  // themselves come back from the orientation (which makes neighbours agree, whatever signs it is given)
+  // at 56.6% (crease-aware 44.2%), where a consistent reference (kitten.xyz, ScanWithGivenNormals) comes
   // back whole.
   const std::string path = dataPath ("models/building.ply");
   if (path.empty ()) GTEST_SKIP () << noData ("models/building.ply");
@@ -315,12 +315,9 @@ TEST_P (OrientBackend, BuildingGivenNormalsAreNoOrientation)
   EXPECT_LT (bound, 0.99);
   EXPECT_GT (bound, 0.95);
   std::vector<float> axes = truth;
-  for (std::size_t i = 0; i < axes.size () / 3; ++i)
-    if (rng_ () & 1)
-      for (int a = 0; a < 3; ++a) axes[3 * i + a] = -axes[3 * i + a];
   mg::orientNormals (pool_, pts.data (), pts.size () / 3, axes.data ());
   const double back = pcl_multigpu_examples::signAgreement (axes, truth);
-  std::printf ("[ info     ] building.ply: its own axes, signs scrambled, oriented: %.2f%% in sign with it\n", 100 * back);
+  std::printf ("[ info     ] building.ply: its own normals oriented: %.2f%% in sign with them\n", 100 * back);
   EXPECT_LT (std::max (back, 1.0 - back), 0.9);
 }
 

@@ -114,14 +114,20 @@ interleavedRoom (int c)
   return (c & ~15) + 4 * (tail < 4 ? tail : 4);
 }
 
+/** \brief Where entry c of narrow row h (kRowNarrow, kRowInterleaved or kRowStrided) is in the 16-bit list. */
+PCL_MULTIGPU_HD std::size_t
+narrowSlot (const RowHeader& h, int c)
+{
+  if (h.kind == kRowStrided) return stridedSlot (h.start, c);
+  return h.start + static_cast<std::size_t> (h.kind == kRowInterleaved ? rowSlot (c) : c);
+}
+
 /** \brief Neighbour c of point i (sorted positions). */
 PCL_MULTIGPU_HD std::size_t
 rowNeighbour (const RowHeader& h, std::size_t i, const std::int16_t* n16, const std::int32_t* n32, int c)
 {
   if (h.kind == kRowWide) return static_cast<std::size_t> (n32[h.start + c]);
-  const std::size_t at = h.kind == kRowStrided ? stridedSlot (h.start, c)
-                                               : h.start + static_cast<std::size_t> (h.kind == kRowInterleaved ? rowSlot (c) : c);
-  return static_cast<std::size_t> (static_cast<std::int64_t> (i) + n16[at]);
+  return static_cast<std::size_t> (static_cast<std::int64_t> (i) + n16[narrowSlot (h, c)]);
 }
 
 /** \brief One Taubin update of point i: P holds the positions the neighbour indices refer to. */

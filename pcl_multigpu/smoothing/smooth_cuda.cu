@@ -264,14 +264,6 @@ rowKindKernel (const std::int64_t* offsets, const std::int32_t* nbr, std::size_t
   cw[r] = wide ? c : 0u;
 }
 
-/** \brief Where entry k of narrow row h goes in the 16-bit list (every narrow layout). */
-__device__ __forceinline__ std::size_t
-narrowSlot (const RowHeader& h, int k)
-{
-  if (h.kind == kRowStrided) return stridedSlot (h.start, k);
-  return h.start + static_cast<std::size_t> (h.kind == kRowInterleaved ? rowSlot (k) : k);
-}
-
 // kStrided: the pieces a warp's 32 rows take (32 times the most pieces of 8 entries any of its narrow rows
 // needs; cn holds the rows' counts rounded up to 8, 0 for wide rows).
 __global__ void

@@ -61,6 +61,7 @@ set (ENGINE_SOURCES
   pcl_multigpu/smoothing/smooth_cpu.cpp
   pcl_multigpu/geodesic/geodesic_distance.cpp
   pcl_multigpu/geodesic/geodesic_path.cpp
+  pcl_multigpu/segmentation/host_search.cpp
   pcl_multigpu/segmentation/protrusion.cpp
   pcl_multigpu/segmentation/boundary_cut.cpp
   pcl_multigpu/icp/icp_engine.cpp

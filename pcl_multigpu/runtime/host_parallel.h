@@ -1,13 +1,16 @@
 /** \file host_parallel.h
- *  \brief Internal: a loop over chunks of [0, n) on the host's OpenMP threads that stays parallel when it is
- *  called from inside a parallel region. There (an OpenMP task of the segmentation's deeper level, say) a
- *  nested `omp parallel` runs on one thread, OpenMP's nesting being off: the chunks become tasks of the
- *  enclosing team (explicit tasks in a task group), which its idle threads take. Elsewhere an ordinary parallel for.
+ *  \brief Internal: work on the host's OpenMP threads that stays parallel when it is called from inside a
+ *  parallel region (an OpenMP task of the segmentation's deeper level, say), where a nested `omp parallel`
+ *  runs on one thread, OpenMP's nesting being off. Three forms: a loop over chunks (hostParallelChunks()),
+ *  a group of tasks started as they become known (HostTaskGroup), and a loop of tasks that may throw
+ *  (hostParallelFor()).
  *
- *  f(begin, end) is called once for each chunk [c * chunk, min(n, (c + 1) * chunk)), on some thread, in
- *  no particular order; f must not throw (an exception would end the program, as from any OpenMP
- *  region). A chunk's body contains no task scheduling point of its own, so per-thread scratch
- *  (thread_local) is never shared by two chunks at once. */
+ *  hostParallelChunks(): inside a region the chunks become tasks of the enclosing team (explicit tasks in
+ *  a task group), which its idle threads take; elsewhere an ordinary parallel for. f(begin, end) is called
+ *  once for each chunk [c * chunk, min(n, (c + 1) * chunk)), on some thread, in no particular order; f
+ *  must not throw (an exception would end the program, as from any OpenMP region). A chunk's body
+ *  contains no task scheduling point of its own, so per-thread scratch (thread_local) is never shared by
+ *  two chunks at once. */
 #pragma once
 
 #include <omp.h>
@@ -15,6 +18,8 @@
 #include <algorithm>
 #include <cstddef>
 #include <cstdint>
+
+#include "pcl_multigpu/runtime/error.h"
 
 namespace pcl {
 namespace multigpu {
@@ -45,6 +50,71 @@ hostParallelChunks (std::size_t n, std::size_t chunk, F&& f)
 #pragma omp parallel for schedule(dynamic, 1)
     for (std::int64_t c = 0; c < chunks; ++c) body (c);
   }
+}
+
+/** \brief Tasks on the host's OpenMP threads, for work that a loop of equal chunks does not fit: tasks
+ *  started as their inputs become known, of unequal sizes, that may throw. run (body) runs body on one
+ *  thread of a new parallel region, or, called from inside a region (a task of an enclosing group, a
+ *  chunk of hostParallelChunks()), inside a task group of that region, so that nested work shares the
+ *  enclosing team's threads instead of running on one (OpenMP's nesting being off). Inside the body,
+ *  spawn (f) starts f as a task. run() returns once every task is done and rethrows the first exception
+ *  that the body or a task threw; the tasks not yet started when one has thrown are skipped. */
+class HostTaskGroup
+{
+public:
+  template <typename F>
+  void
+  run (F&& body)
+  {
+    auto guarded = [&] {
+      try {
+        body ();
+      } catch (...) {
+        error_.capture ();
+      }
+    };
+    if (omp_in_parallel ()) {
+#pragma omp taskgroup
+      guarded ();
+    } else {
+#pragma omp parallel
+#pragma omp single
+      guarded (); // the barrier closing the single construct waits for the tasks
+    }
+    error_.rethrow ();
+  }
+
+  /** \brief Start f (copied) as a task; only from inside run()'s body or a task of it. */
+  template <typename F>
+  void
+  spawn (F f)
+  {
+#pragma omp task firstprivate(f)
+    {
+      if (!error_.any ()) {
+        try {
+          f ();
+        } catch (...) {
+          error_.capture ();
+        }
+      }
+    }
+  }
+
+private:
+  FirstError error_;
+};
+
+/** \brief f(i) for every i in [0, count), each a task of a HostTaskGroup: for iterations of unequal cost
+ *  (whole searches) that may throw; the first exception is rethrown once all are done. */
+template <typename F>
+void
+hostParallelFor (std::size_t count, F f)
+{
+  HostTaskGroup tasks;
+  tasks.run ([&] {
+    for (std::size_t i = 0; i < count; ++i) tasks.spawn ([&f, i] { f (i); });
+  });
 }
 
 } // namespace detail

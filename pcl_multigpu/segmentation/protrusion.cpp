@@ -17,13 +17,14 @@
 #include "pcl_multigpu/runtime/host_parallel.h"
 #include "pcl_multigpu/runtime/trace.h"
 #include "pcl_multigpu/segmentation/boundary_cut.h"
+#include "pcl_multigpu/segmentation/host_search.h"
 
 namespace pcl {
 namespace multigpu {
 
 namespace {
 
-constexpr double kInf = std::numeric_limits<double>::infinity ();
+using namespace segmentation;
 
 /** \brief Graphs below this many points are searched on the host even with CUDA devices: a device field
  *  is latency-bound (about 10 ms at 156k points, against about 18 ms on one host core), and a
@@ -35,411 +36,6 @@ constexpr std::size_t kDeviceMinPoints = 100000;
  *  fields then cost less than the host's pruned searches (the function step 1.5 s against 2.7 s at 1.8M
  *  points on an H200 and 16 cores; 300 ms against 200 ms at 156k). */
 constexpr std::size_t kDeviceSamplingPoints = 1000000;
-
-/** \brief Whether the calling thread's next single-source field goes to the search's devices: with a
- *  search, on the even threads only; the odd ones run host searches meanwhile. The device's lanes are
- *  latency-bound and slow each other down, so half of them and the host together finish sooner (156k
- *  points, 16 threads, an H200: the salient rows, when they were single-source fields, 177 ms with half
- *  of the threads on the device, 257 ms with all of them; they are now one distancesBetween call).
- *  Either way the same distances, bit for bit. */
-bool
-onDevice (const GeodesicSearch* search)
-{
-  return search && omp_get_thread_num () % 2 == 0;
-}
-
-/** \brief Work on the OpenMP threads as tasks. run() opens a parallel region, one of whose threads runs
- *  the body, or, called from inside one (a part of the deeper level is itself a task), a task group of it, so
- *  that nested work shares the region's threads instead of running serially; spawn() starts a task from
- *  inside run()'s body. run() returns once every task is done and rethrows the first exception of any. */
-class Tasks
-{
-public:
-  template <typename F>
-  void
-  run (F&& body)
-  {
-    auto guarded = [&] {
-      try {
-        body ();
-      } catch (...) {
-        error_.capture ();
-      }
-    };
-    if (omp_in_parallel ()) {
-#pragma omp taskgroup
-      guarded ();
-    } else {
-#pragma omp parallel
-#pragma omp single
-      guarded (); // the barrier closing the single construct waits for the tasks
-    }
-    error_.rethrow ();
-  }
-
-  template <typename F>
-  void
-  spawn (F f)
-  {
-#pragma omp task firstprivate(f)
-    {
-      if (!error_.any ()) {
-        try {
-          f ();
-        } catch (...) {
-          error_.capture ();
-        }
-      }
-    }
-  }
-
-private:
-  FirstError error_;
-};
-
-/** \brief f(i) for every i in [0, count), each a task (Tasks). */
-template <typename F>
-void
-parallelFor (std::size_t count, F f)
-{
-  Tasks tasks;
-  tasks.run ([&] {
-    for (std::size_t i = 0; i < count; ++i) tasks.spawn ([&f, i] { f (i); });
-  });
-}
-
-/** \brief A min-heap of points keyed by their entries of a distance array: 4-ary and indexed, so that a
- *  lowered distance moves its point up in place (no stale entries: about twice as fast as a binary heap
- *  of (distance, point) pairs at 150k-2M points). With kTies, equal keys are ordered by tie[point] (the
- *  original numbering of a renumbered graph: the pair heap's order), or by the point itself where tie is
- *  null (a pair heap's order on the graph's own numbering); without, arbitrarily (and the
- *  comparisons stay plain ones: the distances-only searches). The positions are kept between searches
- *  (-1: not in it). */
-template <bool kTies>
-class PointHeapT
-{
-public:
-  /** \brief Keys from `key` (n entries) for the next search. */
-  void
-  reset (const double* key, std::size_t n, const std::int32_t* tie = nullptr)
-  {
-    key_ = key;
-    tie_ = tie;
-    if (pos_.size () < n) pos_.resize (n, -1);
-  }
-  bool empty () const { return heap_.empty (); }
-  /** \brief The point of smallest key (not empty). */
-  std::int32_t top () const { return heap_.front (); }
-  /** \brief Insert v, or move it up after its key was lowered. */
-  void
-  update (std::int32_t v)
-  {
-    const std::int32_t at = pos_[static_cast<std::size_t> (v)];
-    if (at >= 0) {
-      up (static_cast<std::size_t> (at));
-    } else {
-      heap_.push_back (v);
-      up (heap_.size () - 1);
-    }
-  }
-  /** \brief Remove and return the point of smallest key. */
-  std::int32_t
-  pop ()
-  {
-    const std::int32_t top = heap_.front ();
-    pos_[static_cast<std::size_t> (top)] = -1;
-    const std::int32_t last = heap_.back ();
-    heap_.pop_back ();
-    if (!heap_.empty ()) {
-      heap_.front () = last;
-      down (0);
-    }
-    return top;
-  }
-  /** \brief Empty it (a search stopped early). */
-  void
-  clear ()
-  {
-    for (std::int32_t v : heap_) pos_[static_cast<std::size_t> (v)] = -1;
-    heap_.clear ();
-  }
-
-private:
-  /** \brief Whether a (key ka) comes before b (key kb). */
-  bool
-  before (std::int32_t a, double ka, std::int32_t b, double kb) const
-  {
-    if (!kTies) return ka < kb;
-    return ka < kb || (ka == kb && (tie_ ? tie_[static_cast<std::size_t> (a)] < tie_[static_cast<std::size_t> (b)] : a < b));
-  }
-  void
-  place (std::size_t i, std::int32_t v)
-  {
-    heap_[i] = v;
-    pos_[static_cast<std::size_t> (v)] = static_cast<std::int32_t> (i);
-  }
-  void
-  up (std::size_t i)
-  {
-    const std::int32_t v = heap_[i];
-    const double k = key_[static_cast<std::size_t> (v)];
-    while (i > 0) {
-      const std::size_t parent = (i - 1) / 4;
-      const std::int32_t p = heap_[parent];
-      if (!before (v, k, p, key_[static_cast<std::size_t> (p)])) break;
-      place (i, p);
-      i = parent;
-    }
-    place (i, v);
-  }
-  void
-  down (std::size_t i)
-  {
-    const std::int32_t v = heap_[i];
-    const double k = key_[static_cast<std::size_t> (v)];
-    const std::size_t n = heap_.size ();
-    for (;;) {
-      const std::size_t first = 4 * i + 1;
-      if (first >= n) break;
-      std::size_t best = first;
-      std::int32_t bv = heap_[first];
-      double bk = key_[static_cast<std::size_t> (bv)];
-      for (std::size_t c = first + 1; c < std::min (first + 4, n); ++c) {
-        const std::int32_t cv = heap_[c];
-        const double ck = key_[static_cast<std::size_t> (cv)];
-        if (before (cv, ck, bv, bk)) {
-          bk = ck;
-          bv = cv;
-          best = c;
-        }
-      }
-      if (!before (bv, bk, v, k)) break;
-      place (i, bv);
-      i = best;
-    }
-    place (i, v);
-  }
-
-  const double* key_ = nullptr;
-  const std::int32_t* tie_ = nullptr;
-  std::vector<std::int32_t> heap_;
-  std::vector<std::int32_t> pos_;
-};
-using PointHeap = PointHeapT<false>;
-
-/** \brief The graph the host searches run on: g's points renumbered in breadthFirstOrder(), each edge's
- *  neighbour and length side by side. Neighbours in the graph are then near in memory (g's own order is
- *  the cloud's: on the figure at 1.6M points an edge joins points 116k apart on average, 1.4k here; a
- *  host field 470 ms -> 245 ms, a multi-source one 860 ms -> 460 ms, on 2 cores). Only the memory order
- *  changes: every distance is the same fold of the same lengths, and where an order decides (the
- *  farthest point, a field's ties) the original numbers do (to_old). Built once per graph the
- *  segmentation works on (about two fields' time: 480 ms there, most of it the first touch of its
- *  pages), shared by all of its fields (over a hundred on the first level). */
-/** \brief Graphs of fewer points keep their own numbering on the host: they fit in the caches, and the
- *  renumbering and the fields' reordering cost more than they save (the figure, 2 cores: 43k points, the
- *  function step 171 -> 213 ms renumbered; 156k even; 1.6M a field 2x faster). */
-constexpr std::size_t kRenumberMinPoints = 300000;
-
-struct HostGraph
-{
-  struct Edge
-  {
-    std::int32_t v;
-    float length;
-  };
-  std::size_t n = 0;
-  bool renumbered = false;          ///< false: g's own numbering (small graphs, kRenumberMinPoints)
-  std::vector<std::int32_t> to_new; ///< g's point i is point to_new[i] here
-  std::vector<std::int32_t> to_old; ///< point j here is g's to_old[j]
-  std::vector<std::int64_t> offsets;
-  std::vector<Edge> edges;
-
-  /** `order`: breadthFirstOrder (g) when the caller has it (else computed here, where renumbered). */
-  explicit HostGraph (const GeodesicGraph& g, const std::vector<std::int32_t>* order = nullptr)
-      : n (g.n)
-  {
-    renumbered = n >= kRenumberMinPoints;
-    if (!renumbered) {
-      edges.reserve (g.nbr.size ());
-      to_new.resize (n);
-      for (std::size_t i = 0; i < n; ++i) to_new[i] = static_cast<std::int32_t> (i);
-      to_old = to_new;
-      offsets = g.offsets;
-      for (std::size_t e = 0; e < g.nbr.size (); ++e) edges.push_back ({g.nbr[e], g.length[e]});
-      return;
-    }
-    to_old = order && order->size () == n ? *order : breadthFirstOrder (g);
-    // The rows in the new order, in parallel (their gathers from g's random order were most of the time;
-    // hostParallelChunks: a part of the deeper level builds its graph inside a task).
-    permutedRowOffsets (g, to_old, to_new, offsets);
-    edges.resize (g.nbr.size ());
-    detail::hostParallelChunks (n, 4096, [&] (std::size_t j0, std::size_t j1) {
-      for (std::size_t j = j0; j < j1; ++j) {
-        const std::size_t u = static_cast<std::size_t> (to_old[j]);
-        std::size_t o = static_cast<std::size_t> (offsets[j]);
-        for (std::int64_t e = g.offsets[u]; e < g.offsets[u + 1]; ++e, ++o)
-          edges[o] = {to_new[static_cast<std::size_t> (g.nbr[static_cast<std::size_t> (e)])], g.length[static_cast<std::size_t> (e)]};
-      }
-    });
-  }
-};
-
-/** \brief The host single-source Dijkstra the steps below share, distances only, on the renumbered graph
- *  (h's numbers throughout): from `source`, over dist (n entries, lowered in place: a point is relaxed
- *  only to a distance below its entry, and +inf entries are reached as usual). `settled (u)` is called for
- *  every point as it is settled and stops the search by returning false. The distances are the left folds
- *  d(u) + (double) length that geodesicDistances() computes: any label-setting order, and any numbering,
- *  gives the same minimum over paths of those folds, bit for bit, since rounding is monotone. */
-template <typename Settled>
-void
-dijkstra (const HostGraph& h, std::int32_t source, double* dist, PointHeap& heap, Settled settled)
-{
-  heap.reset (dist, h.n);
-  dist[static_cast<std::size_t> (source)] = 0.0;
-  heap.update (source);
-  const HostGraph::Edge* edges = h.edges.data ();
-  while (!heap.empty ()) {
-    const std::int32_t u = heap.pop ();
-    const std::size_t uu = static_cast<std::size_t> (u);
-    if (!settled (u)) break;
-    // No settled flags: a settled point's distance is at most d + length.
-    const double d = dist[uu];
-    for (std::int64_t e = h.offsets[uu]; e < h.offsets[uu + 1]; ++e) {
-      const HostGraph::Edge& edge = edges[e];
-      const std::size_t v = static_cast<std::size_t> (edge.v);
-      const double nd = d + static_cast<double> (edge.length);
-      if (!(nd < dist[v])) continue;
-      dist[v] = nd;
-      heap.update (edge.v);
-    }
-  }
-  heap.clear ();
-}
-
-/** \brief The distances from `source` (g's number) to every point (+inf where unreachable), as
- *  geodesicDistances() gives them: on the search's devices (onDevice()), in g's order, else by the host
- *  Dijkstra above, in h's order. Returns whether out is in h's order and that differs from g's. The work arrays are the call's own
- *  (none stay with the threads: 50 MB a thread at 2M points). */
-bool
-distancesFrom (const HostGraph& h, const GeodesicSearch* search, std::int32_t source, std::vector<double>& out)
-{
-  if (onDevice (search)) {
-    GeodesicField f;
-    search->distances (&source, 1, f);
-    out.swap (f.distance);
-    return false;
-  }
-  out.assign (h.n, kInf);
-  PointHeap heap;
-  dijkstra (h, h.to_new[static_cast<std::size_t> (source)], out.data (), heap, [] (std::int32_t) { return true; });
-  return h.renumbered;
-}
-
-/** \brief distancesFrom() into out in g's order, converted to T. */
-template <typename T>
-void
-distancesFromInOrder (const HostGraph& h, const GeodesicSearch* search, std::int32_t source, std::vector<T>& out)
-{
-  std::vector<double> d;
-  const bool renumbered = distancesFrom (h, search, source, d);
-  out.resize (h.n);
-  if (renumbered)
-    for (std::size_t i = 0; i < h.n; ++i) out[i] = static_cast<T> (d[static_cast<std::size_t> (h.to_new[i])]);
-  else
-    for (std::size_t i = 0; i < h.n; ++i) out[i] = static_cast<T> (d[i]);
-}
-
-/** \brief geodesicDistancesTo() by the host Dijkstra above: the distances from `source` to `targets`
- *  (g's numbers; +inf where unreachable) into out, the search stopped once every target is settled. */
-void
-distancesTo (const HostGraph& h, std::int32_t source, const std::int32_t* targets, std::size_t count, double* out)
-{
-  std::vector<double> dist (h.n, kInf);
-  std::vector<std::uint8_t> wanted (h.n, 0);
-  std::size_t left = 0;
-  for (std::size_t t = 0; t < count; ++t) {
-    std::uint8_t& want = wanted[static_cast<std::size_t> (h.to_new[static_cast<std::size_t> (targets[t])])];
-    left += want ? 0 : 1;
-    want = 1;
-  }
-  PointHeap heap;
-  if (left > 0)
-    dijkstra (h, h.to_new[static_cast<std::size_t> (source)], dist.data (), heap,
-              [&] (std::int32_t u) { return !(wanted[static_cast<std::size_t> (u)] && --left == 0); });
-  // A target not settled when the search ends is unreachable (the search stops only once all are).
-  for (std::size_t t = 0; t < count; ++t) out[t] = dist[static_cast<std::size_t> (h.to_new[static_cast<std::size_t> (targets[t])])];
-}
-
-/** \brief dmin[j] = min(dmin[j], d(source, j)) for every point (h's numbers), touching only the points it
- *  lowers: the search relaxes no point past its dmin. Exact: the shortest path to a point i with
- *  d(source, i) < dmin[i] has d(source, v) < dmin[v] at every point v on it (were d(s, v) <= d(source, v)
- *  for an earlier source s, going on from v along the path would give d(s, i) <= d(source, i), rounding
- *  being monotone), so every such i gets its distance bit for bit, and the others keep theirs. */
-void
-lowerToDistances (const HostGraph& h, std::int32_t source, std::vector<double>& dmin, PointHeap& heap)
-{
-  dijkstra (h, source, dmin.data (), heap, [] (std::int32_t) { return true; });
-}
-
-/** \brief geodesicDistances() (whole fields: distance, source, predecessor) by a host Dijkstra on the
- *  renumbered graph, into out in g's order. The same values bit for bit: the distances as above, and the
- *  ties decided as there in g's numbers (a point's nearest source, then predecessor, the smallest; the
- *  points settled in the order of (distance, g's number), the pair heap's). */
-void
-hostField (const HostGraph& h, const std::int32_t* sources, std::size_t n_sources, GeodesicField& out)
-{
-  const std::size_t n = h.n;
-  std::vector<double> dist (n, kInf);
-  std::vector<std::int32_t> src (n, -1), pred (n, -1); // pred: g's numbers
-  std::vector<std::uint8_t> done (n, 0);
-  PointHeapT<true> heap;
-  heap.reset (dist.data (), n, h.to_old.data ());
-  for (std::size_t s = 0; s < n_sources; ++s) {
-    const std::int32_t v = sources[s];
-    if (v < 0 || static_cast<std::size_t> (v) >= n) throw InvalidArgument ("pcl_multigpu: geodesic source index out of range: " + std::to_string (v));
-    const std::size_t j = static_cast<std::size_t> (h.to_new[static_cast<std::size_t> (v)]);
-    if (src[j] >= 0) throw InvalidArgument ("pcl_multigpu: geodesic source given twice: " + std::to_string (v));
-    dist[j] = 0.0;
-    src[j] = static_cast<std::int32_t> (s);
-    heap.update (static_cast<std::int32_t> (j));
-  }
-  const HostGraph::Edge* edges = h.edges.data ();
-  while (!heap.empty ()) {
-    const std::size_t u = static_cast<std::size_t> (heap.pop ());
-    done[u] = 1;
-    const double d = dist[u];
-    const std::int32_t su = src[u], uo = h.to_old[u];
-    for (std::int64_t e = h.offsets[u]; e < h.offsets[u + 1]; ++e) {
-      const HostGraph::Edge& edge = edges[e];
-      const std::size_t v = static_cast<std::size_t> (edge.v);
-      if (done[v]) continue;
-      const double nd = d + static_cast<double> (edge.length);
-      const bool moved = nd < dist[v];
-      if (!moved && !(nd == dist[v] && (su < src[v] || (su == src[v] && uo < pred[v])))) continue;
-      dist[v] = nd;
-      src[v] = su;
-      pred[v] = uo;
-      if (moved) heap.update (edge.v);
-    }
-  }
-  out.distance.resize (n);
-  out.source.resize (n);
-  out.predecessor.resize (n);
-  for (std::size_t j = 0; j < n; ++j) {
-    const std::size_t i = static_cast<std::size_t> (h.to_old[j]);
-    out.distance[i] = dist[j];
-    out.source[i] = src[j];
-    out.predecessor[i] = pred[j];
-  }
-}
-
-/** \brief A field over g: on the search's devices when there is one, else the host Dijkstra. */
-void
-field (const HostGraph& h, const GeodesicSearch* search, const std::int32_t* sources, std::size_t n, GeodesicField& out)
-{
-  if (search) search->distances (sources, n, out);
-  else hostField (h, sources, n, out);
-}
 
 /** \brief The point of largest finite value (the first of equal ones in g's order), -1 when there is
  *  none; d in g's order, or with to_old in that renumbering's (the point returned in g's numbers). With
@@ -495,7 +91,7 @@ protrusionFunctionOn (const GeodesicGraph& g, const HostGraph& h, std::size_t m,
   GeodesicField f; // the regions: the Voronoi cells of the representatives
   PointHeap heap;         // the sampling's host searches
   GeodesicField bounded;  // ... or its device fields
-  Tasks tasks;
+  detail::HostTaskGroup tasks;
   tasks.run ([&] {
     while (r.representatives.size () < m && next >= 0) {
       const std::size_t k = r.representatives.size ();
@@ -525,7 +121,7 @@ protrusionFunctionOn (const GeodesicGraph& g, const HostGraph& h, std::size_t m,
   std::vector<double> sum (n, 0.0);
   for (std::size_t k0 = 0; k0 < reps; k0 += window) {
     const std::size_t k1 = std::min (reps, k0 + window);
-    if (k0 > 0) parallelFor (k1 - k0, [&] (std::size_t k) { whole (r.representatives[k0 + k], fields[k]); });
+    if (k0 > 0) detail::hostParallelFor (k1 - k0, [&] (std::size_t k) { whole (r.representatives[k0 + k], fields[k]); });
     detail::hostParallelChunks (n, 4096, [&] (std::size_t i0, std::size_t i1) {
       for (std::size_t i = i0; i < i1; ++i)
         for (std::size_t k = k0; k < k1; ++k) {
@@ -602,7 +198,7 @@ rowsTo (const HostGraph& h, const GeodesicSearch* search, const std::int32_t* so
     return;
   }
   out.assign (m * s, kInf);
-  parallelFor (m, [&] (std::size_t a) { distancesTo (h, sources[a], order.data (), s, out.data () + a * s); });
+  detail::hostParallelFor (m, [&] (std::size_t a) { distancesTo (h, sources[a], order.data (), s, out.data () + a * s); });
 }
 
 /** \brief The grouping's landmarks: the first point's row, then two rounds of kGroupingRound rows, then
@@ -673,7 +269,7 @@ groupByBounds (const HostGraph& h, const float* xyz, const std::vector<std::int3
     used += next.size ();
     // The bounds with the new rows (a pair across components: |finite - inf| = inf below, inf + x above; two
     // infinities change neither: the comparisons are false for NaN), 16 of the pairs' rows a task.
-    parallelFor ((s + 14) / 16, [&] (std::size_t block) {
+    detail::hostParallelFor ((s + 14) / 16, [&] (std::size_t block) {
       for (std::size_t i = 16 * block; i < std::min (s - 1, 16 * block + 16); ++i) {
         double* l = lo.data () + at (i, i + 1);
         double* u = hi.data () + at (i, i + 1);
@@ -844,7 +440,7 @@ groupSalientPointsOn (const HostGraph& h, const std::vector<double>& value, cons
       for (std::size_t a = 0; a + 1 < r; ++a)
         for (std::size_t b = a + 1; b < r; ++b) keep (a, b, all[a * r + b]);
     } else {
-      parallelFor (r - 1, [&] (std::size_t a) {
+      detail::hostParallelFor (r - 1, [&] (std::size_t a) {
         std::vector<double> row (r - a - 1);
         distancesTo (h, ranked[a], ranked.data () + a + 1, r - a - 1, row.data ());
         for (std::size_t b = a + 1; b < r; ++b) keep (a, b, row[b - a - 1]);
@@ -947,7 +543,7 @@ protrusionLabelsOn (const GeodesicGraph& g, const HostGraph& h, const std::vecto
   // distance below which its cell is the protrusion.
   GeodesicField all;
   std::vector<double> limit (reps.size (), 0.0);
-  Tasks tasks;
+  detail::HostTaskGroup tasks;
   tasks.run ([&] {
     tasks.spawn ([&] { field (h, search, reps.data (), reps.size (), all); });
     for (std::size_t r = 0; r < reps.size (); ++r)
@@ -1151,7 +747,7 @@ partBoundariesIn (const GeodesicGraph& g, const BoundaryContext& ctx, const std:
   for (const auto& kv : touch) pairs.push_back (&kv);
   std::vector<PartBoundary> out (pairs.size ());
   if (pool.size () < static_cast<std::size_t> (omp_get_max_threads ())) pool.resize (static_cast<std::size_t> (omp_get_max_threads ()));
-  parallelFor (pairs.size (), [&] (std::size_t q) {
+  detail::hostParallelFor (pairs.size (), [&] (std::size_t q) {
     const auto& kv = *pairs[q];
     PartBoundary pb;
     pb.a = kv.first.first;
@@ -1255,7 +851,7 @@ partBoundariesIn (const GeodesicGraph& g, const BoundaryContext& ctx, const std:
       // Each side with points beyond its first band again from its boundary, to the reach (the first band
       // summed again, in the same order: the same value); a side with none keeps its first band.
       bool stop[2] = {false, false};
-      parallelFor (2, [&] (std::size_t s) {
+      detail::hostParallelFor (2, [&] (std::size_t s) {
         if (!(s == 0 ? beyond_a : beyond_b)) return;
         std::vector<double>& side = s == 0 ? pb.bands_a : pb.bands_b;
         side.assign (static_cast<std::size_t> (bands), 0.0);
@@ -1408,7 +1004,7 @@ segmentLevels (const GeodesicGraph& g, const float* xyz, const ProtrusionParams&
   for (std::size_t i = 0; i < g.n; ++i)
     if (out.labels[i] >= 0) members[static_cast<std::size_t> (out.labels[i])].push_back (static_cast<std::int32_t> (i));
   std::vector<ProtrusionSegments> sub_out (static_cast<std::size_t> (parts));
-  Tasks tasks;
+  detail::HostTaskGroup tasks;
   tasks.run ([&] {
     for (std::size_t p = 0; p < members.size (); ++p) {
       if (members[p].size () < std::max<std::size_t> (prm.min_part, 8)) continue;

@@ -63,7 +63,13 @@ set (ENGINE_SOURCES
   pcl_multigpu/geodesic/geodesic_path.cpp
   pcl_multigpu/segmentation/host_search.cpp
   pcl_multigpu/segmentation/protrusion.cpp
+  pcl_multigpu/segmentation/protrusion_function.cpp
+  pcl_multigpu/segmentation/salient_points.cpp
+  pcl_multigpu/segmentation/core_region.cpp
+  pcl_multigpu/segmentation/protrusion_cut.cpp
   pcl_multigpu/segmentation/boundary_cut.cpp
+  pcl_multigpu/segmentation/deeper_level.cpp
+  pcl_multigpu/segmentation/merge_step.cpp
   pcl_multigpu/icp/icp_engine.cpp
   pcl_multigpu/icp/icp_cpu.cpp)
 if (PCL_MULTIGPU_WITH_CUDA)

@@ -1356,24 +1356,11 @@ TEST (Segmentation, RenumberedHostSearchesKeepTheOriginalTies)
   EXPECT_EQ (differ, 0u);
 }
 
-namespace {
-
-/** \brief Whether the caller turned the grouping's bounds off (PCL_MULTIGPU_SALIENT_BOUNDS=0). */
-bool
-salientBoundsOff ()
-{
-  const char* v = std::getenv ("PCL_MULTIGPU_SALIENT_BOUNDS");
-  return v && std::string (v) == "0";
-}
-
-} // namespace
-
 TEST_P (Geodesic, GroupingByBoundsIsTheExactRule)
 {
   // The grouping decided from landmarks' bounds (xyz given) against the rule from every pair (no xyz), on
   // the figure with many salient points (a low threshold, one ring), at several factors, with the pool's
   // search and without; then the figure twice over as two components (pairs across them: no distance).
-  if (salientBoundsOff ()) GTEST_SKIP () << "PCL_MULTIGPU_SALIENT_BOUNDS=0: the bounds are off";
   const FigureGraph fig = figureGraph (pool_, 40000, 5);
   const mg::ProtrusionResult pr = mg::protrusionFunction (fig.g, 60);
   const std::vector<std::int32_t> salient = mg::salientPoints (fig.g, pr.value, 0.05, 1);
@@ -1486,7 +1473,6 @@ TEST (Segmentation, GroupingByBoundsOnRandomGraphs)
 {
   // 64-200 salient points (budgets of 35-110 rows): both outcomes (decided by the bounds, and every pair
   // after all, the landmarks' rows kept) seen.
-  if (salientBoundsOff ()) GTEST_SKIP () << "PCL_MULTIGPU_SALIENT_BOUNDS=0: the bounds are off";
   const GroupingCounts c = randomGroupings (41, 24, 150, 250, 64, 137);
   EXPECT_GT (c.decided, 0u);
   EXPECT_GT (c.fell_back, 0u);
@@ -1496,7 +1482,6 @@ TEST (Segmentation, GroupingByBoundsOnLargerRandomGraphs)
 {
   // 240-639 salient points (budgets of 132-351 rows): the rounds of 1.4x (33 -> 80 -> 192) taken, groupings
   // decided and fallen back after them.
-  if (salientBoundsOff ()) GTEST_SKIP () << "PCL_MULTIGPU_SALIENT_BOUNDS=0: the bounds are off";
   const GroupingCounts c = randomGroupings (43, 8, 300, 500, 240, 400);
   EXPECT_GT (c.decided, 0u);
   EXPECT_GT (c.fell_back, 0u);
@@ -1569,4 +1554,23 @@ TEST_P (Geodesic, MergeJoinsPartsWithoutANeck)
   EXPECT_DOUBLE_EQ (mg::randIndex (labels, truth), 1.0);
   EXPECT_EQ (reps, (std::vector<std::int32_t>{1, 2, 3, 4, 5}));
   EXPECT_EQ (*std::max_element (labels.begin (), labels.end ()), 5);
+}
+
+TEST_P (Geodesic, SalientBoundsOffGivesTheSameLabels)
+{
+  // ProtrusionParams::salient_bounds chooses how step (iii) is decided, in the process: from landmarks'
+  // bounds (the default) or from every pair. The same representatives, so the same labels, on the figure
+  // with enough salient points for the bounds to be tried (a low threshold, two levels).
+  const FigureGraph fig = figureGraph (pool_, 40000, 5);
+  mg::ProtrusionParams prm;
+  prm.threshold = 0.05;
+  prm.levels = 2;
+  const mg::ProtrusionResult pr = mg::protrusionFunction (fig.g, prm.representatives);
+  ASSERT_GE (mg::salientPoints (fig.g, pr.value, prm.threshold, prm.rings).size (), 64u);
+  const mg::ProtrusionSegments with = mg::segmentProtrusions (fig.g, fig.xyz.data (), prm, pool_);
+  prm.salient_bounds = false;
+  const mg::ProtrusionSegments without = mg::segmentProtrusions (fig.g, fig.xyz.data (), prm, pool_);
+  EXPECT_EQ (with.labels, without.labels);
+  EXPECT_EQ (with.representatives, without.representatives);
+  EXPECT_GT (with.representatives.size (), 1u);
 }

@@ -57,7 +57,7 @@ segmentLevels (const GeodesicGraph& g, const float* xyz, const ProtrusionParams&
   if (pr.relief >= prm.min_relief) {
     const std::vector<std::int32_t> salient = salientPoints (g, pr.value, prm.threshold, prm.rings);
     salient_count = salient.size ();
-    out.representatives = groupSalientPointsOn (h, pr.value, salient, prm.group, search, xyz, &grouping);
+    out.representatives = groupSalientPointsOn (h, pr.value, salient, prm.group, search, xyz, prm.salient_bounds, &grouping);
   }
   out.ms.salient = since (t);
   if (prm.core_fraction > 0) {

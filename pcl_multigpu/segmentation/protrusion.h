@@ -112,6 +112,11 @@ struct ProtrusionParams
   double deeper_group = 0.8;
   int presmooth = 0;                ///< > 0: Taubin iterations on a copy of the points first (noisy scans)
   double group = 1.0;               ///< salient points within group x their mean pairwise distance are one (step iii)
+  /** \brief Step (iii) decided from landmarks' bounds on the pairwise distances where they suffice (see
+   *  groupSalientPoints()); false: every pair computed. The same representatives either way; the bounds
+   *  took the first level's grouping of the 173k-point figure from 2.3-2.5 s to 0.33 s on 2 threads
+   *  (bench/NOTES-segmentation.md). */
+  bool salient_bounds = true;
   double min_relief = 0.4;          ///< no protrusions where the function's relief is below this (a blob: a sphere is ~0.23)
   /** \brief > 0: the merge step after the levels (mergeFlatBoundaries()): two adjacent parts are joined
    *  while neither side of their boundary widens to this many times its length within merge_reach

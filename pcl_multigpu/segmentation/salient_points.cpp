@@ -5,7 +5,6 @@
 #include <cmath>
 #include <vector>
 
-#include "pcl_multigpu/runtime/env.h"
 #include "pcl_multigpu/runtime/host_parallel.h"
 #include "pcl_multigpu/runtime/trace.h"
 #include "pcl_multigpu/segmentation/host_search.h"
@@ -324,11 +323,9 @@ pairwiseDistances (const HostGraph& h, const GeodesicSearch* search, const std::
   for (std::size_t j = 0; j < r; ++j) ranked[j] = order[rank[j]];
   auto keep = [&] (std::size_t a, std::size_t b, double v) { d[rank[a] * s + rank[b]] = d[rank[b] * s + rank[a]] = v; };
   if (r < 2) return d;
-  // PCL_MULTIGPU_SALIENT_FULL_ROWS=1: every device row waits for all the points (for A/B timings).
-  static const bool full_rows = detail::envNumber ("PCL_MULTIGPU_SALIENT_FULL_ROWS", 0) != 0;
   if (search) {
     std::vector<double> all;
-    search->distancesBetween (ranked.data (), r - 1, ranked.data (), r, all, !full_rows);
+    search->distancesBetween (ranked.data (), r - 1, ranked.data (), r, all, true);
     for (std::size_t a = 0; a + 1 < r; ++a)
       for (std::size_t b = a + 1; b < r; ++b) keep (a, b, all[a * r + b]);
   } else {
@@ -372,7 +369,7 @@ greedyGroups (const std::vector<double>& d, std::size_t s, double factor)
 
 std::vector<std::int32_t>
 groupSalientPointsOn (const HostGraph& h, const std::vector<double>& value, const std::vector<std::int32_t>& salient, double factor,
-                      const GeodesicSearch* search, const float* xyz, SalientGrouping* stats)
+                      const GeodesicSearch* search, const float* xyz, bool bounds, SalientGrouping* stats)
 {
   std::vector<std::int32_t> order (salient);
   std::sort (order.begin (), order.end (), [&] (std::int32_t a, std::int32_t b) {
@@ -384,8 +381,6 @@ groupSalientPointsOn (const HostGraph& h, const std::vector<double>& value, cons
   LandmarkRows lm; // rows computed outright (the bounds' landmarks, else the first point's)
   std::vector<std::size_t> reps;
   bool decided = false;
-  // PCL_MULTIGPU_SALIENT_BOUNDS=0: every pair computed (for A/B timings; the same representatives).
-  static const bool bounds = detail::envNumber ("PCL_MULTIGPU_SALIENT_BOUNDS", 1) != 0;
   if (bounds && xyz && s >= kGroupingBoundsMin) {
     std::size_t used = 0;
     decided = groupByBounds (h, xyz, order, factor, search, lm, reps, used);
@@ -412,7 +407,7 @@ std::vector<std::int32_t>
 groupSalientPoints (const GeodesicGraph& g, const std::vector<double>& value, const std::vector<std::int32_t>& salient, double factor,
                     const GeodesicSearch* search, const float* xyz, SalientGrouping* stats)
 {
-  return segmentation::groupSalientPointsOn (segmentation::HostGraph (g), value, salient, factor, search, xyz, stats);
+  return segmentation::groupSalientPointsOn (segmentation::HostGraph (g), value, salient, factor, search, xyz, true, stats);
 }
 
 } // namespace multigpu

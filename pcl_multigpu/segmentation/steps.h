@@ -18,9 +18,11 @@ namespace segmentation {
 /** \brief protrusionFunction() over h (g's host graph). */
 ProtrusionResult protrusionFunctionOn (const GeodesicGraph& g, const HostGraph& h, std::size_t m, const GeodesicSearch* search);
 
-/** \brief groupSalientPoints() over h. */
+/** \brief groupSalientPoints() over h; bounds false: every pair computed, whatever xyz
+ *  (ProtrusionParams::salient_bounds). */
 std::vector<std::int32_t> groupSalientPointsOn (const HostGraph& h, const std::vector<double>& value, const std::vector<std::int32_t>& salient,
-                                                double factor, const GeodesicSearch* search, const float* xyz, SalientGrouping* stats);
+                                                double factor, const GeodesicSearch* search, const float* xyz, bool bounds,
+                                                SalientGrouping* stats);
 
 /** \brief protrusionLabels() over h. */
 std::vector<std::int32_t> protrusionLabelsOn (const GeodesicGraph& g, const HostGraph& h, const std::vector<std::int32_t>& reps, double jump,

@@ -11,6 +11,9 @@
 #include <pcl/segmentation/region_growing.h>
 #include <pcl/surface/mls.h>
 
+#include <atomic>
+#include <chrono>
+#include <cstdio>
 #include <fstream>
 #include <map>
 #include <random>
@@ -385,6 +388,223 @@ TEST_P (KdSearchBackend, ConcurrentFirstIndexCallsComputeOnce)
     }
   }
   for (int b : bad) EXPECT_EQ (b, 0);
+}
+
+/** \brief Peak resident memory of the process so far (VmHWM), in bytes; 0 where unknown. */
+std::size_t
+peakRss ()
+{
+  std::ifstream f ("/proc/self/status");
+  for (std::string line; std::getline (f, line);)
+    if (line.rfind ("VmHWM:", 0) == 0) return std::stoull (line.substr (6)) * 1024;
+  return 0;
+}
+
+// PCL's test_search case Organized_Sparse_Complete_Radius (and its kNN twin): 100 queries at points of
+// the mug scene for each radius 0.01 .. 0.08 and each k 1 .. 512. Scattered queries are answered one by
+// one: no whole-cloud table (about 17 GB of rows at r = 0.08), the answers KdTree's.
+TEST_P (KdSearchBackend, ScatteredQueriesAtCloudPointsMakeNoTable)
+{
+  std::string why;
+  Cloud3::Ptr cloud = loadOrSkip ("pcl/table_scene_mug_stereo_textured.pcd", why);
+  if (!cloud) GTEST_SKIP () << why;
+  std::vector<index_t> queries;
+  std::mt19937 pick (7);
+  const std::size_t skip = cloud->size () / 100;
+  for (std::size_t i = 0; i < cloud->size () && queries.size () < 100; ++i)
+    if (pick () % skip == 0 && pcl::isFinite ((*cloud)[i])) queries.push_back (static_cast<index_t> (i));
+  ASSERT_GT (queries.size (), 50u);
+  const std::size_t rss0 = peakRss ();
+  const auto t0 = std::chrono::steady_clock::now ();
+  auto mg = make ();
+  mg->setInputCloud (cloud);
+  pcl::search::KdTree<pcl::PointXYZ> ref;
+  ref.setInputCloud (cloud);
+  pcl::Indices ai, bi;
+  std::vector<float> ad, bd;
+  for (float radius = 0.01f; radius < 0.1f; radius *= 2.0f)
+    for (index_t q : queries) {
+      ASSERT_EQ (mg->radiusSearch ((*cloud)[q], radius, ai, ad, 0), ref.radiusSearch ((*cloud)[q], radius, bi, bd, 0));
+      expectSameRow (ai, ad, bi, bd, true, "radius " + std::to_string (radius));
+    }
+  for (int k = 1; k <= 512; k <<= 3)
+    for (index_t q : queries) {
+      ASSERT_EQ (mg->nearestKSearch ((*cloud)[q], k, ai, ad), ref.nearestKSearch ((*cloud)[q], k, bi, bd));
+      expectSameRow (ai, ad, bi, bd, true, "k " + std::to_string (k));
+    }
+  const double s = std::chrono::duration<double> (std::chrono::steady_clock::now () - t0).count ();
+  EXPECT_EQ (mg->batches (), 0u);
+  EXPECT_EQ (mg->cacheBytes (), 0u);
+  const std::size_t rss1 = peakRss ();
+  std::printf ("[ info ] %s: %zu queries x 8 in %.2f s (KdTree's included), peak RSS %.0f -> %.0f MB\n", GetParam ().c_str (),
+               queries.size (), s, rss0 / 1e6, rss1 / 1e6);
+  EXPECT_LT (rss1, rss0 + (std::size_t (512) << 20));
+}
+
+// One large-k query at a point of a large cloud is one query, not a table of the whole cloud's rows.
+TEST_P (KdSearchBackend, OneLargeKQueryIsAnsweredByItself)
+{
+  Cloud3::Ptr cloud = randomCloud (1000000, rng_);
+  auto mg = make ();
+  mg->setInputCloud (cloud);
+  pcl::Indices ai;
+  std::vector<float> ad;
+  const auto t0 = std::chrono::steady_clock::now ();
+  ASSERT_EQ (mg->nearestKSearch ((*cloud)[123456], 512, ai, ad), 512);
+  const double ms = std::chrono::duration<double, std::milli> (std::chrono::steady_clock::now () - t0).count ();
+  std::printf ("[ info ] %s: nearestKSearch (cloud[i], 512) on 1M points: %.2f ms\n", GetParam ().c_str (), ms);
+  EXPECT_EQ (mg->batches (), 0u);
+  EXPECT_EQ (mg->cacheBytes (), 0u);
+  EXPECT_LT (ms, 500.0);
+  EXPECT_EQ (ai[0], 123456);
+  // The answer is the brute force's.
+  std::vector<std::pair<float, int>> all;
+  const pcl::PointXYZ& q = (*cloud)[123456];
+  for (std::size_t i = 0; i < cloud->size (); ++i) all.emplace_back ((q.getVector3fMap () - (*cloud)[i].getVector3fMap ()).squaredNorm (), static_cast<int> (i));
+  std::partial_sort (all.begin (), all.begin () + 512, all.end ());
+  for (int j = 0; j < 512; ++j) EXPECT_NEAR (ad[static_cast<std::size_t> (j)], all[static_cast<std::size_t> (j)].first, 1e-6f);
+}
+
+// A sweep over the cloud (index calls in input order, as NormalEstimation makes them) is served from one
+// batched query; a new k or radius drops the table and the next sweep makes its own.
+TEST_P (KdSearchBackend, SweepsUseOneBatchEach)
+{
+  Cloud3::Ptr cloud = randomCloud (30000, rng_, true);
+  auto mg = make ();
+  mg->setInputCloud (cloud);
+  pcl::search::KdTree<pcl::PointXYZ> ref;
+  ref.setInputCloud (cloud);
+  pcl::Indices ai, bi;
+  std::vector<float> ad, bd;
+  const auto n = static_cast<index_t> (cloud->size ());
+  auto knnSweep = [&] (int k) {
+    for (index_t i = 0; i < n; ++i) {
+      const int got = mg->nearestKSearch (*cloud, i, k, ai, ad);
+      if (!pcl::isFinite ((*cloud)[i])) { // KdTree asserts on a NaN query
+        ASSERT_EQ (got, 0);
+        continue;
+      }
+      ASSERT_EQ (got, ref.nearestKSearch (*cloud, i, k, bi, bd)) << i;
+      if (i % 7 == 0) expectSameRow (ai, ad, bi, bd, true, "sweep k");
+    }
+  };
+  knnSweep (12);
+  EXPECT_EQ (mg->batches (), 1u);
+  const std::size_t knn_bytes = mg->cacheBytes ();
+  EXPECT_EQ (knn_bytes, cloud->size () * 13 * sizeof (std::int32_t));
+  knnSweep (8); // a smaller k: the k = 12 rows answer it
+  EXPECT_EQ (mg->batches (), 1u);
+  for (index_t i = 0; i < n; ++i) {
+    const int got = mg->radiusSearch (i, 0.05, ai, ad);
+    if (!pcl::isFinite ((*cloud)[i])) {
+      ASSERT_EQ (got, 0);
+      continue;
+    }
+    ASSERT_EQ (got, ref.radiusSearch (i, 0.05, bi, bd)) << i;
+    if (i % 7 == 0) expectSameRow (ai, ad, bi, bd, true, "sweep radius");
+  }
+  EXPECT_EQ (mg->batches (), 2u);
+  EXPECT_GT (mg->cacheBytes (), knn_bytes);
+  knnSweep (20); // a larger k: the k = 12 table goes, the sweep makes a k = 20 one
+  EXPECT_EQ (mg->batches (), 3u);
+  EXPECT_EQ (mg->budgetFallbacks (), 0u);
+
+  // NormalEstimationOMP's sweep, on its threads.
+  auto fresh = make ();
+  pcl::NormalEstimationOMP<pcl::PointXYZ, pcl::Normal> ne (2);
+  pcl::PointCloud<pcl::Normal> normals;
+  ne.setInputCloud (cloud);
+  ne.setSearchMethod (fresh);
+  ne.setKSearch (16);
+  ne.compute (normals);
+  EXPECT_EQ (fresh->batches (), 1u);
+}
+
+// A sweep whose table does not fit the budget is answered query by query, with the same answers.
+TEST_P (KdSearchBackend, OverBudgetSweepsFallBackToSingleQueries)
+{
+  Cloud3::Ptr cloud = randomCloud (20000, rng_, true);
+  auto mg = make ();
+  mg->setCacheBudget (64 << 10);
+  EXPECT_EQ (mg->getCacheBudget (), std::size_t (64) << 10);
+  mg->setInputCloud (cloud);
+  pcl::search::KdTree<pcl::PointXYZ> ref;
+  ref.setInputCloud (cloud);
+  pcl::Indices ai, bi;
+  std::vector<float> ad, bd;
+  const auto n = static_cast<index_t> (cloud->size ());
+  for (index_t i = 0; i < n; ++i) {
+    if (!pcl::isFinite ((*cloud)[i])) {
+      ASSERT_EQ (mg->nearestKSearch (i, 10, ai, ad), 0);
+      ASSERT_EQ (mg->radiusSearch ((*cloud)[i], 0.04, ai, ad, 5), 0);
+      continue;
+    }
+    ASSERT_EQ (mg->nearestKSearch (i, 10, ai, ad), ref.nearestKSearch (i, 10, bi, bd)) << i;
+    expectSameRow (ai, ad, bi, bd, true, "over budget k");
+    ASSERT_EQ (mg->radiusSearch ((*cloud)[i], 0.04, ai, ad, 5), ref.radiusSearch ((*cloud)[i], 0.04, bi, bd, 5)) << i;
+    expectSameRow (ai, ad, bi, bd, true, "over budget radius, max_nn");
+  }
+  EXPECT_EQ (mg->batches (), 0u);
+  EXPECT_EQ (mg->budgetFallbacks (), 2u);
+  EXPECT_EQ (mg->cacheBytes (), 0u);
+  // Under the default budget the same sweep has its table.
+  mg->setCacheBudget (0);
+  for (index_t i = 0; i < n; ++i) mg->nearestKSearch (i, 10, ai, ad);
+  EXPECT_EQ (mg->batches (), 1u);
+  EXPECT_GT (mg->cacheBudgetBytes (), std::size_t (64) << 20);
+}
+
+// Tables made and freed while other threads read them: readers sweep with k = 6 on 6 threads, while a
+// writer sweeps with k = 7 .. 12 in turn (each within a factor of two of 6: one sweep of the readers'
+// too). Every new k frees the table the readers are reading from and makes a larger one, which then
+// answers them. Every answer on every thread is KdTree's; one table a writer step.
+TEST_P (KdSearchBackend, TablesFreedWhileOtherThreadsRead)
+{
+  Cloud3::Ptr cloud = randomCloud (20000, rng_);
+  const auto n = static_cast<index_t> (cloud->size ());
+  pcl::search::KdTree<pcl::PointXYZ> ref;
+  ref.setInputCloud (cloud);
+  // KdTree's distances for every k used (compared by distance: ties may be ordered differently).
+  std::map<int, std::vector<std::vector<float>>> want;
+  for (int k = 6; k <= 12; ++k) {
+    auto& rows = want[k];
+    rows.resize (cloud->size ());
+    pcl::Indices idx;
+    for (index_t i = 0; i < n; ++i) ref.nearestKSearch (i, k, idx, rows[static_cast<std::size_t> (i)]);
+  }
+  auto mg = make ();
+  mg->setInputCloud (cloud);
+  std::atomic<bool> writing{true};
+  std::vector<std::size_t> bad (7, 0), asked (7, 0);
+#pragma omp parallel for num_threads(7) schedule(static, 1)
+  for (int t = 0; t < 7; ++t) {
+    pcl::Indices ai;
+    std::vector<float> ad;
+    if (t == 0) {
+      for (int k = 7; k <= 12; ++k)
+        for (index_t i = 0; i < n; ++i) {
+          mg->nearestKSearch (i, k, ai, ad);
+          bad[0] += ad != want.at (k)[static_cast<std::size_t> (i)] ? 1 : 0;
+          ++asked[0];
+        }
+      writing = false;
+      continue;
+    }
+    // Readers: sweeps from their own starting points until the writer is done (and at least one).
+    do
+      for (index_t j = 0; j < n; ++j) {
+        const index_t i = (j + t * n / 7) % n;
+        mg->nearestKSearch (i, 6, ai, ad);
+        bad[static_cast<std::size_t> (t)] += ad != want.at (6)[static_cast<std::size_t> (i)] ? 1 : 0;
+        ++asked[static_cast<std::size_t> (t)];
+      }
+    while (writing);
+  }
+  for (std::size_t t = 0; t < bad.size (); ++t) EXPECT_EQ (bad[t], 0u) << "thread " << t << " of " << asked[t] << " calls";
+  // One table for each writer step, and maybe one for the readers' k = 6 before the writer's first.
+  EXPECT_GE (mg->batches (), 6u);
+  EXPECT_LE (mg->batches (), 7u);
+  EXPECT_EQ (mg->cacheBytes (), cloud->size () * 13 * sizeof (std::int32_t)); // the k = 12 table
 }
 
 INSTANTIATE_TEST_SUITE_P (Backends, KdSearchBackend, testing::ValuesIn (backendSpecs ()), specName);

@@ -7,6 +7,7 @@
 #include <pcl/search/kdtree.h>
 
 #include <atomic>
+#include <cstdint>
 #include <limits>
 #include <memory>
 #include <mutex>
@@ -32,17 +33,26 @@ namespace multigpu {
  *  is exact: setEpsilon() has no effect, and setPointRepresentation() is ignored (x, y, z are used).
  *
  *  Fast behind PCL's per-point interface:
- *  - index calls (nearestKSearch(index, ...), and (cloud, index, ...) on the input cloud itself) are served
- *    from one batched device query over the whole cloud, made on first use for that k (or that radius and
- *    max_nn) and cached; concurrent first calls compute it once; a smaller k is served from a larger k's
- *    table (the first k of its sorted rows); the tables stay until setInputCloud(), and a hit costs one
- *    atomic load and the copy into PCL's vectors;
+ *  - index calls (nearestKSearch(index, ...), and (cloud, index, ...) on the input cloud itself) that form a
+ *    sweep (many distinct input indices in a row, as NormalEstimation, EuclideanClusterExtraction or
+ *    RegionGrowing make them) are served from one batched device query over the whole cloud, made once the
+ *    sweep shows and cached; a smaller k is served from a larger k's table (the first k of its sorted
+ *    rows); a hit costs two uncontended atomic operations, one atomic load and the copy into PCL's vectors;
+ *    kNN calls whose k are within a factor of two count as one sweep, its table made for the largest;
+ *  - any other index call is answered by itself (a one-query device call, or the host grid once a cloud
+ *    has had many of them), so that a few queries cost what a few queries cost;
+ *  - the cache holds at most one kNN table and one radius table, under a memory budget (setCacheBudget(),
+ *    by default half the host's available memory): a table is dropped when the k grows or the radius
+ *    changes, and a sweep whose table would not fit is answered query by query, with the same answers;
  *  - a point call whose point is an element of the input cloud (its address lies in the cloud's storage)
  *    is served as the index call; any other point is searched on a host copy of the grid, with no device
  *    round trip;
  *  - setInputCloud() drops the caches; the batch overloads go straight to the device pool;
  *  - nearestKSearchFlat() / radiusSearchFlat() return contiguous arrays instead of a vector per query,
- *    which for tens of millions of queries costs less than filling the vectors. */
+ *    which for tens of millions of queries costs less than filling the vectors.
+ *
+ *  The calls that PCL declares as returning a count never throw: a failure is reported with PCL_ERROR and
+ *  answered with no neighbours. */
 template <typename PointT>
 class MultiGpuKdSearch : public pcl::search::KdTree<PointT>
 {
@@ -110,6 +120,22 @@ public:
   /** \brief Grids built on the devices so far (one per setInputCloud). */
   std::size_t builds () const { return builds_; }
 
+  /** \brief Bytes the cached tables of batched rows may hold together; 0 (the default) for half of the
+   *  host memory available when a table is about to be made. A sweep whose table would not fit is answered
+   *  query by query. */
+  void setCacheBudget (std::size_t bytes);
+  /** \brief The budget set (0: derived from the available host memory). */
+  std::size_t getCacheBudget () const { return cache_budget_; }
+  /** \brief The budget in force now, in bytes (getCacheBudget(), or the default it derives). */
+  std::size_t cacheBudgetBytes () const;
+  /** \brief Bytes held by the cached tables now. */
+  std::size_t cacheBytes () const;
+  /** \brief Whole-cloud batched queries made for the cache since construction (a sweep makes one). */
+  std::size_t batches () const { return batches_.load (std::memory_order_relaxed); }
+  /** \brief Sweeps answered query by query because their table would not fit the budget (or could not be
+   *  allocated), since construction. */
+  std::size_t budgetFallbacks () const { return budget_fallbacks_.load (std::memory_order_relaxed); }
+
 protected:
   /** \brief kNN rows of every input-cloud point for one k. */
   struct KnnCache
@@ -130,11 +156,93 @@ protected:
     RadiusResult rows;
   };
 
-  /** \brief Cached rows that answer k (a table made for k or for a larger k, whose sorted rows start with
-   *  the k nearest), computing them on first use. */
-  const KnnCache* knnRows (int k) const;
-  /** \brief Cached rows for (radius, max_nn, the current sorted flag), computing them on first use. */
-  const RadiusCache* radiusRows (double radius, unsigned int max_nn) const;
+  /** \brief The sweep detector of one kind of call (kNN or radius): which input indices were asked for
+   *  the current key (a bit each), how many distinct ones, and how many of those followed a neighbour
+   *  index already asked (the mark of a sweep in input order). Guarded by mutex_. */
+  struct SweepTracker
+  {
+    bool active = false;               ///< a key is tracked
+    int k = 0;                         ///< kNN: the largest k of the sweep (see kSameSweep)
+    double radius = 0.0;               ///< radius key
+    unsigned int max_nn = 0;           ///< radius key
+    bool sorted = true;                ///< radius key
+    bool decided = false;              ///< the calls showed a sweep (its table was made or declined)
+    bool declined = false;             ///< its table did not fit: answer query by query until the key changes
+    std::size_t distinct = 0, runs = 0;
+    std::vector<std::uint64_t> seen;   ///< a bit per input index
+    std::vector<std::uint32_t> marked; ///< the indices set, to clear them cheaply
+    /** \brief Forget every index (the key changed). */
+    void reset ();
+    /** \brief Note index i; true when the calls now show a sweep of an n-point cloud. */
+    bool note (std::size_t i, std::size_t n);
+  };
+
+  /** \brief One slot of the readers' count (a cache line each, so that threads do not share one). Held
+   *  in an array of its own: the class itself is not over-aligned (PCL may allocate it with Eigen's
+   *  allocator, which aligns to 16). */
+  struct alignas (64) ReaderSlot
+  {
+    std::atomic<std::uint32_t> n{0};
+  };
+  static constexpr std::size_t kReaderSlots = 64;
+  /** \brief Marks the calling thread as reading a published table for its lifetime. */
+  class ReadSection
+  {
+  public:
+    explicit ReadSection (const MultiGpuKdSearch& s);
+    ~ReadSection ();
+    ReadSection (const ReadSection&) = delete;
+    ReadSection& operator= (const ReadSection&) = delete;
+
+  private:
+    std::atomic<std::uint32_t>& n_;
+  };
+  /** \brief Wait until no thread reads a table unpublished before the call (mutex_ held; never called
+   *  from inside a ReadSection). */
+  void waitForReaders () const;
+
+  /** \brief kNN of input-cloud point i (finite), from the table or by itself. */
+  int knnAtInput (index_t i, int k, Indices& k_indices, std::vector<float>& k_sqr_distances) const;
+  /** \brief Radius search at input-cloud point i (finite), from the table or by itself. */
+  int radiusAtInput (index_t i, double radius, unsigned int max_nn, Indices& k_indices,
+                     std::vector<float>& k_sqr_distances) const;
+  /** \brief Whether a kNN call for k belongs to a sweep tracked for `tracked`: within a factor of two,
+   *  so that one table (made for the larger) answers both at most twice the cost of the smaller's (and
+   *  callers mixing nearby k, or threads of two such callers, do not restart each other's sweep). */
+  static bool kSameSweep (int k, int tracked) { return k <= 2 * tracked && 2 * k >= tracked; }
+  /** \brief Note a kNN index call that the table did not answer; makes (and publishes) the table when the
+   *  calls show a sweep and it fits the budget. Returns whether a table now answers k. */
+  bool knnSweepStep (index_t i, int k) const;
+  /** \brief As knnSweepStep, for radius calls. */
+  bool radiusSweepStep (index_t i, double radius, unsigned int max_nn) const;
+  /** \brief kNN of one point by itself: a one-query device call, or the host grid once the cloud has had
+   *  many such calls (or has one already). */
+  int knnOne (const PointT& point, int k, Indices& k_indices, std::vector<float>& k_sqr_distances) const;
+  /** \brief Radius search of one point by itself (see knnOne). */
+  int radiusOne (const PointT& point, double radius, unsigned int max_nn, Indices& k_indices,
+                 std::vector<float>& k_sqr_distances) const;
+  /** \brief kNN of one point on the host grid. */
+  int knnHost (const PointT& point, int k, Indices& k_indices, std::vector<float>& k_sqr_distances) const;
+  /** \brief Radius search of one point on the host grid. */
+  int radiusHost (const PointT& point, double radius, unsigned int max_nn, Indices& k_indices,
+                  std::vector<float>& k_sqr_distances) const;
+  /** \brief Whether one-point calls should go to the host grid (it exists, or enough calls were made). */
+  bool useHostGrid () const;
+  /** \brief Bytes of a kNN table of width entries a row. */
+  std::size_t knnTableBytes (int width) const;
+  /** \brief Estimated bytes of a radius table, from a sample of the cloud's points. */
+  std::size_t radiusTableEstimate (double radius, unsigned int max_nn) const;
+  /** \brief A radius call's key (radius, max_nn, the sorted flag) in one word, never 0: equal keys give
+   *  equal words (different ones rarely do, which costs a lock, never an answer). */
+  static std::uint64_t radiusKey (double radius, unsigned int max_nn, bool sorted);
+  /** \brief Decline the current sweep of that kind: counted, and its key mirrored for the lock-free check
+   *  (mutex_ held). */
+  void declineKnn (SweepTracker& s) const;
+  void declineRadius (SweepTracker& s) const;
+  /** \brief Unpublish and free the kNN table (mutex_ held). */
+  void retireKnnTable () const;
+  /** \brief Unpublish and free the radius table (mutex_ held). */
+  void retireRadiusTable () const;
   /** \brief Input-cloud index of index call `index` (through the indices given to setInputCloud), or -1. */
   index_t cloudIndexOf (index_t index) const;
   /** \brief Input-cloud index of a point, or -1 when it is not an element of the input cloud. */
@@ -162,17 +270,29 @@ protected:
   std::size_t n_valid_ = 0;
   std::size_t builds_ = 0;
 
-  // Caches: made under mutex_, at most once per input cloud and key, and kept until setInputCloud() (PCL's
-  // contract: no search runs concurrently with it), so that a per-point call reads the current one with a
-  // single acquire load: no lock and no shared reference count on the path that 16 threads take millions of
-  // times (std::atomic_load of a shared_ptr is a locked, contended operation).
+  // Caches: made under mutex_, at most one table of each kind, published through an atomic pointer so
+  // that a per-point call reads the current one with one acquire load: no lock and no shared reference
+  // count on the path that 16 threads take millions of times (std::atomic_load of a shared_ptr is a
+  // locked, contended operation). A table is freed only after it was unpublished and every reader that
+  // could have seen it has left its ReadSection (a count per thread slot, so the counts stay uncontended).
   mutable std::mutex mutex_;
-  mutable std::vector<std::unique_ptr<const KnnCache>> knn_tables_;
+  mutable std::unique_ptr<const KnnCache> knn_table_;
   mutable std::atomic<const KnnCache*> knn_last_{nullptr};
-  mutable std::vector<std::unique_ptr<const RadiusCache>> radius_tables_;
+  mutable std::unique_ptr<const RadiusCache> radius_table_;
   mutable std::atomic<const RadiusCache*> radius_last_{nullptr};
+  mutable std::size_t radius_table_bytes_ = 0;
+  mutable SweepTracker knn_sweep_, radius_sweep_;
+  std::unique_ptr<ReaderSlot[]> readers_{new ReaderSlot[kReaderSlots]};
+  /// The keys whose sweep was declined (SweepTracker::declined, mirrored for the calls that miss: they
+  /// go query by query without taking mutex_): the kNN sweep's k (0: none; a k of the same sweep, by
+  /// kSameSweep, is declined too), the radius key (radiusKey(); 0: none).
+  mutable std::atomic<int> knn_declined_{0};
+  mutable std::atomic<std::uint64_t> radius_declined_{0};
   mutable std::unique_ptr<const HostGrid> host_grid_;
   mutable std::atomic<const HostGrid*> host_grid_last_{nullptr};
+  mutable std::atomic<std::size_t> one_calls_{0}; ///< one-point device calls since setInputCloud
+  std::size_t cache_budget_ = 0;
+  mutable std::atomic<std::size_t> batches_{0}, budget_fallbacks_{0};
 };
 
 } // namespace multigpu

@@ -5,6 +5,10 @@
 
 #include <algorithm>
 #include <cmath>
+#include <cstdio>
+#include <cstring>
+#include <thread>
+#include <unistd.h>
 
 #include "pcl/multigpu/kd_search.h"
 #include "pcl_multigpu/knn/knn_kernel.h"
@@ -30,9 +34,9 @@ template <typename PointT>
 void
 MultiGpuKdSearch<PointT>::setSortedResults (bool sorted)
 {
+  // The radius table and its sweep are matched on the flag too: a call under the other flag changes the key.
   std::lock_guard<std::mutex> lock (mutex_);
   sorted_results_ = sorted;
-  radius_last_.store (nullptr, std::memory_order_release); // the tables are matched on the flag too
 }
 
 template <typename PointT>
@@ -42,9 +46,15 @@ MultiGpuKdSearch<PointT>::dropCaches ()
   knn_last_.store (nullptr, std::memory_order_release);
   radius_last_.store (nullptr, std::memory_order_release);
   host_grid_last_.store (nullptr, std::memory_order_release);
-  knn_tables_.clear ();
-  radius_tables_.clear ();
+  knn_table_.reset ();
+  radius_table_.reset ();
+  radius_table_bytes_ = 0;
+  knn_sweep_ = SweepTracker{};
+  radius_sweep_ = SweepTracker{};
+  knn_declined_.store (0, std::memory_order_relaxed);
+  radius_declined_.store (0, std::memory_order_relaxed);
   host_grid_.reset ();
+  one_calls_.store (0, std::memory_order_relaxed);
 }
 
 template <typename PointT>
@@ -130,22 +140,244 @@ MultiGpuKdSearch<PointT>::inputIndexOf (const PointT& point) const
   return static_cast<index_t> ((b - a) / sizeof (PointT));
 }
 
-template <typename PointT>
-const typename MultiGpuKdSearch<PointT>::KnnCache*
-MultiGpuKdSearch<PointT>::knnRows (int k) const
+namespace detail {
+/** \brief Host memory available to the process now (MemAvailable on Linux), in bytes. */
+inline std::size_t
+availableHostMemory ()
 {
-  const KnnCache* c = knn_last_.load (std::memory_order_acquire);
-  if (c && c->k >= k) return c;
+  if (std::FILE* f = std::fopen ("/proc/meminfo", "r")) {
+    char line[256];
+    unsigned long long kb = 0;
+    bool found = false;
+    while (!found && std::fgets (line, sizeof line, f)) found = std::sscanf (line, "MemAvailable: %llu kB", &kb) == 1;
+    std::fclose (f);
+    if (found) return static_cast<std::size_t> (kb) * 1024;
+  }
+  const long pages = sysconf (_SC_AVPHYS_PAGES), page = sysconf (_SC_PAGESIZE);
+  return pages > 0 && page > 0 ? static_cast<std::size_t> (pages) * static_cast<std::size_t> (page) : std::size_t (1) << 30;
+}
+
+/** \brief The calling thread's reader slot (threads numbered in order of first use). */
+inline std::size_t
+readerSlot ()
+{
+  static std::atomic<std::size_t> next{0};
+  thread_local const std::size_t slot = next.fetch_add (1, std::memory_order_relaxed);
+  return slot;
+}
+
+/** \brief Calls whose index follows one already asked (i +- 1, i - 2) that make a sweep: few enough that a
+ *  sweep in input order (NormalEstimation's, one thread or many) pays for a handful of one-query calls
+ *  before its batch; many more than a caller that looks at a few points and their neighbours makes. */
+constexpr std::size_t kSweepRuns = 128;
+/** \brief Distinct indices that make a sweep in any order (a breadth-first search over a cloud in random
+ *  order): the larger of this and a 64th of the cloud. */
+constexpr std::size_t kSweepDistinct = 1024;
+/** \brief One-point device calls per input cloud before those calls move to the host grid: a sweep is
+ *  seen long before (so it never pays the host grid's build), a workload of scattered queries soon after. */
+constexpr std::size_t kOneCallsBeforeHostGrid = 256;
+} // namespace detail
+
+template <typename PointT>
+void
+MultiGpuKdSearch<PointT>::SweepTracker::reset ()
+{
+  if (marked.size () > seen.size ())
+    std::fill (seen.begin (), seen.end (), 0);
+  else
+    for (const std::uint32_t i : marked) seen[i >> 6] = 0;
+  marked.clear ();
+  active = decided = declined = false;
+  distinct = runs = 0;
+}
+
+template <typename PointT>
+bool
+MultiGpuKdSearch<PointT>::SweepTracker::note (std::size_t i, std::size_t n)
+{
+  if (seen.size () != (n + 63) / 64) seen.assign ((n + 63) / 64, 0);
+  auto has = [&] (std::size_t j) { return j < n && (seen[j >> 6] >> (j & 63) & 1u); };
+  if (has (i)) return false;
+  seen[i >> 6] |= std::uint64_t (1) << (i & 63);
+  marked.push_back (static_cast<std::uint32_t> (i));
+  ++distinct;
+  if ((i >= 1 && has (i - 1)) || (i >= 2 && has (i - 2)) || has (i + 1)) ++runs;
+  if (runs < detail::kSweepRuns && distinct < std::max (detail::kSweepDistinct, n / 64)) return false;
+  // Decided: the bits are not needed until the key changes.
+  decided = true;
+  std::vector<std::uint64_t> ().swap (seen);
+  std::vector<std::uint32_t> ().swap (marked);
+  return true;
+}
+
+template <typename PointT>
+MultiGpuKdSearch<PointT>::ReadSection::ReadSection (const MultiGpuKdSearch& s)
+  : n_ (s.readers_[detail::readerSlot () % kReaderSlots].n)
+{
+  // seq_cst, paired with waitForReaders(): either the writer sees this count, or this reader sees the
+  // pointer the writer stored before it looked.
+  n_.fetch_add (1, std::memory_order_seq_cst);
+}
+
+template <typename PointT>
+MultiGpuKdSearch<PointT>::ReadSection::~ReadSection ()
+{
+  n_.fetch_sub (1, std::memory_order_release);
+}
+
+template <typename PointT>
+void
+MultiGpuKdSearch<PointT>::waitForReaders () const
+{
+  // A reader's section is a row copy and never waits on mutex_, so this ends within that time.
+  for (std::size_t i = 0; i < kReaderSlots; ++i)
+    while (readers_[i].n.load (std::memory_order_seq_cst) != 0) std::this_thread::yield ();
+}
+
+template <typename PointT>
+void
+MultiGpuKdSearch<PointT>::retireKnnTable () const
+{
+  if (!knn_table_) return;
+  knn_last_.store (nullptr, std::memory_order_seq_cst);
+  waitForReaders ();
+  knn_table_.reset ();
+}
+
+template <typename PointT>
+void
+MultiGpuKdSearch<PointT>::retireRadiusTable () const
+{
+  if (!radius_table_) return;
+  radius_last_.store (nullptr, std::memory_order_seq_cst);
+  waitForReaders ();
+  radius_table_.reset ();
+  radius_table_bytes_ = 0;
+}
+
+template <typename PointT>
+void
+MultiGpuKdSearch<PointT>::setCacheBudget (std::size_t bytes)
+{
   std::lock_guard<std::mutex> lock (mutex_);
-  // Another thread may have made it while we waited; any table of a larger k answers k too.
-  const KnnCache* best = nullptr;
-  for (const auto& t : knn_tables_)
-    if (t->k >= k && (!best || t->k < best->k)) best = t.get ();
-  if (!best) {
+  cache_budget_ = bytes;
+  // Tables made under a larger budget go; the sweeps are judged again under this one.
+  const std::size_t knn_bytes = knn_table_ ? knnTableBytes (knn_table_->width) : 0;
+  if (knn_bytes + radius_table_bytes_ > cacheBudgetBytes ()) {
+    retireKnnTable ();
+    retireRadiusTable ();
+  }
+  knn_sweep_.reset ();
+  radius_sweep_.reset ();
+  knn_declined_.store (0, std::memory_order_relaxed);
+  radius_declined_.store (0, std::memory_order_relaxed);
+}
+
+template <typename PointT>
+std::uint64_t
+MultiGpuKdSearch<PointT>::radiusKey (double radius, unsigned int max_nn, bool sorted)
+{
+  // The radius as the float the engine searches with (positive: its bit 31 is clear, and bit 63 marks
+  // the word as a key), max_nn's low 31 bits, the flag.
+  const float r = static_cast<float> (radius);
+  std::uint32_t bits;
+  std::memcpy (&bits, &r, sizeof bits);
+  return (std::uint64_t (1) << 63) | (std::uint64_t (bits) << 32) | (std::uint64_t (max_nn & 0x7fffffffu) << 1) | (sorted ? 1u : 0u);
+}
+
+template <typename PointT>
+void
+MultiGpuKdSearch<PointT>::declineKnn (SweepTracker& s) const
+{
+  s.declined = true;
+  budget_fallbacks_.fetch_add (1, std::memory_order_relaxed);
+  knn_declined_.store (s.k, std::memory_order_relaxed);
+}
+
+template <typename PointT>
+void
+MultiGpuKdSearch<PointT>::declineRadius (SweepTracker& s) const
+{
+  s.declined = true;
+  budget_fallbacks_.fetch_add (1, std::memory_order_relaxed);
+  radius_declined_.store (radiusKey (s.radius, s.max_nn, s.sorted), std::memory_order_relaxed);
+}
+
+template <typename PointT>
+std::size_t
+MultiGpuKdSearch<PointT>::cacheBudgetBytes () const
+{
+  return cache_budget_ ? cache_budget_ : detail::availableHostMemory () / 2;
+}
+
+template <typename PointT>
+std::size_t
+MultiGpuKdSearch<PointT>::cacheBytes () const
+{
+  std::lock_guard<std::mutex> lock (mutex_);
+  return (knn_table_ ? knnTableBytes (knn_table_->width) : 0) + radius_table_bytes_;
+}
+
+template <typename PointT>
+std::size_t
+MultiGpuKdSearch<PointT>::knnTableBytes (int width) const
+{
+  return input_ ? input_->size () * (static_cast<std::size_t> (width) + 1) * sizeof (std::int32_t) : 0;
+}
+
+template <typename PointT>
+std::size_t
+MultiGpuKdSearch<PointT>::radiusTableEstimate (double radius, unsigned int max_nn) const
+{
+  // Count the rows of an even sample of the cloud (holes included, as in the table), and allow for the
+  // sample's error: the table is 8 bytes an entry and 8 a row.
+  const std::size_t n = input_->size (), m = std::min<std::size_t> (n, 256);
+  std::vector<float> xyz (3 * m);
+  for (std::size_t s = 0; s < m; ++s) {
+    const PointT& p = (*input_)[s * n / m];
+    xyz[3 * s] = p.x;
+    xyz[3 * s + 1] = p.y;
+    xyz[3 * s + 2] = p.z;
+  }
+  const int cap = (max_nn == 0 || max_nn >= n_valid_) ? 0 : static_cast<int> (max_nn);
+  RadiusResult r;
+  index_->radiusSearch (xyz.data (), m, 3 * sizeof (float), static_cast<float> (radius), r, cap, false);
+  const double mean = m ? static_cast<double> (r.offsets[m]) / static_cast<double> (m) : 0.0;
+  return static_cast<std::size_t> (1.5 * mean * static_cast<double> (n) * 8.0) + 8 * (n + 1);
+}
+
+template <typename PointT>
+bool
+MultiGpuKdSearch<PointT>::knnSweepStep (index_t i, int k) const
+{
+  std::lock_guard<std::mutex> lock (mutex_);
+  if (knn_table_ && knn_table_->k >= k) return true; // made by another thread while this one waited
+  SweepTracker& s = knn_sweep_;
+  const bool same = s.active && kSameSweep (k, s.k);
+  if (same && s.declined) return false; // the sweep's table did not fit: it goes on query by query
+  if (!same || (k > s.k && s.decided)) {
+    // Another sweep: a k far from the tracked one, or a larger k than this sweep's table was made for
+    // (a table of a smaller k cannot answer it). The table goes, the detection starts again.
+    retireKnnTable ();
+    s.reset ();
+    knn_declined_.store (0, std::memory_order_relaxed);
+    s.active = true;
+    s.k = k;
+  }
+  s.k = std::max (s.k, k); // a nearby larger k, before the sweep showed: its table answers both
+  if (s.declined || !s.note (static_cast<std::size_t> (i), input_->size ())) return false;
+  k = s.k;
+  const int width = index_->rowWidth (k);
+  const std::size_t nq = input_->size ();
+  if (knnTableBytes (width) + radius_table_bytes_ > cacheBudgetBytes ()) {
+    declineKnn (s);
+    return false;
+  }
+  try {
     auto fresh = std::make_unique<KnnCache> ();
     fresh->k = k;
-    fresh->width = index_->rowWidth (k);
-    const std::size_t nq = input_->size (), cells = nq * static_cast<std::size_t> (fresh->width);
+    fresh->width = width;
+    const std::size_t cells = nq * static_cast<std::size_t> (width);
     fresh->indices.reset (new std::int32_t[std::max<std::size_t> (cells, 1)]);
     fresh->counts.reset (new std::int32_t[std::max<std::size_t> (nq, 1)]);
     // Indices only: the distances are recomputed per call from the cloud (half the copy and the memory).
@@ -157,26 +389,43 @@ MultiGpuKdSearch<PointT>::knnRows (int k) const
     else
       index_->knnInto (reinterpret_cast<const float*> (input_->data ()), nq, sizeof (PointT), k, out);
     toCloudNumbering (fresh->indices.get (), cells);
-    best = fresh.get ();
-    knn_tables_.push_back (std::move (fresh));
+    knn_table_ = std::move (fresh);
+  } catch (const std::exception& e) {
+    // Out of memory, or the devices failed on the whole cloud: the sweep goes query by query.
+    PCL_WARN ("[pcl::multigpu::MultiGpuKdSearch::nearestKSearch] no table of the whole cloud (%s): answering query by query\n", e.what ());
+    declineKnn (s);
+    return false;
   }
-  knn_last_.store (best, std::memory_order_release);
-  return best;
+  batches_.fetch_add (1, std::memory_order_relaxed);
+  knn_last_.store (knn_table_.get (), std::memory_order_seq_cst);
+  return true;
 }
 
 template <typename PointT>
-const typename MultiGpuKdSearch<PointT>::RadiusCache*
-MultiGpuKdSearch<PointT>::radiusRows (double radius, unsigned int max_nn) const
+bool
+MultiGpuKdSearch<PointT>::radiusSweepStep (index_t i, double radius, unsigned int max_nn) const
 {
-  const bool sorted = sorted_results_;
-  auto match = [&] (const RadiusCache* c) { return c && c->radius == radius && c->max_nn == max_nn && c->sorted == sorted; };
-  const RadiusCache* c = radius_last_.load (std::memory_order_acquire);
-  if (match (c)) return c;
   std::lock_guard<std::mutex> lock (mutex_);
-  c = nullptr;
-  for (const auto& t : radius_tables_)
-    if (match (t.get ())) c = t.get ();
-  if (!c) {
+  const bool sorted = sorted_results_;
+  const RadiusCache* t = radius_table_.get ();
+  if (t && t->radius == radius && t->max_nn == max_nn && t->sorted == sorted) return true;
+  SweepTracker& s = radius_sweep_;
+  if (!s.active || s.radius != radius || s.max_nn != max_nn || s.sorted != sorted) {
+    retireRadiusTable ();
+    s.reset ();
+    radius_declined_.store (0, std::memory_order_relaxed);
+    s.active = true;
+    s.radius = radius;
+    s.max_nn = max_nn;
+    s.sorted = sorted;
+  }
+  if (s.declined || !s.note (static_cast<std::size_t> (i), input_->size ())) return false;
+  const std::size_t knn_bytes = knn_table_ ? knnTableBytes (knn_table_->width) : 0, budget = cacheBudgetBytes ();
+  try {
+    if (knn_bytes + radiusTableEstimate (radius, max_nn) > budget) {
+      declineRadius (s);
+      return false;
+    }
     auto fresh = std::make_unique<RadiusCache> ();
     fresh->radius = radius;
     fresh->max_nn = max_nn;
@@ -184,12 +433,32 @@ MultiGpuKdSearch<PointT>::radiusRows (double radius, unsigned int max_nn) const
     const int cap = (max_nn == 0 || max_nn >= n_valid_) ? 0 : static_cast<int> (max_nn);
     index_->radiusSearch (reinterpret_cast<const float*> (input_->data ()), input_->size (), sizeof (PointT),
                           static_cast<float> (radius), fresh->rows, cap, sorted);
+    const std::size_t bytes = fresh->rows.indices.size () * (sizeof (std::int32_t) + sizeof (float)) +
+                              fresh->rows.offsets.size () * sizeof (std::int64_t);
+    if (knn_bytes + bytes > budget) {
+      // The sample under-counted: the rows are here, but keeping them would overrun the budget.
+      declineRadius (s);
+      return false;
+    }
     toCloudNumbering (fresh->rows.indices.data (), fresh->rows.indices.size ());
-    c = fresh.get ();
-    radius_tables_.push_back (std::move (fresh));
+    radius_table_ = std::move (fresh);
+    radius_table_bytes_ = bytes;
+  } catch (const std::exception& e) {
+    PCL_WARN ("[pcl::multigpu::MultiGpuKdSearch::radiusSearch] no table of the whole cloud (%s): answering query by query\n", e.what ());
+    declineRadius (s);
+    return false;
   }
-  radius_last_.store (c, std::memory_order_release);
-  return c;
+  batches_.fetch_add (1, std::memory_order_relaxed);
+  radius_last_.store (radius_table_.get (), std::memory_order_seq_cst);
+  return true;
+}
+
+template <typename PointT>
+bool
+MultiGpuKdSearch<PointT>::useHostGrid () const
+{
+  return host_grid_last_.load (std::memory_order_acquire) != nullptr ||
+         one_calls_.fetch_add (1, std::memory_order_relaxed) >= detail::kOneCallsBeforeHostGrid;
 }
 
 template <typename PointT>
@@ -246,50 +515,68 @@ MultiGpuKdSearch<PointT>::cloudIndexOf (index_t index) const
   return index >= 0 && index < static_cast<index_t> (indices_->size ()) ? (*indices_)[static_cast<std::size_t> (index)] : -1;
 }
 
-template <typename PointT>
-int
-MultiGpuKdSearch<PointT>::nearestKSearch (index_t index, int k, Indices& k_indices, std::vector<float>& k_sqr_distances) const
+namespace detail {
+/** \brief Run a search that PCL declares as returning a count: an exception becomes PCL_ERROR and an
+ *  empty answer, as an allocation failure or a device error must not end the caller. */
+template <typename F>
+inline int
+guardedSearch (const char* where, Indices& k_indices, std::vector<float>& k_sqr_distances, F&& search) noexcept
 {
-  const index_t i = cloudIndexOf (index);
-  if (i < 0) {
-    k_indices.clear ();
-    k_sqr_distances.clear ();
-    return 0;
+  try {
+    return search ();
+  } catch (const std::exception& e) {
+    PCL_ERROR ("[pcl::multigpu::MultiGpuKdSearch::%s] %s\n", where, e.what ());
+  } catch (...) {
+    PCL_ERROR ("[pcl::multigpu::MultiGpuKdSearch::%s] unknown error\n", where);
   }
-  return nearestKSearch (*input_, i, k, k_indices, k_sqr_distances);
-}
-
-template <typename PointT>
-int
-MultiGpuKdSearch<PointT>::nearestKSearch (const PointCloud& cloud, index_t index, int k, Indices& k_indices,
-                                          std::vector<float>& k_sqr_distances) const
-{
-  if (&cloud == input_.get () && index >= 0 && index < static_cast<index_t> (cloud.size ()) && index_ && k > 0) {
-    const KnnCache& r = *knnRows (k);
-    const auto q = static_cast<std::size_t> (index);
-    return detail::assignCachedRow (input_->data (), cloud[index], r.row (q), std::min (r.counts[q], k), k_indices, k_sqr_distances);
-  }
-  if (index < 0 || index >= static_cast<index_t> (cloud.size ())) {
-    k_indices.clear ();
-    k_sqr_distances.clear ();
-    return 0;
-  }
-  return nearestKSearch (cloud[index], k, k_indices, k_sqr_distances);
-}
-
-template <typename PointT>
-int
-MultiGpuKdSearch<PointT>::nearestKSearch (const PointT& point, int k, Indices& k_indices, std::vector<float>& k_sqr_distances) const
-{
   k_indices.clear ();
   k_sqr_distances.clear ();
-  if (!index_ || k <= 0 || !pcl::isXYZFinite (point)) return 0;
-  const index_t self = inputIndexOf (point);
-  if (self >= 0) {
-    const KnnCache& r = *knnRows (k);
-    const auto q = static_cast<std::size_t> (self);
-    return detail::assignCachedRow (input_->data (), point, r.row (q), std::min (r.counts[q], k), k_indices, k_sqr_distances);
+  return 0;
+}
+} // namespace detail
+
+template <typename PointT>
+int
+MultiGpuKdSearch<PointT>::knnAtInput (index_t i, int k, Indices& k_indices, std::vector<float>& k_sqr_distances) const
+{
+  const PointT& point = (*input_)[i];
+  const auto q = static_cast<std::size_t> (i);
+  for (int attempt = 0; attempt < 2; ++attempt) {
+    {
+      ReadSection reading (*this);
+      const KnnCache* r = knn_last_.load (std::memory_order_seq_cst);
+      if (r && r->k >= k)
+        return detail::assignCachedRow (input_->data (), point, r->row (q), std::min (r->counts[q], k), k_indices, k_sqr_distances);
+    }
+    // A declined k goes query by query without the lock (16 threads would queue on it at every call).
+    if (attempt == 0) {
+      const int declined = knn_declined_.load (std::memory_order_relaxed);
+      if ((declined && kSameSweep (k, declined)) || !knnSweepStep (i, k)) break;
+    }
   }
+  return knnOne (point, k, k_indices, k_sqr_distances);
+}
+
+template <typename PointT>
+int
+MultiGpuKdSearch<PointT>::knnOne (const PointT& point, int k, Indices& k_indices, std::vector<float>& k_sqr_distances) const
+{
+  const int kk = std::min<int> (k, static_cast<int> (n_valid_));
+  if (!useHostGrid ()) {
+    KnnResult r;
+    index_->knn (reinterpret_cast<const float*> (&point), 1, sizeof (PointT), kk, r);
+    const int found = r.n_queries ? r.counts[0] : 0;
+    detail::assignRow (r.row (0), r.distRow (0), found, k_indices, k_sqr_distances);
+    toCloudNumbering (k_indices.data (), k_indices.size ());
+    return found;
+  }
+  return knnHost (point, kk, k_indices, k_sqr_distances);
+}
+
+template <typename PointT>
+int
+MultiGpuKdSearch<PointT>::knnHost (const PointT& point, int k, Indices& k_indices, std::vector<float>& k_sqr_distances) const
+{
   const HostGrid* grid = hostGrid ();
   const int kk = std::min<int> (k, static_cast<int> (n_valid_));
   thread_local std::vector<std::uint64_t> scratch;
@@ -301,6 +588,52 @@ MultiGpuKdSearch<PointT>::nearestKSearch (const PointT& point, int k, Indices& k
   k_sqr_distances.resize (static_cast<std::size_t> (found));
   toCloudNumbering (k_indices.data (), k_indices.size ());
   return found;
+}
+
+template <typename PointT>
+int
+MultiGpuKdSearch<PointT>::nearestKSearch (index_t index, int k, Indices& k_indices, std::vector<float>& k_sqr_distances) const
+{
+  return detail::guardedSearch ("nearestKSearch", k_indices, k_sqr_distances, [&] {
+    const index_t i = cloudIndexOf (index);
+    if (i < 0) {
+      k_indices.clear ();
+      k_sqr_distances.clear ();
+      return 0;
+    }
+    return nearestKSearch (*input_, i, k, k_indices, k_sqr_distances);
+  });
+}
+
+template <typename PointT>
+int
+MultiGpuKdSearch<PointT>::nearestKSearch (const PointCloud& cloud, index_t index, int k, Indices& k_indices,
+                                          std::vector<float>& k_sqr_distances) const
+{
+  return detail::guardedSearch ("nearestKSearch", k_indices, k_sqr_distances, [&] {
+    if (index < 0 || index >= static_cast<index_t> (cloud.size ())) {
+      k_indices.clear ();
+      k_sqr_distances.clear ();
+      return 0;
+    }
+    return nearestKSearch (cloud[index], k, k_indices, k_sqr_distances);
+  });
+}
+
+template <typename PointT>
+int
+MultiGpuKdSearch<PointT>::nearestKSearch (const PointT& point, int k, Indices& k_indices, std::vector<float>& k_sqr_distances) const
+{
+  return detail::guardedSearch ("nearestKSearch", k_indices, k_sqr_distances, [&] {
+    if (!index_ || k <= 0 || !pcl::isXYZFinite (point)) {
+      k_indices.clear ();
+      k_sqr_distances.clear ();
+      return 0;
+    }
+    const index_t self = inputIndexOf (point);
+    if (self >= 0) return knnAtInput (self, k, k_indices, k_sqr_distances);
+    return knnHost (point, k, k_indices, k_sqr_distances);
+  });
 }
 
 template <typename PointT>
@@ -368,50 +701,54 @@ MultiGpuKdSearch<PointT>::nearestKSearch (const PointCloud& cloud, const Indices
 
 template <typename PointT>
 int
-MultiGpuKdSearch<PointT>::radiusSearch (index_t index, double radius, Indices& k_indices, std::vector<float>& k_sqr_distances,
-                                        unsigned int max_nn) const
+MultiGpuKdSearch<PointT>::radiusAtInput (index_t i, double radius, unsigned int max_nn, Indices& k_indices,
+                                         std::vector<float>& k_sqr_distances) const
 {
-  const index_t i = cloudIndexOf (index);
-  if (i < 0) {
-    k_indices.clear ();
-    k_sqr_distances.clear ();
-    return 0;
+  const bool sorted = sorted_results_;
+  const auto q = static_cast<std::size_t> (i);
+  for (int attempt = 0; attempt < 2; ++attempt) {
+    {
+      ReadSection reading (*this);
+      const RadiusCache* c = radius_last_.load (std::memory_order_seq_cst);
+      if (c && c->radius == radius && c->max_nn == max_nn && c->sorted == sorted) {
+        const RadiusResult& r = c->rows;
+        const std::int64_t o = r.offsets[q];
+        const int count = static_cast<int> (r.offsets[q + 1] - o);
+        return detail::assignRow (r.indices.data () + o, r.sqr_distances.data () + o, count, k_indices, k_sqr_distances);
+      }
+    }
+    if (attempt == 0 && (radius_declined_.load (std::memory_order_relaxed) == radiusKey (radius, max_nn, sorted) ||
+                         !radiusSweepStep (i, radius, max_nn)))
+      break;
   }
-  return radiusSearch (*input_, i, radius, k_indices, k_sqr_distances, max_nn);
+  return radiusOne ((*input_)[i], radius, max_nn, k_indices, k_sqr_distances);
 }
 
 template <typename PointT>
 int
-MultiGpuKdSearch<PointT>::radiusSearch (const PointCloud& cloud, index_t index, double radius, Indices& k_indices,
-                                        std::vector<float>& k_sqr_distances, unsigned int max_nn) const
+MultiGpuKdSearch<PointT>::radiusOne (const PointT& point, double radius, unsigned int max_nn, Indices& k_indices,
+                                     std::vector<float>& k_sqr_distances) const
 {
-  if (&cloud == input_.get () && index >= 0 && index < static_cast<index_t> (cloud.size ()) && index_) {
-    k_indices.clear ();
-    k_sqr_distances.clear ();
-    if (!(radius > 0.0)) return 0;
-    const RadiusResult& r = radiusRows (radius, max_nn)->rows;
-    const std::int64_t o = r.offsets[static_cast<std::size_t> (index)];
-    const int count = static_cast<int> (r.offsets[static_cast<std::size_t> (index) + 1] - o);
-    return detail::assignRow (r.indices.data () + o, r.sqr_distances.data () + o, count, k_indices, k_sqr_distances);
+  if (!useHostGrid ()) {
+    const int cap = (max_nn == 0 || max_nn >= n_valid_) ? 0 : static_cast<int> (max_nn);
+    RadiusResult r;
+    index_->radiusSearch (reinterpret_cast<const float*> (&point), 1, sizeof (PointT), static_cast<float> (radius), r, cap,
+                          sorted_results_);
+    const int count = static_cast<int> (r.offsets[1] - r.offsets[0]);
+    detail::assignRow (r.indices.data (), r.sqr_distances.data (), count, k_indices, k_sqr_distances);
+    toCloudNumbering (k_indices.data (), k_indices.size ());
+    return count;
   }
-  if (index < 0 || index >= static_cast<index_t> (cloud.size ())) {
-    k_indices.clear ();
-    k_sqr_distances.clear ();
-    return 0;
-  }
-  return radiusSearch (cloud[index], radius, k_indices, k_sqr_distances, max_nn);
+  return radiusHost (point, radius, max_nn, k_indices, k_sqr_distances);
 }
 
 template <typename PointT>
 int
-MultiGpuKdSearch<PointT>::radiusSearch (const PointT& point, double radius, Indices& k_indices, std::vector<float>& k_sqr_distances,
-                                        unsigned int max_nn) const
+MultiGpuKdSearch<PointT>::radiusHost (const PointT& point, double radius, unsigned int max_nn, Indices& k_indices,
+                                      std::vector<float>& k_sqr_distances) const
 {
   k_indices.clear ();
   k_sqr_distances.clear ();
-  if (!index_ || !(radius > 0.0) || !pcl::isXYZFinite (point)) return 0;
-  const index_t self = inputIndexOf (point);
-  if (self >= 0) return radiusSearch (*input_, self, radius, k_indices, k_sqr_distances, max_nn);
   const HostGrid* grid = hostGrid ();
   const float r = static_cast<float> (radius);
   if (max_nn > 0 && max_nn < n_valid_) {
@@ -439,6 +776,54 @@ MultiGpuKdSearch<PointT>::radiusSearch (const PointT& point, double radius, Indi
   }
   toCloudNumbering (k_indices.data (), k_indices.size ());
   return static_cast<int> (k_indices.size ());
+}
+
+template <typename PointT>
+int
+MultiGpuKdSearch<PointT>::radiusSearch (index_t index, double radius, Indices& k_indices, std::vector<float>& k_sqr_distances,
+                                        unsigned int max_nn) const
+{
+  return detail::guardedSearch ("radiusSearch", k_indices, k_sqr_distances, [&] {
+    const index_t i = cloudIndexOf (index);
+    if (i < 0) {
+      k_indices.clear ();
+      k_sqr_distances.clear ();
+      return 0;
+    }
+    return radiusSearch (*input_, i, radius, k_indices, k_sqr_distances, max_nn);
+  });
+}
+
+template <typename PointT>
+int
+MultiGpuKdSearch<PointT>::radiusSearch (const PointCloud& cloud, index_t index, double radius, Indices& k_indices,
+                                        std::vector<float>& k_sqr_distances, unsigned int max_nn) const
+{
+  return detail::guardedSearch ("radiusSearch", k_indices, k_sqr_distances, [&] {
+    if (index < 0 || index >= static_cast<index_t> (cloud.size ())) {
+      k_indices.clear ();
+      k_sqr_distances.clear ();
+      return 0;
+    }
+    return radiusSearch (cloud[index], radius, k_indices, k_sqr_distances, max_nn);
+  });
+}
+
+template <typename PointT>
+int
+MultiGpuKdSearch<PointT>::radiusSearch (const PointT& point, double radius, Indices& k_indices, std::vector<float>& k_sqr_distances,
+                                        unsigned int max_nn) const
+{
+  return detail::guardedSearch ("radiusSearch", k_indices, k_sqr_distances, [&] {
+    if (!index_ || !(radius > 0.0) || !pcl::isXYZFinite (point)) {
+      k_indices.clear ();
+      k_sqr_distances.clear ();
+      return 0;
+    }
+    const index_t self = inputIndexOf (point);
+    if (self >= 0) return radiusAtInput (self, radius, max_nn, k_indices, k_sqr_distances);
+    return radiusHost (point, radius, max_nn, k_indices, k_sqr_distances);
+  });
 }
 
 template <typename PointT>

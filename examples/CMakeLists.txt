@@ -12,3 +12,12 @@ add_executable (pcl_mg_geodesic pcl_mg_geodesic.cpp)
 target_link_libraries (pcl_mg_geodesic PRIVATE pcl_multigpu::pcl_multigpu pcl_io pcl_filters)
 add_executable (pcl_mg_segment pcl_mg_segment.cpp)
 target_link_libraries (pcl_mg_segment PRIVATE pcl_multigpu::pcl_multigpu pcl_io pcl_filters)
+
+# Installed with the library, as PCL installs its own tools (bin/ of the prefix). Their RPATH finds the
+# library in the prefix's lib folder.
+set (_tools pcl_mg_knn pcl_mg_normals pcl_mg_smooth pcl_mg_icp pcl_mg_geodesic pcl_mg_segment)
+foreach (t ${_tools})
+  target_compile_options (${t} PRIVATE -Wall -Wextra)
+endforeach ()
+set_target_properties (${_tools} PROPERTIES INSTALL_RPATH "$ORIGIN/../${CMAKE_INSTALL_LIBDIR}")
+install (TARGETS ${_tools} RUNTIME DESTINATION ${CMAKE_INSTALL_BINDIR})

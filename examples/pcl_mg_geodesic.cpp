@@ -3,6 +3,7 @@
 //
 //   pcl_mg_geodesic input.{pcd,ply} path.ply -from I|x,y,z -to J|x,y,z [-k 30] [-alpha 0.65] [--devices SPEC]
 //   pcl_mg_geodesic --demo N path.ply ...     (the built-in synthetic scan, corner to corner)
+#include <algorithm>
 #include <cmath>
 #include <cstdio>
 #include <cstring>
@@ -26,81 +27,107 @@
 using namespace pcl::console;
 namespace mg = pcl::multigpu;
 using Cloud = pcl::PointCloud<pcl::PointXYZ>;
-using pcl_multigpu_examples::endsWith;
 
 namespace {
 
-/** \brief An index, or x,y,z (then the nearest cloud point). */
-bool
-parseEnd (const std::string& s, const Cloud& c, int& index)
+namespace ex = pcl_multigpu_examples;
+
+std::string
+helpText (const std::string& prog)
 {
-  float v[3];
-  char c1, c2;
-  std::istringstream is (s);
-  if ((is >> v[0] >> c1 >> v[1] >> c2 >> v[2]) && c1 == ',' && c2 == ',') {
+  return "The locally shortest path between two points of a raw cloud (no triangulation), written as a PLY\n"
+         "polyline (vertices + edges), with its length and geodesic curvature.\n\n"
+         "Usage: " + prog + " input path.ply -from I|x,y,z -to J|x,y,z [options]\n"
+         "       " + prog + " --demo N path.ply [options]   (the built-in synthetic scan, corner to corner)\n\n"
+         "The input's normals are used when it has normal_x/y/z fields, else estimated.\n\n"
+         "Options:\n"
+         "  -from I|x,y,z   the start: a point index of the input file (a finite point), or the point nearest\n"
+         "                  to x,y,z (required without --demo)\n"
+         "  -to J|x,y,z     the end, likewise\n"
+         "  -k K            kNN candidates of the elliptic Gabriel graph, 1 <= K <= 127 (default 30)\n"
+         "  -alpha A        the ellipse's aspect ratio, (0, 1] (default 0.65)\n"
+         "  --devices SPEC  cpu, cpu:N, cuda, cuda:0,1, cuda:0xN\n"
+         "  --demo N        no input file: the built-in synthetic scan of N points, 1 <= N <= 100000000\n"
+         "  -h, --help      this help\n"
+         "Exit 1 when the two points are in different pieces of the cloud (no path).\n" +
+         ex::helpFooter ();
+}
+
+/** \brief An endpoint: a file index (mapped to the finite cloud through \a kept; empty: the identity), or
+ *  x,y,z (the nearest finite point). Throws UsageError naming \a flag. */
+int
+parseEnd (const std::string& flag, const std::string& s, const Cloud& c, const std::vector<int>& kept, std::size_t file_points)
+{
+  std::vector<double> v;
+  if (ex::parseRealList (s, 3, v)) {
     float best = INFINITY;
+    int index = -1;
     for (std::size_t i = 0; i < c.size (); ++i) {
-      const float d = (c[i].x - v[0]) * (c[i].x - v[0]) + (c[i].y - v[1]) * (c[i].y - v[1]) + (c[i].z - v[2]) * (c[i].z - v[2]);
+      const float dx = c[i].x - static_cast<float> (v[0]), dy = c[i].y - static_cast<float> (v[1]), dz = c[i].z - static_cast<float> (v[2]);
+      const float d = dx * dx + dy * dy + dz * dz;
       if (d < best) {
         best = d;
         index = static_cast<int> (i);
       }
     }
-    return std::isfinite (best);
+    if (index < 0) throw ex::UsageError (flag + " " + s + ": no finite point is near it");
+    return index;
   }
-  std::istringstream is2 (s);
-  return static_cast<bool> (is2 >> index) && index >= 0 && static_cast<std::size_t> (index) < c.size ();
+  long long i = 0;
+  std::string why;
+  if (!ex::parseStrictInt (s, 0, static_cast<long long> (file_points) - 1, i, why))
+    throw ex::UsageError (flag + " wants a point index in [0, " + std::to_string (file_points - 1) + "] or x,y,z, '" + s + "' " + why);
+  if (kept.empty ()) return static_cast<int> (i);
+  const auto it = std::lower_bound (kept.begin (), kept.end (), static_cast<int> (i));
+  if (it == kept.end () || *it != i) throw ex::UsageError (flag + " " + s + ": that point of the file is not finite (NaN)");
+  return static_cast<int> (it - kept.begin ());
 }
 
-} // namespace
-
 int
-main (int argc, char** argv)
+run (int argc, char** argv)
 {
-  print_info ("pcl_mg_geodesic: geodesic paths on raw point clouds. For more information, use: %s -h\n", argv[0]);
-  if (find_switch (argc, argv, "-h") || argc < 3) {
-    print_info ("Usage: %s input.pcd|ply path.ply -from I|x,y,z -to J|x,y,z [-k 30] [-alpha 0.65] [--devices SPEC]\n"
-                "       (the input's normals are used when it has normal_x/y/z fields, else estimated)\n"
-                "       %s --demo N path.ply\n",
-                argv[0], argv[0]);
-    return argc < 3 ? 1 : 0;
-  }
+  ex::ArgParser args (argc, argv, helpText (ex::toolName ()));
   int k = 30, demo_n = 0;
   float alpha = 0.65f;
   std::string from, to, devices;
-  parse_argument (argc, argv, "-k", k);
-  parse_argument (argc, argv, "-alpha", alpha);
-  parse_argument (argc, argv, "-from", from);
-  parse_argument (argc, argv, "-to", to);
-  parse_argument (argc, argv, "--demo", demo_n);
-  parse_argument (argc, argv, "--devices", devices);
-  const std::vector<std::string> files = pcl_multigpu_examples::cloudFiles (argc, argv);
-  if (files.size () != (demo_n > 0 ? 1u : 2u)) {
-    print_error ("Need %s and an output .ply file\n", demo_n > 0 ? "--demo N" : "an input");
-    return 1;
+  args.addInt ("-k", k, 1, 127);
+  args.addReal ("-alpha", alpha, 0.0, false, 1.0);
+  args.addString ("-from", from);
+  args.addString ("-to", to);
+  args.addInt ("--demo", demo_n, 1, 100000000);
+  args.addString ("--devices", devices);
+  if (args.empty ()) {
+    std::fputs (args.help ().c_str (), stdout);
+    throw ex::UsageError ("no input given");
   }
+  if (!args.parse ()) return 0;
+  const bool demo = args.given ("--demo");
+  ex::expectPositional (args, demo ? std::vector<std::string>{"the output file"} : std::vector<std::string>{"the input file", "the output file"});
+  if (!demo && (from.empty () || to.empty ())) throw ex::UsageError ("-from and -to are required");
+  const std::string out_file = args.positional ().back ();
+  ex::checkOutputPath (out_file, {".ply"});
+  print_info ("pcl_mg_geodesic: geodesic paths on raw point clouds. For more information, use: %s -h\n", argv[0]);
+  mg::DevicePool::Ptr pool = ex::makePool (devices);
   Cloud::Ptr cloud (new Cloud);
   pcl::PointCloud<pcl::Normal>::Ptr normals; // the file's, when it has some (else estimated)
-  if (demo_n > 0) {
+  std::vector<int> kept;
+  std::size_t file_points = 0;
+  if (demo) {
     cloud = pcl_multigpu_examples::syntheticScan (static_cast<std::size_t> (demo_n), 42);
     if (from.empty ()) from = "-0.9,-0.5,0";
     if (to.empty ()) to = "0.9,0.5,0";
+    file_points = cloud->size ();
     print_info ("Input: built-in synthetic scan, %zu points (seed 42)\n", cloud->size ());
   } else {
-    cloud = pcl_multigpu_examples::loadFinite (files[0], &normals);
-    if (!cloud || cloud->empty ()) {
-      print_error ("Could not read %s\n", files[0].c_str ());
-      return 1;
-    }
-    print_info ("Input: %s, %zu finite points%s\n", files[0].c_str (), cloud->size (), normals ? ", with normals" : "");
+    ex::InputCloud in = ex::loadCloud (args.positional ()[0]);
+    cloud = in.finite;
+    normals = in.normals;
+    kept = std::move (in.kept);
+    file_points = in.all->size ();
+    print_info ("Input: %s, %zu finite points%s\n", in.path.c_str (), cloud->size (), normals ? ", with normals" : "");
   }
-  int a = -1, b = -1;
-  if (!parseEnd (from, *cloud, a) || !parseEnd (to, *cloud, b)) {
-    print_error ("-from and -to want a point index or x,y,z\n");
-    return 1;
-  }
-  try {
-    mg::DevicePool::Ptr pool = devices.empty () ? mg::defaultDevicePool () : mg::DevicePool::create (devices);
+  const int a = parseEnd ("-from", from, *cloud, kept, file_points), b = parseEnd ("-to", to, *cloud, kept, file_points);
+  {
     print_info ("Devices: %s\n", pool->describe ().c_str ());
     mg::GeodesicPath<pcl::PointXYZ> gp;
     gp.setDevicePool (pool);
@@ -111,30 +138,36 @@ main (int argc, char** argv)
     TicToc tt;
     tt.tic ();
     mg::GeodesicPathResult r;
-    if (!gp.compute (a, b, r)) return 1;
+    {
+      // The class reports its failures with PCL_ERROR: held, and told in the tool's one line.
+      ex::CapturedStderr said;
+      if (!gp.compute (a, b, r)) throw ex::ToolError ("the geodesic path failed: " + said.text ());
+    }
     const double ms = tt.toc ();
     if (!r.reachable) {
-      print_error ("The two points are in different pieces of the cloud: no path\n");
-      return 1;
+      throw ex::ToolError ("the two points are in different pieces of the cloud: no path");
     }
     const std::size_t m = r.points.size () / 3;
     print_info ("Path %d -> %d: %zu points, length %.6f (Dijkstra %.6f), mean geodesic curvature %.4g (Dijkstra %.4g), max %.4g, "
                 "%d iterations, %.1f ms (graph and normals included)\n",
                 a, b, m, r.length, r.dijkstra_length, r.mean_curvature, r.dijkstra_mean_curvature, r.max_curvature, r.iterations, ms);
     if (!r.refined) print_warn ("The refinement came out longer than the graph path (it did not converge): the graph path is written\n");
-    std::ofstream out (files.back ());
-    out << "ply\nformat ascii 1.0\ncomment pcl_mg_geodesic path\nelement vertex " << m << "\nproperty float x\nproperty float y\nproperty float z\n"
-        << "element edge " << (m ? m - 1 : 0) << "\nproperty int vertex1\nproperty int vertex2\nend_header\n";
-    for (std::size_t i = 0; i < m; ++i) out << r.points[3 * i] << " " << r.points[3 * i + 1] << " " << r.points[3 * i + 2] << "\n";
-    for (std::size_t i = 0; i + 1 < m; ++i) out << i << " " << i + 1 << "\n";
-    if (!out) {
-      print_error ("Could not write %s\n", files.back ().c_str ());
-      return 1;
-    }
-    print_info ("Wrote %s\n", files.back ().c_str ());
-  } catch (const std::exception& e) {
-    print_error ("%s\n", e.what ());
-    return 1;
+    std::ostringstream os;
+    os.precision (9);
+    os << "ply\nformat ascii 1.0\ncomment pcl_mg_geodesic path\nelement vertex " << m << "\nproperty float x\nproperty float y\nproperty float z\n"
+       << "element edge " << (m ? m - 1 : 0) << "\nproperty int vertex1\nproperty int vertex2\nend_header\n";
+    for (std::size_t i = 0; i < m; ++i) os << r.points[3 * i] << " " << r.points[3 * i + 1] << " " << r.points[3 * i + 2] << "\n";
+    for (std::size_t i = 0; i + 1 < m; ++i) os << i << " " << i + 1 << "\n";
+    ex::saveText (out_file, os.str ());
+    print_info ("Wrote %s\n", out_file.c_str ());
   }
   return 0;
+}
+
+} // namespace
+
+int
+main (int argc, char** argv)
+{
+  return pcl_multigpu_examples::runTool (argc, argv, [&] { return run (argc, argv); });
 }

@@ -2,7 +2,7 @@
 // pcl_icp. Prints the transform, the fitness, the iterations and the time per iteration; writes the
 // aligned source.
 //
-//   pcl_mg_icp source.{pcd,ply} target.{pcd,ply} aligned.{pcd,ply} [-i 50] [-d 0.05] [--reciprocal |
+//   pcl_mg_icp source target aligned.{pcd,ply} [-i 50] [-d 0.05] [--reciprocal |
 //              --bidirectional] [--plane] [--init tx,ty,tz,rx,ry,rz (degrees)] [--devices SPEC]
 //   pcl_mg_icp --demo N aligned.pcd ...   (two built-in synthetic views, the second moved by a known pose)
 #include <cmath>
@@ -28,8 +28,8 @@
 
 using namespace pcl::console;
 namespace mg = pcl::multigpu;
+namespace ex = pcl_multigpu_examples;
 using Cloud = pcl::PointCloud<pcl::PointXYZ>;
-using pcl_multigpu_examples::endsWith;
 
 namespace {
 
@@ -45,41 +45,62 @@ pose (const float v[6])
   return m;
 }
 
-} // namespace
+std::string
+helpText (const std::string& prog)
+{
+  return "ICP on the pcl_multigpu device pool: registers a source cloud to a target, prints the transform, the\n"
+         "fitness, the iterations and the time per iteration, and writes the aligned source (its finite points).\n\n"
+         "Usage: " + prog + " source target aligned.pcd|ply [options]\n"
+         "       " + prog + " --demo N aligned.pcd|ply [options]   (two built-in synthetic views of N points)\n\n"
+         "Options:\n"
+         "  -i N             maximum iterations, 0 <= N <= 1000000 (default 50)\n"
+         "  -d D             maximum correspondence distance, D > 0 (default 0.05)\n"
+         "  --reciprocal     mutual nearest neighbours only\n"
+         "  --bidirectional  both clouds in turn query and reference (the union of both directions)\n"
+         "  --plane          point-to-plane (target normals estimated on the devices)\n"
+         "  --init tx,ty,tz,rx,ry,rz  initial pose of the source: translation, then rotations about x, y, z in\n"
+         "                   degrees\n"
+         "  --devices SPEC   cpu, cpu:N, cuda, cuda:0,1, cuda:0xN\n"
+         "  --demo N         no input files: two views of a synthetic scan of N points, 100 <= N <= 100000000\n"
+         "  -h, --help       this help\n" +
+         ex::helpFooter ();
+}
 
 int
-main (int argc, char** argv)
+run (int argc, char** argv)
 {
-  print_info ("pcl_mg_icp: ICP on the pcl_multigpu device pool. For more information, use: %s -h\n", argv[0]);
-  if (find_switch (argc, argv, "-h") || argc < 3) {
-    print_info ("Usage: %s source target aligned [-i N] [-d D] [--reciprocal | --bidirectional] [--plane] [--init tx,ty,tz,rx,ry,rz]\n"
-                "       %s --demo N aligned.pcd [options]\n"
-                "  -i N             maximum iterations (default 50)\n"
-                "  -d D             maximum correspondence distance (default 0.05)\n"
-                "  --reciprocal     mutual nearest neighbours only\n"
-                "  --bidirectional  both clouds in turn query and reference (the union of both directions)\n"
-                "  --plane          point-to-plane (target normals estimated on the devices)\n"
-                "  --init ...       initial pose of the source: translation, then rotations about x, y, z in degrees\n"
-                "  --devices SPEC   cpu, cpu:N, cuda, cuda:0,1, cuda:0xN\n",
-                argv[0], argv[0]);
-    return argc < 3 ? 1 : 0;
-  }
+  ex::ArgParser args (argc, argv, helpText (ex::toolName ()));
   int iterations = 50, demo_n = 0;
   double max_d = 0.05;
   std::string devices, init;
-  parse_argument (argc, argv, "-i", iterations);
-  parse_argument (argc, argv, "-d", max_d);
-  parse_argument (argc, argv, "--demo", demo_n);
-  parse_argument (argc, argv, "--devices", devices);
-  parse_argument (argc, argv, "--init", init);
-  const std::vector<std::string> files = pcl_multigpu_examples::cloudFiles (argc, argv);
-  if (files.size () != (demo_n > 0 ? 1u : 3u)) {
-    print_error ("Need %s and an output .pcd or .ply file\n", demo_n > 0 ? "--demo N" : "a source and a target");
-    return 1;
+  bool reciprocal = false, bidirectional = false, plane = false;
+  args.addInt ("-i", iterations, 0, 1000000);
+  args.addReal ("-d", max_d, 0.0, false);
+  args.addInt ("--demo", demo_n, 100, 100000000);
+  args.addString ("--devices", devices);
+  args.addString ("--init", init, [] (const std::string& v) {
+    std::vector<double> t;
+    return ex::parseRealList (v, 6, t) ? std::string () : "wants tx,ty,tz,rx,ry,rz (six finite numbers), got '" + v + "'";
+  });
+  args.addSwitch ("--reciprocal", reciprocal);
+  args.addSwitch ("--bidirectional", bidirectional);
+  args.addSwitch ("--plane", plane);
+  if (args.empty ()) {
+    std::fputs (args.help ().c_str (), stdout);
+    throw ex::UsageError ("no input given");
   }
+  if (!args.parse ()) return 0;
+  const bool demo = args.given ("--demo");
+  ex::expectPositional (args, demo ? std::vector<std::string>{"the output file"}
+                                   : std::vector<std::string>{"the source file", "the target file", "the output file"});
+  if (reciprocal && bidirectional) throw ex::UsageError ("give --reciprocal or --bidirectional, not both");
+  const std::string out = args.positional ().back ();
+  ex::checkOutputPath (out, {".pcd", ".ply"});
+  print_info ("pcl_mg_icp: ICP on the pcl_multigpu device pool. For more information, use: %s -h\n", argv[0]);
+  mg::DevicePool::Ptr pool = ex::makePool (devices);
   Cloud::Ptr src, tgt;
   Eigen::Matrix4f truth = Eigen::Matrix4f::Identity ();
-  if (demo_n > 0) {
+  if (demo) {
     // Two views of the synthetic scan, 60% overlap, the source moved by a known pose.
     Cloud::Ptr a = pcl_multigpu_examples::syntheticScan (static_cast<std::size_t> (demo_n), 1), b = pcl_multigpu_examples::syntheticScan (static_cast<std::size_t> (demo_n), 2);
     tgt.reset (new Cloud);
@@ -95,36 +116,29 @@ main (int argc, char** argv)
     print_info ("Input: two views of the built-in synthetic scan, %zu and %zu points; true pose: 2, -3, 4 degrees, (0.02, -0.01, 0.015)\n",
                 src->size (), tgt->size ());
   } else {
-    src = pcl_multigpu_examples::loadFinite (files[0]);
-    tgt = pcl_multigpu_examples::loadFinite (files[1]);
-    if (!src || !tgt || src->empty () || tgt->empty ()) {
-      print_error ("Could not read %s or %s\n", files[0].c_str (), files[1].c_str ());
-      return 1;
-    }
+    const auto& files = args.positional ();
+    src = ex::loadCloud (files[0]).finite;
+    tgt = ex::loadCloud (files[1]).finite;
     print_info ("Input: %s (%zu points) -> %s (%zu points)\n", files[0].c_str (), src->size (), files[1].c_str (), tgt->size ());
   }
   Eigen::Matrix4f guess = Eigen::Matrix4f::Identity ();
   if (!init.empty ()) {
+    std::vector<double> t;
+    ex::parseRealList (init, 6, t);
     float v[6];
-    char c;
-    std::istringstream is (init);
-    if (!(is >> v[0] >> c >> v[1] >> c >> v[2] >> c >> v[3] >> c >> v[4] >> c >> v[5])) {
-      print_error ("--init wants tx,ty,tz,rx,ry,rz\n");
-      return 1;
-    }
+    for (int i = 0; i < 6; ++i) v[i] = static_cast<float> (t[static_cast<std::size_t> (i)]);
     guess = pose (v);
   }
-  try {
-    mg::DevicePool::Ptr pool = devices.empty () ? mg::defaultDevicePool () : mg::DevicePool::create (devices);
+  {
     print_info ("Devices: %s\n", pool->describe ().c_str ());
     mg::MultiGpuIcp<pcl::PointXYZ, pcl::PointXYZ> icp;
     icp.setDevicePool (pool);
     icp.setMaximumIterations (iterations);
     icp.setMaxCorrespondenceDistance (max_d);
     icp.setTransformationEpsilon (1e-10);
-    icp.setUseReciprocalCorrespondences (find_switch (argc, argv, "--reciprocal"));
-    icp.setUseBidirectionalCorrespondences (find_switch (argc, argv, "--bidirectional"));
-    icp.setUsePointToPlane (find_switch (argc, argv, "--plane"));
+    icp.setUseReciprocalCorrespondences (reciprocal);
+    icp.setUseBidirectionalCorrespondences (bidirectional);
+    icp.setUsePointToPlane (plane);
     TicToc tt;
     tt.tic ();
     icp.setInputTarget (tgt);
@@ -140,21 +154,22 @@ main (int argc, char** argv)
                 icp.hasConverged () ? "Converged" : "Did not converge", icp.iterations (), ms, per, icp.getFitnessScoreFast (max_d * max_d));
     print_info ("Transform:\n");
     for (int r = 0; r < 4; ++r) print_info ("  %10.6f %10.6f %10.6f %10.6f\n", m (r, 0), m (r, 1), m (r, 2), m (r, 3));
-    if (demo_n > 0) {
+    if (demo) {
       const Eigen::Matrix4d d = m.cast<double> ().inverse () * truth.cast<double> ();
       const double deg = std::acos (std::min (1.0, std::max (-1.0, 0.5 * (d.topLeftCorner<3, 3> ().trace () - 1.0)))) * 180.0 / M_PI;
       print_info ("Error against the true pose: %.4f degrees, %.6f in translation\n", deg,
                   (m.block<3, 1> (0, 3) - truth.block<3, 1> (0, 3)).norm ());
     }
-    const std::string out = files.back ();
-    if ((endsWith (out, ".ply") ? pcl::io::savePLYFileBinary (out, aligned) : pcl::io::savePCDFileBinary (out, aligned)) < 0) {
-      print_error ("Could not write %s\n", out.c_str ());
-      return 1;
-    }
+    ex::saveCloud (out, aligned);
     print_info ("Wrote %s\n", out.c_str ());
-  } catch (const std::exception& e) {
-    print_error ("%s\n", e.what ());
-    return 1;
   }
   return 0;
+}
+
+} // namespace
+
+int
+main (int argc, char** argv)
+{
+  return pcl_multigpu_examples::runTool (argc, argv, [&] { return run (argc, argv); });
 }

@@ -22,6 +22,7 @@
 #include <pcl/search/kdtree.h>
 
 #include "synthetic_scan.h"
+#include "tool_common.h"
 #include "pcl_multigpu/knn/knn_index.h"
 
 using namespace pcl::console;
@@ -29,46 +30,49 @@ namespace mg = pcl::multigpu;
 
 namespace {
 
-void
-printHelp (const char* prog)
+std::string
+helpText (const std::string& prog)
 {
-  print_info ("Exact k-nearest neighbours of every point of a cloud, on the pcl_multigpu device pool.\n\n"
-              "Usage: %s input.pcd|input.ply [options]\n"
-              "       %s --demo N [options]      (built-in synthetic scan of N points)\n\n"
-              "Options:\n"
-              "  -k K              neighbours per point (default 16)\n"
-              "  -r R              radius: with -k, at most K within R (hybrid); alone, radius search\n"
-              "  --devices SPEC    cpu, cpu:N, cuda, cuda:0,1, cuda:0xN (default: PCL_MULTIGPU_DEVICES, else\n"
-              "                    every GPU, else the CPU)\n"
-              "  --compare         also run pcl::search::KdTree (FLANN) on the same queries: agreement and speed\n"
-              "  -h                this help\n",
-              prog, prog);
+  return "Exact k-nearest neighbours of every point of a cloud, on the pcl_multigpu device pool.\n\n"
+         "Usage: " + prog + " input [options]\n"
+         "       " + prog + " --demo N [options]      (built-in synthetic scan of N points)\n\n"
+         "Options:\n"
+         "  -k K              neighbours per point, 1 <= K <= 1048576 (default 16); the lists of every point must\n"
+         "                    fit in memory\n"
+         "  -r R              radius, R > 0: with -k, at most K within R (hybrid); alone, radius search\n"
+         "  --devices SPEC    cpu, cpu:N, cuda, cuda:0,1, cuda:0xN (default: PCL_MULTIGPU_DEVICES, else\n"
+         "                    every GPU, else the CPU)\n"
+         "  --compare         also run pcl::search::KdTree (FLANN) on the same queries: agreement and speed\n"
+         "                    (exit 2 when they disagree)\n"
+         "  --demo N          no input file: a seeded noisy surface of N points, 1 <= N <= 100000000\n"
+         "  -h, --help        this help\n" +
+         pcl_multigpu_examples::helpFooter ();
 }
 
-
-} // namespace
-
 int
-main (int argc, char** argv)
+run (int argc, char** argv)
 {
-  print_info ("pcl_mg_knn: exact kNN on the pcl_multigpu device pool. For more information, use: %s -h\n", argv[0]);
-  if (find_switch (argc, argv, "-h") || find_switch (argc, argv, "--help") || argc < 2) {
-    printHelp (argv[0]);
-    return argc < 2 ? 1 : 0;
-  }
+  namespace ex = pcl_multigpu_examples;
+  ex::ArgParser args (argc, argv, helpText (ex::toolName ()));
   int k = 16;
   double radius = 0.0;
   std::string devices;
   int demo_n = 0;
-  const bool k_given = parse_argument (argc, argv, "-k", k) >= 0;
-  parse_argument (argc, argv, "-r", radius);
-  parse_argument (argc, argv, "--devices", devices);
-  parse_argument (argc, argv, "--demo", demo_n);
-  const bool compare = find_switch (argc, argv, "--compare");
-  if (k < 1) {
-    print_error ("-k must be >= 1\n");
-    return 1;
+  bool compare = false;
+  args.addInt ("-k", k, 1, 1 << 20);
+  args.addReal ("-r", radius, 0.0, false);
+  args.addString ("--devices", devices);
+  args.addInt ("--demo", demo_n, 1, 100000000);
+  args.addSwitch ("--compare", compare);
+  if (args.empty ()) {
+    std::fputs (args.help ().c_str (), stdout);
+    throw ex::UsageError ("no input given");
   }
+  if (!args.parse ()) return 0;
+  ex::expectPositional (args, args.given ("--demo") ? std::vector<std::string>{} : std::vector<std::string>{"the input file"});
+  const bool k_given = args.given ("-k");
+  print_info ("pcl_mg_knn: exact kNN on the pcl_multigpu device pool. For more information, use: %s -h\n", argv[0]);
+  mg::DevicePool::Ptr pool = ex::makePool (devices);
 
   pcl::PointCloud<pcl::PointXYZ>::Ptr cloud (new pcl::PointCloud<pcl::PointXYZ>);
   TicToc tt;
@@ -76,24 +80,15 @@ main (int argc, char** argv)
     cloud = pcl_multigpu_examples::syntheticScan (static_cast<std::size_t> (demo_n), 42);
     print_info ("Input: built-in synthetic scan, %zu points (seed 42)\n", cloud->size ());
   } else {
-    const std::vector<int> pcd = parse_file_extension_argument (argc, argv, ".pcd");
-    const std::vector<int> ply = parse_file_extension_argument (argc, argv, ".ply");
-    if (pcd.empty () && ply.empty ()) {
-      print_error ("Need an input .pcd or .ply file, or --demo N\n");
-      return 1;
-    }
-    const std::string file = argv[pcd.empty () ? ply[0] : pcd[0]];
+    const std::string file = args.positional ()[0];
     tt.tic ();
-    const int rc = pcd.empty () ? pcl::io::loadPLYFile (file, *cloud) : pcl::io::loadPCDFile (file, *cloud);
-    if (rc < 0 || cloud->empty ()) {
-      print_error ("Could not read %s (or it has no points)\n", file.c_str ());
-      return 1;
-    }
-    print_info ("Input: %s, %zu points, loaded in %.0f ms\n", file.c_str (), cloud->size (), tt.toc ());
+    const ex::InputCloud in = ex::loadCloud (file);
+    cloud = in.all;
+    print_info ("Input: %s, %zu points (%zu finite), loaded in %.0f ms\n", file.c_str (), cloud->size (), in.finite->size (), tt.toc ());
   }
+  if (!(radius > 0.0 && !k_given)) ex::checkListsFit ("-k", cloud->size (), k);
 
-  try {
-    mg::DevicePool::Ptr pool = devices.empty () ? mg::defaultDevicePool () : mg::DevicePool::create (devices);
+  {
     print_info ("Devices: %s\n", pool->describe ().c_str ());
     mg::KnnIndex index (pool);
     tt.tic ();
@@ -163,13 +158,18 @@ main (int argc, char** argv)
                   " (neighbours can differ only among equal distances)\n",
                   same_idx, valid, same_dist);
       if (same_dist != valid) {
-        print_error ("Disagreement with pcl::search::KdTree\n");
+        ex::printErrorLine ("disagreement with pcl::search::KdTree");
         return 2;
       }
     }
-  } catch (const std::exception& e) {
-    print_error ("%s\n", e.what ());
-    return 1;
   }
   return 0;
+}
+
+} // namespace
+
+int
+main (int argc, char** argv)
+{
+  return pcl_multigpu_examples::runTool (argc, argv, [&] { return run (argc, argv); });
 }

@@ -19,6 +19,7 @@
 #include <pcl/point_types.h>
 
 #include "synthetic_scan.h"
+#include "tool_common.h"
 #include "pcl/multigpu/normal_estimation.h"
 #include "pcl_multigpu/orientation/normal_orientation.h"
 
@@ -27,87 +28,81 @@ namespace mg = pcl::multigpu;
 
 namespace {
 
-void
-printHelp (const char* prog)
+namespace ex = pcl_multigpu_examples;
+
+std::string
+helpText (const std::string& prog)
 {
-  print_info ("Surface normals on the pcl_multigpu device pool.\n\n"
-              "Usage: %s input.pcd|ply output.pcd|ply [options]\n"
-              "       %s --demo N output.pcd|ply [options]\n\n"
-              "Options:\n"
-              "  -k K              neighbours for the normals (default 16)\n"
-              "  -radius R         all neighbours within R instead of -k\n"
-              "  --orient          orient the normals consistently (minimum spanning forest of the kNN graph)\n"
-              "  -ko K             neighbours of the orientation graph (default 12)\n"
-              "  --crease          across sharp edges (normals > 60 degrees apart) orient by the reflected\n"
-              "                    relation (scans of buildings, machined parts); default: Hoppe's weights\n"
-              "  --viewpoint x,y,z flip toward this point (normals) and anchor each piece there (orientation);\n"
-              "                    without it the orientation anchors each piece at its highest point, toward +z\n"
-              "  --devices SPEC    cpu, cpu:N, cuda, cuda:0,1, cuda:0xN\n",
-              prog, prog);
+  return "Surface normals on the pcl_multigpu device pool.\n\n"
+         "Usage: " + prog + " input output.pcd|ply [options]\n"
+         "       " + prog + " --demo N output.pcd|ply [options]\n\n"
+         "Writes x y z normal_x normal_y normal_z curvature for every point of the input (NaN points get NaN\n"
+         "normals). The output may be the input.\n\n"
+         "Options:\n"
+         "  -k K              neighbours for the normals, 1 <= K <= 65536 (default 16)\n"
+         "  -radius R         all neighbours within R > 0 instead of -k\n"
+         "  --orient          orient the normals consistently (minimum spanning forest of the kNN graph)\n"
+         "  -ko K             neighbours of the orientation graph, 1 <= K <= 1024 (default 12)\n"
+         "  --crease          across sharp edges (normals > 60 degrees apart) orient by the reflected\n"
+         "                    relation (scans of buildings, machined parts); default: Hoppe's weights\n"
+         "  --viewpoint x,y,z flip toward this point (normals) and anchor each piece there (orientation);\n"
+         "                    without it the orientation anchors each piece at its highest point, toward +z\n"
+         "  --devices SPEC    cpu, cpu:N, cuda, cuda:0,1, cuda:0xN\n"
+         "  --demo N          no input file: the built-in synthetic scan of N points, 1 <= N <= 100000000\n"
+         "  -h, --help        this help\n" +
+         ex::helpFooter ();
 }
 
-
-} // namespace
-
 int
-main (int argc, char** argv)
+run (int argc, char** argv)
 {
-  print_info ("pcl_mg_normals: normals on the pcl_multigpu device pool. For more information, use: %s -h\n", argv[0]);
-  if (find_switch (argc, argv, "-h") || argc < 3) {
-    printHelp (argv[0]);
-    return argc < 3 ? 1 : 0;
-  }
+  ex::ArgParser args (argc, argv, helpText (ex::toolName ()));
   int k = 16, ko = 12, demo_n = 0;
   double radius = 0.0;
   std::string devices, viewpoint;
-  parse_argument (argc, argv, "-k", k);
-  parse_argument (argc, argv, "-radius", radius);
-  parse_argument (argc, argv, "-ko", ko);
-  parse_argument (argc, argv, "--demo", demo_n);
-  parse_argument (argc, argv, "--devices", devices);
-  parse_argument (argc, argv, "--viewpoint", viewpoint);
-  const bool orient = find_switch (argc, argv, "--orient");
-  const bool crease = find_switch (argc, argv, "--crease");
-  std::vector<int> pcd = parse_file_extension_argument (argc, argv, ".pcd"), ply = parse_file_extension_argument (argc, argv, ".ply");
-  std::vector<std::string> files;
-  for (int i = 1; i < argc; ++i)
-    for (const auto& v : {pcd, ply})
-      for (int j : v)
-        if (j == i) files.push_back (argv[i]);
-  if (files.size () != (demo_n > 0 ? 1u : 2u)) {
-    print_error ("Need %s and an output .pcd or .ply file\n", demo_n > 0 ? "--demo N" : "an input");
-    return 1;
+  bool orient = false, crease = false;
+  args.addInt ("-k", k, 1, 65536);
+  args.addReal ("-radius", radius, 0.0, false);
+  args.addInt ("-ko", ko, 1, 1024);
+  args.addInt ("--demo", demo_n, 1, 100000000);
+  args.addString ("--devices", devices);
+  args.addString ("--viewpoint", viewpoint, ex::checkTriple);
+  args.addSwitch ("--orient", orient);
+  args.addSwitch ("--crease", crease);
+  if (args.empty ()) {
+    std::fputs (args.help ().c_str (), stdout);
+    throw ex::UsageError ("no input given");
   }
-  const std::string out_file = files.back ();
+  if (!args.parse ()) return 0;
+  const bool demo = args.given ("--demo");
+  ex::expectPositional (args, demo ? std::vector<std::string>{"the output file"} : std::vector<std::string>{"the input file", "the output file"});
+  if (args.given ("-k") && args.given ("-radius")) throw ex::UsageError ("give -k or -radius, not both");
+  if ((args.given ("-ko") || crease) && !orient) throw ex::UsageError ("-ko and --crease go with --orient");
+  const std::string out_file = args.positional ().back ();
+  ex::checkOutputPath (out_file, {".pcd", ".ply"});
+  print_info ("pcl_mg_normals: normals on the pcl_multigpu device pool. For more information, use: %s -h\n", argv[0]);
   float vp[3] = {0.f, 0.f, 0.f};
-  bool have_vp = false;
-  if (!viewpoint.empty ()) {
-    char c1, c2;
-    std::istringstream vs (viewpoint);
-    if (!(vs >> vp[0] >> c1 >> vp[1] >> c2 >> vp[2])) {
-      print_error ("--viewpoint wants x,y,z\n");
-      return 1;
-    }
-    have_vp = true;
+  const bool have_vp = !viewpoint.empty ();
+  if (have_vp) {
+    std::vector<double> t;
+    ex::parseRealList (viewpoint, 3, t);
+    for (int a = 0; a < 3; ++a) vp[a] = static_cast<float> (t[static_cast<std::size_t> (a)]);
   }
+  mg::DevicePool::Ptr pool = ex::makePool (devices);
 
   pcl::PointCloud<pcl::PointXYZ>::Ptr cloud (new pcl::PointCloud<pcl::PointXYZ>);
   TicToc tt;
-  if (demo_n > 0) {
+  if (demo) {
     cloud = pcl_multigpu_examples::syntheticScan (static_cast<std::size_t> (demo_n), 42);
     print_info ("Input: built-in synthetic scan, %zu points (seed 42)\n", cloud->size ());
   } else {
-    const int rc = pcd.size () + ply.size () && files[0].substr (files[0].size () - 4) == ".ply" ? pcl::io::loadPLYFile (files[0], *cloud)
-                                                                                                  : pcl::io::loadPCDFile (files[0], *cloud);
-    if (rc < 0 || cloud->empty ()) {
-      print_error ("Could not read %s\n", files[0].c_str ());
-      return 1;
-    }
-    cloud->is_dense = std::all_of (cloud->begin (), cloud->end (), [] (const pcl::PointXYZ& p) { return pcl::isFinite (p); });
-    print_info ("Input: %s, %zu points\n", files[0].c_str (), cloud->size ());
+    const ex::InputCloud in = ex::loadCloud (args.positional ()[0]);
+    cloud = in.all;
+    cloud->is_dense = in.finite->size () == cloud->size ();
+    print_info ("Input: %s, %zu points (%zu finite)\n", in.path.c_str (), cloud->size (), in.finite->size ());
   }
-  try {
-    mg::DevicePool::Ptr pool = devices.empty () ? mg::defaultDevicePool () : mg::DevicePool::create (devices);
+  if (orient) ex::checkListsFit ("-ko", cloud->size (), ko + 1);
+  {
     print_info ("Devices: %s\n", pool->describe ().c_str ());
     mg::MultiGpuNormalEstimation<pcl::PointXYZ, pcl::PointNormal> ne;
     ne.setDevicePool (pool);
@@ -120,6 +115,7 @@ main (int argc, char** argv)
     tt.tic ();
     ne.compute (out);
     print_info ("%.1f ms\n", tt.toc ());
+    if (out.size () != cloud->size ()) throw ex::ToolError ("the normal estimation failed (" + std::to_string (out.size ()) + " normals for " + std::to_string (cloud->size ()) + " points)");
     for (std::size_t i = 0; i < out.size (); ++i) {
       out[i].x = (*cloud)[i].x;
       out[i].y = (*cloud)[i].y;
@@ -144,15 +140,16 @@ main (int argc, char** argv)
       for (std::size_t i = 0; i < out.size (); ++i)
         for (int a = 0; a < 3; ++a) out[i].normal[a] = nrm[3 * i + a];
     }
-    const bool write_ply = out_file.substr (out_file.size () - 4) == ".ply";
-    if ((write_ply ? pcl::io::savePLYFileBinary (out_file, out) : pcl::io::savePCDFileBinary (out_file, out)) < 0) {
-      print_error ("Could not write %s\n", out_file.c_str ());
-      return 1;
-    }
+    ex::saveCloud (out_file, out);
     print_info ("Wrote %s (%zu points with normals)\n", out_file.c_str (), out.size ());
-  } catch (const std::exception& e) {
-    print_error ("%s\n", e.what ());
-    return 1;
   }
   return 0;
+}
+
+} // namespace
+
+int
+main (int argc, char** argv)
+{
+  return pcl_multigpu_examples::runTool (argc, argv, [&] { return run (argc, argv); });
 }

@@ -1,9 +1,10 @@
 // pcl_mg_segment: protrusion-oriented part segmentation of a raw point cloud (no normals, no mesh, no
 // training): writes the cloud coloured by part, as a binary PLY with x y z rgb and a label field (0 the
-// core, 1..P the protrusions, 4294967295 for points left out: NaN, or not connected to the main piece),
+// core, 1..P the protrusions, 4294967295 for points not connected to the main piece; NaN points are
+// dropped),
 // and prints the parts and their sizes.
 //
-//   pcl_mg_segment input.{pcd,ply} parts.ply [-k 20] [-alpha 0.65] [-reps 60] [-threshold 0.1] [-rings 1]
+//   pcl_mg_segment input.{pcd,ply} parts.{ply,pcd} [-k 20] [-alpha 0.65] [-reps 60] [-threshold 0.1] [-rings 1]
 //                  [-jump 2] [-rule first|largest|last] [-refine 0|1] [-levels 1]
 //                  [--devices SPEC]
 //   pcl_mg_segment --demo N parts.ply ...   (a built-in figure: torso, head, arms, legs; scored against its
@@ -25,66 +26,81 @@
 using namespace pcl::console;
 namespace mg = pcl::multigpu;
 using Cloud = pcl::PointCloud<pcl::PointXYZ>;
-using pcl_multigpu_examples::endsWith;
+
+namespace {
+
+namespace ex = pcl_multigpu_examples;
+
+std::string
+helpText (const std::string& prog)
+{
+  return "Part segmentation of a raw point cloud by protrusions (no normals, no mesh, no training). Writes the\n"
+         "cloud's finite points coloured by part with x y z rgb and a label (0 the core, 1..P the protrusions,\n"
+         "4294967295 for points not connected to the main piece), and prints the parts and their sizes.\n\n"
+         "Usage: " + prog + " input parts.ply|pcd [options]\n"
+         "       " + prog + " --demo N parts.ply [options]   (a built-in figure of about N points, scored)\n\n"
+         "Options:\n"
+         "  -k K           kNN candidates of the elliptic Gabriel graph, 3 <= K <= 127 (default 20)\n"
+         "  -alpha A       the ellipse's aspect ratio, (0, 1] (default 0.65)\n"
+         "  -reps R        geodesic regions for the protrusion function, 1 <= R <= 100000 (more: finer\n"
+         "                 protrusions, slower; default 60)\n"
+         "  -threshold T   salient points: local maxima above this share of the function's range, [0, 1]\n"
+         "                 (default 0.1)\n"
+         "  -rings N       ... over this many graph rings, 1 <= N <= 1000 (default 1)\n"
+         "  -jump J        a protrusion ends where its geodesic bands widen past J x their plateau, J > 1\n"
+         "                 (default 2)\n"
+         "  -rule R        which widening: first, largest (default) or last\n"
+         "  -refine 0|1    move the boundaries by a minimum cut with curvature capacities (default 1)\n"
+         "  -levels L      1 <= L <= 8; 2: segment every part again (limbs into their segments; default 1)\n"
+         "  --devices SPEC cpu, cpu:N, cuda, cuda:0,1, cuda:0xN\n"
+         "  --demo N       no input file: a built-in figure of about N points, 100 <= N <= 100000000\n"
+         "  -h, --help     this help\n" +
+         ex::helpFooter ();
+}
 
 int
-main (int argc, char** argv)
+run (int argc, char** argv)
 {
-  print_info ("pcl_mg_segment: part segmentation of raw point clouds by protrusions. For more information, use: %s -h\n", argv[0]);
-  if (find_switch (argc, argv, "-h") || argc < 3) {
-    print_info ("Usage: %s input.pcd|ply parts.ply [-k 20] [-alpha 0.65] [-reps 60] [-threshold 0.1] [-rings 1] [-jump 2] [-rule largest] [-refine 1] [-levels 1]\n"
-                "          [--devices SPEC]\n"
-                "       %s --demo N parts.ply   (a built-in figure of about N points)\n"
-                "  -k, -alpha    the elliptic Gabriel graph: kNN candidates and the ellipse's alpha\n"
-                "  -reps         geodesic regions for the protrusion function (more: finer protrusions, slower)\n"
-                "  -threshold    salient points: local maxima above this share of the function's range\n"
-                "  -rings        ... over this many graph rings\n"
-                "  -jump         a protrusion ends where its geodesic bands widen past jump x their plateau\n"
-                "  -rule         which widening: first, largest (default) or last\n"
-                "  -refine 0|1   move the boundaries by a minimum cut with curvature capacities (default 1)\n"
-                "  -levels L     2: segment every part again (limbs into their segments; default 1)\n",
-                argv[0], argv[0]);
-    return argc < 3 ? 1 : 0;
-  }
+  ex::ArgParser args (argc, argv, helpText (ex::toolName ()));
   int k = 20, demo_n = 0, reps = 60, rings = 1, refine = 1, levels = 1;
   float alpha = 0.65f;
   double threshold = 0.1, jump = 2.0;
   std::string devices, rule = "largest";
-  parse_argument (argc, argv, "-rule", rule);
-  parse_argument (argc, argv, "-refine", refine);
-  parse_argument (argc, argv, "-levels", levels);
-  parse_argument (argc, argv, "-k", k);
-  parse_argument (argc, argv, "-alpha", alpha);
-  parse_argument (argc, argv, "-reps", reps);
-  parse_argument (argc, argv, "-threshold", threshold);
-  parse_argument (argc, argv, "-rings", rings);
-  parse_argument (argc, argv, "-jump", jump);
-  parse_argument (argc, argv, "--demo", demo_n);
-  parse_argument (argc, argv, "--devices", devices);
-  const std::vector<std::string> files = pcl_multigpu_examples::cloudFiles (argc, argv);
-  if (files.size () != (demo_n > 0 ? 1u : 2u)) {
-    print_error ("Need %s and an output .ply file\n", demo_n > 0 ? "--demo N" : "an input");
-    return 1;
+  args.addString ("-rule", rule, [] (const std::string& v) {
+    return v == "first" || v == "largest" || v == "last" ? std::string () : "wants first, largest or last, got '" + v + "'";
+  });
+  args.addInt ("-refine", refine, 0, 1);
+  args.addInt ("-levels", levels, 1, 8);
+  args.addInt ("-k", k, 3, 127);
+  args.addReal ("-alpha", alpha, 0.0, false, 1.0);
+  args.addInt ("-reps", reps, 1, 100000);
+  args.addReal ("-threshold", threshold, 0.0, true, 1.0);
+  args.addInt ("-rings", rings, 1, 1000);
+  args.addReal ("-jump", jump, 1.0, false);
+  args.addInt ("--demo", demo_n, 100, 100000000);
+  args.addString ("--devices", devices);
+  if (args.empty ()) {
+    std::fputs (args.help ().c_str (), stdout);
+    throw ex::UsageError ("no input given");
   }
-  if (k < 3 || reps < 1 || rings < 1 || levels < 1 || !(alpha > 0.f) || !(jump > 1.0) || (rule != "first" && rule != "largest" && rule != "last")) {
-    print_error ("Want -k >= 3, -reps >= 1, -rings >= 1, -levels >= 1, -alpha > 0, -jump > 1 and -rule first|largest|last\n");
-    return 1;
-  }
+  if (!args.parse ()) return 0;
+  const bool demo = args.given ("--demo");
+  ex::expectPositional (args, demo ? std::vector<std::string>{"the output file"} : std::vector<std::string>{"the input file", "the output file"});
+  const std::string out_file = args.positional ().back ();
+  ex::checkOutputPath (out_file, {".ply", ".pcd"});
+  print_info ("pcl_mg_segment: part segmentation of raw point clouds by protrusions. For more information, use: %s -h\n", argv[0]);
+  mg::DevicePool::Ptr pool = ex::makePool (devices);
   Cloud::Ptr cloud;
   std::vector<std::int32_t> truth;
-  if (demo_n > 0) {
+  if (demo) {
     cloud = pcl_multigpu_examples::syntheticFigure (static_cast<std::size_t> (demo_n), 7, truth);
     print_info ("Input: built-in figure (torso, head, two arms, two legs), %zu points (seed 7)\n", cloud->size ());
   } else {
-    cloud = pcl_multigpu_examples::loadFinite (files[0]);
-    if (!cloud || cloud->empty ()) {
-      print_error ("Could not read %s\n", files[0].c_str ());
-      return 1;
-    }
-    print_info ("Input: %s, %zu finite points\n", files[0].c_str (), cloud->size ());
+    const ex::InputCloud in = ex::loadCloud (args.positional ()[0]);
+    cloud = in.finite;
+    print_info ("Input: %s, %zu finite points\n", in.path.c_str (), cloud->size ());
   }
-  try {
-    mg::DevicePool::Ptr pool = devices.empty () ? mg::defaultDevicePool () : mg::DevicePool::create (devices);
+  {
     print_info ("Devices: %s\n", pool->describe ().c_str ());
     mg::ProtrusionSegmentation<pcl::PointXYZ> seg;
     seg.setDevicePool (pool);
@@ -101,12 +117,16 @@ main (int argc, char** argv)
     TicToc tt;
     tt.tic ();
     std::vector<pcl::PointIndices> parts;
-    seg.segment (parts);
-    const double ms = tt.toc ();
-    if (parts.empty ()) {
-      print_error ("Segmentation failed (see the message above)\n");
-      return 1;
+    {
+      // The class reports its failures with PCL_ERROR / PCL_WARN: held, and told in the tool's one line.
+      ex::CapturedStderr said;
+      seg.segment (parts);
+      if (parts.empty ()) {
+        const std::string why = said.text ();
+        throw ex::ToolError ("the segmentation failed" + (why.empty () ? std::string () : ": " + why));
+      }
     }
+    const double ms = tt.toc ();
     print_info ("%zu parts in %.1f ms (graph included):\n", parts.size (), ms);
     for (std::size_t p = 0; p < parts.size (); ++p) {
       const std::int32_t rep = p ? seg.getRepresentatives ()[p - 1] : -1;
@@ -132,14 +152,16 @@ main (int argc, char** argv)
       o.rgba = c.rgba;
       o.label = static_cast<std::uint32_t> (seg.getLabels ()[i]); // -1 -> 4294967295
     }
-    if (pcl::io::savePLYFileBinary (files.back (), out) < 0) {
-      print_error ("Could not write %s\n", files.back ().c_str ());
-      return 1;
-    }
-    print_info ("Wrote %s\n", files.back ().c_str ());
-  } catch (const std::exception& e) {
-    print_error ("%s\n", e.what ());
-    return 1;
+    ex::saveCloud (out_file, out);
+    print_info ("Wrote %s\n", out_file.c_str ());
   }
   return 0;
+}
+
+} // namespace
+
+int
+main (int argc, char** argv)
+{
+  return pcl_multigpu_examples::runTool (argc, argv, [&] { return run (argc, argv); });
 }

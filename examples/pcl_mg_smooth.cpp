@@ -8,6 +8,8 @@
 #include <cmath>
 #include <cstdio>
 #include <cstring>
+#include <unistd.h>
+#include <limits>
 #include <string>
 #include <vector>
 
@@ -26,27 +28,31 @@
 
 using namespace pcl::console;
 namespace mg = pcl::multigpu;
-using pcl_multigpu_examples::endsWith;
 
 namespace {
 
-void
-printHelp (const char* prog)
+namespace ex = pcl_multigpu_examples;
+
+std::string
+helpText (const std::string& prog)
 {
-  print_info ("Elliptic Gabriel Taubin smoothing on the pcl_multigpu device pool.\n\n"
-              "Usage: %s input.pcd|ply output.pcd|ply [options]\n"
-              "       %s --demo N output.pcd|ply [--noise S] [options]\n\n"
-              "Options:\n"
-              "  -k K            nearest neighbours the elliptic Gabriel test picks from (default 40)\n"
-              "  -alpha A        aspect ratio of the Gabriel ellipsoid, (0, 1] (default 0.65; the paper's runs: 0.25)\n"
-              "  -iterations N   Taubin iterations, each a lambda and a mu pass (default 100)\n"
-              "  -lambda L       (default 0.63)\n"
-              "  -mu M           (default -0.64)\n"
-              "  -sigma S        Gaussian weight scale in the cloud's unit; 0: 2 x the mean neighbour distance\n"
-              "                  (default); inf: uniform weights\n"
-              "  --devices SPEC  cpu, cpu:N, cuda, cuda:0,1, cuda:0xN\n"
-              "  --noise S       demo only: noise standard deviation of the synthetic scan (default 0.004)\n",
-              prog, prog);
+  return "Elliptic Gabriel Taubin smoothing on the pcl_multigpu device pool.\n\n"
+         "Usage: " + prog + " input output.pcd|ply [options]\n"
+         "       " + prog + " --demo N output.pcd|ply [--noise S] [options]\n\n"
+         "Every field of the input is kept; only x, y, z change. The output may be the input.\n\n"
+         "Options:\n"
+         "  -k K            nearest neighbours the elliptic Gabriel test picks from, 1 <= K <= 127 (default 40)\n"
+         "  -alpha A        aspect ratio of the Gabriel ellipsoid, (0, 1] (default 0.65; the paper's runs: 0.25)\n"
+         "  -iterations N   Taubin iterations, each a lambda and a mu pass, 0 <= N <= 1000000 (default 100)\n"
+         "  -lambda L       finite (default 0.63)\n"
+         "  -mu M           finite (default -0.64)\n"
+         "  -sigma S        Gaussian weight scale in the cloud's unit, >= 0; 0: 2 x the mean neighbour distance\n"
+         "                  (default); inf: uniform weights\n"
+         "  --devices SPEC  cpu, cpu:N, cuda, cuda:0,1, cuda:0xN\n"
+         "  --demo N        no input file: the built-in synthetic scan of N points, 1 <= N <= 100000000\n"
+         "  --noise S       demo only: noise standard deviation of the synthetic scan, >= 0 (default 0.004)\n"
+         "  -h, --help      this help\n" +
+         ex::helpFooter ();
 }
 
 double
@@ -61,55 +67,51 @@ rmsToScanSurface (const pcl::PointCloud<pcl::PointXYZ>& c)
   return std::sqrt (s / static_cast<double> (c.size ()));
 }
 
-} // namespace
-
 int
-main (int argc, char** argv)
+run (int argc, char** argv)
 {
-  print_info ("pcl_mg_smooth: elliptic Gabriel Taubin smoothing on the pcl_multigpu device pool. For more information, use: %s -h\n",
-              argv[0]);
-  if (find_switch (argc, argv, "-h") || argc < 3) {
-    printHelp (argv[0]);
-    return argc < 3 ? 1 : 0;
-  }
+  ex::ArgParser args (argc, argv, helpText (ex::toolName ()));
   int k = 40, iterations = 100, demo_n = 0;
   float alpha = 0.65f, lambda = 0.63f, mu = -0.64f, noise = 0.004f;
   double sigma = 0.0;
   std::string devices;
-  parse_argument (argc, argv, "-k", k);
-  parse_argument (argc, argv, "-alpha", alpha);
-  parse_argument (argc, argv, "-iterations", iterations);
-  parse_argument (argc, argv, "-lambda", lambda);
-  parse_argument (argc, argv, "-mu", mu);
-  parse_argument (argc, argv, "-sigma", sigma);
-  parse_argument (argc, argv, "--demo", demo_n);
-  parse_argument (argc, argv, "--noise", noise);
-  parse_argument (argc, argv, "--devices", devices);
-  const std::vector<std::string> files = pcl_multigpu_examples::cloudFiles (argc, argv);
-  if (files.size () != (demo_n > 0 ? 1u : 2u)) {
-    print_error ("Need %s and an output .pcd or .ply file\n", demo_n > 0 ? "--demo N" : "an input");
-    return 1;
+  args.addInt ("-k", k, 1, 127);
+  args.addReal ("-alpha", alpha, 0.0, false, 1.0);
+  args.addInt ("-iterations", iterations, 0, 1000000);
+  args.addFinite ("-lambda", lambda);
+  args.addFinite ("-mu", mu);
+  args.addReal ("-sigma", sigma, 0.0, true, std::numeric_limits<double>::max (), true);
+  args.addInt ("--demo", demo_n, 1, 100000000);
+  args.addReal ("--noise", noise, 0.0, true);
+  args.addString ("--devices", devices);
+  if (args.empty ()) {
+    std::fputs (args.help ().c_str (), stdout);
+    throw ex::UsageError ("no input given");
   }
-  const std::string out_file = files.back ();
+  if (!args.parse ()) return 0;
+  const bool demo = args.given ("--demo");
+  ex::expectPositional (args, demo ? std::vector<std::string>{"the output file"} : std::vector<std::string>{"the input file", "the output file"});
+  if (args.given ("--noise") && !demo) throw ex::UsageError ("--noise goes with --demo");
+  const std::string out_file = args.positional ().back ();
+  ex::checkOutputPath (out_file, {".pcd", ".ply"});
+  print_info ("pcl_mg_smooth: elliptic Gabriel Taubin smoothing on the pcl_multigpu device pool. For more information, use: %s -h\n",
+              argv[0]);
+  mg::DevicePool::Ptr pool = ex::makePool (devices);
 
   // The input as a blob (every field), and its xyz as a PointXYZ cloud.
   pcl::PCLPointCloud2 blob;
   pcl::PointCloud<pcl::PointXYZ>::Ptr cloud (new pcl::PointCloud<pcl::PointXYZ>);
-  if (demo_n > 0) {
+  if (demo) {
     cloud = pcl_multigpu_examples::syntheticScan (static_cast<std::size_t> (demo_n), 42, noise);
     pcl::toPCLPointCloud2 (*cloud, blob);
     print_info ("Input: built-in synthetic scan, %zu points, noise %g (seed 42)\n", cloud->size (), noise);
   } else {
-    const int rc = endsWith (files[0], ".ply") ? pcl::io::loadPLYFile (files[0], blob) : pcl::io::loadPCDFile (files[0], blob);
-    if (rc < 0 || blob.width * blob.height == 0) {
-      print_error ("Could not read %s\n", files[0].c_str ());
-      return 1;
-    }
-    pcl::fromPCLPointCloud2 (blob, *cloud);
-    print_info ("Input: %s, %zu points (%s)\n", files[0].c_str (), cloud->size (), pcl::getFieldsList (blob).c_str ());
+    ex::InputCloud in = ex::loadCloud (args.positional ()[0]);
+    blob = std::move (in.blob);
+    cloud = in.all;
+    print_info ("Input: %s, %zu points (%s)\n", in.path.c_str (), cloud->size (), pcl::getFieldsList (blob).c_str ());
   }
-  try {
-    mg::DevicePool::Ptr pool = devices.empty () ? mg::defaultDevicePool () : mg::DevicePool::create (devices);
+  {
     print_info ("Devices: %s\n", pool->describe ().c_str ());
     mg::GabrielTaubinFilter<pcl::PointXYZ> f;
     f.setDevicePool (pool);
@@ -120,7 +122,9 @@ main (int argc, char** argv)
     f.setLambda (lambda);
     f.setMu (mu);
     f.setSigma (sigma);
-    f.setProgressCallback ([] (int done, int total) {
+    // The bar only on a terminal: redirected, its frames would fill a log (and the one-line errors after it).
+    if (isatty (STDERR_FILENO))
+      f.setProgressCallback ([] (int done, int total) {
       const int width = 40, filled = total ? width * done / total : width;
       std::fprintf (stderr, "\r  [%s%s] %3d%%", std::string (static_cast<std::size_t> (filled), '=').c_str (),
                     std::string (static_cast<std::size_t> (width - filled), ' ').c_str (), total ? 100 * done / total : 100);
@@ -131,6 +135,8 @@ main (int argc, char** argv)
     tt.tic ();
     f.filter (out);
     const double ms = tt.toc ();
+    if (out.size () != cloud->size ())
+      throw ex::ToolError ("the smoothing failed (" + std::to_string (out.size ()) + " points out for " + std::to_string (cloud->size ()) + " in)");
     const mg::SmoothTimings& t = f.getTimings ();
     print_info ("Smoothed in %.1f ms: grid %.1f, kNN + elliptic Gabriel %.1f, %d iterations %.1f (%.3f ms/pass), exchange %.1f ms\n", ms,
                 t.index_ms, t.gabriel_ms, iterations, t.wall_ms, t.passes ? t.smooth_ms / static_cast<double> (t.passes) : 0.0,
@@ -140,34 +146,23 @@ main (int argc, char** argv)
     if (demo_n > 0)
       print_info ("RMS distance to the true surface: %.6f before, %.6f after (%.2fx closer)\n", rmsToScanSurface (*cloud),
                   rmsToScanSurface (out), rmsToScanSurface (*cloud) / rmsToScanSurface (out));
-    // Write xyz back into the blob: every other field as read.
-    int fx = -1, fy = -1, fz = -1;
-    for (std::size_t i = 0; i < blob.fields.size (); ++i) {
-      const auto& fd = blob.fields[i];
-      if (fd.datatype != pcl::PCLPointField::FLOAT32) continue;
-      if (fd.name == "x") fx = static_cast<int> (fd.offset);
-      if (fd.name == "y") fy = static_cast<int> (fd.offset);
-      if (fd.name == "z") fz = static_cast<int> (fd.offset);
-    }
-    if (fx < 0 || fy < 0 || fz < 0) throw std::runtime_error ("the input has no float x, y, z fields");
+    // Write xyz back into the blob, in the input's own types: every other field as read.
+    const pcl::PCLPointField *fx = ex::fieldNamed (blob, "x"), *fy = ex::fieldNamed (blob, "y"), *fz = ex::fieldNamed (blob, "z");
     for (std::size_t i = 0; i < out.size (); ++i) {
-      std::uint8_t* p = &blob.data[i * blob.point_step];
-      std::memcpy (p + fx, &out[i].x, 4);
-      std::memcpy (p + fy, &out[i].y, 4);
-      std::memcpy (p + fz, &out[i].z, 4);
+      ex::setFieldValue (blob, i, *fx, out[i].x);
+      ex::setFieldValue (blob, i, *fy, out[i].y);
+      ex::setFieldValue (blob, i, *fz, out[i].z);
     }
-    const int wrc = endsWith (out_file, ".ply") ? pcl::io::savePLYFile (out_file, blob, Eigen::Vector4f::Zero (),
-                                                                       Eigen::Quaternionf::Identity (), true)
-                                                : pcl::io::savePCDFile (out_file, blob, Eigen::Vector4f::Zero (),
-                                                                       Eigen::Quaternionf::Identity (), true);
-    if (wrc < 0) {
-      print_error ("Could not write %s\n", out_file.c_str ());
-      return 1;
-    }
+    ex::saveCloud (out_file, blob);
     print_info ("Wrote %s\n", out_file.c_str ());
-  } catch (const std::exception& e) {
-    print_error ("%s\n", e.what ());
-    return 1;
   }
   return 0;
+}
+
+} // namespace
+
+int
+main (int argc, char** argv)
+{
+  return pcl_multigpu_examples::runTool (argc, argv, [&] { return run (argc, argv); });
 }

@@ -1,63 +1,402 @@
 /** \file tool_common.h
- *  \brief What the example tools share: file-name tests and loading a cloud's finite points. */
+ *  \brief What the example tools share: the flag parser (tool_args.h), reading and writing clouds (PCL's
+ *  readers and writers, their errors told), the device pool from --devices, and the one-line error at the
+ *  end of main(). */
 #pragma once
 
-#include <cmath>
-#include <cstring>
+#include <cstdio>
+#include <cstdlib>
+#include <exception>
+#include <new>
 #include <string>
+#include <unistd.h>
+
+#include <algorithm>
+#include <cctype>
+#include <cmath>
+#include <cstdint>
+#include <cstring>
+#include <fstream>
+#include <limits>
+#include <type_traits>
 #include <vector>
 
-#include <pcl/filters/filter.h>
-#include <pcl/common/io.h>
+#include <pcl/PCLPointCloud2.h>
 #include <pcl/conversions.h>
 #include <pcl/io/pcd_io.h>
 #include <pcl/io/ply_io.h>
 #include <pcl/point_cloud.h>
 #include <pcl/point_types.h>
 
+#include "pcl_multigpu/runtime/device_pool.h"
+#include "tool_args.h"
+
 namespace pcl_multigpu_examples {
 
-inline bool
-endsWith (const std::string& s, const char* ext)
+// ---------------------------------------------------------------------------------------------------
+// Reading: PCL's readers, their return value looked at
+
+/** \brief The formats the tools read, for the messages and the help. */
+inline const char*
+inputFormats ()
 {
-  const std::size_t n = std::strlen (ext);
-  return s.size () >= n && s.compare (s.size () - n, n, ext) == 0;
+  return ".pcd, .ply";
 }
 
-/** \brief The arguments that name a cloud file (.pcd or .ply), in order. */
-inline std::vector<std::string>
-cloudFiles (int argc, char** argv)
+/** \brief The extension of \a path, lower case, with its dot ("" when none). */
+inline std::string
+extensionOf (const std::string& path)
 {
-  std::vector<std::string> files;
-  for (int i = 1; i < argc; ++i)
-    if (endsWith (argv[i], ".pcd") || endsWith (argv[i], ".ply")) files.push_back (argv[i]);
-  return files;
+  const std::size_t slash = path.find_last_of ('/'), dot = path.find_last_of ('.');
+  if (dot == std::string::npos || (slash != std::string::npos && dot < slash)) return "";
+  std::string e = path.substr (dot);
+  for (char& c : e) c = static_cast<char> (std::tolower (static_cast<unsigned char> (c)));
+  return e;
 }
 
-/** \brief The finite points of a .pcd or .ply file (null when it cannot be read), and, when `normals` is
- *  given, the normals the file holds for them (null when it has no normal_x / normal_y / normal_z fields).
- *  The file is read once. PLY range grids load flagged dense with NaN holes: the holes are dropped. */
-inline pcl::PointCloud<pcl::PointXYZ>::Ptr
-loadFinite (const std::string& f, pcl::PointCloud<pcl::Normal>::Ptr* normals = nullptr)
+/** \brief The field called \a name, or null. */
+inline const pcl::PCLPointField*
+fieldNamed (const pcl::PCLPointCloud2& blob, const std::string& name)
 {
+  for (const auto& f : blob.fields)
+    if (f.name == name) return &f;
+  return nullptr;
+}
+
+/** \brief The first value of field \a f of point \a i, whatever its type. */
+inline double
+fieldValue (const pcl::PCLPointCloud2& blob, std::size_t i, const pcl::PCLPointField& f)
+{
+  const std::uint8_t* p = &blob.data[i * blob.point_step + f.offset];
+  auto get = [p] (auto v) {
+    std::memcpy (&v, p, sizeof (v));
+    return static_cast<double> (v);
+  };
+  switch (f.datatype) {
+  case pcl::PCLPointField::INT8: return get (std::int8_t ());
+  case pcl::PCLPointField::UINT8: return get (std::uint8_t ());
+  case pcl::PCLPointField::INT16: return get (std::int16_t ());
+  case pcl::PCLPointField::UINT16: return get (std::uint16_t ());
+  case pcl::PCLPointField::INT32: return get (std::int32_t ());
+  case pcl::PCLPointField::UINT32: return get (std::uint32_t ());
+  case pcl::PCLPointField::FLOAT64: return get (double ());
+  default: return get (float ());
+  }
+}
+
+/** \brief Sets the first value of field \a f of point \a i in its own type (whole-number fields: rounded and
+ *  clamped to the type's range; NaN gives 0 there). */
+inline void
+setFieldValue (pcl::PCLPointCloud2& blob, std::size_t i, const pcl::PCLPointField& f, double v)
+{
+  std::uint8_t* p = &blob.data[i * blob.point_step + f.offset];
+  auto put = [p, v] (auto t) {
+    using T = decltype (t);
+    if constexpr (std::is_integral<T>::value) {
+      const double r = std::isnan (v) ? 0.0 : std::round (v);
+      t = r <= static_cast<double> (std::numeric_limits<T>::lowest ()) ? std::numeric_limits<T>::lowest ()
+          : r >= static_cast<double> (std::numeric_limits<T>::max ()) ? std::numeric_limits<T>::max ()
+                                                                      : static_cast<T> (r);
+    } else {
+      t = static_cast<T> (v);
+    }
+    std::memcpy (p, &t, sizeof (t));
+  };
+  switch (f.datatype) {
+  case pcl::PCLPointField::INT8: put (std::int8_t ()); break;
+  case pcl::PCLPointField::UINT8: put (std::uint8_t ()); break;
+  case pcl::PCLPointField::INT16: put (std::int16_t ()); break;
+  case pcl::PCLPointField::UINT16: put (std::uint16_t ()); break;
+  case pcl::PCLPointField::INT32: put (std::int32_t ()); break;
+  case pcl::PCLPointField::UINT32: put (std::uint32_t ()); break;
+  case pcl::PCLPointField::FLOAT64: put (double ()); break;
+  default: put (float ()); break;
+  }
+}
+
+/** \brief A cloud as read: every field (`blob`), its finite points, their indices in the file, and the
+ *  file's normals for them when it has normal_x / normal_y / normal_z. */
+struct InputCloud
+{
+  std::string path;
   pcl::PCLPointCloud2 blob;
-  const int rc = endsWith (f, ".ply") ? pcl::io::loadPLYFile (f, blob) : pcl::io::loadPCDFile (f, blob);
-  if (rc < 0) return nullptr;
-  pcl::PointCloud<pcl::PointXYZ>::Ptr c (new pcl::PointCloud<pcl::PointXYZ>);
-  pcl::fromPCLPointCloud2 (blob, *c);
-  c->is_dense = false;
-  pcl::Indices keep;
-  pcl::removeNaNFromPointCloud (*c, *c, keep);
-  if (normals) {
-    normals->reset ();
-    if (pcl::getFieldIndex (blob, "normal_x") >= 0 && pcl::getFieldIndex (blob, "normal_y") >= 0 && pcl::getFieldIndex (blob, "normal_z") >= 0) {
-      pcl::PointCloud<pcl::Normal> all;
-      pcl::fromPCLPointCloud2 (blob, all);
-      normals->reset (new pcl::PointCloud<pcl::Normal>);
-      for (const auto i : keep) (*normals)->push_back (all[static_cast<std::size_t> (i)]);
+  pcl::PointCloud<pcl::PointXYZ>::Ptr all;    ///< every point, NaN included, in the file's order
+  pcl::PointCloud<pcl::PointXYZ>::Ptr finite; ///< the finite points
+  pcl::PointCloud<pcl::Normal>::Ptr normals;  ///< the file's normals of the finite points, or null
+  std::vector<int> kept;                      ///< index in the file of each finite point
+};
+
+/** \brief Reads a .pcd or .ply file with PCL's reader. Throws ToolError naming the file when the reader
+ *  fails, the cloud has no x, y, z or no finite point. */
+inline InputCloud
+loadCloud (const std::string& path)
+{
+  const std::string ext = extensionOf (path);
+  if (ext != ".pcd" && ext != ".ply") throw ToolError ("cannot read " + path + ": unknown format " + quoted (ext) + " (reads " + inputFormats () + ")");
+  InputCloud in;
+  in.path = path;
+  const int rc = ext == ".ply" ? pcl::io::loadPLYFile (path, in.blob) : pcl::io::loadPCDFile (path, in.blob);
+  if (rc < 0) throw ToolError ("cannot read " + path);
+  const pcl::PCLPointField *fx = fieldNamed (in.blob, "x"), *fy = fieldNamed (in.blob, "y"), *fz = fieldNamed (in.blob, "z");
+  if (!fx || !fy || !fz) throw ToolError (path + ": the cloud has no x, y, z fields");
+  const std::size_t n = static_cast<std::size_t> (in.blob.width) * in.blob.height;
+  if (n == 0 || in.blob.data.size () < n * in.blob.point_step) throw ToolError (path + ": the file has no points");
+  in.all.reset (new pcl::PointCloud<pcl::PointXYZ>);
+  in.all->resize (n);
+  in.finite.reset (new pcl::PointCloud<pcl::PointXYZ>);
+  for (std::size_t i = 0; i < n; ++i) {
+    pcl::PointXYZ& p = (*in.all)[i];
+    p.x = static_cast<float> (fieldValue (in.blob, i, *fx));
+    p.y = static_cast<float> (fieldValue (in.blob, i, *fy));
+    p.z = static_cast<float> (fieldValue (in.blob, i, *fz));
+    if (std::isfinite (p.x) && std::isfinite (p.y) && std::isfinite (p.z)) {
+      in.finite->push_back (p);
+      in.kept.push_back (static_cast<int> (i));
     }
   }
-  return c;
+  in.all->is_dense = in.finite->size () == n;
+  if (in.finite->empty ()) throw ToolError (path + ": no point of the " + std::to_string (n) + " has finite x, y, z (all NaN or infinite)");
+  const pcl::PCLPointField *nx = fieldNamed (in.blob, "normal_x"), *ny = fieldNamed (in.blob, "normal_y"), *nz = fieldNamed (in.blob, "normal_z");
+  if (nx && ny && nz) {
+    in.normals.reset (new pcl::PointCloud<pcl::Normal>);
+    for (const int i : in.kept) {
+      const std::size_t j = static_cast<std::size_t> (i);
+      in.normals->push_back (pcl::Normal (static_cast<float> (fieldValue (in.blob, j, *nx)), static_cast<float> (fieldValue (in.blob, j, *ny)),
+                                          static_cast<float> (fieldValue (in.blob, j, *nz))));
+    }
+  }
+  return in;
+}
+
+// ---------------------------------------------------------------------------------------------------
+// Writing: PCL's writers, their return value looked at
+
+/** \brief Refuses an output of the wrong kind before any work is done. */
+inline void
+checkOutputPath (const std::string& path, const std::vector<std::string>& exts)
+{
+  const std::string ext = extensionOf (path);
+  if (std::find (exts.begin (), exts.end (), ext) == exts.end ()) {
+    std::string list;
+    for (const auto& e : exts) list += (list.empty () ? "" : " or ") + e;
+    throw ToolError ("cannot write " + path + ": the output must be " + list);
+  }
+}
+
+/** \brief Writes \a blob as a binary PCD (or PLY, by \a path's extension) with PCL's writers. */
+inline void
+saveCloud (const std::string& path, const pcl::PCLPointCloud2& blob)
+{
+  const int rc = extensionOf (path) == ".ply" ? pcl::io::savePLYFile (path, blob, Eigen::Vector4f::Zero (), Eigen::Quaternionf::Identity (), true)
+                                              : pcl::io::savePCDFile (path, blob, Eigen::Vector4f::Zero (), Eigen::Quaternionf::Identity (), true);
+  if (rc < 0) throw ToolError ("cannot write " + path);
+}
+
+/** \brief As saveCloud (blob), from a typed cloud. */
+template <typename PointT>
+void
+saveCloud (const std::string& path, const pcl::PointCloud<PointT>& cloud)
+{
+  pcl::PCLPointCloud2 blob;
+  pcl::toPCLPointCloud2 (cloud, blob);
+  saveCloud (path, blob);
+}
+
+/** \brief Writes \a text to \a path. */
+inline void
+saveText (const std::string& path, const std::string& text)
+{
+  std::ofstream out (path, std::ios::binary);
+  out << text;
+  out.close ();
+  if (!out) throw ToolError ("cannot write " + path);
+}
+
+/** \brief What the library said on stderr while a CapturedStderr held it, when an exception ended the capture
+ *  (runTool adds it to that exception's line). */
+inline std::string&
+libraryNote ()
+{
+  static std::string note;
+  return note;
+}
+
+/** \brief Holds what the library writes on stderr (PCL_ERROR, PCL_WARN) while alive, so that a failure can
+ *  be told in the tool's one line with the library's reason in it. text() ends the capture; release() ends
+ *  it and writes the text out after all (a run that went through keeps its warnings). */
+class CapturedStderr
+{
+public:
+  CapturedStderr () : unwinding_ (std::uncaught_exceptions ())
+  {
+    std::fflush (stderr);
+    file_ = std::tmpfile ();
+    saved_ = file_ ? dup (STDERR_FILENO) : -1;
+    if (saved_ >= 0) dup2 (fileno (file_), STDERR_FILENO);
+  }
+  /** \brief Left by an exception: what was held goes to libraryNote() (runTool adds it to the exception's
+   *  line), not to stderr, which gets one line per error. */
+  ~CapturedStderr ()
+  {
+    if (std::uncaught_exceptions () > unwinding_) {
+      const std::string t = text ();
+      if (!t.empty ()) libraryNote () = t;
+    }
+    release ();
+  }
+
+  /** \brief Stops the capture; the text captured (no longer written out), newlines folded into spaces. */
+  std::string
+  text ()
+  {
+    stop ();
+    std::string one;
+    one.swap (text_); // told by the caller now, not written out again at the end
+    while (!one.empty () && (one.back () == '\n' || one.back () == ' ')) one.pop_back ();
+    for (char& c : one)
+      if (c == '\n') c = ' ';
+    return one;
+  }
+
+  /** \brief Stops the capture and writes what it held to stderr. */
+  void
+  release ()
+  {
+    stop ();
+    if (!text_.empty ()) std::fputs (text_.c_str (), stderr);
+    text_.clear ();
+  }
+
+private:
+  void
+  stop ()
+  {
+    if (saved_ < 0) return;
+    std::fflush (stderr);
+    dup2 (saved_, STDERR_FILENO);
+    close (saved_);
+    saved_ = -1;
+    std::rewind (file_);
+    char buf[4096];
+    std::size_t got;
+    while ((got = std::fread (buf, 1, sizeof (buf), file_)) > 0) text_.append (buf, got);
+    std::fclose (file_);
+    file_ = nullptr;
+  }
+
+  std::FILE* file_ = nullptr;
+  int saved_ = -1;
+  int unwinding_ = 0;
+  std::string text_;
+};
+
+/** \brief The pool of \a spec (--devices), else the default one (PCL_MULTIGPU_DEVICES, else every GPU,
+ *  else the CPU). A spec that cannot be satisfied (a malformed one, cuda on a CPU-only build, a GPU that
+ *  is not there) is a UsageError: the engine's exception, in one line. */
+inline pcl::multigpu::DevicePool::Ptr
+makePool (const std::string& spec)
+{
+  try {
+    if (!spec.empty ()) return pcl::multigpu::DevicePool::create (spec);
+    // Without PCL_MULTIGPU_DEVICES and a GPU, the default pool says on stderr that it runs on the CPU: on
+    // stdout here (the tools print their devices anyway), so that stderr holds nothing but the one line of
+    // an error that may come later.
+    const char* env = std::getenv ("PCL_MULTIGPU_DEVICES");
+    if (env && *env) return pcl::multigpu::defaultDevicePool ();
+    std::string note;
+    pcl::multigpu::DevicePool::Ptr pool;
+    {
+      CapturedStderr said;
+      pool = pcl::multigpu::defaultDevicePool ();
+      note = said.text ();
+    }
+    if (!note.empty ()) pcl::console::print_info ("%s\n", note.c_str ());
+    return pool;
+  } catch (const std::exception& e) {
+    const char* env = std::getenv ("PCL_MULTIGPU_DEVICES");
+    throw UsageError (std::string (spec.empty () ? "PCL_MULTIGPU_DEVICES=" + std::string (env ? env : "") + ": " : "--devices " + spec + ": ") + e.what ());
+  }
+}
+
+/** \brief The text every help ends with: the formats read and the environment. */
+inline std::string
+helpFooter ()
+{
+  return std::string ("\nInput formats: ") + inputFormats () +
+         ".\nExit status: 0 on success; 1 with one line on stderr for a bad command line, file or write.\n"
+         "Environment: PCL_MULTIGPU_DEVICES, the devices when --devices is not given.\n";
+}
+
+/** \brief " (the library said: ...)" when libraryNote() holds something, else "". */
+inline std::string
+noteSuffix ()
+{
+  return libraryNote ().empty () ? std::string () : " (the library said: " + libraryNote () + ")";
+}
+
+/** \brief Runs a tool's body and turns what it throws into one line on stderr and exit status 1. The body
+ *  returns the exit status of a run that went through. */
+template <typename Body>
+int
+runTool (int argc, char** argv, Body&& body)
+{
+  if (argc > 0) {
+    const std::string prog = argv[0];
+    const std::size_t slash = prog.find_last_of ('/');
+    toolName () = slash == std::string::npos ? prog : prog.substr (slash + 1);
+  }
+  try {
+    return body ();
+  } catch (const UsageError& e) {
+    printErrorLine (std::string (e.what ()) + usageHint ());
+  } catch (const ToolError& e) {
+    printErrorLine (e.what ());
+  } catch (const std::bad_alloc&) {
+    printErrorLine ("out of memory");
+  } catch (const std::exception& e) {
+    printErrorLine (e.what () + noteSuffix ());
+  } catch (...) {
+    printErrorLine ("unexpected error" + noteSuffix ());
+  }
+  return 1;
+}
+
+/** \brief The positional arguments of a tool that takes exactly \a names (their meaning, for the message). */
+inline void
+expectPositional (const ArgParser& args, const std::vector<std::string>& names)
+{
+  const auto& p = args.positional ();
+  if (p.size () < names.size ()) throw UsageError ("missing " + names[p.size ()]);
+  if (p.size () > names.size ()) throw UsageError ("unexpected argument '" + p[names.size ()] + "'");
+}
+
+/** \brief The machine's memory, for the checks that a result fits before it is asked for. */
+inline double
+physicalBytes ()
+{
+  const long pages = sysconf (_SC_PHYS_PAGES), page = sysconf (_SC_PAGESIZE);
+  return pages > 0 && page > 0 ? static_cast<double> (pages) * static_cast<double> (page) : 16e9;
+}
+
+
+/** \brief Refuses a -k whose neighbour lists (n x min(k, n) indices and distances) would not fit in half of
+ *  the machine's memory: asked anyway, the run would die of it late, or take the machine down. */
+inline void
+checkListsFit (const std::string& flag, std::size_t n, long long k)
+{
+  const double row = static_cast<double> (std::min<long long> (k, static_cast<long long> (n)));
+  const double need = static_cast<double> (n) * row * 8.0;
+  if (need > 0.5 * physicalBytes ())
+    throw UsageError (flag + " " + std::to_string (k) + ": the neighbour lists of " + std::to_string (n) + " points need " +
+                      std::to_string (static_cast<long long> (need / 1e9)) + " GB, more than half of this machine's memory");
+}
+
+/** \brief A comma-separated triple ("x,y,z"), as --viewpoint takes it. */
+inline std::string
+checkTriple (const std::string& v)
+{
+  std::vector<double> t;
+  return parseRealList (v, 3, t) ? "" : "wants x,y,z (three finite numbers), got '" + v + "'";
 }
 
 } // namespace pcl_multigpu_examples

@@ -7,7 +7,9 @@
 #include <pcl/point_types.h>
 
 #include <algorithm>
+#include <chrono>
 #include <cmath>
+#include <cstdio>
 #include <cstdlib>
 #include <limits>
 #include <memory>
@@ -962,6 +964,43 @@ TEST_P (Geodesic, BlobsAndDegenerateInputHaveNoProtrusions)
   EXPECT_TRUE (parts.empty ());
   segment (same, parts);
   EXPECT_TRUE (parts.empty ());
+}
+
+TEST_P (Geodesic, CollinearAndCoplanarInputFinishLikeAnOrdinaryCloud)
+{
+  // Degenerate input of 200k points, against the figure of that size (an ordinary cloud): 200k collinear
+  // points (along a line to their coordinates' precision) and a 450 x 450 grid on a plane (every
+  // distance tied) each finish within twice the figure's time and a second. Sorting each band's prefix
+  // again (the cut's median, ProtrusionCut) made the line quadratic: its bands are as many as its points.
+  auto timed = [&] (const pcl::PointCloud<pcl::PointXYZ>::Ptr& c, std::vector<pcl::PointIndices>& parts) {
+    const auto t0 = std::chrono::steady_clock::now ();
+    pcl::multigpu::ProtrusionSegmentation<pcl::PointXYZ> seg;
+    seg.setDevicePool (pool_);
+    seg.setInputCloud (c);
+    seg.segment (parts);
+    return std::chrono::duration<double> (std::chrono::steady_clock::now () - t0).count ();
+  };
+  std::vector<std::int32_t> truth;
+  std::vector<pcl::PointIndices> parts;
+  const pcl::PointCloud<pcl::PointXYZ>::Ptr figure = pcl_multigpu_examples::syntheticFigure (200000, 5, truth);
+  const double t_figure = timed (figure, parts);
+  EXPECT_GT (parts.size (), 1u);
+  pcl::PointCloud<pcl::PointXYZ>::Ptr line (new pcl::PointCloud<pcl::PointXYZ>), plane (new pcl::PointCloud<pcl::PointXYZ>);
+  for (int i = 0; i < 200000; ++i) {
+    const float x = 0.001f * static_cast<float> (i);
+    line->push_back (pcl::PointXYZ (x, 2.f * x, 0.5f - x));
+  }
+  for (int i = 0; i < 450 * 450; ++i) plane->push_back (pcl::PointXYZ (0.001f * static_cast<float> (i % 450), 0.001f * static_cast<float> (i / 450), 0.f));
+  const double t_line = timed (line, parts);
+  std::size_t in_parts = 0;
+  for (const auto& p : parts) in_parts += p.indices.size ();
+  EXPECT_EQ (in_parts, line->size ()); // every point in a part
+  const double t_plane = timed (plane, parts);
+  EXPECT_GE (parts.size (), 1u);
+  std::printf ("[ info     ] %s: 200k points: the figure %.2f s, collinear %.2f s, a plane grid %.2f s\n", GetParam ().c_str (), t_figure, t_line,
+               t_plane);
+  EXPECT_LT (t_line, 2 * t_figure + 1.0);
+  EXPECT_LT (t_plane, 2 * t_figure + 1.0);
 }
 
 TEST (Segmentation, InducedSubgraphKeepsTheEdgesInside)

@@ -2,7 +2,9 @@
 // (protrusionLabels() in protrusion.h). The boundary's refinement by a minimum cut is boundary_cut.cpp.
 #include <algorithm>
 #include <cmath>
+#include <functional>
 #include <limits>
+#include <queue>
 #include <vector>
 
 #include "pcl_multigpu/runtime/host_parallel.h"
@@ -15,6 +17,40 @@ namespace multigpu {
 namespace segmentation {
 
 namespace {
+
+/** \brief The median of a growing sequence: after m push()es, median() is the element of rank m / 2
+ *  (from 0, ascending; the upper one of an even count), the value that std::nth_element at m / 2 of the
+ *  same elements selects. Two heaps, O(log m) a push: the bands of a protrusion are as many as its length
+ *  over two mean edges, which on a long thin cloud (a line, a strip) is of the order of its points, where
+ *  sorting the prefix again at every band was quadratic. */
+class RunningMedian
+{
+public:
+  void
+  push (double x)
+  {
+    if (low_.empty () || x <= low_.top ()) low_.push (x);
+    else high_.push (x);
+    ++count_;
+    // low_ holds the count_ / 2 + 1 smallest; its top is the median.
+    const std::size_t want = count_ / 2 + 1;
+    while (low_.size () > want) {
+      high_.push (low_.top ());
+      low_.pop ();
+    }
+    while (low_.size () < want) {
+      low_.push (high_.top ());
+      high_.pop ();
+    }
+  }
+  /** \brief The median (at least one push()). */
+  double median () const { return low_.top (); }
+
+private:
+  std::priority_queue<double> low_;                                            ///< the lower half, largest on top
+  std::priority_queue<double, std::vector<double>, std::greater<double>> high_; ///< the upper half, smallest on top
+  std::size_t count_ = 0;
+};
 
 /** \brief The distance below which a representative's cell is its protrusion: its bands (of width `band`,
  *  from `dist`, in h's order when `at` maps g's points to it) summed over the one-ring disks, the
@@ -37,21 +73,26 @@ bandLimit (const std::vector<double>& dist, const std::int32_t* at, const std::v
   // Bands up to the core (all of them without one).
   const std::size_t last = std::isfinite (to_core) ? std::min (area.size (), static_cast<std::size_t> (to_core / band) + 1) : area.size ();
   // Candidate cuts: bands (from the third: the first ones grow over the tip's cap) whose area exceeds
-  // jump x the median of the bands before it (from the second), each moved back to where its rise began
-  // (the first band of it above 1.25 x that median). The rule picks one of them (see ProtrusionCut).
-  std::size_t cut = last;
-  double best = 0.0;
+  // jump x the median of the bands before it (from the second). The rule picks one of them (see
+  // ProtrusionCut); the cut is moved back to where its rise began (the first band of it above 1.25 x that
+  // median), for the picked candidate only: one walk back, however many candidates came before.
+  std::size_t picked = last;
+  double picked_plateau = 0.0, best = 0.0;
+  RunningMedian before;
+  std::size_t fed = 1; // area[1, fed) are in `before`
   for (std::size_t b = 3; b < last; ++b) {
-    std::vector<double> prev (area.begin () + 1, area.begin () + static_cast<std::ptrdiff_t> (b));
-    std::nth_element (prev.begin (), prev.begin () + static_cast<std::ptrdiff_t> (prev.size () / 2), prev.end ());
-    const double plateau = prev[prev.size () / 2];
+    while (fed < b) before.push (area[fed++]);
+    const double plateau = before.median ();
     const double ratio = area[b] / plateau;
     if (!(ratio > jump) || (rule == ProtrusionCut::kLargestJump && ratio <= best)) continue;
     best = ratio;
-    cut = b;
-    while (cut > 3 && area[cut - 1] > 1.25 * plateau) --cut;
+    picked = b;
+    picked_plateau = plateau;
     if (rule == ProtrusionCut::kFirstJump) break;
   }
+  std::size_t cut = picked;
+  if (picked < last)
+    while (cut > 3 && area[cut - 1] > 1.25 * picked_plateau) --cut;
   return static_cast<double> (cut) * band;
 }
 

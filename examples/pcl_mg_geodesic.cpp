@@ -1,7 +1,7 @@
 // pcl_mg_geodesic: the locally shortest path between two points of a raw cloud (no triangulation), written
 // as a PLY polyline (vertices + edges), with its length and geodesic curvature.
 //
-//   pcl_mg_geodesic input.{pcd,ply} path.ply -from I|x,y,z -to J|x,y,z [-k 30] [-alpha 0.65] [--devices SPEC]
+//   pcl_mg_geodesic input.{pcd,ply,xyz,off} path.ply -from I|x,y,z -to J|x,y,z [-k 30] [-alpha 0.65] [--devices SPEC]
 //   pcl_mg_geodesic --demo N path.ply ...     (the built-in synthetic scan, corner to corner)
 #include <algorithm>
 #include <cmath>

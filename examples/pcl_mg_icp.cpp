@@ -2,7 +2,7 @@
 // pcl_icp. Prints the transform, the fitness, the iterations and the time per iteration; writes the
 // aligned source.
 //
-//   pcl_mg_icp source target aligned.{pcd,ply} [-i 50] [-d 0.05] [--reciprocal |
+//   pcl_mg_icp source target aligned.{pcd,ply} (inputs .pcd, .ply, .xyz, .off) [-i 50] [-d 0.05] [--reciprocal |
 //              --bidirectional] [--plane] [--init tx,ty,tz,rx,ry,rz (degrees)] [--devices SPEC]
 //   pcl_mg_icp --demo N aligned.pcd ...   (two built-in synthetic views, the second moved by a known pose)
 #include <cmath>

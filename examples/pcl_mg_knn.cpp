@@ -1,7 +1,7 @@
 // pcl_mg_knn: exact k-nearest neighbours (or radius search) of every point of a cloud on the device
 // pool, in PCL's tool style.
 //
-//   pcl_mg_knn input.{pcd,ply} [-k K] [-r R] [--devices SPEC] [--compare]
+//   pcl_mg_knn input.{pcd,ply,xyz,off} [-k K] [-r R] [--devices SPEC] [--compare]
 //   pcl_mg_knn --demo N [-k K] ...        (a built-in seeded noisy surface of N points, no file)
 #include <omp.h>
 

@@ -1,7 +1,7 @@
 // pcl_mg_normals: surface normals of a cloud on the pcl_multigpu device pool, optionally oriented
 // consistently (minimum spanning forest), in the style of PCL's pcl_normal_estimation.
 //
-//   pcl_mg_normals input.{pcd,ply} output.{pcd,ply} [-k K | -radius R] [--orient [-ko K]] [--viewpoint x,y,z]
+//   pcl_mg_normals input.{pcd,ply,xyz,off} output.{pcd,ply} [-k K | -radius R] [--orient [-ko K]] [--viewpoint x,y,z]
 //   pcl_mg_normals --demo N output.pcd ...     (the built-in synthetic scan of pcl_mg_knn)
 #include <cmath>
 #include <cstdio>

@@ -4,7 +4,7 @@
 // dropped),
 // and prints the parts and their sizes.
 //
-//   pcl_mg_segment input.{pcd,ply} parts.{ply,pcd} [-k 20] [-alpha 0.65] [-reps 60] [-threshold 0.1] [-rings 1]
+//   pcl_mg_segment input.{pcd,ply,xyz,off} parts.{ply,pcd} [-k 20] [-alpha 0.65] [-reps 60] [-threshold 0.1] [-rings 1]
 //                  [-jump 2] [-rule first|largest|last] [-refine 0|1] [-levels 1]
 //                  [--devices SPEC]
 //   pcl_mg_segment --demo N parts.ply ...   (a built-in figure: torso, head, arms, legs; scored against its

@@ -1,7 +1,7 @@
 // pcl_mg_smooth: elliptic Gabriel Taubin smoothing of a cloud on the pcl_multigpu device pool, in the
 // style of PCL's command-line tools. Every field of the input is kept; only x, y, z change.
 //
-//   pcl_mg_smooth input.{pcd,ply} output.{pcd,ply} [-k 40] [-alpha 0.65] [-iterations 100]
+//   pcl_mg_smooth input.{pcd,ply,xyz,off} output.{pcd,ply} [-k 40] [-alpha 0.65] [-iterations 100]
 //                 [-lambda 0.63] [-mu -0.64] [-sigma 0] [--devices SPEC]
 //   pcl_mg_smooth --demo N output.pcd [--noise S] ...   (the built-in synthetic scan, with noise S, and the
 //                                                       RMS distance to its true surface before and after)

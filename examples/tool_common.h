@@ -1,7 +1,7 @@
 /** \file tool_common.h
- *  \brief What the example tools share: the flag parser (tool_args.h), reading and writing clouds (PCL's
- *  readers and writers, their errors told), the device pool from --devices, and the one-line error at the
- *  end of main(). */
+ *  \brief What the example tools share: the flag parser (tool_args.h), the checked input (tool_io.h),
+ *  writing clouds (PCL's writers, their errors told), the device pool from --devices, and the one-line
+ *  error at the end of main(). */
 #pragma once
 
 #include <cstdio>
@@ -12,161 +12,14 @@
 #include <unistd.h>
 
 #include <algorithm>
-#include <cctype>
-#include <cmath>
-#include <cstdint>
-#include <cstring>
 #include <fstream>
-#include <limits>
-#include <type_traits>
 #include <vector>
-
-#include <pcl/PCLPointCloud2.h>
-#include <pcl/conversions.h>
-#include <pcl/io/pcd_io.h>
-#include <pcl/io/ply_io.h>
-#include <pcl/point_cloud.h>
-#include <pcl/point_types.h>
 
 #include "pcl_multigpu/runtime/device_pool.h"
 #include "tool_args.h"
+#include "tool_io.h"
 
 namespace pcl_multigpu_examples {
-
-// ---------------------------------------------------------------------------------------------------
-// Reading: PCL's readers, their return value looked at
-
-/** \brief The formats the tools read, for the messages and the help. */
-inline const char*
-inputFormats ()
-{
-  return ".pcd, .ply";
-}
-
-/** \brief The extension of \a path, lower case, with its dot ("" when none). */
-inline std::string
-extensionOf (const std::string& path)
-{
-  const std::size_t slash = path.find_last_of ('/'), dot = path.find_last_of ('.');
-  if (dot == std::string::npos || (slash != std::string::npos && dot < slash)) return "";
-  std::string e = path.substr (dot);
-  for (char& c : e) c = static_cast<char> (std::tolower (static_cast<unsigned char> (c)));
-  return e;
-}
-
-/** \brief The field called \a name, or null. */
-inline const pcl::PCLPointField*
-fieldNamed (const pcl::PCLPointCloud2& blob, const std::string& name)
-{
-  for (const auto& f : blob.fields)
-    if (f.name == name) return &f;
-  return nullptr;
-}
-
-/** \brief The first value of field \a f of point \a i, whatever its type. */
-inline double
-fieldValue (const pcl::PCLPointCloud2& blob, std::size_t i, const pcl::PCLPointField& f)
-{
-  const std::uint8_t* p = &blob.data[i * blob.point_step + f.offset];
-  auto get = [p] (auto v) {
-    std::memcpy (&v, p, sizeof (v));
-    return static_cast<double> (v);
-  };
-  switch (f.datatype) {
-  case pcl::PCLPointField::INT8: return get (std::int8_t ());
-  case pcl::PCLPointField::UINT8: return get (std::uint8_t ());
-  case pcl::PCLPointField::INT16: return get (std::int16_t ());
-  case pcl::PCLPointField::UINT16: return get (std::uint16_t ());
-  case pcl::PCLPointField::INT32: return get (std::int32_t ());
-  case pcl::PCLPointField::UINT32: return get (std::uint32_t ());
-  case pcl::PCLPointField::FLOAT64: return get (double ());
-  default: return get (float ());
-  }
-}
-
-/** \brief Sets the first value of field \a f of point \a i in its own type (whole-number fields: rounded and
- *  clamped to the type's range; NaN gives 0 there). */
-inline void
-setFieldValue (pcl::PCLPointCloud2& blob, std::size_t i, const pcl::PCLPointField& f, double v)
-{
-  std::uint8_t* p = &blob.data[i * blob.point_step + f.offset];
-  auto put = [p, v] (auto t) {
-    using T = decltype (t);
-    if constexpr (std::is_integral<T>::value) {
-      const double r = std::isnan (v) ? 0.0 : std::round (v);
-      t = r <= static_cast<double> (std::numeric_limits<T>::lowest ()) ? std::numeric_limits<T>::lowest ()
-          : r >= static_cast<double> (std::numeric_limits<T>::max ()) ? std::numeric_limits<T>::max ()
-                                                                      : static_cast<T> (r);
-    } else {
-      t = static_cast<T> (v);
-    }
-    std::memcpy (p, &t, sizeof (t));
-  };
-  switch (f.datatype) {
-  case pcl::PCLPointField::INT8: put (std::int8_t ()); break;
-  case pcl::PCLPointField::UINT8: put (std::uint8_t ()); break;
-  case pcl::PCLPointField::INT16: put (std::int16_t ()); break;
-  case pcl::PCLPointField::UINT16: put (std::uint16_t ()); break;
-  case pcl::PCLPointField::INT32: put (std::int32_t ()); break;
-  case pcl::PCLPointField::UINT32: put (std::uint32_t ()); break;
-  case pcl::PCLPointField::FLOAT64: put (double ()); break;
-  default: put (float ()); break;
-  }
-}
-
-/** \brief A cloud as read: every field (`blob`), its finite points, their indices in the file, and the
- *  file's normals for them when it has normal_x / normal_y / normal_z. */
-struct InputCloud
-{
-  std::string path;
-  pcl::PCLPointCloud2 blob;
-  pcl::PointCloud<pcl::PointXYZ>::Ptr all;    ///< every point, NaN included, in the file's order
-  pcl::PointCloud<pcl::PointXYZ>::Ptr finite; ///< the finite points
-  pcl::PointCloud<pcl::Normal>::Ptr normals;  ///< the file's normals of the finite points, or null
-  std::vector<int> kept;                      ///< index in the file of each finite point
-};
-
-/** \brief Reads a .pcd or .ply file with PCL's reader. Throws ToolError naming the file when the reader
- *  fails, the cloud has no x, y, z or no finite point. */
-inline InputCloud
-loadCloud (const std::string& path)
-{
-  const std::string ext = extensionOf (path);
-  if (ext != ".pcd" && ext != ".ply") throw ToolError ("cannot read " + path + ": unknown format " + quoted (ext) + " (reads " + inputFormats () + ")");
-  InputCloud in;
-  in.path = path;
-  const int rc = ext == ".ply" ? pcl::io::loadPLYFile (path, in.blob) : pcl::io::loadPCDFile (path, in.blob);
-  if (rc < 0) throw ToolError ("cannot read " + path);
-  const pcl::PCLPointField *fx = fieldNamed (in.blob, "x"), *fy = fieldNamed (in.blob, "y"), *fz = fieldNamed (in.blob, "z");
-  if (!fx || !fy || !fz) throw ToolError (path + ": the cloud has no x, y, z fields");
-  const std::size_t n = static_cast<std::size_t> (in.blob.width) * in.blob.height;
-  if (n == 0 || in.blob.data.size () < n * in.blob.point_step) throw ToolError (path + ": the file has no points");
-  in.all.reset (new pcl::PointCloud<pcl::PointXYZ>);
-  in.all->resize (n);
-  in.finite.reset (new pcl::PointCloud<pcl::PointXYZ>);
-  for (std::size_t i = 0; i < n; ++i) {
-    pcl::PointXYZ& p = (*in.all)[i];
-    p.x = static_cast<float> (fieldValue (in.blob, i, *fx));
-    p.y = static_cast<float> (fieldValue (in.blob, i, *fy));
-    p.z = static_cast<float> (fieldValue (in.blob, i, *fz));
-    if (std::isfinite (p.x) && std::isfinite (p.y) && std::isfinite (p.z)) {
-      in.finite->push_back (p);
-      in.kept.push_back (static_cast<int> (i));
-    }
-  }
-  in.all->is_dense = in.finite->size () == n;
-  if (in.finite->empty ()) throw ToolError (path + ": no point of the " + std::to_string (n) + " has finite x, y, z (all NaN or infinite)");
-  const pcl::PCLPointField *nx = fieldNamed (in.blob, "normal_x"), *ny = fieldNamed (in.blob, "normal_y"), *nz = fieldNamed (in.blob, "normal_z");
-  if (nx && ny && nz) {
-    in.normals.reset (new pcl::PointCloud<pcl::Normal>);
-    for (const int i : in.kept) {
-      const std::size_t j = static_cast<std::size_t> (i);
-      in.normals->push_back (pcl::Normal (static_cast<float> (fieldValue (in.blob, j, *nx)), static_cast<float> (fieldValue (in.blob, j, *ny)),
-                                          static_cast<float> (fieldValue (in.blob, j, *nz))));
-    }
-  }
-  return in;
-}
 
 // ---------------------------------------------------------------------------------------------------
 // Writing: PCL's writers, their return value looked at

@@ -1,0 +1,684 @@
+/** \file tool_io.h
+ *  \brief What every tool reads through: input files checked before PCL's readers see them.
+ *
+ *  Why not pcl::io alone: the tools went on from an error of PCL's readers (an empty file crashed them), a
+ *  directory given as input made them hang, and PCL's ASCII readers read a non-numeric token ("abc",
+ *  "0x1p3") as a number without a word. So the input is checked here first (the file's kind, its header
+ *  against what it holds, every ASCII token), and PCL's reader only runs on a file that passed. */
+#pragma once
+
+#include <sys/stat.h>
+#include <sys/types.h>
+#include <unistd.h>
+
+#include <algorithm>
+#include <cctype>
+#include <cerrno>
+#include <cmath>
+#include <cstdint>
+#include <cstdio>
+#include <cstdlib>
+#include <cstring>
+#include <fstream>
+#include <limits>
+#include <sstream>
+#include <string>
+#include <type_traits>
+#include <vector>
+
+#include <pcl/PCLPointCloud2.h>
+#include <pcl/common/io.h>
+#include <pcl/console/print.h>
+#include <pcl/conversions.h>
+#include <pcl/io/pcd_io.h>
+#include <pcl/io/ply_io.h>
+#include <pcl/point_cloud.h>
+#include <pcl/point_types.h>
+
+#include "tool_args.h"
+
+namespace pcl_multigpu_examples {
+
+/** \brief The formats the tools read, for the messages and the help. */
+inline const char*
+inputFormats ()
+{
+  return ".pcd (ascii, binary, binary_compressed), .ply (ascii, binary; the vertices), .xyz (x y z [nx ny nz] per line), .off (the vertices)";
+}
+
+namespace detail {
+
+/** \brief Silences PCL's console while alive: the tools report a bad file in one line of their own. */
+class QuietPcl
+{
+public:
+  QuietPcl () : old_ (pcl::console::getVerbosityLevel ()) { pcl::console::setVerbosityLevel (pcl::console::L_ALWAYS); }
+  ~QuietPcl () { pcl::console::setVerbosityLevel (old_); }
+
+private:
+  pcl::console::VERBOSITY_LEVEL old_;
+};
+
+inline std::string
+lower (std::string s)
+{
+  for (char& c : s) c = static_cast<char> (std::tolower (static_cast<unsigned char> (c)));
+  return s;
+}
+
+/** \brief Whether the whole token is a decimal number ([+-]digits[.digits][e[+-]digits]), or nan / inf /
+ *  infinity (any case, signed), as PCL writes them. Narrower than strtod on purpose: PCL's readers parse
+ *  with a stream, which reads "0x1p3" as 0 and "1.5" into an integer field as 1 without a word, so what
+ *  they would misread is refused here. */
+inline bool
+isNumber (const std::string& t)
+{
+  std::size_t i = 0;
+  if (i < t.size () && (t[i] == '+' || t[i] == '-')) ++i;
+  const std::string rest = lower (t.substr (i));
+  if (rest == "nan" || rest == "inf" || rest == "infinity") return true;
+  auto digits = [&] {
+    const std::size_t from = i;
+    while (i < t.size () && std::isdigit (static_cast<unsigned char> (t[i]))) ++i;
+    return i - from;
+  };
+  std::size_t mantissa = digits ();
+  if (i < t.size () && t[i] == '.') {
+    ++i;
+    mantissa += digits ();
+  }
+  if (mantissa == 0) return false;
+  if (i < t.size () && (t[i] == 'e' || t[i] == 'E')) {
+    ++i;
+    if (i < t.size () && (t[i] == '+' || t[i] == '-')) ++i;
+    if (digits () == 0) return false;
+  }
+  return i == t.size ();
+}
+
+/** \brief Whether the token is a whole number (for the integer fields of a PCD file). */
+inline bool
+isInteger (const std::string& t)
+{
+  std::size_t i = (!t.empty () && (t[0] == '+' || t[0] == '-')) ? 1 : 0;
+  if (i == t.size ()) return false;
+  for (; i < t.size (); ++i)
+    if (!std::isdigit (static_cast<unsigned char> (t[i]))) return false;
+  return true;
+}
+
+inline std::vector<std::string>
+splitWords (const std::string& line)
+{
+  std::vector<std::string> w;
+  std::istringstream is (line);
+  std::string t;
+  while (is >> t) w.push_back (t);
+  return w;
+}
+
+inline bool
+blankLine (const std::string& line)
+{
+  return std::all_of (line.begin (), line.end (), [] (char c) { return std::isspace (static_cast<unsigned char> (c)) != 0; });
+}
+
+inline bool
+parseCount (const std::string& s, std::uint64_t& v)
+{
+  long long x = 0;
+  std::string why;
+  if (!parseStrictInt (s, 0, std::numeric_limits<std::int32_t>::max (), x, why)) return false;
+  v = static_cast<std::uint64_t> (x);
+  return true;
+}
+
+/** \brief The whole file (the checks of ASCII formats look at every token). */
+inline std::string
+readAll (const std::string& path)
+{
+  std::ifstream f (path, std::ios::binary);
+  if (!f) throw ToolError ("cannot open " + path + ": " + std::strerror (errno));
+  std::string s ((std::istreambuf_iterator<char> (f)), std::istreambuf_iterator<char> ());
+  if (f.bad ()) throw ToolError ("cannot read " + path + ": " + std::strerror (errno));
+  return s;
+}
+
+/** \brief A PCD file's header and data, checked: the header is well formed, the data holds exactly the
+ *  points it claims, and every ASCII token is a number. Throws ToolError naming the file. */
+inline void
+checkPcd (const std::string& path, const std::string& bytes)
+{
+  std::size_t pos = 0;
+  std::vector<std::string> fields, sizes, types, counts;
+  std::uint64_t width = 0, height = 1, points = 0;
+  bool have_width = false, have_points = false;
+  std::string data;
+  while (pos < bytes.size ()) {
+    std::size_t eol = bytes.find ('\n', pos);
+    if (eol == std::string::npos) eol = bytes.size ();
+    const std::string line = bytes.substr (pos, eol - pos);
+    pos = std::min (bytes.size (), eol + 1);
+    const std::vector<std::string> w = splitWords (line);
+    if (w.empty () || w[0][0] == '#') continue;
+    const std::string key = w[0];
+    const std::vector<std::string> rest (w.begin () + 1, w.end ());
+    if (key == "VERSION" || key == "VIEWPOINT") continue;
+    if (key == "FIELDS" || key == "COLUMNS") fields = rest;
+    else if (key == "SIZE") sizes = rest;
+    else if (key == "TYPE") types = rest;
+    else if (key == "COUNT") counts = rest;
+    else if (key == "WIDTH") {
+      if (rest.size () != 1 || !parseCount (rest[0], width)) throw ToolError (path + ": bad WIDTH in the PCD header");
+      have_width = true;
+    } else if (key == "HEIGHT") {
+      if (rest.size () != 1 || !parseCount (rest[0], height)) throw ToolError (path + ": bad HEIGHT in the PCD header");
+    } else if (key == "POINTS") {
+      if (rest.size () != 1 || !parseCount (rest[0], points)) throw ToolError (path + ": bad POINTS in the PCD header");
+      have_points = true;
+    } else if (key == "DATA") {
+      if (rest.size () != 1) throw ToolError (path + ": bad DATA line in the PCD header");
+      data = lower (rest[0]);
+      break;
+    } else {
+      throw ToolError (path + ": not a PCD file (unknown header line " + quoted (key) + ")");
+    }
+  }
+  if (data.empty ()) throw ToolError (path + ": not a PCD file (no DATA line)");
+  if (fields.empty () || !have_width) throw ToolError (path + ": the PCD header lacks FIELDS or WIDTH");
+  if (sizes.size () != fields.size () || types.size () != fields.size () || (!counts.empty () && counts.size () != fields.size ()))
+    throw ToolError (path + ": the PCD header's FIELDS, SIZE, TYPE and COUNT disagree in length");
+  if (!have_points) points = width * height;
+  if (points != width * height)
+    throw ToolError (path + ": the PCD header's POINTS (" + std::to_string (points) + ") is not WIDTH x HEIGHT (" + std::to_string (width * height) + ")");
+  bool has_x = false, has_y = false, has_z = false;
+  std::uint64_t values = 0, point_bytes = 0;
+  std::vector<bool> integer; // per value of a point: whether its field is an integer one
+  for (std::size_t i = 0; i < fields.size (); ++i) {
+    std::uint64_t sz = 0, ct = 1;
+    if (!parseCount (sizes[i], sz) || (sz != 1 && sz != 2 && sz != 4 && sz != 8)) throw ToolError (path + ": bad SIZE " + quoted (sizes[i]) + " in the PCD header");
+    if (types[i] != "F" && types[i] != "I" && types[i] != "U") throw ToolError (path + ": bad TYPE " + quoted (types[i]) + " in the PCD header");
+    if (types[i] == "F" && sz != 4 && sz != 8) throw ToolError (path + ": bad SIZE " + sizes[i] + " of the float field " + quoted (fields[i]) + " in the PCD header");
+    if (!counts.empty () && (!parseCount (counts[i], ct) || ct < 1 || ct > (1u << 20))) throw ToolError (path + ": bad COUNT " + quoted (counts[i]) + " in the PCD header");
+    if ((fields[i] == "x" || fields[i] == "y" || fields[i] == "z") && ct != 1) throw ToolError (path + ": the PCD field " + fields[i] + " has COUNT " + counts[i] + ", want 1");
+    values += ct;
+    integer.insert (integer.end (), ct, types[i] != "F");
+    point_bytes += sz * ct;
+    has_x |= fields[i] == "x";
+    has_y |= fields[i] == "y";
+    has_z |= fields[i] == "z";
+  }
+  if (!has_x || !has_y || !has_z) throw ToolError (path + ": the PCD file has no x, y, z fields");
+  if (points == 0) throw ToolError (path + ": the file has no points");
+  if (data == "ascii") {
+    std::uint64_t lines = 0, line_no = 0;
+    // Line numbers count from the file's first line, for the message.
+    for (std::size_t i = 0; i < pos; ++i) line_no += bytes[i] == '\n';
+    while (pos < bytes.size ()) {
+      std::size_t eol = bytes.find ('\n', pos);
+      if (eol == std::string::npos) eol = bytes.size ();
+      const std::string line = bytes.substr (pos, eol - pos);
+      pos = std::min (bytes.size (), eol + 1);
+      ++line_no;
+      // PCL's reader skips an empty line, but reads a line of spaces as a point of NaN (and so drops the
+      // file's last point): refused.
+      if (line.empty ()) continue;
+      if (blankLine (line)) throw ToolError (path + ": line " + std::to_string (line_no) + " is blank (spaces only) in the data");
+      const std::vector<std::string> w = splitWords (line);
+      if (lines == points) throw ToolError (path + ": holds more data than the " + std::to_string (points) + " points its header claims (line " + std::to_string (line_no) + ")");
+      if (w.size () != values)
+        throw ToolError (path + ": line " + std::to_string (line_no) + " has " + std::to_string (w.size ()) + " values, the header wants " + std::to_string (values));
+      for (std::size_t v = 0; v < w.size (); ++v) {
+        if (integer[v] ? !isInteger (w[v]) : !isNumber (w[v]))
+          throw ToolError (path + ": line " + std::to_string (line_no) + ": " + quoted (w[v]) + " is not " + (integer[v] ? "a whole number" : "a number"));
+      }
+      ++lines;
+    }
+    if (lines < points)
+      throw ToolError (path + ": the header claims " + std::to_string (points) + " points, the file holds " + std::to_string (lines));
+  } else if (data == "binary") {
+    // Compared by division: points x point_bytes may not fit 64 bits in a hostile header.
+    const std::uint64_t have = bytes.size () - pos;
+    if (have / point_bytes < points)
+      throw ToolError (path + ": the header claims " + std::to_string (points) + " points, the file holds " + std::to_string (have / point_bytes) +
+                       " (truncated)");
+  } else if (data == "binary_compressed") {
+    std::uint32_t comp = 0, raw = 0;
+    if (bytes.size () - pos < 8) throw ToolError (path + ": truncated (no compressed data)");
+    std::memcpy (&comp, bytes.data () + pos, 4);
+    std::memcpy (&raw, bytes.data () + pos + 4, 4);
+    if (point_bytes > 0xffffffffu || points > 0xffffffffu / point_bytes || raw != points * point_bytes)
+      throw ToolError (path + ": the compressed data holds " + std::to_string (raw) + " bytes, the header's " + std::to_string (points) + " points need " +
+                       std::to_string (points * point_bytes));
+    if (bytes.size () - pos - 8 < comp) throw ToolError (path + ": truncated (the compressed data is cut short)");
+  } else {
+    throw ToolError (path + ": unknown PCD DATA type " + quoted (data));
+  }
+}
+
+/** \brief A PLY element's name in the plural, for the messages ("vertex" -> "vertices"). */
+inline std::string
+plural (const std::string& element)
+{
+  return element == "vertex" ? "vertices" : element + "s";
+}
+
+struct PlyProperty
+{
+  std::string name;
+  int size = 0;       ///< bytes of the value (scalar) or of a list's items
+  int count_size = 0; ///< bytes of a list's count; 0 for a scalar
+  bool real = false;  ///< float or double values (else whole numbers)
+};
+
+struct PlyElement
+{
+  std::string name;
+  std::uint64_t count = 0;
+  std::vector<PlyProperty> props;
+};
+
+inline int
+plyTypeSize (const std::string& t)
+{
+  if (t == "char" || t == "uchar" || t == "int8" || t == "uint8") return 1;
+  if (t == "short" || t == "ushort" || t == "int16" || t == "uint16") return 2;
+  if (t == "int" || t == "uint" || t == "int32" || t == "uint32" || t == "float" || t == "float32") return 4;
+  if (t == "double" || t == "float64") return 8;
+  return 0;
+}
+
+inline bool
+plyTypeReal (const std::string& t)
+{
+  return t == "float" || t == "float32" || t == "double" || t == "float64";
+}
+
+/** \brief A list's count read from binary PLY data (1, 2 or 4 bytes; a negative signed count reads as a
+ *  huge one, which the size checks then refuse). */
+inline std::uint64_t
+plyCount (const unsigned char* p, int size, bool big_endian)
+{
+  std::uint64_t v = 0;
+  for (int b = 0; b < size; ++b) v = (v << 8) | p[big_endian ? b : size - 1 - b];
+  return v;
+}
+
+/** \brief A PLY file's header and data, checked: a vertex element with x, y, z and at least one vertex, every
+ *  element's records present (binary: the bytes; ASCII: every token a number), nothing after them. */
+inline void
+checkPly (const std::string& path, const std::string& bytes)
+{
+  if (bytes.compare (0, 3, "ply") != 0 || (bytes.size () > 3 && bytes[3] != '\n' && bytes[3] != '\r')) throw ToolError (path + ": not a PLY file");
+  std::size_t pos = 0;
+  std::string format;
+  std::vector<PlyElement> elements;
+  bool ended = false;
+  while (pos < bytes.size ()) {
+    std::size_t eol = bytes.find ('\n', pos);
+    if (eol == std::string::npos) break;
+    const std::string line = bytes.substr (pos, eol - pos);
+    pos = eol + 1;
+    const std::vector<std::string> w = splitWords (line);
+    if (w.empty () || w[0] == "ply" || w[0] == "comment" || w[0] == "obj_info") continue;
+    if (w[0] == "end_header") {
+      ended = true;
+      break;
+    }
+    if (w[0] == "format") {
+      if (w.size () != 3 || (w[1] != "ascii" && w[1] != "binary_little_endian" && w[1] != "binary_big_endian"))
+        throw ToolError (path + ": bad PLY format line");
+      format = w[1];
+    } else if (w[0] == "element") {
+      PlyElement e;
+      if (w.size () != 3 || !parseCount (w[2], e.count)) throw ToolError (path + ": bad PLY element line " + quoted (line));
+      e.name = w[1];
+      elements.push_back (e);
+    } else if (w[0] == "property") {
+      if (elements.empty ()) throw ToolError (path + ": a PLY property before any element");
+      PlyProperty p;
+      if (w.size () == 5 && w[1] == "list") {
+        p.count_size = plyTypeSize (w[2]);
+        p.size = plyTypeSize (w[3]);
+        p.real = plyTypeReal (w[3]);
+        p.name = w[4];
+        if (!p.count_size || p.count_size == 8 || !p.size) throw ToolError (path + ": bad PLY list property " + quoted (line));
+      } else if (w.size () == 3) {
+        p.size = plyTypeSize (w[1]);
+        p.real = plyTypeReal (w[1]);
+        p.name = w[2];
+        if (!p.size) throw ToolError (path + ": bad PLY property type " + quoted (w[1]));
+      } else {
+        throw ToolError (path + ": bad PLY property line " + quoted (line));
+      }
+      elements.back ().props.push_back (p);
+    } else {
+      throw ToolError (path + ": unknown PLY header line " + quoted (w[0]));
+    }
+  }
+  if (!ended) throw ToolError (path + ": the PLY header has no end_header (truncated?)");
+  if (format.empty ()) throw ToolError (path + ": the PLY header has no format line");
+  const PlyElement* vertex = nullptr;
+  for (const auto& e : elements)
+    if (e.name == "vertex") vertex = &e;
+  if (!vertex) throw ToolError (path + ": the PLY file has no vertex element (faces only?)");
+  auto hasProp = [vertex] (const char* n) {
+    return std::any_of (vertex->props.begin (), vertex->props.end (), [n] (const PlyProperty& p) { return p.name == n && p.count_size == 0; });
+  };
+  if (!hasProp ("x") || !hasProp ("y") || !hasProp ("z")) throw ToolError (path + ": the PLY vertices have no x, y, z");
+  if (vertex->count == 0) throw ToolError (path + ": the file has no points (0 vertices)");
+  if (format == "ascii") {
+    std::istringstream is (bytes.substr (pos));
+    std::string t;
+    auto next = [&] (const PlyElement& e, std::uint64_t rec, bool real) {
+      if (!(is >> t))
+        throw ToolError (path + ": the header claims " + std::to_string (e.count) + " " + plural (e.name) + ", the file holds " +
+                         std::to_string (rec));
+      if (real ? !isNumber (t) : !isInteger (t))
+        throw ToolError (path + ": " + quoted (t) + " in element " + e.name + " is not " + (real ? "a number" : "a whole number"));
+      return t;
+    };
+    for (const auto& e : elements)
+      for (std::uint64_t r = 0; r < e.count; ++r)
+        for (const auto& p : e.props) {
+          const std::string v = next (e, r, p.count_size ? false : p.real);
+          if (p.count_size) {
+            long long n = 0;
+            std::string why;
+            if (!parseStrictInt (v, 0, 1 << 20, n, why)) throw ToolError (path + ": bad list length " + quoted (v) + " in element " + e.name);
+            for (long long j = 0; j < n; ++j) next (e, r, p.real);
+          }
+        }
+    if (is >> t) throw ToolError (path + ": holds more data than its header declares (" + quoted (t) + " after the last element)");
+  } else {
+    const bool big = format == "binary_big_endian";
+    const unsigned char* p = reinterpret_cast<const unsigned char*> (bytes.data ()) + pos;
+    const unsigned char* const end = reinterpret_cast<const unsigned char*> (bytes.data ()) + bytes.size ();
+    for (const auto& e : elements) {
+      const bool scalar = std::all_of (e.props.begin (), e.props.end (), [] (const PlyProperty& q) { return q.count_size == 0; });
+      auto shortBy = [&] (std::uint64_t rec) {
+        return ToolError (path + ": the header claims " + std::to_string (e.count) + " " + plural (e.name) +
+                          ", the file holds " + std::to_string (rec) + " (truncated)");
+      };
+      if (scalar) {
+        std::uint64_t stride = 0;
+        for (const auto& q : e.props) stride += static_cast<std::uint64_t> (q.size);
+        const std::uint64_t have = static_cast<std::uint64_t> (end - p);
+        if (stride && have < stride * e.count) throw shortBy (have / stride);
+        p += stride * e.count;
+        continue;
+      }
+      for (std::uint64_t r = 0; r < e.count; ++r)
+        for (const auto& q : e.props) {
+          if (!q.count_size) {
+            if (end - p < q.size) throw shortBy (r);
+            p += q.size;
+            continue;
+          }
+          if (end - p < q.count_size) throw shortBy (r);
+          const std::uint64_t n = plyCount (p, q.count_size, big);
+          p += q.count_size;
+          if (n > (std::uint64_t (1) << 24) || static_cast<std::uint64_t> (end - p) < n * static_cast<std::uint64_t> (q.size)) throw shortBy (r);
+          p += n * q.size;
+        }
+    }
+    // A trailing newline is tolerated (some writers add one); any other byte is data the header does not declare.
+    for (; p < end; ++p)
+      if (*p != '\n' && *p != '\r') throw ToolError (path + ": holds more data than its header declares");
+  }
+}
+
+/** \brief A cloud of x y z [nx ny nz] per line (blank lines and # comments skipped). */
+inline void
+readXyz (const std::string& path, const std::string& bytes, pcl::PCLPointCloud2& blob)
+{
+  std::istringstream in (bytes);
+  std::string line;
+  std::size_t line_no = 0, cols = 0;
+  std::vector<float> v;
+  while (std::getline (in, line)) {
+    ++line_no;
+    const std::size_t hash = line.find ('#');
+    if (hash != std::string::npos) line.resize (hash);
+    const std::vector<std::string> w = splitWords (line);
+    if (w.empty ()) continue;
+    if (w.size () != 3 && w.size () != 6)
+      throw ToolError (path + ": line " + std::to_string (line_no) + " has " + std::to_string (w.size ()) + " values, want x y z or x y z nx ny nz");
+    if (cols && w.size () != cols) throw ToolError (path + ": line " + std::to_string (line_no) + " has " + std::to_string (w.size ()) + " values, the lines before " + std::to_string (cols));
+    cols = w.size ();
+    for (const auto& t : w) {
+      if (!isNumber (t)) throw ToolError (path + ": line " + std::to_string (line_no) + ": " + quoted (t) + " is not a number");
+      v.push_back (std::strtof (t.c_str (), nullptr));
+    }
+  }
+  if (!cols) throw ToolError (path + ": the file has no points");
+  const std::size_t n = v.size () / cols;
+  if (cols == 3) {
+    pcl::PointCloud<pcl::PointXYZ> c;
+    c.resize (n);
+    for (std::size_t i = 0; i < n; ++i) c[i] = pcl::PointXYZ (v[3 * i], v[3 * i + 1], v[3 * i + 2]);
+    pcl::toPCLPointCloud2 (c, blob);
+  } else {
+    pcl::PointCloud<pcl::PointNormal> c;
+    c.resize (n);
+    for (std::size_t i = 0; i < n; ++i) {
+      const float* r = &v[6 * i];
+      c[i].x = r[0], c[i].y = r[1], c[i].z = r[2];
+      c[i].normal_x = r[3], c[i].normal_y = r[4], c[i].normal_z = r[5];
+      c[i].curvature = 0.f;
+    }
+    pcl::toPCLPointCloud2 (c, blob);
+  }
+}
+
+/** \brief The vertices of an OFF mesh ([C][N]OFF; faces are checked for presence, not used). */
+inline void
+readOff (const std::string& path, const std::string& bytes, pcl::PCLPointCloud2& blob)
+{
+  std::istringstream in (bytes);
+  std::vector<std::string> tokens_line;
+  std::string line;
+  // The next non-blank, non-comment line's words.
+  auto nextLine = [&] (std::vector<std::string>& w) {
+    while (std::getline (in, line)) {
+      const std::size_t hash = line.find ('#');
+      if (hash != std::string::npos) line.resize (hash);
+      w = splitWords (line);
+      if (!w.empty ()) return true;
+    }
+    return false;
+  };
+  std::vector<std::string> w;
+  if (!nextLine (w)) throw ToolError (path + ": the file is empty");
+  const std::string magic = w[0];
+  if (magic != "OFF" && magic != "COFF" && magic != "NOFF" && magic != "CNOFF" && magic != "NCOFF") throw ToolError (path + ": not an OFF file");
+  const bool with_normals = magic.find ('N') != std::string::npos;
+  w.erase (w.begin ());
+  if (w.empty () && !nextLine (w)) throw ToolError (path + ": the OFF header has no counts");
+  std::uint64_t nv = 0, nf = 0;
+  if (w.size () < 2 || !parseCount (w[0], nv) || !parseCount (w[1], nf)) throw ToolError (path + ": bad OFF counts line");
+  if (nv == 0) throw ToolError (path + ": the file has no points (0 vertices)");
+  pcl::PointCloud<pcl::PointNormal> c;
+  c.reserve (nv);
+  for (std::uint64_t i = 0; i < nv; ++i) {
+    if (!nextLine (w)) throw ToolError (path + ": the header claims " + std::to_string (nv) + " vertices, the file holds " + std::to_string (i));
+    if (w.size () < (with_normals ? 6u : 3u)) throw ToolError (path + ": vertex " + std::to_string (i) + " has too few values");
+    for (const auto& t : w)
+      if (!isNumber (t)) throw ToolError (path + ": vertex " + std::to_string (i) + ": " + quoted (t) + " is not a number");
+    pcl::PointNormal p;
+    p.x = std::strtof (w[0].c_str (), nullptr), p.y = std::strtof (w[1].c_str (), nullptr), p.z = std::strtof (w[2].c_str (), nullptr);
+    p.normal_x = with_normals ? std::strtof (w[3].c_str (), nullptr) : 0.f;
+    p.normal_y = with_normals ? std::strtof (w[4].c_str (), nullptr) : 0.f;
+    p.normal_z = with_normals ? std::strtof (w[5].c_str (), nullptr) : 0.f;
+    p.curvature = 0.f;
+    c.push_back (p);
+  }
+  for (std::uint64_t f = 0; f < nf; ++f) {
+    if (!nextLine (w)) throw ToolError (path + ": the header claims " + std::to_string (nf) + " faces, the file holds " + std::to_string (f));
+    long long m = 0;
+    std::string why;
+    if (!parseStrictInt (w[0], 0, 1 << 20, m, why) || w.size () < static_cast<std::size_t> (m) + 1) throw ToolError (path + ": bad face " + std::to_string (f));
+  }
+  if (with_normals) pcl::toPCLPointCloud2 (c, blob);
+  else {
+    pcl::PointCloud<pcl::PointXYZ> xyz;
+    pcl::copyPointCloud (c, xyz);
+    pcl::toPCLPointCloud2 (xyz, blob);
+  }
+}
+
+} // namespace detail
+
+/** \brief The extension of \a path, lower case, with its dot ("" when none). */
+inline std::string
+extensionOf (const std::string& path)
+{
+  const std::size_t slash = path.find_last_of ('/'), dot = path.find_last_of ('.');
+  if (dot == std::string::npos || (slash != std::string::npos && dot < slash)) return "";
+  return detail::lower (path.substr (dot));
+}
+
+/** \brief The field called \a name, or null. */
+inline const pcl::PCLPointField*
+fieldNamed (const pcl::PCLPointCloud2& blob, const std::string& name)
+{
+  for (const auto& f : blob.fields)
+    if (f.name == name) return &f;
+  return nullptr;
+}
+
+/** \brief The first value of field \a f of point \a i, whatever its type. */
+inline double
+fieldValue (const pcl::PCLPointCloud2& blob, std::size_t i, const pcl::PCLPointField& f)
+{
+  const std::uint8_t* p = &blob.data[i * blob.point_step + f.offset];
+  auto get = [p] (auto v) {
+    std::memcpy (&v, p, sizeof (v));
+    return static_cast<double> (v);
+  };
+  switch (f.datatype) {
+  case pcl::PCLPointField::INT8: return get (std::int8_t ());
+  case pcl::PCLPointField::UINT8: return get (std::uint8_t ());
+  case pcl::PCLPointField::INT16: return get (std::int16_t ());
+  case pcl::PCLPointField::UINT16: return get (std::uint16_t ());
+  case pcl::PCLPointField::INT32: return get (std::int32_t ());
+  case pcl::PCLPointField::UINT32: return get (std::uint32_t ());
+  case pcl::PCLPointField::FLOAT64: return get (double ());
+  default: return get (float ());
+  }
+}
+
+/** \brief Sets the first value of field \a f of point \a i in its own type (whole-number fields: rounded and
+ *  clamped to the type's range; NaN gives 0 there). */
+inline void
+setFieldValue (pcl::PCLPointCloud2& blob, std::size_t i, const pcl::PCLPointField& f, double v)
+{
+  std::uint8_t* p = &blob.data[i * blob.point_step + f.offset];
+  auto put = [p, v] (auto t) {
+    using T = decltype (t);
+    if constexpr (std::is_integral<T>::value) {
+      const double r = std::isnan (v) ? 0.0 : std::round (v);
+      t = r <= static_cast<double> (std::numeric_limits<T>::lowest ()) ? std::numeric_limits<T>::lowest ()
+          : r >= static_cast<double> (std::numeric_limits<T>::max ()) ? std::numeric_limits<T>::max ()
+                                                                      : static_cast<T> (r);
+    } else {
+      t = static_cast<T> (v);
+    }
+    std::memcpy (p, &t, sizeof (t));
+  };
+  switch (f.datatype) {
+  case pcl::PCLPointField::INT8: put (std::int8_t ()); break;
+  case pcl::PCLPointField::UINT8: put (std::uint8_t ()); break;
+  case pcl::PCLPointField::INT16: put (std::int16_t ()); break;
+  case pcl::PCLPointField::UINT16: put (std::uint16_t ()); break;
+  case pcl::PCLPointField::INT32: put (std::int32_t ()); break;
+  case pcl::PCLPointField::UINT32: put (std::uint32_t ()); break;
+  case pcl::PCLPointField::FLOAT64: put (double ()); break;
+  default: put (float ()); break;
+  }
+}
+
+/** \brief A cloud as read: every field (`blob`), its finite points, their indices in the file, and the
+ *  file's normals for them when it has normal_x / normal_y / normal_z. */
+struct InputCloud
+{
+  std::string path;
+  pcl::PCLPointCloud2 blob;
+  pcl::PointCloud<pcl::PointXYZ>::Ptr all;    ///< every point, NaN included, in the file's order
+  pcl::PointCloud<pcl::PointXYZ>::Ptr finite; ///< the finite points
+  pcl::PointCloud<pcl::Normal>::Ptr normals;  ///< the file's normals of the finite points, or null
+  std::vector<int> kept;                      ///< index in the file of each finite point
+};
+
+/** \brief Refuses what is not a readable regular file, before anything opens it: a directory or a FIFO
+ *  would make a reader fail late or block for ever. */
+inline void
+checkInputPath (const std::string& path)
+{
+  struct stat st;
+  if (stat (path.c_str (), &st) != 0) throw ToolError ("cannot read " + path + ": " + std::strerror (errno));
+  if (S_ISDIR (st.st_mode)) throw ToolError ("cannot read " + path + ": it is a directory");
+  if (!S_ISREG (st.st_mode)) throw ToolError ("cannot read " + path + ": not a regular file");
+  if (access (path.c_str (), R_OK) != 0) throw ToolError ("cannot read " + path + ": " + std::strerror (errno));
+  if (st.st_size == 0) throw ToolError (path + ": the file is empty");
+}
+
+/** \brief Reads and checks a cloud file (see inputFormats()). Throws ToolError with one line naming the
+ *  file and what is wrong: missing, a directory, not a regular file, malformed, truncated, no points, or
+ *  no finite point. */
+inline InputCloud
+loadCloud (const std::string& path)
+{
+  checkInputPath (path);
+  const std::string ext = extensionOf (path);
+  if (ext != ".pcd" && ext != ".ply" && ext != ".xyz" && ext != ".off")
+    throw ToolError ("cannot read " + path + ": unknown format " + quoted (ext) + " (reads " + inputFormats () + ")");
+  InputCloud in;
+  in.path = path;
+  const std::string bytes = detail::readAll (path);
+  if (ext == ".xyz") detail::readXyz (path, bytes, in.blob);
+  else if (ext == ".off") detail::readOff (path, bytes, in.blob);
+  else {
+    if (ext == ".pcd") detail::checkPcd (path, bytes);
+    else detail::checkPly (path, bytes);
+    detail::QuietPcl quiet;
+    const int rc = ext == ".pcd" ? pcl::io::loadPCDFile (path, in.blob) : pcl::io::loadPLYFile (path, in.blob);
+    if (rc < 0) throw ToolError (path + ": PCL's " + (ext == ".pcd" ? "PCD" : "PLY") + " reader refused the file (malformed)");
+  }
+  const pcl::PCLPointField *fx = fieldNamed (in.blob, "x"), *fy = fieldNamed (in.blob, "y"), *fz = fieldNamed (in.blob, "z");
+  if (!fx || !fy || !fz) throw ToolError (path + ": the cloud has no x, y, z fields");
+  for (const auto* f : {fx, fy, fz})
+    if (f->count > 1) throw ToolError (path + ": the field " + f->name + " holds " + std::to_string (f->count) + " values a point, want 1");
+  const std::size_t n = static_cast<std::size_t> (in.blob.width) * in.blob.height;
+  if (n == 0 || in.blob.data.size () < n * in.blob.point_step) throw ToolError (path + ": the file has no points");
+  if (n > static_cast<std::size_t> (std::numeric_limits<int>::max ())) throw ToolError (path + ": more than 2^31 points");
+  // Read field by field in the file's own types (PCL's fromPCLPointCloud2 would copy a double x's bytes into
+  // a float).
+  in.all.reset (new pcl::PointCloud<pcl::PointXYZ>);
+  in.all->resize (n);
+  in.finite.reset (new pcl::PointCloud<pcl::PointXYZ>);
+  for (std::size_t i = 0; i < n; ++i) {
+    pcl::PointXYZ& p = (*in.all)[i];
+    p.x = static_cast<float> (fieldValue (in.blob, i, *fx));
+    p.y = static_cast<float> (fieldValue (in.blob, i, *fy));
+    p.z = static_cast<float> (fieldValue (in.blob, i, *fz));
+    if (std::isfinite (p.x) && std::isfinite (p.y) && std::isfinite (p.z)) {
+      in.finite->push_back (p);
+      in.kept.push_back (static_cast<int> (i));
+    }
+  }
+  in.all->is_dense = in.finite->size () == n;
+  if (in.finite->empty ()) throw ToolError (path + ": no point of the " + std::to_string (n) + " has finite x, y, z (all NaN or infinite)");
+  const pcl::PCLPointField *nx = fieldNamed (in.blob, "normal_x"), *ny = fieldNamed (in.blob, "normal_y"), *nz = fieldNamed (in.blob, "normal_z");
+  if (nx && ny && nz) {
+    in.normals.reset (new pcl::PointCloud<pcl::Normal>);
+    for (const int i : in.kept) {
+      const std::size_t j = static_cast<std::size_t> (i);
+      in.normals->push_back (pcl::Normal (static_cast<float> (fieldValue (in.blob, j, *nx)), static_cast<float> (fieldValue (in.blob, j, *ny)),
+                                          static_cast<float> (fieldValue (in.blob, j, *nz))));
+    }
+  }
+  return in;
+}
+
+} // namespace pcl_multigpu_examples

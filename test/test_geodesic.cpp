@@ -972,6 +972,7 @@ TEST_P (Geodesic, CollinearAndCoplanarInputFinishLikeAnOrdinaryCloud)
   // points (along a line to their coordinates' precision) and a 450 x 450 grid on a plane (every
   // distance tied) each finish within twice the figure's time and a second. Sorting each band's prefix
   // again (the cut's median, ProtrusionCut) made the line quadratic: its bands are as many as its points.
+  // A line (exact, noisy, or a strip two points wide) is a curve, not a surface: one part, every point.
   auto timed = [&] (const pcl::PointCloud<pcl::PointXYZ>::Ptr& c, std::vector<pcl::PointIndices>& parts) {
     const auto t0 = std::chrono::steady_clock::now ();
     pcl::multigpu::ProtrusionSegmentation<pcl::PointXYZ> seg;
@@ -992,9 +993,20 @@ TEST_P (Geodesic, CollinearAndCoplanarInputFinishLikeAnOrdinaryCloud)
   }
   for (int i = 0; i < 450 * 450; ++i) plane->push_back (pcl::PointXYZ (0.001f * static_cast<float> (i % 450), 0.001f * static_cast<float> (i / 450), 0.f));
   const double t_line = timed (line, parts);
-  std::size_t in_parts = 0;
-  for (const auto& p : parts) in_parts += p.indices.size ();
-  EXPECT_EQ (in_parts, line->size ()); // every point in a part
+  ASSERT_EQ (parts.size (), 1u);
+  EXPECT_EQ (parts[0].indices.size (), line->size ());
+  pcl::PointCloud<pcl::PointXYZ>::Ptr noisy (new pcl::PointCloud<pcl::PointXYZ>), strip (new pcl::PointCloud<pcl::PointXYZ>);
+  std::mt19937 rng (4);
+  std::normal_distribution<float> g (0.f, 1e-5f);
+  for (int i = 0; i < 50000; ++i) {
+    noisy->push_back (pcl::PointXYZ (0.001f * static_cast<float> (i) + g (rng), g (rng), g (rng)));
+    strip->push_back (pcl::PointXYZ (0.001f * static_cast<float> (i / 2), 0.001f * static_cast<float> (i % 2), 0.f));
+  }
+  for (const auto& c : {noisy, strip}) {
+    timed (c, parts);
+    ASSERT_EQ (parts.size (), 1u) << (c == noisy ? "noisy line" : "strip");
+    EXPECT_EQ (parts[0].indices.size (), c->size ());
+  }
   const double t_plane = timed (plane, parts);
   EXPECT_GE (parts.size (), 1u);
   std::printf ("[ info     ] %s: 200k points: the figure %.2f s, collinear %.2f s, a plane grid %.2f s\n", GetParam ().c_str (), t_figure, t_line,

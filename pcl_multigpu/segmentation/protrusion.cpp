@@ -6,6 +6,7 @@
 
 #include <algorithm>
 #include <chrono>
+#include <cmath>
 #include <map>
 #include <memory>
 #include <utility>
@@ -26,6 +27,72 @@ namespace {
  *  part of the deeper level, tens of thousands of points, is done on the host threads sooner (173k points
  *  on 16 cores: the deeper level 280 ms on the host, 500-620 ms on the device). */
 constexpr std::size_t kDeviceMinPoints = 100000;
+
+/** \brief Points within this many mean graph edges of one line are a curve (see alongALine). */
+constexpr double kLineTolerance = 2.0;
+
+/** \brief Whether every connected point of g lies within kLineTolerance mean edges of one line: collinear
+ *  input, to its coordinates' precision, or a line a point or two across (a strip, a noisy line). Such a
+ *  cloud is a curve, not a surface: its geodesic bands never widen, every point would fall in the
+ *  protrusion of one end or the other, and no core would be left. The line: through the two points found
+ *  farthest apart by two sweeps (any point's farthest, then that one's farthest). Three passes, in
+ *  double, relative to the first point. */
+bool
+alongALine (const GeodesicGraph& g, const float* xyz)
+{
+  std::size_t first = g.n;
+  for (std::size_t i = 0; i < g.n && first == g.n; ++i)
+    if (g.offsets[i + 1] > g.offsets[i]) first = i;
+  if (first == g.n) return false;
+  auto at = [&] (std::size_t i, double* p) {
+    for (int a = 0; a < 3; ++a) p[a] = double (xyz[3 * i + a]) - double (xyz[3 * first + a]);
+  };
+  double h = meanEdgeLength (g);
+  if (g.length.empty ()) { // no lengths kept: the edges' own
+    double sum = 0;
+    for (std::size_t i = 0; i < g.n; ++i)
+      for (std::int64_t e = g.offsets[i]; e < g.offsets[i + 1]; ++e) {
+        double p[3], q[3];
+        at (i, p);
+        at (static_cast<std::size_t> (g.nbr[static_cast<std::size_t> (e)]), q);
+        sum += std::sqrt ((p[0] - q[0]) * (p[0] - q[0]) + (p[1] - q[1]) * (p[1] - q[1]) + (p[2] - q[2]) * (p[2] - q[2]));
+      }
+    h = g.offsets[g.n] > 0 ? sum / static_cast<double> (g.offsets[g.n]) : 0.0;
+  }
+  auto farthest = [&] (std::size_t from) {
+    double o[3], p[3], best = -1;
+    std::size_t arg = from;
+    at (from, o);
+    for (std::size_t i = 0; i < g.n; ++i) {
+      if (g.offsets[i + 1] == g.offsets[i]) continue;
+      at (i, p);
+      const double d = (p[0] - o[0]) * (p[0] - o[0]) + (p[1] - o[1]) * (p[1] - o[1]) + (p[2] - o[2]) * (p[2] - o[2]);
+      if (d > best) {
+        best = d;
+        arg = i;
+      }
+    }
+    return arg;
+  };
+  const std::size_t a = farthest (first), b = farthest (a);
+  double pa[3], pb[3], d[3];
+  at (a, pa);
+  at (b, pb);
+  for (int k = 0; k < 3; ++k) d[k] = pb[k] - pa[k];
+  const double len = std::sqrt (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]);
+  if (!(len > 0) || !(h > 0)) return false;
+  for (double& v : d) v /= len;
+  const double tol2 = (kLineTolerance * h) * (kLineTolerance * h);
+  for (std::size_t i = 0; i < g.n; ++i) {
+    if (g.offsets[i + 1] == g.offsets[i]) continue;
+    double p[3];
+    at (i, p);
+    const double v[3] = {p[0] - pa[0], p[1] - pa[1], p[2] - pa[2]};
+    const double c[3] = {v[1] * d[2] - v[2] * d[1], v[2] * d[0] - v[0] * d[2], v[0] * d[1] - v[1] * d[0]};
+    if (c[0] * c[0] + c[1] * c[1] + c[2] * c[2] > tol2) return false;
+  }
+  return true;
+}
 
 } // namespace
 
@@ -51,10 +118,12 @@ segmentLevels (const GeodesicGraph& g, const float* xyz, const ProtrusionParams&
   out.relief = pr.relief;
   out.ms.function = since (t);
   t = Clock::now ();
-  // A shape whose farthest points stand out little (a blob, a sphere) has no protrusions: one part.
+  // A shape whose farthest points stand out little (a blob, a sphere) has no protrusions: one part. Nor
+  // has a curve (points along a line): its ends stand out, but there is no body for them to protrude from.
   std::size_t salient_count = 0;
   SalientGrouping grouping;
-  if (pr.relief >= prm.min_relief) {
+  out.along_a_line = pr.relief >= prm.min_relief && alongALine (g, xyz);
+  if (pr.relief >= prm.min_relief && !out.along_a_line) {
     const std::vector<std::int32_t> salient = salientPoints (g, pr.value, prm.threshold, prm.rings);
     salient_count = salient.size ();
     out.representatives = groupSalientPointsOn (h, pr.value, salient, prm.group, search, xyz, prm.salient_bounds, &grouping);
@@ -76,12 +145,12 @@ segmentLevels (const GeodesicGraph& g, const float* xyz, const ProtrusionParams&
   t = Clock::now ();
   if (prm.refine) refineProtrusionBoundaries (g, jetGaussianCurvature (g, xyz, 30, order), out.labels);
   out.ms.refine = since (t);
-  detail::trace ("segmentation: %zu points (%d level(s) from here): relief %.3f, %zu salient points (%zu landmarks, %s), %zu protrusions; "
+  detail::trace ("segmentation: %zu points (%d level(s) from here): relief %.3f%s, %zu salient points (%zu landmarks, %s), %zu protrusions; "
                  "function %.1f, salient %.1f, core %.1f, cut %.1f, refine %.1f ms%s",
-                 g.n, prm.levels, pr.relief, salient_count, grouping.landmarks, grouping.by_bounds ? "bounds" : "every pair",
+                 g.n, prm.levels, pr.relief, out.along_a_line ? " (along a line)" : "", salient_count, grouping.landmarks, grouping.by_bounds ? "bounds" : "every pair",
                  out.representatives.size (), out.ms.function, out.ms.salient, out.ms.core, out.ms.cut, out.ms.refine,
                  search ? " (device fields)" : "");
-  if (prm.levels > 1) segmentDeeperLevels (g, xyz, prm, pool, out);
+  if (prm.levels > 1 && !out.along_a_line) segmentDeeperLevels (g, xyz, prm, pool, out); // a line's part is that line again
   return out;
 }
 

@@ -135,6 +135,9 @@ struct ProtrusionSegments
   std::vector<double> value;                 ///< the first level's normalised protrusion function
   std::vector<std::int32_t> representatives; ///< the tip of part p at p - 1
   double relief = 0.0;                       ///< the first level's ProtrusionResult::relief
+  /// The first level's points lie along a line (within two mean graph edges of it: collinear input, a
+  /// strip a point or two across): a curve, not a surface, so one part whatever its relief.
+  bool along_a_line = false;
   /** \brief Milliseconds of the steps (the first level; `deeper`: all of the further levels). `renumber`:
    *  of them, the host searches' copy of the graph in breadth-first order (part of `function`). */
   struct Timings

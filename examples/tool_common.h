@@ -1,7 +1,6 @@
 /** \file tool_common.h
- *  \brief What the example tools share: the flag parser (tool_args.h), the checked input (tool_io.h),
- *  writing clouds (PCL's writers, their errors told), the device pool from --devices, and the one-line
- *  error at the end of main(). */
+ *  \brief What the example tools share: the flag parser (tool_args.h), the checked input and the atomic
+ *  output (tool_io.h), the device pool from --devices, and the one-line error at the end of main(). */
 #pragma once
 
 #include <cstdio>
@@ -11,59 +10,11 @@
 #include <string>
 #include <unistd.h>
 
-#include <algorithm>
-#include <fstream>
-#include <vector>
-
 #include "pcl_multigpu/runtime/device_pool.h"
 #include "tool_args.h"
 #include "tool_io.h"
 
 namespace pcl_multigpu_examples {
-
-// ---------------------------------------------------------------------------------------------------
-// Writing: PCL's writers, their return value looked at
-
-/** \brief Refuses an output of the wrong kind before any work is done. */
-inline void
-checkOutputPath (const std::string& path, const std::vector<std::string>& exts)
-{
-  const std::string ext = extensionOf (path);
-  if (std::find (exts.begin (), exts.end (), ext) == exts.end ()) {
-    std::string list;
-    for (const auto& e : exts) list += (list.empty () ? "" : " or ") + e;
-    throw ToolError ("cannot write " + path + ": the output must be " + list);
-  }
-}
-
-/** \brief Writes \a blob as a binary PCD (or PLY, by \a path's extension) with PCL's writers. */
-inline void
-saveCloud (const std::string& path, const pcl::PCLPointCloud2& blob)
-{
-  const int rc = extensionOf (path) == ".ply" ? pcl::io::savePLYFile (path, blob, Eigen::Vector4f::Zero (), Eigen::Quaternionf::Identity (), true)
-                                              : pcl::io::savePCDFile (path, blob, Eigen::Vector4f::Zero (), Eigen::Quaternionf::Identity (), true);
-  if (rc < 0) throw ToolError ("cannot write " + path);
-}
-
-/** \brief As saveCloud (blob), from a typed cloud. */
-template <typename PointT>
-void
-saveCloud (const std::string& path, const pcl::PointCloud<PointT>& cloud)
-{
-  pcl::PCLPointCloud2 blob;
-  pcl::toPCLPointCloud2 (cloud, blob);
-  saveCloud (path, blob);
-}
-
-/** \brief Writes \a text to \a path. */
-inline void
-saveText (const std::string& path, const std::string& text)
-{
-  std::ofstream out (path, std::ios::binary);
-  out << text;
-  out.close ();
-  if (!out) throw ToolError ("cannot write " + path);
-}
 
 /** \brief What the library said on stderr while a CapturedStderr held it, when an exception ended the capture
  *  (runTool adds it to that exception's line). */
@@ -176,7 +127,9 @@ inline std::string
 helpFooter ()
 {
   return std::string ("\nInput formats: ") + inputFormats () +
-         ".\nExit status: 0 on success; 1 with one line on stderr for a bad command line, file or write.\n"
+         ".\nThe output is written to a temporary file in its folder and renamed, so a failed or interrupted run leaves\n"
+         "an earlier output (or the input, when the output is the input) as it was.\n"
+         "Exit status: 0 on success; 1 with one line on stderr for a bad command line, file or write.\n"
          "Environment: PCL_MULTIGPU_DEVICES, the devices when --devices is not given.\n";
 }
 
@@ -193,6 +146,7 @@ template <typename Body>
 int
 runTool (int argc, char** argv, Body&& body)
 {
+  installSignalHandlers ();
   if (argc > 0) {
     const std::string prog = argv[0];
     const std::size_t slash = prog.find_last_of ('/');

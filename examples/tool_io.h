@@ -1,12 +1,18 @@
 /** \file tool_io.h
- *  \brief What every tool reads through: input files checked before PCL's readers see them.
+ *  \brief What every tool reads and writes through: input files checked before PCL's readers see them,
+ *  outputs written to a temporary file and renamed, so that no run loses data.
  *
  *  Why not pcl::io alone: the tools went on from an error of PCL's readers (an empty file crashed them), a
  *  directory given as input made them hang, and PCL's ASCII readers read a non-numeric token ("abc",
  *  "0x1p3") as a number without a word. So the input is checked here first (the file's kind, its header
- *  against what it holds, every ASCII token), and PCL's reader only runs on a file that passed. */
+ *  against what it holds, every ASCII token), and PCL's reader only runs on a file that passed. PCL's
+ *  writers write in place: a failed write left a 0-byte or torn file where the earlier output (or the
+ *  input) was, at times with exit status 0. So the outputs are written here, every write's result looked
+ *  at, flushed to the disk, then renamed over the output. */
 #pragma once
 
+#include <fcntl.h>
+#include <signal.h>
 #include <sys/stat.h>
 #include <sys/types.h>
 #include <unistd.h>
@@ -679,6 +685,364 @@ loadCloud (const std::string& path)
     }
   }
   return in;
+}
+
+// ---------------------------------------------------------------------------------------------------
+// Writing
+
+namespace detail {
+
+/** \brief The temporary output being written, for the signal handler (a fixed buffer: the handler may only
+ *  call async-signal-safe functions, so no std::string). */
+inline char*
+pendingTemp ()
+{
+  static char path[4096] = {0};
+  return path;
+}
+
+inline void
+onFatalSignal (int sig)
+{
+  char* p = pendingTemp ();
+  if (p[0]) unlink (p);
+  signal (sig, SIG_DFL);
+  raise (sig);
+}
+
+/** \brief Blocks SIGINT, SIGTERM and SIGHUP while alive, so that the pending temporary name and the file
+ *  it names change together. */
+class SignalBlock
+{
+public:
+  SignalBlock ()
+  {
+    sigset_t s;
+    sigemptyset (&s);
+    sigaddset (&s, SIGINT);
+    sigaddset (&s, SIGTERM);
+    sigaddset (&s, SIGHUP);
+    sigprocmask (SIG_BLOCK, &s, &old_);
+  }
+  ~SignalBlock () { sigprocmask (SIG_SETMASK, &old_, nullptr); }
+
+private:
+  sigset_t old_;
+};
+
+} // namespace detail
+
+/** \brief Sets up what the writes rely on: SIGXFSZ ignored (a file size limit then fails the write with
+ *  EFBIG, which is reported, instead of killing the tool mid-write), and SIGINT / SIGTERM / SIGHUP remove
+ *  the temporary output before the tool dies of them. Call first thing in main(). */
+inline void
+installSignalHandlers ()
+{
+  signal (SIGXFSZ, SIG_IGN);
+  struct sigaction sa;
+  std::memset (&sa, 0, sizeof (sa));
+  sa.sa_handler = detail::onFatalSignal;
+  sigemptyset (&sa.sa_mask);
+  for (int s : {SIGINT, SIGTERM, SIGHUP}) sigaction (s, &sa, nullptr);
+}
+
+/** \brief The folder of \a path ("." when it has none). */
+inline std::string
+folderOf (const std::string& path)
+{
+  const std::size_t slash = path.find_last_of ('/');
+  if (slash == std::string::npos) return ".";
+  return slash == 0 ? "/" : path.substr (0, slash);
+}
+
+/** \brief Refuses an output that cannot be written, before any work is done: an unknown extension, a
+ *  folder that does not exist or cannot be written, a directory or a non-regular file under the name. */
+inline void
+checkOutputPath (const std::string& path, const std::vector<std::string>& exts)
+{
+  const std::string ext = extensionOf (path);
+  if (std::find (exts.begin (), exts.end (), ext) == exts.end ()) {
+    std::string list;
+    for (const auto& e : exts) list += (list.empty () ? "" : " or ") + e;
+    throw ToolError ("cannot write " + path + ": the output must be " + list);
+  }
+  struct stat st;
+  if (stat (path.c_str (), &st) == 0) {
+    if (S_ISDIR (st.st_mode)) throw ToolError ("cannot write " + path + ": it is a directory");
+    if (!S_ISREG (st.st_mode)) throw ToolError ("cannot write " + path + ": not a regular file");
+    if (access (path.c_str (), W_OK) != 0) throw ToolError ("cannot write " + path + ": " + std::strerror (errno));
+  }
+  const std::string dir = folderOf (path);
+  if (stat (dir.c_str (), &st) != 0) throw ToolError ("cannot write " + path + ": folder " + dir + ": " + std::strerror (errno));
+  if (!S_ISDIR (st.st_mode)) throw ToolError ("cannot write " + path + ": " + dir + " is not a folder");
+  if (access (dir.c_str (), W_OK | X_OK) != 0) throw ToolError ("cannot write " + path + ": folder " + dir + ": " + std::strerror (errno));
+}
+
+/** \brief A file written whole or not at all: the bytes go to a temporary file in the output's folder,
+ *  each write checked; commit() flushes it to the disk and renames it over the output. Until then, and on
+ *  any failure, exception or SIGINT / SIGTERM, the temporary file is removed and the output (which may be
+ *  the input) is left as it was. */
+class AtomicFile
+{
+public:
+  /** \brief Creates the temporary file next to \a path. */
+  explicit AtomicFile (const std::string& path) : path_ (path)
+  {
+    // Through a symbolic link, the file it points at is replaced (not the link).
+    char* real = realpath (path.c_str (), nullptr);
+    if (real) {
+      target_ = real;
+      std::free (real);
+    } else {
+      target_ = path;
+    }
+    const std::string dir = folderOf (target_);
+    const std::size_t slash = target_.find_last_of ('/');
+    const std::string base = slash == std::string::npos ? target_ : target_.substr (slash + 1);
+    const std::string tmpl = dir + "/." + base + ".tmp.XXXXXX";
+    if (tmpl.size () + 1 > 4096) throw ToolError ("cannot write " + path + ": the path is too long");
+    detail::SignalBlock block;
+    char* buf = detail::pendingTemp ();
+    std::memcpy (buf, tmpl.c_str (), tmpl.size () + 1);
+    fd_ = mkstemp (buf);
+    if (fd_ < 0) {
+      const int e = errno;
+      buf[0] = '\0';
+      throw ToolError ("cannot write " + path + ": " + std::strerror (e));
+    }
+    temp_ = buf;
+  }
+
+  AtomicFile (const AtomicFile&) = delete;
+  AtomicFile& operator= (const AtomicFile&) = delete;
+
+  ~AtomicFile () { discard (); }
+
+  /** \brief Appends \a n bytes; throws ToolError (with the system's reason: disk full, file too large) on a
+   *  failed or short write. */
+  void
+  write (const void* data, std::size_t n)
+  {
+    const char* p = static_cast<const char*> (data);
+    while (n > 0) {
+      const ssize_t w = ::write (fd_, p, std::min<std::size_t> (n, std::size_t (1) << 30));
+      if (w < 0 && errno == EINTR) continue;
+      if (w <= 0) fail (w < 0 ? errno : ENOSPC);
+      p += w;
+      n -= static_cast<std::size_t> (w);
+      written_ += static_cast<std::uint64_t> (w);
+    }
+  }
+
+  void write (const std::string& s) { write (s.data (), s.size ()); }
+
+  /** \brief Flushes the file to the disk, checks its size, and renames it over the output. */
+  void
+  commit ()
+  {
+    if (fsync (fd_) != 0) fail (errno);
+    struct stat st;
+    if (fstat (fd_, &st) != 0) fail (errno);
+    if (static_cast<std::uint64_t> (st.st_size) != written_) fail (EIO);
+    // An output that replaces a file keeps its permissions; a new one gets 0666 less the umask (mkstemp
+    // made it 0600).
+    struct stat old;
+    mode_t mode;
+    if (stat (target_.c_str (), &old) == 0) mode = old.st_mode & 07777;
+    else {
+      const mode_t mask = umask (0);
+      umask (mask);
+      mode = 0666 & ~mask;
+    }
+    if (fchmod (fd_, mode) != 0) fail (errno);
+    if (close (fd_) != 0) {
+      fd_ = -1;
+      fail (errno);
+    }
+    fd_ = -1;
+    {
+      detail::SignalBlock block;
+      if (rename (temp_.c_str (), target_.c_str ()) != 0) {
+        const int e = errno;
+        unlink (temp_.c_str ());
+        detail::pendingTemp ()[0] = '\0';
+        temp_.clear ();
+        throw ToolError ("cannot write " + path_ + ": " + std::strerror (e));
+      }
+      detail::pendingTemp ()[0] = '\0';
+      temp_.clear ();
+    }
+    // The rename itself to the disk: without it a crash could bring the old name back.
+    const int dfd = open (folderOf (target_).c_str (), O_RDONLY | O_DIRECTORY);
+    if (dfd >= 0) {
+      fsync (dfd);
+      close (dfd);
+    }
+  }
+
+private:
+  [[noreturn]] void
+  fail (int err)
+  {
+    discard ();
+    throw ToolError ("cannot write " + path_ + ": " + std::strerror (err) + " (the previous file, if any, is unchanged)");
+  }
+
+  void
+  discard ()
+  {
+    if (fd_ >= 0) close (fd_);
+    fd_ = -1;
+    if (!temp_.empty ()) {
+      detail::SignalBlock block;
+      unlink (temp_.c_str ());
+      detail::pendingTemp ()[0] = '\0';
+      temp_.clear ();
+    }
+  }
+
+  std::string path_, target_, temp_;
+  int fd_ = -1;
+  std::uint64_t written_ = 0;
+};
+
+namespace detail {
+
+inline const char*
+pcdType (std::uint8_t t)
+{
+  switch (t) {
+  case pcl::PCLPointField::INT8:
+  case pcl::PCLPointField::INT16:
+  case pcl::PCLPointField::INT32:
+    return "I";
+  case pcl::PCLPointField::UINT8:
+  case pcl::PCLPointField::UINT16:
+  case pcl::PCLPointField::UINT32:
+    return "U";
+  default:
+    return "F";
+  }
+}
+
+inline const char*
+plyType (std::uint8_t t)
+{
+  switch (t) {
+  case pcl::PCLPointField::INT8: return "char";
+  case pcl::PCLPointField::UINT8: return "uchar";
+  case pcl::PCLPointField::INT16: return "short";
+  case pcl::PCLPointField::UINT16: return "ushort";
+  case pcl::PCLPointField::INT32: return "int";
+  case pcl::PCLPointField::UINT32: return "uint";
+  case pcl::PCLPointField::FLOAT64: return "double";
+  default: return "float";
+  }
+}
+
+/** \brief The fields to write, in offset order, without PCL's padding ("_") fields. */
+inline std::vector<pcl::PCLPointField>
+realFields (const pcl::PCLPointCloud2& blob)
+{
+  std::vector<pcl::PCLPointField> f;
+  for (const auto& x : blob.fields)
+    if (x.name != "_" && !x.name.empty ()) f.push_back (x);
+  std::sort (f.begin (), f.end (), [] (const pcl::PCLPointField& a, const pcl::PCLPointField& b) { return a.offset < b.offset; });
+  return f;
+}
+
+} // namespace detail
+
+/** \brief Writes \a blob as a binary PCD (or PLY, by \a path's extension) through AtomicFile. Only the real
+ *  fields are written, packed; rgb / rgba become PLY's red, green, blue (alpha) bytes. */
+inline void
+saveCloud (const std::string& path, const pcl::PCLPointCloud2& blob)
+{
+  const std::vector<pcl::PCLPointField> fields = detail::realFields (blob);
+  const std::size_t n = static_cast<std::size_t> (blob.width) * blob.height;
+  const bool ply = extensionOf (path) == ".ply";
+  std::ostringstream h;
+  std::size_t packed = 0;
+  // Per field: the bytes it takes in the output.
+  std::vector<std::size_t> out_size;
+  for (const auto& f : fields) {
+    const std::size_t sz = pcl::getFieldSize (f.datatype) * std::max<std::uint32_t> (1, f.count);
+    const bool colour = ply && (f.name == "rgb" || f.name == "rgba") && pcl::getFieldSize (f.datatype) == 4 && f.count == 1;
+    out_size.push_back (colour ? (f.name == "rgba" ? 4 : 3) : sz);
+    packed += out_size.back ();
+  }
+  if (ply) {
+    h << "ply\nformat binary_little_endian 1.0\ncomment written by " << toolName () << "\nelement vertex " << n << "\n";
+    for (const auto& f : fields) {
+      if ((f.name == "rgb" || f.name == "rgba") && pcl::getFieldSize (f.datatype) == 4 && f.count == 1) {
+        h << "property uchar red\nproperty uchar green\nproperty uchar blue\n";
+        if (f.name == "rgba") h << "property uchar alpha\n";
+      } else if (f.count <= 1) {
+        h << "property " << detail::plyType (f.datatype) << " " << f.name << "\n";
+      } else {
+        for (std::uint32_t c = 0; c < f.count; ++c) h << "property " << detail::plyType (f.datatype) << " " << f.name << "_" << c << "\n";
+      }
+    }
+    h << "end_header\n";
+  } else {
+    h << "# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS";
+    for (const auto& f : fields) h << " " << f.name;
+    h << "\nSIZE";
+    for (const auto& f : fields) h << " " << pcl::getFieldSize (f.datatype);
+    h << "\nTYPE";
+    for (const auto& f : fields) h << " " << detail::pcdType (f.datatype);
+    h << "\nCOUNT";
+    for (const auto& f : fields) h << " " << std::max<std::uint32_t> (1, f.count);
+    h << "\nWIDTH " << blob.width << "\nHEIGHT " << blob.height << "\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS " << n << "\nDATA binary\n";
+  }
+  AtomicFile out (path);
+  out.write (h.str ());
+  // Packed in chunks, so a big cloud never needs a second copy in memory.
+  const std::size_t chunk = std::max<std::size_t> (1, (std::size_t (8) << 20) / std::max<std::size_t> (1, packed));
+  std::vector<std::uint8_t> buf;
+  for (std::size_t i0 = 0; i0 < n; i0 += chunk) {
+    const std::size_t i1 = std::min (n, i0 + chunk);
+    buf.resize ((i1 - i0) * packed);
+    std::uint8_t* o = buf.data ();
+    for (std::size_t i = i0; i < i1; ++i) {
+      const std::uint8_t* p = &blob.data[i * blob.point_step];
+      for (std::size_t k = 0; k < fields.size (); ++k) {
+        const auto& f = fields[k];
+        if (ply && out_size[k] != pcl::getFieldSize (f.datatype) * std::max<std::uint32_t> (1, f.count)) {
+          std::uint32_t rgba;
+          std::memcpy (&rgba, p + f.offset, 4);
+          o[0] = static_cast<std::uint8_t> (rgba >> 16);
+          o[1] = static_cast<std::uint8_t> (rgba >> 8);
+          o[2] = static_cast<std::uint8_t> (rgba);
+          if (out_size[k] == 4) o[3] = static_cast<std::uint8_t> (rgba >> 24);
+        } else {
+          std::memcpy (o, p + f.offset, out_size[k]);
+        }
+        o += out_size[k];
+      }
+    }
+    out.write (buf.data (), buf.size ());
+  }
+  out.commit ();
+}
+
+/** \brief As saveCloud (blob), from a typed cloud. */
+template <typename PointT>
+void
+saveCloud (const std::string& path, const pcl::PointCloud<PointT>& cloud)
+{
+  pcl::PCLPointCloud2 blob;
+  pcl::toPCLPointCloud2 (cloud, blob);
+  saveCloud (path, blob);
+}
+
+/** \brief Writes \a text to \a path through AtomicFile. */
+inline void
+saveText (const std::string& path, const std::string& text)
+{
+  AtomicFile out (path);
+  out.write (text);
+  out.commit ();
 }
 
 } // namespace pcl_multigpu_examples

@@ -62,8 +62,27 @@ helpText (const std::string& prog)
          "                   degrees\n"
          "  --devices SPEC   cpu, cpu:N, cuda, cuda:0,1, cuda:0xN\n"
          "  --demo N         no input files: two views of a synthetic scan of N points, 100 <= N <= 100000000\n"
-         "  -h, --help       this help\n" +
+         "  -h, --help       this help\n"
+         "Each cloud needs at least 3 distinct finite points; a run where fewer than 3 pairs lie within -d is an\n"
+         "error (exit 1), as PCL's ICP reports no correspondences.\n" +
          ex::helpFooter ();
+}
+
+/** \brief Whether the cloud holds at least 3 distinct points: fewer give no rigid solve (ICP needs 3
+ *  correspondences), and PCL's ICP would report "did not converge after 0 iterations" with exit 0. */
+bool
+hasThreeDistinct (const Cloud& c)
+{
+  if (c.empty ()) return false;
+  const pcl::PointXYZ& a = c[0];
+  const pcl::PointXYZ* b = nullptr;
+  auto same = [] (const pcl::PointXYZ& p, const pcl::PointXYZ& q) { return p.x == q.x && p.y == q.y && p.z == q.z; };
+  for (const auto& p : c) {
+    if (same (p, a)) continue;
+    if (!b) b = &p;
+    else if (!same (p, *b)) return true;
+  }
+  return false;
 }
 
 int
@@ -119,6 +138,14 @@ run (int argc, char** argv)
     const auto& files = args.positional ();
     src = ex::loadCloud (files[0]).finite;
     tgt = ex::loadCloud (files[1]).finite;
+    for (int i = 0; i < 2; ++i) {
+      const Cloud& c = i ? *tgt : *src;
+      if (hasThreeDistinct (c)) continue;
+      const std::size_t m = c.size ();
+      throw ex::ToolError (files[static_cast<std::size_t> (i)] + ": ICP needs at least 3 distinct finite points, the " + (i ? "target" : "source") +
+                           " has " + (m < 3 ? std::to_string (m) + (m == 1 ? " point" : " points") : "fewer than 3 distinct ones") +
+                           ": fewer than 3 correspondences are possible, no pose");
+    }
     print_info ("Input: %s (%zu points) -> %s (%zu points)\n", files[0].c_str (), src->size (), files[1].c_str (), tgt->size ());
   }
   Eigen::Matrix4f guess = Eigen::Matrix4f::Identity ();
@@ -144,8 +171,23 @@ run (int argc, char** argv)
     icp.setInputTarget (tgt);
     icp.setInputSource (src);
     Cloud aligned;
+    // The class reports too few pairs with PCL_ERROR: held, so that the tool says it in its own one line.
+    ex::CapturedStderr said;
     icp.align (aligned, guess);
     const double ms = tt.toc ();
+    if (icp.getConvergeCriteria ()->getConvergenceState () ==
+        pcl::registration::DefaultConvergenceCriteria<float>::CONVERGENCE_CRITERIA_NO_CORRESPONDENCES) {
+      said.text ();
+      char d[32];
+      std::snprintf (d, sizeof (d), "%g", max_d);
+      const auto& f = args.positional ();
+      const std::string between = demo ? "the two demo views" : f[0] + " and " + f[1];
+      const int it = icp.iterations ();
+      throw ex::ToolError ("ICP found fewer than 3 correspondences between " + between + " within -d " + d +
+                           (it == 0 ? std::string (" at the first iteration") : " after " + std::to_string (it) + (it == 1 ? " iteration" : " iterations")) +
+                           ": no pose; try a larger -d or a better --init");
+    }
+    said.release ();
     const Eigen::Matrix4f m = icp.getFinalTransformation ();
     double per = 0;
     for (double t : icp.iterationTimes ()) per += t;

@@ -1,7 +1,6 @@
 // pcl_mg_segment: protrusion-oriented part segmentation of a raw point cloud (no normals, no mesh, no
 // training): writes the cloud coloured by part, as a binary PLY with x y z rgb and a label field (0 the
-// core, 1..P the protrusions, 4294967295 for points not connected to the main piece; NaN points are
-// dropped),
+// core, 1..P the protrusions, 4294967295 for points left out: NaN, or not connected to the main piece),
 // and prints the parts and their sizes.
 //
 //   pcl_mg_segment input.{pcd,ply,xyz,off} parts.{ply,pcd} [-k 20] [-alpha 0.65] [-reps 60] [-threshold 0.1] [-rings 1]
@@ -10,6 +9,7 @@
 //   pcl_mg_segment --demo N parts.ply ...   (a built-in figure: torso, head, arms, legs; scored against its
 //                                            primitives by the Rand index)
 #include <cstdio>
+#include <limits>
 #include <string>
 #include <vector>
 
@@ -35,8 +35,8 @@ std::string
 helpText (const std::string& prog)
 {
   return "Part segmentation of a raw point cloud by protrusions (no normals, no mesh, no training). Writes the\n"
-         "cloud's finite points coloured by part with x y z rgb and a label (0 the core, 1..P the protrusions,\n"
-         "4294967295 for points not connected to the main piece), and prints the parts and their sizes.\n\n"
+         "cloud coloured by part with x y z rgb and a label (0 the core, 1..P the protrusions, 4294967295 for\n"
+         "points left out: NaN, or not connected to the main piece), and prints the parts and their sizes.\n\n"
          "Usage: " + prog + " input parts.ply|pcd [options]\n"
          "       " + prog + " --demo N parts.ply [options]   (a built-in figure of about N points, scored)\n\n"
          "Options:\n"
@@ -90,14 +90,17 @@ run (int argc, char** argv)
   ex::checkOutputPath (out_file, {".ply", ".pcd"});
   print_info ("pcl_mg_segment: part segmentation of raw point clouds by protrusions. For more information, use: %s -h\n", argv[0]);
   mg::DevicePool::Ptr pool = ex::makePool (devices);
-  Cloud::Ptr cloud;
+  Cloud::Ptr cloud, all; // the finite points (segmented), and every point of the file (written)
+  std::vector<int> kept;  // index in the file of each finite point
   std::vector<std::int32_t> truth;
   if (demo) {
     cloud = pcl_multigpu_examples::syntheticFigure (static_cast<std::size_t> (demo_n), 7, truth);
     print_info ("Input: built-in figure (torso, head, two arms, two legs), %zu points (seed 7)\n", cloud->size ());
   } else {
-    const ex::InputCloud in = ex::loadCloud (args.positional ()[0]);
+    ex::InputCloud in = ex::loadCloud (args.positional ()[0]);
     cloud = in.finite;
+    all = in.all;
+    kept = std::move (in.kept);
     print_info ("Input: %s, %zu finite points\n", in.path.c_str (), cloud->size ());
   }
   {
@@ -140,12 +143,21 @@ run (int argc, char** argv)
       print_info ("Against the figure's primitives: Rand index %.4f, GCE %.4f, LCE %.4f\n", mg::randIndex (seg.getLabels (), truth), ce.gce,
                   ce.lce);
     }
+    // Every point of the file, in its order: the NaN ones (left out of the segmentation) as NaN, black,
+    // label 4294967295.
     const pcl::PointCloud<pcl::PointXYZRGB>::Ptr coloured = seg.getColoredCloud ();
     pcl::PointCloud<pcl::PointXYZRGBL> out;
-    out.resize (coloured->size ());
-    for (std::size_t i = 0; i < out.size (); ++i) {
+    const float nan = std::numeric_limits<float>::quiet_NaN ();
+    out.resize (all ? all->size () : coloured->size ());
+    for (auto& o : out) {
+      o.x = o.y = o.z = nan;
+      o.rgba = 0;
+      o.label = 0xffffffffu;
+    }
+    out.is_dense = out.size () == coloured->size ();
+    for (std::size_t i = 0; i < coloured->size (); ++i) {
       const pcl::PointXYZRGB& c = (*coloured)[i];
-      pcl::PointXYZRGBL& o = out[i];
+      pcl::PointXYZRGBL& o = out[kept.empty () ? i : static_cast<std::size_t> (kept[i])];
       o.x = c.x;
       o.y = c.y;
       o.z = c.z;

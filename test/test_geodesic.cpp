@@ -7,6 +7,7 @@
 #include <pcl/point_types.h>
 
 #include <algorithm>
+#include <array>
 #include <chrono>
 #include <cmath>
 #include <cstdio>
@@ -807,6 +808,76 @@ TEST_P (Geodesic, LandmarksGiveTheSamePathsFaster)
   const Cloud tiny = {0.f, 0.f, 0.f, 0.01f, 0.f, 0.f, 0.02f, 0.f, 0.f, 0.03f, 0.f, 0.f};
   const mg::GeodesicGraph tg = mg::gabrielGraph (pool_, tiny.data (), 4, 12, 3, 0.65f);
   EXPECT_EQ (mg::makeLandmarks (tg, tiny.data (), 10).count, 4u);
+}
+
+TEST_P (Geodesic, PathsOnAScanFarFromTheOriginJoinTheirEnds)
+{
+  // A wavy scan about 10 km from the origin with mm spacing (the coordinates' own float spacing there is
+  // 0.49 mm), and the same float points moved to the origin (exactly: a float there minus a whole number
+  // is exact). The adapters recentre the far one (as ICP does): its path joins the two cloud points bit
+  // for bit, has the origin path's graph path, length and points (to half the float spacing at 10 km,
+  // the precision its coordinates have), and GeodesicDistance gives the same distances.
+  const double off[3] = {5000.0, -7000.0, 5000.0};
+  std::mt19937 rng (21);
+  std::uniform_real_distribution<double> jitter (-0.3, 0.3);
+  pcl::PointCloud<pcl::PointXYZ>::Ptr far (new pcl::PointCloud<pcl::PointXYZ>), near (new pcl::PointCloud<pcl::PointXYZ>);
+  const int nx = 300, ny = 200;
+  for (int i = 0; i < nx; ++i)
+    for (int j = 0; j < ny; ++j) {
+      const double x = 0.001 * (i + jitter (rng)), y = 0.001 * (j + jitter (rng));
+      const double z = 0.01 * std::sin (x / 0.03) * std::cos (y / 0.04);
+      far->push_back (pcl::PointXYZ (static_cast<float> (off[0] + x), static_cast<float> (off[1] + y), static_cast<float> (off[2] + z)));
+    }
+  for (const auto& p : *far)
+    near->push_back (pcl::PointXYZ (static_cast<float> (double (p.x) - off[0]), static_cast<float> (double (p.y) - off[1]),
+                                    static_cast<float> (double (p.z) - off[2])));
+  const int a = 10 * ny + 10, b = (nx - 10) * ny + ny - 10;
+  auto run = [&] (const pcl::PointCloud<pcl::PointXYZ>::Ptr& c, std::array<double, 3>& centre) {
+    mg::GeodesicPath<pcl::PointXYZ> gp;
+    gp.setDevicePool (pool_);
+    gp.setInputCloud (c);
+    mg::GeodesicPathResult r;
+    EXPECT_TRUE (gp.compute (a, b, r));
+    centre = gp.getCentre ();
+    return r;
+  };
+  std::array<double, 3> c_near, c_far;
+  const mg::GeodesicPathResult rn = run (near, c_near), rf = run (far, c_far);
+  EXPECT_FALSE (mg::detail::shifts (c_near)); // a cloud at the origin is left as it is
+  EXPECT_TRUE (mg::detail::shifts (c_far));
+  ASSERT_TRUE (rn.reachable && rf.reachable);
+  EXPECT_TRUE (rn.refined && rf.refined);
+  ASSERT_GE (rf.points.size (), 6u);
+  for (int k = 0; k < 3; ++k) {
+    EXPECT_EQ (rf.points[k], (*far)[a].data[k]) << k;
+    EXPECT_EQ (rf.points[rf.points.size () - 3 + k], (*far)[b].data[k]) << k;
+  }
+  EXPECT_NEAR (rf.dijkstra_length, rn.dijkstra_length, 1e-9 * rn.dijkstra_length);
+  EXPECT_NEAR (rf.length, rn.length, 1e-6 * rn.length);
+  ASSERT_EQ (rf.points.size (), rn.points.size ());
+  double worst = 0, spacing = 0; // the farthest coordinate from the origin's path, in float spacings at 10 km
+  for (std::size_t i = 0; i < rf.points.size (); ++i) {
+    const double at = off[i % 3] + rn.points[i];
+    const double ulp = std::nextafter (static_cast<float> (std::abs (at)), INFINITY) - static_cast<float> (std::abs (at));
+    worst = std::max (worst, std::abs (double (rf.points[i]) - at) / ulp);
+    spacing = std::max (spacing, ulp);
+  }
+  std::printf ("[ info     ] %s: scan at 10 km, %zu points, path of %zu points, length %.6f (at the origin %.6f), %d iterations; "
+               "points within %.3f float spacings (%.2g m) of the origin path's\n",
+               GetParam ().c_str (), far->size (), rf.points.size () / 3, rf.length, rn.length, rf.iterations, worst, spacing);
+  EXPECT_LE (worst, 0.5 + 1e-3);
+
+  mg::GeodesicDistance<pcl::PointXYZ> dn, df;
+  mg::GeodesicField fn, ff;
+  for (auto* d : {&dn, &df}) d->setDevicePool (pool_);
+  dn.setInputCloud (near);
+  df.setInputCloud (far);
+  ASSERT_TRUE (dn.compute (pcl::Indices{a}, fn));
+  ASSERT_TRUE (df.compute (pcl::Indices{a}, ff));
+  ASSERT_EQ (ff.distance.size (), fn.distance.size ());
+  std::size_t differ = 0;
+  for (std::size_t i = 0; i < fn.distance.size (); ++i) differ += std::abs (ff.distance[i] - fn.distance[i]) > 1e-6 * fn.distance[i] ? 1 : 0;
+  EXPECT_EQ (differ, 0u);
 }
 
 #include "pcl/multigpu/protrusion_segmentation.h"

@@ -9,11 +9,13 @@
 #include <pcl/point_types.h>
 
 #include <algorithm>
+#include <array>
 #include <memory>
 #include <utility>
 #include <thread>
 #include <vector>
 
+#include "pcl/multigpu/geodesic_distance.h"
 #include "pcl_multigpu/geodesic/geodesic_path.h"
 #include "pcl_multigpu/runtime/device_pool.h"
 
@@ -23,7 +25,11 @@ namespace multigpu {
 /** \brief Paths between cloud points (indices) or arbitrary coordinates (snapped to the nearest cloud
  *  point). The cloud's Gabriel graph, grid and normals (the given ones, or estimated) are built once per
  *  input cloud. The graph paths run on the pool's devices (A* on CUDA, many searches a launch for a
- *  batch), the refinements on the host threads. */
+ *  batch), the refinements on the host threads. A cloud far from the origin (a scan in map coordinates) is
+ *  recentred first, as ICP recentres it (detail::recentringShift: per axis, the whole-number centre of
+ *  its bounding box, where the box lies farther from 0 than its extent): the graph, the normals and the
+ *  refinement work on coordinates near the origin, exact copies of the input's, and the path's points are
+ *  moved back (so its ends are the two cloud points, bit for bit). */
 template <typename PointT>
 class GeodesicPath : public pcl::PCLBase<PointT>
 {
@@ -66,7 +72,11 @@ public:
   bool compute (const PointT& from, const PointT& to, GeodesicPathResult& out)
   {
     if (!prepare ()) return false;
-    return compute (solver_->nearest (from.x, from.y, from.z), solver_->nearest (to.x, to.y, to.z), out);
+    auto nearestOf = [&] (const PointT& p) {
+      return solver_->nearest (static_cast<float> (double (p.x) - centre_[0]), static_cast<float> (double (p.y) - centre_[1]),
+                               static_cast<float> (double (p.z) - centre_[2]));
+    };
+    return compute (nearestOf (from), nearestOf (to), out);
   }
   /** \brief Many pairs at once. False (PCL_ERROR) for no input or an index out of range. */
   bool
@@ -97,12 +107,18 @@ public:
     for (std::size_t d = 0; d < pool->size (); ++d) threads += pool->device (d).isCuda () ? 0 : pool->cpuThreads (d);
     if (threads == 0) threads = static_cast<int> (std::max (1u, std::thread::hardware_concurrency ()));
     solver_->paths (p32, 0, p32.size (), out, max_iterations_, threads);
+    if (detail::shifts (centre_))
+      for (GeodesicPathResult& r : out)
+        for (std::size_t i = 0; i < r.points.size (); ++i) r.points[i] = static_cast<float> (double (r.points[i]) + centre_[i % 3]);
     return true;
   }
 
   /** \brief The engine solver of the current input (null before the first compute()): its graph, its
-   *  GeodesicSearch. */
+   *  GeodesicSearch. Its coordinates are the input's minus getCentre(). */
   std::shared_ptr<const GeodesicPathSolver> solver () const { return solver_; }
+  /** \brief The shift subtracted from the input before the solver was built (zero for a cloud around the
+   *  origin; valid after the first compute()). */
+  const std::array<double, 3>& getCentre () const { return centre_; }
 
 private:
   bool
@@ -113,9 +129,10 @@ private:
       return false;
     }
     if (!solver_) {
+      centre_ = detail::recentringShift (*this->input_);
       std::vector<float> xyz (3 * this->input_->size ());
       for (std::size_t i = 0; i < this->input_->size (); ++i)
-        for (int a = 0; a < 3; ++a) xyz[3 * i + a] = (*this->input_)[i].data[a];
+        for (int a = 0; a < 3; ++a) xyz[3 * i + a] = static_cast<float> (double ((*this->input_)[i].data[a]) - centre_[static_cast<std::size_t> (a)]);
       const float* nrm = nullptr;
       std::size_t nrm_stride = 12;
       std::vector<float> own; // the PointT's own normal fields
@@ -145,6 +162,7 @@ private:
   DevicePool::Ptr pool_;
   pcl::PointCloud<pcl::Normal>::ConstPtr normals_;
   std::shared_ptr<GeodesicPathSolver> solver_;
+  std::array<double, 3> centre_{0.0, 0.0, 0.0};
 };
 
 } // namespace multigpu

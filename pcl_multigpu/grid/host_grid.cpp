@@ -1,11 +1,11 @@
-#include "pcl_multigpu/knn/host_grid.h"
+#include "pcl_multigpu/grid/host_grid.h"
 
 #include <parallel/algorithm>
 
 #include <algorithm>
 #include <cmath>
 
-#include "pcl_multigpu/knn/grid_replica.h"
+#include "pcl_multigpu/grid/device_grid.h"
 #include "pcl_multigpu/knn/knn_kernel.h"
 #include "pcl_multigpu/runtime/error.h"
 

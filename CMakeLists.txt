@@ -52,13 +52,17 @@ set (ENGINE_SOURCES
   pcl_multigpu/runtime/error.cpp
   pcl_multigpu/runtime/device_pool.cpp
   pcl_multigpu/grid/grid.cpp
+  pcl_multigpu/grid/grid_cpu.cpp
+  pcl_multigpu/grid/host_grid.cpp
   pcl_multigpu/knn/knn_index.cpp
   pcl_multigpu/knn/knn_cpu.cpp
-  pcl_multigpu/knn/host_grid.cpp
+  pcl_multigpu/normals/normal_estimation.cpp
+  pcl_multigpu/normals/normals_cpu.cpp
   pcl_multigpu/orientation/normal_orientation.cpp
   pcl_multigpu/orientation/boruvka_cpu.cpp
   pcl_multigpu/smoothing/taubin_smoother.cpp
   pcl_multigpu/smoothing/smooth_cpu.cpp
+  pcl_multigpu/smoothing/gabriel_rows_cpu.cpp
   pcl_multigpu/geodesic/geodesic_distance.cpp
   pcl_multigpu/geodesic/geodesic_path.cpp
   pcl_multigpu/segmentation/protrusion.cpp
@@ -66,10 +70,12 @@ set (ENGINE_SOURCES
   pcl_multigpu/icp/icp_engine.cpp
   pcl_multigpu/icp/icp_cpu.cpp)
 if (PCL_MULTIGPU_WITH_CUDA)
-  list (APPEND ENGINE_SOURCES pcl_multigpu/runtime/cuda_api.cu pcl_multigpu/knn/knn_cuda.cu pcl_multigpu/orientation/boruvka_cuda.cu
-       pcl_multigpu/smoothing/smooth_cuda.cu pcl_multigpu/icp/icp_cuda.cu pcl_multigpu/geodesic/sssp_cuda.cu)
+  list (APPEND ENGINE_SOURCES pcl_multigpu/runtime/cuda_api.cu pcl_multigpu/grid/grid_cuda.cu pcl_multigpu/knn/knn_cuda.cu
+       pcl_multigpu/normals/normals_cuda.cu pcl_multigpu/orientation/boruvka_cuda.cu
+       pcl_multigpu/smoothing/gabriel_rows_cuda.cu pcl_multigpu/smoothing/smooth_cuda.cu pcl_multigpu/icp/icp_cuda.cu pcl_multigpu/geodesic/sssp_cuda.cu)
 else ()
-  list (APPEND ENGINE_SOURCES pcl_multigpu/runtime/cuda_api_stub.cpp pcl_multigpu/knn/knn_cuda_stub.cpp
+  list (APPEND ENGINE_SOURCES pcl_multigpu/runtime/cuda_api_stub.cpp pcl_multigpu/grid/grid_cuda_stub.cpp
+       pcl_multigpu/knn/knn_cuda_stub.cpp pcl_multigpu/normals/normals_stub.cpp
        pcl_multigpu/orientation/boruvka_stub.cpp pcl_multigpu/smoothing/smooth_stub.cpp
        pcl_multigpu/icp/icp_stub.cpp pcl_multigpu/geodesic/sssp_stub.cpp)
 endif ()

@@ -7,9 +7,10 @@
 #include <numeric>
 #include <string>
 
-#include "pcl_multigpu/knn/grid_replica.h"
+#include "pcl_multigpu/grid/device_grid.h"
+#include "pcl_multigpu/knn/knn_backend.h"
+#include "pcl_multigpu/knn/knn_index_access.h"
 #include "pcl_multigpu/runtime/cuda_api.h"
-#include "pcl_multigpu/runtime/env.h"
 #include "pcl_multigpu/runtime/error.h"
 #include "pcl_multigpu/runtime/host_memory.h"
 #include "pcl_multigpu/runtime/trace.h"
@@ -17,7 +18,7 @@
 namespace pcl {
 namespace multigpu {
 
-using detail::GridReplica;
+using detail::DeviceGrid;
 using detail::QueryBatch;
 
 struct KnnIndex::Batch
@@ -45,8 +46,22 @@ checkK (int k)
 
 std::mutex g_timing_mutex;
 
+/** \brief A grid's times as the index reports them. */
+KnnTimings
+fromGrid (const detail::GridTimings& t)
+{
+  KnnTimings k;
+  k.build_ms = t.build_ms;
+  k.upload_ms = t.upload_ms;
+  k.search_ms = t.search_ms;
+  k.scratch_bytes = t.scratch_bytes;
+  return k;
+}
+
+} // namespace
+
 void
-mergeTimings (KnnTimings& into, const KnnTimings& t)
+detail::mergeTimings (KnnTimings& into, const KnnTimings& t)
 {
   std::lock_guard<std::mutex> lock (g_timing_mutex);
   into.build_ms = std::max (into.build_ms, t.build_ms);
@@ -57,6 +72,8 @@ mergeTimings (KnnTimings& into, const KnnTimings& t)
   into.scratch_bytes = std::max (into.scratch_bytes, t.scratch_bytes);
 }
 
+namespace {
+KnnTimings fromGrid (const detail::GridTimings& t);
 } // namespace
 
 KnnIndex::KnnIndex (DevicePool::Ptr pool) : pool_ (pool ? std::move (pool) : defaultDevicePool ()) {}
@@ -68,7 +85,7 @@ void
 KnnIndex::setDevicePool (DevicePool::Ptr pool)
 {
   pool_ = pool ? std::move (pool) : defaultDevicePool ();
-  replicas_.clear ();
+  grids_.clear ();
   n_points_ = 0;
   params_ = GridParams{};
 }
@@ -76,15 +93,15 @@ KnnIndex::setDevicePool (DevicePool::Ptr pool)
 std::size_t
 KnnIndex::budget (std::size_t i) const
 {
-  if (memory_budget_) return memory_budget_;
+  if (options_.memory_budget) return options_.memory_budget;
   return static_cast<std::size_t> (0.7 * static_cast<double> (pool_->freeMemory (i)));
 }
 
-detail::GridReplica&
-KnnIndex::replica (std::size_t i) const
+DeviceGrid&
+detail::KnnIndexAccess::grid (const KnnIndex& index, std::size_t i)
 {
-  if (i >= replicas_.size ()) throw InvalidArgument ("pcl_multigpu: KnnIndex::replica() before build() or out of range");
-  return *replicas_[i];
+  if (i >= index.grids_.size ()) throw InvalidArgument ("pcl_multigpu: a KnnIndex's grid used before build() or out of range");
+  return *index.grids_[i];
 }
 
 std::size_t
@@ -103,14 +120,13 @@ KnnIndex::build (const float* xyz, std::size_t n, std::size_t stride, int k_hint
     throw InvalidArgument ("pcl_multigpu: at most 2^31 - 1 reference points are supported, got " + std::to_string (n));
   const double t0 = detail::nowMs ();
   const char* base = reinterpret_cast<const char*> (xyz);
-  const double m = points_per_cell_ > 0.0 ? points_per_cell_ : defaultPointsPerCell (std::max (1, k_hint), pool_->device (0).isCuda ());
-  // The bounding box: each replica's own over its copy, the host pass here skipped (the default where every
-  // device is a GPU: on CUDA a reduction after the upload; run 24, H200, Query1's build 15.7 -> 7.8 ms), or
-  // one host pass here (the default on a pool with CPU devices, which would each run that pass again). A
-  // CPU replica takes the same host pass, so the tests check the rule on both; PCL_MULTIGPU_DEVICE_BOUNDS
-  // = 1 / 0 chooses either. The same box, so the same grid (GridReplica::build).
-  const bool device_bounds = detail::envNumber ("PCL_MULTIGPU_DEVICE_BOUNDS", pool_->allCuda () ? 1 : 0) == 1;
-  const detail::BoundsRule rule{m, cell_size_};
+  const double m = options_.points_per_cell > 0.0 ? options_.points_per_cell : defaultPointsPerCell (std::max (1, k_hint), pool_->device (0).isCuda ());
+  // The bounding box: each device's own over its copy, the host pass here skipped (where every device is a
+  // GPU: on CUDA a reduction after the upload, which halved Query1's build, bench/RESULTS.md), or one host
+  // pass here (on a pool with CPU devices, which would each run that pass again). The same box, so the
+  // same grid (DeviceGrid::build); the tests check both ways on every backend.
+  const bool device_bounds = options_.bounds == BoundsSource::Devices || (options_.bounds == BoundsSource::Automatic && pool_->allCuda ());
+  const detail::BoundsRule rule{m, options_.cell_size};
   GridParams first;
   if (!device_bounds) {
     float bmin[3], bmax[3];
@@ -120,23 +136,23 @@ KnnIndex::build (const float* xyz, std::size_t n, std::size_t stride, int k_hint
   }
   const double t_box = detail::nowMs () - t0;
 
-  std::vector<std::unique_ptr<GridReplica>> replicas (pool_->size ());
+  std::vector<std::unique_ptr<DeviceGrid>> grids (pool_->size ());
   std::vector<GridParams> finals (pool_->size (), first);
   timings_ = KnnTimings{};
   pool_->run ([&] (std::size_t i) {
-    replicas[i] = pool_->device (i).isCuda () ? detail::makeCudaReplica (*pool_, i) : detail::makeCpuReplica (*pool_, i);
-    replicas[i]->build (base, n, stride, finals[i], cell_size_ <= 0.0, m, device_bounds ? &rule : nullptr);
-    mergeTimings (timings_, replicas[i]->timings);
+    grids[i] = pool_->device (i).isCuda () ? detail::makeCudaGrid (*pool_, i) : detail::makeCpuGrid (*pool_, i);
+    grids[i]->build (base, n, stride, finals[i], options_.cell_size <= 0.0, m, device_bounds ? &rule : nullptr);
+    detail::mergeTimings (timings_, fromGrid (grids[i]->timings));
   });
   for (std::size_t i = 1; i < finals.size (); ++i)
-    if (finals[i].h != finals[0].h || finals[i].n_valid != finals[0].n_valid || replicas[i]->cells () != replicas[0]->cells ())
-      throw DeviceError ("KnnIndex::build", __FILE__, __LINE__, "replicas disagree on the grid (internal error)");
-  replicas_ = std::move (replicas);
+    if (finals[i].h != finals[0].h || finals[i].n_valid != finals[0].n_valid || grids[i]->cells () != grids[0]->cells ())
+      throw DeviceError ("KnnIndex::build", __FILE__, __LINE__, "the devices' grids disagree (internal error)");
+  grids_ = std::move (grids);
   params_ = finals[0];
   n_points_ = n;
-  n_cells_ = replicas_[0]->cells ();
+  n_cells_ = grids_[0]->cells ();
   timings_.build_ms += t_box;
-  detail::trace ("KnnIndex::build: %zu points, bounding box %s %.1f ms, replicas %.1f ms (upload %.1f, grid %.1f)", n,
+  detail::trace ("KnnIndex::build: %zu points, bounding box %s %.1f ms, grids %.1f ms (upload %.1f, grid %.1f)", n,
                  device_bounds ? "on the devices (in the grid's time), host" : "on the host", t_box, detail::nowMs () - t0 - t_box,
                  timings_.upload_ms, timings_.build_ms - t_box);
 }
@@ -194,7 +210,7 @@ KnnIndex::selfKnnOnDevices (int k, DeviceKnnResult& out, float radius) const
 void
 KnnIndex::knnImpl (const Batch& batch, int k_asked, float radius, KnnResult* host, DeviceKnnResult* dev, const KnnOutput* raw) const
 {
-  if (replicas_.empty () && batch.n > 0) throw InvalidArgument ("pcl_multigpu: KnnIndex queried before build()");
+  if (grids_.empty () && batch.n > 0) throw InvalidArgument ("pcl_multigpu: KnnIndex queried before build()");
   const int k = static_cast<int> (std::min<std::size_t> (static_cast<std::size_t> (k_asked), params_.n_valid));
   const std::size_t kk = static_cast<std::size_t> (k);
   const float cap2 = std::isinf (radius) ? INFINITY : radius * radius;
@@ -235,7 +251,7 @@ KnnIndex::knnImpl (const Batch& batch, int k_asked, float radius, KnnResult* hos
   if (nq == 0) return;
   const std::vector<Range> ranges = pool_->split (nq);
   pool_->run ([&] (std::size_t i) {
-    GridReplica& rep = *replicas_[i];
+    DeviceGrid& rep = *grids_[i];
     const Range range = ranges[i];
     KnnTimings t;
     const bool direct = raw && !rep.device ().isCuda (); // CPU writes straight into the host result
@@ -250,7 +266,7 @@ KnnIndex::knnImpl (const Batch& batch, int k_asked, float radius, KnnResult* hos
       part.sqr_distances.reserve (rep.device (), range.size () * kk);
       part.counts.reserve (rep.device (), range.size ());
     }
-    const std::size_t per_query = rep.bytesPerQuery (batch.stride, k) + (direct || dev ? 0 : per_query_results);
+    const std::size_t per_query = detail::knnBytesPerQuery (rep, batch.stride, k) + (direct || dev ? 0 : per_query_results);
     const bool no_d2 = raw && !raw->sqr_distances; // indices only: distances stay in a chunk's scratch
     std::size_t chunk = std::min (chunkSize (i, per_query, range.size ()), direct && no_d2 ? std::size_t (1) << 18 : range.size ());
     if (!batch.self) {
@@ -258,7 +274,7 @@ KnnIndex::knnImpl (const Batch& batch, int k_asked, float radius, KnnResult* hos
       // for the whole range they would be 11% of them at k = 40 and 43% at k = 10 (CUDA), so the
       // search goes by chunks then.
       const double cap = 0.08 * static_cast<double> (range.size ()) * static_cast<double> (per_query_results) /
-                         static_cast<double> (rep.queryBytesPerQuery (batch.stride, cell_order_));
+                         static_cast<double> (rep.queryBytesPerQuery (batch.stride, options_.query_cell_order));
       chunk = std::min (chunk, std::max (std::size_t (1) << 16, static_cast<std::size_t> (cap)));
     }
     DeviceBuffer<float> d2_scratch;
@@ -270,7 +286,7 @@ KnnIndex::knnImpl (const Batch& batch, int k_asked, float radius, KnnResult* hos
     }
     for (std::size_t b = range.begin; b < range.end; b += chunk) {
       const std::size_t e = std::min (range.end, b + chunk);
-      const QueryBatch qb{batch.host, batch.stride, b, e, batch.self, cell_order_};
+      const QueryBatch qb{batch.host, batch.stride, b, e, batch.self, options_.query_cell_order};
       std::int32_t *oi, *oc;
       float* od;
       const std::size_t row0 = b - range.begin;
@@ -287,7 +303,7 @@ KnnIndex::knnImpl (const Batch& batch, int k_asked, float radius, KnnResult* hos
         od = d_d2.data ();
         oc = d_cnt.data ();
       }
-      rep.knn (qb, k, cap2, oi, od, oc);
+      detail::knnRows (rep, qb, k, cap2, options_.kernel, oi, od, oc);
       t.upload_ms += rep.timings.upload_ms;
       t.search_ms += rep.timings.search_ms;
       t.scratch_bytes = std::max (t.scratch_bytes, rep.timings.scratch_bytes);
@@ -300,7 +316,7 @@ KnnIndex::knnImpl (const Batch& batch, int k_asked, float radius, KnnResult* hos
       }
       ++t.chunks;
     }
-    mergeTimings (timings_, t);
+    detail::mergeTimings (timings_, t);
   });
   if (raw && batch.self) {
     // Self rows of invalid (NaN) points are never searched: write them as "nothing found".
@@ -322,7 +338,7 @@ KnnIndex::radiusSearch (const float* queries, std::size_t nq, std::size_t stride
   checkStride (stride);
   if (std::isnan (radius) || radius < 0.f) throw InvalidArgument ("pcl_multigpu: the radius must be >= 0");
   if (nq > 0 && !queries) throw InvalidArgument ("pcl_multigpu: radiusSearch() given a null query array");
-  if (replicas_.empty () && nq > 0) throw InvalidArgument ("pcl_multigpu: KnnIndex queried before build()");
+  if (grids_.empty () && nq > 0) throw InvalidArgument ("pcl_multigpu: KnnIndex queried before build()");
   out.n_queries = nq;
   out.offsets.assign (nq + 1, 0);
   out.indices.clear ();
@@ -352,10 +368,10 @@ KnnIndex::radiusSearch (const float* queries, std::size_t nq, std::size_t stride
   const std::vector<Range> ranges = pool_->split (nq);
   timings_ = KnnTimings{};
   pool_->run ([&] (std::size_t i) {
-    GridReplica& rep = *replicas_[i];
+    DeviceGrid& rep = *grids_[i];
     const Range range = ranges[i];
     if (range.size () == 0) return;
-    const std::size_t per_query = rep.bytesPerQuery (stride, 0) + 4;
+    const std::size_t per_query = detail::knnBytesPerQuery (rep, stride, 0) + 4;
     const std::size_t chunk = chunkSize (i, per_query, range.size ());
     const bool direct = !rep.device ().isCuda ();
     DeviceBuffer<std::uint32_t> d_counts;
@@ -363,7 +379,7 @@ KnnIndex::radiusSearch (const float* queries, std::size_t nq, std::size_t stride
     for (std::size_t b = range.begin; b < range.end; b += chunk) {
       const std::size_t e = std::min (range.end, b + chunk);
       std::uint32_t* dst = direct ? counts.data () + b : d_counts.data ();
-      rep.radiusCount (QueryBatch{base, stride, b, e, false}, radius, dst);
+      detail::radiusCounts (rep, QueryBatch{base, stride, b, e, false}, radius, dst);
       if (!direct) rep.copy (counts.data () + b, dst, (e - b) * sizeof (std::uint32_t));
     }
   });
@@ -373,7 +389,7 @@ KnnIndex::radiusSearch (const float* queries, std::size_t nq, std::size_t stride
   out.sqr_distances.resize (total);
 
   pool_->run ([&] (std::size_t i) {
-    GridReplica& rep = *replicas_[i];
+    DeviceGrid& rep = *grids_[i];
     const Range range = ranges[i];
     if (range.size () == 0) return;
     const bool direct = !rep.device ().isCuda ();
@@ -394,13 +410,13 @@ KnnIndex::radiusSearch (const float* queries, std::size_t nq, std::size_t stride
       for (std::size_t q = b; q < e; ++q) rel[q - b] = out.offsets[q] - o0;
       const QueryBatch qb{base, stride, b, e, false};
       if (direct) {
-        rep.radiusFill (qb, radius, rel.data (), out.indices.data () + o0, out.sqr_distances.data () + o0);
+        detail::radiusRows (rep, qb, radius, rel.data (), out.indices.data () + o0, out.sqr_distances.data () + o0);
       } else {
         d_off.reserve (rep.device (), e - b);
         d_idx.reserve (rep.device (), std::max<std::size_t> (1, entries));
         d_d2.reserve (rep.device (), std::max<std::size_t> (1, entries));
         rep.copy (d_off.data (), rel.data (), (e - b) * sizeof (std::int64_t));
-        rep.radiusFill (qb, radius, d_off.data (), d_idx.data (), d_d2.data ());
+        detail::radiusRows (rep, qb, radius, d_off.data (), d_idx.data (), d_d2.data ());
         rep.copy (out.indices.data () + o0, d_idx.data (), entries * sizeof (std::int32_t));
         rep.copy (out.sqr_distances.data () + o0, d_d2.data (), entries * sizeof (float));
       }
@@ -425,99 +441,6 @@ KnnIndex::radiusSearch (const float* queries, std::size_t nq, std::size_t stride
       }
     }
   }
-}
-
-void
-KnnIndex::normals (const float* queries, std::size_t nq, std::size_t stride, int k, float radius, const float viewpoint[3],
-                   std::vector<float>& out) const
-{
-  checkStride (stride);
-  if (nq > 0 && !queries) throw InvalidArgument ("pcl_multigpu: normals() given a null query array");
-  normalsImpl (reinterpret_cast<const char*> (queries), nq, stride, false, k, radius, viewpoint, &out, nullptr);
-}
-
-void
-KnnIndex::selfNormals (int k, float radius, const float viewpoint[3], std::vector<float>& out) const
-{
-  normalsImpl (nullptr, n_points_, 0, true, k, radius, viewpoint, &out, nullptr);
-}
-
-void
-KnnIndex::selfNormalsOnDevices (int k, float radius, const float viewpoint[3], DeviceNormals& out) const
-{
-  normalsImpl (nullptr, n_points_, 0, true, k, radius, viewpoint, nullptr, &out);
-}
-
-void
-DeviceNormals::toHost (std::vector<float>& out) const
-{
-  detail::growForWrite (out, 4 * n_queries);
-  for (const Part& p : parts) {
-    if (p.queries.size () == 0) continue;
-    const Device& d = p.rows.device ();
-    const std::size_t bytes = 4 * p.queries.size () * sizeof (float);
-    if (d.isCuda ()) {
-      cuda::setDevice (d.ordinal);
-      cuda::memcpyAsync (out.data () + 4 * p.queries.begin, p.rows.data (), bytes, nullptr);
-      cuda::streamSynchronize (nullptr);
-    } else {
-      std::memcpy (out.data () + 4 * p.queries.begin, p.rows.data (), bytes);
-    }
-  }
-}
-
-void
-KnnIndex::normalsImpl (const char* base, std::size_t nq, std::size_t stride, bool self, int k, float radius, const float viewpoint[3],
-                       std::vector<float>* out, DeviceNormals* dev) const
-{
-  if (k < 0 || (k == 0 && !(radius > 0.f)))
-    throw InvalidArgument ("pcl_multigpu: normals need k > 0 or a radius > 0");
-  if (std::isnan (radius) || radius < 0.f) throw InvalidArgument ("pcl_multigpu: the radius must be >= 0");
-  if (replicas_.empty () && nq > 0) throw InvalidArgument ("pcl_multigpu: KnnIndex queried before build()");
-  if (out) {
-    const double t_resize = detail::nowMs ();
-    detail::growForWrite (*out, 4 * nq);
-    detail::trace ("normals: output vector of %zu floats in %.1f ms", 4 * nq, detail::nowMs () - t_resize);
-  }
-  if (dev) {
-    dev->n_queries = nq;
-    dev->parts.clear ();
-    dev->parts.resize (pool_->size ());
-  }
-  if (nq == 0) return;
-  const int kk = static_cast<int> (std::min<std::size_t> (static_cast<std::size_t> (k), params_.n_valid));
-  const float cap = k > 0 && radius > 0.f ? radius : (k > 0 ? INFINITY : radius);
-  const std::vector<Range> ranges = pool_->split (nq);
-  timings_ = KnnTimings{};
-  pool_->run ([&] (std::size_t i) {
-    GridReplica& rep = *replicas_[i];
-    const Range range = ranges[i];
-    if (dev) { // the rows first: the query chunks get what memory is left
-      DeviceNormals::Part& part = dev->parts[i];
-      part.pool_index = i;
-      part.queries = range;
-      part.rows.reserve (rep.device (), 4 * range.size ());
-    }
-    if (range.size () == 0) return;
-    const bool direct = !dev && !rep.device ().isCuda (); // CPU writes straight into the host result
-    const std::size_t per_query = rep.bytesPerQuery (self ? 0 : stride, kk) + (direct || dev ? 0 : 16);
-    const std::size_t chunk = chunkSize (i, per_query, range.size ());
-    DeviceBuffer<float> d_out;
-    if (!direct && !dev) d_out.reserve (rep.device (), 4 * chunk);
-    KnnTimings t;
-    for (std::size_t b = range.begin; b < range.end; b += chunk) {
-      const std::size_t e = std::min (range.end, b + chunk);
-      float* dst = dev ? dev->parts[i].rows.data () + 4 * (b - range.begin) : (direct ? out->data () + 4 * b : d_out.data ());
-      rep.normals (QueryBatch{base, stride, b, e, self}, kk, cap, viewpoint, dst);
-      t.upload_ms += rep.timings.upload_ms;
-      t.search_ms += rep.timings.search_ms;
-      const double t0 = detail::nowMs ();
-      if (!direct && !dev) rep.copy (out->data () + 4 * b, dst, 4 * (e - b) * sizeof (float));
-      t.download_ms += detail::nowMs () - t0;
-      ++t.chunks;
-    }
-    mergeTimings (timings_, t);
-  });
 }
 
 KnnResult

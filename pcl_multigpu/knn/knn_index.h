@@ -38,6 +38,7 @@
 #include <vector>
 
 #include "pcl_multigpu/grid/grid.h"
+#include "pcl_multigpu/knn/knn_options.h"
 #include "pcl_multigpu/runtime/buffer.h"
 #include "pcl_multigpu/runtime/device_pool.h"
 
@@ -87,23 +88,6 @@ struct DeviceKnnResult
   KnnResult toHost () const;
 };
 
-/** \brief Normals left on the devices (KnnIndex::selfNormalsOnDevices): one part per logical device, its
- *  query range's rows of (nx, ny, nz, curvature). */
-struct DeviceNormals
-{
-  struct Part
-  {
-    std::size_t pool_index = 0;
-    Range queries;
-    DeviceBuffer<float> rows; ///< 4 floats a query
-  };
-  std::size_t n_queries = 0;
-  std::vector<Part> parts;
-
-  /** \brief Copy every row to host memory (in the query order): out gets 4 x n_queries floats. */
-  void toHost (std::vector<float>& out) const;
-};
-
 /** \brief Radius-search results in CSR form: the neighbours of query q are [offsets[q], offsets[q+1]). */
 struct RadiusResult
 {
@@ -130,8 +114,9 @@ struct KnnTimings
 };
 
 namespace detail {
-class GridReplica;
-}
+class DeviceGrid;
+struct KnnIndexAccess;
+} // namespace detail
 
 /** \brief Exact grid-based kNN / radius search over a device pool. Not copyable; movable. Queries are
  *  const and may run from several threads at once. */
@@ -148,15 +133,21 @@ public:
   void setDevicePool (DevicePool::Ptr pool);
   /** \brief The pool in use. */
   const DevicePool::Ptr& getDevicePool () const { return pool_; }
+  /** \brief Options from the next build() (cell size, points per cell, bounds) or query (the rest) on. */
+  void setOptions (const KnnOptions& options) { options_ = options; }
+  /** \brief The options in use. */
+  const KnnOptions& getOptions () const { return options_; }
   /** \brief Force the fine cell edge (<= 0: automatic, the default). */
-  void setCellSize (double h) { cell_size_ = h; }
+  void setCellSize (double h) { options_.cell_size = h; }
   /** \brief Points per cell the automatic rule aims at (<= 0: from the k hint of build()). */
-  void setPointsPerCell (double m) { points_per_cell_ = m; }
+  void setPointsPerCell (double m) { options_.points_per_cell = m; }
   /** \brief Whether kNN visits host queries in cell order (the default; false: in the given order, the
    *  same answers, slower: for measurements). */
-  void setQueryCellOrder (bool on) { cell_order_ = on; }
+  void setQueryCellOrder (bool on) { options_.query_cell_order = on; }
   /** \brief Bytes of working memory each logical device may use for a query (0: from its free memory). */
-  void setMemoryBudget (std::size_t bytes) { memory_budget_ = bytes; }
+  void setMemoryBudget (std::size_t bytes) { options_.memory_budget = bytes; }
+  /** \brief Which CUDA kernel answers k-neighbour queries (KnnKernel; the same answers). */
+  void setKernel (KnnKernel kernel) { options_.kernel = kernel; }
 
   /** \brief Build the grid over n points read at stride_bytes from xyz (host memory). k_hint is the k the
    *  queries will mostly use; it only tunes the cell size. An empty or all-NaN cloud gives an empty index
@@ -201,23 +192,6 @@ public:
   void radiusSearch (const float* queries, std::size_t nq, std::size_t stride_bytes, float radius, RadiusResult& out,
                      int max_nn = 0, bool sorted = true) const;
 
-  /** \brief Surface normals of nq host queries against the indexed points, as pcl::NormalEstimation
-   *  computes them: neighbourhood = the k nearest (k > 0; at most k within a finite radius) or every point
-   *  within the radius (k == 0); covariance in double, smallest eigenvector (normals/normal_kernel.h),
-   *  curvature lambda0 / trace, flipped toward the viewpoint. out receives nq x (nx, ny, nz, curvature),
-   *  NaN where fewer than 3 neighbours or for a non-finite query. Neighbourhoods never leave the devices. */
-  void normals (const float* queries, std::size_t nq, std::size_t stride_bytes, int k, float radius, const float viewpoint[3],
-                std::vector<float>& out) const;
-  /** \brief As normals(), the queries being the indexed points themselves (in their input order, NaN rows
-   *  for the non-finite ones): nothing uploaded or sorted again, the grid's own order visited. */
-  void selfNormals (int k, float radius, const float viewpoint[3], std::vector<float>& out) const;
-  /** \brief selfNormals() left on the devices (each its query range's rows), for a next step there (the
-   *  orientation's forest: orientedNormals() of orientation/normal_orientation.h). */
-  void selfNormalsOnDevices (int k, float radius, const float viewpoint[3], DeviceNormals& out) const;
-
-  /** \brief Engine-internal: logical device i's replica of the grid (after build()), for the engine's other
-   *  modules (smoothing, orientation) to run their kernels on the device-resident grid. */
-  detail::GridReplica& replica (std::size_t i) const;
   /** \brief Bytes of working memory device i may use now (setMemoryBudget() or 70% of its free memory). */
   std::size_t memoryBudget (std::size_t i) const { return budget (i); }
 
@@ -225,6 +199,7 @@ public:
   const KnnTimings& lastTimings () const { return timings_; }
 
 private:
+  friend struct detail::KnnIndexAccess;
   struct Batch;
   void knnImpl (const Batch& batch, int k, float radius, KnnResult* host, DeviceKnnResult* dev, const KnnOutput* raw = nullptr) const;
   std::size_t budget (std::size_t device) const;
@@ -233,17 +208,12 @@ private:
   std::size_t chunkSize (std::size_t device, std::size_t per_query, std::size_t range) const;
 
   DevicePool::Ptr pool_;
-  std::vector<std::unique_ptr<detail::GridReplica>> replicas_;
+  std::vector<std::unique_ptr<detail::DeviceGrid>> grids_;
   GridParams params_;
   std::size_t n_points_ = 0;
   std::size_t n_cells_ = 0;
-  double cell_size_ = 0.0;
-  double points_per_cell_ = 0.0;
-  bool cell_order_ = true;
-  std::size_t memory_budget_ = 0;
+  KnnOptions options_;
   mutable KnnTimings timings_;
-  void normalsImpl (const char* queries, std::size_t nq, std::size_t stride, bool self, int k, float radius, const float viewpoint[3],
-                    std::vector<float>* out, DeviceNormals* dev) const;
 };
 
 } // namespace multigpu

@@ -27,47 +27,6 @@
 namespace pcl {
 namespace multigpu {
 
-/** \brief Bits of a non-negative float as an unsigned integer: the same order as the floats. */
-PCL_MULTIGPU_HD std::uint32_t
-floatBits (float f)
-{
-#if defined(__CUDA_ARCH__)
-  return __float_as_uint (f);
-#else
-  std::uint32_t u;
-  std::memcpy (&u, &f, sizeof u);
-  return u;
-#endif
-}
-
-/** \brief The float whose bits floatBits() gave. */
-PCL_MULTIGPU_HD float
-bitsFloat (std::uint32_t u)
-{
-#if defined(__CUDA_ARCH__)
-  return __uint_as_float (u);
-#else
-  float f;
-  std::memcpy (&f, &u, sizeof f);
-  return f;
-#endif
-}
-
-/** \brief A float's bits in an order that sorts as the floats do, negatives included. */
-PCL_MULTIGPU_HD std::uint32_t
-orderedBits (float f)
-{
-  const std::uint32_t b = floatBits (f);
-  return (b & 0x80000000u) ? ~b : (b | 0x80000000u);
-}
-
-/** \brief The float whose orderedBits() gave. */
-PCL_MULTIGPU_HD float
-orderedBitsFloat (std::uint32_t o)
-{
-  return bitsFloat ((o & 0x80000000u) ? (o & 0x7fffffffu) : ~o);
-}
-
 /** \brief A sorted candidate list of capacity k over caller-provided storage (local memory on the
  *  device, a per-thread buffer on the host). Each candidate is one 64-bit key, squared distance bits
  *  above and index below, so that one integer comparison orders by (d2, index) and an insertion moves
@@ -136,25 +95,6 @@ struct KnnList
     }
   }
 };
-
-/** \brief Squared distance as every backend and the tests' brute force compute it. */
-PCL_MULTIGPU_HD float
-squaredDistance (float ax, float ay, float az, float bx, float by, float bz)
-{
-  const float dx = ax - bx, dy = ay - by, dz = az - bz;
-  return dx * dx + dy * dy + dz * dz;
-}
-
-/** \brief True when all three coordinates are finite. */
-PCL_MULTIGPU_HD bool
-finite3 (float x, float y, float z)
-{
-#if defined(__CUDA_ARCH__)
-  return isfinite (x) && isfinite (y) && isfinite (z);
-#else
-  return std::isfinite (x) && std::isfinite (y) && std::isfinite (z);
-#endif
-}
 
 /** \brief Lists of at most this many neighbours visit the first shell in a fixed order; longer ones sort
  *  it by lower bound first. */

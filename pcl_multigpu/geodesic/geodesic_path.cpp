@@ -10,6 +10,7 @@
 #include <thread>
 
 #include "pcl_multigpu/knn/knn_index.h"
+#include "pcl_multigpu/normals/normal_estimation.h"
 #include "pcl_multigpu/knn/knn_kernel.h"
 #include "pcl_multigpu/runtime/error.h"
 #include "pcl_multigpu/runtime/trace.h"
@@ -118,7 +119,7 @@ GeodesicPathSolver::GeodesicPathSolver (const DevicePool::Ptr& pool, const float
   index.build (xyz_.data (), n, 12, kNormalK);
   std::vector<float> out4;
   const float vp[3] = {0.f, 0.f, 0.f};
-  index.normals (xyz_.data (), n, 12, kNormalK, INFINITY, vp, out4);
+  ::pcl::multigpu::normals (index, xyz_.data (), n, 12, kNormalK, INFINITY, vp, out4);
   for (std::size_t i = 0; i < n; ++i)
     for (int a = 0; a < 3; ++a) normals_[3 * i + a] = out4[4 * i + a];
 }

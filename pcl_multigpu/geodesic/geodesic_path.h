@@ -30,7 +30,7 @@
 #include <vector>
 
 #include "pcl_multigpu/geodesic/geodesic_distance.h"
-#include "pcl_multigpu/knn/host_grid.h"
+#include "pcl_multigpu/grid/host_grid.h"
 
 namespace pcl {
 namespace multigpu {

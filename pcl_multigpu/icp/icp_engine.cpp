@@ -5,7 +5,8 @@
 #include <cstring>
 #include <limits>
 
-#include "pcl_multigpu/knn/grid_replica.h"
+#include "pcl_multigpu/knn/knn_index_access.h"
+#include "pcl_multigpu/normals/normal_estimation.h"
 #include "pcl_multigpu/icp/icp_backend.h"
 #include "pcl_multigpu/runtime/error.h"
 #include "pcl_multigpu/runtime/small_linalg.h"
@@ -249,7 +250,7 @@ IcpEngine::ensureNormals ()
   if (target_normals_.empty ()) {
     std::vector<float> out;
     const float vp[3] = {0.f, 0.f, 0.f};
-    target_.normals (target_shifted_.data (), n, 12, normal_k_, INFINITY, vp, out);
+    ::pcl::multigpu::normals (target_, target_shifted_.data (), n, 12, normal_k_, INFINITY, vp, out);
     target_normals_.resize (3 * n);
     for (std::size_t i = 0; i < n; ++i)
       for (int a = 0; a < 3; ++a) target_normals_[3 * i + a] = out[4 * i + a];
@@ -258,7 +259,7 @@ IcpEngine::ensureNormals ()
   normals_on_device_.resize (pool_->size ());
   pool_->run ([&] (std::size_t d) {
     normals_on_device_[d].reserve (pool_->device (d), target_normals_.size ());
-    if (!target_normals_.empty ()) target_.replica (d).copy (normals_on_device_[d].data (), target_normals_.data (), target_normals_.size () * sizeof (float));
+    if (!target_normals_.empty ()) detail::KnnIndexAccess::grid (target_, d).copy (normals_on_device_[d].data (), target_normals_.data (), target_normals_.size () * sizeof (float));
   });
   have_normals_ = true;
 }
@@ -293,10 +294,10 @@ IcpEngine::step (const double T[16], double max_distance, IcpMode mode, bool pla
   const double t_search = detail::nowMs ();
   pool_->run ([&] (std::size_t d) {
     IcpArgs b = a;
-    const detail::GridReplica& tr = target_.replica (d);
-    const detail::GridReplica& sr = source_.replica (d);
-    b.target = tr.gridView ();
-    b.source = sr.gridView ();
+    const detail::DeviceGrid& tr = detail::KnnIndexAccess::grid (target_, d);
+    const detail::DeviceGrid& sr = detail::KnnIndexAccess::grid (source_, d);
+    b.target = tr.view ();
+    b.source = sr.view ();
     b.target_where = tr.positions ();
     b.source_where = sr.positions ();
     b.target_normals = plane ? normals_on_device_[d].data () : nullptr;

@@ -7,6 +7,7 @@
 #include <vector>
 
 #include "pcl_multigpu/knn/knn_index.h"
+#include "pcl_multigpu/normals/normal_estimation.h"
 #include "pcl_multigpu/orientation/boruvka_kernel.h"
 #include "pcl_multigpu/runtime/device_pool.h"
 
@@ -32,7 +33,7 @@ void boruvkaCpu (const DevicePool& pool, const OrientGraph& g, const float* vp, 
  *  g.nbr unused): each device finds the minima over the edges of its rows, device 0 (holding every row:
  *  the others' copied to it once) merges them and contracts; the same forest for every split, sorted on
  *  device 0. Normals: g.normals (host) uploaded, or with `normals` those left on the devices by
- *  KnnIndex::selfNormalsOnDevices (g.ns 4; on one device the flips are applied to them there). Points: g.points (host) uploaded, or with `index` (built on
+ *  selfNormalsOnDevices (g.ns 4; on one device the flips are applied to them there). Points: g.points (host) uploaded, or with `index` (built on
  *  those points) its device-resident grid's. Throws InvalidArgument in a CPU-only build. */
 void boruvkaCuda (const DevicePool& pool, const OrientGraph& g, const DeviceKnnResult& graph, const float* vp, BoruvkaOutput& out,
                   DeviceNormals* normals = nullptr, const KnnIndex* index = nullptr);

@@ -14,7 +14,8 @@
 #include "pcl_multigpu/runtime/error.h"
 #include "pcl_multigpu/runtime/host_memory.h"
 #include "pcl_multigpu/runtime/trace.h"
-#include "pcl_multigpu/knn/grid_replica.h" // nowMs
+#include "pcl_multigpu/grid/device_grid.h" // nowMs
+#include "pcl_multigpu/knn/knn_index_access.h"
 
 namespace pcl {
 namespace multigpu {
@@ -301,7 +302,7 @@ boruvkaCuda (const DevicePool& pool, const OrientGraph& host, const DeviceKnnRes
       PCL_MULTIGPU_CUDA_CHECK (cudaMemsetAsync (p.points.data (), 0xff, 3 * n * sizeof (float), p.stream)); // all bits set: NaN
       const std::int64_t nv = static_cast<std::int64_t> (index->validSize ());
       if (nv > 0) {
-        scatterPointsKernel<<<grid (nv), kThreads, 0, p.stream>>> (index->replica (d).gridView ().points, nv, p.points.data ());
+        scatterPointsKernel<<<grid (nv), kThreads, 0, p.stream>>> (detail::KnnIndexAccess::grid (*index, d).view ().points, nv, p.points.data ());
         PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("scatterPointsKernel");
       }
     } else {

@@ -4,7 +4,8 @@
 #include <limits>
 #include <string>
 
-#include "pcl_multigpu/knn/grid_replica.h"
+#include "pcl_multigpu/grid/device_grid.h"
+#include "pcl_multigpu/normals/normal_estimation.h"
 #include "pcl_multigpu/orientation/boruvka_backend.h"
 #include "pcl_multigpu/runtime/error.h"
 #include "pcl_multigpu/runtime/trace.h"
@@ -123,7 +124,7 @@ orientedNormals (const KnnIndex& index, const float* points, int k, float radius
   const DevicePool& pool = *index.getDevicePool ();
   if (n == 0 || !pool.device (0).isCuda ()) { // host memory already: the two steps as they are
     const double t0 = detail::nowMs ();
-    index.selfNormals (k, radius, viewpoint, out);
+    ::pcl::multigpu::selfNormals (index, k, radius, viewpoint, out);
     if (n == 0) return OrientationResult ();
     const double normals_ms = detail::nowMs () - t0;
     OrientationResult r = orientOnIndex (index, points, n, out.data (), 4, options, 0.0);
@@ -132,7 +133,7 @@ orientedNormals (const KnnIndex& index, const float* points, int k, float radius
   }
   const double t0 = detail::nowMs ();
   DeviceNormals dn;
-  index.selfNormalsOnDevices (k, radius, viewpoint, dn);
+  ::pcl::multigpu::selfNormalsOnDevices (index, k, radius, viewpoint, dn);
   const double normals_ms = detail::nowMs () - t0;
   OrientationResult r = orientOnIndex (index, points, n, nullptr, 4, options, 0.0, &dn, &out);
   r.normals_ms = normals_ms;

@@ -63,12 +63,12 @@ OrientationResult orientNormals (const DevicePool::Ptr& pool, const float* point
 /** \brief The same over the points an index was built on (`points`: those index.size() points, packed
  *  xyz, the array given to its build()), its grid reused for the graph (no second grid, no second upload
  *  of the points for it): what a pipeline computing normals and then their orientation calls. normals:
- *  index.size() rows of `normal_stride` floats (3 for packed nx ny nz, 4 for KnnIndex::selfNormals'
+ *  index.size() rows of `normal_stride` floats (3 for packed nx ny nz, 4 for selfNormals'
  *  nx ny nz curvature rows), negated in place; the options' k + 1 must not exceed the index's points. */
 OrientationResult orientNormals (const KnnIndex& index, const float* points, float* normals, std::size_t normal_stride,
                                  const OrientationOptions& options = OrientationOptions ());
 
-/** \brief Normals and their orientation in one pass over the devices: KnnIndex::selfNormals (k, radius,
+/** \brief Normals and their orientation in one pass over the devices: selfNormals (index, k, radius,
  *  viewpoint, out) of the index's points, then orientNormals (index, points, out, 4, options), the
  *  normals kept on the GPUs in between (no download and upload between the two steps; the graph on the
  *  same grid, the points read from it). The same out, bit for bit, as those two calls. */

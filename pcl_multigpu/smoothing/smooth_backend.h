@@ -30,7 +30,7 @@ public:
   virtual void encode (const std::int64_t* offsets, const std::int32_t* nbr, std::size_t begin, std::size_t rows,
                        DeviceBuffer<RowHeader>& hdr, DeviceBuffer<std::int16_t>& n16, DeviceBuffer<std::int32_t>& n32) = 0;
   /** \brief The points back in input order: out[i] = in[where[i]] for i < n, NaN (so w != 0) where
-   *  where[i] is ~0 (an invalid point); `where` as GridReplica::positions(). */
+   *  where[i] is ~0 (an invalid point); `where` as DeviceGrid::positions(). */
   virtual void unpermute (const SmoothPoint* in, const std::uint32_t* where, std::size_t n, SmoothPoint* out) = 0;
   /** \brief dst[t] = src[idx[t]], t < n. */
   virtual void gather (const SmoothPoint* src, const std::uint32_t* idx, std::size_t n, SmoothPoint* dst) = 0;

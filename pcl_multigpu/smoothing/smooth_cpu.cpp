@@ -5,7 +5,7 @@
 #include <limits>
 #include <vector>
 
-#include "pcl_multigpu/knn/grid_replica.h"
+#include "pcl_multigpu/grid/device_grid.h"
 #include "pcl_multigpu/smoothing/smooth_backend.h"
 
 namespace pcl {

@@ -9,7 +9,7 @@
 #include <type_traits>
 #include <vector>
 
-#include "pcl_multigpu/knn/grid_replica.h"
+#include "pcl_multigpu/grid/device_grid.h"
 #include "pcl_multigpu/runtime/buffer.h"
 #include "pcl_multigpu/runtime/cuda_check.cuh"
 #include "pcl_multigpu/runtime/env.h"

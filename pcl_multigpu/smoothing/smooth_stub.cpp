@@ -1,5 +1,6 @@
 // A CPU-only build has no CUDA smoothing backend.
 #include "pcl_multigpu/runtime/error.h"
+#include "pcl_multigpu/smoothing/gabriel_rows.h"
 #include "pcl_multigpu/smoothing/smooth_backend.h"
 
 namespace pcl {
@@ -8,6 +9,19 @@ namespace detail {
 
 std::unique_ptr<SmoothDevice>
 makeCudaSmoothDevice (const DevicePool&, std::size_t)
+{
+  throw InvalidArgument ("pcl_multigpu was built without CUDA (PCL_MULTIGPU_WITH_CUDA=OFF): no CUDA device can be used");
+}
+
+double
+gabrielRowsCuda (DeviceGrid&, std::size_t, std::size_t, int, float, std::size_t, GabrielKernel, DeviceBuffer<std::int64_t>&,
+                 DeviceBuffer<std::int32_t>&)
+{
+  throw InvalidArgument ("pcl_multigpu was built without CUDA (PCL_MULTIGPU_WITH_CUDA=OFF): no CUDA device can be used");
+}
+
+void
+exportPointsCuda (DeviceGrid&, const float*, SmoothPoint*)
 {
   throw InvalidArgument ("pcl_multigpu was built without CUDA (PCL_MULTIGPU_WITH_CUDA=OFF): no CUDA device can be used");
 }

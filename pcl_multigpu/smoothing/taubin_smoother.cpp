@@ -8,7 +8,8 @@
 
 #include <omp.h>
 
-#include "pcl_multigpu/knn/grid_replica.h"
+#include "pcl_multigpu/knn/knn_index_access.h"
+#include "pcl_multigpu/smoothing/gabriel_rows.h"
 #include "pcl_multigpu/runtime/error.h"
 #include "pcl_multigpu/smoothing/smooth_backend.h"
 
@@ -113,11 +114,11 @@ TaubinSmoother::build (const float* xyz, std::size_t n, std::size_t stride, int 
     Part& p = *parts_[d];
     p.own = ranges[d];
     p.dev = pool_->device (d).isCuda () ? detail::makeCudaSmoothDevice (*pool_, d) : detail::makeCpuSmoothDevice (*pool_, d);
-    detail::GridReplica& g = index_.replica (d);
-    p.edge_sum = g.gabriel (p.own.begin, p.own.end, kk, alpha, index_.memoryBudget (d), p.offsets, p.nbr);
+    detail::DeviceGrid& g = detail::KnnIndexAccess::grid (index_, d);
+    p.edge_sum = detail::gabrielRows (g, p.own.begin, p.own.end, kk, alpha, index_.memoryBudget (d), gabriel_kernel_, p.offsets, p.nbr);
     p.P[0].reserve (pool_->device (d), nv_);
     p.P[1].reserve (pool_->device (d), nv_);
-    if (nv_) g.exportPoints (centre_, p.P[0].data ());
+    if (nv_) detail::exportPoints (g, centre_, p.P[0].data ());
   });
   timings_.gabriel_ms = detail::nowMs () - t0;
 
@@ -190,7 +191,7 @@ void
 TaubinSmoother::reset ()
 {
   if (!nv_) return;
-  pool_->run ([&] (std::size_t d) { index_.replica (d).exportPoints (centre_, parts_[d]->P[0].data ()); });
+  pool_->run ([&] (std::size_t d) { detail::exportPoints (detail::KnnIndexAccess::grid (index_, d), centre_, parts_[d]->P[0].data ()); });
   cur_ = 0;
   pending_ = -1;
 }
@@ -314,7 +315,7 @@ TaubinSmoother::result (float* xyz, std::size_t stride) const
       DeviceBuffer<SmoothPoint> own;
       DeviceBuffer<SmoothPoint>& q = p.P[1 - cur_].size () >= n_ ? p.P[1 - cur_] : own;
       if (&q == &own) own.reserve (pool_->device (0), n_);
-      p.dev->unpermute (p.P[cur_].data (), index_.replica (0).positions (), n_, q.data ());
+      p.dev->unpermute (p.P[cur_].data (), detail::KnnIndexAccess::grid (index_, 0).positions (), n_, q.data ());
       const int threads = std::max (1, pool_->device (0).isCuda () ? omp_get_max_threads () : pool_->cpuThreads (0));
       auto write = [&] (const SmoothPoint* src, std::size_t i0, std::size_t count) {
 #pragma omp parallel for schedule(static) num_threads(threads)
@@ -360,7 +361,7 @@ TaubinSmoother::sortedOrder () const
   if (order_.size () != nv_) {
     order_.resize (nv_);
     if (nv_) pool_->run ([&] (std::size_t d) {
-      if (d == 0) index_.replica (0).sortedIndices (order_.data ());
+      if (d == 0) detail::KnnIndexAccess::grid (index_, 0).sortedIndices (order_.data ());
     });
   }
   return order_;

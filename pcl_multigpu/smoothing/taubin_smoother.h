@@ -34,6 +34,7 @@
 #include "pcl_multigpu/runtime/buffer.h"
 #include "pcl_multigpu/runtime/device_pool.h"
 #include "pcl_multigpu/smoothing/gabriel_kernel.h"
+#include "pcl_multigpu/smoothing/gabriel_rows.h"
 
 namespace pcl {
 namespace multigpu {
@@ -81,6 +82,8 @@ public:
    *  path taken between GPUs without peer access); for testing that path on any machine. From the next
    *  build() on. */
   void setStagedExchange (bool staged) { force_staged_ = staged; }
+  /** \brief How the CUDA backend finds the Gabriel rows (the same rows every way; from the next build() on). */
+  void setGabrielKernel (GabrielKernel kernel) { gabriel_kernel_ = kernel; }
 
   /** \brief Neighbourhoods of n points read at stride_bytes: the k nearest (k >= 1; fewer when the cloud
    *  has fewer other valid points; k <= 127), pruned by the elliptic Gabriel test with aspect ratio alpha
@@ -134,6 +137,7 @@ private:
   std::size_t n_ = 0, nv_ = 0, edges_ = 0, wide_edges_ = 0;
   double mean_edge_ = 0.0;
   bool force_staged_ = false;
+  GabrielKernel gabriel_kernel_ = GabrielKernel::WarpTest;
   int cur_ = 0;      ///< buffer holding the latest positions
   int pending_ = -1; ///< receive parity of halo values not yet scattered into buffer cur_, or -1
   SmoothTimings timings_;

@@ -29,7 +29,7 @@
 #include <sstream>
 
 #include "bench_common.h"
-#include "pcl_multigpu/knn/host_grid.h"
+#include "pcl_multigpu/grid/host_grid.h"
 #include "pcl_multigpu/knn/knn_index.h"
 #include "pcl_multigpu/knn/knn_kernel.h"
 

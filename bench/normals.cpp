@@ -33,6 +33,7 @@
 #include "bench_inputs.h"
 #include "pcl_multigpu/grid/morton.h"
 #include "pcl_multigpu/knn/knn_index.h"
+#include "pcl_multigpu/normals/normal_estimation.h"
 #include "pcl_multigpu/orientation/normal_orientation.h"
 
 namespace mg = pcl::multigpu;
@@ -150,7 +151,7 @@ scanQuality (const mg::DevicePool::Ptr& pool, const std::string& dir, int k, int
     index.build (pts.data (), n, 12, k);
     std::vector<float> out4;
     const float vp[3] = {0.f, 0.f, 0.f};
-    index.selfNormals (k, 0.f, vp, out4);
+    mg::selfNormals (index, k, 0.f, vp, out4);
     std::vector<float> nrm (3 * n);
     for (std::size_t i = 0; i < n; ++i)
       for (int a = 0; a < 3; ++a) nrm[3 * i + a] = out4[4 * i + a];

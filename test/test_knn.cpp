@@ -11,7 +11,9 @@
 using namespace pcl_multigpu_test;
 using pcl::multigpu::DeviceKnnResult;
 using pcl::multigpu::DevicePool;
+using pcl::multigpu::BoundsSource;
 using pcl::multigpu::KnnIndex;
+using pcl::multigpu::KnnOptions;
 using pcl::multigpu::KnnResult;
 using pcl::multigpu::RadiusResult;
 
@@ -370,10 +372,10 @@ TEST_P (KnnBackend, CellSizeDoesNotChangeResults)
   EXPECT_EQ (r.sqr_distances, base.sqr_distances) << "queries in the given order";
 }
 
-TEST_P (KnnBackend, BoundsFromTheReplicasGiveTheSameGrid)
+TEST_P (KnnBackend, BoundsFromTheDevicesGiveTheSameGrid)
 {
-  // PCL_MULTIGPU_DEVICE_BOUNDS=1: each replica takes the bounding box of its own copy (on CUDA a reduction
-  // on the device) instead of the host pass. The same box, so the same grid: the same valid count and
+  // BoundsSource::Devices: each device takes the bounding box of its own copy (on CUDA a reduction on the
+  // device) instead of the host pass. The same box, so the same grid: the same valid count and
   // occupied cells, the same kNN rows and the same unsorted radius rows (their order is the grid's), on
   // clouds with NaN points, far from the origin, with -0 and +0 as their lowest coordinate, one point,
   // none valid, and none.
@@ -399,8 +401,10 @@ TEST_P (KnnBackend, BoundsFromTheReplicasGiveTheSameGrid)
     RadiusResult ra, rb;
     std::size_t valid[2], cells[2];
     for (int mode = 0; mode < 2; ++mode) {
-      const EnvSetting knob ("PCL_MULTIGPU_DEVICE_BOUNDS", mode ? "1" : "0");
       KnnIndex index (pool_);
+      KnnOptions options;
+      options.bounds = mode ? BoundsSource::Devices : BoundsSource::Host;
+      index.setOptions (options);
       index.build (ref.data (), n, kStride, 16);
       valid[mode] = index.validSize ();
       cells[mode] = index.occupiedCells ();
@@ -415,7 +419,28 @@ TEST_P (KnnBackend, BoundsFromTheReplicasGiveTheSameGrid)
     EXPECT_EQ (ka.sqr_distances, kb.sqr_distances) << what;
     EXPECT_EQ (ra.offsets, rb.offsets) << what;
     EXPECT_EQ (ra.indices, rb.indices) << what;
-    if (s == 0) expectKnnEqual (ref, q, 16, INFINITY, kb, what + ", bounds from the replicas");
+    if (s == 0) expectKnnEqual (ref, q, 16, INFINITY, kb, what + ", bounds from the devices");
+  }
+}
+
+TEST_P (KnnBackend, ThreadAndWarpKernelsGiveTheSameRows)
+{
+  // KnnKernel::ThreadPerQuery runs the portable functor (knn_kernel.h) a thread a query; the default, a warp
+  // a query (knn_warp.cuh), must give the same rows, bit for bit, at every list size (k <= 128 on CUDA;
+  // larger k always take the thread kernel). On the CPU backend both are the one loop.
+  const Cloud ref = makeCloud (Shape::Clustered, 30000, rng_);
+  const Cloud q = makeQueries (ref, QuerySet::Around, 4000, rng_);
+  for (int k : {1, 7, 32, 33, 64, 65, 128}) {
+    KnnResult r[2];
+    for (int v = 0; v < 2; ++v) {
+      KnnIndex index (pool_);
+      index.setKernel (v ? pcl::multigpu::KnnKernel::ThreadPerQuery : pcl::multigpu::KnnKernel::Warp);
+      index.build (ref.data (), size (ref), kStride, k);
+      index.knn (q.data (), size (q), kStride, k, r[v]);
+    }
+    EXPECT_EQ (r[0].counts, r[1].counts) << "k " << k;
+    EXPECT_EQ (r[0].indices, r[1].indices) << "k " << k;
+    EXPECT_EQ (r[0].sqr_distances, r[1].sqr_distances) << "k " << k;
   }
 }
 

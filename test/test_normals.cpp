@@ -13,6 +13,7 @@
 #include "pcl/multigpu/normal_estimation.h"
 #include "pcl/multigpu/normal_orientation.h"
 #include "pcl_multigpu/knn/knn_index.h"
+#include "pcl_multigpu/normals/normal_estimation.h"
 #include "pcl_multigpu/normals/normal_kernel.h"
 #include "test_common.h"
 
@@ -212,8 +213,8 @@ TEST_P (NormalsBackend, SelfNormalsAreTheQueriedNormals)
     index.build (pts.data (), pts.size () / 3, 12, 20);
     for (int k : {5, 20, 40}) {
       std::vector<float> a, b;
-      index.normals (pts.data (), pts.size () / 3, 12, k, 0.f, vp, a);
-      index.selfNormals (k, 0.f, vp, b);
+      pcl::multigpu::normals (index, pts.data (), pts.size () / 3, 12, k, 0.f, vp, a);
+      pcl::multigpu::selfNormals (index, k, 0.f, vp, b);
       ASSERT_EQ (a.size (), b.size ());
       int differ = 0;
       for (std::size_t i = 0; i < a.size (); ++i) differ += !(a[i] == b[i] || (std::isnan (a[i]) && std::isnan (b[i])));
@@ -222,8 +223,8 @@ TEST_P (NormalsBackend, SelfNormalsAreTheQueriedNormals)
       EXPECT_TRUE (std::isfinite (b[4 * 18]));
     }
     std::vector<float> a, b; // radius neighbourhoods (k = 0)
-    index.normals (pts.data (), pts.size () / 3, 12, 0, 0.08f, vp, a);
-    index.selfNormals (0, 0.08f, vp, b);
+    pcl::multigpu::normals (index, pts.data (), pts.size () / 3, 12, 0, 0.08f, vp, a);
+    pcl::multigpu::selfNormals (index, 0, 0.08f, vp, b);
     int differ = 0;
     for (std::size_t i = 0; i < a.size (); ++i) differ += !(a[i] == b[i] || (std::isnan (a[i]) && std::isnan (b[i])));
     EXPECT_EQ (differ, 0) << "radius, budget " << budget;

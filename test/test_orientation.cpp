@@ -6,6 +6,7 @@
 #include <random>
 
 #include "pcl_multigpu/knn/knn_index.h"
+#include "pcl_multigpu/normals/normal_estimation.h"
 #include "pcl_multigpu/orientation/normal_orientation.h"
 #include "pcl_multigpu/runtime/error.h"
 #include "../examples/scan_normals.h"
@@ -102,7 +103,7 @@ unorientedNormals (const mg::DevicePool::Ptr& pool, const std::vector<float>& pt
   index.build (pts.data (), pts.size () / 3, 12, k);
   std::vector<float> out4;
   const float vp[3] = {0.f, 0.f, 0.f};
-  index.normals (pts.data (), pts.size () / 3, 12, k, 0.f, vp, out4);
+  pcl::multigpu::normals (index, pts.data (), pts.size () / 3, 12, k, 0.f, vp, out4);
   std::vector<float> n (pts.size ());
   for (std::size_t i = 0; i < pts.size () / 3; ++i) {
     const float s = (rng () & 1) ? 1.f : -1.f;
@@ -229,7 +230,7 @@ TEST_P (OrientBackend, SameForestOnEveryBackendAndSplit)
 
 TEST_P (OrientBackend, OnTheNormalsIndexAsOnItsOwn)
 {
-  // A pipeline's call: the normals' index reused for the graph, the normals in KnnIndex::selfNormals'
+  // A pipeline's call: the normals' index reused for the graph, the normals in selfNormals'
   // rows of four (the curvature left alone). The same flips as the packed call with its own index.
   const Surface s = torus (30000, 1.f, 0.35f, 0.004f, rng_);
   const std::size_t n = s.points.size () / 3;
@@ -237,7 +238,7 @@ TEST_P (OrientBackend, OnTheNormalsIndexAsOnItsOwn)
   index.build (s.points.data (), n, 12, 40);
   std::vector<float> out4;
   const float vp[3] = {0.f, 0.f, 0.f};
-  index.selfNormals (40, 0.f, vp, out4);
+  pcl::multigpu::selfNormals (index, 40, 0.f, vp, out4);
   std::vector<float> packed (3 * n);
   for (std::size_t i = 0; i < n; ++i) {
     const float sign = (rng_ () & 1) ? 1.f : -1.f;

@@ -516,20 +516,20 @@ TEST_P (Smoothing, PassKernelsAgreeOnEveryRowLength)
 
 TEST_P (Smoothing, GabrielRowsFromTheWarpKnnAreTheSame)
 {
-  // PCL_MULTIGPU_GABRIEL_WARP=1 (CUDA): the rows from the warp kNN's lists, then the test (a thread a point,
-  // or with PCL_MULTIGPU_GABRIEL_TEST=warp a warp a point), against the thread-a-point search and test:
-  // the same graph, row for row (duplicates and NaN holes included), and the same mean edge length.
+  // GabrielKernel::ThreadTest and WarpTest (CUDA): the rows from the warp kNN's lists, then the test by a
+  // thread or a warp a point, against ThreadSearch, the thread-a-point search and test (the portable
+  // functor): the same graph, row for row (duplicates and NaN holes included), the same mean edge length.
   if (!pool_->device (0).isCuda ()) GTEST_SKIP () << "a CUDA path";
-  if (pcl::multigpu::detail::envFlag ("PCL_MULTIGPU_KNN_THREAD")) // read once: the warp lists could not be on
-    GTEST_SKIP () << "PCL_MULTIGPU_KNN_THREAD is set: the warp kNN (and its lists) is off in this process";
+  const pcl::multigpu::GabrielKernel kernels[3] = {pcl::multigpu::GabrielKernel::ThreadSearch, pcl::multigpu::GabrielKernel::ThreadTest,
+                                                   pcl::multigpu::GabrielKernel::WarpTest};
   const Cloud c = withDuplicatesAndHoles (noisySphere (20000, 0.01f, 12));
   for (int k : {10, 31, 40, 100}) {
     std::vector<std::int64_t> off[3];
     std::vector<std::int32_t> nbr[3];
     double mean[3] = {0, 0, 0};
     for (int v = 0; v < 3; ++v) {
-      const EnvSetting lists ("PCL_MULTIGPU_GABRIEL_WARP", v ? "1" : "0"), test ("PCL_MULTIGPU_GABRIEL_TEST", v == 2 ? "warp" : "thread");
       TaubinSmoother s (pool_);
+      s.setGabrielKernel (kernels[v]);
       s.build (c.data (), size (c), 12, k, 0.65f);
       s.graph (off[v], nbr[v]);
       mean[v] = s.meanEdgeLength ();

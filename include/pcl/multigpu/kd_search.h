@@ -13,7 +13,7 @@
 #include <string>
 #include <vector>
 
-#include "pcl_multigpu/knn/host_grid.h"
+#include "pcl_multigpu/grid/host_grid.h"
 #include "pcl_multigpu/knn/knn_index.h"
 #include "pcl_multigpu/runtime/device_pool.h"
 

@@ -7,6 +7,7 @@
 #include <memory>
 
 #include "pcl_multigpu/knn/knn_index.h"
+#include "pcl_multigpu/normals/normal_estimation.h"
 #include "pcl_multigpu/orientation/normal_orientation.h"
 #include "pcl_multigpu/runtime/device_pool.h"
 

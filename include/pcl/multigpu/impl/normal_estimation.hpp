@@ -83,8 +83,8 @@ MultiGpuNormalEstimation<PointInT, PointOutT>::computeFeature (PointCloudOut& ou
     }
     if (self && orient_) // the queries are the indexed points: normals and orientation in one pass (the curvature stays)
       orient_result_ = orientedNormals (index, pts.data (), this->k_, radius, vp, out, orient_options_);
-    else if (self) index.selfNormals (this->k_, radius, vp, out);
-    else index.normals (queries, n, stride, this->k_, radius, vp, out);
+    else if (self) ::pcl::multigpu::selfNormals (index, this->k_, radius, vp, out);
+    else ::pcl::multigpu::normals (index, queries, n, stride, this->k_, radius, vp, out);
     if (orient_ && !self) { // over the query points (not the index's): their own graph
       std::vector<float> nrm (3 * n);
       for (std::size_t i = 0; i < n; ++i)

@@ -241,8 +241,10 @@ main (int argc, char** argv)
     }
     std::stringstream ds (bench::arg (argc, argv, "--deltas", "4,8,16"));
     for (std::string item; std::getline (ds, item, ',');) {
-      setenv ("PCL_MULTIGPU_SSSP_DELTA", item.c_str (), 1); // read when the device copy is made
       GeodesicSearch search (pool, gptr, xyz.data ());
+      SsspOptions width;
+      width.bucket_edges = std::stod (item);
+      search.setOptions (width);
       GeodesicField dev;
       std::vector<double> ms;
       for (int r = 0; r < 4; ++r) { // the first includes the graph's upload
@@ -359,7 +361,6 @@ main (int argc, char** argv)
                      100.0 * alt_sample / sample / n, double (plain_settled) / sample, alt_sample ? double (plain_settled) / alt_sample : 0.0);
       }
     }
-    unsetenv ("PCL_MULTIGPU_SSSP_DELTA");
   }
   gp.setLandmarks (std::stoi (bench::arg (argc, argv, "--batch-landmarks", "-1")));
   for (std::size_t b : batches) {

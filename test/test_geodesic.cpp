@@ -269,9 +269,11 @@ TEST_P (Geodesic, SearchOnThePoolIsTheHostDijkstra)
       // to rest between its searches) and a first pool of 40 entries (most paths do not fit: they run
       // again into a larger one); two calls. The same paths.
       const std::int32_t bad_target[1] = {static_cast<std::int32_t> (n)};
-      const EnvSetting slots ("PCL_MULTIGPU_SSSP_SLOTS", "3");
-      const EnvSetting first_pool ("PCL_MULTIGPU_SSSP_POOL", "40");
       mg::GeodesicSearch small (pool_, g, cloud->data ());
+      mg::SsspOptions few;
+      few.max_batch_blocks = 3;
+      few.first_path_pool = 40;
+      small.setOptions (few);
       std::vector<std::pair<std::int32_t, std::int32_t>> many_pairs;
       for (int r = 0; r < 5; ++r)
         for (const auto& p : pairs) many_pairs.push_back (r % 2 ? std::make_pair (p.second, p.first) : p);

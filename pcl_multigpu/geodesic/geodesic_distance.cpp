@@ -492,6 +492,7 @@ struct GeodesicSearch::Impl
     std::int64_t last_rounds = 0, last_buckets = 0;
     std::mutex batch_lock; ///< one batch user at a time
     std::unique_ptr<detail::SsspBatch> batch;
+    SsspOptions options; ///< GeodesicSearch::setOptions(), taken when the graph and the batch are made
   };
   std::vector<PerDevice> per;
   explicit Impl (std::size_t d) : per (d) {}
@@ -506,6 +507,19 @@ GeodesicSearch::GeodesicSearch (DevicePool::Ptr pool, std::shared_ptr<const Geod
 }
 
 GeodesicSearch::~GeodesicSearch () = default;
+
+void
+GeodesicSearch::setOptions (const SsspOptions& options)
+{
+  if (!(options.bucket_edges > 0) || !(options.batch_bucket_edges >= 0) || options.max_batch_blocks < 0)
+    throw InvalidArgument ("pcl_multigpu: GeodesicSearch::setOptions given a bucket width <= 0 or a negative count");
+  for (auto& p : impl_->per) {
+    std::lock_guard<std::mutex> batch_guard (p.batch_lock), guard (p.lock); // ensureBatch's order
+    if (p.graph || p.batch) throw InvalidArgument ("pcl_multigpu: GeodesicSearch::setOptions called after the first search");
+    p.options = options;
+  }
+  options_ = options;
+}
 
 namespace {
 
@@ -522,7 +536,7 @@ void
 ensureGraph (const DevicePool& pool, std::size_t d, GeodesicSearch::Impl::PerDevice& p, const GeodesicGraph& g, const std::vector<float>& xyz)
 {
   if (p.graph) return;
-  p.graph = detail::makeCudaSsspGraph (pool, d, g, xyz.empty () ? nullptr : xyz.data (), 0.0);
+  p.graph = detail::makeCudaSsspGraph (pool, d, g, xyz.empty () ? nullptr : xyz.data (), p.options);
   const std::size_t free = detail::cudaSsspFreeMemory (*p.graph) / std::max<std::size_t> (1, pool.size ());
   p.max_lanes = static_cast<int> (std::max<std::size_t> (1, std::min<std::size_t> (kMaxLanes, free / 2 / p.graph->laneBytes ())));
 }
@@ -539,7 +553,7 @@ ensureBatch (const DevicePool& pool, std::size_t d, GeodesicSearch::Impl::PerDev
   const std::size_t per_search = g.n * 37 + 1024;
   const std::size_t free = detail::cudaSsspFreeMemory (*p.graph) / std::max<std::size_t> (1, pool.size ());
   const int slots = static_cast<int> (std::max<std::size_t> (1, std::min<std::size_t> (kMaxBatch, free / 3 / per_search)));
-  p.batch = detail::makeCudaSsspBatch (p.graph, slots);
+  p.batch = detail::makeCudaSsspBatch (p.graph, slots, p.options);
 }
 
 /** \brief f(d, batch) on a host thread for each logical device d (CUDA), with its batch engine made and

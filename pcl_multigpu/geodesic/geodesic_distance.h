@@ -21,6 +21,7 @@
 #include <utility>
 #include <vector>
 
+#include "pcl_multigpu/geodesic/sssp_options.h"
 #include "pcl_multigpu/runtime/device_pool.h"
 #include "pcl_multigpu/runtime/hd.h"
 
@@ -155,6 +156,11 @@ public:
   GeodesicSearch (const GeodesicSearch&) = delete;
   GeodesicSearch& operator= (const GeodesicSearch&) = delete;
 
+  /** \brief The CUDA searches' settings (sssp_options.h); before the first search (throws after it, or
+   *  on a width <= 0). The CPU backend ignores them. */
+  void setOptions (const SsspOptions& options);
+  const SsspOptions& getOptions () const { return options_; }
+
   /** \brief geodesicDistances() on the pool's first device. On CUDA, with stop_at or a finite
    *  max_distance the points not settled when it stops are +inf (source and predecessor -1). */
   void distances (const std::int32_t* sources, std::size_t n_sources, GeodesicField& out, std::int32_t stop_at = -1,
@@ -206,6 +212,7 @@ private:
   std::vector<float> xyz_;
   std::unique_ptr<Impl> impl_;
   std::unique_ptr<GeodesicLandmarks> landmarks_;
+  SsspOptions options_;
   mutable std::atomic<std::int64_t> last_settled_{0};
 };
 

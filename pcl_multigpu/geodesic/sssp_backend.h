@@ -22,6 +22,7 @@
 #include <utility>
 #include <vector>
 
+#include "pcl_multigpu/geodesic/sssp_options.h"
 #include "pcl_multigpu/geodesic/geodesic_distance.h"
 #include "pcl_multigpu/runtime/device_pool.h"
 
@@ -81,14 +82,14 @@ public:
 };
 
 /** \brief The graph (and packed xyz, 3 floats a point; may be null) copied to logical device i's GPU,
- *  bucket width delta (graph units; <= 0: 16 mean edge lengths, or PCL_MULTIGPU_SSSP_DELTA mean edge
- *  lengths). Throws InvalidArgument in a CPU-only build. */
-std::shared_ptr<SsspGraph> makeCudaSsspGraph (const DevicePool& pool, std::size_t i, const GeodesicGraph& g, const float* xyz, double delta);
+ *  bucket width options.bucket_edges mean edge lengths. Throws InvalidArgument in a CPU-only build. */
+std::shared_ptr<SsspGraph> makeCudaSsspGraph (const DevicePool& pool, std::size_t i, const GeodesicGraph& g, const float* xyz,
+                                              const SsspOptions& options);
 /** \brief A new lane on the graph's device. */
 std::unique_ptr<SsspDevice> makeCudaSsspLane (const std::shared_ptr<SsspGraph>& graph);
 /** \brief A batch engine on the graph's device (needs the points): up to `slots` searches at once (fewer
  *  when fewer blocks fit the device). Device memory: slots x n x ~37 bytes. */
-std::unique_ptr<SsspBatch> makeCudaSsspBatch (const std::shared_ptr<SsspGraph>& graph, int slots);
+std::unique_ptr<SsspBatch> makeCudaSsspBatch (const std::shared_ptr<SsspGraph>& graph, int slots, const SsspOptions& options);
 /** \brief Free memory of the graph's device (bytes). */
 std::size_t cudaSsspFreeMemory (const SsspGraph& graph);
 

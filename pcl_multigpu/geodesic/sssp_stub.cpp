@@ -7,7 +7,7 @@ namespace multigpu {
 namespace detail {
 
 std::shared_ptr<SsspGraph>
-makeCudaSsspGraph (const DevicePool&, std::size_t, const GeodesicGraph&, const float*, double)
+makeCudaSsspGraph (const DevicePool&, std::size_t, const GeodesicGraph&, const float*, const SsspOptions&)
 {
   throw InvalidArgument ("pcl_multigpu was built without CUDA (PCL_MULTIGPU_WITH_CUDA=OFF): no CUDA device can be used");
 }
@@ -19,7 +19,7 @@ makeCudaSsspLane (const std::shared_ptr<SsspGraph>&)
 }
 
 std::unique_ptr<SsspBatch>
-makeCudaSsspBatch (const std::shared_ptr<SsspGraph>&, int)
+makeCudaSsspBatch (const std::shared_ptr<SsspGraph>&, int, const SsspOptions&)
 {
   throw InvalidArgument ("pcl_multigpu was built without CUDA (PCL_MULTIGPU_WITH_CUDA=OFF): no CUDA device can be used");
 }

@@ -72,7 +72,8 @@ set (ENGINE_SOURCES
 if (PCL_MULTIGPU_WITH_CUDA)
   list (APPEND ENGINE_SOURCES pcl_multigpu/runtime/cuda_api.cu pcl_multigpu/grid/grid_cuda.cu pcl_multigpu/knn/knn_cuda.cu
        pcl_multigpu/normals/normals_cuda.cu pcl_multigpu/orientation/boruvka_cuda.cu
-       pcl_multigpu/smoothing/gabriel_rows_cuda.cu pcl_multigpu/smoothing/smooth_cuda.cu pcl_multigpu/icp/icp_cuda.cu pcl_multigpu/geodesic/sssp_cuda.cu)
+       pcl_multigpu/smoothing/gabriel_rows_cuda.cu pcl_multigpu/smoothing/smooth_cuda.cu pcl_multigpu/icp/icp_cuda.cu pcl_multigpu/geodesic/sssp_cuda.cu
+       pcl_multigpu/geodesic/sssp_batch_cuda.cu)
 else ()
   list (APPEND ENGINE_SOURCES pcl_multigpu/runtime/cuda_api_stub.cpp pcl_multigpu/grid/grid_cuda_stub.cpp
        pcl_multigpu/knn/knn_cuda_stub.cpp pcl_multigpu/normals/normals_stub.cpp
@@ -89,7 +90,8 @@ target_include_directories (pcl_multigpu_engine PUBLIC
   $<BUILD_INTERFACE:${PROJECT_BINARY_DIR}/include>
   $<INSTALL_INTERFACE:${CMAKE_INSTALL_INCLUDEDIR}>)
 target_compile_options (pcl_multigpu_engine PRIVATE
-  $<$<COMPILE_LANGUAGE:CXX>:-Wall -Wextra>
+  # -ffp-contract=off: the host rounds every product and sum as the CUDA build (--fmad=false) does.
+  $<$<COMPILE_LANGUAGE:CXX>:-Wall -Wextra -ffp-contract=off>
   # --fmad=false: no contraction of a*b+c into FMA, so that distances, dot products and transforms round
   # exactly as on the host (the CPU backend, FLANN, PCL): the same neighbours and distances bit for bit.
   $<$<COMPILE_LANGUAGE:CUDA>:--expt-relaxed-constexpr -lineinfo --fmad=false>)

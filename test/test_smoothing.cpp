@@ -289,29 +289,31 @@ TEST (Gabriel, HandExample)
   EXPECT_TRUE (pcl::multigpu::ellipticGabriel (dx, dy, dz, 1, 0.25f));
 }
 
-TEST (Gabriel, InterleavedRowSlots)
+TEST (Gabriel, PortableExp2)
 {
-  // kRowInterleaved: for every row length a CUDA row may have (0 to 127), the slots are distinct, inside
-  // the row's room (a multiple of 4 entries, at most 12 more than the row), and lane l's entries l, l + 4,
-  // l + 8, ... fill its 8-byte pieces 4b + l in order: what passLanesRowsKernel reads.
-  using pcl::multigpu::interleavedRoom;
-  using pcl::multigpu::rowSlot;
-  for (int c = 0; c < 128; ++c) {
-    const int room = interleavedRoom (c);
-    ASSERT_EQ (room % 4, 0) << c;
-    ASSERT_GE (room, c);
-    ASSERT_LE (room - c, 12) << c;
-    std::set<int> used;
-    for (int e = 0; e < c; ++e) {
-      const int at = rowSlot (e);
-      ASSERT_LT (at, room) << c << " " << e;
-      used.insert (at);
-      const int lane = e % 4, m = e / 4; // the lane's m-th entry: piece 4 (m / 4) + lane, place m % 4
-      ASSERT_EQ (at, 4 * (4 * (m / 4) + lane) + m % 4) << c << " " << e;
-      ASSERT_LE (4 * (4 * (m / 4) + lane) + 4, room) << c << " " << e; // the whole 8-byte piece the lane loads
-    }
-    ASSERT_EQ (static_cast<int> (used.size ()), c);
+  // exp2Weight, the weights' 2^x on every backend: within 2.5e-7 (relative) of exp2 over [-126, 0],
+  // exactly 1 at 0 and -0 (uniform weights), exact at the integers, 0 below -126, never subnormal, and
+  // non-increasing toward -126 (a farther neighbour never weighs more).
+  using pcl::multigpu::exp2Weight;
+  EXPECT_EQ (exp2Weight (0.f), 1.f);
+  EXPECT_EQ (exp2Weight (-0.f), 1.f);
+  for (int e = -126; e <= 0; ++e) EXPECT_EQ (exp2Weight (static_cast<float> (e)), std::ldexp (1.f, e)) << e;
+  EXPECT_EQ (exp2Weight (-126.0001f), 0.f);
+  EXPECT_EQ (exp2Weight (-1000.f), 0.f);
+  EXPECT_EQ (exp2Weight (-std::numeric_limits<float>::infinity ()), 0.f);
+  double worst = 0;
+  float last = 1.f;
+  std::size_t rising = 0;
+  for (int i = 0; i <= 2000000; ++i) {
+    const float x = -126.f * static_cast<float> (i) / 2000000.f;
+    const float w = exp2Weight (x);
+    ASSERT_TRUE (w == 0.f || std::isnormal (w)) << x;
+    worst = std::max (worst, std::abs (double (w) / std::exp2 (double (x)) - 1.0));
+    rising += w > last ? 1 : 0;
+    last = w;
   }
+  EXPECT_LT (worst, 2.5e-7);
+  EXPECT_EQ (rising, 0u);
 }
 
 TEST_P (Smoothing, NeighbourhoodsMatchTheDefinition)
@@ -350,11 +352,10 @@ TEST_P (Smoothing, EncoderSortsTheRowsByPosition)
 {
   // The backend's encoder on rows of 0 to 127 distinct positions each, some of them farther than 16
   // bits reach (wide rows), given in no order: every row decoded is its positions ascending (RowHeader);
-  // on CUDA, for the row-load pass (PCL_MULTIGPU_SMOOTH_LANES=0), every narrow row starts 16-byte aligned,
-  // and for the four lanes' row loads (-4) every narrow row is interleaved and starts 8-byte aligned;
-  // with PCL_MULTIGPU_SMOOTH_STRIDED=1 every narrow row is strided, lane r % 32 of its warp's pieces.
-  // Both CUDA encoders (PCL_MULTIGPU_SMOOTH_ENCODE 0 and 1).
+  // on CUDA, with SmoothRowLayout::Automatic every narrow row is strided, lane r % 32 of its warp's
+  // pieces, and with Packed every narrow row is in entry order.
   namespace d = pcl::multigpu::detail;
+  using pcl::multigpu::SmoothRowLayout;
   std::mt19937 rng (5);
   const std::size_t begin = 700, rows = 2500, n = 200000;
   std::vector<std::int64_t> off;
@@ -363,16 +364,11 @@ TEST_P (Smoothing, EncoderSortsTheRowsByPosition)
       rng, begin, rows, n, 600, [&] (std::size_t r) { return r % 97 == 0 ? 127 : r % 89 == 0 ? 0 : static_cast<int> (rng () % 48); },
       [] (std::size_t r) { return r % 7 == 0; }, off, nbr);
   const bool cuda = pool_->device (0).isCuda ();
-  for (const char* knob : {"0", "1", "0-4", "1-4", "0s", "1s"}) {
-    if (!cuda && knob != std::string ("0")) break;
-    const bool interleaved = knob[1] == '-', strided = knob[1] == 's';
-    std::unique_ptr<d::SmoothDevice> dev;
-    {
-      const EnvSetting encoder ("PCL_MULTIGPU_SMOOTH_ENCODE", std::string (knob, 1).c_str ()); // all read when the device is made
-      const EnvSetting lanes ("PCL_MULTIGPU_SMOOTH_LANES", interleaved ? "-4" : "0");
-      const EnvSetting stride ("PCL_MULTIGPU_SMOOTH_STRIDED", strided ? "1" : "0");
-      dev = cuda ? d::makeCudaSmoothDevice (*pool_, 0) : d::makeCpuSmoothDevice (*pool_, 0);
-    }
+  for (SmoothRowLayout layout : {SmoothRowLayout::Automatic, SmoothRowLayout::Packed}) {
+    if (!cuda && layout != SmoothRowLayout::Automatic) break;
+    const bool strided = cuda && layout == SmoothRowLayout::Automatic;
+    const int knob = static_cast<int> (layout);
+    std::unique_ptr<d::SmoothDevice> dev = cuda ? d::makeCudaSmoothDevice (*pool_, 0, layout) : d::makeCpuSmoothDevice (*pool_, 0);
     EncodedRows e;
     e.upload (*dev, pool_->device (0), off, nbr);
     e.encode (*dev, begin, rows);
@@ -395,15 +391,14 @@ TEST_P (Smoothing, EncoderSortsTheRowsByPosition)
       wrong += got != want ? 1 : 0;
       const bool narrow = hdr[r].kind != pcl::multigpu::kRowWide;
       wide += narrow ? 0 : 1;
-      if (cuda && narrow)
-        misaligned += interleaved ? hdr[r].kind != pcl::multigpu::kRowInterleaved || hdr[r].start % 4 != 0
-                      : strided   ? hdr[r].kind != pcl::multigpu::kRowStrided || hdr[r].start % 32 != r % 32 ||
-                                      (hdr[r].count > 0 && pcl::multigpu::stridedSlot (hdr[r].start, hdr[r].count - 1) >= n16.size ())
-                                  : hdr[r].kind != pcl::multigpu::kRowNarrow || hdr[r].start % 8 != 0;
+      if (narrow)
+        misaligned += strided ? hdr[r].kind != pcl::multigpu::kRowStrided || hdr[r].start % 32 != r % 32 ||
+                                    (hdr[r].count > 0 && pcl::multigpu::stridedSlot (hdr[r].start, hdr[r].count - 1) >= n16.size ())
+                              : hdr[r].kind != pcl::multigpu::kRowNarrow || hdr[r].start + hdr[r].count > n16.size ();
     }
-    EXPECT_EQ (wrong, 0u) << "encoder " << knob;
-    EXPECT_EQ (misaligned, 0u) << "encoder " << knob;
-    EXPECT_GT (wide, rows / 10) << "encoder " << knob;
+    EXPECT_EQ (wrong, 0u) << "layout " << knob;
+    EXPECT_EQ (misaligned, 0u) << "layout " << knob;
+    EXPECT_GT (wide, rows / 10) << "layout " << knob;
   }
 }
 
@@ -430,51 +425,44 @@ TEST_P (Smoothing, EncodeRejectsRowsOverTheLimit)
   }
 }
 
-/** \brief The CUDA pass kernels that sum as four lanes do (PCL_MULTIGPU_SMOOTH_LANES, and for lanes 0
- *  PCL_MULTIGPU_SMOOTH_BLOCK and PCL_MULTIGPU_SMOOTH_STRIDED, the rows strided by warps or not): each gives
- *  the first's bits. */
-struct PassKernel
+Cloud
+smoothedWith (const Cloud& in, DevicePool::Ptr pool, pcl::multigpu::SmoothRowLayout layout)
 {
-  const char* lanes;
-  const char* block;
-  const char* strided = "0";
-};
-const PassKernel kPassKernels[] = {{"4", "256"},        {"0", "256"},        {"0", "64"},  {"0", "128"},
-                                   {"0", "512"},        {"0", "1024"},       {"-4", "256"}, {"0", "128", "1"},
-                                   {"0", "64", "1"},    {"0", "1024", "1"}};
+  TaubinSmoother s (pool);
+  s.setRowLayout (layout);
+  s.build (in.data (), size (in), 12, 40, 0.65f);
+  s.smooth (6, 0.63f, -0.64f, 0.05);
+  Cloud out = in;
+  s.result (out.data (), 12);
+  return out;
+}
 
-TEST_P (Smoothing, PassKernelsGiveTheSameBits)
+TEST_P (Smoothing, EveryBackendAndLayoutGivesTheSameBits)
 {
-  // CUDA: the pass kernels that sum as four lanes do (PCL_MULTIGPU_SMOOTH_LANES 4, the packed rows; 0, a
-  // thread a point reading 16 bytes of its row a load, in blocks of 64 to 1024 threads; -4, four lanes
-  // reading interleaved rows 8 bytes a load) give the same coordinates to the bit, NaN holes included.
-  if (!pool_->device (0).isCuda ()) GTEST_SKIP () << "a CUDA path";
+  // One arithmetic (gabriel_kernel.h's taubinUpdate): this backend, with either row layout on CUDA
+  // (strided rows a thread a point, packed rows four lanes a point), gives the bits of the CPU backend,
+  // NaN holes included.
+  using pcl::multigpu::SmoothRowLayout;
   Cloud c = noisySphere (30000, 0.01f, 21);
   for (std::size_t i = 0; i < 30; ++i) c[3 * (911 * i + 3)] = NAN;
-  for (float alpha : {0.65f, 0.25f}) { // ~11 and ~32 neighbours a row: one block of 16 entries, and several
-    std::vector<Cloud> out;
-    for (const PassKernel& k : kPassKernels) {
-      const EnvSetting lanes ("PCL_MULTIGPU_SMOOTH_LANES", k.lanes), block ("PCL_MULTIGPU_SMOOTH_BLOCK", k.block),
-          strided ("PCL_MULTIGPU_SMOOTH_STRIDED", k.strided);
-      out.push_back (smoothed (c, pool_, 40, alpha, 6, 0.05));
-    }
-    for (std::size_t v = 1; v < out.size (); ++v)
-      EXPECT_EQ (0, std::memcmp (out[0].data (), out[v].data (), c.size () * sizeof (float)))
-          << "lanes " << kPassKernels[v].lanes << ", block " << kPassKernels[v].block << ", strided " << kPassKernels[v].strided << ", alpha " << alpha;
-    double moved = 0;
-    for (std::size_t t = 0; t < c.size (); ++t)
-      if (std::isfinite (c[t])) moved = std::max (moved, std::abs (double (out[2][t]) - c[t]));
-    EXPECT_GT (moved, 1e-3);
+  const Cloud cpu = smoothedWith (c, DevicePool::create ("cpu"), SmoothRowLayout::Automatic);
+  double moved = 0;
+  for (std::size_t t = 0; t < c.size (); ++t)
+    if (std::isfinite (c[t])) moved = std::max (moved, std::abs (double (cpu[t]) - c[t]));
+  EXPECT_GT (moved, 1e-3);
+  for (SmoothRowLayout layout : {SmoothRowLayout::Automatic, SmoothRowLayout::Packed}) {
+    const Cloud got = smoothedWith (c, pool_, layout);
+    EXPECT_EQ (0, std::memcmp (cpu.data (), got.data (), c.size () * sizeof (float))) << "layout " << static_cast<int> (layout);
   }
 }
 
-TEST_P (Smoothing, PassKernelsAgreeOnEveryRowLength)
+TEST_P (Smoothing, PassesAgreeOnEveryRowLength)
 {
-  // CUDA: one pass over rows of 0 to 127 entries in no order, a seventh of them wide (an entry 40,000
-  // positions away), on random points: the four-lane kernels (kPassKernels) on their own row layouts write
-  // the same bits.
-  if (!pool_->device (0).isCuda ()) GTEST_SKIP () << "a CUDA path";
+  // One pass over rows of 0 to 127 entries in no order, a seventh of them wide (an entry 40,000 positions
+  // away), on random points, weighted (sigma 0.05) and uniform: this backend in each of its layouts writes
+  // the CPU backend's bits.
   namespace d = pcl::multigpu::detail;
+  using pcl::multigpu::SmoothRowLayout;
   std::mt19937 rng (8);
   const std::size_t begin = 300, rows = 3000, n = 100000;
   std::vector<std::int64_t> off;
@@ -485,33 +473,50 @@ TEST_P (Smoothing, PassKernelsAgreeOnEveryRowLength)
   std::uniform_real_distribution<float> u (0.f, 0.1f);
   std::vector<pcl::multigpu::SmoothPoint> P (n);
   for (auto& p : P) p = {u (rng), u (rng), u (rng), 0.f};
-  const pcl::multigpu::Device& where = pool_->device (0);
-  std::vector<std::vector<pcl::multigpu::SmoothPoint>> got;
-  for (const PassKernel& k : kPassKernels) {
-    std::unique_ptr<d::SmoothDevice> dev;
-    {
-      const EnvSetting lanes ("PCL_MULTIGPU_SMOOTH_LANES", k.lanes), block ("PCL_MULTIGPU_SMOOTH_BLOCK", k.block),
-          strided ("PCL_MULTIGPU_SMOOTH_STRIDED", k.strided);
-      dev = d::makeCudaSmoothDevice (*pool_, 0);
+  DevicePool::Ptr cpu = DevicePool::create ("cpu");
+  const bool cuda = pool_->device (0).isCuda ();
+  for (float inv_sigma2 : {1.f / (0.05f * 0.05f), 0.f}) {
+    auto run = [&] (const DevicePool& pool, std::unique_ptr<d::SmoothDevice> dev) {
+      const pcl::multigpu::Device& where = pool.device (0);
+      EncodedRows e;
+      e.upload (*dev, where, off, nbr);
+      pcl::multigpu::DeviceBuffer<pcl::multigpu::SmoothPoint> in (where, n), out (where, n);
+      dev->copy (in.data (), P.data (), n * sizeof (pcl::multigpu::SmoothPoint));
+      dev->copy (out.data (), P.data (), n * sizeof (pcl::multigpu::SmoothPoint));
+      dev->sync ();
+      e.encode (*dev, begin, rows);
+      dev->pass (in.data (), out.data (), begin, begin + rows, e.hdr.data (), e.n16.data (), e.n32.data (), 0.63f, inv_sigma2);
+      std::vector<pcl::multigpu::SmoothPoint> got (n);
+      dev->copy (got.data (), out.data (), n * sizeof (pcl::multigpu::SmoothPoint));
+      dev->sync ();
+      return got;
+    };
+    const std::vector<pcl::multigpu::SmoothPoint> want = run (*cpu, d::makeCpuSmoothDevice (*cpu, 0));
+    std::size_t moved = 0;
+    for (std::size_t r = 0; r < rows; ++r) moved += want[begin + r].x != P[begin + r].x ? 1 : 0;
+    EXPECT_GT (moved, rows / 2);
+    // The reference: the same update in double, entries in any order.
+    double worst = 0;
+    for (std::size_t r = 0; r < rows; ++r) {
+      const auto& p = P[begin + r];
+      double sx = 0, sy = 0, sz = 0, sw = 0;
+      for (std::int64_t e = off[r]; e < off[r + 1]; ++e) {
+        const auto& q = P[static_cast<std::size_t> (nbr[e])];
+        const double dx = double (q.x) - p.x, dy = double (q.y) - p.y, dz = double (q.z) - p.z;
+        const double w = std::exp (-(dx * dx + dy * dy + dz * dz) * inv_sigma2);
+        sx += w * dx, sy += w * dy, sz += w * dz, sw += w;
+      }
+      const double x = sw > 0 ? p.x + 0.63 * sx / sw : p.x;
+      worst = std::max (worst, std::abs (x - want[begin + r].x));
     }
-    EncodedRows e;
-    e.upload (*dev, where, off, nbr);
-    pcl::multigpu::DeviceBuffer<pcl::multigpu::SmoothPoint> in (where, n), out (where, n);
-    dev->copy (in.data (), P.data (), n * sizeof (pcl::multigpu::SmoothPoint));
-    dev->copy (out.data (), P.data (), n * sizeof (pcl::multigpu::SmoothPoint));
-    dev->sync ();
-    e.encode (*dev, begin, rows);
-    dev->pass (in.data (), out.data (), begin, begin + rows, e.hdr.data (), e.n16.data (), e.n32.data (), 0.63f, 1.f / (0.05f * 0.05f));
-    got.emplace_back (n);
-    dev->copy (got.back ().data (), out.data (), n * sizeof (pcl::multigpu::SmoothPoint));
-    dev->sync ();
+    EXPECT_LT (worst, 2e-6) << inv_sigma2;
+    if (!cuda) continue;
+    for (SmoothRowLayout layout : {SmoothRowLayout::Automatic, SmoothRowLayout::Packed}) {
+      const std::vector<pcl::multigpu::SmoothPoint> got = run (*pool_, d::makeCudaSmoothDevice (*pool_, 0, layout));
+      EXPECT_EQ (0, std::memcmp (want.data (), got.data (), n * sizeof (pcl::multigpu::SmoothPoint)))
+          << "layout " << static_cast<int> (layout) << ", inv_sigma2 " << inv_sigma2;
+    }
   }
-  std::size_t moved = 0;
-  for (std::size_t r = 0; r < rows; ++r) moved += got[0][begin + r].x != P[begin + r].x ? 1 : 0;
-  EXPECT_GT (moved, rows / 2);
-  for (std::size_t v = 1; v < got.size (); ++v)
-    EXPECT_EQ (0, std::memcmp (got[0].data (), got[v].data (), n * sizeof (pcl::multigpu::SmoothPoint)))
-        << "lanes " << kPassKernels[v].lanes << ", block " << kPassKernels[v].block << ", strided " << kPassKernels[v].strided;
 }
 
 TEST_P (Smoothing, GabrielRowsFromTheWarpKnnAreTheSame)

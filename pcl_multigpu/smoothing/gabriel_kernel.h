@@ -25,12 +25,14 @@
  *
  *  Taubin update (the paper's Equation 1 with an explicit scale): p_i <- p_i + s * sum_j w_ij (p_j - p_i)
  *  / sum_j w_ij over EGN(p_i), w_ij = exp(-|p_j - p_i|^2 / sigma^2) (inv_sigma2 = 0: uniform weights),
- *  s = lambda on the first pass of an iteration and mu on the second. A point without neighbours stays. */
+ *  s = lambda on the first pass of an iteration and mu on the second. A point without neighbours stays.
+ *  The weight is computed as 2^(-log2(e) d^2 / sigma^2) (exp2Weight). */
 #pragma once
 
 #include <cmath>
 #include <cstddef>
 #include <cstdint>
+#include <cstring>
 
 #include "pcl_multigpu/runtime/hd.h"
 
@@ -71,22 +73,29 @@ ellipticGabriel (const float* cx, const float* cy, const float* cz, int j, float
  *  other rows store 32-bit positions. 8 bytes per point. A row's entries are in ascending position (not
  *  the kNN order): the c-th entries of neighbouring points are then near each other in memory, so a
  *  warp's gathers touch fewer cache lines, and the sums' order is fixed by the graph alone.
- *  A narrow row is stored in entry order (kRowNarrow) or, for the CUDA pass that reads a row by four
- *  lanes 8 bytes a load (kRowInterleaved), each 16 entries transposed as a 4 x 4 block: lane l's
- *  consecutive 8-byte pieces then hold entries l, l + 4, l + 8, ... (rowSlot), or, for the CUDA pass that
- *  reads a row 16 bytes a load by a thread a point (kRowStrided), in pieces of 8 entries (16 bytes) laid
- *  out by warps: the rows of 32 consecutive points (t / 32 within the device's range) take as many pieces
- *  as the longest of them needs, piece b of the row of lane l = t % 32 at piece 32 b + l of the group, so
- *  that a warp's load of its rows' piece b reads 512 consecutive bytes (the same rows padded one after
- *  another, kRowNarrow with 8-entry pieces, touch ~17 cache lines a load); start then counts pieces (stridedSlot). */
+ *  A narrow row is stored in entry order (kRowNarrow: the CPU, and the CUDA pass's fallback) or, for the
+ *  CUDA pass that reads a row 16 bytes a load by a thread a point (kRowStrided), in pieces of 8 entries
+ *  (16 bytes) laid out by warps: the rows of 32 consecutive points (t / 32 within the device's range)
+ *  take as many pieces as the longest of them needs, piece b of the row of lane l = t % 32 at piece
+ *  32 b + l of the group, so that a warp's load of its rows' piece b reads 512 consecutive bytes; start
+ *  then counts pieces (stridedSlot). */
 struct alignas (8) RowHeader
 {
   std::uint32_t start; ///< first entry in the 16-bit or the 32-bit list (kRowStrided: first piece of 8 entries)
   std::uint16_t count;
-  std::uint16_t kind;  ///< kRowNarrow, kRowWide (entries in the 32-bit list), kRowInterleaved or kRowStrided
+  std::uint16_t kind;  ///< kRowNarrow, kRowWide (entries in the 32-bit list) or kRowStrided
 };
 
-constexpr std::uint16_t kRowNarrow = 0, kRowWide = 1, kRowInterleaved = 2, kRowStrided = 3;
+constexpr std::uint16_t kRowNarrow = 0, kRowWide = 1, kRowStrided = 3;
+
+/** \brief How the CUDA backend lays out the narrow rows: Automatic, strided by warps (kRowStrided) where
+ *  the 32-bit starts can count its pieces, else in entry order; Packed, in entry order always (the
+ *  fallback's path, for its tests). Every layout gives the same bits. The CPU reads rows in entry order. */
+enum class SmoothRowLayout
+{
+  Automatic,
+  Packed
+};
 
 /** \brief Where entry c of a kRowStrided row starting at piece `start` is in the 16-bit list. */
 PCL_MULTIGPU_HD std::size_t
@@ -98,28 +107,12 @@ stridedSlot (std::uint32_t start, int c)
 /** \brief Largest |delta| a 16-bit entry holds. */
 constexpr std::int64_t kMaxDelta16 = 32767;
 
-/** \brief Where entry c of an interleaved row is, from its start: within each block of 16 entries, entry
- *  4m + l at 4l + m (m, l < 4). A row of c entries takes interleavedRoom(c) slots (the last block holds
- *  min(c % 16, 4) pieces of 4: the slots of lanes without an entry there are not stored). */
-PCL_MULTIGPU_HD int
-rowSlot (int c)
-{
-  return (c & ~15) + 4 * (c & 3) + ((c >> 2) & 3);
-}
-
-PCL_MULTIGPU_HD int
-interleavedRoom (int c)
-{
-  const int tail = c & 15;
-  return (c & ~15) + 4 * (tail < 4 ? tail : 4);
-}
-
-/** \brief Where entry c of narrow row h (kRowNarrow, kRowInterleaved or kRowStrided) is in the 16-bit list. */
+/** \brief Where entry c of narrow row h (kRowNarrow or kRowStrided) is in the 16-bit list. */
 PCL_MULTIGPU_HD std::size_t
 narrowSlot (const RowHeader& h, int c)
 {
   if (h.kind == kRowStrided) return stridedSlot (h.start, c);
-  return h.start + static_cast<std::size_t> (h.kind == kRowInterleaved ? rowSlot (c) : c);
+  return h.start + static_cast<std::size_t> (c);
 }
 
 /** \brief Neighbour c of point i (sorted positions). */
@@ -130,25 +123,117 @@ rowNeighbour (const RowHeader& h, std::size_t i, const std::int16_t* n16, const 
   return static_cast<std::size_t> (static_cast<std::int64_t> (i) + n16[narrowSlot (h, c)]);
 }
 
-/** \brief One Taubin update of point i: P holds the positions the neighbour indices refer to. */
+// The pass's arithmetic, one definition for every backend: the CPU loops and the CUDA kernels call these
+// functions, each operation rounded as IEEE single precision says (a fused multiply-add rounded once, no
+// other contraction: the CUDA build's --fmad=false, the host's plain x86-64 code), so that the CPU and
+// every GPU kernel give the same bits.
+
+/** \brief a * b + c rounded once. */
+PCL_MULTIGPU_HD float
+fmaRn (float a, float b, float c)
+{
+#if defined(__CUDA_ARCH__)
+  return __fmaf_rn (a, b, c);
+#else
+  return std::fma (a, b, c);
+#endif
+}
+
+/** \brief 2^e as a float, e in [-126, 127]. */
+PCL_MULTIGPU_HD float
+pow2 (int e)
+{
+  const std::uint32_t bits = static_cast<std::uint32_t> (e + 127) << 23;
+#if defined(__CUDA_ARCH__)
+  return __uint_as_float (bits);
+#else
+  float f;
+  std::memcpy (&f, &bits, sizeof f);
+  return f;
+#endif
+}
+
+/** \brief 2^x for x <= 0 (the weights' range), the same bits on every backend: x = n + f with n = rint(x)
+ *  and |f| <= 1/2 (exact), 2^f by Cephes' degree-6 polynomial in Horner form with fused multiply-adds
+ *  (relative error under 2e-7), times 2^n exactly. Below -126 it is 0: a weight under 2^-126 (a neighbour
+ *  more than ~9.3 sigma away) is none, never subnormal; x in [-126, 0] never makes one. The SFU's
+ *  ex2.approx, which the CUDA pass used before, has no documented bits to match on the host. */
+PCL_MULTIGPU_HD float
+exp2Weight (float x)
+{
+  if (!(x >= -126.f)) return 0.f;
+  if (x > 0.f) x = 0.f;
+  const float n = rintf (x);
+  const float f = x - n;
+  float p = 1.535336188319500e-4f;
+  p = fmaRn (p, f, 1.339887440266574e-3f);
+  p = fmaRn (p, f, 9.618437357674640e-3f);
+  p = fmaRn (p, f, 5.550332471162809e-2f);
+  p = fmaRn (p, f, 2.402264791363012e-1f);
+  p = fmaRn (p, f, 6.931472028550421e-1f);
+  p = fmaRn (p, f, 1.f);
+  return p * pow2 (static_cast<int> (n));
+}
+
+/** \brief The exponent's factor of a pass: w = 2^(d^2 * weightScale), -log2(e) / sigma^2 (inv_sigma2 = 0:
+ *  uniform weights, 2^-0 = 1 exactly). */
+PCL_MULTIGPU_HD float
+weightScale (float inv_sigma2)
+{
+  return -1.4426950408889634f * inv_sigma2;
+}
+
+/** \brief Running sums of a pass: the weighted differences and the weights. */
+struct PassSums
+{
+  float x = 0.f, y = 0.f, z = 0.f, w = 0.f;
+};
+
+/** \brief Neighbour q's share of p's update, added to s: w = 2^(|q - p|^2 * neg_k). */
+PCL_MULTIGPU_HD void
+addShare (PassSums& s, const SmoothPoint& p, const SmoothPoint& q, float neg_k)
+{
+  const float dx = q.x - p.x, dy = q.y - p.y, dz = q.z - p.z;
+  const float d2 = fmaRn (dz, dz, fmaRn (dy, dy, dx * dx));
+  const float w = exp2Weight (d2 * neg_k);
+  s.x = fmaRn (w, dx, s.x);
+  s.y = fmaRn (w, dy, s.y);
+  s.z = fmaRn (w, dz, s.z);
+  s.w += w;
+}
+
+/** \brief The four partial sums of a row (entry c in partial c % 4) added as (0 + 2) + (1 + 3): the order
+ *  of the CUDA kernels' shuffles, and of their four registers. */
+PCL_MULTIGPU_HD PassSums
+combine (const PassSums* s)
+{
+  PassSums t;
+  t.x = (s[0].x + s[2].x) + (s[1].x + s[3].x);
+  t.y = (s[0].y + s[2].y) + (s[1].y + s[3].y);
+  t.z = (s[0].z + s[2].z) + (s[1].z + s[3].z);
+  t.w = (s[0].w + s[2].w) + (s[1].w + s[3].w);
+  return t;
+}
+
+/** \brief The update from the sums (the point unchanged where it has no weight). */
+PCL_MULTIGPU_HD SmoothPoint
+updated (const SmoothPoint& p, const PassSums& s, float scale)
+{
+  if (!(s.w > 0.f)) return p;
+  const float f = scale / s.w;
+  return SmoothPoint{p.x + f * s.x, p.y + f * s.y, p.z + f * s.z, 0.f};
+}
+
+/** \brief One Taubin update of point i: P holds the positions the neighbour indices refer to; neg_k =
+ *  weightScale(1 / sigma^2). The CUDA kernels compute it with these same functions and sums. */
 PCL_MULTIGPU_HD SmoothPoint
 taubinUpdate (const SmoothPoint* P, std::size_t i, const RowHeader& h, const std::int16_t* n16, const std::int32_t* n32,
-              float scale, float inv_sigma2)
+              float scale, float neg_k)
 {
   const SmoothPoint p = P[i];
-  float sx = 0.f, sy = 0.f, sz = 0.f, sw = 0.f;
-  for (int c = 0; c < h.count; ++c) {
-    const SmoothPoint q = P[rowNeighbour (h, i, n16, n32, c)];
-    const float dx = q.x - p.x, dy = q.y - p.y, dz = q.z - p.z;
-    const float w = inv_sigma2 > 0.f ? expf (-(dx * dx + dy * dy + dz * dz) * inv_sigma2) : 1.f;
-    sx += w * dx;
-    sy += w * dy;
-    sz += w * dz;
-    sw += w;
-  }
-  if (!(sw > 0.f)) return p;
-  const float f = scale / sw;
-  return SmoothPoint{p.x + f * sx, p.y + f * sy, p.z + f * sz, 0.f};
+  PassSums s[4];
+  for (int c = 0; c < h.count; ++c) addShare (s[c & 3], p, P[rowNeighbour (h, i, n16, n32, c)], neg_k);
+  return updated (p, combine (s), scale);
 }
 
 } // namespace multigpu

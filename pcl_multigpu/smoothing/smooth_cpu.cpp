@@ -22,10 +22,11 @@ public:
   pass (const SmoothPoint* in, SmoothPoint* out, std::size_t begin, std::size_t end, const RowHeader* hdr, const std::int16_t* n16,
         const std::int32_t* n32, float scale, float inv_sigma2) override
   {
+    const float neg_k = weightScale (inv_sigma2);
 #pragma omp parallel for schedule(static, 4096) num_threads(threads_)
     for (std::int64_t t = 0; t < static_cast<std::int64_t> (end - begin); ++t) {
       const std::size_t i = begin + static_cast<std::size_t> (t);
-      out[i] = taubinUpdate (in, i, hdr[t], n16, n32, scale, inv_sigma2);
+      out[i] = taubinUpdate (in, i, hdr[t], n16, n32, scale, neg_k);
     }
   }
 

@@ -84,6 +84,9 @@ public:
   void setStagedExchange (bool staged) { force_staged_ = staged; }
   /** \brief How the CUDA backend finds the Gabriel rows (the same rows every way; from the next build() on). */
   void setGabrielKernel (GabrielKernel kernel) { gabriel_kernel_ = kernel; }
+  /** \brief How the CUDA backend lays out the neighbour rows (the same bits every way; from the next
+   *  build() on). */
+  void setRowLayout (SmoothRowLayout layout) { row_layout_ = layout; }
 
   /** \brief Neighbourhoods of n points read at stride_bytes: the k nearest (k >= 1; fewer when the cloud
    *  has fewer other valid points; k <= 127), pruned by the elliptic Gabriel test with aspect ratio alpha
@@ -138,6 +141,7 @@ private:
   double mean_edge_ = 0.0;
   bool force_staged_ = false;
   GabrielKernel gabriel_kernel_ = GabrielKernel::WarpTest;
+  SmoothRowLayout row_layout_ = SmoothRowLayout::Automatic;
   int cur_ = 0;      ///< buffer holding the latest positions
   int pending_ = -1; ///< receive parity of halo values not yet scattered into buffer cur_, or -1
   SmoothTimings timings_;

@@ -1,4 +1,5 @@
 #include "pcl_multigpu/runtime/device_pool.h"
+#include "pcl_multigpu/runtime/env.h"
 
 #include <unistd.h>
 
@@ -397,8 +398,8 @@ defaultDevicePool ()
 {
   std::lock_guard<std::mutex> lock (g_default_mutex);
   if (g_default) return g_default;
-  const char* env = std::getenv ("PCL_MULTIGPU_DEVICES");
-  if (env && *env) {
+  const std::string env = detail::envDevices ();
+  if (!env.empty ()) {
     g_default = DevicePool::create (env);
   } else if (cuda::deviceCount () > 0) {
     g_default = DevicePool::create ("cuda");

@@ -1,28 +1,30 @@
 /** \file env.h
- *  \brief The environment switches of profiling runs and tests (PCL_MULTIGPU_TRACE, the A/B and sweep
- *  knobs of the kernels), read where they are used; the callers cache them where they are read often. */
+ *  \brief The engine's two environment variables, read here and nowhere else: PCL_MULTIGPU_DEVICES (the
+ *  default pool's devices, defaultDevicePool()) and PCL_MULTIGPU_TRACE (phase timings on stderr,
+ *  trace.h). Every other setting is an option of the class that uses it. */
 #pragma once
 
 #include <cstdlib>
+#include <string>
 
 namespace pcl {
 namespace multigpu {
 namespace detail {
 
-/** \brief Whether the variable is set to something other than empty or "0". */
-inline bool
-envFlag (const char* name)
+/** \brief PCL_MULTIGPU_DEVICES, empty when it is not set. */
+inline std::string
+envDevices ()
 {
-  const char* v = std::getenv (name);
-  return v && *v && *v != '0';
+  const char* v = std::getenv ("PCL_MULTIGPU_DEVICES");
+  return v ? std::string (v) : std::string ();
 }
 
-/** \brief The variable's value as a number, `fallback` when it is not set (or empty). */
-inline double
-envNumber (const char* name, double fallback)
+/** \brief Whether PCL_MULTIGPU_TRACE is set to something other than empty or "0". */
+inline bool
+envTrace ()
 {
-  const char* v = std::getenv (name);
-  return v && *v ? std::atof (v) : fallback;
+  const char* v = std::getenv ("PCL_MULTIGPU_TRACE");
+  return v && *v && *v != '0';
 }
 
 } // namespace detail

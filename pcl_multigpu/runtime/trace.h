@@ -14,7 +14,7 @@ namespace detail {
 inline bool
 traceOn ()
 {
-  static const bool on = envFlag ("PCL_MULTIGPU_TRACE");
+  static const bool on = envTrace ();
   return on;
 }
 

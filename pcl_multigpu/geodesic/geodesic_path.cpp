@@ -130,7 +130,7 @@ GeodesicPathSolver::nearest (float x, float y, float z) const
   std::uint64_t scratch;
   std::int32_t idx = -1;
   float d2;
-  return grid_.knn (x, y, z, 1, INFINITY, &scratch, &idx, &d2) > 0 ? idx : -1;
+  return hostKnn (grid_, x, y, z, 1, INFINITY, &scratch, &idx, &d2) > 0 ? idx : -1;
 }
 
 /** \brief Neighbour lists kept from one iteration of the refinement to the next (the path's points move
@@ -264,7 +264,7 @@ GeodesicPathSolver::neighbours (NeighbourCache* cache, std::size_t i, const doub
   const float x = static_cast<float> (q[0]), y = static_cast<float> (q[1]), z = static_cast<float> (q[2]);
   if (!cache) {
     std::uint64_t scratch[K];
-    const int c = grid_.knn (x, y, z, k, INFINITY, scratch, idx, d2);
+    const int c = hostKnn (grid_, x, y, z, k, INFINITY, scratch, idx, d2);
     for (int e = 0; e < c; ++e)
       for (int a = 0; a < 3; ++a) {
         pts[3 * e + a] = xyz_[3 * static_cast<std::size_t> (idx[e]) + a];
@@ -442,8 +442,8 @@ GeodesicPathSolver::neighbours (NeighbourCache* cache, std::size_t i, const doub
   std::int32_t fi[K];
   float fd[K];
   int c = 0;
-  if (cap2 < INFINITY) c = grid_.knn (x, y, z, K, cap2 * (1.f + 1e-4f) + std::numeric_limits<float>::min (), scratch, fi, fd);
-  if (c < K) c = grid_.knn (x, y, z, K, INFINITY, scratch, fi, fd); // no bound, or (never expected) short of K within it
+  if (cap2 < INFINITY) c = hostKnn (grid_, x, y, z, K, cap2 * (1.f + 1e-4f) + std::numeric_limits<float>::min (), scratch, fi, fd);
+  if (c < K) c = hostKnn (grid_, x, y, z, K, INFINITY, scratch, fi, fd); // no bound, or (never expected) short of K within it
   std::int32_t* ids = &L.id[i * K];
   float* s = &L.xyz[3 * i * K];
   float* sn = &L.nrm[3 * i * K];

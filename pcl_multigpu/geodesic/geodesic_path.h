@@ -31,6 +31,7 @@
 
 #include "pcl_multigpu/geodesic/geodesic_distance.h"
 #include "pcl_multigpu/grid/host_grid.h"
+#include "pcl_multigpu/knn/host_knn.h"
 
 namespace pcl {
 namespace multigpu {

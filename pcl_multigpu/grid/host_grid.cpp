@@ -6,7 +6,6 @@
 #include <cmath>
 
 #include "pcl_multigpu/grid/device_grid.h"
-#include "pcl_multigpu/knn/knn_kernel.h"
 #include "pcl_multigpu/runtime/error.h"
 
 #ifdef _OPENMP
@@ -53,28 +52,6 @@ HostGrid::build (const char* xyz, std::size_t n, std::size_t stride, GridParams&
     params = rescaleGrid (params, factor);
     buildOnce (xyz, n, stride, params);
   }
-}
-
-int
-HostGrid::knn (float x, float y, float z, int k, float cap2, std::uint64_t* scratch, std::int32_t* idx, float* d2) const
-{
-  const int kk = std::min<int> (k, static_cast<int> (points_.size ()));
-  KnnList list{scratch, kk, 0};
-  knnSearch (view (), x, y, z, cap2, list);
-  list.write (idx, d2);
-  return list.count;
-}
-
-std::size_t
-HostGrid::radius (float x, float y, float z, float r, std::vector<std::int32_t>& idx, std::vector<float>& d2) const
-{
-  const GridView g = view ();
-  const std::size_t n = radiusCount (g, x, y, z, r);
-  const std::size_t at = idx.size ();
-  idx.resize (at + n);
-  d2.resize (at + n);
-  radiusFill (g, x, y, z, r, idx.data () + at, d2.data () + at);
-  return n;
 }
 
 GridView

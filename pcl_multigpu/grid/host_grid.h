@@ -1,7 +1,8 @@
 /** \file host_grid.h
  *  \brief HostGrid: the grid in host memory, searched one query at a time from any thread, without the
  *  device pool. The CPU backend's replicas are HostGrids; the PCL adapters use one to answer per-point
- *  calls on arbitrary points with no device round trip. Same functors (knn_kernel.h), same answers. */
+ *  calls on arbitrary points with no device round trip (knn/host_knn.h: the same functors as KnnIndex, the
+ *  same answers). */
 #pragma once
 
 #include <cstddef>
@@ -22,12 +23,6 @@ public:
   void build (const float* xyz, std::size_t n, std::size_t stride_bytes, int k_hint = 16, double cell_size = 0.0, int threads = 0);
   /** \brief Build with given parameters; when refine, adjust the cell edge as KnnIndex does (refineFactor). */
   void build (const char* xyz, std::size_t n, std::size_t stride, GridParams& params, bool refine, double target, int threads);
-
-  /** \brief Exact kNN (squared distance < cap2) of one query: writes min(k, validSize()) entries, returns
-   *  how many were found. scratch holds k entries. */
-  int knn (float x, float y, float z, int k, float cap2, std::uint64_t* scratch, std::int32_t* idx, float* d2) const;
-  /** \brief Every point with squared distance < radius^2, in grid order (unsorted), appended. */
-  std::size_t radius (float x, float y, float z, float radius, std::vector<std::int32_t>& idx, std::vector<float>& d2) const;
 
   /** \brief The view the functors read. */
   GridView view () const;

@@ -15,6 +15,7 @@
 #include <vector>
 
 #include "pcl_multigpu/grid/host_grid.h"
+#include "pcl_multigpu/knn/host_knn.h"
 #include "pcl_multigpu/knn/knn_index.h"
 #include "pcl_multigpu/runtime/device_pool.h"
 

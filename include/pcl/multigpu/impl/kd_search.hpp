@@ -583,7 +583,7 @@ MultiGpuKdSearch<PointT>::knnHost (const PointT& point, int k, Indices& k_indice
   scratch.resize (static_cast<std::size_t> (std::max (1, kk)));
   k_indices.resize (static_cast<std::size_t> (kk));
   k_sqr_distances.resize (static_cast<std::size_t> (kk));
-  const int found = grid->knn (point.x, point.y, point.z, kk, INFINITY, scratch.data (), k_indices.data (), k_sqr_distances.data ());
+  const int found = hostKnn (*grid, point.x, point.y, point.z, kk, INFINITY, scratch.data (), k_indices.data (), k_sqr_distances.data ());
   k_indices.resize (static_cast<std::size_t> (found));
   k_sqr_distances.resize (static_cast<std::size_t> (found));
   toCloudNumbering (k_indices.data (), k_indices.size ());
@@ -757,12 +757,12 @@ MultiGpuKdSearch<PointT>::radiusHost (const PointT& point, double radius, unsign
     scratch.resize (max_nn);
     k_indices.resize (max_nn);
     k_sqr_distances.resize (max_nn);
-    const int found = grid->knn (point.x, point.y, point.z, static_cast<int> (max_nn), r * r, scratch.data (), k_indices.data (),
+    const int found = hostKnn (*grid, point.x, point.y, point.z, static_cast<int> (max_nn), r * r, scratch.data (), k_indices.data (),
                                  k_sqr_distances.data ());
     k_indices.resize (static_cast<std::size_t> (found));
     k_sqr_distances.resize (static_cast<std::size_t> (found));
   } else {
-    grid->radius (point.x, point.y, point.z, r, k_indices, k_sqr_distances);
+    hostRadius (*grid, point.x, point.y, point.z, r, k_indices, k_sqr_distances);
     if (sorted_results_) {
       thread_local std::vector<std::pair<float, index_t>> row;
       row.resize (k_indices.size ());

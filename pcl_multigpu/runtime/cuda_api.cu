@@ -1,5 +1,6 @@
 #include "pcl_multigpu/runtime/cuda_api.h"
 #include "pcl_multigpu/runtime/cuda_check.cuh"
+#include "pcl_multigpu/runtime/launch.cuh"
 
 namespace pcl {
 namespace multigpu {
@@ -41,15 +42,26 @@ void destroyStream (void* stream) noexcept { if (stream) (void) cudaStreamDestro
 void streamSynchronize (void* stream) { PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (static_cast<cudaStream_t> (stream))); }
 
 void*
-deviceMalloc (std::size_t bytes)
+deviceMalloc (int ordinal, std::size_t bytes)
 {
   if (bytes == 0) return nullptr;
+  const detail::ScopedDevice on (ordinal);
   void* p = nullptr;
   PCL_MULTIGPU_CUDA_CHECK (cudaMalloc (&p, bytes));
   return p;
 }
 
-void deviceFree (void* ptr) noexcept { if (ptr) (void) cudaFree (ptr); }
+void
+deviceFree (int ordinal, void* ptr) noexcept
+{
+  if (!ptr) return;
+  int previous = 0;
+  const bool known = cudaGetDevice (&previous) == cudaSuccess;
+  if (!known || previous != ordinal) (void) cudaSetDevice (ordinal);
+  (void) cudaFree (ptr);
+  if (known && previous != ordinal) (void) cudaSetDevice (previous);
+  (void) cudaGetLastError ();
+}
 
 void*
 hostMalloc (std::size_t bytes)

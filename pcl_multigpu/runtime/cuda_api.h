@@ -27,10 +27,10 @@ void* createStream ();
 void destroyStream (void* stream) noexcept;
 /** \brief Wait for all work issued on the stream. */
 void streamSynchronize (void* stream);
-/** \brief cudaMalloc on the current device (0 bytes gives nullptr). */
-void* deviceMalloc (std::size_t bytes);
-/** \brief cudaFree (never throws). */
-void deviceFree (void* ptr) noexcept;
+/** \brief cudaMalloc on device `ordinal`, the current device restored after (0 bytes gives nullptr). */
+void* deviceMalloc (int ordinal, std::size_t bytes);
+/** \brief cudaFree of memory of device `ordinal`, the current device restored after (never throws). */
+void deviceFree (int ordinal, void* ptr) noexcept;
 /** \brief Pinned host memory (cudaMallocHost). */
 void* hostMalloc (std::size_t bytes);
 /** \brief Free pinned host memory (never throws). */

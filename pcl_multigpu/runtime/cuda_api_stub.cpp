@@ -21,8 +21,8 @@ void memGetInfo (std::size_t&, std::size_t&) { notBuilt (); }
 void* createStream () { notBuilt (); }
 void destroyStream (void*) noexcept {}
 void streamSynchronize (void*) { notBuilt (); }
-void* deviceMalloc (std::size_t) { notBuilt (); }
-void deviceFree (void*) noexcept {}
+void* deviceMalloc (int, std::size_t) { notBuilt (); }
+void deviceFree (int, void*) noexcept {}
 void* hostMalloc (std::size_t) { notBuilt (); }
 void hostFree (void*) noexcept {}
 void memcpyAsync (void*, const void*, std::size_t, void*) { notBuilt (); }

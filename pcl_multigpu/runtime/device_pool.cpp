@@ -56,8 +56,7 @@ allocate (const Device& device, std::size_t bytes)
 {
   if (bytes == 0) return nullptr;
   if (device.isCuda ()) {
-    cuda::setDevice (device.ordinal);
-    return cuda::deviceMalloc (bytes);
+    return cuda::deviceMalloc (device.ordinal, bytes); // the caller's current device left as it was
   }
   void* p = std::aligned_alloc (64, (bytes + 63) / 64 * 64);
   if (!p) throw std::bad_alloc ();
@@ -69,11 +68,7 @@ deallocate (const Device& device, void* ptr) noexcept
 {
   if (!ptr) return;
   if (device.isCuda ()) {
-    try {
-      cuda::setDevice (device.ordinal);
-    } catch (...) {
-    }
-    cuda::deviceFree (ptr);
+    cuda::deviceFree (device.ordinal, ptr); // the caller's current device left as it was
   } else {
     std::free (ptr);
   }

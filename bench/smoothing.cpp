@@ -3,7 +3,7 @@
 // the achieved bandwidth of a pass; pcl::MovingLeastSquares and the filter side by side on a smaller input.
 //
 //   smoothing [--n 100827698] [--iterations 500] [--alpha 0.25] [--k 40] [--devices SPEC]...
-//             [--mls-n 200000] [--no-mls]
+//             [--mls-n 200000] [--no-mls] [--portable: SmoothArithmetic::Portable on CUDA]
 //   smoothing --sigma-sweep [--devices SPEC]    (how the default sigma was chosen)
 //
 // Bytes of a pass (METHOD.md: count first): every point is read (16 B) and written (16 B), its row header
@@ -50,7 +50,7 @@ sphereRms (const float* xyz, std::size_t n, std::size_t stride_floats)
 }
 
 void
-runEngine (const std::string& spec, std::size_t n, int k, float alpha, int iterations)
+runEngine (const std::string& spec, std::size_t n, int k, float alpha, int iterations, bool portable)
 {
   const float spacing = std::sqrt (4.f * 3.14159265f / static_cast<float> (n));
   const float noise = spacing; // noise of the order of the sample spacing, as in a scan
@@ -58,6 +58,7 @@ runEngine (const std::string& spec, std::size_t n, int k, float alpha, int itera
   const double rms0 = sphereRms (xyz.data (), n, 3);
   DevicePool::Ptr pool = DevicePool::create (spec);
   TaubinSmoother s (pool);
+  if (portable) s.setArithmetic (pcl::multigpu::SmoothArithmetic::Portable); // the CPU backend's 2^x on CUDA
   double t0 = nowMs ();
   s.build (xyz.data (), n, 12, k, alpha);
   const double build_ms = nowMs () - t0;
@@ -177,7 +178,7 @@ main (int argc, char** argv)
       sigmaSweep (specs[0]);
       return 0;
     }
-    for (const std::string& spec : specs) runEngine (spec, n, k, alpha, iterations);
+    for (const std::string& spec : specs) runEngine (spec, n, k, alpha, iterations, bench::flag (argc, argv, "--portable"));
     if (!bench::flag (argc, argv, "--no-mls")) runMls (std::stoull (bench::arg (argc, argv, "--mls-n", "200000")));
   } catch (const std::exception& e) {
     std::fprintf (stderr, "smoothing: %s\n", e.what ());

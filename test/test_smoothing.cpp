@@ -426,10 +426,12 @@ TEST_P (Smoothing, EncodeRejectsRowsOverTheLimit)
 }
 
 Cloud
-smoothedWith (const Cloud& in, DevicePool::Ptr pool, pcl::multigpu::SmoothRowLayout layout)
+smoothedWith (const Cloud& in, DevicePool::Ptr pool, pcl::multigpu::SmoothRowLayout layout,
+              pcl::multigpu::SmoothArithmetic arithmetic = pcl::multigpu::SmoothArithmetic::Portable)
 {
   TaubinSmoother s (pool);
   s.setRowLayout (layout);
+  s.setArithmetic (arithmetic);
   s.build (in.data (), size (in), 12, 40, 0.65f);
   s.smooth (6, 0.63f, -0.64f, 0.05);
   Cloud out = in;
@@ -441,7 +443,8 @@ TEST_P (Smoothing, EveryBackendAndLayoutGivesTheSameBits)
 {
   // One arithmetic (gabriel_kernel.h's taubinUpdate): this backend, with either row layout on CUDA
   // (strided rows a thread a point, packed rows four lanes a point), gives the bits of the CPU backend,
-  // NaN holes included.
+  // NaN holes included, with SmoothArithmetic::Portable; with Fast (the SFU's 2^x, the CUDA default) it
+  // is within 1e-6 of them, and Fast's layouts agree with each other bit for bit.
   using pcl::multigpu::SmoothRowLayout;
   Cloud c = noisySphere (30000, 0.01f, 21);
   for (std::size_t i = 0; i < 30; ++i) c[3 * (911 * i + 3)] = NAN;
@@ -454,6 +457,14 @@ TEST_P (Smoothing, EveryBackendAndLayoutGivesTheSameBits)
     const Cloud got = smoothedWith (c, pool_, layout);
     EXPECT_EQ (0, std::memcmp (cpu.data (), got.data (), c.size () * sizeof (float))) << "layout " << static_cast<int> (layout);
   }
+  if (!pool_->device (0).isCuda ()) return;
+  const Cloud fast = smoothedWith (c, pool_, SmoothRowLayout::Automatic, pcl::multigpu::SmoothArithmetic::Fast);
+  const Cloud fast_packed = smoothedWith (c, pool_, SmoothRowLayout::Packed, pcl::multigpu::SmoothArithmetic::Fast);
+  EXPECT_EQ (0, std::memcmp (fast.data (), fast_packed.data (), c.size () * sizeof (float)));
+  double off = 0;
+  for (std::size_t t = 0; t < c.size (); ++t)
+    if (std::isfinite (c[t])) off = std::max (off, std::abs (double (fast[t]) - cpu[t]));
+  EXPECT_LT (off, 1e-6);
 }
 
 TEST_P (Smoothing, PassesAgreeOnEveryRowLength)
@@ -512,7 +523,8 @@ TEST_P (Smoothing, PassesAgreeOnEveryRowLength)
     EXPECT_LT (worst, 2e-6) << inv_sigma2;
     if (!cuda) continue;
     for (SmoothRowLayout layout : {SmoothRowLayout::Automatic, SmoothRowLayout::Packed}) {
-      const std::vector<pcl::multigpu::SmoothPoint> got = run (*pool_, d::makeCudaSmoothDevice (*pool_, 0, layout));
+      const std::vector<pcl::multigpu::SmoothPoint> got =
+          run (*pool_, d::makeCudaSmoothDevice (*pool_, 0, layout, pcl::multigpu::SmoothArithmetic::Portable));
       EXPECT_EQ (0, std::memcmp (want.data (), got.data (), n * sizeof (pcl::multigpu::SmoothPoint)))
           << "layout " << static_cast<int> (layout) << ", inv_sigma2 " << inv_sigma2;
     }

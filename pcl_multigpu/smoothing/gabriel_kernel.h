@@ -153,17 +153,32 @@ pow2 (int e)
 #endif
 }
 
-/** \brief 2^x for x <= 0 (the weights' range), the same bits on every backend: x = n + f with n = rint(x)
- *  and |f| <= 1/2 (exact), 2^f by Cephes' degree-6 polynomial in Horner form with fused multiply-adds
- *  (relative error under 2e-7), times 2^n exactly. Below -126 it is 0: a weight under 2^-126 (a neighbour
- *  more than ~9.3 sigma away) is none, never subnormal; x in [-126, 0] never makes one. The SFU's
- *  ex2.approx, which the CUDA pass used before, has no documented bits to match on the host. */
+/** \brief A float's bits. */
+PCL_MULTIGPU_HD std::uint32_t
+bitsOf (float f)
+{
+#if defined(__CUDA_ARCH__)
+  return __float_as_uint (f);
+#else
+  std::uint32_t b;
+  std::memcpy (&b, &f, sizeof b);
+  return b;
+#endif
+}
+
+/** \brief 2^x for x <= 0 (the weights' range), the same bits on every backend: x = n + f with n the
+ *  nearest integer (x + 1.5 * 2^23 rounds it into the low mantissa bits: no conversion instruction) and
+ *  |f| <= 1/2 (exact), 2^f by Cephes' degree-6 polynomial in Horner form with fused multiply-adds
+ *  (relative error under 2.5e-7), times 2^n exactly. Below -126 it is 0: a weight under 2^-126 (a
+ *  neighbour more than ~9.3 sigma away) is none, never subnormal; x in [-126, 0] never makes one. */
 PCL_MULTIGPU_HD float
 exp2Weight (float x)
 {
   if (!(x >= -126.f)) return 0.f;
   if (x > 0.f) x = 0.f;
-  const float n = rintf (x);
+  const float shifter = 12582912.f; // 1.5 * 2^23
+  const float t = x + shifter;
+  const float n = t - shifter;
   const float f = x - n;
   float p = 1.535336188319500e-4f;
   p = fmaRn (p, f, 1.339887440266574e-3f);
@@ -172,8 +187,32 @@ exp2Weight (float x)
   p = fmaRn (p, f, 2.402264791363012e-1f);
   p = fmaRn (p, f, 6.931472028550421e-1f);
   p = fmaRn (p, f, 1.f);
-  return p * pow2 (static_cast<int> (n));
+  const int e = static_cast<int> (static_cast<std::int32_t> (bitsOf (t) - bitsOf (shifter)));
+  return p * pow2 (e);
 }
+
+#if defined(__CUDACC__)
+/** \brief 2^x by the SFU alone (ex2.approx.ftz: a weight under 2^-126 is 0 rather than subnormal), the
+ *  CUDA pass's SmoothArithmetic::Fast. Its bits are the hardware's, with no documented definition to
+ *  match on the host. */
+__device__ __forceinline__ float
+exp2Sfu (float x)
+{
+  float r;
+  asm ("ex2.approx.ftz.f32 %0, %1;" : "=f"(r) : "f"(x));
+  return r;
+}
+#endif
+
+/** \brief Which 2^x the CUDA pass computes the weights with: Fast, the SFU's ex2.approx (the default:
+ *  the pass about 1.6x faster, measured on an H200, bench/RESULTS.md "smoothing"; within 2 ulp of 2^x, not
+ *  reproducible on the host); Portable, exp2Weight, which the CPU backend always runs: the same bits on
+ *  every backend. */
+enum class SmoothArithmetic
+{
+  Fast,
+  Portable
+};
 
 /** \brief The exponent's factor of a pass: w = 2^(d^2 * weightScale), -log2(e) / sigma^2 (inv_sigma2 = 0:
  *  uniform weights, 2^-0 = 1 exactly). */
@@ -189,13 +228,19 @@ struct PassSums
   float x = 0.f, y = 0.f, z = 0.f, w = 0.f;
 };
 
-/** \brief Neighbour q's share of p's update, added to s: w = 2^(|q - p|^2 * neg_k). */
+/** \brief Neighbour q's share of p's update, added to s: w = 2^(|q - p|^2 * neg_k), 2^x by exp2Weight or,
+ *  Fast on CUDA, by the SFU. */
+template <bool Fast = false>
 PCL_MULTIGPU_HD void
 addShare (PassSums& s, const SmoothPoint& p, const SmoothPoint& q, float neg_k)
 {
   const float dx = q.x - p.x, dy = q.y - p.y, dz = q.z - p.z;
   const float d2 = fmaRn (dz, dz, fmaRn (dy, dy, dx * dx));
+#if defined(__CUDA_ARCH__)
+  const float w = Fast ? exp2Sfu (d2 * neg_k) : exp2Weight (d2 * neg_k);
+#else
   const float w = exp2Weight (d2 * neg_k);
+#endif
   s.x = fmaRn (w, dx, s.x);
   s.y = fmaRn (w, dy, s.y);
   s.z = fmaRn (w, dz, s.z);
@@ -225,7 +270,8 @@ updated (const SmoothPoint& p, const PassSums& s, float scale)
 }
 
 /** \brief One Taubin update of point i: P holds the positions the neighbour indices refer to; neg_k =
- *  weightScale(1 / sigma^2). The CUDA kernels compute it with these same functions and sums. */
+ *  weightScale(1 / sigma^2). The CUDA kernels compute it with these same functions and sums (SmoothArithmetic::
+ *  Portable; Fast differs in 2^x alone). */
 PCL_MULTIGPU_HD SmoothPoint
 taubinUpdate (const SmoothPoint* P, std::size_t i, const RowHeader& h, const std::int16_t* n16, const std::int32_t* n32,
               float scale, float neg_k)

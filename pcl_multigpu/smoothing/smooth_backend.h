@@ -51,9 +51,10 @@ public:
 
 std::unique_ptr<SmoothDevice> makeCpuSmoothDevice (const DevicePool& pool, std::size_t i);
 /** \brief layout: how encode lays out the narrow rows (the same bits every way). Throws InvalidArgument in
- *  a CPU-only build. */
+ *  a CPU-only build. arithmetic: the weights' 2^x (the CPU backend always computes Portable). */
 std::unique_ptr<SmoothDevice> makeCudaSmoothDevice (const DevicePool& pool, std::size_t i,
-                                                    SmoothRowLayout layout = SmoothRowLayout::Automatic);
+                                                    SmoothRowLayout layout = SmoothRowLayout::Automatic,
+                                                    SmoothArithmetic arithmetic = SmoothArithmetic::Fast);
 /** \brief Whether logical devices a and b can copy to each other directly: always on the CPU (host
  *  memory); on CUDA when they are the same GPU or have peer access (enabled by this call, both ways).
  *  Otherwise the exchange is staged through pinned host memory. */

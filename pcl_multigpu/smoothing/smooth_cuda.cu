@@ -2,11 +2,12 @@
 // load (bound by L1's throughput: the rows' loads and the neighbours' gathers; the points are in cell
 // order, so a point's neighbours are mostly in the same cache lines), or four lanes a point where the rows
 // could not be strided; CUB for the halo lists. The arithmetic is gabriel_kernel.h's (taubinUpdate's
-// functions), which the CPU backend runs too.
+// functions), which the CPU backend runs too; SmoothArithmetic::Fast takes 2^x from the SFU instead.
 #include <cub/cub.cuh>
 
 #include <algorithm>
 #include <string>
+#include <type_traits>
 #include <vector>
 
 #include "pcl_multigpu/grid/device_grid.h"
@@ -56,9 +57,10 @@ reduceAndWrite (PassSums s, bool live, int lane, const SmoothPoint& p, float sca
 // A thread a point, its strided row read 8 entries (16 bytes) a load (kRowStrided: the pieces of a warp's
 // 32 rows interleaved, so that one load of a warp reads 512 consecutive bytes); wide rows an entry a load.
 // Entry c is summed into partial sum c % 4 and the partials combined as taubinUpdate does, so the bits
-// are the CPU's. A neighbour is read through the point's own address plus its 16-bit delta (one wide
+// are the CPU's (SmoothArithmetic::Portable). A neighbour is read through the point's own address plus its 16-bit delta (one wide
 // multiply-add, where the 64-bit position took four). At least 1280 / kPassBlock blocks an SM (the
 // register bound that keeps the occupancy up).
+template <bool Fast>
 __global__ void __launch_bounds__ (kPassBlock, 1280 / kPassBlock)
 passRowsKernel (const SmoothPoint* __restrict__ in, SmoothPoint* __restrict__ out, std::size_t begin, std::size_t n,
                 const RowHeader* __restrict__ hdr, const std::int16_t* __restrict__ n16, const std::int32_t* __restrict__ n32,
@@ -77,7 +79,7 @@ passRowsKernel (const SmoothPoint* __restrict__ in, SmoothPoint* __restrict__ ou
     for (int c0 = 0; c0 < count; c0 += 4)
 #pragma unroll
       for (int a = 0; a < 4; ++a)
-        if (c0 + a < count) addShare (sums[a], p, in[n32[h.start + c0 + a]], neg_k);
+        if (c0 + a < count) addShare<Fast> (sums[a], p, in[n32[h.start + c0 + a]], neg_k);
   } else {
     // kRowStrided: start counts pieces, piece b 32 pieces after piece b - 1.
     const uint4* row = reinterpret_cast<const uint4*> (n16) + h.start;
@@ -90,7 +92,7 @@ passRowsKernel (const SmoothPoint* __restrict__ in, SmoothPoint* __restrict__ ou
       const unsigned words[4] = {v.x, v.y, v.z, v.w};
 #pragma unroll
       for (int e = 0; e < 8; ++e)
-        if (c0 + e < count) addShare (sums[e % 4], p, at[(e & 1) ? hi (words[e / 2]) : lo (words[e / 2])], neg_k);
+        if (c0 + e < count) addShare<Fast> (sums[e % 4], p, at[(e & 1) ? hi (words[e / 2]) : lo (words[e / 2])], neg_k);
     }
   }
   out[i] = updated (p, combine (sums), scale);
@@ -99,6 +101,7 @@ passRowsKernel (const SmoothPoint* __restrict__ in, SmoothPoint* __restrict__ ou
 // Four lanes a point, on rows in entry order (the layout where the rows could not be strided): lane l
 // sums entries l, l + 4, ... (partial sum c % 4), reduced by shuffles in combine()'s order: the same bits
 // as passRowsKernel and the CPU.
+template <bool Fast>
 __global__ void __launch_bounds__ (kSmoothBlock)
 passLanesKernel (const SmoothPoint* __restrict__ in, SmoothPoint* __restrict__ out, std::size_t begin, std::size_t n,
                  const RowHeader* __restrict__ hdr, const std::int16_t* __restrict__ n16, const std::int32_t* __restrict__ n32,
@@ -116,7 +119,7 @@ passLanesKernel (const SmoothPoint* __restrict__ in, SmoothPoint* __restrict__ o
   for (int c = lane; c < h.count; c += 4) {
     const std::size_t j = h.kind == kRowWide ? static_cast<std::size_t> (n32[h.start + c])
                                  : static_cast<std::size_t> (static_cast<std::int64_t> (i) + n16[h.start + c]);
-    addShare (sums, p, in[j], neg_k);
+    addShare<Fast> (sums, p, in[j], neg_k);
   }
   reduceAndWrite<4> (sums, live, lane, p, scale, out, i);
 }
@@ -238,8 +241,8 @@ outsideKernel (const std::int32_t* nbr, std::size_t m, std::uint32_t begin, std:
 class CudaSmoothDevice : public SmoothDevice
 {
 public:
-  CudaSmoothDevice (const DevicePool& pool, std::size_t i, SmoothRowLayout layout)
-  : device_ (pool.device (i)), stream_ (static_cast<cudaStream_t> (pool.stream (i))), requested_ (layout)
+  CudaSmoothDevice (const DevicePool& pool, std::size_t i, SmoothRowLayout layout, SmoothArithmetic arithmetic)
+  : device_ (pool.device (i)), stream_ (static_cast<cudaStream_t> (pool.stream (i))), requested_ (layout), arithmetic_ (arithmetic)
   {
     PCL_MULTIGPU_CUDA_CHECK (cudaSetDevice (device_.ordinal));
     for (cudaEvent_t& e : events_) PCL_MULTIGPU_CUDA_CHECK (cudaEventCreate (&e));
@@ -256,10 +259,15 @@ public:
     const std::size_t n = end - begin;
     if (!n) return;
     const float neg_k = weightScale (inv_sigma2);
-    if (layout_ == kStrided)
-      passRowsKernel<<<blocksFor (n, kPassBlock), kPassBlock, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k);
-    else
-      passLanesKernel<<<smoothBlocks (n * 4), kSmoothBlock, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k);
+    auto launch = [&] (auto fast) {
+      constexpr bool F = decltype (fast)::value;
+      if (layout_ == kStrided)
+        passRowsKernel<F><<<blocksFor (n, kPassBlock), kPassBlock, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k);
+      else
+        passLanesKernel<F><<<smoothBlocks (n * 4), kSmoothBlock, 0, stream_>>> (in, out, begin, n, hdr, n16, n32, scale, neg_k);
+    };
+    if (arithmetic_ == SmoothArithmetic::Fast) launch (std::true_type ());
+    else launch (std::false_type ());
     PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("passKernel");
   }
 
@@ -422,6 +430,7 @@ private:
   cudaStream_t stream_;
   cudaEvent_t events_[8] = {};
   SmoothRowLayout requested_ = SmoothRowLayout::Automatic;
+  SmoothArithmetic arithmetic_ = SmoothArithmetic::Fast;
   /// How encode laid the narrow rows out: in entry order (passLanesKernel), or strided by warps in pieces
   /// of 8 entries (kRowStrided, passRowsKernel).
   enum Layout { kPacked, kStrided } layout_ = kPacked;
@@ -430,9 +439,9 @@ private:
 } // namespace
 
 std::unique_ptr<SmoothDevice>
-makeCudaSmoothDevice (const DevicePool& pool, std::size_t i, SmoothRowLayout layout)
+makeCudaSmoothDevice (const DevicePool& pool, std::size_t i, SmoothRowLayout layout, SmoothArithmetic arithmetic)
 {
-  return std::make_unique<CudaSmoothDevice> (pool, i, layout);
+  return std::make_unique<CudaSmoothDevice> (pool, i, layout, arithmetic);
 }
 
 bool

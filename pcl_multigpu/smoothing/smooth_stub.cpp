@@ -8,7 +8,7 @@ namespace multigpu {
 namespace detail {
 
 std::unique_ptr<SmoothDevice>
-makeCudaSmoothDevice (const DevicePool&, std::size_t, SmoothRowLayout)
+makeCudaSmoothDevice (const DevicePool&, std::size_t, SmoothRowLayout, SmoothArithmetic)
 {
   throw InvalidArgument ("pcl_multigpu was built without CUDA (PCL_MULTIGPU_WITH_CUDA=OFF): no CUDA device can be used");
 }

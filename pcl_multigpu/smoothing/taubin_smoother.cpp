@@ -113,7 +113,7 @@ TaubinSmoother::build (const float* xyz, std::size_t n, std::size_t stride, int 
   pool_->run ([&] (std::size_t d) {
     Part& p = *parts_[d];
     p.own = ranges[d];
-    p.dev = pool_->device (d).isCuda () ? detail::makeCudaSmoothDevice (*pool_, d, row_layout_) : detail::makeCpuSmoothDevice (*pool_, d);
+    p.dev = pool_->device (d).isCuda () ? detail::makeCudaSmoothDevice (*pool_, d, row_layout_, arithmetic_) : detail::makeCpuSmoothDevice (*pool_, d);
     detail::DeviceGrid& g = detail::KnnIndexAccess::grid (index_, d);
     p.edge_sum = detail::gabrielRows (g, p.own.begin, p.own.end, kk, alpha, index_.memoryBudget (d), gabriel_kernel_, p.offsets, p.nbr);
     p.P[0].reserve (pool_->device (d), nv_);

@@ -87,6 +87,10 @@ public:
   /** \brief How the CUDA backend lays out the neighbour rows (the same bits every way; from the next
    *  build() on). */
   void setRowLayout (SmoothRowLayout layout) { row_layout_ = layout; }
+  /** \brief How the CUDA backend computes the weights' 2^x (Fast by default; Portable: the CPU backend's
+   *  bits; from the next build() on). */
+  void setArithmetic (SmoothArithmetic arithmetic) { arithmetic_ = arithmetic; }
+  SmoothArithmetic getArithmetic () const { return arithmetic_; }
 
   /** \brief Neighbourhoods of n points read at stride_bytes: the k nearest (k >= 1; fewer when the cloud
    *  has fewer other valid points; k <= 127), pruned by the elliptic Gabriel test with aspect ratio alpha
@@ -142,6 +146,7 @@ private:
   bool force_staged_ = false;
   GabrielKernel gabriel_kernel_ = GabrielKernel::WarpTest;
   SmoothRowLayout row_layout_ = SmoothRowLayout::Automatic;
+  SmoothArithmetic arithmetic_ = SmoothArithmetic::Fast;
   int cur_ = 0;      ///< buffer holding the latest positions
   int pending_ = -1; ///< receive parity of halo values not yet scattered into buffer cur_, or -1
   SmoothTimings timings_;

@@ -52,13 +52,18 @@ set (ENGINE_SOURCES
   pcl_multigpu/runtime/error.cpp
   pcl_multigpu/runtime/device_pool.cpp
   pcl_multigpu/grid/grid.cpp
+  pcl_multigpu/grid/grid_cpu.cpp
+  pcl_multigpu/grid/host_grid.cpp
+  pcl_multigpu/knn/host_knn.cpp
   pcl_multigpu/knn/knn_index.cpp
   pcl_multigpu/knn/knn_cpu.cpp
-  pcl_multigpu/knn/host_grid.cpp
+  pcl_multigpu/normals/normal_estimation.cpp
+  pcl_multigpu/normals/normals_cpu.cpp
   pcl_multigpu/orientation/normal_orientation.cpp
   pcl_multigpu/orientation/boruvka_cpu.cpp
   pcl_multigpu/smoothing/taubin_smoother.cpp
   pcl_multigpu/smoothing/smooth_cpu.cpp
+  pcl_multigpu/smoothing/gabriel_rows_cpu.cpp
   pcl_multigpu/geodesic/geodesic_distance.cpp
   pcl_multigpu/geodesic/geodesic_path.cpp
   pcl_multigpu/segmentation/host_search.cpp
@@ -73,10 +78,13 @@ set (ENGINE_SOURCES
   pcl_multigpu/icp/icp_engine.cpp
   pcl_multigpu/icp/icp_cpu.cpp)
 if (PCL_MULTIGPU_WITH_CUDA)
-  list (APPEND ENGINE_SOURCES pcl_multigpu/runtime/cuda_api.cu pcl_multigpu/knn/knn_cuda.cu pcl_multigpu/orientation/boruvka_cuda.cu
-       pcl_multigpu/smoothing/smooth_cuda.cu pcl_multigpu/icp/icp_cuda.cu pcl_multigpu/geodesic/sssp_cuda.cu)
+  list (APPEND ENGINE_SOURCES pcl_multigpu/runtime/cuda_api.cu pcl_multigpu/grid/grid_cuda.cu pcl_multigpu/knn/knn_cuda.cu
+       pcl_multigpu/normals/normals_cuda.cu pcl_multigpu/orientation/boruvka_cuda.cu
+       pcl_multigpu/smoothing/gabriel_rows_cuda.cu pcl_multigpu/smoothing/smooth_cuda.cu pcl_multigpu/icp/icp_cuda.cu pcl_multigpu/geodesic/sssp_cuda.cu
+       pcl_multigpu/geodesic/sssp_batch_cuda.cu)
 else ()
-  list (APPEND ENGINE_SOURCES pcl_multigpu/runtime/cuda_api_stub.cpp pcl_multigpu/knn/knn_cuda_stub.cpp
+  list (APPEND ENGINE_SOURCES pcl_multigpu/runtime/cuda_api_stub.cpp pcl_multigpu/grid/grid_cuda_stub.cpp
+       pcl_multigpu/knn/knn_cuda_stub.cpp pcl_multigpu/normals/normals_stub.cpp
        pcl_multigpu/orientation/boruvka_stub.cpp pcl_multigpu/smoothing/smooth_stub.cpp
        pcl_multigpu/icp/icp_stub.cpp pcl_multigpu/geodesic/sssp_stub.cpp)
 endif ()
@@ -90,7 +98,8 @@ target_include_directories (pcl_multigpu_engine PUBLIC
   $<BUILD_INTERFACE:${PROJECT_BINARY_DIR}/include>
   $<INSTALL_INTERFACE:${CMAKE_INSTALL_INCLUDEDIR}>)
 target_compile_options (pcl_multigpu_engine PRIVATE
-  $<$<COMPILE_LANGUAGE:CXX>:-Wall -Wextra>
+  # -ffp-contract=off: the host rounds every product and sum as the CUDA build (--fmad=false) does.
+  $<$<COMPILE_LANGUAGE:CXX>:-Wall -Wextra -ffp-contract=off>
   # --fmad=false: no contraction of a*b+c into FMA, so that distances, dot products and transforms round
   # exactly as on the host (the CPU backend, FLANN, PCL): the same neighbours and distances bit for bit.
   $<$<COMPILE_LANGUAGE:CUDA>:--expt-relaxed-constexpr -lineinfo --fmad=false>)

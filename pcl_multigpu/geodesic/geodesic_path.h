@@ -30,7 +30,8 @@
 #include <vector>
 
 #include "pcl_multigpu/geodesic/geodesic_distance.h"
-#include "pcl_multigpu/knn/host_grid.h"
+#include "pcl_multigpu/grid/host_grid.h"
+#include "pcl_multigpu/knn/host_knn.h"
 
 namespace pcl {
 namespace multigpu {

@@ -1,4 +1,5 @@
 #include "pcl_multigpu/runtime/device_pool.h"
+#include "pcl_multigpu/runtime/env.h"
 
 #include <unistd.h>
 
@@ -55,8 +56,7 @@ allocate (const Device& device, std::size_t bytes)
 {
   if (bytes == 0) return nullptr;
   if (device.isCuda ()) {
-    cuda::setDevice (device.ordinal);
-    return cuda::deviceMalloc (bytes);
+    return cuda::deviceMalloc (device.ordinal, bytes); // the caller's current device left as it was
   }
   void* p = std::aligned_alloc (64, (bytes + 63) / 64 * 64);
   if (!p) throw std::bad_alloc ();
@@ -68,11 +68,7 @@ deallocate (const Device& device, void* ptr) noexcept
 {
   if (!ptr) return;
   if (device.isCuda ()) {
-    try {
-      cuda::setDevice (device.ordinal);
-    } catch (...) {
-    }
-    cuda::deviceFree (ptr);
+    cuda::deviceFree (device.ordinal, ptr); // the caller's current device left as it was
   } else {
     std::free (ptr);
   }
@@ -397,8 +393,8 @@ defaultDevicePool ()
 {
   std::lock_guard<std::mutex> lock (g_default_mutex);
   if (g_default) return g_default;
-  const char* env = std::getenv ("PCL_MULTIGPU_DEVICES");
-  if (env && *env) {
+  const std::string env = detail::envDevices ();
+  if (!env.empty ()) {
     g_default = DevicePool::create (env);
   } else if (cuda::deviceCount () > 0) {
     g_default = DevicePool::create ("cuda");

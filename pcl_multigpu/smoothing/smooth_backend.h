@@ -30,7 +30,7 @@ public:
   virtual void encode (const std::int64_t* offsets, const std::int32_t* nbr, std::size_t begin, std::size_t rows,
                        DeviceBuffer<RowHeader>& hdr, DeviceBuffer<std::int16_t>& n16, DeviceBuffer<std::int32_t>& n32) = 0;
   /** \brief The points back in input order: out[i] = in[where[i]] for i < n, NaN (so w != 0) where
-   *  where[i] is ~0 (an invalid point); `where` as GridReplica::positions(). */
+   *  where[i] is ~0 (an invalid point); `where` as DeviceGrid::positions(). */
   virtual void unpermute (const SmoothPoint* in, const std::uint32_t* where, std::size_t n, SmoothPoint* out) = 0;
   /** \brief dst[t] = src[idx[t]], t < n. */
   virtual void gather (const SmoothPoint* src, const std::uint32_t* idx, std::size_t n, SmoothPoint* dst) = 0;
@@ -50,8 +50,11 @@ public:
 };
 
 std::unique_ptr<SmoothDevice> makeCpuSmoothDevice (const DevicePool& pool, std::size_t i);
-/** \brief Throws InvalidArgument in a CPU-only build. */
-std::unique_ptr<SmoothDevice> makeCudaSmoothDevice (const DevicePool& pool, std::size_t i);
+/** \brief layout: how encode lays out the narrow rows (the same bits every way). Throws InvalidArgument in
+ *  a CPU-only build. arithmetic: the weights' 2^x (the CPU backend always computes Portable). */
+std::unique_ptr<SmoothDevice> makeCudaSmoothDevice (const DevicePool& pool, std::size_t i,
+                                                    SmoothRowLayout layout = SmoothRowLayout::Automatic,
+                                                    SmoothArithmetic arithmetic = SmoothArithmetic::Fast);
 /** \brief Whether logical devices a and b can copy to each other directly: always on the CPU (host
  *  memory); on CUDA when they are the same GPU or have peer access (enabled by this call, both ways).
  *  Otherwise the exchange is staged through pinned host memory. */

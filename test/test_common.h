@@ -90,32 +90,6 @@ specName (const testing::TestParamInfo<std::string>& info)
   return s;
 }
 
-/** \brief Sets an environment variable for a scope, then puts back what was there (a caller's setting
- *  must outlive the test: gtest runs every instance of a test before the next test). */
-class EnvSetting
-{
-public:
-  EnvSetting (const char* name, const char* value) : name_ (name)
-  {
-    const char* old = getenv (name);
-    had_ = old != nullptr;
-    if (had_) old_ = old;
-    setenv (name, value, 1);
-  }
-  ~EnvSetting ()
-  {
-    if (had_) setenv (name_, old_.c_str (), 1);
-    else unsetenv (name_);
-  }
-  EnvSetting (const EnvSetting&) = delete;
-  EnvSetting& operator= (const EnvSetting&) = delete;
-
-private:
-  const char* name_;
-  bool had_ = false;
-  std::string old_;
-};
-
 enum class Shape { Uniform, Clustered, Duplicates, Planar, Anisotropic };
 
 inline const char*

@@ -526,9 +526,8 @@ namespace {
 constexpr int kMaxLanes = 16; ///< concurrent searches a GPU: enough to hide a round's launch and sync latency
 constexpr int kMaxBatch = 2048; ///< concurrent A* searches (blocks) a device in paths(), memory permitting
 /** \brief Batches from this size on go to the batch engine (a block a search); smaller ones to the lanes
- *  (a grid-wide search each, up to kMaxLanes at once). Run 18 (H100, 1M sphere): an A* path 9.6 ms on a
- *  lane; GeodesicPath's batch of one through the engine 25.6 ms with its refinement (15.1 ms through a
- *  lane in run 11). The threshold itself is not swept. */
+ *  (a grid-wide search each, up to kMaxLanes at once): a single path was measured faster on a lane than
+ *  through the engine (bench/RESULTS.md, geodesic). The threshold itself is not swept. */
 constexpr std::int64_t kEngineFrom = 16;
 
 /** \brief Logical device d's copy of the graph (CUDA), made on first use; p.lock held. */

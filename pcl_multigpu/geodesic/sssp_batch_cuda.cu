@@ -305,11 +305,8 @@ class CudaSsspBatch : public SsspBatch
   /** \brief Bucket widths of the path searches, in mean edge lengths. Narrow: inside a bucket the search
    *  is Bellman-Ford (a point improved again each time a shorter, many-hop path reaches it), and an A*
    *  key varies little across its lens (landmarks: even less), so wide buckets multiply the work; a
-   *  filter round costs only its pile. Counted on the 1M sphere by bench/geodesic --bucket-work (the
-   *  engine emulated on the host, 40 pairs): edges scanned a path 3.89M / 0.98M / 0.87M / 0.78M at 32 /
-   *  1 / 0.5 / 0.25 edges (313 / 402 / 517 / 712 rounds) Euclidean, 7.07M / 0.66M / 0.35M / 0.23M / 0.17M
-   *  at 32 / 1 / 0.5 / 0.25 / 0.125 (314 / 420 / 503 / 635 / 834 rounds) with 32 landmarks (run 18 ran
-   *  32: 7.2 s / 21.1 s for 10,000 paths). */
+   *  filter round costs only its pile. The widths were chosen by the edges scanned a path, counted by
+   *  bench/geodesic --bucket-work (bench/RESULTS.md, geodesic). */
   static constexpr double kWidthEuclidean = 0.5, kWidthLandmarks = 0.25;
   static constexpr int kMaxCall = 1 << 16; ///< searches a call (host arrays grow to the call's size)
 

@@ -306,7 +306,7 @@ TaubinSmoother::result (float* xyz, std::size_t stride) const
   if (pool_->size () == 1) {
     // One device: the points put back in input order there (a gather through the grid's positions, the
     // invalid points' entries NaN: w != 0), then written in order (the scatter through order_ into the
-    // caller's array, random writes, took ~400 ms of the 421 ms download at 100.8M points, run 25, H100).
+    // caller's array, random writes, was most of the download: bench/HISTORY.md, smoothing).
     // The other pass buffer holds them when it has room for every input point (it is scratch between
     // passes on one device), else a buffer of n points. On the device's own worker (its stream and its
     // current device, as every other call: the caller's thread may have another GPU current).
@@ -331,8 +331,8 @@ TaubinSmoother::result (float* xyz, std::size_t stride) const
     });
     return;
   }
-  // Several devices: each device's range by chunks (a 1.6 GB staging vector, zeroed and then copied into
-  // pageable memory, took 929-960 ms at 100.8M points, run 22), scattered through the sorted order; a CPU
+  // Several devices: each device's range by chunks (a whole staging vector, zeroed and then copied into
+  // pageable memory, was measured slower: bench/HISTORY.md), scattered through the sorted order; a CPU
   // device's range scattered in place, by its own threads. The devices' workers scatter at once: the
   // host's threads shared out among them.
   const std::vector<std::uint32_t>& order = sortedOrder ();

@@ -23,3 +23,20 @@ pcl_multigpu_suite (test_geodesic pcl_multigpu::pcl_multigpu)
 
 # find_package(pcl_multigpu) from an installed tree, as a user's project does.
 add_test (NAME install_downstream COMMAND ${CMAKE_CURRENT_SOURCE_DIR}/install_downstream.sh ${PROJECT_BINARY_DIR} ${PROJECT_SOURCE_DIR})
+
+# The six tools against a generated matrix of bad files, bad flags and failing writes (issue 33): every bad
+# case exits 1 with one line on stderr, no signal, no hang, the input and an earlier output unchanged. CPU
+# only (PCL_MULTIGPU_DEVICES=cpu), so it runs in CI's ctest -LE gpu; about two minutes on two cores.
+if (PCL_MULTIGPU_BUILD_EXAMPLES)
+  find_package (Python3 COMPONENTS Interpreter)
+  if (Python3_Interpreter_FOUND)
+    add_test (NAME tools_matrix
+              COMMAND ${Python3_EXECUTABLE} ${CMAKE_CURRENT_SOURCE_DIR}/tools/tool_matrix.py $<TARGET_FILE_DIR:pcl_mg_knn>
+                      ${CMAKE_CURRENT_BINARY_DIR}/tool_matrix_work)
+  else ()
+    # Not skipped in silence: a CI without python3 says so.
+    message (WARNING "python3 not found: the test tools_matrix will fail until it is installed")
+    add_test (NAME tools_matrix COMMAND sh -c "echo 'tools_matrix needs python3, which CMake did not find' >&2; exit 1")
+  endif ()
+  set_tests_properties (tools_matrix PROPERTIES LABELS tools TIMEOUT 900 ENVIRONMENT PCL_MULTIGPU_DEVICES=cpu)
+endif ()

@@ -80,7 +80,7 @@ run (int argc, char** argv)
   args.addInt ("-iterations", iterations, 0, 1000000);
   args.addFinite ("-lambda", lambda);
   args.addFinite ("-mu", mu);
-  args.addReal ("-sigma", sigma, 0.0, true, std::numeric_limits<double>::max (), true);
+  args.addReal ("-sigma", sigma, 0.0, true, std::numeric_limits<float>::max (), true);
   args.addInt ("--demo", demo_n, 1, 100000000);
   args.addReal ("--noise", noise, 0.0, true);
   args.addString ("--devices", devices);

@@ -179,9 +179,11 @@ public:
     });
   }
 
-  /** \brief A real flag: lo < v (or lo <= v with \a lo_closed), v <= hi. */
+  /** \brief A real flag: lo < v (or lo <= v with \a lo_closed), v <= hi. The engine computes in float, so
+   *  \a hi is at most the largest float (above it a value would turn into inf there), unless \a allow_inf
+   *  lets an explicit "inf" through. */
   void
-  addReal (const std::string& flag, double& target, double lo, bool lo_closed, double hi = std::numeric_limits<double>::max (),
+  addReal (const std::string& flag, double& target, double lo, bool lo_closed, double hi = std::numeric_limits<float>::max (),
            bool allow_inf = false)
   {
     add (flag, true, [&target, flag, lo, lo_closed, hi, allow_inf] (const std::string& v) {
@@ -191,7 +193,8 @@ public:
       if (!ok || (lo_closed ? x < lo : x <= lo) || (x > hi && !(allow_inf && std::isinf (x)))) {
         std::ostringstream range;
         range << (lo_closed ? ">= " : "> ") << lo;
-        if (hi < std::numeric_limits<double>::max ()) range << " and <= " << hi;
+        if (hi < std::numeric_limits<float>::max ()) range << " and <= " << hi;
+        else if (!ok || x > hi) range << " and at most " << hi << (allow_inf ? " (or inf)" : "");
         throw UsageError (flag + " wants a number " + range.str () + ", " + quoted (v) + " " + (ok ? "is out of range" : why));
       }
       target = x;

@@ -628,6 +628,7 @@ def main():
     per_tool = {
         "pcl_mg_knn": [("r0", ["-r", "0"], ["-r"]), ("r-1", ["-r", "-1"], ["-r"]), ("rnan", ["-r", "nan"], ["-r"]),
                        ("rinf", ["-r", "inf"], ["-r"]), ("r1e999", ["-r", "1e999"], ["-r"]),
+                       ("r1e300", ["-r", "1e300"], ["-r", "'1e300'"]),
                        ("demo0", ["--demo", "0"], ["--demo"]), ("demo_abc", ["--demo", "abc"], ["--demo"])],
         "pcl_mg_normals": [("radius0", ["-radius", "0"], ["-radius"]), ("radius_abc", ["-radius", "abc"], ["-radius"]),
                            ("ko0", ["-ko", "0", "--orient"], ["-ko"]), ("ko_no_orient", ["-ko", "5"], ["-ko"]),
@@ -639,11 +640,13 @@ def main():
                           ("iterations-1", ["-iterations", "-1"], ["-iterations", "'-1'"]),
                           ("iterations_abc", ["-iterations", "abc"], ["-iterations"]),
                           ("sigma-1", ["-sigma", "-1"], ["-sigma"]), ("sigma_nan", ["-sigma", "nan"], ["-sigma"]),
+                          ("sigma1e300", ["-sigma", "1e300"], ["-sigma", "'1e300'"]),
                           ("lambda_abc", ["-lambda", "abc"], ["-lambda"]), ("mu_nan", ["-mu", "nan"], ["-mu"]),
                           ("mu_huge", ["-mu", "1e39"], ["-mu"]), ("k128", ["-k", "128"], ["-k", "'128'"]),
                           ("noise_no_demo", ["--noise", "0.1"], ["--noise"])],
         "pcl_mg_icp": [("i-1", ["-i", "-1"], ["-i", "'-1'"]), ("i_abc", ["-i", "abc"], ["-i"]), ("d0", ["-d", "0"], ["-d", "'0'"]),
                        ("d-1", ["-d", "-1"], ["-d"]), ("dabc", ["-d", "abc"], ["-d", "'abc'"]), ("dinf", ["-d", "inf"], ["-d"]),
+                       ("d1e300", ["-d", "1e300"], ["-d", "'1e300'"]),
                        ("init3", ["--init", "1,2,3"], ["--init"]), ("init_abc", ["--init", "1,2,3,4,5,x"], ["--init"]),
                        ("both_modes", ["--reciprocal", "--bidirectional"], ["--reciprocal", "--bidirectional"])],
         "pcl_mg_geodesic": [("from_abc", ["-from", "abc"], ["-from", "'abc'"]),
@@ -684,6 +687,9 @@ def main():
                      cwd=indir)
     s.expect_error("pcl_mg_knn/flag/dash_file_without_double_dash", [s.tool("pcl_mg_knn"), "-dash.pcd"], says=["'-dash.pcd'"],
                    usage=True, cwd=indir)
+    o = os.path.join(outdir, "smooth_sigma_inf.pcd")
+    s.expect_success("pcl_mg_smooth/flag/sigma_inf", [s.tool("pcl_mg_smooth"), ref, o, "-iterations", "1", "-sigma", "inf"], output=o,
+                     check=check_smooth(pts, ["x", "y", "z"]), stdout_has=["sigma inf"])
     o = os.path.join(outdir, "smooth_negative_mu.pcd")
     s.expect_success("pcl_mg_smooth/flag/negative_value", [s.tool("pcl_mg_smooth"), ref, o, "-iterations", "1", "-mu", "-0.5",
                                                           "-lambda", "0.4"], output=o, check=check_smooth(pts, ["x", "y", "z"]))

@@ -459,6 +459,16 @@ readXyz (const std::string& path, const std::string& bytes, pcl::PCLPointCloud2&
   }
   if (!cols) throw ToolError (path + ": the file has no points");
   const std::size_t n = v.size () / cols;
+  // Six columns are read as x y z nx ny nz; a file of x y z r g b has six too, and its colours would be
+  // taken for normals without a word: the columns must be unit vectors (or 0 0 0, no normal).
+  if (cols == 6)
+    for (std::size_t i = 0; i < n; ++i) {
+      const float* r = &v[6 * i + 3];
+      const double len = std::sqrt (double (r[0]) * r[0] + double (r[1]) * r[1] + double (r[2]) * r[2]);
+      if (std::isfinite (len) && len != 0.0 && std::fabs (len - 1.0) > 1e-2)
+        throw ToolError (path + ": point " + std::to_string (i) + "'s columns 4-6 are no unit normal (length " + std::to_string (len) +
+                         "): the tools read x y z or x y z nx ny nz, not colours");
+    }
   if (cols == 3) {
     pcl::PointCloud<pcl::PointXYZ> c;
     c.resize (n);

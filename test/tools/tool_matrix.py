@@ -193,6 +193,7 @@ def make_files(d):
         "nonnumeric.xyz": xyz(pts[:3]) + b"1 2 three\n" + xyz(pts[3:]),
         "columns.xyz": xyz(pts[:3]) + b"1 2 3 4\n",
         "two_columns.xyz": b"1 2\n3 4\n5 6\n",
+        "rgb.xyz": "".join("%r %r %r 255 128 0\n" % p for p in pts).encode(),
         "nan_only.xyz": b"nan nan nan\n" * 10,
         "truncated.off": off(pts, claim=len(pts) + 5),
         "no_vertices.off": b"OFF\n0 0 0\n",

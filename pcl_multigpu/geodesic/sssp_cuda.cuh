@@ -26,15 +26,17 @@ constexpr int kThreads = 256;
 constexpr int kEdgeChunk = 4; ///< a queued point's edges whose loads a relaxing thread issues together
 constexpr unsigned long long kInf = 0x7ff0000000000000ull; ///< +inf's bits: above every finite distance's
 
+/** \brief Blocks of kThreads for n items, at least one (a launch of a round with an empty queue returns at
+ *  once). */
 inline unsigned
 blocks (std::int64_t n)
 {
-  return static_cast<unsigned> (std::max<std::int64_t> (1, (n + kThreads - 1) / kThreads));
+  return std::max (1u, blocksFor (static_cast<std::size_t> (std::max<std::int64_t> (n, 0)), kThreads));
 }
 __device__ __forceinline__ std::int64_t
 tid ()
 {
-  return blockIdx.x * static_cast<std::int64_t> (blockDim.x) + threadIdx.x;
+  return static_cast<std::int64_t> (threadItem ());
 }
 
 struct Csr
@@ -141,7 +143,7 @@ class CudaGraph : public SsspGraph
 {
 public:
   CudaGraph (const DevicePool& pool, std::size_t i, const GeodesicGraph& g, const float* xyz, const SsspOptions& options)
-      : dev (pool.device (i)), n (static_cast<std::int64_t> (g.n))
+      : dev (pool.device (i)), stream (static_cast<cudaStream_t> (pool.stream (i))), n (static_cast<std::int64_t> (g.n))
   {
     if (!dev.isCuda ()) throw InvalidArgument ("pcl_multigpu: makeCudaSsspGraph needs a CUDA device");
     PCL_MULTIGPU_CUDA_CHECK (cudaSetDevice (dev.ordinal));
@@ -151,12 +153,13 @@ public:
     len.reserve (dev, std::max<std::size_t> (m, 1));
     pts.reserve (dev, std::max<std::size_t> (3 * g.n, 1));
     auto up = [&] (void* dst, const void* src, std::size_t bytes) {
-      if (bytes) PCL_MULTIGPU_CUDA_CHECK (cudaMemcpy (dst, src, bytes, cudaMemcpyHostToDevice));
+      if (bytes) PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (dst, src, bytes, cudaMemcpyHostToDevice, stream));
     };
     up (off.data (), g.offsets.data (), (g.n + 1) * sizeof (std::int64_t));
     up (nbr.data (), g.nbr.data (), m * sizeof (std::int32_t));
     up (len.data (), g.length.data (), m * sizeof (float));
     if (xyz) up (pts.data (), xyz, 3 * g.n * sizeof (float));
+    PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (stream)); // the host arrays are the caller's
     host_xyz = xyz;
     double mean = 0;
     for (float l : g.length) mean += l;
@@ -202,10 +205,13 @@ public:
       throw InvalidArgument ("pcl_multigpu: landmarks of another graph given to the CUDA search");
     PCL_MULTIGPU_CUDA_CHECK (cudaSetDevice (dev.ordinal));
     lm_table.reserve (dev, lm->table.size ());
-    PCL_MULTIGPU_CUDA_CHECK (cudaMemcpy (lm_table.data (), lm->table.data (), lm->table.size () * sizeof (std::uint16_t), cudaMemcpyHostToDevice));
+    PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (lm_table.data (), lm->table.data (), lm->table.size () * sizeof (std::uint16_t),
+                                              cudaMemcpyHostToDevice, stream));
+    PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (stream)); // the caller's table may go once this returns
   }
 
   Device dev;
+  cudaStream_t stream = nullptr; ///< the pool's stream of this device: the uploads
   std::int64_t n = 0;
   double delta = 1.0;
   double mean_edge = 1.0; ///< the mean edge length (the batch engine's bucket unit)

@@ -5,6 +5,7 @@
 #include "pcl_multigpu/icp/icp_backend.h"
 #include "pcl_multigpu/runtime/buffer.h"
 #include "pcl_multigpu/runtime/cuda_check.cuh"
+#include "pcl_multigpu/runtime/launch.cuh"
 
 namespace pcl {
 namespace multigpu {
@@ -43,7 +44,7 @@ template <int N>
 __global__ void
 icpUnitKernel (const double* block_sums, std::size_t blocks, std::size_t units, double* unit_sums)
 {
-  const std::size_t i = blockIdx.x * static_cast<std::size_t> (blockDim.x) + threadIdx.x;
+  const std::size_t i = threadItem ();
   if (i >= units * N) return;
   const std::size_t u = i / N, c = i % N;
   double x = 0.0;
@@ -55,13 +56,13 @@ template <int N>
 void
 sumRange (const IcpArgs& a, const Range& r, bool reverse, const Device& dev, cudaStream_t stream, double* host_out, DeviceBuffer<double>& scratch)
 {
-  const std::size_t blocks = (r.size () + kIcpBlock - 1) / kIcpBlock, units = icpUnits (r.size ());
+  const std::size_t blocks = blocksFor (r.size (), kIcpBlock), units = icpUnits (r.size ());
   if (scratch.size () < (blocks + units) * N) scratch.reserve (dev, (blocks + units) * N);
   double* bs = scratch.data ();
   double* us = bs + blocks * N;
   icpBlockKernel<N><<<static_cast<unsigned> (blocks), kIcpBlock, 0, stream>>> (a, r.begin, r.size (), reverse, bs);
   PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("icpBlockKernel");
-  icpUnitKernel<N><<<static_cast<unsigned> ((units * N + 127) / 128), 128, 0, stream>>> (bs, blocks, units, us);
+  icpUnitKernel<N><<<blocksFor (units * N, kBlock), kBlock, 0, stream>>> (bs, blocks, units, us);
   PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("icpUnitKernel");
   PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (host_out, us, units * N * sizeof (double), cudaMemcpyDeviceToHost, stream));
   PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (stream));

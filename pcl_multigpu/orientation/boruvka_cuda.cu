@@ -12,6 +12,7 @@
 #include "pcl_multigpu/runtime/buffer.h"
 #include "pcl_multigpu/runtime/cuda_check.cuh"
 #include "pcl_multigpu/runtime/error.h"
+#include "pcl_multigpu/runtime/launch.cuh"
 #include "pcl_multigpu/runtime/host_memory.h"
 #include "pcl_multigpu/runtime/trace.h"
 #include "pcl_multigpu/grid/device_grid.h" // nowMs
@@ -26,12 +27,12 @@ constexpr int kThreads = 256;
 inline unsigned
 grid (std::int64_t n)
 {
-  return static_cast<unsigned> ((n + kThreads - 1) / kThreads);
+  return blocksFor (static_cast<std::size_t> (n), kThreads);
 }
 __device__ __forceinline__ std::int64_t
 tid ()
 {
-  return blockIdx.x * static_cast<std::int64_t> (blockDim.x) + threadIdx.x;
+  return static_cast<std::int64_t> (threadItem ());
 }
 
 __global__ void

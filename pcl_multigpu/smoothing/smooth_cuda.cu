@@ -107,7 +107,7 @@ passLanesKernel (const SmoothPoint* __restrict__ in, SmoothPoint* __restrict__ o
                  const RowHeader* __restrict__ hdr, const std::int16_t* __restrict__ n16, const std::int32_t* __restrict__ n32,
                  float scale, float neg_k)
 {
-  const std::size_t g = blockIdx.x * static_cast<std::size_t> (blockDim.x) + threadIdx.x;
+  const std::size_t g = threadItem ();
   const std::size_t t = g / 4;
   const int lane = static_cast<int> (threadIdx.x % 4);
   const bool live = t < n; // the whole group, or none of it: every lane reaches the shuffles
@@ -130,7 +130,7 @@ __global__ void
 rowKindKernel (const std::int64_t* offsets, const std::int32_t* nbr, std::size_t begin, std::size_t rows, std::uint32_t pad,
                std::uint32_t* cn, std::uint32_t* cw, std::uint32_t* longest)
 {
-  const std::size_t r = blockIdx.x * static_cast<std::size_t> (blockDim.x) + threadIdx.x;
+  const std::size_t r = threadItem ();
   if (r >= rows) return;
   const std::int64_t i = static_cast<std::int64_t> (begin + r);
   bool wide = false;
@@ -149,7 +149,7 @@ rowKindKernel (const std::int64_t* offsets, const std::int32_t* nbr, std::size_t
 __global__ void
 groupRoomKernel (const std::uint32_t* cn, std::size_t rows, std::uint32_t* gp)
 {
-  const std::size_t g = blockIdx.x * static_cast<std::size_t> (blockDim.x) + threadIdx.x;
+  const std::size_t g = threadItem ();
   if (g * 32 >= rows) return;
   std::uint32_t most = 0;
   for (std::size_t r = g * 32; r < rows && r < g * 32 + 32; ++r) most = cn[r] > most ? cn[r] : most;
@@ -160,7 +160,7 @@ groupRoomKernel (const std::uint32_t* cn, std::size_t rows, std::uint32_t* gp)
 __global__ void
 stridedStartKernel (const std::uint32_t* gs, const std::uint32_t* cw, std::size_t rows, std::uint32_t* sn)
 {
-  const std::size_t r = blockIdx.x * static_cast<std::size_t> (blockDim.x) + threadIdx.x;
+  const std::size_t r = threadItem ();
   if (r < rows) sn[r] = cw[r] ? 0u : gs[r / 32] + static_cast<std::uint32_t> (r % 32);
 }
 
@@ -173,7 +173,7 @@ encodeWarpKernel (const std::int64_t* offsets, const std::int32_t* nbr, std::siz
                   const std::uint32_t* sn, const std::uint32_t* sw, std::uint16_t narrow, RowHeader* hdr, std::int16_t* n16,
                   std::int32_t* n32)
 {
-  const std::size_t r = (blockIdx.x * static_cast<std::size_t> (blockDim.x) + threadIdx.x) / 32;
+  const std::size_t r = warpItem ();
   const int lane = static_cast<int> (threadIdx.x & 31);
   if (r >= rows) return; // the whole warp
   const std::int64_t i = static_cast<std::int64_t> (begin + r);
@@ -204,14 +204,14 @@ encodeWarpKernel (const std::int64_t* offsets, const std::int32_t* nbr, std::siz
 __global__ void
 gatherKernel (const SmoothPoint* __restrict__ src, const std::uint32_t* __restrict__ idx, std::size_t n, SmoothPoint* __restrict__ dst)
 {
-  const std::size_t t = blockIdx.x * static_cast<std::size_t> (blockDim.x) + threadIdx.x;
+  const std::size_t t = threadItem ();
   if (t < n) dst[t] = src[idx[t]];
 }
 
 __global__ void
 unpermuteKernel (const SmoothPoint* __restrict__ in, const std::uint32_t* __restrict__ where, std::size_t n, SmoothPoint* __restrict__ out)
 {
-  const std::size_t i = blockIdx.x * static_cast<std::size_t> (blockDim.x) + threadIdx.x;
+  const std::size_t i = threadItem ();
   if (i >= n) return;
   const std::uint32_t w = where[i];
   if (w == ~std::uint32_t (0)) {
@@ -224,14 +224,14 @@ unpermuteKernel (const SmoothPoint* __restrict__ in, const std::uint32_t* __rest
 __global__ void
 scatterKernel (const SmoothPoint* __restrict__ src, const std::uint32_t* __restrict__ idx, std::size_t n, SmoothPoint* __restrict__ dst)
 {
-  const std::size_t t = blockIdx.x * static_cast<std::size_t> (blockDim.x) + threadIdx.x;
+  const std::size_t t = threadItem ();
   if (t < n) dst[idx[t]] = src[t];
 }
 
 __global__ void
 outsideKernel (const std::int32_t* nbr, std::size_t m, std::uint32_t begin, std::uint32_t end, std::uint32_t* keys, char* flags)
 {
-  const std::size_t e = blockIdx.x * static_cast<std::size_t> (blockDim.x) + threadIdx.x;
+  const std::size_t e = threadItem ();
   if (e >= m) return;
   const std::uint32_t p = static_cast<std::uint32_t> (nbr[e]);
   keys[e] = p;

@@ -129,6 +129,7 @@ helpFooter ()
   return std::string ("\nInput formats: ") + inputFormats () +
          ".\nThe output is written to a temporary file in its folder and renamed, so a failed or interrupted run leaves\n"
          "an earlier output (or the input, when the output is the input) as it was.\n"
+         "\"--\" ends the options (for a file whose name starts with '-').\n"
          "Exit status: 0 on success; 1 with one line on stderr for a bad command line, file or write.\n"
          "Environment: PCL_MULTIGPU_DEVICES, the devices when --devices is not given.\n";
 }

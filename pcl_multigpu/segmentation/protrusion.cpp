@@ -103,8 +103,12 @@ segmentLevels (const GeodesicGraph& g, const float* xyz, const ProtrusionParams&
   ProtrusionSegments out;
   // The fields on the devices when they are GPUs and the graph is large enough to gain by it
   // (kDeviceMinPoints; g is only borrowed: the search does not own it).
+  // A curve (points along a line) first: its fields go to the host, whose Dijkstra walks a path graph
+  // in one pass where the devices' near-far searches take a round a few edges (seconds at 200k points);
+  // the same distances either way.
+  const bool line = alongALine (g, xyz);
   std::unique_ptr<GeodesicSearch> device_search;
-  if (pool && pool->allCuda () && g.n >= kDeviceMinPoints)
+  if (pool && pool->allCuda () && g.n >= kDeviceMinPoints && !line)
     device_search.reset (new GeodesicSearch (pool, std::shared_ptr<const GeodesicGraph> (std::shared_ptr<const GeodesicGraph> (), &g)));
   const GeodesicSearch* search = device_search.get ();
   using Clock = std::chrono::steady_clock;
@@ -122,7 +126,7 @@ segmentLevels (const GeodesicGraph& g, const float* xyz, const ProtrusionParams&
   // has a curve (points along a line): its ends stand out, but there is no body for them to protrude from.
   std::size_t salient_count = 0;
   SalientGrouping grouping;
-  out.along_a_line = pr.relief >= prm.min_relief && alongALine (g, xyz);
+  out.along_a_line = pr.relief >= prm.min_relief && line;
   if (pr.relief >= prm.min_relief && !out.along_a_line) {
     const std::vector<std::int32_t> salient = salientPoints (g, pr.value, prm.threshold, prm.rings);
     salient_count = salient.size ();

@@ -219,277 +219,370 @@ flipKernel (OrientGraph g, const std::int32_t* comp, const std::uint8_t* par, co
   }
 }
 
+/** \brief One device's share: its rows of the graph (where the kNN left them), the labels, normals and
+ *  points of all nodes (an edge's other end is anywhere), its minima. Device 0 also every row (for the
+ *  hooks). */
+struct PerDevice
+{
+  const std::int32_t* rows = nullptr;
+  std::int64_t e0 = 0, e1 = 0; // its edges
+  DeviceBuffer<std::int32_t> all_rows, comp;
+  DeviceBuffer<std::uint32_t> weights; // of its edges
+  DeviceBuffer<float> normals, points;
+  DeviceBuffer<unsigned long long> best;
+  DeviceBuffer<std::uint32_t> live[2]; // the edge lists (edgeKernel), read one, written the other
+  DeviceBuffer<unsigned> n_next;
+  std::uint32_t n_live = 0;            // entries of the list read next round (all edges while unlisted)
+  int listed = 0;                      // 0: no list yet; 1 or 2: live[listed - 1] is the one to read
+  OrientGraph g;
+  cudaStream_t stream = nullptr;
+};
+
+/** \brief One call of boruvkaCuda: the uploads, the rounds (each device's edge pass, device 0's
+ *  contraction, the labels sent back), then the anchors, flips and downloads on device 0. */
+class BoruvkaRun
+{
+public:
+  BoruvkaRun (const DevicePool& pool, const OrientGraph& host, const DeviceKnnResult& graph, const float* vp_host, BoruvkaOutput& out,
+              DeviceNormals* dnormals, const KnnIndex* index)
+  : pool_ (pool), host_ (host), graph_ (graph), vp_host_ (vp_host), out_ (out), dnormals_ (dnormals), index_ (index), D_ (pool.size ()),
+    n_ (host.n), m_ (host.n * host.k), per_ (pool.size ())
+  {
+    checkShapes ();
+  }
+
+  void
+  run ()
+  {
+    double t_phase = nowMs ();
+    pool_.run ([&] (std::size_t d) { setUp (d); });
+    trace ("boruvka: %lld nodes, %lld edge slots; uploads + weights %.1f ms", static_cast<long long> (n_), static_cast<long long> (m_),
+           nowMs () - t_phase);
+    out_.rounds = 0;
+    for (;;) {
+      double t_round = nowMs ();
+      pool_.run ([&] (std::size_t d) { edgePass (d); });
+      t_edges_ += nowMs () - t_round;
+      t_round = nowMs ();
+      int hooks = 0, jumps = 0;
+      pool_.run ([&] (std::size_t d) {
+        if (d == 0) contract (hooks, jumps);
+      });
+      t_contract_ += nowMs () - t_round;
+      trace ("boruvka: round %d: %d hooks, %d jumps, %u edges listed on device 0; edge pass %.2f ms, contraction %.2f ms (so far)",
+             out_.rounds, hooks, jumps, per_[0].n_live, t_edges_, t_contract_);
+      if (hooks == 0) break;
+      ++out_.rounds;
+      if (D_ > 1) pool_.run ([&] (std::size_t d) { sendLabels (d); });
+    }
+    pool_.run ([&] (std::size_t d) {
+      if (d == 0) finish ();
+    });
+  }
+
+private:
+  void
+  checkShapes () const
+  {
+    for (std::size_t d = 0; d < D_; ++d)
+      if (!pool_.device (d).isCuda ()) throw InvalidArgument ("pcl_multigpu: boruvkaCuda needs CUDA devices only");
+    if (graph_.parts.size () != D_ || graph_.n_queries != static_cast<std::size_t> (n_) || graph_.k != host_.k)
+      throw InvalidArgument ("pcl_multigpu: boruvkaCuda given a graph of another shape");
+    if (dnormals_ && (dnormals_->parts.size () != D_ || dnormals_->n_queries != static_cast<std::size_t> (n_) || host_.ns != 4))
+      throw InvalidArgument ("pcl_multigpu: boruvkaCuda given device normals of another shape");
+    if (index_ && (index_->size () != static_cast<std::size_t> (n_) || index_->getDevicePool ()->size () != D_))
+      throw InvalidArgument ("pcl_multigpu: boruvkaCuda given an index of other points");
+  }
+
+  void
+  up (PerDevice& p, void* dst, const void* src, std::size_t bytes) const
+  {
+    PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (dst, src, bytes, cudaMemcpyHostToDevice, p.stream));
+  }
+
+  /** \brief Device d's arrays: its rows, every node's normal and point, its edges' weights, the labels;
+   *  on device 0 also the contraction's arrays. */
+  void
+  setUp (std::size_t d)
+  {
+    const Device dev = pool_.device (d);
+    PCL_MULTIGPU_CUDA_CHECK (cudaSetDevice (dev.ordinal));
+    PerDevice& p = per_[d];
+    p.stream = static_cast<cudaStream_t> (pool_.stream (d));
+    const DeviceKnnResult::Part& part = graph_.parts[d];
+    p.rows = part.indices.data ();
+    p.e0 = static_cast<std::int64_t> (part.queries.begin) * host_.k;
+    p.e1 = static_cast<std::int64_t> (part.queries.end) * host_.k;
+    p.comp.reserve (dev, static_cast<std::size_t> (n_));
+    p.best.reserve (dev, static_cast<std::size_t> (n_));
+    p.n_next.reserve (dev, 1);
+    p.n_live = static_cast<std::uint32_t> (p.e1 - p.e0);
+    p.g = host_;
+    setUpNormals (d, p);
+    setUpPoints (d, p);
+    setUpRows (d, p);
+    p.weights.reserve (dev, static_cast<std::size_t> (std::max<std::int64_t> (p.e1 - p.e0, 1)));
+    if (p.e1 > p.e0) {
+      weightKernel<<<grid (p.e1 - p.e0), kThreads, 0, p.stream>>> (p.g, p.rows, p.e0, p.e1, p.weights.data ());
+      PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("weightKernel");
+    }
+    initCompKernel<<<grid (n_), kThreads, 0, p.stream>>> (p.g, p.comp.data ());
+    PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("initCompKernel");
+    if (d == 0) setUpContraction (dev, p);
+    PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (p.stream));
+  }
+
+  /** \brief Every node's normal: where the normals kernel left them (one device: in place; several: every
+   *  device's part copied to each), or uploaded. */
+  void
+  setUpNormals (std::size_t d, PerDevice& p)
+  {
+    const Device dev = pool_.device (d);
+    const std::size_t ns = static_cast<std::size_t> (host_.ns);
+    if (dnormals_ && D_ == 1) {
+      p.g.normals = dnormals_->parts[0].rows.data ();
+      return;
+    }
+    p.normals.reserve (dev, ns * static_cast<std::size_t> (n_));
+    if (dnormals_) {
+      for (std::size_t j = 0; j < D_; ++j) {
+        const DeviceNormals::Part& pj = dnormals_->parts[j];
+        if (pj.queries.size ())
+          PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyPeerAsync (p.normals.data () + 4 * pj.queries.begin, dev.ordinal, pj.rows.data (),
+                                                        pool_.device (j).ordinal, 4 * pj.queries.size () * sizeof (float), p.stream));
+      }
+    } else {
+      up (p, p.normals.data (), host_.normals, ns * n_ * sizeof (float));
+    }
+    p.g.normals = p.normals.data ();
+  }
+
+  /** \brief Every node's point: from the index's device-resident grid (its sorted points scattered back to
+   *  the input order, NaN where invalid), or uploaded. */
+  void
+  setUpPoints (std::size_t d, PerDevice& p)
+  {
+    p.points.reserve (pool_.device (d), static_cast<std::size_t> (3 * n_));
+    if (index_) {
+      PCL_MULTIGPU_CUDA_CHECK (cudaMemsetAsync (p.points.data (), 0xff, 3 * n_ * sizeof (float), p.stream)); // all bits set: NaN
+      const std::int64_t nv = static_cast<std::int64_t> (index_->validSize ());
+      if (nv > 0) {
+        scatterPointsKernel<<<grid (nv), kThreads, 0, p.stream>>> (detail::KnnIndexAccess::grid (*index_, d).view ().points, nv, p.points.data ());
+        PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("scatterPointsKernel");
+      }
+    } else {
+      up (p, p.points.data (), host_.points, 3 * n_ * sizeof (float));
+    }
+    p.g.points = p.points.data ();
+  }
+
+  /** \brief Device 0 reads rows by edge id: its own (one device) or every device's, copied once. */
+  void
+  setUpRows (std::size_t d, PerDevice& p)
+  {
+    if (d != 0) {
+      p.g.nbr = nullptr;
+      return;
+    }
+    if (D_ == 1) {
+      p.g.nbr = p.rows;
+      return;
+    }
+    const Device dev = pool_.device (d);
+    p.all_rows.reserve (dev, static_cast<std::size_t> (m_));
+    for (std::size_t j = 0; j < D_; ++j) {
+      const DeviceKnnResult::Part& pj = graph_.parts[j];
+      const std::size_t bytes = pj.queries.size () * static_cast<std::size_t> (host_.k) * sizeof (std::int32_t);
+      if (bytes)
+        PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyPeerAsync (p.all_rows.data () + pj.queries.begin * static_cast<std::size_t> (host_.k), dev.ordinal,
+                                                      pj.indices.data (), pool_.device (j).ordinal, bytes, p.stream));
+    }
+    p.g.nbr = p.all_rows.data ();
+  }
+
+  /** \brief Device 0's own: the hooks, parities, forest, the other devices' minima. */
+  void
+  setUpContraction (const Device& dev, PerDevice& p)
+  {
+    hook_.reserve (dev, n_);
+    hook2_.reserve (dev, n_);
+    vp_.reserve (dev, 3);
+    par_.reserve (dev, n_);
+    rel_.reserve (dev, n_);
+    rel2_.reserve (dev, n_);
+    flip_.reserve (dev, n_);
+    forest_.reserve (dev, n_);
+    if (D_ > 1) other_.reserve (dev, n_);
+    counters_.reserve (dev, 5);
+    if (vp_host_) up (p, vp_.data (), vp_host_, 3 * sizeof (float));
+    PCL_MULTIGPU_CUDA_CHECK (cudaMemsetAsync (par_.data (), 0, static_cast<std::size_t> (n_), p.stream));
+    PCL_MULTIGPU_CUDA_CHECK (cudaMemsetAsync (counters_.data (), 0, 5 * sizeof (int), p.stream));
+  }
+
+  /** \brief The lightest outgoing edge of every component over device d's edge range; from the second
+   *  round on, the pass also lists the edges left between components (the first round's would be nearly
+   *  all of them). */
+  void
+  edgePass (std::size_t d)
+  {
+    PerDevice& p = per_[d];
+    PCL_MULTIGPU_CUDA_CHECK (cudaSetDevice (pool_.device (d).ordinal));
+    fillKernel<<<grid (n_), kThreads, 0, p.stream>>> (p.best.data (), n_, kNoEdge);
+    if (p.n_live > 0) {
+      const Device dev = pool_.device (d);
+      const std::uint32_t* in = p.listed ? p.live[p.listed - 1].data () : nullptr;
+      std::uint32_t* next = nullptr;
+      if (out_.rounds > 0) {
+        DeviceBuffer<std::uint32_t>& o = p.live[p.listed == 1 ? 1 : 0];
+        o.reserve (dev, p.n_live); // capacity only grows: no reallocation once large enough
+        next = o.data ();
+        PCL_MULTIGPU_CUDA_CHECK (cudaMemsetAsync (p.n_next.data (), 0, sizeof (unsigned), p.stream));
+      }
+      edgeKernel<<<grid (p.n_live), kThreads, 0, p.stream>>> (p.g, p.rows, p.weights.data (), p.comp.data (), p.best.data (), p.e0, in,
+                                                               p.n_live, next, p.n_next.data ());
+      PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("edgeKernel");
+      if (next) {
+        unsigned count = 0;
+        PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (&count, p.n_next.data (), sizeof (unsigned), cudaMemcpyDeviceToHost, p.stream));
+        PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (p.stream));
+        p.listed = p.listed == 1 ? 2 : 1;
+        p.n_live = count;
+      }
+    }
+    PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (p.stream));
+  }
+
+  /** \brief Device 0: the minima merged, the hooks, their pointer jumping and the relabelling. */
+  void
+  contract (int& hooks, int& jumps)
+  {
+    PerDevice& p = per_[0];
+    PCL_MULTIGPU_CUDA_CHECK (cudaSetDevice (pool_.device (0).ordinal));
+    for (std::size_t j = 1; j < D_; ++j) {
+      PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyPeerAsync (other_.data (), pool_.device (0).ordinal, per_[j].best.data (), pool_.device (j).ordinal,
+                                                    n_ * sizeof (unsigned long long), p.stream));
+      minKernel<<<grid (n_), kThreads, 0, p.stream>>> (p.best.data (), other_.data (), n_);
+      PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("minKernel");
+    }
+    PCL_MULTIGPU_CUDA_CHECK (cudaMemsetAsync (counters_.data (), 0, sizeof (int), p.stream));
+    hookKernel<<<grid (n_), kThreads, 0, p.stream>>> (p.g, p.comp.data (), par_.data (), p.best.data (), hook_.data (), rel_.data (),
+                                                      counters_.data ());
+    PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("hookKernel");
+    PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (&hooks, counters_.data (), sizeof (int), cudaMemcpyDeviceToHost, p.stream));
+    PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (p.stream));
+    if (hooks == 0) return;
+    mutualKernel<<<grid (n_), kThreads, 0, p.stream>>> (n_, hook_.data (), rel_.data (), p.best.data (), hook2_.data (), rel2_.data (),
+                                                        forest_.data (), counters_.data () + 1);
+    PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("mutualKernel");
+    for (int changed = 1; changed;) {
+      PCL_MULTIGPU_CUDA_CHECK (cudaMemsetAsync (counters_.data () + 2, 0, sizeof (int), p.stream));
+      jumpKernel<<<grid (n_), kThreads, 0, p.stream>>> (n_, hook2_.data (), rel2_.data (), hook_.data (), rel_.data (), counters_.data () + 2);
+      PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("jumpKernel");
+      std::swap (hook_, hook2_);
+      std::swap (rel_, rel2_);
+      PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (&changed, counters_.data () + 2, sizeof (int), cudaMemcpyDeviceToHost, p.stream));
+      PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (p.stream));
+      ++jumps;
+    }
+    relabelKernel<<<grid (n_), kThreads, 0, p.stream>>> (n_, p.comp.data (), par_.data (), hook2_.data (), rel2_.data ());
+    PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("relabelKernel");
+    PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (p.stream));
+  }
+
+  /** \brief Device 0's new labels to device d (d > 0). */
+  void
+  sendLabels (std::size_t d)
+  {
+    if (d == 0) return;
+    PCL_MULTIGPU_CUDA_CHECK (cudaSetDevice (pool_.device (d).ordinal));
+    PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyPeerAsync (per_[d].comp.data (), pool_.device (d).ordinal, per_[0].comp.data (), pool_.device (0).ordinal,
+                                                  n_ * sizeof (std::int32_t), per_[d].stream));
+    PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (per_[d].stream));
+  }
+
+  /** \brief Device 0: one anchor per component fixes its sign, then the flips and, when asked for, the
+   *  labels and the sorted forest to the host. */
+  void
+  finish ()
+  {
+    double t_phase = nowMs ();
+    PerDevice& p = per_[0];
+    const float* vpd = vp_host_ ? vp_.data () : nullptr;
+    PCL_MULTIGPU_CUDA_CHECK (cudaSetDevice (pool_.device (0).ordinal));
+    fillKernel<<<grid (n_), kThreads, 0, p.stream>>> (p.best.data (), n_, 0ull);
+    anchorKernel<<<grid (n_), kThreads, 0, p.stream>>> (p.g, p.comp.data (), vpd, p.best.data ());
+    flipKernel<<<grid (n_), kThreads, 0, p.stream>>> (p.g, p.comp.data (), par_.data (), vpd, p.best.data (), flip_.data (), counters_.data () + 3);
+    PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("flipKernel");
+    int counts[5] = {0, 0, 0, 0, 0};
+    PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (counts, counters_.data (), sizeof counts, cudaMemcpyDeviceToHost, p.stream));
+    PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (p.stream));
+    const int n_forest = counts[1];
+    out_.tree_edges = n_forest;
+    out_.valid = counts[3];
+    out_.flipped = counts[4];
+    trace ("boruvka: anchors + flips %.2f ms", nowMs () - t_phase);
+    t_phase = nowMs ();
+    // With the normals on this one device, the flips applied there (they come down flipped); the flags
+    // themselves only when asked for.
+    out_.flips_applied = dnormals_ && D_ == 1;
+    if (out_.flips_applied) {
+      applyFlipKernel<<<grid (n_), kThreads, 0, p.stream>>> (dnormals_->parts[0].rows.data (), flip_.data (), n_);
+      PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("applyFlipKernel");
+    }
+    if (!out_.flips_applied || out_.per_point) {
+      growForWrite (out_.flip, static_cast<std::size_t> (n_));
+      PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (out_.flip.data (), flip_.data (), n_, cudaMemcpyDeviceToHost, p.stream));
+    }
+    if (out_.per_point) downloadForest (p, n_forest);
+    PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (p.stream));
+    trace ("boruvka: downloads (flips%s) %.2f ms", out_.per_point ? ", labels, sorted forest" : "", nowMs () - t_phase);
+  }
+
+  /** \brief The labels and the forest's keys, sorted here (CUB radix sort, not on the host), to the host. */
+  void
+  downloadForest (PerDevice& p, int n_forest)
+  {
+    DeviceBuffer<unsigned long long> sorted (pool_.device (0), static_cast<std::size_t> (std::max (n_forest, 1)));
+    if (n_forest > 0) {
+      std::size_t temp = 0;
+      PCL_MULTIGPU_CUDA_CHECK (cub::DeviceRadixSort::SortKeys (nullptr, temp, forest_.data (), sorted.data (), n_forest, 0, 64, p.stream));
+      DeviceBuffer<char> scratch (pool_.device (0), std::max<std::size_t> (temp, 1));
+      PCL_MULTIGPU_CUDA_CHECK (cub::DeviceRadixSort::SortKeys (scratch.data (), temp, forest_.data (), sorted.data (), n_forest, 0, 64, p.stream));
+      PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (p.stream));
+    }
+    growForWrite (out_.comp, static_cast<std::size_t> (n_));
+    growForWrite (out_.forest, static_cast<std::size_t> (n_forest));
+    PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (out_.comp.data (), p.comp.data (), n_ * sizeof (std::int32_t), cudaMemcpyDeviceToHost, p.stream));
+    PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (out_.forest.data (), sorted.data (), n_forest * sizeof (std::uint64_t), cudaMemcpyDeviceToHost,
+                                            p.stream));
+    PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (p.stream)); // before `sorted` goes
+  }
+
+  const DevicePool& pool_;
+  const OrientGraph& host_;
+  const DeviceKnnResult& graph_;
+  const float* vp_host_;
+  BoruvkaOutput& out_;
+  DeviceNormals* dnormals_;
+  const KnnIndex* index_;
+  const std::size_t D_;
+  const std::int64_t n_, m_;
+  std::vector<PerDevice> per_;
+  double t_edges_ = 0, t_contract_ = 0;
+  DeviceBuffer<std::int32_t> hook_, hook2_;
+  DeviceBuffer<float> vp_;
+  DeviceBuffer<std::uint8_t> par_, rel_, rel2_, flip_;
+  DeviceBuffer<unsigned long long> forest_, other_;
+  DeviceBuffer<int> counters_;
+};
+
 } // namespace
 
 void
 boruvkaCuda (const DevicePool& pool, const OrientGraph& host, const DeviceKnnResult& graph, const float* vp_host, BoruvkaOutput& out,
              DeviceNormals* dnormals, const KnnIndex* index)
 {
-  const std::size_t D = pool.size ();
-  for (std::size_t d = 0; d < D; ++d)
-    if (!pool.device (d).isCuda ()) throw InvalidArgument ("pcl_multigpu: boruvkaCuda needs CUDA devices only");
-  const std::int64_t n = host.n, m = host.n * host.k;
-  if (graph.parts.size () != D || graph.n_queries != static_cast<std::size_t> (n) || graph.k != host.k)
-    throw InvalidArgument ("pcl_multigpu: boruvkaCuda given a graph of another shape");
-  if (dnormals && (dnormals->parts.size () != D || dnormals->n_queries != static_cast<std::size_t> (n) || host.ns != 4))
-    throw InvalidArgument ("pcl_multigpu: boruvkaCuda given device normals of another shape");
-  if (index && (index->size () != static_cast<std::size_t> (n) || index->getDevicePool ()->size () != D))
-    throw InvalidArgument ("pcl_multigpu: boruvkaCuda given an index of other points");
-  // Every device: its rows of the graph (where the kNN left them), the labels, normals and points of all
-  // nodes (an edge's other end is anywhere), its minima. Device 0 also every row (for the hooks).
-  struct PerDevice
-  {
-    const std::int32_t* rows = nullptr;
-    std::int64_t e0 = 0, e1 = 0; // its edges
-    DeviceBuffer<std::int32_t> all_rows, comp;
-    DeviceBuffer<std::uint32_t> weights; // of its edges
-    DeviceBuffer<float> normals, points;
-    DeviceBuffer<unsigned long long> best;
-    DeviceBuffer<std::uint32_t> live[2]; // the edge lists (edgeKernel), read one, written the other
-    DeviceBuffer<unsigned> n_next;
-    std::uint32_t n_live = 0;            // entries of the list read next round (all edges while unlisted)
-    int listed = 0;                      // 0: no list yet; 1 or 2: live[listed - 1] is the one to read
-    OrientGraph g;
-    cudaStream_t stream = nullptr;
-  };
-  std::vector<PerDevice> per (D);
-  double t_phase = nowMs (), t_edges = 0, t_contract = 0;
-  // Device 0's own: the hooks, parities, forest, the other devices' minima.
-  DeviceBuffer<std::int32_t> hook, hook2;
-  DeviceBuffer<float> vp;
-  DeviceBuffer<std::uint8_t> par, rel, rel2, flip;
-  DeviceBuffer<unsigned long long> forest, other;
-  DeviceBuffer<int> counters;
-  pool.run ([&] (std::size_t d) {
-    const Device dev = pool.device (d);
-    PCL_MULTIGPU_CUDA_CHECK (cudaSetDevice (dev.ordinal));
-    PerDevice& p = per[d];
-    p.stream = static_cast<cudaStream_t> (pool.stream (d));
-    auto up = [&] (void* dst, const void* src, std::size_t bytes) {
-      PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (dst, src, bytes, cudaMemcpyHostToDevice, p.stream));
-    };
-    const DeviceKnnResult::Part& part = graph.parts[d];
-    p.rows = part.indices.data ();
-    p.e0 = static_cast<std::int64_t> (part.queries.begin) * host.k;
-    p.e1 = static_cast<std::int64_t> (part.queries.end) * host.k;
-    p.comp.reserve (dev, static_cast<std::size_t> (n));
-    p.best.reserve (dev, static_cast<std::size_t> (n));
-    p.n_next.reserve (dev, 1);
-    p.n_live = static_cast<std::uint32_t> (p.e1 - p.e0);
-    p.g = host;
-    // Every node's normal: where the normals kernel left them (one device: in place; several: every
-    // device's part copied to each), or uploaded.
-    const std::size_t ns = static_cast<std::size_t> (host.ns);
-    if (dnormals && D == 1) {
-      p.g.normals = dnormals->parts[0].rows.data ();
-    } else {
-      p.normals.reserve (dev, ns * static_cast<std::size_t> (n));
-      if (dnormals) {
-        for (std::size_t j = 0; j < D; ++j) {
-          const DeviceNormals::Part& pj = dnormals->parts[j];
-          if (pj.queries.size ())
-            PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyPeerAsync (p.normals.data () + 4 * pj.queries.begin, dev.ordinal, pj.rows.data (),
-                                                          pool.device (j).ordinal, 4 * pj.queries.size () * sizeof (float), p.stream));
-        }
-      } else {
-        up (p.normals.data (), host.normals, ns * n * sizeof (float));
-      }
-      p.g.normals = p.normals.data ();
-    }
-    // Every node's point: from the index's device-resident grid (its sorted points scattered back to the
-    // input order, NaN where invalid), or uploaded.
-    p.points.reserve (dev, static_cast<std::size_t> (3 * n));
-    if (index) {
-      PCL_MULTIGPU_CUDA_CHECK (cudaMemsetAsync (p.points.data (), 0xff, 3 * n * sizeof (float), p.stream)); // all bits set: NaN
-      const std::int64_t nv = static_cast<std::int64_t> (index->validSize ());
-      if (nv > 0) {
-        scatterPointsKernel<<<grid (nv), kThreads, 0, p.stream>>> (detail::KnnIndexAccess::grid (*index, d).view ().points, nv, p.points.data ());
-        PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("scatterPointsKernel");
-      }
-    } else {
-      up (p.points.data (), host.points, 3 * n * sizeof (float));
-    }
-    p.g.points = p.points.data ();
-    if (d == 0) {
-      if (D == 1) {
-        p.g.nbr = p.rows;
-      } else { // every device's rows, once
-        p.all_rows.reserve (dev, static_cast<std::size_t> (m));
-        for (std::size_t j = 0; j < D; ++j) {
-          const DeviceKnnResult::Part& pj = graph.parts[j];
-          const std::size_t bytes = pj.queries.size () * static_cast<std::size_t> (host.k) * sizeof (std::int32_t);
-          if (bytes)
-            PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyPeerAsync (p.all_rows.data () + pj.queries.begin * static_cast<std::size_t> (host.k), dev.ordinal,
-                                                          pj.indices.data (), pool.device (j).ordinal, bytes, p.stream));
-        }
-        p.g.nbr = p.all_rows.data ();
-      }
-    } else {
-      p.g.nbr = nullptr; // only device 0 reads rows by edge id
-    }
-    p.weights.reserve (dev, static_cast<std::size_t> (std::max<std::int64_t> (p.e1 - p.e0, 1)));
-    if (p.e1 > p.e0) {
-      weightKernel<<<grid (p.e1 - p.e0), kThreads, 0, p.stream>>> (p.g, p.rows, p.e0, p.e1, p.weights.data ());
-      PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("weightKernel");
-    }
-    initCompKernel<<<grid (n), kThreads, 0, p.stream>>> (p.g, p.comp.data ());
-    PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("initCompKernel");
-    if (d == 0) {
-      hook.reserve (dev, n);
-      hook2.reserve (dev, n);
-      vp.reserve (dev, 3);
-      par.reserve (dev, n);
-      rel.reserve (dev, n);
-      rel2.reserve (dev, n);
-      flip.reserve (dev, n);
-      forest.reserve (dev, n);
-      if (D > 1) other.reserve (dev, n);
-      counters.reserve (dev, 5);
-      if (vp_host) up (vp.data (), vp_host, 3 * sizeof (float));
-      PCL_MULTIGPU_CUDA_CHECK (cudaMemsetAsync (par.data (), 0, static_cast<std::size_t> (n), p.stream));
-      PCL_MULTIGPU_CUDA_CHECK (cudaMemsetAsync (counters.data (), 0, 5 * sizeof (int), p.stream));
-    }
-    PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (p.stream));
-  });
-  const float* vpd = vp_host ? vp.data () : nullptr;
-  trace ("boruvka: %lld nodes, %lld edge slots; uploads + weights %.1f ms", static_cast<long long> (n), static_cast<long long> (m),
-         nowMs () - t_phase);
-  out.rounds = 0;
-  for (;;) {
-    double t_round = nowMs ();
-    // The lightest outgoing edge of every component over each device's edge range.
-    pool.run ([&] (std::size_t d) {
-      PerDevice& p = per[d];
-      PCL_MULTIGPU_CUDA_CHECK (cudaSetDevice (pool.device (d).ordinal));
-      fillKernel<<<grid (n), kThreads, 0, p.stream>>> (p.best.data (), n, kNoEdge);
-      if (p.n_live > 0) {
-        // From the second round on, the pass also lists the edges left between components (the first
-        // round's would be nearly all of them).
-        const Device dev = pool.device (d);
-        const std::uint32_t* in = p.listed ? p.live[p.listed - 1].data () : nullptr;
-        std::uint32_t* next = nullptr;
-        if (out.rounds > 0) {
-          DeviceBuffer<std::uint32_t>& o = p.live[p.listed == 1 ? 1 : 0];
-          o.reserve (dev, p.n_live); // capacity only grows: no reallocation once large enough
-          next = o.data ();
-          PCL_MULTIGPU_CUDA_CHECK (cudaMemsetAsync (p.n_next.data (), 0, sizeof (unsigned), p.stream));
-        }
-        edgeKernel<<<grid (p.n_live), kThreads, 0, p.stream>>> (p.g, p.rows, p.weights.data (), p.comp.data (), p.best.data (), p.e0, in,
-                                                                 p.n_live, next, p.n_next.data ());
-        PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("edgeKernel");
-        if (next) {
-          unsigned count = 0;
-          PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (&count, p.n_next.data (), sizeof (unsigned), cudaMemcpyDeviceToHost, p.stream));
-          PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (p.stream));
-          p.listed = p.listed == 1 ? 2 : 1;
-          p.n_live = count;
-        }
-      }
-      PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (p.stream));
-    });
-    t_edges += nowMs () - t_round;
-    t_round = nowMs ();
-    // Device 0: the minima merged, the hooks.
-    int hooks = 0, jumps = 0;
-    pool.run ([&] (std::size_t d) {
-      if (d != 0) return;
-      PerDevice& p = per[0];
-      PCL_MULTIGPU_CUDA_CHECK (cudaSetDevice (pool.device (0).ordinal));
-      for (std::size_t j = 1; j < D; ++j) {
-        PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyPeerAsync (other.data (), pool.device (0).ordinal, per[j].best.data (), pool.device (j).ordinal,
-                                                      n * sizeof (unsigned long long), p.stream));
-        minKernel<<<grid (n), kThreads, 0, p.stream>>> (p.best.data (), other.data (), n);
-        PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("minKernel");
-      }
-      PCL_MULTIGPU_CUDA_CHECK (cudaMemsetAsync (counters.data (), 0, sizeof (int), p.stream));
-      hookKernel<<<grid (n), kThreads, 0, p.stream>>> (p.g, p.comp.data (), par.data (), p.best.data (), hook.data (), rel.data (),
-                                                       counters.data ());
-      PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("hookKernel");
-      PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (&hooks, counters.data (), sizeof (int), cudaMemcpyDeviceToHost, p.stream));
-      PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (p.stream));
-      if (hooks == 0) return;
-      mutualKernel<<<grid (n), kThreads, 0, p.stream>>> (n, hook.data (), rel.data (), p.best.data (), hook2.data (), rel2.data (),
-                                                         forest.data (), counters.data () + 1);
-      PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("mutualKernel");
-      for (int changed = 1; changed;) {
-        PCL_MULTIGPU_CUDA_CHECK (cudaMemsetAsync (counters.data () + 2, 0, sizeof (int), p.stream));
-        jumpKernel<<<grid (n), kThreads, 0, p.stream>>> (n, hook2.data (), rel2.data (), hook.data (), rel.data (), counters.data () + 2);
-        PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("jumpKernel");
-        std::swap (hook, hook2);
-        std::swap (rel, rel2);
-        PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (&changed, counters.data () + 2, sizeof (int), cudaMemcpyDeviceToHost, p.stream));
-        PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (p.stream));
-        ++jumps;
-      }
-      relabelKernel<<<grid (n), kThreads, 0, p.stream>>> (n, p.comp.data (), par.data (), hook2.data (), rel2.data ());
-      PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("relabelKernel");
-      PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (p.stream));
-    });
-    t_contract += nowMs () - t_round;
-    trace ("boruvka: round %d: %d hooks, %d jumps, %u edges listed on device 0; edge pass %.2f ms, contraction %.2f ms (so far)",
-           out.rounds, hooks, jumps, per[0].n_live, t_edges, t_contract);
-    if (hooks == 0) break;
-    ++out.rounds;
-    // The new labels to the other devices.
-    if (D > 1)
-      pool.run ([&] (std::size_t d) {
-        if (d == 0) return;
-        PCL_MULTIGPU_CUDA_CHECK (cudaSetDevice (pool.device (d).ordinal));
-        PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyPeerAsync (per[d].comp.data (), pool.device (d).ordinal, per[0].comp.data (), pool.device (0).ordinal,
-                                                      n * sizeof (std::int32_t), per[d].stream));
-        PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (per[d].stream));
-      });
-  }
-  // One anchor per component fixes its sign (device 0), then the results to the host.
-  t_phase = nowMs ();
-  pool.run ([&] (std::size_t d) {
-    if (d != 0) return;
-    PerDevice& p = per[0];
-    PCL_MULTIGPU_CUDA_CHECK (cudaSetDevice (pool.device (0).ordinal));
-    fillKernel<<<grid (n), kThreads, 0, p.stream>>> (p.best.data (), n, 0ull);
-    anchorKernel<<<grid (n), kThreads, 0, p.stream>>> (p.g, p.comp.data (), vpd, p.best.data ());
-    flipKernel<<<grid (n), kThreads, 0, p.stream>>> (p.g, p.comp.data (), par.data (), vpd, p.best.data (), flip.data (), counters.data () + 3);
-    PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("flipKernel");
-    int counts[5] = {0, 0, 0, 0, 0};
-    PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (counts, counters.data (), sizeof counts, cudaMemcpyDeviceToHost, p.stream));
-    PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (p.stream));
-    const int n_forest = counts[1];
-    out.tree_edges = n_forest;
-    out.valid = counts[3];
-    out.flipped = counts[4];
-    trace ("boruvka: anchors + flips %.2f ms", nowMs () - t_phase);
-    t_phase = nowMs ();
-    // With the normals on this one device, the flips applied there (they come down flipped); the flags
-    // themselves only when asked for.
-    out.flips_applied = dnormals && D == 1;
-    if (out.flips_applied) {
-      applyFlipKernel<<<grid (n), kThreads, 0, p.stream>>> (dnormals->parts[0].rows.data (), flip.data (), n);
-      PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("applyFlipKernel");
-    }
-    if (!out.flips_applied || out.per_point) {
-      growForWrite (out.flip, static_cast<std::size_t> (n));
-      PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (out.flip.data (), flip.data (), n, cudaMemcpyDeviceToHost, p.stream));
-    }
-    if (out.per_point) {
-      // The forest's keys sorted here (CUB radix sort), not on the host.
-      DeviceBuffer<unsigned long long> sorted (pool.device (0), static_cast<std::size_t> (std::max (n_forest, 1)));
-      if (n_forest > 0) {
-        std::size_t temp = 0;
-        PCL_MULTIGPU_CUDA_CHECK (cub::DeviceRadixSort::SortKeys (nullptr, temp, forest.data (), sorted.data (), n_forest, 0, 64, p.stream));
-        DeviceBuffer<char> scratch (pool.device (0), std::max<std::size_t> (temp, 1));
-        PCL_MULTIGPU_CUDA_CHECK (cub::DeviceRadixSort::SortKeys (scratch.data (), temp, forest.data (), sorted.data (), n_forest, 0, 64, p.stream));
-        PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (p.stream));
-      }
-      growForWrite (out.comp, static_cast<std::size_t> (n));
-      growForWrite (out.forest, static_cast<std::size_t> (n_forest));
-      PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (out.comp.data (), p.comp.data (), n * sizeof (std::int32_t), cudaMemcpyDeviceToHost, p.stream));
-      PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (out.forest.data (), sorted.data (), n_forest * sizeof (std::uint64_t),
-                                              cudaMemcpyDeviceToHost, p.stream));
-      PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (p.stream)); // before `sorted` goes
-    }
-    PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (p.stream));
-    trace ("boruvka: downloads (flips%s) %.2f ms", out.per_point ? ", labels, sorted forest" : "", nowMs () - t_phase);
-  });
+  BoruvkaRun (pool, host, graph, vp_host, out, dnormals, index).run ();
 }
 
 } // namespace detail

@@ -62,7 +62,10 @@ struct BatchJob
  *  __syncthreads as the round's barrier, the far set a pile of the points waiting (compacted at every
  *  filter) instead of a scan of all n, and a search's arrays reset through its touched list. A round
  *  costs a block barrier (~1 us) instead of a grid-wide arrival (~25 us), and the searches of a batch run
- *  side by side without waiting for each other's rounds. */
+ *  side by side without waiting for each other's rounds.
+ *  One function of ~220 lines on purpose: a persistent block's search is one loop whose state lives in
+ *  shared memory and registers across __syncthreads; split into device functions it would pass a dozen
+ *  shared variables by reference through every barrier, and the barriers' placement is the algorithm. */
 template <int kBlock>
 __global__ void __launch_bounds__ (kBlock, 1024 / kBlock) blockSearchKernel (Csr g, BatchSlots sl, BatchJob job)
 {

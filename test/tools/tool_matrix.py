@@ -313,8 +313,12 @@ def finite(p):
 def digest(path):
     if not os.path.lexists(path) or not os.path.isfile(path):
         return None
-    with open(path, "rb") as f:
-        return hashlib.sha256(f.read()).hexdigest()
+    try:
+        with open(path, "rb") as f:
+            return hashlib.sha256(f.read()).hexdigest()
+    except PermissionError:  # the unreadable input: its size, time and mode stand for its bytes
+        st = os.stat(path)
+        return ("unreadable", st.st_size, st.st_mtime_ns, st.st_mode)
 
 
 def run(cmd, fsize=None, timeout=TIMEOUT, env_extra=None, env_drop=(), cwd=None):

@@ -256,6 +256,222 @@ GeodesicPathSolver::blendNormals (const float* nrm, const float* d2, int count, 
   return true;
 }
 
+namespace {
+
+/** \brief One query of the refinement's neighbour cache (GeodesicPathSolver::NeighbourCache's lists, K
+ *  entries each) at the float point (x, y, z): the k nearest cloud points, written to idx / d2 / pts /
+ *  nrm, from one list or two where provably the same as a grid query (fromOwnList, fromTwoLists). */
+template <typename Lists, int K>
+class CacheQuery
+{
+public:
+  CacheQuery (Lists& L, float x, float y, float z, int k, std::int32_t* idx, float* d2, float* pts, float* nrm)
+  : L_ (L), x_ (x), y_ (y), z_ (z), k_ (k), idx_ (idx), d2_ (d2), pts_ (pts), nrm_ (nrm)
+  {}
+
+  /** \brief The squared distances from q to the K points of list j (as the grid's query computes them),
+   *  and their largest. */
+  float
+  distances (std::size_t j, float* d) const
+  {
+    const float* s = &L_.xyz[3 * j * K];
+    float dmax = 0.f;
+    for (int e = 0; e < K; ++e) {
+      d[e] = squaredDistance (x_, y_, z_, s[3 * e], s[3 * e + 1], s[3 * e + 2]);
+      dmax = std::max (dmax, d[e]);
+    }
+    return dmax;
+  }
+
+  /** \brief (a) Entry i's own list (full): outside points are at least r - |q - c| from q. True when it
+   *  answered; cap2 (the refill's bound) set from the list either way. */
+  bool
+  fromOwnList (std::size_t i, float& cap2)
+  {
+    float d[K];
+    cap2 = distances (i, d);
+    const float* at = &L_.at[3 * i];
+    const double dx = double (x_) - at[0], dy = double (y_) - at[1], dz = double (z_) - at[2];
+    const double r = std::sqrt (static_cast<double> (L_.last[i]));
+    const double t = r - std::sqrt (dx * dx + dy * dy + dz * dz) - 1e-5 * r;
+    if (!(t > 0)) return false;
+    const double t2 = t * t;
+    std::uint8_t* order = &L_.order[i * K];
+    std::uint64_t keys[K];
+    std::uint8_t rest[K];
+    int c = 0, o = 0;
+    for (int j = 0; j < K; ++j) { // the candidates, in the order of the last answer
+      const int e = order[j];
+      const bool in = double (d[e]) < t2;
+      keys[c] = key (d[e], static_cast<std::uint32_t> (e));
+      rest[o] = static_cast<std::uint8_t> (e);
+      c += in ? 1 : 0;
+      o += in ? 0 : 1;
+    }
+    if (c < k_) return false;
+    // Certified: the k nearest are among the candidates.
+    const std::int32_t* ids = &L_.id[i * K];
+    const float* s = &L_.xyz[3 * i * K];
+    const float* sn = &L_.nrm[3 * i * K];
+    sortRun (keys, c);
+    answer (keys, c, [&] (std::uint32_t e) { return ids[e]; }, [&] (std::uint32_t e) { return s + 3 * e; },
+            [&] (std::uint32_t e) { return sn + 3 * e; });
+    for (int e = 0; e < c; ++e) order[e] = static_cast<std::uint8_t> (keys[e] & 0xffu);
+    std::copy (rest, rest + o, order + c);
+    return true;
+  }
+
+  /** \brief (b) Two lists, of centres c1, c2 (among entries i - 1, i, i + 1): a point outside both is at
+   *  distance >= r1 from c1 and >= r2 from c2, so from q' = (1 - t) c1 + t c2 at least
+   *  sqrt((1 - t) r1^2 + t r2^2 - t (1 - t) |c2 - c1|^2) (the identity |s - q'|^2 = (1 - t) |s - c1|^2 +
+   *  t |s - c2|^2 - t (1 - t) |c2 - c1|^2), and from q that less |q - q'|. Between two lists a spacing
+   *  apart that bound is near the lists' radius, where one list alone gives it less the whole shift.
+   *  True when it answered; cap2 lowered by the lists it read. */
+  bool
+  fromTwoLists (std::size_t i, float& cap2)
+  {
+    std::size_t a = 0, b = 0;
+    const double best = bestPair (i, a, b);
+    if (!(best > 0)) return false;
+    const double t2 = best * best;
+    float da[K], db[K];
+    cap2 = std::min (cap2, distances (a, da));
+    cap2 = std::min (cap2, distances (b, db));
+    std::uint64_t keys[2 * K];
+    int c = 0;
+    const std::uint8_t* oa = &L_.order[a * K];
+    for (int j = 0; j < K; ++j) {
+      const int e = oa[j];
+      keys[c] = key (da[e], static_cast<std::uint32_t> (e));
+      c += double (da[e]) < t2 ? 1 : 0;
+    }
+    // List b's points not in list a (list a: exactly the K smallest keys from c1, so membership is a key
+    // from c1 at most its last).
+    const float* c1 = &L_.at[3 * a];
+    const float* sb = &L_.xyz[3 * b * K];
+    const std::int32_t* ib = &L_.id[b * K];
+    const std::uint64_t last_a = key (L_.last[a], static_cast<std::uint32_t> (L_.id[a * K + K - 1]));
+    const std::uint8_t* ob = &L_.order[b * K];
+    const int ca = c;
+    for (int j = 0; j < K; ++j) {
+      const int e = ob[j];
+      if (!(double (db[e]) < t2)) continue;
+      const float dc = squaredDistance (c1[0], c1[1], c1[2], sb[3 * e], sb[3 * e + 1], sb[3 * e + 2]);
+      if (key (dc, static_cast<std::uint32_t> (ib[e])) <= last_a) continue; // in list a
+      keys[c++] = key (db[e], static_cast<std::uint32_t> (K + e));
+    }
+    if (c < k_) return false;
+    // Each list's run sorted (nearly sorted already), then merged.
+    sortRun (keys, ca);
+    sortRun (keys + ca, c - ca);
+    std::uint64_t merged[2 * K];
+    std::merge (keys, keys + ca, keys + ca, keys + c, merged);
+    std::copy (merged, merged + c, keys);
+    const std::int32_t* ia = &L_.id[a * K];
+    const float* sa = &L_.xyz[3 * a * K];
+    const float* na = &L_.nrm[3 * a * K];
+    const float* nb = &L_.nrm[3 * b * K];
+    answer (keys, c, [&] (std::uint32_t e) { return e < K ? ia[e] : ib[e - K]; },
+            [&] (std::uint32_t e) { return e < K ? sa + 3 * e : sb + 3 * (e - K); },
+            [&] (std::uint32_t e) { return e < K ? na + 3 * e : nb + 3 * (e - K); });
+    return true;
+  }
+
+private:
+  static std::uint64_t
+  key (float d, std::uint32_t low)
+  {
+    return (static_cast<std::uint64_t> (floatBits (d)) << 32) | low;
+  }
+
+  /** \brief keys[0, c) ((distance, slot) keys, nearly sorted) in order, by insertion. */
+  static void
+  sortRun (std::uint64_t* keys, int c)
+  {
+    for (int e = 1; e < c; ++e) {
+      const std::uint64_t v = keys[e];
+      int f = e;
+      for (; f > 0 && keys[f - 1] > v; --f) keys[f] = keys[f - 1];
+      keys[f] = v;
+    }
+  }
+
+  /** \brief The k smallest of keys[0, c) (sorted) written out, ties of distance ordered by the cloud index
+   *  as the grid's keys order them (slot s: point s of idOf / xyzOf / nrmOf). */
+  template <typename Id, typename Xyz, typename Nrm>
+  void
+  answer (std::uint64_t* keys, int c, Id&& idOf, Xyz&& xyzOf, Nrm&& nrmOf) const
+  {
+    bool tie = false;
+    for (int e = 1; e < c; ++e) tie = tie || (keys[e] >> 32) == (keys[e - 1] >> 32);
+    if (tie)
+      for (int e = 1; e < c; ++e) {
+        const std::uint64_t v = keys[e];
+        int f = e;
+        for (; f > 0 && (keys[f - 1] >> 32) == (v >> 32) && idOf (keys[f - 1] & 0xffu) > idOf (v & 0xffu); --f) keys[f] = keys[f - 1];
+        keys[f] = v;
+      }
+    for (int e = 0; e < k_; ++e) {
+      const std::uint32_t slot = static_cast<std::uint32_t> (keys[e] & 0xffu);
+      idx_[e] = idOf (slot);
+      d2_[e] = bitsFloat (static_cast<std::uint32_t> (keys[e] >> 32));
+      const float* s = xyzOf (slot);
+      const float* sn = nrmOf (slot);
+      for (int a = 0; a < 3; ++a) {
+        pts_[3 * e + a] = s[a];
+        nrm_[3 * e + a] = sn[a];
+      }
+    }
+  }
+
+  /** \brief The pair of full lists among entries i - 1, i, i + 1 with the largest bound of (b), and that
+   *  bound (0: none). */
+  double
+  bestPair (std::size_t i, std::size_t& best_a, std::size_t& best_b) const
+  {
+    const std::size_t m = L_.count.size ();
+    double best = 0;
+    const std::size_t lo = i > 0 ? i - 1 : i, hi = std::min (m - 1, i + 1);
+    for (std::size_t a = lo; a <= hi; ++a)
+      for (std::size_t b = a + 1; b <= hi; ++b) {
+        if (L_.count[a] != K || L_.count[b] != K) continue;
+        const float* c1 = &L_.at[3 * a];
+        const float* c2 = &L_.at[3 * b];
+        double u[3], w[3], uu = 0, uw = 0;
+        for (int e = 0; e < 3; ++e) {
+          u[e] = double (c2[e]) - c1[e];
+          w[e] = double (e == 0 ? x_ : (e == 1 ? y_ : z_)) - c1[e];
+          uu += u[e] * u[e];
+          uw += u[e] * w[e];
+        }
+        if (!(uu > 0)) continue;
+        const double t = std::min (1.0, std::max (0.0, uw / uu));
+        double off = 0;
+        for (int e = 0; e < 3; ++e) off += (w[e] - t * u[e]) * (w[e] - t * u[e]);
+        const double r1 = static_cast<double> (L_.last[a]), r2 = static_cast<double> (L_.last[b]); // squared
+        const double rho2 = (1 - t) * r1 + t * r2 - t * (1 - t) * uu;
+        if (!(rho2 > 0)) continue;
+        const double rho = std::sqrt (rho2) - std::sqrt (off) - 1e-5 * std::sqrt (std::max (r1, r2));
+        if (rho > best) {
+          best = rho;
+          best_a = a;
+          best_b = b;
+        }
+      }
+    return best;
+  }
+
+  Lists& L_;
+  const float x_, y_, z_;
+  const int k_;
+  std::int32_t* idx_;
+  float* d2_;
+  float* pts_;
+  float* nrm_;
+};
+
+} // namespace
+
 int
 GeodesicPathSolver::neighbours (NeighbourCache* cache, std::size_t i, const double q[3], int k, std::int32_t* idx, float* d2, float* pts,
                                 float* nrm) const
@@ -273,170 +489,12 @@ GeodesicPathSolver::neighbours (NeighbourCache* cache, std::size_t i, const doub
     return c;
   }
   NeighbourCache::Lists& L = cache->lists;
-  const std::size_t m = L.count.size ();
-  // The squared distances from q to the K points of list j (as the grid's query computes them), and their largest.
-  auto distances = [&] (std::size_t j, float* d) {
-    const float* s = &L.xyz[3 * j * K];
-    float dmax = 0.f;
-    for (int e = 0; e < K; ++e) {
-      d[e] = squaredDistance (x, y, z, s[3 * e], s[3 * e + 1], s[3 * e + 2]);
-      dmax = std::max (dmax, d[e]);
-    }
-    return dmax;
-  };
-  auto key = [] (float d, std::uint32_t low) { return (static_cast<std::uint64_t> (floatBits (d)) << 32) | low; };
-  // The k smallest of keys[0, c) ((distance, slot) keys, nearly sorted) in order: by insertion, ties of
-  // distance ordered by the cloud index as the grid's keys order them; then written out (slot s: point
-  // s of ids / xyz / nrm).
-  auto sortRun = [] (std::uint64_t* keys, int c) {
-    for (int e = 1; e < c; ++e) {
-      const std::uint64_t v = keys[e];
-      int f = e;
-      for (; f > 0 && keys[f - 1] > v; --f) keys[f] = keys[f - 1];
-      keys[f] = v;
-    }
-  };
-  auto answer = [&] (std::uint64_t* keys, int c, auto&& idOf, auto&& xyzOf, auto&& nrmOf) { // keys[0, c) sorted
-
-    bool tie = false;
-    for (int e = 1; e < c; ++e) tie = tie || (keys[e] >> 32) == (keys[e - 1] >> 32);
-    if (tie)
-      for (int e = 1; e < c; ++e) {
-        const std::uint64_t v = keys[e];
-        int f = e;
-        for (; f > 0 && (keys[f - 1] >> 32) == (v >> 32) && idOf (keys[f - 1] & 0xffu) > idOf (v & 0xffu); --f) keys[f] = keys[f - 1];
-        keys[f] = v;
-      }
-    for (int e = 0; e < k; ++e) {
-      const std::uint32_t slot = static_cast<std::uint32_t> (keys[e] & 0xffu);
-      idx[e] = idOf (slot);
-      d2[e] = bitsFloat (static_cast<std::uint32_t> (keys[e] >> 32));
-      const float* s = xyzOf (slot);
-      const float* sn = nrmOf (slot);
-      for (int a = 0; a < 3; ++a) {
-        pts[3 * e + a] = s[a];
-        nrm[3 * e + a] = sn[a];
-      }
-    }
-  };
+  CacheQuery<NeighbourCache::Lists, K> query (L, x, y, z, k, idx, d2, pts, nrm);
   float cap2 = INFINITY; // the refill's bound: some K cloud points are within it
+  // (Two lists not for a point without a list yet: its neighbours' lists, two spacings apart, seldom do.)
+  if (L.count[i] == K && (query.fromOwnList (i, cap2) || query.fromTwoLists (i, cap2))) return k;
   float d[K];
-  // (a) The entry's own list: outside points are at least r - |q - c| from q.
-  if (L.count[i] == K) {
-    cap2 = distances (i, d);
-    const float* at = &L.at[3 * i];
-    const double dx = double (x) - at[0], dy = double (y) - at[1], dz = double (z) - at[2];
-    const double r = std::sqrt (static_cast<double> (L.last[i]));
-    const double t = r - std::sqrt (dx * dx + dy * dy + dz * dz) - 1e-5 * r;
-    if (t > 0) {
-      const double t2 = t * t;
-      std::uint8_t* order = &L.order[i * K];
-      std::uint64_t keys[K];
-      std::uint8_t rest[K];
-      int c = 0, o = 0;
-      for (int j = 0; j < K; ++j) { // the candidates, in the order of the last answer
-        const int e = order[j];
-        const bool in = double (d[e]) < t2;
-        keys[c] = key (d[e], static_cast<std::uint32_t> (e));
-        rest[o] = static_cast<std::uint8_t> (e);
-        c += in ? 1 : 0;
-        o += in ? 0 : 1;
-      }
-      if (c >= k) { // certified: the k nearest are among the candidates
-        const std::int32_t* ids = &L.id[i * K];
-        const float* s = &L.xyz[3 * i * K];
-        const float* sn = &L.nrm[3 * i * K];
-        sortRun (keys, c);
-        answer (keys, c, [&] (std::uint32_t e) { return ids[e]; }, [&] (std::uint32_t e) { return s + 3 * e; },
-                [&] (std::uint32_t e) { return sn + 3 * e; });
-        for (int e = 0; e < c; ++e) order[e] = static_cast<std::uint8_t> (keys[e] & 0xffu);
-        std::copy (rest, rest + o, order + c);
-        return k;
-      }
-    }
-  }
-  // (b) Two lists, of centres c1, c2 (among entries i - 1, i, i + 1): a point outside both is at
-  // distance >= r1 from c1 and >= r2 from c2, so from q' = (1 - t) c1 + t c2 at least
-  // sqrt((1 - t) r1^2 + t r2^2 - t (1 - t) |c2 - c1|^2) (the identity |s - q'|^2 = (1 - t) |s - c1|^2 +
-  // t |s - c2|^2 - t (1 - t) |c2 - c1|^2), and from q that less |q - q'|. Between two lists a spacing
-  // apart that bound is near the lists' radius, where one list alone gives it less the whole shift.
-  if (L.count[i] == K) { // (not for a point without a list yet: its neighbours' lists, two spacings apart, seldom do)
-    std::size_t best_a = 0, best_b = 0;
-    double best = 0;
-    const std::size_t lo = i > 0 ? i - 1 : i, hi = std::min (m - 1, i + 1);
-    for (std::size_t a = lo; a <= hi; ++a)
-      for (std::size_t b = a + 1; b <= hi; ++b) {
-        if (L.count[a] != K || L.count[b] != K) continue;
-        const float* c1 = &L.at[3 * a];
-        const float* c2 = &L.at[3 * b];
-        double u[3], w[3], uu = 0, uw = 0;
-        for (int e = 0; e < 3; ++e) {
-          u[e] = double (c2[e]) - c1[e];
-          w[e] = double (e == 0 ? x : (e == 1 ? y : z)) - c1[e];
-          uu += u[e] * u[e];
-          uw += u[e] * w[e];
-        }
-        if (!(uu > 0)) continue;
-        const double t = std::min (1.0, std::max (0.0, uw / uu));
-        double off = 0;
-        for (int e = 0; e < 3; ++e) off += (w[e] - t * u[e]) * (w[e] - t * u[e]);
-        const double r1 = static_cast<double> (L.last[a]), r2 = static_cast<double> (L.last[b]); // squared
-        const double rho2 = (1 - t) * r1 + t * r2 - t * (1 - t) * uu;
-        if (!(rho2 > 0)) continue;
-        const double rho = std::sqrt (rho2) - std::sqrt (off) - 1e-5 * std::sqrt (std::max (r1, r2));
-        if (rho > best) {
-          best = rho;
-          best_a = a;
-          best_b = b;
-        }
-      }
-    if (best > 0) {
-      const double t2 = best * best;
-      const std::size_t a = best_a, b = best_b;
-      float da[K], db[K];
-      cap2 = std::min (cap2, distances (a, da));
-      cap2 = std::min (cap2, distances (b, db));
-      std::uint64_t keys[2 * K];
-      int c = 0;
-      const std::uint8_t* oa = &L.order[a * K];
-      for (int j = 0; j < K; ++j) {
-        const int e = oa[j];
-        keys[c] = key (da[e], static_cast<std::uint32_t> (e));
-        c += double (da[e]) < t2 ? 1 : 0;
-      }
-      // List b's points not in list a (list a: exactly the K smallest keys from c1, so membership is
-      // a key from c1 at most its last).
-      const float* c1 = &L.at[3 * a];
-      const float* sb = &L.xyz[3 * b * K];
-      const std::int32_t* ib = &L.id[b * K];
-      const std::uint64_t last_a = key (L.last[a], static_cast<std::uint32_t> (L.id[a * K + K - 1]));
-      const std::uint8_t* ob = &L.order[b * K];
-      const int ca = c;
-      for (int j = 0; j < K; ++j) {
-        const int e = ob[j];
-        if (!(double (db[e]) < t2)) continue;
-        const float dc = squaredDistance (c1[0], c1[1], c1[2], sb[3 * e], sb[3 * e + 1], sb[3 * e + 2]);
-        if (key (dc, static_cast<std::uint32_t> (ib[e])) <= last_a) continue; // in list a
-        keys[c++] = key (db[e], static_cast<std::uint32_t> (K + e));
-      }
-      if (c >= k) { // each list's run sorted (nearly sorted already), then merged
-        sortRun (keys, ca);
-        sortRun (keys + ca, c - ca);
-        std::uint64_t merged[2 * K];
-        std::merge (keys, keys + ca, keys + ca, keys + c, merged);
-        std::copy (merged, merged + c, keys);
-        const std::int32_t* ia = &L.id[a * K];
-        const float* sa = &L.xyz[3 * a * K];
-        const float* na = &L.nrm[3 * a * K];
-        const float* nb = &L.nrm[3 * b * K];
-        answer (keys, c, [&] (std::uint32_t e) { return e < K ? ia[e] : ib[e - K]; },
-                [&] (std::uint32_t e) { return e < K ? sa + 3 * e : sb + 3 * (e - K); },
-                [&] (std::uint32_t e) { return e < K ? na + 3 * e : nb + 3 * (e - K); });
-        return k;
-      }
-    }
-  }
-  if (!(cap2 < INFINITY) && i > 0 && L.count[i - 1] == K) cap2 = distances (i - 1, d);
+  if (!(cap2 < INFINITY) && i > 0 && L.count[i - 1] == K) cap2 = query.distances (i - 1, d);
   // (c) A grid query refills the entry.
   std::uint64_t scratch[K];
   std::int32_t fi[K];

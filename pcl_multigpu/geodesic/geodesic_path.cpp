@@ -632,6 +632,95 @@ GeodesicPathSolver::path (std::int32_t from, std::int32_t to, int max_iterations
   return refine (search_->path (from, to, graph_length), max_iterations);
 }
 
+namespace {
+
+/** \brief (1) of a refinement iteration: a Newton step on Q with the current normals nrm, solved for the
+ *  interior points of p (m >= 3 points) in place: (sum_i K_i^T P_i K_i + eps I) x = eps x0 - boundary terms.
+ *  P, A, b: the caller's work arrays. */
+void
+newtonStep (std::vector<double>& p, const std::vector<double>& nrm, std::vector<std::array<double, 9>>& P,
+            std::vector<std::array<double, 9>>& A, std::vector<double>& b)
+{
+  const std::size_t m = p.size () / 3;
+  // K_i takes p_{i-1} - 2 p_i + p_{i+1}: block (u, v) of the sum gathers c_x c_y P_i over the interior i
+  // with u, v in {i - 1, i, i + 1} (c = 1, -2, 1), added in the order of i (the sums' rounding fixed).
+  const std::size_t nu = 3 * (m - 2);
+  const int hb = 8;
+  P.resize (m);
+  for (std::size_t i = 1; i + 1 < m; ++i)
+    for (int a = 0; a < 3; ++a)
+      for (int bb = 0; bb < 3; ++bb) P[i][3 * a + bb] = (a == bb ? 1.0 : 0.0) - nrm[3 * i + a] * nrm[3 * i + bb];
+  A.resize (nu);
+  for (std::size_t u = 1; u + 1 < m; ++u) { // block row u (interior): A[row][row - col]
+    for (int a = 0; a < 3; ++a) {
+      std::array<double, 9>& row = A[3 * (u - 1) + static_cast<std::size_t> (a)];
+      row.fill (0.0);
+      for (int bb = 0; bb <= a; ++bb) { // (u, u): i = u - 1, u, u + 1
+        double s = 0.0;
+        if (u >= 2) s += 1.0 * P[u - 1][3 * a + bb];
+        s += 4.0 * P[u][3 * a + bb];
+        if (u + 2 < m) s += 1.0 * P[u + 1][3 * a + bb];
+        row[static_cast<std::size_t> (a - bb)] = s;
+      }
+      if (u >= 2)
+        for (int bb = 0; bb < 3; ++bb) { // (u, u - 1): i = u - 1, u
+          double s = 0.0;
+          s += -2.0 * P[u - 1][3 * a + bb];
+          s += -2.0 * P[u][3 * a + bb];
+          row[static_cast<std::size_t> (3 + a - bb)] = s;
+        }
+      if (u >= 3)
+        for (int bb = 0; bb < 3; ++bb) { // (u, u - 2): i = u - 1
+          double s = 0.0;
+          s += 1.0 * P[u - 1][3 * a + bb];
+          row[static_cast<std::size_t> (6 + a - bb)] = s;
+        }
+    }
+  }
+  b.assign (nu, 0.0);
+  for (std::size_t i : {std::size_t (1), m - 2}) { // the endpoints' terms, to the right-hand side (only i = 1, m - 2 reach them)
+    const std::size_t pts[3] = {i - 1, i, i + 1};
+    const double cs[3] = {1.0, -2.0, 1.0};
+    for (int x = 0; x < 3; ++x) {
+      const std::size_t u = pts[x];
+      if (u == 0 || u == m - 1) continue;
+      for (int y = 0; y < 3; ++y) {
+        const std::size_t v = pts[y];
+        const double c = cs[x] * cs[y];
+        if (v == 0 || v == m - 1)
+          for (int a = 0; a < 3; ++a)
+            for (int bb = 0; bb < 3; ++bb) b[3 * (u - 1) + a] -= c * P[i][3 * a + bb] * p[3 * v + bb];
+      }
+    }
+    if (m - 2 == 1) break; // one interior point: i = 1 = m - 2, once
+  }
+  double diag = 0;
+  for (std::size_t row = 0; row < nu; ++row) diag += A[row][0];
+  const double eps = 1e-6 * diag / static_cast<double> (nu);
+  for (std::size_t row = 0; row < nu; ++row) {
+    A[row][0] += eps;
+    b[row] += eps * p[3 + row];
+  }
+  if (bandedSolve (A, b, hb))
+    for (std::size_t row = 0; row < nu; ++row) p[3 + row] = b[row];
+}
+
+/** \brief (4) of a refinement iteration: one Taubin pass (lambda then mu) on the interior points of p; q
+ *  the caller's work array. */
+void
+taubinStep (std::vector<double>& p, std::vector<double>& q)
+{
+  const std::size_t m = p.size () / 3;
+  for (double s : {0.63, -0.64}) {
+    q.assign (p.begin (), p.end ());
+    for (std::size_t i = 1; i + 1 < m; ++i)
+      for (int a = 0; a < 3; ++a) q[3 * i + a] = (1 - s) * p[3 * i + a] + s * 0.5 * (p[3 * (i - 1) + a] + p[3 * (i + 1) + a]);
+    p.swap (q);
+  }
+}
+
+} // namespace
+
 GeodesicPathResult
 GeodesicPathSolver::refine (const std::vector<std::int32_t>& ids, int max_iterations) const
 {
@@ -681,78 +770,11 @@ GeodesicPathSolver::refine (const std::vector<std::int32_t>& ids, int max_iterat
   for (int it = 0; it < max_iterations; ++it) {
     const std::size_t m = p.size () / 3;
     if (m < 3) break;
-    // (1) Newton step on Q with the current normals: (sum_i K_i^T P_i K_i + eps I) x = eps x0 - boundary terms.
-    // K_i takes p_{i-1} - 2 p_i + p_{i+1}: block (u, v) of the sum gathers c_x c_y P_i over the interior i
-    // with u, v in {i - 1, i, i + 1} (c = 1, -2, 1), added in the order of i (the sums' rounding fixed).
-    const std::size_t nu = 3 * (m - 2);
-    const int hb = 8;
-    P.resize (m);
-    for (std::size_t i = 1; i + 1 < m; ++i)
-      for (int a = 0; a < 3; ++a)
-        for (int bb = 0; bb < 3; ++bb) P[i][3 * a + bb] = (a == bb ? 1.0 : 0.0) - nrm[3 * i + a] * nrm[3 * i + bb];
-    A.resize (nu);
-    for (std::size_t u = 1; u + 1 < m; ++u) { // block row u (interior): A[row][row - col]
-      for (int a = 0; a < 3; ++a) {
-        std::array<double, 9>& row = A[3 * (u - 1) + static_cast<std::size_t> (a)];
-        row.fill (0.0);
-        for (int bb = 0; bb <= a; ++bb) { // (u, u): i = u - 1, u, u + 1
-          double s = 0.0;
-          if (u >= 2) s += 1.0 * P[u - 1][3 * a + bb];
-          s += 4.0 * P[u][3 * a + bb];
-          if (u + 2 < m) s += 1.0 * P[u + 1][3 * a + bb];
-          row[static_cast<std::size_t> (a - bb)] = s;
-        }
-        if (u >= 2)
-          for (int bb = 0; bb < 3; ++bb) { // (u, u - 1): i = u - 1, u
-            double s = 0.0;
-            s += -2.0 * P[u - 1][3 * a + bb];
-            s += -2.0 * P[u][3 * a + bb];
-            row[static_cast<std::size_t> (3 + a - bb)] = s;
-          }
-        if (u >= 3)
-          for (int bb = 0; bb < 3; ++bb) { // (u, u - 2): i = u - 1
-            double s = 0.0;
-            s += 1.0 * P[u - 1][3 * a + bb];
-            row[static_cast<std::size_t> (6 + a - bb)] = s;
-          }
-      }
-    }
-    b.assign (nu, 0.0);
-    for (std::size_t i : {std::size_t (1), m - 2}) { // the endpoints' terms, to the right-hand side (only i = 1, m - 2 reach them)
-      const std::size_t pts[3] = {i - 1, i, i + 1};
-      const double cs[3] = {1.0, -2.0, 1.0};
-      for (int x = 0; x < 3; ++x) {
-        const std::size_t u = pts[x];
-        if (u == 0 || u == m - 1) continue;
-        for (int y = 0; y < 3; ++y) {
-          const std::size_t v = pts[y];
-          const double c = cs[x] * cs[y];
-          if (v == 0 || v == m - 1)
-            for (int a = 0; a < 3; ++a)
-              for (int bb = 0; bb < 3; ++bb) b[3 * (u - 1) + a] -= c * P[i][3 * a + bb] * p[3 * v + bb];
-        }
-      }
-      if (m - 2 == 1) break; // one interior point: i = 1 = m - 2, once
-    }
-    double diag = 0;
-    for (std::size_t row = 0; row < nu; ++row) diag += A[row][0];
-    const double eps = 1e-6 * diag / static_cast<double> (nu);
-    for (std::size_t row = 0; row < nu; ++row) {
-      A[row][0] += eps;
-      b[row] += eps * p[3 + row];
-    }
-    if (bandedSolve (A, b, hb))
-      for (std::size_t row = 0; row < nu; ++row) p[3 + row] = b[row];
+    newtonStep (p, nrm, P, A, b);
     // (2) normals and (3) projection from one neighbourhood query a point, (4) one Taubin pass (lambda
     // then mu) on the interior points; the normals carried through the resampling (interpolated).
     normalsAndProject (p, nrm, cache);
-    std::vector<double>& q = ws.taubin;
-    for (double s : {0.63, -0.64}) {
-      q.assign (p.begin (), p.end ());
-      for (std::size_t i = 1; i + 1 < m; ++i)
-        for (int a = 0; a < 3; ++a) q[3 * i + a] = (1 - s) * p[3 * i + a] + s * 0.5 * (p[3 * (i - 1) + a] + p[3 * (i + 1) + a]);
-      p.swap (q);
-    }
+    taubinStep (p, ws.taubin);
     resample (p, h, &nrm, ws);
     r.iterations = it + 1;
     const double L = polylineLength (p);

@@ -352,6 +352,75 @@ GeodesicLandmarks::bound (std::size_t u, std::size_t v) const
   return landmarkBound (table.data () + u * count, table.data () + v * count, count, unit);
 }
 
+namespace {
+
+/** \brief shortestPathAStar's workspace of n entries (a thread's, kept between calls: a path at 1M points
+ *  would otherwise allocate and fault in 13 MB each time). */
+struct AStarWork
+{
+  std::vector<double> dist, h; // h: the heuristic of the points reached
+  std::vector<std::int32_t> pred;
+  std::vector<char> done;
+  std::vector<std::int32_t> touched;
+  /** \brief Sized for n points, every entry at rest. */
+  void
+  prepare (std::size_t n)
+  {
+    if (dist.size () != n) {
+      dist.assign (n, std::numeric_limits<double>::infinity ());
+      h.assign (n, 0.0);
+      pred.assign (n, -1);
+      done.assign (n, 0);
+    }
+    touched.clear ();
+  }
+  /** \brief Puts the touched entries back to rest when the search ends (returns or throws). */
+  struct Reset
+  {
+    AStarWork& w;
+    ~Reset ()
+    {
+      for (std::int32_t v : w.touched) {
+        w.dist[static_cast<std::size_t> (v)] = std::numeric_limits<double>::infinity ();
+        w.pred[static_cast<std::size_t> (v)] = -1;
+        w.done[static_cast<std::size_t> (v)] = 0;
+      }
+    }
+  };
+};
+
+/** \brief The path from `from` to `to` (settled) by a rule that does not depend on the heap's history (the
+ *  CUDA search walks the same): from `to` back, at each v the smallest settled neighbour u with
+ *  fl(d(u) + l) == d(v) that comes first in (distance, index) order. Its predecessor pred[v] is one such u;
+ *  among equally short ways, the choice no longer depends on which was relaxed first. */
+std::vector<std::int32_t>
+tightPath (const GeodesicGraph& g, const std::vector<double>& dist, const std::vector<char>& done, const std::vector<std::int32_t>& pred,
+           std::int32_t from, std::int32_t to)
+{
+  std::vector<std::int32_t> path;
+  std::int32_t v = to;
+  path.push_back (v);
+  while (v != from && path.size () <= g.n) {
+    const std::size_t vv = static_cast<std::size_t> (v);
+    const double dv = dist[vv];
+    std::int32_t best = -1;
+    for (std::int64_t e = g.offsets[vv]; e < g.offsets[vv + 1]; ++e) {
+      const std::int32_t u = g.nbr[static_cast<std::size_t> (e)];
+      const std::size_t uu = static_cast<std::size_t> (u);
+      if (!done[uu] || (best >= 0 && u > best)) continue;
+      const double du = dist[uu];
+      if (du + static_cast<double> (g.length[static_cast<std::size_t> (e)]) != dv) continue;
+      if (du < dv || (du == dv && u < v)) best = u;
+    }
+    v = best >= 0 ? best : pred[vv]; // pred[v] qualifies but for rounding in the key (a guard)
+    path.push_back (v);
+  }
+  std::reverse (path.begin (), path.end ());
+  return path;
+}
+
+} // namespace
+
 std::vector<std::int32_t>
 shortestPathAStar (const GeodesicGraph& g, const float* xyz, std::int32_t from, std::int32_t to, double& length,
                    const GeodesicLandmarks* landmarks, std::int64_t* settled)
@@ -372,38 +441,13 @@ shortestPathAStar (const GeodesicGraph& g, const float* xyz, std::int32_t from, 
     // "active" landmarks a search).
     return landmarks ? std::max (h, landmarks->bound (static_cast<std::size_t> (to), v)) : h;
   };
-  // A per-thread workspace of n entries, kept between calls (a path at 1M points would otherwise allocate
-  // and fault in 13 MB each time); only the entries touched are reset afterwards.
-  struct Work
-  {
-    std::vector<double> dist, h; // h: the heuristic of the points reached
-    std::vector<std::int32_t> pred;
-    std::vector<char> done;
-    std::vector<std::int32_t> touched;
-  };
-  thread_local Work w;
-  if (w.dist.size () != n) {
-    w.dist.assign (n, std::numeric_limits<double>::infinity ());
-    w.h.assign (n, 0.0);
-    w.pred.assign (n, -1);
-    w.done.assign (n, 0);
-  }
-  w.touched.clear ();
+  // A per-thread workspace of n entries, kept between calls; only the entries touched are reset afterwards.
+  thread_local AStarWork w;
+  w.prepare (n);
   std::vector<double>& dist = w.dist;
   std::vector<std::int32_t>& pred = w.pred;
   std::vector<char>& done = w.done;
-  struct Reset
-  {
-    Work& w;
-    ~Reset ()
-    {
-      for (std::int32_t v : w.touched) {
-        w.dist[static_cast<std::size_t> (v)] = std::numeric_limits<double>::infinity ();
-        w.pred[static_cast<std::size_t> (v)] = -1;
-        w.done[static_cast<std::size_t> (v)] = 0;
-      }
-    }
-  } reset{w};
+  const AStarWork::Reset reset{w};
   w.touched.push_back (from);
   using Item = std::pair<double, std::int32_t>; // (distance + heuristic, point)
   std::priority_queue<Item, std::vector<Item>, std::greater<Item>> heap;
@@ -443,29 +487,7 @@ shortestPathAStar (const GeodesicGraph& g, const float* xyz, std::int32_t from, 
   if (settled) *settled = count;
   if (!done[static_cast<std::size_t> (to)]) return path;
   length = dist[static_cast<std::size_t> (to)];
-  // The path by a rule that does not depend on the heap's history (the CUDA search walks the same): from
-  // `to` back, at each v the smallest settled neighbour u with fl(d(u) + l) == d(v) that comes first in
-  // (distance, index) order. Its predecessor pred[v] is one such u; among equally short ways, the choice
-  // no longer depends on which was relaxed first.
-  std::int32_t v = to;
-  path.push_back (v);
-  while (v != from && path.size () <= n) {
-    const std::size_t vv = static_cast<std::size_t> (v);
-    const double dv = dist[vv];
-    std::int32_t best = -1;
-    for (std::int64_t e = g.offsets[vv]; e < g.offsets[vv + 1]; ++e) {
-      const std::int32_t u = g.nbr[static_cast<std::size_t> (e)];
-      const std::size_t uu = static_cast<std::size_t> (u);
-      if (!done[uu] || (best >= 0 && u > best)) continue;
-      const double du = dist[uu];
-      if (du + static_cast<double> (g.length[static_cast<std::size_t> (e)]) != dv) continue;
-      if (du < dv || (du == dv && u < v)) best = u;
-    }
-    v = best >= 0 ? best : pred[vv]; // pred[v] qualifies but for rounding in the key (a guard)
-    path.push_back (v);
-  }
-  std::reverse (path.begin (), path.end ());
-  return path;
+  return tightPath (g, dist, done, pred, from, to);
 }
 
 std::vector<std::int32_t>

@@ -207,6 +207,257 @@ KnnIndex::selfKnnOnDevices (int k, DeviceKnnResult& out, float radius) const
   knnImpl (Batch{nullptr, 0, n_points_, true}, k, radius, nullptr, &out);
 }
 
+namespace {
+
+/** \brief The host result sized for nq rows of k; its arrays as the output the search writes. */
+KnnOutput
+sizeHostResult (KnnResult& host, std::size_t nq, int k)
+{
+  const std::size_t kk = static_cast<std::size_t> (k);
+  host.n_queries = nq;
+  host.k = k;
+  host.indices.resize (nq * kk);
+  host.sqr_distances.resize (nq * kk);
+  host.counts.resize (nq);
+  return KnnOutput{host.indices.data (), host.sqr_distances.data (), host.counts.data ()};
+}
+
+/** \brief Caller-owned arrays, never touched: the counts zeroed (rows never searched, NaN self points,
+ *  keep 0) and, when a GPU copies into them, the rows' pages first touched by all threads, so that the
+ *  copies write into resident memory (the CPU backend's threads touch them as they write). */
+void
+clearCallerRows (const DevicePool& pool, const KnnOutput& raw, std::size_t nq, std::size_t kk)
+{
+  bool any_cuda = false;
+  for (std::size_t i = 0; i < pool.size (); ++i) any_cuda = any_cuda || pool.device (i).isCuda ();
+  const std::int64_t rows = static_cast<std::int64_t> (nq);
+#pragma omp parallel for schedule(static)
+  for (std::int64_t q = 0; q < rows; ++q) {
+    raw.counts[q] = 0;
+    if (any_cuda) {
+      std::memset (raw.indices + static_cast<std::size_t> (q) * kk, 0, kk * sizeof (std::int32_t));
+      if (raw.sqr_distances) std::memset (raw.sqr_distances + static_cast<std::size_t> (q) * kk, 0, kk * sizeof (float));
+    }
+  }
+}
+
+/** \brief A device result of nq rows of k, one (empty) part per device. */
+void
+sizeDeviceResult (DeviceKnnResult& dev, std::size_t nq, int k, std::size_t devices)
+{
+  dev.n_queries = nq;
+  dev.k = k;
+  dev.parts.clear ();
+  dev.parts.resize (devices);
+}
+
+/** \brief Device i's part of a device result: its range's rows, allocated on the device. */
+void
+reserveDevicePart (DeviceKnnResult::Part& part, std::size_t i, const Range& range, std::size_t kk, const Device& device)
+{
+  part.pool_index = i;
+  part.queries = range;
+  part.indices.reserve (device, range.size () * kk);
+  part.sqr_distances.reserve (device, range.size () * kk);
+  part.counts.reserve (device, range.size ());
+}
+
+/** \brief Queries per kNN chunk: `fit` (what the memory budget holds), at most 2^18 where a CPU writes
+ *  indices only (the distances then stay in a chunk's scratch), and for host queries the chunk's copy of
+ *  the queries and their sort within 8% of the results (KnnTimings::scratch_bytes): for the whole range
+ *  they would be 11% of them at k = 40 and 43% at k = 10 (CUDA), so the search goes by chunks then. */
+std::size_t
+knnChunk (std::size_t fit, const DeviceGrid& rep, const Range& range, std::size_t stride, bool self, bool cell_order, bool direct_no_d2,
+          std::size_t per_query_results)
+{
+  std::size_t chunk = std::min (fit, direct_no_d2 ? std::size_t (1) << 18 : range.size ());
+  if (!self) {
+    const double cap = 0.08 * static_cast<double> (range.size ()) * static_cast<double> (per_query_results) /
+                       static_cast<double> (rep.queryBytesPerQuery (stride, cell_order));
+    chunk = std::min (chunk, std::max (std::size_t (1) << 16, static_cast<std::size_t> (cap)));
+  }
+  return chunk;
+}
+
+/** \brief A device's buffers for one chunk's rows: a GPU's staging for the copy to caller arrays, or the
+ *  distances that a CPU writing indices only leaves behind. */
+struct ChunkBuffers
+{
+  DeviceBuffer<std::int32_t> idx, cnt;
+  DeviceBuffer<float> d2, d2_scratch;
+};
+
+/** \brief ChunkBuffers for chunks of `chunk` queries: the scratch distances (direct, indices only), the
+ *  staging (staged: neither device results nor direct). */
+void
+reserveChunkBuffers (ChunkBuffers& buf, const Device& device, std::size_t chunk, const Range& range, std::size_t kk, bool direct_no_d2,
+                     bool staged)
+{
+  if (direct_no_d2) buf.d2_scratch.reserve (device, std::min (chunk, range.size ()) * kk);
+  if (staged) {
+    buf.idx.reserve (device, chunk * kk);
+    buf.d2.reserve (device, chunk * kk);
+    buf.cnt.reserve (device, chunk);
+  }
+}
+
+/** \brief Where one chunk's rows are written. */
+struct RowTargets
+{
+  std::int32_t* indices;
+  float* sqr_distances;
+  std::int32_t* counts;
+};
+
+/** \brief The rows of chunk [b, ...) of device i: its device part (row0: b's row in the part), the
+ *  caller's arrays (direct, a CPU), else the staging buffers. */
+RowTargets
+chunkTargets (DeviceKnnResult* dev, std::size_t i, const KnnOutput* raw, bool direct, bool no_d2, ChunkBuffers& buf, std::size_t b,
+              std::size_t row0, std::size_t kk)
+{
+  if (dev)
+    return RowTargets{dev->parts[i].indices.data () + row0 * kk, dev->parts[i].sqr_distances.data () + row0 * kk,
+                      dev->parts[i].counts.data () + row0};
+  if (direct) return RowTargets{raw->indices + b * kk, no_d2 ? buf.d2_scratch.data () : raw->sqr_distances + b * kk, raw->counts + b};
+  return RowTargets{buf.idx.data (), buf.d2.data (), buf.cnt.data ()};
+}
+
+/** \brief A staged chunk [b, e) copied into the caller's arrays (the distances unless no_d2). */
+void
+downloadChunk (DeviceGrid& rep, const KnnOutput& raw, const RowTargets& from, std::size_t b, std::size_t e, std::size_t kk, bool no_d2,
+               KnnTimings& t)
+{
+  const double t0 = detail::nowMs ();
+  rep.copy (raw.indices + b * kk, from.indices, (e - b) * kk * sizeof (std::int32_t));
+  if (!no_d2) rep.copy (raw.sqr_distances + b * kk, from.sqr_distances, (e - b) * kk * sizeof (float));
+  rep.copy (raw.counts + b, from.counts, (e - b) * sizeof (std::int32_t));
+  t.download_ms += detail::nowMs () - t0;
+}
+
+/** \brief Self rows of invalid (NaN) points are never searched: written as "nothing found". */
+void
+markUnsearchedRows (const KnnOutput& raw, std::size_t nq, std::size_t kk)
+{
+  const std::int64_t rows = static_cast<std::int64_t> (nq);
+#pragma omp parallel for schedule(static)
+  for (std::int64_t q = 0; q < rows; ++q)
+    if (raw.counts[q] == 0)
+      for (std::size_t j = 0; j < kk; ++j) {
+        raw.indices[static_cast<std::size_t> (q) * kk + j] = -1;
+        if (raw.sqr_distances) raw.sqr_distances[static_cast<std::size_t> (q) * kk + j] = INFINITY;
+      }
+}
+
+/** \brief The hybrid kNN's rows r compacted into out's CSR (out.offsets sized nq + 1, zeroed). */
+void
+compactKnnRows (const KnnResult& r, std::size_t nq, RadiusResult& out)
+{
+  for (std::size_t q = 0; q < nq; ++q) out.offsets[q + 1] = out.offsets[q] + r.counts[q];
+  out.indices.resize (static_cast<std::size_t> (out.offsets[nq]));
+  out.sqr_distances.resize (out.indices.size ());
+  const std::size_t kk = static_cast<std::size_t> (r.k);
+#pragma omp parallel for schedule(static)
+  for (std::int64_t q = 0; q < static_cast<std::int64_t> (nq); ++q) {
+    const std::size_t o = static_cast<std::size_t> (out.offsets[q]), c = static_cast<std::size_t> (r.counts[q]);
+    std::copy_n (r.indices.data () + q * kk, c, out.indices.data () + o);
+    std::copy_n (r.sqr_distances.data () + q * kk, c, out.sqr_distances.data () + o);
+  }
+}
+
+/** \brief Radius pass 1 on one device: the neighbour count of every query of its range, by chunks. */
+void
+countRadiusRange (DeviceGrid& rep, const Range& range, std::size_t chunk, const char* base, std::size_t stride, float radius,
+                  std::uint32_t* counts)
+{
+  const bool direct = !rep.device ().isCuda ();
+  DeviceBuffer<std::uint32_t> d_counts;
+  if (!direct) d_counts.reserve (rep.device (), chunk);
+  for (std::size_t b = range.begin; b < range.end; b += chunk) {
+    const std::size_t e = std::min (range.end, b + chunk);
+    std::uint32_t* dst = direct ? counts + b : d_counts.data ();
+    detail::radiusCounts (rep, QueryBatch{base, stride, b, e, false}, radius, dst);
+    if (!direct) rep.copy (counts + b, dst, (e - b) * sizeof (std::uint32_t));
+  }
+}
+
+/** \brief out's offsets from the counts, and its rows sized for them. */
+void
+sizeRadiusRows (const std::vector<std::uint32_t>& counts, RadiusResult& out)
+{
+  const std::size_t nq = counts.size ();
+  for (std::size_t q = 0; q < nq; ++q) out.offsets[q + 1] = out.offsets[q] + counts[q];
+  const std::size_t total = static_cast<std::size_t> (out.offsets[nq]);
+  out.indices.resize (total);
+  out.sqr_distances.resize (total);
+}
+
+/** \brief The end of the radius chunk from query b: as many queries as fit entry_budget entries (and
+ *  2^24 queries), at least one. */
+std::size_t
+radiusChunkEnd (const std::vector<std::int64_t>& offsets, std::size_t b, std::size_t end, std::size_t entry_budget)
+{
+  std::size_t e = b + 1;
+  while (e < end && static_cast<std::size_t> (offsets[e + 1] - offsets[b]) <= entry_budget && e - b < (std::size_t (1) << 24)) ++e;
+  return e;
+}
+
+/** \brief Radius pass 2 on one device: its range's rows written into out, by chunks of entry_budget
+ *  entries (a GPU's through its own buffers). */
+void
+fillRadiusRange (DeviceGrid& rep, const Range& range, std::size_t entry_budget, const char* base, std::size_t stride, float radius,
+                 RadiusResult& out)
+{
+  const bool direct = !rep.device ().isCuda ();
+  DeviceBuffer<std::int64_t> d_off;
+  DeviceBuffer<std::int32_t> d_idx;
+  DeviceBuffer<float> d_d2;
+  std::vector<std::int64_t> rel;
+  for (std::size_t b = range.begin; b < range.end;) {
+    const std::size_t e = radiusChunkEnd (out.offsets, b, range.end, entry_budget);
+    const std::int64_t o0 = out.offsets[b];
+    const std::size_t entries = static_cast<std::size_t> (out.offsets[e] - o0);
+    rel.resize (e - b);
+    for (std::size_t q = b; q < e; ++q) rel[q - b] = out.offsets[q] - o0;
+    const QueryBatch qb{base, stride, b, e, false};
+    if (direct) {
+      detail::radiusRows (rep, qb, radius, rel.data (), out.indices.data () + o0, out.sqr_distances.data () + o0);
+    } else {
+      d_off.reserve (rep.device (), e - b);
+      d_idx.reserve (rep.device (), std::max<std::size_t> (1, entries));
+      d_d2.reserve (rep.device (), std::max<std::size_t> (1, entries));
+      rep.copy (d_off.data (), rel.data (), (e - b) * sizeof (std::int64_t));
+      detail::radiusRows (rep, qb, radius, d_off.data (), d_idx.data (), d_d2.data ());
+      rep.copy (out.indices.data () + o0, d_idx.data (), entries * sizeof (std::int32_t));
+      rep.copy (out.sqr_distances.data () + o0, d_d2.data (), entries * sizeof (float));
+    }
+    b = e;
+  }
+}
+
+/** \brief Every row of out sorted by squared distance, ties by the smaller index. */
+void
+sortRadiusRows (RadiusResult& out)
+{
+  const std::size_t nq = out.n_queries;
+#pragma omp parallel
+  {
+    std::vector<std::pair<float, std::int32_t>> row;
+#pragma omp for schedule(dynamic, 64)
+    for (std::int64_t q = 0; q < static_cast<std::int64_t> (nq); ++q) {
+      const std::size_t o = static_cast<std::size_t> (out.offsets[q]), c = static_cast<std::size_t> (out.offsets[q + 1]) - o;
+      row.resize (c);
+      for (std::size_t j = 0; j < c; ++j) row[j] = {out.sqr_distances[o + j], out.indices[o + j]};
+      std::sort (row.begin (), row.end ());
+      for (std::size_t j = 0; j < c; ++j) {
+        out.sqr_distances[o + j] = row[j].first;
+        out.indices[o + j] = row[j].second;
+      }
+    }
+  }
+}
+
+} // namespace
+
 void
 KnnIndex::knnImpl (const Batch& batch, int k_asked, float radius, KnnResult* host, DeviceKnnResult* dev, const KnnOutput* raw) const
 {
@@ -218,35 +469,12 @@ KnnIndex::knnImpl (const Batch& batch, int k_asked, float radius, KnnResult* hos
   const std::size_t nq = batch.n;
   KnnOutput from_host;
   if (host) {
-    host->n_queries = nq;
-    host->k = k;
-    host->indices.resize (nq * kk);
-    host->sqr_distances.resize (nq * kk);
-    host->counts.resize (nq);
-    from_host = KnnOutput{host->indices.data (), host->sqr_distances.data (), host->counts.data ()};
+    from_host = sizeHostResult (*host, nq, k);
     raw = &from_host;
   } else if (raw && nq > 0) {
-    // Caller-owned arrays, never touched: the counts zeroed (rows never searched, NaN self points, keep
-    // 0) and, when a GPU copies into them, the rows' pages first touched by all threads, so that the
-    // copies write into resident memory (the CPU backend's threads touch them as they write).
-    bool any_cuda = false;
-    for (std::size_t i = 0; i < pool_->size (); ++i) any_cuda = any_cuda || pool_->device (i).isCuda ();
-    const std::int64_t rows = static_cast<std::int64_t> (nq);
-#pragma omp parallel for schedule(static)
-    for (std::int64_t q = 0; q < rows; ++q) {
-      raw->counts[q] = 0;
-      if (any_cuda) {
-        std::memset (raw->indices + static_cast<std::size_t> (q) * kk, 0, kk * sizeof (std::int32_t));
-        if (raw->sqr_distances) std::memset (raw->sqr_distances + static_cast<std::size_t> (q) * kk, 0, kk * sizeof (float));
-      }
-    }
+    clearCallerRows (*pool_, *raw, nq, kk);
   }
-  if (dev) {
-    dev->n_queries = nq;
-    dev->k = k;
-    dev->parts.clear ();
-    dev->parts.resize (pool_->size ());
-  }
+  if (dev) sizeDeviceResult (*dev, nq, k, pool_->size ());
   timings_ = KnnTimings{};
   if (nq == 0) return;
   const std::vector<Range> ranges = pool_->split (nq);
@@ -255,80 +483,28 @@ KnnIndex::knnImpl (const Batch& batch, int k_asked, float radius, KnnResult* hos
     const Range range = ranges[i];
     KnnTimings t;
     const bool direct = raw && !rep.device ().isCuda (); // CPU writes straight into the host result
-    DeviceBuffer<std::int32_t> d_idx, d_cnt;
-    DeviceBuffer<float> d_d2;
     const std::size_t per_query_results = kk * 8 + 4;
-    if (dev) { // results first: the query chunks get what memory is left
-      auto& part = dev->parts[i];
-      part.pool_index = i;
-      part.queries = range;
-      part.indices.reserve (rep.device (), range.size () * kk);
-      part.sqr_distances.reserve (rep.device (), range.size () * kk);
-      part.counts.reserve (rep.device (), range.size ());
-    }
+    if (dev) reserveDevicePart (dev->parts[i], i, range, kk, rep.device ()); // results first: the chunks get what is left
     const std::size_t per_query = detail::knnBytesPerQuery (rep, batch.stride, k) + (direct || dev ? 0 : per_query_results);
     const bool no_d2 = raw && !raw->sqr_distances; // indices only: distances stay in a chunk's scratch
-    std::size_t chunk = std::min (chunkSize (i, per_query, range.size ()), direct && no_d2 ? std::size_t (1) << 18 : range.size ());
-    if (!batch.self) {
-      // The chunk's copy of the queries and their sort within 8% of the results (KnnTimings::scratch_bytes):
-      // for the whole range they would be 11% of them at k = 40 and 43% at k = 10 (CUDA), so the
-      // search goes by chunks then.
-      const double cap = 0.08 * static_cast<double> (range.size ()) * static_cast<double> (per_query_results) /
-                         static_cast<double> (rep.queryBytesPerQuery (batch.stride, options_.query_cell_order));
-      chunk = std::min (chunk, std::max (std::size_t (1) << 16, static_cast<std::size_t> (cap)));
-    }
-    DeviceBuffer<float> d2_scratch;
-    if (direct && no_d2) d2_scratch.reserve (rep.device (), std::min (chunk, range.size ()) * kk);
-    if (!dev && !direct) {
-      d_idx.reserve (rep.device (), chunk * kk);
-      d_d2.reserve (rep.device (), chunk * kk);
-      d_cnt.reserve (rep.device (), chunk);
-    }
+    const std::size_t chunk = knnChunk (chunkSize (i, per_query, range.size ()), rep, range, batch.stride, batch.self,
+                                        options_.query_cell_order, direct && no_d2, per_query_results);
+    ChunkBuffers buf;
+    reserveChunkBuffers (buf, rep.device (), chunk, range, kk, direct && no_d2, !dev && !direct);
     for (std::size_t b = range.begin; b < range.end; b += chunk) {
       const std::size_t e = std::min (range.end, b + chunk);
       const QueryBatch qb{batch.host, batch.stride, b, e, batch.self, options_.query_cell_order};
-      std::int32_t *oi, *oc;
-      float* od;
-      const std::size_t row0 = b - range.begin;
-      if (dev) {
-        oi = dev->parts[i].indices.data () + row0 * kk;
-        od = dev->parts[i].sqr_distances.data () + row0 * kk;
-        oc = dev->parts[i].counts.data () + row0;
-      } else if (direct) {
-        oi = raw->indices + b * kk;
-        od = no_d2 ? d2_scratch.data () : raw->sqr_distances + b * kk;
-        oc = raw->counts + b;
-      } else {
-        oi = d_idx.data ();
-        od = d_d2.data ();
-        oc = d_cnt.data ();
-      }
-      detail::knnRows (rep, qb, k, cap2, options_.kernel, oi, od, oc);
+      const RowTargets to = chunkTargets (dev, i, raw, direct, no_d2, buf, b, b - range.begin, kk);
+      detail::knnRows (rep, qb, k, cap2, options_.kernel, to.indices, to.sqr_distances, to.counts);
       t.upload_ms += rep.timings.upload_ms;
       t.search_ms += rep.timings.search_ms;
       t.scratch_bytes = std::max (t.scratch_bytes, rep.timings.scratch_bytes);
-      if (raw && !direct) {
-        const double t0 = detail::nowMs ();
-        rep.copy (raw->indices + b * kk, oi, (e - b) * kk * sizeof (std::int32_t));
-        if (!no_d2) rep.copy (raw->sqr_distances + b * kk, od, (e - b) * kk * sizeof (float));
-        rep.copy (raw->counts + b, oc, (e - b) * sizeof (std::int32_t));
-        t.download_ms += detail::nowMs () - t0;
-      }
+      if (raw && !direct) downloadChunk (rep, *raw, to, b, e, kk, no_d2, t);
       ++t.chunks;
     }
     detail::mergeTimings (timings_, t);
   });
-  if (raw && batch.self) {
-    // Self rows of invalid (NaN) points are never searched: write them as "nothing found".
-    const std::int64_t rows = static_cast<std::int64_t> (nq);
-#pragma omp parallel for schedule(static)
-    for (std::int64_t q = 0; q < rows; ++q)
-      if (raw->counts[q] == 0)
-        for (std::size_t j = 0; j < kk; ++j) {
-          raw->indices[static_cast<std::size_t> (q) * kk + j] = -1;
-          if (raw->sqr_distances) raw->sqr_distances[static_cast<std::size_t> (q) * kk + j] = INFINITY;
-        }
-  }
+  if (raw && batch.self) markUnsearchedRows (*raw, nq, kk);
 }
 
 void
@@ -349,16 +525,7 @@ KnnIndex::radiusSearch (const float* queries, std::size_t nq, std::size_t stride
     // At most max_nn: the hybrid kNN (the closest max_nn within the radius), compacted.
     KnnResult r;
     knn (queries, nq, stride, max_nn, r, radius);
-    for (std::size_t q = 0; q < nq; ++q) out.offsets[q + 1] = out.offsets[q] + r.counts[q];
-    out.indices.resize (static_cast<std::size_t> (out.offsets[nq]));
-    out.sqr_distances.resize (out.indices.size ());
-    const std::size_t kk = static_cast<std::size_t> (r.k);
-#pragma omp parallel for schedule(static)
-    for (std::int64_t q = 0; q < static_cast<std::int64_t> (nq); ++q) {
-      const std::size_t o = static_cast<std::size_t> (out.offsets[q]), c = static_cast<std::size_t> (r.counts[q]);
-      std::copy_n (r.indices.data () + q * kk, c, out.indices.data () + o);
-      std::copy_n (r.sqr_distances.data () + q * kk, c, out.sqr_distances.data () + o);
-    }
+    compactKnnRows (r, nq, out);
     return;
   }
 
@@ -369,78 +536,16 @@ KnnIndex::radiusSearch (const float* queries, std::size_t nq, std::size_t stride
   timings_ = KnnTimings{};
   pool_->run ([&] (std::size_t i) {
     DeviceGrid& rep = *grids_[i];
-    const Range range = ranges[i];
-    if (range.size () == 0) return;
+    if (ranges[i].size () == 0) return;
     const std::size_t per_query = detail::knnBytesPerQuery (rep, stride, 0) + 4;
-    const std::size_t chunk = chunkSize (i, per_query, range.size ());
-    const bool direct = !rep.device ().isCuda ();
-    DeviceBuffer<std::uint32_t> d_counts;
-    if (!direct) d_counts.reserve (rep.device (), chunk);
-    for (std::size_t b = range.begin; b < range.end; b += chunk) {
-      const std::size_t e = std::min (range.end, b + chunk);
-      std::uint32_t* dst = direct ? counts.data () + b : d_counts.data ();
-      detail::radiusCounts (rep, QueryBatch{base, stride, b, e, false}, radius, dst);
-      if (!direct) rep.copy (counts.data () + b, dst, (e - b) * sizeof (std::uint32_t));
-    }
+    countRadiusRange (rep, ranges[i], chunkSize (i, per_query, ranges[i].size ()), base, stride, radius, counts.data ());
   });
-  for (std::size_t q = 0; q < nq; ++q) out.offsets[q + 1] = out.offsets[q] + counts[q];
-  const std::size_t total = static_cast<std::size_t> (out.offsets[nq]);
-  out.indices.resize (total);
-  out.sqr_distances.resize (total);
-
+  sizeRadiusRows (counts, out);
   pool_->run ([&] (std::size_t i) {
-    DeviceGrid& rep = *grids_[i];
-    const Range range = ranges[i];
-    if (range.size () == 0) return;
-    const bool direct = !rep.device ().isCuda ();
-    const std::size_t entry_budget = std::max<std::size_t> (1, budget (i) / 16);
-    DeviceBuffer<std::int64_t> d_off;
-    DeviceBuffer<std::int32_t> d_idx;
-    DeviceBuffer<float> d_d2;
-    std::vector<std::int64_t> rel;
-    for (std::size_t b = range.begin; b < range.end;) {
-      // As many queries as fit the budget, at least one.
-      std::size_t e = b + 1;
-      while (e < range.end && static_cast<std::size_t> (out.offsets[e + 1] - out.offsets[b]) <= entry_budget &&
-             e - b < (std::size_t (1) << 24))
-        ++e;
-      const std::int64_t o0 = out.offsets[b];
-      const std::size_t entries = static_cast<std::size_t> (out.offsets[e] - o0);
-      rel.resize (e - b);
-      for (std::size_t q = b; q < e; ++q) rel[q - b] = out.offsets[q] - o0;
-      const QueryBatch qb{base, stride, b, e, false};
-      if (direct) {
-        detail::radiusRows (rep, qb, radius, rel.data (), out.indices.data () + o0, out.sqr_distances.data () + o0);
-      } else {
-        d_off.reserve (rep.device (), e - b);
-        d_idx.reserve (rep.device (), std::max<std::size_t> (1, entries));
-        d_d2.reserve (rep.device (), std::max<std::size_t> (1, entries));
-        rep.copy (d_off.data (), rel.data (), (e - b) * sizeof (std::int64_t));
-        detail::radiusRows (rep, qb, radius, d_off.data (), d_idx.data (), d_d2.data ());
-        rep.copy (out.indices.data () + o0, d_idx.data (), entries * sizeof (std::int32_t));
-        rep.copy (out.sqr_distances.data () + o0, d_d2.data (), entries * sizeof (float));
-      }
-      b = e;
-    }
+    if (ranges[i].size () == 0) return;
+    fillRadiusRange (*grids_[i], ranges[i], std::max<std::size_t> (1, budget (i) / 16), base, stride, radius, out);
   });
-
-  if (sorted) {
-#pragma omp parallel
-    {
-      std::vector<std::pair<float, std::int32_t>> row;
-#pragma omp for schedule(dynamic, 64)
-      for (std::int64_t q = 0; q < static_cast<std::int64_t> (nq); ++q) {
-        const std::size_t o = static_cast<std::size_t> (out.offsets[q]), c = static_cast<std::size_t> (out.offsets[q + 1]) - o;
-        row.resize (c);
-        for (std::size_t j = 0; j < c; ++j) row[j] = {out.sqr_distances[o + j], out.indices[o + j]};
-        std::sort (row.begin (), row.end ());
-        for (std::size_t j = 0; j < c; ++j) {
-          out.sqr_distances[o + j] = row[j].first;
-          out.indices[o + j] = row[j].second;
-        }
-      }
-    }
-  }
+  if (sorted) sortRadiusRows (out);
 }
 
 KnnResult

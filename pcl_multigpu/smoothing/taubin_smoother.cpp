@@ -31,6 +31,20 @@ struct TaubinSmoother::Part
   std::vector<std::uint32_t> halo;
   double edge_sum = 0.0;
   double pass_ms = 0.0, exchange_ms = 0.0;
+
+  /** \brief The Gabriel rows turned into what the passes read: the halo (the other devices' points the
+   *  rows name; none on one device), then the compressed lists; the CSR released. */
+  void
+  encodeRows (std::size_t devices)
+  {
+    edges = nbr.size ();
+    if (edges >= (std::size_t (1) << 32))
+      throw InvalidArgument ("pcl_multigpu: more than 2^32 Gabriel edges on one device; use more devices or a smaller k");
+    if (devices > 1) dev->halo (nbr.data (), edges, own.begin, own.end, halo); // one device: no halo
+    dev->encode (offsets.data (), nbr.data (), own.begin, own.size (), hdr, n16, n32);
+    offsets.release ();
+    nbr.release ();
+  }
 };
 
 /** \brief The points device src sends to device dst after every pass (dst's halo points owned by src). */
@@ -45,7 +59,73 @@ struct TaubinSmoother::Link
   DeviceBuffer<std::uint32_t> recv_idx; ///< on dst
   DeviceBuffer<SmoothPoint> recv_buf[2]; ///< on dst, by pass parity
   PinnedBuffer<SmoothPoint> staging[2]; ///< when !direct
+
+  /** \brief The links the parts' halos ask for, in order of dst then src (the halo points and whether a
+   *  link is staged counted into t). */
+  static std::vector<std::unique_ptr<Link>>
+  plan (const std::vector<std::unique_ptr<Part>>& parts, const std::vector<Range>& ranges, const DevicePool& pool, bool force_staged,
+        SmoothTimings& t)
+  {
+    std::vector<std::unique_ptr<Link>> links;
+    const std::size_t D = parts.size ();
+    for (std::size_t dst = 0; dst < D; ++dst) {
+      const std::vector<std::uint32_t>& h = parts[dst]->halo;
+      for (std::size_t src = 0; src < D; ++src) {
+        if (src == dst) continue;
+        const auto b = std::lower_bound (h.begin (), h.end (), static_cast<std::uint32_t> (ranges[src].begin));
+        const auto e = std::lower_bound (h.begin (), h.end (), static_cast<std::uint32_t> (ranges[src].end));
+        if (b == e) continue;
+        auto l = std::make_unique<Link> ();
+        l->src = src;
+        l->dst = dst;
+        l->positions.assign (b, e);
+        l->count = l->positions.size ();
+        l->direct = !force_staged && detail::smoothPeerCopy (pool, src, dst);
+        t.halo_points += l->count;
+        t.staged = t.staged || !l->direct;
+        links.push_back (std::move (l));
+      }
+    }
+    return links;
+  }
+
+  /** \brief Device d's end of the link, if it has one: the buffers allocated on it and the positions
+   *  copied there (p: d's part). */
+  void
+  allocateOn (std::size_t d, const Device& device, Part& p)
+  {
+    const std::size_t bytes = count * sizeof (std::uint32_t);
+    if (src == d) {
+      send_idx.reserve (device, count);
+      send_buf.reserve (device, count);
+      p.dev->copy (send_idx.data (), positions.data (), bytes);
+    }
+    if (dst == d) {
+      recv_idx.reserve (device, count);
+      recv_buf[0].reserve (device, count);
+      recv_buf[1].reserve (device, count);
+      p.dev->copy (recv_idx.data (), positions.data (), bytes);
+      if (!direct)
+        for (auto& s : staging) s = PinnedBuffer<SmoothPoint> (count, device.isCuda ());
+    }
+  }
 };
+
+namespace {
+
+/** \brief build()'s arguments checked: k and alpha in range, a pool of one kind of device. */
+void
+checkSmoothBuild (const DevicePool& pool, int k, float alpha)
+{
+  if (k < 1 || k > 127) throw InvalidArgument ("pcl_multigpu: Gabriel Taubin smoothing needs 1 <= k <= 127, got " + std::to_string (k));
+  if (!(alpha > 0.f && alpha <= 1.f))
+    throw InvalidArgument ("pcl_multigpu: the elliptic Gabriel aspect ratio alpha must be in (0, 1], got " + std::to_string (alpha));
+  bool cpu = false, cuda = false;
+  for (std::size_t d = 0; d < pool.size (); ++d) (pool.device (d).isCuda () ? cuda : cpu) = true;
+  if (cpu && cuda) throw InvalidArgument ("pcl_multigpu: smoothing needs a pool of CUDA devices or of CPU devices, not both");
+}
+
+} // namespace
 
 TaubinSmoother::TaubinSmoother (DevicePool::Ptr pool) : pool_ (pool ? std::move (pool) : defaultDevicePool ()), index_ (pool_) {}
 
@@ -85,12 +165,7 @@ TaubinSmoother::setDevicePool (DevicePool::Ptr pool)
 void
 TaubinSmoother::build (const float* xyz, std::size_t n, std::size_t stride, int k, float alpha)
 {
-  if (k < 1 || k > 127) throw InvalidArgument ("pcl_multigpu: Gabriel Taubin smoothing needs 1 <= k <= 127, got " + std::to_string (k));
-  if (!(alpha > 0.f && alpha <= 1.f))
-    throw InvalidArgument ("pcl_multigpu: the elliptic Gabriel aspect ratio alpha must be in (0, 1], got " + std::to_string (alpha));
-  bool cpu = false, cuda = false;
-  for (std::size_t d = 0; d < pool_->size (); ++d) (pool_->device (d).isCuda () ? cuda : cpu) = true;
-  if (cpu && cuda) throw InvalidArgument ("pcl_multigpu: smoothing needs a pool of CUDA devices or of CPU devices, not both");
+  checkSmoothBuild (*pool_, k, alpha);
   links_.clear ();
   parts_.clear ();
   order_.clear ();
@@ -124,16 +199,7 @@ TaubinSmoother::build (const float* xyz, std::size_t n, std::size_t stride, int 
 
   // Halo lists, then the links.
   t0 = detail::nowMs ();
-  pool_->run ([&] (std::size_t d) {
-    Part& p = *parts_[d];
-    p.edges = p.nbr.size ();
-    if (p.edges >= (std::size_t (1) << 32))
-      throw InvalidArgument ("pcl_multigpu: more than 2^32 Gabriel edges on one device; use more devices or a smaller k");
-    if (D > 1) p.dev->halo (p.nbr.data (), p.edges, p.own.begin, p.own.end, p.halo); // one device: no halo
-    p.dev->encode (p.offsets.data (), p.nbr.data (), p.own.begin, p.own.size (), p.hdr, p.n16, p.n32);
-    p.offsets.release ();
-    p.nbr.release ();
-  });
+  pool_->run ([&] (std::size_t d) { parts_[d]->encodeRows (D); });
   edges_ = wide_edges_ = 0;
   double sum = 0.0;
   for (auto& p : parts_) {
@@ -142,43 +208,10 @@ TaubinSmoother::build (const float* xyz, std::size_t n, std::size_t stride, int 
     sum += p->edge_sum;
   }
   mean_edge_ = edges_ ? sum / static_cast<double> (edges_) : 0.0;
-  for (std::size_t dst = 0; dst < D; ++dst) {
-    const std::vector<std::uint32_t>& h = parts_[dst]->halo;
-    for (std::size_t src = 0; src < D; ++src) {
-      if (src == dst) continue;
-      const auto b = std::lower_bound (h.begin (), h.end (), static_cast<std::uint32_t> (ranges[src].begin));
-      const auto e = std::lower_bound (h.begin (), h.end (), static_cast<std::uint32_t> (ranges[src].end));
-      if (b == e) continue;
-      auto l = std::make_unique<Link> ();
-      l->src = src;
-      l->dst = dst;
-      l->positions.assign (b, e);
-      l->count = l->positions.size ();
-      l->direct = !force_staged_ && detail::smoothPeerCopy (*pool_, src, dst);
-      timings_.halo_points += l->count;
-      timings_.staged = timings_.staged || !l->direct;
-      links_.push_back (std::move (l));
-    }
-  }
+  links_ = Link::plan (parts_, ranges, *pool_, force_staged_, timings_);
   pool_->run ([&] (std::size_t d) {
-    const Device& dev = pool_->device (d);
     Part& p = *parts_[d];
-    for (auto& l : links_) {
-      const std::size_t bytes = l->count * sizeof (std::uint32_t);
-      if (l->src == d) {
-        l->send_idx.reserve (dev, l->count);
-        l->send_buf.reserve (dev, l->count);
-        p.dev->copy (l->send_idx.data (), l->positions.data (), bytes);
-      }
-      if (l->dst == d) {
-        l->recv_idx.reserve (dev, l->count);
-        l->recv_buf[0].reserve (dev, l->count);
-        l->recv_buf[1].reserve (dev, l->count);
-        p.dev->copy (l->recv_idx.data (), l->positions.data (), bytes);
-        if (!l->direct)
-          for (auto& s : l->staging) s = PinnedBuffer<SmoothPoint> (l->count, dev.isCuda ());
-      }
-    }
+    for (auto& l : links_) l->allocateOn (d, pool_->device (d), p);
     p.dev->sync ();
   });
   for (auto& p : parts_) std::vector<std::uint32_t> ().swap (p->halo);

@@ -811,69 +811,82 @@ GeodesicPathSolver::paths (const std::vector<std::pair<std::int32_t, std::int32_
     if (pairs[i].first < 0 || pairs[i].second < 0 || static_cast<std::size_t> (pairs[i].first) >= n || static_cast<std::size_t> (pairs[i].second) >= n)
       throw InvalidArgument ("pcl_multigpu: geodesic path endpoint out of range");
   const std::int64_t b = static_cast<std::int64_t> (begin), e = static_cast<std::int64_t> (end);
+  if (search_->pool ()->allCuda ()) pathsPipelined (pairs, b, e, out, max_iterations, threads);
+  else pathsPerThread (pairs, b, e, out, max_iterations, threads);
+}
+
+/** \brief paths() on CUDA devices: the graph paths by chunks on the devices (GeodesicSearch::paths: a block
+ *  a search, hundreds at once), on one producer thread; the refinements on the host threads as each chunk
+ *  lands, overlapping the next. Chunks grow from 256 (the refinements start early) to 4096 (the devices
+ *  kept full). */
+void
+GeodesicPathSolver::pathsPipelined (const std::vector<std::pair<std::int32_t, std::int32_t>>& pairs, std::int64_t b, std::int64_t e,
+                                    std::vector<GeodesicPathResult>& out, int max_iterations, int threads) const
+{
   FirstError error;
-  if (search_->pool ()->allCuda ()) {
-    // The graph paths by chunks on the devices (GeodesicSearch::paths: a block a search, hundreds at
-    // once), on one producer thread; the refinements on the host threads as each chunk lands, overlapping
-    // the next. Chunks grow from 256 (the refinements start early) to 4096 (the devices kept full).
-    const std::int64_t m = e - b;
-    std::vector<std::vector<std::int32_t>> ids (static_cast<std::size_t> (m));
-    std::atomic<std::int64_t> ready (0); // pairs [b, b + ready) have their graph paths
-    std::atomic<bool> failed (false);
-    // PCL_MULTIGPU_TRACE: where a batch's time goes (the producer's searches, the threads' refinements
-    // and their waits for the next chunk).
-    using Clock = std::chrono::steady_clock;
-    const bool tracing = detail::traceOn ();
-    const auto t_start = Clock::now ();
-    double search_ms = 0;
-    std::atomic<std::int64_t> refine_us (0), wait_us (0);
-    std::thread producer ([&] {
-      try {
-        std::vector<std::vector<std::int32_t>> chunk;
-        std::vector<double> lengths;
-        std::int64_t chunk_size = 256;
-        for (std::int64_t c = 0; c < m; c += chunk_size, chunk_size = std::min<std::int64_t> (4096, 2 * chunk_size)) {
-          const std::int64_t k = std::min (chunk_size, m - c);
-          const std::vector<std::pair<std::int32_t, std::int32_t>> sub (pairs.begin () + b + c, pairs.begin () + b + c + k);
-          const auto t0 = Clock::now ();
-          search_->paths (sub, chunk, lengths);
-          search_ms += std::chrono::duration<double, std::milli> (Clock::now () - t0).count ();
-          for (std::int64_t i = 0; i < k; ++i) ids[static_cast<std::size_t> (c + i)] = std::move (chunk[static_cast<std::size_t> (i)]);
-          ready.store (c + k, std::memory_order_release);
-        }
-      } catch (...) {
-        error.capture ();
-        failed.store (true);
+  const std::int64_t m = e - b;
+  std::vector<std::vector<std::int32_t>> ids (static_cast<std::size_t> (m));
+  std::atomic<std::int64_t> ready (0); // pairs [b, b + ready) have their graph paths
+  std::atomic<bool> failed (false);
+  // PCL_MULTIGPU_TRACE: where a batch's time goes (the producer's searches, the threads' refinements
+  // and their waits for the next chunk).
+  using Clock = std::chrono::steady_clock;
+  const bool tracing = detail::traceOn ();
+  const auto t_start = Clock::now ();
+  double search_ms = 0;
+  std::atomic<std::int64_t> refine_us (0), wait_us (0);
+  std::thread producer ([&] {
+    try {
+      std::vector<std::vector<std::int32_t>> chunk;
+      std::vector<double> lengths;
+      std::int64_t chunk_size = 256;
+      for (std::int64_t c = 0; c < m; c += chunk_size, chunk_size = std::min<std::int64_t> (4096, 2 * chunk_size)) {
+        const std::int64_t k = std::min (chunk_size, m - c);
+        const std::vector<std::pair<std::int32_t, std::int32_t>> sub (pairs.begin () + b + c, pairs.begin () + b + c + k);
+        const auto t0 = Clock::now ();
+        search_->paths (sub, chunk, lengths);
+        search_ms += std::chrono::duration<double, std::milli> (Clock::now () - t0).count ();
+        for (std::int64_t i = 0; i < k; ++i) ids[static_cast<std::size_t> (c + i)] = std::move (chunk[static_cast<std::size_t> (i)]);
+        ready.store (c + k, std::memory_order_release);
       }
-    });
-#pragma omp parallel for schedule(dynamic, 1) num_threads(std::max (1, threads))
-    for (std::int64_t i = 0; i < m; ++i) {
-      const auto t0 = Clock::now ();
-      while (ready.load (std::memory_order_acquire) <= i && !failed.load ()) std::this_thread::sleep_for (std::chrono::microseconds (200));
-      if (failed.load ()) continue;
-      const auto t1 = Clock::now ();
-      try {
-        out[static_cast<std::size_t> (b + i)] = refine (ids[static_cast<std::size_t> (i)], max_iterations);
-      } catch (...) {
-        error.capture ();
-      }
-      if (tracing) {
-        wait_us += std::chrono::duration_cast<std::chrono::microseconds> (t1 - t0).count ();
-        refine_us += std::chrono::duration_cast<std::chrono::microseconds> (Clock::now () - t1).count ();
-      }
+    } catch (...) {
+      error.capture ();
+      failed.store (true);
     }
-    producer.join ();
-    if (tracing)
-      detail::trace ("geodesic paths: %lld pairs in %.1f ms; graph paths (producer) %.1f ms; refinements %.1f thread-ms (%.3f ms a path, %d threads), "
-                     "waiting for graph paths %.1f thread-ms",
-                     static_cast<long long> (m), std::chrono::duration<double, std::milli> (Clock::now () - t_start).count (), search_ms,
-                     refine_us.load () / 1000.0, m ? refine_us.load () / 1000.0 / static_cast<double> (m) : 0.0, std::max (1, threads),
-                     wait_us.load () / 1000.0);
-    error.rethrow ();
-    return;
+  });
+#pragma omp parallel for schedule(dynamic, 1) num_threads(std::max (1, threads))
+  for (std::int64_t i = 0; i < m; ++i) {
+    const auto t0 = Clock::now ();
+    while (ready.load (std::memory_order_acquire) <= i && !failed.load ()) std::this_thread::sleep_for (std::chrono::microseconds (200));
+    if (failed.load ()) continue;
+    const auto t1 = Clock::now ();
+    try {
+      out[static_cast<std::size_t> (b + i)] = refine (ids[static_cast<std::size_t> (i)], max_iterations);
+    } catch (...) {
+      error.capture ();
+    }
+    if (tracing) {
+      wait_us += std::chrono::duration_cast<std::chrono::microseconds> (t1 - t0).count ();
+      refine_us += std::chrono::duration_cast<std::chrono::microseconds> (Clock::now () - t1).count ();
+    }
   }
-  // Each host thread: a graph path (the host A*, or a search lane of a device; with the landmarks if any),
-  // then its refinement.
+  producer.join ();
+  if (tracing)
+    detail::trace ("geodesic paths: %lld pairs in %.1f ms; graph paths (producer) %.1f ms; refinements %.1f thread-ms (%.3f ms a path, %d threads), "
+                   "waiting for graph paths %.1f thread-ms",
+                   static_cast<long long> (m), std::chrono::duration<double, std::milli> (Clock::now () - t_start).count (), search_ms,
+                   refine_us.load () / 1000.0, m ? refine_us.load () / 1000.0 / static_cast<double> (m) : 0.0, std::max (1, threads),
+                   wait_us.load () / 1000.0);
+  error.rethrow ();
+}
+
+/** \brief paths() elsewhere: each host thread a graph path (the host A*, or a search lane of a device;
+ *  with the landmarks if any), then its refinement. */
+void
+GeodesicPathSolver::pathsPerThread (const std::vector<std::pair<std::int32_t, std::int32_t>>& pairs, std::int64_t b, std::int64_t e,
+                                    std::vector<GeodesicPathResult>& out, int max_iterations, int threads) const
+{
+  FirstError error;
   const std::size_t D = search_->pool ()->size ();
   const bool tracing = detail::traceOn ();
   std::atomic<std::int64_t> search_us (0), refine_us (0);

@@ -107,6 +107,12 @@ private:
    *  the cache where provably the same (see NeighbourCache), else by a grid query that refills entry i.
    *  cache null: a plain query. */
   int neighbours (NeighbourCache* cache, std::size_t i, const double q[3], int k, std::int32_t* idx, float* d2, float* pts, float* nrm) const;
+  /** \brief paths() on CUDA devices: graph paths by chunks on a producer thread, refinements overlapping. */
+  void pathsPipelined (const std::vector<std::pair<std::int32_t, std::int32_t>>& pairs, std::int64_t b, std::int64_t e,
+                       std::vector<GeodesicPathResult>& out, int max_iterations, int threads) const;
+  /** \brief paths() elsewhere: a graph path and its refinement a host thread. */
+  void pathsPerThread (const std::vector<std::pair<std::int32_t, std::int32_t>>& pairs, std::int64_t b, std::int64_t e,
+                       std::vector<GeodesicPathResult>& out, int max_iterations, int threads) const;
   /** \brief The cache laid out for a path of m points (the kept lists mapped by arc fraction). */
   void keepNeighbours (NeighbourCache* cache, std::size_t m) const;
   void normalsAt (const std::vector<double>& p, std::vector<double>& n, NeighbourCache* cache = nullptr) const;

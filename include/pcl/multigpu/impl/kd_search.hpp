@@ -7,6 +7,7 @@
 #include <cmath>
 #include <cstdio>
 #include <cstring>
+#include <exception>
 #include <thread>
 #include <unistd.h>
 
@@ -155,6 +156,27 @@ availableHostMemory ()
   }
   const long pages = sysconf (_SC_AVPHYS_PAGES), page = sysconf (_SC_PAGESIZE);
   return pages > 0 && page > 0 ? static_cast<std::size_t> (pages) * static_cast<std::size_t> (page) : std::size_t (1) << 30;
+}
+
+/** \brief Run f on a thread of its own and wait for it, rethrowing what it threw. A whole-cloud batch is
+ *  made by the call that shows the sweep, inside the caller's parallel region (NormalEstimationOMP's),
+ *  where the engine's OpenMP loops (the rows' download, the first touch of the table) would run on that
+ *  one thread, OpenMP's nesting being off, while the team's other threads wait for the table: on a fresh
+ *  thread they have a team of their own. */
+template <typename F>
+inline void
+onFreshThread (F&& f)
+{
+  std::exception_ptr error;
+  std::thread t ([&] {
+    try {
+      f ();
+    } catch (...) {
+      error = std::current_exception ();
+    }
+  });
+  t.join ();
+  if (error) std::rethrow_exception (error);
 }
 
 /** \brief The calling thread's reader slot (threads numbered in order of first use). */
@@ -384,11 +406,13 @@ MultiGpuKdSearch<PointT>::knnSweepStep (index_t i, int k) const
     const KnnOutput out{fresh->indices.get (), nullptr, fresh->counts.get ()};
     // Queries: every point of the input cloud, rows in the cloud's numbering. Indexed whole, the cloud's
     // points are the devices' own: a self query, nothing uploaded.
-    if (identity_)
-      index_->selfKnnInto (k, out);
-    else
-      index_->knnInto (reinterpret_cast<const float*> (input_->data ()), nq, sizeof (PointT), k, out);
-    toCloudNumbering (fresh->indices.get (), cells);
+    detail::onFreshThread ([&] {
+      if (identity_)
+        index_->selfKnnInto (k, out);
+      else
+        index_->knnInto (reinterpret_cast<const float*> (input_->data ()), nq, sizeof (PointT), k, out);
+      toCloudNumbering (fresh->indices.get (), cells);
+    });
     knn_table_ = std::move (fresh);
   } catch (const std::exception& e) {
     // Out of memory, or the devices failed on the whole cloud: the sweep goes query by query.
@@ -431,8 +455,10 @@ MultiGpuKdSearch<PointT>::radiusSweepStep (index_t i, double radius, unsigned in
     fresh->max_nn = max_nn;
     fresh->sorted = sorted;
     const int cap = (max_nn == 0 || max_nn >= n_valid_) ? 0 : static_cast<int> (max_nn);
-    index_->radiusSearch (reinterpret_cast<const float*> (input_->data ()), input_->size (), sizeof (PointT),
-                          static_cast<float> (radius), fresh->rows, cap, sorted);
+    detail::onFreshThread ([&] {
+      index_->radiusSearch (reinterpret_cast<const float*> (input_->data ()), input_->size (), sizeof (PointT),
+                            static_cast<float> (radius), fresh->rows, cap, sorted);
+    });
     const std::size_t bytes = fresh->rows.indices.size () * (sizeof (std::int32_t) + sizeof (float)) +
                               fresh->rows.offsets.size () * sizeof (std::int64_t);
     if (knn_bytes + bytes > budget) {

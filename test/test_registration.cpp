@@ -535,3 +535,64 @@ TEST_P (IcpBackend, VelodynePairAgainstItsRecordedPose)
   EXPECT_LT (dist_ab, 0.05); // 1e-3 of the scan's ~50 m extent
   EXPECT_LE (deg_a, deg_b + 1e-3);
 }
+
+namespace {
+
+/** \brief n points of the view from direction v (those whose direction from the centre is within ~87
+ *  degrees of v) of a smooth blob: a unit sphere stretched along x and z, seeded. */
+Cloud3::Ptr
+blobView (std::size_t n, const Eigen::Vector3d& v, std::uint32_t seed)
+{
+  std::mt19937 rng (seed);
+  std::normal_distribution<double> g;
+  Cloud3::Ptr c (new Cloud3);
+  while (c->size () < n) {
+    Eigen::Vector3d d (g (rng), g (rng), g (rng));
+    d.normalize ();
+    if (d.dot (v) < 0.05) continue;
+    const Eigen::Vector3d p = (1.0 + 0.2 * d.z () * d.z () + 0.3 * d.x () * d.x ()) * d;
+    c->push_back (pcl::PointXYZ (static_cast<float> (p.x ()), static_cast<float> (p.y ()), static_cast<float> (p.z ())));
+  }
+  return c;
+}
+
+} // namespace
+
+TEST_P (IcpBackend, SmoothBlobStopsOnPclsRoundingNotOurs)
+{
+  // Two views 11.5 degrees apart of a smooth blob, 60k points each, 3 degrees and 7 cm from the truth:
+  // point to point slides along the surface, ~0.04 degrees an iteration. PCL's transformation test reads
+  // its float Umeyama rotation, whose trace carries ~1e-7 of rounding, and stops at iteration 46; ours,
+  // solved in double, reads no rotation only later (60 here), 0.45 degrees on (see MultiGpuIcp's comment).
+  // With a rotation epsilon above float resolution both stop on the same test and agree.
+  if (GetParam () != "cpu" && GetParam () != "cuda:0") GTEST_SKIP () << "one split is enough";
+  const Cloud3::Ptr tgt = blobView (60000, {0, 0, 1}, 1), view = blobView (60000, {std::sin (0.2), 0, std::cos (0.2)}, 2);
+  const Mat4 truth = rigid (3, {0.3, 1, 0.2}, {0.05, -0.03, 0.04});
+  Cloud3::Ptr src (new Cloud3);
+  pcl::transformPointCloud (*view, *src, Eigen::Matrix4f (truth.inverse ().cast<float> ()));
+  for (double rot_eps : {0.0, 1.0 - 1e-6}) {
+    pcl::IterativeClosestPoint<pcl::PointXYZ, pcl::PointXYZ> ref;
+    pcl::multigpu::MultiGpuIcp<pcl::PointXYZ, pcl::PointXYZ> mg;
+    mg.setDevicePool (pool_);
+    for (pcl::IterativeClosestPoint<pcl::PointXYZ, pcl::PointXYZ>* icp :
+         {&ref, static_cast<pcl::IterativeClosestPoint<pcl::PointXYZ, pcl::PointXYZ>*> (&mg)}) {
+      icp->setInputSource (src);
+      icp->setInputTarget (tgt);
+      icp->setMaximumIterations (60);
+      icp->setMaxCorrespondenceDistance (0.2);
+      icp->setTransformationEpsilon (1e-8);
+      icp->setTransformationRotationEpsilon (rot_eps);
+      Cloud3 out;
+      icp->align (out);
+      EXPECT_TRUE (icp->hasConverged ());
+    }
+    const Mat4 a = mg.getFinalTransformation ().cast<double> (), b = ref.getFinalTransformation ().cast<double> ();
+    const double between = Eigen::AngleAxisd (Eigen::Matrix3d (a.topLeftCorner<3, 3> ().transpose () * b.topLeftCorner<3, 3> ())).angle () * 180.0 / M_PI;
+    double deg_a, dist_a, deg_b, dist_b;
+    poseError (a, truth, deg_a, dist_a);
+    poseError (b, truth, deg_b, dist_b);
+    std::printf ("[ info     ] rotation epsilon %.6f: PCL %.4f deg from the truth; ours %.4f deg after %d iterations; between %.5f deg\n",
+                 rot_eps, deg_b, deg_a, mg.iterations (), between);
+    EXPECT_LT (between, rot_eps > 0 ? 0.03 : 0.6); // at float resolution: at most 15 iterations of sliding apart
+  }
+}

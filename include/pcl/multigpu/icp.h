@@ -99,6 +99,18 @@ private:
  *  correspondence or transformation estimation), align() runs PCL's own loop, with the batched device
  *  correspondences where they are ours.
  *
+ *  Where it may stop elsewhere than PCL: the transformation test (cos of the update's rotation >= 1 -
+ *  epsilon, from the Scalar matrix's trace) sits at float resolution: it passes only once the update's
+ *  rotation rounds to none, about 0.014 degrees. PCL's update is float Umeyama, whose trace carries ~1e-7
+ *  of rounding (its cos - 1 reads 0 or even +1.2e-7 for a true -2.4e-7); ours is solved in double and then
+ *  rounded, so it passes later. Where ICP converges this makes no difference (0.00000 degrees on the bunny
+ *  and Velodyne pairs). Where point to point still slides, ~0.04 degrees an iteration (two overlapping views
+ *  of a smooth blob, 60k points, distance 0.2, epsilon 1e-8), PCL stops on rounding at iteration 46 and
+ *  ours runs to 60: 0.45 degrees apart. Feeding the test PCL's float rotation only draws another sample of
+ *  that rounding (0.0004 degrees on that pair, 0.11 and 0.13 on two others, and 1.8e-4 off on bun0/bun4),
+ *  so it is not done: for a pose that does not depend on rounding, give a rotation epsilon
+ *  (setTransformationRotationEpsilon) above float resolution, e.g. 1 - 1e-6, or more iterations.
+ *
  *  getFitnessScore() of pcl::Registration is not virtual: getFitnessScoreFast() gives the same number
  *  (mean squared distance of the source, under the final transformation, to its nearest target point,
  *  over the pairs within max_range) from one batched query. */

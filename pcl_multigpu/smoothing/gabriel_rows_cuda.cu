@@ -172,13 +172,62 @@ exportKernel (const GridPoint* points, std::size_t nv, float cx, float cy, float
 
 } // namespace
 
+namespace {
+
+/** \brief The rows of sorted positions [b, b + m) into rows / counts / lens (a chunk of gabrielRowsCuda):
+ *  the k + 1 nearest by the warp kNN into near_* first, then the test by a warp or a thread a point
+ *  (kernel), or the thread-a-point search and test at once (ThreadSearch). */
+void
+gabrielChunk (CudaGrid& grid, std::size_t b, std::size_t m, int k, float alpha2, GabrielKernel kernel, DeviceBuffer<std::int32_t>& near_i,
+              DeviceBuffer<float>& near_d, DeviceBuffer<std::int32_t>& near_c, DeviceBuffer<std::int32_t>& rows,
+              DeviceBuffer<std::int64_t>& counts, DeviceBuffer<double>& lens)
+{
+  const cudaStream_t stream = grid.stream ();
+  const std::uint32_t* where = grid.positions ();
+  const GridView g = grid.view ();
+  const bool lists = kernel != GabrielKernel::ThreadSearch;
+  const bool warp_test = kernel == GabrielKernel::WarpTest;
+  const unsigned blocks = blocksFor (m);
+  // The kernels' scratch for K >= k + 1 entries.
+  auto byK = [k] (auto launch) {
+    if (k < 16) launch (std::integral_constant<int, 16> ());
+    else if (k < 32) launch (std::integral_constant<int, 32> ());
+    else if (k < 64) launch (std::integral_constant<int, 64> ());
+    else launch (std::integral_constant<int, 128> ());
+  };
+  if (lists) {
+    const int k1 = k + 1;
+    const unsigned wblocks = warpBlocksFor (m);
+    launchKnnRows (grid, sortedRange (b, m), k1, INFINITY, KnnKernel::Warp, near_i.data (), near_d.data (), near_c.data ());
+    if (warp_test) {
+      auto test = [&] (auto R) {
+        gabrielWarpListKernel<decltype (R)::value><<<wblocks, kWarpBlock, 0, stream>>> (g, where, b, m, k, alpha2, near_i.data (),
+                                                                                           near_c.data (), rows.data (), counts.data (), lens.data ());
+      };
+      if (k1 <= 32) test (std::integral_constant<int, 1> ());
+      else if (k1 <= 64) test (std::integral_constant<int, 2> ());
+      else test (std::integral_constant<int, 4> ());
+    } else
+      byK ([&] (auto K) {
+        gabrielListKernel<decltype (K)::value><<<blocks, kBlock, 0, stream>>> (g, where, b, m, k, alpha2, near_i.data (), near_c.data (),
+                                                                                rows.data (), counts.data (), lens.data ());
+      });
+  } else {
+    byK ([&] (auto K) {
+      gabrielKernel<decltype (K)::value><<<blocks, kBlock, 0, stream>>> (g, where, b, m, k, alpha2, rows.data (), counts.data (), lens.data ());
+    });
+  }
+  PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("gabrielKernel");
+}
+
+} // namespace
+
 double
 gabrielRowsCuda (DeviceGrid& dg, std::size_t begin, std::size_t end, int k, float alpha, std::size_t budget, GabrielKernel kernel,
                  DeviceBuffer<std::int64_t>& offsets, DeviceBuffer<std::int32_t>& nbr)
 {
   CudaGrid& grid = static_cast<CudaGrid&> (dg);
   const cudaStream_t stream = grid.stream ();
-  const std::uint32_t* where = grid.positions ();
   DeviceBuffer<char> temp;
   const std::size_t n = end - begin, kk = static_cast<std::size_t> (std::max (k, 0));
   if (k > 127) throw InvalidArgument ("pcl_multigpu: elliptic Gabriel neighbourhoods support k <= 127 on CUDA");
@@ -188,7 +237,6 @@ gabrielRowsCuda (DeviceGrid& dg, std::size_t begin, std::size_t end, int k, floa
   // The k + 1 nearest by the warp kNN first, then the test: the same rows, and 8 (k + 1) + 4 bytes a point
   // more for the lists (bench/NOTES-smoothing.md has the times of the three ways).
   const bool lists = kernel != GabrielKernel::ThreadSearch;
-  const bool warp_test = kernel == GabrielKernel::WarpTest;
   const std::size_t per_point = 4 * kk + 40 + (lists ? 8 * (kk + 1) + 4 : 0);
   const std::size_t chunk = std::min<std::size_t> (std::max<std::size_t> (1 << 16, budget / per_point), std::size_t (1) << 28);
   DeviceBuffer<std::int32_t> near_i, near_c;
@@ -207,41 +255,10 @@ gabrielRowsCuda (DeviceGrid& dg, std::size_t begin, std::size_t end, int k, floa
   nbr.reserve (grid.device (), std::max<std::size_t> (1, n * std::min<std::size_t> (kk, 12)));
   std::size_t used = 0;
   double total = 0.0;
-  const GridView g = grid.view ();
   for (std::size_t c0 = 0; c0 < n && k > 0; c0 += chunk) {
     const std::size_t m = std::min (chunk, n - c0);
-    const unsigned blocks = blocksFor (m);
     const std::size_t b = begin + c0;
-    // The kernels' scratch for K >= k + 1 entries.
-    auto byK = [k] (auto launch) {
-      if (k < 16) launch (std::integral_constant<int, 16> ());
-      else if (k < 32) launch (std::integral_constant<int, 32> ());
-      else if (k < 64) launch (std::integral_constant<int, 64> ());
-      else launch (std::integral_constant<int, 128> ());
-    };
-    if (lists) {
-      const int k1 = k + 1;
-      const unsigned wblocks = warpBlocksFor (m);
-      launchKnnRows (grid, sortedRange (b, m), k1, INFINITY, KnnKernel::Warp, near_i.data (), near_d.data (), near_c.data ());
-      if (warp_test) {
-        auto test = [&] (auto R) {
-          gabrielWarpListKernel<decltype (R)::value><<<wblocks, kWarpBlock, 0, stream>>> (g, where, b, m, k, alpha2, near_i.data (),
-                                                                                             near_c.data (), rows.data (), counts.data (), lens.data ());
-        };
-        if (k1 <= 32) test (std::integral_constant<int, 1> ());
-        else if (k1 <= 64) test (std::integral_constant<int, 2> ());
-        else test (std::integral_constant<int, 4> ());
-      } else
-        byK ([&] (auto K) {
-          gabrielListKernel<decltype (K)::value><<<blocks, kBlock, 0, stream>>> (g, where, b, m, k, alpha2, near_i.data (), near_c.data (),
-                                                                                  rows.data (), counts.data (), lens.data ());
-        });
-    } else {
-      byK ([&] (auto K) {
-        gabrielKernel<decltype (K)::value><<<blocks, kBlock, 0, stream>>> (g, where, b, m, k, alpha2, rows.data (), counts.data (), lens.data ());
-      });
-    }
-    PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("gabrielKernel");
+    gabrielChunk (grid, b, m, k, alpha2, kernel, near_i, near_d, near_c, rows, counts, lens);
     std::size_t temp_bytes = 0;
     PCL_MULTIGPU_CUDA_CHECK (cub::DeviceScan::ExclusiveSum (nullptr, temp_bytes, counts.data (), off.data (), static_cast<int> (m), stream));
     std::size_t temp2 = 0;
@@ -264,7 +281,7 @@ gabrielRowsCuda (DeviceGrid& dg, std::size_t begin, std::size_t end, int k, floa
       grid.sync ();
       nbr = std::move (bigger);
     }
-    compactKernel<<<blocks, kBlock, 0, stream>>> (rows.data (), k, counts.data (), off.data (), m,
+    compactKernel<<<blocksFor (m), kBlock, 0, stream>>> (rows.data (), k, counts.data (), off.data (), m,
                                                    static_cast<std::int64_t> (used), nbr.data (), offsets.data () + c0);
     PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("compactKernel");
     used += added;

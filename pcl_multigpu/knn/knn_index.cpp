@@ -253,9 +253,10 @@ sizeDeviceResult (DeviceKnnResult& dev, std::size_t nq, int k, std::size_t devic
 
 /** \brief Device i's part of a device result: its range's rows, allocated on the device. */
 void
-reserveDevicePart (DeviceKnnResult::Part& part, std::size_t i, const Range& range, std::size_t kk, const Device& device)
+reserveDevicePart (DeviceKnnResult::Part& part, std::size_t i, const Range& range, std::size_t kk, const Device& device, void* stream)
 {
   part.pool_index = i;
+  part.stream = stream;
   part.queries = range;
   part.indices.reserve (device, range.size () * kk);
   part.sqr_distances.reserve (device, range.size () * kk);
@@ -484,7 +485,7 @@ KnnIndex::knnImpl (const Batch& batch, int k_asked, float radius, KnnResult* hos
     KnnTimings t;
     const bool direct = raw && !rep.device ().isCuda (); // CPU writes straight into the host result
     const std::size_t per_query_results = kk * 8 + 4;
-    if (dev) reserveDevicePart (dev->parts[i], i, range, kk, rep.device ()); // results first: the chunks get what is left
+    if (dev) reserveDevicePart (dev->parts[i], i, range, kk, rep.device (), pool_->stream (i)); // results first: the chunks get what is left
     const std::size_t per_query = detail::knnBytesPerQuery (rep, batch.stride, k) + (direct || dev ? 0 : per_query_results);
     const bool no_d2 = raw && !raw->sqr_distances; // indices only: distances stay in a chunk's scratch
     const std::size_t chunk = knnChunk (chunkSize (i, per_query, range.size ()), rep, range, batch.stride, batch.self,
@@ -564,8 +565,8 @@ DeviceKnnResult::toHost () const
       if (!bytes) return;
       if (d.isCuda ()) {
         cuda::setDevice (d.ordinal);
-        cuda::memcpyAsync (dst, src, bytes, nullptr);
-        cuda::streamSynchronize (nullptr);
+        cuda::memcpyAsync (dst, src, bytes, p.stream);
+        cuda::streamSynchronize (p.stream);
       } else {
         std::memcpy (dst, src, bytes);
       }

@@ -75,6 +75,7 @@ struct DeviceKnnResult
   struct Part
   {
     std::size_t pool_index = 0; ///< logical device in the pool
+    void* stream = nullptr;     ///< the pool's stream of that device: toHost's copies run on it
     Range queries;              ///< the queries whose rows these are
     DeviceBuffer<std::int32_t> indices;
     DeviceBuffer<float> sqr_distances;

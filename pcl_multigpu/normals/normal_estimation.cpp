@@ -51,6 +51,7 @@ normalsImpl (const KnnIndex& index, const char* base, std::size_t nq, std::size_
     if (dev) { // the rows first: the query chunks get what memory is left
       DeviceNormals::Part& part = dev->parts[i];
       part.pool_index = i;
+      part.stream = pool->stream (i);
       part.queries = range;
       part.rows.reserve (grid.device (), 4 * range.size ());
     }
@@ -116,8 +117,8 @@ DeviceNormals::toHost (std::vector<float>& out) const
     const std::size_t bytes = 4 * p.queries.size () * sizeof (float);
     if (d.isCuda ()) {
       cuda::setDevice (d.ordinal);
-      cuda::memcpyAsync (out.data () + 4 * p.queries.begin, p.rows.data (), bytes, nullptr);
-      cuda::streamSynchronize (nullptr);
+      cuda::memcpyAsync (out.data () + 4 * p.queries.begin, p.rows.data (), bytes, p.stream);
+      cuda::streamSynchronize (p.stream);
     } else {
       std::memcpy (out.data () + 4 * p.queries.begin, p.rows.data (), bytes);
     }

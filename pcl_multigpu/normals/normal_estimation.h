@@ -23,6 +23,7 @@ struct DeviceNormals
   struct Part
   {
     std::size_t pool_index = 0;
+    void* stream = nullptr; ///< the pool's stream of its device: toHost's copies run on it
     Range queries;
     DeviceBuffer<float> rows; ///< 4 floats a query
   };

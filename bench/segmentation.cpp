@@ -2,7 +2,7 @@
 // ../shared/data/psb (vertices as points, a vertex's label the majority of its faces'), scored by the
 // Rand index against each of the three human segmentations (1 - RI, averaged), with the time per model.
 //
-//   segmentation [--data ../shared/data/psb] [--devices SPEC] [--displace 0.01] [--k 20] [--reps 60]
+//   segmentation [--data ../shared/data/psb] [--devices SPEC] [--displace 0.01] [--k 20] [--reps 60] [--verbose]
 //                [--threshold 0.1] [--rings 1] [--jump 1.5] [--core 0]
 //                [--rule first|largest|last] [--refine 0|1] [--levels 2] [--min-part 300] [--presmooth 0] [--group 1]
 //                [--deeper-jump 2.4] [--deeper-group 0.8]   (the levels below the first; 0: the first level's)
@@ -65,6 +65,9 @@ configure (ProtrusionSegmentation<pcl::PointXYZ>& seg, const DevicePool::Ptr& po
   seg.setParameters (prm.steps);
 }
 
+/** \brief --verbose: each model's relief and part sizes printed. */
+bool g_verbose = false;
+
 bool
 scoreModel (const std::string& dir, int id, const DevicePool::Ptr& pool, const Params& prm, double displace, Score& out, std::size_t& nv)
 {
@@ -103,7 +106,7 @@ scoreModel (const std::string& dir, int id, const DevicePool::Ptr& pool, const P
   seg.segment (parts);
   out.ms = std::chrono::duration<double, std::milli> (std::chrono::steady_clock::now () - t0).count ();
   out.parts = parts.size ();
-  if (std::getenv ("SEG_VERBOSE")) {
+  if (g_verbose) {
     std::printf ("  model %d relief %.3f parts:", id, seg.getRelief ());
     for (const auto& p : parts) std::printf (" %zu", p.indices.size ());
     std::printf ("\n");
@@ -145,6 +148,7 @@ int
 main (int argc, char** argv)
 {
   const std::string dir = bench::arg (argc, argv, "--data", "../shared/data/psb") + "/";
+  g_verbose = bench::flag (argc, argv, "--verbose");
   const std::string spec = bench::arg (argc, argv, "--devices", defaultDevicePool ()->describe ().rfind ("cuda", 0) == 0 ? "cuda:0" : "cpu");
   const double displace = std::stod (bench::arg (argc, argv, "--displace", "0.01"));
   Params prm;

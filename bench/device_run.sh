@@ -5,10 +5,10 @@
 #           pcl_consumers,normals,smoothing,icp,geodesic,segmentation,scaling}
 #         and copy the scans the tests read into .devrun/data (pcl/{table_scene_mug_stereo_textured,milk,bun0,bun4}.pcd,
 #         bunny/{bun000,bun045}.ply, models/{kitten.xyz,building.ply}, velodyne/*); carry [".devrun"].
-# There:  bash bench/device_run.sh .devrun/b.tar.xz STEP...   (steps: tests quick knn sweep big consumers smooth icp icpfast
-#         icppeer4m smoothlanes smoothprofile knn10 geodesic geodesicsweep geodesicplain geodesic10m segment normals
-#         normalsfast normalsmorton smoothab core slim segslim segmentoff scaling confirm strided memory;
-#         default: tests knn sweep big consumers smooth icp geodesic)
+# There:  bash bench/device_run.sh .devrun/b.tar.xz STEP...   (steps: tests quick knn sweep big consumers smooth
+#         smoothportable icp icpfast icppeer4m knn10 geodesic geodesicplain geodesic10m segment normals normalsfast
+#         normalsmorton segslim scaling confirm; default: tests knn sweep big consumers smooth icp geodesic)
+# Variants are flags of the benches (issue 28: only PCL_MULTIGPU_DEVICES and PCL_MULTIGPU_TRACE are read).
 # Logs go to $OUT/<step>.txt; a summary is printed last.
 set -uo pipefail
 bundle=$1
@@ -22,19 +22,7 @@ B=/tmp/bundle/run
 out=${OUT:-/tmp/out}
 mkdir -p "$out"
 cd /tmp/w
-# Shared by core, slim and segmentoff: the pass at Table 2's size, 50 iterations, with each lanes setting given;
-# test_smoothing with every knob on; test_geodesic; the 173k and 2M segmentation traced (its log: $1).
-lanes50 () {
-  for g in "$@"; do
-    echo "== PCL_MULTIGPU_SMOOTH_LANES=$g"
-    PCL_MULTIGPU_SMOOTH_LANES=$g $B smoothing --devices cuda:0 --iterations 50 --no-mls 2>&1 | grep -E "build|smoothing:|total"
-  done
-}
-knob_tests () {
-  PCL_MULTIGPU_SMOOTH_ENCODE=1 PCL_MULTIGPU_GABRIEL_WARP=1 PCL_MULTIGPU_SMOOTH_LANES=-4 $B test_smoothing --gtest_filter='*cuda*' > "$out/test_smoothing_knobs.txt" 2>&1
-  echo "== test_smoothing_knobs"; grep -E "^\[  (PASSED|FAILED) " "$out/test_smoothing_knobs.txt" | head -6
-  grep -A4 -m2 "Failure" "$out/test_smoothing_knobs.txt" | head -10
-}
+# Shared by segslim: test_geodesic on CUDA; the 173k and 2M segmentation traced (its log: $1, digests).
 geodesic_tests () {
   $B test_geodesic --gtest_filter='*cuda*' > "$out/test_geodesic.txt" 2>&1
   echo "== test_geodesic"; grep -E "^\[  (PASSED|FAILED) " "$out/test_geodesic.txt" | head -6; grep -A4 -m2 "Failure" "$out/test_geodesic.txt" | head -10
@@ -74,49 +62,18 @@ for s in $steps; do
   smooth)
     { $B smoothing --devices cuda:0 --devices cuda:0x2 --no-mls; $B smoothing --n 30000000 --iterations 100 --alpha 0.65 --devices cuda:0 --mls-n 1000000; } > "$out/smooth.txt" 2>&1
     grep -vE "^\s*smoothing +[0-9]+%|WARNING" "$out/smooth.txt" | tail -24 ;;
-  smoothlanes)
-    # Lanes a point in the smoothing passes (PCL_MULTIGPU_SMOOTH_LANES; 4, the default; 1: a thread a point;
-    # 0: the same reading its row 16 bytes a load, 4 lanes' sums; -1: that with one running sum), Table 2's size.
-    for g in 0 -1 1 4; do
-      echo "== PCL_MULTIGPU_SMOOTH_LANES=$g"
-      PCL_MULTIGPU_SMOOTH_LANES=$g $B smoothing --devices cuda:0 --iterations 50 --no-mls 2>&1 | grep -vE "^\s*smoothing +[0-9]+%|WARNING" | tail -4
-    done > "$out/smoothlanes.txt" 2>&1
-    for g in 0 4 8; do # the tests (double reference, devices bit for bit) with each
-      echo "== test_smoothing, PCL_MULTIGPU_SMOOTH_LANES=$g"
-      PCL_MULTIGPU_SMOOTH_LANES=$g $B test_smoothing --gtest_filter='*cuda*' 2>&1 | grep -E "^\[  (PASSED|FAILED) |Failure" -A3 | head -8
-    done >> "$out/smoothlanes.txt" 2>&1
-    cat "$out/smoothlanes.txt" ;;
-  smoothprofile)
-    # Where the pass's time goes (the counts in NOTES-smoothing do not explain 8.9 ms): Nsight Compute on a
-    # few passes at 10M points, if the machine has it.
-    NCU=$(command -v ncu || ls /usr/local/cuda/bin/ncu 2>/dev/null || true)
-    if [ -n "$NCU" ]; then
-      for g in 0 1; do
-        PCL_MULTIGPU_SMOOTH_LANES=$g "$NCU" --target-processes all --kernel-name regex:pass --launch-skip 4 --launch-count 1 --section SpeedOfLight \
-          --section MemoryWorkloadAnalysis --section WarpStateStats --section Occupancy \
-          /tmp/bundle/run smoothing --devices cuda:0 --n 10000000 --iterations 3 --no-mls > "$out/smoothprofile_$g.txt" 2>&1
-        grep -E "Duration|Throughput|Hit Rate|Stall|Occupancy|Warp Cycles|Issued" "$out/smoothprofile_$g.txt" | head -40
-      done
-    else
-      echo "no ncu on this machine"
-    fi ;;
+  smoothportable)
+    # Table 2's pass with SmoothArithmetic::Portable (the CPU backend's bits) beside the default (the SFU's 2^x).
+    for v in "" --portable "" --portable; do
+      echo "== smoothing $v"; $B smoothing --devices cuda:0 --iterations 50 --no-mls $v 2>&1 | grep -E "build|smoothing:"
+    done > "$out/smoothportable.txt" 2>&1
+    cat "$out/smoothportable.txt" ;;
   knn10)
     $B knn --k 10 --workloads q1 --repeat 3 --check 100 > "$out/knn10.txt" 2>&1
     grep -E "^(q1|pcl_multigpu)" "$out/knn10.txt" ;;
   geodesic)
     PCL_MULTIGPU_TRACE=1 $B geodesic --n 1000000 --batches 1,100,10000 --deltas 4,8,16,32 --batch-landmarks 0 --many 1000 > "$out/geodesic.txt" 2>&1
     grep -E "^(geodesic|search|  batch)|rror|geodesic paths:" "$out/geodesic.txt" ;;
-  geodesicsweep)
-    # The batch engine's bucket width (mean edges) for 10,000 graph paths, Euclidean and with 32 landmarks.
-    for d in 0.25 0.5 1 2; do
-      echo "== PCL_MULTIGPU_SSSP_BATCH_DELTA=$d"
-      PCL_MULTIGPU_SSSP_BATCH_DELTA=$d $B geodesic --n 1000000 --batches 1 --deltas 16 --landmarks 32 2>&1 | grep -E "graph paths|rror"
-    done > "$out/geodesicsweep.txt" 2>&1
-    for bs in 128 512; do # the blocks' size, with the many-to-many distances of 1,000 points
-      echo "== PCL_MULTIGPU_SSSP_BLOCK=$bs"
-      PCL_MULTIGPU_SSSP_BLOCK=$bs $B geodesic --n 1000000 --batches 1 --deltas 16 --landmarks 32 --many 1000 2>&1 | grep -E "graph paths|distancesBetween|rror"
-    done >> "$out/geodesicsweep.txt" 2>&1
-    cat "$out/geodesicsweep.txt" ;;
   geodesicplain)
     $B geodesic --n 1000000 --batches 10000 --deltas 16 --landmarks 0 --batch-landmarks 0 > "$out/geodesicplain.txt" 2>&1
     grep -E "^(geodesic|search|  batch)|rror" "$out/geodesicplain.txt" ;;
@@ -143,82 +100,6 @@ for s in $steps; do
   normalsmorton)
     $B normals --devices cuda:0 --n 30000000 --cgal-n 3000000 --repeat 3 --no-peers --morton > "$out/normalsmorton.txt" 2>&1
     grep -vE "WARNING" "$out/normalsmorton.txt" | sed -n 1,10p ;;
-  smoothab)
-    # The row-load passes (lanes 0: a thread a point; -4: four lanes, interleaved rows) against 4 lanes
-    # (the default) at Table 2's size (50 iterations), the tests with them, then Table 2's whole run (500
-    # iterations) with lanes 0 and with -4.
-    # Also the warp encoder (PCL_MULTIGPU_SMOOTH_ENCODE=1: the build's "exchange plan" is mostly the encode).
-    for g in 0 -4 4; do
-      echo "== PCL_MULTIGPU_SMOOTH_LANES=$g"
-      PCL_MULTIGPU_SMOOTH_LANES=$g $B smoothing --devices cuda:0 --iterations 50 --no-mls 2>&1 | grep -E "build|smoothing:|total"
-    done > "$out/smoothab.txt" 2>&1
-    # And the Gabriel rows from the warp kNN (PCL_MULTIGPU_GABRIEL_WARP=1: the build's "kNN+EGN").
-    for v in "PCL_MULTIGPU_SMOOTH_ENCODE=1" "PCL_MULTIGPU_GABRIEL_WARP=1" "PCL_MULTIGPU_SMOOTH_ENCODE=1 PCL_MULTIGPU_GABRIEL_WARP=1"; do
-      echo "== PCL_MULTIGPU_SMOOTH_LANES=0 $v" >> "$out/smoothab.txt"
-      env PCL_MULTIGPU_SMOOTH_LANES=0 $v $B smoothing --devices cuda:0 --iterations 50 --no-mls 2>&1 | grep -E "build|smoothing:|total" >> "$out/smoothab.txt"
-    done
-    PCL_MULTIGPU_SMOOTH_ENCODE=1 PCL_MULTIGPU_GABRIEL_WARP=1 PCL_MULTIGPU_SMOOTH_LANES=0 $B test_smoothing --gtest_filter='*cuda*' 2>&1 | grep -E "^\[  (PASSED|FAILED) |Failure" -A3 | head -8 >> "$out/smoothab.txt"
-    PCL_MULTIGPU_SMOOTH_LANES=0 $B test_smoothing --gtest_filter='*cuda*' 2>&1 | grep -E "^\[  (PASSED|FAILED) |Failure" -A3 | head -8 >> "$out/smoothab.txt"
-    PCL_MULTIGPU_SMOOTH_ENCODE=1 PCL_MULTIGPU_SMOOTH_LANES=-4 $B test_smoothing --gtest_filter='*cuda*' 2>&1 | grep -E "^\[  (PASSED|FAILED) |Failure" -A3 | head -8 >> "$out/smoothab.txt"
-    PCL_MULTIGPU_SMOOTH_LANES=-4 $B smoothing --devices cuda:0 --no-mls 2>&1 | grep -vE "^\s*smoothing +[0-9]+%|WARNING" | tail -5 >> "$out/smoothab.txt"
-    PCL_MULTIGPU_SMOOTH_LANES=0 $B smoothing --devices cuda:0 --no-mls 2>&1 | grep -vE "^\s*smoothing +[0-9]+%|WARNING" | tail -5 >> "$out/smoothab.txt"
-    cat "$out/smoothab.txt" ;;
-  core)
-    # The least a short device budget should run (tenth session): the three four-lane pass kernels at Table
-    # 2's size, the smoothing and geodesic suites with the opt-in knobs, Table 2's whole run with them, the
-    # 173k and 2M segmentation traced. Each line's log is kept.
-    lanes50 0 -4 4 > "$out/core.txt" 2>&1
-    cat "$out/core.txt"
-    knob_tests
-    echo "== whole run, lanes -4, the warp encoder and Gabriel rows"
-    PCL_MULTIGPU_SMOOTH_ENCODE=1 PCL_MULTIGPU_GABRIEL_WARP=1 PCL_MULTIGPU_SMOOTH_LANES=-4 $B smoothing --devices cuda:0 --no-mls > "$out/whole.txt" 2>&1
-    grep -vE "^\s*smoothing +[0-9]+%|WARNING" "$out/whole.txt" | tail -6
-    geodesic_tests
-    segment_traced segment2m.txt
-    # Where Table 1's 20.6 ms build goes (issue 8: the host bounding box against the replicas' grid), and
-    # the box from the devices instead (PCL_MULTIGPU_DEVICE_BOUNDS=1: its test, then Query1 timed with it).
-    $B test_knn --gtest_filter='*Bounds*cuda*' > "$out/test_knn_bounds.txt" 2>&1
-    echo "== test_knn bounds"; grep -E "^\[  (PASSED|FAILED) " "$out/test_knn_bounds.txt" | head -4; grep -A4 -m2 "Failure" "$out/test_knn_bounds.txt" | head -10
-    for b in 0 1; do
-      echo "== knn q1 traced, PCL_MULTIGPU_DEVICE_BOUNDS=$b"
-      PCL_MULTIGPU_DEVICE_BOUNDS=$b PCL_MULTIGPU_TRACE=1 $B knn --workloads q1 --repeat 3 --check 20 > "$out/knntrace$b.txt" 2>&1
-      grep -E "KnnIndex::build" "$out/knntrace$b.txt" | tail -2; grep -E "^q1" "$out/knntrace$b.txt" | tail -2
-    done ;;
-  slim)
-    # core in about four minutes, the most wanted first: the segmentation traced (its 2M time), the -4
-    # and 4 lane passes at Table 2's size, the smoothing tests with every knob on, then test_geodesic.
-    segment_traced segment2m.txt
-    lanes50 -4 4 > "$out/slim.txt" 2>&1
-    cat "$out/slim.txt"
-    knob_tests
-    geodesic_tests ;;
-  strided)
-    # Run 26: the rows strided by warps (PCL_MULTIGPU_SMOOTH_STRIDED=1) against each row's pieces
-    # consecutive: test_smoothing (the encoder and kernel comparisons include both), Table 2's pass with each.
-    $B test_smoothing --gtest_filter='*cuda*' 2>&1 | grep -E "^\[  (PASSED|FAILED) |Failure" -A3 | head -8
-    for v in 0 1 0 1; do
-      echo "== PCL_MULTIGPU_SMOOTH_STRIDED=$v"
-      PCL_MULTIGPU_SMOOTH_STRIDED=$v $B smoothing --devices cuda:0 --iterations 50 --no-mls 2>&1 | grep -E "build|smoothing:"
-    done
-    for b in 64 256 512; do
-      echo "== PCL_MULTIGPU_SMOOTH_BLOCK=$b"
-      PCL_MULTIGPU_SMOOTH_BLOCK=$b $B smoothing --devices cuda:0 --iterations 50 --no-mls 2>&1 | grep -E "smoothing:"
-    done ;;
-  memory)
-    # The device memory Table 2 takes (nvidia-smi sampled every 0.2 s, the peak printed): the smoothing
-    # bench with the rows strided and not, and bench/scaling's Table 2 alone and after Table 1.
-    peak () { # $1 name, then the command
-      local name=$1; shift
-      (while :; do nvidia-smi --query-gpu=memory.used --format=csv,noheader,nounits >> "$out/mem_$name.txt"; sleep 0.2; done) &
-      local m=$!
-      "$@" > "$out/run_$name.txt" 2>&1; local rc=$?
-      kill $m; wait $m 2> /dev/null
-      echo "== $name: rc $rc, peak $(sort -n "$out/mem_$name.txt" | tail -1) MiB"; grep -E "smoothing:|failed|error" "$out/run_$name.txt" | head -3
-    }
-    peak strided1 env PCL_MULTIGPU_SMOOTH_STRIDED=1 $B smoothing --devices cuda:0 --iterations 2 --no-mls
-    peak strided0 env PCL_MULTIGPU_SMOOTH_STRIDED=0 $B smoothing --devices cuda:0 --iterations 2 --no-mls
-    peak scaling_smooth $B scaling --tables smooth --iterations 2 --devices cuda:0
-    peak scaling_both $B scaling --tables knn,smooth --iterations 2 --repeat 1 --devices cuda:0 ;;
   confirm)
     # Run 25's last call (~95 s): the suites the fifteenth session changed, Table 2's whole run with the
     # defaults, and the 173k / 2M segmentation twice, traced (digests).
@@ -234,9 +115,6 @@ for s in $steps; do
     # The least for issue 10: the 173k and 2M segmentation traced (digests, times), then test_geodesic cuda.
     segment_traced segment2m.txt
     geodesic_tests ;;
-  segmentoff)
-    # core's segmentation again with every pair of salient points measured (the grouping before 44d8818).
-    PCL_MULTIGPU_SALIENT_BOUNDS=0 segment_traced segmentoff.txt ;;
   segment)
     $B segmentation --devices cuda:0 --sizes 2600,4700,10400,43000,173000,2000000 > "$out/segment.txt" 2>&1
     grep -vE "WARNING" "$out/segment.txt" | tail -9 ;;

@@ -1037,6 +1037,14 @@ TEST_P (Geodesic, BlobsAndDegenerateInputHaveNoProtrusions)
   EXPECT_TRUE (parts.empty ());
   segment (same, parts);
   EXPECT_TRUE (parts.empty ());
+  // 200k identical points (and NaNs among them): the same answer at once, not after a kNN that scans every
+  // point for every point (tens of seconds).
+  pcl::PointCloud<pcl::PointXYZ>::Ptr many (new pcl::PointCloud<pcl::PointXYZ>);
+  for (int i = 0; i < 200000; ++i) many->push_back (i % 1000 == 7 ? pcl::PointXYZ (NAN, 0.f, 0.f) : pcl::PointXYZ (1.f, 2.f, 3.f));
+  const auto t0 = std::chrono::steady_clock::now ();
+  segment (many, parts);
+  EXPECT_TRUE (parts.empty ());
+  EXPECT_LT (std::chrono::duration<double> (std::chrono::steady_clock::now () - t0).count (), 2.0);
 }
 
 TEST_P (Geodesic, CollinearAndCoplanarInputFinishLikeAnOrdinaryCloud)

@@ -9,6 +9,7 @@
 #include <pcl/point_types.h>
 
 #include <chrono>
+#include <cmath>
 #include <cstdint>
 #include <limits>
 #include <memory>
@@ -97,6 +98,13 @@ public:
     std::vector<float> xyz (3 * n, std::numeric_limits<float>::quiet_NaN ());
     for (const auto i : *this->indices_)
       for (int a = 0; a < 3; ++a) xyz[3 * static_cast<std::size_t> (i) + a] = (*this->input_)[static_cast<std::size_t> (i)].data[a];
+    if (allCoincident (xyz)) { // no two distinct points: no edge, no parts (the kNN would scan them all, n^2)
+      labels_.assign (n, -1);
+      parts.clear ();
+      if (n > 0) PCL_WARN ("[pcl::multigpu::ProtrusionSegmentation::segment] no two points are neighbours: no parts\n");
+      this->deinitCompute ();
+      return;
+    }
     try {
       const auto t0 = std::chrono::steady_clock::now ();
       if (params_.presmooth > 0) { // elliptic Gabriel Taubin smoothing of a copy: the parts of a noisy scan
@@ -131,6 +139,21 @@ public:
       if (n > 0) PCL_WARN ("[pcl::multigpu::ProtrusionSegmentation::segment] no two points are neighbours: no parts\n");
     }
     this->deinitCompute ();
+  }
+
+  /** \brief Whether the finite points of xyz (3 floats a point) are all one point (or none): the graph would
+   *  have no edge (a coincident candidate is no elliptic Gabriel neighbour). */
+  static bool
+  allCoincident (const std::vector<float>& xyz)
+  {
+    const float* first = nullptr;
+    for (std::size_t i = 0; i + 2 < xyz.size (); i += 3) {
+      const float* p = &xyz[i];
+      if (!std::isfinite (p[0]) || !std::isfinite (p[1]) || !std::isfinite (p[2])) continue;
+      if (!first) first = p;
+      else if (p[0] != first[0] || p[1] != first[1] || p[2] != first[2]) return false;
+    }
+    return true;
   }
 
   const std::vector<std::int32_t>& getLabels () const { return labels_; }

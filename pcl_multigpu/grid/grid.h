@@ -136,6 +136,24 @@ struct GridView
   const std::uint32_t* dense_start = nullptr; ///< optional: first point with key >= m, for m in [0, dense_size]
   std::uint64_t dense_size = 0;
 
+  /** \brief The view of a built grid's arrays (either backend's): dense, dense_entries: its dense table
+   *  (dense_entries 0: none). */
+  static GridView
+  of (const GridParams& params, const GridPoint* points, const std::uint64_t* keys, const std::uint32_t* start, std::size_t n_cells,
+      const std::uint32_t* dense, std::size_t dense_entries)
+  {
+    GridView g;
+    g.p = params;
+    g.inv_h = 1.f / params.h;
+    g.points = points;
+    g.cell_keys = keys;
+    g.cell_start = start;
+    g.n_cells = static_cast<std::uint32_t> (n_cells);
+    g.dense_start = dense_entries ? dense : nullptr;
+    g.dense_size = dense_entries ? dense_entries - 1 : 0;
+    return g;
+  }
+
   /** \brief Fine-cell coordinate of a (finite) coordinate on an axis, clamped to [-1, dims]: queries
    *  outside the box start in the layer of cells just outside it. */
   PCL_MULTIGPU_HD std::int32_t

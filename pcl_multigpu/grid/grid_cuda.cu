@@ -155,16 +155,7 @@ CudaGrid::scratchBytes () const
 GridView
 CudaGrid::view () const
 {
-  GridView g;
-  g.p = params_;
-  g.inv_h = 1.f / params_.h;
-  g.points = points_.data ();
-  g.cell_keys = cell_keys_.data ();
-  g.cell_start = cell_start_.data ();
-  g.n_cells = static_cast<std::uint32_t> (n_cells_);
-  g.dense_start = dense_.empty () ? nullptr : dense_.data ();
-  g.dense_size = dense_.empty () ? 0 : dense_.size () - 1;
-  return g;
+  return GridView::of (params_, points_.data (), cell_keys_.data (), cell_start_.data (), n_cells_, dense_.data (), dense_.size ());
 }
 
 void

@@ -57,16 +57,7 @@ HostGrid::build (const char* xyz, std::size_t n, std::size_t stride, GridParams&
 GridView
 HostGrid::view () const
 {
-  GridView g;
-  g.p = params_;
-  g.inv_h = 1.f / params_.h;
-  g.points = points_.data ();
-  g.cell_keys = keys_.data ();
-  g.cell_start = start_.data ();
-  g.n_cells = static_cast<std::uint32_t> (keys_.size ());
-  g.dense_start = dense_.empty () ? nullptr : dense_.data ();
-  g.dense_size = dense_.empty () ? 0 : dense_.size () - 1;
-  return g;
+  return GridView::of (params_, points_.data (), keys_.data (), start_.data (), keys_.size (), dense_.data (), dense_.size ());
 }
 
 

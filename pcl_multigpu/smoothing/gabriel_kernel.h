@@ -32,8 +32,8 @@
 #include <cmath>
 #include <cstddef>
 #include <cstdint>
-#include <cstring>
 
+#include "pcl_multigpu/grid/grid.h" // floatBits, bitsFloat
 #include "pcl_multigpu/runtime/hd.h"
 
 namespace pcl {
@@ -143,27 +143,7 @@ fmaRn (float a, float b, float c)
 PCL_MULTIGPU_HD float
 pow2 (int e)
 {
-  const std::uint32_t bits = static_cast<std::uint32_t> (e + 127) << 23;
-#if defined(__CUDA_ARCH__)
-  return __uint_as_float (bits);
-#else
-  float f;
-  std::memcpy (&f, &bits, sizeof f);
-  return f;
-#endif
-}
-
-/** \brief A float's bits. */
-PCL_MULTIGPU_HD std::uint32_t
-bitsOf (float f)
-{
-#if defined(__CUDA_ARCH__)
-  return __float_as_uint (f);
-#else
-  std::uint32_t b;
-  std::memcpy (&b, &f, sizeof b);
-  return b;
-#endif
+  return bitsFloat (static_cast<std::uint32_t> (e + 127) << 23);
 }
 
 /** \brief 2^x for x <= 0 (the weights' range), the same bits on every backend: x = n + f with n the
@@ -187,7 +167,7 @@ exp2Weight (float x)
   p = fmaRn (p, f, 2.402264791363012e-1f);
   p = fmaRn (p, f, 6.931472028550421e-1f);
   p = fmaRn (p, f, 1.f);
-  const int e = static_cast<int> (static_cast<std::int32_t> (bitsOf (t) - bitsOf (shifter)));
+  const int e = static_cast<int> (static_cast<std::int32_t> (floatBits (t) - floatBits (shifter)));
   return p * pow2 (e);
 }
 

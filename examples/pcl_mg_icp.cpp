@@ -104,14 +104,8 @@ run (int argc, char** argv)
   args.addSwitch ("--reciprocal", reciprocal);
   args.addSwitch ("--bidirectional", bidirectional);
   args.addSwitch ("--plane", plane);
-  if (args.empty ()) {
-    std::fputs (args.help ().c_str (), stdout);
-    throw ex::UsageError ("no input given");
-  }
-  if (!args.parse ()) return 0;
+  if (!ex::parseToolArgs (args, {"the source file", "the target file", "the output file"}, {"the output file"})) return 0;
   const bool demo = args.given ("--demo");
-  ex::expectPositional (args, demo ? std::vector<std::string>{"the output file"}
-                                   : std::vector<std::string>{"the source file", "the target file", "the output file"});
   if (reciprocal && bidirectional) throw ex::UsageError ("give --reciprocal or --bidirectional, not both");
   const std::string out = args.positional ().back ();
   ex::checkOutputPath (out, {".pcd", ".ply"});

@@ -64,12 +64,7 @@ run (int argc, char** argv)
   args.addString ("--devices", devices);
   args.addInt ("--demo", demo_n, 1, 100000000);
   args.addSwitch ("--compare", compare);
-  if (args.empty ()) {
-    std::fputs (args.help ().c_str (), stdout);
-    throw ex::UsageError ("no input given");
-  }
-  if (!args.parse ()) return 0;
-  ex::expectPositional (args, args.given ("--demo") ? std::vector<std::string>{} : std::vector<std::string>{"the input file"});
+  if (!ex::parseToolArgs (args, {"the input file"}, {})) return 0;
   const bool k_given = args.given ("-k");
   print_info ("pcl_mg_knn: exact kNN on the pcl_multigpu device pool. For more information, use: %s -h\n", argv[0]);
   mg::DevicePool::Ptr pool = ex::makePool (devices);

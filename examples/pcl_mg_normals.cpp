@@ -69,13 +69,8 @@ run (int argc, char** argv)
   args.addString ("--viewpoint", viewpoint, ex::checkTriple);
   args.addSwitch ("--orient", orient);
   args.addSwitch ("--crease", crease);
-  if (args.empty ()) {
-    std::fputs (args.help ().c_str (), stdout);
-    throw ex::UsageError ("no input given");
-  }
-  if (!args.parse ()) return 0;
+  if (!ex::parseToolArgs (args, {"the input file", "the output file"}, {"the output file"})) return 0;
   const bool demo = args.given ("--demo");
-  ex::expectPositional (args, demo ? std::vector<std::string>{"the output file"} : std::vector<std::string>{"the input file", "the output file"});
   if (args.given ("-k") && args.given ("-radius")) throw ex::UsageError ("give -k or -radius, not both");
   if ((args.given ("-ko") || crease) && !orient) throw ex::UsageError ("-ko and --crease go with --orient");
   const std::string out_file = args.positional ().back ();

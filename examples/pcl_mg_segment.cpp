@@ -79,13 +79,8 @@ run (int argc, char** argv)
   args.addReal ("-jump", jump, 1.0, false);
   args.addInt ("--demo", demo_n, 100, 100000000);
   args.addString ("--devices", devices);
-  if (args.empty ()) {
-    std::fputs (args.help ().c_str (), stdout);
-    throw ex::UsageError ("no input given");
-  }
-  if (!args.parse ()) return 0;
+  if (!ex::parseToolArgs (args, {"the input file", "the output file"}, {"the output file"})) return 0;
   const bool demo = args.given ("--demo");
-  ex::expectPositional (args, demo ? std::vector<std::string>{"the output file"} : std::vector<std::string>{"the input file", "the output file"});
   const std::string out_file = args.positional ().back ();
   ex::checkOutputPath (out_file, {".ply", ".pcd"});
   print_info ("pcl_mg_segment: part segmentation of raw point clouds by protrusions. For more information, use: %s -h\n", argv[0]);

@@ -84,13 +84,8 @@ run (int argc, char** argv)
   args.addInt ("--demo", demo_n, 1, 100000000);
   args.addReal ("--noise", noise, 0.0, true);
   args.addString ("--devices", devices);
-  if (args.empty ()) {
-    std::fputs (args.help ().c_str (), stdout);
-    throw ex::UsageError ("no input given");
-  }
-  if (!args.parse ()) return 0;
+  if (!ex::parseToolArgs (args, {"the input file", "the output file"}, {"the output file"})) return 0;
   const bool demo = args.given ("--demo");
-  ex::expectPositional (args, demo ? std::vector<std::string>{"the output file"} : std::vector<std::string>{"the input file", "the output file"});
   if (args.given ("--noise") && !demo) throw ex::UsageError ("--noise goes with --demo");
   const std::string out_file = args.positional ().back ();
   ex::checkOutputPath (out_file, {".pcd", ".ply"});

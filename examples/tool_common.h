@@ -178,6 +178,21 @@ expectPositional (const ArgParser& args, const std::vector<std::string>& names)
   if (p.size () > names.size ()) throw UsageError ("unexpected argument '" + p[names.size ()] + "'");
 }
 
+/** \brief The tools' start: with no argument at all, the help on stdout and a usage error; then the flags
+ *  parsed (false: -h was asked, nothing more to do) and the positionals checked, \a names, or \a demo_names
+ *  under --demo. */
+inline bool
+parseToolArgs (ArgParser& args, const std::vector<std::string>& names, const std::vector<std::string>& demo_names)
+{
+  if (args.empty ()) {
+    std::fputs (args.help ().c_str (), stdout);
+    throw UsageError ("no input given");
+  }
+  if (!args.parse ()) return false;
+  expectPositional (args, args.given ("--demo") ? demo_names : names);
+  return true;
+}
+
 /** \brief The machine's memory, for the checks that a result fits before it is asked for. */
 inline double
 physicalBytes ()

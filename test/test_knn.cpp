@@ -3,7 +3,9 @@
 
 #include <array>
 #include <set>
+#include <string>
 
+#include "pcl_multigpu/grid/host_grid.h"
 #include "pcl_multigpu/knn/knn_index.h"
 #include "pcl_multigpu/knn/knn_kernel.h"
 #include "test_common.h"
@@ -420,6 +422,95 @@ TEST_P (KnnBackend, BoundsFromTheDevicesGiveTheSameGrid)
     EXPECT_EQ (ra.offsets, rb.offsets) << what;
     EXPECT_EQ (ra.indices, rb.indices) << what;
     if (s == 0) expectKnnEqual (ref, q, 16, INFINITY, kb, what + ", bounds from the devices");
+  }
+}
+
+/** \brief n_other uniform points in [-1, 1]^3 and n_dup copies of one point among them, at random
+ *  places in the index order (so that the cluster's tie order is not its storage order). */
+Cloud
+coincidentCluster (std::size_t n_other, std::size_t n_dup, std::mt19937& rng)
+{
+  Cloud c = makeCloud (Shape::Uniform, n_other + n_dup, rng);
+  std::vector<std::size_t> order (n_other + n_dup);
+  for (std::size_t i = 0; i < order.size (); ++i) order[i] = i;
+  std::shuffle (order.begin (), order.end (), rng);
+  for (std::size_t j = 0; j < n_dup; ++j) {
+    c[3 * order[j]] = 0.1f;
+    c[3 * order[j] + 1] = -0.2f;
+    c[3 * order[j] + 2] = 0.3f;
+  }
+  return c;
+}
+
+TEST (KnnFunctor, CoincidentClusterCostsAboutKCandidatesAQuery)
+{
+  // 40,000 copies of one point beside 5,000 others: a query at the cluster used to look at all 40,000
+  // (L^2 for the cluster's self kNN: 20 s for 100,000 copies on two cores). Now it stops each cell once
+  // its list is full of coincident points, with the same rows as brute force (the k smallest indices).
+  std::mt19937 rng (7);
+  const Cloud ref = coincidentCluster (5000, 40000, rng);
+  pcl::multigpu::HostGrid hg;
+  hg.build (ref.data (), size (ref), kStride, 16);
+  const pcl::multigpu::GridView g = hg.view ();
+  const float q0[3] = {0.1f, -0.2f, 0.3f};
+  for (int k : {1, 16, 100}) {
+    std::vector<std::uint64_t> keys (static_cast<std::size_t> (k));
+    pcl::multigpu::KnnList list{keys.data (), k, 0};
+    std::uint32_t seen = 0;
+    pcl::multigpu::knnSearch (g, q0[0], q0[1], q0[2], INFINITY, list, &seen);
+    const auto expect = bruteKnn (ref, q0, k);
+    ASSERT_EQ (list.count, k);
+    for (int j = 0; j < k; ++j) {
+      EXPECT_EQ (list.index (j), expect[static_cast<std::size_t> (j)].second) << "k " << k << " entry " << j;
+      EXPECT_EQ (list.dist (j), 0.f);
+    }
+    // The cluster's cell up to its k-th lowest index, and the (ordinary) cells around it.
+    EXPECT_LT (seen, 3000u) << "k " << k;
+  }
+  // A query beside the cluster still gets every candidate it needs.
+  const float q1[3] = {0.1f + 1e-3f, -0.2f, 0.3f};
+  std::vector<std::uint64_t> keys (16);
+  pcl::multigpu::KnnList list{keys.data (), 16, 0};
+  pcl::multigpu::knnSearch (g, q1[0], q1[1], q1[2], INFINITY, list);
+  const auto expect = bruteKnn (ref, q1, 16);
+  for (int j = 0; j < 16; ++j) EXPECT_EQ (list.index (j), expect[static_cast<std::size_t> (j)].second);
+}
+
+TEST_P (KnnBackend, CoincidentClusterBesideOtherPoints)
+{
+  // 60,000 copies of one point among 20,000 others, searched on the backend (the warp kernel on CUDA
+  // skips the rest of a cell as the functor does): sampled self rows and query rows (at the cluster,
+  // just beside it, anywhere) equal brute force, for both kernels.
+  const Cloud ref = coincidentCluster (20000, 60000, rng_);
+  Cloud q;
+  std::vector<std::size_t> sample;
+  std::uniform_int_distribution<std::size_t> pick (0, size (ref) - 1);
+  for (int i = 0; i < 300; ++i) sample.push_back (pick (rng_));
+  for (std::size_t i : sample) q.insert (q.end (), &ref[3 * i], &ref[3 * i] + 3);
+  for (int i = 0; i < 100; ++i) {
+    const float e = 1e-4f * static_cast<float> (i + 1);
+    q.insert (q.end (), {0.1f + e, -0.2f - 0.5f * e, 0.3f});
+  }
+  const Cloud around = makeQueries (ref, QuerySet::Around, 100, rng_);
+  q.insert (q.end (), around.begin (), around.end ());
+  for (int k : {16, 40, 129}) {
+    for (auto kernel : {pcl::multigpu::KnnKernel::Warp, pcl::multigpu::KnnKernel::ThreadPerQuery}) {
+      KnnIndex index (pool_);
+      index.setKernel (kernel);
+      index.build (ref.data (), size (ref), kStride, k);
+      KnnResult r;
+      index.knn (q.data (), size (q), kStride, k, r);
+      expectKnnEqual (ref, q, k, INFINITY, r, "cluster queries k " + std::to_string (k));
+      KnnResult self;
+      index.selfKnn (k, self);
+      for (std::size_t t = 0; t < sample.size (); ++t) {
+        const std::size_t i = sample[t];
+        for (int j = 0; j < self.k; ++j) {
+          ASSERT_EQ (self.row (i)[j], r.row (t)[j]) << "self row " << i << " k " << k;
+          ASSERT_EQ (self.distRow (i)[j], r.distRow (t)[j]) << "self row " << i << " k " << k;
+        }
+      }
+    }
   }
 }
 

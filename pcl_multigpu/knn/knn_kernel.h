@@ -100,6 +100,19 @@ struct KnnList
  *  it by lower bound first. */
 constexpr int kShellSortMinK = 4;
 
+/** \brief True when a list whose k-th key is `worst` can take no point of index >= `index` any more:
+ *  the list is full of points at squared distance 0 (coincident with the query) and the k-th of them
+ *  has an index <= `index`. A cell lists its points by ascending input index (both grids sort (cell,
+ *  index) pairs), so once this holds for a point of a cell, the rest of that cell is skipped: a later
+ *  point has distance >= 0 and a larger index, so a larger key. This keeps a cluster of L coincident
+ *  points (LiDAR no-returns at the origin, merged scans) from costing L candidates a query, L^2 in all,
+ *  and changes no result. An empty or partly filled list has worst ~0 (distance bits non-zero). */
+PCL_MULTIGPU_HD bool
+coincidentFull (std::uint64_t worst, std::int32_t index)
+{
+  return (worst >> 32) == 0 && static_cast<std::uint32_t> (worst) <= static_cast<std::uint32_t> (index);
+}
+
 namespace detail {
 
 /** \brief The cells [lo, hi] at `level` of the box [b0, b1] (cell coordinates at that level, inclusive)
@@ -127,8 +140,9 @@ clipBox (const GridView& g, const float q[3], int level, const std::int32_t b0[3
 
 /** \brief Visit the cells at `level` of the box [b0, b1] (cell coordinates at that level, inclusive),
  *  clipped to the grid and to the query's current search ball, except those inside [s0, s1] (pass
- *  s0 > s1 for none); skip cells whose lower bound exceeds visitor.bound(); hand every point of a
- *  remaining cell to visitor.point(). */
+ *  s0 > s1 for none); skip cells whose lower bound exceeds visitor.bound(); hand the points of a
+ *  remaining cell to visitor.point() in the cell's order (ascending input index), until it returns false
+ *  (no later point of that cell can count). */
 template <typename Visitor>
 PCL_MULTIGPU_HD void
 visitBox (const GridView& g, const float q[3], int level, const std::int32_t b0[3], const std::int32_t b1[3],
@@ -147,7 +161,8 @@ visitBox (const GridView& g, const float q[3], int level, const std::int32_t b0[
         if (g.cellLowerBound2 (q, c, level) > visitor.bound ()) continue;
         std::uint32_t b, e;
         g.cellRange (c[0], c[1], c[2], level, b, e);
-        for (std::uint32_t j = b; j < e; ++j) visitor.point (g.points[j]);
+        for (std::uint32_t j = b; j < e; ++j)
+          if (!visitor.point (g.points[j])) break;
       }
 }
 
@@ -196,7 +211,8 @@ visitShell1Fixed (const GridView& g, const float q[3], const std::int32_t c[3], 
     if (!shell1FixedCell (g, c, s, j, cc) || g.cellLowerBound2 (q, cc, 0) > visitor.bound ()) continue;
     std::uint32_t b, e;
     g.cellRange (static_cast<std::uint32_t> (cc[0]), static_cast<std::uint32_t> (cc[1]), static_cast<std::uint32_t> (cc[2]), 0, b, e);
-    for (std::uint32_t i = b; i < e; ++i) visitor.point (g.points[i]);
+    for (std::uint32_t i = b; i < e; ++i)
+      if (!visitor.point (g.points[i])) break;
   }
 }
 
@@ -231,7 +247,8 @@ visitShell1Sorted (const GridView& g, const float q[3], const std::int32_t c[3],
     std::uint32_t b, e;
     g.cellRange (static_cast<std::uint32_t> (c[0] + o % 3 - 1), static_cast<std::uint32_t> (c[1] + (o / 3) % 3 - 1),
                  static_cast<std::uint32_t> (c[2] + o / 9 - 1), 0, b, e);
-    for (std::uint32_t i = b; i < e; ++i) visitor.point (g.points[i]);
+    for (std::uint32_t i = b; i < e; ++i)
+      if (!visitor.point (g.points[i])) break;
   }
 }
 
@@ -242,12 +259,14 @@ struct KnnVisitor
   KnnList* list;
   std::uint32_t* seen; ///< optional: counts the candidates looked at (null: none; the count folds away)
   PCL_MULTIGPU_HD float bound () const { return list->bound (cap2); }
-  PCL_MULTIGPU_HD void
+  /** \brief Offer p; false when no later point of its cell can enter (see coincidentFull()). */
+  PCL_MULTIGPU_HD bool
   point (const GridPoint& p)
   {
     if (seen) ++*seen;
     const float d = squaredDistance (q[0], q[1], q[2], p.x, p.y, p.z);
     if (d < cap2) list->offer (d, p.index);
+    return !coincidentFull (list->worst, p.index);
   }
 };
 
@@ -363,7 +382,12 @@ struct CountVisitor
   float r2;
   std::uint32_t count;
   PCL_MULTIGPU_HD float bound () const { return r2; }
-  PCL_MULTIGPU_HD void point (const GridPoint& p) { count += squaredDistance (q[0], q[1], q[2], p.x, p.y, p.z) < r2 ? 1u : 0u; }
+  PCL_MULTIGPU_HD bool
+  point (const GridPoint& p)
+  {
+    count += squaredDistance (q[0], q[1], q[2], p.x, p.y, p.z) < r2 ? 1u : 0u;
+    return true;
+  }
 };
 
 struct FillVisitor
@@ -374,7 +398,7 @@ struct FillVisitor
   float* d2;
   std::uint32_t count;
   PCL_MULTIGPU_HD float bound () const { return r2; }
-  PCL_MULTIGPU_HD void
+  PCL_MULTIGPU_HD bool
   point (const GridPoint& p)
   {
     const float d = squaredDistance (q[0], q[1], q[2], p.x, p.y, p.z);
@@ -383,6 +407,7 @@ struct FillVisitor
       d2[count] = d;
       ++count;
     }
+    return true;
   }
 };
 

@@ -180,8 +180,10 @@ scanRanges (const GridView& g, const float q[3], std::uint32_t begin, std::uint3
     }
     const std::uint32_t base = __shfl_sync (kFull, shift, t & 31);
     std::uint64_t key = ~std::uint64_t (0);
+    std::int32_t index = -1;
     if (f < total) {
       const GridPoint p = g.points[base + f];
+      index = p.index;
       const float d = squaredDistance (q[0], q[1], q[2], p.x, p.y, p.z);
       if (d < list.cap2) {
         const std::uint64_t kk = KnnList::pack (d, p.index);
@@ -190,16 +192,25 @@ scanRanges (const GridView& g, const float q[3], std::uint32_t begin, std::uint3
     }
     unsigned s = __ballot_sync (kFull, key != ~std::uint64_t (0));
     const int n = __popc (s);
-    if (n == 0) continue;
     if (n >= kMergeFrom) {
       list.merge (key, n, lane);
-      continue;
+    } else {
+      while (s) {
+        const int src = __ffs (s) - 1;
+        s &= s - 1;
+        const std::uint64_t x = shfl (key, src);
+        if (x < list.worst) list.insert (x, lane);
+      }
     }
-    while (s) {
-      const int src = __ffs (s) - 1;
-      s &= s - 1;
-      const std::uint64_t x = shfl (key, src);
-      if (x < list.worst) list.insert (x, lane);
+    // knn_kernel.h's coincidentFull(), for the step's last point: the rest of its cell cannot enter, so
+    // the scan goes on at the end of that cell (its owner's inclusive prefix), when that lies beyond this
+    // step. Warp-uniform.
+    if ((list.worst >> 32) == 0) {
+      const int last = total - f0 < 32u ? static_cast<int> (total - f0) - 1 : 31;
+      const std::int32_t last_index = __shfl_sync (kFull, index, last);
+      const int owner = __shfl_sync (kFull, t, last);
+      const std::uint32_t cell_end = __shfl_sync (kFull, incl, owner & 31);
+      if (coincidentFull (list.worst, last_index) && cell_end > f0 + 32u) f0 = cell_end - 32u; // the loop adds 32
     }
   }
 }

@@ -20,11 +20,13 @@ struct CovarianceVisitor
   float r2;
   CovarianceSums* sums;
   PCL_MULTIGPU_HD float bound () const { return r2; }
-  PCL_MULTIGPU_HD void
+  /** \brief Every point of a cell counts (true: go on). */
+  PCL_MULTIGPU_HD bool
   point (const GridPoint& p)
   {
     if (squaredDistance (q[0], q[1], q[2], p.x, p.y, p.z) < r2)
       sums->add (static_cast<double> (p.x) - q[0], static_cast<double> (p.y) - q[1], static_cast<double> (p.z) - q[2]);
+    return true;
   }
 };
 

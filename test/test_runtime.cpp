@@ -2,12 +2,14 @@
 #include <gtest/gtest.h>
 
 #include <atomic>
+#include <cstring>
 #include <set>
 #include <thread>
 
 #include "pcl_multigpu/runtime/buffer.h"
 #include "pcl_multigpu/runtime/device_pool.h"
 #include "pcl_multigpu/runtime/error.h"
+#include "pcl_multigpu/runtime/staging.h"
 #include "test_common.h"
 
 using namespace pcl::multigpu;
@@ -173,4 +175,49 @@ TEST (Buffers, CudaAllocationFailureIsADeviceError)
   } catch (const DeviceError& e) {
     EXPECT_NE (std::string (e.what ()).find ("cudaMalloc"), std::string::npos) << e.what ();
   }
+}
+
+TEST (Staging, PageableAndPinnedCopiesRoundTripAtEverySize)
+{
+  // copyStaged() (staging.h) moves large pageable copies through two pinned chunks, the host copy of one
+  // overlapped with the DMA of the other: every byte must land, at sizes around the chunk edges and the
+  // staging threshold, up and down, from pageable, pinned and device memory, and on two threads at once.
+  if (cudaDeviceCount () == 0) GTEST_SKIP () << "no CUDA device visible";
+  const DevicePool::Ptr pool = DevicePool::create ("cuda:0");
+  const std::size_t C = detail::kStagingChunkBytes, M = detail::kStagedMinBytes;
+  const std::size_t sizes[] = {1, 4096, M - 1, M, M + 3, C - 1, C, C + 1, 2 * C, 3 * C + 12345};
+  pool->run ([&] (std::size_t) {
+    void* stream = pool->stream (0);
+    for (std::size_t n : sizes) {
+      std::vector<unsigned char> src (n), back (n, 0);
+      for (std::size_t i = 0; i < n; ++i) src[i] = static_cast<unsigned char> ((i * 2654435761u) >> 13);
+      DeviceBuffer<unsigned char> d (pool->device (0), n), d2 (pool->device (0), n);
+      detail::copyStaged (d.data (), src.data (), n, stream);
+      detail::copyStaged (d2.data (), d.data (), n, stream); // device to device
+      detail::copyStaged (back.data (), d2.data (), n, stream);
+      EXPECT_TRUE (back == src) << n << " bytes, pageable";
+      PinnedBuffer<unsigned char> pinned (n, true);
+      detail::copyStaged (pinned.data (), d.data (), n, stream);
+      EXPECT_EQ (std::memcmp (pinned.data (), src.data (), n), 0) << n << " bytes, into pinned memory";
+      std::fill (back.begin (), back.end (), 0);
+      detail::copyStaged (d2.data (), pinned.data (), n, stream);
+      detail::copyStaged (back.data (), d2.data (), n, stream);
+      EXPECT_TRUE (back == src) << n << " bytes, from pinned memory";
+    }
+  });
+  // Two threads at once (each its own stream and staging pair).
+  const DevicePool::Ptr two = DevicePool::create ("cuda:0x2");
+  std::atomic<int> bad{0};
+  two->run ([&] (std::size_t i) {
+    const std::size_t n = 2 * C + 17 * (i + 1);
+    std::vector<std::uint32_t> src (n / 4), back (n / 4, 0);
+    for (std::size_t j = 0; j < src.size (); ++j) src[j] = static_cast<std::uint32_t> (j * 7 + i);
+    DeviceBuffer<std::uint32_t> d (two->device (i), src.size ());
+    for (int r = 0; r < 3; ++r) {
+      detail::copyStaged (d.data (), src.data (), src.size () * 4, two->stream (i));
+      detail::copyStaged (back.data (), d.data (), src.size () * 4, two->stream (i));
+      bad += back != src;
+    }
+  });
+  EXPECT_EQ (bad.load (), 0);
 }

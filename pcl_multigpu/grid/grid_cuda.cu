@@ -8,6 +8,7 @@
 #include <vector>
 
 #include "pcl_multigpu/runtime/error.h"
+#include "pcl_multigpu/runtime/staging.h"
 
 namespace pcl {
 namespace multigpu {
@@ -132,17 +133,13 @@ CudaGrid::sync () const
 void
 CudaGrid::copy (void* dst, const void* src, std::size_t bytes)
 {
-  if (!bytes) return;
-  PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (dst, src, bytes, cudaMemcpyDefault, stream_));
-  sync ();
+  copyStaged (dst, src, bytes, stream_); // pinned chunks when the host side is pageable (staging.h)
 }
 
 void
 CudaGrid::copyIn (void* dst, const void* src, std::size_t bytes)
 {
-  if (!bytes) return;
-  PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (dst, src, bytes, cudaMemcpyHostToDevice, stream_));
-  sync ();
+  copyStaged (dst, src, bytes, stream_);
 }
 
 std::size_t
@@ -329,8 +326,7 @@ CudaGrid::upload (const QueryBatch& b, StagedQueries& a)
 {
   const std::size_t m = b.size ();
   qraw_.reserve (device_, m * b.stride);
-  PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (qraw_.data (), b.host + b.begin * b.stride, m * b.stride, cudaMemcpyHostToDevice, stream_));
-  sync (); // so that the upload and the search are timed apart
+  copyStaged (qraw_.data (), b.host + b.begin * b.stride, m * b.stride, stream_); // returns when done: timed apart from the search
   a.raw = qraw_.data ();
   a.stride = b.stride;
   a.n = m;

@@ -13,6 +13,7 @@
 #include "pcl_multigpu/runtime/cuda_api.h"
 #include "pcl_multigpu/runtime/error.h"
 #include "pcl_multigpu/runtime/host_memory.h"
+#include "pcl_multigpu/runtime/staging.h"
 #include "pcl_multigpu/runtime/trace.h"
 
 namespace pcl {
@@ -565,8 +566,7 @@ DeviceKnnResult::toHost () const
       if (!bytes) return;
       if (d.isCuda ()) {
         cuda::setDevice (d.ordinal);
-        cuda::memcpyAsync (dst, src, bytes, p.stream);
-        cuda::streamSynchronize (p.stream);
+        detail::copyStaged (dst, src, bytes, p.stream);
       } else {
         std::memcpy (dst, src, bytes);
       }

@@ -10,6 +10,7 @@
 #include "pcl_multigpu/runtime/cuda_api.h"
 #include "pcl_multigpu/runtime/error.h"
 #include "pcl_multigpu/runtime/host_memory.h"
+#include "pcl_multigpu/runtime/staging.h"
 #include "pcl_multigpu/runtime/trace.h"
 
 namespace pcl {
@@ -117,8 +118,7 @@ DeviceNormals::toHost (std::vector<float>& out) const
     const std::size_t bytes = 4 * p.queries.size () * sizeof (float);
     if (d.isCuda ()) {
       cuda::setDevice (d.ordinal);
-      cuda::memcpyAsync (out.data () + 4 * p.queries.begin, p.rows.data (), bytes, p.stream);
-      cuda::streamSynchronize (p.stream);
+      detail::copyStaged (out.data () + 4 * p.queries.begin, p.rows.data (), bytes, p.stream);
     } else {
       std::memcpy (out.data () + 4 * p.queries.begin, p.rows.data (), bytes);
     }

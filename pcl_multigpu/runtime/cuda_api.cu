@@ -68,7 +68,7 @@ hostMalloc (std::size_t bytes)
 {
   if (bytes == 0) return nullptr;
   void* p = nullptr;
-  PCL_MULTIGPU_CUDA_CHECK (cudaMallocHost (&p, bytes));
+  PCL_MULTIGPU_CUDA_CHECK (cudaHostAlloc (&p, bytes, cudaHostAllocPortable));
   return p;
 }
 
@@ -79,6 +79,29 @@ memcpyAsync (void* dst, const void* src, std::size_t bytes, void* stream)
 {
   if (bytes == 0) return;
   PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (dst, src, bytes, cudaMemcpyDefault, static_cast<cudaStream_t> (stream)));
+}
+
+MemoryKind
+memoryKind (const void* p) noexcept
+{
+  cudaPointerAttributes a;
+  if (cudaPointerGetAttributes (&a, p) != cudaSuccess) {
+    (void) cudaGetLastError ();
+    return MemoryKind::Unknown;
+  }
+  switch (a.type) {
+  case cudaMemoryTypeUnregistered: return MemoryKind::Pageable;
+  case cudaMemoryTypeHost: return MemoryKind::Pinned;
+  default: return MemoryKind::Device;
+  }
+}
+
+int
+currentDevice ()
+{
+  int d = 0;
+  PCL_MULTIGPU_CUDA_CHECK (cudaGetDevice (&d));
+  return d;
 }
 
 void

@@ -31,12 +31,24 @@ void streamSynchronize (void* stream);
 void* deviceMalloc (int ordinal, std::size_t bytes);
 /** \brief cudaFree of memory of device `ordinal`, the current device restored after (never throws). */
 void deviceFree (int ordinal, void* ptr) noexcept;
-/** \brief Pinned host memory (cudaMallocHost). */
+/** \brief Pinned host memory, portable to every device's context (cudaHostAlloc, cudaHostAllocPortable). */
 void* hostMalloc (std::size_t bytes);
 /** \brief Free pinned host memory (never throws). */
 void hostFree (void* ptr) noexcept;
 /** \brief Asynchronous copy of any kind (cudaMemcpyDefault) on the stream. */
 void memcpyAsync (void* dst, const void* src, std::size_t bytes, void* stream);
+/** \brief Where a pointer's memory lives, as cudaPointerGetAttributes tells. */
+enum class MemoryKind
+{
+  Pageable, ///< plain host memory (unregistered)
+  Pinned,   ///< page-locked or registered host memory
+  Device,   ///< device or managed memory
+  Unknown   ///< CUDA could not tell
+};
+/** \brief The kind of memory p points to (never throws). */
+MemoryKind memoryKind (const void* p) noexcept;
+/** \brief The calling thread's current device. */
+int currentDevice ();
 /** \brief Asynchronous memset on the stream. */
 void memsetAsync (void* dst, int value, std::size_t bytes, void* stream);
 

@@ -27,6 +27,8 @@ void* hostMalloc (std::size_t) { notBuilt (); }
 void hostFree (void*) noexcept {}
 void memcpyAsync (void*, const void*, std::size_t, void*) { notBuilt (); }
 void memsetAsync (void*, int, std::size_t, void*) { notBuilt (); }
+MemoryKind memoryKind (const void*) noexcept { return MemoryKind::Pageable; }
+int currentDevice () { notBuilt (); }
 
 } // namespace cuda
 } // namespace multigpu

@@ -38,3 +38,6 @@ target_link_libraries (segmentation PRIVATE pcl_multigpu::pcl_multigpu)
 
 add_executable (scaling scaling.cpp)
 target_link_libraries (scaling PRIVATE pcl_multigpu::pcl_multigpu OpenMP::OpenMP_CXX)
+
+add_executable (staging staging.cpp)
+target_link_libraries (staging PRIVATE pcl_multigpu::engine OpenMP::OpenMP_CXX)

@@ -185,7 +185,7 @@ TEST (Staging, PageableAndPinnedCopiesRoundTripAtEverySize)
   if (cudaDeviceCount () == 0) GTEST_SKIP () << "no CUDA device visible";
   const DevicePool::Ptr pool = DevicePool::create ("cuda:0");
   const std::size_t C = detail::kStagingChunkBytes, M = detail::kStagedMinBytes;
-  const std::size_t sizes[] = {1, 4096, M - 1, M, M + 3, C - 1, C, C + 1, 2 * C, 3 * C + 12345};
+  const std::size_t sizes[] = {1, 4096, M - 1, M, M + 3, C - 1, C, C + 1, 2 * C, 3 * C + 12345, 9 * C + 5};
   pool->run ([&] (std::size_t) {
     void* stream = pool->stream (0);
     for (std::size_t n : sizes) {
@@ -205,7 +205,21 @@ TEST (Staging, PageableAndPinnedCopiesRoundTripAtEverySize)
       EXPECT_TRUE (back == src) << n << " bytes, from pinned memory";
     }
   });
-  // Two threads at once (each its own stream and staging pair).
+  // Inside a parallel region: in turns, the host copies as tasks of the team.
+  pool->run ([&] (std::size_t) {
+    const std::size_t n = 5 * C + 77;
+    std::vector<unsigned char> src (n), back (n, 0);
+    for (std::size_t i = 0; i < n; ++i) src[i] = static_cast<unsigned char> (i * 31 + 7);
+    DeviceBuffer<unsigned char> d (pool->device (0), n);
+#pragma omp parallel num_threads(2)
+#pragma omp single
+    {
+      detail::copyStaged (d.data (), src.data (), n, pool->stream (0));
+      detail::copyStaged (back.data (), d.data (), n, pool->stream (0));
+    }
+    EXPECT_TRUE (back == src) << "inside a parallel region";
+  });
+  // Two threads at once (each its own stream and staging set).
   const DevicePool::Ptr two = DevicePool::create ("cuda:0x2");
   std::atomic<int> bad{0};
   two->run ([&] (std::size_t i) {

@@ -96,6 +96,29 @@ memoryKind (const void* p) noexcept
   }
 }
 
+void*
+createEvent ()
+{
+  cudaEvent_t e = nullptr;
+  PCL_MULTIGPU_CUDA_CHECK (cudaEventCreateWithFlags (&e, cudaEventDisableTiming));
+  return e;
+}
+
+void destroyEvent (void* event) noexcept { if (event) (void) cudaEventDestroy (static_cast<cudaEvent_t> (event)); }
+
+void eventRecord (void* event, void* stream) { PCL_MULTIGPU_CUDA_CHECK (cudaEventRecord (static_cast<cudaEvent_t> (event), static_cast<cudaStream_t> (stream))); }
+
+bool
+eventQuery (void* event)
+{
+  const cudaError_t e = cudaEventQuery (static_cast<cudaEvent_t> (event));
+  if (e == cudaErrorNotReady) return false;
+  PCL_MULTIGPU_CUDA_CHECK (e);
+  return true;
+}
+
+void eventSynchronize (void* event) { PCL_MULTIGPU_CUDA_CHECK (cudaEventSynchronize (static_cast<cudaEvent_t> (event))); }
+
 int
 currentDevice ()
 {

@@ -47,6 +47,16 @@ enum class MemoryKind
 };
 /** \brief The kind of memory p points to (never throws). */
 MemoryKind memoryKind (const void* p) noexcept;
+/** \brief An event on the current device, without timing (cudaEventDisableTiming). */
+void* createEvent ();
+/** \brief Destroy an event made by createEvent (never throws). */
+void destroyEvent (void* event) noexcept;
+/** \brief Record the event on the stream. */
+void eventRecord (void* event, void* stream);
+/** \brief True once the work the event follows is done; false while it runs. */
+bool eventQuery (void* event);
+/** \brief Wait for the work the event follows. */
+void eventSynchronize (void* event);
 /** \brief The calling thread's current device. */
 int currentDevice ();
 /** \brief Asynchronous memset on the stream. */

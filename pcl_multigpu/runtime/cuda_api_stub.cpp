@@ -29,6 +29,11 @@ void memcpyAsync (void*, const void*, std::size_t, void*) { notBuilt (); }
 void memsetAsync (void*, int, std::size_t, void*) { notBuilt (); }
 MemoryKind memoryKind (const void*) noexcept { return MemoryKind::Pageable; }
 int currentDevice () { notBuilt (); }
+void* createEvent () { notBuilt (); }
+void destroyEvent (void*) noexcept {}
+void eventRecord (void*, void*) { notBuilt (); }
+bool eventQuery (void*) { notBuilt (); }
+void eventSynchronize (void*) { notBuilt (); }
 
 } // namespace cuda
 } // namespace multigpu

@@ -16,6 +16,23 @@ target_link_libraries (pcl_mg_segment PRIVATE pcl_multigpu::pcl_multigpu pcl_io 
 # Installed with the library, as PCL installs its own tools (bin/ of the prefix). Their RPATH finds the
 # library in the prefix's lib folder.
 set (_tools pcl_mg_knn pcl_mg_normals pcl_mg_smooth pcl_mg_icp pcl_mg_geodesic pcl_mg_segment)
+
+# pcl_mg_render draws through PCL's visualization (VTK): built only where PCL has that component, so that the
+# rest builds without it. X11 lets it check the display before VTK aborts on a missing one.
+find_package (PCL 1.10 QUIET COMPONENTS visualization)
+if (PCL_FOUND AND TARGET pcl_visualization)
+  add_executable (pcl_mg_render pcl_mg_render.cpp)
+  target_link_libraries (pcl_mg_render PRIVATE pcl_multigpu::pcl_multigpu pcl_io pcl_visualization)
+  find_package (X11 QUIET)
+  if (X11_FOUND)
+    target_compile_definitions (pcl_mg_render PRIVATE PCL_MG_RENDER_HAVE_X11)
+    target_link_libraries (pcl_mg_render PRIVATE X11::X11)
+  endif ()
+  list (APPEND _tools pcl_mg_render)
+else ()
+  message (STATUS "PCL's visualization component not found: pcl_mg_render (the PNG renderer) is not built")
+endif ()
+
 foreach (t ${_tools})
   target_compile_options (${t} PRIVATE -Wall -Wextra)
 endforeach ()

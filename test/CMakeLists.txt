@@ -39,4 +39,16 @@ if (PCL_MULTIGPU_BUILD_EXAMPLES)
     add_test (NAME tools_matrix COMMAND sh -c "echo 'tools_matrix needs python3, which CMake did not find' >&2; exit 1")
   endif ()
   set_tests_properties (tools_matrix PROPERTIES LABELS tools TIMEOUT 900 ENVIRONMENT PCL_MULTIGPU_DEVICES=cpu)
+
+  # pcl_mg_render (issue 30) renders small generated clouds and the PNGs are checked: size, not blank, the
+  # expected colours; and its bad-input lines. Skipped (77) only where it cannot run: no xvfb-run and no X
+  # display (scripts/test asks setup-deps for xvfb), or the tool not built (PCL without visualization).
+  if (Python3_Interpreter_FOUND)
+    add_test (NAME tools_render
+              COMMAND ${Python3_EXECUTABLE} ${CMAKE_CURRENT_SOURCE_DIR}/tools/render_test.py $<TARGET_FILE_DIR:pcl_mg_knn>
+                      ${CMAKE_CURRENT_BINARY_DIR}/render_test_work)
+  else ()
+    add_test (NAME tools_render COMMAND sh -c "echo 'tools_render needs python3, which CMake did not find' >&2; exit 1")
+  endif ()
+  set_tests_properties (tools_render PROPERTIES LABELS tools TIMEOUT 300 SKIP_RETURN_CODE 77)
 endif ()

@@ -174,7 +174,7 @@ public:
       long long x = 0;
       std::string why;
       if (!parseStrictInt (v, lo, hi, x, why))
-        throw UsageError (flag + " wants a whole number in [" + std::to_string (lo) + ", " + std::to_string (hi) + "], " + quoted (v) + " " + why);
+        throw UsageError (flag + " wants a whole number in [" + std::to_string (lo) + ", " + std::to_string (hi) + "], " + pcl_multigpu_examples::quoted (v) + " " + why);
       target = static_cast<int> (x);
     });
   }
@@ -195,7 +195,7 @@ public:
         range << (lo_closed ? ">= " : "> ") << lo;
         if (hi < std::numeric_limits<float>::max ()) range << " and <= " << hi;
         else if (!ok || x > hi) range << " and at most " << hi << (allow_inf ? " (or inf)" : "");
-        throw UsageError (flag + " wants a number " + range.str () + ", " + quoted (v) + " " + (ok ? "is out of range" : why));
+        throw UsageError (flag + " wants a number " + range.str () + ", " + pcl_multigpu_examples::quoted (v) + " " + (ok ? "is out of range" : why));
       }
       target = x;
     });
@@ -222,7 +222,7 @@ public:
       double x = 0;
       std::string why;
       const bool ok = parseStrictDouble (v, false, x, why);
-      if (!ok || std::fabs (x) > big) throw UsageError (flag + " wants a finite number, " + quoted (v) + " " + (ok ? "is out of range" : why));
+      if (!ok || std::fabs (x) > big) throw UsageError (flag + " wants a finite number, " + pcl_multigpu_examples::quoted (v) + " " + (ok ? "is out of range" : why));
       target = static_cast<float> (x);
     });
   }
@@ -275,7 +275,7 @@ public:
       }
       if (!flags_over && a.size () > 1 && a[0] == '-') {
         const auto it = flags_.find (a);
-        if (it == flags_.end ()) throw UsageError ("unknown option " + quoted (a));
+        if (it == flags_.end ()) throw UsageError ("unknown option " + pcl_multigpu_examples::quoted (a));
         if (given_.count (a)) throw UsageError ("option " + a + " is given twice");
         given_[a] = true;
         std::string value;

@@ -187,7 +187,7 @@ checkPcd (const std::string& path, const std::string& bytes)
       data = lower (rest[0]);
       break;
     } else {
-      throw ToolError (path + ": not a PCD file (unknown header line " + quoted (key) + ")");
+      throw ToolError (path + ": not a PCD file (unknown header line " + pcl_multigpu_examples::quoted (key) + ")");
     }
   }
   if (data.empty ()) throw ToolError (path + ": not a PCD file (no DATA line)");
@@ -202,10 +202,10 @@ checkPcd (const std::string& path, const std::string& bytes)
   std::vector<bool> integer; // per value of a point: whether its field is an integer one
   for (std::size_t i = 0; i < fields.size (); ++i) {
     std::uint64_t sz = 0, ct = 1;
-    if (!parseCount (sizes[i], sz) || (sz != 1 && sz != 2 && sz != 4 && sz != 8)) throw ToolError (path + ": bad SIZE " + quoted (sizes[i]) + " in the PCD header");
-    if (types[i] != "F" && types[i] != "I" && types[i] != "U") throw ToolError (path + ": bad TYPE " + quoted (types[i]) + " in the PCD header");
-    if (types[i] == "F" && sz != 4 && sz != 8) throw ToolError (path + ": bad SIZE " + sizes[i] + " of the float field " + quoted (fields[i]) + " in the PCD header");
-    if (!counts.empty () && (!parseCount (counts[i], ct) || ct < 1 || ct > (1u << 20))) throw ToolError (path + ": bad COUNT " + quoted (counts[i]) + " in the PCD header");
+    if (!parseCount (sizes[i], sz) || (sz != 1 && sz != 2 && sz != 4 && sz != 8)) throw ToolError (path + ": bad SIZE " + pcl_multigpu_examples::quoted (sizes[i]) + " in the PCD header");
+    if (types[i] != "F" && types[i] != "I" && types[i] != "U") throw ToolError (path + ": bad TYPE " + pcl_multigpu_examples::quoted (types[i]) + " in the PCD header");
+    if (types[i] == "F" && sz != 4 && sz != 8) throw ToolError (path + ": bad SIZE " + sizes[i] + " of the float field " + pcl_multigpu_examples::quoted (fields[i]) + " in the PCD header");
+    if (!counts.empty () && (!parseCount (counts[i], ct) || ct < 1 || ct > (1u << 20))) throw ToolError (path + ": bad COUNT " + pcl_multigpu_examples::quoted (counts[i]) + " in the PCD header");
     if ((fields[i] == "x" || fields[i] == "y" || fields[i] == "z") && ct != 1) throw ToolError (path + ": the PCD field " + fields[i] + " has COUNT " + counts[i] + ", want 1");
     values += ct;
     integer.insert (integer.end (), ct, types[i] != "F");
@@ -236,7 +236,7 @@ checkPcd (const std::string& path, const std::string& bytes)
         throw ToolError (path + ": line " + std::to_string (line_no) + " has " + std::to_string (w.size ()) + " values, the header wants " + std::to_string (values));
       for (std::size_t v = 0; v < w.size (); ++v) {
         if (integer[v] ? !isInteger (w[v]) : !isNumber (w[v]))
-          throw ToolError (path + ": line " + std::to_string (line_no) + ": " + quoted (w[v]) + " is not " + (integer[v] ? "a whole number" : "a number"));
+          throw ToolError (path + ": line " + std::to_string (line_no) + ": " + pcl_multigpu_examples::quoted (w[v]) + " is not " + (integer[v] ? "a whole number" : "a number"));
       }
       ++lines;
     }
@@ -258,7 +258,7 @@ checkPcd (const std::string& path, const std::string& bytes)
                        std::to_string (points * point_bytes));
     if (bytes.size () - pos - 8 < comp) throw ToolError (path + ": truncated (the compressed data is cut short)");
   } else {
-    throw ToolError (path + ": unknown PCD DATA type " + quoted (data));
+    throw ToolError (path + ": unknown PCD DATA type " + pcl_multigpu_examples::quoted (data));
   }
 }
 
@@ -337,7 +337,7 @@ checkPly (const std::string& path, const std::string& bytes)
       format = w[1];
     } else if (w[0] == "element") {
       PlyElement e;
-      if (w.size () != 3 || !parseCount (w[2], e.count)) throw ToolError (path + ": bad PLY element line " + quoted (line));
+      if (w.size () != 3 || !parseCount (w[2], e.count)) throw ToolError (path + ": bad PLY element line " + pcl_multigpu_examples::quoted (line));
       e.name = w[1];
       elements.push_back (e);
     } else if (w[0] == "property") {
@@ -348,18 +348,18 @@ checkPly (const std::string& path, const std::string& bytes)
         p.size = plyTypeSize (w[3]);
         p.real = plyTypeReal (w[3]);
         p.name = w[4];
-        if (!p.count_size || p.count_size == 8 || !p.size) throw ToolError (path + ": bad PLY list property " + quoted (line));
+        if (!p.count_size || p.count_size == 8 || !p.size) throw ToolError (path + ": bad PLY list property " + pcl_multigpu_examples::quoted (line));
       } else if (w.size () == 3) {
         p.size = plyTypeSize (w[1]);
         p.real = plyTypeReal (w[1]);
         p.name = w[2];
-        if (!p.size) throw ToolError (path + ": bad PLY property type " + quoted (w[1]));
+        if (!p.size) throw ToolError (path + ": bad PLY property type " + pcl_multigpu_examples::quoted (w[1]));
       } else {
-        throw ToolError (path + ": bad PLY property line " + quoted (line));
+        throw ToolError (path + ": bad PLY property line " + pcl_multigpu_examples::quoted (line));
       }
       elements.back ().props.push_back (p);
     } else {
-      throw ToolError (path + ": unknown PLY header line " + quoted (w[0]));
+      throw ToolError (path + ": unknown PLY header line " + pcl_multigpu_examples::quoted (w[0]));
     }
   }
   if (!ended) throw ToolError (path + ": the PLY header has no end_header (truncated?)");
@@ -381,7 +381,7 @@ checkPly (const std::string& path, const std::string& bytes)
         throw ToolError (path + ": the header claims " + std::to_string (e.count) + " " + plural (e.name) + ", the file holds " +
                          std::to_string (rec));
       if (real ? !isNumber (t) : !isInteger (t))
-        throw ToolError (path + ": " + quoted (t) + " in element " + e.name + " is not " + (real ? "a number" : "a whole number"));
+        throw ToolError (path + ": " + pcl_multigpu_examples::quoted (t) + " in element " + e.name + " is not " + (real ? "a number" : "a whole number"));
       return t;
     };
     for (const auto& e : elements)
@@ -391,11 +391,11 @@ checkPly (const std::string& path, const std::string& bytes)
           if (p.count_size) {
             long long n = 0;
             std::string why;
-            if (!parseStrictInt (v, 0, 1 << 20, n, why)) throw ToolError (path + ": bad list length " + quoted (v) + " in element " + e.name);
+            if (!parseStrictInt (v, 0, 1 << 20, n, why)) throw ToolError (path + ": bad list length " + pcl_multigpu_examples::quoted (v) + " in element " + e.name);
             for (long long j = 0; j < n; ++j) next (e, r, p.real);
           }
         }
-    if (is >> t) throw ToolError (path + ": holds more data than its header declares (" + quoted (t) + " after the last element)");
+    if (is >> t) throw ToolError (path + ": holds more data than its header declares (" + pcl_multigpu_examples::quoted (t) + " after the last element)");
   } else {
     const bool big = format == "binary_big_endian";
     const unsigned char* p = reinterpret_cast<const unsigned char*> (bytes.data ()) + pos;
@@ -453,7 +453,7 @@ readXyz (const std::string& path, const std::string& bytes, pcl::PCLPointCloud2&
     if (cols && w.size () != cols) throw ToolError (path + ": line " + std::to_string (line_no) + " has " + std::to_string (w.size ()) + " values, the lines before " + std::to_string (cols));
     cols = w.size ();
     for (const auto& t : w) {
-      if (!isNumber (t)) throw ToolError (path + ": line " + std::to_string (line_no) + ": " + quoted (t) + " is not a number");
+      if (!isNumber (t)) throw ToolError (path + ": line " + std::to_string (line_no) + ": " + pcl_multigpu_examples::quoted (t) + " is not a number");
       v.push_back (std::strtof (t.c_str (), nullptr));
     }
   }
@@ -520,7 +520,7 @@ readOff (const std::string& path, const std::string& bytes, pcl::PCLPointCloud2&
     if (!nextLine (w)) throw ToolError (path + ": the header claims " + std::to_string (nv) + " vertices, the file holds " + std::to_string (i));
     if (w.size () < (with_normals ? 6u : 3u)) throw ToolError (path + ": vertex " + std::to_string (i) + " has too few values");
     for (const auto& t : w)
-      if (!isNumber (t)) throw ToolError (path + ": vertex " + std::to_string (i) + ": " + quoted (t) + " is not a number");
+      if (!isNumber (t)) throw ToolError (path + ": vertex " + std::to_string (i) + ": " + pcl_multigpu_examples::quoted (t) + " is not a number");
     pcl::PointNormal p;
     p.x = std::strtof (w[0].c_str (), nullptr), p.y = std::strtof (w[1].c_str (), nullptr), p.z = std::strtof (w[2].c_str (), nullptr);
     p.normal_x = with_normals ? std::strtof (w[3].c_str (), nullptr) : 0.f;
@@ -648,7 +648,7 @@ loadCloud (const std::string& path)
   checkInputPath (path);
   const std::string ext = extensionOf (path);
   if (ext != ".pcd" && ext != ".ply" && ext != ".xyz" && ext != ".off")
-    throw ToolError ("cannot read " + path + ": unknown format " + quoted (ext) + " (reads " + inputFormats () + ")");
+    throw ToolError ("cannot read " + path + ": unknown format " + pcl_multigpu_examples::quoted (ext) + " (reads " + inputFormats () + ")");
   InputCloud in;
   in.path = path;
   const std::string bytes = detail::readAll (path);

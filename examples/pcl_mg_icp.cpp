@@ -186,8 +186,13 @@ run (int argc, char** argv)
     double per = 0;
     for (double t : icp.iterationTimes ()) per += t;
     per /= std::max<std::size_t> (1, icp.iterationTimes ().size ());
-    print_info ("%s after %d iterations in %.1f ms (%.2f ms per iteration, grids included in the total); fitness %g\n",
-                icp.hasConverged () ? "Converged" : "Did not converge", icp.iterations (), ms, per, icp.getFitnessScoreFast (max_d * max_d));
+    print_info ("%s after %d iterations in %.1f ms (%.2f ms per iteration, grids included in the total)\n",
+                icp.hasConverged () ? "Converged" : "Did not converge", icp.iterations (), ms, per);
+    // PCL's getFitnessScore() (its default max_range: every source point), then the same over the pairs
+    // within -d, which leaves out the points outside the overlap.
+    print_info ("Fitness (pcl::Registration::getFitnessScore(): mean squared distance from the aligned source to its "
+                "nearest target point): %g; over the pairs within -d: %g\n",
+                icp.getFitnessScoreFast (), icp.getFitnessScoreFast (max_d * max_d));
     print_info ("Transform:\n");
     for (int r = 0; r < 4; ++r) print_info ("  %10.6f %10.6f %10.6f %10.6f\n", m (r, 0), m (r, 1), m (r, 2), m (r, 3));
     if (demo) {

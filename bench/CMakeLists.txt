@@ -39,5 +39,9 @@ target_link_libraries (segmentation PRIVATE pcl_multigpu::pcl_multigpu)
 add_executable (scaling scaling.cpp)
 target_link_libraries (scaling PRIVATE pcl_multigpu::pcl_multigpu OpenMP::OpenMP_CXX)
 
+find_package (PCL 1.10 REQUIRED COMPONENTS common io registration filters)
+add_executable (icp_modes icp_modes.cpp)
+target_link_libraries (icp_modes PRIVATE pcl_multigpu::pcl_multigpu pcl_io pcl_registration pcl_filters)
+
 add_executable (staging staging.cpp)
 target_link_libraries (staging PRIVATE pcl_multigpu::engine OpenMP::OpenMP_CXX)

@@ -144,7 +144,21 @@ public:
   }
 
   /** \brief Bidirectional correspondences (Scanalyze's, the paper's 5.3): each cloud in turn query and
-   *  reference, the union of both directions. Takes precedence over reciprocal correspondences. */
+   *  reference, the union of both directions. Takes precedence over reciprocal correspondences.
+   *
+   *  Which rule for which clouds (bench/icp_modes, bench/RESULTS.md): where the two clouds overlap only in
+   *  part, as two views of a turntable scan do, the points of each cloud beyond the other's edge still
+   *  find a partner within the maximum distance, on that edge, and pull the pose toward it. One-way takes
+   *  these pairs from the source's side; bidirectional adds the target's: twice the pull. Reciprocal keeps
+   *  mutual nearest pairs only, and an edge point is rarely the mutual nearest of a point beyond it. On the
+   *  Stanford bunny's scans (7 pairs 34-59 degrees apart, 6-25% of the pairs at the true pose longer than
+   *  2 mm; maximum distance 10 mm), a run started at the true pose walks off it by a median 1.44 degrees
+   *  bidirectional, 1.08 one-way and 0.06 reciprocal; from 5 degrees and 5 mm off, the medians are 1.46,
+   *  1.10 and 0.27 degrees (PCL's own one-way and reciprocal: 1.10 and 0.26). With a maximum distance of
+   *  3 mm, near the scans' spacing, the pull is smaller and the order the same (0.27 / 0.18 / 0.05 from the
+   *  truth). So: reciprocal for partial overlaps; bidirectional where each cloud lies within the other's
+   *  coverage (a scan against a model, two scans of one surface: every pair then lies in the overlap and
+   *  the union weighs both clouds' samplings alike). */
   void
   setUseBidirectionalCorrespondences (bool on)
   {

@@ -14,6 +14,7 @@
 
 #include "pcl/multigpu/correspondence_estimation.h"
 #include "pcl/multigpu/icp.h"
+#include "pcl_multigpu/icp/icp_engine.h"
 #include "test_common.h"
 
 using namespace pcl_multigpu_test;
@@ -380,6 +381,39 @@ TEST_P (IcpBackend, DeviceLoopIsTheSameOnEverySplit)
       const Mat4 a = alignDevice (one, src, tgt, mode, plane, 0.2, 15), b = alignDevice (many, src, tgt, mode, plane, 0.2, 15);
       EXPECT_EQ (a, b) << "mode " << mode << " plane " << plane;
     }
+}
+
+TEST_P (IcpBackend, PreviousMatchAsFirstBoundChangesNoStep)
+{
+  // IcpEngine starts each source point's search from its previous match's distance (a tight first bound):
+  // every step's pairs, MSE and update must be the same bits as without it, in every mode, on one
+  // device and on a split, from a far pose (long first searches) to convergence.
+  const bool cuda = GetParam ().rfind ("cuda", 0) == 0;
+  Cloud3::Ptr src, tgt;
+  syntheticPair (rigid (12, {1, 2, 3}, {0.08, -0.03, 0.04}), 0.003, 0.05, src, tgt, Eigen::Vector3d::Zero (), 5);
+  for (const char* spec : {cuda ? "cuda:0" : "cpu", cuda ? "cuda:0x3" : "cpu:3"})
+    for (int mode : {0, 1, 2})
+      for (bool plane : {false, true}) {
+        pcl::multigpu::IcpEngine e[2];
+        double T[2][16];
+        for (int v = 0; v < 2; ++v) {
+          e[v].setDevicePool (DevicePool::create (spec));
+          e[v].setReuseMatches (v == 1);
+          e[v].setTarget (reinterpret_cast<const float*> (tgt->data ()), tgt->size (), sizeof (pcl::PointXYZ));
+          e[v].setSource (reinterpret_cast<const float*> (src->data ()), src->size (), sizeof (pcl::PointXYZ));
+          for (int c = 0; c < 16; ++c) T[v][c] = c % 5 == 0 ? 1.0 : 0.0;
+        }
+        for (int it = 0; it < 8; ++it) {
+          pcl::multigpu::IcpStep st[2];
+          for (int v = 0; v < 2; ++v) {
+            st[v] = e[v].step (T[v], 0.3, static_cast<pcl::multigpu::IcpMode> (mode), plane);
+            if (st[v].solved) pcl::multigpu::icpCompose (st[v].delta, T[v], T[v]);
+          }
+          ASSERT_EQ (st[0].pairs, st[1].pairs) << spec << " mode " << mode << " plane " << plane << " iteration " << it;
+          ASSERT_EQ (st[0].mse, st[1].mse) << spec << " mode " << mode << " plane " << plane << " iteration " << it;
+          for (int c = 0; c < 16; ++c) ASSERT_EQ (st[0].delta[c], st[1].delta[c]) << spec << " mode " << mode << " iteration " << it;
+        }
+      }
 }
 
 TEST_P (IcpBackend, SyntheticPairsReachTheTruth)

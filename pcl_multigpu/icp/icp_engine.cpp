@@ -8,6 +8,7 @@
 #include "pcl_multigpu/knn/knn_index_access.h"
 #include "pcl_multigpu/normals/normal_estimation.h"
 #include "pcl_multigpu/icp/icp_backend.h"
+#include "pcl_multigpu/runtime/cuda_api.h"
 #include "pcl_multigpu/runtime/error.h"
 #include "pcl_multigpu/runtime/small_linalg.h"
 
@@ -191,6 +192,8 @@ IcpEngine::setDevicePool (DevicePool::Ptr pool)
   normals_on_device_.clear ();
   scratch_.clear ();
   forward_match_.release ();
+  matches_.clear ();
+  matches_valid_ = false;
   have_normals_ = false;
 }
 
@@ -216,6 +219,7 @@ IcpEngine::setTarget (const float* xyz, std::size_t n, std::size_t stride, const
     for (int a = 0; a < 3; ++a) target_shifted_[3 * i + a] = static_cast<float> (double (p[a]) - centre_[a]);
   }
   target_.build (target_shifted_.data (), n, 12, 1);
+  matches_valid_ = false; // they name points of the old target
   normals_on_device_.clear ();
   have_normals_ = false;
   target_normals_.clear ();
@@ -240,6 +244,7 @@ IcpEngine::setSource (const float* xyz, std::size_t n, std::size_t stride)
     for (int a = 0; a < 3; ++a) shifted[3 * i + a] = static_cast<float> (double (p[a]) - centre_[a]);
   }
   source_.build (shifted.data (), n, 12, 1);
+  matches_valid_ = false;
 }
 
 void
@@ -291,6 +296,11 @@ IcpEngine::step (const double T[16], double max_distance, IcpMode mode, bool pla
   std::vector<std::vector<double>> sums (D);
   if (scratch_.size () != D) scratch_.resize (D);
   std::vector<std::size_t> fwd_units (D);
+  if (reuse_matches_ && matches_.size () != D) {
+    matches_.clear ();
+    matches_.resize (D);
+    matches_valid_ = false;
+  }
   const double t_search = detail::nowMs ();
   pool_->run ([&] (std::size_t d) {
     IcpArgs b = a;
@@ -305,6 +315,19 @@ IcpEngine::step (const double T[16], double max_distance, IcpMode mode, bool pla
       if (forward_match_.size () < source_.size ()) forward_match_.reserve (pool_->device (d), source_.size ());
       b.forward_match = forward_match_.data ();
     }
+    if (reuse_matches_) { // each device's own source range's entries, by source input index
+      DeviceBuffer<std::int32_t>& m = matches_[d];
+      if (m.size () != source_.size ()) m.reserve (pool_->device (d), source_.size ());
+      if (!matches_valid_) {
+        if (pool_->device (d).isCuda ()) {
+          cuda::memsetAsync (m.data (), 0xff, source_.size () * sizeof (std::int32_t), pool_->stream (d));
+          cuda::streamSynchronize (pool_->stream (d));
+        } else {
+          std::fill (m.data (), m.data () + source_.size (), -1);
+        }
+      }
+      b.match = m.data ();
+    }
     const Range fwd{std::min (ns, fu[d].begin * unit), std::min (ns, fu[d].end * unit)};
     const Range rev{std::min (nt, tu[d].begin * unit), std::min (nt, tu[d].end * unit)};
     fwd_units[d] = detail::icpUnits (fwd.size ());
@@ -312,6 +335,7 @@ IcpEngine::step (const double T[16], double max_distance, IcpMode mode, bool pla
     else detail::icpSumsCpu (*pool_, d, b, fwd, rev, sums[d]);
   });
   out.search_ms = detail::nowMs () - t_search;
+  matches_valid_ = reuse_matches_;
   // Units in global order: every device's forward units, then every device's reverse units.
   const int N = plane ? kIcpPlaneSums : kIcpPointSums;
   double total[kIcpPlaneSums] = {};

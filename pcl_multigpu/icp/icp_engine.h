@@ -60,6 +60,11 @@ public:
    *  solved angle-axis). */
   IcpStep step (const double T[16], double max_distance, IcpMode mode, bool plane);
 
+  /** \brief Whether each source point's search starts from its previous match's distance (default on;
+   *  the same pairs either way, off for measurements and the tests' comparison). */
+  void setReuseMatches (bool on) { reuse_matches_ = on; }
+  bool getReuseMatches () const { return reuse_matches_; }
+
   /** \brief The recentring centre. */
   const double* centre () const { return centre_; }
 
@@ -72,6 +77,9 @@ private:
   std::vector<DeviceBuffer<float>> normals_on_device_;
   std::vector<DeviceBuffer<double>> scratch_; ///< per device: the block and unit sums of an iteration
   DeviceBuffer<std::int32_t> forward_match_;  ///< one device, bidirectional: each source point's forward match
+  std::vector<DeviceBuffer<std::int32_t>> matches_; ///< per device: each source point's last match (IcpArgs::match)
+  bool matches_valid_ = false;                 ///< matches_ hold the last step's (else they are reset first)
+  bool reuse_matches_ = true;
   bool have_normals_ = false;
   int normal_k_ = 16;
   double centre_[3] = {0, 0, 0};

@@ -45,6 +45,9 @@ struct IcpArgs
   /** \brief Bidirectional on one device: the forward pass records each source point's match here (by
    *  source input index, -1: none) and the reverse pass reads it instead of searching again. Null: search. */
   std::int32_t* forward_match = nullptr;
+  /** \brief Each source point's match of the previous iteration (by source input index, -1: none), read
+   *  as the first bound of its search and overwritten with this iteration's (icpForward). Null: none. */
+  std::int32_t* match = nullptr;
   float T[12], Ti[12];
   float cap2 = INFINITY;  ///< search cap (strictly above max_d2)
   float max_d2 = INFINITY; ///< pairs with d2 <= max_d2 count (PCL's test)
@@ -96,6 +99,20 @@ icpSetTarget (const IcpArgs& a, const GridPoint& tp, float d2, IcpPair& pair)
   return finite3 (n[0], n[1], n[2]);
 }
 
+/** \brief The search cap for a query q whose previous match was target input index pm (-1: none): the
+ *  distance to that point, a little above it, when below the cap. The nearest point is at most that far,
+ *  so the answer is the same as under the full cap (the factor and FLT_MIN cover any rounding of the same
+ *  distance computed in the search), while the search starts with a tight bound: once the pose has
+ *  settled, most queries look at their own cell and few of the cells around it. */
+PCL_MULTIGPU_HD float
+icpFirstBound (const IcpArgs& a, const float q[3], std::int32_t pm)
+{
+  if (pm < 0) return a.cap2;
+  const GridPoint tp = a.target.points[a.target_where[pm]];
+  const float c = squaredDistance (q[0], q[1], q[2], tp.x, tp.y, tp.z) * 1.0001f + 1.17549435e-38f;
+  return c < a.cap2 ? c : a.cap2;
+}
+
 /** \brief The forward correspondence of the source point at sorted position j; false when it has none. */
 PCL_MULTIGPU_HD bool
 icpForward (const IcpArgs& a, std::size_t j, IcpPair& pair)
@@ -103,8 +120,10 @@ icpForward (const IcpArgs& a, std::size_t j, IcpPair& pair)
   const GridPoint s = a.source.points[j];
   icpApply (a.T, s.x, s.y, s.z, pair.q);
   float d2 = 0.f;
-  const std::int32_t t = icpNearest (a.target, pair.q, a.cap2, d2);
+  const float cap2 = a.match ? icpFirstBound (a, pair.q, a.match[s.index]) : a.cap2;
+  const std::int32_t t = icpNearest (a.target, pair.q, cap2, d2);
   const bool found = t >= 0 && d2 <= a.max_d2;
+  if (a.match) a.match[s.index] = t; // the nearest point even beyond max_d2: the next iteration's bound
   if (a.forward_match) a.forward_match[s.index] = found ? t : -1;
   if (!found) return false;
   const GridPoint tp = a.target.points[a.target_where[t]];

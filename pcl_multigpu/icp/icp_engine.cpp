@@ -193,6 +193,7 @@ IcpEngine::setDevicePool (DevicePool::Ptr pool)
   scratch_.clear ();
   forward_match_.release ();
   matches_.clear ();
+  reverse_matches_.clear ();
   matches_valid_ = false;
   have_normals_ = false;
 }
@@ -296,9 +297,12 @@ IcpEngine::step (const double T[16], double max_distance, IcpMode mode, bool pla
   std::vector<std::vector<double>> sums (D);
   if (scratch_.size () != D) scratch_.resize (D);
   std::vector<std::size_t> fwd_units (D);
-  if (reuse_matches_ && matches_.size () != D) {
+  if (reuse_matches_ && (matches_.size () != D || (mode == kIcpBidirectional) != (reverse_matches_.size () == D))) {
+    // A new pool, or a mode that starts or stops the reverse matches: all start again.
     matches_.clear ();
     matches_.resize (D);
+    reverse_matches_.clear ();
+    if (mode == kIcpBidirectional) reverse_matches_.resize (D);
     matches_valid_ = false;
   }
   const double t_search = detail::nowMs ();
@@ -315,18 +319,21 @@ IcpEngine::step (const double T[16], double max_distance, IcpMode mode, bool pla
       if (forward_match_.size () < source_.size ()) forward_match_.reserve (pool_->device (d), source_.size ());
       b.forward_match = forward_match_.data ();
     }
-    if (reuse_matches_) { // each device's own source range's entries, by source input index
-      DeviceBuffer<std::int32_t>& m = matches_[d];
-      if (m.size () != source_.size ()) m.reserve (pool_->device (d), source_.size ());
-      if (!matches_valid_) {
+    if (reuse_matches_) { // each device's own range's entries: source points by source input index, and
+                          // (bidirectional) target points by target input index
+      auto ready = [&] (DeviceBuffer<std::int32_t>& m, std::size_t n) {
+        if (m.size () != n) m.reserve (pool_->device (d), n);
+        if (matches_valid_) return m.data ();
         if (pool_->device (d).isCuda ()) {
-          cuda::memsetAsync (m.data (), 0xff, source_.size () * sizeof (std::int32_t), pool_->stream (d));
+          cuda::memsetAsync (m.data (), 0xff, n * sizeof (std::int32_t), pool_->stream (d));
           cuda::streamSynchronize (pool_->stream (d));
         } else {
-          std::fill (m.data (), m.data () + source_.size (), -1);
+          std::fill (m.data (), m.data () + n, -1);
         }
-      }
-      b.match = m.data ();
+        return m.data ();
+      };
+      b.match = ready (matches_[d], source_.size ());
+      if (mode == kIcpBidirectional) b.reverse_match = ready (reverse_matches_[d], target_.size ());
     }
     const Range fwd{std::min (ns, fu[d].begin * unit), std::min (ns, fu[d].end * unit)};
     const Range rev{std::min (nt, tu[d].begin * unit), std::min (nt, tu[d].end * unit)};

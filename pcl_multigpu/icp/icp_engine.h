@@ -60,8 +60,10 @@ public:
    *  solved angle-axis). */
   IcpStep step (const double T[16], double max_distance, IcpMode mode, bool plane);
 
-  /** \brief Whether each source point's search starts from its previous match's distance (default on;
-   *  the same pairs either way, off for measurements and the tests' comparison). */
+  /** \brief Whether each search starts from a tight bound (default on): a source point's from its
+   *  previous match's distance, a target point's reverse search (bidirectional) from its previous reverse
+   *  match's, the reciprocal check from the source point it checks. The same pairs either way; off for
+   *  measurements and the tests' comparison. */
   void setReuseMatches (bool on) { reuse_matches_ = on; }
   bool getReuseMatches () const { return reuse_matches_; }
 
@@ -78,6 +80,7 @@ private:
   std::vector<DeviceBuffer<double>> scratch_; ///< per device: the block and unit sums of an iteration
   DeviceBuffer<std::int32_t> forward_match_;  ///< one device, bidirectional: each source point's forward match
   std::vector<DeviceBuffer<std::int32_t>> matches_; ///< per device: each source point's last match (IcpArgs::match)
+  std::vector<DeviceBuffer<std::int32_t>> reverse_matches_; ///< per device: each target point's last reverse match
   bool matches_valid_ = false;                 ///< matches_ hold the last step's (else they are reset first)
   bool reuse_matches_ = true;
   bool have_normals_ = false;

@@ -48,6 +48,9 @@ struct IcpArgs
   /** \brief Each source point's match of the previous iteration (by source input index, -1: none), read
    *  as the first bound of its search and overwritten with this iteration's (icpForward). Null: none. */
   std::int32_t* match = nullptr;
+  /** \brief Bidirectional: each target point's reverse match of the previous iteration (by target input
+   *  index, a source input index, -1: none), the first bound of its reverse search, overwritten. */
+  std::int32_t* reverse_match = nullptr;
   float T[12], Ti[12];
   float cap2 = INFINITY;  ///< search cap (strictly above max_d2)
   float max_d2 = INFINITY; ///< pairs with d2 <= max_d2 count (PCL's test)
@@ -99,18 +102,24 @@ icpSetTarget (const IcpArgs& a, const GridPoint& tp, float d2, IcpPair& pair)
   return finite3 (n[0], n[1], n[2]);
 }
 
-/** \brief The search cap for a query q whose previous match was target input index pm (-1: none): the
- *  distance to that point, a little above it, when below the cap. The nearest point is at most that far,
- *  so the answer is the same as under the full cap (the factor and FLT_MIN cover any rounding of the same
- *  distance computed in the search), while the search starts with a tight bound: once the pose has
- *  settled, most queries look at their own cell and few of the cells around it. */
+/** \brief A cap just above q's squared distance to grid point p: the nearest point to q is at most that
+ *  far, so a search under it gives the same answer as under any larger cap (the factor and FLT_MIN cover
+ *  any rounding of the same distance computed in the search). */
 PCL_MULTIGPU_HD float
-icpFirstBound (const IcpArgs& a, const float q[3], std::int32_t pm)
+icpCapThrough (const float q[3], const GridPoint& p)
 {
-  if (pm < 0) return a.cap2;
-  const GridPoint tp = a.target.points[a.target_where[pm]];
-  const float c = squaredDistance (q[0], q[1], q[2], tp.x, tp.y, tp.z) * 1.0001f + 1.17549435e-38f;
-  return c < a.cap2 ? c : a.cap2;
+  return squaredDistance (q[0], q[1], q[2], p.x, p.y, p.z) * 1.0001f + 1.17549435e-38f;
+}
+
+/** \brief The search cap of a query q against grid g whose previous match was input index pm of g (-1:
+ *  none): icpCapThrough that point when below `cap2`. The search starts with a tight bound: once the pose
+ *  has settled, most queries look at their own cell and few of the cells around it. */
+PCL_MULTIGPU_HD float
+icpFirstBound (const GridView& g, const std::uint32_t* where, const float q[3], std::int32_t pm, float cap2)
+{
+  if (pm < 0) return cap2;
+  const float c = icpCapThrough (q, g.points[where[pm]]);
+  return c < cap2 ? c : cap2;
 }
 
 /** \brief The forward correspondence of the source point at sorted position j; false when it has none. */
@@ -120,7 +129,7 @@ icpForward (const IcpArgs& a, std::size_t j, IcpPair& pair)
   const GridPoint s = a.source.points[j];
   icpApply (a.T, s.x, s.y, s.z, pair.q);
   float d2 = 0.f;
-  const float cap2 = a.match ? icpFirstBound (a, pair.q, a.match[s.index]) : a.cap2;
+  const float cap2 = a.match ? icpFirstBound (a.target, a.target_where, pair.q, a.match[s.index], a.cap2) : a.cap2;
   const std::int32_t t = icpNearest (a.target, pair.q, cap2, d2);
   const bool found = t >= 0 && d2 <= a.max_d2;
   if (a.match) a.match[s.index] = t; // the nearest point even beyond max_d2: the next iteration's bound
@@ -128,10 +137,11 @@ icpForward (const IcpArgs& a, std::size_t j, IcpPair& pair)
   if (!found) return false;
   const GridPoint tp = a.target.points[a.target_where[t]];
   if (a.mode == kIcpReciprocal) {
-    // The target point's nearest source point must be this one (searched in the source's own frame).
+    // The target point's nearest source point must be this one (searched in the source's own frame; with
+    // the first bounds on, under a cap through this source point: the nearest is at most that far).
     float u[3], e2 = 0.f;
     icpApply (a.Ti, tp.x, tp.y, tp.z, u);
-    if (icpNearest (a.source, u, INFINITY, e2) != s.index) return false;
+    if (icpNearest (a.source, u, a.match ? icpCapThrough (u, s) : INFINITY, e2) != s.index) return false;
   }
   return icpSetTarget (a, tp, d2, pair);
 }
@@ -144,7 +154,9 @@ icpReverse (const IcpArgs& a, std::size_t p, IcpPair& pair)
   const GridPoint tp = a.target.points[p];
   float u[3], e2 = 0.f;
   icpApply (a.Ti, tp.x, tp.y, tp.z, u);
-  const std::int32_t s = icpNearest (a.source, u, a.cap2, e2);
+  const float cap2 = a.reverse_match ? icpFirstBound (a.source, a.source_where, u, a.reverse_match[tp.index], a.cap2) : a.cap2;
+  const std::int32_t s = icpNearest (a.source, u, cap2, e2);
+  if (a.reverse_match) a.reverse_match[tp.index] = s;
   if (s < 0) return false;
   const GridPoint sp = a.source.points[a.source_where[s]];
   icpApply (a.T, sp.x, sp.y, sp.z, pair.q);

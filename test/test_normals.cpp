@@ -7,7 +7,11 @@
 #include <pcl/io/ply_io.h>
 
 #include <fstream>
+#include <mutex>
 #include <random>
+#include <string>
+#include <utility>
+#include <vector>
 
 #include "pcl/multigpu/kd_search.h"
 #include "pcl/multigpu/normal_estimation.h"
@@ -294,6 +298,126 @@ TEST_P (NormalsBackend, ConsistentOrientationOptionAndStandaloneClass)
   EXPECT_EQ (short_one[0].normal_z, 1.f);
   pcl::multigpu::NormalOrientation<pcl::PointXYZ, pcl::Normal> none;
   EXPECT_FALSE (none.orient (short_one));
+}
+
+/** \brief The (done, total) calls of a progress callback, as they came (it may be called from the pool's
+ *  threads: recorded under a lock). */
+struct ProgressLog
+{
+  std::mutex mutex;
+  std::vector<std::pair<std::size_t, std::size_t>> calls;
+  pcl::multigpu::NormalsProgress
+  callback ()
+  {
+    return [this] (std::size_t done, std::size_t total) {
+      std::lock_guard<std::mutex> lock (mutex);
+      calls.emplace_back (done, total);
+    };
+  }
+  /** \brief Several calls, each of total, done never decreasing, the last done == total. */
+  void
+  expectUpTo (std::size_t total, const std::string& what) const
+  {
+    ASSERT_GE (calls.size (), 2u) << what;
+    for (std::size_t i = 0; i < calls.size (); ++i) {
+      EXPECT_EQ (calls[i].second, total) << what << " call " << i;
+      if (i > 0) EXPECT_GE (calls[i].first, calls[i - 1].first) << what << " call " << i;
+    }
+    EXPECT_EQ (calls.back ().first, total) << what;
+  }
+};
+
+bool
+sameBits (const std::vector<float>& a, const std::vector<float>& b)
+{
+  if (a.size () != b.size ()) return false;
+  for (std::size_t i = 0; i < a.size (); ++i)
+    if (!(a[i] == b[i] || (std::isnan (a[i]) && std::isnan (b[i])))) return false;
+  return true;
+}
+
+TEST_P (NormalsBackend, ProgressCallbackCountsUpAndChangesNothing)
+{
+  // 140k queries: with a callback they go in chunks (of 65536 at least), each told; the rows are those
+  // of the call without one, bit for bit, on every entry point and through the PCL class.
+  std::mt19937 rng (11);
+  std::uniform_real_distribution<float> u (-1.f, 1.f);
+  const std::size_t n = 140000;
+  std::vector<float> pts;
+  for (std::size_t i = 0; i < n; ++i) {
+    const float x = u (rng), y = u (rng);
+    pts.insert (pts.end (), {x, y, 0.2f * std::sin (3 * x) * std::cos (2 * y) + 0.002f * u (rng)});
+  }
+  pts[3 * 5] = std::numeric_limits<float>::quiet_NaN ();
+  const float vp[3] = {0.f, 0.f, 10.f};
+  pcl::multigpu::KnnIndex index (pool_);
+  index.build (pts.data (), n, 12, 10);
+  {
+    std::vector<float> plain, told;
+    ProgressLog log;
+    pcl::multigpu::normals (index, pts.data (), n, 12, 10, 0.f, vp, plain);
+    pcl::multigpu::normals (index, pts.data (), n, 12, 10, 0.f, vp, told, log.callback ());
+    log.expectUpTo (n, "normals");
+    EXPECT_TRUE (sameBits (plain, told));
+  }
+  {
+    std::vector<float> plain, told;
+    ProgressLog log;
+    pcl::multigpu::selfNormals (index, 10, 0.f, vp, plain);
+    pcl::multigpu::selfNormals (index, 10, 0.f, vp, told, log.callback ());
+    log.expectUpTo (n, "selfNormals");
+    EXPECT_TRUE (sameBits (plain, told));
+    pcl::multigpu::DeviceNormals dn;
+    ProgressLog dlog;
+    pcl::multigpu::selfNormalsOnDevices (index, 10, 0.f, vp, dn, dlog.callback ());
+    dlog.expectUpTo (n, "selfNormalsOnDevices");
+    std::vector<float> down;
+    dn.toHost (down);
+    EXPECT_TRUE (sameBits (plain, down));
+  }
+  // The PCL class, its normals and (in one pass with them) their orientation's steps.
+  Cloud3::Ptr cloud (new Cloud3);
+  for (std::size_t i = 0; i < n; ++i) cloud->push_back (pcl::PointXYZ (pts[3 * i], pts[3 * i + 1], pts[3 * i + 2]));
+  pcl::multigpu::MultiGpuNormalEstimation<pcl::PointXYZ, pcl::Normal> ne;
+  ne.setDevicePool (pool_);
+  ne.setInputCloud (cloud);
+  ne.setKSearch (10);
+  Normals plain, told;
+  ne.compute (plain);
+  ProgressLog log;
+  ne.setProgressCallback (log.callback ());
+  ne.compute (told);
+  log.expectUpTo (n, "MultiGpuNormalEstimation");
+  ASSERT_EQ (plain.size (), told.size ());
+  std::size_t differ = 0;
+  for (std::size_t i = 0; i < n; ++i)
+    for (int a = 0; a < 4; ++a) {
+      const float x = a < 3 ? plain[i].normal[a] : plain[i].curvature, y = a < 3 ? told[i].normal[a] : told[i].curvature;
+      differ += !(x == y || (std::isnan (x) && std::isnan (y)));
+    }
+  EXPECT_EQ (differ, 0u);
+  std::vector<std::string> steps;
+  pcl::multigpu::OrientationOptions o;
+  o.progress = [&steps] (const char* step, std::size_t, std::size_t) {
+    if (steps.empty () || steps.back () != step) steps.push_back (step);
+  };
+  ne.setConsistentOrientation (true, o);
+  log.calls.clear ();
+  Normals oriented;
+  ne.compute (oriented);
+  log.expectUpTo (n, "MultiGpuNormalEstimation with the orientation");
+  EXPECT_EQ (steps, (std::vector<std::string>{"graph", "forest"})); // the normals' step went to the class's callback
+  ne.setProgressCallback (nullptr);
+  ne.setConsistentOrientation (true);
+  Normals oriented_plain;
+  ne.compute (oriented_plain);
+  differ = 0;
+  for (std::size_t i = 0; i < n; ++i)
+    for (int a = 0; a < 4; ++a) {
+      const float x = a < 3 ? oriented_plain[i].normal[a] : oriented_plain[i].curvature, y = a < 3 ? oriented[i].normal[a] : oriented[i].curvature;
+      differ += !(x == y || (std::isnan (x) && std::isnan (y)));
+    }
+  EXPECT_EQ (differ, 0u);
 }
 
 INSTANTIATE_TEST_SUITE_P (Backends, NormalsBackend, testing::ValuesIn (backendSpecs ()), specName);

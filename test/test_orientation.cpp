@@ -4,6 +4,9 @@
 #include <algorithm>
 #include <cmath>
 #include <random>
+#include <string>
+#include <tuple>
+#include <vector>
 
 #include "pcl_multigpu/knn/knn_index.h"
 #include "pcl_multigpu/normals/normal_estimation.h"
@@ -270,6 +273,73 @@ TEST_P (OrientBackend, OnTheNormalsIndexAsOnItsOwn)
   for (std::size_t i = 0; i < fused.size (); ++i) differ += !(fused[i] == out4[i] || (std::isnan (fused[i]) && std::isnan (out4[i])));
   EXPECT_EQ (differ, 0u);
   EXPECT_EQ (c.tree_edges, n - 1);
+}
+
+/** \brief Every (step, done, total) call of an OrientationProgress. */
+using StepCalls = std::vector<std::tuple<std::string, std::size_t, std::size_t>>;
+
+/** \brief The steps in the order they came, each begun with done 0, done never decreasing within it and
+ *  ended with done == total. */
+std::vector<std::string>
+checkedSteps (const StepCalls& calls)
+{
+  std::vector<std::string> steps;
+  for (std::size_t i = 0; i < calls.size (); ++i) {
+    const auto& [step, done, total] = calls[i];
+    const bool first = i == 0 || std::get<0> (calls[i - 1]) != step;
+    const bool last = i + 1 == calls.size () || std::get<0> (calls[i + 1]) != step;
+    if (first) {
+      steps.push_back (step);
+      EXPECT_EQ (done, 0u) << step;
+    } else {
+      EXPECT_GE (done, std::get<1> (calls[i - 1])) << step << " call " << i;
+    }
+    EXPECT_LE (done, total) << step;
+    if (last) EXPECT_EQ (done, total) << step;
+  }
+  return steps;
+}
+
+TEST_P (OrientBackend, ProgressCallbackTellsTheStepsAndChangesNothing)
+{
+  // The index, the graph, then the forest's rounds (its edges so far, of n - 1); the same forest and
+  // flips as without the callback. orientedNormals tells the normals first.
+  const Surface s = torus (30000, 1.f, 0.3f, 0.003f, rng_);
+  const std::size_t n = s.points.size () / 3;
+  const std::vector<float> n0 = unorientedNormals (pool_, s.points, rng_);
+  std::vector<float> plain = n0, told = n0;
+  mg::OrientationOptions o;
+  o.per_point = true;
+  const mg::OrientationResult a = mg::orientNormals (pool_, s.points.data (), n, plain.data (), o);
+  StepCalls calls;
+  o.progress = [&calls] (const char* step, std::size_t done, std::size_t total) { calls.emplace_back (step, done, total); };
+  const mg::OrientationResult b = mg::orientNormals (pool_, s.points.data (), n, told.data (), o);
+  EXPECT_EQ (checkedSteps (calls), (std::vector<std::string>{"index", "graph", "forest"}));
+  std::size_t rounds_told = 0;
+  for (const auto& c : calls) rounds_told += std::get<0> (c) == "forest" && std::get<1> (c) > 0 && std::get<1> (c) < n - 1 ? 1 : 0;
+  EXPECT_GE (rounds_told, 1u); // the rounds before the last one
+  EXPECT_EQ (std::get<2> (calls.back ()), n - 1);
+  EXPECT_EQ (a.forest, b.forest);
+  EXPECT_EQ (a.flipped, b.flipped);
+  EXPECT_EQ (a.rounds, b.rounds);
+  EXPECT_EQ (plain, told);
+  // Normals and orientation in one pass.
+  mg::KnnIndex index (pool_);
+  index.build (s.points.data (), n, 12, 16);
+  const float vp[3] = {0.f, 0.f, 0.f};
+  std::vector<float> fused_plain, fused_told;
+  mg::OrientationOptions q;
+  const mg::OrientationResult c = mg::orientedNormals (index, s.points.data (), 16, 0.f, vp, fused_plain, q);
+  calls.clear ();
+  q.progress = o.progress;
+  const mg::OrientationResult d = mg::orientedNormals (index, s.points.data (), 16, 0.f, vp, fused_told, q);
+  EXPECT_EQ (checkedSteps (calls), (std::vector<std::string>{"normals", "graph", "forest"}));
+  EXPECT_EQ (c.tree_edges, d.tree_edges);
+  ASSERT_EQ (fused_plain.size (), fused_told.size ());
+  std::size_t differ = 0;
+  for (std::size_t i = 0; i < fused_plain.size (); ++i)
+    differ += !(fused_plain[i] == fused_told[i] || (std::isnan (fused_plain[i]) && std::isnan (fused_told[i])));
+  EXPECT_EQ (differ, 0u);
 }
 
 TEST_P (OrientBackend, BuildingScanAcrossCreases)

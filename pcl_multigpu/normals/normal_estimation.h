@@ -8,6 +8,7 @@
 #pragma once
 
 #include <cstddef>
+#include <functional>
 #include <vector>
 
 #include "pcl_multigpu/knn/knn_index.h"
@@ -15,6 +16,14 @@
 
 namespace pcl {
 namespace multigpu {
+
+/** \brief Progress of a normals call (optional: none by default, and then nothing is done for it):
+ *  (queries done, queries in all). On CPU devices as the rows are done (every 4096 rows of the device's
+ *  first thread), on CUDA devices after each chunk of queries: with a callback their queries go in chunks
+ *  of at most a 32nd of each device's range (at least 65536 queries), each waited for. The same rows, bit
+ *  for bit. Called on the pool's threads, one call at a time, done never decreasing, the last call with
+ *  done == total (none when there is no query). Must not throw. */
+using NormalsProgress = std::function<void (std::size_t done, std::size_t total)>;
 
 /** \brief Normals left on the devices (selfNormalsOnDevices): one part per logical device, its query
  *  range's rows of (nx, ny, nz, curvature). */
@@ -37,13 +46,15 @@ struct DeviceNormals
 /** \brief Normals of nq host queries (stride bytes apart) against the index's points: out gets
  *  4 x nq floats. */
 void normals (const KnnIndex& index, const float* queries, std::size_t nq, std::size_t stride_bytes, int k, float radius,
-              const float viewpoint[3], std::vector<float>& out);
+              const float viewpoint[3], std::vector<float>& out, const NormalsProgress& progress = {});
 /** \brief Normals of the index's own points, in their input order (NaN rows for the non-finite ones):
  *  nothing uploaded or sorted again, the grid's own order visited. */
-void selfNormals (const KnnIndex& index, int k, float radius, const float viewpoint[3], std::vector<float>& out);
+void selfNormals (const KnnIndex& index, int k, float radius, const float viewpoint[3], std::vector<float>& out,
+                  const NormalsProgress& progress = {});
 /** \brief selfNormals() left on the devices (each its query range's rows), for a next step there (the
  *  orientation's forest: orientedNormals() of orientation/normal_orientation.h). */
-void selfNormalsOnDevices (const KnnIndex& index, int k, float radius, const float viewpoint[3], DeviceNormals& out);
+void selfNormalsOnDevices (const KnnIndex& index, int k, float radius, const float viewpoint[3], DeviceNormals& out,
+                           const NormalsProgress& progress = {});
 
 } // namespace multigpu
 } // namespace pcl

@@ -5,6 +5,7 @@
 #pragma once
 
 #include <cstddef>
+#include <functional>
 
 #include "pcl_multigpu/grid/device_grid.h"
 
@@ -12,14 +13,20 @@ namespace pcl {
 namespace multigpu {
 namespace detail {
 
-void normalRowsCpu (DeviceGrid& g, const QueryBatch& b, int k, float radius, const float vp[3], float* out);
+/** \brief A CPU batch's progress (optional): the rows done since the last call, on the batch's first
+ *  thread (the caller's), every kRowsStep rows of one of its threads and once at the end with the rest (the
+ *  calls add up to the batch's size). What it throws is rethrown once the batch is done. */
+using RowsDone = std::function<void (std::size_t rows)>;
+
+void normalRowsCpu (DeviceGrid& g, const QueryBatch& b, int k, float radius, const float vp[3], float* out, const RowsDone& rows_done = {});
 void normalRowsCuda (DeviceGrid& g, const QueryBatch& b, int k, float radius, const float vp[3], float* out);
 
+/** \brief rows_done: CPU only (the CUDA backend's callers count its chunks). */
 inline void
-normalRows (DeviceGrid& g, const QueryBatch& b, int k, float radius, const float vp[3], float* out)
+normalRows (DeviceGrid& g, const QueryBatch& b, int k, float radius, const float vp[3], float* out, const RowsDone& rows_done = {})
 {
   if (g.device ().isCuda ()) normalRowsCuda (g, b, k, radius, vp, out);
-  else normalRowsCpu (g, b, k, radius, vp, out);
+  else normalRowsCpu (g, b, k, radius, vp, out, rows_done);
 }
 
 } // namespace detail

@@ -4,6 +4,7 @@
 #pragma once
 
 #include <cstdint>
+#include <functional>
 #include <vector>
 
 #include "pcl_multigpu/knn/knn_index.h"
@@ -26,9 +27,13 @@ struct BoruvkaOutput
   bool flips_applied = false; ///< CUDA, device normals on one device: negated there already (flip empty unless per_point)
 };
 
+/** \brief Called after every Borůvka round that added edges, with the forest's edges so far, on the
+ *  caller's thread (optional; orientNormals' progress). */
+using BoruvkaRoundDone = std::function<void (std::int64_t tree_edges)>;
+
 /** \brief On the CPU: every round's edge pass split over the pool's logical devices (all CPU), over every
  *  edge (the CUDA backend's lists of the edges left between components measured slower here). */
-void boruvkaCpu (const DevicePool& pool, const OrientGraph& g, const float* vp, BoruvkaOutput& out);
+void boruvkaCpu (const DevicePool& pool, const OrientGraph& g, const float* vp, BoruvkaOutput& out, const BoruvkaRoundDone& round_done = {});
 /** \brief On the pool's CUDA devices, the graph's rows where the kNN left them (graph.parts[d] on device d,
  *  g.nbr unused): each device finds the minima over the edges of its rows, device 0 (holding every row:
  *  the others' copied to it once) merges them and contracts; the same forest for every split, sorted on
@@ -36,7 +41,7 @@ void boruvkaCpu (const DevicePool& pool, const OrientGraph& g, const float* vp, 
  *  selfNormalsOnDevices (g.ns 4; on one device the flips are applied to them there). Points: g.points (host) uploaded, or with `index` (built on
  *  those points) its device-resident grid's. Throws InvalidArgument in a CPU-only build. */
 void boruvkaCuda (const DevicePool& pool, const OrientGraph& g, const DeviceKnnResult& graph, const float* vp, BoruvkaOutput& out,
-                  DeviceNormals* normals = nullptr, const KnnIndex* index = nullptr);
+                  DeviceNormals* normals = nullptr, const KnnIndex* index = nullptr, const BoruvkaRoundDone& round_done = {});
 
 } // namespace detail
 } // namespace multigpu

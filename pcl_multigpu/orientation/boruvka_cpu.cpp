@@ -196,7 +196,7 @@ countValidFlipped (const std::vector<std::int32_t>& comp, BoruvkaOutput& out)
 } // namespace
 
 void
-boruvkaCpu (const DevicePool& pool, const OrientGraph& g, const float* vp, BoruvkaOutput& out)
+boruvkaCpu (const DevicePool& pool, const OrientGraph& g, const float* vp, BoruvkaOutput& out, const BoruvkaRoundDone& round_done)
 {
   const std::int64_t n = g.n, m = g.n * g.k;
   std::vector<std::int32_t>& comp = out.comp;
@@ -219,6 +219,7 @@ boruvkaCpu (const DevicePool& pool, const OrientGraph& g, const float* vp, Boruv
     recordTreeEdges (hook2, best, out);
     jumpToRoots (hook, rel, hook2, rel2);
     relabel (hook2, rel2, comp, par);
+    if (round_done) round_done (out.tree_edges);
   }
   orientComponents (g, vp, comp, par, best, out);
   countValidFlipped (comp, out);

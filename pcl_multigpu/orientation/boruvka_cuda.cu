@@ -244,9 +244,9 @@ class BoruvkaRun
 {
 public:
   BoruvkaRun (const DevicePool& pool, const OrientGraph& host, const DeviceKnnResult& graph, const float* vp_host, BoruvkaOutput& out,
-              DeviceNormals* dnormals, const KnnIndex* index)
-  : pool_ (pool), host_ (host), graph_ (graph), vp_host_ (vp_host), out_ (out), dnormals_ (dnormals), index_ (index), D_ (pool.size ()),
-    n_ (host.n), m_ (host.n * host.k), per_ (pool.size ())
+              DeviceNormals* dnormals, const KnnIndex* index, const BoruvkaRoundDone& round_done)
+  : pool_ (pool), host_ (host), graph_ (graph), vp_host_ (vp_host), out_ (out), dnormals_ (dnormals), index_ (index), round_done_ (round_done),
+    D_ (pool.size ()), n_ (host.n), m_ (host.n * host.k), per_ (pool.size ())
   {
     checkShapes ();
   }
@@ -264,15 +264,16 @@ public:
       pool_.run ([&] (std::size_t d) { edgePass (d); });
       t_edges_ += nowMs () - t_round;
       t_round = nowMs ();
-      int hooks = 0, jumps = 0;
+      int hooks = 0, jumps = 0, forest_edges = 0;
       pool_.run ([&] (std::size_t d) {
-        if (d == 0) contract (hooks, jumps);
+        if (d == 0) contract (hooks, jumps, round_done_ ? &forest_edges : nullptr);
       });
       t_contract_ += nowMs () - t_round;
       trace ("boruvka: round %d: %d hooks, %d jumps, %u edges listed on device 0; edge pass %.2f ms, contraction %.2f ms (so far)",
              out_.rounds, hooks, jumps, per_[0].n_live, t_edges_, t_contract_);
       if (hooks == 0) break;
       ++out_.rounds;
+      if (round_done_) round_done_ (forest_edges);
       if (D_ > 1) pool_.run ([&] (std::size_t d) { sendLabels (d); });
     }
     pool_.run ([&] (std::size_t d) {
@@ -452,9 +453,10 @@ private:
     PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (p.stream));
   }
 
-  /** \brief Device 0: the minima merged, the hooks, their pointer jumping and the relabelling. */
+  /** \brief Device 0: the minima merged, the hooks, their pointer jumping and the relabelling; with
+   *  forest_edges (a progress callback), the forest's edges so far. */
   void
-  contract (int& hooks, int& jumps)
+  contract (int& hooks, int& jumps, int* forest_edges)
   {
     PerDevice& p = per_[0];
     PCL_MULTIGPU_CUDA_CHECK (cudaSetDevice (pool_.device (0).ordinal));
@@ -486,6 +488,8 @@ private:
     }
     relabelKernel<<<grid (n_), kThreads, 0, p.stream>>> (n_, p.comp.data (), par_.data (), hook2_.data (), rel2_.data ());
     PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("relabelKernel");
+    if (forest_edges)
+      PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (forest_edges, counters_.data () + 1, sizeof (int), cudaMemcpyDeviceToHost, p.stream));
     PCL_MULTIGPU_CUDA_CHECK (cudaStreamSynchronize (p.stream));
   }
 
@@ -565,6 +569,7 @@ private:
   BoruvkaOutput& out_;
   DeviceNormals* dnormals_;
   const KnnIndex* index_;
+  const BoruvkaRoundDone& round_done_;
   const std::size_t D_;
   const std::int64_t n_, m_;
   std::vector<PerDevice> per_;
@@ -580,9 +585,9 @@ private:
 
 void
 boruvkaCuda (const DevicePool& pool, const OrientGraph& host, const DeviceKnnResult& graph, const float* vp_host, BoruvkaOutput& out,
-             DeviceNormals* dnormals, const KnnIndex* index)
+             DeviceNormals* dnormals, const KnnIndex* index, const BoruvkaRoundDone& round_done)
 {
-  BoruvkaRun (pool, host, graph, vp_host, out, dnormals, index).run ();
+  BoruvkaRun (pool, host, graph, vp_host, out, dnormals, index, round_done).run ();
 }
 
 } // namespace detail

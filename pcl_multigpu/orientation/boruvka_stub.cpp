@@ -7,7 +7,8 @@ namespace multigpu {
 namespace detail {
 
 void
-boruvkaCuda (const DevicePool&, const OrientGraph&, const DeviceKnnResult&, const float*, BoruvkaOutput&, DeviceNormals*, const KnnIndex*)
+boruvkaCuda (const DevicePool&, const OrientGraph&, const DeviceKnnResult&, const float*, BoruvkaOutput&, DeviceNormals*, const KnnIndex*,
+             const BoruvkaRoundDone&)
 {
   throw InvalidArgument ("pcl_multigpu was built without CUDA (PCL_MULTIGPU_WITH_CUDA=OFF): no CUDA device can be used");
 }

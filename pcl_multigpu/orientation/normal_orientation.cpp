@@ -37,11 +37,14 @@ orientOnIndex (const KnnIndex& index, const float* points, std::size_t n, float*
   // the rows stay where the kNN wrote them (nothing downloaded, nothing uploaded again).
   double t0 = detail::nowMs ();
   const bool cuda = pool.device (0).isCuda ();
+  const OrientationProgress& progress = options.progress;
+  if (progress) progress ("graph", 0, 1);
   KnnResult graph;
   DeviceKnnResult dgraph;
   if (cuda) index.selfKnnOnDevices (options.k + 1, dgraph);
   else index.selfKnn (options.k + 1, graph);
   result.knn_ms = graph_ms + detail::nowMs () - t0;
+  if (progress) progress ("graph", 1, 1);
 
   t0 = detail::nowMs ();
   OrientGraph g;
@@ -55,9 +58,15 @@ orientOnIndex (const KnnIndex& index, const float* points, std::size_t n, float*
   detail::BoruvkaOutput out;
   out.per_point = options.per_point;
   const float* vp = options.use_viewpoint ? options.viewpoint : nullptr;
+  const std::size_t most_edges = n - 1; // n >= 1 here
+  detail::BoruvkaRoundDone round_done;
+  if (progress) {
+    progress ("forest", 0, most_edges);
+    round_done = [&progress, most_edges] (std::int64_t edges) { progress ("forest", std::min (static_cast<std::size_t> (edges), most_edges), most_edges); };
+  }
   if (g.k > 0) {
-    if (cuda) detail::boruvkaCuda (pool, g, dgraph, vp, out, dn, &index);
-    else detail::boruvkaCpu (pool, g, vp, out);
+    if (cuda) detail::boruvkaCuda (pool, g, dgraph, vp, out, dn, &index, round_done);
+    else detail::boruvkaCpu (pool, g, vp, out, round_done);
   } else { // no valid point
     if (options.per_point) out.comp.assign (n, -1);
     out.flip.assign (n, 0);
@@ -77,6 +86,7 @@ orientOnIndex (const KnnIndex& index, const float* points, std::size_t n, float*
       for (std::size_t a = 0; a < 3; ++a) normals[ns * static_cast<std::size_t> (x) + a] = -normals[ns * static_cast<std::size_t> (x) + a];
   result.mst_ms = detail::nowMs () - t0;
   detail::trace ("orientNormals: flips applied on the host in %.1f ms", detail::nowMs () - t_flip);
+  if (progress) progress ("forest", most_edges, most_edges);
   result.rounds = out.rounds;
   result.tree_edges = static_cast<std::size_t> (out.tree_edges);
   result.valid = static_cast<std::size_t> (out.valid);
@@ -99,8 +109,10 @@ orientNormals (const DevicePool::Ptr& pool_in, const float* points, std::size_t 
   const DevicePool::Ptr pool = pool_in ? pool_in : defaultDevicePool ();
   if (n == 0) return OrientationResult ();
   const double t0 = detail::nowMs ();
+  if (options.progress) options.progress ("index", 0, 1);
   KnnIndex index (pool);
   index.build (points, n, 3 * sizeof (float), options.k + 1);
+  if (options.progress) options.progress ("index", 1, 1);
   detail::trace ("orientNormals: graph's index built in %.1f ms", detail::nowMs () - t0);
   return orientOnIndex (index, points, n, normals, 3, options, detail::nowMs () - t0);
 }
@@ -122,9 +134,14 @@ orientedNormals (const KnnIndex& index, const float* points, int k, float radius
   const std::size_t n = index.size ();
   checkShape (n, options.k, points, nullptr, false);
   const DevicePool& pool = *index.getDevicePool ();
+  NormalsProgress normals_progress;
+  if (options.progress) {
+    options.progress ("normals", 0, n);
+    normals_progress = [&options] (std::size_t done, std::size_t total) { options.progress ("normals", done, total); };
+  }
   if (n == 0 || !pool.device (0).isCuda ()) { // host memory already: the two steps as they are
     const double t0 = detail::nowMs ();
-    ::pcl::multigpu::selfNormals (index, k, radius, viewpoint, out);
+    ::pcl::multigpu::selfNormals (index, k, radius, viewpoint, out, normals_progress);
     if (n == 0) return OrientationResult ();
     const double normals_ms = detail::nowMs () - t0;
     OrientationResult r = orientOnIndex (index, points, n, out.data (), 4, options, 0.0);
@@ -133,7 +150,7 @@ orientedNormals (const KnnIndex& index, const float* points, int k, float radius
   }
   const double t0 = detail::nowMs ();
   DeviceNormals dn;
-  ::pcl::multigpu::selfNormalsOnDevices (index, k, radius, viewpoint, dn);
+  ::pcl::multigpu::selfNormalsOnDevices (index, k, radius, viewpoint, dn, normals_progress);
   const double normals_ms = detail::nowMs () - t0;
   OrientationResult r = orientOnIndex (index, points, n, nullptr, 4, options, 0.0, &dn, &out);
   r.normals_ms = normals_ms;

@@ -5,12 +5,23 @@
 
 #include <cstddef>
 #include <cstdint>
+#include <functional>
 #include <vector>
 
 #include "pcl_multigpu/knn/knn_index.h"
 
 namespace pcl {
 namespace multigpu {
+
+/** \brief Progress of an orientation (OrientationOptions::progress): (step, done, total), on the caller's
+ *  thread except where said, each step begun with done == 0 and ended with done == total:
+ *  - "normals" (orientedNormals() only): the queries done of all, from the pool's threads, one call at a
+ *    time (NormalsProgress);
+ *  - "index" (orientNormals() over a pool only: the graph's grid), then "graph" (the kNN graph): (0, 1), (1, 1);
+ *  - "forest": after every Borůvka round, the forest's edges so far of total = points - 1 (their most),
+ *    then (total, total).
+ *  Must not throw. */
+using OrientationProgress = std::function<void (const char* step, std::size_t done, std::size_t total)>;
 
 /** \brief Options of orientNormals(). */
 struct OrientationOptions
@@ -27,6 +38,9 @@ struct OrientationOptions
    *  13 bytes a point more to download (at 30M points about 150 ms of host page faults and copies); off,
    *  only the counts. */
   bool per_point = false;
+  /** \brief Optional (none by default, and then nothing is done for it): see OrientationProgress. The same
+   *  result with or without it, bit for bit. */
+  OrientationProgress progress;
 };
 
 /** \brief What orientNormals() did. */

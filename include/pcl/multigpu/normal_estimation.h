@@ -55,6 +55,11 @@ public:
     orient_options_ = options;
   }
   bool getConsistentOrientation () const { return orient_; }
+  /** \brief Called during compute() with (queries done, queries in all) as the normals go (NormalsProgress:
+   *  on the pool's threads, one call at a time; must not throw). None by default. The orientation's own
+   *  steps report to the options' OrientationOptions::progress. The same normals either way. */
+  void setProgressCallback (NormalsProgress callback) { progress_ = std::move (callback); }
+
   /** \brief What the orientation of the last compute() did (empty when it was off). */
   const OrientationResult& getOrientationResult () const { return orient_result_; }
 
@@ -68,6 +73,7 @@ protected:
   bool orient_ = false;
   OrientationOptions orient_options_;
   OrientationResult orient_result_;
+  NormalsProgress progress_;
 };
 
 } // namespace multigpu

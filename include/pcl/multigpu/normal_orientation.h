@@ -45,6 +45,9 @@ public:
   void clearViewPoint () { options_.use_viewpoint = false; }
   /** \brief The crease-aware relation across sharp edges (OrientationOptions::crease_aware). */
   void setCreaseAware (bool on) { options_.crease_aware = on; }
+  /** \brief Called during orient() with each step's progress (OrientationProgress: "index", "graph",
+   *  "forest"; must not throw). None by default; the same orientation either way. */
+  void setProgressCallback (OrientationProgress callback) { options_.progress = std::move (callback); }
 
   /** \brief Orient `normals` in place (its normal_x/y/z; curvature and other fields untouched). False
    *  (PCL_ERROR) without input, for a size mismatch, or when the devices fail (normals unchanged). */

@@ -3,6 +3,7 @@
 #include <pcl/common/point_tests.h>
 #include <pcl/console/print.h>
 
+#include <string>
 #include <vector>
 
 #include "pcl/multigpu/normal_estimation.h"
@@ -81,10 +82,16 @@ MultiGpuNormalEstimation<PointInT, PointOutT>::computeFeature (PointCloudOut& ou
         for (int a = 0; a < 3; ++a) pts[3 * i + a] = p[a];
       }
     }
-    if (self && orient_) // the queries are the indexed points: normals and orientation in one pass (the curvature stays)
-      orient_result_ = orientedNormals (index, pts.data (), this->k_, radius, vp, out, orient_options_);
-    else if (self) ::pcl::multigpu::selfNormals (index, this->k_, radius, vp, out);
-    else ::pcl::multigpu::normals (index, queries, n, stride, this->k_, radius, vp, out);
+    if (self && orient_) { // the queries are the indexed points: normals and orientation in one pass (the curvature stays)
+      OrientationOptions o = orient_options_;
+      if (progress_) // the normals' step to this class's callback, the others to the options'
+        o.progress = [this] (const char* step, std::size_t done, std::size_t total) {
+          if (std::string (step) == "normals") progress_ (done, total);
+          else if (orient_options_.progress) orient_options_.progress (step, done, total);
+        };
+      orient_result_ = orientedNormals (index, pts.data (), this->k_, radius, vp, out, o);
+    } else if (self) ::pcl::multigpu::selfNormals (index, this->k_, radius, vp, out, progress_);
+    else ::pcl::multigpu::normals (index, queries, n, stride, this->k_, radius, vp, out, progress_);
     if (orient_ && !self) { // over the query points (not the index's): their own graph
       std::vector<float> nrm (3 * n);
       for (std::size_t i = 0; i < n; ++i)

@@ -12,6 +12,7 @@
 #include <cmath>
 #include <cstdio>
 #include <cstdlib>
+#include <functional>
 #include <limits>
 #include <memory>
 #include <random>
@@ -1705,4 +1706,96 @@ TEST_P (Geodesic, SalientBoundsOffGivesTheSameLabels)
   EXPECT_EQ (with.labels, without.labels);
   EXPECT_EQ (with.representatives, without.representatives);
   EXPECT_GT (with.representatives.size (), 1u);
+}
+
+#include <mutex>
+#include <string>
+#include <tuple>
+
+namespace {
+
+/** \brief The (step, done, total) calls of a step progress callback, as they came (recorded under a lock:
+ *  the segmentation's may come from its threads). */
+struct StepLog
+{
+  std::mutex mutex;
+  std::vector<std::tuple<std::string, std::size_t, std::size_t>> calls;
+  std::function<void (const char*, std::size_t, std::size_t)>
+  callback ()
+  {
+    return [this] (const char* step, std::size_t done, std::size_t total) {
+      std::lock_guard<std::mutex> lock (mutex);
+      calls.emplace_back (step, done, total);
+    };
+  }
+  /** \brief The steps in their order, each begun with done 0, done never decreasing within it, ended
+   *  with done == total; a step never comes back once another began. */
+  std::vector<std::string>
+  steps () const
+  {
+    std::vector<std::string> out;
+    for (std::size_t i = 0; i < calls.size (); ++i) {
+      const auto& [step, done, total] = calls[i];
+      const bool first = i == 0 || std::get<0> (calls[i - 1]) != step;
+      const bool last = i + 1 == calls.size () || std::get<0> (calls[i + 1]) != step;
+      if (first) {
+        EXPECT_EQ (std::count (out.begin (), out.end (), step), 0) << step << " again";
+        out.push_back (step);
+        EXPECT_EQ (done, 0u) << step;
+      } else {
+        EXPECT_GE (done, std::get<1> (calls[i - 1])) << step << " call " << i;
+        EXPECT_EQ (total, std::get<2> (calls[i - 1])) << step << " call " << i;
+      }
+      EXPECT_LE (done, total) << step;
+      if (last) EXPECT_EQ (done, total) << step;
+    }
+    return out;
+  }
+  /** \brief Calls of `step` strictly between its start and its end. */
+  std::size_t
+  between (const std::string& step) const
+  {
+    std::size_t c = 0;
+    for (const auto& [s, done, total] : calls) c += s == step && done > 0 && done < total ? 1 : 0;
+    return c;
+  }
+};
+
+} // namespace
+
+TEST_P (Geodesic, PathProgressTellsItsStepsAndChangesNothing)
+{
+  // The graph, the normals (estimated: none given), then a batch's paths one by one; the same paths as
+  // without the callback, bit for bit.
+  const Cloud c = sphere (20000, 0.f, 31);
+  pcl::PointCloud<pcl::PointXYZ>::Ptr cloud (new pcl::PointCloud<pcl::PointXYZ>);
+  for (std::size_t i = 0; i < size (c); ++i) cloud->push_back (pcl::PointXYZ (c[3 * i], c[3 * i + 1], c[3 * i + 2]));
+  std::vector<std::pair<int, int>> pairs;
+  for (int i = 0; i < 40; ++i) pairs.emplace_back (i * 97, 19999 - i * 131);
+  std::vector<mg::GeodesicPathResult> plain, told;
+  {
+    mg::GeodesicPath<pcl::PointXYZ> gp;
+    gp.setDevicePool (pool_);
+    gp.setInputCloud (cloud);
+    ASSERT_TRUE (gp.compute (pairs, plain));
+  }
+  StepLog log;
+  mg::GeodesicPath<pcl::PointXYZ> gp;
+  gp.setDevicePool (pool_);
+  gp.setInputCloud (cloud);
+  gp.setProgressCallback (log.callback ());
+  ASSERT_TRUE (gp.compute (pairs, told));
+  EXPECT_EQ (log.steps (), (std::vector<std::string>{"graph", "normals", "paths"}));
+  EXPECT_EQ (std::get<2> (log.calls.back ()), pairs.size ());
+  ASSERT_EQ (plain.size (), told.size ());
+  for (std::size_t k = 0; k < plain.size (); ++k) {
+    EXPECT_EQ (plain[k].points, told[k].points) << k;
+    EXPECT_EQ (plain[k].iterations, told[k].iterations) << k;
+  }
+  // A second batch on the same input: its paths only (the graph and the normals are kept).
+  log.calls.clear ();
+  std::vector<mg::GeodesicPathResult> again;
+  ASSERT_TRUE (gp.compute (pairs, again));
+  EXPECT_EQ (log.steps (), (std::vector<std::string>{"paths"}));
+  EXPECT_EQ (again[3].points, plain[3].points);
 }

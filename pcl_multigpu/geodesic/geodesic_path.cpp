@@ -9,6 +9,8 @@
 #include <string>
 #include <thread>
 
+#include <omp.h>
+
 #include "pcl_multigpu/knn/knn_index.h"
 #include "pcl_multigpu/normals/normal_estimation.h"
 #include "pcl_multigpu/knn/knn_kernel.h"
@@ -94,16 +96,18 @@ bandedSolve (std::vector<std::array<double, 9>>& A, std::vector<double>& b, int 
 } // namespace
 
 GeodesicPathSolver::GeodesicPathSolver (const DevicePool::Ptr& pool, const float* xyz, std::size_t n, std::size_t stride, int k, float alpha,
-                                        const float* normals, std::size_t normal_stride)
+                                        const float* normals, std::size_t normal_stride, const GeodesicProgress& progress)
 {
   xyz_.resize (3 * n);
   const char* base = reinterpret_cast<const char*> (xyz);
   for (std::size_t i = 0; i < n; ++i)
     for (int a = 0; a < 3; ++a) xyz_[3 * i + a] = reinterpret_cast<const float*> (base + i * stride)[a];
+  if (progress) progress ("graph", 0, 1);
   graph_ = std::make_shared<const GeodesicGraph> (gabrielGraph (pool, xyz_.data (), n, 12, k, alpha));
   search_.reset (new GeodesicSearch (pool, graph_, xyz_.data ()));
   h_ = meanEdgeLength (*graph_);
   grid_.build (xyz_.data (), n, 12, kProjectK); // cells sized for the refinement's queries
+  if (progress) progress ("graph", 1, 1);
   normals_.resize (3 * n);
   if (normals) { // the caller's (their signs do not matter: Equation 7 aligns them), unit length made sure
     const char* nb = reinterpret_cast<const char*> (normals);
@@ -115,11 +119,17 @@ GeodesicPathSolver::GeodesicPathSolver (const DevicePool::Ptr& pool, const float
     }
     return;
   }
+  NormalsProgress normals_progress;
+  if (progress) {
+    progress ("normals", 0, n);
+    normals_progress = [&progress] (std::size_t done, std::size_t total) { progress ("normals", done, total); };
+  }
   KnnIndex index (pool);
   index.build (xyz_.data (), n, 12, kNormalK);
   std::vector<float> out4;
   const float vp[3] = {0.f, 0.f, 0.f};
-  ::pcl::multigpu::normals (index, xyz_.data (), n, 12, kNormalK, INFINITY, vp, out4);
+  ::pcl::multigpu::normals (index, xyz_.data (), n, 12, kNormalK, INFINITY, vp, out4, normals_progress);
+  if (progress && n == 0) progress ("normals", 0, 0);
   for (std::size_t i = 0; i < n; ++i)
     for (int a = 0; a < 3; ++a) normals_[3 * i + a] = out4[4 * i + a];
 }
@@ -803,7 +813,7 @@ GeodesicPathSolver::refine (const std::vector<std::int32_t>& ids, int max_iterat
 
 void
 GeodesicPathSolver::paths (const std::vector<std::pair<std::int32_t, std::int32_t>>& pairs, std::size_t begin, std::size_t end,
-                           std::vector<GeodesicPathResult>& out, int max_iterations, int threads) const
+                           std::vector<GeodesicPathResult>& out, int max_iterations, int threads, const GeodesicProgress& progress) const
 {
   const std::size_t n = xyz_.size () / 3;
   end = std::min (end, pairs.size ());
@@ -811,9 +821,30 @@ GeodesicPathSolver::paths (const std::vector<std::pair<std::int32_t, std::int32_
     if (pairs[i].first < 0 || pairs[i].second < 0 || static_cast<std::size_t> (pairs[i].first) >= n || static_cast<std::size_t> (pairs[i].second) >= n)
       throw InvalidArgument ("pcl_multigpu: geodesic path endpoint out of range");
   const std::int64_t b = static_cast<std::int64_t> (begin), e = static_cast<std::int64_t> (end);
-  if (search_->pool ()->allCuda ()) pathsPipelined (pairs, b, e, out, max_iterations, threads);
-  else pathsPerThread (pairs, b, e, out, max_iterations, threads);
+  const std::size_t total = end > begin ? end - begin : 0;
+  if (progress) progress ("paths", 0, total);
+  if (search_->pool ()->allCuda ()) pathsPipelined (pairs, b, e, out, max_iterations, threads, progress);
+  else pathsPerThread (pairs, b, e, out, max_iterations, threads, progress);
+  if (progress) progress ("paths", total, total);
 }
+
+namespace {
+
+/** \brief One path of a batch of m done: counted, and the count told to progress when on the caller's
+ *  thread (the team's first); what the callback throws is kept for after the loop. */
+void
+reportPath (const GeodesicProgress& progress, std::atomic<std::int64_t>& done, std::int64_t m, FirstError& error)
+{
+  const std::int64_t d = ++done;
+  if (omp_get_thread_num () != 0 || d >= m) return; // the last call is paths()' own, after the loop
+  try {
+    progress ("paths", static_cast<std::size_t> (d), static_cast<std::size_t> (m));
+  } catch (...) {
+    error.capture ();
+  }
+}
+
+} // namespace
 
 /** \brief paths() on CUDA devices: the graph paths by chunks on the devices (GeodesicSearch::paths: a block
  *  a search, hundreds at once), on one producer thread; the refinements on the host threads as each chunk
@@ -821,10 +852,11 @@ GeodesicPathSolver::paths (const std::vector<std::pair<std::int32_t, std::int32_
  *  kept full). */
 void
 GeodesicPathSolver::pathsPipelined (const std::vector<std::pair<std::int32_t, std::int32_t>>& pairs, std::int64_t b, std::int64_t e,
-                                    std::vector<GeodesicPathResult>& out, int max_iterations, int threads) const
+                                    std::vector<GeodesicPathResult>& out, int max_iterations, int threads, const GeodesicProgress& progress) const
 {
   FirstError error;
   const std::int64_t m = e - b;
+  std::atomic<std::int64_t> done (0); // paths refined, for the progress (reported by the caller's thread)
   std::vector<std::vector<std::int32_t>> ids (static_cast<std::size_t> (m));
   std::atomic<std::int64_t> ready (0); // pairs [b, b + ready) have their graph paths
   std::atomic<bool> failed (false);
@@ -865,6 +897,7 @@ GeodesicPathSolver::pathsPipelined (const std::vector<std::pair<std::int32_t, st
     } catch (...) {
       error.capture ();
     }
+    if (progress) reportPath (progress, done, m, error);
     if (tracing) {
       wait_us += std::chrono::duration_cast<std::chrono::microseconds> (t1 - t0).count ();
       refine_us += std::chrono::duration_cast<std::chrono::microseconds> (Clock::now () - t1).count ();
@@ -884,10 +917,11 @@ GeodesicPathSolver::pathsPipelined (const std::vector<std::pair<std::int32_t, st
  *  with the landmarks if any), then its refinement. */
 void
 GeodesicPathSolver::pathsPerThread (const std::vector<std::pair<std::int32_t, std::int32_t>>& pairs, std::int64_t b, std::int64_t e,
-                                    std::vector<GeodesicPathResult>& out, int max_iterations, int threads) const
+                                    std::vector<GeodesicPathResult>& out, int max_iterations, int threads, const GeodesicProgress& progress) const
 {
   FirstError error;
   const std::size_t D = search_->pool ()->size ();
+  std::atomic<std::int64_t> done (0); // paths done, for the progress (reported by the caller's thread)
   const bool tracing = detail::traceOn ();
   std::atomic<std::int64_t> search_us (0), refine_us (0);
   const auto t_start = std::chrono::steady_clock::now ();
@@ -907,6 +941,7 @@ GeodesicPathSolver::pathsPerThread (const std::vector<std::pair<std::int32_t, st
     } catch (...) { // no exception may leave an OpenMP loop: the first is rethrown after it
       error.capture ();
     }
+    if (progress) reportPath (progress, done, e - b, error);
   }
   if (tracing)
     detail::trace ("geodesic paths: %lld pairs in %.1f ms; graph paths %.1f thread-ms, refinements %.1f thread-ms (%.3f ms a path, %d threads)",

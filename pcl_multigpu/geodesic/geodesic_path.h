@@ -25,6 +25,7 @@
 
 #include <cstddef>
 #include <cstdint>
+#include <functional>
 #include <memory>
 #include <utility>
 #include <vector>
@@ -53,6 +54,14 @@ struct GeodesicPathResult
   bool refined = true;
 };
 
+/** \brief Progress of a GeodesicPathSolver (optional: none by default, and then nothing is done for it; the
+ *  same results with or without it): (step, done, total), each step begun with done == 0 and ended with
+ *  done == total. The constructor's steps: "graph" (the Gabriel graph and its search: (0, 1), (1, 1)), then,
+ *  when the normals are not given, "normals" (the queries done of all, from the pool's threads, one call
+ *  at a time: NormalsProgress). paths(): "paths", the paths done of the batch, on the caller's thread.
+ *  Must not throw. */
+using GeodesicProgress = std::function<void (const char* step, std::size_t done, std::size_t total)>;
+
 /** \brief Paths on one cloud: the graph, the grid and the normals are built once. */
 class GeodesicPathSolver
 {
@@ -61,15 +70,16 @@ public:
    *  cloud's normals (normal_stride bytes apart; signs free, NaN where unknown) when given, else estimated
    *  on the devices (k = 16). */
   GeodesicPathSolver (const DevicePool::Ptr& pool, const float* xyz, std::size_t n, std::size_t stride, int k = 30, float alpha = 0.65f,
-                      const float* normals = nullptr, std::size_t normal_stride = 12);
+                      const float* normals = nullptr, std::size_t normal_stride = 12, const GeodesicProgress& progress = {});
 
   /** \brief The path between two cloud points. */
   GeodesicPathResult path (std::int32_t from, std::int32_t to, int max_iterations = 100) const;
 
   /** \brief Paths [begin, end) of a batch into out[begin, end), on `threads` host threads (each path is
-   *  independent: the solver is only read). */
+   *  independent: the solver is only read). progress (optional): ("paths", done, end - begin) as they
+   *  are done, on the caller's thread (see GeodesicProgress). */
   void paths (const std::vector<std::pair<std::int32_t, std::int32_t>>& pairs, std::size_t begin, std::size_t end,
-              std::vector<GeodesicPathResult>& out, int max_iterations, int threads) const;
+              std::vector<GeodesicPathResult>& out, int max_iterations, int threads, const GeodesicProgress& progress = {}) const;
 
   /** \brief Landmarks for the graph paths (GeodesicSearch::useLandmarks: `count` fields once, then A*
    *  with them, on the devices or the host threads): for large batches (thousands of paths). 0: the
@@ -109,10 +119,10 @@ private:
   int neighbours (NeighbourCache* cache, std::size_t i, const double q[3], int k, std::int32_t* idx, float* d2, float* pts, float* nrm) const;
   /** \brief paths() on CUDA devices: graph paths by chunks on a producer thread, refinements overlapping. */
   void pathsPipelined (const std::vector<std::pair<std::int32_t, std::int32_t>>& pairs, std::int64_t b, std::int64_t e,
-                       std::vector<GeodesicPathResult>& out, int max_iterations, int threads) const;
+                       std::vector<GeodesicPathResult>& out, int max_iterations, int threads, const GeodesicProgress& progress) const;
   /** \brief paths() elsewhere: a graph path and its refinement a host thread. */
   void pathsPerThread (const std::vector<std::pair<std::int32_t, std::int32_t>>& pairs, std::int64_t b, std::int64_t e,
-                       std::vector<GeodesicPathResult>& out, int max_iterations, int threads) const;
+                       std::vector<GeodesicPathResult>& out, int max_iterations, int threads, const GeodesicProgress& progress) const;
   /** \brief The cache laid out for a path of m points (the kept lists mapped by arc fraction). */
   void keepNeighbours (NeighbourCache* cache, std::size_t m) const;
   void normalsAt (const std::vector<double>& p, std::vector<double>& n, NeighbourCache* cache = nullptr) const;

@@ -46,6 +46,11 @@ public:
    *  same paths either way. */
   void setLandmarks (int count) { landmarks_ = count; }
   void setDevicePool (DevicePool::Ptr pool) { pool_ = std::move (pool); solver_.reset (); }
+  /** \brief Called during compute() with each step's progress (GeodesicProgress, pcl_multigpu/geodesic/
+   *  geodesic_path.h: the first compute() of an input "graph" and, without given normals, "normals"; then,
+   *  when the batch takes them, "landmarks" ((0, 1), (1, 1)); then "paths", the paths done of the batch).
+   *  Must not throw. None by default; the same paths either way. */
+  void setProgressCallback (GeodesicProgress callback) { progress_ = std::move (callback); }
   void setInputCloud (const typename pcl::PCLBase<PointT>::PointCloudConstPtr& cloud) override
   {
     pcl::PCLBase<PointT>::setInputCloud (cloud);
@@ -93,7 +98,9 @@ public:
     const DevicePool::Ptr pool = pool_ ? pool_ : defaultDevicePool ();
     if (!solver_->search ().landmarks () && (landmarks_ > 0 || (landmarks_ < 0 && pairs.size () >= 1000 && !pool->allCuda ()))) {
       try {
+        if (progress_) progress_ ("landmarks", 0, 1);
         solver_->useLandmarks (static_cast<std::size_t> (landmarks_ > 0 ? landmarks_ : 32));
+        if (progress_) progress_ ("landmarks", 1, 1);
       } catch (const std::exception& e) {
         PCL_ERROR ("[pcl::multigpu::GeodesicPath::compute] %s\n", e.what ());
         return false;
@@ -106,7 +113,7 @@ public:
     int threads = 0;
     for (std::size_t d = 0; d < pool->size (); ++d) threads += pool->device (d).isCuda () ? 0 : pool->cpuThreads (d);
     if (threads == 0) threads = static_cast<int> (std::max (1u, std::thread::hardware_concurrency ()));
-    solver_->paths (p32, 0, p32.size (), out, max_iterations_, threads);
+    solver_->paths (p32, 0, p32.size (), out, max_iterations_, threads, progress_);
     if (detail::shifts (centre_))
       for (GeodesicPathResult& r : out)
         for (std::size_t i = 0; i < r.points.size (); ++i) r.points[i] = static_cast<float> (double (r.points[i]) + centre_[i % 3]);
@@ -150,7 +157,7 @@ private:
         nrm = own.data ();
       }
       solver_ = std::make_shared<GeodesicPathSolver> (pool_ ? pool_ : defaultDevicePool (), xyz.data (), this->input_->size (), 12, k_, alpha_, nrm,
-                                                      nrm_stride);
+                                                      nrm_stride, progress_);
     }
     return true;
   }
@@ -161,6 +168,7 @@ private:
   int landmarks_ = -1;
   DevicePool::Ptr pool_;
   pcl::PointCloud<pcl::Normal>::ConstPtr normals_;
+  GeodesicProgress progress_;
   std::shared_ptr<GeodesicPathSolver> solver_;
   std::array<double, 3> centre_{0.0, 0.0, 0.0};
 };

@@ -1799,3 +1799,34 @@ TEST_P (Geodesic, PathProgressTellsItsStepsAndChangesNothing)
   EXPECT_EQ (log.steps (), (std::vector<std::string>{"paths"}));
   EXPECT_EQ (again[3].points, plain[3].points);
 }
+
+TEST_P (Geodesic, SegmentationProgressTellsItsStepsAndChangesNothing)
+{
+  // Every step of a segmentation with pre-smoothing, two levels and the merge step, in order, each begun
+  // and ended, the protrusion function's fields and the deeper level's parts counted; the same labels
+  // and representatives as without the callback.
+  std::vector<std::int32_t> truth;
+  const pcl::PointCloud<pcl::PointXYZ>::Ptr cloud = pcl_multigpu_examples::syntheticFigure (30000, 7, truth);
+  auto setUp = [&] (pcl::multigpu::ProtrusionSegmentation<pcl::PointXYZ>& seg) {
+    seg.setDevicePool (pool_);
+    seg.setInputCloud (cloud);
+    seg.setLevels (2);
+    seg.setJump (1.5);
+    seg.setPreSmoothing (3);
+  };
+  pcl::multigpu::ProtrusionSegmentation<pcl::PointXYZ> plain, told;
+  setUp (plain);
+  setUp (told);
+  StepLog log;
+  told.setProgressCallback (log.callback ());
+  std::vector<pcl::PointIndices> a, b;
+  plain.segment (a);
+  told.segment (b);
+  EXPECT_EQ (log.steps (), (std::vector<std::string>{"presmoothing", "graph", "protrusion function", "salient points", "cuts", "boundaries",
+                                                     "deeper level", "merge"}));
+  EXPECT_GE (log.between ("protrusion function"), 10u);
+  EXPECT_GE (log.between ("deeper level"), 1u);
+  EXPECT_GT (a.size (), 6u);
+  EXPECT_EQ (plain.getLabels (), told.getLabels ());
+  EXPECT_EQ (plain.getRepresentatives (), told.getRepresentatives ());
+}

@@ -1,6 +1,7 @@
 // The hierarchical extension of the segmentation (the deeper levels): every part segmented again on its
 // own graph, the subgraph that its points induce (inducedSubgraph() in protrusion.h).
 #include <algorithm>
+#include <atomic>
 #include <chrono>
 #include <utility>
 #include <vector>
@@ -97,7 +98,8 @@ adoptSubParts (const std::vector<std::int32_t>& mem, const ProtrusionSegments& s
 } // namespace
 
 void
-segmentDeeperLevels (const GeodesicGraph& g, const float* xyz, const ProtrusionParams& prm, const DevicePool::Ptr& pool, ProtrusionSegments& out)
+segmentDeeperLevels (const GeodesicGraph& g, const float* xyz, const ProtrusionParams& prm, const DevicePool::Ptr& pool, ProtrusionSegments& out,
+                     const StepProgress& progress)
 {
   const auto t0 = std::chrono::steady_clock::now ();
   ProtrusionParams inner = prm;
@@ -111,6 +113,11 @@ segmentDeeperLevels (const GeodesicGraph& g, const float* xyz, const ProtrusionP
   for (std::size_t i = 0; i < g.n; ++i)
     if (out.labels[i] >= 0) members[static_cast<std::size_t> (out.labels[i])].push_back (static_cast<std::int32_t> (i));
   std::vector<ProtrusionSegments> sub_out (static_cast<std::size_t> (parts));
+  // With progress: the parts segmented again, of those large enough.
+  std::size_t to_do = 0;
+  for (const auto& mem : members) to_do += mem.size () < std::max<std::size_t> (prm.min_part, 8) ? 0 : 1;
+  std::atomic<std::size_t> parts_done (0);
+  if (progress) progress (0, to_do);
   detail::HostTaskGroup tasks;
   tasks.run ([&] {
     for (std::size_t p = 0; p < members.size (); ++p) {
@@ -125,6 +132,7 @@ segmentDeeperLevels (const GeodesicGraph& g, const float* xyz, const ProtrusionP
         std::vector<std::int32_t> sub_order;
         if (sub.n >= kRenumberMinPoints || inner.refine) sub_order = breadthFirstOrder (sub);
         sub_out[p] = segmentLevels (sub, sub_xyz.data (), inner, pool, sub_order.empty () ? nullptr : &sub_order);
+        if (progress) progress (++parts_done, to_do);
       });
     }
   });
@@ -132,6 +140,7 @@ segmentDeeperLevels (const GeodesicGraph& g, const float* xyz, const ProtrusionP
   for (std::size_t p = 0; p < members.size (); ++p)
     if (!sub_out[p].labels.empty ()) adoptSubParts (members[p], sub_out[p], prm.min_part, next, out); // else not segmented again
   out.ms.deeper = std::chrono::duration<double, std::milli> (std::chrono::steady_clock::now () - t0).count ();
+  if (progress) progress (to_do, to_do);
 }
 
 } // namespace segmentation

@@ -9,6 +9,8 @@
 #include <cmath>
 #include <map>
 #include <memory>
+#include <mutex>
+#include <string>
 #include <utility>
 
 #include "pcl_multigpu/runtime/trace.h"
@@ -94,12 +96,40 @@ alongALine (const GeodesicGraph& g, const float* xyz)
   return true;
 }
 
+/** \brief A SegmentationProgress's calls one at a time (the steps' threads may report), done never
+ *  decreasing within a step (counts told out of order by two threads). */
+class ProgressRelay
+{
+public:
+  explicit ProgressRelay (const SegmentationProgress& to) : to_ (to) {}
+
+  void
+  operator() (const char* step, std::size_t done, std::size_t total)
+  {
+    std::lock_guard<std::mutex> lock (mutex_);
+    if (step_ == step) done = std::max (done, done_);
+    else step_ = step;
+    done_ = done;
+    to_ (step, done, total);
+  }
+
+private:
+  const SegmentationProgress& to_;
+  std::mutex mutex_;
+  std::string step_;
+  std::size_t done_ = 0;
+};
+
 } // namespace
 
 ProtrusionSegments
 segmentLevels (const GeodesicGraph& g, const float* xyz, const ProtrusionParams& prm, const DevicePool::Ptr& pool,
-               const std::vector<std::int32_t>* order)
+               const std::vector<std::int32_t>* order, const SegmentationProgress& progress)
 {
+  // A step without a loop of its own: begun and ended.
+  auto whole_step = [&progress] (const char* step, std::size_t done) {
+    if (progress) progress (step, done, 1);
+  };
   ProtrusionSegments out;
   // The fields on the devices when they are GPUs and the graph is large enough to gain by it
   // (kDeviceMinPoints; g is only borrowed: the search does not own it).
@@ -117,7 +147,9 @@ segmentLevels (const GeodesicGraph& g, const float* xyz, const ProtrusionParams&
   // The host searches' graph, shared by every step's fields (counted in the function's time).
   const HostGraph h (g, order);
   out.ms.renumber = since (t);
-  const ProtrusionResult pr = protrusionFunctionOn (g, h, prm.representatives, search);
+  StepProgress function_progress;
+  if (progress) function_progress = [&progress] (std::size_t done, std::size_t total) { progress ("protrusion function", done, total); };
+  const ProtrusionResult pr = protrusionFunctionOn (g, h, prm.representatives, search, function_progress);
   out.value = pr.value;
   out.relief = pr.relief;
   out.ms.function = since (t);
@@ -127,42 +159,64 @@ segmentLevels (const GeodesicGraph& g, const float* xyz, const ProtrusionParams&
   std::size_t salient_count = 0;
   SalientGrouping grouping;
   out.along_a_line = pr.relief >= prm.min_relief && line;
+  whole_step ("salient points", 0);
   if (pr.relief >= prm.min_relief && !out.along_a_line) {
     const std::vector<std::int32_t> salient = salientPoints (g, pr.value, prm.threshold, prm.rings);
     salient_count = salient.size ();
     out.representatives = groupSalientPointsOn (h, pr.value, salient, prm.group, search, xyz, prm.salient_bounds, &grouping);
   }
+  whole_step ("salient points", 1);
   out.ms.salient = since (t);
   if (prm.core_fraction > 0) {
     t = Clock::now ();
+    whole_step ("core", 0);
     const std::vector<std::uint8_t> core = coreRegion (g, xyz, pr.value, out.representatives, prm.core_fraction);
+    whole_step ("core", 1);
     out.ms.core = since (t);
     t = Clock::now ();
+    whole_step ("cuts", 0);
     out.labels = protrusionLabelsOn (g, h, out.representatives, prm.jump, &core, prm.rule, search);
   } else {
     t = Clock::now ();
+    whole_step ("cuts", 0);
     out.labels = protrusionLabelsOn (g, h, out.representatives, prm.jump, nullptr, prm.rule, search);
   }
   if (out.representatives.empty ()) // one part: the main piece (the function's support), the rest unreachable
     for (std::size_t i = 0; i < g.n; ++i) out.labels[i] = pr.region[i] >= 0 ? 0 : -1;
+  whole_step ("cuts", 1);
   out.ms.cut = since (t);
   t = Clock::now ();
-  if (prm.refine) refineProtrusionBoundaries (g, jetGaussianCurvature (g, xyz, 30, order), out.labels);
+  if (prm.refine) {
+    whole_step ("boundaries", 0);
+    refineProtrusionBoundaries (g, jetGaussianCurvature (g, xyz, 30, order), out.labels);
+    whole_step ("boundaries", 1);
+  }
   out.ms.refine = since (t);
   detail::trace ("segmentation: %zu points (%d level(s) from here): relief %.3f%s, %zu salient points (%zu landmarks, %s), %zu protrusions; "
                  "function %.1f, salient %.1f, core %.1f, cut %.1f, refine %.1f ms%s",
                  g.n, prm.levels, pr.relief, out.along_a_line ? " (along a line)" : "", salient_count, grouping.landmarks, grouping.by_bounds ? "bounds" : "every pair",
                  out.representatives.size (), out.ms.function, out.ms.salient, out.ms.core, out.ms.cut, out.ms.refine,
                  search ? " (device fields)" : "");
-  if (prm.levels > 1 && !out.along_a_line) segmentDeeperLevels (g, xyz, prm, pool, out); // a line's part is that line again
+  if (prm.levels > 1 && !out.along_a_line) { // a line's part is that line again
+    StepProgress deeper_progress;
+    if (progress) deeper_progress = [&progress] (std::size_t done, std::size_t total) { progress ("deeper level", done, total); };
+    segmentDeeperLevels (g, xyz, prm, pool, out, deeper_progress);
+  }
   return out;
 }
 
 } // namespace segmentation
 
 ProtrusionSegments
-segmentProtrusions (const GeodesicGraph& g, const float* xyz, const ProtrusionParams& prm, const DevicePool::Ptr& pool)
+segmentProtrusions (const GeodesicGraph& g, const float* xyz, const ProtrusionParams& prm, const DevicePool::Ptr& pool,
+                    const SegmentationProgress& progress_in)
 {
+  segmentation::ProgressRelay relay (progress_in);
+  SegmentationProgress progress;
+  if (progress_in) {
+    progress = std::ref (relay);
+    progress ("protrusion function", 0, prm.representatives); // the order below is counted in its time
+  }
   // One breadth-first order for the whole graph's steps: the host searches' renumbering, the cut's and the
   // merge step's jet fits (a serial pass over the graph, 0.2-0.25 s at 1.8M points, once instead of three
   // times).
@@ -171,14 +225,16 @@ segmentProtrusions (const GeodesicGraph& g, const float* xyz, const ProtrusionPa
   if (g.n >= segmentation::kRenumberMinPoints || prm.refine || prm.merge_widening > 0) order = breadthFirstOrder (g);
   const double order_ms = std::chrono::duration<double, std::milli> (std::chrono::steady_clock::now () - t_order).count ();
   detail::trace ("segmentation: the breadth-first order %.1f ms (in the first level's function and renumbering times)", order_ms);
-  ProtrusionSegments out = segmentation::segmentLevels (g, xyz, prm, pool, order.empty () ? nullptr : &order);
+  ProtrusionSegments out = segmentation::segmentLevels (g, xyz, prm, pool, order.empty () ? nullptr : &order, progress);
   out.ms.renumber += order_ms; // counted where the renumbering's was (in the function's time)
   out.ms.function += order_ms;
   if (prm.merge_widening > 0 && out.representatives.size () > 0) {
     const auto t = std::chrono::steady_clock::now ();
+    if (progress) progress ("merge", 0, 1);
     const std::vector<double> K = jetGaussianCurvature (g, xyz, prm.merge_jet, &order);
     detail::trace ("segmentation: the merge step's curvature %.1f ms", std::chrono::duration<double, std::milli> (std::chrono::steady_clock::now () - t).count ());
     mergeFlatBoundaries (g, K, prm, out.labels, out.representatives);
+    if (progress) progress ("merge", 1, 1);
     out.ms.merge = std::chrono::duration<double, std::milli> (std::chrono::steady_clock::now () - t).count ();
   }
   if (detail::traceOn ()) { // FNV-1a over the labels: the same figure on two backends, or two builds, compared in one line

@@ -15,6 +15,7 @@
 
 #include <cstddef>
 #include <cstdint>
+#include <functional>
 #include <vector>
 
 #include "pcl_multigpu/geodesic/geodesic_distance.h"
@@ -146,6 +147,16 @@ struct ProtrusionSegments
   } ms;
 };
 
+/** \brief Progress of a segmentation (segmentProtrusions(); optional: none by default, and then nothing is
+ *  done for it; the same labels with or without it): (step, done, total), each step begun with done == 0
+ *  and ended with done == total, in this order: "protrusion function" (its whole shortest-path fields
+ *  done, of the representatives asked for), "salient points", "core" (with core_fraction > 0), "cuts",
+ *  "boundaries" (with refine), "deeper level" (with levels > 1: the parts segmented again, of those large
+ *  enough), "merge" (with the merge step); the steps without a loop of their own give (0, 1) and (1, 1).
+ *  One call at a time, done never decreasing within a step, on the caller's thread or on one of the
+ *  steps' OpenMP threads. Must not throw. */
+using SegmentationProgress = std::function<void (const char* step, std::size_t done, std::size_t total)>;
+
 /** \brief The five steps (and, with levels > 1, the same again inside every part of at least min_part
  *  points: its own graph, protrusion function and cuts; a part's own core keeps the part's label, its
  *  protrusions get new ones). xyz: the graph's points (packed). The steps' independent fields, and the
@@ -154,7 +165,7 @@ struct ProtrusionSegments
  *  that large), the others on the host: the same labels either way, bit for bit. g symmetric
  *  (gabrielGraph()'s, as the merge step's partBoundaries() needs). */
 ProtrusionSegments segmentProtrusions (const GeodesicGraph& g, const float* xyz, const ProtrusionParams& params,
-                                       const DevicePool::Ptr& pool = nullptr);
+                                       const DevicePool::Ptr& pool = nullptr, const SegmentationProgress& progress = {});
 
 /** \brief The subgraph on `points` (indices into g): point i of it is g's points[i], the edges those of g
  *  between two of them. */

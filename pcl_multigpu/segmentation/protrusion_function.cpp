@@ -1,7 +1,9 @@
 // Step (i) of the segmentation: the protrusion function (protrusion.h), over the host searches of
 // host_search.h or the fields of a GeodesicSearch.
 #include <algorithm>
+#include <atomic>
 #include <cmath>
+#include <functional>
 #include <limits>
 #include <vector>
 
@@ -47,7 +49,8 @@ farthest (std::vector<double>& d, const std::int32_t* to_old = nullptr, const do
  *  representative brings closer (lowerToDistances(): about n / k of them at step k). */
 void
 sampleRepresentatives (const HostGraph& h, const GeodesicSearch* search, std::int32_t next, std::size_t m,
-                       std::vector<std::vector<float>>& fields, std::vector<std::int32_t>& reps, GeodesicField& cells)
+                       std::vector<std::vector<float>>& fields, std::vector<std::int32_t>& reps, GeodesicField& cells,
+                       const std::function<void ()>& field_done)
 {
   const std::size_t n = h.n, window = fields.size ();
   auto whole = [&h, search] (std::int32_t source, std::vector<float>& out) { distancesFromInOrder (h, search, source, out); };
@@ -63,7 +66,10 @@ sampleRepresentatives (const HostGraph& h, const GeodesicSearch* search, std::in
     while (reps.size () < m && next >= 0) {
       const std::size_t k = reps.size ();
       reps.push_back (next);
-      if (k < window) tasks.spawn ([&whole, &fields, k, next] { whole (next, fields[k]); });
+      if (k < window) tasks.spawn ([&whole, &fields, &field_done, k, next] {
+        whole (next, fields[k]);
+        if (field_done) field_done ();
+      });
       if (device_sampling) {
         // A device field bounded by the farthest distance so far: no point farther from `next` can get
         // nearer to it than to the representatives before (those beyond are +inf or an upper bound above).
@@ -83,13 +89,17 @@ sampleRepresentatives (const HostGraph& h, const GeodesicSearch* search, std::in
  *  window's fields given, the later windows' computed here into the same storage), read rounded to float. */
 void
 sumFields (const HostGraph& h, const GeodesicSearch* search, const std::vector<std::int32_t>& reps, const std::vector<double>& area,
-           std::vector<std::vector<float>>& fields, std::vector<double>& sum)
+           std::vector<std::vector<float>>& fields, std::vector<double>& sum, const std::function<void ()>& field_done)
 {
   const std::size_t n = h.n, reps_n = reps.size (), window = fields.size ();
   sum.assign (n, 0.0);
   for (std::size_t k0 = 0; k0 < reps_n; k0 += window) {
     const std::size_t k1 = std::min (reps_n, k0 + window);
-    if (k0 > 0) detail::hostParallelFor (k1 - k0, [&] (std::size_t k) { distancesFromInOrder (h, search, reps[k0 + k], fields[k]); });
+    if (k0 > 0)
+      detail::hostParallelFor (k1 - k0, [&] (std::size_t k) {
+        distancesFromInOrder (h, search, reps[k0 + k], fields[k]);
+        if (field_done) field_done ();
+      });
     detail::hostParallelChunks (n, 4096, [&] (std::size_t i0, std::size_t i1) {
       for (std::size_t i = i0; i < i1; ++i)
         for (std::size_t k = k0; k < k1; ++k) {
@@ -103,7 +113,7 @@ sumFields (const HostGraph& h, const GeodesicSearch* search, const std::vector<s
 } // namespace
 
 ProtrusionResult
-protrusionFunctionOn (const GeodesicGraph& g, const HostGraph& h, std::size_t m, const GeodesicSearch* search)
+protrusionFunctionOn (const GeodesicGraph& g, const HostGraph& h, std::size_t m, const GeodesicSearch* search, const StepProgress& progress)
 {
   if (m < 1) throw InvalidArgument ("pcl_multigpu: the protrusion function needs at least one representative");
   const std::size_t n = g.n;
@@ -113,7 +123,15 @@ protrusionFunctionOn (const GeodesicGraph& g, const HostGraph& h, std::size_t m,
   std::int32_t start = -1;
   for (std::size_t i = 0; i < n && start < 0; ++i)
     if (g.offsets[i + 1] > g.offsets[i]) start = static_cast<std::int32_t> (i);
-  if (start < 0) return r;
+  if (progress) progress (0, m);
+  if (start < 0) {
+    if (progress) progress (m, m);
+    return r;
+  }
+  const std::size_t m_asked = m;
+  std::atomic<std::size_t> fields_done (0);
+  std::function<void ()> field_done; // with progress: one whole field more
+  if (progress) field_done = [&] { progress (++fields_done, m_asked); };
   // Farthest-point sampling: the first representative is the point farthest from the start.
   std::vector<double> from_start;
   const bool renumbered = distancesFrom (h, search, start, from_start);
@@ -127,7 +145,7 @@ protrusionFunctionOn (const GeodesicGraph& g, const HostGraph& h, std::size_t m,
   const std::size_t window = std::max<std::size_t> (1, std::min (m, static_cast<std::size_t> (1e9 / (sizeof (float) * static_cast<double> (n)))));
   std::vector<std::vector<float>> fields (window);
   GeodesicField f; // the regions: the Voronoi cells of the representatives
-  sampleRepresentatives (h, search, first, m, fields, r.representatives, f);
+  sampleRepresentatives (h, search, first, m, fields, r.representatives, f, field_done);
   // Regions: the Voronoi cells of the representatives; their areas from the one-ring radii.
   r.region = f.source;
   const std::size_t reps = r.representatives.size ();
@@ -137,7 +155,7 @@ protrusionFunctionOn (const GeodesicGraph& g, const HostGraph& h, std::size_t m,
     if (f.source[i] >= 0) r.area[static_cast<std::size_t> (f.source[i])] += disk[i];
   // f_prot(p) ~ sum_i g(p, p_i) area(R_i), normalised by its range over the covered points.
   std::vector<double> sum;
-  sumFields (h, search, r.representatives, r.area, fields, sum);
+  sumFields (h, search, r.representatives, r.area, fields, sum, field_done);
   double lo = std::numeric_limits<double>::infinity (), hi = -lo;
   for (std::size_t i = 0; i < n; ++i)
     if (r.region[i] >= 0) {
@@ -147,6 +165,7 @@ protrusionFunctionOn (const GeodesicGraph& g, const HostGraph& h, std::size_t m,
   for (std::size_t i = 0; i < n; ++i)
     if (r.region[i] >= 0) r.value[i] = hi > lo ? (sum[i] - lo) / (hi - lo) : 0.0;
   r.relief = lo > 0 && hi > lo ? (hi - lo) / lo : 0.0;
+  if (progress) progress (m_asked, m_asked);
   return r;
 }
 

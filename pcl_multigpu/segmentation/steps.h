@@ -6,6 +6,7 @@
 
 #include <cstddef>
 #include <cstdint>
+#include <functional>
 #include <vector>
 
 #include "pcl_multigpu/segmentation/host_search.h"
@@ -15,8 +16,13 @@ namespace pcl {
 namespace multigpu {
 namespace segmentation {
 
-/** \brief protrusionFunction() over h (g's host graph). */
-ProtrusionResult protrusionFunctionOn (const GeodesicGraph& g, const HostGraph& h, std::size_t m, const GeodesicSearch* search);
+/** \brief A step's progress (done, total), from any of its threads: callers serialise (see segmentProtrusions). */
+using StepProgress = std::function<void (std::size_t done, std::size_t total)>;
+
+/** \brief protrusionFunction() over h (g's host graph); progress (optional): the whole fields done, of m,
+ *  ended by (m, m). */
+ProtrusionResult protrusionFunctionOn (const GeodesicGraph& g, const HostGraph& h, std::size_t m, const GeodesicSearch* search,
+                                       const StepProgress& progress = {});
 
 /** \brief groupSalientPoints() over h; bounds false: every pair computed, whatever xyz
  *  (ProtrusionParams::salient_bounds). */
@@ -29,15 +35,16 @@ std::vector<std::int32_t> protrusionLabelsOn (const GeodesicGraph& g, const Host
                                               const std::vector<std::uint8_t>* core, ProtrusionCut rule, const GeodesicSearch* search);
 
 /** \brief The first level's steps (i)-(v) on g, then, with prm.levels > 1, segmentDeeperLevels(). `order`:
- *  breadthFirstOrder (g) when the caller has it. */
+ *  breadthFirstOrder (g) when the caller has it. progress: SegmentationProgress's steps up to the deeper
+ *  level, its calls serialised by the caller (the deeper levels' own steps are not told). */
 ProtrusionSegments segmentLevels (const GeodesicGraph& g, const float* xyz, const ProtrusionParams& prm, const DevicePool::Ptr& pool,
-                                  const std::vector<std::int32_t>* order = nullptr);
+                                  const std::vector<std::int32_t>* order = nullptr, const SegmentationProgress& progress = {});
 
 /** \brief The hierarchical extension: every part of out (of at least prm.min_part points) segmented again
  *  on its own graph by segmentLevels() with one level less, its protrusions given new labels after out's;
  *  the parts at once, each a task. */
 void segmentDeeperLevels (const GeodesicGraph& g, const float* xyz, const ProtrusionParams& prm, const DevicePool::Ptr& pool,
-                          ProtrusionSegments& out);
+                          ProtrusionSegments& out, const StepProgress& progress = {});
 
 } // namespace segmentation
 } // namespace multigpu

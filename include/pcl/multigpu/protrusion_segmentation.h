@@ -8,6 +8,7 @@
 #include <pcl/point_cloud.h>
 #include <pcl/point_types.h>
 
+#include <algorithm>
 #include <chrono>
 #include <cmath>
 #include <cstdint>
@@ -86,6 +87,12 @@ public:
   void setParameters (const ProtrusionParams& p) { params_ = p; }
   const ProtrusionParams& getParameters () const { return params_; }
   void setDevicePool (DevicePool::Ptr pool) { pool_ = std::move (pool); }
+  /** \brief Called during segment() with each step's progress: "presmoothing" (with setPreSmoothing: the
+   *  iterations done of all), "graph" ((0, 1), (1, 1)), then segmentProtrusions()' steps
+   *  (SegmentationProgress, pcl_multigpu/segmentation/protrusion.h: "protrusion function", "salient
+   *  points", "core", "cuts", "boundaries", "deeper level", "merge"). Must not throw. None by default; the
+   *  same parts either way. */
+  void setProgressCallback (SegmentationProgress callback) { progress_ = std::move (callback); }
 
   /** \brief The parts, the core first. */
   void
@@ -109,13 +116,21 @@ public:
       const auto t0 = std::chrono::steady_clock::now ();
       if (params_.presmooth > 0) { // elliptic Gabriel Taubin smoothing of a copy: the parts of a noisy scan
         TaubinSmoother sm (pool_ ? pool_ : defaultDevicePool ());
+        const std::size_t iterations = static_cast<std::size_t> (params_.presmooth);
+        if (progress_) progress_ ("presmoothing", 0, iterations);
         sm.build (xyz.data (), n, 3 * sizeof (float), k_, alpha_);
-        sm.smooth (params_.presmooth, 0.63f, -0.64f);
+        SmoothProgress smooth_progress;
+        if (progress_)
+          smooth_progress = [this, iterations] (int done, int) { progress_ ("presmoothing", std::min (static_cast<std::size_t> (done), iterations), iterations); };
+        sm.smooth (params_.presmooth, 0.63f, -0.64f, 0.0, smooth_progress);
         sm.result (xyz.data (), 3 * sizeof (float));
+        if (progress_) progress_ ("presmoothing", iterations, iterations);
       }
+      if (progress_) progress_ ("graph", 0, 1);
       const GeodesicGraph g = gabrielGraph (pool_ ? pool_ : defaultDevicePool (), xyz.data (), n, 3 * sizeof (float), k_, alpha_);
       graph_ms_ = std::chrono::duration<double, std::milli> (std::chrono::steady_clock::now () - t0).count ();
-      ProtrusionSegments s = segmentProtrusions (g, xyz.data (), params_, pool_ ? pool_ : defaultDevicePool ());
+      if (progress_) progress_ ("graph", 1, 1);
+      ProtrusionSegments s = segmentProtrusions (g, xyz.data (), params_, pool_ ? pool_ : defaultDevicePool (), progress_);
       labels_ = std::move (s.labels);
       value_ = std::move (s.value);
       representatives_ = std::move (s.representatives);
@@ -199,6 +214,7 @@ private:
   float alpha_ = 0.65f;
   ProtrusionParams params_;
   DevicePool::Ptr pool_;
+  SegmentationProgress progress_;
   std::vector<std::int32_t> labels_, representatives_;
   std::vector<double> value_;
   ProtrusionSegments::Timings timings_;

@@ -22,6 +22,7 @@
 
 #include "synthetic_scan.h"
 #include "tool_common.h"
+#include "tool_progress.h"
 #include "pcl/multigpu/geodesic_path.h"
 
 using namespace pcl::console;
@@ -114,12 +115,13 @@ run (int argc, char** argv)
     file_points = cloud->size ();
     print_info ("Input: built-in synthetic scan, %zu points (seed 42)\n", cloud->size ());
   } else {
+    ex::Stage reading ("reading " + args.positional ()[0]);
     ex::InputCloud in = ex::loadCloud (args.positional ()[0]);
     cloud = in.finite;
     normals = in.normals;
     kept = std::move (in.kept);
     file_points = in.all->size ();
-    print_info ("Input: %s, %zu finite points%s\n", in.path.c_str (), cloud->size (), normals ? ", with normals" : "");
+    reading.end (ex::formatted ("Input: %s, %zu finite points%s", in.path.c_str (), cloud->size (), normals ? ", with normals" : ""));
   }
   const int a = parseEnd ("-from", from, *cloud, kept, file_points), b = parseEnd ("-to", to, *cloud, kept, file_points);
   {
@@ -134,9 +136,16 @@ run (int argc, char** argv)
     tt.tic ();
     mg::GeodesicPathResult r;
     {
+      // Each step a line ("  graph: 812.3 ms": the graph, the normals, the path), and on a terminal a bar
+      // for the long ones (tool_progress.h; made before the capture below, which does not hold the bar).
+      ex::StepStages steps;
+      gp.setProgressCallback (steps.callback ());
       // The class reports its failures with PCL_ERROR: held, and told in the tool's one line.
       ex::CapturedStderr said;
       if (!gp.compute (a, b, r)) throw ex::ToolError ("the geodesic path failed: " + said.text ());
+      steps.finish (); // the last step's line, its bar taken away before what the library said comes out
+      said.release ();
+      gp.setProgressCallback (nullptr);
     }
     const double ms = tt.toc ();
     if (!r.reachable) {
@@ -153,8 +162,9 @@ run (int argc, char** argv)
        << "element edge " << (m ? m - 1 : 0) << "\nproperty int vertex1\nproperty int vertex2\nend_header\n";
     for (std::size_t i = 0; i < m; ++i) os << r.points[3 * i] << " " << r.points[3 * i + 1] << " " << r.points[3 * i + 2] << "\n";
     for (std::size_t i = 0; i + 1 < m; ++i) os << i << " " << i + 1 << "\n";
+    ex::Stage writing ("writing " + out_file);
     ex::saveText (out_file, os.str ());
-    print_info ("Wrote %s\n", out_file.c_str ());
+    writing.end (ex::formatted ("Wrote %s", out_file.c_str ()));
   }
   return 0;
 }

@@ -5,6 +5,7 @@
 //   pcl_mg_knn --demo N [-k K] ...        (a built-in seeded noisy surface of N points, no file)
 #include <omp.h>
 
+#include <atomic>
 #include <cmath>
 #include <cstdio>
 #include <random>
@@ -23,6 +24,7 @@
 
 #include "synthetic_scan.h"
 #include "tool_common.h"
+#include "tool_progress.h"
 #include "pcl_multigpu/knn/knn_index.h"
 
 using namespace pcl::console;
@@ -76,24 +78,29 @@ run (int argc, char** argv)
     print_info ("Input: built-in synthetic scan, %zu points (seed 42)\n", cloud->size ());
   } else {
     const std::string file = args.positional ()[0];
-    tt.tic ();
+    ex::Stage reading ("reading " + file);
     const ex::InputCloud in = ex::loadCloud (file);
     cloud = in.all;
-    print_info ("Input: %s, %zu points (%zu finite), loaded in %.0f ms\n", file.c_str (), cloud->size (), in.finite->size (), tt.toc ());
+    reading.end (ex::formatted ("Input: %s, %zu points (%zu finite), loaded in %.0f ms", file.c_str (), cloud->size (), in.finite->size (),
+                                reading.milliseconds ()));
   }
   if (!(radius > 0.0 && !k_given)) ex::checkListsFit ("-k", cloud->size (), k);
 
   {
     print_info ("Devices: %s\n", pool->describe ().c_str ());
     mg::KnnIndex index (pool);
+    ex::Stage building ("grid");
     tt.tic ();
     index.build (reinterpret_cast<const float*> (cloud->data ()), cloud->size (), sizeof (pcl::PointXYZ), k);
     const double t_build = tt.toc ();
     const auto& g = index.gridParams ();
-    print_info ("Grid: %zu valid points, cell %g, %d x %d x %d cells, %zu occupied; built in %.1f ms\n", index.validSize (),
-                g.h, g.dims[0], g.dims[1], g.dims[2], index.occupiedCells (), t_build);
+    building.end (ex::formatted ("Grid: %zu valid points, cell %g, %d x %d x %d cells, %zu occupied; built in %.1f ms", index.validSize (),
+                                 g.h, g.dims[0], g.dims[1], g.dims[2], index.occupiedCells (), t_build));
 
     const bool radius_only = radius > 0.0 && !k_given;
+    // One batched call (no count of its own to show): on a terminal, the bar gives its time once it runs
+    // two seconds.
+    ex::Stage searching (radius_only ? ex::formatted ("radius search r=%g", radius) : ex::formatted ("kNN k=%d", k));
     tt.tic ();
     mg::KnnResult knn;
     mg::RadiusResult rad;
@@ -107,8 +114,8 @@ run (int argc, char** argv)
     const double qps = static_cast<double> (cloud->size ()) / (t_search * 1e-3) / 1e6;
     if (radius_only) {
       const double mean = static_cast<double> (rad.indices.size ()) / static_cast<double> (std::max<std::size_t> (1, cloud->size ()));
-      print_info ("Radius search r=%g: %zu neighbours in all, %.1f per point; %.1f ms (%.2f M queries/s)\n", radius,
-                  rad.indices.size (), mean, t_search, qps);
+      searching.end (ex::formatted ("Radius search r=%g: %zu neighbours in all, %.1f per point; %.1f ms (%.2f M queries/s)", radius,
+                                    rad.indices.size (), mean, t_search, qps));
     } else {
       double mean_kth = 0.0;
       std::size_t full = 0;
@@ -117,16 +124,19 @@ run (int argc, char** argv)
           mean_kth += std::sqrt (knn.distRow (i)[knn.k - 1]);
           ++full;
         }
-      print_info ("kNN k=%d%s: %zu of %zu points with all k found, mean k-th distance %g; %.1f ms (%.2f M queries/s)\n", knn.k,
-                  radius > 0.0 ? " (capped by -r)" : "", full, knn.n_queries, full ? mean_kth / full : 0.0, t_search, qps);
+      searching.end (ex::formatted ("kNN k=%d%s: %zu of %zu points with all k found, mean k-th distance %g; %.1f ms (%.2f M queries/s)", knn.k,
+                                    radius > 0.0 ? " (capped by -r)" : "", full, knn.n_queries, full ? mean_kth / full : 0.0, t_search, qps));
     }
 
     if (compare && !radius_only) {
       pcl::search::KdTree<pcl::PointXYZ> tree;
+      ex::Stage comparing ("pcl::search::KdTree (FLANN)");
       tt.tic ();
       tree.setInputCloud (cloud);
       const std::size_t n = cloud->size ();
       std::size_t same_idx = 0, same_dist = 0, valid = 0;
+      std::atomic<std::size_t> searched (0); // for the bar: about every 4096th query counts 4096
+      comparing.update (0, n);
 #pragma omp parallel reduction(+ : same_idx, same_dist, valid)
       {
         pcl::Indices idx;
@@ -144,11 +154,12 @@ run (int argc, char** argv)
           }
           same_idx += si;
           same_dist += sd;
+          if ((i & 4095) == 4095) comparing.update (std::min (n, searched += 4096), n);
         }
       }
       const double t_flann = tt.toc ();
-      print_info ("pcl::search::KdTree (FLANN, %d threads): %.1f ms build + search; pcl_multigpu %.1f ms: %.2fx\n",
-                  omp_get_max_threads (), t_flann, t_build + t_search, t_flann / (t_build + t_search));
+      comparing.end (ex::formatted ("pcl::search::KdTree (FLANN, %d threads): %.1f ms build + search; pcl_multigpu %.1f ms: %.2fx",
+                                    omp_get_max_threads (), t_flann, t_build + t_search, t_flann / (t_build + t_search)));
       print_info ("Agreement: %zu of %zu points with identical neighbours, %zu with identical distances"
                   " (neighbours can differ only among equal distances)\n",
                   same_idx, valid, same_dist);

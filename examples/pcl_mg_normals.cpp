@@ -20,6 +20,7 @@
 
 #include "synthetic_scan.h"
 #include "tool_common.h"
+#include "tool_progress.h"
 #include "pcl/multigpu/normal_estimation.h"
 #include "pcl_multigpu/orientation/normal_orientation.h"
 
@@ -86,15 +87,15 @@ run (int argc, char** argv)
   mg::DevicePool::Ptr pool = ex::makePool (devices);
 
   pcl::PointCloud<pcl::PointXYZ>::Ptr cloud (new pcl::PointCloud<pcl::PointXYZ>);
-  TicToc tt;
   if (demo) {
     cloud = pcl_multigpu_examples::syntheticScan (static_cast<std::size_t> (demo_n), 42);
     print_info ("Input: built-in synthetic scan, %zu points (seed 42)\n", cloud->size ());
   } else {
+    ex::Stage reading ("reading " + args.positional ()[0]);
     const ex::InputCloud in = ex::loadCloud (args.positional ()[0]);
     cloud = in.all;
     cloud->is_dense = in.finite->size () == cloud->size ();
-    print_info ("Input: %s, %zu points (%zu finite)\n", in.path.c_str (), cloud->size (), in.finite->size ());
+    reading.end (ex::formatted ("Input: %s, %zu points (%zu finite)", in.path.c_str (), cloud->size (), in.finite->size ()));
   }
   if (orient) ex::checkListsFit ("-ko", cloud->size (), ko + 1);
   {
@@ -106,10 +107,15 @@ run (int argc, char** argv)
     else ne.setKSearch (k);
     if (have_vp) ne.setViewPoint (vp[0], vp[1], vp[2]);
     pcl::PointCloud<pcl::PointNormal> out;
-    print_info ("[1/%d] normals (%s) ... ", orient ? 2 : 1, radius > 0.0 ? ("radius " + std::to_string (radius)).c_str () : ("k=" + std::to_string (k)).c_str ());
-    tt.tic ();
-    ne.compute (out);
-    print_info ("%.1f ms\n", tt.toc ());
+    {
+      // A bar on a terminal (stderr) once it runs two seconds; the line at its end either way (stdout).
+      ex::Stage stage (ex::formatted ("[1/%d] normals (%s)", orient ? 2 : 1,
+                                      radius > 0.0 ? ("radius " + std::to_string (radius)).c_str () : ("k=" + std::to_string (k)).c_str ()));
+      ne.setProgressCallback (stage.callback ());
+      ne.compute (out);
+      ne.setProgressCallback (nullptr);
+      stage.end (ex::formatted ("%s: %s points in %.1f ms", stage.name ().c_str (), ex::withCommas (out.size ()).c_str (), stage.milliseconds ()));
+    }
     if (out.size () != cloud->size ()) throw ex::ToolError ("the normal estimation failed (" + std::to_string (out.size ()) + " normals for " + std::to_string (cloud->size ()) + " points)");
     for (std::size_t i = 0; i < out.size (); ++i) {
       out[i].x = (*cloud)[i].x;
@@ -128,15 +134,17 @@ run (int argc, char** argv)
       o.use_viewpoint = have_vp;
       o.crease_aware = crease;
       std::copy (vp, vp + 3, o.viewpoint);
-      print_info ("[2/2] orientation (k=%d) ... ", ko);
+      ex::Stage stage (ex::formatted ("[2/2] orientation (k=%d)", ko));
+      o.progress = stage.stepCallback (); // its steps: the index, the graph, the forest's rounds
       const mg::OrientationResult r = mg::orientNormals (pool, pts.data (), out.size (), nrm.data (), o);
-      print_info ("%.1f ms (graph %.1f ms, forest %.1f ms, %d rounds, %zu components, %zu flipped)\n", r.knn_ms + r.mst_ms, r.knn_ms,
-                  r.mst_ms, r.rounds, r.components, r.flipped_count);
+      stage.end (ex::formatted ("%s: %.1f ms (graph %.1f ms, forest %.1f ms, %d rounds, %zu components, %zu flipped)", stage.name ().c_str (),
+                                r.knn_ms + r.mst_ms, r.knn_ms, r.mst_ms, r.rounds, r.components, r.flipped_count));
       for (std::size_t i = 0; i < out.size (); ++i)
         for (int a = 0; a < 3; ++a) out[i].normal[a] = nrm[3 * i + a];
     }
+    ex::Stage writing ("writing " + out_file);
     ex::saveCloud (out_file, out);
-    print_info ("Wrote %s (%zu points with normals)\n", out_file.c_str (), out.size ());
+    writing.end (ex::formatted ("Wrote %s (%zu points with normals)", out_file.c_str (), out.size ()));
   }
   return 0;
 }

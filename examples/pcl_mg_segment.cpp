@@ -21,6 +21,7 @@
 
 #include "synthetic_figure.h"
 #include "tool_common.h"
+#include "tool_progress.h"
 #include "pcl/multigpu/protrusion_segmentation.h"
 
 using namespace pcl::console;
@@ -92,11 +93,12 @@ run (int argc, char** argv)
     cloud = pcl_multigpu_examples::syntheticFigure (static_cast<std::size_t> (demo_n), 7, truth);
     print_info ("Input: built-in figure (torso, head, two arms, two legs), %zu points (seed 7)\n", cloud->size ());
   } else {
+    ex::Stage reading ("reading " + args.positional ()[0]);
     ex::InputCloud in = ex::loadCloud (args.positional ()[0]);
     cloud = in.finite;
     all = in.all;
     kept = std::move (in.kept);
-    print_info ("Input: %s, %zu finite points\n", in.path.c_str (), cloud->size ());
+    reading.end (ex::formatted ("Input: %s, %zu finite points", in.path.c_str (), cloud->size ()));
   }
   {
     print_info ("Devices: %s\n", pool->describe ().c_str ());
@@ -116,6 +118,10 @@ run (int argc, char** argv)
     tt.tic ();
     std::vector<pcl::PointIndices> parts;
     {
+      // Each step a line ("  graph: 812.3 ms"), and on a terminal a bar for the long ones (tool_progress.h;
+      // made before the capture below, which does not hold the bar).
+      ex::StepStages steps;
+      seg.setProgressCallback (steps.callback ());
       // The class reports its failures with PCL_ERROR / PCL_WARN: held, and told in the tool's one line.
       ex::CapturedStderr said;
       seg.segment (parts);
@@ -123,6 +129,9 @@ run (int argc, char** argv)
         const std::string why = said.text ();
         throw ex::ToolError ("the segmentation failed" + (why.empty () ? std::string () : ": " + why));
       }
+      steps.finish (); // the last step's line, its bar taken away before what the library said comes out
+      said.release ();
+      seg.setProgressCallback (nullptr);
     }
     const double ms = tt.toc ();
     print_info ("%zu parts in %.1f ms (graph included):\n", parts.size (), ms);
@@ -159,8 +168,9 @@ run (int argc, char** argv)
       o.rgba = c.rgba;
       o.label = static_cast<std::uint32_t> (seg.getLabels ()[i]); // -1 -> 4294967295
     }
+    ex::Stage writing ("writing " + out_file);
     ex::saveCloud (out_file, out);
-    print_info ("Wrote %s\n", out_file.c_str ());
+    writing.end (ex::formatted ("Wrote %s", out_file.c_str ()));
   }
   return 0;
 }

@@ -8,7 +8,6 @@
 #include <cmath>
 #include <cstdio>
 #include <cstring>
-#include <unistd.h>
 #include <limits>
 #include <string>
 #include <vector>
@@ -24,6 +23,7 @@
 
 #include "synthetic_scan.h"
 #include "tool_common.h"
+#include "tool_progress.h"
 #include "pcl/multigpu/gabriel_taubin_filter.h"
 
 using namespace pcl::console;
@@ -101,10 +101,11 @@ run (int argc, char** argv)
     pcl::toPCLPointCloud2 (*cloud, blob);
     print_info ("Input: built-in synthetic scan, %zu points, noise %g (seed 42)\n", cloud->size (), noise);
   } else {
+    ex::Stage reading ("reading " + args.positional ()[0]);
     ex::InputCloud in = ex::loadCloud (args.positional ()[0]);
     blob = std::move (in.blob);
     cloud = in.all;
-    print_info ("Input: %s, %zu points (%s)\n", in.path.c_str (), cloud->size (), pcl::getFieldsList (blob).c_str ());
+    reading.end (ex::formatted ("Input: %s, %zu points (%s)", in.path.c_str (), cloud->size (), pcl::getFieldsList (blob).c_str ()));
   }
   {
     print_info ("Devices: %s\n", pool->describe ().c_str ());
@@ -117,25 +118,20 @@ run (int argc, char** argv)
     f.setLambda (lambda);
     f.setMu (mu);
     f.setSigma (sigma);
-    // The bar only on a terminal: redirected, its frames would fill a log (and the one-line errors after it).
-    if (isatty (STDERR_FILENO))
-      f.setProgressCallback ([] (int done, int total) {
-      const int width = 40, filled = total ? width * done / total : width;
-      std::fprintf (stderr, "\r  [%s%s] %3d%%", std::string (static_cast<std::size_t> (filled), '=').c_str (),
-                    std::string (static_cast<std::size_t> (width - filled), ' ').c_str (), total ? 100 * done / total : 100);
-      if (done == total) std::fprintf (stderr, "\n");
-    });
+    // The bar only on a terminal (tool_progress.h): redirected, its frames would fill a log (and the
+    // one-line errors after it). The iterations' count once the neighbourhoods are built.
     pcl::PointCloud<pcl::PointXYZ> out;
-    TicToc tt;
-    tt.tic ();
+    ex::Stage stage (ex::formatted ("smoothing (neighbourhoods, then %d iterations)", iterations));
+    f.setProgressCallback (stage.intCallback ());
     f.filter (out);
-    const double ms = tt.toc ();
+    f.setProgressCallback (nullptr);
+    const double ms = stage.milliseconds ();
     if (out.size () != cloud->size ())
       throw ex::ToolError ("the smoothing failed (" + std::to_string (out.size ()) + " points out for " + std::to_string (cloud->size ()) + " in)");
     const mg::SmoothTimings& t = f.getTimings ();
-    print_info ("Smoothed in %.1f ms: grid %.1f, kNN + elliptic Gabriel %.1f, %d iterations %.1f (%.3f ms/pass), exchange %.1f ms\n", ms,
-                t.index_ms, t.gabriel_ms, iterations, t.wall_ms, t.passes ? t.smooth_ms / static_cast<double> (t.passes) : 0.0,
-                t.exchange_ms);
+    stage.end (ex::formatted ("Smoothed in %.1f ms: grid %.1f, kNN + elliptic Gabriel %.1f, %d iterations %.1f (%.3f ms/pass), exchange %.1f ms", ms,
+                              t.index_ms, t.gabriel_ms, iterations, t.wall_ms, t.passes ? t.smooth_ms / static_cast<double> (t.passes) : 0.0,
+                              t.exchange_ms));
     print_info ("  %.2f neighbours per point, sigma %g\n", static_cast<double> (f.getEdges ()) / std::max<std::size_t> (1, cloud->size ()),
                 f.getSigmaUsed ());
     if (demo_n > 0)
@@ -148,8 +144,9 @@ run (int argc, char** argv)
       ex::setFieldValue (blob, i, *fy, out[i].y);
       ex::setFieldValue (blob, i, *fz, out[i].z);
     }
+    ex::Stage writing ("writing " + out_file);
     ex::saveCloud (out_file, blob);
-    print_info ("Wrote %s\n", out_file.c_str ());
+    writing.end (ex::formatted ("Wrote %s", out_file.c_str ()));
   }
   return 0;
 }

@@ -51,4 +51,16 @@ if (PCL_MULTIGPU_BUILD_EXAMPLES)
     add_test (NAME tools_render COMMAND sh -c "echo 'tools_render needs python3, which CMake did not find' >&2; exit 1")
   endif ()
   set_tests_properties (tools_render PROPERTIES LABELS tools TIMEOUT 300 SKIP_RETURN_CODE 77)
+
+  # The progress bars (issue 30, examples/tool_progress.h): redirected, the tools print their stage lines
+  # alone (no '\r', no bar frame); under a pseudo-terminal every stage of more than two seconds draws its
+  # bar, at most ten frames a second. CPU only; about 40 s on two cores.
+  if (Python3_Interpreter_FOUND)
+    add_test (NAME tools_progress
+              COMMAND ${Python3_EXECUTABLE} ${CMAKE_CURRENT_SOURCE_DIR}/tools/progress_test.py $<TARGET_FILE_DIR:pcl_mg_knn>
+                      ${CMAKE_CURRENT_BINARY_DIR}/progress_test_work)
+  else ()
+    add_test (NAME tools_progress COMMAND sh -c "echo 'tools_progress needs python3, which CMake did not find' >&2; exit 1")
+  endif ()
+  set_tests_properties (tools_progress PROPERTIES LABELS tools TIMEOUT 300 ENVIRONMENT PCL_MULTIGPU_DEVICES=cpu)
 endif ()

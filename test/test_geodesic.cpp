@@ -1689,6 +1689,101 @@ TEST_P (Geodesic, MergeJoinsPartsWithoutANeck)
   EXPECT_EQ (*std::max_element (labels.begin (), labels.end ()), 5);
 }
 
+namespace {
+
+/** \brief A W x H grid, 4-neighbour edges of length 1: point (x, y) is y * W + x. */
+mg::GeodesicGraph
+gridGraph (int W, int H)
+{
+  mg::GeodesicGraph g;
+  g.n = static_cast<std::size_t> (W * H);
+  g.offsets.push_back (0);
+  for (int y = 0; y < H; ++y)
+    for (int x = 0; x < W; ++x) {
+      const int i = y * W + x;
+      for (int j : {i - W, i - 1, i + 1, i + W}) { // ascending
+        if (j < 0 || j >= W * H || (j == i - 1 && x == 0) || (j == i + 1 && x == W - 1)) continue;
+        g.nbr.push_back (j);
+        g.length.push_back (1.f);
+      }
+      g.offsets.push_back (static_cast<std::int64_t> (g.nbr.size ()));
+    }
+  return g;
+}
+
+} // namespace
+
+TEST (Segmentation, FinalPartsJoinSliversAndNumberFromTheCore)
+{
+  // A 30 x 30 grid: label 1 the columns x < 12 (360 points), 2 the columns 12..19 but a sliver (label 5:
+  // x = 12, y 0..2, 3 edges into 1, 4 into 2), 3 the columns 20..29 but a 3 x 3 patch (label 4) inside
+  // it; two points unreachable (-1); label 0, the core, empty. Minimum 20: the patch joins 3 (its only
+  // neighbour), the sliver 2 (the longer boundary); no core: the largest part, 1, becomes part 0.
+  const int W = 30, H = 30;
+  const mg::GeodesicGraph g = gridGraph (W, H);
+  std::vector<std::int32_t> labels (g.n);
+  for (int y = 0; y < H; ++y)
+    for (int x = 0; x < W; ++x) {
+      std::int32_t& l = labels[static_cast<std::size_t> (y * W + x)];
+      l = x < 12 ? 1 : (x < 20 ? 2 : 3);
+      if (x == 12 && y <= 2) l = 5;
+      if (x >= 24 && x <= 26 && y >= 10 && y <= 12) l = 4;
+    }
+  labels[static_cast<std::size_t> (29 * W + 0)] = -1;
+  labels[static_cast<std::size_t> (29 * W + 29)] = -1;
+  std::vector<std::int32_t> want (labels);
+  for (std::int32_t& l : want)
+    if (l >= 0) l = l == 1 ? 0 : (l == 2 || l == 5 ? 1 : 2);
+  std::vector<std::int32_t> a = labels, reps = {101, 102, 103, 104, 105};
+  mg::finalizeParts (g, 20, a, reps);
+  EXPECT_EQ (a, want);
+  EXPECT_EQ (reps, (std::vector<std::int32_t>{102, 103}));
+  // The same with a core of 36 points (x 0..3, y 20..28): it stays part 0, though not the largest;
+  // the others keep their order.
+  std::vector<std::int32_t> b = labels;
+  for (int y = 20; y < 29; ++y)
+    for (int x = 0; x < 4; ++x) b[static_cast<std::size_t> (y * W + x)] = 0;
+  std::vector<std::int32_t> want_b (b);
+  for (std::int32_t& l : want_b)
+    if (l > 0) l = l == 1 ? 1 : (l == 2 || l == 5 ? 2 : 3);
+  reps = {101, 102, 103, 104, 105};
+  std::vector<std::int32_t> b1 = b;
+  mg::finalizeParts (g, 20, b1, reps);
+  EXPECT_EQ (b1, want_b);
+  EXPECT_EQ (reps, (std::vector<std::int32_t>{101, 102, 103}));
+  // Below the minimum (36 points, minimum 40) the core joins label 1 (its only neighbour): no core, the
+  // largest, 1 with it, is part 0. And min 1: nothing joins, only the empty labels go.
+  reps = {101, 102, 103, 104, 105};
+  std::vector<std::int32_t> b2 = b;
+  mg::finalizeParts (g, 40, b2, reps);
+  std::vector<std::int32_t> want_b2 (b);
+  for (std::int32_t& l : want_b2)
+    if (l >= 0) l = l <= 1 ? 0 : (l == 2 || l == 5 ? 1 : 2);
+  EXPECT_EQ (b2, want_b2);
+  EXPECT_EQ (reps, (std::vector<std::int32_t>{102, 103}));
+  std::vector<std::int32_t> c = labels;
+  reps = {101, 102, 103, 104, 105};
+  mg::finalizeParts (g, 1, c, reps);
+  std::vector<std::int32_t> want_c (labels); // 1 largest: part 0; then 2, 3, 4, 5
+  for (std::int32_t& l : want_c)
+    if (l >= 0) l = l == 1 ? 0 : l - 1;
+  EXPECT_EQ (c, want_c);
+  EXPECT_EQ (reps, (std::vector<std::int32_t>{102, 103, 104, 105}));
+  // One part alone stays, whatever its size.
+  std::vector<std::int32_t> one (g.n, 3);
+  reps = {1, 2, 3};
+  mg::finalizeParts (g, 10000, one, reps);
+  EXPECT_EQ (one, std::vector<std::int32_t> (g.n, 0));
+  EXPECT_TRUE (reps.empty ());
+  // The default minimum: max (20, 0.5% of the labelled points).
+  const mg::ProtrusionParams prm;
+  EXPECT_EQ (mg::minPartPoints (prm, 1000), 20u);
+  EXPECT_EQ (mg::minPartPoints (prm, 100000), 500u);
+  mg::ProtrusionParams fixed;
+  fixed.min_part_points = 7;
+  EXPECT_EQ (mg::minPartPoints (fixed, 100000), 7u);
+}
+
 TEST_P (Geodesic, SalientBoundsOffGivesTheSameLabels)
 {
   // ProtrusionParams::salient_bounds chooses how step (iii) is decided, in the process: from landmarks'

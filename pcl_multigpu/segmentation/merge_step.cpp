@@ -327,5 +327,92 @@ mergeFlatBoundaries (const GeodesicGraph& g, const std::vector<double>& curvatur
   }
 }
 
+std::size_t
+minPartPoints (const ProtrusionParams& prm, std::size_t labelled)
+{
+  if (prm.min_part_points > 0) return prm.min_part_points;
+  const double scaled = std::ceil (prm.min_part_fraction * static_cast<double> (labelled));
+  return std::max<std::size_t> (kMinPartFloor, static_cast<std::size_t> (std::max (0.0, scaled)));
+}
+
+void
+finalizeParts (const GeodesicGraph& g, std::size_t min_points, std::vector<std::int32_t>& labels, std::vector<std::int32_t>& representatives)
+{
+  std::int32_t parts = 0;
+  for (std::int32_t l : labels) parts = std::max (parts, l + 1);
+  if (parts == 0) return; // nothing labelled
+  const std::size_t P = static_cast<std::size_t> (parts);
+  std::vector<std::size_t> size (P, 0);
+  for (std::int32_t l : labels)
+    if (l >= 0) ++size[static_cast<std::size_t> (l)];
+  // The boundary between two parts: the graph's edges between them (each undirected edge counted from both
+  // ends: the graph is symmetric, so every count is twice the edges, which orders them the same).
+  std::vector<std::map<std::int32_t, std::size_t>> adj (P);
+  for (std::size_t u = 0; u < g.n && u < labels.size (); ++u) {
+    const std::int32_t lu = labels[u];
+    if (lu < 0) continue;
+    for (std::int64_t e = g.offsets[u]; e < g.offsets[u + 1]; ++e) {
+      const std::size_t v = static_cast<std::size_t> (g.nbr[static_cast<std::size_t> (e)]);
+      const std::int32_t lv = v < labels.size () ? labels[v] : -1;
+      if (lv >= 0 && lv != lu) ++adj[static_cast<std::size_t> (lu)][lv];
+    }
+  }
+  // Each part's label after the joins (parent[l] == l while l is a part).
+  std::vector<std::int32_t> into (P);
+  for (std::size_t l = 0; l < P; ++l) into[l] = static_cast<std::int32_t> (l);
+  for (;;) {
+    // The smallest non-empty part below the minimum with a neighbour (ties: the smaller label).
+    std::int32_t small = -1;
+    for (std::size_t l = 0; l < P; ++l)
+      if (size[l] > 0 && size[l] < min_points && !adj[l].empty () &&
+          (small < 0 || size[l] < size[static_cast<std::size_t> (small)]))
+        small = static_cast<std::int32_t> (l);
+    if (small < 0) break;
+    // Into the neighbour of the longest boundary (ties: the smaller label; the map is ascending).
+    std::int32_t to = -1;
+    std::size_t longest = 0;
+    for (const auto& kv : adj[static_cast<std::size_t> (small)])
+      if (kv.second > longest) {
+        longest = kv.second;
+        to = kv.first;
+      }
+    const std::size_t s = static_cast<std::size_t> (small), t = static_cast<std::size_t> (to);
+    size[t] += size[s];
+    size[s] = 0;
+    into[s] = to;
+    for (const auto& kv : adj[s]) {
+      const std::size_t o = static_cast<std::size_t> (kv.first);
+      adj[o].erase (small);
+      if (kv.first == to) continue;
+      adj[t][kv.first] += kv.second;
+      adj[o][to] += kv.second;
+    }
+    adj[s].clear ();
+  }
+  auto root = [&into] (std::int32_t l) {
+    while (into[static_cast<std::size_t> (l)] != l) l = into[static_cast<std::size_t> (l)];
+    return l;
+  };
+  // Part 0: the core (label 0) if it is still a part, else the largest part (ties: the smaller label);
+  // then the others in the order of their labels.
+  std::int32_t first = 0;
+  if (size[0] == 0)
+    for (std::size_t l = 1; l < P; ++l)
+      if (size[l] > size[static_cast<std::size_t> (first)]) first = static_cast<std::int32_t> (l);
+  std::vector<std::int32_t> number (P, -1);
+  std::vector<std::int32_t> reps;
+  number[static_cast<std::size_t> (first)] = 0;
+  std::int32_t next = 1;
+  for (std::size_t l = 0; l < P; ++l) {
+    if (size[l] == 0 || static_cast<std::int32_t> (l) == first) continue;
+    number[l] = next++;
+    // The tip of part p at p - 1: its old label's (l >= 1 here: label 0, when a part, is part 0).
+    reps.push_back (l >= 1 && l - 1 < representatives.size () ? representatives[l - 1] : -1);
+  }
+  for (std::int32_t& l : labels)
+    if (l >= 0) l = number[static_cast<std::size_t> (root (l))];
+  representatives.swap (reps);
+}
+
 } // namespace multigpu
 } // namespace pcl

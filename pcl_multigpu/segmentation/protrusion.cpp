@@ -237,6 +237,13 @@ segmentProtrusions (const GeodesicGraph& g, const float* xyz, const ProtrusionPa
     if (progress) progress ("merge", 1, 1);
     out.ms.merge = std::chrono::duration<double, std::milli> (std::chrono::steady_clock::now () - t).count ();
   }
+  { // the last pass: no part below the minimum, the labels 0..P each used, the core (or the largest) 0
+    std::size_t labelled = 0;
+    for (std::int32_t l : out.labels) labelled += l >= 0 ? 1 : 0;
+    const std::size_t min_points = minPartPoints (prm, labelled);
+    finalizeParts (g, min_points, out.labels, out.representatives);
+    detail::trace ("segmentation: %zu parts of at least %zu points", out.representatives.size () + (labelled > 0 ? 1 : 0), min_points);
+  }
   if (detail::traceOn ()) { // FNV-1a over the labels: the same figure on two backends, or two builds, compared in one line
     std::uint64_t h = 1469598103934665603ull;
     for (std::int32_t l : out.labels) h = (h ^ static_cast<std::uint32_t> (l)) * 1099511628211ull;

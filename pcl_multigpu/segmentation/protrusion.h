@@ -127,14 +127,31 @@ struct ProtrusionParams
   double merge_curvature = -3.0;    ///< the merge step's concavity bound (a saddle ring where a limb meets the body is below it)
   double merge_reach = 2.0;         ///< how far (in boundary radii, its length / 2 pi) the merge step looks for a widening
   int merge_jet = 80;               ///< the merge step's jet-fit neighbourhood (larger than the cut's 30: steadier on noisy points)
+  /** \brief The smallest part of the result (finalizeParts(), the last pass): a part of fewer points is
+   *  joined to the neighbour it shares the longest boundary with. 0 (default): minPartPoints()'s rule,
+   *  max (kMinPartFloor, ceil (min_part_fraction x the labelled points)); 1: no minimum (only the empty
+   *  labels go). Not min_part, which is the smallest part the deeper levels segment again. */
+  std::size_t min_part_points = 0;
+  /** \brief The default minimum's share of the labelled points (min_part_points 0): 0.5%. A part is a
+   *  limb or a limb's segment, a patch of the surface of several point spacings across; the cuts also
+   *  leave slivers of a few points (a band's fringe, a bump's cap at a tip) that no one would call a part.
+   *  The share scales with the cloud: the same piece of a shape at any sampling. */
+  double min_part_fraction = 0.005;
 };
+
+/** \brief The floor of the default minimum part size: the graph's default k (20). A piece of fewer points
+ *  than one point's neighbourhood has no interior, every point of it on its boundary: a fringe of a cut,
+ *  not a piece of surface. */
+constexpr std::size_t kMinPartFloor = 20;
 
 /** \brief What segmentProtrusions() gives. */
 struct ProtrusionSegments
 {
-  std::vector<std::int32_t> labels;          ///< 0 the core, 1..P the parts, -1 unreachable
+  /// 0..P, every one used (finalizeParts()): 0 the core (or, with none, the largest part), 1..P the other
+  /// parts in the order the steps made them; -1 unreachable (another component of the graph, NaN points)
+  std::vector<std::int32_t> labels;
   std::vector<double> value;                 ///< the first level's normalised protrusion function
-  std::vector<std::int32_t> representatives; ///< the tip of part p at p - 1
+  std::vector<std::int32_t> representatives; ///< the tip of part p at p - 1 (P of them)
   double relief = 0.0;                       ///< the first level's ProtrusionResult::relief
   /// The first level's points lie along a line (within two mean graph edges of it: collinear input, a
   /// strip a point or two across): a curve, not a surface, so one part whatever its relief.
@@ -163,7 +180,8 @@ using SegmentationProgress = std::function<void (const char* step, std::size_t d
  *  parts of the deeper level, run at once on the OpenMP threads. With a pool of CUDA devices and a graph
  *  of at least 100k points, half of the threads take their fields there (GeodesicSearch, on every level
  *  that large), the others on the host: the same labels either way, bit for bit. g symmetric
- *  (gabrielGraph()'s, as the merge step's partBoundaries() needs). */
+ *  (gabrielGraph()'s, as the merge step's partBoundaries() needs). Last, finalizeParts(): no part below
+ *  minPartPoints (params, labelled points), labels 0..P each used, 0 the core (or the largest part). */
 ProtrusionSegments segmentProtrusions (const GeodesicGraph& g, const float* xyz, const ProtrusionParams& params,
                                        const DevicePool::Ptr& pool = nullptr, const SegmentationProgress& progress = {});
 
@@ -206,6 +224,24 @@ std::vector<PartBoundary> partBoundaries (const GeodesicGraph& g, const std::vec
  *  symmetric (partBoundaries()). */
 void mergeFlatBoundaries (const GeodesicGraph& g, const std::vector<double>& curvature, const ProtrusionParams& params,
                           std::vector<std::int32_t>& labels, std::vector<std::int32_t>& representatives);
+
+/** \brief The default minimum part size for `labelled` labelled points (ProtrusionParams::min_part_points,
+ *  or with 0 max (kMinPartFloor, ceil (min_part_fraction x labelled))). */
+std::size_t minPartPoints (const ProtrusionParams& params, std::size_t labelled);
+
+/** \brief The last pass of segmentProtrusions(), on the host (the same on every backend), deterministic:
+ *  - while some part has fewer than min_points points and a neighbour, the smallest of them (ties: the
+ *    smaller label) is joined to the neighbour it shares the longest boundary with (the most graph edges
+ *    between the two; ties: the smaller label). A part with no neighbour (the whole labelled component
+ *    one part) stays, whatever its size: nothing borders it to join, and a part of another component
+ *    (which the steps leave at -1) would join points no path links;
+ *  - then numbered 0..P, each label used: 0 the core (label 0, the points no protrusion took) if it is
+ *    still a part, else (no core: it was empty, or smaller than min_points and joined to a neighbour) the
+ *    largest part (ties: the smaller label); the others keep their order. -1 stays -1.
+ *  representatives: one per label 1.. on entry (the tip of label l at l - 1), one per part 1..P on return
+ *  (a joined part's is dropped, and that of a part that became part 0). g symmetric. */
+void finalizeParts (const GeodesicGraph& g, std::size_t min_points, std::vector<std::int32_t>& labels,
+                    std::vector<std::int32_t>& representatives);
 
 /** \brief Rand index of two labellings of the same points (labels < 0 ignored): the share of point pairs
  *  on which they agree (same part in both, or different parts in both). */

@@ -1711,6 +1711,32 @@ gridGraph (int W, int H)
   return g;
 }
 
+/** \brief What a user may trust of a segmentation's labels: 0..P each used (-1 else), none below
+ *  min_points; P + 1 parts, parts[l] exactly label l's points, ascending; P representatives. */
+void
+expectTrustworthyParts (const std::vector<std::int32_t>& labels, const std::vector<pcl::PointIndices>& parts, std::size_t representatives,
+                        std::size_t min_points)
+{
+  std::int32_t top = -1;
+  for (std::int32_t l : labels) {
+    EXPECT_GE (l, -1);
+    top = std::max (top, l);
+  }
+  std::vector<std::size_t> size (static_cast<std::size_t> (top + 1), 0);
+  for (std::int32_t l : labels)
+    if (l >= 0) ++size[static_cast<std::size_t> (l)];
+  ASSERT_EQ (parts.size (), size.size ());
+  EXPECT_EQ (representatives + 1, parts.size ());
+  for (std::size_t l = 0; l < size.size (); ++l) {
+    EXPECT_GT (size[l], 0u) << "label " << l << " unused";
+    if (parts.size () > 1) EXPECT_GE (size[l], min_points) << "part " << l;
+    std::vector<pcl::index_t> want;
+    for (std::size_t i = 0; i < labels.size (); ++i)
+      if (labels[i] == static_cast<std::int32_t> (l)) want.push_back (static_cast<pcl::index_t> (i));
+    EXPECT_EQ (parts[l].indices, want) << "part " << l;
+  }
+}
+
 } // namespace
 
 TEST (Segmentation, FinalPartsJoinSliversAndNumberFromTheCore)
@@ -1782,6 +1808,67 @@ TEST (Segmentation, FinalPartsJoinSliversAndNumberFromTheCore)
   mg::ProtrusionParams fixed;
   fixed.min_part_points = 7;
   EXPECT_EQ (mg::minPartPoints (fixed, 100000), 7u);
+}
+
+TEST_P (Geodesic, PartsAreNumberedFromTheCoreWithoutGapsOrSlivers)
+{
+  // The figure (20k points, two levels as the benchmark runs them; and 3k points, flat): labels 0..P each
+  // used, no part below the minimum, segment()'s and getClusters()' parts getLabels()' own, part 0 the
+  // torso (the figure's core: mostly primitive 0), and the same labels twice and on cpu and cpu:3.
+  for (const std::size_t n : {std::size_t (20000), std::size_t (3000)}) {
+    std::vector<std::int32_t> truth;
+    const pcl::PointCloud<pcl::PointXYZ>::Ptr cloud = pcl_multigpu_examples::syntheticFigure (n, 5, truth);
+    auto run = [&] (const mg::DevicePool::Ptr& pool, std::vector<std::int32_t>* reps) {
+      pcl::multigpu::ProtrusionSegmentation<pcl::PointXYZ> seg;
+      seg.setDevicePool (pool);
+      seg.setInputCloud (cloud);
+      if (n > 10000) {
+        seg.setLevels (2);
+        seg.setJump (1.5);
+      }
+      std::vector<pcl::PointIndices> parts, clusters;
+      seg.segment (parts);
+      seg.getClusters (clusters);
+      const std::vector<std::int32_t>& labels = seg.getLabels ();
+      std::size_t labelled = 0;
+      for (std::int32_t l : labels) labelled += l >= 0 ? 1 : 0;
+      expectTrustworthyParts (labels, parts, seg.getRepresentatives ().size (), mg::minPartPoints (seg.getParameters (), labelled));
+      EXPECT_EQ (clusters.size (), parts.size ());
+      for (std::size_t p = 0; p < std::min (clusters.size (), parts.size ()); ++p) EXPECT_EQ (clusters[p].indices, parts[p].indices);
+      if (reps) *reps = seg.getRepresentatives ();
+      std::printf ("[ info     ] %s, figure of %zu points: %zu parts, part 0 of %zu points\n", GetParam ().c_str (), cloud->size (), parts.size (),
+                   parts.empty () ? std::size_t (0) : parts[0].indices.size ());
+      return labels;
+    };
+    std::vector<std::int32_t> reps, reps_again;
+    const std::vector<std::int32_t> labels = run (pool_, &reps);
+    ASSERT_FALSE (labels.empty ());
+    std::size_t core = 0, core_torso = 0;
+    for (std::size_t i = 0; i < labels.size (); ++i)
+      if (labels[i] == 0) {
+        ++core;
+        core_torso += truth[i] == 0 ? 1 : 0;
+      }
+    EXPECT_GT (2 * core_torso, core) << "part 0 should be the torso";
+    EXPECT_EQ (labels, run (pool_, &reps_again));
+    EXPECT_EQ (reps, reps_again);
+    EXPECT_EQ (labels, run (mg::DevicePool::create ("cpu"), nullptr));
+    EXPECT_EQ (labels, run (mg::DevicePool::create ("cpu:3"), nullptr));
+  }
+  // The user's minimum: on the 20k figure (two levels), no part under 2,000 points, fewer parts.
+  std::vector<std::int32_t> truth;
+  const pcl::PointCloud<pcl::PointXYZ>::Ptr cloud = pcl_multigpu_examples::syntheticFigure (20000, 5, truth);
+  pcl::multigpu::ProtrusionSegmentation<pcl::PointXYZ> seg;
+  seg.setDevicePool (pool_);
+  seg.setInputCloud (cloud);
+  seg.setLevels (2);
+  seg.setJump (1.5);
+  seg.setMinPartPoints (2000);
+  std::vector<pcl::PointIndices> parts;
+  seg.segment (parts);
+  expectTrustworthyParts (seg.getLabels (), parts, seg.getRepresentatives ().size (), 2000);
+  std::printf ("[ info     ] at least 2000 points a part: %zu parts\n", parts.size ());
+  EXPECT_GT (parts.size (), 1u);
 }
 
 TEST_P (Geodesic, SalientBoundsOffGivesTheSameLabels)

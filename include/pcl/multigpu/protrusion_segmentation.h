@@ -40,8 +40,16 @@ namespace multigpu {
  *  of step (iv) over that share of the paths between the protrusions and stops every protrusion at it
  *  (default 0, off: on the PSB set it cut the limbs short, bench/RESULTS.md). Last, adjacent parts whose
  *  boundary is no neck are joined (setMergeWidening, default on). The defaults are those that scored best
- *  on the PSB set. segment() gives one PointIndices per part, the core first (input-cloud
- *  indices); getLabels() the part of every input point (-1: NaN, not indexed, or unreachable). */
+ *  on the PSB set. Last, no part is smaller than setMinPartPoints() (default max (20, 0.5% of the points)):
+ *  a smaller one joins the neighbour it shares the longest boundary with.
+ *
+ *  The parts are numbered 0..P, none empty: part 0 is the core (the body: the points no protrusion took)
+ *  or, on a shape without one (every point in some protrusion, or a core below the minimum size, joined
+ *  to its neighbour), the largest part; parts 1..P the others, in the order the steps made them (the
+ *  protrusions by decreasing protrusion value, then the deeper levels'), the tip of part p at
+ *  getRepresentatives()[p - 1]. segment() and getClusters() give one PointIndices per part in that order
+ *  (part 0 first; input-cloud indices, ascending), getLabels() the part of every input point (-1: NaN, not
+ *  indexed, or unreachable); the two agree point for point. The same labels on every backend. */
 template <typename PointT>
 class ProtrusionSegmentation : public pcl::PCLBase<PointT>
 {
@@ -72,7 +80,14 @@ public:
     params_.deeper_jump = jump;
     params_.deeper_group = group;
   }
+  /** \brief The smallest part the deeper levels segment again (setLevels(2); default 300). Not the
+   *  smallest part of the result: setMinPartPoints(). */
   void setMinPartSize (std::size_t n) { params_.min_part = n; }
+  /** \brief No part of the result has fewer points: a smaller one joins the neighbour it shares the most
+   *  graph edges with (ProtrusionParams::min_part_points; finalizeParts(), protrusion.h). 0 (default):
+   *  max (20, ceil (0.5% of the labelled points)); 1: no minimum. A part with no neighbour (the whole
+   *  cloud one part) stays. */
+  void setMinPartPoints (std::size_t n) { params_.min_part_points = n; }
   /** \brief The merge step after the five steps (mergeFlatBoundaries(), protrusion.h): adjacent parts are
    *  joined while neither side of their boundary widens to `widening` x its length (no neck) and the
    *  boundary is not concave. Default 1; 0: off. The steps cut where a protrusion's bands widen, which on a
@@ -94,7 +109,7 @@ public:
    *  same parts either way. */
   void setProgressCallback (SegmentationProgress callback) { progress_ = std::move (callback); }
 
-  /** \brief The parts, the core first. */
+  /** \brief The parts, part 0 (the core, or the largest part) first, none empty (getClusters()). */
   void
   segment (std::vector<pcl::PointIndices>& parts)
   {
@@ -142,18 +157,25 @@ public:
       this->deinitCompute ();
       return;
     }
-    parts.resize (1 + representatives_.size ());
-    std::size_t labelled = 0;
-    for (std::size_t i = 0; i < n; ++i)
-      if (labels_[i] >= 0) {
-        parts[static_cast<std::size_t> (labels_[i])].indices.push_back (static_cast<pcl::index_t> (i));
-        ++labelled;
-      }
-    if (labelled == 0) { // nothing segmentable (empty, or no edges at all: e.g. every point the same)
-      parts.clear ();
-      if (n > 0) PCL_WARN ("[pcl::multigpu::ProtrusionSegmentation::segment] no two points are neighbours: no parts\n");
-    }
+    getClusters (parts);
+    if (parts.empty () && n > 0) // nothing segmentable (no edges at all: e.g. every point the same)
+      PCL_WARN ("[pcl::multigpu::ProtrusionSegmentation::segment] no two points are neighbours: no parts\n");
     this->deinitCompute ();
+  }
+
+  /** \brief The last segment()'s parts, as segment() gave them: one PointIndices per part 0..P (part 0
+   *  first): clusters[l] the input indices of the points of label l in getLabels(), ascending; none
+   *  empty (segmentProtrusions()' last pass, finalizeParts(), uses every label).
+   *  Empty before any segment(), or when nothing was segmentable. */
+  void
+  getClusters (std::vector<pcl::PointIndices>& clusters) const
+  {
+    clusters.clear ();
+    std::int32_t parts = 0;
+    for (std::int32_t l : labels_) parts = std::max (parts, l + 1);
+    clusters.resize (static_cast<std::size_t> (parts));
+    for (std::size_t i = 0; i < labels_.size (); ++i)
+      if (labels_[i] >= 0) clusters[static_cast<std::size_t> (labels_[i])].indices.push_back (static_cast<pcl::index_t> (i));
   }
 
   /** \brief Whether the finite points of xyz (3 floats a point) are all one point (or none): the graph would

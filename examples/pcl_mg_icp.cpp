@@ -24,6 +24,7 @@
 
 #include "synthetic_scan.h"
 #include "tool_common.h"
+#include "tool_progress.h"
 #include "pcl/multigpu/icp.h"
 
 using namespace pcl::console;
@@ -167,9 +168,13 @@ run (int argc, char** argv)
     icp.setInputTarget (tgt);
     icp.setInputSource (src);
     Cloud aligned;
+    // A bar of the iterations on a terminal once ICP has run two seconds (tool_progress.h).
+    ex::Stage stage ("ICP");
+    icp.setIterationCallback (stage.intCallback ());
     // The class reports too few pairs with PCL_ERROR: held, so that the tool says it in its own one line.
     ex::CapturedStderr said;
     icp.align (aligned, guess);
+    icp.setIterationCallback (nullptr);
     const double ms = tt.toc ();
     if (icp.getConvergeCriteria ()->getConvergenceState () ==
         pcl::registration::DefaultConvergenceCriteria<float>::CONVERGENCE_CRITERIA_NO_CORRESPONDENCES) {
@@ -184,6 +189,7 @@ run (int argc, char** argv)
                            ": no pose; try a larger -d or a better --init");
     }
     said.release ();
+    stage.end (ex::formatted ("ICP: %d iterations in %.1f ms", icp.iterations (), ms));
     const Eigen::Matrix4f m = icp.getFinalTransformation ();
     double per = 0;
     for (double t : icp.iterationTimes ()) per += t;

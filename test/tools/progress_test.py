@@ -3,9 +3,9 @@
 more than about two seconds, redrawn in place ('\\r') at most ten times a second, only when stderr is a
 terminal; redirected, the stage lines alone.
 
-1. Redirected (stdout and stderr to files): pcl_mg_normals --demo 1000000 --orient and pcl_mg_segment --demo
-   400000, whose stages run seconds each on a CPU: exit 0, nothing on stderr, no '\\r' and no bar frame
-   anywhere, and every stage's line on stdout.
+1. Redirected (stdout and stderr to files): pcl_mg_normals --demo 1000000 --orient, pcl_mg_segment --demo
+   400000 and pcl_mg_icp --demo 100000, whose stages run seconds each on a CPU: exit 0, nothing on stderr,
+   no '\\r' and no bar frame anywhere, and every stage's line on stdout.
 2. Under a pseudo-terminal (stderr on it, stdout to a file): pcl_mg_normals again: every stage of more than
    2.5 s drew its bar (frames "name [=====>   ]  45%  ..."), no faster than ten frames a second, and took it
    away at its end; stdout holds the same stage lines, still without '\\r'. Where this machine is so fast that
@@ -118,6 +118,8 @@ SEGMENT_LINES = [r"^  graph: [\d.]+ ms$", r"^  protrusion function: [\d.]+ ms$",
                  r"^  cuts: [\d.]+ ms$", r"^  boundaries: [\d.]+ ms$", r"^  merge: [\d.]+ ms$", r"^\d+ parts in [\d.]+ ms",
                  r"^Wrote .*\.ply$"]
 
+ICP_LINES = [r"^ICP: \d+ iterations in [\d.]+ ms$", r"^Wrote .*\.pcd"]
+
 
 def stage_ms(out):
     """{stage name: ms} from pcl_mg_normals' two stage lines."""
@@ -159,6 +161,13 @@ def main():
         fail("redirected/pcl_mg_segment", "exit %d" % rc, (out + err).decode(errors="replace"))
     else:
         check_clean_lines("redirected/pcl_mg_segment", out, err, SEGMENT_LINES)
+    icp = os.path.join(bindir, "pcl_mg_icp")
+    if os.access(icp, os.X_OK):
+        rc, out, err = run_redirected([icp, "--demo", "100000", os.path.join(work, "a.pcd")], work, "icp")
+        if rc != 0:
+            fail("redirected/pcl_mg_icp", "exit %d" % rc, (out + err).decode(errors="replace"))
+        else:
+            check_clean_lines("redirected/pcl_mg_icp", out, err, ICP_LINES)
     print("     (redirected runs: %.1f s)" % (time.time() - t0))
 
     # 2. On a terminal: a bar for every stage over 2.5 s, at most ~10 frames a second, taken away at its end.

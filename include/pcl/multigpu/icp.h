@@ -215,6 +215,9 @@ public:
   bool getUsePointToPlane () const { return point_to_plane_; }
   /** \brief Neighbours for the target normals when PointTarget has none (default 16). */
   void setNormalK (int k) { engine_.setNormalK (k); }
+  /** \brief Called after each iteration of the device loop with (iterations done, the maximum), on the
+   *  calling thread (a tool's progress bar; none by default). It may stop before the maximum: converged. */
+  void setIterationCallback (std::function<void (int, int)> callback) { iteration_callback_ = std::move (callback); }
   /** \brief Iterations of the last align(). */
   int iterations () const { return this->nr_iterations_; }
   /** \brief Whether the last align() ran the device loop (false: PCL's loop, see the class comment). */
@@ -312,6 +315,7 @@ protected:
       this->correspondences_->assign (1, pcl::Correspondence (0, 0, static_cast<float> (st.mse)));
       ++this->nr_iterations_;
       this->converged_ = static_cast<bool> (*cc);
+      if (iteration_callback_) iteration_callback_ (this->nr_iterations_, this->max_iterations_);
     } while (cc->getConvergenceState () == pcl::registration::DefaultConvergenceCriteria<Scalar>::CONVERGENCE_CRITERIA_NOT_CONVERGED);
     output = *this->input_;
     this->transformCloud (*this->input_, output, this->final_transformation_);
@@ -328,6 +332,7 @@ protected:
   std::vector<double> iteration_ms_;
   std::vector<double> iteration_search_ms_;
   std::size_t last_pairs_ = 0;
+  std::function<void (int, int)> iteration_callback_;
 };
 
 } // namespace multigpu

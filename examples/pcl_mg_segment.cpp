@@ -53,6 +53,17 @@ helpText (const std::string& prog)
          "  -rule R        which widening: first, largest (default) or last\n"
          "  -refine 0|1    move the boundaries by a minimum cut with curvature capacities (default 1)\n"
          "  -levels L      1 <= L <= 8; 2: segment every part again (limbs into their segments; default 1)\n"
+         "  -deeper_jump J the levels below the first cut where bands widen past J x their plateau (0: -jump;\n"
+         "                 else J > 1; default 2.4)\n"
+         "  -deeper_group G ... and group their salient points within G x their mean distance (0: the first\n"
+         "                 level's; default 0.8)\n"
+         "  -merge W       the merge step: adjacent parts join while neither side of their boundary widens to\n"
+         "                 W x its length nearby and the boundary is not concave (0: off; default 1)\n"
+         "  -merge_curvature C  the merge step's concavity bound, x the median |K|, C <= 0 (default -3)\n"
+         "  -merge_reach R how far the merge step looks, in boundary radii, R > 0 (default 2)\n"
+         "  -min_part N    the smallest part: fewer points join the neighbour with the longest boundary (0:\n"
+         "                 max(20, 0.5% of the points), the default; 1: no minimum)\n"
+         "  -presmooth N   Taubin iterations on a copy of the points first, for noisy scans (default 0)\n"
          "  --devices SPEC cpu, cpu:N, cuda, cuda:0,1, cuda:0xN\n"
          "  --demo N       no input file: a built-in figure of about N points, 100 <= N <= 100000000\n"
          "  -h, --help     this help\n" +
@@ -78,9 +89,21 @@ run (int argc, char** argv)
   args.addReal ("-threshold", threshold, 0.0, true, 1.0);
   args.addInt ("-rings", rings, 1, 1000);
   args.addReal ("-jump", jump, 1.0, false);
+  const mg::ProtrusionParams defaults;
+  double deeper_jump = defaults.deeper_jump, deeper_group = defaults.deeper_group, merge = defaults.merge_widening,
+         merge_curvature = defaults.merge_curvature, merge_reach = defaults.merge_reach;
+  int min_part = 0, presmooth = 0;
+  args.addReal ("-deeper_jump", deeper_jump, 0.0, true);
+  args.addReal ("-deeper_group", deeper_group, 0.0, true);
+  args.addReal ("-merge", merge, 0.0, true);
+  args.addReal ("-merge_curvature", merge_curvature, -1e6, true, 0.0);
+  args.addReal ("-merge_reach", merge_reach, 0.0, false);
+  args.addInt ("-min_part", min_part, 0, 1000000000);
+  args.addInt ("-presmooth", presmooth, 0, 100000);
   args.addInt ("--demo", demo_n, 100, 100000000);
   args.addString ("--devices", devices);
   if (!ex::parseToolArgs (args, {"the input file", "the output file"}, {"the output file"})) return 0;
+  if (deeper_jump > 0.0 && deeper_jump <= 1.0) throw ex::UsageError (ex::formatted ("-deeper_jump wants 0 or a number above 1, got %g", deeper_jump));
   const bool demo = args.given ("--demo");
   const std::string out_file = args.positional ().back ();
   ex::checkOutputPath (out_file, {".ply", ".pcd"});
@@ -114,6 +137,15 @@ run (int argc, char** argv)
     seg.setCutRule (rule == "first" ? mg::ProtrusionCut::kFirstJump : (rule == "last" ? mg::ProtrusionCut::kLastJump : mg::ProtrusionCut::kLargestJump));
     seg.setBoundaryRefinement (refine != 0);
     seg.setLevels (levels);
+    mg::ProtrusionParams p = seg.getParameters ();
+    p.deeper_jump = deeper_jump;
+    p.deeper_group = deeper_group;
+    p.merge_widening = merge;
+    p.merge_curvature = merge_curvature;
+    p.merge_reach = merge_reach;
+    p.min_part_points = static_cast<std::size_t> (min_part);
+    p.presmooth = presmooth;
+    seg.setParameters (p);
     TicToc tt;
     tt.tic ();
     std::vector<pcl::PointIndices> parts;

@@ -1171,6 +1171,31 @@ TEST (Segmentation, ConsistencyErrorsByHand)
   EXPECT_DOUBLE_EQ (mg::randIndex ({0, 0, 1, 1}, {7, 7, 3, 3}), 1.0);
 }
 
+TEST (Segmentation, HammingDistanceByHand)
+{
+  // Renamed labels: no distance. One boundary moved by a point (truth {0,1,2 | 3,4,5}, computed {0,1 |
+  // 2,3,4,5}): truth's part 0 overlaps computed 0 in 2 of 3 (1 missing), part 1 all of computed 1 (0); computed
+  // 1 overlaps truth 1 in 3 of 4 (1 false alarm): missing 1/6, false alarm 1/6, distance 1/6.
+  const mg::HammingDistance same = mg::hammingDistance ({0, 0, 1, 1}, {7, 7, 3, 3});
+  EXPECT_DOUBLE_EQ (same.distance, 0.0);
+  const mg::HammingDistance moved = mg::hammingDistance ({0, 0, 1, 1, 1, 1}, {0, 0, 0, 1, 1, 1});
+  EXPECT_DOUBLE_EQ (moved.missing, 1.0 / 6);
+  EXPECT_DOUBLE_EQ (moved.false_alarm, 1.0 / 6);
+  EXPECT_DOUBLE_EQ (moved.distance, 1.0 / 6);
+  // One computed part where the truth has two misses their boundary: the computed part's largest truth
+  // overlap is half of it (missing 2/4); every truth part lies inside it (no false alarm). Two computed
+  // parts where the truth has one: the other way round.
+  const mg::HammingDistance merged = mg::hammingDistance ({0, 0, 0, 0}, {0, 0, 1, 1});
+  EXPECT_DOUBLE_EQ (merged.missing, 0.5);
+  EXPECT_DOUBLE_EQ (merged.false_alarm, 0.0);
+  EXPECT_DOUBLE_EQ (merged.distance, 0.25);
+  const mg::HammingDistance split = mg::hammingDistance ({0, 0, 1, 1}, {0, 0, 0, 0});
+  EXPECT_DOUBLE_EQ (split.missing, 0.0);
+  EXPECT_DOUBLE_EQ (split.false_alarm, 0.5);
+  // Negative labels are left out.
+  EXPECT_DOUBLE_EQ (mg::hammingDistance ({0, 0, 1, -1}, {0, 0, 1, 0}).distance, 0.0);
+}
+
 namespace {
 
 /** \brief The protrusion function by the plain algorithm (the reference the engine's faster one must equal

@@ -304,5 +304,39 @@ consistencyError (const std::vector<std::int32_t>& a, const std::vector<std::int
   return out;
 }
 
+HammingDistance
+hammingDistance (const std::vector<std::int32_t>& computed, const std::vector<std::int32_t>& truth)
+{
+  std::map<std::pair<std::int32_t, std::int32_t>, double> nij; // (computed, truth) -> points
+  std::map<std::int32_t, double> ci, tj;
+  double n = 0;
+  const std::size_t m = std::min (computed.size (), truth.size ());
+  for (std::size_t i = 0; i < m; ++i) {
+    if (computed[i] < 0 || truth[i] < 0) continue;
+    nij[{computed[i], truth[i]}] += 1;
+    ci[computed[i]] += 1;
+    tj[truth[i]] += 1;
+    n += 1;
+  }
+  HammingDistance out;
+  if (n == 0) return out;
+  // D(S1 => S2) = sum over S2's parts of (its size - its largest overlap with a part of S1); d_ct:
+  // D(computed => truth), d_tc: D(truth => computed).
+  std::map<std::int32_t, double> best_t, best_c; // per truth part / per computed part: the largest cell
+  for (const auto& kv : nij) {
+    double& bt = best_t[kv.first.second];
+    double& bc = best_c[kv.first.first];
+    bt = std::max (bt, kv.second);
+    bc = std::max (bc, kv.second);
+  }
+  double d_ct = 0, d_tc = 0;
+  for (const auto& kv : tj) d_ct += kv.second - best_t[kv.first];
+  for (const auto& kv : ci) d_tc += kv.second - best_c[kv.first];
+  out.missing = d_tc / n;     // computed parts spanning several truth parts: boundaries missed
+  out.false_alarm = d_ct / n; // truth parts split by the computed ones: boundaries added
+  out.distance = 0.5 * (out.missing + out.false_alarm);
+  return out;
+}
+
 } // namespace multigpu
 } // namespace pcl

@@ -258,5 +258,19 @@ struct ConsistencyError
 };
 ConsistencyError consistencyError (const std::vector<std::int32_t>& a, const std::vector<std::int32_t>& b);
 
+/** \brief The Hamming distance of Huang and Dom as the Princeton benchmark (Chen et al. 2009) scores it,
+ *  with points in place of face areas: the directional distance D(S1 => S2) = sum over the parts R of S2
+ *  of |R \ R'|, R' the part of S1 that overlaps R most. missing = D(truth => computed) / n (computed parts
+ *  that span several of the truth's: boundaries missed), false_alarm = D(computed => truth) / n (truth's
+ *  parts split: boundaries added), distance = their mean, symmetric. 0 when the two agree up to the
+ *  labels' names. Points with a negative label in either are ignored. */
+struct HammingDistance
+{
+  double missing = 0.0;
+  double false_alarm = 0.0;
+  double distance = 0.0;
+};
+HammingDistance hammingDistance (const std::vector<std::int32_t>& computed, const std::vector<std::int32_t>& truth);
+
 } // namespace multigpu
 } // namespace pcl

@@ -1,6 +1,8 @@
 // Segmentation benchmark: ProtrusionSegmentation on the Princeton Segmentation Benchmark subset in
 // ../shared/data/psb (vertices as points, a vertex's label the majority of its faces'), scored by the
-// Rand index against each of the three human segmentations (1 - RI, averaged), with the time per model.
+// Rand index against each of the three human segmentations (1 - RI, averaged), with the time per model;
+// GCE, LCE and the Hamming distance likewise, and each metric between the human segmentations themselves
+// (the ceiling a method can reach).
 //
 //   segmentation [--data ../shared/data/psb] [--devices SPEC] [--displace 0.01] [--k 20] [--reps 60] [--verbose]
 //                [--threshold 0.1] [--rings 1] [--jump 1.5] [--core 0]
@@ -41,6 +43,9 @@ namespace {
 struct Score
 {
   double ri = 0, gce = 0, lce = 0; ///< 1 - RI, GCE, LCE, each the mean over the human segmentations
+  double hd = 0, rm = 0, rf = 0;   ///< Hamming distance, its missing and false-alarm rates, likewise
+  /// The ceiling: the same metrics between the human segmentations themselves (the mean over their pairs).
+  double h_ri = 0, h_gce = 0, h_lce = 0, h_hd = 0;
   double ms = 0;
   std::size_t parts = 0;
 };
@@ -112,6 +117,7 @@ scoreModel (const std::string& dir, int id, const DevicePool::Ptr& pool, const P
     std::printf ("\n");
   }
   int m = 0;
+  std::vector<std::vector<std::int32_t>> humans;
   for (int h = 0; h < 3; ++h) {
     std::ifstream sf (dir + "seg/" + std::to_string (id) + "_" + std::to_string (h) + ".seg");
     if (!sf) continue;
@@ -130,15 +136,39 @@ scoreModel (const std::string& dir, int id, const DevicePool::Ptr& pool, const P
         }
     }
     const ConsistencyError ce = consistencyError (seg.getLabels (), truth);
+    const HammingDistance hd = hammingDistance (seg.getLabels (), truth);
     out.ri += 1 - randIndex (seg.getLabels (), truth);
     out.gce += ce.gce;
     out.lce += ce.lce;
+    out.hd += hd.distance;
+    out.rm += hd.missing;
+    out.rf += hd.false_alarm;
+    humans.push_back (std::move (truth));
     ++m;
   }
   if (!m) return false;
   out.ri /= m;
   out.gce /= m;
   out.lce /= m;
+  out.hd /= m;
+  out.rm /= m;
+  out.rf /= m;
+  int pairs = 0;
+  for (std::size_t a = 0; a < humans.size (); ++a)
+    for (std::size_t b = a + 1; b < humans.size (); ++b) {
+      const ConsistencyError ce = consistencyError (humans[a], humans[b]);
+      out.h_ri += 1 - randIndex (humans[a], humans[b]);
+      out.h_gce += ce.gce;
+      out.h_lce += ce.lce;
+      out.h_hd += hammingDistance (humans[a], humans[b]).distance;
+      ++pairs;
+    }
+  if (pairs) {
+    out.h_ri /= pairs;
+    out.h_gce /= pairs;
+    out.h_lce /= pairs;
+    out.h_hd /= pairs;
+  }
   return true;
 }
 
@@ -208,8 +238,8 @@ main (int argc, char** argv)
   std::printf ("segmentation %s on %s: against the human segmentations (mean of 3): 1 - Rand index, GCE, LCE;\n"
                "then the same with every point displaced by up to %.1f%% of the box diagonal\n",
                pool->describe ().c_str (), dir.c_str (), 100 * displace);
-  std::printf ("\n%-10s %4s %6s %5s %7s %7s %7s %8s   %7s %7s\n", "class", "id", "points", "parts", "1-RI", "GCE", "LCE", "ms",
-               "1-RI'", "delta");
+  std::printf ("\n%-10s %4s %6s %5s %7s %7s %7s %8s   %7s %7s   %7s %7s\n", "class", "id", "points", "parts", "1-RI", "GCE", "LCE", "ms",
+               "1-RI'", "delta", "HD", "human");
   Score all, all_d;
   int models = 0;
   for (int c = 0; c < 11; ++c) {
@@ -223,26 +253,45 @@ main (int argc, char** argv)
         continue;
       }
       if (displace > 0) scoreModel (dir, id, pool, prm, displace, sd, nv);
-      std::printf ("%-10s %4d %6zu %5zu %7.3f %7.3f %7.3f %8.0f   %7.3f %+7.3f\n", names[c], id, nv, s.parts, s.ri, s.gce, s.lce, s.ms,
-                   sd.ri, sd.ri - s.ri);
+      std::printf ("%-10s %4d %6zu %5zu %7.3f %7.3f %7.3f %8.0f   %7.3f %+7.3f   %7.3f %7.3f\n", names[c], id, nv, s.parts, s.ri, s.gce, s.lce,
+                   s.ms, sd.ri, sd.ri - s.ri, s.hd, s.h_ri);
       cls.ri += s.ri;
       cls.gce += s.gce;
       cls.lce += s.lce;
+      cls.hd += s.hd;
+      cls.rm += s.rm;
+      cls.rf += s.rf;
+      cls.h_ri += s.h_ri;
+      cls.h_gce += s.h_gce;
+      cls.h_lce += s.h_lce;
+      cls.h_hd += s.h_hd;
       cls_d.ri += sd.ri;
       ++class_n;
     }
     if (!class_n) continue;
-    std::printf ("%-10s mean %28.3f %7.3f %7.3f %8s   %7.3f %+7.3f\n", names[c], cls.ri / class_n, cls.gce / class_n, cls.lce / class_n, "",
-                 cls_d.ri / class_n, (cls_d.ri - cls.ri) / class_n);
+    std::printf ("%-10s mean %28.3f %7.3f %7.3f %8s   %7.3f %+7.3f   %7.3f %7.3f\n", names[c], cls.ri / class_n, cls.gce / class_n,
+                 cls.lce / class_n, "", cls_d.ri / class_n, (cls_d.ri - cls.ri) / class_n, cls.hd / class_n, cls.h_ri / class_n);
     all.ri += cls.ri;
     all.gce += cls.gce;
     all.lce += cls.lce;
+    all.hd += cls.hd;
+    all.rm += cls.rm;
+    all.rf += cls.rf;
+    all.h_ri += cls.h_ri;
+    all.h_gce += cls.h_gce;
+    all.h_lce += cls.h_lce;
+    all.h_hd += cls.h_hd;
     all_d.ri += cls_d.ri;
     models += class_n;
   }
-  if (models)
+  if (models) {
     std::printf ("overall over %d models: 1 - RI %.3f, GCE %.3f, LCE %.3f; displaced: 1 - RI %.3f (%+.3f)\n"
                  "issue 10's targets: 1 - RI <= 0.15, displaced within +0.03\n",
                  models, all.ri / models, all.gce / models, all.lce / models, all_d.ri / models, (all_d.ri - all.ri) / models);
+    std::printf ("Hamming distance %.3f (missing %.3f, false alarm %.3f); the human segmentations against each other "
+                 "(the ceiling): 1 - RI %.3f, GCE %.3f, LCE %.3f, Hamming %.3f\n",
+                 all.hd / models, all.rm / models, all.rf / models, all.h_ri / models, all.h_gce / models, all.h_lce / models,
+                 all.h_hd / models);
+  }
   return 0;
 }

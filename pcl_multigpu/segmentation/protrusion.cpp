@@ -252,88 +252,85 @@ segmentProtrusions (const GeodesicGraph& g, const float* xyz, const ProtrusionPa
   return out;
 }
 
-double
-randIndex (const std::vector<std::int32_t>& a, const std::vector<std::int32_t>& b)
+namespace {
+
+/** \brief The contingency table of two labellings (points with a negative label in either left out):
+ *  the points of each pair of labels, of each label of a and of b, and their count. The three metrics
+ *  below are read off it. */
+struct Contingency
 {
-  // From the contingency table: agreeing pairs = C(n,2) + 2 sum_ij C(n_ij,2) - sum_i C(a_i,2) - sum_j C(b_j,2).
   std::map<std::pair<std::int32_t, std::int32_t>, double> nij;
   std::map<std::int32_t, double> ai, bj;
   double n = 0;
-  for (std::size_t i = 0; i < std::min (a.size (), b.size ()); ++i) {
-    if (a[i] < 0 || b[i] < 0) continue;
-    nij[{a[i], b[i]}] += 1;
-    ai[a[i]] += 1;
-    bj[b[i]] += 1;
-    n += 1;
+
+  Contingency (const std::vector<std::int32_t>& a, const std::vector<std::int32_t>& b)
+  {
+    for (std::size_t i = 0; i < std::min (a.size (), b.size ()); ++i) {
+      if (a[i] < 0 || b[i] < 0) continue;
+      nij[{a[i], b[i]}] += 1;
+      ai[a[i]] += 1;
+      bj[b[i]] += 1;
+      n += 1;
+    }
   }
-  if (n < 2) return 1.0;
+};
+
+} // namespace
+
+double
+randIndex (const std::vector<std::int32_t>& a, const std::vector<std::int32_t>& b)
+{
+  // Agreeing pairs = C(n,2) + 2 sum_ij C(n_ij,2) - sum_i C(a_i,2) - sum_j C(b_j,2).
+  const Contingency t (a, b);
+  if (t.n < 2) return 1.0;
   auto c2 = [] (double x) { return 0.5 * x * (x - 1); };
   double s_ij = 0, s_a = 0, s_b = 0;
-  for (const auto& kv : nij) s_ij += c2 (kv.second);
-  for (const auto& kv : ai) s_a += c2 (kv.second);
-  for (const auto& kv : bj) s_b += c2 (kv.second);
-  return (c2 (n) + 2 * s_ij - s_a - s_b) / c2 (n);
+  for (const auto& kv : t.nij) s_ij += c2 (kv.second);
+  for (const auto& kv : t.ai) s_a += c2 (kv.second);
+  for (const auto& kv : t.bj) s_b += c2 (kv.second);
+  return (c2 (t.n) + 2 * s_ij - s_a - s_b) / c2 (t.n);
 }
 
 ConsistencyError
 consistencyError (const std::vector<std::int32_t>& a, const std::vector<std::int32_t>& b)
 {
-  std::map<std::pair<std::int32_t, std::int32_t>, double> nij;
-  std::map<std::int32_t, double> ai, bj;
-  double n = 0;
-  const std::size_t m = std::min (a.size (), b.size ());
-  for (std::size_t i = 0; i < m; ++i) {
-    if (a[i] < 0 || b[i] < 0) continue;
-    nij[{a[i], b[i]}] += 1;
-    ai[a[i]] += 1;
-    bj[b[i]] += 1;
-    n += 1;
-  }
+  const Contingency t (a, b);
   ConsistencyError out;
-  if (n == 0) return out;
+  if (t.n == 0) return out;
   // Every point of cell (i, j) of the contingency table has the same two errors.
   double e12 = 0, e21 = 0, local = 0;
-  for (const auto& kv : nij) {
-    const double c = kv.second, ea = (ai[kv.first.first] - c) / ai[kv.first.first], eb = (bj[kv.first.second] - c) / bj[kv.first.second];
+  for (const auto& kv : t.nij) {
+    const double c = kv.second, ai = t.ai.at (kv.first.first), bj = t.bj.at (kv.first.second);
+    const double ea = (ai - c) / ai, eb = (bj - c) / bj;
     e12 += c * ea;
     e21 += c * eb;
     local += c * std::min (ea, eb);
   }
-  out.gce = std::min (e12, e21) / n;
-  out.lce = local / n;
+  out.gce = std::min (e12, e21) / t.n;
+  out.lce = local / t.n;
   return out;
 }
 
 HammingDistance
 hammingDistance (const std::vector<std::int32_t>& computed, const std::vector<std::int32_t>& truth)
 {
-  std::map<std::pair<std::int32_t, std::int32_t>, double> nij; // (computed, truth) -> points
-  std::map<std::int32_t, double> ci, tj;
-  double n = 0;
-  const std::size_t m = std::min (computed.size (), truth.size ());
-  for (std::size_t i = 0; i < m; ++i) {
-    if (computed[i] < 0 || truth[i] < 0) continue;
-    nij[{computed[i], truth[i]}] += 1;
-    ci[computed[i]] += 1;
-    tj[truth[i]] += 1;
-    n += 1;
-  }
+  const Contingency t (computed, truth);
   HammingDistance out;
-  if (n == 0) return out;
+  if (t.n == 0) return out;
   // D(S1 => S2) = sum over S2's parts of (its size - its largest overlap with a part of S1); d_ct:
   // D(computed => truth), d_tc: D(truth => computed).
   std::map<std::int32_t, double> best_t, best_c; // per truth part / per computed part: the largest cell
-  for (const auto& kv : nij) {
+  for (const auto& kv : t.nij) {
     double& bt = best_t[kv.first.second];
     double& bc = best_c[kv.first.first];
     bt = std::max (bt, kv.second);
     bc = std::max (bc, kv.second);
   }
   double d_ct = 0, d_tc = 0;
-  for (const auto& kv : tj) d_ct += kv.second - best_t[kv.first];
-  for (const auto& kv : ci) d_tc += kv.second - best_c[kv.first];
-  out.missing = d_tc / n;     // computed parts spanning several truth parts: boundaries missed
-  out.false_alarm = d_ct / n; // truth parts split by the computed ones: boundaries added
+  for (const auto& kv : t.bj) d_ct += kv.second - best_t[kv.first];
+  for (const auto& kv : t.ai) d_tc += kv.second - best_c[kv.first];
+  out.missing = d_tc / t.n;     // computed parts spanning several truth parts: boundaries missed
+  out.false_alarm = d_ct / t.n; // truth parts split by the computed ones: boundaries added
   out.distance = 0.5 * (out.missing + out.false_alarm);
   return out;
 }

@@ -24,43 +24,33 @@ pcl_multigpu_suite (test_geodesic pcl_multigpu::pcl_multigpu)
 # find_package(pcl_multigpu) from an installed tree, as a user's project does.
 add_test (NAME install_downstream COMMAND ${CMAKE_CURRENT_SOURCE_DIR}/install_downstream.sh ${PROJECT_BINARY_DIR} ${PROJECT_SOURCE_DIR})
 
-# The six tools against a generated matrix of bad files, bad flags and failing writes (issue 33): every bad
-# case exits 1 with one line on stderr, no signal, no hang, the input and an earlier output unchanged. CPU
-# only (PCL_MULTIGPU_DEVICES=cpu), so it runs in CI's ctest -LE gpu; about two minutes on two cores.
+# The tools' tests, CPU only (PCL_MULTIGPU_DEVICES=cpu), so that they run in CI's ctest -LE gpu.
 if (PCL_MULTIGPU_BUILD_EXAMPLES)
   find_package (Python3 COMPONENTS Interpreter)
-  if (Python3_Interpreter_FOUND)
-    add_test (NAME tools_matrix
-              COMMAND ${Python3_EXECUTABLE} ${CMAKE_CURRENT_SOURCE_DIR}/tools/tool_matrix.py $<TARGET_FILE_DIR:pcl_mg_knn>
-                      ${CMAKE_CURRENT_BINARY_DIR}/tool_matrix_work)
-  else ()
-    # Not skipped in silence: a CI without python3 says so.
-    message (WARNING "python3 not found: the test tools_matrix will fail until it is installed")
-    add_test (NAME tools_matrix COMMAND sh -c "echo 'tools_matrix needs python3, which CMake did not find' >&2; exit 1")
-  endif ()
-  set_tests_properties (tools_matrix PROPERTIES LABELS tools TIMEOUT 900 ENVIRONMENT PCL_MULTIGPU_DEVICES=cpu)
+  # A test of the tools run by a Python script of test/tools/ (the tools' folder and a work folder as its
+  # arguments), labelled tools, CPU only. Not skipped in silence where python3 is missing: it fails, saying so.
+  function (pcl_multigpu_tool_test name script timeout)
+    if (Python3_Interpreter_FOUND)
+      add_test (NAME ${name}
+                COMMAND ${Python3_EXECUTABLE} ${CMAKE_CURRENT_SOURCE_DIR}/tools/${script} $<TARGET_FILE_DIR:pcl_mg_knn>
+                        ${CMAKE_CURRENT_BINARY_DIR}/${name}_work)
+    else ()
+      message (WARNING "python3 not found: the test ${name} will fail until it is installed")
+      add_test (NAME ${name} COMMAND sh -c "echo '${name} needs python3, which CMake did not find' >&2; exit 1")
+    endif ()
+    set_tests_properties (${name} PROPERTIES LABELS tools TIMEOUT ${timeout} ENVIRONMENT PCL_MULTIGPU_DEVICES=cpu ${ARGN})
+  endfunction ()
 
+  # The six tools against a generated matrix of bad files, bad flags and failing writes (issue 33): every bad
+  # case exits 1 with one line on stderr, no signal, no hang, the input and an earlier output unchanged;
+  # about two minutes on two cores.
+  pcl_multigpu_tool_test (tools_matrix tool_matrix.py 900)
   # pcl_mg_render (issue 30) renders small generated clouds and the PNGs are checked: size, not blank, the
   # expected colours; and its bad-input lines. Skipped (77) only where it cannot run: no xvfb-run and no X
   # display (scripts/test asks setup-deps for xvfb), or the tool not built (PCL without visualization).
-  if (Python3_Interpreter_FOUND)
-    add_test (NAME tools_render
-              COMMAND ${Python3_EXECUTABLE} ${CMAKE_CURRENT_SOURCE_DIR}/tools/render_test.py $<TARGET_FILE_DIR:pcl_mg_knn>
-                      ${CMAKE_CURRENT_BINARY_DIR}/render_test_work)
-  else ()
-    add_test (NAME tools_render COMMAND sh -c "echo 'tools_render needs python3, which CMake did not find' >&2; exit 1")
-  endif ()
-  set_tests_properties (tools_render PROPERTIES LABELS tools TIMEOUT 300 SKIP_RETURN_CODE 77)
-
+  pcl_multigpu_tool_test (tools_render render_test.py 300 SKIP_RETURN_CODE 77)
   # The progress bars (issue 30, examples/tool_progress.h): redirected, the tools print their stage lines
   # alone (no '\r', no bar frame); under a pseudo-terminal every stage of more than two seconds draws its
-  # bar, at most ten frames a second. CPU only; about 40 s on two cores.
-  if (Python3_Interpreter_FOUND)
-    add_test (NAME tools_progress
-              COMMAND ${Python3_EXECUTABLE} ${CMAKE_CURRENT_SOURCE_DIR}/tools/progress_test.py $<TARGET_FILE_DIR:pcl_mg_knn>
-                      ${CMAKE_CURRENT_BINARY_DIR}/progress_test_work)
-  else ()
-    add_test (NAME tools_progress COMMAND sh -c "echo 'tools_progress needs python3, which CMake did not find' >&2; exit 1")
-  endif ()
-  set_tests_properties (tools_progress PROPERTIES LABELS tools TIMEOUT 300 ENVIRONMENT PCL_MULTIGPU_DEVICES=cpu)
+  # bar, at most ten frames a second; about 40 s on two cores.
+  pcl_multigpu_tool_test (tools_progress progress_test.py 300)
 endif ()

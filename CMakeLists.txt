@@ -50,6 +50,7 @@ configure_file (pcl_multigpu/config.h.in ${PROJECT_BINARY_DIR}/include/pcl_multi
 # The engine: PCL-free C++17 + CUDA.
 set (ENGINE_SOURCES
   pcl_multigpu/runtime/error.cpp
+  pcl_multigpu/runtime/comm.cpp
   pcl_multigpu/runtime/device_pool.cpp
   pcl_multigpu/runtime/staging.cpp
   pcl_multigpu/grid/grid.cpp

@@ -1,12 +1,16 @@
-// Device specs, the pool's threads and ranges, buffers, errors.
+// Device specs, the pool's threads and ranges, buffers, errors, the self and thread communicators.
 #include <gtest/gtest.h>
 
 #include <atomic>
+#include <chrono>
+#include <functional>
 #include <cstring>
 #include <set>
 #include <thread>
 
+#include "comm_cases.h"
 #include "pcl_multigpu/runtime/buffer.h"
+#include "pcl_multigpu/runtime/comm.h"
 #include "pcl_multigpu/runtime/device_pool.h"
 #include "pcl_multigpu/runtime/error.h"
 #include "pcl_multigpu/runtime/staging.h"
@@ -234,4 +238,124 @@ TEST (Staging, PageableAndPinnedCopiesRoundTripAtEverySize)
     }
   });
   EXPECT_EQ (bad.load (), 0);
+}
+
+namespace {
+
+/** Runs `body(comm)` on R threads, one rank of threadCommunicators(R) each; rethrows a thread's exception. */
+void
+onThreadRanks (int R, const std::function<void (Communicator&)>& body)
+{
+  const std::vector<Communicator::Ptr> comms = threadCommunicators (R);
+  FirstError error;
+  std::vector<std::thread> threads;
+  for (int r = 0; r < R; ++r)
+    threads.emplace_back ([&, r] {
+      try {
+        body (*comms[static_cast<std::size_t> (r)]);
+      } catch (...) {
+        error.capture ();
+      }
+    });
+  for (std::thread& t : threads) t.join ();
+  error.rethrow ();
+}
+
+const int kThreadRanks[] = {1, 2, 3, 5};
+
+} // namespace
+
+TEST (SelfCommunicator, EveryCollective)
+{
+  const Communicator::Ptr self = selfCommunicator ();
+  EXPECT_EQ (self->rank (), 0);
+  EXPECT_EQ (self->size (), 1);
+  comm_cases::everything (*self);
+}
+
+TEST (ThreadCommunicators, RanksAndSizes)
+{
+  EXPECT_THROW (threadCommunicators (0), InvalidArgument);
+  EXPECT_THROW (threadCommunicators (-2), InvalidArgument);
+  const std::vector<Communicator::Ptr> comms = threadCommunicators (3);
+  ASSERT_EQ (comms.size (), 3u);
+  for (int r = 0; r < 3; ++r) {
+    EXPECT_EQ (comms[r]->rank (), r);
+    EXPECT_EQ (comms[r]->size (), 3);
+  }
+}
+
+TEST (ThreadCommunicators, Allreduce)
+{
+  for (int R : kThreadRanks) onThreadRanks (R, comm_cases::allreduce);
+}
+
+TEST (ThreadCommunicators, Allgather)
+{
+  for (int R : kThreadRanks) onThreadRanks (R, comm_cases::allgather);
+}
+
+TEST (ThreadCommunicators, AlltoallvEmptyUnevenLarge)
+{
+  for (int R : kThreadRanks) onThreadRanks (R, comm_cases::alltoallv);
+}
+
+TEST (ThreadCommunicators, AlltoallvMisuseThrowsOnEveryRank)
+{
+  for (int R : kThreadRanks) onThreadRanks (R, comm_cases::alltoallvMisuse);
+}
+
+TEST (ThreadCommunicators, ExclusiveScanAndAnyRank)
+{
+  for (int R : kThreadRanks) onThreadRanks (R, comm_cases::scanAndAny);
+}
+
+TEST (ThreadCommunicators, MismatchedCollectivesThrowOnEveryRank)
+{
+  // Rank 0 reduces 3 values where the others reduce 4, then rank 0 calls barrier() where the others gather:
+  // each time every rank throws, and the group is still usable after.
+  for (int R : {2, 3, 5})
+    onThreadRanks (R, [] (Communicator& c) {
+      std::uint64_t v[4] = {1, 2, 3, 4};
+      EXPECT_THROW (c.allreduceSum (v, c.rank () == 0 ? 3 : 4), InvalidArgument);
+      int x = c.rank ();
+      std::vector<int> all (static_cast<std::size_t> (c.size ()));
+      if (c.rank () == 0)
+        EXPECT_THROW (c.barrier (), InvalidArgument);
+      else
+        EXPECT_THROW (c.allgather (&x, sizeof x, all.data ()), InvalidArgument);
+      c.allgather (&x, sizeof x, all.data ());
+      for (int r = 0; r < c.size (); ++r) EXPECT_EQ (all[static_cast<std::size_t> (r)], r);
+    });
+}
+
+TEST (ThreadCommunicators, EveryCallBlocksUntilAllRanksMadeIt)
+{
+  // Rank r sleeps r * 20 ms before each barrier and reduction: no rank leaves a call before the last has
+  // entered it, over many generations of the barrier.
+  for (int R : {2, 3, 5}) {
+    std::atomic<int> entered{0};
+    std::atomic<int> early{0};
+    onThreadRanks (R, [&] (Communicator& c) {
+      for (int round = 1; round <= 4; ++round) {
+        std::this_thread::sleep_for (std::chrono::milliseconds (20 * c.rank ()));
+        ++entered;
+        if (round % 2) {
+          c.barrier ();
+        } else {
+          std::uint64_t one = 1;
+          c.allreduceSum (&one, 1);
+          EXPECT_EQ (one, static_cast<std::uint64_t> (c.size ()));
+        }
+        if (entered.load () < round * c.size ()) ++early;
+        c.barrier (); // nobody enters the next round before all have checked this one
+      }
+    });
+    EXPECT_EQ (early.load (), 0) << R << " ranks";
+  }
+}
+
+TEST (ThreadCommunicators, EveryCollectiveInOneRun)
+{
+  for (int R : kThreadRanks) onThreadRanks (R, comm_cases::everything);
 }

@@ -44,6 +44,19 @@ find_package (OpenMP REQUIRED COMPONENTS CXX)
 find_package (Threads REQUIRED)
 find_package (Boost 1.65 REQUIRED) # headers only: Boost.Graph's max-flow in segmentation/boundary_cut.cpp
 
+# MPI (optional): runtime/comm_mpi.h, the Communicator of one rank per process, and the mpi tests.
+find_package (MPI COMPONENTS CXX)
+option (PCL_MULTIGPU_WITH_MPI "Build the MPI communicator (runtime/comm_mpi.h)" ${MPI_CXX_FOUND})
+if (PCL_MULTIGPU_WITH_MPI)
+  if (NOT MPI_CXX_FOUND)
+    message (FATAL_ERROR "PCL_MULTIGPU_WITH_MPI is ON but find_package(MPI COMPONENTS CXX) found no MPI")
+  endif ()
+  set (PCL_MULTIGPU_WITH_MPI_VALUE 1)
+else ()
+  set (PCL_MULTIGPU_WITH_MPI_VALUE 0)
+endif ()
+message (STATUS "pcl_multigpu: MPI communicator ${PCL_MULTIGPU_WITH_MPI}")
+
 configure_file (pcl_multigpu/config.h.in ${PROJECT_BINARY_DIR}/include/pcl_multigpu/config.h @ONLY)
 
 # ------------------------------------------------------------------------------------------------
@@ -79,6 +92,9 @@ set (ENGINE_SOURCES
   pcl_multigpu/segmentation/merge_step.cpp
   pcl_multigpu/icp/icp_engine.cpp
   pcl_multigpu/icp/icp_cpu.cpp)
+if (PCL_MULTIGPU_WITH_MPI)
+  list (APPEND ENGINE_SOURCES pcl_multigpu/runtime/comm_mpi.cpp)
+endif ()
 if (PCL_MULTIGPU_WITH_CUDA)
   list (APPEND ENGINE_SOURCES pcl_multigpu/runtime/cuda_api.cu pcl_multigpu/grid/grid_cuda.cu pcl_multigpu/knn/knn_cuda.cu
        pcl_multigpu/normals/normals_cuda.cu pcl_multigpu/orientation/boruvka_cuda.cu
@@ -106,6 +122,10 @@ target_compile_options (pcl_multigpu_engine PRIVATE
   # exactly as on the host (the CPU backend, FLANN, PCL): the same neighbours and distances bit for bit.
   $<$<COMPILE_LANGUAGE:CUDA>:--expt-relaxed-constexpr -lineinfo --fmad=false>)
 target_link_libraries (pcl_multigpu_engine PRIVATE OpenMP::OpenMP_CXX Threads::Threads Boost::headers)
+if (PCL_MULTIGPU_WITH_MPI)
+  # PUBLIC: the installed comm_mpi.h includes <mpi.h> (MPI_Comm is in its signatures).
+  target_link_libraries (pcl_multigpu_engine PUBLIC MPI::MPI_CXX)
+endif ()
 if (PCL_MULTIGPU_WITH_CUDA)
   target_link_libraries (pcl_multigpu_engine PRIVATE CUDA::cudart)
   set_target_properties (pcl_multigpu_engine PROPERTIES CUDA_SEPARABLE_COMPILATION OFF)
@@ -134,8 +154,13 @@ install (TARGETS pcl_multigpu_engine pcl_multigpu EXPORT pcl_multigpuTargets
   LIBRARY DESTINATION ${CMAKE_INSTALL_LIBDIR}
   ARCHIVE DESTINATION ${CMAKE_INSTALL_LIBDIR}
   RUNTIME DESTINATION ${CMAKE_INSTALL_BINDIR})
+if (PCL_MULTIGPU_WITH_MPI)
+  set (_skip_headers "")
+else ()
+  set (_skip_headers PATTERN comm_mpi.h EXCLUDE) # nothing to link it to
+endif ()
 install (DIRECTORY pcl_multigpu/ DESTINATION ${CMAKE_INSTALL_INCLUDEDIR}/pcl_multigpu
-  FILES_MATCHING PATTERN "*.h")
+  FILES_MATCHING PATTERN "*.h" ${_skip_headers})
 install (FILES ${PROJECT_BINARY_DIR}/include/pcl_multigpu/config.h DESTINATION ${CMAKE_INSTALL_INCLUDEDIR}/pcl_multigpu)
 install (DIRECTORY include/pcl DESTINATION ${CMAKE_INSTALL_INCLUDEDIR} FILES_MATCHING PATTERN "*.h" PATTERN "*.hpp")
 include (CMakePackageConfigHelpers)

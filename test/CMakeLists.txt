@@ -21,6 +21,31 @@ pcl_multigpu_suite (test_registration pcl_multigpu::pcl_multigpu pcl_io)
 pcl_multigpu_suite (test_smoothing pcl_multigpu::pcl_multigpu)
 pcl_multigpu_suite (test_geodesic pcl_multigpu::pcl_multigpu)
 
+# MPI programs (label mpi; built with PCL_MULTIGPU_WITH_MPI only): pcl_multigpu_mpi_suite (name target)
+# registers ${name}_np1 .. ${name}_np4, each running the built target under mpiexec with that many ranks
+# (--oversubscribe: more ranks than cores, as on CI's two). The target (an executable with its own main,
+# e.g. an MpiSession) is to exit non-zero on every rank when a test failed on any.
+if (PCL_MULTIGPU_WITH_MPI)
+  function (pcl_multigpu_mpi_suite name target)
+    foreach (np 1 2 3 4)
+      add_test (NAME ${name}_np${np}
+                COMMAND ${MPIEXEC_EXECUTABLE} ${MPIEXEC_NUMPROC_FLAG} ${np} --oversubscribe ${MPIEXEC_PREFLAGS}
+                        $<TARGET_FILE:${target}> ${MPIEXEC_POSTFLAGS}
+                WORKING_DIRECTORY ${PROJECT_SOURCE_DIR})
+      # Open MPI 4.1 refuses to start as root (containers, CI) unless both OMPI_ALLOW_RUN_AS_ROOT variables
+      # are set; they do nothing for other users. Shared-memory messages go without CMA's single copy
+      # (process_vm_readv), which a container's seccomp profile may refuse ("Read -1, expected N, errno = 1",
+      # open-mpi/ompi#4948): one more copy, and no dependence on the container's ptrace rights.
+      set_tests_properties (${name}_np${np} PROPERTIES LABELS mpi TIMEOUT 300 ENVIRONMENT
+        "OMPI_ALLOW_RUN_AS_ROOT=1;OMPI_ALLOW_RUN_AS_ROOT_CONFIRM=1;OMPI_MCA_btl_vader_single_copy_mechanism=none")
+    endforeach ()
+  endfunction ()
+
+  add_executable (test_mpi test_mpi.cpp)
+  target_link_libraries (test_mpi PRIVATE pcl_multigpu::engine MPI::MPI_CXX GTest::gtest)
+  pcl_multigpu_mpi_suite (test_mpi test_mpi)
+endif ()
+
 # find_package(pcl_multigpu) from an installed tree, as a user's project does.
 add_test (NAME install_downstream COMMAND ${CMAKE_CURRENT_SOURCE_DIR}/install_downstream.sh ${PROJECT_BINARY_DIR} ${PROJECT_SOURCE_DIR})
 

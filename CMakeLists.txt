@@ -69,9 +69,11 @@ set (ENGINE_SOURCES
   pcl_multigpu/grid/grid.cpp
   pcl_multigpu/grid/grid_cpu.cpp
   pcl_multigpu/grid/host_grid.cpp
+  pcl_multigpu/grid/partition.cpp
   pcl_multigpu/knn/host_knn.cpp
   pcl_multigpu/knn/knn_index.cpp
   pcl_multigpu/knn/knn_cpu.cpp
+  pcl_multigpu/knn/partitioned_knn.cpp
   pcl_multigpu/normals/normal_estimation.cpp
   pcl_multigpu/normals/normals_cpu.cpp
   pcl_multigpu/orientation/normal_orientation.cpp

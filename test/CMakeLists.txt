@@ -14,6 +14,7 @@ endfunction ()
 
 pcl_multigpu_suite (test_runtime pcl_multigpu::engine OpenMP::OpenMP_CXX)
 pcl_multigpu_suite (test_knn pcl_multigpu::engine)
+pcl_multigpu_suite (test_partition pcl_multigpu::engine)
 pcl_multigpu_suite (test_orientation pcl_multigpu::engine)
 pcl_multigpu_suite (test_kd_search pcl_multigpu::pcl_multigpu pcl_io pcl_segmentation pcl_surface OpenMP::OpenMP_CXX)
 pcl_multigpu_suite (test_normals pcl_multigpu::pcl_multigpu pcl_io)

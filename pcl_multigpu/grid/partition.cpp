@@ -1,0 +1,263 @@
+#include "pcl_multigpu/grid/partition.h"
+
+#include <algorithm>
+#include <cmath>
+#include <limits>
+#include <string>
+
+#include "pcl_multigpu/grid/device_grid.h"
+#include "pcl_multigpu/grid/grid_cpu.h"
+#include "pcl_multigpu/runtime/error.h"
+
+namespace pcl {
+namespace multigpu {
+
+namespace {
+
+constexpr int kSketchBits = 14; // 16,384 registers: about 0.8% standard error on the distinct count
+
+std::uint64_t
+mix64 (std::uint64_t x)
+{
+  // splitmix64's finaliser: every key bit reaches every hash bit.
+  x += 0x9e3779b97f4a7c15ull;
+  x = (x ^ (x >> 30)) * 0xbf58476d1ce4e5b9ull;
+  x = (x ^ (x >> 27)) * 0x94d049bb133111ebull;
+  return x ^ (x >> 31);
+}
+
+/** \brief Distinct cell keys over every rank, by a HyperLogLog sketch: registers merged by maximum, so
+ *  the estimate is the same on every rank and for every split of the points. */
+double
+distinctKeys (const std::vector<std::uint64_t>& keys, Communicator& comm)
+{
+  const std::size_t m = std::size_t (1) << kSketchBits;
+  std::vector<double> reg (m, 0.0);
+#pragma omp parallel
+  {
+    std::vector<std::uint8_t> mine (m, 0);
+#pragma omp for nowait schedule(static)
+    for (std::int64_t i = 0; i < static_cast<std::int64_t> (keys.size ()); ++i) {
+      const std::uint64_t h = mix64 (keys[static_cast<std::size_t> (i)]);
+      const std::size_t j = static_cast<std::size_t> (h >> (64 - kSketchBits));
+      const std::uint64_t rest = (h << kSketchBits) | (std::uint64_t (1) << (kSketchBits - 1)); // never 0
+      std::uint8_t rho = 1;
+      for (std::uint64_t b = std::uint64_t (1) << 63; !(rest & b); b >>= 1) ++rho;
+      mine[j] = std::max (mine[j], rho);
+    }
+#pragma omp critical
+    for (std::size_t j = 0; j < m; ++j) reg[j] = std::max (reg[j], static_cast<double> (mine[j]));
+  }
+  comm.allreduceMax (reg.data (), m);
+  double sum = 0.0;
+  std::size_t zeros = 0;
+  for (double r : reg) {
+    sum += std::ldexp (1.0, -static_cast<int> (r));
+    zeros += r == 0.0;
+  }
+  const double md = static_cast<double> (m);
+  const double estimate = 0.7213 / (1.0 + 1.079 / md) * md * md / sum;
+  if (estimate <= 2.5 * md && zeros > 0) return md * std::log (md / static_cast<double> (zeros)); // linear counting
+  return estimate;
+}
+
+/** \brief The Morton keys of the valid points' cells (in input order, invalid points left out). */
+std::vector<std::uint64_t>
+cellKeys (const char* base, std::size_t n, std::size_t stride, const GridView& v, std::size_t n_valid_local)
+{
+  std::vector<std::uint64_t> keys;
+  keys.reserve (n_valid_local);
+  for (std::size_t i = 0; i < n; ++i) {
+    const float* p = detail::pointAt (base, stride, i);
+    if (finite3 (p[0], p[1], p[2])) keys.push_back (v.pointKey (p[0], p[1], p[2]));
+  }
+  return keys;
+}
+
+/** \brief One cut still being searched: its target count, the key interval it lies in (2^bits keys from
+ *  start) and the points below that interval. */
+struct PendingCut
+{
+  int j;
+  std::uint64_t target;
+  std::uint64_t start;
+  int bits;
+  std::uint64_t before;
+};
+
+/** \brief The cut keys for parts of equal count, from histograms of the keys refined where a cut falls
+ *  (4,096 buckets a round, one collective sum a round). A cut lands on a bucket edge once its bucket holds
+ *  at most `tolerance` points or a single key, at the edge nearer its target. */
+std::vector<std::uint64_t>
+cutKeys (const std::vector<std::uint64_t>& keys, int key_bits, std::uint64_t n_valid, int parts, Communicator& comm)
+{
+  constexpr int kBucketBits = 12;
+  std::vector<std::uint64_t> first (static_cast<std::size_t> (parts) + 1, 0);
+  first.back () = std::numeric_limits<std::uint64_t>::max ();
+  const std::uint64_t tolerance = std::max<std::uint64_t> (1, n_valid / static_cast<std::uint64_t> (parts) / 256);
+  std::vector<PendingCut> pending;
+  for (int j = 1; j < parts; ++j)
+    pending.push_back ({j, static_cast<std::uint64_t> (static_cast<double> (n_valid) * j / parts), 0, key_bits, 0});
+  while (!pending.empty ()) {
+    const int bits = pending.front ().bits; // every pending cut is at the same depth
+    const int b = std::min (bits, kBucketBits);
+    const int shift = bits - b;
+    std::vector<std::uint64_t> starts;
+    for (const PendingCut& c : pending)
+      if (starts.empty () || starts.back () != c.start) starts.push_back (c.start);
+    const std::size_t buckets = std::size_t (1) << b;
+    std::vector<std::uint64_t> hist (starts.size () * buckets, 0);
+    const std::uint64_t span = bits >= 64 ? 0 : (std::uint64_t (1) << bits); // 0: the whole key space
+#pragma omp parallel
+    {
+      std::vector<std::uint64_t> mine (hist.size (), 0);
+#pragma omp for nowait schedule(static)
+      for (std::int64_t i = 0; i < static_cast<std::int64_t> (keys.size ()); ++i) {
+        const std::uint64_t key = keys[static_cast<std::size_t> (i)];
+        const auto it = std::upper_bound (starts.begin (), starts.end (), key);
+        if (it == starts.begin ()) continue;
+        const std::size_t s = static_cast<std::size_t> (it - starts.begin ()) - 1;
+        const std::uint64_t off = key - starts[s];
+        if (span != 0 && off >= span) continue;
+        ++mine[s * buckets + static_cast<std::size_t> (off >> shift)];
+      }
+#pragma omp critical
+      for (std::size_t j = 0; j < hist.size (); ++j) hist[j] += mine[j];
+    }
+    comm.allreduceSum (hist.data (), hist.size ());
+    std::vector<PendingCut> next;
+    for (const PendingCut& c : pending) {
+      const std::size_t s = static_cast<std::size_t> (std::lower_bound (starts.begin (), starts.end (), c.start) - starts.begin ());
+      const std::uint64_t* h = hist.data () + s * buckets;
+      std::uint64_t below = c.before;
+      std::size_t u = 0;
+      while (u + 1 < buckets && below + h[u] < c.target) below += h[u++];
+      const std::uint64_t lo = c.start + (static_cast<std::uint64_t> (u) << shift);
+      if (h[u] <= tolerance || shift == 0) {
+        const std::uint64_t hi = lo + (std::uint64_t (1) << shift);
+        first[static_cast<std::size_t> (c.j)] = (c.target - below) * 2 <= h[u] ? lo : hi;
+      } else {
+        next.push_back ({c.j, c.target, lo, shift, below});
+      }
+    }
+    pending.swap (next);
+  }
+  for (std::size_t j = 1; j < first.size (); ++j) first[j] = std::max (first[j], first[j - 1]);
+  return first;
+}
+
+} // namespace
+
+GridView
+SpatialPartition::view () const
+{
+  return GridView::of (grid_, nullptr, nullptr, nullptr, 0, nullptr, 0);
+}
+
+SpatialPartition
+SpatialPartition::make (const float* xyz, std::size_t n, std::size_t stride, int parts, double points_per_cell, Communicator& comm)
+{
+  if (parts < 1) throw InvalidArgument ("pcl_multigpu: a spatial partition needs at least one part, got " + std::to_string (parts));
+  if (stride < 3 * sizeof (float) || stride % sizeof (float) != 0)
+    throw InvalidArgument ("pcl_multigpu: point stride must be a multiple of 4 bytes and at least 12, got " + std::to_string (stride));
+  const bool bad = n > 0 && !xyz;
+  if (comm.anyRank (bad)) throw InvalidArgument ("pcl_multigpu: a rank gave a null point array to a spatial partition");
+  const char* base = reinterpret_cast<const char*> (xyz);
+  float bmin[3], bmax[3];
+  std::size_t n_local = 0;
+  detail::hostBoundingBox (base, n, stride, bmin, bmax, n_local);
+  double lo[3], hi[3];
+  for (int a = 0; a < 3; ++a) {
+    lo[a] = n_local ? bmin[a] : INFINITY;
+    hi[a] = n_local ? bmax[a] : -INFINITY;
+  }
+  comm.allreduceMin (lo, 3);
+  comm.allreduceMax (hi, 3);
+  std::uint64_t n_valid = n_local;
+  comm.allreduceSum (&n_valid, 1);
+
+  SpatialPartition sp;
+  sp.n_valid_ = n_valid;
+  sp.part_sizes_.assign (static_cast<std::size_t> (parts), 0);
+  sp.first_key_.assign (static_cast<std::size_t> (parts) + 1, 0);
+  sp.first_key_.back () = std::numeric_limits<std::uint64_t>::max ();
+  if (n_valid == 0) return sp;
+  for (int a = 0; a < 3; ++a) {
+    bmin[a] = static_cast<float> (lo[a]);
+    bmax[a] = static_cast<float> (hi[a]);
+  }
+  const double m = points_per_cell > 0.0 ? points_per_cell : 16.0;
+  sp.grid_ = makeGridParams (bmin, bmax, static_cast<std::size_t> (n_valid), m, 0.0);
+  std::vector<std::uint64_t> keys = cellKeys (base, n, stride, sp.view (), n_local);
+  // The kNN grid's surface rule (refineFactor), at most twice: occupancy from the sketch's count.
+  for (int round = 0; round < 2; ++round) {
+    sp.occupied_ = distinctKeys (keys, comm);
+    const double f = refineFactor (sp.grid_, static_cast<std::size_t> (std::llround (std::max (1.0, sp.occupied_))), m);
+    if (f == 1.0) break;
+    sp.grid_ = rescaleGrid (sp.grid_, f);
+    keys = cellKeys (base, n, stride, sp.view (), n_local);
+  }
+  sp.first_key_ = cutKeys (keys, 3 * std::max (1, mortonBitsPerAxis (sp.grid_)), n_valid, parts, comm);
+  for (const std::uint64_t key : keys) ++sp.part_sizes_[static_cast<std::size_t> (sp.ownerOfKey (key))];
+  comm.allreduceSum (sp.part_sizes_.data (), sp.part_sizes_.size ());
+  return sp;
+}
+
+int
+SpatialPartition::ownerOfKey (std::uint64_t key) const
+{
+  const auto it = std::upper_bound (first_key_.begin (), first_key_.end () - 1, key);
+  const int p = static_cast<int> (it - first_key_.begin ()) - 1;
+  return std::max (0, std::min (p, parts () - 1));
+}
+
+int
+SpatialPartition::ownerOfPoint (float x, float y, float z) const
+{
+  return ownerOfKey (view ().pointKey (x, y, z));
+}
+
+int
+SpatialPartition::haloParts (float x, float y, float z, int* out) const
+{
+  if (parts () == 1) return 0;
+  const GridView v = view ();
+  const std::uint32_t c[3] = {v.pointCell (x, 0), v.pointCell (y, 1), v.pointCell (z, 2)};
+  std::uint32_t c0[3], c1[3];
+  for (int a = 0; a < 3; ++a) {
+    c0[a] = c[a] > 0 ? c[a] - 1 : 0;
+    c1[a] = c[a] + 1 < static_cast<std::uint32_t> (grid_.dims[a]) ? c[a] + 1 : c[a];
+  }
+  const int own = ownerOfKey (mortonEncode (c[0], c[1], c[2]));
+  // A Morton key grows with each coordinate, so the 27 keys lie between the block's two corners' keys:
+  // when one partition owns both, it owns them all (the case of every point away from a cut).
+  if (ownerOfKey (mortonEncode (c0[0], c0[1], c0[2])) == own && ownerOfKey (mortonEncode (c1[0], c1[1], c1[2])) == own) return 0;
+  int count = 0;
+  for (std::uint32_t zz = c0[2]; zz <= c1[2]; ++zz)
+    for (std::uint32_t yy = c0[1]; yy <= c1[1]; ++yy)
+      for (std::uint32_t xx = c0[0]; xx <= c1[0]; ++xx) {
+        const int p = ownerOfKey (mortonEncode (xx, yy, zz));
+        if (p == own || std::find (out, out + count, p) != out + count) continue;
+        out[count++] = p;
+      }
+  std::sort (out, out + count);
+  return count;
+}
+
+float
+SpatialPartition::coveredBound2 (const float q[3]) const
+{
+  if (parts () == 1 || n_valid_ == 0) return INFINITY;
+  const GridView v = view ();
+  std::int32_t c0[3], c1[3];
+  for (int a = 0; a < 3; ++a) {
+    const std::int32_t c = static_cast<std::int32_t> (v.pointCell (q[a], a));
+    c0[a] = c - 1;
+    c1[a] = c + 1;
+  }
+  bool exhausted = false;
+  return v.outsideLowerBound2 (q, c0, c1, exhausted);
+}
+
+} // namespace multigpu
+} // namespace pcl

@@ -1,0 +1,568 @@
+#include "pcl_multigpu/knn/partitioned_knn.h"
+
+#include <algorithm>
+#include <cmath>
+#include <cstring>
+#include <mutex>
+#include <numeric>
+#include <string>
+
+#include "pcl_multigpu/grid/device_grid.h"
+#include "pcl_multigpu/grid/grid_cpu.h"
+#include "pcl_multigpu/knn/knn_index.h"
+#include "pcl_multigpu/runtime/error.h"
+#include "pcl_multigpu/runtime/trace.h"
+
+namespace pcl {
+namespace multigpu {
+
+namespace {
+
+/// Device bytes a reference point costs while a partition's index is built and held (CUDA's peak: the
+/// upload, the sorted GridPoint copy, the keys and the sort's double buffers; the CPU backend needs less).
+constexpr double kIndexBytesPerPoint = 64.0;
+/// A halo copy's flag in PointRecord::part.
+constexpr std::int32_t kHaloFlag = 1 << 30;
+
+/** \brief A point on its way to a partition: build()'s all-to-all record (24 bytes). */
+struct PointRecord
+{
+  float x, y, z;
+  std::int32_t part; ///< global partition id, | kHaloFlag for a halo copy
+  std::int64_t gidx;
+};
+static_assert (sizeof (PointRecord) == 24, "PointRecord is sent as bytes");
+
+/** \brief A query on its way to a partition (32 bytes). */
+struct QueryRecord
+{
+  float x, y, z;
+  std::int32_t part;   ///< global partition id
+  std::uint64_t pos;   ///< its row at the origin
+  std::int32_t origin; ///< the rank that asked
+  std::int32_t pad;
+};
+static_assert (sizeof (QueryRecord) == 32, "QueryRecord is sent as bytes");
+
+/** \brief The head of a row on its way back to the rank that asked: then count global indices (int64)
+ *  and count squared distances (float, padded to 8 bytes). */
+struct RowRecord
+{
+  std::uint64_t pos;
+  std::int32_t count;
+  std::int32_t pad;
+};
+
+template <typename T>
+void
+append (std::vector<char>& buf, const T& v)
+{
+  const std::size_t at = buf.size ();
+  buf.resize (at + sizeof (T));
+  std::memcpy (buf.data () + at, &v, sizeof (T));
+}
+
+template <typename T>
+T
+readAt (const std::vector<char>& buf, std::size_t& at)
+{
+  T v;
+  std::memcpy (&v, buf.data () + at, sizeof (T));
+  at += sizeof (T);
+  return v;
+}
+
+/** \brief A row entry in the merge order: (squared distance, global index). */
+bool
+entryLess (float da, std::int64_t ga, float db, std::int64_t gb)
+{
+  const std::uint32_t a = floatBits (da), b = floatBits (db);
+  return a != b ? a < b : ga < gb;
+}
+
+/** \brief Merge n sorted entries (g, d) into a row of width w holding count sorted entries, keeping the w
+ *  smallest, each global index once. */
+void
+mergeRow (std::int64_t* row_g, float* row_d, std::int32_t& count, int w, const std::int64_t* g, const float* d, int n)
+{
+  std::vector<std::int64_t> mg;
+  std::vector<float> md;
+  mg.reserve (static_cast<std::size_t> (count + n));
+  md.reserve (static_cast<std::size_t> (count + n));
+  int a = 0, b = 0;
+  while ((a < count || b < n) && static_cast<int> (mg.size ()) < w) {
+    bool take_a;
+    if (a == count) take_a = false;
+    else if (b == n) take_a = true;
+    else take_a = !entryLess (d[b], g[b], row_d[a], row_g[a]);
+    const std::int64_t gi = take_a ? row_g[a] : g[b];
+    const float di = take_a ? row_d[a] : d[b];
+    if (take_a) ++a;
+    else ++b;
+    if (!mg.empty () && mg.back () == gi && floatBits (md.back ()) == floatBits (di)) continue; // a halo copy seen twice
+    mg.push_back (gi);
+    md.push_back (di);
+  }
+  count = static_cast<std::int32_t> (mg.size ());
+  for (int j = 0; j < w; ++j) {
+    row_g[j] = j < count ? mg[static_cast<std::size_t> (j)] : -1;
+    row_d[j] = j < count ? md[static_cast<std::size_t> (j)] : INFINITY;
+  }
+}
+
+} // namespace
+
+/** \brief One of this rank's partitions: its own points and its halo, in ascending global index (so that
+ *  its index's ties, by local index, fall as the global ones), and its index when built. */
+struct PartitionedKnnIndex::Part
+{
+  int id = 0;
+  std::vector<float> xyz;
+  std::vector<std::int64_t> gidx;
+  std::vector<std::uint8_t> owned;
+  std::uint64_t n_owned = 0;
+  std::unique_ptr<KnnIndex> index;
+
+  void
+  add (float x, float y, float z, std::int64_t g, bool own)
+  {
+    xyz.insert (xyz.end (), {x, y, z});
+    gidx.push_back (g);
+    owned.push_back (own ? 1 : 0);
+    n_owned += own;
+  }
+
+  /** \brief Into ascending global index (the records came from several ranks). */
+  void
+  sortByIndex ()
+  {
+    if (std::is_sorted (gidx.begin (), gidx.end ())) return;
+    std::vector<std::size_t> order (gidx.size ());
+    std::iota (order.begin (), order.end (), std::size_t (0));
+    std::sort (order.begin (), order.end (), [&] (std::size_t a, std::size_t b) { return gidx[a] < gidx[b]; });
+    std::vector<float> x2 (xyz.size ());
+    std::vector<std::int64_t> g2 (gidx.size ());
+    std::vector<std::uint8_t> o2 (owned.size ());
+    for (std::size_t j = 0; j < order.size (); ++j) {
+      std::memcpy (&x2[3 * j], &xyz[3 * order[j]], 3 * sizeof (float));
+      g2[j] = gidx[order[j]];
+      o2[j] = owned[order[j]];
+    }
+    xyz.swap (x2);
+    gidx.swap (g2);
+    owned.swap (o2);
+  }
+};
+
+/** \brief The queries that one search round gives each of this rank's partitions, and their rows (the
+ *  partition's local indices). */
+struct PartitionedKnnIndex::Round
+{
+  struct Job
+  {
+    std::vector<float> xyz;
+    std::vector<std::int32_t> origin;
+    std::vector<std::uint64_t> pos;
+    /// The queries are the partition's own points, in order: the rows come from selfKnnInto() over all its
+    /// points (halo included: no query upload or sort), query q's row at row_of[q].
+    bool self = false;
+    std::vector<std::uint32_t> row_of;
+    int width = 0;
+    std::vector<std::int32_t> idx;
+    std::vector<float> d2;
+    std::vector<std::int32_t> counts;
+
+    /** \brief Query q's row among the results. */
+    std::size_t row (std::size_t q) const { return self ? row_of[q] : q; }
+
+    void
+    add (const float* q, std::int32_t from, std::uint64_t at)
+    {
+      xyz.insert (xyz.end (), q, q + 3);
+      origin.push_back (from);
+      pos.push_back (at);
+    }
+  };
+  std::vector<Job> jobs;
+};
+
+PartitionedKnnIndex::PartitionedKnnIndex (DevicePool::Ptr pool, Communicator::Ptr comm)
+  : pool_ (pool ? std::move (pool) : defaultDevicePool ()), comm_ (comm ? std::move (comm) : selfCommunicator ())
+{
+  for (std::size_t i = 0; i < pool_->size (); ++i) device_pools_.push_back (std::make_shared<DevicePool> (std::vector<Device>{pool_->device (i)}));
+}
+
+PartitionedKnnIndex::~PartitionedKnnIndex () = default;
+
+void
+PartitionedKnnIndex::build (const float* xyz, std::size_t n, std::size_t stride, int k_hint)
+{
+  const double t0 = detail::nowMs ();
+  const bool bad = stride < 3 * sizeof (float) || stride % sizeof (float) != 0 || (n > 0 && !xyz) || n >= static_cast<std::size_t> (INT32_MAX);
+  if (comm_->anyRank (bad))
+    throw InvalidArgument ("pcl_multigpu: PartitionedKnnIndex::build: a rank gave a null array, a bad stride (a multiple of 4 bytes, at "
+                           "least 12) or more than 2^31 - 1 points");
+  const int R = comm_->size (), me = comm_->rank ();
+  std::vector<std::uint64_t> counts (static_cast<std::size_t> (R));
+  const std::uint64_t mine = n;
+  comm_->allgather (&mine, sizeof mine, counts.data ());
+  rank_offsets_.assign (static_cast<std::size_t> (R) + 1, 0);
+  for (int r = 0; r < R; ++r) rank_offsets_[static_cast<std::size_t> (r) + 1] = rank_offsets_[static_cast<std::size_t> (r)] + counts[static_cast<std::size_t> (r)];
+  offset_ = rank_offsets_[static_cast<std::size_t> (me)];
+  n_global_ = rank_offsets_.back ();
+  n_local_ = n;
+  k_hint_ = std::max (1, k_hint);
+
+  // Partitions of each rank: the devices, or as many more as the memory asks (the same on every rank).
+  const std::size_t D = pool_->size ();
+  budget_ = options_.device_memory;
+  if (budget_ == 0) {
+    budget_ = ~std::size_t (0);
+    for (std::size_t i = 0; i < D; ++i) budget_ = std::min (budget_, static_cast<std::size_t> (0.7 * static_cast<double> (pool_->freeMemory (i))));
+  }
+  double ppr = options_.parts_per_rank;
+  if (ppr <= 0) {
+    // The index of a partition within half the budget (the rest for its queries), the halo counted as 15%.
+    const double per_part = static_cast<double> (budget_) / 2.0 / kIndexBytesPerPoint;
+    const double need = std::ceil (1.15 * static_cast<double> (n_global_) / R / std::max (1.0, per_part));
+    ppr = static_cast<double> (D) * std::max (1.0, std::ceil (need / static_cast<double> (D)));
+  }
+  comm_->allreduceMax (&ppr, 1);
+  const int parts_per_rank = static_cast<int> (ppr);
+  const double m = options_.points_per_cell > 0.0 ? options_.points_per_cell : std::max (16.0, static_cast<double> (k_hint_));
+  partition_ = SpatialPartition::make (xyz, n, stride, R * parts_per_rank, m, *comm_);
+
+  // Each valid point to its owner and to the partitions whose cells touch its cell (the halo).
+  parts_.clear ();
+  for (int j = 0; j < parts_per_rank; ++j) {
+    parts_.push_back (std::make_unique<Part> ());
+    parts_.back ()->id = me * parts_per_rank + j;
+  }
+  std::vector<std::vector<char>> send (static_cast<std::size_t> (R)), recv;
+  const char* base = reinterpret_cast<const char*> (xyz);
+  auto emit = [&] (const float* p, std::int64_t g, int part, bool halo) {
+    const int r = part / parts_per_rank;
+    if (r == me) parts_[static_cast<std::size_t> (part % parts_per_rank)]->add (p[0], p[1], p[2], g, !halo);
+    else append (send[static_cast<std::size_t> (r)], PointRecord{p[0], p[1], p[2], halo ? (part | kHaloFlag) : part, g});
+  };
+  int halo[kMaxHaloParts];
+  for (std::size_t i = 0; i < n; ++i) {
+    const float* p = detail::pointAt (base, stride, i);
+    if (!finite3 (p[0], p[1], p[2])) continue;
+    const std::int64_t g = static_cast<std::int64_t> (offset_ + i);
+    emit (p, g, partition_.ownerOfPoint (p[0], p[1], p[2]), false);
+    const int nh = partition_.haloParts (p[0], p[1], p[2], halo);
+    for (int h = 0; h < nh; ++h) emit (p, g, halo[h], true);
+  }
+  stats_ = PartitionStats{};
+  for (const auto& s : send) stats_.build_bytes_sent += s.size ();
+  comm_->alltoallv (send, recv);
+  send.clear ();
+  for (const auto& buf : recv)
+    for (std::size_t at = 0; at + sizeof (PointRecord) <= buf.size ();) {
+      const PointRecord rec = readAt<PointRecord> (buf, at);
+      const int part = rec.part & ~kHaloFlag;
+      parts_[static_cast<std::size_t> (part % parts_per_rank)]->add (rec.x, rec.y, rec.z, rec.gidx, !(rec.part & kHaloFlag));
+    }
+  recv.clear ();
+
+  // Each partition's box of its own points, on every rank (the forwarding's test).
+  std::vector<float> boxes (6 * static_cast<std::size_t> (parts_per_rank));
+  for (int j = 0; j < parts_per_rank; ++j) {
+    Part& part = *parts_[static_cast<std::size_t> (j)];
+    part.sortByIndex ();
+    float* b = &boxes[6 * static_cast<std::size_t> (j)];
+    for (int a = 0; a < 3; ++a) {
+      b[a] = INFINITY;
+      b[3 + a] = -INFINITY;
+    }
+    for (std::size_t t = 0; t < part.gidx.size (); ++t) {
+      if (!part.owned[t]) continue;
+      for (int a = 0; a < 3; ++a) {
+        b[a] = std::min (b[a], part.xyz[3 * t + a]);
+        b[3 + a] = std::max (b[3 + a], part.xyz[3 * t + a]);
+      }
+    }
+    stats_.owned_points += part.n_owned;
+    stats_.halo_points += part.gidx.size () - part.n_owned;
+    stats_.largest_part = std::max<std::uint64_t> (stats_.largest_part, part.gidx.size ());
+  }
+  part_boxes_.assign (6 * static_cast<std::size_t> (R * parts_per_rank), 0.f);
+  comm_->allgather (boxes.data (), boxes.size () * sizeof (float), part_boxes_.data ());
+
+  // Resident when every device holds its partitions' indexes within half its budget; else they stream.
+  std::vector<double> held (D, 0.0);
+  for (int j = 0; j < parts_per_rank; ++j) held[static_cast<std::size_t> (j) % D] += kIndexBytesPerPoint * static_cast<double> (parts_[static_cast<std::size_t> (j)]->gidx.size ());
+  resident_ = *std::max_element (held.begin (), held.end ()) <= static_cast<double> (budget_) / 2.0;
+  if (resident_)
+    pool_->run ([&] (std::size_t d) {
+      for (std::size_t j = d; j < parts_.size (); j += D) partIndex (*parts_[j], d);
+    });
+  stats_.parts = R * parts_per_rank;
+  stats_.parts_per_rank = parts_per_rank;
+  stats_.resident = resident_;
+  stats_.build_ms = detail::nowMs () - t0;
+  detail::trace ("PartitionedKnnIndex::build: rank %d of %d, %d partitions (%d here, %s), %llu own + %llu halo points, %.1f ms", me, R,
+                 stats_.parts, parts_per_rank, resident_ ? "resident" : "streamed", static_cast<unsigned long long> (stats_.owned_points),
+                 static_cast<unsigned long long> (stats_.halo_points), stats_.build_ms);
+}
+
+KnnIndex&
+PartitionedKnnIndex::partIndex (Part& part, std::size_t device)
+{
+  if (!part.index) {
+    auto index = std::make_unique<KnnIndex> (device_pools_[device]);
+    KnnOptions o = options_.knn;
+    const double held = kIndexBytesPerPoint * static_cast<double> (part.gidx.size ());
+    o.memory_budget = static_cast<std::size_t> (std::max (static_cast<double> (budget_) - held, static_cast<double> (budget_) / 4.0));
+    index->setOptions (o);
+    index->build (part.xyz.data (), part.gidx.size (), 3 * sizeof (float), k_hint_);
+    part.index = std::move (index);
+  }
+  return *part.index;
+}
+
+void
+PartitionedKnnIndex::runRound (Round& round, int width, float radius, const std::function<void (std::size_t, Round&)>& deliver)
+{
+  const std::size_t D = pool_->size ();
+  pool_->run ([&] (std::size_t d) {
+    for (std::size_t j = d; j < parts_.size (); j += D) {
+      Round::Job& job = round.jobs[j];
+      const std::size_t nq = job.pos.size ();
+      if (nq == 0) continue;
+      Part& part = *parts_[j];
+      const std::size_t rows = job.self ? part.gidx.size () : nq;
+      job.counts.assign (rows, 0);
+      job.width = 0;
+      if (!part.gidx.empty ()) {
+        KnnIndex& index = partIndex (part, d);
+        job.width = index.rowWidth (width);
+        job.idx.resize (rows * static_cast<std::size_t> (job.width));
+        job.d2.resize (rows * static_cast<std::size_t> (job.width));
+        const KnnOutput to{job.idx.data (), job.d2.data (), job.counts.data ()};
+        if (job.width > 0 && job.self) index.selfKnnInto (width, to, radius);
+        else if (job.width > 0) index.knnInto (job.xyz.data (), nq, 3 * sizeof (float), width, to, radius);
+      }
+      if (!resident_) part.index.reset (); // out of core: the device's memory back for the next partition
+      deliver (j, round);
+      Round::Job done;
+      std::swap (job, done); // its memory back too
+    }
+  });
+}
+
+namespace {
+
+/** \brief Append one row (global indices, then distances) to a reply buffer. */
+void
+appendRow (std::vector<char>& buf, std::uint64_t pos, int c, const std::int64_t* g, const float* d)
+{
+  append (buf, RowRecord{pos, c, 0});
+  const std::size_t at = buf.size ();
+  buf.resize (at + static_cast<std::size_t> (c) * sizeof (std::int64_t) + static_cast<std::size_t> ((c + 1) / 2 * 2) * sizeof (float), 0);
+  std::memcpy (buf.data () + at, g, static_cast<std::size_t> (c) * sizeof (std::int64_t));
+  std::memcpy (buf.data () + at + static_cast<std::size_t> (c) * sizeof (std::int64_t), d, static_cast<std::size_t> (c) * sizeof (float));
+}
+
+} // namespace
+
+void
+PartitionedKnnIndex::query (Round& round, int k, float radius, PartitionedKnnResult& out)
+{
+  const int R = comm_->size (), me = comm_->rank ();
+  const int W = static_cast<int> (std::min<std::uint64_t> (static_cast<std::uint64_t> (k), partition_.validPoints ()));
+  const std::size_t nq = out.n_queries, WW = static_cast<std::size_t> (W);
+  out.k = W;
+  out.indices.assign (nq * WW, -1);
+  out.sqr_distances.assign (nq * WW, INFINITY);
+  out.counts.assign (nq, 0);
+  stats_.queries_forwarded = 0;
+  stats_.query_bytes_sent = 0;
+  stats_.exchange_ms = stats_.search_ms = 0.0;
+  if (W == 0) return;
+  const float cap2 = std::isinf (radius) ? INFINITY : radius * radius;
+  const int P = partition_.parts ();
+  const int ppr = static_cast<int> (parts_.size ());
+  const float slack = partition_.grid ().margin;
+  std::vector<std::vector<char>> replies (static_cast<std::size_t> (R)), forwards (static_cast<std::size_t> (R)), recv;
+  std::mutex send_mutex;
+
+  // Round one: each query in the partition that owns its cell. Its row goes back to the rank that asked
+  // (written in place when that is this rank); a row not provably complete is also sent on to every other
+  // partition whose own points' box lies within its k-th distance.
+  auto first = [&] (std::size_t j, Round& r) {
+    const Round::Job& job = r.jobs[j];
+    const Part& part = *parts_[j];
+    const std::size_t w = static_cast<std::size_t> (job.width);
+    const std::int64_t n = static_cast<std::int64_t> (job.pos.size ());
+    std::vector<std::uint8_t> open (job.pos.size (), 0);
+#pragma omp parallel for schedule(static)
+    for (std::int64_t qi = 0; qi < n; ++qi) {
+      const std::size_t q = static_cast<std::size_t> (qi);
+      const int c = job.counts[job.row (q)];
+      const float* d = job.d2.data () + job.row (q) * w;
+      if (job.origin[q] == me) {
+        const std::size_t o = job.pos[q] * WW;
+        for (int e = 0; e < c; ++e) {
+          out.indices[o + static_cast<std::size_t> (e)] = part.gidx[static_cast<std::size_t> (job.idx[job.row (q) * w + static_cast<std::size_t> (e)])];
+          out.sqr_distances[o + static_cast<std::size_t> (e)] = d[e];
+        }
+        out.counts[job.pos[q]] = c;
+      }
+      const float bound2 = c == W ? d[W - 1] : cap2;
+      open[q] = bound2 < partition_.coveredBound2 (job.xyz.data () + 3 * q) ? 0 : 1;
+    }
+    std::vector<std::int64_t> g (WW);
+    std::lock_guard<std::mutex> lock (send_mutex);
+    for (std::size_t q = 0; q < job.pos.size (); ++q) {
+      if (job.origin[q] == me && !open[q]) continue;
+      const int c = job.counts[job.row (q)];
+      const float* d = job.d2.data () + job.row (q) * w;
+      if (job.origin[q] != me) {
+        for (int e = 0; e < c; ++e) g[static_cast<std::size_t> (e)] = part.gidx[static_cast<std::size_t> (job.idx[job.row (q) * w + static_cast<std::size_t> (e)])];
+        appendRow (replies[static_cast<std::size_t> (job.origin[q])], job.pos[q], c, g.data (), d);
+      }
+      if (!open[q]) continue;
+      const float* qp = job.xyz.data () + 3 * q;
+      const float bound2 = c == W ? d[W - 1] : cap2;
+      for (int p = 0; p < P; ++p) {
+        if (p == part.id) continue;
+        const float* b = &part_boxes_[6 * static_cast<std::size_t> (p)];
+        if (!(b[0] <= b[3])) continue; // owns no point
+        double gap2 = 0.0;
+        for (int a = 0; a < 3; ++a) {
+          const double v = qp[a], lo = b[a], hi = b[3 + a];
+          const double gap = v < lo ? lo - v : (v > hi ? v - hi : 0.0);
+          const double shrunk = std::max (0.0, gap - static_cast<double> (slack));
+          gap2 += shrunk * shrunk;
+        }
+        if (gap2 > static_cast<double> (bound2)) continue;
+        append (forwards[static_cast<std::size_t> (p / ppr)], QueryRecord{qp[0], qp[1], qp[2], p, job.pos[q], job.origin[q], 0});
+        ++stats_.queries_forwarded;
+      }
+    }
+  };
+  double t = detail::nowMs ();
+  runRound (round, W, radius, first);
+  round.jobs.clear ();
+  stats_.search_ms += detail::nowMs () - t;
+
+  // Rows from other ranks merged into out (the first rows are the only ones yet, so a merge copies them).
+  auto takeReplies = [&] (const std::vector<std::vector<char>>& bufs) {
+    std::vector<std::int64_t> rg (WW);
+    std::vector<float> rd (WW);
+    for (const auto& buf : bufs)
+      for (std::size_t at = 0; at + sizeof (RowRecord) <= buf.size ();) {
+        const RowRecord h = readAt<RowRecord> (buf, at);
+        for (int e = 0; e < h.count; ++e) rg[static_cast<std::size_t> (e)] = readAt<std::int64_t> (buf, at);
+        for (int e = 0; e < h.count; ++e) rd[static_cast<std::size_t> (e)] = readAt<float> (buf, at);
+        if (h.count % 2) at += sizeof (float);
+        const std::size_t o = h.pos * WW;
+        mergeRow (out.indices.data () + o, out.sqr_distances.data () + o, out.counts[h.pos], W, rg.data (), rd.data (), h.count);
+      }
+  };
+  t = detail::nowMs ();
+  for (const auto& b : replies) stats_.query_bytes_sent += b.size ();
+  for (const auto& b : forwards) stats_.query_bytes_sent += b.size ();
+  comm_->alltoallv (replies, recv);
+  replies.assign (static_cast<std::size_t> (R), {});
+  takeReplies (recv);
+  comm_->alltoallv (forwards, recv);
+  forwards.clear ();
+  stats_.exchange_ms += detail::nowMs () - t;
+
+  // Round two: the rows sent on, searched where they were sent and merged at the rank that asked.
+  Round second;
+  second.jobs.resize (parts_.size ());
+  for (const auto& buf : recv)
+    for (std::size_t at = 0; at + sizeof (QueryRecord) <= buf.size ();) {
+      const QueryRecord rec = readAt<QueryRecord> (buf, at);
+      const float q[3] = {rec.x, rec.y, rec.z};
+      second.jobs[static_cast<std::size_t> (rec.part % ppr)].add (q, rec.origin, rec.pos);
+    }
+  recv.clear ();
+  auto more = [&] (std::size_t j, Round& r) {
+    const Round::Job& job = r.jobs[j];
+    const Part& part = *parts_[j];
+    const std::size_t w = static_cast<std::size_t> (job.width);
+    std::vector<std::int64_t> g (WW);
+    std::lock_guard<std::mutex> lock (send_mutex); // two partitions may merge into one row
+    for (std::size_t q = 0; q < job.pos.size (); ++q) {
+      const int c = job.counts[job.row (q)];
+      for (int e = 0; e < c; ++e) g[static_cast<std::size_t> (e)] = part.gidx[static_cast<std::size_t> (job.idx[job.row (q) * w + static_cast<std::size_t> (e)])];
+      const float* d = job.d2.data () + job.row (q) * w;
+      if (job.origin[q] == me) {
+        const std::size_t o = job.pos[q] * WW;
+        mergeRow (out.indices.data () + o, out.sqr_distances.data () + o, out.counts[job.pos[q]], W, g.data (), d, c);
+      } else {
+        appendRow (replies[static_cast<std::size_t> (job.origin[q])], job.pos[q], c, g.data (), d);
+      }
+    }
+  };
+  t = detail::nowMs ();
+  runRound (second, W, radius, more);
+  stats_.search_ms += detail::nowMs () - t;
+  t = detail::nowMs ();
+  for (const auto& b : replies) stats_.query_bytes_sent += b.size ();
+  comm_->alltoallv (replies, recv);
+  takeReplies (recv);
+  stats_.exchange_ms += detail::nowMs () - t;
+  detail::trace ("PartitionedKnnIndex: rank %d: %zu queries, %llu rows sent on, search %.1f ms, exchanges %.1f ms", me, nq,
+                 static_cast<unsigned long long> (stats_.queries_forwarded), stats_.search_ms, stats_.exchange_ms);
+}
+
+void
+PartitionedKnnIndex::knn (const float* queries, std::size_t nq, std::size_t stride, int k, PartitionedKnnResult& out, float radius)
+{
+  const bool bad = stride < 3 * sizeof (float) || stride % sizeof (float) != 0 || (nq > 0 && !queries) || k < 1;
+  if (comm_->anyRank (bad))
+    throw InvalidArgument ("pcl_multigpu: PartitionedKnnIndex::knn: a rank gave a null query array, a bad stride or k < 1");
+  const int R = comm_->size (), me = comm_->rank ();
+  const int ppr = static_cast<int> (parts_.size ());
+  Round round;
+  round.jobs.resize (parts_.size ());
+  std::vector<std::vector<char>> send (static_cast<std::size_t> (R)), recv;
+  const char* base = reinterpret_cast<const char*> (queries);
+  for (std::size_t i = 0; i < nq; ++i) {
+    const float* q = detail::pointAt (base, stride, i);
+    if (!finite3 (q[0], q[1], q[2]) || partition_.validPoints () == 0) continue; // finds nothing
+    const int part = partition_.ownerOfPoint (q[0], q[1], q[2]);
+    const int r = part / ppr;
+    if (r == me) round.jobs[static_cast<std::size_t> (part % ppr)].add (q, me, i);
+    else append (send[static_cast<std::size_t> (r)], QueryRecord{q[0], q[1], q[2], part, i, me, 0});
+  }
+  comm_->alltoallv (send, recv);
+  for (const auto& buf : recv)
+    for (std::size_t at = 0; at + sizeof (QueryRecord) <= buf.size ();) {
+      const QueryRecord rec = readAt<QueryRecord> (buf, at);
+      const float q[3] = {rec.x, rec.y, rec.z};
+      round.jobs[static_cast<std::size_t> (rec.part % ppr)].add (q, rec.origin, rec.pos);
+    }
+  out.n_queries = nq;
+  query (round, k, radius, out);
+}
+
+void
+PartitionedKnnIndex::selfKnn (int k, PartitionedKnnResult& out, float radius)
+{
+  if (comm_->anyRank (k < 1)) throw InvalidArgument ("pcl_multigpu: PartitionedKnnIndex::selfKnn: k must be >= 1");
+  Round round;
+  round.jobs.resize (parts_.size ());
+  for (std::size_t j = 0; j < parts_.size (); ++j) {
+    const Part& part = *parts_[j];
+    round.jobs[j].self = true;
+    for (std::size_t t = 0; t < part.gidx.size (); ++t) {
+      if (!part.owned[t]) continue;
+      round.jobs[j].row_of.push_back (static_cast<std::uint32_t> (t));
+      const std::uint64_t g = static_cast<std::uint64_t> (part.gidx[t]);
+      const std::size_t r = static_cast<std::size_t> (std::upper_bound (rank_offsets_.begin (), rank_offsets_.end (), g) - rank_offsets_.begin ()) - 1;
+      round.jobs[j].add (&part.xyz[3 * t], static_cast<std::int32_t> (r), g - rank_offsets_[r]);
+    }
+  }
+  out.n_queries = n_local_;
+  query (round, k, radius, out);
+}
+
+} // namespace multigpu
+} // namespace pcl

@@ -1,0 +1,334 @@
+// The spatial partition (grid/partition.h) and the partitioned kNN (knn/partitioned_knn.h): every row equal
+// to the unpartitioned KnnIndex's, bit for bit, for any number of partitions, streamed or resident, on any
+// pool, and over in-process ranks (threadCommunicators); the MPI ranks' cases are in test_mpi_knn.cpp.
+#include <gtest/gtest.h>
+
+#include <array>
+#include <cstring>
+#include <set>
+#include <string>
+#include <thread>
+
+#include "pcl_multigpu/grid/partition.h"
+#include "pcl_multigpu/knn/knn_index.h"
+#include "pcl_multigpu/knn/partitioned_knn.h"
+#include "pcl_multigpu/runtime/comm.h"
+#include "test_common.h"
+
+using namespace pcl_multigpu_test;
+using pcl::multigpu::Communicator;
+using pcl::multigpu::DevicePool;
+using pcl::multigpu::KnnIndex;
+using pcl::multigpu::KnnResult;
+using pcl::multigpu::PartitionedKnnIndex;
+using pcl::multigpu::PartitionedKnnResult;
+using pcl::multigpu::PartitionOptions;
+using pcl::multigpu::SpatialPartition;
+
+namespace {
+
+constexpr std::size_t kStride = 3 * sizeof (float);
+
+std::uint32_t
+bits (float f)
+{
+  std::uint32_t u;
+  std::memcpy (&u, &f, sizeof u);
+  return u;
+}
+
+/** \brief The unpartitioned index's rows on the CPU (itself checked against brute force in test_knn). */
+KnnResult
+reference (const Cloud& ref, const Cloud* q, int k, float radius = INFINITY)
+{
+  KnnIndex index (DevicePool::create ("cpu"));
+  index.build (ref.data (), size (ref), kStride, k);
+  KnnResult r;
+  if (q) index.knn (q->data (), size (*q), kStride, k, r, radius);
+  else index.selfKnn (k, r, radius);
+  return r;
+}
+
+/** \brief Rows [row0, row0 + got.n_queries) of the reference equal got's: indices, distance bits, counts. */
+void
+expectSameRows (const KnnResult& want, const PartitionedKnnResult& got, std::size_t row0, const std::string& what)
+{
+  ASSERT_EQ (got.k, want.k) << what;
+  std::size_t bad = 0;
+  for (std::size_t i = 0; i < got.n_queries && bad < 5; ++i) {
+    const std::size_t w = row0 + i;
+    bool ok = got.counts[i] == want.counts[w];
+    for (int j = 0; ok && j < got.k; ++j)
+      ok = got.row (i)[j] == want.row (w)[j] && bits (got.distRow (i)[j]) == bits (want.distRow (w)[j]);
+    if (!ok) {
+      ++bad;
+      ADD_FAILURE () << what << ": row " << w << " count " << got.counts[i] << " expected " << want.counts[w] << "; first "
+                     << (got.k ? got.row (i)[0] : -2) << " expected " << (want.k ? want.row (w)[0] : -2) << "; last "
+                     << (got.k ? got.row (i)[got.k - 1] : -2) << " expected " << (want.k ? want.row (w)[want.k - 1] : -2);
+    }
+  }
+}
+
+/** \brief A scan-like cloud: a sphere's shell (a surface), a dense blob, a sparse scatter of outliers far
+ *  out, duplicated points and a few NaN points. */
+Cloud
+mixedCloud (std::size_t n, std::mt19937& rng)
+{
+  Cloud c;
+  std::normal_distribution<float> g (0.f, 1.f);
+  std::uniform_real_distribution<float> u (-1.f, 1.f);
+  for (std::size_t i = 0; i < n; ++i) {
+    float p[3];
+    const std::size_t kind = i % 20;
+    if (kind < 12) { // the shell
+      float s = 0.f;
+      for (float& v : p) {
+        v = g (rng);
+        s += v * v;
+      }
+      s = std::sqrt (s);
+      for (float& v : p) v = 2.f * v / s;
+    } else if (kind < 17) { // the blob
+      for (float& v : p) v = 0.5f + 0.05f * g (rng);
+    } else if (kind == 17) { // outliers, far and sparse
+      for (float& v : p) v = 8.f * u (rng);
+    } else if (kind == 18 && i >= 40) { // a copy of an earlier point
+      std::memcpy (p, &c[3 * (i / 2)], sizeof p);
+    } else {
+      for (float& v : p) v = u (rng);
+    }
+    c.insert (c.end (), p, p + 3);
+  }
+  for (std::size_t i = 7; i < n; i += 997) c[3 * i + 1] = NAN;
+  return c;
+}
+
+} // namespace
+
+TEST (SpatialPartition, BalancedOwnedOnceAndHaloIsTheTouchingCells)
+{
+  std::mt19937 rng (11);
+  const Cloud c = makeCloud (Shape::Uniform, 40000, rng);
+  auto comm = pcl::multigpu::selfCommunicator ();
+  for (int parts : {1, 2, 5, 8}) {
+    const SpatialPartition sp = SpatialPartition::make (c.data (), size (c), kStride, parts, 16.0, *comm);
+    ASSERT_EQ (sp.parts (), parts);
+    EXPECT_EQ (sp.validPoints (), size (c));
+    std::uint64_t total = 0;
+    for (const std::uint64_t s : sp.partSizes ()) {
+      total += s;
+      // Cuts land within 1/256 of a part's share (and a cell's points) of the target.
+      EXPECT_NEAR (static_cast<double> (s), static_cast<double> (size (c)) / parts, 0.02 * size (c) / parts + 64) << parts;
+    }
+    EXPECT_EQ (total, size (c));
+    // The halo of a point: exactly the owners, other than its own, of the 3x3x3 cells around its cell.
+    const auto& gp = sp.grid ();
+    for (std::size_t i = 0; i < size (c); i += 37) {
+      const float* p = &c[3 * i];
+      int got[pcl::multigpu::kMaxHaloParts];
+      const int n = sp.haloParts (p[0], p[1], p[2], got);
+      std::set<int> want;
+      const int own = sp.ownerOfPoint (p[0], p[1], p[2]);
+      std::int32_t cell[3];
+      for (int a = 0; a < 3; ++a)
+        cell[a] = std::min (gp.dims[a] - 1, std::max (0, static_cast<std::int32_t> ((p[a] - gp.lo[a]) / gp.h)));
+      for (int dz = -1; dz <= 1; ++dz)
+        for (int dy = -1; dy <= 1; ++dy)
+          for (int dx = -1; dx <= 1; ++dx) {
+            const std::int32_t x = cell[0] + dx, y = cell[1] + dy, z = cell[2] + dz;
+            if (x < 0 || y < 0 || z < 0 || x >= gp.dims[0] || y >= gp.dims[1] || z >= gp.dims[2]) continue;
+            const int o = sp.ownerOfKey (pcl::multigpu::mortonEncode (x, y, z));
+            if (o != own) want.insert (o);
+          }
+      EXPECT_EQ (std::set<int> (got, got + n), want) << "point " << i << " with " << parts << " parts";
+    }
+  }
+}
+
+TEST (SpatialPartition, TheSameCutsFromAnySplitOfThePointsOverRanks)
+{
+  std::mt19937 rng (12);
+  const Cloud c = mixedCloud (30000, rng);
+  const SpatialPartition one = SpatialPartition::make (c.data (), size (c), kStride, 6, 20.0, *pcl::multigpu::selfCommunicator ());
+  for (int ranks : {2, 3}) {
+    auto comms = pcl::multigpu::threadCommunicators (ranks);
+    std::vector<SpatialPartition> got (static_cast<std::size_t> (ranks));
+    std::vector<std::thread> threads;
+    for (int r = 0; r < ranks; ++r)
+      threads.emplace_back ([&, r] {
+        // Uneven shares: the last rank takes the rest.
+        const std::size_t b = size (c) * static_cast<std::size_t> (r) / (ranks + 1), e = r + 1 == ranks ? size (c) : size (c) * (r + 1) / (ranks + 1);
+        got[static_cast<std::size_t> (r)] = SpatialPartition::make (c.data () + 3 * b, e - b, kStride, 6, 20.0, *comms[static_cast<std::size_t> (r)]);
+      });
+    for (auto& t : threads) t.join ();
+    for (const auto& sp : got) {
+      EXPECT_EQ (sp.partSizes (), one.partSizes ()) << ranks << " ranks";
+      EXPECT_EQ (sp.grid ().h, one.grid ().h) << ranks << " ranks";
+    }
+  }
+}
+
+TEST (SpatialPartition, SurfaceCellsFollowTheOccupiedCellsNotTheBox)
+{
+  // Points on a plane: the volume rule's cells would hold hundreds of points; the sketch's count of the
+  // occupied cells brings them near the target.
+  std::mt19937 rng (13);
+  const Cloud c = makeCloud (Shape::Planar, 50000, rng);
+  Cloud tilted = c;
+  for (std::size_t i = 0; i < size (c); ++i) tilted[3 * i + 2] = 0.3f * c[3 * i] + 0.01f * std::sin (40.f * c[3 * i + 1]);
+  const SpatialPartition sp = SpatialPartition::make (tilted.data (), size (tilted), kStride, 4, 16.0, *pcl::multigpu::selfCommunicator ());
+  const double occupancy = static_cast<double> (size (tilted)) / sp.occupiedCellsEstimate ();
+  EXPECT_GT (occupancy, 16.0 / 3.0);
+  EXPECT_LT (occupancy, 16.0 * 3.0);
+}
+
+using PartitionedKnn = BackendTest;
+
+TEST_P (PartitionedKnn, RowsEqualTheUnpartitionedIndexForAnyPartitionCount)
+{
+  std::mt19937 rng (21);
+  const Cloud ref = mixedCloud (24000, rng);
+  const Cloud inside = makeQueries (ref, QuerySet::Around, 3000, rng);
+  const Cloud far = makeQueries (ref, QuerySet::Far, 300, rng);
+  for (int k : {1, 8, 40}) {
+    const KnnResult want_self = reference (ref, nullptr, k);
+    const KnnResult want_q = reference (ref, &inside, k);
+    const KnnResult want_far = reference (ref, &far, k);
+    for (int parts : {1, 2, 3, 7}) {
+      PartitionedKnnIndex index (pool_);
+      PartitionOptions o;
+      o.parts_per_rank = parts;
+      index.setOptions (o);
+      index.build (ref.data (), size (ref), kStride, k);
+      const std::string what = GetParam () + ", k " + std::to_string (k) + ", " + std::to_string (parts) + " parts";
+      PartitionedKnnResult got;
+      index.selfKnn (k, got);
+      expectSameRows (want_self, got, 0, what + ", self");
+      index.knn (inside.data (), size (inside), kStride, k, got);
+      expectSameRows (want_q, got, 0, what + ", queries around the box");
+      index.knn (far.data (), size (far), kStride, k, got);
+      expectSameRows (want_far, got, 0, what + ", queries far outside");
+      // Far queries' k-th neighbours lie beyond one partition's halo: some of their rows were sent on.
+      if (parts > 1) EXPECT_GT (index.stats ().queries_forwarded, 0u) << what;
+      if (parts > 1) EXPECT_GT (index.stats ().halo_points, 0u) << what;
+    }
+  }
+}
+
+TEST_P (PartitionedKnn, HybridCapKLargerThanTheCloudAndEmptyInputs)
+{
+  std::mt19937 rng (22);
+  const Cloud ref = mixedCloud (3000, rng);
+  const Cloud q = makeQueries (ref, QuerySet::Around, 500, rng);
+  PartitionedKnnIndex index (pool_);
+  PartitionOptions o;
+  o.parts_per_rank = 4;
+  index.setOptions (o);
+  index.build (ref.data (), size (ref), kStride, 16);
+  PartitionedKnnResult got;
+  index.knn (q.data (), size (q), kStride, 30, got, 0.15f);
+  expectSameRows (reference (ref, &q, 30, 0.15f), got, 0, GetParam () + ", radius cap");
+  index.selfKnn (5000, got); // k above the cloud: every valid point, the width the valid count
+  expectSameRows (reference (ref, nullptr, 5000), got, 0, GetParam () + ", k > n");
+
+  PartitionedKnnIndex empty (pool_);
+  empty.setOptions (o);
+  empty.build (nullptr, 0, kStride, 8);
+  empty.knn (q.data (), size (q), kStride, 8, got);
+  EXPECT_EQ (got.k, 0);
+  EXPECT_EQ (got.n_queries, size (q));
+  EXPECT_THROW (index.knn (nullptr, 3, kStride, 8, got), pcl::multigpu::InvalidArgument);
+  EXPECT_THROW (index.selfKnn (0, got), pcl::multigpu::InvalidArgument);
+}
+
+TEST_P (PartitionedKnn, StreamedOutOfCoreUnderASmallMemoryBudget)
+{
+  // A budget that holds about a sixth of the points' indexes: the partitions multiply and stream through
+  // the devices, built for their queries and given back; the rows do not move.
+  std::mt19937 rng (23);
+  const Cloud ref = mixedCloud (30000, rng);
+  const Cloud q = makeQueries (ref, QuerySet::Inside, 2000, rng);
+  PartitionedKnnIndex index (pool_);
+  PartitionOptions o;
+  o.device_memory = 30000 * 64 / 3; // half of it for an index: 1/6 of the points
+  index.setOptions (o);
+  index.build (ref.data (), size (ref), kStride, 16);
+  EXPECT_FALSE (index.stats ().resident);
+  EXPECT_GE (index.stats ().parts, 6);
+  EXPECT_EQ (index.stats ().parts % static_cast<int> (pool_->size ()), 0);
+  PartitionedKnnResult got;
+  index.selfKnn (16, got);
+  expectSameRows (reference (ref, nullptr, 16), got, 0, GetParam () + ", streamed self");
+  index.knn (q.data (), size (q), kStride, 16, got);
+  expectSameRows (reference (ref, &q, 16), got, 0, GetParam () + ", streamed queries");
+}
+
+TEST_P (PartitionedKnn, InProcessRanksGiveEachTheirRowsOfTheSameAnswer)
+{
+  std::mt19937 rng (24);
+  const Cloud ref = mixedCloud (20000, rng);
+  const Cloud q = makeQueries (ref, QuerySet::Around, 2400, rng);
+  const int k = 12;
+  const KnnResult want_self = reference (ref, nullptr, k);
+  const KnnResult want_q = reference (ref, &q, k);
+  for (int ranks : {2, 3, 4}) {
+    auto comms = pcl::multigpu::threadCommunicators (ranks);
+    std::vector<PartitionedKnnResult> self (static_cast<std::size_t> (ranks)), rows (static_cast<std::size_t> (ranks));
+    std::vector<std::size_t> p0 (static_cast<std::size_t> (ranks)), q0 (static_cast<std::size_t> (ranks));
+    std::vector<std::thread> threads;
+    std::vector<std::string> errors (static_cast<std::size_t> (ranks));
+    for (int r = 0; r < ranks; ++r)
+      threads.emplace_back ([&, r] {
+        try {
+          // Uneven shares: rank 0 the first third; with more than two ranks rank 1 none (it still owns
+          // partitions and answers queries) and ranks 2.. the rest in equal parts.
+          const std::size_t n = size (ref), third = n / 3;
+          const int rest = ranks == 2 ? 1 : ranks - 2, first_rest = ranks == 2 ? 1 : 2;
+          auto cut = [&] (int c) {
+            return c == 0 ? 0 : (c < first_rest ? third : third + (n - third) * static_cast<std::size_t> (c - first_rest) / rest);
+          };
+          const std::size_t b = cut (r), e = r + 1 == ranks ? n : cut (r + 1);
+          const std::size_t qb = size (q) * static_cast<std::size_t> (r) / ranks, qe = size (q) * (r + 1) / ranks;
+          p0[static_cast<std::size_t> (r)] = b;
+          q0[static_cast<std::size_t> (r)] = qb;
+          PartitionedKnnIndex index (DevicePool::create (GetParam ()), comms[static_cast<std::size_t> (r)]);
+          PartitionOptions o;
+          o.parts_per_rank = r % 2 ? 1 : 2; // agreed by the largest
+          index.setOptions (o);
+          index.build (ref.data () + 3 * b, e - b, kStride, k);
+          index.selfKnn (k, self[static_cast<std::size_t> (r)]);
+          index.knn (q.data () + 3 * qb, qe - qb, kStride, k, rows[static_cast<std::size_t> (r)]);
+        } catch (const std::exception& ex) {
+          errors[static_cast<std::size_t> (r)] = ex.what ();
+        }
+      });
+    for (auto& t : threads) t.join ();
+    for (int r = 0; r < ranks; ++r) {
+      ASSERT_EQ (errors[static_cast<std::size_t> (r)], "") << "rank " << r;
+      const std::string what = GetParam () + ", rank " + std::to_string (r) + " of " + std::to_string (ranks);
+      expectSameRows (want_self, self[static_cast<std::size_t> (r)], p0[static_cast<std::size_t> (r)], what + ", self");
+      expectSameRows (want_q, rows[static_cast<std::size_t> (r)], q0[static_cast<std::size_t> (r)], what + ", queries");
+    }
+  }
+}
+
+TEST (PartitionedKnnRanks, BadInputOnOneRankThrowsOnEveryRank)
+{
+  auto comms = pcl::multigpu::threadCommunicators (3);
+  std::vector<int> threw (3, 0);
+  std::vector<std::thread> threads;
+  for (int r = 0; r < 3; ++r)
+    threads.emplace_back ([&, r] {
+      std::vector<float> pts (300, 0.5f);
+      PartitionedKnnIndex index (DevicePool::create ("cpu"), comms[static_cast<std::size_t> (r)]);
+      try {
+        index.build (r == 1 ? nullptr : pts.data (), 100, kStride, 8);
+      } catch (const pcl::multigpu::InvalidArgument&) {
+        threw[static_cast<std::size_t> (r)] = 1;
+      }
+    });
+  for (auto& t : threads) t.join ();
+  EXPECT_EQ (threw, std::vector<int> (3, 1));
+}
+
+INSTANTIATE_TEST_SUITE_P (Backends, PartitionedKnn, testing::ValuesIn (backendSpecs ()), specName);

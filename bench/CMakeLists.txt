@@ -45,3 +45,6 @@ target_link_libraries (icp_modes PRIVATE pcl_multigpu::pcl_multigpu pcl_io pcl_r
 
 add_executable (staging staging.cpp)
 target_link_libraries (staging PRIVATE pcl_multigpu::engine OpenMP::OpenMP_CXX)
+
+add_executable (partitioned partitioned.cpp)
+target_link_libraries (partitioned PRIVATE pcl_multigpu::pcl_multigpu OpenMP::OpenMP_CXX)

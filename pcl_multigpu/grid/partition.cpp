@@ -61,15 +61,31 @@ distinctKeys (const std::vector<std::uint64_t>& keys, Communicator& comm)
   return estimate;
 }
 
-/** \brief The Morton keys of the valid points' cells (in input order, invalid points left out). */
+/** \brief The Morton keys of the valid points' cells (in input order, invalid points left out), in
+ *  parallel: each chunk's valid points counted, then written at their offsets. */
 std::vector<std::uint64_t>
 cellKeys (const char* base, std::size_t n, std::size_t stride, const GridView& v, std::size_t n_valid_local)
 {
-  std::vector<std::uint64_t> keys;
-  keys.reserve (n_valid_local);
-  for (std::size_t i = 0; i < n; ++i) {
-    const float* p = detail::pointAt (base, stride, i);
-    if (finite3 (p[0], p[1], p[2])) keys.push_back (v.pointKey (p[0], p[1], p[2]));
+  const std::size_t chunk = std::size_t (1) << 16, chunks = (n + chunk - 1) / chunk;
+  std::vector<std::size_t> at (chunks + 1, 0);
+#pragma omp parallel for schedule(static)
+  for (std::int64_t c = 0; c < static_cast<std::int64_t> (chunks); ++c) {
+    std::size_t count = 0;
+    for (std::size_t i = static_cast<std::size_t> (c) * chunk, e = std::min (n, i + chunk); i < e; ++i) {
+      const float* p = detail::pointAt (base, stride, i);
+      count += finite3 (p[0], p[1], p[2]);
+    }
+    at[static_cast<std::size_t> (c) + 1] = count;
+  }
+  for (std::size_t c = 0; c < chunks; ++c) at[c + 1] += at[c];
+  std::vector<std::uint64_t> keys (n_valid_local);
+#pragma omp parallel for schedule(static)
+  for (std::int64_t c = 0; c < static_cast<std::int64_t> (chunks); ++c) {
+    std::size_t o = at[static_cast<std::size_t> (c)];
+    for (std::size_t i = static_cast<std::size_t> (c) * chunk, e = std::min (n, i + chunk); i < e; ++i) {
+      const float* p = detail::pointAt (base, stride, i);
+      if (finite3 (p[0], p[1], p[2])) keys[o++] = v.pointKey (p[0], p[1], p[2]);
+    }
   }
   return keys;
 }
@@ -198,7 +214,14 @@ SpatialPartition::make (const float* xyz, std::size_t n, std::size_t stride, int
     keys = cellKeys (base, n, stride, sp.view (), n_local);
   }
   sp.first_key_ = cutKeys (keys, 3 * std::max (1, mortonBitsPerAxis (sp.grid_)), n_valid, parts, comm);
-  for (const std::uint64_t key : keys) ++sp.part_sizes_[static_cast<std::size_t> (sp.ownerOfKey (key))];
+#pragma omp parallel
+  {
+    std::vector<std::uint64_t> mine (sp.part_sizes_.size (), 0);
+#pragma omp for nowait schedule(static)
+    for (std::int64_t i = 0; i < static_cast<std::int64_t> (keys.size ()); ++i) ++mine[static_cast<std::size_t> (sp.ownerOfKey (keys[static_cast<std::size_t> (i)]))];
+#pragma omp critical
+    for (std::size_t p = 0; p < mine.size (); ++p) sp.part_sizes_[p] += mine[p];
+  }
   comm.allreduceSum (sp.part_sizes_.data (), sp.part_sizes_.size ());
   return sp;
 }

@@ -11,6 +11,7 @@
 #include "pcl_multigpu/grid/grid_cpu.h"
 #include "pcl_multigpu/knn/knn_index.h"
 #include "pcl_multigpu/runtime/error.h"
+#include "pcl_multigpu/runtime/host_memory.h"
 #include "pcl_multigpu/runtime/trace.h"
 
 namespace pcl {
@@ -85,6 +86,7 @@ entryLess (float da, std::int64_t ga, float db, std::int64_t gb)
 void
 mergeRow (std::int64_t* row_g, float* row_d, std::int32_t& count, int w, const std::int64_t* g, const float* d, int n)
 {
+  if (count < 0) count = 0; // a row not written yet
   std::vector<std::int64_t> mg;
   std::vector<float> md;
   mg.reserve (static_cast<std::size_t> (count + n));
@@ -117,40 +119,57 @@ mergeRow (std::int64_t* row_g, float* row_d, std::int32_t& count, int w, const s
 struct PartitionedKnnIndex::Part
 {
   int id = 0;
-  std::vector<float> xyz;
-  std::vector<std::int64_t> gidx;
-  std::vector<std::uint8_t> owned;
+  HostVector<float> xyz;
+  HostVector<std::int64_t> gidx;
+  HostVector<std::uint8_t> owned;
   std::uint64_t n_owned = 0;
+  /// gidx[t] == gidx[0] + t for every t (one partition of one rank without NaN points): no gather.
+  bool contiguous = false;
   std::unique_ptr<KnnIndex> index;
 
+  std::int64_t global (std::int32_t local) const { return contiguous ? gidx[0] + local : gidx[static_cast<std::size_t> (local)]; }
+
   void
-  add (float x, float y, float z, std::int64_t g, bool own)
+  resize (std::size_t n)
   {
-    xyz.insert (xyz.end (), {x, y, z});
-    gidx.push_back (g);
-    owned.push_back (own ? 1 : 0);
-    n_owned += own;
+    xyz.resize (3 * n);
+    gidx.resize (n);
+    owned.resize (n);
   }
 
-  /** \brief Into ascending global index (the records came from several ranks). */
   void
-  sortByIndex ()
+  set (std::size_t t, const float* p, std::int64_t g, bool own)
   {
-    if (std::is_sorted (gidx.begin (), gidx.end ())) return;
-    std::vector<std::size_t> order (gidx.size ());
-    std::iota (order.begin (), order.end (), std::size_t (0));
-    std::sort (order.begin (), order.end (), [&] (std::size_t a, std::size_t b) { return gidx[a] < gidx[b]; });
-    std::vector<float> x2 (xyz.size ());
-    std::vector<std::int64_t> g2 (gidx.size ());
-    std::vector<std::uint8_t> o2 (owned.size ());
-    for (std::size_t j = 0; j < order.size (); ++j) {
-      std::memcpy (&x2[3 * j], &xyz[3 * order[j]], 3 * sizeof (float));
-      g2[j] = gidx[order[j]];
-      o2[j] = owned[order[j]];
+    std::memcpy (&xyz[3 * t], p, 3 * sizeof (float));
+    gidx[t] = g;
+    owned[t] = own ? 1 : 0;
+  }
+
+  /** \brief Into ascending global index (the records came from several ranks), then the counts. */
+  void
+  finish ()
+  {
+    if (!std::is_sorted (gidx.begin (), gidx.end ())) {
+      std::vector<std::size_t> order (gidx.size ());
+      std::iota (order.begin (), order.end (), std::size_t (0));
+      std::sort (order.begin (), order.end (), [&] (std::size_t a, std::size_t b) { return gidx[a] < gidx[b]; });
+      HostVector<float> x2 (xyz.size ());
+      HostVector<std::int64_t> g2 (gidx.size ());
+      HostVector<std::uint8_t> o2 (owned.size ());
+#pragma omp parallel for schedule(static)
+      for (std::int64_t j = 0; j < static_cast<std::int64_t> (order.size ()); ++j) {
+        const std::size_t from = order[static_cast<std::size_t> (j)];
+        std::memcpy (&x2[3 * static_cast<std::size_t> (j)], &xyz[3 * from], 3 * sizeof (float));
+        g2[static_cast<std::size_t> (j)] = gidx[from];
+        o2[static_cast<std::size_t> (j)] = owned[from];
+      }
+      xyz.swap (x2);
+      gidx.swap (g2);
+      owned.swap (o2);
     }
-    xyz.swap (x2);
-    gidx.swap (g2);
-    owned.swap (o2);
+    n_owned = 0;
+    for (const std::uint8_t o : owned) n_owned += o;
+    contiguous = !gidx.empty () && gidx.back () - gidx.front () + 1 == static_cast<std::int64_t> (gidx.size ());
   }
 };
 
@@ -160,18 +179,20 @@ struct PartitionedKnnIndex::Round
 {
   struct Job
   {
+    /// The queries are the partition's own points, in order (row_of: their local positions): the rows
+    /// come from selfKnnInto() over all its points (halo included: no query upload or sort), and a
+    /// query's point, origin and row follow from its global index. Else the lists below hold them.
+    bool self = false;
+    std::vector<std::uint32_t> row_of;
     std::vector<float> xyz;
     std::vector<std::int32_t> origin;
     std::vector<std::uint64_t> pos;
-    /// The queries are the partition's own points, in order: the rows come from selfKnnInto() over all its
-    /// points (halo included: no query upload or sort), query q's row at row_of[q].
-    bool self = false;
-    std::vector<std::uint32_t> row_of;
     int width = 0;
-    std::vector<std::int32_t> idx;
-    std::vector<float> d2;
-    std::vector<std::int32_t> counts;
+    HostVector<std::int32_t> idx;
+    HostVector<float> d2;
+    HostVector<std::int32_t> counts;
 
+    std::size_t size () const { return self ? row_of.size () : pos.size (); }
     /** \brief Query q's row among the results. */
     std::size_t row (std::size_t q) const { return self ? row_of[q] : q; }
 
@@ -194,6 +215,102 @@ PartitionedKnnIndex::PartitionedKnnIndex (DevicePool::Ptr pool, Communicator::Pt
 
 PartitionedKnnIndex::~PartitionedKnnIndex () = default;
 
+int
+PartitionedKnnIndex::rankOf (std::uint64_t g) const
+{
+  if (rank_offsets_.size () <= 2) return 0;
+  return static_cast<int> (std::upper_bound (rank_offsets_.begin (), rank_offsets_.end (), g) - rank_offsets_.begin ()) - 1;
+}
+
+void
+PartitionedKnnIndex::distribute (const char* base, std::size_t n, std::size_t stride, int ppr)
+{
+  // Each valid point goes to its owner and to the partitions whose cells touch its cell (the halo): the
+  // destinations counted a chunk at a time, then written at their offsets, all in parallel; this rank's
+  // own partitions are filled in place, the other ranks' records sent.
+  const int R = comm_->size (), me = comm_->rank ();
+  const std::size_t P = static_cast<std::size_t> (partition_.parts ());
+  const std::size_t chunk = std::size_t (1) << 15, chunks = (n + chunk - 1) / chunk;
+  std::vector<std::uint64_t> count (chunks * P, 0);
+  auto destinations = [&] (const float* p, int* out) {
+    out[0] = partition_.ownerOfPoint (p[0], p[1], p[2]);
+    return 1 + partition_.haloParts (p[0], p[1], p[2], out + 1);
+  };
+#pragma omp parallel for schedule(dynamic, 4)
+  for (std::int64_t c = 0; c < static_cast<std::int64_t> (chunks); ++c) {
+    int dest[1 + kMaxHaloParts];
+    std::uint64_t* cnt = &count[static_cast<std::size_t> (c) * P];
+    for (std::size_t i = static_cast<std::size_t> (c) * chunk, e = std::min (n, i + chunk); i < e; ++i) {
+      const float* p = detail::pointAt (base, stride, i);
+      if (!finite3 (p[0], p[1], p[2])) continue;
+      const int nd = destinations (p, dest);
+      for (int d = 0; d < nd; ++d) ++cnt[dest[d]];
+    }
+  }
+  // Offsets: within a local partition, chunk after chunk (so ascending global index); within a rank's send
+  // buffer, partition after partition, chunk after chunk.
+  std::vector<std::uint64_t> at (chunks * P, 0), total (P, 0);
+  for (std::size_t p = 0; p < P; ++p)
+    for (std::size_t c = 0; c < chunks; ++c) {
+      at[c * P + p] = total[p];
+      total[p] += count[c * P + p];
+    }
+  std::vector<std::uint64_t> rank_base (P, 0), rank_bytes (static_cast<std::size_t> (R), 0);
+  for (std::size_t p = 0; p < P; ++p) {
+    const std::size_t r = p / static_cast<std::size_t> (ppr);
+    rank_base[p] = rank_bytes[r];
+    rank_bytes[r] += total[p] * sizeof (PointRecord);
+  }
+  for (int j = 0; j < ppr; ++j) parts_[static_cast<std::size_t> (j)]->resize (total[static_cast<std::size_t> (me * ppr + j)]);
+  std::vector<std::vector<char>> send (static_cast<std::size_t> (R)), recv;
+  for (int r = 0; r < R; ++r)
+    if (r != me) send[static_cast<std::size_t> (r)].resize (rank_bytes[static_cast<std::size_t> (r)]);
+#pragma omp parallel for schedule(dynamic, 4)
+  for (std::int64_t c = 0; c < static_cast<std::int64_t> (chunks); ++c) {
+    int dest[1 + kMaxHaloParts];
+    std::vector<std::uint64_t> next (at.begin () + c * static_cast<std::int64_t> (P), at.begin () + (c + 1) * static_cast<std::int64_t> (P));
+    for (std::size_t i = static_cast<std::size_t> (c) * chunk, e = std::min (n, i + chunk); i < e; ++i) {
+      const float* p = detail::pointAt (base, stride, i);
+      if (!finite3 (p[0], p[1], p[2])) continue;
+      const std::int64_t g = static_cast<std::int64_t> (offset_ + i);
+      const int nd = destinations (p, dest);
+      for (int d = 0; d < nd; ++d) {
+        const std::size_t part = static_cast<std::size_t> (dest[d]);
+        const int r = static_cast<int> (part / static_cast<std::size_t> (ppr));
+        const std::uint64_t slot = next[part]++;
+        if (r == me) {
+          parts_[part % static_cast<std::size_t> (ppr)]->set (slot, p, g, d == 0);
+        } else {
+          const PointRecord rec{p[0], p[1], p[2], d == 0 ? dest[d] : (dest[d] | kHaloFlag), g};
+          std::memcpy (send[static_cast<std::size_t> (r)].data () + rank_base[part] + slot * sizeof (PointRecord), &rec, sizeof rec);
+        }
+      }
+    }
+  }
+  for (const auto& b : send) stats_.build_bytes_sent += b.size ();
+  comm_->alltoallv (send, recv);
+  send.clear ();
+  // The other ranks' records appended to their partitions (then sorted by global index in finish()).
+  std::vector<std::uint64_t> fill (static_cast<std::size_t> (ppr));
+  for (int j = 0; j < ppr; ++j) fill[static_cast<std::size_t> (j)] = parts_[static_cast<std::size_t> (j)]->gidx.size ();
+  std::vector<std::uint64_t> extra (static_cast<std::size_t> (ppr), 0);
+  for (const auto& buf : recv)
+    for (std::size_t at2 = 0; at2 + sizeof (PointRecord) <= buf.size (); at2 += sizeof (PointRecord)) {
+      std::int32_t part;
+      std::memcpy (&part, buf.data () + at2 + 3 * sizeof (float), sizeof part);
+      ++extra[static_cast<std::size_t> ((part & ~kHaloFlag) % ppr)];
+    }
+  for (int j = 0; j < ppr; ++j) parts_[static_cast<std::size_t> (j)]->resize (fill[static_cast<std::size_t> (j)] + extra[static_cast<std::size_t> (j)]);
+  for (const auto& buf : recv)
+    for (std::size_t at2 = 0; at2 + sizeof (PointRecord) <= buf.size ();) {
+      const PointRecord rec = readAt<PointRecord> (buf, at2);
+      const std::size_t j = static_cast<std::size_t> ((rec.part & ~kHaloFlag) % ppr);
+      const float p[3] = {rec.x, rec.y, rec.z};
+      parts_[j]->set (fill[j]++, p, rec.gidx, !(rec.part & kHaloFlag));
+    }
+  for (auto& part : parts_) part->finish ();
+}
+
 void
 PartitionedKnnIndex::build (const float* xyz, std::size_t n, std::size_t stride, int k_hint)
 {
@@ -212,6 +329,9 @@ PartitionedKnnIndex::build (const float* xyz, std::size_t n, std::size_t stride,
   n_global_ = rank_offsets_.back ();
   n_local_ = n;
   k_hint_ = std::max (1, k_hint);
+  if (n_global_ >= static_cast<std::uint64_t> (INT32_MAX))
+    throw InvalidArgument ("pcl_multigpu: PartitionedKnnIndex: at most 2^31 - 1 points over all ranks for now (the partitions' indexes "
+                           "number their points in 32 bits), got " + std::to_string (n_global_));
 
   // Partitions of each rank: the devices, or as many more as the memory asks (the same on every rank).
   const std::size_t D = pool_->size ();
@@ -231,57 +351,32 @@ PartitionedKnnIndex::build (const float* xyz, std::size_t n, std::size_t stride,
   const int parts_per_rank = static_cast<int> (ppr);
   const double m = options_.points_per_cell > 0.0 ? options_.points_per_cell : std::max (16.0, static_cast<double> (k_hint_));
   partition_ = SpatialPartition::make (xyz, n, stride, R * parts_per_rank, m, *comm_);
+  const double t_partition = detail::nowMs () - t0;
 
-  // Each valid point to its owner and to the partitions whose cells touch its cell (the halo).
+  stats_ = PartitionStats{};
   parts_.clear ();
   for (int j = 0; j < parts_per_rank; ++j) {
     parts_.push_back (std::make_unique<Part> ());
     parts_.back ()->id = me * parts_per_rank + j;
   }
-  std::vector<std::vector<char>> send (static_cast<std::size_t> (R)), recv;
-  const char* base = reinterpret_cast<const char*> (xyz);
-  auto emit = [&] (const float* p, std::int64_t g, int part, bool halo) {
-    const int r = part / parts_per_rank;
-    if (r == me) parts_[static_cast<std::size_t> (part % parts_per_rank)]->add (p[0], p[1], p[2], g, !halo);
-    else append (send[static_cast<std::size_t> (r)], PointRecord{p[0], p[1], p[2], halo ? (part | kHaloFlag) : part, g});
-  };
-  int halo[kMaxHaloParts];
-  for (std::size_t i = 0; i < n; ++i) {
-    const float* p = detail::pointAt (base, stride, i);
-    if (!finite3 (p[0], p[1], p[2])) continue;
-    const std::int64_t g = static_cast<std::int64_t> (offset_ + i);
-    emit (p, g, partition_.ownerOfPoint (p[0], p[1], p[2]), false);
-    const int nh = partition_.haloParts (p[0], p[1], p[2], halo);
-    for (int h = 0; h < nh; ++h) emit (p, g, halo[h], true);
-  }
-  stats_ = PartitionStats{};
-  for (const auto& s : send) stats_.build_bytes_sent += s.size ();
-  comm_->alltoallv (send, recv);
-  send.clear ();
-  for (const auto& buf : recv)
-    for (std::size_t at = 0; at + sizeof (PointRecord) <= buf.size ();) {
-      const PointRecord rec = readAt<PointRecord> (buf, at);
-      const int part = rec.part & ~kHaloFlag;
-      parts_[static_cast<std::size_t> (part % parts_per_rank)]->add (rec.x, rec.y, rec.z, rec.gidx, !(rec.part & kHaloFlag));
-    }
-  recv.clear ();
+  distribute (reinterpret_cast<const char*> (xyz), n, stride, parts_per_rank);
+  const double t_distribute = detail::nowMs () - t0 - t_partition;
 
   // Each partition's box of its own points, on every rank (the forwarding's test).
   std::vector<float> boxes (6 * static_cast<std::size_t> (parts_per_rank));
   for (int j = 0; j < parts_per_rank; ++j) {
-    Part& part = *parts_[static_cast<std::size_t> (j)];
-    part.sortByIndex ();
+    const Part& part = *parts_[static_cast<std::size_t> (j)];
     float* b = &boxes[6 * static_cast<std::size_t> (j)];
     for (int a = 0; a < 3; ++a) {
-      b[a] = INFINITY;
-      b[3 + a] = -INFINITY;
-    }
-    for (std::size_t t = 0; t < part.gidx.size (); ++t) {
-      if (!part.owned[t]) continue;
-      for (int a = 0; a < 3; ++a) {
-        b[a] = std::min (b[a], part.xyz[3 * t + a]);
-        b[3 + a] = std::max (b[3 + a], part.xyz[3 * t + a]);
-      }
+      float lo = INFINITY, hi = -INFINITY;
+#pragma omp parallel for reduction(min : lo) reduction(max : hi) schedule(static)
+      for (std::int64_t t = 0; t < static_cast<std::int64_t> (part.gidx.size ()); ++t)
+        if (part.owned[static_cast<std::size_t> (t)]) {
+          lo = std::min (lo, part.xyz[3 * static_cast<std::size_t> (t) + static_cast<std::size_t> (a)]);
+          hi = std::max (hi, part.xyz[3 * static_cast<std::size_t> (t) + static_cast<std::size_t> (a)]);
+        }
+      b[a] = lo;
+      b[3 + a] = hi;
     }
     stats_.owned_points += part.n_owned;
     stats_.halo_points += part.gidx.size () - part.n_owned;
@@ -302,9 +397,11 @@ PartitionedKnnIndex::build (const float* xyz, std::size_t n, std::size_t stride,
   stats_.parts_per_rank = parts_per_rank;
   stats_.resident = resident_;
   stats_.build_ms = detail::nowMs () - t0;
-  detail::trace ("PartitionedKnnIndex::build: rank %d of %d, %d partitions (%d here, %s), %llu own + %llu halo points, %.1f ms", me, R,
-                 stats_.parts, parts_per_rank, resident_ ? "resident" : "streamed", static_cast<unsigned long long> (stats_.owned_points),
-                 static_cast<unsigned long long> (stats_.halo_points), stats_.build_ms);
+  detail::trace ("PartitionedKnnIndex::build: rank %d of %d, %d partitions (%d here, %s), %llu own + %llu halo points, %.1f ms (partition "
+                 "%.1f, distribution %.1f, indexes %.1f)",
+                 me, R, stats_.parts, parts_per_rank, resident_ ? "resident" : "streamed", static_cast<unsigned long long> (stats_.owned_points),
+                 static_cast<unsigned long long> (stats_.halo_points), stats_.build_ms, t_partition, t_distribute,
+                 stats_.build_ms - t_partition - t_distribute);
 }
 
 KnnIndex&
@@ -329,21 +426,22 @@ PartitionedKnnIndex::runRound (Round& round, int width, float radius, const std:
   pool_->run ([&] (std::size_t d) {
     for (std::size_t j = d; j < parts_.size (); j += D) {
       Round::Job& job = round.jobs[j];
-      const std::size_t nq = job.pos.size ();
+      const std::size_t nq = job.size ();
       if (nq == 0) continue;
       Part& part = *parts_[j];
       const std::size_t rows = job.self ? part.gidx.size () : nq;
-      job.counts.assign (rows, 0);
       job.width = 0;
       if (!part.gidx.empty ()) {
         KnnIndex& index = partIndex (part, d);
         job.width = index.rowWidth (width);
-        job.idx.resize (rows * static_cast<std::size_t> (job.width));
+        job.idx.resize (rows * static_cast<std::size_t> (job.width)); // written by the search (knnInto's arrays need no initialising)
         job.d2.resize (rows * static_cast<std::size_t> (job.width));
+        job.counts.resize (rows);
         const KnnOutput to{job.idx.data (), job.d2.data (), job.counts.data ()};
         if (job.width > 0 && job.self) index.selfKnnInto (width, to, radius);
         else if (job.width > 0) index.knnInto (job.xyz.data (), nq, 3 * sizeof (float), width, to, radius);
       }
+      if (job.width == 0) job.counts.assign (rows, 0);
       if (!resident_) part.index.reset (); // out of core: the device's memory back for the next partition
       deliver (j, round);
       Round::Job done;
@@ -374,19 +472,47 @@ PartitionedKnnIndex::query (Round& round, int k, float radius, PartitionedKnnRes
   const int W = static_cast<int> (std::min<std::uint64_t> (static_cast<std::uint64_t> (k), partition_.validPoints ()));
   const std::size_t nq = out.n_queries, WW = static_cast<std::size_t> (W);
   out.k = W;
-  out.indices.assign (nq * WW, -1);
-  out.sqr_distances.assign (nq * WW, INFINITY);
-  out.counts.assign (nq, 0);
+  // Rows written in full where they are found; counts -1 until then (the rows nothing wrote are padded
+  // after round one), so that no serial pass initialises the gigabytes first.
+  detail::growForWrite (out.indices, nq * WW);
+  detail::growForWrite (out.sqr_distances, nq * WW);
+  detail::growForWrite (out.counts, nq);
+#pragma omp parallel for schedule(static)
+  for (std::int64_t q = 0; q < static_cast<std::int64_t> (nq); ++q) out.counts[static_cast<std::size_t> (q)] = -1;
   stats_.queries_forwarded = 0;
   stats_.query_bytes_sent = 0;
   stats_.exchange_ms = stats_.search_ms = 0.0;
-  if (W == 0) return;
   const float cap2 = std::isinf (radius) ? INFINITY : radius * radius;
   const int P = partition_.parts ();
   const int ppr = static_cast<int> (parts_.size ());
   const float slack = partition_.grid ().margin;
   std::vector<std::vector<char>> replies (static_cast<std::size_t> (R)), forwards (static_cast<std::size_t> (R)), recv;
   std::mutex send_mutex;
+  auto writeRow = [&] (std::size_t pos, int c, const Part& part, const std::int32_t* idx, const float* d) {
+    std::int64_t* rg = out.indices.data () + pos * WW;
+    float* rd = out.sqr_distances.data () + pos * WW;
+    for (int e = 0; e < c; ++e) {
+      rg[e] = part.global (idx[e]);
+      rd[e] = d[e];
+    }
+    for (int e = c; e < W; ++e) {
+      rg[e] = -1;
+      rd[e] = INFINITY;
+    }
+    out.counts[pos] = c;
+  };
+  auto queryOrigin = [&] (const Round::Job& job, const Part& part, std::size_t q, int& origin, std::uint64_t& pos, const float*& point) {
+    if (job.self) {
+      const std::uint64_t g = static_cast<std::uint64_t> (part.gidx[job.row_of[q]]);
+      origin = rankOf (g);
+      pos = g - rank_offsets_[static_cast<std::size_t> (origin)];
+      point = &part.xyz[3 * static_cast<std::size_t> (job.row_of[q])];
+    } else {
+      origin = job.origin[q];
+      pos = job.pos[q];
+      point = &job.xyz[3 * q];
+    }
+  };
 
   // Round one: each query in the partition that owns its cell. Its row goes back to the rank that asked
   // (written in place when that is this rank); a row not provably complete is also sent on to every other
@@ -395,36 +521,38 @@ PartitionedKnnIndex::query (Round& round, int k, float radius, PartitionedKnnRes
     const Round::Job& job = r.jobs[j];
     const Part& part = *parts_[j];
     const std::size_t w = static_cast<std::size_t> (job.width);
-    const std::int64_t n = static_cast<std::int64_t> (job.pos.size ());
-    std::vector<std::uint8_t> open (job.pos.size (), 0);
+    const std::int64_t n = static_cast<std::int64_t> (job.size ());
+    std::vector<std::uint8_t> pending (job.size (), 0); // 1: a reply to pack, 2: also rows to send on
 #pragma omp parallel for schedule(static)
     for (std::int64_t qi = 0; qi < n; ++qi) {
-      const std::size_t q = static_cast<std::size_t> (qi);
-      const int c = job.counts[job.row (q)];
-      const float* d = job.d2.data () + job.row (q) * w;
-      if (job.origin[q] == me) {
-        const std::size_t o = job.pos[q] * WW;
-        for (int e = 0; e < c; ++e) {
-          out.indices[o + static_cast<std::size_t> (e)] = part.gidx[static_cast<std::size_t> (job.idx[job.row (q) * w + static_cast<std::size_t> (e)])];
-          out.sqr_distances[o + static_cast<std::size_t> (e)] = d[e];
-        }
-        out.counts[job.pos[q]] = c;
-      }
+      const std::size_t q = static_cast<std::size_t> (qi), row = job.row (q);
+      int origin;
+      std::uint64_t pos;
+      const float* point;
+      queryOrigin (job, part, q, origin, pos, point);
+      const int c = job.counts[row];
+      const float* d = job.d2.data () + row * w;
+      if (origin == me) writeRow (pos, c, part, job.idx.data () + row * w, d);
       const float bound2 = c == W ? d[W - 1] : cap2;
-      open[q] = bound2 < partition_.coveredBound2 (job.xyz.data () + 3 * q) ? 0 : 1;
+      const bool open = P > 1 && !(bound2 < partition_.coveredBound2 (point));
+      pending[q] = static_cast<std::uint8_t> ((origin != me ? 1 : 0) | (open ? 2 : 0));
     }
     std::vector<std::int64_t> g (WW);
     std::lock_guard<std::mutex> lock (send_mutex);
-    for (std::size_t q = 0; q < job.pos.size (); ++q) {
-      if (job.origin[q] == me && !open[q]) continue;
-      const int c = job.counts[job.row (q)];
-      const float* d = job.d2.data () + job.row (q) * w;
-      if (job.origin[q] != me) {
-        for (int e = 0; e < c; ++e) g[static_cast<std::size_t> (e)] = part.gidx[static_cast<std::size_t> (job.idx[job.row (q) * w + static_cast<std::size_t> (e)])];
-        appendRow (replies[static_cast<std::size_t> (job.origin[q])], job.pos[q], c, g.data (), d);
+    for (std::size_t q = 0; q < job.size (); ++q) {
+      if (!pending[q]) continue;
+      const std::size_t row = job.row (q);
+      int origin;
+      std::uint64_t pos;
+      const float* qp;
+      queryOrigin (job, part, q, origin, pos, qp);
+      const int c = job.counts[row];
+      const float* d = job.d2.data () + row * w;
+      if (pending[q] & 1) {
+        for (int e = 0; e < c; ++e) g[static_cast<std::size_t> (e)] = part.global (job.idx[row * w + static_cast<std::size_t> (e)]);
+        appendRow (replies[static_cast<std::size_t> (origin)], pos, c, g.data (), d);
       }
-      if (!open[q]) continue;
-      const float* qp = job.xyz.data () + 3 * q;
+      if (!(pending[q] & 2)) continue;
       const float bound2 = c == W ? d[W - 1] : cap2;
       for (int p = 0; p < P; ++p) {
         if (p == part.id) continue;
@@ -438,13 +566,13 @@ PartitionedKnnIndex::query (Round& round, int k, float radius, PartitionedKnnRes
           gap2 += shrunk * shrunk;
         }
         if (gap2 > static_cast<double> (bound2)) continue;
-        append (forwards[static_cast<std::size_t> (p / ppr)], QueryRecord{qp[0], qp[1], qp[2], p, job.pos[q], job.origin[q], 0});
+        append (forwards[static_cast<std::size_t> (p / ppr)], QueryRecord{qp[0], qp[1], qp[2], p, pos, origin, 0});
         ++stats_.queries_forwarded;
       }
     }
   };
   double t = detail::nowMs ();
-  runRound (round, W, radius, first);
+  if (W > 0) runRound (round, W, radius, first);
   round.jobs.clear ();
   stats_.search_ms += detail::nowMs () - t;
 
@@ -471,6 +599,16 @@ PartitionedKnnIndex::query (Round& round, int k, float radius, PartitionedKnnRes
   comm_->alltoallv (forwards, recv);
   forwards.clear ();
   stats_.exchange_ms += detail::nowMs () - t;
+  // Rows no partition wrote (NaN queries, an empty index): padded.
+#pragma omp parallel for schedule(static)
+  for (std::int64_t qi = 0; qi < static_cast<std::int64_t> (nq); ++qi) {
+    const std::size_t q = static_cast<std::size_t> (qi);
+    if (out.counts[q] >= 0) continue;
+    out.counts[q] = 0;
+    std::fill (out.indices.begin () + static_cast<std::ptrdiff_t> (q * WW), out.indices.begin () + static_cast<std::ptrdiff_t> ((q + 1) * WW), -1);
+    std::fill (out.sqr_distances.begin () + static_cast<std::ptrdiff_t> (q * WW), out.sqr_distances.begin () + static_cast<std::ptrdiff_t> ((q + 1) * WW),
+               INFINITY);
+  }
 
   // Round two: the rows sent on, searched where they were sent and merged at the rank that asked.
   Round second;
@@ -488,10 +626,10 @@ PartitionedKnnIndex::query (Round& round, int k, float radius, PartitionedKnnRes
     const std::size_t w = static_cast<std::size_t> (job.width);
     std::vector<std::int64_t> g (WW);
     std::lock_guard<std::mutex> lock (send_mutex); // two partitions may merge into one row
-    for (std::size_t q = 0; q < job.pos.size (); ++q) {
-      const int c = job.counts[job.row (q)];
-      for (int e = 0; e < c; ++e) g[static_cast<std::size_t> (e)] = part.gidx[static_cast<std::size_t> (job.idx[job.row (q) * w + static_cast<std::size_t> (e)])];
-      const float* d = job.d2.data () + job.row (q) * w;
+    for (std::size_t q = 0; q < job.size (); ++q) {
+      const int c = job.counts[q];
+      for (int e = 0; e < c; ++e) g[static_cast<std::size_t> (e)] = part.global (job.idx[q * w + static_cast<std::size_t> (e)]);
+      const float* d = job.d2.data () + q * w;
       if (job.origin[q] == me) {
         const std::size_t o = job.pos[q] * WW;
         mergeRow (out.indices.data () + o, out.sqr_distances.data () + o, out.counts[job.pos[q]], W, g.data (), d, c);
@@ -501,7 +639,7 @@ PartitionedKnnIndex::query (Round& round, int k, float radius, PartitionedKnnRes
     }
   };
   t = detail::nowMs ();
-  runRound (second, W, radius, more);
+  if (W > 0) runRound (second, W, radius, more);
   stats_.search_ms += detail::nowMs () - t;
   t = detail::nowMs ();
   for (const auto& b : replies) stats_.query_bytes_sent += b.size ();
@@ -551,14 +689,11 @@ PartitionedKnnIndex::selfKnn (int k, PartitionedKnnResult& out, float radius)
   round.jobs.resize (parts_.size ());
   for (std::size_t j = 0; j < parts_.size (); ++j) {
     const Part& part = *parts_[j];
-    round.jobs[j].self = true;
-    for (std::size_t t = 0; t < part.gidx.size (); ++t) {
-      if (!part.owned[t]) continue;
-      round.jobs[j].row_of.push_back (static_cast<std::uint32_t> (t));
-      const std::uint64_t g = static_cast<std::uint64_t> (part.gidx[t]);
-      const std::size_t r = static_cast<std::size_t> (std::upper_bound (rank_offsets_.begin (), rank_offsets_.end (), g) - rank_offsets_.begin ()) - 1;
-      round.jobs[j].add (&part.xyz[3 * t], static_cast<std::int32_t> (r), g - rank_offsets_[r]);
-    }
+    Round::Job& job = round.jobs[j];
+    job.self = true;
+    job.row_of.reserve (part.n_owned);
+    for (std::size_t t = 0; t < part.gidx.size (); ++t)
+      if (part.owned[t]) job.row_of.push_back (static_cast<std::uint32_t> (t));
   }
   out.n_queries = n_local_;
   query (round, k, radius, out);

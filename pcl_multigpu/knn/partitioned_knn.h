@@ -34,6 +34,7 @@
 #include "pcl_multigpu/knn/knn_options.h"
 #include "pcl_multigpu/runtime/comm.h"
 #include "pcl_multigpu/runtime/device_pool.h"
+#include "pcl_multigpu/runtime/host_memory.h"
 
 namespace pcl {
 namespace multigpu {
@@ -62,9 +63,9 @@ struct PartitionedKnnResult
 {
   std::size_t n_queries = 0;
   int k = 0;                          ///< row width: min(k asked, valid points over all ranks)
-  std::vector<std::int64_t> indices;  ///< n_queries * k, -1 where fewer were found
-  std::vector<float> sqr_distances;   ///< n_queries * k, +inf where fewer were found
-  std::vector<std::int32_t> counts;   ///< neighbours found per query
+  HostVector<std::int64_t> indices;  ///< n_queries * k, -1 where fewer were found
+  HostVector<float> sqr_distances;   ///< n_queries * k, +inf where fewer were found
+  HostVector<std::int32_t> counts;   ///< neighbours found per query
 
   const std::int64_t* row (std::size_t q) const { return indices.data () + q * static_cast<std::size_t> (k); }
   const float* distRow (std::size_t q) const { return sqr_distances.data () + q * static_cast<std::size_t> (k); }
@@ -136,6 +137,8 @@ private:
   void runRound (Round& round, int k, float radius, const std::function<void (std::size_t, Round&)>& deliver);
   KnnIndex& partIndex (Part& part, std::size_t device);
   void query (Round& round, int k, float radius, PartitionedKnnResult& out);
+  void distribute (const char* base, std::size_t n, std::size_t stride, int parts_per_rank);
+  int rankOf (std::uint64_t global_index) const;
 
   DevicePool::Ptr pool_;
   Communicator::Ptr comm_;

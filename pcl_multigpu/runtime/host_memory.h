@@ -7,6 +7,8 @@
 
 #include <cstddef>
 #include <cstdint>
+#include <memory>
+#include <utility>
 #include <vector>
 
 #if defined(__linux__)
@@ -18,14 +20,14 @@ namespace multigpu {
 namespace detail {
 
 /** \brief v.resize(n), with huge pages asked for first when the vector must grow by at least 32 MB. */
-template <typename T>
+template <typename T, typename A>
 void
-growForWrite (std::vector<T>& v, std::size_t n)
+growForWrite (std::vector<T, A>& v, std::size_t n)
 {
 #if defined(__linux__) && defined(MADV_HUGEPAGE)
   constexpr std::size_t kHuge = std::size_t (2) << 20;
   if (n > v.capacity () && (n - v.size ()) * sizeof (T) >= (std::size_t (32) << 20)) {
-    std::vector<T> fresh;
+    std::vector<T, A> fresh;
     fresh.reserve (n);
     const std::uintptr_t lo = (reinterpret_cast<std::uintptr_t> (fresh.data ()) + kHuge - 1) & ~(kHuge - 1);
     const std::uintptr_t hi = (reinterpret_cast<std::uintptr_t> (fresh.data () + n)) & ~(kHuge - 1);
@@ -39,6 +41,41 @@ growForWrite (std::vector<T>& v, std::size_t n)
   v.resize (n);
 }
 
+/** \brief An allocator whose construct() without arguments default-initialises: resize() of a vector of
+ *  numbers then leaves them unwritten (no serial zero-fill of gigabytes), for arrays that are written in
+ *  full, in parallel, before they are read. */
+template <typename T>
+struct DefaultInitAllocator : std::allocator<T>
+{
+  template <typename U>
+  struct rebind
+  {
+    using other = DefaultInitAllocator<U>;
+  };
+  DefaultInitAllocator () = default;
+  template <typename U>
+  DefaultInitAllocator (const DefaultInitAllocator<U>&) noexcept
+  {
+  }
+  template <typename U>
+  void
+  construct (U* p) noexcept
+  {
+    ::new (static_cast<void*> (p)) U;
+  }
+  template <typename U, typename... Args>
+  void
+  construct (U* p, Args&&... args)
+  {
+    ::new (static_cast<void*> (p)) U (std::forward<Args> (args)...);
+  }
+};
+
 } // namespace detail
+
+/** \brief A host vector whose resize() leaves new numbers unwritten (detail::DefaultInitAllocator). */
+template <typename T>
+using HostVector = std::vector<T, detail::DefaultInitAllocator<T>>;
+
 } // namespace multigpu
 } // namespace pcl

@@ -45,6 +45,9 @@ if (PCL_MULTIGPU_WITH_MPI)
   add_executable (test_mpi test_mpi.cpp)
   target_link_libraries (test_mpi PRIVATE pcl_multigpu::engine MPI::MPI_CXX GTest::gtest)
   pcl_multigpu_mpi_suite (test_mpi test_mpi)
+  add_executable (test_mpi_knn test_mpi_knn.cpp)
+  target_link_libraries (test_mpi_knn PRIVATE pcl_multigpu::engine MPI::MPI_CXX GTest::gtest)
+  pcl_multigpu_mpi_suite (test_mpi_knn test_mpi_knn)
 endif ()
 
 # find_package(pcl_multigpu) from an installed tree, as a user's project does.

@@ -1,37 +1,17 @@
 // The MPI communicator across processes (run under mpiexec by the ctest tests test_mpi_np1..4, label mpi):
 // comm_cases.h's cases, which test_runtime runs on threads, and the same cases split into rounds of a few
-// bytes. Every rank runs every test; only rank 0 prints gtest's progress, the other ranks their failures;
-// the exit code is non-zero on every rank when a test failed on any.
+// bytes. mpi_main.h runs them on every rank.
 #include <gtest/gtest.h>
 
 #include <algorithm>
 #include <cstdio>
 
 #include "comm_cases.h"
+#include "mpi_main.h"
 #include "pcl_multigpu/runtime/comm_mpi.h"
 
 using namespace pcl::multigpu;
 
-namespace {
-
-/** A rank other than 0 prints its failed assertions, with its rank, and nothing else. */
-class FailurePrinter : public testing::EmptyTestEventListener
-{
-public:
-  explicit FailurePrinter (int rank) : rank_ (rank) {}
-  void
-  OnTestPartResult (const testing::TestPartResult& result) override
-  {
-    if (!result.failed ()) return;
-    std::fprintf (stderr, "[rank %d] %s:%d: failure\n%s\n", rank_, result.file_name () ? result.file_name () : "?",
-                  result.line_number (), result.summary ());
-  }
-
-private:
-  int rank_;
-};
-
-} // namespace
 
 TEST (MpiCommunicator, RankAndSize)
 {
@@ -116,17 +96,5 @@ TEST (MpiCommunicator, MpiSessionInsideASessionOwnsNothing)
 int
 main (int argc, char** argv)
 {
-  MpiSession session (&argc, &argv);
-  testing::InitGoogleTest (&argc, argv);
-  int rank = 0;
-  MPI_Comm_rank (MPI_COMM_WORLD, &rank);
-  if (rank != 0) {
-    testing::TestEventListeners& listeners = testing::UnitTest::GetInstance ()->listeners ();
-    delete listeners.Release (listeners.default_result_printer ());
-    listeners.Append (new FailurePrinter (rank));
-  }
-  int failed = RUN_ALL_TESTS () != 0 ? 1 : 0;
-  MPI_Allreduce (MPI_IN_PLACE, &failed, 1, MPI_INT, MPI_MAX, MPI_COMM_WORLD);
-  if (rank == 0 && failed) std::fprintf (stderr, "test_mpi: a test failed on at least one rank\n");
-  return failed;
+  return pcl_multigpu_test::runMpiTests (argc, argv, "test_mpi");
 }

@@ -7,6 +7,7 @@
 #include <string>
 
 #include "pcl_multigpu/runtime/error.h"
+#include "pcl_multigpu/runtime/host_memory.h"
 
 #define PCL_MULTIGPU_MPI_CHECK(call) ::pcl::multigpu::checkMpi ((call), #call, __FILE__, __LINE__)
 
@@ -144,42 +145,33 @@ MpiCommunicator::alltoallv (const std::vector<std::vector<char>>& send, std::vec
                              (s == static_cast<std::size_t> (rank_) ? std::to_string (send.size ()) : "not") +
                              " messages for " + std::to_string (R) + " ranks");
 
-  // Plan, alike on every rank: one round when every rank's sends and receives fit max_bytes_ in all;
-  // otherwise rounds of at most max_bytes_ / R bytes a pair, as many as the largest message needs.
-  std::uint64_t sent = 0, received = 0, largest = 0;
-  for (std::size_t r = 0; r < R; ++r) {
-    sent += send_bytes[r];
-    received += recv_bytes[r];
-    largest = std::max ({largest, send_bytes[r], recv_bytes[r]});
-  }
-  std::uint64_t plan[2] = {largest, sent > max_bytes_ || received > max_bytes_ ? 1u : 0u};
-  PCL_MULTIGPU_MPI_CHECK (MPI_Allreduce (MPI_IN_PLACE, plan, 2, MPI_UINT64_T, MPI_MAX, comm_));
-  const std::uint64_t piece = plan[1] ? std::max<std::uint64_t> (1, max_bytes_ / R) : max_bytes_;
-
+  // Point to point, straight from the caller's vectors into the received ones: no staging buffer (on a
+  // VM whose page faults cost ~10 us, two fresh staging copies of a 200 MB exchange took 1.5 s where MPI
+  // moved it in 0.17 s). Pieces of at most max_bytes_ (MPI's counts are int), one tag: MPI keeps the order
+  // of the messages between two ranks, so the pieces arrive in order.
+  constexpr int kTag = 29;
+  const std::size_t me = static_cast<std::size_t> (rank_);
   std::vector<std::vector<char>> out (R);
-  for (std::size_t s = 0; s < R; ++s) out[s].resize (recv_bytes[s]);
-  std::vector<int> send_counts (R), send_displs (R), recv_counts (R), recv_displs (R);
-  std::vector<char> send_buf, recv_buf;
-  for (std::uint64_t at = 0; at < plan[0]; at += piece) {
-    std::size_t send_total = 0, recv_total = 0;
-    for (std::size_t r = 0; r < R; ++r) {
-      send_displs[r] = static_cast<int> (send_total);
-      send_counts[r] = static_cast<int> (std::min (piece, send_bytes[r] - std::min (at, send_bytes[r])));
-      send_total += send_counts[r];
-      recv_displs[r] = static_cast<int> (recv_total);
-      recv_counts[r] = static_cast<int> (std::min (piece, recv_bytes[r] - std::min (at, recv_bytes[r])));
-      recv_total += recv_counts[r];
+  for (std::size_t s = 0; s < R; ++s) detail::growForWrite (out[s], recv_bytes[s]);
+  std::vector<MPI_Request> requests;
+  for (std::size_t s = 0; s < R; ++s) {
+    if (s == me) continue;
+    for (std::uint64_t at = 0; at < recv_bytes[s]; at += max_bytes_) {
+      requests.emplace_back ();
+      PCL_MULTIGPU_MPI_CHECK (MPI_Irecv (out[s].data () + at, static_cast<int> (std::min<std::uint64_t> (max_bytes_, recv_bytes[s] - at)), MPI_BYTE,
+                                         static_cast<int> (s), kTag, comm_, &requests.back ()));
     }
-    send_buf.resize (std::max<std::size_t> (send_total, 1));
-    recv_buf.resize (std::max<std::size_t> (recv_total, 1));
-    for (std::size_t r = 0; r < R; ++r)
-      if (send_counts[r]) std::memcpy (send_buf.data () + send_displs[r], send[r].data () + at, send_counts[r]);
-    PCL_MULTIGPU_MPI_CHECK (MPI_Alltoallv (send_buf.data (), send_counts.data (), send_displs.data (), MPI_BYTE,
-                                           recv_buf.data (), recv_counts.data (), recv_displs.data (), MPI_BYTE,
-                                           comm_));
-    for (std::size_t s = 0; s < R; ++s)
-      if (recv_counts[s]) std::memcpy (out[s].data () + at, recv_buf.data () + recv_displs[s], recv_counts[s]);
   }
+  for (std::size_t r = 0; r < R; ++r) {
+    if (r == me) continue;
+    for (std::uint64_t at = 0; at < send_bytes[r]; at += max_bytes_) {
+      requests.emplace_back ();
+      PCL_MULTIGPU_MPI_CHECK (MPI_Isend (send[r].data () + at, static_cast<int> (std::min<std::uint64_t> (max_bytes_, send_bytes[r] - at)),
+                                         MPI_BYTE, static_cast<int> (r), kTag, comm_, &requests.back ()));
+    }
+  }
+  if (recv_bytes[me]) std::memcpy (out[me].data (), send[me].data (), recv_bytes[me]);
+  PCL_MULTIGPU_MPI_CHECK (MPI_Waitall (static_cast<int> (requests.size ()), requests.data (), MPI_STATUSES_IGNORE));
   recv = std::move (out); // only now: recv may be send
 }
 

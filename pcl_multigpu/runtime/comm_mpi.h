@@ -3,8 +3,10 @@
  *
  *  Built only with PCL_MULTIGPU_WITH_MPI (config.h), and the one header of the engine that includes
  *  <mpi.h>: the rest of the engine, comm.h included, stays MPI-free. The collectives go through host
- *  memory (MPI_Allreduce, MPI_Allgather, MPI_Alltoall of the 64-bit sizes then MPI_Alltoallv of the
- *  bytes), split into rounds so that no count or displacement passes MPI's int. MPI calls are made from
+ *  memory (MPI_Allreduce, MPI_Allgather; alltoallv: MPI_Alltoall of the 64-bit sizes, then the bytes
+ *  point to point, MPI_Isend / MPI_Irecv straight between the caller's vectors, as the pairwise exchange
+ *  inside a large MPI_Alltoallv, without its staging copies), split into pieces so that no count passes
+ *  MPI's int. MPI calls are made from
  *  the calling thread: with MPI_THREAD_FUNNELED that is the thread that initialised MPI. A failing MPI call
  *  throws DeviceError (the call and MPI's message); the calls of every rank that do not match (an alltoallv
  *  whose send.size() is not size() on some rank) throw InvalidArgument on every rank. */
@@ -46,8 +48,8 @@ public:
   void alltoallv (const std::vector<std::vector<char>>& send, std::vector<std::vector<char>>& recv) override;
   void barrier () override;
 
-  /** \brief The most bytes one MPI call moves from or to this rank (default and ceiling INT_MAX). For the
-   *  tests, which set a few bytes so that small messages go in many rounds; the smallest value of the ranks
+  /** \brief The most bytes one MPI call or message moves from or to this rank (default and ceiling INT_MAX).
+   *  For the tests, which set a few bytes so that small messages go in many pieces; the smallest value of the ranks
    *  is used, so ranks that set different values still agree. */
   void setMaxBytesPerRound (std::size_t bytes);
   /** \brief See setMaxBytesPerRound(). */

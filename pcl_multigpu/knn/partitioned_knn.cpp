@@ -45,14 +45,36 @@ struct QueryRecord
 };
 static_assert (sizeof (QueryRecord) == 32, "QueryRecord is sent as bytes");
 
-/** \brief The head of a row on its way back to the rank that asked: then count global indices (int64)
- *  and count squared distances (float, padded to 8 bytes). */
+/** \brief The head of a row on its way back to the rank that asked; a reply is this head, then `width`
+ *  global indices (int64) and `width` squared distances (float, padded to 8 bytes): fixed-size records,
+ *  packed and read in parallel. */
 struct RowRecord
 {
   std::uint64_t pos;
   std::int32_t count;
   std::int32_t pad;
 };
+
+/** \brief Bytes of a reply of rows of `width` entries. */
+std::size_t
+replyBytes (int width)
+{
+  return sizeof (RowRecord) + static_cast<std::size_t> (width) * sizeof (std::int64_t) + static_cast<std::size_t> ((width + 1) / 2 * 2) * sizeof (float);
+}
+
+/** \brief Write one reply at p: the head, the first c entries, the rest padding. */
+void
+writeReply (char* p, int width, std::uint64_t pos, int c, const std::int64_t* g, const float* d)
+{
+  const RowRecord h{pos, c, 0};
+  std::memcpy (p, &h, sizeof h);
+  std::int64_t* rg = reinterpret_cast<std::int64_t*> (p + sizeof h);
+  float* rd = reinterpret_cast<float*> (p + sizeof h + static_cast<std::size_t> (width) * sizeof (std::int64_t));
+  for (int e = 0; e < width; ++e) {
+    rg[e] = e < c ? g[e] : -1;
+    rd[e] = e < c ? d[e] : INFINITY;
+  }
+}
 
 template <typename T>
 void
@@ -87,10 +109,10 @@ void
 mergeRow (std::int64_t* row_g, float* row_d, std::int32_t& count, int w, const std::int64_t* g, const float* d, int n)
 {
   if (count < 0) count = 0; // a row not written yet
-  std::vector<std::int64_t> mg;
-  std::vector<float> md;
-  mg.reserve (static_cast<std::size_t> (count + n));
-  md.reserve (static_cast<std::size_t> (count + n));
+  thread_local std::vector<std::int64_t> mg;
+  thread_local std::vector<float> md;
+  mg.clear ();
+  md.clear ();
   int a = 0, b = 0;
   while ((a < count || b < n) && static_cast<int> (mg.size ()) < w) {
     bool take_a;
@@ -264,7 +286,7 @@ PartitionedKnnIndex::distribute (const char* base, std::size_t n, std::size_t st
   for (int j = 0; j < ppr; ++j) parts_[static_cast<std::size_t> (j)]->resize (total[static_cast<std::size_t> (me * ppr + j)]);
   std::vector<std::vector<char>> send (static_cast<std::size_t> (R)), recv;
   for (int r = 0; r < R; ++r)
-    if (r != me) send[static_cast<std::size_t> (r)].resize (rank_bytes[static_cast<std::size_t> (r)]);
+    if (r != me) detail::growForWrite (send[static_cast<std::size_t> (r)], rank_bytes[static_cast<std::size_t> (r)]);
 #pragma omp parallel for schedule(dynamic, 4)
   for (std::int64_t c = 0; c < static_cast<std::int64_t> (chunks); ++c) {
     int dest[1 + kMaxHaloParts];
@@ -290,23 +312,51 @@ PartitionedKnnIndex::distribute (const char* base, std::size_t n, std::size_t st
   for (const auto& b : send) stats_.build_bytes_sent += b.size ();
   comm_->alltoallv (send, recv);
   send.clear ();
-  // The other ranks' records appended to their partitions (then sorted by global index in finish()).
-  std::vector<std::uint64_t> fill (static_cast<std::size_t> (ppr));
-  for (int j = 0; j < ppr; ++j) fill[static_cast<std::size_t> (j)] = parts_[static_cast<std::size_t> (j)]->gidx.size ();
-  std::vector<std::uint64_t> extra (static_cast<std::size_t> (ppr), 0);
-  for (const auto& buf : recv)
-    for (std::size_t at2 = 0; at2 + sizeof (PointRecord) <= buf.size (); at2 += sizeof (PointRecord)) {
+  // The other ranks' records into their partitions, source rank after source rank with this rank's own
+  // points in its place: each source sent a partition's records in ascending global index, and the ranks'
+  // index ranges ascend with the rank, so the partitions come out sorted without a sort.
+  const std::size_t RR = static_cast<std::size_t> (R), PP = static_cast<std::size_t> (ppr);
+  std::vector<std::uint64_t> from (RR * PP, 0); // records of source s for local partition j
+  for (std::size_t j = 0; j < PP; ++j) from[static_cast<std::size_t> (me) * PP + j] = parts_[j]->gidx.size ();
+  for (std::size_t src = 0; src < RR; ++src)
+    for (std::size_t at2 = 0; at2 + sizeof (PointRecord) <= recv[src].size (); at2 += sizeof (PointRecord)) {
       std::int32_t part;
-      std::memcpy (&part, buf.data () + at2 + 3 * sizeof (float), sizeof part);
-      ++extra[static_cast<std::size_t> ((part & ~kHaloFlag) % ppr)];
+      std::memcpy (&part, recv[src].data () + at2 + 3 * sizeof (float), sizeof part);
+      ++from[src * PP + static_cast<std::size_t> ((part & ~kHaloFlag) % ppr)];
     }
-  for (int j = 0; j < ppr; ++j) parts_[static_cast<std::size_t> (j)]->resize (fill[static_cast<std::size_t> (j)] + extra[static_cast<std::size_t> (j)]);
-  for (const auto& buf : recv)
-    for (std::size_t at2 = 0; at2 + sizeof (PointRecord) <= buf.size ();) {
-      const PointRecord rec = readAt<PointRecord> (buf, at2);
-      const std::size_t j = static_cast<std::size_t> ((rec.part & ~kHaloFlag) % ppr);
-      const float p[3] = {rec.x, rec.y, rec.z};
-      parts_[j]->set (fill[j]++, p, rec.gidx, !(rec.part & kHaloFlag));
+  if (R > 1)
+    for (std::size_t j = 0; j < PP; ++j) {
+      Part& part = *parts_[j];
+      std::uint64_t total_j = 0;
+      for (std::size_t src = 0; src < RR; ++src) total_j += from[src * PP + j];
+      Part merged;
+      merged.resize (total_j);
+      std::uint64_t at = 0;
+      for (std::size_t src = 0; src < RR; ++src) {
+        if (src == static_cast<std::size_t> (me)) {
+          const std::size_t c = part.gidx.size ();
+          std::memcpy (&merged.xyz[3 * at], part.xyz.data (), 3 * c * sizeof (float));
+          std::memcpy (&merged.gidx[at], part.gidx.data (), c * sizeof (std::int64_t));
+          std::memcpy (&merged.owned[at], part.owned.data (), c);
+          at += c;
+          continue;
+        }
+        const std::vector<char>& buf = recv[src];
+        std::uint64_t before = 0; // this source's records for partitions ahead of j in its buffer
+        for (std::size_t jj = 0; jj < j; ++jj) before += from[src * PP + jj];
+        const std::int64_t first = static_cast<std::int64_t> (before), last = first + static_cast<std::int64_t> (from[src * PP + j]);
+#pragma omp parallel for schedule(static)
+        for (std::int64_t i = first; i < last; ++i) {
+          PointRecord rec;
+          std::memcpy (&rec, buf.data () + static_cast<std::size_t> (i) * sizeof (PointRecord), sizeof rec);
+          const float p[3] = {rec.x, rec.y, rec.z};
+          merged.set (at + static_cast<std::uint64_t> (i - first), p, rec.gidx, !(rec.part & kHaloFlag));
+        }
+        at += from[src * PP + j];
+      }
+      part.xyz.swap (merged.xyz);
+      part.gidx.swap (merged.gidx);
+      part.owned.swap (merged.owned);
     }
   for (auto& part : parts_) part->finish ();
 }
@@ -430,6 +480,7 @@ PartitionedKnnIndex::runRound (Round& round, int width, float radius, const std:
       if (nq == 0) continue;
       Part& part = *parts_[j];
       const std::size_t rows = job.self ? part.gidx.size () : nq;
+      const double t_search = detail::nowMs ();
       job.width = 0;
       if (!part.gidx.empty ()) {
         KnnIndex& index = partIndex (part, d);
@@ -443,27 +494,16 @@ PartitionedKnnIndex::runRound (Round& round, int width, float radius, const std:
       }
       if (job.width == 0) job.counts.assign (rows, 0);
       if (!resident_) part.index.reset (); // out of core: the device's memory back for the next partition
+      const double t_deliver = detail::nowMs ();
       deliver (j, round);
+      detail::trace ("PartitionedKnnIndex: partition %d: %zu queries searched in %.1f ms, delivered in %.1f ms", part.id, nq,
+                     t_deliver - t_search, detail::nowMs () - t_deliver);
       Round::Job done;
       std::swap (job, done); // its memory back too
     }
   });
 }
 
-namespace {
-
-/** \brief Append one row (global indices, then distances) to a reply buffer. */
-void
-appendRow (std::vector<char>& buf, std::uint64_t pos, int c, const std::int64_t* g, const float* d)
-{
-  append (buf, RowRecord{pos, c, 0});
-  const std::size_t at = buf.size ();
-  buf.resize (at + static_cast<std::size_t> (c) * sizeof (std::int64_t) + static_cast<std::size_t> ((c + 1) / 2 * 2) * sizeof (float), 0);
-  std::memcpy (buf.data () + at, g, static_cast<std::size_t> (c) * sizeof (std::int64_t));
-  std::memcpy (buf.data () + at + static_cast<std::size_t> (c) * sizeof (std::int64_t), d, static_cast<std::size_t> (c) * sizeof (float));
-}
-
-} // namespace
 
 void
 PartitionedKnnIndex::query (Round& round, int k, float radius, PartitionedKnnResult& out)
@@ -537,10 +577,53 @@ PartitionedKnnIndex::query (Round& round, int k, float radius, PartitionedKnnRes
       const bool open = P > 1 && !(bound2 < partition_.coveredBound2 (point));
       pending[q] = static_cast<std::uint8_t> ((origin != me ? 1 : 0) | (open ? 2 : 0));
     }
-    std::vector<std::int64_t> g (WW);
+    // The rows of other ranks' queries packed in parallel, each at its slot of its rank's buffer (under
+    // the lock: another device's partition may grow the same buffers), then the rows to send on.
     std::lock_guard<std::mutex> lock (send_mutex);
+    if (R > 1) {
+      const std::size_t rb = replyBytes (W), RR = static_cast<std::size_t> (R);
+      const std::size_t chunk = std::size_t (1) << 14, chunks = (job.size () + chunk - 1) / chunk;
+      std::vector<std::uint64_t> slot (chunks * RR, 0);
+#pragma omp parallel for schedule(static)
+      for (std::int64_t c = 0; c < static_cast<std::int64_t> (chunks); ++c)
+        for (std::size_t q = static_cast<std::size_t> (c) * chunk, e = std::min (job.size (), q + chunk); q < e; ++q)
+          if (pending[q] & 1) {
+            int origin;
+            std::uint64_t pos;
+            const float* point;
+            queryOrigin (job, part, q, origin, pos, point);
+            ++slot[static_cast<std::size_t> (c) * RR + static_cast<std::size_t> (origin)];
+          }
+      for (std::size_t r = 0; r < RR; ++r) {
+        std::uint64_t at = replies[r].size () / rb;
+        for (std::size_t c = 0; c < chunks; ++c) {
+          const std::uint64_t n_c = slot[c * RR + r];
+          slot[c * RR + r] = at;
+          at += n_c;
+        }
+        detail::growForWrite (replies[r], at * rb);
+      }
+#pragma omp parallel for schedule(static)
+      for (std::int64_t c = 0; c < static_cast<std::int64_t> (chunks); ++c) {
+        thread_local std::vector<std::int64_t> g;
+        g.resize (WW);
+        for (std::size_t q = static_cast<std::size_t> (c) * chunk, e = std::min (job.size (), q + chunk); q < e; ++q) {
+          if (!(pending[q] & 1)) continue;
+          int origin;
+          std::uint64_t pos;
+          const float* point;
+          queryOrigin (job, part, q, origin, pos, point);
+          const std::size_t row = job.row (q);
+          const int cnt = job.counts[row];
+          for (int e2 = 0; e2 < cnt; ++e2) g[static_cast<std::size_t> (e2)] = part.global (job.idx[row * w + static_cast<std::size_t> (e2)]);
+          std::uint64_t& at = slot[static_cast<std::size_t> (c) * RR + static_cast<std::size_t> (origin)];
+          writeReply (replies[static_cast<std::size_t> (origin)].data () + at * rb, W, pos, cnt, g.data (), job.d2.data () + row * w);
+          ++at;
+        }
+      }
+    }
     for (std::size_t q = 0; q < job.size (); ++q) {
-      if (!pending[q]) continue;
+      if (!(pending[q] & 2)) continue;
       const std::size_t row = job.row (q);
       int origin;
       std::uint64_t pos;
@@ -548,11 +631,6 @@ PartitionedKnnIndex::query (Round& round, int k, float radius, PartitionedKnnRes
       queryOrigin (job, part, q, origin, pos, qp);
       const int c = job.counts[row];
       const float* d = job.d2.data () + row * w;
-      if (pending[q] & 1) {
-        for (int e = 0; e < c; ++e) g[static_cast<std::size_t> (e)] = part.global (job.idx[row * w + static_cast<std::size_t> (e)]);
-        appendRow (replies[static_cast<std::size_t> (origin)], pos, c, g.data (), d);
-      }
-      if (!(pending[q] & 2)) continue;
       const float bound2 = c == W ? d[W - 1] : cap2;
       for (int p = 0; p < P; ++p) {
         if (p == part.id) continue;
@@ -577,25 +655,41 @@ PartitionedKnnIndex::query (Round& round, int k, float radius, PartitionedKnnRes
   stats_.search_ms += detail::nowMs () - t;
 
   // Rows from other ranks merged into out (the first rows are the only ones yet, so a merge copies them).
-  auto takeReplies = [&] (const std::vector<std::vector<char>>& bufs) {
-    std::vector<std::int64_t> rg (WW);
-    std::vector<float> rd (WW);
-    for (const auto& buf : bufs)
-      for (std::size_t at = 0; at + sizeof (RowRecord) <= buf.size ();) {
-        const RowRecord h = readAt<RowRecord> (buf, at);
-        for (int e = 0; e < h.count; ++e) rg[static_cast<std::size_t> (e)] = readAt<std::int64_t> (buf, at);
-        for (int e = 0; e < h.count; ++e) rd[static_cast<std::size_t> (e)] = readAt<float> (buf, at);
-        if (h.count % 2) at += sizeof (float);
+  // Rows from other ranks into out: in round one every row comes once (copied, in parallel); in round two
+  // a row may come from several partitions (merged, one after another).
+  const std::size_t rb = replyBytes (W);
+  auto takeReplies = [&] (const std::vector<std::vector<char>>& bufs, bool merge) {
+    for (const auto& buf : bufs) {
+      const std::int64_t n = static_cast<std::int64_t> (buf.size () / rb);
+      auto take = [&] (std::int64_t i) {
+        const char* p = buf.data () + static_cast<std::size_t> (i) * rb;
+        RowRecord h;
+        std::memcpy (&h, p, sizeof h);
+        const std::int64_t* g = reinterpret_cast<const std::int64_t*> (p + sizeof h);
+        const float* d = reinterpret_cast<const float*> (p + sizeof h + WW * sizeof (std::int64_t));
         const std::size_t o = h.pos * WW;
-        mergeRow (out.indices.data () + o, out.sqr_distances.data () + o, out.counts[h.pos], W, rg.data (), rd.data (), h.count);
+        if (merge) {
+          mergeRow (out.indices.data () + o, out.sqr_distances.data () + o, out.counts[h.pos], W, g, d, h.count);
+        } else {
+          std::memcpy (out.indices.data () + o, g, WW * sizeof (std::int64_t));
+          std::memcpy (out.sqr_distances.data () + o, d, WW * sizeof (float));
+          out.counts[h.pos] = h.count;
+        }
+      };
+      if (merge) {
+        for (std::int64_t i = 0; i < n; ++i) take (i);
+      } else {
+#pragma omp parallel for schedule(static)
+        for (std::int64_t i = 0; i < n; ++i) take (i);
       }
+    }
   };
   t = detail::nowMs ();
   for (const auto& b : replies) stats_.query_bytes_sent += b.size ();
   for (const auto& b : forwards) stats_.query_bytes_sent += b.size ();
   comm_->alltoallv (replies, recv);
   replies.assign (static_cast<std::size_t> (R), {});
-  takeReplies (recv);
+  takeReplies (recv, false);
   comm_->alltoallv (forwards, recv);
   forwards.clear ();
   stats_.exchange_ms += detail::nowMs () - t;
@@ -634,7 +728,9 @@ PartitionedKnnIndex::query (Round& round, int k, float radius, PartitionedKnnRes
         const std::size_t o = job.pos[q] * WW;
         mergeRow (out.indices.data () + o, out.sqr_distances.data () + o, out.counts[job.pos[q]], W, g.data (), d, c);
       } else {
-        appendRow (replies[static_cast<std::size_t> (job.origin[q])], job.pos[q], c, g.data (), d);
+        std::vector<char>& buf = replies[static_cast<std::size_t> (job.origin[q])];
+        buf.resize (buf.size () + rb);
+        writeReply (buf.data () + buf.size () - rb, W, job.pos[q], c, g.data (), d);
       }
     }
   };
@@ -644,7 +740,7 @@ PartitionedKnnIndex::query (Round& round, int k, float radius, PartitionedKnnRes
   t = detail::nowMs ();
   for (const auto& b : replies) stats_.query_bytes_sent += b.size ();
   comm_->alltoallv (replies, recv);
-  takeReplies (recv);
+  takeReplies (recv, true);
   stats_.exchange_ms += detail::nowMs () - t;
   detail::trace ("PartitionedKnnIndex: rank %d: %zu queries, %llu rows sent on, search %.1f ms, exchanges %.1f ms", me, nq,
                  static_cast<unsigned long long> (stats_.queries_forwarded), stats_.search_ms, stats_.exchange_ms);

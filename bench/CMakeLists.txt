@@ -36,7 +36,7 @@ target_link_libraries (geodesic PRIVATE pcl_multigpu::pcl_multigpu OpenMP::OpenM
 add_executable (segmentation segmentation.cpp)
 target_link_libraries (segmentation PRIVATE pcl_multigpu::pcl_multigpu)
 
-add_executable (scaling scaling.cpp)
+add_executable (scaling scaling.cpp scaling_mpi.cpp) # scaling_mpi.cpp: --mpi, compiled empty without MPI
 target_link_libraries (scaling PRIVATE pcl_multigpu::pcl_multigpu OpenMP::OpenMP_CXX)
 
 find_package (PCL 1.10 REQUIRED COMPONENTS common io registration filters)

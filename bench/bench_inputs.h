@@ -16,22 +16,24 @@
 namespace bench {
 
 /** \brief n points on the unit sphere (area-uniform from hashed uniforms), radial noise: a sum of three
- *  uniforms (mean 0, variance 1: close enough to Gaussian for noise) times `noise`. bench/smoothing's. */
+ *  uniforms (mean 0, variance 1: close enough to Gaussian for noise) times `noise`. bench/smoothing's.
+ *  Points first .. first + n - 1 of the seeded sequence (a rank's share of one cloud). */
 inline std::vector<float>
-noisySphere (std::size_t n, float noise, std::uint64_t seed)
+noisySphere (std::size_t n, float noise, std::uint64_t seed, std::uint64_t first = 0)
 {
   std::vector<float> v (3 * n);
 #pragma omp parallel for schedule(static)
   for (std::int64_t i = 0; i < static_cast<std::int64_t> (n); ++i) {
-    const std::uint64_t s = static_cast<std::uint64_t> (i);
+    const std::uint64_t s = first + static_cast<std::uint64_t> (i);
+    const std::size_t o = 3 * static_cast<std::size_t> (i);
     const float z = hashUniform (seed, 4 * s, -1.f, 1.f);
     const float phi = hashUniform (seed, 4 * s + 1, 0.f, 6.2831853f);
     const float g = hashUniform (seed, 4 * s + 2, -1.f, 1.f) + hashUniform (seed, 4 * s + 3, -1.f, 1.f) + hashUniform (seed + 1, s, -1.f, 1.f);
     const float r = 1.f + noise * g;
     const float rho = std::sqrt (std::max (0.f, 1.f - z * z));
-    v[3 * s] = r * rho * std::cos (phi);
-    v[3 * s + 1] = r * rho * std::sin (phi);
-    v[3 * s + 2] = r * z;
+    v[o] = r * rho * std::cos (phi);
+    v[o + 1] = r * rho * std::sin (phi);
+    v[o + 2] = r * z;
   }
   return v;
 }

@@ -34,6 +34,7 @@
 #include <vector>
 
 #include "bench_common.h"
+#include "pcl_multigpu/config.h"
 #include "bench_inputs.h"
 #include "pcl/multigpu/icp.h"
 #include "pcl_multigpu/knn/knn_index.h"
@@ -335,12 +336,26 @@ defaultSpecs ()
 
 } // namespace
 
+#if PCL_MULTIGPU_WITH_MPI
+int scalingMpi (int argc, char** argv); // scaling_mpi.cpp
+#endif
+
 int
 main (int argc, char** argv)
 {
   if (bench::flag (argc, argv, "-h") || bench::flag (argc, argv, "--help")) {
-    std::printf ("usage: scaling [--devices SPEC]... [--tables knn,smooth,icp,normals] [--repeat 3] [--scale 1] [--iterations 500]\n");
+    std::printf ("usage: scaling [--devices SPEC]... [--tables knn,smooth,icp,normals] [--repeat 3] [--scale 1] [--iterations 500]\n"
+                 "       mpirun -np R scaling --mpi [--modes strong,weak] [--strong-n 100000000] [--weak-n 25000000] [--k 16] [--repeat 1]\n"
+                 "                            [--devices SPEC]   (the partitioned kNN over MPI ranks: scaling_mpi.cpp)\n");
     return 0;
+  }
+  if (bench::flag (argc, argv, "--mpi")) {
+#if PCL_MULTIGPU_WITH_MPI
+    return scalingMpi (argc, argv);
+#else
+    std::fprintf (stderr, "scaling: --mpi needs a build with PCL_MULTIGPU_WITH_MPI (Open MPI's libopenmpi-dev)\n");
+    return 1;
+#endif
   }
   std::vector<std::string> specs;
   for (int i = 1; i + 1 < argc; ++i)

@@ -1,0 +1,141 @@
+// bench/scaling --mpi (issue 29): the partitioned kNN over MPI ranks, launched under mpirun, one row a
+// mode for the rank count it was launched with:
+//
+//   mpirun -np R scaling --mpi [--modes strong,weak] [--strong-n 100000000] [--weak-n 25000000] [--k 16]
+//                        [--repeat 1] [--devices SPEC]
+//
+// strong: a fixed cloud of --strong-n points split over the ranks; weak: --weak-n points a rank. The cloud
+// is bench/smoothing's noisy sphere, rank r giving points [offset(r), offset(r + 1)) of its seeded
+// sequence (contiguous ranges of a file whose points are not spatially sorted: nearly every point moves to
+// another rank's partition). Each rank builds the PartitionedKnnIndex on its pool (--devices, else the
+// default pool) and runs self-kNN. Printed by rank 0: the slowest rank's build, query and exchange times
+// (medians of --repeat after a warm-up), the largest peak resident memory of a rank (getrusage), the halo
+// points and the bytes sent over all ranks, and a digest of every row (indices and distance bits, in
+// global order), the same for every rank count when the rows are. bench/mpi_scaling.sh runs it for
+// np = 1, 2, 4 and computes the speed-ups.
+#include "pcl_multigpu/config.h"
+
+#if PCL_MULTIGPU_WITH_MPI
+
+#include <mpi.h>
+#include <omp.h>
+#include <sys/resource.h>
+
+#include <algorithm>
+#include <chrono>
+#include <cstdio>
+#include <string>
+#include <vector>
+
+#include "bench_common.h"
+#include "bench_inputs.h"
+#include "pcl_multigpu/knn/partitioned_knn.h"
+#include "pcl_multigpu/runtime/comm_mpi.h"
+
+namespace mg = pcl::multigpu;
+
+namespace {
+
+double
+nowMs ()
+{
+  return std::chrono::duration<double, std::milli> (std::chrono::steady_clock::now ().time_since_epoch ()).count ();
+}
+
+/** \brief An order-independent digest of this rank's rows, keyed by global row (so the ranks' sum does not
+ *  depend on how the rows are split). */
+std::uint64_t
+rowsDigest (const mg::PartitionedKnnResult& r, std::uint64_t first_row)
+{
+  std::uint64_t sum = 0;
+#pragma omp parallel for reduction(+ : sum) schedule(static)
+  for (std::int64_t q = 0; q < static_cast<std::int64_t> (r.n_queries); ++q) {
+    std::uint64_t h = bench::hash64 (first_row + static_cast<std::uint64_t> (q));
+    for (int j = 0; j < r.k; ++j) {
+      h = bench::hash64 (h ^ static_cast<std::uint64_t> (r.row (static_cast<std::size_t> (q))[j]));
+      h = bench::hash64 (h ^ mg::floatBits (r.distRow (static_cast<std::size_t> (q))[j]));
+    }
+    sum += h;
+  }
+  return sum;
+}
+
+double
+peakRssMb ()
+{
+  rusage u{};
+  getrusage (RUSAGE_SELF, &u);
+  return static_cast<double> (u.ru_maxrss) / 1024.0;
+}
+
+void
+runMode (const std::string& mode, std::uint64_t n_total, int k, int repeat, const mg::DevicePool::Ptr& pool, const mg::Communicator::Ptr& comm)
+{
+  const int R = comm->size (), me = comm->rank ();
+  const std::uint64_t first = n_total * static_cast<std::uint64_t> (me) / static_cast<std::uint64_t> (R);
+  const std::uint64_t last = n_total * static_cast<std::uint64_t> (me + 1) / static_cast<std::uint64_t> (R);
+  const std::vector<float> pts = bench::noisySphere (last - first, 0.002f, 7, first);
+  std::vector<double> tb, tq, tx;
+  mg::PartitionedKnnResult res;
+  mg::PartitionStats st;
+  for (int r = 0; r <= repeat; ++r) {
+    mg::PartitionedKnnIndex index (pool, comm);
+    comm->barrier ();
+    const double a = nowMs ();
+    index.build (pts.data (), pts.size () / 3, 3 * sizeof (float), k);
+    comm->barrier ();
+    const double b = nowMs ();
+    index.selfKnn (k, res);
+    comm->barrier ();
+    const double c = nowMs ();
+    if (r) {
+      tb.push_back (b - a);
+      tq.push_back (c - b);
+      tx.push_back (index.stats ().exchange_ms);
+    }
+    st = index.stats ();
+  }
+  double t[4] = {bench::median (tb), bench::median (tq), bench::median (tx), peakRssMb ()};
+  comm->allreduceMax (t, 4);
+  std::uint64_t sums[4] = {st.halo_points, st.build_bytes_sent + st.query_bytes_sent, st.queries_forwarded, rowsDigest (res, first)};
+  comm->allreduceSum (sums, 4);
+  if (me == 0) {
+    std::printf ("%-7s %5d %12llu %11llu %10.1f %10.1f %10.1f %11.1f %10.1f %10.2f %10.3f %10llu  %016llx\n", mode.c_str (), R,
+                 static_cast<unsigned long long> (n_total), static_cast<unsigned long long> (n_total / static_cast<std::uint64_t> (R)), t[0], t[1],
+                 t[0] + t[1], t[2], t[3], 100.0 * static_cast<double> (sums[0]) / static_cast<double> (n_total), static_cast<double> (sums[1]) / 1e9,
+                 static_cast<unsigned long long> (sums[2]), static_cast<unsigned long long> (sums[3]));
+    std::fflush (stdout);
+  }
+}
+
+} // namespace
+
+int
+scalingMpi (int argc, char** argv)
+{
+  mg::MpiSession session (&argc, &argv);
+  const mg::Communicator::Ptr comm = mg::mpiCommunicator ();
+  try {
+    const std::string modes = bench::arg (argc, argv, "--modes", "strong,weak");
+    const std::uint64_t strong_n = std::stoull (bench::arg (argc, argv, "--strong-n", "100000000"));
+    const std::uint64_t weak_n = std::stoull (bench::arg (argc, argv, "--weak-n", "25000000"));
+    const int k = std::stoi (bench::arg (argc, argv, "--k", "16"));
+    const int repeat = std::max (1, std::stoi (bench::arg (argc, argv, "--repeat", "1")));
+    const std::string spec = bench::arg (argc, argv, "--devices", "");
+    const mg::DevicePool::Ptr pool = spec.empty () ? mg::defaultDevicePool () : mg::DevicePool::create (spec);
+    if (comm->rank () == 0) {
+      std::printf ("pcl_multigpu bench/scaling --mpi: %d ranks, each on %s with %d host threads, k %d, median of %d after a warm-up\n\n",
+                   comm->size (), pool->describe ().c_str (), omp_get_max_threads (), k, repeat);
+      std::printf ("%-7s %5s %12s %11s %10s %10s %10s %11s %10s %10s %10s %10s  %s\n", "mode", "ranks", "points", "per_rank", "build_ms", "query_ms",
+                   "total_ms", "exchange_ms", "peak_MB", "halo%", "sent_GB", "sent_on", "rows digest");
+    }
+    if (modes.find ("strong") != std::string::npos) runMode ("strong", strong_n, k, repeat, pool, comm);
+    if (modes.find ("weak") != std::string::npos) runMode ("weak", weak_n * static_cast<std::uint64_t> (comm->size ()), k, repeat, pool, comm);
+  } catch (const std::exception& e) {
+    std::fprintf (stderr, "scaling --mpi, rank %d: %s\n", comm->rank (), e.what ());
+    MPI_Abort (MPI_COMM_WORLD, 1);
+  }
+  return 0;
+}
+
+#endif

@@ -133,8 +133,9 @@ TEST_P (PartitionedKnn, RowsEqualTheUnpartitionedIndexForAnyPartitionCount)
       expectSameRows (want_q, got, 0, what + ", queries around the box");
       index.knn (far.data (), size (far), kStride, k, got);
       expectSameRows (want_far, got, 0, what + ", queries far outside");
-      // Far queries' k-th neighbours lie beyond one partition's halo: some of their rows were sent on.
-      if (parts > 1) EXPECT_GT (index.stats ().queries_forwarded, 0u) << what;
+      // At k = 40 far queries' k-th neighbours lie beyond one partition's covered blocks: some rows were
+      // sent on (the second round ran).
+      if (parts > 1 && k == 40) EXPECT_GT (index.stats ().queries_forwarded, 0u) << what;
       if (parts > 1) EXPECT_GT (index.stats ().halo_points, 0u) << what;
     }
   }

@@ -267,19 +267,33 @@ SpatialPartition::haloParts (float x, float y, float z, int* out) const
   return count;
 }
 
-float
-SpatialPartition::coveredBound2 (const float q[3]) const
+bool
+SpatialPartition::complete (const float q[3], float bound2) const
 {
-  if (parts () == 1 || n_valid_ == 0) return INFINITY;
+  if (parts () == 1 || n_valid_ == 0) return true;
   const GridView v = view ();
-  std::int32_t c0[3], c1[3];
-  for (int a = 0; a < 3; ++a) {
-    const std::int32_t c = static_cast<std::int32_t> (v.pointCell (q[a], a));
-    c0[a] = c - 1;
-    c1[a] = c + 1;
+  std::int32_t c[3];
+  for (int a = 0; a < 3; ++a) c[a] = static_cast<std::int32_t> (v.pointCell (q[a], a));
+  const int own = ownerOfKey (mortonEncode (static_cast<std::uint32_t> (c[0]), static_cast<std::uint32_t> (c[1]), static_cast<std::uint32_t> (c[2])));
+  for (int r = 1; r <= kMaxCoveredReach; ++r) {
+    if (r > 1) { // the block of radius r - 1, clipped to the grid, all the owner's?
+      std::uint32_t lo[3], hi[3];
+      for (int a = 0; a < 3; ++a) {
+        lo[a] = static_cast<std::uint32_t> (std::max (0, c[a] - (r - 1)));
+        hi[a] = static_cast<std::uint32_t> (std::min (grid_.dims[a] - 1, c[a] + (r - 1)));
+      }
+      if (ownerOfKey (mortonEncode (lo[0], lo[1], lo[2])) != own || ownerOfKey (mortonEncode (hi[0], hi[1], hi[2])) != own) return false;
+    }
+    std::int32_t c0[3], c1[3];
+    for (int a = 0; a < 3; ++a) {
+      c0[a] = c[a] - r;
+      c1[a] = c[a] + r;
+    }
+    bool exhausted = false;
+    if (bound2 < v.outsideLowerBound2 (q, c0, c1, exhausted)) return true;
+    if (exhausted) return true; // nothing lies outside the block
   }
-  bool exhausted = false;
-  return v.outsideLowerBound2 (q, c0, c1, exhausted);
+  return false;
 }
 
 } // namespace multigpu

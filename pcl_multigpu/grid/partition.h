@@ -13,9 +13,10 @@
  *
  *  Why the halo is one layer of cells: a query in an owned cell c has every point of the 3x3x3 cells
  *  around c in its partition's local set (own + halo), and every point outside that block is at least the
- *  distance from the query to the block's boundary away (more than one cell edge: coveredBound2()). With
+ *  distance from the query to the block's boundary away (more than one cell edge: complete()). With
  *  cells of about k points, a query's k-th neighbour lies about 0.6 cell edges away in a volume or on a
- *  surface, so nearly every query is complete in its own partition; the others are sent on. */
+ *  surface, so nearly every query is complete in its own partition; inside a partition the blocks of
+ *  larger radius are its own (complete()), so only queries near a cut or in sparse regions are sent on. */
 #pragma once
 
 #include <cstddef>
@@ -30,6 +31,8 @@ namespace multigpu {
 
 /** \brief Largest number of partitions a point's halo can go to: the owners of the 26 cells around it. */
 constexpr int kMaxHaloParts = 26;
+/** \brief Largest block radius (in cells) that SpatialPartition::complete() tries. */
+constexpr int kMaxCoveredReach = 4;
 
 /** \brief A spatial partition of the valid points of one or more ranks (identical on every rank). */
 class SpatialPartition
@@ -61,10 +64,13 @@ public:
   /** \brief The partitions other than the owner whose cells touch a finite point's cell (its halo
    *  copies go there), written to out (kMaxHaloParts entries), ascending; returns how many. */
   int haloParts (float x, float y, float z, int* out) const;
-  /** \brief A lower bound on the squared distance from q (finite) to any valid point missing from the
-   *  local set (own + halo) of ownerOfPoint(q): the grid outside the 3x3x3 block of cells around q's
-   *  cell, less the rounding margin; +inf when no cell lies outside that block. */
-  float coveredBound2 (const float q[3]) const;
+  /** \brief True when every valid point missing from the local set (own + halo) of ownerOfPoint(q) is
+   *  provably farther than sqrt(bound2) from q (finite): the grid outside the block of cells around q's cell
+   *  of radius r is farther (less the rounding margin), for r = 1 (the halo covers that block), or r up to
+   *  kMaxCoveredReach where the owner owns every cell of the block of radius r - 1 (then the halo covers
+   *  the block of radius r). A Morton key grows with each coordinate, so a block is all one partition's
+   *  when its two corners are. */
+  bool complete (const float q[3], float bound2) const;
 
 private:
   GridView view () const;

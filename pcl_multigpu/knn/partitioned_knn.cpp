@@ -41,7 +41,7 @@ struct QueryRecord
   std::int32_t part;   ///< global partition id
   std::uint64_t pos;   ///< its row at the origin
   std::int32_t origin; ///< the rank that asked
-  std::int32_t pad;
+  float bound2;        ///< a row sent on: the squared k-th distance (or cap) found so far; else +inf
 };
 static_assert (sizeof (QueryRecord) == 32, "QueryRecord is sent as bytes");
 
@@ -209,6 +209,8 @@ struct PartitionedKnnIndex::Round
     std::vector<float> xyz;
     std::vector<std::int32_t> origin;
     std::vector<std::uint64_t> pos;
+    /// Round two: each query's search cap (radius), ascending, one knnInto() a run of equal caps.
+    std::vector<float> cap;
     int width = 0;
     HostVector<std::int32_t> idx;
     HostVector<float> d2;
@@ -489,8 +491,18 @@ PartitionedKnnIndex::runRound (Round& round, int width, float radius, const std:
         job.d2.resize (rows * static_cast<std::size_t> (job.width));
         job.counts.resize (rows);
         const KnnOutput to{job.idx.data (), job.d2.data (), job.counts.data ()};
-        if (job.width > 0 && job.self) index.selfKnnInto (width, to, radius);
-        else if (job.width > 0) index.knnInto (job.xyz.data (), nq, 3 * sizeof (float), width, to, radius);
+        if (job.width > 0 && job.self) {
+          index.selfKnnInto (width, to, radius);
+        } else if (job.width > 0 && !job.cap.empty ()) {
+          const std::size_t ww = static_cast<std::size_t> (job.width);
+          for (std::size_t b = 0, e; b < nq; b = e) {
+            for (e = b + 1; e < nq && job.cap[e] == job.cap[b];) ++e;
+            index.knnInto (job.xyz.data () + 3 * b, e - b, 3 * sizeof (float), width,
+                           KnnOutput{job.idx.data () + b * ww, job.d2.data () + b * ww, job.counts.data () + b}, std::min (radius, job.cap[b]));
+          }
+        } else if (job.width > 0) {
+          index.knnInto (job.xyz.data (), nq, 3 * sizeof (float), width, to, radius);
+        }
       }
       if (job.width == 0) job.counts.assign (rows, 0);
       if (!resident_) part.index.reset (); // out of core: the device's memory back for the next partition
@@ -574,7 +586,7 @@ PartitionedKnnIndex::query (Round& round, int k, float radius, PartitionedKnnRes
       const float* d = job.d2.data () + row * w;
       if (origin == me) writeRow (pos, c, part, job.idx.data () + row * w, d);
       const float bound2 = c == W ? d[W - 1] : cap2;
-      const bool open = P > 1 && !(bound2 < partition_.coveredBound2 (point));
+      const bool open = P > 1 && !partition_.complete (point, bound2);
       pending[q] = static_cast<std::uint8_t> ((origin != me ? 1 : 0) | (open ? 2 : 0));
     }
     // The rows of other ranks' queries packed in parallel, each at its slot of its rank's buffer (under
@@ -644,7 +656,7 @@ PartitionedKnnIndex::query (Round& round, int k, float radius, PartitionedKnnRes
           gap2 += shrunk * shrunk;
         }
         if (gap2 > static_cast<double> (bound2)) continue;
-        append (forwards[static_cast<std::size_t> (p / ppr)], QueryRecord{qp[0], qp[1], qp[2], p, pos, origin, 0});
+        append (forwards[static_cast<std::size_t> (p / ppr)], QueryRecord{qp[0], qp[1], qp[2], p, pos, origin, bound2});
         ++stats_.queries_forwarded;
       }
     }
@@ -707,13 +719,31 @@ PartitionedKnnIndex::query (Round& round, int k, float radius, PartitionedKnnRes
   // Round two: the rows sent on, searched where they were sent and merged at the rank that asked.
   Round second;
   second.jobs.resize (parts_.size ());
+  // Each row sent on is searched with its k-th distance so far as a cap (a point farther cannot enter it),
+  // rounded up to a power of sqrt(2) so that a few searches serve a partition's rows: without it a query
+  // from the far side of a sphere crossed the other half's empty inside to find k points that cannot count
+  // (44 us a query on an H200).
+  std::vector<std::vector<QueryRecord>> sent_on (parts_.size ());
   for (const auto& buf : recv)
     for (std::size_t at = 0; at + sizeof (QueryRecord) <= buf.size ();) {
-      const QueryRecord rec = readAt<QueryRecord> (buf, at);
-      const float q[3] = {rec.x, rec.y, rec.z};
-      second.jobs[static_cast<std::size_t> (rec.part % ppr)].add (q, rec.origin, rec.pos);
+      QueryRecord rec = readAt<QueryRecord> (buf, at);
+      if (std::isfinite (rec.bound2)) {
+        const double r0 = std::sqrt (static_cast<double> (rec.bound2)) * (1.0 + 1e-5) + 1e-30;
+        rec.bound2 = static_cast<float> (std::exp2 (std::ceil (2.0 * std::log2 (r0)) / 2.0)); // now a radius, r^2 > bound2
+      }
+      sent_on[static_cast<std::size_t> (rec.part % ppr)].push_back (rec);
     }
   recv.clear ();
+  for (std::size_t j = 0; j < parts_.size (); ++j) {
+    auto& list = sent_on[j];
+    std::stable_sort (list.begin (), list.end (), [] (const QueryRecord& a, const QueryRecord& b) { return a.bound2 < b.bound2; });
+    for (const QueryRecord& rec : list) {
+      const float q[3] = {rec.x, rec.y, rec.z};
+      second.jobs[j].add (q, rec.origin, rec.pos);
+      second.jobs[j].cap.push_back (rec.bound2);
+    }
+  }
+  sent_on.clear ();
   auto more = [&] (std::size_t j, Round& r) {
     const Round::Job& job = r.jobs[j];
     const Part& part = *parts_[j];
@@ -764,7 +794,7 @@ PartitionedKnnIndex::knn (const float* queries, std::size_t nq, std::size_t stri
     const int part = partition_.ownerOfPoint (q[0], q[1], q[2]);
     const int r = part / ppr;
     if (r == me) round.jobs[static_cast<std::size_t> (part % ppr)].add (q, me, i);
-    else append (send[static_cast<std::size_t> (r)], QueryRecord{q[0], q[1], q[2], part, i, me, 0});
+    else append (send[static_cast<std::size_t> (r)], QueryRecord{q[0], q[1], q[2], part, i, me, INFINITY});
   }
   comm_->alltoallv (send, recv);
   for (const auto& buf : recv)

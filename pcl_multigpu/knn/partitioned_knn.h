@@ -13,7 +13,7 @@
  *  point, indices global (rank r's point i is offset(r) + i, offset(r) = the points of the ranks before
  *  it), the same whatever the partitions, devices or ranks. Why: a query is searched in the partition
  *  that owns its cell, over that partition's points and halo; the row is complete when its k-th distance
- *  is below SpatialPartition::coveredBound2() (every point missing from that local set is farther). A
+ *  is provably complete (SpatialPartition::complete(): every point missing from that local set is farther). A
  *  row that is not is sent on to every other partition whose points' box lies within its k-th distance,
  *  and the rows merge by (squared distance, global index): each partition returns the k smallest of a
  *  set that holds every true neighbour it owns. Distances are squaredDistance() of the same floats on

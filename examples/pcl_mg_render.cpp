@@ -450,6 +450,24 @@ addGrey (vis::PCLVisualizer& viz, Scene& scene, const pcl::PointCloud<pcl::Point
   addBounds (scene, c);
 }
 
+/** The points of \a pts as PointOut, those for which fill (i, q) sets q's colour or value and returns true;
+ *  the others appended to \a grey (no normal, no label, no finite value: drawn in kGrey). */
+template <typename PointOut, typename Fill>
+typename pcl::PointCloud<PointOut>::Ptr
+splitColoured (const pcl::PointCloud<pcl::PointXYZ>& pts, pcl::PointCloud<pcl::PointXYZ>& grey, Fill fill)
+{
+  typename pcl::PointCloud<PointOut>::Ptr c (new pcl::PointCloud<PointOut>);
+  for (std::size_t i = 0; i < pts.size (); ++i) {
+    PointOut q;
+    q.x = pts[i].x;
+    q.y = pts[i].y;
+    q.z = pts[i].z;
+    if (fill (i, q)) c->push_back (q);
+    else grey.push_back (pts[i]);
+  }
+  return c;
+}
+
 struct ColourOptions
 {
   std::string mode, lut = "viridis";
@@ -495,25 +513,17 @@ addFirstCloud (vis::PCLVisualizer& viz, Scene& scene, const ex::InputCloud& in, 
   }
   if (mode == "normal") {
     if (!hasNormals (in)) throw ex::ToolError (in.path + ": -color normal, but the file has no normal_x, normal_y, normal_z fields (fields: " + fieldList (in.blob) + ")");
-    pcl::PointCloud<pcl::PointXYZRGB>::Ptr c (new pcl::PointCloud<pcl::PointXYZRGB>);
     pcl::PointCloud<pcl::PointXYZ>::Ptr grey (new pcl::PointCloud<pcl::PointXYZ>);
-    for (std::size_t i = 0; i < pts.size (); ++i) {
+    const auto c = splitColoured<pcl::PointXYZRGB> (pts, *grey, [&] (std::size_t i, pcl::PointXYZRGB& q) {
       const pcl::Normal& n = (*in.normals)[i];
       const double len = std::sqrt (double (n.normal_x) * n.normal_x + double (n.normal_y) * n.normal_y + double (n.normal_z) * n.normal_z);
-      if (!std::isfinite (len) || len == 0) {
-        grey->push_back (pts[i]);
-        continue;
-      }
-      pcl::PointXYZRGB q;
-      q.x = pts[i].x;
-      q.y = pts[i].y;
-      q.z = pts[i].z;
+      if (!std::isfinite (len) || len == 0) return false;
       auto byte = [len] (float v) { return static_cast<std::uint8_t> (std::lround (std::min (1.0, std::max (0.0, (v / len + 1.0) / 2.0)) * 255.0)); };
       q.r = byte (n.normal_x);
       q.g = byte (n.normal_y);
       q.b = byte (n.normal_z);
-      c->push_back (q);
-    }
+      return true;
+    });
     if (!c->empty ()) {
       vis::PointCloudColorHandlerRGBField<pcl::PointXYZRGB> h (c);
       viz.addPointCloud<pcl::PointXYZRGB> (c, h, "cloud");
@@ -526,23 +536,15 @@ addFirstCloud (vis::PCLVisualizer& viz, Scene& scene, const ex::InputCloud& in, 
   if (!f) throw ex::ToolError (in.path + ": -color " + mode + ", but the file has no field " + ex::quoted (mode) + " (fields: " + fieldList (in.blob) + ")");
   const std::vector<double> val = fieldAtFinite (in, *f);
   if (mode == "label") {
-    pcl::PointCloud<pcl::PointXYZL>::Ptr c (new pcl::PointCloud<pcl::PointXYZL>);
     pcl::PointCloud<pcl::PointXYZ>::Ptr grey (new pcl::PointCloud<pcl::PointXYZ>);
     std::map<std::uint32_t, std::size_t> count;
-    for (std::size_t i = 0; i < pts.size (); ++i) {
+    const auto c = splitColoured<pcl::PointXYZL> (pts, *grey, [&] (std::size_t i, pcl::PointXYZL& q) {
       const double v = val[i];
-      if (!std::isfinite (v) || v < 0 || v >= 4294967295.0 || v != std::floor (v)) {
-        grey->push_back (pts[i]);
-        continue;
-      }
-      pcl::PointXYZL q;
-      q.x = pts[i].x;
-      q.y = pts[i].y;
-      q.z = pts[i].z;
+      if (!std::isfinite (v) || v < 0 || v >= 4294967295.0 || v != std::floor (v)) return false;
       q.label = static_cast<std::uint32_t> (v);
       ++count[q.label];
-      c->push_back (q);
-    }
+      return true;
+    });
     if (!c->empty ()) {
       vis::PointCloudColorHandlerLabelField<pcl::PointXYZL> h (c, true);
       viz.addPointCloud<pcl::PointXYZL> (c, h, "cloud");
@@ -562,21 +564,13 @@ addFirstCloud (vis::PCLVisualizer& viz, Scene& scene, const ex::InputCloud& in, 
     if (!grey->empty ()) legend += "  unassigned: " + std::to_string (kGrey.r) + "," + std::to_string (kGrey.g) + "," + std::to_string (kGrey.b) + " (" + std::to_string (grey->size ()) + " points)\n";
     return "label (" + std::to_string (count.size ()) + " labels, PCL's Glasbey palette)";
   }
-  pcl::PointCloud<pcl::PointXYZI>::Ptr c (new pcl::PointCloud<pcl::PointXYZI>);
   pcl::PointCloud<pcl::PointXYZ>::Ptr grey (new pcl::PointCloud<pcl::PointXYZ>);
-  for (std::size_t i = 0; i < pts.size (); ++i) {
+  const auto c = splitColoured<pcl::PointXYZI> (pts, *grey, [&] (std::size_t i, pcl::PointXYZI& q) {
     const double v = val[i];
-    if (!std::isfinite (v) || std::fabs (v) > std::numeric_limits<float>::max ()) {
-      grey->push_back (pts[i]);
-      continue;
-    }
-    pcl::PointXYZI q;
-    q.x = pts[i].x;
-    q.y = pts[i].y;
-    q.z = pts[i].z;
+    if (!std::isfinite (v) || std::fabs (v) > std::numeric_limits<float>::max ()) return false;
     q.intensity = static_cast<float> (v);
-    c->push_back (q);
-  }
+    return true;
+  });
   double lo = 0, hi = 0;
   if (!c->empty ()) {
     lo = o.have_range ? o.range[0] : quantile (val, 0.01);

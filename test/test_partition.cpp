@@ -3,23 +3,18 @@
 // pool, and over in-process ranks (threadCommunicators); the MPI ranks' cases are in test_mpi_knn.cpp.
 #include <gtest/gtest.h>
 
-#include <array>
-#include <cstring>
 #include <set>
 #include <string>
 #include <thread>
 
 #include "pcl_multigpu/grid/partition.h"
-#include "pcl_multigpu/knn/knn_index.h"
 #include "pcl_multigpu/knn/partitioned_knn.h"
 #include "pcl_multigpu/runtime/comm.h"
 #include "partition_cases.h"
 #include "test_common.h"
 
 using namespace pcl_multigpu_test;
-using pcl::multigpu::Communicator;
 using pcl::multigpu::DevicePool;
-using pcl::multigpu::KnnIndex;
 using pcl::multigpu::KnnResult;
 using pcl::multigpu::PartitionedKnnIndex;
 using pcl::multigpu::PartitionedKnnResult;

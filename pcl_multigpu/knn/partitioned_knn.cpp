@@ -575,6 +575,7 @@ PartitionedKnnIndex::query (Round& round, int k, float radius, PartitionedKnnRes
     const std::size_t w = static_cast<std::size_t> (job.width);
     const std::int64_t n = static_cast<std::int64_t> (job.size ());
     std::vector<std::uint8_t> pending (job.size (), 0); // 1: a reply to pack, 2: also rows to send on
+    std::vector<std::int32_t> origin_of (R > 1 ? job.size () : 0);
 #pragma omp parallel for schedule(static)
     for (std::int64_t qi = 0; qi < n; ++qi) {
       const std::size_t q = static_cast<std::size_t> (qi), row = job.row (q);
@@ -588,6 +589,7 @@ PartitionedKnnIndex::query (Round& round, int k, float radius, PartitionedKnnRes
       const float bound2 = c == W ? d[W - 1] : cap2;
       const bool open = P > 1 && !partition_.complete (point, bound2);
       pending[q] = static_cast<std::uint8_t> ((origin != me ? 1 : 0) | (open ? 2 : 0));
+      if (R > 1) origin_of[q] = origin;
     }
     // The rows of other ranks' queries packed in parallel, each at its slot of its rank's buffer (under
     // the lock: another device's partition may grow the same buffers), then the rows to send on.
@@ -599,13 +601,7 @@ PartitionedKnnIndex::query (Round& round, int k, float radius, PartitionedKnnRes
 #pragma omp parallel for schedule(static)
       for (std::int64_t c = 0; c < static_cast<std::int64_t> (chunks); ++c)
         for (std::size_t q = static_cast<std::size_t> (c) * chunk, e = std::min (job.size (), q + chunk); q < e; ++q)
-          if (pending[q] & 1) {
-            int origin;
-            std::uint64_t pos;
-            const float* point;
-            queryOrigin (job, part, q, origin, pos, point);
-            ++slot[static_cast<std::size_t> (c) * RR + static_cast<std::size_t> (origin)];
-          }
+          if (pending[q] & 1) ++slot[static_cast<std::size_t> (c) * RR + static_cast<std::size_t> (origin_of[q])];
       for (std::size_t r = 0; r < RR; ++r) {
         std::uint64_t at = replies[r].size () / rb;
         for (std::size_t c = 0; c < chunks; ++c) {
@@ -666,7 +662,6 @@ PartitionedKnnIndex::query (Round& round, int k, float radius, PartitionedKnnRes
   round.jobs.clear ();
   stats_.search_ms += detail::nowMs () - t;
 
-  // Rows from other ranks merged into out (the first rows are the only ones yet, so a merge copies them).
   // Rows from other ranks into out: in round one every row comes once (copied, in parallel); in round two
   // a row may come from several partitions (merged, one after another).
   const std::size_t rb = replyBytes (W);

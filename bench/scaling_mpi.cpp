@@ -11,8 +11,8 @@
 // default pool) and runs self-kNN. Printed by rank 0: the slowest rank's build, query and exchange times
 // (medians of --repeat after a warm-up), the largest peak resident memory of a rank (getrusage), the halo
 // points and the bytes sent over all ranks, and a digest of every row (indices and distance bits, in
-// global order), the same for every rank count when the rows are. bench/mpi_scaling.sh runs it for
-// np = 1, 2, 4 and computes the speed-ups.
+// global order), the same for every rank count when the rows are. One launch gives one rank count: run
+// it for np = 1, 2, 4 and divide the totals (bench/RESULTS.md has the commands and the table).
 #include "pcl_multigpu/config.h"
 
 #if PCL_MULTIGPU_WITH_MPI

@@ -55,6 +55,39 @@ expectSameRows (const pcl::multigpu::KnnResult& want, const pcl::multigpu::Parti
   }
 }
 
+/** \brief The unpartitioned index's sorted radius rows on the CPU (checked against brute force in test_knn). */
+inline pcl::multigpu::RadiusResult
+referenceRadius (const Cloud& ref, const Cloud& q, float radius, int max_nn = 0)
+{
+  pcl::multigpu::KnnIndex index (pcl::multigpu::DevicePool::create ("cpu"));
+  index.build (ref.data (), size (ref), 3 * sizeof (float), 16);
+  pcl::multigpu::RadiusResult r;
+  index.radiusSearch (q.data (), size (q), 3 * sizeof (float), radius, r, max_nn, true);
+  return r;
+}
+
+/** \brief Rows [row0, row0 + got.n_queries) of the reference's radius rows equal got's, entry for entry. */
+inline void
+expectSameRadiusRows (const pcl::multigpu::RadiusResult& want, const pcl::multigpu::PartitionedRadiusResult& got, std::size_t row0,
+                      const std::string& what)
+{
+  ASSERT_EQ (got.offsets.size (), got.n_queries + 1) << what;
+  std::size_t bad = 0;
+  for (std::size_t i = 0; i < got.n_queries && bad < 5; ++i) {
+    const std::size_t w = row0 + i;
+    const std::int64_t c = got.offsets[i + 1] - got.offsets[i], wc = want.offsets[w + 1] - want.offsets[w];
+    bool ok = c == wc;
+    for (std::int64_t j = 0; ok && j < c; ++j) {
+      const std::size_t a = static_cast<std::size_t> (got.offsets[i] + j), b = static_cast<std::size_t> (want.offsets[w] + j);
+      ok = got.indices[a] == want.indices[b] && bits (got.sqr_distances[a]) == bits (want.sqr_distances[b]);
+    }
+    if (!ok) {
+      ++bad;
+      ADD_FAILURE () << what << ": radius row " << w << " has " << c << " entries, expected " << wc;
+    }
+  }
+}
+
 /** \brief A scan-like cloud: a sphere's shell (a surface), a dense blob, a sparse scatter of outliers far
  *  out, duplicated points and a few NaN points. */
 inline Cloud

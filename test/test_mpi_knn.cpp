@@ -1,7 +1,7 @@
 // The partitioned kNN across MPI processes (ctest test_mpi_knn_np1..4, label mpi): each rank gives an
 // uneven share of one seeded cloud and of the queries, and its rows must equal the rows of that share in
 // the single-process, unpartitioned KnnIndex, bit for bit, whatever the rank count: resident, streamed under
-// a small device memory budget, with a radius cap, with queries far outside the box. mpi_main.h runs the
+// a small device memory budget, with a radius cap, with queries far outside the box; and radius search. mpi_main.h runs the
 // tests on every rank. Each rank uses the default pool (PCL_MULTIGPU_DEVICES, else its GPUs, else the CPU).
 #include <gtest/gtest.h>
 
@@ -86,6 +86,32 @@ TEST (MpiPartitionedKnn, StreamedAndCappedRowsToo)
   expectSameRows (reference (ref, nullptr, 12), got, b, what + ", streamed self");
   index.knn (q.data () + 3 * qb, qe - qb, kStride, 24, got, 0.12f);
   expectSameRows (reference (ref, &q, 24, 0.12f), got, qb, what + ", radius cap");
+}
+
+TEST (MpiPartitionedKnn, RadiusRowsOfEachShare)
+{
+  // A radius of several cells: rows near the cuts are sent on to other ranks' partitions and their
+  // pieces merge at the rank that asked.
+  const mg::Communicator::Ptr comm = mg::mpiCommunicator ();
+  std::mt19937 rng (33);
+  const Cloud ref = mixedCloud (20000, rng);
+  Cloud q = makeQueries (ref, QuerySet::Around, 1500, rng);
+  const Cloud far = makeQueries (ref, QuerySet::Far, 100, rng);
+  q.insert (q.end (), far.begin (), far.end ());
+  std::size_t b, e, qb, qe;
+  share (size (ref), comm->rank (), comm->size (), b, e);
+  share (size (q), comm->size () - 1 - comm->rank (), comm->size (), qb, qe);
+  mg::PartitionedKnnIndex index (nullptr, comm);
+  mg::PartitionOptions o;
+  o.parts_per_rank = 2;
+  index.setOptions (o);
+  index.build (ref.data () + 3 * b, e - b, kStride, 16);
+  const std::string what = "rank " + std::to_string (comm->rank ()) + " of " + std::to_string (comm->size ());
+  for (const float radius : {0.1f, 1.2f}) {
+    mg::PartitionedRadiusResult got;
+    index.radiusSearch (q.data () + 3 * qb, qe - qb, kStride, radius, got);
+    expectSameRadiusRows (referenceRadius (ref, q, radius), got, qb, what + ", radius " + std::to_string (radius));
+  }
 }
 
 TEST (MpiPartitionedKnn, BadInputOnOneRankThrowsOnEveryRank)

@@ -18,6 +18,7 @@ using pcl::multigpu::DevicePool;
 using pcl::multigpu::KnnResult;
 using pcl::multigpu::PartitionedKnnIndex;
 using pcl::multigpu::PartitionedKnnResult;
+using pcl::multigpu::PartitionedRadiusResult;
 using pcl::multigpu::PartitionOptions;
 using pcl::multigpu::SpatialPartition;
 
@@ -162,6 +163,38 @@ TEST_P (PartitionedKnn, HybridCapKLargerThanTheCloudAndEmptyInputs)
   EXPECT_THROW (index.selfKnn (0, got), pcl::multigpu::InvalidArgument);
 }
 
+TEST_P (PartitionedKnn, RadiusRowsEqualTheUnpartitionedIndex)
+{
+  // Radii from well inside a cell (nearly every row closes in its own partition) to several cells (rows
+  // near a cut are sent on, and their pieces merge at the rank that asked); max_nn takes the hybrid path.
+  std::mt19937 rng (25);
+  const Cloud ref = mixedCloud (20000, rng);
+  Cloud q = makeQueries (ref, QuerySet::Around, 1500, rng);
+  const Cloud far = makeQueries (ref, QuerySet::Far, 100, rng);
+  q.insert (q.end (), far.begin (), far.end ());
+  q[3 * 5] = NAN; // finds nothing
+  for (const float radius : {0.f, 0.05f, 0.3f, 1.5f})
+    for (int parts : {1, 3, 7}) {
+      PartitionedKnnIndex index (pool_);
+      PartitionOptions o;
+      o.parts_per_rank = parts;
+      index.setOptions (o);
+      index.build (ref.data (), size (ref), kStride, 16);
+      const std::string what = GetParam () + ", radius " + std::to_string (radius) + ", " + std::to_string (parts) + " parts";
+      PartitionedRadiusResult got;
+      index.radiusSearch (q.data (), size (q), kStride, radius, got);
+      expectSameRadiusRows (referenceRadius (ref, q, radius), got, 0, what);
+      if (parts > 1 && radius >= 1.f) EXPECT_GT (index.stats ().queries_forwarded, 0u) << what;
+      index.radiusSearch (q.data (), size (q), kStride, radius, got, 10);
+      expectSameRadiusRows (referenceRadius (ref, q, radius, 10), got, 0, what + ", max_nn 10");
+    }
+  PartitionedKnnIndex index (pool_);
+  index.build (ref.data (), size (ref), kStride, 16);
+  PartitionedRadiusResult got;
+  EXPECT_THROW (index.radiusSearch (q.data (), size (q), kStride, -1.f, got), pcl::multigpu::InvalidArgument);
+  EXPECT_THROW (index.radiusSearch (q.data (), size (q), kStride, NAN, got), pcl::multigpu::InvalidArgument);
+}
+
 TEST_P (PartitionedKnn, StreamedOutOfCoreUnderASmallMemoryBudget)
 {
   // A budget that holds about a sixth of the points' indexes: the partitions multiply and stream through
@@ -192,9 +225,11 @@ TEST_P (PartitionedKnn, InProcessRanksGiveEachTheirRowsOfTheSameAnswer)
   const int k = 12;
   const KnnResult want_self = reference (ref, nullptr, k);
   const KnnResult want_q = reference (ref, &q, k);
+  const pcl::multigpu::RadiusResult want_radius = referenceRadius (ref, q, 0.9f);
   for (int ranks : {2, 3, 4}) {
     auto comms = pcl::multigpu::threadCommunicators (ranks);
     std::vector<PartitionedKnnResult> self (static_cast<std::size_t> (ranks)), rows (static_cast<std::size_t> (ranks));
+    std::vector<PartitionedRadiusResult> radius_rows (static_cast<std::size_t> (ranks));
     std::vector<std::size_t> p0 (static_cast<std::size_t> (ranks)), q0 (static_cast<std::size_t> (ranks));
     std::vector<std::thread> threads;
     std::vector<std::string> errors (static_cast<std::size_t> (ranks));
@@ -219,6 +254,7 @@ TEST_P (PartitionedKnn, InProcessRanksGiveEachTheirRowsOfTheSameAnswer)
           index.build (ref.data () + 3 * b, e - b, kStride, k);
           index.selfKnn (k, self[static_cast<std::size_t> (r)]);
           index.knn (q.data () + 3 * qb, qe - qb, kStride, k, rows[static_cast<std::size_t> (r)]);
+          index.radiusSearch (q.data () + 3 * qb, qe - qb, kStride, 0.9f, radius_rows[static_cast<std::size_t> (r)]);
         } catch (const std::exception& ex) {
           errors[static_cast<std::size_t> (r)] = ex.what ();
         }
@@ -229,6 +265,7 @@ TEST_P (PartitionedKnn, InProcessRanksGiveEachTheirRowsOfTheSameAnswer)
       const std::string what = GetParam () + ", rank " + std::to_string (r) + " of " + std::to_string (ranks);
       expectSameRows (want_self, self[static_cast<std::size_t> (r)], p0[static_cast<std::size_t> (r)], what + ", self");
       expectSameRows (want_q, rows[static_cast<std::size_t> (r)], q0[static_cast<std::size_t> (r)], what + ", queries");
+      expectSameRadiusRows (want_radius, radius_rows[static_cast<std::size_t> (r)], q0[static_cast<std::size_t> (r)], what + ", radius");
     }
   }
 }

@@ -134,6 +134,45 @@ mergeRow (std::int64_t* row_g, float* row_d, std::int32_t& count, int w, const s
   }
 }
 
+/** \brief A piece of a radius row (some of its neighbours, sorted, from one partition): this head, then
+ *  `count` global indices (int64) and `count` squared distances (float, padded to 8 bytes). */
+struct PieceHead
+{
+  std::uint64_t pos;
+  std::int32_t count;
+  std::int32_t pad;
+};
+
+std::size_t
+pieceBytes (std::size_t count)
+{
+  return sizeof (PieceHead) + count * sizeof (std::int64_t) + (count + 1) / 2 * 2 * sizeof (float);
+}
+
+/** \brief Append a piece of c entries: local indices idx of `part_global` mapped to global ones, the
+ *  entries keep(idx) rejects left out. */
+template <typename Global, typename Keep>
+void
+appendPiece (std::vector<char>& buf, std::uint64_t pos, const std::int32_t* idx, const float* d, std::size_t c, const Global& global,
+             const Keep& keep)
+{
+  std::size_t kept = 0;
+  for (std::size_t e = 0; e < c; ++e) kept += keep (idx[e]) ? 1 : 0;
+  if (kept == 0) return;
+  const std::size_t at = buf.size ();
+  buf.resize (at + pieceBytes (kept));
+  char* p = buf.data () + at;
+  const PieceHead h{pos, static_cast<std::int32_t> (kept), 0};
+  std::memcpy (p, &h, sizeof h);
+  std::int64_t* g = reinterpret_cast<std::int64_t*> (p + sizeof h);
+  float* dd = reinterpret_cast<float*> (p + sizeof h + kept * sizeof (std::int64_t));
+  for (std::size_t e = 0, t = 0; e < c; ++e)
+    if (keep (idx[e])) {
+      g[t] = global (idx[e]);
+      dd[t++] = d[e];
+    }
+}
+
 } // namespace
 
 /** \brief One of this rank's partitions: its own points and its halo, in ascending global index (so that
@@ -518,6 +557,28 @@ PartitionedKnnIndex::runRound (Round& round, int width, float radius, const std:
 
 
 void
+PartitionedKnnIndex::sendOn (const float* qp, float bound2, int from_part, std::uint64_t pos, int origin, std::vector<std::vector<char>>& forwards)
+{
+  const int P = partition_.parts (), ppr = static_cast<int> (parts_.size ());
+  const double slack = partition_.grid ().margin;
+  for (int p = 0; p < P; ++p) {
+    if (p == from_part) continue;
+    const float* b = &part_boxes_[6 * static_cast<std::size_t> (p)];
+    if (!(b[0] <= b[3])) continue; // owns no point
+    double gap2 = 0.0;
+    for (int a = 0; a < 3; ++a) {
+      const double v = qp[a], lo = b[a], hi = b[3 + a];
+      const double gap = v < lo ? lo - v : (v > hi ? v - hi : 0.0);
+      const double shrunk = std::max (0.0, gap - slack);
+      gap2 += shrunk * shrunk;
+    }
+    if (gap2 > static_cast<double> (bound2)) continue;
+    append (forwards[static_cast<std::size_t> (p / ppr)], QueryRecord{qp[0], qp[1], qp[2], p, pos, origin, bound2});
+    ++stats_.queries_forwarded;
+  }
+}
+
+void
 PartitionedKnnIndex::query (Round& round, int k, float radius, PartitionedKnnResult& out)
 {
   const int R = comm_->size (), me = comm_->rank ();
@@ -537,7 +598,6 @@ PartitionedKnnIndex::query (Round& round, int k, float radius, PartitionedKnnRes
   const float cap2 = std::isinf (radius) ? INFINITY : radius * radius;
   const int P = partition_.parts ();
   const int ppr = static_cast<int> (parts_.size ());
-  const float slack = partition_.grid ().margin;
   std::vector<std::vector<char>> replies (static_cast<std::size_t> (R)), forwards (static_cast<std::size_t> (R)), recv;
   std::mutex send_mutex;
   auto writeRow = [&] (std::size_t pos, int c, const Part& part, const std::int32_t* idx, const float* d) {
@@ -639,22 +699,7 @@ PartitionedKnnIndex::query (Round& round, int k, float radius, PartitionedKnnRes
       queryOrigin (job, part, q, origin, pos, qp);
       const int c = job.counts[row];
       const float* d = job.d2.data () + row * w;
-      const float bound2 = c == W ? d[W - 1] : cap2;
-      for (int p = 0; p < P; ++p) {
-        if (p == part.id) continue;
-        const float* b = &part_boxes_[6 * static_cast<std::size_t> (p)];
-        if (!(b[0] <= b[3])) continue; // owns no point
-        double gap2 = 0.0;
-        for (int a = 0; a < 3; ++a) {
-          const double v = qp[a], lo = b[a], hi = b[3 + a];
-          const double gap = v < lo ? lo - v : (v > hi ? v - hi : 0.0);
-          const double shrunk = std::max (0.0, gap - static_cast<double> (slack));
-          gap2 += shrunk * shrunk;
-        }
-        if (gap2 > static_cast<double> (bound2)) continue;
-        append (forwards[static_cast<std::size_t> (p / ppr)], QueryRecord{qp[0], qp[1], qp[2], p, pos, origin, bound2});
-        ++stats_.queries_forwarded;
-      }
+      sendOn (qp, c == W ? d[W - 1] : cap2, part.id, pos, origin, forwards);
     }
   };
   double t = detail::nowMs ();
@@ -777,10 +822,18 @@ PartitionedKnnIndex::knn (const float* queries, std::size_t nq, std::size_t stri
   const bool bad = stride < 3 * sizeof (float) || stride % sizeof (float) != 0 || (nq > 0 && !queries) || k < 1;
   if (comm_->anyRank (bad))
     throw InvalidArgument ("pcl_multigpu: PartitionedKnnIndex::knn: a rank gave a null query array, a bad stride or k < 1");
+  Round round;
+  route (queries, nq, stride, round);
+  out.n_queries = nq;
+  query (round, k, radius, out);
+}
+
+void
+PartitionedKnnIndex::route (const float* queries, std::size_t nq, std::size_t stride, Round& round)
+{
   const int R = comm_->size (), me = comm_->rank ();
   const int ppr = static_cast<int> (parts_.size ());
-  Round round;
-  round.jobs.resize (parts_.size ());
+  round.jobs.assign (parts_.size (), Round::Job{});
   std::vector<std::vector<char>> send (static_cast<std::size_t> (R)), recv;
   const char* base = reinterpret_cast<const char*> (queries);
   for (std::size_t i = 0; i < nq; ++i) {
@@ -798,8 +851,6 @@ PartitionedKnnIndex::knn (const float* queries, std::size_t nq, std::size_t stri
       const float q[3] = {rec.x, rec.y, rec.z};
       round.jobs[static_cast<std::size_t> (rec.part % ppr)].add (q, rec.origin, rec.pos);
     }
-  out.n_queries = nq;
-  query (round, k, radius, out);
 }
 
 void
@@ -818,6 +869,213 @@ PartitionedKnnIndex::selfKnn (int k, PartitionedKnnResult& out, float radius)
   }
   out.n_queries = n_local_;
   query (round, k, radius, out);
+}
+
+void
+PartitionedKnnIndex::runRadiusRound (Round& round, float radius, const std::function<void (std::size_t, const Round&, const RadiusResult&)>& deliver)
+{
+  const std::size_t D = pool_->size ();
+  pool_->run ([&] (std::size_t d) {
+    for (std::size_t j = d; j < parts_.size (); j += D) {
+      Round::Job& job = round.jobs[j];
+      if (job.size () == 0) continue;
+      Part& part = *parts_[j];
+      RadiusResult rows;
+      rows.n_queries = job.size ();
+      rows.offsets.assign (job.size () + 1, 0);
+      if (!part.gidx.empty ()) partIndex (part, d).radiusSearch (job.xyz.data (), job.size (), 3 * sizeof (float), radius, rows, 0, true);
+      if (!resident_) part.index.reset (); // out of core: the device's memory back for the next partition
+      deliver (j, round, rows);
+      Round::Job done;
+      std::swap (job, done);
+    }
+  });
+}
+
+void
+PartitionedKnnIndex::radiusSearch (const float* queries, std::size_t nq, std::size_t stride, float radius, PartitionedRadiusResult& out,
+                                   int max_nn)
+{
+  const bool bad = stride < 3 * sizeof (float) || stride % sizeof (float) != 0 || (nq > 0 && !queries) || std::isnan (radius) || radius < 0.f ||
+                   max_nn < 0;
+  if (comm_->anyRank (bad))
+    throw InvalidArgument ("pcl_multigpu: PartitionedKnnIndex::radiusSearch: a rank gave a null query array, a bad stride, a radius that "
+                           "is NaN or negative, or max_nn < 0");
+  out.n_queries = nq;
+  out.offsets.assign (nq + 1, 0);
+  if (max_nn > 0) {
+    // The max_nn closest within the radius: the hybrid kNN's rows, compacted.
+    PartitionedKnnResult rows;
+    knn (queries, nq, stride, max_nn, rows, radius);
+    for (std::size_t q = 0; q < nq; ++q) out.offsets[q + 1] = out.offsets[q] + rows.counts[q];
+    detail::growForWrite (out.indices, static_cast<std::size_t> (out.offsets[nq]));
+    detail::growForWrite (out.sqr_distances, static_cast<std::size_t> (out.offsets[nq]));
+    const std::size_t kk = static_cast<std::size_t> (rows.k);
+#pragma omp parallel for schedule(static)
+    for (std::int64_t q = 0; q < static_cast<std::int64_t> (nq); ++q) {
+      const std::size_t o = static_cast<std::size_t> (out.offsets[q]), c = static_cast<std::size_t> (rows.counts[q]);
+      std::copy_n (rows.indices.data () + q * kk, c, out.indices.data () + o);
+      std::copy_n (rows.sqr_distances.data () + q * kk, c, out.sqr_distances.data () + o);
+    }
+    return;
+  }
+
+  // Round one: each query searched in the partition that owns its cell (own points and halo); a row that
+  // complete() cannot close at the radius is sent on to the partitions whose points' box lies within it,
+  // which return what they own. Every partition's answer is a piece of the row, sorted by (squared
+  // distance, global index); the pieces meet at the rank that asked and merge there, each point once.
+  const int R = comm_->size (), me = comm_->rank ();
+  const int ppr = static_cast<int> (parts_.size ());
+  const float r2 = radius * radius;
+  stats_.queries_forwarded = 0;
+  stats_.query_bytes_sent = 0;
+  stats_.exchange_ms = stats_.search_ms = 0.0;
+  Round round;
+  double t = detail::nowMs ();
+  route (queries, nq, stride, round);
+  stats_.exchange_ms += detail::nowMs () - t;
+  std::vector<std::vector<char>> pieces (static_cast<std::size_t> (R)), forwards (static_cast<std::size_t> (R));
+  std::vector<std::vector<char>> got; // every piece that reached this rank, buffer after buffer
+  std::mutex send_mutex;
+  auto first = [&] (std::size_t j, const Round& r, const RadiusResult& rows) {
+    const Round::Job& job = r.jobs[j];
+    const Part& part = *parts_[j];
+    std::lock_guard<std::mutex> lock (send_mutex);
+    for (std::size_t q = 0; q < job.size (); ++q) {
+      const std::size_t o = static_cast<std::size_t> (rows.offsets[q]), c = static_cast<std::size_t> (rows.offsets[q + 1]) - o;
+      appendPiece (pieces[static_cast<std::size_t> (job.origin[q])], job.pos[q], rows.indices.data () + o, rows.sqr_distances.data () + o, c,
+                   [&] (std::int32_t l) { return part.global (l); }, [] (std::int32_t) { return true; });
+      if (ppr * R > 1 && !partition_.complete (&job.xyz[3 * q], r2)) sendOn (&job.xyz[3 * q], r2, part.id, job.pos[q], job.origin[q], forwards);
+    }
+  };
+  t = detail::nowMs ();
+  runRadiusRound (round, radius, first);
+  stats_.search_ms += detail::nowMs () - t;
+  t = detail::nowMs ();
+  for (const auto& b : pieces) stats_.query_bytes_sent += b.size ();
+  for (const auto& b : forwards) stats_.query_bytes_sent += b.size ();
+  std::vector<std::vector<char>> recv;
+  got.push_back (std::move (pieces[static_cast<std::size_t> (me)]));
+  pieces[static_cast<std::size_t> (me)].clear ();
+  comm_->alltoallv (pieces, recv);
+  for (auto& b : recv) got.push_back (std::move (b));
+  comm_->alltoallv (forwards, recv);
+  stats_.exchange_ms += detail::nowMs () - t;
+
+  // Round two: the rows sent on, searched at the radius where they were sent; only the points a
+  // partition owns go back (its halo copies are another partition's own).
+  Round second;
+  second.jobs.resize (parts_.size ());
+  for (const auto& buf : recv)
+    for (std::size_t at = 0; at + sizeof (QueryRecord) <= buf.size ();) {
+      const QueryRecord rec = readAt<QueryRecord> (buf, at);
+      const float q[3] = {rec.x, rec.y, rec.z};
+      second.jobs[static_cast<std::size_t> (rec.part % ppr)].add (q, rec.origin, rec.pos);
+    }
+  recv.clear ();
+  pieces.assign (static_cast<std::size_t> (R), {});
+  auto more = [&] (std::size_t j, const Round& r, const RadiusResult& rows) {
+    const Round::Job& job = r.jobs[j];
+    const Part& part = *parts_[j];
+    std::lock_guard<std::mutex> lock (send_mutex);
+    for (std::size_t q = 0; q < job.size (); ++q) {
+      const std::size_t o = static_cast<std::size_t> (rows.offsets[q]), c = static_cast<std::size_t> (rows.offsets[q + 1]) - o;
+      appendPiece (pieces[static_cast<std::size_t> (job.origin[q])], job.pos[q], rows.indices.data () + o, rows.sqr_distances.data () + o, c,
+                   [&] (std::int32_t l) { return part.global (l); }, [&] (std::int32_t l) { return part.owned[static_cast<std::size_t> (l)] != 0; });
+    }
+  };
+  t = detail::nowMs ();
+  runRadiusRound (second, radius, more);
+  stats_.search_ms += detail::nowMs () - t;
+  t = detail::nowMs ();
+  for (const auto& b : pieces) stats_.query_bytes_sent += b.size ();
+  got.push_back (std::move (pieces[static_cast<std::size_t> (me)]));
+  pieces[static_cast<std::size_t> (me)].clear ();
+  comm_->alltoallv (pieces, recv);
+  pieces.clear ();
+  for (auto& b : recv) got.push_back (std::move (b));
+  recv.clear ();
+  stats_.exchange_ms += detail::nowMs () - t;
+
+  // The pieces into rows: counted, placed, and the rows of more than one piece merged (sorted, each
+  // global index once: a halo copy and its owner's answer carry the same distance bits).
+  struct Placed
+  {
+    const char* src;
+    std::size_t count, dst;
+  };
+  std::vector<std::uint32_t> n_pieces (nq, 0);
+  std::vector<std::int64_t> raw (nq + 1, 0);
+  std::vector<Placed> placed;
+  for (const auto& buf : got)
+    for (std::size_t at = 0; at + sizeof (PieceHead) <= buf.size ();) {
+      PieceHead h;
+      std::memcpy (&h, buf.data () + at, sizeof h);
+      raw[h.pos + 1] += h.count;
+      ++n_pieces[h.pos];
+      placed.push_back (Placed{buf.data () + at, static_cast<std::size_t> (h.count), static_cast<std::size_t> (h.pos)});
+      at += pieceBytes (static_cast<std::size_t> (h.count));
+    }
+  for (std::size_t q = 0; q < nq; ++q) raw[q + 1] += raw[q];
+  {
+    std::vector<std::int64_t> cursor (raw.begin (), raw.end () - 1);
+    for (Placed& p : placed) {
+      const std::size_t q = p.dst;
+      p.dst = static_cast<std::size_t> (cursor[q]);
+      cursor[q] += static_cast<std::int64_t> (p.count);
+    }
+  }
+  HostVector<std::int64_t> gi;
+  HostVector<float> gd;
+  detail::growForWrite (gi, static_cast<std::size_t> (raw[nq]));
+  detail::growForWrite (gd, static_cast<std::size_t> (raw[nq]));
+#pragma omp parallel for schedule(dynamic, 256)
+  for (std::int64_t i = 0; i < static_cast<std::int64_t> (placed.size ()); ++i) {
+    const Placed& p = placed[static_cast<std::size_t> (i)];
+    std::memcpy (gi.data () + p.dst, p.src + sizeof (PieceHead), p.count * sizeof (std::int64_t));
+    std::memcpy (gd.data () + p.dst, p.src + sizeof (PieceHead) + p.count * sizeof (std::int64_t), p.count * sizeof (float));
+  }
+  placed.clear ();
+  got.clear ();
+  std::vector<std::int64_t> kept (nq, 0);
+#pragma omp parallel
+  {
+    std::vector<std::pair<std::uint64_t, std::int64_t>> row; // (distance bits, global index)
+#pragma omp for schedule(dynamic, 256)
+    for (std::int64_t qi = 0; qi < static_cast<std::int64_t> (nq); ++qi) {
+      const std::size_t q = static_cast<std::size_t> (qi), o = static_cast<std::size_t> (raw[q]), c = static_cast<std::size_t> (raw[q + 1]) - o;
+      if (n_pieces[q] <= 1) {
+        kept[q] = static_cast<std::int64_t> (c);
+        continue;
+      }
+      row.resize (c);
+      for (std::size_t e = 0; e < c; ++e) row[e] = {floatBits (gd[o + e]), gi[o + e]};
+      std::sort (row.begin (), row.end ());
+      row.erase (std::unique (row.begin (), row.end ()), row.end ());
+      for (std::size_t e = 0; e < row.size (); ++e) {
+        gi[o + e] = row[e].second;
+        gd[o + e] = bitsFloat (static_cast<std::uint32_t> (row[e].first));
+      }
+      kept[q] = static_cast<std::int64_t> (row.size ());
+    }
+  }
+  for (std::size_t q = 0; q < nq; ++q) out.offsets[q + 1] = out.offsets[q] + kept[q];
+  if (out.offsets[nq] == raw[nq]) {
+    out.indices.swap (gi);
+    out.sqr_distances.swap (gd);
+  } else {
+    detail::growForWrite (out.indices, static_cast<std::size_t> (out.offsets[nq]));
+    detail::growForWrite (out.sqr_distances, static_cast<std::size_t> (out.offsets[nq]));
+#pragma omp parallel for schedule(static)
+    for (std::int64_t q = 0; q < static_cast<std::int64_t> (nq); ++q) {
+      const std::size_t c = static_cast<std::size_t> (kept[static_cast<std::size_t> (q)]);
+      std::copy_n (gi.data () + raw[static_cast<std::size_t> (q)], c, out.indices.data () + out.offsets[static_cast<std::size_t> (q)]);
+      std::copy_n (gd.data () + raw[static_cast<std::size_t> (q)], c, out.sqr_distances.data () + out.offsets[static_cast<std::size_t> (q)]);
+    }
+  }
+  detail::trace ("PartitionedKnnIndex: rank %d: %zu radius queries, %llu rows sent on, %lld entries, search %.1f ms, exchanges %.1f ms", me, nq,
+                 static_cast<unsigned long long> (stats_.queries_forwarded), static_cast<long long> (out.offsets[nq]), stats_.search_ms,
+                 stats_.exchange_ms);
 }
 
 } // namespace multigpu

@@ -1,5 +1,5 @@
 /** \file partitioned_knn.h
- *  \brief PartitionedKnnIndex: exact kNN over a reference set cut into spatial partitions with halos
+ *  \brief PartitionedKnnIndex: exact kNN and radius search over a reference set cut into spatial partitions with halos
  *  (grid/partition.h), each partition indexed and searched on its own. One design, used three ways:
  *  - out of core on one device: the partitions stream through it (each partition's KnnIndex built, its
  *    queries answered, its memory given back) when the points and their grids do not fit;
@@ -40,6 +40,7 @@ namespace pcl {
 namespace multigpu {
 
 class KnnIndex;
+struct RadiusResult;
 
 /** \brief How a PartitionedKnnIndex cuts and keeps its partitions. */
 struct PartitionOptions
@@ -69,6 +70,16 @@ struct PartitionedKnnResult
 
   const std::int64_t* row (std::size_t q) const { return indices.data () + q * static_cast<std::size_t> (k); }
   const float* distRow (std::size_t q) const { return sqr_distances.data () + q * static_cast<std::size_t> (k); }
+};
+
+/** \brief Radius-search rows in CSR form with global 64-bit indices (this rank's queries, in their order):
+ *  query q's neighbours are [offsets[q], offsets[q + 1]), sorted by (squared distance, global index). */
+struct PartitionedRadiusResult
+{
+  std::size_t n_queries = 0;
+  std::vector<std::int64_t> offsets; ///< n_queries + 1
+  HostVector<std::int64_t> indices;
+  HostVector<float> sqr_distances;
 };
 
 /** \brief What the last build() and query cost, on this rank (the bytes: what this rank sent). */
@@ -129,6 +140,12 @@ public:
    *  neighbour, ties by the smaller global index). */
   void selfKnn (int k, PartitionedKnnResult& out, float radius = std::numeric_limits<float>::infinity ());
 
+  /** \brief Collective: radius search of this rank's nq queries: every valid point with squared distance
+   *  < radius^2, rows sorted as KnnIndex::radiusSearch()'s sorted rows; max_nn > 0 keeps the max_nn
+   *  closest (the hybrid kNN's rows, compacted). */
+  void radiusSearch (const float* queries, std::size_t nq, std::size_t stride_bytes, float radius, PartitionedRadiusResult& out,
+                     int max_nn = 0);
+
 private:
   struct Part;
   struct Round;
@@ -137,6 +154,13 @@ private:
   void runRound (Round& round, int k, float radius, const std::function<void (std::size_t, Round&)>& deliver);
   KnnIndex& partIndex (Part& part, std::size_t device);
   void query (Round& round, int k, float radius, PartitionedKnnResult& out);
+  /** \brief Send a row that is not provably complete on: a record to every partition but from_part whose
+   *  own points' box lies within sqrt(bound2) of qp (less the grid's rounding margin). */
+  void sendOn (const float* qp, float bound2, int from_part, std::uint64_t pos, int origin, std::vector<std::vector<char>>& forwards);
+  /** \brief Each of this rank's queries to the rank and partition that own its cell (collective). */
+  void route (const float* queries, std::size_t nq, std::size_t stride, Round& round);
+  /** \brief As runRound(), a radius search: deliver(j, job, rows) gets partition j's rows (local indices). */
+  void runRadiusRound (Round& round, float radius, const std::function<void (std::size_t, const Round&, const RadiusResult&)>& deliver);
   void distribute (const char* base, std::size_t n, std::size_t stride, int parts_per_rank);
   int rankOf (std::uint64_t global_index) const;
 

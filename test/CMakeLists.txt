@@ -21,6 +21,7 @@ pcl_multigpu_suite (test_normals pcl_multigpu::pcl_multigpu pcl_io)
 pcl_multigpu_suite (test_registration pcl_multigpu::pcl_multigpu pcl_io)
 pcl_multigpu_suite (test_smoothing pcl_multigpu::pcl_multigpu)
 pcl_multigpu_suite (test_geodesic pcl_multigpu::pcl_multigpu)
+pcl_multigpu_suite (test_distributed_search pcl_multigpu::pcl_multigpu)
 
 # MPI programs (label mpi; built with PCL_MULTIGPU_WITH_MPI only): pcl_multigpu_mpi_suite (name target)
 # registers ${name}_np1 .. ${name}_np4, each running the built target under mpiexec with that many ranks
@@ -48,6 +49,9 @@ if (PCL_MULTIGPU_WITH_MPI)
   add_executable (test_mpi_knn test_mpi_knn.cpp)
   target_link_libraries (test_mpi_knn PRIVATE pcl_multigpu::engine MPI::MPI_CXX GTest::gtest)
   pcl_multigpu_mpi_suite (test_mpi_knn test_mpi_knn)
+  add_executable (test_mpi_search test_mpi_search.cpp)
+  target_link_libraries (test_mpi_search PRIVATE pcl_multigpu::pcl_multigpu MPI::MPI_CXX GTest::gtest)
+  pcl_multigpu_mpi_suite (test_mpi_search test_mpi_search)
 endif ()
 
 # find_package(pcl_multigpu) from an installed tree, as a user's project does.

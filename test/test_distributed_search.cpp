@@ -1,0 +1,67 @@
+// DistributedKdSearch (the PCL-facing distributed search, issue 29) on in-process ranks of every backend:
+// each rank's rows equal MultiGpuKdSearch's on the whole cloud, resident and streamed; collective errors.
+// test_mpi_search runs the same case on MPI ranks.
+#include <gtest/gtest.h>
+
+#include <thread>
+
+#include "distributed_search_cases.h"
+#include "test_common.h"
+
+using namespace pcl_multigpu_test;
+namespace mg = pcl::multigpu;
+
+using DistributedSearch = BackendTest;
+
+TEST_P (DistributedSearch, EachRankGetsTheWholeCloudsRowsOfItsShare)
+{
+  for (const int ranks : {1, 2, 3})
+    for (const bool streamed : {false, true}) {
+      auto comms = mg::threadCommunicators (ranks);
+      std::vector<std::string> errors (static_cast<std::size_t> (ranks));
+      std::vector<std::thread> threads;
+      for (int r = 0; r < ranks; ++r)
+        threads.emplace_back ([&, r] {
+          mg::PartitionOptions o;
+          if (streamed) o.device_memory = 12000 * 64 / 4; // several partitions a rank, streamed
+          try {
+            errors[static_cast<std::size_t> (r)] = distributedSearchMismatch (comms[static_cast<std::size_t> (r)], mg::DevicePool::create (GetParam ()), o);
+          } catch (const std::exception& ex) {
+            errors[static_cast<std::size_t> (r)] = std::string ("threw: ") + ex.what ();
+          }
+        });
+      for (auto& t : threads) t.join ();
+      for (int r = 0; r < ranks; ++r)
+        EXPECT_EQ (errors[static_cast<std::size_t> (r)], "") << GetParam () << ", rank " << r << " of " << ranks << (streamed ? ", streamed" : "");
+    }
+}
+
+TEST (DistributedSearchErrors, ABadCallOnOneRankThrowsOnEveryRank)
+{
+  auto comms = mg::threadCommunicators (2);
+  std::vector<int> threw (4, 0);
+  std::vector<std::thread> threads;
+  for (int r = 0; r < 2; ++r)
+    threads.emplace_back ([&, r] {
+      mg::DistributedKdSearch<pcl::PointXYZ> ds (comms[static_cast<std::size_t> (r)], mg::DevicePool::create ("cpu"));
+      std::vector<pcl::Indices> gi;
+      std::vector<std::vector<float>> gd;
+      XyzCloud::Ptr cloud = distributedTestCloud (500, 7 + r);
+      try { // a null cloud on one rank
+        ds.setInputCloud (r == 0 ? cloud : XyzCloud::Ptr ());
+      } catch (const mg::InvalidArgument&) {
+        threw[static_cast<std::size_t> (r)] = 1;
+      }
+      mg::DistributedKdSearch<pcl::PointXYZ> ds2 (comms[static_cast<std::size_t> (r)], mg::DevicePool::create ("cpu"));
+      ds2.setInputCloud (cloud);
+      try { // a query index outside its cloud on one rank
+        ds2.nearestKSearch (*cloud, pcl::Indices{r == 1 ? 999999 : 0}, 4, gi, gd);
+      } catch (const mg::InvalidArgument&) {
+        threw[2 + static_cast<std::size_t> (r)] = 1;
+      }
+    });
+  for (auto& t : threads) t.join ();
+  EXPECT_EQ (threw, std::vector<int> (4, 1));
+}
+
+INSTANTIATE_TEST_SUITE_P (Backends, DistributedSearch, testing::ValuesIn (backendSpecs ()), specName);

@@ -1,0 +1,27 @@
+// DistributedKdSearch on MPI ranks (ctest test_mpi_search_np1..4, label mpi): each rank's rows equal
+// MultiGpuKdSearch's on the whole cloud, resident and streamed (distributed_search_cases.h). Each rank
+// uses the default pool (PCL_MULTIGPU_DEVICES, else its GPUs, else the CPU).
+#include <gtest/gtest.h>
+
+#include "distributed_search_cases.h"
+#include "mpi_main.h"
+
+using namespace pcl_multigpu_test;
+namespace mg = pcl::multigpu;
+
+TEST (MpiDistributedSearch, EachRankGetsTheWholeCloudsRowsOfItsShare)
+{
+  const mg::Communicator::Ptr comm = mg::mpiCommunicator ();
+  for (const bool streamed : {false, true}) {
+    mg::PartitionOptions o;
+    if (streamed) o.device_memory = 12000 * 64 / 4;
+    EXPECT_EQ (distributedSearchMismatch (comm, nullptr, o), "") << "rank " << comm->rank () << " of " << comm->size ()
+                                                                 << (streamed ? ", streamed" : "");
+  }
+}
+
+int
+main (int argc, char** argv)
+{
+  return runMpiTests (argc, argv, "test_mpi_search");
+}

@@ -3,6 +3,7 @@
 //
 //   pcl_mg_knn input.{pcd,ply,xyz,off} [-k K] [-r R] [--devices SPEC] [--compare]
 //   pcl_mg_knn --demo N [-k K] ...        (a built-in seeded noisy surface of N points, no file)
+//   mpirun -np R pcl_mg_knn input ...      (the points partitioned over R ranks: tool_mpi.h)
 #include <omp.h>
 
 #include <atomic>
@@ -24,8 +25,10 @@
 
 #include "synthetic_scan.h"
 #include "tool_common.h"
+#include "tool_mpi.h"
 #include "tool_progress.h"
 #include "pcl_multigpu/knn/knn_index.h"
+#include "pcl_multigpu/knn/partitioned_knn.h"
 
 using namespace pcl::console;
 namespace mg = pcl::multigpu;
@@ -47,12 +50,128 @@ helpText (const std::string& prog)
          "  --compare         also run pcl::search::KdTree (FLANN) on the same queries: agreement and speed\n"
          "                    (exit 2 when they disagree)\n"
          "  --demo N          no input file: a seeded noisy surface of N points, 1 <= N <= 100000000\n"
-         "  -h, --help        this help\n" +
+         "  -h, --help        this help\n\n"
+         "Under mpirun (a build with MPI), the points are partitioned over the ranks: rank 0 reads the input and\n"
+         "sends each rank its share, and prints the summary; the rows are those of one process, bit for bit (the\n"
+         "rows digest says so). --compare runs on one process only.\n" +
          pcl_multigpu_examples::helpFooter ();
 }
 
+/** \brief The rows' summary line of a kNN search, and their digest, over every rank. */
+void
+knnSummary (const pcl_multigpu_examples::ToolRanks& ranks, std::size_t n_rows, std::uint64_t first_row, int width, const std::int32_t* counts,
+            const float* d2, double radius, double t_search, std::size_t total, pcl_multigpu_examples::Stage& searching,
+            std::uint64_t digest)
+{
+  namespace ex = pcl_multigpu_examples;
+  double mean_kth = 0.0;
+  std::uint64_t full = 0;
+  for (std::size_t i = 0; i < n_rows; ++i)
+    if (counts[i] == width && width > 0) {
+      mean_kth += std::sqrt (d2[i * static_cast<std::size_t> (width) + static_cast<std::size_t> (width) - 1]);
+      ++full;
+    }
+  // Summed in rank order (each rank's own sum first): the mean may differ from one process's in its last
+  // digits; the digest may not.
+  std::vector<double> sums (static_cast<std::size_t> (ranks.size ()));
+  ranks.comm ()->allgather (&mean_kth, sizeof mean_kth, sums.data ());
+  mean_kth = 0.0;
+  for (const double v : sums) mean_kth += v;
+  std::uint64_t tally[2] = {full, digest};
+  ranks.comm ()->allreduceSum (tally, 2);
+  const double qps = static_cast<double> (total) / (t_search * 1e-3) / 1e6;
+  searching.end (ex::formatted ("kNN k=%d%s: %llu of %zu points with all k found, mean k-th distance %g; %.1f ms (%.2f M queries/s)", width,
+                                radius > 0.0 ? " (capped by -r)" : "", static_cast<unsigned long long> (tally[0]), total,
+                                tally[0] ? mean_kth / static_cast<double> (tally[0]) : 0.0, t_search, qps));
+  print_info ("Rows digest: %016llx\n", static_cast<unsigned long long> (tally[1]));
+  (void) first_row;
+}
+
+/** \brief The job over the ranks of an mpirun: each rank its share of the points, the partitioned index. */
 int
-run (int argc, char** argv)
+runRanks (const pcl_multigpu_examples::ToolRanks& ranks, const std::string& file, int demo_n, int k, bool k_given, double radius,
+          const mg::DevicePool::Ptr& pool)
+{
+  namespace ex = pcl_multigpu_examples;
+  const mg::Communicator::Ptr& comm = ranks.comm ();
+  pcl::PointCloud<pcl::PointXYZ>::Ptr share (new pcl::PointCloud<pcl::PointXYZ>);
+  std::size_t total = 0;
+  if (demo_n > 0) {
+    // Every rank makes the same seeded scan and keeps its share: nothing to send.
+    const pcl::PointCloud<pcl::PointXYZ>::Ptr all = ex::syntheticScan (static_cast<std::size_t> (demo_n), 42);
+    std::size_t b, e;
+    ranks.share (all->size (), b, e);
+    share->assign (all->begin () + static_cast<std::ptrdiff_t> (b), all->begin () + static_cast<std::ptrdiff_t> (e), 1);
+    total = all->size ();
+    print_info ("Input: built-in synthetic scan, %zu points (seed 42), over %d ranks\n", total, ranks.size ());
+  } else {
+    share = ranks.readAndScatter (
+      [&] {
+        ex::Stage reading ("reading " + file);
+        const ex::InputCloud in = ex::loadCloud (file);
+        reading.end (ex::formatted ("Input: %s, %zu points (%zu finite), loaded in %.0f ms; sent to %d ranks", file.c_str (), in.all->size (),
+                                    in.finite->size (), reading.milliseconds (), ranks.size ()));
+        return in.all;
+      },
+      total);
+  }
+  const bool radius_only = radius > 0.0 && !k_given;
+  ranks.together ([&] {
+    if (!radius_only) ex::checkListsFit ("-k", share->size (), k); // each rank holds the rows of its share
+  });
+
+  print_info ("Devices: %s on each of %d ranks\n", pool->describe ().c_str (), ranks.size ());
+  mg::PartitionedKnnIndex index (pool, comm);
+  ex::Stage building ("partitions");
+  index.build (reinterpret_cast<const float*> (share->data ()), share->size (), sizeof (pcl::PointXYZ), k);
+  double t_build = index.stats ().build_ms;
+  comm->allreduceMax (&t_build, 1);
+  std::uint64_t halo[2] = {index.stats ().halo_points, index.stats ().build_bytes_sent};
+  comm->allreduceSum (halo, 2);
+  building.end (ex::formatted ("Partitions: %d over %d ranks, %llu valid points, %.2f%% halo copies, %.1f MB sent; built in %.1f ms",
+                               index.stats ().parts, ranks.size (), static_cast<unsigned long long> (index.validSize ()),
+                               index.validSize () ? 100.0 * static_cast<double> (halo[0]) / static_cast<double> (index.validSize ()) : 0.0,
+                               static_cast<double> (halo[1]) / 1e6, t_build));
+
+  ex::Stage searching (radius_only ? ex::formatted ("radius search r=%g", radius) : ex::formatted ("kNN k=%d", k));
+  TicToc tt;
+  tt.tic ();
+  const std::uint64_t first = index.localOffset ();
+  if (radius_only) {
+    mg::PartitionedRadiusResult rad;
+    index.radiusSearch (reinterpret_cast<const float*> (share->data ()), share->size (), sizeof (pcl::PointXYZ), static_cast<float> (radius), rad);
+    double t_search = tt.toc ();
+    comm->allreduceMax (&t_search, 1);
+    std::uint64_t tally[2] = {static_cast<std::uint64_t> (rad.offsets.back ()),
+                              ex::rowsDigest (
+                                rad.n_queries, first, [&] (std::size_t q) { return rad.offsets[q + 1] - rad.offsets[q]; },
+                                [&] (std::size_t q, std::size_t j) { return rad.indices[static_cast<std::size_t> (rad.offsets[q]) + j]; },
+                                [&] (std::size_t q, std::size_t j) { return rad.sqr_distances[static_cast<std::size_t> (rad.offsets[q]) + j]; })};
+    comm->allreduceSum (tally, 2);
+    const double qps = static_cast<double> (total) / (t_search * 1e-3) / 1e6;
+    searching.end (ex::formatted ("Radius search r=%g: %llu neighbours in all, %.1f per point; %.1f ms (%.2f M queries/s)", radius,
+                                  static_cast<unsigned long long> (tally[0]),
+                                  static_cast<double> (tally[0]) / static_cast<double> (std::max<std::size_t> (1, total)), t_search, qps));
+    print_info ("Rows digest: %016llx\n", static_cast<unsigned long long> (tally[1]));
+  } else {
+    mg::PartitionedKnnResult knn;
+    index.selfKnn (k, knn, radius > 0.0 ? static_cast<float> (radius) : INFINITY);
+    double t_search = tt.toc ();
+    comm->allreduceMax (&t_search, 1);
+    const std::uint64_t digest = ex::rowsDigest (
+      knn.n_queries, first, [&] (std::size_t q) { return knn.counts[q]; }, [&] (std::size_t q, std::size_t j) { return knn.row (q)[j]; },
+      [&] (std::size_t q, std::size_t j) { return knn.distRow (q)[j]; });
+    knnSummary (ranks, knn.n_queries, first, knn.k, knn.counts.data (), knn.sqr_distances.data (), radius, t_search, total, searching, digest);
+  }
+  std::uint64_t sent[2] = {index.stats ().queries_forwarded, index.stats ().query_bytes_sent};
+  comm->allreduceSum (sent, 2);
+  print_info ("Exchange: %llu rows sent on to other partitions, %.1f MB between ranks\n", static_cast<unsigned long long> (sent[0]),
+              static_cast<double> (sent[1]) / 1e6);
+  return 0;
+}
+
+int
+run (int argc, char** argv, pcl_multigpu_examples::ToolRanks& ranks)
 {
   namespace ex = pcl_multigpu_examples;
   ex::ArgParser args (argc, argv, helpText (ex::toolName ()));
@@ -66,10 +185,20 @@ run (int argc, char** argv)
   args.addString ("--devices", devices);
   args.addInt ("--demo", demo_n, 1, 100000000);
   args.addSwitch ("--compare", compare);
-  if (!ex::parseToolArgs (args, {"the input file"}, {})) return 0;
+  bool go = false;
+  mg::DevicePool::Ptr pool;
+  ranks.start (&argc, &argv);
+  ranks.together ([&] {
+    go = ex::parseToolArgs (args, {"the input file"}, {});
+    if (go && compare && ranks.distributed ()) throw ex::UsageError ("--compare runs on one process: run it without mpirun");
+    if (go) pool = ex::makePool (devices);
+  });
+  if (!go) return 0;
   const bool k_given = args.given ("-k");
   print_info ("pcl_mg_knn: exact kNN on the pcl_multigpu device pool. For more information, use: %s -h\n", argv[0]);
-  mg::DevicePool::Ptr pool = ex::makePool (devices);
+  if (ranks.distributed ()) {
+    return runRanks (ranks, demo_n > 0 ? std::string () : args.positional ()[0], demo_n, k, k_given, radius, pool);
+  }
 
   pcl::PointCloud<pcl::PointXYZ>::Ptr cloud (new pcl::PointCloud<pcl::PointXYZ>);
   TicToc tt;
@@ -116,16 +245,17 @@ run (int argc, char** argv)
       const double mean = static_cast<double> (rad.indices.size ()) / static_cast<double> (std::max<std::size_t> (1, cloud->size ()));
       searching.end (ex::formatted ("Radius search r=%g: %zu neighbours in all, %.1f per point; %.1f ms (%.2f M queries/s)", radius,
                                     rad.indices.size (), mean, t_search, qps));
+      print_info ("Rows digest: %016llx\n",
+                  static_cast<unsigned long long> (ex::rowsDigest (
+                    rad.n_queries, 0, [&] (std::size_t q) { return rad.offsets[q + 1] - rad.offsets[q]; },
+                    [&] (std::size_t q, std::size_t j) { return rad.indices[static_cast<std::size_t> (rad.offsets[q]) + j]; },
+                    [&] (std::size_t q, std::size_t j) { return rad.sqr_distances[static_cast<std::size_t> (rad.offsets[q]) + j]; })));
     } else {
-      double mean_kth = 0.0;
-      std::size_t full = 0;
-      for (std::size_t i = 0; i < knn.n_queries; ++i)
-        if (knn.counts[i] == knn.k && knn.k > 0) {
-          mean_kth += std::sqrt (knn.distRow (i)[knn.k - 1]);
-          ++full;
-        }
-      searching.end (ex::formatted ("kNN k=%d%s: %zu of %zu points with all k found, mean k-th distance %g; %.1f ms (%.2f M queries/s)", knn.k,
-                                    radius > 0.0 ? " (capped by -r)" : "", full, knn.n_queries, full ? mean_kth / full : 0.0, t_search, qps));
+      const std::uint64_t digest = ex::rowsDigest (
+        knn.n_queries, 0, [&] (std::size_t q) { return knn.counts[q]; }, [&] (std::size_t q, std::size_t j) { return knn.row (q)[j]; },
+        [&] (std::size_t q, std::size_t j) { return knn.distRow (q)[j]; });
+      knnSummary (ranks, knn.n_queries, 0, knn.k, knn.counts.data (), knn.sqr_distances.data (), radius, t_search, knn.n_queries, searching,
+                  digest);
     }
 
     if (compare && !radius_only) {
@@ -177,5 +307,6 @@ run (int argc, char** argv)
 int
 main (int argc, char** argv)
 {
-  return pcl_multigpu_examples::runTool (argc, argv, [&] { return run (argc, argv); });
+  pcl_multigpu_examples::ToolRanks ranks; // outlives runTool: MPI ends after the error line
+  return pcl_multigpu_examples::runTool (argc, argv, [&] { return run (argc, argv, ranks); });
 }

@@ -6,6 +6,7 @@
 #include <cstdio>
 #include <cstdlib>
 #include <exception>
+#include <functional>
 #include <new>
 #include <string>
 #include <unistd.h>
@@ -141,8 +142,43 @@ noteSuffix ()
   return libraryNote ().empty () ? std::string () : " (the library said: " + libraryNote () + ")";
 }
 
-/** \brief Runs a tool's body and turns what it throws into one line on stderr and exit status 1. The body
- *  returns the exit status of a run that went through. */
+/** \brief This process's rank as an MPI launcher numbered it (0 when none did), known before MPI starts. */
+inline int
+launcherRank ()
+{
+  for (const char* v : {"OMPI_COMM_WORLD_RANK", "PMIX_RANK", "PMI_RANK"})
+    if (const char* s = std::getenv (v)) return std::atoi (s);
+  return 0;
+}
+
+/** \brief Thrown by a rank of a run under mpirun whose error another rank tells (tool_mpi.h): exit status
+ *  1 and no line. */
+class QuietExit : public ToolError
+{
+public:
+  QuietExit () : ToolError ("") {}
+};
+
+/** \brief Under mpirun with more than one rank (tool_mpi.h): "rank r of R: ", put before an error's line. */
+inline std::string&
+rankNote ()
+{
+  static std::string note;
+  return note;
+}
+
+/** \brief Under mpirun with more than one rank: what ends the job after a rank's error line (MPI_Abort),
+ *  so that the other ranks never wait for it in a collective. */
+inline std::function<void ()>&
+abortHook ()
+{
+  static std::function<void ()> hook;
+  return hook;
+}
+
+/** \brief Runs a tool's body and turns what it throws into one line on stderr and exit status 1 (under
+ *  mpirun, the line names the rank and the job ends: abortHook()). The body returns the exit status of a
+ *  run that went through. */
 template <typename Body>
 int
 runTool (int argc, char** argv, Body&& body)
@@ -153,19 +189,27 @@ runTool (int argc, char** argv, Body&& body)
     const std::size_t slash = prog.find_last_of ('/');
     toolName () = slash == std::string::npos ? prog : prog.substr (slash + 1);
   }
+  // Before MPI starts (rankNote() empty) every rank meets the same error: rank 0 tells it.
+  auto tell = [] (const std::string& line) {
+    if (rankNote ().empty () && launcherRank () != 0) return;
+    printErrorLine (rankNote () + line);
+  };
   try {
     return body ();
+  } catch (const QuietExit&) {
+    return 1;
   } catch (const UsageError& e) {
-    printErrorLine (std::string (e.what ()) + usageHint ());
+    tell (std::string (e.what ()) + usageHint ());
   } catch (const ToolError& e) {
-    printErrorLine (e.what ());
+    tell (e.what ());
   } catch (const std::bad_alloc&) {
-    printErrorLine ("out of memory");
+    tell ("out of memory");
   } catch (const std::exception& e) {
-    printErrorLine (e.what () + noteSuffix ());
+    tell (e.what () + noteSuffix ());
   } catch (...) {
-    printErrorLine ("unexpected error" + noteSuffix ());
+    tell ("unexpected error" + noteSuffix ());
   }
+  if (abortHook ()) abortHook () ();
   return 1;
 }
 

@@ -1,0 +1,165 @@
+#!/usr/bin/env python3
+"""The tools under mpirun (issue 29, examples/tool_mpi.h): one input, one story, the rows of one process.
+
+1. pcl_mg_knn on a generated binary PCD (with NaN points and duplicates) and on --demo, alone and under
+   mpiexec -np 2 and 3: exit 0, and the same rows digest as the run alone (kNN, kNN capped by -r, radius
+   search); stdout's stage lines appear once (rank 0 alone writes stdout).
+2. Errors every rank meets alike (a missing input that rank 0 reads, a bad flag): exit non-zero, exactly one
+   "pcl_mg_knn:" line on stderr, naming no rank.
+3. An error on one rank only, before the collective work (rank 1 of an MPMD job asks for CUDA): exit
+   non-zero, one line, naming rank 1.
+4. An error on one rank inside the collective work (rank 1 under a small address-space limit runs out of
+   memory): the job ends (no hang: the timeout), exit non-zero, the failing rank's line names it.
+
+  mpi_test.py BIN_DIR [WORK_DIR]
+
+MPIEXEC (from CMake) names the launcher. CPU devices (PCL_MULTIGPU_DEVICES=cpu). Standard library only.
+"""
+import os
+import re
+import shutil
+import struct
+import subprocess
+import sys
+import tempfile
+import random
+
+TIMEOUT = 240
+failures = []
+
+
+def fail(name, why, detail=""):
+    failures.append(name)
+    print("FAIL %s: %s" % (name, why))
+    if detail:
+        print("  " + detail.strip()[-2500:].replace("\n", "\n  "))
+
+
+def ok(name, note=""):
+    print("ok   %s%s" % (name, (": " + note) if note else ""))
+
+
+def env():
+    e = dict(os.environ, PCL_MULTIGPU_DEVICES="cpu", OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1",
+             OMPI_MCA_btl_vader_single_copy_mechanism="none")
+    e.pop("PCL_MULTIGPU_TRACE", None)
+    return e
+
+
+def run(cmd):
+    try:
+        p = subprocess.run(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env(), timeout=TIMEOUT)
+        return p.returncode, p.stdout.decode(errors="replace"), p.stderr.decode(errors="replace")
+    except subprocess.TimeoutExpired:
+        return None, "", "timed out after %d s" % TIMEOUT
+
+
+def mpi(np, args):
+    return [MPIEXEC, "-np", str(np), "--oversubscribe"] + args
+
+
+def digest(out):
+    m = re.findall(r"Rows digest: ([0-9a-f]{16})", out)
+    return m[0] if len(m) == 1 else None
+
+
+def tool_lines(err):
+    return [l for l in err.splitlines() if l.startswith("pcl_mg_knn:")]
+
+
+def write_pcd(path, n):
+    """A binary PCD of n points: a noisy sphere and a plane, every 97th point NaN, every 50th a duplicate."""
+    rng = random.Random(5)
+    pts = []
+    for i in range(n):
+        if i % 50 == 49 and i > 100:
+            pts.append(pts[i // 2])
+            continue
+        if i % 2:
+            x, y, z = rng.gauss(0, 1), rng.gauss(0, 1), rng.gauss(0, 1)
+            s = (x * x + y * y + z * z) ** 0.5 or 1.0
+            pts.append((x / s + rng.gauss(0, 0.01), y / s, z / s))
+        else:
+            pts.append((rng.uniform(-2, 2), rng.uniform(-2, 2), -1.5 + rng.gauss(0, 0.005)))
+    nan = float("nan")
+    with open(path, "wb") as f:
+        f.write(("# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\n"
+                 "WIDTH %d\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS %d\nDATA binary\n" % (n, n)).encode())
+        for i, p in enumerate(pts):
+            f.write(struct.pack("<fff", *(p if i % 97 != 3 else (nan, nan, nan))))
+
+
+def main():
+    global MPIEXEC
+    if len(sys.argv) < 2:
+        print(__doc__)
+        return 2
+    bindir = sys.argv[1]
+    work = sys.argv[2] if len(sys.argv) > 2 else tempfile.mkdtemp(prefix="mpi_test_")
+    shutil.rmtree(work, ignore_errors=True)
+    os.makedirs(work)
+    MPIEXEC = os.environ.get("MPIEXEC") or shutil.which("mpiexec") or shutil.which("mpirun")
+    if not MPIEXEC:
+        print("mpiexec not found")
+        return 1
+    knn = os.path.join(bindir, "pcl_mg_knn")
+    pcd = os.path.join(work, "scan.pcd")
+    write_pcd(pcd, 60000)
+
+    # 1. The same rows over 1, 2 and 3 ranks.
+    for name, args in [("pcd kNN k=10", [pcd, "-k", "10"]), ("pcd kNN k=40 capped", [pcd, "-k", "40", "-r", "0.08"]),
+                       ("pcd radius", [pcd, "-r", "0.05"]), ("demo kNN k=16", ["--demo", "150000"])]:
+        rc, out, err = run([knn] + args)
+        want = digest(out)
+        if rc != 0 or not want:
+            fail(name + ", alone", "exit %s, digest %s" % (rc, want), out + err)
+            continue
+        for np in (2, 3):
+            rc, out, err = run(mpi(np, [knn] + args))
+            got = digest(out)
+            what = "%s, %d ranks" % (name, np)
+            if rc != 0:
+                fail(what, "exit %s" % rc, out + err)
+            elif got != want:
+                fail(what, "rows digest %s, alone %s" % (got, want), out)
+            elif out.count("Devices:") != 1 or out.count("Exchange:") != 1:
+                fail(what, "stdout's lines do not appear once each", out)
+            else:
+                ok(what, "digest " + got)
+
+    # 2. Errors every rank meets alike: one line, no rank named.
+    for name, args in [("missing input", [os.path.join(work, "none.pcd")]), ("bad flag", ["--demo", "1000", "-k", "0"]),
+                       ("--compare under mpirun", ["--demo", "1000", "--compare"])]:
+        rc, out, err = run(mpi(3, [knn] + args))
+        lines = tool_lines(err)
+        if rc in (0, None) or len(lines) != 1 or "rank" in lines[0]:
+            fail(name, "exit %s, %d tool lines" % (rc, len(lines)), err)
+        else:
+            ok(name, lines[0])
+
+    # 3. One rank's own error before the collective work: told once, by that rank.
+    rc, out, err = run([MPIEXEC, "--oversubscribe", "-np", "1", knn, "--demo", "1000", ":", "-np", "1", knn, "--demo", "1000", "--devices", "cuda"])
+    lines = tool_lines(err)
+    if rc in (0, None) or len(lines) != 1 or "rank 1 of 2" not in lines[0]:
+        fail("one rank's bad devices", "exit %s, lines %s" % (rc, lines), err)
+    else:
+        ok("one rank's bad devices", lines[0])
+
+    # 4. One rank out of memory inside the collective work: the job ends, the rank named.
+    sh = shutil.which("sh")
+    rc, out, err = run([MPIEXEC, "--oversubscribe", "-np", "1", knn, "--demo", "3000000", ":", "-np", "1", sh, "-c",
+                        "ulimit -v 800000; exec \"$0\" --demo 3000000", knn])
+    lines = tool_lines(err)
+    if rc is None:
+        fail("one rank out of memory", "the job hung", err)
+    elif rc == 0 or not any("rank 1 of 2: out of memory" in l for l in lines):
+        fail("one rank out of memory", "exit %s, lines %s" % (rc, lines), out + err)
+    else:
+        ok("one rank out of memory", "exit %d: %s" % (rc, lines[0]))
+
+    print("%d failure(s)" % len(failures))
+    return 1 if failures else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

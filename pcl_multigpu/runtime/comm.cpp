@@ -162,7 +162,9 @@ public:
     // A wrong send.size() still joins the collective (as op 0, which no rank agrees with), so that every
     // rank throws instead of the others waiting for this one.
     const bool ok = send.size () == slots ();
-    std::vector<std::vector<char>> out (slots ());
+    std::vector<std::vector<char>> out; // recv's vectors reused when it is not send (their pages kept)
+    if (&recv != &send) out.swap (recv);
+    out.resize (slots ());
     group_->collective (rank_, ok ? kAlltoallv : 0, 0, &send, "alltoallv", [&] (const std::vector<Contribution>& c) {
       for (std::size_t s = 0; s < c.size (); ++s)
         out[s] = (*static_cast<const std::vector<std::vector<char>>*> (c[s].in))[static_cast<std::size_t> (rank_)];

@@ -151,8 +151,15 @@ MpiCommunicator::alltoallv (const std::vector<std::vector<char>>& send, std::vec
   // of the messages between two ranks, so the pieces arrive in order.
   constexpr int kTag = 29;
   const std::size_t me = static_cast<std::size_t> (rank_);
-  std::vector<std::vector<char>> out (R);
-  for (std::size_t s = 0; s < R; ++s) detail::growForWrite (out[s], recv_bytes[s]);
+  // Into recv's own vectors when it is not send: a repeated exchange writes pages it already has (a fresh
+  // page costs more than its copy).
+  std::vector<std::vector<char>> out;
+  if (&recv != &send) out.swap (recv);
+  out.resize (R);
+  for (std::size_t s = 0; s < R; ++s) {
+    out[s].clear ();
+    detail::growForWrite (out[s], recv_bytes[s]);
+  }
   std::vector<MPI_Request> requests;
   for (std::size_t s = 0; s < R; ++s) {
     if (s == me) continue;

@@ -46,8 +46,10 @@ struct QueryRecord
 static_assert (sizeof (QueryRecord) == 32, "QueryRecord is sent as bytes");
 
 /** \brief The head of a row on its way back to the rank that asked; a reply is this head, then `width`
- *  global indices (int64) and `width` squared distances (float, padded to 8 bytes): fixed-size records,
- *  packed and read in parallel. */
+ *  global indices and `width` squared distances (float, the pair padded to 8 bytes): fixed-size records,
+ *  packed and read in parallel. The indices travel in 32 bits while build() holds the points over all
+ *  ranks under 2^31 (it refuses more): the rows are most of the bytes between ranks, and this is a third
+ *  fewer of them than int64 would send. */
 struct RowRecord
 {
   std::uint64_t pos;
@@ -59,7 +61,14 @@ struct RowRecord
 std::size_t
 replyBytes (int width)
 {
-  return sizeof (RowRecord) + static_cast<std::size_t> (width) * sizeof (std::int64_t) + static_cast<std::size_t> ((width + 1) / 2 * 2) * sizeof (float);
+  return sizeof (RowRecord) + static_cast<std::size_t> ((width + 1) / 2 * 2) * (sizeof (std::int32_t) + sizeof (float));
+}
+
+/** \brief Where a reply's distances start, after its head and its indices. */
+std::size_t
+replyDistances (int width)
+{
+  return sizeof (RowRecord) + static_cast<std::size_t> ((width + 1) / 2 * 2) * sizeof (std::int32_t);
 }
 
 /** \brief Write one reply at p: the head, the first c entries, the rest padding. */
@@ -68,10 +77,10 @@ writeReply (char* p, int width, std::uint64_t pos, int c, const std::int64_t* g,
 {
   const RowRecord h{pos, c, 0};
   std::memcpy (p, &h, sizeof h);
-  std::int64_t* rg = reinterpret_cast<std::int64_t*> (p + sizeof h);
-  float* rd = reinterpret_cast<float*> (p + sizeof h + static_cast<std::size_t> (width) * sizeof (std::int64_t));
+  std::int32_t* rg = reinterpret_cast<std::int32_t*> (p + sizeof h);
+  float* rd = reinterpret_cast<float*> (p + replyDistances (width));
   for (int e = 0; e < width; ++e) {
-    rg[e] = e < c ? g[e] : -1;
+    rg[e] = e < c ? static_cast<std::int32_t> (g[e]) : -1;
     rd[e] = e < c ? d[e] : INFINITY;
   }
 }
@@ -274,6 +283,7 @@ PartitionedKnnIndex::PartitionedKnnIndex (DevicePool::Ptr pool, Communicator::Pt
   : pool_ (pool ? std::move (pool) : defaultDevicePool ()), comm_ (comm ? std::move (comm) : selfCommunicator ())
 {
   for (std::size_t i = 0; i < pool_->size (); ++i) device_pools_.push_back (std::make_shared<DevicePool> (std::vector<Device>{pool_->device (i)}));
+  scratch_.resize (pool_->size ());
 }
 
 PartitionedKnnIndex::~PartitionedKnnIndex () = default;
@@ -324,8 +334,25 @@ PartitionedKnnIndex::distribute (const char* base, std::size_t n, std::size_t st
     rank_base[p] = rank_bytes[r];
     rank_bytes[r] += total[p] * sizeof (PointRecord);
   }
-  for (int j = 0; j < ppr; ++j) parts_[static_cast<std::size_t> (j)]->resize (total[static_cast<std::size_t> (me * ppr + j)]);
-  std::vector<std::vector<char>> send (static_cast<std::size_t> (R)), recv;
+  // Every rank's count for every partition first, so that each local partition is sized once, source rank
+  // after source rank (this rank's own records written in place, at their source's offset), and the
+  // received records copied straight to theirs: each source sent a partition's records in ascending
+  // global index, and the ranks' index ranges ascend with the rank, so the partitions come out sorted
+  // without a sort, and without a second copy of their points.
+  const std::size_t RR = static_cast<std::size_t> (R), PP = static_cast<std::size_t> (ppr);
+  std::vector<std::uint64_t> counts (RR * P, 0); // counts[src * P + p]: source src's records for partition p
+  if (R > 1) comm_->allgather (total.data (), P * sizeof (std::uint64_t), counts.data ());
+  else counts = total;
+  std::vector<std::uint64_t> src_base (RR * PP, 0); // where source src's records start in local partition j
+  for (std::size_t j = 0; j < PP; ++j) {
+    std::uint64_t size_j = 0;
+    for (std::size_t src = 0; src < RR; ++src) {
+      src_base[src * PP + j] = size_j;
+      size_j += counts[src * P + static_cast<std::size_t> (me) * PP + j];
+    }
+    parts_[j]->resize (size_j);
+  }
+  std::vector<std::vector<char>> send (RR), recv;
   for (int r = 0; r < R; ++r)
     if (r != me) detail::growForWrite (send[static_cast<std::size_t> (r)], rank_bytes[static_cast<std::size_t> (r)]);
 #pragma omp parallel for schedule(dynamic, 4)
@@ -339,10 +366,11 @@ PartitionedKnnIndex::distribute (const char* base, std::size_t n, std::size_t st
       const int nd = destinations (p, dest);
       for (int d = 0; d < nd; ++d) {
         const std::size_t part = static_cast<std::size_t> (dest[d]);
-        const int r = static_cast<int> (part / static_cast<std::size_t> (ppr));
+        const int r = static_cast<int> (part / PP);
         const std::uint64_t slot = next[part]++;
         if (r == me) {
-          parts_[part % static_cast<std::size_t> (ppr)]->set (slot, p, g, d == 0);
+          const std::size_t j = part % PP;
+          parts_[j]->set (src_base[static_cast<std::size_t> (me) * PP + j] + slot, p, g, d == 0);
         } else {
           const PointRecord rec{p[0], p[1], p[2], d == 0 ? dest[d] : (dest[d] | kHaloFlag), g};
           std::memcpy (send[static_cast<std::size_t> (r)].data () + rank_base[part] + slot * sizeof (PointRecord), &rec, sizeof rec);
@@ -353,52 +381,23 @@ PartitionedKnnIndex::distribute (const char* base, std::size_t n, std::size_t st
   for (const auto& b : send) stats_.build_bytes_sent += b.size ();
   comm_->alltoallv (send, recv);
   send.clear ();
-  // The other ranks' records into their partitions, source rank after source rank with this rank's own
-  // points in its place: each source sent a partition's records in ascending global index, and the ranks'
-  // index ranges ascend with the rank, so the partitions come out sorted without a sort.
-  const std::size_t RR = static_cast<std::size_t> (R), PP = static_cast<std::size_t> (ppr);
-  std::vector<std::uint64_t> from (RR * PP, 0); // records of source s for local partition j
-  for (std::size_t j = 0; j < PP; ++j) from[static_cast<std::size_t> (me) * PP + j] = parts_[j]->gidx.size ();
-  for (std::size_t src = 0; src < RR; ++src)
-    for (std::size_t at2 = 0; at2 + sizeof (PointRecord) <= recv[src].size (); at2 += sizeof (PointRecord)) {
-      std::int32_t part;
-      std::memcpy (&part, recv[src].data () + at2 + 3 * sizeof (float), sizeof part);
-      ++from[src * PP + static_cast<std::size_t> ((part & ~kHaloFlag) % ppr)];
-    }
-  if (R > 1)
+  for (std::size_t src = 0; src < RR; ++src) {
+    if (src == static_cast<std::size_t> (me)) continue;
+    const std::vector<char>& buf = recv[src];
+    std::uint64_t first = 0; // this source's records for local partitions before j in its buffer
     for (std::size_t j = 0; j < PP; ++j) {
       Part& part = *parts_[j];
-      std::uint64_t total_j = 0;
-      for (std::size_t src = 0; src < RR; ++src) total_j += from[src * PP + j];
-      Part merged;
-      merged.resize (total_j);
-      std::uint64_t at = 0;
-      for (std::size_t src = 0; src < RR; ++src) {
-        if (src == static_cast<std::size_t> (me)) {
-          const std::size_t c = part.gidx.size ();
-          std::memcpy (&merged.xyz[3 * at], part.xyz.data (), 3 * c * sizeof (float));
-          std::memcpy (&merged.gidx[at], part.gidx.data (), c * sizeof (std::int64_t));
-          std::memcpy (&merged.owned[at], part.owned.data (), c);
-          at += c;
-          continue;
-        }
-        const std::vector<char>& buf = recv[src];
-        std::uint64_t before = 0; // this source's records for partitions ahead of j in its buffer
-        for (std::size_t jj = 0; jj < j; ++jj) before += from[src * PP + jj];
-        const std::int64_t first = static_cast<std::int64_t> (before), last = first + static_cast<std::int64_t> (from[src * PP + j]);
+      const std::uint64_t n_j = counts[src * P + static_cast<std::size_t> (me) * PP + j], to = src_base[src * PP + j];
 #pragma omp parallel for schedule(static)
-        for (std::int64_t i = first; i < last; ++i) {
-          PointRecord rec;
-          std::memcpy (&rec, buf.data () + static_cast<std::size_t> (i) * sizeof (PointRecord), sizeof rec);
-          const float p[3] = {rec.x, rec.y, rec.z};
-          merged.set (at + static_cast<std::uint64_t> (i - first), p, rec.gidx, !(rec.part & kHaloFlag));
-        }
-        at += from[src * PP + j];
+      for (std::int64_t i = 0; i < static_cast<std::int64_t> (n_j); ++i) {
+        PointRecord rec;
+        std::memcpy (&rec, buf.data () + (first + static_cast<std::uint64_t> (i)) * sizeof (PointRecord), sizeof rec);
+        const float pt[3] = {rec.x, rec.y, rec.z};
+        part.set (to + static_cast<std::uint64_t> (i), pt, rec.gidx, !(rec.part & kHaloFlag));
       }
-      part.xyz.swap (merged.xyz);
-      part.gidx.swap (merged.gidx);
-      part.owned.swap (merged.owned);
+      first += n_j;
     }
+  }
   for (auto& part : parts_) part->finish ();
 }
 
@@ -522,6 +521,11 @@ PartitionedKnnIndex::runRound (Round& round, int width, float radius, const std:
       Part& part = *parts_[j];
       const std::size_t rows = job.self ? part.gidx.size () : nq;
       const double t_search = detail::nowMs ();
+      // The rows go into this device's scratch, kept between queries (its pages already there).
+      Scratch& ws = scratch_[d];
+      job.idx.swap (ws.idx);
+      job.d2.swap (ws.d2);
+      job.counts.swap (ws.counts);
       job.width = 0;
       if (!part.gidx.empty ()) {
         KnnIndex& index = partIndex (part, d);
@@ -549,6 +553,9 @@ PartitionedKnnIndex::runRound (Round& round, int width, float radius, const std:
       deliver (j, round);
       detail::trace ("PartitionedKnnIndex: partition %d: %zu queries searched in %.1f ms, delivered in %.1f ms", part.id, nq,
                      t_deliver - t_search, detail::nowMs () - t_deliver);
+      job.idx.swap (ws.idx);
+      job.d2.swap (ws.d2);
+      job.counts.swap (ws.counts);
       Round::Job done;
       std::swap (job, done); // its memory back too
     }
@@ -598,7 +605,13 @@ PartitionedKnnIndex::query (Round& round, int k, float radius, PartitionedKnnRes
   const float cap2 = std::isinf (radius) ? INFINITY : radius * radius;
   const int P = partition_.parts ();
   const int ppr = static_cast<int> (parts_.size ());
-  std::vector<std::vector<char>> replies (static_cast<std::size_t> (R)), forwards (static_cast<std::size_t> (R)), recv;
+  // The replies and the received buffers are the index's own, kept between queries: a repeated query
+  // writes pages it already has (on a VM a fresh 4 KB page costs ~10 us, more than its copy).
+  std::vector<std::vector<char>>& replies = replies_ws_;
+  std::vector<std::vector<char>>& recv = recv_ws_;
+  std::vector<std::vector<char>> forwards (static_cast<std::size_t> (R));
+  replies.resize (static_cast<std::size_t> (R));
+  for (auto& b : replies) b.clear ();
   std::mutex send_mutex;
   auto writeRow = [&] (std::size_t pos, int c, const Part& part, const std::int32_t* idx, const float* d) {
     std::int64_t* rg = out.indices.data () + pos * WW;
@@ -717,13 +730,16 @@ PartitionedKnnIndex::query (Round& round, int k, float radius, PartitionedKnnRes
         const char* p = buf.data () + static_cast<std::size_t> (i) * rb;
         RowRecord h;
         std::memcpy (&h, p, sizeof h);
-        const std::int64_t* g = reinterpret_cast<const std::int64_t*> (p + sizeof h);
-        const float* d = reinterpret_cast<const float*> (p + sizeof h + WW * sizeof (std::int64_t));
+        const std::int32_t* g = reinterpret_cast<const std::int32_t*> (p + sizeof h);
+        const float* d = reinterpret_cast<const float*> (p + replyDistances (W));
         const std::size_t o = h.pos * WW;
         if (merge) {
-          mergeRow (out.indices.data () + o, out.sqr_distances.data () + o, out.counts[h.pos], W, g, d, h.count);
+          thread_local std::vector<std::int64_t> g64;
+          g64.assign (g, g + h.count);
+          mergeRow (out.indices.data () + o, out.sqr_distances.data () + o, out.counts[h.pos], W, g64.data (), d, h.count);
         } else {
-          std::memcpy (out.indices.data () + o, g, WW * sizeof (std::int64_t));
+          std::int64_t* rg = out.indices.data () + o;
+          for (std::size_t e = 0; e < WW; ++e) rg[e] = g[e];
           std::memcpy (out.sqr_distances.data () + o, d, WW * sizeof (float));
           out.counts[h.pos] = h.count;
         }
@@ -740,7 +756,7 @@ PartitionedKnnIndex::query (Round& round, int k, float radius, PartitionedKnnRes
   for (const auto& b : replies) stats_.query_bytes_sent += b.size ();
   for (const auto& b : forwards) stats_.query_bytes_sent += b.size ();
   comm_->alltoallv (replies, recv);
-  replies.assign (static_cast<std::size_t> (R), {});
+  for (auto& b : replies) b.clear ();
   takeReplies (recv, false);
   comm_->alltoallv (forwards, recv);
   forwards.clear ();
@@ -773,7 +789,7 @@ PartitionedKnnIndex::query (Round& round, int k, float radius, PartitionedKnnRes
       }
       sent_on[static_cast<std::size_t> (rec.part % ppr)].push_back (rec);
     }
-  recv.clear ();
+  for (auto& b : recv) b.clear ();
   for (std::size_t j = 0; j < parts_.size (); ++j) {
     auto& list = sent_on[j];
     std::stable_sort (list.begin (), list.end (), [] (const QueryRecord& a, const QueryRecord& b) { return a.bound2 < b.bound2; });
@@ -811,6 +827,8 @@ PartitionedKnnIndex::query (Round& round, int k, float radius, PartitionedKnnRes
   for (const auto& b : replies) stats_.query_bytes_sent += b.size ();
   comm_->alltoallv (replies, recv);
   takeReplies (recv, true);
+  for (auto& b : replies) b.clear ();
+  for (auto& b : recv) b.clear ();
   stats_.exchange_ms += detail::nowMs () - t;
   detail::trace ("PartitionedKnnIndex: rank %d: %zu queries, %llu rows sent on, search %.1f ms, exchanges %.1f ms", me, nq,
                  static_cast<unsigned long long> (stats_.queries_forwarded), stats_.search_ms, stats_.exchange_ms);

@@ -100,7 +100,9 @@ struct PartitionStats
 };
 
 /** \brief Exact kNN over partitions; see the file's description. Every method but the getters is
- *  collective over the communicator. Not copyable. */
+ *  collective over the communicator. Not copyable. It keeps its largest working buffers between queries
+ *  (a partition's rows on each logical device, the rows exchanged with the other ranks), as KnnIndex keeps
+ *  its device buffers: a repeated query writes into pages it has; the destructor frees them. */
 class PartitionedKnnIndex
 {
 public:
@@ -164,9 +166,19 @@ private:
   void distribute (const char* base, std::size_t n, std::size_t stride, int parts_per_rank);
   int rankOf (std::uint64_t global_index) const;
 
+  /** \brief A logical device's rows of one partition search (local indices), kept between queries. */
+  struct Scratch
+  {
+    HostVector<std::int32_t> idx;
+    HostVector<float> d2;
+    HostVector<std::int32_t> counts;
+  };
+
   DevicePool::Ptr pool_;
   Communicator::Ptr comm_;
   PartitionOptions options_;
+  std::vector<Scratch> scratch_;                       ///< one a logical device
+  std::vector<std::vector<char>> replies_ws_, recv_ws_; ///< a query's rows to and from the other ranks
   std::vector<DevicePool::Ptr> device_pools_; ///< one single-device pool a logical device of pool_
   SpatialPartition partition_;
   std::vector<std::unique_ptr<Part>> parts_;  ///< this rank's partitions

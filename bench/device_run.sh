@@ -7,7 +7,7 @@
 #         bunny/{bun000,bun045}.ply, models/{kitten.xyz,building.ply}, velodyne/*); carry [".devrun"].
 # There:  bash bench/device_run.sh .devrun/b.tar.xz STEP...   (steps: tests quick knn sweep big consumers smooth
 #         smoothportable icp icpfast icppeer4m knn10 geodesic geodesicplain geodesic10m segment normals normalsfast
-#         normalsmorton segslim scaling confirm; default: tests knn sweep big consumers smooth icp geodesic)
+#         normalsmorton segslim scaling confirm partition mpi mpiweak mpistrong; default: tests knn sweep big consumers smooth icp geodesic)
 # Variants are flags of the benches (issue 28: only PCL_MULTIGPU_DEVICES and PCL_MULTIGPU_TRACE are read).
 # Logs go to $OUT/<step>.txt; a summary is printed last.
 set -uo pipefail
@@ -124,6 +124,33 @@ for s in $steps; do
     NCCL_NVLS_ENABLE=0 TORCH_SYMM_MEM_DISABLE_MULTICAST=1 NVSHMEM_DISABLE_NVLS=1 $B scaling > "$out/scaling.txt" 2>&1
     echo "rc $?" >> "$out/scaling.txt"
     grep -vE "WARNING|no CUDA device" "$out/scaling.txt" ;;
+  partition)
+    # Issue 29 on CUDA: the partitioned kNN and radius rows, the distributed PCL search (thread ranks).
+    for t in test_partition test_distributed_search; do
+      $B $t --gtest_filter='*cuda*' > "$out/$t.txt" 2>&1
+      echo "== $t"; grep -E "^\[  (PASSED|FAILED) " "$out/$t.txt" | head -6; grep -A4 -m2 "Failure" "$out/$t.txt" | head -10
+    done ;;
+  mpi|mpiweak|mpistrong)
+    # Issue 29 under mpiexec (bench/mpi_bundle.sh's Open MPI, carried as .devrun/ompi.tar.xz): the MPI
+    # suites on the CUDA backend, every rank on the one GPU; then weak / strong scaling of the partitioned
+    # self-kNN on 1, 2 and 4 ranks sharing it, 16 / R host threads a rank.
+    [ -d /tmp/ompi ] || tar xJf "$root/.devrun/ompi.tar.xz" -C /tmp
+    source /tmp/ompi/env.sh
+    if [ "$s" = mpi ]; then
+      for np in 2 4; do
+        for t in test_mpi test_mpi_knn test_mpi_search; do
+          PCL_MULTIGPU_DEVICES=cuda OMP_NUM_THREADS=$((16 / np)) mpiexec -np $np --bind-to none $B $t > "$out/${t}_np$np.txt" 2>&1
+          echo "== $t np $np: rc $?"; grep -E "PASSED|FAILED|failure|rror" "$out/${t}_np$np.txt" | head -6
+        done
+      done
+    else
+      mode=${s#mpi}
+      for np in 1 2 4; do
+        OMP_NUM_THREADS=$((16 / np)) mpiexec -np $np --bind-to none $B scaling --mpi --modes $mode --weak-n 25000000 --strong-n 100000000 \
+          --devices cuda:0 > "$out/scaling_${mode}_np$np.txt" 2>&1
+        echo "== $mode np $np: rc $?"; grep -vE "WARNING|^$" "$out/scaling_${mode}_np$np.txt" | tail -4
+      done
+    fi ;;
   consumers)
     $B pcl_consumers --sizes 1000000,4000000 --repeat 3 --data /tmp/shared/data > "$out/consumers.txt" 2>&1
     tail -4 "$out/consumers.txt" ;;

@@ -17,16 +17,21 @@ namespace bench {
 
 /** \brief n points on the unit sphere (area-uniform from hashed uniforms), radial noise: a sum of three
  *  uniforms (mean 0, variance 1: close enough to Gaussian for noise) times `noise`. bench/smoothing's.
- *  Points first .. first + n - 1 of the seeded sequence (a rank's share of one cloud). */
+ *  Points first .. first + n - 1 of the seeded sequence (a rank's share of one cloud). With sorted_of > 0
+ *  the sequence of that many points is sorted by z (point s stratified in the s-th of sorted_of equal
+ *  bands of z, so still area-uniform): contiguous shares are then spatial tiles, as in a scan file written
+ *  tile by tile. */
 inline std::vector<float>
-noisySphere (std::size_t n, float noise, std::uint64_t seed, std::uint64_t first = 0)
+noisySphere (std::size_t n, float noise, std::uint64_t seed, std::uint64_t first = 0, std::uint64_t sorted_of = 0)
 {
   std::vector<float> v (3 * n);
 #pragma omp parallel for schedule(static)
   for (std::int64_t i = 0; i < static_cast<std::int64_t> (n); ++i) {
     const std::uint64_t s = first + static_cast<std::uint64_t> (i);
     const std::size_t o = 3 * static_cast<std::size_t> (i);
-    const float z = hashUniform (seed, 4 * s, -1.f, 1.f);
+    const float z = sorted_of ? static_cast<float> (-1.0 + 2.0 * (static_cast<double> (s) + hashUniform (seed, 4 * s, 0.f, 1.f)) /
+                                                          static_cast<double> (sorted_of))
+                              : hashUniform (seed, 4 * s, -1.f, 1.f);
     const float phi = hashUniform (seed, 4 * s + 1, 0.f, 6.2831853f);
     const float g = hashUniform (seed, 4 * s + 2, -1.f, 1.f) + hashUniform (seed, 4 * s + 3, -1.f, 1.f) + hashUniform (seed + 1, s, -1.f, 1.f);
     const float r = 1.f + noise * g;

@@ -145,11 +145,19 @@ for s in $steps; do
       done
     else
       mode=${s#mpi}
-      for np in 1 2 4; do
-        OMP_NUM_THREADS=$((16 / np)) mpiexec -np $np --bind-to none $B scaling --mpi --modes $mode --weak-n 25000000 --strong-n 100000000 \
-          --devices cuda:0 > "$out/scaling_${mode}_np$np.txt" 2>&1
-        echo "== $mode np $np: rc $?"; grep -vE "WARNING|^$" "$out/scaling_${mode}_np$np.txt" | tail -4
+      for layout in scattered tiles; do
+        for np in 1 2 4; do
+          OMP_NUM_THREADS=$((16 / np)) mpiexec -np $np --bind-to none $B scaling --mpi --modes $mode --weak-n 25000000 --strong-n 100000000 \
+            --layout $layout --devices cuda:0 > "$out/scaling_${mode}_${layout}_np$np.txt" 2>&1
+          echo "== $mode $layout np $np: rc $?"; grep -E "^(strong|weak)" "$out/scaling_${mode}_${layout}_np$np.txt"
+        done
       done
+      # The shared-memory transport's single copy (CMA), where the machine allows it, against the two copies.
+      if [ "$mode" = weak ]; then
+        OMPI_MCA_btl_vader_single_copy_mechanism=cma OMP_NUM_THREADS=8 mpiexec -np 2 --bind-to none $B scaling --mpi --modes weak \
+          --weak-n 25000000 --devices cuda:0 > "$out/scaling_weak_cma_np2.txt" 2>&1
+        echo "== weak scattered np 2, CMA: rc $?"; grep -E "^weak|rror" "$out/scaling_weak_cma_np2.txt" | head -3
+      fi
     fi ;;
   consumers)
     $B pcl_consumers --sizes 1000000,4000000 --repeat 3 --data /tmp/shared/data > "$out/consumers.txt" 2>&1

@@ -2,12 +2,13 @@
 // mode for the rank count it was launched with:
 //
 //   mpirun -np R scaling --mpi [--modes strong,weak] [--strong-n 100000000] [--weak-n 25000000] [--k 16]
-//                        [--repeat 1] [--devices SPEC]
+//                        [--repeat 1] [--devices SPEC] [--layout scattered|tiles]
 //
 // strong: a fixed cloud of --strong-n points split over the ranks; weak: --weak-n points a rank. The cloud
 // is bench/smoothing's noisy sphere, rank r giving points [offset(r), offset(r + 1)) of its seeded
 // sequence (contiguous ranges of a file whose points are not spatially sorted: nearly every point moves to
-// another rank's partition). Each rank builds the PartitionedKnnIndex on its pool (--devices, else the
+// another rank's partition); with --layout tiles the sequence is sorted by z, so that a rank's share is a
+// band of the sphere, as a scan written tile by tile (only the halo and the rows near the cuts move). Each rank builds the PartitionedKnnIndex on its pool (--devices, else the
 // default pool) and runs self-kNN. Printed by rank 0: the slowest rank's build, query and exchange times
 // (medians of --repeat after a warm-up), the largest peak resident memory of a rank (getrusage), the halo
 // points and the bytes sent over all ranks, and a digest of every row (indices and distance bits, in
@@ -24,6 +25,7 @@
 #include <algorithm>
 #include <chrono>
 #include <cstdio>
+#include <stdexcept>
 #include <string>
 #include <vector>
 
@@ -69,12 +71,13 @@ peakRssMb ()
 }
 
 void
-runMode (const std::string& mode, std::uint64_t n_total, int k, int repeat, const mg::DevicePool::Ptr& pool, const mg::Communicator::Ptr& comm)
+runMode (const std::string& mode, std::uint64_t n_total, int k, int repeat, bool tiles, const mg::DevicePool::Ptr& pool,
+         const mg::Communicator::Ptr& comm)
 {
   const int R = comm->size (), me = comm->rank ();
   const std::uint64_t first = n_total * static_cast<std::uint64_t> (me) / static_cast<std::uint64_t> (R);
   const std::uint64_t last = n_total * static_cast<std::uint64_t> (me + 1) / static_cast<std::uint64_t> (R);
-  const std::vector<float> pts = bench::noisySphere (last - first, 0.002f, 7, first);
+  const std::vector<float> pts = bench::noisySphere (last - first, 0.002f, 7, first, tiles ? n_total : 0);
   std::vector<double> tb, tq, tx;
   mg::PartitionedKnnResult res;
   mg::PartitionStats st;
@@ -122,6 +125,9 @@ scalingMpi (int argc, char** argv)
     const int k = std::stoi (bench::arg (argc, argv, "--k", "16"));
     const int repeat = std::max (1, std::stoi (bench::arg (argc, argv, "--repeat", "1")));
     const std::string spec = bench::arg (argc, argv, "--devices", "");
+    const std::string layout = bench::arg (argc, argv, "--layout", "scattered");
+    if (layout != "scattered" && layout != "tiles") throw std::runtime_error ("--layout is scattered or tiles, not " + layout);
+    const bool tiles = layout == "tiles";
     const mg::DevicePool::Ptr pool = spec.empty () ? mg::defaultDevicePool () : mg::DevicePool::create (spec);
     if (comm->rank () == 0) {
       std::printf ("pcl_multigpu bench/scaling --mpi: %d ranks, each on %s with %d host threads, k %d, median of %d after a warm-up\n\n",
@@ -129,8 +135,9 @@ scalingMpi (int argc, char** argv)
       std::printf ("%-7s %5s %12s %11s %10s %10s %10s %11s %10s %10s %10s %10s  %s\n", "mode", "ranks", "points", "per_rank", "build_ms", "query_ms",
                    "total_ms", "exchange_ms", "peak_MB", "halo%", "sent_GB", "sent_on", "rows digest");
     }
-    if (modes.find ("strong") != std::string::npos) runMode ("strong", strong_n, k, repeat, pool, comm);
-    if (modes.find ("weak") != std::string::npos) runMode ("weak", weak_n * static_cast<std::uint64_t> (comm->size ()), k, repeat, pool, comm);
+    if (modes.find ("strong") != std::string::npos) runMode (tiles ? "strong-t" : "strong", strong_n, k, repeat, tiles, pool, comm);
+    if (modes.find ("weak") != std::string::npos)
+      runMode (tiles ? "weak-t" : "weak", weak_n * static_cast<std::uint64_t> (comm->size ()), k, repeat, tiles, pool, comm);
   } catch (const std::exception& e) {
     std::fprintf (stderr, "scaling --mpi, rank %d: %s\n", comm->rank (), e.what ());
     MPI_Abort (MPI_COMM_WORLD, 1);

@@ -297,6 +297,55 @@ TEST_P (KnnBackend, ChunkedEqualsUnchunkedAndDeviceResultsEqualHost)
   expectKnnEqual (ref, q, 20, INFINITY, whole, "whole");
 }
 
+TEST_P (KnnBackend, RowLabelsNameThePointsInEveryKindOfRow)
+{
+  // setRowLabels(): every row's index v becomes labels[v], on the device where the rows are found; with
+  // ascending labels the rows are those of the unlabelled index mapped entry by entry (ties included),
+  // chunked or not, on the devices or in host memory, kNN, self-kNN and radius search; null clears.
+  Cloud ref = makeCloud (Shape::Uniform, 12000, rng_);
+  for (std::size_t i = 0; i < size (ref); i += 50) std::copy_n (&ref[3 * (i / 2)], 3, &ref[3 * i]); // duplicates: exact ties
+  const Cloud q = makeQueries (ref, QuerySet::Around, 3000, rng_);
+  std::vector<std::int32_t> labels (size (ref));
+  for (std::size_t i = 0; i < labels.size (); ++i) labels[i] = static_cast<std::int32_t> (3 * i + 7);
+  KnnIndex index (pool_);
+  index.build (ref.data (), size (ref), kStride, 12);
+  KnnResult plain_q, plain_self, got;
+  RadiusResult plain_r, got_r;
+  index.knn (q.data (), size (q), kStride, 12, plain_q);
+  index.selfKnn (12, plain_self);
+  index.radiusSearch (q.data (), size (q), kStride, 0.05f, plain_r);
+  index.setRowLabels (labels.data ());
+  EXPECT_TRUE (index.hasRowLabels ());
+  auto mapped = [&] (const std::vector<std::int32_t>& v) {
+    std::vector<std::int32_t> m (v);
+    for (auto& x : m)
+      if (x >= 0) x = labels[static_cast<std::size_t> (x)];
+    return m;
+  };
+  for (const std::size_t budget : {std::size_t (0), std::size_t (16 * 1024)}) {
+    index.setMemoryBudget (budget);
+    index.knn (q.data (), size (q), kStride, 12, got);
+    EXPECT_EQ (got.indices, mapped (plain_q.indices)) << budget;
+    EXPECT_EQ (got.sqr_distances, plain_q.sqr_distances) << budget;
+    index.selfKnn (12, got);
+    EXPECT_EQ (got.indices, mapped (plain_self.indices)) << budget;
+    index.radiusSearch (q.data (), size (q), kStride, 0.05f, got_r);
+    EXPECT_EQ (got_r.offsets, plain_r.offsets) << budget;
+    EXPECT_EQ (got_r.indices, mapped (plain_r.indices)) << budget;
+    EXPECT_EQ (got_r.sqr_distances, plain_r.sqr_distances) << budget;
+  }
+  index.setMemoryBudget (0);
+  DeviceKnnResult dev;
+  index.knnOnDevices (q.data (), size (q), kStride, 12, dev);
+  EXPECT_EQ (dev.toHost ().indices, mapped (plain_q.indices));
+  index.setRowLabels (nullptr);
+  EXPECT_FALSE (index.hasRowLabels ());
+  index.knn (q.data (), size (q), kStride, 12, got);
+  EXPECT_EQ (got.indices, plain_q.indices);
+  labels[5] = -1;
+  EXPECT_THROW (index.setRowLabels (labels.data ()), pcl::multigpu::InvalidArgument);
+}
+
 TEST_P (KnnBackend, WorkingMemoryWithinATenthOfTheResults)
 {
   // Issue 7's bound: the search's own memory (a chunk's copy of the queries and their sort) within 10% of

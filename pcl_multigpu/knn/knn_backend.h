@@ -22,6 +22,8 @@ void radiusCountsCpu (DeviceGrid& g, const QueryBatch& b, float radius, std::uin
 void radiusCountsCuda (DeviceGrid& g, const QueryBatch& b, float radius, std::uint32_t* counts);
 void radiusRowsCpu (DeviceGrid& g, const QueryBatch& b, float radius, const std::int64_t* offsets, std::int32_t* idx, float* d2);
 void radiusRowsCuda (DeviceGrid& g, const QueryBatch& b, float radius, const std::int64_t* offsets, std::int32_t* idx, float* d2);
+/** \brief On a GPU, in place on the grid's stream: every index v >= 0 of idx[0, n) becomes labels[v]. */
+void relabelRowsCuda (DeviceGrid& g, std::int32_t* idx, std::size_t n, const std::int32_t* labels);
 
 /** \brief Working bytes per query of a chunk of k-neighbour queries (k = 0: radius), results excluded. */
 inline std::size_t
@@ -52,6 +54,22 @@ radiusRows (DeviceGrid& g, const QueryBatch& b, float radius, const std::int64_t
 {
   if (g.device ().isCuda ()) radiusRowsCuda (g, b, radius, offsets, idx, d2);
   else radiusRowsCpu (g, b, radius, offsets, idx, d2);
+}
+
+/** \brief Every index v >= 0 of the rows idx[0, n) (the device's memory) becomes labels[v] (labels in that
+ *  device's memory): KnnIndex::setRowLabels(). */
+inline void
+relabelRows (DeviceGrid& g, std::int32_t* idx, std::size_t n, const std::int32_t* labels)
+{
+  if (g.device ().isCuda ()) {
+    relabelRowsCuda (g, idx, n, labels);
+    return;
+  }
+#pragma omp parallel for schedule(static)
+  for (std::int64_t i = 0; i < static_cast<std::int64_t> (n); ++i) {
+    const std::int32_t v = idx[i];
+    if (v >= 0) idx[i] = labels[v];
+  }
 }
 
 } // namespace detail

@@ -110,7 +110,27 @@ stageSorted (CudaGrid& grid, const QueryBatch& b)
   return a;
 }
 
+/** \brief idx[i] = labels[idx[i]] where idx[i] >= 0. */
+struct RelabelOp
+{
+  std::int32_t* idx;
+  const std::int32_t* labels;
+  __device__ void
+  operator() (std::size_t i) const
+  {
+    const std::int32_t v = idx[i];
+    if (v >= 0) idx[i] = labels[v];
+  }
+};
+
 } // namespace
+
+void
+relabelRowsCuda (DeviceGrid& dg, std::int32_t* idx, std::size_t n, const std::int32_t* labels)
+{
+  CudaGrid& grid = static_cast<CudaGrid&> (dg);
+  parallelFor (grid.stream (), n, RelabelOp{idx, labels});
+}
 
 void
 launchKnnRows (CudaGrid& grid, const StagedQueries& a, int k, float cap2, KnnKernel kernel, std::int32_t* idx, float* d2,

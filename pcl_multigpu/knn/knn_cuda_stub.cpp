@@ -17,6 +17,7 @@ std::size_t knnBytesPerQueryCuda (const DeviceGrid&, std::size_t, int) { noCuda 
 void knnRowsCuda (DeviceGrid&, const QueryBatch&, int, float, KnnKernel, std::int32_t*, float*, std::int32_t*) { noCuda (); }
 void radiusCountsCuda (DeviceGrid&, const QueryBatch&, float, std::uint32_t*) { noCuda (); }
 void radiusRowsCuda (DeviceGrid&, const QueryBatch&, float, const std::int64_t*, std::int32_t*, float*) { noCuda (); }
+void relabelRowsCuda (DeviceGrid&, std::int32_t*, std::size_t, const std::int32_t*) { noCuda (); }
 
 } // namespace detail
 } // namespace multigpu

@@ -149,6 +149,8 @@ KnnIndex::build (const float* xyz, std::size_t n, std::size_t stride, int k_hint
     if (finals[i].h != finals[0].h || finals[i].n_valid != finals[0].n_valid || grids[i]->cells () != grids[0]->cells ())
       throw DeviceError ("KnnIndex::build", __FILE__, __LINE__, "the devices' grids disagree (internal error)");
   grids_ = std::move (grids);
+  labels_.clear ();
+  device_labels_.clear ();
   params_ = finals[0];
   n_points_ = n;
   n_cells_ = grids_[0]->cells ();
@@ -165,6 +167,34 @@ KnnIndex::knn (const float* queries, std::size_t nq, std::size_t stride, int k, 
   checkK (k);
   if (nq > 0 && !queries) throw InvalidArgument ("pcl_multigpu: knn() given a null query array");
   knnImpl (Batch{reinterpret_cast<const char*> (queries), stride, nq, false}, k, radius, &out, nullptr);
+}
+
+void
+KnnIndex::setRowLabels (const std::int32_t* labels)
+{
+  if (!labels) {
+    labels_.clear ();
+    device_labels_.clear ();
+    return;
+  }
+  if (grids_.empty ()) throw InvalidArgument ("pcl_multigpu: setRowLabels() before build()");
+  for (std::size_t i = 0; i < n_points_; ++i)
+    if (labels[i] < 0) throw InvalidArgument ("pcl_multigpu: setRowLabels(): a label is negative"); // before any change
+  labels_.assign (labels, labels + n_points_);
+  device_labels_.clear ();
+  device_labels_.resize (pool_->size ());
+  pool_->run ([&] (std::size_t i) {
+    if (!pool_->device (i).isCuda () || n_points_ == 0) return;
+    device_labels_[i].reserve (pool_->device (i), n_points_);
+    grids_[i]->copy (device_labels_[i].data (), labels_.data (), n_points_ * sizeof (std::int32_t));
+  });
+}
+
+const std::int32_t*
+KnnIndex::labelsOn (std::size_t i) const
+{
+  if (labels_.empty ()) return nullptr;
+  return pool_->device (i).isCuda () ? device_labels_[i].data () : labels_.data ();
 }
 
 void
@@ -404,10 +434,10 @@ radiusChunkEnd (const std::vector<std::int64_t>& offsets, std::size_t b, std::si
 }
 
 /** \brief Radius pass 2 on one device: its range's rows written into out, by chunks of entry_budget
- *  entries (a GPU's through its own buffers). */
+ *  entries (a GPU's through its own buffers), indices mapped through labels when not null. */
 void
 fillRadiusRange (DeviceGrid& rep, const Range& range, std::size_t entry_budget, const char* base, std::size_t stride, float radius,
-                 RadiusResult& out)
+                 RadiusResult& out, const std::int32_t* labels)
 {
   const bool direct = !rep.device ().isCuda ();
   DeviceBuffer<std::int64_t> d_off;
@@ -423,12 +453,14 @@ fillRadiusRange (DeviceGrid& rep, const Range& range, std::size_t entry_budget, 
     const QueryBatch qb{base, stride, b, e, false};
     if (direct) {
       detail::radiusRows (rep, qb, radius, rel.data (), out.indices.data () + o0, out.sqr_distances.data () + o0);
+      if (labels) detail::relabelRows (rep, out.indices.data () + o0, entries, labels);
     } else {
       d_off.reserve (rep.device (), e - b);
       d_idx.reserve (rep.device (), std::max<std::size_t> (1, entries));
       d_d2.reserve (rep.device (), std::max<std::size_t> (1, entries));
       rep.copy (d_off.data (), rel.data (), (e - b) * sizeof (std::int64_t));
       detail::radiusRows (rep, qb, radius, d_off.data (), d_idx.data (), d_d2.data ());
+      if (labels) detail::relabelRows (rep, d_idx.data (), entries, labels);
       rep.copy (out.indices.data () + o0, d_idx.data (), entries * sizeof (std::int32_t));
       rep.copy (out.sqr_distances.data () + o0, d_d2.data (), entries * sizeof (float));
     }
@@ -498,6 +530,7 @@ KnnIndex::knnImpl (const Batch& batch, int k_asked, float radius, KnnResult* hos
       const QueryBatch qb{batch.host, batch.stride, b, e, batch.self, options_.query_cell_order};
       const RowTargets to = chunkTargets (dev, i, raw, direct, no_d2, buf, b, b - range.begin, kk);
       detail::knnRows (rep, qb, k, cap2, options_.kernel, to.indices, to.sqr_distances, to.counts);
+      if (const std::int32_t* labels = labelsOn (i)) detail::relabelRows (rep, to.indices, (e - b) * kk, labels);
       t.upload_ms += rep.timings.upload_ms;
       t.search_ms += rep.timings.search_ms;
       t.scratch_bytes = std::max (t.scratch_bytes, rep.timings.scratch_bytes);
@@ -545,7 +578,7 @@ KnnIndex::radiusSearch (const float* queries, std::size_t nq, std::size_t stride
   sizeRadiusRows (counts, out);
   pool_->run ([&] (std::size_t i) {
     if (ranges[i].size () == 0) return;
-    fillRadiusRange (*grids_[i], ranges[i], std::max<std::size_t> (1, budget (i) / 16), base, stride, radius, out);
+    fillRadiusRange (*grids_[i], ranges[i], std::max<std::size_t> (1, budget (i) / 16), base, stride, radius, out, labelsOn (i));
   });
   if (sorted) sortRadiusRows (out);
 }

@@ -155,6 +155,16 @@ public:
    *  (every query finds nothing). Throws InvalidArgument for a bad stride, DeviceError on device failure. */
   void build (const float* xyz, std::size_t n, std::size_t stride_bytes = 3 * sizeof (float), int k_hint = 16);
 
+  /** \brief From now until the next build(): rows name point i as labels[i] (n = size() labels, each
+   *  in [0, 2^31), copied to every device), in every kNN, self-kNN and radius row; null: as given again.
+   *  The ties keep their order by point index, so ascending labels give rows ordered as by label. The
+   *  mapping runs where the rows are found (on a GPU, before they come down): a caller whose own numbering
+   *  is not the points' order (a partition's global indices) gets its rows without a gather on the host,
+   *  whose random reads of one 64-byte line an entry bound it by the memory's bandwidth. */
+  void setRowLabels (const std::int32_t* labels);
+  /** \brief Whether rows carry labels (setRowLabels()). */
+  bool hasRowLabels () const { return !labels_.empty (); }
+
   /** \brief Points given to build(), valid or not. */
   std::size_t size () const { return n_points_; }
   /** \brief Finite points in the index. */
@@ -207,6 +217,8 @@ private:
   /** \brief Queries per chunk on a device for per_query working bytes: what the budget holds, at least 1,
    *  at most the range and 2^30 (CUB's item counts are int). */
   std::size_t chunkSize (std::size_t device, std::size_t per_query, std::size_t range) const;
+  /** \brief Device i's copy of the row labels (null without labels). */
+  const std::int32_t* labelsOn (std::size_t device) const;
 
   DevicePool::Ptr pool_;
   std::vector<std::unique_ptr<detail::DeviceGrid>> grids_;
@@ -215,6 +227,8 @@ private:
   std::size_t n_cells_ = 0;
   KnnOptions options_;
   mutable KnnTimings timings_;
+  std::vector<std::int32_t> labels_;                       ///< setRowLabels(), host copy
+  std::vector<DeviceBuffer<std::int32_t>> device_labels_;   ///< a GPU device's copy (empty for a CPU device)
 };
 
 } // namespace multigpu

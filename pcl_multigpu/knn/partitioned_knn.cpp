@@ -193,11 +193,18 @@ struct PartitionedKnnIndex::Part
   HostVector<std::int64_t> gidx;
   HostVector<std::uint8_t> owned;
   std::uint64_t n_owned = 0;
-  /// gidx[t] == gidx[0] + t for every t (one partition of one rank without NaN points): no gather.
+  /// gidx[t] == gidx[0] + t for every t (one partition of one rank without NaN points): when gidx[0] is 0
+  /// too, its index needs no row labels.
   bool contiguous = false;
   std::unique_ptr<KnnIndex> index;
 
-  std::int64_t global (std::int32_t local) const { return contiguous ? gidx[0] + local : gidx[static_cast<std::size_t> (local)]; }
+  /** \brief Whether global index g is one of this partition's own points (not a halo copy). */
+  bool
+  owns (std::int64_t g) const
+  {
+    const auto it = std::lower_bound (gidx.begin (), gidx.end (), g);
+    return it != gidx.end () && *it == g && owned[static_cast<std::size_t> (it - gidx.begin ())];
+  }
 
   void
   resize (std::size_t n)
@@ -504,6 +511,16 @@ PartitionedKnnIndex::partIndex (Part& part, std::size_t device)
     o.memory_budget = static_cast<std::size_t> (std::max (static_cast<double> (budget_) - held, static_cast<double> (budget_) / 4.0));
     index->setOptions (o);
     index->build (part.xyz.data (), part.gidx.size (), 3 * sizeof (float), k_hint_);
+    // Its rows name the global indices (under 2^31: build() refuses more), mapped where they are found, so
+    // that no host pass gathers them (random reads, a 64-byte line an entry: 6 s a 133M-point partition on
+    // an H200's host, where the device maps them in milliseconds). Ascending, so the ties' order holds.
+    if (!part.contiguous || part.gidx.empty () || part.gidx[0] != 0) {
+      std::vector<std::int32_t> labels (part.gidx.size ());
+#pragma omp parallel for schedule(static)
+      for (std::int64_t t = 0; t < static_cast<std::int64_t> (labels.size ()); ++t)
+        labels[static_cast<std::size_t> (t)] = static_cast<std::int32_t> (part.gidx[static_cast<std::size_t> (t)]);
+      index->setRowLabels (labels.data ());
+    }
     part.index = std::move (index);
   }
   return *part.index;
@@ -613,11 +630,11 @@ PartitionedKnnIndex::query (Round& round, int k, float radius, PartitionedKnnRes
   replies.resize (static_cast<std::size_t> (R));
   for (auto& b : replies) b.clear ();
   std::mutex send_mutex;
-  auto writeRow = [&] (std::size_t pos, int c, const Part& part, const std::int32_t* idx, const float* d) {
+  auto writeRow = [&] (std::size_t pos, int c, const std::int32_t* idx, const float* d) {
     std::int64_t* rg = out.indices.data () + pos * WW;
     float* rd = out.sqr_distances.data () + pos * WW;
     for (int e = 0; e < c; ++e) {
-      rg[e] = part.global (idx[e]);
+      rg[e] = idx[e]; // the index's rows carry the global indices (its row labels)
       rd[e] = d[e];
     }
     for (int e = c; e < W; ++e) {
@@ -658,7 +675,7 @@ PartitionedKnnIndex::query (Round& round, int k, float radius, PartitionedKnnRes
       queryOrigin (job, part, q, origin, pos, point);
       const int c = job.counts[row];
       const float* d = job.d2.data () + row * w;
-      if (origin == me) writeRow (pos, c, part, job.idx.data () + row * w, d);
+      if (origin == me) writeRow (pos, c, job.idx.data () + row * w, d);
       const float bound2 = c == W ? d[W - 1] : cap2;
       const bool open = P > 1 && !partition_.complete (point, bound2);
       pending[q] = static_cast<std::uint8_t> ((origin != me ? 1 : 0) | (open ? 2 : 0));
@@ -696,7 +713,7 @@ PartitionedKnnIndex::query (Round& round, int k, float radius, PartitionedKnnRes
           queryOrigin (job, part, q, origin, pos, point);
           const std::size_t row = job.row (q);
           const int cnt = job.counts[row];
-          for (int e2 = 0; e2 < cnt; ++e2) g[static_cast<std::size_t> (e2)] = part.global (job.idx[row * w + static_cast<std::size_t> (e2)]);
+          for (int e2 = 0; e2 < cnt; ++e2) g[static_cast<std::size_t> (e2)] = job.idx[row * w + static_cast<std::size_t> (e2)];
           std::uint64_t& at = slot[static_cast<std::size_t> (c) * RR + static_cast<std::size_t> (origin)];
           writeReply (replies[static_cast<std::size_t> (origin)].data () + at * rb, W, pos, cnt, g.data (), job.d2.data () + row * w);
           ++at;
@@ -802,13 +819,12 @@ PartitionedKnnIndex::query (Round& round, int k, float radius, PartitionedKnnRes
   sent_on.clear ();
   auto more = [&] (std::size_t j, Round& r) {
     const Round::Job& job = r.jobs[j];
-    const Part& part = *parts_[j];
     const std::size_t w = static_cast<std::size_t> (job.width);
     std::vector<std::int64_t> g (WW);
     std::lock_guard<std::mutex> lock (send_mutex); // two partitions may merge into one row
     for (std::size_t q = 0; q < job.size (); ++q) {
       const int c = job.counts[q];
-      for (int e = 0; e < c; ++e) g[static_cast<std::size_t> (e)] = part.global (job.idx[q * w + static_cast<std::size_t> (e)]);
+      for (int e = 0; e < c; ++e) g[static_cast<std::size_t> (e)] = job.idx[q * w + static_cast<std::size_t> (e)];
       const float* d = job.d2.data () + q * w;
       if (job.origin[q] == me) {
         const std::size_t o = job.pos[q] * WW;
@@ -962,7 +978,7 @@ PartitionedKnnIndex::radiusSearch (const float* queries, std::size_t nq, std::si
     for (std::size_t q = 0; q < job.size (); ++q) {
       const std::size_t o = static_cast<std::size_t> (rows.offsets[q]), c = static_cast<std::size_t> (rows.offsets[q + 1]) - o;
       appendPiece (pieces[static_cast<std::size_t> (job.origin[q])], job.pos[q], rows.indices.data () + o, rows.sqr_distances.data () + o, c,
-                   [&] (std::int32_t l) { return part.global (l); }, [] (std::int32_t) { return true; });
+                   [] (std::int32_t g) { return g; }, [] (std::int32_t) { return true; });
       if (ppr * R > 1 && !partition_.complete (&job.xyz[3 * q], r2)) sendOn (&job.xyz[3 * q], r2, part.id, job.pos[q], job.origin[q], forwards);
     }
   };
@@ -999,7 +1015,7 @@ PartitionedKnnIndex::radiusSearch (const float* queries, std::size_t nq, std::si
     for (std::size_t q = 0; q < job.size (); ++q) {
       const std::size_t o = static_cast<std::size_t> (rows.offsets[q]), c = static_cast<std::size_t> (rows.offsets[q + 1]) - o;
       appendPiece (pieces[static_cast<std::size_t> (job.origin[q])], job.pos[q], rows.indices.data () + o, rows.sqr_distances.data () + o, c,
-                   [&] (std::int32_t l) { return part.global (l); }, [&] (std::int32_t l) { return part.owned[static_cast<std::size_t> (l)] != 0; });
+                   [] (std::int32_t g) { return g; }, [&] (std::int32_t g) { return part.owns (g); });
     }
   };
   t = detail::nowMs ();

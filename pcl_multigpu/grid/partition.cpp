@@ -8,6 +8,7 @@
 #include "pcl_multigpu/grid/device_grid.h"
 #include "pcl_multigpu/grid/grid_cpu.h"
 #include "pcl_multigpu/runtime/error.h"
+#include "pcl_multigpu/runtime/host_memory.h"
 
 namespace pcl {
 namespace multigpu {
@@ -29,7 +30,7 @@ mix64 (std::uint64_t x)
 /** \brief Distinct cell keys over every rank, by a HyperLogLog sketch: registers merged by maximum, so
  *  the estimate is the same on every rank and for every split of the points. */
 double
-distinctKeys (const std::vector<std::uint64_t>& keys, Communicator& comm)
+distinctKeys (const HostVector<std::uint64_t>& keys, Communicator& comm)
 {
   const std::size_t m = std::size_t (1) << kSketchBits;
   std::vector<double> reg (m, 0.0);
@@ -62,9 +63,10 @@ distinctKeys (const std::vector<std::uint64_t>& keys, Communicator& comm)
 }
 
 /** \brief The Morton keys of the valid points' cells (in input order, invalid points left out), in
- *  parallel: each chunk's valid points counted, then written at their offsets. */
-std::vector<std::uint64_t>
-cellKeys (const char* base, std::size_t n, std::size_t stride, const GridView& v, std::size_t n_valid_local)
+ *  parallel: each chunk's valid points counted, then written at their offsets (into memory that no serial
+ *  pass zeroes first: 3.2 GB for 400M points). */
+void
+cellKeys (const char* base, std::size_t n, std::size_t stride, const GridView& v, std::size_t n_valid_local, HostVector<std::uint64_t>& keys)
 {
   const std::size_t chunk = std::size_t (1) << 16, chunks = (n + chunk - 1) / chunk;
   std::vector<std::size_t> at (chunks + 1, 0);
@@ -78,7 +80,7 @@ cellKeys (const char* base, std::size_t n, std::size_t stride, const GridView& v
     at[static_cast<std::size_t> (c) + 1] = count;
   }
   for (std::size_t c = 0; c < chunks; ++c) at[c + 1] += at[c];
-  std::vector<std::uint64_t> keys (n_valid_local);
+  detail::growForWrite (keys, n_valid_local); // a second call reuses the first's pages
 #pragma omp parallel for schedule(static)
   for (std::int64_t c = 0; c < static_cast<std::int64_t> (chunks); ++c) {
     std::size_t o = at[static_cast<std::size_t> (c)];
@@ -87,7 +89,6 @@ cellKeys (const char* base, std::size_t n, std::size_t stride, const GridView& v
       if (finite3 (p[0], p[1], p[2])) keys[o++] = v.pointKey (p[0], p[1], p[2]);
     }
   }
-  return keys;
 }
 
 /** \brief One cut still being searched: its target count, the key interval it lies in (2^bits keys from
@@ -105,7 +106,7 @@ struct PendingCut
  *  (4,096 buckets a round, one collective sum a round). A cut lands on a bucket edge once its bucket holds
  *  at most `tolerance` points or a single key, at the edge nearer its target. */
 std::vector<std::uint64_t>
-cutKeys (const std::vector<std::uint64_t>& keys, int key_bits, std::uint64_t n_valid, int parts, Communicator& comm)
+cutKeys (const HostVector<std::uint64_t>& keys, int key_bits, std::uint64_t n_valid, int parts, Communicator& comm)
 {
   constexpr int kBucketBits = 12;
   std::vector<std::uint64_t> first (static_cast<std::size_t> (parts) + 1, 0);
@@ -204,14 +205,15 @@ SpatialPartition::make (const float* xyz, std::size_t n, std::size_t stride, int
   }
   const double m = points_per_cell > 0.0 ? points_per_cell : 16.0;
   sp.grid_ = makeGridParams (bmin, bmax, static_cast<std::size_t> (n_valid), m, 0.0);
-  std::vector<std::uint64_t> keys = cellKeys (base, n, stride, sp.view (), n_local);
+  HostVector<std::uint64_t> keys;
+  cellKeys (base, n, stride, sp.view (), n_local, keys);
   // The kNN grid's surface rule (refineFactor), at most twice: occupancy from the sketch's count.
   for (int round = 0; round < 2; ++round) {
     sp.occupied_ = distinctKeys (keys, comm);
     const double f = refineFactor (sp.grid_, static_cast<std::size_t> (std::llround (std::max (1.0, sp.occupied_))), m);
     if (f == 1.0) break;
     sp.grid_ = rescaleGrid (sp.grid_, f);
-    keys = cellKeys (base, n, stride, sp.view (), n_local);
+    cellKeys (base, n, stride, sp.view (), n_local, keys);
   }
   sp.first_key_ = cutKeys (keys, 3 * std::max (1, mortonBitsPerAxis (sp.grid_)), n_valid, parts, comm);
 #pragma omp parallel

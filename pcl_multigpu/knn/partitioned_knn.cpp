@@ -316,17 +316,35 @@ PartitionedKnnIndex::distribute (const char* base, std::size_t n, std::size_t st
     out[0] = partition_.ownerOfPoint (p[0], p[1], p[2]);
     return 1 + partition_.haloParts (p[0], p[1], p[2], out + 1);
   };
+  // The first pass keeps each point's owner and whether it has halo copies (2 bytes a point, up to 32,767
+  // partitions), so that the second finds the 99% without a halo without their keys again.
+  constexpr std::uint16_t kInvalid = 0xffff, kHasHalo = 0x8000;
+  const bool coded = P < kHasHalo;
+  HostVector<std::uint16_t> code;
+  if (coded) detail::growForWrite (code, n);
 #pragma omp parallel for schedule(dynamic, 4)
   for (std::int64_t c = 0; c < static_cast<std::int64_t> (chunks); ++c) {
     int dest[1 + kMaxHaloParts];
     std::uint64_t* cnt = &count[static_cast<std::size_t> (c) * P];
     for (std::size_t i = static_cast<std::size_t> (c) * chunk, e = std::min (n, i + chunk); i < e; ++i) {
       const float* p = detail::pointAt (base, stride, i);
-      if (!finite3 (p[0], p[1], p[2])) continue;
+      if (!finite3 (p[0], p[1], p[2])) {
+        if (coded) code[i] = kInvalid;
+        continue;
+      }
       const int nd = destinations (p, dest);
       for (int d = 0; d < nd; ++d) ++cnt[dest[d]];
+      if (coded) code[i] = static_cast<std::uint16_t> (dest[0] | (nd > 1 ? kHasHalo : 0));
     }
   }
+  auto destinationsAgain = [&] (std::size_t i, const float* p, int* out) {
+    if (!coded) return finite3 (p[0], p[1], p[2]) ? destinations (p, out) : 0;
+    const std::uint16_t cd = code[i];
+    if (cd == kInvalid) return 0;
+    if (cd & kHasHalo) return destinations (p, out);
+    out[0] = cd;
+    return 1;
+  };
   // Offsets: within a local partition, chunk after chunk (so ascending global index); within a rank's send
   // buffer, partition after partition, chunk after chunk.
   std::vector<std::uint64_t> at (chunks * P, 0), total (P, 0);
@@ -368,9 +386,9 @@ PartitionedKnnIndex::distribute (const char* base, std::size_t n, std::size_t st
     std::vector<std::uint64_t> next (at.begin () + c * static_cast<std::int64_t> (P), at.begin () + (c + 1) * static_cast<std::int64_t> (P));
     for (std::size_t i = static_cast<std::size_t> (c) * chunk, e = std::min (n, i + chunk); i < e; ++i) {
       const float* p = detail::pointAt (base, stride, i);
-      if (!finite3 (p[0], p[1], p[2])) continue;
+      const int nd = destinationsAgain (i, p, dest);
+      if (nd == 0) continue; // not a valid point
       const std::int64_t g = static_cast<std::int64_t> (offset_ + i);
-      const int nd = destinations (p, dest);
       for (int d = 0; d < nd; ++d) {
         const std::size_t part = static_cast<std::size_t> (dest[d]);
         const int r = static_cast<int> (part / PP);

@@ -158,27 +158,25 @@ pieceBytes (std::size_t count)
   return sizeof (PieceHead) + count * sizeof (std::int64_t) + (count + 1) / 2 * 2 * sizeof (float);
 }
 
-/** \brief Append a piece of c entries: local indices idx of `part_global` mapped to global ones, the
- *  entries keep(idx) rejects left out. */
-template <typename Global, typename Keep>
+/** \brief Append a piece of the c entries (global indices g, distances d) that keep(g) accepts. */
+template <typename Keep>
 void
-appendPiece (std::vector<char>& buf, std::uint64_t pos, const std::int32_t* idx, const float* d, std::size_t c, const Global& global,
-             const Keep& keep)
+appendPiece (std::vector<char>& buf, std::uint64_t pos, const std::int32_t* g, const float* d, std::size_t c, const Keep& keep)
 {
   std::size_t kept = 0;
-  for (std::size_t e = 0; e < c; ++e) kept += keep (idx[e]) ? 1 : 0;
+  for (std::size_t e = 0; e < c; ++e) kept += keep (g[e]) ? 1 : 0;
   if (kept == 0) return;
   const std::size_t at = buf.size ();
   buf.resize (at + pieceBytes (kept));
   char* p = buf.data () + at;
   const PieceHead h{pos, static_cast<std::int32_t> (kept), 0};
   std::memcpy (p, &h, sizeof h);
-  std::int64_t* g = reinterpret_cast<std::int64_t*> (p + sizeof h);
-  float* dd = reinterpret_cast<float*> (p + sizeof h + kept * sizeof (std::int64_t));
+  std::int64_t* pg = reinterpret_cast<std::int64_t*> (p + sizeof h);
+  float* pd = reinterpret_cast<float*> (p + sizeof h + kept * sizeof (std::int64_t));
   for (std::size_t e = 0, t = 0; e < c; ++e)
-    if (keep (idx[e])) {
-      g[t] = global (idx[e]);
-      dd[t++] = d[e];
+    if (keep (g[e])) {
+      pg[t] = g[e];
+      pd[t++] = d[e];
     }
 }
 
@@ -989,17 +987,21 @@ PartitionedKnnIndex::radiusSearch (const float* queries, std::size_t nq, std::si
   std::vector<std::vector<char>> pieces (static_cast<std::size_t> (R)), forwards (static_cast<std::size_t> (R));
   std::vector<std::vector<char>> got; // every piece that reached this rank, buffer after buffer
   std::mutex send_mutex;
-  auto first = [&] (std::size_t j, const Round& r, const RadiusResult& rows) {
+  // A partition's rows (their indices global: the index's row labels) as pieces to the ranks that asked:
+  // in round one every entry (own and halo) and the rows sent on; in round two only what it owns.
+  auto pack = [&] (std::size_t j, const Round& r, const RadiusResult& rows, bool round_two) {
     const Round::Job& job = r.jobs[j];
     const Part& part = *parts_[j];
     std::lock_guard<std::mutex> lock (send_mutex);
     for (std::size_t q = 0; q < job.size (); ++q) {
       const std::size_t o = static_cast<std::size_t> (rows.offsets[q]), c = static_cast<std::size_t> (rows.offsets[q + 1]) - o;
       appendPiece (pieces[static_cast<std::size_t> (job.origin[q])], job.pos[q], rows.indices.data () + o, rows.sqr_distances.data () + o, c,
-                   [] (std::int32_t g) { return g; }, [] (std::int32_t) { return true; });
-      if (ppr * R > 1 && !partition_.complete (&job.xyz[3 * q], r2)) sendOn (&job.xyz[3 * q], r2, part.id, job.pos[q], job.origin[q], forwards);
+                   [&] (std::int32_t g) { return !round_two || part.owns (g); });
+      if (!round_two && ppr * R > 1 && !partition_.complete (&job.xyz[3 * q], r2))
+        sendOn (&job.xyz[3 * q], r2, part.id, job.pos[q], job.origin[q], forwards);
     }
   };
+  auto first = [&] (std::size_t j, const Round& r, const RadiusResult& rows) { pack (j, r, rows, false); };
   t = detail::nowMs ();
   runRadiusRound (round, radius, first);
   stats_.search_ms += detail::nowMs () - t;
@@ -1026,16 +1028,7 @@ PartitionedKnnIndex::radiusSearch (const float* queries, std::size_t nq, std::si
     }
   recv.clear ();
   pieces.assign (static_cast<std::size_t> (R), {});
-  auto more = [&] (std::size_t j, const Round& r, const RadiusResult& rows) {
-    const Round::Job& job = r.jobs[j];
-    const Part& part = *parts_[j];
-    std::lock_guard<std::mutex> lock (send_mutex);
-    for (std::size_t q = 0; q < job.size (); ++q) {
-      const std::size_t o = static_cast<std::size_t> (rows.offsets[q]), c = static_cast<std::size_t> (rows.offsets[q + 1]) - o;
-      appendPiece (pieces[static_cast<std::size_t> (job.origin[q])], job.pos[q], rows.indices.data () + o, rows.sqr_distances.data () + o, c,
-                   [] (std::int32_t g) { return g; }, [&] (std::int32_t g) { return part.owns (g); });
-    }
-  };
+  auto more = [&] (std::size_t j, const Round& r, const RadiusResult& rows) { pack (j, r, rows, true); };
   t = detail::nowMs ();
   runRadiusRound (second, radius, more);
   stats_.search_ms += detail::nowMs () - t;

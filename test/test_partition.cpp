@@ -105,6 +105,16 @@ TEST (SpatialPartition, SurfaceCellsFollowTheOccupiedCellsNotTheBox)
 
 using PartitionedKnn = BackendTest;
 
+/** \brief Build index over the cloud in `parts` partitions a rank, with cells sized for k. */
+void
+buildInParts (PartitionedKnnIndex& index, const Cloud& ref, int parts, int k)
+{
+  PartitionOptions o;
+  o.parts_per_rank = parts;
+  index.setOptions (o);
+  index.build (ref.data (), size (ref), kStride, k);
+}
+
 TEST_P (PartitionedKnn, RowsEqualTheUnpartitionedIndexForAnyPartitionCount)
 {
   std::mt19937 rng (21);
@@ -117,10 +127,7 @@ TEST_P (PartitionedKnn, RowsEqualTheUnpartitionedIndexForAnyPartitionCount)
     const KnnResult want_far = reference (ref, &far, k);
     for (int parts : {1, 2, 3, 7}) {
       PartitionedKnnIndex index (pool_);
-      PartitionOptions o;
-      o.parts_per_rank = parts;
-      index.setOptions (o);
-      index.build (ref.data (), size (ref), kStride, k);
+      buildInParts (index, ref, parts, k);
       const std::string what = GetParam () + ", k " + std::to_string (k) + ", " + std::to_string (parts) + " parts";
       PartitionedKnnResult got;
       index.selfKnn (k, got);
@@ -143,10 +150,7 @@ TEST_P (PartitionedKnn, HybridCapKLargerThanTheCloudAndEmptyInputs)
   const Cloud ref = mixedCloud (3000, rng);
   const Cloud q = makeQueries (ref, QuerySet::Around, 500, rng);
   PartitionedKnnIndex index (pool_);
-  PartitionOptions o;
-  o.parts_per_rank = 4;
-  index.setOptions (o);
-  index.build (ref.data (), size (ref), kStride, 16);
+  buildInParts (index, ref, 4, 16);
   PartitionedKnnResult got;
   index.knn (q.data (), size (q), kStride, 30, got, 0.15f);
   expectSameRows (reference (ref, &q, 30, 0.15f), got, 0, GetParam () + ", radius cap");
@@ -154,6 +158,8 @@ TEST_P (PartitionedKnn, HybridCapKLargerThanTheCloudAndEmptyInputs)
   expectSameRows (reference (ref, nullptr, 5000), got, 0, GetParam () + ", k > n");
 
   PartitionedKnnIndex empty (pool_);
+  PartitionOptions o;
+  o.parts_per_rank = 4;
   empty.setOptions (o);
   empty.build (nullptr, 0, kStride, 8);
   empty.knn (q.data (), size (q), kStride, 8, got);
@@ -176,10 +182,7 @@ TEST_P (PartitionedKnn, RadiusRowsEqualTheUnpartitionedIndex)
   for (const float radius : {0.f, 0.05f, 0.3f, 1.5f})
     for (int parts : {1, 3, 7}) {
       PartitionedKnnIndex index (pool_);
-      PartitionOptions o;
-      o.parts_per_rank = parts;
-      index.setOptions (o);
-      index.build (ref.data (), size (ref), kStride, 16);
+      buildInParts (index, ref, parts, 16);
       const std::string what = GetParam () + ", radius " + std::to_string (radius) + ", " + std::to_string (parts) + " parts";
       PartitionedRadiusResult got;
       index.radiusSearch (q.data (), size (q), kStride, radius, got);

@@ -73,14 +73,14 @@ replyDistances (int width)
 
 /** \brief Write one reply at p: the head, the first c entries, the rest padding. */
 void
-writeReply (char* p, int width, std::uint64_t pos, int c, const std::int64_t* g, const float* d)
+writeReply (char* p, int width, std::uint64_t pos, int c, const std::int32_t* g, const float* d)
 {
   const RowRecord h{pos, c, 0};
   std::memcpy (p, &h, sizeof h);
   std::int32_t* rg = reinterpret_cast<std::int32_t*> (p + sizeof h);
   float* rd = reinterpret_cast<float*> (p + replyDistances (width));
   for (int e = 0; e < width; ++e) {
-    rg[e] = e < c ? static_cast<std::int32_t> (g[e]) : -1;
+    rg[e] = e < c ? g[e] : -1;
     rd[e] = e < c ? d[e] : INFINITY;
   }
 }
@@ -115,7 +115,7 @@ entryLess (float da, std::int64_t ga, float db, std::int64_t gb)
 /** \brief Merge n sorted entries (g, d) into a row of width w holding count sorted entries, keeping the w
  *  smallest, each global index once. */
 void
-mergeRow (std::int64_t* row_g, float* row_d, std::int32_t& count, int w, const std::int64_t* g, const float* d, int n)
+mergeRow (std::int64_t* row_g, float* row_d, std::int32_t& count, int w, const std::int32_t* g, const float* d, int n)
 {
   if (count < 0) count = 0; // a row not written yet
   thread_local std::vector<std::int64_t> mg;
@@ -719,8 +719,6 @@ PartitionedKnnIndex::query (Round& round, int k, float radius, PartitionedKnnRes
       }
 #pragma omp parallel for schedule(static)
       for (std::int64_t c = 0; c < static_cast<std::int64_t> (chunks); ++c) {
-        thread_local std::vector<std::int64_t> g;
-        g.resize (WW);
         for (std::size_t q = static_cast<std::size_t> (c) * chunk, e = std::min (job.size (), q + chunk); q < e; ++q) {
           if (!(pending[q] & 1)) continue;
           int origin;
@@ -729,9 +727,9 @@ PartitionedKnnIndex::query (Round& round, int k, float radius, PartitionedKnnRes
           queryOrigin (job, part, q, origin, pos, point);
           const std::size_t row = job.row (q);
           const int cnt = job.counts[row];
-          for (int e2 = 0; e2 < cnt; ++e2) g[static_cast<std::size_t> (e2)] = job.idx[row * w + static_cast<std::size_t> (e2)];
           std::uint64_t& at = slot[static_cast<std::size_t> (c) * RR + static_cast<std::size_t> (origin)];
-          writeReply (replies[static_cast<std::size_t> (origin)].data () + at * rb, W, pos, cnt, g.data (), job.d2.data () + row * w);
+          writeReply (replies[static_cast<std::size_t> (origin)].data () + at * rb, W, pos, cnt, job.idx.data () + row * w,
+                      job.d2.data () + row * w);
           ++at;
         }
       }
@@ -767,9 +765,7 @@ PartitionedKnnIndex::query (Round& round, int k, float radius, PartitionedKnnRes
         const float* d = reinterpret_cast<const float*> (p + replyDistances (W));
         const std::size_t o = h.pos * WW;
         if (merge) {
-          thread_local std::vector<std::int64_t> g64;
-          g64.assign (g, g + h.count);
-          mergeRow (out.indices.data () + o, out.sqr_distances.data () + o, out.counts[h.pos], W, g64.data (), d, h.count);
+          mergeRow (out.indices.data () + o, out.sqr_distances.data () + o, out.counts[h.pos], W, g, d, h.count);
         } else {
           std::int64_t* rg = out.indices.data () + o;
           for (std::size_t e = 0; e < WW; ++e) rg[e] = g[e];
@@ -836,19 +832,18 @@ PartitionedKnnIndex::query (Round& round, int k, float radius, PartitionedKnnRes
   auto more = [&] (std::size_t j, Round& r) {
     const Round::Job& job = r.jobs[j];
     const std::size_t w = static_cast<std::size_t> (job.width);
-    std::vector<std::int64_t> g (WW);
     std::lock_guard<std::mutex> lock (send_mutex); // two partitions may merge into one row
     for (std::size_t q = 0; q < job.size (); ++q) {
       const int c = job.counts[q];
-      for (int e = 0; e < c; ++e) g[static_cast<std::size_t> (e)] = job.idx[q * w + static_cast<std::size_t> (e)];
+      const std::int32_t* g = job.idx.data () + q * w; // global: the index's row labels
       const float* d = job.d2.data () + q * w;
       if (job.origin[q] == me) {
         const std::size_t o = job.pos[q] * WW;
-        mergeRow (out.indices.data () + o, out.sqr_distances.data () + o, out.counts[job.pos[q]], W, g.data (), d, c);
+        mergeRow (out.indices.data () + o, out.sqr_distances.data () + o, out.counts[job.pos[q]], W, g, d, c);
       } else {
         std::vector<char>& buf = replies[static_cast<std::size_t> (job.origin[q])];
         buf.resize (buf.size () + rb);
-        writeReply (buf.data () + buf.size () - rb, W, job.pos[q], c, g.data (), d);
+        writeReply (buf.data () + buf.size () - rb, W, job.pos[q], c, g, d);
       }
     }
   };

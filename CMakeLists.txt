@@ -64,6 +64,7 @@ configure_file (pcl_multigpu/config.h.in ${PROJECT_BINARY_DIR}/include/pcl_multi
 set (ENGINE_SOURCES
   pcl_multigpu/runtime/error.cpp
   pcl_multigpu/runtime/comm.cpp
+  pcl_multigpu/runtime/ghost_exchange.cpp
   pcl_multigpu/runtime/device_pool.cpp
   pcl_multigpu/runtime/staging.cpp
   pcl_multigpu/grid/grid.cpp

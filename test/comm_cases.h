@@ -14,6 +14,7 @@
 
 #include "pcl_multigpu/runtime/comm.h"
 #include "pcl_multigpu/runtime/error.h"
+#include "pcl_multigpu/runtime/ghost_exchange.h"
 
 namespace comm_cases {
 
@@ -167,6 +168,54 @@ scanAndAny (Communicator& c)
   c.barrier ();
 }
 
+/** GhostExchange: rank r owns 3 r + 2 points (row i of global point g: {g, 7 g + 1}); it asks for every
+ *  third global index, its own, -1 and repeats among them, and gets each other rank's rows in ascending
+ *  order of the ghosts; an index beyond every rank's points throws on every rank. */
+inline void
+ghostExchange (Communicator& c)
+{
+  const int me = c.rank (), R = c.size ();
+  const std::size_t n = static_cast<std::size_t> (3 * me + 2);
+  std::uint64_t total = 0, first = 0;
+  for (int r = 0; r < R; ++r) {
+    if (r == me) first = total;
+    total += static_cast<std::uint64_t> (3 * r + 2);
+  }
+  std::vector<std::int64_t> ids = {-1};
+  for (std::uint64_t g = static_cast<std::uint64_t> (me) % 3; g < total; g += 3) ids.push_back (static_cast<std::int64_t> (g));
+  ids.insert (ids.end (), ids.begin (), ids.end ()); // repeats
+  pcl::multigpu::GhostExchange gx (c, n, ids.data (), ids.size ());
+  EXPECT_EQ (gx.localOffset (), first);
+  EXPECT_EQ (gx.globalSize (), total);
+  std::vector<std::int64_t> want;
+  for (std::uint64_t g = static_cast<std::uint64_t> (me) % 3; g < total; g += 3)
+    if (g < first || g >= first + n) want.push_back (static_cast<std::int64_t> (g));
+  EXPECT_EQ (gx.ghosts (), want);
+  for (std::size_t j = 0; j < want.size (); ++j) EXPECT_EQ (gx.node (want[j]), static_cast<std::int64_t> (n + j));
+  EXPECT_EQ (gx.node (static_cast<std::int64_t> (first)), n > 0 ? 0 : -1);
+  EXPECT_EQ (gx.node (-1), -1);
+  for (std::uint64_t g = 0; g < total; ++g) {
+    const int owner = gx.ownerOf (g);
+    std::uint64_t lo = 0;
+    for (int r = 0; r < owner; ++r) lo += static_cast<std::uint64_t> (3 * r + 2);
+    EXPECT_TRUE (g >= lo && g < lo + static_cast<std::uint64_t> (3 * owner + 2)) << g << " said to be rank " << owner << "'s";
+  }
+  std::vector<std::int64_t> rows (2 * n), got (2 * want.size (), -7);
+  for (std::size_t i = 0; i < n; ++i) {
+    rows[2 * i] = static_cast<std::int64_t> (first + i);
+    rows[2 * i + 1] = 7 * static_cast<std::int64_t> (first + i) + 1;
+  }
+  for (int twice = 0; twice < 2; ++twice) { // the pattern is kept: a second exchange moves the rows again
+    gx.exchange (rows.data (), 2 * sizeof (std::int64_t), got.data ());
+    for (std::size_t j = 0; j < want.size (); ++j) {
+      EXPECT_EQ (got[2 * j], want[j]);
+      EXPECT_EQ (got[2 * j + 1], 7 * want[j] + 1);
+    }
+  }
+  const std::int64_t beyond[2] = {0, me == R - 1 ? static_cast<std::int64_t> (total) : -1};
+  EXPECT_THROW (pcl::multigpu::GhostExchange (c, n, beyond, 2), pcl::multigpu::InvalidArgument);
+}
+
 /** Every case above, in one order on every rank. */
 inline void
 everything (Communicator& c)
@@ -178,6 +227,7 @@ everything (Communicator& c)
   alltoallv (c);
   alltoallvMisuse (c);
   scanAndAny (c);
+  ghostExchange (c);
 }
 
 } // namespace comm_cases

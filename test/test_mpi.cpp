@@ -37,6 +37,8 @@ TEST (MpiCommunicator, AlltoallvMisuseThrowsOnEveryRank) { comm_cases::alltoallv
 
 TEST (MpiCommunicator, ExclusiveScanAndAnyRank) { comm_cases::scanAndAny (*mpiCommunicator ()); }
 
+TEST (MpiCommunicator, GhostExchange) { comm_cases::ghostExchange (*mpiCommunicator ()); }
+
 TEST (MpiCommunicator, SplitIntoRounds)
 {
   // The rounds that keep MPI's int counts and displacements under INT_MAX, exercised on small messages:

@@ -310,6 +310,11 @@ TEST (ThreadCommunicators, ExclusiveScanAndAnyRank)
   for (int R : kThreadRanks) onThreadRanks (R, comm_cases::scanAndAny);
 }
 
+TEST (ThreadCommunicators, GhostExchange)
+{
+  for (int R : kThreadRanks) onThreadRanks (R, comm_cases::ghostExchange);
+}
+
 TEST (ThreadCommunicators, MismatchedCollectivesThrowOnEveryRank)
 {
   // Rank 0 reduces 3 values where the others reduce 4, then rank 0 calls barrier() where the others gather:

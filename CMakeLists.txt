@@ -77,8 +77,10 @@ set (ENGINE_SOURCES
   pcl_multigpu/knn/partitioned_knn.cpp
   pcl_multigpu/normals/normal_estimation.cpp
   pcl_multigpu/normals/normals_cpu.cpp
+  pcl_multigpu/normals/partitioned_normals.cpp
   pcl_multigpu/orientation/normal_orientation.cpp
   pcl_multigpu/orientation/boruvka_cpu.cpp
+  pcl_multigpu/orientation/partitioned_orientation.cpp
   pcl_multigpu/smoothing/taubin_smoother.cpp
   pcl_multigpu/smoothing/smooth_cpu.cpp
   pcl_multigpu/smoothing/gabriel_rows_cpu.cpp

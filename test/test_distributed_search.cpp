@@ -1,10 +1,12 @@
 // DistributedKdSearch (the PCL-facing distributed search, issue 29) on in-process ranks of every backend:
 // each rank's rows equal MultiGpuKdSearch's on the whole cloud, resident and streamed; collective errors.
-// test_mpi_search runs the same case on MPI ranks.
+// The normals and their orientation over partitions: each rank's equal one process's on the whole cloud.
+// test_mpi_search runs the same cases on MPI ranks.
 #include <gtest/gtest.h>
 
 #include <thread>
 
+#include "distributed_normals_cases.h"
 #include "distributed_search_cases.h"
 #include "test_common.h"
 
@@ -34,6 +36,38 @@ TEST_P (DistributedSearch, EachRankGetsTheWholeCloudsRowsOfItsShare)
       for (int r = 0; r < ranks; ++r)
         EXPECT_EQ (errors[static_cast<std::size_t> (r)], "") << GetParam () << ", rank " << r << " of " << ranks << (streamed ? ", streamed" : "");
     }
+}
+
+/** \brief Run case(comm, pool, options) on `ranks` thread ranks; each rank's message ("" when it passed). */
+template <typename Case>
+std::vector<std::string>
+onThreadRanks (int ranks, const std::string& spec, const mg::PartitionOptions& o, const Case& run_case)
+{
+  auto comms = mg::threadCommunicators (ranks);
+  std::vector<std::string> errors (static_cast<std::size_t> (ranks));
+  std::vector<std::thread> threads;
+  for (int r = 0; r < ranks; ++r)
+    threads.emplace_back ([&, r] {
+      try {
+        errors[static_cast<std::size_t> (r)] = run_case (comms[static_cast<std::size_t> (r)], mg::DevicePool::create (spec), o);
+      } catch (const std::exception& ex) {
+        errors[static_cast<std::size_t> (r)] = std::string ("threw: ") + ex.what ();
+      }
+    });
+  for (auto& t : threads) t.join ();
+  return errors;
+}
+
+TEST_P (DistributedSearch, NormalsAndOrientationEqualOneProcesssOverTheWholeCloud)
+{
+  for (const int ranks : {1, 2, 3}) {
+    const bool streamed = ranks == 2; // several partitions a rank, streamed through the device
+    mg::PartitionOptions o;
+    if (streamed) o.device_memory = 6000 * 64 / 4;
+    const std::vector<std::string> errors = onThreadRanks (ranks, GetParam (), o, distributedNormalsMismatch);
+    for (int r = 0; r < ranks; ++r)
+      EXPECT_EQ (errors[static_cast<std::size_t> (r)], "") << GetParam () << ", rank " << r << " of " << ranks << (streamed ? ", streamed" : "");
+  }
 }
 
 TEST (DistributedSearchErrors, ABadCallOnOneRankThrowsOnEveryRank)

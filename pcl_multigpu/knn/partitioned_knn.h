@@ -134,6 +134,10 @@ public:
   const SpatialPartition& partition () const { return partition_; }
   /** \brief Costs of the last build() and query. */
   const PartitionStats& stats () const { return stats_; }
+  /** \brief The ranks it is collective over. */
+  const Communicator::Ptr& communicator () const { return comm_; }
+  /** \brief This rank's devices. */
+  const DevicePool::Ptr& devicePool () const { return pool_; }
 
   /** \brief Collective: kNN (or hybrid kNN with a radius cap) of this rank's nq queries. */
   void knn (const float* queries, std::size_t nq, std::size_t stride_bytes, int k, PartitionedKnnResult& out,

@@ -13,6 +13,8 @@
 #include <vector>
 
 #include "distributed_search_cases.h"
+#include "pcl/multigpu/distributed_normals.h"
+#include "pcl/multigpu/normal_estimation.h"
 #include "pcl_multigpu/knn/knn_index.h"
 #include "pcl_multigpu/normals/normal_estimation.h"
 #include "pcl_multigpu/normals/partitioned_normals.h"
@@ -130,6 +132,48 @@ distributedNormalsMismatch (const pcl::multigpu::Communicator::Ptr& comm, const 
       const mg::OrientationResult r2 = mg::orientedNormals (ref, pts.data (), k, INFINITY, vp, w2, o);
       const mg::OrientationResult g2r = mg::partitionedOrientedNormals (index, mine, 3 * sizeof (float), k, INFINITY, vp, g2, o);
       if (!sameRows (w2, g2, both) || !sameOrientation (r2, g2r, both)) return err.str ();
+    }
+  }
+  // The PCL classes: DistributedNormalEstimation on the shares against MultiGpuNormalEstimation on the
+  // whole cloud, plain and oriented.
+  XyzCloud::Ptr share (new XyzCloud);
+  share->assign (all->begin () + static_cast<std::ptrdiff_t> (b), all->begin () + static_cast<std::ptrdiff_t> (e), 1);
+  for (const bool orient : {false, true}) {
+    pcl::multigpu::MultiGpuNormalEstimation<pcl::PointXYZ, pcl::PointNormal> single;
+    single.setDevicePool (mg::DevicePool::create ("cpu"));
+    single.setInputCloud (all);
+    single.setKSearch (14);
+    single.setViewPoint (vp[0], vp[1], vp[2]);
+    mg::OrientationOptions o;
+    o.k = 9;
+    single.setConsistentOrientation (orient, o);
+    pcl::PointCloud<pcl::PointNormal> want, got;
+    single.compute (want);
+    mg::DistributedNormalEstimation<pcl::PointXYZ, pcl::PointNormal> dist (comm, pool);
+    dist.setPartitionOptions (options);
+    dist.setInputCloud (share);
+    dist.setKSearch (14);
+    dist.setViewPoint (vp[0], vp[1], vp[2]);
+    dist.setConsistentOrientation (orient, o);
+    dist.compute (got);
+    if (got.size () != n || dist.localOffset () != b) {
+      err << "DistributedNormalEstimation: " << got.size () << " normals from offset " << dist.localOffset () << ", expected " << n << " from " << b;
+      return err.str ();
+    }
+    for (std::size_t i = 0; i < n; ++i) {
+      const pcl::PointNormal &w = want[b + i], &g = got[i];
+      if (bits (w.normal_x) != bits (g.normal_x) || bits (w.normal_y) != bits (g.normal_y) || bits (w.normal_z) != bits (g.normal_z) ||
+          bits (w.curvature) != bits (g.curvature)) {
+        err << "DistributedNormalEstimation" << (orient ? ", oriented" : "") << ": point " << b + i << " (" << g.normal_x << " " << g.normal_y
+            << " " << g.normal_z << " " << g.curvature << "), expected (" << w.normal_x << " " << w.normal_y << " " << w.normal_z << " "
+            << w.curvature << ")";
+        return err.str ();
+      }
+    }
+    if (orient && (dist.getOrientationResult ().flipped_count != single.getOrientationResult ().flipped_count ||
+                   dist.getOrientationResult ().components != single.getOrientationResult ().components)) {
+      err << "DistributedNormalEstimation: the orientation's counts differ";
+      return err.str ();
     }
   }
   return "";

@@ -73,7 +73,7 @@ TEST_P (DistributedSearch, NormalsAndOrientationEqualOneProcesssOverTheWholeClou
 TEST (DistributedSearchErrors, ABadCallOnOneRankThrowsOnEveryRank)
 {
   auto comms = mg::threadCommunicators (2);
-  std::vector<int> threw (4, 0);
+  std::vector<int> threw (10, 0);
   std::vector<std::thread> threads;
   for (int r = 0; r < 2; ++r)
     threads.emplace_back ([&, r] {
@@ -93,9 +93,28 @@ TEST (DistributedSearchErrors, ABadCallOnOneRankThrowsOnEveryRank)
       } catch (const mg::InvalidArgument&) {
         threw[2 + static_cast<std::size_t> (r)] = 1;
       }
+      mg::DistributedNormalEstimation<pcl::PointXYZ, pcl::Normal> ne (comms[static_cast<std::size_t> (r)], mg::DevicePool::create ("cpu"));
+      pcl::PointCloud<pcl::Normal> normals;
+      try { // no input on one rank
+        if (r == 0) ne.setInputCloud (cloud);
+        ne.compute (normals);
+      } catch (const mg::InvalidArgument&) {
+        threw[4 + static_cast<std::size_t> (r)] = 1;
+      }
+      ne.setInputCloud (cloud);
+      try { // a radius alone (k 0) on one rank
+        ne.setKSearch (r == 1 ? 0 : 8);
+        ne.setRadiusSearch (0.5);
+        ne.compute (normals);
+      } catch (const mg::InvalidArgument&) {
+        threw[6 + static_cast<std::size_t> (r)] = 1;
+      }
+      ne.setKSearch (8);
+      ne.compute (normals); // and then a good call works on both
+      if (normals.size () == cloud->size ()) threw[8 + static_cast<std::size_t> (r)] = 1;
     });
   for (auto& t : threads) t.join ();
-  EXPECT_EQ (threw, std::vector<int> (4, 1));
+  EXPECT_EQ (threw, std::vector<int> (10, 1));
 }
 
 INSTANTIATE_TEST_SUITE_P (Backends, DistributedSearch, testing::ValuesIn (backendSpecs ()), specName);

@@ -3,6 +3,7 @@
 //
 //   pcl_mg_normals input.{pcd,ply,xyz,off} output.{pcd,ply} [-k K | -radius R] [--orient [-ko K]] [--viewpoint x,y,z]
 //   pcl_mg_normals --demo N output.pcd ...     (the built-in synthetic scan of pcl_mg_knn)
+//   mpirun -np R pcl_mg_normals input output -k K [--orient ...]   (one input, one output, R ranks)
 #include <cmath>
 #include <cstdio>
 #include <random>
@@ -20,7 +21,9 @@
 
 #include "synthetic_scan.h"
 #include "tool_common.h"
+#include "tool_mpi.h"
 #include "tool_progress.h"
+#include "pcl/multigpu/distributed_normals.h"
 #include "pcl/multigpu/normal_estimation.h"
 #include "pcl_multigpu/orientation/normal_orientation.h"
 
@@ -50,12 +53,104 @@ helpText (const std::string& prog)
          "                    without it the orientation anchors each piece at its highest point, toward +z\n"
          "  --devices SPEC    cpu, cpu:N, cuda, cuda:0,1, cuda:0xN\n"
          "  --demo N          no input file: the built-in synthetic scan of N points, 1 <= N <= 100000000\n"
-         "  -h, --help        this help\n" +
+         "  -h, --help        this help\n\n"
+         "Under mpirun (-np R): rank 0 reads the input and gives each rank an equal share; the normals and\n"
+         "their orientation are those of one process, bit for bit; rank 0 writes the output. Give -k there:\n"
+         "-radius alone sums its neighbours in one grid's order, which ranks do not share.\n" +
          ex::helpFooter ();
 }
 
+/** \brief Under mpirun: each rank its share, the normals (and orientation) across the ranks, rank 0 writes. */
 int
-run (int argc, char** argv)
+runRanks (const ex::ToolRanks& ranks, const std::string& in_file, const std::string& out_file, int demo_n, int k, bool orient, int ko,
+          bool crease, bool have_vp, const float vp[3], const mg::DevicePool::Ptr& pool)
+{
+  const mg::Communicator::Ptr& comm = ranks.comm ();
+  pcl::PointCloud<pcl::PointXYZ>::Ptr share (new pcl::PointCloud<pcl::PointXYZ>);
+  std::size_t total = 0;
+  if (demo_n > 0) {
+    const pcl::PointCloud<pcl::PointXYZ>::Ptr all = ex::syntheticScan (static_cast<std::size_t> (demo_n), 42);
+    std::size_t b, e;
+    ranks.share (all->size (), b, e);
+    share->assign (all->begin () + static_cast<std::ptrdiff_t> (b), all->begin () + static_cast<std::ptrdiff_t> (e), 1);
+    total = all->size ();
+    print_info ("Input: built-in synthetic scan, %zu points (seed 42), over %d ranks\n", total, ranks.size ());
+  } else {
+    share = ranks.readAndScatter (
+      [&] {
+        ex::Stage reading ("reading " + in_file);
+        const ex::InputCloud in = ex::loadCloud (in_file);
+        reading.end (ex::formatted ("Input: %s, %zu points (%zu finite); sent to %d ranks", in.path.c_str (), in.all->size (),
+                                    in.finite->size (), ranks.size ()));
+        return in.all;
+      },
+      total);
+  }
+  ranks.together ([&] {
+    ex::checkListsFit ("-k", share->size (), std::max (k, orient ? ko + 1 : 0)); // each rank holds its share's rows
+  });
+  print_info ("Devices: %s on each of %d ranks\n", pool->describe ().c_str (), ranks.size ());
+  mg::DistributedNormalEstimation<pcl::PointXYZ, pcl::PointNormal> ne (comm, pool);
+  ne.setInputCloud (share);
+  ne.setKSearch (k);
+  ne.setViewPoint (vp[0], vp[1], vp[2]);
+  mg::OrientationOptions o;
+  o.k = ko;
+  o.use_viewpoint = have_vp;
+  o.crease_aware = crease;
+  std::copy (vp, vp + 3, o.viewpoint);
+  ne.setConsistentOrientation (orient, o);
+  pcl::PointCloud<pcl::PointNormal> mine;
+  {
+    ex::Stage stage (orient ? ex::formatted ("normals (k=%d) and orientation (k=%d) over %d ranks", k, ko, ranks.size ())
+                            : ex::formatted ("normals (k=%d) over %d ranks", k, ranks.size ()));
+    ne.compute (mine);
+    double ms = stage.milliseconds ();
+    comm->allreduceMax (&ms, 1);
+    std::uint64_t halo[2] = {ne.engine ()->stats ().halo_points, ne.engine ()->stats ().build_bytes_sent};
+    comm->allreduceSum (halo, 2);
+    std::string what = ex::formatted ("%s: %s points in %.1f ms (%.2f%% halo copies)", stage.name ().c_str (), ex::withCommas (total).c_str (), ms,
+                                      total ? 100.0 * static_cast<double> (halo[0]) / static_cast<double> (total) : 0.0);
+    if (orient) {
+      const mg::OrientationResult& r = ne.getOrientationResult ();
+      what += ex::formatted ("; %d rounds, %zu components, %zu flipped", r.rounds, r.components, r.flipped_count);
+    }
+    stage.end (what);
+  }
+  for (std::size_t i = 0; i < mine.size (); ++i) {
+    mine[i].x = (*share)[i].x;
+    mine[i].y = (*share)[i].y;
+    mine[i].z = (*share)[i].z;
+  }
+  // Every rank's rows to rank 0, in rank order: the output as one process writes it.
+  std::vector<std::vector<char>> send (static_cast<std::size_t> (ranks.size ())), recv;
+  send[0].resize (mine.size () * sizeof (pcl::PointNormal));
+  if (!mine.empty ()) std::memcpy (send[0].data (), &mine[0], send[0].size ());
+  mine.clear ();
+  comm->alltoallv (send, recv);
+  send.clear ();
+  ranks.together ([&] {
+    if (ranks.rank () != 0) return;
+    pcl::PointCloud<pcl::PointNormal> out;
+    out.resize (total);
+    std::size_t at = 0;
+    for (const std::vector<char>& part : recv) {
+      const std::size_t rows = part.size () / sizeof (pcl::PointNormal);
+      if (at + rows > total) throw ex::ToolError ("the ranks sent more normals than the input has points");
+      if (rows) std::memcpy (&out[at], part.data (), part.size ());
+      at += rows;
+    }
+    if (at != total) throw ex::ToolError ("the ranks sent " + std::to_string (at) + " normals for " + std::to_string (total) + " points");
+    recv.clear ();
+    ex::Stage writing ("writing " + out_file);
+    ex::saveCloud (out_file, out);
+    writing.end (ex::formatted ("Wrote %s (%zu points with normals)", out_file.c_str (), out.size ()));
+  });
+  return 0;
+}
+
+int
+run (int argc, char** argv, ex::ToolRanks& ranks)
 {
   ex::ArgParser args (argc, argv, helpText (ex::toolName ()));
   int k = 16, ko = 12, demo_n = 0;
@@ -70,21 +165,33 @@ run (int argc, char** argv)
   args.addString ("--viewpoint", viewpoint, ex::checkTriple);
   args.addSwitch ("--orient", orient);
   args.addSwitch ("--crease", crease);
-  if (!ex::parseToolArgs (args, {"the input file", "the output file"}, {"the output file"})) return 0;
-  const bool demo = args.given ("--demo");
-  if (args.given ("-k") && args.given ("-radius")) throw ex::UsageError ("give -k or -radius, not both");
-  if ((args.given ("-ko") || crease) && !orient) throw ex::UsageError ("-ko and --crease go with --orient");
-  const std::string out_file = args.positional ().back ();
-  ex::checkOutputPath (out_file, {".pcd", ".ply"});
-  print_info ("pcl_mg_normals: normals on the pcl_multigpu device pool. For more information, use: %s -h\n", argv[0]);
+  bool go = false;
   float vp[3] = {0.f, 0.f, 0.f};
-  const bool have_vp = !viewpoint.empty ();
-  if (have_vp) {
-    std::vector<double> t;
-    ex::parseRealList (viewpoint, 3, t);
-    for (int a = 0; a < 3; ++a) vp[a] = static_cast<float> (t[static_cast<std::size_t> (a)]);
-  }
-  mg::DevicePool::Ptr pool = ex::makePool (devices);
+  mg::DevicePool::Ptr pool;
+  std::string out_file;
+  ranks.start (&argc, &argv);
+  ranks.together ([&] {
+    go = ex::parseToolArgs (args, {"the input file", "the output file"}, {"the output file"});
+    if (!go) return;
+    if (args.given ("-k") && args.given ("-radius")) throw ex::UsageError ("give -k or -radius, not both");
+    if ((args.given ("-ko") || crease) && !orient) throw ex::UsageError ("-ko and --crease go with --orient");
+    if (args.given ("-radius") && ranks.distributed ())
+      throw ex::UsageError ("-radius under mpirun: give -k (a radius alone sums its neighbours in one grid's order, which ranks do not share)");
+    out_file = args.positional ().back ();
+    ex::checkOutputPath (out_file, {".pcd", ".ply"});
+    if (!viewpoint.empty ()) {
+      std::vector<double> t;
+      ex::parseRealList (viewpoint, 3, t);
+      for (int a = 0; a < 3; ++a) vp[a] = static_cast<float> (t[static_cast<std::size_t> (a)]);
+    }
+    pool = ex::makePool (devices);
+  });
+  if (!go) return 0;
+  const bool demo = args.given ("--demo");
+  print_info ("pcl_mg_normals: normals on the pcl_multigpu device pool. For more information, use: %s -h\n", argv[0]);
+  if (ranks.distributed ())
+    return runRanks (ranks, demo ? std::string () : args.positional ()[0], out_file, demo ? demo_n : 0, k, orient, ko, crease, !viewpoint.empty (),
+                     vp, pool);
 
   pcl::PointCloud<pcl::PointXYZ>::Ptr cloud (new pcl::PointCloud<pcl::PointXYZ>);
   if (demo) {
@@ -97,6 +204,7 @@ run (int argc, char** argv)
     cloud->is_dense = in.finite->size () == cloud->size ();
     reading.end (ex::formatted ("Input: %s, %zu points (%zu finite)", in.path.c_str (), cloud->size (), in.finite->size ()));
   }
+  const bool have_vp = !viewpoint.empty ();
   if (orient) ex::checkListsFit ("-ko", cloud->size (), ko + 1);
   {
     print_info ("Devices: %s\n", pool->describe ().c_str ());
@@ -154,5 +262,6 @@ run (int argc, char** argv)
 int
 main (int argc, char** argv)
 {
-  return pcl_multigpu_examples::runTool (argc, argv, [&] { return run (argc, argv); });
+  pcl_multigpu_examples::ToolRanks ranks; // outlives runTool: MPI ends after the error line
+  return pcl_multigpu_examples::runTool (argc, argv, [&] { return run (argc, argv, ranks); });
 }

@@ -10,6 +10,9 @@
    non-zero, one line, naming rank 1.
 4. An error on one rank inside the collective work (rank 1 under a small address-space limit runs out of
    memory): the job ends (no hang: the timeout), exit non-zero, the failing rank's line names it.
+5. pcl_mg_normals on the same PCD and on --demo, plain and --orient (with --crease, with --viewpoint),
+   alone and under mpiexec -np 2 and 3: exit 0 and an output file equal to the run alone's, byte for byte;
+   -radius under mpirun is one clear line; an output that cannot be written leaves no file behind.
 
   mpi_test.py BIN_DIR [WORK_DIR]
 
@@ -63,8 +66,16 @@ def digest(out):
     return m[0] if len(m) == 1 else None
 
 
-def tool_lines(err):
-    return [l for l in err.splitlines() if l.startswith("pcl_mg_knn:")]
+def tool_lines(err, tool="pcl_mg_knn"):
+    return [l for l in err.splitlines() if l.startswith(tool + ":")]
+
+
+def same_file(a, b):
+    try:
+        with open(a, "rb") as fa, open(b, "rb") as fb:
+            return fa.read() == fb.read()
+    except OSError:
+        return False
 
 
 def write_pcd(path, n):
@@ -156,6 +167,43 @@ def main():
         fail("one rank out of memory", "exit %s, lines %s" % (rc, lines), out + err)
     else:
         ok("one rank out of memory", "exit %d: %s" % (rc, lines[0]))
+
+    # 5. pcl_mg_normals: the output of one process, byte for byte.
+    normals = os.path.join(bindir, "pcl_mg_normals")
+    for name, args in [("normals k=12", [pcd, "-k", "12"]), ("normals oriented", [pcd, "-k", "10", "--orient"]),
+                       ("normals oriented, crease, viewpoint", [pcd, "-k", "14", "--orient", "-ko", "8", "--crease", "--viewpoint", "0,0,9"]),
+                       ("normals demo oriented", ["--demo", "120000", "-k", "16", "--orient"])]:
+        alone = os.path.join(work, "alone.pcd")
+        rc, out, err = run([normals] + args[:1] + [alone] + args[1:] if args[0] != "--demo" else [normals] + args[:2] + [alone] + args[2:])
+        if rc != 0 or not os.path.exists(alone):
+            fail(name + ", alone", "exit %s" % rc, out + err)
+            continue
+        for np in (2, 3):
+            ranked = os.path.join(work, "ranks%d.pcd" % np)
+            cmd = [normals] + args[:1] + [ranked] + args[1:] if args[0] != "--demo" else [normals] + args[:2] + [ranked] + args[2:]
+            rc, out, err = run(mpi(np, cmd))
+            what = "%s, %d ranks" % (name, np)
+            if rc != 0:
+                fail(what, "exit %s" % rc, out + err)
+            elif not same_file(alone, ranked):
+                fail(what, "the output differs from the run alone's", out)
+            elif out.count("Wrote ") != 1:
+                fail(what, "stdout's lines do not appear once each", out)
+            else:
+                ok(what, "the same %d bytes" % os.path.getsize(ranked))
+    rc, out, err = run(mpi(2, [normals, pcd, os.path.join(work, "r.pcd"), "-radius", "0.1"]))
+    lines = tool_lines(err, "pcl_mg_normals")
+    if rc in (0, None) or len(lines) != 1 or "-radius" not in lines[0]:
+        fail("normals -radius under mpirun", "exit %s, lines %s" % (rc, lines), err)
+    else:
+        ok("normals -radius under mpirun", lines[0])
+    blocked = os.path.join(work, "no_such_dir", "out.pcd")
+    rc, out, err = run(mpi(2, [normals, pcd, blocked, "-k", "8"]))
+    lines = tool_lines(err, "pcl_mg_normals")
+    if rc in (0, None) or len(lines) != 1 or os.path.exists(blocked):
+        fail("normals into a missing folder", "exit %s, lines %s" % (rc, lines), err)
+    else:
+        ok("normals into a missing folder", lines[0])
 
     print("%d failure(s)" % len(failures))
     return 1 if failures else 0

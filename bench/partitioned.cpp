@@ -3,7 +3,11 @@
 // under a device memory budget. Self-kNN of n points, results in host memory.
 //
 //   partitioned [--n 30000000] [--k 16] [--devices cuda:0] [--budgets-mb 0,8192] [--parts 0] [--repeat 2]
-//               [--no-peer] [--check 64] [--shape sphere|cube]
+//               [--no-peer] [--check 64] [--shape sphere|cube] [--oriented KO]
+//
+// --oriented KO: instead of the self-kNN, normals of k neighbours and their orientation over a graph of
+// KO (partitionedOrientedNormals beside orientedNormals of one KnnIndex, the peer): times by step (the
+// normals with their search, the graph's search, the forest), "same" over every output bit.
 //
 // Rows: the peer (KnnIndex::selfKnnInto, 32-bit rows), then one per budget (0: 70% of the free memory):
 // build and query times (medians of --repeat after a warm-up, the build included in "total"), partitions
@@ -29,6 +33,8 @@
 #include "pcl_multigpu/grid/grid.h"
 #include "pcl_multigpu/knn/knn_index.h"
 #include "pcl_multigpu/knn/partitioned_knn.h"
+#include "pcl_multigpu/orientation/normal_orientation.h"
+#include "pcl_multigpu/orientation/partitioned_orientation.h"
 #include "pcl_multigpu/runtime/cuda_api.h"
 #include "pcl_multigpu/runtime/device_pool.h"
 
@@ -108,6 +114,82 @@ parseList (const std::string& s)
   return v;
 }
 
+/** \brief --oriented: oriented normals, the peer and then each budget; non-zero when an output differs. */
+int
+orientedRuns (const mg::DevicePool::Ptr& pool, const std::vector<float>& pts, int k, int ko, const std::vector<std::size_t>& budgets, int parts,
+              int repeat, bool peer)
+{
+  const std::size_t n = pts.size () / 3;
+  const float vp[3] = {0.f, 0.f, 0.f};
+  mg::OrientationOptions o;
+  o.k = ko;
+  std::printf ("%-26s %9s %9s %9s %9s %9s %6s %9s %7s %9s %6s\n", "run", "build_ms", "normals", "graph", "forest", "total_ms", "parts", "resident",
+               "halo%", "flipped", "same");
+  std::vector<float> want;
+  if (peer) {
+    std::vector<double> tb, tn, tg, tf, tt;
+    mg::OrientationResult r;
+    for (int i = 0; i <= repeat; ++i) {
+      mg::KnnIndex index (pool);
+      const double a = nowMs ();
+      index.build (pts.data (), n, 3 * sizeof (float), std::max (k, ko + 1));
+      const double b = nowMs ();
+      r = mg::orientedNormals (index, pts.data (), k, INFINITY, vp, want, o);
+      if (i) {
+        tb.push_back (b - a);
+        tn.push_back (r.normals_ms);
+        tg.push_back (r.knn_ms);
+        tf.push_back (r.mst_ms);
+        tt.push_back (nowMs () - a);
+      }
+    }
+    std::printf ("%-26s %9.1f %9.1f %9.1f %9.1f %9.1f %6s %9s %7s %9zu %6s\n", "KnnIndex (replicated)", bench::median (tb), bench::median (tn),
+                 bench::median (tg), bench::median (tf), bench::median (tt), "-", "-", "-", r.flipped_count, "-");
+    std::fflush (stdout);
+  }
+  int failures = 0;
+  for (const std::size_t mb : budgets) {
+    mg::PartitionOptions po;
+    po.parts_per_rank = parts;
+    po.device_memory = mb << 20;
+    std::vector<double> tb, tn, tg, tf, tt;
+    mg::OrientationResult r;
+    mg::PartitionStats st;
+    std::vector<float> got;
+    for (int i = 0; i <= repeat; ++i) {
+      mg::PartitionedKnnIndex index (pool);
+      index.setOptions (po);
+      const double a = nowMs ();
+      index.build (pts.data (), n, 3 * sizeof (float), std::max (k, ko + 1));
+      const double b = nowMs ();
+      r = mg::partitionedOrientedNormals (index, pts.data (), 3 * sizeof (float), k, INFINITY, vp, got, o);
+      if (i) {
+        tb.push_back (b - a);
+        tn.push_back (r.normals_ms);
+        tg.push_back (r.knn_ms);
+        tf.push_back (r.mst_ms);
+        tt.push_back (nowMs () - a);
+      }
+      st = index.stats ();
+    }
+    std::string same = "-";
+    if (peer) {
+      std::size_t bad = 0;
+#pragma omp parallel for reduction(+ : bad) schedule(static)
+      for (std::int64_t i = 0; i < static_cast<std::int64_t> (got.size ()); ++i)
+        bad += mg::floatBits (got[static_cast<std::size_t> (i)]) != mg::floatBits (want[static_cast<std::size_t> (i)]);
+      same = bad || got.size () != want.size () ? "NO" : "yes";
+      failures += same == "NO";
+    }
+    const std::string name = "partitioned, " + (mb ? std::to_string (mb) + " MB" : std::string ("free memory"));
+    std::printf ("%-26s %9.1f %9.1f %9.1f %9.1f %9.1f %6d %9s %7.2f %9zu %6s\n", name.c_str (), bench::median (tb), bench::median (tn),
+                 bench::median (tg), bench::median (tf), bench::median (tt), st.parts, st.resident ? "yes" : "no",
+                 100.0 * static_cast<double> (st.halo_points) / std::max (1.0, static_cast<double> (st.owned_points)), r.flipped_count, same.c_str ());
+    std::fflush (stdout);
+  }
+  return failures;
+}
+
 } // namespace
 
 int
@@ -130,6 +212,8 @@ main (int argc, char** argv)
   const double g0 = nowMs ();
   const std::vector<float> pts = shape == "cube" ? bench::uniformCube (n, -1.f, 1.f, 7) : bench::noisySphere (n, 0.002f, 7);
   std::printf ("input generated in %.0f ms\n", nowMs () - g0);
+  const int ko = std::stoi (bench::arg (argc, argv, "--oriented", "0"));
+  if (ko > 0) return orientedRuns (pool, pts, k, ko, budgets, parts, repeat, peer) ? 1 : 0;
   std::printf ("%-26s %9s %9s %9s %6s %9s %7s %9s %8s %9s %7s %6s\n", "run", "build_ms", "query_ms", "total_ms", "parts", "resident", "halo%",
                "sent_on", "link_GB", "floor_ms", "x_floor", "same");
 

@@ -2,19 +2,25 @@
 // data at its home rank (the owner of its root point) and the neighbours' data as ghosts.
 #include "pcl_multigpu/orientation/partitioned_orientation.h"
 
+#include <omp.h>
+
 #include <algorithm>
 #include <array>
+#include <atomic>
 #include <cmath>
-#include <limits>
 #include <cstring>
+#include <limits>
+#include <memory>
 #include <string>
 #include <type_traits>
 
 #include "pcl_multigpu/grid/device_grid.h"
 #include "pcl_multigpu/normals/partitioned_normals.h"
+#include "pcl_multigpu/orientation/boruvka_backend.h"
 #include "pcl_multigpu/orientation/boruvka_kernel.h"
 #include "pcl_multigpu/runtime/error.h"
 #include "pcl_multigpu/runtime/ghost_exchange.h"
+#include "pcl_multigpu/runtime/host_memory.h"
 #include "pcl_multigpu/runtime/trace.h"
 
 namespace pcl {
@@ -36,6 +42,22 @@ struct Cand
   bool some () const { return w != kNoWeight; }
   bool lighterThan (const Cand& b) const { return w < b.w || (w == b.w && e < b.e); }
 };
+
+inline void
+atomicMin (std::atomic<std::uint64_t>& a, std::uint64_t v)
+{
+  std::uint64_t cur = a.load (std::memory_order_relaxed);
+  while (v < cur && !a.compare_exchange_weak (cur, v, std::memory_order_relaxed)) {
+  }
+}
+
+inline void
+atomicMax (std::atomic<std::uint64_t>& a, std::uint64_t v)
+{
+  std::uint64_t cur = a.load (std::memory_order_relaxed);
+  while (v > cur && !a.compare_exchange_weak (cur, v, std::memory_order_relaxed)) {
+  }
+}
 
 inline void
 takeMin (Cand& a, const Cand& b)
@@ -117,118 +139,282 @@ sumOver (Communicator& comm, std::uint64_t v)
   return v;
 }
 
-/** \brief The orientation over rows already searched (their first `width` entries: options.k + 1, the
- *  point itself among them). */
-OrientationResult
-orientOnRows (PartitionedKnnIndex& index, const std::vector<float>& xyz, float* normals, std::size_t ns, const PartitionedKnnResult& rows,
-              const OrientationOptions& options, double graph_ms)
+/** \brief The graph with its points moved to the rank whose partition owns them (their neighbours are
+ *  then mostly there too: the ghosts are about the partitions' halos, whatever the ranks' shares), and
+ *  numbered there by new indices: rank r's points are [lo, lo + n), in ascending global index. Edges,
+ *  anchors and mutual pairs are still ranked by the global indices (orig), as one process ranks them. */
+struct SpatialGraph
+{
+  std::size_t n = 0;
+  std::int64_t lo = 0;
+  HostVector<std::int64_t> orig;  ///< n: each point's global index, ascending
+  HostVector<float> pts, nrm;     ///< (n + ghosts) x 3
+  HostVector<std::int32_t> nbr;   ///< n x kg: node (local index, or n + ghost) of each row entry, -1: none
+  std::unique_ptr<GhostExchange> gx; ///< the ghosts, by new index
+  std::vector<std::size_t> from;  ///< per source rank: how many of the points came from it (in its order)
+  std::vector<int> dest;          ///< per point of this rank's share: the rank it went to
+};
+
+SpatialGraph
+spatialGraph (PartitionedKnnIndex& index, const std::vector<float>& xyz, const float* normals, std::size_t ns, const PartitionedKnnResult& rows,
+              int kg)
 {
   Communicator& comm = *index.communicator ();
-  const double t0 = detail::nowMs ();
-  const std::size_t n = index.localSize ();
-  const std::int64_t lo = static_cast<std::int64_t> (index.localOffset ()), hi = lo + static_cast<std::int64_t> (n);
-  const int kg = std::min (options.k + 1, rows.k); // the single process's graph width: min(k + 1, valid points)
-  const std::size_t m = n * static_cast<std::size_t> (std::max (kg, 0));
-  if (comm.anyRank (m >= (std::size_t (1) << 32) || n >= (std::size_t (1) << 31)))
-    throw InvalidArgument ("pcl_multigpu: partitionedOrientNormals supports fewer than 2^32 graph edges and 2^31 points a rank");
-  OrientationResult result;
-  result.knn_ms = graph_ms;
-
-  // Ghosts: the rows' neighbours that other ranks own; their points and normals once.
-  std::vector<std::int64_t> remote;
-  for (std::size_t q = 0; q < n; ++q)
-    for (int j = 0; j < kg; ++j) {
-      const std::int64_t gi = rows.row (q)[j];
-      if (gi >= 0 && (gi < lo || gi >= hi)) remote.push_back (gi);
-    }
-  GhostExchange gx (comm, n, remote.data (), remote.size ());
-  std::vector<std::int64_t> ().swap (remote);
-  const std::size_t G = gx.ghostCount (), nodes = n + G;
-  std::vector<float> pts (3 * nodes), nrm (3 * nodes);
-  {
-    std::vector<float> mine (6 * n), theirs (6 * G);
+  const int R = comm.size (), me = comm.rank ();
+  const std::size_t n_in = index.localSize (), K = static_cast<std::size_t> (kg);
+  const int ppr = std::max (1, index.stats ().parts_per_rank);
+  const SpatialPartition& partition = index.partition ();
+  SpatialGraph sg;
+  double tm[6];
+  tm[0] = detail::nowMs ();
+  sg.dest.resize (n_in);
 #pragma omp parallel for schedule(static)
-    for (std::int64_t x = 0; x < static_cast<std::int64_t> (n); ++x)
-      for (std::size_t a = 0; a < 3; ++a) {
-        const std::size_t i = static_cast<std::size_t> (x);
-        mine[6 * i + a] = pts[3 * i + a] = xyz[3 * i + a];
-        mine[6 * i + 3 + a] = nrm[3 * i + a] = normals[ns * i + a];
-      }
-    gx.exchange (mine.data (), 6 * sizeof (float), theirs.data ());
-    for (std::size_t j = 0; j < G; ++j)
-      for (std::size_t a = 0; a < 3; ++a) {
-        pts[3 * (n + j) + a] = theirs[6 * j + a];
-        nrm[3 * (n + j) + a] = theirs[6 * j + 3 + a];
-      }
+  for (std::int64_t xi = 0; xi < static_cast<std::int64_t> (n_in); ++xi) {
+    const std::size_t x = static_cast<std::size_t> (xi);
+    const float* p = &xyz[3 * x];
+    const float* nv = normals + ns * x;
+    const bool valid = finite3 (p[0], p[1], p[2]) && finite3 (nv[0], nv[1], nv[2]);
+    sg.dest[x] = valid ? partition.ownerOfPoint (p[0], p[1], p[2]) / ppr : me;
   }
-  std::vector<std::int32_t> nbr (m);
-#pragma omp parallel for schedule(static)
-  for (std::int64_t q = 0; q < static_cast<std::int64_t> (n); ++q)
-    for (int j = 0; j < kg; ++j) {
-      const std::int64_t gi = rows.row (static_cast<std::size_t> (q))[j];
-      nbr[static_cast<std::size_t> (q) * static_cast<std::size_t> (kg) + static_cast<std::size_t> (j)] =
-        static_cast<std::int32_t> (gi >= lo && gi < hi ? gi - lo : gx.node (gi));
+  // Records: global index, point, normal, the row's global indices.
+  const std::size_t rec = sizeof (std::int64_t) + 6 * sizeof (float) + K * sizeof (std::int64_t);
+  std::vector<std::size_t> count (static_cast<std::size_t> (R), 0);
+  for (const int d : sg.dest) ++count[static_cast<std::size_t> (d)];
+  std::vector<std::vector<char>> send (static_cast<std::size_t> (R)), recv;
+  for (int r = 0; r < R; ++r) send[static_cast<std::size_t> (r)].resize (count[static_cast<std::size_t> (r)] * rec);
+  {
+    std::vector<std::size_t> at (static_cast<std::size_t> (R), 0);
+    const std::int64_t lo_in = static_cast<std::int64_t> (index.localOffset ());
+    for (std::size_t x = 0; x < n_in; ++x) {
+      char* o = send[static_cast<std::size_t> (sg.dest[x])].data () + at[static_cast<std::size_t> (sg.dest[x])]++ * rec;
+      const std::int64_t g = lo_in + static_cast<std::int64_t> (x);
+      float pn[6] = {xyz[3 * x], xyz[3 * x + 1], xyz[3 * x + 2], normals[ns * x], normals[ns * x + 1], normals[ns * x + 2]};
+      std::memcpy (o, &g, sizeof g);
+      std::memcpy (o + sizeof g, pn, sizeof pn);
+      std::memcpy (o + sizeof g + sizeof pn, rows.row (x), K * sizeof (std::int64_t)); // rows.k >= kg: its first kg entries
     }
+  }
+  tm[1] = detail::nowMs ();
+  comm.alltoallv (send, recv);
+  send.clear ();
+  tm[2] = detail::nowMs ();
+  // Concatenated in source order, the records are in ascending global index (each source's are).
+  sg.from.resize (static_cast<std::size_t> (R));
+  for (int r = 0; r < R; ++r) sg.from[static_cast<std::size_t> (r)] = recv[static_cast<std::size_t> (r)].size () / rec;
+  for (const std::size_t c : sg.from) sg.n += c;
+  const std::size_t n = sg.n;
+  sg.lo = static_cast<std::int64_t> (comm.exclusiveScan (n));
+  sg.orig.resize (n);
+  HostVector<std::int64_t> grows (n * K);
+  HostVector<float> pn (6 * n);
+  for (std::size_t r = 0, i = 0; r < static_cast<std::size_t> (R); ++r)
+    for (std::size_t j = 0; j < sg.from[r]; ++j, ++i) {
+      const char* o = recv[r].data () + j * rec;
+      std::memcpy (&sg.orig[i], o, sizeof (std::int64_t));
+      std::memcpy (&pn[6 * i], o + sizeof (std::int64_t), 6 * sizeof (float));
+      std::memcpy (&grows[i * K], o + sizeof (std::int64_t) + 6 * sizeof (float), K * sizeof (std::int64_t));
+    }
+  // Each source learns the new index of its points; then ghosts are asked of the share that holds them.
+  std::vector<std::vector<char>> ids (static_cast<std::size_t> (R)), back;
+  for (std::size_t r = 0, i = 0; r < static_cast<std::size_t> (R); ++r) {
+    ids[r].resize (sg.from[r] * sizeof (std::int64_t));
+    for (std::size_t j = 0; j < sg.from[r]; ++j, ++i) {
+      const std::int64_t v = sg.lo + static_cast<std::int64_t> (i);
+      std::memcpy (ids[r].data () + j * sizeof v, &v, sizeof v);
+    }
+  }
+  recv.clear ();
+  comm.alltoallv (ids, back);
+  ids.clear ();
+  std::vector<std::int64_t> new_of (n_in); // this share's points: their new index
+  {
+    std::vector<std::size_t> at (static_cast<std::size_t> (R), 0);
+    for (std::size_t x = 0; x < n_in; ++x) {
+      const std::size_t d = static_cast<std::size_t> (sg.dest[x]);
+      std::memcpy (&new_of[x], back[d].data () + at[d]++ * sizeof (std::int64_t), sizeof (std::int64_t));
+    }
+  }
+  back.clear ();
+  tm[3] = detail::nowMs ();
+  // Row entries here: local by a hash table of orig (open addressing, at most half full); the rest are
+  // ghosts, whose new index their share gives.
+  std::size_t cap = 16;
+  while (cap < 2 * n) cap <<= 1;
+  HostVector<std::int64_t> slot_key (cap);
+  HostVector<std::int32_t> slot_val (cap);
+  const auto slotOf = [cap] (std::int64_t g) { return static_cast<std::size_t> ((static_cast<std::uint64_t> (g) * 0x9e3779b97f4a7c15ull) >> 20) & (cap - 1); };
+#pragma omp parallel for schedule(static)
+  for (std::int64_t i = 0; i < static_cast<std::int64_t> (cap); ++i) slot_key[static_cast<std::size_t> (i)] = -1;
+  for (std::size_t i = 0; i < n; ++i) {
+    std::size_t h = slotOf (sg.orig[i]);
+    while (slot_key[h] >= 0) h = (h + 1) & (cap - 1);
+    slot_key[h] = sg.orig[i];
+    slot_val[h] = static_cast<std::int32_t> (i);
+  }
+  const auto localOf = [&] (std::int64_t g) -> std::int64_t {
+    for (std::size_t h = slotOf (g);; h = (h + 1) & (cap - 1)) {
+      if (slot_key[h] == g) return slot_val[h];
+      if (slot_key[h] < 0) return -1;
+    }
+  };
+  sg.nbr.resize (n * K);
+  std::vector<std::vector<std::int64_t>> away (static_cast<std::size_t> (omp_get_max_threads ()));
+#pragma omp parallel
+  {
+    std::vector<std::int64_t>& mine = away[static_cast<std::size_t> (omp_get_thread_num ())];
+#pragma omp for schedule(static)
+    for (std::int64_t ei = 0; ei < static_cast<std::int64_t> (n * K); ++ei) {
+      const std::int64_t g = grows[static_cast<std::size_t> (ei)];
+      const std::int64_t l = g >= 0 ? localOf (g) : -1;
+      sg.nbr[static_cast<std::size_t> (ei)] = static_cast<std::int32_t> (l);
+      if (g >= 0 && l < 0) {
+        sg.nbr[static_cast<std::size_t> (ei)] = -2; // a ghost, numbered below
+        mine.push_back (g);
+      }
+    }
+  }
+  tm[4] = detail::nowMs ();
+  std::vector<std::int64_t> ghost_orig;
+  for (const auto& a : away) ghost_orig.insert (ghost_orig.end (), a.begin (), a.end ());
+  away.clear ();
+  std::sort (ghost_orig.begin (), ghost_orig.end ());
+  ghost_orig.erase (std::unique (ghost_orig.begin (), ghost_orig.end ()), ghost_orig.end ());
+  std::vector<std::uint64_t> in_offsets (static_cast<std::size_t> (R) + 1, 0);
+  {
+    std::vector<std::uint64_t> sizes (static_cast<std::size_t> (R));
+    const std::uint64_t mine = n_in;
+    comm.allgather (&mine, sizeof mine, sizes.data ());
+    for (int r = 0; r < R; ++r) in_offsets[static_cast<std::size_t> (r) + 1] = in_offsets[static_cast<std::size_t> (r)] + sizes[static_cast<std::size_t> (r)];
+  }
+  const std::int64_t lo_in = static_cast<std::int64_t> (in_offsets[static_cast<std::size_t> (me)]);
+  const std::vector<std::int64_t> ghost_new = ask<std::int64_t> (
+    comm, ghost_orig,
+    [&in_offsets] (std::int64_t g) {
+      return static_cast<int> (std::upper_bound (in_offsets.begin (), in_offsets.end (), static_cast<std::uint64_t> (g)) - in_offsets.begin ()) - 1;
+    },
+    [&new_of, lo_in] (std::int64_t g) { return new_of[static_cast<std::size_t> (g - lo_in)]; });
+  sg.gx = std::make_unique<GhostExchange> (comm, n, ghost_new.data (), ghost_new.size ());
+#pragma omp parallel for schedule(static)
+  for (std::int64_t ei = 0; ei < static_cast<std::int64_t> (n * K); ++ei) {
+    const std::size_t e = static_cast<std::size_t> (ei);
+    if (sg.nbr[e] != -2) continue;
+    const std::size_t j = static_cast<std::size_t> (std::lower_bound (ghost_orig.begin (), ghost_orig.end (), grows[e]) - ghost_orig.begin ());
+    sg.nbr[e] = static_cast<std::int32_t> (sg.gx->node (ghost_new[j]));
+  }
+  const std::size_t G = sg.gx->ghostCount ();
+  HostVector<float> theirs (6 * G);
+  sg.gx->exchange (pn.data (), 6 * sizeof (float), theirs.data ());
+  sg.pts.resize (3 * (n + G));
+  sg.nrm.resize (3 * (n + G));
+  for (std::size_t i = 0; i < n + G; ++i) {
+    const float* s = i < n ? &pn[6 * i] : &theirs[6 * (i - n)];
+    for (std::size_t a = 0; a < 3; ++a) {
+      sg.pts[3 * i + a] = s[a];
+      sg.nrm[3 * i + a] = s[3 + a];
+    }
+  }
+  tm[5] = detail::nowMs ();
+  detail::trace ("partitionedOrientNormals: moved: pack %.1f, exchange %.1f, unpack and new indices %.1f, rows %.1f, ghosts %.1f ms", tm[1] - tm[0],
+                 tm[2] - tm[1], tm[3] - tm[2], tm[4] - tm[3], tm[5] - tm[4]);
+  return sg;
+}
+
+/** \brief Per point of a SpatialGraph: its flip and its component (the root's global index, -1: invalid). */
+struct SpatialOrientation
+{
+  std::vector<std::uint8_t> flip;
+  std::vector<std::int32_t> comp;
+  std::vector<std::uint64_t> forest; ///< the tree edges whose component is rooted here
+  std::uint64_t valid = 0, flipped = 0, tree_edges = 0; ///< valid and flipped: this rank's; tree_edges: all ranks'
+  int rounds = 0;
+};
+
+/** \brief Borůvka across the ranks over a SpatialGraph: see the file's description. */
+SpatialOrientation
+boruvkaAcrossRanks (Communicator& comm, SpatialGraph& sg, int kg, const OrientationOptions& options, const float* vp, std::size_t most_edges)
+{
+  const std::size_t n = sg.n, K = static_cast<std::size_t> (kg), m = n * K, nodes = n + sg.gx->ghostCount ();
+  const std::int64_t lo = sg.lo, hi = lo + static_cast<std::int64_t> (n);
+  GhostExchange& gx = *sg.gx;
   OrientGraph g;
-  g.nbr = nbr.data ();
-  g.normals = nrm.data ();
+  g.nbr = sg.nbr.data ();
+  g.normals = sg.nrm.data ();
   g.ns = 3;
-  g.points = pts.data ();
+  g.points = sg.pts.data ();
   g.n = static_cast<std::int64_t> (n);
   g.k = kg;
   g.crease = options.crease_aware;
-  const float* vp = options.use_viewpoint ? options.viewpoint : nullptr;
-
-  // Each edge's weight and sign once; the edges of which each node is the far end.
-  std::vector<std::uint32_t> w (m);
-  std::vector<std::uint8_t> dis (m);
+  const double t0 = detail::nowMs ();
+  // Each edge's weight and sign once.
+  HostVector<std::uint32_t> w (m);
+  HostVector<std::uint8_t> dis (m);
 #pragma omp parallel for schedule(static)
   for (std::int64_t e = 0; e < static_cast<std::int64_t> (m); ++e) {
     std::int64_t u, v;
     const std::size_t i = static_cast<std::size_t> (e);
-    if (kg > 0 && g.edge (e, u, v)) {
-      w[i] = static_cast<std::uint32_t> (g.key (e, u, v) >> 32);
-      dis[i] = g.disagree (u, v) ? 1 : 0;
+    if (g.edge (e, u, v)) {
+      const float r = g.relation (u, v), wt = 1.f - fabsf (r); // OrientGraph::key's weight, disagree's sign
+      w[i] = floatBits (wt > 0.f ? wt : 0.f);
+      dis[i] = r < 0.f ? 1 : 0;
     } else {
       w[i] = kNoWeight;
       dis[i] = 0;
     }
   }
-  std::vector<std::uint32_t> in_off (nodes + 1, 0), in_edge;
-  for (std::size_t e = 0; e < m; ++e)
-    if (w[e] != kNoWeight) ++in_off[static_cast<std::size_t> (nbr[e]) + 1];
-  for (std::size_t x = 0; x < nodes; ++x) in_off[x + 1] += in_off[x];
-  in_edge.resize (in_off[nodes]);
-  {
-    std::vector<std::uint32_t> fill (in_off.begin (), in_off.end () - 1);
-    for (std::size_t e = 0; e < m; ++e)
-      if (w[e] != kNoWeight) in_edge[fill[static_cast<std::size_t> (nbr[e])]++] = static_cast<std::uint32_t> (e);
-  }
-
-  // Components: each valid point its own, labelled by its global index; parity 0.
+  double phase[6] = {detail::nowMs () - t0, 0, 0, 0, 0, 0}; // weights, minima, homes and hooks, jumps, relabel, anchors
+  double tp = detail::nowMs ();
+  auto lap = [&phase, &tp] (int i) {
+    const double now = detail::nowMs ();
+    phase[i] += now - tp;
+    tp = now;
+  };
+  SpatialOrientation out;
+  // Components: each valid point its own, labelled by its new index; parity 0.
   std::vector<std::int64_t> comp (nodes, -1);
   std::vector<std::uint8_t> par (nodes, 0);
   std::uint64_t valid_local = 0;
-  for (std::size_t x = 0; x < n; ++x)
-    if (g.valid (static_cast<std::int64_t> (x))) {
-      comp[x] = lo + static_cast<std::int64_t> (x);
+#pragma omp parallel for schedule(static) reduction(+ : valid_local)
+  for (std::int64_t x = 0; x < static_cast<std::int64_t> (n); ++x)
+    if (g.valid (x)) {
+      comp[static_cast<std::size_t> (x)] = lo + x;
       ++valid_local;
     }
-  const std::uint64_t global_points = gx.globalSize ();
-  const std::size_t most_edges = global_points > 0 ? static_cast<std::size_t> (global_points - 1) : 0;
+  out.valid = valid_local;
   const OrientationProgress& progress = options.progress;
-  if (progress) progress ("forest", 0, most_edges);
-
   const auto owner = [&gx] (std::int64_t c) { return gx.ownerOf (static_cast<std::uint64_t> (c)); };
   const auto home = [lo, hi] (std::int64_t c) { return c >= lo && c < hi; };
-  const std::uint64_t edge_base = static_cast<std::uint64_t> (lo) * static_cast<std::uint64_t> (std::max (kg, 0));
-  std::vector<Cand> vbest (nodes), best (n);
+  // The edge of key (weight bits << 32 | local edge id) out of component c, as a candidate ranked by its
+  // global edge id (the local ids of a rank rank as those do: orig ascends).
+  const auto candidate = [&] (std::uint64_t key, std::int64_t c) {
+    const std::size_t e = static_cast<std::uint32_t> (key), u = e / K, v = static_cast<std::size_t> (sg.nbr[e]);
+    Cand cd;
+    cd.w = static_cast<std::uint32_t> (key >> 32);
+    cd.e = static_cast<std::uint64_t> (sg.orig[u]) * K + e % K;
+    cd.other = comp[u] == c ? comp[v] : comp[u];
+    cd.rel = static_cast<std::uint8_t> (dis[e] ^ par[u] ^ par[v]);
+    return cd;
+  };
+  std::vector<std::atomic<std::uint64_t>> vb (nodes), best_key (n);
+  std::vector<Cand> best (n);
   std::vector<std::int64_t> hook (n), hook2 (n), packed (nodes);
   std::vector<std::uint8_t> rel (n), rel2 (n);
-  std::vector<std::uint64_t> forest;
-  std::uint64_t tree_edges = 0;
-  int rounds = 0;
   const std::size_t R = static_cast<std::size_t> (comm.size ());
+  // The distinct components of this rank's points that other ranks are home to.
+  const auto farComponents = [&] {
+    std::vector<std::int64_t> far;
+    std::int64_t last = -1;
+    for (std::size_t x = 0; x < n; ++x) {
+      const std::int64_t c = comp[x];
+      if (c >= 0 && c != last && !home (c)) far.push_back (c);
+      last = c;
+    }
+    std::sort (far.begin (), far.end ());
+    far.erase (std::unique (far.begin (), far.end ()), far.end ());
+    return far;
+  };
+  const auto farIndex = [] (const std::vector<std::int64_t>& far, std::int64_t c) {
+    return static_cast<std::size_t> (std::lower_bound (far.begin (), far.end (), c) - far.begin ());
+  };
   for (;;) {
     // The ghosts' components and parities as their owners have them.
     for (std::size_t x = 0; x < n; ++x) packed[x] = comp[x] * 2 + par[x];
@@ -237,54 +423,48 @@ orientOnRows (PartitionedKnnIndex& index, const std::vector<float>& xyz, float* 
       comp[j] = packed[j] >> 1; // -2 >> 1 == -1: invalid
       par[j] = static_cast<std::uint8_t> (packed[j] & 1);
     }
-    // Every node's lightest edge out of its component, over the edges it is an end of here.
-#pragma omp parallel for schedule(dynamic, 4096)
+    // Every node's lightest edge out of its component over the edges of this rank's rows.
+#pragma omp parallel for schedule(static)
+    for (std::int64_t x = 0; x < static_cast<std::int64_t> (nodes); ++x) vb[static_cast<std::size_t> (x)].store (kNoEdge, std::memory_order_relaxed);
+#pragma omp parallel for schedule(static)
+    for (std::int64_t ei = 0; ei < static_cast<std::int64_t> (m); ++ei) {
+      const std::size_t e = static_cast<std::size_t> (ei);
+      if (w[e] == kNoWeight) continue;
+      const std::size_t u = e / K, v = static_cast<std::size_t> (sg.nbr[e]);
+      if (comp[u] == comp[v]) continue;
+      const std::uint64_t key = (static_cast<std::uint64_t> (w[e]) << 32) | static_cast<std::uint32_t> (e);
+      atomicMin (vb[u], key);
+      atomicMin (vb[v], key);
+    }
+    lap (1);
+    // Each component's minimum at its home: this rank's nodes by atomics, the others' as candidates.
+#pragma omp parallel for schedule(static)
+    for (std::int64_t c = 0; c < static_cast<std::int64_t> (n); ++c) best_key[static_cast<std::size_t> (c)].store (kNoEdge, std::memory_order_relaxed);
+#pragma omp parallel for schedule(static)
     for (std::int64_t xi = 0; xi < static_cast<std::int64_t> (nodes); ++xi) {
       const std::size_t x = static_cast<std::size_t> (xi);
-      Cand b;
-      const std::int64_t cx = comp[x];
-      if (cx >= 0) {
-        if (x < n)
-          for (int s = 0; s < kg; ++s) {
-            const std::size_t e = x * static_cast<std::size_t> (kg) + static_cast<std::size_t> (s);
-            if (w[e] == kNoWeight) continue;
-            const std::size_t v = static_cast<std::size_t> (nbr[e]);
-            if (comp[v] == cx) continue;
-            Cand c;
-            c.w = w[e];
-            c.e = edge_base + e;
-            c.other = comp[v];
-            c.rel = static_cast<std::uint8_t> (dis[e] ^ par[x] ^ par[v]);
-            takeMin (b, c);
-          }
-        for (std::uint32_t i = in_off[x]; i < in_off[x + 1]; ++i) {
-          const std::size_t e = in_edge[i], u = e / static_cast<std::size_t> (kg);
-          if (comp[u] == cx) continue;
-          Cand c;
-          c.w = w[e];
-          c.e = edge_base + e;
-          c.other = comp[u];
-          c.rel = static_cast<std::uint8_t> (dis[e] ^ par[u] ^ par[x]);
-          takeMin (b, c);
-        }
-      }
-      vbest[x] = b;
+      const std::uint64_t key = vb[x].load (std::memory_order_relaxed);
+      if (key != kNoEdge && home (comp[x])) atomicMin (best_key[static_cast<std::size_t> (comp[x] - lo)], key);
     }
-    // Each component's minimum at its home.
-    std::fill (best.begin (), best.end (), Cand ());
     std::vector<std::vector<CompCand>> to_home (R);
     for (std::size_t x = 0; x < nodes; ++x) {
-      if (!vbest[x].some ()) continue;
-      const std::int64_t c = comp[x];
-      if (home (c)) takeMin (best[static_cast<std::size_t> (c - lo)], vbest[x]);
-      else to_home[static_cast<std::size_t> (owner (c))].push_back (CompCand{c, vbest[x]});
+      const std::uint64_t key = vb[x].load (std::memory_order_relaxed);
+      if (key != kNoEdge && !home (comp[x])) to_home[static_cast<std::size_t> (owner (comp[x]))].push_back (CompCand{comp[x], candidate (key, comp[x])});
+    }
+#pragma omp parallel for schedule(static)
+    for (std::int64_t ci = 0; ci < static_cast<std::int64_t> (n); ++ci) {
+      const std::size_t c = static_cast<std::size_t> (ci);
+      const std::uint64_t key = best_key[c].load (std::memory_order_relaxed);
+      best[c] = key == kNoEdge ? Cand () : candidate (key, lo + ci);
     }
     for (const std::vector<CompCand>& from : allToAll (comm, to_home))
       for (const CompCand& cc : from) takeMin (best[static_cast<std::size_t> (cc.comp - lo)], cc.c);
     // Hooks: every root onto the component across its lightest edge.
     std::uint64_t hooks = 0;
-    for (std::size_t c = 0; c < n; ++c) {
-      const std::int64_t self = lo + static_cast<std::int64_t> (c);
+#pragma omp parallel for schedule(static) reduction(+ : hooks)
+    for (std::int64_t ci = 0; ci < static_cast<std::int64_t> (n); ++ci) {
+      const std::size_t c = static_cast<std::size_t> (ci);
+      const std::int64_t self = lo + ci;
       hook[c] = self;
       rel[c] = 0;
       if (comp[c] != self || !best[c].some ()) continue;
@@ -293,65 +473,95 @@ orientOnRows (PartitionedKnnIndex& index, const std::vector<float>& xyz, float* 
       ++hooks;
     }
     if (sumOver (comm, hooks) == 0) break;
-    ++rounds;
-    // Of a mutual pair (both chose the same edge), the smaller id stays a root.
+    ++out.rounds;
+    // Of a mutual pair (both chose the same edge), the root of the smaller global index stays a root.
     std::vector<std::int64_t> hooked;
-    std::vector<std::array<std::int64_t, 2>> asks;
     for (std::size_t c = 0; c < n; ++c)
-      if (hook[c] != lo + static_cast<std::int64_t> (c)) {
-        hooked.push_back (static_cast<std::int64_t> (c));
-        asks.push_back ({hook[c], lo + static_cast<std::int64_t> (c)});
-      }
-    const std::vector<std::uint8_t> mutual = ask<std::uint8_t> (
-      comm, asks, [&] (const std::array<std::int64_t, 2>& a) { return owner (a[0]); },
-      [&] (const std::array<std::int64_t, 2>& a) { return static_cast<std::uint8_t> (hook[static_cast<std::size_t> (a[0] - lo)] == a[1]); });
-    hook2 = hook;
-    rel2 = rel;
-    std::uint64_t new_edges = 0;
+      if (hook[c] != lo + static_cast<std::int64_t> (c)) hooked.push_back (static_cast<std::int64_t> (c));
+    std::vector<std::array<std::int64_t, 2>> asks;
+    std::vector<std::size_t> asked;
+    std::vector<std::uint8_t> stays (hooked.size (), 0); // 1: this root stays a root (a mutual pair's smaller)
     for (std::size_t i = 0; i < hooked.size (); ++i) {
       const std::size_t c = static_cast<std::size_t> (hooked[i]);
-      const std::int64_t self = lo + hooked[i];
-      if (mutual[i] && self < hook[c]) {
-        hook2[c] = self;
+      const std::int64_t t = hook[c], self = lo + hooked[i];
+      if (home (t)) stays[i] = hook[static_cast<std::size_t> (t - lo)] == self && sg.orig[c] < sg.orig[static_cast<std::size_t> (t - lo)];
+      else {
+        asks.push_back ({t, self});
+        asked.push_back (i);
+      }
+    }
+    struct MutualAnswer
+    {
+      std::uint8_t mutual;
+      std::int64_t orig;
+    };
+    const std::vector<MutualAnswer> answers = ask<MutualAnswer> (
+      comm, asks, [&] (const std::array<std::int64_t, 2>& a) { return owner (a[0]); },
+      [&] (const std::array<std::int64_t, 2>& a) {
+        const std::size_t t = static_cast<std::size_t> (a[0] - lo);
+        return MutualAnswer{static_cast<std::uint8_t> (hook[t] == a[1]), sg.orig[t]};
+      });
+    for (std::size_t j = 0; j < asked.size (); ++j)
+      stays[asked[j]] = answers[j].mutual && sg.orig[static_cast<std::size_t> (hooked[asked[j]])] < answers[j].orig;
+    hook2 = hook;
+    rel2 = rel;
+    std::vector<std::int64_t> tree; // the roots that hooked and stay hooked: each one tree edge
+    for (std::size_t i = 0; i < hooked.size (); ++i) {
+      const std::size_t c = static_cast<std::size_t> (hooked[i]);
+      if (stays[i]) {
+        hook2[c] = lo + hooked[i];
         rel2[c] = 0;
         continue;
       }
-      ++new_edges;
-      if (options.per_point) forest.push_back ((static_cast<std::uint64_t> (best[c].w) << 32) | static_cast<std::uint32_t> (best[c].e));
+      tree.push_back (hooked[i]);
+      if (options.per_point) out.forest.push_back ((static_cast<std::uint64_t> (best[c].w) << 32) | static_cast<std::uint32_t> (best[c].e));
     }
-    tree_edges += sumOver (comm, new_edges);
-    // Pointer jumping over the hooks, composing the parities, until every root points at its root.
+    out.tree_edges += sumOver (comm, tree.size ());
+    lap (2);
+    // Pointer jumping over the hooks, composing the parities, until every hooked root points at its root
+    // (the set of hooked roots stays the same while they jump).
+    std::vector<std::int64_t> next_hook (tree.size ());
+    std::vector<std::uint8_t> next_rel (tree.size ());
     for (bool changed = true; changed;) {
-      std::vector<std::int64_t> at, parents;
-      for (std::size_t c = 0; c < n; ++c)
-        if (hook2[c] != lo + static_cast<std::int64_t> (c)) {
-          at.push_back (static_cast<std::int64_t> (c));
-          parents.push_back (hook2[c]);
+      std::vector<std::int64_t> parents;
+      std::vector<std::size_t> at;
+      std::uint64_t moved = 0;
+#pragma omp parallel for schedule(static) reduction(+ : moved)
+      for (std::int64_t ii = 0; ii < static_cast<std::int64_t> (tree.size ()); ++ii) {
+        const std::size_t i = static_cast<std::size_t> (ii), c = static_cast<std::size_t> (tree[i]);
+        const std::int64_t p = hook2[c];
+        if (!home (p)) continue;
+        const std::size_t pi = static_cast<std::size_t> (p - lo);
+        next_hook[i] = hook2[pi];
+        next_rel[i] = static_cast<std::uint8_t> (rel2[c] ^ (hook2[pi] != p ? rel2[pi] : 0));
+        moved += next_hook[i] != p;
+      }
+      for (std::size_t i = 0; i < tree.size (); ++i)
+        if (!home (hook2[static_cast<std::size_t> (tree[i])])) {
+          parents.push_back (hook2[static_cast<std::size_t> (tree[i])]);
+          at.push_back (i);
         }
       const std::vector<RootRel> up = ask<RootRel> (comm, parents, owner, [&] (std::int64_t p) {
         const std::size_t i = static_cast<std::size_t> (p - lo);
         return RootRel{hook2[i], static_cast<std::uint8_t> (hook2[i] != p ? rel2[i] : 0)};
       });
-      std::uint64_t moved = 0;
-      for (std::size_t i = 0; i < at.size (); ++i) {
-        const std::size_t c = static_cast<std::size_t> (at[i]);
-        hook[c] = up[i].root;
-        rel[c] = static_cast<std::uint8_t> (rel2[c] ^ up[i].rel);
-        moved += up[i].root != parents[i];
+      for (std::size_t j = 0; j < at.size (); ++j) {
+        const std::size_t i = at[j];
+        next_hook[i] = up[j].root;
+        next_rel[i] = static_cast<std::uint8_t> (rel2[static_cast<std::size_t> (tree[i])] ^ up[j].rel);
+        moved += up[j].root != parents[j];
       }
-      for (std::size_t i = 0; i < at.size (); ++i) {
-        const std::size_t c = static_cast<std::size_t> (at[i]);
-        hook2[c] = hook[c];
-        rel2[c] = rel[c];
+#pragma omp parallel for schedule(static)
+      for (std::int64_t ii = 0; ii < static_cast<std::int64_t> (tree.size ()); ++ii) {
+        const std::size_t i = static_cast<std::size_t> (ii), c = static_cast<std::size_t> (tree[i]);
+        hook2[c] = next_hook[i];
+        rel2[c] = next_rel[i];
       }
       changed = sumOver (comm, moved) != 0;
     }
+    lap (3);
     // Every point to its component's root, its parity composed with the root's.
-    std::vector<std::int64_t> far;
-    for (std::size_t x = 0; x < n; ++x)
-      if (comp[x] >= 0 && !home (comp[x])) far.push_back (comp[x]);
-    std::sort (far.begin (), far.end ());
-    far.erase (std::unique (far.begin (), far.end ()), far.end ());
+    const std::vector<std::int64_t> far = farComponents ();
     const std::vector<RootRel> roots = ask<RootRel> (comm, far, owner, [&] (std::int64_t c) {
       const std::size_t i = static_cast<std::size_t> (c - lo);
       return RootRel{hook2[i], rel2[i]};
@@ -361,74 +571,171 @@ orientOnRows (PartitionedKnnIndex& index, const std::vector<float>& xyz, float* 
       const std::size_t x = static_cast<std::size_t> (xi);
       const std::int64_t c = comp[x];
       if (c < 0) continue;
-      RootRel r;
-      if (home (c)) r = RootRel{hook2[static_cast<std::size_t> (c - lo)], rel2[static_cast<std::size_t> (c - lo)]};
-      else r = roots[static_cast<std::size_t> (std::lower_bound (far.begin (), far.end (), c) - far.begin ())];
+      const RootRel r = home (c) ? RootRel{hook2[static_cast<std::size_t> (c - lo)], rel2[static_cast<std::size_t> (c - lo)]} : roots[farIndex (far, c)];
       par[x] ^= r.rel;
       comp[x] = r.root;
     }
-    if (progress) progress ("forest", std::min (static_cast<std::size_t> (tree_edges), most_edges), most_edges);
+    lap (4);
+    if (progress) progress ("forest", std::min (static_cast<std::size_t> (out.tree_edges), most_edges), most_edges);
   }
+  lap (2); // the last round's minima and hooks
 
-  // One anchor per component fixes its sign: the largest anchor key over the ranks.
-  std::vector<AnchorCand> anchor (n, AnchorCand{-1, 0, 0});
-  std::vector<std::vector<AnchorCand>> to_home (R);
-  const auto takeMax = [] (AnchorCand& a, const AnchorCand& b) {
-    if (a.comp < 0 || b.key > a.key) a = b;
+  // One anchor per component fixes its sign: the largest anchor key over the ranks (its low bits the
+  // complement of the point's global index, as one process has them).
+  const auto keyOf = [&] (std::size_t x) {
+    return (anchorKey (g, static_cast<std::int64_t> (x), vp) & ~std::uint64_t (0xffffffffu)) |
+           static_cast<std::uint32_t> (~static_cast<std::uint32_t> (sg.orig[x]));
   };
-  for (std::size_t x = 0; x < n; ++x) {
-    if (comp[x] < 0) continue;
-    const std::int64_t xg = lo + static_cast<std::int64_t> (x);
-    AnchorCand a;
-    a.comp = comp[x];
-    a.key = (anchorKey (g, static_cast<std::int64_t> (x), vp) & ~std::uint64_t (0xffffffffu)) |
-            static_cast<std::uint32_t> (~static_cast<std::uint32_t> (xg));
-    a.bit = static_cast<std::uint8_t> (par[x] ^ (anchorWrong (g, static_cast<std::int64_t> (x), vp) ? 1 : 0));
-    if (home (a.comp)) takeMax (anchor[static_cast<std::size_t> (a.comp - lo)], a);
-    else to_home[static_cast<std::size_t> (owner (a.comp))].push_back (a);
+  const auto bitOf = [&] (std::size_t x) { return static_cast<std::uint8_t> (par[x] ^ (anchorWrong (g, static_cast<std::int64_t> (x), vp) ? 1 : 0)); };
+  std::vector<AnchorCand> anchor (n, AnchorCand{-1, 0, 0});
+  for (std::size_t x = 0; x < n; ++x) { // the local minima in one pass (keys are distinct: no order to keep)
+    const std::int64_t c = comp[x];
+    if (c < 0 || !home (c)) continue;
+    AnchorCand& b = anchor[static_cast<std::size_t> (c - lo)];
+    const std::uint64_t key = keyOf (x);
+    if (b.comp < 0 || key > b.key) b = AnchorCand{c, key, bitOf (x)};
   }
-  for (const std::vector<AnchorCand>& from : allToAll (comm, to_home))
-    for (const AnchorCand& a : from) takeMax (anchor[static_cast<std::size_t> (a.comp - lo)], a);
-  std::vector<std::int64_t> far;
-  for (std::size_t x = 0; x < n; ++x)
-    if (comp[x] >= 0 && !home (comp[x])) far.push_back (comp[x]);
-  std::sort (far.begin (), far.end ());
-  far.erase (std::unique (far.begin (), far.end ()), far.end ());
-  const std::vector<std::uint8_t> sign =
-    ask<std::uint8_t> (comm, far, owner, [&] (std::int64_t c) { return anchor[static_cast<std::size_t> (c - lo)].bit; });
-  std::vector<std::uint8_t> flip (n, 0);
+  {
+    std::vector<std::vector<AnchorCand>> to_home (R);
+    for (std::size_t x = 0; x < n; ++x)
+      if (comp[x] >= 0 && !home (comp[x])) to_home[static_cast<std::size_t> (owner (comp[x]))].push_back (AnchorCand{comp[x], keyOf (x), bitOf (x)});
+    for (const std::vector<AnchorCand>& from : allToAll (comm, to_home))
+      for (const AnchorCand& a : from) {
+        AnchorCand& b = anchor[static_cast<std::size_t> (a.comp - lo)];
+        if (b.comp < 0 || a.key > b.key) b = a;
+      }
+  }
+  struct SignRoot
+  {
+    std::uint8_t sign;
+    std::int64_t orig;
+  };
+  const std::vector<std::int64_t> far = farComponents ();
+  const std::vector<SignRoot> sign = ask<SignRoot> (comm, far, owner, [&] (std::int64_t c) {
+    return SignRoot{anchor[static_cast<std::size_t> (c - lo)].bit, sg.orig[static_cast<std::size_t> (c - lo)]};
+  });
+  out.flip.assign (n, 0);
+  out.comp.assign (n, -1);
   std::uint64_t flipped = 0;
 #pragma omp parallel for schedule(static) reduction(+ : flipped)
   for (std::int64_t xi = 0; xi < static_cast<std::int64_t> (n); ++xi) {
     const std::size_t x = static_cast<std::size_t> (xi);
     const std::int64_t c = comp[x];
     if (c < 0) continue;
-    const std::uint8_t s = home (c) ? anchor[static_cast<std::size_t> (c - lo)].bit
-                                    : sign[static_cast<std::size_t> (std::lower_bound (far.begin (), far.end (), c) - far.begin ())];
-    flip[x] = static_cast<std::uint8_t> (par[x] ^ s);
-    if (flip[x]) {
-      flipped += 1;
-      for (std::size_t a = 0; a < 3; ++a) normals[ns * x + a] = -normals[ns * x + a];
-    }
+    const SignRoot s = home (c) ? SignRoot{anchor[static_cast<std::size_t> (c - lo)].bit, sg.orig[static_cast<std::size_t> (c - lo)]} : sign[farIndex (far, c)];
+    out.flip[x] = static_cast<std::uint8_t> (par[x] ^ s.sign);
+    out.comp[x] = static_cast<std::int32_t> (s.orig);
+    flipped += out.flip[x];
   }
+  out.flipped = flipped;
+  lap (5);
+  detail::trace ("partitionedOrientNormals: %zu points here, %zu ghosts, %d rounds (weights %.1f, minima %.1f, homes and hooks %.1f, jumps %.1f, "
+                 "relabel %.1f, anchors and flips %.1f ms)", n, nodes - n, out.rounds, phase[0], phase[1], phase[2], phase[3], phase[4], phase[5]);
+  return out;
+}
 
-  std::uint64_t counts[2] = {valid_local, flipped};
-  comm.allreduceSum (counts, 2);
-  result.rounds = rounds;
-  result.tree_edges = static_cast<std::size_t> (tree_edges);
+/** \brief The orientation over rows already searched (their first options.k + 1 entries, the point
+ *  itself among them). */
+OrientationResult
+orientOnRows (PartitionedKnnIndex& index, const std::vector<float>& xyz, float* normals, std::size_t ns, const PartitionedKnnResult& rows,
+              const OrientationOptions& options, double graph_ms)
+{
+  Communicator& comm = *index.communicator ();
+  const double t0 = detail::nowMs ();
+  const std::size_t n = index.localSize ();
+  const int kg = std::min (options.k + 1, rows.k); // the single process's graph width: min(k + 1, valid points)
+  const std::size_t K = static_cast<std::size_t> (std::max (kg, 0));
+  const float* vp = options.use_viewpoint ? options.viewpoint : nullptr;
+  OrientationResult result;
+  result.knn_ms = graph_ms;
+  const std::size_t most = index.globalSize () > 0 ? static_cast<std::size_t> (index.globalSize () - 1) : 0;
+  if (options.progress) options.progress ("forest", 0, most);
+  std::vector<std::uint8_t> flip (n, 0);
+  std::vector<std::int32_t> component (n, -1);
+  std::vector<std::uint64_t> forest;
+  std::uint64_t counts[3] = {0, 0, 0}; // valid, flipped: this rank's; summed below
+  if (kg <= 0) {
+    // no valid point on any rank: nothing to orient
+  } else if (comm.size () == 1) { // every point here: the CPU backend's Borůvka over the rows as they are
+    if (comm.anyRank (n * K >= (std::size_t (1) << 32)))
+      throw InvalidArgument ("pcl_multigpu: partitionedOrientNormals supports fewer than 2^32 graph edges a rank");
+    HostVector<std::int32_t> nbr (n * K);
+    HostVector<float> nrm (3 * n);
+#pragma omp parallel for schedule(static)
+    for (std::int64_t q = 0; q < static_cast<std::int64_t> (n); ++q) {
+      const std::size_t i = static_cast<std::size_t> (q);
+      for (std::size_t j = 0; j < K; ++j) nbr[i * K + j] = static_cast<std::int32_t> (rows.row (i)[j]);
+      for (std::size_t a = 0; a < 3; ++a) nrm[3 * i + a] = normals[ns * i + a];
+    }
+    OrientGraph g;
+    g.nbr = nbr.data ();
+    g.normals = nrm.data ();
+    g.ns = 3;
+    g.points = xyz.data ();
+    g.n = static_cast<std::int64_t> (n);
+    g.k = kg;
+    g.crease = options.crease_aware;
+    detail::BoruvkaOutput out;
+    out.per_point = true;
+    detail::BoruvkaRoundDone round_done;
+    if (options.progress)
+      round_done = [&options, most] (std::int64_t edges) { options.progress ("forest", std::min (static_cast<std::size_t> (edges), most), most); };
+    detail::boruvkaCpu (*index.devicePool (), g, vp, out, round_done);
+    flip = std::move (out.flip);
+    component = std::move (out.comp);
+    forest = std::move (out.forest);
+    result.rounds = out.rounds;
+    result.tree_edges = static_cast<std::size_t> (out.tree_edges);
+    counts[0] = static_cast<std::uint64_t> (out.valid);
+    counts[1] = static_cast<std::uint64_t> (out.flipped);
+  } else {
+    SpatialGraph sg = spatialGraph (index, xyz, normals, ns, rows, kg);
+    if (comm.anyRank (sg.n * K >= (std::size_t (1) << 32) || sg.n + sg.gx->ghostCount () >= (std::size_t (1) << 31)))
+      throw InvalidArgument ("pcl_multigpu: partitionedOrientNormals supports fewer than 2^32 graph edges and 2^31 points a rank");
+    const double t_move = detail::nowMs () - t0;
+    SpatialOrientation so = boruvkaAcrossRanks (comm, sg, kg, options, vp, most);
+    // Each point's flip and component back to the share it came from, in that share's order.
+    const std::size_t R = static_cast<std::size_t> (comm.size ());
+    struct FlipComp
+    {
+      std::uint8_t flip;
+      std::int32_t comp;
+    };
+    std::vector<std::vector<FlipComp>> send (R);
+    for (std::size_t r = 0, i = 0; r < R; ++r)
+      for (std::size_t j = 0; j < sg.from[r]; ++j, ++i) send[r].push_back (FlipComp{so.flip[i], so.comp[i]});
+    const std::vector<std::vector<FlipComp>> back = allToAll (comm, send);
+    std::vector<std::size_t> at (R, 0);
+    for (std::size_t x = 0; x < n; ++x) {
+      const std::size_t d = static_cast<std::size_t> (sg.dest[x]);
+      const FlipComp& fc = back[d][at[d]++];
+      flip[x] = fc.flip;
+      component[x] = fc.comp;
+    }
+    forest = std::move (so.forest);
+    std::sort (forest.begin (), forest.end ());
+    result.rounds = so.rounds;
+    result.tree_edges = static_cast<std::size_t> (so.tree_edges);
+    counts[0] = so.valid;
+    counts[1] = so.flipped;
+    detail::trace ("partitionedOrientNormals: the points moved to their partitions' ranks and renumbered in %.1f ms", t_move);
+  }
+  if (comm.size () > 1) comm.allreduceSum (counts, 2);
+#pragma omp parallel for schedule(static)
+  for (std::int64_t x = 0; x < static_cast<std::int64_t> (n); ++x)
+    if (flip[static_cast<std::size_t> (x)])
+      for (std::size_t a = 0; a < 3; ++a) normals[ns * static_cast<std::size_t> (x) + a] = -normals[ns * static_cast<std::size_t> (x) + a];
   result.valid = static_cast<std::size_t> (counts[0]);
   result.flipped_count = static_cast<std::size_t> (counts[1]);
   result.components = result.valid - result.tree_edges;
   if (options.per_point) {
     result.flipped = std::move (flip);
-    result.component.resize (n);
-    for (std::size_t x = 0; x < n; ++x) result.component[x] = static_cast<std::int32_t> (comp[x]);
-    std::sort (forest.begin (), forest.end ());
+    result.component = std::move (component);
     result.forest = std::move (forest);
   }
   result.mst_ms = detail::nowMs () - t0;
-  if (progress) progress ("forest", most_edges, most_edges);
-  detail::trace ("partitionedOrientNormals: %zu ghosts, %d rounds, forest %.1f ms", G, rounds, result.mst_ms);
+  if (options.progress) options.progress ("forest", most, most);
+  detail::trace ("partitionedOrientNormals: %d rounds, forest %.1f ms", result.rounds, result.mst_ms);
   return result;
 }
 

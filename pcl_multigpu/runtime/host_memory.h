@@ -69,6 +69,23 @@ struct DefaultInitAllocator : std::allocator<T>
   {
     ::new (static_cast<void*> (p)) U (std::forward<Args> (args)...);
   }
+  /** \brief Storage for n; from 32 MB on, transparent huge pages asked for before the first touch (512
+   *  times fewer page faults: the GPU machine's kernel takes ~10 us a 4 KB fault, and parallel first
+   *  touches of one process queue on its memory map). */
+  T*
+  allocate (std::size_t n)
+  {
+    T* p = std::allocator<T>::allocate (n);
+#if defined(__linux__) && defined(MADV_HUGEPAGE)
+    constexpr std::size_t kHuge = std::size_t (2) << 20;
+    if (n * sizeof (T) >= (std::size_t (32) << 20)) {
+      const std::uintptr_t lo = (reinterpret_cast<std::uintptr_t> (p) + kHuge - 1) & ~(kHuge - 1);
+      const std::uintptr_t hi = reinterpret_cast<std::uintptr_t> (p + n) & ~(kHuge - 1);
+      if (hi > lo) madvise (reinterpret_cast<void*> (lo), hi - lo, MADV_HUGEPAGE); // a hint: failures ignored
+    }
+#endif
+    return p;
+  }
 };
 
 } // namespace detail

@@ -7,7 +7,7 @@
 #         bunny/{bun000,bun045}.ply, models/{kitten.xyz,building.ply}, velodyne/*); carry [".devrun"].
 # There:  bash bench/device_run.sh .devrun/b.tar.xz STEP...   (steps: tests quick knn sweep big consumers smooth
 #         smoothportable icp icpfast icppeer4m knn10 geodesic geodesicplain geodesic10m segment normals normalsfast
-#         normalsmorton segslim scaling confirm partition mpi mpiweak mpistrong; default: tests knn sweep big consumers smooth icp geodesic)
+#         normalsmorton segslim scaling confirm partition mpi mpiweak mpistrong normalsranks; default: tests knn sweep big consumers smooth icp geodesic)
 # Variants are flags of the benches (issue 28: only PCL_MULTIGPU_DEVICES and PCL_MULTIGPU_TRACE are read).
 # Logs go to $OUT/<step>.txt; a summary is printed last.
 set -uo pipefail
@@ -159,6 +159,30 @@ for s in $steps; do
         echo "== weak scattered np 2, CMA: rc $?"; grep -E "^weak|rror" "$out/scaling_weak_cma_np2.txt" | head -3
       fi
     fi ;;
+  normalsranks)
+    # Issue 29: normals and their orientation across partitions and ranks on CUDA. The thread-rank and MPI
+    # suites; the partitioned oriented normals of one rank beside orientedNormals (30M resident and out of
+    # core under 2 GB; 100M under 8 GB, no peer); pcl_mg_normals --demo 20M alone and on 2 ranks sharing
+    # the GPU, the two outputs compared byte for byte.
+    [ -d /tmp/ompi ] || tar xJf "$root/.devrun/ompi.tar.xz" -C /tmp
+    source /tmp/ompi/env.sh
+    $B test_distributed_search --gtest_filter='*cuda*' > "$out/test_distributed_search.txt" 2>&1
+    echo "== test_distributed_search"; grep -E "^\[  (PASSED|FAILED) " "$out/test_distributed_search.txt" | head -6; grep -A4 -m2 "Failure" "$out/test_distributed_search.txt" | head -10
+    for t in test_mpi test_mpi_search; do
+      PCL_MULTIGPU_DEVICES=cuda OMP_NUM_THREADS=8 mpiexec -np 2 --bind-to none $B $t > "$out/${t}_np2.txt" 2>&1
+      echo "== $t np 2: rc $?"; grep -E "PASSED|FAILED|failure|rror" "$out/${t}_np2.txt" | head -6
+    done
+    PCL_MULTIGPU_TRACE=1 $B partitioned --n 30000000 --k 16 --oriented 12 --devices cuda:0 --budgets-mb 0,2048 --repeat 1 > "$out/oriented30m.txt" 2>&1
+    echo "== oriented 30M: rc $?"; grep -vE "^\[pcl_multigpu\]" "$out/oriented30m.txt"
+    PCL_MULTIGPU_TRACE=1 $B partitioned --n 100000000 --k 16 --oriented 12 --devices cuda:0 --budgets-mb 8192 --repeat 0 --no-peer > "$out/oriented100m.txt" 2>&1
+    echo "== oriented 100M: rc $?"; grep -vE "^\[pcl_multigpu\]" "$out/oriented100m.txt"; grep -E "partitionedOrient" "$out/oriented100m.txt" | head -2
+    PCL_MULTIGPU_DEVICES=cuda:0 $B pcl_mg_normals --demo 20000000 /tmp/w/alone.pcd -k 16 --orient > "$out/tool_alone.txt" 2>&1
+    echo "== pcl_mg_normals alone: rc $?"; grep -E "normals|orient|Wrote" "$out/tool_alone.txt"
+    PCL_MULTIGPU_TRACE=1 PCL_MULTIGPU_DEVICES=cuda:0 OMP_NUM_THREADS=8 mpiexec -np 2 --bind-to none --output-filename "$out/tool_np2" $B pcl_mg_normals \
+      --demo 20000000 /tmp/w/ranks.pcd -k 16 --orient > "$out/tool_np2.txt" 2>&1
+    echo "== pcl_mg_normals np 2: rc $?"; grep -hE "ranks:|Wrote|partitionedOrient|PartitionedKnnIndex: rank" "$out"/tool_np2/1/rank.0/std* | cut -c1-250
+    cmp /tmp/w/alone.pcd /tmp/w/ranks.pcd && echo "outputs: the same bytes"
+    rm -f /tmp/w/alone.pcd /tmp/w/ranks.pcd ;;
   consumers)
     $B pcl_consumers --sizes 1000000,4000000 --repeat 3 --data /tmp/shared/data > "$out/consumers.txt" 2>&1
     tail -4 "$out/consumers.txt" ;;

@@ -14,10 +14,10 @@ namespace multigpu {
 
 namespace detail {
 
-std::vector<float>
+HostVector<float>
 packedPoints (const float* xyz, std::size_t n, std::size_t stride_bytes)
 {
-  std::vector<float> p (3 * n);
+  HostVector<float> p (3 * n);
   const char* base = reinterpret_cast<const char*> (xyz);
 #pragma omp parallel for schedule(static)
   for (std::int64_t i = 0; i < static_cast<std::int64_t> (n); ++i)
@@ -36,15 +36,15 @@ partitionedNormalsFromRows (PartitionedKnnIndex& index, const float* xyz, std::s
   const bool bad = rows.n_queries != n || k < 1 || (n > 0 && (!xyz || stride_bytes < 3 * sizeof (float)));
   if (comm.anyRank (bad))
     throw InvalidArgument ("pcl_multigpu: partitionedSelfNormals: a rank's rows, points or k do not match its share of the index");
-  const std::vector<float> local = detail::packedPoints (xyz, n, stride_bytes);
+  const HostVector<float> local = detail::packedPoints (xyz, n, stride_bytes);
   GhostExchange ghosts (comm, n, rows.indices.data (), rows.indices.size ());
-  std::vector<float> remote (3 * ghosts.ghostCount ());
+  HostVector<float> remote (3 * ghosts.ghostCount ());
   ghosts.exchange (local.data (), 3 * sizeof (float), remote.data ());
   const float origin[3] = {0.f, 0.f, 0.f};
   const float* vp = viewpoint ? viewpoint : origin;
   const std::int64_t lo = static_cast<std::int64_t> (index.localOffset ()), hi = lo + static_cast<std::int64_t> (n);
   const int width = std::min (k, rows.k);
-  out.resize (4 * n);
+  detail::growForWrite (out, 4 * n); // every row written below
 #pragma omp parallel for schedule(dynamic, 4096)
   for (std::int64_t qi = 0; qi < static_cast<std::int64_t> (n); ++qi) {
     const std::size_t q = static_cast<std::size_t> (qi);

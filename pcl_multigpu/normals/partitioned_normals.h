@@ -18,6 +18,7 @@
 #include <vector>
 
 #include "pcl_multigpu/knn/partitioned_knn.h"
+#include "pcl_multigpu/runtime/host_memory.h"
 
 namespace pcl {
 namespace multigpu {
@@ -36,7 +37,7 @@ void partitionedNormalsFromRows (PartitionedKnnIndex& index, const float* xyz, s
 
 namespace detail {
 /** \brief Packed xyz of n points stride_bytes apart. */
-std::vector<float> packedPoints (const float* xyz, std::size_t n, std::size_t stride_bytes);
+HostVector<float> packedPoints (const float* xyz, std::size_t n, std::size_t stride_bytes);
 } // namespace detail
 
 } // namespace multigpu

@@ -21,6 +21,7 @@
 #include "pcl_multigpu/runtime/error.h"
 #include "pcl_multigpu/runtime/ghost_exchange.h"
 #include "pcl_multigpu/runtime/host_memory.h"
+#include "pcl_multigpu/runtime/staging.h"
 #include "pcl_multigpu/runtime/trace.h"
 
 namespace pcl {
@@ -156,7 +157,7 @@ struct SpatialGraph
 };
 
 SpatialGraph
-spatialGraph (PartitionedKnnIndex& index, const std::vector<float>& xyz, const float* normals, std::size_t ns, const PartitionedKnnResult& rows,
+spatialGraph (PartitionedKnnIndex& index, const HostVector<float>& xyz, const float* normals, std::size_t ns, const PartitionedKnnResult& rows,
               int kg)
 {
   Communicator& comm = *index.communicator ();
@@ -181,7 +182,7 @@ spatialGraph (PartitionedKnnIndex& index, const std::vector<float>& xyz, const f
   std::vector<std::size_t> count (static_cast<std::size_t> (R), 0);
   for (const int d : sg.dest) ++count[static_cast<std::size_t> (d)];
   std::vector<std::vector<char>> send (static_cast<std::size_t> (R)), recv;
-  for (int r = 0; r < R; ++r) send[static_cast<std::size_t> (r)].resize (count[static_cast<std::size_t> (r)] * rec);
+  for (int r = 0; r < R; ++r) detail::growForWrite (send[static_cast<std::size_t> (r)], count[static_cast<std::size_t> (r)] * rec);
   {
     std::vector<std::size_t> at (static_cast<std::size_t> (R), 0);
     const std::int64_t lo_in = static_cast<std::int64_t> (index.localOffset ());
@@ -226,7 +227,7 @@ spatialGraph (PartitionedKnnIndex& index, const std::vector<float>& xyz, const f
   recv.clear ();
   comm.alltoallv (ids, back);
   ids.clear ();
-  std::vector<std::int64_t> new_of (n_in); // this share's points: their new index
+  HostVector<std::int64_t> new_of (n_in); // this share's points: their new index
   {
     std::vector<std::size_t> at (static_cast<std::size_t> (R), 0);
     for (std::size_t x = 0; x < n_in; ++x) {
@@ -370,15 +371,16 @@ boruvkaAcrossRanks (Communicator& comm, SpatialGraph& sg, int kg, const Orientat
   };
   SpatialOrientation out;
   // Components: each valid point its own, labelled by its new index; parity 0.
-  std::vector<std::int64_t> comp (nodes, -1);
-  std::vector<std::uint8_t> par (nodes, 0);
+  HostVector<std::int64_t> comp (nodes);
+  HostVector<std::uint8_t> par (nodes);
   std::uint64_t valid_local = 0;
 #pragma omp parallel for schedule(static) reduction(+ : valid_local)
-  for (std::int64_t x = 0; x < static_cast<std::int64_t> (n); ++x)
-    if (g.valid (x)) {
-      comp[static_cast<std::size_t> (x)] = lo + x;
-      ++valid_local;
-    }
+  for (std::int64_t x = 0; x < static_cast<std::int64_t> (nodes); ++x) {
+    const bool valid = x < static_cast<std::int64_t> (n) && g.valid (x);
+    comp[static_cast<std::size_t> (x)] = valid ? lo + x : -1;
+    par[static_cast<std::size_t> (x)] = 0;
+    valid_local += valid;
+  }
   out.valid = valid_local;
   const OrientationProgress& progress = options.progress;
   const auto owner = [&gx] (std::int64_t c) { return gx.ownerOf (static_cast<std::uint64_t> (c)); };
@@ -394,10 +396,10 @@ boruvkaAcrossRanks (Communicator& comm, SpatialGraph& sg, int kg, const Orientat
     cd.rel = static_cast<std::uint8_t> (dis[e] ^ par[u] ^ par[v]);
     return cd;
   };
-  std::vector<std::atomic<std::uint64_t>> vb (nodes), best_key (n);
+  HostVector<std::atomic<std::uint64_t>> vb (nodes), best_key (n); // stored before every read
   std::vector<Cand> best (n);
-  std::vector<std::int64_t> hook (n), hook2 (n), packed (nodes);
-  std::vector<std::uint8_t> rel (n), rel2 (n);
+  HostVector<std::int64_t> hook (n), hook2 (n), packed (nodes);
+  HostVector<std::uint8_t> rel (n), rel2 (n);
   const std::size_t R = static_cast<std::size_t> (comm.size ());
   // The distinct components of this rank's points that other ranks are home to.
   const auto farComponents = [&] {
@@ -634,10 +636,27 @@ boruvkaAcrossRanks (Communicator& comm, SpatialGraph& sg, int kg, const Orientat
   return out;
 }
 
+/** \brief Whether the forest of n nodes with K entries a row fits the pool's CUDA devices (the
+ *  partitions' device budget when one is set, else 70% of each one's free memory): per device its rows and their weights (8 bytes an edge), every node's normal,
+ *  point and labels (64 bytes a node, boruvka_cuda.cu's arrays); device 0 also every row (4 bytes an
+ *  edge) when there are several. */
+bool
+forestFitsDevices (const DevicePool& pool, std::size_t n, std::size_t K, std::size_t budget)
+{
+  if (!pool.device (0).isCuda ()) return false;
+  const std::vector<Range> ranges = pool.split (n);
+  for (std::size_t d = 0; d < pool.size (); ++d) {
+    const double need = 8.0 * static_cast<double> (ranges[d].size () * K) + 64.0 * static_cast<double> (n) +
+                        (d == 0 && pool.size () > 1 ? 4.0 * static_cast<double> (n * K) : 0.0);
+    if (need > (budget ? static_cast<double> (budget) : 0.7 * static_cast<double> (pool.freeMemory (d)))) return false;
+  }
+  return true;
+}
+
 /** \brief The orientation over rows already searched (their first options.k + 1 entries, the point
  *  itself among them). */
 OrientationResult
-orientOnRows (PartitionedKnnIndex& index, const std::vector<float>& xyz, float* normals, std::size_t ns, const PartitionedKnnResult& rows,
+orientOnRows (PartitionedKnnIndex& index, const HostVector<float>& xyz, float* normals, std::size_t ns, const PartitionedKnnResult& rows,
               const OrientationOptions& options, double graph_ms)
 {
   Communicator& comm = *index.communicator ();
@@ -656,7 +675,7 @@ orientOnRows (PartitionedKnnIndex& index, const std::vector<float>& xyz, float* 
   std::uint64_t counts[3] = {0, 0, 0}; // valid, flipped: this rank's; summed below
   if (kg <= 0) {
     // no valid point on any rank: nothing to orient
-  } else if (comm.size () == 1) { // every point here: the CPU backend's Borůvka over the rows as they are
+  } else if (comm.size () == 1) { // every point here: one backend's Borůvka over the rows as they are
     if (comm.anyRank (n * K >= (std::size_t (1) << 32)))
       throw InvalidArgument ("pcl_multigpu: partitionedOrientNormals supports fewer than 2^32 graph edges a rank");
     HostVector<std::int32_t> nbr (n * K);
@@ -680,7 +699,26 @@ orientOnRows (PartitionedKnnIndex& index, const std::vector<float>& xyz, float* 
     detail::BoruvkaRoundDone round_done;
     if (options.progress)
       round_done = [&options, most] (std::int64_t edges) { options.progress ("forest", std::min (static_cast<std::size_t> (edges), most), most); };
-    detail::boruvkaCpu (*index.devicePool (), g, vp, out, round_done);
+    const DevicePool& pool = *index.devicePool ();
+    if (forestFitsDevices (pool, n, K, index.getOptions ().device_memory)) { // the CUDA backend's forest, the rows uploaded to the devices
+      DeviceKnnResult dg;
+      dg.n_queries = n;
+      dg.k = kg;
+      dg.parts.resize (pool.size ());
+      const std::vector<Range> ranges = pool.split (n);
+      pool.run ([&] (std::size_t d) {
+        DeviceKnnResult::Part& p = dg.parts[d];
+        p.pool_index = d;
+        p.stream = pool.stream (d);
+        p.queries = ranges[d];
+        p.indices.reserve (pool.device (d), std::max<std::size_t> (1, ranges[d].size () * K));
+        if (ranges[d].size ())
+          detail::copyStaged (p.indices.data (), nbr.data () + ranges[d].begin * K, ranges[d].size () * K * sizeof (std::int32_t), p.stream);
+      });
+      detail::boruvkaCuda (pool, g, dg, vp, out, nullptr, nullptr, round_done);
+    } else {
+      detail::boruvkaCpu (pool, g, vp, out, round_done);
+    }
     flip = std::move (out.flip);
     component = std::move (out.comp);
     forest = std::move (out.forest);

@@ -15,7 +15,10 @@
  *  tree path to the anchor: the flips, components, rounds and forest are orientNormals()' over all ranks'
  *  points, bit for bit, for any number of ranks and partitions (while the graph has fewer than 2^32
  *  edges, the single process's own limit; beyond it the ids are 64-bit and the result is still the same
- *  for every rank count). The work after the search runs on the host (OpenMP). */
+ *  for every rank count). On one rank the forest is the backends' own (orientNormals'): on the pool's
+ *  CUDA devices when the rows, weights and labels fit them, else on the host; across ranks it runs on the
+ *  host (OpenMP), after each point has moved to the rank whose partition owns it (so that its neighbours
+ *  are there too, whatever the shares). */
 #pragma once
 
 #include <cstddef>

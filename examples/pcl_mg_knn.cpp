@@ -51,9 +51,11 @@ helpText (const std::string& prog)
          "                    (exit 2 when they disagree)\n"
          "  --demo N          no input file: a seeded noisy surface of N points, 1 <= N <= 100000000\n"
          "  -h, --help        this help\n\n"
-         "Under mpirun (a build with MPI), the points are partitioned over the ranks: rank 0 reads the input and\n"
-         "sends each rank its share, and prints the summary; the rows are those of one process, bit for bit (the\n"
-         "rows digest says so). --compare runs on one process only.\n" +
+         "Under mpirun (a build with MPI), the points are partitioned over the ranks: each rank reads its share\n"
+         "of a binary PCD (other files: rank 0 reads and sends each rank its share), rank 0 prints the summary;\n"
+         "the rows are those of one process, bit for bit (the rows digest says so). --compare runs on one\n"
+         "process only.\n"
+         "  --mpi-read rank0  under mpirun, rank 0 reads every input and sends the shares (default: byte ranges)\n" +
          pcl_multigpu_examples::helpFooter ();
 }
 
@@ -90,7 +92,7 @@ knnSummary (const pcl_multigpu_examples::ToolRanks& ranks, std::size_t n_rows, s
 /** \brief The job over the ranks of an mpirun: each rank its share of the points, the partitioned index. */
 int
 runRanks (const pcl_multigpu_examples::ToolRanks& ranks, const std::string& file, int demo_n, int k, bool k_given, double radius,
-          const mg::DevicePool::Ptr& pool)
+          const mg::DevicePool::Ptr& pool, const std::string& mpi_read)
 {
   namespace ex = pcl_multigpu_examples;
   const mg::Communicator::Ptr& comm = ranks.comm ();
@@ -105,7 +107,11 @@ runRanks (const pcl_multigpu_examples::ToolRanks& ranks, const std::string& file
     total = all->size ();
     print_info ("Input: built-in synthetic scan, %zu points (seed 42), over %d ranks\n", total, ranks.size ());
   } else {
-    share = ranks.readAndScatter (
+    TicToc read_time;
+    read_time.tic ();
+    bool ranges = false;
+    share = ranks.readShare (
+      file,
       [&] {
         ex::Stage reading ("reading " + file);
         const ex::InputCloud in = ex::loadCloud (file);
@@ -113,7 +119,11 @@ runRanks (const pcl_multigpu_examples::ToolRanks& ranks, const std::string& file
                                     in.finite->size (), reading.milliseconds (), ranks.size ()));
         return in.all;
       },
-      total);
+      total, mpi_read != "rank0", ranges);
+    double ms = read_time.toc ();
+    comm->allreduceMax (&ms, 1);
+    if (ranges) print_info ("Input: %s, %zu points; each of %d ranks read its byte range, in %.0f ms\n", file.c_str (), total, ranks.size (), ms);
+    else print_info ("Input over %d ranks in %.0f ms\n", ranks.size (), ms);
   }
   const bool radius_only = radius > 0.0 && !k_given;
   ranks.together ([&] {
@@ -183,6 +193,8 @@ run (int argc, char** argv, pcl_multigpu_examples::ToolRanks& ranks)
   args.addInt ("-k", k, 1, 1 << 20);
   args.addReal ("-r", radius, 0.0, false);
   args.addString ("--devices", devices);
+  std::string mpi_read = "ranges";
+  args.addString ("--mpi-read", mpi_read, pcl_multigpu_examples::checkMpiRead);
   args.addInt ("--demo", demo_n, 1, 100000000);
   args.addSwitch ("--compare", compare);
   bool go = false;
@@ -197,7 +209,7 @@ run (int argc, char** argv, pcl_multigpu_examples::ToolRanks& ranks)
   const bool k_given = args.given ("-k");
   print_info ("pcl_mg_knn: exact kNN on the pcl_multigpu device pool. For more information, use: %s -h\n", argv[0]);
   if (ranks.distributed ()) {
-    return runRanks (ranks, demo_n > 0 ? std::string () : args.positional ()[0], demo_n, k, k_given, radius, pool);
+    return runRanks (ranks, demo_n > 0 ? std::string () : args.positional ()[0], demo_n, k, k_given, radius, pool, mpi_read);
   }
 
   pcl::PointCloud<pcl::PointXYZ>::Ptr cloud (new pcl::PointCloud<pcl::PointXYZ>);

@@ -54,16 +54,17 @@ helpText (const std::string& prog)
          "  --devices SPEC    cpu, cpu:N, cuda, cuda:0,1, cuda:0xN\n"
          "  --demo N          no input file: the built-in synthetic scan of N points, 1 <= N <= 100000000\n"
          "  -h, --help        this help\n\n"
-         "Under mpirun (-np R): rank 0 reads the input and gives each rank an equal share; the normals and\n"
+         "Under mpirun (-np R): each rank takes an equal share of the input; the normals and\n"
          "their orientation are those of one process, bit for bit; rank 0 writes the output. Give -k there:\n"
-         "-radius alone sums its neighbours in one grid's order, which ranks do not share.\n" +
+         "-radius alone sums its neighbours in one grid's order, which ranks do not share. Each rank reads its\n"
+         "share of a binary PCD itself (--mpi-read rank0: rank 0 reads every input and sends the shares).\n" +
          ex::helpFooter ();
 }
 
 /** \brief Under mpirun: each rank its share, the normals (and orientation) across the ranks, rank 0 writes. */
 int
 runRanks (const ex::ToolRanks& ranks, const std::string& in_file, const std::string& out_file, int demo_n, int k, bool orient, int ko,
-          bool crease, bool have_vp, const float vp[3], const mg::DevicePool::Ptr& pool)
+          bool crease, bool have_vp, const float vp[3], const mg::DevicePool::Ptr& pool, const std::string& mpi_read)
 {
   const mg::Communicator::Ptr& comm = ranks.comm ();
   pcl::PointCloud<pcl::PointXYZ>::Ptr share (new pcl::PointCloud<pcl::PointXYZ>);
@@ -76,15 +77,23 @@ runRanks (const ex::ToolRanks& ranks, const std::string& in_file, const std::str
     total = all->size ();
     print_info ("Input: built-in synthetic scan, %zu points (seed 42), over %d ranks\n", total, ranks.size ());
   } else {
-    share = ranks.readAndScatter (
+    TicToc read_time;
+    read_time.tic ();
+    bool ranges = false;
+    share = ranks.readShare (
+      in_file,
       [&] {
         ex::Stage reading ("reading " + in_file);
         const ex::InputCloud in = ex::loadCloud (in_file);
-        reading.end (ex::formatted ("Input: %s, %zu points (%zu finite); sent to %d ranks", in.path.c_str (), in.all->size (),
-                                    in.finite->size (), ranks.size ()));
+        reading.end (ex::formatted ("Input: %s, %zu points (%zu finite), loaded in %.0f ms; sent to %d ranks", in.path.c_str (), in.all->size (),
+                                    in.finite->size (), reading.milliseconds (), ranks.size ()));
         return in.all;
       },
-      total);
+      total, mpi_read != "rank0", ranges);
+    double ms = read_time.toc ();
+    comm->allreduceMax (&ms, 1);
+    if (ranges) print_info ("Input: %s, %zu points; each of %d ranks read its byte range, in %.0f ms\n", in_file.c_str (), total, ranks.size (), ms);
+    else print_info ("Input over %d ranks in %.0f ms\n", ranks.size (), ms);
   }
   ranks.together ([&] {
     ex::checkListsFit ("-k", share->size (), std::max (k, orient ? ko + 1 : 0)); // each rank holds its share's rows
@@ -165,6 +174,8 @@ run (int argc, char** argv, ex::ToolRanks& ranks)
   args.addString ("--viewpoint", viewpoint, ex::checkTriple);
   args.addSwitch ("--orient", orient);
   args.addSwitch ("--crease", crease);
+  std::string mpi_read = "ranges";
+  args.addString ("--mpi-read", mpi_read, ex::checkMpiRead);
   bool go = false;
   float vp[3] = {0.f, 0.f, 0.f};
   mg::DevicePool::Ptr pool;
@@ -191,7 +202,7 @@ run (int argc, char** argv, ex::ToolRanks& ranks)
   print_info ("pcl_mg_normals: normals on the pcl_multigpu device pool. For more information, use: %s -h\n", argv[0]);
   if (ranks.distributed ())
     return runRanks (ranks, demo ? std::string () : args.positional ()[0], out_file, demo ? demo_n : 0, k, orient, ko, crease, !viewpoint.empty (),
-                     vp, pool);
+                     vp, pool, mpi_read);
 
   pcl::PointCloud<pcl::PointXYZ>::Ptr cloud (new pcl::PointCloud<pcl::PointXYZ>);
   if (demo) {

@@ -151,9 +151,11 @@ readAll (const std::string& path)
 }
 
 /** \brief A PCD file's header and data, checked: the header is well formed, the data holds exactly the
- *  points it claims, and every ASCII token is a number. Throws ToolError naming the file. */
+ *  points it claims, and every ASCII token is a number. Throws ToolError naming the file. file_size > 0:
+ *  `bytes` is only the file's beginning (through its header) and file_size its length, for a binary
+ *  PCD whose data is read elsewhere (readPcdShare). */
 inline void
-checkPcd (const std::string& path, const std::string& bytes)
+checkPcd (const std::string& path, const std::string& bytes, std::uint64_t file_size = 0)
 {
   std::size_t pos = 0;
   std::vector<std::string> fields, sizes, types, counts;
@@ -244,7 +246,7 @@ checkPcd (const std::string& path, const std::string& bytes)
       throw ToolError (path + ": the header claims " + std::to_string (points) + " points, the file holds " + std::to_string (lines));
   } else if (data == "binary") {
     // Compared by division: points x point_bytes may not fit 64 bits in a hostile header.
-    const std::uint64_t have = bytes.size () - pos;
+    const std::uint64_t have = (file_size ? file_size : bytes.size ()) - pos;
     if (have / point_bytes < points)
       throw ToolError (path + ": the header claims " + std::to_string (points) + " points, the file holds " + std::to_string (have / point_bytes) +
                        " (truncated)");
@@ -695,6 +697,74 @@ loadCloud (const std::string& path)
     }
   }
   return in;
+}
+
+/** \brief Points [begin, end) of n of a binary PCD, read from their own byte range (a share of the file:
+ *  each rank of a job reads its own, issue 29), checked as loadCloud() checks the file's header and length;
+ *  total gets the file's points. False (nothing read) when the file is not a binary PCD: the caller reads
+ *  it whole. Throws ToolError as loadCloud() does. */
+inline bool
+readPcdShare (const std::string& path, std::uint64_t rank, std::uint64_t ranks, pcl::PointCloud<pcl::PointXYZ>& out, std::size_t& total)
+{
+  checkInputPath (path);
+  if (extensionOf (path) != ".pcd") return false;
+  struct stat st;
+  if (stat (path.c_str (), &st) != 0) throw ToolError ("cannot read " + path + ": " + std::strerror (errno));
+  const std::uint64_t size = static_cast<std::uint64_t> (st.st_size);
+  const int fd = open (path.c_str (), O_RDONLY);
+  if (fd < 0) throw ToolError ("cannot read " + path + ": " + std::strerror (errno));
+  struct Closer
+  {
+    int fd;
+    ~Closer () { close (fd); }
+  } closer{fd};
+  auto readAt = [&] (char* to, std::uint64_t bytes, std::uint64_t at) {
+    for (std::uint64_t done = 0; done < bytes;) {
+      const ssize_t r = pread (fd, to + done, static_cast<std::size_t> (std::min<std::uint64_t> (bytes - done, std::uint64_t (1) << 30)),
+                               static_cast<off_t> (at + done));
+      if (r < 0 && errno == EINTR) continue;
+      if (r <= 0) throw ToolError ("cannot read " + path + ": " + (r < 0 ? std::strerror (errno) : "the file is shorter than its header says"));
+      done += static_cast<std::uint64_t> (r);
+    }
+  };
+  // The header: the lines up to DATA, within the file's first MB (a longer header: read whole).
+  std::string head (static_cast<std::size_t> (std::min<std::uint64_t> (size, std::uint64_t (1) << 20)), '\0');
+  readAt (&head[0], head.size (), 0);
+  const std::size_t data_line = head.find ("\nDATA ");
+  if (data_line == std::string::npos || head.find ('\n', data_line + 1) == std::string::npos) return false;
+  const std::size_t data_at = head.find ('\n', data_line + 1) + 1;
+  if (detail::lower (detail::splitWords (head.substr (data_line + 1, data_at - data_line - 2)).back ()) != "binary") return false;
+  head.resize (data_at);
+  detail::checkPcd (path, head, size);
+  pcl::PCLPointCloud2 blob;
+  Eigen::Vector4f origin;
+  Eigen::Quaternionf orientation;
+  int version = 0, type = 0;
+  unsigned int data_idx = 0;
+  {
+    detail::QuietPcl quiet;
+    if (pcl::PCDReader ().readHeader (path, blob, origin, orientation, version, type, data_idx) < 0 || type != 1 || data_idx != data_at)
+      throw ToolError (path + ": PCL's PCD reader refused the header (malformed)");
+  }
+  const pcl::PCLPointField *fx = fieldNamed (blob, "x"), *fy = fieldNamed (blob, "y"), *fz = fieldNamed (blob, "z");
+  if (!fx || !fy || !fz) throw ToolError (path + ": the cloud has no x, y, z fields");
+  const std::uint64_t n = static_cast<std::uint64_t> (blob.width) * blob.height;
+  if (n == 0) throw ToolError (path + ": the file has no points");
+  if (n > static_cast<std::uint64_t> (std::numeric_limits<int>::max ())) throw ToolError (path + ": more than 2^31 points");
+  total = static_cast<std::size_t> (n);
+  const std::uint64_t b = n * rank / ranks, e = n * (rank + 1) / ranks;
+  blob.width = static_cast<std::uint32_t> (e - b);
+  blob.height = 1;
+  blob.data.resize (static_cast<std::size_t> ((e - b) * blob.point_step));
+  if (e > b) readAt (reinterpret_cast<char*> (blob.data.data ()), (e - b) * blob.point_step, data_at + b * blob.point_step);
+  out.resize (static_cast<std::size_t> (e - b));
+  for (std::int64_t i = 0; i < static_cast<std::int64_t> (e - b); ++i) {
+    pcl::PointXYZ& p = out[static_cast<std::size_t> (i)];
+    p.x = static_cast<float> (fieldValue (blob, static_cast<std::size_t> (i), *fx));
+    p.y = static_cast<float> (fieldValue (blob, static_cast<std::size_t> (i), *fy));
+    p.z = static_cast<float> (fieldValue (blob, static_cast<std::size_t> (i), *fz));
+  }
+  return true;
 }
 
 // ---------------------------------------------------------------------------------------------------

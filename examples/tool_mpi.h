@@ -6,8 +6,10 @@
  *    (Open MPI's OMPI_COMM_WORLD_SIZE, or PMI / PMIx's variables): a tool run by itself never touches MPI.
  *  - Rank 0 alone writes to stdout: the other ranks' stdout goes to /dev/null from the start (before the
  *    flags are parsed, so that -h and the stage lines appear once). Every rank keeps its stderr.
- *  - The input: rank 0 reads the file and scatters equal contiguous shares of its points (the choice and
- *    its measurement are in bench/RESULTS.md); --demo inputs are made on every rank, which keeps its share.
+ *  - The input: equal contiguous shares of its points, in the file's order. A binary PCD is read by every
+ *    rank from its own byte range; any other file by rank 0, which scatters the shares (readShare; the
+ *    choice and its measurement are in bench/RESULTS.md). --demo inputs are made on every rank, which keeps
+ *    its share.
  *  - Errors: the steps that every rank takes on its own (the flags, the devices, rank 0's reading) run in
  *    together(): when one fails, the lowest failing rank tells why in one line and every rank exits 1.
  *    An error inside the collective work is told with its rank and ends the job (MPI_Abort), so that no
@@ -16,6 +18,7 @@
  *    is in: an output is complete or absent, never half-written. */
 #pragma once
 
+#include <cmath>
 #include <cstdint>
 #include <cstdio>
 #include <cstdlib>
@@ -30,6 +33,7 @@
 #include "pcl_multigpu/config.h"
 #include "pcl_multigpu/runtime/comm.h"
 #include "tool_common.h"
+#include "tool_io.h"
 #if PCL_MULTIGPU_WITH_MPI
 #include "pcl_multigpu/runtime/comm_mpi.h"
 #endif
@@ -156,12 +160,57 @@ public:
     return mine;
   }
 
+  /** \brief Collective: this rank's share of the input file. A binary PCD is read by every rank from its
+   *  own byte range (readPcdShare: no rank holds the whole file, nothing is sent; bench/RESULTS.md has the
+   *  measurement), when every rank can; any other file, or one some rank cannot read (a folder that only
+   *  rank 0 sees), is read by rank 0 and scattered (readAndScatter with `load`), which also reports a bad
+   *  file. by_ranges false: always rank 0. `ranges` tells which way it went. */
+  template <typename Load>
+  pcl::PointCloud<pcl::PointXYZ>::Ptr
+  readShare (const std::string& path, const Load& load, std::size_t& total, bool by_ranges, bool& ranges) const
+  {
+    pcl::PointCloud<pcl::PointXYZ>::Ptr mine (new pcl::PointCloud<pcl::PointXYZ>);
+    std::uint64_t read = 0, n = 0;
+    if (by_ranges) {
+      try {
+        std::size_t t = 0;
+        read = readPcdShare (path, static_cast<std::uint64_t> (rank ()), static_cast<std::uint64_t> (size ()), *mine, t) ? 1 : 0;
+        n = t;
+      } catch (...) {
+        read = 0;
+      }
+    }
+    std::uint64_t agree[2] = {read, n};
+    comm_->allreduceSum (agree, 2);
+    ranges = agree[0] == static_cast<std::uint64_t> (size ()) && agree[1] == n * static_cast<std::uint64_t> (size ());
+    if (!ranges) {
+      mine.reset ();
+      return readAndScatter (load, total);
+    }
+    total = static_cast<std::size_t> (n);
+    std::uint64_t finite = 0;
+    for (const pcl::PointXYZ& p : *mine) finite += std::isfinite (p.x) && std::isfinite (p.y) && std::isfinite (p.z);
+    comm_->allreduceSum (&finite, 1);
+    together ([&] {
+      if (finite == 0 && rank () == 0)
+        throw ToolError (path + ": no point of the " + std::to_string (n) + " has finite x, y, z (all NaN or infinite)");
+    });
+    return mine;
+  }
+
 private:
 #if PCL_MULTIGPU_WITH_MPI
   std::unique_ptr<pcl::multigpu::MpiSession> session_;
 #endif
   pcl::multigpu::Communicator::Ptr comm_;
 };
+
+/** \brief --mpi-read's values: ranges (each rank reads its byte range of a binary PCD) or rank0. */
+inline std::string
+checkMpiRead (const std::string& v)
+{
+  return v == "ranges" || v == "rank0" ? "" : "wants ranges or rank0, got '" + v + "'";
+}
 
 /** \brief splitmix64's finaliser. */
 inline std::uint64_t

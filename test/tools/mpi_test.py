@@ -4,12 +4,14 @@
 1. pcl_mg_knn on a generated binary PCD (with NaN points and duplicates) and on --demo, alone and under
    mpiexec -np 2 and 3: exit 0, and the same rows digest as the run alone (kNN, kNN capped by -r, radius
    search); stdout's stage lines appear once (rank 0 alone writes stdout).
-2. Errors every rank meets alike (a missing input that rank 0 reads, a bad flag): exit non-zero, exactly one
-   "pcl_mg_knn:" line on stderr, naming no rank.
+2. Errors every rank meets alike (a missing input that rank 0 reads, a bad flag, a truncated binary PCD, one
+   whose points are all NaN): exit non-zero, exactly one "pcl_mg_knn:" line on stderr, naming no rank.
 3. An error on one rank only, before the collective work (rank 1 of an MPMD job asks for CUDA): exit
    non-zero, one line, naming rank 1.
 4. An error on one rank inside the collective work (rank 1 under a small address-space limit runs out of
    memory): the job ends (no hang: the timeout), exit non-zero, the failing rank's line names it.
+   The PCD is read by every rank from its byte range; --mpi-read rank0, and an ASCII copy (read by rank 0
+   and scattered), give the same digest.
 5. pcl_mg_normals on the same PCD and on --demo, plain and --orient (with --crease, with --viewpoint),
    alone and under mpiexec -np 2 and 3: exit 0 and an output file equal to the run alone's, byte for byte;
    -radius under mpirun is one clear line; an output that cannot be written leaves no file behind.
@@ -117,9 +119,26 @@ def main():
     pcd = os.path.join(work, "scan.pcd")
     write_pcd(pcd, 60000)
 
+    ascii = os.path.join(work, "scan_ascii.pcd")
+    with open(pcd, "rb") as f:
+        raw = f.read()
+    at = raw.index(b"DATA binary\n") + len(b"DATA binary\n")
+    vals = struct.unpack("<%df" % ((len(raw) - at) // 4), raw[at:])
+    with open(ascii, "w") as f:
+        f.write(raw[:at].decode().replace("DATA binary", "DATA ascii"))
+        for i in range(0, len(vals), 3):
+            f.write("%r %r %r\n" % vals[i:i + 3])
+    truncated = os.path.join(work, "truncated.pcd")
+    with open(truncated, "wb") as f:
+        f.write(raw[:at + 12 * 1000 + 5])
+    all_nan = os.path.join(work, "nan.pcd")
+    with open(all_nan, "wb") as f:
+        f.write(raw[:at].replace(b"WIDTH 60000", b"WIDTH 10").replace(b"POINTS 60000", b"POINTS 10") + struct.pack("<f", float("nan")) * 30)
+
     # 1. The same rows over 1, 2 and 3 ranks.
     for name, args in [("pcd kNN k=10", [pcd, "-k", "10"]), ("pcd kNN k=40 capped", [pcd, "-k", "40", "-r", "0.08"]),
-                       ("pcd radius", [pcd, "-r", "0.05"]), ("demo kNN k=16", ["--demo", "150000"])]:
+                       ("pcd radius", [pcd, "-r", "0.05"]), ("demo kNN k=16", ["--demo", "150000"]),
+                       ("pcd kNN k=10, rank 0 reads", [pcd, "-k", "10", "--mpi-read", "rank0"]), ("ascii pcd kNN k=10", [ascii, "-k", "10"])]:
         rc, out, err = run([knn] + args)
         want = digest(out)
         if rc != 0 or not want:
@@ -140,10 +159,11 @@ def main():
 
     # 2. Errors every rank meets alike: one line, no rank named.
     for name, args in [("missing input", [os.path.join(work, "none.pcd")]), ("bad flag", ["--demo", "1000", "-k", "0"]),
-                       ("--compare under mpirun", ["--demo", "1000", "--compare"])]:
+                       ("--compare under mpirun", ["--demo", "1000", "--compare"]), ("truncated binary pcd", [truncated]),
+                       ("all-NaN binary pcd", [all_nan]), ("bad --mpi-read", [pcd, "--mpi-read", "all"])]:
         rc, out, err = run(mpi(3, [knn] + args))
         lines = tool_lines(err)
-        if rc in (0, None) or len(lines) != 1 or "rank" in lines[0]:
+        if rc in (0, None) or len(lines) != 1 or re.search(r"rank \d+ of", lines[0]):
             fail(name, "exit %s, %d tool lines" % (rc, len(lines)), err)
         else:
             ok(name, lines[0])

@@ -96,7 +96,8 @@ set (ENGINE_SOURCES
   pcl_multigpu/segmentation/deeper_level.cpp
   pcl_multigpu/segmentation/merge_step.cpp
   pcl_multigpu/icp/icp_engine.cpp
-  pcl_multigpu/icp/icp_cpu.cpp)
+  pcl_multigpu/icp/icp_cpu.cpp
+  pcl_multigpu/icp/partitioned_icp.cpp)
 if (PCL_MULTIGPU_WITH_MPI)
   list (APPEND ENGINE_SOURCES pcl_multigpu/runtime/comm_mpi.cpp)
 endif ()

@@ -1,11 +1,13 @@
 // DistributedKdSearch (the PCL-facing distributed search, issue 29) on in-process ranks of every backend:
 // each rank's rows equal MultiGpuKdSearch's on the whole cloud, resident and streamed; collective errors.
 // The normals and their orientation over partitions: each rank's equal one process's on the whole cloud.
+// The partitioned ICP: IcpEngine's pairs, and the same pose bits for every rank count.
 // test_mpi_search runs the same cases on MPI ranks.
 #include <gtest/gtest.h>
 
 #include <thread>
 
+#include "distributed_icp_cases.h"
 #include "distributed_normals_cases.h"
 #include "distributed_search_cases.h"
 #include "test_common.h"
@@ -65,6 +67,18 @@ TEST_P (DistributedSearch, NormalsAndOrientationEqualOneProcesssOverTheWholeClou
     mg::PartitionOptions o;
     if (streamed) o.device_memory = 6000 * 64 / 4;
     const std::vector<std::string> errors = onThreadRanks (ranks, GetParam (), o, distributedNormalsMismatch);
+    for (int r = 0; r < ranks; ++r)
+      EXPECT_EQ (errors[static_cast<std::size_t> (r)], "") << GetParam () << ", rank " << r << " of " << ranks << (streamed ? ", streamed" : "");
+  }
+}
+
+TEST_P (DistributedSearch, IcpStepsEqualOneRanksBitForBitAndIcpEnginesPairs)
+{
+  for (const int ranks : {1, 2, 3}) {
+    const bool streamed = ranks == 2;
+    mg::PartitionOptions o;
+    if (streamed) o.device_memory = 6000 * 64 / 4;
+    const std::vector<std::string> errors = onThreadRanks (ranks, GetParam (), o, distributedIcpMismatch);
     for (int r = 0; r < ranks; ++r)
       EXPECT_EQ (errors[static_cast<std::size_t> (r)], "") << GetParam () << ", rank " << r << " of " << ranks << (streamed ? ", streamed" : "");
   }

@@ -1,9 +1,11 @@
 // DistributedKdSearch on MPI ranks (ctest test_mpi_search_np1..4, label mpi): each rank's rows equal
 // MultiGpuKdSearch's on the whole cloud, resident and streamed (distributed_search_cases.h); the normals
-// and their orientation over partitions equal one process's (distributed_normals_cases.h). Each rank
+// and their orientation over partitions equal one process's (distributed_normals_cases.h); the partitioned
+// ICP gives one rank's pose bits (distributed_icp_cases.h). Each rank
 // uses the default pool (PCL_MULTIGPU_DEVICES, else its GPUs, else the CPU).
 #include <gtest/gtest.h>
 
+#include "distributed_icp_cases.h"
 #include "distributed_normals_cases.h"
 #include "distributed_search_cases.h"
 #include "mpi_main.h"
@@ -31,6 +33,12 @@ TEST (MpiDistributedSearch, NormalsAndOrientationEqualOneProcesssOverTheWholeClo
     EXPECT_EQ (distributedNormalsMismatch (comm, nullptr, o), "") << "rank " << comm->rank () << " of " << comm->size ()
                                                                   << (streamed ? ", streamed" : "");
   }
+}
+
+TEST (MpiDistributedSearch, IcpStepsEqualOneRanksBitForBitAndIcpEnginesPairs)
+{
+  const mg::Communicator::Ptr comm = mg::mpiCommunicator ();
+  EXPECT_EQ (distributedIcpMismatch (comm, nullptr, mg::PartitionOptions ()), "") << "rank " << comm->rank () << " of " << comm->size ();
 }
 
 int

@@ -84,11 +84,15 @@ rotationOf (const double w[3], double R[9])
   R[8] = c + k[2] * k[2] * C;
 }
 
+} // namespace
+
+namespace detail {
+
 /** \brief Rigid inverse. */
 void
-inverse (const double T[16], double I[16])
+icpInverse (const double T[16], double I[16])
 {
-  identity (I);
+  for (int i = 0; i < 16; ++i) I[i] = (i % 5 == 0) ? 1.0 : 0.0;
   for (int i = 0; i < 3; ++i)
     for (int j = 0; j < 3; ++j) I[4 * i + j] = T[4 * j + i];
   for (int i = 0; i < 3; ++i) I[4 * i + 3] = -(I[4 * i] * T[3] + I[4 * i + 1] * T[7] + I[4 * i + 2] * T[11]);
@@ -96,26 +100,26 @@ inverse (const double T[16], double I[16])
 
 /** \brief T in the frame recentred on c (both clouds minus c): translate(-c) T translate(c). */
 void
-toShifted (const double T[16], const double c[3], double S[16])
+icpToShifted (const double T[16], const double c[3], double S[16])
 {
   std::memcpy (S, T, 16 * sizeof (double));
   for (int i = 0; i < 3; ++i) S[4 * i + 3] = T[4 * i + 3] + T[4 * i] * c[0] + T[4 * i + 1] * c[1] + T[4 * i + 2] * c[2] - c[i];
 }
 
 void
-toOriginal (const double S[16], const double c[3], double T[16])
+icpToOriginal (const double S[16], const double c[3], double T[16])
 {
   std::memcpy (T, S, 16 * sizeof (double));
   for (int i = 0; i < 3; ++i) T[4 * i + 3] = S[4 * i + 3] + c[i] - (S[4 * i] * c[0] + S[4 * i + 1] * c[1] + S[4 * i + 2] * c[2]);
 }
 
 void
-toFloat3x4 (const double M[16], float out[12])
+icpToFloat3x4 (const double M[16], float out[12])
 {
   for (int i = 0; i < 12; ++i) out[i] = static_cast<float> (M[i]);
 }
 
-} // namespace
+} // namespace detail
 
 void
 icpCompose (const double A[16], const double B[16], double C[16])
@@ -280,11 +284,11 @@ IcpEngine::step (const double T[16], double max_distance, IcpMode mode, bool pla
   if (ns == 0 || nt == 0) return out;
   if (plane) ensureNormals ();
   double S[16], Si[16];
-  toShifted (T, centre_, S);
-  inverse (S, Si);
+  detail::icpToShifted (T, centre_, S);
+  detail::icpInverse (S, Si);
   IcpArgs a;
-  toFloat3x4 (S, a.T);
-  toFloat3x4 (Si, a.Ti);
+  detail::icpToFloat3x4 (S, a.T);
+  detail::icpToFloat3x4 (Si, a.Ti);
   const double md2 = max_distance * max_distance;
   a.max_d2 = md2 >= std::numeric_limits<float>::max () ? INFINITY : static_cast<float> (md2);
   a.cap2 = std::isinf (a.max_d2) ? INFINITY : std::nextafter (a.max_d2, INFINITY);
@@ -356,7 +360,7 @@ IcpEngine::step (const double T[16], double max_distance, IcpMode mode, bool pla
   out.mse = total[0] > 0 ? total[1] / total[0] : std::numeric_limits<double>::max ();
   double dS[16];
   out.solved = plane ? icpSolvePointToPlane (total, dS) : icpSolvePointToPoint (total, dS);
-  if (out.solved) toOriginal (dS, centre_, out.delta);
+  if (out.solved) detail::icpToOriginal (dS, centre_, out.delta);
   out.ms = detail::nowMs () - t0;
   return out;
 }

@@ -88,6 +88,17 @@ private:
   double centre_[3] = {0, 0, 0};
 };
 
+namespace detail {
+/** \brief Rigid inverse (4x4 row-major). */
+void icpInverse (const double T[16], double I[16]);
+/** \brief T in the frame recentred on c (both clouds minus c): translate(-c) T translate(c). */
+void icpToShifted (const double T[16], const double c[3], double S[16]);
+/** \brief The inverse of icpToShifted. */
+void icpToOriginal (const double S[16], const double c[3], double T[16]);
+/** \brief The top 3x4 of M as floats (IcpArgs::T). */
+void icpToFloat3x4 (const double M[16], float out[12]);
+} // namespace detail
+
 /** \brief C = A B (4x4 row-major; C may alias A or B). */
 void icpCompose (const double A[16], const double B[16], double C[16]);
 

@@ -15,6 +15,7 @@
 #include <vector>
 
 #include "distributed_search_cases.h"
+#include "pcl/multigpu/icp.h"
 #include "pcl_multigpu/icp/icp_engine.h"
 #include "pcl_multigpu/icp/partitioned_icp.h"
 
@@ -107,6 +108,41 @@ distributedIcpMismatch (const pcl::multigpu::Communicator::Ptr& comm, const pcl:
       mg::icpCompose (o.delta, To, To);
       mg::icpCompose (d.delta, Td, Td);
     }
+  }
+  // The PCL class with a communicator: each rank its shares, align() collective; the same final
+  // transformation bits as with one rank's communicator over the whole clouds, near the class's own.
+  auto cloudOf = [] (const std::vector<float>& p, std::size_t b, std::size_t e) {
+    XyzCloud::Ptr c (new XyzCloud);
+    for (std::size_t i = b; i < e; ++i) c->push_back (pcl::PointXYZ (p[3 * i], p[3 * i + 1], p[3 * i + 2]));
+    return c;
+  };
+  auto align = [&] (const mg::Communicator::Ptr& with, const mg::DevicePool::Ptr& on, XyzCloud::Ptr src, XyzCloud::Ptr tgt, int& iterations) {
+    mg::MultiGpuIcp<pcl::PointXYZ, pcl::PointXYZ, double> icp;
+    icp.setDevicePool (on);
+    if (with) icp.setCommunicator (with);
+    icp.setInputSource (src);
+    icp.setInputTarget (tgt);
+    icp.setMaxCorrespondenceDistance (0.3);
+    icp.setMaximumIterations (6);
+    icp.setUseReciprocalCorrespondences (true);
+    XyzCloud out;
+    icp.align (out);
+    iterations = icp.iterations ();
+    return Eigen::Matrix4d (icp.getFinalTransformation ());
+  };
+  int it_single = 0, it_one = 0, it_dist = 0;
+  const Eigen::Matrix4d single = align (nullptr, mg::DevicePool::create ("cpu"), cloudOf (sp, 0, nsrc), cloudOf (tp, 0, nt), it_single);
+  const Eigen::Matrix4d one = align (mg::selfCommunicator (), mg::DevicePool::create ("cpu"), cloudOf (sp, 0, nsrc), cloudOf (tp, 0, nt), it_one);
+  const Eigen::Matrix4d dist = align (comm, pool, cloudOf (sp, sb, se), cloudOf (tp, tb, te), it_dist);
+  if (std::memcmp (one.data (), dist.data (), sizeof (double) * 16) != 0 || it_one != it_dist) {
+    err << "MultiGpuIcp across ranks: the final transformation differs from one rank's in its bits (" << it_dist << " and " << it_one
+        << " iterations)";
+    return err.str ();
+  }
+  if (!((dist - single).cwiseAbs ().maxCoeff () < 1e-9) || it_dist != it_single) {
+    err << "MultiGpuIcp across ranks: " << (dist - single).cwiseAbs ().maxCoeff () << " from the one-process class's transformation, " << it_dist
+        << " iterations against " << it_single;
+    return err.str ();
   }
   return "";
 }

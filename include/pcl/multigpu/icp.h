@@ -10,9 +10,13 @@
 #include <Eigen/SVD>
 #include <functional>
 #include <limits>
+#include <memory>
 
 #include "pcl/multigpu/correspondence_estimation.h"
 #include "pcl_multigpu/icp/icp_engine.h"
+#include "pcl_multigpu/icp/partitioned_icp.h"
+#include "pcl_multigpu/runtime/comm.h"
+#include "pcl_multigpu/runtime/error.h"
 
 namespace pcl {
 namespace multigpu {
@@ -113,7 +117,13 @@ private:
  *
  *  getFitnessScore() of pcl::Registration is not virtual: getFitnessScoreFast() gives the same number
  *  (mean squared distance of the source, under the final transformation, to its nearest target point,
- *  over the pairs within max_range) from one batched query. */
+ *  over the pairs within max_range) from one batched query.
+ *
+ *  Across ranks (issue 29), opt in with setCommunicator(): each rank then gives its share of the source
+ *  and of the target, align() is collective, and the loop runs on a PartitionedIcpEngine (icp/partitioned_icp.h):
+ *  the same pairs as one process, sums exact in 128-bit fixed point, so every rank gets the same final
+ *  transformation, bit for bit whatever the number of ranks (and within about 1e-9 of this class's own
+ *  in one process). The device loop's configuration only (no rejectors, no user-set estimation). */
 template <typename PointSource, typename PointTarget, typename Scalar = float>
 class MultiGpuIcp : public pcl::IterativeClosestPoint<PointSource, PointTarget, Scalar>
 {
@@ -210,11 +220,27 @@ public:
     return count ? sum / static_cast<double> (count) : std::numeric_limits<double>::max ();
   }
 
+  /** \brief Run align() across the ranks of comm (see the class comment; null: this process alone, the
+   *  default). Every rank gives its share of the source and of the target and calls align(). */
+  void
+  setCommunicator (Communicator::Ptr comm)
+  {
+    comm_ = std::move (comm);
+    partitioned_.reset ();
+  }
+  Communicator::Ptr getCommunicator () const { return comm_; }
+
   /** \brief Minimise point-to-plane instead of point-to-point distances (device loop only). */
   void setUsePointToPlane (bool on) { point_to_plane_ = on; }
   bool getUsePointToPlane () const { return point_to_plane_; }
   /** \brief Neighbours for the target normals when PointTarget has none (default 16). */
-  void setNormalK (int k) { engine_.setNormalK (k); }
+  void
+  setNormalK (int k)
+  {
+    normal_k_ = k;
+    engine_.setNormalK (k);
+    if (partitioned_) partitioned_->setNormalK (k);
+  }
   /** \brief Called after each iteration of the device loop with (iterations done, the maximum), on the
    *  calling thread (a tool's progress bar; none by default). It may stop before the maximum: converged. */
   void setIterationCallback (std::function<void (int, int)> callback) { iteration_callback_ = std::move (callback); }
@@ -244,6 +270,11 @@ protected:
     iteration_search_ms_.clear ();
     const bool ours = this->correspondence_estimation_ == ce_ && this->correspondence_rejectors_.empty () &&
                       std::dynamic_pointer_cast<TransformationEstimationDouble<PointSource, PointTarget, Scalar>> (this->transformation_estimation_);
+    if (!ours && comm_) {
+      PCL_ERROR ("[pcl::%s::computeTransformation] across ranks, correspondence rejectors and user-set estimations are not offered.\n",
+                 this->getClassName ().c_str ());
+      throw InvalidArgument ("pcl_multigpu: MultiGpuIcp across ranks runs the device loop only (no rejectors, no user-set estimation)");
+    }
     if (!ours) {
       auto tree = std::dynamic_pointer_cast<MultiGpuKdSearch<PointTarget>> (this->tree_);
       if (tree && tree->getInputCloud () != this->target_) {
@@ -254,6 +285,13 @@ protected:
       return;
     }
     used_device_loop_ = true;
+    if (comm_) {
+      if (!partitioned_) {
+        partitioned_ = std::make_unique<PartitionedIcpEngine> (pool_, comm_);
+        partitioned_->setNormalK (normal_k_);
+      }
+      engine_has_target_ = false; // every align() gives the partitioned engine its target, on every rank alike
+    }
     if (engine_.getDevicePool () != (pool_ ? pool_ : defaultDevicePool ())) {
       engine_.setDevicePool (pool_);
       engine_has_target_ = false;
@@ -265,8 +303,12 @@ protected:
         for (std::size_t i = 0; i < this->target_->size (); ++i)
           for (int a = 0; a < 3; ++a) normals[3 * i + a] = (*this->target_)[i].normal[a];
       }
-      engine_.setTarget (reinterpret_cast<const float*> (this->target_->data ()), this->target_->size (), sizeof (PointTarget),
-                         normals.empty () ? nullptr : normals.data (), 3 * sizeof (float));
+      if (comm_)
+        partitioned_->setTarget (reinterpret_cast<const float*> (this->target_->data ()), this->target_->size (), sizeof (PointTarget),
+                                 normals.empty () ? nullptr : normals.data (), 3 * sizeof (float));
+      else
+        engine_.setTarget (reinterpret_cast<const float*> (this->target_->data ()), this->target_->size (), sizeof (PointTarget),
+                           normals.empty () ? nullptr : normals.data (), 3 * sizeof (float));
       engine_target_ = this->target_.get ();
       engine_target_size_ = this->target_->size ();
       engine_has_target_ = true;
@@ -276,7 +318,8 @@ protected:
     std::vector<float> src (3 * idx.size ());
     for (std::size_t t = 0; t < idx.size (); ++t)
       for (int a = 0; a < 3; ++a) src[3 * t + a] = (*this->input_)[static_cast<std::size_t> (idx[t])].data[a];
-    engine_.setSource (src.data (), idx.size (), 3 * sizeof (float));
+    if (comm_) partitioned_->setSource (src.data (), idx.size (), 3 * sizeof (float));
+    else engine_.setSource (src.data (), idx.size (), 3 * sizeof (float));
 
     this->nr_iterations_ = 0;
     this->converged_ = false;
@@ -294,7 +337,8 @@ protected:
       for (int j = 0; j < 4; ++j) T[4 * i + j] = static_cast<double> (guess (i, j));
     do {
       this->previous_transformation_ = this->transformation_;
-      const IcpStep st = engine_.step (T, this->corr_dist_threshold_, mode, point_to_plane_);
+      const IcpStep st = comm_ ? partitioned_->step (T, this->corr_dist_threshold_, mode, point_to_plane_)
+                               : engine_.step (T, this->corr_dist_threshold_, mode, point_to_plane_);
       iteration_ms_.push_back (st.ms);
       iteration_search_ms_.push_back (st.search_ms);
       last_pairs_ = st.pairs;
@@ -324,6 +368,9 @@ protected:
   typename MultiGpuCorrespondenceEstimation<PointSource, PointTarget, Scalar>::Ptr ce_;
   DevicePool::Ptr pool_;
   IcpEngine engine_;
+  Communicator::Ptr comm_;                          ///< set: align() across its ranks
+  std::unique_ptr<PartitionedIcpEngine> partitioned_; ///< the loop's engine across ranks
+  int normal_k_ = 16;
   const void* engine_target_ = nullptr;
   std::size_t engine_target_size_ = 0;
   bool engine_has_target_ = false;

@@ -7,7 +7,7 @@ target_link_libraries (pcl_mg_normals PRIVATE pcl_multigpu::pcl_multigpu pcl_io 
 add_executable (pcl_mg_smooth pcl_mg_smooth.cpp)
 target_link_libraries (pcl_mg_smooth PRIVATE pcl_multigpu::pcl_multigpu pcl_io OpenMP::OpenMP_CXX)
 add_executable (pcl_mg_icp pcl_mg_icp.cpp)
-target_link_libraries (pcl_mg_icp PRIVATE pcl_multigpu::pcl_multigpu pcl_io pcl_filters)
+target_link_libraries (pcl_mg_icp PRIVATE pcl_multigpu::pcl_multigpu pcl_io pcl_filters OpenMP::OpenMP_CXX)
 add_executable (pcl_mg_geodesic pcl_mg_geodesic.cpp)
 target_link_libraries (pcl_mg_geodesic PRIVATE pcl_multigpu::pcl_multigpu pcl_io pcl_filters)
 add_executable (pcl_mg_segment pcl_mg_segment.cpp)

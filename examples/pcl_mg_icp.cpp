@@ -5,10 +5,14 @@
 //   pcl_mg_icp source target aligned.{pcd,ply} (inputs .pcd, .ply, .xyz, .off) [-i 50] [-d 0.05] [--reciprocal |
 //              --bidirectional] [--plane] [--init tx,ty,tz,rx,ry,rz (degrees)] [--devices SPEC]
 //   pcl_mg_icp --demo N aligned.pcd ...   (two built-in synthetic views, the second moved by a known pose)
+//   mpirun -np R pcl_mg_icp source target aligned.pcd ...   (each rank its shares; one output)
+#include <algorithm>
+#include <array>
 #include <cmath>
 #include <cstdio>
 #include <cstring>
 #include <sstream>
+#include <limits>
 #include <string>
 #include <vector>
 
@@ -24,7 +28,9 @@
 
 #include "synthetic_scan.h"
 #include "tool_common.h"
+#include "tool_mpi.h"
 #include "tool_progress.h"
+#include "pcl/multigpu/distributed_search.h"
 #include "pcl/multigpu/icp.h"
 
 using namespace pcl::console;
@@ -67,7 +73,10 @@ helpText (const std::string& prog)
          "  --demo N         no input files: two views of a synthetic scan of N points, 100 <= N <= 100000000\n"
          "  -h, --help       this help\n"
          "Each cloud needs at least 3 distinct finite points; a run where fewer than 3 pairs lie within -d is an\n"
-         "error (exit 1), as PCL's ICP reports no correspondences.\n" +
+         "error (exit 1), as PCL's ICP reports no correspondences.\n\n"
+         "Under mpirun (-np R): each rank takes an equal share of each input (its byte range of a binary PCD;\n"
+         "--mpi-read rank0: rank 0 reads and sends the shares), the loop runs across the ranks with exact sums\n"
+         "(the same transform bits for every R; within about 1e-9 of the run alone's), rank 0 writes the output.\n" +
          ex::helpFooter ();
 }
 
@@ -88,8 +97,150 @@ hasThreeDistinct (const Cloud& c)
   return false;
 }
 
+/** \brief Under mpirun: each rank its shares of both clouds (finite points, in the files' order), the loop
+ *  across the ranks, rank 0 prints and writes. */
 int
-run (int argc, char** argv)
+runRanks (const ex::ToolRanks& ranks, const std::vector<std::string>& files, const std::string& out, int iterations, double max_d,
+          bool reciprocal, bool bidirectional, bool plane, const Eigen::Matrix4f& guess, const mg::DevicePool::Ptr& pool,
+          const std::string& mpi_read)
+{
+  const mg::Communicator::Ptr& comm = ranks.comm ();
+  Cloud::Ptr share[2];
+  std::size_t total[2] = {0, 0};
+  for (int c = 0; c < 2; ++c) {
+    bool by_ranges = false;
+    const Cloud::Ptr all = ranks.readShare (
+      files[static_cast<std::size_t> (c)],
+      [&] {
+        const ex::InputCloud in = ex::loadCloud (files[static_cast<std::size_t> (c)]);
+        return in.all;
+      },
+      total[c], mpi_read != "rank0", by_ranges);
+    share[c].reset (new Cloud);
+    for (const auto& p : *all)
+      if (std::isfinite (p.x) && std::isfinite (p.y) && std::isfinite (p.z)) share[c]->push_back (p);
+  }
+  // At least 3 distinct finite points a cloud, over the ranks: each rank offers up to 3 distinct ones.
+  for (int c = 0; c < 2; ++c) {
+    float mine[10] = {0};
+    std::size_t k = 0;
+    for (const auto& p : *share[c]) {
+      bool seen = false;
+      for (std::size_t j = 0; j < k; ++j) seen = seen || (mine[1 + 3 * j] == p.x && mine[2 + 3 * j] == p.y && mine[3 + 3 * j] == p.z);
+      if (seen) continue;
+      mine[1 + 3 * k] = p.x;
+      mine[2 + 3 * k] = p.y;
+      mine[3 + 3 * k] = p.z;
+      if (++k == 3) break;
+    }
+    mine[0] = static_cast<float> (k);
+    std::vector<float> all (10 * static_cast<std::size_t> (ranks.size ()));
+    comm->allgather (mine, sizeof mine, all.data ());
+    std::vector<std::array<float, 3>> distinct;
+    for (int r = 0; r < ranks.size (); ++r)
+      for (std::size_t j = 0; j < static_cast<std::size_t> (all[10 * static_cast<std::size_t> (r)]); ++j) {
+        const std::array<float, 3> p{all[10 * static_cast<std::size_t> (r) + 1 + 3 * j], all[10 * static_cast<std::size_t> (r) + 2 + 3 * j],
+                                     all[10 * static_cast<std::size_t> (r) + 3 + 3 * j]};
+        if (std::find (distinct.begin (), distinct.end (), p) == distinct.end ()) distinct.push_back (p);
+      }
+    std::uint64_t m = share[c]->size ();
+    comm->allreduceSum (&m, 1);
+    ranks.together ([&] {
+      if (distinct.size () >= 3 || ranks.rank () != 0) return;
+      throw ex::ToolError (files[static_cast<std::size_t> (c)] + ": ICP needs at least 3 distinct finite points, the " + (c ? "target" : "source") +
+                           " has " + (m < 3 ? std::to_string (m) + (m == 1 ? " point" : " points") : "fewer than 3 distinct ones") +
+                           ": fewer than 3 correspondences are possible, no pose");
+    });
+  }
+  std::uint64_t finite[2] = {share[0]->size (), share[1]->size ()};
+  comm->allreduceSum (finite, 2);
+  print_info ("Input: %s (%llu points) -> %s (%llu points), over %d ranks\n", files[0].c_str (), static_cast<unsigned long long> (finite[0]),
+              files[1].c_str (), static_cast<unsigned long long> (finite[1]), ranks.size ());
+  print_info ("Devices: %s on each of %d ranks\n", pool->describe ().c_str (), ranks.size ());
+  mg::MultiGpuIcp<pcl::PointXYZ, pcl::PointXYZ> icp;
+  icp.setDevicePool (pool);
+  icp.setCommunicator (comm);
+  icp.setMaximumIterations (iterations);
+  icp.setMaxCorrespondenceDistance (max_d);
+  icp.setTransformationEpsilon (1e-10);
+  icp.setUseReciprocalCorrespondences (reciprocal);
+  icp.setUseBidirectionalCorrespondences (bidirectional);
+  icp.setUsePointToPlane (plane);
+  TicToc tt;
+  tt.tic ();
+  icp.setInputTarget (share[1]);
+  icp.setInputSource (share[0]);
+  Cloud aligned;
+  ex::CapturedStderr said;
+  icp.align (aligned, guess);
+  double ms = tt.toc ();
+  comm->allreduceMax (&ms, 1);
+  const bool none = icp.getConvergeCriteria ()->getConvergenceState () ==
+                    pcl::registration::DefaultConvergenceCriteria<float>::CONVERGENCE_CRITERIA_NO_CORRESPONDENCES;
+  if (none) said.text ();
+  else said.release ();
+  ranks.together ([&] {
+    if (!none || ranks.rank () != 0) return;
+    char d[32];
+    std::snprintf (d, sizeof (d), "%g", max_d);
+    const int it = icp.iterations ();
+    throw ex::ToolError ("ICP found fewer than 3 correspondences between " + files[0] + " and " + files[1] + " within -d " + d +
+                         (it == 0 ? std::string (" at the first iteration") : " after " + std::to_string (it) + (it == 1 ? " iteration" : " iterations")) +
+                         ": no pose; try a larger -d or a better --init");
+  });
+  if (none) throw ex::QuietExit ();
+  const Eigen::Matrix4f m = icp.getFinalTransformation ();
+  print_info ("%s after %d iterations in %.1f ms over %d ranks\n", icp.hasConverged () ? "Converged" : "Did not converge", icp.iterations (), ms,
+              ranks.size ());
+  // Fitness as the run alone reports it, over every rank's aligned points: their nearest target points.
+  mg::DistributedKdSearch<pcl::PointXYZ> tree (comm, pool);
+  tree.setInputCloud (share[1], 1);
+  Cloud::Ptr moved (new Cloud);
+  pcl::transformPointCloud (*share[0], *moved, m);
+  mg::PartitionedKnnResult nn;
+  tree.nearestKSearchFlat (*moved, pcl::Indices (), 1, nn);
+  double part[4] = {0, 0, 0, 0}; // sum and count over all, over the pairs within -d
+  for (std::size_t i = 0; i < nn.n_queries; ++i)
+    if (nn.counts[i] > 0) {
+      const double d2 = nn.distRow (i)[0];
+      part[0] += d2;
+      part[1] += 1;
+      if (d2 <= max_d * max_d) {
+        part[2] += d2;
+        part[3] += 1;
+      }
+    }
+  std::vector<double> parts (4 * static_cast<std::size_t> (ranks.size ()));
+  comm->allgather (part, sizeof part, parts.data ());
+  double fit[4] = {0, 0, 0, 0}; // added in rank order: the same on every rank
+  for (int r = 0; r < ranks.size (); ++r)
+    for (int j = 0; j < 4; ++j) fit[j] += parts[4 * static_cast<std::size_t> (r) + static_cast<std::size_t> (j)];
+  print_info ("Fitness (pcl::Registration::getFitnessScore(): mean squared distance from the aligned source to its "
+              "nearest target point): %g; over the pairs within -d: %g\n",
+              fit[1] > 0 ? fit[0] / fit[1] : std::numeric_limits<double>::max (), fit[3] > 0 ? fit[2] / fit[3] : std::numeric_limits<double>::max ());
+  print_info ("Transform:\n");
+  for (int r = 0; r < 4; ++r) print_info ("  %10.6f %10.6f %10.6f %10.6f\n", m (r, 0), m (r, 1), m (r, 2), m (r, 3));
+  // Every rank's aligned points to rank 0, in rank order: the output as one process writes it.
+  std::vector<std::vector<char>> send (static_cast<std::size_t> (ranks.size ())), recv;
+  send[0].resize (aligned.size () * sizeof (pcl::PointXYZ));
+  if (!aligned.empty ()) std::memcpy (send[0].data (), &aligned[0], send[0].size ());
+  comm->alltoallv (send, recv);
+  ranks.together ([&] {
+    if (ranks.rank () != 0) return;
+    Cloud all;
+    for (const std::vector<char>& b : recv) {
+      const std::size_t at = all.size (), k = b.size () / sizeof (pcl::PointXYZ);
+      all.resize (at + k);
+      if (k) std::memcpy (&all[at], b.data (), b.size ());
+    }
+    ex::saveCloud (out, all);
+    print_info ("Wrote %s\n", out.c_str ());
+  });
+  return 0;
+}
+
+int
+run (int argc, char** argv, ex::ToolRanks& ranks)
 {
   ex::ArgParser args (argc, argv, helpText (ex::toolName ()));
   int iterations = 50, demo_n = 0;
@@ -107,13 +258,34 @@ run (int argc, char** argv)
   args.addSwitch ("--reciprocal", reciprocal);
   args.addSwitch ("--bidirectional", bidirectional);
   args.addSwitch ("--plane", plane);
-  if (!ex::parseToolArgs (args, {"the source file", "the target file", "the output file"}, {"the output file"})) return 0;
+  std::string mpi_read = "ranges";
+  args.addString ("--mpi-read", mpi_read, ex::checkMpiRead);
+  bool go = false;
+  std::string out;
+  mg::DevicePool::Ptr pool;
+  ranks.start (&argc, &argv);
+  ranks.together ([&] {
+    go = ex::parseToolArgs (args, {"the source file", "the target file", "the output file"}, {"the output file"});
+    if (!go) return;
+    if (reciprocal && bidirectional) throw ex::UsageError ("give --reciprocal or --bidirectional, not both");
+    if (ranks.distributed () && args.given ("--demo")) throw ex::UsageError ("--demo runs on one process: run it without mpirun");
+    out = args.positional ().back ();
+    ex::checkOutputPath (out, {".pcd", ".ply"});
+    pool = ex::makePool (devices);
+  });
+  if (!go) return 0;
   const bool demo = args.given ("--demo");
-  if (reciprocal && bidirectional) throw ex::UsageError ("give --reciprocal or --bidirectional, not both");
-  const std::string out = args.positional ().back ();
-  ex::checkOutputPath (out, {".pcd", ".ply"});
   print_info ("pcl_mg_icp: ICP on the pcl_multigpu device pool. For more information, use: %s -h\n", argv[0]);
-  mg::DevicePool::Ptr pool = ex::makePool (devices);
+  Eigen::Matrix4f guess = Eigen::Matrix4f::Identity ();
+  if (!init.empty ()) {
+    std::vector<double> t;
+    ex::parseRealList (init, 6, t);
+    float v[6];
+    for (int i = 0; i < 6; ++i) v[i] = static_cast<float> (t[static_cast<std::size_t> (i)]);
+    guess = pose (v);
+  }
+  if (ranks.distributed ())
+    return runRanks (ranks, args.positional (), out, iterations, max_d, reciprocal, bidirectional, plane, guess, pool, mpi_read);
   Cloud::Ptr src, tgt;
   Eigen::Matrix4f truth = Eigen::Matrix4f::Identity ();
   if (demo) {
@@ -144,14 +316,6 @@ run (int argc, char** argv)
                            ": fewer than 3 correspondences are possible, no pose");
     }
     print_info ("Input: %s (%zu points) -> %s (%zu points)\n", files[0].c_str (), src->size (), files[1].c_str (), tgt->size ());
-  }
-  Eigen::Matrix4f guess = Eigen::Matrix4f::Identity ();
-  if (!init.empty ()) {
-    std::vector<double> t;
-    ex::parseRealList (init, 6, t);
-    float v[6];
-    for (int i = 0; i < 6; ++i) v[i] = static_cast<float> (t[static_cast<std::size_t> (i)]);
-    guess = pose (v);
   }
   {
     print_info ("Devices: %s\n", pool->describe ().c_str ());
@@ -220,5 +384,6 @@ run (int argc, char** argv)
 int
 main (int argc, char** argv)
 {
-  return pcl_multigpu_examples::runTool (argc, argv, [&] { return run (argc, argv); });
+  pcl_multigpu_examples::ToolRanks ranks; // outlives runTool: MPI ends after the error line
+  return pcl_multigpu_examples::runTool (argc, argv, [&] { return run (argc, argv, ranks); });
 }

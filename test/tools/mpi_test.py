@@ -15,6 +15,9 @@
 5. pcl_mg_normals on the same PCD and on --demo, plain and --orient (with --crease, with --viewpoint),
    alone and under mpiexec -np 2 and 3: exit 0 and an output file equal to the run alone's, byte for byte;
    -radius under mpirun is one clear line; an output that cannot be written leaves no file behind.
+6. pcl_mg_icp of a moved copy (binary PCDs, a NaN point) onto its original, reciprocal, alone and under
+   mpiexec -np 2 and 3: exit 0, the transform and fitness lines of the run alone, the same output bytes on 2
+   and 3 ranks; --demo under mpirun, and a source of fewer than 3 distinct points, are one clear line.
 
   mpi_test.py BIN_DIR [WORK_DIR]
 
@@ -224,6 +227,63 @@ def main():
         fail("normals into a missing folder", "exit %s, lines %s" % (rc, lines), err)
     else:
         ok("normals into a missing folder", lines[0])
+
+    # 6. pcl_mg_icp: the transform of one process, one output for every rank count.
+    icp = os.path.join(bindir, "pcl_mg_icp")
+    tgt_pts = []
+    with open(pcd, "rb") as f:
+        raw = f.read()
+    at = raw.index(b"DATA binary\n") + len(b"DATA binary\n")
+    vals = struct.unpack("<%df" % ((len(raw) - at) // 4), raw[at:])
+    import math
+    c, s_ = math.cos(math.radians(2)), math.sin(math.radians(2))
+    src_pts = []
+    for i in range(0, len(vals), 6):  # every other point, moved
+        x, y, z = vals[i:i + 3]
+        src_pts.append((c * x - s_ * y + 0.01, s_ * x + c * y - 0.02, z + 0.01))
+    def write_xyz_pcd(path, pts):
+        with open(path, "wb") as f:
+            f.write(("# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\n"
+                     "WIDTH %d\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS %d\nDATA binary\n" % (len(pts), len(pts))).encode())
+            for p in pts:
+                f.write(struct.pack("<fff", *p))
+    moved = os.path.join(work, "moved.pcd")
+    write_xyz_pcd(moved, src_pts)
+    two = os.path.join(work, "two.pcd")
+    write_xyz_pcd(two, [(0.0, 0.0, 0.0), (1.0, 0.0, 0.0), (0.0, 0.0, 0.0), (1.0, 0.0, 0.0)])
+    def summary(text):
+        return [l for l in text.splitlines() if l.strip().startswith(("Fitness", "0.", "-0.", "1.", "-1."))]
+    alone = os.path.join(work, "icp_alone.pcd")
+    rc, out, err = run([icp, moved, pcd, alone, "-d", "0.2", "--reciprocal"])
+    if rc != 0 or len(summary(out)) != 5:
+        fail("icp alone", "exit %s, %d summary lines" % (rc, len(summary(out))), out + err)
+    else:
+        want = summary(out)
+        outs = {}
+        for np in (2, 3):
+            ranked = os.path.join(work, "icp_ranks%d.pcd" % np)
+            rc, o2, e2 = run(mpi(np, [icp, moved, pcd, ranked, "-d", "0.2", "--reciprocal"]))
+            what = "icp, %d ranks" % np
+            if rc != 0:
+                fail(what, "exit %s" % rc, o2 + e2)
+            elif [l.replace("\x1b[0;m", "") for l in summary(o2.replace("\x1b[0;m", ""))] != want:
+                fail(what, "the transform or fitness differs from the run alone's", o2 + "\n---\n" + out)
+            else:
+                outs[np] = ranked
+                ok(what, "the transform and fitness of the run alone")
+        if len(outs) == 2:
+            if same_file(outs[2], outs[3]):
+                ok("icp output on 2 and 3 ranks", "the same %d bytes" % os.path.getsize(outs[2]))
+            else:
+                fail("icp output on 2 and 3 ranks", "the outputs differ")
+    for name, args in [("icp --demo under mpirun", ["--demo", "1000", os.path.join(work, "d.pcd")]),
+                       ("icp on fewer than 3 distinct points", [two, pcd, os.path.join(work, "t.pcd")])]:
+        rc, out, err = run(mpi(2, [icp] + args))
+        lines = tool_lines(err, "pcl_mg_icp")
+        if rc in (0, None) or len(lines) != 1 or re.search(r"rank \d+ of", lines[0]):
+            fail(name, "exit %s, lines %s" % (rc, lines), err)
+        else:
+            ok(name, lines[0])
 
     print("%d failure(s)" % len(failures))
     return 1 if failures else 0

@@ -350,6 +350,12 @@ boruvkaAcrossRanks (Communicator& comm, SpatialGraph& sg, int kg, const Orientat
     return cd;
   };
   HostVector<std::atomic<std::uint64_t>> vb (nodes), best_key (n); // stored before every read
+  // The edges still between two components, and each thread's share of them as a round keeps them.
+  HostVector<std::uint32_t> live;
+  live.reserve (m);
+  for (std::size_t e = 0; e < m; ++e)
+    if (w[e] != kNoWeight) live.push_back (static_cast<std::uint32_t> (e));
+  std::vector<std::vector<std::uint32_t>> kept_by (static_cast<std::size_t> (omp_get_max_threads ()));
   std::vector<Cand> best (n);
   HostVector<std::int64_t> hook (n), hook2 (n), packed (nodes);
   HostVector<std::uint8_t> rel (n), rel2 (n);
@@ -378,18 +384,32 @@ boruvkaAcrossRanks (Communicator& comm, SpatialGraph& sg, int kg, const Orientat
       comp[j] = packed[j] >> 1; // -2 >> 1 == -1: invalid
       par[j] = static_cast<std::uint8_t> (packed[j] & 1);
     }
-    // Every node's lightest edge out of its component over the edges of this rank's rows.
+    // Every node's lightest edge out of its component over the edges of this rank's rows still between
+    // two components (an edge inside one stays inside: the list drops it for the rounds after).
 #pragma omp parallel for schedule(static)
     for (std::int64_t x = 0; x < static_cast<std::int64_t> (nodes); ++x) vb[static_cast<std::size_t> (x)].store (kNoEdge, std::memory_order_relaxed);
-#pragma omp parallel for schedule(static)
-    for (std::int64_t ei = 0; ei < static_cast<std::int64_t> (m); ++ei) {
-      const std::size_t e = static_cast<std::size_t> (ei);
-      if (w[e] == kNoWeight) continue;
-      const std::size_t u = e / K, v = static_cast<std::size_t> (sg.nbr[e]);
-      if (comp[u] == comp[v]) continue;
-      const std::uint64_t key = (static_cast<std::uint64_t> (w[e]) << 32) | static_cast<std::uint32_t> (e);
-      atomicMin (vb[u], key);
-      atomicMin (vb[v], key);
+#pragma omp parallel
+    {
+      std::vector<std::uint32_t>& kept = kept_by[static_cast<std::size_t> (omp_get_thread_num ())];
+      kept.clear ();
+#pragma omp for schedule(static)
+      for (std::int64_t li = 0; li < static_cast<std::int64_t> (live.size ()); ++li) {
+        const std::size_t e = live[static_cast<std::size_t> (li)];
+        const std::size_t u = e / K, v = static_cast<std::size_t> (sg.nbr[e]);
+        if (comp[u] == comp[v]) continue;
+        kept.push_back (static_cast<std::uint32_t> (e));
+        const std::uint64_t key = (static_cast<std::uint64_t> (w[e]) << 32) | static_cast<std::uint32_t> (e);
+        atomicMin (vb[u], key);
+        atomicMin (vb[v], key);
+      }
+    }
+    {
+      std::size_t at = 0;
+      for (const auto& k : kept_by) {
+        std::copy (k.begin (), k.end (), live.begin () + static_cast<std::ptrdiff_t> (at));
+        at += k.size ();
+      }
+      live.resize (at);
     }
     lap (1);
     // Each component's minimum at its home: this rank's nodes by atomics, the others' as candidates.

@@ -4,26 +4,13 @@
 #include <vector>
 
 #include "pcl_multigpu/orientation/boruvka_backend.h"
+#include "pcl_multigpu/runtime/host_parallel.h"
 
 namespace pcl {
 namespace multigpu {
 namespace detail {
 
 namespace {
-inline void
-atomicMin (std::atomic<std::uint64_t>& a, std::uint64_t v)
-{
-  std::uint64_t cur = a.load (std::memory_order_relaxed);
-  while (v < cur && !a.compare_exchange_weak (cur, v, std::memory_order_relaxed)) {
-  }
-}
-inline void
-atomicMax (std::atomic<std::uint64_t>& a, std::uint64_t v)
-{
-  std::uint64_t cur = a.load (std::memory_order_relaxed);
-  while (v > cur && !a.compare_exchange_weak (cur, v, std::memory_order_relaxed)) {
-  }
-}
 
 /** \brief Each edge's weight bits once (~0: no edge); the rounds then read 4 bytes an edge. */
 std::vector<std::uint32_t>

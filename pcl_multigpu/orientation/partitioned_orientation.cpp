@@ -22,6 +22,7 @@
 #include "pcl_multigpu/runtime/error.h"
 #include "pcl_multigpu/runtime/ghost_exchange.h"
 #include "pcl_multigpu/runtime/host_memory.h"
+#include "pcl_multigpu/runtime/host_parallel.h"
 #include "pcl_multigpu/runtime/staging.h"
 #include "pcl_multigpu/runtime/trace.h"
 
@@ -45,21 +46,7 @@ struct Cand
   bool lighterThan (const Cand& b) const { return w < b.w || (w == b.w && e < b.e); }
 };
 
-inline void
-atomicMin (std::atomic<std::uint64_t>& a, std::uint64_t v)
-{
-  std::uint64_t cur = a.load (std::memory_order_relaxed);
-  while (v < cur && !a.compare_exchange_weak (cur, v, std::memory_order_relaxed)) {
-  }
-}
 
-inline void
-atomicMax (std::atomic<std::uint64_t>& a, std::uint64_t v)
-{
-  std::uint64_t cur = a.load (std::memory_order_relaxed);
-  while (v > cur && !a.compare_exchange_weak (cur, v, std::memory_order_relaxed)) {
-  }
-}
 
 inline void
 takeMin (Cand& a, const Cand& b)
@@ -399,8 +386,8 @@ boruvkaAcrossRanks (Communicator& comm, SpatialGraph& sg, int kg, const Orientat
         if (comp[u] == comp[v]) continue;
         kept.push_back (static_cast<std::uint32_t> (e));
         const std::uint64_t key = (static_cast<std::uint64_t> (w[e]) << 32) | static_cast<std::uint32_t> (e);
-        atomicMin (vb[u], key);
-        atomicMin (vb[v], key);
+        detail::atomicMin (vb[u], key);
+        detail::atomicMin (vb[v], key);
       }
     }
     {
@@ -419,7 +406,7 @@ boruvkaAcrossRanks (Communicator& comm, SpatialGraph& sg, int kg, const Orientat
     for (std::int64_t xi = 0; xi < static_cast<std::int64_t> (nodes); ++xi) {
       const std::size_t x = static_cast<std::size_t> (xi);
       const std::uint64_t key = vb[x].load (std::memory_order_relaxed);
-      if (key != kNoEdge && home (comp[x])) atomicMin (best_key[static_cast<std::size_t> (comp[x] - lo)], key);
+      if (key != kNoEdge && home (comp[x])) detail::atomicMin (best_key[static_cast<std::size_t> (comp[x] - lo)], key);
     }
     std::vector<std::vector<CompCand>> to_home (R);
     for (std::size_t x = 0; x < nodes; ++x) {

@@ -16,6 +16,7 @@
 #include <omp.h>
 
 #include <algorithm>
+#include <atomic>
 #include <cstddef>
 #include <cstdint>
 
@@ -24,6 +25,24 @@
 namespace pcl {
 namespace multigpu {
 namespace detail {
+
+/** \brief a = min(a, v) on the host's threads (the minima of Borůvka's rounds). */
+inline void
+atomicMin (std::atomic<std::uint64_t>& a, std::uint64_t v)
+{
+  std::uint64_t cur = a.load (std::memory_order_relaxed);
+  while (v < cur && !a.compare_exchange_weak (cur, v, std::memory_order_relaxed)) {
+  }
+}
+
+/** \brief a = max(a, v) on the host's threads. */
+inline void
+atomicMax (std::atomic<std::uint64_t>& a, std::uint64_t v)
+{
+  std::uint64_t cur = a.load (std::memory_order_relaxed);
+  while (v > cur && !a.compare_exchange_weak (cur, v, std::memory_order_relaxed)) {
+  }
+}
 
 template <typename F>
 void

@@ -119,6 +119,16 @@ icpToFloat3x4 (const double M[16], float out[12])
   for (int i = 0; i < 12; ++i) out[i] = static_cast<float> (M[i]);
 }
 
+void
+icpFinishStep (const double* sums, bool plane, const double centre[3], IcpStep& out)
+{
+  out.pairs = static_cast<std::size_t> (sums[0]);
+  out.mse = sums[0] > 0 ? sums[1] / sums[0] : std::numeric_limits<double>::max ();
+  double dS[16];
+  out.solved = plane ? icpSolvePointToPlane (sums, dS) : icpSolvePointToPoint (sums, dS);
+  if (out.solved) icpToOriginal (dS, centre, out.delta);
+}
+
 } // namespace detail
 
 void
@@ -356,11 +366,7 @@ IcpEngine::step (const double T[16], double max_distance, IcpMode mode, bool pla
       for (std::size_t u = u0; u < u1; ++u)
         for (int c = 0; c < N; ++c) total[c] += sums[d][u * N + c];
     }
-  out.pairs = static_cast<std::size_t> (total[0]);
-  out.mse = total[0] > 0 ? total[1] / total[0] : std::numeric_limits<double>::max ();
-  double dS[16];
-  out.solved = plane ? icpSolvePointToPlane (total, dS) : icpSolvePointToPoint (total, dS);
-  if (out.solved) detail::icpToOriginal (dS, centre_, out.delta);
+  detail::icpFinishStep (total, plane, centre_, out);
   out.ms = detail::nowMs () - t0;
   return out;
 }

@@ -97,6 +97,9 @@ void icpToShifted (const double T[16], const double c[3], double S[16]);
 void icpToOriginal (const double S[16], const double c[3], double T[16]);
 /** \brief The top 3x4 of M as floats (IcpArgs::T). */
 void icpToFloat3x4 (const double M[16], float out[12]);
+/** \brief An iteration's outcome from its sums (kIcpPointSums or kIcpPlaneSums, recentred frame): pairs,
+ *  mse, the update solved and moved to the original frame. */
+void icpFinishStep (const double* sums, bool plane, const double centre[3], IcpStep& out);
 } // namespace detail
 
 /** \brief C = A B (4x4 row-major; C may alias A or B). */

@@ -363,11 +363,7 @@ PartitionedIcpEngine::step (const double T[16], double max_distance, IcpMode mod
     for (int c = 0; c < N; ++c) acc[c] += a[static_cast<std::size_t> (c)];
   double total[kIcpPlaneSums] = {};
   exact.total (comm, acc, total);
-  out.pairs = static_cast<std::size_t> (total[0]);
-  out.mse = total[0] > 0 ? total[1] / total[0] : std::numeric_limits<double>::max ();
-  double dS[16];
-  out.solved = plane ? icpSolvePointToPlane (total, dS) : icpSolvePointToPoint (total, dS);
-  if (out.solved) detail::icpToOriginal (dS, centre_, out.delta);
+  detail::icpFinishStep (total, plane, centre_, out);
   out.ms = detail::nowMs () - t0;
   return out;
 }

@@ -97,6 +97,26 @@ hasThreeDistinct (const Cloud& c)
   return false;
 }
 
+/** \brief The error of a cloud with fewer than 3 distinct finite points (m of them finite). */
+ex::ToolError
+tooFewPoints (const std::string& file, bool target, std::uint64_t m)
+{
+  return ex::ToolError (file + ": ICP needs at least 3 distinct finite points, the " + (target ? "target" : "source") + " has " +
+                        (m < 3 ? std::to_string (m) + (m == 1 ? " point" : " points") : "fewer than 3 distinct ones") +
+                        ": fewer than 3 correspondences are possible, no pose");
+}
+
+/** \brief The error of a run that found fewer than 3 pairs within -d, after `it` iterations. */
+ex::ToolError
+tooFewPairs (const std::string& between, double max_d, int it)
+{
+  char d[32];
+  std::snprintf (d, sizeof (d), "%g", max_d);
+  return ex::ToolError ("ICP found fewer than 3 correspondences between " + between + " within -d " + d +
+                        (it == 0 ? std::string (" at the first iteration") : " after " + std::to_string (it) + (it == 1 ? " iteration" : " iterations")) +
+                        ": no pose; try a larger -d or a better --init");
+}
+
 /** \brief Under mpirun: each rank its shares of both clouds (finite points, in the files' order), the loop
  *  across the ranks, rank 0 prints and writes. */
 int
@@ -108,14 +128,7 @@ runRanks (const ex::ToolRanks& ranks, const std::vector<std::string>& files, con
   Cloud::Ptr share[2];
   std::size_t total[2] = {0, 0};
   for (int c = 0; c < 2; ++c) {
-    bool by_ranges = false;
-    const Cloud::Ptr all = ranks.readShare (
-      files[static_cast<std::size_t> (c)],
-      [&] {
-        const ex::InputCloud in = ex::loadCloud (files[static_cast<std::size_t> (c)]);
-        return in.all;
-      },
-      total[c], mpi_read != "rank0", by_ranges);
+    const Cloud::Ptr all = ranks.inputShare (files[static_cast<std::size_t> (c)], 0, mpi_read, total[c]);
     share[c].reset (new Cloud);
     for (const auto& p : *all)
       if (std::isfinite (p.x) && std::isfinite (p.y) && std::isfinite (p.z)) share[c]->push_back (p);
@@ -147,9 +160,7 @@ runRanks (const ex::ToolRanks& ranks, const std::vector<std::string>& files, con
     comm->allreduceSum (&m, 1);
     ranks.together ([&] {
       if (distinct.size () >= 3 || ranks.rank () != 0) return;
-      throw ex::ToolError (files[static_cast<std::size_t> (c)] + ": ICP needs at least 3 distinct finite points, the " + (c ? "target" : "source") +
-                           " has " + (m < 3 ? std::to_string (m) + (m == 1 ? " point" : " points") : "fewer than 3 distinct ones") +
-                           ": fewer than 3 correspondences are possible, no pose");
+      throw tooFewPoints (files[static_cast<std::size_t> (c)], c == 1, m);
     });
   }
   std::uint64_t finite[2] = {share[0]->size (), share[1]->size ()};
@@ -181,12 +192,7 @@ runRanks (const ex::ToolRanks& ranks, const std::vector<std::string>& files, con
   else said.release ();
   ranks.together ([&] {
     if (!none || ranks.rank () != 0) return;
-    char d[32];
-    std::snprintf (d, sizeof (d), "%g", max_d);
-    const int it = icp.iterations ();
-    throw ex::ToolError ("ICP found fewer than 3 correspondences between " + files[0] + " and " + files[1] + " within -d " + d +
-                         (it == 0 ? std::string (" at the first iteration") : " after " + std::to_string (it) + (it == 1 ? " iteration" : " iterations")) +
-                         ": no pose; try a larger -d or a better --init");
+    throw tooFewPairs (files[0] + " and " + files[1], max_d, icp.iterations ());
   });
   if (none) throw ex::QuietExit ();
   const Eigen::Matrix4f m = icp.getFinalTransformation ();
@@ -310,10 +316,7 @@ run (int argc, char** argv, ex::ToolRanks& ranks)
     for (int i = 0; i < 2; ++i) {
       const Cloud& c = i ? *tgt : *src;
       if (hasThreeDistinct (c)) continue;
-      const std::size_t m = c.size ();
-      throw ex::ToolError (files[static_cast<std::size_t> (i)] + ": ICP needs at least 3 distinct finite points, the " + (i ? "target" : "source") +
-                           " has " + (m < 3 ? std::to_string (m) + (m == 1 ? " point" : " points") : "fewer than 3 distinct ones") +
-                           ": fewer than 3 correspondences are possible, no pose");
+      throw tooFewPoints (files[static_cast<std::size_t> (i)], i == 1, c.size ());
     }
     print_info ("Input: %s (%zu points) -> %s (%zu points)\n", files[0].c_str (), src->size (), files[1].c_str (), tgt->size ());
   }
@@ -343,14 +346,8 @@ run (int argc, char** argv, ex::ToolRanks& ranks)
     if (icp.getConvergeCriteria ()->getConvergenceState () ==
         pcl::registration::DefaultConvergenceCriteria<float>::CONVERGENCE_CRITERIA_NO_CORRESPONDENCES) {
       said.text ();
-      char d[32];
-      std::snprintf (d, sizeof (d), "%g", max_d);
       const auto& f = args.positional ();
-      const std::string between = demo ? "the two demo views" : f[0] + " and " + f[1];
-      const int it = icp.iterations ();
-      throw ex::ToolError ("ICP found fewer than 3 correspondences between " + between + " within -d " + d +
-                           (it == 0 ? std::string (" at the first iteration") : " after " + std::to_string (it) + (it == 1 ? " iteration" : " iterations")) +
-                           ": no pose; try a larger -d or a better --init");
+      throw tooFewPairs (demo ? "the two demo views" : f[0] + " and " + f[1], max_d, icp.iterations ());
     }
     said.release ();
     stage.end (ex::formatted ("ICP: %d iterations in %.1f ms", icp.iterations (), ms));

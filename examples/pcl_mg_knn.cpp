@@ -96,35 +96,8 @@ runRanks (const pcl_multigpu_examples::ToolRanks& ranks, const std::string& file
 {
   namespace ex = pcl_multigpu_examples;
   const mg::Communicator::Ptr& comm = ranks.comm ();
-  pcl::PointCloud<pcl::PointXYZ>::Ptr share (new pcl::PointCloud<pcl::PointXYZ>);
   std::size_t total = 0;
-  if (demo_n > 0) {
-    // Every rank makes the same seeded scan and keeps its share: nothing to send.
-    const pcl::PointCloud<pcl::PointXYZ>::Ptr all = ex::syntheticScan (static_cast<std::size_t> (demo_n), 42);
-    std::size_t b, e;
-    ranks.share (all->size (), b, e);
-    share->assign (all->begin () + static_cast<std::ptrdiff_t> (b), all->begin () + static_cast<std::ptrdiff_t> (e), 1);
-    total = all->size ();
-    print_info ("Input: built-in synthetic scan, %zu points (seed 42), over %d ranks\n", total, ranks.size ());
-  } else {
-    TicToc read_time;
-    read_time.tic ();
-    bool ranges = false;
-    share = ranks.readShare (
-      file,
-      [&] {
-        ex::Stage reading ("reading " + file);
-        const ex::InputCloud in = ex::loadCloud (file);
-        reading.end (ex::formatted ("Input: %s, %zu points (%zu finite), loaded in %.0f ms; sent to %d ranks", file.c_str (), in.all->size (),
-                                    in.finite->size (), reading.milliseconds (), ranks.size ()));
-        return in.all;
-      },
-      total, mpi_read != "rank0", ranges);
-    double ms = read_time.toc ();
-    comm->allreduceMax (&ms, 1);
-    if (ranges) print_info ("Input: %s, %zu points; each of %d ranks read its byte range, in %.0f ms\n", file.c_str (), total, ranks.size (), ms);
-    else print_info ("Input over %d ranks in %.0f ms\n", ranks.size (), ms);
-  }
+  const pcl::PointCloud<pcl::PointXYZ>::Ptr share = ranks.inputShare (file, demo_n, mpi_read, total);
   const bool radius_only = radius > 0.0 && !k_given;
   ranks.together ([&] {
     if (!radius_only) ex::checkListsFit ("-k", share->size (), k); // each rank holds the rows of its share

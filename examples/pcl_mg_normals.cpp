@@ -67,34 +67,8 @@ runRanks (const ex::ToolRanks& ranks, const std::string& in_file, const std::str
           bool crease, bool have_vp, const float vp[3], const mg::DevicePool::Ptr& pool, const std::string& mpi_read)
 {
   const mg::Communicator::Ptr& comm = ranks.comm ();
-  pcl::PointCloud<pcl::PointXYZ>::Ptr share (new pcl::PointCloud<pcl::PointXYZ>);
   std::size_t total = 0;
-  if (demo_n > 0) {
-    const pcl::PointCloud<pcl::PointXYZ>::Ptr all = ex::syntheticScan (static_cast<std::size_t> (demo_n), 42);
-    std::size_t b, e;
-    ranks.share (all->size (), b, e);
-    share->assign (all->begin () + static_cast<std::ptrdiff_t> (b), all->begin () + static_cast<std::ptrdiff_t> (e), 1);
-    total = all->size ();
-    print_info ("Input: built-in synthetic scan, %zu points (seed 42), over %d ranks\n", total, ranks.size ());
-  } else {
-    TicToc read_time;
-    read_time.tic ();
-    bool ranges = false;
-    share = ranks.readShare (
-      in_file,
-      [&] {
-        ex::Stage reading ("reading " + in_file);
-        const ex::InputCloud in = ex::loadCloud (in_file);
-        reading.end (ex::formatted ("Input: %s, %zu points (%zu finite), loaded in %.0f ms; sent to %d ranks", in.path.c_str (), in.all->size (),
-                                    in.finite->size (), reading.milliseconds (), ranks.size ()));
-        return in.all;
-      },
-      total, mpi_read != "rank0", ranges);
-    double ms = read_time.toc ();
-    comm->allreduceMax (&ms, 1);
-    if (ranges) print_info ("Input: %s, %zu points; each of %d ranks read its byte range, in %.0f ms\n", in_file.c_str (), total, ranks.size (), ms);
-    else print_info ("Input over %d ranks in %.0f ms\n", ranks.size (), ms);
-  }
+  const pcl::PointCloud<pcl::PointXYZ>::Ptr share = ranks.inputShare (in_file, demo_n, mpi_read, total);
   ranks.together ([&] {
     ex::checkListsFit ("-k", share->size (), std::max (k, orient ? ko + 1 : 0)); // each rank holds its share's rows
   });

@@ -18,6 +18,7 @@
  *    is in: an output is complete or absent, never half-written. */
 #pragma once
 
+#include <chrono>
 #include <cmath>
 #include <cstdint>
 #include <cstdio>
@@ -27,13 +28,16 @@
 #include <string>
 #include <vector>
 
+#include <pcl/console/print.h>
 #include <pcl/point_cloud.h>
 #include <pcl/point_types.h>
 
 #include "pcl_multigpu/config.h"
 #include "pcl_multigpu/runtime/comm.h"
+#include "synthetic_scan.h"
 #include "tool_common.h"
 #include "tool_io.h"
+#include "tool_progress.h"
 #if PCL_MULTIGPU_WITH_MPI
 #include "pcl_multigpu/runtime/comm_mpi.h"
 #endif
@@ -195,6 +199,42 @@ public:
       if (finite == 0 && rank () == 0)
         throw ToolError (path + ": no point of the " + std::to_string (n) + " has finite x, y, z (all NaN or infinite)");
     });
+    return mine;
+  }
+
+  /** \brief Collective: this rank's share of a tool's input. demo_n > 0: every rank makes the built-in
+   *  synthetic scan of demo_n points (seed 42) and keeps its share, nothing sent; else the file, read by
+   *  readShare (by byte ranges unless mpi_read is "rank0"). The input's line goes to stdout (rank 0's).
+   *  total: the input's points. */
+  pcl::PointCloud<pcl::PointXYZ>::Ptr
+  inputShare (const std::string& file, int demo_n, const std::string& mpi_read, std::size_t& total) const
+  {
+    if (demo_n > 0) {
+      const pcl::PointCloud<pcl::PointXYZ>::Ptr all = syntheticScan (static_cast<std::size_t> (demo_n), 42);
+      std::size_t b, e;
+      share (all->size (), b, e);
+      pcl::PointCloud<pcl::PointXYZ>::Ptr mine (new pcl::PointCloud<pcl::PointXYZ>);
+      mine->assign (all->begin () + static_cast<std::ptrdiff_t> (b), all->begin () + static_cast<std::ptrdiff_t> (e), 1);
+      total = all->size ();
+      pcl::console::print_info ("Input: built-in synthetic scan, %zu points (seed 42), over %d ranks\n", total, size ());
+      return mine;
+    }
+    const auto t0 = std::chrono::steady_clock::now ();
+    bool ranges = false;
+    pcl::PointCloud<pcl::PointXYZ>::Ptr mine = readShare (
+      file,
+      [&] {
+        Stage reading ("reading " + file);
+        const InputCloud in = loadCloud (file);
+        reading.end (formatted ("Input: %s, %zu points (%zu finite), loaded in %.0f ms; sent to %d ranks", file.c_str (), in.all->size (),
+                                in.finite->size (), reading.milliseconds (), size ()));
+        return in.all;
+      },
+      total, mpi_read != "rank0", ranges);
+    double ms = std::chrono::duration<double, std::milli> (std::chrono::steady_clock::now () - t0).count ();
+    comm_->allreduceMax (&ms, 1);
+    if (ranges) pcl::console::print_info ("Input: %s, %zu points; each of %d ranks read its byte range, in %.0f ms\n", file.c_str (), total, size (), ms);
+    else pcl::console::print_info ("Input over %d ranks in %.0f ms\n", size (), ms);
     return mine;
   }
 

@@ -117,6 +117,20 @@ tooFewPairs (const std::string& between, double max_d, int it)
                         ": no pose; try a larger -d or a better --init");
 }
 
+/** \brief The tool's ICP settings, alone and under mpirun alike. */
+void
+configure (mg::MultiGpuIcp<pcl::PointXYZ, pcl::PointXYZ>& icp, const mg::DevicePool::Ptr& pool, int iterations, double max_d, bool reciprocal,
+           bool bidirectional, bool plane)
+{
+  icp.setDevicePool (pool);
+  icp.setMaximumIterations (iterations);
+  icp.setMaxCorrespondenceDistance (max_d);
+  icp.setTransformationEpsilon (1e-10);
+  icp.setUseReciprocalCorrespondences (reciprocal);
+  icp.setUseBidirectionalCorrespondences (bidirectional);
+  icp.setUsePointToPlane (plane);
+}
+
 /** \brief Under mpirun: each rank its shares of both clouds (finite points, in the files' order), the loop
  *  across the ranks, rank 0 prints and writes. */
 int
@@ -169,14 +183,8 @@ runRanks (const ex::ToolRanks& ranks, const std::vector<std::string>& files, con
               files[1].c_str (), static_cast<unsigned long long> (finite[1]), ranks.size ());
   print_info ("Devices: %s on each of %d ranks\n", pool->describe ().c_str (), ranks.size ());
   mg::MultiGpuIcp<pcl::PointXYZ, pcl::PointXYZ> icp;
-  icp.setDevicePool (pool);
+  configure (icp, pool, iterations, max_d, reciprocal, bidirectional, plane);
   icp.setCommunicator (comm);
-  icp.setMaximumIterations (iterations);
-  icp.setMaxCorrespondenceDistance (max_d);
-  icp.setTransformationEpsilon (1e-10);
-  icp.setUseReciprocalCorrespondences (reciprocal);
-  icp.setUseBidirectionalCorrespondences (bidirectional);
-  icp.setUsePointToPlane (plane);
   TicToc tt;
   tt.tic ();
   icp.setInputTarget (share[1]);
@@ -323,13 +331,7 @@ run (int argc, char** argv, ex::ToolRanks& ranks)
   {
     print_info ("Devices: %s\n", pool->describe ().c_str ());
     mg::MultiGpuIcp<pcl::PointXYZ, pcl::PointXYZ> icp;
-    icp.setDevicePool (pool);
-    icp.setMaximumIterations (iterations);
-    icp.setMaxCorrespondenceDistance (max_d);
-    icp.setTransformationEpsilon (1e-10);
-    icp.setUseReciprocalCorrespondences (reciprocal);
-    icp.setUseBidirectionalCorrespondences (bidirectional);
-    icp.setUsePointToPlane (plane);
+    configure (icp, pool, iterations, max_d, reciprocal, bidirectional, plane);
     TicToc tt;
     tt.tic ();
     icp.setInputTarget (tgt);

@@ -74,9 +74,10 @@ helpText (const std::string& prog)
          "  -h, --help       this help\n"
          "Each cloud needs at least 3 distinct finite points; a run where fewer than 3 pairs lie within -d is an\n"
          "error (exit 1), as PCL's ICP reports no correspondences.\n\n"
-         "Under mpirun (-np R): each rank takes an equal share of each input (its byte range of a binary PCD;\n"
-         "--mpi-read rank0: rank 0 reads and sends the shares), the loop runs across the ranks with exact sums\n"
-         "(the same transform bits for every R; within about 1e-9 of the run alone's), rank 0 writes the output.\n" +
+         "Under mpirun (-np R): each rank takes an equal share of each input (its byte range of a binary PCD,\n"
+         "or from rank 0 with --mpi-read rank0; with --demo, of the two views every rank makes); the loop runs\n"
+         "across the ranks with exact sums (the same transform bits for every R; within about 1e-9 of the run\n"
+         "alone's); rank 0 writes the output.\n" +
          ex::helpFooter ();
 }
 
@@ -117,6 +118,33 @@ tooFewPairs (const std::string& between, double max_d, int it)
                         ": no pose; try a larger -d or a better --init");
 }
 
+/** \brief --demo's clouds: two views of the synthetic scan of n points, 60% overlap, the source moved by a
+ *  known pose (truth). */
+void
+demoViews (int n, Cloud::Ptr& src, Cloud::Ptr& tgt, Eigen::Matrix4f& truth)
+{
+  Cloud::Ptr a = pcl_multigpu_examples::syntheticScan (static_cast<std::size_t> (n), 1), b = pcl_multigpu_examples::syntheticScan (static_cast<std::size_t> (n), 2);
+  tgt.reset (new Cloud);
+  Cloud::Ptr s (new Cloud);
+  for (const auto& p : *a)
+    if (p.x > -0.4f) tgt->push_back (p);
+  for (const auto& p : *b)
+    if (p.x < 0.4f) s->push_back (p);
+  const float v[6] = {0.02f, -0.01f, 0.015f, 2.f, -3.f, 4.f};
+  truth = pose (v);
+  src.reset (new Cloud);
+  pcl::transformPointCloud (*s, *src, Eigen::Matrix4f (truth.inverse ()));
+}
+
+/** \brief The error of a pose against the truth: degrees and translation. */
+void
+printPoseError (const Eigen::Matrix4f& m, const Eigen::Matrix4f& truth)
+{
+  const Eigen::Matrix4d d = m.cast<double> ().inverse () * truth.cast<double> ();
+  const double deg = std::acos (std::min (1.0, std::max (-1.0, 0.5 * (d.topLeftCorner<3, 3> ().trace () - 1.0)))) * 180.0 / M_PI;
+  print_info ("Error against the true pose: %.4f degrees, %.6f in translation\n", deg, (m.block<3, 1> (0, 3) - truth.block<3, 1> (0, 3)).norm ());
+}
+
 /** \brief The tool's ICP settings, alone and under mpirun alike. */
 void
 configure (mg::MultiGpuIcp<pcl::PointXYZ, pcl::PointXYZ>& icp, const mg::DevicePool::Ptr& pool, int iterations, double max_d, bool reciprocal,
@@ -134,18 +162,31 @@ configure (mg::MultiGpuIcp<pcl::PointXYZ, pcl::PointXYZ>& icp, const mg::DeviceP
 /** \brief Under mpirun: each rank its shares of both clouds (finite points, in the files' order), the loop
  *  across the ranks, rank 0 prints and writes. */
 int
-runRanks (const ex::ToolRanks& ranks, const std::vector<std::string>& files, const std::string& out, int iterations, double max_d,
+runRanks (const ex::ToolRanks& ranks, std::vector<std::string> files, const std::string& out, int demo_n, int iterations, double max_d,
           bool reciprocal, bool bidirectional, bool plane, const Eigen::Matrix4f& guess, const mg::DevicePool::Ptr& pool,
           const std::string& mpi_read)
 {
   const mg::Communicator::Ptr& comm = ranks.comm ();
   Cloud::Ptr share[2];
   std::size_t total[2] = {0, 0};
-  for (int c = 0; c < 2; ++c) {
-    const Cloud::Ptr all = ranks.inputShare (files[static_cast<std::size_t> (c)], 0, mpi_read, total[c]);
-    share[c].reset (new Cloud);
-    for (const auto& p : *all)
-      if (std::isfinite (p.x) && std::isfinite (p.y) && std::isfinite (p.z)) share[c]->push_back (p);
+  Eigen::Matrix4f truth = Eigen::Matrix4f::Identity ();
+  if (demo_n > 0) { // every rank makes both views and keeps its shares: nothing to send
+    Cloud::Ptr both[2];
+    demoViews (demo_n, both[0], both[1], truth);
+    for (int c = 0; c < 2; ++c) {
+      std::size_t b, e;
+      ranks.share (both[c]->size (), b, e);
+      share[c].reset (new Cloud);
+      share[c]->assign (both[c]->begin () + static_cast<std::ptrdiff_t> (b), both[c]->begin () + static_cast<std::ptrdiff_t> (e), 1);
+    }
+    files = {"the demo source", "the demo target"};
+  } else {
+    for (int c = 0; c < 2; ++c) {
+      const Cloud::Ptr all = ranks.inputShare (files[static_cast<std::size_t> (c)], 0, mpi_read, total[c]);
+      share[c].reset (new Cloud);
+      for (const auto& p : *all)
+        if (std::isfinite (p.x) && std::isfinite (p.y) && std::isfinite (p.z)) share[c]->push_back (p);
+    }
   }
   // At least 3 distinct finite points a cloud, over the ranks: each rank offers up to 3 distinct ones.
   for (int c = 0; c < 2; ++c) {
@@ -200,7 +241,7 @@ runRanks (const ex::ToolRanks& ranks, const std::vector<std::string>& files, con
   else said.release ();
   ranks.together ([&] {
     if (!none || ranks.rank () != 0) return;
-    throw tooFewPairs (files[0] + " and " + files[1], max_d, icp.iterations ());
+    throw tooFewPairs (demo_n > 0 ? "the two demo views" : files[0] + " and " + files[1], max_d, icp.iterations ());
   });
   if (none) throw ex::QuietExit ();
   const Eigen::Matrix4f m = icp.getFinalTransformation ();
@@ -234,6 +275,7 @@ runRanks (const ex::ToolRanks& ranks, const std::vector<std::string>& files, con
               fit[1] > 0 ? fit[0] / fit[1] : std::numeric_limits<double>::max (), fit[3] > 0 ? fit[2] / fit[3] : std::numeric_limits<double>::max ());
   print_info ("Transform:\n");
   for (int r = 0; r < 4; ++r) print_info ("  %10.6f %10.6f %10.6f %10.6f\n", m (r, 0), m (r, 1), m (r, 2), m (r, 3));
+  if (demo_n > 0) printPoseError (m, truth);
   // Every rank's aligned points to rank 0, in rank order: the output as one process writes it.
   std::vector<std::vector<char>> send (static_cast<std::size_t> (ranks.size ())), recv;
   send[0].resize (aligned.size () * sizeof (pcl::PointXYZ));
@@ -282,7 +324,6 @@ run (int argc, char** argv, ex::ToolRanks& ranks)
     go = ex::parseToolArgs (args, {"the source file", "the target file", "the output file"}, {"the output file"});
     if (!go) return;
     if (reciprocal && bidirectional) throw ex::UsageError ("give --reciprocal or --bidirectional, not both");
-    if (ranks.distributed () && args.given ("--demo")) throw ex::UsageError ("--demo runs on one process: run it without mpirun");
     out = args.positional ().back ();
     ex::checkOutputPath (out, {".pcd", ".ply"});
     pool = ex::makePool (devices);
@@ -299,22 +340,11 @@ run (int argc, char** argv, ex::ToolRanks& ranks)
     guess = pose (v);
   }
   if (ranks.distributed ())
-    return runRanks (ranks, args.positional (), out, iterations, max_d, reciprocal, bidirectional, plane, guess, pool, mpi_read);
+    return runRanks (ranks, args.positional (), out, demo ? demo_n : 0, iterations, max_d, reciprocal, bidirectional, plane, guess, pool, mpi_read);
   Cloud::Ptr src, tgt;
   Eigen::Matrix4f truth = Eigen::Matrix4f::Identity ();
   if (demo) {
-    // Two views of the synthetic scan, 60% overlap, the source moved by a known pose.
-    Cloud::Ptr a = pcl_multigpu_examples::syntheticScan (static_cast<std::size_t> (demo_n), 1), b = pcl_multigpu_examples::syntheticScan (static_cast<std::size_t> (demo_n), 2);
-    tgt.reset (new Cloud);
-    Cloud::Ptr s (new Cloud);
-    for (const auto& p : *a)
-      if (p.x > -0.4f) tgt->push_back (p);
-    for (const auto& p : *b)
-      if (p.x < 0.4f) s->push_back (p);
-    const float v[6] = {0.02f, -0.01f, 0.015f, 2.f, -3.f, 4.f};
-    truth = pose (v);
-    src.reset (new Cloud);
-    pcl::transformPointCloud (*s, *src, Eigen::Matrix4f (truth.inverse ()));
+    demoViews (demo_n, src, tgt, truth);
     print_info ("Input: two views of the built-in synthetic scan, %zu and %zu points; true pose: 2, -3, 4 degrees, (0.02, -0.01, 0.015)\n",
                 src->size (), tgt->size ());
   } else {
@@ -366,12 +396,7 @@ run (int argc, char** argv, ex::ToolRanks& ranks)
                 icp.getFitnessScoreFast (), icp.getFitnessScoreFast (max_d * max_d));
     print_info ("Transform:\n");
     for (int r = 0; r < 4; ++r) print_info ("  %10.6f %10.6f %10.6f %10.6f\n", m (r, 0), m (r, 1), m (r, 2), m (r, 3));
-    if (demo) {
-      const Eigen::Matrix4d d = m.cast<double> ().inverse () * truth.cast<double> ();
-      const double deg = std::acos (std::min (1.0, std::max (-1.0, 0.5 * (d.topLeftCorner<3, 3> ().trace () - 1.0)))) * 180.0 / M_PI;
-      print_info ("Error against the true pose: %.4f degrees, %.6f in translation\n", deg,
-                  (m.block<3, 1> (0, 3) - truth.block<3, 1> (0, 3)).norm ());
-    }
+    if (demo) printPoseError (m, truth);
     ex::saveCloud (out, aligned);
     print_info ("Wrote %s\n", out.c_str ());
   }

@@ -17,7 +17,7 @@
    -radius under mpirun is one clear line; an output that cannot be written leaves no file behind.
 6. pcl_mg_icp of a moved copy (binary PCDs, a NaN point) onto its original, reciprocal, alone and under
    mpiexec -np 2 and 3: exit 0, the transform and fitness lines of the run alone, the same output bytes on 2
-   and 3 ranks; --demo under mpirun, and a source of fewer than 3 distinct points, are one clear line.
+   and 3 ranks; --demo the same; a source of fewer than 3 distinct points is one clear line.
 
   mpi_test.py BIN_DIR [WORK_DIR]
 
@@ -276,8 +276,17 @@ def main():
                 ok("icp output on 2 and 3 ranks", "the same %d bytes" % os.path.getsize(outs[2]))
             else:
                 fail("icp output on 2 and 3 ranks", "the outputs differ")
-    for name, args in [("icp --demo under mpirun", ["--demo", "1000", os.path.join(work, "d.pcd")]),
-                       ("icp on fewer than 3 distinct points", [two, pcd, os.path.join(work, "t.pcd")])]:
+    rc, out, err = run([icp, "--demo", "20000", os.path.join(work, "demo_alone.pcd"), "-d", "0.1", "--reciprocal"])
+    want = summary(out)
+    for np in (2, 3):
+        rc2, o2, e2 = run(mpi(np, [icp, "--demo", "20000", os.path.join(work, "demo_%d.pcd" % np), "-d", "0.1", "--reciprocal"]))
+        o2 = o2.replace("\x1b[0;m", "")
+        what = "icp --demo, %d ranks" % np
+        if rc != 0 or rc2 != 0 or len(want) != 5 or summary(o2) != want or "Error against the true pose" not in o2:
+            fail(what, "exit %s / %s, the summary differs from the run alone's" % (rc, rc2), o2 + e2 + "\n---\n" + out)
+        else:
+            ok(what, "the transform and fitness of the run alone")
+    for name, args in [("icp on fewer than 3 distinct points", [two, pcd, os.path.join(work, "t.pcd")])]:
         rc, out, err = run(mpi(2, [icp] + args))
         lines = tool_lines(err, "pcl_mg_icp")
         if rc in (0, None) or len(lines) != 1 or re.search(r"rank \d+ of", lines[0]):

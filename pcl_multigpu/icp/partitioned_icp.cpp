@@ -21,17 +21,6 @@ namespace multigpu {
 
 namespace {
 
-/** \brief First global index of every rank (and the total last) for n points here. */
-std::vector<std::uint64_t>
-rankOffsets (Communicator& comm, std::size_t n)
-{
-  std::vector<std::uint64_t> sizes (static_cast<std::size_t> (comm.size ())), off (sizes.size () + 1, 0);
-  const std::uint64_t mine = n;
-  comm.allgather (&mine, sizeof mine, sizes.data ());
-  for (std::size_t r = 0; r < sizes.size (); ++r) off[r + 1] = off[r] + sizes[r];
-  return off;
-}
-
 int
 ownerOf (const std::vector<std::uint64_t>& off, std::int64_t g)
 {
@@ -86,7 +75,6 @@ public:
       int e = 0;
       std::frexp (bounds[c] > 0 ? bounds[c] : 1.0, &e); // bound < 2^e
       shift_[c] = 62 - e;
-      limit_[c] = std::ldexp (1.0, 62);
     }
   }
   int size () const { return n_; }
@@ -97,7 +85,7 @@ public:
     long long q[kIcpPlaneSums];
     for (int c = 0; c < n_; ++c) {
       const double s = std::ldexp (v[c], shift_[c]);
-      if (!(std::fabs (s) < limit_[c])) return false;
+      if (!(std::fabs (s) < 4611686018427387904.0)) return false; // 2^62: the sums of 2^64 terms fit 128 bits
       q[c] = std::llround (s);
     }
     for (int c = 0; c < n_; ++c) acc[c] += q[c];
@@ -124,7 +112,6 @@ public:
 private:
   int n_;
   int shift_[kIcpPlaneSums];
-  double limit_[kIcpPlaneSums];
 };
 
 } // namespace
@@ -233,7 +220,7 @@ PartitionedIcpEngine::step (const double T[16], double max_distance, IcpMode mod
   // The partitioned search's cap is radius^2 (strict): a radius whose square passes every d2 <= max_d2.
   float radius = std::isinf (max_d2) ? INFINITY : std::sqrt (cap2);
   while (radius < INFINITY && !(radius * radius > max_d2)) radius = std::nextafter (radius, INFINITY);
-  const std::vector<std::uint64_t> toff = rankOffsets (comm, target_->localSize ()), soff = rankOffsets (comm, source_->localSize ());
+  const std::vector<std::uint64_t>&toff = target_->rankOffsets (), &soff = source_->rankOffsets ();
   const std::int64_t tlo = static_cast<std::int64_t> (target_->localOffset ()), slo = static_cast<std::int64_t> (source_->localOffset ());
   const std::size_t ns = source_->localSize (), nt = target_->localSize ();
 

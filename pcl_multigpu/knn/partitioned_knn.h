@@ -126,6 +126,8 @@ public:
   std::size_t localSize () const { return n_local_; }
   /** \brief Global index of this rank's first point. */
   std::uint64_t localOffset () const { return offset_; }
+  /** \brief Every rank's first global index, and the points of all ranks last (size() + 1 entries). */
+  const std::vector<std::uint64_t>& rankOffsets () const { return rank_offsets_; }
   /** \brief Points over all ranks, valid or not. */
   std::uint64_t globalSize () const { return n_global_; }
   /** \brief Valid points over all ranks. */

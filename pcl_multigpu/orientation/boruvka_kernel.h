@@ -86,12 +86,18 @@ struct OrientGraph
   }
   /** \brief Whether u -> v (v a row entry of u, -1: none) is an edge: a neighbour, not u, both valid. */
   PCL_MULTIGPU_HD bool isEdge (std::int64_t u, std::int64_t v) const { return v >= 0 && v != u && valid (u) && valid (v); }
+  /** \brief The bits of an edge's weight 1 - |relation| (clamped at 0), which rank it. */
+  PCL_MULTIGPU_HD static std::uint32_t
+  weightBits (float relation)
+  {
+    const float w = 1.f - fabsf (relation);
+    return floatBits (w > 0.f ? w : 0.f);
+  }
   /** \brief Rank key of edge e (weight bits above, edge id below). */
   PCL_MULTIGPU_HD std::uint64_t
   key (std::int64_t e, std::int64_t u, std::int64_t v) const
   {
-    const float w = 1.f - fabsf (relation (u, v));
-    return (static_cast<std::uint64_t> (floatBits (w > 0.f ? w : 0.f)) << 32) | static_cast<std::uint32_t> (e);
+    return (static_cast<std::uint64_t> (weightBits (relation (u, v))) << 32) | static_cast<std::uint32_t> (e);
   }
 };
 

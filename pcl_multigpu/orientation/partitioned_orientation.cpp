@@ -46,8 +46,6 @@ struct Cand
   bool lighterThan (const Cand& b) const { return w < b.w || (w == b.w && e < b.e); }
 };
 
-
-
 inline void
 takeMin (Cand& a, const Cand& b)
 {
@@ -220,14 +218,8 @@ spatialGraph (PartitionedKnnIndex& index, const HostVector<float>& xyz, const fl
   away.clear ();
   std::sort (ghost_orig.begin (), ghost_orig.end ());
   ghost_orig.erase (std::unique (ghost_orig.begin (), ghost_orig.end ()), ghost_orig.end ());
-  std::vector<std::uint64_t> in_offsets (static_cast<std::size_t> (R) + 1, 0);
-  {
-    std::vector<std::uint64_t> sizes (static_cast<std::size_t> (R));
-    const std::uint64_t mine = n_in;
-    comm.allgather (&mine, sizeof mine, sizes.data ());
-    for (int r = 0; r < R; ++r) in_offsets[static_cast<std::size_t> (r) + 1] = in_offsets[static_cast<std::size_t> (r)] + sizes[static_cast<std::size_t> (r)];
-  }
-  const std::int64_t lo_in = static_cast<std::int64_t> (in_offsets[static_cast<std::size_t> (me)]);
+  const std::vector<std::uint64_t>& in_offsets = index.rankOffsets ();
+  const std::int64_t lo_in = static_cast<std::int64_t> (index.localOffset ());
   const std::vector<std::int64_t> ghost_new = ask<std::int64_t> (
     comm, ghost_orig,
     [&in_offsets] (std::int64_t g) {
@@ -294,8 +286,8 @@ boruvkaAcrossRanks (Communicator& comm, SpatialGraph& sg, int kg, const Orientat
     std::int64_t u, v;
     const std::size_t i = static_cast<std::size_t> (e);
     if (g.edge (e, u, v)) {
-      const float r = g.relation (u, v), wt = 1.f - fabsf (r); // OrientGraph::key's weight, disagree's sign
-      w[i] = floatBits (wt > 0.f ? wt : 0.f);
+      const float r = g.relation (u, v); // once for the weight and the sign (OrientGraph::key, disagree)
+      w[i] = OrientGraph::weightBits (r);
       dis[i] = r < 0.f ? 1 : 0;
     } else {
       w[i] = kNoWeight;
@@ -597,9 +589,9 @@ boruvkaAcrossRanks (Communicator& comm, SpatialGraph& sg, int kg, const Orientat
 }
 
 /** \brief Whether the forest of n nodes with K entries a row fits the pool's CUDA devices (the
- *  partitions' device budget when one is set, else 70% of each one's free memory): per device its rows and their weights (8 bytes an edge), every node's normal,
- *  point and labels (64 bytes a node, boruvka_cuda.cu's arrays); device 0 also every row (4 bytes an
- *  edge) when there are several. */
+ *  partitions' device budget when one is set, else 70% of each one's free memory): per device its rows
+ *  and their weights (8 bytes an edge), every node's normal, point and labels (64 bytes a node,
+ *  boruvka_cuda.cu's arrays); device 0 also every row (4 bytes an edge) when there are several. */
 bool
 forestFitsDevices (const DevicePool& pool, std::size_t n, std::size_t K, std::size_t budget)
 {
@@ -632,7 +624,7 @@ orientOnRows (PartitionedKnnIndex& index, const HostVector<float>& xyz, float* n
   std::vector<std::uint8_t> flip (n, 0);
   std::vector<std::int32_t> component (n, -1);
   std::vector<std::uint64_t> forest;
-  std::uint64_t counts[3] = {0, 0, 0}; // valid, flipped: this rank's; summed below
+  std::uint64_t counts[2] = {0, 0}; // valid, flipped: this rank's; summed below
   if (kg <= 0) {
     // no valid point on any rank: nothing to orient
   } else if (comm.size () == 1) { // every point here: one backend's Borůvka over the rows as they are
@@ -655,7 +647,7 @@ orientOnRows (PartitionedKnnIndex& index, const HostVector<float>& xyz, float* n
     g.k = kg;
     g.crease = options.crease_aware;
     detail::BoruvkaOutput out;
-    out.per_point = true;
+    out.per_point = options.per_point; // the flips come either way
     detail::BoruvkaRoundDone round_done;
     if (options.progress)
       round_done = [&options, most] (std::int64_t edges) { options.progress ("forest", std::min (static_cast<std::size_t> (edges), most), most); };

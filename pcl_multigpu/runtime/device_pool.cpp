@@ -124,10 +124,13 @@ struct DevicePool::Worker
       init_error = std::current_exception ();
     }
     {
+      // Notified under the lock: the constructor's ready_cv lives on its stack, and the constructor may
+      // return (destroying it) as soon as it sees the count; a notify after the unlock could touch a dead
+      // condition variable, or the one a later call built in its place (a lost wake-up, a hang).
       std::lock_guard<std::mutex> lock (*ready_mutex);
       ++*ready;
+      ready_cv->notify_all ();
     }
-    ready_cv->notify_all ();
     for (;;) {
       std::function<void ()> task;
       {
@@ -276,10 +279,11 @@ DevicePool::run (const std::function<void (std::size_t)>& task) const
           errors[i] = std::current_exception ();
         }
         {
+          // Under the lock, as in the constructor: done_cv is run()'s local and dies once it returns.
           std::lock_guard<std::mutex> l (done_mutex);
           ++done;
+          done_cv.notify_all ();
         }
-        done_cv.notify_all ();
       });
     }
     w.cv.notify_one ();

@@ -3,13 +3,17 @@ find_package (OpenMP REQUIRED COMPONENTS CXX)
 find_package (PCL 1.10 REQUIRED COMPONENTS common io search kdtree features segmentation surface registration)
 
 # One gtest suite per area. Each is registered twice: its CPU cases for CI, and its CUDA cases under the
-# label gpu (they need the device machine; without a GPU they skip).
+# label gpu (they need the device machine; without a GPU they skip). Each has a time limit, about five times
+# its longest run on two cores (test_registration_cpu, ~120 s): a case that hangs fails there, with the
+# suite's output up to its "[ RUN ]" line, instead of holding the whole run until CI's own limit.
+set (PCL_MULTIGPU_SUITE_TIMEOUT 600 CACHE STRING "ctest time limit of each gtest suite, in seconds")
 function (pcl_multigpu_suite name)
   add_executable (${name} ${name}.cpp)
   target_link_libraries (${name} PRIVATE ${ARGN} GTest::gtest GTest::gtest_main)
   add_test (NAME ${name}_cpu COMMAND ${name} --gtest_filter=-*cuda*:*Cuda* WORKING_DIRECTORY ${PROJECT_SOURCE_DIR})
   add_test (NAME ${name}_gpu COMMAND ${name} --gtest_filter=*cuda*:*Cuda* WORKING_DIRECTORY ${PROJECT_SOURCE_DIR})
-  set_tests_properties (${name}_gpu PROPERTIES LABELS gpu)
+  set_tests_properties (${name}_cpu PROPERTIES TIMEOUT ${PCL_MULTIGPU_SUITE_TIMEOUT})
+  set_tests_properties (${name}_gpu PROPERTIES LABELS gpu TIMEOUT ${PCL_MULTIGPU_SUITE_TIMEOUT})
 endfunction ()
 
 pcl_multigpu_suite (test_runtime pcl_multigpu::engine OpenMP::OpenMP_CXX)
@@ -56,6 +60,7 @@ endif ()
 
 # find_package(pcl_multigpu) from an installed tree, as a user's project does.
 add_test (NAME install_downstream COMMAND ${CMAKE_CURRENT_SOURCE_DIR}/install_downstream.sh ${PROJECT_BINARY_DIR} ${PROJECT_SOURCE_DIR})
+set_tests_properties (install_downstream PROPERTIES TIMEOUT ${PCL_MULTIGPU_SUITE_TIMEOUT})
 
 # The tools' tests, CPU only (PCL_MULTIGPU_DEVICES=cpu), so that they run in CI's ctest -LE gpu.
 if (PCL_MULTIGPU_BUILD_EXAMPLES)

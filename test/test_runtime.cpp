@@ -1,10 +1,13 @@
 // Device specs, the pool's threads and ranges, buffers, errors, the self and thread communicators.
 #include <gtest/gtest.h>
 
+#include <algorithm>
 #include <atomic>
 #include <chrono>
+#include <cmath>
 #include <functional>
 #include <cstring>
+#include <random>
 #include <set>
 #include <thread>
 
@@ -13,6 +16,7 @@
 #include "pcl_multigpu/runtime/comm.h"
 #include "pcl_multigpu/runtime/device_pool.h"
 #include "pcl_multigpu/runtime/error.h"
+#include "pcl_multigpu/runtime/exact_sum.h"
 #include "pcl_multigpu/runtime/staging.h"
 #include "test_common.h"
 
@@ -264,6 +268,50 @@ onThreadRanks (int R, const std::function<void (Communicator&)>& body)
 const int kThreadRanks[] = {1, 2, 3, 5};
 
 } // namespace
+
+TEST (ExactFloatSum, RoundsTheExactSumOnceWhateverTheOrder)
+{
+  using pcl::multigpu::ExactFloatSum;
+  auto sumOf = [] (const std::vector<float>& v) {
+    ExactFloatSum s;
+    for (const float x : v) s.add (x);
+    return s.value ();
+  };
+  EXPECT_EQ (ExactFloatSum ().value (), 0.0);
+  // Ties to even, and a far smaller term that breaks the tie.
+  EXPECT_EQ (sumOf ({1.f, std::ldexp (1.f, -53)}), 1.0);
+  EXPECT_EQ (sumOf ({1.f, std::ldexp (1.f, -53), std::ldexp (1.f, -100)}), 1.0 + std::ldexp (1.0, -52));
+  EXPECT_EQ (sumOf ({1.f + std::ldexp (1.f, -23), std::ldexp (1.f, -53)}), 1.0 + std::ldexp (1.0, -23)); // to even: down
+  EXPECT_EQ (sumOf ({1.f, std::ldexp (1.f, -52), std::ldexp (1.f, -53)}), 1.0 + std::ldexp (1.0, -51));        // to even: up
+  // Subnormals, the largest floats, and what is ignored (negative, NaN, infinite).
+  EXPECT_EQ (sumOf ({std::ldexp (1.f, -149), std::ldexp (1.f, -149), std::ldexp (3.f, -149)}), std::ldexp (5.0, -149));
+  EXPECT_EQ (sumOf ({3.0e38f, 3.0e38f, -1.f, NAN, INFINITY}), 2.0 * static_cast<double> (3.0e38f));
+  // Integers: exact in a double summed in order, the reference.
+  std::mt19937 rng (5);
+  std::vector<float> ints (100000);
+  double ref = 0.0;
+  for (float& x : ints) ref += (x = static_cast<float> (rng () % (1u << 20)));
+  EXPECT_EQ (sumOf (ints), ref);
+  // Any order, any split, merged: the same bits; a plain double sum in the other order may differ.
+  std::vector<float> v (20000);
+  for (float& x : v) x = std::ldexp (static_cast<float> (rng () % (1u << 24)), static_cast<int> (rng () % 40) - 44);
+  const double want = sumOf (v);
+  double forward = 0.0, backward = 0.0;
+  for (std::size_t i = 0; i < v.size (); ++i) {
+    forward += v[i];
+    backward += v[v.size () - 1 - i];
+  }
+  EXPECT_NEAR (want, forward, 1e-12 * want);
+  for (int trial = 0; trial < 5; ++trial) {
+    std::shuffle (v.begin (), v.end (), rng);
+    ExactFloatSum a, b;
+    const std::size_t cut = rng () % v.size ();
+    for (std::size_t i = 0; i < v.size (); ++i) (i < cut ? a : b).add (v[i]);
+    b.merge (a);
+    EXPECT_EQ (b.value (), want) << "trial " << trial;
+  }
+  (void) backward;
+}
 
 TEST (SelfCommunicator, EveryCollective)
 {

@@ -27,7 +27,9 @@ namespace detail {
 /** \brief Elliptic Gabriel rows of the points at sorted positions [begin, end) of the grid, from their k
  *  nearest (themselves excluded). Neighbours are sorted positions, in the kNN order. Results in the
  *  grid's device memory: offsets gets end - begin + 1 entries from 0, nbr the rows. Works in chunks of at
- *  most `budget` bytes of scratch. Returns the sum of the edge lengths. k <= 127 on CUDA. */
+ *  most `budget` bytes of scratch. Returns the sum of the edge lengths (of the rows' float sums): on the
+ *  CPU backend exact and rounded once (ExactFloatSum), which ranks that hold the rows apart reproduce bit
+ *  for bit (PartitionedSmoother); on CUDA a device reduction. k <= 127 on CUDA. */
 double gabrielRows (DeviceGrid& grid, std::size_t begin, std::size_t end, int k, float alpha, std::size_t budget, GabrielKernel kernel,
                     DeviceBuffer<std::int64_t>& offsets, DeviceBuffer<std::int32_t>& nbr);
 /** \brief The valid points in sorted order, minus centre, into out (validSize entries, device memory). */

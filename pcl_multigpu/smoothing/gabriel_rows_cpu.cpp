@@ -4,6 +4,7 @@
 #include <vector>
 
 #include "pcl_multigpu/grid/grid_cpu.h"
+#include "pcl_multigpu/runtime/exact_sum.h"
 #include "pcl_multigpu/smoothing/gabriel_rows.h"
 #include "pcl_multigpu/smoothing/gabriel_search.h"
 
@@ -26,15 +27,15 @@ gabrielRowsCpu (DeviceGrid& dg, std::size_t begin, std::size_t end, int k, float
   const std::size_t chunk = std::max<std::size_t> (1024, budget / (4 * kk + 16));
   std::vector<std::int32_t> rows;
   std::vector<std::int32_t> counts;
-  std::vector<double> lens;
+  std::vector<float> lens;
   std::vector<std::int32_t> all;
   all.reserve (n * std::min<std::size_t> (kk, 12));
-  double total = 0.0;
+  ExactFloatSum total; // the same bits however the rows are split (devices, ranks)
   for (std::size_t c0 = 0; c0 < n; c0 += chunk) {
     const std::size_t m = std::min (chunk, n - c0);
     rows.resize (m * kk);
     counts.assign (m, 0);
-    lens.assign (m, 0.0);
+    lens.assign (m, 0.f);
 #pragma omp parallel num_threads(grid.threads ())
     {
       std::vector<std::uint64_t> keys (kk + 1);
@@ -53,12 +54,12 @@ gabrielRowsCpu (DeviceGrid& dg, std::size_t begin, std::size_t end, int k, float
       all.insert (all.end (), rows.begin () + static_cast<std::ptrdiff_t> (r * kk),
                   rows.begin () + static_cast<std::ptrdiff_t> (r * kk + static_cast<std::size_t> (counts[r])));
       offsets.data ()[c0 + r + 1] = static_cast<std::int64_t> (all.size ());
-      total += lens[r];
+      total.add (lens[r]);
     }
   }
   nbr.reserve (grid.device (), all.size ());
   if (!all.empty ()) std::memcpy (nbr.data (), all.data (), all.size () * sizeof (std::int32_t));
-  return total;
+  return total.value ();
 }
 
 void

@@ -1,5 +1,7 @@
 #include "pcl_multigpu/grid/partition.h"
 
+#include <parallel/algorithm>
+
 #include <algorithm>
 #include <cmath>
 #include <limits>
@@ -7,6 +9,7 @@
 
 #include "pcl_multigpu/grid/device_grid.h"
 #include "pcl_multigpu/grid/grid_cpu.h"
+#include "pcl_multigpu/runtime/comm_records.h"
 #include "pcl_multigpu/runtime/error.h"
 #include "pcl_multigpu/runtime/host_memory.h"
 
@@ -164,6 +167,54 @@ cutKeys (const HostVector<std::uint64_t>& keys, int key_bits, std::uint64_t n_va
 }
 
 } // namespace
+
+GridParams
+globalGridParams (const float* xyz, std::size_t n, std::size_t stride, double points_per_cell, Communicator& comm)
+{
+  if (stride < 3 * sizeof (float) || stride % sizeof (float) != 0)
+    throw InvalidArgument ("pcl_multigpu: point stride must be a multiple of 4 bytes and at least 12, got " + std::to_string (stride));
+  const char* base = reinterpret_cast<const char*> (xyz);
+  float bmin[3], bmax[3];
+  std::size_t n_local = 0;
+  detail::hostBoundingBox (base, n, stride, bmin, bmax, n_local);
+  double lo[3], hi[3];
+  for (int a = 0; a < 3; ++a) {
+    lo[a] = n_local ? bmin[a] : INFINITY;
+    hi[a] = n_local ? bmax[a] : -INFINITY;
+  }
+  comm.allreduceMin (lo, 3);
+  comm.allreduceMax (hi, 3);
+  std::uint64_t n_valid = n_local;
+  comm.allreduceSum (&n_valid, 1);
+  if (n_valid == 0) {
+    const float zero[3] = {0.f, 0.f, 0.f};
+    return makeGridParams (zero, zero, 0, points_per_cell, 0.0);
+  }
+  for (int a = 0; a < 3; ++a) {
+    bmin[a] = static_cast<float> (lo[a]);
+    bmax[a] = static_cast<float> (hi[a]);
+  }
+  GridParams params = makeGridParams (bmin, bmax, static_cast<std::size_t> (n_valid), points_per_cell, 0.0);
+  const int R = comm.size ();
+  HostVector<std::uint64_t> keys;
+  for (int pass = 0; pass < 2; ++pass) {
+    // The occupied cells over all ranks: each rank's distinct keys to the rank their hash names.
+    cellKeys (base, n, stride, GridView::of (params, nullptr, nullptr, nullptr, 0, nullptr, 0), n_local, keys);
+    __gnu_parallel::sort (keys.begin (), keys.end ());
+    std::vector<std::vector<std::uint64_t>> send (static_cast<std::size_t> (R));
+    for (std::size_t i = 0; i < keys.size (); ++i)
+      if (i == 0 || keys[i] != keys[i - 1]) send[static_cast<std::size_t> (mix64 (keys[i]) % static_cast<std::uint64_t> (R))].push_back (keys[i]);
+    std::vector<std::uint64_t> mine;
+    for (auto& from : allToAll (comm, send)) mine.insert (mine.end (), from.begin (), from.end ());
+    std::sort (mine.begin (), mine.end ());
+    std::uint64_t occupied = static_cast<std::uint64_t> (std::unique (mine.begin (), mine.end ()) - mine.begin ());
+    comm.allreduceSum (&occupied, 1);
+    const double factor = refineFactor (params, static_cast<std::size_t> (occupied), points_per_cell);
+    if (factor == 1.0) break;
+    params = rescaleGrid (params, factor);
+  }
+  return params;
+}
 
 GridView
 SpatialPartition::view () const

@@ -82,5 +82,13 @@ private:
   double occupied_ = 0.0;
 };
 
+/** \brief Collective over comm: the grid that one KnnIndex over every rank's points (n points at stride_bytes
+ *  from xyz on each, host memory) would build with this target occupancy (defaultPointsPerCell(k hint)
+ *  for the index's backend): the tight box of the valid points, makeGridParams, then at most twice the
+ *  surface rule (refineFactor) from the exact count of occupied cells (each rank's distinct cell keys sent
+ *  to a rank by hash, there counted once). Its cells and their Morton keys, with the global index to break
+ *  ties, give the index's sorted order of the points (PartitionedSmoother's rows follow it). */
+GridParams globalGridParams (const float* xyz, std::size_t n, std::size_t stride_bytes, double points_per_cell, Communicator& comm);
+
 } // namespace multigpu
 } // namespace pcl

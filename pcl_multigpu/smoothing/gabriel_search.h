@@ -22,6 +22,23 @@ struct GabrielScratch
   std::int32_t* pos;
 };
 
+/** \brief The test of a row's m candidates (s.cx/cy/cz: their coordinates relative to the point, nearest
+ *  first; s.pos: their names): writes the names of those that stay to row, in candidate order; returns
+ *  how many, and the sum of their distances to the point (a float, in that order) in len. */
+PCL_MULTIGPU_HD int
+gabrielSelect (GabrielScratch s, int m, float alpha2, std::int32_t* row, float& len)
+{
+  int kept = 0;
+  float sum = 0.f;
+  for (int c = 0; c < m; ++c) {
+    if (!ellipticGabriel (s.cx, s.cy, s.cz, c, alpha2)) continue;
+    row[kept++] = s.pos[c];
+    sum += sqrtf (s.cx[c] * s.cx[c] + s.cy[c] * s.cy[c] + s.cz[c] * s.cz[c]);
+  }
+  len = sum;
+  return kept;
+}
+
 /** \brief The EGN of the grid point p among its k nearest (itself excluded; index_at(e), e < count: the
  *  input index of its e-th nearest of k + 1): writes its neighbours' sorted positions to row (at most k),
  *  in kNN order; returns how many, and the sum of their distances to the point in len. where maps input
@@ -43,15 +60,7 @@ gabrielRowFrom (const GridView& g, const std::uint32_t* where, const GridPoint& 
     s.pos[m] = static_cast<std::int32_t> (q);
     ++m;
   }
-  int kept = 0;
-  float sum = 0.f;
-  for (int c = 0; c < m; ++c) {
-    if (!ellipticGabriel (s.cx, s.cy, s.cz, c, alpha2)) continue;
-    row[kept++] = s.pos[c];
-    sum += sqrtf (s.cx[c] * s.cx[c] + s.cy[c] * s.cy[c] + s.cz[c] * s.cz[c]);
-  }
-  len = sum;
-  return kept;
+  return gabrielSelect (s, m, alpha2, row, len);
 }
 
 PCL_MULTIGPU_HD int

@@ -82,6 +82,7 @@ set (ENGINE_SOURCES
   pcl_multigpu/orientation/boruvka_cpu.cpp
   pcl_multigpu/orientation/partitioned_orientation.cpp
   pcl_multigpu/smoothing/taubin_smoother.cpp
+  pcl_multigpu/smoothing/partitioned_smoother.cpp
   pcl_multigpu/smoothing/smooth_cpu.cpp
   pcl_multigpu/smoothing/gabriel_rows_cpu.cpp
   pcl_multigpu/geodesic/geodesic_distance.cpp

@@ -2,6 +2,7 @@
 // each rank's rows equal MultiGpuKdSearch's on the whole cloud, resident and streamed; collective errors.
 // The normals and their orientation over partitions: each rank's equal one process's on the whole cloud.
 // The partitioned ICP: IcpEngine's pairs, and the same pose bits for every rank count.
+// The smoothing over ranks: each rank's points equal one TaubinSmoother's on the whole cloud.
 // test_mpi_search runs the same cases on MPI ranks.
 #include <gtest/gtest.h>
 
@@ -10,6 +11,7 @@
 #include "distributed_icp_cases.h"
 #include "distributed_normals_cases.h"
 #include "distributed_search_cases.h"
+#include "distributed_smoothing_cases.h"
 #include "test_common.h"
 
 using namespace pcl_multigpu_test;
@@ -79,6 +81,18 @@ TEST_P (DistributedSearch, IcpStepsEqualOneRanksBitForBitAndIcpEnginesPairs)
     mg::PartitionOptions o;
     if (streamed) o.device_memory = 6000 * 64 / 4;
     const std::vector<std::string> errors = onThreadRanks (ranks, GetParam (), o, distributedIcpMismatch);
+    for (int r = 0; r < ranks; ++r)
+      EXPECT_EQ (errors[static_cast<std::size_t> (r)], "") << GetParam () << ", rank " << r << " of " << ranks << (streamed ? ", streamed" : "");
+  }
+}
+
+TEST_P (DistributedSearch, SmoothingEqualsOneProcesssOverTheWholeCloud)
+{
+  for (const int ranks : {1, 2, 3}) {
+    const bool streamed = ranks == 2;
+    mg::PartitionOptions o;
+    if (streamed) o.device_memory = 5000 * 64 / 4;
+    const std::vector<std::string> errors = onThreadRanks (ranks, GetParam (), o, distributedSmoothingMismatch);
     for (int r = 0; r < ranks; ++r)
       EXPECT_EQ (errors[static_cast<std::size_t> (r)], "") << GetParam () << ", rank " << r << " of " << ranks << (streamed ? ", streamed" : "");
   }

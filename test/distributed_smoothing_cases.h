@@ -3,6 +3,7 @@
 // duplicates, NaN points; once moved far from the origin), and its smoothed points, rows, edge count and
 // mean edge length must equal those of one TaubinSmoother over the whole cloud on one CPU device (itself
 // checked in test_smoothing), bit for bit; and the ranks' grid (globalGridParams) must be one KnnIndex's.
+// GabrielTaubinFilter with a communicator: each rank's share as the filter of the whole cloud smooths it.
 #pragma once
 
 #include <cmath>
@@ -12,6 +13,7 @@
 #include <vector>
 
 #include "distributed_search_cases.h"
+#include "pcl/multigpu/gabriel_taubin_filter.h"
 #include "pcl_multigpu/grid/partition.h"
 #include "pcl_multigpu/knn/knn_index.h"
 #include "pcl_multigpu/smoothing/partitioned_smoother.h"
@@ -117,6 +119,39 @@ distributedSmoothingMismatch (const pcl::multigpu::Communicator::Ptr& comm, cons
             return err.str ();
           }
       }
+    }
+  }
+  // The PCL filter with a communicator on the shares against the filter of the whole cloud, with indices.
+  const XyzCloud::Ptr all = distributedTestCloud (4000, 45);
+  std::size_t b, e;
+  unevenShare (all->size (), comm->rank (), comm->size (), b, e);
+  XyzCloud::Ptr share (new XyzCloud);
+  share->assign (all->begin () + static_cast<std::ptrdiff_t> (b), all->begin () + static_cast<std::ptrdiff_t> (e), 1);
+  pcl::multigpu::GabrielTaubinFilter<pcl::PointXYZ> single, dist;
+  single.setDevicePool (mg::DevicePool::create ("cpu"));
+  dist.setDevicePool (pool);
+  dist.setCommunicator (comm);
+  dist.setPartitionOptions (options);
+  for (auto* f : {&single, &dist}) {
+    f->setKSearch (12);
+    f->setIterations (3);
+  }
+  single.setInputCloud (all);
+  dist.setInputCloud (share);
+  XyzCloud want, got;
+  single.filter (want);
+  dist.filter (got);
+  if (got.size () != share->size () || dist.getEdges () != single.getEdges () || dist.getSigmaUsed () != single.getSigmaUsed ()) {
+    err << "GabrielTaubinFilter across ranks: " << got.size () << " points, " << dist.getEdges () << " edges, sigma " << dist.getSigmaUsed ()
+        << "; one process: " << share->size () << ", " << single.getEdges () << ", " << single.getSigmaUsed ();
+    return err.str ();
+  }
+  for (std::size_t i = 0; i < got.size (); ++i) {
+    const pcl::PointXYZ &w = want[b + i], &g = got[i];
+    if (bits (w.x) != bits (g.x) || bits (w.y) != bits (g.y) || bits (w.z) != bits (g.z)) {
+      err << "GabrielTaubinFilter across ranks: point " << b + i << " (" << g.x << " " << g.y << " " << g.z << "), expected (" << w.x << " " << w.y
+          << " " << w.z << ")";
+      return err.str ();
     }
   }
   return "";

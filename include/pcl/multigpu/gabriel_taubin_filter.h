@@ -9,6 +9,8 @@
 #include <limits>
 #include <memory>
 
+#include "pcl_multigpu/knn/partitioned_knn.h"
+#include "pcl_multigpu/runtime/comm.h"
 #include "pcl_multigpu/runtime/device_pool.h"
 #include "pcl_multigpu/smoothing/taubin_smoother.h"
 
@@ -35,7 +37,15 @@ namespace multigpu {
  *
  *  With setIndices(), the graph and the smoothing use the indexed points only and only they move; the
  *  output is still the whole input cloud. Multi-device runs give the same result bit for bit as one
- *  device of the same backend (see TaubinSmoother). */
+ *  device of the same backend (see TaubinSmoother).
+ *
+ *  Across ranks (setCommunicator): each rank's input (its indexed points) is its share of one cloud, the
+ *  ranks' shares one after another; filter() is then collective (every rank calls it, each with an input
+ *  cloud, possibly empty) and each rank gets its share smoothed as one process's filter of the whole cloud
+ *  on one CPU device would smooth it, bit for bit (PartitionedSmoother: the neighbourhoods from a
+ *  PartitionedKnnIndex, the passes on the host with each pass's halo exchanged between the ranks). A
+ *  rank without an input cloud returns from pcl::Filter::filter() before the collective work, which
+ *  leaves the others waiting: give every rank a cloud. */
 template <typename PointT>
 class GabrielTaubinFilter : public pcl::Filter<PointT>
 {
@@ -68,9 +78,18 @@ public:
   void setDevicePool (DevicePool::Ptr pool) { pool_ = std::move (pool); }
   DevicePool::Ptr getDevicePool () const { return pool_; }
 
-  /** \brief Times and exchange volume of the last filter() call. */
+  /** \brief Smooth across the ranks of comm (null: this process alone, the default): see the class's
+   *  description. */
+  void setCommunicator (Communicator::Ptr comm) { comm_ = std::move (comm); }
+  Communicator::Ptr getCommunicator () const { return comm_; }
+  /** \brief How the ranks' points are partitioned for the neighbourhoods (with a communicator). */
+  void setPartitionOptions (const PartitionOptions& options) { partition_options_ = options; }
+  const PartitionOptions& getPartitionOptions () const { return partition_options_; }
+
+  /** \brief Times and exchange volume of the last filter() call (across ranks: this rank's passes in
+   *  smooth_ms, its exchanges in exchange_ms, its ghosts in halo_points). */
   const SmoothTimings& getTimings () const { return timings_; }
-  /** \brief Directed EGN edges and the sigma used by the last filter() call. */
+  /** \brief Directed EGN edges (over all ranks) and the sigma used by the last filter() call. */
   std::size_t getEdges () const { return edges_; }
   double getSigmaUsed () const { return sigma_used_; }
 
@@ -85,6 +104,8 @@ protected:
   double sigma_ = 0.0;
   SmoothProgress progress_;
   DevicePool::Ptr pool_;
+  Communicator::Ptr comm_;
+  PartitionOptions partition_options_;
   SmoothTimings timings_;
   std::size_t edges_ = 0;
   double sigma_used_ = 0.0;

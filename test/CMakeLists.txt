@@ -92,8 +92,9 @@ if (PCL_MULTIGPU_BUILD_EXAMPLES)
   # bar, at most ten frames a second; about 40 s on two cores.
   pcl_multigpu_tool_test (tools_progress progress_test.py 300)
   # The tools under mpirun (issue 29, examples/tool_mpi.h): the rows digest of 2 and 3 ranks equals the run
-  # alone's; errors every rank meets are told once, a rank's own error names it, and a rank that fails inside
-  # the collective work ends the job; about 20 s on two cores.
+  # alone's, and the normals', ICP's and smoothing's outputs are its bytes; errors every rank meets are told
+  # once, a rank's own error names it, and a rank that fails inside the collective work ends the job; about
+  # 50 s on two cores.
   if (PCL_MULTIGPU_WITH_MPI)
     pcl_multigpu_tool_test (tools_mpi mpi_test.py 600)
     set_property (TEST tools_mpi APPEND PROPERTY LABELS mpi)

@@ -18,6 +18,9 @@
 6. pcl_mg_icp of a moved copy (binary PCDs, a NaN point) onto its original, reciprocal, alone and under
    mpiexec -np 2 and 3: exit 0, the transform and fitness lines of the run alone, the same output bytes on 2
    and 3 ranks; --demo the same; a source of fewer than 3 distinct points is one clear line.
+7. pcl_mg_smooth on the PCD, on a binary PCD with a further field (intensity, kept as read) and on --demo,
+   alone and under mpiexec -np 2 and 3: exit 0 and the output of the run alone, byte for byte; a bad -k
+   under mpirun is one clear line.
 
   mpi_test.py BIN_DIR [WORK_DIR]
 
@@ -293,6 +296,48 @@ def main():
             fail(name, "exit %s, lines %s" % (rc, lines), err)
         else:
             ok(name, lines[0])
+
+    # 7. pcl_mg_smooth: the output of one process, byte for byte, every field kept.
+    smooth = os.path.join(bindir, "pcl_mg_smooth")
+    fielded = os.path.join(work, "fielded.pcd")
+    with open(pcd, "rb") as f:
+        raw = f.read()
+    at = raw.index(b"DATA binary\n") + len(b"DATA binary\n")
+    n_pts = (len(raw) - at) // 12
+    with open(fielded, "wb") as f:
+        f.write(("# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS x y z intensity\nSIZE 4 4 4 4\nTYPE F F F F\n"
+                 "COUNT 1 1 1 1\nWIDTH %d\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS %d\nDATA binary\n" % (n_pts, n_pts)).encode())
+        for i in range(n_pts):
+            f.write(raw[at + 12 * i:at + 12 * i + 12] + struct.pack("<f", 0.25 * (i % 13)))
+    for name, args in [("smooth k=20", [pcd, "-k", "20", "-iterations", "8"]),
+                       ("smooth with a field, alpha 1, sigma inf", [fielded, "-k", "12", "-alpha", "1", "-sigma", "inf", "-iterations", "5"]),
+                       ("smooth demo", ["--demo", "60000", "-k", "30", "-iterations", "6"])]:
+        demo = args[0] == "--demo"
+        def cmd_for(out_path):
+            return [smooth] + args[:2] + [out_path] + args[2:] if demo else [smooth] + args[:1] + [out_path] + args[1:]
+        alone = os.path.join(work, "smooth_alone.pcd")
+        rc, out, err = run(cmd_for(alone))
+        if rc != 0 or not os.path.exists(alone):
+            fail(name + ", alone", "exit %s" % rc, out + err)
+            continue
+        for np in (2, 3):
+            ranked = os.path.join(work, "smooth_ranks%d.pcd" % np)
+            rc, out, err = run(mpi(np, cmd_for(ranked)))
+            what = "%s, %d ranks" % (name, np)
+            if rc != 0:
+                fail(what, "exit %s" % rc, out + err)
+            elif not same_file(alone, ranked):
+                fail(what, "the output differs from the run alone's", out)
+            elif out.count("Wrote ") != 1:
+                fail(what, "stdout's lines do not appear once each", out)
+            else:
+                ok(what, "the same %d bytes" % os.path.getsize(ranked))
+    rc, out, err = run(mpi(2, [smooth, pcd, os.path.join(work, "s.pcd"), "-k", "200"]))
+    lines = tool_lines(err, "pcl_mg_smooth")
+    if rc in (0, None) or len(lines) != 1 or "-k" not in lines[0] or re.search(r"rank \d+ of", lines[0]):
+        fail("smooth -k 200 under mpirun", "exit %s, lines %s" % (rc, lines), err)
+    else:
+        ok("smooth -k 200 under mpirun", lines[0])
 
     print("%d failure(s)" % len(failures))
     return 1 if failures else 0

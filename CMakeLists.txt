@@ -75,6 +75,7 @@ set (ENGINE_SOURCES
   pcl_multigpu/knn/knn_index.cpp
   pcl_multigpu/knn/knn_cpu.cpp
   pcl_multigpu/knn/partitioned_knn.cpp
+  pcl_multigpu/knn/spatial_rows.cpp
   pcl_multigpu/normals/normal_estimation.cpp
   pcl_multigpu/normals/normals_cpu.cpp
   pcl_multigpu/normals/partitioned_normals.cpp

@@ -48,7 +48,7 @@ moveToPartitionRanks (PartitionedKnnIndex& index, const float* data, std::size_t
       const std::int64_t g = lo_in + static_cast<std::int64_t> (x);
       std::memcpy (o, &g, sizeof g);
       std::memcpy (o + sizeof g, data + width * x, width * sizeof (float));
-      std::memcpy (o + sizeof g + width * sizeof (float), rows.row (x), K * sizeof (std::int64_t)); // rows.k >= kg: its first kg entries
+      if (K) std::memcpy (o + sizeof g + width * sizeof (float), rows.row (x), K * sizeof (std::int64_t)); // rows.k >= kg: its first kg entries
     }
   }
   tm[1] = detail::nowMs ();
@@ -69,7 +69,7 @@ moveToPartitionRanks (PartitionedKnnIndex& index, const float* data, std::size_t
       const char* o = recv[r].data () + j * rec;
       std::memcpy (&sg.orig[i], o, sizeof (std::int64_t));
       std::memcpy (&pn[width * i], o + sizeof (std::int64_t), width * sizeof (float));
-      std::memcpy (&grows[i * K], o + sizeof (std::int64_t) + width * sizeof (float), K * sizeof (std::int64_t));
+      if (K) std::memcpy (&grows[i * K], o + sizeof (std::int64_t) + width * sizeof (float), K * sizeof (std::int64_t));
     }
   // Each source learns the new index of its points; then ghosts are asked of the share that holds them.
   std::vector<std::vector<char>> ids (static_cast<std::size_t> (R)), back;

@@ -3,11 +3,13 @@
  *  each rank holding its share and a halo of the others' points, with the per-pass halo exchange between
  *  the ranks.
  *
- *  build() takes the exact k + 1 nearest of each of this rank's points from a PartitionedKnnIndex, the
- *  coordinates of the neighbours other ranks own (a GhostExchange, asked once), and runs the elliptic
- *  Gabriel test of gabriel_kernel.h on them. smooth() then runs the passes: each rank updates its own
- *  points from its rows, and after every pass sends each other rank the new positions of the points in
- *  that rank's halo (the same pattern every pass; its bytes: 16 per ghost).
+ *  build() takes the exact k + 1 nearest of each of this rank's points from a PartitionedKnnIndex, moves
+ *  the points with their rows to the ranks of their partitions (SpatialRows: a point's neighbours are then
+ *  mostly on its rank, whatever the order of the shares), fetches the coordinates of the neighbours other
+ *  ranks hold (the ghosts, once), and runs the elliptic Gabriel test of gabriel_kernel.h on them. smooth()
+ *  then runs the passes: each rank updates the points it holds, and after every pass sends each other
+ *  rank the new positions of the points in that rank's halo (the same pattern every pass; 16 bytes a
+ *  ghost). result() brings the points back to the shares they came from.
  *
  *  The result is TaubinSmoother's on one CPU device over all ranks' points (their shares one after
  *  another), bit for bit:
@@ -28,6 +30,7 @@
 #include <vector>
 
 #include "pcl_multigpu/knn/partitioned_knn.h"
+#include "pcl_multigpu/knn/spatial_rows.h"
 #include "pcl_multigpu/runtime/ghost_exchange.h"
 #include "pcl_multigpu/runtime/host_memory.h"
 #include "pcl_multigpu/smoothing/gabriel_kernel.h"
@@ -44,6 +47,7 @@ struct PartitionedSmoothTimings
   double smooth_ms = 0.0;         ///< the passes' updates (this rank's points)
   double exchange_ms = 0.0;       ///< the per-pass halo exchanges
   std::size_t passes = 0;         ///< passes of the last smooth()
+  std::size_t held_points = 0;    ///< points this rank smooths (moved to its partitions)
   std::size_t ghost_points = 0;   ///< other ranks' points this rank reads
   std::uint64_t bytes_per_pass = 0; ///< bytes this rank sends after each pass
 };
@@ -70,15 +74,16 @@ public:
   void smooth (int iterations, float lambda, float mu, double sigma = 0.0, const SmoothProgress& progress = {});
   /** \brief Back to the positions given to build(). */
   void reset ();
-  /** \brief The current positions of this rank's valid points into xyz (index.localSize() points at
-   *  stride_bytes); the invalid points' entries are not touched. Not collective. */
+  /** \brief Collective: the current positions of this rank's valid points into xyz (index.localSize()
+   *  points at stride_bytes); the invalid points' entries are not touched. */
   void result (float* xyz, std::size_t stride_bytes) const;
 
   /** \brief Directed edges over all ranks. */
   std::uint64_t edges () const { return edges_; }
   /** \brief Mean edge length over all ranks (0 without edges). */
   double meanEdgeLength () const { return mean_edge_; }
-  /** \brief This rank's rows in global indices (CSR over its points, in the passes' order). */
+  /** \brief Collective: the rows of this rank's points in global indices (CSR over its share, in the
+   *  passes' order). */
   void graph (std::vector<std::int64_t>& offsets, std::vector<std::int64_t>& nbr) const;
   const PartitionedSmoothTimings& timings () const { return timings_; }
 
@@ -86,12 +91,11 @@ private:
   void initialPositions ();
 
   PartitionedKnnIndex& index_;
-  std::unique_ptr<GhostExchange> ghosts_;
-  std::size_t n_ = 0;                 ///< this rank's points
-  HostVector<float> start_;           ///< own points then ghosts, packed xyz as given
-  HostVector<std::uint8_t> valid_;    ///< per own point
-  std::vector<std::int64_t> offsets_; ///< n_ + 1
-  std::vector<std::int32_t> nbr_;     ///< node numbers (own i: i; ghost j: n_ + j), in the passes' order
+  SpatialRows moved_;                 ///< the points held here (moved to their partitions' ranks), their ghosts
+  bool built_ = false;
+  HostVector<std::int64_t> global_;   ///< each node's global index (the points held here, then the ghosts)
+  std::vector<std::int64_t> offsets_; ///< moved_.n + 1
+  std::vector<std::int32_t> nbr_;     ///< node numbers (point i here: i; ghost j: moved_.n + j), in the passes' order
   HostVector<SmoothPoint> P_[2];      ///< positions minus the centre: own points then ghosts
   int cur_ = 0;
   float centre_[3] = {0.f, 0.f, 0.f};

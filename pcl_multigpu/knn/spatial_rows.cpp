@@ -16,7 +16,7 @@ namespace multigpu {
 
 SpatialRows
 moveToPartitionRanks (PartitionedKnnIndex& index, const float* data, std::size_t width, const std::uint8_t* stay, const PartitionedKnnResult& rows,
-                      int kg, const char* what)
+                      int kg, const char* what, const std::uint64_t* keys)
 {
   Communicator& comm = *index.communicator ();
   const int R = comm.size (), me = comm.rank ();
@@ -34,8 +34,9 @@ moveToPartitionRanks (PartitionedKnnIndex& index, const float* data, std::size_t
     const float* p = data + width * x;
     sg.dest[x] = stay[x] ? me : partition.ownerOfPoint (p[0], p[1], p[2]) / ppr;
   }
-  // Records: global index, data, the row's global indices.
-  const std::size_t rec = sizeof (std::int64_t) + width * sizeof (float) + K * sizeof (std::int64_t);
+  // Records: global index, data, the row's global indices, the key (when given).
+  const std::size_t kb = keys ? sizeof (std::uint64_t) : 0;
+  const std::size_t rec = sizeof (std::int64_t) + width * sizeof (float) + K * sizeof (std::int64_t) + kb;
   std::vector<std::size_t> count (static_cast<std::size_t> (R), 0);
   for (const int d : sg.dest) ++count[static_cast<std::size_t> (d)];
   std::vector<std::vector<char>> send (static_cast<std::size_t> (R)), recv;
@@ -49,34 +50,57 @@ moveToPartitionRanks (PartitionedKnnIndex& index, const float* data, std::size_t
       std::memcpy (o, &g, sizeof g);
       std::memcpy (o + sizeof g, data + width * x, width * sizeof (float));
       if (K) std::memcpy (o + sizeof g + width * sizeof (float), rows.row (x), K * sizeof (std::int64_t)); // rows.k >= kg: its first kg entries
+      if (kb) std::memcpy (o + rec - kb, keys + x, kb);
     }
   }
   tm[1] = detail::nowMs ();
   comm.alltoallv (send, recv);
   send.clear ();
   tm[2] = detail::nowMs ();
-  // Concatenated in source order, the records are in ascending global index (each source's are).
+  // Concatenated in source order, the records are in ascending global index (each source's are); with
+  // keys they are then placed in ascending (key, global index).
   sg.from.resize (static_cast<std::size_t> (R));
   for (int r = 0; r < R; ++r) sg.from[static_cast<std::size_t> (r)] = recv[static_cast<std::size_t> (r)].size () / rec;
   for (const std::size_t c : sg.from) sg.n += c;
   const std::size_t n = sg.n;
   sg.lo = static_cast<std::int64_t> (comm.exclusiveScan (n));
+  std::vector<const char*> arrived (n);
+  for (std::size_t r = 0, i = 0; r < static_cast<std::size_t> (R); ++r)
+    for (std::size_t j = 0; j < sg.from[r]; ++j, ++i) arrived[i] = recv[r].data () + j * rec;
+  if (kb) {
+    std::vector<std::uint32_t> order (n);
+    for (std::size_t i = 0; i < n; ++i) order[i] = static_cast<std::uint32_t> (i);
+    auto keyOf = [&] (std::uint32_t i) {
+      std::uint64_t k;
+      std::memcpy (&k, arrived[i] + rec - kb, kb);
+      return k;
+    };
+    std::sort (order.begin (), order.end (), [&] (std::uint32_t a, std::uint32_t b) {
+      const std::uint64_t ka = keyOf (a), kb2 = keyOf (b);
+      return ka != kb2 ? ka < kb2 : a < b; // arrival order is ascending global index
+    });
+    sg.placed.resize (n);
+    for (std::size_t p = 0; p < n; ++p) sg.placed[order[p]] = static_cast<std::uint32_t> (p);
+  }
+  auto placeOf = [&] (std::size_t i) { return sg.placed.empty () ? i : static_cast<std::size_t> (sg.placed[i]); };
   sg.orig.resize (n);
   HostVector<std::int64_t> grows (n * K);
   HostVector<float> pn (width * n);
-  for (std::size_t r = 0, i = 0; r < static_cast<std::size_t> (R); ++r)
-    for (std::size_t j = 0; j < sg.from[r]; ++j, ++i) {
-      const char* o = recv[r].data () + j * rec;
-      std::memcpy (&sg.orig[i], o, sizeof (std::int64_t));
-      std::memcpy (&pn[width * i], o + sizeof (std::int64_t), width * sizeof (float));
-      if (K) std::memcpy (&grows[i * K], o + sizeof (std::int64_t) + width * sizeof (float), K * sizeof (std::int64_t));
-    }
+#pragma omp parallel for schedule(static)
+  for (std::int64_t ii = 0; ii < static_cast<std::int64_t> (n); ++ii) {
+    const std::size_t i = static_cast<std::size_t> (ii), p = placeOf (i);
+    const char* o = arrived[i];
+    std::memcpy (&sg.orig[p], o, sizeof (std::int64_t));
+    std::memcpy (&pn[width * p], o + sizeof (std::int64_t), width * sizeof (float));
+    if (K) std::memcpy (&grows[p * K], o + sizeof (std::int64_t) + width * sizeof (float), K * sizeof (std::int64_t));
+  }
+  arrived.clear ();
   // Each source learns the new index of its points; then ghosts are asked of the share that holds them.
   std::vector<std::vector<char>> ids (static_cast<std::size_t> (R)), back;
   for (std::size_t r = 0, i = 0; r < static_cast<std::size_t> (R); ++r) {
     ids[r].resize (sg.from[r] * sizeof (std::int64_t));
     for (std::size_t j = 0; j < sg.from[r]; ++j, ++i) {
-      const std::int64_t v = sg.lo + static_cast<std::int64_t> (i);
+      const std::int64_t v = sg.lo + static_cast<std::int64_t> (placeOf (i));
       std::memcpy (ids[r].data () + j * sizeof v, &v, sizeof v);
     }
   }

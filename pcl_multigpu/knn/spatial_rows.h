@@ -9,8 +9,10 @@
  *  are about the partitions' halos (the demo scan: from 990k to 7k ghosts a 1M points, bench/RESULTS.md).
  *
  *  Rank r holds the points [lo, lo + n) in new numbers, in ascending global index (the records of each
- *  source rank arrive in its order, the sources in rank order); orig gives each one's global index, by
- *  which the algorithms still rank and order what one process would. */
+ *  source rank arrive in its order, the sources in rank order), or, where the caller gives each point a
+ *  key, in ascending (key, global index): a grid's cell order, so that a step's reads of the neighbours
+ *  stay near in memory. orig gives each one's global index, by which the algorithms still rank and order
+ *  what one process would. */
 #pragma once
 
 #include <cstddef>
@@ -38,14 +40,16 @@ struct SpatialRows
   std::unique_ptr<GhostExchange> gx; ///< the ghosts, by new number
   std::vector<std::size_t> from;     ///< per source rank: how many of the points came from it (in its order)
   std::vector<int> dest;             ///< per point of this rank's share: the rank it went to
+  std::vector<std::uint32_t> placed; ///< with keys: the place of each arrived point (sources in rank order); empty: its arrival
 };
 
 /** \brief Collective: move this rank's points (index.localSize() of them, `width` floats of data each,
  *  packed) with the first K entries of their rows (rows.k >= K) to the ranks of their partitions; a point
- *  with stay[x] set (invalid: no finite position) stays on its rank. The row entries become nodes, the
- *  ghosts' data is fetched once. `what` names the caller in the trace. */
+ *  with stay[x] set (invalid: no finite position) stays on its rank. keys (optional, one a point): the
+ *  order the points are placed in there. The row entries become nodes, the ghosts' data is fetched once.
+ *  `what` names the caller in the trace. */
 SpatialRows moveToPartitionRanks (PartitionedKnnIndex& index, const float* data, std::size_t width, const std::uint8_t* stay,
-                                  const PartitionedKnnResult& rows, int K, const char* what);
+                                  const PartitionedKnnResult& rows, int K, const char* what, const std::uint64_t* keys = nullptr);
 
 /** \brief Collective: per-point values of the moved points (rows.n of them, in their order) back to the
  *  shares they came from, in the shares' order: out gets index.localSize() values. */
@@ -55,7 +59,10 @@ backToShares (Communicator& comm, const SpatialRows& rows, const T* moved, std::
 {
   const std::size_t R = static_cast<std::size_t> (comm.size ());
   std::vector<std::vector<T>> send (R);
-  for (std::size_t r = 0, i = 0; r < R; ++r) send[r].assign (moved + i, moved + i + rows.from[r]), i += rows.from[r];
+  for (std::size_t r = 0, i = 0; r < R; ++r) {
+    send[r].resize (rows.from[r]);
+    for (std::size_t j = 0; j < rows.from[r]; ++j, ++i) send[r][j] = moved[rows.placed.empty () ? i : rows.placed[i]];
+  }
   const std::vector<std::vector<T>> back = allToAll (comm, send);
   send.clear ();
   out.resize (rows.dest.size ());

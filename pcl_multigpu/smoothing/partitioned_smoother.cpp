@@ -47,11 +47,24 @@ PartitionedSmoother::build (const float* xyz, std::size_t stride, int k, float a
   // The points with their rows to their partitions' ranks, their ghosts' coordinates and global indices.
   t0 = detail::nowMs ();
   const int K = rows.k;
+  // The grid of one KnnIndex over all the points: the passes' order of a row's entries, the centre, and the
+  // order the points are placed in on their ranks (its cells': the passes' reads stay near in memory).
+  const double m = defaultPointsPerCell (k + 1, index_.devicePool ()->device (0).isCuda ());
+  GridParams gp;
   {
     const HostVector<float> local = detail::packedPoints (xyz, n_in, stride);
+    gp = globalGridParams (local.data (), n_in, 3 * sizeof (float), m, comm);
+    const GridView view = GridView::of (gp, nullptr, nullptr, nullptr, 0, nullptr, 0);
     std::vector<std::uint8_t> stay (n_in);
-    for (std::size_t x = 0; x < n_in; ++x) stay[x] = !finite3 (local[3 * x], local[3 * x + 1], local[3 * x + 2]);
-    moved_ = moveToPartitionRanks (index_, local.data (), 3, stay.data (), rows, K, "PartitionedSmoother");
+    std::vector<std::uint64_t> keys (n_in);
+#pragma omp parallel for schedule(static)
+    for (std::int64_t xi = 0; xi < static_cast<std::int64_t> (n_in); ++xi) {
+      const std::size_t x = static_cast<std::size_t> (xi);
+      const float* p = &local[3 * x];
+      stay[x] = !finite3 (p[0], p[1], p[2]);
+      keys[x] = stay[x] ? ~std::uint64_t (0) : view.pointKey (p[0], p[1], p[2]);
+    }
+    moved_ = moveToPartitionRanks (index_, local.data (), 3, stay.data (), rows, K, "PartitionedSmoother", keys.data ());
   }
   PartitionedKnnResult ().indices.swap (rows.indices);
   const std::size_t n = moved_.n, g = moved_.gx->ghostCount (), nodes = n + g;
@@ -62,9 +75,6 @@ PartitionedSmoother::build (const float* xyz, std::size_t stride, int k, float a
   moved_.gx->exchange (moved_.orig.data (), sizeof (std::int64_t), global_.data () + n);
   const float* pts = moved_.data.data ();
 
-  // The grid of one KnnIndex over all the points, for the passes' order of a row's entries and the centre.
-  const double m = defaultPointsPerCell (k + 1, index_.devicePool ()->device (0).isCuda ());
-  const GridParams gp = globalGridParams (pts, n, 3 * sizeof (float), m, comm);
   for (int a = 0; a < 3; ++a) centre_[a] = nv ? 0.5f * (gp.bmin[a] + gp.bmax[a]) : 0.f;
   const GridView view = GridView::of (gp, nullptr, nullptr, nullptr, 0, nullptr, 0);
   std::vector<std::uint64_t> cell (nodes);
@@ -165,6 +175,7 @@ PartitionedSmoother::smooth (int iterations, float lambda, float mu, double sigm
   const double s = sigma > 0.0 ? sigma : TaubinSmoother::kDefaultSigmaFactor * mean_edge_;
   const float inv_s2 = std::isinf (s) || !(s > 0.0) ? 0.f : static_cast<float> (1.0 / (s * s));
   const float neg_k = weightScale (inv_s2);
+  const double t_call = detail::nowMs ();
   timings_.smooth_ms = timings_.exchange_ms = 0.0;
   timings_.passes = 2 * static_cast<std::size_t> (iterations);
   const std::size_t n = moved_.n;
@@ -194,6 +205,7 @@ PartitionedSmoother::smooth (int iterations, float lambda, float mu, double sigm
     if (progress && ((it + 1) % step == 0 || it + 1 == iterations)) progress (it + 1, iterations);
   }
   if (iterations == 0 && progress) progress (0, 0);
+  timings_.wall_ms = detail::nowMs () - t_call;
 }
 
 void
@@ -229,8 +241,9 @@ PartitionedSmoother::graph (std::vector<std::int64_t>& offsets, std::vector<std:
   std::vector<std::vector<std::int64_t>> send (R);
   for (std::size_t r = 0, i = 0; r < R; ++r)
     for (std::size_t j = 0; j < moved_.from[r]; ++j, ++i) {
-      send[r].push_back (offsets_[i + 1] - offsets_[i]);
-      for (std::int64_t e = offsets_[i]; e < offsets_[i + 1]; ++e) send[r].push_back (global_[static_cast<std::size_t> (nbr_[static_cast<std::size_t> (e)])]);
+      const std::size_t q = moved_.placed.empty () ? i : moved_.placed[i];
+      send[r].push_back (offsets_[q + 1] - offsets_[q]);
+      for (std::int64_t e = offsets_[q]; e < offsets_[q + 1]; ++e) send[r].push_back (global_[static_cast<std::size_t> (nbr_[static_cast<std::size_t> (e)])]);
     }
   const std::vector<std::vector<std::int64_t>> back = allToAll (comm, send);
   send.clear ();

@@ -45,7 +45,8 @@ struct PartitionedSmoothTimings
   double search_ms = 0.0;         ///< the partitioned kNN of the rows
   double gabriel_ms = 0.0;        ///< the ghosts' coordinates, the tests, the rows' order and the mean edge
   double smooth_ms = 0.0;         ///< the passes' updates (this rank's points)
-  double exchange_ms = 0.0;       ///< the per-pass halo exchanges
+  double exchange_ms = 0.0;       ///< the per-pass halo exchanges (with the waits for the other ranks)
+  double wall_ms = 0.0;           ///< smooth() from call to return
   std::size_t passes = 0;         ///< passes of the last smooth()
   std::size_t held_points = 0;    ///< points this rank smooths (moved to its partitions)
   std::size_t ghost_points = 0;   ///< other ranks' points this rank reads

@@ -39,7 +39,7 @@ pcl::multigpu::GabrielTaubinFilter<PointT>::applyFilter (PointCloud& output)
     timings_.gabriel_ms = t.search_ms + t.gabriel_ms;
     timings_.smooth_ms = t.smooth_ms;
     timings_.exchange_ms = t.exchange_ms;
-    timings_.wall_ms = detail::nowMs () - t0;
+    timings_.wall_ms = t.wall_ms;
     timings_.passes = t.passes;
     timings_.halo_points = t.ghost_points;
     timings_.staged = comm_->size () > 1; // the ranks exchange through host memory

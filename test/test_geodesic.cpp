@@ -1196,6 +1196,41 @@ TEST (Segmentation, HammingDistanceByHand)
   EXPECT_DOUBLE_EQ (mg::hammingDistance ({0, 0, 1, -1}, {0, 0, 1, 0}).distance, 0.0);
 }
 
+TEST (Segmentation, CutDiscrepancyByHand)
+{
+  // Ten points on a line, unit spacing, each joined to the next. Labelling a cuts between 4 and 5 (cut
+  // points 4, 5), b between 6 and 7 (6, 7): from a's cut points to b's 2 and 1, back 1 and 2; pooled mean
+  // 1.5; the points' mean distance to their centroid (4.5) is 2.5: CD = 0.6, either way round.
+  mg::GeodesicGraph g;
+  g.n = 10;
+  g.offsets.push_back (0);
+  for (int i = 0; i < 10; ++i) {
+    for (const int j : {i - 1, i + 1})
+      if (j >= 0 && j < 10) {
+        g.nbr.push_back (j);
+        g.length.push_back (1.f);
+      }
+    g.offsets.push_back (static_cast<std::int64_t> (g.nbr.size ()));
+  }
+  std::vector<float> xyz;
+  for (int i = 0; i < 10; ++i) xyz.insert (xyz.end (), {static_cast<float> (i), 0.f, 0.f});
+  const std::vector<std::int32_t> a = {0, 0, 0, 0, 0, 1, 1, 1, 1, 1}, b = {3, 3, 3, 3, 3, 3, 3, 8, 8, 8};
+  EXPECT_DOUBLE_EQ (mg::cutDiscrepancy (g, xyz.data (), a, b), 0.6);
+  EXPECT_DOUBLE_EQ (mg::cutDiscrepancy (g, xyz.data (), b, a), 0.6);
+  EXPECT_DOUBLE_EQ (mg::cutDiscrepancy (g, xyz.data (), a, {5, 5, 5, 5, 5, 2, 2, 2, 2, 2}), 0.0); // the same cut, renamed
+  EXPECT_DOUBLE_EQ (mg::cutDiscrepancy (g, xyz.data (), a, std::vector<std::int32_t> (10, 0)), 0.0); // no cut: undefined, 0
+  // Two cuts against one: a's cut points {4, 5} to c's {1, 2, 6, 7}: 2, 1; c's to a's: 3, 2, 1, 2. Pooled:
+  // 11 / 6, over 2.5.
+  const std::vector<std::int32_t> c = {0, 0, 1, 1, 1, 1, 1, 2, 2, 2};
+  EXPECT_NEAR (mg::cutDiscrepancy (g, xyz.data (), a, c), 11.0 / 6 / 2.5, 1e-12);
+  // Unlabelled points are neither cut points nor counted: point 9 unlabelled moves the centroid to 4 and
+  // the radius to 20 / 9.
+  std::vector<std::int32_t> a9 = a, b9 = b;
+  b9[9] = -1;
+  EXPECT_NEAR (mg::cutDiscrepancy (g, xyz.data (), a9, b9), 1.5 / (20.0 / 9), 1e-12);
+  EXPECT_THROW (mg::cutDiscrepancy (g, xyz.data (), a, {0, 1}), mg::InvalidArgument);
+}
+
 namespace {
 
 /** \brief The protrusion function by the plain algorithm (the reference the engine's faster one must equal

@@ -13,6 +13,7 @@
 #include <string>
 #include <utility>
 
+#include "pcl_multigpu/runtime/error.h"
 #include "pcl_multigpu/runtime/trace.h"
 #include "pcl_multigpu/segmentation/boundary_cut.h"
 #include "pcl_multigpu/segmentation/host_search.h"
@@ -333,6 +334,62 @@ hammingDistance (const std::vector<std::int32_t>& computed, const std::vector<st
   out.false_alarm = d_ct / t.n; // truth parts split by the computed ones: boundaries added
   out.distance = 0.5 * (out.missing + out.false_alarm);
   return out;
+}
+
+double
+cutDiscrepancy (const GeodesicGraph& g, const float* xyz, const std::vector<std::int32_t>& a, const std::vector<std::int32_t>& b)
+{
+  const std::size_t n = g.n;
+  if (a.size () != n || b.size () != n || (n > 0 && !xyz))
+    throw InvalidArgument ("pcl_multigpu: cutDiscrepancy needs a label of each labelling and a position for every point of the graph");
+  auto cuts = [&] (const std::vector<std::int32_t>& l) {
+    std::vector<std::int32_t> c;
+    for (std::size_t i = 0; i < n; ++i) {
+      if (l[i] < 0 || a[i] < 0 || b[i] < 0) continue;
+      for (std::int64_t e = g.offsets[i]; e < g.offsets[i + 1]; ++e) {
+        const std::int32_t j = g.nbr[static_cast<std::size_t> (e)];
+        if (l[static_cast<std::size_t> (j)] >= 0 && a[static_cast<std::size_t> (j)] >= 0 && b[static_cast<std::size_t> (j)] >= 0 &&
+            l[static_cast<std::size_t> (j)] != l[i]) {
+          c.push_back (static_cast<std::int32_t> (i));
+          break;
+        }
+      }
+    }
+    return c;
+  };
+  const std::vector<std::int32_t> ca = cuts (a), cb = cuts (b);
+  if (ca.empty () || cb.empty ()) return 0.0;
+  // The mean distance of the labelled points to their centroid.
+  double c[3] = {0, 0, 0}, m = 0;
+  for (std::size_t i = 0; i < n; ++i)
+    if (a[i] >= 0 && b[i] >= 0) {
+      for (int k = 0; k < 3; ++k) c[k] += xyz[3 * i + static_cast<std::size_t> (k)];
+      ++m;
+    }
+  for (double& v : c) v /= m;
+  double radius = 0;
+  for (std::size_t i = 0; i < n; ++i)
+    if (a[i] >= 0 && b[i] >= 0) {
+      const double dx = xyz[3 * i] - c[0], dy = xyz[3 * i + 1] - c[1], dz = xyz[3 * i + 2] - c[2];
+      radius += std::sqrt (dx * dx + dy * dy + dz * dz);
+    }
+  radius /= m;
+  if (!(radius > 0)) return 0.0;
+  double sum = 0;
+  std::size_t count = 0;
+  for (int dir = 0; dir < 2; ++dir) {
+    const std::vector<std::int32_t>& from = dir ? cb : ca;
+    const std::vector<std::int32_t>& to = dir ? ca : cb;
+    GeodesicField field;
+    geodesicDistances (g, to.data (), to.size (), field);
+    for (const std::int32_t p : from) {
+      const double d = field.distance[static_cast<std::size_t> (p)];
+      if (!std::isfinite (d)) continue;
+      sum += d;
+      ++count;
+    }
+  }
+  return count ? sum / static_cast<double> (count) / radius : 0.0;
 }
 
 } // namespace multigpu

@@ -272,5 +272,16 @@ struct HammingDistance
 };
 HammingDistance hammingDistance (const std::vector<std::int32_t>& computed, const std::vector<std::int32_t>& truth);
 
+/** \brief The cut discrepancy of Chen et al. 2009 with points in place of a mesh's cut edges. A point is
+ *  on a labelling's cuts when one of its neighbours in g has another label (both >= 0); d(p, C) is the
+ *  geodesic distance over g (its edge lengths) from p to the nearest point of the cuts C. As the
+ *  benchmark's own evaluation code (SegEval) scores it, where its paper's text writes the sum of the two
+ *  directions' means: the mean of d(p, C_b) over the points p of C_a and of d(p, C_a) over those of C_b,
+ *  pooled, divided by avgRadius, the mean Euclidean distance of the labelled points (xyz, packed) to their
+ *  centroid. 0 when the cuts are the same; also 0 when either labelling has no cut (the metric is
+ *  undefined there). A cut point that no cut point of the other labelling reaches (another component of
+ *  g) is left out. Points with a negative label in either are neither cut points nor counted. */
+double cutDiscrepancy (const GeodesicGraph& g, const float* xyz, const std::vector<std::int32_t>& a, const std::vector<std::int32_t>& b);
+
 } // namespace multigpu
 } // namespace pcl

@@ -1,8 +1,8 @@
 // Segmentation benchmark: ProtrusionSegmentation on the Princeton Segmentation Benchmark subset in
 // ../shared/data/psb (vertices as points, a vertex's label the majority of its faces'), scored by the
 // Rand index against each of the three human segmentations (1 - RI, averaged), with the time per model;
-// GCE, LCE and the Hamming distance likewise, and each metric between the human segmentations themselves
-// (the ceiling a method can reach).
+// GCE, LCE, the Hamming distance and the cut discrepancy (over the mesh's edges) likewise, and each metric
+// between the human segmentations themselves (the ceiling a method can reach).
 //
 //   segmentation [--data ../shared/data/psb] [--devices SPEC] [--displace 0.01] [--k 20] [--reps 60] [--verbose]
 //                [--threshold 0.1] [--rings 1] [--jump 1.5] [--core 0]
@@ -20,6 +20,7 @@
 #include <pcl/point_cloud.h>
 #include <pcl/point_types.h>
 
+#include <algorithm>
 #include <array>
 #include <cmath>
 #include <cstdlib>
@@ -44,8 +45,9 @@ struct Score
 {
   double ri = 0, gce = 0, lce = 0; ///< 1 - RI, GCE, LCE, each the mean over the human segmentations
   double hd = 0, rm = 0, rf = 0;   ///< Hamming distance, its missing and false-alarm rates, likewise
+  double cd = 0;                   ///< cut discrepancy over the mesh's edges, likewise
   /// The ceiling: the same metrics between the human segmentations themselves (the mean over their pairs).
-  double h_ri = 0, h_gce = 0, h_lce = 0, h_hd = 0;
+  double h_ri = 0, h_gce = 0, h_lce = 0, h_hd = 0, h_cd = 0;
   double ms = 0;
   std::size_t parts = 0;
 };
@@ -87,6 +89,33 @@ scoreModel (const std::string& dir, int id, const DevicePool::Ptr& pool, const P
   for (std::size_t f = 0; f < nf; ++f) {
     int k;
     in >> k >> faces[f][0] >> faces[f][1] >> faces[f][2];
+  }
+  // The mesh's edges, for the cut discrepancy's geodesic distances (on the model as given, undisplaced).
+  GeodesicGraph mesh;
+  std::vector<float> verts (3 * nv);
+  {
+    for (std::size_t i = 0; i < nv; ++i)
+      for (int a = 0; a < 3; ++a) verts[3 * i + static_cast<std::size_t> (a)] = (*cloud)[i].data[a];
+    std::vector<std::vector<std::int32_t>> adj (nv);
+    for (const auto& f : faces)
+      for (int e = 0; e < 3; ++e) {
+        const int u = f[static_cast<std::size_t> (e)], v = f[static_cast<std::size_t> ((e + 1) % 3)];
+        adj[static_cast<std::size_t> (u)].push_back (v);
+        adj[static_cast<std::size_t> (v)].push_back (u);
+      }
+    mesh.n = nv;
+    mesh.offsets.push_back (0);
+    for (std::size_t i = 0; i < nv; ++i) {
+      std::sort (adj[i].begin (), adj[i].end ());
+      adj[i].erase (std::unique (adj[i].begin (), adj[i].end ()), adj[i].end ());
+      for (const std::int32_t j : adj[i]) {
+        mesh.nbr.push_back (j);
+        const float* p = &verts[3 * i];
+        const float* q = &verts[3 * static_cast<std::size_t> (j)];
+        mesh.length.push_back (std::sqrt ((p[0] - q[0]) * (p[0] - q[0]) + (p[1] - q[1]) * (p[1] - q[1]) + (p[2] - q[2]) * (p[2] - q[2])));
+      }
+      mesh.offsets.push_back (static_cast<std::int64_t> (mesh.nbr.size ()));
+    }
   }
   if (displace > 0) { // every point moved by up to displace x the diagonal, uniformly in a ball
     Eigen::Vector4f lo, hi;
@@ -143,6 +172,7 @@ scoreModel (const std::string& dir, int id, const DevicePool::Ptr& pool, const P
     out.hd += hd.distance;
     out.rm += hd.missing;
     out.rf += hd.false_alarm;
+    out.cd += cutDiscrepancy (mesh, verts.data (), seg.getLabels (), truth);
     humans.push_back (std::move (truth));
     ++m;
   }
@@ -153,6 +183,7 @@ scoreModel (const std::string& dir, int id, const DevicePool::Ptr& pool, const P
   out.hd /= m;
   out.rm /= m;
   out.rf /= m;
+  out.cd /= m;
   int pairs = 0;
   for (std::size_t a = 0; a < humans.size (); ++a)
     for (std::size_t b = a + 1; b < humans.size (); ++b) {
@@ -161,6 +192,7 @@ scoreModel (const std::string& dir, int id, const DevicePool::Ptr& pool, const P
       out.h_gce += ce.gce;
       out.h_lce += ce.lce;
       out.h_hd += hammingDistance (humans[a], humans[b]).distance;
+      out.h_cd += cutDiscrepancy (mesh, verts.data (), humans[a], humans[b]);
       ++pairs;
     }
   if (pairs) {
@@ -168,6 +200,7 @@ scoreModel (const std::string& dir, int id, const DevicePool::Ptr& pool, const P
     out.h_gce /= pairs;
     out.h_lce /= pairs;
     out.h_hd /= pairs;
+    out.h_cd /= pairs;
   }
   return true;
 }
@@ -238,8 +271,8 @@ main (int argc, char** argv)
   std::printf ("segmentation %s on %s: against the human segmentations (mean of 3): 1 - Rand index, GCE, LCE;\n"
                "then the same with every point displaced by up to %.1f%% of the box diagonal\n",
                pool->describe ().c_str (), dir.c_str (), 100 * displace);
-  std::printf ("\n%-10s %4s %6s %5s %7s %7s %7s %8s   %7s %7s   %7s %7s\n", "class", "id", "points", "parts", "1-RI", "GCE", "LCE", "ms",
-               "1-RI'", "delta", "HD", "human");
+  std::printf ("\n%-10s %4s %6s %5s %7s %7s %7s %8s   %7s %7s   %7s %7s %7s %7s\n", "class", "id", "points", "parts", "1-RI", "GCE", "LCE", "ms",
+               "1-RI'", "delta", "HD", "CD", "human", "h.CD");
   Score all, all_d;
   int models = 0;
   for (int c = 0; c < 11; ++c) {
@@ -253,12 +286,14 @@ main (int argc, char** argv)
         continue;
       }
       if (displace > 0) scoreModel (dir, id, pool, prm, displace, sd, nv);
-      std::printf ("%-10s %4d %6zu %5zu %7.3f %7.3f %7.3f %8.0f   %7.3f %+7.3f   %7.3f %7.3f\n", names[c], id, nv, s.parts, s.ri, s.gce, s.lce,
-                   s.ms, sd.ri, sd.ri - s.ri, s.hd, s.h_ri);
+      std::printf ("%-10s %4d %6zu %5zu %7.3f %7.3f %7.3f %8.0f   %7.3f %+7.3f   %7.3f %7.3f %7.3f %7.3f\n", names[c], id, nv, s.parts, s.ri, s.gce,
+                   s.lce, s.ms, sd.ri, sd.ri - s.ri, s.hd, s.cd, s.h_ri, s.h_cd);
       cls.ri += s.ri;
       cls.gce += s.gce;
       cls.lce += s.lce;
       cls.hd += s.hd;
+      cls.cd += s.cd;
+      cls.h_cd += s.h_cd;
       cls.rm += s.rm;
       cls.rf += s.rf;
       cls.h_ri += s.h_ri;
@@ -269,12 +304,15 @@ main (int argc, char** argv)
       ++class_n;
     }
     if (!class_n) continue;
-    std::printf ("%-10s mean %28.3f %7.3f %7.3f %8s   %7.3f %+7.3f   %7.3f %7.3f\n", names[c], cls.ri / class_n, cls.gce / class_n,
-                 cls.lce / class_n, "", cls_d.ri / class_n, (cls_d.ri - cls.ri) / class_n, cls.hd / class_n, cls.h_ri / class_n);
+    std::printf ("%-10s mean %28.3f %7.3f %7.3f %8s   %7.3f %+7.3f   %7.3f %7.3f %7.3f %7.3f\n", names[c], cls.ri / class_n, cls.gce / class_n,
+                 cls.lce / class_n, "", cls_d.ri / class_n, (cls_d.ri - cls.ri) / class_n, cls.hd / class_n, cls.cd / class_n, cls.h_ri / class_n,
+                 cls.h_cd / class_n);
     all.ri += cls.ri;
     all.gce += cls.gce;
     all.lce += cls.lce;
     all.hd += cls.hd;
+    all.cd += cls.cd;
+    all.h_cd += cls.h_cd;
     all.rm += cls.rm;
     all.rf += cls.rf;
     all.h_ri += cls.h_ri;
@@ -288,10 +326,10 @@ main (int argc, char** argv)
     std::printf ("overall over %d models: 1 - RI %.3f, GCE %.3f, LCE %.3f; displaced: 1 - RI %.3f (%+.3f)\n"
                  "issue 10's targets: 1 - RI <= 0.15, displaced within +0.03\n",
                  models, all.ri / models, all.gce / models, all.lce / models, all_d.ri / models, (all_d.ri - all.ri) / models);
-    std::printf ("Hamming distance %.3f (missing %.3f, false alarm %.3f); the human segmentations against each other "
-                 "(the ceiling): 1 - RI %.3f, GCE %.3f, LCE %.3f, Hamming %.3f\n",
-                 all.hd / models, all.rm / models, all.rf / models, all.h_ri / models, all.h_gce / models, all.h_lce / models,
-                 all.h_hd / models);
+    std::printf ("Hamming distance %.3f (missing %.3f, false alarm %.3f); cut discrepancy %.3f; the human segmentations against each "
+                 "other (the ceiling): 1 - RI %.3f, GCE %.3f, LCE %.3f, Hamming %.3f, cut discrepancy %.3f\n",
+                 all.hd / models, all.rm / models, all.rf / models, all.cd / models, all.h_ri / models, all.h_gce / models, all.h_lce / models,
+                 all.h_hd / models, all.h_cd / models);
   }
   return 0;
 }

@@ -16,6 +16,9 @@
 // --sizes N1,N2,...: instead, the built-in figure (examples/synthetic_figure.h) at those sizes, the time of
 // each step (the paper's Table 5: 2.6k, 4.7k, 10.4k, 43k, 173k; and 2M).
 // --displace D: each model again with every point moved by up to D x its box diagonal (0: skip).
+// --subsample F: each model's vertices kept with probability F (seeded by the model id; every score on the
+// kept points, the cut discrepancy's cuts among them with the geodesic distances over the whole mesh): the
+// same shapes at a fraction of the points, which the parameters must follow.
 #include <pcl/common/common.h>
 #include <pcl/point_cloud.h>
 #include <pcl/point_types.h>
@@ -50,6 +53,7 @@ struct Score
   double h_ri = 0, h_gce = 0, h_lce = 0, h_hd = 0, h_cd = 0;
   double ms = 0;
   std::size_t parts = 0;
+  std::size_t points = 0; ///< the points segmented (the vertices kept)
 };
 
 /** \brief Segment one model (its vertices, displaced by up to `displace` of the box diagonal when > 0,
@@ -74,6 +78,8 @@ configure (ProtrusionSegmentation<pcl::PointXYZ>& seg, const DevicePool::Ptr& po
 
 /** \brief --verbose: each model's relief and part sizes printed. */
 bool g_verbose = false;
+/** \brief --subsample: the share of each model's vertices kept (1: all). */
+double g_subsample = 1.0;
 
 bool
 scoreModel (const std::string& dir, int id, const DevicePool::Ptr& pool, const Params& prm, double displace, Score& out, std::size_t& nv)
@@ -117,6 +123,29 @@ scoreModel (const std::string& dir, int id, const DevicePool::Ptr& pool, const P
       mesh.offsets.push_back (static_cast<std::int64_t> (mesh.nbr.size ()));
     }
   }
+  // The points segmented: every vertex, or with --subsample a seeded share of them.
+  std::vector<std::size_t> kept;
+  {
+    std::mt19937 rng (static_cast<unsigned> (1000 + id));
+    std::uniform_real_distribution<double> u (0.0, 1.0);
+    for (std::size_t i = 0; i < nv; ++i)
+      if (g_subsample >= 1.0 || u (rng) < g_subsample) kept.push_back (i);
+  }
+  pcl::PointCloud<pcl::PointXYZ>::Ptr all_points = cloud;
+  if (kept.size () < nv) {
+    cloud.reset (new pcl::PointCloud<pcl::PointXYZ>);
+    for (const std::size_t i : kept) cloud->push_back ((*all_points)[i]);
+  }
+  auto onKept = [&] (const std::vector<std::int32_t>& full) {
+    std::vector<std::int32_t> k (kept.size ());
+    for (std::size_t j = 0; j < kept.size (); ++j) k[j] = full[kept[j]];
+    return k;
+  };
+  auto onMesh = [&] (const std::vector<std::int32_t>& on_kept) {
+    std::vector<std::int32_t> f (nv, -1);
+    for (std::size_t j = 0; j < kept.size (); ++j) f[kept[j]] = on_kept[j];
+    return f;
+  };
   if (displace > 0) { // every point moved by up to displace x the diagonal, uniformly in a ball
     Eigen::Vector4f lo, hi;
     pcl::getMinMax3D (*cloud, lo, hi);
@@ -140,6 +169,7 @@ scoreModel (const std::string& dir, int id, const DevicePool::Ptr& pool, const P
   seg.segment (parts);
   out.ms = std::chrono::duration<double, std::milli> (std::chrono::steady_clock::now () - t0).count ();
   out.parts = parts.size ();
+  out.points = cloud->size ();
   if (g_verbose) {
     std::printf ("  model %d relief %.3f parts:", id, seg.getRelief ());
     for (const auto& p : parts) std::printf (" %zu", p.indices.size ());
@@ -155,15 +185,16 @@ scoreModel (const std::string& dir, int id, const DevicePool::Ptr& pool, const P
     std::vector<std::map<int, int>> votes (nv);
     for (std::size_t f = 0; f < nf; ++f)
       for (int v : faces[f]) ++votes[static_cast<std::size_t> (v)][fl[f]];
-    std::vector<std::int32_t> truth (nv, -1);
+    std::vector<std::int32_t> full (nv, -1);
     for (std::size_t i = 0; i < nv; ++i) {
       int best = 0;
       for (const auto& kv : votes[i])
         if (kv.second > best) {
           best = kv.second;
-          truth[i] = kv.first;
+          full[i] = kv.first;
         }
     }
+    std::vector<std::int32_t> truth = onKept (full);
     const ConsistencyError ce = consistencyError (seg.getLabels (), truth);
     const HammingDistance hd = hammingDistance (seg.getLabels (), truth);
     out.ri += 1 - randIndex (seg.getLabels (), truth);
@@ -172,7 +203,7 @@ scoreModel (const std::string& dir, int id, const DevicePool::Ptr& pool, const P
     out.hd += hd.distance;
     out.rm += hd.missing;
     out.rf += hd.false_alarm;
-    out.cd += cutDiscrepancy (mesh, verts.data (), seg.getLabels (), truth);
+    out.cd += cutDiscrepancy (mesh, verts.data (), onMesh (seg.getLabels ()), onMesh (truth));
     humans.push_back (std::move (truth));
     ++m;
   }
@@ -192,7 +223,7 @@ scoreModel (const std::string& dir, int id, const DevicePool::Ptr& pool, const P
       out.h_gce += ce.gce;
       out.h_lce += ce.lce;
       out.h_hd += hammingDistance (humans[a], humans[b]).distance;
-      out.h_cd += cutDiscrepancy (mesh, verts.data (), humans[a], humans[b]);
+      out.h_cd += cutDiscrepancy (mesh, verts.data (), onMesh (humans[a]), onMesh (humans[b]));
       ++pairs;
     }
   if (pairs) {
@@ -212,6 +243,7 @@ main (int argc, char** argv)
 {
   const std::string dir = bench::arg (argc, argv, "--data", "../shared/data/psb") + "/";
   g_verbose = bench::flag (argc, argv, "--verbose");
+  g_subsample = std::stod (bench::arg (argc, argv, "--subsample", "1"));
   const std::string spec = bench::arg (argc, argv, "--devices", defaultDevicePool ()->describe ().rfind ("cuda", 0) == 0 ? "cuda:0" : "cpu");
   const double displace = std::stod (bench::arg (argc, argv, "--displace", "0.01"));
   Params prm;
@@ -286,7 +318,7 @@ main (int argc, char** argv)
         continue;
       }
       if (displace > 0) scoreModel (dir, id, pool, prm, displace, sd, nv);
-      std::printf ("%-10s %4d %6zu %5zu %7.3f %7.3f %7.3f %8.0f   %7.3f %+7.3f   %7.3f %7.3f %7.3f %7.3f\n", names[c], id, nv, s.parts, s.ri, s.gce,
+      std::printf ("%-10s %4d %6zu %5zu %7.3f %7.3f %7.3f %8.0f   %7.3f %+7.3f   %7.3f %7.3f %7.3f %7.3f\n", names[c], id, s.points, s.parts, s.ri, s.gce,
                    s.lce, s.ms, sd.ri, sd.ri - s.ri, s.hd, s.cd, s.h_ri, s.h_cd);
       cls.ri += s.ri;
       cls.gce += s.gce;

@@ -94,6 +94,29 @@ cellKeys (const char* base, std::size_t n, std::size_t stride, const GridView& v
   }
 }
 
+/** \brief The tight box of the valid points over every rank (bmin, bmax; unset without any) and their
+ *  count; n_local: this rank's valid points. */
+std::uint64_t
+globalBox (const char* base, std::size_t n, std::size_t stride, Communicator& comm, float bmin[3], float bmax[3], std::size_t& n_local)
+{
+  detail::hostBoundingBox (base, n, stride, bmin, bmax, n_local);
+  double lo[3], hi[3];
+  for (int a = 0; a < 3; ++a) {
+    lo[a] = n_local ? bmin[a] : INFINITY;
+    hi[a] = n_local ? bmax[a] : -INFINITY;
+  }
+  comm.allreduceMin (lo, 3);
+  comm.allreduceMax (hi, 3);
+  std::uint64_t n_valid = n_local;
+  comm.allreduceSum (&n_valid, 1);
+  if (n_valid)
+    for (int a = 0; a < 3; ++a) {
+      bmin[a] = static_cast<float> (lo[a]);
+      bmax[a] = static_cast<float> (hi[a]);
+    }
+  return n_valid;
+}
+
 /** \brief One cut still being searched: its target count, the key interval it lies in (2^bits keys from
  *  start) and the points below that interval. */
 struct PendingCut
@@ -176,23 +199,10 @@ globalGridParams (const float* xyz, std::size_t n, std::size_t stride, double po
   const char* base = reinterpret_cast<const char*> (xyz);
   float bmin[3], bmax[3];
   std::size_t n_local = 0;
-  detail::hostBoundingBox (base, n, stride, bmin, bmax, n_local);
-  double lo[3], hi[3];
-  for (int a = 0; a < 3; ++a) {
-    lo[a] = n_local ? bmin[a] : INFINITY;
-    hi[a] = n_local ? bmax[a] : -INFINITY;
-  }
-  comm.allreduceMin (lo, 3);
-  comm.allreduceMax (hi, 3);
-  std::uint64_t n_valid = n_local;
-  comm.allreduceSum (&n_valid, 1);
+  const std::uint64_t n_valid = globalBox (base, n, stride, comm, bmin, bmax, n_local);
   if (n_valid == 0) {
     const float zero[3] = {0.f, 0.f, 0.f};
     return makeGridParams (zero, zero, 0, points_per_cell, 0.0);
-  }
-  for (int a = 0; a < 3; ++a) {
-    bmin[a] = static_cast<float> (lo[a]);
-    bmax[a] = static_cast<float> (hi[a]);
   }
   GridParams params = makeGridParams (bmin, bmax, static_cast<std::size_t> (n_valid), points_per_cell, 0.0);
   const int R = comm.size ();
@@ -233,16 +243,7 @@ SpatialPartition::make (const float* xyz, std::size_t n, std::size_t stride, int
   const char* base = reinterpret_cast<const char*> (xyz);
   float bmin[3], bmax[3];
   std::size_t n_local = 0;
-  detail::hostBoundingBox (base, n, stride, bmin, bmax, n_local);
-  double lo[3], hi[3];
-  for (int a = 0; a < 3; ++a) {
-    lo[a] = n_local ? bmin[a] : INFINITY;
-    hi[a] = n_local ? bmax[a] : -INFINITY;
-  }
-  comm.allreduceMin (lo, 3);
-  comm.allreduceMax (hi, 3);
-  std::uint64_t n_valid = n_local;
-  comm.allreduceSum (&n_valid, 1);
+  const std::uint64_t n_valid = globalBox (base, n, stride, comm, bmin, bmax, n_local);
 
   SpatialPartition sp;
   sp.n_valid_ = n_valid;
@@ -250,10 +251,6 @@ SpatialPartition::make (const float* xyz, std::size_t n, std::size_t stride, int
   sp.first_key_.assign (static_cast<std::size_t> (parts) + 1, 0);
   sp.first_key_.back () = std::numeric_limits<std::uint64_t>::max ();
   if (n_valid == 0) return sp;
-  for (int a = 0; a < 3; ++a) {
-    bmin[a] = static_cast<float> (lo[a]);
-    bmax[a] = static_cast<float> (hi[a]);
-  }
   const double m = points_per_cell > 0.0 ? points_per_cell : 16.0;
   sp.grid_ = makeGridParams (bmin, bmax, static_cast<std::size_t> (n_valid), m, 0.0);
   HostVector<std::uint64_t> keys;

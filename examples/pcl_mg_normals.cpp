@@ -106,25 +106,10 @@ runRanks (const ex::ToolRanks& ranks, const std::string& in_file, const std::str
     mine[i].z = (*share)[i].z;
   }
   // Every rank's rows to rank 0, in rank order: the output as one process writes it.
-  std::vector<std::vector<char>> send (static_cast<std::size_t> (ranks.size ())), recv;
-  send[0].resize (mine.size () * sizeof (pcl::PointNormal));
-  if (!mine.empty ()) std::memcpy (send[0].data (), &mine[0], send[0].size ());
-  mine.clear ();
-  comm->alltoallv (send, recv);
-  send.clear ();
+  pcl::PointCloud<pcl::PointNormal> out;
+  ranks.gatherAtRankZero (mine, total, out);
   ranks.together ([&] {
     if (ranks.rank () != 0) return;
-    pcl::PointCloud<pcl::PointNormal> out;
-    out.resize (total);
-    std::size_t at = 0;
-    for (const std::vector<char>& part : recv) {
-      const std::size_t rows = part.size () / sizeof (pcl::PointNormal);
-      if (at + rows > total) throw ex::ToolError ("the ranks sent more normals than the input has points");
-      if (rows) std::memcpy (&out[at], part.data (), part.size ());
-      at += rows;
-    }
-    if (at != total) throw ex::ToolError ("the ranks sent " + std::to_string (at) + " normals for " + std::to_string (total) + " points");
-    recv.clear ();
     ex::Stage writing ("writing " + out_file);
     ex::saveCloud (out_file, out);
     writing.end (ex::formatted ("Wrote %s (%zu points with normals)", out_file.c_str (), out.size ()));

@@ -176,26 +176,11 @@ runRanks (const ex::ToolRanks& ranks, const std::string& in_file, const std::str
     print_info ("RMS distance to the true surface: %.6f before, %.6f after (%.2fx closer)\n", before, after, before / after);
   }
   // Every rank's points to rank 0, in rank order; rank 0 writes them into the input's fields.
-  std::vector<std::vector<char>> send (static_cast<std::size_t> (ranks.size ())), recv;
-  send[0].resize (mine.size () * sizeof (pcl::PointXYZ));
-  if (!mine.empty ()) std::memcpy (send[0].data (), &mine[0], send[0].size ());
-  mine.clear ();
   share.reset ();
-  comm->alltoallv (send, recv);
-  send.clear ();
+  pcl::PointCloud<pcl::PointXYZ> out;
+  ranks.gatherAtRankZero (mine, total, out);
   ranks.together ([&] {
     if (ranks.rank () != 0) return;
-    pcl::PointCloud<pcl::PointXYZ> out;
-    out.resize (total);
-    std::size_t at = 0;
-    for (const std::vector<char>& part : recv) {
-      const std::size_t rows = part.size () / sizeof (pcl::PointXYZ);
-      if (at + rows > total) throw ex::ToolError ("the ranks sent more points than the input has");
-      if (rows) std::memcpy (&out[at], part.data (), part.size ());
-      at += rows;
-    }
-    if (at != total) throw ex::ToolError ("the ranks sent " + std::to_string (at) + " points for " + std::to_string (total));
-    recv.clear ();
     pcl::PCLPointCloud2 blob;
     if (demo_n > 0) {
       pcl::toPCLPointCloud2 (*pcl_multigpu_examples::syntheticScan (static_cast<std::size_t> (demo_n), 42, noise), blob);

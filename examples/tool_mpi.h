@@ -238,6 +238,32 @@ public:
     return mine;
   }
 
+  /** \brief Collective: every rank's points (mine, then cleared) to rank 0, in rank order: there `all`
+   *  gets the input's `total` points (checked: an internal error otherwise), elsewhere nothing. */
+  template <typename PointT>
+  void
+  gatherAtRankZero (pcl::PointCloud<PointT>& mine, std::size_t total, pcl::PointCloud<PointT>& all) const
+  {
+    std::vector<std::vector<char>> send (static_cast<std::size_t> (size ())), recv;
+    send[0].resize (mine.size () * sizeof (PointT));
+    if (!mine.empty ()) std::memcpy (send[0].data (), &mine[0], send[0].size ());
+    mine.clear ();
+    comm_->alltoallv (send, recv);
+    send.clear ();
+    together ([&] {
+      if (rank () != 0) return;
+      all.resize (total);
+      std::size_t at = 0;
+      for (const std::vector<char>& part : recv) {
+        const std::size_t rows = part.size () / sizeof (PointT);
+        if (at + rows > total) throw ToolError ("the ranks sent more points than the input has");
+        if (rows) std::memcpy (&all[at], part.data (), part.size ());
+        at += rows;
+      }
+      if (at != total) throw ToolError ("the ranks sent " + std::to_string (at) + " points for the input's " + std::to_string (total));
+    });
+  }
+
 private:
 #if PCL_MULTIGPU_WITH_MPI
   std::unique_ptr<pcl::multigpu::MpiSession> session_;

@@ -108,6 +108,31 @@ def write_pcd(path, n):
             f.write(struct.pack("<fff", *(p if i % 97 != 3 else (nan, nan, nan))))
 
 
+def same_output_on_ranks(tool, name, args, work):
+    """tool with args (an input then options, or --demo N then options; the output path goes after the input
+    or N), alone and under mpiexec -np 2 and 3: exit 0, one 'Wrote' line, and the run alone's output bytes."""
+    def cmd_for(out_path):
+        at = 2 if args[0] == "--demo" else 1
+        return [tool] + args[:at] + [out_path] + args[at:]
+    alone = os.path.join(work, "alone.pcd")
+    rc, out, err = run(cmd_for(alone))
+    if rc != 0 or not os.path.exists(alone):
+        fail(name + ", alone", "exit %s" % rc, out + err)
+        return
+    for np in (2, 3):
+        ranked = os.path.join(work, "ranks%d.pcd" % np)
+        rc, out, err = run(mpi(np, cmd_for(ranked)))
+        what = "%s, %d ranks" % (name, np)
+        if rc != 0:
+            fail(what, "exit %s" % rc, out + err)
+        elif not same_file(alone, ranked):
+            fail(what, "the output differs from the run alone's", out)
+        elif out.count("Wrote ") != 1:
+            fail(what, "stdout's lines do not appear once each", out)
+        else:
+            ok(what, "the same %d bytes" % os.path.getsize(ranked))
+
+
 def main():
     global MPIEXEC
     if len(sys.argv) < 2:
@@ -199,24 +224,7 @@ def main():
     for name, args in [("normals k=12", [pcd, "-k", "12"]), ("normals oriented", [pcd, "-k", "10", "--orient"]),
                        ("normals oriented, crease, viewpoint", [pcd, "-k", "14", "--orient", "-ko", "8", "--crease", "--viewpoint", "0,0,9"]),
                        ("normals demo oriented", ["--demo", "120000", "-k", "16", "--orient"])]:
-        alone = os.path.join(work, "alone.pcd")
-        rc, out, err = run([normals] + args[:1] + [alone] + args[1:] if args[0] != "--demo" else [normals] + args[:2] + [alone] + args[2:])
-        if rc != 0 or not os.path.exists(alone):
-            fail(name + ", alone", "exit %s" % rc, out + err)
-            continue
-        for np in (2, 3):
-            ranked = os.path.join(work, "ranks%d.pcd" % np)
-            cmd = [normals] + args[:1] + [ranked] + args[1:] if args[0] != "--demo" else [normals] + args[:2] + [ranked] + args[2:]
-            rc, out, err = run(mpi(np, cmd))
-            what = "%s, %d ranks" % (name, np)
-            if rc != 0:
-                fail(what, "exit %s" % rc, out + err)
-            elif not same_file(alone, ranked):
-                fail(what, "the output differs from the run alone's", out)
-            elif out.count("Wrote ") != 1:
-                fail(what, "stdout's lines do not appear once each", out)
-            else:
-                ok(what, "the same %d bytes" % os.path.getsize(ranked))
+        same_output_on_ranks(normals, name, args, work)
     rc, out, err = run(mpi(2, [normals, pcd, os.path.join(work, "r.pcd"), "-radius", "0.1"]))
     lines = tool_lines(err, "pcl_mg_normals")
     if rc in (0, None) or len(lines) != 1 or "-radius" not in lines[0]:
@@ -312,26 +320,7 @@ def main():
     for name, args in [("smooth k=20", [pcd, "-k", "20", "-iterations", "8"]),
                        ("smooth with a field, alpha 1, sigma inf", [fielded, "-k", "12", "-alpha", "1", "-sigma", "inf", "-iterations", "5"]),
                        ("smooth demo", ["--demo", "60000", "-k", "30", "-iterations", "6"])]:
-        demo = args[0] == "--demo"
-        def cmd_for(out_path):
-            return [smooth] + args[:2] + [out_path] + args[2:] if demo else [smooth] + args[:1] + [out_path] + args[1:]
-        alone = os.path.join(work, "smooth_alone.pcd")
-        rc, out, err = run(cmd_for(alone))
-        if rc != 0 or not os.path.exists(alone):
-            fail(name + ", alone", "exit %s" % rc, out + err)
-            continue
-        for np in (2, 3):
-            ranked = os.path.join(work, "smooth_ranks%d.pcd" % np)
-            rc, out, err = run(mpi(np, cmd_for(ranked)))
-            what = "%s, %d ranks" % (name, np)
-            if rc != 0:
-                fail(what, "exit %s" % rc, out + err)
-            elif not same_file(alone, ranked):
-                fail(what, "the output differs from the run alone's", out)
-            elif out.count("Wrote ") != 1:
-                fail(what, "stdout's lines do not appear once each", out)
-            else:
-                ok(what, "the same %d bytes" % os.path.getsize(ranked))
+        same_output_on_ranks(smooth, name, args, work)
     rc, out, err = run(mpi(2, [smooth, pcd, os.path.join(work, "s.pcd"), "-k", "200"]))
     lines = tool_lines(err, "pcl_mg_smooth")
     if rc in (0, None) or len(lines) != 1 or "-k" not in lines[0] or re.search(r"rank \d+ of", lines[0]):

@@ -149,8 +149,12 @@ runRanks (const ex::ToolRanks& ranks, const std::string& in_file, const std::str
     comm->allreduceMax (&ms, 1);
     std::uint64_t halo = f.getTimings ().halo_points;
     comm->allreduceSum (&halo, 1);
+    double fastest = f.getTimings ().smooth_ms, slowest = fastest; // the ranks' own passes: the slowest sets the pace
+    comm->allreduceMin (&fastest, 1);
+    comm->allreduceMax (&slowest, 1);
     stage.end (smoothedLine (ms, f.getTimings (), set.iterations) +
-               ex::formatted ("; %.2f%% of the points read by another rank each pass", total ? 100.0 * static_cast<double> (halo) / static_cast<double> (total) : 0.0));
+               ex::formatted ("; %.2f%% of the points read by another rank each pass; the ranks' passes %.1f-%.1f ms",
+                              total ? 100.0 * static_cast<double> (halo) / static_cast<double> (total) : 0.0, fastest, slowest));
     print_info ("  %.2f neighbours per point, sigma %g\n", static_cast<double> (f.getEdges ()) / std::max<std::size_t> (1, total), f.getSigmaUsed ());
   }
   ranks.together ([&] {

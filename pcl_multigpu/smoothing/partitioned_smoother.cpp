@@ -47,9 +47,10 @@ PartitionedSmoother::build (const float* xyz, std::size_t stride, int k, float a
   // The points with their rows to their partitions' ranks, their ghosts' coordinates and global indices.
   t0 = detail::nowMs ();
   const int K = rows.k;
-  // The grid of one KnnIndex over all the points: the passes' order of a row's entries, the centre, and the
-  // order the points are placed in on their ranks (its cells': the passes' reads stay near in memory).
-  const double m = defaultPointsPerCell (k + 1, index_.devicePool ()->device (0).isCuda ());
+  // The grid of one CPU KnnIndex over all the points (the passes are the CPU backend's, whatever the
+  // index's devices): the passes' order of a row's entries, the centre, and the order the points are
+  // placed in on their ranks (its cells': the passes' reads stay near in memory).
+  const double m = defaultPointsPerCell (k + 1);
   GridParams gp;
   {
     const HostVector<float> local = detail::packedPoints (xyz, n_in, stride);

@@ -7,7 +7,7 @@
 #         bunny/{bun000,bun045}.ply, models/{kitten.xyz,building.ply}, velodyne/*); carry [".devrun"].
 # There:  bash bench/device_run.sh .devrun/b.tar.xz STEP...   (steps: tests quick knn sweep big consumers smooth
 #         smoothportable icp icpfast icppeer4m knn10 geodesic geodesicplain geodesic10m segment normals normalsfast
-#         normalsmorton segslim scaling confirm partition mpi mpiweak mpistrong normalsranks; default: tests knn sweep big consumers smooth icp geodesic)
+#         normalsmorton segslim scaling confirm partition mpi mpiweak mpistrong normalsranks smoothranks; default: tests knn sweep big consumers smooth icp geodesic)
 # Variants are flags of the benches (issue 28: only PCL_MULTIGPU_DEVICES and PCL_MULTIGPU_TRACE are read).
 # Logs go to $OUT/<step>.txt; a summary is printed last.
 set -uo pipefail
@@ -181,6 +181,23 @@ for s in $steps; do
     PCL_MULTIGPU_TRACE=1 PCL_MULTIGPU_DEVICES=cuda:0 OMP_NUM_THREADS=8 mpiexec -np 2 --bind-to none --output-filename "$out/tool_np2" $B pcl_mg_normals \
       --demo 20000000 /tmp/w/ranks.pcd -k 16 --orient > "$out/tool_np2.txt" 2>&1
     echo "== pcl_mg_normals np 2: rc $?"; grep -hE "ranks:|Wrote|partitionedOrient|PartitionedKnnIndex: rank" "$out"/tool_np2/1/rank.0/std* | cut -c1-250
+    cmp /tmp/w/alone.pcd /tmp/w/ranks.pcd && echo "outputs: the same bytes"
+    rm -f /tmp/w/alone.pcd /tmp/w/ranks.pcd ;;
+  smoothranks)
+    # Issue 29: the smoothing across ranks with CUDA ranks (the search on the GPU, the passes on the host):
+    # the thread-rank and MPI suites' smoothing cases; pcl_mg_smooth --demo 2M alone on the CPU backend (the
+    # reference bits) and on 2 ranks sharing the GPU, the outputs compared byte for byte.
+    [ -d /tmp/ompi ] || tar xJf "$root/.devrun/ompi.tar.xz" -C /tmp
+    source /tmp/ompi/env.sh
+    $B test_distributed_search --gtest_filter='*cuda*Smoothing*' > "$out/test_distributed_search.txt" 2>&1
+    echo "== test_distributed_search smoothing"; grep -E "^\[  (PASSED|FAILED) " "$out/test_distributed_search.txt" | head -6; grep -A4 -m2 "Failure" "$out/test_distributed_search.txt" | head -10
+    PCL_MULTIGPU_DEVICES=cuda OMP_NUM_THREADS=8 mpiexec -np 2 --bind-to none $B test_mpi_search --gtest_filter='*Smoothing*' > "$out/test_mpi_search_np2.txt" 2>&1
+    echo "== test_mpi_search smoothing np 2: rc $?"; grep -E "PASSED|FAILED|failure|rror" "$out/test_mpi_search_np2.txt" | head -6
+    PCL_MULTIGPU_DEVICES=cpu $B pcl_mg_smooth --demo 2000000 /tmp/w/alone.pcd -iterations 20 > "$out/smooth_alone.txt" 2>&1
+    echo "== pcl_mg_smooth alone (cpu): rc $?"; grep -E "Smoothed|Wrote" "$out/smooth_alone.txt"
+    PCL_MULTIGPU_DEVICES=cuda:0 OMP_NUM_THREADS=8 mpiexec -np 2 --bind-to none --output-filename "$out/smooth_np2" $B pcl_mg_smooth \
+      --demo 2000000 /tmp/w/ranks.pcd -iterations 20 > "$out/smooth_np2.txt" 2>&1
+    echo "== pcl_mg_smooth np 2 (cuda ranks): rc $?"; grep -hE "Smoothed|Wrote" "$out"/smooth_np2/1/rank.0/std* | cut -c1-250
     cmp /tmp/w/alone.pcd /tmp/w/ranks.pcd && echo "outputs: the same bytes"
     rm -f /tmp/w/alone.pcd /tmp/w/ranks.pcd ;;
   consumers)

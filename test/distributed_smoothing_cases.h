@@ -154,6 +154,44 @@ distributedSmoothingMismatch (const pcl::multigpu::Communicator::Ptr& comm, cons
       return err.str ();
     }
   }
+  // With indices: each rank's indexed points (every third of its share) are its share of the cloud, the
+  // others pass through; against one process's filter of those points alone.
+  pcl::IndicesPtr idx (new pcl::Indices);
+  for (std::size_t i = 0; i < share->size (); i += 3) idx->push_back (static_cast<int> (i));
+  XyzCloud::Ptr picked_all (new XyzCloud);
+  for (std::size_t i = 0; i < all->size (); ++i) {
+    std::size_t rb, re;
+    int owner = 0;
+    for (int r = 0; r < comm->size (); ++r) {
+      unevenShare (all->size (), r, comm->size (), rb, re);
+      if (i >= rb && i < re) {
+        owner = r;
+        break;
+      }
+    }
+    unevenShare (all->size (), owner, comm->size (), rb, re);
+    if ((i - rb) % 3 == 0) picked_all->push_back ((*all)[i]);
+  }
+  single.setInputCloud (picked_all);
+  dist.setIndices (idx);
+  XyzCloud want_i, got_i;
+  single.filter (want_i);
+  dist.filter (got_i);
+  std::size_t before = 0; // this rank's first picked point in picked_all
+  for (int r = 0; r < comm->rank (); ++r) {
+    std::size_t rb, re;
+    unevenShare (all->size (), r, comm->size (), rb, re);
+    before += (re - rb + 2) / 3;
+  }
+  for (std::size_t i = 0; i < got_i.size (); ++i) {
+    const pcl::PointXYZ& g = got_i[i];
+    const pcl::PointXYZ& w = i % 3 == 0 ? want_i[before + i / 3] : (*share)[i];
+    if (bits (w.x) != bits (g.x) || bits (w.y) != bits (g.y) || bits (w.z) != bits (g.z)) {
+      err << "GabrielTaubinFilter across ranks with indices: share point " << i << " (" << g.x << " " << g.y << " " << g.z << "), expected ("
+          << w.x << " " << w.y << " " << w.z << ")";
+      return err.str ();
+    }
+  }
   return "";
 }
 

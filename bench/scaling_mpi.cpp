@@ -2,7 +2,7 @@
 // mode for the rank count it was launched with:
 //
 //   mpirun -np R scaling --mpi [--modes strong,weak] [--strong-n 100000000] [--weak-n 25000000] [--k 16]
-//                        [--repeat 1] [--devices SPEC] [--layout scattered|tiles]
+//                        [--repeat 1] [--devices SPEC] [--layout scattered|tiles] [--smooth ITER [--smooth-k 40]]
 //
 // strong: a fixed cloud of --strong-n points split over the ranks; weak: --weak-n points a rank. The cloud
 // is bench/smoothing's noisy sphere, rank r giving points [offset(r), offset(r + 1)) of its seeded
@@ -14,6 +14,10 @@
 // points and the bytes sent over all ranks, and a digest of every row (indices and distance bits, in
 // global order), the same for every rank count when the rows are. One launch gives one rank count: run
 // it for np = 1, 2, 4 and divide the totals (bench/RESULTS.md has the commands and the table).
+// --smooth ITER: after the kNN, each mode also smooths its cloud across the ranks (PartitionedSmoother,
+// --smooth-k neighbours, alpha 0.65, the default sigma, ITER iterations): a second line with the slowest
+// rank's build and pass times, its exchanges (with their waits), the ghosts over all ranks, the bytes a
+// pass, and a digest of the smoothed points (global index and bits), the same for every rank count.
 #include "pcl_multigpu/config.h"
 
 #if PCL_MULTIGPU_WITH_MPI
@@ -33,6 +37,7 @@
 #include "bench_inputs.h"
 #include "pcl_multigpu/knn/partitioned_knn.h"
 #include "pcl_multigpu/runtime/comm_mpi.h"
+#include "pcl_multigpu/smoothing/partitioned_smoother.h"
 
 namespace mg = pcl::multigpu;
 
@@ -70,9 +75,50 @@ peakRssMb ()
   return static_cast<double> (u.ru_maxrss) / 1024.0;
 }
 
+/** \brief The smoothing across the ranks of pts (this rank's share, its first global index `first`):
+ *  one line, printed by rank 0. */
+void
+smoothMode (const std::string& mode, std::uint64_t n_total, std::uint64_t first, const std::vector<float>& pts, int k, int iterations,
+            const mg::DevicePool::Ptr& pool, const mg::Communicator::Ptr& comm)
+{
+  mg::PartitionedKnnIndex index (pool, comm);
+  index.build (pts.data (), pts.size () / 3, 3 * sizeof (float), k + 1);
+  mg::PartitionedSmoother smoother (index);
+  comm->barrier ();
+  const double a = nowMs ();
+  smoother.build (pts.data (), 3 * sizeof (float), k, 0.65f);
+  comm->barrier ();
+  const double b = nowMs ();
+  smoother.smooth (iterations, 0.63f, -0.64f);
+  comm->barrier ();
+  const double c = nowMs ();
+  std::vector<float> out (pts);
+  smoother.result (out.data (), 3 * sizeof (float));
+  const mg::PartitionedSmoothTimings& t = smoother.timings ();
+  double ms[4] = {b - a, c - b, t.exchange_ms, peakRssMb ()};
+  comm->allreduceMax (ms, 4);
+  std::uint64_t digest = 0;
+  for (std::size_t i = 0; i < out.size () / 3; ++i) {
+    std::uint64_t h = bench::hash64 (first + i);
+    for (int d = 0; d < 3; ++d) h = bench::hash64 (h ^ mg::floatBits (out[3 * i + static_cast<std::size_t> (d)]));
+    digest += h;
+  }
+  std::uint64_t sums[3] = {t.ghost_points, t.bytes_per_pass, digest};
+  comm->allreduceSum (sums, 3);
+  if (comm->rank () == 0) {
+    const double passes = std::max (1.0, 2.0 * iterations);
+    std::printf ("%-7s %5d %12llu  smooth k %d, %d iterations: build %.1f ms, passes %.1f ms (%.2f ms a pass), exchange %.1f ms, peak %.1f MB, "
+                 "ghosts %.2f%%, %.3f MB a pass  %016llx\n",
+                 mode.c_str (), comm->size (), static_cast<unsigned long long> (n_total), k, iterations, ms[0], ms[1], ms[1] / passes, ms[2], ms[3],
+                 100.0 * static_cast<double> (sums[0]) / static_cast<double> (n_total), static_cast<double> (sums[1]) / 1e6,
+                 static_cast<unsigned long long> (sums[2]));
+    std::fflush (stdout);
+  }
+}
+
 void
 runMode (const std::string& mode, std::uint64_t n_total, int k, int repeat, bool tiles, const mg::DevicePool::Ptr& pool,
-         const mg::Communicator::Ptr& comm)
+         const mg::Communicator::Ptr& comm, int smooth_iterations, int smooth_k)
 {
   const int R = comm->size (), me = comm->rank ();
   const std::uint64_t first = n_total * static_cast<std::uint64_t> (me) / static_cast<std::uint64_t> (R);
@@ -109,6 +155,7 @@ runMode (const std::string& mode, std::uint64_t n_total, int k, int repeat, bool
                  static_cast<unsigned long long> (sums[2]), static_cast<unsigned long long> (sums[3]));
     std::fflush (stdout);
   }
+  if (smooth_iterations > 0) smoothMode (mode, n_total, first, pts, smooth_k, smooth_iterations, pool, comm);
 }
 
 } // namespace
@@ -128,6 +175,8 @@ scalingMpi (int argc, char** argv)
     const std::string layout = bench::arg (argc, argv, "--layout", "scattered");
     if (layout != "scattered" && layout != "tiles") throw std::runtime_error ("--layout is scattered or tiles, not " + layout);
     const bool tiles = layout == "tiles";
+    const int smooth_iterations = std::stoi (bench::arg (argc, argv, "--smooth", "0"));
+    const int smooth_k = std::stoi (bench::arg (argc, argv, "--smooth-k", "40"));
     const mg::DevicePool::Ptr pool = spec.empty () ? mg::defaultDevicePool () : mg::DevicePool::create (spec);
     if (comm->rank () == 0) {
       std::printf ("pcl_multigpu bench/scaling --mpi: %d ranks, each on %s with %d host threads, k %d, median of %d after a warm-up\n\n",
@@ -135,9 +184,11 @@ scalingMpi (int argc, char** argv)
       std::printf ("%-7s %5s %12s %11s %10s %10s %10s %11s %10s %10s %10s %10s  %s\n", "mode", "ranks", "points", "per_rank", "build_ms", "query_ms",
                    "total_ms", "exchange_ms", "peak_MB", "halo%", "sent_GB", "sent_on", "rows digest");
     }
-    if (modes.find ("strong") != std::string::npos) runMode (tiles ? "strong-t" : "strong", strong_n, k, repeat, tiles, pool, comm);
+    if (modes.find ("strong") != std::string::npos)
+      runMode (tiles ? "strong-t" : "strong", strong_n, k, repeat, tiles, pool, comm, smooth_iterations, smooth_k);
     if (modes.find ("weak") != std::string::npos)
-      runMode (tiles ? "weak-t" : "weak", weak_n * static_cast<std::uint64_t> (comm->size ()), k, repeat, tiles, pool, comm);
+      runMode (tiles ? "weak-t" : "weak", weak_n * static_cast<std::uint64_t> (comm->size ()), k, repeat, tiles, pool, comm, smooth_iterations,
+               smooth_k);
   } catch (const std::exception& e) {
     std::fprintf (stderr, "scaling --mpi, rank %d: %s\n", comm->rank (), e.what ());
     MPI_Abort (MPI_COMM_WORLD, 1);

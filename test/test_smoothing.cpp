@@ -439,6 +439,43 @@ smoothedWith (const Cloud& in, DevicePool::Ptr pool, pcl::multigpu::SmoothRowLay
   return out;
 }
 
+TEST_P (Smoothing, MeanEdgeIsTheSameBitsOnEveryBackendAndSplit)
+{
+  // The default sigma follows the mean edge length, the exact sum of the rows' float lengths rounded once:
+  // this backend on one and on three logical devices gives the CPU backend's bits, and so do the smoothed
+  // points with that sigma (Portable arithmetic).
+  Cloud c = withDuplicatesAndHoles (noisySphere (40000, 0.01f, 23));
+  TaubinSmoother ref (DevicePool::create ("cpu"));
+  ref.build (c.data (), size (c), 12, 24, 0.65f);
+  ref.smooth (3, 0.63f, -0.64f);
+  Cloud want = c;
+  ref.result (want.data (), 12);
+  EXPECT_GT (ref.meanEdgeLength (), 0.0);
+  const bool cuda = pool_->device (0).isCuda ();
+  const std::string one = cuda ? "cuda:" + std::to_string (pool_->device (0).ordinal) : "cpu";
+  for (const std::string& s : {one, cuda ? one + "x3" : std::string ("cpu:3")}) {
+    TaubinSmoother t (DevicePool::create (s));
+    t.setArithmetic (pcl::multigpu::SmoothArithmetic::Portable);
+    t.build (c.data (), size (c), 12, 24, 0.65f);
+    EXPECT_EQ (t.meanEdgeLength (), ref.meanEdgeLength ()) << s;
+    t.smooth (3, 0.63f, -0.64f);
+    Cloud got = c;
+    t.result (got.data (), 12);
+    EXPECT_EQ (0, std::memcmp (want.data (), got.data (), c.size () * sizeof (float))) << s;
+  }
+  // Every split of the rows over 2 to 7 devices, at several k: the one-device bits.
+  for (const int k : {8, 13, 31}) {
+    TaubinSmoother r1 (DevicePool::create ("cpu"));
+    r1.build (c.data (), size (c), 12, k, 0.65f);
+    for (const int d : {2, 3, 5, 7}) {
+      const std::string s = cuda ? one + "x" + std::to_string (d) : "cpu:" + std::to_string (d);
+      TaubinSmoother t (DevicePool::create (s));
+      t.build (c.data (), size (c), 12, k, 0.65f);
+      EXPECT_EQ (t.meanEdgeLength (), r1.meanEdgeLength ()) << s << ", k " << k;
+    }
+  }
+}
+
 TEST_P (Smoothing, EveryBackendAndLayoutGivesTheSameBits)
 {
   // One arithmetic (gabriel_kernel.h's taubinUpdate): this backend, with either row layout on CUDA

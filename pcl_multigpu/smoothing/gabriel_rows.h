@@ -8,6 +8,7 @@
 
 #include "pcl_multigpu/grid/device_grid.h"
 #include "pcl_multigpu/runtime/buffer.h"
+#include "pcl_multigpu/runtime/exact_sum.h"
 #include "pcl_multigpu/smoothing/gabriel_kernel.h"
 
 namespace pcl {
@@ -27,22 +28,24 @@ namespace detail {
 /** \brief Elliptic Gabriel rows of the points at sorted positions [begin, end) of the grid, from their k
  *  nearest (themselves excluded). Neighbours are sorted positions, in the kNN order. Results in the
  *  grid's device memory: offsets gets end - begin + 1 entries from 0, nbr the rows. Works in chunks of at
- *  most `budget` bytes of scratch. Returns the sum of the edge lengths (of the rows' float sums): on the
- *  CPU backend exact and rounded once (ExactFloatSum), which ranks that hold the rows apart reproduce bit
- *  for bit (PartitionedSmoother); on CUDA a device reduction. k <= 127 on CUDA. */
-double gabrielRows (DeviceGrid& grid, std::size_t begin, std::size_t end, int k, float alpha, std::size_t budget, GabrielKernel kernel,
+ *  most `budget` bytes of scratch. Returns the exact sum of the rows' edge lengths (of each row's float
+ *  sum, the same bits on either backend): the same for every split of the rows over devices and ranks
+ *  (PartitionedSmoother reproduces it). k <= 127 on CUDA. */
+ExactFloatSum gabrielRows (DeviceGrid& grid, std::size_t begin, std::size_t end, int k, float alpha, std::size_t budget, GabrielKernel kernel,
                     DeviceBuffer<std::int64_t>& offsets, DeviceBuffer<std::int32_t>& nbr);
 /** \brief The valid points in sorted order, minus centre, into out (validSize entries, device memory). */
 void exportPoints (DeviceGrid& grid, const float centre[3], SmoothPoint* out);
 
-double gabrielRowsCpu (DeviceGrid& grid, std::size_t begin, std::size_t end, int k, float alpha, std::size_t budget,
+ExactFloatSum gabrielRowsCpu (DeviceGrid& grid, std::size_t begin, std::size_t end, int k, float alpha, std::size_t budget,
                        DeviceBuffer<std::int64_t>& offsets, DeviceBuffer<std::int32_t>& nbr);
-double gabrielRowsCuda (DeviceGrid& grid, std::size_t begin, std::size_t end, int k, float alpha, std::size_t budget, GabrielKernel kernel,
+ExactFloatSum gabrielRowsCuda (DeviceGrid& grid, std::size_t begin, std::size_t end, int k, float alpha, std::size_t budget, GabrielKernel kernel,
                         DeviceBuffer<std::int64_t>& offsets, DeviceBuffer<std::int32_t>& nbr);
 void exportPointsCpu (DeviceGrid& grid, const float centre[3], SmoothPoint* out);
+/** \brief Add n floats (host memory) to sum, on the host's threads. */
+void addLengths (ExactFloatSum& sum, const float* lens, std::size_t n);
 void exportPointsCuda (DeviceGrid& grid, const float centre[3], SmoothPoint* out);
 
-inline double
+inline ExactFloatSum
 gabrielRows (DeviceGrid& grid, std::size_t begin, std::size_t end, int k, float alpha, std::size_t budget, GabrielKernel kernel,
              DeviceBuffer<std::int64_t>& offsets, DeviceBuffer<std::int32_t>& nbr)
 {

@@ -12,7 +12,7 @@ namespace pcl {
 namespace multigpu {
 namespace detail {
 
-double
+ExactFloatSum
 gabrielRowsCpu (DeviceGrid& dg, std::size_t begin, std::size_t end, int k, float alpha, std::size_t budget,
                 DeviceBuffer<std::int64_t>& offsets, DeviceBuffer<std::int32_t>& nbr)
 {
@@ -59,7 +59,20 @@ gabrielRowsCpu (DeviceGrid& dg, std::size_t begin, std::size_t end, int k, float
   }
   nbr.reserve (grid.device (), all.size ());
   if (!all.empty ()) std::memcpy (nbr.data (), all.data (), all.size () * sizeof (std::int32_t));
-  return total.value ();
+  return total;
+}
+
+void
+addLengths (ExactFloatSum& sum, const float* lens, std::size_t n)
+{
+#pragma omp parallel
+  {
+    ExactFloatSum mine;
+#pragma omp for schedule(static) nowait
+    for (std::int64_t i = 0; i < static_cast<std::int64_t> (n); ++i) mine.add (lens[i]);
+#pragma omp critical
+    sum.merge (mine);
+  }
 }
 
 void

@@ -5,6 +5,7 @@
 #include <algorithm>
 #include <cmath>
 #include <type_traits>
+#include <vector>
 
 #include "pcl_multigpu/grid/grid_cuda.cuh"
 #include "pcl_multigpu/knn/knn_cuda.cuh"
@@ -23,7 +24,7 @@ namespace {
 template <int K>
 __global__ void __launch_bounds__ (kBlock)
 gabrielKernel (GridView g, const std::uint32_t* where, std::size_t begin, std::size_t n, int k, float alpha2,
-               std::int32_t* rows, std::int64_t* counts, double* lens)
+               std::int32_t* rows, std::int64_t* counts, float* lens)
 {
   const std::size_t t = threadItem ();
   if (t >= n) return;
@@ -43,7 +44,7 @@ gabrielKernel (GridView g, const std::uint32_t* where, std::size_t begin, std::s
 template <int K>
 __global__ void __launch_bounds__ (kBlock)
 gabrielListKernel (GridView g, const std::uint32_t* where, std::size_t begin, std::size_t n, int k, float alpha2,
-                   const std::int32_t* nearest, const std::int32_t* count, std::int32_t* rows, std::int64_t* counts, double* lens)
+                   const std::int32_t* nearest, const std::int32_t* count, std::int32_t* rows, std::int64_t* counts, float* lens)
 {
   const std::size_t t = threadItem ();
   if (t >= n) return;
@@ -66,7 +67,7 @@ gabrielListKernel (GridView g, const std::uint32_t* where, std::size_t begin, st
 template <int R>
 __global__ void __launch_bounds__ (kWarpBlock)
 gabrielWarpListKernel (GridView g, const std::uint32_t* where, std::size_t begin, std::size_t n, int k, float alpha2,
-                       const std::int32_t* nearest, const std::int32_t* count, std::int32_t* rows, std::int64_t* counts, double* lens)
+                       const std::int32_t* nearest, const std::int32_t* count, std::int32_t* rows, std::int64_t* counts, float* lens)
 {
   const std::size_t t = warpItem ();
   const int lane = static_cast<int> (threadIdx.x & 31u);
@@ -180,7 +181,7 @@ namespace {
 void
 gabrielChunk (CudaGrid& grid, std::size_t b, std::size_t m, int k, float alpha2, GabrielKernel kernel, DeviceBuffer<std::int32_t>& near_i,
               DeviceBuffer<float>& near_d, DeviceBuffer<std::int32_t>& near_c, DeviceBuffer<std::int32_t>& rows,
-              DeviceBuffer<std::int64_t>& counts, DeviceBuffer<double>& lens)
+              DeviceBuffer<std::int64_t>& counts, DeviceBuffer<float>& lens)
 {
   const cudaStream_t stream = grid.stream ();
   const std::uint32_t* where = grid.positions ();
@@ -222,7 +223,7 @@ gabrielChunk (CudaGrid& grid, std::size_t b, std::size_t m, int k, float alpha2,
 
 } // namespace
 
-double
+ExactFloatSum
 gabrielRowsCuda (DeviceGrid& dg, std::size_t begin, std::size_t end, int k, float alpha, std::size_t budget, GabrielKernel kernel,
                  DeviceBuffer<std::int64_t>& offsets, DeviceBuffer<std::int32_t>& nbr)
 {
@@ -250,29 +251,26 @@ gabrielRowsCuda (DeviceGrid& dg, std::size_t begin, std::size_t end, int k, floa
   DeviceBuffer<std::int32_t> rows (grid.device (), std::min (chunk, std::max<std::size_t> (n, 1)) * std::max<std::size_t> (kk, 1));
   DeviceBuffer<std::int64_t> counts (grid.device (), std::min (chunk, std::max<std::size_t> (n, 1)));
   DeviceBuffer<std::int64_t> off (grid.device (), std::min (chunk, std::max<std::size_t> (n, 1)));
-  DeviceBuffer<double> lens (grid.device (), std::min (chunk, std::max<std::size_t> (n, 1)));
-  DeviceBuffer<double> sum (grid.device (), 1);
+  DeviceBuffer<float> lens (grid.device (), std::min (chunk, std::max<std::size_t> (n, 1)));
+  std::vector<float> host_lens; // each chunk's row lengths, summed exactly on the host (ExactFloatSum)
   nbr.reserve (grid.device (), std::max<std::size_t> (1, n * std::min<std::size_t> (kk, 12)));
   std::size_t used = 0;
-  double total = 0.0;
+  ExactFloatSum total;
   for (std::size_t c0 = 0; c0 < n && k > 0; c0 += chunk) {
     const std::size_t m = std::min (chunk, n - c0);
     const std::size_t b = begin + c0;
     gabrielChunk (grid, b, m, k, alpha2, kernel, near_i, near_d, near_c, rows, counts, lens);
     std::size_t temp_bytes = 0;
     PCL_MULTIGPU_CUDA_CHECK (cub::DeviceScan::ExclusiveSum (nullptr, temp_bytes, counts.data (), off.data (), static_cast<int> (m), stream));
-    std::size_t temp2 = 0;
-    PCL_MULTIGPU_CUDA_CHECK (cub::DeviceReduce::Sum (nullptr, temp2, lens.data (), sum.data (), static_cast<int> (m), stream));
-    temp.reserve (grid.device (), std::max (temp_bytes, temp2));
+    temp.reserve (grid.device (), temp_bytes);
     PCL_MULTIGPU_CUDA_CHECK (cub::DeviceScan::ExclusiveSum (temp.data (), temp_bytes, counts.data (), off.data (), static_cast<int> (m), stream));
     std::int64_t last[2] = {0, 0};
     PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (&last[0], off.data () + m - 1, sizeof (std::int64_t), cudaMemcpyDeviceToHost, stream));
     PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (&last[1], counts.data () + m - 1, sizeof (std::int64_t), cudaMemcpyDeviceToHost, stream));
-    PCL_MULTIGPU_CUDA_CHECK (cub::DeviceReduce::Sum (temp.data (), temp2, lens.data (), sum.data (), static_cast<int> (m), stream));
-    double s = 0.0;
-    PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (&s, sum.data (), sizeof (double), cudaMemcpyDeviceToHost, stream));
+    host_lens.resize (m);
+    PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (host_lens.data (), lens.data (), m * sizeof (float), cudaMemcpyDeviceToHost, stream));
     grid.sync ();
-    total += s;
+    addLengths (total, host_lens.data (), m);
     const std::size_t added = static_cast<std::size_t> (last[0] + last[1]);
     if (used + added > nbr.size ()) {
       // Grow, keeping what is there.

@@ -19,7 +19,7 @@
  *    rule) and sort a row by (cell key, global index);
  *  - the same centre (the valid points' box), the same update functions (addShare, combine, updated);
  *  - the same sigma: the mean edge length from the exact sum of the rows' float lengths (ExactFloatSum,
- *    reduced over the ranks as integers), which is what the CPU backend's TaubinSmoother computes.
+ *    reduced over the ranks as integers), which is what TaubinSmoother computes on either backend.
  *  The passes run on the host (OpenMP), whatever the index's devices; on CUDA ranks the search runs on the
  *  devices. NaN/Inf points are not smoothed and are nobody's neighbour. */
 #pragma once

@@ -13,7 +13,7 @@ makeCudaSmoothDevice (const DevicePool&, std::size_t, SmoothRowLayout, SmoothAri
   throw InvalidArgument ("pcl_multigpu was built without CUDA (PCL_MULTIGPU_WITH_CUDA=OFF): no CUDA device can be used");
 }
 
-double
+ExactFloatSum
 gabrielRowsCuda (DeviceGrid&, std::size_t, std::size_t, int, float, std::size_t, GabrielKernel, DeviceBuffer<std::int64_t>&,
                  DeviceBuffer<std::int32_t>&)
 {

@@ -29,7 +29,7 @@ struct TaubinSmoother::Part
   DeviceBuffer<std::int32_t> n32;
   std::size_t edges = 0;
   std::vector<std::uint32_t> halo;
-  double edge_sum = 0.0;
+  ExactFloatSum edge_sum; ///< the exact sum of the rows' lengths (merged over the devices: any split, the same)
   double pass_ms = 0.0, exchange_ms = 0.0;
 
   /** \brief The Gabriel rows turned into what the passes read: the halo (the other devices' points the
@@ -201,13 +201,13 @@ TaubinSmoother::build (const float* xyz, std::size_t n, std::size_t stride, int 
   t0 = detail::nowMs ();
   pool_->run ([&] (std::size_t d) { parts_[d]->encodeRows (D); });
   edges_ = wide_edges_ = 0;
-  double sum = 0.0;
+  ExactFloatSum sum;
   for (auto& p : parts_) {
     edges_ += p->edges;
     wide_edges_ += p->n32.size ();
-    sum += p->edge_sum;
+    sum.merge (p->edge_sum);
   }
-  mean_edge_ = edges_ ? sum / static_cast<double> (edges_) : 0.0;
+  mean_edge_ = edges_ ? sum.value () / static_cast<double> (edges_) : 0.0;
   links_ = Link::plan (parts_, ranges, *pool_, force_staged_, timings_);
   pool_->run ([&] (std::size_t d) {
     Part& p = *parts_[d];

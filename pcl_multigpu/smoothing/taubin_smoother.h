@@ -106,7 +106,9 @@ public:
   /** \brief Edges stored as 32-bit positions (their row has a neighbour more than 32767 sorted positions
    *  away); the others take 16 bits (RowHeader). */
   std::size_t wideEdges () const { return wide_edges_; }
-  /** \brief Mean EGN edge length in the input (0 without edges); the default sigma is twice this. */
+  /** \brief Mean EGN edge length in the input (0 without edges); the default sigma is twice this. The
+   *  exact sum of the rows' float lengths rounded once (ExactFloatSum) over the edges: the same bits on
+   *  either backend, for any split over devices, and across ranks (PartitionedSmoother). */
   double meanEdgeLength () const { return mean_edge_; }
 
   /** \brief Run `iterations` Taubin iterations (each a lambda pass then a mu pass) from the current

@@ -249,17 +249,26 @@ updated (const SmoothPoint& p, const PassSums& s, float scale)
   return SmoothPoint{p.x + f * s.x, p.y + f * s.y, p.z + f * s.z, 0.f};
 }
 
+/** \brief One Taubin update of point p from its `count` neighbours, neighbour(c) the c-th in the row's
+ *  order: entry c into partial sum c % 4, the partials combined, the update. neg_k = weightScale(1 /
+ *  sigma^2). */
+template <typename Neighbour>
+PCL_MULTIGPU_HD SmoothPoint
+taubinUpdateOf (const SmoothPoint& p, int count, Neighbour neighbour, float scale, float neg_k)
+{
+  PassSums s[4];
+  for (int c = 0; c < count; ++c) addShare (s[c & 3], p, neighbour (c), neg_k);
+  return updated (p, combine (s), scale);
+}
+
 /** \brief One Taubin update of point i: P holds the positions the neighbour indices refer to; neg_k =
  *  weightScale(1 / sigma^2). The CUDA kernels compute it with these same functions and sums (SmoothArithmetic::
- *  Portable; Fast differs in 2^x alone). */
+ *  Portable; Fast differs in 2^x alone); the ranks' PartitionedSmoother with taubinUpdateOf. */
 PCL_MULTIGPU_HD SmoothPoint
 taubinUpdate (const SmoothPoint* P, std::size_t i, const RowHeader& h, const std::int16_t* n16, const std::int32_t* n32,
               float scale, float neg_k)
 {
-  const SmoothPoint p = P[i];
-  PassSums s[4];
-  for (int c = 0; c < h.count; ++c) addShare (s[c & 3], p, P[rowNeighbour (h, i, n16, n32, c)], neg_k);
-  return updated (p, combine (s), scale);
+  return taubinUpdateOf (P[i], h.count, [&] (int c) { return P[rowNeighbour (h, i, n16, n32, c)]; }, scale, neg_k);
 }
 
 } // namespace multigpu

@@ -190,11 +190,8 @@ PartitionedSmoother::smooth (int iterations, float lambda, float mu, double sigm
 #pragma omp parallel for schedule(static, 4096)
       for (std::int64_t qi = 0; qi < static_cast<std::int64_t> (n); ++qi) {
         const std::size_t q = static_cast<std::size_t> (qi);
-        const SmoothPoint p = in[q];
-        PassSums sums[4];
-        const std::int64_t b = offsets_[q], e = offsets_[q + 1];
-        for (std::int64_t c = b; c < e; ++c) addShare (sums[(c - b) & 3], p, in[nbr_[static_cast<std::size_t> (c)]], neg_k);
-        out[q] = updated (p, combine (sums), scale);
+        const std::int32_t* row = nbr_.data () + offsets_[q];
+        out[q] = taubinUpdateOf (in[q], static_cast<int> (offsets_[q + 1] - offsets_[q]), [&] (int c) { return in[row[c]]; }, scale, neg_k);
       }
       timings_.smooth_ms += detail::nowMs () - t0;
       t0 = detail::nowMs ();

@@ -68,27 +68,24 @@ moveToPartitionRanks (PartitionedKnnIndex& index, const float* data, std::size_t
   for (std::size_t r = 0, i = 0; r < static_cast<std::size_t> (R); ++r)
     for (std::size_t j = 0; j < sg.from[r]; ++j, ++i) arrived[i] = recv[r].data () + j * rec;
   if (kb) {
+    std::vector<std::uint64_t> key (n);
     std::vector<std::uint32_t> order (n);
-    for (std::size_t i = 0; i < n; ++i) order[i] = static_cast<std::uint32_t> (i);
-    auto keyOf = [&] (std::uint32_t i) {
-      std::uint64_t k;
-      std::memcpy (&k, arrived[i] + rec - kb, kb);
-      return k;
-    };
+    for (std::size_t i = 0; i < n; ++i) {
+      std::memcpy (&key[i], arrived[i] + rec - kb, kb);
+      order[i] = static_cast<std::uint32_t> (i);
+    }
     std::sort (order.begin (), order.end (), [&] (std::uint32_t a, std::uint32_t b) {
-      const std::uint64_t ka = keyOf (a), kb2 = keyOf (b);
-      return ka != kb2 ? ka < kb2 : a < b; // arrival order is ascending global index
+      return key[a] != key[b] ? key[a] < key[b] : a < b; // arrival order is ascending global index
     });
     sg.placed.resize (n);
     for (std::size_t p = 0; p < n; ++p) sg.placed[order[p]] = static_cast<std::uint32_t> (p);
   }
-  auto placeOf = [&] (std::size_t i) { return sg.placed.empty () ? i : static_cast<std::size_t> (sg.placed[i]); };
   sg.orig.resize (n);
   HostVector<std::int64_t> grows (n * K);
   HostVector<float> pn (width * n);
 #pragma omp parallel for schedule(static)
   for (std::int64_t ii = 0; ii < static_cast<std::int64_t> (n); ++ii) {
-    const std::size_t i = static_cast<std::size_t> (ii), p = placeOf (i);
+    const std::size_t i = static_cast<std::size_t> (ii), p = sg.placeOf (i);
     const char* o = arrived[i];
     std::memcpy (&sg.orig[p], o, sizeof (std::int64_t));
     std::memcpy (&pn[width * p], o + sizeof (std::int64_t), width * sizeof (float));
@@ -100,7 +97,7 @@ moveToPartitionRanks (PartitionedKnnIndex& index, const float* data, std::size_t
   for (std::size_t r = 0, i = 0; r < static_cast<std::size_t> (R); ++r) {
     ids[r].resize (sg.from[r] * sizeof (std::int64_t));
     for (std::size_t j = 0; j < sg.from[r]; ++j, ++i) {
-      const std::int64_t v = sg.lo + static_cast<std::int64_t> (placeOf (i));
+      const std::int64_t v = sg.lo + static_cast<std::int64_t> (sg.placeOf (i));
       std::memcpy (ids[r].data () + j * sizeof v, &v, sizeof v);
     }
   }

@@ -41,6 +41,8 @@ struct SpatialRows
   std::vector<std::size_t> from;     ///< per source rank: how many of the points came from it (in its order)
   std::vector<int> dest;             ///< per point of this rank's share: the rank it went to
   std::vector<std::uint32_t> placed; ///< with keys: the place of each arrived point (sources in rank order); empty: its arrival
+  /** \brief The local number of the i-th point to arrive (the sources in rank order, each in its order). */
+  std::size_t placeOf (std::size_t i) const { return placed.empty () ? i : static_cast<std::size_t> (placed[i]); }
 };
 
 /** \brief Collective: move this rank's points (index.localSize() of them, `width` floats of data each,
@@ -61,7 +63,7 @@ backToShares (Communicator& comm, const SpatialRows& rows, const T* moved, std::
   std::vector<std::vector<T>> send (R);
   for (std::size_t r = 0, i = 0; r < R; ++r) {
     send[r].resize (rows.from[r]);
-    for (std::size_t j = 0; j < rows.from[r]; ++j, ++i) send[r][j] = moved[rows.placed.empty () ? i : rows.placed[i]];
+    for (std::size_t j = 0; j < rows.from[r]; ++j, ++i) send[r][j] = moved[rows.placeOf (i)];
   }
   const std::vector<std::vector<T>> back = allToAll (comm, send);
   send.clear ();

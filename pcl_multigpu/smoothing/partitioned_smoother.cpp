@@ -239,7 +239,7 @@ PartitionedSmoother::graph (std::vector<std::int64_t>& offsets, std::vector<std:
   std::vector<std::vector<std::int64_t>> send (R);
   for (std::size_t r = 0, i = 0; r < R; ++r)
     for (std::size_t j = 0; j < moved_.from[r]; ++j, ++i) {
-      const std::size_t q = moved_.placed.empty () ? i : moved_.placed[i];
+      const std::size_t q = moved_.placeOf (i);
       send[r].push_back (offsets_[q + 1] - offsets_[q]);
       for (std::int64_t e = offsets_[q]; e < offsets_[q + 1]; ++e) send[r].push_back (global_[static_cast<std::size_t> (nbr_[static_cast<std::size_t> (e)])]);
     }

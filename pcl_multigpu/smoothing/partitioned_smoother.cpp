@@ -52,22 +52,25 @@ PartitionedSmoother::build (const float* xyz, std::size_t stride, int k, float a
   // placed in on their ranks (its cells': the passes' reads stay near in memory).
   const double m = defaultPointsPerCell (k + 1);
   GridParams gp;
+  GridView view;
+  share_valid_.resize (n_in);
   {
     const HostVector<float> local = detail::packedPoints (xyz, n_in, stride);
     gp = globalGridParams (local.data (), n_in, 3 * sizeof (float), m, comm);
-    const GridView view = GridView::of (gp, nullptr, nullptr, nullptr, 0, nullptr, 0);
+    view = GridView::of (gp, nullptr, nullptr, nullptr, 0, nullptr, 0);
     std::vector<std::uint8_t> stay (n_in);
     std::vector<std::uint64_t> keys (n_in);
 #pragma omp parallel for schedule(static)
     for (std::int64_t xi = 0; xi < static_cast<std::int64_t> (n_in); ++xi) {
       const std::size_t x = static_cast<std::size_t> (xi);
       const float* p = &local[3 * x];
-      stay[x] = !finite3 (p[0], p[1], p[2]);
+      share_valid_[x] = finite3 (p[0], p[1], p[2]);
+      stay[x] = !share_valid_[x];
       keys[x] = stay[x] ? ~std::uint64_t (0) : view.pointKey (p[0], p[1], p[2]);
     }
     moved_ = moveToPartitionRanks (index_, local.data (), 3, stay.data (), rows, K, "PartitionedSmoother", keys.data ());
   }
-  PartitionedKnnResult ().indices.swap (rows.indices);
+  HostVector<std::int64_t> ().swap (rows.indices); // the rows are in moved_ now
   const std::size_t n = moved_.n, g = moved_.gx->ghostCount (), nodes = n + g;
   if (comm.anyRank (nodes >= static_cast<std::size_t> (INT32_MAX)))
     throw InvalidArgument ("pcl_multigpu: PartitionedSmoother: a rank's points and ghosts pass 2^31 - 1");
@@ -77,7 +80,6 @@ PartitionedSmoother::build (const float* xyz, std::size_t stride, int k, float a
   const float* pts = moved_.data.data ();
 
   for (int a = 0; a < 3; ++a) centre_[a] = nv ? 0.5f * (gp.bmin[a] + gp.bmax[a]) : 0.f;
-  const GridView view = GridView::of (gp, nullptr, nullptr, nullptr, 0, nullptr, 0);
   std::vector<std::uint64_t> cell (nodes);
 #pragma omp parallel for schedule(static)
   for (std::int64_t v = 0; v < static_cast<std::int64_t> (nodes); ++v) {
@@ -220,8 +222,8 @@ PartitionedSmoother::result (float* xyz, std::size_t stride) const
 #pragma omp parallel for schedule(static)
   for (std::int64_t xi = 0; xi < static_cast<std::int64_t> (n_in); ++xi) {
     const std::size_t x = static_cast<std::size_t> (xi);
+    if (!share_valid_[x]) continue; // an invalid point: left as it is
     const SmoothPoint& q = mine[x];
-    if (!finite3 (q.x, q.y, q.z)) continue; // an invalid point: left as it is
     float* out = reinterpret_cast<float*> (base + x * stride);
     out[0] = static_cast<float> (c0 + q.x);
     out[1] = static_cast<float> (c1 + q.y);

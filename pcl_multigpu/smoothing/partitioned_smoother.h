@@ -93,6 +93,7 @@ private:
 
   PartitionedKnnIndex& index_;
   SpatialRows moved_;                 ///< the points held here (moved to their partitions' ranks), their ghosts
+  std::vector<std::uint8_t> share_valid_; ///< per point of this rank's share: finite (smoothed; result() writes it)
   bool built_ = false;
   HostVector<std::int64_t> global_;   ///< each node's global index (the points held here, then the ghosts)
   std::vector<std::int64_t> offsets_; ///< moved_.n + 1

@@ -66,7 +66,7 @@ public:
     }
     int top = -1; // the highest set bit
     for (int l = kLimbs - 1; l >= 0 && top < 0; --l)
-      if (acc[l]) top = 64 * l + 63 - countLeadingZeros (acc[l]);
+      if (acc[l]) top = 64 * l + 63 - __builtin_clzll (acc[l]);
     if (top < 0) return 0.0;
     if (top < 53) return std::ldexp (static_cast<double> (acc[0]), -149); // exact in a double
     // 53 bits from top down, then round to nearest even on the rest.
@@ -105,13 +105,6 @@ private:
     std::uint64_t v = 0;
     for (int i = count - 1; i >= 0; --i) v = (v << 1) | (bit (acc, from + i) ? 1u : 0u);
     return v;
-  }
-  static int
-  countLeadingZeros (std::uint64_t v)
-  {
-    int n = 0;
-    for (std::uint64_t m = std::uint64_t (1) << 63; m && !(v & m); m >>= 1) ++n;
-    return n;
   }
 
   std::array<std::uint64_t, kBins> bins_{};

@@ -54,8 +54,8 @@ gabrielRowsCpu (DeviceGrid& dg, std::size_t begin, std::size_t end, int k, float
       all.insert (all.end (), rows.begin () + static_cast<std::ptrdiff_t> (r * kk),
                   rows.begin () + static_cast<std::ptrdiff_t> (r * kk + static_cast<std::size_t> (counts[r])));
       offsets.data ()[c0 + r + 1] = static_cast<std::int64_t> (all.size ());
-      total.add (lens[r]);
     }
+    addLengths (total, lens.data (), m);
   }
   nbr.reserve (grid.device (), all.size ());
   if (!all.empty ()) std::memcpy (nbr.data (), all.data (), all.size () * sizeof (std::int32_t));

@@ -121,18 +121,7 @@ runRanks (const ex::ToolRanks& ranks, const std::string& in_file, const std::str
 {
   const mg::Communicator::Ptr& comm = ranks.comm ();
   std::size_t total = 0;
-  pcl::PointCloud<pcl::PointXYZ>::Ptr share (new pcl::PointCloud<pcl::PointXYZ>);
-  if (demo_n > 0) {
-    // Every rank makes the noisy scan and keeps its share; nothing is sent.
-    const pcl::PointCloud<pcl::PointXYZ>::Ptr all = pcl_multigpu_examples::syntheticScan (static_cast<std::size_t> (demo_n), 42, noise);
-    std::size_t b, e;
-    ranks.share (all->size (), b, e);
-    share->assign (all->begin () + static_cast<std::ptrdiff_t> (b), all->begin () + static_cast<std::ptrdiff_t> (e), 1);
-    total = all->size ();
-    print_info ("Input: built-in synthetic scan, %zu points, noise %g (seed 42), over %d ranks\n", total, noise, ranks.size ());
-  } else {
-    share = ranks.inputShare (in_file, 0, mpi_read, total);
-  }
+  pcl::PointCloud<pcl::PointXYZ>::Ptr share = ranks.inputShare (in_file, demo_n, mpi_read, total, noise);
   print_info ("Devices: %s on each of %d ranks\n", pool->describe ().c_str (), ranks.size ());
   mg::GabrielTaubinFilter<pcl::PointXYZ> f;
   f.setDevicePool (pool);

@@ -203,20 +203,20 @@ public:
   }
 
   /** \brief Collective: this rank's share of a tool's input. demo_n > 0: every rank makes the built-in
-   *  synthetic scan of demo_n points (seed 42) and keeps its share, nothing sent; else the file, read by
-   *  readShare (by byte ranges unless mpi_read is "rank0"). The input's line goes to stdout (rank 0's).
-   *  total: the input's points. */
+   *  synthetic scan of demo_n points (seed 42, noise demo_noise) and keeps its share, nothing sent; else the
+   *  file, read by readShare (by byte ranges unless mpi_read is "rank0"). The input's line goes to stdout
+   *  (rank 0's). total: the input's points. */
   pcl::PointCloud<pcl::PointXYZ>::Ptr
-  inputShare (const std::string& file, int demo_n, const std::string& mpi_read, std::size_t& total) const
+  inputShare (const std::string& file, int demo_n, const std::string& mpi_read, std::size_t& total, float demo_noise = 0.002f) const
   {
     if (demo_n > 0) {
-      const pcl::PointCloud<pcl::PointXYZ>::Ptr all = syntheticScan (static_cast<std::size_t> (demo_n), 42);
+      const pcl::PointCloud<pcl::PointXYZ>::Ptr all = syntheticScan (static_cast<std::size_t> (demo_n), 42, demo_noise);
       std::size_t b, e;
       share (all->size (), b, e);
       pcl::PointCloud<pcl::PointXYZ>::Ptr mine (new pcl::PointCloud<pcl::PointXYZ>);
       mine->assign (all->begin () + static_cast<std::ptrdiff_t> (b), all->begin () + static_cast<std::ptrdiff_t> (e), 1);
       total = all->size ();
-      pcl::console::print_info ("Input: built-in synthetic scan, %zu points (seed 42), over %d ranks\n", total, size ());
+      pcl::console::print_info ("Input: built-in synthetic scan, %zu points, noise %g (seed 42), over %d ranks\n", total, demo_noise, size ());
       return mine;
     }
     const auto t0 = std::chrono::steady_clock::now ();

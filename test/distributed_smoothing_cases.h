@@ -80,8 +80,7 @@ distributedSmoothingMismatch (const pcl::multigpu::Communicator::Ptr& comm, cons
       single.build (pts.data (), N, 3 * sizeof (float), run.k, run.alpha);
       mg::PartitionedSmoother dist (index);
       dist.build (mine, 3 * sizeof (float), run.k, run.alpha);
-      if (dist.edges () != single.edges () || bits (static_cast<float> (dist.meanEdgeLength ())) != bits (static_cast<float> (single.meanEdgeLength ())) ||
-          dist.meanEdgeLength () != single.meanEdgeLength ()) {
+      if (dist.edges () != single.edges () || dist.meanEdgeLength () != single.meanEdgeLength ()) {
         err << what.str () << ": " << dist.edges () << " edges, mean " << dist.meanEdgeLength () << "; one process: " << single.edges () << ", "
             << single.meanEdgeLength ();
         return err.str ();
@@ -158,31 +157,19 @@ distributedSmoothingMismatch (const pcl::multigpu::Communicator::Ptr& comm, cons
   // others pass through; against one process's filter of those points alone.
   pcl::IndicesPtr idx (new pcl::Indices);
   for (std::size_t i = 0; i < share->size (); i += 3) idx->push_back (static_cast<int> (i));
-  XyzCloud::Ptr picked_all (new XyzCloud);
-  for (std::size_t i = 0; i < all->size (); ++i) {
+  XyzCloud::Ptr picked_all (new XyzCloud); // every rank's picked points, rank after rank
+  std::size_t before = 0;                   // this rank's first in picked_all
+  for (int r = 0; r < comm->size (); ++r) {
     std::size_t rb, re;
-    int owner = 0;
-    for (int r = 0; r < comm->size (); ++r) {
-      unevenShare (all->size (), r, comm->size (), rb, re);
-      if (i >= rb && i < re) {
-        owner = r;
-        break;
-      }
-    }
-    unevenShare (all->size (), owner, comm->size (), rb, re);
-    if ((i - rb) % 3 == 0) picked_all->push_back ((*all)[i]);
+    unevenShare (all->size (), r, comm->size (), rb, re);
+    if (r == comm->rank ()) before = picked_all->size ();
+    for (std::size_t i = rb; i < re; i += 3) picked_all->push_back ((*all)[i]);
   }
   single.setInputCloud (picked_all);
   dist.setIndices (idx);
   XyzCloud want_i, got_i;
   single.filter (want_i);
   dist.filter (got_i);
-  std::size_t before = 0; // this rank's first picked point in picked_all
-  for (int r = 0; r < comm->rank (); ++r) {
-    std::size_t rb, re;
-    unevenShare (all->size (), r, comm->size (), rb, re);
-    before += (re - rb + 2) / 3;
-  }
   for (std::size_t i = 0; i < got_i.size (); ++i) {
     const pcl::PointXYZ& g = got_i[i];
     const pcl::PointXYZ& w = i % 3 == 0 ? want_i[before + i / 3] : (*share)[i];

@@ -442,8 +442,8 @@ smoothedWith (const Cloud& in, DevicePool::Ptr pool, pcl::multigpu::SmoothRowLay
 TEST_P (Smoothing, MeanEdgeIsTheSameBitsOnEveryBackendAndSplit)
 {
   // The default sigma follows the mean edge length, the exact sum of the rows' float lengths rounded once:
-  // this backend on one and on three logical devices gives the CPU backend's bits, and so do the smoothed
-  // points with that sigma (Portable arithmetic).
+  // this backend on one and on three logical devices (the CPU on two and three) gives one CPU device's bits,
+  // and so do the smoothed points with that sigma (Portable arithmetic).
   Cloud c = withDuplicatesAndHoles (noisySphere (40000, 0.01f, 23));
   TaubinSmoother ref (DevicePool::create ("cpu"));
   ref.build (c.data (), size (c), 12, 24, 0.65f);
@@ -453,7 +453,7 @@ TEST_P (Smoothing, MeanEdgeIsTheSameBitsOnEveryBackendAndSplit)
   EXPECT_GT (ref.meanEdgeLength (), 0.0);
   const bool cuda = pool_->device (0).isCuda ();
   const std::string one = cuda ? "cuda:" + std::to_string (pool_->device (0).ordinal) : "cpu";
-  for (const std::string& s : {one, cuda ? one + "x3" : std::string ("cpu:3")}) {
+  for (const std::string& s : {cuda ? one : std::string ("cpu:2"), cuda ? one + "x3" : std::string ("cpu:3")}) {
     TaubinSmoother t (DevicePool::create (s));
     t.setArithmetic (pcl::multigpu::SmoothArithmetic::Portable);
     t.build (c.data (), size (c), 12, 24, 0.65f);

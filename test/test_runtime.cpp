@@ -292,15 +292,12 @@ TEST (ExactFloatSum, RoundsTheExactSumOnceWhateverTheOrder)
   double ref = 0.0;
   for (float& x : ints) ref += (x = static_cast<float> (rng () % (1u << 20)));
   EXPECT_EQ (sumOf (ints), ref);
-  // Any order, any split, merged: the same bits; a plain double sum in the other order may differ.
+  // Any order, any split, merged: the same bits (and near a plain double sum).
   std::vector<float> v (20000);
   for (float& x : v) x = std::ldexp (static_cast<float> (rng () % (1u << 24)), static_cast<int> (rng () % 40) - 44);
   const double want = sumOf (v);
-  double forward = 0.0, backward = 0.0;
-  for (std::size_t i = 0; i < v.size (); ++i) {
-    forward += v[i];
-    backward += v[v.size () - 1 - i];
-  }
+  double forward = 0.0;
+  for (const float x : v) forward += x;
   EXPECT_NEAR (want, forward, 1e-12 * want);
   for (int trial = 0; trial < 5; ++trial) {
     std::shuffle (v.begin (), v.end (), rng);
@@ -310,7 +307,6 @@ TEST (ExactFloatSum, RoundsTheExactSumOnceWhateverTheOrder)
     b.merge (a);
     EXPECT_EQ (b.value (), want) << "trial " << trial;
   }
-  (void) backward;
 }
 
 TEST (SelfCommunicator, EveryCollective)

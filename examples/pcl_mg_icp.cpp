@@ -277,18 +277,12 @@ runRanks (const ex::ToolRanks& ranks, std::vector<std::string> files, const std:
   for (int r = 0; r < 4; ++r) print_info ("  %10.6f %10.6f %10.6f %10.6f\n", m (r, 0), m (r, 1), m (r, 2), m (r, 3));
   if (demo_n > 0) printPoseError (m, truth);
   // Every rank's aligned points to rank 0, in rank order: the output as one process writes it.
-  std::vector<std::vector<char>> send (static_cast<std::size_t> (ranks.size ())), recv;
-  send[0].resize (aligned.size () * sizeof (pcl::PointXYZ));
-  if (!aligned.empty ()) std::memcpy (send[0].data (), &aligned[0], send[0].size ());
-  comm->alltoallv (send, recv);
+  std::uint64_t n_aligned = aligned.size ();
+  comm->allreduceSum (&n_aligned, 1);
+  Cloud all;
+  ranks.gatherAtRankZero (aligned, static_cast<std::size_t> (n_aligned), all);
   ranks.together ([&] {
     if (ranks.rank () != 0) return;
-    Cloud all;
-    for (const std::vector<char>& b : recv) {
-      const std::size_t at = all.size (), k = b.size () / sizeof (pcl::PointXYZ);
-      all.resize (at + k);
-      if (k) std::memcpy (&all[at], b.data (), b.size ());
-    }
     ex::saveCloud (out, all);
     print_info ("Wrote %s\n", out.c_str ());
   });

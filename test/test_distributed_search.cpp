@@ -62,40 +62,35 @@ onThreadRanks (int ranks, const std::string& spec, const mg::PartitionOptions& o
   return errors;
 }
 
-TEST_P (DistributedSearch, NormalsAndOrientationEqualOneProcesssOverTheWholeCloud)
+/** \brief run_case on 1, 2 and 3 thread ranks of the backend `spec`, on 2 streamed (several partitions a rank
+ *  under a device budget of `points` x 16 B); every rank's message must be empty. */
+template <typename Case>
+void
+expectOnOneToThreeRanks (const std::string& spec, std::size_t points, const Case& run_case)
 {
   for (const int ranks : {1, 2, 3}) {
-    const bool streamed = ranks == 2; // several partitions a rank, streamed through the device
+    const bool streamed = ranks == 2;
     mg::PartitionOptions o;
-    if (streamed) o.device_memory = 6000 * 64 / 4;
-    const std::vector<std::string> errors = onThreadRanks (ranks, GetParam (), o, distributedNormalsMismatch);
+    if (streamed) o.device_memory = points * 64 / 4;
+    const std::vector<std::string> errors = onThreadRanks (ranks, spec, o, run_case);
     for (int r = 0; r < ranks; ++r)
-      EXPECT_EQ (errors[static_cast<std::size_t> (r)], "") << GetParam () << ", rank " << r << " of " << ranks << (streamed ? ", streamed" : "");
+      EXPECT_EQ (errors[static_cast<std::size_t> (r)], "") << spec << ", rank " << r << " of " << ranks << (streamed ? ", streamed" : "");
   }
+}
+
+TEST_P (DistributedSearch, NormalsAndOrientationEqualOneProcesssOverTheWholeCloud)
+{
+  expectOnOneToThreeRanks (GetParam (), 6000, distributedNormalsMismatch);
 }
 
 TEST_P (DistributedSearch, IcpStepsEqualOneRanksBitForBitAndIcpEnginesPairs)
 {
-  for (const int ranks : {1, 2, 3}) {
-    const bool streamed = ranks == 2;
-    mg::PartitionOptions o;
-    if (streamed) o.device_memory = 6000 * 64 / 4;
-    const std::vector<std::string> errors = onThreadRanks (ranks, GetParam (), o, distributedIcpMismatch);
-    for (int r = 0; r < ranks; ++r)
-      EXPECT_EQ (errors[static_cast<std::size_t> (r)], "") << GetParam () << ", rank " << r << " of " << ranks << (streamed ? ", streamed" : "");
-  }
+  expectOnOneToThreeRanks (GetParam (), 6000, distributedIcpMismatch);
 }
 
 TEST_P (DistributedSearch, SmoothingEqualsOneProcesssOverTheWholeCloud)
 {
-  for (const int ranks : {1, 2, 3}) {
-    const bool streamed = ranks == 2;
-    mg::PartitionOptions o;
-    if (streamed) o.device_memory = 5000 * 64 / 4;
-    const std::vector<std::string> errors = onThreadRanks (ranks, GetParam (), o, distributedSmoothingMismatch);
-    for (int r = 0; r < ranks; ++r)
-      EXPECT_EQ (errors[static_cast<std::size_t> (r)], "") << GetParam () << ", rank " << r << " of " << ranks << (streamed ? ", streamed" : "");
-  }
+  expectOnOneToThreeRanks (GetParam (), 5000, distributedSmoothingMismatch);
 }
 
 TEST (DistributedSearchErrors, ABadCallOnOneRankThrowsOnEveryRank)

@@ -155,6 +155,37 @@ TEST (DevicePoolTest, DefaultPoolFollowsTheEnvironment)
   setDefaultDevicePool (nullptr);
 }
 
+
+TEST (DevicePoolTest, MemoryUseCountsEachLogicalDevicesBuffers)
+{
+  DevicePool pool (DevicePool::parse ("cpu:3"));
+  std::vector<DeviceBuffer<char>> held (3);
+  // Device d holds (d + 1) MB; device 1 also takes and frees 5 MB more (its peak), and device 2 allocates
+  // for all three from inside its task: run() called there runs them inline, each counted as its own.
+  pool.run ([&] (std::size_t d) {
+    held[d].reserve (pool.device (d), (d + 1) << 20);
+    if (d == 1) DeviceBuffer<char> tmp (pool.device (d), 5 << 20);
+  });
+  for (std::size_t d = 0; d < 3; ++d) {
+    EXPECT_EQ (pool.memoryUse (d).current, (d + 1) << 20) << d;
+    EXPECT_EQ (pool.memoryUse (d).peak, d == 1 ? std::size_t (7) << 20 : (d + 1) << 20) << d;
+  }
+  std::vector<DeviceBuffer<char>> nested (3);
+  pool.run ([&] (std::size_t d) {
+    if (d == 2) pool.run ([&] (std::size_t e) { nested[e].reserve (pool.device (e), 1 << 20); });
+  });
+  for (std::size_t d = 0; d < 3; ++d) EXPECT_EQ (pool.memoryUse (d).current, (d + 2) << 20) << d;
+  // Buffers freed on another thread still leave their device's count; the caller's own are not counted.
+  held.clear ();
+  DeviceBuffer<char> mine (Device{}, 1 << 20);
+  for (std::size_t d = 0; d < 3; ++d) EXPECT_EQ (pool.memoryUse (d).current, std::size_t (1) << 20) << d;
+  pool.resetMemoryPeaks ();
+  for (std::size_t d = 0; d < 3; ++d) EXPECT_EQ (pool.memoryUse (d).peak, std::size_t (1) << 20) << d;
+  // Another pool's devices count from zero.
+  DevicePool other (DevicePool::parse ("cpu:3"));
+  EXPECT_EQ (other.memoryUse (0).peak, 0u);
+  EXPECT_THROW (other.memoryUse (3), InvalidArgument);
+}
 TEST (Buffers, MoveOnlyAndBoundToTheirDevice)
 {
   const Device cpu{Backend::Cpu, 0};

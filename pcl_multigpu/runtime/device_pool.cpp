@@ -10,9 +10,11 @@
 #include <deque>
 #include <exception>
 #include <iostream>
+#include <map>
 #include <mutex>
 #include <sstream>
 #include <thread>
+#include <unordered_map>
 
 #include "pcl_multigpu/config.h"
 #include "pcl_multigpu/runtime/buffer.h"
@@ -49,17 +51,83 @@ deviceName (const Device& device)
 // ---------------------------------------------------------------------------------------------------
 // Memory
 
+namespace {
+
+/** \brief Which logical device the calling thread works for: (pool id, index); pool 0 is none. Set by
+ *  the workers, and by run() around the tasks it runs inline. */
+struct Slot
+{
+  std::uint64_t pool = 0;
+  std::size_t index = 0;
+  bool operator< (const Slot& o) const { return pool != o.pool ? pool < o.pool : index < o.index; }
+};
+thread_local Slot tls_slot;
+
+/** \brief DeviceBuffer's allocations by logical device (DevicePool::memoryUse): each allocation's slot
+ *  and size, each slot's bytes now and at most. Allocations are rare and large (a cudaMalloc costs far
+ *  more than the lock). */
+struct MemoryLedger
+{
+  struct Entry
+  {
+    Slot slot;
+    std::size_t bytes;
+  };
+  std::mutex mutex;
+  std::unordered_map<const void*, Entry> live;
+  std::map<Slot, DevicePool::MemoryUse> use;
+
+  void
+  add (const void* p, std::size_t bytes)
+  {
+    if (!tls_slot.pool) return;
+    std::lock_guard<std::mutex> lock (mutex);
+    live[p] = Entry{tls_slot, bytes};
+    DevicePool::MemoryUse& u = use[tls_slot];
+    u.current += bytes;
+    u.peak = std::max (u.peak, u.current);
+  }
+  void
+  remove (const void* p) noexcept
+  {
+    std::lock_guard<std::mutex> lock (mutex);
+    const auto it = live.find (p);
+    if (it == live.end ()) return;
+    use[it->second.slot].current -= it->second.bytes;
+    live.erase (it);
+  }
+};
+
+MemoryLedger&
+ledger ()
+{
+  static MemoryLedger* l = new MemoryLedger (); // never destroyed: buffers may be freed at exit
+  return *l;
+}
+
+std::atomic<std::uint64_t> next_pool_id{1};
+
+} // namespace
+
 namespace detail {
 
 void*
 allocate (const Device& device, std::size_t bytes)
 {
   if (bytes == 0) return nullptr;
+  void* p = nullptr;
   if (device.isCuda ()) {
-    return cuda::deviceMalloc (device.ordinal, bytes); // the caller's current device left as it was
+    p = cuda::deviceMalloc (device.ordinal, bytes); // the caller's current device left as it was
+  } else {
+    p = std::aligned_alloc (64, (bytes + 63) / 64 * 64);
+    if (!p) throw std::bad_alloc ();
   }
-  void* p = std::aligned_alloc (64, (bytes + 63) / 64 * 64);
-  if (!p) throw std::bad_alloc ();
+  try {
+    ledger ().add (p, bytes);
+  } catch (...) {
+    deallocate (device, p);
+    throw;
+  }
   return p;
 }
 
@@ -67,6 +135,7 @@ void
 deallocate (const Device& device, void* ptr) noexcept
 {
   if (!ptr) return;
+  ledger ().remove (ptr);
   if (device.isCuda ()) {
     cuda::deviceFree (device.ordinal, ptr); // the caller's current device left as it was
   } else {
@@ -112,9 +181,10 @@ struct DevicePool::Worker
   std::exception_ptr init_error;
 
   void
-  loop (const DevicePool* pool, std::mutex* ready_mutex, std::condition_variable* ready_cv, int* ready)
+  loop (const DevicePool* pool, Slot slot, std::mutex* ready_mutex, std::condition_variable* ready_cv, int* ready)
   {
     tls_current_pool = pool;
+    tls_slot = slot;
     try {
       if (device.isCuda ()) {
         cuda::setDevice (device.ordinal);
@@ -152,7 +222,7 @@ struct DevicePool::Worker
   }
 };
 
-DevicePool::DevicePool (const std::vector<Device>& logical_devices) : devices_ (logical_devices)
+DevicePool::DevicePool (const std::vector<Device>& logical_devices) : devices_ (logical_devices), id_ (next_pool_id++)
 {
   if (devices_.empty ()) throw InvalidArgument ("pcl_multigpu: a DevicePool needs at least one device");
   const int n_cuda = cuda::deviceCount ();
@@ -180,7 +250,8 @@ DevicePool::DevicePool (const std::vector<Device>& logical_devices) : devices_ (
     auto w = std::make_unique<Worker> ();
     w->device = d;
     Worker* raw = w.get ();
-    w->thread = std::thread ([raw, this, &ready_mutex, &ready_cv, &ready] { raw->loop (this, &ready_mutex, &ready_cv, &ready); });
+    const Slot slot{id_, workers_.size ()};
+    w->thread = std::thread ([raw, this, slot, &ready_mutex, &ready_cv, &ready] { raw->loop (this, slot, &ready_mutex, &ready_cv, &ready); });
     workers_.push_back (std::move (w));
   }
   {
@@ -260,8 +331,18 @@ DevicePool::run (const std::function<void (std::size_t)>& task) const
 {
   const std::size_t n = workers_.size ();
   if (tls_current_pool == this) {
-    // Re-entrant call from one of our own workers: queueing would deadlock, so run inline.
-    for (std::size_t i = 0; i < n; ++i) task (i);
+    // Re-entrant call from one of our own workers: queueing would deadlock, so run inline (each task's
+    // allocations counted as its own device's).
+    const Slot mine = tls_slot;
+    struct Restore
+    {
+      Slot s;
+      ~Restore () { tls_slot = s; }
+    } restore{mine};
+    for (std::size_t i = 0; i < n; ++i) {
+      tls_slot = Slot{id_, i};
+      task (i);
+    }
     return;
   }
   std::mutex done_mutex;
@@ -297,6 +378,27 @@ DevicePool::run (const std::function<void (std::size_t)>& task) const
 }
 
 void* DevicePool::stream (std::size_t i) const { return workers_.at (i)->stream; }
+
+DevicePool::MemoryUse
+DevicePool::memoryUse (std::size_t i) const
+{
+  if (i >= devices_.size ()) throw InvalidArgument ("pcl_multigpu: memoryUse() of a logical device the pool does not have");
+  MemoryLedger& l = ledger ();
+  std::lock_guard<std::mutex> lock (l.mutex);
+  const auto it = l.use.find (Slot{id_, i});
+  return it == l.use.end () ? MemoryUse{} : it->second;
+}
+
+void
+DevicePool::resetMemoryPeaks () const
+{
+  MemoryLedger& l = ledger ();
+  std::lock_guard<std::mutex> lock (l.mutex);
+  for (std::size_t i = 0; i < devices_.size (); ++i) {
+    const auto it = l.use.find (Slot{id_, i});
+    if (it != l.use.end ()) it->second.peak = it->second.current;
+  }
+}
 
 std::size_t
 DevicePool::freeMemory (std::size_t i) const

@@ -4,6 +4,7 @@
 #pragma once
 
 #include <cstddef>
+#include <cstdint>
 #include <functional>
 #include <memory>
 #include <string>
@@ -77,11 +78,26 @@ public:
    *  among the pool's CPU logical devices, at least 1). */
   int cpuThreads (std::size_t i) const;
 
+  /** \brief The library's memory on one logical device, in bytes: what DeviceBuffer allocated from that
+   *  device's tasks (run()) and has not freed, and the most it held at once since the pool was made or
+   *  since resetMemoryPeaks(). Device memory on CUDA, the CPU backend's buffers on the CPU; not the CUDA
+   *  context, pinned staging or host vectors. Several logical devices on one GPU each count their own,
+   *  which is how a peak per device is measured there. */
+  struct MemoryUse
+  {
+    std::size_t current = 0;
+    std::size_t peak = 0;
+  };
+  MemoryUse memoryUse (std::size_t i) const;
+  /** \brief Every logical device's peak set to what it holds now. */
+  void resetMemoryPeaks () const;
+
 private:
   struct Worker;
   std::vector<Device> devices_;
   std::vector<std::unique_ptr<Worker>> workers_;
   int cpu_threads_ = 1;
+  std::uint64_t id_ = 0; ///< this pool's key in the memory ledger (never reused)
 };
 
 /** \brief The process-wide default pool: from PCL_MULTIGPU_DEVICES, else every CUDA device, else the CPU

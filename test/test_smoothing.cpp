@@ -270,7 +270,28 @@ struct EncodedRows
     dev.copy (nbr.data (), b.data (), b.size () * sizeof (std::int32_t));
     dev.sync ();
   }
+  pcl::multigpu::DeviceBuffer<std::uint32_t> halo;
+  std::vector<std::uint32_t> halo_host;
+
   void encode (pcl::multigpu::detail::SmoothDevice& dev, std::size_t begin, std::size_t rows) { dev.encode (off.data (), nbr.data (), begin, rows, hdr, n16, n32); }
+  /** \brief Encoded in local positions (SmoothDevice::LocalRows): the halo, every entry outside the rows'
+   *  own range, ascending, uploaded first. */
+  void
+  encodeLocal (pcl::multigpu::detail::SmoothDevice& dev, const pcl::multigpu::Device& where, const std::vector<std::int32_t>& b,
+               std::size_t begin, std::size_t rows)
+  {
+    halo_host.clear ();
+    for (std::int32_t j : b)
+      if (j < static_cast<std::int64_t> (begin) || j >= static_cast<std::int64_t> (begin + rows)) halo_host.push_back (static_cast<std::uint32_t> (j));
+    std::sort (halo_host.begin (), halo_host.end ());
+    halo_host.erase (std::unique (halo_host.begin (), halo_host.end ()), halo_host.end ());
+    halo.reserve (where, halo_host.size ());
+    dev.copy (halo.data (), halo_host.data (), halo_host.size () * sizeof (std::uint32_t));
+    const pcl::multigpu::detail::SmoothDevice::LocalRows places{halo.data (), halo_host.size ()};
+    dev.encode (off.data (), nbr.data (), begin, rows, hdr, n16, n32, &places);
+  }
+  /** \brief The sorted position of local point j (encodeLocal's numbering). */
+  std::size_t global (std::size_t j, std::size_t begin, std::size_t rows) const { return j < rows ? begin + j : halo_host[j - rows]; }
 };
 
 } // namespace
@@ -357,7 +378,9 @@ TEST_P (Smoothing, EncoderSortsTheRowsByPosition)
   namespace d = pcl::multigpu::detail;
   using pcl::multigpu::SmoothRowLayout;
   std::mt19937 rng (5);
-  const std::size_t begin = 700, rows = 2500, n = 200000;
+  // 40,000 rows: more than a 16-bit delta spans, so that local rows (their far entries in the halo, after
+  // the own points) are wide near the range's start and narrow near its end.
+  const std::size_t begin = 700, rows = 40000, n = 200000;
   std::vector<std::int64_t> off;
   std::vector<std::int32_t> nbr;
   randomRows (
@@ -368,10 +391,12 @@ TEST_P (Smoothing, EncoderSortsTheRowsByPosition)
     if (!cuda && layout != SmoothRowLayout::Automatic) break;
     const bool strided = cuda && layout == SmoothRowLayout::Automatic;
     const int knob = static_cast<int> (layout);
+    for (const bool local : {false, true}) {
     std::unique_ptr<d::SmoothDevice> dev = cuda ? d::makeCudaSmoothDevice (*pool_, 0, layout) : d::makeCpuSmoothDevice (*pool_, 0);
     EncodedRows e;
     e.upload (*dev, pool_->device (0), off, nbr);
-    e.encode (*dev, begin, rows);
+    if (local) e.encodeLocal (*dev, pool_->device (0), nbr, begin, rows);
+    else e.encode (*dev, begin, rows);
     std::vector<pcl::multigpu::RowHeader> hdr (e.hdr.size ());
     std::vector<std::int16_t> n16 (e.n16.size ());
     std::vector<std::int32_t> n32 (e.n32.size ());
@@ -386,8 +411,10 @@ TEST_P (Smoothing, EncoderSortsTheRowsByPosition)
       std::sort (want.begin (), want.end ());
       ASSERT_EQ (hdr[r].count, want.size ()) << knob << " row " << r;
       std::vector<std::int32_t> got;
+      // Local rows: row r is local point r, entries renumbered into the local array, the order the same.
       for (int c = 0; c < hdr[r].count; ++c)
-        got.push_back (static_cast<std::int32_t> (pcl::multigpu::rowNeighbour (hdr[r], begin + r, n16.data (), n32.data (), c)));
+        got.push_back (static_cast<std::int32_t> (local ? e.global (pcl::multigpu::rowNeighbour (hdr[r], r, n16.data (), n32.data (), c), begin, rows)
+                                                        : pcl::multigpu::rowNeighbour (hdr[r], begin + r, n16.data (), n32.data (), c)));
       wrong += got != want ? 1 : 0;
       const bool narrow = hdr[r].kind != pcl::multigpu::kRowWide;
       wide += narrow ? 0 : 1;
@@ -396,9 +423,11 @@ TEST_P (Smoothing, EncoderSortsTheRowsByPosition)
                                     (hdr[r].count > 0 && pcl::multigpu::stridedSlot (hdr[r].start, hdr[r].count - 1) >= n16.size ())
                               : hdr[r].kind != pcl::multigpu::kRowNarrow || hdr[r].start + hdr[r].count > n16.size ();
     }
-    EXPECT_EQ (wrong, 0u) << "layout " << knob;
-    EXPECT_EQ (misaligned, 0u) << "layout " << knob;
-    EXPECT_GT (wide, rows / 10) << "layout " << knob;
+    EXPECT_EQ (wrong, 0u) << "layout " << knob << ", local " << local;
+    EXPECT_EQ (misaligned, 0u) << "layout " << knob << ", local " << local;
+    EXPECT_GT (wide, local ? rows / 100 : rows / 10) << "layout " << knob << ", local " << local;
+    if (local) EXPECT_GT (e.halo_host.size (), rows / 10); // the rows reach outside their range
+    }
   }
 }
 
@@ -539,7 +568,29 @@ TEST_P (Smoothing, PassesAgreeOnEveryRowLength)
       dev->sync ();
       return got;
     };
+    // The same pass on a local array (SmoothDevice::LocalRows: the rows' own points, then their halo, the
+    // rows renumbered): the same bits for the own points.
+    auto runLocal = [&] (const DevicePool& pool, std::unique_ptr<d::SmoothDevice> dev) {
+      const pcl::multigpu::Device& where = pool.device (0);
+      EncodedRows e;
+      e.upload (*dev, where, off, nbr);
+      e.encodeLocal (*dev, where, nbr, begin, rows);
+      const std::size_t m = rows + e.halo_host.size ();
+      std::vector<pcl::multigpu::SmoothPoint> L (m);
+      for (std::size_t j = 0; j < m; ++j) L[j] = P[e.global (j, begin, rows)];
+      pcl::multigpu::DeviceBuffer<pcl::multigpu::SmoothPoint> in (where, m), out (where, m);
+      dev->copy (in.data (), L.data (), m * sizeof (pcl::multigpu::SmoothPoint));
+      dev->pass (in.data (), out.data (), 0, rows, e.hdr.data (), e.n16.data (), e.n32.data (), 0.63f, inv_sigma2);
+      std::vector<pcl::multigpu::SmoothPoint> got (P);
+      dev->copy (got.data () + begin, out.data (), rows * sizeof (pcl::multigpu::SmoothPoint));
+      dev->sync ();
+      return got;
+    };
     const std::vector<pcl::multigpu::SmoothPoint> want = run (*cpu, d::makeCpuSmoothDevice (*cpu, 0));
+    {
+      const std::vector<pcl::multigpu::SmoothPoint> got = runLocal (*cpu, d::makeCpuSmoothDevice (*cpu, 0));
+      EXPECT_EQ (0, std::memcmp (want.data (), got.data (), n * sizeof (pcl::multigpu::SmoothPoint))) << "local, inv_sigma2 " << inv_sigma2;
+    }
     std::size_t moved = 0;
     for (std::size_t r = 0; r < rows; ++r) moved += want[begin + r].x != P[begin + r].x ? 1 : 0;
     EXPECT_GT (moved, rows / 2);
@@ -564,6 +615,10 @@ TEST_P (Smoothing, PassesAgreeOnEveryRowLength)
           run (*pool_, d::makeCudaSmoothDevice (*pool_, 0, layout, pcl::multigpu::SmoothArithmetic::Portable));
       EXPECT_EQ (0, std::memcmp (want.data (), got.data (), n * sizeof (pcl::multigpu::SmoothPoint)))
           << "layout " << static_cast<int> (layout) << ", inv_sigma2 " << inv_sigma2;
+      const std::vector<pcl::multigpu::SmoothPoint> local =
+          runLocal (*pool_, d::makeCudaSmoothDevice (*pool_, 0, layout, pcl::multigpu::SmoothArithmetic::Portable));
+      EXPECT_EQ (0, std::memcmp (want.data (), local.data (), n * sizeof (pcl::multigpu::SmoothPoint)))
+          << "local, layout " << static_cast<int> (layout) << ", inv_sigma2 " << inv_sigma2;
     }
   }
 }
@@ -637,6 +692,45 @@ TEST_P (Smoothing, PassesMatchADoubleReference)
   double moved = 0;
   for (std::size_t t = 0; t < c.size (); ++t) moved = std::max (moved, std::abs (double (got[t]) - c[t]));
   EXPECT_GT (moved, 1e-3);
+}
+
+TEST_P (Smoothing, EachDeviceHoldsItsShareNotTheWholeCloud)
+{
+  // Issue 29: a logical device keeps its own points and its halo, not the whole cloud. After build(), what
+  // the smoother holds on each of D devices (DevicePool::memoryUse, less what a KnnIndex of the same
+  // points holds there: the grid, still on every device) is at most 1.25 / D of what it holds on one
+  // device, and smooth() allocates nothing.
+  const bool cuda = pool_->device (0).isCuda ();
+  const std::string one = cuda ? "cuda:" + std::to_string (pool_->device (0).ordinal) : "cpu";
+  const Cloud c = noisySphere (200000, 0.01f, 9);
+  auto held = [&] (const std::string& spec) {
+    std::vector<std::size_t> grid, out;
+    {
+      DevicePool::Ptr p = DevicePool::create (spec);
+      pcl::multigpu::KnnIndex index (p);
+      index.build (c.data (), size (c), 12, 31);
+      for (std::size_t d = 0; d < p->size (); ++d) grid.push_back (p->memoryUse (d).current);
+    }
+    DevicePool::Ptr p = DevicePool::create (spec);
+    TaubinSmoother s (p);
+    s.build (c.data (), size (c), 12, 30, 0.65f);
+    p->resetMemoryPeaks ();
+    s.smooth (2, 0.63f, -0.64f);
+    for (std::size_t d = 0; d < p->size (); ++d) {
+      const DevicePool::MemoryUse u = p->memoryUse (d);
+      EXPECT_EQ (u.peak, u.current) << spec << " device " << d << ": smooth() allocated";
+      EXPECT_GT (u.current, grid[d]) << spec << " device " << d;
+      out.push_back (u.current - grid[d]);
+    }
+    return out;
+  };
+  const std::size_t whole = held (one)[0];
+  for (const int D : {3, 4}) {
+    const std::vector<std::size_t> each = held ((cuda ? one + "x" : std::string ("cpu:")) + std::to_string (D));
+    for (std::size_t d = 0; d < each.size (); ++d)
+      EXPECT_LE (static_cast<double> (each[d]), 1.25 * static_cast<double> (whole) / D) << D << " devices, device " << d << ": " << each[d]
+                                                                                       << " bytes, one device " << whole;
+  }
 }
 
 TEST_P (Smoothing, OneDeviceAndManyGiveTheSameBits)

@@ -33,17 +33,22 @@ namespace detail {
  *  (PartitionedSmoother reproduces it). k <= 127 on CUDA. */
 ExactFloatSum gabrielRows (DeviceGrid& grid, std::size_t begin, std::size_t end, int k, float alpha, std::size_t budget, GabrielKernel kernel,
                     DeviceBuffer<std::int64_t>& offsets, DeviceBuffer<std::int32_t>& nbr);
-/** \brief The valid points in sorted order, minus centre, into out (validSize entries, device memory). */
-void exportPoints (DeviceGrid& grid, const float centre[3], SmoothPoint* out);
+/** \brief A device's local array for the passes (SmoothDevice::encode's LocalRows), minus centre, into
+ *  out (device memory): the points at sorted positions [begin, end), then those at halo[0, halo_n)
+ *  (sorted positions, in the grid's memory). */
+void exportPoints (DeviceGrid& grid, const float centre[3], std::size_t begin, std::size_t end, const std::uint32_t* halo,
+                   std::size_t halo_n, SmoothPoint* out);
 
 ExactFloatSum gabrielRowsCpu (DeviceGrid& grid, std::size_t begin, std::size_t end, int k, float alpha, std::size_t budget,
                        DeviceBuffer<std::int64_t>& offsets, DeviceBuffer<std::int32_t>& nbr);
 ExactFloatSum gabrielRowsCuda (DeviceGrid& grid, std::size_t begin, std::size_t end, int k, float alpha, std::size_t budget, GabrielKernel kernel,
                         DeviceBuffer<std::int64_t>& offsets, DeviceBuffer<std::int32_t>& nbr);
-void exportPointsCpu (DeviceGrid& grid, const float centre[3], SmoothPoint* out);
+void exportPointsCpu (DeviceGrid& grid, const float centre[3], std::size_t begin, std::size_t end, const std::uint32_t* halo,
+                      std::size_t halo_n, SmoothPoint* out);
 /** \brief Add n floats (host memory) to sum, on the host's threads. */
 void addLengths (ExactFloatSum& sum, const float* lens, std::size_t n);
-void exportPointsCuda (DeviceGrid& grid, const float centre[3], SmoothPoint* out);
+void exportPointsCuda (DeviceGrid& grid, const float centre[3], std::size_t begin, std::size_t end, const std::uint32_t* halo,
+                       std::size_t halo_n, SmoothPoint* out);
 
 inline ExactFloatSum
 gabrielRows (DeviceGrid& grid, std::size_t begin, std::size_t end, int k, float alpha, std::size_t budget, GabrielKernel kernel,
@@ -54,10 +59,11 @@ gabrielRows (DeviceGrid& grid, std::size_t begin, std::size_t end, int k, float 
 }
 
 inline void
-exportPoints (DeviceGrid& grid, const float centre[3], SmoothPoint* out)
+exportPoints (DeviceGrid& grid, const float centre[3], std::size_t begin, std::size_t end, const std::uint32_t* halo, std::size_t halo_n,
+              SmoothPoint* out)
 {
-  if (grid.device ().isCuda ()) exportPointsCuda (grid, centre, out);
-  else exportPointsCpu (grid, centre, out);
+  if (grid.device ().isCuda ()) exportPointsCuda (grid, centre, begin, end, halo, halo_n, out);
+  else exportPointsCpu (grid, centre, begin, end, halo, halo_n, out);
 }
 
 } // namespace detail

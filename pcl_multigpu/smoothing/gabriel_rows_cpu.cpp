@@ -76,14 +76,17 @@ addLengths (ExactFloatSum& sum, const float* lens, std::size_t n)
 }
 
 void
-exportPointsCpu (DeviceGrid& dg, const float centre[3], SmoothPoint* out)
+exportPointsCpu (DeviceGrid& dg, const float centre[3], std::size_t begin, std::size_t end, const std::uint32_t* halo, std::size_t halo_n,
+                 SmoothPoint* out)
 {
   const CpuGrid& grid = static_cast<const CpuGrid&> (dg);
   const std::vector<GridPoint>& pts = grid.host ().points ();
+  const std::size_t own = end - begin;
 #pragma omp parallel for schedule(static) num_threads(grid.threads ())
-  for (std::int64_t j = 0; j < static_cast<std::int64_t> (pts.size ()); ++j) {
-    const GridPoint& p = pts[static_cast<std::size_t> (j)];
-    out[j] = SmoothPoint{p.x - centre[0], p.y - centre[1], p.z - centre[2], 0.f};
+  for (std::int64_t t = 0; t < static_cast<std::int64_t> (own + halo_n); ++t) {
+    const std::size_t u = static_cast<std::size_t> (t);
+    const GridPoint& p = pts[u < own ? begin + u : halo[u - own]];
+    out[t] = SmoothPoint{p.x - centre[0], p.y - centre[1], p.z - centre[2], 0.f};
   }
 }
 

@@ -163,12 +163,13 @@ compactKernel (const std::int32_t* rows, int k, const std::int64_t* counts, cons
 }
 
 __global__ void
-exportKernel (const GridPoint* points, std::size_t nv, float cx, float cy, float cz, SmoothPoint* out)
+exportKernel (const GridPoint* points, std::size_t begin, std::size_t own, const std::uint32_t* halo, std::size_t halo_n, float cx, float cy,
+              float cz, SmoothPoint* out)
 {
-  const std::size_t j = threadItem ();
-  if (j >= nv) return;
-  const GridPoint p = points[j];
-  out[j] = SmoothPoint{p.x - cx, p.y - cy, p.z - cz, 0.f};
+  const std::size_t t = threadItem ();
+  if (t >= own + halo_n) return;
+  const GridPoint p = points[t < own ? begin + t : halo[t - own]];
+  out[t] = SmoothPoint{p.x - cx, p.y - cy, p.z - cz, 0.f};
 }
 
 } // namespace
@@ -291,12 +292,14 @@ gabrielRowsCuda (DeviceGrid& dg, std::size_t begin, std::size_t end, int k, floa
 }
 
 void
-exportPointsCuda (DeviceGrid& dg, const float centre[3], SmoothPoint* out)
+exportPointsCuda (DeviceGrid& dg, const float centre[3], std::size_t begin, std::size_t end, const std::uint32_t* halo, std::size_t halo_n,
+                  SmoothPoint* out)
 {
   CudaGrid& grid = static_cast<CudaGrid&> (dg);
-  const std::size_t nv = grid.view ().p.n_valid;
-  if (!nv) return;
-  exportKernel<<<blocksFor (nv), kBlock, 0, grid.stream ()>>> (grid.view ().points, nv, centre[0], centre[1], centre[2], out);
+  const std::size_t m = end - begin + halo_n;
+  if (!m) return;
+  exportKernel<<<blocksFor (m), kBlock, 0, grid.stream ()>>> (grid.view ().points, begin, end - begin, halo, halo_n, centre[0], centre[1],
+                                                              centre[2], out);
   PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("exportKernel");
   grid.sync ();
 }

@@ -26,9 +26,22 @@ public:
   virtual void pass (const SmoothPoint* in, SmoothPoint* out, std::size_t begin, std::size_t end, const RowHeader* hdr,
                      const std::int16_t* n16, const std::int32_t* n32, float scale, float inv_sigma2) = 0;
   /** \brief Compress the CSR rows of points [begin, begin + rows) (offsets from 0, neighbours as sorted
-   *  positions) into headers and 16-/32-bit lists (see RowHeader); blocking. */
+   *  positions) into headers and 16-/32-bit lists (see RowHeader), each row in ascending sorted position;
+   *  blocking. The entries are written as positions into one of two arrays:
+   *  - the whole array (local null): entry j is j, row r is point begin + r;
+   *  - a device's local array (local: LocalRows): its own points [begin, begin + rows) first, then its
+   *    halo, the sorted positions local->halo[0, local->halo_n) (this device's memory), ascending. Entry
+   *    j is j - begin for an own point, rows + (j's place in the halo) otherwise (every entry outside the
+   *    own range is in the halo); row r is local point r. The order within a row is still by sorted
+   *    position, so a pass sums the neighbours in the same order either way. */
+  struct LocalRows
+  {
+    const std::uint32_t* halo = nullptr;
+    std::size_t halo_n = 0;
+  };
   virtual void encode (const std::int64_t* offsets, const std::int32_t* nbr, std::size_t begin, std::size_t rows,
-                       DeviceBuffer<RowHeader>& hdr, DeviceBuffer<std::int16_t>& n16, DeviceBuffer<std::int32_t>& n32) = 0;
+                       DeviceBuffer<RowHeader>& hdr, DeviceBuffer<std::int16_t>& n16, DeviceBuffer<std::int32_t>& n32,
+                       const LocalRows* local = nullptr) = 0;
   /** \brief The points back in input order: out[i] = in[where[i]] for i < n, NaN (so w != 0) where
    *  where[i] is ~0 (an invalid point); `where` as DeviceGrid::positions(). */
   virtual void unpermute (const SmoothPoint* in, const std::uint32_t* where, std::size_t n, SmoothPoint* out) = 0;

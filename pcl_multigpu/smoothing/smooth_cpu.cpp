@@ -32,15 +32,24 @@ public:
 
   void
   encode (const std::int64_t* offsets, const std::int32_t* nbr, std::size_t begin, std::size_t rows, DeviceBuffer<RowHeader>& hdr,
-          DeviceBuffer<std::int16_t>& n16, DeviceBuffer<std::int32_t>& n32) override
+          DeviceBuffer<std::int16_t>& n16, DeviceBuffer<std::int32_t>& n32, const LocalRows* local) override
   {
     const Device cpu;
     hdr.reserve (cpu, rows);
+    // Entry j as written (see SmoothDevice::encode), and row r's point.
+    const std::int64_t lo = static_cast<std::int64_t> (begin), hi = lo + static_cast<std::int64_t> (rows);
+    auto place = [&] (std::int32_t j) -> std::int64_t {
+      if (!local) return j;
+      if (j >= lo && j < hi) return j - lo;
+      const std::uint32_t* h = local->halo;
+      return hi - lo + (std::lower_bound (h, h + local->halo_n, static_cast<std::uint32_t> (j)) - h);
+    };
+    auto point = [&] (std::size_t r) { return static_cast<std::int64_t> ((local ? 0 : begin) + r); };
     std::size_t narrow = 0, wide = 0;
     for (std::size_t r = 0; r < rows; ++r) {
-      const std::int64_t i = static_cast<std::int64_t> (begin + r);
+      const std::int64_t i = point (r);
       bool w = false;
-      for (std::int64_t e = offsets[r]; e < offsets[r + 1]; ++e) w = w || std::abs (nbr[e] - i) > kMaxDelta16;
+      for (std::int64_t e = offsets[r]; e < offsets[r + 1]; ++e) w = w || std::abs (place (nbr[e]) - i) > kMaxDelta16;
       const std::size_t c = static_cast<std::size_t> (offsets[r + 1] - offsets[r]);
       hdr.data ()[r] = RowHeader{static_cast<std::uint32_t> (w ? wide : narrow), static_cast<std::uint16_t> (c), w ? kRowWide : kRowNarrow};
       (w ? wide : narrow) += c;
@@ -53,12 +62,12 @@ public:
 #pragma omp for schedule(static, 4096)
       for (std::int64_t r = 0; r < static_cast<std::int64_t> (rows); ++r) {
         const RowHeader h = hdr.data ()[r];
-        const std::int64_t i = static_cast<std::int64_t> (begin) + r;
+        const std::int64_t i = point (static_cast<std::size_t> (r));
         std::copy (nbr + offsets[r], nbr + offsets[r + 1], row);
-        std::sort (row, row + h.count); // by position (see RowHeader)
+        std::sort (row, row + h.count); // by sorted position (see RowHeader), before any renumbering
         for (int c = 0; c < h.count; ++c) {
-          const std::int32_t j = row[c];
-          if (h.kind == kRowWide) n32.data ()[h.start + c] = j;
+          const std::int64_t j = place (row[c]);
+          if (h.kind == kRowWide) n32.data ()[h.start + c] = static_cast<std::int32_t> (j);
           else n16.data ()[h.start + c] = static_cast<std::int16_t> (j - i);
         }
       }

@@ -124,18 +124,44 @@ passLanesKernel (const SmoothPoint* __restrict__ in, SmoothPoint* __restrict__ o
   reduceAndWrite<4> (sums, live, lane, p, scale, out, i);
 }
 
+/** \brief Where encode writes entry j (SmoothDevice::encode): j itself, or its place in a device's local
+ *  array (own points [lo, hi) first, then the ascending halo); and row r's point. */
+struct RowPlaces
+{
+  std::int64_t lo = 0, hi = 0;
+  const std::uint32_t* halo = nullptr;
+  std::size_t halo_n = 0;
+  bool local = false;
+
+  __device__ std::int64_t
+  of (std::int32_t j) const
+  {
+    if (!local) return j;
+    if (j >= lo && j < hi) return j - lo;
+    std::size_t a = 0, b = halo_n; // lower_bound
+    const std::uint32_t v = static_cast<std::uint32_t> (j);
+    while (a < b) {
+      const std::size_t m = (a + b) / 2;
+      if (halo[m] < v) a = m + 1;
+      else b = m;
+    }
+    return hi - lo + static_cast<std::int64_t> (a);
+  }
+  __device__ std::int64_t point (std::size_t r) const { return static_cast<std::int64_t> (r) + (local ? 0 : lo); }
+};
+
 // The rows' kinds and their room: a narrow row takes its count rounded up to `pad` entries (8: whole
 // pieces, the strided layout; 1: packed). *longest: set to 1 where a row holds more than kMaxRow entries.
 __global__ void
-rowKindKernel (const std::int64_t* offsets, const std::int32_t* nbr, std::size_t begin, std::size_t rows, std::uint32_t pad,
+rowKindKernel (const std::int64_t* offsets, const std::int32_t* nbr, RowPlaces places, std::size_t rows, std::uint32_t pad,
                std::uint32_t* cn, std::uint32_t* cw, std::uint32_t* longest)
 {
   const std::size_t r = threadItem ();
   if (r >= rows) return;
-  const std::int64_t i = static_cast<std::int64_t> (begin + r);
+  const std::int64_t i = places.point (r);
   bool wide = false;
   for (std::int64_t e = offsets[r]; e < offsets[r + 1]; ++e) {
-    const std::int64_t d = nbr[e] - i;
+    const std::int64_t d = places.of (nbr[e]) - i;
     wide = wide || d > kMaxDelta16 || d < -kMaxDelta16;
   }
   const std::uint32_t c = static_cast<std::uint32_t> (offsets[r + 1] - offsets[r]);
@@ -169,14 +195,14 @@ stridedStartKernel (const std::uint32_t* gs, const std::uint32_t* cw, std::size_
 // (the entries are distinct points), counted over shuffles, and written there once (a thread-a-row
 // insertion sort shifts ~c^2/4 entries of global memory a row).
 __global__ void
-encodeWarpKernel (const std::int64_t* offsets, const std::int32_t* nbr, std::size_t begin, std::size_t rows, const std::uint32_t* cw,
+encodeWarpKernel (const std::int64_t* offsets, const std::int32_t* nbr, RowPlaces places, std::size_t rows, const std::uint32_t* cw,
                   const std::uint32_t* sn, const std::uint32_t* sw, std::uint16_t narrow, RowHeader* hdr, std::int16_t* n16,
                   std::int32_t* n32)
 {
   const std::size_t r = warpItem ();
   const int lane = static_cast<int> (threadIdx.x & 31);
   if (r >= rows) return; // the whole warp
-  const std::int64_t i = static_cast<std::int64_t> (begin + r);
+  const std::int64_t i = places.point (r);
   const bool wide = cw[r] > 0;
   const std::int64_t b = offsets[r];
   const int c = static_cast<int> (offsets[r + 1] - b);
@@ -196,8 +222,9 @@ encodeWarpKernel (const std::int64_t* offsets, const std::int32_t* nbr, std::siz
 #pragma unroll
   for (int a = 0; a < 4; ++a) {
     if (lane + 32 * a >= c) continue;
-    if (wide) n32[h.start + rank[a]] = v[a];
-    else n16[narrowSlot (h, rank[a])] = static_cast<std::int16_t> (v[a] - i);
+    const std::int64_t j = places.of (v[a]); // ranked by sorted position, written renumbered
+    if (wide) n32[h.start + rank[a]] = static_cast<std::int32_t> (j);
+    else n16[narrowSlot (h, rank[a])] = static_cast<std::int16_t> (j - i);
   }
 }
 
@@ -273,8 +300,16 @@ public:
 
   void
   encode (const std::int64_t* offsets, const std::int32_t* nbr, std::size_t begin, std::size_t rows, DeviceBuffer<RowHeader>& hdr,
-          DeviceBuffer<std::int16_t>& n16, DeviceBuffer<std::int32_t>& n32) override
+          DeviceBuffer<std::int16_t>& n16, DeviceBuffer<std::int32_t>& n32, const LocalRows* local) override
   {
+    RowPlaces places;
+    places.lo = static_cast<std::int64_t> (begin);
+    places.hi = static_cast<std::int64_t> (begin + rows);
+    if (local) {
+      places.local = true;
+      places.halo = local->halo;
+      places.halo_n = local->halo_n;
+    }
     hdr.reserve (device_, rows);
     if (!rows) {
       n16.reserve (device_, 0);
@@ -288,7 +323,7 @@ public:
     const std::uint32_t pad = layout_ == kStrided ? 8u : 1u;
     DeviceBuffer<std::uint32_t> longest (device_, 1);
     PCL_MULTIGPU_CUDA_CHECK (cudaMemsetAsync (longest.data (), 0, sizeof (std::uint32_t), stream_));
-    rowKindKernel<<<smoothBlocks (rows), kSmoothBlock, 0, stream_>>> (offsets, nbr, begin, rows, pad, cn.data (), cw.data (), longest.data ());
+    rowKindKernel<<<smoothBlocks (rows), kSmoothBlock, 0, stream_>>> (offsets, nbr, places, rows, pad, cn.data (), cw.data (), longest.data ());
     PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("rowKindKernel");
     std::uint32_t too_long = 0;
     PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (&too_long, longest.data (), sizeof (std::uint32_t), cudaMemcpyDeviceToHost, stream_));
@@ -332,7 +367,7 @@ public:
     if (layout_ != kPacked && n16.size ()) // the padding defined (the row-load kernels load it, never use it)
       PCL_MULTIGPU_CUDA_CHECK (cudaMemsetAsync (n16.data (), 0, n16.size () * sizeof (std::int16_t), stream_));
     const std::uint16_t narrow = layout_ == kStrided ? kRowStrided : kRowNarrow;
-    encodeWarpKernel<<<warpBlocksFor (rows, kSmoothBlock), kSmoothBlock, 0, stream_>>> (offsets, nbr, begin, rows, cw.data (), sn.data (),
+    encodeWarpKernel<<<warpBlocksFor (rows, kSmoothBlock), kSmoothBlock, 0, stream_>>> (offsets, nbr, places, rows, cw.data (), sn.data (),
                                                                                         sw.data (), narrow, hdr.data (), n16.data (), n32.data ());
     PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("encodeKernel");
     sync ();

@@ -21,7 +21,7 @@ gabrielRowsCuda (DeviceGrid&, std::size_t, std::size_t, int, float, std::size_t,
 }
 
 void
-exportPointsCuda (DeviceGrid&, const float*, SmoothPoint*)
+exportPointsCuda (DeviceGrid&, const float*, std::size_t, std::size_t, const std::uint32_t*, std::size_t, SmoothPoint*)
 {
   throw InvalidArgument ("pcl_multigpu was built without CUDA (PCL_MULTIGPU_WITH_CUDA=OFF): no CUDA device can be used");
 }

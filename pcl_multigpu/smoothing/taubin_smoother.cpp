@@ -16,55 +16,64 @@
 namespace pcl {
 namespace multigpu {
 
-/** \brief One logical device's share. */
+/** \brief One logical device's share. Its arrays are local (SmoothDevice::encode's LocalRows): its own
+ *  points (the sorted positions own), then its halo, the other devices' points its rows name. */
 struct TaubinSmoother::Part
 {
   Range own;
   std::unique_ptr<detail::SmoothDevice> dev;
-  DeviceBuffer<SmoothPoint> P[2];
+  DeviceBuffer<SmoothPoint> P[2];     ///< own + halo points, by pass parity
   DeviceBuffer<std::int64_t> offsets; ///< CSR from the Gabriel kernel, until encoded
   DeviceBuffer<std::int32_t> nbr;
-  DeviceBuffer<RowHeader> hdr;        ///< the compressed lists the passes read
+  DeviceBuffer<RowHeader> hdr;        ///< the compressed lists the passes read (local positions)
   DeviceBuffer<std::int16_t> n16;
   DeviceBuffer<std::int32_t> n32;
   std::size_t edges = 0;
-  std::vector<std::uint32_t> halo;
+  std::vector<std::uint32_t> halo;       ///< the halo's sorted positions, ascending (host)
+  DeviceBuffer<std::uint32_t> halo_dev;  ///< the same on the device (the encoder's and reset()'s)
   ExactFloatSum edge_sum; ///< the exact sum of the rows' lengths (merged over the devices: any split, the same)
   double pass_ms = 0.0, exchange_ms = 0.0;
 
-  /** \brief The Gabriel rows turned into what the passes read: the halo (the other devices' points the
-   *  rows name; none on one device), then the compressed lists; the CSR released. */
+  std::size_t local () const { return own.size () + halo.size (); }
+  /** \brief The sorted position of local point j. */
+  std::size_t global (std::size_t j) const { return j < own.size () ? own.begin + j : halo[j - own.size ()]; }
+
+  /** \brief The Gabriel rows turned into what the passes read: the halo (none on one device), then the
+   *  compressed lists in local positions; the CSR released. */
   void
-  encodeRows (std::size_t devices)
+  encodeRows (std::size_t devices, const Device& device)
   {
     edges = nbr.size ();
     if (edges >= (std::size_t (1) << 32))
       throw InvalidArgument ("pcl_multigpu: more than 2^32 Gabriel edges on one device; use more devices or a smaller k");
     if (devices > 1) dev->halo (nbr.data (), edges, own.begin, own.end, halo); // one device: no halo
-    dev->encode (offsets.data (), nbr.data (), own.begin, own.size (), hdr, n16, n32);
+    halo_dev.reserve (device, halo.size ());
+    dev->copy (halo_dev.data (), halo.data (), halo.size () * sizeof (std::uint32_t));
+    const detail::SmoothDevice::LocalRows places{halo_dev.data (), halo.size ()};
+    dev->encode (offsets.data (), nbr.data (), own.begin, own.size (), hdr, n16, n32, &places);
     offsets.release ();
     nbr.release ();
   }
 };
 
-/** \brief The points device src sends to device dst after every pass (dst's halo points owned by src). */
+/** \brief The points device src sends to device dst after every pass: dst's halo points owned by src, a
+ *  contiguous run of dst's halo (src owns a contiguous range of sorted positions), so they land at one
+ *  place of dst's array. */
 struct TaubinSmoother::Link
 {
   std::size_t src = 0, dst = 0;
   std::size_t count = 0;
-  bool direct = true;                  ///< copied device to device; else staged through pinned memory
-  std::vector<std::uint32_t> positions; ///< sorted positions (host copy, for the plan)
+  std::size_t recv_at = 0;              ///< where the run starts in dst's local array
+  bool direct = true;                   ///< gathered straight into dst's array; else staged through pinned memory
+  std::vector<std::uint32_t> positions; ///< the points' local positions on src (host copy, for the plan)
   DeviceBuffer<std::uint32_t> send_idx; ///< on src
-  DeviceBuffer<SmoothPoint> send_buf;   ///< on src
-  DeviceBuffer<std::uint32_t> recv_idx; ///< on dst
-  DeviceBuffer<SmoothPoint> recv_buf[2]; ///< on dst, by pass parity
-  PinnedBuffer<SmoothPoint> staging[2]; ///< when !direct
+  DeviceBuffer<SmoothPoint> send_buf;   ///< on src, when !direct
+  PinnedBuffer<SmoothPoint> staging[2]; ///< when !direct, by pass parity
 
   /** \brief The links the parts' halos ask for, in order of dst then src (the halo points and whether a
    *  link is staged counted into t). */
   static std::vector<std::unique_ptr<Link>>
-  plan (const std::vector<std::unique_ptr<Part>>& parts, const std::vector<Range>& ranges, const DevicePool& pool, bool force_staged,
-        SmoothTimings& t)
+  plan (const std::vector<std::unique_ptr<Part>>& parts, const DevicePool& pool, bool force_staged, SmoothTimings& t)
   {
     std::vector<std::unique_ptr<Link>> links;
     const std::size_t D = parts.size ();
@@ -72,14 +81,17 @@ struct TaubinSmoother::Link
       const std::vector<std::uint32_t>& h = parts[dst]->halo;
       for (std::size_t src = 0; src < D; ++src) {
         if (src == dst) continue;
-        const auto b = std::lower_bound (h.begin (), h.end (), static_cast<std::uint32_t> (ranges[src].begin));
-        const auto e = std::lower_bound (h.begin (), h.end (), static_cast<std::uint32_t> (ranges[src].end));
+        const Range& r = parts[src]->own;
+        const auto b = std::lower_bound (h.begin (), h.end (), static_cast<std::uint32_t> (r.begin));
+        const auto e = std::lower_bound (h.begin (), h.end (), static_cast<std::uint32_t> (r.end));
         if (b == e) continue;
         auto l = std::make_unique<Link> ();
         l->src = src;
         l->dst = dst;
-        l->positions.assign (b, e);
-        l->count = l->positions.size ();
+        l->count = static_cast<std::size_t> (e - b);
+        l->recv_at = parts[dst]->own.size () + static_cast<std::size_t> (b - h.begin ());
+        l->positions.resize (l->count);
+        for (std::size_t t = 0; t < l->count; ++t) l->positions[t] = static_cast<std::uint32_t> (b[static_cast<std::ptrdiff_t> (t)] - r.begin);
         l->direct = !force_staged && detail::smoothPeerCopy (pool, src, dst);
         t.halo_points += l->count;
         t.staged = t.staged || !l->direct;
@@ -94,20 +106,13 @@ struct TaubinSmoother::Link
   void
   allocateOn (std::size_t d, const Device& device, Part& p)
   {
-    const std::size_t bytes = count * sizeof (std::uint32_t);
     if (src == d) {
       send_idx.reserve (device, count);
-      send_buf.reserve (device, count);
-      p.dev->copy (send_idx.data (), positions.data (), bytes);
+      p.dev->copy (send_idx.data (), positions.data (), count * sizeof (std::uint32_t));
+      if (!direct) send_buf.reserve (device, count);
     }
-    if (dst == d) {
-      recv_idx.reserve (device, count);
-      recv_buf[0].reserve (device, count);
-      recv_buf[1].reserve (device, count);
-      p.dev->copy (recv_idx.data (), positions.data (), bytes);
-      if (!direct)
-        for (auto& s : staging) s = PinnedBuffer<SmoothPoint> (count, device.isCuda ());
-    }
+    if (dst == d && !direct)
+      for (auto& s : staging) s = PinnedBuffer<SmoothPoint> (count, device.isCuda ());
   }
 };
 
@@ -135,17 +140,11 @@ TaubinSmoother::~TaubinSmoother ()
   if (!pool_) return;
   try {
     pool_->run ([&] (std::size_t d) {
-      for (auto& l : links_) {
+      for (auto& l : links_)
         if (l->src == d) {
           l->send_idx.release ();
           l->send_buf.release ();
         }
-        if (l->dst == d) {
-          l->recv_idx.release ();
-          l->recv_buf[0].release ();
-          l->recv_buf[1].release ();
-        }
-      }
       if (d < parts_.size ()) parts_[d].reset ();
     });
   } catch (...) {
@@ -191,15 +190,18 @@ TaubinSmoother::build (const float* xyz, std::size_t n, std::size_t stride, int 
     p.dev = pool_->device (d).isCuda () ? detail::makeCudaSmoothDevice (*pool_, d, row_layout_, arithmetic_) : detail::makeCpuSmoothDevice (*pool_, d);
     detail::DeviceGrid& g = detail::KnnIndexAccess::grid (index_, d);
     p.edge_sum = detail::gabrielRows (g, p.own.begin, p.own.end, kk, alpha, index_.memoryBudget (d), gabriel_kernel_, p.offsets, p.nbr);
-    p.P[0].reserve (pool_->device (d), nv_);
-    p.P[1].reserve (pool_->device (d), nv_);
-    if (nv_) detail::exportPoints (g, centre_, p.P[0].data ());
   });
   timings_.gabriel_ms = detail::nowMs () - t0;
 
-  // Halo lists, then the links.
+  // Halo lists and the rows in local positions, the local arrays, then the links.
   t0 = detail::nowMs ();
-  pool_->run ([&] (std::size_t d) { parts_[d]->encodeRows (D); });
+  pool_->run ([&] (std::size_t d) {
+    Part& p = *parts_[d];
+    p.encodeRows (D, pool_->device (d));
+    p.P[0].reserve (pool_->device (d), p.local ());
+    p.P[1].reserve (pool_->device (d), p.local ());
+    exportLocal (d);
+  });
   edges_ = wide_edges_ = 0;
   ExactFloatSum sum;
   for (auto& p : parts_) {
@@ -208,23 +210,32 @@ TaubinSmoother::build (const float* xyz, std::size_t n, std::size_t stride, int 
     sum.merge (p->edge_sum);
   }
   mean_edge_ = edges_ ? sum.value () / static_cast<double> (edges_) : 0.0;
-  links_ = Link::plan (parts_, ranges, *pool_, force_staged_, timings_);
+  links_ = Link::plan (parts_, *pool_, force_staged_, timings_);
   pool_->run ([&] (std::size_t d) {
     Part& p = *parts_[d];
     for (auto& l : links_) l->allocateOn (d, pool_->device (d), p);
     p.dev->sync ();
   });
-  for (auto& p : parts_) std::vector<std::uint32_t> ().swap (p->halo);
+  for (auto& l : links_) std::vector<std::uint32_t> ().swap (l->positions);
   timings_.plan_ms = detail::nowMs () - t0;
   cur_ = 0;
   pending_ = -1;
 }
 
 void
+TaubinSmoother::exportLocal (std::size_t d)
+{
+  Part& p = *parts_[d];
+  if (p.local ())
+    detail::exportPoints (detail::KnnIndexAccess::grid (index_, d), centre_, p.own.begin, p.own.end, p.halo_dev.data (), p.halo.size (),
+                          p.P[0].data ());
+}
+
+void
 TaubinSmoother::reset ()
 {
   if (!nv_) return;
-  pool_->run ([&] (std::size_t d) { detail::exportPoints (detail::KnnIndexAccess::grid (index_, d), centre_, parts_[d]->P[0].data ()); });
+  pool_->run ([&] (std::size_t d) { exportLocal (d); });
   cur_ = 0;
   pending_ = -1;
 }
@@ -239,8 +250,8 @@ TaubinSmoother::passes (int first, int count, float lambda, float mu, float inv_
       int c = cur_;
       p.dev->mark (1);
       for (int t = first; t < first + count; ++t) {
-        p.dev->pass (p.P[c].data (), p.P[1 - c].data (), p.own.begin, p.own.end, p.hdr.data (), p.n16.data (), p.n32.data (),
-                     (t % 2) ? mu : lambda, inv_s2);
+        p.dev->pass (p.P[c].data (), p.P[1 - c].data (), 0, p.own.size (), p.hdr.data (), p.n16.data (), p.n32.data (), (t % 2) ? mu : lambda,
+                     inv_s2);
         c = 1 - c;
       }
       p.dev->mark (2);
@@ -250,6 +261,10 @@ TaubinSmoother::passes (int first, int count, float lambda, float mu, float inv_
     if (count % 2) cur_ = 1 - cur_;
     return;
   }
+  // A pass reads buffer cur_ (own points and halo) and writes its own points into the other; the points
+  // other devices need are gathered from there straight into their halo runs of that same buffer, which
+  // no pass reads until the next one (or, staged, into pinned memory that the receiver copies in before
+  // its next pass). The pool's run() is the barrier between passes.
   for (int t = first; t < first + count; ++t) {
     const int par = t % 2;
     pool_->run ([&] (std::size_t d) {
@@ -258,20 +273,19 @@ TaubinSmoother::passes (int first, int count, float lambda, float mu, float inv_
       SmoothPoint* out = p.P[1 - cur_].data ();
       p.dev->mark (0);
       if (pending_ >= 0)
-        for (auto& l : links_) {
-          if (l->dst != d) continue;
-          SmoothPoint* buf = l->recv_buf[pending_].data ();
-          if (!l->direct) p.dev->copy (buf, l->staging[pending_].data (), l->count * sizeof (SmoothPoint));
-          p.dev->scatter (buf, l->recv_idx.data (), l->count, in);
-        }
+        for (auto& l : links_)
+          if (l->dst == d && !l->direct) p.dev->copy (in + l->recv_at, l->staging[pending_].data (), l->count * sizeof (SmoothPoint));
       p.dev->mark (1);
-      p.dev->pass (in, out, p.own.begin, p.own.end, p.hdr.data (), p.n16.data (), p.n32.data (), par ? mu : lambda, inv_s2);
+      p.dev->pass (in, out, 0, p.own.size (), p.hdr.data (), p.n16.data (), p.n32.data (), par ? mu : lambda, inv_s2);
       p.dev->mark (2);
       for (auto& l : links_) {
         if (l->src != d) continue;
-        p.dev->gather (out, l->send_idx.data (), l->count, l->send_buf.data ());
-        void* to = l->direct ? static_cast<void*> (l->recv_buf[par].data ()) : static_cast<void*> (l->staging[par].data ());
-        p.dev->copy (to, l->send_buf.data (), l->count * sizeof (SmoothPoint));
+        if (l->direct) {
+          p.dev->gather (out, l->send_idx.data (), l->count, parts_[l->dst]->P[1 - cur_].data () + l->recv_at);
+        } else {
+          p.dev->gather (out, l->send_idx.data (), l->count, l->send_buf.data ());
+          p.dev->copy (l->staging[par].data (), l->send_buf.data (), l->count * sizeof (SmoothPoint));
+        }
       }
       p.dev->mark (3);
       p.dev->sync ();
@@ -379,7 +393,7 @@ TaubinSmoother::result (float* xyz, std::size_t stride) const
     const Part& p = *parts_[d];
     const std::size_t m = p.own.size ();
     if (!m) return;
-    const SmoothPoint* P = p.P[cur_].data () + p.own.begin;
+    const SmoothPoint* P = p.P[cur_].data (); // the own points come first
     if (!pool_->device (d).isCuda ()) {
       scatter (P, p.own.begin, m, std::max (1, pool_->cpuThreads (d)));
       return;
@@ -439,8 +453,9 @@ TaubinSmoother::graph (std::vector<std::int64_t>& offsets, std::vector<std::int3
     for (std::int64_t r = 0; r < static_cast<std::int64_t> (l.hdr.size ()); ++r) {
       const std::size_t i = begin + static_cast<std::size_t> (r);
       std::int32_t* out = nbr.data () + offsets[order[i]];
-      for (int c = 0; c < l.hdr[static_cast<std::size_t> (r)].count; ++c)
-        out[c] = static_cast<std::int32_t> (order[rowNeighbour (l.hdr[static_cast<std::size_t> (r)], i, l.n16.data (), l.n32.data (), c)]);
+      const RowHeader& h = l.hdr[static_cast<std::size_t> (r)];
+      for (int c = 0; c < h.count; ++c)
+        out[c] = static_cast<std::int32_t> (order[parts_[d]->global (rowNeighbour (h, static_cast<std::size_t> (r), l.n16.data (), l.n32.data (), c))]);
     }
   }
 }

@@ -10,13 +10,14 @@
  *  Layout. The valid points are kept in the grid's cell (Morton) order, so that the neighbours a pass
  *  gathers are mostly in cache, and recentred on their bounding-box centre (coordinates far from the
  *  origin keep their precision over hundreds of passes; the centre is added back, in double, on output).
- *  Logical device d owns the contiguous range d of that order (pool.split) and holds the whole array,
- *  twice (read and write buffers). A pass updates the own range; the only points a device reads from
- *  others are its halo: the neighbours of its points that it does not own (the paper's
- *  MasterReceivePoints). After each pass every device gathers, for every other device, the points of its
- *  range in that device's halo (MasterSendPoints) and copies them there: device to device on one GPU or
- *  between GPUs with peer access, staged through pinned host memory otherwise; the receiver scatters them
- *  into its array before its next pass. The lists are built once, in build(). Each device evaluates the
+ *  Logical device d owns the contiguous range d of that order (pool.split). Its arrays are local, twice
+ *  (read and write buffers): its own points, then its halo, the neighbours of its points that it does not
+ *  own (the paper's MasterReceivePoints), so a device holds about N / D points plus the halo, not N. Its
+ *  rows name local positions. A pass updates the own points. After each pass every device gathers, for
+ *  every other device, the points of its range in that device's halo (MasterSendPoints), a contiguous run
+ *  there, and writes them into it: device to device on one GPU or between GPUs with peer access, staged
+ *  through pinned host memory otherwise (the receiver copies them in before its next pass). The lists are
+ *  built once, in build(). (The grid that build() searches, KnnIndex's, is still on every device.) Each device evaluates the
  *  same arithmetic on the same values in the same order as a single device would, so the result does not
  *  depend on how many devices run it (bit for bit, on a given backend).
  *
@@ -134,6 +135,8 @@ private:
   struct Part;
   struct Link;
   void passes (int first_pass, int count, float lambda, float mu, float inv_sigma2);
+  /** \brief Device d's initial local array (its own points, then its halo) into its buffer 0. */
+  void exportLocal (std::size_t d);
 
   DevicePool::Ptr pool_;
   KnnIndex index_;

@@ -63,6 +63,10 @@ runEngine (const std::string& spec, std::size_t n, int k, float alpha, int itera
   s.build (xyz.data (), n, 12, k, alpha);
   const double build_ms = nowMs () - t0;
   const SmoothTimings bt = s.timings ();
+  // Each logical device's buffers (DevicePool::memoryUse): the most held during build(), and what stays
+  // for the passes.
+  std::vector<DevicePool::MemoryUse> built (pool->size ());
+  for (std::size_t d = 0; d < pool->size (); ++d) built[d] = pool->memoryUse (d);
   // Warm-up: a few iterations (then back to the input), then the timed run.
   s.smooth (2, 0.63f, -0.64f);
   s.reset ();
@@ -97,6 +101,17 @@ runEngine (const std::string& spec, std::size_t n, int k, float alpha, int itera
                pass_ms > 0 ? compulsory / pass_ms * 1e-6 : 0.0, gathers * 1e-9, pass_ms > 0 ? gathers / pass_ms * 1e-6 : 0.0);
   std::printf ("  total (build + smoothing wall + download): %.0f ms; RMS distance to the sphere %.3g -> %.3g (%.2fx)\n",
                build_ms + smooth_wall + download_ms, rms0, rms1, rms0 / std::max (1e-30, rms1));
+  double peak = 0, held = 0;
+  std::string each;
+  for (std::size_t d = 0; d < pool->size (); ++d) {
+    peak = std::max (peak, built[d].peak * 1e-9);
+    held = std::max (held, built[d].current * 1e-9);
+    char b[64];
+    std::snprintf (b, sizeof b, "%s%.2f/%.2f", d ? ", " : "", built[d].peak * 1e-9, built[d].current * 1e-9);
+    each += b;
+  }
+  std::printf ("  memory a device (the library's buffers): peak %.2f GB in build(), %.2f GB held for the passes (devices, peak/held GB: %s)\n",
+               peak, held, each.c_str ());
 }
 
 void

@@ -254,7 +254,7 @@ gabrielRowsCuda (DeviceGrid& dg, std::size_t begin, std::size_t end, int k, floa
   DeviceBuffer<std::int64_t> off (grid.device (), std::min (chunk, std::max<std::size_t> (n, 1)));
   DeviceBuffer<float> lens (grid.device (), std::min (chunk, std::max<std::size_t> (n, 1)));
   std::vector<float> host_lens; // each chunk's row lengths, summed exactly on the host (ExactFloatSum)
-  nbr.reserve (grid.device (), std::max<std::size_t> (1, n * std::min<std::size_t> (kk, 12)));
+  nbr.release (); // sized from the first chunk's count (every chunk's, when one holds every row)
   std::size_t used = 0;
   ExactFloatSum total;
   for (std::size_t c0 = 0; c0 < n && k > 0; c0 += chunk) {
@@ -274,8 +274,13 @@ gabrielRowsCuda (DeviceGrid& dg, std::size_t begin, std::size_t end, int k, floa
     addLengths (total, host_lens.data (), m);
     const std::size_t added = static_cast<std::size_t> (last[0] + last[1]);
     if (used + added > nbr.size ()) {
-      // Grow, keeping what is there.
-      DeviceBuffer<std::int32_t> bigger (grid.device (), std::max (2 * nbr.size (), used + added));
+      // Grow, keeping what is there: to what the rows so far say the whole range needs (2% more), or
+      // exactly on the last chunk. (Doubling took up to twice the edges, beside the old array.)
+      const std::size_t done = c0 + m;
+      const std::size_t guess = done >= n ? used + added
+                                          : static_cast<std::size_t> (1.02 * static_cast<double> (used + added) * static_cast<double> (n) /
+                                                                      static_cast<double> (done));
+      DeviceBuffer<std::int32_t> bigger (grid.device (), std::max (used + added, guess));
       if (used) PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (bigger.data (), nbr.data (), used * sizeof (std::int32_t), cudaMemcpyDeviceToDevice, stream));
       grid.sync ();
       nbr = std::move (bigger);

@@ -189,7 +189,7 @@ for s in $steps; do
     # reference bits) and on 2 ranks sharing the GPU, the outputs compared byte for byte.
     [ -d /tmp/ompi ] || tar xJf "$root/.devrun/ompi.tar.xz" -C /tmp
     source /tmp/ompi/env.sh
-    $B test_distributed_search --gtest_filter='*cuda*Smoothing*' > "$out/test_distributed_search.txt" 2>&1
+    $B test_distributed_search --gtest_filter='*Smoothing*cuda*' > "$out/test_distributed_search.txt" 2>&1
     echo "== test_distributed_search smoothing"; grep -E "^\[  (PASSED|FAILED) " "$out/test_distributed_search.txt" | head -6; grep -A4 -m2 "Failure" "$out/test_distributed_search.txt" | head -10
     PCL_MULTIGPU_DEVICES=cuda OMP_NUM_THREADS=8 mpiexec -np 2 --bind-to none $B test_mpi_search --gtest_filter='*Smoothing*' > "$out/test_mpi_search_np2.txt" 2>&1
     echo "== test_mpi_search smoothing np 2: rc $?"; grep -E "PASSED|FAILED|failure|rror" "$out/test_mpi_search_np2.txt" | head -6

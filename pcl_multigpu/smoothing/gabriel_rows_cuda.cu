@@ -172,6 +172,41 @@ exportKernel (const GridPoint* points, std::size_t begin, std::size_t own, const
   out[t] = SmoothPoint{p.x - cx, p.y - cy, p.z - cz, 0.f};
 }
 
+/** \brief The row lengths lens[0, m) binned as ExactFloatSum::add bins them (each float's 24-bit mantissa
+ *  into its exponent's 64-bit integer), added into bins: integer additions, so the bins are the host's
+ *  whatever the order. A warp's lanes of one exponent add their mantissas first (at most 32 x 2^24 < 2^32),
+ *  its leader into the block's bins, then the block's bins into the chunk's. Every lane of a warp takes the
+ *  same number of steps (the warp-wide intrinsics see all 32); a lane past m, a negative, infinite or NaN
+ *  length adds nothing, as on the host. */
+__global__ void
+lengthBinsKernel (const float* __restrict__ lens, std::size_t m, unsigned long long* __restrict__ bins)
+{
+  constexpr unsigned kNone = 255; // ExactFloatSum::kBins: no bin
+  __shared__ unsigned long long sb[ExactFloatSum::kBins];
+  for (unsigned e = threadIdx.x; e < ExactFloatSum::kBins; e += blockDim.x) sb[e] = 0;
+  __syncthreads ();
+  const unsigned lane = threadIdx.x & 31u;
+  const std::size_t stride = static_cast<std::size_t> (gridDim.x) * blockDim.x;
+  for (std::size_t i0 = static_cast<std::size_t> (blockIdx.x) * blockDim.x + (threadIdx.x & ~31u); i0 < m; i0 += stride) {
+    const std::size_t i = i0 + lane;
+    unsigned e = kNone, v = 0;
+    if (i < m) {
+      const unsigned u = __float_as_uint (lens[i]);
+      const unsigned ex = u >> 23; // with the sign bit: >= 256 for a negative value
+      if (ex < kNone) {
+        e = ex;
+        v = ex ? ((u & 0x7fffffu) | 0x800000u) : (u & 0x7fffffu);
+      }
+    }
+    const unsigned peers = __match_any_sync (0xffffffffu, e);
+    const unsigned sum = __reduce_add_sync (peers, v);
+    if (e != kNone && sum && lane == static_cast<unsigned> (__ffs (peers) - 1)) atomicAdd (&sb[e], static_cast<unsigned long long> (sum));
+  }
+  __syncthreads ();
+  for (unsigned e = threadIdx.x; e < ExactFloatSum::kBins; e += blockDim.x)
+    if (sb[e]) atomicAdd (&bins[e], sb[e]);
+}
+
 } // namespace
 
 namespace {
@@ -253,7 +288,9 @@ gabrielRowsCuda (DeviceGrid& dg, std::size_t begin, std::size_t end, int k, floa
   DeviceBuffer<std::int64_t> counts (grid.device (), std::min (chunk, std::max<std::size_t> (n, 1)));
   DeviceBuffer<std::int64_t> off (grid.device (), std::min (chunk, std::max<std::size_t> (n, 1)));
   DeviceBuffer<float> lens (grid.device (), std::min (chunk, std::max<std::size_t> (n, 1)));
-  std::vector<float> host_lens; // each chunk's row lengths, summed exactly on the host (ExactFloatSum)
+  // The rows' lengths binned exactly on the device (lengthBinsKernel), the bins brought back once.
+  DeviceBuffer<unsigned long long> bins (grid.device (), ExactFloatSum::kBins);
+  PCL_MULTIGPU_CUDA_CHECK (cudaMemsetAsync (bins.data (), 0, ExactFloatSum::kBins * sizeof (unsigned long long), stream));
   nbr.release (); // sized from the first chunk's count (every chunk's, when one holds every row)
   std::size_t used = 0;
   ExactFloatSum total;
@@ -268,10 +305,9 @@ gabrielRowsCuda (DeviceGrid& dg, std::size_t begin, std::size_t end, int k, floa
     std::int64_t last[2] = {0, 0};
     PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (&last[0], off.data () + m - 1, sizeof (std::int64_t), cudaMemcpyDeviceToHost, stream));
     PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (&last[1], counts.data () + m - 1, sizeof (std::int64_t), cudaMemcpyDeviceToHost, stream));
-    host_lens.resize (m);
-    PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (host_lens.data (), lens.data (), m * sizeof (float), cudaMemcpyDeviceToHost, stream));
+    lengthBinsKernel<<<static_cast<unsigned> (std::min<std::size_t> (blocksFor (m), 2048)), kBlock, 0, stream>>> (lens.data (), m, bins.data ());
+    PCL_MULTIGPU_CUDA_CHECK_LAUNCH ("lengthBinsKernel");
     grid.sync ();
-    addLengths (total, host_lens.data (), m);
     const std::size_t added = static_cast<std::size_t> (last[0] + last[1]);
     if (used + added > nbr.size ()) {
       // Grow, keeping what is there: to what the rows so far say the whole range needs (2% more), or
@@ -291,7 +327,10 @@ gabrielRowsCuda (DeviceGrid& dg, std::size_t begin, std::size_t end, int k, floa
     used += added;
   }
   if (k <= 0 && n) PCL_MULTIGPU_CUDA_CHECK (cudaMemsetAsync (offsets.data (), 0, (n + 1) * sizeof (std::int64_t), stream));
+  std::uint64_t host_bins[ExactFloatSum::kBins];
+  PCL_MULTIGPU_CUDA_CHECK (cudaMemcpyAsync (host_bins, bins.data (), sizeof host_bins, cudaMemcpyDeviceToHost, stream));
   grid.sync ();
+  for (std::size_t e = 0; e < ExactFloatSum::kBins; ++e) total.bins ()[e] += host_bins[e];
   nbr.reserve (grid.device (), used); // size() = the edges (no reallocation)
   return total;
 }

@@ -218,6 +218,26 @@ TEST_P (PartitionedKnn, StreamedOutOfCoreUnderASmallMemoryBudget)
   expectSameRows (reference (ref, nullptr, 16), got, 0, GetParam () + ", streamed self");
   index.knn (q.data (), size (q), kStride, 16, got);
   expectSameRows (reference (ref, &q, 16), got, 0, GetParam () + ", streamed queries");
+  // Rows sent on to streamed partitions (round two) are searched over an index of the points within their
+  // caps (capIndex) where they are few: the same rows. Queries near the cloud, at k = 16 and 40, and far
+  // ones (whose caps reach far: the whole partition's index).
+  std::uint64_t capped = 0, forwarded = 0;
+  const Cloud around = makeQueries (ref, QuerySet::Around, 3000, rng), far = makeQueries (ref, QuerySet::Far, 200, rng);
+  for (const int k : {16, 40}) {
+    index.selfKnn (k, got);
+    expectSameRows (reference (ref, nullptr, k), got, 0, GetParam () + ", streamed self, k " + std::to_string (k));
+    capped += index.stats ().capped_searches;
+    forwarded += index.stats ().queries_forwarded;
+    EXPECT_LE (index.stats ().capped_points, ref.size () / 3 / 4 * index.stats ().capped_searches);
+    index.knn (around.data (), size (around), kStride, k, got);
+    expectSameRows (reference (ref, &around, k), got, 0, GetParam () + ", streamed queries around, k " + std::to_string (k));
+    capped += index.stats ().capped_searches;
+    forwarded += index.stats ().queries_forwarded;
+    index.knn (far.data (), size (far), kStride, k, got);
+    expectSameRows (reference (ref, &far, k), got, 0, GetParam () + ", streamed far queries, k " + std::to_string (k));
+  }
+  EXPECT_GT (forwarded, 0u);
+  EXPECT_GT (capped, 0u) << "no round-two search over a capped index";
 }
 
 TEST_P (PartitionedKnn, InProcessRanksGiveEachTheirRowsOfTheSameAnswer)

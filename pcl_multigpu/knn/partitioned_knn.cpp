@@ -546,6 +546,7 @@ void
 PartitionedKnnIndex::runRound (Round& round, int width, float radius, const std::function<void (std::size_t, Round&)>& deliver)
 {
   const std::size_t D = pool_->size ();
+  std::mutex stats_mutex;
   pool_->run ([&] (std::size_t d) {
     for (std::size_t j = d; j < parts_.size (); j += D) {
       Round::Job& job = round.jobs[j];
@@ -560,8 +561,11 @@ PartitionedKnnIndex::runRound (Round& round, int width, float radius, const std:
       job.d2.swap (ws.d2);
       job.counts.swap (ws.counts);
       job.width = 0;
-      if (!part.gidx.empty ()) {
-        KnnIndex& index = partIndex (part, d);
+      bool none = false;
+      std::unique_ptr<KnnIndex> capped;
+      if (!resident_ && !job.self && !job.cap.empty () && !part.gidx.empty ()) capped = capIndex (part, round, j, radius, d, none);
+      if (!part.gidx.empty () && !none) {
+        KnnIndex& index = capped ? *capped : partIndex (part, d);
         job.width = index.rowWidth (width);
         job.idx.resize (rows * static_cast<std::size_t> (job.width)); // written by the search (knnInto's arrays need no initialising)
         job.d2.resize (rows * static_cast<std::size_t> (job.width));
@@ -582,10 +586,19 @@ PartitionedKnnIndex::runRound (Round& round, int width, float radius, const std:
       }
       if (job.width == 0) job.counts.assign (rows, 0);
       if (!resident_) part.index.reset (); // out of core: the device's memory back for the next partition
+      const std::size_t capped_points = capped ? capped->size () : 0;
+      capped.reset ();
+      if (capped_points) {
+        std::lock_guard<std::mutex> lock (stats_mutex);
+        ++stats_.capped_searches;
+        stats_.capped_points += capped_points;
+      }
       const double t_deliver = detail::nowMs ();
       deliver (j, round);
-      detail::trace ("PartitionedKnnIndex: partition %d: %zu queries searched in %.1f ms, delivered in %.1f ms", part.id, nq,
-                     t_deliver - t_search, detail::nowMs () - t_deliver);
+      detail::trace ("PartitionedKnnIndex: partition %d: %zu queries searched in %.1f ms%s, delivered in %.1f ms", part.id, nq,
+                     t_deliver - t_search,
+                     none ? " (no point within their caps)" : capped_points ? (" (over the " + std::to_string (capped_points) + " points within their caps)").c_str () : "",
+                     detail::nowMs () - t_deliver);
       job.idx.swap (ws.idx);
       job.d2.swap (ws.d2);
       job.counts.swap (ws.counts);
@@ -595,6 +608,130 @@ PartitionedKnnIndex::runRound (Round& round, int width, float radius, const std:
   });
 }
 
+
+std::unique_ptr<KnnIndex>
+PartitionedKnnIndex::capIndex (const Part& part, const Round& round, std::size_t j, float radius, std::size_t device, bool& none)
+{
+  // A row sent on is searched with its cap: only the points strictly within it can enter the row (the
+  // index's cap is strict, d2 < cap^2). So an index of every partition point within some row's cap gives
+  // each row the same candidates, the same squared distances (the same floats: squaredDistance() of the
+  // raw coordinates on every path) and, its points kept in ascending global index with those as row
+  // labels, the same order of ties: the whole index's rows. The points are found through a hash of cells
+  // of the largest cap (a ball then covers at most 2 x 2 x 2 of them), each point tested in double with
+  // a margin (a superset of the float test does no harm).
+  none = false;
+  const Round::Job& job = round.jobs[j];
+  const std::size_t nq = job.size (), n = part.gidx.size ();
+  // Worth it for a few rows in a large partition only: the selection reads every point once.
+  if (nq == 0 || nq * 64 > n) return nullptr;
+  std::vector<double> caps (nq);
+  for (std::size_t q = 0; q < nq; ++q) {
+    caps[q] = static_cast<double> (std::min (radius, job.cap[q]));
+    if (!std::isfinite (caps[q])) return nullptr; // a row without a bound reaches every point
+  }
+  std::vector<double> sorted (caps);
+  std::nth_element (sorted.begin (), sorted.begin () + static_cast<std::ptrdiff_t> (nq / 2), sorted.end ());
+  const double median = sorted[nq / 2], h = *std::max_element (caps.begin (), caps.end ());
+  // A few far-reaching rows would make the cells large and every point test many rows: the whole index.
+  if (!(h > 0.0) || h > 16.0 * std::max (median, 1e-30)) return nullptr;
+  double lo[3] = {INFINITY, INFINITY, INFINITY}, hi[3] = {-INFINITY, -INFINITY, -INFINITY};
+  for (std::size_t q = 0; q < nq; ++q)
+    for (int a = 0; a < 3; ++a) {
+      lo[a] = std::min (lo[a], static_cast<double> (job.xyz[3 * q + a]) - caps[q]);
+      hi[a] = std::max (hi[a], static_cast<double> (job.xyz[3 * q + a]) + caps[q]);
+    }
+  std::int64_t cells[3];
+  for (int a = 0; a < 3; ++a) {
+    const double c = std::floor ((hi[a] - lo[a]) / h) + 1.0;
+    if (!(c < static_cast<double> (1 << 20))) return nullptr; // the keys take 20 bits an axis
+    cells[a] = static_cast<std::int64_t> (c);
+  }
+  auto cellOf = [&] (int a, double v) {
+    const std::int64_t c = static_cast<std::int64_t> (std::floor ((v - lo[a]) / h));
+    return std::min (std::max<std::int64_t> (c, 0), cells[a] - 1);
+  };
+  auto keyOf = [] (std::int64_t x, std::int64_t y, std::int64_t z) {
+    return static_cast<std::uint64_t> (x) | (static_cast<std::uint64_t> (y) << 20) | (static_cast<std::uint64_t> (z) << 40);
+  };
+  // (cell, row) for every cell a row's ball box touches, sorted: a CSR of the rows by cell.
+  std::vector<std::pair<std::uint64_t, std::uint32_t>> pairs;
+  pairs.reserve (8 * nq);
+  for (std::size_t q = 0; q < nq; ++q) {
+    std::int64_t c0[3], c1[3];
+    for (int a = 0; a < 3; ++a) {
+      c0[a] = cellOf (a, static_cast<double> (job.xyz[3 * q + a]) - caps[q]);
+      c1[a] = cellOf (a, static_cast<double> (job.xyz[3 * q + a]) + caps[q]);
+    }
+    for (std::int64_t z = c0[2]; z <= c1[2]; ++z)
+      for (std::int64_t y = c0[1]; y <= c1[1]; ++y)
+        for (std::int64_t x = c0[0]; x <= c1[0]; ++x) pairs.emplace_back (keyOf (x, y, z), static_cast<std::uint32_t> (q));
+  }
+  std::sort (pairs.begin (), pairs.end ());
+  // An open-addressing table: cell key -> its run of rows in `pairs`.
+  std::size_t slots = 16;
+  while (slots < 2 * pairs.size ()) slots *= 2;
+  struct Slot
+  {
+    std::uint64_t key = ~std::uint64_t (0);
+    std::uint32_t begin = 0, end = 0;
+  };
+  std::vector<Slot> table (slots);
+  auto hashOf = [slots] (std::uint64_t k) {
+    k ^= k >> 33;
+    k *= 0xff51afd7ed558ccdULL;
+    k ^= k >> 33;
+    return static_cast<std::size_t> (k) & (slots - 1);
+  };
+  for (std::size_t b = 0, e; b < pairs.size (); b = e) {
+    for (e = b + 1; e < pairs.size () && pairs[e].first == pairs[b].first;) ++e;
+    std::size_t s = hashOf (pairs[b].first);
+    while (table[s].key != ~std::uint64_t (0)) s = (s + 1) & (slots - 1);
+    table[s] = Slot{pairs[b].first, static_cast<std::uint32_t> (b), static_cast<std::uint32_t> (e)};
+  }
+  // The points within some row's cap, in order (chunks of the points, each kept in order).
+  const std::size_t chunk = 1 << 16, chunks = (n + chunk - 1) / chunk;
+  std::vector<std::vector<std::uint32_t>> picked (chunks);
+#pragma omp parallel for schedule(dynamic, 1)
+  for (std::int64_t c = 0; c < static_cast<std::int64_t> (chunks); ++c) {
+    std::vector<std::uint32_t>& mine = picked[static_cast<std::size_t> (c)];
+    for (std::size_t t = static_cast<std::size_t> (c) * chunk, e = std::min (n, t + chunk); t < e; ++t) {
+      const double p[3] = {part.xyz[3 * t], part.xyz[3 * t + 1], part.xyz[3 * t + 2]};
+      if (p[0] < lo[0] || p[0] > hi[0] || p[1] < lo[1] || p[1] > hi[1] || p[2] < lo[2] || p[2] > hi[2]) continue; // NaN too
+      const std::uint64_t key = keyOf (cellOf (0, p[0]), cellOf (1, p[1]), cellOf (2, p[2]));
+      std::size_t s = hashOf (key);
+      while (table[s].key != key && table[s].key != ~std::uint64_t (0)) s = (s + 1) & (slots - 1);
+      if (table[s].key != key) continue;
+      for (std::uint32_t i = table[s].begin; i < table[s].end; ++i) {
+        const std::size_t q = pairs[i].second;
+        const double dx = p[0] - job.xyz[3 * q], dy = p[1] - job.xyz[3 * q + 1], dz = p[2] - job.xyz[3 * q + 2];
+        if (dx * dx + dy * dy + dz * dz <= caps[q] * caps[q] * (1.0 + 1e-5)) {
+          mine.push_back (static_cast<std::uint32_t> (t));
+          break;
+        }
+      }
+    }
+  }
+  std::size_t m = 0;
+  for (const auto& v : picked) m += v.size ();
+  if (m == 0) {
+    none = true;
+    return nullptr;
+  }
+  if (m * 4 > n) return nullptr; // most of the partition: its own index
+  std::vector<float> xyz (3 * m);
+  std::vector<std::int32_t> labels (m);
+  std::size_t at = 0;
+  for (const auto& v : picked)
+    for (std::uint32_t t : v) {
+      std::memcpy (&xyz[3 * at], &part.xyz[3 * static_cast<std::size_t> (t)], 3 * sizeof (float));
+      labels[at++] = static_cast<std::int32_t> (part.gidx[t]);
+    }
+  auto index = std::make_unique<KnnIndex> (device_pools_[device]);
+  index->setOptions (options_.knn);
+  index->build (xyz.data (), m, 3 * sizeof (float), k_hint_);
+  index->setRowLabels (labels.data ());
+  return index;
+}
 
 void
 PartitionedKnnIndex::sendOn (const float* qp, float bound2, int from_part, std::uint64_t pos, int origin, std::vector<std::vector<char>>& forwards)
@@ -634,6 +771,7 @@ PartitionedKnnIndex::query (Round& round, int k, float radius, PartitionedKnnRes
   for (std::int64_t q = 0; q < static_cast<std::int64_t> (nq); ++q) out.counts[static_cast<std::size_t> (q)] = -1;
   stats_.queries_forwarded = 0;
   stats_.query_bytes_sent = 0;
+  stats_.capped_searches = stats_.capped_points = 0;
   stats_.exchange_ms = stats_.search_ms = 0.0;
   const float cap2 = std::isinf (radius) ? INFINITY : radius * radius;
   const int P = partition_.parts ();
@@ -974,6 +1112,7 @@ PartitionedKnnIndex::radiusSearch (const float* queries, std::size_t nq, std::si
   const float r2 = radius * radius;
   stats_.queries_forwarded = 0;
   stats_.query_bytes_sent = 0;
+  stats_.capped_searches = stats_.capped_points = 0;
   stats_.exchange_ms = stats_.search_ms = 0.0;
   Round round;
   double t = detail::nowMs ();

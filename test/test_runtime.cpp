@@ -17,6 +17,7 @@
 #include "pcl_multigpu/runtime/device_pool.h"
 #include "pcl_multigpu/runtime/error.h"
 #include "pcl_multigpu/runtime/exact_sum.h"
+#include "pcl_multigpu/runtime/host_memory.h"
 #include "pcl_multigpu/runtime/staging.h"
 #include "test_common.h"
 
@@ -155,6 +156,25 @@ TEST (DevicePoolTest, DefaultPoolFollowsTheEnvironment)
   setDefaultDevicePool (nullptr);
 }
 
+
+TEST (HostMemory, BackgroundPrefaultKeepsWhatIsWrittenBesideIt)
+{
+  // The prefault maps pages without writing them: values written before it and while it runs survive.
+  HostVector<std::int64_t> v;
+  pcl::multigpu::detail::growForWrite (v, std::size_t (24) << 20); // 192 MB, unwritten
+  for (std::size_t i = 0; i < v.size (); i += 4096) v[i] = static_cast<std::int64_t> (i) * 3;
+  {
+    pcl::multigpu::detail::BackgroundPrefault prefault;
+    prefault.add (v.data (), v.size () * sizeof (std::int64_t), 3);
+    for (std::size_t i = 1; i < v.size (); i += 7) v[i] = -static_cast<std::int64_t> (i);
+  }
+  std::size_t wrong = 0;
+  for (std::size_t i = 0; i < v.size (); ++i) {
+    if (i % 7 == 1) wrong += v[i] != -static_cast<std::int64_t> (i) ? 1 : 0; // written last
+    else if (i % 4096 == 0) wrong += v[i] != static_cast<std::int64_t> (i) * 3 ? 1 : 0;
+  }
+  EXPECT_EQ (wrong, 0u);
+}
 
 TEST (DevicePoolTest, MemoryUseCountsEachLogicalDevicesBuffers)
 {

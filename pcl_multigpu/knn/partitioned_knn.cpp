@@ -6,6 +6,7 @@
 #include <mutex>
 #include <numeric>
 #include <string>
+#include <thread>
 
 #include "pcl_multigpu/grid/device_grid.h"
 #include "pcl_multigpu/grid/grid_cpu.h"
@@ -767,6 +768,15 @@ PartitionedKnnIndex::query (Round& round, int k, float radius, PartitionedKnnRes
   detail::growForWrite (out.indices, nq * WW);
   detail::growForWrite (out.sqr_distances, nq * WW);
   detail::growForWrite (out.counts, nq);
+  // The rows' pages mapped while the first partitions are searched (a partition's rows land all over
+  // them: its first delivery took every page's first touch, 3.3 s of 20M rows of 16 on the CPU against
+  // 0.26 s for the next ones).
+  detail::BackgroundPrefault prefault;
+  if (nq * WW * sizeof (std::int64_t) >= (std::size_t (256) << 20)) {
+    const int threads = std::max (1, static_cast<int> (std::thread::hardware_concurrency ()) / 4);
+    prefault.add (out.indices.data (), nq * WW * sizeof (std::int64_t), threads);
+    prefault.add (out.sqr_distances.data (), nq * WW * sizeof (float), threads);
+  }
 #pragma omp parallel for schedule(static)
   for (std::int64_t q = 0; q < static_cast<std::int64_t> (nq); ++q) out.counts[static_cast<std::size_t> (q)] = -1;
   stats_.queries_forwarded = 0;

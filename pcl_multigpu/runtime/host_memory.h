@@ -7,7 +7,9 @@
 
 #include <cstddef>
 #include <cstdint>
+#include <algorithm>
 #include <memory>
+#include <thread>
 #include <utility>
 #include <vector>
 
@@ -86,6 +88,55 @@ struct DefaultInitAllocator : std::allocator<T>
 #endif
     return p;
   }
+};
+
+/** \brief Pages of host arrays mapped writable by background threads (Linux MADV_POPULATE_WRITE: each
+ *  page faulted in as a write would fault it, its contents left as they are, so the arrays' writers may run
+ *  beside it), while the caller's devices work: a large result array's first touch (~10 us a 4 KB fault on
+ *  the GPU machine's kernel, a zeroed 2 MB huge page each) then overlaps the searches instead of following
+ *  them. Where the kernel lacks it (before 5.14) nothing happens. Joined by join() or the destructor. */
+class BackgroundPrefault
+{
+public:
+  BackgroundPrefault () = default;
+  BackgroundPrefault (const BackgroundPrefault&) = delete;
+  BackgroundPrefault& operator= (const BackgroundPrefault&) = delete;
+  ~BackgroundPrefault () { join (); }
+
+  /** \brief Prefault [p, p + bytes) on `threads` threads (at least one), in pieces of 64 MB. */
+  void
+  add (void* p, std::size_t bytes, int threads)
+  {
+#if defined(__linux__) && defined(MADV_POPULATE_WRITE)
+    constexpr std::uintptr_t kPage = 4096;
+    const std::uintptr_t lo = (reinterpret_cast<std::uintptr_t> (p) + kPage - 1) & ~(kPage - 1);
+    const std::uintptr_t hi = (reinterpret_cast<std::uintptr_t> (p) + bytes) & ~(kPage - 1);
+    if (hi <= lo || threads < 1) return;
+    const std::uintptr_t share = ((hi - lo) / static_cast<std::uintptr_t> (threads) + kPage - 1) & ~(kPage - 1);
+    for (std::uintptr_t b = lo; b < hi; b += share) {
+      const std::uintptr_t e = std::min (hi, b + share);
+      threads_.emplace_back ([b, e] {
+        constexpr std::uintptr_t kPiece = std::uintptr_t (64) << 20;
+        for (std::uintptr_t at = b; at < e; at += kPiece)
+          if (madvise (reinterpret_cast<void*> (at), std::min (kPiece, e - at), MADV_POPULATE_WRITE) != 0) return; // unsupported: stop
+      });
+    }
+#else
+    (void) p;
+    (void) bytes;
+    (void) threads;
+#endif
+  }
+  void
+  join ()
+  {
+    for (auto& t : threads_)
+      if (t.joinable ()) t.join ();
+    threads_.clear ();
+  }
+
+private:
+  std::vector<std::thread> threads_;
 };
 
 } // namespace detail

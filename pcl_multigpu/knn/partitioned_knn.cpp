@@ -618,16 +618,18 @@ PartitionedKnnIndex::capIndex (const Part& part, const Round& round, std::size_t
   // each row the same candidates, the same squared distances (the same floats: squaredDistance() of the
   // raw coordinates on every path) and, its points kept in ascending global index with those as row
   // labels, the same order of ties: the whole index's rows. The points are found through a hash of cells
-  // of the largest cap (a ball then covers at most 2 x 2 x 2 of them), each point tested in double with
-  // a margin (a superset of the float test does no harm).
+  // of the largest cap (a ball then covers at most 2 x 2 x 2 of them), each point tested in double
+  // against its cap widened a little (a superset of the float test does no harm; a subset would).
   none = false;
   const Round::Job& job = round.jobs[j];
   const std::size_t nq = job.size (), n = part.gidx.size ();
   // Worth it for a few rows in a large partition only: the selection reads every point once.
   if (nq == 0 || nq * 64 > n) return nullptr;
+  // Each cap widened by a relative 1e-5 for the boxes, the cells and the test alike: a point that the
+  // float test (d2 < cap^2, each operation rounded) admits is within cap x (1 + 3e-7) exactly.
   std::vector<double> caps (nq);
   for (std::size_t q = 0; q < nq; ++q) {
-    caps[q] = static_cast<double> (std::min (radius, job.cap[q]));
+    caps[q] = static_cast<double> (std::min (radius, job.cap[q])) * (1.0 + 1e-5);
     if (!std::isfinite (caps[q])) return nullptr; // a row without a bound reaches every point
   }
   std::vector<double> sorted (caps);
@@ -705,7 +707,7 @@ PartitionedKnnIndex::capIndex (const Part& part, const Round& round, std::size_t
       for (std::uint32_t i = table[s].begin; i < table[s].end; ++i) {
         const std::size_t q = pairs[i].second;
         const double dx = p[0] - job.xyz[3 * q], dy = p[1] - job.xyz[3 * q + 1], dz = p[2] - job.xyz[3 * q + 2];
-        if (dx * dx + dy * dy + dz * dz <= caps[q] * caps[q] * (1.0 + 1e-5)) {
+        if (dx * dx + dy * dy + dz * dz <= caps[q] * caps[q]) {
           mine.push_back (static_cast<std::uint32_t> (t));
           break;
         }

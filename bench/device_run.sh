@@ -7,7 +7,7 @@
 #         bunny/{bun000,bun045}.ply, models/{kitten.xyz,building.ply}, velodyne/*); carry [".devrun"].
 # There:  bash bench/device_run.sh .devrun/b.tar.xz STEP...   (steps: tests quick knn sweep big consumers smooth
 #         smoothportable icp icpfast icppeer4m knn10 geodesic geodesicplain geodesic10m segment normals normalsfast
-#         normalsmorton segslim scaling confirm partition mpi mpiweak mpistrong normalsranks smoothranks; default: tests knn sweep big consumers smooth icp geodesic)
+#         normalsmorton segslim scaling confirm partition mpi mpiweak mpistrong normalsranks smoothranks table2x4 outofcore; default: tests knn sweep big consumers smooth icp geodesic)
 # Variants are flags of the benches (issue 28: only PCL_MULTIGPU_DEVICES and PCL_MULTIGPU_TRACE are read).
 # Logs go to $OUT/<step>.txt; a summary is printed last.
 set -uo pipefail
@@ -200,6 +200,15 @@ for s in $steps; do
     echo "== pcl_mg_smooth np 2 (cuda ranks): rc $?"; grep -hE "Smoothed|Wrote" "$out"/smooth_np2/1/rank.0/std* | cut -c1-250
     cmp /tmp/w/alone.pcd /tmp/w/ranks.pcd && echo "outputs: the same bytes"
     rm -f /tmp/w/alone.pcd /tmp/w/ranks.pcd ;;
+  table2x4)
+    # Issue 29: Table 2 on cuda:0 and cuda:0x4, each logical device's memory (DevicePool::memoryUse).
+    $B smoothing --devices cuda:0 --devices cuda:0x4 --no-mls > "$out/table2x4.txt" 2>&1
+    grep -E "^smoothing|build|ms/pass|memory" "$out/table2x4.txt" ;;
+  outofcore)
+    # Issue 29: 200M points' self-kNN in 2 streamed partitions, traced (round one, round two's capped
+    # indexes, the first query's deliveries).
+    PCL_MULTIGPU_TRACE=1 $B partitioned --n 200000000 --k 16 --devices cuda:0 --budgets-mb 16384 --repeat 1 --no-peer --check 8 > "$out/outofcore.txt" 2>&1
+    echo "rc $?"; grep -E "queries searched|PartitionedKnnIndex::build|rank 0:" "$out/outofcore.txt"; tail -3 "$out/outofcore.txt" | head -2 ;;
   consumers)
     $B pcl_consumers --sizes 1000000,4000000 --repeat 3 --data /tmp/shared/data > "$out/consumers.txt" 2>&1
     tail -4 "$out/consumers.txt" ;;

@@ -2,7 +2,10 @@
 # Everything the GPU machine should run, in one device call (its working tree is this checkout).
 # Here:   cmake --build build && ../shared/tools/device-bundle .devrun/b.tar.xz build/bin/{test_runtime,test_knn,\
 #           test_kd_search,test_normals,test_orientation,test_registration,test_smoothing,test_geodesic,knn,\
-#           pcl_consumers,normals,smoothing,icp,geodesic,segmentation,scaling}
+#           pcl_consumers,normals,smoothing,icp,geodesic,segmentation,scaling,partitioned,test_partition,\
+#           test_distributed_search,test_mpi,test_mpi_knn,test_mpi_search,pcl_mg_normals,pcl_mg_smooth}
+#         (the steps that use the others: partition, mpi*, normalsranks, smoothranks, outofcore; the carry holds
+#         64 MiB: leave out what the steps asked for do not run)
 #         and copy the scans the tests read into .devrun/data (pcl/{table_scene_mug_stereo_textured,milk,bun0,bun4}.pcd,
 #         bunny/{bun000,bun045}.ply, models/{kitten.xyz,building.ply}, velodyne/*); carry [".devrun"].
 # There:  bash bench/device_run.sh .devrun/b.tar.xz STEP...   (steps: tests quick knn sweep big consumers smooth

@@ -238,6 +238,18 @@ TEST_P (PartitionedKnn, StreamedOutOfCoreUnderASmallMemoryBudget)
   }
   EXPECT_GT (forwarded, 0u);
   EXPECT_GT (capped, 0u) << "no round-two search over a capped index";
+  // Radius search, streamed: a few queries a partition (the capped indexes of round one and two), and
+  // many (the partitions' own indexes), at radii inside a cell and across several.
+  for (const float radius : {0.05f, 0.3f}) {
+    PartitionedRadiusResult rows;
+    const Cloud few (around.begin (), around.begin () + 3 * 60);
+    index.radiusSearch (few.data (), size (few), kStride, radius, rows);
+    expectSameRadiusRows (referenceRadius (ref, few, radius), rows, 0, GetParam () + ", streamed radius, 60 queries, r " + std::to_string (radius));
+    EXPECT_GT (index.stats ().capped_searches, 0u) << radius;
+    if (radius > 0.1f) EXPECT_GT (index.stats ().capped_points, 0u) << radius; // indexes of some points, not only none
+    index.radiusSearch (around.data (), size (around), kStride, radius, rows);
+    expectSameRadiusRows (referenceRadius (ref, around, radius), rows, 0, GetParam () + ", streamed radius, r " + std::to_string (radius));
+  }
 }
 
 TEST_P (PartitionedKnn, InProcessRanksGiveEachTheirRowsOfTheSameAnswer)

@@ -589,7 +589,7 @@ PartitionedKnnIndex::runRound (Round& round, int width, float radius, const std:
       if (!resident_) part.index.reset (); // out of core: the device's memory back for the next partition
       const std::size_t capped_points = capped ? capped->size () : 0;
       capped.reset ();
-      if (capped_points) {
+      if (capped_points || none) {
         std::lock_guard<std::mutex> lock (stats_mutex);
         ++stats_.capped_searches;
         stats_.capped_points += capped_points;
@@ -629,7 +629,7 @@ PartitionedKnnIndex::capIndex (const Part& part, const Round& round, std::size_t
   // float test (d2 < cap^2, each operation rounded) admits is within cap x (1 + 3e-7) exactly.
   std::vector<double> caps (nq);
   for (std::size_t q = 0; q < nq; ++q) {
-    caps[q] = static_cast<double> (std::min (radius, job.cap[q])) * (1.0 + 1e-5);
+    caps[q] = static_cast<double> (job.cap.empty () ? radius : std::min (radius, job.cap[q])) * (1.0 + 1e-5); // radius search: its radius
     if (!std::isfinite (caps[q])) return nullptr; // a row without a bound reaches every point
   }
   std::vector<double> sorted (caps);
@@ -1070,6 +1070,7 @@ void
 PartitionedKnnIndex::runRadiusRound (Round& round, float radius, const std::function<void (std::size_t, const Round&, const RadiusResult&)>& deliver)
 {
   const std::size_t D = pool_->size ();
+  std::mutex stats_mutex;
   pool_->run ([&] (std::size_t d) {
     for (std::size_t j = d; j < parts_.size (); j += D) {
       Round::Job& job = round.jobs[j];
@@ -1078,7 +1079,18 @@ PartitionedKnnIndex::runRadiusRound (Round& round, float radius, const std::func
       RadiusResult rows;
       rows.n_queries = job.size ();
       rows.offsets.assign (job.size () + 1, 0);
-      if (!part.gidx.empty ()) partIndex (part, d).radiusSearch (job.xyz.data (), job.size (), 3 * sizeof (float), radius, rows, 0, true);
+      // Few queries in a streamed partition: an index of its points within the radius of one (capIndex).
+      bool none = false;
+      std::unique_ptr<KnnIndex> capped;
+      if (!resident_ && !part.gidx.empty ()) capped = capIndex (part, round, j, radius, d, none);
+      if (!part.gidx.empty () && !none)
+        (capped ? *capped : partIndex (part, d)).radiusSearch (job.xyz.data (), job.size (), 3 * sizeof (float), radius, rows, 0, true);
+      if (capped || none) {
+        std::lock_guard<std::mutex> lock (stats_mutex);
+        ++stats_.capped_searches;
+        stats_.capped_points += capped ? capped->size () : 0;
+      }
+      capped.reset ();
       if (!resident_) part.index.reset (); // out of core: the device's memory back for the next partition
       deliver (j, round, rows);
       Round::Job done;

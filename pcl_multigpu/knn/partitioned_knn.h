@@ -94,7 +94,7 @@ struct PartitionStats
   std::uint64_t build_bytes_sent = 0;   ///< points sent to other ranks by build() (records of 24 bytes)
   std::uint64_t queries_forwarded = 0;  ///< rows of this rank's partitions sent on to other partitions
   std::uint64_t query_bytes_sent = 0;   ///< queries and rows sent to other ranks by the last query
-  std::uint64_t capped_searches = 0;    ///< round-two searches of the last query over a capped index (capIndex)
+  std::uint64_t capped_searches = 0;    ///< searches of the last query that capIndex answered (kNN round two, radius rounds): over its index, or none when no point lies within any row's cap
   std::uint64_t capped_points = 0;      ///< the points those capped indexes held, all together
   double build_ms = 0.0;                ///< the last build(), collective steps included
   double exchange_ms = 0.0;             ///< the last query's all-to-all exchanges
@@ -163,10 +163,11 @@ private:
    *  j's rows as soon as they are found (then they are freed), from that device's thread. */
   void runRound (Round& round, int k, float radius, const std::function<void (std::size_t, Round&)>& deliver);
   KnnIndex& partIndex (Part& part, std::size_t device);
-  /** \brief Round two on a streamed partition: an index of only those of its points that can enter one of
-   *  the job's rows (within some row's cap), where rebuilding the whole partition's index for a few rows
-   *  would cost its upload and grid again. Null where it would not pay (see the definition); `none`: no
-   *  point can enter any row (then null too). The rows are the whole index's, bit for bit. */
+  /** \brief A few rows on a streamed partition (kNN round two, radius rounds): an index of only those of
+   *  its points that can enter one of the job's rows (within some row's cap, or the radius), where
+   *  rebuilding the whole partition's index for a few rows would cost its upload and grid again. Null
+   *  where it would not pay (see the definition); `none`: no point can enter any row (then null too). The
+   *  rows are the whole index's, bit for bit. */
   std::unique_ptr<KnnIndex> capIndex (const Part& part, const Round& round, std::size_t j, float radius, std::size_t device, bool& none);
   void query (Round& round, int k, float radius, PartitionedKnnResult& out);
   /** \brief Send a row that is not provably complete on: a record to every partition but from_part whose

@@ -547,7 +547,6 @@ void
 PartitionedKnnIndex::runRound (Round& round, int width, float radius, const std::function<void (std::size_t, Round&)>& deliver)
 {
   const std::size_t D = pool_->size ();
-  std::mutex stats_mutex;
   pool_->run ([&] (std::size_t d) {
     for (std::size_t j = d; j < parts_.size (); j += D) {
       Round::Job& job = round.jobs[j];
@@ -587,19 +586,14 @@ PartitionedKnnIndex::runRound (Round& round, int width, float radius, const std:
       }
       if (job.width == 0) job.counts.assign (rows, 0);
       if (!resident_) part.index.reset (); // out of core: the device's memory back for the next partition
-      const std::size_t capped_points = capped ? capped->size () : 0;
+      const std::string how = none ? " (no point within their caps)"
+                              : capped && detail::traceOn () ? " (over the " + std::to_string (capped->size ()) + " points within their caps)"
+                                                             : std::string ();
       capped.reset ();
-      if (capped_points || none) {
-        std::lock_guard<std::mutex> lock (stats_mutex);
-        ++stats_.capped_searches;
-        stats_.capped_points += capped_points;
-      }
       const double t_deliver = detail::nowMs ();
       deliver (j, round);
       detail::trace ("PartitionedKnnIndex: partition %d: %zu queries searched in %.1f ms%s, delivered in %.1f ms", part.id, nq,
-                     t_deliver - t_search,
-                     none ? " (no point within their caps)" : capped_points ? (" (over the " + std::to_string (capped_points) + " points within their caps)").c_str () : "",
-                     detail::nowMs () - t_deliver);
+                     t_deliver - t_search, how.c_str (), detail::nowMs () - t_deliver);
       job.idx.swap (ws.idx);
       job.d2.swap (ws.d2);
       job.counts.swap (ws.counts);
@@ -716,11 +710,16 @@ PartitionedKnnIndex::capIndex (const Part& part, const Round& round, std::size_t
   }
   std::size_t m = 0;
   for (const auto& v : picked) m += v.size ();
+  if (m * 4 > n) return nullptr; // most of the partition: its own index
+  {
+    std::lock_guard<std::mutex> lock (stats_mutex_);
+    ++stats_.capped_searches;
+    stats_.capped_points += m;
+  }
   if (m == 0) {
     none = true;
     return nullptr;
   }
-  if (m * 4 > n) return nullptr; // most of the partition: its own index
   std::vector<float> xyz (3 * m);
   std::vector<std::int32_t> labels (m);
   std::size_t at = 0;
@@ -1070,7 +1069,6 @@ void
 PartitionedKnnIndex::runRadiusRound (Round& round, float radius, const std::function<void (std::size_t, const Round&, const RadiusResult&)>& deliver)
 {
   const std::size_t D = pool_->size ();
-  std::mutex stats_mutex;
   pool_->run ([&] (std::size_t d) {
     for (std::size_t j = d; j < parts_.size (); j += D) {
       Round::Job& job = round.jobs[j];
@@ -1085,11 +1083,6 @@ PartitionedKnnIndex::runRadiusRound (Round& round, float radius, const std::func
       if (!resident_ && !part.gidx.empty ()) capped = capIndex (part, round, j, radius, d, none);
       if (!part.gidx.empty () && !none)
         (capped ? *capped : partIndex (part, d)).radiusSearch (job.xyz.data (), job.size (), 3 * sizeof (float), radius, rows, 0, true);
-      if (capped || none) {
-        std::lock_guard<std::mutex> lock (stats_mutex);
-        ++stats_.capped_searches;
-        stats_.capped_points += capped ? capped->size () : 0;
-      }
       capped.reset ();
       if (!resident_) part.index.reset (); // out of core: the device's memory back for the next partition
       deliver (j, round, rows);

@@ -28,6 +28,7 @@
 #include <functional>
 #include <limits>
 #include <memory>
+#include <mutex>
 #include <vector>
 
 #include "pcl_multigpu/grid/partition.h"
@@ -167,7 +168,7 @@ private:
    *  its points that can enter one of the job's rows (within some row's cap, or the radius), where
    *  rebuilding the whole partition's index for a few rows would cost its upload and grid again. Null
    *  where it would not pay (see the definition); `none`: no point can enter any row (then null too). The
-   *  rows are the whole index's, bit for bit. */
+   *  rows are the whole index's, bit for bit. Counts what it answers into stats_ (capped_*). */
   std::unique_ptr<KnnIndex> capIndex (const Part& part, const Round& round, std::size_t j, float radius, std::size_t device, bool& none);
   void query (Round& round, int k, float radius, PartitionedKnnResult& out);
   /** \brief Send a row that is not provably complete on: a record to every partition but from_part whose
@@ -204,6 +205,7 @@ private:
   int k_hint_ = 16;
   bool resident_ = false;
   PartitionStats stats_;
+  std::mutex stats_mutex_; ///< capIndex's counts, from the devices' threads
 };
 
 } // namespace multigpu

@@ -45,8 +45,6 @@ ExactFloatSum gabrielRowsCuda (DeviceGrid& grid, std::size_t begin, std::size_t 
                         DeviceBuffer<std::int64_t>& offsets, DeviceBuffer<std::int32_t>& nbr);
 void exportPointsCpu (DeviceGrid& grid, const float centre[3], std::size_t begin, std::size_t end, const std::uint32_t* halo,
                       std::size_t halo_n, SmoothPoint* out);
-/** \brief Add n floats (host memory) to sum, on the host's threads. */
-void addLengths (ExactFloatSum& sum, const float* lens, std::size_t n);
 void exportPointsCuda (DeviceGrid& grid, const float centre[3], std::size_t begin, std::size_t end, const std::uint32_t* halo,
                        std::size_t halo_n, SmoothPoint* out);
 

@@ -12,6 +12,25 @@ namespace pcl {
 namespace multigpu {
 namespace detail {
 
+namespace {
+
+/** \brief Add n floats to sum, on the host's threads (each thread's own sum, merged: exact, so the
+ *  split does not matter). */
+void
+addLengths (ExactFloatSum& sum, const float* lens, std::size_t n)
+{
+#pragma omp parallel
+  {
+    ExactFloatSum mine;
+#pragma omp for schedule(static) nowait
+    for (std::int64_t i = 0; i < static_cast<std::int64_t> (n); ++i) mine.add (lens[i]);
+#pragma omp critical
+    sum.merge (mine);
+  }
+}
+
+} // namespace
+
 ExactFloatSum
 gabrielRowsCpu (DeviceGrid& dg, std::size_t begin, std::size_t end, int k, float alpha, std::size_t budget,
                 DeviceBuffer<std::int64_t>& offsets, DeviceBuffer<std::int32_t>& nbr)
@@ -60,19 +79,6 @@ gabrielRowsCpu (DeviceGrid& dg, std::size_t begin, std::size_t end, int k, float
   nbr.reserve (grid.device (), all.size ());
   if (!all.empty ()) std::memcpy (nbr.data (), all.data (), all.size () * sizeof (std::int32_t));
   return total;
-}
-
-void
-addLengths (ExactFloatSum& sum, const float* lens, std::size_t n)
-{
-#pragma omp parallel
-  {
-    ExactFloatSum mine;
-#pragma omp for schedule(static) nowait
-    for (std::int64_t i = 0; i < static_cast<std::int64_t> (n); ++i) mine.add (lens[i]);
-#pragma omp critical
-    sum.merge (mine);
-  }
 }
 
 void

@@ -5,7 +5,6 @@
 #include <algorithm>
 #include <cmath>
 #include <type_traits>
-#include <vector>
 
 #include "pcl_multigpu/grid/grid_cuda.cuh"
 #include "pcl_multigpu/knn/knn_cuda.cuh"
